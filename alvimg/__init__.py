@@ -1,0 +1,40 @@
+"""alvimg: Average Landmark Vector visual homing on panoramic images.
+
+The library under the ``alvimg`` command. Stages, one module each:
+
+- :mod:`alvimg.conventions` - world frame, headings, panorama pixels <-> unit bearings
+- :mod:`alvimg.alv` - the Average Landmark Vector and homing vectors
+- :mod:`alvimg.dataset` - the dataset folder (captures.csv, dataset.json)
+- :mod:`alvimg.simulate` - the paper's wall-world simulator and study
+"""
+
+from importlib.metadata import PackageNotFoundError, version
+
+try:
+    __version__ = version("alvimg")
+except PackageNotFoundError:  # running from a source tree that is not installed
+    __version__ = "0.0.0+unknown"
+
+from alvimg.alv import (  # noqa: E402
+    alv_ragged,
+    average_landmark_vector,
+    homing_direction,
+    homing_vector,
+)
+from alvimg.conventions import Projection  # noqa: E402
+from alvimg.dataset import Dataset, load_dataset, write_dataset  # noqa: E402
+from alvimg.errors import AlvimgError, DatasetError  # noqa: E402
+
+__all__ = [
+    "AlvimgError",
+    "Dataset",
+    "DatasetError",
+    "Projection",
+    "__version__",
+    "alv_ragged",
+    "average_landmark_vector",
+    "homing_direction",
+    "homing_vector",
+    "load_dataset",
+    "write_dataset",
+]

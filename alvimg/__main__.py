@@ -1,0 +1,3 @@
+from alvimg.cli import main
+
+main()

@@ -1,0 +1,89 @@
+"""The ``alvimg`` command: a thin click group, one module per command under ``alvimg.cli``.
+
+Each command parses its options into a settings dataclass and calls the library; library errors
+(:class:`alvimg.errors.AlvimgError`) become one line on stderr and exit status 2, and an
+interrupt says how to resume.
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+
+import click
+
+from alvimg import __version__
+from alvimg.errors import AlvimgError
+from alvimg.utils import set_progress, setup_logging
+
+# (module under alvimg.cli, attribute): one line per command; modules are imported lazily so
+# that `alvimg --help` stays fast and a command's heavy dependencies load only when it runs.
+COMMANDS = {
+    "simulate": ("simulate", "simulate"),
+    "render": ("render", "render"),
+    "evaluate": ("evaluate", "evaluate"),
+    "poses": ("poses", "poses"),
+    "import": ("logs", "import_cmd"),
+    "home": ("online", "home"),
+    "replay": ("online", "replay"),
+}
+
+
+class LazyGroup(click.Group):
+    """A group that imports a command's module only when that command is used."""
+
+    def list_commands(self, ctx):
+        return [name for name in COMMANDS if self._load(name) is not None]
+
+    def get_command(self, ctx, name):
+        return self._load(name)
+
+    @staticmethod
+    def _load(name):
+        if name not in COMMANDS:
+            return None
+        module, attr = COMMANDS[name]
+        try:
+            mod = importlib.import_module(f"alvimg.cli.{module}")
+        except ModuleNotFoundError as exc:
+            if exc.name == f"alvimg.cli.{module}":  # command not built (yet) in this checkout
+                return None
+            raise
+        return getattr(mod, attr, None)
+
+    def invoke(self, ctx):
+        try:
+            return super().invoke(ctx)
+        except AlvimgError as exc:
+            click.echo(f"error: {exc}", err=True)
+            ctx.exit(2)
+        except KeyboardInterrupt:
+            click.echo("interrupted: finished work is kept; rerun the command to resume", err=True)
+            ctx.exit(130)
+
+
+@click.group(cls=LazyGroup, context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, "--version", prog_name="alvimg")
+@click.option("-v", "--verbose", count=True, help="More log output (-vv for debug).")
+@click.option("-q", "--quiet", is_flag=True, help="Only warnings and errors; no progress bars.")
+def cli(verbose: int, quiet: bool) -> None:
+    """Average Landmark Vector visual homing on panoramic images.
+
+    \b
+    Typical jobs:
+      alvimg evaluate datasets/office_grid     score homing over a capture grid
+      alvimg simulate --paper                  re-run the paper's simulation study
+      alvimg render office OUT                 render a synthetic dataset with truth
+
+    Run `alvimg COMMAND --help` for each command's options.
+    """
+    setup_logging(-1 if quiet else max(0, verbose))
+    set_progress(not quiet)
+
+
+def main() -> None:
+    cli(prog_name="alvimg")
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,387 @@
+"""The dataset folder of ``shared/CONVENTIONS.md``: ``captures.csv``, ``dataset.json``, images.
+
+:func:`load_dataset` validates a folder and returns a :class:`Dataset`; :func:`write_dataset`
+writes one atomically. Every error names the file and the value that is wrong.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from alvimg.conventions import Projection
+from alvimg.errors import DatasetError
+from alvimg.utils import atomic_write_json, atomic_write_text
+
+CAPTURES_CSV = "captures.csv"
+DATASET_JSON = "dataset.json"
+
+# The columns with a meaning; any other column is kept as per-capture metadata.
+NUMERIC_COLUMNS = ("x", "y", "z", "heading", "t")
+KNOWN_COLUMNS = ("image", "id", *NUMERIC_COLUMNS)
+
+# dataset.json keys of the conventions, plus alvimg's extensions (never required).
+DATASET_KEYS = {
+    "projection": "equirectangular or cylindrical",
+    "vertical_fov_deg": "[bottom, top] latitude of the image edges, degrees",
+    "name": "a short name",
+    "description": "free text",
+    "heading_source": "where the heading column comes from, e.g. compass or ground_truth",
+    "home": "a capture id used as the default goal",
+    # alvimg extensions
+    "provenance": "how the dataset was made (free-form object)",
+    "labels": "files with per-capture ground-truth labels (free-form object)",
+}
+
+
+@dataclass(frozen=True)
+class DatasetMeta:
+    """The contents of ``dataset.json`` with defaults filled in."""
+
+    projection: Projection = field(default_factory=Projection)  # pixel <-> bearing mapping
+    name: str = ""  # short name; defaults to the folder name
+    description: str = ""  # free text
+    heading_source: str = ""  # e.g. "compass", "ground_truth"
+    home: str | None = None  # default goal capture id
+    provenance: dict = field(default_factory=dict)  # how the dataset was made
+    labels: dict = field(default_factory=dict)  # ground-truth label files
+
+    def to_json(self) -> dict:
+        out: dict = self.projection.to_json()
+        for key in ("name", "description", "heading_source", "home"):
+            value = getattr(self, key)
+            if value:
+                out[key] = value
+        if self.provenance:
+            out["provenance"] = self.provenance
+        if self.labels:
+            out["labels"] = self.labels
+        return out
+
+
+@dataclass
+class Dataset:
+    """A validated dataset folder. Per-capture arrays share one order; NaN means unknown.
+
+    Attributes
+    ----------
+    root : Path
+        The dataset folder.
+    ids : list of str
+        Unique capture names.
+    images : list of str
+        Image paths relative to ``root``, as written in ``captures.csv``.
+    x, y, z : ndarray of shape (N,)
+        Position in metres, world frame (x east, y north, z up).
+    heading_deg : ndarray of shape (N,)
+        Compass heading of the camera's forward direction, degrees clockwise from north.
+    t : ndarray of shape (N,)
+        Timestamp in seconds.
+    extra : dict of str -> list of str
+        Any other column of ``captures.csv``, as text.
+    meta : DatasetMeta
+    """
+
+    root: Path
+    ids: list[str]
+    images: list[str]
+    x: np.ndarray
+    y: np.ndarray
+    z: np.ndarray
+    heading_deg: np.ndarray
+    t: np.ndarray
+    extra: dict[str, list[str]] = field(default_factory=dict)
+    meta: DatasetMeta = field(default_factory=DatasetMeta)
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+    @property
+    def projection(self) -> Projection:
+        return self.meta.projection
+
+    @property
+    def name(self) -> str:
+        return self.meta.name or self.root.name
+
+    @property
+    def positions_xy(self) -> np.ndarray:
+        """Floor-plane positions ``(N, 2)`` in metres; NaN where unknown."""
+        return np.stack([self.x, self.y], axis=-1)
+
+    @property
+    def has_positions(self) -> np.ndarray:
+        return np.isfinite(self.x) & np.isfinite(self.y)
+
+    @property
+    def has_heading(self) -> np.ndarray:
+        return np.isfinite(self.heading_deg)
+
+    def image_path(self, i: int) -> Path:
+        return self.root / self.images[i]
+
+    def index(self, capture_id: str) -> int:
+        try:
+            return self.ids.index(capture_id)
+        except ValueError:
+            raise DatasetError(
+                f"{self.root / CAPTURES_CSV}: no capture with id {capture_id!r} "
+                f"(ids are e.g. {', '.join(self.ids[:5])})"
+            ) from None
+
+    def column(self, name: str) -> np.ndarray | list[str]:
+        """A numeric column as an array, or an extra column as text."""
+        if name in NUMERIC_COLUMNS:
+            return getattr(self, "heading_deg" if name == "heading" else name)
+        if name in self.extra:
+            return self.extra[name]
+        raise KeyError(name)
+
+    def subset(self, indices) -> Dataset:
+        """A dataset of the given capture indices, in that order (same root and meta)."""
+        idx = [int(i) for i in indices]
+        return Dataset(
+            root=self.root,
+            ids=[self.ids[i] for i in idx],
+            images=[self.images[i] for i in idx],
+            x=self.x[idx], y=self.y[idx], z=self.z[idx],
+            heading_deg=self.heading_deg[idx], t=self.t[idx],
+            extra={k: [v[i] for i in idx] for k, v in self.extra.items()},
+            meta=self.meta,
+        )
+
+    def rows(self) -> list[dict]:
+        """``captures.csv`` rows as dicts (for writing a copy or a subset)."""
+        out = []
+        for i in range(len(self)):
+            row = {"id": self.ids[i], "image": self.images[i]}
+            for col in NUMERIC_COLUMNS:
+                row[col] = self.column(col)[i]
+            for k, v in self.extra.items():
+                row[k] = v[i]
+            out.append(row)
+        return out
+
+
+# --------------------------------------------------------------------------------------------
+# Reading
+# --------------------------------------------------------------------------------------------
+def load_meta(root: Path) -> DatasetMeta:
+    """Read and validate ``dataset.json`` (all keys optional; the file itself optional)."""
+    path = root / DATASET_JSON
+    if not path.exists():
+        return DatasetMeta(name=root.name)
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise DatasetError(f"{path}: not valid JSON ({exc})") from None
+    if not isinstance(data, dict):
+        raise DatasetError(f"{path}: expected a JSON object, got {type(data).__name__}")
+    unknown = sorted(set(data) - set(DATASET_KEYS))
+    if unknown:
+        raise DatasetError(
+            f"{path}: unknown key(s) {unknown}; known keys are {sorted(DATASET_KEYS)}"
+        )
+    kind = data.get("projection", "equirectangular")
+    if kind not in ("equirectangular", "cylindrical"):
+        raise DatasetError(
+            f"{path}: projection={kind!r} must be 'equirectangular' or 'cylindrical'"
+        )
+    if "vertical_fov_deg" in data:
+        fov = data["vertical_fov_deg"]
+        ok = (
+            isinstance(fov, list)
+            and len(fov) == 2
+            and all(isinstance(a, (int, float)) and not isinstance(a, bool) for a in fov)
+        )
+        if not ok:
+            raise DatasetError(f"{path}: vertical_fov_deg={fov!r} must be [bottom, top] degrees")
+    elif kind == "cylindrical":
+        raise DatasetError(f"{path}: a cylindrical dataset needs vertical_fov_deg [lo, hi]")
+    else:
+        fov = [-90.0, 90.0]
+    try:
+        projection = Projection(kind, tuple(fov))
+    except ValueError as exc:
+        raise DatasetError(f"{path}: {exc}") from None
+    for key in ("name", "description", "heading_source", "home"):
+        if key in data and not isinstance(data[key], str):
+            raise DatasetError(f"{path}: {key}={data[key]!r} must be a string")
+    for key in ("provenance", "labels"):
+        if key in data and not isinstance(data[key], dict):
+            raise DatasetError(f"{path}: {key} must be a JSON object")
+    return DatasetMeta(
+        projection=projection,
+        name=data.get("name", root.name),
+        description=data.get("description", ""),
+        heading_source=data.get("heading_source", ""),
+        home=data.get("home"),
+        provenance=data.get("provenance", {}),
+        labels=data.get("labels", {}),
+    )
+
+
+def _parse_number(text: str, path: Path, line: int, column: str) -> float:
+    text = text.strip()
+    if text == "":
+        return math.nan
+    try:
+        value = float(text)
+    except ValueError:
+        raise DatasetError(f"{path}: line {line}: {column}={text!r} is not a number") from None
+    if not math.isfinite(value):
+        raise DatasetError(
+            f"{path}: line {line}: {column}={text!r} is not finite (leave the cell empty "
+            f"for an unknown value)"
+        )
+    return value
+
+
+def load_dataset(path: str | Path, check_images: bool = True) -> Dataset:
+    """Read and validate a dataset folder (or the path of its ``captures.csv``).
+
+    Raises :class:`DatasetError` naming the file and the problem: no ``captures.csv``, no
+    ``image`` column, an empty table, a non-numeric or non-finite number, a duplicate id, an
+    image path that is absolute, leaves the folder or (with ``check_images``) does not exist.
+    Image contents are checked when they are read (``alvimg.loading``).
+    """
+    path = Path(path)
+    root = path.parent if path.name == CAPTURES_CSV else path
+    csv_path = root / CAPTURES_CSV
+    if not root.exists():
+        raise DatasetError(f"{root}: no such dataset folder")
+    if not root.is_dir():
+        raise DatasetError(f"{root}: not a folder (a dataset is a folder with {CAPTURES_CSV})")
+    if not csv_path.is_file():
+        raise DatasetError(f"{csv_path}: missing; a dataset folder needs a {CAPTURES_CSV}")
+    meta = load_meta(root)
+    try:
+        text = csv_path.read_text(encoding="utf-8-sig")
+    except UnicodeDecodeError as exc:
+        raise DatasetError(f"{csv_path}: not UTF-8 text ({exc})") from None
+    reader = csv.reader(io.StringIO(text))
+    try:
+        header = next(reader)
+    except StopIteration:
+        raise DatasetError(f"{csv_path}: empty file (expected a header row with 'image')") from None
+    header = [h.strip() for h in header]
+    if "image" not in header:
+        raise DatasetError(f"{csv_path}: no 'image' column (header is {header})")
+    dupes = sorted({h for h in header if header.count(h) > 1})
+    if dupes:
+        raise DatasetError(f"{csv_path}: duplicate column(s) {dupes}")
+    col = {h: i for i, h in enumerate(header)}
+    ids, images = [], []
+    numbers = {c: [] for c in NUMERIC_COLUMNS}
+    extra_cols = [h for h in header if h not in KNOWN_COLUMNS]
+    extra = {h: [] for h in extra_cols}
+    root_resolved = root.resolve()
+    for line, row in enumerate(reader, start=2):
+        if not row or all(not cell.strip() for cell in row):
+            continue
+        if len(row) != len(header):
+            raise DatasetError(
+                f"{csv_path}: line {line}: {len(row)} fields but the header has {len(header)}"
+            )
+        image = row[col["image"]].strip()
+        if not image:
+            raise DatasetError(f"{csv_path}: line {line}: empty image path")
+        rel = Path(image)
+        if rel.is_absolute():
+            raise DatasetError(
+                f"{csv_path}: line {line}: image {image!r} is absolute; paths must be relative "
+                f"to the dataset folder"
+            )
+        full = (root / rel).resolve()
+        if not full.is_relative_to(root_resolved):
+            raise DatasetError(
+                f"{csv_path}: line {line}: image {image!r} points outside the dataset folder"
+            )
+        if check_images and not full.is_file():
+            raise DatasetError(f"{csv_path}: line {line}: image {image!r} does not exist")
+        images.append(image)
+        cid = row[col["id"]].strip() if "id" in col else ""
+        ids.append(cid or rel.stem)
+        for c in NUMERIC_COLUMNS:
+            numbers[c].append(
+                _parse_number(row[col[c]], csv_path, line, c) if c in col else math.nan
+            )
+        for h in extra_cols:
+            extra[h].append(row[col[h]])
+    if not ids:
+        raise DatasetError(f"{csv_path}: no captures (the table has only a header)")
+    seen: dict[str, int] = {}
+    for i, cid in enumerate(ids):
+        if cid in seen:
+            raise DatasetError(
+                f"{csv_path}: duplicate capture id {cid!r} (rows {seen[cid] + 2} and {i + 2}"
+                f"{'' if 'id' in col else '; ids default to the image file stem'})"
+            )
+        seen[cid] = i
+    if meta.home is not None and meta.home not in seen:
+        raise DatasetError(f"{root / DATASET_JSON}: home={meta.home!r} is not a capture id")
+    return Dataset(
+        root=root,
+        ids=ids,
+        images=images,
+        x=np.array(numbers["x"]),
+        y=np.array(numbers["y"]),
+        z=np.array(numbers["z"]),
+        heading_deg=np.array(numbers["heading"]),
+        t=np.array(numbers["t"]),
+        extra=extra,
+        meta=meta,
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# Writing
+# --------------------------------------------------------------------------------------------
+def _format_cell(value) -> str:
+    if value is None:
+        return ""
+    if isinstance(value, (float, np.floating)):
+        if not math.isfinite(value):
+            return ""
+        return repr(float(round(float(value), 9)))
+    return str(value)
+
+
+def captures_csv_text(rows: list[dict], columns: list[str] | None = None) -> str:
+    """CSV text of capture rows; the columns default to the known ones present, then extras."""
+    if columns is None:
+        present = {k for row in rows for k in row}
+        columns = [c for c in ("id", "image", *NUMERIC_COLUMNS) if c in present]
+        columns += sorted(present - set(columns))
+    buf = io.StringIO()
+    writer = csv.writer(buf, lineterminator="\n")
+    writer.writerow(columns)
+    for row in rows:
+        writer.writerow([_format_cell(row.get(c)) for c in columns])
+    return buf.getvalue()
+
+
+def write_dataset(
+    root: str | Path,
+    rows: list[dict],
+    meta: DatasetMeta | None = None,
+    columns: list[str] | None = None,
+) -> Path:
+    """Write ``captures.csv`` and ``dataset.json`` into ``root`` atomically.
+
+    ``rows`` are dicts with at least ``image`` (relative path; the images are written by the
+    caller). Numbers are written with 9 decimals, NaN/None as empty cells.
+    """
+    root = Path(root)
+    for i, row in enumerate(rows):
+        if "image" not in row:
+            raise DatasetError(f"{root / CAPTURES_CSV}: row {i} has no 'image'")
+    atomic_write_text(root / CAPTURES_CSV, captures_csv_text(rows, columns))
+    atomic_write_json(root / DATASET_JSON, (meta or DatasetMeta(name=root.name)).to_json())
+    return root

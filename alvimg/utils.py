@@ -1,0 +1,166 @@
+"""Small shared plumbing: atomic writes, settings hashing, progress bars, worker pools, logging.
+
+Every stage writes its outputs through :func:`atomic_path` so that an interrupted run never
+leaves a half-written file where a finished one is expected, and uses :func:`progress` and
+:func:`parallel_map` so that ``--quiet`` and ``--workers`` mean the same everywhere.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import hashlib
+import json
+import logging
+import os
+import sys
+import tempfile
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+from typing import Any, TypeVar
+
+import numpy as np
+
+logger = logging.getLogger("alvimg")
+
+T = TypeVar("T")
+R = TypeVar("R")
+
+_PROGRESS = {"enabled": True}
+
+
+# --------------------------------------------------------------------------------------------
+# Atomic output
+# --------------------------------------------------------------------------------------------
+@contextlib.contextmanager
+def atomic_path(path: str | os.PathLike, suffix: str | None = None) -> Iterator[Path]:
+    """Yield a temporary path beside ``path``; on success it replaces ``path`` atomically.
+
+    The temporary file keeps ``path``'s suffix (or ``suffix``) so that writers that choose a
+    format by extension (OpenCV, matplotlib, numpy) work on it. On error it is removed.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(
+        prefix=f".{path.name}.", suffix=suffix if suffix is not None else path.suffix,
+        dir=path.parent,
+    )
+    os.close(fd)
+    tmp_path = Path(tmp)
+    try:
+        yield tmp_path
+        os.replace(tmp_path, path)
+    finally:
+        if tmp_path.exists():
+            tmp_path.unlink()
+
+
+def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
+    with atomic_path(path) as tmp:
+        tmp.write_text(text, encoding="utf-8")
+    return Path(path)
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(data)
+    return Path(path)
+
+
+def _json_default(obj: Any):
+    if dataclasses.is_dataclass(obj):
+        return dataclasses.asdict(obj)
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, Path):
+        return str(obj)
+    raise TypeError(f"cannot write {type(obj).__name__} to JSON")
+
+
+def to_json(obj: Any, indent: int | None = 2) -> str:
+    """JSON text of dataclasses, numpy arrays and scalars, and paths; NaN becomes null."""
+    return json.dumps(_nan_to_none(obj), indent=indent, default=_json_default, sort_keys=False)
+
+
+def _nan_to_none(obj: Any):
+    if isinstance(obj, float) and not np.isfinite(obj):
+        return None
+    if isinstance(obj, np.floating) and not np.isfinite(obj):
+        return None
+    if isinstance(obj, dict):
+        return {k: _nan_to_none(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_nan_to_none(v) for v in obj]
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return _nan_to_none(dataclasses.asdict(obj))
+    if isinstance(obj, np.ndarray):
+        return _nan_to_none(obj.tolist())
+    return obj
+
+
+def atomic_write_json(path: str | os.PathLike, obj: Any) -> Path:
+    return atomic_write_text(path, to_json(obj) + "\n")
+
+
+def settings_hash(settings: Any, length: int = 10) -> str:
+    """A short stable hash of a settings dataclass (or any JSON-able object), for cache keys."""
+    text = json.dumps(_nan_to_none(settings), sort_keys=True, default=_json_default)
+    return hashlib.sha256(text.encode()).hexdigest()[:length]
+
+
+# --------------------------------------------------------------------------------------------
+# Progress and logging
+# --------------------------------------------------------------------------------------------
+def set_progress(enabled: bool) -> None:
+    """Turn progress bars on or off process-wide (the CLI's ``--quiet`` turns them off)."""
+    _PROGRESS["enabled"] = bool(enabled)
+
+
+def progress(iterable: Iterable[T], total: int | None = None, desc: str = "", **kw) -> Iterable[T]:
+    """A tqdm bar on stderr when enabled and stderr is a terminal; the bare iterable otherwise."""
+    if not _PROGRESS["enabled"] or not sys.stderr.isatty():
+        return iterable
+    from tqdm.auto import tqdm
+
+    return tqdm(iterable, total=total, desc=desc, leave=False, dynamic_ncols=True, **kw)
+
+
+def setup_logging(verbosity: int) -> None:
+    """-1 quiet (warnings only), 0 info, 1+ debug. Library code only logs; the CLI prints."""
+    level = logging.WARNING if verbosity < 0 else logging.INFO if verbosity == 0 else logging.DEBUG
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter("%(levelname)s: %(message)s"))
+    logger.handlers[:] = [handler]
+    logger.setLevel(level)
+    logger.propagate = False
+
+
+# --------------------------------------------------------------------------------------------
+# Workers
+# --------------------------------------------------------------------------------------------
+def default_workers() -> int:
+    return max(1, min(os.cpu_count() or 1, 8))
+
+
+def parallel_map(
+    fn: Callable[[T], R],
+    items: Sequence[T],
+    workers: int | None = None,
+    desc: str = "",
+    chunksize: int = 1,
+) -> list[R]:
+    """``[fn(x) for x in items]`` over a process pool, in order, with a progress bar.
+
+    ``workers`` <= 1 (or a single item) runs in this process, which keeps tracebacks and
+    profiling simple. ``fn`` must be picklable (a module-level function or a partial of one).
+    """
+    workers = default_workers() if workers is None else workers
+    if workers <= 1 or len(items) <= 1:
+        return list(progress(map(fn, items), total=len(items), desc=desc))
+    with ProcessPoolExecutor(max_workers=workers) as pool:
+        return list(
+            progress(pool.map(fn, items, chunksize=chunksize), total=len(items), desc=desc)
+        )
