@@ -75,15 +75,17 @@ def world_from_cam_yaw(heading_rad) -> np.ndarray:
 
 
 def rotate_bearings_yaw(bearings, heading_rad):
-    """Camera-frame bearings ``(..., N, 3)`` to the world frame for headings ``(...)``.
+    """Camera-frame bearings ``(..., 3)`` to the world frame, given the camera heading.
 
-    Equivalent to ``bearings @ world_from_cam_yaw(heading).T`` but without building matrices.
+    ``heading_rad`` broadcasts against ``bearings.shape[:-1]``: a scalar for one capture,
+    ``(C, 1)`` for bearings ``(C, N, 3)`` of C captures. Equivalent to
+    ``bearings @ world_from_cam_yaw(heading).T`` without building matrices.
     """
     bearings = np.asarray(bearings, dtype=float)
-    heading_rad = np.asarray(heading_rad, dtype=float)[..., None]
+    heading_rad = np.asarray(heading_rad, dtype=float)
     c, s = np.cos(heading_rad), np.sin(heading_rad)
     x, y = bearings[..., 0], bearings[..., 1]
-    out = np.empty(np.broadcast_shapes(bearings.shape, heading_rad.shape + (1,)), dtype=float)
+    out = np.empty(np.broadcast_shapes(bearings.shape[:-1], heading_rad.shape) + (3,))
     out[..., 0] = c * x + s * y
     out[..., 1] = -s * x + c * y
     out[..., 2] = bearings[..., 2]
@@ -210,7 +212,8 @@ class Projection:
         u = (lon + np.pi) / TWO_PI * width - 0.5
         v = self.row_from_lat(lat, height)
         lo, hi = self.lat_range_rad
-        visible = (lat >= lo) & (lat <= hi)
+        # A hair of tolerance so that bearings computed from the edge rows stay visible.
+        visible = (lat >= lo - 1e-12) & (lat <= hi + 1e-12)
         return u, v, visible
 
     def pixel_grid_bearings(self, width: int, height: int) -> np.ndarray:

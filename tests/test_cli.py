@@ -1,0 +1,24 @@
+"""The command group itself: version, help, error handling."""
+
+import subprocess
+import sys
+
+from click.testing import CliRunner
+
+from alvimg import __version__
+from alvimg.cli import cli
+
+
+def test_version_and_help():
+    runner = CliRunner()
+    result = runner.invoke(cli, ["--version"])
+    assert result.exit_code == 0 and __version__ in result.output
+    result = runner.invoke(cli, ["--help"])
+    assert result.exit_code == 0 and "Average Landmark Vector" in result.output
+
+
+def test_console_script_runs_as_a_module():
+    out = subprocess.run(
+        [sys.executable, "-m", "alvimg", "--version"], capture_output=True, text=True, check=True
+    )
+    assert __version__ in out.stdout
