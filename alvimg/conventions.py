@@ -99,6 +99,8 @@ def bearings_from_angles(lon_rad, lat_rad) -> np.ndarray:
     """Unit bearings ``(..., 3)`` from longitude (clockwise from forward) and latitude (up)."""
     lon_rad = np.asarray(lon_rad, dtype=float)
     lat_rad = np.asarray(lat_rad, dtype=float)
+    # Broadcast so that a row of longitudes and a column of latitudes make a grid.
+    lon_rad, lat_rad = np.broadcast_arrays(lon_rad, lat_rad)
     cos_lat = np.cos(lat_rad)
     return np.stack([cos_lat * np.sin(lon_rad), cos_lat * np.cos(lon_rad), np.sin(lat_rad)], -1)
 
