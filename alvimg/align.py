@@ -1,0 +1,314 @@
+"""Stage 3, alignment: the rotation between a current and a home panorama.
+
+ALV homing needs both views in one frame. Modes (``--align``):
+
+- ``compass``: the ``heading`` column of both captures.
+- ``visual``: a rotational image-difference compass (:func:`visual_compass_yaws`): the column
+  shift that minimises the sum of squared differences between two panoramas, found for every
+  pair at once by FFT cross-correlation, with parabolic sub-column refinement.
+- ``features``: matched SIFT bearings (:func:`estimate_rotation`): RANSAC over two models,
+  a pure rotation (``b = R a``) and a rotation plus translation (essential matrix,
+  ``b^T [t]x R a = 0``), refined on the inliers; the more parsimonious model that explains the
+  matches wins. Parallax from the baseline between grid captures breaks a pure-rotation fit,
+  which is why the essential model is there. The full 3-D rotation is estimated and its yaw
+  used.
+- ``none``: assume the current heading equals the home's.
+- ``truth``: the true headings (``heading_true`` column, or ``heading`` when the dataset's
+  ``heading_source`` is ``ground_truth``).
+
+Everything returns a relative yaw ``delta = heading_current - heading_home`` (radians): the
+current view's camera-frame bearings map to the home's camera frame by
+``world_from_cam_yaw(delta)``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from alvimg.conventions import Projection, wrap_pi
+from alvimg.errors import AlvimgError
+
+ALIGN_MODES = ("compass", "visual", "features", "none", "truth")
+
+
+@dataclass(frozen=True)
+class AlignSettings:
+    """Rotation estimation settings (features mode) and the visual compass's image size."""
+
+    ransac_iterations: int = 300  # hypotheses per model and pair
+    rotation_threshold_deg: float = 1.0  # pure-rotation inlier: angle between R a and b
+    epipolar_threshold_deg: float = 0.5  # essential inlier: angle of a bearing to its plane
+    min_inliers: int = 12  # fewer inliers than this: the estimate fails (visible fallback)
+    rotation_preference: float = 0.8  # pure rotation wins if it has >= this x essential inliers
+    seed: int = 0  # RANSAC sampling seed (estimates are reproducible)
+    visual_width: int = 512  # the visual compass resamples panoramas to this width
+    visual_lat_band_deg: tuple[float, float] = (-45.0, 45.0)  # rows the visual compass uses
+
+    def __post_init__(self) -> None:
+        object.__setattr__(
+            self, "visual_lat_band_deg", tuple(float(a) for a in self.visual_lat_band_deg)
+        )
+        if self.ransac_iterations < 1 or self.min_inliers < 3:
+            raise AlvimgError(
+                f"ransac_iterations={self.ransac_iterations} must be >= 1 and "
+                f"min_inliers={self.min_inliers} >= 3"
+            )
+
+
+@dataclass
+class RotationEstimate:
+    """The rotation taking bearings of view ``a`` to view ``b`` (``b ~ R a``).
+
+    Attributes
+    ----------
+    b_from_a : ndarray of shape (3, 3)
+    yaw_rad : float
+        Yaw part of ``b_from_a`` as a heading difference: ``heading_a - heading_b``.
+    model : "rotation", "essential" or "failed"
+    n_matches, n_inliers : int
+    inliers : ndarray of bool, shape (M,)
+    translation : ndarray of shape (3,)
+        Unit direction of view a's centre seen from view b (b's frame); zeros for rotation.
+    """
+
+    b_from_a: np.ndarray
+    yaw_rad: float
+    model: str
+    n_matches: int
+    n_inliers: int
+    inliers: np.ndarray
+    translation: np.ndarray
+
+    @property
+    def ok(self) -> bool:
+        return self.model != "failed"
+
+
+def yaw_from_rotation(b_from_a) -> np.ndarray:
+    """Heading difference ``heading_a - heading_b`` (rad) of rotations ``(..., 3, 3)``.
+
+    ``world_from_cam_yaw(delta)`` is ``[[c, s, 0], [-s, c, 0], [0, 0, 1]]``; this is the
+    least-squares yaw of any rotation in that form.
+    """
+    r = np.asarray(b_from_a, dtype=float)
+    return wrap_pi(np.arctan2(r[..., 0, 1] - r[..., 1, 0], r[..., 0, 0] + r[..., 1, 1]))
+
+
+# --------------------------------------------------------------------------------------------
+# Model fitting, batched over hypotheses
+# --------------------------------------------------------------------------------------------
+def kabsch(a, b, weights=None) -> np.ndarray:
+    """Rotations ``(..., 3, 3)`` minimising ``sum w |b - R a|^2`` for bearings ``(..., N, 3)``."""
+    a = np.asarray(a, dtype=float)
+    b = np.asarray(b, dtype=float)
+    if weights is not None:
+        b = b * np.asarray(weights, dtype=float)[..., None]
+    m = np.einsum("...ni,...nj->...ij", b, a)
+    u, _, vt = np.linalg.svd(m)
+    d = np.sign(np.linalg.det(u @ vt))
+    d = np.where(d == 0, 1.0, d)
+    u = u.copy()
+    u[..., :, 2] *= d[..., None]
+    return u @ vt
+
+
+def _essential_8pt(a, b, weights=None) -> np.ndarray:
+    """Essential matrices ``(..., 3, 3)`` with ``b^T E a = 0`` from bearings ``(..., N, 3)``."""
+    rows = np.einsum("...ni,...nj->...nij", b, a).reshape(*a.shape[:-1], 9)
+    if weights is not None:
+        rows = rows * np.asarray(weights, dtype=float)[..., None]
+    _, _, vt = np.linalg.svd(rows, full_matrices=True)
+    e = vt[..., -1, :].reshape(*a.shape[:-2], 3, 3)
+    # Project onto the essential manifold: two equal singular values, one zero.
+    u, _, vt = np.linalg.svd(e)
+    return u @ np.diag([1.0, 1.0, 0.0]) @ vt
+
+
+def _rotation_residual(r, a, b) -> np.ndarray:
+    """Angle (rad) between ``R a`` and ``b``; r (..., 3, 3), a and b (M, 3) -> (..., M)."""
+    ra = np.einsum("...ij,mj->...mi", r, a)
+    return np.arccos(np.clip(np.einsum("...mi,mi->...m", ra, b), -1.0, 1.0))
+
+
+def _epipolar_residual(e, a, b) -> np.ndarray:
+    """Larger angle (rad) of ``a`` and ``b`` to their epipolar planes; e (..., 3, 3)."""
+    n_b = np.einsum("...ij,mj->...mi", e, a)  # plane normal in b's frame
+    n_a = np.einsum("...ji,mj->...mi", e, b)  # plane normal in a's frame
+    eps = 1e-12
+    s_b = np.abs(np.einsum("...mi,mi->...m", n_b, b)) / (np.linalg.norm(n_b, axis=-1) + eps)
+    s_a = np.abs(np.einsum("...mi,mi->...m", n_a, a)) / (np.linalg.norm(n_a, axis=-1) + eps)
+    return np.arcsin(np.clip(np.maximum(s_a, s_b), 0.0, 1.0))
+
+
+def _decompose_essential(e, a, b) -> tuple[np.ndarray, np.ndarray]:
+    """The (R, t) of ``E = [t]x R`` that puts the most points in front of both views."""
+    u, _, vt = np.linalg.svd(e)
+    if np.linalg.det(u) < 0:
+        u = -u
+    if np.linalg.det(vt) < 0:
+        vt = -vt
+    w = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    best, best_count = None, -1
+    for r in (u @ w @ vt, u @ w.T @ vt):
+        for t in (u[:, 2], -u[:, 2]):
+            # Depths of lam_b b = lam_a R a + t, least squares per point.
+            ra = a @ r.T
+            c = np.einsum("mi,mi->m", b, ra)
+            bt, rt = b @ t, ra @ t
+            det = np.maximum(1.0 - c**2, 1e-12)
+            lam_b = (bt - c * rt) / det
+            lam_a = (c * bt - rt) / det
+            count = int(np.count_nonzero((lam_a > 0) & (lam_b > 0)))
+            if count > best_count:
+                best, best_count = (r, t), count
+    return best
+
+
+def estimate_rotation(
+    bearings_a, bearings_b, settings: AlignSettings = AlignSettings(), rng=None
+) -> RotationEstimate:
+    """The rotation between two views from matched bearing pairs, robust to outliers.
+
+    Parameters
+    ----------
+    bearings_a, bearings_b : ndarray of shape (M, 3)
+        Unit bearings of the same M landmarks in view a's and view b's camera frames.
+    settings : RANSAC thresholds and iterations.
+    rng : numpy Generator (default: seeded from ``settings.seed``).
+
+    Returns
+    -------
+    RotationEstimate
+        ``model == "failed"`` (identity rotation) when fewer than ``settings.min_inliers``
+        matches fit either model.
+    """
+    a = np.asarray(bearings_a, dtype=float)
+    b = np.asarray(bearings_b, dtype=float)
+    m = len(a)
+    failed = RotationEstimate(np.eye(3), 0.0, "failed", m, 0, np.zeros(m, bool), np.zeros(3))
+    if m < max(settings.min_inliers, 8):
+        return failed
+    rng = np.random.default_rng(settings.seed) if rng is None else rng
+    k = settings.ransac_iterations
+    thr_rot = np.deg2rad(settings.rotation_threshold_deg)
+    thr_epi = np.deg2rad(settings.epipolar_threshold_deg)
+
+    # Pure rotation: 3-point Kabsch hypotheses (2 would do; 3 is better conditioned).
+    sample = _samples(rng, m, k, 3)
+    r_hyp = kabsch(a[sample], b[sample])
+    rot_in = _rotation_residual(r_hyp, a, b) < thr_rot
+    r_best = rot_in.sum(axis=1).argmax()
+    r, rot_inliers = r_hyp[r_best], rot_in[r_best]
+    for _ in range(3):  # refine on the inliers, re-select
+        if rot_inliers.sum() < 3:
+            break
+        r = kabsch(a[rot_inliers], b[rot_inliers])
+        rot_inliers = _rotation_residual(r, a, b) < thr_rot
+    n_rot = int(rot_inliers.sum())
+
+    # Rotation + translation: 8-point essential hypotheses.
+    sample = _samples(rng, m, k, 8)
+    e_hyp = _essential_8pt(a[sample], b[sample])
+    epi_in = _epipolar_residual(e_hyp, a, b) < thr_epi
+    e_best = epi_in.sum(axis=1).argmax()
+    e, epi_inliers = e_hyp[e_best], epi_in[e_best]
+    for _ in range(3):
+        if epi_inliers.sum() < 8:
+            break
+        e = _essential_8pt(a[epi_inliers], b[epi_inliers])
+        epi_inliers = _epipolar_residual(e, a, b) < thr_epi
+    n_epi = int(epi_inliers.sum())
+
+    if n_rot >= settings.min_inliers and n_rot >= settings.rotation_preference * n_epi:
+        return RotationEstimate(
+            r, float(yaw_from_rotation(r)), "rotation", m, n_rot, rot_inliers, np.zeros(3)
+        )
+    if n_epi >= settings.min_inliers:
+        r_e, t = _decompose_essential(e, a[epi_inliers], b[epi_inliers])
+        return RotationEstimate(
+            r_e, float(yaw_from_rotation(r_e)), "essential", m, n_epi, epi_inliers, t
+        )
+    return failed
+
+
+def _samples(rng, m: int, k: int, size: int) -> np.ndarray:
+    """Up to ``k`` random sets of ``size`` distinct indices out of ``m``: shape (<=k, size).
+
+    Drawn with replacement and rows with a repeated index dropped, which is vectorised and,
+    for the match counts here, loses few rows.
+    """
+    idx = rng.integers(0, m, size=(k, size))
+    srt = np.sort(idx, axis=1)
+    distinct = (np.diff(srt, axis=1) > 0).all(axis=1)
+    return idx[distinct] if distinct.any() else np.argsort(rng.random((1, m)))[:, :size]
+
+
+# --------------------------------------------------------------------------------------------
+# Visual compass
+# --------------------------------------------------------------------------------------------
+def visual_compass_spectra(
+    images: list[np.ndarray], projection: Projection, settings: AlignSettings = AlignSettings()
+) -> np.ndarray:
+    """Row spectra of each panorama's latitude band, the visual compass's input.
+
+    Parameters
+    ----------
+    images : list of ndarray (H, W), uint8
+        Grey panoramas, all in ``projection`` (sizes may differ).
+
+    Returns
+    -------
+    spectra : ndarray of shape (n, R, K), complex
+        rfft along the columns of the mean-free, band-limited image at ``visual_width``.
+    """
+    import cv2
+
+    width = settings.visual_width
+    lo, hi = np.deg2rad(settings.visual_lat_band_deg)
+    out = []
+    for img in images:
+        height = max(1, int(round(img.shape[0] * width / img.shape[1])))
+        small = cv2.resize(img, (width, height), interpolation=cv2.INTER_AREA).astype(np.float32)
+        lat = projection.lat_from_row(np.arange(height), height)
+        band = small[(lat >= lo) & (lat <= hi)]
+        band = band - band.mean(axis=1, keepdims=True)
+        out.append(np.fft.rfft(band, axis=1))
+    rows = min(s.shape[0] for s in out)
+    return np.stack([s[:rows] for s in out])
+
+
+def visual_compass_yaws(spectra, homes, currents) -> np.ndarray:
+    """Relative yaws ``heading_current - heading_home`` (rad) by rotational image difference.
+
+    Parameters
+    ----------
+    spectra : ndarray (n, R, K) from :func:`visual_compass_spectra`
+    homes, currents : ndarray of int, shape (P,)
+        Index pairs.
+
+    Returns
+    -------
+    delta : ndarray of shape (P,), radians in [-pi, pi)
+        The shift s (as an angle) minimising ``sum (I_cur[u - s] - I_home[u])^2``, refined to
+        sub-column precision with a parabola through the best three shifts.
+    """
+    spectra = np.asarray(spectra)
+    width = 2 * (spectra.shape[-1] - 1)
+    homes = np.asarray(homes, dtype=np.intp)
+    currents = np.asarray(currents, dtype=np.intp)
+    out = np.empty(len(homes))
+    chunk = 256  # bounded memory for many pairs
+    for s in range(0, len(homes), chunk):
+        h, c = homes[s : s + chunk], currents[s : s + chunk]
+        cross = np.einsum("prk,prk->pk", spectra[h], np.conj(spectra[c]))
+        # corr[p, s] = sum_u I_home[u] I_cur[u - s]; SSD = const - 2 corr.
+        corr = np.fft.irfft(cross, n=width, axis=-1)
+        k = corr.argmax(axis=-1)
+        rows = np.arange(len(k))
+        y0, y1, y2 = corr[rows, k - 1], corr[rows, k], corr[rows, (k + 1) % width]
+        denom = y0 - 2.0 * y1 + y2
+        frac = np.where(np.abs(denom) > 1e-12, 0.5 * (y0 - y2) / np.where(denom == 0, 1, denom), 0)
+        out[s : s + chunk] = (k + np.clip(frac, -0.5, 0.5)) * (2.0 * np.pi / width)
+    return wrap_pi(out)

@@ -1,0 +1,367 @@
+"""Stage 2, features: SIFT keypoints on panoramas, as unit bearings in the camera frame.
+
+:func:`extract_features` is the pure array function (one grey panorama in, :class:`Features`
+out). The panorama wraps around at its seam, so the image is padded with its own opposite edge
+before detection and only keypoints whose centre falls inside the original width are kept: a
+feature across the seam is found once, with its full support, not twice or never.
+A latitude band and an optional mask image exclude the robot body, floor, ceiling or poles.
+
+:func:`extract_dataset_features` runs it over a dataset on a process pool and caches one file
+per image in ``<cache>/features-<settings hash>/``, keyed by the image's relative path, so a
+rerun is instant and an interrupted run resumes.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import asdict, dataclass, field
+from functools import partial
+from pathlib import Path
+
+import numpy as np
+
+from alvimg.conventions import Projection
+from alvimg.errors import AlvimgError
+from alvimg.utils import atomic_path, logger, parallel_map, settings_hash
+
+FEATURES_VERSION = 1  # bump when the cached arrays change meaning
+
+
+@dataclass(frozen=True)
+class FeatureSettings:
+    """SIFT extraction settings; their hash names the cache folder."""
+
+    max_features: int = 3000  # keep the strongest N keypoints per panorama (0 = all)
+    contrast_threshold: float = 0.02  # SIFT DoG contrast threshold (OpenCV's default is 0.04)
+    edge_threshold: float = 10.0  # SIFT edge-response threshold (OpenCV default)
+    root_sift: bool = True  # Hellinger-normalised descriptors (RootSIFT); else L2-normalised
+    lat_band_deg: tuple[float, float] = (-70.0, 70.0)  # keep keypoints with latitude in band
+    mask: str = ""  # mask image path (non-zero = keep), resized to each panorama; "" = none
+    seam_pad: float = 0.06  # fraction of the width wrapped around each side before detection
+
+    def __post_init__(self) -> None:
+        lo, hi = (float(a) for a in self.lat_band_deg)
+        object.__setattr__(self, "lat_band_deg", (lo, hi))
+        if not -90.0 <= lo < hi <= 90.0:
+            raise AlvimgError(f"lat_band_deg={[lo, hi]} must satisfy -90 <= lo < hi <= 90")
+        if self.max_features < 0:
+            raise AlvimgError(f"max_features={self.max_features} must be >= 0")
+        if not 0.0 <= self.seam_pad <= 0.5:
+            raise AlvimgError(f"seam_pad={self.seam_pad} must be in [0, 0.5]")
+
+
+@dataclass
+class Features:
+    """Keypoints of one panorama, sorted by decreasing response.
+
+    Attributes
+    ----------
+    uv : ndarray of shape (N, 2), float64
+        Pixel coordinates (u, v) as pixel indices: the centre of pixel (0, 0) is (0, 0), the
+        conventions' ``(u + 0.5, v + 0.5)``; u in [-0.5, W - 0.5).
+    bearings_cam : ndarray of shape (N, 3), float64
+        Unit bearings in the camera frame (x right, y forward, z up).
+    descriptors : ndarray of shape (N, 128), float32
+        Unit-L2 descriptors (RootSIFT or L2-normalised SIFT), so ``a @ b.T`` is a similarity.
+    size : ndarray of shape (N,), float32
+        SIFT keypoint diameter in pixels (the scale HiSS compares).
+    response : ndarray of shape (N,), float32
+        DoG response.
+    width, height : int
+        Image size in pixels.
+    """
+
+    uv: np.ndarray
+    bearings_cam: np.ndarray
+    descriptors: np.ndarray
+    size: np.ndarray
+    response: np.ndarray
+    width: int
+    height: int
+    meta: dict = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return len(self.uv)
+
+    def save(self, path: Path) -> None:
+        with atomic_path(path, suffix=".npz") as tmp:
+            np.savez(
+                tmp, uv=self.uv, bearings_cam=self.bearings_cam, descriptors=self.descriptors,
+                size=self.size, response=self.response,
+                shape=np.array([self.width, self.height]),
+                version=np.array(FEATURES_VERSION),
+                source=np.array([self.meta.get("source_size", -1),
+                                 self.meta.get("source_mtime_ns", -1)], dtype=np.int64),
+            )
+
+    @classmethod
+    def load(cls, path: Path) -> Features:
+        with np.load(path) as f:
+            w, h = (int(a) for a in f["shape"])
+            size_b, mtime = (int(a) for a in f["source"])
+            return cls(
+                f["uv"], f["bearings_cam"], f["descriptors"], f["size"], f["response"], w, h,
+                meta={"source_size": size_b, "source_mtime_ns": mtime,
+                      "version": int(f["version"])},
+            )
+
+
+# --------------------------------------------------------------------------------------------
+# One image
+# --------------------------------------------------------------------------------------------
+def _normalise_descriptors(desc: np.ndarray, root_sift: bool) -> np.ndarray:
+    desc = desc.astype(np.float32)
+    if root_sift:
+        # RootSIFT: L1-normalise, square root; the result has unit L2 norm.
+        desc = np.sqrt(desc / np.maximum(desc.sum(axis=1, keepdims=True), 1e-12))
+    else:
+        desc = desc / np.maximum(np.linalg.norm(desc, axis=1, keepdims=True), 1e-12)
+    return desc
+
+
+def load_mask(path: str | Path, width: int, height: int) -> np.ndarray:
+    """A boolean keep-mask ``(H, W)`` from a mask image (non-zero = keep), resized to fit."""
+    import cv2
+
+    from alvimg.loading import read_image
+
+    mask = read_image(path)
+    if mask.shape != (height, width):
+        mask = cv2.resize(mask, (width, height), interpolation=cv2.INTER_NEAREST)
+    return mask > 0
+
+
+def extract_features(
+    image: np.ndarray,
+    projection: Projection,
+    settings: FeatureSettings = FeatureSettings(),
+    mask: np.ndarray | None = None,
+) -> Features:
+    """SIFT keypoints and descriptors of one panorama, with camera-frame bearings.
+
+    Parameters
+    ----------
+    image : ndarray of shape (H, W), uint8
+        Grey panorama in ``projection`` (see :func:`alvimg.loading.read_image`).
+    projection : the panorama's projection.
+    settings : extraction settings.
+    mask : ndarray of bool, shape (H, W), optional
+        Where keypoints may lie (True = keep); combined with ``settings.mask`` and the
+        latitude band.
+
+    Returns
+    -------
+    Features
+        Sorted by decreasing response, at most ``settings.max_features`` keypoints.
+    """
+    import cv2
+
+    if image.ndim != 2 or image.dtype != np.uint8:
+        raise AlvimgError(f"{image.shape=} {image.dtype=} but expected a (H, W) uint8 image")
+    height, width = image.shape
+    keep = np.ones((height, width), bool) if mask is None else np.asarray(mask, bool)
+    if keep.shape != image.shape:
+        raise AlvimgError(f"{keep.shape=} but the image is {image.shape}")
+    if settings.mask:
+        keep = keep & load_mask(settings.mask, width, height)
+    lo, hi = np.deg2rad(settings.lat_band_deg)
+    lat_rows = projection.lat_from_row(np.arange(height), height)
+    keep = keep & ((lat_rows >= lo) & (lat_rows <= hi))[:, None]
+
+    # Wrap the seam: pad each side with the opposite edge so a keypoint near u = 0 or u = W
+    # sees its whole neighbourhood; keypoints detected in the padding are copies and dropped.
+    pad = int(round(settings.seam_pad * width))
+    padded = np.concatenate([image[:, width - pad :], image, image[:, :pad]], axis=1)
+    padded_keep = np.concatenate([keep[:, width - pad :], keep, keep[:, :pad]], axis=1)
+    # Detect on the whole padded image and filter after: masking before detection would cut
+    # DoG extrema at the band edge in a way that depends on the band.
+    sift = cv2.SIFT_create(
+        nfeatures=0, contrastThreshold=settings.contrast_threshold,
+        edgeThreshold=settings.edge_threshold,
+    )
+    keypoints, desc = sift.detectAndCompute(padded, padded_keep.astype(np.uint8) * 255)
+    if not keypoints:
+        return _empty(width, height)
+    # OpenCV's keypoint coordinates put the centre of pixel (0, 0) at (0, 0): pixel indices.
+    pts = np.array([kp.pt for kp in keypoints], dtype=np.float64)
+    size = np.array([kp.size for kp in keypoints], dtype=np.float32)
+    response = np.array([kp.response for kp in keypoints], dtype=np.float32)
+    u = pts[:, 0] - pad
+    inside = (u >= -0.5) & (u < width - 0.5)
+    order = np.flatnonzero(inside)[np.argsort(-response[inside], kind="stable")]
+    if settings.max_features:
+        order = order[: settings.max_features]
+    uv = np.stack([u[order], pts[order, 1]], axis=-1)
+    return Features(
+        uv=uv,
+        bearings_cam=projection.bearings_from_pixels(uv[:, 0], uv[:, 1], width, height),
+        descriptors=_normalise_descriptors(desc[order], settings.root_sift),
+        size=size[order],
+        response=response[order],
+        width=width,
+        height=height,
+    )
+
+
+def _empty(width: int, height: int) -> Features:
+    return Features(
+        np.zeros((0, 2)), np.zeros((0, 3)), np.zeros((0, 128), np.float32),
+        np.zeros(0, np.float32), np.zeros(0, np.float32), width, height,
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# A dataset, cached
+# --------------------------------------------------------------------------------------------
+def features_dir(cache_dir: Path, settings: FeatureSettings) -> Path:
+    """The cache folder of one feature setting: ``features-<hash>``."""
+    return Path(cache_dir) / f"features-{settings_hash((FEATURES_VERSION, asdict(settings)))}"
+
+
+def _source_stamp(path: Path) -> tuple[int, int]:
+    st = path.stat()
+    return st.st_size, st.st_mtime_ns
+
+
+def _is_fresh(cache_file: Path, image_path: Path) -> bool:
+    if not cache_file.is_file():
+        return False
+    try:
+        with np.load(cache_file) as f:
+            stamp = tuple(int(a) for a in f["source"])
+            version = int(f["version"])
+    except Exception:  # a damaged cache file is simply redone
+        return False
+    return version == FEATURES_VERSION and stamp == _source_stamp(image_path)
+
+
+def _extract_to_cache(
+    job: tuple[str, str], projection: Projection, settings: FeatureSettings
+) -> str | None:
+    """Worker: extract one image into its cache file; returns an error message or None."""
+    import cv2
+
+    from alvimg.loading import read_image
+
+    # One OpenCV thread per worker process: the pool already uses every core.
+    cv2.setNumThreads(1)
+    image_path, cache_file = Path(job[0]), Path(job[1])
+    try:
+        grey, alpha = read_image(image_path, projection, keep_alpha=True)
+        feats = extract_features(grey, projection, settings, mask=alpha)
+    except AlvimgError as exc:
+        return str(exc)
+    feats.meta["source_size"], feats.meta["source_mtime_ns"] = _source_stamp(image_path)
+    feats.save(cache_file)
+    return None
+
+
+def extract_dataset_features(
+    dataset,
+    settings: FeatureSettings = FeatureSettings(),
+    cache_dir: str | os.PathLike = ".alvimg_cache",
+    workers: int | None = None,
+    indices=None,
+) -> tuple[list[Features | None], dict[int, str]]:
+    """Features of every capture (or ``indices``), extracted once and cached.
+
+    Parameters
+    ----------
+    dataset : alvimg.dataset.Dataset
+    settings : extraction settings; their hash names the cache folder.
+    cache_dir : the cache root (never inside a read-only dataset unless asked).
+    workers : processes (default: every core).
+    indices : capture indices to extract (default: all).
+
+    Returns
+    -------
+    features : list of Features or None, one per capture of ``dataset``
+        None where the image could not be read or was not requested.
+    problems : dict of capture index -> one-line message for images that failed to load
+    """
+    out_dir = features_dir(Path(cache_dir), settings)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    from alvimg.loading import safe_name
+
+    idx = list(range(len(dataset))) if indices is None else [int(i) for i in indices]
+    files = {i: out_dir / f"{safe_name(dataset.images[i])}.npz" for i in idx}
+    todo, problems = [], {}
+    for i in idx:
+        image_path = dataset.image_path(i)
+        if not image_path.is_file():
+            problems[i] = f"{image_path}: image does not exist"
+        elif not _is_fresh(files[i], image_path):
+            todo.append(i)
+    logger.info(
+        "features: %d of %d images cached in %s", len(idx) - len(todo) - len(problems),
+        len(idx), out_dir,
+    )
+    if todo:
+        work = partial(_extract_to_cache, projection=dataset.projection, settings=settings)
+        jobs = [(str(dataset.image_path(i)), str(files[i])) for i in todo]
+        for i, err in zip(todo, parallel_map(work, jobs, workers=workers, desc="features")):
+            if err is not None:
+                problems[i] = err
+    result: list[Features | None] = [None] * len(dataset)
+    for i in idx:
+        if i not in problems:
+            result[i] = Features.load(files[i])
+    return result, problems
+
+
+__all__ = [
+    "FeatureSettings",
+    "Features",
+    "extract_dataset_features",
+    "extract_features",
+    "features_dir",
+    "load_mask",
+]
+
+
+# --------------------------------------------------------------------------------------------
+# Matching
+# --------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class MatchSettings:
+    """Descriptor matching settings (nearest neighbour, ratio test, mutual check)."""
+
+    max_features: int = 1500  # match only the strongest N keypoints of each image (0 = all)
+    ratio: float = 0.8  # Lowe's ratio test on descriptor distances
+    mutual: bool = True  # keep a match only if each side is the other's nearest neighbour
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.ratio <= 1.0:
+            raise AlvimgError(f"ratio={self.ratio} must be in (0, 1]")
+
+
+def match_features(
+    a: Features, b: Features, settings: MatchSettings = MatchSettings()
+) -> np.ndarray:
+    """Nearest-neighbour descriptor matches from ``a`` to ``b``.
+
+    Descriptors are unit-L2, so squared distances are ``2 - 2 a @ b.T``; one matrix product
+    gives both directions (ratio test a -> b, mutual check b -> a).
+
+    Returns
+    -------
+    matches : ndarray of shape (M, 2), int
+        Keypoint indices ``(index in a, index in b)``.
+    """
+    k = settings.max_features or None
+    da, db = a.descriptors[:k], b.descriptors[:k]
+    if len(da) < 2 or len(db) < 2:
+        return np.zeros((0, 2), dtype=np.intp)
+    sim = da @ db.T
+    rows = np.arange(len(da))
+    best = sim.argmax(axis=1)
+    s1 = sim[rows, best]
+    sim[rows, best] = -np.inf
+    s2 = sim.max(axis=1)
+    sim[rows, best] = s1
+    d1 = np.sqrt(np.maximum(2.0 - 2.0 * s1, 0.0))
+    d2 = np.sqrt(np.maximum(2.0 - 2.0 * s2, 0.0))
+    ok = d1 < settings.ratio * d2
+    if settings.mutual:
+        ok &= sim.argmax(axis=0)[best] == rows
+    return np.stack([rows[ok], best[ok]], axis=-1)

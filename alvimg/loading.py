@@ -1,0 +1,292 @@
+"""Stage 1, loading: read and validate panoramas, and open loose Photo Sphere (GPano) photos.
+
+:func:`read_image` reads one panorama (8- or 16-bit; grey, colour or with alpha) as an 8-bit
+grey image and checks that it is complete and fits the dataset's projection.
+:func:`open_source` turns what the user pointed at into a :class:`~alvimg.dataset.Dataset`:
+a dataset folder (``captures.csv``), or a folder / list of equirectangular JPEGs whose XMP
+carries Google's GPano tags (projection, heading of the image centre, cropped area).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import re
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from alvimg.conventions import Projection
+from alvimg.dataset import CAPTURES_CSV, Dataset, DatasetMeta, load_dataset
+from alvimg.errors import DatasetError
+
+IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp", ".webp")
+GPANO_NS = "http://ns.google.com/photos/1.0/panorama/"
+
+
+# --------------------------------------------------------------------------------------------
+# Images
+# --------------------------------------------------------------------------------------------
+def _check_complete(path: Path, data: bytes) -> None:
+    """Raise if a JPEG or PNG file is cut short (OpenCV decodes those silently, part grey)."""
+    if data[:2] == b"\xff\xd8":
+        # EOI marker; some cameras pad after it, so look near the end rather than at it.
+        if b"\xff\xd9" not in data[-4096:]:
+            raise DatasetError(f"{path}: truncated JPEG (no end-of-image marker)")
+    elif data[:8] == b"\x89PNG\r\n\x1a\n":
+        if b"IEND" not in data[-64:]:
+            raise DatasetError(f"{path}: truncated PNG (no IEND chunk)")
+
+
+def read_image(
+    path: str | Path, projection: Projection | None = None, keep_alpha: bool = False
+) -> np.ndarray | tuple[np.ndarray, np.ndarray | None]:
+    """Read a panorama as an 8-bit grey image and validate it.
+
+    Parameters
+    ----------
+    path : path of the image file.
+    projection : if given, the image's width x height must fit its aspect ratio.
+    keep_alpha : also return the alpha channel as a validity mask (True = opaque), or None.
+
+    Returns
+    -------
+    grey : ndarray of shape (H, W), uint8
+        16-bit images are scaled to 8 bits; colour is converted with OpenCV's BGR->grey weights.
+    mask : ndarray of bool, shape (H, W), or None (only with ``keep_alpha``)
+
+    Raises
+    ------
+    DatasetError
+        Missing, empty, truncated or undecodable file, or a size that does not fit.
+    """
+    import cv2
+
+    path = Path(path)
+    if not path.is_file():
+        raise DatasetError(f"{path}: image does not exist")
+    data = path.read_bytes()
+    if not data:
+        raise DatasetError(f"{path}: empty file (0 bytes)")
+    _check_complete(path, data)
+    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    if image is None or image.size == 0:
+        raise DatasetError(f"{path}: not a readable image (corrupt or unknown format)")
+    if image.dtype == np.uint16:
+        image = (image.astype(np.float32) * (255.0 / 65535.0) + 0.5).astype(np.uint8)
+    elif image.dtype in (np.float32, np.float64):
+        image = np.clip(image * 255.0 + 0.5, 0, 255).astype(np.uint8)
+    elif image.dtype != np.uint8:
+        raise DatasetError(f"{path}: unsupported pixel type {image.dtype}")
+    alpha = None
+    if image.ndim == 3 and image.shape[2] == 4:
+        alpha = image[:, :, 3] > 127
+        image = cv2.cvtColor(image, cv2.COLOR_BGRA2GRAY)
+    elif image.ndim == 3 and image.shape[2] == 3:
+        image = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+    elif image.ndim == 3 and image.shape[2] == 1:
+        image = image[:, :, 0]
+    elif image.ndim != 2:
+        raise DatasetError(f"{path}: unsupported image shape {image.shape}")
+    if projection is not None:
+        projection.check_size(image.shape[1], image.shape[0], where=str(path))
+    return (image, alpha) if keep_alpha else image
+
+
+# --------------------------------------------------------------------------------------------
+# Photo Sphere XMP (GPano)
+# --------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class GPano:
+    """The GPano fields of a Photo Sphere's XMP that matter for bearings."""
+
+    projection_type: str  # "equirectangular" for usable panoramas
+    heading_deg: float  # compass heading of the image centre (NaN when absent)
+    full_width: int  # FullPanoWidthPixels
+    full_height: int  # FullPanoHeightPixels
+    crop_width: int  # CroppedAreaImageWidthPixels
+    crop_height: int  # CroppedAreaImageHeightPixels
+    crop_left: int  # CroppedAreaLeftPixels
+    crop_top: int  # CroppedAreaTopPixels
+
+    def projection(self, where: str = "") -> Projection:
+        """The (possibly partial) equirectangular projection of the cropped image."""
+        if self.projection_type.lower() != "equirectangular":
+            raise DatasetError(
+                f"{where}: GPano ProjectionType={self.projection_type!r}; only "
+                f"equirectangular photos are supported"
+            )
+        if self.crop_width != self.full_width or self.crop_left != 0:
+            raise DatasetError(
+                f"{where}: the photo covers {self.crop_width} of {self.full_width} columns "
+                f"(CroppedAreaLeftPixels={self.crop_left}); alvimg needs the full 360 degrees"
+            )
+        # Rows are linear in latitude over the full canvas: 180 degrees per full height.
+        top = 90.0 - 180.0 * self.crop_top / self.full_height
+        bottom = 90.0 - 180.0 * (self.crop_top + self.crop_height) / self.full_height
+        return Projection("equirectangular", (round(bottom, 9), round(top, 9)))
+
+
+def _xmp_packet(data: bytes) -> bytes | None:
+    start = data.find(b"<x:xmpmeta")
+    if start < 0:
+        return None
+    end = data.find(b"</x:xmpmeta>", start)
+    return None if end < 0 else data[start : end + len(b"</x:xmpmeta>")]
+
+
+def read_gpano(path: str | Path) -> GPano | None:
+    """The GPano tags of a photo's XMP packet, or None when it has none.
+
+    Tags may be written as attributes of ``rdf:Description`` or as child elements; both are
+    read. Missing crop fields default to the full image.
+    """
+    path = Path(path)
+    packet = _xmp_packet(path.read_bytes())
+    if packet is None:
+        return None
+    try:
+        root = ET.fromstring(packet)
+    except ET.ParseError as exc:
+        raise DatasetError(f"{path}: unreadable XMP packet ({exc})") from None
+    tags: dict[str, str] = {}
+    prefix = "{" + GPANO_NS + "}"
+    for elem in root.iter():
+        for key, value in elem.attrib.items():
+            if key.startswith(prefix):
+                tags[key[len(prefix) :]] = value
+        if elem.tag.startswith(prefix) and elem.text:
+            tags[elem.tag[len(prefix) :]] = elem.text.strip()
+    if "ProjectionType" not in tags:
+        return None
+
+    def number(name: str, default: float) -> float:
+        if name not in tags:
+            return default
+        try:
+            return float(tags[name])
+        except ValueError:
+            raise DatasetError(f"{path}: GPano {name}={tags[name]!r} is not a number") from None
+
+    full_w = int(number("FullPanoWidthPixels", 0))
+    full_h = int(number("FullPanoHeightPixels", 0))
+    crop_w = int(number("CroppedAreaImageWidthPixels", full_w))
+    crop_h = int(number("CroppedAreaImageHeightPixels", full_h))
+    return GPano(
+        projection_type=tags["ProjectionType"],
+        heading_deg=number("PoseHeadingDegrees", float("nan")),
+        full_width=full_w,
+        full_height=full_h,
+        crop_width=crop_w,
+        crop_height=crop_h,
+        crop_left=int(number("CroppedAreaLeftPixels", 0)),
+        crop_top=int(number("CroppedAreaTopPixels", 0)),
+    )
+
+
+def _image_size(path: Path) -> tuple[int, int]:
+    from PIL import Image
+
+    try:
+        with Image.open(path) as im:
+            return im.size
+    except Exception as exc:  # PIL raises many types for bad files
+        raise DatasetError(f"{path}: not a readable image ({exc})") from None
+
+
+def dataset_from_photos(paths: list[Path], root: Path | None = None) -> Dataset:
+    """A dataset (no positions) from loose equirectangular photos with GPano XMP.
+
+    Every photo must carry GPano tags and all must share one projection; the heading column is
+    ``PoseHeadingDegrees`` (NaN when a photo has none). Paths are kept relative to ``root``
+    (default: their common folder).
+    """
+    if not paths:
+        raise DatasetError(f"{root}: no images found")
+    paths = [Path(p) for p in paths]
+    root = Path(root) if root is not None else Path(*_common_parts(paths))
+    projection = None
+    headings, images = [], []
+    for p in paths:
+        gp = read_gpano(p)
+        if gp is None:
+            raise DatasetError(
+                f"{p}: no GPano XMP tags; loose photos need Photo Sphere metadata "
+                f"(or put them in a dataset folder with {CAPTURES_CSV})"
+            )
+        if gp.full_width == 0 or gp.full_height == 0:
+            w, h = _image_size(p)
+            gp = GPano(gp.projection_type, gp.heading_deg, w, h, w, h, 0, 0)
+        proj = gp.projection(where=str(p))
+        if projection is None:
+            projection = proj
+        elif proj != projection:
+            raise DatasetError(
+                f"{p}: vertical field of view {list(proj.vertical_fov_deg)} differs from the "
+                f"other photos' {list(projection.vertical_fov_deg)}"
+            )
+        headings.append(gp.heading_deg)
+        images.append(p.resolve().relative_to(root.resolve()).as_posix())
+    ids = [Path(i).stem for i in images]
+    if len(set(ids)) != len(ids):
+        ids = [Path(i).with_suffix("").as_posix() for i in images]
+    n = len(images)
+    nan = np.full(n, np.nan)
+    return Dataset(
+        root=root,
+        ids=ids,
+        images=images,
+        x=nan.copy(),
+        y=nan.copy(),
+        z=nan.copy(),
+        heading_deg=np.array(headings, dtype=float),
+        t=nan.copy(),
+        meta=DatasetMeta(
+            projection=projection, name=root.name, heading_source="gpano",
+            description="loose Photo Sphere photos",
+        ),
+    )
+
+
+def _common_parts(paths: list[Path]) -> list[str]:
+    parts = [p.resolve().parent.parts for p in paths]
+    common = []
+    for level in zip(*parts):
+        if all(x == level[0] for x in level):
+            common.append(level[0])
+        else:
+            break
+    return common
+
+
+def open_source(source: str | Path | list) -> Dataset:
+    """A dataset from a dataset folder, a ``captures.csv``, a folder of GPano photos or a list.
+
+    Raises :class:`DatasetError` when the source is none of these.
+    """
+    if isinstance(source, (list, tuple)):
+        return dataset_from_photos([Path(p) for p in source])
+    source = Path(source)
+    if source.is_dir() and not (source / CAPTURES_CSV).exists():
+        photos = sorted(
+            p for p in source.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file()
+        )
+        if not photos:
+            raise DatasetError(
+                f"{source}: neither a dataset folder ({CAPTURES_CSV} missing) nor a folder of "
+                f"panorama photos"
+            )
+        return dataset_from_photos(photos, root=source)
+    if source.is_file() and source.suffix.lower() in IMAGE_SUFFIXES:
+        return dataset_from_photos([source], root=source.parent)
+    return load_dataset(source)
+
+
+def safe_name(relpath: str) -> str:
+    """A flat, filesystem-safe cache key for an image path relative to the dataset.
+
+    The readable part may collide (``a/b.png`` and ``a_b.png``); the hash suffix does not.
+    """
+    digest = hashlib.sha1(relpath.encode()).hexdigest()[:8]
+    return f"{re.sub(r'[^A-Za-z0-9._-]+', '_', relpath)}-{digest}"
