@@ -1,0 +1,69 @@
+"""``alvimg import SOURCE OUT``: a robot log to a dataset folder; ``--list`` shows its streams."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from alvimg.errors import AlvimgError
+
+
+@click.command("import")
+@click.argument("source", type=click.Path(exists=True, path_type=Path))
+@click.argument("out", type=click.Path(path_type=Path), required=False)
+@click.option("--list", "list_only", is_flag=True, help="List the log's topics/streams and exit.")
+@click.option("--image-topic", help="ROS image topic (default: the only one).")
+@click.option("--heading-topic", help="ROS Imu/MagneticField/Odometry/PoseStamped topic.")
+@click.option("--position-topic", help="ROS Odometry/PoseStamped topic.")
+@click.option("--pairing", type=click.Choice(["interpolate", "nearest"]), default="interpolate",
+              show_default=True, help="How poses are paired with image stamps.")
+@click.option("--tolerance", "tolerance_s", type=float, default=0.1, show_default=True,
+              help="Seconds between an image and its nearest pose sample, at most.")
+@click.option("--every-s", type=float, default=0.0, show_default=True,
+              help="Keep a frame at most every this many seconds.")
+@click.option("--every-m", type=float, default=0.0, show_default=True,
+              help="Keep a frame after this many metres travelled.")
+@click.option("--heading-offset", "heading_offset_deg", type=float, default=0.0,
+              show_default=True, help="Camera forward relative to body forward, degrees clockwise.")
+@click.option("--magnetometer-frame", type=click.Choice(["flu", "frd"]), default="flu",
+              show_default=True, help="Axes of MagneticField messages.")
+@click.option("--declination", "declination_deg", type=float, default=0.0, show_default=True,
+              help="Magnetic declination in degrees (east positive).")
+@click.option("--bob-heading-zero", "bob_heading_zero_deg", type=float, default=90.0,
+              show_default=True, help="Compass bearing a bob_robotics heading of 0 faces.")
+@click.option("--bob-heading-clockwise/--bob-heading-ccw", default=False, show_default=True,
+              help="Direction in which bob_robotics headings grow.")
+@click.option("--projection", type=click.Choice(["equirectangular", "cylindrical"]),
+              default="equirectangular", show_default=True, help="Panorama projection.")
+@click.option("--vertical-fov", "vertical_fov_deg", type=float, nargs=2, default=None,
+              metavar="LO HI", help="Latitude of the bottom and top image edges, degrees.")
+def import_cmd(source: Path, out: Path | None, list_only: bool, **options) -> None:
+    """Import a robot log SOURCE into a new dataset folder OUT.
+
+    SOURCE is a ROS 1 .bag, a ROS 2 bag (folder, .db3 or .mcap), a bob_robotics
+    ImageDatabase folder, or a TUM or EuRoC sequence folder. Headings follow REP-103
+    (heading = 90 - yaw, clockwise from north).
+
+    \b
+      alvimg import run.bag --list
+      alvimg import run.bag datasets/run --heading-topic /imu --every-m 0.5
+    """
+    from alvimg.logs import ImportSettings, import_source, list_topics
+
+    if list_only:
+        for topic in list_topics(source):
+            click.echo(f"{topic.name}\t{topic.msgtype}\t{topic.count}\t{topic.role or '-'}")
+        return
+    if out is None:
+        raise AlvimgError("import needs an OUT folder (or --list)")
+    if not options["vertical_fov_deg"]:
+        options["vertical_fov_deg"] = None
+    path = import_source(source, out, ImportSettings(**options))
+    from alvimg.dataset import load_dataset
+
+    ds = load_dataset(path)
+    click.echo(
+        f"{path}: {len(ds)} frames, {int(ds.has_heading.sum())} with heading, "
+        f"{int(ds.has_positions.sum())} with position"
+    )
