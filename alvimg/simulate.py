@@ -1,0 +1,576 @@
+"""The paper's wall-world homing simulator (Goldhoorn et al. 2007, sections 3-4).
+
+A simulated robot in one of the four wall worlds of Table 1 (:mod:`alvimg.worlds`) sees the wall
+features through a 360-degree camera with a limited vertical field of view, computes the Average
+Landmark Vector of what it sees, and steps along the homing vector ``ALV(here) - ALV(home)``
+until it arrives or one of the paper's failure rules fires. The disturbances of Table 2 (noise,
+removed features, fake features, panorama rotation) are applied before every projection.
+
+Two engines compute exactly the same runs from the same seeds:
+
+- :func:`simulate_run` - one run at a time, per-step numpy on a ``(N, 3)`` feature array, written
+  as plainly as possible with the foundation's ALV functions; it can record the trajectory.
+- :func:`simulate_runs` - many runs advanced in lockstep as one batch (``runs x features``
+  arrays), finished runs dropped and queued runs admitted as slots free up, the batch chunked to
+  bound memory. This is the engine of the study.
+
+Every random number of a run comes from that run's own generator, drawn in the same order by
+both engines (:func:`_draw_projection`), so a run's result does not depend on which batch or
+worker process it lands in. All model choices the paper leaves open are fields of
+:class:`SimSettings`, each with the reason for its default.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, fields
+from typing import NamedTuple
+
+import numpy as np
+
+from alvimg.alv import average_landmark_vector, homing_direction, homing_vector
+from alvimg.conventions import angles_from_bearings, rotate_bearings_yaw
+from alvimg.errors import AlvimgError
+from alvimg.worlds import WallWorld
+
+PROJECTIONS = ("cylinder", "sphere")
+
+# Why a run ended; the codes are what the runs CSV stores in its ``reason`` column.
+REASONS = ("arrived", "iterations", "distance", "blind")
+ARRIVED, ITERATIONS, DISTANCE, BLIND = range(4)
+
+
+@dataclass(frozen=True)
+class SimSettings:
+    """One simulated run's world, disturbances and model choices.
+
+    The first block is Table 2 (bold defaults). The second block holds the choices the paper
+    leaves open; each default is read from the paper's text, with the reason beside it:
+
+    - ``projection="cylinder"``: sec. 3 says the camera "captures a cylindrical projection of the
+      features"; a feature is projected onto the unit cylinder around the camera, so its
+      floor-plane part is a unit vector and depth is lost (sec. 2: "the depth is not known").
+    - ``vertical_fov_deg=(-30, 30)``: sec. 3 says only that the field of view is "limited" in the
+      vertical and 360 degrees around; a symmetric 60-degree strip is typical of the stitched and
+      catadioptric panoramas of that time. With walls rising 1 m above and below the camera it
+      hides the parts of nearby walls that are seen steeply, which is the paper's "visible ...
+      depends on their closeness and their y-position (height)": a feature is visible exactly
+      when its elevation angle lies inside the strip.
+    - ``start_xy_m=(-1, -1)``, ``goal_xy_m=(1, 1)``: Fig. 2a shows start and goal as two points
+      well inside world 1 on a diagonal; they are fixed in metres, so every world and wall length
+      shares one ideal distance (2.83 m), and they lie near the room's centre, where sec. 4.2
+      argues uniform fake features have no influence.
+    - ``gain=1`` (step = homing vector, no cap): the paper reports the homing vector's length in
+      metres and explains the failures of long rooms by homing vectors so short that the robot
+      runs out of its 2000 iterations (sec. 4.4); both only make sense if the robot moves by the
+      homing vector itself, so the step shrinks as the robot nears home.
+    - ``arrival_radius_m=0.05``: the paper gives no arrival rule; a run arrives when the robot is
+      within this radius of the goal. This is the one setting calibrated on a claim: among 0.02,
+      0.03, 0.05, 0.07 and 0.1 m it is the value whose success rate with 95% of the features
+      removed (sec. 4.2: 60/35/40/15%, mean 37.5% over worlds 1-4) comes closest in the mean.
+    - ``random_vector_m=0.1``: sec. 4 "a random vector is used" without a length; 0.1 m is a
+      small exploratory step, of the order of the homing vectors at the start of a run.
+    - The home ALV is one projection at the goal at the start of the run, disturbed like every
+      other projection (noise, removals, fakes and rotation are drawn "before each projection").
+    """
+
+    # -- Table 2 parameters (bold defaults) and Table 1 world -------------------------------
+    world: int = 1  # Table 1 world: 1 all walls, 2 walls c+d, 3 walls a+c, 4 wall c
+    wall_length_m: float = 5.0  # length of the x-direction walls a and c, metres
+    n_features: int = 1000  # wall features per world, split equally among the present walls
+    noise_sd_m: float = 0.0  # sd of Gaussian noise added to every feature before each projection
+    n_fake: int = 0  # fake features drawn uniformly in the room volume before each projection
+    n_removed: int = 0  # real features removed at random before each projection
+    max_rotation_rad: float = 0.0  # each projection is rotated by a uniform angle in +-this
+    # -- fixed by the paper ------------------------------------------------------------------
+    depth_m: float = 5.0  # length of the y-direction walls b and d, metres
+    wall_height_m: float = 2.0  # walls rise from the floor to this height, metres
+    roughness_m: float = 0.001  # sd of each feature's offset from its wall plane, metres
+    camera_height_m: float = 1.0  # camera height above the floor, metres
+    max_iterations: int = 2000  # a run fails after this many steps without arriving
+    max_distance_factor: float = 10.0  # a run fails once it drove this times the ideal distance
+    max_blind_steps: int = 5  # a run fails when more consecutive steps than this had no vector
+    # -- open choices (see the class docstring for each reason) ------------------------------
+    projection: str = "cylinder"  # "cylinder" (unit cylinder) or "sphere" (unit bearings)
+    vertical_fov_deg: tuple[float, float] = (-30.0, 30.0)  # visible elevation band, degrees
+    start_xy_m: tuple[float, float] = (-1.0, -1.0)  # start position in the floor plane, metres
+    goal_xy_m: tuple[float, float] = (1.0, 1.0)  # goal (home) position, metres
+    gain: float = 1.0  # step = gain * floor part of the homing vector, metres per unit
+    max_step_m: float = 0.0  # cap on one step's length, metres; 0 means no cap
+    arrival_radius_m: float = 0.05  # a run arrives within this distance of the goal, metres
+    random_vector_m: float = 0.1  # length of the random homing vector used when blind
+
+    def __post_init__(self) -> None:
+        if self.projection not in PROJECTIONS:
+            raise AlvimgError(f"projection={self.projection!r} is not one of {PROJECTIONS}")
+        lo, hi = (float(a) for a in self.vertical_fov_deg)
+        object.__setattr__(self, "vertical_fov_deg", (lo, hi))
+        object.__setattr__(self, "start_xy_m", tuple(float(a) for a in self.start_xy_m))
+        object.__setattr__(self, "goal_xy_m", tuple(float(a) for a in self.goal_xy_m))
+        if not -90.0 <= lo < hi <= 90.0 or (self.projection == "cylinder" and (lo <= -90 or hi >= 90)):
+            raise AlvimgError(
+                f"vertical_fov_deg={[lo, hi]} must satisfy -90 <= lo < hi <= 90 "
+                "(strictly inside for a cylinder)"
+            )
+        checks = {
+            "n_features": self.n_features >= 1,
+            "noise_sd_m": self.noise_sd_m >= 0,
+            "n_fake": self.n_fake >= 0,
+            "n_removed": 0 <= self.n_removed <= self.n_features,
+            "max_rotation_rad": 0 <= self.max_rotation_rad <= math.pi,
+            "gain": self.gain > 0,
+            "max_step_m": self.max_step_m >= 0,
+            "arrival_radius_m": self.arrival_radius_m > 0,
+            "random_vector_m": self.random_vector_m > 0,
+            "max_iterations": self.max_iterations >= 1,
+            "max_distance_factor": self.max_distance_factor > 0,
+            "max_blind_steps": self.max_blind_steps >= 0,
+            "start_xy_m": self.start_xy_m != self.goal_xy_m,
+        }
+        for name, ok in checks.items():
+            if not ok:
+                raise AlvimgError(f"simulation setting {name}={getattr(self, name)!r} is out of range")
+        self.room()  # validates the world and wall sizes
+
+    def room(self) -> WallWorld:
+        return WallWorld(
+            world=self.world, wall_length=self.wall_length_m, depth=self.depth_m,
+            wall_height=self.wall_height_m, roughness=self.roughness_m,
+        )
+
+    @property
+    def ideal_distance_m(self) -> float:
+        return math.dist(self.start_xy_m, self.goal_xy_m)
+
+    def to_json(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_json(cls, data: dict) -> SimSettings:
+        known = {f.name for f in fields(cls)}
+        unknown = set(data) - known
+        if unknown:
+            raise AlvimgError(f"unknown simulation settings {sorted(unknown)}")
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
+
+
+@dataclass
+class RunResults:
+    """Outcome of many runs, one array entry per run (in the order the runs were given).
+
+    ``excess_m`` is driven minus ideal distance; ``mean_hv_m`` the mean floor-plane length of the
+    homing vectors computed during the run (NaN when none was).
+    """
+
+    success: np.ndarray  # bool (R,)
+    reason: np.ndarray  # int8 (R,), index into REASONS
+    iterations: np.ndarray  # int (R,), steps taken
+    driven_m: np.ndarray  # float (R,), path length
+    ideal_m: np.ndarray  # float (R,), straight start-goal distance
+    mean_hv_m: np.ndarray  # float (R,)
+    final_xy_m: np.ndarray  # float (R, 2), position at the end of the run
+
+    @property
+    def excess_m(self) -> np.ndarray:
+        return self.driven_m - self.ideal_m
+
+    def __len__(self) -> int:
+        return len(self.success)
+
+    @classmethod
+    def empty(cls, n: int) -> RunResults:
+        return cls(
+            success=np.zeros(n, bool), reason=np.zeros(n, np.int8),
+            iterations=np.zeros(n, np.int64), driven_m=np.zeros(n), ideal_m=np.zeros(n),
+            mean_hv_m=np.full(n, np.nan), final_xy_m=np.zeros((n, 2)),
+        )
+
+    @classmethod
+    def concatenate(cls, parts: Sequence[RunResults]) -> RunResults:
+        return cls(**{
+            f.name: np.concatenate([getattr(p, f.name) for p in parts]) for f in fields(cls)
+        })
+
+
+class _Draw(NamedTuple):
+    """The random disturbance of one projection (see :func:`_draw_projection`)."""
+
+    noise: np.ndarray | None  # (3, N) standard normals, scaled by noise_sd_m
+    removed: np.ndarray | None  # (n_removed,) indices of the real features left out
+    fakes: np.ndarray | None  # (3, n_fake) points in the room volume, metres
+    rotation_rad: float  # panorama rotation
+
+
+def _draw_projection(rng: np.random.Generator, s: SimSettings) -> _Draw:
+    """Draw one projection's disturbances, in the one order both engines use."""
+    noise = rng.standard_normal((3, s.n_features)) if s.noise_sd_m > 0 else None
+    removed = rng.choice(s.n_features, s.n_removed, replace=False) if s.n_removed else None
+    fakes = None
+    if s.n_fake:
+        u = rng.random((3, s.n_fake))
+        u[0] = (u[0] - 0.5) * s.wall_length_m
+        u[1] = (u[1] - 0.5) * s.depth_m
+        u[2] *= s.wall_height_m
+        fakes = u
+    rotation = float(rng.uniform(-s.max_rotation_rad, s.max_rotation_rad)) if s.max_rotation_rad else 0.0
+    return _Draw(noise, removed, fakes, rotation)
+
+
+def _random_vector(rng: np.random.Generator, s: SimSettings) -> np.ndarray:
+    """The random floor-plane homing vector of a blind step with no previous vector."""
+    angle = rng.uniform(0.0, 2.0 * np.pi)
+    return s.random_vector_m * np.array([np.sin(angle), np.cos(angle)])
+
+
+def _features(rng: np.random.Generator, s: SimSettings) -> np.ndarray:
+    """The run's real features ``(N, 3)``, re-drawn uniformly on the walls for every run."""
+    return s.room().sample_features(s.n_features, rng)
+
+
+def _step(hv_xy: np.ndarray, s: SimSettings) -> np.ndarray:
+    """Floor-plane steps ``(..., 2)`` for homing vectors ``(..., 2)``: gain, then the cap."""
+    step = s.gain * hv_xy
+    if s.max_step_m > 0:
+        length = np.linalg.norm(step, axis=-1, keepdims=True)
+        step = step * np.minimum(1.0, s.max_step_m / np.maximum(length, 1e-300))
+    return step
+
+
+# ------------------------------------------------------------------------------------------
+# The plain engine: one run, per-step numpy
+# ------------------------------------------------------------------------------------------
+def _project_plain(features: np.ndarray, cam_xy: np.ndarray, draw: _Draw, s: SimSettings):
+    """ALV ``(3,)`` (world frame, rotated) of one disturbed projection, or None if blind."""
+    points = features if draw.noise is None else features + s.noise_sd_m * draw.noise.T
+    present = np.ones(len(points), bool)
+    if draw.removed is not None:
+        present[draw.removed] = False
+    if draw.fakes is not None:
+        points = np.vstack([points, draw.fakes.T])
+        present = np.concatenate([present, np.ones(draw.fakes.shape[1], bool)])
+    cam = np.array([cam_xy[0], cam_xy[1], s.camera_height_m])
+    rays_in_world = points - cam
+    _, lat = angles_from_bearings(rays_in_world)
+    lo, hi = np.deg2rad(s.vertical_fov_deg)
+    visible = present & (lat >= lo) & (lat <= hi)
+    if not visible.any():
+        return None
+    if s.projection == "cylinder":
+        scale = np.hypot(rays_in_world[:, 0], rays_in_world[:, 1])
+    else:
+        scale = np.linalg.norm(rays_in_world, axis=1)
+    alv = average_landmark_vector(rays_in_world / scale[:, None], mask=visible)
+    return rotate_bearings_yaw(alv, draw.rotation_rad)
+
+
+def simulate_run(settings: SimSettings, seed, record_path: bool = False):
+    """Simulate one run, one step at a time.
+
+    Parameters
+    ----------
+    settings : SimSettings
+    seed : int or sequence of int
+        Seed of the run's own generator (``numpy.random.default_rng(seed)``).
+    record_path : bool
+        Also return the robot's positions.
+
+    Returns
+    -------
+    result : RunResults
+        Of length 1.
+    path_xy_m : ndarray of shape (iterations + 1, 2)
+        Only when ``record_path``: start, every position after a step, in metres.
+    """
+    s = settings
+    rng = np.random.default_rng(seed)
+    features = _features(rng, s)
+    goal = np.array(s.goal_xy_m)
+    home = _project_plain(features, goal, _draw_projection(rng, s), s)
+    pos = np.array(s.start_xy_m)
+    path = [pos.copy()]
+    prev_hv = None
+    blind = iterations = 0
+    driven = 0.0
+    hv_lengths = []
+    reason = None
+    while reason is None:
+        if np.hypot(*(pos - goal)) <= s.arrival_radius_m:
+            reason = ARRIVED
+            break
+        if iterations >= s.max_iterations:
+            reason = ITERATIONS
+            break
+        alv = _project_plain(features, pos, _draw_projection(rng, s), s)
+        if alv is None or home is None:
+            blind += 1
+            if blind > s.max_blind_steps:
+                reason = BLIND
+                break
+            hv_xy = prev_hv if prev_hv is not None else _random_vector(rng, s)
+        else:
+            blind = 0
+            hv = homing_vector(alv, home)
+            hv_lengths.append(float(homing_direction(hv)[1]))
+            hv_xy = hv[:2]
+            prev_hv = hv_xy if np.any(hv_xy) else None
+        step = _step(hv_xy, s)
+        pos = pos + step
+        driven += float(np.hypot(*step))
+        iterations += 1
+        path.append(pos.copy())
+        if driven > s.max_distance_factor * s.ideal_distance_m:
+            reason = DISTANCE
+    res = RunResults(
+        success=np.array([reason == ARRIVED]), reason=np.array([reason], np.int8),
+        iterations=np.array([iterations]), driven_m=np.array([driven]),
+        ideal_m=np.array([s.ideal_distance_m]),
+        mean_hv_m=np.array([np.mean(hv_lengths) if hv_lengths else np.nan]),
+        final_xy_m=pos[None].copy(),
+    )
+    return (res, np.array(path)) if record_path else res
+
+
+# ------------------------------------------------------------------------------------------
+# The batched engine: many runs in lockstep
+# ------------------------------------------------------------------------------------------
+# Settings that every run of one batch must share (they fix array shapes or the update rule);
+# the rest (world, room size, noise, rotation, start, goal) may differ from run to run.
+_SHARED = (
+    "n_features", "n_fake", "n_removed", "camera_height_m", "projection", "vertical_fov_deg",
+    "gain", "max_step_m", "arrival_radius_m", "random_vector_m", "max_iterations",
+    "max_distance_factor", "max_blind_steps",
+)
+
+
+def _shared_key(s: SimSettings) -> tuple:
+    return tuple(getattr(s, name) for name in _SHARED)
+
+
+def _bearing_sums(px, py, pz, cam_xy, s: SimSettings, present=None):
+    """Sums of the floor-plane parts of the projected rays and the visible count, per run.
+
+    Parameters
+    ----------
+    px, py, pz : ndarray of shape (B, M)
+        Point coordinates in the world frame, metres.
+    cam_xy : ndarray of shape (B, 2)
+        Camera floor positions, metres (the camera is ``camera_height_m`` above the floor).
+    present : ndarray of bool, shape (B, M), optional
+        Points not removed.
+
+    Returns
+    -------
+    sum_x, sum_y : ndarray of shape (B,)
+    count : ndarray of shape (B,)
+    """
+    dx = px - cam_xy[:, :1]
+    dy = py - cam_xy[:, 1:]
+    dz = pz - s.camera_height_m
+    rho = np.hypot(dx, dy)
+    lo, hi = np.tan(np.deg2rad(s.vertical_fov_deg))
+    # Elevation inside [lo, hi] <=> tan(lo) * rho <= dz <= tan(hi) * rho (rho > 0): no arctan.
+    visible = dz <= hi * rho
+    visible &= dz >= lo * rho
+    if present is not None:
+        visible &= present
+    if s.projection == "sphere":
+        rho = np.sqrt(rho * rho + dz * dz)
+    weight = np.divide(visible, rho)
+    return (
+        np.einsum("ij,ij->i", dx, weight), np.einsum("ij,ij->i", dy, weight),
+        visible.sum(axis=1),
+    )
+
+
+class _Batch:
+    """The state of the active runs of one batch; rows are runs."""
+
+    def __init__(self, s0: SimSettings, max_rows: int):
+        self.s0 = s0
+        self.max_rows = max_rows
+        n = 0
+        self.rows = np.zeros(n, np.int64)  # index of each active run in the caller's list
+        self.fx = self.fy = self.fz = np.zeros((n, s0.n_features))
+        self.pos = np.zeros((n, 2))
+        self.goal = np.zeros((n, 2))
+        self.home = np.zeros((n, 2))
+        self.home_ok = np.zeros(n, bool)
+        self.prev = np.zeros((n, 2))
+        self.has_prev = np.zeros(n, bool)
+        self.blind = np.zeros(n, np.int64)
+        self.iterations = np.zeros(n, np.int64)
+        self.driven = np.zeros(n)
+        self.limit = np.zeros(n)  # max_distance_factor * ideal distance
+        self.hv_sum = np.zeros(n)
+        self.hv_count = np.zeros(n, np.int64)
+        self.settings: list[SimSettings] = []
+        self.rngs: list[np.random.Generator] = []
+
+    _ARRAYS = ("rows", "fx", "fy", "fz", "pos", "goal", "home", "home_ok", "prev", "has_prev",
+               "blind", "iterations", "driven", "limit", "hv_sum", "hv_count")
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+    def alvs(self, cam_xy: np.ndarray, draws: list[_Draw], rows=None):
+        """Disturbed ALV floor parts ``(B, 2)`` and visible counts ``(B,)`` of rows ``rows``."""
+        rows = np.arange(len(self)) if rows is None else rows
+        settings = [self.settings[r] for r in rows]
+        fx, fy, fz = self.fx[rows], self.fy[rows], self.fz[rows]
+        if any(d.noise is not None for d in draws):
+            sd = np.array([s.noise_sd_m for s in settings])[:, None]
+            noise = np.stack([d.noise if d.noise is not None else np.zeros((3, fx.shape[1]))
+                              for d in draws], axis=1)
+            fx, fy, fz = fx + sd * noise[0], fy + sd * noise[1], fz + sd * noise[2]
+        present = None
+        if self.s0.n_removed:
+            present = np.ones(fx.shape, bool)
+            present[np.repeat(np.arange(len(rows)), self.s0.n_removed),
+                    np.concatenate([d.removed for d in draws])] = False
+        sx, sy, count = _bearing_sums(fx, fy, fz, cam_xy, self.s0, present)
+        if self.s0.n_fake:
+            fakes = np.stack([d.fakes for d in draws], axis=1)  # (3, B, n_fake)
+            fsx, fsy, fcount = _bearing_sums(fakes[0], fakes[1], fakes[2], cam_xy, self.s0)
+            sx, sy, count = sx + fsx, sy + fsy, count + fcount
+        total = np.maximum(count, 1)
+        ax, ay = sx / total, sy / total
+        rot = np.array([d.rotation_rad for d in draws])
+        c, sn = np.cos(rot), np.sin(rot)
+        # The same yaw rotation as conventions.rotate_bearings_yaw.
+        return np.stack([c * ax + sn * ay, -sn * ax + c * ay], axis=1), count
+
+    def admit(self, rows: Sequence[int], settings: Sequence[SimSettings], seeds) -> None:
+        """Start new runs: draw their features, take the home snapshot, append them."""
+        rngs = [np.random.default_rng(seeds[r]) for r in rows]
+        feats = np.stack([_features(g, settings[r]) for g, r in zip(rngs, rows, strict=True)])
+        new = _Batch(self.s0, 0)
+        new.rows = np.asarray(rows, np.int64)
+        new.fx, new.fy, new.fz = (np.ascontiguousarray(feats[:, :, k]) for k in range(3))
+        new.settings = [settings[r] for r in rows]
+        new.rngs = rngs
+        n = len(rows)
+        new.goal = np.array([s.goal_xy_m for s in new.settings])
+        new.pos = np.array([s.start_xy_m for s in new.settings])
+        new.limit = np.array([s.max_distance_factor * s.ideal_distance_m for s in new.settings])
+        draws = [_draw_projection(g, s) for g, s in zip(rngs, new.settings, strict=True)]
+        new.home, count = new.alvs(new.goal, draws)
+        new.home_ok = count > 0
+        new.prev = np.zeros((n, 2))
+        new.has_prev = np.zeros(n, bool)
+        for name in ("blind", "iterations", "hv_count"):
+            setattr(new, name, np.zeros(n, np.int64))
+        for name in ("driven", "hv_sum"):
+            setattr(new, name, np.zeros(n))
+        self.extend(new)
+
+    def extend(self, other: _Batch) -> None:
+        for name in self._ARRAYS:
+            setattr(self, name, np.concatenate([getattr(self, name), getattr(other, name)]))
+        self.settings += other.settings
+        self.rngs += other.rngs
+
+    def keep(self, mask: np.ndarray) -> None:
+        for name in self._ARRAYS:
+            setattr(self, name, getattr(self, name)[mask])
+        idx = np.flatnonzero(mask)
+        self.settings = [self.settings[i] for i in idx]
+        self.rngs = [self.rngs[i] for i in idx]
+
+
+def _batch_rows(s: SimSettings, chunk_points: int) -> int:
+    """How many runs one batch holds so that runs x points stays near ``chunk_points``."""
+    return max(1, chunk_points // (s.n_features + s.n_fake))
+
+
+def _simulate_group(settings, seeds, rows, out: RunResults, chunk_points: int) -> None:
+    """Run ``rows`` (all with one :func:`_shared_key`) in lockstep, writing into ``out``."""
+    s0 = settings[rows[0]]
+    batch = _Batch(s0, _batch_rows(s0, chunk_points))
+    queue = list(rows)
+    radius = s0.arrival_radius_m
+    while queue or len(batch):
+        free = batch.max_rows - len(batch)
+        if queue and free > 0:
+            batch.admit(queue[:free], settings, seeds)
+            del queue[:free]
+        reason = np.full(len(batch), -1, np.int8)
+        arrived = np.hypot(*(batch.pos - batch.goal).T) <= radius
+        reason[arrived] = ARRIVED
+        reason[~arrived & (batch.iterations >= s0.max_iterations)] = ITERATIONS
+        moving = np.flatnonzero(reason < 0)
+        if len(moving):
+            draws = [_draw_projection(batch.rngs[i], batch.settings[i]) for i in moving]
+            # Index the feature arrays only when some rows stand still (copying is costly).
+            alv, count = batch.alvs(
+                batch.pos[moving], draws, None if len(moving) == len(batch) else moving
+            )
+            seen = (count > 0) & batch.home_ok[moving]
+            hv = alv - batch.home[moving]
+            hv_len = np.hypot(hv[:, 0], hv[:, 1])
+            batch.hv_sum[moving] += np.where(seen, hv_len, 0.0)
+            batch.hv_count[moving] += seen
+            batch.blind[moving] = np.where(seen, 0, batch.blind[moving] + 1)
+            went_blind = moving[batch.blind[moving] > s0.max_blind_steps]
+            reason[went_blind] = BLIND
+            # Blind steps reuse the previous vector, or draw a random one (rare: a Python loop).
+            for k in np.flatnonzero(~seen):
+                i = moving[k]
+                if reason[i] == BLIND:
+                    continue
+                if batch.has_prev[i]:
+                    hv[k] = batch.prev[i]
+                else:
+                    hv[k] = _random_vector(batch.rngs[i], batch.settings[i])
+            new_prev = seen & np.any(hv != 0, axis=1)
+            batch.prev[moving[new_prev]] = hv[new_prev]
+            batch.has_prev[moving[seen]] = new_prev[seen]
+            go = reason[moving] < 0
+            step = _step(hv[go], s0)
+            idx = moving[go]
+            batch.pos[idx] += step
+            batch.driven[idx] += np.hypot(step[:, 0], step[:, 1])
+            batch.iterations[idx] += 1
+            reason[idx[batch.driven[idx] > batch.limit[idx]]] = DISTANCE
+        done = reason >= 0
+        if done.any():
+            r = batch.rows[done]
+            out.success[r] = reason[done] == ARRIVED
+            out.reason[r] = reason[done]
+            out.iterations[r] = batch.iterations[done]
+            out.driven_m[r] = batch.driven[done]
+            out.final_xy_m[r] = batch.pos[done]
+            with np.errstate(invalid="ignore", divide="ignore"):
+                out.mean_hv_m[r] = batch.hv_sum[done] / batch.hv_count[done]
+            batch.keep(~done)
+
+
+def simulate_runs(settings: Sequence[SimSettings], seeds: Sequence, chunk_points: int = 65536) -> RunResults:
+    """Simulate many runs in lockstep batches; the same results as :func:`simulate_run`.
+
+    Parameters
+    ----------
+    settings : sequence of SimSettings, length R
+        One per run; runs that share the shape-defining settings (feature counts, projection,
+        step rule, limits) are batched together, the others (world, room, noise, rotation,
+        start, goal) may differ within a batch.
+    seeds : sequence of length R
+        Each run's seed (an int or a sequence of ints for ``numpy.random.default_rng``).
+    chunk_points : int
+        Bound on runs x points held in one batch; bounds memory (about 100 bytes a point).
+
+    Returns
+    -------
+    RunResults
+        One entry per run, in the given order.
+    """
+    if len(settings) != len(seeds):
+        raise AlvimgError(f"{len(settings)} settings but {len(seeds)} seeds")
+    out = RunResults.empty(len(settings))
+    out.ideal_m[:] = [s.ideal_distance_m for s in settings]
+    groups: dict[tuple, list[int]] = {}
+    for i, s in enumerate(settings):
+        groups.setdefault(_shared_key(s), []).append(i)
+    for rows in groups.values():
+        _simulate_group(settings, seeds, rows, out, chunk_points)
+    return out
