@@ -59,6 +59,8 @@ def read_metadata(path: Path) -> dict:
 
 
 def _from_node(node):
+    if node.isMap() and {"rows", "cols", "data"} <= set(node.keys()):  # an opencv-matrix
+        return node.mat().tolist()
     if node.isMap():
         return {k: _from_node(node.getNode(k)) for k in node.keys()}
     if node.isSeq():

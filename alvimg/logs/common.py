@@ -173,7 +173,8 @@ class Subsampler:
         if np.isfinite(xyz).all():
             self._last_xyz = xyz
         keep = self._last_t is None or (
-            t - self._last_t >= self.every_s and self._travelled >= self.every_m
+            (self.every_s <= 0 or t - self._last_t >= self.every_s)
+            and (self.every_m <= 0 or self._travelled >= self.every_m)
         )
         if keep:
             self._last_t, self._travelled = t, 0.0
