@@ -948,9 +948,8 @@ def run_poses(
     if not recs:
         raise AlvimgError(
             f"{dataset.root}: COLMAP built no model from {n} panoramas (median "
-            f"{int(np.median(keypoints))} keypoints each). Features and matches are kept in "
-            f"{ws.database}; try --mapper global, --matching exhaustive or a lower "
-            f"--peak-threshold"
+            f"{int(np.median(keypoints))} keypoints each); features and matches are kept in "
+            f"{ws.database}. {_hints(settings, matching)}"
         )
     sizes = {k: r.num_reg_images() for k, r in recs.items()}
     best = max(sizes, key=lambda k: (sizes[k], -k))
@@ -989,8 +988,7 @@ def run_poses(
     if len(reg_idx) < 3:
         raise AlvimgError(
             f"{dataset.root}: COLMAP registered only {len(reg_idx)} of {n} panoramas; features "
-            f"and matches are kept in {ws.database}; try --matching exhaustive or a lower "
-            f"--peak-threshold"
+            f"and matches are kept in {ws.database}. {_hints(settings, matching)}"
         )
     w_from_c, centres = poses_from_colmap(np.asarray(rots)[order], np.asarray(trans)[order])
     # Without positions: the first registered capture at the origin, the home's heading as
@@ -1046,6 +1044,17 @@ def run_poses(
     plot_poses(result, dataset, out / "poses.png")
     atomic_write_json(out / "settings.json", _settings_record(dataset, settings))
     return result
+
+
+def _hints(settings: PoseSettings, matching: str) -> str:
+    hints = []
+    if matching != "exhaustive":
+        hints.append("--matching exhaustive")
+    hints.append("--mapper " + ("global" if settings.mapper == "incremental" else "incremental"))
+    if settings.route == "rig":
+        hints.append("--route native")
+    hints.append(f"a lower --peak-threshold (now {settings.peak_threshold:.4g}) for weak texture")
+    return "Try " + ", ".join(hints) + "; check that the panoramas overlap and are upright"
 
 
 def _write_model(rec, target: Path) -> None:

@@ -1,0 +1,464 @@
+"""alvimg.poses: COLMAP <-> conventions, alignment, pair lists, and COLMAP runs on rendered grids.
+
+The unit tests need no images: synthetic poses with known truth. The end-to-end tests render a
+tiny grid (3x3 at 256-384 px) with exact poses and run pycolmap on it.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from alvimg.conventions import (
+    EQUIRECTANGULAR,
+    Projection,
+    angular_error,
+    world_from_cam_yaw,
+)
+from alvimg.poses import (
+    ALV_FROM_COLMAP_CAM,
+    PoseSettings,
+    align_to_dataset,
+    colmap_pixels_from_alvimg,
+    compare_to_truth,
+    gravity_up,
+    headings_from_rotations,
+    neighbour_pairs,
+    poses_from_colmap,
+    read_poses,
+    resample_to_equirectangular,
+    rotation_between,
+    sequential_pairs,
+    umeyama_2d,
+)
+
+pycolmap = pytest.importorskip("pycolmap")
+
+
+def random_rotation(rng) -> np.ndarray:
+    q, r = np.linalg.qr(rng.normal(size=(3, 3)))
+    q = q * np.sign(np.diag(r))
+    return q if np.linalg.det(q) > 0 else -q
+
+
+def rot_x(a):
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
+
+
+def colmap_from_truth(world_from_cam_alv, centres, colmap_from_world):
+    """COLMAP ``cam_from_world`` (R, t) of alvimg poses seen in a world moved by a similarity."""
+    s, rot, t = colmap_from_world
+    w_from_ccam = rot @ world_from_cam_alv @ ALV_FROM_COLMAP_CAM  # colmap cam -> colmap world
+    c_colmap = s * centres @ rot.T + t
+    r_cw = np.swapaxes(w_from_ccam, -1, -2)
+    return r_cw, -np.einsum("nij,nj->ni", r_cw, c_colmap)
+
+
+# --------------------------------------------------------------------------------------------
+# COLMAP camera and pose conventions
+# --------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("size", [(512, 256), (2048, 1024)])
+def test_colmap_equirectangular_pixels_match_conventions(size):
+    rng = np.random.default_rng(1)
+    width, height = size
+    camera = pycolmap.Camera.create_from_model_id(
+        camera_id=1, model=pycolmap.CameraModelId.EQUIRECTANGULAR, focal_length=0.0,
+        width=width, height=height,
+    )
+    r_cw = random_rotation(rng)
+    t = rng.normal(size=3)
+    points = rng.normal(size=(500, 3)) * 4
+    uv_colmap = np.asarray(camera.img_from_cam(points @ r_cw.T + t))
+
+    world_from_cam, centre = poses_from_colmap(r_cw[None], t[None])
+    bearings_cam = (points - centre[0]) @ world_from_cam[0]  # R^T (X - c), alvimg camera frame
+    u, v, visible = EQUIRECTANGULAR.pixels_from_bearings(bearings_cam, width, height)
+    u_c, v_c = colmap_pixels_from_alvimg(u, v)
+    assert visible.all()
+    du = (u_c - uv_colmap[:, 0] + width / 2) % width - width / 2  # seam
+    np.testing.assert_allclose(du, 0, atol=1e-6)
+    np.testing.assert_allclose(v_c, uv_colmap[:, 1], atol=1e-6)
+
+
+def test_colmap_pose_of_a_compass_heading():
+    rng = np.random.default_rng(2)
+    headings = rng.uniform(0, 2 * np.pi, 20)
+    w_from_cam = world_from_cam_yaw(headings)
+    centres = rng.normal(size=(20, 3))
+    r_cw, t = colmap_from_truth(w_from_cam, centres, (1.0, np.eye(3), np.zeros(3)))
+    w_back, c_back = poses_from_colmap(r_cw, t)
+    np.testing.assert_allclose(w_back, w_from_cam, atol=1e-12)
+    np.testing.assert_allclose(c_back, centres, atol=1e-12)
+    np.testing.assert_allclose(
+        angular_error(headings_from_rotations(w_back), headings), 0, atol=1e-12
+    )
+    # COLMAP's camera looks along +z with y down: the panorama centre is the compass heading.
+    forward_world = np.einsum("nji,j->ni", r_cw, [0.0, 0.0, 1.0])
+    np.testing.assert_allclose(forward_world[:, :2], np.stack(
+        [np.sin(headings), np.cos(headings)], -1), atol=1e-12)
+
+
+# --------------------------------------------------------------------------------------------
+# Alignment pieces
+# --------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("case", ["random", "same", "opposite"])
+def test_rotation_between(case):
+    rng = np.random.default_rng(3)
+    a = rng.normal(size=3)
+    b = {"random": rng.normal(size=3), "same": 2 * a, "opposite": -a}[case]
+    r = rotation_between(a, b)
+    np.testing.assert_allclose(r @ r.T, np.eye(3), atol=1e-12)
+    assert np.linalg.det(r) == pytest.approx(1.0)
+    np.testing.assert_allclose(r @ (a / np.linalg.norm(a)), b / np.linalg.norm(b), atol=1e-12)
+
+
+def grid_xy(nx=4, ny=3, spacing=0.5):
+    gx, gy = np.meshgrid(np.arange(nx) * spacing, np.arange(ny) * spacing)
+    return np.stack([gx.ravel(), gy.ravel()], -1)
+
+
+def test_gravity_from_up_vectors_and_floor_plane():
+    rng = np.random.default_rng(4)
+    xy = grid_xy()
+    n = len(xy)
+    centres = np.column_stack([xy, np.full(n, 1.2)])
+    w_from_cam = world_from_cam_yaw(rng.uniform(0, 2 * np.pi, n))
+    tilt = random_rotation(rng)
+    up, info = gravity_up(tilt @ w_from_cam, centres @ tilt.T)
+    np.testing.assert_allclose(up, tilt[:, 2], atol=1e-12)
+    assert info["source"] == "floor_plane"
+    # A camera mounted 2 degrees off vertical on a robot that keeps its heading biases every up
+    # vector alike; the floor does not.
+    mount = rot_x(math.radians(2.0))
+    up, info = gravity_up(tilt @ world_from_cam_yaw(np.full(n, 0.3)) @ mount, centres @ tilt.T)
+    np.testing.assert_allclose(up, tilt[:, 2], atol=1e-12)
+    assert info["angle_deg"] == pytest.approx(2.0, abs=0.3)
+    # Cameras on a line fix no plane: the up vectors decide.
+    line = np.column_stack([np.arange(n) * 0.3, np.zeros(n), np.full(n, 1.2)])
+    up, info = gravity_up(tilt @ w_from_cam, line @ tilt.T)
+    assert info["source"] == "up_vectors"
+    np.testing.assert_allclose(up, tilt[:, 2], atol=1e-12)
+
+
+def test_umeyama_recovers_a_similarity_and_refuses_reflections():
+    rng = np.random.default_rng(5)
+    src = rng.normal(size=(12, 2))
+    a = 0.7
+    rot = np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
+    dst = 2.5 * src @ rot.T + [3.0, -1.0]
+    s, r, t = umeyama_2d(src, dst)
+    assert s == pytest.approx(2.5)
+    np.testing.assert_allclose(r, rot, atol=1e-12)
+    np.testing.assert_allclose(t, [3.0, -1.0], atol=1e-12)
+    _, r, _ = umeyama_2d(src, dst * [1, -1])  # a mirror image: the best proper rotation
+    assert np.linalg.det(r) == pytest.approx(1.0)
+    with pytest.raises(ValueError, match="coincide"):
+        umeyama_2d(np.ones((3, 2)), dst[:3])
+
+
+def synthetic_colmap_grid(rng, nx=4, ny=3, spacing=0.5):
+    xy = grid_xy(nx, ny, spacing) + [2.0, -1.0]
+    n = len(xy)
+    truth_centres = np.column_stack([xy, np.full(n, 1.1)])
+    headings = rng.uniform(0, 2 * np.pi, n)
+    sim = (0.37, random_rotation(rng), rng.normal(size=3) * 5)
+    r_cw, t = colmap_from_truth(world_from_cam_yaw(headings), truth_centres, sim)
+    return truth_centres, headings, poses_from_colmap(r_cw, t)
+
+
+def test_align_to_given_positions_recovers_the_truth():
+    rng = np.random.default_rng(6)
+    truth, headings, (w_from_cam, centres) = synthetic_colmap_grid(rng)
+    known_xy = truth[:, :2].copy()
+    known_xy[[1, 5]] = np.nan  # a few unknown positions are fine
+    al = align_to_dataset(w_from_cam, centres, known_xy=known_xy, known_z=truth[:, 2])
+    w_out, c_out = al.apply(w_from_cam, centres)
+    np.testing.assert_allclose(c_out, truth, atol=1e-9)
+    np.testing.assert_allclose(angular_error(headings_from_rotations(w_out), headings), 0,
+                               atol=1e-9)
+    assert al.info["frame"] == "similarity_to_given_positions"
+    assert al.scale == pytest.approx(1 / 0.37)
+
+
+def test_align_without_positions_anchors_first_capture_and_home_heading():
+    rng = np.random.default_rng(7)
+    truth, headings, (w_from_cam, centres) = synthetic_colmap_grid(rng, spacing=0.5)
+    home = 4
+    al = align_to_dataset(w_from_cam, centres, anchor=0, home=home,
+                          home_heading_rad=headings[home], spacing_m=0.5)
+    w_out, c_out = al.apply(w_from_cam, centres)
+    np.testing.assert_allclose(c_out[:, :2], truth[:, :2] - truth[0, :2], atol=1e-9)
+    np.testing.assert_allclose(c_out[:, 2], 0, atol=1e-9)  # relative to the mean height
+    np.testing.assert_allclose(angular_error(headings_from_rotations(w_out), headings), 0,
+                               atol=1e-9)
+    # No scale given: positions in units of the median neighbour distance; directions exact.
+    al = align_to_dataset(w_from_cam, centres, anchor=0, home=home, home_heading_rad=math.nan)
+    w_out, c_out = al.apply(w_from_cam, centres)
+    assert not al.info["scale_known"]
+    assert headings_from_rotations(w_out)[home] == pytest.approx(0.0, abs=1e-9)
+    rot = headings[home]  # the frame is the truth turned so the home faces north
+    c, s = math.cos(rot), math.sin(rot)
+    expected = (truth[:, :2] - truth[0, :2]) @ np.array([[c, -s], [s, c]]).T / 0.5
+    np.testing.assert_allclose(c_out[:, :2], expected, atol=1e-9)
+
+
+def test_compare_to_truth():
+    rng = np.random.default_rng(8)
+    xy = grid_xy(5, 5, 1.0)
+    headings = rng.uniform(0, 2 * np.pi, len(xy))
+    a = 0.4
+    rot = np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
+    est = 3.0 * xy @ rot.T + 7.0  # the estimate in another frame: exact after the fit
+    m = compare_to_truth(est, headings - a, xy, headings)
+    assert m["rmse"] == pytest.approx(0, abs=1e-9)
+    assert m["heading_err_deg_max"] == pytest.approx(0, abs=1e-9)
+    assert m["bearing_err_deg_max"] == pytest.approx(0, abs=1e-6)
+    assert m["extent"] == pytest.approx(4.0)
+    bumped = est.copy()
+    bumped[12] += [0.3, 0.0]  # 0.1 m in truth units, at the centre: the fit barely moves
+    m = compare_to_truth(bumped, headings - a, xy, headings)
+    assert m["max_error"] == pytest.approx(0.1, rel=0.1)
+
+
+def test_pairs():
+    xy = grid_xy(5, 4, 1.0)
+    pairs = neighbour_pairs(xy, 4)
+    assert all(i < j for i, j in pairs) and len(set(pairs)) == len(pairs)
+    d = np.linalg.norm(xy[:, None] - xy[None], axis=-1)
+    adjacent = {(i, j) for i in range(len(xy)) for j in range(i + 1, len(xy))
+                if d[i, j] == pytest.approx(1.0)}
+    assert adjacent <= set(pairs)
+    assert max(d[i, j] for i, j in pairs) <= 2.0 + 1e-9  # a corner's 4th nearest is 2 away
+    assert sequential_pairs(5, 2) == [(0, 1), (0, 2), (1, 2), (1, 3), (2, 3), (2, 4), (3, 4)]
+
+
+@pytest.mark.parametrize("projection", [Projection("cylindrical", (-40.0, 35.0)),
+                                        Projection("equirectangular", (-30.0, 50.0))])
+def test_resample_partial_panoramas_to_full_sphere(projection):
+    def scene(bearings):  # a smooth pattern of direction, values in [0, 255]
+        lon = np.arctan2(bearings[..., 0], bearings[..., 1])
+        return (127.5 + 100 * np.sin(3 * lon) * np.cos(2 * bearings[..., 2])).astype(np.float32)
+
+    width = 720
+    height = projection.height_for_width(width)
+    src = scene(projection.pixel_grid_bearings(width, height))
+    full, mask = resample_to_equirectangular(src, projection, 720)
+    truth = scene(EQUIRECTANGULAR.pixel_grid_bearings(720, 360))
+    assert full.shape == (360, 720) and mask.shape == (360, 720)
+    lat = EQUIRECTANGULAR.lat_from_row(np.arange(360), 360)
+    lo, hi = projection.lat_range_rad
+    np.testing.assert_array_equal(mask[:, 0] > 0, (lat >= lo) & (lat <= hi))
+    inner = (lat > lo + 0.02) & (lat < hi - 0.02)
+    assert np.abs(full[inner] - truth[inner]).max() < 2.5  # interpolation error, of 200 range
+
+
+def test_settings_are_validated():
+    with pytest.raises(ValueError, match="route"):
+        PoseSettings(route="cubemap")
+    with pytest.raises(ValueError, match="spacing_m"):
+        PoseSettings(spacing_m=-1.0)
+
+
+# --------------------------------------------------------------------------------------------
+# COLMAP on rendered grids with exact truth
+# --------------------------------------------------------------------------------------------
+def render_grid(out: Path, nx=3, ny=3, width=384, seed=0, projection=None, scene="office"):
+    """A rendered capture grid with exact poses (captures.csv: x, y, z, heading, heading_true)."""
+    render = pytest.importorskip("alvimg.render")
+    return Path(render.make_test_dataset(out, scene=scene, nx=nx, ny=ny, spacing=0.5,
+                                         width=width, seed=seed, headings="random",
+                                         projection=projection))
+
+
+def truth_of(root: Path):
+    with open(root / "captures.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    xy = np.array([[float(r["x"]), float(r["y"])] for r in rows])
+    heading = np.radians([float(r["heading_true"]) for r in rows])
+    return [r.get("id") or Path(r["image"]).stem for r in rows], xy, heading
+
+
+def check_accuracy(poses: dict, root: Path, n_registered=None):
+    ids, xy, heading = truth_of(root)
+    assert poses["ids"] == ids
+    reg = poses["registered"]
+    assert reg.sum() == (len(ids) if n_registered is None else n_registered)
+    m = compare_to_truth(poses["xyz"][:, :2], np.radians(poses["heading_deg"]), xy, heading)
+    assert m["rmse_pct_extent"] < 1.0, m
+    assert m["heading_err_deg_max"] < 0.5, m
+    assert m["bearing_err_deg_median"] < 1.0, m
+    return m
+
+
+@pytest.fixture(scope="module")
+def grid(tmp_path_factory):
+    return render_grid(tmp_path_factory.mktemp("grid") / "grid")
+
+
+def snapshot(root: Path) -> dict:
+    return {p.relative_to(root).as_posix(): p.stat().st_mtime_ns
+            for p in root.rglob("*") if p.is_file()}
+
+
+def test_cli_end_to_end_native(grid, tmp_path):
+    from alvimg.cli import cli
+
+    before = snapshot(grid)
+    out = tmp_path / "poses"
+    res = CliRunner().invoke(cli, ["-q", "poses", str(grid), "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    assert "9/9 captures registered" in res.output
+    poses = read_poses(out / "poses.csv")
+    ids, xy, heading = truth_of(grid)
+    # The 2-D similarity went to the given (exact) positions: no further fit needed.
+    np.testing.assert_allclose(poses["xyz"][:, :2], xy, atol=0.01 * 1.0)
+    assert np.degrees(angular_error(np.radians(poses["heading_deg"]), heading)).max() < 0.5
+    check_accuracy(poses, grid)
+    assert (poses["observations"] > 50).all() and (poses["reproj_error"] < 1.5).all()
+    with open(out / "poses.csv", newline="") as f:
+        assert next(csv.reader(f)) == ["id", "x", "y", "z", "heading", "registered",
+                                       "reproj_error", "observations"]
+    # The binary model, in the dataset frame, under the dataset's image names.
+    rec = pycolmap.Reconstruction(out / "sparse" / "0")
+    assert rec.num_reg_images() == 9
+    centres = {im.name: im.projection_center() for im in rec.images.values()}
+    with open(grid / "captures.csv", newline="") as f:
+        first = next(csv.DictReader(f))
+    np.testing.assert_allclose(centres[first["image"]][:2], [float(first["x"]),
+                               float(first["y"])], atol=0.01)
+    settings = json.loads((out / "settings.json").read_text())
+    assert settings["settings"]["route"] == "native"
+    assert (out / "poses.png").stat().st_size > 10_000
+    assert snapshot(grid) == before  # the dataset is never written to
+    # A rerun with the same settings reuses the result.
+    res = CliRunner().invoke(cli, ["-q", "poses", str(grid), "--out", str(out)])
+    assert res.exit_code == 0 and "up to date" in res.output
+
+
+def test_global_mapper_and_ensure_poses(grid, tmp_path):
+    from alvimg.poses import ensure_poses
+
+    settings = PoseSettings(mapper="global")
+    path = ensure_poses(grid, tmp_path / "g", settings)
+    check_accuracy(read_poses(path), grid)
+    mtime = path.stat().st_mtime_ns
+    assert ensure_poses(grid, tmp_path / "g", settings) == path
+    assert path.stat().st_mtime_ns == mtime  # cached, not recomputed
+
+
+def test_without_positions_first_capture_is_origin(grid, tmp_path):
+    from alvimg.poses import run_poses
+
+    ds_dir = tmp_path / "nopos"
+    shutil.copytree(grid, ds_dir)
+    with open(grid / "captures.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    with open(ds_dir / "captures.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=[k for k in rows[0] if k not in ("x", "y")])
+        w.writeheader()
+        w.writerows([{k: v for k, v in r.items() if k not in ("x", "y")} for r in rows])
+    result = run_poses(ds_dir, tmp_path / "out", PoseSettings(spacing_m=0.5))
+    assert result.report["alignment"]["frame"] == "first_capture_at_origin"
+    np.testing.assert_allclose(result.xyz[0, :2], 0, atol=1e-9)
+    # The home (the first capture) keeps its compass heading from captures.csv.
+    assert math.degrees(result.heading_rad[0]) == pytest.approx(float(rows[0]["heading"]),
+                                                                abs=1e-6)
+    _, xy, heading = truth_of(grid)
+    m = compare_to_truth(result.xyz[:, :2], result.heading_rad, xy, heading)
+    assert m["rmse_pct_extent"] < 1.0 and m["bearing_err_deg_median"] < 1.0
+    nn = np.sort(np.linalg.norm(result.xyz[:, None, :2] - result.xyz[None, :, :2], axis=-1))[:, 1]
+    assert np.median(nn) == pytest.approx(0.5, rel=1e-6)
+
+
+def test_rig_route(tmp_path):
+    from alvimg.poses import run_poses
+
+    root = render_grid(tmp_path / "g512", width=512, seed=1)
+    result = run_poses(root, tmp_path / "out", PoseSettings(route="rig"))
+    check_accuracy(read_poses(result.poses_csv), root)
+    rec = pycolmap.Reconstruction(result.model_dir / "0")
+    names = {im.name for im in rec.images.values()}
+    with open(root / "captures.csv", newline="") as f:
+        assert names == {r["image"] for r in csv.DictReader(f)}
+
+
+def test_cylindrical_panoramas(tmp_path):
+    from alvimg.poses import run_poses
+
+    root = render_grid(tmp_path / "cyl", seed=2,
+                       projection=Projection("cylindrical", (-45.0, 45.0)))
+    result = run_poses(root, tmp_path / "out")
+    check_accuracy(read_poses(result.poses_csv), root)
+    with pytest.raises(ValueError, match="route 'rig'.*full-sphere"):
+        run_poses(root, tmp_path / "out_rig", PoseSettings(route="rig"))
+
+
+def write_captures(root: Path, rows: list[dict]) -> Path:
+    with open(root / "captures.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    return root
+
+
+def test_bad_input_exits_with_a_message(grid, tmp_path):
+    from alvimg.cli import cli
+
+    with open(grid / "captures.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    runner = CliRunner()
+
+    def run(rows_, name, images_from=grid):
+        root = tmp_path / name
+        shutil.copytree(images_from / "images", root / "images")
+        write_captures(root, rows_)
+        return runner.invoke(cli, ["-q", "poses", str(root), "--out", str(tmp_path / f"o_{name}")])
+
+    res = run(rows[:2], "two")
+    assert res.exit_code == 2 and "at least 3" in res.output
+    dup = [dict(r) for r in rows[:4]]
+    dup[3]["image"], dup[3]["id"] = dup[1]["image"], "copy"
+    res = run(dup, "dup")
+    assert res.exit_code == 2 and "same image file" in res.output
+    # Textureless: flat grey panoramas of the same size.
+    flat = tmp_path / "flat"
+    (flat / "images").mkdir(parents=True)
+    import cv2
+
+    first = cv2.imread(str(grid / rows[0]["image"]))
+    for k, r in enumerate(rows[:5]):
+        cv2.imwrite(str(flat / r["image"]), np.full_like(first, 90 + k))
+    res = run(rows[:5], "flatgrey", images_from=flat)
+    assert res.exit_code == 2 and "textureless" in res.output, res.output
+    assert "Traceback" not in res.output
+    work = next((tmp_path / "o_flatgrey" / "work").iterdir())
+    assert (work / "database.db").exists()  # what was computed is kept for a rerun
+
+
+def test_several_models_use_the_largest(grid, tmp_path):
+    from alvimg.poses import run_poses
+
+    other = render_grid(tmp_path / "other", nx=2, ny=2, seed=5, scene="walls")
+    root = tmp_path / "mixed"
+    shutil.copytree(grid, root)
+    with open(grid / "captures.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    with open(other / "captures.csv", newline="") as f:
+        for r in csv.DictReader(f):
+            target = f"images/other_{Path(r['image']).name}"
+            shutil.copy(other / r["image"], root / target)
+            rows.append({**r, "id": f"other_{r.get('id') or Path(r['image']).stem}",
+                         "image": target, "x": float(r["x"]) + 50})
+    write_captures(root, rows)
+    result = run_poses(root, tmp_path / "out")
+    assert result.registered[:9].all()
+    assert not result.registered[9:].any()
+    assert set(result.report["unregistered"]) == {r["id"] for r in rows[9:]}
