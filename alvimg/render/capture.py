@@ -1,0 +1,501 @@
+"""Capture layouts and dataset writing: scene + poses -> a dataset folder with truth.
+
+:func:`render_dataset` places captures (a grid, random free positions, or a CSV list), checks
+that each keeps a clearance from everything in the scene, renders each panorama (in worker
+processes, each building the scene once from its settings), and writes a dataset folder per
+``shared/CONVENTIONS.md``: ``images/``, ``captures.csv`` with ``heading`` = simulated compass
+(truth plus Gaussian noise) and ``heading_true``, ``dataset.json`` with provenance, and labels
+(the walls' features per image; optional depth maps). Images already on disk from a run with the
+same settings are kept, so an interrupted run resumes. The same seed gives byte-identical files.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+from dataclasses import dataclass, field
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+
+from alvimg.conventions import Projection, wrap_2pi
+from alvimg.dataset import DatasetMeta, write_dataset
+from alvimg.errors import AlvimgError
+from alvimg.render.office import OfficeSettings, office_scene
+from alvimg.render.raycast import Raycaster, RenderSettings, camera_effects, render_panorama
+from alvimg.render.scene import Scene, load_mesh_scene
+from alvimg.render.walls import WallsSettings, walls_scene
+from alvimg.utils import (
+    atomic_path,
+    atomic_write_bytes,
+    atomic_write_json,
+    atomic_write_text,
+    logger,
+    parallel_map,
+    settings_hash,
+)
+
+LAYOUTS = ("grid", "random", "csv")
+HEADINGS = ("random", "fixed", "given")
+STATE_FILE = "render.json"
+
+
+@dataclass(frozen=True)
+class MeshSettings:
+    """A mesh file that trimesh loads, as a scene."""
+
+    path: str  # glTF/GLB, OBJ+MTL, ...
+    max_texture_px: int = 1024  # textures are downscaled to this size on a side
+    floor_xy: tuple[float, float, float, float] | None = None  # capture area; None = bounds
+    camera_height: float = 1.2  # default camera height above the lowest point, metres
+
+
+SceneSettings = OfficeSettings | WallsSettings | MeshSettings
+
+
+@dataclass(frozen=True)
+class CaptureSettings:
+    """Where the captures stand, which way they face, and how the files are written."""
+
+    layout: str = "grid"  # "grid", "random" (free floor) or "csv" (positions_csv)
+    nx: int = 7  # grid columns (along x)
+    ny: int = 5  # grid rows (along y)
+    spacing: float = 0.5  # grid spacing, metres
+    origin_xy: tuple[float, float] | None = None  # grid centre, metres; None = scene's home
+    n_random: int = 20  # number of random captures
+    min_separation: float = 0.3  # metres between random captures
+    positions_csv: str | None = None  # CSV with x, y (and optional id, heading, z) columns
+    headings: str = "random"  # "random", "fixed" (heading_deg) or "given" (CSV heading column)
+    heading_deg: float = 0.0  # the fixed heading, degrees clockwise from north
+    camera_height: float | None = None  # metres above the floor; None = the scene's default
+    clearance: float = 0.35  # metres: no geometry this close around the camera's column
+    compass_noise_deg: float = 2.0  # sd of the simulated compass's error, degrees
+    image_format: str = "jpg"  # "jpg" or "png"
+    jpeg_quality: int = 92  # 1..100
+    depth: bool = False  # also write depth maps (depth/<id>.npy, float32 metres)
+    seed: int = 0  # positions, headings, compass noise and camera noise
+
+    def __post_init__(self) -> None:
+        if self.layout not in LAYOUTS:
+            raise AlvimgError(f"layout={self.layout!r} must be one of {LAYOUTS}")
+        if self.headings not in HEADINGS:
+            raise AlvimgError(f"headings={self.headings!r} must be one of {HEADINGS}")
+        if self.headings == "given" and self.layout != "csv":
+            raise AlvimgError("headings='given' needs layout='csv' with a heading column")
+        if self.layout == "csv" and not self.positions_csv:
+            raise AlvimgError("layout='csv' needs positions_csv")
+        if self.image_format not in ("jpg", "png"):
+            raise AlvimgError(f"image_format={self.image_format!r} must be 'jpg' or 'png'")
+        if not 1 <= self.jpeg_quality <= 100:
+            raise AlvimgError(f"jpeg_quality={self.jpeg_quality} must be in 1..100")
+        if self.nx < 1 or self.ny < 1 or self.spacing <= 0:
+            raise AlvimgError(f"grid nx={self.nx}, ny={self.ny}, spacing={self.spacing} "
+                              "must be positive")
+
+
+@dataclass
+class Capture:
+    id: str
+    x: float
+    y: float
+    z: float  # camera height in the world frame, metres
+    heading_true_rad: float
+    heading_compass_rad: float
+    extra: dict = field(default_factory=dict)
+
+
+# --------------------------------------------------------------------------------------------
+# Scenes (built once per process from their settings)
+# --------------------------------------------------------------------------------------------
+def build_scene(settings: SceneSettings) -> Scene:
+    """The :class:`Scene` described by office, walls or mesh settings."""
+    if isinstance(settings, OfficeSettings):
+        return office_scene(settings)
+    if isinstance(settings, WallsSettings):
+        return walls_scene(settings)
+    if isinstance(settings, MeshSettings):
+        scene = load_mesh_scene(settings.path, settings.max_texture_px, settings.floor_xy)
+        scene.camera_height = settings.camera_height
+        return scene
+    raise AlvimgError(f"unknown scene settings {type(settings).__name__}")
+
+
+@lru_cache(maxsize=2)
+def _cached(settings: SceneSettings, engine: str) -> tuple[Scene, Raycaster]:
+    scene = build_scene(settings)
+    return scene, Raycaster(scene, engine)
+
+
+# --------------------------------------------------------------------------------------------
+# Layouts
+# --------------------------------------------------------------------------------------------
+def clearance_ok(raycaster: Raycaster, xy: np.ndarray, camera_z: float,
+                 clearance: float) -> np.ndarray:
+    """Which floor positions ``(N, 2)`` keep ``clearance`` from all geometry.
+
+    From each position, horizontal rays in 24 directions at six heights between the floor and
+    just above the camera must travel at least ``clearance``, and a ray straight down from the
+    camera must land on the floor (not on a table, nor outside the building).
+    """
+    scene = raycaster.scene
+    xy = np.atleast_2d(np.asarray(xy, float))
+    ang = np.linspace(0, 2 * np.pi, 24, endpoint=False)
+    dirs = np.column_stack([np.sin(ang), np.cos(ang), np.zeros_like(ang)])
+    heights = np.linspace(scene.floor_z + 0.05, camera_z + 0.1, 6)
+    origins = np.concatenate([
+        np.column_stack([np.repeat(xy, len(ang), 0), np.full(len(xy) * len(ang), z)])
+        for z in heights
+    ])
+    hits = raycaster.cast(origins, np.tile(dirs, (len(xy) * len(heights), 1)))
+    near = hits.distance.reshape(len(heights), len(xy), len(ang)).min(axis=(0, 2))
+    down = raycaster.cast(np.column_stack([xy, np.full(len(xy), camera_z)]),
+                          np.tile([0.0, 0.0, -1.0], (len(xy), 1)))
+    on_floor = np.abs(down.distance - (camera_z - scene.floor_z)) < 0.03
+    x0, x1, y0, y1 = scene.floor_xy
+    inside = (xy[:, 0] >= x0) & (xy[:, 0] <= x1) & (xy[:, 1] >= y0) & (xy[:, 1] <= y1)
+    return (near >= clearance) & on_floor & inside
+
+
+def _grid(cs: CaptureSettings, scene: Scene) -> tuple[list[str], np.ndarray, list[dict]]:
+    ox, oy = cs.origin_xy if cs.origin_xy is not None else scene.home_xy
+    ids, xy, extra = [], [], []
+    for j in range(cs.ny):
+        for i in range(cs.nx):
+            ids.append(f"x{i:02d}_y{j:02d}")
+            xy.append((ox + (i - (cs.nx - 1) / 2) * cs.spacing,
+                       oy + (j - (cs.ny - 1) / 2) * cs.spacing))
+            extra.append({"grid_i": i, "grid_j": j})
+    return ids, np.array(xy), extra
+
+
+def _random(cs: CaptureSettings, raycaster: Raycaster, camera_z: float,
+            rng: np.random.Generator) -> tuple[list[str], np.ndarray, list[dict]]:
+    x0, x1, y0, y1 = raycaster.scene.floor_xy
+    chosen: list[np.ndarray] = []
+    for _ in range(200):
+        cand = np.column_stack([rng.uniform(x0, x1, 256), rng.uniform(y0, y1, 256)])
+        for p in cand[clearance_ok(raycaster, cand, camera_z, cs.clearance)]:
+            if all(np.hypot(*(p - q)) >= cs.min_separation for q in chosen):
+                chosen.append(p)
+            if len(chosen) == cs.n_random:
+                return [f"r{k:03d}" for k in range(cs.n_random)], np.array(chosen), [
+                    {} for _ in chosen]
+    raise AlvimgError(
+        f"found only {len(chosen)} of n_random={cs.n_random} free positions with clearance "
+        f"{cs.clearance} m and separation {cs.min_separation} m in floor {raycaster.scene.floor_xy}"
+    )
+
+
+def _from_csv(cs: CaptureSettings) -> tuple[list[str], np.ndarray, list[dict]]:
+    path = Path(cs.positions_csv)
+    if not path.exists():
+        raise AlvimgError(f"{path}: positions CSV not found")
+    with path.open(newline="", encoding="utf-8") as fh:
+        rows = list(csv.DictReader(fh))
+    if not rows or not {"x", "y"} <= set(rows[0]):
+        raise AlvimgError(f"{path}: needs a header with at least 'x' and 'y' columns")
+    ids, xy, extra = [], [], []
+    for k, row in enumerate(rows):
+        try:
+            xy.append((float(row["x"]), float(row["y"])))
+            e = {}
+            if cs.headings == "given":
+                e["heading_deg"] = float(row["heading"])
+            if row.get("z"):
+                e["z"] = float(row["z"])
+        except (KeyError, TypeError, ValueError):
+            raise AlvimgError(
+                f"{path}: row {k + 2} has no valid number in x, y"
+                + (" or heading" if cs.headings == "given" else "") + f": {row}"
+            ) from None
+        ids.append(row.get("id") or f"p{k:03d}")
+        extra.append(e)
+    if len(set(ids)) != len(ids):
+        raise AlvimgError(f"{path}: ids are not unique")
+    return ids, np.array(xy), extra
+
+
+def plan_captures(cs: CaptureSettings, raycaster: Raycaster) -> list[Capture]:
+    """Positions, true headings and compass readings of every capture, checked for clearance."""
+    scene = raycaster.scene
+    rng = np.random.default_rng(cs.seed)
+    height = scene.camera_height if cs.camera_height is None else cs.camera_height
+    camera_z = scene.floor_z + height
+    if cs.layout == "grid":
+        ids, xy, extra = _grid(cs, scene)
+    elif cs.layout == "random":
+        ids, xy, extra = _random(cs, raycaster, camera_z, rng)
+    else:
+        ids, xy, extra = _from_csv(cs)
+    zs = np.array([e.pop("z", camera_z) for e in extra], float)
+    ok = np.array([clearance_ok(raycaster, p, z, cs.clearance)[0] for p, z in zip(xy, zs,
+                                                                                   strict=True)])
+    if not ok.all():
+        bad = [f"{ids[k]} at ({xy[k, 0]:.2f}, {xy[k, 1]:.2f})" for k in np.flatnonzero(~ok)[:5]]
+        raise AlvimgError(
+            f"{int((~ok).sum())} capture(s) lie outside the floor or within clearance "
+            f"{cs.clearance} m of the scene: {', '.join(bad)}"
+        )
+    n = len(ids)
+    if cs.headings == "random":
+        true = rng.uniform(0, 2 * np.pi, n)
+    elif cs.headings == "fixed":
+        true = np.full(n, np.deg2rad(cs.heading_deg))
+    else:
+        true = np.deg2rad([e.pop("heading_deg") for e in extra])
+    true = wrap_2pi(true)
+    compass = wrap_2pi(true + rng.normal(0.0, np.deg2rad(cs.compass_noise_deg), n))
+    return [Capture(ids[k], float(xy[k, 0]), float(xy[k, 1]), float(zs[k]), float(true[k]),
+                    float(compass[k]), extra[k]) for k in range(n)]
+
+
+# --------------------------------------------------------------------------------------------
+# Rendering one capture
+# --------------------------------------------------------------------------------------------
+def image_name(cs: CaptureSettings, capture_id: str) -> str:
+    return f"images/{capture_id}.{cs.image_format}"
+
+
+def encode_image(rgb_u8: np.ndarray, image_format: str, jpeg_quality: int) -> bytes:
+    """JPEG or PNG bytes of an RGB uint8 image (written by OpenCV, so BGR order on disk)."""
+    import cv2
+
+    bgr = np.ascontiguousarray(rgb_u8[..., ::-1])
+    params = [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)] if image_format == "jpg" else []
+    ok, buf = cv2.imencode(f".{image_format}", bgr, params)
+    if not ok:  # pragma: no cover - OpenCV always encodes a valid uint8 image
+        raise AlvimgError(f"OpenCV could not encode a {image_format} image")
+    return buf.tobytes()
+
+
+def feature_labels(raycaster: Raycaster, features_world: np.ndarray, capture: Capture,
+                   projection: Projection, width: int, height: int) -> dict[str, np.ndarray]:
+    """Where each 3-D feature ``(N, 3)`` appears in a capture's panorama, and whether it is seen.
+
+    Returns per-feature arrays: ``u, v`` (fractional pixels, centres at +0.5 per the
+    conventions), ``lon_deg, lat_deg`` (camera frame), ``bearing_deg`` (world compass),
+    ``distance_m``, ``in_fov`` and ``visible`` (in the field of view and not occluded).
+    """
+    from alvimg.conventions import angles_from_bearings, rotate_bearings_yaw
+
+    origin = np.array([capture.x, capture.y, capture.z])
+    offset_world = features_world - origin
+    distance = np.linalg.norm(offset_world, axis=1)
+    dirs_world = offset_world / distance[:, None]
+    # World -> camera is the inverse yaw rotation.
+    dirs_cam = rotate_bearings_yaw(dirs_world, -capture.heading_true_rad)
+    u, v, in_fov = projection.pixels_from_bearings(dirs_cam, width, height)
+    lon, lat = angles_from_bearings(dirs_cam)
+    hits = raycaster.cast(origin[None, :], dirs_world)
+    # A feature is seen if the first surface along its ray is (within roughness) its own wall.
+    unoccluded = hits.distance >= distance - 0.02
+    return {
+        "u": u, "v": v, "lon_deg": np.rad2deg(lon), "lat_deg": np.rad2deg(lat),
+        "bearing_deg": np.rad2deg(wrap_2pi(capture.heading_true_rad + lon)),
+        "distance_m": distance, "in_fov": in_fov, "visible": in_fov & unoccluded,
+    }
+
+
+def _labels_csv(labels: dict[str, np.ndarray]) -> str:
+    cols = list(labels)
+    lines = ["feature," + ",".join(cols)]
+    n = len(labels[cols[0]])
+    for k in range(n):
+        cells = [str(k)]
+        for c in cols:
+            val = labels[c][k]
+            cells.append(str(int(val)) if labels[c].dtype == bool else f"{float(val):.6f}")
+        lines.append(",".join(cells))
+    return "\n".join(lines) + "\n"
+
+
+@dataclass(frozen=True)
+class _Job:
+    scene: SceneSettings
+    render: RenderSettings
+    capture: CaptureSettings
+    root: str
+    index: int
+
+
+def _render_one(job: _Job, cap: Capture) -> str:
+    scene, caster = _cached(job.scene, job.render.engine)
+    root = Path(job.root)
+    rs, cs = job.render, job.capture
+    pano = render_panorama(caster, np.array([cap.x, cap.y, cap.z]), cap.heading_true_rad, rs)
+    rng = np.random.default_rng([cs.seed, job.index])
+    img = camera_effects(pano.rgb, rs, rng)
+    if cs.depth:
+        with atomic_path(root / "depth" / f"{cap.id}.npy") as tmp:
+            np.save(tmp, pano.depth.astype(np.float32))
+    if scene.features is not None:
+        labels = feature_labels(caster, scene.features, cap, rs.projection, rs.width, rs.height)
+        atomic_write_text(root / "labels" / f"{cap.id}.csv", _labels_csv(labels))
+    # The image last: its presence marks the capture as finished for a resumed run.
+    atomic_write_bytes(root / image_name(cs, cap.id), encode_image(img, cs.image_format,
+                                                                   cs.jpeg_quality))
+    return cap.id
+
+
+def _render_index(args: tuple[_Job, Capture]) -> str:
+    return _render_one(*args)
+
+
+# --------------------------------------------------------------------------------------------
+# Datasets
+# --------------------------------------------------------------------------------------------
+def render_dataset(
+    out_dir: str | Path,
+    scene: SceneSettings,
+    capture: CaptureSettings | None = None,
+    render: RenderSettings | None = None,
+    workers: int | None = None,
+    name: str = "",
+    description: str = "",
+) -> Path:
+    """Render a dataset folder of ``scene`` and return its path.
+
+    Parameters
+    ----------
+    out_dir : path
+        The dataset folder to write (created if missing). Images of an earlier run with the same
+        settings are kept and not rendered again.
+    scene : OfficeSettings, WallsSettings or MeshSettings
+    capture : CaptureSettings
+        Layout, headings, compass noise, image format, depth maps, seed.
+    render : RenderSettings
+        Width, projection, supersampling, shading, camera noise and blur.
+    workers : int, optional
+        Worker processes (default: one per core, at most 8); 1 renders in this process.
+    """
+    capture = capture or CaptureSettings()
+    render = render or RenderSettings()
+    root = Path(out_dir)
+    scene_obj, caster = _cached(scene, render.engine)
+    captures = plan_captures(capture, caster)
+
+    state = {"scene": _settings_json(scene), "render": _settings_json(render),
+             "capture": _settings_json(capture)}
+    key = settings_hash(state)
+    state_path = root / STATE_FILE
+    previous = _read_state(state_path)
+    resume = previous.get("hash") == key
+    if previous and not resume:
+        logger.info("%s: settings changed since the last run; rendering every capture again",
+                    root)
+    atomic_write_json(state_path, {"hash": key, **state})
+
+    todo = [(k, c) for k, c in enumerate(captures)
+            if not (resume and (root / image_name(capture, c.id)).exists())]
+    logger.info("rendering %d of %d captures into %s", len(todo), len(captures), root)
+    jobs = [(_Job(scene, render, capture, str(root), k), c) for k, c in todo]
+    parallel_map(_render_index, jobs, workers=workers, desc="render")
+
+    rows = []
+    for c in captures:
+        row = {"id": c.id, "image": image_name(capture, c.id), "x": c.x, "y": c.y, "z": c.z,
+               "heading": float(np.rad2deg(c.heading_compass_rad)),
+               "heading_true": float(np.rad2deg(c.heading_true_rad))}
+        row.update(c.extra)
+        rows.append(row)
+    labels = {}
+    if scene_obj.features is not None:
+        feats = "\n".join(
+            f"{k},{p[0]:.6f},{p[1]:.6f},{p[2]:.6f}" for k, p in enumerate(scene_obj.features))
+        atomic_write_text(root / "labels" / "features.csv", "feature,x,y,z\n" + feats + "\n")
+        labels = {
+            "features": "labels/features.csv",
+            "per_capture": "labels/{id}.csv",
+            "per_capture_columns": "feature, u, v (pixels, centres at +0.5), lon_deg, lat_deg "
+                                   "(camera frame), bearing_deg (world compass), distance_m, "
+                                   "in_fov, visible (in view and not occluded)",
+        }
+    if capture.depth:
+        labels["depth"] = "depth/{id}.npy"
+        labels["depth_units"] = ("float32 (H, W) metres along each pixel's ray: the nearest hit "
+                                 "among its supersamples; inf where nothing is hit")
+    centre = captures[len(captures) // 2].id if capture.layout == "grid" else captures[0].id
+    from alvimg import __version__
+
+    meta = DatasetMeta(
+        projection=render.projection,
+        name=name or root.name,
+        description=description or f"synthetic {scene_obj.info.get('scene', '')} panoramas "
+                                   "rendered by alvimg with exact poses",
+        heading_source="compass",
+        home=centre,
+        provenance={"generator": f"alvimg {__version__} alvimg.render.render_dataset",
+                    "settings_hash": key, **state,
+                    "heading": f"simulated compass: heading_true + N(0, "
+                               f"{capture.compass_noise_deg} deg)",
+                    "heading_true": "exact heading of the rendering camera"},
+        labels=labels,
+    )
+    columns = ["id", "image", "x", "y", "z", "heading", "heading_true"]
+    columns += sorted({k for r in rows for k in r} - set(columns))
+    write_dataset(root, rows, meta, columns)
+    return root
+
+
+def _settings_json(settings) -> dict:
+    out = {"type": type(settings).__name__}
+    for f in dataclasses.fields(settings):
+        val = getattr(settings, f.name)
+        out[f.name] = val.to_json() if isinstance(val, Projection) else val
+    return out
+
+
+def _read_state(path: Path) -> dict:
+    import json
+
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return {}
+
+
+# --------------------------------------------------------------------------------------------
+# A small dataset for tests
+# --------------------------------------------------------------------------------------------
+def make_test_dataset(
+    out_dir: str | Path,
+    scene: str = "office",
+    nx: int = 3,
+    ny: int = 3,
+    spacing: float = 0.5,
+    width: int = 256,
+    seed: int = 0,
+    headings: str = "random",
+    projection: Projection | None = None,
+    compass_noise_deg: float = 2.0,
+) -> Path:
+    """Render a small grid dataset in seconds, for tests of the other stages.
+
+    ``scene`` is ``"office"`` (the furnished office, seeded by ``seed``) or ``"walls"`` (the
+    paper's world 1 with 400 blobs of radius 0.06 m, large enough to be seen at small widths). The grid is centred on the scene's home, headings ``"random"`` or
+    ``"fixed"`` (north), equirectangular by default, JPEG quality 95, rendered in this process.
+    """
+    if scene == "office":
+        scene_settings: SceneSettings = OfficeSettings(seed=seed)
+    elif scene == "walls":
+        scene_settings = WallsSettings(n_features=400, feature_radius=0.06, seed=seed)
+    else:
+        raise AlvimgError(f"scene={scene!r} must be 'office' or 'walls'")
+    cs = CaptureSettings(layout="grid", nx=nx, ny=ny, spacing=spacing, headings=headings,
+                         compass_noise_deg=compass_noise_deg, jpeg_quality=95, seed=seed)
+    rs = RenderSettings(width=width, projection=projection or Projection())
+    return render_dataset(out_dir, scene_settings, cs, rs, workers=1)
+
+
+__all__ = [
+    "Capture",
+    "CaptureSettings",
+    "MeshSettings",
+    "build_scene",
+    "clearance_ok",
+    "feature_labels",
+    "make_test_dataset",
+    "plan_captures",
+    "render_dataset",
+]

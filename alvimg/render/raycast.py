@@ -1,0 +1,233 @@
+"""Ray casting, texturing and shading of panoramas.
+
+Rays come from :meth:`alvimg.conventions.Projection.pixel_grid_bearings` (the one source of
+truth for pixel <-> bearing), rotated into the world by the camera heading. They are cast with
+embree (``embreex``, the engine under trimesh's ``RayMeshIntersector``), or with trimesh's pure
+numpy intersector when embree is missing. The hit's barycentric coordinates interpolate the face
+corners' UVs; the base-colour texture is sampled bilinearly; a fixed directional light makes
+faces of different orientation differ in brightness. Supersampling (``s x s`` rays per pixel,
+whose centres average to the pixel centre exactly) anti-aliases.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import lru_cache
+
+import numpy as np
+
+from alvimg.conventions import Projection, rotate_bearings_yaw
+from alvimg.errors import AlvimgError
+from alvimg.render.scene import Scene
+
+# A light from the south-west, up high: every axis-aligned face orientation gets its own shade.
+LIGHT_DIR_WORLD = np.array([0.35, 0.55, 0.76]) / np.linalg.norm([0.35, 0.55, 0.76])
+
+
+@dataclass(frozen=True)
+class RenderSettings:
+    """How one panorama is rendered (the camera pose is given per call)."""
+
+    width: int = 1024  # image width in pixels; the height follows the projection's aspect
+    projection: Projection = field(default_factory=Projection)  # pixel <-> bearing mapping
+    supersample: int = 2  # s x s rays per pixel, averaged (anti-aliasing); 1 = off
+    shading: float = 0.25  # strength of the directional light; 0 = flat albedo
+    noise_sd: float = 0.0  # Gaussian camera noise, sd in 8-bit grey levels
+    blur_sigma_px: float = 0.0  # Gaussian blur sd in output pixels (wraps at the seam)
+    engine: str = "embree"  # "embree" (fast) or "trimesh" (pure numpy, slow; for checks)
+
+    def __post_init__(self) -> None:
+        if self.width < 8:
+            raise AlvimgError(f"render width={self.width} must be at least 8 pixels")
+        if self.supersample < 1:
+            raise AlvimgError(f"supersample={self.supersample} must be >= 1")
+        if self.engine not in ("embree", "trimesh"):
+            raise AlvimgError(f"engine={self.engine!r} must be 'embree' or 'trimesh'")
+
+    @property
+    def height(self) -> int:
+        return self.projection.height_for_width(self.width)
+
+
+@dataclass
+class Hits:
+    """First hits of rays: face index (-1 = miss), distance and barycentrics (u, v)."""
+
+    face: np.ndarray  # (N,) int64
+    distance: np.ndarray  # (N,) float32, metres along the unit ray; inf on a miss
+    bary_u: np.ndarray  # (N,) float32, weight of the face's corner 1
+    bary_v: np.ndarray  # (N,) float32, weight of the face's corner 2
+
+
+class Raycaster:
+    """First-hit ray casting against a :class:`Scene`."""
+
+    def __init__(self, scene: Scene, engine: str = "embree") -> None:
+        self.scene = scene
+        self.engine = engine
+        self._normals = scene.face_normals.astype(np.float32)
+        if engine == "embree":
+            try:
+                from embreex import mesh_construction, rtcore_scene
+            except ImportError as exc:
+                raise AlvimgError(
+                    "fast rendering needs embree: pip install embreex (or use engine='trimesh')"
+                ) from exc
+            self._embree = rtcore_scene.EmbreeScene()
+            mesh_construction.TriangleMesh(
+                scene=self._embree,
+                vertices=scene.vertices.astype(np.float32),
+                indices=scene.faces.astype(np.int32),
+            )
+        elif engine == "trimesh":
+            import trimesh
+
+            mesh = trimesh.Trimesh(scene.vertices, scene.faces, process=False)
+            self._trimesh = trimesh.ray.ray_triangle.RayMeshIntersector(mesh)
+        else:
+            raise AlvimgError(f"engine={engine!r} must be 'embree' or 'trimesh'")
+
+    def cast(self, origins: np.ndarray, directions: np.ndarray) -> Hits:
+        """Cast rays ``(N, 3)`` from ``origins`` along unit ``directions`` (world frame)."""
+        origins = np.ascontiguousarray(np.broadcast_to(origins, directions.shape), np.float32)
+        directions = np.ascontiguousarray(directions, np.float32)
+        if self.engine == "embree":
+            res = self._embree.run(origins, directions, output=1)
+            face = res["primID"].astype(np.int64)
+            hit = face >= 0
+            dist = np.where(hit, res["tfar"], np.inf).astype(np.float32)
+            return Hits(face, dist, res["u"], res["v"])
+        return self._cast_trimesh(origins, directions)
+
+    def _cast_trimesh(self, origins, directions) -> Hits:
+        n = len(origins)
+        tri, ray, loc = self._trimesh.intersects_id(
+            origins, directions, multiple_hits=False, return_locations=True
+        )
+        face = np.full(n, -1, np.int64)
+        dist = np.full(n, np.inf, np.float32)
+        bu = np.zeros(n, np.float32)
+        bv = np.zeros(n, np.float32)
+        if len(tri):
+            import trimesh
+
+            face[ray] = tri
+            dist[ray] = np.linalg.norm(loc - origins[ray], axis=1)
+            bary = trimesh.triangles.points_to_barycentric(self.scene.triangles[tri], loc)
+            bu[ray], bv[ray] = bary[:, 1], bary[:, 2]
+        return Hits(face, dist, bu, bv)
+
+    def shade(self, hits: Hits, directions: np.ndarray, shading: float) -> np.ndarray:
+        """Linear RGB ``(N, 3)`` in [0, 1] of the hits seen along ``directions``."""
+        scene = self.scene
+        n = len(hits.face)
+        rgb = np.empty((n, 3), np.float32)
+        rgb[:] = scene.background
+        hit = np.flatnonzero(hits.face >= 0)
+        if not len(hit):
+            return rgb
+        face = hits.face[hit]
+        bu, bv = hits.bary_u[hit, None], hits.bary_v[hit, None]
+        corner_uv = scene.face_uv[face]
+        uv = (1 - bu - bv) * corner_uv[:, 0] + bu * corner_uv[:, 1] + bv * corner_uv[:, 2]
+        mat = scene.face_material[face]
+        albedo = np.empty((len(hit), 3), np.float32)
+        emissive = np.zeros(len(hit), bool)
+        order = np.argsort(mat, kind="stable")
+        ids, starts = np.unique(mat[order], return_index=True)
+        ends = np.append(starts[1:], len(order))
+        for m, a, b in zip(ids, starts, ends, strict=True):
+            idx = order[a:b]
+            material = scene.materials[m]
+            if material.texture is not None:
+                albedo[idx] = sample_bilinear(material.texture, uv[idx]) * material.color
+            else:
+                albedo[idx] = material.color
+            emissive[idx] = material.emissive
+        normal = self._normals[face]
+        d = directions[hit]
+        # Two-sided: turn every normal towards the viewer before lighting.
+        facing = np.where(np.sum(normal * d, axis=1) > 0, -1.0, 1.0)[:, None]
+        lambert = (normal * facing) @ LIGHT_DIR_WORLD.astype(np.float32)
+        light = (1.0 - shading) + shading * lambert
+        light = np.where(emissive, 1.0, light)
+        rgb[hit] = albedo * light[:, None]
+        return rgb
+
+
+def sample_bilinear(texture: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """Bilinear samples ``(N, 3)`` in [0, 1] of an RGB uint8 texture at UVs ``(N, 2)``.
+
+    UV (0, 0) is the bottom-left corner of the image, (1, 1) the top-right (OBJ/glTF as loaded by
+    trimesh); texel centres sit at half-integers. UVs outside [0, 1] repeat.
+    """
+    import cv2
+
+    h, w = texture.shape[:2]
+    uv = np.where((uv < 0) | (uv > 1), np.mod(uv, 1.0), uv)
+    x = (uv[:, 0] * w - 0.5).astype(np.float32)
+    y = ((1.0 - uv[:, 1]) * h - 0.5).astype(np.float32)
+    # cv2.remap wants 2-D maps smaller than 32767 on a side: fold the samples into rows.
+    n = len(x)
+    cols = 4096
+    rows = max(1, -(-n // cols))
+    pad = rows * cols - n
+    mx = np.pad(x, (0, pad)).reshape(rows, cols)
+    my = np.pad(y, (0, pad)).reshape(rows, cols)
+    out = cv2.remap(texture, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
+    return out.reshape(-1, texture.shape[2])[:n, :3].astype(np.float32) / 255.0
+
+
+@lru_cache(maxsize=8)
+def _ray_grid(projection: Projection, width: int, height: int) -> np.ndarray:
+    bearings = projection.pixel_grid_bearings(width, height).reshape(-1, 3)
+    bearings.setflags(write=False)
+    return bearings
+
+
+@dataclass
+class Panorama:
+    """A rendered panorama before quantisation."""
+
+    rgb: np.ndarray  # (H, W, 3) float32 linear RGB in [0, 1]
+    depth: np.ndarray  # (H, W) float32 metres: nearest hit among the pixel's rays; inf = none
+
+
+def render_panorama(
+    raycaster: Raycaster,
+    position_world: np.ndarray,
+    heading_rad: float,
+    settings: RenderSettings,
+) -> Panorama:
+    """Render the panorama seen from ``position_world`` (3,) with compass heading ``heading_rad``.
+
+    The fine ray grid of ``s*W x s*H`` pixels is this projection's own pixel grid at ``s`` times
+    the size, so each output pixel's ``s x s`` rays average to its centre exactly.
+    """
+    s = settings.supersample
+    width, height = settings.width, settings.height
+    rays_cam = _ray_grid(settings.projection, s * width, s * height)
+    rays_world = rotate_bearings_yaw(rays_cam, heading_rad).astype(np.float32)
+    origin = np.asarray(position_world, np.float32)
+    hits = raycaster.cast(origin[None, :], rays_world)
+    rgb = raycaster.shade(hits, rays_world, settings.shading)
+    rgb = rgb.reshape(height, s, width, s, 3).mean(axis=(1, 3))
+    depth = hits.distance.reshape(height, s, width, s).min(axis=(1, 3))
+    return Panorama(rgb=rgb.astype(np.float32), depth=depth)
+
+
+def camera_effects(rgb: np.ndarray, settings: RenderSettings,
+                   rng: np.random.Generator) -> np.ndarray:
+    """Blur, camera noise and 8-bit quantisation: float RGB ``(H, W, 3)`` -> uint8 RGB."""
+    import cv2
+
+    img = rgb * 255.0
+    if settings.blur_sigma_px > 0:
+        k = int(np.ceil(3 * settings.blur_sigma_px)) + 1
+        # The panorama wraps in longitude: pad with the other side before blurring.
+        padded = np.pad(img, ((0, 0), (k, k), (0, 0)), mode="wrap")
+        padded = np.pad(padded, ((k, k), (0, 0), (0, 0)), mode="reflect")
+        img = cv2.GaussianBlur(padded, (0, 0), settings.blur_sigma_px)[k:-k, k:-k]
+    if settings.noise_sd > 0:
+        img = img + rng.normal(0.0, settings.noise_sd, img.shape)
+    return np.clip(np.rint(img), 0, 255).astype(np.uint8)
