@@ -42,6 +42,7 @@ class AlignSettings:
     epipolar_threshold_deg: float = 0.5  # essential inlier: angle of a bearing to its plane
     min_inliers: int = 12  # fewer inliers than this: the estimate fails (visible fallback)
     rotation_preference: float = 0.8  # pure rotation wins if it has >= this x essential inliers
+    score_subset: int = 200  # RANSAC ranks hypotheses on at most this many matches
     seed: int = 0  # RANSAC sampling seed (estimates are reproducible)
     visual_width: int = 512  # the visual compass resamples panoramas to this width
     visual_lat_band_deg: tuple[float, float] = (-45.0, 45.0)  # rows the visual compass uses
@@ -116,11 +117,12 @@ def kabsch(a, b, weights=None) -> np.ndarray:
 
 def _essential_8pt(a, b, weights=None) -> np.ndarray:
     """Essential matrices ``(..., 3, 3)`` with ``b^T E a = 0`` from bearings ``(..., N, 3)``."""
-    rows = np.einsum("...ni,...nj->...nij", b, a).reshape(*a.shape[:-1], 9)
+    rows = (b[..., :, None] * a[..., None, :]).reshape(*a.shape[:-1], 9)
     if weights is not None:
         rows = rows * np.asarray(weights, dtype=float)[..., None]
-    _, _, vt = np.linalg.svd(rows, full_matrices=True)
-    e = vt[..., -1, :].reshape(*a.shape[:-2], 3, 3)
+    # The null vector of the rows: the eigenvector of rows^T rows with the smallest eigenvalue.
+    _, vecs = np.linalg.eigh(np.swapaxes(rows, -1, -2) @ rows)
+    e = vecs[..., :, 0].reshape(*a.shape[:-2], 3, 3)
     # Project onto the essential manifold: two equal singular values, one zero.
     u, _, vt = np.linalg.svd(e)
     return u @ np.diag([1.0, 1.0, 0.0]) @ vt
@@ -128,17 +130,18 @@ def _essential_8pt(a, b, weights=None) -> np.ndarray:
 
 def _rotation_residual(r, a, b) -> np.ndarray:
     """Angle (rad) between ``R a`` and ``b``; r (..., 3, 3), a and b (M, 3) -> (..., M)."""
-    ra = np.einsum("...ij,mj->...mi", r, a)
-    return np.arccos(np.clip(np.einsum("...mi,mi->...m", ra, b), -1.0, 1.0))
+    cos = np.sum((r @ a.T) * b.T, axis=-2)
+    return np.arccos(np.clip(cos, -1.0, 1.0))
 
 
 def _epipolar_residual(e, a, b) -> np.ndarray:
     """Larger angle (rad) of ``a`` and ``b`` to their epipolar planes; e (..., 3, 3)."""
-    n_b = np.einsum("...ij,mj->...mi", e, a)  # plane normal in b's frame
-    n_a = np.einsum("...ji,mj->...mi", e, b)  # plane normal in a's frame
+    n_b = e @ a.T  # (..., 3, M): epipolar plane normals in b's frame
+    n_a = np.swapaxes(e, -1, -2) @ b.T  # ... and in a's frame
+    alg = np.abs(np.sum(n_b * b.T, axis=-2))  # |b^T E a|, the same from both sides
     eps = 1e-12
-    s_b = np.abs(np.einsum("...mi,mi->...m", n_b, b)) / (np.linalg.norm(n_b, axis=-1) + eps)
-    s_a = np.abs(np.einsum("...mi,mi->...m", n_a, a)) / (np.linalg.norm(n_a, axis=-1) + eps)
+    s_b = alg / np.sqrt(np.sum(n_b * n_b, axis=-2) + eps)
+    s_a = alg / np.sqrt(np.sum(n_a * n_a, axis=-2) + eps)
     return np.arcsin(np.clip(np.maximum(s_a, s_b), 0.0, 1.0))
 
 
@@ -195,12 +198,18 @@ def estimate_rotation(
     thr_rot = np.deg2rad(settings.rotation_threshold_deg)
     thr_epi = np.deg2rad(settings.epipolar_threshold_deg)
 
+    # Hypotheses are scored on a random subset (enough to rank them) and the winner is
+    # refined on every match.
+    sub = rng.permutation(m)[: settings.score_subset] if m > settings.score_subset else slice(None)
+    a_sub, b_sub = a[sub], b[sub]
+
     # Pure rotation: 3-point Kabsch hypotheses (2 would do; 3 is better conditioned).
     sample = _samples(rng, m, k, 3)
     r_hyp = kabsch(a[sample], b[sample])
-    rot_in = _rotation_residual(r_hyp, a, b) < thr_rot
-    r_best = rot_in.sum(axis=1).argmax()
-    r, rot_inliers = r_hyp[r_best], rot_in[r_best]
+    rot_in = _rotation_residual(r_hyp, a_sub, b_sub) < thr_rot
+    r_best = rot_in.sum(axis=-1).argmax()
+    r = r_hyp[r_best]
+    rot_inliers = _rotation_residual(r, a, b) < thr_rot
     for _ in range(3):  # refine on the inliers, re-select
         if rot_inliers.sum() < 3:
             break
@@ -211,9 +220,9 @@ def estimate_rotation(
     # Rotation + translation: 8-point essential hypotheses.
     sample = _samples(rng, m, k, 8)
     e_hyp = _essential_8pt(a[sample], b[sample])
-    epi_in = _epipolar_residual(e_hyp, a, b) < thr_epi
-    e_best = epi_in.sum(axis=1).argmax()
-    e, epi_inliers = e_hyp[e_best], epi_in[e_best]
+    epi_in = _epipolar_residual(e_hyp, a_sub, b_sub) < thr_epi
+    e = e_hyp[epi_in.sum(axis=1).argmax()]
+    epi_inliers = _epipolar_residual(e, a, b) < thr_epi
     for _ in range(3):
         if epi_inliers.sum() < 8:
             break
@@ -312,3 +321,131 @@ def visual_compass_yaws(spectra, homes, currents) -> np.ndarray:
         frac = np.where(np.abs(denom) > 1e-12, 0.5 * (y0 - y2) / np.where(denom == 0, 1, denom), 0)
         out[s : s + chunk] = (k + np.clip(frac, -0.5, 0.5)) * (2.0 * np.pi / width)
     return wrap_pi(out)
+
+
+# --------------------------------------------------------------------------------------------
+# Matching and verifying every pair of a dataset, cached
+# --------------------------------------------------------------------------------------------
+PAIRS_VERSION = 1  # bump when the cached pair files change meaning
+MODEL_CODES = {"failed": 0, "rotation": 1, "essential": 2}
+
+
+@dataclass
+class PairMatches:
+    """Verified matches between captures i and j (i < j), and the rotation ``j_from_i``.
+
+    ``matches`` (M, 2) holds keypoint indices (in i, in j); ``inliers`` (M,) marks those that
+    fit the estimated model; ``estimate`` is the rotation ``R`` with ``b_j ~ R b_i``.
+    """
+
+    matches: np.ndarray
+    inliers: np.ndarray
+    estimate: RotationEstimate
+
+    def save(self, path) -> None:
+        from alvimg.utils import atomic_path
+
+        e = self.estimate
+        with atomic_path(path, suffix=".npz") as tmp:
+            np.savez(
+                tmp, matches=self.matches.astype(np.int32), inliers=self.inliers,
+                rotation=e.b_from_a, translation=e.translation,
+                model=np.array(MODEL_CODES[e.model]), version=np.array(PAIRS_VERSION),
+            )
+
+    @classmethod
+    def load(cls, path) -> PairMatches:
+        with np.load(path) as f:
+            if int(f["version"]) != PAIRS_VERSION:
+                raise ValueError("old pair file")
+            model = {v: k for k, v in MODEL_CODES.items()}[int(f["model"])]
+            matches, inliers, rot = f["matches"].astype(np.intp), f["inliers"], f["rotation"]
+            est = RotationEstimate(
+                rot, float(yaw_from_rotation(rot)), model, len(matches), int(inliers.sum()),
+                inliers, f["translation"],
+            )
+        return cls(matches, inliers, est)
+
+
+def _match_row(job, match_settings, align_settings) -> None:
+    """Worker: match image i against its partners and write one file per pair."""
+    import cv2
+
+    from alvimg.features import Features, match_features
+
+    cv2.setNumThreads(1)
+    file_i, partners = job
+    fi = Features.load(file_i)
+    for file_j, out_file, seed in partners:
+        fj = Features.load(file_j)
+        m = match_features(fi, fj, match_settings)
+        est = estimate_rotation(
+            fi.bearings_cam[m[:, 0]], fj.bearings_cam[m[:, 1]], align_settings,
+            rng=np.random.default_rng(seed),
+        )
+        PairMatches(m, est.inliers, est).save(out_file)
+
+
+def match_dataset_pairs(
+    dataset, pairs, feature_settings, match_settings, align_settings, cache_dir, workers=None
+) -> dict[tuple[int, int], PairMatches]:
+    """Match and verify capture pairs ``(i, j)``, i < j, caching one file per pair.
+
+    Parameters
+    ----------
+    dataset : alvimg.dataset.Dataset
+    pairs : iterable of (i, j) capture indices with i < j whose features are cached
+    feature_settings, match_settings, align_settings : the settings; all three name the cache
+        folder ``pairs-<hash>``, beside the feature folder.
+    cache_dir : the cache root.
+    workers : processes (default: every core).
+
+    Returns
+    -------
+    dict mapping (i, j) to :class:`PairMatches`.
+    """
+    from dataclasses import asdict
+    from functools import partial
+    from pathlib import Path
+
+    from alvimg.features import features_dir
+    from alvimg.loading import safe_name
+    from alvimg.utils import logger, parallel_map, settings_hash
+
+    fdir = features_dir(Path(cache_dir), feature_settings)
+    key = settings_hash(
+        (PAIRS_VERSION, asdict(feature_settings), asdict(match_settings), asdict(align_settings))
+    )
+    pdir = Path(cache_dir) / f"pairs-{key}"
+    pdir.mkdir(parents=True, exist_ok=True)
+
+    def feat_file(i: int) -> str:
+        return str(fdir / f"{safe_name(dataset.images[i])}.npz")
+
+    def pair_file(i: int, j: int) -> Path:
+        return pdir / f"{safe_name(dataset.images[i])}__{safe_name(dataset.images[j])}.npz"
+
+    pairs = sorted({(int(i), int(j)) for i, j in pairs})
+    result: dict[tuple[int, int], PairMatches] = {}
+    todo: dict[int, list] = {}
+    for i, j in pairs:
+        f = pair_file(i, j)
+        if f.is_file():
+            try:
+                result[(i, j)] = PairMatches.load(f)
+                continue
+            except Exception:  # damaged or stale: redo it
+                pass
+        # The seed depends on the pair only, so results do not depend on the work split.
+        todo.setdefault(i, []).append((feat_file(j), str(f), (align_settings.seed, i, j)))
+    logger.info("pairs: %d of %d cached in %s", len(result), len(pairs), pdir)
+    if todo:
+        jobs = [(feat_file(i), partners) for i, partners in todo.items()]
+        # Rows are uneven (row i has the partners j > i); biggest first balances the pool.
+        jobs.sort(key=lambda job: -len(job[1]))
+        work = partial(_match_row, match_settings=match_settings, align_settings=align_settings)
+        parallel_map(work, jobs, workers=workers, desc="match")
+        for i, partners in todo.items():
+            for _, f, (_, _, j) in partners:
+                result[(i, j)] = PairMatches.load(f)
+    return result

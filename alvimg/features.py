@@ -299,7 +299,7 @@ def extract_dataset_features(
     if todo:
         work = partial(_extract_to_cache, projection=dataset.projection, settings=settings)
         jobs = [(str(dataset.image_path(i)), str(files[i])) for i in todo]
-        for i, err in zip(todo, parallel_map(work, jobs, workers=workers, desc="features")):
+        for i, err in zip(todo, parallel_map(work, jobs, workers=workers, desc="features"), strict=True):
             if err is not None:
                 problems[i] = err
     result: list[Features | None] = [None] * len(dataset)

@@ -252,7 +252,7 @@ def dataset_from_photos(paths: list[Path], root: Path | None = None) -> Dataset:
 def _common_parts(paths: list[Path]) -> list[str]:
     parts = [p.resolve().parent.parts for p in paths]
     common = []
-    for level in zip(*parts):
+    for level in zip(*parts, strict=False):
         if all(x == level[0] for x in level):
             common.append(level[0])
         else:

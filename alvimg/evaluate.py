@@ -1,0 +1,586 @@
+"""Stage 5, scoring, and :func:`run_evaluate`, the recipe that composes every stage.
+
+Scoring follows the grid-database protocol of Vardy and Moller (2005): for each home, the
+angular error of the homing direction at every other capture; the average angular error (AAE)
+is averaged over the current positions of one home, then over homes. The return ratio (RR)
+lets an agent walk from each capture along the homing direction of its nearest capture, in
+fixed steps, and counts it home when it comes within a radius before a path-length limit.
+
+``run_evaluate(source, settings, out)``: load -> features -> (match + verify) -> align ->
+home (every method) -> score -> ``pairs.csv``, ``metrics.json``, ``report.md`` + figures.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from alvimg.align import ALIGN_MODES, AlignSettings
+from alvimg.conventions import angular_error, compass_from_xy
+from alvimg.dataset import Dataset
+from alvimg.errors import AlvimgError, DatasetError
+from alvimg.features import FeatureSettings, MatchSettings
+from alvimg.homing import MATCH_METHODS, METHODS
+from alvimg.utils import atomic_write_json, atomic_write_text, logger
+
+POSES_COLUMNS = ("id", "x", "y", "z", "heading", "registered", "reproj_error", "observations")
+
+
+@dataclass(frozen=True)
+class ScoreSettings:
+    """Return-ratio agent settings (Vardy and Moller 2005); 0 means derived from the grid."""
+
+    rr_step_m: float = 0.0  # agent step length; 0 = half the median capture spacing
+    rr_radius_m: float = 0.0  # success radius around home; 0 = half the median spacing
+    rr_limit: float = 3.0  # give up after walking this multiple of the start-home distance
+
+
+@dataclass(frozen=True)
+class EvaluateSettings:
+    """Everything that determines the results of ``alvimg evaluate``; written to metrics.json."""
+
+    align: str = "compass"  # compass | visual | features | none | truth
+    method: str = "alv_matched"  # the headline homing method (measured best on office_grid)
+    methods: tuple[str, ...] = ("alv", "alv_matched", "hiss")  # methods scored side by side
+    home: str | None = None  # one home capture id; None = every capture is a home in turn
+    poses: str = "given"  # given (captures.csv) | colmap | path of a poses.csv
+    field_home: str | None = None  # home drawn in the vector-field figure (default: central)
+    features: FeatureSettings = field(default_factory=FeatureSettings)  # SIFT extraction
+    matching: MatchSettings = field(default_factory=MatchSettings)  # descriptor matching
+    alignment: AlignSettings = field(default_factory=AlignSettings)  # rotation estimation
+    score: ScoreSettings = field(default_factory=ScoreSettings)  # return-ratio agent
+    figures: bool = True  # write the report's figures
+
+    def __post_init__(self) -> None:
+        if self.align not in ALIGN_MODES:
+            raise AlvimgError(f"--align {self.align!r} is not one of {', '.join(ALIGN_MODES)}")
+        methods = tuple(dict.fromkeys((self.method, *self.methods)))
+        object.__setattr__(self, "methods", methods)
+        unknown = [m for m in methods if m not in METHODS]
+        if unknown:
+            raise AlvimgError(f"unknown homing method(s) {unknown}; known: {sorted(METHODS)}")
+
+
+# --------------------------------------------------------------------------------------------
+# Poses (the truth that scoring uses)
+# --------------------------------------------------------------------------------------------
+@dataclass
+class Poses:
+    """Per-capture floor positions and headings used for scoring, in the dataset's order.
+
+    ``heading_rad`` is the home's reference heading: the frame in which a visual or feature
+    alignment (which only knows the relative rotation) is expressed in world bearings.
+    """
+
+    xy: np.ndarray  # (N, 2) metres
+    heading_rad: np.ndarray  # (N,) compass radians, NaN where unknown
+    ok: np.ndarray  # (N,) bool: registered / known position
+    source: str  # where they came from
+
+
+def _numeric_extra(dataset: Dataset, column: str) -> np.ndarray | None:
+    if column not in dataset.extra:
+        return None
+    out = np.full(len(dataset), np.nan)
+    for i, text in enumerate(dataset.extra[column]):
+        text = text.strip()
+        if text:
+            try:
+                out[i] = float(text)
+            except ValueError:
+                raise DatasetError(
+                    f"{dataset.root / 'captures.csv'}: {column}={text!r} (capture "
+                    f"{dataset.ids[i]!r}) is not a number"
+                ) from None
+    return out
+
+
+def true_headings_deg(dataset: Dataset) -> np.ndarray | None:
+    """True headings: the ``heading_true`` column, or ``heading`` if it is ground truth."""
+    col = _numeric_extra(dataset, "heading_true")
+    if col is not None:
+        return col
+    if dataset.meta.heading_source == "ground_truth":
+        return dataset.heading_deg
+    return None
+
+
+def read_poses_csv(path: str | Path, dataset: Dataset) -> Poses:
+    """Poses from a ``poses.csv`` (id,x,y,z,heading,registered,...), matched to captures by id.
+
+    Captures missing from the file or marked ``registered=0`` are not ok (left out, warned).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise AlvimgError(f"{path}: poses file does not exist")
+    rows = list(csv.DictReader(io.StringIO(path.read_text(encoding="utf-8-sig"))))
+    if not rows or not {"id", "x", "y", "heading"} <= set(rows[0]):
+        raise AlvimgError(f"{path}: expected a poses.csv with columns {', '.join(POSES_COLUMNS)}")
+    n = len(dataset)
+    xy, heading, ok = np.full((n, 2), np.nan), np.full(n, np.nan), np.zeros(n, bool)
+    index = {cid: i for i, cid in enumerate(dataset.ids)}
+    for line, row in enumerate(rows, start=2):
+        i = index.get(row["id"].strip())
+        if i is None:
+            logger.warning("%s: line %d: id %r is not a capture; ignored", path, line, row["id"])
+            continue
+        registered = row.get("registered", "1").strip() not in ("0", "false", "False", "")
+        try:
+            x, y = float(row["x"]), float(row["y"])
+            h = float(row["heading"]) if row["heading"].strip() else np.nan
+        except ValueError:
+            if registered:
+                raise AlvimgError(f"{path}: line {line}: x, y, heading are not numbers") from None
+            continue
+        xy[i] = x, y
+        heading[i] = np.deg2rad(h)
+        ok[i] = registered and np.isfinite(x) and np.isfinite(y)
+    missing = [dataset.ids[i] for i in np.flatnonzero(~ok)]
+    if missing:
+        logger.warning(
+            "%s: %d capture(s) unregistered or missing, left out of scoring: %s",
+            path, len(missing), ", ".join(missing[:10]) + (" ..." if len(missing) > 10 else ""),
+        )
+    return Poses(xy, heading, ok, str(path))
+
+
+def load_poses(dataset: Dataset, poses: str, cache_dir: Path) -> Poses:
+    """The scoring truth: ``given`` (captures.csv), ``colmap`` (estimated) or a poses.csv."""
+    if poses == "given":
+        true_h = true_headings_deg(dataset)
+        ref = true_h if true_h is not None else dataset.heading_deg
+        return Poses(
+            dataset.positions_xy.copy(), np.deg2rad(ref), dataset.has_positions.copy(),
+            "captures.csv" + (" (heading_true)" if true_h is not None else ""),
+        )
+    if poses == "colmap":
+        try:
+            from alvimg.poses import ensure_poses
+        except ImportError as exc:
+            raise AlvimgError(f"--poses colmap needs alvimg.poses ({exc})") from None
+        return read_poses_csv(ensure_poses(dataset.root, cache_dir), dataset)
+    return read_poses_csv(poses, dataset)
+
+
+# --------------------------------------------------------------------------------------------
+# Scoring: pure array functions
+# --------------------------------------------------------------------------------------------
+def true_bearings(xy, home, current) -> np.ndarray:
+    """Compass bearing (rad) from each current capture to its home: shape (P,)."""
+    d = xy[home] - xy[current]
+    return compass_from_xy(d[:, 0], d[:, 1])
+
+
+def median_spacing(xy) -> float:
+    """Median nearest-neighbour distance of positions ``(N, 2)`` (metres)."""
+    d = np.linalg.norm(xy[:, None] - xy[None], axis=-1)
+    np.fill_diagonal(d, np.inf)
+    return float(np.median(d.min(axis=1)))
+
+
+def return_ratio(
+    xy, home_ids, direction_table, settings: ScoreSettings = ScoreSettings()
+) -> tuple[np.ndarray, dict]:
+    """Return ratio per home by walking agents on the capture grid (all agents at once).
+
+    Parameters
+    ----------
+    xy : ndarray of shape (N, 2)
+        Capture positions (metres).
+    home_ids : ndarray of int, shape (K,)
+        Homes to evaluate.
+    direction_table : ndarray of shape (K, N)
+        Homing compass bearing (rad) at capture n towards home k; NaN where none (the home
+        itself, failed captures). An agent uses the bearing of its nearest capture that has one.
+    settings : step, radius and limit.
+
+    Returns
+    -------
+    rr : ndarray of shape (K,)
+        Fraction of starts (every other capture with a bearing) that reached home.
+    used : dict with the step, radius and limit in metres.
+    """
+    xy = np.asarray(xy, dtype=float)
+    spacing = median_spacing(xy)
+    step = settings.rr_step_m or 0.5 * spacing
+    radius = settings.rr_radius_m or 0.5 * spacing
+    home_ids = np.asarray(home_ids, dtype=np.intp)
+    table = np.asarray(direction_table, dtype=float)
+    k_n, n = table.shape
+    starts = np.isfinite(table)  # (K, N): every capture with a bearing is a start
+    start_dist = np.linalg.norm(xy[None] - xy[home_ids][:, None], axis=-1)  # (K, N)
+    limit = settings.rr_limit * start_dist
+    pos = np.broadcast_to(xy[None], (k_n, n, 2)).copy()
+    walked = np.zeros((k_n, n))
+    home_xy = xy[home_ids][:, None, :]
+    arrived = np.zeros((k_n, n), bool)
+    active = starts.copy()
+    # Lookup positions are only the captures that have a bearing for that home.
+    lookup_penalty = np.where(starts, 0.0, np.inf)  # (K, N)
+    max_steps = int(np.ceil(np.nanmax(np.where(starts, limit, 0.0), initial=0.0) / step)) + 1
+    for _ in range(max_steps):
+        if not active.any():
+            break
+        d = np.linalg.norm(pos[:, :, None, :] - xy[None, None], axis=-1)  # (K, N, N)
+        nearest = np.argmin(d + lookup_penalty[:, None, :], axis=-1)  # (K, N)
+        bearing = np.take_along_axis(table, nearest, axis=1)
+        move = np.stack([np.sin(bearing), np.cos(bearing)], axis=-1) * step
+        pos = np.where(active[..., None], pos + move, pos)
+        walked = np.where(active, walked + step, walked)
+        reached = active & (np.linalg.norm(pos - home_xy, axis=-1) <= radius)
+        arrived |= reached
+        active &= ~reached & (walked < limit)
+    rr = arrived.sum(axis=1) / np.maximum(starts.sum(axis=1), 1)
+    return rr, {"step_m": step, "radius_m": radius, "limit_x_distance": settings.rr_limit,
+                "spacing_m": spacing}
+
+
+def summarise_errors(errors_rad, home_index) -> dict:
+    """AAE (mean per home, then over homes), median and fractions under 45 / 90 degrees."""
+    err = np.rad2deg(np.asarray(errors_rad, dtype=float))
+    homes, inv = np.unique(home_index, return_inverse=True)
+    per_home = np.bincount(inv, weights=err) / np.bincount(inv)
+    return {
+        "aae_deg": float(per_home.mean()) if len(per_home) else float("nan"),
+        "median_deg": float(np.median(err)) if len(err) else float("nan"),
+        "frac_under_45": float(np.mean(err < 45.0)) if len(err) else float("nan"),
+        "frac_under_90": float(np.mean(err < 90.0)) if len(err) else float("nan"),
+        "n_pairs": int(len(err)),
+        "aae_per_home_deg": dict(zip(homes.tolist(), per_home.tolist(), strict=True)),
+    }
+
+
+# --------------------------------------------------------------------------------------------
+# The recipe
+# --------------------------------------------------------------------------------------------
+@dataclass
+class EvaluateResult:
+    """What :func:`run_evaluate` produced; ``metrics`` is the content of metrics.json."""
+
+    out_dir: Path
+    metrics: dict
+    pairs_csv: Path
+    report: Path | None
+
+
+def default_out_dir(dataset_name: str) -> Path:
+    return Path.cwd() / f"{dataset_name}_eval"
+
+
+def _heading_deltas(settings, dataset, poses, home, current, pair_data, spectra_fn):
+    """Relative yaws (rad), the home's reference heading, and per-pair alignment info."""
+    p = len(home)
+    status = np.full(p, "ok", dtype=object)
+    model = np.full(p, "", dtype=object)
+    inliers = np.zeros(p, dtype=np.intp)
+    mode = settings.align
+    if mode in ("compass", "truth"):
+        heading_deg = dataset.heading_deg if mode == "compass" else true_headings_deg(dataset)
+        if heading_deg is None:
+            raise DatasetError(
+                f"{dataset.root / 'captures.csv'}: --align truth needs a heading_true column "
+                f"(or heading_source=ground_truth in dataset.json)"
+            )
+        h = np.deg2rad(heading_deg)
+        used = np.unique(np.concatenate([home, current]))
+        missing = [dataset.ids[i] for i in used if not np.isfinite(h[i])]
+        if missing:
+            raise DatasetError(
+                f"{dataset.root / 'captures.csv'}: --align {mode} needs a heading for every "
+                f"capture; missing for {', '.join(missing[:5])}"
+                + (" ..." if len(missing) > 5 else "")
+                + " (try --align features or visual)"
+            )
+        return h[current] - h[home], h[home], status, model, inliers
+    ref = poses.heading_rad[home]
+    if not np.all(np.isfinite(ref)):
+        bad = sorted({dataset.ids[i] for i in home[~np.isfinite(ref)]})
+        raise DatasetError(
+            f"--align {mode}: the homes' reference heading is unknown for {', '.join(bad[:5])}; "
+            f"--poses {settings.poses} gives no heading for them (scoring needs one)"
+        )
+    if mode == "none":
+        return np.zeros(p), ref, status, model, inliers
+    if mode == "visual":
+        from alvimg.align import visual_compass_yaws
+
+        status[:] = "visual"
+        return visual_compass_yaws(spectra_fn(), home, current), ref, status, model, inliers
+    # features
+    delta = np.zeros(p)
+    for k, (h_i, c_i) in enumerate(zip(home, current, strict=True)):
+        pm = pair_data[(min(h_i, c_i), max(h_i, c_i))]
+        est = pm.estimate
+        model[k] = est.model
+        inliers[k] = est.n_inliers
+        # Stored yaw is heading_i - heading_j for i < j; we want heading_cur - heading_home.
+        delta[k] = est.yaw_rad if c_i < h_i else -est.yaw_rad
+    failed = model == "failed"
+    if failed.any():
+        from alvimg.align import visual_compass_yaws
+
+        delta[failed] = visual_compass_yaws(spectra_fn(), home[failed], current[failed])
+        status[failed] = "fallback:visual"
+        logger.warning(
+            "align features: rotation estimation failed for %d of %d pairs (fewer than %d "
+            "inliers); those use the visual compass (align_status=fallback:visual in pairs.csv)",
+            int(failed.sum()), p, settings.alignment.min_inliers,
+        )
+    return delta, ref, status, model, inliers
+
+
+def _match_arrays(home, current, pair_data):
+    """Concatenated verified matches of every ordered pair: (pair, kp in home, kp in current)."""
+    pair_idx, kh, kc = [], [], []
+    for k, (h_i, c_i) in enumerate(zip(home, current, strict=True)):
+        pm = pair_data[(min(h_i, c_i), max(h_i, c_i))]
+        keep = pm.inliers if pm.estimate.ok else np.ones(len(pm.matches), bool)
+        m = pm.matches[keep]
+        # Stored columns are (kp in i, kp in j) with i < j.
+        a, b = (m[:, 0], m[:, 1]) if h_i < c_i else (m[:, 1], m[:, 0])
+        pair_idx.append(np.full(len(m), k, dtype=np.intp))
+        kh.append(a)
+        kc.append(b)
+    if not pair_idx:
+        return (np.zeros(0, np.intp),) * 3
+    return np.concatenate(pair_idx), np.concatenate(kh), np.concatenate(kc)
+
+
+def run_evaluate(
+    source,
+    settings: EvaluateSettings = EvaluateSettings(),
+    out_dir: str | Path | None = None,
+    cache_dir: str | Path | None = None,
+    workers: int | None = None,
+) -> EvaluateResult:
+    """Score homing over a dataset and write ``pairs.csv``, ``metrics.json`` and the report.
+
+    Parameters
+    ----------
+    source : a dataset folder, its captures.csv, a folder of GPano photos, a Dataset, or a
+        list of photo paths (see :func:`alvimg.loading.open_source`).
+    settings : :class:`EvaluateSettings`.
+    out_dir : output folder (default ``./<dataset name>_eval``).
+    cache_dir : stage cache (default ``<out_dir>/.alvimg_cache``; inputs are never written).
+    workers : processes for features and matching (default: every core).
+    """
+    from alvimg.align import match_dataset_pairs, visual_compass_spectra
+    from alvimg.features import extract_dataset_features
+    from alvimg.homing import PairSet, homing_directions
+    from alvimg.loading import open_source, read_image
+
+    timings: dict[str, float] = {}
+    t0 = time.perf_counter()
+    dataset = source if isinstance(source, Dataset) else open_source(source)
+    out_dir = Path(out_dir) if out_dir is not None else default_out_dir(dataset.name)
+    cache_dir = Path(cache_dir) if cache_dir is not None else out_dir / ".alvimg_cache"
+    if len(dataset) < 2:
+        raise DatasetError(
+            f"{dataset.root}: only {len(dataset)} capture; homing needs at least two"
+        )
+    poses = load_poses(dataset, settings.poses, cache_dir)
+    warnings: list[str] = []
+    timings["load"] = time.perf_counter() - t0
+
+    # -- features ---------------------------------------------------------------------------
+    t = time.perf_counter()
+    features, problems = extract_dataset_features(
+        dataset, settings.features, cache_dir, workers=workers
+    )
+    for i, msg in sorted(problems.items()):
+        warnings.append(f"skipped {dataset.ids[i]}: {msg}")
+    min_kp = 8
+    for i, f in enumerate(features):
+        if f is not None and len(f) < min_kp:
+            warnings.append(
+                f"skipped {dataset.ids[i]}: {dataset.image_path(i)}: only {len(f)} SIFT "
+                f"keypoints (featureless or blank panorama)"
+            )
+            features[i] = None
+    timings["features"] = time.perf_counter() - t
+    usable = np.array([f is not None for f in features]) & poses.ok
+    for i in np.flatnonzero(~poses.ok & np.array([f is not None for f in features])):
+        warnings.append(f"left out {dataset.ids[i]}: no position from {poses.source}")
+    for w in warnings:
+        logger.warning(w)
+    if usable.sum() < 2:
+        raise DatasetError(
+            f"{dataset.root}: {int(usable.sum())} usable capture(s) (with an image that has "
+            f"features and a known position); homing needs at least two"
+            + (f". First problem: {warnings[0]}" if warnings else "")
+        )
+    cap = np.flatnonzero(usable)
+    if settings.home is not None:
+        h = dataset.index(settings.home)
+        if not usable[h]:
+            raise DatasetError(f"--home {settings.home}: that capture is not usable "
+                               f"(see the warnings above)")
+        home_list = np.array([h])
+    else:
+        home_list = cap
+    hh, cc = np.meshgrid(home_list, cap, indexing="ij")
+    keep = hh != cc
+    home, current = hh[keep], cc[keep]
+
+    # -- match + verify ---------------------------------------------------------------------
+    t = time.perf_counter()
+    need_pairs = settings.align == "features" or any(m in MATCH_METHODS for m in settings.methods)
+    pair_data = {}
+    if need_pairs:
+        unordered = {(min(a, b), max(a, b)) for a, b in zip(home, current, strict=True)}
+        pair_data = match_dataset_pairs(
+            dataset, unordered, settings.features, settings.matching, settings.alignment,
+            cache_dir, workers=workers,
+        )
+    timings["match"] = time.perf_counter() - t
+
+    # -- align ------------------------------------------------------------------------------
+    t = time.perf_counter()
+    spectra_cache: dict = {}
+
+    def spectra():
+        if "s" not in spectra_cache:
+            images = [read_image(dataset.image_path(i)) if usable[i] else
+                      np.zeros((8, 16), np.uint8) for i in range(len(dataset))]
+            spectra_cache["s"] = visual_compass_spectra(images, dataset.projection,
+                                                        settings.alignment)
+        return spectra_cache["s"]
+
+    delta, home_heading, status, model, n_inliers = _heading_deltas(
+        settings, dataset, poses, home, current, pair_data, spectra
+    )
+    timings["align"] = time.perf_counter() - t
+
+    # -- home + score -----------------------------------------------------------------------
+    t = time.perf_counter()
+    if need_pairs:
+        mp, mh, mc = _match_arrays(home, current, pair_data)
+    else:
+        mp = mh = mc = np.zeros(0, np.intp)
+    pairs = PairSet(home, current, delta, features, mp, mh, mc)
+    truth = true_bearings(poses.xy, home, current)
+    n_matches = pairs.matches_per_pair
+    results, tables = {}, {}
+    k_of_home = {int(h): k for k, h in enumerate(home_list)}
+    for name in settings.methods:
+        if name in MATCH_METHODS and not need_pairs:
+            continue
+        vec, used = METHODS[name](pairs)
+        est, length = homing_directions(vec, home_heading)
+        # No landmark in common: no direction; counted as a 180-degree miss (worst case).
+        valid = used > 0
+        err = np.where(valid, angular_error(est, truth), np.pi)
+        table = np.full((len(home_list), len(dataset)), np.nan)
+        table[[k_of_home[int(h)] for h in home], current] = np.where(valid, est, np.nan)
+        metrics = summarise_errors(err, home)
+        metrics["aae_per_home_deg"] = {
+            dataset.ids[h]: v for h, v in metrics["aae_per_home_deg"].items()
+        }
+        metrics["n_no_direction"] = int((~valid).sum())
+        results[name] = {"est": est, "err": err, "length": length, "used": used, "metrics": metrics}
+        tables[name] = table
+    rr_used = {}
+    if len(cap) >= 3:
+        for name, res in results.items():
+            rr, rr_used = return_ratio(poses.xy, home_list, tables[name], settings.score)
+            res["metrics"]["rr"] = float(rr.mean())
+            res["metrics"]["rr_per_home"] = dict(
+                zip([dataset.ids[h] for h in home_list], rr.tolist(), strict=True)
+            )
+    timings["home_score"] = time.perf_counter() - t
+
+    # -- outputs ----------------------------------------------------------------------------
+    t = time.perf_counter()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    n_feat = np.array([0 if f is None else len(f) for f in features])
+    rows = io.StringIO()
+    writer = csv.writer(rows, lineterminator="\n")
+    writer.writerow([
+        "method", "home", "current", "true_bearing_deg", "est_bearing_deg", "error_deg",
+        "homing_length", "align", "delta_deg", "align_model", "align_inliers", "align_status",
+        "n_features_home", "n_features_current", "n_matches", "n_used",
+    ])
+    for name, res in results.items():
+        for k in range(len(home)):
+            h, c = home[k], current[k]
+            writer.writerow([
+                name, dataset.ids[h], dataset.ids[c], f"{np.rad2deg(truth[k]):.3f}",
+                f"{np.rad2deg(res['est'][k]):.3f}" if res["used"][k] > 0 else "",
+                f"{np.rad2deg(res['err'][k]):.3f}", f"{res['length'][k]:.6f}", settings.align,
+                f"{np.rad2deg(delta[k]):.3f}", model[k], int(n_inliers[k]), status[k],
+                int(n_feat[h]), int(n_feat[c]), int(n_matches[k]), int(res["used"][k]),
+            ])
+    pairs_csv = atomic_write_text(out_dir / "pairs.csv", rows.getvalue())
+    timings["write"] = time.perf_counter() - t
+    metrics = {
+        "dataset": {"name": dataset.name, "root": str(dataset.root),
+                    "n_captures": len(dataset), "n_used": int(len(cap)),
+                    "projection": dataset.projection.to_json()},
+        "poses": poses.source,
+        "align": settings.align,
+        "method": settings.method,
+        "homes": [dataset.ids[h] for h in home_list],
+        "methods": {name: res["metrics"] for name, res in results.items()},
+        "return_ratio": rr_used,
+        "align_summary": _align_summary(settings.align, status, model, n_inliers),
+        "warnings": warnings,
+        "settings": asdict(settings),
+        "cache_dir": str(cache_dir),
+    }
+    report = None
+    if settings.figures:
+        from alvimg.report import write_report
+
+        t = time.perf_counter()
+        report = write_report(out_dir, dataset, poses, home_list, home, current, results, metrics,
+                              settings)
+        timings["report"] = time.perf_counter() - t
+    timings["total"] = time.perf_counter() - t0
+    metrics["timings_s"] = timings
+    atomic_write_json(out_dir / "metrics.json", metrics)
+    return EvaluateResult(out_dir, metrics, pairs_csv, report)
+
+
+def _align_summary(mode, status, model, n_inliers) -> dict:
+    out = {"mode": mode, "n_pairs": int(len(status))}
+    if mode == "features":
+        out.update({
+            "n_rotation_model": int(np.sum(model == "rotation")),
+            "n_essential_model": int(np.sum(model == "essential")),
+            "n_fallback_visual": int(np.sum(status == "fallback:visual")),
+            "median_inliers": float(np.median(n_inliers)) if len(n_inliers) else 0.0,
+        })
+    return out
+
+
+def summary_text(metrics: dict) -> str:
+    """The one-screen summary the CLI prints."""
+    lines = [
+        f"{metrics['dataset']['name']}: {metrics['dataset']['n_used']} captures, "
+        f"{len(metrics['homes'])} home(s), align={metrics['align']}, poses={metrics['poses']}",
+        f"{'method':<13}{'AAE':>8}{'median':>9}{'<45':>7}{'<90':>7}{'RR':>7}{'pairs':>7}",
+    ]
+    for name, m in metrics["methods"].items():
+        star = "*" if name == metrics["method"] else " "
+        rr = m.get("rr", float("nan"))
+        lines.append(
+            f"{star}{name:<12}{m['aae_deg']:>7.1f}°{m['median_deg']:>8.1f}°"
+            f"{m['frac_under_45']:>7.2f}{m['frac_under_90']:>7.2f}{rr:>7.2f}{m['n_pairs']:>7d}"
+        )
+    a = metrics["align_summary"]
+    if a["mode"] == "features":
+        lines.append(
+            f"features alignment: {a['n_rotation_model']} rotation, {a['n_essential_model']} "
+            f"essential, {a['n_fallback_visual']} fell back to visual; median inliers "
+            f"{a['median_inliers']:.0f}"
+        )
+    t = metrics.get("timings_s", {})
+    lines.append("time: " + ", ".join(f"{k} {v:.2f}s" for k, v in t.items()))
+    if metrics["warnings"]:
+        lines.append(f"{len(metrics['warnings'])} warning(s); see metrics.json")
+    return "\n".join(lines)

@@ -1,0 +1,228 @@
+"""Figures and ``report.md`` for ``alvimg evaluate``.
+
+Figures (PNG, beside the report): the homing vector field for one home (arrows at the
+captures, coloured by angular error, home marked), the AAE of every home as a map over the
+floor plan, the error histogram of every method, and the primary ALV method next to HiSS for
+the same home. Figures are redrawn only when the numbers behind them change, so a warm rerun
+stays fast.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from alvimg.utils import atomic_path, atomic_write_text, settings_hash
+
+ERROR_CMAP = "RdYlGn_r"  # green = small error, red = large
+ERROR_MAX_DEG = 90.0  # colour scale of angular errors; larger errors saturate
+
+
+def choose_field_home(dataset, poses, home_list, requested: str | None) -> int:
+    """The home to draw: requested id, the dataset's default home, or the most central one."""
+    if requested is not None:
+        h = dataset.index(requested)
+        if h in set(home_list.tolist()):
+            return h
+    if dataset.meta.home is not None and dataset.meta.home in dataset.ids:
+        h = dataset.index(dataset.meta.home)
+        if h in set(home_list.tolist()):
+            return h
+    xy = poses.xy[home_list]
+    centre = np.nanmean(poses.xy[np.isfinite(poses.xy[:, 0])], axis=0)
+    return int(home_list[np.argmin(np.linalg.norm(xy - centre, axis=1))])
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _vector_field(ax, xy, home_xy, cur_xy, est_rad, err_deg, title):
+    ax.scatter(xy[:, 0], xy[:, 1], s=6, c="0.7", zorder=1)
+    u, v = np.sin(est_rad), np.cos(est_rad)
+    q = ax.quiver(
+        cur_xy[:, 0], cur_xy[:, 1], u, v, np.clip(err_deg, 0, ERROR_MAX_DEG),
+        cmap=ERROR_CMAP, clim=(0, ERROR_MAX_DEG), angles="xy", scale_units="xy",
+        scale=1.0 / (0.4 * _spacing(xy)), width=0.006, zorder=2,
+    )
+    ax.plot(*home_xy, marker="*", ms=16, color="crimson", mec="k", zorder=3, label="home")
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (m, east)")
+    ax.set_ylabel("y (m, north)")
+    ax.set_title(title, fontsize=10)
+    pad = 0.6 * _spacing(xy)
+    ax.set_xlim(np.nanmin(xy[:, 0]) - pad, np.nanmax(xy[:, 0]) + pad)
+    ax.set_ylim(np.nanmin(xy[:, 1]) - pad, np.nanmax(xy[:, 1]) + pad)
+    return q
+
+
+def _spacing(xy) -> float:
+    from alvimg.evaluate import median_spacing
+
+    ok = np.isfinite(xy).all(axis=1)
+    return median_spacing(xy[ok]) if ok.sum() >= 2 else 1.0
+
+
+def _save(fig, path: Path) -> str:
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110, bbox_inches="tight")
+    return path.name
+
+
+def write_report(out_dir, dataset, poses, home_list, home, current, results, metrics, settings):
+    """Draw the figures and write ``report.md``; returns the report's path."""
+    out_dir = Path(out_dir)
+    report_path = out_dir / "report.md"
+    field_home = choose_field_home(dataset, poses, home_list, settings.field_home)
+    stamp_path = out_dir / ".report_stamp"
+    stamp = settings_hash({"metrics": metrics, "field_home": field_home})
+    figs = ["vector_field.png", "aae_map.png", "error_histogram.png", "alv_vs_hiss.png"]
+    if (
+        report_path.is_file() and stamp_path.is_file()
+        and stamp_path.read_text().strip() == stamp
+        and all((out_dir / f).is_file() or f == "alv_vs_hiss.png" for f in figs)
+    ):
+        return report_path
+    plt = _plt()
+    xy = poses.xy
+    primary = settings.method if settings.method in results else next(iter(results))
+    sel = home == field_home
+    drawn: dict[str, str] = {}
+
+    # 1. vector field for one home
+    res = results[primary]
+    fig, ax = plt.subplots(figsize=(6.4, 5.2))
+    q = _vector_field(
+        ax, xy[poses.ok], xy[field_home], xy[current[sel]], res["est"][sel],
+        np.rad2deg(res["err"][sel]),
+        f"{primary}, align={settings.align}: homing directions to "
+        f"{dataset.ids[field_home]}\nAAE {np.rad2deg(res['err'][sel]).mean():.1f}°",
+    )
+    fig.colorbar(q, ax=ax, label=f"angular error (deg, clipped at {ERROR_MAX_DEG:.0f})")
+    drawn["vector_field"] = _save(fig, out_dir / "vector_field.png")
+    plt.close(fig)
+
+    # 2. AAE per home over the floor plan
+    if len(home_list) > 1:
+        per_home = res["metrics"]["aae_per_home_deg"]
+        vals = np.array([per_home[dataset.ids[h]] for h in home_list])
+        hxy = xy[home_list]
+        fig, ax = plt.subplots(figsize=(6.4, 5.2))
+        sc = ax.scatter(hxy[:, 0], hxy[:, 1], c=vals, cmap="magma_r", marker="s",
+                        s=(240.0 * 35 / max(len(home_list), 35)), vmin=0,
+                        vmax=max(float(np.nanmax(vals)), 1.0), edgecolors="k", linewidths=0.3)
+        fmt = "{:.1f}" if np.nanmax(vals) < 10 else "{:.0f}"
+        for (x, y), v in zip(hxy, vals, strict=True):
+            ax.text(x, y, fmt.format(v), ha="center", va="center", fontsize=6,
+                    color="w" if v > 0.6 * np.nanmax(vals) else "k")
+        ax.set_aspect("equal")
+        pad = 0.6 * _spacing(xy)
+        ax.set_xlim(np.nanmin(hxy[:, 0]) - pad, np.nanmax(hxy[:, 0]) + pad)
+        ax.set_ylim(np.nanmin(hxy[:, 1]) - pad, np.nanmax(hxy[:, 1]) + pad)
+        ax.set_xlabel("x (m, east)")
+        ax.set_ylabel("y (m, north)")
+        ax.set_title(f"{primary}: AAE per home position (deg), mean "
+                     f"{res['metrics']['aae_deg']:.1f}°", fontsize=10)
+        fig.colorbar(sc, ax=ax, label="AAE over all current positions (deg)")
+        drawn["aae_map"] = _save(fig, out_dir / "aae_map.png")
+        plt.close(fig)
+
+    # 3. error histogram, every method
+    fig, ax = plt.subplots(figsize=(6.4, 3.8))
+    bins = np.linspace(0, 180, 37)
+    for name, r in results.items():
+        ax.hist(np.rad2deg(r["err"]), bins=bins, histtype="step", lw=1.8,
+                label=f"{name} (AAE {r['metrics']['aae_deg']:.1f}°)")
+    for x in (45, 90):
+        ax.axvline(x, color="0.6", ls=":", lw=1)
+    ax.set_xlabel("angular error (deg)")
+    ax.set_ylabel("pairs")
+    ax.set_xlim(0, 180)
+    ax.set_title(f"homing errors, align={settings.align}, {len(home)} pairs", fontsize=10)
+    ax.legend(fontsize=8)
+    drawn["error_histogram"] = _save(fig, out_dir / "error_histogram.png")
+    plt.close(fig)
+
+    # 4. ALV vs HiSS, same home
+    alv_name = primary if primary.startswith("alv") else ("alv" if "alv" in results else None)
+    if "hiss" in results and alv_name is not None:
+        fig, axes = plt.subplots(1, 2, figsize=(11.5, 4.8), sharey=True)
+        for ax, name in zip(axes, (alv_name, "hiss"), strict=True):
+            r = results[name]
+            q = _vector_field(
+                ax, xy[poses.ok], xy[field_home], xy[current[sel]], r["est"][sel],
+                np.rad2deg(r["err"][sel]),
+                f"{name}: home {dataset.ids[field_home]}, AAE here "
+                f"{np.rad2deg(r['err'][sel]).mean():.1f}°\noverall "
+                f"{r['metrics']['aae_deg']:.1f}°, RR {r['metrics'].get('rr', float('nan')):.2f}",
+            )
+        fig.colorbar(q, ax=axes, label="angular error (deg)", shrink=0.85)
+        drawn["alv_vs_hiss"] = _save(fig, out_dir / "alv_vs_hiss.png")
+        plt.close(fig)
+
+    atomic_write_text(report_path, _markdown(dataset, metrics, settings, field_home, drawn))
+    atomic_write_text(stamp_path, stamp + "\n")
+    return report_path
+
+
+def _markdown(dataset, metrics, settings, field_home, drawn) -> str:
+    m_all = metrics["methods"]
+    lines = [
+        f"# Homing evaluation: {dataset.name}",
+        "",
+        f"- dataset: `{dataset.root}` ({metrics['dataset']['n_used']} of "
+        f"{metrics['dataset']['n_captures']} captures used), projection "
+        f"{dataset.projection.kind} {list(dataset.projection.vertical_fov_deg)}",
+        f"- alignment: `{settings.align}`; poses (truth for scoring): {metrics['poses']}",
+        f"- homes: {len(metrics['homes'])} (every current position scored against each)",
+        f"- headline method: `{settings.method}`",
+        "",
+        "| method | AAE (deg) | median (deg) | < 45 deg | < 90 deg | RR | pairs |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for name, m in m_all.items():
+        lines.append(
+            f"| {name} | {m['aae_deg']:.2f} | {m['median_deg']:.2f} | {m['frac_under_45']:.3f} "
+            f"| {m['frac_under_90']:.3f} | {m.get('rr', float('nan')):.3f} | {m['n_pairs']} |"
+        )
+    rr = metrics.get("return_ratio") or {}
+    if rr:
+        lines += [
+            "",
+            f"AAE: mean angular error over the current positions of a home, averaged over homes "
+            f"(Vardy and Moller). RR: an agent starts at every capture, moves "
+            f"{rr['step_m']:.3f} m per step along the homing direction of its nearest capture, "
+            f"and succeeds within {rr['radius_m']:.3f} m of home before walking "
+            f"{rr['limit_x_distance']:g} x its start distance (capture spacing "
+            f"{rr['spacing_m']:.3f} m).",
+        ]
+    a = metrics["align_summary"]
+    if a["mode"] == "features":
+        lines += [
+            "",
+            f"Feature alignment: {a['n_rotation_model']} pairs fit a pure rotation, "
+            f"{a['n_essential_model']} a rotation + translation (essential matrix), "
+            f"{a['n_fallback_visual']} failed and used the visual compass; median "
+            f"{a['median_inliers']:.0f} inliers.",
+        ]
+    captions = {
+        "vector_field": f"Homing vector field for home {dataset.ids[field_home]} (star): arrows "
+        f"at the current positions point along the estimated homing direction, coloured by "
+        f"angular error.",
+        "aae_map": "AAE per home position over the floor plan.",
+        "error_histogram": "Distribution of angular errors over all pairs, per method.",
+        "alv_vs_hiss": "ALV and Homing in Scale Space (Churchill and Vardy) on the same home.",
+    }
+    for key, name in drawn.items():
+        lines += ["", f"## {key.replace('_', ' ')}", "", f"![{key}]({name})", "", captions[key]]
+    if metrics["warnings"]:
+        lines += ["", "## Warnings", ""] + [f"- {w}" for w in metrics["warnings"]]
+    lines += ["", "Settings, per-home numbers and timings are in `metrics.json`; every pair is "
+              "in `pairs.csv`.", ""]
+    return "\n".join(lines)
