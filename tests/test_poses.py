@@ -272,8 +272,10 @@ def test_settings_are_validated():
 # --------------------------------------------------------------------------------------------
 def render_grid(out: Path, nx=3, ny=3, width=384, seed=0, projection=None, scene="office"):
     """A rendered capture grid with exact poses (captures.csv: x, y, z, heading, heading_true)."""
-    render = pytest.importorskip("alvimg.render")
-    return Path(render.make_test_dataset(out, scene=scene, nx=nx, ny=ny, spacing=0.5,
+    make_test_dataset = getattr(pytest.importorskip("alvimg.render"), "make_test_dataset", None)
+    if make_test_dataset is None:
+        pytest.skip("alvimg.render.make_test_dataset is not available")
+    return Path(make_test_dataset(out, scene=scene, nx=nx, ny=ny, spacing=0.5,
                                          width=width, seed=seed, headings="random",
                                          projection=projection))
 
@@ -368,9 +370,11 @@ def test_without_positions_first_capture_is_origin(grid, tmp_path):
     result = run_poses(ds_dir, tmp_path / "out", PoseSettings(spacing_m=0.5))
     assert result.report["alignment"]["frame"] == "first_capture_at_origin"
     np.testing.assert_allclose(result.xyz[0, :2], 0, atol=1e-9)
-    # The home (the first capture) keeps its compass heading from captures.csv.
-    assert math.degrees(result.heading_rad[0]) == pytest.approx(float(rows[0]["heading"]),
-                                                                abs=1e-6)
+    # The home keeps its compass heading from captures.csv: the reference of the frame.
+    home_id = json.loads((grid / "dataset.json").read_text()).get("home", result.ids[0])
+    home = result.ids.index(home_id)
+    assert math.degrees(result.heading_rad[home]) == pytest.approx(
+        float(rows[home]["heading"]), abs=1e-6)
     _, xy, heading = truth_of(grid)
     m = compare_to_truth(result.xyz[:, :2], result.heading_rad, xy, heading)
     assert m["rmse_pct_extent"] < 1.0 and m["bearing_err_deg_median"] < 1.0
@@ -381,7 +385,9 @@ def test_without_positions_first_capture_is_origin(grid, tmp_path):
 def test_rig_route(tmp_path):
     from alvimg.poses import run_poses
 
-    root = render_grid(tmp_path / "g512", width=512, seed=1)
+    # The rig's virtual views are a quarter of the panorama wide: 384 px leaves 96 px views
+    # that register 2 of 9, 768 px all 9.
+    root = render_grid(tmp_path / "g768", width=768, seed=1)
     result = run_poses(root, tmp_path / "out", PoseSettings(route="rig"))
     check_accuracy(read_poses(result.poses_csv), root)
     rec = pycolmap.Reconstruction(result.model_dir / "0")
