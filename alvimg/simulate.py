@@ -65,10 +65,13 @@ class SimSettings:
       metres and explains the failures of long rooms by homing vectors so short that the robot
       runs out of its 2000 iterations (sec. 4.4); both only make sense if the robot moves by the
       homing vector itself, so the step shrinks as the robot nears home.
-    - ``arrival_radius_m=0.05``: the paper gives no arrival rule; a run arrives when the robot is
+    - ``arrival_radius_m=0.07``: the paper gives no arrival rule; a run arrives when the robot is
       within this radius of the goal. This is the one setting calibrated on a claim: among 0.02,
-      0.03, 0.05, 0.07 and 0.1 m it is the value whose success rate with 95% of the features
-      removed (sec. 4.2: 60/35/40/15%, mean 37.5% over worlds 1-4) comes closest in the mean.
+      0.03, 0.05, 0.07, 0.1, 0.15 and 0.2 m it is the value whose mean success rate over worlds
+      1-4 with 50% of the features removed comes closest to the paper's 85% (sec. 5), measured
+      with a seed (99) other than the study's; it then also gives 36% with 95% removed (paper:
+      mean 37.5%). Homing vectors are noisy when features are removed, so the robot hovers around
+      the goal; the radius decides how often it passes close enough.
     - ``random_vector_m=0.1``: sec. 4 "a random vector is used" without a length; 0.1 m is a
       small exploratory step, of the order of the homing vectors at the start of a run.
     - The home ALV is one projection at the goal at the start of the run, disturbed like every
@@ -98,7 +101,7 @@ class SimSettings:
     goal_xy_m: tuple[float, float] = (1.0, 1.0)  # goal (home) position, metres
     gain: float = 1.0  # step = gain * floor part of the homing vector, metres per unit
     max_step_m: float = 0.0  # cap on one step's length, metres; 0 means no cap
-    arrival_radius_m: float = 0.05  # a run arrives within this distance of the goal, metres
+    arrival_radius_m: float = 0.07  # a run arrives within this distance of the goal, metres
     random_vector_m: float = 0.1  # length of the random homing vector used when blind
 
     def __post_init__(self) -> None:

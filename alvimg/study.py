@@ -1,0 +1,632 @@
+"""The paper's simulation study (Goldhoorn et al. 2007, Table 2 and section 4), end to end.
+
+:func:`run_study` runs every Table 2 parameter at every value (the italic second-experiment
+values included) in worlds 1-4, 20 runs each, the other parameters at their bold defaults, plus
+the 100,000 fake features of section 4.2. Each cell (one parameter value, all worlds and runs) is
+one job for :func:`alvimg.simulate.simulate_runs`, cached on disk so an interrupted study resumes;
+jobs are spread over worker processes. The default cell is shared by every parameter (the same
+runs, simulated once).
+
+Outputs, all in one folder: ``runs.csv`` (one row per run), ``summary.csv`` and
+``summary.json`` (per parameter, value and world: success rate, medians, Wilcoxon rank-sum
+tests against the default value), ``simulate_<parameter>.png`` (success rate against value, a
+line per world), ``simulate_trajectory.png`` (one run, like the paper's Fig. 2a) and
+``settings.json``. :func:`write_report` turns a summary into ``docs/reproduction.md``.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from alvimg.errors import AlvimgError
+from alvimg.simulate import REASONS, RunResults, SimSettings, simulate_run, simulate_runs
+from alvimg.utils import (
+    atomic_path,
+    atomic_write_json,
+    atomic_write_text,
+    logger,
+    parallel_map,
+    settings_hash,
+)
+
+WORLDS = (1, 2, 3, 4)
+
+# Written by hand after reading the results of `alvimg simulate --paper`; the report quotes it.
+PAPER_DISCUSSION = ""
+
+
+@dataclass(frozen=True)
+class Parameter:
+    """One row of Table 2."""
+
+    name: str  # short name used in files and on the command line
+    field: str  # the SimSettings field it sets
+    values: tuple  # tested values (first and second experiment)
+    label: str  # axis label
+    italic: tuple = ()  # values of the second experiment (Table 2's italics)
+
+
+PARAMETERS = (
+    Parameter("wall_length", "wall_length_m", (3.0, 5.0, 10.0, 15.0, 20.0, 30.0, 50.0),
+              "wall length (m)"),
+    Parameter("noise", "noise_sd_m", (0.0, 0.001, 0.01, 0.05, 0.1, 0.5, 1.0),
+              "sd of the Gaussian noise on feature positions (m)"),
+    Parameter("features", "n_features", (20, 40, 100, 500, 1000, 5000, 10000),
+              "number of features per world"),
+    Parameter("fake", "n_fake", (0, 1, 5, 10, 20, 50, 500, 700, 900, 950, 980, 990, 995),
+              "number of added fake features", italic=(500, 700, 900, 950, 980, 990, 995)),
+    Parameter("removed", "n_removed", (0, 1, 5, 10, 20, 50, 500, 700, 900, 950, 980, 990, 995),
+              "number of removed features", italic=(500, 700, 900, 950, 980, 990, 995)),
+    Parameter("rotation", "max_rotation_rad", tuple(k * math.pi / 10 for k in range(11)),
+              "maximum random rotation of the panorama (rad)"),
+)
+PARAMETER_BY_NAME = {p.name: p for p in PARAMETERS}
+
+
+@dataclass(frozen=True)
+class StudySettings:
+    """What the study runs; the defaults are the paper's study."""
+
+    runs: int = 20  # runs per parameter value and world (sec. 4: "twenty times")
+    worlds: tuple[int, ...] = WORLDS  # Table 1 worlds to run
+    parameters: tuple[str, ...] = tuple(p.name for p in PARAMETERS)  # Table 2 rows to run
+    extra_fake: tuple[int, ...] = (100_000,)  # sec. 4.2: fake-feature counts beyond Table 2
+    seed: int = 2007  # base seed; each run's generator is keyed by (seed, cell, world, run)
+    alpha: float = 0.05  # significance level of the rank-sum tests (sec. 4)
+    base: SimSettings = field(default_factory=SimSettings)  # the bold defaults and model choices
+    chunk_points: int = 65536  # runs x points per lockstep batch (memory bound)
+
+    def __post_init__(self) -> None:
+        unknown = [p for p in self.parameters if p not in PARAMETER_BY_NAME]
+        if unknown:
+            raise AlvimgError(
+                f"unknown study parameters {unknown}; choose from {sorted(PARAMETER_BY_NAME)}"
+            )
+        bad = [w for w in self.worlds if w not in WORLDS]
+        if bad or not self.worlds:
+            raise AlvimgError(f"worlds={list(self.worlds)} must be a non-empty subset of {WORLDS}")
+        if self.runs < 1:
+            raise AlvimgError(f"runs={self.runs} must be at least 1")
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One simulated parameter value (all worlds and runs)."""
+
+    key: str  # file name of its cache, unique per settings
+    settings: SimSettings  # world 1's settings; other worlds differ only in ``world``
+
+
+def parameter_values(study: StudySettings, name: str) -> tuple:
+    """The values the study runs for a parameter (Table 2, plus the extra fake counts)."""
+    p = PARAMETER_BY_NAME[name]
+    values = p.values + (tuple(study.extra_fake) if name == "fake" else ())
+    default = getattr(study.base, p.field)
+    # The default is the reference of every test, so it is always run.
+    return values if default in values else (default, *values)
+
+
+def _cell_for(study: StudySettings, field_name: str, value) -> Cell:
+    settings = replace(study.base, world=1, **{field_name: value})
+    key = "default" if settings == replace(study.base, world=1) else f"{field_name}={value:g}"
+    digest = settings_hash({"settings": settings, "runs": study.runs, "seed": study.seed})
+    return Cell(key=f"{key}-{digest}", settings=settings)
+
+
+def study_cells(study: StudySettings) -> dict[tuple[str, float], Cell]:
+    """Map (parameter name, value) to its cell; the default value maps to one shared cell."""
+    return {
+        (name, value): _cell_for(study, PARAMETER_BY_NAME[name].field, value)
+        for name in study.parameters
+        for value in parameter_values(study, name)
+    }
+
+
+def run_seed(study: StudySettings, cell: Cell, world: int, run: int) -> tuple[int, ...]:
+    """The seed of one run: independent of batching and workers, stable across reruns."""
+    return (study.seed, int(cell.key.rsplit("-", 1)[1], 16), world, run)
+
+
+def _cell_runs(study: StudySettings, cell: Cell):
+    """The (settings, seed, world, run) of every run of a cell, world-major."""
+    return [
+        (replace(cell.settings, world=w), run_seed(study, cell, w, r), w, r)
+        for w in study.worlds
+        for r in range(study.runs)
+    ]
+
+
+def _cost(cell: Cell) -> float:
+    """A rough relative cost, to start the slowest cells first."""
+    s = cell.settings
+    points = s.n_features + s.n_fake
+    # Cells whose runs mostly end at the iteration limit take ~20x the steps of healthy ones.
+    hard = s.noise_sd_m >= 0.05 or s.n_removed >= 900 or s.max_rotation_rad > 0 or s.wall_length_m > 10
+    return points * (20.0 if hard else 1.0)
+
+
+_RESULT_FIELDS = ("success", "reason", "iterations", "driven_m", "ideal_m", "mean_hv_m",
+                  "final_xy_m")
+
+
+def _simulate_cell(job) -> RunResults:
+    """Worker job: simulate one cell, or load it from its cache file."""
+    study, cell, cache_dir = job
+    path = None if cache_dir is None else Path(cache_dir) / f"{cell.key}.npz"
+    if path is not None and path.exists():
+        with np.load(path) as data:
+            return RunResults(**{name: data[name] for name in _RESULT_FIELDS})
+    runs = _cell_runs(study, cell)
+    result = simulate_runs([r[0] for r in runs], [r[1] for r in runs], study.chunk_points)
+    if path is not None:
+        with atomic_path(path) as tmp, open(tmp, "wb") as f:
+            np.savez(f, **{name: getattr(result, name) for name in _RESULT_FIELDS})
+    return result
+
+
+def simulate_cells(study: StudySettings, cells, cache_dir=None, workers=None) -> dict:
+    """Simulate cells (heaviest first, over ``workers`` processes); {cell.key: RunResults}."""
+    unique = sorted({c.key: c for c in cells}.values(), key=_cost, reverse=True)
+    results = parallel_map(
+        _simulate_cell, [(study, c, cache_dir) for c in unique], workers=workers,
+        desc="simulate cells",
+    )
+    return {c.key: r for c, r in zip(unique, results, strict=True)}
+
+
+# ------------------------------------------------------------------------------------------
+# Statistics
+# ------------------------------------------------------------------------------------------
+def rank_sum_p(a, b) -> float:
+    """Two-sided Wilcoxon rank-sum (Mann-Whitney U) p-value; NaN if a sample is empty.
+
+    Two samples that hold one and the same value throughout are not different (p = 1).
+    """
+    from scipy.stats import mannwhitneyu
+
+    a = np.asarray(a, dtype=float)
+    b = np.asarray(b, dtype=float)
+    a, b = a[np.isfinite(a)], b[np.isfinite(b)]
+    if len(a) == 0 or len(b) == 0:
+        return float("nan")
+    if np.ptp(np.concatenate([a, b])) == 0:
+        return 1.0
+    return float(mannwhitneyu(a, b, alternative="two-sided").pvalue)
+
+
+def _median(x) -> float:
+    x = np.asarray(x, dtype=float)
+    x = x[np.isfinite(x)]
+    return float(np.median(x)) if len(x) else float("nan")
+
+
+def cell_stats(res: RunResults, default: RunResults, alpha: float) -> dict:
+    """Per-cell statistics of one world's runs, with rank-sum tests against the default.
+
+    Success is tested as 0/1 outcomes; iterations and excess distance over the successful
+    runs only (sec. 4: "From the successful runs the difference ... will be compared").
+    """
+    ok, ok0 = res.success, default.success
+    out = {
+        "n_runs": len(res),
+        "success_rate": float(ok.mean()),
+        "median_iterations": _median(res.iterations[ok]),
+        "median_excess_m": _median(res.excess_m[ok]),
+        "mean_hv_m": float(np.nanmean(res.mean_hv_m)) if np.isfinite(res.mean_hv_m).any() else float("nan"),
+        "sd_hv_m": float(np.nanstd(res.mean_hv_m, ddof=1)) if np.isfinite(res.mean_hv_m).sum() > 1 else float("nan"),
+        "median_hv_m": _median(res.mean_hv_m),
+        "p_success": rank_sum_p(ok, ok0),
+        "p_iterations": rank_sum_p(res.iterations[ok], default.iterations[ok0]),
+        "p_excess": rank_sum_p(res.excess_m[ok], default.excess_m[ok0]),
+    }
+    for reason_code, reason in enumerate(REASONS[1:], start=1):
+        out[f"fail_{reason}"] = int((res.reason == reason_code).sum())
+    for name in ("success", "iterations", "excess"):
+        p = out[f"p_{name}"]
+        out[f"significant_{name}"] = bool(np.isfinite(p) and p < alpha)
+    return out
+
+
+def _world_slice(res: RunResults, study: StudySettings, world: int) -> RunResults:
+    i = study.worlds.index(world)
+    sl = slice(i * study.runs, (i + 1) * study.runs)
+    return RunResults(**{name: getattr(res, name)[sl] for name in _RESULT_FIELDS})
+
+
+def summarize(study: StudySettings, cells: dict, results: dict) -> list[dict]:
+    """One summary row per (parameter, value, world), in Table 2 order."""
+    rows = []
+    for name in study.parameters:
+        p = PARAMETER_BY_NAME[name]
+        default = results[cells[(name, getattr(study.base, p.field))].key]
+        for value in parameter_values(study, name):
+            res = results[cells[(name, value)].key]
+            for w in study.worlds:
+                mine = _world_slice(res, study, w)
+                base = _world_slice(default, study, w)
+                rows.append({
+                    "parameter": name, "value": value, "world": w,
+                    "is_default": value == getattr(study.base, p.field),
+                    "second_experiment": value in p.italic,
+                    **cell_stats(mine, base, study.alpha),
+                })
+    return rows
+
+
+# ------------------------------------------------------------------------------------------
+# Files
+# ------------------------------------------------------------------------------------------
+def _csv_text(rows: list[dict]) -> str:
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=list(rows[0]), lineterminator="\n")
+    writer.writeheader()
+    for row in rows:
+        writer.writerow({k: ("" if isinstance(v, float) and not np.isfinite(v) else v)
+                         for k, v in row.items()})
+    return buf.getvalue()
+
+
+def run_rows(study: StudySettings, cells: dict, results: dict) -> list[dict]:
+    """One row per run per (parameter, value): the default cell appears under each parameter."""
+    rows = []
+    for (name, value), cell in cells.items():
+        res = results[cell.key]
+        for i, (_, seed, w, r) in enumerate(_cell_runs(study, cell)):
+            rows.append({
+                "parameter": name, "value": value, "world": w, "run": r,
+                "seed": "-".join(map(str, seed)), "success": int(res.success[i]),
+                "reason": REASONS[res.reason[i]], "iterations": int(res.iterations[i]),
+                "driven_m": round(float(res.driven_m[i]), 6),
+                "ideal_m": round(float(res.ideal_m[i]), 6),
+                "excess_m": round(float(res.excess_m[i]), 6),
+                "mean_hv_m": float(res.mean_hv_m[i]),
+                "final_x_m": round(float(res.final_xy_m[i, 0]), 6),
+                "final_y_m": round(float(res.final_xy_m[i, 1]), 6),
+            })
+    return rows
+
+
+def _value_label(name: str, value) -> str:
+    if name == "rotation":
+        k = round(value / math.pi * 10)
+        return "0" if k == 0 else ("π" if k == 10 else f"{k}π/10")
+    return f"{value:g}"
+
+
+def plot_parameter(summary: list[dict], name: str, path) -> Path:
+    """Success rate against value (categorical axis, Table 2 order), one line per world."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [r for r in summary if r["parameter"] == name]
+    values = list(dict.fromkeys(r["value"] for r in rows))
+    p = PARAMETER_BY_NAME[name]
+    fig, ax = plt.subplots(figsize=(7.5, 4.0), dpi=110)
+    for w in sorted({r["world"] for r in rows}):
+        rate = [next(r["success_rate"] for r in rows if r["world"] == w and r["value"] == v)
+                for v in values]
+        ax.plot(range(len(values)), np.array(rate) * 100, marker="o", label=f"world {w}")
+    ax.set_xticks(range(len(values)))
+    ax.set_xticklabels([_value_label(name, v) + ("*" if v in p.italic else "") for v in values],
+                       rotation=45 if len(values) > 8 else 0)
+    ax.set_ylim(-5, 105)
+    ax.set_ylabel("successful runs (%)")
+    xlabel = p.label + (" (* second experiment)" if p.italic else "")
+    ax.set_xlabel(xlabel)
+    n = rows[0]["n_runs"]
+    ax.set_title(f"ALV homing: {p.label}, {n} runs per world and value")
+    ax.grid(alpha=0.3)
+    ax.legend(loc="lower left", fontsize=8)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp)
+    plt.close(fig)
+    return Path(path)
+
+
+def plot_trajectory(settings: SimSettings, seed, path) -> Path:
+    """One run drawn like the paper's Fig. 2a: walls' features, start, goal, the path."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    res, path_xy = simulate_run(settings, seed, record_path=True)
+    features = settings.room().sample_features(settings.n_features, np.random.default_rng(seed))
+    fig, ax = plt.subplots(figsize=(5.5, 5.5), dpi=110)
+    ax.scatter(features[:, 0], features[:, 1], s=2, c="k", label="features")
+    ax.plot(path_xy[:, 0], path_xy[:, 1], "-", c="g", lw=0.8)
+    ax.scatter(path_xy[:, 0], path_xy[:, 1], s=18, facecolors="none", edgecolors="g",
+               label=f"path ({res.iterations[0]} steps)")
+    ax.plot(*settings.start_xy_m, "bs", ms=8, label="start")
+    ax.plot(*settings.goal_xy_m, "r*", ms=12, label="goal")
+    ax.set_aspect("equal")
+    ax.set_xlabel("x, east (m)")
+    ax.set_ylabel("y, north (m)")
+    outcome = "arrived" if res.success[0] else f"failed ({REASONS[res.reason[0]]})"
+    ax.set_title(f"world {settings.world}, {settings.n_features} features: {outcome}")
+    ax.legend(loc="center", fontsize=8)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp)
+    plt.close(fig)
+    return Path(path)
+
+
+@dataclass
+class StudyOutput:
+    """Where a study wrote its files, and its summary rows."""
+
+    folder: Path
+    summary: list[dict]
+    figures: list[Path]
+    n_runs: int
+
+
+def run_study(study: StudySettings, out_dir, workers: int | None = None) -> StudyOutput:
+    """Run (or resume) the study and write every output into ``out_dir``.
+
+    Finished cells are cached under ``out_dir/cells`` keyed by their settings, so rerunning
+    skips them and an interrupted study resumes.
+    """
+    out_dir = Path(out_dir)
+    cells = study_cells(study)
+    logger.info("simulate: %d parameter values, %d distinct cells, %d runs each",
+                len(cells), len({c.key for c in cells.values()}), study.runs * len(study.worlds))
+    results = simulate_cells(study, cells.values(), out_dir / "cells", workers)
+    summary = summarize(study, cells, results)
+    atomic_write_text(out_dir / "runs.csv", _csv_text(run_rows(study, cells, results)))
+    atomic_write_text(out_dir / "summary.csv", _csv_text(summary))
+    atomic_write_json(out_dir / "summary.json", {"settings": asdict(study), "summary": summary})
+    atomic_write_json(out_dir / "settings.json", asdict(study))
+    figures = [plot_parameter(summary, name, out_dir / f"simulate_{name}.png")
+               for name in study.parameters]
+    cell = _cell_for(study, "n_features", study.base.n_features)
+    w = study.worlds[0]
+    figures.append(plot_trajectory(replace(cell.settings, world=w), run_seed(study, cell, w, 0),
+                                   out_dir / "simulate_trajectory.png"))
+    n_runs = sum(len(r) for r in results.values())
+    return StudyOutput(folder=out_dir, summary=summary, figures=figures, n_runs=n_runs)
+
+
+# ------------------------------------------------------------------------------------------
+# The reproduction report
+# ------------------------------------------------------------------------------------------
+class _Lookup:
+    """Fast access to summary rows by (parameter, value, world)."""
+
+    def __init__(self, summary: list[dict]):
+        self.rows = {(r["parameter"], _key(r["value"]), r["world"]): r for r in summary}
+        self.worlds = sorted({r["world"] for r in summary})
+
+    def has(self, parameter: str, value) -> bool:
+        return all((parameter, _key(value), w) in self.rows for w in self.worlds)
+
+    def get(self, parameter: str, value, world: int, stat: str = "success_rate"):
+        return self.rows[(parameter, _key(value), world)][stat]
+
+    def rates(self, parameter: str, value, worlds=None) -> list[float]:
+        return [100 * self.get(parameter, value, w) for w in (worlds or self.worlds)]
+
+    def values(self, parameter: str) -> list:
+        return list(dict.fromkeys(v for (p, v, _) in self.rows if p == parameter))
+
+
+def _key(value) -> float:
+    return round(float(value), 9)
+
+
+def _pct(rates) -> str:
+    return "/".join(f"{r:.0f}" for r in rates) + "%"
+
+
+def _verdict(ok: bool, partly: bool = False) -> str:
+    return "reproduced" if ok else ("partly" if partly else "not reproduced")
+
+
+def _close(ours, paper, tol=15.0) -> bool:
+    return all(abs(a - b) <= tol for a, b in zip(ours, paper, strict=True))
+
+
+def evaluate_claims(summary: list[dict]) -> list[dict]:
+    """Each quantitative claim of the paper next to the study's figure and a verdict.
+
+    Percentages are per world (1/2/3/4 where four are given). A percentage is "reproduced"
+    within 15 points (the binomial sd of 20 runs at 50% is 11 points); "partly" when the
+    direction or part of the claim holds.
+    """
+    look = _Lookup(summary)
+    claims: list[dict] = []
+
+    def add(section, claim, paper, ours, verdict):
+        claims.append({"section": section, "claim": claim, "paper": paper, "ours": ours,
+                       "verdict": verdict})
+
+    if look.worlds != list(WORLDS):
+        return claims
+    if look.has("noise", 0.001) and look.has("noise", 0.5) and look.has("noise", 1.0):
+        r = look.rates("noise", 0.001)
+        add("4.1", "noise sd <= 0.001: almost all runs succeed, except world 4 (40% fail)",
+            "~100/100/100/60%", _pct(r),
+            _verdict(_close(r, [100, 100, 100, 60]), partly=min(r[:3]) >= 85))
+        r = look.rates("noise", 0.5) + look.rates("noise", 1.0)
+        add("4.1", "noise sd >= 0.5: all runs fail", "0%",
+            f"sd 0.5: {_pct(r[:4])}; sd 1: {_pct(r[4:])}", _verdict(max(r) <= 10))
+    if look.has("removed", 500):
+        upto = [v for v in look.values("removed") if 0 < v <= 500]
+        sig = [(v, w) for v in upto for w in (1, 2, 3)
+               if look.get("removed", v, w, "significant_success")
+               and look.get("removed", v, w) < look.get("removed", 0, w)]
+        add("4.2", "removing up to 500 of 1000 features: no significant effect in worlds 1-3",
+            "no significant drop",
+            f"{len(sig)} of {3 * len(upto)} cells drop significantly"
+            + (f" (at {sorted({v for v, _ in sig})})" if sig else "")
+            + f"; 500 removed: {_pct(look.rates('removed', 500, [1, 2, 3]))}",
+            _verdict(not sig, partly=len(sig) <= 3))
+        r = look.rates("removed", 500, [4])
+        add("4.2", "500 removed: world 4 drops to about 50%", "50%", _pct(r), _verdict(_close(r, [50])))
+        r = look.rates("removed", 500)
+        add("5", "removing 50% of the features: mean success 85% over the worlds "
+            "(the claim the arrival radius is calibrated on)", "85%", f"{np.mean(r):.0f}%",
+            "calibrated" if abs(np.mean(r) - 85) <= 10 else "not reproduced")
+    for value, paper in ((950, [60, 35, 40, 15]), (990, [0, 15, 10, 0]), (995, [0, 0, 0, 0])):
+        if look.has("removed", value):
+            r = look.rates("removed", value)
+            add("4.2", f"{value / 10:g}% of the features removed", _pct(paper), _pct(r)
+                + f" (mean {np.mean(r):.0f}% vs {np.mean(paper):.0f}%)",
+                _verdict(_close(r, paper), partly=abs(np.mean(r) - np.mean(paper)) <= 10))
+    if look.has("fake", 0):
+        fakes = [v for v in look.values("fake") if v > 0]
+        drops = [(v, w) for v in fakes for w in WORLDS
+                 if look.get("fake", v, w, "significant_success")
+                 and look.get("fake", v, w) < look.get("fake", 0, w)]
+        big = max(fakes)
+        add("4.2", f"fake features (1 to {big:g}) cause no significant drop", "no drop",
+            f"{len(drops)} of {len(fakes) * 4} cells drop significantly; {big:g} fakes: "
+            + _pct(look.rates("fake", big)), _verdict(not drops, partly=len(drops) <= 4))
+    if look.has("features", 20):
+        ns = look.values("features")
+        first = []
+        for w in WORLDS:
+            full = [n for n in ns if all(look.get("features", m, w) == 1.0 for m in ns if m >= n)]
+            first.append(min(full) if full else None)
+        add("4.3", "100% success from 100 features (world 1), 500 (worlds 2, 3), 1000 (world 4)",
+            "100/500/500/1000", "/".join("never" if f is None else f"{f:g}" for f in first),
+            _verdict(first == [100, 500, 500, 1000],
+                     partly=all(f is not None and f <= p for f, p in
+                                zip(first, [100, 500, 500, 1000], strict=True))))
+        r = look.rates("features", 20)
+        add("4.3", "20 features: success from 80% (world 1) down to 50% (world 4)", "80 ... 50%",
+            _pct(r), _verdict(_close([r[0], r[3]], [80, 50]), partly=r[0] > r[3]))
+        big = [n for n in ns if n >= 1000]
+        r = [min(look.rates("features", n)) for n in big]
+        add("5", "1000 features and more: always successful", "100%",
+            f"lowest {min(r):.0f}%", _verdict(min(r) == 100))
+    if look.has("wall_length", 10) and look.has("wall_length", 30):
+        r = look.rates("wall_length", 5) + look.rates("wall_length", 10)
+        add("4.4", "wall length 5 and 10 m: all runs succeed in all worlds", "100%",
+            f"5 m: {_pct(r[:4])}; 10 m: {_pct(r[4:])}", _verdict(min(r) == 100))
+        r = look.rates("wall_length", 30)
+        add("4.4", "wall length 30 m: about 60% of the runs succeed", "~60%",
+            f"{_pct(r)} (mean {np.mean(r):.0f}%)", _verdict(abs(np.mean(r) - 60) <= 15))
+        hv5 = [look.get("wall_length", 5, w, "mean_hv_m") for w in WORLDS]
+        sd5 = [look.get("wall_length", 5, w, "sd_hv_m") for w in WORLDS]
+        add("4.4", "mean homing-vector length in the 5 x 5 m room", "0.025 m (sd 0.007)",
+            ", ".join(f"w{w} {m:.3f} (sd {s:.3f})" for w, m, s in zip(WORLDS, hv5, sd5, strict=True)),
+            _verdict(all(0.5 <= m / 0.025 <= 2 for m in hv5),
+                     partly=any(0.5 <= m / 0.025 <= 2 for m in hv5)))
+        if look.has("wall_length", 50):
+            hv50 = [look.get("wall_length", 50, w, "mean_hv_m") for w in WORLDS]
+            add("4.4", "mean homing-vector length in the 50 x 5 m room", "~1e-6 m",
+                ", ".join(f"w{w} {m:.1e}" for w, m in zip(WORLDS, hv50, strict=True)),
+                _verdict(all(m < 1e-5 for m in hv50), partly=all(a < b for a, b in
+                                                                 zip(hv50, hv5, strict=True))))
+            it5 = [look.get("wall_length", 5, w, "median_iterations") for w in WORLDS]
+            it50 = [look.get("wall_length", 50, w, "median_iterations") for w in WORLDS]
+            grows = [b > a for a, b in zip(it5, it50, strict=True) if np.isfinite(b)]
+            add("4.4", "iterations increase with wall length", "increase",
+                "median 5 m -> 50 m: " + ", ".join(f"{a:.0f}->{b:.0f}" for a, b in
+                                                  zip(it5, it50, strict=True)),
+                _verdict(all(grows) and len(grows) == 4, partly=any(grows)))
+    if look.has("rotation", math.pi):
+        vals = [v for v in look.values("rotation") if v > 0]
+        r = [np.mean(look.rates("rotation", v)) for v in vals]
+        add("4.5", "random rotation of the panorama breaks homing", "fails",
+            f"mean success {r[0]:.0f}% at pi/10, {r[2]:.0f}% at 3pi/10, {r[-1]:.0f}% at pi",
+            _verdict(max(r[2:]) <= 20, partly=r[-1] < 50))
+    mean_by_world = [np.mean([r["success_rate"] for r in summary if r["world"] == w]) * 100
+                     for w in WORLDS]
+    best, worst = 1 + int(np.argmax(mean_by_world)), 1 + int(np.argmin(mean_by_world))
+    add("4.6", "world 1 performs best, world 4 worst", "best 1, worst 4",
+        f"best {best}, worst {worst} (mean success over all cells {_pct(mean_by_world)})",
+        _verdict(best == 1 and worst == 4, partly=best == 1 or worst == 4))
+    return claims
+
+
+def _markdown_table(header: list[str], rows: list[list]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
+    return "\n".join(lines)
+
+
+def write_report(
+    study: StudySettings, summary: list[dict], path, figures: dict[str, str],
+    discussion: str = "", timing: str = "",
+) -> Path:
+    """Write the reproduction report (markdown) from a study's summary.
+
+    ``figures`` maps a figure name (``"trajectory"`` or a parameter name) to its path relative
+    to the report; ``discussion`` is the explanation of the differences, appended verbatim.
+    """
+    claims = evaluate_claims(summary)
+    look = _Lookup(summary)
+    out = [
+        "# Reproduction of Goldhoorn et al. (2007), the ALV homing simulation study",
+        "",
+        "Generated by `alvimg simulate --paper` from the study's own results "
+        f"({study.runs} runs per parameter value and world, worlds "
+        f"{', '.join(map(str, study.worlds))}, seed {study.seed}). {timing}".rstrip(),
+        "",
+        "## The paper's claims, ours, and a verdict",
+        "",
+        "Percentages are success rates, per world 1/2/3/4 where four are given. A percentage "
+        "counts as reproduced within 15 points (20 runs at 50% have a binomial sd of 11 points).",
+        "",
+        _markdown_table(["sec.", "claim", "paper", "ours", "verdict"],
+                        [[c["section"], c["claim"], c["paper"], c["ours"], c["verdict"]]
+                         for c in claims]),
+        "",
+    ]
+    counts = {v: sum(c["verdict"] == v for c in claims)
+              for v in ("reproduced", "partly", "not reproduced", "calibrated")}
+    out += [", ".join(f"{n} {v}" for v, n in counts.items()) + ".", ""]
+    if discussion:
+        out += ["## Why ours differs", "", discussion.strip(), ""]
+    out += ["## Model choices", "",
+            "Every choice the paper leaves open is a field of `alvimg.simulate.SimSettings`; its "
+            "docstring (reproduced here) gives each default and the reason for it.", "",
+            "```text", _dedent(SimSettings.__doc__ or ""), "```", "",
+            "Effective settings of this study:", "", "```json",
+            json_text(asdict(study.base)), "```", ""]
+    if "trajectory" in figures:
+        out += ["## One run (like Fig. 2a)", "", f"![trajectory]({figures['trajectory']})", ""]
+    out += ["## Success rate per parameter", ""]
+    for name in study.parameters:
+        p = PARAMETER_BY_NAME[name]
+        out += [f"### {p.label}", ""]
+        if name in figures:
+            out += [f"![{name}]({figures[name]})", ""]
+        rows = []
+        for v in look.values(name):
+            cells = [look.rows[(name, v, w)] for w in look.worlds]
+            rows.append([_value_label(name, v) + (" *(2nd)*" if v in p.italic else "")]
+                        + [f"{100 * c['success_rate']:.0f}%"
+                           + ("†" if c["significant_success"] else "") for c in cells]
+                        + [" / ".join("-" if not np.isfinite(c["median_iterations"])
+                                      else f"{c['median_iterations']:.0f}" for c in cells)])
+        out += [_markdown_table(["value"] + [f"world {w}" for w in look.worlds]
+                                + ["median iterations (successful runs)"], rows), ""]
+    out += ["† success differs significantly from the default value (two-sided Wilcoxon "
+            f"rank-sum on 0/1 outcomes, alpha = {study.alpha}).", ""]
+    return atomic_write_text(path, "\n".join(out))
+
+
+def json_text(obj) -> str:
+    from alvimg.utils import to_json
+
+    return to_json(obj)
+
+
+def _dedent(text: str) -> str:
+    import textwrap
+
+    lines = text.splitlines()
+    return (lines[0] + "\n" + textwrap.dedent("\n".join(lines[1:]))).strip()
