@@ -19,7 +19,7 @@ import numpy as np
 
 from alvimg.conventions import Projection
 from alvimg.dataset import CAPTURES_CSV, Dataset, DatasetMeta, load_dataset
-from alvimg.errors import DatasetError
+from alvimg.errors import AlvimgError, DatasetError
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp", ".webp")
 GPANO_NS = "http://ns.google.com/photos/1.0/panorama/"
@@ -90,7 +90,10 @@ def read_image(
     elif image.ndim != 2:
         raise DatasetError(f"{path}: unsupported image shape {image.shape}")
     if projection is not None:
-        projection.check_size(image.shape[1], image.shape[0], where=str(path))
+        try:
+            projection.check_size(image.shape[1], image.shape[0], where=str(path))
+        except AlvimgError as exc:
+            raise DatasetError(str(exc)) from None
     return (image, alpha) if keep_alpha else image
 
 

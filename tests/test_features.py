@@ -1,0 +1,173 @@
+"""SIFT bearings: pixel -> bearing, the seam, latitude band and mask, matching, the cache."""
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from alvimg.conventions import Projection, angles_from_bearings
+from alvimg.dataset import write_dataset
+from alvimg.features import (
+    FeatureSettings,
+    MatchSettings,
+    extract_dataset_features,
+    extract_features,
+    features_dir,
+    match_features,
+)
+from alvimg.loading import read_image
+
+EQ = Projection()
+REAL = Path(__file__).resolve().parents[2] / "shared" / "real_panoramas"
+if not REAL.is_dir():
+    REAL = Path("/work/shared/real_panoramas")
+
+
+def blob_image(w, h, centres, sigma=3.0):
+    """Dark Gaussian blobs on grey; ``centres`` are (u, v) pixel indices, wrapping in u."""
+    u = np.arange(w)[None, :]
+    v = np.arange(h)[:, None]
+    img = np.full((h, w), 200.0)
+    for cu, cv in centres:
+        du = (u - cu + w / 2) % w - w / 2  # wrapped distance across the seam
+        img -= 150.0 * np.exp(-(du**2 + (v - cv) ** 2) / (2 * sigma**2))
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+def real_panorama(name="dancing_hall.png", width=512):
+    path = REAL / name
+    if not path.is_file():
+        pytest.skip(f"{path} not available")
+    img = read_image(path, EQ)
+    return cv2.resize(img, (width, width // 2), interpolation=cv2.INTER_AREA)
+
+
+def test_blob_bearings_match_their_pixels():
+    w, h = 256, 128
+    centres = [(40.0, 64.0), (128.0, 50.0), (200.0, 80.0)]
+    f = extract_features(blob_image(w, h, centres), EQ, FeatureSettings(max_features=0))
+    for cu, cv in centres:
+        d = np.hypot(f.uv[:, 0] - cu, f.uv[:, 1] - cv)
+        k = np.argmin(d)
+        assert d[k] < 0.5
+        lon, lat = angles_from_bearings(f.bearings_cam[k])
+        # Conventions: lon = ((u + 0.5) / W) 360 - 180, lat = 90 - ((v + 0.5) / H) 180.
+        assert np.rad2deg(lon) == pytest.approx((f.uv[k, 0] + 0.5) / w * 360 - 180)
+        assert np.rad2deg(lat) == pytest.approx(90 - (f.uv[k, 1] + 0.5) / h * 180)
+    np.testing.assert_allclose(np.linalg.norm(f.bearings_cam, axis=1), 1.0)
+
+
+def _offsets_near(f, centre_u, centre_v, w, radius=12.0):
+    """Keypoint offsets (du, dv, size) around a blob centre, wrapping du across the seam."""
+    du = np.mod(f.uv[:, 0] - centre_u + w / 2, w) - w / 2
+    dv = f.uv[:, 1] - centre_v
+    near = np.hypot(du, dv) < radius
+    # One location may carry several keypoints that differ only in orientation (a round blob
+    # has no single dominant gradient direction); compare locations and scales.
+    return np.unique(np.round(np.c_[du[near], dv[near], f.size[near]], 1), axis=0)
+
+
+@pytest.mark.parametrize("seam_u", [-0.5, 0.0, 1.3, 254.7])
+def test_feature_across_the_seam_is_found_once(seam_u):
+    # Two identical blobs half a turn apart (128 px: a multiple of every pyramid decimation):
+    # one straddles the seam, its twin sits mid-image. The seam blob must yield exactly the
+    # twin's keypoints, neither doubled (found again in the padding) nor cut.
+    w, h = 256, 128
+    twin_u = seam_u + 128
+    img = blob_image(w, h, [(seam_u, 64.0), (twin_u, 64.0)], sigma=4.0)
+    f = extract_features(img, EQ, FeatureSettings(max_features=0))
+    assert f.uv[:, 0].min() >= -0.5 and f.uv[:, 0].max() < w - 0.5
+    seam, twin = _offsets_near(f, seam_u, 64, w), _offsets_near(f, twin_u, 64, w)
+    assert len(seam) >= 1
+    np.testing.assert_allclose(seam, twin, atol=0.11)
+    # Without the wrap padding the seam blob is cut by the image edge.
+    f0 = extract_features(img, EQ, FeatureSettings(max_features=0, seam_pad=0.0))
+    seam0 = _offsets_near(f0, seam_u, 64, w)
+    assert seam0.shape != twin.shape or not np.allclose(seam0, twin, atol=0.11)
+
+
+def test_rolled_panorama_gives_rolled_keypoints():
+    img = real_panorama()
+    w = img.shape[1]
+    shift = 128  # a multiple of the SIFT pyramid's decimation, so the grids coincide
+    a = extract_features(img, EQ, FeatureSettings(max_features=0))
+    b = extract_features(np.roll(img, shift, axis=1), EQ, FeatureSettings(max_features=0))
+    au = np.mod(a.uv[:, 0] + shift + 0.5, w) - 0.5
+    from scipy.spatial import cKDTree
+
+    d, _ = cKDTree(b.uv).query(np.c_[au, a.uv[:, 1]])
+    assert abs(len(a) - len(b)) <= 0.02 * len(a)
+    assert np.mean(d < 0.05) > 0.97
+
+
+def test_latitude_band_and_mask_exclude_keypoints():
+    img = real_panorama()
+    h, w = img.shape
+    f = extract_features(img, EQ, FeatureSettings(lat_band_deg=(-20, 30), max_features=0))
+    _, lat = angles_from_bearings(f.bearings_cam)
+    assert len(f) > 20
+    assert np.rad2deg(lat).min() >= -20 and np.rad2deg(lat).max() <= 30
+    mask = np.ones((h, w), bool)
+    mask[:, : w // 2] = False
+    g = extract_features(img, EQ, FeatureSettings(max_features=0), mask=mask)
+    assert len(g) > 20 and g.uv[:, 0].min() >= w // 2 - 0.5
+
+
+def test_max_features_keeps_the_strongest_and_rootsift_is_unit():
+    img = real_panorama()
+    f = extract_features(img, EQ, FeatureSettings(max_features=100))
+    full = extract_features(img, EQ, FeatureSettings(max_features=0))
+    assert len(f) == 100
+    assert np.all(np.diff(f.response) <= 0)
+    assert f.response.min() >= np.sort(full.response)[-100] - 1e-6
+    np.testing.assert_allclose(np.linalg.norm(f.descriptors, axis=1), 1.0, rtol=1e-5)
+
+
+def test_matching_a_rolled_panorama_recovers_the_roll():
+    img = real_panorama()
+    w = img.shape[1]
+    shift = 77
+    a = extract_features(img, EQ)
+    b = extract_features(np.roll(img, shift, axis=1), EQ)
+    m = match_features(a, b, MatchSettings())
+    assert len(m) > 100
+    du = np.mod(b.uv[m[:, 1], 0] - a.uv[m[:, 0], 0] + w / 2, w) - w / 2
+    assert np.mean(np.abs(du - shift) < 1.0) > 0.95
+    # Mutual check: no keypoint of b is used twice.
+    assert len(np.unique(m[:, 1])) == len(m)
+
+
+def test_dataset_features_are_cached_and_resume(tmp_path):
+    rng = np.random.default_rng(1)
+    (tmp_path / "ds" / "images").mkdir(parents=True)
+    rows = []
+    for i in range(3):
+        centres = rng.uniform([0, 20], [128, 44], size=(15, 2))
+        cv2.imwrite(str(tmp_path / "ds" / "images" / f"{i}.png"), blob_image(128, 64, centres, 2))
+        rows.append({"image": f"images/{i}.png"})
+    write_dataset(tmp_path / "ds", rows)
+    from alvimg.dataset import load_dataset
+
+    ds = load_dataset(tmp_path / "ds")
+    settings = FeatureSettings(lat_band_deg=(-80, 80))
+    feats, problems = extract_dataset_features(ds, settings, tmp_path / "cache", workers=1)
+    assert not problems and all(len(f) > 5 for f in feats)
+    folder = features_dir(tmp_path / "cache", settings)
+    files = sorted(folder.glob("*.npz"))
+    assert len(files) == 3
+    stamps = {p: p.stat().st_mtime_ns for p in files}
+    # Interrupted run: one file missing -> only that one is redone.
+    files[1].unlink()
+    again, _ = extract_dataset_features(ds, settings, tmp_path / "cache", workers=1)
+    assert files[1].is_file()
+    assert files[0].stat().st_mtime_ns == stamps[files[0]]
+    assert files[2].stat().st_mtime_ns == stamps[files[2]]
+    for f, g in zip(feats, again, strict=True):
+        np.testing.assert_array_equal(f.uv, g.uv)
+    # Other settings: another folder.
+    assert features_dir(tmp_path / "cache", FeatureSettings(max_features=10)) != folder
+    # A broken image is reported, not raised, and the rest goes on.
+    (tmp_path / "ds" / "images" / "2.png").write_bytes(b"")
+    feats, problems = extract_dataset_features(ds, settings, tmp_path / "cache", workers=1)
+    assert list(problems) == [2] and "0 bytes" in problems[2] and feats[2] is None
