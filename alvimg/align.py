@@ -45,7 +45,7 @@ class AlignSettings:
     score_subset: int = 200  # RANSAC ranks hypotheses on at most this many matches
     seed: int = 0  # RANSAC sampling seed (estimates are reproducible)
     visual_width: int = 512  # the visual compass resamples panoramas to this width
-    visual_lat_band_deg: tuple[float, float] = (-45.0, 45.0)  # rows the visual compass uses
+    visual_lat_band_deg: tuple[float, float] = (-20.0, 20.0)  # rows the visual compass uses
 
     def __post_init__(self) -> None:
         object.__setattr__(

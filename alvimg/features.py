@@ -356,12 +356,15 @@ def match_features(
     rows = np.arange(len(da))
     best = sim.argmax(axis=1)
     s1 = sim[rows, best]
+    # Column maxima before masking the row bests: the mutual check needs them, and a max
+    # along axis 0 is much faster than an argmax along it.
+    col_max = sim.max(axis=0) if settings.mutual else None
     sim[rows, best] = -np.inf
     s2 = sim.max(axis=1)
-    sim[rows, best] = s1
     d1 = np.sqrt(np.maximum(2.0 - 2.0 * s1, 0.0))
     d2 = np.sqrt(np.maximum(2.0 - 2.0 * s2, 0.0))
     ok = d1 < settings.ratio * d2
     if settings.mutual:
-        ok &= sim.argmax(axis=0)[best] == rows
+        # Row i is column best[i]'s nearest neighbour iff it attains that column's maximum.
+        ok &= s1 >= col_max[best]
     return np.stack([rows[ok], best[ok]], axis=-1)
