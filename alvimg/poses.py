@@ -1192,14 +1192,27 @@ def cached_poses(dataset: Dataset, out: str | Path, settings: PoseSettings) -> P
 def ensure_poses(dataset_root, cache_dir=None, settings: PoseSettings | None = None) -> Path:
     """The path of a ``poses.csv`` for a dataset, computed only if not already there.
 
-    ``cache_dir`` defaults to :func:`default_out_dir`. A finished result is reused when it was
-    made with the same settings from the same ``captures.csv``/``dataset.json``; otherwise
-    :func:`run_poses` runs (resuming from the features and matches in the cache).
+    Parameters
+    ----------
+    dataset_root : path
+        The dataset folder (never written to).
+    cache_dir : path, optional
+        A stage cache folder: the poses go to ``cache_dir/poses/``. Without it, to
+        :func:`default_out_dir` (where ``alvimg poses`` writes by default).
+    settings : PoseSettings, optional
+
+    A finished result made with the same settings from the same ``captures.csv`` and
+    ``dataset.json`` is reused, from the cache or from :func:`default_out_dir`; otherwise
+    :func:`run_poses` runs, resuming from any features and matches already in the cache.
     """
     settings = settings or PoseSettings()
     dataset = load_dataset(dataset_root)
-    out = Path(cache_dir) if cache_dir is not None else default_out_dir(dataset)
-    return cached_poses(dataset, out, settings) or run_poses(dataset, out, settings).poses_csv
+    out = Path(cache_dir) / "poses" if cache_dir is not None else default_out_dir(dataset)
+    for candidate in (out, default_out_dir(dataset)):
+        found = cached_poses(dataset, candidate, settings)
+        if found is not None:
+            return found
+    return run_poses(dataset, out, settings).poses_csv
 
 
 # --------------------------------------------------------------------------------------------

@@ -350,6 +350,7 @@ def test_global_mapper_and_ensure_poses(grid, tmp_path):
 
     settings = PoseSettings(mapper="global")
     path = ensure_poses(grid, tmp_path / "g", settings)
+    assert path == tmp_path / "g" / "poses" / "poses.csv"
     check_accuracy(read_poses(path), grid)
     mtime = path.stat().st_mtime_ns
     assert ensure_poses(grid, tmp_path / "g", settings) == path
