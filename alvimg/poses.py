@@ -1237,12 +1237,15 @@ def plot_poses(result: PosesResult, dataset: Dataset, path: Path) -> Path:
     if both.any():
         d = result.xyz[both, :2] - dataset.positions_xy[both]
         err = np.linalg.norm(d, axis=1)
-        extent = max(float(np.ptp(dataset.positions_xy[given], axis=0).max()), 1e-9)
-        # Differences are tiny next to the grid; draw them magnified so they can be seen.
-        gain = 10 ** max(0, math.floor(math.log10(0.15 * extent / max(err.max(), 1e-12))))
+        spacing = median_neighbour_distance(dataset.positions_xy[given]) if given.sum() > 1 else 1
+        # Differences are tiny next to the grid: magnify them (by 1, 2 or 5 x 10^k) so that the
+        # largest is about 40% of the capture spacing.
+        target = 0.4 * spacing / max(float(err.max()), 1e-12)
+        gain = max((m * 10.0**k for k in range(0, 7) for m in (1, 2, 5) if m * 10.0**k <= target),
+                   default=1.0)
         ax.quiver(dataset.x[both], dataset.y[both], d[:, 0] * gain, d[:, 1] * gain,
-                  angles="xy", scale_units="xy", scale=1, color="tab:red", width=0.004,
-                  label=f"difference x{gain:g}", zorder=3)
+                  angles="xy", scale_units="xy", scale=1, color="tab:red", width=0.005,
+                  label=f"recovered - given, x{gain:g}", zorder=5)
         rmse = float(np.sqrt(np.mean(err**2)))
         title = f"RMSE {rmse * 1000:.1f} mm, max {err.max() * 1000:.1f} mm"
     else:
@@ -1252,7 +1255,7 @@ def plot_poses(result: PosesResult, dataset: Dataset, path: Path) -> Path:
     span = np.nanmax(np.ptp(result.xyz[reg, :2], axis=0)) if reg.sum() > 1 else 1.0
     hx, hy = np.sin(result.heading_rad[reg]), np.cos(result.heading_rad[reg])
     ax.quiver(result.xyz[reg, 0], result.xyz[reg, 1], hx, hy, angles="xy", scale_units="xy",
-              scale=1 / (0.06 * max(span, 1e-9)), color="tab:blue", width=0.003,
+              scale=1 / (0.05 * max(span, 1e-9)), color="tab:blue", alpha=0.45, width=0.003,
               label="recovered heading", zorder=4)
     for i in np.flatnonzero(~reg & given):
         ax.annotate(dataset.ids[i], (dataset.x[i], dataset.y[i]), color="tab:orange", fontsize=7)
