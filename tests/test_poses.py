@@ -469,3 +469,5 @@ def test_several_models_use_the_largest(grid, tmp_path):
     assert result.registered[:9].all()
     assert not result.registered[9:].any()
     assert set(result.report["unregistered"]) == {r["id"] for r in rows[9:]}
+    (other_model,) = result.report["other_models"]  # the walls room: its own model, reported
+    assert set(other_model["ids"]) == {r["id"] for r in rows[9:]}
