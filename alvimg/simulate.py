@@ -35,6 +35,7 @@ from alvimg.errors import AlvimgError
 from alvimg.worlds import WallWorld
 
 PROJECTIONS = ("cylinder", "sphere")
+HOME_VIEWS = ("snapshot", "same_features")
 
 # Why a run ended; the codes are what the runs CSV stores in its ``reason`` column.
 REASONS = ("arrived", "iterations", "distance", "blind")
@@ -103,10 +104,13 @@ class SimSettings:
     max_step_m: float = 0.0  # cap on one step's length, metres; 0 means no cap
     arrival_radius_m: float = 0.07  # a run arrives within this distance of the goal, metres
     random_vector_m: float = 0.1  # length of the random homing vector used when blind
+    home_view: str = "snapshot"  # "snapshot" (one home projection) or "same_features" (eq. 2)
 
     def __post_init__(self) -> None:
         if self.projection not in PROJECTIONS:
             raise AlvimgError(f"projection={self.projection!r} is not one of {PROJECTIONS}")
+        if self.home_view not in HOME_VIEWS:
+            raise AlvimgError(f"home_view={self.home_view!r} is not one of {HOME_VIEWS}")
         lo, hi = (float(a) for a in self.vertical_fov_deg)
         object.__setattr__(self, "vertical_fov_deg", (lo, hi))
         object.__setattr__(self, "start_xy_m", tuple(float(a) for a in self.start_xy_m))
@@ -289,7 +293,8 @@ def simulate_run(settings: SimSettings, seed, record_path: bool = False):
     rng = np.random.default_rng(seed)
     features = _features(rng, s)
     goal = np.array(s.goal_xy_m)
-    home = _project_plain(features, goal, _draw_projection(rng, s), s)
+    snapshot = s.home_view == "snapshot"
+    home = _project_plain(features, goal, _draw_projection(rng, s), s) if snapshot else None
     pos = np.array(s.start_xy_m)
     path = [pos.copy()]
     prev_hv = None
@@ -304,7 +309,10 @@ def simulate_run(settings: SimSettings, seed, record_path: bool = False):
         if iterations >= s.max_iterations:
             reason = ITERATIONS
             break
-        alv = _project_plain(features, pos, _draw_projection(rng, s), s)
+        draw = _draw_projection(rng, s)
+        alv = _project_plain(features, pos, draw, s)
+        if not snapshot:  # eq. 2 with one feature set: home seen through the same disturbance
+            home = _project_plain(features, goal, draw._replace(rotation_rad=0.0), s)
         if alv is None or home is None:
             blind += 1
             if blind > s.max_blind_steps:
@@ -342,7 +350,7 @@ def simulate_run(settings: SimSettings, seed, record_path: bool = False):
 _SHARED = (
     "n_features", "n_fake", "n_removed", "camera_height_m", "projection", "vertical_fov_deg",
     "gain", "max_step_m", "arrival_radius_m", "random_vector_m", "max_iterations",
-    "max_distance_factor", "max_blind_steps",
+    "max_distance_factor", "max_blind_steps", "home_view",
 )
 
 
@@ -416,7 +424,7 @@ class _Batch:
     def __len__(self) -> int:
         return len(self.rows)
 
-    def alvs(self, cam_xy: np.ndarray, draws: list[_Draw], rows=None):
+    def alvs(self, cam_xy: np.ndarray, draws: list[_Draw], rows=None, rotate: bool = True):
         """Disturbed ALV floor parts ``(B, 2)`` and visible counts ``(B,)`` of rows ``rows``."""
         rows = np.arange(len(self)) if rows is None else rows
         settings = [self.settings[r] for r in rows]
@@ -438,6 +446,8 @@ class _Batch:
             sx, sy, count = sx + fsx, sy + fsy, count + fcount
         total = np.maximum(count, 1)
         ax, ay = sx / total, sy / total
+        if not rotate:
+            return np.stack([ax, ay], axis=1), count
         rot = np.array([d.rotation_rad for d in draws])
         c, sn = np.cos(rot), np.sin(rot)
         # The same yaw rotation as conventions.rotate_bearings_yaw.
@@ -456,9 +466,12 @@ class _Batch:
         new.goal = np.array([s.goal_xy_m for s in new.settings])
         new.pos = np.array([s.start_xy_m for s in new.settings])
         new.limit = np.array([s.max_distance_factor * s.ideal_distance_m for s in new.settings])
-        draws = [_draw_projection(g, s) for g, s in zip(rngs, new.settings, strict=True)]
-        new.home, count = new.alvs(new.goal, draws)
-        new.home_ok = count > 0
+        if self.s0.home_view == "snapshot":
+            draws = [_draw_projection(g, s) for g, s in zip(rngs, new.settings, strict=True)]
+            new.home, count = new.alvs(new.goal, draws)
+            new.home_ok = count > 0
+        else:
+            new.home, new.home_ok = np.zeros((n, 2)), np.zeros(n, bool)
         new.prev = np.zeros((n, 2))
         new.has_prev = np.zeros(n, bool)
         for name in ("blind", "iterations", "hv_count"):
@@ -505,9 +518,11 @@ def _simulate_group(settings, seeds, rows, out: RunResults, chunk_points: int) -
         if len(moving):
             draws = [_draw_projection(batch.rngs[i], batch.settings[i]) for i in moving]
             # Index the feature arrays only when some rows stand still (copying is costly).
-            alv, count = batch.alvs(
-                batch.pos[moving], draws, None if len(moving) == len(batch) else moving
-            )
+            rows = None if len(moving) == len(batch) else moving
+            alv, count = batch.alvs(batch.pos[moving], draws, rows)
+            if s0.home_view == "same_features":
+                home, home_count = batch.alvs(batch.goal[moving], draws, rows, rotate=False)
+                batch.home[moving], batch.home_ok[moving] = home, home_count > 0
             seen = (count > 0) & batch.home_ok[moving]
             hv = alv - batch.home[moving]
             hv_len = np.hypot(hv[:, 0], hv[:, 1])

@@ -77,6 +77,7 @@ class StudySettings:
     worlds: tuple[int, ...] = WORLDS  # Table 1 worlds to run
     parameters: tuple[str, ...] = tuple(p.name for p in PARAMETERS)  # Table 2 rows to run
     extra_fake: tuple[int, ...] = (100_000,)  # sec. 4.2: fake-feature counts beyond Table 2
+    values: dict = field(default_factory=dict)  # parameter name -> values run instead of Table 2's
     seed: int = 2007  # base seed; each run's generator is keyed by (seed, cell, world, run)
     alpha: float = 0.05  # significance level of the rank-sum tests (sec. 4)
     base: SimSettings = field(default_factory=SimSettings)  # the bold defaults and model choices
@@ -88,6 +89,9 @@ class StudySettings:
             raise AlvimgError(
                 f"unknown study parameters {unknown}; choose from {sorted(PARAMETER_BY_NAME)}"
             )
+        unknown = [p for p in self.values if p not in PARAMETER_BY_NAME]
+        if unknown:
+            raise AlvimgError(f"values given for unknown parameters {unknown}")
         bad = [w for w in self.worlds if w not in WORLDS]
         if bad or not self.worlds:
             raise AlvimgError(f"worlds={list(self.worlds)} must be a non-empty subset of {WORLDS}")
@@ -106,7 +110,8 @@ class Cell:
 def parameter_values(study: StudySettings, name: str) -> tuple:
     """The values the study runs for a parameter (Table 2, plus the extra fake counts)."""
     p = PARAMETER_BY_NAME[name]
-    values = p.values + (tuple(study.extra_fake) if name == "fake" else ())
+    values = tuple(study.values.get(name, p.values))
+    values += tuple(study.extra_fake) if name == "fake" else ()
     default = getattr(study.base, p.field)
     # The default is the reference of every test, so it is always run.
     return values if default in values else (default, *values)
