@@ -82,6 +82,13 @@ class Raycaster:
         elif engine == "trimesh":
             import trimesh
 
+            try:
+                import rtree  # noqa: F401
+            except ImportError as exc:
+                raise AlvimgError(
+                    "engine='trimesh' needs rtree: pip install rtree (or use engine='embree')"
+                ) from exc
+
             mesh = trimesh.Trimesh(scene.vertices, scene.faces, process=False)
             self._trimesh = trimesh.ray.ray_triangle.RayMeshIntersector(mesh)
         else:

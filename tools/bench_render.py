@@ -1,0 +1,99 @@
+"""Benchmark the renderer: rays per second and seconds per panorama.
+
+Usage::
+
+    python tools/bench_render.py [--mesh ../shared/scenes/small_house.glb] [--small 2000]
+
+For the furnished office and (when present) small_house.glb it prints, measured in this run:
+rays/s of our embree path (embreex with barycentrics), of trimesh's embree RayMeshIntersector,
+and of trimesh's default pure-numpy intersector on a small batch of the same rays, with the
+ratios; then the seconds for one whole 1024 x 512 panorama (cast + texture + shade), without
+and with 2 x 2 supersampling.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+
+from alvimg.conventions import Projection, rotate_bearings_yaw
+from alvimg.render import MeshSettings, OfficeSettings, Raycaster, RenderSettings, build_scene
+from alvimg.render.raycast import render_panorama
+
+DEFAULT_MESH = Path(__file__).resolve().parents[2] / "shared" / "scenes" / "small_house.glb"
+
+
+def _best(fn, repeats: int) -> float:
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return min(times)
+
+
+def bench(name: str, settings, position: np.ndarray, small: int, repeats: int) -> None:
+    import trimesh
+
+    t0 = time.perf_counter()
+    scene = build_scene(settings)
+    caster = Raycaster(scene)
+    t_build = time.perf_counter() - t0
+    rays = rotate_bearings_yaw(Projection().pixel_grid_bearings(1024, 512).reshape(-1, 3), 0.4)
+    rays = rays.astype(np.float32)
+    origins = np.broadcast_to(position.astype(np.float32), rays.shape)
+    n = len(rays)
+
+    t_ours = _best(lambda: caster.cast(origins, rays), repeats)
+    mesh = trimesh.Trimesh(scene.vertices, scene.faces, process=False)
+    tm_embree = trimesh.ray.ray_pyembree.RayMeshIntersector(mesh)
+    t_tm_embree = _best(lambda: tm_embree.intersects_first(origins, rays), repeats)
+    try:  # trimesh's default intersector needs rtree, which alvimg does not depend on
+        import rtree  # noqa: F401
+
+        tm_default = trimesh.ray.ray_triangle.RayMeshIntersector(mesh)
+        pick = np.random.default_rng(0).choice(n, small, replace=False)
+        t_tm_default = _best(lambda: tm_default.intersects_first(origins[pick], rays[pick]), 1)
+        r_tmd = small / t_tm_default
+    except ImportError:
+        r_tmd = None
+
+    r_ours, r_tme = n / t_ours, n / t_tm_embree
+    print(f"\n{name}: {len(scene.faces)} triangles, {len(scene.materials)} materials, "
+          f"scene build {t_build:.2f} s")
+    print(f"  ours (embreex + barycentrics)   {r_ours / 1e6:8.3f} M rays/s  ({n} rays)")
+    print(f"  trimesh RayMeshIntersector/embree {r_tme / 1e6:6.3f} M rays/s  "
+          f"(ours / it = {r_ours / r_tme:.2f})")
+    if r_tmd is None:
+        print("  trimesh default (ray_triangle)  skipped: it needs `pip install rtree`")
+    else:
+        print(f"  trimesh default (ray_triangle)  {r_tmd / 1e6:8.5f} M rays/s  ({small} rays; "
+              f"ours / it = {r_ours / r_tmd:.0f}x)")
+    for ss in (1, 2):
+        rs = RenderSettings(width=1024, supersample=ss)
+        render_panorama(caster, position, 0.4, rs)  # warm the ray-grid cache
+        t = _best(lambda rs=rs: render_panorama(caster, position, 0.4, rs), repeats)
+        print(f"  1024x512 panorama, supersample {ss}: {t:.2f} s "
+              f"({ss * ss * n / t / 1e6:.2f} M rays/s end to end)")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--mesh", default=str(DEFAULT_MESH))
+    ap.add_argument("--small", type=int, default=2000,
+                    help="rays for trimesh's slow default intersector")
+    ap.add_argument("--repeats", type=int, default=3)
+    args = ap.parse_args()
+    bench("office", OfficeSettings(seed=3), np.array([0.0, 0.0, 1.2]), args.small, args.repeats)
+    if Path(args.mesh).exists():
+        bench(Path(args.mesh).name, MeshSettings(args.mesh, floor_xy=(1, 5, -3, 2)),
+              np.array([3.0, -0.5, 1.2]), max(50, args.small // 20), args.repeats)
+    else:
+        print(f"\n{args.mesh}: not found, skipped")
+
+
+if __name__ == "__main__":
+    main()
