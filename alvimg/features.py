@@ -24,7 +24,8 @@ from alvimg.conventions import Projection
 from alvimg.errors import AlvimgError
 from alvimg.utils import atomic_path, logger, parallel_map, settings_hash
 
-FEATURES_VERSION = 1  # bump when the cached arrays change meaning
+FEATURES_VERSION = 2  # bump when the cached arrays change meaning
+SIFT_UPSCALE_OFFSET_PX = 0.25  # OpenCV SIFT's position bias from its upsampled first octave
 
 
 @dataclass(frozen=True)
@@ -182,8 +183,11 @@ def extract_features(
     keypoints, desc = sift.detectAndCompute(padded, padded_keep.astype(np.uint8) * 255)
     if not keypoints:
         return _empty(width, height)
-    # OpenCV's keypoint coordinates put the centre of pixel (0, 0) at (0, 0): pixel indices.
-    pts = np.array([kp.pt for kp in keypoints], dtype=np.float64)
+    # OpenCV's SIFT builds its pyramid on a 2x-upsampled base whose pixel j lies at original
+    # index j / 2 - 0.25, but reports j / 2: every keypoint comes out +0.25 px right and down
+    # (measured on blobs at known positions, tests/test_features.py). Undo it to get pixel
+    # indices (centre of pixel (0, 0) at (0, 0)), the conventions' (u + 0.5, v + 0.5).
+    pts = np.array([kp.pt for kp in keypoints], dtype=np.float64) - SIFT_UPSCALE_OFFSET_PX
     size = np.array([kp.size for kp in keypoints], dtype=np.float32)
     response = np.array([kp.response for kp in keypoints], dtype=np.float32)
     u = pts[:, 0] - pad

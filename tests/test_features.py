@@ -45,12 +45,12 @@ def real_panorama(name="dancing_hall.png", width=512):
 
 def test_blob_bearings_match_their_pixels():
     w, h = 256, 128
-    centres = [(40.0, 64.0), (128.0, 50.0), (200.0, 80.0)]
+    centres = [(40.0, 64.0), (128.3, 50.0), (200.0, 80.7)]
     f = extract_features(blob_image(w, h, centres), EQ, FeatureSettings(max_features=0))
     for cu, cv in centres:
         d = np.hypot(f.uv[:, 0] - cu, f.uv[:, 1] - cv)
         k = np.argmin(d)
-        assert d[k] < 0.5
+        assert d[k] < 0.05  # sub-pixel: OpenCV's quarter-pixel bias is corrected
         lon, lat = angles_from_bearings(f.bearings_cam[k])
         # Conventions: lon = ((u + 0.5) / W) 360 - 180, lat = 90 - ((v + 0.5) / H) 180.
         assert np.rad2deg(lon) == pytest.approx((f.uv[k, 0] + 0.5) / w * 360 - 180)

@@ -1,0 +1,205 @@
+"""Scoring (AAE, RR) against known answers, the walls labels, and the pipeline end to end."""
+
+import csv
+import json
+import shutil
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from alvimg.alv import homing_direction
+from alvimg.cli import cli
+from alvimg.conventions import angular_error, bearings_from_angles, rotate_bearings_yaw
+from alvimg.dataset import load_dataset
+from alvimg.evaluate import (
+    EvaluateSettings,
+    ScoreSettings,
+    return_ratio,
+    run_evaluate,
+    summarise_errors,
+    true_bearings,
+    true_headings_deg,
+)
+from alvimg.features import Features, FeatureSettings, extract_features
+from alvimg.homing import PairSet, homing_alv, homing_directions
+from alvimg.loading import read_image
+
+render = pytest.importorskip("alvimg.render")
+
+
+@pytest.fixture(scope="module")
+def office(tmp_path_factory):
+    return render.make_test_dataset(tmp_path_factory.mktemp("office") / "office3", "office",
+                                    nx=3, ny=3, width=256)
+
+
+@pytest.fixture(scope="module")
+def walls(tmp_path_factory):
+    # 512 px: the blobs must span a few pixels for SIFT to localise them well.
+    return render.make_test_dataset(tmp_path_factory.mktemp("walls") / "walls3", "walls",
+                                    nx=3, ny=3, width=512)
+
+
+def test_summary_metrics_by_hand():
+    err = np.deg2rad([10.0, 30.0, 50.0, 100.0, 20.0])
+    home = np.array([0, 0, 0, 1, 1])
+    m = summarise_errors(err, home)
+    assert m["aae_deg"] == pytest.approx(((10 + 30 + 50) / 3 + (100 + 20) / 2) / 2)
+    assert m["median_deg"] == pytest.approx(30.0)
+    assert m["frac_under_45"] == pytest.approx(3 / 5)
+    assert m["frac_under_90"] == pytest.approx(4 / 5)
+
+
+def grid_xy(n=5, spacing=0.5):
+    g = np.arange(n) * spacing
+    return np.array([(x, y) for y in g for x in g])
+
+
+def test_return_ratio_perfect_reversed_and_sideways():
+    xy = grid_xy()
+    n = len(xy)
+    homes = np.array([12, 0])
+    truth = np.full((2, n), np.nan)
+    for k, h in enumerate(homes):
+        d = xy[h] - xy
+        truth[k] = np.arctan2(d[:, 0], d[:, 1])
+        truth[k, h] = np.nan
+    rr, used = return_ratio(xy, homes, truth)
+    np.testing.assert_array_equal(rr, [1.0, 1.0])
+    assert used["step_m"] == pytest.approx(0.25) and used["radius_m"] == pytest.approx(0.25)
+    rr, _ = return_ratio(xy, homes, truth + np.pi)
+    np.testing.assert_array_equal(rr, [0.0, 0.0])
+    # 60 degrees off everywhere: from the centre home the agent spirals in; 100 degrees off:
+    # it never arrives.
+    assert return_ratio(xy, homes, truth + np.deg2rad(60))[0][0] > 0.5
+    assert return_ratio(xy, homes, truth + np.deg2rad(100))[0].max() == 0.0
+    # A tighter path limit fails the spiralling agents.
+    tight = return_ratio(xy, homes, truth + np.deg2rad(60), ScoreSettings(rr_limit=1.05))[0]
+    assert tight[0] < return_ratio(xy, homes, truth + np.deg2rad(60))[0][0]
+
+
+def label_features(root, cid, projection, w, h):
+    rows = [r for r in csv.DictReader(open(root / "labels" / f"{cid}.csv")) if r["visible"] == "1"]
+    # The labels give pixel indices, like OpenCV keypoints: lon = ((u + 0.5) / W) 360 - 180.
+    uv = np.array([[float(r["u"]), float(r["v"])] for r in rows])
+    world = bearings_from_angles(np.deg2rad([float(r["bearing_deg"]) for r in rows]),
+                                 np.deg2rad([float(r["lat_deg"]) for r in rows]))
+    n = len(uv)
+    f = Features(uv, projection.bearings_from_pixels(uv[:, 0], uv[:, 1], w, h),
+                 np.zeros((n, 128), np.float32), np.ones(n, np.float32),
+                 np.ones(n, np.float32), w, h)
+    return f, world, uv
+
+
+def test_truth_alignment_matches_independent_alv_from_labels(walls):
+    ds = load_dataset(walls)
+    w, h = 512, 256
+    labelled = [label_features(walls, cid, ds.projection, w, h) for cid in ds.ids]
+    n = len(ds)
+    hh, cc = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
+    off = hh != cc
+    home, current = hh[off], cc[off]
+    heading = np.deg2rad(true_headings_deg(ds))
+    # The pipeline: camera-frame bearings from label pixels, truth derotation, plain ALV.
+    pairs = PairSet(home, current, heading[current] - heading[home], [f for f, _, _ in labelled],
+                    np.zeros(0, int), np.zeros(0, int), np.zeros(0, int))
+    vec, _ = homing_alv(pairs)
+    est, _ = homing_directions(vec, heading[home])
+    # Independent: the renderer's world bearings of the same labels.
+    alv_world = np.array([wb.mean(axis=0) for _, wb, _ in labelled])
+    expected, _ = homing_direction(alv_world[current] - alv_world[home])
+    diff = np.degrees(angular_error(est, expected))
+    assert diff.max() < 0.05
+    truth = true_bearings(ds.positions_xy, home, current)
+    assert np.degrees(angular_error(est, truth)).mean() < 5.0  # ALV works on the labels
+    # SIFT keypoints on the labelled blobs, derotated with the true heading, point where the
+    # renderer says those blobs are (pixel conventions agree end to end).
+    from scipy.spatial import cKDTree
+
+    for i in (0, 4):
+        f = extract_features(read_image(ds.image_path(i)), ds.projection,
+                             FeatureSettings(max_features=0, lat_band_deg=(-80, 80)))
+        _, world, uv = labelled[i]
+        d, j = cKDTree(uv).query(f.uv)
+        close = d < 1.0
+        assert close.sum() >= 100
+        kp_world = rotate_bearings_yaw(f.bearings_cam[close], heading[i])
+        ang = np.degrees(np.arccos(np.clip(np.sum(kp_world * world[j[close]], axis=1), -1, 1)))
+        assert np.median(ang) < 0.25  # 0.35 px
+
+
+def run_cli(*args):
+    result = CliRunner().invoke(cli, ["evaluate", *map(str, args)])
+    assert result.exit_code == 0, result.output
+    return result
+
+
+def test_every_align_mode_end_to_end(office, tmp_path):
+    cache = tmp_path / "cache"
+    aae = {}
+    for mode in ("compass", "features", "truth", "visual", "none"):
+        out = tmp_path / mode
+        args = [office, "--align", mode, "-o", out, "--cache", cache, "--workers", "1"]
+        if mode != "compass":
+            args.append("--no-figures")
+        result = run_cli(*args)
+        assert "alv_matched" in result.output and "AAE" in result.output
+        metrics = json.loads((out / "metrics.json").read_text())
+        assert metrics["settings"]["align"] == mode
+        assert metrics["return_ratio"]["step_m"] == pytest.approx(0.25)
+        aae[mode] = {k: v["aae_deg"] for k, v in metrics["methods"].items()}
+        rows = list(csv.DictReader(open(out / "pairs.csv")))
+        assert len(rows) == 3 * 9 * 8
+        m = [r for r in rows if r["method"] == "alv_matched"]
+        # Scoring: error = wrapped difference of the two bearings in the file.
+        for r in m[:10]:
+            e = abs((float(r["est_bearing_deg"]) - float(r["true_bearing_deg"]) + 180) % 360 - 180)
+            assert e == pytest.approx(float(r["error_deg"]), abs=2e-3)
+    for name in ("vector_field", "aae_map", "error_histogram", "alv_vs_hiss"):
+        assert (tmp_path / "compass" / f"{name}.png").stat().st_size > 10_000
+        assert f"({name}.png)" in (tmp_path / "compass" / "report.md").read_text()
+    for mode in ("compass", "features", "truth"):
+        assert aae[mode]["alv_matched"] < 15, (mode, aae[mode])
+    assert aae["none"]["alv_matched"] > aae["truth"]["alv_matched"] + 10  # random headings
+
+
+def test_rerun_uses_the_cache_and_home_option(office, tmp_path):
+    cache = tmp_path / "cache"
+    run_cli(office, "-o", tmp_path / "a", "--cache", cache, "--workers", "1", "--no-figures")
+    files = sorted(p for p in cache.rglob("*.npz"))
+    assert len(files) == 9 + 36  # one per image, one per unordered pair
+    stamps = [p.stat().st_mtime_ns for p in files]
+    result = run_cli(office, "-o", tmp_path / "b", "--cache", cache, "--home", "x01_y01",
+                     "--workers", "1", "--no-figures")
+    assert [p.stat().st_mtime_ns for p in files] == stamps
+    metrics = json.loads((tmp_path / "b" / "metrics.json").read_text())
+    assert metrics["homes"] == ["x01_y01"]
+    assert metrics["methods"]["alv_matched"]["n_pairs"] == 8
+    assert "1 home(s)" in result.output
+
+
+def test_poses_file_leaves_out_unregistered(office, tmp_path):
+    ds = load_dataset(office)
+    poses = tmp_path / "poses.csv"
+    lines = ["id,x,y,z,heading,registered,reproj_error,observations"]
+    for i, cid in enumerate(ds.ids):
+        reg = 0 if cid == "x02_y02" else 1
+        lines.append(f"{cid},{ds.x[i]},{ds.y[i]},1.2,{ds.extra['heading_true'][i]},{reg},0.5,100")
+    poses.write_text("\n".join(lines) + "\n")
+    out = tmp_path / "out"
+    r = run_evaluate(office, EvaluateSettings(poses=str(poses), align="features", figures=False),
+                     out_dir=out, cache_dir=tmp_path / "cache", workers=1)
+    assert r.metrics["dataset"]["n_used"] == 8
+    assert any("x02_y02" in w for w in r.metrics["warnings"])
+    assert r.metrics["methods"]["alv_matched"]["n_pairs"] == 8 * 7
+    assert r.metrics["methods"]["alv_matched"]["aae_deg"] < 15
+
+
+def test_inputs_are_not_modified(office, tmp_path):
+    copy = tmp_path / "ro"
+    shutil.copytree(office, copy)
+    before = {p: p.stat().st_mtime_ns for p in copy.rglob("*")}
+    run_cli(copy, "-o", tmp_path / "out", "--workers", "1", "--no-figures")
+    assert {p: p.stat().st_mtime_ns for p in copy.rglob("*")} == before
+    assert (tmp_path / "out" / ".alvimg_cache").is_dir()
