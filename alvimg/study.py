@@ -118,7 +118,10 @@ def parameter_values(study: StudySettings, name: str) -> tuple:
 
 
 def _cell_for(study: StudySettings, field_name: str, value) -> Cell:
-    settings = replace(study.base, world=1, **{field_name: value})
+    kind = type(getattr(study.base, field_name))
+    if kind is int and float(value) != int(value):
+        raise AlvimgError(f"{field_name}={value} must be a whole number")
+    settings = replace(study.base, world=1, **{field_name: kind(value)})
     key = "default" if settings == replace(study.base, world=1) else f"{field_name}={value:g}"
     digest = settings_hash({"settings": settings, "runs": study.runs, "seed": study.seed})
     return Cell(key=f"{key}-{digest}", settings=settings)

@@ -31,6 +31,8 @@ def _floats(text: str, n: int, option: str) -> tuple[float, ...]:
               show_default=True, help="Folder for runs.csv, summary.csv/json and plots.")
 @click.option("--parameters", default="", help="Comma-separated Table 2 rows to run "
               "(wall_length,noise,features,fake,removed,rotation); default all.")
+@click.option("--values", "value_sets", multiple=True, metavar="NAME=V1,V2",
+              help="Run these values of a parameter instead of Table 2's (repeatable).")
 @click.option("--worlds", default="1,2,3,4", show_default=True, help="Worlds of Table 1.")
 @click.option("--runs", type=int, default=20, show_default=True,
               help="Runs per parameter value and world.")
@@ -51,7 +53,7 @@ def _floats(text: str, n: int, option: str) -> tuple[float, ...]:
 @click.option("--report", type=click.Path(dir_okay=False), default=None,
               help="Also write the reproduction report here (default with --paper: "
                    "docs/reproduction.md).")
-def simulate(paper, out_dir, parameters, worlds, runs, extra_fake, seed, workers,
+def simulate(paper, out_dir, parameters, value_sets, worlds, runs, extra_fake, seed, workers,
              arrival_radius, fov, projection, gain, max_step, start, goal, report) -> None:
     """Re-run the simulation study of Goldhoorn et al. (2007) with the ALV.
 
@@ -80,18 +82,26 @@ def simulate(paper, out_dir, parameters, worlds, runs, extra_fake, seed, workers
         model["goal_xy_m"] = _floats(goal, 2, "--goal")
     base = replace(SimSettings(), **model)
     if paper:
-        if parameters or worlds != "1,2,3,4" or runs != 20 or extra_fake != "100000":
-            raise AlvimgError("--paper runs the whole study: drop --parameters/--worlds/--runs/"
-                              "--extra-fake, or drop --paper")
+        if (parameters or value_sets or worlds != "1,2,3,4" or runs != 20
+                or extra_fake != "100000"):
+            raise AlvimgError("--paper runs the whole study: drop --parameters/--values/"
+                              "--worlds/--runs/--extra-fake, or drop --paper")
         report = report or "docs/reproduction.md"
     try:
         world_list = tuple(int(w) for w in worlds.split(","))
         extra = tuple(int(float(v)) for v in extra_fake.split(",") if v.strip())
     except ValueError as exc:
         raise AlvimgError(f"--worlds {worlds!r} / --extra-fake {extra_fake!r}: {exc}") from None
+    values = {}
+    for item in value_sets:
+        name, _, text = item.partition("=")
+        try:
+            values[name.strip()] = tuple(float(v) for v in text.split(","))
+        except ValueError:
+            raise AlvimgError(f"--values {item!r} must look like NAME=V1,V2") from None
     names = tuple(p.strip() for p in parameters.split(",") if p.strip())
     study = StudySettings(runs=runs, worlds=world_list, extra_fake=extra, seed=seed, base=base,
-                          **({"parameters": names} if names else {}))
+                          values=values, **({"parameters": names} if names else {}))
     workers = default_workers() if workers is None else workers
     t0 = time.perf_counter()
     result = run_study(study, out_dir, workers=workers)
