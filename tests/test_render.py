@@ -343,3 +343,28 @@ def test_cli_render_walls_end_to_end_and_bad_input(tmp_path):
     res = runner.invoke(cli, ["render", "mesh", str(tmp_path / "missing.glb"), str(out)])
     assert res.exit_code == 2 and "missing.glb: mesh file not found" in res.output
     assert "Traceback" not in res.output
+
+
+def test_camera_effects_blur_wraps_at_the_seam_and_noise_is_seeded():
+    from alvimg.render.raycast import camera_effects
+
+    rgb = np.zeros((32, 64, 3), np.float32)
+    rgb[:, 0] = 1.0  # a bright column on the left edge
+    blurred = camera_effects(rgb, RenderSettings(width=64, blur_sigma_px=1.5), None)
+    assert blurred[:, -1].mean() > 40 and blurred[:, -1].mean() == pytest.approx(
+        blurred[:, 1].mean(), abs=1)  # the blur crosses the 360-degree seam symmetrically
+    assert blurred.astype(float).sum() == pytest.approx(255 * 32 * 3, rel=0.02)  # energy kept
+    noisy = RenderSettings(width=64, noise_sd=4.0)
+    a = camera_effects(rgb + 0.5, noisy, np.random.default_rng(1)).astype(float)
+    b = camera_effects(rgb + 0.5, noisy, np.random.default_rng(1)).astype(float)
+    assert np.array_equal(a, b) and 3.5 < np.std(a[:, 5:-5] - 128) < 4.5
+
+
+def test_jpeg_quality_trades_size(tmp_path):
+    from alvimg.render.capture import encode_image
+
+    img = np.random.default_rng(0).integers(0, 255, (64, 128, 3), dtype=np.uint8)
+    sizes = [len(encode_image(img, "jpg", q)) for q in (30, 95)]
+    assert sizes[0] < sizes[1]
+    png = cv2.imdecode(np.frombuffer(encode_image(img, "png", 0), np.uint8), cv2.IMREAD_COLOR)
+    np.testing.assert_array_equal(png[..., ::-1], img)  # lossless, RGB order preserved
