@@ -368,3 +368,28 @@ def test_jpeg_quality_trades_size(tmp_path):
     assert sizes[0] < sizes[1]
     png = cv2.imdecode(np.frombuffer(encode_image(img, "png", 0), np.uint8), cv2.IMREAD_COLOR)
     np.testing.assert_array_equal(png[..., ::-1], img)  # lossless, RGB order preserved
+
+
+def test_feature_labels_visibility_and_field_of_view():
+    from alvimg.render.capture import Capture, feature_labels
+
+    b = SceneBuilder()
+    _room(b)
+    b.box((0.0, 2.0, 1.0), (0.4, 0.4, 0.4), b.material())  # hides the feature behind it
+    caster = Raycaster(b.build(floor_xy=(-4, 4, -4, 4)))
+    features = np.array([
+        [2.0, 4.0, 1.0],  # on the north wall, in the open
+        [0.0, 4.0, 1.0],  # on the north wall, behind the box
+        [-1.0, 4.0, 2.9],  # high on the wall (25 degrees up): outside a +-20 degree strip
+    ])
+    cap = Capture("c", 0.0, 0.0, 1.0, np.deg2rad(20.0), np.deg2rad(21.0))
+    proj = Projection("cylindrical", (-20.0, 20.0))
+    lab = feature_labels(caster, features, cap, proj, 400, proj.height_for_width(400))
+    np.testing.assert_array_equal(lab["in_fov"], [True, True, False])
+    np.testing.assert_array_equal(lab["visible"], [True, False, False])
+    np.testing.assert_allclose(lab["distance_m"][:2], [np.hypot(2, 4), 4.0])
+    np.testing.assert_allclose(lab["bearing_deg"][:2], [np.rad2deg(np.arctan2(2, 4)), 0.0],
+                               atol=1e-9)
+    # Longitude is measured from the camera's forward direction (heading_true = 20 deg).
+    np.testing.assert_allclose(lab["lon_deg"][1], -20.0, atol=1e-9)
+    assert lab["u"][1] == pytest.approx(((-20.0 + 180) / 360) * 400 - 0.5)
