@@ -8,7 +8,8 @@ For the furnished office and (when present) small_house.glb it prints, measured 
 rays/s of our embree path (embreex with barycentrics), of trimesh's embree RayMeshIntersector,
 and of trimesh's default pure-numpy intersector on a small batch of the same rays, with the
 ratios; then the seconds for one whole 1024 x 512 panorama (cast + texture + shade), without
-and with 2 x 2 supersampling.
+and with 2 x 2 supersampling. For the paper's walls (planes only) it also times an analytic
+numpy ray-quad intersection against embree, to show whether an analytic path would pay.
 """
 
 from __future__ import annotations
@@ -20,7 +21,14 @@ from pathlib import Path
 import numpy as np
 
 from alvimg.conventions import Projection, rotate_bearings_yaw
-from alvimg.render import MeshSettings, OfficeSettings, Raycaster, RenderSettings, build_scene
+from alvimg.render import (
+    MeshSettings,
+    OfficeSettings,
+    Raycaster,
+    RenderSettings,
+    WallsSettings,
+    build_scene,
+)
 from alvimg.render.raycast import render_panorama
 
 DEFAULT_MESH = Path(__file__).resolve().parents[2] / "shared" / "scenes" / "small_house.glb"
@@ -80,6 +88,39 @@ def bench(name: str, settings, position: np.ndarray, small: int, repeats: int) -
               f"({ss * ss * n / t / 1e6:.2f} M rays/s end to end)")
 
 
+def analytic_quads(scene, origin: np.ndarray, rays: np.ndarray) -> np.ndarray:
+    """Nearest hit distance of rays against the scene's quads (builder order: 2 triangles each)."""
+    tri = scene.triangles[::2]
+    best = np.full(len(rays), np.inf)
+    for p0, p1, p2 in tri:
+        eu, ev = p1 - p0, p2 - p1
+        n = np.cross(eu, ev)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = ((p0 - origin) @ n) / (rays @ n)
+        rel = origin + rays * t[:, None] - p0
+        a, b = rel @ eu / (eu @ eu), rel @ ev / (ev @ ev)
+        ok = (t > 0) & (a >= 0) & (a <= 1) & (b >= 0) & (b <= 1) & (t < best)
+        best[ok] = t[ok]
+    return best
+
+
+def bench_walls(repeats: int) -> None:
+    scene = build_scene(WallsSettings())
+    caster = Raycaster(scene)
+    rays = Projection().pixel_grid_bearings(1024, 512).reshape(-1, 3)
+    origin = np.array([0.3, 0.2, 1.0])
+    t_embree = _best(lambda: caster.cast(origin[None, :], rays), repeats)
+    t_analytic = _best(lambda: analytic_quads(scene, origin, rays), repeats)
+    ours = caster.cast(origin[None, :], rays).distance
+    ref = analytic_quads(scene, origin, rays)
+    both = np.isfinite(ours) & np.isfinite(ref)
+    n = len(rays)
+    print(f"\nwalls (world 1, {len(scene.faces)} triangles): embree {n / t_embree / 1e6:.2f} M rays/s, "
+          f"analytic numpy quads {n / t_analytic / 1e6:.2f} M rays/s "
+          f"(embree / analytic = {t_analytic / t_embree:.1f}); "
+          f"max distance difference {np.abs(ours[both] - ref[both]).max():.1e} m")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--mesh", default=str(DEFAULT_MESH))
@@ -87,6 +128,7 @@ def main() -> None:
                     help="rays for trimesh's slow default intersector")
     ap.add_argument("--repeats", type=int, default=3)
     args = ap.parse_args()
+    bench_walls(args.repeats)
     bench("office", OfficeSettings(seed=3), np.array([0.0, 0.0, 1.2]), args.small, args.repeats)
     if Path(args.mesh).exists():
         bench(Path(args.mesh).name, MeshSettings(args.mesh, floor_xy=(1, 5, -3, 2)),
