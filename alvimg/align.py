@@ -194,41 +194,18 @@ def estimate_rotation(
     if m < max(settings.min_inliers, 8):
         return failed
     rng = np.random.default_rng(settings.seed) if rng is None else rng
-    k = settings.ransac_iterations
     thr_rot = np.deg2rad(settings.rotation_threshold_deg)
     thr_epi = np.deg2rad(settings.epipolar_threshold_deg)
 
     # Hypotheses are scored on a random subset (enough to rank them) and the winner is
     # refined on every match.
     sub = rng.permutation(m)[: settings.score_subset] if m > settings.score_subset else slice(None)
-    a_sub, b_sub = a[sub], b[sub]
-
-    # Pure rotation: 3-point Kabsch hypotheses (2 would do; 3 is better conditioned).
-    sample = _samples(rng, m, k, 3)
-    r_hyp = kabsch(a[sample], b[sample])
-    rot_in = _rotation_residual(r_hyp, a_sub, b_sub) < thr_rot
-    r_best = rot_in.sum(axis=-1).argmax()
-    r = r_hyp[r_best]
-    rot_inliers = _rotation_residual(r, a, b) < thr_rot
-    for _ in range(3):  # refine on the inliers, re-select
-        if rot_inliers.sum() < 3:
-            break
-        r = kabsch(a[rot_inliers], b[rot_inliers])
-        rot_inliers = _rotation_residual(r, a, b) < thr_rot
-    n_rot = int(rot_inliers.sum())
-
-    # Rotation + translation: 8-point essential hypotheses.
-    sample = _samples(rng, m, k, 8)
-    e_hyp = _essential_8pt(a[sample], b[sample])
-    epi_in = _epipolar_residual(e_hyp, a_sub, b_sub) < thr_epi
-    e = e_hyp[epi_in.sum(axis=1).argmax()]
-    epi_inliers = _epipolar_residual(e, a, b) < thr_epi
-    for _ in range(3):
-        if epi_inliers.sum() < 8:
-            break
-        e = _essential_8pt(a[epi_inliers], b[epi_inliers])
-        epi_inliers = _epipolar_residual(e, a, b) < thr_epi
-    n_epi = int(epi_inliers.sum())
+    data = (a, b, a[sub], b[sub])
+    # Pure rotation from 3-point Kabsch (2 would do; 3 is better conditioned), and rotation +
+    # translation from the 8-point essential matrix.
+    r, rot_inliers = _ransac(kabsch, _rotation_residual, 3, thr_rot, data, settings, rng)
+    e, epi_inliers = _ransac(_essential_8pt, _epipolar_residual, 8, thr_epi, data, settings, rng)
+    n_rot, n_epi = int(rot_inliers.sum()), int(epi_inliers.sum())
 
     if n_rot >= settings.min_inliers and n_rot >= settings.rotation_preference * n_epi:
         return RotationEstimate(
@@ -240,6 +217,37 @@ def estimate_rotation(
             r_e, float(yaw_from_rotation(r_e)), "essential", m, n_epi, epi_inliers, t
         )
     return failed
+
+
+def _ransac(fit, residual, size, threshold, data, settings, rng, confidence=0.999):
+    """Batched adaptive RANSAC: the best model of ``fit`` and its inliers over all matches.
+
+    Hypotheses come in batches of 50; sampling stops once a batch-best inlier ratio ``w``
+    makes another good sample unlikely to be missed (``(1 - w^size)^k < 1 - confidence``) or
+    after ``settings.ransac_iterations``. The winner is refit on its inliers three times.
+    """
+    a, b, a_sub, b_sub = data
+    m, n_sub = len(a), len(a_sub)
+    best, best_count, drawn, needed = None, -1, 0, settings.ransac_iterations
+    while drawn < min(needed, settings.ransac_iterations):
+        sample = _samples(rng, m, 50, size)
+        drawn += 50
+        hyp = fit(a[sample], b[sample])
+        counts = (residual(hyp, a_sub, b_sub) < threshold).sum(axis=-1)
+        k = int(counts.argmax())
+        if counts[k] > best_count:
+            best, best_count = hyp[k], int(counts[k])
+            w = max(best_count / n_sub, 1e-9)
+            p_good = w**size
+            needed = (np.log(1 - confidence) / np.log1p(-p_good) if p_good < 1 else 0)
+    model = best
+    inliers = residual(model, a, b) < threshold
+    for _ in range(3):
+        if inliers.sum() < size:
+            break
+        model = fit(a[inliers], b[inliers])
+        inliers = residual(model, a, b) < threshold
+    return model, inliers
 
 
 def _samples(rng, m: int, k: int, size: int) -> np.ndarray:
@@ -326,7 +334,7 @@ def visual_compass_yaws(spectra, homes, currents) -> np.ndarray:
 # --------------------------------------------------------------------------------------------
 # Matching and verifying every pair of a dataset, cached
 # --------------------------------------------------------------------------------------------
-PAIRS_VERSION = 1  # bump when the cached pair files change meaning
+PAIRS_VERSION = 2  # bump when the cached pair files change meaning
 MODEL_CODES = {"failed": 0, "rotation": 1, "essential": 2}
 
 

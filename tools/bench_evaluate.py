@@ -1,0 +1,90 @@
+"""Benchmark ``alvimg evaluate`` against a bare SIFT loop over the same images, in one run.
+
+Usage::
+
+    python tools/bench_evaluate.py [DATASET] [--align compass] [--workers N]
+
+Prints, all measured now on this machine:
+
+- the baseline: a plain single-process loop of ``cv2.SIFT_create().detectAndCompute`` over
+  the dataset's images (reading included; OpenCV's default threading);
+- a cold ``alvimg evaluate`` (empty cache, every capture a home, figures included) as a
+  separate process, its per-stage times and its ratio to the baseline;
+- a warm rerun with the cache (what a user waits for after changing nothing).
+
+Timings depend on whatever else the machine runs; compare the ratios, not the seconds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+
+def bare_sift_loop(dataset_root: Path) -> tuple[float, int]:
+    import cv2
+
+    from alvimg.dataset import load_dataset
+
+    ds = load_dataset(dataset_root)
+    sift = cv2.SIFT_create()
+    t = time.perf_counter()
+    n_kp = 0
+    for i in range(len(ds)):
+        grey = cv2.imread(str(ds.image_path(i)), cv2.IMREAD_GRAYSCALE)
+        keypoints, _ = sift.detectAndCompute(grey, None)
+        n_kp += len(keypoints)
+    return time.perf_counter() - t, n_kp
+
+
+def run_cli(args: list[str]) -> tuple[float, str]:
+    t = time.perf_counter()
+    proc = subprocess.run([sys.executable, "-m", "alvimg", "--quiet", "evaluate", *args],
+                          capture_output=True, text=True)
+    wall = time.perf_counter() - t
+    if proc.returncode != 0:
+        sys.exit(f"evaluate failed ({proc.returncode}):\n{proc.stdout}\n{proc.stderr}")
+    return wall, proc.stdout
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("dataset", nargs="?", default="datasets/office_grid")
+    ap.add_argument("--align", default="compass")
+    ap.add_argument("--workers", type=int, default=None)
+    args = ap.parse_args()
+    root = Path(args.dataset)
+    if not (root / "captures.csv").is_file():
+        sys.exit(f"{root}: no dataset here (make it with tools/make_office_grid.py)")
+
+    base_s, n_kp = bare_sift_loop(root)
+    print(f"baseline  bare cv2 SIFT loop, 1 process: {base_s:6.2f} s ({n_kp} keypoints)")
+
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "out"
+        cli_args = [str(root), "--align", args.align, "-o", str(out)]
+        if args.workers:
+            cli_args += ["--workers", str(args.workers)]
+        cold_s, _ = run_cli(cli_args)
+        metrics = json.loads((out / "metrics.json").read_text())
+        stages = metrics["timings_s"]
+        n_pairs = metrics["methods"][metrics["method"]]["n_pairs"]
+        print(f"cold      alvimg evaluate ({n_pairs} pairs, align={args.align}): {cold_s:6.2f} s"
+              f"   ratio to baseline {cold_s / base_s:5.2f}")
+        print("          stages: " + ", ".join(f"{k} {v:.2f}" for k, v in stages.items()))
+        warm_s, summary = run_cli(cli_args)
+        print(f"warm      rerun with the cache: {warm_s:6.2f} s"
+              f"   ratio to baseline {warm_s / base_s:5.2f}")
+        stages = json.loads((out / "metrics.json").read_text())["timings_s"]
+        print("          stages: " + ", ".join(f"{k} {v:.2f}" for k, v in stages.items()))
+    print()
+    print(summary.rstrip())
+
+
+if __name__ == "__main__":
+    main()
