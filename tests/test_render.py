@@ -393,3 +393,26 @@ def test_feature_labels_visibility_and_field_of_view():
     # Longitude is measured from the camera's forward direction (heading_true = 20 deg).
     np.testing.assert_allclose(lab["lon_deg"][1], -20.0, atol=1e-9)
     assert lab["u"][1] == pytest.approx(((-20.0 + 180) / 360) * 400 - 0.5)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_default_office_fits_a_7x5_grid_at_half_a_metre(seed):
+    from alvimg.render.capture import plan_captures
+
+    caster = Raycaster(build_scene(OfficeSettings(seed=seed)))
+    caps = plan_captures(CaptureSettings(nx=7, ny=5, spacing=0.5, clearance=0.35), caster)
+    assert len(caps) == 35
+
+
+def test_textures_are_seeded_and_never_repeat():
+    from alvimg.render import textures as tx
+
+    for fn in (tx.wallpaper, tx.wood, tx.carpet, tx.book_spines, tx.poster, tx.picture):
+        a = fn(np.random.default_rng(7), 96, 160)
+        assert a.shape == (96, 160, 3) and a.dtype == np.uint8
+        np.testing.assert_array_equal(a, fn(np.random.default_rng(7), 96, 160))
+        b = fn(np.random.default_rng(8), 96, 160)
+        assert np.abs(a.astype(int) - b).mean() > 5, fn.__name__  # another seed, another image
+        # No tiling inside one texture either: the left and right halves differ.
+        assert np.abs(a[:, :80].astype(int) - a[:, 80:]).mean() > 5, fn.__name__
+        assert a.std() > 8, fn.__name__  # texture, not a flat colour
