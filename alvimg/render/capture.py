@@ -50,6 +50,12 @@ class MeshSettings:
     floor_xy: tuple[float, float, float, float] | None = None  # capture area; None = bounds
     camera_height: float = 1.2  # default camera height above the lowest point, metres
 
+    def __post_init__(self) -> None:
+        # Settings are cache keys (one scene per process): keep them hashable.
+        object.__setattr__(self, "path", str(self.path))
+        if self.floor_xy is not None:
+            object.__setattr__(self, "floor_xy", tuple(float(a) for a in self.floor_xy))
+
 
 SceneSettings = OfficeSettings | WallsSettings | MeshSettings
 
@@ -77,6 +83,10 @@ class CaptureSettings:
     seed: int = 0  # positions, headings, compass noise and camera noise
 
     def __post_init__(self) -> None:
+        if self.origin_xy is not None:
+            object.__setattr__(self, "origin_xy", tuple(float(a) for a in self.origin_xy))
+        if self.positions_csv is not None:
+            object.__setattr__(self, "positions_csv", str(self.positions_csv))
         if self.layout not in LAYOUTS:
             raise AlvimgError(f"layout={self.layout!r} must be one of {LAYOUTS}")
         if self.headings not in HEADINGS:

@@ -30,6 +30,8 @@ class OfficeSettings:
     seed: int = 0  # same seed, same room
 
     def __post_init__(self) -> None:
+        # Settings are cache keys (one scene per process): keep them hashable.
+        object.__setattr__(self, "room_size", tuple(float(a) for a in self.room_size))
         lx, ly, h = self.room_size
         if min(lx, ly) < 2 * self.band + 0.5 or h < 2.2:
             raise AlvimgError(
