@@ -535,10 +535,11 @@ def _dataset_digest(dataset: Dataset) -> str:
     return h.hexdigest()[:16]
 
 
-def check_images(dataset: Dataset) -> tuple[int, int]:
+def check_images(dataset: Dataset) -> tuple[tuple[int, int], list[str]]:
     """Check every panorama: readable, one size, fits the projection, no two files identical.
 
-    Returns the common ``(width, height)``.
+    Returns the common ``(width, height)`` and the SHA-1 of each file (the cache key of the
+    features: a changed or added image gets a fresh COLMAP database).
     """
     from PIL import Image
 
@@ -566,7 +567,7 @@ def check_images(dataset: Dataset) -> tuple[int, int]:
         raise AlvimgError(f"{dataset.root}: panoramas of several sizes: {listing}")
     width, height = distinct[0]
     dataset.projection.check_size(width, height, where=str(dataset.image_path(0)))
-    return width, height
+    return (width, height), list(digests)
 
 
 def _needs_resampling(projection: Projection, width: int, height: int) -> bool:
@@ -609,8 +610,9 @@ def resample_to_equirectangular(image, projection: Projection, width_out: int):
 class _Workspace:
     """The cache of one route and feature/matching setting: database, pairs, models."""
 
-    def __init__(self, out: Path, settings: PoseSettings, matching: str):
-        key = {**settings.features_key(), "matching": matching, "v": FORMAT_VERSION}
+    def __init__(self, out: Path, settings: PoseSettings, matching: str, images: list):
+        key = {**settings.features_key(), "matching": matching, "images": images,
+               "v": FORMAT_VERSION}
         self.dir = out / "work" / f"{settings.route}-{settings_hash(key)}"
         self.dir.mkdir(parents=True, exist_ok=True)
         self.database = self.dir / "database.db"
@@ -690,14 +692,18 @@ def _match(pycolmap, ws: _Workspace, settings: PoseSettings, matching_options, p
     """Exhaustive matching (``pairs_of_names`` None) or matching of the listed image pairs."""
     matching_options.num_threads = settings.num_threads
     matching_options.use_gpu = False
+    verification = pycolmap.TwoViewGeometryOptions()
+    verification.ransac.random_seed = settings.seed  # COLMAP's default (-1) differs per run
     if pairs_of_names is None:
-        pycolmap.match_exhaustive(ws.database, matching_options=matching_options)
+        pycolmap.match_exhaustive(ws.database, matching_options=matching_options,
+                                  verification_options=verification)
     else:
         pairs_file = _write_pairs(ws.dir / "pairs.txt", pairs_of_names)
         pycolmap.match_image_pairs(
             ws.database,
             matching_options=matching_options,
             pairing_options=pycolmap.ImportedPairingOptions(match_list_path=pairs_file),
+            verification_options=verification,
         )
 
 
@@ -878,6 +884,41 @@ def _image_stats(rec, image) -> tuple[float, int]:
 # --------------------------------------------------------------------------------------------
 # The stage
 # --------------------------------------------------------------------------------------------
+def _largest_model(recs: dict, index_of_name: dict, dataset: Dataset):
+    """The model with most registered captures, every model's size, and the others' captures."""
+    sizes = {k: r.num_reg_images() for k, r in recs.items()}
+    best = max(sizes, key=lambda k: (sizes[k], -k))
+    others = [
+        {"model": k, "registered": sizes[k],
+         "ids": [dataset.ids[i] for i in sorted(index_of_name[im.name]
+                                                for im in recs[k].images.values() if im.has_pose)]}
+        for k in sorted(recs) if k != best
+    ]
+    if others:
+        logger.warning(
+            "COLMAP split the dataset into %d models; using the largest (%d of %d captures), "
+            "the others hold %s", len(recs), sizes[best], len(dataset),
+            "; ".join(f"{len(o['ids'])}: {', '.join(o['ids'][:6])}" for o in others),
+        )
+    return recs[best], sizes, best, others
+
+
+def _registered_poses(rec, index_of_name: dict):
+    """Capture indices (sorted), COLMAP ``cam_from_world`` (R (N,3,3), t (N,3)), mean
+    reprojection errors (pixels) and observation counts of a model's registered images."""
+    rows = []
+    for im in rec.images.values():
+        if im.has_pose:
+            pose = im.cam_from_world()
+            rows.append((index_of_name[im.name], pose.rotation.matrix(),
+                         np.asarray(pose.translation).ravel(), *_image_stats(rec, im)))
+    rows.sort(key=lambda r: r[0])
+    if not rows:
+        return np.zeros(0, int), np.zeros((0, 3, 3)), np.zeros((0, 3)), np.zeros(0), np.zeros(0)
+    idx, rot, t, err, obs = zip(*rows, strict=True)
+    return np.array(idx), np.array(rot), np.array(t), np.array(err), np.array(obs)
+
+
 def default_out_dir(dataset: Dataset) -> Path:
     """``./<dataset name>_poses`` under the current directory (never inside the dataset)."""
     return Path.cwd() / f"{dataset.name}_poses"
@@ -922,8 +963,9 @@ def run_poses(
             f"least 3"
         )
     pycolmap = _import_pycolmap()
+    pycolmap.set_random_seed(settings.seed)
     t_start = time.perf_counter()
-    size = check_images(dataset)
+    size, digests = check_images(dataset)
     has_positions = bool(dataset.has_positions.all())
     matching = choose_matching(settings, n, has_positions)
     if matching == "neighbours" and not has_positions:
@@ -937,7 +979,7 @@ def run_poses(
         "sequential": lambda: sequential_pairs(n, settings.sequential_overlap),
     }[matching]
     pairs = pairs() if pairs is not None else None
-    ws = _Workspace(out, settings, matching)
+    ws = _Workspace(out, settings, matching, list(zip(dataset.images, digests, strict=True)))
     logger.info("poses: %d captures, route %s, %s matching%s, %s mapping; work in %s", n,
                 settings.route, matching, "" if pairs is None else f" ({len(pairs)} pairs)",
                 settings.mapper, ws.dir)
@@ -951,50 +993,18 @@ def run_poses(
             f"{int(np.median(keypoints))} keypoints each); features and matches are kept in "
             f"{ws.database}. {_hints(settings, matching)}"
         )
-    sizes = {k: r.num_reg_images() for k, r in recs.items()}
-    best = max(sizes, key=lambda k: (sizes[k], -k))
-    rec = recs[best]
-    model_of = {}
-    for k, r in recs.items():
-        for im in r.images.values():
-            if im.has_pose:
-                model_of.setdefault(index_of_name[im.name], k)
-    others = [
-        {"model": k, "registered": sizes[k],
-         "ids": sorted(dataset.ids[i] for i, m in model_of.items() if m == k)}
-        for k in sorted(recs) if k != best
-    ]
-    if others:
-        logger.warning(
-            "COLMAP split the dataset into %d models; using the largest (%d of %d captures), "
-            "the others hold %s", len(recs), sizes[best], n,
-            "; ".join(f"{len(o['ids'])}: {', '.join(o['ids'][:6])}" for o in others),
-        )
-
-    # Poses of the largest model, in capture order.
-    reg_idx, rots, trans, reproj, obs = [], [], [], [], []
-    for im in rec.images.values():
-        if not im.has_pose:
-            continue
-        pose = im.cam_from_world()
-        reg_idx.append(index_of_name[im.name])
-        rots.append(pose.rotation.matrix())
-        trans.append(pose.translation)
-        e, o = _image_stats(rec, im)
-        reproj.append(e)
-        obs.append(o)
-    order = np.argsort(reg_idx)
-    reg_idx = np.asarray(reg_idx)[order]
+    rec, sizes, best, others = _largest_model(recs, index_of_name, dataset)
+    reg_idx, r_cw, t_cw, reproj, obs = _registered_poses(rec, index_of_name)
     if len(reg_idx) < 3:
         raise AlvimgError(
             f"{dataset.root}: COLMAP registered only {len(reg_idx)} of {n} panoramas; features "
             f"and matches are kept in {ws.database}. {_hints(settings, matching)}"
         )
-    w_from_c, centres = poses_from_colmap(np.asarray(rots)[order], np.asarray(trans)[order])
+    w_from_c, centres = poses_from_colmap(r_cw, t_cw)
     # Without positions: the first registered capture at the origin, the home's heading as
     # the reference (its compass heading when known).
     home_pos = 0
-    if dataset.meta.home:
+    if dataset.meta.home in dataset.ids:
         found = np.flatnonzero(reg_idx == dataset.index(dataset.meta.home))
         if len(found):
             home_pos = int(found[0])
@@ -1023,8 +1033,8 @@ def run_poses(
     result.xyz[reg_idx] = centres
     result.heading_rad[reg_idx] = headings_from_rotations(w_from_c)
     result.registered[reg_idx] = True
-    result.reproj_error_px[reg_idx] = np.asarray(reproj)[order]
-    result.observations[reg_idx] = np.asarray(obs)[order]
+    result.reproj_error_px[reg_idx] = reproj
+    result.observations[reg_idx] = obs
     result.world_from_cam[reg_idx] = w_from_c
 
     # The COLMAP model in the dataset frame, under the dataset's image names.
