@@ -64,9 +64,8 @@ and windows, Gaussian camera noise of {nsd} grey levels, no blur.
 ```
 python tools/make_office_grid.py --out datasets/office_grid
 ```
-alvimg {version}; settings hash `{hash}`; {seconds:.0f} s on this machine ({workers} workers).
-The same command reproduces `images/`, `captures.csv`, `dataset.json` and `render.json` byte for
-byte (only the timing line of this README differs).
+alvimg {version}; settings hash `{hash}`. The same command reproduces every file here byte for
+byte, this README included; on a rerun it finds the images done and renders nothing.
 """
 
 
@@ -87,7 +86,6 @@ def main() -> None:
 
     from alvimg import __version__
     from alvimg.dataset import load_dataset
-    from alvimg.utils import default_workers
 
     ds = load_dataset(out)
     state = json.loads((out / "render.json").read_text())
@@ -99,7 +97,7 @@ def main() -> None:
         lx=SCENE.room_size[0], ly=SCENE.room_size[1], lh=SCENE.room_size[2],
         room=SCENE.room_size, density=SCENE.furniture_density, seed=SCENE.seed, band=SCENE.band,
         clear=c.clearance, ss=RENDER.supersample, nsd=RENDER.noise_sd, version=__version__,
-        hash=state["hash"], seconds=seconds, workers=args.workers or default_workers(),
+        hash=state["hash"],
     ))
     size = sum(p.stat().st_size for p in out.rglob("*") if p.is_file())
     print(f"{out}: {len(ds)} captures, {size / 1e6:.1f} MB, {seconds:.1f} s")
