@@ -202,6 +202,18 @@ def _markdown(dataset, metrics, settings, field_home, drawn) -> str:
             f"{rr['limit_x_distance']:g} x its start distance (capture spacing "
             f"{rr['spacing_m']:.3f} m).",
         ]
+    if "alv" in m_all and "alv_matched" in m_all:
+        plain, matched = m_all["alv"]["aae_deg"], m_all["alv_matched"]["aae_deg"]
+        lines += [
+            "",
+            f"Plain ALV over every keypoint: AAE {plain:.1f} deg; ALV over the landmarks "
+            f"matched between the two views: {matched:.1f} deg. The ALV assumes the same "
+            f"landmarks are averaged at both places. Raw detections are not the same set: "
+            f"their density follows the image (a near, textured surface yields many more "
+            f"keypoints), so the plain ALV leans towards whatever is near"
+            + (", and here that bias dominates the homing signal." if plain > 2 * matched
+               else "."),
+        ]
     a = metrics["align_summary"]
     if a["mode"] == "features":
         lines += [

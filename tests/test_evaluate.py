@@ -203,3 +203,12 @@ def test_inputs_are_not_modified(office, tmp_path):
     run_cli(copy, "-o", tmp_path / "out", "--workers", "1", "--no-figures")
     assert {p: p.stat().st_mtime_ns for p in copy.rglob("*")} == before
     assert (tmp_path / "out" / ".alvimg_cache").is_dir()
+
+
+def test_colmap_poses_score_without_a_compass(office, tmp_path):
+    pytest.importorskip("alvimg.poses")
+    r = run_evaluate(office, EvaluateSettings(poses="colmap", align="features", figures=False),
+                     out_dir=tmp_path / "out", workers=1)
+    assert r.metrics["poses"].endswith("poses.csv")
+    assert r.metrics["dataset"]["n_used"] == 9
+    assert r.metrics["methods"]["alv_matched"]["aae_deg"] < 15
