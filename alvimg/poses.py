@@ -16,8 +16,10 @@ Stages (each resumable; the COLMAP database keeps features and matches across re
 Two routes to COLMAP: ``"native"`` runs SIFT and the mappers on the panoramas with COLMAP's
 ``EQUIRECTANGULAR`` camera model; ``"rig"`` is COLMAP's panorama example (``pycolmap.panorama``):
 12 virtual 90x90 degree pinhole views per panorama tied by a rig, matched with rig verification.
-``tools/bench_poses.py`` measures both; native is the default because it is faster at equal
-accuracy.
+``tools/bench_poses.py`` measures both. On ``datasets/office_grid`` (35 captures, 1024x512)
+native + global mapping was about 2-3x faster than the rig example (exhaustive, incremental) and
+at least as accurate (sub-millimetre RMSE for both), so that is the default; global mapping was
+more accurate than incremental on the native route too.
 
 Outputs in ``out``: ``poses.csv`` (``id,x,y,z,heading,registered,reproj_error,observations``),
 ``sparse/`` (the COLMAP binary model, moved into the dataset frame), ``poses.png``,
@@ -52,7 +54,7 @@ POSES_CSV = "poses.csv"
 POSES_COLUMNS = ["id", "x", "y", "z", "heading", "registered", "reproj_error", "observations"]
 ROUTES = ("native", "rig")
 MATCHINGS = ("auto", "exhaustive", "neighbours", "sequential")
-MAPPERS = ("incremental", "global")
+MAPPERS = ("global", "incremental")
 FORMAT_VERSION = 1  # bump when the meaning of the outputs changes (invalidates cached results)
 
 # COLMAP's camera frame is x right, y down, z forward; alvimg's is x right, y forward, z up
@@ -70,7 +72,7 @@ class PoseSettings:
     exhaustive_max: int = 40  # "auto" matches exhaustively up to this many captures
     neighbours: int = 10  # "neighbours": pairs with this many nearest given positions per capture
     sequential_overlap: int = 10  # "sequential": pairs with this many following captures
-    mapper: str = "incremental"  # "incremental" or "global" (GLOMAP)
+    mapper: str = "global"  # "global" (GLOMAP) or "incremental"
     max_num_features: int = 8192  # SIFT keypoints per panorama (per virtual view on "rig")
     peak_threshold: float = 0.02 / 3  # SIFT peak threshold (COLMAP's); ~0.0015 for weak texture
     min_keypoints: int = 100  # captures with fewer SIFT keypoints are reported as textureless

@@ -349,10 +349,10 @@ def test_cli_end_to_end_native(grid, tmp_path):
     assert res.exit_code == 0 and "up to date" in res.output
 
 
-def test_global_mapper_and_ensure_poses(grid, tmp_path):
+def test_incremental_mapper_and_ensure_poses(grid, tmp_path):
     from alvimg.poses import ensure_poses
 
-    settings = PoseSettings(mapper="global", num_threads=1)
+    settings = PoseSettings(mapper="incremental", num_threads=1)
     path = ensure_poses(grid, tmp_path / "g", settings)
     assert path == tmp_path / "g" / "poses" / "poses.csv"
     check_accuracy(read_poses(path), grid)

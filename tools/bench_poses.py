@@ -3,10 +3,10 @@
 Runs, from a cold cache and in this one process:
 
 * ``default``: :class:`alvimg.poses.PoseSettings()` (native EQUIRECTANGULAR camera, auto
-  matching, incremental mapper);
+  matching, global mapper);
 * ``rig-exhaustive``: the route of COLMAP's ``panorama_sfm.py`` example (12 virtual pinhole
-  views per panorama, rig verification, exhaustive matching);
-* optionally more settings (``--also global`` ...),
+  views per panorama, rig verification, exhaustive matching, incremental mapper);
+* optionally more settings (``--configs default,rig-exhaustive,incremental`` ...),
 
 on one dataset with known truth (``x, y`` and ``heading_true`` or ``heading`` in captures.csv),
 and prints wall time, stage times, registered captures and accuracy after a 2-D similarity to the
@@ -39,7 +39,9 @@ from alvimg.utils import setup_logging
 
 CONFIGS = {
     "default": PoseSettings(),
-    "rig-exhaustive": PoseSettings(route="rig", matching="exhaustive"),
+    # COLMAP's panorama_sfm.py example: virtual pinhole rig, exhaustive, incremental mapper.
+    "rig-exhaustive": PoseSettings(route="rig", matching="exhaustive", mapper="incremental"),
+    "incremental": PoseSettings(mapper="incremental"),
     "global": PoseSettings(mapper="global"),
     "native-exhaustive": PoseSettings(matching="exhaustive"),
     "native-neighbours": PoseSettings(matching="neighbours"),

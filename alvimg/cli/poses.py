@@ -29,7 +29,7 @@ from alvimg.poses import MAPPERS, MATCHINGS, ROUTES, PoseSettings
               default=PoseSettings.sequential_overlap, show_default=True,
               help="Following captures each capture is matched with (sequential matching).")
 @click.option("--mapper", type=click.Choice(MAPPERS), default=PoseSettings.mapper,
-              show_default=True, help="COLMAP's incremental mapper or global (GLOMAP).")
+              show_default=True, help="COLMAP's global mapper (GLOMAP) or its incremental one.")
 @click.option("--max-features", "max_num_features", type=int,
               default=PoseSettings.max_num_features, show_default=True,
               help="SIFT keypoints per panorama (per virtual view on the rig route).")
