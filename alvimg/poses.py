@@ -53,6 +53,7 @@ from alvimg.utils import (
 POSES_CSV = "poses.csv"
 POSES_COLUMNS = ["id", "x", "y", "z", "heading", "registered", "reproj_error", "observations"]
 ROUTES = ("native", "rig")
+EXTRACTORS = ("colmap", "opencv")
 MATCHINGS = ("auto", "exhaustive", "neighbours", "sequential")
 MAPPERS = ("global", "incremental")
 FORMAT_VERSION = 1  # bump when the meaning of the outputs changes (invalidates cached results)
@@ -73,6 +74,7 @@ class PoseSettings:
     neighbours: int = 10  # "neighbours": pairs with this many nearest given positions per capture
     sequential_overlap: int = 10  # "sequential": pairs with this many following captures
     mapper: str = "global"  # "global" (GLOMAP) or "incremental"
+    extractor: str = "colmap"  # SIFT of "colmap" (pycolmap, CPU) or "opencv" (several x faster)
     max_num_features: int = 8192  # SIFT keypoints per panorama (per virtual view on "rig")
     peak_threshold: float = 0.02 / 3  # SIFT peak threshold (COLMAP's); ~0.0015 for weak texture
     min_keypoints: int = 100  # captures with fewer SIFT keypoints are reported as textureless
@@ -82,7 +84,8 @@ class PoseSettings:
     num_threads: int = -1  # COLMAP threads (-1: all cores)
 
     def __post_init__(self) -> None:
-        for name, allowed in (("route", ROUTES), ("matching", MATCHINGS), ("mapper", MAPPERS)):
+        for name, allowed in (("route", ROUTES), ("matching", MATCHINGS), ("mapper", MAPPERS),
+                              ("extractor", EXTRACTORS)):
             if getattr(self, name) not in allowed:
                 raise AlvimgError(f"{name}={getattr(self, name)!r} is not one of {allowed}")
         for name in ("exhaustive_max", "neighbours", "sequential_overlap", "max_num_features"):
@@ -99,8 +102,8 @@ class PoseSettings:
 
     def features_key(self) -> dict:
         """The settings that decide the COLMAP database (features and matches)."""
-        keys = ("route", "max_num_features", "peak_threshold", "matching", "exhaustive_max",
-                "neighbours", "sequential_overlap")
+        keys = ("route", "extractor", "max_num_features", "peak_threshold", "matching",
+                "exhaustive_max", "neighbours", "sequential_overlap")
         return {k: getattr(self, k) for k in keys}
 
 
@@ -678,6 +681,57 @@ def _prepare_panoramas(dataset: Dataset, ws: _Workspace, size: tuple[int, int], 
     return ws.panos, names, ws.masks
 
 
+def _extract(pycolmap, ws: _Workspace, settings: PoseSettings, image_dir: Path, names: list,
+             reader, camera_mode) -> None:
+    """SIFT keypoints and descriptors of ``names`` into the database (skipping finished ones)."""
+    if settings.extractor == "colmap":
+        pycolmap.extract_features(
+            ws.database, image_dir, image_names=names, camera_mode=camera_mode,
+            reader_options=reader, extraction_options=_sift_options(pycolmap, settings),
+        )
+        return
+    import cv2
+
+    with pycolmap.Database.open(ws.database):  # import_images wants the file to exist
+        pass
+    pycolmap.import_images(ws.database, image_dir, camera_mode=camera_mode, image_names=names,
+                           options=reader)
+    # OpenCV's contrast threshold is divided by 2 x its 3 octave layers; COLMAP's peak threshold
+    # is not: 6 x 0.02/3 = 0.04, OpenCV's default, for COLMAP's default.
+    sift = cv2.SIFT_create(nfeatures=settings.max_num_features,
+                           contrastThreshold=6.0 * settings.peak_threshold)
+    mask_dir = Path(reader.mask_path) if str(reader.mask_path) not in ("", ".") else None
+    with pycolmap.Database.open(ws.database) as db:
+        todo = [im for im in db.read_all_images() if not db.exists_keypoints(im.image_id)]
+        for im in progress(todo, total=len(todo), desc="SIFT (OpenCV)"):
+            gray = cv2.imread(str(image_dir / im.name), cv2.IMREAD_GRAYSCALE)
+            if gray is None:
+                raise AlvimgError(f"{image_dir / im.name}: cannot read the image")
+            mask = None if mask_dir is None else cv2.imread(str(mask_dir / f"{im.name}.png"),
+                                                            cv2.IMREAD_GRAYSCALE)
+            keypoints, desc = sift.detectAndCompute(gray, mask)
+            rows, data = _colmap_sift(keypoints, desc)
+            db.write_keypoints(im.image_id, rows)
+            db.write_descriptors(
+                im.image_id, pycolmap.FeatureDescriptors(pycolmap.FeatureExtractorType.SIFT, data)
+            )
+
+
+def _colmap_sift(keypoints, descriptors):
+    """OpenCV SIFT as COLMAP stores it: keypoints ``(N, 6)`` float32 ``x, y, a11, a12, a21,
+    a22`` and RootSIFT (L1 root, COLMAP's normalisation) descriptors ``(N, 128)`` uint8."""
+    if descriptors is None or not len(keypoints):
+        return np.zeros((0, 6), np.float32), np.zeros((0, 128), np.uint8)
+    xy = np.array([k.pt for k in keypoints], dtype=np.float64) + 0.5  # COLMAP: centres at +0.5
+    scale = np.array([k.size for k in keypoints]) / 2.0
+    angle = np.radians([k.angle for k in keypoints])
+    c, s = scale * np.cos(angle), scale * np.sin(angle)
+    rows = np.column_stack([xy, c, -s, s, c]).astype(np.float32)
+    d = np.asarray(descriptors, dtype=np.float64)
+    root = np.sqrt(d / np.maximum(d.sum(axis=1, keepdims=True), 1e-12))
+    return rows, np.clip(np.round(512.0 * root), 0, 255).astype(np.uint8)
+
+
 def _sift_options(pycolmap, settings: PoseSettings):
     opts = pycolmap.FeatureExtractionOptions(num_threads=settings.num_threads, use_gpu=False)
     opts.sift.max_num_features = settings.max_num_features
@@ -786,10 +840,7 @@ def _run_native(pycolmap, dataset, ws, settings, size, pairs):
         reader.mask_path = mask_dir
     t0 = time.perf_counter()
     if not ws.marker("features").exists():
-        pycolmap.extract_features(
-            ws.database, image_dir, image_names=names, camera_mode=pycolmap.CameraMode.SINGLE,
-            reader_options=reader, extraction_options=_sift_options(pycolmap, settings),
-        )
+        _extract(pycolmap, ws, settings, image_dir, names, reader, pycolmap.CameraMode.SINGLE)
         atomic_write_json(ws.marker("features"), {"images": len(names)})
     counts = _keypoint_counts(pycolmap, ws.database)
     kp = np.array([counts.get(name, 0) for name in names])
@@ -829,16 +880,12 @@ def _run_rig(pycolmap, dataset, ws, settings, size, pairs):
             processor.process(name)
     camera = processor.rig_config.cameras[0].camera
     if not ws.marker("features").exists():
-        pycolmap.extract_features(
-            ws.database, views,
-            image_names=[f"{p}{name}" for name in names for p in prefixes],
-            camera_mode=pycolmap.CameraMode.PER_FOLDER,
-            reader_options=pycolmap.ImageReaderOptions(
-                mask_path=masks, camera_model=camera.model_name,
-                camera_params=camera.params_to_string(),
-            ),
-            extraction_options=_sift_options(pycolmap, settings),
+        reader = pycolmap.ImageReaderOptions(
+            mask_path=masks, camera_model=camera.model_name,
+            camera_params=camera.params_to_string(),
         )
+        _extract(pycolmap, ws, settings, views, [f"{p}{name}" for name in names for p in prefixes],
+                 reader, pycolmap.CameraMode.PER_FOLDER)
         with pycolmap.Database.open(ws.database) as db:
             pycolmap.apply_rig_config([processor.rig_config], db)
         atomic_write_json(ws.marker("features"), {"images": len(names) * len(prefixes)})

@@ -361,6 +361,24 @@ def test_incremental_mapper_and_ensure_poses(grid, tmp_path):
     assert path.stat().st_mtime_ns == mtime  # cached, not recomputed
 
 
+def test_opencv_sift_in_colmap_format(grid, tmp_path):
+    import cv2
+
+    from alvimg.poses import _colmap_sift, run_poses
+
+    gray = cv2.imread(str(next((grid / "images").iterdir())), cv2.IMREAD_GRAYSCALE)
+    keypoints, desc = cv2.SIFT_create().detectAndCompute(gray, None)
+    rows, data = _colmap_sift(keypoints, desc)
+    assert rows.shape == (len(keypoints), 6) and data.shape == (len(keypoints), 128)
+    k = keypoints[0]
+    np.testing.assert_allclose(rows[0, :2], np.array(k.pt) + 0.5, atol=1e-4)  # COLMAP origin
+    np.testing.assert_allclose(np.hypot(rows[0, 2], rows[0, 4]), k.size / 2, rtol=1e-5)
+    root = data.astype(float) / 512  # RootSIFT: unit L2 norm, as COLMAP normalises
+    np.testing.assert_allclose(np.linalg.norm(root, axis=1), 1.0, atol=0.03)
+    result = run_poses(grid, tmp_path / "out", PoseSettings(extractor="opencv", num_threads=1))
+    check_accuracy(read_poses(result.poses_csv), grid)
+
+
 def test_without_positions_first_capture_is_origin(grid, tmp_path):
     from alvimg.poses import run_poses
 

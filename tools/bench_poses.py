@@ -42,6 +42,8 @@ CONFIGS = {
     # COLMAP's panorama_sfm.py example: virtual pinhole rig, exhaustive, incremental mapper.
     "rig-exhaustive": PoseSettings(route="rig", matching="exhaustive", mapper="incremental"),
     "incremental": PoseSettings(mapper="incremental"),
+    "opencv": PoseSettings(extractor="opencv"),
+    "colmap-sift": PoseSettings(extractor="colmap"),
     "global": PoseSettings(mapper="global"),
     "native-exhaustive": PoseSettings(matching="exhaustive"),
     "native-neighbours": PoseSettings(matching="neighbours"),

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from alvimg.poses import MAPPERS, MATCHINGS, ROUTES, PoseSettings
+from alvimg.poses import EXTRACTORS, MAPPERS, MATCHINGS, ROUTES, PoseSettings
 
 
 @click.command("poses")
@@ -30,6 +30,9 @@ from alvimg.poses import MAPPERS, MATCHINGS, ROUTES, PoseSettings
               help="Following captures each capture is matched with (sequential matching).")
 @click.option("--mapper", type=click.Choice(MAPPERS), default=PoseSettings.mapper,
               show_default=True, help="COLMAP's global mapper (GLOMAP) or its incremental one.")
+@click.option("--extractor", type=click.Choice(EXTRACTORS), default=PoseSettings.extractor,
+              show_default=True,
+              help="SIFT of colmap (pycolmap's CPU SIFT) or opencv (several times faster).")
 @click.option("--max-features", "max_num_features", type=int,
               default=PoseSettings.max_num_features, show_default=True,
               help="SIFT keypoints per panorama (per virtual view on the rig route).")
