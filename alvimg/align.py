@@ -201,10 +201,15 @@ def estimate_rotation(
     # refined on every match.
     sub = rng.permutation(m)[: settings.score_subset] if m > settings.score_subset else slice(None)
     data = (a, b, a[sub], b[sub])
-    # Pure rotation from 3-point Kabsch (2 would do; 3 is better conditioned), and rotation +
-    # translation from the 8-point essential matrix.
-    r, rot_inliers = _ransac(kabsch, _rotation_residual, 3, thr_rot, data, settings, rng)
+    # Rotation + translation from the 8-point essential matrix, then a pure rotation from
+    # 3-point Kabsch (2 would do; 3 is better conditioned). Matches that fit a pure rotation
+    # also fit every essential matrix [t]x R, so rotation hypotheses are drawn from the
+    # essential inliers; and the rotation model only wins when it explains most of them,
+    # when one batch of hypotheses finds it almost surely.
     e, epi_inliers = _ransac(_essential_8pt, _epipolar_residual, 8, thr_epi, data, settings, rng)
+    pool = np.flatnonzero(epi_inliers) if epi_inliers.sum() >= 8 else None
+    r, rot_inliers = _ransac(kabsch, _rotation_residual, 3, thr_rot, data, settings, rng,
+                             pool=pool, max_hypotheses=50 if pool is not None else None)
     n_rot, n_epi = int(rot_inliers.sum()), int(epi_inliers.sum())
 
     if n_rot >= settings.min_inliers and n_rot >= settings.rotation_preference * n_epi:
@@ -219,18 +224,23 @@ def estimate_rotation(
     return failed
 
 
-def _ransac(fit, residual, size, threshold, data, settings, rng, confidence=0.999):
+def _ransac(fit, residual, size, threshold, data, settings, rng, confidence=0.999, pool=None,
+            max_hypotheses=None):
     """Batched adaptive RANSAC: the best model of ``fit`` and its inliers over all matches.
 
-    Hypotheses come in batches of 50; sampling stops once a batch-best inlier ratio ``w``
-    makes another good sample unlikely to be missed (``(1 - w^size)^k < 1 - confidence``) or
-    after ``settings.ransac_iterations``. The winner is refit on its inliers three times.
+    Hypotheses come in batches of 50, drawn from ``pool`` (match indices; default all);
+    sampling stops once a batch-best inlier ratio ``w`` makes another good sample unlikely to
+    be missed (``(1 - w^size)^k < 1 - confidence``) or after ``max_hypotheses`` (default
+    ``settings.ransac_iterations``). The winner is refit on its inliers three times.
     """
     a, b, a_sub, b_sub = data
     m, n_sub = len(a), len(a_sub)
-    best, best_count, drawn, needed = None, -1, 0, settings.ransac_iterations
-    while drawn < min(needed, settings.ransac_iterations):
-        sample = _samples(rng, m, 50, size)
+    cap = max_hypotheses or settings.ransac_iterations
+    best, best_count, drawn, needed = None, -1, 0, cap
+    while drawn < min(needed, cap):
+        sample = _samples(rng, m if pool is None else len(pool), 50, size)
+        if pool is not None:
+            sample = pool[sample]
         drawn += 50
         hyp = fit(a[sample], b[sample])
         counts = (residual(hyp, a_sub, b_sub) < threshold).sum(axis=-1)
@@ -334,7 +344,7 @@ def visual_compass_yaws(spectra, homes, currents) -> np.ndarray:
 # --------------------------------------------------------------------------------------------
 # Matching and verifying every pair of a dataset, cached
 # --------------------------------------------------------------------------------------------
-PAIRS_VERSION = 2  # bump when the cached pair files change meaning
+PAIRS_VERSION = 3  # bump when the cached pair files change meaning
 MODEL_CODES = {"failed": 0, "rotation": 1, "essential": 2}
 
 
@@ -350,54 +360,83 @@ class PairMatches:
     inliers: np.ndarray
     estimate: RotationEstimate
 
-    def save(self, path) -> None:
-        from alvimg.utils import atomic_path
 
-        e = self.estimate
-        with atomic_path(path, suffix=".npz") as tmp:
-            np.savez(
-                tmp, matches=self.matches.astype(np.int32), inliers=self.inliers,
-                rotation=e.b_from_a, translation=e.translation,
-                model=np.array(MODEL_CODES[e.model]), version=np.array(PAIRS_VERSION),
-            )
+def _write_row(path, row: dict[str, PairMatches]) -> None:
+    """One row file: every pair's arrays concatenated (few members load fast)."""
+    from alvimg.utils import atomic_path
 
-    @classmethod
-    def load(cls, path) -> PairMatches:
+    names = sorted(row)
+    pms = [row[n] for n in names]
+    counts = np.array([len(p.matches) for p in pms], dtype=np.int64)
+    with atomic_path(path, suffix=".npz") as tmp:
+        np.savez(
+            tmp, version=np.array(PAIRS_VERSION), partners=np.array(names, dtype=str),
+            counts=counts,
+            matches=np.concatenate([p.matches for p in pms] or [np.zeros((0, 2))]).astype(
+                np.int32),
+            inliers=np.concatenate([p.inliers for p in pms] or [np.zeros(0, bool)]),
+            rotation=np.array([p.estimate.b_from_a for p in pms]).reshape(-1, 3, 3),
+            translation=np.array([p.estimate.translation for p in pms]).reshape(-1, 3),
+            model=np.array([MODEL_CODES[p.estimate.model] for p in pms], dtype=np.int8),
+        )
+
+
+def _read_row(path) -> dict[str, PairMatches]:
+    """The cached pairs of one row file, keyed by the partner's cache name; {} if unusable."""
+    from pathlib import Path
+
+    if not Path(path).is_file():
+        return {}
+    try:
         with np.load(path) as f:
             if int(f["version"]) != PAIRS_VERSION:
-                raise ValueError("old pair file")
-            model = {v: k for k, v in MODEL_CODES.items()}[int(f["model"])]
-            matches, inliers, rot = f["matches"].astype(np.intp), f["inliers"], f["rotation"]
-            est = RotationEstimate(
-                rot, float(yaw_from_rotation(rot)), model, len(matches), int(inliers.sum()),
-                inliers, f["translation"],
-            )
-        return cls(matches, inliers, est)
+                return {}
+            names, counts = f["partners"].tolist(), f["counts"]
+            matches, inliers = f["matches"].astype(np.intp), f["inliers"]
+            rotation, translation, model = f["rotation"], f["translation"], f["model"]
+    except Exception:  # a damaged cache file is simply redone
+        return {}
+    codes = {v: k for k, v in MODEL_CODES.items()}
+    yaw = yaw_from_rotation(rotation)
+    out, start = {}, 0
+    for k, name in enumerate(names):
+        stop = start + int(counts[k])
+        inl = inliers[start:stop]
+        est = RotationEstimate(rotation[k], float(yaw[k]), codes[int(model[k])], stop - start,
+                               int(inl.sum()), inl, translation[k])
+        out[name] = PairMatches(matches[start:stop], inl, est)
+        start = stop
+    return out
 
 
 def _match_row(job, match_settings, align_settings) -> None:
-    """Worker: match image i against its partners and write one file per pair."""
+    """Worker: match image i against its missing partners; rewrite its row file."""
     import cv2
 
     from alvimg.features import Features, match_features
 
     cv2.setNumThreads(1)
-    file_i, partners = job
+    file_i, row_file, partners = job
     fi = Features.load(file_i)
-    for file_j, out_file, seed in partners:
+    row = _read_row(row_file)
+    for file_j, name, seed in partners:
         fj = Features.load(file_j)
         m = match_features(fi, fj, match_settings)
         est = estimate_rotation(
             fi.bearings_cam[m[:, 0]], fj.bearings_cam[m[:, 1]], align_settings,
             rng=np.random.default_rng(seed),
         )
-        PairMatches(m, est.inliers, est).save(out_file)
+        row[name] = PairMatches(m, est.inliers, est)
+    _write_row(row_file, row)
 
 
 def match_dataset_pairs(
     dataset, pairs, feature_settings, match_settings, align_settings, cache_dir, workers=None
 ) -> dict[tuple[int, int], PairMatches]:
-    """Match and verify capture pairs ``(i, j)``, i < j, caching one file per pair.
+    """Match and verify capture pairs ``(i, j)``, i < j, cached in one file per row i.
+
+    A row file holds every finished pair (i, j) of image i, keyed by j's image path; a rerun
+    computes only the pairs it lacks (an interrupted run loses at most the rows in flight).
 
     Parameters
     ----------
@@ -430,30 +469,31 @@ def match_dataset_pairs(
     def feat_file(i: int) -> str:
         return str(fdir / f"{safe_name(dataset.images[i])}.npz")
 
-    def pair_file(i: int, j: int) -> Path:
-        return pdir / f"{safe_name(dataset.images[i])}__{safe_name(dataset.images[j])}.npz"
+    def row_file(i: int) -> Path:
+        return pdir / f"{safe_name(dataset.images[i])}.npz"
 
     pairs = sorted({(int(i), int(j)) for i, j in pairs})
     result: dict[tuple[int, int], PairMatches] = {}
     todo: dict[int, list] = {}
+    rows: dict[int, dict] = {}
     for i, j in pairs:
-        f = pair_file(i, j)
-        if f.is_file():
-            try:
-                result[(i, j)] = PairMatches.load(f)
-                continue
-            except Exception:  # damaged or stale: redo it
-                pass
-        # The seed depends on the pair only, so results do not depend on the work split.
-        todo.setdefault(i, []).append((feat_file(j), str(f), (align_settings.seed, i, j)))
+        if i not in rows:
+            rows[i] = _read_row(row_file(i))
+        name = safe_name(dataset.images[j])
+        if name in rows[i]:
+            result[(i, j)] = rows[i][name]
+        else:
+            # The seed depends on the pair only, so results do not depend on the work split.
+            todo.setdefault(i, []).append((feat_file(j), name, (align_settings.seed, i, j)))
     logger.info("pairs: %d of %d cached in %s", len(result), len(pairs), pdir)
     if todo:
-        jobs = [(feat_file(i), partners) for i, partners in todo.items()]
+        jobs = [(feat_file(i), str(row_file(i)), partners) for i, partners in todo.items()]
         # Rows are uneven (row i has the partners j > i); biggest first balances the pool.
-        jobs.sort(key=lambda job: -len(job[1]))
+        jobs.sort(key=lambda job: -len(job[2]))
         work = partial(_match_row, match_settings=match_settings, align_settings=align_settings)
         parallel_map(work, jobs, workers=workers, desc="match")
         for i, partners in todo.items():
-            for _, f, (_, _, j) in partners:
-                result[(i, j)] = PairMatches.load(f)
+            row = _read_row(row_file(i))
+            for _, name, (_, _, j) in partners:
+                result[(i, j)] = row[name]
     return result

@@ -310,7 +310,8 @@ def _heading_deltas(settings, dataset, poses, home, current, pair_data, spectra_
         from alvimg.align import visual_compass_yaws
 
         status[:] = "visual"
-        return visual_compass_yaws(spectra_fn(), home, current), ref, status, model, inliers
+        needed = set(home.tolist()) | set(current.tolist())
+        return visual_compass_yaws(spectra_fn(needed), home, current), ref, status, model, inliers
     # features
     delta = np.zeros(p)
     for k, (h_i, c_i) in enumerate(zip(home, current, strict=True)):
@@ -324,7 +325,8 @@ def _heading_deltas(settings, dataset, poses, home, current, pair_data, spectra_
     if failed.any():
         from alvimg.align import visual_compass_yaws
 
-        delta[failed] = visual_compass_yaws(spectra_fn(), home[failed], current[failed])
+        needed = set(home[failed].tolist()) | set(current[failed].tolist())
+        delta[failed] = visual_compass_yaws(spectra_fn(needed), home[failed], current[failed])
         status[failed] = "fallback:visual"
         logger.warning(
             "align features: rotation estimation failed for %d of %d pairs (fewer than %d "
@@ -441,15 +443,13 @@ def run_evaluate(
 
     # -- align ------------------------------------------------------------------------------
     t = time.perf_counter()
-    spectra_cache: dict = {}
-
-    def spectra():
-        if "s" not in spectra_cache:
-            images = [read_image(dataset.image_path(i)) if usable[i] else
-                      np.zeros((8, 16), np.uint8) for i in range(len(dataset))]
-            spectra_cache["s"] = visual_compass_spectra(images, dataset.projection,
-                                                        settings.alignment)
-        return spectra_cache["s"]
+    def spectra(needed):
+        # Only the panoramas that the visual compass compares are read (a fallback needs few).
+        images = [read_image(dataset.image_path(i)) if i in needed else None
+                  for i in range(len(dataset))]
+        blank = np.zeros_like(next(im for im in images if im is not None))
+        return visual_compass_spectra([blank if im is None else im for im in images],
+                                      dataset.projection, settings.alignment)
 
     delta, home_heading, status, model, n_inliers = _heading_deltas(
         settings, dataset, poses, home, current, pair_data, spectra

@@ -33,7 +33,7 @@ class FeatureSettings:
     """SIFT extraction settings; their hash names the cache folder."""
 
     max_features: int = 3000  # keep the strongest N keypoints per panorama (0 = all)
-    contrast_threshold: float = 0.02  # SIFT DoG contrast threshold (OpenCV's default is 0.04)
+    contrast_threshold: float = 0.04  # SIFT DoG contrast threshold (OpenCV's default)
     edge_threshold: float = 10.0  # SIFT edge-response threshold (OpenCV default)
     root_sift: bool = True  # Hellinger-normalised descriptors (RootSIFT); else L2-normalised
     lat_band_deg: tuple[float, float] = (-70.0, 70.0)  # keep keypoints with latitude in band

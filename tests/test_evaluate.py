@@ -168,7 +168,7 @@ def test_rerun_uses_the_cache_and_home_option(office, tmp_path):
     cache = tmp_path / "cache"
     run_cli(office, "-o", tmp_path / "a", "--cache", cache, "--workers", "1", "--no-figures")
     files = sorted(p for p in cache.rglob("*.npz"))
-    assert len(files) == 9 + 36  # one per image, one per unordered pair
+    assert len(files) == 9 + 8  # one per image, one per row of pairs (the last has none)
     stamps = [p.stat().st_mtime_ns for p in files]
     result = run_cli(office, "-o", tmp_path / "b", "--cache", cache, "--home", "x01_y01",
                      "--workers", "1", "--no-figures")
