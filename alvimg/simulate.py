@@ -204,15 +204,24 @@ class _Draw(NamedTuple):
     """The random disturbance of one projection (see :func:`_draw_projection`)."""
 
     noise: np.ndarray | None  # (3, N) standard normals, scaled by noise_sd_m
-    removed: np.ndarray | None  # (n_removed,) indices of the real features left out
+    removal_keys: np.ndarray | None  # (N,) uniform keys; the n_removed smallest are removed
     fakes: np.ndarray | None  # (3, n_fake) points in the room volume, metres
     rotation_rad: float  # panorama rotation
 
 
-def _draw_projection(rng: np.random.Generator, s: SimSettings) -> _Draw:
-    """Draw one projection's disturbances, in the one order both engines use."""
-    noise = rng.standard_normal((3, s.n_features)) if s.noise_sd_m > 0 else None
-    removed = rng.choice(s.n_features, s.n_removed, replace=False) if s.n_removed else None
+def _draw_projection(rng: np.random.Generator, s: SimSettings, noise_out=None,
+                     keys_out=None) -> _Draw:
+    """Draw one projection's disturbances, in the one order both engines use.
+
+    ``noise_out`` (3, N) and ``keys_out`` (N,), if given, receive the noise and the removal
+    keys (the same numbers, no allocation). Removing the features with the ``n_removed``
+    smallest of ``N`` uniform keys removes a uniformly random subset of that size; unlike
+    ``Generator.choice`` the keys of many runs can then be partitioned in one call.
+    """
+    noise = None
+    if s.noise_sd_m > 0:
+        noise = rng.standard_normal((3, s.n_features), out=noise_out)
+    keys = rng.random(s.n_features, out=keys_out) if s.n_removed else None
     fakes = None
     if s.n_fake:
         u = rng.random((3, s.n_fake))
@@ -221,7 +230,18 @@ def _draw_projection(rng: np.random.Generator, s: SimSettings) -> _Draw:
         u[2] *= s.wall_height_m
         fakes = u
     rotation = float(rng.uniform(-s.max_rotation_rad, s.max_rotation_rad)) if s.max_rotation_rad else 0.0
-    return _Draw(noise, removed, fakes, rotation)
+    return _Draw(noise, keys, fakes, rotation)
+
+
+def _present(keys: np.ndarray, n_removed: int) -> np.ndarray:
+    """Which features survive removal: all but the ``n_removed`` smallest keys along the last axis."""
+    kth = np.partition(keys, n_removed - 1, axis=-1)[..., n_removed - 1: n_removed]
+    return keys > kth
+
+
+def _kept(keys: np.ndarray, n_removed: int) -> np.ndarray:
+    """Indices ``(..., N - n_removed)`` of the surviving features (in no particular order)."""
+    return np.argpartition(keys, n_removed - 1, axis=-1)[..., n_removed:]
 
 
 def _random_vector(rng: np.random.Generator, s: SimSettings) -> np.ndarray:
@@ -251,8 +271,8 @@ def _project_plain(features: np.ndarray, cam_xy: np.ndarray, draw: _Draw, s: Sim
     """ALV ``(3,)`` (world frame, rotated) of one disturbed projection, or None if blind."""
     points = features if draw.noise is None else features + s.noise_sd_m * draw.noise.T
     present = np.ones(len(points), bool)
-    if draw.removed is not None:
-        present[draw.removed] = False
+    if draw.removal_keys is not None:
+        present = _present(draw.removal_keys, s.n_removed)
     if draw.fakes is not None:
         points = np.vstack([points, draw.fakes.T])
         present = np.concatenate([present, np.ones(draw.fakes.shape[1], bool)])
@@ -355,7 +375,8 @@ _SHARED = (
 
 
 def _shared_key(s: SimSettings) -> tuple:
-    return tuple(getattr(s, name) for name in _SHARED)
+    # Noisy runs batch apart: noise costs a pass over every row of the batch.
+    return (*(getattr(s, name) for name in _SHARED), s.noise_sd_m > 0)
 
 
 def _bearing_sums(px, py, pz, cam_xy, s: SimSettings, present=None):
@@ -378,19 +399,24 @@ def _bearing_sums(px, py, pz, cam_xy, s: SimSettings, present=None):
     dx = px - cam_xy[:, :1]
     dy = py - cam_xy[:, 1:]
     dz = pz - s.camera_height_m
-    rho = np.hypot(dx, dy)
+    inv = dx * dx
+    inv += dy * dy
+    if s.projection == "sphere":
+        tan_elev = dz / np.sqrt(inv)
+        inv += dz * dz
+    np.sqrt(inv, out=inv)
+    np.divide(1.0, inv, out=inv)  # 1 / distance to the cylinder (or sphere) surface
+    if s.projection == "cylinder":
+        tan_elev = dz * inv
     lo, hi = np.tan(np.deg2rad(s.vertical_fov_deg))
-    # Elevation inside [lo, hi] <=> tan(lo) * rho <= dz <= tan(hi) * rho (rho > 0): no arctan.
-    visible = dz <= hi * rho
-    visible &= dz >= lo * rho
+    visible = tan_elev <= hi
+    visible &= tan_elev >= lo
     if present is not None:
         visible &= present
-    if s.projection == "sphere":
-        rho = np.sqrt(rho * rho + dz * dz)
-    weight = np.divide(visible, rho)
+    inv *= visible
     return (
-        np.einsum("ij,ij->i", dx, weight), np.einsum("ij,ij->i", dy, weight),
-        visible.sum(axis=1),
+        np.einsum("ij,ij->i", dx, inv), np.einsum("ij,ij->i", dy, inv),
+        np.count_nonzero(visible, axis=1),
     )
 
 
@@ -424,21 +450,27 @@ class _Batch:
     def __len__(self) -> int:
         return len(self.rows)
 
-    def alvs(self, cam_xy: np.ndarray, draws: list[_Draw], rows=None, rotate: bool = True):
-        """Disturbed ALV floor parts ``(B, 2)`` and visible counts ``(B,)`` of rows ``rows``."""
-        rows = np.arange(len(self)) if rows is None else rows
-        settings = [self.settings[r] for r in rows]
-        fx, fy, fz = self.fx[rows], self.fy[rows], self.fz[rows]
-        if any(d.noise is not None for d in draws):
-            sd = np.array([s.noise_sd_m for s in settings])[:, None]
-            noise = np.stack([d.noise if d.noise is not None else np.zeros((3, fx.shape[1]))
-                              for d in draws], axis=1)
-            fx, fy, fz = fx + sd * noise[0], fy + sd * noise[1], fz + sd * noise[2]
+    def alvs(self, cam_xy, draws, rows=None, rotate: bool = True, noise=None, keys=None):
+        """Disturbed ALV floor parts ``(B, 2)`` and visible counts ``(B,)`` of rows ``rows``.
+
+        ``draws`` are the rows' disturbances (None: undisturbed); ``noise`` (B, 3, N) holds
+        their standard normal noise (zeros where none), ``keys`` (B, N) their removal keys.
+        """
+        if rows is None:
+            rows = np.arange(len(self))
+            fx, fy, fz = self.fx, self.fy, self.fz
+        else:  # copies: only when some rows stand still
+            fx, fy, fz = self.fx[rows], self.fy[rows], self.fz[rows]
+        if noise is not None:
+            sd = np.array([self.settings[r].noise_sd_m for r in rows])[:, None]
+            fx, fy, fz = fx + sd * noise[:, 0], fy + sd * noise[:, 1], fz + sd * noise[:, 2]
         present = None
-        if self.s0.n_removed:
-            present = np.ones(fx.shape, bool)
-            present[np.repeat(np.arange(len(rows)), self.s0.n_removed),
-                    np.concatenate([d.removed for d in draws])] = False
+        k = self.s0.n_removed
+        if k > self.s0.n_features // 2:  # few survive: gather them rather than mask
+            kept = _kept(keys, k)
+            fx, fy, fz = (np.take_along_axis(a, kept, axis=1) for a in (fx, fy, fz))
+        elif k:
+            present = _present(keys, k)
         sx, sy, count = _bearing_sums(fx, fy, fz, cam_xy, self.s0, present)
         if self.s0.n_fake:
             fakes = np.stack([d.fakes for d in draws], axis=1)  # (3, B, n_fake)
@@ -446,12 +478,35 @@ class _Batch:
             sx, sy, count = sx + fsx, sy + fsy, count + fcount
         total = np.maximum(count, 1)
         ax, ay = sx / total, sy / total
-        if not rotate:
+        if not rotate or draws is None:
             return np.stack([ax, ay], axis=1), count
         rot = np.array([d.rotation_rad for d in draws])
         c, sn = np.cos(rot), np.sin(rot)
         # The same yaw rotation as conventions.rotate_bearings_yaw.
         return np.stack([c * ax + sn * ay, -sn * ax + c * ay], axis=1), count
+
+    def draw(self, rows):
+        """One projection's disturbances for ``rows``: draws, noise (B, 3, N), keys (B, N).
+
+        The noise and removal keys are drawn straight into batch buffers; all three are None
+        when no run of the batch is disturbed (nothing to draw).
+        """
+        s0 = self.s0
+        if not (s0.n_removed or s0.n_fake or any(
+                self.settings[i].noise_sd_m > 0 or self.settings[i].max_rotation_rad > 0
+                for i in rows)):
+            return None, None, None
+        noise = keys = None
+        if any(self.settings[i].noise_sd_m > 0 for i in rows):
+            noise = np.zeros((len(rows), 3, s0.n_features))
+        if s0.n_removed:
+            keys = np.empty((len(rows), s0.n_features))
+        draws = [
+            _draw_projection(self.rngs[i], self.settings[i],
+                             None if noise is None else noise[j], None if keys is None else keys[j])
+            for j, i in enumerate(rows)
+        ]
+        return draws, noise, keys
 
     def admit(self, rows: Sequence[int], settings: Sequence[SimSettings], seeds) -> None:
         """Start new runs: draw their features, take the home snapshot, append them."""
@@ -467,8 +522,8 @@ class _Batch:
         new.pos = np.array([s.start_xy_m for s in new.settings])
         new.limit = np.array([s.max_distance_factor * s.ideal_distance_m for s in new.settings])
         if self.s0.home_view == "snapshot":
-            draws = [_draw_projection(g, s) for g, s in zip(rngs, new.settings, strict=True)]
-            new.home, count = new.alvs(new.goal, draws)
+            draws, noise, keys = new.draw(range(n))
+            new.home, count = new.alvs(new.goal, draws, noise=noise, keys=keys)
             new.home_ok = count > 0
         else:
             new.home, new.home_ok = np.zeros((n, 2)), np.zeros(n, bool)
@@ -507,7 +562,8 @@ def _simulate_group(settings, seeds, rows, out: RunResults, chunk_points: int) -
     radius = s0.arrival_radius_m
     while queue or len(batch):
         free = batch.max_rows - len(batch)
-        if queue and free > 0:
+        # Refill in chunks (each admission copies the batch) but never let it run dry.
+        if queue and (free >= max(1, batch.max_rows // 4) or len(batch) < batch.max_rows // 4):
             batch.admit(queue[:free], settings, seeds)
             del queue[:free]
         reason = np.full(len(batch), -1, np.int8)
@@ -516,12 +572,13 @@ def _simulate_group(settings, seeds, rows, out: RunResults, chunk_points: int) -
         reason[~arrived & (batch.iterations >= s0.max_iterations)] = ITERATIONS
         moving = np.flatnonzero(reason < 0)
         if len(moving):
-            draws = [_draw_projection(batch.rngs[i], batch.settings[i]) for i in moving]
+            draws, noise, keys = batch.draw(moving)
             # Index the feature arrays only when some rows stand still (copying is costly).
             rows = None if len(moving) == len(batch) else moving
-            alv, count = batch.alvs(batch.pos[moving], draws, rows)
+            alv, count = batch.alvs(batch.pos[moving], draws, rows, noise=noise, keys=keys)
             if s0.home_view == "same_features":
-                home, home_count = batch.alvs(batch.goal[moving], draws, rows, rotate=False)
+                home, home_count = batch.alvs(batch.goal[moving], draws, rows, rotate=False,
+                                              noise=noise, keys=keys)
                 batch.home[moving], batch.home_ok[moving] = home, home_count > 0
             seen = (count > 0) & batch.home_ok[moving]
             hv = alv - batch.home[moving]
@@ -563,7 +620,9 @@ def _simulate_group(settings, seeds, rows, out: RunResults, chunk_points: int) -
             batch.keep(~done)
 
 
-def simulate_runs(settings: Sequence[SimSettings], seeds: Sequence, chunk_points: int = 65536) -> RunResults:
+def simulate_runs(
+    settings: Sequence[SimSettings], seeds: Sequence, chunk_points: int = 65536
+) -> RunResults:
     """Simulate many runs in lockstep batches; the same results as :func:`simulate_run`.
 
     Parameters

@@ -25,11 +25,19 @@ from pathlib import Path
 import numpy as np
 
 from alvimg.errors import AlvimgError
-from alvimg.simulate import REASONS, RunResults, SimSettings, simulate_run, simulate_runs
+from alvimg.simulate import (
+    REASONS,
+    RunResults,
+    SimSettings,
+    _shared_key,
+    simulate_run,
+    simulate_runs,
+)
 from alvimg.utils import (
     atomic_path,
     atomic_write_json,
     atomic_write_text,
+    default_workers,
     logger,
     parallel_map,
     settings_hash,
@@ -163,29 +171,63 @@ _RESULT_FIELDS = ("success", "reason", "iterations", "driven_m", "ideal_m", "mea
                   "final_xy_m")
 
 
-def _simulate_cell(job) -> RunResults:
-    """Worker job: simulate one cell, or load it from its cache file."""
-    study, cell, cache_dir = job
-    path = None if cache_dir is None else Path(cache_dir) / f"{cell.key}.npz"
-    if path is not None and path.exists():
-        with np.load(path) as data:
-            return RunResults(**{name: data[name] for name in _RESULT_FIELDS})
-    runs = _cell_runs(study, cell)
+def _cache_path(cache_dir, cell: Cell) -> Path | None:
+    return None if cache_dir is None else Path(cache_dir) / f"{cell.key}.npz"
+
+
+def _load_cell(path: Path) -> RunResults:
+    with np.load(path) as data:
+        return RunResults(**{name: data[name] for name in _RESULT_FIELDS})
+
+
+def _simulate_job(job) -> list[RunResults]:
+    """Worker job: simulate several cells' runs as one lockstep batch, cache each cell.
+
+    Batching cells together keeps the batch full when one cell's runs finish early.
+    """
+    study, cells, cache_dir = job
+    runs = [r for cell in cells for r in _cell_runs(study, cell)]
     result = simulate_runs([r[0] for r in runs], [r[1] for r in runs], study.chunk_points)
-    if path is not None:
-        with atomic_path(path) as tmp, open(tmp, "wb") as f:
-            np.savez(f, **{name: getattr(result, name) for name in _RESULT_FIELDS})
-    return result
+    per_cell = len(study.worlds) * study.runs
+    out = []
+    for k, cell in enumerate(cells):
+        sl = slice(k * per_cell, (k + 1) * per_cell)
+        part = RunResults(**{name: getattr(result, name)[sl] for name in _RESULT_FIELDS})
+        path = _cache_path(cache_dir, cell)
+        if path is not None:
+            with atomic_path(path) as tmp, open(tmp, "wb") as f:
+                np.savez(f, **{name: getattr(part, name) for name in _RESULT_FIELDS})
+        out.append(part)
+    return out
 
 
 def simulate_cells(study: StudySettings, cells, cache_dir=None, workers=None) -> dict:
-    """Simulate cells (heaviest first, over ``workers`` processes); {cell.key: RunResults}."""
-    unique = sorted({c.key: c for c in cells}.values(), key=_cost, reverse=True)
-    results = parallel_map(
-        _simulate_cell, [(study, c, cache_dir) for c in unique], workers=workers,
-        desc="simulate cells",
-    )
-    return {c.key: r for c, r in zip(unique, results, strict=True)}
+    """Simulate cells over ``workers`` processes, loading cached ones; {cell.key: RunResults}.
+
+    Cells whose runs can share a batch (same feature counts and step rule) are simulated
+    together, split into ``workers`` jobs; jobs start heaviest first.
+    """
+    workers = default_workers() if workers is None else workers
+    unique = {c.key: c for c in cells}
+    results = {}
+    todo: dict[tuple, list[Cell]] = {}
+    for cell in unique.values():
+        path = _cache_path(cache_dir, cell)
+        if path is not None and path.exists():
+            results[cell.key] = _load_cell(path)
+        else:
+            todo.setdefault(_shared_key(cell.settings), []).append(cell)
+    jobs = []
+    for group in todo.values():
+        group.sort(key=_cost, reverse=True)
+        n_jobs = min(len(group), max(1, workers))
+        jobs += [group[k::n_jobs] for k in range(n_jobs)]
+    jobs.sort(key=lambda job: sum(_cost(c) for c in job), reverse=True)
+    done = parallel_map(_simulate_job, [(study, job, cache_dir) for job in jobs],
+                        workers=workers, desc="simulate")
+    for job, parts in zip(jobs, done, strict=True):
+        results.update({c.key: part for c, part in zip(job, parts, strict=True)})
+    return {key: results[key] for key in unique}
 
 
 # ------------------------------------------------------------------------------------------

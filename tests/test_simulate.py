@@ -19,6 +19,8 @@ from alvimg.simulate import (
     _bearing_sums,
     _Draw,
     _draw_projection,
+    _kept,
+    _present,
     _project_plain,
     simulate_run,
     simulate_runs,
@@ -180,7 +182,11 @@ def test_disturbance_draws():
                 max_rotation_rad=0.5)
     d = _draw_projection(np.random.default_rng(0), s)
     assert d.noise.shape == (3, 1000)
-    assert len(np.unique(d.removed)) == 300 and d.removed.max() < 1000
+    present = _present(d.removal_keys, 300)
+    assert present.sum() == 700  # exactly n_removed removed
+    # Gathering the survivors and masking the removed agree on the subset.
+    assert sorted(_kept(d.removal_keys, 300)) == np.flatnonzero(present).tolist()
+    assert len(_kept(d.removal_keys[None].repeat(2, 0), 1000)[0]) == 0
     assert d.fakes.shape == (3, 500)
     assert np.all(np.abs(d.fakes[0]) <= 5.0) and np.all(np.abs(d.fakes[1]) <= 2.5)
     assert np.all((d.fakes[2] >= 0) & (d.fakes[2] <= 2.0))
