@@ -740,6 +740,12 @@ def _sift_options(pycolmap, settings: PoseSettings):
 
 
 def _write_pairs(path: Path, pairs_of_names: list[tuple[str, str]]) -> Path:
+    spaced = sorted({n for pair in pairs_of_names for n in pair if any(c.isspace() for c in n)})
+    if spaced:
+        raise AlvimgError(
+            f"image path {spaced[0]!r} has white space, which COLMAP's pair lists cannot hold; "
+            f"rename the images or use --matching exhaustive"
+        )
     atomic_write_text(path, "".join(f"{a} {b}\n" for a, b in pairs_of_names))
     return path
 

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import resource
 import shutil
 import tempfile
 import time
@@ -57,26 +58,34 @@ def truth_headings(ds: Dataset) -> np.ndarray:
     return np.radians(ds.heading_deg)
 
 
+def cpu_seconds() -> float:
+    """CPU time of this process and all its threads (COLMAP runs in-process): unlike wall time
+    it hardly changes when other jobs share the cores."""
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
 def run_one(ds: Dataset, settings: PoseSettings, work: Path) -> dict:
     out = work / f"out-{len(ds)}-{settings.route}-{settings.matching}-{settings.mapper}"
     shutil.rmtree(out, ignore_errors=True)  # cold: features, matches and models from scratch
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), cpu_seconds()
     try:
         result = run_poses(ds, out, settings)
     except ValueError as exc:
         return {"wall_s": time.perf_counter() - t0, "error": str(exc)[:200]}
-    wall = time.perf_counter() - t0
+    wall, cpu = time.perf_counter() - t0, cpu_seconds() - c0
     acc = compare_to_truth(result.xyz[:, :2], result.heading_rad, ds.positions_xy,
                            truth_headings(ds))
-    return {"wall_s": wall, "registered": int(result.registered.sum()), "n": len(ds),
+    return {"wall_s": wall, "cpu_s": cpu, "registered": int(result.registered.sum()), "n": len(ds),
             "matching": result.report["matching"], "pairs": result.report["pairs"],
             **{k: v for k, v in result.report["timing_s"].items() if k != "total_s"}, **acc}
 
 
-def fmt(name: str, r: dict, base_s: float | None) -> str:
+def fmt(name: str, r: dict, base: dict | None) -> str:
     if "error" in r:
         return f"{name:<18} {r['wall_s']:7.1f} s  FAILED: {r['error']}"
-    ratio = f"{base_s / r['wall_s']:5.2f}x" if base_s else "   - "
+    ratio = (f"{base['wall_s'] / r['wall_s']:5.2f}x {r['cpu_s']:6.1f} s {base['cpu_s'] / r['cpu_s']:5.2f}x"
+             if base and "error" not in base else f"  -   {r['cpu_s']:6.1f} s   -  ")
     return (
         f"{name:<18} {r['wall_s']:7.1f} s {ratio}  {r['registered']:>3}/{r['n']:<3} "
         f"{r['matching']:<10} feat {r['features_s']:6.1f} match {r['matching_s']:6.1f} "
@@ -119,24 +128,25 @@ def main() -> None:
     names = args.configs.split(",")
     print(f"dataset {ds.root} ({len(ds)} captures), work in {work}")
     results = {name: run_one(ds, CONFIGS[name], work / "main") for name in names}
-    base = results.get("rig-exhaustive", {}).get("wall_s")
-    print("\nname                  wall  speed-up vs rig-exhaustive; stage times s; accuracy "
-          "after a 2-D similarity to the truth (median/max)")
+    base = results.get("rig-exhaustive")
+    print("\nname                  wall  speed-up    CPU  speed-up (vs rig-exhaustive); stage wall "
+          "times s; accuracy after a 2-D similarity to the truth (median/max)")
     for name, r in results.items():
         print(fmt(name, r, base))
 
     if args.grow:
         big = load_dataset(args.grow)
         print(f"\ngrowth on subsets of {big.root} ({len(big)} captures):")
-        first = None
+        firsts: dict[str, dict] = {}
         for sub in square_subsets(big, [int(s) for s in args.sizes.split(",")]):
             for name in args.grow_configs.split(","):
                 r = run_one(sub, CONFIGS[name], work / "grow")
-                first = first or r
+                first = firsts.setdefault(name, r)
                 line = fmt(f"{name}@{len(sub)}", r, None)
-                if "error" not in r and first is not r:
-                    line += (f"  time x{r['wall_s'] / first['wall_s']:.2f} for "
-                             f"x{len(sub) / first['n']:.2f} captures")
+                if "error" not in r and "error" not in first and first is not r:
+                    line += (f"  wall x{r['wall_s'] / first['wall_s']:.2f}, CPU "
+                             f"x{r['cpu_s'] / first['cpu_s']:.2f} for x{len(sub) / first['n']:.2f} "
+                             f"captures")
                 print(line, flush=True)
 
 
