@@ -657,7 +657,7 @@ def _prepare_panoramas(dataset: Dataset, ws: _Workspace, size: tuple[int, int], 
                 os.symlink(dataset.image_path(i).resolve(), link)
             names.append(name)
         return ws.panos, names, None
-    width_out = max(width, 2 * int(round(width / 4)))  # keep the horizontal resolution, even
+    width_out = width + width % 2  # keep the horizontal resolution; even, for 2:1
     names = []
     for i in progress(range(len(dataset)), total=len(dataset), desc="resampling panoramas"):
         rel = dataset.images[i]
@@ -692,10 +692,12 @@ def _extract(pycolmap, ws: _Workspace, settings: PoseSettings, image_dir: Path, 
         return
     import cv2
 
-    with pycolmap.Database.open(ws.database):  # import_images wants the file to exist
-        pass
-    pycolmap.import_images(ws.database, image_dir, camera_mode=camera_mode, image_names=names,
-                           options=reader)
+    with pycolmap.Database.open(ws.database) as db:  # import_images wants the file to exist
+        known = {im.name for im in db.read_all_images()}
+    missing = [name for name in names if name not in known]  # a resumed run imports the rest
+    if missing:
+        pycolmap.import_images(ws.database, image_dir, camera_mode=camera_mode,
+                               image_names=missing, options=reader)
     # OpenCV's contrast threshold is divided by 2 x its 3 octave layers; COLMAP's peak threshold
     # is not: 6 x 0.02/3 = 0.04, OpenCV's default, for COLMAP's default.
     sift = cv2.SIFT_create(nfeatures=settings.max_num_features,
