@@ -375,7 +375,10 @@ def test_opencv_sift_in_colmap_format(grid, tmp_path):
     np.testing.assert_allclose(np.hypot(rows[0, 2], rows[0, 4]), k.size / 2, rtol=1e-5)
     root = data.astype(float) / 512  # RootSIFT: unit L2 norm, as COLMAP normalises
     np.testing.assert_allclose(np.linalg.norm(root, axis=1), 1.0, atol=0.03)
-    result = run_poses(grid, tmp_path / "out", PoseSettings(extractor="opencv", num_threads=1))
+    settings = PoseSettings(extractor="opencv", matching="neighbours", neighbours=4,
+                            num_threads=1)
+    result = run_poses(grid, tmp_path / "out", settings)
+    assert result.report["matching"] == "neighbours" and result.report["pairs"] < 36
     check_accuracy(read_poses(result.poses_csv), grid)
 
 
@@ -390,7 +393,9 @@ def test_without_positions_first_capture_is_origin(grid, tmp_path):
         w = csv.DictWriter(f, fieldnames=[k for k in rows[0] if k not in ("x", "y")])
         w.writeheader()
         w.writerows([{k: v for k, v in r.items() if k not in ("x", "y")} for r in rows])
-    result = run_poses(ds_dir, tmp_path / "out", PoseSettings(spacing_m=0.5, num_threads=1))
+    settings = PoseSettings(spacing_m=0.5, matching="sequential", sequential_overlap=4,
+                            num_threads=1)
+    result = run_poses(ds_dir, tmp_path / "out", settings)
     assert result.report["alignment"]["frame"] == "first_capture_at_origin"
     np.testing.assert_allclose(result.xyz[0, :2], 0, atol=1e-9)
     # The home keeps its compass heading from captures.csv: the reference of the frame.
