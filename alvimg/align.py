@@ -411,11 +411,9 @@ def _read_row(path) -> dict[str, PairMatches]:
 
 def _match_row(job, match_settings, align_settings) -> None:
     """Worker: match image i against its missing partners; rewrite its row file."""
-    import cv2
+    from alvimg.features import Features, match_features, single_threaded_worker
 
-    from alvimg.features import Features, match_features
-
-    cv2.setNumThreads(1)
+    single_threaded_worker()
     file_i, row_file, partners = job
     fi = Features.load(file_i)
     row = _read_row(row_file)

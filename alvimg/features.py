@@ -217,6 +217,40 @@ def _empty(width: int, height: int) -> Features:
 # --------------------------------------------------------------------------------------------
 # A dataset, cached
 # --------------------------------------------------------------------------------------------
+_WORKER_THREADS_SET = {"done": False}
+
+
+def single_threaded_worker() -> None:
+    """In a pool worker process, make OpenCV and OpenBLAS use one thread each.
+
+    The pool already puts a process on every core; library threads on top of that contend
+    (measured on office_grid: matching took 2-3x longer with OpenBLAS's default threads). A
+    no-op in the main process, whose settings belong to the caller.
+    """
+    import multiprocessing
+
+    if _WORKER_THREADS_SET["done"] or multiprocessing.parent_process() is None:
+        return
+    _WORKER_THREADS_SET["done"] = True
+    import ctypes
+    import glob
+
+    import cv2
+
+    cv2.setNumThreads(1)
+    libs = glob.glob(os.path.join(os.path.dirname(np.__file__), os.pardir, "numpy.libs",
+                                  "*openblas*"))
+    for lib in libs:
+        try:
+            handle = ctypes.CDLL(lib)
+        except OSError:
+            continue
+        for symbol in ("scipy_openblas_set_num_threads64_", "openblas_set_num_threads64_",
+                       "openblas_set_num_threads"):
+            if hasattr(handle, symbol):
+                getattr(handle, symbol)(1)
+                return
+
 def features_dir(cache_dir: Path, settings: FeatureSettings) -> Path:
     """The cache folder of one feature setting: ``features-<hash>``."""
     return Path(cache_dir) / f"features-{settings_hash((FEATURES_VERSION, asdict(settings)))}"
@@ -243,12 +277,9 @@ def _extract_to_cache(
     job: tuple[str, str], projection: Projection, settings: FeatureSettings
 ) -> str | None:
     """Worker: extract one image into its cache file; returns an error message or None."""
-    import cv2
-
     from alvimg.loading import read_image
 
-    # One OpenCV thread per worker process: the pool already uses every core.
-    cv2.setNumThreads(1)
+    single_threaded_worker()
     image_path, cache_file = Path(job[0]), Path(job[1])
     try:
         grey, alpha = read_image(image_path, projection, keep_alpha=True)
