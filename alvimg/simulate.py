@@ -70,13 +70,20 @@ class SimSettings:
       within this radius of the goal. This is the one setting calibrated on a claim: among 0.02,
       0.03, 0.05, 0.07, 0.1, 0.15 and 0.2 m it is the value whose mean success rate over worlds
       1-4 with 50% of the features removed comes closest to the paper's 85% (sec. 5), measured
-      with a seed (99) other than the study's; it then also gives 36% with 95% removed (paper:
-      mean 37.5%). Homing vectors are noisy when features are removed, so the robot hovers around
-      the goal; the radius decides how often it passes close enough.
+      with 20 runs per world and a seed (99) other than the study's: 84%, against 79% at 0.05 m
+      and 89% at 0.1 m; with 95% removed it then gives 42% (paper: mean 37.5%). Homing vectors
+      are noisy when features are removed, so the robot hovers around the goal; the radius
+      decides how often it passes close enough.
     - ``random_vector_m=0.1``: sec. 4 "a random vector is used" without a length; 0.1 m is a
       small exploratory step, of the order of the homing vectors at the start of a run.
-    - The home ALV is one projection at the goal at the start of the run, disturbed like every
-      other projection (noise, removals, fakes and rotation are drawn "before each projection").
+    - ``home_view="snapshot"``: the home ALV is one projection at the goal at the start of the
+      run, disturbed like every other projection (noise, removals, fakes and rotation are drawn
+      "before each projection"), as a robot stores its home snapshot. The alternative reading
+      ``"same_features"`` evaluates eq. 2 with one feature set: every step the home ALV is
+      recomputed from the same disturbed features as the current one (rotation excepted).
+    - ``noise_accumulates=False``: sec. 4.1 adds noise "to the positions of the features before
+      each projection", fresh each time; ``True`` is the alternative reading in which the noisy
+      positions are kept, so the features drift as a random walk during the run.
     """
 
     # -- Table 2 parameters (bold defaults) and Table 1 world -------------------------------
@@ -105,6 +112,7 @@ class SimSettings:
     arrival_radius_m: float = 0.07  # a run arrives within this distance of the goal, metres
     random_vector_m: float = 0.1  # length of the random homing vector used when blind
     home_view: str = "snapshot"  # "snapshot" (one home projection) or "same_features" (eq. 2)
+    noise_accumulates: bool = False  # noise moves the features for good (a random walk)
 
     def __post_init__(self) -> None:
         if self.projection not in PROJECTIONS:
@@ -314,7 +322,19 @@ def simulate_run(settings: SimSettings, seed, record_path: bool = False):
     features = _features(rng, s)
     goal = np.array(s.goal_xy_m)
     snapshot = s.home_view == "snapshot"
-    home = _project_plain(features, goal, _draw_projection(rng, s), s) if snapshot else None
+
+    def drawn():
+        nonlocal features
+        draw = _draw_projection(rng, s)
+        if s.noise_accumulates and draw.noise is not None:
+            features = features + s.noise_sd_m * draw.noise.T
+            draw = draw._replace(noise=None)
+        return draw
+
+    home = None
+    if snapshot:
+        draw = drawn()  # first: it may move the features
+        home = _project_plain(features, goal, draw, s)
     pos = np.array(s.start_xy_m)
     path = [pos.copy()]
     prev_hv = None
@@ -329,7 +349,7 @@ def simulate_run(settings: SimSettings, seed, record_path: bool = False):
         if iterations >= s.max_iterations:
             reason = ITERATIONS
             break
-        draw = _draw_projection(rng, s)
+        draw = drawn()
         alv = _project_plain(features, pos, draw, s)
         if not snapshot:  # eq. 2 with one feature set: home seen through the same disturbance
             home = _project_plain(features, goal, draw._replace(rotation_rad=0.0), s)
@@ -370,7 +390,7 @@ def simulate_run(settings: SimSettings, seed, record_path: bool = False):
 _SHARED = (
     "n_features", "n_fake", "n_removed", "camera_height_m", "projection", "vertical_fov_deg",
     "gain", "max_step_m", "arrival_radius_m", "random_vector_m", "max_iterations",
-    "max_distance_factor", "max_blind_steps", "home_view",
+    "max_distance_factor", "max_blind_steps", "home_view", "noise_accumulates",
 )
 
 
@@ -508,6 +528,17 @@ class _Batch:
         ]
         return draws, noise, keys
 
+    def accumulate(self, rows, noise):
+        """Move the features of ``rows`` by their noise for good; returns the noise left."""
+        if noise is None or not self.s0.noise_accumulates:
+            return noise
+        rows = np.asarray(rows)
+        sd = np.array([self.settings[r].noise_sd_m for r in rows])[:, None]
+        self.fx[rows] += sd * noise[:, 0]
+        self.fy[rows] += sd * noise[:, 1]
+        self.fz[rows] += sd * noise[:, 2]
+        return None
+
     def admit(self, rows: Sequence[int], settings: Sequence[SimSettings], seeds) -> None:
         """Start new runs: draw their features, take the home snapshot, append them."""
         rngs = [np.random.default_rng(seeds[r]) for r in rows]
@@ -523,6 +554,7 @@ class _Batch:
         new.limit = np.array([s.max_distance_factor * s.ideal_distance_m for s in new.settings])
         if self.s0.home_view == "snapshot":
             draws, noise, keys = new.draw(range(n))
+            noise = new.accumulate(np.arange(n), noise)
             new.home, count = new.alvs(new.goal, draws, noise=noise, keys=keys)
             new.home_ok = count > 0
         else:
@@ -573,6 +605,7 @@ def _simulate_group(settings, seeds, rows, out: RunResults, chunk_points: int) -
         moving = np.flatnonzero(reason < 0)
         if len(moving):
             draws, noise, keys = batch.draw(moving)
+            noise = batch.accumulate(moving, noise)
             # Index the feature arrays only when some rows stand still (copying is costly).
             rows = None if len(moving) == len(batch) else moving
             alv, count = batch.alvs(batch.pos[moving], draws, rows, noise=noise, keys=keys)

@@ -345,7 +345,7 @@ def run_rows(study: StudySettings, cells: dict, results: dict) -> list[dict]:
 def _value_label(name: str, value) -> str:
     if name == "rotation":
         k = round(value / math.pi * 10)
-        return "0" if k == 0 else ("π" if k == 10 else f"{k}π/10")
+        return {0: "0", 1: "π/10", 10: "π"}.get(k, f"{k}π/10")
     return f"{value:g}"
 
 
@@ -365,16 +365,18 @@ def plot_parameter(summary: list[dict], name: str, path) -> Path:
                 for v in values]
         ax.plot(range(len(values)), np.array(rate) * 100, marker="o", label=f"world {w}")
     ax.set_xticks(range(len(values)))
-    ax.set_xticklabels([_value_label(name, v) + ("*" if v in p.italic else "") for v in values],
+    extra = set(values) - set(p.values)  # beyond Table 2 (sec. 4.2's 100,000 fakes)
+    ax.set_xticklabels([_value_label(name, v) + ("*" if v in p.italic else "")
+                        + (" (4.2)" if v in extra else "") for v in values],
                        rotation=45 if len(values) > 8 else 0)
     ax.set_ylim(-5, 105)
     ax.set_ylabel("successful runs (%)")
     xlabel = p.label + (" (* second experiment)" if p.italic else "")
     ax.set_xlabel(xlabel)
     n = rows[0]["n_runs"]
-    ax.set_title(f"ALV homing: {p.label}, {n} runs per world and value")
+    ax.set_title(f"ALV homing success, {n} runs per world and value", fontsize=10)
     ax.grid(alpha=0.3)
-    ax.legend(loc="lower left", fontsize=8)
+    ax.legend(loc="best", fontsize=8)
     fig.tight_layout()
     with atomic_path(path) as tmp:
         fig.savefig(tmp)
@@ -403,7 +405,7 @@ def plot_trajectory(settings: SimSettings, seed, path) -> Path:
     ax.set_ylabel("y, north (m)")
     outcome = "arrived" if res.success[0] else f"failed ({REASONS[res.reason[0]]})"
     ax.set_title(f"world {settings.world}, {settings.n_features} features: {outcome}")
-    ax.legend(loc="center", fontsize=8)
+    ax.legend(loc="lower right", fontsize=8)
     fig.tight_layout()
     with atomic_path(path) as tmp:
         fig.savefig(tmp)

@@ -93,6 +93,7 @@ def _mixed_runs():
         {}, {"noise_sd_m": 0.05}, {"n_removed": 990}, {"n_fake": 40}, {"max_rotation_rad": 0.6},
         {"n_removed": 1000}, {"n_features": 20}, {"wall_length_m": 15.0},
         {"home_view": "same_features", "n_removed": 950, "noise_sd_m": 0.01},
+        {"noise_sd_m": 0.05, "noise_accumulates": True, "max_rotation_rad": 0.1},
         {"vertical_fov_deg": (-5.0, 5.0), "n_features": 40, "max_step_m": 0.05},
     ]
     settings, seeds = [], []
@@ -213,3 +214,4 @@ def test_settings_round_trip_through_json():
     assert SimSettings.from_json(json.loads(json.dumps(s.to_json()))) == s
     with pytest.raises(AlvimgError, match="unknown"):
         SimSettings.from_json({"speed": 3})
+

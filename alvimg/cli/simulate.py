@@ -50,11 +50,15 @@ def _floats(text: str, n: int, option: str) -> tuple[float, ...]:
 @click.option("--max-step", type=float, default=None, help="Cap on one step, metres (0: none).")
 @click.option("--start", default=None, help="Start 'x,y' in metres (default -1,-1).")
 @click.option("--goal", default=None, help="Goal 'x,y' in metres (default 1,1).")
+@click.option("--home-view", type=click.Choice(["snapshot", "same_features"]), default=None,
+              help="Home ALV from one snapshot (default) or recomputed from the same features.")
+@click.option("--noise-accumulates", is_flag=True, help="Noise moves the features for good.")
 @click.option("--report", type=click.Path(dir_okay=False), default=None,
               help="Also write the reproduction report here (default with --paper: "
                    "docs/reproduction.md).")
 def simulate(paper, out_dir, parameters, value_sets, worlds, runs, extra_fake, seed, workers,
-             arrival_radius, fov, projection, gain, max_step, start, goal, report) -> None:
+             arrival_radius, fov, projection, gain, max_step, start, goal, home_view,
+             noise_accumulates, report) -> None:
     """Re-run the simulation study of Goldhoorn et al. (2007) with the ALV.
 
     Every Table 2 parameter at every value in worlds 1-4; per run success, iterations, excess
@@ -80,6 +84,10 @@ def simulate(paper, out_dir, parameters, value_sets, worlds, runs, extra_fake, s
         model["start_xy_m"] = _floats(start, 2, "--start")
     if goal is not None:
         model["goal_xy_m"] = _floats(goal, 2, "--goal")
+    if home_view is not None:
+        model["home_view"] = home_view
+    if noise_accumulates:
+        model["noise_accumulates"] = True
     base = replace(SimSettings(), **model)
     if paper:
         if (parameters or value_sets or worlds != "1,2,3,4" or runs != 20
