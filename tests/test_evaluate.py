@@ -4,6 +4,7 @@ import csv
 import json
 import shutil
 
+import cv2
 import numpy as np
 import pytest
 from click.testing import CliRunner
@@ -211,4 +212,24 @@ def test_colmap_poses_score_without_a_compass(office, tmp_path):
                      out_dir=tmp_path / "out", workers=1)
     assert r.metrics["poses"].endswith("poses.csv")
     assert r.metrics["dataset"]["n_used"] == 9
+    assert r.metrics["methods"]["alv_matched"]["aae_deg"] < 15
+
+
+def test_loose_gpano_photos_with_a_poses_file(office, tmp_path):
+    from test_loading import gpano_xmp, jpeg_with_xmp
+
+    ds = load_dataset(office)
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    lines = ["id,x,y,z,heading,registered,reproj_error,observations"]
+    for i, cid in enumerate(ds.ids):
+        img = cv2.imread(str(ds.image_path(i)))
+        xmp = gpano_xmp(float(ds.heading_deg[i]), full=(256, 128), crop=(256, 128))
+        jpeg_with_xmp(photos / f"{cid}.jpg", img, xmp)
+        lines.append(f"{cid},{ds.x[i]},{ds.y[i]},1.2,{ds.extra['heading_true'][i]},1,0,0")
+    (tmp_path / "poses.csv").write_text("\n".join(lines) + "\n")
+    r = run_evaluate(photos, EvaluateSettings(poses=str(tmp_path / "poses.csv"), figures=False),
+                     out_dir=tmp_path / "out", workers=1)
+    assert r.metrics["dataset"]["n_used"] == 9
+    # Compass alignment from the photos' PoseHeadingDegrees.
     assert r.metrics["methods"]["alv_matched"]["aae_deg"] < 15

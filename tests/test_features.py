@@ -171,3 +171,13 @@ def test_dataset_features_are_cached_and_resume(tmp_path):
     (tmp_path / "ds" / "images" / "2.png").write_bytes(b"")
     feats, problems = extract_dataset_features(ds, settings, tmp_path / "cache", workers=1)
     assert list(problems) == [2] and "0 bytes" in problems[2] and feats[2] is None
+
+
+def test_mask_image_setting(tmp_path):
+    img = real_panorama()
+    h, w = img.shape
+    mask = np.zeros((h // 2, w // 2), np.uint8)  # resized to the panorama on use
+    mask[:, : w // 4] = 255  # keep the left half only
+    cv2.imwrite(str(tmp_path / "mask.png"), mask)
+    f = extract_features(img, EQ, FeatureSettings(max_features=0, mask=str(tmp_path / "mask.png")))
+    assert len(f) > 20 and f.uv[:, 0].max() < w // 2
