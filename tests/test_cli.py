@@ -22,3 +22,16 @@ def test_console_script_runs_as_a_module():
         [sys.executable, "-m", "alvimg", "--version"], capture_output=True, text=True, check=True
     )
     assert __version__ in out.stdout
+
+
+def test_atomic_outputs_get_the_usual_file_mode(tmp_path):
+    import os
+
+    from alvimg.utils import atomic_write_text
+
+    path = atomic_write_text(tmp_path / "out.txt", "hello")
+    mask = os.umask(0)
+    os.umask(mask)
+    assert path.read_text() == "hello"
+    assert (path.stat().st_mode & 0o777) == (0o666 & ~mask)
+    assert list(tmp_path.iterdir()) == [path]
