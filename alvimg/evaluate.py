@@ -385,9 +385,11 @@ def run_evaluate(
         raise DatasetError(
             f"{dataset.root}: only {len(dataset)} capture; homing needs at least two"
         )
+    timings["load"] = time.perf_counter() - t0
+    t = time.perf_counter()
     poses = load_poses(dataset, settings.poses, cache_dir)
     warnings: list[str] = []
-    timings["load"] = time.perf_counter() - t0
+    timings["poses"] = time.perf_counter() - t
 
     # -- features ---------------------------------------------------------------------------
     t = time.perf_counter()
