@@ -2,8 +2,8 @@
 
 Figures (PNG, beside the report): the homing vector field for one home (arrows at the
 captures, coloured by angular error, home marked), the AAE of every home as a map over the
-floor plan, the error histogram of every method, and the primary ALV method next to HiSS for
-the same home. Figures are redrawn only when the numbers behind them change, so a warm rerun
+floor plan, the error histogram of every method, the primary ALV method next to HiSS for
+the same home, and the plain ALV next to the matched-landmark ALV. Figures are redrawn only when the numbers behind them change, so a warm rerun
 stays fast.
 """
 
@@ -17,6 +17,7 @@ from alvimg.utils import atomic_path, atomic_write_text, settings_hash
 
 ERROR_CMAP = "RdYlGn_r"  # green = small error, red = large
 ERROR_MAX_DEG = 90.0  # colour scale of angular errors; larger errors saturate
+REPORT_VERSION = 2  # bump when the figures or report.md change, so warm reruns redraw them
 
 
 def choose_field_home(dataset, poses, home_list, requested: str | None) -> int:
@@ -32,6 +33,13 @@ def choose_field_home(dataset, poses, home_list, requested: str | None) -> int:
     xy = poses.xy[home_list]
     centre = np.nanmean(poses.xy[np.isfinite(poses.xy[:, 0])], axis=0)
     return int(home_list[np.argmin(np.linalg.norm(xy - centre, axis=1))])
+
+
+def _figures_in(markdown: str) -> list[str]:
+    """The PNG files a report embeds."""
+    import re
+
+    return re.findall(r"!\[[^\]]*\]\(([^)]+\.png)\)", markdown)
 
 
 def _plt():
@@ -81,12 +89,12 @@ def write_report(out_dir, dataset, poses, home_list, home, current, results, met
     report_path = out_dir / "report.md"
     field_home = choose_field_home(dataset, poses, home_list, settings.field_home)
     stamp_path = out_dir / ".report_stamp"
-    stamp = settings_hash({"metrics": metrics, "field_home": field_home})
-    figs = ["vector_field.png", "aae_map.png", "error_histogram.png", "alv_vs_hiss.png"]
+    stamp = settings_hash({"metrics": metrics, "field_home": field_home,
+                           "version": REPORT_VERSION})
     if (
         report_path.is_file() and stamp_path.is_file()
         and stamp_path.read_text().strip() == stamp
-        and all((out_dir / f).is_file() or f == "alv_vs_hiss.png" for f in figs)
+        and all((out_dir / name).is_file() for name in _figures_in(report_path.read_text()))
     ):
         return report_path
     plt = _plt()
@@ -149,11 +157,14 @@ def write_report(out_dir, dataset, poses, home_list, home, current, results, met
     drawn["error_histogram"] = _save(fig, out_dir / "error_histogram.png")
     plt.close(fig)
 
-    # 4. ALV vs HiSS, same home
+    # 4. ALV vs HiSS, and 5. plain vs matched ALV, same home
     alv_name = primary if primary.startswith("alv") else ("alv" if "alv" in results else None)
-    if "hiss" in results and alv_name is not None:
+    panels = {"alv_vs_hiss": (alv_name, "hiss"), "alv_plain_vs_matched": ("alv", "alv_matched")}
+    for key, names in panels.items():
+        if not all(n in results for n in names):
+            continue
         fig, axes = plt.subplots(1, 2, figsize=(11.5, 4.8), sharey=True)
-        for ax, name in zip(axes, (alv_name, "hiss"), strict=True):
+        for ax, name in zip(axes, names, strict=True):
             r = results[name]
             q = _vector_field(
                 ax, xy[poses.ok], xy[field_home], xy[current[sel]], r["est"][sel],
@@ -163,7 +174,7 @@ def write_report(out_dir, dataset, poses, home_list, home, current, results, met
                 f"{r['metrics']['aae_deg']:.1f}°, RR {r['metrics'].get('rr', float('nan')):.2f}",
             )
         fig.colorbar(q, ax=axes, label="angular error (deg)", shrink=0.85)
-        drawn["alv_vs_hiss"] = _save(fig, out_dir / "alv_vs_hiss.png")
+        drawn[key] = _save(fig, out_dir / f"{key}.png")
         plt.close(fig)
 
     atomic_write_text(report_path, _markdown(dataset, metrics, settings, field_home, drawn))
@@ -230,6 +241,8 @@ def _markdown(dataset, metrics, settings, field_home, drawn) -> str:
         "aae_map": "AAE per home position over the floor plan.",
         "error_histogram": "Distribution of angular errors over all pairs, per method.",
         "alv_vs_hiss": "ALV and Homing in Scale Space (Churchill and Vardy) on the same home.",
+        "alv_plain_vs_matched": "The paper's plain ALV over every keypoint next to the ALV over "
+        "the landmarks matched between the two views, same home.",
     }
     for key, name in drawn.items():
         lines += ["", f"## {key.replace('_', ' ')}", "", f"![{key}]({name})", "", captions[key]]

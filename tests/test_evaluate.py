@@ -157,7 +157,8 @@ def test_every_align_mode_end_to_end(office, tmp_path):
         for r in m[:10]:
             e = abs((float(r["est_bearing_deg"]) - float(r["true_bearing_deg"]) + 180) % 360 - 180)
             assert e == pytest.approx(float(r["error_deg"]), abs=2e-3)
-    for name in ("vector_field", "aae_map", "error_histogram", "alv_vs_hiss"):
+    for name in ("vector_field", "aae_map", "error_histogram", "alv_vs_hiss",
+                 "alv_plain_vs_matched"):
         assert (tmp_path / "compass" / f"{name}.png").stat().st_size > 10_000
         assert f"({name}.png)" in (tmp_path / "compass" / "report.md").read_text()
     for mode in ("compass", "features", "truth"):
