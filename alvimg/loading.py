@@ -283,7 +283,8 @@ def open_source(source: str | Path | list) -> Dataset:
         return dataset_from_photos(photos, root=source)
     if source.is_file() and source.suffix.lower() in IMAGE_SUFFIXES:
         return dataset_from_photos([source], root=source.parent)
-    return load_dataset(source)
+    # Missing images are reported per capture when read (a warning and a skip), not here.
+    return load_dataset(source, check_images=False)
 
 
 def safe_name(relpath: str) -> str:

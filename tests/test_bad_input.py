@@ -78,6 +78,7 @@ def _blank(root):
 
 # Problems with one image: warning naming the image, skip, the other three are still scored.
 SKIPPED = {
+    "missing image": (lambda r: first_image(r).rename(r / "moved.jpg"), "image does not exist"),
     "zero-byte image": (_zero, "0 bytes"),
     "truncated image": (_truncated, "truncated JPEG"),
     "corrupt image": (_corrupt, "not a readable image"),
@@ -94,7 +95,7 @@ def test_bad_image_is_warned_and_skipped(base, tmp_path, case):
     code, text = evaluate(root, tmp_path)
     assert code == 0, text
     warning = next(line for line in text.splitlines() if message in line)
-    assert first_image(root).name in warning and warning.startswith("WARNING")
+    assert "x00_y00.jpg" in warning and warning.startswith("WARNING")
     metrics = json.loads((tmp_path / "out" / "metrics.json").read_text())
     assert metrics["dataset"]["n_used"] == 3
 
@@ -113,7 +114,6 @@ def _only_one(root):
 
 # Problems that leave nothing to do: exit 2 with one "error:" line naming the file.
 FATAL = {
-    "missing image file": (lambda r: first_image(r).unlink(), "captures.csv", "does not exist"),
     "no image column": (
         lambda r: edit_csv(r, lambda ls: [ls[0].replace("image", "picture")] + ls[1:]),
         "captures.csv", "no 'image' column"),
