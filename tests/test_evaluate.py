@@ -234,3 +234,15 @@ def test_loose_gpano_photos_with_a_poses_file(office, tmp_path):
     assert r.metrics["dataset"]["n_used"] == 9
     # Compass alignment from the photos' PoseHeadingDegrees.
     assert r.metrics["methods"]["alv_matched"]["aae_deg"] < 15
+
+
+def test_cylindrical_strip_end_to_end(tmp_path):
+    from alvimg.conventions import Projection
+
+    root = render.make_test_dataset(tmp_path / "cyl", "office", nx=3, ny=3, width=256,
+                                    projection=Projection("cylindrical", (-40, 40)))
+    for align in ("compass", "features"):
+        r = run_evaluate(root, EvaluateSettings(align=align, figures=False),
+                         out_dir=tmp_path / align, cache_dir=tmp_path / "cache", workers=1)
+        assert r.metrics["dataset"]["projection"]["projection"] == "cylindrical"
+        assert r.metrics["methods"]["alv_matched"]["aae_deg"] < 15, align
