@@ -45,8 +45,67 @@ from alvimg.utils import (
 
 WORLDS = (1, 2, 3, 4)
 
-# Written by hand after reading the results of `alvimg simulate --paper`; the report quotes it.
-PAPER_DISCUSSION = ""
+# Written by hand after reading the results of `alvimg simulate --paper` (seed 2007) and of the
+# alternative readings it names; the report quotes it verbatim.
+PAPER_DISCUSSION = """
+**What reproduces.** The shape of the occlusion experiment (success stays at 100% up to 50
+removed features, then falls to about 40% with 95% removed, 15-30% with 99% and 0-15% with
+99.5%), the failure of homing under random panorama rotation (most runs already fail at pi/10,
+almost none succeed from 3 pi/10 on), the harmlessness of fake features (even 100,000 of
+them, uniform in the room, leave every run successful: their mean bearing field points at the
+room's centre and only strengthens the pull home, so runs need fewer iterations), 100% success
+with 1000 features and more, and 100% in 5 m and 10 m rooms.
+
+**Where our robot is more robust than the paper's.** Noise, few features and long rooms barely
+hurt our robot, while the paper reports failures. The reason is the same in all three: with the
+step equal to the homing vector, the robot closes a fixed fraction of its distance to the goal
+each step (geometric convergence), and with a 7 cm arrival radius nothing but a large random
+error in the homing vector can stop it.
+
+- *Noise.* Fresh zero-mean noise of sd s on features about 2.5 m away moves each bearing by about
+  s / 2.5 rad, and the ALV, a mean over some 1000 bearings, by about s / (2.5 sqrt(1000)): 0.006
+  at s = 0.5 m, a tenth of the arrival radius. So nearly all our runs succeed even at s = 1 m
+  (80-95%), where the paper's all fail. Two alternative readings move towards the paper without reaching it: noise
+  that *accumulates* (the noisy positions are kept, the walls diffuse;
+  `alvimg simulate --parameters noise --noise-accumulates`) gives 80/75/0/35% at s = 0.5 and
+  45/45/10/0% at s = 1 (worlds 1-4), and a 1 mm arrival radius (`--arrival-radius 0.001`) gives
+  35/15/30/15% and 5/15/0/5%. Neither gives the paper's 40% failures in world 4 at s = 0.001.
+- *Few features.* Twenty static features define a noise-free homing field that is exactly zero at
+  home, and the robot follows it there in every world (also with the 1 mm radius). The paper's
+  80% (world 1) to 50% (world 4) must come from something the paper does not describe, perhaps
+  its visibility rule ("closeness") switching features in and out near the goal.
+- *Long rooms.* The homing vector does shrink with the wall length (world 1: 0.18 m mean length
+  at 5 m, 0.018 m at 50 m) and the iterations grow tenfold (median 15 to 168 in world 1), but
+  geometric convergence stays far inside 2000 iterations, even with a 1 mm radius (377). The
+  paper's 1e-6 m homing vectors in the 50 x 5 m room are 10,000 times shorter than ours; on the
+  unit cylinder the homing vector at distance d from home is about d / (2 R) for walls at
+  distance R, so 1e-6 m means a robot within about 1e-5 m of home for most of its run, which no
+  reading of the text we tried produces. The 5 x 5 m value, 0.025 m (sd 0.007), lies between our
+  worlds 4 (0.034 m) and 2 (0.081 m); the mean depends on the arrival rule, since a tighter rule
+  adds many short final steps (1 mm radius: 0.014 to 0.089 m).
+
+**The arrival radius is a trade-off.** Removing features at random before each projection makes
+the homing vector noisy (the ALV of 50 random features of 1000 errs by about 0.1), so the robot
+hovers around the goal and the arrival radius decides how often it passes close enough. A small
+radius reproduces the paper's noise failures but makes every removal fail (1 mm: 12% success on
+average with 500 removed, 0% with 95% removed); a large one keeps the 500-removed runs at 100%
+(paper: no significant effect in worlds 1-3) but lifts the 95%-removed runs far above the paper's
+38%. We calibrated the radius once, on the conclusion's "removing 50% of the features gives a mean
+success of 85%", with another seed; the same radius then gives a mean of 40% with 95% removed
+(paper: 38%, though spread differently over the worlds), but 75-90% rather than 100% in worlds
+1-3 with 500 removed.
+
+**World order.** In our model the homing vector is weakest in world 4 (one wall: all bearings in
+one half-plane), so world 4 needs six times the iterations of world 1 (median 92 against 15),
+as the paper's ordering suggests; but since the iteration limit is rarely reached, this shows in
+iterations, not in success. Under random removal world 4 even does best: its bearings cluster,
+so a random subset's ALV errs less. Mean success over all cells is within 2 points across worlds.
+
+**Home snapshot versus eq. 2.** Evaluating eq. 2 literally with one disturbed feature set for
+both places (`--home-view same_features`) makes removals and fakes cancel exactly at home: every
+run with up to 995 removed features then succeeds, far from the paper's numbers, so the default
+takes one home snapshot at the start of the run, like a robot.
+"""
 
 
 @dataclass(frozen=True)
@@ -420,7 +479,9 @@ class StudyOutput:
     folder: Path
     summary: list[dict]
     figures: list[Path]
-    n_runs: int
+    n_runs: int  # runs in the distinct cells
+    n_cells: int  # distinct cells
+    n_cached: int  # of which loaded from the cache
 
 
 def run_study(study: StudySettings, out_dir, workers: int | None = None) -> StudyOutput:
@@ -433,6 +494,8 @@ def run_study(study: StudySettings, out_dir, workers: int | None = None) -> Stud
     cells = study_cells(study)
     logger.info("simulate: %d parameter values, %d distinct cells, %d runs each",
                 len(cells), len({c.key for c in cells.values()}), study.runs * len(study.worlds))
+    distinct = {c.key: c for c in cells.values()}.values()
+    cached = sum(_cache_path(out_dir / "cells", c).exists() for c in distinct)
     results = simulate_cells(study, cells.values(), out_dir / "cells", workers)
     summary = summarize(study, cells, results)
     atomic_write_text(out_dir / "runs.csv", _csv_text(run_rows(study, cells, results)))
@@ -446,7 +509,8 @@ def run_study(study: StudySettings, out_dir, workers: int | None = None) -> Stud
     figures.append(plot_trajectory(replace(cell.settings, world=w), run_seed(study, cell, w, 0),
                                    out_dir / "simulate_trajectory.png"))
     n_runs = sum(len(r) for r in results.values())
-    return StudyOutput(folder=out_dir, summary=summary, figures=figures, n_runs=n_runs)
+    return StudyOutput(folder=out_dir, summary=summary, figures=figures, n_runs=n_runs,
+                       n_cells=len(distinct), n_cached=cached)
 
 
 # ------------------------------------------------------------------------------------------
@@ -520,7 +584,8 @@ def evaluate_claims(summary: list[dict]) -> list[dict]:
         add("4.2", "removing up to 500 of 1000 features: no significant effect in worlds 1-3",
             "no significant drop",
             f"{len(sig)} of {3 * len(upto)} cells drop significantly"
-            + (f" (at {sorted({v for v, _ in sig})})" if sig else "")
+            + (" (at " + ", ".join(f"{v:g}" for v in sorted({v for v, _ in sig})) + ")"
+               if sig else "")
             + f"; 500 removed: {_pct(look.rates('removed', 500, [1, 2, 3]))}",
             _verdict(not sig, partly=len(sig) <= 3))
         r = look.rates("removed", 500, [4])
@@ -551,7 +616,8 @@ def evaluate_claims(summary: list[dict]) -> list[dict]:
             full = [n for n in ns if all(look.get("features", m, w) == 1.0 for m in ns if m >= n)]
             first.append(min(full) if full else None)
         add("4.3", "100% success from 100 features (world 1), 500 (worlds 2, 3), 1000 (world 4)",
-            "100/500/500/1000", "/".join("never" if f is None else f"{f:g}" for f in first),
+            "100/500/500/1000",
+            "from " + "/".join("never" if f is None else f"{f:g}" for f in first),
             _verdict(first == [100, 500, 500, 1000],
                      partly=all(f is not None and f <= p for f, p in
                                 zip(first, [100, 500, 500, 1000], strict=True))))

@@ -114,7 +114,9 @@ def simulate(paper, out_dir, parameters, value_sets, worlds, runs, extra_fake, s
     t0 = time.perf_counter()
     result = run_study(study, out_dir, workers=workers)
     seconds = time.perf_counter() - t0
-    click.echo(f"simulated {result.n_runs} runs in {seconds:.1f} s -> {result.folder}")
+    cache_note = f" ({result.n_cached} of {result.n_cells} cells from the cache)" if (
+        result.n_cached) else ""
+    click.echo(f"simulated {result.n_runs} runs in {seconds:.1f} s{cache_note} -> {result.folder}")
     if report:
         report_path = Path(report)
         figures = {}
@@ -125,5 +127,5 @@ def simulate(paper, out_dir, parameters, value_sets, worlds, runs, extra_fake, s
             figures[fig.stem.removeprefix("simulate_")] = f"figures/{fig.name}"
         write_report(study, result.summary, report_path, figures,
                      discussion=PAPER_DISCUSSION if paper else "",
-                     timing=f"The study took {seconds:.0f} s with {workers} worker(s).")
+                     timing=f"The study took {seconds:.0f} s with {workers} worker(s){cache_note}.")
         click.echo(f"report -> {report_path} (figures in {fig_dir})")
