@@ -1146,8 +1146,10 @@ def _settings_record(dataset: Dataset, settings: PoseSettings) -> dict:
 
 
 def _result_key(dataset: Dataset, settings: PoseSettings) -> str:
-    return settings_hash({"s": asdict(settings), "d": _dataset_digest(dataset),
-                          "v": FORMAT_VERSION})
+    # The thread count changes how fast, not what is computed: a result made on 1 thread serves
+    # a caller asking for all cores.
+    meaning = {k: v for k, v in asdict(settings).items() if k != "num_threads"}
+    return settings_hash({"s": meaning, "d": _dataset_digest(dataset), "v": FORMAT_VERSION})
 
 
 def _report(dataset, settings, matching, pairs, result, alignment, sizes, best, others, weak,
