@@ -476,6 +476,17 @@ def test_bad_input_exits_with_a_message(grid, tmp_path):
     assert "Traceback" not in res.output
     work = next((tmp_path / "o_flatgrey" / "work").iterdir())
     assert (work / "database.db").exists()  # what was computed is kept for a rerun
+    # Textured but unrelated views (independent noise): features, no model.
+    noise = tmp_path / "noise_src"
+    (noise / "images").mkdir(parents=True)
+    rng = np.random.default_rng(0)
+    for r in rows[:4]:
+        img = cv2.GaussianBlur(rng.uniform(0, 255, first.shape).astype(np.uint8), (0, 0), 1.5)
+        cv2.imwrite(str(noise / r["image"]), img)
+    res = run(rows[:4], "noise", images_from=noise)
+    assert res.exit_code == 2 and "no model" in res.output, res.output
+    work = next((tmp_path / "o_noise" / "work").iterdir())
+    assert (work / "features.done.json").exists() and (work / "matches.done.json").exists()
 
 
 def test_several_models_use_the_largest(grid, tmp_path):
