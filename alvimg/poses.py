@@ -1333,7 +1333,8 @@ def plot_poses(result: PosesResult, dataset: Dataset, path: Path) -> Path:
                    color="tab:orange", label="not registered", zorder=5)
     rep = result.report
     ax.set_title(f"{dataset.name}: {int(reg.sum())}/{len(reg)} registered "
-                 f"({rep.get('route', '')}, {rep.get('matching', '')}); {title}", fontsize=9)
+                 f"({rep.get('route', '')}, {rep.get('matching', '')}, {rep.get('mapper', '')}); {title}",
+                 fontsize=9)
     unit = "m" if rep.get("alignment", {}).get("scale_known", True) else "spacing units"
     ax.set_xlabel(f"x east ({unit})")
     ax.set_ylabel(f"y north ({unit})")
