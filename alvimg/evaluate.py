@@ -156,7 +156,7 @@ def load_poses(dataset: Dataset, poses: str, cache_dir: Path) -> Poses:
         ref = true_h if true_h is not None else dataset.heading_deg
         return Poses(
             dataset.positions_xy.copy(), np.deg2rad(ref), dataset.has_positions.copy(),
-            "captures.csv" + (" (heading_true)" if true_h is not None else ""),
+            "captures.csv x, y" + (", heading_true" if true_h is not None else ", heading"),
         )
     if poses == "colmap":
         try:

@@ -190,7 +190,9 @@ def _markdown(dataset, metrics, settings, field_home, drawn) -> str:
         f"- dataset: `{dataset.root}` ({metrics['dataset']['n_used']} of "
         f"{metrics['dataset']['n_captures']} captures used), projection "
         f"{dataset.projection.kind} {list(dataset.projection.vertical_fov_deg)}",
-        f"- alignment: `{settings.align}`; poses (truth for scoring): {metrics['poses']}",
+        f"- alignment: `{settings.align}`; truth for scoring: {metrics['poses']} (positions "
+        f"give the true directions; the heading is the homes' frame for visual and feature "
+        f"alignment)",
         f"- homes: {len(metrics['homes'])} (every current position scored against each)",
         f"- headline method: `{settings.method}`",
         "",
