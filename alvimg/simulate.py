@@ -399,13 +399,18 @@ def _shared_key(s: SimSettings) -> tuple:
     return (*(getattr(s, name) for name in _SHARED), s.noise_sd_m > 0)
 
 
+# Points per kernel call: the temporaries of a block stay in the CPU cache (measured on the
+# dev machine: float64 runs at ~125 M points/s in 16k-point blocks, ~65 M/s in 64k ones).
+_BLOCK_POINTS = 16384
+
+
 def _bearing_sums(px, py, pz, cam_xy, s: SimSettings, present=None):
     """Sums of the floor-plane parts of the projected rays and the visible count, per run.
 
     Parameters
     ----------
-    px, py, pz : ndarray of shape (B, M)
-        Point coordinates in the world frame, metres.
+    px, py, pz : ndarray of shape (B, M), float64 or float32
+        Point coordinates in the world frame, metres; the arithmetic runs in their dtype.
     cam_xy : ndarray of shape (B, 2)
         Camera floor positions, metres (the camera is ``camera_height_m`` above the floor).
     present : ndarray of bool, shape (B, M), optional
@@ -416,6 +421,20 @@ def _bearing_sums(px, py, pz, cam_xy, s: SimSettings, present=None):
     sum_x, sum_y : ndarray of shape (B,)
     count : ndarray of shape (B,)
     """
+    rows = max(1, _BLOCK_POINTS * (8 // px.dtype.itemsize) // max(px.shape[1], 1))
+    if len(px) <= rows:
+        return _bearing_sums_block(px, py, pz, cam_xy, s, present)
+    parts = [
+        _bearing_sums_block(px[i:i + rows], py[i:i + rows], pz[i:i + rows], cam_xy[i:i + rows],
+                            s, None if present is None else present[i:i + rows])
+        for i in range(0, len(px), rows)
+    ]
+    return tuple(np.concatenate(p) for p in zip(*parts, strict=True))
+
+
+def _bearing_sums_block(px, py, pz, cam_xy, s: SimSettings, present=None):
+    """:func:`_bearing_sums` of one cache-sized block of rows."""
+    cam_xy = cam_xy.astype(px.dtype, copy=False)  # float32 batches stay float32
     dx = px - cam_xy[:, :1]
     dy = py - cam_xy[:, 1:]
     dz = pz - s.camera_height_m
@@ -435,55 +454,48 @@ def _bearing_sums(px, py, pz, cam_xy, s: SimSettings, present=None):
         visible &= present
     inv *= visible
     return (
-        np.einsum("ij,ij->i", dx, inv), np.einsum("ij,ij->i", dy, inv),
-        np.count_nonzero(visible, axis=1),
+        np.einsum("ij,ij->i", dx, inv).astype(np.float64, copy=False),
+        np.einsum("ij,ij->i", dy, inv).astype(np.float64, copy=False),
+        visible.sum(axis=1),
     )
 
 
 class _Batch:
-    """The state of the active runs of one batch; rows are runs."""
-
-    def __init__(self, s0: SimSettings, max_rows: int):
-        self.s0 = s0
-        self.max_rows = max_rows
-        n = 0
-        self.rows = np.zeros(n, np.int64)  # index of each active run in the caller's list
-        self.fx = self.fy = self.fz = np.zeros((n, s0.n_features))
-        self.pos = np.zeros((n, 2))
-        self.goal = np.zeros((n, 2))
-        self.home = np.zeros((n, 2))
-        self.home_ok = np.zeros(n, bool)
-        self.prev = np.zeros((n, 2))
-        self.has_prev = np.zeros(n, bool)
-        self.blind = np.zeros(n, np.int64)
-        self.iterations = np.zeros(n, np.int64)
-        self.driven = np.zeros(n)
-        self.limit = np.zeros(n)  # max_distance_factor * ideal distance
-        self.hv_sum = np.zeros(n)
-        self.hv_count = np.zeros(n, np.int64)
-        self.settings: list[SimSettings] = []
-        self.rngs: list[np.random.Generator] = []
+    """The state of the active runs of one batch; rows are runs, every row is still running."""
 
     _ARRAYS = ("rows", "fx", "fy", "fz", "pos", "goal", "home", "home_ok", "prev", "has_prev",
-               "blind", "iterations", "driven", "limit", "hv_sum", "hv_count")
+               "blind", "iterations", "driven", "limit", "hv_sum", "hv_count", "noise_sd",
+               "max_rot", "reason")
+
+    def __init__(self, s0: SimSettings, max_rows: int, dtype="float64"):
+        self.s0 = s0
+        self.max_rows = max_rows
+        self.dtype = np.dtype(dtype)  # of the feature arrays and the projection arithmetic
+        self.rows = np.zeros(0, np.int64)  # index of each run in the caller's list
+        self.fx = self.fy = self.fz = np.zeros((0, s0.n_features), self.dtype)  # features, m
+        self.pos = self.goal = self.home = self.prev = np.zeros((0, 2))  # floor vectors
+        self.home_ok = self.has_prev = np.zeros(0, bool)
+        self.blind = self.iterations = self.hv_count = np.zeros(0, np.int64)
+        self.driven = self.limit = self.hv_sum = np.zeros(0)  # limit: factor x ideal distance
+        self.noise_sd = self.max_rot = np.zeros(0)  # per-run disturbance sizes
+        self.reason = np.zeros(0, np.int8)  # -1 while running, else why the run ended
+        self.settings: list[SimSettings] = []
+        self.rngs: list[np.random.Generator] = []
 
     def __len__(self) -> int:
         return len(self.rows)
 
-    def alvs(self, cam_xy, draws, rows=None, rotate: bool = True, noise=None, keys=None):
-        """Disturbed ALV floor parts ``(B, 2)`` and visible counts ``(B,)`` of rows ``rows``.
+    def alvs(self, cam_xy, draws, rotate: bool = True, noise=None, keys=None):
+        """Disturbed ALV floor parts ``(B, 2)`` and visible counts ``(B,)`` of every row.
 
         ``draws`` are the rows' disturbances (None: undisturbed); ``noise`` (B, 3, N) holds
         their standard normal noise (zeros where none), ``keys`` (B, N) their removal keys.
         """
-        if rows is None:
-            rows = np.arange(len(self))
-            fx, fy, fz = self.fx, self.fy, self.fz
-        else:  # copies: only when some rows stand still
-            fx, fy, fz = self.fx[rows], self.fy[rows], self.fz[rows]
+        fx, fy, fz = self.fx, self.fy, self.fz
         if noise is not None:
-            sd = np.array([self.settings[r].noise_sd_m for r in rows])[:, None]
-            fx, fy, fz = fx + sd * noise[:, 0], fy + sd * noise[:, 1], fz + sd * noise[:, 2]
+            sd = self.noise_sd[:, None]
+            fx, fy, fz = (f + (sd * noise[:, k]).astype(self.dtype, copy=False)
+                          for k, f in enumerate((fx, fy, fz)))
         present = None
         k = self.s0.n_removed
         if k > self.s0.n_features // 2:  # few survive: gather them rather than mask
@@ -493,90 +505,129 @@ class _Batch:
             present = _present(keys, k)
         sx, sy, count = _bearing_sums(fx, fy, fz, cam_xy, self.s0, present)
         if self.s0.n_fake:
-            fakes = np.stack([d.fakes for d in draws], axis=1)  # (3, B, n_fake)
+            fakes = np.stack([d.fakes for d in draws], axis=1).astype(self.dtype, copy=False)
             fsx, fsy, fcount = _bearing_sums(fakes[0], fakes[1], fakes[2], cam_xy, self.s0)
             sx, sy, count = sx + fsx, sy + fsy, count + fcount
         total = np.maximum(count, 1)
         ax, ay = sx / total, sy / total
-        if not rotate or draws is None:
+        if not rotate or draws is None or not self.max_rot.any():
             return np.stack([ax, ay], axis=1), count
         rot = np.array([d.rotation_rad for d in draws])
         c, sn = np.cos(rot), np.sin(rot)
         # The same yaw rotation as conventions.rotate_bearings_yaw.
         return np.stack([c * ax + sn * ay, -sn * ax + c * ay], axis=1), count
 
-    def draw(self, rows):
-        """One projection's disturbances for ``rows``: draws, noise (B, 3, N), keys (B, N).
+    def draw(self):
+        """One projection's disturbances for every row: draws, noise (B, 3, N), keys (B, N).
 
         The noise and removal keys are drawn straight into batch buffers; all three are None
         when no run of the batch is disturbed (nothing to draw).
         """
         s0 = self.s0
-        if not (s0.n_removed or s0.n_fake or any(
-                self.settings[i].noise_sd_m > 0 or self.settings[i].max_rotation_rad > 0
-                for i in rows)):
+        any_noise = bool(self.noise_sd.any())
+        if not (s0.n_removed or s0.n_fake or any_noise or self.max_rot.any()):
             return None, None, None
-        noise = keys = None
-        if any(self.settings[i].noise_sd_m > 0 for i in rows):
-            noise = np.zeros((len(rows), 3, s0.n_features))
-        if s0.n_removed:
-            keys = np.empty((len(rows), s0.n_features))
+        n = len(self)
+        noise = np.zeros((n, 3, s0.n_features)) if any_noise else None
+        keys = np.empty((n, s0.n_features)) if s0.n_removed else None
         draws = [
-            _draw_projection(self.rngs[i], self.settings[i],
-                             None if noise is None else noise[j], None if keys is None else keys[j])
-            for j, i in enumerate(rows)
+            _draw_projection(self.rngs[j], self.settings[j], None if noise is None else noise[j],
+                             None if keys is None else keys[j])
+            for j in range(n)
         ]
+        if noise is not None and s0.noise_accumulates:  # the noise moves the features for good
+            sd = self.noise_sd[:, None]
+            for k, f in enumerate((self.fx, self.fy, self.fz)):
+                f += (sd * noise[:, k]).astype(self.dtype, copy=False)
+            noise = None
         return draws, noise, keys
-
-    def accumulate(self, rows, noise):
-        """Move the features of ``rows`` by their noise for good; returns the noise left."""
-        if noise is None or not self.s0.noise_accumulates:
-            return noise
-        rows = np.asarray(rows)
-        sd = np.array([self.settings[r].noise_sd_m for r in rows])[:, None]
-        self.fx[rows] += sd * noise[:, 0]
-        self.fy[rows] += sd * noise[:, 1]
-        self.fz[rows] += sd * noise[:, 2]
-        return None
 
     def admit(self, rows: Sequence[int], settings: Sequence[SimSettings], seeds) -> None:
         """Start new runs: draw their features, take the home snapshot, append them."""
-        rngs = [np.random.default_rng(seeds[r]) for r in rows]
-        feats = np.stack([_features(g, settings[r]) for g, r in zip(rngs, rows, strict=True)])
-        new = _Batch(self.s0, 0)
+        new = _Batch(self.s0, 0, self.dtype)
         new.rows = np.asarray(rows, np.int64)
-        new.fx, new.fy, new.fz = (np.ascontiguousarray(feats[:, :, k]) for k in range(3))
         new.settings = [settings[r] for r in rows]
-        new.rngs = rngs
+        new.rngs = [np.random.default_rng(seeds[r]) for r in rows]
+        feats = np.stack([_features(g, s) for g, s in zip(new.rngs, new.settings, strict=True)])
+        new.fx, new.fy, new.fz = (np.ascontiguousarray(feats[:, :, k], dtype=self.dtype)
+                                  for k in range(3))
         n = len(rows)
         new.goal = np.array([s.goal_xy_m for s in new.settings])
         new.pos = np.array([s.start_xy_m for s in new.settings])
         new.limit = np.array([s.max_distance_factor * s.ideal_distance_m for s in new.settings])
+        new.noise_sd = np.array([s.noise_sd_m for s in new.settings])
+        new.max_rot = np.array([s.max_rotation_rad for s in new.settings])
+        new.home, new.home_ok = np.zeros((n, 2)), np.zeros(n, bool)
         if self.s0.home_view == "snapshot":
-            draws, noise, keys = new.draw(range(n))
-            noise = new.accumulate(np.arange(n), noise)
+            draws, noise, keys = new.draw()
             new.home, count = new.alvs(new.goal, draws, noise=noise, keys=keys)
             new.home_ok = count > 0
+        new.prev, new.has_prev = np.zeros((n, 2)), np.zeros(n, bool)
+        new.blind, new.iterations, new.hv_count = (np.zeros(n, np.int64) for _ in range(3))
+        new.driven, new.hv_sum = np.zeros(n), np.zeros(n)
+        # A start within the arrival radius has arrived before its first step.
+        arrived = np.hypot(*(new.pos - new.goal).T) <= self.s0.arrival_radius_m
+        new.reason = np.where(arrived, ARRIVED, -1).astype(np.int8)
+        for name in self._ARRAYS:
+            setattr(self, name, np.concatenate([getattr(self, name), getattr(new, name)]))
+        self.settings += new.settings
+        self.rngs += new.rngs
+
+    def step(self) -> None:
+        """Project, compute the homing vectors, move every row once, apply the run rules."""
+        s0 = self.s0
+        draws, noise, keys = self.draw()
+        alv, count = self.alvs(self.pos, draws, noise=noise, keys=keys)
+        if s0.home_view == "same_features":
+            self.home, home_count = self.alvs(self.goal, draws, rotate=False, noise=noise,
+                                              keys=keys)
+            self.home_ok = home_count > 0
+        seen = (count > 0) & self.home_ok
+        hv = alv - self.home
+        self.hv_sum += np.where(seen, np.hypot(hv[:, 0], hv[:, 1]), 0.0)
+        self.hv_count += seen
+        self.blind = np.where(seen, 0, self.blind + 1)
+        reason = self.reason
+        reason[self.blind > s0.max_blind_steps] = BLIND
+        if not seen.all():
+            # Blind steps reuse the previous vector, or draw a random one (rare: a Python loop).
+            for i in np.flatnonzero(~seen & (reason < 0)):
+                hv[i] = self.prev[i] if self.has_prev[i] else _random_vector(self.rngs[i],
+                                                                            self.settings[i])
+            new_prev = seen & np.any(hv != 0, axis=1)
+            self.prev[new_prev] = hv[new_prev]
+            self.has_prev[seen] = new_prev[seen]
         else:
-            new.home, new.home_ok = np.zeros((n, 2)), np.zeros(n, bool)
-        new.prev = np.zeros((n, 2))
-        new.has_prev = np.zeros(n, bool)
-        for name in ("blind", "iterations", "hv_count"):
-            setattr(new, name, np.zeros(n, np.int64))
-        for name in ("driven", "hv_sum"):
-            setattr(new, name, np.zeros(n))
-        self.extend(new)
+            self.prev = hv
+            self.has_prev = np.any(hv != 0, axis=1)
+        go = reason < 0
+        step = _step(hv, s0) * go[:, None]  # rows that just failed stand still
+        self.pos = self.pos + step
+        self.driven = self.driven + np.hypot(step[:, 0], step[:, 1])
+        self.iterations += go
+        reason[go & (self.driven > self.limit)] = DISTANCE
+        go = reason < 0
+        arrived = np.hypot(*(self.pos - self.goal).T) <= s0.arrival_radius_m
+        reason[go & arrived] = ARRIVED
+        reason[go & ~arrived & (self.iterations >= s0.max_iterations)] = ITERATIONS
 
-    def extend(self, other: _Batch) -> None:
+    def finish(self, out: RunResults) -> None:
+        """Write the rows whose run has ended into ``out`` and drop them from the batch."""
+        done = self.reason >= 0
+        if not done.any():
+            return
+        r = self.rows[done]
+        out.success[r] = self.reason[done] == ARRIVED
+        out.reason[r] = self.reason[done]
+        out.iterations[r] = self.iterations[done]
+        out.driven_m[r] = self.driven[done]
+        out.final_xy_m[r] = self.pos[done]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            out.mean_hv_m[r] = self.hv_sum[done] / self.hv_count[done]
+        keep = ~done
         for name in self._ARRAYS:
-            setattr(self, name, np.concatenate([getattr(self, name), getattr(other, name)]))
-        self.settings += other.settings
-        self.rngs += other.rngs
-
-    def keep(self, mask: np.ndarray) -> None:
-        for name in self._ARRAYS:
-            setattr(self, name, getattr(self, name)[mask])
-        idx = np.flatnonzero(mask)
+            setattr(self, name, getattr(self, name)[keep])
+        idx = np.flatnonzero(keep)
         self.settings = [self.settings[i] for i in idx]
         self.rngs = [self.rngs[i] for i in idx]
 
@@ -586,75 +637,26 @@ def _batch_rows(s: SimSettings, chunk_points: int) -> int:
     return max(1, chunk_points // (s.n_features + s.n_fake))
 
 
-def _simulate_group(settings, seeds, rows, out: RunResults, chunk_points: int) -> None:
+def _simulate_group(settings, seeds, rows, out: RunResults, chunk_points: int, dtype) -> None:
     """Run ``rows`` (all with one :func:`_shared_key`) in lockstep, writing into ``out``."""
     s0 = settings[rows[0]]
-    batch = _Batch(s0, _batch_rows(s0, chunk_points))
+    batch = _Batch(s0, _batch_rows(s0, chunk_points), dtype)
     queue = list(rows)
-    radius = s0.arrival_radius_m
     while queue or len(batch):
         free = batch.max_rows - len(batch)
         # Refill in chunks (each admission copies the batch) but never let it run dry.
         if queue and (free >= max(1, batch.max_rows // 4) or len(batch) < batch.max_rows // 4):
             batch.admit(queue[:free], settings, seeds)
             del queue[:free]
-        reason = np.full(len(batch), -1, np.int8)
-        arrived = np.hypot(*(batch.pos - batch.goal).T) <= radius
-        reason[arrived] = ARRIVED
-        reason[~arrived & (batch.iterations >= s0.max_iterations)] = ITERATIONS
-        moving = np.flatnonzero(reason < 0)
-        if len(moving):
-            draws, noise, keys = batch.draw(moving)
-            noise = batch.accumulate(moving, noise)
-            # Index the feature arrays only when some rows stand still (copying is costly).
-            rows = None if len(moving) == len(batch) else moving
-            alv, count = batch.alvs(batch.pos[moving], draws, rows, noise=noise, keys=keys)
-            if s0.home_view == "same_features":
-                home, home_count = batch.alvs(batch.goal[moving], draws, rows, rotate=False,
-                                              noise=noise, keys=keys)
-                batch.home[moving], batch.home_ok[moving] = home, home_count > 0
-            seen = (count > 0) & batch.home_ok[moving]
-            hv = alv - batch.home[moving]
-            hv_len = np.hypot(hv[:, 0], hv[:, 1])
-            batch.hv_sum[moving] += np.where(seen, hv_len, 0.0)
-            batch.hv_count[moving] += seen
-            batch.blind[moving] = np.where(seen, 0, batch.blind[moving] + 1)
-            went_blind = moving[batch.blind[moving] > s0.max_blind_steps]
-            reason[went_blind] = BLIND
-            # Blind steps reuse the previous vector, or draw a random one (rare: a Python loop).
-            for k in np.flatnonzero(~seen):
-                i = moving[k]
-                if reason[i] == BLIND:
-                    continue
-                if batch.has_prev[i]:
-                    hv[k] = batch.prev[i]
-                else:
-                    hv[k] = _random_vector(batch.rngs[i], batch.settings[i])
-            new_prev = seen & np.any(hv != 0, axis=1)
-            batch.prev[moving[new_prev]] = hv[new_prev]
-            batch.has_prev[moving[seen]] = new_prev[seen]
-            go = reason[moving] < 0
-            step = _step(hv[go], s0)
-            idx = moving[go]
-            batch.pos[idx] += step
-            batch.driven[idx] += np.hypot(step[:, 0], step[:, 1])
-            batch.iterations[idx] += 1
-            reason[idx[batch.driven[idx] > batch.limit[idx]]] = DISTANCE
-        done = reason >= 0
-        if done.any():
-            r = batch.rows[done]
-            out.success[r] = reason[done] == ARRIVED
-            out.reason[r] = reason[done]
-            out.iterations[r] = batch.iterations[done]
-            out.driven_m[r] = batch.driven[done]
-            out.final_xy_m[r] = batch.pos[done]
-            with np.errstate(invalid="ignore", divide="ignore"):
-                out.mean_hv_m[r] = batch.hv_sum[done] / batch.hv_count[done]
-            batch.keep(~done)
+            batch.finish(out)  # runs that start at the goal
+        if len(batch):
+            batch.step()
+            batch.finish(out)
 
 
 def simulate_runs(
-    settings: Sequence[SimSettings], seeds: Sequence, chunk_points: int = 65536
+    settings: Sequence[SimSettings], seeds: Sequence, chunk_points: int = 65536,
+    dtype: str = "float64",
 ) -> RunResults:
     """Simulate many runs in lockstep batches; the same results as :func:`simulate_run`.
 
@@ -668,6 +670,11 @@ def simulate_runs(
         Each run's seed (an int or a sequence of ints for ``numpy.random.default_rng``).
     chunk_points : int
         Bound on runs x points held in one batch; bounds memory (about 100 bytes a point).
+    dtype : {"float64", "float32"}
+        Of the feature arrays and the projection arithmetic. ``"float64"`` reproduces
+        :func:`simulate_run` to rounding. ``"float32"`` runs the projections several times
+        faster and gives the same outcomes up to float32 rounding of the bearings (about 1e-7
+        relative; positions, ALVs, steps and all random draws stay float64).
 
     Returns
     -------
@@ -676,11 +683,13 @@ def simulate_runs(
     """
     if len(settings) != len(seeds):
         raise AlvimgError(f"{len(settings)} settings but {len(seeds)} seeds")
+    if dtype not in ("float64", "float32"):
+        raise AlvimgError(f"dtype={dtype!r} must be 'float64' or 'float32'")
     out = RunResults.empty(len(settings))
     out.ideal_m[:] = [s.ideal_distance_m for s in settings]
     groups: dict[tuple, list[int]] = {}
     for i, s in enumerate(settings):
         groups.setdefault(_shared_key(s), []).append(i)
     for rows in groups.values():
-        _simulate_group(settings, seeds, rows, out, chunk_points)
+        _simulate_group(settings, seeds, rows, out, chunk_points, dtype)
     return out

@@ -119,6 +119,20 @@ def test_batched_engine_equals_the_plain_loop():
     assert {ARRIVED, BLIND} <= set(plain.reason.tolist())
 
 
+def test_float32_batches_agree_with_the_plain_loop():
+    settings, seeds = _mixed_runs()
+    plain = RunResults.concatenate([simulate_run(s, seed) for s, seed in zip(settings, seeds,
+                                                                            strict=True)])
+    fast = simulate_runs(settings, seeds, dtype="float32")
+    np.testing.assert_array_equal(fast.success, plain.success)
+    np.testing.assert_array_equal(fast.reason, plain.reason)
+    np.testing.assert_array_equal(fast.iterations, plain.iterations)
+    ok = plain.success
+    np.testing.assert_allclose(fast.final_xy_m[ok], plain.final_xy_m[ok], atol=1e-4)
+    with pytest.raises(AlvimgError, match="dtype"):
+        simulate_runs(settings[:1], seeds[:1], dtype="float16")
+
+
 def test_batching_does_not_change_results():
     settings, seeds = _mixed_runs()
     one_per_batch = simulate_runs(settings, seeds, chunk_points=1)

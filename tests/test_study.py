@@ -112,7 +112,7 @@ def test_cells_match_a_direct_simulation():
                           extra_fake=())
     cell = study_cells(study)[("noise", 0.1)]
     runs = _cell_runs(study, cell)
-    direct = simulate_runs([r[0] for r in runs], [r[1] for r in runs])
+    direct = simulate_runs([r[0] for r in runs], [r[1] for r in runs], dtype=study.dtype)
     cached = simulate_cells(study, [cell])[cell.key]
     np.testing.assert_array_equal(cached.iterations, direct.iterations)
     assert all(r[0].noise_sd_m == 0.1 and r[0].world == 2 for r in runs)

@@ -48,9 +48,11 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=default_workers())
     parser.add_argument("--with-extra", action="store_true",
                         help="also run the 100,000 fake features of sec. 4.2")
+    parser.add_argument("--dtype", choices=["float32", "float64"], default=StudySettings.dtype,
+                        help="projection arithmetic of the batched engine (default: the study's)")
     args = parser.parse_args()
 
-    study = StudySettings(extra_fake=(100_000,) if args.with_extra else ())
+    study = StudySettings(extra_fake=(100_000,) if args.with_extra else (), dtype=args.dtype)
     cells = study_cells(study)
     unique = list({c.key: c for c in cells.values()}.values())
     runs = {c.key: _cell_runs(study, c) for c in unique}
@@ -63,7 +65,7 @@ def main() -> None:
     study_proj = sum(projections([r[0] for r in runs[k]], results[k]) for k in results)
     print(f"full Table 2 study: {len(cells)} parameter values ({len(unique)} distinct cells), "
           f"{n_runs} runs, {study_proj / 1e9:.3f} G feature projections")
-    print(f"  batched, {args.workers} worker(s): wall {study_s:6.1f} s "
+    print(f"  batched ({args.dtype}), {args.workers} worker(s): wall {study_s:6.1f} s "
           f"({study_proj / study_s / 1e6:6.1f} M projections/s), CPU {study_cpu:6.1f} s "
           f"({study_proj / study_cpu / 1e6:6.1f} M projections per CPU-second)")
 
@@ -81,11 +83,14 @@ def main() -> None:
     same = (np.array_equal(plain.iterations, batched.iterations)
             and np.array_equal(plain.success, batched.success)
             and np.allclose(plain.final_xy_m, batched.final_xy_m, rtol=1e-9, atol=1e-12))
+    fast = simulate_runs(settings, seeds, dtype="float32")
+    agree = (f"float32: same success in {np.mean(fast.success == plain.success):.1%}, same "
+             f"iterations in {np.mean(fast.iterations == plain.iterations):.1%} of the runs")
     sub_proj = projections(settings, plain)
     plain_rate, plain_cpu_rate = sub_proj / plain_s, sub_proj / plain_cpu
     print(f"plain loop on a subset of {len(subset)} runs (one per cell and world), "
-          f"{sub_proj / 1e6:.0f} M feature projections (batched engine gives identical "
-          f"results: {same})")
+          f"{sub_proj / 1e6:.0f} M feature projections; batched float64 identical to it: "
+          f"{same}; {agree}")
     print(f"  plain loop, 1 process:   wall {plain_s:6.1f} s ({plain_rate / 1e6:6.1f} M "
           f"projections/s), CPU {plain_cpu:6.1f} s ({plain_cpu_rate / 1e6:6.1f} M per CPU-second)")
     wall_ratio = study_proj / study_s / plain_rate
