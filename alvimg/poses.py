@@ -16,10 +16,12 @@ Stages (each resumable; the COLMAP database keeps features and matches across re
 Two routes to COLMAP: ``"native"`` runs SIFT and the mappers on the panoramas with COLMAP's
 ``EQUIRECTANGULAR`` camera model; ``"rig"`` is COLMAP's panorama example (``pycolmap.panorama``):
 12 virtual 90x90 degree pinhole views per panorama tied by a rig, matched with rig verification.
-``tools/bench_poses.py`` measures both. On ``datasets/office_grid`` (35 captures, 1024x512)
-native + global mapping was about 2-3x faster than the rig example (exhaustive, incremental) and
-at least as accurate (sub-millimetre RMSE for both), so that is the default; global mapping was
-more accurate than incremental on the native route too.
+``tools/bench_poses.py`` measures both. On ``datasets/office_grid`` (35 captures, 1024x512) the
+default (native, OpenCV SIFT written into COLMAP's database, peak threshold 0.004, exhaustive
+matching, global mapper) took about a third of the wall time and a quarter of the CPU time of
+the rig example (COLMAP's SIFT, exhaustive, incremental) and was at least as accurate (both
+sub-millimetre); global mapping was more accurate than incremental, and OpenCV's SIFT about 5x
+faster than pycolmap's CPU SIFT at equal accuracy.
 
 Outputs in ``out``: ``poses.csv`` (``id,x,y,z,heading,registered,reproj_error,observations``),
 ``sparse/`` (the COLMAP binary model, moved into the dataset frame), ``poses.png``,
@@ -53,7 +55,7 @@ from alvimg.utils import (
 POSES_CSV = "poses.csv"
 POSES_COLUMNS = ["id", "x", "y", "z", "heading", "registered", "reproj_error", "observations"]
 ROUTES = ("native", "rig")
-EXTRACTORS = ("colmap", "opencv")
+EXTRACTORS = ("opencv", "colmap")
 MATCHINGS = ("auto", "exhaustive", "neighbours", "sequential")
 MAPPERS = ("global", "incremental")
 FORMAT_VERSION = 1  # bump when the meaning of the outputs changes (invalidates cached results)
@@ -74,9 +76,9 @@ class PoseSettings:
     neighbours: int = 10  # "neighbours": pairs with this many nearest given positions per capture
     sequential_overlap: int = 10  # "sequential": pairs with this many following captures
     mapper: str = "global"  # "global" (GLOMAP) or "incremental"
-    extractor: str = "colmap"  # SIFT of "colmap" (pycolmap, CPU) or "opencv" (several x faster)
+    extractor: str = "opencv"  # SIFT of "opencv" (~5x faster) or "colmap" (pycolmap's CPU SIFT)
     max_num_features: int = 8192  # SIFT keypoints per panorama (per virtual view on "rig")
-    peak_threshold: float = 0.02 / 3  # SIFT peak threshold (COLMAP's); ~0.0015 for weak texture
+    peak_threshold: float = 0.004  # SIFT peak threshold (COLMAP's is 0.0067); 0.0015: weak texture
     min_keypoints: int = 100  # captures with fewer SIFT keypoints are reported as textureless
     min_known_positions: int = 3  # fewer given positions than this: anchor on the first capture
     spacing_m: float | None = None  # without positions: metres per median neighbour distance
@@ -700,8 +702,11 @@ def _extract(pycolmap, ws: _Workspace, settings: PoseSettings, image_dir: Path, 
                                image_names=missing, options=reader)
     # OpenCV's contrast threshold is divided by 2 x its 3 octave layers; COLMAP's peak threshold
     # is not: 6 x 0.02/3 = 0.04, OpenCV's default, for COLMAP's default.
+    # Precise upscaling maps pixel x of the doubled first octave to 2x: without it every
+    # keypoint is shifted by a fraction of a pixel, which biases all headings alike.
     sift = cv2.SIFT_create(nfeatures=settings.max_num_features,
-                           contrastThreshold=6.0 * settings.peak_threshold)
+                           contrastThreshold=6.0 * settings.peak_threshold,
+                           enable_precise_upscale=True)
     mask_dir = Path(reader.mask_path) if str(reader.mask_path) not in ("", ".") else None
     with pycolmap.Database.open(ws.database) as db:
         todo = [im for im in db.read_all_images() if not db.exists_keypoints(im.image_id)]

@@ -361,7 +361,7 @@ def test_incremental_mapper_and_ensure_poses(grid, tmp_path):
     assert path.stat().st_mtime_ns == mtime  # cached, not recomputed
 
 
-def test_opencv_sift_in_colmap_format(grid, tmp_path):
+def test_opencv_sift_in_colmap_format_and_colmap_extractor(grid, tmp_path):
     import cv2
 
     from alvimg.poses import _colmap_sift, run_poses
@@ -375,7 +375,7 @@ def test_opencv_sift_in_colmap_format(grid, tmp_path):
     np.testing.assert_allclose(np.hypot(rows[0, 2], rows[0, 4]), k.size / 2, rtol=1e-5)
     root = data.astype(float) / 512  # RootSIFT: unit L2 norm, as COLMAP normalises
     np.testing.assert_allclose(np.linalg.norm(root, axis=1), 1.0, atol=0.03)
-    settings = PoseSettings(extractor="opencv", matching="neighbours", neighbours=4,
+    settings = PoseSettings(extractor="colmap", matching="neighbours", neighbours=4,
                             num_threads=1)
     result = run_poses(grid, tmp_path / "out", settings)
     assert result.report["matching"] == "neighbours" and result.report["pairs"] < 36
@@ -416,7 +416,8 @@ def test_rig_route(tmp_path):
     # The rig's virtual views are a quarter of the panorama wide: 384 px leaves 96 px views
     # that register 2 of 9, 768 px all 9.
     root = render_grid(tmp_path / "g768", width=768, seed=1)
-    result = run_poses(root, tmp_path / "out", PoseSettings(route="rig", num_threads=1))
+    settings = PoseSettings(route="rig", extractor="colmap", num_threads=1)  # COLMAP's example
+    result = run_poses(root, tmp_path / "out", settings)
     check_accuracy(read_poses(result.poses_csv), root)
     rec = pycolmap.Reconstruction(result.model_dir / "0")
     names = {im.name for im in rec.images.values()}

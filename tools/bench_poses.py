@@ -2,8 +2,8 @@
 
 Runs, from a cold cache and in this one process:
 
-* ``default``: :class:`alvimg.poses.PoseSettings()` (native EQUIRECTANGULAR camera, auto
-  matching, global mapper);
+* ``default``: :class:`alvimg.poses.PoseSettings()` (native EQUIRECTANGULAR camera, OpenCV
+  SIFT, auto matching, global mapper);
 * ``rig-exhaustive``: the route of COLMAP's ``panorama_sfm.py`` example (12 virtual pinhole
   views per panorama, rig verification, exhaustive matching, incremental mapper);
 * optionally more settings (``--configs default,rig-exhaustive,incremental`` ...),
@@ -40,11 +40,12 @@ from alvimg.utils import setup_logging
 
 CONFIGS = {
     "default": PoseSettings(),
-    # COLMAP's panorama_sfm.py example: virtual pinhole rig, exhaustive, incremental mapper.
-    "rig-exhaustive": PoseSettings(route="rig", matching="exhaustive", mapper="incremental"),
+    # COLMAP's panorama_sfm.py example: virtual pinhole rig, COLMAP's SIFT with its defaults,
+    # exhaustive matching, incremental mapper.
+    "rig-exhaustive": PoseSettings(route="rig", matching="exhaustive", mapper="incremental",
+                                   extractor="colmap", peak_threshold=0.02 / 3),
     "incremental": PoseSettings(mapper="incremental"),
-    "opencv": PoseSettings(extractor="opencv"),
-    "colmap-sift": PoseSettings(extractor="colmap"),
+    "colmap-sift": PoseSettings(extractor="colmap", peak_threshold=0.02 / 3),
     "global": PoseSettings(mapper="global"),
     "native-exhaustive": PoseSettings(matching="exhaustive"),
     "native-neighbours": PoseSettings(matching="neighbours"),

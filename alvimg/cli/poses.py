@@ -32,12 +32,14 @@ from alvimg.poses import EXTRACTORS, MAPPERS, MATCHINGS, ROUTES, PoseSettings
               show_default=True, help="COLMAP's global mapper (GLOMAP) or its incremental one.")
 @click.option("--extractor", type=click.Choice(EXTRACTORS), default=PoseSettings.extractor,
               show_default=True,
-              help="SIFT of colmap (pycolmap's CPU SIFT) or opencv (several times faster).")
+              help="SIFT of opencv (written into COLMAP's database; ~5x faster) or colmap "
+                   "(pycolmap's CPU SIFT).")
 @click.option("--max-features", "max_num_features", type=int,
               default=PoseSettings.max_num_features, show_default=True,
               help="SIFT keypoints per panorama (per virtual view on the rig route).")
 @click.option("--peak-threshold", type=float, default=PoseSettings.peak_threshold,
-              show_default=True, help="SIFT peak threshold; ~0.0015 for weakly textured scenes.")
+              show_default=True, help="SIFT peak threshold (COLMAP's scale; its default is 0.0067); ~0.0015 "
+                   "for weakly textured scenes.")
 @click.option("--spacing", "spacing_m", type=float, default=None,
               help="Without given positions: metres between neighbouring captures (the median "
                    "nearest-neighbour distance); without it positions are in those units.")
