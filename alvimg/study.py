@@ -70,6 +70,8 @@ error in the homing vector can stop it.
   `alvimg simulate --parameters noise --noise-accumulates`) gives 80/75/0/35% at s = 0.5 and
   45/45/10/0% at s = 1 (worlds 1-4), and a 1 mm arrival radius (`--arrival-radius 0.001`) gives
   35/15/30/15% and 5/15/0/5%. Neither gives the paper's 40% failures in world 4 at s = 0.001.
+  For the same reason noise does not raise our iteration counts as the paper's (they stay
+  level in worlds 1-2 and even fall in worlds 3-4 at s = 1 m).
 - *Few features.* Twenty static features define a noise-free homing field that is exactly zero at
   home, and the robot follows it there in every world (also with the 1 mm radius). The paper's
   80% (world 1) to 50% (world 4) must come from something the paper does not describe, perhaps
@@ -415,7 +417,11 @@ def _value_label(name: str, value) -> str:
 
 
 def plot_parameter(summary: list[dict], name: str, path) -> Path:
-    """Success rate against value (categorical axis, Table 2 order), one line per world."""
+    """Success rate (top) and median iterations (bottom) against value, one line per world.
+
+    The value axis is categorical in Table 2 order; worlds are nudged sideways so that equal
+    values (often 100%) stay visible.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -423,25 +429,39 @@ def plot_parameter(summary: list[dict], name: str, path) -> Path:
 
     rows = [r for r in summary if r["parameter"] == name]
     values = list(dict.fromkeys(r["value"] for r in rows))
+    worlds = sorted({r["world"] for r in rows})
     p = PARAMETER_BY_NAME[name]
-    fig, ax = plt.subplots(figsize=(7.5, 4.0), dpi=110)
-    for w in sorted({r["world"] for r in rows}):
-        rate = [next(r["success_rate"] for r in rows if r["world"] == w and r["value"] == v)
-                for v in values]
-        ax.plot(range(len(values)), np.array(rate) * 100, marker="o", label=f"world {w}")
-    ax.set_xticks(range(len(values)))
-    extra = set(values) - set(p.values)  # beyond Table 2 (sec. 4.2's 100,000 fakes)
-    ax.set_xticklabels([_value_label(name, v) + ("*" if v in p.italic else "")
-                        + (" (4.2)" if v in extra else "") for v in values],
-                       rotation=45 if len(values) > 8 else 0)
-    ax.set_ylim(-5, 105)
-    ax.set_ylabel("successful runs (%)")
-    xlabel = p.label + (" (* second experiment)" if p.italic else "")
-    ax.set_xlabel(xlabel)
+    fig, (top, bottom) = plt.subplots(2, 1, figsize=(7.5, 6.0), dpi=110, sharex=True,
+                                      gridspec_kw={"height_ratios": [3, 2]})
+    x = np.arange(len(values), dtype=float)
+    for k, w in enumerate(worlds):
+        cell = {r["value"]: r for r in rows if r["world"] == w}
+        dx = (k - (len(worlds) - 1) / 2) * 0.06
+        rate = [100 * cell[v]["success_rate"] for v in values]
+        its = [cell[v]["median_iterations"] for v in values]
+        marker = "osD^v"[k % 5]
+        top.plot(x + dx, rate, marker=marker, ms=5, label=f"world {w}")
+        bottom.plot(x + dx, its, marker=marker, ms=4)
+    top.set_ylim(-5, 105)
+    top.set_ylabel("successful runs (%)")
     n = rows[0]["n_runs"]
-    ax.set_title(f"ALV homing success, {n} runs per world and value", fontsize=10)
-    ax.grid(alpha=0.3)
-    ax.legend(loc="best", fontsize=8)
+    top.set_title(f"ALV homing, {n} runs per world and value", fontsize=10)
+    top.legend(loc="best", fontsize=8)
+    bottom.set_yscale("log")
+    from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
+
+    bottom.yaxis.set_major_locator(LogLocator(subs=(1.0, 2.0, 5.0)))
+    bottom.yaxis.set_major_formatter(FuncFormatter(lambda y, _: f"{y:g}"))
+    bottom.yaxis.set_minor_formatter(NullFormatter())
+    bottom.set_ylabel("median iterations\n(successful runs)")
+    extra = set(values) - set(p.values)  # beyond Table 2 (sec. 4.2's 100,000 fakes)
+    bottom.set_xticks(x)
+    bottom.set_xticklabels([_value_label(name, v) + ("*" if v in p.italic else "")
+                            + (" (4.2)" if v in extra else "") for v in values],
+                           rotation=45 if len(values) > 8 else 0)
+    bottom.set_xlabel(p.label + (" (* second experiment)" if p.italic else ""))
+    for ax in (top, bottom):
+        ax.grid(alpha=0.3)
     fig.tight_layout()
     with atomic_path(path) as tmp:
         fig.savefig(tmp)
@@ -660,6 +680,29 @@ def evaluate_claims(summary: list[dict]) -> list[dict]:
                 "median 5 m -> 50 m: " + ", ".join(f"{a:.0f}->{b:.0f}" for a, b in
                                                   zip(it5, it50, strict=True)),
                 _verdict(all(grows) and len(grows) == 4, partly=any(grows)))
+    for name, section, claim in (
+        ("noise", "4.1", "more noise: more iterations"),
+        ("removed", "4.2", "more removed features: more iterations"),
+        ("features", "4.3", "fewer features: more iterations"),
+    ):
+        vals = look.values(name)
+        if len(vals) < 2:
+            continue
+        # From the default (noise, removals) or the most features, to the largest disturbance
+        # (or fewest features) at which every world still has successful runs.
+        start = max(vals) if name == "features" else min(vals)
+        ends = [v for v in vals if v != start and all(
+            np.isfinite(look.get(name, v, w, "median_iterations")) for w in WORLDS)]
+        if not ends or not np.isfinite(look.get(name, start, 1, "median_iterations")):
+            continue
+        end = min(ends) if name == "features" else max(ends)
+        before = [look.get(name, start, w, "median_iterations") for w in WORLDS]
+        after = [look.get(name, end, w, "median_iterations") for w in WORLDS]
+        up = [b > a for a, b in zip(before, after, strict=True)]
+        add(section, claim, "yes", f"median iterations at {_value_label(name, start)} -> "
+            f"{_value_label(name, end)}: " + ", ".join(
+                f"{a:.0f}->{b:.0f}" for a, b in zip(before, after, strict=True)),
+            _verdict(all(up), partly=any(up)))
     if look.has("rotation", math.pi):
         vals = [v for v in look.values("rotation") if v > 0]
         r = [np.mean(look.rates("rotation", v)) for v in vals]
@@ -718,8 +761,10 @@ def write_report(
             "Every choice the paper leaves open is a field of `alvimg.simulate.SimSettings`; its "
             "docstring (reproduced here) gives each default and the reason for it.", "",
             "```text", _dedent(SimSettings.__doc__ or ""), "```", "",
-            "Effective settings of this study:", "", "```json",
-            json_text(asdict(study.base)), "```", ""]
+            "Effective settings of this study (`base` is every run's `SimSettings` before the "
+            "parameter under test is set):", "", "```json", json_text(asdict(study)), "```", "",
+            "Speed: `python tools/bench_simulate.py` times this study (without the 100,000 "
+            "fakes) against a plain one-run-at-a-time loop.", ""]
     if "trajectory" in figures:
         out += ["## One run (like Fig. 2a)", "", f"![trajectory]({figures['trajectory']})", ""]
     out += ["## Success rate per parameter", ""]
