@@ -70,10 +70,11 @@ class SimSettings:
       within this radius of the goal. This is the one setting calibrated on a claim: among 0.02,
       0.03, 0.05, 0.07, 0.1, 0.15 and 0.2 m it is the value whose mean success rate over worlds
       1-4 with 50% of the features removed comes closest to the paper's 85% (sec. 5), measured
-      with 20 runs per world and a seed (99) other than the study's: 84%, against 79% at 0.05 m
-      and 89% at 0.1 m; with 95% removed it then gives 42% (paper: mean 37.5%). Homing vectors
-      are noisy when features are removed, so the robot hovers around the goal; the radius
-      decides how often it passes close enough.
+      with 20 runs per world and a seed (99) other than the study's (``alvimg simulate
+      --parameters removed --values removed=0,500,950 --seed 99 --arrival-radius R``): 85%,
+      against 76% at 0.05 m and 96% at 0.1 m; with 95% removed it then gives 41% (paper: mean
+      37.5%). Homing vectors are noisy when features are removed, so the robot hovers around
+      the goal; the radius decides how often it passes close enough.
     - ``random_vector_m=0.1``: sec. 4 "a random vector is used" without a length; 0.1 m is a
       small exploratory step, of the order of the homing vectors at the start of a run.
     - ``home_view="snapshot"``: the home ALV is one projection at the goal at the start of the
@@ -123,7 +124,9 @@ class SimSettings:
         object.__setattr__(self, "vertical_fov_deg", (lo, hi))
         object.__setattr__(self, "start_xy_m", tuple(float(a) for a in self.start_xy_m))
         object.__setattr__(self, "goal_xy_m", tuple(float(a) for a in self.goal_xy_m))
-        if not -90.0 <= lo < hi <= 90.0 or (self.projection == "cylinder" and (lo <= -90 or hi >= 90)):
+        if not -90.0 <= lo < hi <= 90.0 or (
+            self.projection == "cylinder" and (lo <= -90 or hi >= 90)
+        ):
             raise AlvimgError(
                 f"vertical_fov_deg={[lo, hi]} must satisfy -90 <= lo < hi <= 90 "
                 "(strictly inside for a cylinder)"
@@ -145,13 +148,18 @@ class SimSettings:
         }
         for name, ok in checks.items():
             if not ok:
-                raise AlvimgError(f"simulation setting {name}={getattr(self, name)!r} is out of range")
+                raise AlvimgError(
+                    f"simulation setting {name}={getattr(self, name)!r} is out of range"
+                )
         self.room()  # validates the world and wall sizes
 
     def room(self) -> WallWorld:
         return WallWorld(
-            world=self.world, wall_length=self.wall_length_m, depth=self.depth_m,
-            wall_height=self.wall_height_m, roughness=self.roughness_m,
+            world=self.world,
+            wall_length=self.wall_length_m,
+            depth=self.depth_m,
+            wall_height=self.wall_height_m,
+            roughness=self.roughness_m,
         )
 
     @property
@@ -196,16 +204,20 @@ class RunResults:
     @classmethod
     def empty(cls, n: int) -> RunResults:
         return cls(
-            success=np.zeros(n, bool), reason=np.zeros(n, np.int8),
-            iterations=np.zeros(n, np.int64), driven_m=np.zeros(n), ideal_m=np.zeros(n),
-            mean_hv_m=np.full(n, np.nan), final_xy_m=np.zeros((n, 2)),
+            success=np.zeros(n, bool),
+            reason=np.zeros(n, np.int8),
+            iterations=np.zeros(n, np.int64),
+            driven_m=np.zeros(n),
+            ideal_m=np.zeros(n),
+            mean_hv_m=np.full(n, np.nan),
+            final_xy_m=np.zeros((n, 2)),
         )
 
     @classmethod
     def concatenate(cls, parts: Sequence[RunResults]) -> RunResults:
-        return cls(**{
-            f.name: np.concatenate([getattr(p, f.name) for p in parts]) for f in fields(cls)
-        })
+        return cls(
+            **{f.name: np.concatenate([getattr(p, f.name) for p in parts]) for f in fields(cls)}
+        )
 
 
 class _Draw(NamedTuple):
@@ -217,8 +229,9 @@ class _Draw(NamedTuple):
     rotation_rad: float  # panorama rotation
 
 
-def _draw_projection(rng: np.random.Generator, s: SimSettings, noise_out=None,
-                     keys_out=None) -> _Draw:
+def _draw_projection(
+    rng: np.random.Generator, s: SimSettings, noise_out=None, keys_out=None
+) -> _Draw:
     """Draw one projection's disturbances, in the one order both engines use.
 
     ``noise_out`` (3, N) and ``keys_out`` (N,), if given, receive the noise and the removal
@@ -237,13 +250,15 @@ def _draw_projection(rng: np.random.Generator, s: SimSettings, noise_out=None,
         u[1] = (u[1] - 0.5) * s.depth_m
         u[2] *= s.wall_height_m
         fakes = u
-    rotation = float(rng.uniform(-s.max_rotation_rad, s.max_rotation_rad)) if s.max_rotation_rad else 0.0
+    rotation = (
+        float(rng.uniform(-s.max_rotation_rad, s.max_rotation_rad)) if s.max_rotation_rad else 0.0
+    )
     return _Draw(noise, keys, fakes, rotation)
 
 
 def _present(keys: np.ndarray, n_removed: int) -> np.ndarray:
-    """Which features survive removal: all but the ``n_removed`` smallest keys along the last axis."""
-    kth = np.partition(keys, n_removed - 1, axis=-1)[..., n_removed - 1: n_removed]
+    """Which features survive removal: all but the ``n_removed`` smallest keys (last axis)."""
+    kth = np.partition(keys, n_removed - 1, axis=-1)[..., n_removed - 1 : n_removed]
     return keys > kth
 
 
@@ -373,8 +388,10 @@ def simulate_run(settings: SimSettings, seed, record_path: bool = False):
         if driven > s.max_distance_factor * s.ideal_distance_m:
             reason = DISTANCE
     res = RunResults(
-        success=np.array([reason == ARRIVED]), reason=np.array([reason], np.int8),
-        iterations=np.array([iterations]), driven_m=np.array([driven]),
+        success=np.array([reason == ARRIVED]),
+        reason=np.array([reason], np.int8),
+        iterations=np.array([iterations]),
+        driven_m=np.array([driven]),
         ideal_m=np.array([s.ideal_distance_m]),
         mean_hv_m=np.array([np.mean(hv_lengths) if hv_lengths else np.nan]),
         final_xy_m=pos[None].copy(),
@@ -388,9 +405,21 @@ def simulate_run(settings: SimSettings, seed, record_path: bool = False):
 # Settings that every run of one batch must share (they fix array shapes or the update rule);
 # the rest (world, room size, noise, rotation, start, goal) may differ from run to run.
 _SHARED = (
-    "n_features", "n_fake", "n_removed", "camera_height_m", "projection", "vertical_fov_deg",
-    "gain", "max_step_m", "arrival_radius_m", "random_vector_m", "max_iterations",
-    "max_distance_factor", "max_blind_steps", "home_view", "noise_accumulates",
+    "n_features",
+    "n_fake",
+    "n_removed",
+    "camera_height_m",
+    "projection",
+    "vertical_fov_deg",
+    "gain",
+    "max_step_m",
+    "arrival_radius_m",
+    "random_vector_m",
+    "max_iterations",
+    "max_distance_factor",
+    "max_blind_steps",
+    "home_view",
+    "noise_accumulates",
 )
 
 
@@ -425,8 +454,14 @@ def _bearing_sums(px, py, pz, cam_xy, s: SimSettings, present=None):
     if len(px) <= rows:
         return _bearing_sums_block(px, py, pz, cam_xy, s, present)
     parts = [
-        _bearing_sums_block(px[i:i + rows], py[i:i + rows], pz[i:i + rows], cam_xy[i:i + rows],
-                            s, None if present is None else present[i:i + rows])
+        _bearing_sums_block(
+            px[i : i + rows],
+            py[i : i + rows],
+            pz[i : i + rows],
+            cam_xy[i : i + rows],
+            s,
+            None if present is None else present[i : i + rows],
+        )
         for i in range(0, len(px), rows)
     ]
     return tuple(np.concatenate(p) for p in zip(*parts, strict=True))
@@ -463,9 +498,27 @@ def _bearing_sums_block(px, py, pz, cam_xy, s: SimSettings, present=None):
 class _Batch:
     """The state of the active runs of one batch; rows are runs, every row is still running."""
 
-    _ARRAYS = ("rows", "fx", "fy", "fz", "pos", "goal", "home", "home_ok", "prev", "has_prev",
-               "blind", "iterations", "driven", "limit", "hv_sum", "hv_count", "noise_sd",
-               "max_rot", "reason")
+    _ARRAYS = (
+        "rows",
+        "fx",
+        "fy",
+        "fz",
+        "pos",
+        "goal",
+        "home",
+        "home_ok",
+        "prev",
+        "has_prev",
+        "blind",
+        "iterations",
+        "driven",
+        "limit",
+        "hv_sum",
+        "hv_count",
+        "noise_sd",
+        "max_rot",
+        "reason",
+    )
 
     def __init__(self, s0: SimSettings, max_rows: int, dtype="float64"):
         self.s0 = s0
@@ -494,8 +547,10 @@ class _Batch:
         fx, fy, fz = self.fx, self.fy, self.fz
         if noise is not None:
             sd = self.noise_sd[:, None]
-            fx, fy, fz = (f + (sd * noise[:, k]).astype(self.dtype, copy=False)
-                          for k, f in enumerate((fx, fy, fz)))
+            fx, fy, fz = (
+                f + (sd * noise[:, k]).astype(self.dtype, copy=False)
+                for k, f in enumerate((fx, fy, fz))
+            )
         present = None
         k = self.s0.n_removed
         if k > self.s0.n_features // 2:  # few survive: gather them rather than mask
@@ -531,8 +586,12 @@ class _Batch:
         noise = np.zeros((n, 3, s0.n_features)) if any_noise else None
         keys = np.empty((n, s0.n_features)) if s0.n_removed else None
         draws = [
-            _draw_projection(self.rngs[j], self.settings[j], None if noise is None else noise[j],
-                             None if keys is None else keys[j])
+            _draw_projection(
+                self.rngs[j],
+                self.settings[j],
+                None if noise is None else noise[j],
+                None if keys is None else keys[j],
+            )
             for j in range(n)
         ]
         if noise is not None and s0.noise_accumulates:  # the noise moves the features for good
@@ -549,8 +608,9 @@ class _Batch:
         new.settings = [settings[r] for r in rows]
         new.rngs = [np.random.default_rng(seeds[r]) for r in rows]
         feats = np.stack([_features(g, s) for g, s in zip(new.rngs, new.settings, strict=True)])
-        new.fx, new.fy, new.fz = (np.ascontiguousarray(feats[:, :, k], dtype=self.dtype)
-                                  for k in range(3))
+        new.fx, new.fy, new.fz = (
+            np.ascontiguousarray(feats[:, :, k], dtype=self.dtype) for k in range(3)
+        )
         n = len(rows)
         new.goal = np.array([s.goal_xy_m for s in new.settings])
         new.pos = np.array([s.start_xy_m for s in new.settings])
@@ -579,8 +639,9 @@ class _Batch:
         draws, noise, keys = self.draw()
         alv, count = self.alvs(self.pos, draws, noise=noise, keys=keys)
         if s0.home_view == "same_features":
-            self.home, home_count = self.alvs(self.goal, draws, rotate=False, noise=noise,
-                                              keys=keys)
+            self.home, home_count = self.alvs(
+                self.goal, draws, rotate=False, noise=noise, keys=keys
+            )
             self.home_ok = home_count > 0
         seen = (count > 0) & self.home_ok
         hv = alv - self.home
@@ -592,8 +653,11 @@ class _Batch:
         if not seen.all():
             # Blind steps reuse the previous vector, or draw a random one (rare: a Python loop).
             for i in np.flatnonzero(~seen & (reason < 0)):
-                hv[i] = self.prev[i] if self.has_prev[i] else _random_vector(self.rngs[i],
-                                                                            self.settings[i])
+                hv[i] = (
+                    self.prev[i]
+                    if self.has_prev[i]
+                    else _random_vector(self.rngs[i], self.settings[i])
+                )
             new_prev = seen & np.any(hv != 0, axis=1)
             self.prev[new_prev] = hv[new_prev]
             self.has_prev[seen] = new_prev[seen]
@@ -655,7 +719,9 @@ def _simulate_group(settings, seeds, rows, out: RunResults, chunk_points: int, d
 
 
 def simulate_runs(
-    settings: Sequence[SimSettings], seeds: Sequence, chunk_points: int = 65536,
+    settings: Sequence[SimSettings],
+    seeds: Sequence,
+    chunk_points: int = 65536,
     dtype: str = "float64",
 ) -> RunResults:
     """Simulate many runs in lockstep batches; the same results as :func:`simulate_run`.

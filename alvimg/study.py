@@ -65,8 +65,8 @@ error in the homing vector can stop it.
 - *Noise.* Fresh zero-mean noise of sd s on features about 2.5 m away moves each bearing by about
   s / 2.5 rad, and the ALV, a mean over some 1000 bearings, by about s / (2.5 sqrt(1000)): 0.006
   at s = 0.5 m, a tenth of the arrival radius. So nearly all our runs succeed even at s = 1 m
-  (80-95%), where the paper's all fail. Two alternative readings move towards the paper without reaching it: noise
-  that *accumulates* (the noisy positions are kept, the walls diffuse;
+  (80-95%), where the paper's all fail. Two alternative readings move towards the paper
+  without reaching it: noise that *accumulates* (the noisy positions are kept, the walls diffuse;
   `alvimg simulate --parameters noise --noise-accumulates`) gives 80/75/0/35% at s = 0.5 and
   45/45/10/0% at s = 1 (worlds 1-4), and a 1 mm arrival radius (`--arrival-radius 0.001`) gives
   35/15/30/15% and 5/15/0/5%. Neither gives the paper's 40% failures in world 4 at s = 0.001.
@@ -122,18 +122,41 @@ class Parameter:
 
 
 PARAMETERS = (
-    Parameter("wall_length", "wall_length_m", (3.0, 5.0, 10.0, 15.0, 20.0, 30.0, 50.0),
-              "wall length (m)"),
-    Parameter("noise", "noise_sd_m", (0.0, 0.001, 0.01, 0.05, 0.1, 0.5, 1.0),
-              "sd of the Gaussian noise on feature positions (m)"),
-    Parameter("features", "n_features", (20, 40, 100, 500, 1000, 5000, 10000),
-              "number of features per world"),
-    Parameter("fake", "n_fake", (0, 1, 5, 10, 20, 50, 500, 700, 900, 950, 980, 990, 995),
-              "number of added fake features", italic=(500, 700, 900, 950, 980, 990, 995)),
-    Parameter("removed", "n_removed", (0, 1, 5, 10, 20, 50, 500, 700, 900, 950, 980, 990, 995),
-              "number of removed features", italic=(500, 700, 900, 950, 980, 990, 995)),
-    Parameter("rotation", "max_rotation_rad", tuple(k * math.pi / 10 for k in range(11)),
-              "maximum random rotation of the panorama (rad)"),
+    Parameter(
+        "wall_length", "wall_length_m", (3.0, 5.0, 10.0, 15.0, 20.0, 30.0, 50.0), "wall length (m)"
+    ),
+    Parameter(
+        "noise",
+        "noise_sd_m",
+        (0.0, 0.001, 0.01, 0.05, 0.1, 0.5, 1.0),
+        "sd of the Gaussian noise on feature positions (m)",
+    ),
+    Parameter(
+        "features",
+        "n_features",
+        (20, 40, 100, 500, 1000, 5000, 10000),
+        "number of features per world",
+    ),
+    Parameter(
+        "fake",
+        "n_fake",
+        (0, 1, 5, 10, 20, 50, 500, 700, 900, 950, 980, 990, 995),
+        "number of added fake features",
+        italic=(500, 700, 900, 950, 980, 990, 995),
+    ),
+    Parameter(
+        "removed",
+        "n_removed",
+        (0, 1, 5, 10, 20, 50, 500, 700, 900, 950, 980, 990, 995),
+        "number of removed features",
+        italic=(500, 700, 900, 950, 980, 990, 995),
+    ),
+    Parameter(
+        "rotation",
+        "max_rotation_rad",
+        tuple(k * math.pi / 10 for k in range(11)),
+        "maximum random rotation of the panorama (rad)",
+    ),
 )
 PARAMETER_BY_NAME = {p.name: p for p in PARAMETERS}
 
@@ -229,12 +252,21 @@ def _cost(cell: Cell) -> float:
     s = cell.settings
     points = s.n_features + s.n_fake
     # Cells whose runs mostly end at the iteration limit take ~20x the steps of healthy ones.
-    hard = s.noise_sd_m >= 0.05 or s.n_removed >= 900 or s.max_rotation_rad > 0 or s.wall_length_m > 10
+    hard = (
+        s.noise_sd_m >= 0.05 or s.n_removed >= 900 or s.max_rotation_rad > 0 or s.wall_length_m > 10
+    )
     return points * (20.0 if hard else 1.0)
 
 
-_RESULT_FIELDS = ("success", "reason", "iterations", "driven_m", "ideal_m", "mean_hv_m",
-                  "final_xy_m")
+_RESULT_FIELDS = (
+    "success",
+    "reason",
+    "iterations",
+    "driven_m",
+    "ideal_m",
+    "mean_hv_m",
+    "final_xy_m",
+)
 
 
 def _cache_path(cache_dir, cell: Cell, dtype: str) -> Path | None:
@@ -253,8 +285,9 @@ def _simulate_job(job) -> list[RunResults]:
     """
     study, cells, cache_dir = job
     runs = [r for cell in cells for r in _cell_runs(study, cell)]
-    result = simulate_runs([r[0] for r in runs], [r[1] for r in runs], study.chunk_points,
-                           study.dtype)
+    result = simulate_runs(
+        [r[0] for r in runs], [r[1] for r in runs], study.chunk_points, study.dtype
+    )
     per_cell = len(study.worlds) * study.runs
     out = []
     for k, cell in enumerate(cells):
@@ -290,8 +323,9 @@ def simulate_cells(study: StudySettings, cells, cache_dir=None, workers=None) ->
         n_jobs = min(len(group), max(1, workers))
         jobs += [group[k::n_jobs] for k in range(n_jobs)]
     jobs.sort(key=lambda job: sum(_cost(c) for c in job), reverse=True)
-    done = parallel_map(_simulate_job, [(study, job, cache_dir) for job in jobs],
-                        workers=workers, desc="simulate")
+    done = parallel_map(
+        _simulate_job, [(study, job, cache_dir) for job in jobs], workers=workers, desc="simulate"
+    )
     for job, parts in zip(jobs, done, strict=True):
         results.update({c.key: part for c, part in zip(job, parts, strict=True)})
     return {key: results[key] for key in unique}
@@ -335,8 +369,12 @@ def cell_stats(res: RunResults, default: RunResults, alpha: float) -> dict:
         "success_rate": float(ok.mean()),
         "median_iterations": _median(res.iterations[ok]),
         "median_excess_m": _median(res.excess_m[ok]),
-        "mean_hv_m": float(np.nanmean(res.mean_hv_m)) if np.isfinite(res.mean_hv_m).any() else float("nan"),
-        "sd_hv_m": float(np.nanstd(res.mean_hv_m, ddof=1)) if np.isfinite(res.mean_hv_m).sum() > 1 else float("nan"),
+        "mean_hv_m": float(np.nanmean(res.mean_hv_m))
+        if np.isfinite(res.mean_hv_m).any()
+        else float("nan"),
+        "sd_hv_m": float(np.nanstd(res.mean_hv_m, ddof=1))
+        if np.isfinite(res.mean_hv_m).sum() > 1
+        else float("nan"),
         "median_hv_m": _median(res.mean_hv_m),
         "p_success": rank_sum_p(ok, ok0),
         "p_iterations": rank_sum_p(res.iterations[ok], default.iterations[ok0]),
@@ -367,12 +405,16 @@ def summarize(study: StudySettings, cells: dict, results: dict) -> list[dict]:
             for w in study.worlds:
                 mine = _world_slice(res, study, w)
                 base = _world_slice(default, study, w)
-                rows.append({
-                    "parameter": name, "value": value, "world": w,
-                    "is_default": value == getattr(study.base, p.field),
-                    "second_experiment": value in p.italic,
-                    **cell_stats(mine, base, study.alpha),
-                })
+                rows.append(
+                    {
+                        "parameter": name,
+                        "value": value,
+                        "world": w,
+                        "is_default": value == getattr(study.base, p.field),
+                        "second_experiment": value in p.italic,
+                        **cell_stats(mine, base, study.alpha),
+                    }
+                )
     return rows
 
 
@@ -384,8 +426,9 @@ def _csv_text(rows: list[dict]) -> str:
     writer = csv.DictWriter(buf, fieldnames=list(rows[0]), lineterminator="\n")
     writer.writeheader()
     for row in rows:
-        writer.writerow({k: ("" if isinstance(v, float) and not np.isfinite(v) else v)
-                         for k, v in row.items()})
+        writer.writerow(
+            {k: ("" if isinstance(v, float) and not np.isfinite(v) else v) for k, v in row.items()}
+        )
     return buf.getvalue()
 
 
@@ -395,17 +438,24 @@ def run_rows(study: StudySettings, cells: dict, results: dict) -> list[dict]:
     for (name, value), cell in cells.items():
         res = results[cell.key]
         for i, (_, seed, w, r) in enumerate(_cell_runs(study, cell)):
-            rows.append({
-                "parameter": name, "value": value, "world": w, "run": r,
-                "seed": "-".join(map(str, seed)), "success": int(res.success[i]),
-                "reason": REASONS[res.reason[i]], "iterations": int(res.iterations[i]),
-                "driven_m": round(float(res.driven_m[i]), 6),
-                "ideal_m": round(float(res.ideal_m[i]), 6),
-                "excess_m": round(float(res.excess_m[i]), 6),
-                "mean_hv_m": float(res.mean_hv_m[i]),
-                "final_x_m": round(float(res.final_xy_m[i, 0]), 6),
-                "final_y_m": round(float(res.final_xy_m[i, 1]), 6),
-            })
+            rows.append(
+                {
+                    "parameter": name,
+                    "value": value,
+                    "world": w,
+                    "run": r,
+                    "seed": "-".join(map(str, seed)),
+                    "success": int(res.success[i]),
+                    "reason": REASONS[res.reason[i]],
+                    "iterations": int(res.iterations[i]),
+                    "driven_m": round(float(res.driven_m[i]), 6),
+                    "ideal_m": round(float(res.ideal_m[i]), 6),
+                    "excess_m": round(float(res.excess_m[i]), 6),
+                    "mean_hv_m": float(res.mean_hv_m[i]),
+                    "final_x_m": round(float(res.final_xy_m[i, 0]), 6),
+                    "final_y_m": round(float(res.final_xy_m[i, 1]), 6),
+                }
+            )
     return rows
 
 
@@ -431,8 +481,9 @@ def plot_parameter(summary: list[dict], name: str, path) -> Path:
     values = list(dict.fromkeys(r["value"] for r in rows))
     worlds = sorted({r["world"] for r in rows})
     p = PARAMETER_BY_NAME[name]
-    fig, (top, bottom) = plt.subplots(2, 1, figsize=(7.5, 6.0), dpi=110, sharex=True,
-                                      gridspec_kw={"height_ratios": [3, 2]})
+    fig, (top, bottom) = plt.subplots(
+        2, 1, figsize=(7.5, 6.0), dpi=110, sharex=True, gridspec_kw={"height_ratios": [3, 2]}
+    )
     x = np.arange(len(values), dtype=float)
     for k, w in enumerate(worlds):
         cell = {r["value"]: r for r in rows if r["world"] == w}
@@ -456,9 +507,15 @@ def plot_parameter(summary: list[dict], name: str, path) -> Path:
     bottom.set_ylabel("median iterations\n(successful runs)")
     extra = set(values) - set(p.values)  # beyond Table 2 (sec. 4.2's 100,000 fakes)
     bottom.set_xticks(x)
-    bottom.set_xticklabels([_value_label(name, v) + ("*" if v in p.italic else "")
-                            + (" (4.2)" if v in extra else "") for v in values],
-                           rotation=45 if len(values) > 8 else 0)
+    bottom.set_xticklabels(
+        [
+            _value_label(name, v)
+            + ("*" if v in p.italic else "")
+            + (" (4.2)" if v in extra else "")
+            for v in values
+        ],
+        rotation=45 if len(values) > 8 else 0,
+    )
     bottom.set_xlabel(p.label + (" (* second experiment)" if p.italic else ""))
     for ax in (top, bottom):
         ax.grid(alpha=0.3)
@@ -481,8 +538,14 @@ def plot_trajectory(settings: SimSettings, seed, path) -> Path:
     fig, ax = plt.subplots(figsize=(5.5, 5.5), dpi=110)
     ax.scatter(features[:, 0], features[:, 1], s=2, c="k", label="features")
     ax.plot(path_xy[:, 0], path_xy[:, 1], "-", c="g", lw=0.8)
-    ax.scatter(path_xy[:, 0], path_xy[:, 1], s=18, facecolors="none", edgecolors="g",
-               label=f"path ({res.iterations[0]} steps)")
+    ax.scatter(
+        path_xy[:, 0],
+        path_xy[:, 1],
+        s=18,
+        facecolors="none",
+        edgecolors="g",
+        label=f"path ({res.iterations[0]} steps)",
+    )
     ax.plot(*settings.start_xy_m, "bs", ms=8, label="start")
     ax.plot(*settings.goal_xy_m, "r*", ms=12, label="goal")
     ax.set_aspect("equal")
@@ -518,8 +581,12 @@ def run_study(study: StudySettings, out_dir, workers: int | None = None) -> Stud
     """
     out_dir = Path(out_dir)
     cells = study_cells(study)
-    logger.info("simulate: %d parameter values, %d distinct cells, %d runs each",
-                len(cells), len({c.key for c in cells.values()}), study.runs * len(study.worlds))
+    logger.info(
+        "simulate: %d parameter values, %d distinct cells, %d runs each",
+        len(cells),
+        len({c.key for c in cells.values()}),
+        study.runs * len(study.worlds),
+    )
     distinct = {c.key: c for c in cells.values()}.values()
     cached = sum(_cache_path(out_dir / "cells", c, study.dtype).exists() for c in distinct)
     results = simulate_cells(study, cells.values(), out_dir / "cells", workers)
@@ -528,15 +595,27 @@ def run_study(study: StudySettings, out_dir, workers: int | None = None) -> Stud
     atomic_write_text(out_dir / "summary.csv", _csv_text(summary))
     atomic_write_json(out_dir / "summary.json", {"settings": asdict(study), "summary": summary})
     atomic_write_json(out_dir / "settings.json", asdict(study))
-    figures = [plot_parameter(summary, name, out_dir / f"simulate_{name}.png")
-               for name in study.parameters]
+    figures = [
+        plot_parameter(summary, name, out_dir / f"simulate_{name}.png") for name in study.parameters
+    ]
     cell = _cell_for(study, "n_features", study.base.n_features)
     w = study.worlds[0]
-    figures.append(plot_trajectory(replace(cell.settings, world=w), run_seed(study, cell, w, 0),
-                                   out_dir / "simulate_trajectory.png"))
+    figures.append(
+        plot_trajectory(
+            replace(cell.settings, world=w),
+            run_seed(study, cell, w, 0),
+            out_dir / "simulate_trajectory.png",
+        )
+    )
     n_runs = sum(len(r) for r in results.values())
-    return StudyOutput(folder=out_dir, summary=summary, figures=figures, n_runs=n_runs,
-                       n_cells=len(distinct), n_cached=cached)
+    return StudyOutput(
+        folder=out_dir,
+        summary=summary,
+        figures=figures,
+        n_runs=n_runs,
+        n_cells=len(distinct),
+        n_cached=cached,
+    )
 
 
 # ------------------------------------------------------------------------------------------
@@ -589,97 +668,186 @@ def evaluate_claims(summary: list[dict]) -> list[dict]:
     claims: list[dict] = []
 
     def add(section, claim, paper, ours, verdict):
-        claims.append({"section": section, "claim": claim, "paper": paper, "ours": ours,
-                       "verdict": verdict})
+        claims.append(
+            {"section": section, "claim": claim, "paper": paper, "ours": ours, "verdict": verdict}
+        )
 
     if look.worlds != list(WORLDS):
         return claims
     if look.has("noise", 0.001) and look.has("noise", 0.5) and look.has("noise", 1.0):
         r = look.rates("noise", 0.001)
-        add("4.1", "noise sd <= 0.001: almost all runs succeed, except world 4 (40% fail)",
-            "~100/100/100/60%", _pct(r),
-            _verdict(_close(r, [100, 100, 100, 60]), partly=min(r[:3]) >= 85))
+        add(
+            "4.1",
+            "noise sd <= 0.001: almost all runs succeed, except world 4 (40% fail)",
+            "~100/100/100/60%",
+            _pct(r),
+            _verdict(_close(r, [100, 100, 100, 60]), partly=min(r[:3]) >= 85),
+        )
         r = look.rates("noise", 0.5) + look.rates("noise", 1.0)
-        add("4.1", "noise sd >= 0.5: all runs fail", "0%",
-            f"sd 0.5: {_pct(r[:4])}; sd 1: {_pct(r[4:])}", _verdict(max(r) <= 10))
+        add(
+            "4.1",
+            "noise sd >= 0.5: all runs fail",
+            "0%",
+            f"sd 0.5: {_pct(r[:4])}; sd 1: {_pct(r[4:])}",
+            _verdict(max(r) <= 10),
+        )
     if look.has("removed", 500):
         upto = [v for v in look.values("removed") if 0 < v <= 500]
-        sig = [(v, w) for v in upto for w in (1, 2, 3)
-               if look.get("removed", v, w, "significant_success")
-               and look.get("removed", v, w) < look.get("removed", 0, w)]
-        add("4.2", "removing up to 500 of 1000 features: no significant effect in worlds 1-3",
+        sig = [
+            (v, w)
+            for v in upto
+            for w in (1, 2, 3)
+            if look.get("removed", v, w, "significant_success")
+            and look.get("removed", v, w) < look.get("removed", 0, w)
+        ]
+        add(
+            "4.2",
+            "removing up to 500 of 1000 features: no significant effect in worlds 1-3",
             "no significant drop",
             f"{len(sig)} of {3 * len(upto)} cells drop significantly"
-            + (" (at " + ", ".join(f"{v:g}" for v in sorted({v for v, _ in sig})) + ")"
-               if sig else "")
+            + (
+                " (at " + ", ".join(f"{v:g}" for v in sorted({v for v, _ in sig})) + ")"
+                if sig
+                else ""
+            )
             + f"; 500 removed: {_pct(look.rates('removed', 500, [1, 2, 3]))}",
-            _verdict(not sig, partly=len(sig) <= 3))
+            _verdict(not sig, partly=len(sig) <= 3),
+        )
         r = look.rates("removed", 500, [4])
-        add("4.2", "500 removed: world 4 drops to about 50%", "50%", _pct(r), _verdict(_close(r, [50])))
+        add(
+            "4.2",
+            "500 removed: world 4 drops to about 50%",
+            "50%",
+            _pct(r),
+            _verdict(_close(r, [50])),
+        )
         r = look.rates("removed", 500)
-        add("5", "removing 50% of the features: mean success 85% over the worlds "
-            "(the claim the arrival radius is calibrated on)", "85%", f"{np.mean(r):.0f}%",
-            "calibrated" if abs(np.mean(r) - 85) <= 10 else "not reproduced")
+        add(
+            "5",
+            "removing 50% of the features: mean success 85% over the worlds "
+            "(the claim the arrival radius is calibrated on)",
+            "85%",
+            f"{np.mean(r):.0f}%",
+            "calibrated" if abs(np.mean(r) - 85) <= 10 else "not reproduced",
+        )
     for value, paper in ((950, [60, 35, 40, 15]), (990, [0, 15, 10, 0]), (995, [0, 0, 0, 0])):
         if look.has("removed", value):
             r = look.rates("removed", value)
-            add("4.2", f"{value / 10:g}% of the features removed", _pct(paper), _pct(r)
-                + f" (mean {np.mean(r):.0f}% vs {np.mean(paper):.0f}%)",
-                _verdict(_close(r, paper), partly=abs(np.mean(r) - np.mean(paper)) <= 10))
+            add(
+                "4.2",
+                f"{value / 10:g}% of the features removed",
+                _pct(paper),
+                _pct(r) + f" (mean {np.mean(r):.0f}% vs {np.mean(paper):.0f}%)",
+                _verdict(_close(r, paper), partly=abs(np.mean(r) - np.mean(paper)) <= 10),
+            )
     if look.has("fake", 0):
         fakes = [v for v in look.values("fake") if v > 0]
-        drops = [(v, w) for v in fakes for w in WORLDS
-                 if look.get("fake", v, w, "significant_success")
-                 and look.get("fake", v, w) < look.get("fake", 0, w)]
+        drops = [
+            (v, w)
+            for v in fakes
+            for w in WORLDS
+            if look.get("fake", v, w, "significant_success")
+            and look.get("fake", v, w) < look.get("fake", 0, w)
+        ]
         big = max(fakes)
-        add("4.2", f"fake features (1 to {big:g}) cause no significant drop", "no drop",
+        add(
+            "4.2",
+            f"fake features (1 to {big:g}) cause no significant drop",
+            "no drop",
             f"{len(drops)} of {len(fakes) * 4} cells drop significantly; {big:g} fakes: "
-            + _pct(look.rates("fake", big)), _verdict(not drops, partly=len(drops) <= 4))
+            + _pct(look.rates("fake", big)),
+            _verdict(not drops, partly=len(drops) <= 4),
+        )
     if look.has("features", 20):
         ns = look.values("features")
         first = []
         for w in WORLDS:
             full = [n for n in ns if all(look.get("features", m, w) == 1.0 for m in ns if m >= n)]
             first.append(min(full) if full else None)
-        add("4.3", "100% success from 100 features (world 1), 500 (worlds 2, 3), 1000 (world 4)",
+        add(
+            "4.3",
+            "100% success from 100 features (world 1), 500 (worlds 2, 3), 1000 (world 4)",
             "100/500/500/1000",
             "from " + "/".join("never" if f is None else f"{f:g}" for f in first),
-            _verdict(first == [100, 500, 500, 1000],
-                     partly=all(f is not None and f <= p for f, p in
-                                zip(first, [100, 500, 500, 1000], strict=True))))
+            _verdict(
+                first == [100, 500, 500, 1000],
+                partly=all(
+                    f is not None and f <= p
+                    for f, p in zip(first, [100, 500, 500, 1000], strict=True)
+                ),
+            ),
+        )
         r = look.rates("features", 20)
-        add("4.3", "20 features: success from 80% (world 1) down to 50% (world 4)", "80 ... 50%",
-            _pct(r), _verdict(_close([r[0], r[3]], [80, 50]), partly=r[0] > r[3]))
+        add(
+            "4.3",
+            "20 features: success from 80% (world 1) down to 50% (world 4)",
+            "80 ... 50%",
+            _pct(r),
+            _verdict(_close([r[0], r[3]], [80, 50]), partly=r[0] > r[3]),
+        )
         big = [n for n in ns if n >= 1000]
         r = [min(look.rates("features", n)) for n in big]
-        add("5", "1000 features and more: always successful", "100%",
-            f"lowest {min(r):.0f}%", _verdict(min(r) == 100))
+        add(
+            "5",
+            "1000 features and more: always successful",
+            "100%",
+            f"lowest {min(r):.0f}%",
+            _verdict(min(r) == 100),
+        )
     if look.has("wall_length", 10) and look.has("wall_length", 30):
         r = look.rates("wall_length", 5) + look.rates("wall_length", 10)
-        add("4.4", "wall length 5 and 10 m: all runs succeed in all worlds", "100%",
-            f"5 m: {_pct(r[:4])}; 10 m: {_pct(r[4:])}", _verdict(min(r) == 100))
+        add(
+            "4.4",
+            "wall length 5 and 10 m: all runs succeed in all worlds",
+            "100%",
+            f"5 m: {_pct(r[:4])}; 10 m: {_pct(r[4:])}",
+            _verdict(min(r) == 100),
+        )
         r = look.rates("wall_length", 30)
-        add("4.4", "wall length 30 m: about 60% of the runs succeed", "~60%",
-            f"{_pct(r)} (mean {np.mean(r):.0f}%)", _verdict(abs(np.mean(r) - 60) <= 15))
+        add(
+            "4.4",
+            "wall length 30 m: about 60% of the runs succeed",
+            "~60%",
+            f"{_pct(r)} (mean {np.mean(r):.0f}%)",
+            _verdict(abs(np.mean(r) - 60) <= 15),
+        )
         hv5 = [look.get("wall_length", 5, w, "mean_hv_m") for w in WORLDS]
         sd5 = [look.get("wall_length", 5, w, "sd_hv_m") for w in WORLDS]
-        add("4.4", "mean homing-vector length in the 5 x 5 m room", "0.025 m (sd 0.007)",
-            ", ".join(f"w{w} {m:.3f} (sd {s:.3f})" for w, m, s in zip(WORLDS, hv5, sd5, strict=True)),
-            _verdict(all(0.5 <= m / 0.025 <= 2 for m in hv5),
-                     partly=any(0.5 <= m / 0.025 <= 2 for m in hv5)))
+        add(
+            "4.4",
+            "mean homing-vector length in the 5 x 5 m room",
+            "0.025 m (sd 0.007)",
+            ", ".join(
+                f"w{w} {m:.3f} (sd {s:.3f})" for w, m, s in zip(WORLDS, hv5, sd5, strict=True)
+            ),
+            _verdict(
+                all(0.5 <= m / 0.025 <= 2 for m in hv5),
+                partly=any(0.5 <= m / 0.025 <= 2 for m in hv5),
+            ),
+        )
         if look.has("wall_length", 50):
             hv50 = [look.get("wall_length", 50, w, "mean_hv_m") for w in WORLDS]
-            add("4.4", "mean homing-vector length in the 50 x 5 m room", "~1e-6 m",
+            add(
+                "4.4",
+                "mean homing-vector length in the 50 x 5 m room",
+                "~1e-6 m",
                 ", ".join(f"w{w} {m:.1e}" for w, m in zip(WORLDS, hv50, strict=True)),
-                _verdict(all(m < 1e-5 for m in hv50), partly=all(a < b for a, b in
-                                                                 zip(hv50, hv5, strict=True))))
+                _verdict(
+                    all(m < 1e-5 for m in hv50),
+                    partly=all(a < b for a, b in zip(hv50, hv5, strict=True)),
+                ),
+            )
             it5 = [look.get("wall_length", 5, w, "median_iterations") for w in WORLDS]
             it50 = [look.get("wall_length", 50, w, "median_iterations") for w in WORLDS]
             grows = [b > a for a, b in zip(it5, it50, strict=True) if np.isfinite(b)]
-            add("4.4", "iterations increase with wall length", "increase",
-                "median 5 m -> 50 m: " + ", ".join(f"{a:.0f}->{b:.0f}" for a, b in
-                                                  zip(it5, it50, strict=True)),
-                _verdict(all(grows) and len(grows) == 4, partly=any(grows)))
+            add(
+                "4.4",
+                "iterations increase with wall length",
+                "increase",
+                "median 5 m -> 50 m: "
+                + ", ".join(f"{a:.0f}->{b:.0f}" for a, b in zip(it5, it50, strict=True)),
+                _verdict(all(grows) and len(grows) == 4, partly=any(grows)),
+            )
     for name, section, claim in (
         ("noise", "4.1", "more noise: more iterations"),
         ("removed", "4.2", "more removed features: more iterations"),
@@ -691,30 +859,48 @@ def evaluate_claims(summary: list[dict]) -> list[dict]:
         # From the default (noise, removals) or the most features, to the largest disturbance
         # (or fewest features) at which every world still has successful runs.
         start = max(vals) if name == "features" else min(vals)
-        ends = [v for v in vals if v != start and all(
-            np.isfinite(look.get(name, v, w, "median_iterations")) for w in WORLDS)]
+        ends = [
+            v
+            for v in vals
+            if v != start
+            and all(np.isfinite(look.get(name, v, w, "median_iterations")) for w in WORLDS)
+        ]
         if not ends or not np.isfinite(look.get(name, start, 1, "median_iterations")):
             continue
         end = min(ends) if name == "features" else max(ends)
         before = [look.get(name, start, w, "median_iterations") for w in WORLDS]
         after = [look.get(name, end, w, "median_iterations") for w in WORLDS]
         up = [b > a for a, b in zip(before, after, strict=True)]
-        add(section, claim, "yes", f"median iterations at {_value_label(name, start)} -> "
-            f"{_value_label(name, end)}: " + ", ".join(
-                f"{a:.0f}->{b:.0f}" for a, b in zip(before, after, strict=True)),
-            _verdict(all(up), partly=any(up)))
+        add(
+            section,
+            claim,
+            "yes",
+            f"median iterations at {_value_label(name, start)} -> "
+            f"{_value_label(name, end)}: "
+            + ", ".join(f"{a:.0f}->{b:.0f}" for a, b in zip(before, after, strict=True)),
+            _verdict(all(up), partly=any(up)),
+        )
     if look.has("rotation", math.pi):
         vals = [v for v in look.values("rotation") if v > 0]
         r = [np.mean(look.rates("rotation", v)) for v in vals]
-        add("4.5", "random rotation of the panorama breaks homing", "fails",
+        add(
+            "4.5",
+            "random rotation of the panorama breaks homing",
+            "fails",
             f"mean success {r[0]:.0f}% at pi/10, {r[2]:.0f}% at 3pi/10, {r[-1]:.0f}% at pi",
-            _verdict(max(r[2:]) <= 20, partly=r[-1] < 50))
-    mean_by_world = [np.mean([r["success_rate"] for r in summary if r["world"] == w]) * 100
-                     for w in WORLDS]
+            _verdict(max(r[2:]) <= 20, partly=r[-1] < 50),
+        )
+    mean_by_world = [
+        np.mean([r["success_rate"] for r in summary if r["world"] == w]) * 100 for w in WORLDS
+    ]
     best, worst = 1 + int(np.argmax(mean_by_world)), 1 + int(np.argmin(mean_by_world))
-    add("4.6", "world 1 performs best, world 4 worst", "best 1, worst 4",
+    add(
+        "4.6",
+        "world 1 performs best, world 4 worst",
+        "best 1, worst 4",
         f"best {best}, worst {worst} (mean success over all cells {_pct(mean_by_world)})",
-        _verdict(best == 1 and worst == 4, partly=best == 1 or worst == 4))
+        _verdict(best == 1 and worst == 4, partly=best == 1 or worst == 4),
+    )
     return claims
 
 
@@ -725,8 +911,12 @@ def _markdown_table(header: list[str], rows: list[list]) -> str:
 
 
 def write_report(
-    study: StudySettings, summary: list[dict], path, figures: dict[str, str],
-    discussion: str = "", timing: str = "",
+    study: StudySettings,
+    summary: list[dict],
+    path,
+    figures: dict[str, str],
+    discussion: str = "",
+    timing: str = "",
 ) -> Path:
     """Write the reproduction report (markdown) from a study's summary.
 
@@ -747,24 +937,40 @@ def write_report(
         "Percentages are success rates, per world 1/2/3/4 where four are given. A percentage "
         "counts as reproduced within 15 points (20 runs at 50% have a binomial sd of 11 points).",
         "",
-        _markdown_table(["sec.", "claim", "paper", "ours", "verdict"],
-                        [[c["section"], c["claim"], c["paper"], c["ours"], c["verdict"]]
-                         for c in claims]),
+        _markdown_table(
+            ["sec.", "claim", "paper", "ours", "verdict"],
+            [[c["section"], c["claim"], c["paper"], c["ours"], c["verdict"]] for c in claims],
+        ),
         "",
     ]
-    counts = {v: sum(c["verdict"] == v for c in claims)
-              for v in ("reproduced", "partly", "not reproduced", "calibrated")}
+    counts = {
+        v: sum(c["verdict"] == v for c in claims)
+        for v in ("reproduced", "partly", "not reproduced", "calibrated")
+    }
     out += [", ".join(f"{n} {v}" for v, n in counts.items()) + ".", ""]
     if discussion:
         out += ["## Why ours differs", "", discussion.strip(), ""]
-    out += ["## Model choices", "",
-            "Every choice the paper leaves open is a field of `alvimg.simulate.SimSettings`; its "
-            "docstring (reproduced here) gives each default and the reason for it.", "",
-            "```text", _dedent(SimSettings.__doc__ or ""), "```", "",
-            "Effective settings of this study (`base` is every run's `SimSettings` before the "
-            "parameter under test is set):", "", "```json", json_text(asdict(study)), "```", "",
-            "Speed: `python tools/bench_simulate.py` times this study (without the 100,000 "
-            "fakes) against a plain one-run-at-a-time loop.", ""]
+    out += [
+        "## Model choices",
+        "",
+        "Every choice the paper leaves open is a field of `alvimg.simulate.SimSettings`; its "
+        "docstring (reproduced here) gives each default and the reason for it.",
+        "",
+        "```text",
+        _dedent(SimSettings.__doc__ or ""),
+        "```",
+        "",
+        "Effective settings of this study (`base` is every run's `SimSettings` before the "
+        "parameter under test is set):",
+        "",
+        "```json",
+        json_text(asdict(study)),
+        "```",
+        "",
+        "Speed: `python tools/bench_simulate.py` times this study (without the 100,000 "
+        "fakes) against a plain one-run-at-a-time loop.",
+        "",
+    ]
     if "trajectory" in figures:
         out += ["## One run (like Fig. 2a)", "", f"![trajectory]({figures['trajectory']})", ""]
     out += ["## Success rate per parameter", ""]
@@ -776,15 +982,35 @@ def write_report(
         rows = []
         for v in look.values(name):
             cells = [look.rows[(name, v, w)] for w in look.worlds]
-            rows.append([_value_label(name, v) + (" *(2nd)*" if v in p.italic else "")]
-                        + [f"{100 * c['success_rate']:.0f}%"
-                           + ("†" if c["significant_success"] else "") for c in cells]
-                        + [" / ".join("-" if not np.isfinite(c["median_iterations"])
-                                      else f"{c['median_iterations']:.0f}" for c in cells)])
-        out += [_markdown_table(["value"] + [f"world {w}" for w in look.worlds]
-                                + ["median iterations (successful runs)"], rows), ""]
-    out += ["† success differs significantly from the default value (two-sided Wilcoxon "
-            f"rank-sum on 0/1 outcomes, alpha = {study.alpha}).", ""]
+            rows.append(
+                [_value_label(name, v) + (" *(2nd)*" if v in p.italic else "")]
+                + [
+                    f"{100 * c['success_rate']:.0f}%" + ("†" if c["significant_success"] else "")
+                    for c in cells
+                ]
+                + [
+                    " / ".join(
+                        "-"
+                        if not np.isfinite(c["median_iterations"])
+                        else f"{c['median_iterations']:.0f}"
+                        for c in cells
+                    )
+                ]
+            )
+        out += [
+            _markdown_table(
+                ["value"]
+                + [f"world {w}" for w in look.worlds]
+                + ["median iterations (successful runs)"],
+                rows,
+            ),
+            "",
+        ]
+    out += [
+        "† success differs significantly from the default value (two-sided Wilcoxon "
+        f"rank-sum on 0/1 outcomes, alpha = {study.alpha}).",
+        "",
+    ]
     return atomic_write_text(path, "\n".join(out))
 
 

@@ -41,8 +41,9 @@ def test_undisturbed_runs_reach_the_goal_in_every_world():
             assert res.ideal_m[0] == pytest.approx(2 * math.sqrt(2))
             assert -s.arrival_radius_m <= res.excess_m[0] < 0.1 * res.ideal_m[0]
             assert len(path) == res.iterations[0] + 1
-            assert np.isclose(np.sum(np.linalg.norm(np.diff(path, axis=0), axis=1)),
-                              res.driven_m[0])
+            assert np.isclose(
+                np.sum(np.linalg.norm(np.diff(path, axis=0), axis=1)), res.driven_m[0]
+            )
 
 
 def _ring(n=720, radius=3.0, heights=(0.6, 1.4)):
@@ -68,8 +69,9 @@ def test_noise_free_homing_vector_points_home_for_an_isotropic_ring(projection):
         # Near the centre of a ring of radius R the floor ALV is -x / (2 R) (cylinder).
     if projection == "cylinder":
         small = np.array([0.01, 0.0])
-        alv = _project_plain(features, small, none, s) - _project_plain(features, 0 * small,
-                                                                        none, s)
+        alv = _project_plain(features, small, none, s) - _project_plain(
+            features, 0 * small, none, s
+        )
         assert alv[:2] == pytest.approx(-small / (2 * 3.0), rel=1e-3, abs=1e-9)
 
 
@@ -90,8 +92,14 @@ def test_visibility_is_the_elevation_band():
 def _mixed_runs():
     """Runs covering every disturbance, both home views, blind steps and each failure rule."""
     cases = [
-        {}, {"noise_sd_m": 0.05}, {"n_removed": 990}, {"n_fake": 40}, {"max_rotation_rad": 0.6},
-        {"n_removed": 1000}, {"n_features": 20}, {"wall_length_m": 15.0},
+        {},
+        {"noise_sd_m": 0.05},
+        {"n_removed": 990},
+        {"n_fake": 40},
+        {"max_rotation_rad": 0.6},
+        {"n_removed": 1000},
+        {"n_features": 20},
+        {"wall_length_m": 15.0},
         {"home_view": "same_features", "n_removed": 950, "noise_sd_m": 0.01},
         {"noise_sd_m": 0.05, "noise_accumulates": True, "max_rotation_rad": 0.1},
         {"vertical_fov_deg": (-5.0, 5.0), "n_features": 40, "max_step_m": 0.05},
@@ -106,7 +114,9 @@ def _mixed_runs():
 
 def test_batched_engine_equals_the_plain_loop():
     settings, seeds = _mixed_runs()
-    plain = RunResults.concatenate([simulate_run(s, seed) for s, seed in zip(settings, seeds, strict=True)])
+    plain = RunResults.concatenate(
+        [simulate_run(s, seed) for s, seed in zip(settings, seeds, strict=True)]
+    )
     batched = simulate_runs(settings, seeds)
     np.testing.assert_array_equal(batched.success, plain.success)
     np.testing.assert_array_equal(batched.reason, plain.reason)
@@ -121,8 +131,9 @@ def test_batched_engine_equals_the_plain_loop():
 
 def test_float32_batches_agree_with_the_plain_loop():
     settings, seeds = _mixed_runs()
-    plain = RunResults.concatenate([simulate_run(s, seed) for s, seed in zip(settings, seeds,
-                                                                            strict=True)])
+    plain = RunResults.concatenate(
+        [simulate_run(s, seed) for s, seed in zip(settings, seeds, strict=True)]
+    )
     fast = simulate_runs(settings, seeds, dtype="float32")
     np.testing.assert_array_equal(fast.success, plain.success)
     np.testing.assert_array_equal(fast.reason, plain.reason)
@@ -193,8 +204,15 @@ def test_runs_are_seeded_and_features_redrawn():
 
 
 def test_disturbance_draws():
-    s = replace(BASE, world=3, wall_length_m=10.0, n_fake=500, n_removed=300, noise_sd_m=0.1,
-                max_rotation_rad=0.5)
+    s = replace(
+        BASE,
+        world=3,
+        wall_length_m=10.0,
+        n_fake=500,
+        n_removed=300,
+        noise_sd_m=0.1,
+        max_rotation_rad=0.5,
+    )
     d = _draw_projection(np.random.default_rng(0), s)
     assert d.noise.shape == (3, 1000)
     present = _present(d.removal_keys, 300)
@@ -212,9 +230,16 @@ def test_disturbance_draws():
 
 @pytest.mark.parametrize(
     "change",
-    [{"n_removed": 1001}, {"projection": "fisheye"}, {"vertical_fov_deg": (10.0, -10.0)},
-     {"world": 5}, {"arrival_radius_m": 0.0}, {"start_xy_m": (1.0, 1.0)},
-     {"home_view": "both"}, {"max_rotation_rad": 4.0}],
+    [
+        {"n_removed": 1001},
+        {"projection": "fisheye"},
+        {"vertical_fov_deg": (10.0, -10.0)},
+        {"world": 5},
+        {"arrival_radius_m": 0.0},
+        {"start_xy_m": (1.0, 1.0)},
+        {"home_view": "both"},
+        {"max_rotation_rad": 4.0},
+    ],
 )
 def test_bad_settings_are_refused(change):
     with pytest.raises(AlvimgError):
@@ -228,4 +253,3 @@ def test_settings_round_trip_through_json():
     assert SimSettings.from_json(json.loads(json.dumps(s.to_json()))) == s
     with pytest.raises(AlvimgError, match="unknown"):
         SimSettings.from_json({"speed": 3})
-

@@ -33,9 +33,13 @@ def _results(success, iterations, excess=None):
     n = len(success)
     excess = np.zeros(n) if excess is None else np.asarray(excess, float)
     return RunResults(
-        success=success, reason=np.where(success, 0, 1).astype(np.int8),
-        iterations=np.asarray(iterations), driven_m=2.0 + excess, ideal_m=np.full(n, 2.0),
-        mean_hv_m=np.linspace(0.01, 0.03, n), final_xy_m=np.zeros((n, 2)),
+        success=success,
+        reason=np.where(success, 0, 1).astype(np.int8),
+        iterations=np.asarray(iterations),
+        driven_m=2.0 + excess,
+        ideal_m=np.full(n, 2.0),
+        mean_hv_m=np.linspace(0.01, 0.03, n),
+        final_xy_m=np.zeros((n, 2)),
     )
 
 
@@ -65,8 +69,11 @@ def test_rank_sum_matches_scipy_and_handles_degenerate_samples():
 def test_cell_statistics_against_hand_counts():
     default = _results([1] * 20, np.arange(20, 40))
     # 5 of 20 succeed, with many more iterations: both differences are significant.
-    cell = _results([1] * 5 + [0] * 15, [100, 102, 104, 106, 108] + [2000] * 15,
-                    excess=[0.1, 0.2, 0.3, 0.4, 0.5] + [9.0] * 15)
+    cell = _results(
+        [1] * 5 + [0] * 15,
+        [100, 102, 104, 106, 108] + [2000] * 15,
+        excess=[0.1, 0.2, 0.3, 0.4, 0.5] + [9.0] * 15,
+    )
     stats = cell_stats(cell, default, alpha=0.05)
     assert stats["success_rate"] == 0.25 and stats["n_runs"] == 20
     assert stats["median_iterations"] == 104 and stats["median_excess_m"] == pytest.approx(0.3)
@@ -78,9 +85,13 @@ def test_cell_statistics_against_hand_counts():
 
 
 def test_tiny_study_writes_every_output_and_resumes(tmp_path, monkeypatch):
-    study = StudySettings(runs=3, worlds=(1, 4), parameters=("removed", "rotation"),
-                          values={"removed": (0, 500, 1000), "rotation": (0.0, math.pi)},
-                          extra_fake=())
+    study = StudySettings(
+        runs=3,
+        worlds=(1, 4),
+        parameters=("removed", "rotation"),
+        values={"removed": (0, 500, 1000), "rotation": (0.0, math.pi)},
+        extra_fake=(),
+    )
     out = run_study(study, tmp_path / "out", workers=1)
     with open(tmp_path / "out" / "runs.csv") as f:
         rows = list(csv.DictReader(f))
@@ -91,8 +102,13 @@ def test_tiny_study_writes_every_output_and_resumes(tmp_path, monkeypatch):
     assert by[("removed", 0, 1)]["success_rate"] == 1.0
     assert by[("removed", 1000, 4)]["success_rate"] == 0.0
     assert by[("removed", 1000, 4)]["fail_blind"] == 3
-    for name in ("simulate_removed.png", "simulate_rotation.png", "simulate_trajectory.png",
-                 "summary.csv", "settings.json"):
+    for name in (
+        "simulate_removed.png",
+        "simulate_rotation.png",
+        "simulate_trajectory.png",
+        "summary.csv",
+        "settings.json",
+    ):
         assert (tmp_path / "out" / name).stat().st_size > 0
     # The default rows of runs.csv are the same runs under both parameters.
     default = [(r["world"], r["run"], r["iterations"]) for r in rows if r["value"] in ("0", "0.0")]
@@ -108,8 +124,9 @@ def test_tiny_study_writes_every_output_and_resumes(tmp_path, monkeypatch):
 
 
 def test_cells_match_a_direct_simulation():
-    study = StudySettings(runs=2, worlds=(2,), parameters=("noise",), values={"noise": (0.0, 0.1)},
-                          extra_fake=())
+    study = StudySettings(
+        runs=2, worlds=(2,), parameters=("noise",), values={"noise": (0.0, 0.1)}, extra_fake=()
+    )
     cell = study_cells(study)[("noise", 0.1)]
     runs = _cell_runs(study, cell)
     direct = simulate_runs([r[0] for r in runs], [r[1] for r in runs], dtype=study.dtype)
@@ -119,17 +136,25 @@ def test_cells_match_a_direct_simulation():
 
 
 def _summary_row(parameter, value, world, rate, **extra):
-    row = {"parameter": parameter, "value": value, "world": world, "success_rate": rate,
-           "significant_success": False, "median_iterations": 50.0, "mean_hv_m": 0.02,
-           "sd_hv_m": 0.005}
+    row = {
+        "parameter": parameter,
+        "value": value,
+        "world": world,
+        "success_rate": rate,
+        "significant_success": False,
+        "median_iterations": 50.0,
+        "mean_hv_m": 0.02,
+        "sd_hv_m": 0.005,
+    }
     row.update(extra)
     return row
 
 
 def test_claims_are_judged_against_the_paper():
     paper = {950: [0.60, 0.35, 0.40, 0.15], 990: [0.0, 0.15, 0.10, 0.0]}
-    rows = [_summary_row("removed", v, w + 1, rates[w]) for v, rates in paper.items()
-            for w in range(4)]
+    rows = [
+        _summary_row("removed", v, w + 1, rates[w]) for v, rates in paper.items() for w in range(4)
+    ]
     rows += [_summary_row("removed", 0, w, 1.0) for w in (1, 2, 3, 4)]
     claims = {c["claim"]: c for c in evaluate_claims(rows)}
     assert claims["95% of the features removed"]["verdict"] == "reproduced"
@@ -144,9 +169,26 @@ def test_report_and_cli_end_to_end(tmp_path):
     runner = CliRunner()
     out = tmp_path / "sim"
     report = tmp_path / "docs" / "reproduction.md"
-    args = ["-q", "simulate", "--parameters", "rotation", "--values", "rotation=0,3.14159",
-            "--worlds", "1,3", "--runs", "2", "--extra-fake", "", "--workers", "1",
-            "--out", str(out), "--report", str(report)]
+    args = [
+        "-q",
+        "simulate",
+        "--parameters",
+        "rotation",
+        "--values",
+        "rotation=0,3.14159",
+        "--worlds",
+        "1,3",
+        "--runs",
+        "2",
+        "--extra-fake",
+        "",
+        "--workers",
+        "1",
+        "--out",
+        str(out),
+        "--report",
+        str(report),
+    ]
     result = runner.invoke(cli, args)
     assert result.exit_code == 0, result.output
     assert "simulated 8 runs" in result.output

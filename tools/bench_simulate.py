@@ -46,10 +46,15 @@ def _cpu_s(children: bool = False) -> float:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--workers", type=int, default=default_workers())
-    parser.add_argument("--with-extra", action="store_true",
-                        help="also run the 100,000 fake features of sec. 4.2")
-    parser.add_argument("--dtype", choices=["float32", "float64"], default=StudySettings.dtype,
-                        help="projection arithmetic of the batched engine (default: the study's)")
+    parser.add_argument(
+        "--with-extra", action="store_true", help="also run the 100,000 fake features of sec. 4.2"
+    )
+    parser.add_argument(
+        "--dtype",
+        choices=["float32", "float64"],
+        default=StudySettings.dtype,
+        help="projection arithmetic of the batched engine (default: the study's)",
+    )
     args = parser.parse_args()
 
     study = StudySettings(extra_fake=(100_000,) if args.with_extra else (), dtype=args.dtype)
@@ -63,42 +68,62 @@ def main() -> None:
     study_cpu = _cpu_s() - c0 + _cpu_s(children=True) - k0
     n_runs = sum(len(r) for r in results.values())
     study_proj = sum(projections([r[0] for r in runs[k]], results[k]) for k in results)
-    print(f"full Table 2 study: {len(cells)} parameter values ({len(unique)} distinct cells), "
-          f"{n_runs} runs, {study_proj / 1e9:.3f} G feature projections")
-    print(f"  batched ({args.dtype}), {args.workers} worker(s): wall {study_s:6.1f} s "
-          f"({study_proj / study_s / 1e6:6.1f} M projections/s), CPU {study_cpu:6.1f} s "
-          f"({study_proj / study_cpu / 1e6:6.1f} M projections per CPU-second)")
+    print(
+        f"full Table 2 study: {len(cells)} parameter values ({len(unique)} distinct cells), "
+        f"{n_runs} runs, {study_proj / 1e9:.3f} G feature projections"
+    )
+    print(
+        f"  batched ({args.dtype}), {args.workers} worker(s): wall {study_s:6.1f} s "
+        f"({study_proj / study_s / 1e6:6.1f} M projections/s), CPU {study_cpu:6.1f} s "
+        f"({study_proj / study_cpu / 1e6:6.1f} M projections per CPU-second)"
+    )
 
     # The subset: one run of every cell in every world (run index varying), i.e. the study's
     # mix of cells in miniature, simulated one run at a time with the plain loop.
-    subset = [runs[c.key][w * study.runs + (i + w) % study.runs]
-              for i, c in enumerate(unique) for w in range(len(study.worlds))]
+    subset = [
+        runs[c.key][w * study.runs + (i + w) % study.runs]
+        for i, c in enumerate(unique)
+        for w in range(len(study.worlds))
+    ]
     settings = [r[0] for r in subset]
     seeds = [r[1] for r in subset]
     t0, c0 = time.perf_counter(), _cpu_s()
-    plain = RunResults.concatenate([simulate_run(s, seed) for s, seed in zip(settings, seeds,
-                                                                            strict=True)])
+    plain = RunResults.concatenate(
+        [simulate_run(s, seed) for s, seed in zip(settings, seeds, strict=True)]
+    )
     plain_s, plain_cpu = time.perf_counter() - t0, _cpu_s() - c0
     batched = simulate_runs(settings, seeds)
-    same = (np.array_equal(plain.iterations, batched.iterations)
-            and np.array_equal(plain.success, batched.success)
-            and np.allclose(plain.final_xy_m, batched.final_xy_m, rtol=1e-9, atol=1e-12))
+    same = (
+        np.array_equal(plain.iterations, batched.iterations)
+        and np.array_equal(plain.success, batched.success)
+        and np.allclose(plain.final_xy_m, batched.final_xy_m, rtol=1e-9, atol=1e-12)
+    )
     fast = simulate_runs(settings, seeds, dtype="float32")
-    agree = (f"float32: same success in {np.mean(fast.success == plain.success):.1%}, same "
-             f"iterations in {np.mean(fast.iterations == plain.iterations):.1%} of the runs")
+    agree = (
+        f"float32: same success in {np.mean(fast.success == plain.success):.1%}, same "
+        f"iterations in {np.mean(fast.iterations == plain.iterations):.1%} of the runs"
+    )
     sub_proj = projections(settings, plain)
     plain_rate, plain_cpu_rate = sub_proj / plain_s, sub_proj / plain_cpu
-    print(f"plain loop on a subset of {len(subset)} runs (one per cell and world), "
-          f"{sub_proj / 1e6:.0f} M feature projections; batched float64 identical to it: "
-          f"{same}; {agree}")
-    print(f"  plain loop, 1 process:   wall {plain_s:6.1f} s ({plain_rate / 1e6:6.1f} M "
-          f"projections/s), CPU {plain_cpu:6.1f} s ({plain_cpu_rate / 1e6:6.1f} M per CPU-second)")
+    print(
+        f"plain loop on a subset of {len(subset)} runs (one per cell and world), "
+        f"{sub_proj / 1e6:.0f} M feature projections; batched float64 identical to it: "
+        f"{same}; {agree}"
+    )
+    print(
+        f"  plain loop, 1 process:   wall {plain_s:6.1f} s ({plain_rate / 1e6:6.1f} M "
+        f"projections/s), CPU {plain_cpu:6.1f} s ({plain_cpu_rate / 1e6:6.1f} M per CPU-second)"
+    )
     wall_ratio = study_proj / study_s / plain_rate
     cpu_ratio = study_proj / study_cpu / plain_cpu_rate
-    print(f"throughput ratio study / plain loop: {wall_ratio:.1f}x by wall time (target >= 10x), "
-          f"{cpu_ratio:.1f}x per CPU-second")
-    print(f"study wall time {study_s:.1f} s (target < 60 s, stretch < 20 s); the plain loop "
-          f"would take ~{study_proj / plain_rate:.0f} s for it")
+    print(
+        f"throughput ratio study / plain loop: {wall_ratio:.1f}x by wall time (target >= 10x), "
+        f"{cpu_ratio:.1f}x per CPU-second"
+    )
+    print(
+        f"study wall time {study_s:.1f} s (target < 60 s, stretch < 20 s); the plain loop "
+        f"would take ~{study_proj / plain_rate:.0f} s for it"
+    )
 
 
 if __name__ == "__main__":
