@@ -377,8 +377,7 @@ class BagWriter:
             ok, data = cv2.imencode(".jpg" if compressed == "jpeg" else ".png", image)
             if not ok:
                 raise AlvimgError(f"cannot encode a {image.shape} image as {compressed}")
-            msg = self._T(COMPRESSED)(header=header, format=compressed, data=data.ravel())
-            return self.write(topic, COMPRESSED, t_s, msg)
+            return self.compressed(topic, t_s, data.tobytes(), compressed, header)
         image = np.ascontiguousarray(image)
         h, w = image.shape[:2]
         msg = self._T(IMAGE)(
@@ -386,6 +385,12 @@ class BagWriter:
             step=image.strides[0], data=image.view(np.uint8).ravel(),
         )
         self.write(topic, IMAGE, t_s, msg)
+
+    def compressed(self, topic: str, t_s: float, data: bytes, fmt: str, header=None) -> None:
+        """A CompressedImage of already-encoded bytes (``fmt``: "jpeg" or "png")."""
+        msg = self._T(COMPRESSED)(header=header or self._header(t_s), format=fmt,
+                                  data=np.frombuffer(data, np.uint8))
+        self.write(topic, COMPRESSED, t_s, msg)
 
     def _pose(self, xyz, heading_rad: float):
         from alvimg.logs.headings import quaternion_from_compass
@@ -440,3 +445,40 @@ class BagWriter:
             magnetic_field_covariance=np.zeros(9),
         )
         self.write(topic, MAGNETIC, t_s, msg)
+
+
+def write_dataset_bag(
+    dataset, path: str | Path, storage: str = "sqlite3", image_topic: str = "/camera/image",
+    pose_topic: str = "/odom", heading_column: str = "heading", period_s: float = 0.1,
+) -> Path:
+    """Write a dataset folder as a bag: CompressedImage frames (file bytes as they are) and
+    Odometry poses at the same stamps, for captures with a position and a heading.
+
+    Stamps are the ``t`` column, or ``period_s`` apart where it is missing. JPEG and PNG
+    images are copied byte for byte; others are re-encoded as PNG. ``heading_column`` may name
+    an extra column (e.g. ``heading_true`` of rendered datasets).
+    """
+    import cv2
+
+    path = Path(path)
+    heading_deg = (dataset.heading_deg if heading_column == "heading" else
+                   np.array([float(v) if v.strip() else np.nan
+                             for v in dataset.extra[heading_column]]))
+    z = np.nan_to_num(dataset.z)
+    with BagWriter(path, storage) as bag:
+        for i in range(len(dataset)):
+            t = dataset.t[i] if np.isfinite(dataset.t[i]) else i * period_s
+            data = dataset.image_path(i).read_bytes()
+            if data[:3] == b"\xff\xd8\xff":
+                fmt = "jpeg"
+            elif data[:8] == b"\x89PNG\r\n\x1a\n":
+                fmt = "png"
+            else:
+                fmt = "png"
+                image = cv2.imread(str(dataset.image_path(i)), cv2.IMREAD_UNCHANGED)
+                data = cv2.imencode(".png", image)[1].tobytes()
+            bag.compressed(image_topic, t, data, fmt)
+            if np.isfinite([dataset.x[i], dataset.y[i], heading_deg[i]]).all():
+                bag.odometry(pose_topic, t, (dataset.x[i], dataset.y[i], z[i]),
+                             np.deg2rad(heading_deg[i]))
+    return path

@@ -1,0 +1,90 @@
+"""``alvimg home SNAPSHOT CURRENT`` (one homing direction) and ``alvimg replay SOURCE``."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import click
+
+ALIGN = click.Choice(["auto", "compass", "features", "visual", "none"])
+
+
+def _settings(method: str, align: str):
+    from alvimg.online import OnlineSettings
+
+    return OnlineSettings(method=method, align=align)
+
+
+def _common(f):
+    f = click.option("--align", type=ALIGN, default="auto", show_default=True,
+                     help="auto = compass when both headings are known, else features.")(f)
+    f = click.option("--method", default="alv_matched", show_default=True,
+                     help="Homing method: alv, alv_matched or hiss.")(f)
+    return f
+
+
+@click.command("home")
+@click.argument("snapshot", type=click.Path(exists=True, dir_okay=False, path_type=Path))
+@click.argument("current", type=click.Path(exists=True, dir_okay=False, path_type=Path))
+@click.option("--heading", "heading_deg", type=float, default=None,
+              help="Compass heading of CURRENT's centre column, degrees.")
+@click.option("--home-heading", "home_heading_deg", type=float, default=None,
+              help="Compass heading of SNAPSHOT's centre column, degrees.")
+@click.option("--projection", type=click.Choice(["equirectangular", "cylindrical"]),
+              default="equirectangular", show_default=True)
+@click.option("--vertical-fov", "vertical_fov_deg", type=float, nargs=2, default=None,
+              metavar="LO HI", help="Latitude of the bottom and top image edges, degrees.")
+@click.option("--json", "as_json", is_flag=True, help="Print the result as JSON.")
+@_common
+def home(snapshot: Path, current: Path, heading_deg, home_heading_deg, projection,
+         vertical_fov_deg, as_json: bool, method: str, align: str) -> None:
+    """The homing direction from CURRENT towards the place SNAPSHOT was taken.
+
+    Prints one line: the bearing in the world frame (needs a heading) and in the robot frame
+    (clockwise from straight ahead), the ALV length, the alignment and its confidence.
+    """
+    import numpy as np
+
+    from alvimg.conventions import Projection
+    from alvimg.online import HomingAgent
+
+    def rad(deg):
+        return None if deg is None else float(np.deg2rad(deg))
+
+    fov = tuple(vertical_fov_deg) if vertical_fov_deg else (-90.0, 90.0)
+    agent = HomingAgent(snapshot, rad(home_heading_deg), Projection(projection, fov),
+                        _settings(method, align))
+    result = agent.home_direction(current, rad(heading_deg))
+    click.echo(json.dumps(result.to_json()) if as_json else result.line())
+
+
+@click.command("replay")
+@click.argument("source", type=click.Path(exists=True, path_type=Path))
+@click.option("--home", "home_frame", default=None,
+              help="Home frame: capture id or index (default: dataset home, else frame 0).")
+@click.option("-o", "--out", "out_dir", type=click.Path(path_type=Path), default=None,
+              help="Output folder (default ./<source name>_replay).")
+@click.option("--cache", "cache_dir", type=click.Path(path_type=Path), default=None,
+              help="Import and feature cache (default OUT/.alvimg_cache).")
+@click.option("--no-headings", is_flag=True, help="Ignore the log's headings (visual alignment).")
+@click.option("--no-plot", is_flag=True, help="Skip homing.png.")
+@click.option("--workers", type=int, default=None, help="Processes for feature extraction.")
+@_common
+def replay(source: Path, home_frame, out_dir, cache_dir, no_headings: bool, no_plot: bool,
+           workers, method: str, align: str) -> None:
+    """Run the online homing agent along a whole log SOURCE (dataset folder, bag, bob
+    database, TUM or EuRoC folder) and write homing.csv and homing.png."""
+    from alvimg.online import replay as run_replay
+
+    out_dir = out_dir or Path.cwd() / f"{source.stem if source.is_file() else source.name}_replay"
+    result = run_replay(source, home_frame, out_dir, _settings(method, align), cache_dir,
+                        use_headings=not no_headings, workers=workers, plot=not no_plot)
+    summary = f"{result.csv_path}: {result.n_frames} frames homed to {result.home_id}"
+    if not math.isnan(result.mean_error_deg):  # the log has positions
+        summary += (f"; angular error mean {result.mean_error_deg:.1f} deg, "
+                    f"median {result.median_error_deg:.1f} deg")
+    click.echo(summary)
+    if result.plot_path:
+        click.echo(f"plot: {result.plot_path}")

@@ -1,0 +1,486 @@
+"""Online homing for a running robot: a home snapshot kept in memory, one direction per frame.
+
+:class:`HomingAgent` extracts the home panorama's features once; each call on a current
+panorama costs one feature extraction plus matching and a small RANSAC. It composes the
+stages of :mod:`alvimg.features`, :mod:`alvimg.align` and :mod:`alvimg.homing`: the same
+code ``alvimg evaluate`` scores, run on one pair.
+
+Alignment (``OnlineSettings.align``) gives ``delta = heading_current - heading_home``:
+
+- ``compass``: both headings given by the caller (e.g. an IMU);
+- ``features``: RANSAC rotation from matched SIFT bearings, falling back to the visual
+  compass when it fails;
+- ``visual``: the rotational image-difference compass;
+- ``none``: delta = 0;
+- ``auto`` (default): ``compass`` when both headings are known, else ``features``.
+
+:func:`replay` runs an agent along a whole log or dataset and writes ``homing.csv`` and a plot.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from alvimg.align import (
+    AlignSettings,
+    estimate_rotation,
+    visual_compass_spectra,
+    visual_compass_yaws,
+)
+from alvimg.alv import homing_direction
+from alvimg.conventions import (
+    Projection,
+    angular_error,
+    compass_from_xy,
+    wrap_2pi,
+    wrap_pi,
+    xy_from_compass,
+)
+from alvimg.errors import AlvimgError
+from alvimg.features import FeatureSettings, MatchSettings, extract_features, match_features
+from alvimg.homing import MATCH_METHODS, METHODS, PairSet
+from alvimg.utils import atomic_path, atomic_write_json, atomic_write_text, logger, progress
+
+ONLINE_ALIGN = ("auto", "compass", "features", "visual", "none")
+
+
+@dataclass(frozen=True)
+class OnlineSettings:
+    """How the agent extracts, aligns and homes. Defaults follow ``alvimg evaluate``."""
+
+    method: str = "alv_matched"  # homing method, a key of alvimg.homing.METHODS
+    align: str = "auto"  # auto | compass | features | visual | none
+    features: FeatureSettings = field(default_factory=FeatureSettings)  # SIFT extraction
+    matching: MatchSettings = field(default_factory=MatchSettings)  # descriptor matching
+    alignment: AlignSettings = field(default_factory=AlignSettings)  # RANSAC, visual compass
+
+    def __post_init__(self) -> None:
+        if self.align not in ONLINE_ALIGN:
+            raise AlvimgError(f"align={self.align!r} is not one of {', '.join(ONLINE_ALIGN)}")
+        if self.method not in METHODS:
+            raise AlvimgError(f"method={self.method!r} is not one of {', '.join(METHODS)}")
+
+
+@dataclass
+class HomingResult:
+    """The homing direction for one current panorama.
+
+    Bearings are compass-style: clockwise, radians in [0, 2 pi). ``bearing_robot_rad`` is
+    measured from the robot's (camera's) forward direction, so 0 = straight ahead and
+    pi/2 = to its right; ``bearing_world_rad`` from north, NaN when no absolute heading is
+    known (neither the home's nor the current one).
+    """
+
+    bearing_world_rad: float  # homing direction, world frame (clockwise from north)
+    bearing_robot_rad: float  # homing direction, robot frame (clockwise from forward)
+    alv_length: float  # floor-plane length of the homing vector (unit bearings: no unit)
+    delta_rad: float  # heading_current - heading_home used to align the views, [-pi, pi)
+    heading_rad: float  # current heading implied (home heading + delta); NaN if unknown
+    align: str  # alignment used: compass | features | visual | none
+    confidence: float  # features: inlier share of matches in [0, 1]; NaN for other modes
+    method: str  # homing method
+    n_features: int  # keypoints in the current panorama
+    n_home_features: int  # keypoints in the home panorama
+    n_matches: int  # descriptor matches (0 when the method and alignment need none)
+    n_inliers: int  # matches that fit the rotation model (0 when not estimated)
+    n_landmarks: float  # landmarks the homing method used
+    seconds: float  # wall time of the call
+
+    def to_json(self) -> dict:
+        """A flat dict with degrees at the edge (``*_deg``) for files and the CLI."""
+        out = {}
+        for key, value in asdict(self).items():
+            if key.endswith("_rad"):
+                out[key[:-4] + "_deg"] = float(np.rad2deg(value)) if np.isfinite(value) else None
+            else:
+                out[key] = value
+        return out
+
+    def line(self) -> str:
+        """One human-readable line."""
+        world = (f"{np.rad2deg(self.bearing_world_rad):6.1f} deg (world)"
+                 if np.isfinite(self.bearing_world_rad) else "   n/a (world)")
+        conf = f" conf {self.confidence:.2f}" if np.isfinite(self.confidence) else ""
+        return (
+            f"home {world}  {np.rad2deg(self.bearing_robot_rad):6.1f} deg (robot)  "
+            f"|ALV| {self.alv_length:.4f}  align {self.align}{conf}  "
+            f"features {self.n_features}  matches {self.n_matches} ({self.n_inliers} inliers)"
+        )
+
+
+def grey_image(image, projection: Projection | None = None, where: str = "image"):
+    """A (H, W) uint8 grey panorama and an optional validity mask from a path or an array.
+
+    Arrays may be grey ``(H, W)``, BGR ``(H, W, 3)`` or BGRA ``(H, W, 4)`` (alpha = mask), 8 or
+    16 bit; paths are read with :func:`alvimg.loading.read_image`.
+    """
+    import cv2
+
+    if isinstance(image, (str, Path)):
+        from alvimg.loading import read_image
+
+        return read_image(image, projection, keep_alpha=True)
+    image = np.asarray(image)
+    if image.dtype == np.uint16:
+        image = (image.astype(np.float32) * (255.0 / 65535.0) + 0.5).astype(np.uint8)
+    if image.dtype != np.uint8 or image.ndim not in (2, 3):
+        raise AlvimgError(f"{where}: {image.shape=} {image.dtype=}; expected (H, W[, 3|4]) uint8")
+    mask = None
+    if image.ndim == 3:
+        if image.shape[2] == 4:
+            mask = image[:, :, 3] > 127
+            image = cv2.cvtColor(image, cv2.COLOR_BGRA2GRAY)
+        elif image.shape[2] == 3:
+            image = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+        elif image.shape[2] == 1:
+            image = image[:, :, 0]
+        else:
+            raise AlvimgError(f"{where}: {image.shape=}: expected 1, 3 or 4 channels")
+    if projection is not None:
+        projection.check_size(image.shape[1], image.shape[0], where=where)
+    return image, mask
+
+
+def _finite(value) -> float:
+    return float(value) if value is not None and np.isfinite(value) else np.nan
+
+
+class HomingAgent:
+    """Holds a home snapshot and returns homing directions for current panoramas.
+
+    Parameters
+    ----------
+    home : path or ndarray
+        The home panorama (see :func:`grey_image`).
+    home_heading_rad : float, optional
+        Compass heading of the home panorama's centre column (radians). Without it, world
+        bearings need the current heading, and compass alignment is impossible.
+    projection : Projection
+        The panoramas' projection (default full equirectangular, W = 2H).
+    settings : OnlineSettings
+    home_features : alvimg.features.Features, optional
+        The home's features when already extracted (e.g. from a dataset's feature cache).
+
+    Examples
+    --------
+    >>> agent = HomingAgent("home.png", home_heading_rad=0.0)          # doctest: +SKIP
+    >>> r = agent.home_direction(frame_bgr, heading_rad=imu_heading)   # doctest: +SKIP
+    >>> r.bearing_robot_rad    # turn this far clockwise, then drive   # doctest: +SKIP
+    """
+
+    def __init__(self, home, home_heading_rad: float | None = None,
+                 projection: Projection | None = None,
+                 settings: OnlineSettings | None = None, home_features=None) -> None:
+        self.projection = projection or Projection()
+        self.settings = settings or OnlineSettings()
+        self.set_home(home, home_heading_rad, home_features)
+
+    def set_home(self, home, heading_rad: float | None = None, features=None) -> None:
+        """Store a new home snapshot (its features are extracted now, or given)."""
+        grey, mask = (None, None) if features is not None else grey_image(
+            home, self.projection, "home image")
+        self.home_features = features if features is not None else extract_features(
+            grey, self.projection, self.settings.features, mask=mask)
+        self.home_heading_rad = _finite(heading_rad)
+        self._home_source = home
+        self._home_grey = grey
+        self._home_spectra = None
+
+    def _spectra(self, grey) -> np.ndarray:
+        return visual_compass_spectra([grey], self.projection, self.settings.alignment)
+
+    def home_direction(self, image, heading_rad: float | None = None) -> HomingResult:
+        """The homing direction seen from a current panorama (path or array)."""
+        t0 = time.perf_counter()
+        grey, mask = grey_image(image, self.projection, "current image")
+        feats = extract_features(grey, self.projection, self.settings.features, mask=mask)
+        return self.home_direction_from_features(feats, heading_rad, lambda: grey, t0)
+
+    def home_direction_from_features(self, features, heading_rad: float | None = None,
+                                     grey=None, t0: float | None = None) -> HomingResult:
+        """As :meth:`home_direction`, for features already extracted (e.g. from a cache).
+
+        ``grey`` is a callable returning the grey current panorama; it is called only when
+        the visual compass is needed.
+        """
+        t0 = time.perf_counter() if t0 is None else t0
+        s = self.settings
+        heading_rad = _finite(heading_rad)
+        home_f, cur_f = self.home_features, features
+        mode = s.align
+        if mode == "auto":
+            both = np.isfinite(heading_rad) and np.isfinite(self.home_heading_rad)
+            mode = "compass" if both else "features"
+        if mode == "compass" and not (np.isfinite(heading_rad)
+                                      and np.isfinite(self.home_heading_rad)):
+            raise AlvimgError(
+                "align=compass needs the home heading and the current heading "
+                f"(home {np.rad2deg(self.home_heading_rad):.1f}, current "
+                f"{np.rad2deg(heading_rad):.1f} deg); try align=features or visual"
+            )
+
+        matches = np.zeros((0, 2), np.intp)
+        n_inliers, confidence = 0, np.nan
+        if mode == "features" or s.method in MATCH_METHODS:
+            matches = match_features(home_f, cur_f, s.matching)
+            # a = home, b = current: b ~ R a, and R's yaw is heading_home - heading_current.
+            est = estimate_rotation(home_f.bearings_cam[matches[:, 0]],
+                                    cur_f.bearings_cam[matches[:, 1]], s.alignment)
+            if est.ok:
+                n_inliers = est.n_inliers
+                verified = matches[est.inliers]
+            else:
+                verified = matches
+        if mode == "compass":
+            delta = heading_rad - self.home_heading_rad
+        elif mode == "features" and est.ok:
+            delta = -est.yaw_rad
+            confidence = est.n_inliers / max(est.n_matches, 1)
+        elif mode in ("features", "visual"):
+            if mode == "features":
+                logger.debug("features alignment failed (%d matches); visual compass",
+                             len(matches))
+            if grey is None:
+                raise AlvimgError("the visual compass needs the current image")
+            if self._home_spectra is None:
+                home_grey = self._home_grey
+                if home_grey is None:
+                    home_grey, _ = grey_image(self._home_source, self.projection, "home image")
+                self._home_spectra = self._spectra(home_grey)
+            cur = self._spectra(grey())
+            rows = min(cur.shape[1], self._home_spectra.shape[1])
+            spectra = np.concatenate([self._home_spectra[:, :rows], cur[:, :rows]])
+            delta = float(visual_compass_yaws(spectra, [0], [1])[0])
+            mode = "visual"
+        else:  # none
+            delta = 0.0
+        delta = float(wrap_pi(delta))
+
+        if s.method in MATCH_METHODS:
+            m = verified
+        else:
+            m = np.zeros((0, 2), np.intp)
+        pairs = PairSet(
+            home=np.array([0]), current=np.array([1]), delta_rad=np.array([delta]),
+            features=[home_f, cur_f], match_pair=np.zeros(len(m), np.intp),
+            match_home=m[:, 0], match_current=m[:, 1],
+        )
+        vec, used = METHODS[s.method](pairs)
+        bearing_home_frame, length = homing_direction(vec[0])
+        # Home camera frame -> robot frame: the current camera is turned by delta from home's.
+        bearing_robot = float(wrap_2pi(bearing_home_frame - delta))
+        if np.isfinite(self.home_heading_rad):
+            current_heading = float(wrap_2pi(self.home_heading_rad + delta))
+        else:
+            current_heading = heading_rad
+        bearing_world = (float(wrap_2pi(bearing_robot + current_heading))
+                         if np.isfinite(current_heading) else np.nan)
+        return HomingResult(
+            bearing_world_rad=bearing_world, bearing_robot_rad=bearing_robot,
+            alv_length=float(length), delta_rad=delta,
+            heading_rad=_finite(current_heading), align=mode, confidence=float(confidence),
+            method=s.method, n_features=len(cur_f), n_home_features=len(home_f),
+            n_matches=len(matches), n_inliers=int(n_inliers), n_landmarks=float(used[0]),
+            seconds=time.perf_counter() - t0,
+        )
+
+
+# --------------------------------------------------------------------------------------------
+# Replay along a log
+# --------------------------------------------------------------------------------------------
+REPLAY_COLUMNS = (
+    "id", "t", "x", "y", "heading", "bearing_world", "bearing_robot", "alv_length", "align",
+    "confidence", "delta", "n_features", "n_matches", "n_inliers", "true_bearing", "error",
+)
+
+
+@dataclass
+class ReplayResult:
+    """What :func:`replay` wrote and its headline numbers."""
+
+    csv_path: Path  # homing.csv: one row per frame
+    plot_path: Path | None  # homing.png
+    n_frames: int
+    home_id: str
+    mean_error_deg: float  # NaN without positions
+    median_error_deg: float
+    mean_seconds: float  # per frame, features included (cached features make this small)
+
+
+def replay(
+    source, home: str | int | None, out_dir, settings: OnlineSettings | None = None,
+    cache_dir=None, use_headings: bool = True, workers: int | None = None,
+    plot: bool = True, import_settings=None,
+) -> ReplayResult:
+    """Run a :class:`HomingAgent` along a log (or dataset) with a fixed home frame.
+
+    Parameters
+    ----------
+    source : a dataset folder or any log :func:`alvimg.logs.import_source` reads (imported
+        into ``cache_dir`` once).
+    home : the home frame's capture id, or its index; None = the dataset's ``home`` key, or
+        the first frame.
+    out_dir : where ``homing.csv``, ``homing.png`` and ``replay.json`` go.
+    settings : the agent's settings.
+    cache_dir : import and feature cache (default ``out_dir/.alvimg_cache``).
+    use_headings : pass the log's headings to the agent (so ``auto`` aligns by compass).
+    workers : processes for the feature extraction.
+
+    Returns
+    -------
+    ReplayResult
+        The angular error is against the true bearing to home from the positions, where the
+        log has them (NaN elsewhere).
+    """
+    from alvimg.dataset import load_dataset
+    from alvimg.features import extract_dataset_features
+    from alvimg.logs import as_dataset
+
+    settings = settings or OnlineSettings()
+    out_dir = Path(out_dir)
+    cache_dir = Path(cache_dir) if cache_dir is not None else out_dir / ".alvimg_cache"
+    ds = load_dataset(as_dataset(source, cache_dir / "imports", import_settings))
+    if home is None:
+        h = ds.index(ds.meta.home) if ds.meta.home else 0
+    elif isinstance(home, int) or (isinstance(home, str) and home.lstrip("-").isdigit()
+                                   and home not in ds.ids):
+        h = int(home)
+        if not -len(ds) <= h < len(ds):
+            raise AlvimgError(f"--home {home}: the log has {len(ds)} frames")
+        h %= len(ds)
+    else:
+        h = ds.index(str(home))
+    feats, problems = extract_dataset_features(ds, settings.features, cache_dir, workers=workers)
+    if h in problems:
+        raise AlvimgError(f"home frame {ds.ids[h]}: {problems[h]}")
+    for i, msg in sorted(problems.items()):
+        logger.warning("skipped %s: %s", ds.ids[i], msg)
+    headings = np.deg2rad(ds.heading_deg) if use_headings else np.full(len(ds), np.nan)
+    agent = HomingAgent(ds.image_path(h), headings[h], ds.projection, settings, feats[h])
+
+    xy = ds.positions_xy
+    rows, results = [], []
+    for i in progress(range(len(ds)), total=len(ds), desc="replay"):
+        if feats[i] is None:
+            continue
+        path = ds.image_path(i)
+        r = agent.home_direction_from_features(
+            feats[i], headings[i], grey=lambda p=path: grey_image(p, ds.projection)[0])
+        truth = np.nan
+        if i != h and np.isfinite(xy[[i, h]]).all():
+            d = xy[h] - xy[i]
+            truth = float(compass_from_xy(d[0], d[1]))
+        err = float(angular_error(r.bearing_world_rad, truth)) if np.isfinite(truth) else np.nan
+        results.append((i, r, truth, err))
+        rows.append(_replay_row(ds, i, r, truth, err))
+    _write_csv(out_dir / "homing.csv", rows)
+    errors = np.array([e for *_, e in results], dtype=float)
+    finite = errors[np.isfinite(errors)]
+    plot_path = _plot_replay(out_dir / "homing.png", ds, h, results) if plot else None
+    result = ReplayResult(
+        csv_path=out_dir / "homing.csv", plot_path=plot_path, n_frames=len(rows),
+        home_id=ds.ids[h],
+        mean_error_deg=float(np.rad2deg(finite.mean())) if len(finite) else np.nan,
+        median_error_deg=float(np.rad2deg(np.median(finite))) if len(finite) else np.nan,
+        mean_seconds=float(np.mean([r.seconds for _, r, _, _ in results])),
+    )
+    atomic_write_json(out_dir / "replay.json", {
+        "source": str(source), "dataset": str(ds.root), "home": ds.ids[h],
+        "use_headings": use_headings, "settings": asdict(settings),
+        "result": {k: v for k, v in asdict(result).items()},
+    })
+    return result
+
+
+def _deg(value) -> str:
+    return f"{np.rad2deg(value):.3f}" if np.isfinite(value) else ""
+
+
+def _num(value) -> str:
+    return f"{value:.9g}" if np.isfinite(value) else ""
+
+
+def _replay_row(ds, i: int, r: HomingResult, truth: float, err: float) -> list:
+    num = _num
+    return [
+        ds.ids[i], num(ds.t[i]), num(ds.x[i]), num(ds.y[i]), num(ds.heading_deg[i]),
+        _deg(r.bearing_world_rad), _deg(r.bearing_robot_rad), f"{r.alv_length:.6f}", r.align,
+        num(r.confidence), _deg(r.delta_rad), r.n_features, r.n_matches, r.n_inliers,
+        _deg(truth), _deg(err),
+    ]
+
+
+def _write_csv(path: Path, rows: list) -> None:
+    buf = io.StringIO()
+    writer = csv.writer(buf, lineterminator="\n")
+    writer.writerow([c + ("_deg" if c in ("heading", "bearing_world", "bearing_robot", "delta",
+                                          "true_bearing", "error") else "")
+                     for c in REPLAY_COLUMNS])
+    writer.writerows(rows)
+    atomic_write_text(path, buf.getvalue())
+
+
+def _plot_replay(path: Path, ds, h: int, results) -> Path:
+    """Trajectory with homing arrows (world frame) and, with positions, the angular error."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    idx = np.array([i for i, *_ in results])
+    bearing = np.array([r.bearing_world_rad for _, r, _, _ in results])
+    err = np.rad2deg(np.array([e for *_, e in results], dtype=float))
+    xy = ds.positions_xy
+    # The home frame's own "direction" is noise around a zero vector: no arrow there.
+    has_xy = np.isfinite(xy[idx]).all(axis=1) & np.isfinite(bearing) & (idx != h)
+    fig, (ax, ax_err) = plt.subplots(1, 2, figsize=(12, 5.2),
+                                     gridspec_kw={"width_ratios": [1.2, 1]})
+    if has_xy.any():
+        p = xy[idx]
+        ax.plot(p[:, 0], p[:, 1], "-", color="0.7", lw=1, zorder=1, label="trajectory")
+        span = np.ptp(p[has_xy], axis=0).max() if has_xy.sum() > 1 else 1.0
+        arrow = xy_from_compass(bearing[has_xy]) * 0.06 * max(span, 1e-6)
+        q = ax.quiver(p[has_xy, 0], p[has_xy, 1], arrow[:, 0], arrow[:, 1],
+                      np.where(np.isfinite(err[has_xy]), err[has_xy], 0.0),
+                      cmap="RdYlGn_r", clim=(0, 90), angles="xy", scale_units="xy", scale=1,
+                      width=0.004, zorder=2)
+        fig.colorbar(q, ax=ax, label="angular error (deg)", shrink=0.8)
+        if np.isfinite(xy[h]).all():
+            ax.plot(*xy[h], marker="*", ms=16, color="crimson", zorder=3,
+                    label=f"home {ds.ids[h]}")
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_xlabel("x east (m)")
+        ax.set_ylabel("y north (m)")
+        ax.legend(loc="best", fontsize=8)
+        ax.set_title("homing direction along the log (world frame)")
+    else:
+        ax.plot(idx, np.rad2deg([r.bearing_robot_rad for _, r, _, _ in results]), ".-")
+        ax.set_xlabel("frame")
+        ax.set_ylabel("homing bearing, robot frame (deg)")
+        ax.set_title("no positions in the log: robot-frame bearing per frame")
+    if np.isfinite(err).any():
+        t = ds.t[idx]
+        x = t - np.nanmin(t) if np.isfinite(t).all() else idx
+        ax_err.plot(x, err, ".-", lw=1)
+        ax_err.set_ylim(0, 180)
+        ax_err.set_xlabel("time since start (s)" if np.isfinite(t).all() else "frame")
+        ax_err.set_ylabel("angular error (deg)")
+        ax_err.axhline(90, color="0.6", ls="--", lw=0.8)
+        ax_err.set_title(f"mean {np.nanmean(err):.1f} deg, median {np.nanmedian(err):.1f} deg")
+    else:
+        ax_err.text(0.5, 0.5, "no positions: no angular error", ha="center", va="center",
+                    transform=ax_err.transAxes)
+        ax_err.set_axis_off()
+    fig.suptitle(f"{ds.name}: replay to home {ds.ids[h]}")
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    return path
+

@@ -1,0 +1,158 @@
+"""The online homing agent and replay, against rendered panoramas with exact poses."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import cv2
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+import alvimg.online as online
+from alvimg.cli import cli
+from alvimg.conventions import angular_error, compass_from_xy
+from alvimg.dataset import load_dataset
+from alvimg.errors import AlvimgError
+from alvimg.online import HomingAgent, OnlineSettings, replay
+
+
+@pytest.fixture(scope="module")
+def office(tmp_path_factory):
+    """A 3 x 3 grid (0.5 m) of 256 x 128 office panoramas, random headings, 2 deg compass noise."""
+    capture = pytest.importorskip("alvimg.render.capture")
+    return load_dataset(capture.make_test_dataset(tmp_path_factory.mktemp("office") / "grid"))
+
+
+def true_heading_rad(ds):
+    return np.deg2rad([float(v) for v in ds.extra["heading_true"]])
+
+
+def true_bearing(ds, home, i):
+    return float(compass_from_xy(ds.x[home] - ds.x[i], ds.y[home] - ds.y[i]))
+
+
+@pytest.mark.parametrize("align", ["compass", "features"])
+def test_agent_points_home_on_a_rendered_grid(office, align):
+    h = office.index(office.meta.home)
+    heading = np.deg2rad(office.heading_deg)
+    agent = HomingAgent(office.image_path(h), heading[h], office.projection,
+                        OnlineSettings(align=align))
+    truth_h = true_heading_rad(office)
+    errors = []
+    for i in range(len(office)):
+        if i == h:
+            continue
+        image = cv2.imread(str(office.image_path(i)))  # arrays (BGR) as a robot passes them
+        r = agent.home_direction(image, heading[i])
+        assert r.align == align and r.n_home_features == len(agent.home_features)
+        errors.append(np.rad2deg(angular_error(r.bearing_world_rad, true_bearing(office, h, i))))
+        # Robot frame = world frame minus the current heading the agent used.
+        used_heading = heading[h] + r.delta_rad
+        assert np.rad2deg(angular_error(r.bearing_robot_rad + used_heading,
+                                        r.bearing_world_rad)) < 1e-6
+        if align == "features":
+            # The recovered rotation matches the true heading difference.
+            true_delta = truth_h[i] - truth_h[h]
+            assert np.rad2deg(angular_error(r.delta_rad, true_delta)) < 2.0
+            assert 0.3 < r.confidence <= 1.0 and r.n_inliers >= 12
+    errors = np.array(errors)
+    # Measured on this grid: mean 5.5 deg (compass), 4.6 deg (features); max 12 deg.
+    assert errors.mean() < 10.0 and errors.max() < 25.0, errors
+
+
+def test_rotation_only_is_recovered_and_gives_no_homing_vector(office):
+    """The same place seen after turning: a column roll of k pixels is a turn of -k * 360/W."""
+    home = cv2.imread(str(office.image_path(0)), cv2.IMREAD_GRAYSCALE)
+    width = home.shape[1]
+    k = 37
+    current = np.roll(home, k, axis=1)
+    agent = HomingAgent(home, np.deg2rad(10.0), settings=OnlineSettings(align="features"))
+    r = agent.home_direction(current)
+    expected = -k * 2 * np.pi / width
+    assert np.rad2deg(angular_error(r.delta_rad, expected)) < 0.3
+    assert np.rad2deg(r.heading_rad) == pytest.approx((10.0 - k * 360 / width) % 360, abs=0.3)
+    assert r.confidence > 0.9
+    # Home is here: the homing vector is tiny next to one between grid captures.
+    far = agent.home_direction(cv2.imread(str(office.image_path(8)), cv2.IMREAD_GRAYSCALE))
+    assert r.alv_length < 0.2 * far.alv_length
+    visual = HomingAgent(home, settings=OnlineSettings(align="visual")).home_direction(current)
+    assert visual.align == "visual"
+    assert np.rad2deg(angular_error(visual.delta_rad, expected)) < 0.5
+
+
+def test_one_feature_extraction_per_call(office, monkeypatch):
+    calls = {"n": 0}
+    real = online.extract_features
+
+    def counting(*args, **kwargs):
+        calls["n"] += 1
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(online, "extract_features", counting)
+    agent = HomingAgent(office.image_path(4), 0.0, office.projection)
+    assert calls["n"] == 1
+    for i in (0, 1, 2):
+        agent.home_direction(office.image_path(i), 0.5)
+    assert calls["n"] == 4
+
+
+def test_agent_input_errors(office):
+    agent = HomingAgent(office.image_path(4), None, office.projection,
+                        OnlineSettings(align="compass"))
+    with pytest.raises(AlvimgError, match="align=compass needs the home heading"):
+        agent.home_direction(office.image_path(0), 0.0)
+    with pytest.raises(AlvimgError, match="aspect"):
+        agent.home_direction(np.zeros((100, 100), np.uint8))
+    with pytest.raises(AlvimgError, match="method='nope'"):
+        OnlineSettings(method="nope")
+
+
+def test_cli_home_one_line_and_json(office):
+    runner = CliRunner()
+    h, i = office.index(office.meta.home), 0
+    args = ["home", str(office.image_path(h)), str(office.image_path(i)),
+            "--heading", f"{office.heading_deg[i]}", "--home-heading", f"{office.heading_deg[h]}"]
+    result = runner.invoke(cli, args)
+    assert result.exit_code == 0, result.output
+    assert result.output.count("\n") == 1 and "(world)" in result.output
+    result = runner.invoke(cli, [*args, "--json"])
+    data = json.loads(result.output)
+    truth = np.rad2deg(true_bearing(office, h, i))
+    assert abs((data["bearing_world_deg"] - truth + 180) % 360 - 180) < 15
+    assert data["align"] == "compass" and data["n_features"] > 50
+    result = runner.invoke(cli, ["home", str(office.image_path(h)), str(office.image_path(i)),
+                                 "--align", "compass"])
+    assert result.exit_code == 2 and "error: align=compass needs" in result.output
+
+
+def test_replay_a_bag_of_the_rendered_grid(office, tmp_path):
+    """Replay on a ROS 2 bag written from the dataset (imported on the fly) and on the dataset."""
+    pytest.importorskip("rosbags")
+    from alvimg.logs.bags import write_dataset_bag
+
+    bag = write_dataset_bag(office, tmp_path / "grid_bag", "mcap")
+    out = tmp_path / "replay"
+    # One worker: a process pool forked after this process ran OpenCV's thread pool (the
+    # renderer) can deadlock in the children.
+    result = CliRunner().invoke(cli, ["replay", str(bag), "--home", "4", "-o", str(out),
+                                      "--workers", "1"])
+    assert result.exit_code == 0, result.output
+    assert "9 frames homed to frame_000004" in result.output
+    with open(out / "homing.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    assert len(rows) == 9 and rows[4]["error_deg"] == ""  # the home itself has no error
+    errors = np.array([float(r["error_deg"]) for r in rows if r["error_deg"]])
+    assert len(errors) == 8 and errors.mean() < 10.0
+    truth = [np.rad2deg(true_bearing(office, 4, i)) for i in range(9) if i != 4]
+    got = [float(r["true_bearing_deg"]) for r in rows if r["true_bearing_deg"]]
+    np.testing.assert_allclose(got, truth, atol=1e-3)
+    assert (out / "homing.png").stat().st_size > 10_000
+    # The same frames from the dataset folder itself give the same directions.
+    direct = replay(office.root, office.meta.home, tmp_path / "direct", plot=False, workers=1)
+    with open(direct.csv_path, newline="") as fh:
+        rows_direct = list(csv.DictReader(fh))
+    np.testing.assert_allclose([float(r["bearing_world_deg"]) for r in rows_direct],
+                               [float(r["bearing_world_deg"]) for r in rows], atol=1e-3)
+    assert direct.home_id == office.meta.home
