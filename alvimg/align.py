@@ -23,6 +23,7 @@ current view's camera-frame bearings map to the home's camera frame by
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -345,6 +346,7 @@ def visual_compass_yaws(spectra, homes, currents) -> np.ndarray:
 # Matching and verifying every pair of a dataset, cached
 # --------------------------------------------------------------------------------------------
 PAIRS_VERSION = 3  # bump when the cached pair files change meaning
+FLUSH_S = 5.0  # new pairs reach their row files at least this often (an interrupt loses less)
 MODEL_CODES = {"failed": 0, "rotation": 1, "essential": 2}
 
 
@@ -409,23 +411,97 @@ def _read_row(path) -> dict[str, PairMatches]:
     return out
 
 
-def _match_row(job, match_settings, align_settings) -> None:
-    """Worker: match image i against its missing partners; rewrite its row file."""
-    from alvimg.features import Features, match_features, single_threaded_worker
+def pairs_dir(cache_dir, feature_settings, match_settings, align_settings):
+    """The cache folder ``pairs-<hash>`` of one setting, beside the feature folder."""
+    from dataclasses import asdict
+    from pathlib import Path
+
+    from alvimg.utils import settings_hash
+
+    key = settings_hash(
+        (PAIRS_VERSION, asdict(feature_settings), asdict(match_settings), asdict(align_settings))
+    )
+    return Path(cache_dir) / f"pairs-{key}"
+
+
+class PairCache:
+    """The row files of one ``pairs-<hash>`` folder: row i holds the pairs (i, j), j > i.
+
+    A row file holds every finished pair of image i, keyed by j's image path, so a rerun
+    computes only the pairs it lacks. New results are collected with :meth:`add` and
+    written by :meth:`flush` (merged with what the row file already holds).
+    """
+
+    def __init__(self, dataset, pdir):
+        from pathlib import Path
+
+        from alvimg.loading import safe_name
+
+        self.dataset, self.pdir = dataset, Path(pdir)
+        self.pdir.mkdir(parents=True, exist_ok=True)
+        self._name = safe_name
+        self._rows: dict[int, dict[str, PairMatches]] = {}
+        self._dirty: set[int] = set()
+        self._flushed = time.monotonic()
+
+    def row_file(self, i: int):
+        return self.pdir / f"{self._name(self.dataset.images[i])}.npz"
+
+    def _row(self, i: int) -> dict[str, PairMatches]:
+        if i not in self._rows:
+            self._rows[i] = _read_row(self.row_file(i))
+        return self._rows[i]
+
+    def get(self, i: int, j: int) -> PairMatches | None:
+        """The cached pair (i, j), i < j, or None."""
+        return self._row(i).get(self._name(self.dataset.images[j]))
+
+    def add(self, i: int, j: int, pm: PairMatches) -> None:
+        self._row(i)[self._name(self.dataset.images[j])] = pm
+        self._dirty.add(i)
+
+    def flush(self) -> None:
+        """Write every row that gained pairs since the last flush."""
+        for i in sorted(self._dirty):
+            _write_row(self.row_file(i), self._rows[i])
+        self._dirty.clear()
+        self._flushed = time.monotonic()
+
+    def flush_every(self, seconds: float) -> None:
+        """Flush if the last flush is older than ``seconds`` (bounds the work a kill loses)."""
+        if time.monotonic() - self._flushed > seconds:
+            self.flush()
+
+
+def match_pairs_job(job, match_settings, align_settings) -> list[tuple[int, int, PairMatches]]:
+    """Worker: match and verify pairs ``(i, j)``, i < j, from their feature files.
+
+    ``job`` is a list of ``(i, file_i, j, file_j)``. Feature files go through a per-process
+    memo, so a worker reads each image once however many pairs it appears in.
+    """
+    from alvimg.features import load_features_memo, match_features, single_threaded_worker
 
     single_threaded_worker()
-    file_i, row_file, partners = job
-    fi = Features.load(file_i)
-    row = _read_row(row_file)
-    for file_j, name, seed in partners:
-        fj = Features.load(file_j)
+    out = []
+    for i, file_i, j, file_j in job:
+        fi, fj = load_features_memo(file_i), load_features_memo(file_j)
         m = match_features(fi, fj, match_settings)
+        # The seed depends on the pair only, so results do not depend on the work split.
         est = estimate_rotation(
             fi.bearings_cam[m[:, 0]], fj.bearings_cam[m[:, 1]], align_settings,
-            rng=np.random.default_rng(seed),
+            rng=np.random.default_rng((align_settings.seed, i, j)),
         )
-        row[name] = PairMatches(m, est.inliers, est)
-    _write_row(row_file, row)
+        out.append((i, j, PairMatches(m, est.inliers, est)))
+    return out
+
+
+def pair_jobs(pairs, feature_file, size: int = 8) -> list[list[tuple]]:
+    """Pairs ``(i, j)`` cut into jobs of at most ``size``, grouped by image for the memo."""
+    pairs = sorted(pairs)
+    return [
+        [(i, feature_file(i), j, feature_file(j)) for i, j in pairs[k : k + size]]
+        for k in range(0, len(pairs), size)
+    ]
 
 
 def match_dataset_pairs(
@@ -434,7 +510,7 @@ def match_dataset_pairs(
     """Match and verify capture pairs ``(i, j)``, i < j, cached in one file per row i.
 
     A row file holds every finished pair (i, j) of image i, keyed by j's image path; a rerun
-    computes only the pairs it lacks (an interrupted run loses at most the rows in flight).
+    computes only the pairs it lacks.
 
     Parameters
     ----------
@@ -449,49 +525,35 @@ def match_dataset_pairs(
     -------
     dict mapping (i, j) to :class:`PairMatches`.
     """
-    from dataclasses import asdict
+    from concurrent.futures import as_completed
     from functools import partial
     from pathlib import Path
 
-    from alvimg.features import features_dir
+    from alvimg.features import features_dir, worker_pool
     from alvimg.loading import safe_name
-    from alvimg.utils import logger, parallel_map, settings_hash
+    from alvimg.utils import logger, progress
 
     fdir = features_dir(Path(cache_dir), feature_settings)
-    key = settings_hash(
-        (PAIRS_VERSION, asdict(feature_settings), asdict(match_settings), asdict(align_settings))
-    )
-    pdir = Path(cache_dir) / f"pairs-{key}"
-    pdir.mkdir(parents=True, exist_ok=True)
-
-    def feat_file(i: int) -> str:
-        return str(fdir / f"{safe_name(dataset.images[i])}.npz")
-
-    def row_file(i: int) -> Path:
-        return pdir / f"{safe_name(dataset.images[i])}.npz"
-
+    cache = PairCache(dataset, pairs_dir(cache_dir, feature_settings, match_settings,
+                                         align_settings))
     pairs = sorted({(int(i), int(j)) for i, j in pairs})
-    result: dict[tuple[int, int], PairMatches] = {}
-    todo: dict[int, list] = {}
-    rows: dict[int, dict] = {}
-    for i, j in pairs:
-        if i not in rows:
-            rows[i] = _read_row(row_file(i))
-        name = safe_name(dataset.images[j])
-        if name in rows[i]:
-            result[(i, j)] = rows[i][name]
-        else:
-            # The seed depends on the pair only, so results do not depend on the work split.
-            todo.setdefault(i, []).append((feat_file(j), name, (align_settings.seed, i, j)))
-    logger.info("pairs: %d of %d cached in %s", len(result), len(pairs), pdir)
-    if todo:
-        jobs = [(feat_file(i), str(row_file(i)), partners) for i, partners in todo.items()]
-        # Rows are uneven (row i has the partners j > i); biggest first balances the pool.
-        jobs.sort(key=lambda job: -len(job[2]))
-        work = partial(_match_row, match_settings=match_settings, align_settings=align_settings)
-        parallel_map(work, jobs, workers=workers, desc="match")
-        for i, partners in todo.items():
-            row = _read_row(row_file(i))
-            for _, name, (_, _, j) in partners:
-                result[(i, j)] = row[name]
+    result = {p: pm for p in pairs if (pm := cache.get(*p)) is not None}
+    todo = [p for p in pairs if p not in result]
+    logger.info("pairs: %d of %d cached in %s", len(result), len(pairs), cache.pdir)
+    jobs = pair_jobs(todo, lambda i: str(fdir / f"{safe_name(dataset.images[i])}.npz"))
+    work = partial(match_pairs_job, match_settings=match_settings, align_settings=align_settings)
+    pool = worker_pool(workers)
+    try:
+        futures = [pool.submit(work, job) for job in jobs]
+        for future in progress(as_completed(futures), total=len(futures), desc="match"):
+            for i, j, pm in future.result():
+                cache.add(i, j, pm)
+                result[(i, j)] = pm
+            cache.flush_every(FLUSH_S)
+    except BaseException:
+        pool.shutdown(wait=False, cancel_futures=True)
+        raise
+    finally:
+        cache.flush()
+    pool.shutdown()
     return result

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from alvimg.align import ALIGN_MODES, AlignSettings
+from alvimg.align import ALIGN_MODES, FLUSH_S, AlignSettings
 from alvimg.conventions import angular_error, compass_from_xy
 from alvimg.dataset import Dataset
 from alvimg.errors import AlvimgError, DatasetError
@@ -353,6 +353,130 @@ def _match_arrays(home, current, pair_data):
     return np.concatenate(pair_idx), np.concatenate(kh), np.concatenate(kc)
 
 
+MIN_KEYPOINTS = 8  # a capture with fewer SIFT keypoints is skipped (blank panorama)
+
+
+def features_and_pairs(dataset, settings, cache_dir, workers=None, pair_ok=None, home=None):
+    """Features of every capture and the verified pairs between them, on one worker pool.
+
+    Matching a pair starts as soon as both of its images have features, so the pool never
+    drains between the two stages; extraction jobs are queued first and keep their order.
+    Both stages use their usual caches (a rerun skips finished work; an interrupted run
+    resumes).
+
+    Parameters
+    ----------
+    dataset : alvimg.dataset.Dataset
+    settings : EvaluateSettings (features, matching and alignment settings)
+    cache_dir : the stage cache root
+    workers : processes (default: every core)
+    pair_ok : ndarray of bool (N,), optional
+        Captures that take part in pairs (known position); None = no matching at all.
+    home : int, optional
+        Only pairs with this capture (``--home``); None = every pair.
+
+    Returns
+    -------
+    features : list of Features or None, per capture
+    problems : dict of capture index -> message, for images that failed to load
+    pair_data : dict (i, j) -> PairMatches, i < j, for every pair of usable captures
+    t_features, t_match : float
+        Seconds until the last feature file was ready, and from then until the last pair.
+    """
+    from concurrent.futures import FIRST_COMPLETED, wait
+    from functools import partial
+
+    from alvimg.align import PairCache, match_pairs_job, pair_jobs, pairs_dir
+    from alvimg.features import (
+        Features,
+        extract_to_cache,
+        plan_dataset_features,
+        worker_pool,
+    )
+    from alvimg.utils import progress
+
+    t0 = time.perf_counter()
+    plan = plan_dataset_features(dataset, settings.features, cache_dir)
+    problems = dict(plan.problems)
+    features: list = [None] * len(dataset)
+    pair_data: dict = {}
+    cache = None
+    if pair_ok is not None:
+        cache = PairCache(dataset, pairs_dir(cache_dir, settings.features, settings.matching,
+                                             settings.alignment))
+    ready: list[int] = []  # captures with features that take part in pairs
+
+    def new_pairs(i: int) -> list[tuple[int, int]]:
+        """Load capture i's features; the uncached pairs it completes with earlier ones."""
+        f = features[i] = Features.load(plan.files[i])
+        if cache is None or len(f) < MIN_KEYPOINTS or not pair_ok[i]:
+            return []
+        todo = []
+        for j in ready:
+            pair = (min(i, j), max(i, j))
+            if home is not None and home not in pair:
+                continue
+            pm = cache.get(*pair)
+            if pm is None:
+                todo.append(pair)
+            else:
+                pair_data[pair] = pm
+        ready.append(i)
+        return todo
+
+    extract = partial(extract_to_cache, projection=dataset.projection,
+                      settings=settings.features)
+    match = partial(match_pairs_job, match_settings=settings.matching,
+                    align_settings=settings.alignment)
+    feature_file = {i: str(path) for i, path in plan.files.items()}
+    pending: dict = {}
+    t_features = 0.0
+    pool = worker_pool(workers)
+
+    def submit_pairs(pairs):
+        for job in pair_jobs(pairs, feature_file.__getitem__):
+            pending[pool.submit(match, job)] = ("pairs", None)
+
+    def completions():
+        nonlocal t_features
+        while pending:
+            done, _ = wait(list(pending), return_when=FIRST_COMPLETED)
+            for future in done:
+                kind, i = pending.pop(future)
+                if kind == "features":
+                    err = future.result()
+                    if err is not None:
+                        problems[i] = err
+                    else:
+                        submit_pairs(new_pairs(i))
+                    if not any(k == "features" for k, _ in pending.values()):
+                        t_features = time.perf_counter() - t0
+                else:
+                    for a, b, pm in future.result():
+                        cache.add(a, b, pm)
+                        pair_data[(a, b)] = pm
+                    cache.flush_every(FLUSH_S)
+                yield kind
+
+    try:
+        for i in plan.todo:
+            pending[pool.submit(extract, plan.job(dataset, i))] = ("features", i)
+        for i in sorted(plan.files):
+            if i not in plan.todo and i not in problems:
+                submit_pairs(new_pairs(i))
+        for _ in progress(completions(), desc="features + match"):
+            pass
+    except BaseException:
+        pool.shutdown(wait=False, cancel_futures=True)
+        raise
+    finally:
+        if cache is not None:
+            cache.flush()
+    pool.shutdown()
+    t_features = t_features or time.perf_counter() - t0
+    return features, problems, pair_data, t_features, time.perf_counter() - t0 - t_features
+
+
 def run_evaluate(
     source,
     settings: EvaluateSettings = EvaluateSettings(),
@@ -371,8 +495,7 @@ def run_evaluate(
     cache_dir : stage cache (default ``<out_dir>/.alvimg_cache``; inputs are never written).
     workers : processes for features and matching (default: every core).
     """
-    from alvimg.align import match_dataset_pairs, visual_compass_spectra
-    from alvimg.features import extract_dataset_features
+    from alvimg.align import visual_compass_spectra
     from alvimg.homing import PairSet, homing_directions
     from alvimg.loading import open_source, read_image
 
@@ -391,22 +514,22 @@ def run_evaluate(
     warnings: list[str] = []
     timings["poses"] = time.perf_counter() - t
 
-    # -- features ---------------------------------------------------------------------------
-    t = time.perf_counter()
-    features, problems = extract_dataset_features(
-        dataset, settings.features, cache_dir, workers=workers
+    # -- features, and (pipelined on the same workers) match + verify ------------------------
+    need_pairs = settings.align == "features" or any(m in MATCH_METHODS for m in settings.methods)
+    home_only = dataset.index(settings.home) if settings.home is not None else None
+    features, problems, pair_data, t_features, t_match = features_and_pairs(
+        dataset, settings, cache_dir, workers, poses.ok if need_pairs else None, home_only,
     )
+    timings["features"], timings["match"] = t_features, t_match
     for i, msg in sorted(problems.items()):
         warnings.append(f"skipped {dataset.ids[i]}: {msg}")
-    min_kp = 8
     for i, f in enumerate(features):
-        if f is not None and len(f) < min_kp:
+        if f is not None and len(f) < MIN_KEYPOINTS:
             warnings.append(
                 f"skipped {dataset.ids[i]}: {dataset.image_path(i)}: only {len(f)} SIFT "
                 f"keypoints (featureless or blank panorama)"
             )
             features[i] = None
-    timings["features"] = time.perf_counter() - t
     usable = np.array([f is not None for f in features]) & poses.ok
     for i in np.flatnonzero(~poses.ok & np.array([f is not None for f in features])):
         warnings.append(f"left out {dataset.ids[i]}: no position from {poses.source}")
@@ -419,29 +542,16 @@ def run_evaluate(
             + (f". First problem: {warnings[0]}" if warnings else "")
         )
     cap = np.flatnonzero(usable)
-    if settings.home is not None:
-        h = dataset.index(settings.home)
-        if not usable[h]:
+    if home_only is not None:
+        if not usable[home_only]:
             raise DatasetError(f"--home {settings.home}: that capture is not usable "
                                f"(see the warnings above)")
-        home_list = np.array([h])
+        home_list = np.array([home_only])
     else:
         home_list = cap
     hh, cc = np.meshgrid(home_list, cap, indexing="ij")
     keep = hh != cc
     home, current = hh[keep], cc[keep]
-
-    # -- match + verify ---------------------------------------------------------------------
-    t = time.perf_counter()
-    need_pairs = settings.align == "features" or any(m in MATCH_METHODS for m in settings.methods)
-    pair_data = {}
-    if need_pairs:
-        unordered = {(min(a, b), max(a, b)) for a, b in zip(home, current, strict=True)}
-        pair_data = match_dataset_pairs(
-            dataset, unordered, settings.features, settings.matching, settings.alignment,
-            cache_dir, workers=workers,
-        )
-    timings["match"] = time.perf_counter() - t
 
     # -- align ------------------------------------------------------------------------------
     t = time.perf_counter()

@@ -251,6 +251,36 @@ def single_threaded_worker() -> None:
                 getattr(handle, symbol)(1)
                 return
 
+class _InlineExecutor:
+    """The part of ``concurrent.futures.Executor`` the stages use, running calls at once here.
+
+    With ``workers <= 1`` everything stays in this process (simple tracebacks, profiling).
+    """
+
+    def submit(self, fn, *args, **kwargs):
+        from concurrent.futures import Future
+
+        future = Future()
+        try:
+            future.set_result(fn(*args, **kwargs))
+        except Exception as exc:  # delivered by future.result(), as a pool would
+            future.set_exception(exc)
+        return future
+
+    def shutdown(self, wait: bool = True, cancel_futures: bool = False) -> None:
+        pass
+
+
+def worker_pool(workers: int | None = None):
+    """A process pool of ``workers`` (default: every core), or an inline one for <= 1."""
+    from concurrent.futures import ProcessPoolExecutor
+
+    from alvimg.utils import default_workers
+
+    workers = default_workers() if workers is None else workers
+    return ProcessPoolExecutor(workers) if workers > 1 else _InlineExecutor()
+
+
 def features_dir(cache_dir: Path, settings: FeatureSettings) -> Path:
     """The cache folder of one feature setting: ``features-<hash>``."""
     return Path(cache_dir) / f"features-{settings_hash((FEATURES_VERSION, asdict(settings)))}"
@@ -273,7 +303,7 @@ def _is_fresh(cache_file: Path, image_path: Path) -> bool:
     return version == FEATURES_VERSION and stamp == _source_stamp(image_path)
 
 
-def _extract_to_cache(
+def extract_to_cache(
     job: tuple[str, str], projection: Projection, settings: FeatureSettings
 ) -> str | None:
     """Worker: extract one image into its cache file; returns an error message or None."""
@@ -289,6 +319,51 @@ def _extract_to_cache(
     feats.meta["source_size"], feats.meta["source_mtime_ns"] = _source_stamp(image_path)
     feats.save(cache_file)
     return None
+
+
+@dataclass
+class FeaturePlan:
+    """Which feature files a dataset needs and which of them must still be extracted.
+
+    Attributes
+    ----------
+    files : dict of capture index -> cache file (``<cache>/features-<hash>/<image>.npz``)
+    todo : list of capture indices whose cache file is missing or stale
+    problems : dict of capture index -> one-line message (image missing)
+    """
+
+    files: dict[int, Path]
+    todo: list[int]
+    problems: dict[int, str]
+
+    def job(self, dataset, i: int) -> tuple[str, str]:
+        """The argument of :func:`extract_to_cache` for capture ``i``."""
+        return str(dataset.image_path(i)), str(self.files[i])
+
+
+def plan_dataset_features(
+    dataset, settings: FeatureSettings = FeatureSettings(),
+    cache_dir: str | os.PathLike = ".alvimg_cache", indices=None,
+) -> FeaturePlan:
+    """The cache files of every capture (or ``indices``) and those still to extract."""
+    from alvimg.loading import safe_name
+
+    out_dir = features_dir(Path(cache_dir), settings)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    idx = list(range(len(dataset))) if indices is None else [int(i) for i in indices]
+    files = {i: out_dir / f"{safe_name(dataset.images[i])}.npz" for i in idx}
+    todo, problems = [], {}
+    for i in idx:
+        image_path = dataset.image_path(i)
+        if not image_path.is_file():
+            problems[i] = f"{image_path}: image does not exist"
+        elif not _is_fresh(files[i], image_path):
+            todo.append(i)
+    logger.info(
+        "features: %d of %d images cached in %s", len(idx) - len(todo) - len(problems),
+        len(idx), out_dir,
+    )
+    return FeaturePlan(files, todo, problems)
 
 
 def extract_dataset_features(
@@ -314,43 +389,54 @@ def extract_dataset_features(
         None where the image could not be read or was not requested.
     problems : dict of capture index -> one-line message for images that failed to load
     """
-    out_dir = features_dir(Path(cache_dir), settings)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    from alvimg.loading import safe_name
-
-    idx = list(range(len(dataset))) if indices is None else [int(i) for i in indices]
-    files = {i: out_dir / f"{safe_name(dataset.images[i])}.npz" for i in idx}
-    todo, problems = [], {}
-    for i in idx:
-        image_path = dataset.image_path(i)
-        if not image_path.is_file():
-            problems[i] = f"{image_path}: image does not exist"
-        elif not _is_fresh(files[i], image_path):
-            todo.append(i)
-    logger.info(
-        "features: %d of %d images cached in %s", len(idx) - len(todo) - len(problems),
-        len(idx), out_dir,
-    )
-    if todo:
-        work = partial(_extract_to_cache, projection=dataset.projection, settings=settings)
-        jobs = [(str(dataset.image_path(i)), str(files[i])) for i in todo]
-        for i, err in zip(todo, parallel_map(work, jobs, workers=workers, desc="features"), strict=True):
+    plan = plan_dataset_features(dataset, settings, cache_dir, indices)
+    problems = dict(plan.problems)
+    if plan.todo:
+        work = partial(extract_to_cache, projection=dataset.projection, settings=settings)
+        jobs = [plan.job(dataset, i) for i in plan.todo]
+        for i, err in zip(plan.todo, parallel_map(work, jobs, workers=workers, desc="features"),
+                          strict=True):
             if err is not None:
                 problems[i] = err
     result: list[Features | None] = [None] * len(dataset)
-    for i in idx:
+    for i in plan.files:
         if i not in problems:
-            result[i] = Features.load(files[i])
+            result[i] = Features.load(plan.files[i])
     return result, problems
+
+
+_MEMO: dict[tuple[str, int, int], Features] = {}
+_MEMO_SIZE = 256  # feature files a worker keeps in memory (about 1 MB each)
+
+
+def load_features_memo(path: str | os.PathLike) -> Features:
+    """:meth:`Features.load` through a per-process memo keyed by path, size and mtime.
+
+    Matching loads every image once per partner; reading an npz costs several milliseconds,
+    as much as matching the pair, so workers keep the files they have read.
+    """
+    st = os.stat(path)
+    key = (str(path), st.st_size, st.st_mtime_ns)
+    feats = _MEMO.get(key)
+    if feats is None:
+        if len(_MEMO) >= _MEMO_SIZE:
+            _MEMO.pop(next(iter(_MEMO)))
+        feats = _MEMO[key] = Features.load(Path(path))
+    return feats
 
 
 __all__ = [
     "FeatureSettings",
     "Features",
+    "FeaturePlan",
     "extract_dataset_features",
     "extract_features",
+    "extract_to_cache",
     "features_dir",
+    "load_features_memo",
     "load_mask",
+    "plan_dataset_features",
+    "worker_pool",
 ]
 
 
