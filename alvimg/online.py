@@ -445,7 +445,7 @@ def _plot_replay(path: Path, ds, h: int, results) -> Path:
         p = xy[idx]
         ax.plot(p[:, 0], p[:, 1], "-", color="0.7", lw=1, zorder=1, label="trajectory")
         span = np.ptp(p[has_xy], axis=0).max() if has_xy.sum() > 1 else 1.0
-        arrow = xy_from_compass(bearing[has_xy]) * 0.06 * max(span, 1e-6)
+        arrow = xy_from_compass(bearing[has_xy]) * 0.1 * max(span, 1e-6)
         q = ax.quiver(p[has_xy, 0], p[has_xy, 1], arrow[:, 0], arrow[:, 1],
                       np.where(np.isfinite(err[has_xy]), err[has_xy], 0.0),
                       cmap="RdYlGn_r", clim=(0, 90), angles="xy", scale_units="xy", scale=1,
@@ -457,7 +457,7 @@ def _plot_replay(path: Path, ds, h: int, results) -> Path:
         ax.set_aspect("equal", adjustable="datalim")
         ax.set_xlabel("x east (m)")
         ax.set_ylabel("y north (m)")
-        ax.legend(loc="best", fontsize=8)
+        ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=2, fontsize=8)
         ax.set_title("homing direction along the log (world frame)")
     else:
         ax.plot(idx, np.rad2deg([r.bearing_robot_rad for _, r, _, _ in results]), ".-")

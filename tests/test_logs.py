@@ -488,3 +488,42 @@ def test_cli_import_and_list(tmp_path):
     ds = load_dataset(tmp_path / "ds")
     np.testing.assert_allclose(ds.heading_deg, (HEADINGS_DEG[:3] + 90) % 360, atol=1e-6)
 
+
+
+# ---------------------------------------------------------------------------------------------
+# A rendered dataset, through a bag and back; evaluate reads the bag directly
+# ---------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def rendered(tmp_path_factory):
+    capture = pytest.importorskip("alvimg.render.capture")
+    root = tmp_path_factory.mktemp("rendered") / "grid"
+    return load_dataset(capture.make_test_dataset(root, nx=2, ny=2, width=128))
+
+
+@pytest.mark.parametrize("storage", ["ros1", "sqlite3", "mcap"])
+def test_rendered_dataset_through_a_bag_is_exact(rendered, tmp_path, storage):
+    from alvimg.logs.bags import write_dataset_bag
+
+    bag = write_dataset_bag(rendered, tmp_path / ("b.bag" if storage == "ros1" else "b"),
+                            storage, heading_column="heading_true")
+    ds = load_dataset(import_source(bag, tmp_path / "out"))
+    truth = np.array([float(v) for v in rendered.extra["heading_true"]])
+    assert len(ds) == len(rendered)
+    np.testing.assert_allclose(ds.heading_deg, truth, atol=1e-6)
+    for a, b in ((ds.x, rendered.x), (ds.y, rendered.y), (ds.z, rendered.z)):
+        np.testing.assert_allclose(a, b, atol=1e-9)
+    for i in range(len(ds)):
+        assert ds.image_path(i).read_bytes() == rendered.image_path(i).read_bytes()
+
+
+def test_evaluate_accepts_a_bag(rendered, tmp_path, monkeypatch):
+    from alvimg.logs.bags import write_dataset_bag
+
+    bag = write_dataset_bag(rendered, tmp_path / "grid.bag", "ros1")
+    monkeypatch.chdir(tmp_path)
+    args = ["evaluate", str(bag), "--workers", "1", "--no-figures", "-o", str(tmp_path / "ev")]
+    result = CliRunner().invoke(cli, args)
+    assert result.exit_code == 0, result.output
+    assert "grid: 4 captures" in result.output
+    imported = list((tmp_path / ".alvimg_cache" / "imports").iterdir())
+    assert len(imported) == 1 and (imported[0] / "captures.csv").is_file()

@@ -10,6 +10,7 @@ from alvimg.align import ALIGN_MODES, AlignSettings
 from alvimg.evaluate import EvaluateSettings, ScoreSettings, run_evaluate, summary_text
 from alvimg.features import FeatureSettings, MatchSettings
 from alvimg.homing import METHODS
+from alvimg.logs import as_dataset, is_log
 
 _F, _M, _S = FeatureSettings(), MatchSettings(), ScoreSettings()
 
@@ -74,6 +75,8 @@ def evaluate(source, out, cache, align, method, home, poses, field_home, max_fea
         figures=not no_figures,
     )
     src = list(source) if len(source) > 1 else source[0]
+    if len(source) == 1 and is_log(src):  # a robot log: imported once, into the cache
+        src = as_dataset(src, (cache or Path.cwd() / ".alvimg_cache") / "imports")
     result = run_evaluate(src, settings, out_dir=out, cache_dir=cache, workers=workers)
     click.echo(summary_text(result.metrics))
     click.echo(f"wrote {result.out_dir}/" + ("report.md, " if result.report else "")

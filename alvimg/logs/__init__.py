@@ -23,7 +23,8 @@ from alvimg.logs.common import ImportSettings, import_key, prepare_output
 from alvimg.utils import logger
 
 __all__ = [
-    "ImportSettings", "TopicInfo", "as_dataset", "detect_kind", "import_source", "list_topics",
+    "ImportSettings", "TopicInfo", "as_dataset", "detect_kind", "import_source", "is_log",
+    "list_topics",
 ]
 
 KINDS = ("dataset", "rosbag", "bob", "tum", "euroc")
@@ -49,6 +50,14 @@ def detect_kind(source: str | Path) -> str:
         f"(.bag, .db3, .mcap, or a folder with metadata.yaml), a bob_robotics database "
         f"(database_entries.csv), a TUM folder (rgb.txt) or a EuRoC folder (mav0/cam0/data.csv)"
     )
+
+
+def is_log(source: str | Path) -> bool:
+    """True for a robot log :func:`import_source` reads; False for a dataset folder or other."""
+    try:
+        return detect_kind(source) != "dataset"
+    except AlvimgError:
+        return False
 
 
 def list_topics(source: str | Path) -> list[TopicInfo]:
