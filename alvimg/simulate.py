@@ -229,30 +229,43 @@ class _Draw(NamedTuple):
     rotation_rad: float  # panorama rotation
 
 
-def _draw_projection(
-    rng: np.random.Generator, s: SimSettings, noise_out=None, keys_out=None
-) -> _Draw:
-    """Draw one projection's disturbances, in the one order both engines use.
+def _draw_into(rng: np.random.Generator, s: SimSettings, noise_out, keys_out, fakes_out):
+    """Draw one projection's disturbances into buffers, in the one order both engines use.
 
-    ``noise_out`` (3, N) and ``keys_out`` (N,), if given, receive the noise and the removal
-    keys (the same numbers, no allocation). Removing the features with the ``n_removed``
-    smallest of ``N`` uniform keys removes a uniformly random subset of that size; unlike
-    ``Generator.choice`` the keys of many runs can then be partitioned in one call.
+    Fills ``noise_out`` (3, N) with standard normals when ``s`` has noise, ``keys_out`` (N,)
+    with uniform removal keys when it removes features and ``fakes_out`` (3, n_fake) with
+    uniform unit-cube points (see :func:`_scale_fakes`) when it adds fakes; returns the
+    panorama rotation in radians. Removing the features with the ``n_removed`` smallest keys
+    removes a uniformly random subset of that size; unlike ``Generator.choice`` the keys of
+    many runs can then be partitioned in one call.
     """
-    noise = None
     if s.noise_sd_m > 0:
-        noise = rng.standard_normal((3, s.n_features), out=noise_out)
-    keys = rng.random(s.n_features, out=keys_out) if s.n_removed else None
-    fakes = None
+        rng.standard_normal(out=noise_out)
+    if s.n_removed:
+        rng.random(out=keys_out)
     if s.n_fake:
-        u = rng.random((3, s.n_fake))
-        u[0] = (u[0] - 0.5) * s.wall_length_m
-        u[1] = (u[1] - 0.5) * s.depth_m
-        u[2] *= s.wall_height_m
-        fakes = u
-    rotation = (
-        float(rng.uniform(-s.max_rotation_rad, s.max_rotation_rad)) if s.max_rotation_rad else 0.0
-    )
+        rng.random(out=fakes_out)
+    a = s.max_rotation_rad
+    return float(rng.uniform(-a, a)) if a else 0.0
+
+
+def _scale_fakes(unit, length_m, depth_m, height_m) -> None:
+    """Map unit-cube points ``(..., 3, F)`` in place into the room's volume (centred, metres)."""
+    unit[..., 0, :] -= 0.5
+    unit[..., 0, :] *= length_m
+    unit[..., 1, :] -= 0.5
+    unit[..., 1, :] *= depth_m
+    unit[..., 2, :] *= height_m
+
+
+def _draw_projection(rng: np.random.Generator, s: SimSettings) -> _Draw:
+    """One projection's disturbances as a :class:`_Draw` (the plain engine's view)."""
+    noise = np.empty((3, s.n_features)) if s.noise_sd_m > 0 else None
+    keys = np.empty(s.n_features) if s.n_removed else None
+    fakes = np.empty((3, s.n_fake)) if s.n_fake else None
+    rotation = _draw_into(rng, s, noise, keys, fakes)
+    if fakes is not None:
+        _scale_fakes(fakes, s.wall_length_m, s.depth_m, s.wall_height_m)
     return _Draw(noise, keys, fakes, rotation)
 
 
@@ -517,6 +530,7 @@ class _Batch:
         "hv_count",
         "noise_sd",
         "max_rot",
+        "room",
         "reason",
     )
 
@@ -531,6 +545,7 @@ class _Batch:
         self.blind = self.iterations = self.hv_count = np.zeros(0, np.int64)
         self.driven = self.limit = self.hv_sum = np.zeros(0)  # limit: factor x ideal distance
         self.noise_sd = self.max_rot = np.zeros(0)  # per-run disturbance sizes
+        self.room = np.zeros((0, 3))  # per-run room length, depth and height (fakes), metres
         self.reason = np.zeros(0, np.int8)  # -1 while running, else why the run ended
         self.settings: list[SimSettings] = []
         self.rngs: list[np.random.Generator] = []
@@ -538,12 +553,12 @@ class _Batch:
     def __len__(self) -> int:
         return len(self.rows)
 
-    def alvs(self, cam_xy, draws, rotate: bool = True, noise=None, keys=None):
+    def alvs(self, cam_xy, draw, rotate: bool = True):
         """Disturbed ALV floor parts ``(B, 2)`` and visible counts ``(B,)`` of every row.
 
-        ``draws`` are the rows' disturbances (None: undisturbed); ``noise`` (B, 3, N) holds
-        their standard normal noise (zeros where none), ``keys`` (B, N) their removal keys.
+        ``draw`` is :meth:`draw`'s ``(noise, keys, fakes, rotation)`` or None (undisturbed).
         """
+        noise, keys, fakes, rotation = draw if draw is not None else (None,) * 4
         fx, fy, fz = self.fx, self.fy, self.fz
         if noise is not None:
             sd = self.noise_sd[:, None]
@@ -559,47 +574,52 @@ class _Batch:
         elif k:
             present = _present(keys, k)
         sx, sy, count = _bearing_sums(fx, fy, fz, cam_xy, self.s0, present)
-        if self.s0.n_fake:
-            fakes = np.stack([d.fakes for d in draws], axis=1).astype(self.dtype, copy=False)
-            fsx, fsy, fcount = _bearing_sums(fakes[0], fakes[1], fakes[2], cam_xy, self.s0)
+        if fakes is not None:
+            f = fakes.astype(self.dtype, copy=False)
+            fsx, fsy, fcount = _bearing_sums(f[:, 0], f[:, 1], f[:, 2], cam_xy, self.s0)
             sx, sy, count = sx + fsx, sy + fsy, count + fcount
         total = np.maximum(count, 1)
         ax, ay = sx / total, sy / total
-        if not rotate or draws is None or not self.max_rot.any():
+        if not rotate or rotation is None:
             return np.stack([ax, ay], axis=1), count
-        rot = np.array([d.rotation_rad for d in draws])
-        c, sn = np.cos(rot), np.sin(rot)
+        c, sn = np.cos(rotation), np.sin(rotation)
         # The same yaw rotation as conventions.rotate_bearings_yaw.
         return np.stack([c * ax + sn * ay, -sn * ax + c * ay], axis=1), count
 
     def draw(self):
-        """One projection's disturbances for every row: draws, noise (B, 3, N), keys (B, N).
+        """One projection's disturbances for every row, drawn straight into batch buffers.
 
-        The noise and removal keys are drawn straight into batch buffers; all three are None
-        when no run of the batch is disturbed (nothing to draw).
+        Returns ``(noise (B, 3, N), keys (B, N), fakes (B, 3, F) in metres, rotation (B,))``
+        with None for what no row has, or None when no row is disturbed at all.
         """
         s0 = self.s0
-        any_noise = bool(self.noise_sd.any())
-        if not (s0.n_removed or s0.n_fake or any_noise or self.max_rot.any()):
-            return None, None, None
+        any_noise, any_rot = bool(self.noise_sd.any()), bool(self.max_rot.any())
+        if not (s0.n_removed or s0.n_fake or any_noise or any_rot):
+            return None
         n = len(self)
         noise = np.zeros((n, 3, s0.n_features)) if any_noise else None
         keys = np.empty((n, s0.n_features)) if s0.n_removed else None
-        draws = [
-            _draw_projection(
-                self.rngs[j],
-                self.settings[j],
-                None if noise is None else noise[j],
-                None if keys is None else keys[j],
-            )
-            for j in range(n)
-        ]
+        fakes = np.empty((n, 3, s0.n_fake)) if s0.n_fake else None
+        rotation = np.array(
+            [
+                _draw_into(
+                    self.rngs[j],
+                    self.settings[j],
+                    None if noise is None else noise[j],
+                    None if keys is None else keys[j],
+                    None if fakes is None else fakes[j],
+                )
+                for j in range(n)
+            ]
+        )
+        if fakes is not None:
+            _scale_fakes(fakes, *(self.room[:, k, None] for k in range(3)))
         if noise is not None and s0.noise_accumulates:  # the noise moves the features for good
             sd = self.noise_sd[:, None]
             for k, f in enumerate((self.fx, self.fy, self.fz)):
                 f += (sd * noise[:, k]).astype(self.dtype, copy=False)
             noise = None
-        return draws, noise, keys
+        return noise, keys, fakes, rotation if any_rot else None
 
     def admit(self, rows: Sequence[int], settings: Sequence[SimSettings], seeds) -> None:
         """Start new runs: draw their features, take the home snapshot, append them."""
@@ -617,10 +637,10 @@ class _Batch:
         new.limit = np.array([s.max_distance_factor * s.ideal_distance_m for s in new.settings])
         new.noise_sd = np.array([s.noise_sd_m for s in new.settings])
         new.max_rot = np.array([s.max_rotation_rad for s in new.settings])
+        new.room = np.array([(s.wall_length_m, s.depth_m, s.wall_height_m) for s in new.settings])
         new.home, new.home_ok = np.zeros((n, 2)), np.zeros(n, bool)
         if self.s0.home_view == "snapshot":
-            draws, noise, keys = new.draw()
-            new.home, count = new.alvs(new.goal, draws, noise=noise, keys=keys)
+            new.home, count = new.alvs(new.goal, new.draw())
             new.home_ok = count > 0
         new.prev, new.has_prev = np.zeros((n, 2)), np.zeros(n, bool)
         new.blind, new.iterations, new.hv_count = (np.zeros(n, np.int64) for _ in range(3))
@@ -636,12 +656,10 @@ class _Batch:
     def step(self) -> None:
         """Project, compute the homing vectors, move every row once, apply the run rules."""
         s0 = self.s0
-        draws, noise, keys = self.draw()
-        alv, count = self.alvs(self.pos, draws, noise=noise, keys=keys)
+        draw = self.draw()
+        alv, count = self.alvs(self.pos, draw)
         if s0.home_view == "same_features":
-            self.home, home_count = self.alvs(
-                self.goal, draws, rotate=False, noise=noise, keys=keys
-            )
+            self.home, home_count = self.alvs(self.goal, draw, rotate=False)
             self.home_ok = home_count > 0
         seen = (count > 0) & self.home_ok
         hv = alv - self.home
