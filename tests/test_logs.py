@@ -249,11 +249,9 @@ def test_rerun_resumes_and_a_finished_import_is_skipped(tmp_path, monkeypatch):
     import alvimg.logs.common as common
 
     real = common.atomic_path
-    calls = {"n": 0}
 
-    def failing(path, suffix=None):
-        calls["n"] += 1
-        if calls["n"] == 3:
+    def failing(path, suffix=None):  # the run is interrupted while writing the third frame
+        if Path(path).name == "frame_000002.png":
             raise KeyboardInterrupt
         return real(path, suffix)
 
@@ -262,7 +260,8 @@ def test_rerun_resumes_and_a_finished_import_is_skipped(tmp_path, monkeypatch):
         import_source(tmp_path / "b", tmp_path / "out")
     monkeypatch.setattr(common, "atomic_path", real)
     written = sorted((tmp_path / "out" / "images").glob("*.png"))
-    assert len(written) == 2
+    # Writer threads may finish frames queued after the failing one; the failed one is absent.
+    assert 2 <= len(written) <= 3 and not (tmp_path / "out/images/frame_000002.png").exists()
     mtimes = [p.stat().st_mtime_ns for p in written]
     ds = load_dataset(import_source(tmp_path / "b", tmp_path / "out"))
     assert len(ds) == 4
@@ -296,6 +295,7 @@ def test_bag_without_image_topic(tmp_path):
         bag.odometry("/odom", 1.0, (0, 0, 0), 0.0)
     with pytest.raises(AlvimgError, match=r"no sensor_msgs/Image .*topics are /odom"):
         import_source(tmp_path / "b", tmp_path / "out")
+    assert not (tmp_path / "out").exists()  # nothing half-made left behind
     result = CliRunner().invoke(cli, ["import", str(tmp_path / "b"), str(tmp_path / "out2")])
     assert result.exit_code == 2 and "error:" in result.output
     assert "Traceback" not in result.output

@@ -19,7 +19,7 @@ from alvimg.dataset import CAPTURES_CSV, DatasetMeta
 from alvimg.errors import AlvimgError
 from alvimg.logs import bob, sequences
 from alvimg.logs.bags import TopicInfo, import_bag, is_bag, list_bag_topics
-from alvimg.logs.common import ImportSettings, import_key, prepare_output
+from alvimg.logs.common import ImportSettings, discard_empty_output, import_key, prepare_output
 from alvimg.utils import logger
 
 __all__ = [
@@ -110,7 +110,11 @@ def import_source(
     )
     importer = {"rosbag": import_bag, "bob": bob.import_bob, "tum": sequences.import_tum,
                 "euroc": sequences.import_euroc}[kind]
-    return importer(source, out, settings, meta)
+    try:
+        return importer(source, out, settings, meta)
+    except AlvimgError:
+        discard_empty_output(out)  # a refused log leaves no half-made folder behind
+        raise
 
 
 def as_dataset(

@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import json
 import shutil
+from collections import deque
 from collections.abc import Callable, Iterable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -19,7 +21,14 @@ import numpy as np
 from alvimg.conventions import Projection, wrap_2pi
 from alvimg.dataset import CAPTURES_CSV, DatasetMeta, write_dataset
 from alvimg.errors import AlvimgError
-from alvimg.utils import atomic_path, atomic_write_json, logger, progress, settings_hash
+from alvimg.utils import (
+    atomic_path,
+    atomic_write_json,
+    default_workers,
+    logger,
+    progress,
+    settings_hash,
+)
 
 PAIRINGS = ("interpolate", "nearest")
 RESUME_FILE = ".alvimg-import.json"
@@ -257,6 +266,18 @@ def prepare_output(out: Path, key: str) -> bool:
     return False
 
 
+def discard_empty_output(out: Path) -> None:
+    """Remove what :func:`prepare_output` made when no image was written yet."""
+    images = out / "images"
+    if images.is_dir() and any(images.iterdir()):
+        return
+    if images.is_dir():
+        images.rmdir()
+    (out / RESUME_FILE).unlink(missing_ok=True)
+    if out.is_dir() and not any(out.iterdir()):
+        out.rmdir()
+
+
 def write_frames(
     out: Path,
     frames: Iterable[Frame],
@@ -288,29 +309,29 @@ def write_frames(
     images_dir = out / "images"
     images_dir.mkdir(parents=True, exist_ok=True)
     rows, have_heading, have_position = [], [], []
-    for f in progress(frames, total=total, desc="import"):
-        if settings.every_s > 0 and not np.isfinite(f.t):
-            raise AlvimgError(f"{source}: every_s needs timestamps, but {f.name} has none")
-        heading = samplers["heading"](f.t)[0][0] if "heading" in samplers else np.nan
-        xyz = samplers["position"](f.t)[1][0] if "position" in samplers else np.full(3, np.nan)
-        if f.heading_rad is not None:  # values carried by the frame itself win
-            heading = f.heading_rad
-        if f.xyz is not None:
-            xyz = np.asarray(f.xyz, dtype=float)
-        have_heading.append(np.isfinite(heading))
-        have_position.append(np.isfinite(xyz).all())
-        if not subsampler.offer(f.t, xyz):
-            continue
-        rel = Path("images") / f"{f.name}{f.suffix}"
-        path = out / rel
-        if not path.exists():
-            with atomic_path(path) as tmp:
-                f.write(tmp)
-        heading_deg = np.rad2deg(wrap_2pi(heading + offset_rad)) if np.isfinite(heading) else None
-        row = {"id": f.name, "image": rel.as_posix(), "t": f.t,
-               "x": xyz[0], "y": xyz[1], "z": xyz[2], "heading": heading_deg}
-        row.update(f.extra)
-        rows.append(row)
+    with _ImageWriters(default_workers()) as writers:
+        for f in progress(frames, total=total, desc="import"):
+            if settings.every_s > 0 and not np.isfinite(f.t):
+                raise AlvimgError(f"{source}: every_s needs timestamps, but {f.name} has none")
+            heading = samplers["heading"](f.t)[0][0] if "heading" in samplers else np.nan
+            xyz = samplers["position"](f.t)[1][0] if "position" in samplers else np.full(3, np.nan)
+            if f.heading_rad is not None:  # values carried by the frame itself win
+                heading = f.heading_rad
+            if f.xyz is not None:
+                xyz = np.asarray(f.xyz, dtype=float)
+            have_heading.append(np.isfinite(heading))
+            have_position.append(np.isfinite(xyz).all())
+            if not subsampler.offer(f.t, xyz):
+                continue
+            rel = Path("images") / f"{f.name}{f.suffix}"
+            path = out / rel
+            if not path.exists():
+                writers.submit(path, f.write)
+            heading_deg = np.rad2deg(wrap_2pi(heading + offset_rad)) if np.isfinite(heading) else None
+            row = {"id": f.name, "image": rel.as_posix(), "t": f.t,
+                   "x": xyz[0], "y": xyz[1], "z": xyz[2], "heading": heading_deg}
+            row.update(f.extra)
+            rows.append(row)
     if not rows:
         raise AlvimgError(f"{source}: the log has no images")
     _warn_missing(source, tracks.get("heading"), have_heading, "heading")
@@ -329,6 +350,40 @@ def write_frames(
     write_dataset(out, rows, meta, columns)
     logger.info("%s: wrote %d of %d frames to %s", source, len(rows), len(have_heading), out)
     return out
+
+
+class _ImageWriters:
+    """Writes images atomically on a few threads, at most ``2 x workers`` waiting in memory.
+
+    Encoding (OpenCV) and file I/O release the GIL, so the writers overlap with reading the
+    log. Leaving the block waits for every write and re-raises the first error.
+    """
+
+    def __init__(self, workers: int) -> None:
+        self.workers = workers
+        self._pool = ThreadPoolExecutor(max_workers=workers)
+        self._pending: deque = deque()
+
+    def submit(self, path: Path, write: Callable[[Path], None]) -> None:
+        self._pending.append(self._pool.submit(self._write, path, write))
+        while len(self._pending) > 2 * self.workers:
+            self._pending.popleft().result()
+
+    @staticmethod
+    def _write(path: Path, write: Callable[[Path], None]) -> None:
+        with atomic_path(path) as tmp:
+            write(tmp)
+
+    def __enter__(self) -> _ImageWriters:
+        return self
+
+    def __exit__(self, exc_type, *exc) -> None:
+        try:
+            if exc_type is None:
+                while self._pending:
+                    self._pending.popleft().result()
+        finally:
+            self._pool.shutdown(wait=True, cancel_futures=True)
 
 
 def _warn_missing(source: str, track: Track | None, have, what: str) -> None:
