@@ -411,6 +411,32 @@ def test_bob_database_round_trip(tmp_path, kind):
     np.testing.assert_allclose(ds.heading_deg, bob_heading % 360, atol=1e-9)
 
 
+def test_bob_video_database(tmp_path):
+    """A route recorded as one video: rows name frames; the video is decoded once, in order."""
+    root = tmp_path / "db"
+    root.mkdir()
+    writer = cv2.VideoWriter(str(root / "route.avi"), cv2.VideoWriter_fourcc(*"MJPG"), 10, (W, H))
+    if not writer.isOpened():
+        pytest.skip("this OpenCV build cannot write MJPG video")
+    levels = [20, 70, 120, 170, 220]
+    for level in levels:
+        writer.write(np.full((H, W, 3), level, np.uint8))
+    writer.release()
+    (root / "database_metadata.yaml").write_text(
+        "%YAML:1.0\n---\nmetadata:\n   type: route\n   videoFile: route.avi\n"
+        "   frameRate: 10\n   needsUnwrapping: 0\n"
+    )
+    lines = ["X [mm], Y [mm], Z [mm], Heading [degrees], Frame"]
+    lines += [f"{100 * i}, 0, 0, {10 * i}, {i}" for i in (0, 2, 4)]  # every other frame
+    (root / "database_entries.csv").write_text("\n".join(lines) + "\n")
+    ds = load_dataset(import_source(root, tmp_path / "out"))
+    assert ds.ids == ["frame_000000", "frame_000002", "frame_000004"]
+    np.testing.assert_allclose(ds.x, [0.0, 0.2, 0.4])
+    np.testing.assert_allclose(ds.heading_deg, [90.0, 70.0, 50.0])
+    means = [read_image(ds, i).mean() for i in range(3)]
+    np.testing.assert_allclose(means, [20, 120, 220], atol=3)  # MJPG is lossy
+
+
 def test_bob_database_missing_column(tmp_path):
     (tmp_path / "db").mkdir()
     (tmp_path / "db" / "database_entries.csv").write_text("X [mm], Y [mm], Filename\n0, 0, a.png\n")

@@ -60,12 +60,15 @@ def bench_latency(work: Path, n: int, rounds: int) -> None:
         "features": lambda img, heading: agents["features"].home_direction(img),
     }
     timings: dict[str, list[float]] = {name: [] for name in calls}
+    rng = np.random.default_rng(0)
+    names = list(calls)
     for _ in range(rounds):
         for k, img in enumerate(current):
             heading = np.deg2rad(ds.heading_deg[k + 1])
-            for name, fn in calls.items():  # interleaved, so load changes hit all alike
+            # Interleaved in a shuffled order, so load changes and cache effects hit all alike.
+            for name in rng.permutation(names):
                 t = time.perf_counter()
-                fn(img, heading)
+                calls[name](img, heading)
                 timings[name].append(time.perf_counter() - t)
     n_kp = len(bare(current[0])[0])
     base = statistics.median(timings["sift"])
@@ -147,13 +150,15 @@ def main() -> None:
     parser.add_argument("--latency-frames", type=int, default=8)
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--frames", type=int, default=1000, help="frames per bag")
+    parser.add_argument("--no-import", action="store_true", help="latency only")
     parser.add_argument("--work", type=Path, default=None, help="scratch folder (default: temp)")
     args = parser.parse_args()
     work = args.work or Path(tempfile.mkdtemp(prefix="bench_home_"))
     work.mkdir(parents=True, exist_ok=True)
     try:
         bench_latency(work, args.latency_frames, args.rounds)
-        bench_import(work, args.frames)
+        if not args.no_import:
+            bench_import(work, args.frames)
     finally:
         if args.work is None:
             shutil.rmtree(work, ignore_errors=True)
