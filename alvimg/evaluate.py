@@ -26,7 +26,7 @@ from alvimg.dataset import Dataset
 from alvimg.errors import AlvimgError, DatasetError
 from alvimg.features import FeatureSettings, MatchSettings
 from alvimg.homing import MATCH_METHODS, METHODS
-from alvimg.utils import atomic_write_json, atomic_write_text, logger
+from alvimg.utils import atomic_write_json, atomic_write_text, default_workers, logger
 
 POSES_COLUMNS = ("id", "x", "y", "z", "heading", "registered", "reproj_error", "observations")
 
@@ -356,7 +356,8 @@ def _match_arrays(home, current, pair_data):
 MIN_KEYPOINTS = 8  # a capture with fewer SIFT keypoints is skipped (blank panorama)
 
 
-def features_and_pairs(dataset, settings, cache_dir, workers=None, pair_ok=None, home=None):
+def features_and_pairs(dataset, settings, cache_dir, workers=None, pair_ok=None, home=None,
+                       started=None):
     """Features of every capture and the verified pairs between them, on one worker pool.
 
     Matching a pair starts as soon as both of its images have features, so the pool never
@@ -374,6 +375,9 @@ def features_and_pairs(dataset, settings, cache_dir, workers=None, pair_ok=None,
         Captures that take part in pairs (known position); None = no matching at all.
     home : int, optional
         Only pairs with this capture (``--home``); None = every pair.
+    started : callable, optional
+        Called once the workers are running (no process is forked after it), so it may start
+        threads, e.g. to preload the report's imports while the workers compute.
 
     Returns
     -------
@@ -464,6 +468,8 @@ def features_and_pairs(dataset, settings, cache_dir, workers=None, pair_ok=None,
         for i in sorted(plan.files):
             if i not in plan.todo and i not in problems:
                 submit_pairs(new_pairs(i))
+        if started is not None:
+            started()
         for _ in progress(completions(), desc="features + match"):
             pass
     except BaseException:
@@ -517,8 +523,17 @@ def run_evaluate(
     # -- features, and (pipelined on the same workers) match + verify ------------------------
     need_pairs = settings.align == "features" or any(m in MATCH_METHODS for m in settings.methods)
     home_only = dataset.index(settings.home) if settings.home is not None else None
+    preload = None
+    if settings.figures:
+        import threading
+
+        from alvimg.report import preload as preload_report
+
+        # matplotlib's import overlaps the workers instead of adding to the serial tail.
+        preload = threading.Thread(target=preload_report, daemon=True)
     features, problems, pair_data, t_features, t_match = features_and_pairs(
         dataset, settings, cache_dir, workers, poses.ok if need_pairs else None, home_only,
+        started=preload.start if preload is not None else None,
     )
     timings["features"], timings["match"] = t_features, t_match
     for i, msg in sorted(problems.items()):
@@ -649,8 +664,10 @@ def run_evaluate(
         from alvimg.report import write_report
 
         t = time.perf_counter()
+        if preload is not None:
+            preload.join()
         report = write_report(out_dir, dataset, poses, home_list, home, current, results, metrics,
-                              settings)
+                              settings, workers=default_workers() if workers is None else workers)
         timings["report"] = time.perf_counter() - t
     timings["total"] = time.perf_counter() - t0
     metrics["timings_s"] = timings

@@ -77,14 +77,50 @@ def _spacing(xy) -> float:
     return median_spacing(xy[ok]) if ok.sum() >= 2 else 1.0
 
 
+def preload() -> None:
+    """Import matplotlib now (about a third of a second), e.g. in a thread while waiting."""
+    _plt()
+
+
+def _draw_figures(figures: dict, workers: int) -> None:
+    """Call ``draw(path)`` for every figure; with workers > 1, half in a forked process."""
+    import multiprocessing
+
+    jobs = list(figures.items())
+    # Heaviest (two-panel) figures first, alternated between the two processes.
+    jobs.sort(key=lambda job: not job[0].name.startswith("alv_"))
+    mine, theirs = jobs[0::2], jobs[1::2]
+    child = None
+    if workers > 1 and theirs and "fork" in multiprocessing.get_all_start_methods():
+        child = multiprocessing.get_context("fork").Process(target=_draw_jobs, args=(theirs,))
+        child.start()
+    else:
+        mine = jobs
+    _draw_jobs(mine)
+    if child is not None:
+        child.join()
+        if child.exitcode != 0:  # draw here what the child could not (its error shows here)
+            _draw_jobs(theirs)
+
+
+def _draw_jobs(jobs) -> None:
+    for path, draw in jobs:
+        draw(path)
+
+
 def _save(fig, path: Path) -> str:
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=110, bbox_inches="tight")
     return path.name
 
 
-def write_report(out_dir, dataset, poses, home_list, home, current, results, metrics, settings):
-    """Draw the figures and write ``report.md``; returns the report's path."""
+def write_report(out_dir, dataset, poses, home_list, home, current, results, metrics, settings,
+                 workers: int = 1):
+    """Draw the figures and write ``report.md``; returns the report's path.
+
+    With ``workers`` > 1 a forked process draws half of the figures (drawing and PNG
+    encoding dominate the report's time; the figures are independent).
+    """
     out_dir = Path(out_dir)
     report_path = out_dir / "report.md"
     field_home = choose_field_home(dataset, poses, home_list, settings.field_home)
@@ -101,23 +137,27 @@ def write_report(out_dir, dataset, poses, home_list, home, current, results, met
     xy = poses.xy
     primary = settings.method if settings.method in results else next(iter(results))
     sel = home == field_home
-    drawn: dict[str, str] = {}
+    figures: dict[str, object] = {}  # figure key -> function drawing it into out_dir/key.png
 
     # 1. vector field for one home
     res = results[primary]
-    fig, ax = plt.subplots(figsize=(6.4, 5.2))
-    q = _vector_field(
-        ax, xy[poses.ok], xy[field_home], xy[current[sel]], res["est"][sel],
-        np.rad2deg(res["err"][sel]),
-        f"{primary}, align={settings.align}: homing directions to "
-        f"{dataset.ids[field_home]}\nAAE {np.rad2deg(res['err'][sel]).mean():.1f}°",
-    )
-    fig.colorbar(q, ax=ax, label=f"angular error (deg, clipped at {ERROR_MAX_DEG:.0f})")
-    drawn["vector_field"] = _save(fig, out_dir / "vector_field.png")
-    plt.close(fig)
+
+    def vector_field(path):
+        fig, ax = plt.subplots(figsize=(6.4, 5.2))
+        q = _vector_field(
+            ax, xy[poses.ok], xy[field_home], xy[current[sel]], res["est"][sel],
+            np.rad2deg(res["err"][sel]),
+            f"{primary}, align={settings.align}: homing directions to "
+            f"{dataset.ids[field_home]}\nAAE {np.rad2deg(res['err'][sel]).mean():.1f}°",
+        )
+        fig.colorbar(q, ax=ax, label=f"angular error (deg, clipped at {ERROR_MAX_DEG:.0f})")
+        _save(fig, path)
+        plt.close(fig)
+
+    figures["vector_field"] = vector_field
 
     # 2. AAE per home over the floor plan
-    if len(home_list) > 1:
+    def aae_map(path):
         per_home = res["metrics"]["aae_per_home_deg"]
         vals = np.array([per_home[dataset.ids[h]] for h in home_list])
         hxy = xy[home_list]
@@ -138,44 +178,59 @@ def write_report(out_dir, dataset, poses, home_list, home, current, results, met
         ax.set_title(f"{primary}: AAE per home position (deg), mean "
                      f"{res['metrics']['aae_deg']:.1f}°", fontsize=10)
         fig.colorbar(sc, ax=ax, label="AAE over all current positions (deg)")
-        drawn["aae_map"] = _save(fig, out_dir / "aae_map.png")
+        _save(fig, path)
         plt.close(fig)
 
+    if len(home_list) > 1:
+        figures["aae_map"] = aae_map
+
     # 3. error histogram, every method
-    fig, ax = plt.subplots(figsize=(6.4, 3.8))
-    bins = np.linspace(0, 180, 37)
-    for name, r in results.items():
-        ax.hist(np.rad2deg(r["err"]), bins=bins, histtype="step", lw=1.8,
-                label=f"{name} (AAE {r['metrics']['aae_deg']:.1f}°)")
-    for x in (45, 90):
-        ax.axvline(x, color="0.6", ls=":", lw=1)
-    ax.set_xlabel("angular error (deg)")
-    ax.set_ylabel("pairs")
-    ax.set_xlim(0, 180)
-    ax.set_title(f"homing errors, align={settings.align}, {len(home)} pairs", fontsize=10)
-    ax.legend(fontsize=8)
-    drawn["error_histogram"] = _save(fig, out_dir / "error_histogram.png")
-    plt.close(fig)
+    def error_histogram(path):
+        fig, ax = plt.subplots(figsize=(6.4, 3.8))
+        bins = np.linspace(0, 180, 37)
+        for name, r in results.items():
+            ax.hist(np.rad2deg(r["err"]), bins=bins, histtype="step", lw=1.8,
+                    label=f"{name} (AAE {r['metrics']['aae_deg']:.1f}°)")
+        for x in (45, 90):
+            ax.axvline(x, color="0.6", ls=":", lw=1)
+        ax.set_xlabel("angular error (deg)")
+        ax.set_ylabel("pairs")
+        ax.set_xlim(0, 180)
+        ax.set_title(f"homing errors, align={settings.align}, {len(home)} pairs", fontsize=10)
+        ax.legend(fontsize=8)
+        _save(fig, path)
+        plt.close(fig)
+
+    figures["error_histogram"] = error_histogram
 
     # 4. ALV vs HiSS, and 5. plain vs matched ALV, same home
+    def side_by_side(names):
+        def draw(path):
+            fig, axes = plt.subplots(1, 2, figsize=(11.5, 4.8), sharey=True)
+            for ax, name in zip(axes, names, strict=True):
+                r = results[name]
+                q = _vector_field(
+                    ax, xy[poses.ok], xy[field_home], xy[current[sel]], r["est"][sel],
+                    np.rad2deg(r["err"][sel]),
+                    f"{name}: home {dataset.ids[field_home]}, AAE here "
+                    f"{np.rad2deg(r['err'][sel]).mean():.1f}°\noverall "
+                    f"{r['metrics']['aae_deg']:.1f}°, RR "
+                    f"{r['metrics'].get('rr', float('nan')):.2f}",
+                )
+            fig.colorbar(q, ax=axes, label="angular error (deg)", shrink=0.85)
+            _save(fig, path)
+            plt.close(fig)
+
+        return draw
+
     alv_name = primary if primary.startswith("alv") else ("alv" if "alv" in results else None)
     panels = {"alv_vs_hiss": (alv_name, "hiss"), "alv_plain_vs_matched": ("alv", "alv_matched")}
     for key, names in panels.items():
-        if not all(n in results for n in names):
-            continue
-        fig, axes = plt.subplots(1, 2, figsize=(11.5, 4.8), sharey=True)
-        for ax, name in zip(axes, names, strict=True):
-            r = results[name]
-            q = _vector_field(
-                ax, xy[poses.ok], xy[field_home], xy[current[sel]], r["est"][sel],
-                np.rad2deg(r["err"][sel]),
-                f"{name}: home {dataset.ids[field_home]}, AAE here "
-                f"{np.rad2deg(r['err'][sel]).mean():.1f}°\noverall "
-                f"{r['metrics']['aae_deg']:.1f}°, RR {r['metrics'].get('rr', float('nan')):.2f}",
-            )
-        fig.colorbar(q, ax=axes, label="angular error (deg)", shrink=0.85)
-        drawn[key] = _save(fig, out_dir / f"{key}.png")
-        plt.close(fig)
+        if all(n in results for n in names):
+            figures[key] = side_by_side(names)
+
+    drawn = {key: f"{key}.png" for key in figures}
+    _draw_figures({out_dir / drawn[key]: draw for key, draw in figures.items()}, workers)
 
     atomic_write_text(report_path, _markdown(dataset, metrics, settings, field_home, drawn))
     atomic_write_text(stamp_path, stamp + "\n")

@@ -12,13 +12,16 @@ Prints, all measured now on this machine:
   separate process, its per-stage times and its ratio to the baseline;
 - a warm rerun with the cache (what a user waits for after changing nothing).
 
-Timings depend on whatever else the machine runs; compare the ratios, not the seconds.
+Timings depend on whatever else the machine runs; compare the ratios, not the seconds. CPU
+seconds (every thread and worker process summed) are printed next to wall times: they move
+less when other jobs share the cores. ``--repeat N`` runs the whole comparison N times.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import resource
 import subprocess
 import sys
 import tempfile
@@ -26,30 +29,37 @@ import time
 from pathlib import Path
 
 
-def bare_sift_loop(dataset_root: Path) -> tuple[float, int]:
+def bare_sift_loop(dataset_root: Path) -> tuple[float, float, int]:
+    """Wall and CPU seconds of a plain detectAndCompute loop, and the keypoint count."""
     import cv2
 
     from alvimg.dataset import load_dataset
 
     ds = load_dataset(dataset_root)
     sift = cv2.SIFT_create()
-    t = time.perf_counter()
+    t, cpu = time.perf_counter(), time.process_time()
     n_kp = 0
     for i in range(len(ds)):
         grey = cv2.imread(str(ds.image_path(i)), cv2.IMREAD_GRAYSCALE)
         keypoints, _ = sift.detectAndCompute(grey, None)
         n_kp += len(keypoints)
-    return time.perf_counter() - t, n_kp
+    return time.perf_counter() - t, time.process_time() - cpu, n_kp
 
 
-def run_cli(args: list[str]) -> tuple[float, str]:
-    t = time.perf_counter()
+def _children_cpu() -> float:
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
+
+
+def run_cli(args: list[str]) -> tuple[float, float, str]:
+    """Wall and CPU seconds (the CLI and its worker processes) of one evaluate run."""
+    t, cpu = time.perf_counter(), _children_cpu()
     proc = subprocess.run([sys.executable, "-m", "alvimg", "--quiet", "evaluate", *args],
                           capture_output=True, text=True)
     wall = time.perf_counter() - t
     if proc.returncode != 0:
         sys.exit(f"evaluate failed ({proc.returncode}):\n{proc.stdout}\n{proc.stderr}")
-    return wall, proc.stdout
+    return wall, _children_cpu() - cpu, proc.stdout
 
 
 def main() -> None:
@@ -57,33 +67,41 @@ def main() -> None:
     ap.add_argument("dataset", nargs="?", default="datasets/office_grid")
     ap.add_argument("--align", default="compass")
     ap.add_argument("--workers", type=int, default=None)
+    ap.add_argument("--repeat", type=int, default=1, help="run the comparison this many times")
     args = ap.parse_args()
     root = Path(args.dataset)
     if not (root / "captures.csv").is_file():
         sys.exit(f"{root}: no dataset here (make it with tools/make_office_grid.py)")
 
-    base_s, n_kp = bare_sift_loop(root)
-    print(f"baseline  bare cv2 SIFT loop, 1 process: {base_s:6.2f} s ({n_kp} keypoints)")
+    for _ in range(args.repeat):
+        summary = compare(root, args)
+    print()
+    print(summary.rstrip())
 
+
+def compare(root: Path, args) -> str:
+    base_s, base_cpu, n_kp = bare_sift_loop(root)
+    print(f"baseline  bare cv2 SIFT loop, 1 process: {base_s:6.2f} s, cpu {base_cpu:6.2f} s "
+          f"({n_kp} keypoints)")
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "out"
         cli_args = [str(root), "--align", args.align, "-o", str(out)]
         if args.workers:
             cli_args += ["--workers", str(args.workers)]
-        cold_s, _ = run_cli(cli_args)
+        cold_s, cold_cpu, _ = run_cli(cli_args)
         metrics = json.loads((out / "metrics.json").read_text())
         stages = metrics["timings_s"]
         n_pairs = metrics["methods"][metrics["method"]]["n_pairs"]
         print(f"cold      alvimg evaluate ({n_pairs} pairs, align={args.align}): {cold_s:6.2f} s"
-              f"   ratio to baseline {cold_s / base_s:5.2f}")
+              f"   ratio to baseline {cold_s / base_s:5.2f}   cpu {cold_cpu:6.2f} s, ratio "
+              f"{cold_cpu / base_cpu:5.2f}")
         print("          stages: " + ", ".join(f"{k} {v:.2f}" for k, v in stages.items()))
-        warm_s, summary = run_cli(cli_args)
+        warm_s, warm_cpu, summary = run_cli(cli_args)
         print(f"warm      rerun with the cache: {warm_s:6.2f} s"
-              f"   ratio to baseline {warm_s / base_s:5.2f}")
+              f"   ratio to baseline {warm_s / base_s:5.2f}   cpu {warm_cpu:6.2f} s")
         stages = json.loads((out / "metrics.json").read_text())["timings_s"]
         print("          stages: " + ", ".join(f"{k} {v:.2f}" for k, v in stages.items()))
-    print()
-    print(summary.rstrip())
+    return summary
 
 
 if __name__ == "__main__":
