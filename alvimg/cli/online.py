@@ -68,7 +68,8 @@ def home(snapshot: Path, current: Path, heading_deg, home_heading_deg, projectio
               help="Output folder (default ./<source name>_replay).")
 @click.option("--cache", "cache_dir", type=click.Path(path_type=Path), default=None,
               help="Import and feature cache (default OUT/.alvimg_cache).")
-@click.option("--no-headings", is_flag=True, help="Ignore the log's headings (visual alignment).")
+@click.option("--no-headings", is_flag=True,
+              help="Ignore the log's headings (align by features instead).")
 @click.option("--no-plot", is_flag=True, help="Skip homing.png.")
 @click.option("--workers", type=int, default=None, help="Processes for feature extraction.")
 @_common
