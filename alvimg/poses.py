@@ -873,12 +873,6 @@ def _run_native(pycolmap, dataset, ws, settings, size, pairs):
 def _run_rig(pycolmap, dataset, ws, settings, size, pairs):
     from pycolmap import panorama
 
-    if _needs_resampling(dataset.projection, *size):
-        raise AlvimgError(
-            f"{dataset.root}: route 'rig' (COLMAP's panorama example) needs full-sphere 2:1 "
-            f"equirectangular panoramas, not {dataset.projection.kind} {size[0]}x{size[1]} with "
-            f"vertical_fov_deg={list(dataset.projection.vertical_fov_deg)}; use --route native"
-        )
     pano_dir, names, _ = _prepare_panoramas(dataset, ws, size, flat=True)
     views, masks = ws.dir / "views", ws.dir / "masks"
     render = panorama.PANO_RENDER_OPTIONS[panorama.PanoRenderType.PERSPECTIVE_OVERLAPPING]
@@ -1028,6 +1022,12 @@ def run_poses(
     pycolmap.set_random_seed(settings.seed)
     t_start = time.perf_counter()
     size, digests = check_images(dataset)
+    if settings.route == "rig" and _needs_resampling(dataset.projection, *size):
+        raise AlvimgError(
+            f"{dataset.root}: route 'rig' (COLMAP's panorama example) needs full-sphere 2:1 "
+            f"equirectangular panoramas, not {dataset.projection.kind} {size[0]}x{size[1]} with "
+            f"vertical_fov_deg={list(dataset.projection.vertical_fov_deg)}; use --route native"
+        )
     has_positions = bool(dataset.has_positions.all())
     matching = choose_matching(settings, n, has_positions)
     if matching == "neighbours" and not has_positions:
@@ -1193,7 +1193,8 @@ def _report(dataset, settings, matching, pairs, result, alignment, sizes, best, 
         dh = np.degrees(angular_error(result.heading_rad[has_h],
                                       np.radians(dataset.heading_deg[has_h])))
         report["given_headings"] = {"n": int(has_h.sum()), "median_diff_deg": float(np.median(dh)),
-                                    "max_diff_deg": float(dh.max())}
+                                    "max_diff_deg": float(dh.max()),
+                                    "source": dataset.meta.heading_source or "captures.csv"}
     return report
 
 

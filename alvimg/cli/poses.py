@@ -91,8 +91,8 @@ def _summary(report: dict, out: Path) -> None:
         click.echo(f"no given positions: first capture at the origin, positions in {unit}")
     if "given_headings" in report:
         h = report["given_headings"]
-        click.echo(f"headings vs captures.csv: median {h['median_diff_deg']:.2f} deg, max "
-                   f"{h['max_diff_deg']:.2f} deg")
+        click.echo(f"headings vs captures.csv ({h.get('source', '')}): median "
+                   f"{h['median_diff_deg']:.2f} deg, max {h['max_diff_deg']:.2f} deg")
     if report["other_models"]:
         click.echo(f"warning: {len(report['other_models'])} smaller model(s) left out: " + "; ".join(
             f"{len(o['ids'])} captures ({', '.join(o['ids'][:5])})"
