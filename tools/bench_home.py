@@ -7,8 +7,11 @@
    at 1024 x 512 and raw bgr8 frames at 256 x 128, each with Odometry), next to a bare
    rosbags read + deserialise of the same bag (the floor for any importer).
 
-    python tools/bench_home.py                 # defaults: 8 frames x 3 rounds, 1000-frame bags
+    python tools/bench_home.py                 # defaults: 8 frames x 4 rounds, 1000-frame bags
     python tools/bench_home.py --frames 200    # quicker
+
+Latency is measured single-threaded (OpenCV and BLAS), which keeps the ratio steady on a
+machine whose other cores are busy; ``--threads 2`` measures with two OpenCV threads.
 """
 
 from __future__ import annotations
@@ -16,13 +19,15 @@ from __future__ import annotations
 import argparse
 import os
 import shutil
-import statistics
 import tempfile
 import time
 from pathlib import Path
 
-import cv2
-import numpy as np
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")  # before numpy: matching's BLAS calls single-threaded
+
+import cv2  # noqa: E402
+import numpy as np  # noqa: E402
 
 
 def render_frames(work: Path, width: int, n: int):
@@ -71,11 +76,15 @@ def bench_latency(work: Path, n: int, rounds: int) -> None:
                 calls[name](img, heading)
                 timings[name].append(time.perf_counter() - t)
     n_kp = len(bare(current[0])[0])
-    base = statistics.median(timings["sift"])
+    # (rounds, frames) arrays; "best" is each frame's fastest round (the least disturbed by
+    # other processes), "paired" the median of per-call ratios to the SIFT call beside it.
+    t = {name: np.array(v).reshape(rounds, len(current)) for name, v in timings.items()}
+    best = {name: np.median(v.min(axis=0)) for name, v in t.items()}
     print(f"\n## Online homing latency, 1024 x 512, {len(current)} frames x {rounds} rounds, "
           f"cv2 threads {cv2.getNumThreads()}, {os.cpu_count()} cores "
           f"(~{n_kp} SIFT keypoints per frame)")
-    print(f"{'call':44s} {'median ms':>10s} {'ratio':>7s}")
+    print(f"{'call':44s} {'median ms':>10s} {'best ms':>8s} {'ratio(best)':>12s} "
+          f"{'ratio(paired)':>14s}")
     labels = {
         "sift": "bare cv2 SIFT detectAndCompute (baseline)",
         "extract": "alvimg.features.extract_features",
@@ -83,8 +92,9 @@ def bench_latency(work: Path, n: int, rounds: int) -> None:
         "features": "HomingAgent.home_direction, align=features",
     }
     for name, label in labels.items():
-        med = statistics.median(timings[name])
-        print(f"{label:44s} {med * 1000:10.1f} {med / base:7.2f}x")
+        paired = np.median(t[name] / t["sift"])
+        print(f"{label:44s} {np.median(t[name]) * 1000:10.1f} {best[name] * 1000:8.1f} "
+              f"{best[name] / best['sift']:11.2f}x {paired:13.2f}x")
 
 
 def write_bag(path: Path, storage: str, n: int, image: np.ndarray, compressed: bool) -> None:
@@ -148,13 +158,15 @@ def bench_import(work: Path, n: int) -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--latency-frames", type=int, default=8)
-    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--rounds", type=int, default=4)
+    parser.add_argument("--threads", type=int, default=1, help="OpenCV threads for latency")
     parser.add_argument("--frames", type=int, default=1000, help="frames per bag")
     parser.add_argument("--no-import", action="store_true", help="latency only")
     parser.add_argument("--work", type=Path, default=None, help="scratch folder (default: temp)")
     args = parser.parse_args()
     work = args.work or Path(tempfile.mkdtemp(prefix="bench_home_"))
     work.mkdir(parents=True, exist_ok=True)
+    cv2.setNumThreads(args.threads)
     try:
         bench_latency(work, args.latency_frames, args.rounds)
         if not args.no_import:
