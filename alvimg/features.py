@@ -39,6 +39,7 @@ class FeatureSettings:
     lat_band_deg: tuple[float, float] = (-70.0, 70.0)  # keep keypoints with latitude in band
     mask: str = ""  # mask image path (non-zero = keep), resized to each panorama; "" = none
     seam_pad: float = 0.06  # fraction of the width wrapped around each side before detection
+    first_octave: int = -1  # -1: SIFT's 2x-upsampled first octave; 0: none (~3x faster, coarser)
 
     def __post_init__(self) -> None:
         lo, hi = (float(a) for a in self.lat_band_deg)
@@ -49,6 +50,8 @@ class FeatureSettings:
             raise AlvimgError(f"max_features={self.max_features} must be >= 0")
         if not 0.0 <= self.seam_pad <= 0.5:
             raise AlvimgError(f"seam_pad={self.seam_pad} must be in [0, 0.5]")
+        if self.first_octave not in (-1, 0):
+            raise AlvimgError(f"first_octave={self.first_octave} must be -1 or 0")
 
 
 @dataclass
@@ -172,6 +175,13 @@ def extract_features(
     # Wrap the seam: pad each side with the opposite edge so a keypoint near u = 0 or u = W
     # sees its whole neighbourhood; keypoints detected in the padding are copies and dropped.
     pad = int(round(settings.seam_pad * width))
+    # first_octave 0: detect on the 2x2-averaged panorama. OpenCV upsamples it back, so its
+    # first octave runs at the panorama's own resolution with SIFT's base blur (sigma 1.6 px)
+    # and the finer, upsampled octave is skipped (a quarter of the pixels). Half-image pixel
+    # q covers pixels 2q and 2q + 1; with OpenCV's quarter-pixel bias (below) a reported
+    # position p is pixel index 2 (p - 0.25) + 0.5 = 2 p.
+    scale = 2 if settings.first_octave == 0 else 1
+    pad += pad % scale
     padded = np.concatenate([image[:, width - pad :], image, image[:, :pad]], axis=1)
     padded_keep = np.concatenate([keep[:, width - pad :], keep, keep[:, :pad]], axis=1)
     # Detect on the whole padded image and filter after: masking before detection would cut
@@ -180,18 +190,28 @@ def extract_features(
         nfeatures=0, contrastThreshold=settings.contrast_threshold,
         edgeThreshold=settings.edge_threshold,
     )
-    keypoints, desc = sift.detectAndCompute(padded, padded_keep.astype(np.uint8) * 255)
+    if scale == 1:
+        keypoints, desc = sift.detectAndCompute(padded, padded_keep.astype(np.uint8) * 255)
+    else:
+        even = padded[: height - height % 2, : padded.shape[1] - padded.shape[1] % 2]
+        small = cv2.resize(even, None, fx=0.5, fy=0.5, interpolation=cv2.INTER_AREA)
+        keypoints, desc = sift.detectAndCompute(small, None)
     if not keypoints:
         return _empty(width, height)
     # OpenCV's SIFT builds its pyramid on a 2x-upsampled base whose pixel j lies at original
     # index j / 2 - 0.25, but reports j / 2: every keypoint comes out +0.25 px right and down
     # (measured on blobs at known positions, tests/test_features.py). Undo it to get pixel
     # indices (centre of pixel (0, 0) at (0, 0)), the conventions' (u + 0.5, v + 0.5).
-    pts = np.array([kp.pt for kp in keypoints], dtype=np.float64) - SIFT_UPSCALE_OFFSET_PX
-    size = np.array([kp.size for kp in keypoints], dtype=np.float32)
+    pts = np.array([kp.pt for kp in keypoints], dtype=np.float64)
+    pts = pts - SIFT_UPSCALE_OFFSET_PX if scale == 1 else pts * scale
+    size = np.array([kp.size for kp in keypoints], dtype=np.float32) * scale
     response = np.array([kp.response for kp in keypoints], dtype=np.float32)
     u = pts[:, 0] - pad
     inside = (u >= -0.5) & (u < width - 0.5)
+    if scale != 1:  # the mask, applied at the keypoint's pixel as OpenCV does
+        rows = np.clip(np.rint(pts[:, 1]).astype(np.intp), 0, height - 1)
+        cols = np.clip(np.rint(pts[:, 0]).astype(np.intp), 0, padded.shape[1] - 1)
+        inside &= padded_keep[rows, cols]
     order = np.flatnonzero(inside)[np.argsort(-response[inside], kind="stable")]
     if settings.max_features:
         order = order[: settings.max_features]

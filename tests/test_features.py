@@ -58,6 +58,30 @@ def test_blob_bearings_match_their_pixels():
     np.testing.assert_allclose(np.linalg.norm(f.bearings_cam, axis=1), 1.0)
 
 
+def test_first_octave_zero_skips_the_finest_scales_only():
+    # Blobs at known positions: without the upsampled octave they are found where they are,
+    # at the same scale; on a real panorama the finest keypoints (sizes below the base
+    # octave's) are gone.
+    w, h = 512, 256
+    centres = [(40.0, 128.0), (256.6, 100.0), (400.0, 160.7), (0.3, 128.0), (511.2, 90.0)]
+    img = blob_image(w, h, centres, sigma=4.0)
+    fine = extract_features(img, EQ, FeatureSettings(max_features=0))
+    coarse = extract_features(img, EQ, FeatureSettings(max_features=0, first_octave=0))
+    for cu, cv in centres:
+        k_f, k_c = (np.argmin(np.hypot(np.mod(f.uv[:, 0] - cu + w / 2, w) - w / 2,
+                                       f.uv[:, 1] - cv)) for f in (fine, coarse))
+        assert np.hypot(np.mod(coarse.uv[k_c, 0] - cu + w / 2, w) - w / 2,
+                        coarse.uv[k_c, 1] - cv) < 0.05
+        assert coarse.size[k_c] == pytest.approx(fine.size[k_f], rel=0.02)
+    real = real_panorama()
+    fine = extract_features(real, EQ, FeatureSettings(max_features=0))
+    coarse = extract_features(real, EQ, FeatureSettings(max_features=0, first_octave=0))
+    base_size = np.sort(coarse.size)[len(coarse) // 100]
+    assert np.mean(fine.size < 0.8 * base_size) > 0.4  # most fine keypoints are finer ...
+    assert np.mean(coarse.size < 0.8 * base_size) < 0.01  # ... than any coarse one
+    assert len(coarse) < 0.6 * len(fine)
+
+
 def _offsets_near(f, centre_u, centre_v, w, radius=12.0):
     """Keypoint offsets (du, dv, size) around a blob centre, wrapping du across the seam."""
     du = np.mod(f.uv[:, 0] - centre_u + w / 2, w) - w / 2
@@ -68,21 +92,23 @@ def _offsets_near(f, centre_u, centre_v, w, radius=12.0):
     return np.unique(np.round(np.c_[du[near], dv[near], f.size[near]], 1), axis=0)
 
 
+@pytest.mark.parametrize("first_octave", [-1, 0])
 @pytest.mark.parametrize("seam_u", [-0.5, 0.0, 1.3, 254.7])
-def test_feature_across_the_seam_is_found_once(seam_u):
+def test_feature_across_the_seam_is_found_once(seam_u, first_octave):
     # Two identical blobs half a turn apart (128 px: a multiple of every pyramid decimation):
     # one straddles the seam, its twin sits mid-image. The seam blob must yield exactly the
     # twin's keypoints, neither doubled (found again in the padding) nor cut.
     w, h = 256, 128
     twin_u = seam_u + 128
     img = blob_image(w, h, [(seam_u, 64.0), (twin_u, 64.0)], sigma=4.0)
-    f = extract_features(img, EQ, FeatureSettings(max_features=0))
+    f = extract_features(img, EQ, FeatureSettings(max_features=0, first_octave=first_octave))
     assert f.uv[:, 0].min() >= -0.5 and f.uv[:, 0].max() < w - 0.5
     seam, twin = _offsets_near(f, seam_u, 64, w), _offsets_near(f, twin_u, 64, w)
     assert len(seam) >= 1
     np.testing.assert_allclose(seam, twin, atol=0.11)
     # Without the wrap padding the seam blob is cut by the image edge.
-    f0 = extract_features(img, EQ, FeatureSettings(max_features=0, seam_pad=0.0))
+    f0 = extract_features(img, EQ, FeatureSettings(max_features=0, seam_pad=0.0,
+                                                   first_octave=first_octave))
     seam0 = _offsets_near(f0, seam_u, 64, w)
     assert seam0.shape != twin.shape or not np.allclose(seam0, twin, atol=0.11)
 

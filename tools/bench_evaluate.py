@@ -2,7 +2,8 @@
 
 Usage::
 
-    python tools/bench_evaluate.py [DATASET] [--align compass] [--workers N]
+    python tools/bench_evaluate.py [DATASET] [--align compass] [--workers N] [--repeat N]
+        [-- EXTRA EVALUATE OPTIONS]
 
 Prints, all measured now on this machine:
 
@@ -68,7 +69,10 @@ def main() -> None:
     ap.add_argument("--align", default="compass")
     ap.add_argument("--workers", type=int, default=None)
     ap.add_argument("--repeat", type=int, default=1, help="run the comparison this many times")
-    args = ap.parse_args()
+    argv = sys.argv[1:]
+    cut = argv.index("--") if "--" in argv else len(argv)
+    args = ap.parse_args(argv[:cut])
+    args.extra = argv[cut + 1 :]  # more options for evaluate, after --
     root = Path(args.dataset)
     if not (root / "captures.csv").is_file():
         sys.exit(f"{root}: no dataset here (make it with tools/make_office_grid.py)")
@@ -88,6 +92,7 @@ def compare(root: Path, args) -> str:
         cli_args = [str(root), "--align", args.align, "-o", str(out)]
         if args.workers:
             cli_args += ["--workers", str(args.workers)]
+        cli_args += args.extra
         cold_s, cold_cpu, _ = run_cli(cli_args)
         metrics = json.loads((out / "metrics.json").read_text())
         stages = metrics["timings_s"]

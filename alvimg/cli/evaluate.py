@@ -33,6 +33,10 @@ _F, _M, _S = FeatureSettings(), MatchSettings(), ScoreSettings()
               help="Strongest SIFT keypoints kept per panorama (0 = all).")
 @click.option("--contrast-threshold", type=float, default=_F.contrast_threshold,
               show_default=True, help="SIFT contrast threshold.")
+@click.option("--first-octave", type=click.IntRange(-1, 0), default=_F.first_octave,
+              show_default=True,
+              help="SIFT's first octave: -1 = 2x-upsampled (finest keypoints), 0 = the image's "
+              "own resolution (about 3x faster, fewer and coarser keypoints).")
 @click.option("--root-sift/--no-root-sift", default=_F.root_sift, show_default=True,
               help="RootSIFT descriptors.")
 @click.option("--lat-band", type=float, nargs=2, default=_F.lat_band_deg, show_default=True,
@@ -52,7 +56,7 @@ _F, _M, _S = FeatureSettings(), MatchSettings(), ScoreSettings()
 @click.option("--workers", type=int, default=None, help="Processes [default: every core].")
 @click.option("--no-figures", is_flag=True, help="Skip figures and report.md.")
 def evaluate(source, out, cache, align, method, home, poses, field_home, max_features,
-             contrast_threshold, root_sift, lat_band, mask, match_features, ratio, rr_step,
+             contrast_threshold, first_octave, root_sift, lat_band, mask, match_features, ratio, rr_step,
              rr_radius, rr_limit, workers, no_figures):
     """Score homing over SOURCE: a dataset folder (captures.csv), or GPano photos.
 
@@ -66,7 +70,7 @@ def evaluate(source, out, cache, align, method, home, poses, field_home, max_fea
         field_home=field_home,
         features=FeatureSettings(
             max_features=max_features, contrast_threshold=contrast_threshold,
-            root_sift=root_sift, lat_band_deg=tuple(lat_band),
+            first_octave=first_octave, root_sift=root_sift, lat_band_deg=tuple(lat_band),
             mask=str(mask.resolve()) if mask else "",
         ),
         matching=MatchSettings(max_features=match_features, ratio=ratio),
