@@ -347,6 +347,19 @@ def test_cli_end_to_end_native(grid, tmp_path):
     # A rerun with the same settings reuses the result.
     res = CliRunner().invoke(cli, ["-q", "poses", str(grid), "--out", str(out), *ONE_THREAD])
     assert res.exit_code == 0 and "up to date" in res.output
+    # --force redoes the alignment and outputs from the kept features, matches and model.
+    work = next((out / "work").iterdir())
+
+    def stages():  # stage markers and the mapper's models (the database is opened to be read)
+        return {p: p.stat().st_mtime_ns for p in work.rglob("*")
+                if p.is_file() and not p.name.startswith("database.db")}
+
+    kept = stages()
+    assert any(p.name == "models.json" for p in kept)
+    res = CliRunner().invoke(cli, ["-q", "poses", str(grid), "--out", str(out), "--force",
+                                   *ONE_THREAD])
+    assert res.exit_code == 0 and "9/9 captures registered" in res.output
+    assert stages() == kept
 
 
 def test_incremental_mapper_and_ensure_poses(grid, tmp_path):
