@@ -14,6 +14,7 @@ plain loop's throughput.
 from __future__ import annotations
 
 import argparse
+import math
 import resource
 import time
 
@@ -55,6 +56,13 @@ def main() -> None:
         default=StudySettings.dtype,
         help="projection arithmetic of the batched engine (default: the study's)",
     )
+    parser.add_argument(
+        "--repeat",
+        type=int,
+        default=3,
+        help="time the study and the plain loop this many times each, report the fastest "
+        "(other load on the machine only ever slows a run down)",
+    )
     args = parser.parse_args()
 
     study = StudySettings(extra_fake=(100_000,) if args.with_extra else (), dtype=args.dtype)
@@ -62,10 +70,16 @@ def main() -> None:
     unique = list({c.key: c for c in cells.values()}.values())
     runs = {c.key: _cell_runs(study, c) for c in unique}
 
-    t0, c0, k0 = time.perf_counter(), _cpu_s(), _cpu_s(children=True)
-    results = simulate_cells(study, unique, cache_dir=None, workers=args.workers)
-    study_s = time.perf_counter() - t0
-    study_cpu = _cpu_s() - c0 + _cpu_s(children=True) - k0
+    # CPU time is the mean over the repeats (finished worker processes report theirs only
+    # once reaped); wall time the fastest repeat.
+    repeat = max(1, args.repeat)
+    study_s = math.inf
+    c0, k0 = _cpu_s(), _cpu_s(children=True)
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        results = simulate_cells(study, unique, cache_dir=None, workers=args.workers)
+        study_s = min(study_s, time.perf_counter() - t0)
+    study_cpu = (_cpu_s() - c0 + _cpu_s(children=True) - k0) / repeat
     n_runs = sum(len(r) for r in results.values())
     study_proj = sum(projections([r[0] for r in runs[k]], results[k]) for k in results)
     print(
@@ -73,9 +87,10 @@ def main() -> None:
         f"{n_runs} runs, {study_proj / 1e9:.3f} G feature projections"
     )
     print(
-        f"  batched ({args.dtype}), {args.workers} worker(s): wall {study_s:6.1f} s "
+        f"  batched ({args.dtype}), {args.workers} worker(s), best of {repeat}: "
+        f"wall {study_s:6.1f} s "
         f"({study_proj / study_s / 1e6:6.1f} M projections/s), CPU {study_cpu:6.1f} s "
-        f"({study_proj / study_cpu / 1e6:6.1f} M projections per CPU-second)"
+        f"({study_proj / study_cpu / 1e6:6.1f} M projections per CPU-second, mean)"
     )
 
     # The subset: one run of every cell in every world (run index varying), i.e. the study's
@@ -87,11 +102,15 @@ def main() -> None:
     ]
     settings = [r[0] for r in subset]
     seeds = [r[1] for r in subset]
-    t0, c0 = time.perf_counter(), _cpu_s()
-    plain = RunResults.concatenate(
-        [simulate_run(s, seed) for s, seed in zip(settings, seeds, strict=True)]
-    )
-    plain_s, plain_cpu = time.perf_counter() - t0, _cpu_s() - c0
+    plain_s = math.inf
+    c0 = _cpu_s()
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        plain = RunResults.concatenate(
+            [simulate_run(s, seed) for s, seed in zip(settings, seeds, strict=True)]
+        )
+        plain_s = min(plain_s, time.perf_counter() - t0)
+    plain_cpu = (_cpu_s() - c0) / repeat
     batched = simulate_runs(settings, seeds)
     same = (
         np.array_equal(plain.iterations, batched.iterations)
@@ -111,7 +130,7 @@ def main() -> None:
         f"{same}; {agree}"
     )
     print(
-        f"  plain loop, 1 process:   wall {plain_s:6.1f} s ({plain_rate / 1e6:6.1f} M "
+        f"  plain loop, 1 process, best of {repeat}: wall {plain_s:6.1f} s ({plain_rate / 1e6:6.1f} M "
         f"projections/s), CPU {plain_cpu:6.1f} s ({plain_cpu_rate / 1e6:6.1f} M per CPU-second)"
     )
     wall_ratio = study_proj / study_s / plain_rate
