@@ -18,10 +18,10 @@ Two routes to COLMAP: ``"native"`` runs SIFT and the mappers on the panoramas wi
 12 virtual 90x90 degree pinhole views per panorama tied by a rig, matched with rig verification.
 ``tools/bench_poses.py`` measures both. On ``datasets/office_grid`` (35 captures, 1024x512) the
 default (native, OpenCV SIFT written into COLMAP's database, peak threshold 0.004, exhaustive
-matching, global mapper) took about a third of the wall time and a quarter of the CPU time of
-the rig example (COLMAP's SIFT, exhaustive, incremental) and was at least as accurate (both
-sub-millimetre); global mapping was more accurate than incremental, and OpenCV's SIFT about 5x
-faster than pycolmap's CPU SIFT at equal accuracy.
+matching, global mapper) took under a third of the wall and CPU time of the rig example
+(COLMAP's SIFT, exhaustive, incremental) and was at least as accurate (both sub-millimetre);
+global mapping was more accurate than incremental, and OpenCV's SIFT about 3-5x faster than
+pycolmap's CPU SIFT at similar accuracy.
 
 Outputs in ``out``: ``poses.csv`` (``id,x,y,z,heading,registered,reproj_error,observations``),
 ``sparse/`` (the COLMAP binary model, moved into the dataset frame), ``poses.png``,
@@ -534,11 +534,16 @@ def _file_digest(path: Path) -> str:
 
 
 def _dataset_digest(dataset: Dataset) -> str:
+    """A digest of what the poses depend on: the capture table, the metadata and every image
+    (a subset of a dataset has its own)."""
     h = hashlib.sha1()
     for name in (CAPTURES_CSV, DATASET_JSON):
         p = dataset.root / name
         if p.exists():
             h.update(p.read_bytes())
+    for i, rel in enumerate(dataset.images):
+        path = dataset.image_path(i)
+        h.update(f"{rel}:{_file_digest(path) if path.is_file() else 'missing'};".encode())
     return h.hexdigest()[:16]
 
 
