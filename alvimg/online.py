@@ -439,8 +439,12 @@ def _plot_replay(path: Path, ds, h: int, results) -> Path:
     xy = ds.positions_xy
     # The home frame's own "direction" is noise around a zero vector: no arrow there.
     has_xy = np.isfinite(xy[idx]).all(axis=1) & np.isfinite(bearing) & (idx != h)
-    fig, (ax, ax_err) = plt.subplots(1, 2, figsize=(12, 5.2),
-                                     gridspec_kw={"width_ratios": [1.2, 1]})
+    if has_xy.any() or np.isfinite(err).any():
+        fig, (ax, ax_err) = plt.subplots(1, 2, figsize=(12, 5.2),
+                                         gridspec_kw={"width_ratios": [1.2, 1]})
+    else:
+        fig, ax = plt.subplots(figsize=(7, 4.5))
+        ax_err = None
     if has_xy.any():
         p = xy[idx]
         ax.plot(p[:, 0], p[:, 1], "-", color="0.7", lw=1, zorder=1, label="trajectory")
@@ -460,11 +464,14 @@ def _plot_replay(path: Path, ds, h: int, results) -> Path:
         ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=2, fontsize=8)
         ax.set_title("homing direction along the log (world frame)")
     else:
-        ax.plot(idx, np.rad2deg([r.bearing_robot_rad for _, r, _, _ in results]), ".-")
+        # Markers only: bearings wrap at 360, a line between them would mislead.
+        ax.plot(idx, np.rad2deg([r.bearing_robot_rad for _, r, _, _ in results]), "o")
+        ax.set_ylim(0, 360)
+        ax.set_yticks(range(0, 361, 90))
         ax.set_xlabel("frame")
         ax.set_ylabel("homing bearing, robot frame (deg)")
         ax.set_title("no positions in the log: robot-frame bearing per frame")
-    if np.isfinite(err).any():
+    if ax_err is not None and np.isfinite(err).any():
         t = ds.t[idx]
         x = t - np.nanmin(t) if np.isfinite(t).all() else idx
         ax_err.plot(x, err, ".-", lw=1)
@@ -473,7 +480,7 @@ def _plot_replay(path: Path, ds, h: int, results) -> Path:
         ax_err.set_ylabel("angular error (deg)")
         ax_err.axhline(90, color="0.6", ls="--", lw=0.8)
         ax_err.set_title(f"mean {np.nanmean(err):.1f} deg, median {np.nanmedian(err):.1f} deg")
-    else:
+    elif ax_err is not None:
         ax_err.text(0.5, 0.5, "no positions: no angular error", ha="center", va="center",
                     transform=ax_err.transAxes)
         ax_err.set_axis_off()
