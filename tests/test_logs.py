@@ -11,6 +11,7 @@ import pytest
 from click.testing import CliRunner
 
 from alvimg.cli import cli
+from alvimg.conventions import angular_error
 from alvimg.dataset import load_dataset
 from alvimg.errors import AlvimgError
 from alvimg.logs import ImportSettings, as_dataset, detect_kind, import_source, list_topics
@@ -101,6 +102,21 @@ def test_quaternion_round_trip_and_tilt_independence():
     prod = (w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2, w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
             w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2, w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2)
     assert np.rad2deg(yaw_from_quaternion(*prod)) == pytest.approx(30.0, abs=1e-9)
+
+
+@pytest.mark.parametrize("compass_deg", [0.0, 90.0, 180.0, 270.0])
+def test_optical_frame_heading_at_the_four_compass_points(compass_deg):
+    """A camera optical frame (x right, y down, z forward) looking along compass bearing theta."""
+    from scipy.spatial.transform import Rotation
+
+    looking_north = np.array([[1.0, 0, 0], [0, 0, 1], [0, -1, 0]])  # columns: x, y, z in world
+    theta = np.deg2rad(compass_deg)
+    for tilt_deg in (0.0, -20.0):  # pitched down 20 degrees: same heading
+        tilt = Rotation.from_rotvec([np.deg2rad(tilt_deg), 0, 0]).as_matrix()  # about cam x
+        world_from_cam = Rotation.from_rotvec([0, 0, -theta]).as_matrix() @ looking_north @ tilt
+        q = Rotation.from_matrix(world_from_cam).as_quat()  # x y z w
+        got = compass_from_quaternion(*q, forward_axis="z")
+        assert np.rad2deg(angular_error(got, theta)) < 1e-9
 
 
 @pytest.mark.parametrize("compass_deg", [0.0, 90.0, 180.0, 270.0])

@@ -26,6 +26,8 @@ from alvimg.errors import AlvimgError
               help="Keep a frame after this many metres travelled.")
 @click.option("--heading-offset", "heading_offset_deg", type=float, default=0.0,
               show_default=True, help="Camera forward relative to body forward, degrees clockwise.")
+@click.option("--forward-axis", type=click.Choice(["x", "z"]), default="x", show_default=True,
+              help="Pose body axis facing forward: x (REP-103) or z (camera optical frame).")
 @click.option("--magnetometer-frame", type=click.Choice(["flu", "frd"]), default="flu",
               show_default=True, help="Axes of MagneticField messages.")
 @click.option("--declination", "declination_deg", type=float, default=0.0, show_default=True,

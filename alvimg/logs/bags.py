@@ -199,7 +199,7 @@ def _read_track(bag: _Bag, topic: TopicInfo, s: ImportSettings) -> Track:
                 p = pose.position
                 xyz = (p.x, p.y, p.z)
             if q is not None and q.x * q.x + q.y * q.y + q.z * q.z + q.w * q.w > 1e-12:
-                heading = compass_from_quaternion(q.x, q.y, q.z, q.w)
+                heading = compass_from_quaternion(q.x, q.y, q.z, q.w, s.forward_axis)
             else:
                 no_orientation += 1
         track.add(t, float(heading), xyz)

@@ -46,6 +46,7 @@ class ImportSettings:
     every_s: float = 0.0  # keep a frame only this many seconds after the last kept one
     every_m: float = 0.0  # keep a frame only after this many metres travelled since the last kept
     heading_offset_deg: float = 0.0  # camera forward relative to body forward, clockwise
+    forward_axis: str = "x"  # body axis of pose orientations facing forward: x (REP-103), z (optical)
     magnetometer_frame: str = "flu"  # MagneticField axes: "flu" (REP-103) or "frd"
     declination_deg: float = 0.0  # magnetic declination (east positive) added to magnetometer
     bob_heading_zero_deg: float = 90.0  # compass bearing that a bob_robotics heading of 0 faces
@@ -60,6 +61,8 @@ class ImportSettings:
             value = getattr(self, name)
             if not np.isfinite(value) or value < 0:
                 raise AlvimgError(f"{name}={value!r} must be a finite number >= 0")
+        if self.forward_axis not in ("x", "z"):
+            raise AlvimgError(f"forward_axis={self.forward_axis!r} must be 'x' or 'z'")
         if self.vertical_fov_deg is not None:
             object.__setattr__(self, "vertical_fov_deg", tuple(float(a) for a in self.vertical_fov_deg))
         self.projection_obj()  # validates kind and field of view

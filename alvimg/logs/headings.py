@@ -43,9 +43,25 @@ def enu_yaw_from_compass(heading_rad):
     return wrap_pi(np.pi / 2.0 - np.asarray(heading_rad, dtype=float))
 
 
-def compass_from_quaternion(qx, qy, qz, qw):
-    """Compass heading in [0, 2 pi) of a REP-103 body orientation (ENU world, FLU body)."""
-    return compass_from_enu_yaw(yaw_from_quaternion(qx, qy, qz, qw))
+FORWARD_AXES = ("x", "z")
+
+
+def compass_from_quaternion(qx, qy, qz, qw, forward_axis: str = "x"):
+    """Compass heading in [0, 2 pi) of an orientation in a z-up (ENU) world.
+
+    ``forward_axis`` is the body axis that points forward: ``"x"`` for REP-103 bodies (FLU),
+    where this is ``90 deg - yaw``; ``"z"`` for camera optical frames (x right, y down,
+    z forward), where it is the compass bearing of the optical axis projected on the floor.
+    """
+    if forward_axis == "x":
+        return compass_from_enu_yaw(yaw_from_quaternion(qx, qy, qz, qw))
+    if forward_axis != "z":
+        raise AlvimgError(f"forward_axis={forward_axis!r} is not one of {FORWARD_AXES}")
+    qx, qy, qz, qw = (np.asarray(q, dtype=float) for q in (qx, qy, qz, qw))
+    # Third column of the rotation matrix: the body z axis in world coordinates.
+    east = 2.0 * (qx * qz + qw * qy)
+    north = 2.0 * (qy * qz - qw * qx)
+    return wrap_2pi(np.arctan2(east, north))
 
 
 def compass_from_magnetic(mx, my, frame: str = "flu", declination_rad: float = 0.0):

@@ -6,8 +6,10 @@
   ``mav0/cam0/data/``; ``mav0/state_groundtruth_estimate0/data.csv`` = ``#timestamp, p x, p y,
   p z, q w, q x, q y, q z, ...`` (quaternion w FIRST).
 
-Poses are read as REP-103 body poses in a z-up world: heading = 90 deg - yaw of the quaternion,
-position = (tx, ty, tz). Poses are paired with image stamps like bag messages (interpolated or
+Poses are read as body poses in a z-up world: heading = 90 deg - yaw of the quaternion for
+REP-103 bodies (x forward; the default), or the floor bearing of the optical axis with
+``forward_axis="z"`` (TUM's ground truth is of the camera's optical frame); position =
+(tx, ty, tz). Poses are paired with image stamps like bag messages (interpolated or
 nearest, within ``tolerance_s``).
 """
 
@@ -69,8 +71,8 @@ def _numbers(rows: list[list[str]], file: Path, count: int) -> np.ndarray:
         raise AlvimgError(f"{file}: a field is not a number ({exc})") from None
 
 
-def _pose_track(file: Path, t_s, xyz, quat_xyzw) -> Track:
-    heading = compass_from_quaternion(*quat_xyzw.T)
+def _pose_track(file: Path, t_s, xyz, quat_xyzw, forward_axis: str) -> Track:
+    heading = compass_from_quaternion(*quat_xyzw.T, forward_axis=forward_axis)
     track = Track(str(file))
     track.t, track.heading_rad, track.xyz = list(t_s), list(heading), [tuple(p) for p in xyz]
     return track
@@ -103,7 +105,8 @@ def import_tum(path: Path, out: Path, settings: ImportSettings, meta: DatasetMet
     track = None
     if (path / TUM_POSES).is_file():
         gt = _numbers(_table(path / TUM_POSES, None, 8), path / TUM_POSES, 8)
-        track = _pose_track(path / TUM_POSES, gt[:, 0], gt[:, 1:4], gt[:, 4:8])
+        track = _pose_track(path / TUM_POSES, gt[:, 0], gt[:, 1:4], gt[:, 4:8],
+                            settings.forward_axis)
     return _import(path, out, settings, meta, frames, track, "ground_truth")
 
 
@@ -120,7 +123,8 @@ def import_euroc(path: Path, out: Path, settings: ImportSettings, meta: DatasetM
         gt = _numbers(poses, root / EUROC_POSES, 8)
         t_s = np.array([int(r[0]) for r in poses], dtype=np.int64) * 1e-9
         wxyz = gt[:, 4:8]
-        track = _pose_track(root / EUROC_POSES, t_s, gt[:, 1:4], wxyz[:, [1, 2, 3, 0]])
+        track = _pose_track(root / EUROC_POSES, t_s, gt[:, 1:4], wxyz[:, [1, 2, 3, 0]],
+                            settings.forward_axis)
     return _import(path, out, settings, meta, frames, track, "ground_truth")
 
 
