@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import resource
 import time
 
 import numpy as np
@@ -37,11 +36,6 @@ def projections(settings, results: RunResults) -> int:
         n_proj += 1 if s.home_view == "snapshot" else n_proj
         total += int(n_proj) * (s.n_features - s.n_removed + s.n_fake)
     return total
-
-
-def _cpu_s(children: bool = False) -> float:
-    usage = resource.getrusage(resource.RUSAGE_CHILDREN if children else resource.RUSAGE_SELF)
-    return usage.ru_utime + usage.ru_stime
 
 
 def main() -> None:
@@ -70,16 +64,17 @@ def main() -> None:
     unique = list({c.key: c for c in cells.values()}.values())
     runs = {c.key: _cell_runs(study, c) for c in unique}
 
-    # CPU time is the mean over the repeats (finished worker processes report theirs only
-    # once reaped); wall time the fastest repeat.
     repeat = max(1, args.repeat)
     study_s = math.inf
-    c0, k0 = _cpu_s(), _cpu_s(children=True)
     for _ in range(repeat):
         t0 = time.perf_counter()
         results = simulate_cells(study, unique, cache_dir=None, workers=args.workers)
         study_s = min(study_s, time.perf_counter() - t0)
-    study_cpu = (_cpu_s() - c0 + _cpu_s(children=True) - k0) / repeat
+    # CPU time from one run in this process: pool workers need not be our children (the
+    # foundation's pool starts them from a fork server), so their CPU time is not ours to read.
+    c0, t0 = time.process_time(), time.perf_counter()
+    simulate_cells(study, unique, cache_dir=None, workers=1)
+    study_cpu, one_s = time.process_time() - c0, time.perf_counter() - t0
     n_runs = sum(len(r) for r in results.values())
     study_proj = sum(projections([r[0] for r in runs[k]], results[k]) for k in results)
     print(
@@ -87,10 +82,12 @@ def main() -> None:
         f"{n_runs} runs, {study_proj / 1e9:.3f} G feature projections"
     )
     print(
-        f"  batched ({args.dtype}), {args.workers} worker(s), best of {repeat}: "
-        f"wall {study_s:6.1f} s "
-        f"({study_proj / study_s / 1e6:6.1f} M projections/s), CPU {study_cpu:6.1f} s "
-        f"({study_proj / study_cpu / 1e6:6.1f} M projections per CPU-second, mean)"
+        f"  batched ({args.dtype}), {args.workers} worker(s), best of {repeat}: wall "
+        f"{study_s:6.1f} s ({study_proj / study_s / 1e6:6.1f} M projections/s)"
+    )
+    print(
+        f"  batched ({args.dtype}), in this process, once: wall {one_s:6.1f} s, CPU "
+        f"{study_cpu:6.1f} s ({study_proj / study_cpu / 1e6:6.1f} M projections per CPU-second)"
     )
 
     # The subset: one run of every cell in every world (run index varying), i.e. the study's
@@ -103,14 +100,14 @@ def main() -> None:
     settings = [r[0] for r in subset]
     seeds = [r[1] for r in subset]
     plain_s = math.inf
-    c0 = _cpu_s()
+    c0 = time.process_time()
     for _ in range(repeat):
         t0 = time.perf_counter()
         plain = RunResults.concatenate(
             [simulate_run(s, seed) for s, seed in zip(settings, seeds, strict=True)]
         )
         plain_s = min(plain_s, time.perf_counter() - t0)
-    plain_cpu = (_cpu_s() - c0) / repeat
+    plain_cpu = (time.process_time() - c0) / repeat
     batched = simulate_runs(settings, seeds)
     same = (
         np.array_equal(plain.iterations, batched.iterations)
