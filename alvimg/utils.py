@@ -144,7 +144,8 @@ def setup_logging(verbosity: int) -> None:
     handler.setFormatter(logging.Formatter("%(levelname)s: %(message)s"))
     logger.handlers[:] = [handler]
     logger.setLevel(level)
-    logger.propagate = False
+    # Records still propagate: the root logger has no handler in a plain CLI run (so nothing
+    # is printed twice), and test harnesses that listen at the root (pytest's caplog) see them.
 
 
 # --------------------------------------------------------------------------------------------
@@ -154,22 +155,39 @@ def default_workers() -> int:
     return max(1, min(os.cpu_count() or 1, 8))
 
 
+def process_pool(workers: int, initializer: Callable[[], None] | None = None):
+    """A process pool whose workers start from a fresh, single-threaded server process.
+
+    Forking a process that already runs OpenCV or OpenBLAS worker threads can deadlock the
+    child (a lock held by a thread that does not exist there: seen here as a hung
+    ``cv2.setNumThreads`` in a forked worker). The ``forkserver`` start method forks workers
+    from a clean server instead, and costs far less than ``spawn``'s full re-import.
+    """
+    import multiprocessing
+
+    methods = multiprocessing.get_all_start_methods()
+    context = multiprocessing.get_context("forkserver" if "forkserver" in methods else "spawn")
+    return ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=initializer)
+
+
 def parallel_map(
     fn: Callable[[T], R],
     items: Sequence[T],
     workers: int | None = None,
     desc: str = "",
     chunksize: int = 1,
+    initializer: Callable[[], None] | None = None,
 ) -> list[R]:
     """``[fn(x) for x in items]`` over a process pool, in order, with a progress bar.
 
     ``workers`` <= 1 (or a single item) runs in this process, which keeps tracebacks and
-    profiling simple. ``fn`` must be picklable (a module-level function or a partial of one).
+    profiling simple. ``fn`` (and ``initializer``, run once in each worker) must be picklable:
+    a module-level function or a partial of one.
     """
     workers = default_workers() if workers is None else workers
     if workers <= 1 or len(items) <= 1:
         return list(progress(map(fn, items), total=len(items), desc=desc))
-    with ProcessPoolExecutor(max_workers=workers) as pool:
+    with process_pool(workers, initializer) as pool:
         return list(
             progress(pool.map(fn, items, chunksize=chunksize), total=len(items), desc=desc)
         )
