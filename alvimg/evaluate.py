@@ -435,7 +435,7 @@ def features_and_pairs(dataset, settings, cache_dir, workers=None, pair_ok=None,
     feature_file = {i: str(path) for i, path in plan.files.items()}
     pending: dict = {}
     t_features = 0.0
-    pool = worker_pool(workers)
+    pool = worker_pool(workers)  # imports cv2 here: the forked workers inherit it
 
     def submit_pairs(pairs):
         for job in pair_jobs(pairs, feature_file.__getitem__):

@@ -22,7 +22,7 @@ import numpy as np
 
 from alvimg.conventions import Projection
 from alvimg.errors import AlvimgError
-from alvimg.utils import atomic_path, logger, parallel_map, settings_hash
+from alvimg.utils import atomic_path, logger, progress, settings_hash
 
 FEATURES_VERSION = 2  # bump when the cached arrays change meaning
 SIFT_UPSCALE_OFFSET_PX = 0.25  # OpenCV SIFT's position bias from its upsampled first octave
@@ -287,18 +287,37 @@ class _InlineExecutor:
             future.set_exception(exc)
         return future
 
+    def map(self, fn, *iterables):
+        return map(fn, *iterables)
+
     def shutdown(self, wait: bool = True, cancel_futures: bool = False) -> None:
         pass
 
 
 def worker_pool(workers: int | None = None):
-    """A process pool of ``workers`` (default: every core), or an inline one for <= 1."""
+    """A process pool of ``workers`` (default: every core), or an inline one for <= 1.
+
+    The workers are started before this returns. A forked child inherits OpenCV's thread
+    pool without its threads and hangs at its first use (or ``setNumThreads``), so OpenCV is
+    set to one thread in this process while the workers are forked, then set back.
+    """
     from concurrent.futures import ProcessPoolExecutor
+
+    import cv2
 
     from alvimg.utils import default_workers
 
     workers = default_workers() if workers is None else workers
-    return ProcessPoolExecutor(workers) if workers > 1 else _InlineExecutor()
+    if workers <= 1:
+        return _InlineExecutor()
+    threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    try:
+        pool = ProcessPoolExecutor(workers)
+        pool.submit(int).result()  # with fork, the first job starts every worker
+    finally:
+        cv2.setNumThreads(threads)
+    return pool
 
 
 def features_dir(cache_dir: Path, settings: FeatureSettings) -> Path:
@@ -414,8 +433,12 @@ def extract_dataset_features(
     if plan.todo:
         work = partial(extract_to_cache, projection=dataset.projection, settings=settings)
         jobs = [plan.job(dataset, i) for i in plan.todo]
-        for i, err in zip(plan.todo, parallel_map(work, jobs, workers=workers, desc="features"),
-                          strict=True):
+        pool = worker_pool(workers if len(jobs) > 1 else 1)
+        try:
+            errors = list(progress(pool.map(work, jobs), total=len(jobs), desc="features"))
+        finally:
+            pool.shutdown()
+        for i, err in zip(plan.todo, errors, strict=True):
             if err is not None:
                 problems[i] = err
     result: list[Features | None] = [None] * len(dataset)
