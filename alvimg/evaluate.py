@@ -40,6 +40,15 @@ class ScoreSettings:
     rr_limit: float = 3.0  # give up after walking this multiple of the start-home distance
 
 
+# evaluate's defaults, measured on office_grid and a second rendered office (seed 11), both
+# 1024 x 512: SIFT without its upsampled octave at a lower contrast threshold (about 900
+# coarser keypoints instead of 1,900; a third of the extraction time and of the matching)
+# homes as well or better with alv_matched, with compass and with feature alignment, once the
+# essential-matrix threshold allows for the coarser keypoints' localisation (0.5 -> 1 deg).
+EVALUATE_FEATURES = FeatureSettings(first_octave=0, contrast_threshold=0.016)
+EVALUATE_ALIGNMENT = AlignSettings(epipolar_threshold_deg=1.0)
+
+
 @dataclass(frozen=True)
 class EvaluateSettings:
     """Everything that determines the results of ``alvimg evaluate``; written to metrics.json."""
@@ -50,9 +59,9 @@ class EvaluateSettings:
     home: str | None = None  # one home capture id; None = every capture is a home in turn
     poses: str = "given"  # given (captures.csv) | colmap | path of a poses.csv
     field_home: str | None = None  # home drawn in the vector-field figure (default: central)
-    features: FeatureSettings = field(default_factory=FeatureSettings)  # SIFT extraction
+    features: FeatureSettings = field(default_factory=lambda: EVALUATE_FEATURES)  # SIFT
     matching: MatchSettings = field(default_factory=MatchSettings)  # descriptor matching
-    alignment: AlignSettings = field(default_factory=AlignSettings)  # rotation estimation
+    alignment: AlignSettings = field(default_factory=lambda: EVALUATE_ALIGNMENT)  # rotations
     score: ScoreSettings = field(default_factory=ScoreSettings)  # return-ratio agent
     figures: bool = True  # write the report's figures
 

@@ -6,13 +6,20 @@ from pathlib import Path
 
 import click
 
-from alvimg.align import ALIGN_MODES, AlignSettings
-from alvimg.evaluate import EvaluateSettings, ScoreSettings, run_evaluate, summary_text
+from alvimg.align import ALIGN_MODES
+from alvimg.evaluate import (
+    EVALUATE_ALIGNMENT,
+    EVALUATE_FEATURES,
+    EvaluateSettings,
+    ScoreSettings,
+    run_evaluate,
+    summary_text,
+)
 from alvimg.features import FeatureSettings, MatchSettings
 from alvimg.homing import METHODS
 from alvimg.logs import as_dataset, is_log
 
-_F, _M, _S = FeatureSettings(), MatchSettings(), ScoreSettings()
+_F, _M, _S = EVALUATE_FEATURES, MatchSettings(), ScoreSettings()
 
 
 @click.command("evaluate")
@@ -74,7 +81,7 @@ def evaluate(source, out, cache, align, method, home, poses, field_home, max_fea
             mask=str(mask.resolve()) if mask else "",
         ),
         matching=MatchSettings(max_features=match_features, ratio=ratio),
-        alignment=AlignSettings(),
+        alignment=EVALUATE_ALIGNMENT,
         score=ScoreSettings(rr_step_m=rr_step, rr_radius_m=rr_radius, rr_limit=rr_limit),
         figures=not no_figures,
     )
