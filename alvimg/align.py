@@ -121,9 +121,14 @@ def _essential_8pt(a, b, weights=None) -> np.ndarray:
     rows = (b[..., :, None] * a[..., None, :]).reshape(*a.shape[:-1], 9)
     if weights is not None:
         rows = rows * np.asarray(weights, dtype=float)[..., None]
-    # The null vector of the rows: the eigenvector of rows^T rows with the smallest eigenvalue.
-    _, vecs = np.linalg.eigh(np.swapaxes(rows, -1, -2) @ rows)
-    e = vecs[..., :, 0].reshape(*a.shape[:-2], 3, 3)
+    if rows.shape[-2] == 8:
+        # Minimal samples: the null vector of the 8 x 9 rows is the last column of the
+        # complete QR of their transpose (the same vector, a third of the eigh time).
+        e = np.linalg.qr(np.swapaxes(rows, -1, -2), mode="complete")[0][..., :, 8]
+    else:
+        # The least-squares null vector: rows^T rows' eigenvector of the smallest eigenvalue.
+        e = np.linalg.eigh(np.swapaxes(rows, -1, -2) @ rows)[1][..., :, 0]
+    e = e.reshape(*a.shape[:-2], 3, 3)
     # Project onto the essential manifold: two equal singular values, one zero.
     u, _, vt = np.linalg.svd(e)
     return u @ np.diag([1.0, 1.0, 0.0]) @ vt
