@@ -27,7 +27,11 @@ from alvimg.logs.common import (
     write_frames,
     write_png,
 )
-from alvimg.logs.headings import compass_from_magnetic, compass_from_quaternion
+from alvimg.logs.headings import (
+    compass_from_magnetic,
+    compass_from_quaternion,
+    quaternion_from_compass,
+)
 from alvimg.utils import logger
 
 BAG_SUFFIXES = (".bag", ".db3", ".mcap")
@@ -57,6 +61,15 @@ ENCODINGS = {
     "bgr16": (np.uint16, 3, None), "16UC3": (np.uint16, 3, None),
     "rgb16": (np.uint16, 3, "COLOR_RGB2BGR"),
 }
+
+
+def _encoded_format(data: bytes) -> str | None:
+    """``"jpeg"`` or ``"png"`` from an encoded image's magic bytes; None for anything else."""
+    if data[:3] == b"\xff\xd8\xff":
+        return "jpeg"
+    if data[:8] == b"\x89PNG\r\n\x1a\n":
+        return "png"
+    return None
 
 
 def is_bag(path: Path) -> bool:
@@ -216,10 +229,9 @@ def _image_frame(path: Path, topic: str, msgtype: str, t: float, index: int, msg
     name = f"frame_{index:06d}"
     if msgtype == COMPRESSED:
         data = np.asarray(msg.data, dtype=np.uint8).tobytes()
-        if data[:3] == b"\xff\xd8\xff":
-            return Frame(t, name, ".jpg", write_bytes(data))
-        if data[:8] == b"\x89PNG\r\n\x1a\n":
-            return Frame(t, name, ".png", write_bytes(data))
+        fmt = _encoded_format(data)
+        if fmt is not None:
+            return Frame(t, name, ".jpg" if fmt == "jpeg" else ".png", write_bytes(data))
         raise AlvimgError(
             f"{path}: {topic}: message {index}: CompressedImage format {msg.format!r} is "
             f"neither JPEG nor PNG"
@@ -393,8 +405,6 @@ class BagWriter:
         self.write(topic, COMPRESSED, t_s, msg)
 
     def _pose(self, xyz, heading_rad: float):
-        from alvimg.logs.headings import quaternion_from_compass
-
         qx, qy, qz, qw = (float(a) for a in quaternion_from_compass(heading_rad))
         return self._T("geometry_msgs/msg/Pose")(
             position=self._T("geometry_msgs/msg/Point")(*(float(a) for a in xyz)),
@@ -461,6 +471,11 @@ def write_dataset_bag(
     import cv2
 
     path = Path(path)
+    if heading_column != "heading" and heading_column not in dataset.extra:
+        raise AlvimgError(
+            f"{dataset.root / 'captures.csv'}: no column {heading_column!r} for the headings "
+            f"(extra columns: {', '.join(dataset.extra) or 'none'})"
+        )
     heading_deg = (dataset.heading_deg if heading_column == "heading" else
                    np.array([float(v) if v.strip() else np.nan
                              for v in dataset.extra[heading_column]]))
@@ -469,13 +484,12 @@ def write_dataset_bag(
         for i in range(len(dataset)):
             t = dataset.t[i] if np.isfinite(dataset.t[i]) else i * period_s
             data = dataset.image_path(i).read_bytes()
-            if data[:3] == b"\xff\xd8\xff":
-                fmt = "jpeg"
-            elif data[:8] == b"\x89PNG\r\n\x1a\n":
-                fmt = "png"
-            else:
+            fmt = _encoded_format(data)
+            if fmt is None:
                 fmt = "png"
                 image = cv2.imread(str(dataset.image_path(i)), cv2.IMREAD_UNCHANGED)
+                if image is None:
+                    raise AlvimgError(f"{dataset.image_path(i)}: OpenCV cannot read the image")
                 data = cv2.imencode(".png", image)[1].tobytes()
             bag.compressed(image_topic, t, data, fmt)
             if np.isfinite([dataset.x[i], dataset.y[i], heading_deg[i]]).all():

@@ -21,6 +21,7 @@ import numpy as np
 from alvimg.conventions import Projection, wrap_2pi
 from alvimg.dataset import CAPTURES_CSV, DatasetMeta, write_dataset
 from alvimg.errors import AlvimgError
+from alvimg.logs.headings import FORWARD_AXES, MAGNETOMETER_FRAMES
 from alvimg.utils import (
     atomic_path,
     atomic_write_json,
@@ -61,8 +62,12 @@ class ImportSettings:
             value = getattr(self, name)
             if not np.isfinite(value) or value < 0:
                 raise AlvimgError(f"{name}={value!r} must be a finite number >= 0")
-        if self.forward_axis not in ("x", "z"):
+        if self.forward_axis not in FORWARD_AXES:
             raise AlvimgError(f"forward_axis={self.forward_axis!r} must be 'x' or 'z'")
+        if self.magnetometer_frame not in MAGNETOMETER_FRAMES:
+            raise AlvimgError(
+                f"magnetometer_frame={self.magnetometer_frame!r} must be 'flu' or 'frd'"
+            )
         if self.vertical_fov_deg is not None:
             object.__setattr__(self, "vertical_fov_deg", tuple(float(a) for a in self.vertical_fov_deg))
         self.projection_obj()  # validates kind and field of view

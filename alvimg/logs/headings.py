@@ -16,10 +16,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from alvimg.conventions import wrap_2pi, wrap_pi
+from alvimg.conventions import compass_from_xy, wrap_2pi, wrap_pi
 from alvimg.errors import AlvimgError
 
 MAGNETOMETER_FRAMES = ("flu", "frd")
+FORWARD_AXES = ("x", "z")  # body axis facing forward: REP-103 body, camera optical frame
 
 
 def yaw_from_quaternion(qx, qy, qz, qw):
@@ -43,9 +44,6 @@ def enu_yaw_from_compass(heading_rad):
     return wrap_pi(np.pi / 2.0 - np.asarray(heading_rad, dtype=float))
 
 
-FORWARD_AXES = ("x", "z")
-
-
 def compass_from_quaternion(qx, qy, qz, qw, forward_axis: str = "x"):
     """Compass heading in [0, 2 pi) of an orientation in a z-up (ENU) world.
 
@@ -61,7 +59,7 @@ def compass_from_quaternion(qx, qy, qz, qw, forward_axis: str = "x"):
     # Third column of the rotation matrix: the body z axis in world coordinates.
     east = 2.0 * (qx * qz + qw * qy)
     north = 2.0 * (qy * qz - qw * qx)
-    return wrap_2pi(np.arctan2(east, north))
+    return compass_from_xy(east, north)
 
 
 def compass_from_magnetic(mx, my, frame: str = "flu", declination_rad: float = 0.0):
