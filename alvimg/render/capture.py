@@ -13,13 +13,14 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import json
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
 
-from alvimg.conventions import Projection, wrap_2pi
+from alvimg.conventions import Projection, angles_from_bearings, rotate_bearings_yaw, wrap_2pi
 from alvimg.dataset import DatasetMeta, write_dataset
 from alvimg.errors import AlvimgError
 from alvimg.render.office import OfficeSettings, office_scene
@@ -106,13 +107,15 @@ class CaptureSettings:
 
 @dataclass
 class Capture:
-    id: str
-    x: float
-    y: float
+    """One planned capture: where the camera stands and which way it faces."""
+
+    id: str  # capture id, also the image's file stem
+    x: float  # world frame, metres (east)
+    y: float  # world frame, metres (north)
     z: float  # camera height in the world frame, metres
-    heading_true_rad: float
-    heading_compass_rad: float
-    extra: dict = field(default_factory=dict)
+    heading_true_rad: float  # compass heading of the rendering camera, [0, 2 pi)
+    heading_compass_rad: float  # the simulated compass reading (truth plus noise), [0, 2 pi)
+    extra: dict = field(default_factory=dict)  # extra captures.csv columns (e.g. grid_i)
 
 
 # --------------------------------------------------------------------------------------------
@@ -287,8 +290,6 @@ def feature_labels(raycaster: Raycaster, features_world: np.ndarray, capture: Ca
     conventions), ``lon_deg, lat_deg`` (camera frame), ``bearing_deg`` (world compass),
     ``distance_m``, ``in_fov`` and ``visible`` (in the field of view and not occluded).
     """
-    from alvimg.conventions import angles_from_bearings, rotate_bearings_yaw
-
     origin = np.array([capture.x, capture.y, capture.z])
     offset_world = features_world - origin
     distance = np.linalg.norm(offset_world, axis=1)
@@ -457,8 +458,6 @@ def _settings_json(settings) -> dict:
 
 
 def _read_state(path: Path) -> dict:
-    import json
-
     try:
         return json.loads(path.read_text(encoding="utf-8"))
     except (OSError, ValueError):
@@ -483,8 +482,9 @@ def make_test_dataset(
     """Render a small grid dataset in seconds, for tests of the other stages.
 
     ``scene`` is ``"office"`` (the furnished office, seeded by ``seed``) or ``"walls"`` (the
-    paper's world 1 with 400 blobs of radius 0.06 m, large enough to be seen at small widths). The grid is centred on the scene's home, headings ``"random"`` or
-    ``"fixed"`` (north), equirectangular by default, JPEG quality 95, rendered in this process.
+    paper's world 1 with 400 blobs of radius 0.06 m, large enough to be seen at small widths).
+    The grid is centred on the scene's home, headings ``"random"`` or ``"fixed"`` (north),
+    equirectangular by default, JPEG quality 95, rendered in this process.
     """
     if scene == "office":
         scene_settings: SceneSettings = OfficeSettings(seed=seed)
