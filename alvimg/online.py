@@ -305,11 +305,11 @@ class ReplayResult:
     """What :func:`replay` wrote and its headline numbers."""
 
     csv_path: Path  # homing.csv: one row per frame
-    plot_path: Path | None  # homing.png
-    n_frames: int
-    home_id: str
-    mean_error_deg: float  # NaN without positions
-    median_error_deg: float
+    plot_path: Path | None  # homing.png; None with plot=False
+    n_frames: int  # frames homed (frames whose features failed are skipped)
+    home_id: str  # capture id of the home frame
+    mean_error_deg: float  # angular error against the true bearing to home; NaN without positions
+    median_error_deg: float  # the same, median
     mean_seconds: float  # per frame, features included (cached features make this small)
 
 
@@ -322,15 +322,26 @@ def replay(
 
     Parameters
     ----------
-    source : a dataset folder or any log :func:`alvimg.logs.import_source` reads (imported
-        into ``cache_dir`` once).
-    home : the home frame's capture id, or its index; None = the dataset's ``home`` key, or
-        the first frame.
-    out_dir : where ``homing.csv``, ``homing.png`` and ``replay.json`` go.
-    settings : the agent's settings.
-    cache_dir : import and feature cache (default ``out_dir/.alvimg_cache``).
-    use_headings : pass the log's headings to the agent (so ``auto`` aligns by compass).
-    workers : processes for the feature extraction.
+    source : path
+        A dataset folder or any log :func:`alvimg.logs.import_source` reads (imported into
+        ``cache_dir`` once).
+    home : str, int or None
+        The home frame's capture id, or its index; None = the dataset's ``home`` key, or the
+        first frame.
+    out_dir : path
+        Where ``homing.csv``, ``homing.png`` and ``replay.json`` go.
+    settings : OnlineSettings, optional
+        The agent's settings.
+    cache_dir : path, optional
+        Import and feature cache (default ``out_dir/.alvimg_cache``).
+    use_headings : bool
+        Pass the log's headings to the agent (so ``auto`` aligns by compass).
+    workers : int, optional
+        Processes for the feature extraction.
+    plot : bool
+        Also draw ``homing.png``.
+    import_settings : alvimg.logs.ImportSettings, optional
+        How a log is imported (default settings otherwise).
 
     Returns
     -------
@@ -393,7 +404,7 @@ def replay(
     atomic_write_json(out_dir / "replay.json", {
         "source": str(source), "dataset": str(ds.root), "home": ds.ids[h],
         "use_headings": use_headings, "settings": asdict(settings),
-        "result": {k: v for k, v in asdict(result).items()},
+        "result": asdict(result),
     })
     return result
 
