@@ -32,6 +32,8 @@ from __future__ import annotations
 
 import csv
 import hashlib
+import json
+import logging
 import math
 import os
 import shutil
@@ -45,6 +47,7 @@ from alvimg.conventions import EQUIRECTANGULAR, Projection, angular_error, compa
 from alvimg.dataset import CAPTURES_CSV, DATASET_JSON, Dataset, captures_csv_text, load_dataset
 from alvimg.errors import AlvimgError
 from alvimg.utils import (
+    atomic_path,
     atomic_write_json,
     atomic_write_text,
     logger,
@@ -297,12 +300,17 @@ def umeyama_2d(src, dst):
     return scale, rotation, mu_d - scale * rotation @ mu_s
 
 
-def median_neighbour_distance(xy) -> float:
-    """Median distance from each point ``(N, 2)`` to its nearest other point."""
+def _distances_to_others(xy) -> np.ndarray:
+    """Pairwise distances ``(N, N)`` of points ``(N, 2)``, inf on the diagonal."""
     xy = np.asarray(xy, dtype=float)
     d = np.linalg.norm(xy[:, None, :] - xy[None, :, :], axis=-1)
     np.fill_diagonal(d, np.inf)
-    return float(np.median(d.min(axis=1)))
+    return d
+
+
+def median_neighbour_distance(xy) -> float:
+    """Median distance from each point ``(N, 2)`` to its nearest other point."""
+    return float(np.median(_distances_to_others(xy).min(axis=1)))
 
 
 @dataclass(frozen=True)
@@ -472,12 +480,10 @@ def compare_to_truth(xy_est, heading_est_rad, xy_true, heading_true_rad=None) ->
 # --------------------------------------------------------------------------------------------
 def neighbour_pairs(xy, k: int) -> list[tuple[int, int]]:
     """Unordered pairs ``(i, j)``, ``i < j``, of each point ``(N, 2)`` with its ``k`` nearest."""
-    xy = np.asarray(xy, dtype=float)
-    d = np.linalg.norm(xy[:, None, :] - xy[None, :, :], axis=-1)
-    np.fill_diagonal(d, np.inf)
-    k = min(k, len(xy) - 1)
+    d = _distances_to_others(xy)
+    k = min(k, len(d) - 1)
     nearest = np.argsort(d, axis=1, kind="stable")[:, :k]
-    i = np.repeat(np.arange(len(xy)), k)
+    i = np.repeat(np.arange(len(d)), k)
     j = nearest.ravel()
     return sorted({(int(min(a, b)), int(max(a, b))) for a, b in zip(i, j, strict=True)})
 
@@ -519,8 +525,6 @@ def _import_pycolmap():
             f"pycolmap {pycolmap.__version__} has no EQUIRECTANGULAR camera or panorama module; "
             "alvimg poses needs pycolmap>=4.2"
         )
-    import logging
-
     pycolmap.logging.minloglevel = 0 if logger.isEnabledFor(logging.DEBUG) else 2
     return pycolmap
 
@@ -679,10 +683,9 @@ def _prepare_panoramas(dataset: Dataset, ws: _Workspace, size: tuple[int, int], 
             raise AlvimgError(f"{dataset.image_path(i)}: cannot read the image")
         full, mask = resample_to_equirectangular(image, dataset.projection, width_out)
         for path, data in ((mask_path, mask), (target, full)):
-            path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_name(f".{path.name}.tmp.png")
-            cv2.imwrite(str(tmp), data)
-            os.replace(tmp, path)
+            with atomic_path(path) as tmp:
+                if not cv2.imwrite(str(tmp), data):
+                    raise AlvimgError(f"{path}: OpenCV could not write the resampled image")
     logger.info("resampled %d %s panoramas to full 2:1 spheres in %s", len(dataset),
                 dataset.projection.kind, ws.panos)
     return ws.panos, names, ws.masks
@@ -786,9 +789,7 @@ def _map(pycolmap, ws: _Workspace, settings: PoseSettings, image_dir: Path, rig:
     models_dir = ws.models_dir(settings)
     marker = models_dir / "models.json"
     if marker.exists():
-        import json
-
-        indices = json.loads(marker.read_text())["models"]
+        indices = json.loads(marker.read_text(encoding="utf-8"))["models"]
         return {int(k): pycolmap.Reconstruction(models_dir / str(k)) for k in indices}
     tmp = models_dir.with_name(models_dir.name + ".partial")
     shutil.rmtree(tmp, ignore_errors=True)
@@ -1256,8 +1257,6 @@ def read_poses(path: str | Path) -> dict:
 def cached_poses(dataset: Dataset, out: str | Path, settings: PoseSettings) -> Path | None:
     """The finished ``poses.csv`` in ``out`` if it was made with these settings from this
     ``captures.csv``/``dataset.json``, else None."""
-    import json
-
     out = Path(out)
     record = out / "settings.json"
     if not (out / POSES_CSV).exists() or not record.exists():
@@ -1304,8 +1303,6 @@ def plot_poses(result: PosesResult, dataset: Dataset, path: Path) -> Path:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    from alvimg.utils import atomic_path
 
     reg = result.registered
     given = dataset.has_positions
