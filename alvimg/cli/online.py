@@ -8,6 +8,8 @@ from pathlib import Path
 
 import click
 
+from alvimg.homing import METHODS
+
 ALIGN = click.Choice(["auto", "compass", "features", "visual", "none"])
 
 
@@ -19,9 +21,14 @@ def _settings(method: str, align: str):
 
 def _common(f):
     f = click.option("--align", type=ALIGN, default="auto", show_default=True,
-                     help="auto = compass when both headings are known, else features.")(f)
-    f = click.option("--method", default="alv_matched", show_default=True,
-                     help="Homing method: alv, alv_matched or hiss.")(f)
+                     help="How the two views are turned into one frame: compass (both "
+                          "headings given), features (RANSAC rotation of matched SIFT "
+                          "bearings), visual (image-difference compass) or none; auto = "
+                          "compass when both headings are known, else features.")(f)
+    f = click.option("--method", type=click.Choice(list(METHODS)), default="alv_matched",
+                     show_default=True,
+                     help="Homing method: alv (all keypoints), alv_matched (the landmarks "
+                          "matched in both views) or hiss (homing in scale space).")(f)
     return f
 
 
@@ -33,9 +40,11 @@ def _common(f):
 @click.option("--home-heading", "home_heading_deg", type=float, default=None,
               help="Compass heading of SNAPSHOT's centre column, degrees.")
 @click.option("--projection", type=click.Choice(["equirectangular", "cylindrical"]),
-              default="equirectangular", show_default=True)
+              default="equirectangular", show_default=True,
+              help="Projection of both panoramas.")
 @click.option("--vertical-fov", "vertical_fov_deg", type=float, nargs=2, default=None,
-              metavar="LO HI", help="Latitude of the bottom and top image edges, degrees.")
+              metavar="LO HI", help="Latitude of the bottom and top image edges, degrees "
+                                    "(default -90 90; needed for cylindrical).")
 @click.option("--json", "as_json", is_flag=True, help="Print the result as JSON.")
 @_common
 def home(snapshot: Path, current: Path, heading_deg, home_heading_deg, projection,

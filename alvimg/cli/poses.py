@@ -38,7 +38,8 @@ from alvimg.poses import EXTRACTORS, MAPPERS, MATCHINGS, ROUTES, PoseSettings
               default=PoseSettings.max_num_features, show_default=True,
               help="SIFT keypoints per panorama (per virtual view on the rig route).")
 @click.option("--peak-threshold", type=float, default=PoseSettings.peak_threshold,
-              show_default=True, help="SIFT peak threshold (COLMAP's scale; its default is 0.0067); ~0.0015 "
+              show_default=True,
+              help="SIFT peak threshold (COLMAP's scale; its default is 0.0067); ~0.0015 "
                    "for weakly textured scenes.")
 @click.option("--spacing", "spacing_m", type=float, default=None,
               help="Without given positions: metres between neighbouring captures (the median "

@@ -31,7 +31,8 @@ def _common(fn):
         click.option("--heading-deg", type=float, default=0.0, show_default=True,
                      help="The fixed heading, degrees clockwise from north."),
         click.option("--camera-height", type=float, default=None,
-                     help="Metres above the floor (default: the scene's; walls 1.0)."),
+                     help="Metres above the floor (default: the scene's: walls 1.0, office and "
+                          "mesh 1.2)."),
         click.option("--clearance", type=float, default=0.35, show_default=True,
                      help="Metres kept free of geometry around each capture."),
         click.option("--compass-noise", type=float, default=2.0, show_default=True,
@@ -39,10 +40,11 @@ def _common(fn):
         click.option("--width", type=int, default=1024, show_default=True,
                      help="Image width, pixels; the height follows the projection."),
         click.option("--projection", type=click.Choice(["equirectangular", "cylindrical"]),
-                     default="equirectangular", show_default=True),
+                     default="equirectangular", show_default=True,
+                     help="Panorama projection (cylindrical: rows linear in tan(elevation))."),
         click.option("--vfov", type=(float, float), default=None,
-                     help="Bottom and top latitude, degrees (default -90 90; a partial "
-                          "equirectangular strip or the cylinder's extent)."),
+                     help="Bottom and top latitude, degrees (default -90 90, cylindrical "
+                          "-45 45; narrower equirectangular gives a partial strip)."),
         click.option("--supersample", type=int, default=2, show_default=True,
                      help="s x s rays per pixel (anti-aliasing)."),
         click.option("--noise", type=float, default=0.0, show_default=True,
@@ -52,7 +54,7 @@ def _common(fn):
         click.option("--format", "image_format", type=click.Choice(["jpg", "png"]),
                      default="jpg", show_default=True),
         click.option("--quality", type=int, default=92, show_default=True,
-                     help="JPEG quality."),
+                     help="JPEG quality, 1-100."),
         click.option("--depth", "depth_maps", is_flag=True, help="Also write depth/<id>.npy."),
         click.option("--seed", type=int, default=0, show_default=True,
                      help="Seeds the scene, the layout, the headings and all noise."),
@@ -111,7 +113,8 @@ def render() -> None:
               help="Length of walls a and c (x), metres.")
 @click.option("--room-depth", type=float, default=5.0, show_default=True,
               help="Length of walls b and d (y), metres.")
-@click.option("--n-features", type=int, default=1000, show_default=True)
+@click.option("--n-features", type=int, default=1000, show_default=True,
+              help="Features (dark blobs) spread equally over the present walls.")
 @click.option("--feature-radius", type=float, default=0.04, show_default=True,
               help="Radius of each dark blob, metres.")
 @click.option("--roughness", type=float, default=0.001, show_default=True,
@@ -151,6 +154,8 @@ def mesh(mesh_path, floor, max_texture, **opts):
     """Any textured mesh that trimesh loads (glTF/GLB, OBJ+MTL)."""
     from alvimg.render import MeshSettings
 
-    height = opts["camera_height"] if opts["camera_height"] is not None else 1.2
+    height = opts["camera_height"]
+    if height is None:
+        height = MeshSettings.camera_height  # the dataclass default
     _run(MeshSettings(path=mesh_path, max_texture_px=max_texture,
                       floor_xy=tuple(floor) if floor else None, camera_height=height), opts)
