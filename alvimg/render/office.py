@@ -17,6 +17,7 @@ import numpy as np
 from alvimg.errors import AlvimgError
 from alvimg.render import textures as tx
 from alvimg.render.scene import Scene, SceneBuilder
+from alvimg.worlds import WallWorld
 
 
 @dataclass(frozen=True)
@@ -106,14 +107,13 @@ class _Office:
 
     # -- the room --------------------------------------------------------------------------
     def walls(self) -> list[_Wall]:
-        lx, ly, _ = self.s.room_size
-        hx, hy = lx / 2, ly / 2
-        return [
-            _Wall(np.array([-hx, hy]), np.array([1.0, 0]), np.array([0, -1.0]), lx),  # north
-            _Wall(np.array([hx, hy]), np.array([0, -1.0]), np.array([-1.0, 0]), ly),  # east
-            _Wall(np.array([hx, -hy]), np.array([-1.0, 0]), np.array([0, 1.0]), lx),  # south
-            _Wall(np.array([-hx, -hy]), np.array([0, 1.0]), np.array([1.0, 0]), ly),  # west
-        ]
+        """North, east, south, west: the paper's world-1 walls of this room's size."""
+        lx, ly, h = self.s.room_size
+        out = []
+        for w in WallWorld(1, wall_length=lx, depth=ly, wall_height=h).walls():
+            start, end = np.array(w.start_xy), np.array(w.end_xy)
+            out.append(_Wall(start, (end - start) / w.length, np.array(w.normal_xy), w.length))
+        return out
 
     def shell(self) -> None:
         lx, ly, h = self.s.room_size
