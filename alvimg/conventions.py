@@ -145,11 +145,13 @@ class Projection:
 
     @property
     def lat_range_rad(self) -> tuple[float, float]:
+        """(bottom edge, top edge) latitude in radians."""
         lo, hi = self.vertical_fov_deg
         return np.deg2rad(lo), np.deg2rad(hi)
 
     @property
     def is_full_sphere(self) -> bool:
+        """True for a full equirectangular sphere (latitudes -90 to 90 degrees)."""
         return self.kind == "equirectangular" and self.vertical_fov_deg == (-90.0, 90.0)
 
     def aspect(self) -> float:
@@ -160,6 +162,7 @@ class Projection:
         return TWO_PI / (np.tan(hi) - np.tan(lo))
 
     def height_for_width(self, width: int) -> int:
+        """Image height in pixels (at least 1) that gives ``width`` this projection's aspect."""
         return max(1, int(round(width / self.aspect())))
 
     def check_size(self, width: int, height: int, tol: float = 0.02, where: str = "") -> None:
@@ -225,6 +228,7 @@ class Projection:
         return self.bearings_from_pixels(u[None, :], v[:, None], width, height)
 
     def to_json(self) -> dict:
+        """The ``dataset.json`` keys of this projection."""
         return {"projection": self.kind, "vertical_fov_deg": list(self.vertical_fov_deg)}
 
 

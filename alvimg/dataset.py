@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from alvimg.conventions import Projection
+from alvimg.conventions import PROJECTIONS, Projection
 from alvimg.errors import DatasetError
 from alvimg.utils import atomic_write_json, atomic_write_text
 
@@ -189,7 +189,7 @@ def load_meta(root: Path) -> DatasetMeta:
             f"{path}: unknown key(s) {unknown}; known keys are {sorted(DATASET_KEYS)}"
         )
     kind = data.get("projection", "equirectangular")
-    if kind not in ("equirectangular", "cylindrical"):
+    if kind not in PROJECTIONS:
         raise DatasetError(
             f"{path}: projection={kind!r} must be 'equirectangular' or 'cylindrical'"
         )

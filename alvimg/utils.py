@@ -66,12 +66,14 @@ def _umask() -> int:
 
 
 def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
+    """Write UTF-8 ``text`` to ``path`` atomically; returns ``path``."""
     with atomic_path(path) as tmp:
         tmp.write_text(text, encoding="utf-8")
     return Path(path)
 
 
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
+    """Write ``data`` to ``path`` atomically; returns ``path``."""
     with atomic_path(path) as tmp:
         tmp.write_bytes(data)
     return Path(path)
@@ -111,6 +113,7 @@ def _nan_to_none(obj: Any):
 
 
 def atomic_write_json(path: str | os.PathLike, obj: Any) -> Path:
+    """Write ``obj`` as indented JSON (see :func:`to_json`) to ``path`` atomically."""
     return atomic_write_text(path, to_json(obj) + "\n")
 
 
@@ -152,6 +155,7 @@ def setup_logging(verbosity: int) -> None:
 # Workers
 # --------------------------------------------------------------------------------------------
 def default_workers() -> int:
+    """Worker processes when none are asked for: one per core, at most 8."""
     return max(1, min(os.cpu_count() or 1, 8))
 
 

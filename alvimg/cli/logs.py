@@ -6,6 +6,7 @@ from pathlib import Path
 
 import click
 
+from alvimg.conventions import PROJECTIONS
 from alvimg.errors import AlvimgError
 
 
@@ -36,7 +37,7 @@ from alvimg.errors import AlvimgError
               show_default=True, help="Compass bearing a bob_robotics heading of 0 faces.")
 @click.option("--bob-heading-clockwise/--bob-heading-ccw", default=False, show_default=True,
               help="Direction in which bob_robotics headings grow.")
-@click.option("--projection", type=click.Choice(["equirectangular", "cylindrical"]),
+@click.option("--projection", type=click.Choice(PROJECTIONS),
               default="equirectangular", show_default=True, help="Panorama projection.")
 @click.option("--vertical-fov", "vertical_fov_deg", type=float, nargs=2, default=None,
               metavar="LO HI", help="Latitude of the bottom and top image edges, degrees.")

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import click
 
+from alvimg.conventions import PROJECTIONS
 from alvimg.homing import METHODS
 
 ALIGN = click.Choice(["auto", "compass", "features", "visual", "none"])
@@ -39,7 +40,7 @@ def _common(f):
               help="Compass heading of CURRENT's centre column, degrees.")
 @click.option("--home-heading", "home_heading_deg", type=float, default=None,
               help="Compass heading of SNAPSHOT's centre column, degrees.")
-@click.option("--projection", type=click.Choice(["equirectangular", "cylindrical"]),
+@click.option("--projection", type=click.Choice(PROJECTIONS),
               default="equirectangular", show_default=True,
               help="Projection of both panoramas.")
 @click.option("--vertical-fov", "vertical_fov_deg", type=float, nargs=2, default=None,

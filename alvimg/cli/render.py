@@ -6,7 +6,7 @@ import time
 
 import click
 
-from alvimg.conventions import Projection
+from alvimg.conventions import PROJECTIONS, Projection
 
 
 def _common(fn):
@@ -39,7 +39,7 @@ def _common(fn):
                      help="Simulated compass error sd, degrees (heading column)."),
         click.option("--width", type=int, default=1024, show_default=True,
                      help="Image width, pixels; the height follows the projection."),
-        click.option("--projection", type=click.Choice(["equirectangular", "cylindrical"]),
+        click.option("--projection", type=click.Choice(PROJECTIONS),
                      default="equirectangular", show_default=True,
                      help="Panorama projection (cylindrical: rows linear in tan(elevation))."),
         click.option("--vfov", type=(float, float), default=None,
