@@ -227,7 +227,14 @@ def load_meta(root: Path) -> DatasetMeta:
     )
 
 
-def _parse_number(text: str, path: Path, line: int, column: str) -> float:
+def parse_number(
+    text: str, path: Path, line: int, column: str, require_finite: bool = True
+) -> float:
+    """One table cell as a float: empty is NaN (unknown); anything else must be a number.
+
+    Raises :class:`DatasetError` naming ``path``, ``line``, ``column`` and the text. With
+    ``require_finite`` (the ``captures.csv`` rule) "nan" and "inf" are refused too.
+    """
     text = text.strip()
     if text == "":
         return math.nan
@@ -235,7 +242,7 @@ def _parse_number(text: str, path: Path, line: int, column: str) -> float:
         value = float(text)
     except ValueError:
         raise DatasetError(f"{path}: line {line}: {column}={text!r} is not a number") from None
-    if not math.isfinite(value):
+    if require_finite and not math.isfinite(value):
         raise DatasetError(
             f"{path}: line {line}: {column}={text!r} is not finite (leave the cell empty "
             f"for an unknown value)"
@@ -310,7 +317,7 @@ def load_dataset(path: str | Path, check_images: bool = True) -> Dataset:
         ids.append(cid or rel.stem)
         for c in NUMERIC_COLUMNS:
             numbers[c].append(
-                _parse_number(row[col[c]], csv_path, line, c) if c in col else math.nan
+                parse_number(row[col[c]], csv_path, line, c) if c in col else math.nan
             )
         for h in extra_cols:
             extra[h].append(row[col[h]])

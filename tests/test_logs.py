@@ -453,6 +453,22 @@ def test_bob_video_database(tmp_path):
     np.testing.assert_allclose(means, [20, 120, 220], atol=3)  # MJPG is lossy
 
 
+@pytest.mark.parametrize("cell", ["", "nan", "2.5", "-1"])
+def test_bob_video_database_bad_frame_number(tmp_path, cell):
+    """A Frame cell that names no video frame is a one-line error naming file, line and cell."""
+    root = tmp_path / "db"
+    root.mkdir()
+    (root / "database_metadata.yaml").write_text(
+        "%YAML:1.0\n---\nmetadata:\n   type: route\n   videoFile: route.avi\n"
+    )
+    (root / "database_entries.csv").write_text(
+        f"X [mm], Y [mm], Z [mm], Heading [degrees], Frame\n0, 0, 0, 0, 0\n0, 0, 0, 0, {cell}\n"
+    )
+    with pytest.raises(AlvimgError, match=rf"database_entries.csv: line 3: Frame='{cell}'"):
+        import_source(root, tmp_path / "out")
+    assert not (tmp_path / "out").exists()
+
+
 def test_bob_database_missing_column(tmp_path):
     (tmp_path / "db").mkdir()
     (tmp_path / "db" / "database_entries.csv").write_text("X [mm], Y [mm], Filename\n0, 0, a.png\n")

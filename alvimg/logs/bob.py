@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from alvimg.dataset import DatasetMeta
+from alvimg.dataset import DatasetMeta, parse_number
 from alvimg.errors import AlvimgError
 from alvimg.logs.common import (
     Frame,
@@ -90,12 +90,8 @@ def read_entries(path: Path) -> tuple[list[str], list[list[str]]]:
 
 
 def _number(text: str, file: Path, line: int, column: str) -> float:
-    if text == "":
-        return math.nan
-    try:
-        return float(text)
-    except ValueError:
-        raise AlvimgError(f"{file}: line {line}: {column}={text!r} is not a number") from None
+    # Unlike captures.csv, a database cell may hold "nan" for an unknown value.
+    return parse_number(text, file, line, column, require_finite=False)
 
 
 def list_bob(path: Path) -> list[TopicInfo]:
@@ -137,7 +133,11 @@ def import_bob(path: Path, out: Path, settings: ImportSettings, meta: DatasetMet
             heading_rad=float(heading) if np.isfinite(heading) else None,
         )
         if video:
-            frame.name = f"frame_{int(_number(row[col['Frame']], file, line, 'Frame')):06d}"
+            index = _number(row[col["Frame"]], file, line, "Frame")
+            if not np.isfinite(index) or index < 0 or index != int(index):
+                raise AlvimgError(f"{file}: line {line}: Frame={row[col['Frame']]!r} is not a "
+                                  f"video frame number")
+            frame.name = f"frame_{int(index):06d}"
         else:
             src = path / row[col["Filename"]]
             if not src.is_file():
