@@ -114,6 +114,10 @@ class SimSettings:
     random_vector_m: float = 0.1  # length of the random homing vector used when blind
     home_view: str = "snapshot"  # "snapshot" (one home projection) or "same_features" (eq. 2)
     noise_accumulates: bool = False  # noise moves the features for good (a random walk)
+    # -- alternative readings (off by default; see docs/reproduction.md for their figures) ----
+    projection_radius_m: float = 1.0  # radius of the projection cylinder (sphere), metres
+    scale_start_goal: bool = False  # start and goal are given for the 5 x 5 m room, scaled
+    stop_hv_m: float = 0.0  # a run also ends (successfully) once |homing vector| < this; 0 off
 
     def __post_init__(self) -> None:
         if self.projection not in PROJECTIONS:
@@ -144,6 +148,8 @@ class SimSettings:
             "max_iterations": self.max_iterations >= 1,
             "max_distance_factor": self.max_distance_factor > 0,
             "max_blind_steps": self.max_blind_steps >= 0,
+            "projection_radius_m": self.projection_radius_m > 0,
+            "stop_hv_m": self.stop_hv_m >= 0,
             "start_xy_m": self.start_xy_m != self.goal_xy_m,
         }
         for name, ok in checks.items():
@@ -162,9 +168,16 @@ class SimSettings:
             roughness=self.roughness_m,
         )
 
+    def start_goal_xy_m(self) -> tuple[tuple[float, float], tuple[float, float]]:
+        """The run's start and goal in metres (scaled with the room when ``scale_start_goal``)."""
+        if not self.scale_start_goal:
+            return self.start_xy_m, self.goal_xy_m
+        kx, ky = self.wall_length_m / 5.0, self.depth_m / 5.0
+        return tuple((x * kx, y * ky) for x, y in (self.start_xy_m, self.goal_xy_m))
+
     @property
     def ideal_distance_m(self) -> float:
-        return math.dist(self.start_xy_m, self.goal_xy_m)
+        return math.dist(*self.start_goal_xy_m())
 
     def to_json(self) -> dict:
         return asdict(self)
@@ -324,7 +337,7 @@ def _project_plain(features: np.ndarray, cam_xy: np.ndarray, draw: _Draw, s: Sim
     else:
         scale = np.linalg.norm(rays_in_world, axis=1)
     alv = average_landmark_vector(rays_in_world / scale[:, None], mask=visible)
-    return rotate_bearings_yaw(alv, draw.rotation_rad)
+    return rotate_bearings_yaw(s.projection_radius_m * alv, draw.rotation_rad)
 
 
 def simulate_run(settings: SimSettings, seed, record_path: bool = False):
@@ -348,7 +361,8 @@ def simulate_run(settings: SimSettings, seed, record_path: bool = False):
     s = settings
     rng = np.random.default_rng(seed)
     features = _features(rng, s)
-    goal = np.array(s.goal_xy_m)
+    start_xy, goal_xy = s.start_goal_xy_m()
+    goal = np.array(goal_xy)
     snapshot = s.home_view == "snapshot"
 
     def drawn():
@@ -363,7 +377,7 @@ def simulate_run(settings: SimSettings, seed, record_path: bool = False):
     if snapshot:
         draw = drawn()  # first: it may move the features
         home = _project_plain(features, goal, draw, s)
-    pos = np.array(s.start_xy_m)
+    pos = np.array(start_xy)
     path = [pos.copy()]
     prev_hv = None
     blind = iterations = 0
@@ -391,6 +405,9 @@ def simulate_run(settings: SimSettings, seed, record_path: bool = False):
             blind = 0
             hv = homing_vector(alv, home)
             hv_lengths.append(float(homing_direction(hv)[1]))
+            if hv_lengths[-1] < s.stop_hv_m:  # the robot believes it is home
+                reason = ARRIVED
+                break
             hv_xy = hv[:2]
             prev_hv = hv_xy if np.any(hv_xy) else None
         step = _step(hv_xy, s)
@@ -433,6 +450,8 @@ _SHARED = (
     "max_blind_steps",
     "home_view",
     "noise_accumulates",
+    "projection_radius_m",
+    "stop_hv_m",
 )
 
 
@@ -578,7 +597,7 @@ class _Batch:
             f = fakes.astype(self.dtype, copy=False)
             fsx, fsy, fcount = _bearing_sums(f[:, 0], f[:, 1], f[:, 2], cam_xy, self.s0)
             sx, sy, count = sx + fsx, sy + fsy, count + fcount
-        total = np.maximum(count, 1)
+        total = np.maximum(count, 1) / self.s0.projection_radius_m
         ax, ay = sx / total, sy / total
         if not rotate or rotation is None:
             return np.stack([ax, ay], axis=1), count
@@ -632,8 +651,8 @@ class _Batch:
             np.ascontiguousarray(feats[:, :, k], dtype=self.dtype) for k in range(3)
         )
         n = len(rows)
-        new.goal = np.array([s.goal_xy_m for s in new.settings])
-        new.pos = np.array([s.start_xy_m for s in new.settings])
+        ends = np.array([s.start_goal_xy_m() for s in new.settings]).reshape(-1, 2, 2)
+        new.pos, new.goal = ends[:, 0].copy(), ends[:, 1].copy()
         new.limit = np.array([s.max_distance_factor * s.ideal_distance_m for s in new.settings])
         new.noise_sd = np.array([s.noise_sd_m for s in new.settings])
         new.max_rot = np.array([s.max_rotation_rad for s in new.settings])
@@ -663,10 +682,13 @@ class _Batch:
             self.home_ok = home_count > 0
         seen = (count > 0) & self.home_ok
         hv = alv - self.home
-        self.hv_sum += np.where(seen, np.hypot(hv[:, 0], hv[:, 1]), 0.0)
+        hv_len = np.hypot(hv[:, 0], hv[:, 1])
+        self.hv_sum += np.where(seen, hv_len, 0.0)
         self.hv_count += seen
         self.blind = np.where(seen, 0, self.blind + 1)
         reason = self.reason
+        if s0.stop_hv_m > 0:  # the robot believes it is home
+            reason[seen & (hv_len < s0.stop_hv_m)] = ARRIVED
         reason[self.blind > s0.max_blind_steps] = BLIND
         if not seen.all():
             # Blind steps reuse the previous vector, or draw a random one (rare: a Python loop).

@@ -19,7 +19,7 @@ from __future__ import annotations
 import csv
 import io
 import math
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -220,8 +220,20 @@ def _cell_for(study: StudySettings, field_name: str, value) -> Cell:
         raise AlvimgError(f"{field_name}={value} must be a whole number")
     settings = replace(study.base, world=1, **{field_name: kind(value)})
     key = "default" if settings == replace(study.base, world=1) else f"{field_name}={value:g}"
-    digest = settings_hash({"settings": settings, "runs": study.runs, "seed": study.seed})
+    digest = settings_hash(
+        {"settings": _seed_fields(settings), "runs": study.runs, "seed": study.seed}
+    )
     return Cell(key=f"{key}-{digest}", settings=settings)
+
+
+def _seed_fields(settings: SimSettings) -> dict:
+    """The settings that key a cell's seeds: the later alternative-reading fields count only
+    when set, so the default study keeps the seeds (and figures) it had before they existed."""
+    later = {f.name: f.default for f in fields(SimSettings) if f.name in _LATER_FIELDS}
+    return {k: v for k, v in asdict(settings).items() if not (k in later and v == later[k])}
+
+
+_LATER_FIELDS = ("projection_radius_m", "scale_start_goal", "stop_hv_m")
 
 
 def study_cells(study: StudySettings) -> dict[tuple[str, float], Cell]:
@@ -546,8 +558,13 @@ def plot_trajectory(settings: SimSettings, seed, path) -> Path:
         edgecolors="g",
         label=f"path ({res.iterations[0]} steps)",
     )
-    ax.plot(*settings.start_xy_m, "bs", ms=8, label="start")
-    ax.plot(*settings.goal_xy_m, "r*", ms=12, label="goal")
+    start_xy, goal_xy = settings.start_goal_xy_m()
+    ax.plot(*start_xy, "bs", ms=8, label="start")
+    ax.plot(*goal_xy, "r*", ms=12, label="goal")
+    # Wall letters as in the paper's Fig. 2a, just inside each present wall's midpoint.
+    for wall in settings.room().walls():
+        mid = np.mean([wall.start_xy, wall.end_xy], axis=0) + 0.25 * np.array(wall.normal_xy)
+        ax.text(*mid, wall.name, fontsize=14, fontweight="bold", ha="center", va="center")
     ax.set_aspect("equal")
     ax.set_xlabel("x, east (m)")
     ax.set_ylabel("y, north (m)")

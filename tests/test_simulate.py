@@ -103,6 +103,8 @@ def _mixed_runs():
         {"home_view": "same_features", "n_removed": 950, "noise_sd_m": 0.01},
         {"noise_sd_m": 0.05, "noise_accumulates": True, "max_rotation_rad": 0.1},
         {"vertical_fov_deg": (-5.0, 5.0), "n_features": 40, "max_step_m": 0.05},
+        {"projection_radius_m": 0.3, "scale_start_goal": True, "wall_length_m": 10.0},
+        {"stop_hv_m": 0.02, "n_removed": 500, "projection_radius_m": 0.5},
     ]
     settings, seeds = [], []
     for i, case in enumerate(cases):

@@ -90,6 +90,23 @@ def _floats(text: str, n: int, option: str) -> tuple[float, ...]:
 )
 @click.option("--noise-accumulates", is_flag=True, help="Noise moves the features for good.")
 @click.option(
+    "--projection-radius",
+    type=float,
+    default=None,
+    help="Radius of the projection cylinder, metres (default 1): scales the ALV and the step.",
+)
+@click.option(
+    "--scale-start-goal",
+    is_flag=True,
+    help="Start and goal are given for the 5 x 5 m room and scale with the room's size.",
+)
+@click.option(
+    "--stop-hv",
+    type=float,
+    default=None,
+    help="A run also ends, successfully, once the homing vector is shorter than this (metres).",
+)
+@click.option(
     "--report",
     type=click.Path(dir_okay=False),
     default=None,
@@ -114,6 +131,9 @@ def simulate(
     goal,
     home_view,
     noise_accumulates,
+    projection_radius,
+    scale_start_goal,
+    stop_hv,
     report,
 ) -> None:
     """Re-run the simulation study of Goldhoorn et al. (2007) with the ALV.
@@ -145,6 +165,12 @@ def simulate(
         model["home_view"] = home_view
     if noise_accumulates:
         model["noise_accumulates"] = True
+    if projection_radius is not None:
+        model["projection_radius_m"] = projection_radius
+    if scale_start_goal:
+        model["scale_start_goal"] = True
+    if stop_hv is not None:
+        model["stop_hv_m"] = stop_hv
     base = replace(SimSettings(), **model)
     if paper:
         if parameters or value_sets or worlds != "1,2,3,4" or runs != 20 or extra_fake != "100000":
