@@ -529,6 +529,23 @@ def test_euroc_sequence(tmp_path):
     np.testing.assert_array_equal(read_image(ds, 1), images[1])
 
 
+@pytest.mark.parametrize("kind", ["tum", "euroc"])
+def test_sequence_bad_timestamp_names_file_and_line(tmp_path, kind):
+    root = tmp_path / "seq"
+    if kind == "tum":
+        (root / "rgb").mkdir(parents=True)
+        cv2.imwrite(str(root / "rgb" / "a.png"), textures(1, 3)[0])
+        table = root / "rgb.txt"
+        table.write_text("# timestamp filename\n1.5 rgb/a.png\n2.x rgb/a.png\n")
+    else:
+        (root / "mav0" / "cam0" / "data").mkdir(parents=True)
+        cv2.imwrite(str(root / "mav0" / "cam0" / "data" / "a.png"), textures(1, 3)[0])
+        table = root / "mav0" / "cam0" / "data.csv"
+        table.write_text("#timestamp [ns],filename\n100,a.png\n1.5e9,a.png\n")
+    with pytest.raises(AlvimgError, match=rf"{table.name}: line 3: .* not all numbers"):
+        import_source(root, tmp_path / "out")
+
+
 # ---------------------------------------------------------------------------------------------
 # CLI
 # ---------------------------------------------------------------------------------------------

@@ -46,8 +46,9 @@ def is_euroc(path: Path) -> bool:
     return path.is_dir() and _euroc_root(path) is not None
 
 
-def _table(file: Path, delimiter: str | None, min_fields: int) -> list[list[str]]:
-    """Rows of a text table, comments (``#``) and blank lines skipped; checks the field count."""
+def _table(file: Path, delimiter: str | None, min_fields: int) -> list[tuple[int, list[str]]]:
+    """``(line number, fields)`` of a text table, comments (``#``) and blank lines skipped;
+    checks the field count."""
     rows = []
     for line, text in enumerate(file.read_text(encoding="utf-8").splitlines(), start=1):
         text = text.strip()
@@ -58,17 +59,22 @@ def _table(file: Path, delimiter: str | None, min_fields: int) -> list[list[str]
             raise AlvimgError(
                 f"{file}: line {line}: {len(fields)} fields, expected at least {min_fields}"
             )
-        rows.append(fields)
+        rows.append((line, fields))
     return rows
 
 
-def _numbers(rows: list[list[str]], file: Path, count: int) -> np.ndarray:
-    try:
-        return np.array([[float(v) for v in r[:count]] for r in rows], dtype=float).reshape(
-            -1, count
-        )
-    except ValueError as exc:
-        raise AlvimgError(f"{file}: a field is not a number ({exc})") from None
+def _numbers(rows: list[tuple[int, list[str]]], file: Path, count: int, kind=float) -> np.ndarray:
+    """The first ``count`` fields of every row as ``kind`` (float, or int for nanosecond
+    stamps), shape ``(len(rows), count)``; a bad field is an error naming its line."""
+    out = []
+    for line, fields in rows:
+        try:
+            out.append([kind(v) for v in fields[:count]])
+        except ValueError:
+            raise AlvimgError(
+                f"{file}: line {line}: {' '.join(fields[:count])!r} are not all numbers"
+            ) from None
+    return np.array(out, dtype=np.int64 if kind is int else float).reshape(-1, count)
 
 
 def _pose_track(file: Path, t_s, xyz, quat_xyzw, forward_axis: str) -> Track:
@@ -101,7 +107,7 @@ def import_tum(path: Path, out: Path, settings: ImportSettings, meta: DatasetMet
     """Import a TUM RGB-D style folder (``rgb.txt``, optional ``groundtruth.txt``)."""
     file = path / TUM_IMAGES
     rows = _table(file, None, 2)
-    frames = _images(path, file, _numbers(rows, file, 1)[:, 0], [r[1] for r in rows])
+    frames = _images(path, file, _numbers(rows, file, 1)[:, 0], [f[1] for _, f in rows])
     track = None
     if (path / TUM_POSES).is_file():
         gt = _numbers(_table(path / TUM_POSES, None, 8), path / TUM_POSES, 8)
@@ -115,13 +121,13 @@ def import_euroc(path: Path, out: Path, settings: ImportSettings, meta: DatasetM
     root = _euroc_root(path)
     file = root / EUROC_IMAGES
     rows = _table(file, ",", 2)
-    t_ns = np.array([int(r[0]) for r in rows], dtype=np.int64) if rows else np.empty(0)
-    frames = _images(root / "cam0" / "data", file, t_ns * 1e-9, [r[1] for r in rows])
+    t_ns = _numbers(rows, file, 1, int)[:, 0]
+    frames = _images(root / "cam0" / "data", file, t_ns * 1e-9, [f[1] for _, f in rows])
     track = None
     if (root / EUROC_POSES).is_file():
         poses = _table(root / EUROC_POSES, ",", 8)
         gt = _numbers(poses, root / EUROC_POSES, 8)
-        t_s = np.array([int(r[0]) for r in poses], dtype=np.int64) * 1e-9
+        t_s = _numbers(poses, root / EUROC_POSES, 1, int)[:, 0] * 1e-9
         wxyz = gt[:, 4:8]
         track = _pose_track(root / EUROC_POSES, t_s, gt[:, 1:4], wxyz[:, [1, 2, 3, 0]],
                             settings.forward_axis)
