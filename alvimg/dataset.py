@@ -117,16 +117,20 @@ class Dataset:
 
     @property
     def has_positions(self) -> np.ndarray:
+        """Bool ``(N,)``: both x and y are known."""
         return np.isfinite(self.x) & np.isfinite(self.y)
 
     @property
     def has_heading(self) -> np.ndarray:
+        """Bool ``(N,)``: the heading is known."""
         return np.isfinite(self.heading_deg)
 
     def image_path(self, i: int) -> Path:
+        """Path of capture ``i``'s image: ``root / images[i]``."""
         return self.root / self.images[i]
 
     def index(self, capture_id: str) -> int:
+        """The position of a capture id; a :class:`DatasetError` naming the file if absent."""
         try:
             return self.ids.index(capture_id)
         except ValueError:

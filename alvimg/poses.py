@@ -737,7 +737,9 @@ def _colmap_sift(keypoints, descriptors):
     a22`` and RootSIFT (L1 root, COLMAP's normalisation) descriptors ``(N, 128)`` uint8."""
     if descriptors is None or not len(keypoints):
         return np.zeros((0, 6), np.float32), np.zeros((0, 128), np.uint8)
-    xy = np.array([k.pt for k in keypoints], dtype=np.float64) + 0.5  # COLMAP: centres at +0.5
+    # OpenCV keypoints are in pixel-index coordinates, like alvimg's (u, v).
+    pt = np.array([k.pt for k in keypoints], dtype=np.float64)
+    xy = np.column_stack(colmap_pixels_from_alvimg(pt[:, 0], pt[:, 1]))
     scale = np.array([k.size for k in keypoints]) / 2.0
     angle = np.radians([k.angle for k in keypoints])
     c, s = scale * np.cos(angle), scale * np.sin(angle)

@@ -100,7 +100,7 @@ class Track:
 
     name: str  # where the samples come from, e.g. "/odom (nav_msgs/msg/Odometry)"
     t: list[float] = field(default_factory=list)  # seconds
-    heading_rad: list[float] = field(default_factory=list)
+    heading_rad: list[float] = field(default_factory=list)  # compass radians; NaN = none
     xyz: list[tuple[float, float, float]] = field(default_factory=list)  # metres, world frame
 
     def add(self, t: float, heading_rad: float = np.nan, xyz=(np.nan, np.nan, np.nan)) -> None:
