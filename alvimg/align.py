@@ -237,7 +237,8 @@ def _ransac(fit, residual, size, threshold, data, settings, rng, confidence=0.99
     Hypotheses come in batches of 50, drawn from ``pool`` (match indices; default all);
     sampling stops once a batch-best inlier ratio ``w`` makes another good sample unlikely to
     be missed (``(1 - w^size)^k < 1 - confidence``) or after ``max_hypotheses`` (default
-    ``settings.ransac_iterations``). The winner is refit on its inliers three times.
+    ``settings.ransac_iterations``). The winner is refit on its inliers up to three times
+    (until they no longer change).
     """
     a, b, a_sub, b_sub = data
     m, n_sub = len(a), len(a_sub)
@@ -262,7 +263,10 @@ def _ransac(fit, residual, size, threshold, data, settings, rng, confidence=0.99
         if inliers.sum() < size:
             break
         model = fit(a[inliers], b[inliers])
-        inliers = residual(model, a, b) < threshold
+        refit = residual(model, a, b) < threshold
+        if np.array_equal(refit, inliers):
+            break  # converged: another refit would give this model and these inliers again
+        inliers = refit
     return model, inliers
 
 
