@@ -242,8 +242,10 @@ def plan_captures(cs: CaptureSettings, raycaster: Raycaster) -> list[Capture]:
     else:
         ids, xy, extra = _from_csv(cs)
     zs = np.array([e.pop("z", camera_z) for e in extra], float)
-    ok = np.array([clearance_ok(raycaster, p, z, cs.clearance)[0] for p, z in zip(xy, zs,
-                                                                                   strict=True)])
+    ok = np.zeros(len(ids), bool)
+    for z in np.unique(zs):  # one batch of rays per camera height (usually one)
+        same = zs == z
+        ok[same] = clearance_ok(raycaster, xy[same], z, cs.clearance)
     if not ok.all():
         bad = [f"{ids[k]} at ({xy[k, 0]:.2f}, {xy[k, 1]:.2f})" for k in np.flatnonzero(~ok)[:5]]
         raise AlvimgError(
