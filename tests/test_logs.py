@@ -361,6 +361,15 @@ def test_missing_headings_warn_and_leave_the_column_empty(tmp_path, warnings_log
         import_source(tmp_path / "c", tmp_path / "out_d", ImportSettings(every_m=1.0))
 
 
+@pytest.mark.parametrize("field, value", [
+    ("pairing", "cubic"), ("tolerance_s", -1.0), ("every_m", float("nan")),
+    ("forward_axis", "y"), ("magnetometer_frame", "ned"), ("projection", "fisheye"),
+])
+def test_import_settings_refuse_bad_values(field, value):
+    with pytest.raises(AlvimgError, match=f"{value!r}" if isinstance(value, str) else field):
+        ImportSettings(**{field: value})
+
+
 def test_not_a_log(tmp_path):
     (tmp_path / "x.txt").write_text("hello")
     with pytest.raises(AlvimgError, match="not a recognised log"):
@@ -589,6 +598,14 @@ def test_rendered_dataset_through_a_bag_is_exact(rendered, tmp_path, storage):
         np.testing.assert_allclose(a, b, atol=1e-9)
     for i in range(len(ds)):
         assert ds.image_path(i).read_bytes() == rendered.image_path(i).read_bytes()
+
+
+def test_dataset_bag_needs_an_existing_heading_column(rendered, tmp_path):
+    from alvimg.logs.bags import write_dataset_bag
+
+    with pytest.raises(AlvimgError, match=r"captures.csv: no column 'heading_gt'.*heading_true"):
+        write_dataset_bag(rendered, tmp_path / "b.bag", "ros1", heading_column="heading_gt")
+    assert not (tmp_path / "b.bag").exists()
 
 
 def test_evaluate_accepts_a_bag(rendered, tmp_path, monkeypatch):
