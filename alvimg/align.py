@@ -552,8 +552,9 @@ def match_dataset_pairs(
     jobs = pair_jobs(todo, lambda i: str(fdir / f"{safe_name(dataset.images[i])}.npz"))
     work = partial(match_pairs_job, match_settings=match_settings, align_settings=align_settings)
     pool = worker_pool(workers)
+    futures = []
     try:
-        futures = [pool.submit(work, job) for job in jobs]
+        futures += [pool.submit(work, job) for job in jobs]
         for future in progress(as_completed(futures), total=len(futures), desc="match"):
             for i, j, pm in future.result():
                 cache.add(i, j, pm)
@@ -561,6 +562,11 @@ def match_dataset_pairs(
             cache.flush_every(FLUSH_S)
     except BaseException:
         pool.shutdown(wait=False, cancel_futures=True)
+        # Keep the pairs that finished but were not collected yet.
+        for future in futures:
+            if future.done() and not future.cancelled() and future.exception() is None:
+                for i, j, pm in future.result():
+                    cache.add(i, j, pm)
         raise
     finally:
         cache.flush()

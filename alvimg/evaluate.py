@@ -465,11 +465,14 @@ def features_and_pairs(dataset, settings, cache_dir, workers=None, pair_ok=None,
                     if not any(k == "features" for k, _ in pending.values()):
                         t_features = time.perf_counter() - t0
                 else:
-                    for a, b, pm in future.result():
-                        cache.add(a, b, pm)
-                        pair_data[(a, b)] = pm
+                    absorb(future)
                     cache.flush_every(FLUSH_S)
                 yield kind
+
+    def absorb(future):
+        for a, b, pm in future.result():
+            cache.add(a, b, pm)
+            pair_data[(a, b)] = pm
 
     try:
         for i in plan.todo:
@@ -483,6 +486,12 @@ def features_and_pairs(dataset, settings, cache_dir, workers=None, pair_ok=None,
             pass
     except BaseException:
         pool.shutdown(wait=False, cancel_futures=True)
+        # Keep the pairs that finished but were not collected yet (an interrupt loses only
+        # the jobs in flight).
+        for future, (kind, _) in pending.items():
+            if kind == "pairs" and future.done() and not future.cancelled():
+                if future.exception() is None:
+                    absorb(future)
         raise
     finally:
         if cache is not None:

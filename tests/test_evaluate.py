@@ -246,3 +246,48 @@ def test_cylindrical_strip_end_to_end(tmp_path):
                          out_dir=tmp_path / align, cache_dir=tmp_path / "cache", workers=1)
         assert r.metrics["dataset"]["projection"]["projection"] == "cylindrical"
         assert r.metrics["methods"]["alv_matched"]["aae_deg"] < 15, align
+
+
+def test_interrupted_matching_resumes_without_redoing_pairs(office, tmp_path, monkeypatch):
+    import alvimg.align as align
+
+    real = align.estimate_rotation
+    calls = {"n": 0}
+
+    def failing_after_20(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] > 20:
+            raise KeyboardInterrupt  # as if the user pressed Ctrl-C mid-run
+        return real(*args, **kwargs)
+
+    settings = EvaluateSettings(figures=False)
+    monkeypatch.setattr(align, "estimate_rotation", failing_after_20)
+    with pytest.raises(KeyboardInterrupt):
+        run_evaluate(office, settings, out_dir=tmp_path / "a", cache_dir=tmp_path / "c",
+                     workers=1)
+    # The pairs finished before the interrupt reached their row files ...
+    monkeypatch.setattr(align, "estimate_rotation", real)
+    from alvimg.align import PairCache, pairs_dir
+
+    ds = load_dataset(office)
+    cache = PairCache(ds, pairs_dir(tmp_path / "c", settings.features, settings.matching,
+                                    settings.alignment))
+    done = [(i, j) for i in range(9) for j in range(i + 1, 9) if cache.get(i, j) is not None]
+    assert 0 < len(done) < 36  # the job in flight is lost, not the finished ones
+    # ... and a rerun computes only the other 36 - len(done) pairs, with the same result as
+    # an uninterrupted run.
+    calls["n"] = 0
+
+    def counting(*args, **kwargs):
+        calls["n"] += 1
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(align, "estimate_rotation", counting)
+    resumed = run_evaluate(office, settings, out_dir=tmp_path / "a", cache_dir=tmp_path / "c",
+                           workers=1)
+    assert calls["n"] == 36 - len(done)
+    fresh = run_evaluate(office, settings, out_dir=tmp_path / "b", cache_dir=tmp_path / "d",
+                         workers=1)
+    assert (resumed.metrics["methods"]["alv_matched"]["aae_deg"]
+            == fresh.metrics["methods"]["alv_matched"]["aae_deg"])
+    assert (tmp_path / "a" / "pairs.csv").read_text() == (tmp_path / "b" / "pairs.csv").read_text()
