@@ -52,6 +52,7 @@ from alvimg.utils import (
     atomic_write_text,
     logger,
     progress,
+    read_json_state,
     settings_hash,
 )
 
@@ -1263,10 +1264,7 @@ def cached_poses(dataset: Dataset, out: str | Path, settings: PoseSettings) -> P
     record = out / "settings.json"
     if not (out / POSES_CSV).exists() or not record.exists():
         return None
-    try:
-        key = json.loads(record.read_text(encoding="utf-8")).get("key")
-    except (OSError, ValueError):
-        return None
+    key = read_json_state(record).get("key")
     return out / POSES_CSV if key == _result_key(dataset, settings) else None
 
 

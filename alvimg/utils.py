@@ -117,6 +117,19 @@ def atomic_write_json(path: str | os.PathLike, obj: Any) -> Path:
     return atomic_write_text(path, to_json(obj) + "\n")
 
 
+def read_json_state(path: str | os.PathLike) -> dict:
+    """A JSON object written by an earlier run (a resume marker, a settings record), or {}.
+
+    A missing, unreadable, corrupt or non-object file counts as no earlier run: the caller
+    then redoes the work rather than failing on its own leftovers.
+    """
+    try:
+        data = json.loads(Path(path).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return {}
+    return data if isinstance(data, dict) else {}
+
+
 def settings_hash(settings: Any, length: int = 10) -> str:
     """A short stable hash of a settings dataclass (or any JSON-able object), for cache keys."""
     text = json.dumps(_nan_to_none(settings), sort_keys=True, default=_json_default)

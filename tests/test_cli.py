@@ -35,3 +35,18 @@ def test_atomic_outputs_get_the_usual_file_mode(tmp_path):
     assert path.read_text() == "hello"
     assert (path.stat().st_mode & 0o777) == (0o666 & ~mask)
     assert list(tmp_path.iterdir()) == [path]
+
+
+def test_read_json_state_treats_leftovers_as_no_earlier_run(tmp_path):
+    from alvimg.utils import atomic_write_json, read_json_state
+
+    assert read_json_state(atomic_write_json(tmp_path / "ok.json", {"key": "abc"})) == {
+        "key": "abc"
+    }
+    assert read_json_state(tmp_path / "missing.json") == {}
+    (tmp_path / "torn.json").write_text('{"key": "ab')  # an interrupted non-atomic writer
+    assert read_json_state(tmp_path / "torn.json") == {}
+    (tmp_path / "list.json").write_text("[1, 2]")
+    assert read_json_state(tmp_path / "list.json") == {}
+    (tmp_path / "bytes.json").write_bytes(b"\xff\xfe\x00")
+    assert read_json_state(tmp_path / "bytes.json") == {}

@@ -8,7 +8,6 @@ and writes the dataset of ``shared/CONVENTIONS.md``.
 
 from __future__ import annotations
 
-import json
 import shutil
 from collections import deque
 from collections.abc import Callable, Iterable
@@ -28,6 +27,7 @@ from alvimg.utils import (
     default_workers,
     logger,
     progress,
+    read_json_state,
     settings_hash,
 )
 
@@ -258,11 +258,7 @@ def prepare_output(out: Path, key: str) -> bool:
     if out.exists() and not out.is_dir():
         raise AlvimgError(f"{out}: exists and is not a folder")
     if marker.exists():
-        try:
-            previous = json.loads(marker.read_text(encoding="utf-8")).get("key")
-        except (OSError, json.JSONDecodeError, AttributeError):
-            previous = None
-        if previous == key:
+        if read_json_state(marker).get("key") == key:
             return (out / CAPTURES_CSV).exists()
         raise AlvimgError(
             f"{out}: holds an import of another source or with other settings; choose another "

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import csv
 import dataclasses
-import json
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
@@ -34,6 +33,7 @@ from alvimg.utils import (
     atomic_write_text,
     logger,
     parallel_map,
+    read_json_state,
     settings_hash,
 )
 
@@ -392,7 +392,7 @@ def render_dataset(
              "capture": _settings_json(capture)}
     key = settings_hash(state)
     state_path = root / STATE_FILE
-    previous = _read_state(state_path)
+    previous = read_json_state(state_path)
     resume = previous.get("hash") == key
     if previous and not resume:
         logger.info("%s: settings changed since the last run; rendering every capture again",
@@ -457,13 +457,6 @@ def _settings_json(settings) -> dict:
         val = getattr(settings, f.name)
         out[f.name] = val.to_json() if isinstance(val, Projection) else val
     return out
-
-
-def _read_state(path: Path) -> dict:
-    try:
-        return json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, ValueError):
-        return {}
 
 
 # --------------------------------------------------------------------------------------------
