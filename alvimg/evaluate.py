@@ -480,6 +480,8 @@ def features_and_pairs(dataset, settings, cache_dir, workers=None, pair_ok=None,
         for i in sorted(plan.files):
             if i not in plan.todo and i not in problems:
                 submit_pairs(new_pairs(i))
+        if not plan.todo:  # every feature file was cached
+            t_features = time.perf_counter() - t0
         if started is not None:
             started()
         for _ in progress(completions(), desc="features + match"):
@@ -497,7 +499,6 @@ def features_and_pairs(dataset, settings, cache_dir, workers=None, pair_ok=None,
         if cache is not None:
             cache.flush()
     pool.shutdown()
-    t_features = t_features or time.perf_counter() - t0
     return features, problems, pair_data, t_features, time.perf_counter() - t0 - t_features
 
 
