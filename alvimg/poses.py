@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import csv
 import hashlib
-import json
 import logging
 import math
 import os
@@ -790,10 +789,9 @@ def _match(pycolmap, ws: _Workspace, settings: PoseSettings, matching_options, p
 def _map(pycolmap, ws: _Workspace, settings: PoseSettings, image_dir: Path, rig: bool):
     """Run (or load the finished run of) the mapper; returns ``{index: Reconstruction}``."""
     models_dir = ws.models_dir(settings)
-    marker = models_dir / "models.json"
-    if marker.exists():
-        indices = json.loads(marker.read_text(encoding="utf-8"))["models"]
-        return {int(k): pycolmap.Reconstruction(models_dir / str(k)) for k in indices}
+    finished = read_json_state(models_dir / "models.json")
+    if "models" in finished:
+        return {int(k): pycolmap.Reconstruction(models_dir / str(k)) for k in finished["models"]}
     tmp = models_dir.with_name(models_dir.name + ".partial")
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
