@@ -293,6 +293,10 @@ def test_csv_layout_with_given_headings_and_errors(tmp_path):
     with pytest.raises(AlvimgError, match="positions.csv: row 2"):
         render_dataset(tmp_path / "bad", WallsSettings(n_features=5),
                        CaptureSettings(layout="csv", positions_csv=str(bad)), workers=1)
+    twice = _csv(tmp_path, "id,x,y\na,0,0\nb,0.5,0\na,0,0.5\n")
+    with pytest.raises(AlvimgError, match="positions.csv: ids are not unique: a$"):
+        render_dataset(tmp_path / "twice", WallsSettings(n_features=5),
+                       CaptureSettings(layout="csv", positions_csv=str(twice)), workers=1)
 
 
 def test_resume_skips_finished_images(tmp_path):

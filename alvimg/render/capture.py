@@ -224,8 +224,9 @@ def _from_csv(cs: CaptureSettings) -> tuple[list[str], np.ndarray, list[dict]]:
             ) from None
         ids.append(row.get("id") or f"p{k:03d}")
         extra.append(e)
-    if len(set(ids)) != len(ids):
-        raise AlvimgError(f"{path}: ids are not unique")
+    dupes = sorted({i for i in ids if ids.count(i) > 1})
+    if dupes:
+        raise AlvimgError(f"{path}: ids are not unique: {', '.join(dupes[:5])}")
     return ids, np.array(xy), extra
 
 
