@@ -382,6 +382,8 @@ class BagWriter:
         CompressedImage of the BGR/grey ``image`` instead. ``zero_stamp`` leaves the header
         stamp at zero (readers then fall back to the bag time).
         """
+        if compressed not in (None, "jpeg", "png"):
+            raise AlvimgError(f"compressed={compressed!r} must be None, 'jpeg' or 'png'")
         header = self._header(t_s, zero_stamp)
         if compressed is not None:
             import cv2
