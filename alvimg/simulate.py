@@ -85,6 +85,18 @@ class SimSettings:
     - ``noise_accumulates=False``: sec. 4.1 adds noise "to the positions of the features before
       each projection", fresh each time; ``True`` is the alternative reading in which the noisy
       positions are kept, so the features drift as a random walk during the run.
+
+    Three more readings are settings, off by default (docs/reproduction.md gives the study's
+    figures under each; none reproduces clearly more claims):
+
+    - ``projection_radius_m=1``: the features are projected onto a cylinder (sphere) of this
+      radius, e.g. an image surface in other units; it scales the ALV, the homing vector and so
+      the step, exactly like ``gain``, but also the reported homing-vector lengths.
+    - ``scale_start_goal=False``: ``True`` reads Fig. 2a's start and goal as fractions of the
+      5 x 5 m room, so they move apart with the wall length (x) and depth (y).
+    - ``stop_hv_m=0``: a positive value ends a run, successfully, once the homing vector is
+      shorter than this (the robot believes it is home); sec. 4 counts a run as successful
+      when it breaks none of the three failure rules.
     """
 
     # -- Table 2 parameters (bold defaults) and Table 1 world -------------------------------

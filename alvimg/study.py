@@ -107,6 +107,37 @@ so a random subset's ALV errs less. Mean success over all cells is within 2 poin
 both places (`--home-view same_features`) makes removals and fakes cancel exactly at home: every
 run with up to 995 removed features then succeeds, far from the paper's numbers, so the default
 takes one home snapshot at the start of the run, like a robot.
+
+**Other readings of the model, measured.** A second look tried the readings of the paper's
+text that could plausibly change these figures; each is a setting (off by default) and each was
+run as the whole study (`alvimg simulate --out DIR` plus the options shown; seed 2007, 20 runs;
+a reading's cells draw their own seeds). Counts are of the 22 claims above, the calibrated
+85% claim counted under the verdict it gets (c = still within 10 points of 85%).
+
+| reading | options | reproduced / partly / not | what it changes |
+|---|---|---|---|
+| this report's model | (none) | 6 / 8 / 7, c | - |
+| the same model, every cell's seeds changed | (none) | 5 / 10 / 6, c | occlusion verdicts flip with the seed: counts are good to about one claim |
+| start and goal scale with the room (Fig. 2a's points as fractions of a 5 x 5 m room) | `--scale-start-goal` | 6 / 6 / 9, c | iterations now grow with the wall length in every world (median 15 -> 282 in world 1), but 30 m rooms still succeed 100%; 99% and 99.5% removed succeed more (22%, 21%) |
+| a run ends when the homing vector is short (0.01, no arrival radius; success = no rule broken, as sec. 4 lists only failures) | `--stop-hv 0.01 --arrival-radius 1e-6` | 7 / 4 / 11 | a robot that stops at a false home succeeds, so removals stop hurting (95% removed: 60/100/80/100%; 99.5%: 15/40/5/95%); noise never fails |
+| noise accumulates | `--noise-accumulates` | 3 / 11 / 7, c | the closest to "sd >= 0.5: all fail" (sd 0.5: 45/55/0/35%, sd 1: 35/35/0/0%), nothing else moves |
+| eq. 2 with one feature set | `--home-view same_features` | 5 / 7 / 10 | removals and fakes cancel at home (every removal cell 100% up to 990); world 1 best and world 4 worst now hold |
+| cylinder of radius 0.15 m (calibrated on the 0.025 m homing vector, world 1) | `--projection-radius 0.15` | 6 / 7 / 9 | 5 x 5 m: 0.025 m in world 1 (0.005-0.018 m in the others); 50 x 5 m: 2.7e-3 m; 30 m rooms still 100%; the 85% claim falls to 72% |
+| cylinder of radius 0.05 m (calibrated on "30 m: about 60%") | `--projection-radius 0.05` | 7 / 9 / 6 | 30 m: 35/20/100/100% (mean 64%); 500 removed, world 4: 40%; world 4 needs 1000 features (20 features: 35%); 99% and 99.5% removed reproduced; but the 85% claim falls to 49%, 95% removed to 14%, homing vectors are 0.002-0.008 m and fakes hurt in 5 cells |
+| the same, arrival radius recalibrated on the 85% claim (0.13 m, seed 99) | `--projection-radius 0.05 --arrival-radius 0.13` | 7 / 8 / 6, c | the larger radius undoes the long-room failures (30 m: 100%) and the world-4 ones (20 features: 95%); 500 removed: no significant drop in worlds 1-3 |
+
+A cylinder of radius r scales the ALV, the homing vector and, with the step equal to the homing
+vector, the step by r: it is the same robot as a step gain r (a test checks this), only the
+reported lengths change. The slow robot of r = 0.05 fails the way sec. 4.4 explains, on the
+2000-iteration limit (world 4 needs a median 1846 iterations in the 5 m room, so any slowdown
+fails it), which is what brings the long-room and world-4 claims within reach; but the homing
+vector length (0.025 m) asks for r = 0.15 and "30 m: 60%" for r = 0.05, a factor three apart,
+and each then needs the arrival radius recalibrated, two settings fitted to two claims. No
+reading reproduces clearly more claims than the seed-to-seed spread of one claim with one
+calibrated setting, so the model above stays the default. No reading comes near the 50 x 5 m
+homing vector of 1e-6 m: a radius scales the 5 m and 50 m lengths alike (their ratio stays
+about 10, against the paper's 25,000), and scaling start and goal with the room makes the
+50 m vectors longer, not shorter.
 """
 
 
@@ -547,7 +578,7 @@ def plot_trajectory(settings: SimSettings, seed, path) -> Path:
 
     res, path_xy = simulate_run(settings, seed, record_path=True)
     features = settings.room().sample_features(settings.n_features, np.random.default_rng(seed))
-    fig, ax = plt.subplots(figsize=(5.5, 5.5), dpi=110)
+    fig, ax = plt.subplots(figsize=(5.5, 6.0), dpi=110)
     ax.scatter(features[:, 0], features[:, 1], s=2, c="k", label="features")
     ax.plot(path_xy[:, 0], path_xy[:, 1], "-", c="g", lw=0.8)
     ax.scatter(
@@ -570,7 +601,8 @@ def plot_trajectory(settings: SimSettings, seed, path) -> Path:
     ax.set_ylabel("y, north (m)")
     outcome = "arrived" if res.success[0] else f"failed ({REASONS[res.reason[0]]})"
     ax.set_title(f"world {settings.world}, {settings.n_features} features: {outcome}")
-    ax.legend(loc="lower right", fontsize=8)
+    # Below the axes: inside, it would hide the features of a wall.
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=4, fontsize=8)
     fig.tight_layout()
     with atomic_path(path) as tmp:
         fig.savefig(tmp)

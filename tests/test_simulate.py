@@ -241,6 +241,8 @@ def test_disturbance_draws():
         {"start_xy_m": (1.0, 1.0)},
         {"home_view": "both"},
         {"max_rotation_rad": 4.0},
+        {"projection_radius_m": 0.0},
+        {"stop_hv_m": -0.1},
     ],
 )
 def test_bad_settings_are_refused(change):
@@ -255,3 +257,45 @@ def test_settings_round_trip_through_json():
     assert SimSettings.from_json(json.loads(json.dumps(s.to_json()))) == s
     with pytest.raises(AlvimgError, match="unknown"):
         SimSettings.from_json({"speed": 3})
+
+
+def test_projection_radius_scales_the_alv_and_equals_the_gain():
+    features = _ring()
+    none = _Draw(None, None, None, 0.0)
+    here = np.array([0.4, -0.3])
+    unit = _project_plain(features, here, none, BASE)
+    assert _project_plain(features, here, none, replace(BASE, projection_radius_m=0.2)) == (
+        pytest.approx(0.2 * unit)
+    )
+    # With step = homing vector, a cylinder of radius r moves the robot exactly as gain r does;
+    # only the homing vectors it reports are r times as long.
+    r = 0.3
+    small, path_small = simulate_run(replace(BASE, projection_radius_m=r), 4, record_path=True)
+    gain, path_gain = simulate_run(replace(BASE, gain=r), 4, record_path=True)
+    np.testing.assert_allclose(path_small, path_gain, atol=1e-12)
+    assert small.mean_hv_m[0] == pytest.approx(r * gain.mean_hv_m[0])
+
+
+def test_start_and_goal_scale_with_the_room():
+    s = replace(BASE, scale_start_goal=True, wall_length_m=30.0)
+    assert s.start_goal_xy_m() == ((-6.0, -1.0), (6.0, 1.0))
+    assert s.ideal_distance_m == pytest.approx(math.hypot(12.0, 2.0))
+    assert replace(s, wall_length_m=5.0).start_goal_xy_m() == ((-1.0, -1.0), (1.0, 1.0))
+    res, path = simulate_run(s, 1, record_path=True)
+    assert path[0].tolist() == [-6.0, -1.0]
+    assert res.success[0] and math.dist(path[-1], (6.0, 1.0)) <= s.arrival_radius_m
+
+
+def test_stop_rule_ends_the_run_when_the_homing_vector_is_short():
+    # Arrival radius effectively off: the run ends only by the homing-vector rule, which a
+    # noise-free run meets near the goal (the homing vector is about distance / (2 R)).
+    s = replace(BASE, stop_hv_m=0.01, arrival_radius_m=1e-9)
+    res, path = simulate_run(s, 3, record_path=True)
+    assert res.success[0] and res.reason[0] == ARRIVED
+    final = math.dist(path[-1], s.goal_xy_m)
+    assert 0 < final < 0.2  # stopped short of the goal, close to it
+    longer = simulate_run(replace(s, stop_hv_m=0.001), 3)
+    assert longer.iterations[0] > res.iterations[0]
+    assert math.dist(longer.final_xy_m[0], s.goal_xy_m) < final
+    b = simulate_runs([s], [3])
+    assert b.iterations[0] == res.iterations[0] and b.reason[0] == ARRIVED
