@@ -385,8 +385,8 @@ def features_and_pairs(dataset, settings, cache_dir, workers=None, pair_ok=None,
     home : int, optional
         Only pairs with this capture (``--home``); None = every pair.
     started : callable, optional
-        Called once the workers are running (no process is forked after it), so it may start
-        threads, e.g. to preload the report's imports while the workers compute.
+        Called once the workers are running (no process is forked after it) if they have any
+        work, so it may start threads, e.g. to preload the report's imports meanwhile.
 
     Returns
     -------
@@ -482,7 +482,7 @@ def features_and_pairs(dataset, settings, cache_dir, workers=None, pair_ok=None,
                 submit_pairs(new_pairs(i))
         if not plan.todo:  # every feature file was cached
             t_features = time.perf_counter() - t0
-        if started is not None:
+        if started is not None and pending:  # only while the workers have work to overlap
             started()
         for _ in progress(completions(), desc="features + match"):
             pass
@@ -683,7 +683,7 @@ def run_evaluate(
         from alvimg.report import write_report
 
         t = time.perf_counter()
-        if preload is not None:
+        if preload is not None and preload.ident is not None:  # it was started
             preload.join()
         report = write_report(out_dir, dataset, poses, home_list, home, current, results, metrics,
                               settings, workers=default_workers() if workers is None else workers)
