@@ -117,7 +117,7 @@ a reading's cells draw their own seeds). Counts are of the 22 claims above, the 
 | reading | options | reproduced / partly / not | what it changes |
 |---|---|---|---|
 | this report's model | (none) | 6 / 8 / 7, c | - |
-| the same model, every cell's seeds changed | (none) | 5 / 10 / 6, c | occlusion verdicts flip with the seed: counts are good to about one claim |
+| the same model, other seeds | `--seed 2008`, `--seed 2009` | 5 / 10 / 6, c (both) | occlusion verdicts flip with the seed: counts are good to about one claim |
 | start and goal scale with the room (Fig. 2a's points as fractions of a 5 x 5 m room) | `--scale-start-goal` | 6 / 6 / 9, c | iterations now grow with the wall length in every world (median 15 -> 282 in world 1), but 30 m rooms still succeed 100%; 99% and 99.5% removed succeed more (22%, 21%) |
 | a run ends when the homing vector is short (0.01, no arrival radius; success = no rule broken, as sec. 4 lists only failures) | `--stop-hv 0.01 --arrival-radius 1e-6` | 7 / 4 / 11 | a robot that stops at a false home succeeds, so removals stop hurting (95% removed: 60/100/80/100%; 99.5%: 15/40/5/95%); noise never fails |
 | noise accumulates | `--noise-accumulates` | 3 / 11 / 7, c | the closest to "sd >= 0.5: all fail" (sd 0.5: 45/55/0/35%, sd 1: 35/35/0/0%), nothing else moves |
