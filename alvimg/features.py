@@ -297,27 +297,15 @@ class _InlineExecutor:
 def worker_pool(workers: int | None = None):
     """A process pool of ``workers`` (default: every core), or an inline one for <= 1.
 
-    The workers are started before this returns. A forked child inherits OpenCV's thread
-    pool without its threads and hangs at its first use (or ``setNumThreads``), so OpenCV is
-    set to one thread in this process while the workers are forked, then set back.
+    The pool comes from :func:`alvimg.utils.process_pool`, which starts every worker before it
+    returns and keeps OpenCV's thread pool out of the fork.
     """
-    from concurrent.futures import ProcessPoolExecutor
-
-    import cv2
-
-    from alvimg.utils import default_workers
+    from alvimg.utils import default_workers, process_pool
 
     workers = default_workers() if workers is None else workers
     if workers <= 1:
         return _InlineExecutor()
-    threads = cv2.getNumThreads()
-    cv2.setNumThreads(1)
-    try:
-        pool = ProcessPoolExecutor(workers)
-        pool.submit(int).result()  # with fork, the first job starts every worker
-    finally:
-        cv2.setNumThreads(threads)
-    return pool
+    return process_pool(workers)
 
 
 def features_dir(cache_dir: Path, settings: FeatureSettings) -> Path:

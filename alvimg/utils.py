@@ -173,18 +173,31 @@ def default_workers() -> int:
 
 
 def process_pool(workers: int, initializer: Callable[[], None] | None = None):
-    """A process pool whose workers start from a fresh, single-threaded server process.
+    """A process pool of ``workers`` processes, all started before this returns.
 
-    Forking a process that already runs OpenCV or OpenBLAS worker threads can deadlock the
-    child (a lock held by a thread that does not exist there: seen here as a hung
-    ``cv2.setNumThreads`` in a forked worker). The ``forkserver`` start method forks workers
-    from a clean server instead, and costs far less than ``spawn``'s full re-import.
+    Workers are forked (cheap, and they inherit what this process has loaded). Forking while
+    OpenCV's thread pool runs leaves the child a pool without threads, which hangs at its first
+    use or ``cv2.setNumThreads`` (seen here), so OpenCV is set to one thread while the workers
+    are forked, then set back. Where fork does not exist, workers are spawned.
     """
     import multiprocessing
 
-    methods = multiprocessing.get_all_start_methods()
-    context = multiprocessing.get_context("forkserver" if "forkserver" in methods else "spawn")
-    return ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=initializer)
+    if "fork" not in multiprocessing.get_all_start_methods():
+        context = multiprocessing.get_context("spawn")
+        return ProcessPoolExecutor(workers, mp_context=context, initializer=initializer)
+    cv2 = sys.modules.get("cv2")
+    threads = cv2.getNumThreads() if cv2 is not None else None
+    if cv2 is not None:
+        cv2.setNumThreads(1)
+    try:
+        pool = ProcessPoolExecutor(
+            workers, mp_context=multiprocessing.get_context("fork"), initializer=initializer
+        )
+        pool.submit(int).result()  # with fork, the first job starts every worker
+    finally:
+        if cv2 is not None:
+            cv2.setNumThreads(threads)
+    return pool
 
 
 def parallel_map(

@@ -50,3 +50,19 @@ def test_read_json_state_treats_leftovers_as_no_earlier_run(tmp_path):
     assert read_json_state(tmp_path / "list.json") == {}
     (tmp_path / "bytes.json").write_bytes(b"\xff\xfe\x00")
     assert read_json_state(tmp_path / "bytes.json") == {}
+
+
+def test_parallel_map_after_opencv_threads_ran_does_not_hang():
+    # Forked workers once hung when this process had run OpenCV's thread pool first.
+    code = (
+        "import cv2, numpy as np\n"
+        "from alvimg.utils import parallel_map\n"
+        "cv2.setNumThreads(2)\n"
+        "cv2.GaussianBlur(np.zeros((1500, 1500), np.uint8), (0, 0), 3)\n"
+        "assert parallel_map(cv2.setNumThreads, [1, 1, 1, 1], workers=2) == [None] * 4\n"
+        "assert parallel_map(abs, [-1, -2, 3], workers=2) == [1, 2, 3]\n"
+        "assert cv2.getNumThreads() == 2\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], timeout=120, capture_output=True,
+                          text=True)
+    assert proc.returncode == 0, proc.stderr
