@@ -1,10 +1,10 @@
 """Alignment: rotations of real panoramas, the essential model, the visual compass."""
 
-from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
+from shared_data import REAL_PANORAMAS
 
 from alvimg.align import (
     AlignSettings,
@@ -20,7 +20,7 @@ from alvimg.features import extract_features, match_features
 from alvimg.loading import read_image
 
 EQ = Projection()
-REAL = Path("/work/shared/real_panoramas")
+REAL = REAL_PANORAMAS
 PHOTOS = ["autoshop_01.png", "dancing_hall.png", "sepulchral_chapel_rotunda.png"]
 
 

@@ -1,10 +1,10 @@
 """SIFT bearings: pixel -> bearing, the seam, latitude band and mask, matching, the cache."""
 
-from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
+from shared_data import REAL_PANORAMAS
 
 from alvimg.conventions import Projection, angles_from_bearings
 from alvimg.dataset import write_dataset
@@ -19,9 +19,7 @@ from alvimg.features import (
 from alvimg.loading import read_image
 
 EQ = Projection()
-REAL = Path(__file__).resolve().parents[2] / "shared" / "real_panoramas"
-if not REAL.is_dir():
-    REAL = Path("/work/shared/real_panoramas")
+REAL = REAL_PANORAMAS
 
 
 def blob_image(w, h, centres, sigma=3.0):

@@ -7,6 +7,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from shared_data import SMALL_HOUSE
 
 from alvimg.conventions import Projection, rotate_bearings_yaw
 from alvimg.dataset import load_dataset
@@ -28,10 +29,6 @@ from alvimg.render import (
     walls_scene,
 )
 from alvimg.render.raycast import LIGHT_DIR_WORLD
-
-SMALL_HOUSE = Path(__file__).resolve().parents[2] / "shared" / "scenes" / "small_house.glb"
-if not SMALL_HOUSE.exists():
-    SMALL_HOUSE = Path("/work/shared/scenes/small_house.glb")
 
 PROJECTIONS = [
     Projection(),
