@@ -52,16 +52,21 @@ def test_read_json_state_treats_leftovers_as_no_earlier_run(tmp_path):
     assert read_json_state(tmp_path / "bytes.json") == {}
 
 
-def test_parallel_map_after_opencv_threads_ran_does_not_hang():
-    # Forked workers once hung when this process had run OpenCV's thread pool first.
+def test_process_pools_after_opencv_threads_ran_do_not_hang():
+    # Forked workers once hung when this process had run OpenCV's thread pool first
+    # (parallel_map and the features/matching pool both come from utils.process_pool).
     code = (
         "import cv2, numpy as np\n"
+        "from alvimg.features import worker_pool\n"
         "from alvimg.utils import parallel_map\n"
         "cv2.setNumThreads(2)\n"
         "cv2.GaussianBlur(np.zeros((1500, 1500), np.uint8), (0, 0), 3)\n"
         "assert parallel_map(cv2.setNumThreads, [1, 1, 1, 1], workers=2) == [None] * 4\n"
         "assert parallel_map(abs, [-1, -2, 3], workers=2) == [1, 2, 3]\n"
-        "assert cv2.getNumThreads() == 2\n"
+        "pool = worker_pool(2)\n"
+        "assert list(pool.map(cv2.setNumThreads, [1, 1, 1])) == [None] * 3\n"
+        "pool.shutdown()\n"
+        "assert cv2.getNumThreads() == 2  # this process's setting is given back\n"
     )
     proc = subprocess.run([sys.executable, "-c", code], timeout=120, capture_output=True,
                           text=True)

@@ -205,24 +205,3 @@ def test_mask_image_setting(tmp_path):
     cv2.imwrite(str(tmp_path / "mask.png"), mask)
     f = extract_features(img, EQ, FeatureSettings(max_features=0, mask=str(tmp_path / "mask.png")))
     assert len(f) > 20 and f.uv[:, 0].max() < w // 2
-
-
-def test_worker_pool_forked_after_opencv_threads_ran(tmp_path):
-    # A process pool forked after OpenCV ran its thread pool here used to hang in the workers
-    # (they inherit the pool without its threads). Run it in a child with a time limit.
-    import subprocess
-    import sys
-
-    code = (
-        "import cv2, numpy as np\n"
-        "from alvimg.features import worker_pool\n"
-        "cv2.setNumThreads(2)\n"
-        "cv2.GaussianBlur(np.zeros((1500, 1500), np.uint8), (0, 0), 3)\n"
-        "pool = worker_pool(2)\n"
-        "assert list(pool.map(cv2.setNumThreads, [1, 1, 1])) == [None] * 3\n"
-        "pool.shutdown()\n"
-        "assert cv2.getNumThreads() == 2  # this process's setting is given back\n"
-    )
-    proc = subprocess.run([sys.executable, "-c", code], timeout=120, capture_output=True,
-                          text=True)
-    assert proc.returncode == 0, proc.stderr
