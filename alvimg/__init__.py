@@ -5,7 +5,17 @@ The library under the ``alvimg`` command. Stages, one module each:
 - :mod:`alvimg.conventions` - world frame, headings, panorama pixels <-> unit bearings
 - :mod:`alvimg.alv` - the Average Landmark Vector and homing vectors
 - :mod:`alvimg.dataset` - the dataset folder (captures.csv, dataset.json)
-- :mod:`alvimg.simulate` - the paper's wall-world simulator and study
+- :mod:`alvimg.loading` - images and GPano photos
+- :mod:`alvimg.features` - seam-aware SIFT keypoints as unit bearings, matching
+- :mod:`alvimg.align` - compass, visual compass and feature-based derotation
+- :mod:`alvimg.homing` - homing methods (ALV, matched ALV, HiSS)
+- :mod:`alvimg.evaluate`, :mod:`alvimg.report` - angular-error scoring and its report
+- :mod:`alvimg.poses` - poses recovered with COLMAP, in the dataset's frame
+- :mod:`alvimg.render` - synthetic panoramas with exact truth
+- :mod:`alvimg.worlds`, :mod:`alvimg.simulate`, :mod:`alvimg.study` - the paper's study
+- :mod:`alvimg.logs`, :mod:`alvimg.online` - robot logs and online homing
+
+Heavy stages are imported on use: ``import alvimg`` loads only numpy.
 """
 
 from importlib.metadata import PackageNotFoundError, version
