@@ -28,6 +28,17 @@ COMMANDS = {
     "replay": ("online", "replay"),
 }
 
+# One line per command for `alvimg --help` (click would cut each docstring's first sentence).
+SHORT_HELP = {
+    "simulate": "Re-run the paper's simulation study (Table 2, worlds 1-4).",
+    "render": "Render synthetic panoramas with exact truth into a dataset.",
+    "evaluate": "Score homing over a dataset, photos or a robot log.",
+    "poses": "Recover capture poses from the panoramas with COLMAP.",
+    "import": "Import a ROS bag, bob_robotics database or TUM/EuRoC folder.",
+    "home": "Homing direction from one panorama towards a home snapshot.",
+    "replay": "Run online homing along a whole log; CSV and plot.",
+}
+
 
 class LazyGroup(click.Group):
     """A group that imports a command's module only when that command is used."""
@@ -49,7 +60,10 @@ class LazyGroup(click.Group):
             if exc.name == f"alvimg.cli.{module}":  # command not built (yet) in this checkout
                 return None
             raise
-        return getattr(mod, attr, None)
+        command = getattr(mod, attr, None)
+        if command is not None and name in SHORT_HELP:
+            command.short_help = SHORT_HELP[name]
+        return command
 
     def invoke(self, ctx):
         try:
