@@ -1195,13 +1195,19 @@ def _report(dataset, settings, matching, pairs, result, alignment, sizes, best, 
             "rmse_m": float(np.sqrt(np.mean(np.sum(d**2, axis=1)))),
             "max_error_m": float(np.linalg.norm(d, axis=1).max()),
         }
-    has_h = reg & dataset.has_heading
+    # Against the true headings where the dataset has them (a rendered dataset's `heading`
+    # is a noisy simulated compass), else against the `heading` column.
+    from alvimg.evaluate import true_headings_deg
+
+    given_deg = true_headings_deg(dataset)
+    source = "heading_true"
+    if given_deg is None:
+        given_deg, source = dataset.heading_deg, dataset.meta.heading_source or "heading"
+    has_h = reg & np.isfinite(given_deg)
     if has_h.any():
-        dh = np.degrees(angular_error(result.heading_rad[has_h],
-                                      np.radians(dataset.heading_deg[has_h])))
+        dh = np.degrees(angular_error(result.heading_rad[has_h], np.radians(given_deg[has_h])))
         report["given_headings"] = {"n": int(has_h.sum()), "median_diff_deg": float(np.median(dh)),
-                                    "max_diff_deg": float(dh.max()),
-                                    "source": dataset.meta.heading_source or "captures.csv"}
+                                    "max_diff_deg": float(dh.max()), "source": source}
     return report
 
 

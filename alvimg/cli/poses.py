@@ -92,7 +92,7 @@ def _summary(report: dict, out: Path) -> None:
         click.echo(f"no given positions: first capture at the origin, positions in {unit}")
     if "given_headings" in report:
         h = report["given_headings"]
-        click.echo(f"headings vs captures.csv ({h.get('source', '')}): median "
+        click.echo(f"headings vs captures.csv {h.get('source', '')}: median "
                    f"{h['median_diff_deg']:.2f} deg, max {h['max_diff_deg']:.2f} deg")
     if report["other_models"]:
         click.echo(f"warning: {len(report['other_models'])} smaller model(s) left out: " + "; ".join(
