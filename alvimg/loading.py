@@ -39,6 +39,46 @@ def _check_complete(path: Path, data: bytes) -> None:
             raise DatasetError(f"{path}: truncated PNG (no IEND chunk)")
 
 
+def grey_from_array(image, where: str = "image") -> tuple[np.ndarray, np.ndarray | None]:
+    """Convert a decoded panorama array to 8-bit grey, with its alpha channel as a mask.
+
+    Parameters
+    ----------
+    image : array_like of shape (H, W), (H, W, 1), (H, W, 3) BGR or (H, W, 4) BGRA, uint8 or uint16.
+    where : name of the image for error messages (a path or a description).
+
+    Returns
+    -------
+    grey : ndarray of shape (H, W), uint8
+        16-bit values are scaled to 8 bits; colour is converted with OpenCV's BGR->grey weights.
+    mask : ndarray of bool, shape (H, W) (True = alpha > 127, opaque), or None without alpha.
+
+    Raises
+    ------
+    AlvimgError
+        Another pixel type, or a shape that is not one of the above.
+    """
+    import cv2
+
+    image = np.asarray(image)
+    if image.dtype == np.uint16:
+        image = (image.astype(np.float32) * (255.0 / 65535.0) + 0.5).astype(np.uint8)
+    if image.dtype != np.uint8:
+        raise AlvimgError(f"{where}: unsupported pixel type {image.dtype}; expected uint8 or uint16")
+    alpha = None
+    if image.ndim == 3 and image.shape[2] == 4:
+        alpha = image[:, :, 3] > 127
+        image = cv2.cvtColor(image, cv2.COLOR_BGRA2GRAY)
+    elif image.ndim == 3 and image.shape[2] == 3:
+        image = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+    elif image.ndim == 3 and image.shape[2] == 1:
+        image = image[:, :, 0]
+    elif image.ndim != 2:
+        raise AlvimgError(
+            f"{where}: unsupported image shape {image.shape}; expected (H, W[, 1|3|4])")
+    return image, alpha
+
+
 def read_image(
     path: str | Path, projection: Projection | None = None, keep_alpha: bool = False
 ) -> np.ndarray | tuple[np.ndarray, np.ndarray | None]:
@@ -73,22 +113,12 @@ def read_image(
     image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
     if image is None or image.size == 0:
         raise DatasetError(f"{path}: not a readable image (corrupt or unknown format)")
-    if image.dtype == np.uint16:
-        image = (image.astype(np.float32) * (255.0 / 65535.0) + 0.5).astype(np.uint8)
-    elif image.dtype in (np.float32, np.float64):
+    if image.dtype in (np.float32, np.float64):
         image = np.clip(image * 255.0 + 0.5, 0, 255).astype(np.uint8)
-    elif image.dtype != np.uint8:
-        raise DatasetError(f"{path}: unsupported pixel type {image.dtype}")
-    alpha = None
-    if image.ndim == 3 and image.shape[2] == 4:
-        alpha = image[:, :, 3] > 127
-        image = cv2.cvtColor(image, cv2.COLOR_BGRA2GRAY)
-    elif image.ndim == 3 and image.shape[2] == 3:
-        image = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
-    elif image.ndim == 3 and image.shape[2] == 1:
-        image = image[:, :, 0]
-    elif image.ndim != 2:
-        raise DatasetError(f"{path}: unsupported image shape {image.shape}")
+    try:
+        image, alpha = grey_from_array(image, where=str(path))
+    except AlvimgError as exc:
+        raise DatasetError(str(exc)) from None
     if projection is not None:
         try:
             projection.check_size(image.shape[1], image.shape[0], where=str(path))

@@ -118,30 +118,14 @@ def grey_image(image, projection: Projection | None = None, where: str = "image"
     """A (H, W) uint8 grey panorama and an optional validity mask from a path or an array.
 
     Arrays may be grey ``(H, W)``, BGR ``(H, W, 3)`` or BGRA ``(H, W, 4)`` (alpha = mask), 8 or
-    16 bit; paths are read with :func:`alvimg.loading.read_image`.
+    16 bit, converted by :func:`alvimg.loading.grey_from_array`; paths are read with
+    :func:`alvimg.loading.read_image`.
     """
-    import cv2
+    from alvimg.loading import grey_from_array, read_image
 
     if isinstance(image, (str, Path)):
-        from alvimg.loading import read_image
-
         return read_image(image, projection, keep_alpha=True)
-    image = np.asarray(image)
-    if image.dtype == np.uint16:
-        image = (image.astype(np.float32) * (255.0 / 65535.0) + 0.5).astype(np.uint8)
-    if image.dtype != np.uint8 or image.ndim not in (2, 3):
-        raise AlvimgError(f"{where}: {image.shape=} {image.dtype=}; expected (H, W[, 3|4]) uint8")
-    mask = None
-    if image.ndim == 3:
-        if image.shape[2] == 4:
-            mask = image[:, :, 3] > 127
-            image = cv2.cvtColor(image, cv2.COLOR_BGRA2GRAY)
-        elif image.shape[2] == 3:
-            image = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
-        elif image.shape[2] == 1:
-            image = image[:, :, 0]
-        else:
-            raise AlvimgError(f"{where}: {image.shape=}: expected 1, 3 or 4 channels")
+    image, mask = grey_from_array(image, where)
     if projection is not None:
         projection.check_size(image.shape[1], image.shape[0], where=where)
     return image, mask

@@ -7,8 +7,15 @@ import numpy as np
 import pytest
 
 from alvimg.conventions import Projection
-from alvimg.errors import DatasetError
-from alvimg.loading import dataset_from_photos, open_source, read_gpano, read_image, safe_name
+from alvimg.errors import AlvimgError, DatasetError
+from alvimg.loading import (
+    dataset_from_photos,
+    grey_from_array,
+    open_source,
+    read_gpano,
+    read_image,
+    safe_name,
+)
 
 EQ = Projection()
 
@@ -46,6 +53,24 @@ def test_alpha_becomes_mask(tmp_path):
     cv2.imwrite(str(tmp_path / "a.png"), np.dstack([g, g, g, alpha]))
     _, mask = read_image(tmp_path / "a.png", keep_alpha=True)
     assert mask[:, :10].all() and not mask[:, 10:].any()
+
+
+def test_array_conversion_matches_file_reading(tmp_path):
+    rng = np.random.default_rng(1)
+    bgra = rng.integers(0, 256, (32, 64, 4), dtype=np.uint8)
+    for img in (bgra[:, :, 0], bgra[:, :, :3], bgra, bgra[:, :, :3].astype(np.uint16) * 257):
+        path = tmp_path / "x.png"
+        cv2.imwrite(str(path), img)
+        want, want_mask = read_image(path, keep_alpha=True)
+        got, got_mask = grey_from_array(img)
+        np.testing.assert_array_equal(got, want)
+        assert (got_mask is None) == (want_mask is None)
+        if got_mask is not None:
+            np.testing.assert_array_equal(got_mask, bgra[:, :, 3] > 127)
+    with pytest.raises(AlvimgError, match="cam0.*int32"):
+        grey_from_array(np.zeros((4, 8), np.int32), where="cam0")
+    with pytest.raises(AlvimgError, match=r"cam0.*\(4, 8, 2\)"):
+        grey_from_array(np.zeros((4, 8, 2), np.uint8), where="cam0")
 
 
 def test_bad_files_name_the_file(tmp_path):
