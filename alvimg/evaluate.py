@@ -144,7 +144,10 @@ def read_poses_csv(path: str | Path, dataset: Dataset) -> Poses:
             h = float(row["heading"]) if row["heading"].strip() else np.nan
         except ValueError:
             if registered:
-                raise AlvimgError(f"{path}: line {line}: x, y, heading are not numbers") from None
+                raise AlvimgError(
+                    f"{path}: line {line}: x={row['x']!r}, y={row['y']!r}, "
+                    f"heading={row['heading']!r}: expected numbers"
+                ) from None
             continue
         xy[i] = x, y
         heading[i] = np.deg2rad(h)

@@ -13,9 +13,11 @@ from alvimg.alv import homing_direction
 from alvimg.cli import cli
 from alvimg.conventions import angular_error, bearings_from_angles, rotate_bearings_yaw
 from alvimg.dataset import load_dataset
+from alvimg.errors import AlvimgError
 from alvimg.evaluate import (
     EvaluateSettings,
     ScoreSettings,
+    read_poses_csv,
     return_ratio,
     run_evaluate,
     summarise_errors,
@@ -196,6 +198,17 @@ def test_poses_file_leaves_out_unregistered(office, tmp_path):
     assert any("x02_y02" in w for w in r.metrics["warnings"])
     assert r.metrics["methods"]["alv_matched"]["n_pairs"] == 8 * 7
     assert r.metrics["methods"]["alv_matched"]["aae_deg"] < 15
+
+
+def test_poses_file_bad_number_names_line_and_value(office, tmp_path):
+    ds = load_dataset(office)
+    poses = tmp_path / "poses.csv"
+    lines = ["id,x,y,z,heading,registered,reproj_error,observations"]
+    lines += [f"{cid},{ds.x[i]},{ds.y[i]},1.2,0,1,0.5,100" for i, cid in enumerate(ds.ids)]
+    lines[3] = lines[3].replace(f",{ds.y[2]},", ",north,", 1)
+    poses.write_text("\n".join(lines) + "\n")
+    with pytest.raises(AlvimgError, match=r"poses\.csv: line 4: .*y='north'"):
+        read_poses_csv(poses, ds)
 
 
 def test_inputs_are_not_modified(office, tmp_path):
