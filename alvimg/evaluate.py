@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from alvimg.align import ALIGN_MODES, FLUSH_S, AlignSettings
-from alvimg.conventions import angular_error, compass_from_xy
+from alvimg.conventions import angular_error, compass_from_xy, xy_from_compass
 from alvimg.dataset import Dataset
 from alvimg.errors import AlvimgError, DatasetError
 from alvimg.features import FeatureSettings, MatchSettings
@@ -183,7 +183,20 @@ def load_poses(dataset: Dataset, poses: str, cache_dir: Path) -> Poses:
 # Scoring: pure array functions
 # --------------------------------------------------------------------------------------------
 def true_bearings(xy, home, current) -> np.ndarray:
-    """Compass bearing (rad) from each current capture to its home: shape (P,)."""
+    """Compass bearing from each current capture to its home.
+
+    Parameters
+    ----------
+    xy : ndarray of shape (N, 2)
+        Capture positions (metres, world frame: x east, y north).
+    home, current : ndarray of int, shape (P,)
+        Capture indices of each pair.
+
+    Returns
+    -------
+    ndarray of shape (P,)
+        Compass bearing (rad, clockwise from north, [0, 2 pi)) from current to home.
+    """
     d = xy[home] - xy[current]
     return compass_from_xy(d[:, 0], d[:, 1])
 
@@ -241,7 +254,7 @@ def return_ratio(
         d = np.linalg.norm(pos[:, :, None, :] - xy[None, None], axis=-1)  # (K, N, N)
         nearest = np.argmin(d + lookup_penalty[:, None, :], axis=-1)  # (K, N)
         bearing = np.take_along_axis(table, nearest, axis=1)
-        move = np.stack([np.sin(bearing), np.cos(bearing)], axis=-1) * step
+        move = xy_from_compass(bearing) * step
         pos = np.where(active[..., None], pos + move, pos)
         walked = np.where(active, walked + step, walked)
         reached = active & (np.linalg.norm(pos - home_xy, axis=-1) <= radius)
@@ -253,7 +266,21 @@ def return_ratio(
 
 
 def summarise_errors(errors_rad, home_index) -> dict:
-    """AAE (mean per home, then over homes), median and fractions under 45 / 90 degrees."""
+    """AAE (mean per home, then over homes), median and fractions under 45 / 90 degrees.
+
+    Parameters
+    ----------
+    errors_rad : ndarray of shape (P,)
+        Angular error of each pair (rad, in [0, pi]).
+    home_index : ndarray of shape (P,)
+        The home of each pair (any hashable capture key; the AAE averages per home first).
+
+    Returns
+    -------
+    dict
+        ``aae_deg``, ``median_deg`` (degrees), ``frac_under_45``, ``frac_under_90``, ``n_pairs``
+        and ``aae_per_home_deg`` (home -> degrees); NaN figures when there are no pairs.
+    """
     err = np.rad2deg(np.asarray(errors_rad, dtype=float))
     homes, inv = np.unique(home_index, return_inverse=True)
     per_home = np.bincount(inv, weights=err) / np.bincount(inv)

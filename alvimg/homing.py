@@ -86,6 +86,18 @@ def homing_alv(pairs: PairSet) -> tuple[np.ndarray, np.ndarray]:
     """Plain ALV over all keypoints: ``R(delta) ALV(current) - ALV(home)``.
 
     Rotation commutes with averaging, so each capture's ALV is computed once in its own frame.
+
+    Parameters
+    ----------
+    pairs : PairSet
+        P (home, current) pairs with their features and verified matches.
+
+    Returns
+    -------
+    vectors : ndarray of shape (P, 3)
+        Homing vectors in the home camera frame (unit-sphere bearings, so unitless).
+    used : ndarray of shape (P,)
+        Landmarks each vector rests on (the smaller of the two keypoint counts).
     """
     n = len(pairs.features)
     alv = np.zeros((n, 3))
@@ -99,7 +111,20 @@ def homing_alv(pairs: PairSet) -> tuple[np.ndarray, np.ndarray]:
 
 
 def homing_alv_matched(pairs: PairSet) -> tuple[np.ndarray, np.ndarray]:
-    """ALV over the landmarks matched between the two views (same landmarks on both sides)."""
+    """ALV over the landmarks matched between the two views (same landmarks on both sides).
+
+    Parameters
+    ----------
+    pairs : PairSet
+        P (home, current) pairs with their features and verified matches.
+
+    Returns
+    -------
+    vectors : ndarray of shape (P, 3)
+        Homing vectors in the home camera frame (unit-sphere bearings, so unitless).
+    used : ndarray of shape (P,)
+        Landmarks each vector rests on (verified matches).
+    """
     home_b, cur_b = pairs.matched_bearings()
     alv_home, count = alv_ragged(home_b, pairs.match_pair, len(pairs))
     alv_cur, _ = alv_ragged(cur_b, pairs.match_pair, len(pairs))
@@ -107,7 +132,20 @@ def homing_alv_matched(pairs: PairSet) -> tuple[np.ndarray, np.ndarray]:
 
 
 def homing_hiss(pairs: PairSet) -> tuple[np.ndarray, np.ndarray]:
-    """Homing in Scale Space: towards contracted keypoints, away from expanded ones."""
+    """Homing in Scale Space: towards contracted keypoints, away from expanded ones.
+
+    Parameters
+    ----------
+    pairs : PairSet
+        P (home, current) pairs with their features and verified matches.
+
+    Returns
+    -------
+    vectors : ndarray of shape (P, 3)
+        Homing vectors in the home camera frame (unit-sphere bearings, so unitless).
+    used : ndarray of shape (P,)
+        Landmarks each vector rests on (matches whose keypoint size changed).
+    """
     _, cur_b = pairs.matched_bearings()
     size_home = _gather(pairs.features, pairs.home[pairs.match_pair], pairs.match_home, "size")
     size_cur = _gather(

@@ -30,7 +30,7 @@ from typing import NamedTuple
 import numpy as np
 
 from alvimg.alv import average_landmark_vector, homing_direction, homing_vector
-from alvimg.conventions import angles_from_bearings, rotate_bearings_yaw
+from alvimg.conventions import angles_from_bearings, rotate_bearings_yaw, xy_from_compass
 from alvimg.errors import AlvimgError
 from alvimg.worlds import WallWorld
 
@@ -308,7 +308,7 @@ def _kept(keys: np.ndarray, n_removed: int) -> np.ndarray:
 def _random_vector(rng: np.random.Generator, s: SimSettings) -> np.ndarray:
     """The random floor-plane homing vector of a blind step with no previous vector."""
     angle = rng.uniform(0.0, 2.0 * np.pi)
-    return s.random_vector_m * np.array([np.sin(angle), np.cos(angle)])
+    return s.random_vector_m * xy_from_compass(angle)
 
 
 def _features(rng: np.random.Generator, s: SimSettings) -> np.ndarray:
