@@ -402,11 +402,10 @@ def _num(value) -> str:
 
 
 def _replay_row(ds, i: int, r: HomingResult, truth: float, err: float) -> list:
-    num = _num
     return [
-        ds.ids[i], num(ds.t[i]), num(ds.x[i]), num(ds.y[i]), num(ds.heading_deg[i]),
+        ds.ids[i], _num(ds.t[i]), _num(ds.x[i]), _num(ds.y[i]), _num(ds.heading_deg[i]),
         _deg(r.bearing_world_rad), _deg(r.bearing_robot_rad), f"{r.alv_length:.6f}", r.align,
-        num(r.confidence), _deg(r.delta_rad), r.n_features, r.n_matches, r.n_inliers,
+        _num(r.confidence), _deg(r.delta_rad), r.n_features, r.n_matches, r.n_inliers,
         _deg(truth), _deg(err),
     ]
 
