@@ -119,7 +119,29 @@ def write_report(out_dir, dataset, poses, home_list, home, current, results, met
     """Draw the figures and write ``report.md``; returns the report's path.
 
     With ``workers`` > 1 a forked process draws half of the figures (drawing and PNG
-    encoding dominate the report's time; the figures are independent).
+    encoding dominate the report's time; the figures are independent). A rerun with the same
+    metrics and field home, whose report and figures exist, redraws nothing.
+
+    Parameters
+    ----------
+    out_dir : path
+        Folder of ``report.md`` and its PNG figures.
+    dataset : alvimg.dataset.Dataset
+    poses : alvimg.evaluate.Poses
+        The scoring truth: positions ``xy`` (N, 2) in metres (world frame) and ``ok`` (N,).
+    home_list : ndarray of int, shape (K,)
+        The homes evaluated.
+    home, current : ndarray of int, shape (P,)
+        Capture indices of each scored pair.
+    results : dict
+        Method name -> ``{"est", "err", "length", "used"}`` arrays of shape (P,) (estimated
+        compass bearing and angular error in rad, floor length, landmarks used) and ``metrics``.
+    metrics : dict
+        The run's ``metrics.json`` content.
+    settings : alvimg.evaluate.EvaluateSettings
+        ``method`` picks the primary method, ``field_home`` the home of the vector field.
+    workers : int
+        Processes drawing figures (1 or 2 are used).
     """
     out_dir = Path(out_dir)
     report_path = out_dir / "report.md"
