@@ -41,6 +41,7 @@ from alvimg.utils import (
     logger,
     parallel_map,
     settings_hash,
+    to_json,
 )
 
 WORLDS = (1, 2, 3, 4)
@@ -1013,7 +1014,7 @@ def write_report(
         "parameter under test is set):",
         "",
         "```json",
-        json_text(asdict(study)),
+        to_json(asdict(study)),
         "```",
         "",
         "Speed: `python tools/bench_simulate.py` times this study (without the 100,000 "
@@ -1061,12 +1062,6 @@ def write_report(
         "",
     ]
     return atomic_write_text(path, "\n".join(out))
-
-
-def json_text(obj) -> str:
-    from alvimg.utils import to_json
-
-    return to_json(obj)
 
 
 def _dedent(text: str) -> str:
