@@ -617,5 +617,7 @@ def test_evaluate_accepts_a_bag(rendered, tmp_path, monkeypatch):
     result = CliRunner().invoke(cli, args)
     assert result.exit_code == 0, result.output
     assert "grid: 4 captures" in result.output
-    imported = list((tmp_path / ".alvimg_cache" / "imports").iterdir())
+    # Imported once into the stage cache, which defaults to <out>/.alvimg_cache.
+    imported = list((tmp_path / "ev" / ".alvimg_cache" / "imports").iterdir())
     assert len(imported) == 1 and (imported[0] / "captures.csv").is_file()
+    assert not (tmp_path / ".alvimg_cache").exists()

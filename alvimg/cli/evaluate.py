@@ -12,6 +12,7 @@ from alvimg.evaluate import (
     EVALUATE_FEATURES,
     EvaluateSettings,
     ScoreSettings,
+    default_out_dir,
     run_evaluate,
     summary_text,
 )
@@ -86,8 +87,9 @@ def evaluate(source, out, cache, align, method, home, poses, field_home, max_fea
         figures=not no_figures,
     )
     src = list(source) if len(source) > 1 else source[0]
-    if len(source) == 1 and is_log(src):  # a robot log: imported once, into the cache
-        src = as_dataset(src, (cache or Path.cwd() / ".alvimg_cache") / "imports")
+    if len(source) == 1 and is_log(src):  # a robot log: imported once, into the stage cache
+        out = out or default_out_dir(Path(src).stem)
+        src = as_dataset(src, (cache or out / ".alvimg_cache") / "imports")
     result = run_evaluate(src, settings, out_dir=out, cache_dir=cache, workers=workers)
     click.echo(summary_text(result.metrics))
     click.echo(f"wrote {result.out_dir}/" + ("report.md, " if result.report else "")
