@@ -422,10 +422,9 @@ def _write_csv(path: Path, rows: list) -> None:
 
 def _plot_replay(path: Path, ds, h: int, results) -> Path:
     """Trajectory with homing arrows (world frame) and, with positions, the angular error."""
-    import matplotlib
+    from alvimg.utils import pyplot
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     idx = np.array([i for i, *_ in results])
     bearing = np.array([r.bearing_world_rad for _, r, _, _ in results])

@@ -1303,10 +1303,9 @@ def ensure_poses(dataset_root, cache_dir=None, settings: PoseSettings | None = N
 # --------------------------------------------------------------------------------------------
 def plot_poses(result: PosesResult, dataset: Dataset, path: Path) -> Path:
     """Recovered positions and headings over the given ones, with their differences."""
-    import matplotlib
+    from alvimg.utils import pyplot
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     reg = result.registered
     given = dataset.has_positions

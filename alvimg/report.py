@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from alvimg.utils import atomic_path, atomic_write_text, settings_hash
+from alvimg.utils import atomic_path, atomic_write_text, pyplot, settings_hash
 
 ERROR_CMAP = "RdYlGn_r"  # green = small error, red = large
 ERROR_MAX_DEG = 90.0  # colour scale of angular errors; larger errors saturate
@@ -40,15 +40,6 @@ def _figures_in(markdown: str) -> list[str]:
     import re
 
     return re.findall(r"!\[[^\]]*\]\(([^)]+\.png)\)", markdown)
-
-
-def _plt():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
 
 
 def _vector_field(ax, xy, home_xy, cur_xy, est_rad, err_deg, title):
@@ -79,7 +70,7 @@ def _spacing(xy) -> float:
 
 def preload() -> None:
     """Import matplotlib now (about a third of a second), e.g. in a thread while waiting."""
-    _plt()
+    pyplot()
 
 
 def _draw_figures(figures: dict, workers: int) -> None:
@@ -155,7 +146,7 @@ def write_report(out_dir, dataset, poses, home_list, home, current, results, met
         and all((out_dir / name).is_file() for name in _figures_in(report_path.read_text()))
     ):
         return report_path
-    plt = _plt()
+    plt = pyplot()
     xy = poses.xy
     primary = settings.method if settings.method in results else next(iter(results))
     sel = home == field_home

@@ -516,10 +516,9 @@ def plot_parameter(summary: list[dict], name: str, path) -> Path:
     The value axis is categorical in Table 2 order; worlds are nudged sideways so that equal
     values (often 100%) stay visible.
     """
-    import matplotlib
+    from alvimg.utils import pyplot
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     rows = [r for r in summary if r["parameter"] == name]
     values = list(dict.fromkeys(r["value"] for r in rows))
@@ -572,10 +571,9 @@ def plot_parameter(summary: list[dict], name: str, path) -> Path:
 
 def plot_trajectory(settings: SimSettings, seed, path) -> Path:
     """One run drawn like the paper's Fig. 2a: walls' features, start, goal, the path."""
-    import matplotlib
+    from alvimg.utils import pyplot
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     res, path_xy = simulate_run(settings, seed, record_path=True)
     features = settings.room().sample_features(settings.n_features, np.random.default_rng(seed))

@@ -169,6 +169,20 @@ def setup_logging(verbosity: int) -> None:
     # is printed twice), and test harnesses that listen at the root (pytest's caplog) see them.
 
 
+def pyplot():
+    """matplotlib.pyplot on the non-interactive Agg backend (figures go to files, no screen).
+
+    Imported on first use: matplotlib costs about a third of a second, which commands that draw
+    nothing should not pay.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
 # --------------------------------------------------------------------------------------------
 # Workers
 # --------------------------------------------------------------------------------------------
