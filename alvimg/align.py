@@ -214,8 +214,17 @@ def estimate_rotation(
     # when one batch of hypotheses finds it almost surely.
     e, epi_inliers = _ransac(_essential_8pt, _epipolar_residual, 8, thr_epi, data, settings, rng)
     pool = np.flatnonzero(epi_inliers) if epi_inliers.sum() >= 8 else None
-    r, rot_inliers = _ransac(kabsch, _rotation_residual, 3, thr_rot, data, settings, rng,
-                             pool=pool, max_hypotheses=50 if pool is not None else None)
+    r, rot_inliers = _ransac(
+        kabsch,
+        _rotation_residual,
+        3,
+        thr_rot,
+        data,
+        settings,
+        rng,
+        pool=pool,
+        max_hypotheses=50 if pool is not None else None,
+    )
     n_rot, n_epi = int(rot_inliers.sum()), int(epi_inliers.sum())
 
     if n_rot >= settings.min_inliers and n_rot >= settings.rotation_preference * n_epi:
@@ -230,8 +239,18 @@ def estimate_rotation(
     return failed
 
 
-def _ransac(fit, residual, size, threshold, data, settings, rng, confidence=0.999, pool=None,
-            max_hypotheses=None):
+def _ransac(
+    fit,
+    residual,
+    size,
+    threshold,
+    data,
+    settings,
+    rng,
+    confidence=0.999,
+    pool=None,
+    max_hypotheses=None,
+):
     """Batched adaptive RANSAC: the best model of ``fit`` and its inliers over all matches.
 
     Hypotheses come in batches of 50, drawn from ``pool`` (match indices; default all);
@@ -256,7 +275,7 @@ def _ransac(fit, residual, size, threshold, data, settings, rng, confidence=0.99
             best, best_count = hyp[k], int(counts[k])
             w = max(best_count / n_sub, 1e-9)
             p_good = w**size
-            needed = (np.log(1 - confidence) / np.log1p(-p_good) if p_good < 1 else 0)
+            needed = np.log(1 - confidence) / np.log1p(-p_good) if p_good < 1 else 0
     model = best
     inliers = residual(model, a, b) < threshold
     for _ in range(3):
@@ -381,10 +400,11 @@ def _write_row(path, row: dict[str, PairMatches]) -> None:
     counts = np.array([len(p.matches) for p in pms], dtype=np.int64)
     with atomic_path(path, suffix=".npz") as tmp:
         np.savez(
-            tmp, version=np.array(PAIRS_VERSION), partners=np.array(names, dtype=str),
+            tmp,
+            version=np.array(PAIRS_VERSION),
+            partners=np.array(names, dtype=str),
             counts=counts,
-            matches=np.concatenate([p.matches for p in pms] or [np.zeros((0, 2))]).astype(
-                np.int32),
+            matches=np.concatenate([p.matches for p in pms] or [np.zeros((0, 2))]).astype(np.int32),
             inliers=np.concatenate([p.inliers for p in pms] or [np.zeros(0, bool)]),
             rotation=np.array([p.estimate.b_from_a for p in pms]).reshape(-1, 3, 3),
             translation=np.array([p.estimate.translation for p in pms]).reshape(-1, 3),
@@ -413,8 +433,15 @@ def _read_row(path) -> dict[str, PairMatches]:
     for k, name in enumerate(names):
         stop = start + int(counts[k])
         inl = inliers[start:stop]
-        est = RotationEstimate(rotation[k], float(yaw[k]), codes[int(model[k])], stop - start,
-                               int(inl.sum()), inl, translation[k])
+        est = RotationEstimate(
+            rotation[k],
+            float(yaw[k]),
+            codes[int(model[k])],
+            stop - start,
+            int(inl.sum()),
+            inl,
+            translation[k],
+        )
         out[name] = PairMatches(matches[start:stop], inl, est)
         start = stop
     return out
@@ -497,7 +524,9 @@ def match_pairs_job(job, match_settings, align_settings) -> list[tuple[int, int,
         m = match_features(fi, fj, match_settings)
         # The seed depends on the pair only, so results do not depend on the work split.
         est = estimate_rotation(
-            fi.bearings_cam[m[:, 0]], fj.bearings_cam[m[:, 1]], align_settings,
+            fi.bearings_cam[m[:, 0]],
+            fj.bearings_cam[m[:, 1]],
+            align_settings,
             rng=np.random.default_rng((align_settings.seed, i, j)),
         )
         out.append((i, j, PairMatches(m, est.inliers, est)))
@@ -511,4 +540,3 @@ def pair_jobs(pairs, feature_file, size: int = 8) -> list[list[tuple]]:
         [(i, feature_file(i), j, feature_file(j)) for i, j in pairs[k : k + size]]
         for k in range(0, len(pairs), size)
     ]
-

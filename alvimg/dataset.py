@@ -154,8 +154,11 @@ class Dataset:
             root=self.root,
             ids=[self.ids[i] for i in idx],
             images=[self.images[i] for i in idx],
-            x=self.x[idx], y=self.y[idx], z=self.z[idx],
-            heading_deg=self.heading_deg[idx], t=self.t[idx],
+            x=self.x[idx],
+            y=self.y[idx],
+            z=self.z[idx],
+            heading_deg=self.heading_deg[idx],
+            t=self.t[idx],
             extra={k: [v[i] for i in idx] for k, v in self.extra.items()},
             meta=self.meta,
         )

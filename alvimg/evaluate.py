@@ -156,7 +156,9 @@ def read_poses_csv(path: str | Path, dataset: Dataset) -> Poses:
     if missing:
         logger.warning(
             "%s: %d capture(s) unregistered or missing, left out of scoring: %s",
-            path, len(missing), ", ".join(missing[:10]) + (" ..." if len(missing) > 10 else ""),
+            path,
+            len(missing),
+            ", ".join(missing[:10]) + (" ..." if len(missing) > 10 else ""),
         )
     return Poses(xy, heading, ok, str(path))
 
@@ -167,7 +169,9 @@ def load_poses(dataset: Dataset, poses: str, cache_dir: Path) -> Poses:
         true_h = true_headings_deg(dataset)
         ref = true_h if true_h is not None else dataset.heading_deg
         return Poses(
-            dataset.positions_xy.copy(), np.deg2rad(ref), dataset.has_positions.copy(),
+            dataset.positions_xy.copy(),
+            np.deg2rad(ref),
+            dataset.has_positions.copy(),
             "captures.csv x, y" + (", heading_true" if true_h is not None else ", heading"),
         )
     if poses == "colmap":
@@ -261,8 +265,12 @@ def return_ratio(
         arrived |= reached
         active &= ~reached & (walked < limit)
     rr = arrived.sum(axis=1) / np.maximum(starts.sum(axis=1), 1)
-    return rr, {"step_m": step, "radius_m": radius, "limit_x_distance": settings.rr_limit,
-                "spacing_m": spacing}
+    return rr, {
+        "step_m": step,
+        "radius_m": radius,
+        "limit_x_distance": settings.rr_limit,
+        "spacing_m": spacing,
+    }
 
 
 def summarise_errors(errors_rad, home_index) -> dict:
@@ -370,7 +378,9 @@ def _heading_deltas(settings, dataset, poses, home, current, pair_data, spectra_
         logger.warning(
             "align features: rotation estimation failed for %d of %d pairs (fewer than %d "
             "inliers); those use the visual compass (align_status=fallback:visual in pairs.csv)",
-            int(failed.sum()), p, settings.alignment.min_inliers,
+            int(failed.sum()),
+            p,
+            settings.alignment.min_inliers,
         )
     return delta, ref, status, model, inliers
 
@@ -395,8 +405,9 @@ def _match_arrays(home, current, pair_data):
 MIN_KEYPOINTS = 8  # a capture with fewer SIFT keypoints is skipped (blank panorama)
 
 
-def features_and_pairs(dataset, settings, cache_dir, workers=None, pair_ok=None, home=None,
-                       started=None):
+def features_and_pairs(
+    dataset, settings, cache_dir, workers=None, pair_ok=None, home=None, started=None
+):
     """Features of every capture and the verified pairs between them, on one worker pool.
 
     Matching a pair starts as soon as both of its images have features, so the pool never
@@ -445,8 +456,9 @@ def features_and_pairs(dataset, settings, cache_dir, workers=None, pair_ok=None,
     pair_data: dict = {}
     cache = None
     if pair_ok is not None:
-        cache = PairCache(dataset, pairs_dir(cache_dir, settings.features, settings.matching,
-                                             settings.alignment))
+        cache = PairCache(
+            dataset, pairs_dir(cache_dir, settings.features, settings.matching, settings.alignment)
+        )
     ready: list[int] = []  # captures with features that take part in pairs
 
     def new_pairs(i: int) -> list[tuple[int, int]]:
@@ -467,10 +479,10 @@ def features_and_pairs(dataset, settings, cache_dir, workers=None, pair_ok=None,
         ready.append(i)
         return todo
 
-    extract = partial(extract_to_cache, projection=dataset.projection,
-                      settings=settings.features)
-    match = partial(match_pairs_job, match_settings=settings.matching,
-                    align_settings=settings.alignment)
+    extract = partial(extract_to_cache, projection=dataset.projection, settings=settings.features)
+    match = partial(
+        match_pairs_job, match_settings=settings.matching, align_settings=settings.alignment
+    )
     feature_file = {i: str(path) for i, path in plan.files.items()}
     pending: dict = {}
     t_features = 0.0
@@ -581,7 +593,12 @@ def run_evaluate(
         # matplotlib's import overlaps the workers instead of adding to the serial tail.
         preload = threading.Thread(target=preload_report, daemon=True)
     features, problems, pair_data, t_features, t_match = features_and_pairs(
-        dataset, settings, cache_dir, workers, poses.ok if need_pairs else None, home_only,
+        dataset,
+        settings,
+        cache_dir,
+        workers,
+        poses.ok if need_pairs else None,
+        home_only,
         started=preload.start if preload is not None else None,
     )
     timings["features"], timings["match"] = t_features, t_match
@@ -608,8 +625,9 @@ def run_evaluate(
     cap = np.flatnonzero(usable)
     if home_only is not None:
         if not usable[home_only]:
-            raise DatasetError(f"--home {settings.home}: that capture is not usable "
-                               f"(see the warnings above)")
+            raise DatasetError(
+                f"--home {settings.home}: that capture is not usable (see the warnings above)"
+            )
         home_list = np.array([home_only])
     else:
         home_list = cap
@@ -619,13 +637,16 @@ def run_evaluate(
 
     # -- align ------------------------------------------------------------------------------
     t = time.perf_counter()
+
     def spectra(needed):
         # Only the panoramas that the visual compass compares are read (a fallback needs few).
-        images = [read_image(dataset.image_path(i)) if i in needed else None
-                  for i in range(len(dataset))]
+        images = [
+            read_image(dataset.image_path(i)) if i in needed else None for i in range(len(dataset))
+        ]
         blank = np.zeros_like(next(im for im in images if im is not None))
-        return visual_compass_spectra([blank if im is None else im for im in images],
-                                      dataset.projection, settings.alignment)
+        return visual_compass_spectra(
+            [blank if im is None else im for im in images], dataset.projection, settings.alignment
+        )
 
     delta, home_heading, status, model, n_inliers = _heading_deltas(
         settings, dataset, poses, home, current, pair_data, spectra
@@ -676,27 +697,59 @@ def run_evaluate(
     n_feat = np.array([0 if f is None else len(f) for f in features])
     rows = io.StringIO()
     writer = csv.writer(rows, lineterminator="\n")
-    writer.writerow([
-        "method", "home", "current", "true_bearing_deg", "est_bearing_deg", "error_deg",
-        "homing_length", "align", "delta_deg", "align_model", "align_inliers", "align_status",
-        "n_features_home", "n_features_current", "n_matches", "n_used",
-    ])
+    writer.writerow(
+        [
+            "method",
+            "home",
+            "current",
+            "true_bearing_deg",
+            "est_bearing_deg",
+            "error_deg",
+            "homing_length",
+            "align",
+            "delta_deg",
+            "align_model",
+            "align_inliers",
+            "align_status",
+            "n_features_home",
+            "n_features_current",
+            "n_matches",
+            "n_used",
+        ]
+    )
     for name, res in results.items():
         for k in range(len(home)):
             h, c = home[k], current[k]
-            writer.writerow([
-                name, dataset.ids[h], dataset.ids[c], f"{np.rad2deg(truth[k]):.3f}",
-                f"{np.rad2deg(res['est'][k]):.3f}" if res["used"][k] > 0 else "",
-                f"{np.rad2deg(res['err'][k]):.3f}", f"{res['length'][k]:.6f}", settings.align,
-                f"{np.rad2deg(delta[k]):.3f}", model[k], int(n_inliers[k]), status[k],
-                int(n_feat[h]), int(n_feat[c]), int(n_matches[k]), int(res["used"][k]),
-            ])
+            writer.writerow(
+                [
+                    name,
+                    dataset.ids[h],
+                    dataset.ids[c],
+                    f"{np.rad2deg(truth[k]):.3f}",
+                    f"{np.rad2deg(res['est'][k]):.3f}" if res["used"][k] > 0 else "",
+                    f"{np.rad2deg(res['err'][k]):.3f}",
+                    f"{res['length'][k]:.6f}",
+                    settings.align,
+                    f"{np.rad2deg(delta[k]):.3f}",
+                    model[k],
+                    int(n_inliers[k]),
+                    status[k],
+                    int(n_feat[h]),
+                    int(n_feat[c]),
+                    int(n_matches[k]),
+                    int(res["used"][k]),
+                ]
+            )
     pairs_csv = atomic_write_text(out_dir / "pairs.csv", rows.getvalue())
     timings["write"] = time.perf_counter() - t
     metrics = {
-        "dataset": {"name": dataset.name, "root": str(dataset.root),
-                    "n_captures": len(dataset), "n_used": int(len(cap)),
-                    "projection": dataset.projection.to_json()},
+        "dataset": {
+            "name": dataset.name,
+            "root": str(dataset.root),
+            "n_captures": len(dataset),
+            "n_used": int(len(cap)),
+            "projection": dataset.projection.to_json(),
+        },
         "poses": poses.source,
         "align": settings.align,
         "method": settings.method,
@@ -715,8 +768,18 @@ def run_evaluate(
         t = time.perf_counter()
         if preload is not None and preload.ident is not None:  # it was started
             preload.join()
-        report = write_report(out_dir, dataset, poses, home_list, home, current, results, metrics,
-                              settings, workers=default_workers() if workers is None else workers)
+        report = write_report(
+            out_dir,
+            dataset,
+            poses,
+            home_list,
+            home,
+            current,
+            results,
+            metrics,
+            settings,
+            workers=default_workers() if workers is None else workers,
+        )
         timings["report"] = time.perf_counter() - t
     timings["total"] = time.perf_counter() - t0
     metrics["timings_s"] = timings
@@ -727,12 +790,14 @@ def run_evaluate(
 def _align_summary(mode, status, model, n_inliers) -> dict:
     out = {"mode": mode, "n_pairs": int(len(status))}
     if mode == "features":
-        out.update({
-            "n_rotation_model": int(np.sum(model == "rotation")),
-            "n_essential_model": int(np.sum(model == "essential")),
-            "n_fallback_visual": int(np.sum(status == "fallback:visual")),
-            "median_inliers": float(np.median(n_inliers)) if len(n_inliers) else 0.0,
-        })
+        out.update(
+            {
+                "n_rotation_model": int(np.sum(model == "rotation")),
+                "n_essential_model": int(np.sum(model == "essential")),
+                "n_fallback_visual": int(np.sum(status == "fallback:visual")),
+                "median_inliers": float(np.median(n_inliers)) if len(n_inliers) else 0.0,
+            }
+        )
     return out
 
 

@@ -90,12 +90,18 @@ class Features:
     def save(self, path: Path) -> None:
         with atomic_path(path, suffix=".npz") as tmp:
             np.savez(
-                tmp, uv=self.uv, bearings_cam=self.bearings_cam, descriptors=self.descriptors,
-                size=self.size, response=self.response,
+                tmp,
+                uv=self.uv,
+                bearings_cam=self.bearings_cam,
+                descriptors=self.descriptors,
+                size=self.size,
+                response=self.response,
                 shape=np.array([self.width, self.height]),
                 version=np.array(FEATURES_VERSION),
-                source=np.array([self.meta.get("source_size", -1),
-                                 self.meta.get("source_mtime_ns", -1)], dtype=np.int64),
+                source=np.array(
+                    [self.meta.get("source_size", -1), self.meta.get("source_mtime_ns", -1)],
+                    dtype=np.int64,
+                ),
             )
 
     @classmethod
@@ -104,9 +110,18 @@ class Features:
             w, h = (int(a) for a in f["shape"])
             size_b, mtime = (int(a) for a in f["source"])
             return cls(
-                f["uv"], f["bearings_cam"], f["descriptors"], f["size"], f["response"], w, h,
-                meta={"source_size": size_b, "source_mtime_ns": mtime,
-                      "version": int(f["version"])},
+                f["uv"],
+                f["bearings_cam"],
+                f["descriptors"],
+                f["size"],
+                f["response"],
+                w,
+                h,
+                meta={
+                    "source_size": size_b,
+                    "source_mtime_ns": mtime,
+                    "version": int(f["version"]),
+                },
             )
 
 
@@ -187,7 +202,8 @@ def extract_features(
     # Detect on the whole padded image and filter after: masking before detection would cut
     # DoG extrema at the band edge in a way that depends on the band.
     sift = cv2.SIFT_create(
-        nfeatures=0, contrastThreshold=settings.contrast_threshold,
+        nfeatures=0,
+        contrastThreshold=settings.contrast_threshold,
         edgeThreshold=settings.edge_threshold,
     )
     if scale == 1:
@@ -229,8 +245,13 @@ def extract_features(
 
 def _empty(width: int, height: int) -> Features:
     return Features(
-        np.zeros((0, 2)), np.zeros((0, 3)), np.zeros((0, 128), np.float32),
-        np.zeros(0, np.float32), np.zeros(0, np.float32), width, height,
+        np.zeros((0, 2)),
+        np.zeros((0, 3)),
+        np.zeros((0, 128), np.float32),
+        np.zeros(0, np.float32),
+        np.zeros(0, np.float32),
+        width,
+        height,
     )
 
 
@@ -258,18 +279,23 @@ def single_threaded_worker() -> None:
     import cv2
 
     cv2.setNumThreads(1)
-    libs = glob.glob(os.path.join(os.path.dirname(np.__file__), os.pardir, "numpy.libs",
-                                  "*openblas*"))
+    libs = glob.glob(
+        os.path.join(os.path.dirname(np.__file__), os.pardir, "numpy.libs", "*openblas*")
+    )
     for lib in libs:
         try:
             handle = ctypes.CDLL(lib)
         except OSError:
             continue
-        for symbol in ("scipy_openblas_set_num_threads64_", "openblas_set_num_threads64_",
-                       "openblas_set_num_threads"):
+        for symbol in (
+            "scipy_openblas_set_num_threads64_",
+            "openblas_set_num_threads64_",
+            "openblas_set_num_threads",
+        ):
             if hasattr(handle, symbol):
                 getattr(handle, symbol)(1)
                 return
+
 
 class _InlineExecutor:
     """The part of ``concurrent.futures.Executor`` the stages use, running calls at once here.
@@ -369,8 +395,10 @@ class FeaturePlan:
 
 
 def plan_dataset_features(
-    dataset, settings: FeatureSettings = FeatureSettings(),
-    cache_dir: str | os.PathLike = ".alvimg_cache", indices=None,
+    dataset,
+    settings: FeatureSettings = FeatureSettings(),
+    cache_dir: str | os.PathLike = ".alvimg_cache",
+    indices=None,
 ) -> FeaturePlan:
     """The cache files of every capture (or ``indices``) and those still to extract."""
     from alvimg.loading import safe_name
@@ -387,8 +415,10 @@ def plan_dataset_features(
         elif not _is_fresh(files[i], image_path):
             todo.append(i)
     logger.info(
-        "features: %d of %d images cached in %s", len(idx) - len(todo) - len(problems),
-        len(idx), out_dir,
+        "features: %d of %d images cached in %s",
+        len(idx) - len(todo) - len(problems),
+        len(idx),
+        out_dir,
     )
     return FeaturePlan(files, todo, problems)
 

@@ -148,13 +148,14 @@ def homing_hiss(pairs: PairSet) -> tuple[np.ndarray, np.ndarray]:
     """
     _, cur_b = pairs.matched_bearings()
     size_home = _gather(pairs.features, pairs.home[pairs.match_pair], pairs.match_home, "size")
-    size_cur = _gather(
-        pairs.features, pairs.current[pairs.match_pair], pairs.match_current, "size"
-    )
+    size_cur = _gather(pairs.features, pairs.current[pairs.match_pair], pairs.match_current, "size")
     sign = np.sign(size_home.astype(float) - size_cur.astype(float))
     vec = np.stack(
-        [np.bincount(pairs.match_pair, weights=sign * cur_b[:, k], minlength=len(pairs))
-         for k in range(3)], axis=-1,
+        [
+            np.bincount(pairs.match_pair, weights=sign * cur_b[:, k], minlength=len(pairs))
+            for k in range(3)
+        ],
+        axis=-1,
     )
     used = np.bincount(pairs.match_pair, weights=np.abs(sign), minlength=len(pairs))
     return vec / np.maximum(used, 1.0)[:, None], used
@@ -168,9 +169,7 @@ METHODS: dict[str, Callable[[PairSet], tuple[np.ndarray, np.ndarray]]] = {
 MATCH_METHODS = ("alv_matched", "hiss")  # methods that need descriptor matches
 
 
-def homing_directions(
-    vectors_home_frame, home_heading_rad
-) -> tuple[np.ndarray, np.ndarray]:
+def homing_directions(vectors_home_frame, home_heading_rad) -> tuple[np.ndarray, np.ndarray]:
     """World compass bearings (rad, [0, 2 pi)) and floor lengths of home-frame homing vectors.
 
     Parameters

@@ -64,7 +64,9 @@ def grey_from_array(image, where: str = "image") -> tuple[np.ndarray, np.ndarray
     if image.dtype == np.uint16:
         image = (image.astype(np.float32) * (255.0 / 65535.0) + 0.5).astype(np.uint8)
     if image.dtype != np.uint8:
-        raise AlvimgError(f"{where}: unsupported pixel type {image.dtype}; expected uint8 or uint16")
+        raise AlvimgError(
+            f"{where}: unsupported pixel type {image.dtype}; expected uint8 or uint16"
+        )
     alpha = None
     if image.ndim == 3 and image.shape[2] == 4:
         alpha = image[:, :, 3] > 127
@@ -75,7 +77,8 @@ def grey_from_array(image, where: str = "image") -> tuple[np.ndarray, np.ndarray
         image = image[:, :, 0]
     elif image.ndim != 2:
         raise AlvimgError(
-            f"{where}: unsupported image shape {image.shape}; expected (H, W[, 1|3|4])")
+            f"{where}: unsupported image shape {image.shape}; expected (H, W[, 1|3|4])"
+        )
     return image, alpha
 
 
@@ -276,7 +279,9 @@ def dataset_from_photos(paths: list[Path], root: Path | None = None) -> Dataset:
         heading_deg=np.array(headings, dtype=float),
         t=nan.copy(),
         meta=DatasetMeta(
-            projection=projection, name=root.name, heading_source="gpano",
+            projection=projection,
+            name=root.name,
+            heading_source="gpano",
             description="loose Photo Sphere photos",
         ),
     )

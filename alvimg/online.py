@@ -104,8 +104,11 @@ class HomingResult:
 
     def line(self) -> str:
         """One human-readable line."""
-        world = (f"{np.rad2deg(self.bearing_world_rad):6.1f} deg (world)"
-                 if np.isfinite(self.bearing_world_rad) else "   n/a (world)")
+        world = (
+            f"{np.rad2deg(self.bearing_world_rad):6.1f} deg (world)"
+            if np.isfinite(self.bearing_world_rad)
+            else "   n/a (world)"
+        )
         conf = f" conf {self.confidence:.2f}" if np.isfinite(self.confidence) else ""
         return (
             f"home {world}  {np.rad2deg(self.bearing_robot_rad):6.1f} deg (robot)  "
@@ -158,19 +161,30 @@ class HomingAgent:
     >>> r.bearing_robot_rad    # turn this far clockwise, then drive   # doctest: +SKIP
     """
 
-    def __init__(self, home, home_heading_rad: float | None = None,
-                 projection: Projection | None = None,
-                 settings: OnlineSettings | None = None, home_features=None) -> None:
+    def __init__(
+        self,
+        home,
+        home_heading_rad: float | None = None,
+        projection: Projection | None = None,
+        settings: OnlineSettings | None = None,
+        home_features=None,
+    ) -> None:
         self.projection = projection or Projection()
         self.settings = settings or OnlineSettings()
         self.set_home(home, home_heading_rad, home_features)
 
     def set_home(self, home, heading_rad: float | None = None, features=None) -> None:
         """Store a new home snapshot (its features are extracted now, or given)."""
-        grey, mask = (None, None) if features is not None else grey_image(
-            home, self.projection, "home image")
-        self.home_features = features if features is not None else extract_features(
-            grey, self.projection, self.settings.features, mask=mask)
+        grey, mask = (
+            (None, None)
+            if features is not None
+            else grey_image(home, self.projection, "home image")
+        )
+        self.home_features = (
+            features
+            if features is not None
+            else extract_features(grey, self.projection, self.settings.features, mask=mask)
+        )
         self.home_heading_rad = _finite(heading_rad)
         self._home_source = home
         self._home_grey = grey
@@ -186,8 +200,9 @@ class HomingAgent:
         feats = extract_features(grey, self.projection, self.settings.features, mask=mask)
         return self.home_direction_from_features(feats, heading_rad, lambda: grey, t0)
 
-    def home_direction_from_features(self, features, heading_rad: float | None = None,
-                                     grey=None, t0: float | None = None) -> HomingResult:
+    def home_direction_from_features(
+        self, features, heading_rad: float | None = None, grey=None, t0: float | None = None
+    ) -> HomingResult:
         """As :meth:`home_direction`, for features already extracted (e.g. from a cache).
 
         ``grey`` is a callable returning the grey current panorama; it is called only when
@@ -201,8 +216,9 @@ class HomingAgent:
         if mode == "auto":
             both = np.isfinite(heading_rad) and np.isfinite(self.home_heading_rad)
             mode = "compass" if both else "features"
-        if mode == "compass" and not (np.isfinite(heading_rad)
-                                      and np.isfinite(self.home_heading_rad)):
+        if mode == "compass" and not (
+            np.isfinite(heading_rad) and np.isfinite(self.home_heading_rad)
+        ):
             raise AlvimgError(
                 "align=compass needs the home heading and the current heading "
                 f"(home {np.rad2deg(self.home_heading_rad):.1f}, current "
@@ -214,8 +230,9 @@ class HomingAgent:
         if mode == "features" or s.method in MATCH_METHODS:
             matches = match_features(home_f, cur_f, s.matching)
             # a = home, b = current: b ~ R a, and R's yaw is heading_home - heading_current.
-            est = estimate_rotation(home_f.bearings_cam[matches[:, 0]],
-                                    cur_f.bearings_cam[matches[:, 1]], s.alignment)
+            est = estimate_rotation(
+                home_f.bearings_cam[matches[:, 0]], cur_f.bearings_cam[matches[:, 1]], s.alignment
+            )
             if est.ok:
                 n_inliers = est.n_inliers
                 verified = matches[est.inliers]
@@ -228,8 +245,7 @@ class HomingAgent:
             confidence = est.n_inliers / max(est.n_matches, 1)
         elif mode in ("features", "visual"):
             if mode == "features":
-                logger.debug("features alignment failed (%d matches); visual compass",
-                             len(matches))
+                logger.debug("features alignment failed (%d matches); visual compass", len(matches))
             if grey is None:
                 raise AlvimgError("the visual compass needs the current image")
             if self._home_spectra is None:
@@ -251,9 +267,13 @@ class HomingAgent:
         else:
             m = np.zeros((0, 2), np.intp)
         pairs = PairSet(
-            home=np.array([0]), current=np.array([1]), delta_rad=np.array([delta]),
-            features=[home_f, cur_f], match_pair=np.zeros(len(m), np.intp),
-            match_home=m[:, 0], match_current=m[:, 1],
+            home=np.array([0]),
+            current=np.array([1]),
+            delta_rad=np.array([delta]),
+            features=[home_f, cur_f],
+            match_pair=np.zeros(len(m), np.intp),
+            match_home=m[:, 0],
+            match_current=m[:, 1],
         )
         vec, used = METHODS[s.method](pairs)
         bearing_home_frame, length = homing_direction(vec[0])
@@ -263,14 +283,25 @@ class HomingAgent:
             current_heading = float(wrap_2pi(self.home_heading_rad + delta))
         else:
             current_heading = heading_rad
-        bearing_world = (float(wrap_2pi(bearing_robot + current_heading))
-                         if np.isfinite(current_heading) else np.nan)
+        bearing_world = (
+            float(wrap_2pi(bearing_robot + current_heading))
+            if np.isfinite(current_heading)
+            else np.nan
+        )
         return HomingResult(
-            bearing_world_rad=bearing_world, bearing_robot_rad=bearing_robot,
-            alv_length=float(length), delta_rad=delta,
-            heading_rad=_finite(current_heading), align=mode, confidence=float(confidence),
-            method=s.method, n_features=len(cur_f), n_home_features=len(home_f),
-            n_matches=len(matches), n_inliers=int(n_inliers), n_landmarks=float(used[0]),
+            bearing_world_rad=bearing_world,
+            bearing_robot_rad=bearing_robot,
+            alv_length=float(length),
+            delta_rad=delta,
+            heading_rad=_finite(current_heading),
+            align=mode,
+            confidence=float(confidence),
+            method=s.method,
+            n_features=len(cur_f),
+            n_home_features=len(home_f),
+            n_matches=len(matches),
+            n_inliers=int(n_inliers),
+            n_landmarks=float(used[0]),
             seconds=time.perf_counter() - t0,
         )
 
@@ -279,8 +310,22 @@ class HomingAgent:
 # Replay along a log
 # --------------------------------------------------------------------------------------------
 REPLAY_COLUMNS = (
-    "id", "t", "x", "y", "heading", "bearing_world", "bearing_robot", "alv_length", "align",
-    "confidence", "delta", "n_features", "n_matches", "n_inliers", "true_bearing", "error",
+    "id",
+    "t",
+    "x",
+    "y",
+    "heading",
+    "bearing_world",
+    "bearing_robot",
+    "alv_length",
+    "align",
+    "confidence",
+    "delta",
+    "n_features",
+    "n_matches",
+    "n_inliers",
+    "true_bearing",
+    "error",
 )
 
 
@@ -298,9 +343,15 @@ class ReplayResult:
 
 
 def replay(
-    source, home: str | int | None, out_dir, settings: OnlineSettings | None = None,
-    cache_dir=None, use_headings: bool = True, workers: int | None = None,
-    plot: bool = True, import_settings=None,
+    source,
+    home: str | int | None,
+    out_dir,
+    settings: OnlineSettings | None = None,
+    cache_dir=None,
+    use_headings: bool = True,
+    workers: int | None = None,
+    plot: bool = True,
+    import_settings=None,
 ) -> ReplayResult:
     """Run a :class:`HomingAgent` along a log (or dataset) with a fixed home frame.
 
@@ -343,8 +394,9 @@ def replay(
     ds = load_dataset(as_dataset(source, cache_dir / "imports", import_settings))
     if home is None:
         h = ds.index(ds.meta.home) if ds.meta.home else 0
-    elif isinstance(home, int) or (isinstance(home, str) and home.lstrip("-").isdigit()
-                                   and home not in ds.ids):
+    elif isinstance(home, int) or (
+        isinstance(home, str) and home.lstrip("-").isdigit() and home not in ds.ids
+    ):
         h = int(home)
         if not -len(ds) <= h < len(ds):
             raise AlvimgError(f"--home {home}: the log has {len(ds)} frames")
@@ -366,7 +418,8 @@ def replay(
             continue
         path = ds.image_path(i)
         r = agent.home_direction_from_features(
-            feats[i], headings[i], grey=lambda p=path: grey_image(p, ds.projection)[0])
+            feats[i], headings[i], grey=lambda p=path: grey_image(p, ds.projection)[0]
+        )
         truth = np.nan
         if i != h and np.isfinite(xy[[i, h]]).all():
             d = xy[h] - xy[i]
@@ -379,17 +432,25 @@ def replay(
     finite = errors[np.isfinite(errors)]
     plot_path = _plot_replay(out_dir / "homing.png", ds, h, results) if plot else None
     result = ReplayResult(
-        csv_path=out_dir / "homing.csv", plot_path=plot_path, n_frames=len(rows),
+        csv_path=out_dir / "homing.csv",
+        plot_path=plot_path,
+        n_frames=len(rows),
         home_id=ds.ids[h],
         mean_error_deg=float(np.rad2deg(finite.mean())) if len(finite) else np.nan,
         median_error_deg=float(np.rad2deg(np.median(finite))) if len(finite) else np.nan,
         mean_seconds=float(np.mean([r.seconds for _, r, _, _ in results])),
     )
-    atomic_write_json(out_dir / "replay.json", {
-        "source": str(source), "dataset": str(ds.root), "home": ds.ids[h],
-        "use_headings": use_headings, "settings": asdict(settings),
-        "result": asdict(result),
-    })
+    atomic_write_json(
+        out_dir / "replay.json",
+        {
+            "source": str(source),
+            "dataset": str(ds.root),
+            "home": ds.ids[h],
+            "use_headings": use_headings,
+            "settings": asdict(settings),
+            "result": asdict(result),
+        },
+    )
     return result
 
 
@@ -403,19 +464,40 @@ def _num(value) -> str:
 
 def _replay_row(ds, i: int, r: HomingResult, truth: float, err: float) -> list:
     return [
-        ds.ids[i], _num(ds.t[i]), _num(ds.x[i]), _num(ds.y[i]), _num(ds.heading_deg[i]),
-        _deg(r.bearing_world_rad), _deg(r.bearing_robot_rad), f"{r.alv_length:.6f}", r.align,
-        _num(r.confidence), _deg(r.delta_rad), r.n_features, r.n_matches, r.n_inliers,
-        _deg(truth), _deg(err),
+        ds.ids[i],
+        _num(ds.t[i]),
+        _num(ds.x[i]),
+        _num(ds.y[i]),
+        _num(ds.heading_deg[i]),
+        _deg(r.bearing_world_rad),
+        _deg(r.bearing_robot_rad),
+        f"{r.alv_length:.6f}",
+        r.align,
+        _num(r.confidence),
+        _deg(r.delta_rad),
+        r.n_features,
+        r.n_matches,
+        r.n_inliers,
+        _deg(truth),
+        _deg(err),
     ]
 
 
 def _write_csv(path: Path, rows: list) -> None:
     buf = io.StringIO()
     writer = csv.writer(buf, lineterminator="\n")
-    writer.writerow([c + ("_deg" if c in ("heading", "bearing_world", "bearing_robot", "delta",
-                                          "true_bearing", "error") else "")
-                     for c in REPLAY_COLUMNS])
+    writer.writerow(
+        [
+            c
+            + (
+                "_deg"
+                if c
+                in ("heading", "bearing_world", "bearing_robot", "delta", "true_bearing", "error")
+                else ""
+            )
+            for c in REPLAY_COLUMNS
+        ]
+    )
     writer.writerows(rows)
     atomic_write_text(path, buf.getvalue())
 
@@ -433,8 +515,9 @@ def _plot_replay(path: Path, ds, h: int, results) -> Path:
     # The home frame's own "direction" is noise around a zero vector: no arrow there.
     has_xy = np.isfinite(xy[idx]).all(axis=1) & np.isfinite(bearing) & (idx != h)
     if has_xy.any() or np.isfinite(err).any():
-        fig, (ax, ax_err) = plt.subplots(1, 2, figsize=(12, 5.2),
-                                         gridspec_kw={"width_ratios": [1.2, 1]})
+        fig, (ax, ax_err) = plt.subplots(
+            1, 2, figsize=(12, 5.2), gridspec_kw={"width_ratios": [1.2, 1]}
+        )
     else:
         fig, ax = plt.subplots(figsize=(7, 4.5))
         ax_err = None
@@ -443,14 +526,23 @@ def _plot_replay(path: Path, ds, h: int, results) -> Path:
         ax.plot(p[:, 0], p[:, 1], "-", color="0.7", lw=1, zorder=1, label="trajectory")
         span = np.ptp(p[has_xy], axis=0).max() if has_xy.sum() > 1 else 1.0
         arrow = xy_from_compass(bearing[has_xy]) * 0.1 * max(span, 1e-6)
-        q = ax.quiver(p[has_xy, 0], p[has_xy, 1], arrow[:, 0], arrow[:, 1],
-                      np.where(np.isfinite(err[has_xy]), err[has_xy], 0.0),
-                      cmap="RdYlGn_r", clim=(0, 90), angles="xy", scale_units="xy", scale=1,
-                      width=0.004, zorder=2)
+        q = ax.quiver(
+            p[has_xy, 0],
+            p[has_xy, 1],
+            arrow[:, 0],
+            arrow[:, 1],
+            np.where(np.isfinite(err[has_xy]), err[has_xy], 0.0),
+            cmap="RdYlGn_r",
+            clim=(0, 90),
+            angles="xy",
+            scale_units="xy",
+            scale=1,
+            width=0.004,
+            zorder=2,
+        )
         fig.colorbar(q, ax=ax, label="angular error (deg)", shrink=0.8)
         if np.isfinite(xy[h]).all():
-            ax.plot(*xy[h], marker="*", ms=16, color="crimson", zorder=3,
-                    label=f"home {ds.ids[h]}")
+            ax.plot(*xy[h], marker="*", ms=16, color="crimson", zorder=3, label=f"home {ds.ids[h]}")
         ax.set_aspect("equal", adjustable="datalim")
         ax.set_xlabel("x east (m)")
         ax.set_ylabel("y north (m)")
@@ -474,8 +566,14 @@ def _plot_replay(path: Path, ds, h: int, results) -> Path:
         ax_err.axhline(90, color="0.6", ls="--", lw=0.8)
         ax_err.set_title(f"mean {np.nanmean(err):.1f} deg, median {np.nanmedian(err):.1f} deg")
     elif ax_err is not None:
-        ax_err.text(0.5, 0.5, "no positions: no angular error", ha="center", va="center",
-                    transform=ax_err.transAxes)
+        ax_err.text(
+            0.5,
+            0.5,
+            "no positions: no angular error",
+            ha="center",
+            va="center",
+            transform=ax_err.transAxes,
+        )
         ax_err.set_axis_off()
     fig.suptitle(f"{ds.name}: replay to home {ds.ids[h]}")
     fig.tight_layout()
@@ -483,4 +581,3 @@ def _plot_replay(path: Path, ds, h: int, results) -> Path:
         fig.savefig(tmp, dpi=110)
     plt.close(fig)
     return path
-

@@ -89,8 +89,12 @@ class PoseSettings:
     num_threads: int = -1  # COLMAP threads (-1: all cores)
 
     def __post_init__(self) -> None:
-        for name, allowed in (("route", ROUTES), ("matching", MATCHINGS), ("mapper", MAPPERS),
-                              ("extractor", EXTRACTORS)):
+        for name, allowed in (
+            ("route", ROUTES),
+            ("matching", MATCHINGS),
+            ("mapper", MAPPERS),
+            ("extractor", EXTRACTORS),
+        ):
             if getattr(self, name) not in allowed:
                 raise AlvimgError(f"{name}={getattr(self, name)!r} is not one of {allowed}")
         for name in ("exhaustive_max", "neighbours", "sequential_overlap", "max_num_features"):
@@ -107,8 +111,16 @@ class PoseSettings:
 
     def features_key(self) -> dict:
         """The settings that decide the COLMAP database (features and matches)."""
-        keys = ("route", "extractor", "max_num_features", "peak_threshold", "matching",
-                "exhaustive_max", "neighbours", "sequential_overlap")
+        keys = (
+            "route",
+            "extractor",
+            "max_num_features",
+            "peak_threshold",
+            "matching",
+            "exhaustive_max",
+            "neighbours",
+            "sequential_overlap",
+        )
         return {k: getattr(self, k) for k in keys}
 
 
@@ -392,7 +404,9 @@ def align_to_dataset(
         if known.sum():
             logger.warning(
                 "only %d given positions (need %d for the 2-D similarity): the frame is anchored "
-                "at the first registered capture instead", known.sum(), min_known_positions,
+                "at the first registered capture instead",
+                known.sum(),
+                min_known_positions,
             )
         home = anchor if home is None else home
         # Rotate about z so that the home capture gets its reference heading.
@@ -419,8 +433,10 @@ def align_to_dataset(
     has_z = np.isfinite(known_z)
     z_scaled = scale * c_up[:, 2]
     # Heights: matched to the given ones on average, else relative to the mean camera height.
-    tz = float(np.mean(known_z[has_z] - z_scaled[has_z])) if has_z.any() else -float(
-        np.mean(z_scaled)
+    tz = (
+        float(np.mean(known_z[has_z] - z_scaled[has_z]))
+        if has_z.any()
+        else -float(np.mean(z_scaled))
     )
     info["z_reference"] = "given heights" if has_z.any() else "mean camera height = 0"
     return Alignment(scale, rotation, np.array([t2[0], t2[1], tz]), info)
@@ -461,8 +477,10 @@ def compare_to_truth(xy_est, heading_est_rad, xy_true, heading_true_rad=None) ->
     if heading_true_rad is not None:
         alpha = math.atan2(rot2[1, 0], rot2[0, 0])
         h_err = np.degrees(
-            angular_error(np.asarray(heading_est_rad, float)[ok] - alpha,
-                          np.asarray(heading_true_rad, float)[ok])
+            angular_error(
+                np.asarray(heading_est_rad, float)[ok] - alpha,
+                np.asarray(heading_true_rad, float)[ok],
+            )
         )
         out["heading_err_deg_median"] = float(np.median(h_err))
         out["heading_err_deg_max"] = float(h_err.max())
@@ -515,7 +533,9 @@ def _import_pycolmap():
     try:
         import pycolmap
     except ImportError as exc:  # pragma: no cover - a dependency of the package
-        raise AlvimgError(f"alvimg poses needs pycolmap>=4.2 ({exc}); pip install pycolmap") from None
+        raise AlvimgError(
+            f"alvimg poses needs pycolmap>=4.2 ({exc}); pip install pycolmap"
+        ) from None
     import importlib.util
 
     if not hasattr(pycolmap.CameraModelId, "EQUIRECTANGULAR") or not importlib.util.find_spec(
@@ -617,8 +637,11 @@ def resample_to_equirectangular(image, projection: Projection, width_out: int):
     # One wrapped column on each side makes interpolation across the seam continuous.
     padded = np.concatenate([image[:, -1:], image, image[:, :1]], axis=1)
     full = cv2.remap(
-        padded, (u + 1).astype(np.float32), np.nan_to_num(v, nan=-1.0).astype(np.float32),
-        cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE,
+        padded,
+        (u + 1).astype(np.float32),
+        np.nan_to_num(v, nan=-1.0).astype(np.float32),
+        cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_REPLICATE,
     )
     return full, np.where(visible, 255, 0).astype(np.uint8)
 
@@ -627,8 +650,12 @@ class _Workspace:
     """The cache of one route and feature/matching setting: database, pairs, models."""
 
     def __init__(self, out: Path, settings: PoseSettings, matching: str, images: list):
-        key = {**settings.features_key(), "matching": matching, "images": images,
-               "v": FORMAT_VERSION}
+        key = {
+            **settings.features_key(),
+            "matching": matching,
+            "images": images,
+            "v": FORMAT_VERSION,
+        }
         self.dir = out / "work" / f"{settings.route}-{settings_hash(key)}"
         self.dir.mkdir(parents=True, exist_ok=True)
         self.database = self.dir / "database.db"
@@ -672,7 +699,7 @@ def _prepare_panoramas(dataset: Dataset, ws: _Workspace, size: tuple[int, int], 
     names = []
     for i in progress(range(len(dataset)), total=len(dataset), desc="resampling panoramas"):
         rel = dataset.images[i]
-        name = (_flat_name(rel) if flat else rel.replace("\\", "/"))
+        name = _flat_name(rel) if flat else rel.replace("\\", "/")
         name = str(Path(name).with_suffix(".png"))
         target, mask_path = ws.panos / name, ws.masks / f"{name}.png"
         names.append(name)
@@ -686,18 +713,33 @@ def _prepare_panoramas(dataset: Dataset, ws: _Workspace, size: tuple[int, int], 
             with atomic_path(path) as tmp:
                 if not cv2.imwrite(str(tmp), data):
                     raise AlvimgError(f"{path}: OpenCV could not write the resampled image")
-    logger.info("resampled %d %s panoramas to full 2:1 spheres in %s", len(dataset),
-                dataset.projection.kind, ws.panos)
+    logger.info(
+        "resampled %d %s panoramas to full 2:1 spheres in %s",
+        len(dataset),
+        dataset.projection.kind,
+        ws.panos,
+    )
     return ws.panos, names, ws.masks
 
 
-def _extract(pycolmap, ws: _Workspace, settings: PoseSettings, image_dir: Path, names: list,
-             reader, camera_mode) -> None:
+def _extract(
+    pycolmap,
+    ws: _Workspace,
+    settings: PoseSettings,
+    image_dir: Path,
+    names: list,
+    reader,
+    camera_mode,
+) -> None:
     """SIFT keypoints and descriptors of ``names`` into the database (skipping finished ones)."""
     if settings.extractor == "colmap":
         pycolmap.extract_features(
-            ws.database, image_dir, image_names=names, camera_mode=camera_mode,
-            reader_options=reader, extraction_options=_sift_options(pycolmap, settings),
+            ws.database,
+            image_dir,
+            image_names=names,
+            camera_mode=camera_mode,
+            reader_options=reader,
+            extraction_options=_sift_options(pycolmap, settings),
         )
         return
     import cv2
@@ -706,15 +748,18 @@ def _extract(pycolmap, ws: _Workspace, settings: PoseSettings, image_dir: Path, 
         known = {im.name for im in db.read_all_images()}
     missing = [name for name in names if name not in known]  # a resumed run imports the rest
     if missing:
-        pycolmap.import_images(ws.database, image_dir, camera_mode=camera_mode,
-                               image_names=missing, options=reader)
+        pycolmap.import_images(
+            ws.database, image_dir, camera_mode=camera_mode, image_names=missing, options=reader
+        )
     # OpenCV's contrast threshold is divided by 2 x its 3 octave layers; COLMAP's peak threshold
     # is not: 6 x 0.02/3 = 0.04, OpenCV's default, for COLMAP's default.
     # Precise upscaling maps pixel x of the doubled first octave to 2x: without it every
     # keypoint is shifted by a fraction of a pixel, which biases all headings alike.
-    sift = cv2.SIFT_create(nfeatures=settings.max_num_features,
-                           contrastThreshold=6.0 * settings.peak_threshold,
-                           enable_precise_upscale=True)
+    sift = cv2.SIFT_create(
+        nfeatures=settings.max_num_features,
+        contrastThreshold=6.0 * settings.peak_threshold,
+        enable_precise_upscale=True,
+    )
     mask_dir = Path(reader.mask_path) if str(reader.mask_path) not in ("", ".") else None
     with pycolmap.Database.open(ws.database) as db:
         todo = [im for im in db.read_all_images() if not db.exists_keypoints(im.image_id)]
@@ -722,8 +767,11 @@ def _extract(pycolmap, ws: _Workspace, settings: PoseSettings, image_dir: Path, 
             gray = cv2.imread(str(image_dir / im.name), cv2.IMREAD_GRAYSCALE)
             if gray is None:
                 raise AlvimgError(f"{image_dir / im.name}: cannot read the image")
-            mask = None if mask_dir is None else cv2.imread(str(mask_dir / f"{im.name}.png"),
-                                                            cv2.IMREAD_GRAYSCALE)
+            mask = (
+                None
+                if mask_dir is None
+                else cv2.imread(str(mask_dir / f"{im.name}.png"), cv2.IMREAD_GRAYSCALE)
+            )
             keypoints, desc = sift.detectAndCompute(gray, mask)
             rows, data = _colmap_sift(keypoints, desc)
             db.write_keypoints(im.image_id, rows)
@@ -774,8 +822,9 @@ def _match(pycolmap, ws: _Workspace, settings: PoseSettings, matching_options, p
     verification = pycolmap.TwoViewGeometryOptions()
     verification.ransac.random_seed = settings.seed  # COLMAP's default (-1) differs per run
     if pairs_of_names is None:
-        pycolmap.match_exhaustive(ws.database, matching_options=matching_options,
-                                  verification_options=verification)
+        pycolmap.match_exhaustive(
+            ws.database, matching_options=matching_options, verification_options=verification
+        )
     else:
         pairs_file = _write_pairs(ws.dir / "pairs.txt", pairs_of_names)
         pycolmap.match_image_pairs(
@@ -831,8 +880,9 @@ def _map(pycolmap, ws: _Workspace, settings: PoseSettings, image_dir: Path, rig:
 
 def _keypoint_counts(pycolmap, database: Path) -> dict[str, int]:
     with pycolmap.Database.open(database) as db:
-        return {im.name: int(db.num_keypoints_for_image(im.image_id))
-                for im in db.read_all_images()}
+        return {
+            im.name: int(db.num_keypoints_for_image(im.image_id)) for im in db.read_all_images()
+        }
 
 
 def _check_texture(counts_by_capture: np.ndarray, dataset: Dataset, settings: PoseSettings):
@@ -841,7 +891,10 @@ def _check_texture(counts_by_capture: np.ndarray, dataset: Dataset, settings: Po
         names = ", ".join(dataset.images[i] for i in weak[:5]) + (" ..." if len(weak) > 5 else "")
         logger.warning(
             "%d of %d panoramas have fewer than %d SIFT keypoints (textureless?): %s",
-            len(weak), len(dataset), settings.min_keypoints, names,
+            len(weak),
+            len(dataset),
+            settings.min_keypoints,
+            names,
         )
     if len(dataset) - len(weak) < 2:
         raise AlvimgError(
@@ -887,19 +940,29 @@ def _run_rig(pycolmap, dataset, ws, settings, size, pairs):
     prefixes = [cam.image_prefix for cam in processor.rig_config.cameras]
     t0 = time.perf_counter()
     for k, name in enumerate(progress(names, total=len(names), desc="rendering views")):
-        done = all((views / f"{p}{name}").exists() and (masks / f"{p}{name}.png").exists()
-                   for p in prefixes)
+        done = all(
+            (views / f"{p}{name}").exists() and (masks / f"{p}{name}.png").exists()
+            for p in prefixes
+        )
         # The first panorama is always processed: it sets up the virtual camera.
         if k == 0 or not done:
             processor.process(name)
     camera = processor.rig_config.cameras[0].camera
     if not ws.marker("features").exists():
         reader = pycolmap.ImageReaderOptions(
-            mask_path=masks, camera_model=camera.model_name,
+            mask_path=masks,
+            camera_model=camera.model_name,
             camera_params=camera.params_to_string(),
         )
-        _extract(pycolmap, ws, settings, views, [f"{p}{name}" for name in names for p in prefixes],
-                 reader, pycolmap.CameraMode.PER_FOLDER)
+        _extract(
+            pycolmap,
+            ws,
+            settings,
+            views,
+            [f"{p}{name}" for name in names for p in prefixes],
+            reader,
+            pycolmap.CameraMode.PER_FOLDER,
+        )
         with pycolmap.Database.open(ws.database) as db:
             pycolmap.apply_rig_config([processor.rig_config], db)
         atomic_write_json(ws.marker("features"), {"images": len(names) * len(prefixes)})
@@ -912,10 +975,16 @@ def _run_rig(pycolmap, dataset, ws, settings, size, pairs):
         # Exact virtual-view poses in the rig; the masks leave views of one frame no overlap.
         opts.rig_verification = True
         opts.skip_image_pairs_in_same_frame = True
-        named = None if pairs is None else [
-            (f"{p}{names[i]}", f"{q}{names[j]}") for i, j in pairs for p in prefixes
-            for q in prefixes
-        ]
+        named = (
+            None
+            if pairs is None
+            else [
+                (f"{p}{names[i]}", f"{q}{names[j]}")
+                for i, j in pairs
+                for p in prefixes
+                for q in prefixes
+            ]
+        )
         _match(pycolmap, ws, settings, opts, named)
         atomic_write_json(ws.marker("matches"), {"pairs": None if pairs is None else len(pairs)})
     t2 = time.perf_counter()
@@ -952,15 +1021,26 @@ def _largest_model(recs: dict, index_of_name: dict, dataset: Dataset):
     sizes = {k: r.num_reg_images() for k, r in recs.items()}
     best = max(sizes, key=lambda k: (sizes[k], -k))
     others = [
-        {"model": k, "registered": sizes[k],
-         "ids": [dataset.ids[i] for i in sorted(index_of_name[im.name]
-                                                for im in recs[k].images.values() if im.has_pose)]}
-        for k in sorted(recs) if k != best
+        {
+            "model": k,
+            "registered": sizes[k],
+            "ids": [
+                dataset.ids[i]
+                for i in sorted(
+                    index_of_name[im.name] for im in recs[k].images.values() if im.has_pose
+                )
+            ],
+        }
+        for k in sorted(recs)
+        if k != best
     ]
     if others:
         logger.warning(
             "COLMAP split the dataset into %d models; using the largest (%d of %d captures), "
-            "the others hold %s", len(recs), sizes[best], len(dataset),
+            "the others hold %s",
+            len(recs),
+            sizes[best],
+            len(dataset),
             "; ".join(f"{len(o['ids'])}: {', '.join(o['ids'][:6])}" for o in others),
         )
     return recs[best], sizes, best, others
@@ -973,8 +1053,14 @@ def _registered_poses(rec, index_of_name: dict):
     for im in rec.images.values():
         if im.has_pose:
             pose = im.cam_from_world()
-            rows.append((index_of_name[im.name], pose.rotation.matrix(),
-                         np.asarray(pose.translation).ravel(), *_image_stats(rec, im)))
+            rows.append(
+                (
+                    index_of_name[im.name],
+                    pose.rotation.matrix(),
+                    np.asarray(pose.translation).ravel(),
+                    *_image_stats(rec, im),
+                )
+            )
     rows.sort(key=lambda r: r[0])
     if not rows:
         return np.zeros(0, int), np.zeros((0, 3, 3)), np.zeros((0, 3)), np.zeros(0), np.zeros(0)
@@ -1018,7 +1104,9 @@ def run_poses(
         dataset = load_dataset(dataset)
     out = Path(out) if out is not None else default_out_dir(dataset)
     if out.resolve().is_relative_to(dataset.root.resolve()):
-        raise AlvimgError(f"{out}: the output folder must not lie inside the dataset {dataset.root}")
+        raise AlvimgError(
+            f"{out}: the output folder must not lie inside the dataset {dataset.root}"
+        )
     n = len(dataset)
     if n < 3:
         raise AlvimgError(
@@ -1049,9 +1137,15 @@ def run_poses(
     }[matching]
     pairs = pairs() if pairs is not None else None
     ws = _Workspace(out, settings, matching, list(zip(dataset.images, digests, strict=True)))
-    logger.info("poses: %d captures, route %s, %s matching%s, %s mapping; work in %s", n,
-                settings.route, matching, "" if pairs is None else f" ({len(pairs)} pairs)",
-                settings.mapper, ws.dir)
+    logger.info(
+        "poses: %d captures, route %s, %s matching%s, %s mapping; work in %s",
+        n,
+        settings.route,
+        matching,
+        "" if pairs is None else f" ({len(pairs)} pairs)",
+        settings.mapper,
+        ws.dir,
+    )
     runner = _run_native if settings.route == "native" else _run_rig
     recs, index_of_name, keypoints, weak, timing, image_dir = runner(
         pycolmap, dataset, ws, settings, size, pairs
@@ -1078,14 +1172,20 @@ def run_poses(
         if len(found):
             home_pos = int(found[0])
         else:
-            logger.warning("home %r is not registered; the first registered capture is the "
-                           "heading reference", dataset.meta.home)
+            logger.warning(
+                "home %r is not registered; the first registered capture is the heading reference",
+                dataset.meta.home,
+            )
     alignment = align_to_dataset(
-        w_from_c, centres,
-        known_xy=dataset.positions_xy[reg_idx], known_z=dataset.z[reg_idx],
-        anchor=0, home=home_pos,
+        w_from_c,
+        centres,
+        known_xy=dataset.positions_xy[reg_idx],
+        known_z=dataset.z[reg_idx],
+        anchor=0,
+        home=home_pos,
         home_heading_rad=math.radians(dataset.heading_deg[reg_idx[home_pos]]),
-        spacing_m=settings.spacing_m, min_known_positions=settings.min_known_positions,
+        spacing_m=settings.spacing_m,
+        min_known_positions=settings.min_known_positions,
     )
     w_from_c, centres = alignment.apply(w_from_c, centres)
 
@@ -1107,16 +1207,36 @@ def run_poses(
     result.world_from_cam[reg_idx] = w_from_c
 
     # The COLMAP model in the dataset frame, under the dataset's image names.
-    rec.transform(pycolmap.Sim3d(alignment.scale, pycolmap.Rotation3d(alignment.rotation),
-                                 alignment.translation.reshape(3, 1)))
+    rec.transform(
+        pycolmap.Sim3d(
+            alignment.scale,
+            pycolmap.Rotation3d(alignment.rotation),
+            alignment.translation.reshape(3, 1),
+        )
+    )
     if settings.route == "rig":  # flat symlink names back to the dataset's relative paths
         for im in rec.images.values():
             im.name = dataset.images[index_of_name[im.name]]
     _write_model(rec, out / "sparse")
 
     model_image_path = dataset.root if settings.route == "rig" else image_dir
-    report = _report(dataset, settings, matching, pairs, result, alignment, sizes, best, others,
-                     weak, keypoints, timing, time.perf_counter() - t_start, ws, model_image_path)
+    report = _report(
+        dataset,
+        settings,
+        matching,
+        pairs,
+        result,
+        alignment,
+        sizes,
+        best,
+        others,
+        weak,
+        keypoints,
+        timing,
+        time.perf_counter() - t_start,
+        ws,
+        model_image_path,
+    )
     result.report = report
     _write_poses_csv(result)
     atomic_write_json(out / "report.json", report)
@@ -1164,8 +1284,23 @@ def _result_key(dataset: Dataset, settings: PoseSettings) -> str:
     return settings_hash({"s": meaning, "d": _dataset_digest(dataset), "v": FORMAT_VERSION})
 
 
-def _report(dataset, settings, matching, pairs, result, alignment, sizes, best, others, weak,
-            keypoints, timing, wall_s, ws, image_path) -> dict:
+def _report(
+    dataset,
+    settings,
+    matching,
+    pairs,
+    result,
+    alignment,
+    sizes,
+    best,
+    others,
+    weak,
+    keypoints,
+    timing,
+    wall_s,
+    ws,
+    image_path,
+) -> dict:
     reg = result.registered
     report = {
         "dataset": str(dataset.root),
@@ -1206,8 +1341,12 @@ def _report(dataset, settings, matching, pairs, result, alignment, sizes, best, 
     has_h = reg & np.isfinite(given_deg)
     if has_h.any():
         dh = np.degrees(angular_error(result.heading_rad[has_h], np.radians(given_deg[has_h])))
-        report["given_headings"] = {"n": int(has_h.sum()), "median_diff_deg": float(np.median(dh)),
-                                    "max_diff_deg": float(dh.max()), "source": source}
+        report["given_headings"] = {
+            "n": int(has_h.sum()),
+            "median_diff_deg": float(np.median(dh)),
+            "max_diff_deg": float(dh.max()),
+            "source": source,
+        }
     return report
 
 
@@ -1215,14 +1354,18 @@ def _write_poses_csv(result: PosesResult) -> Path:
     rows = []
     for i, cid in enumerate(result.ids):
         ok = bool(result.registered[i])
-        rows.append({
-            "id": cid,
-            "x": result.xyz[i, 0], "y": result.xyz[i, 1], "z": result.xyz[i, 2],
-            "heading": math.degrees(result.heading_rad[i]) if ok else None,
-            "registered": int(ok),
-            "reproj_error": result.reproj_error_px[i] if ok else None,
-            "observations": int(result.observations[i]) if ok else None,
-        })
+        rows.append(
+            {
+                "id": cid,
+                "x": result.xyz[i, 0],
+                "y": result.xyz[i, 1],
+                "z": result.xyz[i, 2],
+                "heading": math.degrees(result.heading_rad[i]) if ok else None,
+                "registered": int(ok),
+                "reproj_error": result.reproj_error_px[i] if ok else None,
+                "observations": int(result.observations[i]) if ok else None,
+            }
+        )
     return atomic_write_text(result.poses_csv, captures_csv_text(rows, POSES_COLUMNS))
 
 
@@ -1245,12 +1388,22 @@ def read_poses(path: str | Path) -> dict:
         except ValueError:
             raise AlvimgError(f"{path}: line {line}: {key}={text!r} is not a number") from None
 
-    cols = {k: np.array([num(r, k, i + 2) for i, r in enumerate(rows)])
-            for k in ("x", "y", "z", "heading", "reproj_error", "observations")}
-    registered = np.array([
-        (r.get("registered") or "").strip() in ("1", "true", "True")
-        if "registered" in r else True for r in rows
-    ]) & np.isfinite(cols["x"]) & np.isfinite(cols["y"])
+    cols = {
+        k: np.array([num(r, k, i + 2) for i, r in enumerate(rows)])
+        for k in ("x", "y", "z", "heading", "reproj_error", "observations")
+    }
+    registered = (
+        np.array(
+            [
+                (r.get("registered") or "").strip() in ("1", "true", "True")
+                if "registered" in r
+                else True
+                for r in rows
+            ]
+        )
+        & np.isfinite(cols["x"])
+        & np.isfinite(cols["y"])
+    )
     return {
         "ids": [r["id"] for r in rows],
         "xyz": np.stack([cols["x"], cols["y"], cols["z"]], axis=-1),
@@ -1311,8 +1464,15 @@ def plot_poses(result: PosesResult, dataset: Dataset, path: Path) -> Path:
     given = dataset.has_positions
     fig, ax = plt.subplots(figsize=(7.5, 6.5), dpi=110)
     if given.any():
-        ax.scatter(dataset.x[given], dataset.y[given], s=60, facecolors="none",
-                   edgecolors="0.45", label="given position", zorder=2)
+        ax.scatter(
+            dataset.x[given],
+            dataset.y[given],
+            s=60,
+            facecolors="none",
+            edgecolors="0.45",
+            label="given position",
+            zorder=2,
+        )
     both = reg & given
     if both.any():
         d = result.xyz[both, :2] - dataset.positions_xy[both]
@@ -1321,31 +1481,68 @@ def plot_poses(result: PosesResult, dataset: Dataset, path: Path) -> Path:
         # Differences are tiny next to the grid: magnify them (by 1, 2 or 5 x 10^k) so that the
         # largest is about 40% of the capture spacing.
         target = 0.4 * spacing / max(float(err.max()), 1e-12)
-        gain = max((m * 10.0**k for k in range(0, 7) for m in (1, 2, 5) if m * 10.0**k <= target),
-                   default=1.0)
-        ax.quiver(dataset.x[both], dataset.y[both], d[:, 0] * gain, d[:, 1] * gain,
-                  angles="xy", scale_units="xy", scale=1, color="tab:red", width=0.005,
-                  label=f"recovered - given, x{gain:g}", zorder=5)
+        gain = max(
+            (m * 10.0**k for k in range(0, 7) for m in (1, 2, 5) if m * 10.0**k <= target),
+            default=1.0,
+        )
+        ax.quiver(
+            dataset.x[both],
+            dataset.y[both],
+            d[:, 0] * gain,
+            d[:, 1] * gain,
+            angles="xy",
+            scale_units="xy",
+            scale=1,
+            color="tab:red",
+            width=0.005,
+            label=f"recovered - given, x{gain:g}",
+            zorder=5,
+        )
         rmse = float(np.sqrt(np.mean(err**2)))
         title = f"RMSE {rmse * 1000:.1f} mm, max {err.max() * 1000:.1f} mm"
     else:
         title = "no given positions"
-    ax.scatter(result.xyz[reg, 0], result.xyz[reg, 1], s=14, color="tab:blue",
-               label="recovered (COLMAP)", zorder=4)
+    ax.scatter(
+        result.xyz[reg, 0],
+        result.xyz[reg, 1],
+        s=14,
+        color="tab:blue",
+        label="recovered (COLMAP)",
+        zorder=4,
+    )
     span = np.nanmax(np.ptp(result.xyz[reg, :2], axis=0)) if reg.sum() > 1 else 1.0
     hx, hy = np.sin(result.heading_rad[reg]), np.cos(result.heading_rad[reg])
-    ax.quiver(result.xyz[reg, 0], result.xyz[reg, 1], hx, hy, angles="xy", scale_units="xy",
-              scale=1 / (0.05 * max(span, 1e-9)), color="tab:blue", alpha=0.45, width=0.003,
-              label="recovered heading", zorder=4)
+    ax.quiver(
+        result.xyz[reg, 0],
+        result.xyz[reg, 1],
+        hx,
+        hy,
+        angles="xy",
+        scale_units="xy",
+        scale=1 / (0.05 * max(span, 1e-9)),
+        color="tab:blue",
+        alpha=0.45,
+        width=0.003,
+        label="recovered heading",
+        zorder=4,
+    )
     for i in np.flatnonzero(~reg & given):
         ax.annotate(dataset.ids[i], (dataset.x[i], dataset.y[i]), color="tab:orange", fontsize=7)
     if (~reg & given).any():
-        ax.scatter(dataset.x[~reg & given], dataset.y[~reg & given], marker="x",
-                   color="tab:orange", label="not registered", zorder=5)
+        ax.scatter(
+            dataset.x[~reg & given],
+            dataset.y[~reg & given],
+            marker="x",
+            color="tab:orange",
+            label="not registered",
+            zorder=5,
+        )
     rep = result.report
-    ax.set_title(f"{dataset.name}: {int(reg.sum())}/{len(reg)} registered "
-                 f"({rep.get('route', '')}, {rep.get('matching', '')}, {rep.get('mapper', '')}); {title}",
-                 fontsize=9)
+    ax.set_title(
+        f"{dataset.name}: {int(reg.sum())}/{len(reg)} registered "
+        f"({rep.get('route', '')}, {rep.get('matching', '')}, {rep.get('mapper', '')}); {title}",
+        fontsize=9,
+    )
     unit = "m" if rep.get("alignment", {}).get("scale_known", True) else "spacing units"
     ax.set_xlabel(f"x east ({unit})")
     ax.set_ylabel(f"y north ({unit})")

@@ -46,9 +46,18 @@ def _vector_field(ax, xy, home_xy, cur_xy, est_rad, err_deg, title):
     ax.scatter(xy[:, 0], xy[:, 1], s=6, c="0.7", zorder=1)
     u, v = np.sin(est_rad), np.cos(est_rad)
     q = ax.quiver(
-        cur_xy[:, 0], cur_xy[:, 1], u, v, np.clip(err_deg, 0, ERROR_MAX_DEG),
-        cmap=ERROR_CMAP, clim=(0, ERROR_MAX_DEG), angles="xy", scale_units="xy",
-        scale=1.0 / (0.4 * _spacing(xy)), width=0.006, zorder=2,
+        cur_xy[:, 0],
+        cur_xy[:, 1],
+        u,
+        v,
+        np.clip(err_deg, 0, ERROR_MAX_DEG),
+        cmap=ERROR_CMAP,
+        clim=(0, ERROR_MAX_DEG),
+        angles="xy",
+        scale_units="xy",
+        scale=1.0 / (0.4 * _spacing(xy)),
+        width=0.006,
+        zorder=2,
     )
     ax.plot(*home_xy, marker="*", ms=16, color="crimson", mec="k", zorder=3, label="home")
     ax.set_aspect("equal")
@@ -105,8 +114,9 @@ def _save(fig, path: Path) -> str:
     return path.name
 
 
-def write_report(out_dir, dataset, poses, home_list, home, current, results, metrics, settings,
-                 workers: int = 1):
+def write_report(
+    out_dir, dataset, poses, home_list, home, current, results, metrics, settings, workers: int = 1
+):
     """Draw the figures and write ``report.md``; returns the report's path.
 
     With ``workers`` > 1 a forked process draws half of the figures (drawing and PNG
@@ -138,10 +148,10 @@ def write_report(out_dir, dataset, poses, home_list, home, current, results, met
     report_path = out_dir / "report.md"
     field_home = choose_field_home(dataset, poses, home_list, settings.field_home)
     stamp_path = out_dir / ".report_stamp"
-    stamp = settings_hash({"metrics": metrics, "field_home": field_home,
-                           "version": REPORT_VERSION})
+    stamp = settings_hash({"metrics": metrics, "field_home": field_home, "version": REPORT_VERSION})
     if (
-        report_path.is_file() and stamp_path.is_file()
+        report_path.is_file()
+        and stamp_path.is_file()
         and stamp_path.read_text().strip() == stamp
         and all((out_dir / name).is_file() for name in _figures_in(report_path.read_text()))
     ):
@@ -158,7 +168,11 @@ def write_report(out_dir, dataset, poses, home_list, home, current, results, met
     def vector_field(path):
         fig, ax = plt.subplots(figsize=(6.4, 5.2))
         q = _vector_field(
-            ax, xy[poses.ok], xy[field_home], xy[current[sel]], res["est"][sel],
+            ax,
+            xy[poses.ok],
+            xy[field_home],
+            xy[current[sel]],
+            res["est"][sel],
             np.rad2deg(res["err"][sel]),
             f"{primary}, align={settings.align}: homing directions to "
             f"{dataset.ids[field_home]}\nAAE {np.rad2deg(res['err'][sel]).mean():.1f}°",
@@ -175,21 +189,39 @@ def write_report(out_dir, dataset, poses, home_list, home, current, results, met
         vals = np.array([per_home[dataset.ids[h]] for h in home_list])
         hxy = xy[home_list]
         fig, ax = plt.subplots(figsize=(6.4, 5.2))
-        sc = ax.scatter(hxy[:, 0], hxy[:, 1], c=vals, cmap="magma_r", marker="s",
-                        s=(240.0 * 35 / max(len(home_list), 35)), vmin=0,
-                        vmax=max(float(np.nanmax(vals)), 1.0), edgecolors="k", linewidths=0.3)
+        sc = ax.scatter(
+            hxy[:, 0],
+            hxy[:, 1],
+            c=vals,
+            cmap="magma_r",
+            marker="s",
+            s=(240.0 * 35 / max(len(home_list), 35)),
+            vmin=0,
+            vmax=max(float(np.nanmax(vals)), 1.0),
+            edgecolors="k",
+            linewidths=0.3,
+        )
         fmt = "{:.1f}" if np.nanmax(vals) < 10 else "{:.0f}"
         for (x, y), v in zip(hxy, vals, strict=True):
-            ax.text(x, y, fmt.format(v), ha="center", va="center", fontsize=6,
-                    color="w" if v > 0.6 * np.nanmax(vals) else "k")
+            ax.text(
+                x,
+                y,
+                fmt.format(v),
+                ha="center",
+                va="center",
+                fontsize=6,
+                color="w" if v > 0.6 * np.nanmax(vals) else "k",
+            )
         ax.set_aspect("equal")
         pad = 0.6 * _spacing(xy)
         ax.set_xlim(np.nanmin(hxy[:, 0]) - pad, np.nanmax(hxy[:, 0]) + pad)
         ax.set_ylim(np.nanmin(hxy[:, 1]) - pad, np.nanmax(hxy[:, 1]) + pad)
         ax.set_xlabel("x (m, east)")
         ax.set_ylabel("y (m, north)")
-        ax.set_title(f"{primary}: AAE per home position (deg), mean "
-                     f"{res['metrics']['aae_deg']:.1f}°", fontsize=10)
+        ax.set_title(
+            f"{primary}: AAE per home position (deg), mean {res['metrics']['aae_deg']:.1f}°",
+            fontsize=10,
+        )
         fig.colorbar(sc, ax=ax, label="AAE over all current positions (deg)")
         _save(fig, path)
         plt.close(fig)
@@ -202,8 +234,13 @@ def write_report(out_dir, dataset, poses, home_list, home, current, results, met
         fig, ax = plt.subplots(figsize=(6.4, 3.8))
         bins = np.linspace(0, 180, 37)
         for name, r in results.items():
-            ax.hist(np.rad2deg(r["err"]), bins=bins, histtype="step", lw=1.8,
-                    label=f"{name} (AAE {r['metrics']['aae_deg']:.1f}°)")
+            ax.hist(
+                np.rad2deg(r["err"]),
+                bins=bins,
+                histtype="step",
+                lw=1.8,
+                label=f"{name} (AAE {r['metrics']['aae_deg']:.1f}°)",
+            )
         for x in (45, 90):
             ax.axvline(x, color="0.6", ls=":", lw=1)
         ax.set_xlabel("angular error (deg)")
@@ -223,7 +260,11 @@ def write_report(out_dir, dataset, poses, home_list, home, current, results, met
             for ax, name in zip(axes, names, strict=True):
                 r = results[name]
                 q = _vector_field(
-                    ax, xy[poses.ok], xy[field_home], xy[current[sel]], r["est"][sel],
+                    ax,
+                    xy[poses.ok],
+                    xy[field_home],
+                    xy[current[sel]],
+                    r["est"][sel],
                     np.rad2deg(r["err"][sel]),
                     f"{name}: home {dataset.ids[field_home]}, AAE here "
                     f"{np.rad2deg(r['err'][sel]).mean():.1f}°\noverall "
@@ -292,8 +333,7 @@ def _markdown(dataset, metrics, settings, field_home, drawn) -> str:
             f"landmarks are averaged at both places. Raw detections are not the same set: "
             f"their density follows the image (a near, textured surface yields many more "
             f"keypoints), so the plain ALV leans towards whatever is near"
-            + (", and here that bias dominates the homing signal." if plain > 2 * matched
-               else "."),
+            + (", and here that bias dominates the homing signal." if plain > 2 * matched else "."),
         ]
     a = metrics["align_summary"]
     if a["mode"] == "features":
@@ -318,6 +358,10 @@ def _markdown(dataset, metrics, settings, field_home, drawn) -> str:
         lines += ["", f"## {key.replace('_', ' ')}", "", f"![{key}]({name})", "", captions[key]]
     if metrics["warnings"]:
         lines += ["", "## Warnings", ""] + [f"- {w}" for w in metrics["warnings"]]
-    lines += ["", "Settings, per-home numbers and timings are in `metrics.json`; every pair is "
-              "in `pairs.csv`.", ""]
+    lines += [
+        "",
+        "Settings, per-home numbers and timings are in `metrics.json`; every pair is "
+        "in `pairs.csv`.",
+        "",
+    ]
     return "\n".join(lines)

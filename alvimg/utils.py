@@ -43,7 +43,8 @@ def atomic_path(path: str | os.PathLike, suffix: str | None = None) -> Iterator[
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(
-        prefix=f".{path.name}.", suffix=suffix if suffix is not None else path.suffix,
+        prefix=f".{path.name}.",
+        suffix=suffix if suffix is not None else path.suffix,
         dir=path.parent,
     )
     os.close(fd)
@@ -237,6 +238,4 @@ def parallel_map(
     if workers <= 1 or len(items) <= 1:
         return list(progress(map(fn, items), total=len(items), desc=desc))
     with process_pool(workers, initializer) as pool:
-        return list(
-            progress(pool.map(fn, items, chunksize=chunksize), total=len(items), desc=desc)
-        )
+        return list(progress(pool.map(fn, items, chunksize=chunksize), total=len(items), desc=desc))

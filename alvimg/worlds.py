@@ -30,8 +30,12 @@ import numpy as np
 from alvimg.errors import AlvimgError
 
 WORLD_WALLS = {1: "abcd", 2: "cd", 3: "ac", 4: "c"}
-WORLD_DESCRIPTIONS = {1: "all walls", 2: "2 sided, I (adjacent)", 3: "2 sided, II (opposite)",
-                      4: "1 sided"}
+WORLD_DESCRIPTIONS = {
+    1: "all walls",
+    2: "2 sided, I (adjacent)",
+    3: "2 sided, II (opposite)",
+    4: "1 sided",
+}
 
 
 @dataclass(frozen=True)

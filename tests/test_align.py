@@ -1,6 +1,5 @@
 """Alignment: rotations of real panoramas, the essential model, the visual compass."""
 
-
 import cv2
 import numpy as np
 import pytest
@@ -42,14 +41,20 @@ def rerender(img, b_from_a):
     bearings_a = bearings_b @ b_from_a  # R^T b
     u, v, _ = EQ.pixels_from_bearings(bearings_a, w, h)
     wrapped = np.concatenate([img, img[:, :1]], axis=1)  # bilinear across the seam
-    return cv2.remap(wrapped, np.mod(u, w).astype(np.float32), v.astype(np.float32),
-                     cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+    return cv2.remap(
+        wrapped,
+        np.mod(u, w).astype(np.float32),
+        v.astype(np.float32),
+        cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_REFLECT,
+    )
 
 
 def test_yaw_from_rotation_inverts_world_from_cam_yaw():
     yaws = np.linspace(-np.pi, np.pi, 13, endpoint=False)
-    np.testing.assert_allclose(yaw_from_rotation(world_from_cam_yaw(yaws)), wrap_pi(yaws),
-                               atol=1e-12)
+    np.testing.assert_allclose(
+        yaw_from_rotation(world_from_cam_yaw(yaws)), wrap_pi(yaws), atol=1e-12
+    )
 
 
 @pytest.mark.parametrize("photo", PHOTOS)

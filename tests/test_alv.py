@@ -62,7 +62,9 @@ def test_homing_vector_with_known_depth_is_exactly_the_displacement():
     rng = np.random.default_rng(1)
     landmarks = rng.uniform(-5, 5, (50, 3))
     x, d = np.array([1.0, 2.0, 0.0]), np.array([-1.0, 0.5, 0.0])
-    hv = homing_vector(average_landmark_vector(landmarks - x), average_landmark_vector(landmarks - d))
+    hv = homing_vector(
+        average_landmark_vector(landmarks - x), average_landmark_vector(landmarks - d)
+    )
     np.testing.assert_allclose(hv, d - x, atol=1e-12)
 
 

@@ -19,8 +19,9 @@ render = pytest.importorskip("alvimg.render")
 
 @pytest.fixture(scope="module")
 def base(tmp_path_factory):
-    return render.make_test_dataset(tmp_path_factory.mktemp("base") / "ds", "office",
-                                    nx=2, ny=2, width=256)
+    return render.make_test_dataset(
+        tmp_path_factory.mktemp("base") / "ds", "office", nx=2, ny=2, width=256
+    )
 
 
 def copy(base, tmp_path):
@@ -31,8 +32,8 @@ def copy(base, tmp_path):
 
 def evaluate(root, tmp_path):
     result = CliRunner().invoke(
-        cli, ["evaluate", str(root), "-o", str(tmp_path / "out"), "--workers", "1",
-              "--no-figures"],
+        cli,
+        ["evaluate", str(root), "-o", str(tmp_path / "out"), "--workers", "1", "--no-figures"],
     )
     text = result.output  # click >= 8.2: stdout and stderr interleaved
     assert "Traceback" not in text, text
@@ -116,30 +117,52 @@ def _only_one(root):
 FATAL = {
     "no image column": (
         lambda r: edit_csv(r, lambda ls: [ls[0].replace("image", "picture")] + ls[1:]),
-        "captures.csv", "no 'image' column"),
+        "captures.csv",
+        "no 'image' column",
+    ),
     "non-numeric position": (
         lambda r: edit_csv(r, lambda ls: [ls[0], ls[1].replace(",-0.25,", ",abc,", 1)] + ls[2:]),
-        "captures.csv", "is not a number"),
+        "captures.csv",
+        "is not a number",
+    ),
     "NaN position": (
         lambda r: edit_csv(r, lambda ls: [ls[0], ls[1].replace(",-0.25,", ",nan,", 1)] + ls[2:]),
-        "captures.csv", "not finite"),
+        "captures.csv",
+        "not finite",
+    ),
     "duplicate ids": (
-        lambda r: edit_csv(r, lambda ls: ls + [ls[1]]), "captures.csv", "duplicate capture id"),
+        lambda r: edit_csv(r, lambda ls: ls + [ls[1]]),
+        "captures.csv",
+        "duplicate capture id",
+    ),
     "path outside the dataset": (
-        lambda r: edit_csv(r, lambda ls: ls + [ls[1].replace("images/", "../", 1)
-                                               .replace(ls[1].split(",")[0], "extra", 1)]),
-        "captures.csv", "outside the dataset folder"),
+        lambda r: edit_csv(
+            r,
+            lambda ls: (
+                ls + [ls[1].replace("images/", "../", 1).replace(ls[1].split(",")[0], "extra", 1)]
+            ),
+        ),
+        "captures.csv",
+        "outside the dataset folder",
+    ),
     "empty dataset": (lambda r: edit_csv(r, lambda ls: ls[:1]), "captures.csv", "no captures"),
     "single capture": (_only_one, "ds", "homing needs at least two"),
     "every panorama blank": (_all_blank, "ds", "usable capture"),
     "unknown dataset.json key": (
         lambda r: (r / "dataset.json").write_text(json.dumps({"projektion": "x"})),
-        "dataset.json", "unknown key"),
+        "dataset.json",
+        "unknown key",
+    ),
     "bad dataset.json value": (
         lambda r: (r / "dataset.json").write_text(json.dumps({"projection": "fisheye"})),
-        "dataset.json", "projection='fisheye'"),
+        "dataset.json",
+        "projection='fisheye'",
+    ),
     "dataset.json not JSON": (
-        lambda r: (r / "dataset.json").write_text("{oops"), "dataset.json", "not valid JSON"),
+        lambda r: (r / "dataset.json").write_text("{oops"),
+        "dataset.json",
+        "not valid JSON",
+    ),
     "no such folder": (lambda r: shutil.rmtree(r), "ds", "no such dataset folder"),
 }
 

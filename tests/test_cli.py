@@ -68,6 +68,5 @@ def test_process_pools_after_opencv_threads_ran_do_not_hang():
         "pool.shutdown()\n"
         "assert cv2.getNumThreads() == 2  # this process's setting is given back\n"
     )
-    proc = subprocess.run([sys.executable, "-c", code], timeout=120, capture_output=True,
-                          text=True)
+    proc = subprocess.run([sys.executable, "-c", code], timeout=120, capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr

@@ -31,8 +31,23 @@ def headline_aae(metrics_path):
 @pytest.fixture(scope="module")
 def rendered(tmp_path_factory):
     out = tmp_path_factory.mktemp("e2e") / "grid"
-    run("render", "office", out, "--nx", 3, "--ny", 3, "--spacing", 0.5, "--width", 512,
-        "--workers", 1, "--seed", 4)
+    run(
+        "render",
+        "office",
+        out,
+        "--nx",
+        3,
+        "--ny",
+        3,
+        "--spacing",
+        0.5,
+        "--width",
+        512,
+        "--workers",
+        1,
+        "--seed",
+        4,
+    )
     return out
 
 
@@ -49,12 +64,24 @@ def test_render_then_evaluate_then_poses_then_evaluate_on_colmap_poses(rendered,
     with open(tmp_path / "poses" / "poses.csv") as f:
         poses = list(csv.DictReader(f))
     assert len(poses) == 9 and all(p["registered"] == "1" for p in poses)
-    err = [np.hypot(float(p["x"]) - x, float(p["y"]) - y)
-           for p, x, y in zip(poses, ds.x, ds.y, strict=True)]
+    err = [
+        np.hypot(float(p["x"]) - x, float(p["y"]) - y)
+        for p, x, y in zip(poses, ds.x, ds.y, strict=True)
+    ]
     assert max(err) < 0.01 * 1.0  # 1% of the 1 m grid extent
 
-    run("evaluate", rendered, "-o", tmp_path / "ev2", "--align", "features",
-        "--poses", tmp_path / "poses" / "poses.csv", "--workers", 1)
+    run(
+        "evaluate",
+        rendered,
+        "-o",
+        tmp_path / "ev2",
+        "--align",
+        "features",
+        "--poses",
+        tmp_path / "poses" / "poses.csv",
+        "--workers",
+        1,
+    )
     assert headline_aae(tmp_path / "ev2" / "metrics.json") < 15.0
 
 
@@ -73,15 +100,22 @@ def test_bag_import_replay_and_home(rendered, tmp_path):
     heading_error = (imported.heading_deg - original.heading_deg + 180) % 360 - 180
     np.testing.assert_allclose(heading_error, 0.0, atol=1e-4)
 
-    run("replay", tmp_path / "imported", "--home", "0", "-o", tmp_path / "replay",
-        "--workers", 1)
+    run("replay", tmp_path / "imported", "--home", "0", "-o", tmp_path / "replay", "--workers", 1)
     with open(tmp_path / "replay" / "homing.csv") as f:
         rows = list(csv.DictReader(f))
     assert len(rows) == len(original)
 
     home_image, current_image = original.image_path(4), original.image_path(0)
-    out = run("home", home_image, current_image, "--heading", original.heading_deg[0],
-              "--home-heading", original.heading_deg[4], "--json")
+    out = run(
+        "home",
+        home_image,
+        current_image,
+        "--heading",
+        original.heading_deg[0],
+        "--home-heading",
+        original.heading_deg[4],
+        "--json",
+    )
     result = json.loads(out)
     # Truth: from capture 0 towards the grid centre (capture 4).
     dx, dy = original.x[4] - original.x[0], original.y[4] - original.y[0]
@@ -94,8 +128,23 @@ def test_bag_import_replay_and_home(rendered, tmp_path):
 def test_tiny_simulation_study(tmp_path):
     out = tmp_path / "sim"
     # Undisturbed homing succeeds; panoramas rotated at random by up to pi never get home.
-    run("simulate", "--out", out, "--parameters", "rotation", "--values",
-        f"rotation=0,{np.pi}", "--worlds", "1", "--runs", 4, "--extra-fake", "", "--workers", 1)
+    run(
+        "simulate",
+        "--out",
+        out,
+        "--parameters",
+        "rotation",
+        "--values",
+        f"rotation=0,{np.pi}",
+        "--worlds",
+        "1",
+        "--runs",
+        4,
+        "--extra-fake",
+        "",
+        "--workers",
+        1,
+    )
     with open(out / "summary.csv") as f:
         summary = {float(row["value"]): float(row["success_rate"]) for row in csv.DictReader(f)}
     assert summary[0.0] == 1.0

@@ -33,15 +33,17 @@ render = pytest.importorskip("alvimg.render")
 
 @pytest.fixture(scope="module")
 def office(tmp_path_factory):
-    return render.make_test_dataset(tmp_path_factory.mktemp("office") / "office3", "office",
-                                    nx=3, ny=3, width=256)
+    return render.make_test_dataset(
+        tmp_path_factory.mktemp("office") / "office3", "office", nx=3, ny=3, width=256
+    )
 
 
 @pytest.fixture(scope="module")
 def walls(tmp_path_factory):
     # 512 px: the blobs must span a few pixels for SIFT to localise them well.
-    return render.make_test_dataset(tmp_path_factory.mktemp("walls") / "walls3", "walls",
-                                    nx=3, ny=3, width=512)
+    return render.make_test_dataset(
+        tmp_path_factory.mktemp("walls") / "walls3", "walls", nx=3, ny=3, width=512
+    )
 
 
 def test_summary_metrics_by_hand():
@@ -86,12 +88,20 @@ def label_features(root, cid, projection, w, h):
     rows = [r for r in csv.DictReader(open(root / "labels" / f"{cid}.csv")) if r["visible"] == "1"]
     # The labels give pixel indices, like OpenCV keypoints: lon = ((u + 0.5) / W) 360 - 180.
     uv = np.array([[float(r["u"]), float(r["v"])] for r in rows])
-    world = bearings_from_angles(np.deg2rad([float(r["bearing_deg"]) for r in rows]),
-                                 np.deg2rad([float(r["lat_deg"]) for r in rows]))
+    world = bearings_from_angles(
+        np.deg2rad([float(r["bearing_deg"]) for r in rows]),
+        np.deg2rad([float(r["lat_deg"]) for r in rows]),
+    )
     n = len(uv)
-    f = Features(uv, projection.bearings_from_pixels(uv[:, 0], uv[:, 1], w, h),
-                 np.zeros((n, 128), np.float32), np.ones(n, np.float32),
-                 np.ones(n, np.float32), w, h)
+    f = Features(
+        uv,
+        projection.bearings_from_pixels(uv[:, 0], uv[:, 1], w, h),
+        np.zeros((n, 128), np.float32),
+        np.ones(n, np.float32),
+        np.ones(n, np.float32),
+        w,
+        h,
+    )
     return f, world, uv
 
 
@@ -105,8 +115,15 @@ def test_truth_alignment_matches_independent_alv_from_labels(walls):
     home, current = hh[off], cc[off]
     heading = np.deg2rad(true_headings_deg(ds))
     # The pipeline: camera-frame bearings from label pixels, truth derotation, plain ALV.
-    pairs = PairSet(home, current, heading[current] - heading[home], [f for f, _, _ in labelled],
-                    np.zeros(0, int), np.zeros(0, int), np.zeros(0, int))
+    pairs = PairSet(
+        home,
+        current,
+        heading[current] - heading[home],
+        [f for f, _, _ in labelled],
+        np.zeros(0, int),
+        np.zeros(0, int),
+        np.zeros(0, int),
+    )
     vec, _ = homing_alv(pairs)
     est, _ = homing_directions(vec, heading[home])
     # Independent: the renderer's world bearings of the same labels.
@@ -121,8 +138,11 @@ def test_truth_alignment_matches_independent_alv_from_labels(walls):
     from scipy.spatial import cKDTree
 
     for i in (0, 4):
-        f = extract_features(read_image(ds.image_path(i)), ds.projection,
-                             FeatureSettings(max_features=0, lat_band_deg=(-80, 80)))
+        f = extract_features(
+            read_image(ds.image_path(i)),
+            ds.projection,
+            FeatureSettings(max_features=0, lat_band_deg=(-80, 80)),
+        )
         _, world, uv = labelled[i]
         d, j = cKDTree(uv).query(f.uv)
         close = d < 1.0
@@ -159,8 +179,13 @@ def test_every_align_mode_end_to_end(office, tmp_path):
         for r in m[:10]:
             e = abs((float(r["est_bearing_deg"]) - float(r["true_bearing_deg"]) + 180) % 360 - 180)
             assert e == pytest.approx(float(r["error_deg"]), abs=2e-3)
-    for name in ("vector_field", "aae_map", "error_histogram", "alv_vs_hiss",
-                 "alv_plain_vs_matched"):
+    for name in (
+        "vector_field",
+        "aae_map",
+        "error_histogram",
+        "alv_vs_hiss",
+        "alv_plain_vs_matched",
+    ):
         assert (tmp_path / "compass" / f"{name}.png").stat().st_size > 10_000
         assert f"({name}.png)" in (tmp_path / "compass" / "report.md").read_text()
     for mode in ("compass", "features", "truth"):
@@ -174,8 +199,18 @@ def test_rerun_uses_the_cache_and_home_option(office, tmp_path):
     files = sorted(p for p in cache.rglob("*.npz"))
     assert len(files) == 9 + 8  # one per image, one per row of pairs (the last has none)
     stamps = [p.stat().st_mtime_ns for p in files]
-    result = run_cli(office, "-o", tmp_path / "b", "--cache", cache, "--home", "x01_y01",
-                     "--workers", "1", "--no-figures")
+    result = run_cli(
+        office,
+        "-o",
+        tmp_path / "b",
+        "--cache",
+        cache,
+        "--home",
+        "x01_y01",
+        "--workers",
+        "1",
+        "--no-figures",
+    )
     assert [p.stat().st_mtime_ns for p in files] == stamps
     metrics = json.loads((tmp_path / "b" / "metrics.json").read_text())
     assert metrics["homes"] == ["x01_y01"]
@@ -192,8 +227,13 @@ def test_poses_file_leaves_out_unregistered(office, tmp_path):
         lines.append(f"{cid},{ds.x[i]},{ds.y[i]},1.2,{ds.extra['heading_true'][i]},{reg},0.5,100")
     poses.write_text("\n".join(lines) + "\n")
     out = tmp_path / "out"
-    r = run_evaluate(office, EvaluateSettings(poses=str(poses), align="features", figures=False),
-                     out_dir=out, cache_dir=tmp_path / "cache", workers=1)
+    r = run_evaluate(
+        office,
+        EvaluateSettings(poses=str(poses), align="features", figures=False),
+        out_dir=out,
+        cache_dir=tmp_path / "cache",
+        workers=1,
+    )
     assert r.metrics["dataset"]["n_used"] == 8
     assert any("x02_y02" in w for w in r.metrics["warnings"])
     assert r.metrics["methods"]["alv_matched"]["n_pairs"] == 8 * 7
@@ -222,8 +262,12 @@ def test_inputs_are_not_modified(office, tmp_path):
 
 def test_colmap_poses_score_without_a_compass(office, tmp_path):
     pytest.importorskip("alvimg.poses")
-    r = run_evaluate(office, EvaluateSettings(poses="colmap", align="features", figures=False),
-                     out_dir=tmp_path / "out", workers=1)
+    r = run_evaluate(
+        office,
+        EvaluateSettings(poses="colmap", align="features", figures=False),
+        out_dir=tmp_path / "out",
+        workers=1,
+    )
     assert r.metrics["poses"].endswith("poses.csv")
     assert r.metrics["dataset"]["n_used"] == 9
     assert r.metrics["methods"]["alv_matched"]["aae_deg"] < 15
@@ -242,8 +286,12 @@ def test_loose_gpano_photos_with_a_poses_file(office, tmp_path):
         jpeg_with_xmp(photos / f"{cid}.jpg", img, xmp)
         lines.append(f"{cid},{ds.x[i]},{ds.y[i]},1.2,{ds.extra['heading_true'][i]},1,0,0")
     (tmp_path / "poses.csv").write_text("\n".join(lines) + "\n")
-    r = run_evaluate(photos, EvaluateSettings(poses=str(tmp_path / "poses.csv"), figures=False),
-                     out_dir=tmp_path / "out", workers=1)
+    r = run_evaluate(
+        photos,
+        EvaluateSettings(poses=str(tmp_path / "poses.csv"), figures=False),
+        out_dir=tmp_path / "out",
+        workers=1,
+    )
     assert r.metrics["dataset"]["n_used"] == 9
     # Compass alignment from the photos' PoseHeadingDegrees.
     assert r.metrics["methods"]["alv_matched"]["aae_deg"] < 15
@@ -252,11 +300,22 @@ def test_loose_gpano_photos_with_a_poses_file(office, tmp_path):
 def test_cylindrical_strip_end_to_end(tmp_path):
     from alvimg.conventions import Projection
 
-    root = render.make_test_dataset(tmp_path / "cyl", "office", nx=3, ny=3, width=256,
-                                    projection=Projection("cylindrical", (-40, 40)))
+    root = render.make_test_dataset(
+        tmp_path / "cyl",
+        "office",
+        nx=3,
+        ny=3,
+        width=256,
+        projection=Projection("cylindrical", (-40, 40)),
+    )
     for align in ("compass", "features"):
-        r = run_evaluate(root, EvaluateSettings(align=align, figures=False),
-                         out_dir=tmp_path / align, cache_dir=tmp_path / "cache", workers=1)
+        r = run_evaluate(
+            root,
+            EvaluateSettings(align=align, figures=False),
+            out_dir=tmp_path / align,
+            cache_dir=tmp_path / "cache",
+            workers=1,
+        )
         assert r.metrics["dataset"]["projection"]["projection"] == "cylindrical"
         assert r.metrics["methods"]["alv_matched"]["aae_deg"] < 15, align
 
@@ -276,15 +335,15 @@ def test_interrupted_matching_resumes_without_redoing_pairs(office, tmp_path, mo
     settings = EvaluateSettings(figures=False)
     monkeypatch.setattr(align, "estimate_rotation", failing_after_20)
     with pytest.raises(KeyboardInterrupt):
-        run_evaluate(office, settings, out_dir=tmp_path / "a", cache_dir=tmp_path / "c",
-                     workers=1)
+        run_evaluate(office, settings, out_dir=tmp_path / "a", cache_dir=tmp_path / "c", workers=1)
     # The pairs finished before the interrupt reached their row files ...
     monkeypatch.setattr(align, "estimate_rotation", real)
     from alvimg.align import PairCache, pairs_dir
 
     ds = load_dataset(office)
-    cache = PairCache(ds, pairs_dir(tmp_path / "c", settings.features, settings.matching,
-                                    settings.alignment))
+    cache = PairCache(
+        ds, pairs_dir(tmp_path / "c", settings.features, settings.matching, settings.alignment)
+    )
     done = [(i, j) for i in range(9) for j in range(i + 1, 9) if cache.get(i, j) is not None]
     assert 0 < len(done) < 36  # the job in flight is lost, not the finished ones
     # ... and a rerun computes only the other 36 - len(done) pairs, with the same result as
@@ -296,11 +355,15 @@ def test_interrupted_matching_resumes_without_redoing_pairs(office, tmp_path, mo
         return real(*args, **kwargs)
 
     monkeypatch.setattr(align, "estimate_rotation", counting)
-    resumed = run_evaluate(office, settings, out_dir=tmp_path / "a", cache_dir=tmp_path / "c",
-                           workers=1)
+    resumed = run_evaluate(
+        office, settings, out_dir=tmp_path / "a", cache_dir=tmp_path / "c", workers=1
+    )
     assert calls["n"] == 36 - len(done)
-    fresh = run_evaluate(office, settings, out_dir=tmp_path / "b", cache_dir=tmp_path / "d",
-                         workers=1)
-    assert (resumed.metrics["methods"]["alv_matched"]["aae_deg"]
-            == fresh.metrics["methods"]["alv_matched"]["aae_deg"])
+    fresh = run_evaluate(
+        office, settings, out_dir=tmp_path / "b", cache_dir=tmp_path / "d", workers=1
+    )
+    assert (
+        resumed.metrics["methods"]["alv_matched"]["aae_deg"]
+        == fresh.metrics["methods"]["alv_matched"]["aae_deg"]
+    )
     assert (tmp_path / "a" / "pairs.csv").read_text() == (tmp_path / "b" / "pairs.csv").read_text()

@@ -1,6 +1,5 @@
 """SIFT bearings: pixel -> bearing, the seam, latitude band and mask, matching, the cache."""
 
-
 import cv2
 import numpy as np
 import pytest
@@ -66,10 +65,14 @@ def test_first_octave_zero_skips_the_finest_scales_only():
     fine = extract_features(img, EQ, FeatureSettings(max_features=0))
     coarse = extract_features(img, EQ, FeatureSettings(max_features=0, first_octave=0))
     for cu, cv in centres:
-        k_f, k_c = (np.argmin(np.hypot(np.mod(f.uv[:, 0] - cu + w / 2, w) - w / 2,
-                                       f.uv[:, 1] - cv)) for f in (fine, coarse))
-        assert np.hypot(np.mod(coarse.uv[k_c, 0] - cu + w / 2, w) - w / 2,
-                        coarse.uv[k_c, 1] - cv) < 0.05
+        k_f, k_c = (
+            np.argmin(np.hypot(np.mod(f.uv[:, 0] - cu + w / 2, w) - w / 2, f.uv[:, 1] - cv))
+            for f in (fine, coarse)
+        )
+        assert (
+            np.hypot(np.mod(coarse.uv[k_c, 0] - cu + w / 2, w) - w / 2, coarse.uv[k_c, 1] - cv)
+            < 0.05
+        )
         assert coarse.size[k_c] == pytest.approx(fine.size[k_f], rel=0.02)
     real = real_panorama()
     fine = extract_features(real, EQ, FeatureSettings(max_features=0))
@@ -105,8 +108,9 @@ def test_feature_across_the_seam_is_found_once(seam_u, first_octave):
     assert len(seam) >= 1
     np.testing.assert_allclose(seam, twin, atol=0.11)
     # Without the wrap padding the seam blob is cut by the image edge.
-    f0 = extract_features(img, EQ, FeatureSettings(max_features=0, seam_pad=0.0,
-                                                   first_octave=first_octave))
+    f0 = extract_features(
+        img, EQ, FeatureSettings(max_features=0, seam_pad=0.0, first_octave=first_octave)
+    )
     seam0 = _offsets_near(f0, seam_u, 64, w)
     assert seam0.shape != twin.shape or not np.allclose(seam0, twin, atol=0.11)
 

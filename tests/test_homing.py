@@ -33,9 +33,13 @@ def features_of(landmarks, xy, heading):
     b_cam = normalize(rel) @ world_from_cam_yaw(heading)  # cam_from_world on rows
     n = len(landmarks)
     return Features(
-        uv=np.zeros((n, 2)), bearings_cam=b_cam, descriptors=np.zeros((n, 128), np.float32),
-        size=(10.0 / dist).astype(np.float32), response=np.ones(n, np.float32),
-        width=512, height=256,
+        uv=np.zeros((n, 2)),
+        bearings_cam=b_cam,
+        descriptors=np.zeros((n, 128), np.float32),
+        size=(10.0 / dist).astype(np.float32),
+        response=np.ones(n, np.float32),
+        width=512,
+        height=256,
     )
 
 
@@ -52,8 +56,15 @@ def all_pairs(landmarks, xy, headings, keep=None):
         mp.append(np.full(len(sel), k))
         mh.append(sel)
         mc.append(sel)
-    pairs = PairSet(home, current, headings[current] - headings[home], feats,
-                    np.concatenate(mp), np.concatenate(mh), np.concatenate(mc))
+    pairs = PairSet(
+        home,
+        current,
+        headings[current] - headings[home],
+        feats,
+        np.concatenate(mp),
+        np.concatenate(mh),
+        np.concatenate(mc),
+    )
     return pairs
 
 
@@ -100,11 +111,18 @@ def test_matched_alv_removes_the_density_bias_of_plain_alv():
     pairs = all_pairs(landmarks, xy, headings, keep=keep)
     index_in = [np.cumsum(k) - 1 for k in keep]
     pairs.features = feats
-    pairs.match_home = np.array([index_in[h][j] for h, j in
-                                 zip(pairs.home[pairs.match_pair], pairs.match_home, strict=True)])
+    pairs.match_home = np.array(
+        [
+            index_in[h][j]
+            for h, j in zip(pairs.home[pairs.match_pair], pairs.match_home, strict=True)
+        ]
+    )
     pairs.match_current = np.array(
-        [index_in[c][j] for c, j in
-         zip(pairs.current[pairs.match_pair], pairs.match_current, strict=True)])
+        [
+            index_in[c][j]
+            for c, j in zip(pairs.current[pairs.match_pair], pairs.match_current, strict=True)
+        ]
+    )
     d = xy[pairs.home] - xy[pairs.current]
     truth = compass_from_xy(d[:, 0], d[:, 1])
     errs = {}

@@ -86,8 +86,12 @@ def test_bad_files_name_the_file(tmp_path):
     png = tmp_path / "good.png"
     cv2.imwrite(str(png), grey_pattern())
     cases["truncated.png"] = png.read_bytes()[:-30]
-    messages = {"missing": "does not exist", "empty": "0 bytes", "truncated": "truncated",
-                "corrupt": "not a readable image"}
+    messages = {
+        "missing": "does not exist",
+        "empty": "0 bytes",
+        "truncated": "truncated",
+        "corrupt": "not a readable image",
+    }
     for name, content in cases.items():
         path = tmp_path / name
         if content is not None:
@@ -119,9 +123,12 @@ def jpeg_with_xmp(path, image, xmp: str):
 def gpano_xmp(heading=None, full=(64, 32), crop=(64, 32), left=0, top=0, attrs=True):
     fields = {
         "ProjectionType": "equirectangular",
-        "FullPanoWidthPixels": full[0], "FullPanoHeightPixels": full[1],
-        "CroppedAreaImageWidthPixels": crop[0], "CroppedAreaImageHeightPixels": crop[1],
-        "CroppedAreaLeftPixels": left, "CroppedAreaTopPixels": top,
+        "FullPanoWidthPixels": full[0],
+        "FullPanoHeightPixels": full[1],
+        "CroppedAreaImageWidthPixels": crop[0],
+        "CroppedAreaImageHeightPixels": crop[1],
+        "CroppedAreaLeftPixels": left,
+        "CroppedAreaTopPixels": top,
     }
     if heading is not None:
         fields["PoseHeadingDegrees"] = heading

@@ -99,8 +99,12 @@ def test_quaternion_round_trip_and_tilt_independence():
     qx = np.array([np.sin(roll / 2), 0, 0, np.cos(roll / 2)])
     x1, y1, z1, w1 = qz
     x2, y2, z2, w2 = qx
-    prod = (w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2, w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
-            w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2, w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2)
+    prod = (
+        w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+        w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+        w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
+        w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+    )
     assert np.rad2deg(yaw_from_quaternion(*prod)) == pytest.approx(30.0, abs=1e-9)
 
 
@@ -163,8 +167,11 @@ def test_subsampler_by_time_and_distance():
 # ---------------------------------------------------------------------------------------------
 @pytest.mark.parametrize(
     ("storage", "name", "pose", "source"),
-    [("ros1", "run.bag", "odometry", "odometry"), ("sqlite3", "run2", "pose", "pose"),
-     ("mcap", "run3", "imu+pose", "imu")],
+    [
+        ("ros1", "run.bag", "odometry", "odometry"),
+        ("sqlite3", "run2", "pose", "pose"),
+        ("mcap", "run3", "imu+pose", "imu"),
+    ],
 )
 def test_bag_round_trip_is_exact(tmp_path, storage, name, pose, source):
     images, xyz, heading = write_log(tmp_path / name, storage, pose=pose)
@@ -190,9 +197,13 @@ def test_bare_db3_and_mcap_files_import(tmp_path):
 
 @pytest.mark.parametrize(
     ("encoding", "shape", "dtype", "to_bgr"),
-    [("rgb8", (H, W, 3), np.uint8, cv2.COLOR_RGB2BGR), ("mono8", (H, W), np.uint8, None),
-     ("mono16", (H, W), np.uint16, None), ("bgra8", (H, W, 4), np.uint8, None),
-     ("rgba8", (H, W, 4), np.uint8, cv2.COLOR_RGBA2BGRA)],
+    [
+        ("rgb8", (H, W, 3), np.uint8, cv2.COLOR_RGB2BGR),
+        ("mono8", (H, W), np.uint8, None),
+        ("mono16", (H, W), np.uint16, None),
+        ("bgra8", (H, W, 4), np.uint8, None),
+        ("rgba8", (H, W, 4), np.uint8, cv2.COLOR_RGBA2BGRA),
+    ],
 )
 def test_raw_encodings(tmp_path, encoding, shape, dtype, to_bgr):
     image = textures(1, 3, shape, dtype)[0]
@@ -225,13 +236,17 @@ def test_pairing_interpolates_between_pose_samples_and_uses_bag_time(tmp_path):
             bag.odometry("/odom", 9.5 + i, (float(i), 0.0, 0.0), np.deg2rad(h))
         for i in range(3):
             bag.image("/cam", 10.0 + i, images[i], zero_stamp=True)
-    ds = load_dataset(import_source(tmp_path / "b", tmp_path / "a",
-                                    ImportSettings(tolerance_s=0.5)))
+    ds = load_dataset(
+        import_source(tmp_path / "b", tmp_path / "a", ImportSettings(tolerance_s=0.5))
+    )
     np.testing.assert_allclose(ds.t, [10.0, 11.0, 12.0])
     np.testing.assert_allclose(ds.heading_deg, [0.0, 40.0, 80.0], atol=1e-6)
     np.testing.assert_allclose(ds.x, [0.5, 1.5, 2.5], atol=1e-9)
-    near = load_dataset(import_source(tmp_path / "b", tmp_path / "n",
-                                      ImportSettings(tolerance_s=0.5, pairing="nearest")))
+    near = load_dataset(
+        import_source(
+            tmp_path / "b", tmp_path / "n", ImportSettings(tolerance_s=0.5, pairing="nearest")
+        )
+    )
     np.testing.assert_allclose(near.heading_deg, [340.0, 20.0, 60.0], atol=1e-6)
 
 
@@ -330,8 +345,9 @@ def test_several_image_topics_need_a_choice(tmp_path):
         bag.image("/right", 1.0, textures(1)[0])
     with pytest.raises(AlvimgError, match="several image topics.*--image-topic"):
         import_source(tmp_path / "b", tmp_path / "out")
-    ds = load_dataset(import_source(tmp_path / "b", tmp_path / "o",
-                                    ImportSettings(image_topic="/right")))
+    ds = load_dataset(
+        import_source(tmp_path / "b", tmp_path / "o", ImportSettings(image_topic="/right"))
+    )
     assert len(ds) == 1
     with pytest.raises(AlvimgError, match="no topic '/middle'"):
         import_source(tmp_path / "b", tmp_path / "o2", ImportSettings(image_topic="/middle"))
@@ -345,8 +361,9 @@ def test_missing_headings_warn_and_leave_the_column_empty(tmp_path, warnings_log
         bag.imu("/imu", 0.0, np.deg2rad(90.0))
         bag.imu("/imu", 1.0, None)  # "no orientation"
         # nothing near t = 2
-    ds = load_dataset(import_source(tmp_path / "b", tmp_path / "out",
-                                    ImportSettings(tolerance_s=0.05)))
+    ds = load_dataset(
+        import_source(tmp_path / "b", tmp_path / "out", ImportSettings(tolerance_s=0.05))
+    )
     np.testing.assert_allclose(ds.heading_deg[0], 90.0, atol=1e-6)
     assert np.isnan(ds.heading_deg[1:]).all()
     text = warnings_log.text
@@ -361,10 +378,17 @@ def test_missing_headings_warn_and_leave_the_column_empty(tmp_path, warnings_log
         import_source(tmp_path / "c", tmp_path / "out_d", ImportSettings(every_m=1.0))
 
 
-@pytest.mark.parametrize("field, value", [
-    ("pairing", "cubic"), ("tolerance_s", -1.0), ("every_m", float("nan")),
-    ("forward_axis", "y"), ("magnetometer_frame", "ned"), ("projection", "fisheye"),
-])
+@pytest.mark.parametrize(
+    "field, value",
+    [
+        ("pairing", "cubic"),
+        ("tolerance_s", -1.0),
+        ("every_m", float("nan")),
+        ("forward_axis", "y"),
+        ("magnetometer_frame", "ned"),
+        ("projection", "fisheye"),
+    ],
+)
 def test_import_settings_refuse_bad_values(field, value):
     with pytest.raises(AlvimgError, match=f"{value!r}" if isinstance(value, str) else field):
         ImportSettings(**{field: value})
@@ -388,8 +412,10 @@ def write_bob_database(root: Path, kind: str, n: int = 4):
     images = textures(n, 7)
     xyz_mm = np.round(path_xyz(n) * 1000.0)
     bob_heading = np.array([0.0, 90.0, -90.0, 180.0, 30.0][:n])  # counter-clockwise from +x
-    grid = ("   grid:\n      beginAtMM: [ 0., -1000., 300. ]\n"
-            "      separationMM: [ 500., 500., 0. ]\n      size: [ 4, 1, 1 ]\n")
+    grid = (
+        "   grid:\n      beginAtMM: [ 0., -1000., 300. ]\n"
+        "      separationMM: [ 500., 500., 0. ]\n      size: [ 4, 1, 1 ]\n"
+    )
     (root / "database_metadata.yaml").write_text(
         "%YAML:1.0\n---\nmetadata:\n"
         f"   type: {kind}\n"
@@ -402,8 +428,11 @@ def write_bob_database(root: Path, kind: str, n: int = 4):
     header += ["Grid X", "Grid Y", "Grid Z"] if kind == "grid" else ["Timestamp [ms]"]
     lines = [", ".join(header)]
     for i in range(n):
-        name = (f"image_{int(xyz_mm[i, 0]):+07d}_{int(xyz_mm[i, 1]):+07d}_{int(xyz_mm[i, 2]):+07d}"
-                f".png" if kind == "grid" else f"image_{i:05d}.png")
+        name = (
+            f"image_{int(xyz_mm[i, 0]):+07d}_{int(xyz_mm[i, 1]):+07d}_{int(xyz_mm[i, 2]):+07d}.png"
+            if kind == "grid"
+            else f"image_{i:05d}.png"
+        )
         cv2.imwrite(str(root / name), images[i])
         cells = [f"{v:g}" for v in xyz_mm[i]] + [f"{bob_heading[i]:g}", name]
         cells += [str(i), "0", "0"] if kind == "grid" else [str(250 * i)]
@@ -521,13 +550,23 @@ def test_euroc_sequence(tmp_path):
     q = quaternion_from_compass(heading)
     t_ns = 1403636579763555584 + np.arange(3) * 50_000_000
     cam = ["#timestamp [ns],filename"]
-    gt = ["#timestamp, p_RS_R_x [m], p_RS_R_y [m], p_RS_R_z [m], q_RS_w [], q_RS_x [], "
-          "q_RS_y [], q_RS_z [], v_RS_R_x [m s^-1]"]
+    gt = [
+        "#timestamp, p_RS_R_x [m], p_RS_R_y [m], p_RS_R_z [m], q_RS_w [], q_RS_x [], "
+        "q_RS_y [], q_RS_z [], v_RS_R_x [m s^-1]"
+    ]
     for i in range(3):
         cv2.imwrite(str(mav / "cam0" / "data" / f"{t_ns[i]}.png"), images[i])
         cam.append(f"{t_ns[i]},{t_ns[i]}.png")
-        gt.append(",".join([str(t_ns[i]), *(f"{v:.9f}" for v in xyz[i]),
-                            *(f"{v:.12f}" for v in (q[i, 3], q[i, 0], q[i, 1], q[i, 2])), "0"]))
+        gt.append(
+            ",".join(
+                [
+                    str(t_ns[i]),
+                    *(f"{v:.9f}" for v in xyz[i]),
+                    *(f"{v:.12f}" for v in (q[i, 3], q[i, 0], q[i, 1], q[i, 2])),
+                    "0",
+                ]
+            )
+        )
     (mav / "cam0" / "data.csv").write_text("\n".join(cam) + "\n")
     (mav / "state_groundtruth_estimate0" / "data.csv").write_text("\n".join(gt) + "\n")
     assert detect_kind(tmp_path / "seq") == "euroc"
@@ -565,13 +604,13 @@ def test_cli_import_and_list(tmp_path):
     assert result.exit_code == 0, result.output
     assert "/camera/image\tsensor_msgs/msg/Image\t3\timage" in result.output
     assert "/odom\tnav_msgs/msg/Odometry\t3\theading+position" in result.output
-    result = runner.invoke(cli, ["import", str(tmp_path / "run.bag"), str(tmp_path / "ds"),
-                                 "--heading-offset", "90"])
+    result = runner.invoke(
+        cli, ["import", str(tmp_path / "run.bag"), str(tmp_path / "ds"), "--heading-offset", "90"]
+    )
     assert result.exit_code == 0, result.output
     assert "3 frames, 3 with heading, 3 with position" in result.output
     ds = load_dataset(tmp_path / "ds")
     np.testing.assert_allclose(ds.heading_deg, (HEADINGS_DEG[:3] + 90) % 360, atol=1e-6)
-
 
 
 # ---------------------------------------------------------------------------------------------
@@ -588,8 +627,12 @@ def rendered(tmp_path_factory):
 def test_rendered_dataset_through_a_bag_is_exact(rendered, tmp_path, storage):
     from alvimg.logs.bags import write_dataset_bag
 
-    bag = write_dataset_bag(rendered, tmp_path / ("b.bag" if storage == "ros1" else "b"),
-                            storage, heading_column="heading_true")
+    bag = write_dataset_bag(
+        rendered,
+        tmp_path / ("b.bag" if storage == "ros1" else "b"),
+        storage,
+        heading_column="heading_true",
+    )
     ds = load_dataset(import_source(bag, tmp_path / "out"))
     truth = np.array([float(v) for v in rendered.extra["heading_true"]])
     assert len(ds) == len(rendered)

@@ -37,8 +37,9 @@ def true_bearing(ds, home, i):
 def test_agent_points_home_on_a_rendered_grid(office, align):
     h = office.index(office.meta.home)
     heading = np.deg2rad(office.heading_deg)
-    agent = HomingAgent(office.image_path(h), heading[h], office.projection,
-                        OnlineSettings(align=align))
+    agent = HomingAgent(
+        office.image_path(h), heading[h], office.projection, OnlineSettings(align=align)
+    )
     truth_h = true_heading_rad(office)
     errors = []
     for i in range(len(office)):
@@ -50,8 +51,10 @@ def test_agent_points_home_on_a_rendered_grid(office, align):
         errors.append(np.rad2deg(angular_error(r.bearing_world_rad, true_bearing(office, h, i))))
         # Robot frame = world frame minus the current heading the agent used.
         used_heading = heading[h] + r.delta_rad
-        assert np.rad2deg(angular_error(r.bearing_robot_rad + used_heading,
-                                        r.bearing_world_rad)) < 1e-6
+        assert (
+            np.rad2deg(angular_error(r.bearing_robot_rad + used_heading, r.bearing_world_rad))
+            < 1e-6
+        )
         if align == "features":
             # The recovered rotation matches the true heading difference.
             true_delta = truth_h[i] - truth_h[h]
@@ -99,8 +102,9 @@ def test_one_feature_extraction_per_call(office, monkeypatch):
 
 
 def test_agent_input_errors(office):
-    agent = HomingAgent(office.image_path(4), None, office.projection,
-                        OnlineSettings(align="compass"))
+    agent = HomingAgent(
+        office.image_path(4), None, office.projection, OnlineSettings(align="compass")
+    )
     with pytest.raises(AlvimgError, match="align=compass needs the home heading"):
         agent.home_direction(office.image_path(0), 0.0)
     with pytest.raises(AlvimgError, match="aspect"):
@@ -112,8 +116,15 @@ def test_agent_input_errors(office):
 def test_cli_home_one_line_and_json(office):
     runner = CliRunner()
     h, i = office.index(office.meta.home), 0
-    args = ["home", str(office.image_path(h)), str(office.image_path(i)),
-            "--heading", f"{office.heading_deg[i]}", "--home-heading", f"{office.heading_deg[h]}"]
+    args = [
+        "home",
+        str(office.image_path(h)),
+        str(office.image_path(i)),
+        "--heading",
+        f"{office.heading_deg[i]}",
+        "--home-heading",
+        f"{office.heading_deg[h]}",
+    ]
     result = runner.invoke(cli, args)
     assert result.exit_code == 0, result.output
     assert result.output.count("\n") == 1 and "(world)" in result.output
@@ -122,8 +133,9 @@ def test_cli_home_one_line_and_json(office):
     truth = np.rad2deg(true_bearing(office, h, i))
     assert abs((data["bearing_world_deg"] - truth + 180) % 360 - 180) < 15
     assert data["align"] == "compass" and data["n_features"] > 50
-    result = runner.invoke(cli, ["home", str(office.image_path(h)), str(office.image_path(i)),
-                                 "--align", "compass"])
+    result = runner.invoke(
+        cli, ["home", str(office.image_path(h)), str(office.image_path(i)), "--align", "compass"]
+    )
     assert result.exit_code == 2 and "error: align=compass needs" in result.output
 
 
@@ -136,8 +148,9 @@ def test_replay_a_bag_of_the_rendered_grid(office, tmp_path):
     out = tmp_path / "replay"
     # One worker: a process pool forked after this process ran OpenCV's thread pool (the
     # renderer) can deadlock in the children.
-    result = CliRunner().invoke(cli, ["replay", str(bag), "--home", "4", "-o", str(out),
-                                      "--workers", "1"])
+    result = CliRunner().invoke(
+        cli, ["replay", str(bag), "--home", "4", "-o", str(out), "--workers", "1"]
+    )
     assert result.exit_code == 0, result.output
     assert "9 frames homed to frame_000004" in result.output
     with open(out / "homing.csv", newline="") as fh:
@@ -153,6 +166,9 @@ def test_replay_a_bag_of_the_rendered_grid(office, tmp_path):
     direct = replay(office.root, office.meta.home, tmp_path / "direct", plot=False, workers=1)
     with open(direct.csv_path, newline="") as fh:
         rows_direct = list(csv.DictReader(fh))
-    np.testing.assert_allclose([float(r["bearing_world_deg"]) for r in rows_direct],
-                               [float(r["bearing_world_deg"]) for r in rows], atol=1e-3)
+    np.testing.assert_allclose(
+        [float(r["bearing_world_deg"]) for r in rows_direct],
+        [float(r["bearing_world_deg"]) for r in rows],
+        atol=1e-3,
+    )
     assert direct.home_id == office.meta.home

@@ -70,8 +70,11 @@ def test_colmap_equirectangular_pixels_match_conventions(size):
     rng = np.random.default_rng(1)
     width, height = size
     camera = pycolmap.Camera.create_from_model_id(
-        camera_id=1, model=pycolmap.CameraModelId.EQUIRECTANGULAR, focal_length=0.0,
-        width=width, height=height,
+        camera_id=1,
+        model=pycolmap.CameraModelId.EQUIRECTANGULAR,
+        focal_length=0.0,
+        width=width,
+        height=height,
     )
     r_cw = random_rotation(rng)
     t = rng.normal(size=3)
@@ -102,8 +105,9 @@ def test_colmap_pose_of_a_compass_heading():
     )
     # COLMAP's camera looks along +z with y down: the panorama centre is the compass heading.
     forward_world = np.einsum("nji,j->ni", r_cw, [0.0, 0.0, 1.0])
-    np.testing.assert_allclose(forward_world[:, :2], np.stack(
-        [np.sin(headings), np.cos(headings)], -1), atol=1e-12)
+    np.testing.assert_allclose(
+        forward_world[:, :2], np.stack([np.sin(headings), np.cos(headings)], -1), atol=1e-12
+    )
 
 
 # --------------------------------------------------------------------------------------------
@@ -182,8 +186,9 @@ def test_align_to_given_positions_recovers_the_truth():
     al = align_to_dataset(w_from_cam, centres, known_xy=known_xy, known_z=truth[:, 2])
     w_out, c_out = al.apply(w_from_cam, centres)
     np.testing.assert_allclose(c_out, truth, atol=1e-9)
-    np.testing.assert_allclose(angular_error(headings_from_rotations(w_out), headings), 0,
-                               atol=1e-9)
+    np.testing.assert_allclose(
+        angular_error(headings_from_rotations(w_out), headings), 0, atol=1e-9
+    )
     assert al.info["frame"] == "similarity_to_given_positions"
     assert al.scale == pytest.approx(1 / 0.37)
 
@@ -192,13 +197,15 @@ def test_align_without_positions_anchors_first_capture_and_home_heading():
     rng = np.random.default_rng(7)
     truth, headings, (w_from_cam, centres) = synthetic_colmap_grid(rng, spacing=0.5)
     home = 4
-    al = align_to_dataset(w_from_cam, centres, anchor=0, home=home,
-                          home_heading_rad=headings[home], spacing_m=0.5)
+    al = align_to_dataset(
+        w_from_cam, centres, anchor=0, home=home, home_heading_rad=headings[home], spacing_m=0.5
+    )
     w_out, c_out = al.apply(w_from_cam, centres)
     np.testing.assert_allclose(c_out[:, :2], truth[:, :2] - truth[0, :2], atol=1e-9)
     np.testing.assert_allclose(c_out[:, 2], 0, atol=1e-9)  # relative to the mean height
-    np.testing.assert_allclose(angular_error(headings_from_rotations(w_out), headings), 0,
-                               atol=1e-9)
+    np.testing.assert_allclose(
+        angular_error(headings_from_rotations(w_out), headings), 0, atol=1e-9
+    )
     # No scale given: positions in units of the median neighbour distance; directions exact.
     al = align_to_dataset(w_from_cam, centres, anchor=0, home=home, home_heading_rad=math.nan)
     w_out, c_out = al.apply(w_from_cam, centres)
@@ -233,15 +240,21 @@ def test_pairs():
     pairs = neighbour_pairs(xy, 4)
     assert all(i < j for i, j in pairs) and len(set(pairs)) == len(pairs)
     d = np.linalg.norm(xy[:, None] - xy[None], axis=-1)
-    adjacent = {(i, j) for i in range(len(xy)) for j in range(i + 1, len(xy))
-                if d[i, j] == pytest.approx(1.0)}
+    adjacent = {
+        (i, j)
+        for i in range(len(xy))
+        for j in range(i + 1, len(xy))
+        if d[i, j] == pytest.approx(1.0)
+    }
     assert adjacent <= set(pairs)
     assert max(d[i, j] for i, j in pairs) <= 2.0 + 1e-9  # a corner's 4th nearest is 2 away
     assert sequential_pairs(5, 2) == [(0, 1), (0, 2), (1, 2), (1, 3), (2, 3), (2, 4), (3, 4)]
 
 
-@pytest.mark.parametrize("projection", [Projection("cylindrical", (-40.0, 35.0)),
-                                        Projection("equirectangular", (-30.0, 50.0))])
+@pytest.mark.parametrize(
+    "projection",
+    [Projection("cylindrical", (-40.0, 35.0)), Projection("equirectangular", (-30.0, 50.0))],
+)
 def test_resample_partial_panoramas_to_full_sphere(projection):
     def scene(bearings):  # a smooth pattern of direction, values in [0, 255]
         lon = np.arctan2(bearings[..., 0], bearings[..., 1])
@@ -275,9 +288,19 @@ def render_grid(out: Path, nx=3, ny=3, width=384, seed=0, projection=None, scene
     make_test_dataset = getattr(pytest.importorskip("alvimg.render"), "make_test_dataset", None)
     if make_test_dataset is None:
         pytest.skip("alvimg.render.make_test_dataset is not available")
-    return Path(make_test_dataset(out, scene=scene, nx=nx, ny=ny, spacing=0.5,
-                                         width=width, seed=seed, headings="random",
-                                         projection=projection))
+    return Path(
+        make_test_dataset(
+            out,
+            scene=scene,
+            nx=nx,
+            ny=ny,
+            spacing=0.5,
+            width=width,
+            seed=seed,
+            headings="random",
+            projection=projection,
+        )
+    )
 
 
 def truth_of(root: Path):
@@ -310,8 +333,9 @@ def grid(tmp_path_factory):
 
 
 def snapshot(root: Path) -> dict:
-    return {p.relative_to(root).as_posix(): p.stat().st_mtime_ns
-            for p in root.rglob("*") if p.is_file()}
+    return {
+        p.relative_to(root).as_posix(): p.stat().st_mtime_ns for p in root.rglob("*") if p.is_file()
+    }
 
 
 def test_cli_end_to_end_native(grid, tmp_path):
@@ -330,16 +354,25 @@ def test_cli_end_to_end_native(grid, tmp_path):
     check_accuracy(poses, grid)
     assert (poses["observations"] > 50).all() and (poses["reproj_error"] < 1.5).all()
     with open(out / "poses.csv", newline="") as f:
-        assert next(csv.reader(f)) == ["id", "x", "y", "z", "heading", "registered",
-                                       "reproj_error", "observations"]
+        assert next(csv.reader(f)) == [
+            "id",
+            "x",
+            "y",
+            "z",
+            "heading",
+            "registered",
+            "reproj_error",
+            "observations",
+        ]
     # The binary model, in the dataset frame, under the dataset's image names.
     rec = pycolmap.Reconstruction(out / "sparse" / "0")
     assert rec.num_reg_images() == 9
     centres = {im.name: im.projection_center() for im in rec.images.values()}
     with open(grid / "captures.csv", newline="") as f:
         first = next(csv.DictReader(f))
-    np.testing.assert_allclose(centres[first["image"]][:2], [float(first["x"]),
-                               float(first["y"])], atol=0.01)
+    np.testing.assert_allclose(
+        centres[first["image"]][:2], [float(first["x"]), float(first["y"])], atol=0.01
+    )
     settings = json.loads((out / "settings.json").read_text())
     assert settings["settings"]["route"] == "native"
     assert (out / "poses.png").stat().st_size > 10_000
@@ -351,13 +384,17 @@ def test_cli_end_to_end_native(grid, tmp_path):
     work = next((out / "work").iterdir())
 
     def stages():  # stage markers and the mapper's models (the database is opened to be read)
-        return {p: p.stat().st_mtime_ns for p in work.rglob("*")
-                if p.is_file() and not p.name.startswith("database.db")}
+        return {
+            p: p.stat().st_mtime_ns
+            for p in work.rglob("*")
+            if p.is_file() and not p.name.startswith("database.db")
+        }
 
     kept = stages()
     assert any(p.name == "models.json" for p in kept)
-    res = CliRunner().invoke(cli, ["-q", "poses", str(grid), "--out", str(out), "--force",
-                                   *ONE_THREAD])
+    res = CliRunner().invoke(
+        cli, ["-q", "poses", str(grid), "--out", str(out), "--force", *ONE_THREAD]
+    )
     assert res.exit_code == 0 and "9/9 captures registered" in res.output
     assert stages() == kept
 
@@ -388,8 +425,7 @@ def test_opencv_sift_in_colmap_format_and_colmap_extractor(grid, tmp_path):
     np.testing.assert_allclose(np.hypot(rows[0, 2], rows[0, 4]), k.size / 2, rtol=1e-5)
     root = data.astype(float) / 512  # RootSIFT: unit L2 norm, as COLMAP normalises
     np.testing.assert_allclose(np.linalg.norm(root, axis=1), 1.0, atol=0.03)
-    settings = PoseSettings(extractor="colmap", matching="neighbours", neighbours=4,
-                            num_threads=1)
+    settings = PoseSettings(extractor="colmap", matching="neighbours", neighbours=4, num_threads=1)
     result = run_poses(grid, tmp_path / "out", settings)
     assert result.report["matching"] == "neighbours" and result.report["pairs"] < 36
     check_accuracy(read_poses(result.poses_csv), grid)
@@ -406,8 +442,9 @@ def test_without_positions_first_capture_is_origin(grid, tmp_path):
         w = csv.DictWriter(f, fieldnames=[k for k in rows[0] if k not in ("x", "y")])
         w.writeheader()
         w.writerows([{k: v for k, v in r.items() if k not in ("x", "y")} for r in rows])
-    settings = PoseSettings(spacing_m=0.5, matching="sequential", sequential_overlap=4,
-                            num_threads=1)
+    settings = PoseSettings(
+        spacing_m=0.5, matching="sequential", sequential_overlap=4, num_threads=1
+    )
     result = run_poses(ds_dir, tmp_path / "out", settings)
     assert result.report["alignment"]["frame"] == "first_capture_at_origin"
     np.testing.assert_allclose(result.xyz[0, :2], 0, atol=1e-9)
@@ -415,7 +452,8 @@ def test_without_positions_first_capture_is_origin(grid, tmp_path):
     home_id = json.loads((grid / "dataset.json").read_text()).get("home", result.ids[0])
     home = result.ids.index(home_id)
     assert math.degrees(result.heading_rad[home]) == pytest.approx(
-        float(rows[home]["heading"]), abs=1e-6)
+        float(rows[home]["heading"]), abs=1e-6
+    )
     _, xy, heading = truth_of(grid)
     m = compare_to_truth(result.xyz[:, :2], result.heading_rad, xy, heading)
     assert m["rmse_pct_extent"] < 1.0 and m["bearing_err_deg_median"] < 1.0
@@ -441,8 +479,9 @@ def test_rig_route(tmp_path):
 def test_cylindrical_panoramas(tmp_path):
     from alvimg.poses import run_poses
 
-    root = render_grid(tmp_path / "cyl", seed=2,
-                       projection=Projection("cylindrical", (-45.0, 45.0)))
+    root = render_grid(
+        tmp_path / "cyl", seed=2, projection=Projection("cylindrical", (-45.0, 45.0))
+    )
     result = run_poses(root, tmp_path / "out", PoseSettings(num_threads=1))
     check_accuracy(read_poses(result.poses_csv), root)
     with pytest.raises(ValueError, match="route 'rig'.*full-sphere"):
@@ -468,8 +507,9 @@ def test_bad_input_exits_with_a_message(grid, tmp_path):
         root = tmp_path / name
         shutil.copytree(images_from / "images", root / "images")
         write_captures(root, rows_)
-        return runner.invoke(cli, ["-q", "poses", str(root), "--out", str(tmp_path / f"o_{name}"),
-                                   *ONE_THREAD])
+        return runner.invoke(
+            cli, ["-q", "poses", str(root), "--out", str(tmp_path / f"o_{name}"), *ONE_THREAD]
+        )
 
     res = run(rows[:2], "two")
     assert res.exit_code == 2 and "at least 3" in res.output
@@ -515,8 +555,14 @@ def test_several_models_use_the_largest(grid, tmp_path):
         for r in csv.DictReader(f):
             target = f"images/other_{Path(r['image']).name}"
             shutil.copy(other / r["image"], root / target)
-            rows.append({**r, "id": f"other_{r.get('id') or Path(r['image']).stem}",
-                         "image": target, "x": float(r["x"]) + 50})
+            rows.append(
+                {
+                    **r,
+                    "id": f"other_{r.get('id') or Path(r['image']).stem}",
+                    "image": target,
+                    "x": float(r["x"]) + 50,
+                }
+            )
     write_captures(root, rows)
     result = run_poses(root, tmp_path / "out", PoseSettings(num_threads=1))
     assert result.registered[:9].all()

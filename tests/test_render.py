@@ -80,7 +80,9 @@ def test_known_point_lands_on_its_pixel(projection, heading_deg):
     v_found = (weight * vv).sum() / weight.sum()
     u_exp, v_exp = _expected_pixel(marker, camera, heading, projection, rs.width, rs.height)
     assert abs(u_found - u_exp) < 0.3 and abs(v_found - v_exp) < 0.3, (
-        (u_found, v_found), (u_exp, v_exp))
+        (u_found, v_found),
+        (u_exp, v_exp),
+    )
     # The depth map holds the distance along the ray.
     d = pano.depth[int(round(v_exp)), int(round(u_exp))]
     assert d == pytest.approx(np.linalg.norm(marker - camera), abs=0.01)
@@ -137,9 +139,14 @@ def _quad_glb(path: Path, center, camera, size) -> None:
     verts = np.array([o, o + right, o + right + up, o + up])
     uv = np.array([[0, 0], [1, 0], [1, 1], [0, 1]], float)
     material = trimesh.visual.material.PBRMaterial(
-        baseColorTexture=Image.fromarray(_quadrant_texture()), baseColorFactor=[255] * 4)
-    mesh = trimesh.Trimesh(verts, [[0, 1, 2], [0, 2, 3]], process=False,
-                           visual=trimesh.visual.TextureVisuals(uv=uv, material=material))
+        baseColorTexture=Image.fromarray(_quadrant_texture()), baseColorFactor=[255] * 4
+    )
+    mesh = trimesh.Trimesh(
+        verts,
+        [[0, 1, 2], [0, 2, 3]],
+        process=False,
+        visual=trimesh.visual.TextureVisuals(uv=uv, material=material),
+    )
     mesh.export(path)
 
 
@@ -172,8 +179,14 @@ def test_textured_quad_renders_its_texture_upright(tmp_path, source):
 
 def test_wall_features_found_by_sift_near_their_labels(tmp_path):
     ws = WallsSettings(world=1, n_features=160, feature_radius=0.05, seed=4)
-    cs = CaptureSettings(layout="csv", positions_csv=str(_csv(tmp_path, "x,y\n0.3,-0.4\n")),
-                         headings="fixed", heading_deg=30.0, image_format="png", seed=1)
+    cs = CaptureSettings(
+        layout="csv",
+        positions_csv=str(_csv(tmp_path, "x,y\n0.3,-0.4\n")),
+        headings="fixed",
+        heading_deg=30.0,
+        image_format="png",
+        seed=1,
+    )
     root = render_dataset(tmp_path / "walls", ws, cs, RenderSettings(width=1024), workers=1)
     ds = load_dataset(root)
     import csv
@@ -220,8 +233,17 @@ def test_same_seed_same_bytes_other_seed_other_bytes(tmp_path):
 
 def test_make_test_dataset_follows_the_conventions(tmp_path):
     proj = Projection("cylindrical", (-40.0, 40.0))
-    root = make_test_dataset(tmp_path / "w", scene="walls", nx=3, ny=2, spacing=0.4,
-                             width=200, projection=proj, compass_noise_deg=0.0, seed=2)
+    root = make_test_dataset(
+        tmp_path / "w",
+        scene="walls",
+        nx=3,
+        ny=2,
+        spacing=0.4,
+        width=200,
+        projection=proj,
+        compass_noise_deg=0.0,
+        seed=2,
+    )
     ds = load_dataset(root)
     assert len(ds) == 6 and ds.projection == proj
     h = proj.height_for_width(200)
@@ -229,8 +251,7 @@ def test_make_test_dataset_follows_the_conventions(tmp_path):
     np.testing.assert_allclose(sorted(set(np.round(ds.x, 6))), [-0.4, 0.0, 0.4])
     np.testing.assert_allclose(sorted(set(np.round(ds.y, 6))), [-0.2, 0.2])
     # No compass noise: the compass equals the truth.
-    np.testing.assert_allclose(ds.heading_deg, np.array(ds.extra["heading_true"], float),
-                               atol=1e-6)
+    np.testing.assert_allclose(ds.heading_deg, np.array(ds.extra["heading_true"], float), atol=1e-6)
     assert ds.meta.home in ds.ids and (root / "labels" / "features.csv").exists()
 
 
@@ -240,8 +261,9 @@ def test_compass_noise_has_the_requested_spread(tmp_path):
 
     cs = CaptureSettings(nx=15, ny=15, spacing=0.2, compass_noise_deg=2.0, seed=3)
     caps = plan_captures(cs, Raycaster(scene))
-    err = np.rad2deg(np.angle(np.exp(1j * np.array(
-        [c.heading_compass_rad - c.heading_true_rad for c in caps]))))
+    err = np.rad2deg(
+        np.angle(np.exp(1j * np.array([c.heading_compass_rad - c.heading_true_rad for c in caps])))
+    )
     assert 1.7 < err.std() < 2.3 and abs(err.mean()) < 0.4
 
 
@@ -252,25 +274,33 @@ def test_captures_keep_clear_of_furniture(tmp_path):
     b.box((1.0, 1.0, 0.5), (0.6, 0.6, 1.0), wood)  # a cabinet
     b.box((-1.5, 0.0, 0.72), (1.2, 0.7, 0.04), wood)  # a floating table top
     caster = Raycaster(b.build(floor_xy=(-4, 4, -4, 4)))
-    xy = np.array([
-        [1.0, 1.0],  # inside the cabinet
-        [1.0, 1.5],  # 0.2 m from its side
-        [-1.5, 0.0],  # under the table top (its edge is 0.35 m away horizontally)
-        [0.0, -1.0],  # free
-        [3.8, 0.0],  # 0.2 m from the wall
-        [4.5, 0.0],  # outside the room
-    ])
-    np.testing.assert_array_equal(clearance_ok(caster, xy, 1.2, 0.3),
-                                  [False, False, False, True, False, False])
+    xy = np.array(
+        [
+            [1.0, 1.0],  # inside the cabinet
+            [1.0, 1.5],  # 0.2 m from its side
+            [-1.5, 0.0],  # under the table top (its edge is 0.35 m away horizontally)
+            [0.0, -1.0],  # free
+            [3.8, 0.0],  # 0.2 m from the wall
+            [4.5, 0.0],  # outside the room
+        ]
+    )
+    np.testing.assert_array_equal(
+        clearance_ok(caster, xy, 1.2, 0.3), [False, False, False, True, False, False]
+    )
     caster = Raycaster(build_scene(OfficeSettings(seed=0)))
     with pytest.raises(AlvimgError, match="clearance"):
-        render_dataset(tmp_path / "bad", OfficeSettings(seed=0),
-                       CaptureSettings(nx=2, ny=1, spacing=5.0), RenderSettings(width=64),
-                       workers=1)
+        render_dataset(
+            tmp_path / "bad",
+            OfficeSettings(seed=0),
+            CaptureSettings(nx=2, ny=1, spacing=5.0),
+            RenderSettings(width=64),
+            workers=1,
+        )
     from alvimg.render.capture import plan_captures
 
-    caps = plan_captures(CaptureSettings(layout="random", n_random=12, min_separation=0.3,
-                                         clearance=0.4), caster)
+    caps = plan_captures(
+        CaptureSettings(layout="random", n_random=12, min_separation=0.3, clearance=0.4), caster
+    )
     xy = np.array([[c.x, c.y] for c in caps])
     assert clearance_ok(caster, xy, 1.2, 0.4).all()
     gaps = np.linalg.norm(xy[:, None] - xy[None], axis=2) + np.eye(len(xy)) * 9
@@ -279,21 +309,39 @@ def test_captures_keep_clear_of_furniture(tmp_path):
 
 def test_csv_layout_with_given_headings_and_errors(tmp_path):
     path = _csv(tmp_path, "id,x,y,heading\nhome,0,0,10\nfar,1.0,0.5,250\n")
-    cs = CaptureSettings(layout="csv", positions_csv=str(path), headings="given",
-                         compass_noise_deg=0.0, image_format="png")
-    root = render_dataset(tmp_path / "csv", WallsSettings(n_features=50), cs,
-                          RenderSettings(width=64, supersample=1), workers=1)
+    cs = CaptureSettings(
+        layout="csv",
+        positions_csv=str(path),
+        headings="given",
+        compass_noise_deg=0.0,
+        image_format="png",
+    )
+    root = render_dataset(
+        tmp_path / "csv",
+        WallsSettings(n_features=50),
+        cs,
+        RenderSettings(width=64, supersample=1),
+        workers=1,
+    )
     ds = load_dataset(root)
     assert ds.ids == ["home", "far"]
     np.testing.assert_allclose(np.array(ds.extra["heading_true"], float), [10.0, 250.0])
     bad = _csv(tmp_path, "x,y\n0,zero\n")
     with pytest.raises(AlvimgError, match="positions.csv: row 2"):
-        render_dataset(tmp_path / "bad", WallsSettings(n_features=5),
-                       CaptureSettings(layout="csv", positions_csv=str(bad)), workers=1)
+        render_dataset(
+            tmp_path / "bad",
+            WallsSettings(n_features=5),
+            CaptureSettings(layout="csv", positions_csv=str(bad)),
+            workers=1,
+        )
     twice = _csv(tmp_path, "id,x,y\na,0,0\nb,0.5,0\na,0,0.5\n")
     with pytest.raises(AlvimgError, match="positions.csv: ids are not unique: a$"):
-        render_dataset(tmp_path / "twice", WallsSettings(n_features=5),
-                       CaptureSettings(layout="csv", positions_csv=str(twice)), workers=1)
+        render_dataset(
+            tmp_path / "twice",
+            WallsSettings(n_features=5),
+            CaptureSettings(layout="csv", positions_csv=str(twice)),
+            workers=1,
+        )
 
 
 def test_resume_skips_finished_images(tmp_path):
@@ -312,8 +360,9 @@ def test_small_house_renders_with_textures():
     scene = build_scene(settings)
     caster = Raycaster(scene)
     assert clearance_ok(caster, np.array([[3.0, -0.5]]), 1.2, 0.3)[0]
-    pano = render_panorama(caster, np.array([3.0, -0.5, 1.2]), 0.0,
-                           RenderSettings(width=256, supersample=1))
+    pano = render_panorama(
+        caster, np.array([3.0, -0.5, 1.2]), 0.0, RenderSettings(width=256, supersample=1)
+    )
     hit = np.isfinite(pano.depth)
     assert hit.mean() > 0.99  # indoors: every ray hits a wall, floor or ceiling
     assert np.nanmax(pano.depth[hit]) < 25
@@ -330,10 +379,35 @@ def test_cli_render_walls_end_to_end_and_bad_input(tmp_path):
 
     runner = CliRunner()
     out = tmp_path / "walls"
-    res = runner.invoke(cli, ["-q", "render", "walls", str(out), "--world", "2", "--nx", "2",
-                              "--ny", "2", "--width", "128", "--n-features", "100",
-                              "--projection", "cylindrical", "--vfov", "-30", "30", "--depth",
-                              "--format", "png", "--workers", "1"])
+    res = runner.invoke(
+        cli,
+        [
+            "-q",
+            "render",
+            "walls",
+            str(out),
+            "--world",
+            "2",
+            "--nx",
+            "2",
+            "--ny",
+            "2",
+            "--width",
+            "128",
+            "--n-features",
+            "100",
+            "--projection",
+            "cylindrical",
+            "--vfov",
+            "-30",
+            "30",
+            "--depth",
+            "--format",
+            "png",
+            "--workers",
+            "1",
+        ],
+    )
     assert res.exit_code == 0, res.output
     assert "wrote 4 captures" in res.output
     ds = load_dataset(out)
@@ -353,7 +427,8 @@ def test_camera_effects_blur_wraps_at_the_seam_and_noise_is_seeded():
     rgb[:, 0] = 1.0  # a bright column on the left edge
     blurred = camera_effects(rgb, RenderSettings(width=64, blur_sigma_px=1.5), None)
     assert blurred[:, -1].mean() > 40 and blurred[:, -1].mean() == pytest.approx(
-        blurred[:, 1].mean(), abs=1)  # the blur crosses the 360-degree seam symmetrically
+        blurred[:, 1].mean(), abs=1
+    )  # the blur crosses the 360-degree seam symmetrically
     assert blurred.astype(float).sum() == pytest.approx(255 * 32 * 3, rel=0.02)  # energy kept
     noisy = RenderSettings(width=64, noise_sd=4.0)
     a = camera_effects(rgb + 0.5, noisy, np.random.default_rng(1)).astype(float)
@@ -378,19 +453,22 @@ def test_feature_labels_visibility_and_field_of_view():
     _room(b)
     b.box((0.0, 2.0, 1.0), (0.4, 0.4, 0.4), b.material())  # hides the feature behind it
     caster = Raycaster(b.build(floor_xy=(-4, 4, -4, 4)))
-    features = np.array([
-        [2.0, 4.0, 1.0],  # on the north wall, in the open
-        [0.0, 4.0, 1.0],  # on the north wall, behind the box
-        [-1.0, 4.0, 2.9],  # high on the wall (25 degrees up): outside a +-20 degree strip
-    ])
+    features = np.array(
+        [
+            [2.0, 4.0, 1.0],  # on the north wall, in the open
+            [0.0, 4.0, 1.0],  # on the north wall, behind the box
+            [-1.0, 4.0, 2.9],  # high on the wall (25 degrees up): outside a +-20 degree strip
+        ]
+    )
     cap = Capture("c", 0.0, 0.0, 1.0, np.deg2rad(20.0), np.deg2rad(21.0))
     proj = Projection("cylindrical", (-20.0, 20.0))
     lab = feature_labels(caster, features, cap, proj, 400, proj.height_for_width(400))
     np.testing.assert_array_equal(lab["in_fov"], [True, True, False])
     np.testing.assert_array_equal(lab["visible"], [True, False, False])
     np.testing.assert_allclose(lab["distance_m"][:2], [np.hypot(2, 4), 4.0])
-    np.testing.assert_allclose(lab["bearing_deg"][:2], [np.rad2deg(np.arctan2(2, 4)), 0.0],
-                               atol=1e-9)
+    np.testing.assert_allclose(
+        lab["bearing_deg"][:2], [np.rad2deg(np.arctan2(2, 4)), 0.0], atol=1e-9
+    )
     # Longitude is measured from the camera's forward direction (heading_true = 20 deg).
     np.testing.assert_allclose(lab["lon_deg"][1], -20.0, atol=1e-9)
     assert lab["u"][1] == pytest.approx(((-20.0 + 180) / 360) * 400 - 0.5)

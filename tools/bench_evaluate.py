@@ -55,8 +55,11 @@ def _children_cpu() -> float:
 def run_cli(args: list[str]) -> tuple[float, float, str]:
     """Wall and CPU seconds (the CLI and its worker processes) of one evaluate run."""
     t, cpu = time.perf_counter(), _children_cpu()
-    proc = subprocess.run([sys.executable, "-m", "alvimg", "--quiet", "evaluate", *args],
-                          capture_output=True, text=True)
+    proc = subprocess.run(
+        [sys.executable, "-m", "alvimg", "--quiet", "evaluate", *args],
+        capture_output=True,
+        text=True,
+    )
     wall = time.perf_counter() - t
     if proc.returncode != 0:
         sys.exit(f"evaluate failed ({proc.returncode}):\n{proc.stdout}\n{proc.stderr}")
@@ -85,8 +88,10 @@ def main() -> None:
 
 def compare(root: Path, args) -> str:
     base_s, base_cpu, n_kp = bare_sift_loop(root)
-    print(f"baseline  bare cv2 SIFT loop, 1 process: {base_s:6.2f} s, cpu {base_cpu:6.2f} s "
-          f"({n_kp} keypoints)")
+    print(
+        f"baseline  bare cv2 SIFT loop, 1 process: {base_s:6.2f} s, cpu {base_cpu:6.2f} s "
+        f"({n_kp} keypoints)"
+    )
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "out"
         cli_args = [str(root), "--align", args.align, "-o", str(out)]
@@ -97,13 +102,17 @@ def compare(root: Path, args) -> str:
         metrics = json.loads((out / "metrics.json").read_text())
         stages = metrics["timings_s"]
         n_pairs = metrics["methods"][metrics["method"]]["n_pairs"]
-        print(f"cold      alvimg evaluate ({n_pairs} pairs, align={args.align}): {cold_s:6.2f} s"
-              f"   ratio to baseline {cold_s / base_s:5.2f}   cpu {cold_cpu:6.2f} s, ratio "
-              f"{cold_cpu / base_cpu:5.2f}")
+        print(
+            f"cold      alvimg evaluate ({n_pairs} pairs, align={args.align}): {cold_s:6.2f} s"
+            f"   ratio to baseline {cold_s / base_s:5.2f}   cpu {cold_cpu:6.2f} s, ratio "
+            f"{cold_cpu / base_cpu:5.2f}"
+        )
         print("          stages: " + ", ".join(f"{k} {v:.2f}" for k, v in stages.items()))
         warm_s, warm_cpu, summary = run_cli(cli_args)
-        print(f"warm      rerun with the cache: {warm_s:6.2f} s"
-              f"   ratio to baseline {warm_s / base_s:5.2f}   cpu {warm_cpu:6.2f} s")
+        print(
+            f"warm      rerun with the cache: {warm_s:6.2f} s"
+            f"   ratio to baseline {warm_s / base_s:5.2f}   cpu {warm_cpu:6.2f} s"
+        )
         stages = json.loads((out / "metrics.json").read_text())["timings_s"]
         print("          stages: " + ", ".join(f"{k} {v:.2f}" for k, v in stages.items()))
     return summary

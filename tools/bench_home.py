@@ -35,8 +35,11 @@ def render_frames(work: Path, width: int, n: int):
     from alvimg.render.capture import make_test_dataset
 
     nx = int(np.ceil(np.sqrt(n)))
-    ds = load_dataset(make_test_dataset(work / f"office_{width}", nx=nx, ny=int(np.ceil(n / nx)),
-                                        width=width, spacing=0.4))
+    ds = load_dataset(
+        make_test_dataset(
+            work / f"office_{width}", nx=nx, ny=int(np.ceil(n / nx)), width=width, spacing=0.4
+        )
+    )
     return [ds.image_path(i) for i in range(n)], ds
 
 
@@ -48,8 +51,9 @@ def bench_latency(work: Path, n: int, rounds: int) -> None:
     frames = [cv2.imread(str(p), cv2.IMREAD_GRAYSCALE) for p in paths]
     home, current = frames[0], frames[1:]
     fs = FeatureSettings()
-    sift = cv2.SIFT_create(nfeatures=0, contrastThreshold=fs.contrast_threshold,
-                           edgeThreshold=fs.edge_threshold)
+    sift = cv2.SIFT_create(
+        nfeatures=0, contrastThreshold=fs.contrast_threshold, edgeThreshold=fs.edge_threshold
+    )
 
     def bare(img):
         return sift.detectAndCompute(img, None)
@@ -80,11 +84,15 @@ def bench_latency(work: Path, n: int, rounds: int) -> None:
     # other processes), "paired" the median of per-call ratios to the SIFT call beside it.
     t = {name: np.array(v).reshape(rounds, len(current)) for name, v in timings.items()}
     best = {name: np.median(v.min(axis=0)) for name, v in t.items()}
-    print(f"\n## Online homing latency, 1024 x 512, {len(current)} frames x {rounds} rounds, "
-          f"cv2 threads {cv2.getNumThreads()}, {os.cpu_count()} cores "
-          f"(~{n_kp} SIFT keypoints per frame)")
-    print(f"{'call':44s} {'median ms':>10s} {'best ms':>8s} {'ratio(best)':>12s} "
-          f"{'ratio(paired)':>14s}")
+    print(
+        f"\n## Online homing latency, 1024 x 512, {len(current)} frames x {rounds} rounds, "
+        f"cv2 threads {cv2.getNumThreads()}, {os.cpu_count()} cores "
+        f"(~{n_kp} SIFT keypoints per frame)"
+    )
+    print(
+        f"{'call':44s} {'median ms':>10s} {'best ms':>8s} {'ratio(best)':>12s} "
+        f"{'ratio(paired)':>14s}"
+    )
     labels = {
         "sift": "bare cv2 SIFT detectAndCompute (baseline)",
         "extract": "alvimg.features.extract_features",
@@ -93,8 +101,10 @@ def bench_latency(work: Path, n: int, rounds: int) -> None:
     }
     for name, label in labels.items():
         paired = np.median(t[name] / t["sift"])
-        print(f"{label:44s} {np.median(t[name]) * 1000:10.1f} {best[name] * 1000:8.1f} "
-              f"{best[name] / best['sift']:11.2f}x {paired:13.2f}x")
+        print(
+            f"{label:44s} {np.median(t[name]) * 1000:10.1f} {best[name] * 1000:8.1f} "
+            f"{best[name] / best['sift']:11.2f}x {paired:13.2f}x"
+        )
 
 
 def write_bag(path: Path, storage: str, n: int, image: np.ndarray, compressed: bool) -> None:
@@ -149,8 +159,10 @@ def bench_import(work: Path, n: int) -> None:
         t = time.perf_counter()
         import_source(bag, out)
         t_import = time.perf_counter() - t
-        print(f"{label:40s} {size / 1e6:6.0f} {n / t_bare:14.0f} {n / t_import:11.0f} "
-              f"{t_import / t_bare:7.2f}x")
+        print(
+            f"{label:40s} {size / 1e6:6.0f} {n / t_bare:14.0f} {n / t_import:11.0f} "
+            f"{t_import / t_bare:7.2f}x"
+        )
         shutil.rmtree(out)
         shutil.rmtree(bag) if bag.is_dir() else bag.unlink()
 

@@ -42,8 +42,13 @@ CONFIGS = {
     "default": PoseSettings(),
     # COLMAP's panorama_sfm.py example: virtual pinhole rig, COLMAP's SIFT with its defaults,
     # exhaustive matching, incremental mapper.
-    "rig-exhaustive": PoseSettings(route="rig", matching="exhaustive", mapper="incremental",
-                                   extractor="colmap", peak_threshold=0.02 / 3),
+    "rig-exhaustive": PoseSettings(
+        route="rig",
+        matching="exhaustive",
+        mapper="incremental",
+        extractor="colmap",
+        peak_threshold=0.02 / 3,
+    ),
     "incremental": PoseSettings(mapper="incremental"),
     "colmap-sift": PoseSettings(extractor="colmap", peak_threshold=0.02 / 3),
     "global": PoseSettings(mapper="global"),
@@ -75,18 +80,29 @@ def run_one(ds: Dataset, settings: PoseSettings, work: Path) -> dict:
     except ValueError as exc:
         return {"wall_s": time.perf_counter() - t0, "error": str(exc)[:200]}
     wall, cpu = time.perf_counter() - t0, cpu_seconds() - c0
-    acc = compare_to_truth(result.xyz[:, :2], result.heading_rad, ds.positions_xy,
-                           truth_headings(ds))
-    return {"wall_s": wall, "cpu_s": cpu, "registered": int(result.registered.sum()), "n": len(ds),
-            "matching": result.report["matching"], "pairs": result.report["pairs"],
-            **{k: v for k, v in result.report["timing_s"].items() if k != "total_s"}, **acc}
+    acc = compare_to_truth(
+        result.xyz[:, :2], result.heading_rad, ds.positions_xy, truth_headings(ds)
+    )
+    return {
+        "wall_s": wall,
+        "cpu_s": cpu,
+        "registered": int(result.registered.sum()),
+        "n": len(ds),
+        "matching": result.report["matching"],
+        "pairs": result.report["pairs"],
+        **{k: v for k, v in result.report["timing_s"].items() if k != "total_s"},
+        **acc,
+    }
 
 
 def fmt(name: str, r: dict, base: dict | None) -> str:
     if "error" in r:
         return f"{name:<18} {r['wall_s']:7.1f} s  FAILED: {r['error']}"
-    ratio = (f"{base['wall_s'] / r['wall_s']:5.2f}x {r['cpu_s']:6.1f} s {base['cpu_s'] / r['cpu_s']:5.2f}x"
-             if base and "error" not in base else f"  -   {r['cpu_s']:6.1f} s   -  ")
+    ratio = (
+        f"{base['wall_s'] / r['wall_s']:5.2f}x {r['cpu_s']:6.1f} s {base['cpu_s'] / r['cpu_s']:5.2f}x"
+        if base and "error" not in base
+        else f"  -   {r['cpu_s']:6.1f} s   -  "
+    )
     return (
         f"{name:<18} {r['wall_s']:7.1f} s {ratio}  {r['registered']:>3}/{r['n']:<3} "
         f"{r['matching']:<10} feat {r['features_s']:6.1f} match {r['matching_s']:6.1f} "
@@ -114,8 +130,11 @@ def square_subsets(ds: Dataset, sizes: list[int]) -> list[Dataset]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("dataset", nargs="?", default="datasets/office_grid")
-    ap.add_argument("--configs", default="default,rig-exhaustive",
-                    help=f"comma-separated, first is the one timed against the rest: {list(CONFIGS)}")
+    ap.add_argument(
+        "--configs",
+        default="default,rig-exhaustive",
+        help=f"comma-separated, first is the one timed against the rest: {list(CONFIGS)}",
+    )
     ap.add_argument("--grow", default=None, help="a larger grid dataset for the growth series")
     ap.add_argument("--sizes", default="25,49,100", help="subset sizes of --grow (squares)")
     ap.add_argument("--grow-configs", default="default", help="configs timed on each size")
@@ -130,8 +149,10 @@ def main() -> None:
     print(f"dataset {ds.root} ({len(ds)} captures), work in {work}")
     results = {name: run_one(ds, CONFIGS[name], work / "main") for name in names}
     base = results.get("rig-exhaustive")
-    print("\nname                  wall  speed-up    CPU  speed-up (vs rig-exhaustive); stage wall "
-          "times s; accuracy after a 2-D similarity to the truth (median/max)")
+    print(
+        "\nname                  wall  speed-up    CPU  speed-up (vs rig-exhaustive); stage wall "
+        "times s; accuracy after a 2-D similarity to the truth (median/max)"
+    )
     for name, r in results.items():
         print(fmt(name, r, base))
 
@@ -145,9 +166,11 @@ def main() -> None:
                 first = firsts.setdefault(name, r)
                 line = fmt(f"{name}@{len(sub)}", r, None)
                 if "error" not in r and "error" not in first and first is not r:
-                    line += (f"  wall x{r['wall_s'] / first['wall_s']:.2f}, CPU "
-                             f"x{r['cpu_s'] / first['cpu_s']:.2f} for x{len(sub) / first['n']:.2f} "
-                             f"captures")
+                    line += (
+                        f"  wall x{r['wall_s'] / first['wall_s']:.2f}, CPU "
+                        f"x{r['cpu_s'] / first['cpu_s']:.2f} for x{len(sub) / first['n']:.2f} "
+                        f"captures"
+                    )
                 print(line, flush=True)
 
 

@@ -70,22 +70,30 @@ def bench(name: str, settings, position: np.ndarray, small: int, repeats: int) -
         r_tmd = None
 
     r_ours, r_tme = n / t_ours, n / t_tm_embree
-    print(f"\n{name}: {len(scene.faces)} triangles, {len(scene.materials)} materials, "
-          f"scene build {t_build:.2f} s")
+    print(
+        f"\n{name}: {len(scene.faces)} triangles, {len(scene.materials)} materials, "
+        f"scene build {t_build:.2f} s"
+    )
     print(f"  ours (embreex + barycentrics)   {r_ours / 1e6:8.3f} M rays/s  ({n} rays)")
-    print(f"  trimesh RayMeshIntersector/embree {r_tme / 1e6:6.3f} M rays/s  "
-          f"(ours / it = {r_ours / r_tme:.2f})")
+    print(
+        f"  trimesh RayMeshIntersector/embree {r_tme / 1e6:6.3f} M rays/s  "
+        f"(ours / it = {r_ours / r_tme:.2f})"
+    )
     if r_tmd is None:
         print("  trimesh default (ray_triangle)  skipped: it needs `pip install rtree`")
     else:
-        print(f"  trimesh default (ray_triangle)  {r_tmd / 1e6:8.5f} M rays/s  ({small} rays; "
-              f"ours / it = {r_ours / r_tmd:.0f}x)")
+        print(
+            f"  trimesh default (ray_triangle)  {r_tmd / 1e6:8.5f} M rays/s  ({small} rays; "
+            f"ours / it = {r_ours / r_tmd:.0f}x)"
+        )
     for ss in (1, 2):
         rs = RenderSettings(width=1024, supersample=ss)
         render_panorama(caster, position, 0.4, rs)  # warm the ray-grid cache
         t = _best(lambda rs=rs: render_panorama(caster, position, 0.4, rs), repeats)
-        print(f"  1024x512 panorama, supersample {ss}: {t:.2f} s "
-              f"({ss * ss * n / t / 1e6:.2f} M rays/s end to end)")
+        print(
+            f"  1024x512 panorama, supersample {ss}: {t:.2f} s "
+            f"({ss * ss * n / t / 1e6:.2f} M rays/s end to end)"
+        )
 
 
 def analytic_quads(scene, origin: np.ndarray, rays: np.ndarray) -> np.ndarray:
@@ -115,24 +123,32 @@ def bench_walls(repeats: int) -> None:
     ref = analytic_quads(scene, origin, rays)
     both = np.isfinite(ours) & np.isfinite(ref)
     n = len(rays)
-    print(f"\nwalls (world 1, {len(scene.faces)} triangles): embree {n / t_embree / 1e6:.2f} M rays/s, "
-          f"analytic numpy quads {n / t_analytic / 1e6:.2f} M rays/s "
-          f"(embree / analytic = {t_analytic / t_embree:.1f}); "
-          f"max distance difference {np.abs(ours[both] - ref[both]).max():.1e} m")
+    print(
+        f"\nwalls (world 1, {len(scene.faces)} triangles): embree {n / t_embree / 1e6:.2f} M rays/s, "
+        f"analytic numpy quads {n / t_analytic / 1e6:.2f} M rays/s "
+        f"(embree / analytic = {t_analytic / t_embree:.1f}); "
+        f"max distance difference {np.abs(ours[both] - ref[both]).max():.1e} m"
+    )
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--mesh", default=str(DEFAULT_MESH))
-    ap.add_argument("--small", type=int, default=2000,
-                    help="rays for trimesh's slow default intersector")
+    ap.add_argument(
+        "--small", type=int, default=2000, help="rays for trimesh's slow default intersector"
+    )
     ap.add_argument("--repeats", type=int, default=3)
     args = ap.parse_args()
     bench_walls(args.repeats)
     bench("office", OfficeSettings(seed=3), np.array([0.0, 0.0, 1.2]), args.small, args.repeats)
     if Path(args.mesh).exists():
-        bench(Path(args.mesh).name, MeshSettings(args.mesh, floor_xy=(1, 5, -3, 2)),
-              np.array([3.0, -0.5, 1.2]), max(50, args.small // 20), args.repeats)
+        bench(
+            Path(args.mesh).name,
+            MeshSettings(args.mesh, floor_xy=(1, 5, -3, 2)),
+            np.array([3.0, -0.5, 1.2]),
+            max(50, args.small // 20),
+            args.repeats,
+        )
     else:
         print(f"\n{args.mesh}: not found, skipped")
 

@@ -20,9 +20,18 @@ from alvimg.utils import atomic_write_text
 
 SCENE = OfficeSettings(room_size=(7.0, 6.0, 2.7), furniture_density=0.85, seed=3)
 CAPTURE = CaptureSettings(
-    layout="grid", nx=7, ny=5, spacing=0.5, origin_xy=(0.0, 0.0), headings="random",
-    camera_height=1.2, clearance=0.35, compass_noise_deg=2.0, image_format="jpg",
-    jpeg_quality=90, seed=3,
+    layout="grid",
+    nx=7,
+    ny=5,
+    spacing=0.5,
+    origin_xy=(0.0, 0.0),
+    headings="random",
+    camera_height=1.2,
+    clearance=0.35,
+    compass_noise_deg=2.0,
+    image_format="jpg",
+    jpeg_quality=90,
+    seed=3,
 )
 RENDER = RenderSettings(width=1024, supersample=2, noise_sd=1.5, blur_sigma_px=0.0)
 
@@ -76,10 +85,17 @@ def main() -> None:
     args = ap.parse_args()
     out = Path(args.out)
     t0 = time.perf_counter()
-    render_dataset(out, SCENE, CAPTURE, RENDER, workers=args.workers, name="office_grid",
-                   description="Synthetic 7 x 5 grid of equirectangular panoramas in a furnished "
-                               "office rendered by alvimg, with exact poses and a simulated "
-                               "compass (2 deg sd).")
+    render_dataset(
+        out,
+        SCENE,
+        CAPTURE,
+        RENDER,
+        workers=args.workers,
+        name="office_grid",
+        description="Synthetic 7 x 5 grid of equirectangular panoramas in a furnished "
+        "office rendered by alvimg, with exact poses and a simulated "
+        "compass (2 deg sd).",
+    )
     seconds = time.perf_counter() - t0
 
     import json
@@ -90,15 +106,37 @@ def main() -> None:
     ds = load_dataset(out)
     state = json.loads((out / "render.json").read_text())
     c = CAPTURE
-    atomic_write_text(out / "README.md", README.format(
-        n=len(ds), w=RENDER.width, h=RENDER.height, q=c.jpeg_quality, nx=c.nx, ny=c.ny,
-        spacing=c.spacing, x0=ds.x.min(), x1=ds.x.max(), y0=ds.y.min(), y1=ds.y.max(),
-        z=c.camera_height, noise=c.compass_noise_deg, home=ds.meta.home,
-        lx=SCENE.room_size[0], ly=SCENE.room_size[1], lh=SCENE.room_size[2],
-        room=SCENE.room_size, density=SCENE.furniture_density, seed=SCENE.seed, band=SCENE.band,
-        clear=c.clearance, ss=RENDER.supersample, nsd=RENDER.noise_sd, version=__version__,
-        hash=state["hash"],
-    ))
+    atomic_write_text(
+        out / "README.md",
+        README.format(
+            n=len(ds),
+            w=RENDER.width,
+            h=RENDER.height,
+            q=c.jpeg_quality,
+            nx=c.nx,
+            ny=c.ny,
+            spacing=c.spacing,
+            x0=ds.x.min(),
+            x1=ds.x.max(),
+            y0=ds.y.min(),
+            y1=ds.y.max(),
+            z=c.camera_height,
+            noise=c.compass_noise_deg,
+            home=ds.meta.home,
+            lx=SCENE.room_size[0],
+            ly=SCENE.room_size[1],
+            lh=SCENE.room_size[2],
+            room=SCENE.room_size,
+            density=SCENE.furniture_density,
+            seed=SCENE.seed,
+            band=SCENE.band,
+            clear=c.clearance,
+            ss=RENDER.supersample,
+            nsd=RENDER.noise_sd,
+            version=__version__,
+            hash=state["hash"],
+        ),
+    )
     size = sum(p.stat().st_size for p in out.rglob("*") if p.is_file())
     print(f"{out}: {len(ds)} captures, {size / 1e6:.1f} MB, {seconds:.1f} s")
 

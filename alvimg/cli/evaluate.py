@@ -25,47 +25,140 @@ _F, _M, _S = EVALUATE_FEATURES, MatchSettings(), ScoreSettings()
 
 @click.command("evaluate")
 @click.argument("source", nargs=-1, required=True, type=click.Path(path_type=Path))
-@click.option("-o", "--out", type=click.Path(path_type=Path), default=None,
-              help="Output folder [default: ./<dataset name>_eval].")
-@click.option("--cache", type=click.Path(path_type=Path), default=None,
-              help="Stage cache [default: <out>/.alvimg_cache]; reruns skip finished work.")
-@click.option("--align", type=click.Choice(ALIGN_MODES), default="compass", show_default=True,
-              help="How current and home views are rotated into one frame.")
-@click.option("--method", type=click.Choice(sorted(METHODS)), default="alv_matched",
-              show_default=True, help="Headline homing method (all are scored).")
+@click.option(
+    "-o",
+    "--out",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="Output folder [default: ./<dataset name>_eval].",
+)
+@click.option(
+    "--cache",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="Stage cache [default: <out>/.alvimg_cache]; reruns skip finished work.",
+)
+@click.option(
+    "--align",
+    type=click.Choice(ALIGN_MODES),
+    default="compass",
+    show_default=True,
+    help="How current and home views are rotated into one frame.",
+)
+@click.option(
+    "--method",
+    type=click.Choice(sorted(METHODS)),
+    default="alv_matched",
+    show_default=True,
+    help="Headline homing method (all are scored).",
+)
 @click.option("--home", default=None, help="Score one home capture id [default: every capture].")
-@click.option("--poses", default="given", show_default=True,
-              help="Truth for scoring: given (captures.csv), colmap, or a poses.csv path.")
+@click.option(
+    "--poses",
+    default="given",
+    show_default=True,
+    help="Truth for scoring: given (captures.csv), colmap, or a poses.csv path.",
+)
 @click.option("--field-home", default=None, help="Home drawn in the vector-field figure.")
-@click.option("--max-features", type=int, default=_F.max_features, show_default=True,
-              help="Strongest SIFT keypoints kept per panorama (0 = all).")
-@click.option("--contrast-threshold", type=float, default=_F.contrast_threshold,
-              show_default=True, help="SIFT contrast threshold.")
-@click.option("--first-octave", type=click.IntRange(-1, 0), default=_F.first_octave,
-              show_default=True,
-              help="SIFT's first octave: -1 = 2x-upsampled (finest keypoints), 0 = the image's "
-              "own resolution (about 3x faster, fewer and coarser keypoints).")
-@click.option("--root-sift/--no-root-sift", default=_F.root_sift, show_default=True,
-              help="RootSIFT descriptors.")
-@click.option("--lat-band", type=float, nargs=2, default=_F.lat_band_deg, show_default=True,
-              metavar="LO HI", help="Keep keypoints between these latitudes (degrees).")
-@click.option("--mask", type=click.Path(path_type=Path, dir_okay=False), default=None,
-              help="Mask image (white = use), e.g. to hide the robot.")
-@click.option("--match-features", type=int, default=_M.max_features, show_default=True,
-              help="Strongest keypoints per image used for matching (0 = all).")
-@click.option("--ratio", type=float, default=_M.ratio, show_default=True,
-              help="Lowe ratio test threshold.")
-@click.option("--rr-step", type=float, default=_S.rr_step_m, show_default=True,
-              help="Return-ratio agent step (m); 0 = half the capture spacing.")
-@click.option("--rr-radius", type=float, default=_S.rr_radius_m, show_default=True,
-              help="Return-ratio success radius (m); 0 = half the capture spacing.")
-@click.option("--rr-limit", type=float, default=_S.rr_limit, show_default=True,
-              help="Return-ratio path limit, in multiples of the start's distance to home.")
+@click.option(
+    "--max-features",
+    type=int,
+    default=_F.max_features,
+    show_default=True,
+    help="Strongest SIFT keypoints kept per panorama (0 = all).",
+)
+@click.option(
+    "--contrast-threshold",
+    type=float,
+    default=_F.contrast_threshold,
+    show_default=True,
+    help="SIFT contrast threshold.",
+)
+@click.option(
+    "--first-octave",
+    type=click.IntRange(-1, 0),
+    default=_F.first_octave,
+    show_default=True,
+    help="SIFT's first octave: -1 = 2x-upsampled (finest keypoints), 0 = the image's "
+    "own resolution (about 3x faster, fewer and coarser keypoints).",
+)
+@click.option(
+    "--root-sift/--no-root-sift",
+    default=_F.root_sift,
+    show_default=True,
+    help="RootSIFT descriptors.",
+)
+@click.option(
+    "--lat-band",
+    type=float,
+    nargs=2,
+    default=_F.lat_band_deg,
+    show_default=True,
+    metavar="LO HI",
+    help="Keep keypoints between these latitudes (degrees).",
+)
+@click.option(
+    "--mask",
+    type=click.Path(path_type=Path, dir_okay=False),
+    default=None,
+    help="Mask image (white = use), e.g. to hide the robot.",
+)
+@click.option(
+    "--match-features",
+    type=int,
+    default=_M.max_features,
+    show_default=True,
+    help="Strongest keypoints per image used for matching (0 = all).",
+)
+@click.option(
+    "--ratio", type=float, default=_M.ratio, show_default=True, help="Lowe ratio test threshold."
+)
+@click.option(
+    "--rr-step",
+    type=float,
+    default=_S.rr_step_m,
+    show_default=True,
+    help="Return-ratio agent step (m); 0 = half the capture spacing.",
+)
+@click.option(
+    "--rr-radius",
+    type=float,
+    default=_S.rr_radius_m,
+    show_default=True,
+    help="Return-ratio success radius (m); 0 = half the capture spacing.",
+)
+@click.option(
+    "--rr-limit",
+    type=float,
+    default=_S.rr_limit,
+    show_default=True,
+    help="Return-ratio path limit, in multiples of the start's distance to home.",
+)
 @click.option("--workers", type=int, default=None, help="Processes [default: every core].")
 @click.option("--no-figures", is_flag=True, help="Skip figures and report.md.")
-def evaluate(source, out, cache, align, method, home, poses, field_home, max_features,
-             contrast_threshold, first_octave, root_sift, lat_band, mask, match_features, ratio, rr_step,
-             rr_radius, rr_limit, workers, no_figures):
+def evaluate(
+    source,
+    out,
+    cache,
+    align,
+    method,
+    home,
+    poses,
+    field_home,
+    max_features,
+    contrast_threshold,
+    first_octave,
+    root_sift,
+    lat_band,
+    mask,
+    match_features,
+    ratio,
+    rr_step,
+    rr_radius,
+    rr_limit,
+    workers,
+    no_figures,
+):
     """Score homing over SOURCE: a dataset folder (captures.csv), or GPano photos.
 
     Every capture is a home in turn (or --home ID); the homing direction at every other
@@ -73,12 +166,17 @@ def evaluate(source, out, cache, align, method, home, poses, field_home, max_fea
     and figures to --out and prints a summary.
     """
     settings = EvaluateSettings(
-        align=align, method=method, home=home,
+        align=align,
+        method=method,
+        home=home,
         poses=poses if poses in ("given", "colmap") else str(Path(poses)),
         field_home=field_home,
         features=FeatureSettings(
-            max_features=max_features, contrast_threshold=contrast_threshold,
-            first_octave=first_octave, root_sift=root_sift, lat_band_deg=tuple(lat_band),
+            max_features=max_features,
+            contrast_threshold=contrast_threshold,
+            first_octave=first_octave,
+            root_sift=root_sift,
+            lat_band_deg=tuple(lat_band),
             mask=str(mask.resolve()) if mask else "",
         ),
         matching=MatchSettings(max_features=match_features, ratio=ratio),
@@ -92,5 +190,8 @@ def evaluate(source, out, cache, align, method, home, poses, field_home, max_fea
         src = as_dataset(src, (cache or out / ".alvimg_cache") / "imports")
     result = run_evaluate(src, settings, out_dir=out, cache_dir=cache, workers=workers)
     click.echo(summary_text(result.metrics))
-    click.echo(f"wrote {result.out_dir}/" + ("report.md, " if result.report else "")
-               + "pairs.csv, metrics.json")
+    click.echo(
+        f"wrote {result.out_dir}/"
+        + ("report.md, " if result.report else "")
+        + "pairs.csv, metrics.json"
+    )

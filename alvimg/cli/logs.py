@@ -17,30 +17,95 @@ from alvimg.errors import AlvimgError
 @click.option("--image-topic", help="ROS image topic (default: the only one).")
 @click.option("--heading-topic", help="ROS Imu/MagneticField/Odometry/PoseStamped topic.")
 @click.option("--position-topic", help="ROS Odometry/PoseStamped topic.")
-@click.option("--pairing", type=click.Choice(["interpolate", "nearest"]), default="interpolate",
-              show_default=True, help="How poses are paired with image stamps.")
-@click.option("--tolerance", "tolerance_s", type=float, default=0.1, show_default=True,
-              help="Seconds between an image and its nearest pose sample, at most.")
-@click.option("--every-s", type=float, default=0.0, show_default=True,
-              help="Keep a frame at most every this many seconds.")
-@click.option("--every-m", type=float, default=0.0, show_default=True,
-              help="Keep a frame after this many metres travelled.")
-@click.option("--heading-offset", "heading_offset_deg", type=float, default=0.0,
-              show_default=True, help="Camera forward relative to body forward, degrees clockwise.")
-@click.option("--forward-axis", type=click.Choice(["x", "z"]), default="x", show_default=True,
-              help="Pose body axis facing forward: x (REP-103) or z (camera optical frame).")
-@click.option("--magnetometer-frame", type=click.Choice(["flu", "frd"]), default="flu",
-              show_default=True, help="Axes of MagneticField messages.")
-@click.option("--declination", "declination_deg", type=float, default=0.0, show_default=True,
-              help="Magnetic declination in degrees (east positive).")
-@click.option("--bob-heading-zero", "bob_heading_zero_deg", type=float, default=90.0,
-              show_default=True, help="Compass bearing a bob_robotics heading of 0 faces.")
-@click.option("--bob-heading-clockwise/--bob-heading-ccw", default=False, show_default=True,
-              help="Direction in which bob_robotics headings grow.")
-@click.option("--projection", type=click.Choice(PROJECTIONS),
-              default="equirectangular", show_default=True, help="Panorama projection.")
-@click.option("--vertical-fov", "vertical_fov_deg", type=float, nargs=2, default=None,
-              metavar="LO HI", help="Latitude of the bottom and top image edges, degrees.")
+@click.option(
+    "--pairing",
+    type=click.Choice(["interpolate", "nearest"]),
+    default="interpolate",
+    show_default=True,
+    help="How poses are paired with image stamps.",
+)
+@click.option(
+    "--tolerance",
+    "tolerance_s",
+    type=float,
+    default=0.1,
+    show_default=True,
+    help="Seconds between an image and its nearest pose sample, at most.",
+)
+@click.option(
+    "--every-s",
+    type=float,
+    default=0.0,
+    show_default=True,
+    help="Keep a frame at most every this many seconds.",
+)
+@click.option(
+    "--every-m",
+    type=float,
+    default=0.0,
+    show_default=True,
+    help="Keep a frame after this many metres travelled.",
+)
+@click.option(
+    "--heading-offset",
+    "heading_offset_deg",
+    type=float,
+    default=0.0,
+    show_default=True,
+    help="Camera forward relative to body forward, degrees clockwise.",
+)
+@click.option(
+    "--forward-axis",
+    type=click.Choice(["x", "z"]),
+    default="x",
+    show_default=True,
+    help="Pose body axis facing forward: x (REP-103) or z (camera optical frame).",
+)
+@click.option(
+    "--magnetometer-frame",
+    type=click.Choice(["flu", "frd"]),
+    default="flu",
+    show_default=True,
+    help="Axes of MagneticField messages.",
+)
+@click.option(
+    "--declination",
+    "declination_deg",
+    type=float,
+    default=0.0,
+    show_default=True,
+    help="Magnetic declination in degrees (east positive).",
+)
+@click.option(
+    "--bob-heading-zero",
+    "bob_heading_zero_deg",
+    type=float,
+    default=90.0,
+    show_default=True,
+    help="Compass bearing a bob_robotics heading of 0 faces.",
+)
+@click.option(
+    "--bob-heading-clockwise/--bob-heading-ccw",
+    default=False,
+    show_default=True,
+    help="Direction in which bob_robotics headings grow.",
+)
+@click.option(
+    "--projection",
+    type=click.Choice(PROJECTIONS),
+    default="equirectangular",
+    show_default=True,
+    help="Panorama projection.",
+)
+@click.option(
+    "--vertical-fov",
+    "vertical_fov_deg",
+    type=float,
+    nargs=2,
+    default=None,
+    metavar="LO HI",
+    help="Latitude of the bottom and top image edges, degrees.",
+)
 def import_cmd(source: Path, out: Path | None, list_only: bool, **options) -> None:
     """Import a robot log SOURCE into a new dataset folder OUT.
 

@@ -21,35 +21,74 @@ def _settings(method: str, align: str):
 
 
 def _common(f):
-    f = click.option("--align", type=ALIGN, default="auto", show_default=True,
-                     help="How the two views are turned into one frame: compass (both "
-                          "headings given), features (RANSAC rotation of matched SIFT "
-                          "bearings), visual (image-difference compass) or none; auto = "
-                          "compass when both headings are known, else features.")(f)
-    f = click.option("--method", type=click.Choice(list(METHODS)), default="alv_matched",
-                     show_default=True,
-                     help="Homing method: alv (all keypoints), alv_matched (the landmarks "
-                          "matched in both views) or hiss (homing in scale space).")(f)
+    f = click.option(
+        "--align",
+        type=ALIGN,
+        default="auto",
+        show_default=True,
+        help="How the two views are turned into one frame: compass (both "
+        "headings given), features (RANSAC rotation of matched SIFT "
+        "bearings), visual (image-difference compass) or none; auto = "
+        "compass when both headings are known, else features.",
+    )(f)
+    f = click.option(
+        "--method",
+        type=click.Choice(list(METHODS)),
+        default="alv_matched",
+        show_default=True,
+        help="Homing method: alv (all keypoints), alv_matched (the landmarks "
+        "matched in both views) or hiss (homing in scale space).",
+    )(f)
     return f
 
 
 @click.command("home")
 @click.argument("snapshot", type=click.Path(exists=True, dir_okay=False, path_type=Path))
 @click.argument("current", type=click.Path(exists=True, dir_okay=False, path_type=Path))
-@click.option("--heading", "heading_deg", type=float, default=None,
-              help="Compass heading of CURRENT's centre column, degrees.")
-@click.option("--home-heading", "home_heading_deg", type=float, default=None,
-              help="Compass heading of SNAPSHOT's centre column, degrees.")
-@click.option("--projection", type=click.Choice(PROJECTIONS),
-              default="equirectangular", show_default=True,
-              help="Projection of both panoramas.")
-@click.option("--vertical-fov", "vertical_fov_deg", type=float, nargs=2, default=None,
-              metavar="LO HI", help="Latitude of the bottom and top image edges, degrees "
-                                    "(default -90 90; needed for cylindrical).")
+@click.option(
+    "--heading",
+    "heading_deg",
+    type=float,
+    default=None,
+    help="Compass heading of CURRENT's centre column, degrees.",
+)
+@click.option(
+    "--home-heading",
+    "home_heading_deg",
+    type=float,
+    default=None,
+    help="Compass heading of SNAPSHOT's centre column, degrees.",
+)
+@click.option(
+    "--projection",
+    type=click.Choice(PROJECTIONS),
+    default="equirectangular",
+    show_default=True,
+    help="Projection of both panoramas.",
+)
+@click.option(
+    "--vertical-fov",
+    "vertical_fov_deg",
+    type=float,
+    nargs=2,
+    default=None,
+    metavar="LO HI",
+    help="Latitude of the bottom and top image edges, degrees "
+    "(default -90 90; needed for cylindrical).",
+)
 @click.option("--json", "as_json", is_flag=True, help="Print the result as JSON.")
 @_common
-def home(snapshot: Path, current: Path, heading_deg, home_heading_deg, projection,
-         vertical_fov_deg, as_json: bool, method: str, align: str) -> None:
+def home(
+    snapshot: Path,
+    current: Path,
+    heading_deg,
+    home_heading_deg,
+    projection,
+    vertical_fov_deg,
+    as_json: bool,
+    method: str,
+    align: str,
+) -> None:
     """The homing direction from CURRENT towards the place SNAPSHOT was taken.
 
     Prints one line: the bearing in the world frame (needs a heading) and in the robot frame
@@ -64,38 +103,74 @@ def home(snapshot: Path, current: Path, heading_deg, home_heading_deg, projectio
         return None if deg is None else float(np.deg2rad(deg))
 
     fov = tuple(vertical_fov_deg) if vertical_fov_deg else (-90.0, 90.0)
-    agent = HomingAgent(snapshot, rad(home_heading_deg), Projection(projection, fov),
-                        _settings(method, align))
+    agent = HomingAgent(
+        snapshot, rad(home_heading_deg), Projection(projection, fov), _settings(method, align)
+    )
     result = agent.home_direction(current, rad(heading_deg))
     click.echo(json.dumps(result.to_json()) if as_json else result.line())
 
 
 @click.command("replay")
 @click.argument("source", type=click.Path(exists=True, path_type=Path))
-@click.option("--home", "home_frame", default=None,
-              help="Home frame: capture id or index (default: dataset home, else frame 0).")
-@click.option("-o", "--out", "out_dir", type=click.Path(path_type=Path), default=None,
-              help="Output folder (default ./<source name>_replay).")
-@click.option("--cache", "cache_dir", type=click.Path(path_type=Path), default=None,
-              help="Import and feature cache (default OUT/.alvimg_cache).")
-@click.option("--no-headings", is_flag=True,
-              help="Ignore the log's headings (align by features instead).")
+@click.option(
+    "--home",
+    "home_frame",
+    default=None,
+    help="Home frame: capture id or index (default: dataset home, else frame 0).",
+)
+@click.option(
+    "-o",
+    "--out",
+    "out_dir",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="Output folder (default ./<source name>_replay).",
+)
+@click.option(
+    "--cache",
+    "cache_dir",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="Import and feature cache (default OUT/.alvimg_cache).",
+)
+@click.option(
+    "--no-headings", is_flag=True, help="Ignore the log's headings (align by features instead)."
+)
 @click.option("--no-plot", is_flag=True, help="Skip homing.png.")
 @click.option("--workers", type=int, default=None, help="Processes for feature extraction.")
 @_common
-def replay(source: Path, home_frame, out_dir, cache_dir, no_headings: bool, no_plot: bool,
-           workers, method: str, align: str) -> None:
+def replay(
+    source: Path,
+    home_frame,
+    out_dir,
+    cache_dir,
+    no_headings: bool,
+    no_plot: bool,
+    workers,
+    method: str,
+    align: str,
+) -> None:
     """Run the online homing agent along a whole log SOURCE (dataset folder, bag, bob
     database, TUM or EuRoC folder) and write homing.csv and homing.png."""
     from alvimg.online import replay as run_replay
 
     out_dir = out_dir or Path.cwd() / f"{source.stem if source.is_file() else source.name}_replay"
-    result = run_replay(source, home_frame, out_dir, _settings(method, align), cache_dir,
-                        use_headings=not no_headings, workers=workers, plot=not no_plot)
+    result = run_replay(
+        source,
+        home_frame,
+        out_dir,
+        _settings(method, align),
+        cache_dir,
+        use_headings=not no_headings,
+        workers=workers,
+        plot=not no_plot,
+    )
     summary = f"{result.csv_path}: {result.n_frames} frames homed to {result.home_id}"
     if not math.isnan(result.mean_error_deg):  # the log has positions
-        summary += (f"; angular error mean {result.mean_error_deg:.1f} deg, "
-                    f"median {result.median_error_deg:.1f} deg")
+        summary += (
+            f"; angular error mean {result.mean_error_deg:.1f} deg, "
+            f"median {result.median_error_deg:.1f} deg"
+        )
     click.echo(summary)
     if result.plot_path:
         click.echo(f"plot: {result.plot_path}")

@@ -11,46 +11,107 @@ from alvimg.poses import EXTRACTORS, MAPPERS, MATCHINGS, ROUTES, PoseSettings
 
 @click.command("poses")
 @click.argument("dataset", type=click.Path(path_type=Path))
-@click.option("--out", type=click.Path(path_type=Path), default=None,
-              help="Output and cache folder [default: ./<dataset name>_poses in the current "
-                   "directory; nothing is written into the dataset].")
-@click.option("--route", type=click.Choice(ROUTES), default=PoseSettings.route, show_default=True,
-              help="native: COLMAP's EQUIRECTANGULAR camera on the panoramas; rig: COLMAP's "
-                   "panorama example (12 virtual pinhole views per panorama).")
-@click.option("--matching", type=click.Choice(MATCHINGS), default=PoseSettings.matching,
-              show_default=True,
-              help="auto: exhaustive up to --exhaustive-max captures, else pairs of nearby given "
-                   "positions (neighbours) or of neighbours in capture order (sequential).")
-@click.option("--exhaustive-max", type=int, default=PoseSettings.exhaustive_max,
-              show_default=True, help="Largest dataset that auto matches exhaustively.")
-@click.option("--neighbours", type=int, default=PoseSettings.neighbours, show_default=True,
-              help="Nearest captures each capture is matched with (neighbours matching).")
-@click.option("--overlap", "sequential_overlap", type=int,
-              default=PoseSettings.sequential_overlap, show_default=True,
-              help="Following captures each capture is matched with (sequential matching).")
-@click.option("--mapper", type=click.Choice(MAPPERS), default=PoseSettings.mapper,
-              show_default=True, help="COLMAP's global mapper (GLOMAP) or its incremental one.")
-@click.option("--extractor", type=click.Choice(EXTRACTORS), default=PoseSettings.extractor,
-              show_default=True,
-              help="SIFT of opencv (written into COLMAP's database; ~5x faster) or colmap "
-                   "(pycolmap's CPU SIFT).")
-@click.option("--max-features", "max_num_features", type=int,
-              default=PoseSettings.max_num_features, show_default=True,
-              help="SIFT keypoints per panorama (per virtual view on the rig route).")
-@click.option("--peak-threshold", type=float, default=PoseSettings.peak_threshold,
-              show_default=True,
-              help="SIFT peak threshold (COLMAP's scale; its default is 0.0067); ~0.0015 "
-                   "for weakly textured scenes.")
-@click.option("--spacing", "spacing_m", type=float, default=None,
-              help="Without given positions: metres between neighbouring captures (the median "
-                   "nearest-neighbour distance); without it positions are in those units.")
-@click.option("--threads", "num_threads", type=int, default=PoseSettings.num_threads,
-              show_default=True, help="COLMAP threads (-1: all cores).")
-@click.option("--seed", type=int, default=PoseSettings.seed, show_default=True,
-              help="COLMAP's random seed.")
-@click.option("--force", is_flag=True,
-              help="Recompute the alignment and outputs even if a finished result exists "
-                   "(features, matches and models in the cache are still reused).")
+@click.option(
+    "--out",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="Output and cache folder [default: ./<dataset name>_poses in the current "
+    "directory; nothing is written into the dataset].",
+)
+@click.option(
+    "--route",
+    type=click.Choice(ROUTES),
+    default=PoseSettings.route,
+    show_default=True,
+    help="native: COLMAP's EQUIRECTANGULAR camera on the panoramas; rig: COLMAP's "
+    "panorama example (12 virtual pinhole views per panorama).",
+)
+@click.option(
+    "--matching",
+    type=click.Choice(MATCHINGS),
+    default=PoseSettings.matching,
+    show_default=True,
+    help="auto: exhaustive up to --exhaustive-max captures, else pairs of nearby given "
+    "positions (neighbours) or of neighbours in capture order (sequential).",
+)
+@click.option(
+    "--exhaustive-max",
+    type=int,
+    default=PoseSettings.exhaustive_max,
+    show_default=True,
+    help="Largest dataset that auto matches exhaustively.",
+)
+@click.option(
+    "--neighbours",
+    type=int,
+    default=PoseSettings.neighbours,
+    show_default=True,
+    help="Nearest captures each capture is matched with (neighbours matching).",
+)
+@click.option(
+    "--overlap",
+    "sequential_overlap",
+    type=int,
+    default=PoseSettings.sequential_overlap,
+    show_default=True,
+    help="Following captures each capture is matched with (sequential matching).",
+)
+@click.option(
+    "--mapper",
+    type=click.Choice(MAPPERS),
+    default=PoseSettings.mapper,
+    show_default=True,
+    help="COLMAP's global mapper (GLOMAP) or its incremental one.",
+)
+@click.option(
+    "--extractor",
+    type=click.Choice(EXTRACTORS),
+    default=PoseSettings.extractor,
+    show_default=True,
+    help="SIFT of opencv (written into COLMAP's database; ~5x faster) or colmap "
+    "(pycolmap's CPU SIFT).",
+)
+@click.option(
+    "--max-features",
+    "max_num_features",
+    type=int,
+    default=PoseSettings.max_num_features,
+    show_default=True,
+    help="SIFT keypoints per panorama (per virtual view on the rig route).",
+)
+@click.option(
+    "--peak-threshold",
+    type=float,
+    default=PoseSettings.peak_threshold,
+    show_default=True,
+    help="SIFT peak threshold (COLMAP's scale; its default is 0.0067); ~0.0015 "
+    "for weakly textured scenes.",
+)
+@click.option(
+    "--spacing",
+    "spacing_m",
+    type=float,
+    default=None,
+    help="Without given positions: metres between neighbouring captures (the median "
+    "nearest-neighbour distance); without it positions are in those units.",
+)
+@click.option(
+    "--threads",
+    "num_threads",
+    type=int,
+    default=PoseSettings.num_threads,
+    show_default=True,
+    help="COLMAP threads (-1: all cores).",
+)
+@click.option(
+    "--seed", type=int, default=PoseSettings.seed, show_default=True, help="COLMAP's random seed."
+)
+@click.option(
+    "--force",
+    is_flag=True,
+    help="Recompute the alignment and outputs even if a finished result exists "
+    "(features, matches and models in the cache are still reused).",
+)
 def poses(dataset: Path, out: Path | None, force: bool, **options) -> None:
     """Recover every capture's pose from the panoramas with COLMAP (pycolmap, CPU).
 
@@ -79,27 +140,40 @@ def poses(dataset: Path, out: Path | None, force: bool, **options) -> None:
 def _summary(report: dict, out: Path) -> None:
     n, reg = report["captures"], report["registered"]
     t = report["timing_s"]["total_s"]
-    click.echo(f"{reg}/{n} captures registered ({report['route']} route, {report['matching']} "
-               f"matching, {report['mapper']} mapper) in {t:.0f} s; mean reprojection error "
-               f"{report['reproj_error_px_mean']:.2f} px")
+    click.echo(
+        f"{reg}/{n} captures registered ({report['route']} route, {report['matching']} "
+        f"matching, {report['mapper']} mapper) in {t:.0f} s; mean reprojection error "
+        f"{report['reproj_error_px_mean']:.2f} px"
+    )
     align = report["alignment"]
     if "given_positions" in report:
         g = report["given_positions"]
-        click.echo(f"fit to {g['n']} given positions: RMSE {g['rmse_m'] * 1000:.1f} mm, max "
-                   f"{g['max_error_m'] * 1000:.1f} mm")
+        click.echo(
+            f"fit to {g['n']} given positions: RMSE {g['rmse_m'] * 1000:.1f} mm, max "
+            f"{g['max_error_m'] * 1000:.1f} mm"
+        )
     else:
         unit = "metres" if align.get("scale_known") else "units of the capture spacing"
         click.echo(f"no given positions: first capture at the origin, positions in {unit}")
     if "given_headings" in report:
         h = report["given_headings"]
-        click.echo(f"headings vs captures.csv {h.get('source', '')}: median "
-                   f"{h['median_diff_deg']:.2f} deg, max {h['max_diff_deg']:.2f} deg")
+        click.echo(
+            f"headings vs captures.csv {h.get('source', '')}: median "
+            f"{h['median_diff_deg']:.2f} deg, max {h['max_diff_deg']:.2f} deg"
+        )
     if report["other_models"]:
-        click.echo(f"warning: {len(report['other_models'])} smaller model(s) left out: " + "; ".join(
-            f"{len(o['ids'])} captures ({', '.join(o['ids'][:5])})"
-            for o in report["other_models"]), err=True)
+        click.echo(
+            f"warning: {len(report['other_models'])} smaller model(s) left out: "
+            + "; ".join(
+                f"{len(o['ids'])} captures ({', '.join(o['ids'][:5])})"
+                for o in report["other_models"]
+            ),
+            err=True,
+        )
     if report["unregistered"]:
         ids = report["unregistered"]
-        click.echo(f"warning: not registered: {', '.join(ids[:20])}"
-                   f"{' ...' if len(ids) > 20 else ''}", err=True)
+        click.echo(
+            f"warning: not registered: {', '.join(ids[:20])}{' ...' if len(ids) > 20 else ''}",
+            err=True,
+        )
     click.echo(f"wrote {out / 'poses.csv'}, {out / 'sparse' / '0'}, {out / 'poses.png'}")

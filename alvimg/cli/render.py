@@ -13,53 +13,130 @@ def _common(fn):
     """Options shared by every scene: layout, headings, camera, image and output."""
     options = [
         click.argument("out", type=click.Path(file_okay=False)),
-        click.option("--layout", type=click.Choice(["grid", "random", "csv"]), default="grid",
-                     show_default=True, help="Where the captures stand."),
+        click.option(
+            "--layout",
+            type=click.Choice(["grid", "random", "csv"]),
+            default="grid",
+            show_default=True,
+            help="Where the captures stand.",
+        ),
         click.option("--nx", type=int, default=7, show_default=True, help="Grid columns (x)."),
         click.option("--ny", type=int, default=5, show_default=True, help="Grid rows (y)."),
-        click.option("--spacing", type=float, default=0.5, show_default=True,
-                     help="Grid spacing, metres."),
-        click.option("--origin", type=(float, float), default=None,
-                     help="Grid centre X Y in metres (default: the scene's centre)."),
-        click.option("--n-random", type=int, default=20, show_default=True,
-                     help="Number of random captures (--layout random)."),
-        click.option("--positions", type=click.Path(dir_okay=False), default=None,
-                     help="CSV with x, y [, id, heading, z] columns (--layout csv)."),
-        click.option("--headings", type=click.Choice(["random", "fixed", "given"]),
-                     default="random", show_default=True,
-                     help="Random, fixed (--heading-deg) or given by the positions CSV."),
-        click.option("--heading-deg", type=float, default=0.0, show_default=True,
-                     help="The fixed heading, degrees clockwise from north."),
-        click.option("--camera-height", type=float, default=None,
-                     help="Metres above the floor (default: the scene's: walls 1.0, office and "
-                          "mesh 1.2)."),
-        click.option("--clearance", type=float, default=0.35, show_default=True,
-                     help="Metres kept free of geometry around each capture."),
-        click.option("--compass-noise", type=float, default=2.0, show_default=True,
-                     help="Simulated compass error sd, degrees (heading column)."),
-        click.option("--width", type=int, default=1024, show_default=True,
-                     help="Image width, pixels; the height follows the projection."),
-        click.option("--projection", type=click.Choice(PROJECTIONS),
-                     default="equirectangular", show_default=True,
-                     help="Panorama projection (cylindrical: rows linear in tan(elevation))."),
-        click.option("--vfov", type=(float, float), default=None,
-                     help="Bottom and top latitude, degrees (default -90 90, cylindrical "
-                          "-45 45; narrower equirectangular gives a partial strip)."),
-        click.option("--supersample", type=int, default=2, show_default=True,
-                     help="s x s rays per pixel (anti-aliasing)."),
-        click.option("--noise", type=float, default=0.0, show_default=True,
-                     help="Camera noise sd, 8-bit grey levels."),
-        click.option("--blur", type=float, default=0.0, show_default=True,
-                     help="Gaussian blur sd, pixels."),
-        click.option("--format", "image_format", type=click.Choice(["jpg", "png"]),
-                     default="jpg", show_default=True),
-        click.option("--quality", type=int, default=92, show_default=True,
-                     help="JPEG quality, 1-100."),
+        click.option(
+            "--spacing", type=float, default=0.5, show_default=True, help="Grid spacing, metres."
+        ),
+        click.option(
+            "--origin",
+            type=(float, float),
+            default=None,
+            help="Grid centre X Y in metres (default: the scene's centre).",
+        ),
+        click.option(
+            "--n-random",
+            type=int,
+            default=20,
+            show_default=True,
+            help="Number of random captures (--layout random).",
+        ),
+        click.option(
+            "--positions",
+            type=click.Path(dir_okay=False),
+            default=None,
+            help="CSV with x, y [, id, heading, z] columns (--layout csv).",
+        ),
+        click.option(
+            "--headings",
+            type=click.Choice(["random", "fixed", "given"]),
+            default="random",
+            show_default=True,
+            help="Random, fixed (--heading-deg) or given by the positions CSV.",
+        ),
+        click.option(
+            "--heading-deg",
+            type=float,
+            default=0.0,
+            show_default=True,
+            help="The fixed heading, degrees clockwise from north.",
+        ),
+        click.option(
+            "--camera-height",
+            type=float,
+            default=None,
+            help="Metres above the floor (default: the scene's: walls 1.0, office and mesh 1.2).",
+        ),
+        click.option(
+            "--clearance",
+            type=float,
+            default=0.35,
+            show_default=True,
+            help="Metres kept free of geometry around each capture.",
+        ),
+        click.option(
+            "--compass-noise",
+            type=float,
+            default=2.0,
+            show_default=True,
+            help="Simulated compass error sd, degrees (heading column).",
+        ),
+        click.option(
+            "--width",
+            type=int,
+            default=1024,
+            show_default=True,
+            help="Image width, pixels; the height follows the projection.",
+        ),
+        click.option(
+            "--projection",
+            type=click.Choice(PROJECTIONS),
+            default="equirectangular",
+            show_default=True,
+            help="Panorama projection (cylindrical: rows linear in tan(elevation)).",
+        ),
+        click.option(
+            "--vfov",
+            type=(float, float),
+            default=None,
+            help="Bottom and top latitude, degrees (default -90 90, cylindrical "
+            "-45 45; narrower equirectangular gives a partial strip).",
+        ),
+        click.option(
+            "--supersample",
+            type=int,
+            default=2,
+            show_default=True,
+            help="s x s rays per pixel (anti-aliasing).",
+        ),
+        click.option(
+            "--noise",
+            type=float,
+            default=0.0,
+            show_default=True,
+            help="Camera noise sd, 8-bit grey levels.",
+        ),
+        click.option(
+            "--blur", type=float, default=0.0, show_default=True, help="Gaussian blur sd, pixels."
+        ),
+        click.option(
+            "--format",
+            "image_format",
+            type=click.Choice(["jpg", "png"]),
+            default="jpg",
+            show_default=True,
+        ),
+        click.option(
+            "--quality", type=int, default=92, show_default=True, help="JPEG quality, 1-100."
+        ),
         click.option("--depth", "depth_maps", is_flag=True, help="Also write depth/<id>.npy."),
-        click.option("--seed", type=int, default=0, show_default=True,
-                     help="Seeds the scene, the layout, the headings and all noise."),
-        click.option("--workers", type=int, default=None,
-                     help="Worker processes (default: one per core)."),
+        click.option(
+            "--seed",
+            type=int,
+            default=0,
+            show_default=True,
+            help="Seeds the scene, the layout, the headings and all noise.",
+        ),
+        click.option(
+            "--workers", type=int, default=None, help="Worker processes (default: one per core)."
+        ),
     ]
     for option in reversed(options):
         fn = option(fn)
@@ -75,23 +152,39 @@ def _run(scene_settings, opts: dict) -> None:
         vfov = opts["vfov"]
     projection = Projection(opts["projection"], vfov)
     capture = CaptureSettings(
-        layout=opts["layout"], nx=opts["nx"], ny=opts["ny"], spacing=opts["spacing"],
-        origin_xy=opts["origin"], n_random=opts["n_random"], positions_csv=opts["positions"],
-        headings=opts["headings"], heading_deg=opts["heading_deg"],
-        camera_height=opts["camera_height"], clearance=opts["clearance"],
-        compass_noise_deg=opts["compass_noise"], image_format=opts["image_format"],
-        jpeg_quality=opts["quality"], depth=opts["depth_maps"], seed=opts["seed"],
+        layout=opts["layout"],
+        nx=opts["nx"],
+        ny=opts["ny"],
+        spacing=opts["spacing"],
+        origin_xy=opts["origin"],
+        n_random=opts["n_random"],
+        positions_csv=opts["positions"],
+        headings=opts["headings"],
+        heading_deg=opts["heading_deg"],
+        camera_height=opts["camera_height"],
+        clearance=opts["clearance"],
+        compass_noise_deg=opts["compass_noise"],
+        image_format=opts["image_format"],
+        jpeg_quality=opts["quality"],
+        depth=opts["depth_maps"],
+        seed=opts["seed"],
     )
-    render = RenderSettings(width=opts["width"], projection=projection,
-                            supersample=opts["supersample"], noise_sd=opts["noise"],
-                            blur_sigma_px=opts["blur"])
+    render = RenderSettings(
+        width=opts["width"],
+        projection=projection,
+        supersample=opts["supersample"],
+        noise_sd=opts["noise"],
+        blur_sigma_px=opts["blur"],
+    )
     t0 = time.perf_counter()
     root = render_dataset(opts["out"], scene_settings, capture, render, workers=opts["workers"])
     from alvimg.dataset import load_dataset
 
     ds = load_dataset(root)
-    click.echo(f"wrote {len(ds)} captures ({render.width}x{render.height} {projection.kind}) "
-               f"to {root} in {time.perf_counter() - t0:.1f} s")
+    click.echo(
+        f"wrote {len(ds)} captures ({render.width}x{render.height} {projection.kind}) "
+        f"to {root} in {time.perf_counter() - t0:.1f} s"
+    )
 
 
 @click.group()
@@ -107,48 +200,110 @@ def render() -> None:
 
 
 @render.command("walls")
-@click.option("--world", type=click.IntRange(1, 4), default=1, show_default=True,
-              help="The paper's world (Table 1): 1 all walls, 2 c+d, 3 a+c, 4 c.")
-@click.option("--wall-length", type=float, default=5.0, show_default=True,
-              help="Length of walls a and c (x), metres.")
-@click.option("--room-depth", type=float, default=5.0, show_default=True,
-              help="Length of walls b and d (y), metres.")
-@click.option("--n-features", type=int, default=1000, show_default=True,
-              help="Features (dark blobs) spread equally over the present walls.")
-@click.option("--feature-radius", type=float, default=0.04, show_default=True,
-              help="Radius of each dark blob, metres.")
-@click.option("--roughness", type=float, default=0.001, show_default=True,
-              help="Feature offset sd from the wall plane, metres.")
+@click.option(
+    "--world",
+    type=click.IntRange(1, 4),
+    default=1,
+    show_default=True,
+    help="The paper's world (Table 1): 1 all walls, 2 c+d, 3 a+c, 4 c.",
+)
+@click.option(
+    "--wall-length",
+    type=float,
+    default=5.0,
+    show_default=True,
+    help="Length of walls a and c (x), metres.",
+)
+@click.option(
+    "--room-depth",
+    type=float,
+    default=5.0,
+    show_default=True,
+    help="Length of walls b and d (y), metres.",
+)
+@click.option(
+    "--n-features",
+    type=int,
+    default=1000,
+    show_default=True,
+    help="Features (dark blobs) spread equally over the present walls.",
+)
+@click.option(
+    "--feature-radius",
+    type=float,
+    default=0.04,
+    show_default=True,
+    help="Radius of each dark blob, metres.",
+)
+@click.option(
+    "--roughness",
+    type=float,
+    default=0.001,
+    show_default=True,
+    help="Feature offset sd from the wall plane, metres.",
+)
 @_common
 def walls(world, wall_length, room_depth, n_features, feature_radius, roughness, **opts):
     """The paper's wall worlds; labels every feature's pixel in every image."""
     from alvimg.render import WallsSettings
 
-    _run(WallsSettings(world=world, wall_length=wall_length, depth=room_depth,
-                       n_features=n_features, feature_radius=feature_radius,
-                       roughness=roughness, seed=opts["seed"]), opts)
+    _run(
+        WallsSettings(
+            world=world,
+            wall_length=wall_length,
+            depth=room_depth,
+            n_features=n_features,
+            feature_radius=feature_radius,
+            roughness=roughness,
+            seed=opts["seed"],
+        ),
+        opts,
+    )
 
 
 @render.command("office")
-@click.option("--room", type=(float, float, float), default=(7.0, 6.0, 2.7), show_default=True,
-              help="Room length (x), depth (y) and height, metres.")
-@click.option("--furniture-density", type=float, default=0.85, show_default=True,
-              help="Chance that each slot along a wall gets furniture.")
+@click.option(
+    "--room",
+    type=(float, float, float),
+    default=(7.0, 6.0, 2.7),
+    show_default=True,
+    help="Room length (x), depth (y) and height, metres.",
+)
+@click.option(
+    "--furniture-density",
+    type=float,
+    default=0.85,
+    show_default=True,
+    help="Chance that each slot along a wall gets furniture.",
+)
 @_common
 def office(room, furniture_density, **opts):
     """A furnished office with procedural textures."""
     from alvimg.render import OfficeSettings
 
-    _run(OfficeSettings(room_size=tuple(room), furniture_density=furniture_density,
-                        seed=opts["seed"]), opts)
+    _run(
+        OfficeSettings(
+            room_size=tuple(room), furniture_density=furniture_density, seed=opts["seed"]
+        ),
+        opts,
+    )
 
 
 @render.command("mesh")
 @click.argument("mesh_path", type=click.Path(dir_okay=False))
-@click.option("--floor", type=(float, float, float, float), default=None,
-              help="Capture area XMIN XMAX YMIN YMAX, metres (default: the mesh's bounds).")
-@click.option("--max-texture", type=int, default=1024, show_default=True,
-              help="Downscale textures to this many pixels on a side.")
+@click.option(
+    "--floor",
+    type=(float, float, float, float),
+    default=None,
+    help="Capture area XMIN XMAX YMIN YMAX, metres (default: the mesh's bounds).",
+)
+@click.option(
+    "--max-texture",
+    type=int,
+    default=1024,
+    show_default=True,
+    help="Downscale textures to this many pixels on a side.",
+)
 @_common
 def mesh(mesh_path, floor, max_texture, **opts):
     """Any textured mesh that trimesh loads (glTF/GLB, OBJ+MTL)."""
@@ -157,5 +312,12 @@ def mesh(mesh_path, floor, max_texture, **opts):
     height = opts["camera_height"]
     if height is None:
         height = MeshSettings.camera_height  # the dataclass default
-    _run(MeshSettings(path=mesh_path, max_texture_px=max_texture,
-                      floor_xy=tuple(floor) if floor else None, camera_height=height), opts)
+    _run(
+        MeshSettings(
+            path=mesh_path,
+            max_texture_px=max_texture,
+            floor_xy=tuple(floor) if floor else None,
+            camera_height=height,
+        ),
+        opts,
+    )

@@ -23,7 +23,12 @@ from alvimg.logs.common import ImportSettings, discard_empty_output, import_key,
 from alvimg.utils import logger
 
 __all__ = [
-    "ImportSettings", "TopicInfo", "as_dataset", "detect_kind", "import_source", "is_log",
+    "ImportSettings",
+    "TopicInfo",
+    "as_dataset",
+    "detect_kind",
+    "import_source",
+    "is_log",
     "list_topics",
 ]
 
@@ -105,11 +110,19 @@ def import_source(
         return out
     meta = DatasetMeta(
         name=source.stem if source.is_file() else source.name,
-        provenance={"source": str(source.resolve()), "kind": kind, "import_key": key,
-                    "alvimg": __version__},
+        provenance={
+            "source": str(source.resolve()),
+            "kind": kind,
+            "import_key": key,
+            "alvimg": __version__,
+        },
     )
-    importer = {"rosbag": import_bag, "bob": bob.import_bob, "tum": sequences.import_tum,
-                "euroc": sequences.import_euroc}[kind]
+    importer = {
+        "rosbag": import_bag,
+        "bob": bob.import_bob,
+        "tum": sequences.import_tum,
+        "euroc": sequences.import_euroc,
+    }[kind]
     try:
         return importer(source, out, settings, meta)
     except AlvimgError:

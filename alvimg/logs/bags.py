@@ -47,18 +47,28 @@ POSE_COV = "geometry_msgs/msg/PoseWithCovarianceStamped"
 IMAGE_TYPES = (IMAGE, COMPRESSED)
 POSITION_TYPES = (ODOMETRY, POSE, POSE_COV)
 HEADING_TYPES = (IMU, MAGNETIC, *POSITION_TYPES)
-HEADING_SOURCE = {IMU: "imu", MAGNETIC: "magnetometer", ODOMETRY: "odometry", POSE: "pose",
-                  POSE_COV: "pose"}
+HEADING_SOURCE = {
+    IMU: "imu",
+    MAGNETIC: "magnetometer",
+    ODOMETRY: "odometry",
+    POSE: "pose",
+    POSE_COV: "pose",
+}
 
 # Raw image encodings: (dtype, channels, OpenCV conversion to BGR/BGRA order or None).
 ENCODINGS = {
-    "bgr8": (np.uint8, 3, None), "8UC3": (np.uint8, 3, None),
+    "bgr8": (np.uint8, 3, None),
+    "8UC3": (np.uint8, 3, None),
     "rgb8": (np.uint8, 3, "COLOR_RGB2BGR"),
-    "bgra8": (np.uint8, 4, None), "8UC4": (np.uint8, 4, None),
+    "bgra8": (np.uint8, 4, None),
+    "8UC4": (np.uint8, 4, None),
     "rgba8": (np.uint8, 4, "COLOR_RGBA2BGRA"),
-    "mono8": (np.uint8, 1, None), "8UC1": (np.uint8, 1, None),
-    "mono16": (np.uint16, 1, None), "16UC1": (np.uint16, 1, None),
-    "bgr16": (np.uint16, 3, None), "16UC3": (np.uint16, 3, None),
+    "mono8": (np.uint8, 1, None),
+    "8UC1": (np.uint8, 1, None),
+    "mono16": (np.uint16, 1, None),
+    "16UC1": (np.uint16, 1, None),
+    "bgr16": (np.uint16, 3, None),
+    "16UC3": (np.uint16, 3, None),
     "rgb16": (np.uint16, 3, "COLOR_RGB2BGR"),
 }
 
@@ -132,8 +142,9 @@ def list_bag_topics(path: Path) -> list[TopicInfo]:
         return bag.topics()
 
 
-def _pick(path: Path, topics: list[TopicInfo], wanted: str | None, types, what: str,
-          option: str) -> TopicInfo | None | list[TopicInfo]:
+def _pick(
+    path: Path, topics: list[TopicInfo], wanted: str | None, types, what: str, option: str
+) -> TopicInfo | None | list[TopicInfo]:
     """The named topic (checked), or the candidates of the right types."""
     by_name = {t.name: t for t in topics}
     if wanted is not None:
@@ -168,8 +179,9 @@ def _choose_topics(path: Path, topics: list[TopicInfo], s: ImportSettings):
             raise ambiguous(image, "image", "--image-topic")
         image = image[0]
     heading = _pick(path, topics, s.heading_topic, HEADING_TYPES, "a heading", "--heading-topic")
-    position = _pick(path, topics, s.position_topic, POSITION_TYPES, "a position",
-                     "--position-topic")
+    position = _pick(
+        path, topics, s.position_topic, POSITION_TYPES, "a position", "--position-topic"
+    )
     if isinstance(position, list):
         if len(position) == 1:
             position = position[0]
@@ -218,8 +230,11 @@ def _read_track(bag: _Bag, topic: TopicInfo, s: ImportSettings) -> Track:
         track.add(t, float(heading), xyz)
     if no_orientation:
         logger.warning(
-            "%s: %d of %d messages on %s have no orientation", bag.path, no_orientation,
-            len(track), topic.name,
+            "%s: %d of %d messages on %s have no orientation",
+            bag.path,
+            no_orientation,
+            len(track),
+            topic.name,
         )
     return track
 
@@ -258,7 +273,9 @@ def _image_frame(path: Path, topic: str, msgtype: str, t: float, index: int, msg
         rows = data[: h * step].reshape(h, step)[:, :row_bytes]
         order = ">" if msg.is_bigendian else "<"
         image = np.ascontiguousarray(rows).view(np.dtype(dtype).newbyteorder(order))
-        image = image.astype(dtype, copy=False).reshape((h, w, channels) if channels > 1 else (h, w))
+        image = image.astype(dtype, copy=False).reshape(
+            (h, w, channels) if channels > 1 else (h, w)
+        )
         if conversion is not None:
             image = cv2.cvtColor(image, getattr(cv2, conversion))
         write_png(image)(out)
@@ -272,8 +289,11 @@ def import_bag(path: Path, out: Path, settings: ImportSettings, meta: DatasetMet
         topics = bag.topics()
         image, heading, position = _choose_topics(path, topics, settings)
         logger.info(
-            "%s: images from %s, headings from %s, positions from %s", path, image.name,
-            heading.name if heading else "nothing", position.name if position else "nothing",
+            "%s: images from %s, headings from %s, positions from %s",
+            path,
+            image.name,
+            heading.name if heading else "nothing",
+            position.name if position else "nothing",
         )
         if heading is None:
             logger.warning(
@@ -298,7 +318,8 @@ def import_bag(path: Path, out: Path, settings: ImportSettings, meta: DatasetMet
             "position": position.name if position else None,
         }
         meta = DatasetMeta(
-            name=meta.name, description=meta.description,
+            name=meta.name,
+            description=meta.description,
             heading_source=HEADING_SOURCE[heading.msgtype] if heading else "",
             provenance=provenance,
         )
@@ -329,7 +350,9 @@ class BagWriter:
         try:
             from rosbags.typesys import Stores, get_typestore
         except ImportError:
-            raise AlvimgError("writing ROS bags needs 'rosbags': pip install 'alvimg[ros]'") from None
+            raise AlvimgError(
+                "writing ROS bags needs 'rosbags': pip install 'alvimg[ros]'"
+            ) from None
         self.path, self.storage = Path(path), storage
         if storage == "ros1":
             from rosbags.rosbag1 import Writer
@@ -359,8 +382,9 @@ class BagWriter:
 
     def _header(self, t_s: float, zero_stamp: bool = False):
         t_ns = 0 if zero_stamp else int(round(t_s * 1e9))
-        stamp = self._T("builtin_interfaces/msg/Time")(sec=t_ns // 1_000_000_000,
-                                                       nanosec=t_ns % 1_000_000_000)
+        stamp = self._T("builtin_interfaces/msg/Time")(
+            sec=t_ns // 1_000_000_000, nanosec=t_ns % 1_000_000_000
+        )
         self._seq += 1
         if self.storage == "ros1":
             return self._T("std_msgs/msg/Header")(seq=self._seq, stamp=stamp, frame_id="base")
@@ -370,11 +394,17 @@ class BagWriter:
         """Write any message (built with this writer's typestore) at bag time ``t_s``."""
         if topic not in self._conns:
             self._conns[topic] = self._writer.add_connection(topic, msgtype, typestore=self._ts)
-        self._writer.write(self._conns[topic], int(round(t_s * 1e9)),
-                           self._serialize(msg, msgtype))
+        self._writer.write(self._conns[topic], int(round(t_s * 1e9)), self._serialize(msg, msgtype))
 
-    def image(self, topic: str, t_s: float, image: np.ndarray, encoding: str = "bgr8",
-              compressed: str | None = None, zero_stamp: bool = False) -> None:
+    def image(
+        self,
+        topic: str,
+        t_s: float,
+        image: np.ndarray,
+        encoding: str = "bgr8",
+        compressed: str | None = None,
+        zero_stamp: bool = False,
+    ) -> None:
         """An image message.
 
         ``image`` holds the pixels exactly as ``encoding`` lays them out (e.g. RGB order for
@@ -395,15 +425,21 @@ class BagWriter:
         image = np.ascontiguousarray(image)
         h, w = image.shape[:2]
         msg = self._T(IMAGE)(
-            header=header, height=h, width=w, encoding=encoding, is_bigendian=0,
-            step=image.strides[0], data=image.view(np.uint8).ravel(),
+            header=header,
+            height=h,
+            width=w,
+            encoding=encoding,
+            is_bigendian=0,
+            step=image.strides[0],
+            data=image.view(np.uint8).ravel(),
         )
         self.write(topic, IMAGE, t_s, msg)
 
     def compressed(self, topic: str, t_s: float, data: bytes, fmt: str, header=None) -> None:
         """A CompressedImage of already-encoded bytes (``fmt``: "jpeg" or "png")."""
-        msg = self._T(COMPRESSED)(header=header or self._header(t_s), format=fmt,
-                                  data=np.frombuffer(data, np.uint8))
+        msg = self._T(COMPRESSED)(
+            header=header or self._header(t_s), format=fmt, data=np.frombuffer(data, np.uint8)
+        )
         self.write(topic, COMPRESSED, t_s, msg)
 
     def _pose(self, xyz, heading_rad: float):
@@ -418,13 +454,17 @@ class BagWriter:
         zeros36 = np.zeros(36)
         v3 = self._T("geometry_msgs/msg/Vector3")
         msg = self._T(ODOMETRY)(
-            header=self._header(t_s), child_frame_id="base_link",
+            header=self._header(t_s),
+            child_frame_id="base_link",
             pose=self._T("geometry_msgs/msg/PoseWithCovariance")(
-                pose=self._pose(xyz, heading_rad), covariance=zeros36),
+                pose=self._pose(xyz, heading_rad), covariance=zeros36
+            ),
             twist=self._T("geometry_msgs/msg/TwistWithCovariance")(
-                twist=self._T("geometry_msgs/msg/Twist")(linear=v3(0.0, 0.0, 0.0),
-                                                         angular=v3(0.0, 0.0, 0.0)),
-                covariance=zeros36),
+                twist=self._T("geometry_msgs/msg/Twist")(
+                    linear=v3(0.0, 0.0, 0.0), angular=v3(0.0, 0.0, 0.0)
+                ),
+                covariance=zeros36,
+            ),
         )
         self.write(topic, ODOMETRY, t_s, msg)
 
@@ -441,9 +481,13 @@ class BagWriter:
         if heading_rad is None:
             cov[0] = -1.0  # REP-145: orientation not provided
         msg = self._T(IMU)(
-            header=self._header(t_s), orientation=pose.orientation, orientation_covariance=cov,
-            angular_velocity=v3(0.0, 0.0, 0.0), angular_velocity_covariance=np.zeros(9),
-            linear_acceleration=v3(0.0, 0.0, 9.81), linear_acceleration_covariance=np.zeros(9),
+            header=self._header(t_s),
+            orientation=pose.orientation,
+            orientation_covariance=cov,
+            angular_velocity=v3(0.0, 0.0, 0.0),
+            angular_velocity_covariance=np.zeros(9),
+            linear_acceleration=v3(0.0, 0.0, 9.81),
+            linear_acceleration_covariance=np.zeros(9),
         )
         self.write(topic, IMU, t_s, msg)
 
@@ -452,16 +496,20 @@ class BagWriter:
         v3 = self._T("geometry_msgs/msg/Vector3")
         msg = self._T(MAGNETIC)(
             header=self._header(t_s),
-            magnetic_field=v3(field_t * np.cos(heading_rad), field_t * np.sin(heading_rad),
-                              -4e-5),
+            magnetic_field=v3(field_t * np.cos(heading_rad), field_t * np.sin(heading_rad), -4e-5),
             magnetic_field_covariance=np.zeros(9),
         )
         self.write(topic, MAGNETIC, t_s, msg)
 
 
 def write_dataset_bag(
-    dataset, path: str | Path, storage: str = "sqlite3", image_topic: str = "/camera/image",
-    pose_topic: str = "/odom", heading_column: str = "heading", period_s: float = 0.1,
+    dataset,
+    path: str | Path,
+    storage: str = "sqlite3",
+    image_topic: str = "/camera/image",
+    pose_topic: str = "/odom",
+    heading_column: str = "heading",
+    period_s: float = 0.1,
 ) -> Path:
     """Write a dataset folder as a bag: CompressedImage frames (file bytes as they are) and
     Odometry poses at the same stamps, for captures with a position and a heading.
@@ -478,9 +526,11 @@ def write_dataset_bag(
             f"{dataset.root / 'captures.csv'}: no column {heading_column!r} for the headings "
             f"(extra columns: {', '.join(dataset.extra) or 'none'})"
         )
-    heading_deg = (dataset.heading_deg if heading_column == "heading" else
-                   np.array([float(v) if v.strip() else np.nan
-                             for v in dataset.extra[heading_column]]))
+    heading_deg = (
+        dataset.heading_deg
+        if heading_column == "heading"
+        else np.array([float(v) if v.strip() else np.nan for v in dataset.extra[heading_column]])
+    )
     z = np.nan_to_num(dataset.z)
     with BagWriter(path, storage) as bag:
         for i in range(len(dataset)):
@@ -495,6 +545,7 @@ def write_dataset_bag(
                 data = cv2.imencode(".png", image)[1].tobytes()
             bag.compressed(image_topic, t, data, fmt)
             if np.isfinite([dataset.x[i], dataset.y[i], heading_deg[i]]).all():
-                bag.odometry(pose_topic, t, (dataset.x[i], dataset.y[i], z[i]),
-                             np.deg2rad(heading_deg[i]))
+                bag.odometry(
+                    pose_topic, t, (dataset.x[i], dataset.y[i], z[i]), np.deg2rad(heading_deg[i])
+                )
     return path

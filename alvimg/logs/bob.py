@@ -84,8 +84,9 @@ def read_entries(path: Path) -> tuple[list[str], list[list[str]]]:
     header = [h.strip() for h in rows[0]]
     for line, row in enumerate(rows[1:], start=2):
         if len(row) != len(header):
-            raise AlvimgError(f"{file}: line {line}: {len(row)} fields but the header has "
-                              f"{len(header)}")
+            raise AlvimgError(
+                f"{file}: line {line}: {len(row)} fields but the header has {len(header)}"
+            )
     return header, [[c.strip() for c in r] for r in rows[1:]]
 
 
@@ -97,8 +98,14 @@ def _number(text: str, file: Path, line: int, column: str) -> float:
 def list_bob(path: Path) -> list[TopicInfo]:
     header, rows = read_entries(path)
     kind = read_metadata(path).get("type", "unknown type")
-    return [TopicInfo(ENTRIES, f"bob_robotics ImageDatabase ({kind}): {', '.join(header)}",
-                      len(rows), "image+heading+position")]
+    return [
+        TopicInfo(
+            ENTRIES,
+            f"bob_robotics ImageDatabase ({kind}): {', '.join(header)}",
+            len(rows),
+            "image+heading+position",
+        )
+    ]
 
 
 def import_bob(path: Path, out: Path, settings: ImportSettings, meta: DatasetMeta) -> Path:
@@ -110,12 +117,12 @@ def import_bob(path: Path, out: Path, settings: ImportSettings, meta: DatasetMet
     needed = [*POSITION_COLUMNS, HEADING_COLUMN, "Frame" if video else "Filename"]
     missing = [c for c in needed if c not in header]
     if missing:
-        raise AlvimgError(
-            f"{file}: missing column(s) {missing}; the header has {header}"
-        )
+        raise AlvimgError(f"{file}: missing column(s) {missing}; the header has {header}")
     if metadata.get("needsUnwrapping"):
-        logger.warning("%s: needsUnwrapping is set: the images are raw camera images, not "
-                       "unwrapped panoramas", path / METADATA)
+        logger.warning(
+            "%s: needsUnwrapping is set: the images are raw camera images, not unwrapped panoramas",
+            path / METADATA,
+        )
     col = {h: i for i, h in enumerate(header)}
     extra_cols = [h for h in header if h not in needed]
     sign = 1.0 if settings.bob_heading_clockwise else -1.0
@@ -123,11 +130,17 @@ def import_bob(path: Path, out: Path, settings: ImportSettings, meta: DatasetMet
     for line, row in enumerate(rows, start=2):
         xyz_mm = [_number(row[col[c]], file, line, c) for c in POSITION_COLUMNS]
         h_deg = _number(row[col[HEADING_COLUMN]], file, line, HEADING_COLUMN)
-        t_ms = (_number(row[col[TIMESTAMP_COLUMN]], file, line, TIMESTAMP_COLUMN)
-                if TIMESTAMP_COLUMN in col else math.nan)
+        t_ms = (
+            _number(row[col[TIMESTAMP_COLUMN]], file, line, TIMESTAMP_COLUMN)
+            if TIMESTAMP_COLUMN in col
+            else math.nan
+        )
         heading = np.deg2rad(settings.bob_heading_zero_deg + sign * h_deg)
         frame = Frame(
-            t=t_ms / 1000.0, name="", suffix=".png", write=None,
+            t=t_ms / 1000.0,
+            name="",
+            suffix=".png",
+            write=None,
             extra={h: row[col[h]] for h in extra_cols},
             xyz=tuple(np.asarray(xyz_mm) / 1000.0),
             heading_rad=float(heading) if np.isfinite(heading) else None,
@@ -135,8 +148,9 @@ def import_bob(path: Path, out: Path, settings: ImportSettings, meta: DatasetMet
         if video:
             index = _number(row[col["Frame"]], file, line, "Frame")
             if not np.isfinite(index) or index < 0 or index != int(index):
-                raise AlvimgError(f"{file}: line {line}: Frame={row[col['Frame']]!r} is not a "
-                                  f"video frame number")
+                raise AlvimgError(
+                    f"{file}: line {line}: Frame={row[col['Frame']]!r} is not a video frame number"
+                )
             frame.name = f"frame_{int(index):06d}"
         else:
             src = path / row[col["Filename"]]
@@ -149,8 +163,9 @@ def import_bob(path: Path, out: Path, settings: ImportSettings, meta: DatasetMet
     provenance = dict(meta.provenance)
     provenance["bob_metadata"] = metadata
     meta = DatasetMeta(name=meta.name, heading_source="bob_robotics", provenance=provenance)
-    return write_frames(out, frames, {}, settings, meta, total=len(frames),
-                        frames_have_positions=True)
+    return write_frames(
+        out, frames, {}, settings, meta, total=len(frames), frames_have_positions=True
+    )
 
 
 def _attach_video_frames(video: Path, frames: list[Frame], file: Path) -> None:

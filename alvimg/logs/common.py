@@ -47,7 +47,9 @@ class ImportSettings:
     every_s: float = 0.0  # keep a frame only this many seconds after the last kept one
     every_m: float = 0.0  # keep a frame only after this many metres travelled since the last kept
     heading_offset_deg: float = 0.0  # camera forward relative to body forward, clockwise
-    forward_axis: str = "x"  # body axis of pose orientations facing forward: x (REP-103), z (optical)
+    forward_axis: str = (
+        "x"  # body axis of pose orientations facing forward: x (REP-103), z (optical)
+    )
     magnetometer_frame: str = "flu"  # MagneticField axes: "flu" (REP-103) or "frd"
     declination_deg: float = 0.0  # magnetic declination (east positive) added to magnetometer
     bob_heading_zero_deg: float = 90.0  # compass bearing that a bob_robotics heading of 0 faces
@@ -69,7 +71,9 @@ class ImportSettings:
                 f"magnetometer_frame={self.magnetometer_frame!r} must be 'flu' or 'frd'"
             )
         if self.vertical_fov_deg is not None:
-            object.__setattr__(self, "vertical_fov_deg", tuple(float(a) for a in self.vertical_fov_deg))
+            object.__setattr__(
+                self, "vertical_fov_deg", tuple(float(a) for a in self.vertical_fov_deg)
+            )
         self.projection_obj()  # validates kind and field of view
 
     def projection_obj(self) -> Projection:
@@ -240,11 +244,21 @@ def copy_file(src: Path) -> Callable[[Path], None]:
 def import_key(source: Path, kind: str, settings: ImportSettings) -> str:
     """The identity of an import: the source's path, its files' sizes and times, the settings."""
     files = sorted(p for p in source.rglob("*") if p.is_file()) if source.is_dir() else [source]
-    stats = [(str(p.relative_to(source)) if source.is_dir() else p.name, p.stat().st_size,
-              p.stat().st_mtime_ns) for p in files]
+    stats = [
+        (
+            str(p.relative_to(source)) if source.is_dir() else p.name,
+            p.stat().st_size,
+            p.stat().st_mtime_ns,
+        )
+        for p in files
+    ]
     return settings_hash(
-        {"source": str(source.resolve()), "files": stats, "kind": kind,
-         "settings": asdict(settings)}
+        {
+            "source": str(source.resolve()),
+            "files": stats,
+            "kind": kind,
+            "settings": asdict(settings),
+        }
     )
 
 
@@ -306,7 +320,8 @@ def write_frames(
         )
     samplers = {
         k: TrackSampler(tr, settings.pairing, settings.tolerance_s)
-        for k, tr in tracks.items() if tr is not None
+        for k, tr in tracks.items()
+        if tr is not None
     }
     subsampler = Subsampler(settings.every_s, settings.every_m)
     offset_rad = np.deg2rad(settings.heading_offset_deg)
@@ -331,9 +346,18 @@ def write_frames(
             path = out / rel
             if not path.exists():
                 writers.submit(path, f.write)
-            heading_deg = np.rad2deg(wrap_2pi(heading + offset_rad)) if np.isfinite(heading) else None
-            row = {"id": f.name, "image": rel.as_posix(), "t": f.t,
-                   "x": xyz[0], "y": xyz[1], "z": xyz[2], "heading": heading_deg}
+            heading_deg = (
+                np.rad2deg(wrap_2pi(heading + offset_rad)) if np.isfinite(heading) else None
+            )
+            row = {
+                "id": f.name,
+                "image": rel.as_posix(),
+                "t": f.t,
+                "x": xyz[0],
+                "y": xyz[1],
+                "z": xyz[2],
+                "heading": heading_deg,
+            }
             row.update(f.extra)
             rows.append(row)
     if not rows:
@@ -345,9 +369,13 @@ def write_frames(
         frames_in_log=len(have_heading), frames_kept=len(rows), settings=asdict(settings)
     )
     meta = DatasetMeta(
-        projection=settings.projection_obj(), name=meta.name, description=meta.description,
+        projection=settings.projection_obj(),
+        name=meta.name,
+        description=meta.description,
         heading_source=meta.heading_source if any(have_heading) else "",
-        home=meta.home, provenance=provenance, labels=meta.labels,
+        home=meta.home,
+        provenance=provenance,
+        labels=meta.labels,
     )
     columns = ["id", "image", "t", "x", "y", "z", "heading"]
     columns += sorted({k for r in rows for k in r} - set(columns))
@@ -398,10 +426,17 @@ def _warn_missing(source: str, track: Track | None, have, what: str) -> None:
     if missing == len(have):
         logger.warning(
             "%s: no frame has a %s: %s has %d samples, none within tolerance of an image stamp",
-            source, what, track.name, len(track),
+            source,
+            what,
+            track.name,
+            len(track),
         )
     elif missing:
         logger.warning(
             "%s: %d of %d frames have no %s within tolerance in %s; left empty",
-            source, missing, len(have), what, track.name,
+            source,
+            missing,
+            len(have),
+            what,
+            track.name,
         )

@@ -97,10 +97,12 @@ def _images(root: Path, file: Path, t_s, names: list[str]) -> list[Frame]:
 def _import(path, out, settings, meta, frames, track, heading_source) -> Path:
     if track is None:
         logger.warning("%s: no ground-truth poses: headings and positions left empty", path)
-    meta = DatasetMeta(name=meta.name, heading_source=heading_source if track else "",
-                       provenance=meta.provenance)
-    return write_frames(out, frames, {"heading": track, "position": track}, settings, meta,
-                        total=len(frames))
+    meta = DatasetMeta(
+        name=meta.name, heading_source=heading_source if track else "", provenance=meta.provenance
+    )
+    return write_frames(
+        out, frames, {"heading": track, "position": track}, settings, meta, total=len(frames)
+    )
 
 
 def import_tum(path: Path, out: Path, settings: ImportSettings, meta: DatasetMeta) -> Path:
@@ -111,8 +113,9 @@ def import_tum(path: Path, out: Path, settings: ImportSettings, meta: DatasetMet
     track = None
     if (path / TUM_POSES).is_file():
         gt = _numbers(_table(path / TUM_POSES, None, 8), path / TUM_POSES, 8)
-        track = _pose_track(path / TUM_POSES, gt[:, 0], gt[:, 1:4], gt[:, 4:8],
-                            settings.forward_axis)
+        track = _pose_track(
+            path / TUM_POSES, gt[:, 0], gt[:, 1:4], gt[:, 4:8], settings.forward_axis
+        )
     return _import(path, out, settings, meta, frames, track, "ground_truth")
 
 
@@ -129,21 +132,28 @@ def import_euroc(path: Path, out: Path, settings: ImportSettings, meta: DatasetM
         gt = _numbers(poses, root / EUROC_POSES, 8)
         t_s = _numbers(poses, root / EUROC_POSES, 1, int)[:, 0] * 1e-9
         wxyz = gt[:, 4:8]
-        track = _pose_track(root / EUROC_POSES, t_s, gt[:, 1:4], wxyz[:, [1, 2, 3, 0]],
-                            settings.forward_axis)
+        track = _pose_track(
+            root / EUROC_POSES, t_s, gt[:, 1:4], wxyz[:, [1, 2, 3, 0]], settings.forward_axis
+        )
     return _import(path, out, settings, meta, frames, track, "ground_truth")
 
 
 def list_sequence(path: Path, kind: str) -> list[TopicInfo]:
     if kind == "tum":
-        files = [(path / TUM_IMAGES, "TUM images", "image"),
-                 (path / TUM_POSES, "TUM poses (tx ty tz qx qy qz qw)", "heading+position")]
+        files = [
+            (path / TUM_IMAGES, "TUM images", "image"),
+            (path / TUM_POSES, "TUM poses (tx ty tz qx qy qz qw)", "heading+position"),
+        ]
     else:
         root = _euroc_root(path)
-        files = [(root / EUROC_IMAGES, "EuRoC images", "image"),
-                 (root / EUROC_POSES, "EuRoC poses (p xyz, q wxyz)", "heading+position")]
+        files = [
+            (root / EUROC_IMAGES, "EuRoC images", "image"),
+            (root / EUROC_POSES, "EuRoC poses (p xyz, q wxyz)", "heading+position"),
+        ]
     return [
-        TopicInfo(str(f.relative_to(path)), what,
-                  len(_table(f, None if kind == "tum" else ",", 1)), role)
-        for f, what, role in files if f.is_file()
+        TopicInfo(
+            str(f.relative_to(path)), what, len(_table(f, None if kind == "tum" else ",", 1)), role
+        )
+        for f, what, role in files
+        if f.is_file()
     ]

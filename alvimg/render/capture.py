@@ -101,8 +101,9 @@ class CaptureSettings:
         if not 1 <= self.jpeg_quality <= 100:
             raise AlvimgError(f"jpeg_quality={self.jpeg_quality} must be in 1..100")
         if self.nx < 1 or self.ny < 1 or self.spacing <= 0:
-            raise AlvimgError(f"grid nx={self.nx}, ny={self.ny}, spacing={self.spacing} "
-                              "must be positive")
+            raise AlvimgError(
+                f"grid nx={self.nx}, ny={self.ny}, spacing={self.spacing} must be positive"
+            )
 
 
 @dataclass
@@ -143,8 +144,9 @@ def _cached(settings: SceneSettings, engine: str) -> tuple[Scene, Raycaster]:
 # --------------------------------------------------------------------------------------------
 # Layouts
 # --------------------------------------------------------------------------------------------
-def clearance_ok(raycaster: Raycaster, xy: np.ndarray, camera_z: float,
-                 clearance: float) -> np.ndarray:
+def clearance_ok(
+    raycaster: Raycaster, xy: np.ndarray, camera_z: float, clearance: float
+) -> np.ndarray:
     """Which floor positions ``(N, 2)`` keep ``clearance`` from all geometry.
 
     From each position, horizontal rays in 24 directions at six heights between the floor and
@@ -156,14 +158,17 @@ def clearance_ok(raycaster: Raycaster, xy: np.ndarray, camera_z: float,
     ang = np.linspace(0, 2 * np.pi, 24, endpoint=False)
     dirs = np.column_stack([np.sin(ang), np.cos(ang), np.zeros_like(ang)])
     heights = np.linspace(scene.floor_z + 0.05, camera_z + 0.1, 6)
-    origins = np.concatenate([
-        np.column_stack([np.repeat(xy, len(ang), 0), np.full(len(xy) * len(ang), z)])
-        for z in heights
-    ])
+    origins = np.concatenate(
+        [
+            np.column_stack([np.repeat(xy, len(ang), 0), np.full(len(xy) * len(ang), z)])
+            for z in heights
+        ]
+    )
     hits = raycaster.cast(origins, np.tile(dirs, (len(xy) * len(heights), 1)))
     near = hits.distance.reshape(len(heights), len(xy), len(ang)).min(axis=(0, 2))
-    down = raycaster.cast(np.column_stack([xy, np.full(len(xy), camera_z)]),
-                          np.tile([0.0, 0.0, -1.0], (len(xy), 1)))
+    down = raycaster.cast(
+        np.column_stack([xy, np.full(len(xy), camera_z)]), np.tile([0.0, 0.0, -1.0], (len(xy), 1))
+    )
     on_floor = np.abs(down.distance - (camera_z - scene.floor_z)) < 0.03
     x0, x1, y0, y1 = scene.floor_xy
     inside = (xy[:, 0] >= x0) & (xy[:, 0] <= x1) & (xy[:, 1] >= y0) & (xy[:, 1] <= y1)
@@ -176,14 +181,16 @@ def _grid(cs: CaptureSettings, scene: Scene) -> tuple[list[str], np.ndarray, lis
     for j in range(cs.ny):
         for i in range(cs.nx):
             ids.append(f"x{i:02d}_y{j:02d}")
-            xy.append((ox + (i - (cs.nx - 1) / 2) * cs.spacing,
-                       oy + (j - (cs.ny - 1) / 2) * cs.spacing))
+            xy.append(
+                (ox + (i - (cs.nx - 1) / 2) * cs.spacing, oy + (j - (cs.ny - 1) / 2) * cs.spacing)
+            )
             extra.append({"grid_i": i, "grid_j": j})
     return ids, np.array(xy), extra
 
 
-def _random(cs: CaptureSettings, raycaster: Raycaster, camera_z: float,
-            rng: np.random.Generator) -> tuple[list[str], np.ndarray, list[dict]]:
+def _random(
+    cs: CaptureSettings, raycaster: Raycaster, camera_z: float, rng: np.random.Generator
+) -> tuple[list[str], np.ndarray, list[dict]]:
     x0, x1, y0, y1 = raycaster.scene.floor_xy
     chosen: list[np.ndarray] = []
     for _ in range(200):
@@ -192,8 +199,11 @@ def _random(cs: CaptureSettings, raycaster: Raycaster, camera_z: float,
             if all(np.hypot(*(p - q)) >= cs.min_separation for q in chosen):
                 chosen.append(p)
             if len(chosen) == cs.n_random:
-                return [f"r{k:03d}" for k in range(cs.n_random)], np.array(chosen), [
-                    {} for _ in chosen]
+                return (
+                    [f"r{k:03d}" for k in range(cs.n_random)],
+                    np.array(chosen),
+                    [{} for _ in chosen],
+                )
     raise AlvimgError(
         f"found only {len(chosen)} of n_random={cs.n_random} free positions with clearance "
         f"{cs.clearance} m and separation {cs.min_separation} m in floor {raycaster.scene.floor_xy}"
@@ -220,7 +230,8 @@ def _from_csv(cs: CaptureSettings) -> tuple[list[str], np.ndarray, list[dict]]:
         except (KeyError, TypeError, ValueError):
             raise AlvimgError(
                 f"{path}: row {k + 2} has no valid number in x, y"
-                + (" or heading" if cs.headings == "given" else "") + f": {row}"
+                + (" or heading" if cs.headings == "given" else "")
+                + f": {row}"
             ) from None
         ids.append(row.get("id") or f"p{k:03d}")
         extra.append(e)
@@ -262,8 +273,18 @@ def plan_captures(cs: CaptureSettings, raycaster: Raycaster) -> list[Capture]:
         true = np.deg2rad([e.pop("heading_deg") for e in extra])
     true = wrap_2pi(true)
     compass = wrap_2pi(true + rng.normal(0.0, np.deg2rad(cs.compass_noise_deg), n))
-    return [Capture(ids[k], float(xy[k, 0]), float(xy[k, 1]), float(zs[k]), float(true[k]),
-                    float(compass[k]), extra[k]) for k in range(n)]
+    return [
+        Capture(
+            ids[k],
+            float(xy[k, 0]),
+            float(xy[k, 1]),
+            float(zs[k]),
+            float(true[k]),
+            float(compass[k]),
+            extra[k],
+        )
+        for k in range(n)
+    ]
 
 
 # --------------------------------------------------------------------------------------------
@@ -285,8 +306,14 @@ def encode_image(rgb_u8: np.ndarray, image_format: str, jpeg_quality: int) -> by
     return buf.tobytes()
 
 
-def feature_labels(raycaster: Raycaster, features_world: np.ndarray, capture: Capture,
-                   projection: Projection, width: int, height: int) -> dict[str, np.ndarray]:
+def feature_labels(
+    raycaster: Raycaster,
+    features_world: np.ndarray,
+    capture: Capture,
+    projection: Projection,
+    width: int,
+    height: int,
+) -> dict[str, np.ndarray]:
     """Where each 3-D feature ``(N, 3)`` appears in a capture's panorama, and whether it is seen.
 
     Returns per-feature arrays: ``u, v`` (fractional pixels, centres at +0.5 per the
@@ -305,9 +332,14 @@ def feature_labels(raycaster: Raycaster, features_world: np.ndarray, capture: Ca
     # A feature is seen if the first surface along its ray is (within roughness) its own wall.
     unoccluded = hits.distance >= distance - 0.02
     return {
-        "u": u, "v": v, "lon_deg": np.rad2deg(lon), "lat_deg": np.rad2deg(lat),
+        "u": u,
+        "v": v,
+        "lon_deg": np.rad2deg(lon),
+        "lat_deg": np.rad2deg(lat),
         "bearing_deg": np.rad2deg(wrap_2pi(capture.heading_true_rad + lon)),
-        "distance_m": distance, "in_fov": in_fov, "visible": in_fov & unoccluded,
+        "distance_m": distance,
+        "in_fov": in_fov,
+        "visible": in_fov & unoccluded,
     }
 
 
@@ -347,8 +379,9 @@ def _render_one(job: _Job, cap: Capture) -> str:
         labels = feature_labels(caster, scene.features, cap, rs.projection, rs.width, rs.height)
         atomic_write_text(root / "labels" / f"{cap.id}.csv", _labels_csv(labels))
     # The image last: its presence marks the capture as finished for a resumed run.
-    atomic_write_bytes(root / image_name(cs, cap.id), encode_image(img, cs.image_format,
-                                                                   cs.jpeg_quality))
+    atomic_write_bytes(
+        root / image_name(cs, cap.id), encode_image(img, cs.image_format, cs.jpeg_quality)
+    )
     return cap.id
 
 
@@ -389,61 +422,78 @@ def render_dataset(
     scene_obj, caster = _cached(scene, render.engine)
     captures = plan_captures(capture, caster)
 
-    state = {"scene": _settings_json(scene), "render": _settings_json(render),
-             "capture": _settings_json(capture)}
+    state = {
+        "scene": _settings_json(scene),
+        "render": _settings_json(render),
+        "capture": _settings_json(capture),
+    }
     key = settings_hash(state)
     state_path = root / STATE_FILE
     previous = read_json_state(state_path)
     resume = previous.get("hash") == key
     if previous and not resume:
-        logger.info("%s: settings changed since the last run; rendering every capture again",
-                    root)
+        logger.info("%s: settings changed since the last run; rendering every capture again", root)
     atomic_write_json(state_path, {"hash": key, **state})
 
-    todo = [(k, c) for k, c in enumerate(captures)
-            if not (resume and (root / image_name(capture, c.id)).exists())]
+    todo = [
+        (k, c)
+        for k, c in enumerate(captures)
+        if not (resume and (root / image_name(capture, c.id)).exists())
+    ]
     logger.info("rendering %d of %d captures into %s", len(todo), len(captures), root)
     jobs = [(_Job(scene, render, capture, str(root), k), c) for k, c in todo]
     parallel_map(_render_index, jobs, workers=workers, desc="render")
 
     rows = []
     for c in captures:
-        row = {"id": c.id, "image": image_name(capture, c.id), "x": c.x, "y": c.y, "z": c.z,
-               "heading": float(np.rad2deg(c.heading_compass_rad)),
-               "heading_true": float(np.rad2deg(c.heading_true_rad))}
+        row = {
+            "id": c.id,
+            "image": image_name(capture, c.id),
+            "x": c.x,
+            "y": c.y,
+            "z": c.z,
+            "heading": float(np.rad2deg(c.heading_compass_rad)),
+            "heading_true": float(np.rad2deg(c.heading_true_rad)),
+        }
         row.update(c.extra)
         rows.append(row)
     labels = {}
     if scene_obj.features is not None:
         feats = "\n".join(
-            f"{k},{p[0]:.6f},{p[1]:.6f},{p[2]:.6f}" for k, p in enumerate(scene_obj.features))
+            f"{k},{p[0]:.6f},{p[1]:.6f},{p[2]:.6f}" for k, p in enumerate(scene_obj.features)
+        )
         atomic_write_text(root / "labels" / "features.csv", "feature,x,y,z\n" + feats + "\n")
         labels = {
             "features": "labels/features.csv",
             "per_capture": "labels/{id}.csv",
             "per_capture_columns": "feature, u, v (pixels, centres at +0.5), lon_deg, lat_deg "
-                                   "(camera frame), bearing_deg (world compass), distance_m, "
-                                   "in_fov, visible (in view and not occluded)",
+            "(camera frame), bearing_deg (world compass), distance_m, "
+            "in_fov, visible (in view and not occluded)",
         }
     if capture.depth:
         labels["depth"] = "depth/{id}.npy"
-        labels["depth_units"] = ("float32 (H, W) metres along each pixel's ray: the nearest hit "
-                                 "among its supersamples; inf where nothing is hit")
+        labels["depth_units"] = (
+            "float32 (H, W) metres along each pixel's ray: the nearest hit "
+            "among its supersamples; inf where nothing is hit"
+        )
     centre = captures[len(captures) // 2].id if capture.layout == "grid" else captures[0].id
     from alvimg import __version__
 
     meta = DatasetMeta(
         projection=render.projection,
         name=name or root.name,
-        description=description or f"synthetic {scene_obj.info.get('scene', '')} panoramas "
-                                   "rendered by alvimg with exact poses",
+        description=description
+        or f"synthetic {scene_obj.info.get('scene', '')} panoramas "
+        "rendered by alvimg with exact poses",
         heading_source="compass",
         home=centre,
-        provenance={"generator": f"alvimg {__version__} alvimg.render.render_dataset",
-                    "settings_hash": key, **state,
-                    "heading": f"simulated compass: heading_true + N(0, "
-                               f"{capture.compass_noise_deg} deg)",
-                    "heading_true": "exact heading of the rendering camera"},
+        provenance={
+            "generator": f"alvimg {__version__} alvimg.render.render_dataset",
+            "settings_hash": key,
+            **state,
+            "heading": f"simulated compass: heading_true + N(0, {capture.compass_noise_deg} deg)",
+            "heading_true": "exact heading of the rendering camera",
+        },
         labels=labels,
     )
     columns = ["id", "image", "x", "y", "z", "heading", "heading_true"]
@@ -488,8 +538,16 @@ def make_test_dataset(
         scene_settings = WallsSettings(n_features=400, feature_radius=0.06, seed=seed)
     else:
         raise AlvimgError(f"scene={scene!r} must be 'office' or 'walls'")
-    cs = CaptureSettings(layout="grid", nx=nx, ny=ny, spacing=spacing, headings=headings,
-                         compass_noise_deg=compass_noise_deg, jpeg_quality=95, seed=seed)
+    cs = CaptureSettings(
+        layout="grid",
+        nx=nx,
+        ny=ny,
+        spacing=spacing,
+        headings=headings,
+        compass_noise_deg=compass_noise_deg,
+        jpeg_quality=95,
+        seed=seed,
+    )
     rs = RenderSettings(width=width, projection=projection or Projection())
     return render_dataset(out_dir, scene_settings, cs, rs, workers=1)
 

@@ -72,8 +72,14 @@ class _Office:
     def textured_box(self, center, size, fn, density=None, **kw) -> None:
         """A box whose six faces each get their own texture from ``fn``, sized to the face."""
         sx, sy, sz = size
-        dims = {"+x": (sy, sz), "-x": (sy, sz), "+y": (sx, sz), "-y": (sx, sz),
-                "+z": (sx, sy), "-z": (sx, sy)}
+        dims = {
+            "+x": (sy, sz),
+            "-x": (sy, sz),
+            "+y": (sx, sz),
+            "-y": (sx, sz),
+            "+z": (sx, sy),
+            "-z": (sx, sy),
+        }
         faces = {k: self.mat(fn, w, h, density, **kw) for k, (w, h) in dims.items()}
         self.b.box(center, size, faces)
 
@@ -99,8 +105,16 @@ class _Office:
             return "+x" if n[0] > 0 else "-x"
         return "+y" if n[1] > 0 else "-y"
 
-    def wall_quad(self, wall: _Wall, s: float, z: float, width: float, height: float,
-                  material: int, off: float = 0.004) -> None:
+    def wall_quad(
+        self,
+        wall: _Wall,
+        s: float,
+        z: float,
+        width: float,
+        height: float,
+        material: int,
+        off: float = 0.004,
+    ) -> None:
         """A flat item on a wall (poster, picture), readable from inside the room."""
         o = self._at(wall, s, off, z)
         self.b.quad(o, np.append(wall.along, 0) * width, np.array([0, 0, height]), material)
@@ -135,7 +149,9 @@ class _Office:
             for y in np.arange(-hy + 1.0, hy - 0.5, 2.0):
                 lamp = self.b.material(
                     texture=tx.plain(self._child(), 32, 64, (250, 248, 235), 0.02),
-                    emissive=True, name="lamp")
+                    emissive=True,
+                    name="lamp",
+                )
                 self.b.quad((x, y + 0.3, h - 0.01), (1.2, 0, 0), (0, -0.6, 0), lamp)
 
     # -- furniture -------------------------------------------------------------------------
@@ -143,7 +159,8 @@ class _Office:
         depth, top_z = 0.75, 0.74
         wood_top = tx.wood(self._child(), *self._size_px(width, depth, 220))
         top = self.b.material(
-            texture=tx.paper_clutter(self._child(), *wood_top.shape[:2], wood_top), name="desk")
+            texture=tx.paper_clutter(self._child(), *wood_top.shape[:2], wood_top), name="desk"
+        )
         c = self._at(wall, s + width / 2, depth / 2 + 0.02, top_z - 0.02)
         size = self._oriented(wall, width, depth, 0.04)
         side = self.mat(tx.wood, width, 0.1)
@@ -172,20 +189,30 @@ class _Office:
 
     def chair(self, wall: _Wall, s: float, off: float) -> None:
         seat_z = 0.47
-        self.textured_box(self._at(wall, s, off, seat_z), self._oriented(wall, 0.48, 0.46, 0.08),
-                       tx.fabric)
-        self.textured_box(self._at(wall, s, off + 0.24, seat_z + 0.33),
-                       self._oriented(wall, 0.46, 0.06, 0.5), tx.fabric)
-        self.textured_box(self._at(wall, s, off, seat_z / 2), self._oriented(wall, 0.06, 0.06,
-                                                                          seat_z - 0.04), tx.metal)
-        self.textured_box(self._at(wall, s, off, 0.04), self._oriented(wall, 0.55, 0.55, 0.05),
-                       tx.metal)
+        self.textured_box(
+            self._at(wall, s, off, seat_z), self._oriented(wall, 0.48, 0.46, 0.08), tx.fabric
+        )
+        self.textured_box(
+            self._at(wall, s, off + 0.24, seat_z + 0.33),
+            self._oriented(wall, 0.46, 0.06, 0.5),
+            tx.fabric,
+        )
+        self.textured_box(
+            self._at(wall, s, off, seat_z / 2),
+            self._oriented(wall, 0.06, 0.06, seat_z - 0.04),
+            tx.metal,
+        )
+        self.textured_box(
+            self._at(wall, s, off, 0.04), self._oriented(wall, 0.55, 0.55, 0.05), tx.metal
+        )
 
-    def book_row(self, wall: _Wall, s: float, width: float, depth: float, z0: float,
-                 height: float) -> None:
+    def book_row(
+        self, wall: _Wall, s: float, width: float, depth: float, z0: float, height: float
+    ) -> None:
         spines = self.mat(tx.book_spines, width, height, 400)
         pages = self.b.material(
-            texture=tx.plain(self._child(), 16, 64, (225, 215, 190), 0.1), name="pages")
+            texture=tx.plain(self._child(), 16, 64, (225, 215, 190), 0.1), name="pages"
+        )
         faces = {k: pages for k in ("+x", "-x", "+y", "-y", "+z", "-z")}
         faces[self._front(wall)] = spines
         c = self._at(wall, s + width / 2, 0.03 + depth / 2, z0 + height / 2)
@@ -207,8 +234,14 @@ class _Office:
             if k < n_levels and self.rng.random() < 0.9:
                 fill = self.rng.uniform(0.55, 0.95) * (width - 0.06)
                 start = s + 0.03 + self.rng.uniform(0, width - 0.06 - fill)
-                self.book_row(wall, start, fill, depth * 0.75, z + 0.02,
-                              min(level_h - 0.05, self.rng.uniform(0.2, 0.32)))
+                self.book_row(
+                    wall,
+                    start,
+                    fill,
+                    depth * 0.75,
+                    z + 0.02,
+                    min(level_h - 0.05, self.rng.uniform(0.2, 0.32)),
+                )
 
     def cabinet(self, wall: _Wall, s: float, width: float) -> None:
         depth, height = 0.6, float(self.rng.uniform(0.9, 1.35))
@@ -220,27 +253,43 @@ class _Office:
         c = self._at(wall, s + width / 2, depth / 2 + 0.02, height / 2)
         self.b.box(c, self._oriented(wall, width, depth, height), faces)
         if self.rng.random() < 0.6:  # a box file or plant pot on top
-            self.textured_box(self._at(wall, s + width / 2, 0.3, height + 0.12),
-                           self._oriented(wall, width * 0.5, 0.3, 0.24), tx.poster, 300)
+            self.textured_box(
+                self._at(wall, s + width / 2, 0.3, height + 0.12),
+                self._oriented(wall, width * 0.5, 0.3, 0.24),
+                tx.poster,
+                300,
+            )
 
     def sideboard(self, wall: _Wall, s: float, width: float) -> None:
         depth, height = 0.45, 0.8
-        self.textured_box(self._at(wall, s + width / 2, depth / 2 + 0.02, height / 2),
-                       self._oriented(wall, width, depth, height), tx.wood, 200)
+        self.textured_box(
+            self._at(wall, s + width / 2, depth / 2 + 0.02, height / 2),
+            self._oriented(wall, width, depth, height),
+            tx.wood,
+            200,
+        )
         for k in range(int(self.rng.integers(1, 4))):
             w = self.rng.uniform(0.15, 0.4)
             h = self.rng.uniform(0.1, 0.35)
             pos = s + self.rng.uniform(0.1, max(0.11, width - w - 0.1))
             fn = (tx.poster, tx.metal, tx.fabric)[k % 3]
-            self.textured_box(self._at(wall, pos + w / 2, 0.25, height + h / 2),
-                           self._oriented(wall, w, 0.25, h), fn, 300)
+            self.textured_box(
+                self._at(wall, pos + w / 2, 0.25, height + h / 2),
+                self._oriented(wall, w, 0.25, h),
+                fn,
+                300,
+            )
 
     def door(self, wall: _Wall, s: float) -> None:
         door = self.mat(tx.wood, 0.9, 2.05, 200, grain_along_u=False)
         c = self._at(wall, s + 0.45, 0.02, 1.025)
         self.b.box(c, self._oriented(wall, 0.9, 0.04, 2.05), door)
         frame = self.mat(tx.wood, 1.1, 2.2)
-        for z0, hgt, a, w in ((0, 2.15, -0.05, 0.05), (0, 2.15, 0.9, 0.05), (2.05, 0.1, -0.05, 1.0)):
+        for z0, hgt, a, w in (
+            (0, 2.15, -0.05, 0.05),
+            (0, 2.15, 0.9, 0.05),
+            (2.05, 0.1, -0.05, 1.0),
+        ):
             c = self._at(wall, s + a + w / 2, 0.03, z0 + hgt / 2)
             self.b.box(c, self._oriented(wall, w, 0.06, hgt), frame)
         handle = self.b.material(color=(0.75, 0.75, 0.7), name="steel")
@@ -250,12 +299,17 @@ class _Office:
     def window(self, wall: _Wall, s: float, width: float, sill: float, height: float) -> None:
         view = self.b.material(
             texture=tx.window_view(self._child(), *self._size_px(width, height, 200)),
-            emissive=True, name="window")
+            emissive=True,
+            name="window",
+        )
         self.wall_quad(wall, s, sill, width, height, view, off=0.002)
         frame = self.mat(tx.plain, width + 0.1, 0.1, None, color=(235, 235, 232))
-        for a, z, w, h in ((-0.05, sill - 0.05, width + 0.1, 0.05),
-                           (-0.05, sill + height, width + 0.1, 0.05),
-                           (-0.05, sill, 0.05, height), (width, sill, 0.05, height)):
+        for a, z, w, h in (
+            (-0.05, sill - 0.05, width + 0.1, 0.05),
+            (-0.05, sill + height, width + 0.1, 0.05),
+            (-0.05, sill, 0.05, height),
+            (width, sill, 0.05, height),
+        ):
             c = self._at(wall, s + a + w / 2, 0.03, z + h / 2)
             self.b.box(c, self._oriented(wall, w, 0.06, h), frame)
         c = self._at(wall, s + width / 2, 0.1, sill - 0.07)  # window sill board
@@ -292,8 +346,12 @@ class _Office:
         end = wall.length - self.s.band
         while s < end - 0.4:
             kind = str(rng.choice(["desk", "desk", "bookshelf", "cabinet", "sideboard"]))
-            width = {"desk": rng.uniform(1.2, 1.6), "bookshelf": rng.uniform(0.7, 1.1),
-                     "cabinet": rng.uniform(0.45, 0.6), "sideboard": rng.uniform(0.9, 1.5)}[kind]
+            width = {
+                "desk": rng.uniform(1.2, 1.6),
+                "bookshelf": rng.uniform(0.7, 1.1),
+                "cabinet": rng.uniform(0.45, 0.6),
+                "sideboard": rng.uniform(0.9, 1.5),
+            }[kind]
             width = float(min(width, end - s))
             span = (s, s + width)
             if width < 0.4 or any(_overlap(span, b) for b in blocked):
@@ -318,16 +376,23 @@ class _Office:
         s = 0.3
         while s < wall.length - 0.6:
             kind = rng.choice(["poster", "picture", "whiteboard", "gap"], p=[0.4, 0.3, 0.1, 0.2])
-            w = {"poster": 0.6, "picture": rng.uniform(0.5, 1.0), "whiteboard": 1.6,
-                 "gap": 0.4}[kind]
-            hgt = {"poster": 0.85, "picture": w * rng.uniform(0.6, 1.0), "whiteboard": 1.0,
-                   "gap": 0}[kind]
+            w = {"poster": 0.6, "picture": rng.uniform(0.5, 1.0), "whiteboard": 1.6, "gap": 0.4}[
+                kind
+            ]
+            hgt = {
+                "poster": 0.85,
+                "picture": w * rng.uniform(0.6, 1.0),
+                "whiteboard": 1.0,
+                "gap": 0,
+            }[kind]
             span = (s, s + w)
-            if kind != "gap" and s + w < wall.length - 0.3 and not any(
-                    _overlap(span, b) for b in blocked):
+            if (
+                kind != "gap"
+                and s + w < wall.length - 0.3
+                and not any(_overlap(span, b) for b in blocked)
+            ):
                 z = float(np.clip(rng.uniform(1.25, 1.6), 1.0, h - hgt - 0.15))
-                fn = {"poster": tx.poster, "picture": tx.picture,
-                      "whiteboard": tx.whiteboard}[kind]
+                fn = {"poster": tx.poster, "picture": tx.picture, "whiteboard": tx.whiteboard}[kind]
                 self.wall_quad(wall, s, z, w, hgt, self.mat(fn, w, hgt, 300))
             s += w + rng.uniform(0.15, 0.5)
 
@@ -339,8 +404,12 @@ class _Office:
             floor_xy=(-lx / 2, lx / 2, -ly / 2, ly / 2),
             floor_z=0.0,
             home_xy=(0.0, 0.0),
-            info={"scene": "office", "room_size": list(self.s.room_size),
-                  "furniture_density": self.s.furniture_density, "seed": self.s.seed},
+            info={
+                "scene": "office",
+                "room_size": list(self.s.room_size),
+                "furniture_density": self.s.furniture_density,
+                "seed": self.s.seed,
+            },
         )
 
 

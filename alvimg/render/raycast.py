@@ -223,8 +223,9 @@ def render_panorama(
     return Panorama(rgb=rgb.astype(np.float32), depth=depth)
 
 
-def camera_effects(rgb: np.ndarray, settings: RenderSettings,
-                   rng: np.random.Generator) -> np.ndarray:
+def camera_effects(
+    rgb: np.ndarray, settings: RenderSettings, rng: np.random.Generator
+) -> np.ndarray:
     """Blur, camera noise and 8-bit quantisation: float RGB ``(H, W, 3)`` -> uint8 RGB."""
     import cv2
 

@@ -19,7 +19,9 @@ from alvimg.errors import AlvimgError
 class Material:
     """Surface appearance: a base-colour texture sampled by UV, or a flat colour."""
 
-    color: np.ndarray = field(default_factory=lambda: np.ones(3))  # RGB in [0, 1], multiplies texture
+    color: np.ndarray = field(
+        default_factory=lambda: np.ones(3)
+    )  # RGB in [0, 1], multiplies texture
     texture: np.ndarray | None = None  # (h, w, 3) uint8 RGB, row 0 at UV v = 1
     emissive: bool = False  # lights and window views: not shaded
     name: str = ""
@@ -149,8 +151,11 @@ class SceneBuilder:
 # --------------------------------------------------------------------------------------------
 # Meshes from files
 # --------------------------------------------------------------------------------------------
-def load_mesh_scene(path: str | Path, max_texture_px: int = 1024,
-                    floor_xy: tuple[float, float, float, float] | None = None) -> Scene:
+def load_mesh_scene(
+    path: str | Path,
+    max_texture_px: int = 1024,
+    floor_xy: tuple[float, float, float, float] | None = None,
+) -> Scene:
     """Any mesh or scene that trimesh loads (glTF/GLB, OBJ+MTL, PLY, ...) as a :class:`Scene`.
 
     Base-colour textures are sampled by UV (downscaled to at most ``max_texture_px`` on a side
@@ -238,6 +243,7 @@ def _texture_array(image, max_px: int) -> np.ndarray:
     h, w = arr.shape[:2]
     scale = min(1.0, max_px / max(h, w))
     if scale < 1.0:
-        arr = cv2.resize(arr, (max(1, int(w * scale)), max(1, int(h * scale))),
-                         interpolation=cv2.INTER_AREA)
+        arr = cv2.resize(
+            arr, (max(1, int(w * scale)), max(1, int(h * scale))), interpolation=cv2.INTER_AREA
+        )
     return np.ascontiguousarray(arr)

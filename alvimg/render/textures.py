@@ -82,8 +82,12 @@ def _scatter_shapes(rng, img: np.ndarray, n: int, size_lo: float, size_hi: float
             cv2.line(img, (cx, cy), p2, color, max(1, size // 4), cv2.LINE_AA)
         else:
             pts = np.array(
-                [[cx + size * np.cos(a), cy + size * np.sin(a)]
-                 for a in rng.uniform(0, 2 * np.pi, 3)], np.int32)
+                [
+                    [cx + size * np.cos(a), cy + size * np.sin(a)]
+                    for a in rng.uniform(0, 2 * np.pi, 3)
+                ],
+                np.int32,
+            )
             cv2.fillPoly(img, [pts], color, cv2.LINE_AA)
 
 
@@ -92,8 +96,7 @@ def _text(img, rng, text, org, height_px, color, thickness=None, font=None):
     base = cv2.getTextSize("Hg", font, 1.0, 1)[0][1]
     scale = max(0.2, height_px / max(base, 1))
     thick = max(1, int(round(height_px / 12))) if thickness is None else thickness
-    cv2.putText(img, text, (int(org[0]), int(org[1])), font, scale, _rgb(color), thick,
-                cv2.LINE_AA)
+    cv2.putText(img, text, (int(org[0]), int(org[1])), font, scale, _rgb(color), thick, cv2.LINE_AA)
 
 
 # --------------------------------------------------------------------------------------------
@@ -104,7 +107,9 @@ def wallpaper(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
     base = random_color(rng, 150, 235)
     gray = 1.0 + 0.08 * fractal_noise(rng, h, w, cell=max(h, w) / 6)
     img = _tint(gray, base)
-    palette = [base * rng.uniform(0.3, 0.8) for _ in range(3)] + [random_color(rng) for _ in range(3)]
+    palette = [base * rng.uniform(0.3, 0.8) for _ in range(3)] + [
+        random_color(rng) for _ in range(3)
+    ]
     area = h * w
     _scatter_shapes(rng, img, int(area / 900), 2, 9, palette)
     _scatter_shapes(rng, img, int(area / 9000), 8, 22, palette)
@@ -137,8 +142,11 @@ def wood(rng: np.random.Generator, h: int, w: int, grain_along_u: bool = True) -
 def carpet(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
     """Carpet: coloured fleck noise over a blotchy pattern, with a few stains."""
     base = random_color(rng, 60, 150)
-    gray = 1.0 + 0.15 * fractal_noise(rng, h, w, cell=max(h, w) / 8) + 0.25 * fractal_noise(
-        rng, h, w, cell=2.0, octaves=1)
+    gray = (
+        1.0
+        + 0.15 * fractal_noise(rng, h, w, cell=max(h, w) / 8)
+        + 0.25 * fractal_noise(rng, h, w, cell=2.0, octaves=1)
+    )
     img = _tint(gray, base)
     palette = [random_color(rng, 40, 220) for _ in range(5)]
     _scatter_shapes(rng, img, int(h * w / 500), 1, 4, palette)
@@ -168,8 +176,11 @@ def ceiling_tiles(rng: np.random.Generator, h: int, w: int, tile_px: int) -> np.
 def metal(rng: np.random.Generator, h: int, w: int, drawers: int = 0) -> np.ndarray:
     """Painted metal (cabinets) with brushed noise, drawer seams, handles and labels."""
     base = random_color(rng, 90, 210)
-    gray = 1.0 + 0.05 * fractal_noise(rng, h, w, cell=max(h, w) / 4) + 0.04 * fractal_noise(
-        rng, h, w, cell=2, octaves=1)
+    gray = (
+        1.0
+        + 0.05 * fractal_noise(rng, h, w, cell=max(h, w) / 4)
+        + 0.04 * fractal_noise(rng, h, w, cell=2, octaves=1)
+    )
     img = _tint(gray, base)
     for k in range(drawers):
         y0 = int(k * h / drawers)
@@ -177,10 +188,22 @@ def metal(rng: np.random.Generator, h: int, w: int, drawers: int = 0) -> np.ndar
         cy = int(y0 + h / drawers * 0.25)
         cv2.rectangle(img, (int(w * 0.4), cy - 3), (int(w * 0.6), cy + 3), (60, 60, 60), -1)
         lab = (int(w * 0.2), cy - int(h / drawers * 0.1))
-        cv2.rectangle(img, lab, (lab[0] + int(w * 0.14), lab[1] + int(h / drawers * 0.12)),
-                      (240, 240, 225), -1)
-        _text(img, rng, random_word(rng, 1, 2)[:6].upper(), (lab[0] + 2, lab[1] + int(
-            h / drawers * 0.1)), h / drawers * 0.08, (20, 20, 20), 1)
+        cv2.rectangle(
+            img,
+            lab,
+            (lab[0] + int(w * 0.14), lab[1] + int(h / drawers * 0.12)),
+            (240, 240, 225),
+            -1,
+        )
+        _text(
+            img,
+            rng,
+            random_word(rng, 1, 2)[:6].upper(),
+            (lab[0] + 2, lab[1] + int(h / drawers * 0.1)),
+            h / drawers * 0.08,
+            (20, 20, 20),
+            1,
+        )
     _scatter_shapes(rng, img, int(h * w / 4000) + 2, 1, 5, [base * 0.5, base * 1.2])
     return img
 
@@ -192,8 +215,9 @@ def fabric(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
     weave = 0.08 * np.sin(xx * rng.uniform(1.2, 2.0)) * np.sin(yy * rng.uniform(1.2, 2.0))
     gray = 1.0 + weave + 0.15 * fractal_noise(rng, h, w, cell=max(h, w) / 5)
     img = _tint(gray, base)
-    _scatter_shapes(rng, img, int(h * w / 1500) + 3, 2, 8, [base * 0.5, base * 1.5,
-                                                            random_color(rng)])
+    _scatter_shapes(
+        rng, img, int(h * w / 1500) + 3, 2, 8, [base * 0.5, base * 1.5, random_color(rng)]
+    )
     return img
 
 
@@ -213,11 +237,18 @@ def book_spines(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
         title = random_word(rng, 2, 4).upper()
         strip = np.zeros((bw, bh, 3), np.uint8)
         strip[:] = _rgb(color)
-        _text(strip, rng, title, (int(0.05 * bh), int(bw * 0.72)), bw * 0.55,
-              255 - color if color.mean() < 128 else color * 0.2, 1)
+        _text(
+            strip,
+            rng,
+            title,
+            (int(0.05 * bh), int(bw * 0.72)),
+            bw * 0.55,
+            255 - color if color.mean() < 128 else color * 0.2,
+            1,
+        )
         strip = cv2.rotate(strip, cv2.ROTATE_90_COUNTERCLOCKWISE)
         x1 = min(w, x + bw)
-        img[h - bh:h, x:x1] = strip[:, : x1 - x]
+        img[h - bh : h, x:x1] = strip[:, : x1 - x]
         x += bw + int(rng.integers(0, 2))
     return img
 
@@ -227,8 +258,14 @@ def poster(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
     bg = random_color(rng, 40, 240)
     img = _tint(1.0 + 0.1 * fractal_noise(rng, h, w, cell=max(h, w) / 3), bg)
     fg = 255 - bg
-    _scatter_shapes(rng, img, int(rng.integers(3, 9)), min(h, w) * 0.05, min(h, w) * 0.25,
-                    [random_color(rng) for _ in range(4)])
+    _scatter_shapes(
+        rng,
+        img,
+        int(rng.integers(3, 9)),
+        min(h, w) * 0.05,
+        min(h, w) * 0.25,
+        [random_color(rng) for _ in range(4)],
+    )
     _text(img, rng, random_word(rng, 2, 3).upper(), (w * 0.06, h * 0.16), h * 0.09, fg)
     _text(img, rng, random_word(rng, 2, 4), (w * 0.06, h * 0.28), h * 0.05, fg * 0.8)
     y = h * 0.45
@@ -244,8 +281,14 @@ def picture(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
     c0, c1 = random_color(rng), random_color(rng)
     t = (0.5 + 0.5 * fractal_noise(rng, h, w, cell=max(h, w) / 2, octaves=3))[..., None]
     img = np.clip(c0 * (1 - t) + c1 * t, 0, 255).astype(np.uint8)
-    _scatter_shapes(rng, img, int(rng.integers(15, 40)), min(h, w) * 0.02, min(h, w) * 0.15,
-                    [random_color(rng) for _ in range(5)])
+    _scatter_shapes(
+        rng,
+        img,
+        int(rng.integers(15, 40)),
+        min(h, w) * 0.02,
+        min(h, w) * 0.15,
+        [random_color(rng) for _ in range(5)],
+    )
     frame = max(2, int(min(h, w) * 0.06))
     fc = _rgb(random_color(rng, 20, 120))
     cv2.rectangle(img, (0, 0), (w - 1, h - 1), fc, frame)
@@ -261,16 +304,22 @@ def whiteboard(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
         x = w * rng.uniform(0.03, 0.3)
         color = markers[int(rng.integers(len(markers)))]
         text = " ".join(random_word(rng, 1, 3) for _ in range(int(rng.integers(1, 4))))
-        _text(img, rng, text, (x, y), h * rng.uniform(0.04, 0.08), color,
-              font=cv2.FONT_HERSHEY_SCRIPT_SIMPLEX)
+        _text(
+            img,
+            rng,
+            text,
+            (x, y),
+            h * rng.uniform(0.04, 0.08),
+            color,
+            font=cv2.FONT_HERSHEY_SCRIPT_SIMPLEX,
+        )
         y += h * rng.uniform(0.09, 0.16)
     for _ in range(int(rng.integers(2, 6))):
         color = markers[int(rng.integers(len(markers)))]
         p = (int(rng.uniform(0.5, 0.9) * w), int(rng.uniform(0.1, 0.8) * h))
         q = (p[0] + int(rng.uniform(0.03, 0.12) * w), p[1] + int(rng.uniform(0.05, 0.2) * h))
         cv2.rectangle(img, p, q, color, 2, cv2.LINE_AA)
-        cv2.arrowedLine(img, q, (q[0] - int(0.1 * w), q[1] + int(0.05 * h)), color, 2,
-                        cv2.LINE_AA)
+        cv2.arrowedLine(img, q, (q[0] - int(0.1 * w), q[1] + int(0.05 * h)), color, 2, cv2.LINE_AA)
     cv2.rectangle(img, (0, 0), (w - 1, h - 1), (150, 150, 155), max(2, h // 40))
     return img
 
@@ -291,8 +340,13 @@ def window_view(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
             for wx in range(x + 3, x + bw - 5, 8):
                 if rng.random() < 0.6:
                     lit = rng.random() < 0.4
-                    cv2.rectangle(img, (wx, wy), (wx + 4, wy + 5),
-                                  (250, 230, 150) if lit else _rgb(color * 0.5), -1)
+                    cv2.rectangle(
+                        img,
+                        (wx, wy),
+                        (wx + 4, wy + 5),
+                        (250, 230, 150) if lit else _rgb(color * 0.5),
+                        -1,
+                    )
         x += bw
     # Window muntins: a cross of frame bars.
     cv2.line(img, (w // 2, 0), (w // 2, h), (235, 235, 235), max(2, w // 40))
@@ -330,8 +384,13 @@ def screen(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
         cv2.rectangle(img, (x0, y0), (x1, y1), (235, 235, 235), -1)
         cv2.rectangle(img, (x0, y0), (x1, y0 + max(2, h // 20)), _rgb(random_color(rng)), -1)
         for yl in range(y0 + h // 10, y1 - 2, max(3, h // 18)):
-            cv2.line(img, (x0 + 3, yl), (x0 + int(rng.uniform(0.3, 0.95) * (x1 - x0)), yl),
-                     (50, 50, 50), 1)
+            cv2.line(
+                img,
+                (x0 + 3, yl),
+                (x0 + int(rng.uniform(0.3, 0.95) * (x1 - x0)), yl),
+                (50, 50, 50),
+                1,
+            )
     cv2.rectangle(img, (0, 0), (w - 1, h - 1), (15, 15, 15), max(2, h // 15))
     return img
 

@@ -42,14 +42,14 @@ class WallsSettings:
 
     @property
     def wall_world(self) -> WallWorld:
-        return WallWorld(self.world, self.wall_length, self.depth, self.wall_height,
-                         self.roughness)
+        return WallWorld(self.world, self.wall_length, self.depth, self.wall_height, self.roughness)
 
 
 def wall_features(settings: WallsSettings) -> np.ndarray:
     """The world's features ``(N, 3)`` in metres, as the simulator draws them."""
-    return settings.wall_world.sample_features(settings.n_features,
-                                               np.random.default_rng(settings.seed))
+    return settings.wall_world.sample_features(
+        settings.n_features, np.random.default_rng(settings.seed)
+    )
 
 
 def walls_scene(settings: WallsSettings | None = None) -> Scene:
@@ -90,6 +90,11 @@ def walls_scene(settings: WallsSettings | None = None) -> Scene:
         camera_height=1.0,
         background=np.array([0.75, 0.78, 0.82]),
         features=features,
-        info={"scene": "walls", "world": s.world, "n_features": s.n_features,
-              "feature_radius": s.feature_radius, "seed": s.seed},
+        info={
+            "scene": "walls",
+            "world": s.world,
+            "n_features": s.n_features,
+            "feature_radius": s.feature_radius,
+            "seed": s.seed,
+        },
     )
