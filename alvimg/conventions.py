@@ -1,4 +1,4 @@
-"""The geometric contract of alvimg (``shared/CONVENTIONS.md``), in one place.
+"""The geometric contract of alvimg (``docs/CONVENTIONS.md``), in one place.
 
 World frame: x east, y north, z up, metres. A heading ``theta`` is measured clockwise from +y
 (north), like a compass; the camera's forward direction in the floor plane is

@@ -1,4 +1,4 @@
-"""The dataset folder of ``shared/CONVENTIONS.md``: ``captures.csv``, ``dataset.json``, images.
+"""The dataset folder of ``docs/CONVENTIONS.md``: ``captures.csv``, ``dataset.json``, images.
 
 :func:`load_dataset` validates a folder and returns a :class:`Dataset`; :func:`write_dataset`
 writes one atomically. Every error names the file and the value that is wrong.

@@ -64,7 +64,7 @@ MAPPERS = ("global", "incremental")
 FORMAT_VERSION = 1  # bump when the meaning of the outputs changes (invalidates cached results)
 
 # COLMAP's camera frame is x right, y down, z forward; alvimg's is x right, y forward, z up
-# (shared/CONVENTIONS.md). Rows map COLMAP camera axes to alvimg camera axes:
+# (docs/CONVENTIONS.md). Rows map COLMAP camera axes to alvimg camera axes:
 # v_alvimg = ALV_FROM_COLMAP_CAM @ v_colmap.
 ALV_FROM_COLMAP_CAM = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
 

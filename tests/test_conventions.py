@@ -1,4 +1,4 @@
-"""The conventions of shared/CONVENTIONS.md, checked against hand-computed values."""
+"""The conventions of docs/CONVENTIONS.md, checked against hand-computed values."""
 
 import numpy as np
 import pytest

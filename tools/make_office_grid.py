@@ -52,7 +52,7 @@ headings are exact (up to the float formatting in `captures.csv`).
   from north), `grid_i`, `grid_j` (column and row of the grid).
 - `dataset.json`: projection, `home` = `{home}` (the grid centre), `heading_source` = compass, and
   `provenance` with every setting used. `render.json`: the same settings and their hash.
-- Conventions: `shared/CONVENTIONS.md` of the project (pixel centres at +0.5, image centre =
+- Conventions: `docs/CONVENTIONS.md` of the project (pixel centres at +0.5, image centre =
   camera forward, longitude positive to the right, heading clockwise from north).
 
 ## The scene

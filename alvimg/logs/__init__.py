@@ -1,7 +1,7 @@
 """Robot logs to dataset folders: ROS bags, bob_robotics image databases, TUM and EuRoC sequences.
 
 :func:`import_source` recognises the kind of a log, pairs its images with headings and
-positions, subsamples, and writes a dataset folder per ``shared/CONVENTIONS.md``.
+positions, subsamples, and writes a dataset folder per ``docs/CONVENTIONS.md``.
 :func:`as_dataset` is the entry point for stages that accept "a dataset or a log": it returns a
 dataset folder, importing into a cache once. :func:`list_topics` shows what a log holds.
 

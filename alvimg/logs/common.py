@@ -3,7 +3,7 @@ subsampling, and the dataset writer.
 
 An importer turns its log into a stream of :class:`Frame` (a timestamp plus a way to get the
 image) and :class:`Track` samples (headings, positions); :func:`write_frames` pairs, subsamples
-and writes the dataset of ``shared/CONVENTIONS.md``.
+and writes the dataset of ``docs/CONVENTIONS.md``.
 """
 
 from __future__ import annotations

@@ -2,7 +2,7 @@
 
 ROS (REP-103) uses a body frame with x forward, y left, z up (FLU) and a world frame with x east,
 y north, z up (ENU); a yaw is measured counter-clockwise from east. alvimg's heading is a compass
-bearing, clockwise from north (``shared/CONVENTIONS.md``). The two are related by
+bearing, clockwise from north (``docs/CONVENTIONS.md``). The two are related by
 
     heading = pi/2 - yaw          (degrees: heading = 90 - yaw)
 

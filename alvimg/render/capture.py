@@ -3,7 +3,7 @@
 :func:`render_dataset` places captures (a grid, random free positions, or a CSV list), checks
 that each keeps a clearance from everything in the scene, renders each panorama (in worker
 processes, each building the scene once from its settings), and writes a dataset folder per
-``shared/CONVENTIONS.md``: ``images/``, ``captures.csv`` with ``heading`` = simulated compass
+``docs/CONVENTIONS.md``: ``images/``, ``captures.csv`` with ``heading`` = simulated compass
 (truth plus Gaussian noise) and ``heading_true``, ``dataset.json`` with provenance, and labels
 (the walls' features per image; optional depth maps). Images already on disk from a run with the
 same settings are kept, so an interrupted run resumes. The same seed gives byte-identical files.
