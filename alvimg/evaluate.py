@@ -25,7 +25,7 @@ from alvimg.conventions import angular_error, compass_from_xy, xy_from_compass
 from alvimg.dataset import Dataset
 from alvimg.errors import AlvimgError, DatasetError
 from alvimg.features import FeatureSettings, MatchSettings
-from alvimg.homing import MATCH_METHODS, METHODS
+from alvimg.homing import DEFAULT_METHODS, IMAGE_METHODS, MATCH_METHODS, resolve_methods
 from alvimg.utils import atomic_write_json, atomic_write_text, default_workers, logger
 
 POSES_COLUMNS = ("id", "x", "y", "z", "heading", "registered", "reproj_error", "observations")
@@ -55,7 +55,7 @@ class EvaluateSettings:
 
     align: str = "compass"  # compass | visual | features | none | truth
     method: str = "alv_matched"  # the headline homing method (measured best on office_grid)
-    methods: tuple[str, ...] = ("alv", "alv_matched", "hiss")  # methods scored side by side
+    methods: tuple[str, ...] = DEFAULT_METHODS  # methods scored side by side ("all" = every one)
     home: str | None = None  # one home capture id; None = every capture is a home in turn
     poses: str = "given"  # given (captures.csv) | colmap | path of a poses.csv
     field_home: str | None = None  # home drawn in the vector-field figure (default: central)
@@ -68,11 +68,8 @@ class EvaluateSettings:
     def __post_init__(self) -> None:
         if self.align not in ALIGN_MODES:
             raise AlvimgError(f"--align {self.align!r} is not one of {', '.join(ALIGN_MODES)}")
-        methods = tuple(dict.fromkeys((self.method, *self.methods)))
+        methods = resolve_methods((self.method, *resolve_methods(self.methods)))
         object.__setattr__(self, "methods", methods)
-        unknown = [m for m in methods if m not in METHODS]
-        if unknown:
-            raise AlvimgError(f"unknown homing method(s) {unknown}; known: {sorted(METHODS)}")
 
 
 # --------------------------------------------------------------------------------------------
@@ -302,6 +299,146 @@ def summarise_errors(errors_rad, home_index) -> dict:
     }
 
 
+DISTANCE_BANDS_M = ((0.0, 0.75), (0.75, 1.25), (1.25, 2.0), (2.0, np.inf))  # AAE by distance
+
+
+def band_label(lo: float, hi: float) -> str:
+    """``"0-0.75"`` ... ``">=2"``: the key of a distance band in metrics.json."""
+    return f">={lo:g}" if not np.isfinite(hi) else f"{lo:g}-{hi:g}"
+
+
+def abstention_metrics(errors_rad, answered, home_index, distance_m) -> dict:
+    """Scores of a method that may give no direction (the abstention contract).
+
+    Parameters
+    ----------
+    errors_rad : ndarray of shape (P,)
+        Angular error of each pair (rad, [0, pi]); ignored where not answered.
+    answered : ndarray of bool, shape (P,)
+        Pairs with a direction.
+    home_index : ndarray of shape (P,)
+        The home of each pair (per-home means first, as the AAE does).
+    distance_m : ndarray of shape (P,)
+        Distance between the pair's captures (metres), for the distance bands.
+
+    Returns
+    -------
+    dict
+        :func:`summarise_errors` over the answered pairs (``aae_deg``, ``median_deg``,
+        ``aae_per_home_deg``), and ``coverage`` (fraction answered), ``n_pairs`` (all),
+        ``n_answered``, ``n_no_direction``, ``aae90_deg`` (abstentions counted as 90 deg),
+        ``frac_under_45`` / ``frac_under_90`` over all pairs (an abstention is neither), and
+        ``aae_by_distance_deg`` / ``median_by_distance_deg`` / ``coverage_by_distance``
+        (band label -> value; bands of :data:`DISTANCE_BANDS_M`).
+    """
+    err = np.asarray(errors_rad, dtype=float)
+    ok = np.asarray(answered, dtype=bool)
+    home_index = np.asarray(home_index)
+    dist = np.asarray(distance_m, dtype=float)
+    out = summarise_errors(err[ok], home_index[ok])
+    deg = np.rad2deg(np.where(ok, err, np.inf))
+    n = len(err)
+    out.update(
+        {
+            "n_pairs": int(n),
+            "n_answered": int(ok.sum()),
+            "n_no_direction": int(n - ok.sum()),
+            "coverage": float(ok.mean()) if n else float("nan"),
+            "aae90_deg": summarise_errors(np.where(ok, err, np.pi / 2), home_index)["aae_deg"],
+            "frac_under_45": float(np.mean(deg < 45.0)) if n else float("nan"),
+            "frac_under_90": float(np.mean(deg < 90.0)) if n else float("nan"),
+        }
+    )
+    by_aae, by_median, by_cov = {}, {}, {}
+    for lo, hi in DISTANCE_BANDS_M:
+        band = (dist >= lo) & (dist < hi)
+        sel = band & ok
+        key = band_label(lo, hi)
+        s = summarise_errors(err[sel], home_index[sel])
+        by_aae[key], by_median[key] = s["aae_deg"], s["median_deg"]
+        by_cov[key] = float(ok[band].mean()) if band.any() else float("nan")
+    out["aae_by_distance_deg"] = by_aae
+    out["median_by_distance_deg"] = by_median
+    out["coverage_by_distance"] = by_cov
+    return out
+
+
+def walk_agents(
+    xy, home_ids, direction_table, starts, settings: ScoreSettings = ScoreSettings()
+) -> tuple[np.ndarray, np.ndarray, dict]:
+    """Return ratio and catchment area per home, where a capture may give no direction.
+
+    An agent starts at every start capture and moves in fixed steps along the homing
+    direction of its nearest start capture; where that capture has no direction (NaN) the
+    agent stops there, a failure (the abstention contract).
+
+    Parameters
+    ----------
+    xy : ndarray of shape (N, 2)
+        Capture positions (metres).
+    home_ids : ndarray of int, shape (K,)
+    direction_table : ndarray of shape (K, N)
+        Homing compass bearing (rad) at capture n towards home k; NaN where none.
+    starts : ndarray of bool, shape (K, N)
+        The scored captures of each home (the home itself excluded).
+    settings : step, radius and limit (0 = half the median spacing).
+
+    Returns
+    -------
+    rr : ndarray of shape (K,)
+        Fraction of starts that reached home (the return ratio).
+    ca : ndarray of shape (K,)
+        Catchment area: the fraction of starts in the region around home from which every
+        start arrives (successful starts connected to home through grid neighbours, i.e.
+        captures within 1.5 x the spacing), as in the field's use of the term.
+    used : dict with the step, radius and limit in metres.
+    """
+    xy = np.asarray(xy, dtype=float)
+    spacing = median_spacing(xy)
+    step = settings.rr_step_m or 0.5 * spacing
+    radius = settings.rr_radius_m or 0.5 * spacing
+    home_ids = np.asarray(home_ids, dtype=np.intp)
+    table = np.asarray(direction_table, dtype=float)
+    starts = np.asarray(starts, dtype=bool)
+    k_n, n = table.shape
+    home_xy = xy[home_ids][:, None, :]
+    limit = settings.rr_limit * np.linalg.norm(xy[None] - home_xy, axis=-1)  # (K, N)
+    pos = np.broadcast_to(xy[None], (k_n, n, 2)).copy()
+    walked = np.zeros((k_n, n))
+    arrived = np.zeros((k_n, n), bool)
+    active = starts.copy()
+    lookup_penalty = np.where(starts, 0.0, np.inf)  # only scored captures guide the agent
+    max_steps = int(np.ceil(np.max(np.where(starts, limit, 0.0), initial=0.0) / step)) + 1
+    for _ in range(max_steps):
+        if not active.any():
+            break
+        d = np.linalg.norm(pos[:, :, None, :] - xy[None, None], axis=-1)  # (K, N, N)
+        nearest = np.argmin(d + lookup_penalty[:, None, :], axis=-1)  # (K, N)
+        bearing = np.take_along_axis(table, nearest, axis=1)
+        active &= np.isfinite(bearing)  # no direction here: the agent stops
+        move = xy_from_compass(np.nan_to_num(bearing)) * step
+        pos = np.where(active[..., None], pos + move, pos)
+        walked = np.where(active, walked + step, walked)
+        reached = active & (np.linalg.norm(pos - home_xy, axis=-1) <= radius)
+        arrived |= reached
+        active &= ~reached & (walked < limit)
+    n_starts = np.maximum(starts.sum(axis=1), 1)
+    rr = arrived.sum(axis=1) / n_starts
+    # Catchment: flood from home through neighbouring captures that arrived.
+    adjacent = np.linalg.norm(xy[:, None] - xy[None], axis=-1) <= 1.5 * spacing
+    region = np.zeros((k_n, n), bool)
+    region[np.arange(k_n), home_ids] = True
+    for _ in range(n):
+        grown = region | (arrived & ((region.astype(np.int32) @ adjacent) > 0))
+        if np.array_equal(grown, region):
+            break
+        region = grown
+    region[np.arange(k_n), home_ids] = False
+    ca = region.sum(axis=1) / n_starts
+    used = {"step_m": step, "radius_m": radius, "limit_x_distance": settings.rr_limit}
+    return rr, ca, used | {"spacing_m": spacing}
+
+
 # --------------------------------------------------------------------------------------------
 # The recipe
 # --------------------------------------------------------------------------------------------
@@ -400,6 +537,39 @@ def _match_arrays(home, current, pair_data):
     if not pair_idx:
         return (np.zeros(0, np.intp),) * 3
     return np.concatenate(pair_idx), np.concatenate(kh), np.concatenate(kc)
+
+
+def _aligned(status) -> np.ndarray:
+    """Pairs whose alignment stands (status not ``not_aligned`` / ``unaligned`` / ``failed``)."""
+    bad = ("not", "unaligned", "failed")
+    return np.array([not str(s).startswith(bad) for s in status], dtype=bool)
+
+
+def _pair_models(home, current, pair_data) -> tuple[np.ndarray, np.ndarray]:
+    """Per ordered pair, the alignment model's ``home_from_current`` (P, 3, 3; NaN where none)
+    and its unit translation towards home in the home frame (P, 3; zeros where none)."""
+    p = len(home)
+    rot = np.full((p, 3, 3), np.nan)
+    trans = np.zeros((p, 3))
+    for k, (h_i, c_i) in enumerate(zip(home, current, strict=True)):
+        est = pair_data[(min(h_i, c_i), max(h_i, c_i))].estimate
+        if not est.ok:
+            continue
+        # Stored: b ~ R a for (a, b) = (min, max); t = a's centre seen from b (b's frame).
+        r, t = np.asarray(est.b_from_a, float), np.asarray(est.translation, float)
+        if h_i < c_i:  # a = home, b = current
+            rot[k], trans[k] = r.T, r.T @ t
+        else:  # a = current, b = home
+            rot[k], trans[k] = r, -t
+    return rot, trans
+
+
+def _panorama_store(dataset):
+    """The dataset's grey panoramas for holistic methods, read once each when first needed."""
+    from alvimg.homing import PanoramaStore
+    from alvimg.loading import read_image
+
+    return PanoramaStore(lambda i: read_image(dataset.image_path(i)), dataset.projection)
 
 
 MIN_KEYPOINTS = 8  # a capture with fewer SIFT keypoints is skipped (blank panorama)
@@ -563,7 +733,7 @@ def run_evaluate(
     workers : processes for features and matching (default: every core).
     """
     from alvimg.align import visual_compass_spectra
-    from alvimg.homing import PairSet, homing_directions
+    from alvimg.homing import METHODS, PairSet, world_bearings
     from alvimg.loading import open_source, read_image
 
     timings: dict[str, float] = {}
@@ -659,36 +829,63 @@ def run_evaluate(
         mp, mh, mc = _match_arrays(home, current, pair_data)
     else:
         mp = mh = mc = np.zeros(0, np.intp)
-    pairs = PairSet(home, current, delta, features, mp, mh, mc)
+    pairs = PairSet(home, current, delta, features, mp, mh, mc, aligned=_aligned(status))
+    if settings.align == "features":
+        pairs.home_from_current, pairs.translation_home = _pair_models(home, current, pair_data)
+    if any(m in IMAGE_METHODS for m in settings.methods):
+        pairs.panoramas = _panorama_store(dataset)
+    # The current view's reference heading: what orientation-invariant methods answer in.
+    if settings.align in ("compass", "truth"):
+        cur_heading = home_heading + delta
+    else:
+        cur_heading = np.where(
+            np.isfinite(poses.heading_rad[current]),
+            poses.heading_rad[current],
+            home_heading + delta,
+        )
     truth = true_bearings(poses.xy, home, current)
+    distance = np.linalg.norm(poses.xy[home] - poses.xy[current], axis=1)
     n_matches = pairs.matches_per_pair
     results, tables = {}, {}
     k_of_home = {int(h): k for k, h in enumerate(home_list)}
+    rows_k = np.array([k_of_home[int(h)] for h in home], dtype=np.intp)
     for name in settings.methods:
         if name in MATCH_METHODS and not need_pairs:
             continue
-        vec, used = METHODS[name](pairs)
-        est, length = homing_directions(vec, home_heading)
-        # No landmark in common: no direction; counted as a 180-degree miss (worst case).
-        valid = used > 0
-        err = np.where(valid, angular_error(est, truth), np.pi)
+        t_m = time.perf_counter()
+        res = METHODS[name](pairs)
+        timings[f"method_{name}"] = time.perf_counter() - t_m
+        est, length = world_bearings(res, home_heading, cur_heading)
+        valid = res.answered
+        err = np.where(valid, angular_error(est, truth), np.nan)
         table = np.full((len(home_list), len(dataset)), np.nan)
-        table[[k_of_home[int(h)] for h in home], current] = np.where(valid, est, np.nan)
-        metrics = summarise_errors(err, home)
+        table[rows_k, current] = np.where(valid, est, np.nan)
+        metrics = abstention_metrics(err, valid, home, distance)
         metrics["aae_per_home_deg"] = {
             dataset.ids[h]: v for h, v in metrics["aae_per_home_deg"].items()
         }
-        metrics["n_no_direction"] = int((~valid).sum())
-        results[name] = {"est": est, "err": err, "length": length, "used": used, "metrics": metrics}
+        results[name] = {
+            "est": est,
+            "err": err,
+            "length": length,
+            "used": res.n_used,
+            "answered": valid,
+            "confidence": res.confidence,
+            "distance": distance,
+            "metrics": metrics,
+        }
         tables[name] = table
     rr_used = {}
     if len(cap) >= 3:
+        starts = np.zeros((len(home_list), len(dataset)), bool)
+        starts[rows_k, current] = True
         for name, res in results.items():
-            rr, rr_used = return_ratio(poses.xy, home_list, tables[name], settings.score)
+            rr, ca, rr_used = walk_agents(poses.xy, home_list, tables[name], starts, settings.score)
+            ids = [dataset.ids[h] for h in home_list]
             res["metrics"]["rr"] = float(rr.mean())
-            res["metrics"]["rr_per_home"] = dict(
-                zip([dataset.ids[h] for h in home_list], rr.tolist(), strict=True)
-            )
+            res["metrics"]["ca"] = float(ca.mean())
+            res["metrics"]["rr_per_home"] = dict(zip(ids, rr.tolist(), strict=True))
+            res["metrics"]["ca_per_home"] = dict(zip(ids, ca.tolist(), strict=True))
     timings["home_score"] = time.perf_counter() - t
 
     # -- outputs ----------------------------------------------------------------------------
@@ -715,6 +912,8 @@ def run_evaluate(
             "n_features_current",
             "n_matches",
             "n_used",
+            "confidence",
+            "answered",
         ]
     )
     for name, res in results.items():
@@ -726,8 +925,8 @@ def run_evaluate(
                     dataset.ids[h],
                     dataset.ids[c],
                     f"{np.rad2deg(truth[k]):.3f}",
-                    f"{np.rad2deg(res['est'][k]):.3f}" if res["used"][k] > 0 else "",
-                    f"{np.rad2deg(res['err'][k]):.3f}",
+                    f"{np.rad2deg(res['est'][k]):.3f}" if res["answered"][k] else "",
+                    f"{np.rad2deg(res['err'][k]):.3f}" if res["answered"][k] else "",
                     f"{res['length'][k]:.6f}",
                     settings.align,
                     f"{np.rad2deg(delta[k]):.3f}",
@@ -738,6 +937,8 @@ def run_evaluate(
                     int(n_feat[c]),
                     int(n_matches[k]),
                     int(res["used"][k]),
+                    f"{res['confidence'][k]:.4f}",
+                    int(res["answered"][k]),
                 ]
             )
     pairs_csv = atomic_write_text(out_dir / "pairs.csv", rows.getvalue())
@@ -806,14 +1007,16 @@ def summary_text(metrics: dict) -> str:
     lines = [
         f"{metrics['dataset']['name']}: {metrics['dataset']['n_used']} captures, "
         f"{len(metrics['homes'])} home(s), align={metrics['align']}, poses={metrics['poses']}",
-        f"{'method':<13}{'AAE':>8}{'median':>9}{'<45':>7}{'<90':>7}{'RR':>7}{'pairs':>7}",
+        f"{'method':<13}{'AAE':>8}{'median':>9}{'<45':>7}{'<90':>7}{'RR':>7}{'CA':>7}"
+        f"{'cover':>7}{'pairs':>7}",
     ]
     for name, m in metrics["methods"].items():
         star = "*" if name == metrics["method"] else " "
-        rr = m.get("rr", float("nan"))
+        rr, ca = m.get("rr", float("nan")), m.get("ca", float("nan"))
         lines.append(
             f"{star}{name:<12}{m['aae_deg']:>7.1f}°{m['median_deg']:>8.1f}°"
-            f"{m['frac_under_45']:>7.2f}{m['frac_under_90']:>7.2f}{rr:>7.2f}{m['n_pairs']:>7d}"
+            f"{m['frac_under_45']:>7.2f}{m['frac_under_90']:>7.2f}{rr:>7.2f}{ca:>7.2f}"
+            f"{m.get('coverage', 1.0):>7.2f}{m['n_pairs']:>7d}"
         )
     a = metrics["align_summary"]
     if a["mode"] == "features":

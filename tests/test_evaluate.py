@@ -173,7 +173,7 @@ def test_every_align_mode_end_to_end(office, tmp_path):
         assert metrics["return_ratio"]["step_m"] == pytest.approx(0.25)
         aae[mode] = {k: v["aae_deg"] for k, v in metrics["methods"].items()}
         rows = list(csv.DictReader(open(out / "pairs.csv")))
-        assert len(rows) == 3 * 9 * 8
+        assert len(rows) == len(metrics["methods"]) * 9 * 8
         m = [r for r in rows if r["method"] == "alv_matched"]
         # Scoring: error = wrapped difference of the two bearings in the file.
         for r in m[:10]:

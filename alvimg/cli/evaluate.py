@@ -17,7 +17,7 @@ from alvimg.evaluate import (
     summary_text,
 )
 from alvimg.features import FeatureSettings, MatchSettings
-from alvimg.homing import METHODS
+from alvimg.homing import DEFAULT_METHODS, METHODS
 from alvimg.logs import as_dataset, is_log
 
 _F, _M, _S = EVALUATE_FEATURES, MatchSettings(), ScoreSettings()
@@ -47,10 +47,19 @@ _F, _M, _S = EVALUATE_FEATURES, MatchSettings(), ScoreSettings()
 )
 @click.option(
     "--method",
-    type=click.Choice(sorted(METHODS)),
+    type=click.Choice(list(METHODS)),
     default="alv_matched",
     show_default=True,
-    help="Headline homing method (all are scored).",
+    help="Headline homing method (scored with --methods).",
+)
+@click.option(
+    "--methods",
+    default=",".join(DEFAULT_METHODS),
+    show_default=True,
+    help="Methods scored side by side: comma-separated names, 'default' or 'all' (adds "
+    "the holistic min_warping and warping_1d, which read the images: slower). Known: "
+    + ", ".join(METHODS)
+    + ".",
 )
 @click.option("--home", default=None, help="Score one home capture id [default: every capture].")
 @click.option(
@@ -142,6 +151,7 @@ def evaluate(
     cache,
     align,
     method,
+    methods,
     home,
     poses,
     field_home,
@@ -168,6 +178,7 @@ def evaluate(
     settings = EvaluateSettings(
         align=align,
         method=method,
+        methods=(methods,),
         home=home,
         poses=poses if poses in ("given", "colmap") else str(Path(poses)),
         field_home=field_home,

@@ -1,0 +1,494 @@
+"""Holistic homing by image warping: ``min_warping`` and ``warping_1d``.
+
+Both compare low-resolution panoramic strips column by column, with no features, and find
+the direction of movement ``alpha`` (seen from home, home camera frame) and the rotation
+``psi`` of the current view relative to home (their own compass) that best explain the
+current view as a warped snapshot. The homing direction in the current camera frame is
+``alpha + pi - psi``. Implemented from the papers:
+
+- Franz, Schoelkopf, Mallot and Buelthoff (1998), "Where did I take that snapshot?
+  Scene-based homing by image matching", Biol. Cybern. 79: the warping model. Seen from
+  home, a landmark at azimuth ``theta`` (``phi = theta - alpha`` from the direction of
+  movement) at distance ``r`` appears after a movement ``d`` at
+  ``phi' = atan2(sin phi, cos phi - nu)``, ``nu = d / r``. Their 1-D method assumes every
+  landmark at the same distance (one ``nu`` for the whole image) and matches the warped
+  horizon with the current one (``warping_1d``).
+- Moeller, Krzykawski and Gerstmayr (2010), "Three 2D-warping schemes for visual robot
+  navigation", Auton. Robots 29, and Moeller (2009), "Local visual homing by warping of
+  two-dimensional images", Robot. Auton. Syst. 57: min-warping drops the equal-distance
+  assumption. For every snapshot column and each ``(alpha, psi)`` it takes the minimum over
+  ``nu`` of the distance between the snapshot column and the current column the model puts
+  it in, with the current column magnified vertically by the model's scale
+  ``sigma = r / r' = sin phi' / sin phi``. Column distances for a few magnifications are
+  computed once per pair: the scale-plane stack. The distance is the normalised sum of
+  absolute differences (NSAD) of vertically edge-filtered columns (Moeller, Horst and
+  Fricke 2014 on illumination tolerance).
+
+The search runs coarse to fine: every ``(alpha, psi)`` on strips of ``coarse_width``
+columns, then the best few basins at full ``width`` in a window, then a quadratic fit of the
+cost around the minimum for a sub-column estimate. Strips are computed once per capture (the
+:class:`~alvimg.homing.base.PanoramaStore` memoises them). Angles here run clockwise, like
+the panorama's longitude (the mirror image of the papers' counter-clockwise columns; the
+model is symmetric under reflection).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+
+from alvimg.conventions import Projection
+from alvimg.homing.base import HomingResult, PairSet
+
+TWO_PI = 2.0 * np.pi
+
+
+@dataclass(frozen=True)
+class WarpingSettings:
+    """Strips and search of the warping methods (the defaults follow Moeller et al. 2010)."""
+
+    width: int = 288  # strip columns (the authors' resolution: 1.25 deg per column)
+    rows: int = 48  # strip rows, linear in tan(elevation) (a cylindrical strip)
+    elevation_deg: float = 45.0  # the strip spans +-this elevation around the horizon
+    coarse_width: int = 72  # columns of the coarse full search (width / 4)
+    n_scales: int = 9  # planes in the scale-plane stack
+    max_scale: float = 2.0  # magnifications from 1 / max_scale to max_scale
+    n_nu: int = 20  # distance ratios nu = d / r searched per column, coarse stage
+    n_nu_fine: int = 48  # ... fine stage
+    candidates: int = 3  # coarse basins refined at full width
+    min_contrast: float = 0.08  # (mean cost - best) / mean cost below this: no direction
+    horizon_deg: float = 10.0  # warping_1d: the horizon band averaged into one profile
+    nu_max_1d: float = 0.95  # warping_1d: largest d / R (the model needs d < R)
+
+
+# --------------------------------------------------------------------------------------------
+# Strips
+# --------------------------------------------------------------------------------------------
+def panorama_strip(grey, projection: Projection, settings=WarpingSettings()) -> np.ndarray:
+    """A low-resolution cylindrical strip of a panorama's band around the horizon.
+
+    Parameters
+    ----------
+    grey : ndarray of shape (H, W), uint8
+        The panorama in ``projection``.
+    projection : Projection
+    settings : WarpingSettings (width, rows, elevation)
+
+    Returns
+    -------
+    strip : ndarray of shape (rows, width), float32
+        Intensity (0-255), low-passed before resampling; column k looks along camera-frame
+        longitude ``(k + 0.5) / width * 2 pi - pi`` (clockwise from forward), row 0 at the
+        top; rows are evenly spaced in tan(elevation). Elevations outside the image's
+        field of view are clamped to its edge rows.
+    """
+    import cv2
+
+    h, w = grey.shape[:2]
+    sigma = 0.5 * w / settings.width  # about half a strip column, in source pixels
+    img = cv2.GaussianBlur(grey.astype(np.float32), (0, 0), sigmaX=sigma, sigmaY=sigma)
+    lon = (np.arange(settings.width) + 0.5) / settings.width * TWO_PI - np.pi
+    tan_max = np.tan(np.deg2rad(settings.elevation_deg))
+    tan_e = tan_max - (np.arange(settings.rows) + 0.5) / settings.rows * 2 * tan_max
+    lat = np.arctan(tan_e)
+    u = (lon + np.pi) / TWO_PI * w - 0.5
+    v = np.clip(projection.row_from_lat(lat, h), 0, h - 1)
+    map_x = np.broadcast_to(u[None, :], (settings.rows, settings.width)).astype(np.float32)
+    map_y = np.broadcast_to(v[:, None], (settings.rows, settings.width)).astype(np.float32)
+    return cv2.remap(img, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
+
+
+def _scales(settings) -> np.ndarray:
+    k = np.arange(settings.n_scales) - (settings.n_scales - 1) / 2
+    return settings.max_scale ** (k / max((settings.n_scales - 1) / 2, 1))
+
+
+def scale_planes(strip, settings=WarpingSettings()) -> tuple[np.ndarray, np.ndarray]:
+    """A strip resampled for every plane of the scale-plane stack, edge-filtered.
+
+    Plane ``s`` with magnification ``sigma_s`` compares snapshot rows ``y`` with current rows
+    ``sigma_s y`` (rows linear in tan(elevation), measured from the horizon), so the snapshot
+    side samples ``y = u Y min(1, 1 / sigma)`` and the current side ``u Y min(1, sigma)``
+    for the same normalised positions ``u`` in [-1, 1]. Each sampled column is then filtered
+    with a vertical first difference (edges; insensitive to a brightness offset).
+
+    Parameters
+    ----------
+    strip : ndarray of shape (R, W)
+        From :func:`panorama_strip`.
+
+    Returns
+    -------
+    as_snapshot, as_current : ndarray of shape (S, R - 1, W), float32
+        The strip's planes in the snapshot role and in the current role.
+    """
+    strip = np.asarray(strip, dtype=np.float32)
+    r = strip.shape[0]
+    centre = (r - 1) / 2.0
+    u = np.linspace(-1.0, 1.0, r) * centre  # row offsets from the horizon, full band
+    out = []
+    for f in (lambda s: np.minimum(1.0, 1.0 / s), lambda s: np.minimum(1.0, s)):
+        planes = []
+        for s in _scales(settings):
+            y = np.clip(centre + u * f(s), 0, r - 1)
+            lo = np.floor(y).astype(int)
+            hi = np.minimum(lo + 1, r - 1)
+            wgt = (y - lo)[:, None].astype(np.float32)
+            sampled = strip[lo] * (1 - wgt) + strip[hi] * wgt
+            planes.append(np.diff(sampled, axis=0))
+        out.append(np.stack(planes))
+    return out[0], out[1]
+
+
+def nsad_stack(snap_planes, cur_planes) -> np.ndarray:
+    """Scale-plane stack of column distances (NSAD), every snapshot vs every current column.
+
+    Parameters
+    ----------
+    snap_planes, cur_planes : ndarray of shape (S, R, W)
+        From :func:`scale_planes` (snapshot role of the home, current role of the current).
+
+    Returns
+    -------
+    ndarray of shape (S, W, W), float32
+        ``D[s, x, c] = sum_y |a - b| / sum_y (|a| + |b|)`` for snapshot column x and current
+        column c, in [0, 1].
+    """
+    s_n, rows, w = snap_planes.shape
+    out = np.zeros((s_n, w, w), np.float32)
+    tmp = np.empty((w, w), np.float32)
+    for s in range(s_n):
+        a, b = snap_planes[s], cur_planes[s]  # (R, W)
+        acc = out[s]
+        for r in range(rows):  # row by row: the (W, W) buffers stay in cache
+            np.subtract.outer(a[r], b[r], out=tmp)
+            np.abs(tmp, out=tmp)
+            acc += tmp
+        norm = np.abs(a).sum(axis=0)[:, None] + np.abs(b).sum(axis=0)[None, :]
+        acc /= np.maximum(norm, 1e-6)
+    return out
+
+
+def _pool_columns(planes, factor: int) -> np.ndarray:
+    """Average groups of ``factor`` columns: (S, R, W) -> (S, R, W // factor)."""
+    s, r, w = planes.shape
+    return planes.reshape(s, r, w // factor, factor).mean(axis=-1)
+
+
+# --------------------------------------------------------------------------------------------
+# The warping model, tabulated
+# --------------------------------------------------------------------------------------------
+@lru_cache(maxsize=16)
+def _min_warp_tables(width: int, n_nu: int, n_scales: int, max_scale: float):
+    """Column offset and scale plane of every (relative column q, nu step) of the model.
+
+    ``q`` is ``x - a`` (snapshot column minus the column of alpha): ``phi = q * 2 pi / W``.
+    The distance ratios ``nu_j = tan(j pi / (2 n_nu))`` spread the landmark's new azimuth
+    evenly for landmarks abeam. Returns ``offset`` (W, n_nu) int (current column minus
+    snapshot column, in the home frame) and ``plane`` (W, n_nu) int (-1 where the scale lies
+    outside the stack).
+    """
+    phi = wrap(np.arange(width) * TWO_PI / width)[:, None]
+    nu = np.tan(np.arange(n_nu) * (np.pi / 2) / n_nu)[None, :]
+    phi_new = np.arctan2(np.sin(phi), np.cos(phi) - nu)
+    sigma = 1.0 / np.sqrt(np.maximum(1.0 - 2.0 * nu * np.cos(phi) + nu * nu, 1e-12))
+    offset = np.rint(wrap(phi_new - phi) * width / TWO_PI).astype(np.intp)
+    step = np.log(max_scale) / max((n_scales - 1) / 2, 1)
+    plane = np.rint(np.log(sigma) / step + (n_scales - 1) / 2).astype(np.intp)
+    plane[(plane < 0) | (plane >= n_scales)] = -1
+    return offset, plane
+
+
+def wrap(angle):
+    """Angles wrapped to [-pi, pi)."""
+    return np.mod(np.asarray(angle) + np.pi, TWO_PI) - np.pi
+
+
+def _franz_tables(width: int, n_nu: int, nu_max: float):
+    """Franz's equal-distance warp, inverted: snapshot column offset of every current column.
+
+    For a current (home-frame) azimuth ``phi'`` from alpha and ``nu = d / R`` (every landmark
+    at distance R from home), the landmark's distance from the current place is
+    ``rho = -nu cos phi' + sqrt(1 - nu^2 sin^2 phi')`` (in R) and its azimuth from home
+    ``phi = atan2(rho sin phi', nu + rho cos phi')``. Returns ``offset`` (W, n_nu) int:
+    snapshot column minus current (home-frame) column.
+    """
+    phi_new = wrap(np.arange(width) * TWO_PI / width)[:, None]
+    nu = np.linspace(0.0, nu_max, n_nu)[None, :]
+    rho = -nu * np.cos(phi_new) + np.sqrt(np.maximum(1.0 - (nu * np.sin(phi_new)) ** 2, 0.0))
+    phi = np.arctan2(rho * np.sin(phi_new), nu + rho * np.cos(phi_new))
+    return np.rint(wrap(phi - phi_new) * width / TWO_PI).astype(np.intp)
+
+
+def _extended(stack) -> np.ndarray:
+    """A stack (S, W, W) with its current-column axis tiled to 4 W, flattened.
+
+    Entry ``[s, x, k]`` holds ``D[s, x, (k - 2 W) % W]``, so a column ``c - psi`` with
+    ``c`` in [0, W) and ``psi`` within W of [0, W) needs no modulo.
+    """
+    return np.tile(stack, (1, 1, 4)).ravel()
+
+
+@lru_cache(maxsize=8)
+def _min_warp_index(width: int, n_nu: int, n_scales: int, max_scale: float) -> np.ndarray:
+    """Flat indices ``B[a, x, j]`` into :func:`_extended` of the penalty-padded stack.
+
+    ``B - psi`` is where snapshot column x lands in the current view for alpha at column a,
+    distance ratio step j and rotation psi (columns); plane ``n_scales`` is the penalty plane
+    of scales outside the stack.
+    """
+    offset, plane = _min_warp_tables(width, n_nu, n_scales, max_scale)
+    plane = np.where(plane < 0, n_scales, plane)
+    a = np.arange(width)[:, None]
+    x = np.arange(width)[None, :]
+    q = (x - a) % width  # (W, W)
+    landed = (x[..., None] + offset[q]) % width  # (a, x, j)
+    return (plane[q] * width + x[..., None]) * 4 * width + landed + 2 * width
+
+
+@lru_cache(maxsize=8)
+def _franz_index(width: int, n_nu: int, nu_max: float) -> np.ndarray:
+    """Flat indices ``B[a, j, nu]`` into :func:`_extended` of Franz's (1, W, W) distances.
+
+    The distance table is indexed (snapshot column, current column); home-frame column j
+    takes the snapshot at ``j + offset[j - a]`` and ``B - psi`` the current at ``j - psi``.
+    """
+    offset = _franz_tables(width, n_nu, nu_max)
+    a = np.arange(width)[:, None]
+    j = np.arange(width)[None, :]
+    snap_col = (j[..., None] + offset[(j - a) % width]) % width
+    return snap_col * 4 * width + j[..., None] + 2 * width
+
+
+def _gather_psi(flat, index, psi_lo: int, n_psi: int) -> np.ndarray:
+    """``flat[index - psi]`` for ``psi = psi_lo .. psi_lo + n_psi - 1``: shape index.shape + (n,).
+
+    For one index the values at consecutive psi lie next to each other (reversed), so the
+    gather copies short contiguous rows of a sliding-window view instead of single floats.
+    """
+    from numpy.lib.stride_tricks import sliding_window_view
+
+    rows = sliding_window_view(flat, n_psi)
+    return rows[index - psi_lo - n_psi + 1][..., ::-1]
+
+
+def _min_warp_cost(flat, index, alphas, psi_lo: int, n_psi: int) -> np.ndarray:
+    """Min-warping cost ``mean_x min_nu D`` for columns ``alphas`` and a run of psi.
+
+    Returns (len(alphas), n_psi): the mean NSAD of the best-matching columns.
+    """
+    d = _gather_psi(flat, index[alphas], psi_lo, n_psi)  # (A, X, J, n_psi)
+    return d.min(axis=2).mean(axis=1)
+
+
+def _franz_cost(flat, index, alphas, psi_lo: int, n_psi: int) -> np.ndarray:
+    """Franz's image distance ``min_nu mean_j (predicted - current)^2``: (len(alphas), n_psi)."""
+    d = _gather_psi(flat, index[alphas], psi_lo, n_psi)  # (A, J, NU, n_psi)
+    return d.mean(axis=1).min(axis=1)
+
+
+# --------------------------------------------------------------------------------------------
+# Coarse-to-fine search over (alpha, psi)
+# --------------------------------------------------------------------------------------------
+def _search(cost, w_coarse: int, w: int, candidates: int):
+    """The (alpha, psi) minimising a warping cost: coarse grid, then refined at full width.
+
+    ``cost(level, alphas, psi_lo, n_psi)`` gives the (len(alphas), n_psi) costs at level
+    "coarse" (``w_coarse`` columns) or "fine" (``w``). Returns ``alpha_rad``, ``psi_rad``
+    (sub-column, from a parabola through the neighbours of the best fine cell), the best
+    cost and the contrast ``(mean - best) / mean`` of the coarse grid.
+    """
+    coarse = cost("coarse", np.arange(w_coarse), 0, w_coarse)  # (alpha, psi)
+    mean = float(coarse.mean())
+    # The best few basins (3 x 3 non-minimum suppression on the torus).
+    nbr = np.min(
+        [np.roll(coarse, (i, j), axis=(0, 1)) for i in (-1, 0, 1) for j in (-1, 0, 1)], axis=0
+    )
+    minima = np.flatnonzero(coarse.ravel() <= nbr.ravel())
+    minima = minima[np.argsort(coarse.ravel()[minima])][:candidates]
+    factor = w // w_coarse
+    offs = np.arange(-factor, factor + 1)  # the coarse cell and half its neighbours
+    best = (np.inf,)
+    for m in minima:
+        # Coarse column a pools fine columns a f .. a f + f - 1 (centre a f + f / 2 - 1/2).
+        a0, p0 = (m // w_coarse) * factor + factor // 2, (m % w_coarse) * factor
+        alphas = (a0 + offs) % w
+        fine = cost("fine", alphas, p0 - factor, len(offs))
+        k = np.unravel_index(int(fine.argmin()), fine.shape)
+        if fine[k] < best[0]:
+            best = (float(fine[k]), int(alphas[k[0]]), p0 - factor + int(k[1]), fine, k)
+    c_best, a_best, p_best, fine, k = best
+    da, dp = _quadratic_peak(fine, k)
+    step = TWO_PI / w
+    alpha = (a_best + 0.5 + da) * step - np.pi  # column a looks along its centre's azimuth
+    psi = float(wrap((p_best + dp) * step))
+    return alpha, psi, c_best, (mean - c_best) / max(mean, 1e-12)
+
+
+def _quadratic_peak(cost, k) -> tuple[float, float]:
+    """Sub-cell offset of a minimum from a separable parabola fit through its neighbours."""
+    out = []
+    for axis in (0, 1):
+        i = k[axis]
+        if i == 0 or i == cost.shape[axis] - 1:
+            out.append(0.0)
+            continue
+        idx = list(k)
+        idx[axis] = i - 1
+        y0 = cost[tuple(idx)]
+        idx[axis] = i + 1
+        y2 = cost[tuple(idx)]
+        y1 = cost[k]
+        denom = y0 - 2 * y1 + y2
+        out.append(float(np.clip(0.5 * (y0 - y2) / denom, -0.5, 0.5)) if denom > 0 else 0.0)
+    return out[0], out[1]
+
+
+def min_warp(home_planes, current_planes, settings=WarpingSettings()):
+    """Min-warping of one pair: direction of movement, rotation, cost and contrast.
+
+    Parameters
+    ----------
+    home_planes : (as_snapshot, as_current) of the home, from :func:`scale_planes`
+    current_planes : the same for the current view
+    settings : WarpingSettings
+
+    Returns
+    -------
+    alpha_rad : float
+        Direction of movement from home to the current place, home camera frame (clockwise).
+    psi_rad : float
+        Rotation of the current view relative to home (``heading_current - heading_home``).
+    cost : float
+        Mean NSAD of the best warp.
+    contrast : float
+        ``(mean cost - best) / mean cost`` over the coarse search (a confidence).
+    """
+    snap, cur = home_planes[0], current_planes[1]
+    w, wc = snap.shape[-1], settings.coarse_width
+    factor = w // wc
+    levels = {}
+    for level, width, n_nu, (a, b) in (
+        ("coarse", wc, settings.n_nu, (_pool_columns(snap, factor), _pool_columns(cur, factor))),
+        ("fine", w, settings.n_nu_fine, (snap, cur)),
+    ):
+        stack = nsad_stack(a, b)
+        padded = np.concatenate([stack, np.ones((1, width, width), np.float32)])  # penalty
+        index = _min_warp_index(width, n_nu, settings.n_scales, settings.max_scale)
+        levels[level] = (_extended(padded), index)
+
+    def cost(level, alphas, psi_lo, n_psi):
+        flat, index = levels[level]
+        return _min_warp_cost(flat, index, alphas, psi_lo, n_psi)
+
+    return _search(cost, wc, w, settings.candidates)
+
+
+def horizon_profile(strip, settings=WarpingSettings()) -> np.ndarray:
+    """The mean-free, unit-variance mean of the strip rows within ``horizon_deg`` (W,)."""
+    r = strip.shape[0]
+    tan_max = np.tan(np.deg2rad(settings.elevation_deg))
+    tan_e = tan_max - (np.arange(r) + 0.5) / r * 2 * tan_max
+    band = np.abs(tan_e) <= np.tan(np.deg2rad(settings.horizon_deg))
+    prof = strip[band].mean(axis=0) if band.any() else strip[r // 2]
+    return ((prof - prof.mean()) / max(float(prof.std()), 1e-6)).astype(np.float32)
+
+
+def warp_1d(home_profile, current_profile, settings=WarpingSettings()):
+    """Franz et al.'s 1-D warping of one pair; returns as :func:`min_warp`."""
+    w, wc = len(home_profile), settings.coarse_width
+    factor = w // wc
+    levels = {}
+    for level, width, n_nu, (a, b) in (
+        (
+            "coarse",
+            wc,
+            settings.n_nu,
+            (home_profile.reshape(wc, factor).mean(1), current_profile.reshape(wc, factor).mean(1)),
+        ),
+        ("fine", w, settings.n_nu_fine, (home_profile, current_profile)),
+    ):
+        table = ((a[:, None] - b[None, :]) ** 2)[None].astype(np.float32)
+        levels[level] = (_extended(table), _franz_index(width, n_nu, settings.nu_max_1d))
+
+    def cost(level, alphas, psi_lo, n_psi):
+        flat, index = levels[level]
+        return _franz_cost(flat, index, alphas, psi_lo, n_psi)
+
+    return _search(cost, wc, w, settings.candidates)
+
+
+# --------------------------------------------------------------------------------------------
+# The registered methods
+# --------------------------------------------------------------------------------------------
+def _holistic(pairs: PairSet, settings: WarpingSettings, one_pair, per_capture) -> HomingResult:
+    """Run a holistic matcher over every pair; directions in the current camera frame."""
+    p = len(pairs)
+    vec = np.zeros((p, 3))
+    psi = np.full(p, np.nan)
+    contrast = np.zeros(p)
+    answered = np.zeros(p, bool)
+    store = pairs.panoramas
+    if store is None:  # no images: a holistic method cannot answer
+        return HomingResult.from_current_frame(
+            vec, pairs.delta_rad, np.zeros(p), contrast, answered
+        )
+    key = (one_pair.__name__, settings)
+
+    def derived(i):
+        return store.derived(key, i, lambda img: per_capture(img, store.projection, settings))
+
+    for k in range(p):
+        alpha, psi[k], _, contrast[k] = one_pair(
+            derived(pairs.home[k]), derived(pairs.current[k]), settings
+        )
+        homing = alpha + np.pi - psi[k]  # current camera frame, clockwise from forward
+        vec[k] = np.sin(homing), np.cos(homing), 0.0
+        answered[k] = contrast[k] >= settings.min_contrast
+    return HomingResult.from_current_frame(
+        vec,
+        pairs.delta_rad,
+        np.full(p, float(settings.width)),
+        np.clip(contrast, 0.0, 1.0),
+        answered,
+        extra={"psi_rad": psi},
+    )
+
+
+def _planes_of(img, projection, settings):
+    return scale_planes(panorama_strip(img, projection, settings), settings)
+
+
+def _profile_of(img, projection, settings):
+    return horizon_profile(panorama_strip(img, projection, settings), settings)
+
+
+def homing_min_warping(pairs: PairSet, settings: WarpingSettings = WarpingSettings()):
+    """Min-warping (Moeller et al. 2010) with its own compass, for every pair.
+
+    Parameters
+    ----------
+    pairs : PairSet
+        Needs ``pairs.panoramas`` (no direction without it); ignores features and alignment.
+    settings : WarpingSettings
+
+    Returns
+    -------
+    HomingResult
+        Unit floor vectors in the current camera frame (``vectors_current``);
+        ``extra["psi_rad"]`` its compass estimate of ``heading_current - heading_home``;
+        ``confidence`` the search's cost contrast; no direction where that contrast is below
+        ``settings.min_contrast``.
+    """
+    return _holistic(pairs, settings, min_warp, _planes_of)
+
+
+def homing_warping_1d(pairs: PairSet, settings: WarpingSettings = WarpingSettings()):
+    """Franz et al.'s (1998) 1-D warping of the horizon, with its own compass.
+
+    As :func:`homing_min_warping`, over one horizon profile per capture and one distance
+    ratio per image (the equal-distance assumption).
+    """
+    return _holistic(pairs, settings, warp_1d, _profile_of)
