@@ -539,6 +539,23 @@ def _match_arrays(home, current, pair_data):
     return np.concatenate(pair_idx), np.concatenate(kh), np.concatenate(kc)
 
 
+def _compass_metrics(psi_rad, dataset, home, current) -> dict:
+    """Error of a method's own compass (relative yaw) against the true headings, if known."""
+    true_deg = true_headings_deg(dataset)
+    if true_deg is None:
+        return {}
+    h = np.deg2rad(true_deg)
+    ok = np.isfinite(psi_rad) & np.isfinite(h[home]) & np.isfinite(h[current])
+    if not ok.any():
+        return {}
+    err = np.rad2deg(angular_error(psi_rad[ok], h[current][ok] - h[home][ok]))
+    return {
+        "compass_error_median_deg": float(np.median(err)),
+        "compass_error_mean_deg": float(np.mean(err)),
+        "compass_frac_within_2deg": float(np.mean(err <= 2.0)),
+    }
+
+
 def _aligned(status) -> np.ndarray:
     """Pairs whose alignment stands (status not ``not_aligned`` / ``unaligned`` / ``failed``)."""
     bad = ("not", "unaligned", "failed")
@@ -864,6 +881,8 @@ def run_evaluate(
         metrics["aae_per_home_deg"] = {
             dataset.ids[h]: v for h, v in metrics["aae_per_home_deg"].items()
         }
+        if "psi_rad" in res.extra:  # the method's own compass, against the true headings
+            metrics.update(_compass_metrics(res.extra["psi_rad"], dataset, home, current))
         results[name] = {
             "est": est,
             "err": err,

@@ -44,7 +44,7 @@ from alvimg.conventions import (
 )
 from alvimg.errors import AlvimgError
 from alvimg.features import FeatureSettings, MatchSettings, extract_features, match_features
-from alvimg.homing import MATCH_METHODS, METHODS, PairSet
+from alvimg.homing import IMAGE_METHODS, MATCH_METHODS, METHODS, PairSet, PanoramaStore
 from alvimg.utils import atomic_path, atomic_write_json, atomic_write_text, logger, progress
 
 ONLINE_ALIGN = ("auto", "compass", "features", "visual", "none")
@@ -190,6 +190,20 @@ class HomingAgent:
         self._home_grey = grey
         self._home_spectra = None
 
+    def _holistic_images(self, grey):
+        """Loader of capture 0 (home) and 1 (current) grey panoramas for holistic methods."""
+
+        def load(i: int) -> np.ndarray:
+            if i == 1:
+                if grey is None:
+                    raise AlvimgError(f"method={self.settings.method} needs the current image")
+                return grey()
+            if self._home_grey is None:
+                self._home_grey, _ = grey_image(self._home_source, self.projection, "home image")
+            return self._home_grey
+
+        return load
+
     def _spectra(self, grey) -> np.ndarray:
         return visual_compass_spectra([grey], self.projection, self.settings.alignment)
 
@@ -275,10 +289,19 @@ class HomingAgent:
             match_home=m[:, 0],
             match_current=m[:, 1],
         )
-        vec, used = METHODS[s.method](pairs)
-        bearing_home_frame, length = homing_direction(vec[0])
-        # Home camera frame -> robot frame: the current camera is turned by delta from home's.
-        bearing_robot = float(wrap_2pi(bearing_home_frame - delta))
+        if s.method in IMAGE_METHODS:  # holistic: the two panoramas themselves
+            pairs.panoramas = PanoramaStore(self._holistic_images(grey), self.projection)
+        res = METHODS[s.method](pairs)
+        used = res.n_used
+        if res.vectors_current is not None:  # orientation-invariant: robot frame directly
+            bearing_robot, length = homing_direction(res.vectors_current[0])
+            bearing_robot = float(bearing_robot)
+        else:
+            bearing_home_frame, length = homing_direction(res.vectors[0])
+            # Home camera frame -> robot frame: the current camera is turned by delta.
+            bearing_robot = float(wrap_2pi(bearing_home_frame - delta))
+        if not res.answered[0]:  # the method has no direction for this view
+            bearing_robot = np.nan
         if np.isfinite(self.home_heading_rad):
             current_heading = float(wrap_2pi(self.home_heading_rad + delta))
         else:

@@ -1,10 +1,11 @@
 """Figures and ``report.md`` for ``alvimg evaluate``.
 
-Figures (PNG, beside the report): the homing vector field for one home (arrows at the
-captures, coloured by angular error, home marked), the AAE of every home as a map over the
-floor plan, the error histogram of every method, the primary ALV method next to HiSS for
-the same home, and the plain ALV next to the matched-landmark ALV. Figures are redrawn only when the numbers behind them change, so a warm rerun
-stays fast.
+Figures (PNG, 150 dpi, beside the report): the homing vector field for one home (arrows at
+the captures, coloured by angular error, home marked, crosses where the method gave no
+direction), the AAE of every home as a map over the floor plan, the cumulative distribution
+of angular errors of every method, the AAE of every method by distance band, and the vector
+fields of every method side by side for the same home. Figures are redrawn only when the
+numbers behind them change, so a warm rerun stays fast.
 """
 
 from __future__ import annotations
@@ -17,7 +18,8 @@ from alvimg.utils import atomic_path, atomic_write_text, pyplot, settings_hash
 
 ERROR_CMAP = "RdYlGn_r"  # green = small error, red = large
 ERROR_MAX_DEG = 90.0  # colour scale of angular errors; larger errors saturate
-REPORT_VERSION = 2  # bump when the figures or report.md change, so warm reruns redraw them
+REPORT_VERSION = 3
+FIGURE_DPI = 150  # bump when the figures or report.md change, so warm reruns redraw them
 
 
 def choose_field_home(dataset, poses, home_list, requested: str | None) -> int:
@@ -42,8 +44,12 @@ def _figures_in(markdown: str) -> list[str]:
     return re.findall(r"!\[[^\]]*\]\(([^)]+\.png)\)", markdown)
 
 
-def _vector_field(ax, xy, home_xy, cur_xy, est_rad, err_deg, title):
+def _vector_field(ax, xy, home_xy, cur_xy, est_rad, err_deg, title, answered=None):
     ax.scatter(xy[:, 0], xy[:, 1], s=6, c="0.7", zorder=1)
+    ok = np.isfinite(err_deg) if answered is None else np.asarray(answered, bool)
+    if (~ok).any():  # no direction here
+        ax.scatter(cur_xy[~ok, 0], cur_xy[~ok, 1], marker="x", s=22, c="k", lw=1, zorder=2)
+    cur_xy, est_rad, err_deg = cur_xy[ok], est_rad[ok], err_deg[ok]
     u, v = np.sin(est_rad), np.cos(est_rad)
     q = ax.quiver(
         cur_xy[:, 0],
@@ -77,6 +83,13 @@ def _spacing(xy) -> float:
     return median_spacing(xy[ok]) if ok.sum() >= 2 else 1.0
 
 
+def _nanmean_deg(err_rad) -> float:
+    """Mean of the finite errors (answered pairs), degrees; NaN if none."""
+    e = np.asarray(err_rad, float)
+    e = e[np.isfinite(e)]
+    return float(np.rad2deg(e.mean())) if len(e) else float("nan")
+
+
 def preload() -> None:
     """Import matplotlib now (about a third of a second), e.g. in a thread while waiting."""
     pyplot()
@@ -88,7 +101,7 @@ def _draw_figures(figures: dict, workers: int) -> None:
 
     jobs = list(figures.items())
     # Heaviest (two-panel) figures first, alternated between the two processes.
-    jobs.sort(key=lambda job: not job[0].name.startswith("alv_"))
+    jobs.sort(key=lambda job: job[0].name != "vector_fields.png")
     mine, theirs = jobs[0::2], jobs[1::2]
     child = None
     if workers > 1 and theirs and "fork" in multiprocessing.get_all_start_methods():
@@ -110,7 +123,7 @@ def _draw_jobs(jobs) -> None:
 
 def _save(fig, path: Path) -> str:
     with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=110, bbox_inches="tight")
+        fig.savefig(tmp, dpi=FIGURE_DPI, bbox_inches="tight")
     return path.name
 
 
@@ -175,7 +188,8 @@ def write_report(
             res["est"][sel],
             np.rad2deg(res["err"][sel]),
             f"{primary}, align={settings.align}: homing directions to "
-            f"{dataset.ids[field_home]}\nAAE {np.rad2deg(res['err'][sel]).mean():.1f}°",
+            f"{dataset.ids[field_home]}\nAAE {_nanmean_deg(res['err'][sel]):.1f}°",
+            res.get("answered", np.ones(len(home), bool))[sel],
         )
         fig.colorbar(q, ax=ax, label=f"angular error (deg, clipped at {ERROR_MAX_DEG:.0f})")
         _save(fig, path)
@@ -229,59 +243,95 @@ def write_report(
     if len(home_list) > 1:
         figures["aae_map"] = aae_map
 
-    # 3. error histogram, every method
-    def error_histogram(path):
-        fig, ax = plt.subplots(figsize=(6.4, 3.8))
-        bins = np.linspace(0, 180, 37)
+    # 3. cumulative error curve, every method (abstentions never reach the curve's top)
+    def error_cumulative(path):
+        fig, ax = plt.subplots(figsize=(6.4, 4.0))
         for name, r in results.items():
-            ax.hist(
-                np.rad2deg(r["err"]),
-                bins=bins,
-                histtype="step",
-                lw=1.8,
-                label=f"{name} (AAE {r['metrics']['aae_deg']:.1f}°)",
+            err = np.sort(np.rad2deg(r["err"][np.isfinite(r["err"])]))
+            frac = np.arange(1, len(err) + 1) / max(len(r["err"]), 1)
+            m = r["metrics"]
+            ax.step(
+                np.r_[0.0, err, 180.0],
+                np.r_[0.0, frac, frac[-1] if len(frac) else 0.0],
+                where="post",
+                lw=1.6,
+                label=f"{name} (AAE {m['aae_deg']:.1f}°, coverage {m.get('coverage', 1):.2f})",
             )
         for x in (45, 90):
-            ax.axvline(x, color="0.6", ls=":", lw=1)
-        ax.set_xlabel("angular error (deg)")
-        ax.set_ylabel("pairs")
+            ax.axvline(x, color="0.5", ls=":", lw=1)
+            ax.text(x, 0.02, f" {x}°", color="0.35", fontsize=8, ha="left", va="bottom")
+        ax.set_xscale("symlog", linthresh=1.0)
         ax.set_xlim(0, 180)
-        ax.set_title(f"homing errors, align={settings.align}, {len(home)} pairs", fontsize=10)
-        ax.legend(fontsize=8)
+        ax.set_ylim(0, 1.01)
+        ax.set_xlabel("angular error (deg; linear below 1°, logarithmic above)")
+        ax.set_ylabel("fraction of all pairs with error ≤ x")
+        ax.set_title(
+            f"cumulative homing errors, align={settings.align}, {len(home)} pairs", fontsize=10
+        )
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, loc="upper left")
         _save(fig, path)
         plt.close(fig)
 
-    figures["error_histogram"] = error_histogram
+    figures["error_cumulative"] = error_cumulative
 
-    # 4. ALV vs HiSS, and 5. plain vs matched ALV, same home
-    def side_by_side(names):
-        def draw(path):
-            fig, axes = plt.subplots(1, 2, figsize=(11.5, 4.8), sharey=True)
-            for ax, name in zip(axes, names, strict=True):
-                r = results[name]
-                q = _vector_field(
-                    ax,
-                    xy[poses.ok],
-                    xy[field_home],
-                    xy[current[sel]],
-                    r["est"][sel],
-                    np.rad2deg(r["err"][sel]),
-                    f"{name}: home {dataset.ids[field_home]}, AAE here "
-                    f"{np.rad2deg(r['err'][sel]).mean():.1f}°\noverall "
-                    f"{r['metrics']['aae_deg']:.1f}°, RR "
-                    f"{r['metrics'].get('rr', float('nan')):.2f}",
-                )
-            fig.colorbar(q, ax=axes, label="angular error (deg)", shrink=0.85)
-            _save(fig, path)
-            plt.close(fig)
+    # 4. AAE by distance band, every method
+    def aae_by_distance(path):
+        bands = list(next(iter(results.values()))["metrics"]["aae_by_distance_deg"])
+        fig, ax = plt.subplots(figsize=(6.4, 4.0))
+        width = 0.8 / max(len(results), 1)
+        for k, (name, r) in enumerate(results.items()):
+            vals = [r["metrics"]["aae_by_distance_deg"][b] for b in bands]
+            ax.bar(
+                np.arange(len(bands)) + (k - (len(results) - 1) / 2) * width,
+                vals,
+                width,
+                label=name,
+            )
+        ax.set_xticks(np.arange(len(bands)), [f"{b} m" for b in bands])
+        ax.set_yscale("log")
+        ax.set_xlabel("distance between current position and home")
+        ax.set_ylabel("AAE over answered pairs (deg, log scale)")
+        ax.set_title("homing error by distance from home", fontsize=10)
+        ax.grid(alpha=0.3, axis="y")
+        ax.legend(fontsize=7, ncol=2)
+        _save(fig, path)
+        plt.close(fig)
 
-        return draw
+    if "aae_by_distance_deg" in next(iter(results.values()))["metrics"]:
+        figures["aae_by_distance"] = aae_by_distance
 
-    alv_name = primary if primary.startswith("alv") else ("alv" if "alv" in results else None)
-    panels = {"alv_vs_hiss": (alv_name, "hiss"), "alv_plain_vs_matched": ("alv", "alv_matched")}
-    for key, names in panels.items():
-        if all(n in results for n in names):
-            figures[key] = side_by_side(names)
+    # 5. every method's vector field, same home
+    def vector_fields(path):
+        names = list(results)
+        cols = min(3, len(names))
+        rows = int(np.ceil(len(names) / cols))
+        fig, axes = plt.subplots(rows, cols, figsize=(5.0 * cols, 4.3 * rows), squeeze=False)
+        q = None
+        for ax, name in zip(axes.ravel(), names, strict=False):
+            r = results[name]
+            q = _vector_field(
+                ax,
+                xy[poses.ok],
+                xy[field_home],
+                xy[current[sel]],
+                r["est"][sel],
+                np.rad2deg(r["err"][sel]),
+                f"{name}: AAE here {_nanmean_deg(r['err'][sel]):.1f}°\noverall "
+                f"{r['metrics']['aae_deg']:.1f}°, RR {r['metrics'].get('rr', float('nan')):.2f}, "
+                f"CA {r['metrics'].get('ca', float('nan')):.2f}",
+                r.get("answered", np.ones(len(home), bool))[sel],
+            )
+        for ax in axes[:, 1:].ravel():
+            ax.set_ylabel("")
+        for ax in axes.ravel()[len(names) :]:
+            ax.axis("off")
+        fig.colorbar(q, ax=axes, label="angular error (deg)", shrink=0.8)
+        _save(fig, path)
+        plt.close(fig)
+
+    if len(results) > 1:
+        figures["vector_fields"] = vector_fields
 
     drawn = {key: f"{key}.png" for key in figures}
     _draw_figures({out_dir / drawn[key]: draw for key, draw in figures.items()}, workers)
@@ -305,24 +355,53 @@ def _markdown(dataset, metrics, settings, field_home, drawn) -> str:
         f"- homes: {len(metrics['homes'])} (every current position scored against each)",
         f"- headline method: `{settings.method}`",
         "",
-        "| method | AAE (deg) | median (deg) | < 45 deg | < 90 deg | RR | pairs |",
-        "|---|---|---|---|---|---|---|",
+        "## Every method on this dataset",
+        "",
+        "| method | AAE (deg) | AAE, no direction = 90 (deg) | median (deg) | coverage "
+        "| < 45 deg | < 90 deg | RR | CA | pairs |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name, m in m_all.items():
         lines.append(
-            f"| {name} | {m['aae_deg']:.2f} | {m['median_deg']:.2f} | {m['frac_under_45']:.3f} "
-            f"| {m['frac_under_90']:.3f} | {m.get('rr', float('nan')):.3f} | {m['n_pairs']} |"
+            f"| {name} | {m['aae_deg']:.2f} | {m.get('aae90_deg', m['aae_deg']):.2f} "
+            f"| {m['median_deg']:.2f} | {m.get('coverage', 1.0):.3f} "
+            f"| {m['frac_under_45']:.3f} | {m['frac_under_90']:.3f} "
+            f"| {m.get('rr', float('nan')):.3f} | {m.get('ca', float('nan')):.3f} "
+            f"| {m['n_pairs']} |"
         )
+    bands = list(next(iter(m_all.values())).get("aae_by_distance_deg", {}))
+    if bands:
+        lines += [
+            "",
+            "AAE over answered pairs by distance from home (deg):",
+            "",
+            "| method | " + " | ".join(f"{b} m" for b in bands) + " |",
+            "|---|" + "---|" * len(bands),
+        ]
+        for name, m in m_all.items():
+            vals = [m["aae_by_distance_deg"][b] for b in bands]
+            lines.append(f"| {name} | " + " | ".join(f"{v:.2f}" for v in vals) + " |")
+    compass = {n: m for n, m in m_all.items() if "compass_error_median_deg" in m}
+    for name, m in compass.items():
+        lines += [
+            "",
+            f"`{name}` estimates its own compass: median error "
+            f"{m['compass_error_median_deg']:.2f} deg against the true headings, "
+            f"{100 * m['compass_frac_within_2deg']:.0f}% of pairs within 2 deg.",
+        ]
     rr = metrics.get("return_ratio") or {}
     if rr:
         lines += [
             "",
             f"AAE: mean angular error over the current positions of a home, averaged over homes "
-            f"(Vardy and Moller). RR: an agent starts at every capture, moves "
+            f"(Vardy and Moller), over the pairs a method answered; coverage: the fraction it "
+            f"answered. RR: an agent starts at every capture, moves "
             f"{rr['step_m']:.3f} m per step along the homing direction of its nearest capture, "
             f"and succeeds within {rr['radius_m']:.3f} m of home before walking "
             f"{rr['limit_x_distance']:g} x its start distance (capture spacing "
-            f"{rr['spacing_m']:.3f} m).",
+            f"{rr['spacing_m']:.3f} m); where its nearest capture has no direction it stops "
+            f"(a failure). CA: the fraction of starts in the connected region around home "
+            f"from which every agent arrives (catchment area).",
         ]
     if "alv" in m_all and "alv_matched" in m_all:
         plain, matched = m_all["alv"]["aae_deg"], m_all["alv_matched"]["aae_deg"]
@@ -344,18 +423,27 @@ def _markdown(dataset, metrics, settings, field_home, drawn) -> str:
             f"{a['n_fallback_visual']} failed and used the visual compass; median "
             f"{a['median_inliers']:.0f} inliers.",
         ]
+    titles = {
+        "vector_field": "Homing directions to one home",
+        "aae_map": "Error per home position",
+        "error_cumulative": "Cumulative error of every method",
+        "aae_by_distance": "Error by distance from home",
+        "vector_fields": "Every method side by side",
+    }
     captions = {
         "vector_field": f"Homing vector field for home {dataset.ids[field_home]} (star): arrows "
         f"at the current positions point along the estimated homing direction, coloured by "
         f"angular error.",
         "aae_map": "AAE per home position over the floor plan.",
-        "error_histogram": "Distribution of angular errors over all pairs, per method.",
-        "alv_vs_hiss": "ALV and Homing in Scale Space (Churchill and Vardy) on the same home.",
-        "alv_plain_vs_matched": "The paper's plain ALV over every keypoint next to the ALV over "
-        "the landmarks matched between the two views, same home.",
+        "error_cumulative": "Fraction of all pairs whose angular error is at most x, per "
+        "method; pairs without a direction never count, so a curve ends at its coverage.",
+        "aae_by_distance": "AAE over answered pairs in distance bands between the current "
+        "position and home.",
+        "vector_fields": f"Every method's homing directions to home {dataset.ids[field_home]} "
+        f"(crosses: no direction).",
     }
     for key, name in drawn.items():
-        lines += ["", f"## {key.replace('_', ' ')}", "", f"![{key}]({name})", "", captions[key]]
+        lines += ["", f"## {titles[key]}", "", f"![{key}]({name})", "", captions[key]]
     if metrics["warnings"]:
         lines += ["", "## Warnings", ""] + [f"- {w}" for w in metrics["warnings"]]
     lines += [

@@ -182,9 +182,9 @@ def test_every_align_mode_end_to_end(office, tmp_path):
     for name in (
         "vector_field",
         "aae_map",
-        "error_histogram",
-        "alv_vs_hiss",
-        "alv_plain_vs_matched",
+        "error_cumulative",
+        "aae_by_distance",
+        "vector_fields",
     ):
         assert (tmp_path / "compass" / f"{name}.png").stat().st_size > 10_000
         assert f"({name}.png)" in (tmp_path / "compass" / "report.md").read_text()

@@ -17,7 +17,7 @@ from alvimg.evaluate import (
     summary_text,
 )
 from alvimg.features import FeatureSettings, MatchSettings
-from alvimg.homing import DEFAULT_METHODS, METHODS
+from alvimg.homing import DEFAULT_METHODS, METHOD_INFO, METHODS
 from alvimg.logs import as_dataset, is_log
 
 _F, _M, _S = EVALUATE_FEATURES, MatchSettings(), ScoreSettings()
@@ -47,10 +47,11 @@ _F, _M, _S = EVALUATE_FEATURES, MatchSettings(), ScoreSettings()
 )
 @click.option(
     "--method",
-    type=click.Choice(list(METHODS)),
     default="alv_matched",
     show_default=True,
-    help="Headline homing method (scored with --methods).",
+    help="Headline homing method (scored with --methods), one of: "
+    + "; ".join(f"{k} ({v.summary})" for k, v in METHOD_INFO.items())
+    + ".",
 )
 @click.option(
     "--methods",

@@ -9,7 +9,7 @@ from pathlib import Path
 import click
 
 from alvimg.conventions import PROJECTIONS
-from alvimg.homing import METHODS
+from alvimg.homing import METHOD_INFO
 
 ALIGN = click.Choice(["auto", "compass", "features", "visual", "none"])
 
@@ -33,11 +33,11 @@ def _common(f):
     )(f)
     f = click.option(
         "--method",
-        type=click.Choice(list(METHODS)),
         default="alv_matched",
         show_default=True,
-        help="Homing method: alv (all keypoints), alv_matched (the landmarks "
-        "matched in both views) or hiss (homing in scale space).",
+        help="Homing method, one of: "
+        + "; ".join(f"{k} ({v.summary})" for k, v in METHOD_INFO.items())
+        + ".",
     )(f)
     return f
 

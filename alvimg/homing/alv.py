@@ -8,6 +8,8 @@ from alvimg.alv import alv_ragged, homing_vector
 from alvimg.conventions import rotate_bearings_yaw
 from alvimg.homing.base import HomingResult, PairSet
 
+MIN_MATCHES = 8  # fewer verified matches: no direction (a chance match or two is no evidence)
+
 
 def homing_alv(pairs: PairSet) -> HomingResult:
     """Plain ALV over all keypoints: ``R(delta) ALV(current) - ALV(home)``.
@@ -52,11 +54,14 @@ def homing_alv_matched(pairs: PairSet) -> HomingResult:
     -------
     HomingResult
         Vectors in the home camera frame (unit-sphere bearings, so unitless); ``n_used`` is
-        the number of verified matches; no direction without matches or alignment.
+        the number of verified matches; no direction with fewer than ``MIN_MATCHES`` or
+        without alignment.
     """
     home_b, cur_b = pairs.matched_bearings()
     alv_home, count = alv_ragged(home_b, pairs.match_pair, len(pairs))
     alv_cur, _ = alv_ragged(cur_b, pairs.match_pair, len(pairs))
     return HomingResult.from_home_frame(
-        homing_vector(alv_cur, alv_home), count, answered=(count > 0) & pairs.is_aligned
+        homing_vector(alv_cur, alv_home),
+        count,
+        answered=(count >= MIN_MATCHES) & pairs.is_aligned,
     )

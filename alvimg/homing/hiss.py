@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from alvimg.homing.alv import MIN_MATCHES
 from alvimg.homing.base import HomingResult, PairSet, gather
 
 
@@ -46,7 +47,8 @@ def homing_hiss(pairs: PairSet) -> HomingResult:
     HomingResult
         ``vectors_current`` in the current camera frame (floor plane, z = 0); ``n_used`` the
         matches whose scale changed; ``confidence`` the resultant length over ``n_used`` (1
-        when every group member agrees); no direction without scale-changed matches.
+        when every group member agrees); no direction with fewer than ``MIN_MATCHES``
+        scale-changed matches.
     """
     _, cur_b = pairs.matched_bearings(aligned=False)
     sign = _size_sign(pairs)
@@ -71,7 +73,7 @@ def homing_hiss(pairs: PairSet) -> HomingResult:
         pairs.delta_rad,
         used,
         confidence=length / np.maximum(used, 1.0),
-        answered=(used > 0) & (length > 1e-9),
+        answered=(used >= MIN_MATCHES) & (length > 1e-9),
     )
 
 
@@ -94,5 +96,7 @@ def homing_hiss_3d(pairs: PairSet) -> HomingResult:
     vec = _sum_per_pair(sign, cur_b, pairs.match_pair, n)
     used = np.bincount(pairs.match_pair, weights=np.abs(sign), minlength=n)
     return HomingResult.from_home_frame(
-        vec / np.maximum(used, 1.0)[:, None], used, answered=(used > 0) & pairs.is_aligned
+        vec / np.maximum(used, 1.0)[:, None],
+        used,
+        answered=(used >= MIN_MATCHES) & pairs.is_aligned,
     )

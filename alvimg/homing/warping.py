@@ -58,7 +58,8 @@ class WarpingSettings:
     n_nu: int = 20  # distance ratios nu = d / r searched per column, coarse stage
     n_nu_fine: int = 48  # ... fine stage
     candidates: int = 3  # coarse basins refined at full width
-    min_contrast: float = 0.08  # (mean cost - best) / mean cost below this: no direction
+    min_contrast: float = 0.08  # min_warping: (mean - best) / mean cost below this: no direction
+    max_cost_1d: float = 1.0  # warping_1d: best mean squared difference above this: none
     horizon_deg: float = 10.0  # warping_1d: the horizon band averaged into one profile
     nu_max_1d: float = 0.95  # warping_1d: largest d / R (the model needs d < R)
 
@@ -188,17 +189,19 @@ def _min_warp_tables(width: int, n_nu: int, n_scales: int, max_scale: float):
     The distance ratios ``nu_j = tan(j pi / (2 n_nu))`` spread the landmark's new azimuth
     evenly for landmarks abeam. Returns ``offset`` (W, n_nu) int (current column minus
     snapshot column, in the home frame) and ``plane`` (W, n_nu) int (-1 where the scale lies
-    outside the stack).
+    outside the stack), and ``frac`` (W, n_nu) float in [0, 1): the offset's part beyond the
+    integer column (the fine stage interpolates between the two columns).
     """
     phi = wrap(np.arange(width) * TWO_PI / width)[:, None]
     nu = np.tan(np.arange(n_nu) * (np.pi / 2) / n_nu)[None, :]
     phi_new = np.arctan2(np.sin(phi), np.cos(phi) - nu)
     sigma = 1.0 / np.sqrt(np.maximum(1.0 - 2.0 * nu * np.cos(phi) + nu * nu, 1e-12))
-    offset = np.rint(wrap(phi_new - phi) * width / TWO_PI).astype(np.intp)
+    exact = wrap(phi_new - phi) * width / TWO_PI
+    offset = np.floor(exact).astype(np.intp)
     step = np.log(max_scale) / max((n_scales - 1) / 2, 1)
     plane = np.rint(np.log(sigma) / step + (n_scales - 1) / 2).astype(np.intp)
     plane[(plane < 0) | (plane >= n_scales)] = -1
-    return offset, plane
+    return offset, plane, (exact - offset).astype(np.float32)
 
 
 def wrap(angle):
@@ -232,20 +235,22 @@ def _extended(stack) -> np.ndarray:
 
 
 @lru_cache(maxsize=8)
-def _min_warp_index(width: int, n_nu: int, n_scales: int, max_scale: float) -> np.ndarray:
+def _min_warp_index(width: int, n_nu: int, n_scales: int, max_scale: float):
     """Flat indices ``B[a, x, j]`` into :func:`_extended` of the penalty-padded stack.
 
     ``B - psi`` is where snapshot column x lands in the current view for alpha at column a,
     distance ratio step j and rotation psi (columns); plane ``n_scales`` is the penalty plane
-    of scales outside the stack.
+    of scales outside the stack. Also returns ``F[a, x, j]``, the fractional column beyond
+    ``B``.
     """
-    offset, plane = _min_warp_tables(width, n_nu, n_scales, max_scale)
+    offset, plane, frac = _min_warp_tables(width, n_nu, n_scales, max_scale)
     plane = np.where(plane < 0, n_scales, plane)
     a = np.arange(width)[:, None]
     x = np.arange(width)[None, :]
     q = (x - a) % width  # (W, W)
     landed = (x[..., None] + offset[q]) % width  # (a, x, j)
-    return (plane[q] * width + x[..., None]) * 4 * width + landed + 2 * width
+    index = (plane[q] * width + x[..., None]) * 4 * width + landed + 2 * width
+    return index, frac[q]
 
 
 @lru_cache(maxsize=8)
@@ -274,12 +279,18 @@ def _gather_psi(flat, index, psi_lo: int, n_psi: int) -> np.ndarray:
     return rows[index - psi_lo - n_psi + 1][..., ::-1]
 
 
-def _min_warp_cost(flat, index, alphas, psi_lo: int, n_psi: int) -> np.ndarray:
+def _min_warp_cost(flat, index, alphas, psi_lo: int, n_psi: int, interpolate: bool):
     """Min-warping cost ``mean_x min_nu D`` for columns ``alphas`` and a run of psi.
 
+    ``index`` is ``(B, F)`` of :func:`_min_warp_index`; with ``interpolate`` the distance at
+    the model's fractional column is interpolated linearly between its two neighbours.
     Returns (len(alphas), n_psi): the mean NSAD of the best-matching columns.
     """
-    d = _gather_psi(flat, index[alphas], psi_lo, n_psi)  # (A, X, J, n_psi)
+    b, f = index[0][alphas], index[1][alphas]
+    d = _gather_psi(flat, b, psi_lo, n_psi)  # (A, X, J, n_psi)
+    if interpolate:
+        f = f[..., None]
+        d = d * (1.0 - f) + _gather_psi(flat, b + 1, psi_lo, n_psi) * f
     return d.min(axis=2).mean(axis=1)
 
 
@@ -381,7 +392,7 @@ def min_warp(home_planes, current_planes, settings=WarpingSettings()):
 
     def cost(level, alphas, psi_lo, n_psi):
         flat, index = levels[level]
-        return _min_warp_cost(flat, index, alphas, psi_lo, n_psi)
+        return _min_warp_cost(flat, index, alphas, psi_lo, n_psi, level == "fine")
 
     return _search(cost, wc, w, settings.candidates)
 
@@ -423,12 +434,16 @@ def warp_1d(home_profile, current_profile, settings=WarpingSettings()):
 # --------------------------------------------------------------------------------------------
 # The registered methods
 # --------------------------------------------------------------------------------------------
-def _holistic(pairs: PairSet, settings: WarpingSettings, one_pair, per_capture) -> HomingResult:
-    """Run a holistic matcher over every pair; directions in the current camera frame."""
+def _holistic(pairs: PairSet, settings, one_pair, per_capture, accept) -> HomingResult:
+    """Run a holistic matcher over every pair; directions in the current camera frame.
+
+    ``accept(cost, contrast)`` says whether a pair's evidence is enough for a direction.
+    """
     p = len(pairs)
     vec = np.zeros((p, 3))
     psi = np.full(p, np.nan)
     contrast = np.zeros(p)
+    cost = np.full(p, np.nan)
     answered = np.zeros(p, bool)
     store = pairs.panoramas
     if store is None:  # no images: a holistic method cannot answer
@@ -441,19 +456,19 @@ def _holistic(pairs: PairSet, settings: WarpingSettings, one_pair, per_capture) 
         return store.derived(key, i, lambda img: per_capture(img, store.projection, settings))
 
     for k in range(p):
-        alpha, psi[k], _, contrast[k] = one_pair(
+        alpha, psi[k], cost[k], contrast[k] = one_pair(
             derived(pairs.home[k]), derived(pairs.current[k]), settings
         )
         homing = alpha + np.pi - psi[k]  # current camera frame, clockwise from forward
         vec[k] = np.sin(homing), np.cos(homing), 0.0
-        answered[k] = contrast[k] >= settings.min_contrast
+        answered[k] = accept(cost[k], contrast[k])
     return HomingResult.from_current_frame(
         vec,
         pairs.delta_rad,
         np.full(p, float(settings.width)),
         np.clip(contrast, 0.0, 1.0),
         answered,
-        extra={"psi_rad": psi},
+        extra={"psi_rad": psi, "cost": cost},
     )
 
 
@@ -482,13 +497,16 @@ def homing_min_warping(pairs: PairSet, settings: WarpingSettings = WarpingSettin
         ``confidence`` the search's cost contrast; no direction where that contrast is below
         ``settings.min_contrast``.
     """
-    return _holistic(pairs, settings, min_warp, _planes_of)
+    return _holistic(pairs, settings, min_warp, _planes_of, lambda c, k: k >= settings.min_contrast)
 
 
 def homing_warping_1d(pairs: PairSet, settings: WarpingSettings = WarpingSettings()):
     """Franz et al.'s (1998) 1-D warping of the horizon, with its own compass.
 
     As :func:`homing_min_warping`, over one horizon profile per capture and one distance
-    ratio per image (the equal-distance assumption).
+    ratio per image (the equal-distance assumption). A pair gets no direction when even the
+    best warp leaves a mean squared difference above ``settings.max_cost_1d`` (unit-variance
+    profiles: 2 is no correlation). Two unrelated rooms' horizons often warp onto each other
+    below that, so unlike min-warping this method rarely notices a pair without overlap.
     """
-    return _holistic(pairs, settings, warp_1d, _profile_of)
+    return _holistic(pairs, settings, warp_1d, _profile_of, lambda c, k: c <= settings.max_cost_1d)

@@ -1,0 +1,220 @@
+"""Every homing method on rendered truth: pure rotation, pure translations, no overlap."""
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from alvimg.align import estimate_rotation
+from alvimg.cli import cli
+from alvimg.conventions import angular_error
+from alvimg.dataset import load_dataset
+from alvimg.evaluate import EVALUATE_ALIGNMENT, EVALUATE_FEATURES
+from alvimg.features import MatchSettings, extract_features, match_features
+from alvimg.homing import (
+    DEFAULT_METHODS,
+    IMAGE_METHODS,
+    METHOD_INFO,
+    METHODS,
+    PairSet,
+    PanoramaStore,
+    world_bearings,
+)
+from alvimg.homing.epipolar import EpipolarSettings, translation_direction
+from alvimg.loading import read_image
+
+render = pytest.importorskip("alvimg.render")
+
+# Captures of one office (true headings; home at the origin) and one of another scene.
+POSES = [  # id, x, y, z, heading (deg)
+    ("home", 0.0, 0.0, 1.2, 30.0),
+    ("rot", 0.0, 0.0, 1.2, 100.0),  # pure rotation by +70 deg
+    ("tx", 0.6, 0.0, 1.2, 30.0),  # pure translation along x: home is due west (270)
+    ("ty", 0.0, 0.6, 1.2, 30.0),  # ... along y: home is due south (180)
+    ("tz", 0.0, 0.0, 1.6, 30.0),  # ... along z: home is straight below
+]
+PAIR = {name: k for k, name in enumerate(["rot", "tx", "ty", "tz", "elsewhere"])}
+
+
+@pytest.fixture(scope="module")
+def truth_pairs(tmp_path_factory):
+    from alvimg.render import CaptureSettings, render_dataset
+    from alvimg.render.office import OfficeSettings
+    from alvimg.render.raycast import RenderSettings
+    from alvimg.render.walls import WallsSettings
+
+    root = tmp_path_factory.mktemp("truth")
+    rs = RenderSettings(width=512)
+    csv = root / "office.csv"
+    csv.write_text(
+        "id,x,y,z,heading\n" + "".join(f"{i},{x},{y},{z},{h}\n" for i, x, y, z, h in POSES)
+    )
+    other = root / "other.csv"
+    other.write_text("id,x,y,heading\nelsewhere,0,0,30\n")
+    paths = []
+    for name, scene, positions in (
+        ("office", OfficeSettings(seed=0), csv),
+        ("walls", WallsSettings(n_features=400, feature_radius=0.06, seed=1), other),
+    ):
+        cs = CaptureSettings(
+            layout="csv",
+            positions_csv=str(positions),
+            headings="given",
+            compass_noise_deg=0.0,
+            jpeg_quality=95,
+        )
+        ds = load_dataset(render_dataset(root / name, scene, cs, rs, workers=1))
+        paths += [ds.image_path(i) for i in range(len(ds))]
+        projection = ds.projection
+    images = [read_image(p) for p in paths]
+    feats = [extract_features(im, projection, EVALUATE_FEATURES) for im in images]
+    heading = np.deg2rad([p[4] for p in POSES] + [30.0])
+    home, current = np.zeros(5, int), np.arange(1, 6)
+    mp, mh, mc = [], [], []
+    for k, c in enumerate(current):  # match + verify as evaluate does
+        m = match_features(feats[0], feats[c], MatchSettings())
+        a, b = feats[0].bearings_cam[m[:, 0]], feats[c].bearings_cam[m[:, 1]]
+        est = estimate_rotation(a, b, EVALUATE_ALIGNMENT)
+        v = m[est.inliers] if est.ok else m
+        mp.append(np.full(len(v), k))
+        mh.append(v[:, 0])
+        mc.append(v[:, 1])
+    pairs = PairSet(
+        home,
+        current,
+        heading[current] - heading[home],
+        feats,
+        np.concatenate(mp),
+        np.concatenate(mh),
+        np.concatenate(mc),
+        panoramas=PanoramaStore(lambda i: images[i], projection),
+    )
+    results = {name: fn(pairs) for name, fn in METHODS.items()}
+    return pairs, heading, results
+
+
+def bearings_deg(truth_pairs, name):
+    pairs, heading, results = truth_pairs
+    est, _ = world_bearings(results[name], heading[pairs.home], heading[pairs.current])
+    return np.rad2deg(est)
+
+
+# Largest error (deg) of each method on a pure translation along x or y: the geometric and
+# holistic methods are precise; HiSS and the ALV only point roughly home (the ALV's known
+# bias towards near, densely textured surfaces).
+TRANSLATION_TOLERANCE = {
+    "epipolar": 1.5,
+    "min_warping": 3.0,
+    "warping_1d": 8.0,
+    "alv_matched": 10.0,
+    "hiss": 20.0,
+    "hiss_3d": 20.0,
+    "alv": 90.0,
+}
+
+
+@pytest.mark.parametrize("name", list(METHODS))
+def test_pure_translation_along_x_and_y(truth_pairs, name):
+    est = bearings_deg(truth_pairs, name)
+    answered = truth_pairs[2][name].answered
+    for pair, truth in (("tx", 270.0), ("ty", 180.0)):
+        k = PAIR[pair]
+        assert answered[k], (name, pair)
+        err = float(np.rad2deg(angular_error(np.deg2rad(est[k]), np.deg2rad(truth))))
+        assert err < TRANSLATION_TOLERANCE[name], (name, pair, est[k])
+
+
+def test_translation_along_z_is_vertical_for_the_epipolar_method(truth_pairs):
+    res = truth_pairs[2]["epipolar"]
+    k = PAIR["tz"]
+    assert res.answered[k]
+    # The camera rose 0.4 m: home lies straight below, in any frame.
+    angle = np.rad2deg(np.arccos(np.clip(-res.vectors[k, 2], -1, 1)))
+    assert angle < 2.0
+
+
+def test_pure_rotation(truth_pairs):
+    _, _, results = truth_pairs
+    k = PAIR["rot"]
+    # No baseline, no parallax: the translation is not observable, so no direction.
+    assert not results["epipolar"].answered[k]
+    # The holistic methods' own compasses find the 70 degree turn.
+    for name in IMAGE_METHODS:
+        psi = np.rad2deg(results[name].extra["psi_rad"][k])
+        assert psi == pytest.approx(70.0, abs=1.0), name
+    # Same place: both ALVs of the same landmarks agree, the homing vector nearly vanishes.
+    assert np.hypot(*results["alv_matched"].vectors[k, :2]) < 0.02
+
+
+def test_holistic_compass_on_translated_pairs(truth_pairs):
+    _, _, results = truth_pairs
+    for pair in ("tx", "ty"):
+        psi = results["min_warping"].extra["psi_rad"][PAIR[pair]]
+        assert abs(np.rad2deg(psi)) < 1.0, pair  # no rotation between these views
+
+
+def test_a_pair_without_overlap_gets_no_direction(truth_pairs):
+    _, _, results = truth_pairs
+    k = PAIR["elsewhere"]
+    for name in ("alv_matched", "hiss", "hiss_3d", "epipolar", "min_warping"):
+        assert not results[name].answered[k], name
+        assert results[name].confidence[k] == 0.0
+    # Plain ALV and 1-D warping have no evidence of overlap of their own (every keypoint is
+    # averaged; any two horizons warp onto each other): the ALV abstains only with the
+    # alignment (features alignment finds no model here), which the next test covers.
+
+
+def test_unaligned_pairs_abstain_only_where_the_method_needs_alignment(truth_pairs):
+    pairs, heading, results = truth_pairs
+    unaligned = PairSet(
+        **{**pairs.__dict__, "aligned": np.zeros(len(pairs), bool), "delta_rad": pairs.delta_rad}
+    )
+    for name, info in METHOD_INFO.items():
+        res = info.fn(unaligned)
+        if info.alignment:
+            assert not res.answered.any(), name
+        else:
+            np.testing.assert_array_equal(res.answered, results[name].answered, err_msg=name)
+
+
+def test_orientation_invariant_methods_ignore_the_alignment(truth_pairs):
+    pairs, heading, results = truth_pairs
+    wrong = PairSet(**{**pairs.__dict__, "delta_rad": pairs.delta_rad + 0.5})
+    for name in ("hiss", "min_warping"):
+        again = METHODS[name](wrong)
+        np.testing.assert_allclose(again.vectors_current, results[name].vectors_current)
+
+
+def test_epipolar_translation_on_synthetic_bearings():
+    rng = np.random.default_rng(3)
+    pts = rng.uniform(-4, 4, (200, 3))
+    t = np.array([0.3, -0.4, 0.05])  # home position seen from the current place
+    h = pts - t
+    h /= np.linalg.norm(h, axis=1, keepdims=True)
+    c = pts / np.linalg.norm(pts, axis=1, keepdims=True)
+    c[:40] = rng.normal(size=(40, 3))  # 20% outliers
+    c /= np.linalg.norm(c, axis=1, keepdims=True)
+    est, n_in, sigma, ok = translation_direction(h, c, EpipolarSettings())
+    assert ok and n_in >= 150
+    assert np.rad2deg(np.arccos(est @ (t / np.linalg.norm(t)))) < 0.5
+    # Planar prior: t_z = 0 exactly.
+    est_p, _, _, ok_p = translation_direction(h, c, EpipolarSettings(planar=True))
+    assert ok_p and est_p[2] == 0.0
+    # Too few matches: no direction.
+    assert not translation_direction(h[:5], c[:5])[3]
+
+
+def test_cli_rejects_unknown_methods_with_one_error_line(tmp_path):
+    ds = render.make_test_dataset(tmp_path / "d", "walls", nx=2, ny=1, width=256)
+    runner = CliRunner()
+    for args in (["--method", "nope"], ["--methods", "alv,nope"]):
+        result = runner.invoke(cli, ["evaluate", str(ds), "-o", str(tmp_path / "o"), *args])
+        assert result.exit_code == 2
+        lines = [line for line in result.output.splitlines() if line.strip()]
+        assert len(lines) == 1 and lines[0].startswith("error:") and "nope" in lines[0]
+    result = runner.invoke(cli, ["home", str(ds / "images" / "x00_y00.jpg")] * 1 + ["--help"])
+    assert all(name in result.output for name in METHODS)
+
+
+def test_default_methods_are_the_cheap_ones():
+    assert set(DEFAULT_METHODS) == {"alv", "alv_matched", "hiss", "epipolar"}
+    assert not set(IMAGE_METHODS) & set(DEFAULT_METHODS)
