@@ -329,7 +329,8 @@ def abstention_metrics(errors_rad, answered, home_index, distance_m) -> dict:
         ``n_answered``, ``n_no_direction``, ``aae90_deg`` (abstentions counted as 90 deg),
         ``frac_under_45`` / ``frac_under_90`` over all pairs (an abstention is neither), and
         ``aae_by_distance_deg`` / ``median_by_distance_deg`` / ``coverage_by_distance``
-        (band label -> value; bands of :data:`DISTANCE_BANDS_M`).
+        (band label -> value; bands of :data:`DISTANCE_BANDS_M`), and ``aae_below_2m_deg`` /
+        ``median_below_2m_deg`` over the answered pairs less than 2 m apart.
     """
     err = np.asarray(errors_rad, dtype=float)
     ok = np.asarray(answered, dtype=bool)
@@ -357,6 +358,9 @@ def abstention_metrics(errors_rad, answered, home_index, distance_m) -> dict:
         s = summarise_errors(err[sel], home_index[sel])
         by_aae[key], by_median[key] = s["aae_deg"], s["median_deg"]
         by_cov[key] = float(ok[band].mean()) if band.any() else float("nan")
+    near = ok & (dist < 2.0)  # the split the min-warping literature reports
+    s = summarise_errors(err[near], home_index[near])
+    out["aae_below_2m_deg"], out["median_below_2m_deg"] = s["aae_deg"], s["median_deg"]
     out["aae_by_distance_deg"] = by_aae
     out["median_by_distance_deg"] = by_median
     out["coverage_by_distance"] = by_cov
