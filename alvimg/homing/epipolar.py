@@ -9,7 +9,8 @@ vector of their constraint rows, and the sign puts the landmarks in front of bot
 (positive depths). When ``--align features`` estimated an essential model, its rotation
 replaces the yaw-only one and its translation joins the hypotheses.
 
-A pair gets no direction when the evidence is weak: fewer than ``min_inliers`` inliers, no
+A pair gets no direction when the evidence is weak: fewer than ``min_inliers`` inliers or
+less than ``min_inlier_fraction`` of its matches (with a wrong rotation few fit), no
 parallax (the constraint rows' second singular value not clearly above the residual one: a
 pure rotation or landmarks far away), or no clear majority of positive depths.
 """
@@ -29,8 +30,9 @@ class EpipolarSettings:
     """Robust translation-direction estimation from verified matches."""
 
     threshold_deg: float = 1.0  # inlier: angle of a bearing to its epipolar plane
-    hypotheses: int = 100  # RANSAC samples per pair
-    min_inliers: int = 8  # fewer inliers: no direction
+    hypotheses: int = 32  # RANSAC samples per pair (verified matches: mostly inliers)
+    min_inliers: int = 12  # fewer inliers: no direction (the alignment's own minimum)
+    min_inlier_fraction: float = 0.5  # of the pair's matches; below: the rotation is suspect
     min_parallax_ratio: float = 3.0  # 2nd / 3rd singular value of the rows; below: degenerate
     min_sign_margin: float = 0.7  # fraction of inliers in front of both views for the sign
     planar: bool = False  # planar-motion prior t_z = 0 (1-match samples)
@@ -38,103 +40,128 @@ class EpipolarSettings:
 
 
 def _residual(t, h, c, n) -> np.ndarray:
-    """Larger angle (rad) of h and c to their epipolar planes; t (K, 3) -> (K, M)."""
-    tn = np.abs(t @ n.T)
-    th, tc = t @ h.T, t @ c.T
-    sin_far = np.sqrt(np.maximum(1.0 - np.maximum(th * th, tc * tc), 1e-12))
-    return np.arcsin(np.clip(tn / sin_far, 0.0, 1.0))
+    """Sine of the larger angle of h and c to their epipolar planes.
+
+    t (G, K, 3) hypotheses; h, c, n (G, M, 3) bearings and their cross products -> (G, K, M).
+    """
+    tn = np.abs(t @ np.swapaxes(n, 1, 2))
+    th = t @ np.swapaxes(h, 1, 2)
+    tc = t @ np.swapaxes(c, 1, 2)
+    cos2 = np.maximum(th * th, tc * tc)
+    return tn / np.sqrt(np.maximum(1.0 - cos2, 1e-12))
 
 
-def _refit(n, planar: bool) -> tuple[np.ndarray, np.ndarray]:
-    """Least-squares ``t`` (3,) of rows ``n`` (M, 3) and their singular values (descending)."""
+def _refit(n, inliers, planar: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Least-squares ``t`` (G, 3) of the inlier rows of ``n`` (G, M, 3) and the rows'
+    singular values (G, 3 or 2), descending: eigen-decomposition of ``sum n n^T``."""
+    w = inliers.astype(float)
+    rows = n[..., :2] if planar else n
+    normal = np.einsum("gm,gmi,gmj->gij", w, rows, rows)
+    val, vec = np.linalg.eigh(normal)  # ascending
+    t = vec[..., :, 0]
     if planar:
-        _, s, vt = np.linalg.svd(n[:, :2], full_matrices=False)
-        return np.r_[vt[-1], 0.0], s
-    _, s, vt = np.linalg.svd(n, full_matrices=False)
-    return vt[-1], s
+        t = np.concatenate([t, np.zeros((len(t), 1))], axis=1)
+    return t, np.sqrt(np.maximum(val[..., ::-1], 0.0))
 
 
-def _depth_sign(t, h, c) -> tuple[float, float]:
-    """+1 or -1 for ``t`` and the fraction of matches in front of both views with it."""
-    k = np.einsum("mi,mi->m", h, c)
-    ct, ht = c @ t, h @ t
+def _depth_sign(t, h, c, inliers) -> tuple[np.ndarray, np.ndarray]:
+    """+1 or -1 per pair for ``t`` (G, 3) and the fraction of inliers in front of both views."""
+    k = np.einsum("gmi,gmi->gm", h, c)
+    ct, ht = np.einsum("gmi,gi->gm", c, t), np.einsum("gmi,gi->gm", h, t)
     det = np.maximum(1.0 - k * k, 1e-12)
     lam_c = (ct - k * ht) / det  # lam_c c - lam_h h = t, least squares per match
     lam_h = (k * ct - ht) / det
-    pos = np.count_nonzero((lam_c > 0) & (lam_h > 0))
-    neg = np.count_nonzero((lam_c < 0) & (lam_h < 0))
-    total = max(pos + neg, 1)
-    return (1.0, pos / total) if pos >= neg else (-1.0, neg / total)
+    pos = np.count_nonzero(inliers & (lam_c > 0) & (lam_h > 0), axis=1)
+    neg = np.count_nonzero(inliers & (lam_c < 0) & (lam_h < 0), axis=1)
+    total = np.maximum(pos + neg, 1)
+    return np.where(pos >= neg, 1.0, -1.0), np.maximum(pos, neg) / total
 
 
-def translation_direction(h, c, settings=EpipolarSettings(), prior=None, rng=None):
-    """Translation towards home from matched bearings in the home frame.
+def translation_directions(h, c, valid, settings=EpipolarSettings(), prior=None, rng=None):
+    """Translations towards home of G pairs at once, from matched bearings in the home frame.
 
     Parameters
     ----------
-    h, c : ndarray of shape (M, 3)
-        Unit bearings of M matched landmarks: seen from home (home camera frame) and from the
-        current place (rotated into the home camera frame).
+    h, c : ndarray of shape (G, M, 3)
+        Unit bearings of up to M matched landmarks per pair (padded): seen from home (home
+        camera frame) and from the current place (rotated into the home camera frame).
+    valid : ndarray of bool, shape (G, M)
+        Which rows are matches (not padding).
     settings : EpipolarSettings
-    prior : ndarray of shape (3,), optional
-        A candidate direction (e.g. an essential model's), tried with the samples.
+    prior : ndarray of shape (G, 3), optional
+        A candidate direction per pair (e.g. an essential model's; zeros for none), tried
+        with the samples.
     rng : numpy Generator
 
     Returns
     -------
-    t : ndarray of shape (3,)
+    t : ndarray of shape (G, 3)
         Unit direction from the current place to home (home camera frame); NaN if none.
-    n_inliers : int
-    sigma_rad : float
+    n_inliers : ndarray of int, shape (G,)
+    sigma_rad : ndarray of shape (G,)
         Estimated angular standard error of ``t`` (inf where degenerate).
-    answered : bool
+    answered : ndarray of bool, shape (G,)
     """
     rng = np.random.default_rng(settings.seed) if rng is None else rng
-    m = len(h)
-    none = np.full(3, np.nan), 0, np.inf, False
-    if m < max(settings.min_inliers, 2):
-        return none
+    g = len(h)
+    m = valid.sum(axis=1)
     n = np.cross(h, c)
-    thr = np.deg2rad(settings.threshold_deg)
+    thr = np.sin(np.deg2rad(settings.threshold_deg))
+    k = settings.hypotheses
+    pick = np.floor(rng.random((g, k, 2)) * np.maximum(m, 1)[:, None, None]).astype(np.intp)
+    rows = np.arange(g)[:, None]
     if settings.planar:
-        pick = rng.integers(0, m, settings.hypotheses)
-        hyp = np.cross(n[pick], [0.0, 0.0, 1.0])
+        hyp = np.cross(n[rows, pick[..., 0]], [0.0, 0.0, 1.0])
     else:
-        pick = rng.integers(0, m, (settings.hypotheses, 2))
-        hyp = np.cross(n[pick[:, 0]], n[pick[:, 1]])
-    if prior is not None and np.all(np.isfinite(prior)) and np.linalg.norm(prior) > 0:
-        hyp = np.vstack([hyp, prior])
-    norm = np.linalg.norm(hyp, axis=1)
-    hyp = hyp[norm > 1e-12] / norm[norm > 1e-12, None]
-    if not len(hyp):
-        return none
-    counts = (_residual(hyp, h, c, n) < thr).sum(axis=1)
-    t = hyp[int(counts.argmax())]
-    inliers = _residual(t[None], h, c, n)[0] < thr
-    s = np.zeros(3)
+        hyp = np.cross(n[rows, pick[..., 0]], n[rows, pick[..., 1]])
+    if prior is not None:
+        hyp = np.concatenate([hyp, np.asarray(prior, float)[:, None, :]], axis=1)
+    norm = np.linalg.norm(hyp, axis=-1, keepdims=True)
+    good = norm[..., 0] > 1e-12
+    hyp = hyp / np.maximum(norm, 1e-12)
+    counts = ((_residual(hyp, h, c, n) < thr) & valid[:, None, :]).sum(axis=-1)
+    counts = np.where(good, counts, -1)
+    t = hyp[np.arange(g), counts.argmax(axis=1)]
+    inliers = (_residual(t[:, None], h, c, n)[:, 0] < thr) & valid
+    s = np.zeros((g, 3))
     for _ in range(3):
-        if inliers.sum() < settings.min_inliers:
-            return none
-        t, s = _refit(n[inliers], settings.planar)
-        refit = _residual(t[None], h, c, n)[0] < thr
-        if np.array_equal(refit, inliers):
-            break
-        inliers = refit
-    k = int(inliers.sum())
-    if k < settings.min_inliers:
-        return none
-    info, resid = s[-2], s[-1]
-    sigma = resid / np.sqrt(max(k - 2, 1)) / max(info, 1e-300)
-    degenerate = info < 1e-9 or info < settings.min_parallax_ratio * resid
-    sign, margin = _depth_sign(t, h[inliers], c[inliers])
-    answered = not degenerate and margin >= settings.min_sign_margin
-    return sign * t, k, float(sigma) if not degenerate else np.inf, answered
+        t, s = _refit(n, inliers, settings.planar)
+        inliers = (_residual(t[:, None], h, c, n)[:, 0] < thr) & valid
+    n_in = inliers.sum(axis=1)
+    info, resid = s[:, -2], s[:, -1]
+    degenerate = (info < 1e-9) | (info < settings.min_parallax_ratio * resid)
+    sigma = np.where(
+        degenerate, np.inf, resid / np.sqrt(np.maximum(n_in - 2, 1)) / np.maximum(info, 1e-300)
+    )
+    sign, margin = _depth_sign(t, h, c, inliers)
+    answered = (
+        (m >= settings.min_inliers)
+        & (n_in >= settings.min_inliers)
+        & (n_in >= settings.min_inlier_fraction * m)
+        & ~degenerate
+        & (margin >= settings.min_sign_margin)
+    )
+    t = np.where(answered[:, None], sign[:, None] * t, np.nan)
+    return t, n_in, sigma, answered
+
+
+def translation_direction(h, c, settings=EpipolarSettings(), prior=None, rng=None):
+    """:func:`translation_directions` of one pair: bearings (M, 3) each; scalars back."""
+    h, c = np.asarray(h, float)[None], np.asarray(c, float)[None]
+    prior = None if prior is None else np.asarray(prior, float)[None]
+    t, n_in, sigma, ok = translation_directions(
+        h, c, np.ones(h.shape[:2], bool), settings, prior, rng
+    )
+    return t[0], int(n_in[0]), float(sigma[0]), bool(ok[0])
 
 
 def homing_epipolar(
     pairs: PairSet, settings: EpipolarSettings = EpipolarSettings()
 ) -> HomingResult:
     """The translation direction of every pair from its verified matches and rotation.
+
+    Pairs are processed in batches of similar match counts (padded arrays, every RANSAC
+    hypothesis of a batch scored in one array operation).
 
     Parameters
     ----------
@@ -152,29 +179,34 @@ def homing_epipolar(
     """
     p = len(pairs)
     home_b, cur_cam = pairs.matched_bearings(aligned=False)
+    # Current bearings into the home frame: the full rotation where there is one, else yaw.
+    cur_b = rotate_bearings_yaw(cur_cam, pairs.delta_rad[pairs.match_pair])
+    if pairs.home_from_current is not None:
+        r = pairs.home_from_current[pairs.match_pair]
+        full = np.isfinite(r).all(axis=(1, 2))
+        cur_b[full] = np.einsum("mij,mj->mi", r[full], cur_cam[full])
+    counts = np.bincount(pairs.match_pair, minlength=p)
+    todo = np.flatnonzero(pairs.is_aligned & (counts >= settings.min_inliers))
+    todo = todo[np.argsort(counts[todo], kind="stable")]
     order = np.argsort(pairs.match_pair, kind="stable")
-    bounds = np.searchsorted(pairs.match_pair[order], np.arange(p + 1))
+    starts = np.concatenate([[0], np.cumsum(counts)])
     vec = np.full((p, 3), np.nan)
     used = np.zeros(p)
     sigma = np.full(p, np.inf)
     answered = np.zeros(p, bool)
-    aligned = pairs.is_aligned
-    for k in range(p):
-        if not aligned[k]:
-            continue
-        sel = order[bounds[k] : bounds[k + 1]]
-        if len(sel) < settings.min_inliers:
-            continue
-        h = home_b[sel]
-        r = None if pairs.home_from_current is None else pairs.home_from_current[k]
-        if r is not None and np.all(np.isfinite(r)):
-            c = cur_cam[sel] @ r.T
-        else:
-            c = rotate_bearings_yaw(cur_cam[sel], pairs.delta_rad[k])
-        prior = None if pairs.translation_home is None else pairs.translation_home[k]
-        rng = np.random.default_rng((settings.seed, int(pairs.home[k]), int(pairs.current[k])))
-        t, n_in, sig, ok = translation_direction(h, c, settings, prior, rng)
-        vec[k], used[k], sigma[k], answered[k] = t, n_in, sig, ok
+    rng = np.random.default_rng((settings.seed, p))
+    batch = 64
+    for b0 in range(0, len(todo), batch):
+        ks = todo[b0 : b0 + batch]
+        m_max = int(counts[ks].max())
+        col = np.arange(m_max)
+        valid = col[None, :] < counts[ks][:, None]
+        idx = order[np.minimum(starts[ks][:, None] + col[None, :], len(order) - 1)]
+        h = np.where(valid[..., None], home_b[idx], 0.0)
+        c = np.where(valid[..., None], cur_b[idx], 0.0)
+        prior = None if pairs.translation_home is None else pairs.translation_home[ks]
+        t, n_in, sig, ok = translation_directions(h, c, valid, settings, prior, rng)
+        vec[ks], used[ks], sigma[ks], answered[ks] = t, n_in, sig, ok
     sigma_deg = np.rad2deg(sigma)
     return HomingResult.from_home_frame(
         np.nan_to_num(vec),
