@@ -10,7 +10,10 @@ from alvimg.conventions import (
     world_from_cam_yaw,
 )
 from alvimg.features import Features
-from alvimg.homing import METHODS, PairSet, homing_directions
+from alvimg.homing import IMAGE_METHODS, METHODS, PairSet, homing_directions
+
+# Methods over features (the holistic ones need images: tests/test_methods.py).
+FEATURE_METHODS = {k: v for k, v in METHODS.items() if k not in IMAGE_METHODS}
 
 
 def scene(seed=0, n_landmarks=300, grid=3, spacing=0.5):
@@ -88,7 +91,7 @@ def test_every_method_points_home_in_an_isotropic_room():
     pairs = all_pairs(landmarks, xy, headings)
     d = xy[pairs.home] - xy[pairs.current]
     truth = compass_from_xy(d[:, 0], d[:, 1])
-    for name, vec_fn in METHODS.items():
+    for name, vec_fn in FEATURE_METHODS.items():
         vec, _ = vec_fn(pairs)
         est, _ = homing_directions(vec, headings[pairs.home])
         err = np.degrees(angular_error(est, truth))
@@ -126,7 +129,7 @@ def test_matched_alv_removes_the_density_bias_of_plain_alv():
     d = xy[pairs.home] - xy[pairs.current]
     truth = compass_from_xy(d[:, 0], d[:, 1])
     errs = {}
-    for name, fn in METHODS.items():
+    for name, fn in FEATURE_METHODS.items():
         vec, _ = fn(pairs)
         est, _ = homing_directions(vec, headings[pairs.home])
         errs[name] = np.degrees(angular_error(est, truth)).mean()
@@ -137,7 +140,9 @@ def test_matched_alv_removes_the_density_bias_of_plain_alv():
 def test_hiss_sign_convention():
     # One landmark straight north of the current position, farther than from home (home is
     # north): it looks smaller now (contracted), so HiSS moves towards it, i.e. north.
-    lm = np.array([[0.0, 3.0, 0.0], [0.0, -3.0, 0.0]])
+    # (Five landmarks stacked at each place: a direction needs 8 or more matches.)
+    z = np.linspace(-0.5, 0.5, 5)
+    lm = np.r_[np.c_[0 * z, 3 + 0 * z, z], np.c_[0 * z, -3 + 0 * z, z]]
     xy = np.array([[0.0, 1.0], [0.0, 0.0]])
     headings = np.array([0.0, 0.0])
     pairs = all_pairs(lm, xy, headings)
@@ -146,4 +151,4 @@ def test_hiss_sign_convention():
     # pair 0: home 0 (north), current 1: go north (0 rad); pair 1: go south.
     assert np.degrees(est[0]) == pytest.approx(0.0, abs=1e-9)
     assert np.degrees(est[1]) == pytest.approx(180.0, abs=1e-9)
-    assert used.tolist() == [2, 2]
+    assert used.tolist() == [10, 10]

@@ -218,3 +218,19 @@ def test_cli_rejects_unknown_methods_with_one_error_line(tmp_path):
 def test_default_methods_are_the_cheap_ones():
     assert set(DEFAULT_METHODS) == {"alv", "alv_matched", "hiss", "epipolar"}
     assert not set(IMAGE_METHODS) & set(DEFAULT_METHODS)
+
+
+@pytest.mark.parametrize("name", ["epipolar", "hiss", "min_warping"])
+def test_home_command_agent_uses_each_method(truth_pairs, tmp_path, name):
+    from alvimg.online import HomingAgent, OnlineSettings
+
+    pairs, heading, _ = truth_pairs
+    images = [pairs.panoramas.derived("raw", i, lambda im: im) for i in (0, 2)]  # home, tx
+    agent = HomingAgent(
+        images[0], heading[0], settings=OnlineSettings(method=name, align="compass")
+    )
+    r = agent.home_direction(images[1], heading_rad=heading[2])
+    assert r.method == name
+    # Home is due west of "tx": world bearing 270, robot bearing 270 - 30.
+    assert np.rad2deg(angular_error(r.bearing_world_rad, np.deg2rad(270.0))) < 12.0
+    assert np.rad2deg(angular_error(r.bearing_robot_rad, np.deg2rad(240.0))) < 12.0
