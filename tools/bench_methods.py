@@ -7,8 +7,8 @@ Usage::
 
 For each dataset (``office_grid``; a 9 x 3 hall rendered here on first use, see ``HALL``; the
 conditions sets under ``datasets/office_conditions/*`` when they exist) it runs
-``alvimg evaluate`` twice: every method (``--methods all``) with ``--align features``, and the
-default methods with ``--align compass``. Orientation-invariant methods (``hiss``,
+``alvimg evaluate`` three times: the feature methods with ``--align features``, the default
+methods with ``--align compass``, and the holistic methods (their own run: slow). Orientation-invariant methods (``hiss``,
 ``min_warping``, ``warping_1d``) use no alignment; they are scored in each current view's
 true heading (the dataset's ``heading_true``), so their rows are the "true headings" rows.
 
@@ -56,13 +56,15 @@ def render_hall(path: Path) -> Path:
     return path
 
 
-def evaluate(ds_path: Path, work: Path, name: str, align: str, methods) -> dict:
+def evaluate(ds_path: Path, work: Path, name: str, align: str, methods, tag: str) -> dict:
     """metrics.json of one evaluate run (reused when it is already in ``work``)."""
     from alvimg.evaluate import EvaluateSettings, run_evaluate
 
-    out = work / name / align
+    out = work / name / tag
     done = out / "metrics.json"
-    settings = EvaluateSettings(align=align, methods=tuple(methods), figures=False)
+    settings = EvaluateSettings(
+        align=align, method=methods[0], methods=tuple(methods), figures=False
+    )
     if done.is_file():
         m = json.loads(done.read_text())
         if list(m["methods"]) == list(settings.methods):
@@ -144,8 +146,14 @@ def main() -> None:
     )
     rows = []
     for name, path in datasets.items():
-        for align, methods in (("features", ("all",)), ("compass", DEFAULT_METHODS)):
-            m = evaluate(path, args.work, name, align, methods)
+        feature_methods = [k for k, v in METHOD_INFO.items() if not v.images]
+        holistic = [k for k, v in METHOD_INFO.items() if v.images]
+        for align, methods, tag in (
+            ("features", feature_methods, "features"),
+            ("compass", list(DEFAULT_METHODS), "compass"),
+            ("features", holistic, "holistic"),  # slow: its own run, cached on its own
+        ):
+            m = evaluate(path, args.work, name, align, methods, tag)
             timings = m.get("timings_s", {})
             for method, mm in m["methods"].items():
                 needs_alignment = METHOD_INFO[method].alignment

@@ -7,7 +7,10 @@ give ``t`` up to sign; RANSAC over pairs of matches (or single matches with the 
 prior ``t_z = 0``) finds the inliers, the least-squares refit on them is the smallest singular
 vector of their constraint rows, and the sign puts the landmarks in front of both views
 (positive depths). When ``--align features`` estimated an essential model, its rotation
-replaces the yaw-only one and its translation joins the hypotheses.
+replaces the yaw-only one and its translation joins the hypotheses. A yaw-only rotation (a
+compass, a degree or two off, which no match would then fit) is first corrected within
+``refine_yaw_deg``: the yaw minimising the least-squares epipolar residual of the loosely
+fitting matches.
 
 A pair gets no direction when the evidence is weak: fewer than ``min_inliers`` inliers or
 less than ``min_inlier_fraction`` of its matches (with a wrong rotation few fit), no
@@ -36,6 +39,7 @@ class EpipolarSettings:
     min_parallax_ratio: float = 3.0  # 2nd / 3rd singular value of the rows; below: degenerate
     min_sign_margin: float = 0.7  # fraction of inliers in front of both views for the sign
     planar: bool = False  # planar-motion prior t_z = 0 (1-match samples)
+    refine_yaw_deg: float = 4.0  # yaw-only rotations (compass): correction searched within +-
     seed: int = 0  # sampling seed (results reproducible per pair)
 
 
@@ -77,36 +81,14 @@ def _depth_sign(t, h, c, inliers) -> tuple[np.ndarray, np.ndarray]:
     return np.where(pos >= neg, 1.0, -1.0), np.maximum(pos, neg) / total
 
 
-def translation_directions(h, c, valid, settings=EpipolarSettings(), prior=None, rng=None):
-    """Translations towards home of G pairs at once, from matched bearings in the home frame.
+def _fit(h, c, valid, thr, settings, prior, rng):
+    """RANSAC over match pairs and least-squares refit: ``t`` (G, 3), inliers, singular values.
 
-    Parameters
-    ----------
-    h, c : ndarray of shape (G, M, 3)
-        Unit bearings of up to M matched landmarks per pair (padded): seen from home (home
-        camera frame) and from the current place (rotated into the home camera frame).
-    valid : ndarray of bool, shape (G, M)
-        Which rows are matches (not padding).
-    settings : EpipolarSettings
-    prior : ndarray of shape (G, 3), optional
-        A candidate direction per pair (e.g. an essential model's; zeros for none), tried
-        with the samples.
-    rng : numpy Generator
-
-    Returns
-    -------
-    t : ndarray of shape (G, 3)
-        Unit direction from the current place to home (home camera frame); NaN if none.
-    n_inliers : ndarray of int, shape (G,)
-    sigma_rad : ndarray of shape (G,)
-        Estimated angular standard error of ``t`` (inf where degenerate).
-    answered : ndarray of bool, shape (G,)
+    ``thr`` is the sine of the inlier angle.
     """
-    rng = np.random.default_rng(settings.seed) if rng is None else rng
     g = len(h)
     m = valid.sum(axis=1)
     n = np.cross(h, c)
-    thr = np.sin(np.deg2rad(settings.threshold_deg))
     k = settings.hypotheses
     pick = np.floor(rng.random((g, k, 2)) * np.maximum(m, 1)[:, None, None]).astype(np.intp)
     rows = np.arange(g)[:, None]
@@ -127,6 +109,86 @@ def translation_directions(h, c, valid, settings=EpipolarSettings(), prior=None,
     for _ in range(3):
         t, s = _refit(n, inliers, settings.planar)
         inliers = (_residual(t[:, None], h, c, n)[:, 0] < thr) & valid
+    return t, inliers, s
+
+
+def _best_yaw(h, c, inliers, settings) -> np.ndarray:
+    """Yaw correction (rad, G) of ``c`` minimising the epipolar least-squares residual.
+
+    The residual is the smallest eigenvalue of ``sum n n^T`` over the inliers,
+    ``n = h x R(yaw) c``: a 0.5 deg grid over +-``refine_yaw_deg``, a 0.1 deg grid around its
+    best, and a parabola through the best three of that.
+    """
+    w = inliers.astype(float)[..., None]
+    cols = np.arange(len(h))
+
+    def residual(yaws):  # (J, G) -> (J, G)
+        out = np.empty(yaws.shape)
+        for j in range(len(yaws)):
+            rows = np.cross(h, rotate_bearings_yaw(c, yaws[j][:, None]))
+            if settings.planar:
+                rows = rows[..., :2]
+            out[j] = np.linalg.eigvalsh(np.swapaxes(rows * w, 1, 2) @ rows)[:, 0]
+        return out
+
+    lim = np.deg2rad(settings.refine_yaw_deg)
+    coarse = np.arange(-lim, lim + 1e-12, np.deg2rad(0.5))
+    cost = residual(np.repeat(coarse[:, None], len(h), axis=1))
+    centre = coarse[cost.argmin(axis=0)]
+    step = np.deg2rad(0.1)
+    fine = centre[None, :] + np.arange(-5, 6)[:, None] * step  # (11, G)
+    cost = residual(fine)
+    k = np.clip(cost.argmin(axis=0), 1, len(fine) - 2)
+    y0, y1, y2 = cost[k - 1, cols], cost[k, cols], cost[k + 1, cols]
+    denom = y0 - 2 * y1 + y2
+    frac = np.where(denom > 0, 0.5 * (y0 - y2) / np.where(denom > 0, denom, 1.0), 0.0)
+    return fine[k, cols] + np.clip(frac, -1.0, 1.0) * step
+
+
+def translation_directions(
+    h, c, valid, settings=EpipolarSettings(), prior=None, rng=None, refine=None
+):
+    """Translations towards home of G pairs at once, from matched bearings in the home frame.
+
+    Parameters
+    ----------
+    h, c : ndarray of shape (G, M, 3)
+        Unit bearings of up to M matched landmarks per pair (padded): seen from home (home
+        camera frame) and from the current place (rotated into the home camera frame).
+    valid : ndarray of bool, shape (G, M)
+        Which rows are matches (not padding).
+    settings : EpipolarSettings
+    prior : ndarray of shape (G, 3), optional
+        A candidate direction per pair (e.g. an essential model's; zeros for none), tried
+        with the samples.
+    rng : numpy Generator
+    refine : ndarray of bool, shape (G,), optional
+        Pairs whose rotation is a yaw from a compass: a yaw correction within
+        ``settings.refine_yaw_deg`` is estimated from the matches first.
+
+    Returns
+    -------
+    t : ndarray of shape (G, 3)
+        Unit direction from the current place to home (home camera frame); NaN if none.
+    n_inliers : ndarray of int, shape (G,)
+    sigma_rad : ndarray of shape (G,)
+        Estimated angular standard error of ``t`` (inf where degenerate).
+    answered : ndarray of bool, shape (G,)
+    yaw_rad : ndarray of shape (G,)
+        The yaw correction applied to ``c`` (0 where not refined).
+    """
+    rng = np.random.default_rng(settings.seed) if rng is None else rng
+    g = len(h)
+    m = valid.sum(axis=1)
+    thr = np.sin(np.deg2rad(settings.threshold_deg))
+    yaw = np.zeros(g)
+    if refine is not None and settings.refine_yaw_deg > 0 and np.any(refine):
+        # A compass rotation a degree or two off makes no match fit: find the yaw correction
+        # that best explains the (loosely fitting) matches first, then fit as usual.
+        _, loose, _ = _fit(h, c, valid, 3.0 * thr, settings, prior, rng)
+        yaw = np.where(refine, _best_yaw(h, c, loose, settings), 0.0)
+        c = rotate_bearings_yaw(c, yaw[:, None])
+    t, inliers, s = _fit(h, c, valid, thr, settings, prior, rng)
     n_in = inliers.sum(axis=1)
     info, resid = s[:, -2], s[:, -1]
     degenerate = (info < 1e-9) | (info < settings.min_parallax_ratio * resid)
@@ -142,14 +204,14 @@ def translation_directions(h, c, valid, settings=EpipolarSettings(), prior=None,
         & (margin >= settings.min_sign_margin)
     )
     t = np.where(answered[:, None], sign[:, None] * t, np.nan)
-    return t, n_in, sigma, answered
+    return t, n_in, sigma, answered, yaw
 
 
 def translation_direction(h, c, settings=EpipolarSettings(), prior=None, rng=None):
     """:func:`translation_directions` of one pair: bearings (M, 3) each; scalars back."""
     h, c = np.asarray(h, float)[None], np.asarray(c, float)[None]
     prior = None if prior is None else np.asarray(prior, float)[None]
-    t, n_in, sigma, ok = translation_directions(
+    t, n_in, sigma, ok, _ = translation_directions(
         h, c, np.ones(h.shape[:2], bool), settings, prior, rng
     )
     return t[0], int(n_in[0]), float(sigma[0]), bool(ok[0])
@@ -181,9 +243,11 @@ def homing_epipolar(
     home_b, cur_cam = pairs.matched_bearings(aligned=False)
     # Current bearings into the home frame: the full rotation where there is one, else yaw.
     cur_b = rotate_bearings_yaw(cur_cam, pairs.delta_rad[pairs.match_pair])
+    full_rotation = np.zeros(p, bool)
     if pairs.home_from_current is not None:
+        full_rotation = np.isfinite(pairs.home_from_current).all(axis=(1, 2))
         r = pairs.home_from_current[pairs.match_pair]
-        full = np.isfinite(r).all(axis=(1, 2))
+        full = full_rotation[pairs.match_pair]
         cur_b[full] = np.einsum("mij,mj->mi", r[full], cur_cam[full])
     counts = np.bincount(pairs.match_pair, minlength=p)
     todo = np.flatnonzero(pairs.is_aligned & (counts >= settings.min_inliers))
@@ -194,6 +258,7 @@ def homing_epipolar(
     used = np.zeros(p)
     sigma = np.full(p, np.inf)
     answered = np.zeros(p, bool)
+    yaw = np.zeros(p)
     rng = np.random.default_rng((settings.seed, p))
     batch = 64
     for b0 in range(0, len(todo), batch):
@@ -205,13 +270,15 @@ def homing_epipolar(
         h = np.where(valid[..., None], home_b[idx], 0.0)
         c = np.where(valid[..., None], cur_b[idx], 0.0)
         prior = None if pairs.translation_home is None else pairs.translation_home[ks]
-        t, n_in, sig, ok = translation_directions(h, c, valid, settings, prior, rng)
-        vec[ks], used[ks], sigma[ks], answered[ks] = t, n_in, sig, ok
+        t, n_in, sig, ok, dy = translation_directions(
+            h, c, valid, settings, prior, rng, refine=~full_rotation[ks]
+        )
+        vec[ks], used[ks], sigma[ks], answered[ks], yaw[ks] = t, n_in, sig, ok, dy
     sigma_deg = np.rad2deg(sigma)
     return HomingResult.from_home_frame(
         np.nan_to_num(vec),
         used,
         confidence=1.0 / (1.0 + sigma_deg),
         answered=answered,
-        extra={"sigma_deg": sigma_deg},
+        extra={"sigma_deg": sigma_deg, "yaw_correction_rad": yaw},
     )
