@@ -200,7 +200,7 @@ def write_report(
     # 2. AAE per home over the floor plan
     def aae_map(path):
         per_home = res["metrics"]["aae_per_home_deg"]
-        vals = np.array([per_home[dataset.ids[h]] for h in home_list])
+        vals = np.array([per_home.get(dataset.ids[h], np.nan) for h in home_list])
         hxy = xy[home_list]
         fig, ax = plt.subplots(figsize=(6.4, 5.2))
         sc = ax.scatter(
