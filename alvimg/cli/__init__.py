@@ -24,6 +24,7 @@ COMMANDS = {
     "evaluate": ("evaluate", "evaluate"),
     "poses": ("poses", "poses"),
     "import": ("logs", "import_cmd"),
+    "export": ("export", "export_cmd"),
     "home": ("online", "home"),
     "replay": ("online", "replay"),
 }
@@ -35,6 +36,7 @@ SHORT_HELP = {
     "evaluate": "Score homing over a dataset, photos or a robot log.",
     "poses": "Recover capture poses from the panoramas with COLMAP.",
     "import": "Import a ROS bag, bob_robotics database or TUM/EuRoC folder.",
+    "export": "Write a dataset as a ROS bag (CompressedImage + Odometry).",
     "home": "Homing direction from one panorama towards a home snapshot.",
     "replay": "Run online homing along a whole log; CSV and plot.",
 }
