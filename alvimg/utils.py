@@ -160,8 +160,9 @@ def progress(iterable: Iterable[T], total: int | None = None, desc: str = "", **
 
 
 def setup_logging(verbosity: int) -> None:
-    """-1 quiet (warnings only), 0 info, 1+ debug. Library code only logs; the CLI prints."""
-    level = logging.WARNING if verbosity < 0 else logging.INFO if verbosity == 0 else logging.DEBUG
+    """0 or less: warnings only (a plain run prints what the command reports, and problems);
+    1: info (cache hits, work folders); 2+: debug. Library code only logs; the CLI prints."""
+    level = logging.WARNING if verbosity < 1 else logging.INFO if verbosity == 1 else logging.DEBUG
     handler = logging.StreamHandler(sys.stderr)
     handler.setFormatter(logging.Formatter("%(levelname)s: %(message)s"))
     logger.handlers[:] = [handler]

@@ -80,7 +80,12 @@ class LazyGroup(click.Group):
 
 @click.group(cls=LazyGroup, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, "--version", prog_name="alvimg")
-@click.option("-v", "--verbose", count=True, help="More log output (-vv for debug).")
+@click.option(
+    "-v",
+    "--verbose",
+    count=True,
+    help="More log output: -v progress notes (cache use, work folders), -vv debug.",
+)
 @click.option("-q", "--quiet", is_flag=True, help="Only warnings and errors; no progress bars.")
 def cli(verbose: int, quiet: bool) -> None:
     """Average Landmark Vector visual homing on panoramic images.

@@ -1,0 +1,137 @@
+"""Every console example in README.md runs as written and prints what the README shows.
+
+The ```console blocks are run in order, in a temporary copy of the repository (tracked and
+untracked, not ignored, files; the shared test data beside it where it exists, as CI lays it),
+each ``$ `` line with bash from the copy's root and ``alvimg`` resolving to the copy's code.
+What a command prints (stdout and stderr, as a user sees them) must equal the lines under it,
+numbers and all, with two allowances: durations (``3.0 s``, ``0.41s``) may differ, since the
+machine's speed is not the code's behaviour, and a line ``...`` stands for any lines.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from shared_data import SHARED
+
+ROOT = Path(__file__).resolve().parents[1]
+README = ROOT / "README.md"
+
+DURATION = re.compile(r"\b\d+(?:\.\d+)?( ?)s\b")
+ELLIPSIS = "..."
+
+
+def console_blocks(markdown: str) -> list[list[tuple[str, list[str]]]]:
+    """The README's console blocks: per block, (command, expected output lines) in order."""
+    blocks, block, inside = [], None, False
+    for line in markdown.splitlines():
+        if not inside and line.strip() == "```console":
+            inside, block = True, []
+        elif inside and line.strip() == "```":
+            inside = False
+            blocks.append(block)
+        elif inside:
+            if line.startswith("$ "):
+                block.append((line[2:], []))
+            elif block:
+                block[-1][1].append(line)
+            else:
+                raise ValueError(f"README.md: console block output before any command: {line!r}")
+    return blocks
+
+
+def normalise(line: str) -> str:
+    return DURATION.sub(r"<t>\1s", line.rstrip())
+
+
+def output_matches(expected: list[str], actual: list[str]) -> bool:
+    """``actual`` equals ``expected`` line for line, ``...`` matching any run of lines."""
+    exp = [normalise(x) for x in expected]
+    act = [normalise(x) for x in actual]
+
+    def match(i: int, j: int) -> bool:
+        if i == len(exp):
+            return j == len(act)
+        if exp[i] == ELLIPSIS:
+            return any(match(i + 1, k) for k in range(j, len(act) + 1))
+        return j < len(act) and exp[i] == act[j] and match(i + 1, j + 1)
+
+    return match(0, 0)
+
+
+def test_parser_and_matcher_know_their_rules():
+    blocks = console_blocks("```console\n$ a\nx 1.5 s\n...\nz\n$ b\n```\n")
+    assert blocks == [[("a", ["x 1.5 s", "...", "z"]), ("b", [])]]
+    assert output_matches(["x 1.5 s", "...", "z"], ["x 12.25 s", "y", "y", "z"])
+    assert output_matches(["took 0.41s"], ["took 3s"])
+    assert not output_matches(["AAE 4.8°"], ["AAE 4.9°"])
+    assert not output_matches(["a"], ["a", "b"])
+
+
+def _copy_of_repository(dest: Path) -> Path:
+    listed = subprocess.run(
+        ["git", "ls-files", "-z", "--cached", "--others", "--exclude-standard"],
+        cwd=ROOT,
+        capture_output=True,
+        check=True,
+    ).stdout.split(b"\0")
+    clone = dest / "alvimg"
+    for rel in filter(None, (p.decode() for p in listed)):
+        src = ROOT / rel
+        if src.is_file():
+            (clone / rel).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(src, clone / rel)
+    if SHARED.is_dir():
+        (dest / "shared").symlink_to(SHARED.resolve())
+    bin_dir = dest / "bin"
+    bin_dir.mkdir()
+    # `alvimg` runs the copy's code (python -m puts the working directory, the copy, first).
+    (bin_dir / "alvimg").write_text(f'#!/bin/sh\nexec "{sys.executable}" -m alvimg "$@"\n')
+    (bin_dir / "alvimg").chmod(0o755)
+    return clone
+
+
+@pytest.mark.slow
+def test_readme_console_examples_run_as_written(tmp_path):
+    if shutil.which("git") is None or not (ROOT / ".git").exists():
+        pytest.skip("needs the git checkout to copy")
+    blocks = console_blocks(README.read_text(encoding="utf-8"))
+    assert blocks, "README.md has no console examples"
+    clone = _copy_of_repository(tmp_path)
+    env = {
+        **os.environ,
+        "PATH": f"{tmp_path / 'bin'}{os.pathsep}{os.environ['PATH']}",
+        "COLUMNS": "100",
+    }
+    env.pop("ALVIMG_SHARED", None)
+    failures = []
+    for block in blocks:
+        for command, expected in block:
+            proc = subprocess.run(
+                ["bash", "-c", command],
+                cwd=clone,
+                env=env,
+                stdin=subprocess.DEVNULL,
+                stdout=subprocess.PIPE,
+                stderr=subprocess.STDOUT,
+                text=True,
+                timeout=600,
+                check=False,
+            )
+            actual = proc.stdout.splitlines()
+            if proc.returncode != 0:
+                failures.append(f"$ {command}\nexit {proc.returncode}\n{proc.stdout}")
+            elif not output_matches(expected, actual):
+                failures.append(
+                    f"$ {command}\n--- README shows\n"
+                    + "\n".join(expected)
+                    + "\n--- printed\n"
+                    + proc.stdout
+                )
+    assert not failures, "\n\n".join(failures)
