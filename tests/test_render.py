@@ -350,7 +350,9 @@ def test_resume_skips_finished_images(tmp_path):
     img.write_bytes(b"sentinel")  # a finished image is not rendered again
     make_test_dataset(tmp_path / "r", nx=2, ny=1, width=64)
     assert img.read_bytes() == b"sentinel"
-    make_test_dataset(tmp_path / "r", nx=2, ny=1, width=80)  # new settings: render again
+    with pytest.raises(AlvimgError, match="other settings"):  # new settings: ask first
+        make_test_dataset(tmp_path / "r", nx=2, ny=1, width=80)
+    make_test_dataset(tmp_path / "r", nx=2, ny=1, width=80, overwrite=True)
     assert img.read_bytes() != b"sentinel"
 
 

@@ -2,11 +2,132 @@
 
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import click
 
 from alvimg.conventions import PROJECTIONS, Projection
+from alvimg.render.capture import CaptureSettings
+from alvimg.render.conditions import CAMERAS, DAYLIGHT, LIGHTS, MOVES, ConditionSettings
+from alvimg.render.office import FURNITURE, OfficeSettings
+
+
+def _default(cls, name: str):
+    """The settings dataclass's own default of a field (so the CLI never restates it)."""
+    f = {f.name: f for f in dataclasses.fields(cls)}[name]
+    return f.default
+
+
+def _conditions(fn):
+    """Camera, light and scene conditions (:class:`ConditionSettings`), for every scene."""
+    c = ConditionSettings
+    options = [
+        click.option(
+            "--camera",
+            type=click.Choice(CAMERAS),
+            default=_default(c, "camera"),
+            show_default=True,
+            help="single: one centre; two-lens: front/back lenses --lens-baseline apart along "
+            "the forward axis, stitched at +-90 deg (seams carry parallax).",
+        ),
+        click.option(
+            "--lens-baseline",
+            type=float,
+            default=_default(c, "lens_baseline_m"),
+            show_default=True,
+            help="Two-lens: metres between the lens centres.",
+        ),
+        click.option(
+            "--exposure",
+            type=float,
+            default=_default(c, "exposure_ev"),
+            show_default=True,
+            help="Global exposure, stops (+1 = twice as bright).",
+        ),
+        click.option(
+            "--exposure-jitter",
+            type=float,
+            default=_default(c, "exposure_jitter_ev"),
+            show_default=True,
+            help="Per-capture auto-exposure sd, stops (>= 0).",
+        ),
+        click.option(
+            "--gamma-jitter",
+            type=float,
+            default=_default(c, "gamma_jitter"),
+            show_default=True,
+            help="Per-capture gamma sd around 1.",
+        ),
+        click.option(
+            "--wb-jitter",
+            type=float,
+            default=_default(c, "white_balance_jitter"),
+            show_default=True,
+            help="Per-capture white-balance sd (log gain per colour channel).",
+        ),
+        click.option(
+            "--vignetting",
+            type=float,
+            default=_default(c, "vignetting"),
+            show_default=True,
+            help="Brightness lost 90 deg off each lens axis, 0-1.",
+        ),
+        click.option(
+            "--motion-blur",
+            type=float,
+            default=_default(c, "motion_blur_px"),
+            show_default=True,
+            help="Horizontal motion blur length, pixels.",
+        ),
+        click.option(
+            "--mask",
+            "mask_deg",
+            type=float,
+            default=_default(c, "mask_deg"),
+            show_default=True,
+            help="Tripod/robot mask: a black band this many degrees above the nadir.",
+        ),
+        click.option(
+            "--light",
+            type=click.Choice(LIGHTS),
+            default=_default(c, "light"),
+            show_default=True,
+            help="flat: a fixed directional light; lamps: the ceiling lamps (and daylight "
+            "through the windows) with falloff and hard shadows.",
+        ),
+        click.option(
+            "--condition",
+            type=click.Choice(DAYLIGHT),
+            default=_default(c, "condition"),
+            show_default=True,
+            help="day, or night (dark windows, lamps only; needs --light lamps).",
+        ),
+        click.option(
+            "--move-objects",
+            type=float,
+            default=_default(c, "move_objects_m"),
+            show_default=True,
+            help="Move (and turn) chairs up to this many metres and open the door.",
+        ),
+        click.option(
+            "--moves",
+            type=click.Choice(MOVES),
+            default=_default(c, "moves"),
+            show_default=True,
+            help="One rearrangement for the whole dataset, or a new one per capture.",
+        ),
+        click.option(
+            "--passers-by",
+            type=int,
+            default=_default(c, "passers_by"),
+            show_default=True,
+            help="People standing in the room, at other spots in each capture.",
+        ),
+    ]
+    for option in reversed(options):
+        fn = option(fn)
+    return fn
 
 
 def _common(fn):
@@ -37,6 +158,20 @@ def _common(fn):
             default=20,
             show_default=True,
             help="Number of random captures (--layout random).",
+        ),
+        click.option(
+            "--min-separation",
+            type=float,
+            default=_default(CaptureSettings, "min_separation"),
+            show_default=True,
+            help="Random layout: metres at least between captures.",
+        ),
+        click.option(
+            "--max-separation",
+            type=float,
+            default=_default(CaptureSettings, "max_separation"),
+            help="Random layout: each capture within this many metres of an earlier one "
+            "(room scale: --min-separation 0.6 --max-separation 3).",
         ),
         click.option(
             "--positions",
@@ -137,7 +272,14 @@ def _common(fn):
         click.option(
             "--workers", type=int, default=None, help="Worker processes (default: one per core)."
         ),
+        click.option(
+            "--overwrite",
+            is_flag=True,
+            help="Replace OUT when it holds anything but a render with these settings "
+            "(its earlier images are removed).",
+        ),
     ]
+    fn = _conditions(fn)
     for option in reversed(options):
         fn = option(fn)
     return fn
@@ -158,6 +300,8 @@ def _run(scene_settings, opts: dict) -> None:
         spacing=opts["spacing"],
         origin_xy=opts["origin"],
         n_random=opts["n_random"],
+        min_separation=opts["min_separation"],
+        max_separation=opts["max_separation"],
         positions_csv=opts["positions"],
         headings=opts["headings"],
         heading_deg=opts["heading_deg"],
@@ -176,8 +320,33 @@ def _run(scene_settings, opts: dict) -> None:
         noise_sd=opts["noise"],
         blur_sigma_px=opts["blur"],
     )
+    conditions = ConditionSettings(
+        camera=opts["camera"],
+        lens_baseline_m=opts["lens_baseline"],
+        exposure_ev=opts["exposure"],
+        exposure_jitter_ev=opts["exposure_jitter"],
+        gamma_jitter=opts["gamma_jitter"],
+        white_balance_jitter=opts["wb_jitter"],
+        vignetting=opts["vignetting"],
+        motion_blur_px=opts["motion_blur"],
+        mask_deg=opts["mask_deg"],
+        light=opts["light"],
+        condition=opts["condition"],
+        move_objects_m=opts["move_objects"],
+        moves=opts["moves"],
+        passers_by=opts["passers_by"],
+        seed=opts["seed"],
+    )
     t0 = time.perf_counter()
-    root = render_dataset(opts["out"], scene_settings, capture, render, workers=opts["workers"])
+    root = render_dataset(
+        opts["out"],
+        scene_settings,
+        capture,
+        render,
+        workers=opts["workers"],
+        conditions=conditions,
+        overwrite=opts["overwrite"],
+    )
     from alvimg.dataset import load_dataset
 
     ds = load_dataset(root)
@@ -194,8 +363,14 @@ def render() -> None:
     \b
     Examples:
       alvimg render office out/office --nx 7 --ny 5 --spacing 0.5
+      alvimg render office out/night --light lamps --condition night
+      alvimg render office out/real --camera two-lens --exposure-jitter 0.5 --mask 20 \\
+          --passers-by 1 --move-objects 0.5 --layout random --min-separation 0.6 \\
+          --max-separation 3
+      alvimg render office out/empty --furniture none
       alvimg render walls out/walls --world 2 --n-features 1000 --layout random
-      alvimg render mesh house.glb out/house --floor 1 5 -3 2
+      python tools/make_house_mesh.py house.glb
+      alvimg render mesh house.glb out/house --nx 3 --ny 3
     """
 
 
@@ -272,18 +447,26 @@ def walls(world, wall_length, room_depth, n_features, feature_radius, roughness,
 @click.option(
     "--furniture-density",
     type=float,
-    default=0.85,
+    default=_default(OfficeSettings, "furniture_density"),
     show_default=True,
     help="Chance that each slot along a wall gets furniture.",
 )
+@click.option(
+    "--furniture",
+    type=click.Choice(FURNITURE),
+    default=_default(OfficeSettings, "furniture"),
+    show_default=True,
+    help="full, or none: an empty, low-texture room (plain paint; door, windows, lamps).",
+)
 @_common
-def office(room, furniture_density, **opts):
+def office(room, furniture_density, furniture, **opts):
     """A furnished office with procedural textures."""
-    from alvimg.render import OfficeSettings
-
     _run(
         OfficeSettings(
-            room_size=tuple(room), furniture_density=furniture_density, seed=opts["seed"]
+            room_size=tuple(room),
+            furniture_density=furniture_density,
+            furniture=furniture,
+            seed=opts["seed"],
         ),
         opts,
     )

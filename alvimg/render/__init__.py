@@ -7,6 +7,8 @@ Stages, one module each:
 - :mod:`alvimg.render.office` - the furnished office
 - :mod:`alvimg.render.walls` - the paper's wall worlds with blob features
 - :mod:`alvimg.render.raycast` - embree ray casting, texturing, shading, projections
+- :mod:`alvimg.render.conditions` - camera, light and scene conditions (two-lens camera,
+  auto-exposure, lamps with shadows, night, moved objects, passers-by)
 - :mod:`alvimg.render.capture` - capture layouts and dataset writing with labels
 
 Typical use::
@@ -26,6 +28,7 @@ from alvimg.render.capture import (
     plan_captures,
     render_dataset,
 )
+from alvimg.render.conditions import CaptureConditions, ConditionSettings
 from alvimg.render.office import OfficeSettings, office_scene
 from alvimg.render.raycast import Panorama, Raycaster, RenderSettings, render_panorama
 from alvimg.render.scene import Material, Scene, SceneBuilder, load_mesh_scene
@@ -33,7 +36,9 @@ from alvimg.render.walls import WallsSettings, wall_features, walls_scene
 
 __all__ = [
     "Capture",
+    "CaptureConditions",
     "CaptureSettings",
+    "ConditionSettings",
     "Material",
     "MeshSettings",
     "OfficeSettings",

@@ -22,6 +22,14 @@ import numpy as np
 from alvimg.conventions import Projection, angles_from_bearings, rotate_bearings_yaw, wrap_2pi
 from alvimg.dataset import DatasetMeta, write_dataset
 from alvimg.errors import AlvimgError
+from alvimg.render.conditions import (
+    CaptureConditions,
+    ConditionSettings,
+    camera_pipeline,
+    plan_conditions,
+    render_capture,
+    scene_for_capture,
+)
 from alvimg.render.office import OfficeSettings, office_scene
 from alvimg.render.raycast import Raycaster, RenderSettings, camera_effects, render_panorama
 from alvimg.render.scene import Scene, load_mesh_scene
@@ -72,6 +80,8 @@ class CaptureSettings:
     origin_xy: tuple[float, float] | None = None  # grid centre, metres; None = scene's home
     n_random: int = 20  # number of random captures
     min_separation: float = 0.3  # metres between random captures
+    # metres: each random capture lies within this of an earlier one (None = anywhere)
+    max_separation: float | None = field(default=None, metadata={"omit_default": True})
     positions_csv: str | None = None  # CSV with x, y (and optional id, heading, z) columns
     headings: str = "random"  # "random", "fixed" (heading_deg) or "given" (CSV heading column)
     heading_deg: float = 0.0  # the fixed heading, degrees clockwise from north
@@ -100,6 +110,13 @@ class CaptureSettings:
             raise AlvimgError(f"image_format={self.image_format!r} must be 'jpg' or 'png'")
         if not 1 <= self.jpeg_quality <= 100:
             raise AlvimgError(f"jpeg_quality={self.jpeg_quality} must be in 1..100")
+        if self.min_separation < 0 or (
+            self.max_separation is not None and self.max_separation <= self.min_separation
+        ):
+            raise AlvimgError(
+                f"min_separation={self.min_separation} must be >= 0 and below "
+                f"max_separation={self.max_separation}"
+            )
         if self.nx < 1 or self.ny < 1 or self.spacing <= 0:
             raise AlvimgError(
                 f"grid nx={self.nx}, ny={self.ny}, spacing={self.spacing} must be positive"
@@ -117,6 +134,7 @@ class Capture:
     heading_true_rad: float  # compass heading of the rendering camera, [0, 2 pi)
     heading_compass_rad: float  # the simulated compass reading (truth plus noise), [0, 2 pi)
     extra: dict = field(default_factory=dict)  # extra captures.csv columns (e.g. grid_i)
+    conditions: CaptureConditions | None = None  # this capture's drawn conditions, if any
 
 
 # --------------------------------------------------------------------------------------------
@@ -196,7 +214,9 @@ def _random(
     for _ in range(200):
         cand = np.column_stack([rng.uniform(x0, x1, 256), rng.uniform(y0, y1, 256)])
         for p in cand[clearance_ok(raycaster, cand, camera_z, cs.clearance)]:
-            if all(np.hypot(*(p - q)) >= cs.min_separation for q in chosen):
+            gaps = [np.hypot(*(p - q)) for q in chosen]
+            near = cs.max_separation is None or not gaps or min(gaps) <= cs.max_separation
+            if near and all(g >= cs.min_separation for g in gaps):
                 chosen.append(p)
             if len(chosen) == cs.n_random:
                 return (
@@ -204,9 +224,13 @@ def _random(
                     np.array(chosen),
                     [{} for _ in chosen],
                 )
+    apart = f"{cs.min_separation}" + (
+        f"-{cs.max_separation}" if cs.max_separation is not None else ""
+    )
     raise AlvimgError(
         f"found only {len(chosen)} of n_random={cs.n_random} free positions with clearance "
-        f"{cs.clearance} m and separation {cs.min_separation} m in floor {raycaster.scene.floor_xy}"
+        f"{cs.clearance} m and separation {apart} m in floor {raycaster.scene.floor_xy}; "
+        "ask for fewer (--n-random), a smaller --min-separation or --clearance"
     )
 
 
@@ -241,6 +265,26 @@ def _from_csv(cs: CaptureSettings) -> tuple[list[str], np.ndarray, list[dict]]:
     return ids, np.array(xy), extra
 
 
+def _free_floor_hint(raycaster: Raycaster, camera_z: float, clearance: float) -> str:
+    """Where free floor lies (sampled on a 40 x 40 grid), phrased as the fix to try."""
+    x0, x1, y0, y1 = raycaster.scene.floor_xy
+    gx, gy = np.meshgrid(np.linspace(x0, x1, 40), np.linspace(y0, y1, 40))
+    cand = np.column_stack([gx.ravel(), gy.ravel()])
+    free = cand[clearance_ok(raycaster, cand, camera_z, clearance)]
+    if not len(free):
+        return (
+            f"no free floor found in {tuple(round(v, 2) for v in (x0, x1, y0, y1))} at camera "
+            f"height {camera_z:.2f} m: give the floor area (--floor) or a lower --clearance"
+        )
+    centre = free[np.argmin(np.hypot(*(free - free.mean(0)).T))]
+    lo, hi = free.min(0), free.max(0)
+    return (
+        f"free floor lies within x {lo[0]:.2f}..{hi[0]:.2f}, y {lo[1]:.2f}..{hi[1]:.2f} "
+        f"(e.g. around {centre[0]:.2f} {centre[1]:.2f}): move the grid there with --origin, make "
+        "it smaller (--nx, --ny, --spacing), lower --clearance, or use --layout random"
+    )
+
+
 def plan_captures(cs: CaptureSettings, raycaster: Raycaster) -> list[Capture]:
     """Positions, true headings and compass readings of every capture, checked for clearance."""
     scene = raycaster.scene
@@ -260,9 +304,11 @@ def plan_captures(cs: CaptureSettings, raycaster: Raycaster) -> list[Capture]:
         ok[same] = clearance_ok(raycaster, xy[same], z, cs.clearance)
     if not ok.all():
         bad = [f"{ids[k]} at ({xy[k, 0]:.2f}, {xy[k, 1]:.2f})" for k in np.flatnonzero(~ok)[:5]]
+        more = f" and {int((~ok).sum()) - 5} more" if (~ok).sum() > 5 else ""
         raise AlvimgError(
-            f"{int((~ok).sum())} capture(s) lie outside the floor or within clearance "
-            f"{cs.clearance} m of the scene: {', '.join(bad)}"
+            f"{int((~ok).sum())} of {len(ids)} capture(s) lie outside the floor or within "
+            f"clearance {cs.clearance} m of the scene: {', '.join(bad)}{more}; "
+            f"{_free_floor_hint(raycaster, camera_z, cs.clearance)}"
         )
     n = len(ids)
     if cs.headings == "random":
@@ -363,15 +409,36 @@ class _Job:
     capture: CaptureSettings
     root: str
     index: int
+    conditions: ConditionSettings | None = None
+
+
+_CONDITION_CASTERS: dict[tuple, Raycaster] = {}
+
+
+def _condition_caster(job: _Job, base: Scene, cc: CaptureConditions) -> Raycaster:
+    """The raycaster of this capture's changed scene; kept while captures share it."""
+    key = (job.scene, job.conditions, cc.key())
+    if key not in _CONDITION_CASTERS:
+        _CONDITION_CASTERS.clear()
+        _CONDITION_CASTERS[key] = Raycaster(
+            scene_for_capture(base, job.conditions, cc), job.render.engine
+        )
+    return _CONDITION_CASTERS[key]
 
 
 def _render_one(job: _Job, cap: Capture) -> str:
     scene, caster = _cached(job.scene, job.render.engine)
     root = Path(job.root)
     rs, cs = job.render, job.capture
-    pano = render_panorama(caster, np.array([cap.x, cap.y, cap.z]), cap.heading_true_rad, rs)
     rng = np.random.default_rng([cs.seed, job.index])
-    img = camera_effects(pano.rgb, rs, rng)
+    position = np.array([cap.x, cap.y, cap.z])
+    if job.conditions is None:
+        pano = render_panorama(caster, position, cap.heading_true_rad, rs)
+        img = camera_effects(pano.rgb, rs, rng)
+    else:
+        caster = _condition_caster(job, scene, cap.conditions)
+        pano = render_capture(caster, position, cap.heading_true_rad, rs, job.conditions)
+        img = camera_pipeline(pano.rgb, rs, job.conditions, cap.conditions, rng)
     if cs.depth:
         with atomic_path(root / "depth" / f"{cap.id}.npy") as tmp:
             np.save(tmp, pano.depth.astype(np.float32))
@@ -400,6 +467,8 @@ def render_dataset(
     workers: int | None = None,
     name: str = "",
     description: str = "",
+    conditions: ConditionSettings | None = None,
+    overwrite: bool = False,
 ) -> Path:
     """Render a dataset folder of ``scene`` and return its path.
 
@@ -407,7 +476,9 @@ def render_dataset(
     ----------
     out_dir : path
         The dataset folder to write (created if missing). Images of an earlier run with the same
-        settings are kept and not rendered again.
+        settings are kept and not rendered again. A non-empty folder that is not such a run is
+        refused unless ``overwrite``; then the files of an earlier render (its images, labels
+        and depth maps) are removed first, so none is left behind.
     scene : OfficeSettings, WallsSettings or MeshSettings
     capture : CaptureSettings
         Layout, headings, compass noise, image format, depth maps, seed.
@@ -415,24 +486,36 @@ def render_dataset(
         Width, projection, supersampling, shading, camera noise and blur.
     workers : int, optional
         Worker processes (default: one per core, at most 8); 1 renders in this process.
+    conditions : ConditionSettings, optional
+        Camera, light and scene conditions (:mod:`alvimg.render.conditions`); None or the
+        defaults render plainly.
+    overwrite : bool
+        Replace a folder that holds something else than a render with these settings.
     """
     capture = capture or CaptureSettings()
     render = render or RenderSettings()
+    if conditions is not None and conditions.is_default:
+        conditions = None
     root = Path(out_dir)
     scene_obj, caster = _cached(scene, render.engine)
     captures = plan_captures(capture, caster)
+    if conditions is not None:
+        xyz = np.array([[c.x, c.y, c.z] for c in captures])
+        drawn = plan_conditions(conditions, caster, xyz, capture.clearance)
+        for c, cc in zip(captures, drawn, strict=True):
+            c.conditions = cc
+            c.extra.update(cc.csv_columns(conditions))
 
     state = {
         "scene": _settings_json(scene),
         "render": _settings_json(render),
         "capture": _settings_json(capture),
     }
+    if conditions is not None:
+        state["conditions"] = _settings_json(conditions)
     key = settings_hash(state)
     state_path = root / STATE_FILE
-    previous = read_json_state(state_path)
-    resume = previous.get("hash") == key
-    if previous and not resume:
-        logger.info("%s: settings changed since the last run; rendering every capture again", root)
+    resume = _prepare_folder(root, key, overwrite)
     atomic_write_json(state_path, {"hash": key, **state})
 
     todo = [
@@ -441,7 +524,7 @@ def render_dataset(
         if not (resume and (root / image_name(capture, c.id)).exists())
     ]
     logger.info("rendering %d of %d captures into %s", len(todo), len(captures), root)
-    jobs = [(_Job(scene, render, capture, str(root), k), c) for k, c in todo]
+    jobs = [(_Job(scene, render, capture, str(root), k, conditions), c) for k, c in todo]
     parallel_map(_render_index, jobs, workers=workers, desc="render")
 
     rows = []
@@ -470,6 +553,18 @@ def render_dataset(
             "(camera frame), bearing_deg (world compass), distance_m, "
             "in_fov, visible (in view and not occluded)",
         }
+    if conditions is not None:
+        truth = {
+            "settings": _settings_json(conditions),
+            "captures": {c.id: dataclasses.asdict(c.conditions) for c in captures},
+        }
+        atomic_write_json(root / "labels" / "conditions.json", truth)
+        labels["conditions"] = "labels/conditions.json"
+        labels["conditions_fields"] = (
+            "per capture: exposure_ev (stops, global + jitter), gamma, white_balance "
+            "(R, G, B gains), moves (object -> dx, dy metres, yaw degrees counter-clockwise "
+            "about its pivot), door_deg (opening), passers_by ([x, y, yaw_deg, look] each)"
+        )
     if capture.depth:
         labels["depth"] = "depth/{id}.npy"
         labels["depth_units"] = (
@@ -502,10 +597,54 @@ def render_dataset(
     return root
 
 
+def _prepare_folder(root: Path, key: str, overwrite: bool) -> bool:
+    """Check ``root`` before rendering into it; True when it is a run with the same settings.
+
+    A missing or empty folder is fine. A folder from a render with other settings, or holding
+    anything else, is refused unless ``overwrite``; then an earlier render's images, labels
+    and depth maps are removed (nothing else), so a new layout leaves no old image behind.
+    """
+    if root.exists() and not root.is_dir():
+        raise AlvimgError(f"{root}: exists and is not a folder; choose another output folder")
+    if not root.exists() or not any(root.iterdir()):
+        return False
+    previous = read_json_state(root / STATE_FILE)
+    if previous.get("hash") == key:
+        return True
+    what = "a render with other settings" if previous else "not a render by alvimg (no render.json)"
+    if not overwrite:
+        raise AlvimgError(
+            f"{root}: the folder is not empty and is {what}; choose a new folder, or pass "
+            "--overwrite (overwrite=True) to replace its captures.csv, dataset.json and images"
+        )
+    logger.info("%s: %s; replacing it (--overwrite)", root, what)
+    stale = []
+    captures_csv = root / "captures.csv"
+    if captures_csv.is_file():
+        try:
+            with captures_csv.open(newline="", encoding="utf-8") as fh:
+                stale += [root / row["image"] for row in csv.DictReader(fh) if row.get("image")]
+        except (OSError, UnicodeDecodeError, KeyError, csv.Error):
+            pass
+    if previous:  # our own files from that render
+        for sub in ("images", "labels", "depth"):
+            if (root / sub).is_dir():
+                stale += [p for p in (root / sub).iterdir() if p.is_file()]
+    resolved = root.resolve()
+    for path in stale:
+        if path.is_file() and resolved in path.resolve().parents:
+            path.unlink()
+    return False
+
+
 def _settings_json(settings) -> dict:
+    """The settings as JSON, without fields added later that still hold their defaults (so
+    the hash, and the provenance, of datasets made before those fields existed stay valid)."""
     out = {"type": type(settings).__name__}
     for f in dataclasses.fields(settings):
         val = getattr(settings, f.name)
+        if f.metadata.get("omit_default") and val == f.default:
+            continue
         out[f.name] = val.to_json() if isinstance(val, Projection) else val
     return out
 
@@ -524,6 +663,7 @@ def make_test_dataset(
     headings: str = "random",
     projection: Projection | None = None,
     compass_noise_deg: float = 2.0,
+    overwrite: bool = False,
 ) -> Path:
     """Render a small grid dataset in seconds, for tests of the other stages.
 
@@ -549,7 +689,7 @@ def make_test_dataset(
         seed=seed,
     )
     rs = RenderSettings(width=width, projection=projection or Projection())
-    return render_dataset(out_dir, scene_settings, cs, rs, workers=1)
+    return render_dataset(out_dir, scene_settings, cs, rs, workers=1, overwrite=overwrite)
 
 
 __all__ = [

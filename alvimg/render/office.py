@@ -10,7 +10,7 @@ seeded texture, so nothing repeats.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -18,6 +18,8 @@ from alvimg.errors import AlvimgError
 from alvimg.render import textures as tx
 from alvimg.render.scene import Scene, SceneBuilder
 from alvimg.worlds import WallWorld
+
+FURNITURE = ("full", "none")
 
 
 @dataclass(frozen=True)
@@ -29,8 +31,13 @@ class OfficeSettings:
     band: float = 1.3  # metres from each wall that furniture (with chairs) may occupy
     texels_per_m: float = 160.0  # texture resolution of large surfaces
     seed: int = 0  # same seed, same room
+    # "full" (furniture, posters, textured walls and carpet) or "none" (an empty room with
+    # plain paint, a plain floor and ceiling: little texture; door, windows and lamps stay).
+    furniture: str = field(default="full", metadata={"omit_default": True})
 
     def __post_init__(self) -> None:
+        if self.furniture not in FURNITURE:
+            raise AlvimgError(f"furniture={self.furniture!r} must be one of {FURNITURE}")
         # Settings are cache keys (one scene per process): keep them hashable.
         object.__setattr__(self, "room_size", tuple(float(a) for a in self.room_size))
         lx, ly, h = self.room_size
@@ -56,6 +63,8 @@ class _Office:
         self.s = settings
         self.rng = np.random.default_rng(settings.seed)
         self.b = SceneBuilder()
+        self.lamps: list[np.ndarray] = []
+        self.windows: list[np.ndarray] = []
 
     # -- texture helpers -------------------------------------------------------------------
     def _size_px(self, w_m: float, h_m: float, density: float | None = None) -> tuple[int, int]:
@@ -132,16 +141,25 @@ class _Office:
     def shell(self) -> None:
         lx, ly, h = self.s.room_size
         hx, hy = lx / 2, ly / 2
+        bare = self.s.furniture == "none"
+        paint = tx.random_color(self.rng, 190, 235) if bare else None
         for wall in self.walls():
-            m = self.mat(tx.wallpaper, wall.length, h)
+            if bare:
+                m = self.mat(tx.plain, wall.length, h, 40, color=paint, noise=0.03)
+            else:
+                m = self.mat(tx.wallpaper, wall.length, h)
             o = np.append(wall.start, 0.0)
             self.b.quad(o, np.append(wall.along, 0) * wall.length, (0, 0, h), m)
             # Skirting board
             c = self._at(wall, wall.length / 2, 0.01, 0.05)
             self.textured_box(c, self._oriented(wall, wall.length - 0.02, 0.02, 0.1), tx.wood)
-        floor = self.mat(tx.carpet, lx, ly)
+        if bare:
+            floor = self.mat(tx.plain, lx, ly, 40, color=(150, 140, 128), noise=0.04)
+            ceiling = self.mat(tx.plain, lx, ly, 40, color=(235, 235, 230), noise=0.02)
+        else:
+            floor = self.mat(tx.carpet, lx, ly)
+            ceiling = self.mat(tx.ceiling_tiles, lx, ly, tile_px=int(0.6 * self.s.texels_per_m))
         self.b.quad((-hx, -hy, 0), (lx, 0, 0), (0, ly, 0), floor)
-        ceiling = self.mat(tx.ceiling_tiles, lx, ly, tile_px=int(0.6 * self.s.texels_per_m))
         # Seen from below: right is east when facing north with the head tilted up.
         self.b.quad((-hx, hy, h), (lx, 0, 0), (0, -ly, 0), ceiling)
         # Light panels on a grid
@@ -153,6 +171,7 @@ class _Office:
                     name="lamp",
                 )
                 self.b.quad((x, y + 0.3, h - 0.01), (1.2, 0, 0), (0, -0.6, 0), lamp)
+                self.lamps.append(np.array([x + 0.6, y, h - 0.01]))
 
     # -- furniture -------------------------------------------------------------------------
     def desk(self, wall: _Wall, s: float, width: float) -> None:
@@ -188,6 +207,12 @@ class _Office:
         self.chair(wall, s + width / 2 + self.rng.uniform(-0.15, 0.15), depth + 0.25)
 
     def chair(self, wall: _Wall, s: float, off: float) -> None:
+        first = self.b.begin_group()
+        self._chair(wall, s, off)
+        n_chairs = sum(name.startswith("chair") for name in self.b.groups)
+        self.b.end_group(f"chair{n_chairs}", first, self._at(wall, s, off + 0.1, 0.0))
+
+    def _chair(self, wall: _Wall, s: float, off: float) -> None:
         seat_z = 0.47
         self.textured_box(
             self._at(wall, s, off, seat_z), self._oriented(wall, 0.48, 0.46, 0.08), tx.fabric
@@ -282,6 +307,7 @@ class _Office:
 
     def door(self, wall: _Wall, s: float) -> None:
         door = self.mat(tx.wood, 0.9, 2.05, 200, grain_along_u=False)
+        first = self.b.begin_group()
         c = self._at(wall, s + 0.45, 0.02, 1.025)
         self.b.box(c, self._oriented(wall, 0.9, 0.04, 2.05), door)
         frame = self.mat(tx.wood, 1.1, 2.2)
@@ -295,6 +321,19 @@ class _Office:
         handle = self.b.material(color=(0.75, 0.75, 0.7), name="steel")
         c = self._at(wall, s + 0.8, 0.08, 1.0)
         self.b.box(c, self._oriented(wall, 0.14, 0.04, 0.03), handle)
+        # The leaf and its handle swing about the hinge at the leaf's left edge, into the room.
+        # The frame's boxes sit between them in build order, so keep only the leaf and handle.
+        faces = np.arange(first, self.b._n_faces)
+        leaf = np.concatenate([faces[:12], faces[-12:]])
+        hinge = self._at(wall, s, 0.0, 0.0)
+        turn = float(np.sign(wall.along[0] * wall.normal[1] - wall.along[1] * wall.normal[0]))
+        self.b.groups["door"] = (leaf, hinge)
+        self.door_info = {
+            "hinge": hinge,
+            "along": np.append(wall.along, 0.0),
+            "turn": turn,
+            "normal": np.append(wall.normal, 0.0),
+        }
 
     def window(self, wall: _Wall, s: float, width: float, sill: float, height: float) -> None:
         view = self.b.material(
@@ -303,6 +342,8 @@ class _Office:
             name="window",
         )
         self.wall_quad(wall, s, sill, width, height, view, off=0.002)
+        centre = self._at(wall, s + width / 2, 0.002, sill + height / 2)
+        self.windows.append(np.array([centre, np.append(wall.normal, 0.0)]))
         frame = self.mat(tx.plain, width + 0.1, 0.1, None, color=(235, 235, 232))
         for a, z, w, h in (
             (-0.05, sill - 0.05, width + 0.1, 0.05),
@@ -334,8 +375,9 @@ class _Office:
                     ws = (i + 0.5) * wall.length / n_win - 0.65
                     self.window(wall, ws, 1.3, 0.95, 1.35)
                     low_only.append((ws - 0.1, ws + 1.4))
-            tall = self.fill_wall(wall, blocked, low_only)
-            self.decorate(wall, blocked + tall + low_only)
+            if self.s.furniture == "full":
+                tall = self.fill_wall(wall, blocked, low_only)
+                self.decorate(wall, blocked + tall + low_only)
 
     def fill_wall(self, wall: _Wall, blocked, low_only) -> list[tuple[float, float]]:
         """Furniture along one wall; returns the spans of tall pieces (no posters above)."""
@@ -400,14 +442,19 @@ class _Office:
         self.shell()
         self.furnish()
         lx, ly, h = self.s.room_size
+        door = getattr(self, "door_info", None)
         return self.b.build(
             floor_xy=(-lx / 2, lx / 2, -ly / 2, ly / 2),
             floor_z=0.0,
             home_xy=(0.0, 0.0),
+            lamps_world=np.array(self.lamps) if self.lamps else None,
+            windows_world=np.array(self.windows) if self.windows else None,
+            door=door,
             info={
                 "scene": "office",
                 "room_size": list(self.s.room_size),
                 "furniture_density": self.s.furniture_density,
+                "furniture": self.s.furniture,
                 "seed": self.s.seed,
             },
         )

@@ -106,6 +106,22 @@ class Raycaster:
             return Hits(face, dist, res["u"], res["v"])
         return self._cast_trimesh(origins, directions)
 
+    def occluded(
+        self, origins: np.ndarray, directions: np.ndarray, distances: np.ndarray
+    ) -> np.ndarray:
+        """Whether any surface lies along each ray ``(N, 3)`` before ``distances`` (N,) or a
+        scalar, in units of each direction's length."""
+        origins = np.ascontiguousarray(origins, np.float32)
+        directions = np.ascontiguousarray(directions, np.float32)
+        if self.engine == "embree":
+            dists = np.ascontiguousarray(
+                np.broadcast_to(np.asarray(distances, np.float32), len(origins))
+            )
+            return self._embree.run(origins, directions, dists=dists, query="OCCLUDED") != -1
+        length = np.linalg.norm(directions, axis=1)
+        hits = self._cast_trimesh(origins, directions / length[:, None])
+        return hits.distance < distances * length
+
     def _cast_trimesh(self, origins, directions) -> Hits:
         n = len(origins)
         tri, ray, loc = self._trimesh.intersects_id(
@@ -124,15 +140,11 @@ class Raycaster:
             bu[ray], bv[ray] = bary[:, 1], bary[:, 2]
         return Hits(face, dist, bu, bv)
 
-    def shade(self, hits: Hits, directions: np.ndarray, shading: float) -> np.ndarray:
-        """Linear RGB ``(N, 3)`` in [0, 1] of the hits seen along ``directions``."""
+    def surface(self, hits: Hits, directions: np.ndarray):
+        """What the rays hit: indices ``(n,)`` of the rays that hit, their albedo ``(n, 3)``,
+        emissive flags ``(n,)`` and unit normals ``(n, 3)`` turned towards the viewer."""
         scene = self.scene
-        n = len(hits.face)
-        rgb = np.empty((n, 3), np.float32)
-        rgb[:] = scene.background
         hit = np.flatnonzero(hits.face >= 0)
-        if not len(hit):
-            return rgb
         face = hits.face[hit]
         bu, bv = hits.bary_u[hit, None], hits.bary_v[hit, None]
         corner_uv = scene.face_uv[face]
@@ -155,11 +167,25 @@ class Raycaster:
         d = directions[hit]
         # Two-sided: turn every normal towards the viewer before lighting.
         facing = np.where(np.sum(normal * d, axis=1) > 0, -1.0, 1.0)[:, None]
-        lambert = (normal * facing) @ LIGHT_DIR_WORLD.astype(np.float32)
-        light = (1.0 - shading) + shading * lambert
-        light = np.where(emissive, 1.0, light)
-        rgb[hit] = albedo * light[:, None]
+        return hit, albedo, emissive, normal * facing
+
+    def shade(self, hits: Hits, directions: np.ndarray, shading: float) -> np.ndarray:
+        """Linear RGB ``(N, 3)`` in [0, 1] of the hits seen along ``directions``."""
+        n = len(hits.face)
+        rgb = np.empty((n, 3), np.float32)
+        rgb[:] = self.scene.background
+        if not (hits.face >= 0).any():
+            return rgb
+        hit, albedo, emissive, normal = self.surface(hits, directions)
+        rgb[hit] = albedo * flat_light(normal, emissive, shading)[:, None]
         return rgb
+
+
+def flat_light(normal_facing: np.ndarray, emissive: np.ndarray, shading: float) -> np.ndarray:
+    """The fixed directional light ``(n,)`` on surfaces with viewer-facing normals ``(n, 3)``."""
+    lambert = normal_facing @ LIGHT_DIR_WORLD.astype(np.float32)
+    light = (1.0 - shading) + shading * lambert
+    return np.where(emissive, 1.0, light)
 
 
 def sample_bilinear(texture: np.ndarray, uv: np.ndarray) -> np.ndarray:

@@ -52,6 +52,17 @@ class Scene:
         Point landmarks with known positions (the walls scene), for labels.
     info : dict
         How the scene was made (settings, source file), for provenance.
+    lamps_world : ndarray of shape (L, 3) or None
+        Ceiling lamp centres, world metres: point lights for ``light="lamps"``.
+    windows_world : ndarray of shape (K, 2, 3) or None
+        Per window its centre and unit normal into the room: daylight sources.
+    groups : dict
+        Movable objects: name -> ``(faces, pivot_xyz)``, the indices ``(n,)`` of the object's
+        faces and the world point it turns about (a chair's centre, a door's hinge).
+    door : dict or None
+        The door that ``move_objects`` opens: ``hinge`` (3,), ``along`` (3,) unit vector from
+        the hinge along the closed leaf, ``normal`` (3,) into the room, ``turn`` (+1 or -1: the
+        sign of a counter-clockwise yaw that swings the leaf into the room).
     """
 
     vertices: np.ndarray
@@ -66,6 +77,10 @@ class Scene:
     background: np.ndarray = field(default_factory=lambda: np.array([0.55, 0.6, 0.68]))
     features: np.ndarray | None = None
     info: dict = field(default_factory=dict)
+    lamps_world: np.ndarray | None = None
+    windows_world: np.ndarray | None = None
+    groups: dict = field(default_factory=dict)
+    door: dict | None = None
 
     @property
     def triangles(self) -> np.ndarray:
@@ -89,6 +104,17 @@ class SceneBuilder:
         self._uvs: list[np.ndarray] = []
         self._mats: list[np.ndarray] = []
         self.materials: list[Material] = []
+        self.groups: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        self._n_faces = 0
+
+    def begin_group(self) -> int:
+        """Start recording a movable object; returns the face count so far (its first face)."""
+        return self._n_faces
+
+    def end_group(self, name: str, first_face: int, pivot_xyz) -> None:
+        """Name the faces added since :meth:`begin_group` as one object turning about a pivot."""
+        faces = np.arange(first_face, self._n_faces)
+        self.groups[name] = (faces, np.asarray(pivot_xyz, float))
 
     def material(self, texture=None, color=(1.0, 1.0, 1.0), emissive=False, name="") -> int:
         self.materials.append(Material(np.asarray(color, float), texture, emissive, name))
@@ -109,6 +135,7 @@ class SceneBuilder:
         self._tris.append(corners[[[0, 1, 2], [0, 2, 3]]])
         self._uvs.append(uv[[[0, 1, 2], [0, 2, 3]]])
         self._mats.append(np.full(2, material))
+        self._n_faces += 2
 
     def box(self, center, size, materials) -> None:
         """An axis-aligned box; ``materials`` is one index or a dict by face name.
@@ -135,6 +162,40 @@ class SceneBuilder:
             mat = materials[name] if isinstance(materials, dict) else materials
             self.quad(o, eu, ev, mat)
 
+    def triangles(self, corners, uvs, material: int) -> None:
+        """Raw triangles: corners ``(n, 3, 3)`` world metres, UVs ``(n, 3, 2)``."""
+        corners = np.asarray(corners, float).reshape(-1, 3, 3)
+        self._tris.append(corners)
+        self._uvs.append(np.asarray(uvs, float).reshape(-1, 3, 2))
+        self._mats.append(np.full(len(corners), material))
+        self._n_faces += len(corners)
+
+    def cylinder(
+        self, center_bottom, radius: float, height: float, material: int, sides=12, phase_rad=0.0
+    ) -> None:
+        """A vertical closed cylinder; the texture wraps once around it (u, starting at compass
+        angle ``phase_rad``) and runs from bottom to top (v)."""
+        c = np.asarray(center_bottom, float)
+        a = np.linspace(0, 2 * np.pi, sides + 1) + phase_rad
+        ring = np.column_stack([np.sin(a), np.cos(a), np.zeros_like(a)]) * radius
+        lo, hi = c + ring, c + ring + (0, 0, height)
+        u = 1 - (a - phase_rad) / (2 * np.pi)
+        for k in range(sides):
+            self.quad(
+                lo[k + 1],
+                lo[k] - lo[k + 1],
+                hi[k + 1] - lo[k + 1],
+                material,
+                (u[k + 1], 0.0, u[k], 1.0),
+            )
+        top = c + (0, 0, height)
+        centre_uv = np.full((sides, 2), 0.5)
+        self.triangles(
+            np.stack([np.repeat(top[None], sides, 0), hi[:-1], hi[1:]], axis=1),
+            np.stack([centre_uv, centre_uv, centre_uv], axis=1),
+            material,
+        )
+
     def build(self, **scene_kw) -> Scene:
         tris = np.concatenate(self._tris).reshape(-1, 3)
         n = len(tris) // 3
@@ -144,6 +205,7 @@ class SceneBuilder:
             face_uv=np.concatenate(self._uvs).astype(np.float32),
             face_material=np.concatenate(self._mats).astype(np.int32),
             materials=self.materials,
+            groups=dict(self.groups),
             **scene_kw,
         )
 
@@ -247,3 +309,41 @@ def _texture_array(image, max_px: int) -> np.ndarray:
             arr, (max(1, int(w * scale)), max(1, int(h * scale))), interpolation=cv2.INTER_AREA
         )
     return np.ascontiguousarray(arr)
+
+
+def export_glb(scene: Scene, path: str | Path, max_texture_px: int = 512) -> Path:
+    """Write ``scene`` as a binary glTF (one mesh per material, textures as PNG) for trimesh,
+    Blender or :func:`load_mesh_scene`; textures are downscaled to ``max_texture_px``.
+
+    Emissive flags are not kept: a loaded copy shades lamps and windows like any surface.
+    """
+    import trimesh
+    from PIL import Image
+
+    path = Path(path)
+    meshes = []
+    for m in np.unique(scene.face_material):
+        faces = np.flatnonzero(scene.face_material == m)
+        corners = scene.vertices[scene.faces[faces]].reshape(-1, 3)
+        uv = scene.face_uv[faces].reshape(-1, 2).astype(float)
+        material = scene.materials[m]
+        factor = [*(np.clip(material.color, 0, 1) * 255).round().astype(int), 255]
+        image = None
+        if material.texture is not None:
+            image = Image.fromarray(
+                _texture_array(Image.fromarray(material.texture), max_texture_px)
+            )
+        pbr = trimesh.visual.material.PBRMaterial(
+            name=material.name or f"m{m}", baseColorTexture=image, baseColorFactor=factor
+        )
+        meshes.append(
+            trimesh.Trimesh(
+                corners,
+                np.arange(len(corners)).reshape(-1, 3),
+                visual=trimesh.visual.TextureVisuals(uv=uv, material=pbr),
+                process=False,
+            )
+        )
+    path.parent.mkdir(parents=True, exist_ok=True)
+    trimesh.Scene(meshes).export(str(path))
+    return path
