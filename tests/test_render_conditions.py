@@ -281,6 +281,42 @@ def test_random_layout_at_room_scale(tmp_path):
         CaptureSettings(layout="random", min_separation=1.0, max_separation=0.5)
 
 
+def test_rooms_joined_by_doorways():
+    from alvimg.render.office import DOORWAY_M, WALL_THICKNESS_M
+
+    scene, caster = _cached(OfficeSettings(seed=2, rooms=2), "embree")
+    lx = 7.0
+    assert scene.floor_xy[1] == pytest.approx(lx + WALL_THICKNESS_M + lx / 2)
+    # Exactly one horizontal line along x at doorway height crosses from room 0 into room 1
+    # through a gap DOORWAY_M[0] wide: find it by casting east from a column of points.
+    ys = np.linspace(-2.9, 2.9, 300)
+    start = np.column_stack([np.full_like(ys, lx / 2 - 0.4), ys, np.full_like(ys, 1.0)])
+    hits = caster.cast(start, np.tile([1.0, 0.0, 0.0], (len(ys), 1)))
+    through = hits.distance > 0.4 + WALL_THICKNESS_M + 0.01
+    gap = ys[through]
+    assert gap.max() - gap.min() == pytest.approx(DOORWAY_M[0], abs=0.03)
+    cs = CaptureSettings(layout="random", n_random=10, min_separation=0.6, seed=1)
+    xs = np.array([c.x for c in plan_captures(cs, caster)])
+    assert (xs < lx / 2).any() and (xs > lx / 2 + WALL_THICKNESS_M).any()  # both rooms
+    assert len(scene.lamps_world) == 18 and scene.door is not None
+
+
+def test_exported_mesh_renders_like_the_scene(tmp_path):
+    from alvimg.render import MeshSettings, build_scene, render_panorama
+    from alvimg.render.scene import export_glb
+
+    scene = _marker_scene([(1.0, 1.0, 1.2), (-1.5, 0.3, 1.0)], size=0.3)
+    path = export_glb(scene, tmp_path / "m.glb")
+    loaded = build_scene(MeshSettings(str(path)))
+    assert len(loaded.faces) == len(scene.faces)
+    np.testing.assert_allclose(np.sort(loaded.vertices, 0), np.sort(scene.vertices, 0), atol=1e-6)
+    rs = RenderSettings(width=128, supersample=1, shading=0.0)
+    pos = np.array([0.0, 0.0, 1.2])
+    a = render_panorama(Raycaster(scene), pos, 0.0, rs).rgb
+    b = render_panorama(Raycaster(loaded), pos, 0.0, rs).rgb
+    assert np.abs(a - b).max() < 2 / 255
+
+
 def test_conditions_render_byte_identical_for_the_same_seed(tmp_path):
     cond = ConditionSettings(
         camera="two-lens",

@@ -10,6 +10,11 @@ and of trimesh's default pure-numpy intersector on a small batch of the same ray
 ratios; then the seconds for one whole 1024 x 512 panorama (cast + texture + shade), without
 and with 2 x 2 supersampling. For the paper's walls (planes only) it also times an analytic
 numpy ray-quad intersection against embree, to show whether an analytic path would pay.
+
+``--conditions`` (on by default) times, in the same run, the office panorama (1024 x 512,
+2 x 2 supersampling) plain and under conditions: lamps with hard shadows at night and by day
+(daylight through the windows), the two-lens camera, and moved objects with passers-by, each
+with its ratio to the plain render (the target for lamps with shadows: <= 3 s on two cores).
 """
 
 from __future__ import annotations
@@ -29,17 +34,24 @@ from alvimg.render import (
     WallsSettings,
     build_scene,
 )
-from alvimg.render.raycast import render_panorama
+from alvimg.render.conditions import (
+    CaptureConditions,
+    ConditionSettings,
+    camera_pipeline,
+    render_capture,
+    scene_for_capture,
+)
+from alvimg.render.raycast import camera_effects, render_panorama
 
 DEFAULT_MESH = Path(__file__).resolve().parents[2] / "shared" / "scenes" / "small_house.glb"
 
 
-def _best(fn, repeats: int) -> float:
+def _best(fn, repeats: int, clock=time.perf_counter) -> float:
     times = []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0 = clock()
         fn()
-        times.append(time.perf_counter() - t0)
+        times.append(clock() - t0)
     return min(times)
 
 
@@ -131,6 +143,56 @@ def bench_walls(repeats: int) -> None:
     )
 
 
+def bench_conditions(repeats: int) -> None:
+    """Seconds per 1024 x 512 office panorama (ray casting to 8-bit image), plain vs conditions."""
+    base = build_scene(OfficeSettings(seed=3))
+    rs = RenderSettings(width=1024, supersample=2, noise_sd=1.5)
+    pos, heading = np.array([0.0, 0.0, 1.2]), 0.4
+    plain_caster = Raycaster(base)
+    rng = np.random.default_rng(0)
+
+    def plain():
+        camera_effects(render_panorama(plain_caster, pos, heading, rs).rgb, rs, rng)
+
+    moved = CaptureConditions(door_deg=60.0, passers_by=[[1.5, 0.5, 0.0, 0], [-1.2, -1.0, 90.0, 1]])
+    cases = {
+        "lamps + shadows, night": (ConditionSettings(light="lamps", condition="night"), None),
+        "lamps + shadows + daylight": (ConditionSettings(light="lamps"), None),
+        "two-lens + jitter + mask": (
+            ConditionSettings(
+                camera="two-lens", exposure_jitter_ev=0.5, vignetting=0.3, mask_deg=20
+            ),
+            CaptureConditions(exposure_ev=0.3, gamma=1.05),
+        ),
+        "door open + 2 passers-by": (ConditionSettings(passers_by=2, move_objects_m=0.5), moved),
+    }
+    plain()  # warm the ray-grid cache
+    t_plain = _best(plain, repeats)
+    c_plain = _best(plain, repeats, time.process_time)
+    print(
+        f"\noffice 1024x512 panorama, supersample 2, to an 8-bit image (best of {repeats}; "
+        "wall time, and CPU time of this process, which a loaded machine inflates less):"
+    )
+    print(f"  plain                      1 thr {t_plain:6.2f} s wall  {c_plain:6.2f} s CPU")
+    for name, (cond, cc) in cases.items():
+        cc = cc or CaptureConditions()
+        caster = Raycaster(scene_for_capture(base, cond, cc))
+
+        for threads in (1, 2):
+
+            def run(caster=caster, cond=cond, cc=cc, threads=threads):
+                pano = render_capture(caster, pos, heading, rs, cond, threads=threads)
+                camera_pipeline(pano.rgb, rs, cond, cc, rng)
+
+            run()
+            t = _best(run, repeats)
+            c = _best(run, repeats, time.process_time)
+            print(
+                f"  {name:26s} {threads} thr {t:6.2f} s wall  {c:6.2f} s CPU  "
+                f"(/ plain: wall {t / t_plain:.2f}, CPU {c / c_plain:.2f})"
+            )
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--mesh", default=str(DEFAULT_MESH))
@@ -138,7 +200,11 @@ def main() -> None:
         "--small", type=int, default=2000, help="rays for trimesh's slow default intersector"
     )
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--only-conditions", action="store_true", help="time only plain vs conditions")
     args = ap.parse_args()
+    bench_conditions(args.repeats)
+    if args.only_conditions:
+        return
     bench_walls(args.repeats)
     bench("office", OfficeSettings(seed=3), np.array([0.0, 0.0, 1.2]), args.small, args.repeats)
     if Path(args.mesh).exists():

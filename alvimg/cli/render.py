@@ -368,6 +368,7 @@ def render() -> None:
           --passers-by 1 --move-objects 0.5 --layout random --min-separation 0.6 \\
           --max-separation 3
       alvimg render office out/empty --furniture none
+      alvimg render office out/flat --rooms 3 --layout random --n-random 30
       alvimg render walls out/walls --world 2 --n-features 1000 --layout random
       python tools/make_house_mesh.py house.glb
       alvimg render mesh house.glb out/house --nx 3 --ny 3
@@ -458,14 +459,23 @@ def walls(world, wall_length, room_depth, n_features, feature_radius, roughness,
     show_default=True,
     help="full, or none: an empty, low-texture room (plain paint; door, windows, lamps).",
 )
+@click.option(
+    "--rooms",
+    type=int,
+    default=_default(OfficeSettings, "rooms"),
+    show_default=True,
+    help="Rooms in a row along x (each --room), joined by doorways; the first is centred "
+    "on the origin (use --layout random to spread captures over all).",
+)
 @_common
-def office(room, furniture_density, furniture, **opts):
+def office(room, furniture_density, furniture, rooms, **opts):
     """A furnished office with procedural textures."""
     _run(
         OfficeSettings(
             room_size=tuple(room),
             furniture_density=furniture_density,
             furniture=furniture,
+            rooms=rooms,
             seed=opts["seed"],
         ),
         opts,

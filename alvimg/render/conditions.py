@@ -351,12 +351,15 @@ def render_capture(
     heading_rad: float,
     render: RenderSettings,
     settings: ConditionSettings,
+    threads: int = 1,
 ) -> Panorama:
     """The linear panorama ``(H, W, 3)`` of one capture under ``settings``' camera and light.
 
     With ``camera="two-lens"`` each ray starts at its own lens centre (the front lens at
     ``+lens_baseline_m / 2`` along the camera's forward axis for longitudes within +-90 deg,
     the back lens at ``-lens_baseline_m / 2`` for the rest); the depth map is measured from it.
+    ``threads`` > 1 renders bands of rows in threads (numpy and OpenCV release the GIL, embree
+    does not); every pixel is computed alone, so the result does not depend on it.
     """
     s = render.supersample
     width, height = render.width, render.height
@@ -369,6 +372,31 @@ def render_capture(
         origins = centre + side * settings.lens_baseline_m * forward
     else:
         origins = np.broadcast_to(centre, rays_world.shape)
+    per_row = s * width * s  # fine rays per output row, laid out (H, s, W, s)
+    edges = np.linspace(0, height, max(1, int(threads)) + 1).astype(int)
+    bands = [(r0, r1) for r0, r1 in zip(edges[:-1], edges[1:], strict=True) if r1 > r0]
+
+    def band(rows):
+        sl = slice(rows[0] * per_row, rows[1] * per_row)
+        return _render_rows(
+            raycaster, origins[sl], rays_world[sl], rows[1] - rows[0], render, settings
+        )
+
+    if len(bands) > 1:
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(len(bands)) as pool:
+            parts = list(pool.map(band, bands))
+    else:
+        parts = [band(bands[0])]
+    rgb = np.concatenate([p[0] for p in parts])
+    depth = np.concatenate([p[1] for p in parts])
+    return Panorama(rgb=rgb, depth=depth)
+
+
+def _render_rows(raycaster, origins, rays_world, height, render, settings):
+    """RGB ``(height, W, 3)`` and depth ``(height, W)`` of a band of output rows."""
+    s, width = render.supersample, render.width
     hits = raycaster.cast(origins, rays_world)
     hit, albedo, emissive, normal = raycaster.surface(hits, rays_world)
     depth = hits.distance.reshape(height, s, width, s).min(axis=(1, 3))
@@ -377,7 +405,7 @@ def render_capture(
         rgb[:] = raycaster.scene.background
         rgb[hit] = albedo * flat_light(normal, emissive, render.shading)[:, None]
         rgb = rgb.reshape(height, s, width, s, 3).mean(axis=(1, 3))
-        return Panorama(rgb=rgb.astype(np.float32), depth=depth)
+        return rgb.astype(np.float32), depth
     # Lit and self-lit (emissive, background) parts averaged apart: the light multiplies the
     # first once per output pixel.
     lit = np.zeros((len(rays_world), 3), np.float32)
@@ -387,20 +415,19 @@ def render_capture(
     glow[hit[emissive]] = albedo[emissive]
     lit = lit.reshape(height, s, width, s, 3).mean(axis=(1, 3))
     glow = glow.reshape(height, s, width, s, 3).mean(axis=(1, 3))
-    light = _lamp_light(raycaster, hits, origins, rays_world, hit, normal, render, settings)
+    light = _lamp_light(raycaster, hits, origins, rays_world, hit, normal, height, render, settings)
     rgb = lit * light.reshape(height, width, 1) + glow
-    return Panorama(rgb=rgb.astype(np.float32), depth=depth)
+    return rgb.astype(np.float32), depth
 
 
-def _lamp_light(raycaster, hits, origins, rays, hit, normal, render, settings) -> np.ndarray:
-    """Light ``(H * W,)`` of each output pixel: ambient plus lamps (and windows by day),
+def _lamp_light(raycaster, hits, origins, rays, hit, normal, height, render, settings):
+    """Light ``(height * W,)`` of each output pixel of a band of rows: ambient plus lamps (and windows by day),
     shadowed, at the pixel's first supersample's hit (1 where that ray hit nothing).
 
     A source whose unshadowed contribution at a point is below :data:`SHADOW_MIN` (a few
     percent of a lit wall's light) is added without a shadow ray: its shadow could not be seen.
     """
-    s = render.supersample
-    width, height = render.width, render.height
+    s, width = render.supersample, render.width
     scene = raycaster.scene
     # Fine rays are laid out (H, s, W, s); output pixel (i, j) takes its ray (i, 0, j, 0).
     rows = np.arange(height)[:, None] * (s * width * s)

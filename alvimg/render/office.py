@@ -20,6 +20,8 @@ from alvimg.render.scene import Scene, SceneBuilder
 from alvimg.worlds import WallWorld
 
 FURNITURE = ("full", "none")
+WALL_THICKNESS_M = 0.12  # between two rooms
+DOORWAY_M = (1.0, 2.1)  # width and height of the doorway joining two rooms
 
 
 @dataclass(frozen=True)
@@ -34,8 +36,12 @@ class OfficeSettings:
     # "full" (furniture, posters, textured walls and carpet) or "none" (an empty room with
     # plain paint, a plain floor and ceiling: little texture; door, windows and lamps stay).
     furniture: str = field(default="full", metadata={"omit_default": True})
+    # rooms in a row along x, each room_size, joined by doorways in the walls between them
+    rooms: int = field(default=1, metadata={"omit_default": True})
 
     def __post_init__(self) -> None:
+        if not 1 <= self.rooms <= 6:
+            raise AlvimgError(f"rooms={self.rooms} must be in 1..6")
         if self.furniture not in FURNITURE:
             raise AlvimgError(f"furniture={self.furniture!r} must be one of {FURNITURE}")
         # Settings are cache keys (one scene per process): keep them hashable.
@@ -59,10 +65,19 @@ class _Wall:
 
 
 class _Office:
-    def __init__(self, settings: OfficeSettings) -> None:
+    def __init__(
+        self,
+        settings: OfficeSettings,
+        builder: SceneBuilder | None = None,
+        rng: np.random.Generator | None = None,
+        offset_x: float = 0.0,
+        openings: dict[int, tuple[float, float]] | None = None,
+    ) -> None:
         self.s = settings
-        self.rng = np.random.default_rng(settings.seed)
-        self.b = SceneBuilder()
+        self.rng = np.random.default_rng(settings.seed) if rng is None else rng
+        self.b = SceneBuilder() if builder is None else builder
+        self.offset_x = offset_x  # this room's centre along x (several rooms)
+        self.openings = openings or {}  # wall index -> (s0, s1): a doorway to the next room
         self.lamps: list[np.ndarray] = []
         self.windows: list[np.ndarray] = []
 
@@ -135,7 +150,9 @@ class _Office:
         out = []
         for w in WallWorld(1, wall_length=lx, depth=ly, wall_height=h).walls():
             start, end = np.array(w.start_xy), np.array(w.end_xy)
-            out.append(_Wall(start, (end - start) / w.length, np.array(w.normal_xy), w.length))
+            along = (end - start) / w.length
+            start = start + (self.offset_x, 0.0)
+            out.append(_Wall(start, along, np.array(w.normal_xy), w.length))
         return out
 
     def shell(self) -> None:
@@ -143,13 +160,17 @@ class _Office:
         hx, hy = lx / 2, ly / 2
         bare = self.s.furniture == "none"
         paint = tx.random_color(self.rng, 190, 235) if bare else None
-        for wall in self.walls():
+        for k, wall in enumerate(self.walls()):
             if bare:
                 m = self.mat(tx.plain, wall.length, h, 40, color=paint, noise=0.03)
             else:
                 m = self.mat(tx.wallpaper, wall.length, h)
             o = np.append(wall.start, 0.0)
-            self.b.quad(o, np.append(wall.along, 0) * wall.length, (0, 0, h), m)
+            along = np.append(wall.along, 0)
+            if k in self.openings:
+                self.wall_with_doorway(wall, m, *self.openings[k])
+                continue
+            self.b.quad(o, along * wall.length, (0, 0, h), m)
             # Skirting board
             c = self._at(wall, wall.length / 2, 0.01, 0.05)
             self.textured_box(c, self._oriented(wall, wall.length - 0.02, 0.02, 0.1), tx.wood)
@@ -159,11 +180,12 @@ class _Office:
         else:
             floor = self.mat(tx.carpet, lx, ly)
             ceiling = self.mat(tx.ceiling_tiles, lx, ly, tile_px=int(0.6 * self.s.texels_per_m))
-        self.b.quad((-hx, -hy, 0), (lx, 0, 0), (0, ly, 0), floor)
+        ox = self.offset_x
+        self.b.quad((ox - hx, -hy, 0), (lx, 0, 0), (0, ly, 0), floor)
         # Seen from below: right is east when facing north with the head tilted up.
-        self.b.quad((-hx, hy, h), (lx, 0, 0), (0, -ly, 0), ceiling)
+        self.b.quad((ox - hx, hy, h), (lx, 0, 0), (0, -ly, 0), ceiling)
         # Light panels on a grid
-        for x in np.arange(-hx + 1.0, hx - 0.5, 2.0):
+        for x in ox + np.arange(-hx + 1.0, hx - 0.5, 2.0):
             for y in np.arange(-hy + 1.0, hy - 0.5, 2.0):
                 lamp = self.b.material(
                     texture=tx.plain(self._child(), 32, 64, (250, 248, 235), 0.02),
@@ -172,6 +194,33 @@ class _Office:
                 )
                 self.b.quad((x, y + 0.3, h - 0.01), (1.2, 0, 0), (0, -0.6, 0), lamp)
                 self.lamps.append(np.array([x + 0.6, y, h - 0.01]))
+
+    def wall_with_doorway(self, wall: _Wall, material: int, s0: float, s1: float) -> None:
+        """A wall quad with a doorway from ``s0`` to ``s1`` metres along it (texture continuous),
+        its skirting either side, and a frame round the opening."""
+        h = self.s.room_size[2]
+        length, top = wall.length, DOORWAY_M[1]
+        o = np.append(wall.start, 0.0)
+        along = np.append(wall.along, 0)
+        self.b.quad(o, along * s0, (0, 0, h), material, (0, 0, s0 / length, 1))
+        self.b.quad(
+            o + along * s1, along * (length - s1), (0, 0, h), material, (s1 / length, 0, 1, 1)
+        )
+        self.b.quad(
+            o + along * s0 + (0, 0, top),
+            along * (s1 - s0),
+            (0, 0, h - top),
+            material,
+            (s0 / length, top / h, s1 / length, 1),
+        )
+        for a, b in ((0.01, s0), (s1, length - 0.01)):
+            c = self._at(wall, (a + b) / 2, 0.01, 0.05)
+            self.textured_box(c, self._oriented(wall, b - a, 0.02, 0.1), tx.wood)
+        frame = self.mat(tx.wood, 1.2, 2.2)
+        for a, z0, w, hgt in ((s0 - 0.05, 0, 0.05, top + 0.05), (s1, 0, 0.05, top + 0.05),
+                              (s0 - 0.05, top, s1 - s0 + 0.1, 0.05)):  # fmt: skip
+            c = self._at(wall, a + w / 2, 0.01, z0 + hgt / 2)
+            self.b.box(c, self._oriented(wall, w, 0.02, hgt), frame)
 
     # -- furniture -------------------------------------------------------------------------
     def desk(self, wall: _Wall, s: float, width: float) -> None:
@@ -327,6 +376,8 @@ class _Office:
         leaf = np.concatenate([faces[:12], faces[-12:]])
         hinge = self._at(wall, s, 0.0, 0.0)
         turn = float(np.sign(wall.along[0] * wall.normal[1] - wall.along[1] * wall.normal[0]))
+        if "door" in self.b.groups:  # several rooms: the first room's door is the movable one
+            return
         self.b.groups["door"] = (leaf, hinge)
         self.door_info = {
             "hinge": hinge,
@@ -361,10 +412,17 @@ class _Office:
         rng = self.rng
         walls = self.walls()
         door_wall = int(rng.integers(4))
+        while door_wall in self.openings:  # the door and the doorways take different walls
+            door_wall = (door_wall + 1) % 4
         window_wall = (door_wall + 2) % 4
+        if window_wall in self.openings:  # windows on an outer wall: north or south
+            window_wall = 0 if door_wall == 2 else 2
         for k, wall in enumerate(walls):
             blocked: list[tuple[float, float]] = []  # spans where nothing may stand
             low_only: list[tuple[float, float]] = []  # spans where only low furniture fits
+            if k in self.openings:
+                s0, s1 = self.openings[k]
+                blocked.append((s0 - 0.3, s1 + 0.3))
             if k == door_wall:
                 ds = float(rng.uniform(0.4, wall.length - 1.4))
                 self.door(wall, ds)
@@ -465,5 +523,69 @@ def _overlap(a: tuple[float, float], b: tuple[float, float]) -> bool:
 
 
 def office_scene(settings: OfficeSettings | None = None) -> Scene:
-    """Build the furnished office (see the module docstring) as a :class:`Scene`."""
-    return _Office(settings or OfficeSettings()).build()
+    """Build the furnished office (see the module docstring) as a :class:`Scene`.
+
+    With ``rooms`` > 1 the rooms stand in a row along x, ``WALL_THICKNESS_M`` apart, each
+    furnished from its own seeded generator, joined by a doorway (``DOORWAY_M``, at a seeded
+    place) in each wall between two of them; the first room is centred on the origin.
+    """
+    settings = settings or OfficeSettings()
+    if settings.rooms == 1:
+        return _Office(settings).build()
+    return _building(settings)
+
+
+def _building(settings: OfficeSettings) -> Scene:
+    lx, ly, h = settings.room_size
+    pitch = lx + WALL_THICKNESS_M
+    rng = np.random.default_rng([settings.seed, 1000])
+    width = DOORWAY_M[0]
+    # World y of each doorway's two edges; the east wall (1) runs north to south from
+    # y = ly / 2, the west wall (3) south to north from y = -ly / 2.
+    doorways = [
+        float(rng.uniform(-ly / 2 + 0.8, ly / 2 - 0.8 - width)) for _ in range(settings.rooms - 1)
+    ]
+    builder = SceneBuilder()
+    rooms = []
+    for k in range(settings.rooms):
+        openings = {}
+        if k < settings.rooms - 1:
+            y0 = doorways[k]
+            openings[1] = (ly / 2 - y0 - width, ly / 2 - y0)
+        if k > 0:
+            y0 = doorways[k - 1]
+            openings[3] = (y0 + ly / 2, y0 + ly / 2 + width)
+        room = _Office(
+            settings, builder, np.random.default_rng([settings.seed, k]), k * pitch, openings
+        )
+        room.shell()
+        room.furnish()
+        rooms.append(room)
+    # The passages through the walls: floor, lintel and two sides.
+    wood = builder.material(texture=tx.wood(rng, 64, 256), name="passage")
+    for k, y0 in enumerate(doorways):
+        x0, top = k * pitch + lx / 2, DOORWAY_M[1]
+        t = WALL_THICKNESS_M
+        builder.quad((x0, y0, 0.0), (t, 0, 0), (0, width, 0), wood)
+        builder.quad((x0, y0 + width, top), (t, 0, 0), (0, -width, 0), wood)
+        builder.quad((x0 + t, y0, 0.0), (-t, 0, 0), (0, 0, top), wood)
+        builder.quad((x0, y0 + width, 0.0), (t, 0, 0), (0, 0, top), wood)
+    door = getattr(rooms[0], "door_info", None)
+    lamps = [p for r in rooms for p in r.lamps]
+    windows = [w for r in rooms for w in r.windows]
+    return builder.build(
+        floor_xy=(-lx / 2, (settings.rooms - 1) * pitch + lx / 2, -ly / 2, ly / 2),
+        floor_z=0.0,
+        home_xy=(0.0, 0.0),
+        lamps_world=np.array(lamps) if lamps else None,
+        windows_world=np.array(windows) if windows else None,
+        door=door,
+        info={
+            "scene": "office",
+            "rooms": settings.rooms,
+            "room_size": list(settings.room_size),
+            "furniture_density": settings.furniture_density,
+            "furniture": settings.furniture,
+            "seed": settings.seed,
+        },
+    )
