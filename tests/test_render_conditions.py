@@ -459,3 +459,30 @@ def test_grid_outside_the_floor_says_where_free_floor_is(tmp_path):
     res = _cli(["office", str(tmp_path / "x"), "--width", "256", "--origin", "3", "2"])
     assert res.exit_code == 2
     assert "free floor lies within" in res.output and "--origin" in res.output
+
+
+def test_row_bands_in_threads_give_the_same_panorama():
+    scene, _ = _office()
+    cond = ConditionSettings(light="lamps", camera="two-lens")
+    caster = Raycaster(scene_for_capture(scene, cond, CaptureConditions()))
+    pos = np.array([0.3, -0.2, 1.2])
+    a = render_capture(caster, pos, 1.0, SMALL, cond, threads=1)
+    b = render_capture(caster, pos, 1.0, SMALL, cond, threads=3)
+    np.testing.assert_array_equal(a.rgb, b.rgb)
+    np.testing.assert_array_equal(a.depth, b.depth)
+
+
+def test_readme_mesh_example_runs_on_the_generated_mesh(tmp_path, monkeypatch):
+    sys.path.insert(0, str(ROOT / "tools"))
+    import make_house_mesh
+
+    glb = tmp_path / "house.glb"
+    monkeypatch.setattr(
+        sys, "argv", ["make_house_mesh.py", str(glb), "--furniture", "none", "--max-texture", "64"]
+    )
+    make_house_mesh.main()
+    # The README's command (smaller images): the default grid lies on the mesh's free floor.
+    res = _cli(["mesh", str(glb), str(tmp_path / "house"), "--nx", "3", "--ny", "3",
+                "--width", "128", "--workers", "1"])  # fmt: skip
+    assert res.exit_code == 0, res.output
+    assert len(load_dataset(tmp_path / "house")) == 9
