@@ -125,6 +125,7 @@ def main() -> None:
     ap.add_argument("--skip-hall", action="store_true")
     ap.add_argument("--hall", type=Path, default=None, help="hall folder [default: WORK/hall_grid]")
     ap.add_argument("--dataset", action="append", default=[], help="NAME=PATH, repeatable")
+    ap.add_argument("--only", default="", help="score only the datasets whose name starts so")
     args = ap.parse_args()
 
     datasets = {"office_grid": ROOT / "datasets" / "office_grid"}
@@ -140,6 +141,7 @@ def main() -> None:
         datasets[name] = Path(path)
 
     t_pair, t_sift = time_min_warping_pair(datasets["office_grid"])
+    datasets = {k: v for k, v in datasets.items() if k.startswith(args.only)}
     print(
         f"one 288-column min-warping pair, one core: {t_pair:.3f} s; one SIFT extraction of a "
         f"panorama (baseline, same run): {t_sift:.3f} s; ratio {t_pair / t_sift:.2f}"
