@@ -8,7 +8,8 @@ The library under the ``alvimg`` command. Stages, one module each:
 - :mod:`alvimg.loading` - images and GPano photos
 - :mod:`alvimg.features` - seam-aware SIFT keypoints as unit bearings, matching
 - :mod:`alvimg.align` - compass, visual compass and feature-based derotation
-- :mod:`alvimg.homing` - homing methods (ALV, matched ALV, HiSS)
+- :mod:`alvimg.homing` - homing methods behind one registry (ALV, matched ALV, HiSS, epipolar,
+  min-warping, 1-D warping)
 - :mod:`alvimg.evaluate`, :mod:`alvimg.report` - angular-error scoring and its report
 - :mod:`alvimg.poses` - poses recovered with COLMAP, in the dataset's frame
 - :mod:`alvimg.render` - synthetic panoramas with exact truth
