@@ -177,12 +177,14 @@ def main() -> None:
                         "s_per_pair": timings.get(f"method_{method}", float("nan"))
                         / max(mm["n_pairs"], 1),
                         "compass": mm.get("compass_error_median_deg"),
+                        "compass_2deg": mm.get("compass_frac_within_2deg"),
                     }
                 )
     text = table(rows)
     print(text)
     compass = [
-        f"- {r['dataset']}: `{r['method']}` own compass, median error {r['compass']:.2f} deg"
+        f"- {r['dataset']}: `{r['method']}` own compass, median error {r['compass']:.2f} deg, "
+        f"{100 * r['compass_2deg']:.1f}% of pairs within 2 deg"
         for r in rows
         if r["compass"] is not None
     ]
