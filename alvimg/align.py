@@ -373,7 +373,7 @@ def visual_compass_yaws(spectra, homes, currents) -> np.ndarray:
 # --------------------------------------------------------------------------------------------
 # Matching and verifying every pair of a dataset, cached
 # --------------------------------------------------------------------------------------------
-PAIRS_VERSION = 3  # bump when the cached pair files change meaning
+PAIRS_VERSION = 4  # bump when the cached pair files change meaning (4: content keys)
 FLUSH_S = 5.0  # new pairs reach their row files at least this often (an interrupt loses less)
 MODEL_CODES = {"failed": 0, "rotation": 1, "essential": 2}
 
@@ -391,17 +391,23 @@ class PairMatches:
     estimate: RotationEstimate
 
 
-def _write_row(path, row: dict[str, PairMatches]) -> None:
-    """One row file: every pair's arrays concatenated (few members load fast)."""
+def _write_row(path, row_key: str, row: dict[str, tuple[str, PairMatches]]) -> None:
+    """One row file: every pair's arrays concatenated (few members load fast).
+
+    ``row_key`` is the feature key of the row's image; ``row`` maps a partner's cache name to
+    (its feature key, the pair).
+    """
     from alvimg.utils import atomic_path
 
     names = sorted(row)
-    pms = [row[n] for n in names]
+    pms = [row[n][1] for n in names]
     counts = np.array([len(p.matches) for p in pms], dtype=np.int64)
     with atomic_path(path, suffix=".npz") as tmp:
         np.savez(
             tmp,
             version=np.array(PAIRS_VERSION),
+            key=np.array(row_key),
+            partner_keys=np.array([row[n][0] for n in names], dtype=str),
             partners=np.array(names, dtype=str),
             counts=counts,
             matches=np.concatenate([p.matches for p in pms] or [np.zeros((0, 2))]).astype(np.int32),
@@ -412,20 +418,39 @@ def _write_row(path, row: dict[str, PairMatches]) -> None:
         )
 
 
-def _read_row(path) -> dict[str, PairMatches]:
-    """The cached pairs of one row file, keyed by the partner's cache name; {} if unusable."""
+def _read_row(path, row_key: str) -> dict[str, tuple[str, PairMatches]]:
+    """The cached pairs of one row file: partner cache name -> (partner feature key, pair).
+
+    {} when the file is missing, damaged (every member is read, which checks its CRC), of
+    another version, inconsistent, or made from other features of the row's image.
+    """
     from pathlib import Path
 
     if not Path(path).is_file():
         return {}
     try:
         with np.load(path) as f:
-            if int(f["version"]) != PAIRS_VERSION:
+            if int(f["version"]) != PAIRS_VERSION or str(f["key"]) != row_key:
                 return {}
             names, counts = f["partners"].tolist(), f["counts"]
+            partner_keys = f["partner_keys"].tolist()
             matches, inliers = f["matches"].astype(np.intp), f["inliers"]
             rotation, translation, model = f["rotation"], f["translation"], f["model"]
+        n = len(names)
+        consistent = (
+            len(partner_keys) == n
+            and counts.shape == (n,)
+            and np.all(counts >= 0)
+            and int(counts.sum()) == len(matches) == len(inliers)
+            and matches.ndim == 2
+            and matches.shape[1] == 2
+            and rotation.shape == (n, 3, 3)
+            and translation.shape == (n, 3)
+            and model.shape == (n,)
+        )
     except Exception:  # a damaged cache file is simply redone
+        return {}
+    if not consistent:
         return {}
     codes = {v: k for k, v in MODEL_CODES.items()}
     yaw = yaw_from_rotation(rotation)
@@ -442,7 +467,7 @@ def _read_row(path) -> dict[str, PairMatches]:
             inl,
             translation[k],
         )
-        out[name] = PairMatches(matches[start:stop], inl, est)
+        out[name] = (partner_keys[k], PairMatches(matches[start:stop], inl, est))
         start = stop
     return out
 
@@ -466,40 +491,62 @@ class PairCache:
     A row file holds every finished pair of image i, keyed by j's image path, so a rerun
     computes only the pairs it lacks. New results are collected with :meth:`add` and
     written by :meth:`flush` (merged with what the row file already holds).
+
+    ``keys`` maps each capture index to its feature key (:func:`alvimg.features.feature_key`:
+    the image's content and the feature settings). A row file made from other features of
+    its image is ignored, and so is a pair whose partner's features changed; a cached pair
+    whose keypoint indices do not fit the current features is not served either.
     """
 
-    def __init__(self, dataset, pdir):
+    def __init__(self, dataset, pdir, keys: dict[int, str]):
         from pathlib import Path
 
         from alvimg.loading import safe_name
 
         self.dataset, self.pdir = dataset, Path(pdir)
         self.pdir.mkdir(parents=True, exist_ok=True)
+        self.keys = keys
         self._name = safe_name
-        self._rows: dict[int, dict[str, PairMatches]] = {}
+        self._rows: dict[int, dict[str, tuple[str, PairMatches]]] = {}
         self._dirty: set[int] = set()
         self._flushed = time.monotonic()
 
     def row_file(self, i: int):
         return self.pdir / f"{self._name(self.dataset.images[i])}.npz"
 
-    def _row(self, i: int) -> dict[str, PairMatches]:
+    def _row(self, i: int) -> dict[str, tuple[str, PairMatches]]:
         if i not in self._rows:
-            self._rows[i] = _read_row(self.row_file(i))
+            self._rows[i] = _read_row(self.row_file(i), self.keys[i])
         return self._rows[i]
 
-    def get(self, i: int, j: int) -> PairMatches | None:
-        """The cached pair (i, j), i < j, or None."""
-        return self._row(i).get(self._name(self.dataset.images[j]))
+    def get(
+        self, i: int, j: int, n_i: int | None = None, n_j: int | None = None
+    ) -> PairMatches | None:
+        """The cached pair (i, j), i < j, or None (not cached, or made from other features).
+
+        ``n_i``, ``n_j``: keypoint counts of the current features; a pair whose match indices
+        fall outside them is not served.
+        """
+        entry = self._row(i).get(self._name(self.dataset.images[j]))
+        if entry is None or entry[0] != self.keys.get(j):
+            return None
+        pm = entry[1]
+        if len(pm.matches) and (
+            pm.matches.min() < 0
+            or (n_i is not None and pm.matches[:, 0].max() >= n_i)
+            or (n_j is not None and pm.matches[:, 1].max() >= n_j)
+        ):
+            return None
+        return pm
 
     def add(self, i: int, j: int, pm: PairMatches) -> None:
-        self._row(i)[self._name(self.dataset.images[j])] = pm
+        self._row(i)[self._name(self.dataset.images[j])] = (self.keys[j], pm)
         self._dirty.add(i)
 
     def flush(self) -> None:
         """Write every row that gained pairs since the last flush."""
         for i in sorted(self._dirty):
-            _write_row(self.row_file(i), self._rows[i])
+            _write_row(self.row_file(i), self.keys[i], self._rows[i])
         self._dirty.clear()
         self._flushed = time.monotonic()
 

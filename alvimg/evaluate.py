@@ -457,7 +457,9 @@ def features_and_pairs(
     cache = None
     if pair_ok is not None:
         cache = PairCache(
-            dataset, pairs_dir(cache_dir, settings.features, settings.matching, settings.alignment)
+            dataset,
+            pairs_dir(cache_dir, settings.features, settings.matching, settings.alignment),
+            plan.keys,
         )
     ready: list[int] = []  # captures with features that take part in pairs
 
@@ -471,7 +473,7 @@ def features_and_pairs(
             pair = (min(i, j), max(i, j))
             if home is not None and home not in pair:
                 continue
-            pm = cache.get(*pair)
+            pm = cache.get(*pair, len(features[pair[0]]), len(features[pair[1]]))
             if pm is None:
                 todo.append(pair)
             else:

@@ -22,9 +22,10 @@ import numpy as np
 
 from alvimg.conventions import Projection
 from alvimg.errors import AlvimgError
-from alvimg.utils import atomic_path, logger, progress, settings_hash
+from alvimg.loading import MAX_WIDTH
+from alvimg.utils import atomic_path, file_digest, logger, progress, settings_hash
 
-FEATURES_VERSION = 2  # bump when the cached arrays change meaning
+FEATURES_VERSION = 3  # bump when the cached arrays change meaning (3: keyed on content)
 SIFT_UPSCALE_OFFSET_PX = 0.25  # OpenCV SIFT's position bias from its upsampled first octave
 
 
@@ -40,6 +41,7 @@ class FeatureSettings:
     mask: str = ""  # mask image path (non-zero = keep), resized to each panorama; "" = none
     seam_pad: float = 0.06  # fraction of the width wrapped around each side before detection
     first_octave: int = -1  # -1: SIFT's 2x-upsampled first octave; 0: none (~3x faster, coarser)
+    max_width: int = MAX_WIDTH  # wider panoramas are downscaled to this width (memory bound)
 
     def __post_init__(self) -> None:
         lo, hi = (float(a) for a in self.lat_band_deg)
@@ -52,6 +54,8 @@ class FeatureSettings:
             raise AlvimgError(f"seam_pad={self.seam_pad} must be in [0, 0.5]")
         if self.first_octave not in (-1, 0):
             raise AlvimgError(f"first_octave={self.first_octave} must be -1 or 0")
+        if not 16 <= self.max_width <= 65536:
+            raise AlvimgError(f"max_width={self.max_width} must be in [16, 65536] pixels")
 
 
 @dataclass
@@ -98,17 +102,13 @@ class Features:
                 response=self.response,
                 shape=np.array([self.width, self.height]),
                 version=np.array(FEATURES_VERSION),
-                source=np.array(
-                    [self.meta.get("source_size", -1), self.meta.get("source_mtime_ns", -1)],
-                    dtype=np.int64,
-                ),
+                key=np.array(self.meta.get("key", "")),
             )
 
     @classmethod
     def load(cls, path: Path) -> Features:
         with np.load(path) as f:
             w, h = (int(a) for a in f["shape"])
-            size_b, mtime = (int(a) for a in f["source"])
             return cls(
                 f["uv"],
                 f["bearings_cam"],
@@ -117,11 +117,7 @@ class Features:
                 f["response"],
                 w,
                 h,
-                meta={
-                    "source_size": size_b,
-                    "source_mtime_ns": mtime,
-                    "version": int(f["version"]),
-                },
+                meta={"key": str(f["key"]), "version": int(f["version"])},
             )
 
 
@@ -334,42 +330,77 @@ def worker_pool(workers: int | None = None):
     return process_pool(workers)
 
 
-def features_dir(cache_dir: Path, settings: FeatureSettings) -> Path:
-    """The cache folder of one feature setting: ``features-<hash>``."""
-    return Path(cache_dir) / f"features-{settings_hash((FEATURES_VERSION, asdict(settings)))}"
+def features_dir(
+    cache_dir: Path, settings: FeatureSettings, projection: Projection | None = None
+) -> Path:
+    """The cache folder of one feature setting: ``features-<hash>``.
+
+    The hash covers everything a feature file depends on besides its image: the settings, the
+    dataset's projection (bearings follow from it) and the mask image's content (not only its
+    path). Raises :class:`AlvimgError` when the mask file cannot be read.
+    """
+    mask_digest = ""
+    if settings.mask:
+        try:
+            mask_digest = file_digest(settings.mask)
+        except OSError as exc:
+            raise AlvimgError(f"--mask {settings.mask}: cannot read ({exc.strerror})") from None
+    key = (FEATURES_VERSION, asdict(settings), (projection or Projection()).to_json(), mask_digest)
+    return Path(cache_dir) / f"features-{settings_hash(key)}"
 
 
-def _source_stamp(path: Path) -> tuple[int, int]:
-    st = path.stat()
-    return st.st_size, st.st_mtime_ns
+def feature_key(folder: Path, image_path: Path) -> str:
+    """The identity of one feature file: its folder (settings) and its image's bytes.
+
+    Pair caches key their entries on it, so a changed image or setting never meets old
+    matches.
+    """
+    return settings_hash((Path(folder).name, file_digest(image_path)), length=20)
 
 
-def _is_fresh(cache_file: Path, image_path: Path) -> bool:
+def read_verified(cache_file: Path, key: str) -> Features | None:
+    """The cached features if the file is whole, current and made from ``key``; else None.
+
+    Every array is read (which checks each member's CRC), so a damaged file is recomputed
+    instead of failing later.
+    """
     if not cache_file.is_file():
-        return False
+        return None
     try:
-        with np.load(cache_file) as f:
-            stamp = tuple(int(a) for a in f["source"])
-            version = int(f["version"])
+        feats = Features.load(cache_file)
     except Exception:  # a damaged cache file is simply redone
-        return False
-    return version == FEATURES_VERSION and stamp == _source_stamp(image_path)
+        return None
+    if feats.meta["version"] != FEATURES_VERSION or feats.meta["key"] != key:
+        return None
+    n = len(feats.uv)
+    shapes_ok = (
+        feats.bearings_cam.shape == (n, 3)
+        and feats.descriptors.shape == (n, 128)
+        and feats.size.shape == (n,)
+        and feats.response.shape == (n,)
+    )
+    return feats if shapes_ok else None
 
 
 def extract_to_cache(
-    job: tuple[str, str], projection: Projection, settings: FeatureSettings
+    job: tuple[str, str, str], projection: Projection, settings: FeatureSettings
 ) -> str | None:
-    """Worker: extract one image into its cache file; returns an error message or None."""
+    """Worker: extract one image into its cache file; returns an error message or None.
+
+    ``job`` is (image path, cache file, feature key from :func:`feature_key`).
+    """
     from alvimg.loading import read_image
 
     single_threaded_worker()
-    image_path, cache_file = Path(job[0]), Path(job[1])
+    image_path, cache_file, key = Path(job[0]), Path(job[1]), job[2]
     try:
-        grey, alpha = read_image(image_path, projection, keep_alpha=True)
+        grey, alpha = read_image(
+            image_path, projection, keep_alpha=True, max_width=settings.max_width
+        )
         feats = extract_features(grey, projection, settings, mask=alpha)
     except AlvimgError as exc:
         return str(exc)
-    feats.meta["source_size"], feats.meta["source_mtime_ns"] = _source_stamp(image_path)
+    feats.meta["key"] = key
     feats.save(cache_file)
     return None
 
@@ -381,17 +412,19 @@ class FeaturePlan:
     Attributes
     ----------
     files : dict of capture index -> cache file (``<cache>/features-<hash>/<image>.npz``)
-    todo : list of capture indices whose cache file is missing or stale
+    todo : list of capture indices whose cache file is missing, stale or damaged
     problems : dict of capture index -> one-line message (image missing)
+    keys : dict of capture index -> feature key (:func:`feature_key`) of every readable image
     """
 
     files: dict[int, Path]
     todo: list[int]
     problems: dict[int, str]
+    keys: dict[int, str] = field(default_factory=dict)
 
-    def job(self, dataset, i: int) -> tuple[str, str]:
+    def job(self, dataset, i: int) -> tuple[str, str, str]:
         """The argument of :func:`extract_to_cache` for capture ``i``."""
-        return str(dataset.image_path(i)), str(self.files[i])
+        return str(dataset.image_path(i)), str(self.files[i]), self.keys[i]
 
 
 def plan_dataset_features(
@@ -403,16 +436,23 @@ def plan_dataset_features(
     """The cache files of every capture (or ``indices``) and those still to extract."""
     from alvimg.loading import safe_name
 
-    out_dir = features_dir(Path(cache_dir), settings)
+    out_dir = features_dir(Path(cache_dir), settings, dataset.projection)
     out_dir.mkdir(parents=True, exist_ok=True)
     idx = list(range(len(dataset))) if indices is None else [int(i) for i in indices]
     files = {i: out_dir / f"{safe_name(dataset.images[i])}.npz" for i in idx}
-    todo, problems = [], {}
+    todo, problems, keys = [], {}, {}
     for i in idx:
         image_path = dataset.image_path(i)
-        if not image_path.is_file():
-            problems[i] = f"{image_path}: image does not exist"
-        elif not _is_fresh(files[i], image_path):
+        try:
+            keys[i] = feature_key(out_dir, image_path)
+        except OSError as exc:
+            problems[i] = f"{image_path}: " + (
+                "image does not exist"
+                if not image_path.exists()
+                else f"cannot read ({exc.strerror})"
+            )
+            continue
+        if read_verified(files[i], keys[i]) is None:
             todo.append(i)
     logger.info(
         "features: %d of %d images cached in %s",
@@ -420,7 +460,7 @@ def plan_dataset_features(
         len(idx),
         out_dir,
     )
-    return FeaturePlan(files, todo, problems)
+    return FeaturePlan(files, todo, problems, keys)
 
 
 def extract_dataset_features(
@@ -493,10 +533,12 @@ __all__ = [
     "extract_dataset_features",
     "extract_features",
     "extract_to_cache",
+    "feature_key",
     "features_dir",
     "load_features_memo",
     "load_mask",
     "plan_dataset_features",
+    "read_verified",
     "worker_pool",
 ]
 

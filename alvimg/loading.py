@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import hashlib
 import re
+import sys
+import threading
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,6 +22,7 @@ import numpy as np
 from alvimg.conventions import Projection
 from alvimg.dataset import CAPTURES_CSV, Dataset, DatasetMeta, load_dataset
 from alvimg.errors import AlvimgError, DatasetError
+from alvimg.utils import logger
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp", ".webp")
 GPANO_NS = "http://ns.google.com/photos/1.0/panorama/"
@@ -82,8 +85,76 @@ def grey_from_array(image, where: str = "image") -> tuple[np.ndarray, np.ndarray
     return image, alpha
 
 
+# The working size: wider panoramas are downscaled while they are decoded, so that memory stays
+# bounded whatever the input (measured: SIFT with its upsampled first octave peaks at 2.3 GB on
+# a 4096 x 2048 panorama, 1.3 GB at 3072 x 1536; evaluate's first_octave=0 needs a quarter).
+MAX_WIDTH = 3072
+# Larger images are refused before decoding (PIL's decompression-bomb limit).
+MAX_PIXELS = 2 * 89_478_485
+
+_STDERR_LOCK = threading.Lock()
+
+
+def image_size(path: str | Path, data: bytes | None = None) -> tuple[int, int]:
+    """(width, height) of an image file from its header, without decoding the pixels."""
+    import io
+    import warnings
+
+    from PIL import Image
+
+    path = Path(path)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+            source = io.BytesIO(data) if data is not None else path
+            with Image.open(source) as im:
+                return im.size
+    except Image.DecompressionBombError:
+        raise DatasetError(
+            f"{path}: image has more than {MAX_PIXELS:,} pixels; too large to read"
+        ) from None
+    except Exception as exc:  # PIL raises many types for bad files
+        raise DatasetError(f"{path}: not a readable image ({exc})") from None
+
+
+def _decode_jpeg_checked(path: Path, data: bytes, flags: int) -> np.ndarray | None:
+    """Decode a JPEG, refusing data that libjpeg reports as corrupt.
+
+    libjpeg decodes damaged entropy-coded data as grey and only prints a warning ("Corrupt
+    JPEG data: ...") on stderr, which OpenCV does not return; a file cut short with an end
+    marker appended passes every structural check. The warning is caught at the file
+    descriptor (under a lock: fd 2 is process-wide) and turned into an error.
+    """
+    import os
+    import tempfile
+
+    import cv2
+
+    with _STDERR_LOCK, tempfile.TemporaryFile() as captured:
+        sys.stderr.flush()
+        saved = os.dup(2)
+        try:
+            os.dup2(captured.fileno(), 2)
+            image = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+        captured.seek(0)
+        text = captured.read().decode("utf-8", "replace")
+    warnings = [ln.strip() for ln in text.splitlines() if "JPEG" in ln or "jpeg" in ln]
+    others = [ln for ln in text.splitlines() if ln.strip() and ln.strip() not in warnings]
+    if others:  # not ours: pass it on
+        sys.stderr.write("\n".join(others) + "\n")
+    if warnings:
+        raise DatasetError(f"{path}: damaged JPEG data (the decoder reports: {warnings[0]})")
+    return image
+
+
 def read_image(
-    path: str | Path, projection: Projection | None = None, keep_alpha: bool = False
+    path: str | Path,
+    projection: Projection | None = None,
+    keep_alpha: bool = False,
+    max_width: int | None = MAX_WIDTH,
 ) -> np.ndarray | tuple[np.ndarray, np.ndarray | None]:
     """Read a panorama as an 8-bit grey image and validate it.
 
@@ -92,6 +163,10 @@ def read_image(
     path : path of the image file.
     projection : if given, the image's width x height must fit its aspect ratio.
     keep_alpha : also return the alpha channel as a validity mask (True = opaque), or None.
+    max_width : the working width: a wider image is downscaled to it while decoding (JPEGs
+        are decoded at 1/2, 1/4 or 1/8 scale first), keeping the aspect; None or 0 = never.
+        Every image of a dataset goes through the same rule, and bearings depend only on the
+        fractional pixel position, so the result is the same panorama at a coarser sampling.
 
     Returns
     -------
@@ -102,7 +177,8 @@ def read_image(
     Raises
     ------
     DatasetError
-        Missing, empty, truncated or undecodable file, or a size that does not fit.
+        Missing, empty, truncated, damaged, too large or undecodable file, or a size that does
+        not fit.
     """
     import cv2
 
@@ -113,7 +189,26 @@ def read_image(
     if not data:
         raise DatasetError(f"{path}: empty file (0 bytes)")
     _check_complete(path, data)
-    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    width, height = image_size(path, data)
+    if width * height > MAX_PIXELS:
+        raise DatasetError(
+            f"{path}: image is {width}x{height}, more than {MAX_PIXELS:,} pixels; too large to read"
+        )
+    factor = width / max_width if max_width and width > max_width else 1.0
+    is_jpeg = data[:2] == b"\xff\xd8"
+    flags = cv2.IMREAD_UNCHANGED
+    if is_jpeg and factor >= 2:  # libjpeg scales while decoding: the full size never exists
+        reduce = 8 if factor >= 8 else 4 if factor >= 4 else 2
+        flags = {
+            2: cv2.IMREAD_REDUCED_GRAYSCALE_2,
+            4: cv2.IMREAD_REDUCED_GRAYSCALE_4,
+            8: cv2.IMREAD_REDUCED_GRAYSCALE_8,
+        }[reduce]
+    if is_jpeg:
+        image = _decode_jpeg_checked(path, data, flags)
+    else:
+        image = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
+    del data
     if image is None or image.size == 0:
         raise DatasetError(f"{path}: not a readable image (corrupt or unknown format)")
     if image.dtype in (np.float32, np.float64):
@@ -122,6 +217,12 @@ def read_image(
         image, alpha = grey_from_array(image, where=str(path))
     except AlvimgError as exc:
         raise DatasetError(str(exc)) from None
+    if factor > 1.0:
+        size = (int(max_width), max(1, int(round(height * max_width / width))))
+        image = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
+        if alpha is not None:
+            alpha = cv2.resize(alpha.astype(np.uint8), size, interpolation=cv2.INTER_NEAREST) > 0
+        logger.debug("%s: %dx%d read at the working size %dx%d", path, width, height, *size)
     if projection is not None:
         try:
             projection.check_size(image.shape[1], image.shape[0], where=str(path))
@@ -221,16 +322,6 @@ def read_gpano(path: str | Path) -> GPano | None:
     )
 
 
-def _image_size(path: Path) -> tuple[int, int]:
-    from PIL import Image
-
-    try:
-        with Image.open(path) as im:
-            return im.size
-    except Exception as exc:  # PIL raises many types for bad files
-        raise DatasetError(f"{path}: not a readable image ({exc})") from None
-
-
 def dataset_from_photos(paths: list[Path], root: Path | None = None) -> Dataset:
     """A dataset (no positions) from loose equirectangular photos with GPano XMP.
 
@@ -252,7 +343,7 @@ def dataset_from_photos(paths: list[Path], root: Path | None = None) -> Dataset:
                 f"(or put them in a dataset folder with {CAPTURES_CSV})"
             )
         if gp.full_width == 0 or gp.full_height == 0:
-            w, h = _image_size(p)
+            w, h = image_size(p)
             gp = GPano(gp.projection_type, gp.heading_deg, w, h, w, h, 0, 0)
         proj = gp.projection(where=str(p))
         if projection is None:

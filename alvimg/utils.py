@@ -136,6 +136,15 @@ def read_json_state(path: str | os.PathLike) -> dict:
     return data if isinstance(data, dict) else {}
 
 
+def file_digest(path: str | os.PathLike, length: int = 16) -> str:
+    """A short hash of a file's bytes (BLAKE2b), for cache keys that follow the content.
+
+    Reading is about 1 GB/s, far below the cost of the work a key guards (decoding and SIFT).
+    """
+    with open(path, "rb") as f:
+        return hashlib.file_digest(f, lambda: hashlib.blake2b(digest_size=16)).hexdigest()[:length]
+
+
 def settings_hash(settings: Any, length: int = 10) -> str:
     """A short stable hash of a settings dataclass (or any JSON-able object), for cache keys."""
     text = json.dumps(_nan_to_none(settings), sort_keys=True, default=_json_default)

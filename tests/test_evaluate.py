@@ -339,10 +339,13 @@ def test_interrupted_matching_resumes_without_redoing_pairs(office, tmp_path, mo
     # The pairs finished before the interrupt reached their row files ...
     monkeypatch.setattr(align, "estimate_rotation", real)
     from alvimg.align import PairCache, pairs_dir
+    from alvimg.features import plan_dataset_features
 
     ds = load_dataset(office)
     cache = PairCache(
-        ds, pairs_dir(tmp_path / "c", settings.features, settings.matching, settings.alignment)
+        ds,
+        pairs_dir(tmp_path / "c", settings.features, settings.matching, settings.alignment),
+        plan_dataset_features(ds, settings.features, tmp_path / "c").keys,
     )
     done = [(i, j) for i in range(9) for j in range(i + 1, 9) if cache.get(i, j) is not None]
     assert 0 < len(done) < 36  # the job in flight is lost, not the finished ones

@@ -181,7 +181,7 @@ def test_dataset_features_are_cached_and_resume(tmp_path):
     settings = FeatureSettings(lat_band_deg=(-80, 80))
     feats, problems = extract_dataset_features(ds, settings, tmp_path / "cache", workers=1)
     assert not problems and all(len(f) > 5 for f in feats)
-    folder = features_dir(tmp_path / "cache", settings)
+    folder = features_dir(tmp_path / "cache", settings, ds.projection)
     files = sorted(folder.glob("*.npz"))
     assert len(files) == 3
     stamps = {p: p.stat().st_mtime_ns for p in files}
