@@ -25,6 +25,9 @@ DATASET_JSON = "dataset.json"
 # The columns with a meaning; any other column is kept as per-capture metadata.
 NUMERIC_COLUMNS = ("x", "y", "z", "heading", "t")
 KNOWN_COLUMNS = ("image", "id", *NUMERIC_COLUMNS)
+# Beyond these magnitudes a value is a unit or export error, and float rounding alone would
+# move a heading by degrees (1e300 mod 360 is noise): refused with the line that has it.
+MAX_ABS_VALUE = {"x": 1e7, "y": 1e7, "z": 1e7, "heading": 1e5, "t": math.inf}
 
 # dataset.json keys of the conventions, plus alvimg's extensions (never required).
 DATASET_KEYS = {
@@ -184,10 +187,16 @@ def load_meta(root: Path) -> DatasetMeta:
     path = root / DATASET_JSON
     if not path.exists():
         return DatasetMeta(name=root.name)
+    if not path.is_file():
+        raise DatasetError(f"{path}: not a file (dataset.json must be a JSON object file)")
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise DatasetError(f"{path}: not valid JSON ({exc})") from None
+    except RecursionError:
+        raise DatasetError(f"{path}: not a dataset.json (nested too deeply to read)") from None
+    except OSError as exc:
+        raise DatasetError(f"{path}: cannot read ({exc.strerror})") from None
     if not isinstance(data, dict):
         raise DatasetError(f"{path}: expected a JSON object, got {type(data).__name__}")
     unknown = sorted(set(data) - set(DATASET_KEYS))
@@ -323,9 +332,13 @@ def load_dataset(path: str | Path, check_images: bool = True) -> Dataset:
         cid = row[col["id"]].strip() if "id" in col else ""
         ids.append(cid or rel.stem)
         for c in NUMERIC_COLUMNS:
-            numbers[c].append(
-                parse_number(row[col[c]], csv_path, line, c) if c in col else math.nan
-            )
+            value = parse_number(row[col[c]], csv_path, line, c) if c in col else math.nan
+            if abs(value) > MAX_ABS_VALUE[c]:  # NaN (unknown) passes
+                raise DatasetError(
+                    f"{csv_path}: line {line}: {c}={row[col[c]].strip()!r} is out of range "
+                    f"(|{c}| <= {MAX_ABS_VALUE[c]:g}{' degrees' if c == 'heading' else ''})"
+                )
+            numbers[c].append(value)
         for h in extra_cols:
             extra[h].append(row[col[h]])
     if not ids:

@@ -26,7 +26,13 @@ from alvimg.dataset import Dataset
 from alvimg.errors import AlvimgError, DatasetError
 from alvimg.features import FeatureSettings, MatchSettings
 from alvimg.homing import MATCH_METHODS, METHODS
-from alvimg.utils import atomic_write_json, atomic_write_text, default_workers, logger
+from alvimg.utils import (
+    atomic_write_json,
+    atomic_write_text,
+    default_workers,
+    logger,
+    remove_stale_temporaries,
+)
 
 POSES_COLUMNS = ("id", "x", "y", "z", "heading", "registered", "reproj_error", "observations")
 
@@ -38,6 +44,18 @@ class ScoreSettings:
     rr_step_m: float = 0.0  # agent step length; 0 = half the median capture spacing
     rr_radius_m: float = 0.0  # success radius around home; 0 = half the median spacing
     rr_limit: float = 3.0  # give up after walking this multiple of the start-home distance
+
+    def __post_init__(self) -> None:
+        for name, option, low in (
+            ("rr_step_m", "--rr-step", 0.0),
+            ("rr_radius_m", "--rr-radius", 0.0),
+            ("rr_limit", "--rr-limit", None),
+        ):
+            value = float(getattr(self, name))
+            ok = np.isfinite(value) and (value >= low if low is not None else value > 0)
+            if not ok:
+                need = f">= {low:g} (0 = derived from the grid)" if low is not None else "> 0"
+                raise AlvimgError(f"{option} {value:g}: must be a finite number {need}")
 
 
 # evaluate's defaults, measured on office_grid and a second rendered office (seed 11), both
@@ -133,7 +151,13 @@ def read_poses_csv(path: str | Path, dataset: Dataset) -> Poses:
     n = len(dataset)
     xy, heading, ok = np.full((n, 2), np.nan), np.full(n, np.nan), np.zeros(n, bool)
     index = {cid: i for i, cid in enumerate(dataset.ids)}
+    header = list(rows[0])
     for line, row in enumerate(rows, start=2):
+        if None in row or any(v is None for v in row.values()):  # csv: extra / missing cells
+            n_cells = len(header) + len(row.get(None, [])) - sum(v is None for v in row.values())
+            raise AlvimgError(
+                f"{path}: line {line}: {n_cells} fields but the header has {len(header)}"
+            )
         i = index.get(row["id"].strip())
         if i is None:
             logger.warning("%s: line %d: id %r is not a capture; ignored", path, line, row["id"])
@@ -172,7 +196,14 @@ def load_poses(dataset: Dataset, poses: str, cache_dir: Path) -> Poses:
             dataset.positions_xy.copy(),
             np.deg2rad(ref),
             dataset.has_positions.copy(),
-            "captures.csv x, y" + (", heading_true" if true_h is not None else ", heading"),
+            "captures.csv x, y, "
+            + (
+                "heading_true"
+                if "heading_true" in dataset.extra
+                else "heading (ground truth)"
+                if true_h is not None
+                else "heading"
+            ),
         )
     if poses == "colmap":
         try:
@@ -205,11 +236,22 @@ def true_bearings(xy, home, current) -> np.ndarray:
     return compass_from_xy(d[:, 0], d[:, 1])
 
 
+COINCIDENT_M = 1e-6  # positions closer than this are one place: no true bearing between them
+
+
 def median_spacing(xy) -> float:
-    """Median nearest-neighbour distance of positions ``(N, 2)`` (metres)."""
+    """Median distance (metres) from each position ``(N, 2)`` to its nearest other place.
+
+    Unknown (NaN) positions are ignored, and so are repeated captures at one place (their
+    zero distance is no spacing); 0.0 when fewer than two distinct places are known.
+    """
+    xy = np.asarray(xy, dtype=float)
+    xy = xy[np.isfinite(xy).all(axis=1)]
     d = np.linalg.norm(xy[:, None] - xy[None], axis=-1)
-    np.fill_diagonal(d, np.inf)
-    return float(np.median(d.min(axis=1)))
+    d[d <= COINCIDENT_M] = np.inf
+    nearest = d.min(axis=1, initial=np.inf)
+    nearest = nearest[np.isfinite(nearest)]
+    return float(np.median(nearest)) if len(nearest) else 0.0
 
 
 def return_ratio(
@@ -231,17 +273,30 @@ def return_ratio(
     Returns
     -------
     rr : ndarray of shape (K,)
-        Fraction of starts (every other capture with a bearing) that reached home.
+        Fraction of starts (every other capture with a bearing) that reached home; NaN for
+        every home when no step can be derived (all known positions at one place).
     used : dict with the step, radius and limit in metres.
+
+    Captures with an unknown (NaN) position are neither starts nor lookup positions.
     """
     xy = np.asarray(xy, dtype=float)
-    spacing = median_spacing(xy)
+    known = np.isfinite(xy).all(axis=1)
+    xy = np.where(known[:, None], xy, 0.0)  # placeholders, never looked up (below)
+    spacing = median_spacing(np.where(known[:, None], xy, np.nan))
     step = settings.rr_step_m or 0.5 * spacing
     radius = settings.rr_radius_m or 0.5 * spacing
     home_ids = np.asarray(home_ids, dtype=np.intp)
     table = np.asarray(direction_table, dtype=float)
     k_n, n = table.shape
-    starts = np.isfinite(table)  # (K, N): every capture with a bearing is a start
+    used = {
+        "step_m": step,
+        "radius_m": radius,
+        "limit_x_distance": settings.rr_limit,
+        "spacing_m": spacing,
+    }
+    if not step > 0 or not radius > 0:
+        return np.full(k_n, np.nan), used
+    starts = np.isfinite(table) & known[None]  # (K, N): every capture with a bearing
     start_dist = np.linalg.norm(xy[None] - xy[home_ids][:, None], axis=-1)  # (K, N)
     limit = settings.rr_limit * start_dist
     pos = np.broadcast_to(xy[None], (k_n, n, 2)).copy()
@@ -265,12 +320,7 @@ def return_ratio(
         arrived |= reached
         active &= ~reached & (walked < limit)
     rr = arrived.sum(axis=1) / np.maximum(starts.sum(axis=1), 1)
-    return rr, {
-        "step_m": step,
-        "radius_m": radius,
-        "limit_x_distance": settings.rr_limit,
-        "spacing_m": spacing,
-    }
+    return rr, used
 
 
 def summarise_errors(errors_rad, home_index) -> dict:
@@ -403,6 +453,34 @@ def _match_arrays(home, current, pair_data):
 
 
 MIN_KEYPOINTS = 8  # a capture with fewer SIFT keypoints is skipped (blank panorama)
+
+
+def normalise_feature_scales(dataset, features) -> list[str]:
+    """Bring keypoint sizes of panoramas of another width to the dataset's common width.
+
+    Bearings do not depend on the image size, but keypoint diameters are in pixels and HiSS
+    compares them across the two views: one 1024-wide image among 512-wide ones would look
+    twice as close to everything. Sizes are rescaled in place to the most common width
+    (pixels per radian of longitude are ``W / 2 pi`` in every projection). Returns the
+    warnings (one line naming the odd images).
+    """
+    widths = np.array([f.width if f is not None else 0 for f in features])
+    present = widths[widths > 0]
+    if len(np.unique(present)) <= 1:
+        return []
+    values, counts = np.unique(present, return_counts=True)
+    ref = int(values[np.argmax(counts)])
+    odd = [i for i, w in enumerate(widths) if w and w != ref]
+    for i in odd:
+        features[i].size = features[i].size * np.float32(ref / widths[i])
+    names = ", ".join(
+        f"{dataset.ids[i]} ({features[i].width}x{features[i].height})" for i in odd[:5]
+    )
+    return [
+        f"{len(odd)} panorama(s) differ in size from the others' width {ref}: {names}"
+        + (" ..." if len(odd) > 5 else "")
+        + f"; their keypoint scales are normalised to width {ref}"
+    ]
 
 
 def features_and_pairs(
@@ -573,6 +651,10 @@ def run_evaluate(
     dataset = source if isinstance(source, Dataset) else open_source(source)
     out_dir = Path(out_dir) if out_dir is not None else default_out_dir(dataset.name)
     cache_dir = Path(cache_dir) if cache_dir is not None else out_dir / ".alvimg_cache"
+    for folder, option in ((out_dir, "--out"), (cache_dir, "--cache")):
+        if folder.exists() and not folder.is_dir():
+            raise AlvimgError(f"{option} {folder}: exists and is not a folder")
+    remove_stale_temporaries(out_dir, cache_dir)
     if len(dataset) < 2:
         raise DatasetError(
             f"{dataset.root}: only {len(dataset)} capture; homing needs at least two"
@@ -613,6 +695,7 @@ def run_evaluate(
                 f"keypoints (featureless or blank panorama)"
             )
             features[i] = None
+    warnings += normalise_feature_scales(dataset, features)
     usable = np.array([f is not None for f in features]) & poses.ok
     for i in np.flatnonzero(~poses.ok & np.array([f is not None for f in features])):
         warnings.append(f"left out {dataset.ids[i]}: no position from {poses.source}")
@@ -635,6 +718,21 @@ def run_evaluate(
         home_list = cap
     hh, cc = np.meshgrid(home_list, cap, indexing="ij")
     keep = hh != cc
+    # Two captures at one place have no true bearing between them: such pairs are not scored.
+    same_place = keep & (np.linalg.norm(poses.xy[hh] - poses.xy[cc], axis=-1) <= COINCIDENT_M)
+    if same_place.any():
+        example = f"{dataset.ids[hh[same_place][0]]} and {dataset.ids[cc[same_place][0]]}"
+        warnings.append(
+            f"left out {int(same_place.sum())} of {int(keep.sum())} pair(s) whose two captures "
+            f"share one position (no true bearing), e.g. {example}"
+        )
+        logger.warning(warnings[-1])
+        keep &= ~same_place
+    if not keep.any():
+        raise DatasetError(
+            f"{dataset.root}: no pair of usable captures at two different positions; homing "
+            f"is scored against the bearing between them"
+        )
     home, current = hh[keep], cc[keep]
 
     # -- align ------------------------------------------------------------------------------

@@ -13,6 +13,7 @@ import hashlib
 import json
 import logging
 import os
+import re
 import sys
 import tempfile
 from collections.abc import Callable, Iterable, Iterator, Sequence
@@ -41,12 +42,17 @@ def atomic_path(path: str | os.PathLike, suffix: str | None = None) -> Iterator[
     format by extension (OpenCV, matplotlib, numpy) work on it. On error it is removed.
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(
-        prefix=f".{path.name}.",
-        suffix=suffix if suffix is not None else path.suffix,
-        dir=path.parent,
-    )
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        # The writer's pid is in the name, so that a later run can tell the leftovers of a
+        # killed process (remove_stale_temporaries) from a live writer's file.
+        fd, tmp = tempfile.mkstemp(
+            prefix=f".{path.name}.{TEMP_MARK}{os.getpid()}.",
+            suffix=suffix if suffix is not None else path.suffix,
+            dir=path.parent,
+        )
+    except OSError as exc:
+        raise _naming(exc, path) from None
     os.close(fd)
     tmp_path = Path(tmp)
     try:
@@ -55,9 +61,56 @@ def atomic_path(path: str | os.PathLike, suffix: str | None = None) -> Iterator[
         if tmp_path.exists():
             os.chmod(tmp_path, 0o666 & ~_UMASK)
         os.replace(tmp_path, path)
+    except OSError as exc:  # disk full, file too large, read-only: name the output
+        raise _naming(exc, path) from None
     finally:
         if tmp_path.exists():
             tmp_path.unlink()
+
+
+TEMP_MARK = "alvtmp"
+_TEMP_RE = re.compile(rf"^\..+\.{TEMP_MARK}(\d+)\.[^/]*$")
+
+
+def _naming(exc: OSError, path: Path) -> OSError:
+    """The same OSError (errno kept), naming the output file instead of its temporary."""
+    if exc.errno is None:
+        return exc
+    return type(exc)(exc.errno, exc.strerror, str(path))
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process
+        return True
+    return True
+
+
+def remove_stale_temporaries(*folders: str | os.PathLike) -> int:
+    """Delete temporary files of :func:`atomic_path` left under ``folders`` by dead processes.
+
+    A kill -9 (or a power cut) leaves the writer's temporary file beside its target; its
+    name carries the writer's pid, so files of processes still running are kept. Returns the
+    number removed.
+    """
+    removed = 0
+    for folder in dict.fromkeys(Path(f) for f in folders):
+        if not folder.is_dir():
+            continue
+        for path in folder.rglob(f".*.{TEMP_MARK}*"):
+            m = _TEMP_RE.match(path.name)
+            if m and int(m.group(1)) != os.getpid() and not _pid_alive(int(m.group(1))):
+                try:
+                    path.unlink()
+                    removed += 1
+                except OSError:
+                    pass
+    if removed:
+        logger.info("removed %d temporary file(s) left by an interrupted run", removed)
+    return removed
 
 
 def _read_umask() -> int:
@@ -220,13 +273,51 @@ def process_pool(workers: int, initializer: Callable[[], None] | None = None):
         cv2.setNumThreads(1)
     try:
         pool = ProcessPoolExecutor(
-            workers, mp_context=multiprocessing.get_context("fork"), initializer=initializer
+            workers,
+            mp_context=multiprocessing.get_context("fork"),
+            initializer=_worker_init,
+            initargs=(os.getpid(), initializer),
         )
         pool.submit(int).result()  # with fork, the first job starts every worker
     finally:
         if cv2 is not None:
             cv2.setNumThreads(threads)
     return pool
+
+
+def _worker_init(parent_pid: int, initializer: Callable[[], None] | None) -> None:
+    """In a forked worker: exit when the parent dies, then run the caller's initializer.
+
+    A pool's workers outlive a parent killed with SIGKILL (nothing runs in the parent to stop
+    them). On Linux the kernel sends them SIGTERM instead (prctl PR_SET_PDEATHSIG); elsewhere
+    a daemon thread polls the parent's pid.
+    """
+    import signal
+    import threading
+
+    armed = False
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        try:
+            libc = ctypes.CDLL(None, use_errno=True)
+            armed = libc.prctl(1, signal.SIGTERM, 0, 0, 0) == 0  # PR_SET_PDEATHSIG = 1
+        except (OSError, AttributeError):
+            armed = False
+    if os.getppid() != parent_pid:  # the parent died before the signal was armed
+        os._exit(1)
+    if not armed:
+
+        def watch() -> None:
+            import time
+
+            while os.getppid() == parent_pid:
+                time.sleep(1.0)
+            os._exit(1)
+
+        threading.Thread(target=watch, daemon=True).start()
+    if initializer is not None:
+        initializer()
 
 
 def parallel_map(
