@@ -27,6 +27,20 @@ PROJECTIONS = ("equirectangular", "cylindrical")
 # --------------------------------------------------------------------------------------------
 # Angles and headings
 # --------------------------------------------------------------------------------------------
+MAX_ABS_HEADING_DEG = 1e5  # larger headings are input errors (float rounding alone moves them)
+
+
+def check_heading_deg(value: float, where: str = "heading") -> float:
+    """A heading in degrees, checked to be finite and within +-MAX_ABS_HEADING_DEG."""
+    value = float(value)
+    if not np.isfinite(value) or abs(value) > MAX_ABS_HEADING_DEG:
+        raise AlvimgError(
+            f"{where} {value:g}: a heading must be a finite number of degrees within "
+            f"+-{MAX_ABS_HEADING_DEG:g}"
+        )
+    return value
+
+
 def wrap_2pi(angle_rad):
     """Wrap angles to [0, 2 pi)."""
     wrapped = np.mod(angle_rad, TWO_PI)
@@ -172,8 +186,9 @@ class Projection:
         # Allow a relative tolerance plus one pixel of rounding in the height.
         if abs(got - expected) > tol * expected + expected / max(height, 1):
             prefix = f"{where}: " if where else ""
+            article = "an" if self.kind[0] in "aeiou" else "a"
             raise AlvimgError(
-                f"{prefix}image is {width}x{height} (aspect {got:.3f}) but a {self.kind} "
+                f"{prefix}image is {width}x{height} (aspect {got:.3f}) but {article} {self.kind} "
                 f"panorama with vertical_fov_deg={list(self.vertical_fov_deg)} has aspect "
                 f"{expected:.3f} (expected height {self.height_for_width(width)})"
             )

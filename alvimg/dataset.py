@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from alvimg.conventions import PROJECTIONS, Projection
+from alvimg.conventions import MAX_ABS_HEADING_DEG, PROJECTIONS, Projection
 from alvimg.errors import DatasetError
 from alvimg.utils import atomic_write_json, atomic_write_text
 
@@ -27,7 +27,7 @@ NUMERIC_COLUMNS = ("x", "y", "z", "heading", "t")
 KNOWN_COLUMNS = ("image", "id", *NUMERIC_COLUMNS)
 # Beyond these magnitudes a value is a unit or export error, and float rounding alone would
 # move a heading by degrees (1e300 mod 360 is noise): refused with the line that has it.
-MAX_ABS_VALUE = {"x": 1e7, "y": 1e7, "z": 1e7, "heading": 1e5, "t": math.inf}
+MAX_ABS_VALUE = {"x": 1e7, "y": 1e7, "z": 1e7, "heading": MAX_ABS_HEADING_DEG, "t": math.inf}
 
 # dataset.json keys of the conventions, plus alvimg's extensions (never required).
 DATASET_KEYS = {

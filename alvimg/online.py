@@ -91,6 +91,7 @@ class HomingResult:
     n_inliers: int  # matches that fit the rotation model (0 when not estimated)
     n_landmarks: float  # landmarks the homing method used
     seconds: float  # wall time of the call
+    no_direction: str = ""  # why there is no direction (bearings NaN then); "" = answered
 
     def to_json(self) -> dict:
         """A flat dict with degrees at the edge (``*_deg``) for files and the CLI."""
@@ -104,20 +105,29 @@ class HomingResult:
 
     def line(self) -> str:
         """One human-readable line."""
+        if self.no_direction:
+            return (
+                f"home: no direction ({self.no_direction})  align {self.align}  "
+                f"features {self.n_features} (home {self.n_home_features})"
+            )
         world = (
             f"{np.rad2deg(self.bearing_world_rad):6.1f} deg (world)"
             if np.isfinite(self.bearing_world_rad)
             else "   n/a (world)"
         )
         conf = f" conf {self.confidence:.2f}" if np.isfinite(self.confidence) else ""
+        # Inliers exist only where a rotation was estimated (features alignment).
+        inliers = f" ({self.n_inliers} inliers)" if self.align == "features" else ""
         return (
             f"home {world}  {np.rad2deg(self.bearing_robot_rad):6.1f} deg (robot)  "
             f"|ALV| {self.alv_length:.4f}  align {self.align}{conf}  "
-            f"features {self.n_features}  matches {self.n_matches} ({self.n_inliers} inliers)"
+            f"features {self.n_features}  matches {self.n_matches}{inliers}"
         )
 
 
-def grey_image(image, projection: Projection | None = None, where: str = "image"):
+def grey_image(
+    image, projection: Projection | None = None, where: str = "image", max_width: int | None = None
+):
     """A (H, W) uint8 grey panorama and an optional validity mask from a path or an array.
 
     Arrays may be grey ``(H, W)``, BGR ``(H, W, 3)`` or BGRA ``(H, W, 4)`` (alpha = mask), 8 or
@@ -127,7 +137,9 @@ def grey_image(image, projection: Projection | None = None, where: str = "image"
     from alvimg.loading import grey_from_array, read_image
 
     if isinstance(image, (str, Path)):
-        return read_image(image, projection, keep_alpha=True)
+        from alvimg.loading import MAX_WIDTH
+
+        return read_image(image, projection, keep_alpha=True, max_width=max_width or MAX_WIDTH)
     image, mask = grey_from_array(image, where)
     if projection is not None:
         projection.check_size(image.shape[1], image.shape[0], where=where)
@@ -178,7 +190,7 @@ class HomingAgent:
         grey, mask = (
             (None, None)
             if features is not None
-            else grey_image(home, self.projection, "home image")
+            else grey_image(home, self.projection, "home image", self.settings.features.max_width)
         )
         self.home_features = (
             features
@@ -196,7 +208,9 @@ class HomingAgent:
     def home_direction(self, image, heading_rad: float | None = None) -> HomingResult:
         """The homing direction seen from a current panorama (path or array)."""
         t0 = time.perf_counter()
-        grey, mask = grey_image(image, self.projection, "current image")
+        grey, mask = grey_image(
+            image, self.projection, "current image", self.settings.features.max_width
+        )
         feats = extract_features(grey, self.projection, self.settings.features, mask=mask)
         return self.home_direction_from_features(feats, heading_rad, lambda: grey, t0)
 
@@ -251,7 +265,12 @@ class HomingAgent:
             if self._home_spectra is None:
                 home_grey = self._home_grey
                 if home_grey is None:
-                    home_grey, _ = grey_image(self._home_source, self.projection, "home image")
+                    home_grey, _ = grey_image(
+                        self._home_source,
+                        self.projection,
+                        "home image",
+                        self.settings.features.max_width,
+                    )
                 self._home_spectra = self._spectra(home_grey)
             cur = self._spectra(grey())
             rows = min(cur.shape[1], self._home_spectra.shape[1])
@@ -277,6 +296,14 @@ class HomingAgent:
         )
         vec, used = METHODS[s.method](pairs)
         bearing_home_frame, length = homing_direction(vec[0])
+        no_direction = ""
+        if len(home_f) == 0 or len(cur_f) == 0:
+            which = "home" if len(home_f) == 0 else "current"
+            no_direction = f"no keypoints in the {which} panorama: blank, dark or fully masked"
+        elif not (used[0] > 0 and np.isfinite(length) and length > 0):
+            no_direction = f"{s.method} found no landmark to home on"
+        if no_direction:
+            bearing_home_frame = np.nan
         # Home camera frame -> robot frame: the current camera is turned by delta from home's.
         bearing_robot = float(wrap_2pi(bearing_home_frame - delta))
         if np.isfinite(self.home_heading_rad):
@@ -303,6 +330,7 @@ class HomingAgent:
             n_inliers=int(n_inliers),
             n_landmarks=float(used[0]),
             seconds=time.perf_counter() - t0,
+            no_direction=no_direction,
         )
 
 

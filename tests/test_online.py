@@ -166,9 +166,11 @@ def test_replay_a_bag_of_the_rendered_grid(office, tmp_path):
     direct = replay(office.root, office.meta.home, tmp_path / "direct", plot=False, workers=1)
     with open(direct.csv_path, newline="") as fh:
         rows_direct = list(csv.DictReader(fh))
+    # At home the homing vector is zero: no direction (an empty cell), in both.
+    assert rows[4]["bearing_world_deg"] == rows_direct[4]["bearing_world_deg"] == ""
     np.testing.assert_allclose(
-        [float(r["bearing_world_deg"]) for r in rows_direct],
-        [float(r["bearing_world_deg"]) for r in rows],
+        [float(r["bearing_world_deg"]) for r in rows_direct if r["bearing_world_deg"]],
+        [float(r["bearing_world_deg"]) for r in rows if r["bearing_world_deg"]],
         atol=1e-3,
     )
     assert direct.home_id == office.meta.home

@@ -104,6 +104,13 @@ _F, _M, _S = EVALUATE_FEATURES, MatchSettings(), ScoreSettings()
     help="Mask image (white = use), e.g. to hide the robot.",
 )
 @click.option(
+    "--max-width",
+    type=int,
+    default=_F.max_width,
+    show_default=True,
+    help="Working width: wider panoramas are downscaled to it while decoding (bounds memory).",
+)
+@click.option(
     "--match-features",
     type=int,
     default=_M.max_features,
@@ -151,6 +158,7 @@ def evaluate(
     root_sift,
     lat_band,
     mask,
+    max_width,
     match_features,
     ratio,
     rr_step,
@@ -178,6 +186,7 @@ def evaluate(
             root_sift=root_sift,
             lat_band_deg=tuple(lat_band),
             mask=str(mask.resolve()) if mask else "",
+            max_width=max_width,
         ),
         matching=MatchSettings(max_features=match_features, ratio=ratio),
         alignment=EVALUATE_ALIGNMENT,

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 
@@ -14,10 +13,12 @@ from alvimg.homing import METHODS
 ALIGN = click.Choice(["auto", "compass", "features", "visual", "none"])
 
 
-def _settings(method: str, align: str):
+def _settings(method: str, align: str, max_width: int | None = None):
+    from alvimg.features import FeatureSettings
     from alvimg.online import OnlineSettings
 
-    return OnlineSettings(method=method, align=align)
+    features = FeatureSettings() if max_width is None else FeatureSettings(max_width=max_width)
+    return OnlineSettings(method=method, align=align, features=features)
 
 
 def _common(f):
@@ -76,6 +77,13 @@ def _common(f):
     help="Latitude of the bottom and top image edges, degrees "
     "(default -90 90; needed for cylindrical).",
 )
+@click.option(
+    "--max-width",
+    type=int,
+    default=None,
+    help="Working width: wider panoramas are downscaled to it while decoding, which bounds "
+    "memory [default: 3072].",
+)
 @click.option("--json", "as_json", is_flag=True, help="Print the result as JSON.")
 @_common
 def home(
@@ -85,6 +93,7 @@ def home(
     home_heading_deg,
     projection,
     vertical_fov_deg,
+    max_width,
     as_json: bool,
     method: str,
     align: str,
@@ -96,18 +105,23 @@ def home(
     """
     import numpy as np
 
-    from alvimg.conventions import Projection
+    from alvimg.conventions import Projection, check_heading_deg
     from alvimg.online import HomingAgent
+    from alvimg.utils import to_json
 
-    def rad(deg):
-        return None if deg is None else float(np.deg2rad(deg))
+    def rad(deg, option):
+        return None if deg is None else float(np.deg2rad(check_heading_deg(deg, option)))
 
     fov = tuple(vertical_fov_deg) if vertical_fov_deg else (-90.0, 90.0)
     agent = HomingAgent(
-        snapshot, rad(home_heading_deg), Projection(projection, fov), _settings(method, align)
+        snapshot,
+        rad(home_heading_deg, "--home-heading"),
+        Projection(projection, fov),
+        _settings(method, align, max_width),
     )
-    result = agent.home_direction(current, rad(heading_deg))
-    click.echo(json.dumps(result.to_json()) if as_json else result.line())
+    result = agent.home_direction(current, rad(heading_deg, "--heading"))
+    # to_json writes NaN as null: "NaN" is not JSON.
+    click.echo(to_json(result.to_json(), indent=None) if as_json else result.line())
 
 
 @click.command("replay")
