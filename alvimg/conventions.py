@@ -13,6 +13,7 @@ Radians everywhere in code; degrees only at the edges (files, CLI, reports).
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 
 import numpy as np
@@ -22,6 +23,7 @@ from alvimg.errors import AlvimgError
 TWO_PI = 2.0 * np.pi
 
 PROJECTIONS = ("equirectangular", "cylindrical")
+_WARNED_SIZES: set = set()  # (projection, width, height) of strips already warned about
 
 
 # --------------------------------------------------------------------------------------------
@@ -180,13 +182,39 @@ class Projection:
         return max(1, int(round(width / self.aspect())))
 
     def check_size(self, width: int, height: int, tol: float = 0.02, where: str = "") -> None:
-        """Raise if an image of ``width x height`` does not fit this projection's aspect."""
+        """Check that an image of ``width x height`` fits this projection.
+
+        A full equirectangular sphere must have W = 2H (within ``tol`` and a pixel of rounding):
+        another aspect means the image is not one. A strip (cylindrical or partial
+        equirectangular) maps rows by ``vertical_fov_deg`` and H alone, without requiring
+        square pixels (the conventions), so real unwrapped strips of any aspect are accepted,
+        with one warning per size that its pixels are not square.
+        """
         expected = self.aspect()
         got = width / height
         # Allow a relative tolerance plus one pixel of rounding in the height.
         if abs(got - expected) > tol * expected + expected / max(height, 1):
             prefix = f"{where}: " if where else ""
             article = "an" if self.kind[0] in "aeiou" else "a"
+            if not self.is_full_sphere:
+                key = (self, width, height)
+                if key not in _WARNED_SIZES:
+                    _WARNED_SIZES.add(key)
+                    logging.getLogger("alvimg").warning(
+                        "%simage is %dx%d (aspect %.3f); %s %s strip with vertical_fov_deg=%s "
+                        "has square pixels at aspect %.3f: pixels are %.2f times as tall as "
+                        "wide (accepted; rows follow vertical_fov_deg)",
+                        prefix,
+                        width,
+                        height,
+                        got,
+                        article,
+                        self.kind,
+                        list(self.vertical_fov_deg),
+                        expected,
+                        got / expected,
+                    )
+                return
             raise AlvimgError(
                 f"{prefix}image is {width}x{height} (aspect {got:.3f}) but {article} {self.kind} "
                 f"panorama with vertical_fov_deg={list(self.vertical_fov_deg)} has aspect "

@@ -411,7 +411,7 @@ def write_bob_database(root: Path, kind: str, n: int = 4):
     root.mkdir()
     images = textures(n, 7)
     xyz_mm = np.round(path_xyz(n) * 1000.0)
-    bob_heading = np.array([0.0, 90.0, -90.0, 180.0, 30.0][:n])  # counter-clockwise from +x
+    bob_heading = np.array([0.0, 90.0, -90.0, 180.0, 30.0][:n])  # clockwise from +y
     grid = (
         "   grid:\n      beginAtMM: [ 0., -1000., 300. ]\n"
         "      separationMM: [ 500., 500., 0. ]\n      size: [ 4, 1, 1 ]\n"
@@ -447,8 +447,8 @@ def test_bob_database_round_trip(tmp_path, kind):
     assert detect_kind(tmp_path / "db") == "bob"
     ds = load_dataset(import_source(tmp_path / "db", tmp_path / "out"))
     np.testing.assert_allclose(np.stack([ds.x, ds.y, ds.z], 1), xyz, atol=1e-9)
-    # Default convention: 0 faces +x (east, compass 90), counter-clockwise.
-    np.testing.assert_allclose(ds.heading_deg, (90.0 - bob_heading) % 360, atol=1e-9)
+    # Default convention, bob_robotics' own: the heading is already a compass heading.
+    np.testing.assert_allclose(ds.heading_deg, bob_heading % 360, atol=1e-9)
     for i, image in enumerate(images):
         np.testing.assert_array_equal(read_image(ds, i), image)
     assert ds.meta.provenance["bob_metadata"]["type"] == kind
@@ -460,9 +460,10 @@ def test_bob_database_round_trip(tmp_path, kind):
     else:
         np.testing.assert_allclose(ds.t, [0.0, 0.25, 0.5, 0.75])
         assert ds.extra["Timestamp [ms]"] == ["0", "250", "500", "750"]
-    compass = ImportSettings(bob_heading_zero_deg=0.0, bob_heading_clockwise=True)
-    ds = load_dataset(import_source(tmp_path / "db", tmp_path / "out2", compass))
-    np.testing.assert_allclose(ds.heading_deg, bob_heading % 360, atol=1e-9)
+    # Another convention: 0 faces +x (east, compass 90), counter-clockwise (REP-103 style).
+    rep103 = ImportSettings(bob_heading_zero_deg=90.0, bob_heading_clockwise=False)
+    ds = load_dataset(import_source(tmp_path / "db", tmp_path / "out2", rep103))
+    np.testing.assert_allclose(ds.heading_deg, (90.0 - bob_heading) % 360, atol=1e-9)
 
 
 def test_bob_video_database(tmp_path):
@@ -486,7 +487,7 @@ def test_bob_video_database(tmp_path):
     ds = load_dataset(import_source(root, tmp_path / "out"))
     assert ds.ids == ["frame_000000", "frame_000002", "frame_000004"]
     np.testing.assert_allclose(ds.x, [0.0, 0.2, 0.4])
-    np.testing.assert_allclose(ds.heading_deg, [90.0, 70.0, 50.0])
+    np.testing.assert_allclose(ds.heading_deg, [0.0, 20.0, 40.0])
     means = [read_image(ds, i).mean() for i in range(3)]
     np.testing.assert_allclose(means, [20, 120, 220], atol=3)  # MJPG is lossy
 

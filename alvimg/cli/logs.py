@@ -80,13 +80,13 @@ from alvimg.errors import AlvimgError
     "--bob-heading-zero",
     "bob_heading_zero_deg",
     type=float,
-    default=90.0,
+    default=0.0,
     show_default=True,
-    help="Compass bearing a bob_robotics heading of 0 faces.",
+    help="Compass bearing a bob_robotics heading of 0 faces (bob_robotics' routes: 0, north).",
 )
 @click.option(
     "--bob-heading-clockwise/--bob-heading-ccw",
-    default=False,
+    default=True,
     show_default=True,
     help="Direction in which bob_robotics headings grow.",
 )
@@ -120,8 +120,14 @@ def import_cmd(source: Path, out: Path | None, list_only: bool, **options) -> No
     from alvimg.logs import ImportSettings, import_source, list_topics
 
     if list_only:
-        for topic in list_topics(source):
+        topics = list_topics(source)
+        for topic in topics:
             click.echo(f"{topic.name}\t{topic.msgtype}\t{topic.count}\t{topic.role or '-'}")
+        if not any(topic.count for topic in topics):
+            click.echo(
+                f"{source}: no messages"
+                + (f" ({len(topics)} stream(s), all empty)" if topics else " and no streams")
+            )
         return
     if out is None:
         raise AlvimgError("import needs an OUT folder (or --list)")

@@ -4,9 +4,11 @@
 ``Y [mm]``, ``Z [mm]``, ``Heading [degrees]`` and ``Filename`` (or ``Frame`` for a video
 database); every other column (``Grid X``, ``Pitch [degrees]``, ``Timestamp [ms]``...) is kept
 as per-capture metadata. ``database_metadata.yaml`` is OpenCV FileStorage YAML, read with
-``cv2.FileStorage``. The format fixes no zero or sign for the heading, so the compass heading is
-``bob_heading_zero_deg + h`` (clockwise) or ``bob_heading_zero_deg - h`` (counter-clockwise,
-the default, with zero facing +x = east as in REP-103).
+``cv2.FileStorage``. The format itself fixes no zero or sign for the heading; bob_robotics'
+route code (``RouteContinuous``: yaw = 90 deg + atan2(y0 - y1, x1 - x0)) writes the direction of
+travel measured clockwise from +y, a compass heading, so the default is zero = north,
+clockwise. Other conventions: the compass heading is ``bob_heading_zero_deg + h`` (clockwise)
+or ``bob_heading_zero_deg - h`` (counter-clockwise).
 """
 
 from __future__ import annotations
@@ -27,7 +29,6 @@ from alvimg.logs.common import (
     write_frames,
     write_png,
 )
-from alvimg.utils import logger
 
 ENTRIES = "database_entries.csv"
 METADATA = "database_metadata.yaml"
@@ -95,6 +96,14 @@ def _number(text: str, file: Path, line: int, column: str) -> float:
     return parse_number(text, file, line, column, require_finite=False)
 
 
+def _needs_unwrapping(metadata: dict) -> bool:
+    """bob_robotics' own rule: ``needsUnwrapping`` if given, else ``camera.isPanoramic``."""
+    if metadata.get("needsUnwrapping") is not None:
+        return bool(metadata["needsUnwrapping"])
+    camera = metadata.get("camera")
+    return bool(isinstance(camera, dict) and camera.get("isPanoramic"))
+
+
 def list_bob(path: Path) -> list[TopicInfo]:
     header, rows = read_entries(path)
     kind = read_metadata(path).get("type", "unknown type")
@@ -118,10 +127,11 @@ def import_bob(path: Path, out: Path, settings: ImportSettings, meta: DatasetMet
     missing = [c for c in needed if c not in header]
     if missing:
         raise AlvimgError(f"{file}: missing column(s) {missing}; the header has {header}")
-    if metadata.get("needsUnwrapping"):
-        logger.warning(
-            "%s: needsUnwrapping is set: the images are raw camera images, not unwrapped panoramas",
-            path / METADATA,
+    if _needs_unwrapping(metadata):
+        raise AlvimgError(
+            f"{path / METADATA}: the images are raw panoramic-camera images (needsUnwrapping, "
+            f"or camera.isPanoramic without it), not unwrapped panoramas; unwrap them first "
+            f"(e.g. with bob_robotics' image_database_unwrapper)"
         )
     col = {h: i for i, h in enumerate(header)}
     extra_cols = [h for h in header if h not in needed]

@@ -52,8 +52,10 @@ class ImportSettings:
     )
     magnetometer_frame: str = "flu"  # MagneticField axes: "flu" (REP-103) or "frd"
     declination_deg: float = 0.0  # magnetic declination (east positive) added to magnetometer
-    bob_heading_zero_deg: float = 90.0  # compass bearing that a bob_robotics heading of 0 faces
-    bob_heading_clockwise: bool = False  # True when bob_robotics headings grow clockwise
+    # bob_robotics' route code writes the direction of travel measured clockwise from +y
+    # (yaw = 90 deg + atan2(-dy, dx)): already a compass heading, so 0 faces north, clockwise.
+    bob_heading_zero_deg: float = 0.0  # compass bearing that a bob_robotics heading of 0 faces
+    bob_heading_clockwise: bool = True  # True when bob_robotics headings grow clockwise
     projection: str = "equirectangular"  # dataset.json projection of the imported panoramas
     vertical_fov_deg: tuple[float, float] | None = None  # [bottom, top]; None: projection default
 
@@ -134,9 +136,38 @@ class TrackSampler:
         xyz = np.asarray(track.xyz, dtype=float).reshape(-1, 3)[order]
         ok_h = np.isfinite(heading)
         ok_p = np.isfinite(xyz).all(axis=1)
-        self._heading = (t[ok_h], np.unwrap(heading[ok_h])[:, None])
-        self._xyz = (t[ok_p], xyz[ok_p])
+        self.n_ambiguous = 0
+        self._heading = self._collapse(
+            track.name, "heading", t[ok_h], np.unwrap(heading[ok_h])[:, None]
+        )
+        self._xyz = self._collapse(track.name, "position", t[ok_p], xyz[ok_p])
         self.pairing, self.tolerance_s = pairing, tolerance_s
+
+    def _collapse(self, name: str, what: str, t, values):
+        """One sample per stamp; a stamp with several different values becomes unknown (NaN).
+
+        Frames at such a stamp cannot be told apart by time, so none of them is given one of
+        the values (all would get the first).
+        """
+        if len(t) < 2 or np.all(np.diff(t) > 0):
+            return t, values
+        stamps, first, counts = np.unique(t, return_index=True, return_counts=True)
+        out = values[first].astype(float)
+        for k in np.flatnonzero(counts > 1):
+            group = values[first[k] : first[k] + counts[k]]
+            if np.ptp(group, axis=0).max() > 1e-9:
+                out[k] = np.nan
+                self.n_ambiguous += 1
+        if self.n_ambiguous:
+            logger.warning(
+                "%s: %d stamp(s) carry several different %s samples; frames at those stamps "
+                "cannot be paired by time and get no %s",
+                name,
+                self.n_ambiguous,
+                what,
+                what,
+            )
+        return stamps, out
 
     def __call__(self, t_query) -> tuple[np.ndarray, np.ndarray]:
         """Sample at ``t_query (M,)`` seconds.
@@ -328,6 +359,8 @@ def write_frames(
     images_dir = out / "images"
     images_dir.mkdir(parents=True, exist_ok=True)
     rows, have_heading, have_position = [], [], []
+    projection = settings.projection_obj()
+    checked = False
     with _ImageWriters(default_workers()) as writers:
         for f in progress(frames, total=total, desc="import"):
             if settings.every_s > 0 and not np.isfinite(f.t):
@@ -344,7 +377,13 @@ def write_frames(
                 continue
             rel = Path("images") / f"{f.name}{f.suffix}"
             path = out / rel
-            if not path.exists():
+            if not checked:  # the first image, written now, shows whether the projection fits
+                existed = path.exists()
+                if not existed:
+                    _ImageWriters._write(path, f.write)
+                _check_projection(path, projection, source, written=not existed)
+                checked = True
+            elif not path.exists():
                 writers.submit(path, f.write)
             heading_deg = (
                 np.rad2deg(wrap_2pi(heading + offset_rad)) if np.isfinite(heading) else None
@@ -382,6 +421,28 @@ def write_frames(
     write_dataset(out, rows, meta, columns)
     logger.info("%s: wrote %d of %d frames to %s", source, len(rows), len(have_heading), out)
     return out
+
+
+def _check_projection(path: Path, projection: Projection, source, written: bool) -> None:
+    """Refuse a log whose images cannot be panoramas of ``projection`` (e.g. pinhole frames).
+
+    A full equirectangular panorama has W = 2H; anything else (a 752 x 480 camera frame, a
+    720 x 150 strip) needs its real projection and vertical field of view. Strips of any
+    aspect are accepted (:meth:`Projection.check_size`). The image just written is removed on
+    refusal so that no half-made dataset stays behind.
+    """
+    from alvimg.loading import image_size
+
+    width, height = image_size(path)
+    try:
+        projection.check_size(width, height, where=f"{source}: {path.name}")
+    except AlvimgError as exc:
+        if written:
+            path.unlink(missing_ok=True)
+        raise AlvimgError(
+            f"{exc}. A camera frame that is not a panorama cannot be imported; a panoramic "
+            f"strip needs --projection and --vertical-fov LO HI"
+        ) from None
 
 
 class _ImageWriters:
