@@ -70,6 +70,14 @@ def _vector_field(ax, xy, home_xy, cur_xy, est_rad, err_deg, title):
     return q
 
 
+def _short_id(capture_id: str, limit: int = 24) -> str:
+    """A capture id that fits a figure title: long ids keep their start and end."""
+    if len(capture_id) <= limit:
+        return capture_id
+    keep = (limit - 1) // 2
+    return f"{capture_id[:keep]}…{capture_id[-keep:]}"
+
+
 def _spacing(xy) -> float:
     from alvimg.evaluate import median_spacing
 
@@ -175,7 +183,7 @@ def write_report(
             res["est"][sel],
             np.rad2deg(res["err"][sel]),
             f"{primary}, align={settings.align}: homing directions to "
-            f"{dataset.ids[field_home]}\nAAE {np.rad2deg(res['err'][sel]).mean():.1f}°",
+            f"{_short_id(dataset.ids[field_home])}\nAAE {np.rad2deg(res['err'][sel]).mean():.1f}°",
         )
         fig.colorbar(q, ax=ax, label=f"angular error (deg, clipped at {ERROR_MAX_DEG:.0f})")
         _save(fig, path)
@@ -266,8 +274,8 @@ def write_report(
                     xy[current[sel]],
                     r["est"][sel],
                     np.rad2deg(r["err"][sel]),
-                    f"{name}: home {dataset.ids[field_home]}, AAE here "
-                    f"{np.rad2deg(r['err'][sel]).mean():.1f}°\noverall "
+                    f"{name}: home {_short_id(dataset.ids[field_home])}\nAAE here "
+                    f"{np.rad2deg(r['err'][sel]).mean():.1f}°, overall "
                     f"{r['metrics']['aae_deg']:.1f}°, RR "
                     f"{r['metrics'].get('rr', float('nan')):.2f}",
                 )
