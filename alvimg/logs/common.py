@@ -199,6 +199,7 @@ def _sample(t, values, t_query, pairing: str, tolerance_s: float) -> np.ndarray:
         bracket = ok & (t[lo] <= t_query) & (t_query <= t[hi]) & (span > 0)
         w = ((t_query - t[lo]) / np.where(span > 0, span, 1.0))[:, None]
         interp = (1.0 - w) * values[lo] + w * values[hi]
+        bracket &= np.isfinite(interp).all(axis=1)  # next to an ambiguous stamp: nearest only
         out[bracket] = interp[bracket]
     return out
 
