@@ -45,7 +45,14 @@ from alvimg.conventions import (
 from alvimg.errors import AlvimgError
 from alvimg.features import FeatureSettings, MatchSettings, extract_features, match_features
 from alvimg.homing import MATCH_METHODS, METHODS, PairSet
-from alvimg.utils import atomic_path, atomic_write_json, atomic_write_text, logger, progress
+from alvimg.utils import (
+    atomic_path,
+    atomic_write_json,
+    atomic_write_text,
+    logger,
+    progress,
+    remove_stale_temporaries,
+)
 
 ONLINE_ALIGN = ("auto", "compass", "features", "visual", "none")
 
@@ -419,6 +426,7 @@ def replay(
     settings = settings or OnlineSettings()
     out_dir = Path(out_dir)
     cache_dir = Path(cache_dir) if cache_dir is not None else out_dir / ".alvimg_cache"
+    remove_stale_temporaries(out_dir, cache_dir)
     ds = load_dataset(as_dataset(source, cache_dir / "imports", import_settings))
     if home is None:
         h = ds.index(ds.meta.home) if ds.meta.home else 0

@@ -790,3 +790,13 @@ def test_long_ids_stay_clear_of_the_colour_bar(tiny, tmp_path, monkeypatch):
     assert (tmp_path / "out" / "vector_field.png").is_file()
     assert (tmp_path / "out" / "alv_vs_hiss.png").is_file()
     assert not overlaps, overlaps
+
+
+def test_temporaries_of_a_killed_import_are_cleaned_up(tmp_path):
+    rng = np.random.default_rng(3)
+    _euroc(tmp_path / "seq", [rng.integers(0, 255, (64, 128), np.uint8)])
+    run("import", tmp_path / "seq", tmp_path / "out")
+    stale = tmp_path / "out" / "images" / ".1.png.alvtmp4194303.xqulc8vs.png"
+    stale.write_bytes(b"half an image")
+    code, text = run("import", tmp_path / "seq", tmp_path / "out")  # the same import: resumes
+    assert code == 0 and not stale.exists(), text

@@ -20,7 +20,7 @@ from alvimg.errors import AlvimgError
 from alvimg.logs import bob, sequences
 from alvimg.logs.bags import TopicInfo, import_bag, is_bag, list_bag_topics
 from alvimg.logs.common import ImportSettings, discard_empty_output, import_key, prepare_output
-from alvimg.utils import logger
+from alvimg.utils import logger, remove_stale_temporaries
 
 __all__ = [
     "ImportSettings",
@@ -105,7 +105,9 @@ def import_source(
     if out.resolve() == source.resolve() or out.resolve().is_relative_to(source.resolve()):
         raise AlvimgError(f"{out}: the output must not lie inside the source {source}")
     key = import_key(source, kind, settings)
-    if prepare_output(out, key):
+    finished = prepare_output(out, key)  # refuses a folder that is not this import's
+    remove_stale_temporaries(out)  # a killed run's half-written images
+    if finished:
         logger.info("%s: already imported into %s", source, out)
         return out
     meta = DatasetMeta(
