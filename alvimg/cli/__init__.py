@@ -24,6 +24,7 @@ COMMANDS = {
     "evaluate": ("evaluate", "evaluate"),
     "poses": ("poses", "poses"),
     "import": ("logs", "import_cmd"),
+    "export": ("export", "export_cmd"),
     "home": ("online", "home"),
     "replay": ("online", "replay"),
 }
@@ -35,6 +36,7 @@ SHORT_HELP = {
     "evaluate": "Score homing over a dataset, photos or a robot log.",
     "poses": "Recover capture poses from the panoramas with COLMAP.",
     "import": "Import a ROS bag, bob_robotics database or TUM/EuRoC folder.",
+    "export": "Write a dataset as a ROS bag (CompressedImage + Odometry).",
     "home": "Homing direction from one panorama towards a home snapshot.",
     "replay": "Run online homing along a whole log; CSV and plot.",
 }
@@ -116,7 +118,12 @@ def os_error_text(exc: OSError) -> str:
 
 @click.group(cls=LazyGroup, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, "--version", prog_name="alvimg")
-@click.option("-v", "--verbose", count=True, help="More log output (-vv for debug).")
+@click.option(
+    "-v",
+    "--verbose",
+    count=True,
+    help="More log output: -v progress notes (cache use, work folders), -vv debug.",
+)
 @click.option("-q", "--quiet", is_flag=True, help="Only warnings and errors; no progress bars.")
 def cli(verbose: int, quiet: bool) -> None:
     """Average Landmark Vector visual homing on panoramic images.
