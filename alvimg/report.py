@@ -63,19 +63,22 @@ def _vector_field(ax, xy, home_xy, cur_xy, est_rad, err_deg, title):
     ax.set_aspect("equal")
     ax.set_xlabel("x (m, east)")
     ax.set_ylabel("y (m, north)")
-    ax.set_title(title, fontsize=10)
+    ax.set_title(_short_ids(title), fontsize=10)
     pad = 0.6 * _spacing(xy)
     ax.set_xlim(np.nanmin(xy[:, 0]) - pad, np.nanmax(xy[:, 0]) + pad)
     ax.set_ylim(np.nanmin(xy[:, 1]) - pad, np.nanmax(xy[:, 1]) + pad)
     return q
 
 
-def _short_id(capture_id: str, limit: int = 24) -> str:
-    """A capture id that fits a figure title: long ids keep their start and end."""
-    if len(capture_id) <= limit:
-        return capture_id
+def _short_ids(title: str, limit: int = 24, width: int = 46) -> str:
+    """A title that stays within its axes (off the colour bar and the next panel): long words
+    (capture ids) keep only their start and end, and long lines are wrapped."""
+    import re
+    import textwrap
+
     keep = (limit - 1) // 2
-    return f"{capture_id[:keep]}…{capture_id[-keep:]}"
+    title = re.sub(rf"\S{{{limit + 1},}}", lambda m: f"{m[0][:keep]}…{m[0][-keep:]}", title)
+    return "\n".join(textwrap.fill(line, width) for line in title.split("\n"))
 
 
 def _spacing(xy) -> float:
@@ -183,7 +186,7 @@ def write_report(
             res["est"][sel],
             np.rad2deg(res["err"][sel]),
             f"{primary}, align={settings.align}: homing directions to "
-            f"{_short_id(dataset.ids[field_home])}\nAAE {np.rad2deg(res['err'][sel]).mean():.1f}°",
+            f"{dataset.ids[field_home]}\nAAE {np.rad2deg(res['err'][sel]).mean():.1f}°",
         )
         fig.colorbar(q, ax=ax, label=f"angular error (deg, clipped at {ERROR_MAX_DEG:.0f})")
         _save(fig, path)
@@ -274,8 +277,8 @@ def write_report(
                     xy[current[sel]],
                     r["est"][sel],
                     np.rad2deg(r["err"][sel]),
-                    f"{name}: home {_short_id(dataset.ids[field_home])}\nAAE here "
-                    f"{np.rad2deg(r['err'][sel]).mean():.1f}°, overall "
+                    f"{name}: home {dataset.ids[field_home]}, AAE here "
+                    f"{np.rad2deg(r['err'][sel]).mean():.1f}°\noverall "
                     f"{r['metrics']['aae_deg']:.1f}°, RR "
                     f"{r['metrics'].get('rr', float('nan')):.2f}",
                 )

@@ -770,11 +770,11 @@ def test_long_ids_stay_clear_of_the_colour_bar(tiny, tmp_path, monkeypatch):
         fig.canvas.draw()
         renderer = fig.canvas.get_renderer()
         bars = [ax for ax in fig.axes if ax.get_label() == "<colorbar>"]
-        for ax in fig.axes:
-            title = ax.title.get_window_extent(renderer)
-            for bar in bars:
-                if ax is not bar and title.overlaps(bar.get_window_extent(renderer)):
-                    overlaps.append((Path(path).name, ax.get_title()))
+        titles = [ax.title.get_window_extent(renderer) for ax in fig.axes if ax.get_title()]
+        for k, title in enumerate(titles):
+            others = titles[k + 1 :] + [bar.get_window_extent(renderer) for bar in bars]
+            if any(title.overlaps(other) for other in others):
+                overlaps.append(Path(path).name)
         return save(fig, path)
 
     monkeypatch.setattr(report, "_save", checking_save)
