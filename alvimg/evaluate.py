@@ -26,7 +26,13 @@ from alvimg.dataset import Dataset
 from alvimg.errors import AlvimgError, DatasetError
 from alvimg.features import FeatureSettings, MatchSettings
 from alvimg.homing import MATCH_METHODS, METHODS
-from alvimg.utils import atomic_write_json, atomic_write_text, default_workers, logger
+from alvimg.utils import (
+    atomic_write_json,
+    atomic_write_text,
+    default_workers,
+    logger,
+    remove_stale_temporaries,
+)
 
 POSES_COLUMNS = ("id", "x", "y", "z", "heading", "registered", "reproj_error", "observations")
 
@@ -639,7 +645,6 @@ def run_evaluate(
     from alvimg.align import visual_compass_spectra
     from alvimg.homing import PairSet, homing_directions
     from alvimg.loading import open_source, read_image
-    from alvimg.utils import remove_stale_temporaries
 
     timings: dict[str, float] = {}
     t0 = time.perf_counter()

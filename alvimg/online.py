@@ -146,16 +146,6 @@ def grey_image(
     return image, mask
 
 
-def _no_direction(home_f, cur_f, bearing_robot: float, length: float, method: str) -> str:
-    """Why a homing vector gives no direction ("" when it does)."""
-    if np.isfinite(bearing_robot) and np.isfinite(length) and length > 0:
-        return ""
-    if len(home_f) == 0 or len(cur_f) == 0:
-        which = "home" if len(home_f) == 0 else "current"
-        return f"no keypoints in the {which} panorama: blank, dark or fully masked"
-    return f"{method} found nothing to home on"
-
-
 def _finite(value) -> float:
     return float(value) if value is not None and np.isfinite(value) else np.nan
 
@@ -306,6 +296,14 @@ class HomingAgent:
         )
         vec, used = METHODS[s.method](pairs)
         bearing_home_frame, length = homing_direction(vec[0])
+        no_direction = ""
+        if len(home_f) == 0 or len(cur_f) == 0:
+            which = "home" if len(home_f) == 0 else "current"
+            no_direction = f"no keypoints in the {which} panorama: blank, dark or fully masked"
+        elif not (used[0] > 0 and np.isfinite(length) and length > 0):
+            no_direction = f"{s.method} found no landmark to home on"
+        if no_direction:
+            bearing_home_frame = np.nan
         # Home camera frame -> robot frame: the current camera is turned by delta from home's.
         bearing_robot = float(wrap_2pi(bearing_home_frame - delta))
         if np.isfinite(self.home_heading_rad):
@@ -317,9 +315,6 @@ class HomingAgent:
             if np.isfinite(current_heading)
             else np.nan
         )
-        no_direction = _no_direction(home_f, cur_f, bearing_robot, length, s.method)
-        if no_direction:  # a zero or undefined vector has no bearing (it printed 0 or 360)
-            bearing_robot = bearing_world = np.nan
         return HomingResult(
             bearing_world_rad=bearing_world,
             bearing_robot_rad=bearing_robot,
