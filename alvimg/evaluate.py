@@ -237,6 +237,7 @@ def true_bearings(xy, home, current) -> np.ndarray:
 
 
 COINCIDENT_M = 1e-6  # positions closer than this are one place: no true bearing between them
+RR_MAX_STEPS = 10_000  # return-ratio agents stop (failed) after this many steps
 
 
 def median_spacing(xy) -> float:
@@ -307,6 +308,14 @@ def return_ratio(
     # Lookup positions are only the captures that have a bearing for that home.
     lookup_penalty = np.where(starts, 0.0, np.inf)  # (K, N)
     max_steps = int(np.ceil(np.nanmax(np.where(starts, limit, 0.0), initial=0.0) / step)) + 1
+    if max_steps > RR_MAX_STEPS:  # a far outlier would walk for hours; it fails at the cap
+        logger.warning(
+            "return ratio: walks capped at %d steps of %.3g m (%d needed for the farthest start)",
+            RR_MAX_STEPS,
+            step,
+            max_steps,
+        )
+        max_steps = RR_MAX_STEPS
     for _ in range(max_steps):
         if not active.any():
             break

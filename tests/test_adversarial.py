@@ -800,3 +800,16 @@ def test_temporaries_of_a_killed_import_are_cleaned_up(tmp_path):
     stale.write_bytes(b"half an image")
     code, text = run("import", tmp_path / "seq", tmp_path / "out")  # the same import: resumes
     assert code == 0 and not stale.exists(), text
+
+
+def test_a_far_outlier_does_not_make_the_return_ratio_walk_for_ever():
+    """One capture 1e6 m from a 0.5 m grid: 1.2e7 steps at 0.25 m; capped, it fails there."""
+    from alvimg.evaluate import ScoreSettings, return_ratio
+
+    xy = np.array([[0.0, 0.0], [0.5, 0.0], [0.0, 0.5], [0.5, 0.5], [1e6, 0.0]])
+    home = np.array([0])
+    bearings = np.zeros((1, 5))  # everyone walks north, away from home at (0, 0)
+    bearings[0, 0] = np.nan
+    t0 = time.monotonic()
+    rr, used = return_ratio(xy, home, bearings, ScoreSettings())
+    assert time.monotonic() - t0 < 30 and rr[0] == 0.0 and used["step_m"] == 0.25
