@@ -654,16 +654,6 @@ def test_frames_sharing_a_stamp_with_several_poses_get_none(tmp_path):
 # ---------------------------------------------------------------------------------------------
 # kill -9: no orphan workers; stale temporaries cleaned on the next run
 # ---------------------------------------------------------------------------------------------
-def _children(pid):
-    found = set()
-    for task in Path(f"/proc/{pid}/task").glob("*"):
-        try:
-            found |= {int(c) for c in (task / "children").read_text().split()}
-        except OSError:
-            pass
-    return found
-
-
 def _alive(pid):
     try:
         status = Path(f"/proc/{pid}/status").read_text()
@@ -672,33 +662,34 @@ def _alive(pid):
     return "\nState:\tZ" not in status  # a zombie has exited
 
 
+POOL_SCRIPT = """
+import sys, time
+from alvimg.utils import process_pool
+pool = process_pool(2)  # the pool every stage uses (features, matching, evaluate)
+jobs = [pool.submit(time.sleep, 120) for _ in range(2)]  # busy workers
+print(" ".join(str(p) for p in pool._processes), flush=True)
+time.sleep(120)
+"""
+
+
 @pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="needs Linux /proc")
-def test_kill_9_of_evaluate_leaves_no_worker_behind(tiny, tmp_path):
-    root = copy(tiny, tmp_path)
-    for p in (root / "images").iterdir():  # larger images: the workers stay busy for seconds
-        cv2.imwrite(str(p), cv2.resize(cv2.imread(str(p)), (1024, 512)))
+def test_kill_9_of_the_parent_leaves_no_worker_behind():
+    """Busy pool workers exit when their parent is killed with SIGKILL (measured before the
+    fix: both still sleeping in their job after the kill)."""
     proc = subprocess.Popen(
-        [sys.executable, "-m", "alvimg", "-q", "evaluate", str(root), "-o", str(tmp_path / "o")]
-        + ["--workers", "2", "--no-figures", "--first-octave", "-1", "--max-features", "0"],
-        cwd=REPO,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
+        [sys.executable, "-c", POOL_SCRIPT], cwd=REPO, stdout=subprocess.PIPE, text=True
     )
-    workers: set[int] = set()
+    workers = [int(p) for p in proc.stdout.readline().split()]
     try:
-        deadline = time.monotonic() + 60
-        while len(workers) < 2 and time.monotonic() < deadline and proc.poll() is None:
-            workers = _children(proc.pid)
-            time.sleep(0.02)
-        assert len(workers) >= 2, "the workers never started"
+        assert len(workers) == 2
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait()
-        deadline = time.monotonic() + 10
+        deadline = time.monotonic() + 20  # the jobs would run for 120 s
         while any(_alive(w) for w in workers) and time.monotonic() < deadline:
             time.sleep(0.05)
         assert not any(_alive(w) for w in workers)
     finally:
-        for w in _children(proc.pid) | workers:
+        for w in workers:
             try:
                 os.kill(w, signal.SIGKILL)
             except OSError:
@@ -742,9 +733,13 @@ def test_summary_names_heading_true_only_when_present(tiny, tmp_path):
     root = copy(tiny, tmp_path)
     code, text = evaluate(root, tmp_path / "a")
     assert "poses=captures.csv x, y, heading_true" in text
+    # No heading_true column, headings declared ground truth: they are the truth used.
     edit_csv(root, lambda rows: [{k: v for k, v in r.items() if k != "heading_true"} for r in rows])
+    meta = json.loads((root / "dataset.json").read_text())
+    (root / "dataset.json").write_text(json.dumps({**meta, "heading_source": "ground_truth"}))
     code, text = evaluate(root, tmp_path / "b")
-    assert code == 0 and "poses=captures.csv x, y, heading" in text and "heading_true" not in text
+    assert code == 0 and "poses=captures.csv x, y, heading (ground truth)" in text, text
+    assert "heading_true" not in text
 
 
 def test_size_message_says_an_equirectangular(tiny, tmp_path):
