@@ -69,11 +69,22 @@ def _vector_field(ax, xy, home_xy, cur_xy, est_rad, err_deg, title, answered=Non
     ax.set_aspect("equal")
     ax.set_xlabel("x (m, east)")
     ax.set_ylabel("y (m, north)")
-    ax.set_title(title, fontsize=10)
+    ax.set_title(_short_ids(title), fontsize=10)
     pad = 0.6 * _spacing(xy)
     ax.set_xlim(np.nanmin(xy[:, 0]) - pad, np.nanmax(xy[:, 0]) + pad)
     ax.set_ylim(np.nanmin(xy[:, 1]) - pad, np.nanmax(xy[:, 1]) + pad)
     return q
+
+
+def _short_ids(title: str, limit: int = 24, width: int = 46) -> str:
+    """A title that stays within its axes (off the colour bar and the next panel): long words
+    (capture ids) keep only their start and end, and long lines are wrapped."""
+    import re
+    import textwrap
+
+    keep = (limit - 1) // 2
+    title = re.sub(rf"\S{{{limit + 1},}}", lambda m: f"{m[0][:keep]}…{m[0][-keep:]}", title)
+    return "\n".join(textwrap.fill(line, width) for line in title.split("\n"))
 
 
 def _spacing(xy) -> float:
