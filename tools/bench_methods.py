@@ -197,7 +197,9 @@ def main() -> None:
         conditions=(
             "datasets/office_conditions is not in this tree yet, so no conditions rows."
             if missing_conditions
-            else "Each condition under datasets/office_conditions is scored on its own."
+            else "Each condition under datasets/office_conditions is scored on its own (homes and "
+            "current views from the same condition; cross-condition scoring against "
+            "office_grid's homes is not part of this benchmark)."
         ),
         hall_head=HALL_RENDER.split()[0],
         hall_tail=" ".join(HALL_RENDER.split()[1:]),
