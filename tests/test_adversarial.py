@@ -778,12 +778,12 @@ def test_long_ids_stay_clear_of_the_colour_bar(tiny, tmp_path, monkeypatch):
         report,
         "_draw_figures",
         lambda figures, workers: draw(
-            {k: v for k, v in figures.items() if k.stem in ("vector_field", "alv_vs_hiss")}, 1
+            {k: v for k, v in figures.items() if k.stem in ("vector_field", "vector_fields")}, 1
         ),
     )
     run("evaluate", root, "-o", tmp_path / "out", "--workers", "1")
     assert (tmp_path / "out" / "vector_field.png").is_file()
-    assert (tmp_path / "out" / "alv_vs_hiss.png").is_file()
+    assert (tmp_path / "out" / "vector_fields.png").is_file()
     assert not overlaps, overlaps
 
 
