@@ -615,7 +615,8 @@ def _prepare_folder(root: Path, key: str, overwrite: bool) -> bool:
     if not overwrite:
         raise AlvimgError(
             f"{root}: the folder is not empty and is {what}; choose a new folder, or pass "
-            "--overwrite (overwrite=True) to replace its captures.csv, dataset.json and images"
+            "--overwrite (in Python overwrite=True) to replace its captures.csv, dataset.json "
+            "and images"
         )
     logger.info("%s: %s; replacing it (--overwrite)", root, what)
     stale = []
