@@ -420,10 +420,14 @@ def test_cli_render_with_conditions_end_to_end(tmp_path):
     res = _cli(args + ["--overwrite"])
     assert res.exit_code == 0, res.output
     assert "conditions" not in load_dataset(out).meta.provenance
-    res = _cli(["office", str(tmp_path / "bare"), "--furniture", "none", "--nx", "1", "--ny",
-                "1", "--width", "256", "--workers", "1"])  # fmt: skip
+    res = _cli(["office", str(tmp_path / "bare"), "--furniture", "none", "--rooms", "2",
+                "--layout", "random", "--n-random", "4", "--min-separation", "0.6",
+                "--max-separation", "3", "--width", "256", "--workers", "1"])  # fmt: skip
     assert res.exit_code == 0, res.output
-    assert load_dataset(tmp_path / "bare").meta.provenance["scene"]["furniture"] == "none"
+    bare = load_dataset(tmp_path / "bare")
+    assert bare.meta.provenance["scene"]["furniture"] == "none"
+    assert bare.meta.provenance["scene"]["rooms"] == 2
+    assert bare.meta.provenance["capture"]["max_separation"] == 3.0
 
 
 @pytest.mark.parametrize(
@@ -446,6 +450,7 @@ def test_cli_render_with_conditions_end_to_end(tmp_path):
         (["--light", "sun"], "sun"),
         (["--moves", "never"], "never"),
         (["--furniture", "some"], "some"),
+        (["--rooms", "0"], "rooms=0 must be in 1..6"),
     ],
 )
 def test_cli_bad_condition_values_are_one_error_with_exit_2(tmp_path, bad, message):
@@ -486,3 +491,31 @@ def test_readme_mesh_example_runs_on_the_generated_mesh(tmp_path, monkeypatch):
                 "--width", "128", "--workers", "1"])  # fmt: skip
     assert res.exit_code == 0, res.output
     assert len(load_dataset(tmp_path / "house")) == 9
+
+
+def test_two_lens_feature_labels_land_on_their_blobs(tmp_path):
+    from alvimg.render import WallsSettings
+
+    cond = ConditionSettings(camera="two-lens", lens_baseline_m=0.2)
+    cs = CaptureSettings(nx=1, ny=1, headings="fixed", heading_deg=30.0, image_format="png")
+    walls = WallsSettings(n_features=300, feature_radius=0.06, seed=1)
+    root = render_dataset(tmp_path / "w", walls, cs, RenderSettings(width=512), 1, conditions=cond)
+    ds = load_dataset(root)
+    gray = cv2.imread(str(ds.image_path(0)), cv2.IMREAD_GRAYSCALE)
+    import csv
+
+    with (root / "labels" / f"{ds.ids[0]}.csv").open() as fh:
+        rows = [r for r in csv.DictReader(fh) if r["visible"] == "1"]
+    assert len(rows) > 100
+    at = np.array([gray[int(float(r["v"])), int(float(r["u"]))] for r in rows])
+    assert (at < 120).mean() > 0.97  # each label's pixel lies on its dark blob
+    # From the rig centre the same features would miss their blobs by pixels, near the seams.
+    from alvimg.render.capture import feature_labels
+
+    scene, caster = _cached(walls, "embree")
+    cap = plan_captures(cs, caster)[0]
+    rs = RenderSettings(width=512)
+    plain = feature_labels(caster, scene.features, cap, rs.projection, 512, 256)
+    lens = feature_labels(caster, scene.features, cap, rs.projection, 512, 256, 0.2)
+    both = plain["visible"] & lens["visible"]
+    assert np.abs(plain["u"][both] - lens["u"][both]).max() > 3

@@ -359,22 +359,36 @@ def feature_labels(
     projection: Projection,
     width: int,
     height: int,
+    lens_baseline_m: float = 0.0,
 ) -> dict[str, np.ndarray]:
     """Where each 3-D feature ``(N, 3)`` appears in a capture's panorama, and whether it is seen.
 
     Returns per-feature arrays: ``u, v`` (fractional pixels, centres at +0.5 per the
     conventions), ``lon_deg, lat_deg`` (camera frame), ``bearing_deg`` (world compass),
     ``distance_m``, ``in_fov`` and ``visible`` (in the field of view and not occluded).
+    With a two-lens camera (``lens_baseline_m`` > 0) each feature is seen from the lens whose
+    half of the panorama its direction falls in (the front lens first); one that falls in
+    neither (in the parallax gap at a seam) is out of view. Angles and distance are then
+    those from that lens.
     """
-    origin = np.array([capture.x, capture.y, capture.z])
+    centre = np.array([capture.x, capture.y, capture.z])
+    origin = np.broadcast_to(centre, features_world.shape)
+    use_back = np.zeros(len(features_world), bool)
+    if lens_baseline_m > 0:
+        h = capture.heading_true_rad
+        forward = 0.5 * lens_baseline_m * np.array([np.sin(h), np.cos(h), 0.0])
+        front_cam = rotate_bearings_yaw(features_world - (centre + forward), -h)
+        use_back = front_cam[:, 1] < 0
+        origin = np.where(use_back[:, None], centre - forward, centre + forward)
     offset_world = features_world - origin
     distance = np.linalg.norm(offset_world, axis=1)
     dirs_world = offset_world / distance[:, None]
     # World -> camera is the inverse yaw rotation.
     dirs_cam = rotate_bearings_yaw(dirs_world, -capture.heading_true_rad)
     u, v, in_fov = projection.pixels_from_bearings(dirs_cam, width, height)
+    in_fov = in_fov & ~(use_back & (dirs_cam[:, 1] >= 0))  # the back lens: the back half only
     lon, lat = angles_from_bearings(dirs_cam)
-    hits = raycaster.cast(origin[None, :], dirs_world)
+    hits = raycaster.cast(origin, dirs_world)
     # A feature is seen if the first surface along its ray is (within roughness) its own wall.
     unoccluded = hits.distance >= distance - 0.02
     return {
@@ -443,7 +457,14 @@ def _render_one(job: _Job, cap: Capture) -> str:
         with atomic_path(root / "depth" / f"{cap.id}.npy") as tmp:
             np.save(tmp, pano.depth.astype(np.float32))
     if scene.features is not None:
-        labels = feature_labels(caster, scene.features, cap, rs.projection, rs.width, rs.height)
+        baseline = (
+            job.conditions.lens_baseline_m
+            if job.conditions is not None and job.conditions.camera == "two-lens"
+            else 0.0
+        )
+        labels = feature_labels(
+            caster, scene.features, cap, rs.projection, rs.width, rs.height, baseline
+        )
         atomic_write_text(root / "labels" / f"{cap.id}.csv", _labels_csv(labels))
     # The image last: its presence marks the capture as finished for a resumed run.
     atomic_write_bytes(
