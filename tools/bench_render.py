@@ -167,17 +167,14 @@ def bench_conditions(repeats: int) -> None:
         "door open + 2 passers-by": (ConditionSettings(passers_by=2, move_objects_m=0.5), moved),
     }
     plain()  # warm the ray-grid cache
-    t_plain = _best(plain, repeats)
-    c_plain = _best(plain, repeats, time.process_time)
     print(
-        f"\noffice 1024x512 panorama, supersample 2, to an 8-bit image (best of {repeats}; "
-        "wall time, and CPU time of this process, which a loaded machine inflates less):"
+        f"\noffice 1024x512 panorama, supersample 2, to an 8-bit image: best of {repeats}, "
+        "each case timed alternately with the plain render (the machine is shared and noisy); "
+        "wall time, and CPU time of this process"
     )
-    print(f"  plain                      1 thr {t_plain:6.2f} s wall  {c_plain:6.2f} s CPU")
     for name, (cond, cc) in cases.items():
         cc = cc or CaptureConditions()
         caster = Raycaster(scene_for_capture(base, cond, cc))
-
         for threads in (1, 2):
 
             def run(caster=caster, cond=cond, cc=cc, threads=threads):
@@ -185,11 +182,19 @@ def bench_conditions(repeats: int) -> None:
                 camera_pipeline(pano.rgb, rs, cond, cc, rng)
 
             run()
-            t = _best(run, repeats)
-            c = _best(run, repeats, time.process_time)
+            wall = {"plain": [], "case": []}
+            cpu = {"plain": [], "case": []}
+            for _ in range(repeats):
+                for key, fn in (("plain", plain), ("case", run)):
+                    t0, c0 = time.perf_counter(), time.process_time()
+                    fn()
+                    wall[key].append(time.perf_counter() - t0)
+                    cpu[key].append(time.process_time() - c0)
+            t, tp = min(wall["case"]), min(wall["plain"])
+            c, cp = min(cpu["case"]), min(cpu["plain"])
             print(
-                f"  {name:26s} {threads} thr {t:6.2f} s wall  {c:6.2f} s CPU  "
-                f"(/ plain: wall {t / t_plain:.2f}, CPU {c / c_plain:.2f})"
+                f"  {name:26s} {threads} thr {t:5.2f} s wall {c:5.2f} s CPU | plain {tp:5.2f} s "
+                f"wall {cp:5.2f} s CPU | ratio wall {t / tp:.2f}, CPU {c / cp:.2f}"
             )
 
 
