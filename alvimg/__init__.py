@@ -12,7 +12,7 @@ The library under the ``alvimg`` command. Stages, one module each:
 - :mod:`alvimg.evaluate`, :mod:`alvimg.report` - angular-error scoring and its report
 - :mod:`alvimg.poses` - poses recovered with COLMAP, in the dataset's frame
 - :mod:`alvimg.render` - synthetic panoramas with exact truth
-- :mod:`alvimg.worlds`, :mod:`alvimg.simulate`, :mod:`alvimg.study` - the paper's study
+- :mod:`alvimg.sim` (worlds, simulate, study) - the paper's simulation study
 - :mod:`alvimg.logs`, :mod:`alvimg.online` - robot logs and online homing
 
 Heavy stages are imported on use: ``import alvimg`` loads only numpy.

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from alvimg.errors import AlvimgError
-from alvimg.simulate import (
+from alvimg.sim.simulate import (
     ARRIVED,
     BLIND,
     DISTANCE,
@@ -52,7 +52,7 @@ def _ring(n=720, radius=3.0, heights=(0.6, 1.4)):
     return np.column_stack([radius * np.cos(angle), radius * np.sin(angle), z])
 
 
-@pytest.mark.parametrize("projection", ["cylinder", "sphere"])
+@pytest.mark.parametrize("projection", ["cylindrical", "equirectangular"])
 def test_noise_free_homing_vector_points_home_for_an_isotropic_ring(projection):
     s = replace(BASE, projection=projection, vertical_fov_deg=(-60.0, 60.0))
     features = _ring()
@@ -67,7 +67,7 @@ def test_noise_free_homing_vector_points_home_for_an_isotropic_ring(projection):
         cos = hv[:2] @ to_home / np.linalg.norm(hv[:2]) / np.linalg.norm(to_home)
         assert cos > math.cos(math.radians(10))
         # Near the centre of a ring of radius R the floor ALV is -x / (2 R) (cylinder).
-    if projection == "cylinder":
+    if projection == "cylindrical":
         small = np.array([0.01, 0.0])
         alv = _project_plain(features, small, none, s) - _project_plain(
             features, 0 * small, none, s
@@ -299,3 +299,11 @@ def test_stop_rule_ends_the_run_when_the_homing_vector_is_short():
     assert math.dist(longer.final_xy_m[0], s.goal_xy_m) < final
     b = simulate_runs([s], [3])
     assert b.iterations[0] == res.iterations[0] and b.reason[0] == ARRIVED
+
+
+def test_old_projection_spellings_still_work_with_a_deprecation_warning():
+    with pytest.warns(DeprecationWarning, match="'cylinder' is deprecated"):
+        s = replace(BASE, projection="cylinder")
+    assert s == BASE
+    with pytest.warns(DeprecationWarning):
+        assert replace(BASE, projection="sphere").projection == "equirectangular"

@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import os
 
 import numpy as np
 import pytest
@@ -12,19 +13,12 @@ from click.testing import CliRunner
 
 from alvimg.cli import cli
 from alvimg.errors import AlvimgError
-from alvimg.simulate import RunResults, simulate_runs
-from alvimg.study import (
-    PARAMETERS,
-    StudySettings,
-    _cell_runs,
-    cell_stats,
-    evaluate_claims,
-    parameter_values,
-    rank_sum_p,
-    run_study,
-    simulate_cells,
-    study_cells,
-)
+from alvimg.sim.claims import evaluate_claims
+from alvimg.sim.parameters import PARAMETERS, StudySettings, parameter_values
+from alvimg.sim.schedule import cell_runs, simulate_cells, study_cells
+from alvimg.sim.simulate import RunResults, simulate_runs
+from alvimg.sim.stats import cell_stats, rank_sum_p
+from alvimg.sim.study import run_study
 from alvimg.utils import to_json
 
 
@@ -53,7 +47,7 @@ def test_table2_values_and_the_default_cell_are_shared():
     assert cells[("fake", 100_000)].settings.n_fake == 100_000
     assert cells[("rotation", math.pi)].settings.max_rotation_rad == pytest.approx(math.pi)
     # Seeds differ between cells, worlds and runs, and do not depend on the parameter name.
-    runs = _cell_runs(study, cells[("removed", 500)])
+    runs = cell_runs(study, cells[("removed", 500)])
     assert len(runs) == 80 and len({r[1] for r in runs}) == 80
 
 
@@ -118,7 +112,7 @@ def test_tiny_study_writes_every_output_and_resumes(tmp_path, monkeypatch):
     def boom(*args, **kwargs):
         raise AssertionError("simulated again")
 
-    monkeypatch.setattr("alvimg.study.simulate_runs", boom)
+    monkeypatch.setattr("alvimg.sim.schedule.simulate_runs", boom)
     again = run_study(study, tmp_path / "out", workers=1)
     assert to_json(again.summary) == to_json(out.summary)  # NaN-safe comparison
 
@@ -128,7 +122,7 @@ def test_cells_match_a_direct_simulation():
         runs=2, worlds=(2,), parameters=("noise",), values={"noise": (0.0, 0.1)}, extra_fake=()
     )
     cell = study_cells(study)[("noise", 0.1)]
-    runs = _cell_runs(study, cell)
+    runs = cell_runs(study, cell)
     direct = simulate_runs([r[0] for r in runs], [r[1] for r in runs], dtype=study.dtype)
     cached = simulate_cells(study, [cell])[cell.key]
     np.testing.assert_array_equal(cached.iterations, direct.iterations)
@@ -177,14 +171,16 @@ def test_report_and_cli_end_to_end(tmp_path):
         "--values",
         "rotation=0,3.14159",
         "--worlds",
-        "1,3",
+        "1",
+        "--worlds",
+        "3",
         "--runs",
         "2",
         "--extra-fake",
         "",
-        "--workers",
+        "-j",
         "1",
-        "--out",
+        "-o",
         str(out),
         "--report",
         str(report),
@@ -197,13 +193,34 @@ def test_report_and_cli_end_to_end(tmp_path):
     assert (tmp_path / "docs" / "figures" / "simulate_rotation.png").exists()
     assert "figures/simulate_trajectory.png" in text
     assert "arrival_radius_m" in text  # the model choices travel with the report
+    assert " s with " not in text  # no timing: an unchanged study leaves the file alone
+
+    # A rerun (from the cache, so only the timing differs) rewrites neither report nor figures.
+    stamps = {p: p.stat().st_mtime_ns for p in [report, *report.parent.glob("figures/*.png")]}
+    for p in stamps:
+        os.utime(p, ns=(1, 1))
+    assert runner.invoke(cli, args).exit_code == 0
+    assert all(p.stat().st_mtime_ns == 1 for p in stamps)
+
+    # The spellings before 0.2 still work, each with one deprecation line.
+    old = ["-q", "simulate", "--parameters", "rotation", "--values", "rotation=0,3.14159"]
+    old += ["--worlds", "1,3", "--runs", "2", "--extra-fake", "", "--workers", "1"]
+    old += ["--out", str(out), "--fov", "-30,30", "--projection", "cylinder"]
+    result = runner.invoke(cli, old)
+    assert result.exit_code == 0, result.output
+    assert "simulated 8 runs" in result.output and "(2 of 2 cells from the cache)" in result.output
+    assert "warning: --worlds '1,3' is deprecated" in result.output
+    assert "warning: --fov 'A,B' is deprecated; use --vertical-fov A B" in result.output
+    assert "warning: --projection cylinder is deprecated" in result.output
 
     bad = runner.invoke(cli, ["simulate", "--paper", "--runs", "3", "--out", str(out)])
     assert bad.exit_code == 2 and bad.output.startswith("error:")
     bad = runner.invoke(cli, ["simulate", "--parameters", "speed", "--out", str(out)])
-    assert bad.exit_code == 2 and "unknown study parameters" in bad.output
+    assert bad.exit_code == 2 and "--parameters 'speed' must be one of wall_length" in bad.output
     bad = runner.invoke(cli, ["simulate", "--fov", "30", "--out", str(out)])
     assert bad.exit_code == 2 and "--fov" in bad.output
+    bad = runner.invoke(cli, ["simulate", "--worlds", "5", "--out", str(out)])
+    assert bad.exit_code == 2 and bad.output.startswith("error: --worlds '5' must be one of 1")
 
 
 def test_study_settings_are_validated():

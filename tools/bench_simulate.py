@@ -4,7 +4,7 @@ Runs every Table 2 parameter at every value in worlds 1-4, 20 runs each (no cach
 batched engine over ``--workers`` processes, and prints its wall time and throughput in feature
 projections per second (by wall time and per CPU-second, which other load on the machine does
 not skew). In the same process it runs a subset of the same runs (one run of every cell in every
-world) with the plain loop (:func:`alvimg.simulate.simulate_run`), checks that the batched engine
+world) with the plain loop (:func:`alvimg.sim.simulate.simulate_run`), checks that the batched engine
 gives the same results for them, and prints the throughput ratios. Targets on the 2-core dev machine: study < 60 s (stretch 20 s), >= 10x the
 plain loop's throughput.
 
@@ -19,8 +19,9 @@ import time
 
 import numpy as np
 
-from alvimg.simulate import BLIND, RunResults, simulate_run, simulate_runs
-from alvimg.study import StudySettings, _cell_runs, simulate_cells, study_cells
+from alvimg.sim.parameters import StudySettings
+from alvimg.sim.schedule import cell_runs, simulate_cells, study_cells
+from alvimg.sim.simulate import BLIND, RunResults, simulate_run, simulate_runs
 from alvimg.utils import default_workers
 
 
@@ -62,7 +63,7 @@ def main() -> None:
     study = StudySettings(extra_fake=(100_000,) if args.with_extra else (), dtype=args.dtype)
     cells = study_cells(study)
     unique = list({c.key: c for c in cells.values()}.values())
-    runs = {c.key: _cell_runs(study, c) for c in unique}
+    runs = {c.key: cell_runs(study, c) for c in unique}
 
     repeat = max(1, args.repeat)
     study_s = math.inf

@@ -4,22 +4,102 @@ from __future__ import annotations
 
 import shutil
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import click
 
+from alvimg.cli.common import DeprecatedChoice, deprecated, given, listed
 from alvimg.errors import AlvimgError
+from alvimg.sim.parameters import PARAMETER_BY_NAME, WORLDS, StudySettings
+from alvimg.sim.simulate import HOME_VIEWS, LEGACY_PROJECTIONS, PROJECTIONS, SimSettings
 from alvimg.utils import atomic_path, default_workers
 
+_SIM = SimSettings()
+_STUDY = StudySettings()
 
-def _floats(text: str, n: int, option: str) -> tuple[float, ...]:
+# The model options: (flag, SimSettings field, help, click keywords). Each parameter is named
+# after its field, so that the command builds SimSettings(**those options).
+_MODEL = (
+    ("--arrival-radius", "arrival_radius_m", "Arrival radius around the goal, metres.", {}),
+    (
+        "--vertical-fov",
+        "vertical_fov_deg",
+        "Visible elevation band LO HI, degrees.",
+        {"type": (float, float), "metavar": "LO HI"},
+    ),
+    (
+        "--projection",
+        "projection",
+        "Projection surface: cylindrical (unit cylinder) or equirectangular (unit sphere).",
+        {"type": DeprecatedChoice(PROJECTIONS, LEGACY_PROJECTIONS, "--projection")},
+    ),
+    ("--gain", "gain", "Step = gain x homing vector.", {}),
+    ("--max-step", "max_step_m", "Cap on one step, metres (0: none).", {}),
+    (
+        "--start-xy",
+        "start_xy_m",
+        "Start X Y in metres.",
+        {"type": (float, float), "metavar": "X Y"},
+    ),
+    ("--goal-xy", "goal_xy_m", "Goal X Y in metres.", {"type": (float, float), "metavar": "X Y"}),
+    (
+        "--home-view",
+        "home_view",
+        "Home ALV from one snapshot or recomputed from the same features.",
+        {"type": click.Choice(HOME_VIEWS)},
+    ),
+    ("--noise-accumulates", "noise_accumulates", "Noise moves the features for good.", {}),
+    (
+        "--projection-radius",
+        "projection_radius_m",
+        "Radius of the projection cylinder, metres: scales the ALV and the step.",
+        {},
+    ),
+    (
+        "--scale-start-goal",
+        "scale_start_goal",
+        "Start and goal are given for the 5 x 5 m room and scale with the room's size.",
+        {},
+    ),
+    (
+        "--stop-hv",
+        "stop_hv_m",
+        "A run also ends, successfully, once the homing vector is shorter than this "
+        "(metres; 0: off).",
+        {},
+    ),
+)
+_MODEL_FIELDS = tuple(field for _, field, _, _ in _MODEL)
+# The spellings before 0.2, each a comma string 'A,B': (old flag, new flag, field); kept for one
+# release with a deprecation line.
+_OLD_PAIRS = (
+    ("--fov", "--vertical-fov", "vertical_fov_deg"),
+    ("--start", "--start-xy", "start_xy_m"),
+    ("--goal", "--goal-xy", "goal_xy_m"),
+)
+
+
+def _model_options(command):
+    for flag, field, help_text, kw in reversed(_MODEL):
+        default = getattr(_SIM, field)
+        if isinstance(default, bool):
+            kw = {"is_flag": True, **kw}
+        command = click.option(
+            flag, field, default=default, show_default=True, help=help_text, **kw
+        )(command)
+    for old, new, field in _OLD_PAIRS:
+        command = click.option(old, f"old_{field}", hidden=True, help=f"Use {new}.")(command)
+    return command
+
+
+def _pair(text: str, option: str, new: str) -> tuple[float, float]:
+    deprecated(f"{option} 'A,B'", f"{new} A B")
     try:
         values = tuple(float(t) for t in text.split(","))
     except ValueError:
         values = ()
-    if len(values) != n:
-        raise AlvimgError(f"{option} {text!r} must be {n} comma-separated numbers")
+    if len(values) != 2:
+        raise AlvimgError(f"{option} {text!r} must be 2 comma-separated numbers")
     return values
 
 
@@ -31,6 +111,7 @@ def _floats(text: str, n: int, option: str) -> tuple[float, ...]:
     "docs/figures/simulate_*.png.",
 )
 @click.option(
+    "-o",
     "--out",
     "out_dir",
     type=click.Path(file_okay=False),
@@ -40,9 +121,10 @@ def _floats(text: str, n: int, option: str) -> tuple[float, ...]:
 )
 @click.option(
     "--parameters",
-    default="",
-    help="Comma-separated Table 2 rows to run "
-    "(wall_length,noise,features,fake,removed,rotation); default all.",
+    multiple=True,
+    callback=listed(str, tuple(PARAMETER_BY_NAME)),
+    metavar="NAME",
+    help=f"A Table 2 row to run (repeatable: {', '.join(PARAMETER_BY_NAME)}) [default: all].",
 )
 @click.option(
     "--values",
@@ -51,68 +133,45 @@ def _floats(text: str, n: int, option: str) -> tuple[float, ...]:
     metavar="NAME=V1,V2",
     help="Run these values of a parameter instead of Table 2's (repeatable).",
 )
-@click.option("--worlds", default="1,2,3,4", show_default=True, help="Worlds of Table 1.")
 @click.option(
-    "--runs", type=int, default=20, show_default=True, help="Runs per parameter value and world."
+    "--worlds",
+    multiple=True,
+    callback=listed(int, WORLDS),
+    default=[str(w) for w in _STUDY.worlds],
+    show_default=True,
+    metavar="N",
+    help="A world of Table 1 (repeatable).",
+)
+@click.option(
+    "--runs",
+    type=int,
+    default=_STUDY.runs,
+    show_default=True,
+    help="Runs per parameter value and world.",
 )
 @click.option(
     "--extra-fake",
-    default="100000",
+    multiple=True,
+    callback=listed(lambda v: int(float(v))),
+    default=[str(n) for n in _STUDY.extra_fake],
     show_default=True,
-    help="Fake-feature counts run beyond Table 2 (comma-separated; '' for none).",
+    metavar="N",
+    help="A fake-feature count run beyond Table 2 (repeatable; '' for none).",
 )
-@click.option("--seed", type=int, default=2007, show_default=True, help="Base seed.")
-@click.option("--workers", type=int, default=None, help="Worker processes (default: all cores).")
+@click.option("--seed", type=int, default=_STUDY.seed, show_default=True, help="Base seed.")
 @click.option(
-    "--arrival-radius",
-    type=float,
-    default=None,
-    help="Arrival radius around the goal, metres (default 0.07).",
+    "-j", "--workers", type=int, default=None, help="Worker processes [default: all cores]."
 )
-@click.option(
-    "--fov", default=None, help="Vertical field of view 'lo,hi', degrees (default -30,30)."
-)
-@click.option(
-    "--projection",
-    type=click.Choice(["cylinder", "sphere"]),
-    default=None,
-    help="Projection surface (default cylinder).",
-)
-@click.option("--gain", type=float, default=None, help="Step = gain x homing vector (default 1).")
-@click.option("--max-step", type=float, default=None, help="Cap on one step, metres (0: none).")
-@click.option("--start", default=None, help="Start 'x,y' in metres (default -1,-1).")
-@click.option("--goal", default=None, help="Goal 'x,y' in metres (default 1,1).")
-@click.option(
-    "--home-view",
-    type=click.Choice(["snapshot", "same_features"]),
-    default=None,
-    help="Home ALV from one snapshot (default) or recomputed from the same features.",
-)
-@click.option("--noise-accumulates", is_flag=True, help="Noise moves the features for good.")
-@click.option(
-    "--projection-radius",
-    type=float,
-    default=None,
-    help="Radius of the projection cylinder, metres (default 1): scales the ALV and the step.",
-)
-@click.option(
-    "--scale-start-goal",
-    is_flag=True,
-    help="Start and goal are given for the 5 x 5 m room and scale with the room's size.",
-)
-@click.option(
-    "--stop-hv",
-    type=float,
-    default=None,
-    help="A run also ends, successfully, once the homing vector is shorter than this (metres).",
-)
+@_model_options
 @click.option(
     "--report",
     type=click.Path(dir_okay=False),
     default=None,
-    help="Also write the reproduction report here (default with --paper: docs/reproduction.md).",
+    help="Also write the reproduction report here [default with --paper: docs/reproduction.md].",
 )
+@click.pass_context
 def simulate(
+    ctx,
     paper,
     out_dir,
     parameters,
@@ -122,19 +181,8 @@ def simulate(
     extra_fake,
     seed,
     workers,
-    arrival_radius,
-    fov,
-    projection,
-    gain,
-    max_step,
-    start,
-    goal,
-    home_view,
-    noise_accumulates,
-    projection_radius,
-    scale_start_goal,
-    stop_hv,
     report,
+    **options,
 ) -> None:
     """Re-run the simulation study of Goldhoorn et al. (2007) with the ALV.
 
@@ -143,47 +191,22 @@ def simulate(
     rank-sum tests against the default. Finished cells are cached in OUT/cells, so a rerun
     resumes.
     """
-    from alvimg.simulate import SimSettings
-    from alvimg.study import PAPER_DISCUSSION, StudySettings, run_study, write_report
+    from alvimg.sim.reproduction import paper_discussion, write_report
+    from alvimg.sim.study import run_study
 
-    model = {}
-    if arrival_radius is not None:
-        model["arrival_radius_m"] = arrival_radius
-    if fov is not None:
-        model["vertical_fov_deg"] = _floats(fov, 2, "--fov")
-    if projection is not None:
-        model["projection"] = projection
-    if gain is not None:
-        model["gain"] = gain
-    if max_step is not None:
-        model["max_step_m"] = max_step
-    if start is not None:
-        model["start_xy_m"] = _floats(start, 2, "--start")
-    if goal is not None:
-        model["goal_xy_m"] = _floats(goal, 2, "--goal")
-    if home_view is not None:
-        model["home_view"] = home_view
-    if noise_accumulates:
-        model["noise_accumulates"] = True
-    if projection_radius is not None:
-        model["projection_radius_m"] = projection_radius
-    if scale_start_goal:
-        model["scale_start_goal"] = True
-    if stop_hv is not None:
-        model["stop_hv_m"] = stop_hv
-    base = replace(SimSettings(), **model)
+    for old, new, field in _OLD_PAIRS:
+        text = options.pop(f"old_{field}")
+        if text is not None:
+            options[field] = _pair(text, old, new)
+    base = SimSettings(**{k: options[k] for k in _MODEL_FIELDS})
     if paper:
-        if parameters or value_sets or worlds != "1,2,3,4" or runs != 20 or extra_fake != "100000":
+        study_options = ("parameters", "value_sets", "worlds", "runs", "extra_fake")
+        if any(given(ctx, name) for name in study_options):
             raise AlvimgError(
                 "--paper runs the whole study: drop --parameters/--values/"
                 "--worlds/--runs/--extra-fake, or drop --paper"
             )
         report = report or "docs/reproduction.md"
-    try:
-        world_list = tuple(int(w) for w in worlds.split(","))
-        extra = tuple(int(float(v)) for v in extra_fake.split(",") if v.strip())
-    except ValueError as exc:
-        raise AlvimgError(f"--worlds {worlds!r} / --extra-fake {extra_fake!r}: {exc}") from None
     values = {}
     for item in value_sets:
         name, _, text = item.partition("=")
@@ -191,24 +214,21 @@ def simulate(
             values[name.strip()] = tuple(float(v) for v in text.split(","))
         except ValueError:
             raise AlvimgError(f"--values {item!r} must look like NAME=V1,V2") from None
-    names = tuple(p.strip() for p in parameters.split(",") if p.strip())
     study = StudySettings(
         runs=runs,
-        worlds=world_list,
-        extra_fake=extra,
+        worlds=worlds,
+        extra_fake=extra_fake,
         seed=seed,
         base=base,
         values=values,
-        **({"parameters": names} if names else {}),
+        **({"parameters": parameters} if parameters else {}),
     )
     workers = default_workers() if workers is None else workers
     t0 = time.perf_counter()
     result = run_study(study, out_dir, workers=workers)
     seconds = time.perf_counter() - t0
     cache_note = (
-        f" ({result.n_cached} of {result.n_cells} cells from the cache)"
-        if (result.n_cached)
-        else ""
+        f" ({result.n_cached} of {result.n_cells} cells from the cache)" if result.n_cached else ""
     )
     click.echo(f"simulated {result.n_runs} runs in {seconds:.1f} s{cache_note} -> {result.folder}")
     if report:
@@ -216,15 +236,17 @@ def simulate(
         figures = {}
         fig_dir = report_path.parent / "figures"
         for fig in result.figures:
-            with atomic_path(fig_dir / fig.name) as tmp:
-                shutil.copyfile(fig, tmp)
+            target = fig_dir / fig.name
+            # Unchanged figures are left alone, so a tracked docs/ stays clean.
+            if not (target.is_file() and target.read_bytes() == fig.read_bytes()):
+                with atomic_path(target) as tmp:
+                    shutil.copyfile(fig, tmp)
             figures[fig.stem.removeprefix("simulate_")] = f"figures/{fig.name}"
         write_report(
             study,
             result.summary,
             report_path,
             figures,
-            discussion=PAPER_DISCUSSION if paper else "",
-            timing=f"The study took {seconds:.0f} s with {workers} worker(s){cache_note}.",
+            discussion=paper_discussion() if paper else "",
         )
         click.echo(f"report -> {report_path} (figures in {fig_dir})")

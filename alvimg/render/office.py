@@ -17,7 +17,7 @@ import numpy as np
 from alvimg.errors import AlvimgError
 from alvimg.render import textures as tx
 from alvimg.render.scene import Scene, SceneBuilder
-from alvimg.worlds import WallWorld
+from alvimg.sim.worlds import WallWorld
 
 
 @dataclass(frozen=True)

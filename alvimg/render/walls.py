@@ -1,6 +1,6 @@
 """The paper's wall worlds as images: every feature a small dark blob on a light wall.
 
-The walls and features come from :class:`alvimg.worlds.WallWorld` and its ``sample_features``
+The walls and features come from :class:`alvimg.sim.worlds.WallWorld` and its ``sample_features``
 with ``numpy.random.default_rng(seed)``, exactly as the simulator draws them, so the same
 settings and seed give the same features in both. A blob is drawn where its feature meets the
 wall's plane (the 1 mm roughness is far below a pixel); labels use the 3-D feature itself.
@@ -14,7 +14,7 @@ import numpy as np
 
 from alvimg.errors import AlvimgError
 from alvimg.render.scene import Scene, SceneBuilder
-from alvimg.worlds import WallWorld
+from alvimg.sim.worlds import WallWorld
 
 WALL_GRAY = 225  # 8-bit wall colour
 BLOB_GRAY = 25  # 8-bit colour of a feature blob

@@ -1,6 +1,6 @@
 """The paper's wall-world homing simulator (Goldhoorn et al. 2007, sections 3-4).
 
-A simulated robot in one of the four wall worlds of Table 1 (:mod:`alvimg.worlds`) sees the wall
+A simulated robot in one of the four wall worlds of Table 1 (:mod:`alvimg.sim.worlds`) sees the wall
 features through a 360-degree camera with a limited vertical field of view, computes the Average
 Landmark Vector of what it sees, and steps along the homing vector ``ALV(here) - ALV(home)``
 until it arrives or one of the paper's failure rules fires. The disturbances of Table 2 (noise,
@@ -23,6 +23,7 @@ worker process it lands in. All model choices the paper leaves open are fields o
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, fields
 from typing import NamedTuple
@@ -32,9 +33,13 @@ import numpy as np
 from alvimg.alv import average_landmark_vector, homing_direction, homing_vector
 from alvimg.conventions import angles_from_bearings, rotate_bearings_yaw, xy_from_compass
 from alvimg.errors import AlvimgError
-from alvimg.worlds import WallWorld
+from alvimg.sim.worlds import WallWorld
 
-PROJECTIONS = ("cylinder", "sphere")
+# The dataset's projection names (alvimg.conventions): a cylindrical panorama keeps the floor-plane
+# part of every ray at unit length, an equirectangular (spherical) one the whole ray.
+PROJECTIONS = ("cylindrical", "equirectangular")
+# The spellings before 0.2; accepted with a deprecation warning.
+LEGACY_PROJECTIONS = {"cylinder": "cylindrical", "sphere": "equirectangular"}
 HOME_VIEWS = ("snapshot", "same_features")
 
 # Why a run ended; the codes are what the runs CSV stores in its ``reason`` column.
@@ -49,7 +54,7 @@ class SimSettings:
     The first block is Table 2 (bold defaults). The second block holds the choices the paper
     leaves open; each default is read from the paper's text, with the reason beside it:
 
-    - ``projection="cylinder"``: sec. 3 says the camera "captures a cylindrical projection of the
+    - ``projection="cylindrical"``: sec. 3 says the camera "captures a cylindrical projection of the
       features"; a feature is projected onto the unit cylinder around the camera, so its
       floor-plane part is a unit vector and depth is lost (sec. 2: "the depth is not known").
     - ``vertical_fov_deg=(-30, 30)``: sec. 3 says only that the field of view is "limited" in the
@@ -116,7 +121,7 @@ class SimSettings:
     max_distance_factor: float = 10.0  # a run fails once it drove this times the ideal distance
     max_blind_steps: int = 5  # a run fails when more consecutive steps than this had no vector
     # -- open choices (see the class docstring for each reason) ------------------------------
-    projection: str = "cylinder"  # "cylinder" (unit cylinder) or "sphere" (unit bearings)
+    projection: str = "cylindrical"  # "cylindrical" (unit cylinder) or "equirectangular" (sphere)
     vertical_fov_deg: tuple[float, float] = (-30.0, 30.0)  # visible elevation band, degrees
     start_xy_m: tuple[float, float] = (-1.0, -1.0)  # start position in the floor plane, metres
     goal_xy_m: tuple[float, float] = (1.0, 1.0)  # goal (home) position, metres
@@ -132,6 +137,14 @@ class SimSettings:
     stop_hv_m: float = 0.0  # a run also ends (successfully) once |homing vector| < this; 0 off
 
     def __post_init__(self) -> None:
+        if self.projection in LEGACY_PROJECTIONS:
+            new = LEGACY_PROJECTIONS[self.projection]
+            warnings.warn(
+                f"projection={self.projection!r} is deprecated; use {new!r}",
+                DeprecationWarning,
+                stacklevel=3,
+            )
+            object.__setattr__(self, "projection", new)
         if self.projection not in PROJECTIONS:
             raise AlvimgError(f"projection={self.projection!r} is not one of {PROJECTIONS}")
         if self.home_view not in HOME_VIEWS:
@@ -141,7 +154,7 @@ class SimSettings:
         object.__setattr__(self, "start_xy_m", tuple(float(a) for a in self.start_xy_m))
         object.__setattr__(self, "goal_xy_m", tuple(float(a) for a in self.goal_xy_m))
         if not -90.0 <= lo < hi <= 90.0 or (
-            self.projection == "cylinder" and (lo <= -90 or hi >= 90)
+            self.projection == "cylindrical" and (lo <= -90 or hi >= 90)
         ):
             raise AlvimgError(
                 f"vertical_fov_deg={[lo, hi]} must satisfy -90 <= lo < hi <= 90 "
@@ -344,7 +357,7 @@ def _project_plain(features: np.ndarray, cam_xy: np.ndarray, draw: _Draw, s: Sim
     visible = present & (lat >= lo) & (lat <= hi)
     if not visible.any():
         return None
-    if s.projection == "cylinder":
+    if s.projection == "cylindrical":
         scale = np.hypot(rays_in_world[:, 0], rays_in_world[:, 1])
     else:
         scale = np.linalg.norm(rays_in_world, axis=1)
@@ -519,12 +532,12 @@ def _bearing_sums_block(px, py, pz, cam_xy, s: SimSettings, present=None):
     dz = pz - s.camera_height_m
     inv = dx * dx
     inv += dy * dy
-    if s.projection == "sphere":
+    if s.projection == "equirectangular":
         tan_elev = dz / np.sqrt(inv)
         inv += dz * dz
     np.sqrt(inv, out=inv)
     np.divide(1.0, inv, out=inv)  # 1 / distance to the cylinder (or sphere) surface
-    if s.projection == "cylinder":
+    if s.projection == "cylindrical":
         tan_elev = dz * inv
     lo, hi = np.tan(np.deg2rad(s.vertical_fov_deg))
     visible = tan_elev <= hi
