@@ -87,6 +87,11 @@ class PoseSettings:
     spacing_m: float | None = None  # without positions: metres per median neighbour distance
     seed: int = 0  # COLMAP's random seed
     num_threads: int = -1  # COLMAP threads (-1: all cores)
+    # A reconstruction is refused (outputs kept, exit 2) when one of these checks fails:
+    min_registered_fraction: float = 0.5  # fewer captures registered than this fraction
+    max_fit_rmse_fraction: float = 0.25  # fit RMSE to given positions above this x spacing
+    collapse_fraction: float = 0.1  # a capture this much closer to a neighbour than given
+    allow_partial: bool = False  # use a reconstruction that fails the checks (a warning only)
 
     def __post_init__(self) -> None:
         for name, allowed in (
@@ -108,6 +113,9 @@ class PoseSettings:
             )
         if self.spacing_m is not None and not self.spacing_m > 0:
             raise AlvimgError(f"spacing_m={self.spacing_m!r} must be positive (metres)")
+        for name in ("min_registered_fraction", "max_fit_rmse_fraction", "collapse_fraction"):
+            if not 0 <= getattr(self, name) <= 1:
+                raise AlvimgError(f"{name}={getattr(self, name)!r} must lie in [0, 1]")
 
     def features_key(self) -> dict:
         """The settings that decide the COLMAP database (features and matches)."""
@@ -669,6 +677,51 @@ class _Workspace:
     def marker(self, name: str) -> Path:
         return self.dir / f"{name}.done.json"
 
+    def reset(self, why: str) -> None:
+        """Forget the database and all made from it: a damaged file is never resumed from."""
+        logger.warning("%s: %s; recomputing features, matches and models", self.database, why)
+        for path in (
+            *self.dir.glob("database.db*"),
+            self.marker("features"),
+            self.marker("matches"),
+        ):
+            path.unlink(missing_ok=True)
+        shutil.rmtree(self.dir / "models", ignore_errors=True)
+
+
+def _verify_database(pycolmap, ws: _Workspace, names: list[str]) -> None:
+    """Check the database of an earlier run before resuming from it; reset it when damaged.
+
+    Damaged: not readable as a COLMAP database (e.g. truncated), an image whose descriptors are
+    missing or differ in number from its keypoints, or a finished features step (its marker)
+    that lacks an image's keypoints.
+    """
+    if not ws.database.exists():
+        return
+    finished = ws.marker("features").exists()
+    problem = None
+    try:
+        with pycolmap.Database.open(ws.database) as db:
+            ids = {im.name: im.image_id for im in db.read_all_images()}
+            for name in names:
+                image_id = ids.get(name)
+                if image_id is None or not db.exists_keypoints(image_id):
+                    if finished:
+                        problem = f"{name} has no keypoints although the features step finished"
+                        break
+                    continue  # not extracted yet: the resumed run does it
+                n_kp = db.num_keypoints_for_image(image_id)
+                n_desc = (
+                    db.num_descriptors_for_image(image_id) if db.exists_descriptors(image_id) else 0
+                )
+                if n_desc != n_kp:
+                    problem = f"{name} has {n_desc} descriptors for {n_kp} keypoints"
+                    break
+    except (RuntimeError, ValueError, OSError) as exc:
+        problem = f"not a readable COLMAP database ({exc})"
+    if problem is not None:
+        ws.reset(problem)
+
 
 def _flat_name(rel: str) -> str:
     return rel.replace("\\", "/").replace("/", "__")
@@ -840,7 +893,10 @@ def _map(pycolmap, ws: _Workspace, settings: PoseSettings, image_dir: Path, rig:
     models_dir = ws.models_dir(settings)
     finished = read_json_state(models_dir / "models.json")
     if "models" in finished:
-        return {int(k): pycolmap.Reconstruction(models_dir / str(k)) for k in finished["models"]}
+        try:
+            return _load_models(pycolmap, models_dir, finished)
+        except (RuntimeError, ValueError, IndexError, KeyError, TypeError, OSError) as exc:
+            logger.warning("%s: damaged models (%s); mapping again", models_dir, exc)
     tmp = models_dir.with_name(models_dir.name + ".partial")
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
@@ -872,9 +928,42 @@ def _map(pycolmap, ws: _Workspace, settings: PoseSettings, image_dir: Path, rig:
     for k, rec in recs.items():
         (tmp / str(k)).mkdir(exist_ok=True)
         rec.write(tmp / str(k))
-    atomic_write_json(tmp / "models.json", {"models": sorted(recs)})
+    atomic_write_json(tmp / "models.json", {"models": sorted(recs), "files": _model_digests(tmp)})
     shutil.rmtree(models_dir, ignore_errors=True)
     os.replace(tmp, models_dir)
+    return recs
+
+
+def _model_digests(models_dir: Path) -> dict[str, str]:
+    """Content digests of every file of the models under ``models_dir`` (``k/name``)."""
+    return {
+        p.relative_to(models_dir).as_posix(): _file_digest(p)
+        for p in sorted(models_dir.glob("*/*"))
+        if p.is_file()
+    }
+
+
+def _load_models(pycolmap, models_dir: Path, finished: dict) -> dict:
+    """The finished models that models.json lists, checked before COLMAP reads them: every
+    file has the digest recorded when it was written (COLMAP itself may allocate without
+    bound on a truncated points3D.bin: minutes, then std::bad_alloc), and every model
+    registers images."""
+    digests = finished.get("files")
+    if not isinstance(digests, dict):
+        raise ValueError("models.json records no file digests (an older run)")
+    found = _model_digests(models_dir)
+    for k in finished["models"]:
+        if not any(name.startswith(f"{int(k)}/") for name in digests):
+            raise ValueError(f"model {k} is listed but has no files")
+    for name, digest in digests.items():
+        if found.get(name) != digest:
+            raise ValueError(f"{name} is {'changed' if name in found else 'missing'}")
+    recs = {}
+    for k in finished["models"]:
+        rec = pycolmap.Reconstruction(models_dir / str(int(k)))
+        if rec.num_reg_images() == 0:
+            raise ValueError(f"model {k} registers no image")
+        recs[int(k)] = rec
     return recs
 
 
@@ -912,6 +1001,7 @@ def _run_native(pycolmap, dataset, ws, settings, size, pairs):
     if mask_dir is not None:
         reader.mask_path = mask_dir
     t0 = time.perf_counter()
+    _verify_database(pycolmap, ws, names)
     if not ws.marker("features").exists():
         _extract(pycolmap, ws, settings, image_dir, names, reader, pycolmap.CameraMode.SINGLE)
         atomic_write_json(ws.marker("features"), {"images": len(names)})
@@ -948,6 +1038,8 @@ def _run_rig(pycolmap, dataset, ws, settings, size, pairs):
         if k == 0 or not done:
             processor.process(name)
     camera = processor.rig_config.cameras[0].camera
+    view_names = [f"{p}{name}" for name in names for p in prefixes]
+    _verify_database(pycolmap, ws, view_names)
     if not ws.marker("features").exists():
         reader = pycolmap.ImageReaderOptions(
             mask_path=masks,
@@ -959,7 +1051,7 @@ def _run_rig(pycolmap, dataset, ws, settings, size, pairs):
             ws,
             settings,
             views,
-            [f"{p}{name}" for name in names for p in prefixes],
+            view_names,
             reader,
             pycolmap.CameraMode.PER_FOLDER,
         )
@@ -1066,6 +1158,106 @@ def _registered_poses(rec, index_of_name: dict):
         return np.zeros(0, int), np.zeros((0, 3, 3)), np.zeros((0, 3)), np.zeros(0), np.zeros(0)
     idx, rot, t, err, obs = zip(*rows, strict=True)
     return np.array(idx), np.array(rot), np.array(t), np.array(err), np.array(obs)
+
+
+def assess_reconstruction(ids: list[str], xy, registered, given_xy, settings: PoseSettings) -> dict:
+    """Checks that tell a good reconstruction from a partial or collapsed one.
+
+    Parameters
+    ----------
+    ids : list of str
+        Capture ids, for the messages.
+    xy : ndarray of shape (N, 2)
+        Recovered positions in the dataset frame (NaN where not registered).
+    registered : ndarray of bool, shape (N,)
+    given_xy : ndarray of shape (N, 2)
+        Positions from captures.csv, metres (NaN where unknown).
+    settings : PoseSettings
+        The thresholds ``min_registered_fraction``, ``max_fit_rmse_fraction`` (fit RMSE over
+        the median given nearest-neighbour spacing) and ``collapse_fraction`` (a capture whose
+        recovered nearest neighbour is closer than this fraction of its given one, or of the
+        median recovered spacing without given positions, has collapsed onto it).
+
+    Returns
+    -------
+    dict
+        ``ok``, ``problems`` (one sentence each), ``registered_fraction``,
+        ``fit_rmse_over_spacing`` (None without given positions) and ``collapsed`` (ids).
+    """
+    xy, given_xy = np.asarray(xy, float), np.asarray(given_xy, float)
+    registered = np.asarray(registered, bool)
+    n, n_reg = len(registered), int(registered.sum())
+    problems = []
+    fraction = n_reg / n if n else 0.0
+    if fraction < settings.min_registered_fraction:
+        problems.append(
+            f"only {n_reg} of {n} captures registered ({fraction:.0%}, below "
+            f"{settings.min_registered_fraction:.0%})"
+        )
+    known = registered & np.isfinite(given_xy).all(axis=1)
+    fit, close, unit = None, np.zeros(0, int), "m"
+    if known.sum() >= max(settings.min_known_positions, 2):  # the frame is the given positions
+        rows = np.flatnonzero(known)
+        reference = _distances_to_others(given_xy[known]).min(axis=1)
+        spacing = float(np.median(reference))
+        rmse = float(np.sqrt(np.mean(np.sum((xy[known] - given_xy[known]) ** 2, axis=1))))
+        if spacing > 0:
+            fit = rmse / spacing
+            if fit > settings.max_fit_rmse_fraction:
+                problems.append(
+                    f"the fit to the given positions has RMSE {rmse:.3g} m, {fit:.0%} of the "
+                    f"{spacing:.3g} m capture spacing (limit "
+                    f"{settings.max_fit_rmse_fraction:.0%})"
+                )
+    elif n_reg >= 3:
+        rows = np.flatnonzero(registered)
+        reference = None
+        unit = "m" if settings.spacing_m else "units"
+    else:
+        rows = np.zeros(0, int)
+    if len(rows) >= 3:
+        nearest = _distances_to_others(xy[rows]).min(axis=1)
+        if reference is None:
+            reference = np.full(len(rows), np.median(nearest))
+            spacing = float(reference[0])
+        close = rows[nearest < settings.collapse_fraction * reference]
+        if len(close) >= 2:
+            within = float(nearest[np.isin(rows, close)].max())
+            names = ", ".join(ids[i] for i in close[:8]) + (" ..." if len(close) > 8 else "")
+            problems.append(
+                f"{len(close)} captures lie within {within:.3g} {unit} of another where the "
+                f"capture spacing is {spacing:.3g} {unit} (a collapsed reconstruction): {names}"
+            )
+        else:
+            close = np.zeros(0, int)
+    return {
+        "ok": not problems,
+        "problems": problems,
+        "registered_fraction": fraction,
+        "fit_rmse_over_spacing": fit,
+        "collapsed": [ids[i] for i in close],
+    }
+
+
+def check_quality(report: dict, settings: PoseSettings, out: Path) -> None:
+    """Refuse a reconstruction whose report says it failed a check, unless ``allow_partial``.
+
+    Raises
+    ------
+    AlvimgError
+        One line naming every failed check; the outputs stay in ``out`` for inspection.
+    """
+    quality = report.get("quality") or {"ok": True}
+    if quality["ok"]:
+        return
+    what = "; ".join(quality["problems"])
+    if settings.allow_partial:
+        logger.warning("poses: %s (used anyway: --allow-partial)", what)
+        return
+    raise AlvimgError(
+        f"{Path(out) / 'report.json'}: the reconstruction failed its checks: {what}. The "
+        f"outputs are kept for inspection; rerun with --allow-partial to use them anyway"
+    )
 
 
 def default_out_dir(dataset: Dataset) -> Path:
@@ -1241,7 +1433,9 @@ def run_poses(
     _write_poses_csv(result)
     atomic_write_json(out / "report.json", report)
     plot_poses(result, dataset, out / "poses.png")
-    atomic_write_json(out / "settings.json", _settings_record(dataset, settings))
+    # Written last: its key and digests say that the outputs above are finished and whole.
+    atomic_write_json(out / "settings.json", _settings_record(dataset, settings, out))
+    check_quality(report, settings, out)
     return result
 
 
@@ -1265,7 +1459,11 @@ def _write_model(rec, target: Path) -> None:
     os.replace(tmp, target)
 
 
-def _settings_record(dataset: Dataset, settings: PoseSettings) -> dict:
+# The outputs a finished run vouches for in settings.json, by content digest.
+_VERIFIED_OUTPUTS = (POSES_CSV, "report.json")
+
+
+def _settings_record(dataset: Dataset, settings: PoseSettings, out: Path) -> dict:
     import pycolmap
 
     return {
@@ -1274,13 +1472,16 @@ def _settings_record(dataset: Dataset, settings: PoseSettings) -> dict:
         "dataset": str(dataset.root),
         "pycolmap": pycolmap.__version__,
         "format_version": FORMAT_VERSION,
+        "outputs": {name: _file_digest(out / name) for name in _VERIFIED_OUTPUTS},
     }
 
 
 def _result_key(dataset: Dataset, settings: PoseSettings) -> str:
     # The thread count changes how fast, not what is computed: a result made on 1 thread serves
-    # a caller asking for all cores.
-    meaning = {k: v for k, v in asdict(settings).items() if k != "num_threads"}
+    # a caller asking for all cores; allow_partial decides only whether a result is refused.
+    meaning = {
+        k: v for k, v in asdict(settings).items() if k not in ("num_threads", "allow_partial")
+    }
     return settings_hash({"s": meaning, "d": _dataset_digest(dataset), "v": FORMAT_VERSION})
 
 
@@ -1303,6 +1504,9 @@ def _report(
 ) -> dict:
     reg = result.registered
     report = {
+        "quality": assess_reconstruction(
+            dataset.ids, result.xyz[:, :2], reg, dataset.positions_xy, settings
+        ),
         "dataset": str(dataset.root),
         "route": settings.route,
         "matching": matching,
@@ -1380,6 +1584,13 @@ def read_poses(path: str | Path) -> dict:
         raise AlvimgError(f"{path}: cannot read poses ({exc})") from None
     if not rows or any(c not in rows[0] for c in ("id", "x", "y", "heading")):
         raise AlvimgError(f"{path}: expected a poses.csv with columns {POSES_COLUMNS}")
+    for line, row in enumerate(rows, start=2):
+        short = [k for k, v in row.items() if v is None]
+        if short:
+            raise AlvimgError(
+                f"{path}: line {line} has no {', '.join(short)} cell (a short row: the file "
+                f"is truncated or damaged)"
+            )
 
     def num(row, key, line):
         text = (row.get(key) or "").strip()
@@ -1416,13 +1627,21 @@ def read_poses(path: str | Path) -> dict:
 
 def cached_poses(dataset: Dataset, out: str | Path, settings: PoseSettings) -> Path | None:
     """The finished ``poses.csv`` in ``out`` if it was made with these settings from this
-    ``captures.csv``/``dataset.json``, else None."""
+    ``captures.csv``/``dataset.json`` and it and ``report.json`` are whole (their digests match
+    the ones the run recorded), else None: a damaged or truncated output is never trusted."""
     out = Path(out)
-    record = out / "settings.json"
-    if not (out / POSES_CSV).exists() or not record.exists():
+    record = read_json_state(out / "settings.json")
+    if record.get("key") != _result_key(dataset, settings):
         return None
-    key = read_json_state(record).get("key")
-    return out / POSES_CSV if key == _result_key(dataset, settings) else None
+    digests = record.get("outputs")
+    if not isinstance(digests, dict):
+        return None
+    for name in _VERIFIED_OUTPUTS:
+        path = out / name
+        if not path.is_file() or digests.get(name) != _file_digest(path):
+            logger.warning("%s: changed or damaged since it was written; recomputing", path)
+            return None
+    return out / POSES_CSV
 
 
 def ensure_poses(dataset_root, cache_dir=None, settings: PoseSettings | None = None) -> Path:
@@ -1447,6 +1666,7 @@ def ensure_poses(dataset_root, cache_dir=None, settings: PoseSettings | None = N
     for candidate in (out, default_out_dir(dataset)):
         found = cached_poses(dataset, candidate, settings)
         if found is not None:
+            check_quality(read_json_state(candidate / "report.json"), settings, candidate)
             return found
     return run_poses(dataset, out, settings).poses_csv
 

@@ -570,3 +570,143 @@ def test_several_models_use_the_largest(grid, tmp_path):
     assert set(result.report["unregistered"]) == {r["id"] for r in rows[9:]}
     (other_model,) = result.report["other_models"]  # the walls room: its own model, reported
     assert set(other_model["ids"]) == {r["id"] for r in rows[9:]}
+
+
+# --------------------------------------------------------------------------------------------
+# Reliability: damaged outputs and work folders, partial and collapsed reconstructions
+# --------------------------------------------------------------------------------------------
+def test_assess_reconstruction_flags_partial_misfit_and_collapsed_results():
+    from alvimg.poses import assess_reconstruction
+
+    gx, gy = np.meshgrid(np.arange(3) * 1.5, np.arange(3) * 1.5)
+    given = np.column_stack([gx.ravel(), gy.ravel()])
+    ids = [f"c{i}" for i in range(9)]
+    settings = PoseSettings()
+    good = assess_reconstruction(ids, given + 0.01, np.ones(9, bool), given, settings)
+    assert good["ok"] and good["problems"] == [] and good["collapsed"] == []
+    assert good["fit_rmse_over_spacing"] == pytest.approx(0.01 * math.sqrt(2) / 1.5)
+    # Four captures within 3 cm of each other where the given spacing is 1.5 m.
+    collapsed = given.copy()
+    collapsed[[0, 1, 3, 4]] = [[0.0, 0.0], [0.02, 0.0], [0.0, 0.02], [0.02, 0.02]]
+    bad = assess_reconstruction(ids, collapsed, np.ones(9, bool), given, settings)
+    assert not bad["ok"] and set(bad["collapsed"]) == {"c0", "c1", "c3", "c4"}
+    assert any("collapsed reconstruction" in p for p in bad["problems"])
+    assert any("RMSE" in p and "1.5 m capture spacing" in p for p in bad["problems"])
+    # Without given positions the recovered spacing is the reference.
+    unknown = np.full_like(given, np.nan)
+    assert not assess_reconstruction(ids, collapsed, np.ones(9, bool), unknown, settings)["ok"]
+    assert assess_reconstruction(ids, given, np.ones(9, bool), unknown, settings)["ok"]
+    # Four of nine registered: below half.
+    reg = np.arange(9) < 4
+    part = assess_reconstruction(ids, np.where(reg[:, None], given, np.nan), reg, given, settings)
+    assert not part["ok"] and "only 4 of 9 captures registered" in part["problems"][0]
+
+
+@pytest.fixture(scope="module")
+def finished(grid, tmp_path_factory):
+    """A finished ``alvimg poses`` output folder of the grid (copy it before damaging it)."""
+    from alvimg.poses import run_poses
+
+    out = tmp_path_factory.mktemp("finished") / "poses"
+    run_poses(grid, out, PoseSettings(num_threads=1))
+    return out
+
+
+def poses_cli(grid, out, *extra):
+    from alvimg.cli import cli
+
+    return CliRunner().invoke(
+        cli, ["-q", "poses", str(grid), "--out", str(out), *ONE_THREAD, *extra]
+    )
+
+
+def test_truncated_or_edited_outputs_are_never_trusted(grid, finished, tmp_path):
+    from alvimg.poses import ensure_poses
+
+    out = tmp_path / "poses"
+    shutil.copytree(finished, out)
+    with open(out / "poses.csv", "r+b") as f:
+        f.truncate(50)
+    res = poses_cli(grid, out)
+    assert res.exit_code == 0, res.output
+    assert "up to date" not in res.output and "9/9 captures registered" in res.output
+    assert read_poses(out / "poses.csv")["registered"].all()
+    # The same under evaluate's stage cache (ensure_poses): a short row is recomputed too.
+    cache = tmp_path / "cache"
+    shutil.copytree(finished, cache / "poses")
+    lines = (cache / "poses" / "poses.csv").read_text().splitlines()
+    (cache / "poses" / "poses.csv").write_text("\n".join(lines[:4] + [lines[4][:9]]) + "\n")
+    path = ensure_poses(grid, cache, PoseSettings(num_threads=1))
+    assert len(read_poses(path)["ids"]) == 9
+    # A short row handed over directly is one clear error, never a traceback.
+    short = tmp_path / "short.csv"
+    short.write_text("\n".join(lines[:3] + ["x00_y01,0.5"]) + "\n")
+    with pytest.raises(ValueError, match="line 4 has no .*short row"):
+        read_poses(short)
+
+
+def test_damaged_database_is_recomputed(grid, finished, tmp_path):
+    import sqlite3
+
+    out = tmp_path / "poses"
+    shutil.copytree(finished, out)
+    database = next((out / "work").iterdir()) / "database.db"
+    with sqlite3.connect(database) as db:  # one capture's descriptors go missing
+        db.execute("DELETE FROM descriptors WHERE image_id = 3")
+    res = poses_cli(grid, out, "--force")
+    assert res.exit_code == 0, res.output
+    assert "descriptors" in res.output and "recomputing" in res.output
+    assert "9/9 captures registered" in res.output
+    with open(database, "r+b") as f:  # a truncated database file
+        f.truncate(database.stat().st_size // 3)
+    res = poses_cli(grid, out, "--force")
+    assert res.exit_code == 0, res.output
+    assert "not a readable COLMAP database" in res.output and "9/9 captures" in res.output
+    check_accuracy(read_poses(out / "poses.csv"), grid)
+
+
+def test_damaged_models_are_mapped_again(grid, finished, tmp_path):
+    out = tmp_path / "poses"
+    shutil.copytree(finished, out)
+    (models,) = (next((out / "work").iterdir()) / "models").iterdir()
+    record = json.loads((models / "models.json").read_text())
+    record["models"].append(7)  # names a model that is not there
+    (models / "models.json").write_text(json.dumps(record))
+    res = poses_cli(grid, out, "--force")
+    assert res.exit_code == 0, res.output
+    assert "model 7 is listed but has no files" in res.output
+    assert "9/9 captures registered" in res.output
+    points = next(models.glob("*/points3D.bin"))
+    with open(points, "r+b") as f:
+        f.truncate(points.stat().st_size // 2)
+    res = poses_cli(grid, out, "--force")
+    assert res.exit_code == 0, res.output
+    assert "points3D.bin is changed" in res.output and "9/9 captures registered" in res.output
+    check_accuracy(read_poses(out / "poses.csv"), grid)
+
+
+def test_a_reconstruction_that_fails_its_checks_exits_2_unless_allowed(grid, finished, tmp_path):
+    # Given positions that do not fit the recovered ones (two rows' positions swapped across
+    # the grid): COLMAP's model is fine, the fit to captures.csv is not.
+    root = tmp_path / "swapped"
+    shutil.copytree(grid, root)
+    with open(grid / "captures.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    for a, b in ((0, 8), (2, 6)):
+        for k in ("x", "y"):
+            rows[a][k], rows[b][k] = rows[b][k], rows[a][k]
+    write_captures(root, rows)
+    out = tmp_path / "poses"
+    shutil.copytree(finished, out)  # features, matches and model are reused: same images
+    res = poses_cli(root, out)
+    assert res.exit_code == 2, res.output
+    (line,) = res.output.strip().splitlines()
+    assert line.startswith("error: ") and "failed its checks" in line and "RMSE" in line
+    assert "--allow-partial" in line
+    report = json.loads((out / "report.json").read_text())
+    assert report["quality"]["ok"] is False and report["quality"]["fit_rmse_over_spacing"] > 0.25
+    res = poses_cli(root, out)  # the cached result is refused the same way
+    assert res.exit_code == 2 and "failed its checks" in res.output
+    res = poses_cli(root, out, "--allow-partial")
+    assert res.exit_code == 0, res.output
+    assert "up to date" in res.output and "used anyway" in res.output

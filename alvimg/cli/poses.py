@@ -107,6 +107,13 @@ from alvimg.poses import EXTRACTORS, MAPPERS, MATCHINGS, ROUTES, PoseSettings
     "--seed", type=int, default=PoseSettings.seed, show_default=True, help="COLMAP's random seed."
 )
 @click.option(
+    "--allow-partial",
+    is_flag=True,
+    help="Use a reconstruction that fails the checks (too few captures registered, a fit "
+    "to the given positions worse than a quarter of their spacing, captures collapsed onto "
+    "each other) with a warning, instead of exit status 2.",
+)
+@click.option(
     "--force",
     is_flag=True,
     help="Recompute the alignment and outputs even if a finished result exists "
@@ -124,7 +131,7 @@ def poses(dataset: Path, out: Path | None, force: bool, **options) -> None:
     import json
 
     from alvimg.dataset import load_dataset
-    from alvimg.poses import cached_poses, default_out_dir, run_poses
+    from alvimg.poses import cached_poses, check_quality, default_out_dir, run_poses
 
     settings = PoseSettings(**options)
     ds = load_dataset(dataset)
@@ -132,6 +139,7 @@ def poses(dataset: Path, out: Path | None, force: bool, **options) -> None:
     if not force and cached_poses(ds, out, settings) is not None:
         click.echo(f"up to date: {out / 'poses.csv'} (use --force to redo the alignment)")
         report = json.loads((out / "report.json").read_text(encoding="utf-8"))
+        check_quality(report, settings, out)
     else:
         report = run_poses(ds, out, settings).report
     _summary(report, out)
