@@ -414,7 +414,8 @@ def test_incremental_mapper_and_ensure_poses(grid, tmp_path):
 def test_opencv_sift_in_colmap_format_and_colmap_extractor(grid, tmp_path):
     import cv2
 
-    from alvimg.poses import _colmap_sift, run_poses
+    from alvimg.poses import run_poses
+    from alvimg.poses.colmap import _colmap_sift
 
     gray = cv2.imread(str(next((grid / "images").iterdir())), cv2.IMREAD_GRAYSCALE)
     keypoints, desc = cv2.SIFT_create().detectAndCompute(gray, None)
