@@ -18,10 +18,8 @@ render = pytest.importorskip("alvimg.render")
 
 
 @pytest.fixture(scope="module")
-def base(tmp_path_factory):
-    return render.make_test_dataset(
-        tmp_path_factory.mktemp("base") / "ds", "office", nx=2, ny=2, width=256
-    )
+def base(office_dataset):
+    return office_dataset(nx=2, ny=2)
 
 
 def copy(base, tmp_path):

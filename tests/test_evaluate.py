@@ -32,18 +32,9 @@ render = pytest.importorskip("alvimg.render")
 
 
 @pytest.fixture(scope="module")
-def office(tmp_path_factory):
-    return render.make_test_dataset(
-        tmp_path_factory.mktemp("office") / "office3", "office", nx=3, ny=3, width=256
-    )
-
-
-@pytest.fixture(scope="module")
-def walls(tmp_path_factory):
+def walls(office_dataset):
     # 512 px: the blobs must span a few pixels for SIFT to localise them well.
-    return render.make_test_dataset(
-        tmp_path_factory.mktemp("walls") / "walls3", "walls", nx=3, ny=3, width=512
-    )
+    return office_dataset("walls", width=512)
 
 
 def test_summary_metrics_by_hand():

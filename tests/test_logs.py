@@ -617,10 +617,8 @@ def test_cli_import_and_list(tmp_path):
 # A rendered dataset, through a bag and back; evaluate reads the bag directly
 # ---------------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
-def rendered(tmp_path_factory):
-    capture = pytest.importorskip("alvimg.render.capture")
-    root = tmp_path_factory.mktemp("rendered") / "grid"
-    return load_dataset(capture.make_test_dataset(root, nx=2, ny=2, width=128))
+def rendered(office_dataset):
+    return load_dataset(office_dataset(nx=2, ny=2, width=128))
 
 
 @pytest.mark.parametrize("storage", ["ros1", "sqlite3", "mcap"])

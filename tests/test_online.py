@@ -19,10 +19,9 @@ from alvimg.online import HomingAgent, OnlineSettings, replay
 
 
 @pytest.fixture(scope="module")
-def office(tmp_path_factory):
-    """A 3 x 3 grid (0.5 m) of 256 x 128 office panoramas, random headings, 2 deg compass noise."""
-    capture = pytest.importorskip("alvimg.render.capture")
-    return load_dataset(capture.make_test_dataset(tmp_path_factory.mktemp("office") / "grid"))
+def office(office):
+    """conftest's 3 x 3 grid (0.5 m, 256 x 128, random headings, 2 deg compass noise), loaded."""
+    return load_dataset(office)
 
 
 def true_heading_rad(ds):

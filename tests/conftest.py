@@ -1,0 +1,51 @@
+"""Fixtures shared by the test files: rendered grids with exact truth, each rendered once.
+
+``office_dataset(**settings)`` renders :func:`alvimg.render.capture.make_test_dataset` once per
+session for each distinct set of settings, so test files asking for the same grid share one
+render. The folders are shared: a test that changes one must copy it first (the session checks
+at its end that none was changed).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+
+def _snapshot(root: Path) -> dict:
+    return {
+        p.relative_to(root).as_posix(): (p.stat().st_size, p.stat().st_mtime_ns)
+        for p in root.rglob("*")
+        if p.is_file()
+    }
+
+
+@pytest.fixture(scope="session")
+def office_dataset(tmp_path_factory):
+    """A function ``office_dataset(scene="office", **settings) -> Path`` of rendered grids.
+
+    ``settings`` are those of ``make_test_dataset`` (nx, ny, spacing, width, seed, headings,
+    projection, compass_noise_deg); its defaults are a 3 x 3 grid, 0.5 m apart, 256 x 128
+    equirectangular office panoramas, random headings, a 2-degree-noise compass.
+    """
+    capture = pytest.importorskip("alvimg.render.capture")
+    rendered: dict[tuple, tuple[Path, dict]] = {}
+
+    def make(scene: str = "office", **settings) -> Path:
+        key = (scene, tuple(sorted(settings.items())))
+        if key not in rendered:
+            folder = tmp_path_factory.mktemp(f"{scene}_grid") / "ds"
+            root = Path(capture.make_test_dataset(folder, scene, **settings))
+            rendered[key] = (root, _snapshot(root))
+        return rendered[key][0]
+
+    yield make
+    changed = [str(root) for root, before in rendered.values() if _snapshot(root) != before]
+    assert not changed, f"a test changed the shared rendered datasets {changed}; copy them first"
+
+
+@pytest.fixture(scope="session")
+def office(office_dataset) -> Path:
+    """The default grid: 3 x 3 office captures 0.5 m apart, 256 x 128 px, random headings."""
+    return office_dataset()
