@@ -30,7 +30,7 @@ Outputs in ``out``: ``poses.csv`` (``id,x,y,z,heading,registered,reproj_error,ob
 Modules: :mod:`~alvimg.poses.settings` (:class:`PoseSettings`), :mod:`~alvimg.poses.frames`
 (COLMAP <-> alvimg frames), :mod:`~alvimg.poses.similarity` (gravity, 2-D similarity, checks),
 :mod:`~alvimg.poses.pairs`, :mod:`~alvimg.poses.colmap` (the pycolmap runner and work folder),
-:mod:`~alvimg.poses.stage` (:func:`run_poses`, :func:`ensure_poses`, :func:`read_poses`) and
+:mod:`~alvimg.poses.stage` (:func:`run_poses`, :func:`ensure_poses`, :func:`read_poses`, i.e. :func:`alvimg.truth.read_poses_table`) and
 :mod:`~alvimg.poses.plot`. Everything public is importable from ``alvimg.poses``.
 """
 
@@ -47,8 +47,6 @@ from alvimg.poses.settings import (
     EXTRACTORS,
     MAPPERS,
     MATCHINGS,
-    POSES_COLUMNS,
-    POSES_CSV,
     ROUTES,
     PoseSettings,
 )
@@ -58,7 +56,6 @@ from alvimg.poses.similarity import (
     assess_reconstruction,
     compare_to_truth,
     gravity_up,
-    median_neighbour_distance,
     rotation_between,
     umeyama_2d,
 )
@@ -68,9 +65,12 @@ from alvimg.poses.stage import (
     check_quality,
     default_out_dir,
     ensure_poses,
-    read_poses,
     run_poses,
 )
+from alvimg.truth import POSES_COLUMNS, POSES_CSV, read_poses_table
+
+# The one poses.csv reader (alvimg.truth), under the name this package has always used.
+read_poses = read_poses_table
 
 __all__ = [
     "ALV_FROM_COLMAP_CAM",
@@ -95,11 +95,11 @@ __all__ = [
     "ensure_poses",
     "gravity_up",
     "headings_from_rotations",
-    "median_neighbour_distance",
     "neighbour_pairs",
     "plot_poses",
     "poses_from_colmap",
     "read_poses",
+    "read_poses_table",
     "resample_to_equirectangular",
     "rotation_between",
     "run_poses",

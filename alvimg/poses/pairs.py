@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from alvimg.poses.settings import PoseSettings
-from alvimg.poses.similarity import distances_to_others
+from alvimg.truth import distances_to_others
 
 
 def neighbour_pairs(xy, k: int) -> list[tuple[int, int]]:

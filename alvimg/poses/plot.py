@@ -8,13 +8,11 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from alvimg.dataset import Dataset
-from alvimg.poses.similarity import median_neighbour_distance
+from alvimg.truth import median_spacing
+from alvimg.utils import atomic_path
 
 if TYPE_CHECKING:
     from alvimg.poses.stage import PosesResult
-from alvimg.utils import (
-    atomic_path,
-)
 
 
 def plot_poses(result: PosesResult, dataset: Dataset, path: Path) -> Path:
@@ -40,7 +38,7 @@ def plot_poses(result: PosesResult, dataset: Dataset, path: Path) -> Path:
     if both.any():
         d = result.xyz[both, :2] - dataset.positions_xy[both]
         err = np.linalg.norm(d, axis=1)
-        spacing = median_neighbour_distance(dataset.positions_xy[given]) if given.sum() > 1 else 1
+        spacing = median_spacing(dataset.positions_xy[given]) if given.sum() > 1 else 1
         # Differences are tiny next to the grid: magnify them (by 1, 2 or 5 x 10^k) so that the
         # largest is about 40% of the capture spacing.
         target = 0.4 * spacing / max(float(err.max()), 1e-12)

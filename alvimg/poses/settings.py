@@ -1,4 +1,4 @@
-"""How ``alvimg poses`` runs: :class:`PoseSettings`, its choices and the output names."""
+"""How ``alvimg poses`` runs: :class:`PoseSettings`, and its choices."""
 
 from __future__ import annotations
 
@@ -6,8 +6,6 @@ from dataclasses import dataclass
 
 from alvimg.errors import AlvimgError
 
-POSES_CSV = "poses.csv"
-POSES_COLUMNS = ["id", "x", "y", "z", "heading", "registered", "reproj_error", "observations"]
 ROUTES = ("native", "rig")
 EXTRACTORS = ("opencv", "colmap")
 MATCHINGS = ("auto", "exhaustive", "neighbours", "sequential")

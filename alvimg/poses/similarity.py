@@ -12,6 +12,7 @@ from alvimg.conventions import angular_error, compass_from_xy
 from alvimg.errors import AlvimgError
 from alvimg.poses.frames import headings_from_rotations
 from alvimg.poses.settings import PoseSettings
+from alvimg.truth import distances_to_others, median_spacing
 from alvimg.utils import (
     logger,
 )
@@ -109,19 +110,6 @@ def umeyama_2d(src, dst):
     return scale, rotation, mu_d - scale * rotation @ mu_s
 
 
-def distances_to_others(xy) -> np.ndarray:
-    """Pairwise distances ``(N, N)`` of points ``(N, 2)``, inf on the diagonal."""
-    xy = np.asarray(xy, dtype=float)
-    d = np.linalg.norm(xy[:, None, :] - xy[None, :, :], axis=-1)
-    np.fill_diagonal(d, np.inf)
-    return d
-
-
-def median_neighbour_distance(xy) -> float:
-    """Median distance from each point ``(N, 2)`` to its nearest other point."""
-    return float(np.median(distances_to_others(xy).min(axis=1)))
-
-
 @dataclass(frozen=True)
 class Alignment:
     """A similarity ``x_dataset = scale * rotation @ x_colmap + translation`` and how it was found."""
@@ -211,7 +199,7 @@ def align_to_dataset(
         target = 0.0 if not np.isfinite(home_heading_rad) else float(home_heading_rad)
         alpha = float(heading_now - target)  # a counter-clockwise turn lowers compass headings
         rot2 = np.array([[math.cos(alpha), -math.sin(alpha)], [math.sin(alpha), math.cos(alpha)]])
-        nn = median_neighbour_distance(c_up[:, :2]) if n >= 2 else 0.0
+        nn = median_spacing(c_up[:, :2]) if n >= 2 else 0.0
         if nn <= 0:
             raise AlvimgError("the registered cameras all coincide: no scale can be fixed")
         scale = (spacing_m or 1.0) / nn

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import csv
 import math
 import os
 import shutil
@@ -29,8 +28,9 @@ from alvimg.poses.colmap import (
 from alvimg.poses.frames import headings_from_rotations, poses_from_colmap
 from alvimg.poses.pairs import choose_matching, neighbour_pairs, sequential_pairs
 from alvimg.poses.plot import plot_poses
-from alvimg.poses.settings import FORMAT_VERSION, POSES_COLUMNS, POSES_CSV, PoseSettings
+from alvimg.poses.settings import FORMAT_VERSION, PoseSettings
 from alvimg.poses.similarity import align_to_dataset, assess_reconstruction
+from alvimg.truth import POSES_COLUMNS, POSES_CSV, true_headings_deg
 from alvimg.utils import (
     atomic_write_json,
     atomic_write_text,
@@ -440,8 +440,6 @@ def _report(
         }
     # Against the true headings where the dataset has them (a rendered dataset's `heading`
     # is a noisy simulated compass), else against the `heading` column.
-    from alvimg.evaluate import true_headings_deg
-
     given_deg = true_headings_deg(dataset)
     source = "heading_true"
     if given_deg is None:
@@ -474,59 +472,7 @@ def _write_poses_csv(result: PosesResult) -> Path:
                 "observations": int(result.observations[i]) if ok else None,
             }
         )
-    return atomic_write_text(result.poses_csv, captures_csv_text(rows, POSES_COLUMNS))
-
-
-def read_poses(path: str | Path) -> dict:
-    """Read a ``poses.csv``: ``{"ids": [...], "xyz": (N, 3), "heading_deg": (N,),
-    "registered": (N,) bool, "reproj_error": (N,), "observations": (N,)}`` (NaN where empty)."""
-    path = Path(path)
-    try:
-        with open(path, newline="", encoding="utf-8") as f:
-            rows = list(csv.DictReader(f))
-    except OSError as exc:
-        raise AlvimgError(f"{path}: cannot read poses ({exc})") from None
-    if not rows or any(c not in rows[0] for c in ("id", "x", "y", "heading")):
-        raise AlvimgError(f"{path}: expected a poses.csv with columns {POSES_COLUMNS}")
-    for line, row in enumerate(rows, start=2):
-        short = [k for k, v in row.items() if v is None]
-        if short:
-            raise AlvimgError(
-                f"{path}: line {line} has no {', '.join(short)} cell (a short row: the file "
-                f"is truncated or damaged)"
-            )
-
-    def num(row, key, line):
-        text = (row.get(key) or "").strip()
-        try:
-            return float(text) if text else math.nan
-        except ValueError:
-            raise AlvimgError(f"{path}: line {line}: {key}={text!r} is not a number") from None
-
-    cols = {
-        k: np.array([num(r, k, i + 2) for i, r in enumerate(rows)])
-        for k in ("x", "y", "z", "heading", "reproj_error", "observations")
-    }
-    registered = (
-        np.array(
-            [
-                (r.get("registered") or "").strip() in ("1", "true", "True")
-                if "registered" in r
-                else True
-                for r in rows
-            ]
-        )
-        & np.isfinite(cols["x"])
-        & np.isfinite(cols["y"])
-    )
-    return {
-        "ids": [r["id"] for r in rows],
-        "xyz": np.stack([cols["x"], cols["y"], cols["z"]], axis=-1),
-        "heading_deg": cols["heading"],
-        "registered": registered,
-        "reproj_error": cols["reproj_error"],
-        "observations": cols["observations"],
-    }
+    return atomic_write_text(result.poses_csv, captures_csv_text(rows, list(POSES_COLUMNS)))
 
 
 def cached_poses(dataset: Dataset, out: str | Path, settings: PoseSettings) -> Path | None:

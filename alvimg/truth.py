@@ -1,0 +1,204 @@
+"""The truth that scoring and the poses stage share: the poses table, spacing, true bearings.
+
+One reader of ``poses.csv`` (:func:`read_poses_table`, file order; :func:`poses_for_dataset`,
+matched to a dataset's captures by id), one definition of its columns and of a ``registered``
+cell, one capture spacing (:func:`median_spacing`), the true heading of each capture
+(:func:`true_headings_deg`) and the true bearing of a pair (:func:`true_bearings`). It
+depends on the dataset only: every stage may import it, it imports no stage.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from alvimg.conventions import compass_from_xy
+from alvimg.dataset import Dataset
+from alvimg.errors import AlvimgError, DatasetError
+from alvimg.utils import logger
+
+POSES_CSV = "poses.csv"
+POSES_COLUMNS = ("id", "x", "y", "z", "heading", "registered", "reproj_error", "observations")
+_REQUIRED = ("id", "x", "y", "heading")
+_NUMBERS = ("x", "y", "z", "heading", "reproj_error", "observations")
+# A `registered` cell, case-insensitive; a file without the column counts every row whose x
+# and y are numbers as registered.
+_TRUE, _FALSE = ("1", "true", "yes"), ("0", "false", "no", "")
+
+
+@dataclass
+class PosesTable:
+    """The rows of a ``poses.csv``, in file order; NaN where a cell is empty."""
+
+    ids: list[str]
+    xyz: np.ndarray  # (N, 3) metres, dataset frame
+    heading_deg: np.ndarray  # (N,) compass degrees, clockwise from +y
+    registered: np.ndarray  # (N,) bool: registered and with finite x, y
+    reproj_error: np.ndarray  # (N,) mean reprojection error, pixels
+    observations: np.ndarray  # (N,) keypoints with a 3-D point
+
+
+def read_poses_table(path: str | Path) -> PosesTable:
+    """Read a ``poses.csv`` (``id,x,y,z,heading,registered,reproj_error,observations``).
+
+    Raises
+    ------
+    AlvimgError
+        A missing or unreadable file, missing columns, a short row (a truncated file), a
+        ``registered`` cell that is not 0/1/true/false/yes/no, or a non-number in a registered
+        row (unregistered rows may hold anything).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise AlvimgError(f"{path}: poses file does not exist")
+    try:
+        rows = list(csv.DictReader(io.StringIO(path.read_text(encoding="utf-8-sig"))))
+    except (OSError, UnicodeDecodeError, csv.Error) as exc:
+        raise AlvimgError(f"{path}: cannot read poses ({exc})") from None
+    if not rows or any(c not in rows[0] for c in _REQUIRED):
+        raise AlvimgError(f"{path}: expected a poses.csv with columns {', '.join(POSES_COLUMNS)}")
+    n = len(rows)
+    cols = {k: np.full(n, np.nan) for k in _NUMBERS}
+    registered = np.zeros(n, bool)
+    for k, row in enumerate(rows):
+        line = k + 2
+        short = [c for c, v in row.items() if v is None]
+        if short:
+            raise AlvimgError(
+                f"{path}: line {line} has no {', '.join(short)} cell (a short row: the file "
+                f"is truncated or damaged)"
+            )
+        cell = row.get("registered")
+        if cell is None:
+            registered[k] = True
+        elif cell.strip().lower() in _TRUE:
+            registered[k] = True
+        elif cell.strip().lower() not in _FALSE:
+            raise AlvimgError(
+                f"{path}: line {line}: registered={cell!r} must be one of 1/0, true/false, yes/no"
+            )
+        for c in _NUMBERS:
+            text = (row.get(c) or "").strip()
+            try:
+                cols[c][k] = float(text) if text else math.nan
+            except ValueError:
+                if registered[k]:
+                    raise AlvimgError(
+                        f"{path}: line {line}: {c}={text!r} is not a number"
+                    ) from None
+    registered &= np.isfinite(cols["x"]) & np.isfinite(cols["y"])
+    return PosesTable(
+        ids=[r["id"].strip() for r in rows],
+        xyz=np.stack([cols["x"], cols["y"], cols["z"]], axis=-1),
+        heading_deg=cols["heading"],
+        registered=registered,
+        reproj_error=cols["reproj_error"],
+        observations=cols["observations"],
+    )
+
+
+@dataclass
+class Poses:
+    """Per-capture floor positions and headings used for scoring, in the dataset's order.
+
+    ``heading_rad`` is the home's reference heading: the frame in which a visual or feature
+    alignment (which only knows the relative rotation) is expressed in world bearings.
+    """
+
+    xy: np.ndarray  # (N, 2) metres
+    heading_rad: np.ndarray  # (N,) compass radians, NaN where unknown
+    ok: np.ndarray  # (N,) bool: registered / known position
+    source: str  # where they came from
+
+
+def poses_for_dataset(path: str | Path, dataset: Dataset) -> Poses:
+    """A ``poses.csv`` matched to the dataset's captures by id.
+
+    Captures missing from the file or not registered are not ok (left out, with a warning);
+    ids that are not captures are ignored with a warning.
+    """
+    table = read_poses_table(path)
+    n = len(dataset)
+    xy, heading, ok = np.full((n, 2), np.nan), np.full(n, np.nan), np.zeros(n, bool)
+    index = {cid: i for i, cid in enumerate(dataset.ids)}
+    for k, cid in enumerate(table.ids):
+        i = index.get(cid)
+        if i is None:
+            logger.warning("%s: line %d: id %r is not a capture; ignored", path, k + 2, cid)
+            continue
+        xy[i] = table.xyz[k, :2]
+        heading[i] = np.deg2rad(table.heading_deg[k])
+        ok[i] = table.registered[k]
+    missing = [dataset.ids[i] for i in np.flatnonzero(~ok)]
+    if missing:
+        logger.warning(
+            "%s: %d capture(s) unregistered or missing, left out of scoring: %s",
+            path,
+            len(missing),
+            ", ".join(missing[:10]) + (" ..." if len(missing) > 10 else ""),
+        )
+    return Poses(xy, heading, ok, str(path))
+
+
+def _numeric_extra(dataset: Dataset, column: str) -> np.ndarray | None:
+    if column not in dataset.extra:
+        return None
+    out = np.full(len(dataset), np.nan)
+    for i, text in enumerate(dataset.extra[column]):
+        text = text.strip()
+        if text:
+            try:
+                out[i] = float(text)
+            except ValueError:
+                raise DatasetError(
+                    f"{dataset.root / 'captures.csv'}: {column}={text!r} (capture "
+                    f"{dataset.ids[i]!r}) is not a number"
+                ) from None
+    return out
+
+
+def true_headings_deg(dataset: Dataset) -> np.ndarray | None:
+    """True headings: the ``heading_true`` column, or ``heading`` if it is ground truth."""
+    col = _numeric_extra(dataset, "heading_true")
+    if col is not None:
+        return col
+    if dataset.meta.heading_source == "ground_truth":
+        return dataset.heading_deg
+    return None
+
+
+def true_bearings(xy, home, current) -> np.ndarray:
+    """Compass bearing from each current capture to its home.
+
+    Parameters
+    ----------
+    xy : ndarray of shape (N, 2)
+        Capture positions (metres, world frame: x east, y north).
+    home, current : ndarray of int, shape (P,)
+        Capture indices of each pair.
+
+    Returns
+    -------
+    ndarray of shape (P,)
+        Compass bearing (rad, clockwise from north, [0, 2 pi)) from current to home.
+    """
+    d = xy[home] - xy[current]
+    return compass_from_xy(d[:, 0], d[:, 1])
+
+
+def distances_to_others(xy) -> np.ndarray:
+    """Pairwise distances ``(N, N)`` of points ``(N, 2)``, inf on the diagonal."""
+    xy = np.asarray(xy, dtype=float)
+    d = np.linalg.norm(xy[:, None, :] - xy[None, :, :], axis=-1)
+    np.fill_diagonal(d, np.inf)
+    return d
+
+
+def median_spacing(xy) -> float:
+    """Median distance from each position ``(N, 2)`` to its nearest other one (metres)."""
+    return float(np.median(distances_to_others(xy).min(axis=1)))
