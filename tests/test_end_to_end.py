@@ -60,7 +60,7 @@ def test_render_then_evaluate_then_poses_then_evaluate_on_colmap_poses(rendered,
     assert aae_compass < 15.0
     assert (tmp_path / "ev" / "report.md").is_file()
 
-    run("poses", rendered, "--out", tmp_path / "poses", "--threads", 1)
+    run("poses", rendered, "-o", tmp_path / "poses", "-j", 1)
     with open(tmp_path / "poses" / "poses.csv") as f:
         poses = list(csv.DictReader(f))
     assert len(poses) == 9 and all(p["registered"] == "1" for p in poses)
@@ -92,7 +92,7 @@ def test_bag_import_replay_and_home(rendered, tmp_path):
     bag = tmp_path / "grid.mcap"
     write_dataset_bag(load_dataset(rendered), bag, storage="mcap")
     run("import", bag, "--list")
-    run("import", bag, tmp_path / "imported")
+    run("import", bag, "-o", tmp_path / "imported")
     imported = load_dataset(tmp_path / "imported")
     original = load_dataset(rendered)
     assert len(imported) == len(original)

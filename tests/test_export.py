@@ -22,7 +22,7 @@ def test_export_then_import_round_trips(tmp_path, name):
     assert f"{bag}: 35 frames" in result.output
     # Nothing but the bag is left beside it (no staging folder).
     assert sorted(p.name for p in tmp_path.iterdir()) == [name]
-    result = runner.invoke(cli, ["import", str(bag), str(tmp_path / "back")])
+    result = runner.invoke(cli, ["import", str(bag), "-o", str(tmp_path / "back")])
     assert result.exit_code == 0, result.output
     original, back = load_dataset(OFFICE_GRID), load_dataset(tmp_path / "back")
     np.testing.assert_allclose(back.x, original.x, atol=1e-6)

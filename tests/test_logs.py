@@ -605,10 +605,17 @@ def test_cli_import_and_list(tmp_path):
     assert "/camera/image\tsensor_msgs/msg/Image\t3\timage" in result.output
     assert "/odom\tnav_msgs/msg/Odometry\t3\theading+position" in result.output
     result = runner.invoke(
-        cli, ["import", str(tmp_path / "run.bag"), str(tmp_path / "ds"), "--heading-offset", "90"]
+        cli,
+        ["import", str(tmp_path / "run.bag"), "-o", str(tmp_path / "ds"), "--heading-offset", "90"],
     )
     assert result.exit_code == 0, result.output
     assert "3 frames, 3 with heading, 3 with position" in result.output
+    assert "deprecated" not in result.output
+    # The spelling before 0.2, OUT as a second argument, still works with one warning line.
+    old = runner.invoke(cli, ["import", str(tmp_path / "run.bag"), str(tmp_path / "ds_old")])
+    assert old.exit_code == 0, old.output
+    assert "warning: a second argument OUT is deprecated; use -o/--out OUT" in old.output
+    assert len(load_dataset(tmp_path / "ds_old")) == 3
     ds = load_dataset(tmp_path / "ds")
     np.testing.assert_allclose(ds.heading_deg, (HEADINGS_DEG[:3] + 90) % 360, atol=1e-6)
 

@@ -313,10 +313,10 @@ def truth_of(root: Path):
 
 def check_accuracy(poses: dict, root: Path, n_registered=None):
     ids, xy, heading = truth_of(root)
-    assert poses["ids"] == ids
-    reg = poses["registered"]
+    assert poses.ids == ids
+    reg = poses.registered
     assert reg.sum() == (len(ids) if n_registered is None else n_registered)
-    m = compare_to_truth(poses["xyz"][:, :2], np.radians(poses["heading_deg"]), xy, heading)
+    m = compare_to_truth(poses.xyz[:, :2], np.radians(poses.heading_deg), xy, heading)
     assert m["rmse_pct_extent"] < 1.0, m
     assert m["heading_err_deg_max"] < 0.5, m
     assert m["bearing_err_deg_median"] < 1.0, m
@@ -324,12 +324,12 @@ def check_accuracy(poses: dict, root: Path, n_registered=None):
 
 
 # COLMAP is deterministic for a seed only on one thread; tests must not depend on scheduling.
-ONE_THREAD = ["--threads", "1"]
+ONE_THREAD = ["-j", "1"]
 
 
 @pytest.fixture(scope="module")
-def grid(tmp_path_factory):
-    return render_grid(tmp_path_factory.mktemp("grid") / "grid")
+def grid(office_dataset):
+    return office_dataset(width=384)
 
 
 def snapshot(root: Path) -> dict:
@@ -349,10 +349,10 @@ def test_cli_end_to_end_native(grid, tmp_path):
     poses = read_poses(out / "poses.csv")
     ids, xy, heading = truth_of(grid)
     # The 2-D similarity went to the given (exact) positions: no further fit needed.
-    assert np.linalg.norm(poses["xyz"][:, :2] - xy, axis=1).max() < 0.02  # 2% of the extent
-    assert np.degrees(angular_error(np.radians(poses["heading_deg"]), heading)).max() < 0.5
+    assert np.linalg.norm(poses.xyz[:, :2] - xy, axis=1).max() < 0.02  # 2% of the extent
+    assert np.degrees(angular_error(np.radians(poses.heading_deg), heading)).max() < 0.5
     check_accuracy(poses, grid)
-    assert (poses["observations"] > 50).all() and (poses["reproj_error"] < 1.5).all()
+    assert (poses.observations > 50).all() and (poses.reproj_error < 1.5).all()
     with open(out / "poses.csv", newline="") as f:
         assert next(csv.reader(f)) == [
             "id",
@@ -377,6 +377,9 @@ def test_cli_end_to_end_native(grid, tmp_path):
     assert settings["settings"]["route"] == "native"
     assert (out / "poses.png").stat().st_size > 10_000
     assert snapshot(grid) == before  # the dataset is never written to
+    # The spelling before 0.2, --threads, still works, with one deprecation line.
+    res = CliRunner().invoke(cli, ["-q", "poses", str(grid), "--out", str(out), "--threads", "1"])
+    assert res.exit_code == 0 and "warning: --threads is deprecated; use -j/--workers" in res.output
     # A rerun with the same settings reuses the result.
     res = CliRunner().invoke(cli, ["-q", "poses", str(grid), "--out", str(out), *ONE_THREAD])
     assert res.exit_code == 0 and "up to date" in res.output
@@ -631,14 +634,14 @@ def test_truncated_or_edited_outputs_are_never_trusted(grid, finished, tmp_path)
     res = poses_cli(grid, out)
     assert res.exit_code == 0, res.output
     assert "up to date" not in res.output and "9/9 captures registered" in res.output
-    assert read_poses(out / "poses.csv")["registered"].all()
+    assert read_poses(out / "poses.csv").registered.all()
     # The same under evaluate's stage cache (ensure_poses): a short row is recomputed too.
     cache = tmp_path / "cache"
     shutil.copytree(finished, cache / "poses")
     lines = (cache / "poses" / "poses.csv").read_text().splitlines()
     (cache / "poses" / "poses.csv").write_text("\n".join(lines[:4] + [lines[4][:9]]) + "\n")
     path = ensure_poses(grid, cache, PoseSettings(num_threads=1))
-    assert len(read_poses(path)["ids"]) == 9
+    assert len(read_poses(path).ids) == 9
     # A short row handed over directly is one clear error, never a traceback.
     short = tmp_path / "short.csv"
     short.write_text("\n".join(lines[:3] + ["x00_y01,0.5"]) + "\n")

@@ -6,21 +6,33 @@ from pathlib import Path
 
 import click
 
+from alvimg.cli.common import deprecated
 from alvimg.conventions import PROJECTIONS
 from alvimg.errors import AlvimgError
+from alvimg.logs.common import PAIRINGS, ImportSettings
+from alvimg.logs.headings import FORWARD_AXES, MAGNETOMETER_FRAMES
+
+_S = ImportSettings()
 
 
 @click.command("import")
 @click.argument("source", type=click.Path(exists=True, path_type=Path))
-@click.argument("out", type=click.Path(path_type=Path), required=False)
+@click.argument("old_out", metavar="[OUT]", type=click.Path(path_type=Path), required=False)
+@click.option(
+    "-o",
+    "--out",
+    type=click.Path(file_okay=False, path_type=Path),
+    default=None,
+    help="The new dataset folder (a second argument OUT still works, deprecated).",
+)
 @click.option("--list", "list_only", is_flag=True, help="List the log's topics/streams and exit.")
 @click.option("--image-topic", help="ROS image topic (default: the only one).")
 @click.option("--heading-topic", help="ROS Imu/MagneticField/Odometry/PoseStamped topic.")
 @click.option("--position-topic", help="ROS Odometry/PoseStamped topic.")
 @click.option(
     "--pairing",
-    type=click.Choice(["interpolate", "nearest"]),
-    default="interpolate",
+    type=click.Choice(PAIRINGS),
+    default=_S.pairing,
     show_default=True,
     help="How poses are paired with image stamps.",
 )
@@ -28,21 +40,21 @@ from alvimg.errors import AlvimgError
     "--tolerance",
     "tolerance_s",
     type=float,
-    default=0.1,
+    default=_S.tolerance_s,
     show_default=True,
     help="Seconds between an image and its nearest pose sample, at most.",
 )
 @click.option(
     "--every-s",
     type=float,
-    default=0.0,
+    default=_S.every_s,
     show_default=True,
     help="Keep a frame at most every this many seconds.",
 )
 @click.option(
     "--every-m",
     type=float,
-    default=0.0,
+    default=_S.every_m,
     show_default=True,
     help="Keep a frame after this many metres travelled.",
 )
@@ -50,21 +62,21 @@ from alvimg.errors import AlvimgError
     "--heading-offset",
     "heading_offset_deg",
     type=float,
-    default=0.0,
+    default=_S.heading_offset_deg,
     show_default=True,
     help="Camera forward relative to body forward, degrees clockwise.",
 )
 @click.option(
     "--forward-axis",
-    type=click.Choice(["x", "z"]),
-    default="x",
+    type=click.Choice(FORWARD_AXES),
+    default=_S.forward_axis,
     show_default=True,
     help="Pose body axis facing forward: x (REP-103) or z (camera optical frame).",
 )
 @click.option(
     "--magnetometer-frame",
-    type=click.Choice(["flu", "frd"]),
-    default="flu",
+    type=click.Choice(MAGNETOMETER_FRAMES),
+    default=_S.magnetometer_frame,
     show_default=True,
     help="Axes of MagneticField messages.",
 )
@@ -72,7 +84,7 @@ from alvimg.errors import AlvimgError
     "--declination",
     "declination_deg",
     type=float,
-    default=0.0,
+    default=_S.declination_deg,
     show_default=True,
     help="Magnetic declination in degrees (east positive).",
 )
@@ -80,20 +92,20 @@ from alvimg.errors import AlvimgError
     "--bob-heading-zero",
     "bob_heading_zero_deg",
     type=float,
-    default=90.0,
+    default=_S.bob_heading_zero_deg,
     show_default=True,
     help="Compass bearing a bob_robotics heading of 0 faces.",
 )
 @click.option(
     "--bob-heading-clockwise/--bob-heading-ccw",
-    default=False,
+    default=_S.bob_heading_clockwise,
     show_default=True,
     help="Direction in which bob_robotics headings grow.",
 )
 @click.option(
     "--projection",
     type=click.Choice(PROJECTIONS),
-    default="equirectangular",
+    default=_S.projection,
     show_default=True,
     help="Panorama projection.",
 )
@@ -106,8 +118,10 @@ from alvimg.errors import AlvimgError
     metavar="LO HI",
     help="Latitude of the bottom and top image edges, degrees.",
 )
-def import_cmd(source: Path, out: Path | None, list_only: bool, **options) -> None:
-    """Import a robot log SOURCE into a new dataset folder OUT.
+def import_cmd(
+    source: Path, old_out: Path | None, out: Path | None, list_only: bool, **options
+) -> None:
+    """Import a robot log SOURCE into a new dataset folder (-o OUT).
 
     SOURCE is a ROS 1 .bag, a ROS 2 bag (folder, .db3 or .mcap), a bob_robotics
     ImageDatabase folder, or a TUM or EuRoC sequence folder. Headings follow REP-103
@@ -115,7 +129,7 @@ def import_cmd(source: Path, out: Path | None, list_only: bool, **options) -> No
 
     \b
       alvimg import run.bag --list
-      alvimg import run.bag datasets/run --heading-topic /imu --every-m 0.5
+      alvimg import run.bag -o datasets/run --heading-topic /imu --every-m 0.5
     """
     from alvimg.logs import ImportSettings, import_source, list_topics
 
@@ -123,8 +137,13 @@ def import_cmd(source: Path, out: Path | None, list_only: bool, **options) -> No
         for topic in list_topics(source):
             click.echo(f"{topic.name}\t{topic.msgtype}\t{topic.count}\t{topic.role or '-'}")
         return
+    if old_out is not None:
+        if out is not None:
+            raise AlvimgError(f"give the output folder once: -o {out} or OUT {old_out}, not both")
+        deprecated("a second argument OUT", "-o/--out OUT")
+        out = old_out
     if out is None:
-        raise AlvimgError("import needs an OUT folder (or --list)")
+        raise AlvimgError("import needs an output folder: -o/--out OUT (or --list)")
     if not options["vertical_fov_deg"]:
         options["vertical_fov_deg"] = None
     path = import_source(source, out, ImportSettings(**options))

@@ -6,12 +6,14 @@ from pathlib import Path
 
 import click
 
+from alvimg.cli.common import deprecated
 from alvimg.poses import EXTRACTORS, MAPPERS, MATCHINGS, ROUTES, PoseSettings
 
 
 @click.command("poses")
 @click.argument("dataset", type=click.Path(path_type=Path))
 @click.option(
+    "-o",
     "--out",
     type=click.Path(path_type=Path),
     default=None,
@@ -96,13 +98,15 @@ from alvimg.poses import EXTRACTORS, MAPPERS, MATCHINGS, ROUTES, PoseSettings
     "nearest-neighbour distance); without it positions are in those units.",
 )
 @click.option(
-    "--threads",
+    "-j",
+    "--workers",
     "num_threads",
     type=int,
     default=PoseSettings.num_threads,
     show_default=True,
     help="COLMAP threads (-1: all cores).",
 )
+@click.option("--threads", "old_threads", type=int, default=None, hidden=True, help="Use -j.")
 @click.option(
     "--seed", type=int, default=PoseSettings.seed, show_default=True, help="COLMAP's random seed."
 )
@@ -119,7 +123,7 @@ from alvimg.poses import EXTRACTORS, MAPPERS, MATCHINGS, ROUTES, PoseSettings
     help="Recompute the alignment and outputs even if a finished result exists "
     "(features, matches and models in the cache are still reused).",
 )
-def poses(dataset: Path, out: Path | None, force: bool, **options) -> None:
+def poses(dataset: Path, out: Path | None, force: bool, old_threads: int | None, **options) -> None:
     """Recover every capture's pose from the panoramas with COLMAP (pycolmap, CPU).
 
     The result is put into the dataset's frame (gravity from the upright panoramas and the
@@ -133,6 +137,9 @@ def poses(dataset: Path, out: Path | None, force: bool, **options) -> None:
     from alvimg.dataset import load_dataset
     from alvimg.poses import cached_poses, check_quality, default_out_dir, run_poses
 
+    if old_threads is not None:
+        deprecated("--threads", "-j/--workers")
+        options["num_threads"] = old_threads
     settings = PoseSettings(**options)
     ds = load_dataset(dataset)
     out = out if out is not None else default_out_dir(ds)
