@@ -134,7 +134,7 @@ _F, _M, _S = EVALUATE_FEATURES, MatchSettings(), ScoreSettings()
     show_default=True,
     help="Return-ratio path limit, in multiples of the start's distance to home.",
 )
-@click.option("--workers", type=int, default=None, help="Processes [default: every core].")
+@click.option("-j", "--workers", type=int, default=None, help="Processes [default: every core].")
 @click.option("--no-figures", is_flag=True, help="Skip figures and report.md.")
 def evaluate(
     source,

@@ -137,7 +137,7 @@ def home(
     "--no-headings", is_flag=True, help="Ignore the log's headings (align by features instead)."
 )
 @click.option("--no-plot", is_flag=True, help="Skip homing.png.")
-@click.option("--workers", type=int, default=None, help="Processes for feature extraction.")
+@click.option("-j", "--workers", type=int, default=None, help="Processes for feature extraction.")
 @_common
 def replay(
     source: Path,

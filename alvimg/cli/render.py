@@ -135,7 +135,11 @@ def _common(fn):
             help="Seeds the scene, the layout, the headings and all noise.",
         ),
         click.option(
-            "--workers", type=int, default=None, help="Worker processes (default: one per core)."
+            "-j",
+            "--workers",
+            type=int,
+            default=None,
+            help="Worker processes (default: one per core).",
         ),
     ]
     for option in reversed(options):
