@@ -714,3 +714,16 @@ def test_a_reconstruction_that_fails_its_checks_exits_2_unless_allowed(grid, fin
     res = poses_cli(root, out, "--allow-partial")
     assert res.exit_code == 0, res.output
     assert "up to date" in res.output and "used anyway" in res.output
+
+
+def test_default_output_folder_is_relative_to_the_working_directory(
+    grid, finished, tmp_path, monkeypatch
+):
+    from alvimg.cli import cli
+
+    shutil.copytree(finished, tmp_path / f"{grid.name}_poses")
+    monkeypatch.chdir(tmp_path)
+    res = CliRunner().invoke(cli, ["-q", "poses", str(grid), *ONE_THREAD])
+    assert res.exit_code == 0, res.output
+    assert f"up to date: {grid.name}_poses/poses.csv" in res.output
+    assert f"wrote {grid.name}_poses/poses.csv, {grid.name}_poses/sparse/0" in res.output

@@ -165,8 +165,9 @@ def check_quality(report: dict, settings: PoseSettings, out: Path) -> None:
 
 
 def default_out_dir(dataset: Dataset) -> Path:
-    """``./<dataset name>_poses`` under the current directory (never inside the dataset)."""
-    return Path.cwd() / f"{dataset.name}_poses"
+    """``<dataset name>_poses`` in the current directory (never inside the dataset); relative,
+    so that the paths the command prints are the short ones the README shows."""
+    return Path(f"{dataset.name}_poses")
 
 
 def run_poses(
