@@ -62,16 +62,16 @@ def read_poses_table(path: str | Path) -> PosesTable:
         raise AlvimgError(f"{path}: cannot read poses ({exc})") from None
     if not rows or any(c not in rows[0] for c in _REQUIRED):
         raise AlvimgError(f"{path}: expected a poses.csv with columns {', '.join(POSES_COLUMNS)}")
-    n = len(rows)
+    n, header = len(rows), [c for c in rows[0] if c is not None]
     cols = {k: np.full(n, np.nan) for k in _NUMBERS}
     registered = np.zeros(n, bool)
     for k, row in enumerate(rows):
         line = k + 2
-        short = [c for c, v in row.items() if v is None]
-        if short:
+        if None in row or any(v is None for v in row.values()):  # csv: extra / missing cells
+            n_cells = len(header) + len(row.get(None, [])) - sum(v is None for v in row.values())
             raise AlvimgError(
-                f"{path}: line {line} has no {', '.join(short)} cell (a short row: the file "
-                f"is truncated or damaged)"
+                f"{path}: line {line}: {n_cells} fields but the header has {len(header)} "
+                f"(a truncated or damaged file?)"
             )
         cell = row.get("registered")
         if cell is None:
@@ -199,6 +199,19 @@ def distances_to_others(xy) -> np.ndarray:
     return d
 
 
+COINCIDENT_M = 1e-6  # positions closer than this are one place: no true bearing between them
+
+
 def median_spacing(xy) -> float:
-    """Median distance from each position ``(N, 2)`` to its nearest other one (metres)."""
-    return float(np.median(distances_to_others(xy).min(axis=1)))
+    """Median distance (metres) from each position ``(N, 2)`` to its nearest other place.
+
+    Unknown (NaN) positions are ignored, and so are repeated captures at one place (their
+    zero distance is no spacing); 0.0 when fewer than two distinct places are known.
+    """
+    xy = np.asarray(xy, dtype=float)
+    xy = xy[np.isfinite(xy).all(axis=1)]
+    d = np.linalg.norm(xy[:, None] - xy[None], axis=-1)
+    d[d <= COINCIDENT_M] = np.inf
+    nearest = d.min(axis=1, initial=np.inf)
+    nearest = nearest[np.isfinite(nearest)]
+    return float(np.median(nearest)) if len(nearest) else 0.0

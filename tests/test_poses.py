@@ -645,7 +645,7 @@ def test_truncated_or_edited_outputs_are_never_trusted(grid, finished, tmp_path)
     # A short row handed over directly is one clear error, never a traceback.
     short = tmp_path / "short.csv"
     short.write_text("\n".join(lines[:3] + ["x00_y01,0.5"]) + "\n")
-    with pytest.raises(ValueError, match="line 4 has no .*short row"):
+    with pytest.raises(ValueError, match="line 4: 2 fields but the header has 8"):
         read_poses(short)
 
 

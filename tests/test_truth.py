@@ -45,7 +45,8 @@ def test_without_the_column_rows_with_positions_are_registered(tmp_path):
 @pytest.mark.parametrize(
     "row, message",
     [
-        ("a,1.0,2.0", "line 2 has no z, heading, registered, reproj_error, observations cell"),
+        ("a,1.0,2.0", "line 2: 3 fields but the header has 8"),
+        ("a,1,2,0,90,1,0.1,10,extra", "line 2: 9 fields but the header has 8"),
         ("a,1,2,0,90,maybe,,", "registered='maybe' must be one of"),
         ("a,one,2,0,90,1,,", "line 2: x='one' is not a number"),
     ],
@@ -71,6 +72,9 @@ def test_spacing_and_true_bearings():
     gx, gy = np.meshgrid(np.arange(4) * 0.5, np.arange(3) * 0.5)
     xy = np.column_stack([gx.ravel(), gy.ravel()])
     assert median_spacing(xy) == pytest.approx(0.5)
+    # Unknown positions and repeated captures at one place are no spacing.
+    assert median_spacing(np.vstack([xy, xy[:1], [np.nan, np.nan]])) == pytest.approx(0.5)
+    assert median_spacing(np.zeros((3, 2))) == 0.0
     # From (0, 0) home at (0.5, 0) is east (90 deg), at (0, 0.5) north (0 deg).
     bearings = true_bearings(xy, np.array([1, 4]), np.array([0, 0]))
     np.testing.assert_allclose(bearings, [math.pi / 2, 0.0], atol=1e-12)
