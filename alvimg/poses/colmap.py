@@ -12,6 +12,7 @@ import math
 import os
 import shutil
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -496,7 +497,19 @@ def _check_texture(counts_by_capture: np.ndarray, dataset: Dataset, settings: Po
     return [dataset.ids[i] for i in weak]
 
 
-def run_native(pycolmap, dataset, ws, settings, size, pairs):
+@dataclass
+class ColmapRun:
+    """What the COLMAP steps of one route produced (the stage aligns and reports it)."""
+
+    models: dict  # {index: pycolmap.Reconstruction}, every model with registered images
+    index_of_name: dict[str, int]  # COLMAP image name -> capture index
+    keypoints: np.ndarray  # (N,) SIFT keypoints per capture (summed over a rig's views)
+    textureless: list[str]  # ids of captures with fewer than min_keypoints keypoints
+    timing_s: dict[str, float]  # features_s, matching_s, mapping_s
+    image_dir: Path  # where COLMAP read the panoramas
+
+
+def run_native(pycolmap, dataset, ws, settings, size, pairs) -> ColmapRun:
     image_dir, names, mask_dir = _prepare_panoramas(dataset, ws, size, flat=False)
     reader = pycolmap.ImageReaderOptions(camera_model="EQUIRECTANGULAR")
     if mask_dir is not None:
@@ -518,10 +531,12 @@ def run_native(pycolmap, dataset, ws, settings, size, pairs):
     recs = _map(pycolmap, ws, settings, image_dir, rig=False)
     t3 = time.perf_counter()
     timing = {"features_s": t1 - t0, "matching_s": t2 - t1, "mapping_s": t3 - t2}
-    return recs, dict(zip(names, range(len(names)), strict=True)), kp, weak, timing, image_dir
+    return ColmapRun(
+        recs, dict(zip(names, range(len(names)), strict=True)), kp, weak, timing, image_dir
+    )
 
 
-def run_rig(pycolmap, dataset, ws, settings, size, pairs):
+def run_rig(pycolmap, dataset, ws, settings, size, pairs) -> ColmapRun:
     from pycolmap import panorama
 
     pano_dir, names, _ = _prepare_panoramas(dataset, ws, size, flat=True)
@@ -586,7 +601,9 @@ def run_rig(pycolmap, dataset, ws, settings, size, pairs):
     recs = {k: processor.convert_to_equirectangular(r) for k, r in recs.items()}
     t3 = time.perf_counter()
     timing = {"features_s": t1 - t0, "matching_s": t2 - t1, "mapping_s": t3 - t2}
-    return recs, dict(zip(names, range(len(names)), strict=True)), kp, weak, timing, pano_dir
+    return ColmapRun(
+        recs, dict(zip(names, range(len(names)), strict=True)), kp, weak, timing, pano_dir
+    )
 
 
 def image_stats(rec, image) -> tuple[float, int]:

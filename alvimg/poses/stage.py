@@ -15,6 +15,7 @@ from alvimg.conventions import angular_error
 from alvimg.dataset import CAPTURES_CSV, Dataset, captures_csv_text, load_dataset
 from alvimg.errors import AlvimgError
 from alvimg.poses.colmap import (
+    ColmapRun,
     Workspace,
     check_images,
     dataset_digest,
@@ -29,7 +30,7 @@ from alvimg.poses.frames import headings_from_rotations, poses_from_colmap
 from alvimg.poses.pairs import choose_matching, neighbour_pairs, sequential_pairs
 from alvimg.poses.plot import plot_poses
 from alvimg.poses.settings import FORMAT_VERSION, PoseSettings
-from alvimg.poses.similarity import align_to_dataset, assess_reconstruction
+from alvimg.poses.similarity import Alignment, align_to_dataset, assess_reconstruction
 from alvimg.truth import POSES_COLUMNS, POSES_CSV, true_headings_deg
 from alvimg.utils import (
     atomic_write_json,
@@ -91,7 +92,26 @@ class PosesResult:
         return self.out / "poses.png"
 
 
-def _largest_model(recs: dict, index_of_name: dict, dataset: Dataset):
+@dataclass
+class _Plan:
+    """How COLMAP is run on this dataset: the matching chosen, its pairs, the work folder."""
+
+    matching: str  # exhaustive, neighbours or sequential ("auto" resolved)
+    pairs: list[tuple[int, int]] | None  # capture index pairs; None: exhaustive
+    ws: Workspace
+
+
+@dataclass
+class _ModelChoice:
+    """The model used (the one registering most captures) and what the others hold."""
+
+    rec: object  # pycolmap.Reconstruction
+    sizes: dict[int, int]  # registered captures per model
+    best: int  # index of the model used
+    others: list[dict]  # per other model: index, registered count, ids
+
+
+def _largest_model(recs: dict, index_of_name: dict, dataset: Dataset) -> _ModelChoice:
     """The model with most registered captures, every model's size, and the others' captures."""
     sizes = {k: r.num_reg_images() for k, r in recs.items()}
     best = max(sizes, key=lambda k: (sizes[k], -k))
@@ -118,7 +138,7 @@ def _largest_model(recs: dict, index_of_name: dict, dataset: Dataset):
             len(dataset),
             "; ".join(f"{len(o['ids'])}: {', '.join(o['ids'][:6])}" for o in others),
         )
-    return recs[best], sizes, best, others
+    return _ModelChoice(recs[best], sizes, best, others)
 
 
 def _registered_poses(rec, index_of_name: dict):
@@ -234,6 +254,7 @@ def run_poses(
     }[matching]
     pairs = pairs() if pairs is not None else None
     ws = Workspace(out, settings, matching, list(zip(dataset.images, digests, strict=True)))
+    plan = _Plan(matching, pairs, ws)
     logger.info(
         "poses: %d captures, route %s, %s matching%s, %s mapping; work in %s",
         n,
@@ -244,16 +265,15 @@ def run_poses(
         ws.dir,
     )
     runner = run_native if settings.route == "native" else run_rig
-    recs, index_of_name, keypoints, weak, timing, image_dir = runner(
-        pycolmap, dataset, ws, settings, size, pairs
-    )
-    if not recs:
+    run = runner(pycolmap, dataset, ws, settings, size, pairs)
+    if not run.models:
         raise AlvimgError(
             f"{dataset.root}: COLMAP built no model from {n} panoramas (median "
-            f"{int(np.median(keypoints))} keypoints each); features and matches are kept in "
-            f"{ws.database}. {_hints(settings, matching)}"
+            f"{int(np.median(run.keypoints))} keypoints each); features and matches are kept "
+            f"in {ws.database}. {_hints(settings, matching)}"
         )
-    rec, sizes, best, others = _largest_model(recs, index_of_name, dataset)
+    choice = _largest_model(run.models, run.index_of_name, dataset)
+    rec, index_of_name = choice.rec, run.index_of_name
     reg_idx, r_cw, t_cw, reproj, obs = _registered_poses(rec, index_of_name)
     if len(reg_idx) < 3:
         raise AlvimgError(
@@ -316,24 +336,8 @@ def run_poses(
             im.name = dataset.images[index_of_name[im.name]]
     _write_model(rec, out / "sparse")
 
-    model_image_path = dataset.root if settings.route == "rig" else image_dir
-    report = _report(
-        dataset,
-        settings,
-        matching,
-        pairs,
-        result,
-        alignment,
-        sizes,
-        best,
-        others,
-        weak,
-        keypoints,
-        timing,
-        time.perf_counter() - t_start,
-        ws,
-        model_image_path,
-    )
+    wall_s = time.perf_counter() - t_start
+    report = _report(dataset, settings, plan, run, choice, result, alignment, wall_s)
     result.report = report
     _write_poses_csv(result)
     atomic_write_json(out / "report.json", report)
@@ -391,44 +395,40 @@ def _result_key(dataset: Dataset, settings: PoseSettings) -> str:
 
 
 def _report(
-    dataset,
-    settings,
-    matching,
-    pairs,
-    result,
-    alignment,
-    sizes,
-    best,
-    others,
-    weak,
-    keypoints,
-    timing,
-    wall_s,
-    ws,
-    image_path,
+    dataset: Dataset,
+    settings: PoseSettings,
+    plan: _Plan,
+    run: ColmapRun,
+    choice: _ModelChoice,
+    result: PosesResult,
+    alignment: Alignment,
+    wall_s: float,
 ) -> dict:
+    """The contents of report.json."""
     reg = result.registered
+    # The rig route's model names the dataset's images (renamed before writing).
+    image_path = dataset.root if settings.route == "rig" else run.image_dir
     report = {
         "quality": assess_reconstruction(
             dataset.ids, result.xyz[:, :2], reg, dataset.positions_xy, settings
         ),
         "dataset": str(dataset.root),
         "route": settings.route,
-        "matching": matching,
-        "pairs": None if pairs is None else len(pairs),
+        "matching": plan.matching,
+        "pairs": None if plan.pairs is None else len(plan.pairs),
         "mapper": settings.mapper,
         "captures": len(dataset),
         "registered": int(reg.sum()),
         "unregistered": [dataset.ids[i] for i in np.flatnonzero(~reg)],
-        "models": {str(k): v for k, v in sizes.items()},
-        "model_used": best,
-        "other_models": others,
-        "textureless": weak,
-        "keypoints_median": int(np.median(keypoints)),
+        "models": {str(k): v for k, v in choice.sizes.items()},
+        "model_used": choice.best,
+        "other_models": choice.others,
+        "textureless": run.textureless,
+        "keypoints_median": int(np.median(run.keypoints)),
         "reproj_error_px_mean": float(np.nanmean(result.reproj_error_px)),
         "alignment": {"scale": alignment.scale, **alignment.info},
-        "timing_s": {**timing, "total_s": wall_s},
-        "work_dir": str(ws.dir),
+        "timing_s": {**run.timing_s, "total_s": wall_s},
+        "work_dir": str(plan.ws.dir),
         "model_image_path": str(image_path),
     }
     known = reg & dataset.has_positions
