@@ -23,7 +23,7 @@ def plot_poses(result: PosesResult, dataset: Dataset, path: Path) -> Path:
 
     reg = result.registered
     given = dataset.has_positions
-    fig, ax = plt.subplots(figsize=(7.5, 6.5), dpi=110)
+    fig, ax = plt.subplots(figsize=(7.5, 6.5), dpi=150)
     if given.any():
         ax.scatter(
             dataset.x[given],

@@ -26,7 +26,7 @@ def plot_parameter(summary: list[dict], name: str, path) -> Path:
     worlds = sorted({r["world"] for r in rows})
     p = PARAMETER_BY_NAME[name]
     fig, (top, bottom) = plt.subplots(
-        2, 1, figsize=(7.5, 6.0), dpi=110, sharex=True, gridspec_kw={"height_ratios": [3, 2]}
+        2, 1, figsize=(7.5, 6.0), dpi=150, sharex=True, gridspec_kw={"height_ratios": [3, 2]}
     )
     x = np.arange(len(values), dtype=float)
     for k, w in enumerate(worlds):
@@ -76,7 +76,7 @@ def plot_trajectory(settings: SimSettings, seed, path) -> Path:
 
     res, path_xy = simulate_run(settings, seed, record_path=True)
     features = settings.room().sample_features(settings.n_features, np.random.default_rng(seed))
-    fig, ax = plt.subplots(figsize=(5.5, 6.0), dpi=110)
+    fig, ax = plt.subplots(figsize=(5.5, 6.0), dpi=150)
     ax.scatter(features[:, 0], features[:, 1], s=2, c="k", label="features")
     ax.plot(path_xy[:, 0], path_xy[:, 1], "-", c="g", lw=0.8)
     ax.scatter(
