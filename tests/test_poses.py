@@ -714,6 +714,13 @@ def test_a_reconstruction_that_fails_its_checks_exits_2_unless_allowed(grid, fin
     res = poses_cli(root, out, "--allow-partial")
     assert res.exit_code == 0, res.output
     assert "up to date" in res.output and "used anyway" in res.output
+    # evaluate --poses colmap (ensure_poses) refuses it too, and says how to use it anyway.
+    from alvimg.poses import ensure_poses
+
+    cache = tmp_path / "cache"
+    shutil.copytree(finished, cache / "poses")
+    with pytest.raises(ValueError, match=r"failed its checks.*give the poses file itself"):
+        ensure_poses(root, cache, PoseSettings(num_threads=1))
 
 
 def test_default_output_folder_is_relative_to_the_working_directory(

@@ -163,8 +163,15 @@ def _registered_poses(rec, index_of_name: dict):
     return np.array(idx), np.array(rot), np.array(t), np.array(err), np.array(obs)
 
 
-def check_quality(report: dict, settings: PoseSettings, out: Path) -> None:
+def check_quality(
+    report: dict,
+    settings: PoseSettings,
+    out: Path,
+    anyway: str = "rerun with --allow-partial to use them anyway",
+) -> None:
     """Refuse a reconstruction whose report says it failed a check, unless ``allow_partial``.
+
+    ``anyway`` ends the message: how the caller's user can still use the result.
 
     Raises
     ------
@@ -180,7 +187,7 @@ def check_quality(report: dict, settings: PoseSettings, out: Path) -> None:
         return
     raise AlvimgError(
         f"{Path(out) / 'report.json'}: the reconstruction failed its checks: {what}. The "
-        f"outputs are kept for inspection; rerun with --allow-partial to use them anyway"
+        f"outputs are kept for inspection; {anyway}"
     )
 
 
@@ -194,6 +201,7 @@ def run_poses(
     dataset: Dataset | str | Path,
     out: str | Path | None = None,
     settings: PoseSettings | None = None,
+    check: bool = True,
 ) -> PosesResult:
     """Recover every capture's pose with COLMAP and write them in the dataset frame.
 
@@ -205,6 +213,9 @@ def run_poses(
         Output and cache folder (default :func:`default_out_dir`). Features, matches and models
         are kept under ``out/work`` so that a rerun (also after a failure) redoes nothing.
     settings : PoseSettings, optional
+    check : bool
+        Refuse (after writing every output) a reconstruction that fails its checks
+        (:func:`check_quality`), unless ``settings.allow_partial``.
 
     Returns
     -------
@@ -344,7 +355,8 @@ def run_poses(
     plot_poses(result, dataset, out / "poses.png")
     # Written last: its key and digests say that the outputs above are finished and whole.
     atomic_write_json(out / "settings.json", _settings_record(dataset, settings, out))
-    check_quality(report, settings, out)
+    if check:
+        check_quality(report, settings, out)
     return result
 
 
@@ -517,6 +529,10 @@ def ensure_poses(dataset_root, cache_dir=None, settings: PoseSettings | None = N
     for candidate in (out, default_out_dir(dataset)):
         found = cached_poses(dataset, candidate, settings)
         if found is not None:
-            check_quality(read_json_state(candidate / "report.json"), settings, candidate)
-            return found
-    return run_poses(dataset, out, settings).poses_csv
+            break
+    else:
+        found = run_poses(dataset, out, settings, check=False).poses_csv
+    # The caller (evaluate --poses colmap) has no --allow-partial: it can name the file.
+    anyway = f"give the poses file itself ({found}) to use them anyway"
+    check_quality(read_json_state(found.parent / "report.json"), settings, found.parent, anyway)
+    return found
