@@ -21,14 +21,13 @@ from pathlib import Path
 import numpy as np
 
 from alvimg.align import ALIGN_MODES, FLUSH_S, AlignSettings
-from alvimg.conventions import angular_error, compass_from_xy, xy_from_compass
+from alvimg.conventions import angular_error, xy_from_compass
 from alvimg.dataset import Dataset
 from alvimg.errors import AlvimgError, DatasetError
 from alvimg.features import FeatureSettings, MatchSettings
 from alvimg.homing import MATCH_METHODS, METHODS
+from alvimg.truth import Poses, median_spacing, poses_for_dataset, true_bearings, true_headings_deg
 from alvimg.utils import atomic_write_json, atomic_write_text, default_workers, logger
-
-POSES_COLUMNS = ("id", "x", "y", "z", "heading", "registered", "reproj_error", "observations")
 
 
 @dataclass(frozen=True)
@@ -78,91 +77,6 @@ class EvaluateSettings:
 # --------------------------------------------------------------------------------------------
 # Poses (the truth that scoring uses)
 # --------------------------------------------------------------------------------------------
-@dataclass
-class Poses:
-    """Per-capture floor positions and headings used for scoring, in the dataset's order.
-
-    ``heading_rad`` is the home's reference heading: the frame in which a visual or feature
-    alignment (which only knows the relative rotation) is expressed in world bearings.
-    """
-
-    xy: np.ndarray  # (N, 2) metres
-    heading_rad: np.ndarray  # (N,) compass radians, NaN where unknown
-    ok: np.ndarray  # (N,) bool: registered / known position
-    source: str  # where they came from
-
-
-def _numeric_extra(dataset: Dataset, column: str) -> np.ndarray | None:
-    if column not in dataset.extra:
-        return None
-    out = np.full(len(dataset), np.nan)
-    for i, text in enumerate(dataset.extra[column]):
-        text = text.strip()
-        if text:
-            try:
-                out[i] = float(text)
-            except ValueError:
-                raise DatasetError(
-                    f"{dataset.root / 'captures.csv'}: {column}={text!r} (capture "
-                    f"{dataset.ids[i]!r}) is not a number"
-                ) from None
-    return out
-
-
-def true_headings_deg(dataset: Dataset) -> np.ndarray | None:
-    """True headings: the ``heading_true`` column, or ``heading`` if it is ground truth."""
-    col = _numeric_extra(dataset, "heading_true")
-    if col is not None:
-        return col
-    if dataset.meta.heading_source == "ground_truth":
-        return dataset.heading_deg
-    return None
-
-
-def read_poses_csv(path: str | Path, dataset: Dataset) -> Poses:
-    """Poses from a ``poses.csv`` (id,x,y,z,heading,registered,...), matched to captures by id.
-
-    Captures missing from the file or marked ``registered=0`` are not ok (left out, warned).
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise AlvimgError(f"{path}: poses file does not exist")
-    rows = list(csv.DictReader(io.StringIO(path.read_text(encoding="utf-8-sig"))))
-    if not rows or not {"id", "x", "y", "heading"} <= set(rows[0]):
-        raise AlvimgError(f"{path}: expected a poses.csv with columns {', '.join(POSES_COLUMNS)}")
-    n = len(dataset)
-    xy, heading, ok = np.full((n, 2), np.nan), np.full(n, np.nan), np.zeros(n, bool)
-    index = {cid: i for i, cid in enumerate(dataset.ids)}
-    for line, row in enumerate(rows, start=2):
-        i = index.get(row["id"].strip())
-        if i is None:
-            logger.warning("%s: line %d: id %r is not a capture; ignored", path, line, row["id"])
-            continue
-        registered = row.get("registered", "1").strip() not in ("0", "false", "False", "")
-        try:
-            x, y = float(row["x"]), float(row["y"])
-            h = float(row["heading"]) if row["heading"].strip() else np.nan
-        except ValueError:
-            if registered:
-                raise AlvimgError(
-                    f"{path}: line {line}: x={row['x']!r}, y={row['y']!r}, "
-                    f"heading={row['heading']!r}: expected numbers"
-                ) from None
-            continue
-        xy[i] = x, y
-        heading[i] = np.deg2rad(h)
-        ok[i] = registered and np.isfinite(x) and np.isfinite(y)
-    missing = [dataset.ids[i] for i in np.flatnonzero(~ok)]
-    if missing:
-        logger.warning(
-            "%s: %d capture(s) unregistered or missing, left out of scoring: %s",
-            path,
-            len(missing),
-            ", ".join(missing[:10]) + (" ..." if len(missing) > 10 else ""),
-        )
-    return Poses(xy, heading, ok, str(path))
-
-
 def load_poses(dataset: Dataset, poses: str, cache_dir: Path) -> Poses:
     """The scoring truth: ``given`` (captures.csv), ``colmap`` (estimated) or a poses.csv."""
     if poses == "given":
@@ -179,39 +93,13 @@ def load_poses(dataset: Dataset, poses: str, cache_dir: Path) -> Poses:
             from alvimg.poses import ensure_poses
         except ImportError as exc:
             raise AlvimgError(f"--poses colmap needs alvimg.poses ({exc})") from None
-        return read_poses_csv(ensure_poses(dataset.root, cache_dir), dataset)
-    return read_poses_csv(poses, dataset)
+        return poses_for_dataset(ensure_poses(dataset.root, cache_dir), dataset)
+    return poses_for_dataset(poses, dataset)
 
 
 # --------------------------------------------------------------------------------------------
 # Scoring: pure array functions
 # --------------------------------------------------------------------------------------------
-def true_bearings(xy, home, current) -> np.ndarray:
-    """Compass bearing from each current capture to its home.
-
-    Parameters
-    ----------
-    xy : ndarray of shape (N, 2)
-        Capture positions (metres, world frame: x east, y north).
-    home, current : ndarray of int, shape (P,)
-        Capture indices of each pair.
-
-    Returns
-    -------
-    ndarray of shape (P,)
-        Compass bearing (rad, clockwise from north, [0, 2 pi)) from current to home.
-    """
-    d = xy[home] - xy[current]
-    return compass_from_xy(d[:, 0], d[:, 1])
-
-
-def median_spacing(xy) -> float:
-    """Median nearest-neighbour distance of positions ``(N, 2)`` (metres)."""
-    d = np.linalg.norm(xy[:, None] - xy[None], axis=-1)
-    np.fill_diagonal(d, np.inf)
-    return float(np.median(d.min(axis=1)))
-
-
 def return_ratio(
     xy, home_ids, direction_table, settings: ScoreSettings = ScoreSettings()
 ) -> tuple[np.ndarray, dict]:

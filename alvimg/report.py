@@ -71,7 +71,7 @@ def _vector_field(ax, xy, home_xy, cur_xy, est_rad, err_deg, title):
 
 
 def _spacing(xy) -> float:
-    from alvimg.evaluate import median_spacing
+    from alvimg.truth import median_spacing
 
     ok = np.isfinite(xy).all(axis=1)
     return median_spacing(xy[ok]) if ok.sum() >= 2 else 1.0
@@ -128,7 +128,7 @@ def write_report(
     out_dir : path
         Folder of ``report.md`` and its PNG figures.
     dataset : alvimg.dataset.Dataset
-    poses : alvimg.evaluate.Poses
+    poses : alvimg.truth.Poses
         The scoring truth: positions ``xy`` (N, 2) in metres (world frame) and ``ok`` (N,).
     home_list : ndarray of int, shape (K,)
         The homes evaluated.

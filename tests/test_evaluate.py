@@ -17,7 +17,6 @@ from alvimg.errors import AlvimgError
 from alvimg.evaluate import (
     EvaluateSettings,
     ScoreSettings,
-    read_poses_csv,
     return_ratio,
     run_evaluate,
     summarise_errors,
@@ -27,6 +26,7 @@ from alvimg.evaluate import (
 from alvimg.features import Features, FeatureSettings, extract_features
 from alvimg.homing import PairSet, homing_alv, homing_directions
 from alvimg.loading import read_image
+from alvimg.truth import poses_for_dataset
 
 render = pytest.importorskip("alvimg.render")
 
@@ -239,7 +239,7 @@ def test_poses_file_bad_number_names_line_and_value(office, tmp_path):
     lines[3] = lines[3].replace(f",{ds.y[2]},", ",north,", 1)
     poses.write_text("\n".join(lines) + "\n")
     with pytest.raises(AlvimgError, match=r"poses\.csv: line 4: .*y='north'"):
-        read_poses_csv(poses, ds)
+        poses_for_dataset(poses, ds)
 
 
 def test_inputs_are_not_modified(office, tmp_path):
