@@ -94,7 +94,7 @@ _S = ImportSettings()
     type=float,
     default=_S.bob_heading_zero_deg,
     show_default=True,
-    help="Compass bearing a bob_robotics heading of 0 faces.",
+    help="Compass bearing a bob_robotics heading of 0 faces (bob_robotics' routes: 0, north).",
 )
 @click.option(
     "--bob-heading-clockwise/--bob-heading-ccw",
@@ -134,8 +134,14 @@ def import_cmd(
     from alvimg.logs import ImportSettings, import_source, list_topics
 
     if list_only:
-        for topic in list_topics(source):
+        topics = list_topics(source)
+        for topic in topics:
             click.echo(f"{topic.name}\t{topic.msgtype}\t{topic.count}\t{topic.role or '-'}")
+        if not any(topic.count for topic in topics):
+            click.echo(
+                f"{source}: no messages"
+                + (f" ({len(topics)} stream(s), all empty)" if topics else " and no streams")
+            )
         return
     if old_out is not None:
         if out is not None:
