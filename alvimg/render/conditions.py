@@ -42,6 +42,7 @@ from alvimg.render.raycast import (
     RenderSettings,
     _ray_grid,
     camera_effects,
+    clearance_ok,
     flat_light,
 )
 from alvimg.render.scene import Scene, SceneBuilder
@@ -258,8 +259,6 @@ def _keeps_clear(points: np.ndarray, positions_xyz: np.ndarray, clearance: float
 def _draw_passers(settings, raycaster, position, cc, rng) -> list:
     if not settings.passers_by:
         return []
-    from alvimg.render.capture import clearance_ok
-
     x0, x1, y0, y1 = raycaster.scene.floor_xy
     chosen: list[list[float]] = []
     for _ in range(40):

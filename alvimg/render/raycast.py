@@ -265,3 +265,34 @@ def camera_effects(
     if settings.noise_sd > 0:
         img = img + rng.normal(0.0, settings.noise_sd, img.shape)
     return np.clip(np.rint(img), 0, 255).astype(np.uint8)
+
+
+def clearance_ok(
+    raycaster: Raycaster, xy: np.ndarray, camera_z: float, clearance: float
+) -> np.ndarray:
+    """Which floor positions ``(N, 2)`` keep ``clearance`` from all geometry.
+
+    From each position, horizontal rays in 24 directions at six heights between the floor and
+    just above the camera must travel at least ``clearance``, and a ray straight down from the
+    camera must land on the floor (not on a table, nor outside the building).
+    """
+    scene = raycaster.scene
+    xy = np.atleast_2d(np.asarray(xy, float))
+    ang = np.linspace(0, 2 * np.pi, 24, endpoint=False)
+    dirs = np.column_stack([np.sin(ang), np.cos(ang), np.zeros_like(ang)])
+    heights = np.linspace(scene.floor_z + 0.05, camera_z + 0.1, 6)
+    origins = np.concatenate(
+        [
+            np.column_stack([np.repeat(xy, len(ang), 0), np.full(len(xy) * len(ang), z)])
+            for z in heights
+        ]
+    )
+    hits = raycaster.cast(origins, np.tile(dirs, (len(xy) * len(heights), 1)))
+    near = hits.distance.reshape(len(heights), len(xy), len(ang)).min(axis=(0, 2))
+    down = raycaster.cast(
+        np.column_stack([xy, np.full(len(xy), camera_z)]), np.tile([0.0, 0.0, -1.0], (len(xy), 1))
+    )
+    on_floor = np.abs(down.distance - (camera_z - scene.floor_z)) < 0.03
+    x0, x1, y0, y1 = scene.floor_xy
+    inside = (xy[:, 0] >= x0) & (xy[:, 0] <= x1) & (xy[:, 1] >= y0) & (xy[:, 1] <= y1)
+    return (near >= clearance) & on_floor & inside
