@@ -31,7 +31,13 @@ from alvimg.render.conditions import (
     scene_for_capture,
 )
 from alvimg.render.office import OfficeSettings, office_scene
-from alvimg.render.raycast import Raycaster, RenderSettings, camera_effects, render_panorama
+from alvimg.render.raycast import (
+    Raycaster,
+    RenderSettings,
+    camera_effects,
+    clearance_ok,
+    render_panorama,
+)
 from alvimg.render.scene import Scene, load_mesh_scene
 from alvimg.render.walls import WallsSettings, walls_scene
 from alvimg.utils import (
@@ -162,37 +168,6 @@ def _cached(settings: SceneSettings, engine: str) -> tuple[Scene, Raycaster]:
 # --------------------------------------------------------------------------------------------
 # Layouts
 # --------------------------------------------------------------------------------------------
-def clearance_ok(
-    raycaster: Raycaster, xy: np.ndarray, camera_z: float, clearance: float
-) -> np.ndarray:
-    """Which floor positions ``(N, 2)`` keep ``clearance`` from all geometry.
-
-    From each position, horizontal rays in 24 directions at six heights between the floor and
-    just above the camera must travel at least ``clearance``, and a ray straight down from the
-    camera must land on the floor (not on a table, nor outside the building).
-    """
-    scene = raycaster.scene
-    xy = np.atleast_2d(np.asarray(xy, float))
-    ang = np.linspace(0, 2 * np.pi, 24, endpoint=False)
-    dirs = np.column_stack([np.sin(ang), np.cos(ang), np.zeros_like(ang)])
-    heights = np.linspace(scene.floor_z + 0.05, camera_z + 0.1, 6)
-    origins = np.concatenate(
-        [
-            np.column_stack([np.repeat(xy, len(ang), 0), np.full(len(xy) * len(ang), z)])
-            for z in heights
-        ]
-    )
-    hits = raycaster.cast(origins, np.tile(dirs, (len(xy) * len(heights), 1)))
-    near = hits.distance.reshape(len(heights), len(xy), len(ang)).min(axis=(0, 2))
-    down = raycaster.cast(
-        np.column_stack([xy, np.full(len(xy), camera_z)]), np.tile([0.0, 0.0, -1.0], (len(xy), 1))
-    )
-    on_floor = np.abs(down.distance - (camera_z - scene.floor_z)) < 0.03
-    x0, x1, y0, y1 = scene.floor_xy
-    inside = (xy[:, 0] >= x0) & (xy[:, 0] <= x1) & (xy[:, 1] >= y0) & (xy[:, 1] <= y1)
-    return (near >= clearance) & on_floor & inside
-
-
 def _grid(cs: CaptureSettings, scene: Scene) -> tuple[list[str], np.ndarray, list[dict]]:
     ox, oy = cs.origin_xy if cs.origin_xy is not None else scene.home_xy
     ids, xy, extra = [], [], []
@@ -359,22 +334,36 @@ def feature_labels(
     projection: Projection,
     width: int,
     height: int,
+    lens_baseline_m: float = 0.0,
 ) -> dict[str, np.ndarray]:
     """Where each 3-D feature ``(N, 3)`` appears in a capture's panorama, and whether it is seen.
 
     Returns per-feature arrays: ``u, v`` (fractional pixels, centres at +0.5 per the
     conventions), ``lon_deg, lat_deg`` (camera frame), ``bearing_deg`` (world compass),
     ``distance_m``, ``in_fov`` and ``visible`` (in the field of view and not occluded).
+    With a two-lens camera (``lens_baseline_m`` > 0) each feature is seen from the lens whose
+    half of the panorama its direction falls in (the front lens first); one that falls in
+    neither (in the parallax gap at a seam) is out of view. Angles and distance are then
+    those from that lens.
     """
-    origin = np.array([capture.x, capture.y, capture.z])
+    centre = np.array([capture.x, capture.y, capture.z])
+    origin = np.broadcast_to(centre, features_world.shape)
+    use_back = np.zeros(len(features_world), bool)
+    if lens_baseline_m > 0:
+        h = capture.heading_true_rad
+        forward = 0.5 * lens_baseline_m * np.array([np.sin(h), np.cos(h), 0.0])
+        front_cam = rotate_bearings_yaw(features_world - (centre + forward), -h)
+        use_back = front_cam[:, 1] < 0
+        origin = np.where(use_back[:, None], centre - forward, centre + forward)
     offset_world = features_world - origin
     distance = np.linalg.norm(offset_world, axis=1)
     dirs_world = offset_world / distance[:, None]
     # World -> camera is the inverse yaw rotation.
     dirs_cam = rotate_bearings_yaw(dirs_world, -capture.heading_true_rad)
     u, v, in_fov = projection.pixels_from_bearings(dirs_cam, width, height)
+    in_fov = in_fov & ~(use_back & (dirs_cam[:, 1] >= 0))  # the back lens: the back half only
     lon, lat = angles_from_bearings(dirs_cam)
-    hits = raycaster.cast(origin[None, :], dirs_world)
+    hits = raycaster.cast(origin, dirs_world)
     # A feature is seen if the first surface along its ray is (within roughness) its own wall.
     unoccluded = hits.distance >= distance - 0.02
     return {
@@ -443,7 +432,14 @@ def _render_one(job: _Job, cap: Capture) -> str:
         with atomic_path(root / "depth" / f"{cap.id}.npy") as tmp:
             np.save(tmp, pano.depth.astype(np.float32))
     if scene.features is not None:
-        labels = feature_labels(caster, scene.features, cap, rs.projection, rs.width, rs.height)
+        baseline = (
+            job.conditions.lens_baseline_m
+            if job.conditions is not None and job.conditions.camera == "two-lens"
+            else 0.0
+        )
+        labels = feature_labels(
+            caster, scene.features, cap, rs.projection, rs.width, rs.height, baseline
+        )
         atomic_write_text(root / "labels" / f"{cap.id}.csv", _labels_csv(labels))
     # The image last: its presence marks the capture as finished for a resumed run.
     atomic_write_bytes(
@@ -615,7 +611,8 @@ def _prepare_folder(root: Path, key: str, overwrite: bool) -> bool:
     if not overwrite:
         raise AlvimgError(
             f"{root}: the folder is not empty and is {what}; choose a new folder, or pass "
-            "--overwrite (overwrite=True) to replace its captures.csv, dataset.json and images"
+            "--overwrite (in Python overwrite=True) to replace its captures.csv, dataset.json "
+            "and images"
         )
     logger.info("%s: %s; replacing it (--overwrite)", root, what)
     stale = []
