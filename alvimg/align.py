@@ -43,15 +43,36 @@ class AlignSettings:
     epipolar_threshold_deg: float = 0.5  # essential inlier: angle of a bearing to its plane
     min_inliers: int = 12  # fewer inliers than this: the estimate fails (visible fallback)
     rotation_preference: float = 0.8  # pure rotation wins if it has >= this x essential inliers
+    # A pure rotation also needs this many inliers: on a wide baseline a handful of matches on
+    # distant or repeated structure fit a rotation by chance (a real pair 2.4 m apart was
+    # taken for a pure rotation on 16 inliers, 145 deg wrong); every office render pair that
+    # is not a rotation has essential inliers, and the rotation model never won there.
+    rotation_min_inliers: int = 40
+    # Compass-guided verification (where headings are given): pairs whose unguided estimate
+    # fails are matched again with a looser ratio and verified against the epipolar
+    # constraint with the compass rotation (only the 2-DoF translation unknown).
+    guided: bool = True
+    guided_ratio: float = 0.9  # Lowe ratio of the guided second matching pass
+    guided_threshold_deg: float = 3.0  # epipolar inlier angle under the compass rotation
+    compass_tolerance_deg: float = 15.0  # a feature yaw this far from the compass is rejected
     score_subset: int = 200  # RANSAC ranks hypotheses on at most this many matches
     seed: int = 0  # RANSAC sampling seed (estimates are reproducible)
     visual_width: int = 512  # the visual compass resamples panoramas to this width
     visual_lat_band_deg: tuple[float, float] = (-20.0, 20.0)  # rows the visual compass uses
+    # A visual-compass yaw counts as aligned only at this normalised correlation or above (on
+    # office_grid's 1,190 pairs: NCC >= 0.3 on 16% of them, median yaw error 4.5 deg, 1% over
+    # 15 deg; all pairs: median 19.8 deg). Below it the pair is not aligned (no direction).
+    visual_min_confidence: float = 0.3
+    visual_fallback: bool = True  # features mode: try the visual compass where features fail
 
     def __post_init__(self) -> None:
         object.__setattr__(
             self, "visual_lat_band_deg", tuple(float(a) for a in self.visual_lat_band_deg)
         )
+        if not 0.0 <= self.visual_min_confidence <= 1.0:
+            raise AlvimgError(
+                f"visual_min_confidence={self.visual_min_confidence} must be in [0, 1]"
+            )
         if self.ransac_iterations < 1 or self.min_inliers < 3:
             raise AlvimgError(
                 f"ransac_iterations={self.ransac_iterations} must be >= 1 and "
@@ -68,7 +89,7 @@ class RotationEstimate:
     b_from_a : ndarray of shape (3, 3)
     yaw_rad : float
         Yaw part of ``b_from_a`` as a heading difference: ``heading_a - heading_b``.
-    model : "rotation", "essential" or "failed"
+    model : "rotation", "essential", "guided" (:func:`estimate_guided`) or "failed"
     n_matches, n_inliers : int
     inliers : ndarray of bool, shape (M,)
     translation : ndarray of shape (3,)
@@ -227,7 +248,10 @@ def estimate_rotation(
     )
     n_rot, n_epi = int(rot_inliers.sum()), int(epi_inliers.sum())
 
-    if n_rot >= settings.min_inliers and n_rot >= settings.rotation_preference * n_epi:
+    if (
+        n_rot >= max(settings.min_inliers, settings.rotation_min_inliers)
+        and n_rot >= settings.rotation_preference * n_epi
+    ):
         return RotationEstimate(
             r, float(yaw_from_rotation(r)), "rotation", m, n_rot, rot_inliers, np.zeros(3)
         )
@@ -237,6 +261,97 @@ def estimate_rotation(
             r_e, float(yaw_from_rotation(r_e)), "essential", m, n_epi, epi_inliers, t
         )
     return failed
+
+
+def _translation_2pt(a, b, weights=None) -> np.ndarray:
+    """Translations ``(..., 3)`` (unit) with ``b . (t x a) = 0`` for rotated bearings (..., N, 3).
+
+    With the rotation known (``a`` already rotated into b's frame) each match says that t lies
+    in the plane normal to ``a x b``; two matches fix it (the cross product of the normals),
+    more give the least-squares null vector.
+    """
+    n = np.cross(a, b)
+    if n.shape[-2] == 2:
+        t = np.cross(n[..., 0, :], n[..., 1, :])
+    else:
+        t = np.linalg.eigh(np.swapaxes(n, -1, -2) @ n)[1][..., :, 0]
+    return t / np.maximum(np.linalg.norm(t, axis=-1, keepdims=True), 1e-12)
+
+
+def _translation_residual(t, a, b) -> np.ndarray:
+    """Angle (rad) of ``b`` to the epipolar plane through ``t`` and rotated ``a``; (..., M)."""
+    n = np.cross(a[None] if np.ndim(t) > 1 else a, t[..., None, :])  # (..., M, 3)
+    alg = np.abs(np.sum(n * b, axis=-1))
+    return np.arcsin(np.clip(alg / np.maximum(np.linalg.norm(n, axis=-1), 1e-12), 0.0, 1.0))
+
+
+def estimate_guided(
+    bearings_a, bearings_b, b_from_a_prior, settings: AlignSettings = AlignSettings(), rng=None
+) -> RotationEstimate:
+    """The rotation between two views, given an approximate one (a compass).
+
+    With the rotation known, only the direction of the translation is unknown (2 DoF), so
+    two matches make a hypothesis and far fewer inliers than an unguided essential matrix
+    (8-point samples) can be trusted. The translation is found by RANSAC under the prior
+    rotation with a loose threshold (``guided_threshold_deg``, which absorbs the compass's
+    error); the full essential model is then refit on those inliers at the usual threshold,
+    so the yaw comes from the features, and kept only if it stays within
+    ``compass_tolerance_deg`` of the prior.
+
+    Parameters
+    ----------
+    bearings_a, bearings_b : ndarray of shape (M, 3)
+        Unit bearings of the matches in view a's and view b's camera frames.
+    b_from_a_prior : ndarray of shape (3, 3)
+        The prior rotation (``b ~ R a``), e.g. from two compass headings.
+
+    Returns
+    -------
+    RotationEstimate
+        ``model == "guided"`` with the refined rotation and the inliers, or ``"failed"``.
+    """
+    a = np.asarray(bearings_a, dtype=float)
+    b = np.asarray(bearings_b, dtype=float)
+    m = len(a)
+    failed = RotationEstimate(np.eye(3), 0.0, "failed", m, 0, np.zeros(m, bool), np.zeros(3))
+    if m < max(settings.min_inliers, 8):
+        return failed
+    rng = np.random.default_rng(settings.seed) if rng is None else rng
+    prior = np.asarray(b_from_a_prior, dtype=float)
+    a_rot = a @ prior.T
+    sub = rng.permutation(m)[: settings.score_subset] if m > settings.score_subset else slice(None)
+    thr = np.deg2rad(settings.guided_threshold_deg)
+    _, loose = _ransac(
+        _translation_2pt,
+        _translation_residual,
+        2,
+        thr,
+        (a_rot, b, a_rot[sub], b[sub]),
+        settings,
+        rng,
+    )
+    if loose.sum() < max(settings.min_inliers, 8):
+        return failed
+    # The features' own rotation, from the loose inliers at the usual threshold.
+    thr_epi = np.deg2rad(settings.epipolar_threshold_deg)
+    e = _essential_8pt(a[loose], b[loose])
+    inliers = loose & (_epipolar_residual(e, a, b) < thr_epi)
+    for _ in range(3):
+        if inliers.sum() < 8:
+            break
+        e = _essential_8pt(a[inliers], b[inliers])
+        refit = loose & (_epipolar_residual(e, a, b) < thr_epi)
+        if np.array_equal(refit, inliers):
+            break
+        inliers = refit
+    n_in = int(inliers.sum())
+    if n_in < settings.min_inliers:
+        return failed
+    r_e, t = _decompose_essential(e, a[inliers], b[inliers])
+    yaw = float(yaw_from_rotation(r_e))
+    if abs(wrap_pi(yaw - yaw_from_rotation(prior))) > np.deg2rad(settings.compass_tolerance_deg):
+        return failed
+    return RotationEstimate(r_e, yaw, "guided", m, n_in, inliers, t)
 
 
 def _ransac(
@@ -335,7 +450,7 @@ def visual_compass_spectra(
     return np.stack([s[:rows] for s in out])
 
 
-def visual_compass_yaws(spectra, homes, currents) -> np.ndarray:
+def visual_compass(spectra, homes, currents) -> tuple[np.ndarray, np.ndarray]:
     """Relative yaws ``heading_current - heading_home`` (rad) by rotational image difference.
 
     Parameters
@@ -349,12 +464,20 @@ def visual_compass_yaws(spectra, homes, currents) -> np.ndarray:
     delta : ndarray of shape (P,), radians in [-pi, pi)
         The shift s (as an angle) minimising ``sum (I_cur[u - s] - I_home[u])^2``, refined to
         sub-column precision with a parabola through the best three shifts.
+    confidence : ndarray of shape (P,), in [0, 1]
+        The normalised cross-correlation of the two mean-free bands at that shift (clipped at
+        0): 1 for identical views, near 0 when no shift makes them alike. It measures how
+        alike the views are, which is what a rotational image difference needs (on
+        office_grid it separates good yaws from bad better than the peak's distinctness).
     """
     spectra = np.asarray(spectra)
     width = 2 * (spectra.shape[-1] - 1)
     homes = np.asarray(homes, dtype=np.intp)
     currents = np.asarray(currents, dtype=np.intp)
+    # Each band's energy, sum_u I[u]^2, is its autocorrelation at lag 0.
+    energy = np.fft.irfft(np.einsum("nrk,nrk->nk", spectra, np.conj(spectra)).real, n=width)[:, 0]
     out = np.empty(len(homes))
+    conf = np.empty(len(homes))
     chunk = 256  # bounded memory for many pairs
     for s in range(0, len(homes), chunk):
         h, c = homes[s : s + chunk], currents[s : s + chunk]
@@ -367,7 +490,133 @@ def visual_compass_yaws(spectra, homes, currents) -> np.ndarray:
         denom = y0 - 2.0 * y1 + y2
         frac = np.where(np.abs(denom) > 1e-12, 0.5 * (y0 - y2) / np.where(denom == 0, 1, denom), 0)
         out[s : s + chunk] = (k + np.clip(frac, -0.5, 0.5)) * (2.0 * np.pi / width)
-    return wrap_pi(out)
+        norm = np.sqrt(np.maximum(energy[h] * energy[c], 1e-30))
+        conf[s : s + chunk] = np.clip(y1 / norm, 0.0, 1.0)
+    return wrap_pi(out), conf
+
+
+def visual_compass_yaws(spectra, homes, currents) -> np.ndarray:
+    """The yaws of :func:`visual_compass` without their confidence."""
+    return visual_compass(spectra, homes, currents)[0]
+
+
+# --------------------------------------------------------------------------------------------
+# One alignment dispatcher (evaluate and the online agent)
+# --------------------------------------------------------------------------------------------
+NOT_ALIGNED = "not_aligned"
+
+
+@dataclass
+class PairAlignment:
+    """The relative yaw of P (home, current) pairs and the evidence behind each.
+
+    Attributes
+    ----------
+    delta_rad : ndarray of shape (P,)
+        ``heading_current - heading_home`` (rad, [-pi, pi)); NaN where not aligned.
+    aligned : ndarray of bool, shape (P,)
+        False where the evidence was too weak: methods that need the rotation abstain there.
+    status : ndarray of str, shape (P,)
+        ``compass``, ``truth``, ``none``, ``visual``, ``features``, ``fallback:visual`` (the
+        features failed and a confident visual compass took over) or ``not_aligned``.
+    model : ndarray of str, shape (P,)
+        The feature model (``rotation``, ``essential``, ``guided``, ``failed``); "" otherwise.
+    n_inliers : ndarray of int, shape (P,)
+        Matches that fit the feature model (0 when none was estimated).
+    confidence : ndarray of shape (P,), in [0, 1]
+        1 for given headings (compass, truth, none: trusted as given); for the visual compass
+        its normalised correlation; for features ``n / (n + min_inliers)`` of the n inliers
+        (0.5 at the acceptance limit), 0 where the estimate failed.
+    """
+
+    delta_rad: np.ndarray
+    aligned: np.ndarray
+    status: np.ndarray
+    model: np.ndarray
+    n_inliers: np.ndarray
+    confidence: np.ndarray
+
+
+def feature_confidence(n_inliers, ok, settings: AlignSettings = AlignSettings()) -> np.ndarray:
+    """Confidence ``n / (n + min_inliers)`` of feature rotations with n inliers; 0 if not ok."""
+    n = np.asarray(n_inliers, dtype=float)
+    return np.where(ok, n / (n + settings.min_inliers), 0.0)
+
+
+def align_pairs(
+    mode: str,
+    home,
+    current,
+    settings: AlignSettings = AlignSettings(),
+    headings_rad=None,
+    feature_yaw=None,
+    feature_model=None,
+    feature_inliers=None,
+    visual=None,
+) -> PairAlignment:
+    """Relative yaws of (home, current) pairs by one alignment mode, with abstention.
+
+    Parameters
+    ----------
+    mode : one of :data:`ALIGN_MODES` (``truth`` is ``compass`` with the true headings)
+    home, current : ndarray of int, shape (P,)
+        Capture indices.
+    headings_rad : ndarray of shape (N,), compass radians per capture (compass, truth)
+    feature_yaw, feature_model, feature_inliers : ndarrays of shape (P,) (features)
+        Each pair's feature estimate, yaw already as ``heading_current - heading_home``.
+    visual : callable (home, current) -> (delta_rad, confidence), optional
+        The visual compass on index arrays; called only for the pairs that need it (every
+        pair in ``visual`` mode, the failed ones in ``features`` mode).
+
+    Returns
+    -------
+    PairAlignment
+        A pair whose evidence is below ``settings`` (fewer than ``min_inliers`` feature
+        inliers, a visual confidence below ``visual_min_confidence``) is not aligned: NaN
+        delta, never a silent fallback of unknown error.
+    """
+    home = np.asarray(home, dtype=np.intp)
+    current = np.asarray(current, dtype=np.intp)
+    p = len(home)
+    out = PairAlignment(
+        np.zeros(p),
+        np.ones(p, bool),
+        np.full(p, mode, dtype=object),
+        np.full(p, "", dtype=object),
+        np.zeros(p, np.intp),
+        np.ones(p),
+    )
+    if mode in ("compass", "truth"):
+        h = np.asarray(headings_rad, dtype=float)
+        out.delta_rad = wrap_pi(h[current] - h[home])
+        return out
+    if mode == "none":
+        return out
+    todo = np.ones(p, bool)
+    if mode == "features":
+        out.model = np.asarray(feature_model, dtype=object).copy()
+        out.n_inliers = np.asarray(feature_inliers, dtype=np.intp).copy()
+        ok = out.model != "failed"
+        out.delta_rad = np.where(ok, wrap_pi(np.asarray(feature_yaw, dtype=float)), np.nan)
+        out.confidence = feature_confidence(out.n_inliers, ok, settings)
+        todo = ~ok if settings.visual_fallback else np.zeros(p, bool)
+        out.aligned = ok
+        out.status[~ok] = NOT_ALIGNED
+    elif mode != "visual":
+        raise AlvimgError(f"align mode {mode!r} is not one of {', '.join(ALIGN_MODES)}")
+    if todo.any():
+        if visual is None:
+            raise AlvimgError(f"align {mode}: the visual compass needs the images")
+        yaw, conf = visual(home[todo], current[todo])
+        good = conf >= settings.visual_min_confidence
+        idx = np.flatnonzero(todo)
+        out.delta_rad[idx] = np.where(good, yaw, np.nan)
+        out.confidence[idx] = conf
+        out.aligned[idx] = good
+        out.status[idx] = np.where(
+            good, "fallback:visual" if mode == "features" else "visual", NOT_ALIGNED
+        )
+    return out
 
 
 # --------------------------------------------------------------------------------------------
@@ -375,7 +624,7 @@ def visual_compass_yaws(spectra, homes, currents) -> np.ndarray:
 # --------------------------------------------------------------------------------------------
 PAIRS_VERSION = 3  # bump when the cached pair files change meaning
 FLUSH_S = 5.0  # new pairs reach their row files at least this often (an interrupt loses less)
-MODEL_CODES = {"failed": 0, "rotation": 1, "essential": 2}
+MODEL_CODES = {"failed": 0, "rotation": 1, "essential": 2, "guided": 3}
 
 
 @dataclass
@@ -447,16 +696,26 @@ def _read_row(path) -> dict[str, PairMatches]:
     return out
 
 
-def pairs_dir(cache_dir, feature_settings, match_settings, align_settings):
-    """The cache folder ``pairs-<hash>`` of one setting, beside the feature folder."""
+def pairs_dir(cache_dir, feature_settings, match_settings, align_settings, prior=None):
+    """The cache folder ``pairs-<hash>`` of one setting, beside the feature folder.
+
+    ``prior`` (e.g. the compass headings that guide verification) joins the key, so changed
+    headings are never served pairs verified against the old ones.
+    """
     from dataclasses import asdict
     from pathlib import Path
 
     from alvimg.utils import settings_hash
 
-    key = settings_hash(
-        (PAIRS_VERSION, asdict(feature_settings), asdict(match_settings), asdict(align_settings))
+    parts = (
+        PAIRS_VERSION,
+        asdict(feature_settings),
+        asdict(match_settings),
+        asdict(align_settings),
     )
+    if prior is not None:
+        parts = (*parts, [None if not np.isfinite(v) else round(float(v), 9) for v in prior])
+    key = settings_hash(parts)
     return Path(cache_dir) / f"pairs-{key}"
 
 
@@ -512,31 +771,57 @@ class PairCache:
 def match_pairs_job(job, match_settings, align_settings) -> list[tuple[int, int, PairMatches]]:
     """Worker: match and verify pairs ``(i, j)``, i < j, from their feature files.
 
-    ``job`` is a list of ``(i, file_i, j, file_j)``. Feature files go through a per-process
-    memo, so a worker reads each image once however many pairs it appears in.
+    ``job`` is a list of ``(i, file_i, j, file_j)`` or ``(i, file_i, j, file_j, prior_yaw)``
+    with ``prior_yaw = heading_i - heading_j`` (rad, e.g. from a compass; NaN = none). Where
+    a prior is given, a pair whose unguided estimate fails or contradicts it (by more than
+    ``compass_tolerance_deg``) is matched again with ``guided_ratio`` and verified by
+    :func:`estimate_guided`. Feature files go through a per-process memo, so a worker reads
+    each image once however many pairs it appears in.
     """
+    from dataclasses import replace
+
+    from alvimg.conventions import world_from_cam_yaw
     from alvimg.features import load_features_memo, match_features, single_threaded_worker
 
     single_threaded_worker()
     out = []
-    for i, file_i, j, file_j in job:
+    for i, file_i, j, file_j, *rest in job:
         fi, fj = load_features_memo(file_i), load_features_memo(file_j)
         m = match_features(fi, fj, match_settings)
         # The seed depends on the pair only, so results do not depend on the work split.
+        rng = np.random.default_rng((align_settings.seed, i, j))
         est = estimate_rotation(
-            fi.bearings_cam[m[:, 0]],
-            fj.bearings_cam[m[:, 1]],
-            align_settings,
-            rng=np.random.default_rng((align_settings.seed, i, j)),
+            fi.bearings_cam[m[:, 0]], fj.bearings_cam[m[:, 1]], align_settings, rng=rng
         )
+        prior = rest[0] if rest else np.nan
+        tol = np.deg2rad(align_settings.compass_tolerance_deg)
+        if (
+            align_settings.guided
+            and np.isfinite(prior)
+            and (not est.ok or abs(wrap_pi(est.yaw_rad - prior)) > tol)
+        ):
+            m2 = match_features(fi, fj, replace(match_settings, ratio=align_settings.guided_ratio))
+            guided = estimate_guided(
+                fi.bearings_cam[m2[:, 0]],
+                fj.bearings_cam[m2[:, 1]],
+                world_from_cam_yaw(prior),
+                align_settings,
+                rng=rng,
+            )
+            if guided.ok or est.ok:  # a contradicted estimate is not kept
+                m, est = m2, guided
         out.append((i, j, PairMatches(m, est.inliers, est)))
     return out
 
 
-def pair_jobs(pairs, feature_file, size: int = 8) -> list[list[tuple]]:
-    """Pairs ``(i, j)`` cut into jobs of at most ``size``, grouped by image for the memo."""
+def pair_jobs(pairs, feature_file, size: int = 8, prior=None) -> list[list[tuple]]:
+    """Pairs ``(i, j)`` cut into jobs of at most ``size``, grouped by image for the memo.
+
+    ``prior(i, j)``, if given, is the prior yaw ``heading_i - heading_j`` (rad) of a pair.
+    """
     pairs = sorted(pairs)
+    extra = (lambda i, j: ()) if prior is None else (lambda i, j: (prior(i, j),))
     return [
-        [(i, feature_file(i), j, feature_file(j)) for i, j in pairs[k : k + size]]
+        [(i, feature_file(i), j, feature_file(j), *extra(i, j)) for i, j in pairs[k : k + size]]
         for k in range(0, len(pairs), size)
     ]

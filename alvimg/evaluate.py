@@ -64,12 +64,16 @@ class EvaluateSettings:
     alignment: AlignSettings = field(default_factory=lambda: EVALUATE_ALIGNMENT)  # rotations
     score: ScoreSettings = field(default_factory=ScoreSettings)  # return-ratio agent
     figures: bool = True  # write the report's figures
+    homes_from: str | None = None  # take the homes from this dataset (cross-condition)
+    same_spot_m: float = 0.05  # homes_from pairing tolerance; closer pairs are left out
 
     def __post_init__(self) -> None:
         if self.align not in ALIGN_MODES:
             raise AlvimgError(f"--align {self.align!r} is not one of {', '.join(ALIGN_MODES)}")
         methods = tuple(dict.fromkeys((self.method, *self.methods)))
         object.__setattr__(self, "methods", methods)
+        if not self.same_spot_m > 0:
+            raise AlvimgError(f"same_spot_m={self.same_spot_m} must be > 0 (metres)")
         unknown = [m for m in methods if m not in METHODS]
         if unknown:
             raise AlvimgError(f"unknown homing method(s) {unknown}; known: {sorted(METHODS)}")
@@ -213,7 +217,7 @@ def median_spacing(xy) -> float:
 
 
 def return_ratio(
-    xy, home_ids, direction_table, settings: ScoreSettings = ScoreSettings()
+    xy, home_ids, direction_table, settings: ScoreSettings = ScoreSettings(), spacing_m=None
 ) -> tuple[np.ndarray, dict]:
     """Return ratio per home by walking agents on the capture grid (all agents at once).
 
@@ -227,6 +231,9 @@ def return_ratio(
         Homing compass bearing (rad) at capture n towards home k; NaN where none (the home
         itself, failed captures). An agent uses the bearing of its nearest capture that has one.
     settings : step, radius and limit.
+    spacing_m : float, optional
+        The grid spacing the step and radius derive from (default: the median
+        nearest-neighbour distance of ``xy``).
 
     Returns
     -------
@@ -235,7 +242,7 @@ def return_ratio(
     used : dict with the step, radius and limit in metres.
     """
     xy = np.asarray(xy, dtype=float)
-    spacing = median_spacing(xy)
+    spacing = median_spacing(xy) if spacing_m is None else float(spacing_m)
     step = settings.rr_step_m or 0.5 * spacing
     radius = settings.rr_radius_m or 0.5 * spacing
     home_ids = np.asarray(home_ids, dtype=np.intp)
@@ -303,6 +310,102 @@ def summarise_errors(errors_rad, home_index) -> dict:
 
 
 # --------------------------------------------------------------------------------------------
+# Cross-condition: homes from one dataset, current views from another
+# --------------------------------------------------------------------------------------------
+def match_captures(homes: Dataset, current: Dataset, tolerance_m: float) -> np.ndarray:
+    """For each capture of ``homes``, its counterpart in ``current`` (index), or -1.
+
+    Pairs by id when the two datasets share ids (their positions must then agree within
+    ``tolerance_m``: the same frame), else by position (the nearest capture within
+    ``tolerance_m``).
+
+    Raises
+    ------
+    DatasetError
+        No capture matches, the projections differ, or id-paired positions disagree.
+    """
+    if homes.projection.to_json() != current.projection.to_json():
+        raise DatasetError(
+            f"--homes-from {homes.root}: projection {homes.projection.to_json()} differs from "
+            f"{current.root}'s {current.projection.to_json()}; both must be the same"
+        )
+    index = {cid: i for i, cid in enumerate(current.ids)}
+    h_xy, c_xy = homes.positions_xy, current.positions_xy
+    counterpart = np.full(len(homes), -1, dtype=np.intp)
+    if set(homes.ids) & set(index):
+        for i, cid in enumerate(homes.ids):
+            counterpart[i] = index.get(cid, -1)
+        both = counterpart >= 0
+        off = np.linalg.norm(h_xy[both] - c_xy[counterpart[both]], axis=1)
+        bad = np.flatnonzero(off > tolerance_m)  # NaN (unknown position) is not compared
+        if len(bad):
+            k = bad[0]
+            raise DatasetError(
+                f"--homes-from {homes.root}: capture {np.array(homes.ids)[both][k]!r} is "
+                f"{off[k]:.3f} m from the capture of the same id in {current.root} (tolerance "
+                f"{tolerance_m} m): the two datasets are not in the same frame"
+            )
+    elif len(current) and h_xy.size:
+        d = np.linalg.norm(h_xy[:, None] - c_xy[None], axis=-1)
+        d = np.where(np.isfinite(d), d, np.inf)
+        nearest = d.argmin(axis=1)
+        close = d[np.arange(len(homes)), nearest] <= tolerance_m
+        counterpart[close] = nearest[close]
+    if not (counterpart >= 0).any():
+        raise DatasetError(
+            f"--homes-from {homes.root}: none of its {len(homes)} captures matches a capture of "
+            f"{current.root} by id or by position within {tolerance_m} m (same_spot_m)"
+        )
+    return counterpart
+
+
+def cross_dataset(current: Dataset, homes: Dataset, tolerance_m: float) -> tuple[Dataset, int]:
+    """One dataset: the matched captures of ``homes`` first, then every capture of ``current``.
+
+    Image paths become absolute (the captures come from two folders); home ids get the
+    home dataset's name as a prefix (``office_grid:x03_y02``) so ids stay unique. A
+    ``heading_true`` column is filled from either side's truth (see :func:`true_headings_deg`).
+
+    Returns
+    -------
+    merged : Dataset
+    n_homes : int
+        Captures ``0 .. n_homes - 1`` are the homes, the rest the current views.
+    """
+    counterpart = match_captures(homes, current, tolerance_m)
+    h = homes.subset(np.flatnonzero(counterpart >= 0))
+    parts = (h, current)
+    prefix = homes.name if homes.name != current.name else "homes"
+
+    def truth_text(d):
+        th = true_headings_deg(d)
+        if th is None:
+            return [""] * len(d)
+        return ["" if not np.isfinite(v) else repr(float(v)) for v in th]
+
+    extra = {
+        col: [v for d in parts for v in d.extra.get(col, [""] * len(d))]
+        for col in dict.fromkeys([*h.extra, *current.extra])
+        if col != "heading_true"
+    }
+    extra["heading_true"] = [v for d in parts for v in truth_text(d)]
+    cat = np.concatenate
+    merged = Dataset(
+        root=current.root,
+        ids=[f"{prefix}:{i}" for i in h.ids] + list(current.ids),
+        images=[str(d.image_path(i).resolve()) for d in parts for i in range(len(d))],
+        x=cat([h.x, current.x]),
+        y=cat([h.y, current.y]),
+        z=cat([h.z, current.z]),
+        heading_deg=cat([h.heading_deg, current.heading_deg]),
+        t=cat([h.t, current.t]),
+        extra=extra,
+        meta=current.meta,
+    )
+    return merged, len(h)
+
+
+# --------------------------------------------------------------------------------------------
 # The recipe
 # --------------------------------------------------------------------------------------------
 @dataclass
@@ -320,12 +423,15 @@ def default_out_dir(dataset_name: str) -> Path:
 
 
 def _heading_deltas(settings, dataset, poses, home, current, pair_data, spectra_fn):
-    """Relative yaws (rad), the home's reference heading, and per-pair alignment info."""
-    p = len(home)
-    status = np.full(p, "ok", dtype=object)
-    model = np.full(p, "", dtype=object)
-    inliers = np.zeros(p, dtype=np.intp)
+    """Relative yaws through :func:`alvimg.align.align_pairs`, and the homes' reference heading.
+
+    Returns ``(alignment, home_heading_rad)``; ``alignment.aligned`` is False where the
+    evidence was too weak (those pairs get no direction from methods that need the rotation).
+    """
+    from alvimg.align import align_pairs, visual_compass
+
     mode = settings.align
+    headings = None
     if mode in ("compass", "truth"):
         heading_deg = dataset.heading_deg if mode == "compass" else true_headings_deg(dataset)
         if heading_deg is None:
@@ -333,9 +439,9 @@ def _heading_deltas(settings, dataset, poses, home, current, pair_data, spectra_
                 f"{dataset.root / 'captures.csv'}: --align truth needs a heading_true column "
                 f"(or heading_source=ground_truth in dataset.json)"
             )
-        h = np.deg2rad(heading_deg)
+        headings = np.deg2rad(heading_deg)
         used = np.unique(np.concatenate([home, current]))
-        missing = [dataset.ids[i] for i in used if not np.isfinite(h[i])]
+        missing = [dataset.ids[i] for i in used if not np.isfinite(headings[i])]
         if missing:
             raise DatasetError(
                 f"{dataset.root / 'captures.csv'}: --align {mode} needs a heading for every "
@@ -343,46 +449,48 @@ def _heading_deltas(settings, dataset, poses, home, current, pair_data, spectra_
                 + (" ..." if len(missing) > 5 else "")
                 + " (try --align features or visual)"
             )
-        return h[current] - h[home], h[home], status, model, inliers
-    ref = poses.heading_rad[home]
-    if not np.all(np.isfinite(ref)):
-        bad = sorted({dataset.ids[i] for i in home[~np.isfinite(ref)]})
-        raise DatasetError(
-            f"--align {mode}: the homes' reference heading is unknown for {', '.join(bad[:5])}; "
-            f"--poses {settings.poses} gives no heading for them (scoring needs one)"
-        )
-    if mode == "none":
-        return np.zeros(p), ref, status, model, inliers
-    if mode == "visual":
-        from alvimg.align import visual_compass_yaws
+        ref = headings[home]
+    else:
+        ref = poses.heading_rad[home]
+        if not np.all(np.isfinite(ref)):
+            bad = sorted({dataset.ids[i] for i in home[~np.isfinite(ref)]})
+            raise DatasetError(
+                f"--align {mode}: the homes' reference heading is unknown for "
+                f"{', '.join(bad[:5])}; --poses {settings.poses} gives no heading for them "
+                f"(scoring needs one)"
+            )
 
-        status[:] = "visual"
-        needed = set(home.tolist()) | set(current.tolist())
-        return visual_compass_yaws(spectra_fn(needed), home, current), ref, status, model, inliers
-    # features
-    delta = np.zeros(p)
-    for k, (h_i, c_i) in enumerate(zip(home, current, strict=True)):
-        pm = pair_data[(min(h_i, c_i), max(h_i, c_i))]
-        est = pm.estimate
-        model[k] = est.model
-        inliers[k] = est.n_inliers
-        # Stored yaw is heading_i - heading_j for i < j; we want heading_cur - heading_home.
-        delta[k] = est.yaw_rad if c_i < h_i else -est.yaw_rad
-    failed = model == "failed"
-    if failed.any():
-        from alvimg.align import visual_compass_yaws
+    def visual(h, c):
+        needed = set(h.tolist()) | set(c.tolist())
+        return visual_compass(spectra_fn(needed), h, c)
 
-        needed = set(home[failed].tolist()) | set(current[failed].tolist())
-        delta[failed] = visual_compass_yaws(spectra_fn(needed), home[failed], current[failed])
-        status[failed] = "fallback:visual"
+    yaw = model = inliers = None
+    if pair_data:  # the pairs' verification, reported in every mode (matched methods use it)
+        p = len(home)
+        yaw, model, inliers = np.zeros(p), np.full(p, "", dtype=object), np.zeros(p, np.intp)
+        for k, (h_i, c_i) in enumerate(zip(home, current, strict=True)):
+            est = pair_data[(min(h_i, c_i), max(h_i, c_i))].estimate
+            model[k], inliers[k] = est.model, est.n_inliers
+            # Stored yaw is heading_i - heading_j for i < j; we want heading_cur - heading_home.
+            yaw[k] = est.yaw_rad if c_i < h_i else -est.yaw_rad
+    alignment = align_pairs(
+        mode, home, current, settings.alignment, headings, yaw, model, inliers, visual
+    )
+    if mode != "features" and model is not None:
+        alignment.model, alignment.n_inliers = model, inliers
+    n_not = int((~alignment.aligned).sum())
+    if n_not:
         logger.warning(
-            "align features: rotation estimation failed for %d of %d pairs (fewer than %d "
-            "inliers); those use the visual compass (align_status=fallback:visual in pairs.csv)",
-            int(failed.sum()),
-            p,
+            "align %s: %d of %d pairs not aligned (fewer than %d feature inliers and a visual "
+            "compass confidence under %.2f); methods that need the rotation give no direction "
+            "there (aligned=0 in pairs.csv)",
+            mode,
+            n_not,
+            len(home),
             settings.alignment.min_inliers,
+            settings.alignment.visual_min_confidence,
         )
-    return delta, ref, status, model, inliers
+    return alignment, ref
 
 
 def _match_arrays(home, current, pair_data):
@@ -406,7 +514,7 @@ MIN_KEYPOINTS = 8  # a capture with fewer SIFT keypoints is skipped (blank panor
 
 
 def features_and_pairs(
-    dataset, settings, cache_dir, workers=None, pair_ok=None, home=None, started=None
+    dataset, settings, cache_dir, workers=None, pair_ok=None, home=None, started=None, allowed=None
 ):
     """Features of every capture and the verified pairs between them, on one worker pool.
 
@@ -425,6 +533,8 @@ def features_and_pairs(
         Captures that take part in pairs (known position); None = no matching at all.
     home : int, optional
         Only pairs with this capture (``--home``); None = every pair.
+    allowed : callable (i, j) -> bool, optional
+        Only pairs i < j it accepts (e.g. cross-condition: a home with a current view).
     started : callable, optional
         Called once the workers are running (no process is forked after it) if they have any
         work, so it may start threads, e.g. to preload the report's imports meanwhile.
@@ -455,10 +565,15 @@ def features_and_pairs(
     features: list = [None] * len(dataset)
     pair_data: dict = {}
     cache = None
+    # Compass headings guide the verification of pairs that fail without them.
+    prior_rad = np.deg2rad(dataset.heading_deg) if settings.alignment.guided else None
+    if prior_rad is not None and not np.isfinite(prior_rad).any():
+        prior_rad = None
     if pair_ok is not None:
-        cache = PairCache(
-            dataset, pairs_dir(cache_dir, settings.features, settings.matching, settings.alignment)
+        pdir = pairs_dir(
+            cache_dir, settings.features, settings.matching, settings.alignment, prior_rad
         )
+        cache = PairCache(dataset, pdir)
     ready: list[int] = []  # captures with features that take part in pairs
 
     def new_pairs(i: int) -> list[tuple[int, int]]:
@@ -469,7 +584,7 @@ def features_and_pairs(
         todo = []
         for j in ready:
             pair = (min(i, j), max(i, j))
-            if home is not None and home not in pair:
+            if (home is not None and home not in pair) or (allowed and not allowed(*pair)):
                 continue
             pm = cache.get(*pair)
             if pm is None:
@@ -489,7 +604,8 @@ def features_and_pairs(
     pool = worker_pool(workers)  # imports cv2 here: the forked workers inherit it
 
     def submit_pairs(pairs):
-        for job in pair_jobs(pairs, feature_file.__getitem__):
+        prior = None if prior_rad is None else (lambda i, j: prior_rad[i] - prior_rad[j])
+        for job in pair_jobs(pairs, feature_file.__getitem__, prior=prior):
             pending[pool.submit(match, job)] = ("pairs", None)
 
     def completions():
@@ -570,6 +686,10 @@ def run_evaluate(
     t0 = time.perf_counter()
     dataset = source if isinstance(source, Dataset) else open_source(source)
     out_dir = Path(out_dir) if out_dir is not None else default_out_dir(dataset.name)
+    n_homes = None  # cross-condition: captures 0 .. n_homes - 1 are the homes
+    if settings.homes_from is not None:
+        homes_source = open_source(settings.homes_from)
+        dataset, n_homes = cross_dataset(dataset, homes_source, settings.same_spot_m)
     cache_dir = Path(cache_dir) if cache_dir is not None else out_dir / ".alvimg_cache"
     if len(dataset) < 2:
         raise DatasetError(
@@ -583,7 +703,13 @@ def run_evaluate(
 
     # -- features, and (pipelined on the same workers) match + verify ------------------------
     need_pairs = settings.align == "features" or any(m in MATCH_METHODS for m in settings.methods)
-    home_only = dataset.index(settings.home) if settings.home is not None else None
+    home_only = None
+    if settings.home is not None:
+        home_id = settings.home
+        if n_homes is not None and home_id not in dataset.ids[:n_homes]:
+            home_id = next((c for c in dataset.ids[:n_homes] if c.endswith(f":{home_id}")), home_id)
+        home_only = dataset.index(home_id)
+    allowed = None if n_homes is None else (lambda i, j: i < n_homes <= j)
     preload = None
     if settings.figures:
         import threading
@@ -600,6 +726,7 @@ def run_evaluate(
         poses.ok if need_pairs else None,
         home_only,
         started=preload.start if preload is not None else None,
+        allowed=allowed,
     )
     timings["features"], timings["match"] = t_features, t_match
     for i, msg in sorted(problems.items()):
@@ -623,6 +750,14 @@ def run_evaluate(
             + (f". First problem: {warnings[0]}" if warnings else "")
         )
     cap = np.flatnonzero(usable)
+    home_cap = cap
+    if n_homes is not None:
+        home_cap, cap = cap[cap < n_homes], cap[cap >= n_homes]
+        if not len(home_cap) or not len(cap):
+            raise DatasetError(
+                f"--homes-from {settings.homes_from}: {len(home_cap)} usable home(s) and "
+                f"{len(cap)} usable current view(s); cross-condition scoring needs both"
+            )
     if home_only is not None:
         if not usable[home_only]:
             raise DatasetError(
@@ -630,10 +765,23 @@ def run_evaluate(
             )
         home_list = np.array([home_only])
     else:
-        home_list = cap
+        home_list = home_cap
     hh, cc = np.meshgrid(home_list, cap, indexing="ij")
     keep = hh != cc
+    # A current view at its home's spot has no true bearing: left out of the score.
+    gap = np.linalg.norm(poses.xy[hh] - poses.xy[cc], axis=-1)
+    same_spot = keep & (gap < settings.same_spot_m)
+    n_same_spot = int(same_spot.sum())
+    if n_same_spot and n_homes is None:
+        warnings.append(
+            f"{n_same_spot} (home, current) pair(s) closer than {settings.same_spot_m} m "
+            f"(same spot, no true bearing) left out of the score"
+        )
+        logger.warning(warnings[-1])
+    keep &= ~same_spot
     home, current = hh[keep], cc[keep]
+    if not len(home):
+        raise DatasetError(f"{dataset.root}: no (home, current) pair to score")
 
     # -- align ------------------------------------------------------------------------------
     t = time.perf_counter()
@@ -648,9 +796,12 @@ def run_evaluate(
             [blank if im is None else im for im in images], dataset.projection, settings.alignment
         )
 
-    delta, home_heading, status, model, n_inliers = _heading_deltas(
+    alignment, home_heading = _heading_deltas(
         settings, dataset, poses, home, current, pair_data, spectra
     )
+    # Not-aligned pairs keep a finite placeholder yaw; their methods' answers are masked below.
+    delta = np.where(alignment.aligned, alignment.delta_rad, 0.0)
+    status, model, n_inliers = alignment.status, alignment.model, alignment.n_inliers
     timings["align"] = time.perf_counter() - t
 
     # -- home + score -----------------------------------------------------------------------
@@ -669,8 +820,11 @@ def run_evaluate(
             continue
         vec, used = METHODS[name](pairs)
         est, length = homing_directions(vec, home_heading)
-        # No landmark in common: no direction; counted as a 180-degree miss (worst case).
+        # No landmark in common, or (for a method that needs the rotation) no alignment: no
+        # direction; counted as a 180-degree miss (worst case).
         valid = used > 0
+        if getattr(METHODS[name], "needs_alignment", True):
+            valid &= alignment.aligned
         err = np.where(valid, angular_error(est, truth), np.pi)
         table = np.full((len(home_list), len(dataset)), np.nan)
         table[[k_of_home[int(h)] for h in home], current] = np.where(valid, est, np.nan)
@@ -679,12 +833,23 @@ def run_evaluate(
             dataset.ids[h]: v for h, v in metrics["aae_per_home_deg"].items()
         }
         metrics["n_no_direction"] = int((~valid).sum())
-        results[name] = {"est": est, "err": err, "length": length, "used": used, "metrics": metrics}
+        results[name] = {
+            "est": est,
+            "err": err,
+            "length": length,
+            "used": used,
+            "valid": valid,
+            "metrics": metrics,
+        }
         tables[name] = table
     rr_used = {}
+    # The grid's spacing from the current views (cross-condition homes sit on top of them).
+    spacing = median_spacing(poses.xy[cap]) if n_homes is not None and len(cap) >= 2 else None
     if len(cap) >= 3:
         for name, res in results.items():
-            rr, rr_used = return_ratio(poses.xy, home_list, tables[name], settings.score)
+            rr, rr_used = return_ratio(
+                poses.xy, home_list, tables[name], settings.score, spacing_m=spacing
+            )
             res["metrics"]["rr"] = float(rr.mean())
             res["metrics"]["rr_per_home"] = dict(
                 zip([dataset.ids[h] for h in home_list], rr.tolist(), strict=True)
@@ -711,6 +876,8 @@ def run_evaluate(
             "align_model",
             "align_inliers",
             "align_status",
+            "aligned",
+            "align_confidence",
             "n_features_home",
             "n_features_current",
             "n_matches",
@@ -726,14 +893,16 @@ def run_evaluate(
                     dataset.ids[h],
                     dataset.ids[c],
                     f"{np.rad2deg(truth[k]):.3f}",
-                    f"{np.rad2deg(res['est'][k]):.3f}" if res["used"][k] > 0 else "",
+                    f"{np.rad2deg(res['est'][k]):.3f}" if res["valid"][k] else "",
                     f"{np.rad2deg(res['err'][k]):.3f}",
                     f"{res['length'][k]:.6f}",
                     settings.align,
-                    f"{np.rad2deg(delta[k]):.3f}",
+                    f"{np.rad2deg(delta[k]):.3f}" if alignment.aligned[k] else "",
                     model[k],
                     int(n_inliers[k]),
                     status[k],
+                    int(alignment.aligned[k]),
+                    f"{alignment.confidence[k]:.3f}",
                     int(n_feat[h]),
                     int(n_feat[c]),
                     int(n_matches[k]),
@@ -750,13 +919,17 @@ def run_evaluate(
             "n_used": int(len(cap)),
             "projection": dataset.projection.to_json(),
         },
+        "homes_from": None
+        if n_homes is None
+        else {"root": str(Path(settings.homes_from)), "n_homes": int(len(home_list))},
+        "n_same_spot": n_same_spot,
         "poses": poses.source,
         "align": settings.align,
         "method": settings.method,
         "homes": [dataset.ids[h] for h in home_list],
         "methods": {name: res["metrics"] for name, res in results.items()},
         "return_ratio": rr_used,
-        "align_summary": _align_summary(settings.align, status, model, n_inliers),
+        "align_summary": _align_summary(settings.align, alignment),
         "warnings": warnings,
         "settings": asdict(settings),
         "cache_dir": str(cache_dir),
@@ -787,16 +960,27 @@ def run_evaluate(
     return EvaluateResult(out_dir, metrics, pairs_csv, report)
 
 
-def _align_summary(mode, status, model, n_inliers) -> dict:
-    out = {"mode": mode, "n_pairs": int(len(status))}
+def _align_summary(mode, alignment) -> dict:
+    status, model, n_inliers = alignment.status, alignment.model, alignment.n_inliers
+    out = {
+        "mode": mode,
+        "n_pairs": int(len(status)),
+        "n_aligned": int(alignment.aligned.sum()),
+        "n_not_aligned": int((~alignment.aligned).sum()),
+    }
     if mode == "features":
         out.update(
             {
                 "n_rotation_model": int(np.sum(model == "rotation")),
                 "n_essential_model": int(np.sum(model == "essential")),
+                "n_guided_model": int(np.sum(model == "guided")),
                 "n_fallback_visual": int(np.sum(status == "fallback:visual")),
                 "median_inliers": float(np.median(n_inliers)) if len(n_inliers) else 0.0,
             }
+        )
+    elif mode == "visual":
+        out["median_confidence"] = (
+            float(np.median(alignment.confidence)) if len(status) else float("nan")
         )
     return out
 
@@ -805,7 +989,9 @@ def summary_text(metrics: dict) -> str:
     """The one-screen summary the CLI prints."""
     lines = [
         f"{metrics['dataset']['name']}: {metrics['dataset']['n_used']} captures, "
-        f"{len(metrics['homes'])} home(s), align={metrics['align']}, poses={metrics['poses']}",
+        f"{len(metrics['homes'])} home(s)"
+        + (f" from {metrics['homes_from']['root']}" if metrics.get("homes_from") else "")
+        + f", align={metrics['align']}, poses={metrics['poses']}",
         f"{'method':<13}{'AAE':>8}{'median':>9}{'<45':>7}{'<90':>7}{'RR':>7}{'pairs':>7}",
     ]
     for name, m in metrics["methods"].items():
@@ -819,11 +1005,114 @@ def summary_text(metrics: dict) -> str:
     if a["mode"] == "features":
         lines.append(
             f"features alignment: {a['n_rotation_model']} rotation, {a['n_essential_model']} "
-            f"essential, {a['n_fallback_visual']} fell back to visual; median inliers "
-            f"{a['median_inliers']:.0f}"
+            f"essential, {a['n_guided_model']} compass-guided, {a['n_fallback_visual']} fell "
+            f"back to a confident visual compass, {a['n_not_aligned']} not aligned; median "
+            f"inliers {a['median_inliers']:.0f}"
+        )
+    elif a.get("n_not_aligned"):
+        lines.append(f"{a['mode']} alignment: {a['n_not_aligned']} of {a['n_pairs']} not aligned")
+    if metrics.get("n_same_spot"):
+        lines.append(
+            f"{metrics['n_same_spot']} pair(s) at the same spot (no true bearing) left out"
         )
     t = metrics.get("timings_s", {})
     lines.append("time: " + ", ".join(f"{k} {v:.2f}s" for k, v in t.items()))
     if metrics["warnings"]:
         lines.append(f"{len(metrics['warnings'])} warning(s); see metrics.json")
     return "\n".join(lines)
+
+
+# --------------------------------------------------------------------------------------------
+# Condition x condition
+# --------------------------------------------------------------------------------------------
+@dataclass
+class CrossTable:
+    """:func:`run_cross_conditions`' table: rows are the homes' dataset, columns the currents'."""
+
+    out_dir: Path
+    names: list[str]  # the datasets, in the order given
+    method: str  # the method the cells score
+    aae_deg: np.ndarray  # (K, K) AAE of ``method``, homes from row k, current views from column j
+    coverage: np.ndarray  # (K, K) fraction of pairs answered
+    runs: dict[str, str]  # "homes/currents" -> that run's output folder
+
+    def text(self) -> str:
+        """The table as markdown (AAE, coverage in brackets)."""
+        head = "| homes \\ current | " + " | ".join(self.names) + " |"
+        lines = [f"{self.method} AAE (coverage), homes from the row's dataset:", "", head]
+        lines.append("|---" * (len(self.names) + 1) + "|")
+        for k, name in enumerate(self.names):
+            cells = [
+                f"{self.aae_deg[k, j]:.1f}° ({self.coverage[k, j]:.2f})"
+                for j in range(len(self.names))
+            ]
+            lines.append(f"| {name} | " + " | ".join(cells) + " |")
+        return "\n".join(lines)
+
+
+def coverage_of(method_metrics: dict) -> float:
+    """Fraction of pairs a method answered (``coverage`` where scoring gives it)."""
+    if "coverage" in method_metrics:
+        return float(method_metrics["coverage"])
+    n = method_metrics["n_pairs"]
+    return 1.0 - method_metrics.get("n_no_direction", 0) / n if n else float("nan")
+
+
+def run_cross_conditions(
+    sources,
+    settings: EvaluateSettings = EvaluateSettings(),
+    out_dir: str | Path | None = None,
+    cache_dir: str | Path | None = None,
+    workers: int | None = None,
+) -> CrossTable:
+    """Every dataset's homes against every dataset's current views (the diagonal: one dataset).
+
+    Each run goes to ``<out>/<homes>__<current>/`` with the usual files; ``conditions.md``
+    and ``conditions.json`` hold the table. All runs share one stage cache, so each image's
+    features are extracted once.
+    """
+    from dataclasses import replace
+
+    from alvimg.loading import open_source
+
+    datasets = [s if isinstance(s, Dataset) else open_source(s) for s in sources]
+    names: list[str] = []
+    for d in datasets:
+        name = d.name
+        while name in names:
+            name += "+"
+        names.append(name)
+    out_dir = Path(out_dir) if out_dir is not None else default_out_dir("conditions")
+    cache_dir = Path(cache_dir) if cache_dir is not None else out_dir / ".alvimg_cache"
+    k = len(datasets)
+    aae, cov = np.full((k, k), np.nan), np.full((k, k), np.nan)
+    runs = {}
+    for r in range(k):
+        for c in range(k):
+            homes = None if r == c else str(datasets[r].root)
+            res = run_evaluate(
+                datasets[c],
+                replace(settings, homes_from=homes),
+                out_dir=out_dir / f"{names[r]}__{names[c]}",
+                cache_dir=cache_dir,
+                workers=workers,
+            )
+            m = res.metrics["methods"][settings.method]
+            aae[r, c], cov[r, c] = m["aae_deg"], coverage_of(m)
+            runs[f"{names[r]}/{names[c]}"] = str(res.out_dir)
+    table = CrossTable(out_dir, names, settings.method, aae, cov, runs)
+    atomic_write_text(
+        out_dir / "conditions.md", "# Cross-condition homing\n\n" + table.text() + "\n"
+    )
+    atomic_write_json(
+        out_dir / "conditions.json",
+        {
+            "method": settings.method,
+            "align": settings.align,
+            "names": names,
+            "aae_deg": aae.tolist(),
+            "coverage": cov.tolist(),
+            "runs": runs,
+        },
+    )
+    return table

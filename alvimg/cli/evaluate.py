@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import click
@@ -13,6 +14,7 @@ from alvimg.evaluate import (
     EvaluateSettings,
     ScoreSettings,
     default_out_dir,
+    run_cross_conditions,
     run_evaluate,
     summary_text,
 )
@@ -134,6 +136,22 @@ _F, _M, _S = EVALUATE_FEATURES, MatchSettings(), ScoreSettings()
     show_default=True,
     help="Return-ratio path limit, in multiples of the start's distance to home.",
 )
+@click.option(
+    "--homes-from",
+    type=click.Path(path_type=Path),
+    multiple=True,
+    help="Take the homes (snapshots) from this dataset and the current views from SOURCE "
+    "(same frame; paired by id, else by position within --same-spot). Repeat it to cross "
+    "every dataset named with every other: a condition x condition table in <out>.",
+)
+@click.option(
+    "--same-spot",
+    type=float,
+    default=0.05,
+    show_default=True,
+    help="Metres: --homes-from pairing tolerance; a home and a current view closer than this "
+    "are left out (no true bearing).",
+)
 @click.option("--workers", type=int, default=None, help="Processes [default: every core].")
 @click.option("--no-figures", is_flag=True, help="Skip figures and report.md.")
 def evaluate(
@@ -156,6 +174,8 @@ def evaluate(
     rr_step,
     rr_radius,
     rr_limit,
+    homes_from,
+    same_spot,
     workers,
     no_figures,
 ):
@@ -183,11 +203,21 @@ def evaluate(
         alignment=EVALUATE_ALIGNMENT,
         score=ScoreSettings(rr_step_m=rr_step, rr_radius_m=rr_radius, rr_limit=rr_limit),
         figures=not no_figures,
+        same_spot_m=same_spot,
     )
     src = list(source) if len(source) > 1 else source[0]
     if len(source) == 1 and is_log(src):  # a robot log: imported once, into the stage cache
         out = out or default_out_dir(Path(src).stem)
         src = as_dataset(src, (cache or out / ".alvimg_cache") / "imports")
+    if len(homes_from) > 1:
+        table = run_cross_conditions(
+            [src, *homes_from], settings, out_dir=out, cache_dir=cache, workers=workers
+        )
+        click.echo(table.text())
+        click.echo(f"wrote {table.out_dir}/conditions.md, conditions.json")
+        return
+    if homes_from:
+        settings = replace(settings, homes_from=str(homes_from[0]))
     result = run_evaluate(src, settings, out_dir=out, cache_dir=cache, workers=workers)
     click.echo(summary_text(result.metrics))
     click.echo(
