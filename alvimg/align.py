@@ -63,7 +63,10 @@ class AlignSettings:
     # office_grid's 1,190 pairs: NCC >= 0.3 on 16% of them, median yaw error 4.5 deg, 1% over
     # 15 deg; all pairs: median 19.8 deg). Below it the pair is not aligned (no direction).
     visual_min_confidence: float = 0.3
-    visual_fallback: bool = True  # features mode: try the visual compass where features fail
+    # Features mode: try the visual compass where features fail. Off: on a low-texture render
+    # with 0.6-3 m spacing the fallback pairs that passed visual_min_confidence were still
+    # 28 deg off on average (28 pairs); abstaining is the honest answer there.
+    visual_fallback: bool = False
 
     def __post_init__(self) -> None:
         object.__setattr__(
@@ -768,49 +771,72 @@ class PairCache:
             self.flush()
 
 
-def match_pairs_job(job, match_settings, align_settings) -> list[tuple[int, int, PairMatches]]:
-    """Worker: match and verify pairs ``(i, j)``, i < j, from their feature files.
+def match_and_verify(
+    fa,
+    fb,
+    match_settings,
+    align_settings: AlignSettings = AlignSettings(),
+    prior_yaw=np.nan,
+    rng=None,
+) -> PairMatches:
+    """Match two feature sets and verify the matches with a rotation model.
 
-    ``job`` is a list of ``(i, file_i, j, file_j)`` or ``(i, file_i, j, file_j, prior_yaw)``
-    with ``prior_yaw = heading_i - heading_j`` (rad, e.g. from a compass; NaN = none). Where
-    a prior is given, a pair whose unguided estimate fails or contradicts it (by more than
-    ``compass_tolerance_deg``) is matched again with ``guided_ratio`` and verified by
-    :func:`estimate_guided`. Feature files go through a per-process memo, so a worker reads
-    each image once however many pairs it appears in.
+    Parameters
+    ----------
+    fa, fb : alvimg.features.Features
+        The two views (a, b); the estimate is ``b ~ R a``.
+    prior_yaw : float
+        ``heading_a - heading_b`` (rad) from a compass, or NaN. Where it is given, a pair
+        whose unguided estimate fails or contradicts it (by more than
+        ``compass_tolerance_deg``) is matched again with ``guided_ratio`` and verified by
+        :func:`estimate_guided`.
+    rng : numpy Generator (default: seeded from ``align_settings.seed``).
     """
     from dataclasses import replace
 
     from alvimg.conventions import world_from_cam_yaw
-    from alvimg.features import load_features_memo, match_features, single_threaded_worker
+    from alvimg.features import match_features
+
+    rng = np.random.default_rng(align_settings.seed) if rng is None else rng
+    m = match_features(fa, fb, match_settings)
+    est = estimate_rotation(fa.bearings_cam[m[:, 0]], fb.bearings_cam[m[:, 1]], align_settings, rng)
+    tol = np.deg2rad(align_settings.compass_tolerance_deg)
+    if (
+        align_settings.guided
+        and np.isfinite(prior_yaw)
+        and (not est.ok or abs(wrap_pi(est.yaw_rad - prior_yaw)) > tol)
+    ):
+        m2 = match_features(fa, fb, replace(match_settings, ratio=align_settings.guided_ratio))
+        guided = estimate_guided(
+            fa.bearings_cam[m2[:, 0]],
+            fb.bearings_cam[m2[:, 1]],
+            world_from_cam_yaw(prior_yaw),
+            align_settings,
+            rng=rng,
+        )
+        if guided.ok or est.ok:  # an estimate that contradicts the compass is not kept
+            m, est = m2, guided
+    return PairMatches(m, est.inliers, est)
+
+
+def match_pairs_job(job, match_settings, align_settings) -> list[tuple[int, int, PairMatches]]:
+    """Worker: match and verify pairs ``(i, j)``, i < j, from their feature files.
+
+    ``job`` is a list of ``(i, file_i, j, file_j)`` or ``(i, file_i, j, file_j, prior_yaw)``
+    with ``prior_yaw = heading_i - heading_j`` (rad; NaN = none), see
+    :func:`match_and_verify`. Feature files go through a per-process memo, so a worker reads
+    each image once however many pairs it appears in.
+    """
+    from alvimg.features import load_features_memo, single_threaded_worker
 
     single_threaded_worker()
     out = []
     for i, file_i, j, file_j, *rest in job:
         fi, fj = load_features_memo(file_i), load_features_memo(file_j)
-        m = match_features(fi, fj, match_settings)
         # The seed depends on the pair only, so results do not depend on the work split.
         rng = np.random.default_rng((align_settings.seed, i, j))
-        est = estimate_rotation(
-            fi.bearings_cam[m[:, 0]], fj.bearings_cam[m[:, 1]], align_settings, rng=rng
-        )
         prior = rest[0] if rest else np.nan
-        tol = np.deg2rad(align_settings.compass_tolerance_deg)
-        if (
-            align_settings.guided
-            and np.isfinite(prior)
-            and (not est.ok or abs(wrap_pi(est.yaw_rad - prior)) > tol)
-        ):
-            m2 = match_features(fi, fj, replace(match_settings, ratio=align_settings.guided_ratio))
-            guided = estimate_guided(
-                fi.bearings_cam[m2[:, 0]],
-                fj.bearings_cam[m2[:, 1]],
-                world_from_cam_yaw(prior),
-                align_settings,
-                rng=rng,
-            )
-            if guided.ok or est.ok:  # a contradicted estimate is not kept
-                m, est = m2, guided
-        out.append((i, j, PairMatches(m, est.inliers, est)))
+        out.append((i, j, match_and_verify(fi, fj, match_settings, align_settings, prior, rng)))
     return out
 
 

@@ -513,6 +513,26 @@ def _match_arrays(home, current, pair_data):
 MIN_KEYPOINTS = 8  # a capture with fewer SIFT keypoints is skipped (blank panorama)
 
 
+def _pair_prior(dataset, settings) -> np.ndarray | None:
+    """Compass headings (rad, per capture) that guide pair verification, or None."""
+    if not settings.alignment.guided or not np.isfinite(dataset.heading_deg).any():
+        return None
+    return np.deg2rad(dataset.heading_deg)
+
+
+def pair_cache_dir(dataset, settings, cache_dir) -> Path:
+    """The ``pairs-<hash>`` folder of a dataset under ``settings`` (the guiding headings too)."""
+    from alvimg.align import pairs_dir
+
+    return pairs_dir(
+        cache_dir,
+        settings.features,
+        settings.matching,
+        settings.alignment,
+        _pair_prior(dataset, settings),
+    )
+
+
 def features_and_pairs(
     dataset, settings, cache_dir, workers=None, pair_ok=None, home=None, started=None, allowed=None
 ):
@@ -550,7 +570,7 @@ def features_and_pairs(
     from concurrent.futures import FIRST_COMPLETED, wait
     from functools import partial
 
-    from alvimg.align import PairCache, match_pairs_job, pair_jobs, pairs_dir
+    from alvimg.align import PairCache, match_pairs_job, pair_jobs
     from alvimg.features import (
         Features,
         extract_to_cache,
@@ -565,15 +585,9 @@ def features_and_pairs(
     features: list = [None] * len(dataset)
     pair_data: dict = {}
     cache = None
-    # Compass headings guide the verification of pairs that fail without them.
-    prior_rad = np.deg2rad(dataset.heading_deg) if settings.alignment.guided else None
-    if prior_rad is not None and not np.isfinite(prior_rad).any():
-        prior_rad = None
+    prior_rad = _pair_prior(dataset, settings)
     if pair_ok is not None:
-        pdir = pairs_dir(
-            cache_dir, settings.features, settings.matching, settings.alignment, prior_rad
-        )
-        cache = PairCache(dataset, pdir)
+        cache = PairCache(dataset, pair_cache_dir(dataset, settings, cache_dir))
     ready: list[int] = []  # captures with features that take part in pairs
 
     def new_pairs(i: int) -> list[tuple[int, int]]:

@@ -29,9 +29,10 @@ import numpy as np
 
 from alvimg.align import (
     AlignSettings,
-    estimate_rotation,
+    align_pairs,
+    match_and_verify,
+    visual_compass,
     visual_compass_spectra,
-    visual_compass_yaws,
 )
 from alvimg.alv import homing_direction
 from alvimg.conventions import (
@@ -43,7 +44,7 @@ from alvimg.conventions import (
     xy_from_compass,
 )
 from alvimg.errors import AlvimgError
-from alvimg.features import FeatureSettings, MatchSettings, extract_features, match_features
+from alvimg.features import FeatureSettings, MatchSettings, extract_features
 from alvimg.homing import MATCH_METHODS, METHODS, PairSet
 from alvimg.utils import atomic_path, atomic_write_json, atomic_write_text, logger, progress
 
@@ -82,8 +83,9 @@ class HomingResult:
     alv_length: float  # floor-plane length of the homing vector (unit bearings: no unit)
     delta_rad: float  # heading_current - heading_home used to align the views, [-pi, pi)
     heading_rad: float  # current heading implied (home heading + delta); NaN if unknown
-    align: str  # alignment used: compass | features | visual | none
-    confidence: float  # features: inlier share of matches in [0, 1]; NaN for other modes
+    align: str  # alignment used: compass | features | visual | fallback:visual | not_aligned | none
+    aligned: bool  # False: the alignment evidence was too weak, so there is no direction
+    confidence: float  # features or visual alignment confidence in [0, 1]; NaN for the others
     method: str  # homing method
     n_features: int  # keypoints in the current panorama
     n_home_features: int  # keypoints in the home panorama
@@ -102,8 +104,20 @@ class HomingResult:
                 out[key] = value
         return out
 
+    @property
+    def has_direction(self) -> bool:
+        """False when the method abstained (no alignment, no landmarks): bearings are NaN."""
+        return bool(np.isfinite(self.bearing_robot_rad))
+
     def line(self) -> str:
         """One human-readable line."""
+        if not self.has_direction:
+            why = "the alignment abstained" if not self.aligned else "no landmarks in common"
+            conf = f" conf {self.confidence:.2f}" if np.isfinite(self.confidence) else ""
+            return (
+                f"no homing direction: {why} (align {self.align}{conf}, features "
+                f"{self.n_features}, matches {self.n_matches}, {self.n_inliers} inliers)"
+            )
         world = (
             f"{np.rad2deg(self.bearing_world_rad):6.1f} deg (world)"
             if np.isfinite(self.bearing_world_rad)
@@ -226,26 +240,20 @@ class HomingAgent:
             )
 
         matches = np.zeros((0, 2), np.intp)
-        n_inliers, confidence = 0, np.nan
+        verified = matches
+        yaw = model = n_in = None
         if mode == "features" or s.method in MATCH_METHODS:
-            matches = match_features(home_f, cur_f, s.matching)
-            # a = home, b = current: b ~ R a, and R's yaw is heading_home - heading_current.
-            est = estimate_rotation(
-                home_f.bearings_cam[matches[:, 0]], cur_f.bearings_cam[matches[:, 1]], s.alignment
+            # a = home, b = current: b ~ R a, and R's yaw is heading_home - heading_current
+            # (the compass prior, where both headings are known).
+            pm = match_and_verify(
+                home_f, cur_f, s.matching, s.alignment, self.home_heading_rad - heading_rad
             )
-            if est.ok:
-                n_inliers = est.n_inliers
-                verified = matches[est.inliers]
-            else:
-                verified = matches
-        if mode == "compass":
-            delta = heading_rad - self.home_heading_rad
-        elif mode == "features" and est.ok:
-            delta = -est.yaw_rad
-            confidence = est.n_inliers / max(est.n_matches, 1)
-        elif mode in ("features", "visual"):
-            if mode == "features":
-                logger.debug("features alignment failed (%d matches); visual compass", len(matches))
+            matches = pm.matches
+            verified = matches[pm.inliers] if pm.estimate.ok else matches
+            yaw = np.array([-pm.estimate.yaw_rad])
+            model, n_in = np.array([pm.estimate.model]), np.array([pm.estimate.n_inliers])
+
+        def visual(_h, _c):
             if grey is None:
                 raise AlvimgError("the visual compass needs the current image")
             if self._home_spectra is None:
@@ -256,11 +264,17 @@ class HomingAgent:
             cur = self._spectra(grey())
             rows = min(cur.shape[1], self._home_spectra.shape[1])
             spectra = np.concatenate([self._home_spectra[:, :rows], cur[:, :rows]])
-            delta = float(visual_compass_yaws(spectra, [0], [1])[0])
-            mode = "visual"
-        else:  # none
-            delta = 0.0
-        delta = float(wrap_pi(delta))
+            return visual_compass(spectra, [0], [1])
+
+        headings = np.array([self.home_heading_rad, heading_rad])
+        alignment = align_pairs(
+            mode, [0], [1], s.alignment, headings, yaw, model, n_in, visual=visual
+        )
+        aligned = bool(alignment.aligned[0])
+        delta = float(wrap_pi(alignment.delta_rad[0])) if aligned else 0.0
+        status = str(alignment.status[0])
+        confidence = float(alignment.confidence[0]) if mode in ("features", "visual") else np.nan
+        n_inliers = int(n_in[0]) if n_in is not None and model[0] != "failed" else 0
 
         if s.method in MATCH_METHODS:
             m = verified
@@ -277,6 +291,8 @@ class HomingAgent:
         )
         vec, used = METHODS[s.method](pairs)
         bearing_home_frame, length = homing_direction(vec[0])
+        if not used[0] or (not aligned and getattr(METHODS[s.method], "needs_alignment", True)):
+            bearing_home_frame = length = np.nan  # no direction: no landmarks or no alignment
         # Home camera frame -> robot frame: the current camera is turned by delta from home's.
         bearing_robot = float(wrap_2pi(bearing_home_frame - delta))
         if np.isfinite(self.home_heading_rad):
@@ -285,7 +301,7 @@ class HomingAgent:
             current_heading = heading_rad
         bearing_world = (
             float(wrap_2pi(bearing_robot + current_heading))
-            if np.isfinite(current_heading)
+            if np.isfinite(current_heading) and np.isfinite(bearing_robot)
             else np.nan
         )
         return HomingResult(
@@ -294,7 +310,8 @@ class HomingAgent:
             alv_length=float(length),
             delta_rad=delta,
             heading_rad=_finite(current_heading),
-            align=mode,
+            align=status,
+            aligned=aligned,
             confidence=float(confidence),
             method=s.method,
             n_features=len(cur_f),
@@ -340,6 +357,7 @@ class ReplayResult:
     mean_error_deg: float  # angular error against the true bearing to home; NaN without positions
     median_error_deg: float  # the same, median
     mean_seconds: float  # per frame, features included (cached features make this small)
+    n_no_direction: int = 0  # frames where the agent gave no direction (alignment abstained)
 
 
 def replay(
@@ -439,6 +457,7 @@ def replay(
         mean_error_deg=float(np.rad2deg(finite.mean())) if len(finite) else np.nan,
         median_error_deg=float(np.rad2deg(np.median(finite))) if len(finite) else np.nan,
         mean_seconds=float(np.mean([r.seconds for _, r, _, _ in results])),
+        n_no_direction=sum(not r.has_direction for i, r, _, _ in results if i != h),
     )
     atomic_write_json(
         out_dir / "replay.json",

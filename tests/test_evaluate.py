@@ -176,7 +176,7 @@ def test_every_align_mode_end_to_end(office, tmp_path):
         assert len(rows) == 3 * 9 * 8
         m = [r for r in rows if r["method"] == "alv_matched"]
         # Scoring: error = wrapped difference of the two bearings in the file.
-        for r in m[:10]:
+        for r in [r for r in m if r["est_bearing_deg"]][:10]:
             e = abs((float(r["est_bearing_deg"]) - float(r["true_bearing_deg"]) + 180) % 360 - 180)
             assert e == pytest.approx(float(r["error_deg"]), abs=2e-3)
     for name in (
@@ -338,12 +338,11 @@ def test_interrupted_matching_resumes_without_redoing_pairs(office, tmp_path, mo
         run_evaluate(office, settings, out_dir=tmp_path / "a", cache_dir=tmp_path / "c", workers=1)
     # The pairs finished before the interrupt reached their row files ...
     monkeypatch.setattr(align, "estimate_rotation", real)
-    from alvimg.align import PairCache, pairs_dir
+    from alvimg.align import PairCache
+    from alvimg.evaluate import pair_cache_dir
 
     ds = load_dataset(office)
-    cache = PairCache(
-        ds, pairs_dir(tmp_path / "c", settings.features, settings.matching, settings.alignment)
-    )
+    cache = PairCache(ds, pair_cache_dir(ds, settings, tmp_path / "c"))
     done = [(i, j) for i in range(9) for j in range(i + 1, 9) if cache.get(i, j) is not None]
     assert 0 < len(done) < 36  # the job in flight is lost, not the finished ones
     # ... and a rerun computes only the other 36 - len(done) pairs, with the same result as

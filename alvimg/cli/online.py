@@ -171,6 +171,8 @@ def replay(
             f"; angular error mean {result.mean_error_deg:.1f} deg, "
             f"median {result.median_error_deg:.1f} deg"
         )
+    if result.n_no_direction:
+        summary += f"; no direction at {result.n_no_direction} frame(s) (alignment abstained)"
     click.echo(summary)
     if result.plot_path:
         click.echo(f"plot: {result.plot_path}")
