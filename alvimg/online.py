@@ -288,13 +288,19 @@ class HomingAgent:
             match_pair=np.zeros(len(m), np.intp),
             match_home=m[:, 0],
             match_current=m[:, 1],
+            aligned=np.array([aligned]),
         )
-        vec, used = METHODS[s.method](pairs)
-        bearing_home_frame, length = homing_direction(vec[0])
-        if not used[0] or (not aligned and getattr(METHODS[s.method], "needs_alignment", True)):
-            bearing_home_frame = length = np.nan  # no direction: no landmarks or no alignment
-        # Home camera frame -> robot frame: the current camera is turned by delta from home's.
-        bearing_robot = float(wrap_2pi(bearing_home_frame - delta))
+        res = METHODS[s.method](pairs)
+        used = res.n_used
+        if res.vectors_current is not None:  # orientation-invariant: found in the robot frame
+            bearing_robot_frame, length = homing_direction(res.vectors_current[0])
+            bearing_robot = float(wrap_2pi(bearing_robot_frame))
+        else:
+            bearing_home_frame, length = homing_direction(res.vectors[0])
+            # Home camera frame -> robot frame: the current camera is turned by delta.
+            bearing_robot = float(wrap_2pi(bearing_home_frame - delta))
+        if not res.answered[0]:
+            bearing_robot = length = np.nan  # no direction: no alignment or no landmarks
         if np.isfinite(self.home_heading_rad):
             current_heading = float(wrap_2pi(self.home_heading_rad + delta))
         else:
