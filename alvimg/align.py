@@ -610,7 +610,7 @@ def align_pairs(
     if todo.any():
         if visual is None:
             raise AlvimgError(f"align {mode}: the visual compass needs the images")
-        yaw, conf = visual(home[todo], current[todo])
+        yaw, conf = (np.asarray(v, dtype=float) for v in visual(home[todo], current[todo]))
         good = conf >= settings.visual_min_confidence
         idx = np.flatnonzero(todo)
         out.delta_rad[idx] = np.where(good, yaw, np.nan)

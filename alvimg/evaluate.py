@@ -622,15 +622,17 @@ def _heading_deltas(settings, dataset, poses, home, current, pair_data, spectra_
         alignment.model, alignment.n_inliers = model, inliers
     n_not = int((~alignment.aligned).sum())
     if n_not:
+        a = settings.alignment
+        why = [f"fewer than {a.min_inliers} feature inliers"] if mode == "features" else []
+        if mode == "visual" or a.visual_fallback:
+            why.append(f"a visual compass confidence under {a.visual_min_confidence:.2f}")
         logger.warning(
-            "align %s: %d of %d pairs not aligned (fewer than %d feature inliers and a visual "
-            "compass confidence under %.2f); methods that need the rotation give no direction "
-            "there (aligned=0 in pairs.csv)",
+            "align %s: %d of %d pairs not aligned (%s); methods that need the rotation give no "
+            "direction there (aligned=0 in pairs.csv)",
             mode,
             n_not,
             len(home),
-            settings.alignment.min_inliers,
-            settings.alignment.visual_min_confidence,
+            " and ".join(why),
         )
     return alignment, ref
 

@@ -134,3 +134,93 @@ def test_visual_compass_sub_column_shift():
     # rotation(y) turns the camera so that heading_current - heading_home = -y.
     err = np.degrees(np.abs(wrap_pi(delta + truths)))
     assert err.max() < 0.2, err  # far below one column of 512 (0.7 deg)
+
+
+# --------------------------------------------------------------------------------------------
+# Compass-guided verification, the rotation model's limit, abstention, the visual confidence
+# --------------------------------------------------------------------------------------------
+def test_guided_estimate_recovers_a_wide_baseline_from_few_matches():
+    """16 true matches 3 m apart among 60% outliers: the 8-point RANSAC fails, two-point
+    translation sampling under a compass 4 deg off finds them, and the refit yaw is the
+    features' own (closer to the truth than the compass)."""
+    from alvimg.align import estimate_guided
+
+    rng = np.random.default_rng(5)
+    ca, cb = np.array([0.0, 0.0, 0.0]), np.array([2.2, 2.0, 0.0])
+    tha, thb = 0.4, 2.1
+    ba, bb, bad = scene_bearings(rng, 40, ca, cb, tha, thb, outliers=0.6)
+    settings = AlignSettings(epipolar_threshold_deg=1.0)
+    assert estimate_rotation(ba, bb, settings).model == "failed"
+    prior = world_from_cam_yaw(tha - thb + np.deg2rad(4.0))  # a compass 4 deg off
+    est = estimate_guided(ba, bb, prior, settings)
+    assert est.model == "guided" and est.n_inliers >= 12
+    assert np.mean(est.inliers[bad]) < 0.1
+    assert np.degrees(abs(wrap_pi(est.yaw_rad - (tha - thb)))) < 1.0
+    # A compass that contradicts the matches by more than compass_tolerance_deg: no estimate.
+    wrong = world_from_cam_yaw(tha - thb + np.deg2rad(40.0))
+    assert estimate_guided(ba, bb, wrong, settings).model == "failed"
+
+
+def test_pure_rotation_needs_many_inliers():
+    """A handful of matches that fit a rotation (distant or repeated structure) cannot make
+    the rotation model win: below rotation_min_inliers it is the essential model or nothing."""
+    rng = np.random.default_rng(2)
+    a = normalize(rng.normal(size=(30, 3)))
+    r = rotation(1.0, 0.0, 0.0)
+    b = a @ r.T
+    loose = AlignSettings(rotation_min_inliers=12)
+    assert estimate_rotation(a, b, loose).model == "rotation"
+    assert estimate_rotation(a, b, AlignSettings(rotation_min_inliers=40)).model != "rotation"
+    many = normalize(rng.normal(size=(80, 3)))
+    assert estimate_rotation(many, many @ r.T).model == "rotation"
+
+
+def test_visual_compass_confidence_separates_alike_from_unrelated_views():
+    from alvimg.align import visual_compass
+
+    rng = np.random.default_rng(0)
+    base = cv2.GaussianBlur(rng.integers(0, 255, (128, 256)).astype(np.uint8), (0, 0), 2)
+    other = cv2.GaussianBlur(rng.integers(0, 255, (128, 256)).astype(np.uint8), (0, 0), 2)
+    images = [base, np.roll(base, 40, axis=1), other]
+    spectra = visual_compass_spectra(images, EQ, AlignSettings(visual_width=256))
+    delta, conf = visual_compass(spectra, [0, 0], [1, 2])
+    assert np.degrees(abs(wrap_pi(delta[0] + 40 * 2 * np.pi / 256))) < 0.5
+    assert conf[0] > 0.95 and conf[1] < 0.3 and ((conf >= 0) & (conf <= 1)).all()
+
+
+def test_align_pairs_abstains_instead_of_falling_back():
+    from alvimg.align import align_pairs
+
+    home, current = np.array([0, 0, 1]), np.array([1, 2, 2])
+    yaw = np.array([0.1, 0.2, 0.3])
+    model = np.array(["essential", "failed", "guided"], dtype=object)
+    inliers = np.array([40, 3, 12])
+    out = align_pairs("features", home, current, AlignSettings(), None, yaw, model, inliers)
+    assert out.aligned.tolist() == [True, False, True]
+    assert out.status.tolist() == ["features", "not_aligned", "features"]
+    assert np.isnan(out.delta_rad[1]) and out.delta_rad[0] == pytest.approx(0.1)
+    np.testing.assert_allclose(out.confidence, [40 / 52, 0.0, 0.5])
+
+    def visual(h, c):
+        return np.full(len(h), 0.5), np.array([0.9] * len(h))
+
+    # With the visual fallback on, a confident visual compass takes over and says so.
+    fb = align_pairs(
+        "features",
+        home,
+        current,
+        AlignSettings(visual_fallback=True),
+        None,
+        yaw,
+        model,
+        inliers,
+        visual,
+    )
+    assert fb.status[1] == "fallback:visual" and fb.aligned.all() and fb.delta_rad[1] == 0.5
+    low = align_pairs(
+        "visual", home, current, AlignSettings(), visual=lambda h, c: (np.zeros(3), [0.9, 0.1, 0.3])
+    )
+    assert low.aligned.tolist() == [True, False, True]
+    heads = align_pairs("compass", home, current, headings_rad=np.array([0.0, 1.0, -3.0]))
+    np.testing.assert_allclose(heads.delta_rad, wrap_pi(np.array([1.0, -3.0, -4.0])))
+    assert heads.aligned.all() and (heads.status == "compass").all()

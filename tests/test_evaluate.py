@@ -366,3 +366,107 @@ def test_interrupted_matching_resumes_without_redoing_pairs(office, tmp_path, mo
         == fresh.metrics["methods"]["alv_matched"]["aae_deg"]
     )
     assert (tmp_path / "a" / "pairs.csv").read_text() == (tmp_path / "b" / "pairs.csv").read_text()
+
+
+# --------------------------------------------------------------------------------------------
+# Cross-condition: homes from one dataset, current views from another
+# --------------------------------------------------------------------------------------------
+def _copy_dataset(src, dst, ids=None, dx=0.0, projection=None):
+    """A copy of a dataset folder with renamed ids, shifted x, or another projection."""
+    shutil.copytree(src, dst)
+    rows = list(csv.DictReader(open(dst / "captures.csv")))
+    for k, row in enumerate(rows):
+        if ids is not None:
+            row["id"] = ids(k, row["id"])
+        row["x"] = repr(float(row["x"]) + dx)
+    with open(dst / "captures.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    meta = json.loads((dst / "dataset.json").read_text())
+    meta.update(projection or {})
+    if ids is not None:
+        meta.pop("home", None)  # the default goal's id is gone
+    (dst / "dataset.json").write_text(json.dumps(meta))
+    return dst
+
+
+def test_homes_from_pairs_by_position_and_leaves_the_same_spot_out(office, tmp_path):
+    copy = _copy_dataset(office, tmp_path / "copy", ids=lambda k, i: f"cur{k}")
+    cache = tmp_path / "cache"
+    plain = run_evaluate(office, EvaluateSettings(figures=False), tmp_path / "p", cache, workers=1)
+    cross = run_evaluate(
+        copy,
+        EvaluateSettings(figures=False, homes_from=str(office)),
+        tmp_path / "x",
+        cache,
+        workers=1,
+    )
+    m = cross.metrics
+    # 9 homes x 9 current views, the 9 at their home's own spot left out.
+    assert m["n_same_spot"] == 9 and m["methods"]["alv_matched"]["n_pairs"] == 72
+    assert m["homes_from"]["n_homes"] == 9
+    rows = [r for r in csv.DictReader(open(cross.pairs_csv)) if r["method"] == "alv_matched"]
+    # Both copies carry the same dataset name, so the homes' ids get the prefix "homes:".
+    assert all(r["home"].startswith("homes:") for r in rows)
+    assert all(r["current"].startswith("cur") for r in rows)
+    # The same images: the score is the plain run's, up to matching order.
+    a, b = (r.metrics["methods"]["alv_matched"]["aae_deg"] for r in (plain, cross))
+    assert abs(a - b) < 1.0, (a, b)
+    assert m["return_ratio"]["spacing_m"] == pytest.approx(0.5)
+
+
+def test_same_spot_pairs_in_one_dataset_are_left_out(office, tmp_path):
+    twin = tmp_path / "twin"
+    shutil.copytree(office, twin)
+    with open(twin / "captures.csv") as f:
+        lines = f.read().splitlines()
+    first = lines[1].split(",")
+    first[0] = "twin"
+    (twin / "captures.csv").write_text("\n".join([*lines, ",".join(first)]) + "\n")
+    r = run_evaluate(twin, EvaluateSettings(figures=False), tmp_path / "o", workers=1)
+    assert r.metrics["n_same_spot"] == 2  # (x, twin) and (twin, x)
+    assert r.metrics["methods"]["alv_matched"]["n_pairs"] == 10 * 9 - 2
+    assert any("same spot" in w for w in r.metrics["warnings"])
+
+
+@pytest.mark.parametrize(
+    "case, match",
+    [
+        ("far", "none of its 9 captures matches"),
+        ("frame", "not in the same frame"),
+        ("projection", "projection"),
+    ],
+)
+def test_homes_from_bad_input_is_one_error_line(office, tmp_path, case, match):
+    if case == "far":
+        homes = _copy_dataset(office, tmp_path / "h", ids=lambda k, i: f"h{k}", dx=10.0)
+    elif case == "frame":
+        homes = _copy_dataset(office, tmp_path / "h", dx=1.0)
+    else:
+        homes = _copy_dataset(
+            office,
+            tmp_path / "h",
+            projection={"projection": "cylindrical", "vertical_fov_deg": [-40, 40]},
+        )
+    result = CliRunner().invoke(
+        cli, ["evaluate", str(office), "--homes-from", str(homes), "-o", str(tmp_path / "o")]
+    )
+    assert result.exit_code == 2, result.output
+    lines = result.output.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error:") and match in lines[0], lines
+
+
+def test_several_homes_from_give_a_condition_table(office, tmp_path):
+    copy = _copy_dataset(office, tmp_path / "night", ids=lambda k, i: f"n{k}")
+    out = tmp_path / "cross"
+    args = [office, "--homes-from", copy, "--homes-from", office, "-o", out]
+    result = run_cli(*args, "--workers", "1", "--no-figures", "--cache", tmp_path / "c")
+    table = json.loads((out / "conditions.json").read_text())
+    names = table["names"]
+    assert len(names) == 3 and len(set(names)) == 3  # office given twice: a distinct name
+    aae = np.array(table["aae_deg"])
+    assert aae.shape == (3, 3) and np.isfinite(aae).all() and (aae < 15).all()
+    # The same images under both names: every cell scores the same views.
+    assert aae.max() - aae.min() < 1.5
+    assert "homes \\ current" in result.output and (out / "conditions.md").is_file()

@@ -172,3 +172,25 @@ def test_replay_a_bag_of_the_rendered_grid(office, tmp_path):
         atol=1e-3,
     )
     assert direct.home_id == office.meta.home
+
+
+def test_no_direction_when_the_alignment_abstains(office, tmp_path):
+    """An unrelated current view: no rotation fits, so the agent says it has no direction
+    (a line, exit 0, null in JSON), never 0.0 deg or a silent visual-compass guess."""
+    rng = np.random.default_rng(1)
+    noise = cv2.GaussianBlur(rng.integers(0, 255, (128, 256)).astype(np.uint8), (0, 0), 1.5)
+    other = tmp_path / "elsewhere.png"
+    cv2.imwrite(str(other), noise)
+    h = office.index(office.meta.home)
+    agent = HomingAgent(office.image_path(h), None, office.projection, OnlineSettings())
+    r = agent.home_direction(str(other))
+    assert r.align == "not_aligned" and not r.aligned and not r.has_direction
+    assert np.isnan(r.bearing_robot_rad) and np.isnan(r.bearing_world_rad)
+    assert r.line().startswith("no homing direction: the alignment abstained")
+    runner = CliRunner()
+    args = ["home", str(office.image_path(h)), str(other), "--align", "features"]
+    result = runner.invoke(cli, args)
+    assert result.exit_code == 0 and result.output.startswith("no homing direction"), result.output
+    data = json.loads(runner.invoke(cli, [*args, "--json"]).output)
+    assert data["bearing_robot_deg"] is None and data["bearing_world_deg"] is None
+    assert data["aligned"] is False
