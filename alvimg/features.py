@@ -40,6 +40,11 @@ class FeatureSettings:
     mask: str = ""  # mask image path (non-zero = keep), resized to each panorama; "" = none
     seam_pad: float = 0.06  # fraction of the width wrapped around each side before detection
     first_octave: int = -1  # -1: SIFT's 2x-upsampled first octave; 0: none (~3x faster, coarser)
+    # Mask the black band a 360 camera leaves where its tripod or robot was painted out (full
+    # rows at the top or bottom edge that are almost all black), plus a margin: the band's
+    # edge is a strong, view-independent contour whose keypoints match in every pair at the
+    # same image position, i.e. as a pure rotation.
+    auto_mask: bool = True
 
     def __post_init__(self) -> None:
         lo, hi = (float(a) for a in self.lat_band_deg)
@@ -150,6 +155,37 @@ def load_mask(path: str | Path, width: int, height: int) -> np.ndarray:
     return mask > 0
 
 
+BAND_DARK_LEVEL = 12  # grey level at or below which a pixel counts as masked black
+BAND_ROW_FRACTION = 0.9  # a row this dark (fraction of its pixels) belongs to the band
+BAND_MARGIN = 0.03  # the band is widened by this fraction of the height (its edge's support)
+
+
+def black_band_mask(image: np.ndarray) -> np.ndarray:
+    """Keep-mask ``(H, W)`` without the black bands at the top and bottom of a panorama.
+
+    A band is the run of rows from an edge in which at least ``BAND_ROW_FRACTION`` of the
+    pixels are at most ``BAND_DARK_LEVEL``; it is widened by ``BAND_MARGIN`` of the height
+    (at least 2 rows) so that keypoints on its edge go too. An image without such rows keeps
+    every pixel.
+
+    Parameters
+    ----------
+    image : ndarray of shape (H, W), uint8
+    """
+    height = image.shape[0]
+    dark_rows = (image <= BAND_DARK_LEVEL).mean(axis=1) >= BAND_ROW_FRACTION
+    keep = np.ones(image.shape, bool)
+    margin = max(2, int(round(BAND_MARGIN * height)))
+    # Length of the dark run from each edge.
+    top = int(np.argmin(dark_rows)) if not dark_rows.all() else height
+    bottom = int(np.argmin(dark_rows[::-1])) if not dark_rows.all() else height
+    if top:
+        keep[: min(height, top + margin)] = False
+    if bottom:
+        keep[max(0, height - bottom - margin) :] = False
+    return keep
+
+
 def extract_features(
     image: np.ndarray,
     projection: Projection,
@@ -183,6 +219,8 @@ def extract_features(
         raise AlvimgError(f"{keep.shape=} but the image is {image.shape}")
     if settings.mask:
         keep = keep & load_mask(settings.mask, width, height)
+    if settings.auto_mask:
+        keep = keep & black_band_mask(image)
     lo, hi = np.deg2rad(settings.lat_band_deg)
     lat_rows = projection.lat_from_row(np.arange(height), height)
     keep = keep & ((lat_rows >= lo) & (lat_rows <= hi))[:, None]
@@ -490,6 +528,7 @@ __all__ = [
     "FeatureSettings",
     "Features",
     "FeaturePlan",
+    "black_band_mask",
     "extract_dataset_features",
     "extract_features",
     "extract_to_cache",

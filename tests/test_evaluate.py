@@ -470,3 +470,10 @@ def test_several_homes_from_give_a_condition_table(office, tmp_path):
     # The same images under both names: every cell scores the same views.
     assert aae.max() - aae.min() < 1.5
     assert "homes \\ current" in result.output and (out / "conditions.md").is_file()
+
+
+def test_auto_mask_option_reaches_the_settings(office, tmp_path):
+    run_cli(office, "-o", tmp_path / "o", "--no-auto-mask", "--no-figures", "--workers", "1")
+    metrics = json.loads((tmp_path / "o" / "metrics.json").read_text())
+    assert metrics["settings"]["features"]["auto_mask"] is False
+    assert EvaluateSettings().features.auto_mask is True

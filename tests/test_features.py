@@ -209,3 +209,26 @@ def test_mask_image_setting(tmp_path):
     cv2.imwrite(str(tmp_path / "mask.png"), mask)
     f = extract_features(img, EQ, FeatureSettings(max_features=0, mask=str(tmp_path / "mask.png")))
     assert len(f) > 20 and f.uv[:, 0].max() < w // 2
+
+
+@pytest.mark.parametrize("first_octave", [-1, 0])
+def test_black_tripod_band_is_masked_automatically(first_octave):
+    """A 360 camera's painted-out tripod: the bottom rows black. Its edge makes keypoints
+    (the same in every view) unless the automatic band mask drops them."""
+    from alvimg.features import BAND_MARGIN, black_band_mask
+
+    rng = np.random.default_rng(0)
+    img = cv2.GaussianBlur(rng.integers(0, 255, (256, 512)).astype(np.uint8), (0, 0), 2.0)
+    img = cv2.normalize(img, None, 0, 255, cv2.NORM_MINMAX)
+    edge = 204  # latitude -53.4 deg: inside the default latitude band
+    img[edge:] = 3
+    keep = black_band_mask(img)
+    margin = int(round(BAND_MARGIN * 256))
+    assert keep[: edge - margin].all() and not keep[edge - margin :].any()
+    assert black_band_mask(np.flipud(img))[edge - margin :].all()  # the band on top, mirrored
+    assert black_band_mask(np.full((64, 128), 128, np.uint8)).all()  # no band: keep all
+    settings = FeatureSettings(max_features=0, first_octave=first_octave)
+    plain = extract_features(img, EQ, FeatureSettings(**{**settings.__dict__, "auto_mask": False}))
+    masked = extract_features(img, EQ, settings)
+    assert (plain.uv[:, 1] >= edge - margin).sum() > 5
+    assert (masked.uv[:, 1] < edge - margin).all() and len(masked) > 500

@@ -115,6 +115,12 @@ _F, _M, _S = EVALUATE_FEATURES, MatchSettings(), ScoreSettings()
     help="Mask image (white = use), e.g. to hide the robot.",
 )
 @click.option(
+    "--auto-mask/--no-auto-mask",
+    default=_F.auto_mask,
+    show_default=True,
+    help="Mask the black band a 360 camera leaves at the top or bottom (tripod, robot).",
+)
+@click.option(
     "--match-features",
     type=int,
     default=_M.max_features,
@@ -179,6 +185,7 @@ def evaluate(
     root_sift,
     lat_band,
     mask,
+    auto_mask,
     match_features,
     ratio,
     rr_step,
@@ -209,6 +216,7 @@ def evaluate(
             root_sift=root_sift,
             lat_band_deg=tuple(lat_band),
             mask=str(mask.resolve()) if mask else "",
+            auto_mask=auto_mask,
         ),
         matching=MatchSettings(max_features=match_features, ratio=ratio),
         alignment=EVALUATE_ALIGNMENT,
