@@ -291,70 +291,88 @@ def _translation_residual(t, a, b) -> np.ndarray:
 def estimate_guided(
     bearings_a, bearings_b, b_from_a_prior, settings: AlignSettings = AlignSettings(), rng=None
 ) -> RotationEstimate:
-    """The rotation between two views, given an approximate one (a compass).
+    """The rotation between two level views, given an approximate yaw (a compass).
 
-    With the rotation known, only the direction of the translation is unknown (2 DoF), so
-    two matches make a hypothesis and far fewer inliers than an unguided essential matrix
-    (8-point samples) can be trusted. The translation is found by RANSAC under the prior
-    rotation with a loose threshold (``guided_threshold_deg``, which absorbs the compass's
-    error); the full essential model is then refit on those inliers at the usual threshold,
-    so the yaw comes from the features, and kept only if it stays within
-    ``compass_tolerance_deg`` of the prior.
+    With the rotation known, only the direction of the translation is unknown (2 DoF): two
+    matches make a hypothesis, so far fewer inliers suffice than for an unguided essential
+    matrix, whose 8-point samples are also degenerate when the matched points lie on one
+    plane (a wall: the usual case across a sparse room). The compass's error is absorbed by
+    a search over the yaw within ``compass_tolerance_deg`` of the prior (coarse steps at
+    ``guided_threshold_deg``, then fine steps at ``epipolar_threshold_deg``), each yaw
+    scored by a two-point translation RANSAC; the yaw with the most inliers is the
+    features' own estimate.
 
     Parameters
     ----------
     bearings_a, bearings_b : ndarray of shape (M, 3)
         Unit bearings of the matches in view a's and view b's camera frames.
     b_from_a_prior : ndarray of shape (3, 3)
-        The prior rotation (``b ~ R a``), e.g. from two compass headings.
+        The prior rotation (``b ~ R a``), e.g. ``world_from_cam_yaw(heading_a - heading_b)``;
+        only its yaw is used (the views are taken as level, as a robot's or a tripod's are).
 
     Returns
     -------
     RotationEstimate
-        ``model == "guided"`` with the refined rotation and the inliers, or ``"failed"``.
+        ``model == "guided"`` (a yaw-only rotation, the translation and the inliers), or
+        ``"failed"`` with fewer than ``min_inliers`` inliers.
     """
+    from alvimg.conventions import world_from_cam_yaw
+
     a = np.asarray(bearings_a, dtype=float)
     b = np.asarray(bearings_b, dtype=float)
     m = len(a)
     failed = RotationEstimate(np.eye(3), 0.0, "failed", m, 0, np.zeros(m, bool), np.zeros(3))
-    if m < max(settings.min_inliers, 8):
+    if m < max(settings.min_inliers, 2):
         return failed
     rng = np.random.default_rng(settings.seed) if rng is None else rng
-    prior = np.asarray(b_from_a_prior, dtype=float)
-    a_rot = a @ prior.T
+    prior = float(yaw_from_rotation(b_from_a_prior))
     sub = rng.permutation(m)[: settings.score_subset] if m > settings.score_subset else slice(None)
-    thr = np.deg2rad(settings.guided_threshold_deg)
-    _, loose = _ransac(
-        _translation_2pt,
-        _translation_residual,
-        2,
-        thr,
-        (a_rot, b, a_rot[sub], b[sub]),
-        settings,
-        rng,
-    )
-    if loose.sum() < max(settings.min_inliers, 8):
+    tol = np.deg2rad(settings.compass_tolerance_deg)
+
+    def fit_at(yaw, threshold):
+        a_rot = a @ world_from_cam_yaw(yaw).T
+        data = (a_rot, b, a_rot[sub], b[sub])
+        t, inl = _ransac(_translation_2pt, _translation_residual, 2, threshold, data, settings, rng)
+        # The epipolar constraint holds for t and -t: keep the sign that puts the inliers
+        # in front of both views, and only those (a wrong yaw rarely satisfies both).
+        t, front = _front_facing(t, a_rot, b)
+        inl = inl & front
+        return int(inl.sum()), t, inl
+
+    coarse = np.deg2rad(settings.guided_threshold_deg)
+    yaws = prior + np.arange(-tol, tol + 1e-9, coarse)
+    counts = [fit_at(y, coarse)[0] for y in yaws]
+    best = yaws[int(np.argmax(counts))]
+    fine = np.deg2rad(settings.epipolar_threshold_deg)
+    yaws = best + np.arange(-coarse, coarse + 1e-9, fine / 2)
+    fits = [fit_at(y, fine) for y in yaws]
+    k = int(np.argmax([f[0] for f in fits]))
+    n_in, t, inliers = fits[k]
+    # A best yaw at the edge of the search is a fit of the search range, not of the views.
+    if n_in < settings.min_inliers or abs(wrap_pi(yaws[k] - prior)) > tol - coarse:
         return failed
-    # The features' own rotation, from the loose inliers at the usual threshold.
-    thr_epi = np.deg2rad(settings.epipolar_threshold_deg)
-    e = _essential_8pt(a[loose], b[loose])
-    inliers = loose & (_epipolar_residual(e, a, b) < thr_epi)
-    for _ in range(3):
-        if inliers.sum() < 8:
-            break
-        e = _essential_8pt(a[inliers], b[inliers])
-        refit = loose & (_epipolar_residual(e, a, b) < thr_epi)
-        if np.array_equal(refit, inliers):
-            break
-        inliers = refit
-    n_in = int(inliers.sum())
-    if n_in < settings.min_inliers:
-        return failed
-    r_e, t = _decompose_essential(e, a[inliers], b[inliers])
-    yaw = float(yaw_from_rotation(r_e))
-    if abs(wrap_pi(yaw - yaw_from_rotation(prior))) > np.deg2rad(settings.compass_tolerance_deg):
-        return failed
-    return RotationEstimate(r_e, yaw, "guided", m, n_in, inliers, t)
+    yaw = float(wrap_pi(yaws[k]))
+    r = world_from_cam_yaw(yaw)
+    return RotationEstimate(r, yaw, "guided", m, n_in, inliers, t)
+
+
+def _front_facing(t, a_rot, b) -> tuple[np.ndarray, np.ndarray]:
+    """The sign of ``t`` that puts most matches in front of both views, and those matches.
+
+    Depths solve ``lam_b b = lam_a a_rot + t`` in least squares per match (``a_rot``: view
+    a's bearings rotated into b's frame; ``t``: a's centre seen from b).
+    """
+    c = np.einsum("mi,mi->m", b, a_rot)
+    det = np.maximum(1.0 - c**2, 1e-12)
+    best = None
+    for sign in (1.0, -1.0):
+        bt, at = b @ (sign * t), a_rot @ (sign * t)
+        lam_b = (bt - c * at) / det
+        lam_a = (c * bt - at) / det
+        front = (lam_a > 0) & (lam_b > 0)
+        if best is None or front.sum() > best[1].sum():
+            best = (sign * t, front)
+    return best
 
 
 def _ransac(
@@ -625,7 +643,7 @@ def align_pairs(
 # --------------------------------------------------------------------------------------------
 # Matching and verifying every pair of a dataset, cached
 # --------------------------------------------------------------------------------------------
-PAIRS_VERSION = 3  # bump when the cached pair files change meaning
+PAIRS_VERSION = 4  # bump when the cached pair files change meaning
 FLUSH_S = 5.0  # new pairs reach their row files at least this often (an interrupt loses less)
 MODEL_CODES = {"failed": 0, "rotation": 1, "essential": 2, "guided": 3}
 

@@ -642,7 +642,9 @@ def _match_arrays(home, current, pair_data):
     pair_idx, kh, kc = [], [], []
     for k, (h_i, c_i) in enumerate(zip(home, current, strict=True)):
         pm = pair_data[(min(h_i, c_i), max(h_i, c_i))]
-        keep = pm.inliers if pm.estimate.ok else np.ones(len(pm.matches), bool)
+        # Only verified matches: a pair whose verification failed has none (the methods that
+        # need matches give no direction there rather than trust unverified ones).
+        keep = pm.inliers if pm.estimate.ok else np.zeros(len(pm.matches), bool)
         m = pm.matches[keep]
         # Stored columns are (kp in i, kp in j) with i < j.
         a, b = (m[:, 0], m[:, 1]) if h_i < c_i else (m[:, 1], m[:, 0])

@@ -472,8 +472,11 @@ def test_several_homes_from_give_a_condition_table(office, tmp_path):
     assert "homes \\ current" in result.output and (out / "conditions.md").is_file()
 
 
-def test_auto_mask_option_reaches_the_settings(office, tmp_path):
-    run_cli(office, "-o", tmp_path / "o", "--no-auto-mask", "--no-figures", "--workers", "1")
+def test_auto_mask_and_guided_options_reach_the_settings(office, tmp_path):
+    args = ["--no-auto-mask", "--no-guided", "--no-figures", "--workers", "1"]
+    run_cli(office, "-o", tmp_path / "o", "--align", "features", *args)
     metrics = json.loads((tmp_path / "o" / "metrics.json").read_text())
     assert metrics["settings"]["features"]["auto_mask"] is False
-    assert EvaluateSettings().features.auto_mask is True
+    assert metrics["settings"]["alignment"]["guided"] is False
+    assert metrics["align_summary"]["n_guided_model"] == 0
+    assert EvaluateSettings().features.auto_mask and EvaluateSettings().alignment.guided

@@ -121,6 +121,14 @@ _F, _M, _S = EVALUATE_FEATURES, MatchSettings(), ScoreSettings()
     help="Mask the black band a 360 camera leaves at the top or bottom (tripod, robot).",
 )
 @click.option(
+    "--guided/--no-guided",
+    default=EVALUATE_ALIGNMENT.guided,
+    show_default=True,
+    help="Where the heading column is filled, pairs that fail to verify are matched again "
+    "with a looser ratio and verified under the compass rotation (also with --align "
+    "features: the yaw is then the features' own, searched near the compass).",
+)
+@click.option(
     "--match-features",
     type=int,
     default=_M.max_features,
@@ -186,6 +194,7 @@ def evaluate(
     lat_band,
     mask,
     auto_mask,
+    guided,
     match_features,
     ratio,
     rr_step,
@@ -219,7 +228,7 @@ def evaluate(
             auto_mask=auto_mask,
         ),
         matching=MatchSettings(max_features=match_features, ratio=ratio),
-        alignment=EVALUATE_ALIGNMENT,
+        alignment=replace(EVALUATE_ALIGNMENT, guided=guided),
         score=ScoreSettings(rr_step_m=rr_step, rr_radius_m=rr_radius, rr_limit=rr_limit),
         figures=not no_figures,
         same_spot_m=same_spot,

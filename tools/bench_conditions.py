@@ -1,0 +1,215 @@
+"""Homing under rendered conditions: every method x alignment, each condition alone and
+cross-condition against office_grid, and a wide-baseline low-texture render.
+
+Usage::
+
+    python tools/bench_conditions.py [--conditions datasets/office_conditions]
+        [--grid datasets/office_grid] [--wide PATH] [--methods default] [--work DIR]
+        [--workers N] [--out docs/conditions.md]
+
+Cases (rows of the table):
+
+- ``office_grid``: the plain grid;
+- ``<condition>``: each folder of ``--conditions`` (e.g. night, moved, two_lens) alone;
+- ``<condition> x grid``: current views from the condition, homes from office_grid
+  (``evaluate --homes-from``), the standard day/night protocol of panoramic databases;
+- ``wide``: a random layout at 0.6-3 m spacing in a sparsely furnished (low-texture) office,
+  rendered into ``--work`` unless ``--wide`` names a dataset.
+
+For each case and alignment (compass, features) every method's AAE over answered pairs,
+median, coverage (fraction answered), AAE with abstentions as 90 deg, and RR, in one table
+written to ``--out`` with a figure (``docs/figures/conditions.png``) and printed. The issue's
+targets for ``alv_matched`` (AAE <= 7 deg compass, <= 8 deg features, coverage >= 0.95) are
+marked pass/miss. All runs share one stage cache under ``--work`` (a rerun is quick).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+TARGETS = {"compass": 7.0, "features": 8.0}  # alv_matched AAE targets (issue 9)
+MIN_COVERAGE = 0.95
+
+
+def render_wide(path: Path, workers: int | None) -> Path:
+    """A 16-capture random layout (>= 0.6 m apart) in a sparsely furnished office, 1024 px."""
+    from alvimg.render.capture import CaptureSettings, RenderSettings, render_dataset
+    from alvimg.render.office import OfficeSettings
+
+    if (path / "captures.csv").is_file():
+        return path
+    return render_dataset(
+        path,
+        OfficeSettings(seed=22, furniture_density=0.15),
+        CaptureSettings(layout="random", n_random=16, min_separation=0.6, seed=22),
+        RenderSettings(width=1024),
+        workers=workers,
+        name="wide",
+        description="random layout, >= 0.6 m apart, furniture density 0.15 (low texture)",
+    )
+
+
+def cases(args) -> list[tuple[str, Path, Path | None]]:
+    """(name, current dataset, homes dataset or None) for every case."""
+    out = [("office_grid", args.grid, None)]
+    cond_root = args.conditions
+    conditions = (
+        sorted(p for p in cond_root.iterdir() if (p / "captures.csv").is_file())
+        if cond_root.is_dir()
+        else []
+    )
+    if not conditions:
+        print(f"note: no condition datasets under {cond_root}", file=sys.stderr)
+    for c in conditions:
+        out.append((c.name, c, None))
+        out.append((f"{c.name} x grid", c, args.grid))
+    out.append(("wide", args.wide or render_wide(args.work / "wide", args.workers), None))
+    return out
+
+
+def run(args) -> list[dict]:
+    from alvimg.evaluate import EvaluateSettings, run_evaluate
+
+    rows = []
+    base = EvaluateSettings(methods=(args.methods,), figures=False)
+    for name, current, homes in cases(args):
+        for align in ("compass", "features"):
+            settings = replace(base, align=align, homes_from=None if homes is None else str(homes))
+            t = time.perf_counter()
+            res = run_evaluate(
+                current,
+                settings,
+                out_dir=args.work / "runs" / f"{name.replace(' ', '_')}_{align}",
+                cache_dir=args.work / "cache",
+                workers=args.workers,
+            )
+            seconds = time.perf_counter() - t
+            for method, m in res.metrics["methods"].items():
+                rows.append(
+                    {
+                        "case": name,
+                        "align": align,
+                        "method": method,
+                        "aae": m["aae_deg"],
+                        "median": m["median_deg"],
+                        "coverage": m.get("coverage", float("nan")),
+                        "aae90": m.get("aae90_deg", float("nan")),
+                        "rr": m.get("rr", float("nan")),
+                        "pairs": m["n_pairs"],
+                        "not_aligned": res.metrics["align_summary"].get("n_not_aligned", 0),
+                        "seconds": seconds,
+                    }
+                )
+            print(f"{name:<18} {align:<9} {seconds:6.1f} s", file=sys.stderr)
+    return rows
+
+
+def verdict(row: dict) -> str:
+    if row["method"] != "alv_matched":
+        return ""
+    ok = row["aae"] <= TARGETS[row["align"]] and row["coverage"] >= MIN_COVERAGE
+    return "pass" if ok else "miss"
+
+
+def table(rows: list[dict]) -> str:
+    head = (
+        "| case | align | method | AAE | median | coverage | AAE90 | RR | pairs | target |\n"
+        "|---|---|---|---:|---:|---:|---:|---:|---:|---|"
+    )
+    lines = [head]
+    for r in rows:
+        lines.append(
+            f"| {r['case']} | {r['align']} | {r['method']} | {r['aae']:.1f}° | "
+            f"{r['median']:.1f}° | {r['coverage']:.3f} | {r['aae90']:.1f}° | {r['rr']:.2f} | "
+            f"{r['pairs']} | {verdict(r)} |"
+        )
+    return "\n".join(lines)
+
+
+def figure(rows: list[dict], path: Path) -> Path:
+    from alvimg.utils import pyplot
+
+    plt = pyplot()
+    sel = [r for r in rows if r["method"] == "alv_matched"]
+    names = list(dict.fromkeys(r["case"] for r in sel))
+    x = np.arange(len(names))
+    fig, ax = plt.subplots(figsize=(max(7.0, 1.1 * len(names)), 4.2))
+    for k, align in enumerate(("compass", "features")):
+        vals = [
+            next((r for r in sel if r["case"] == n and r["align"] == align), None) for n in names
+        ]
+        aae = [v["aae"] if v else np.nan for v in vals]
+        bars = ax.bar(x + (k - 0.5) * 0.38, aae, 0.38, label=f"--align {align}")
+        for b, v in zip(bars, vals, strict=True):
+            if v is not None:
+                ax.annotate(
+                    f"{v['coverage']:.2f}",
+                    (b.get_x() + b.get_width() / 2, b.get_height()),
+                    ha="center",
+                    va="bottom",
+                    fontsize=8,
+                )
+        ax.axhline(TARGETS[align], ls="--", lw=1, color=f"C{k}")
+        ax.text(
+            len(names) - 0.5,
+            TARGETS[align],
+            f"target {align} {TARGETS[align]:g}°",
+            ha="right",
+            va="bottom",
+            fontsize=8,
+            color=f"C{k}",
+        )
+    ax.set_xticks(x, names, rotation=20, ha="right")
+    ax.set_ylabel("alv_matched AAE over answered pairs (deg)")
+    ax.set_title("alv_matched under rendered conditions (numbers: coverage)")
+    ax.legend(loc="upper left")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=150)
+    plt.close(fig)
+    return path
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--conditions", type=Path, default=ROOT / "datasets" / "office_conditions")
+    p.add_argument("--grid", type=Path, default=ROOT / "datasets" / "office_grid")
+    p.add_argument("--wide", type=Path, default=None, help="wide-baseline dataset (rendered)")
+    p.add_argument("--methods", default="default", help="methods scored (default, all, a,b)")
+    p.add_argument("--work", type=Path, default=Path("/tmp/alvimg_bench_conditions"))
+    p.add_argument("--workers", type=int, default=None)
+    p.add_argument("--out", type=Path, default=ROOT / "docs" / "conditions.md")
+    args = p.parse_args()
+    t0 = time.perf_counter()
+    rows = run(args)
+    text = table(rows)
+    fig = figure(rows, args.out.parent / "figures" / "conditions.png")
+    from alvimg.utils import atomic_write_text
+
+    atomic_write_text(
+        args.out,
+        "# Homing under rendered conditions\n\n"
+        "Made by `python tools/bench_conditions.py` "
+        f"({time.perf_counter() - t0:.0f} s). AAE and median over the pairs a method "
+        "answered; coverage = fraction answered; AAE90 counts an abstention as 90°; RR: an "
+        "agent that gets no direction stops (a failure). `x grid`: current views from the "
+        "condition, homes from office_grid (`alvimg evaluate COND --homes-from "
+        "datasets/office_grid`). Target (issue 9) for `alv_matched`: AAE ≤ 7° with the "
+        "compass, ≤ 8° with `--align features`, coverage ≥ 0.95.\n\n"
+        f"![alv_matched by case](figures/{fig.name})\n\n" + text + "\n",
+    )
+    print(text)
+    print(f"wrote {args.out} and {fig}")
+
+
+if __name__ == "__main__":
+    main()
