@@ -340,9 +340,14 @@ def test_interrupted_matching_resumes_without_redoing_pairs(office, tmp_path, mo
     monkeypatch.setattr(align, "estimate_rotation", real)
     from alvimg.align import PairCache
     from alvimg.evaluate import pair_cache_dir
+    from alvimg.features import plan_dataset_features
 
     ds = load_dataset(office)
-    cache = PairCache(ds, pair_cache_dir(ds, settings, tmp_path / "c"))
+    cache = PairCache(
+        ds,
+        pair_cache_dir(ds, settings, tmp_path / "c"),
+        plan_dataset_features(ds, settings.features, tmp_path / "c").keys,
+    )
     done = [(i, j) for i in range(9) for j in range(i + 1, 9) if cache.get(i, j) is not None]
     assert 0 < len(done) < 36  # the job in flight is lost, not the finished ones
     # ... and a rerun computes only the other 36 - len(done) pairs, with the same result as
@@ -427,7 +432,7 @@ def test_same_spot_pairs_in_one_dataset_are_left_out(office, tmp_path):
     r = run_evaluate(twin, EvaluateSettings(figures=False), tmp_path / "o", workers=1)
     assert r.metrics["n_same_spot"] == 2  # (x, twin) and (twin, x)
     assert r.metrics["methods"]["alv_matched"]["n_pairs"] == 10 * 9 - 2
-    assert any("same spot" in w for w in r.metrics["warnings"])
+    assert any("share one position" in w for w in r.metrics["warnings"])
 
 
 @pytest.mark.parametrize(

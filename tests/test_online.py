@@ -166,9 +166,11 @@ def test_replay_a_bag_of_the_rendered_grid(office, tmp_path):
     direct = replay(office.root, office.meta.home, tmp_path / "direct", plot=False, workers=1)
     with open(direct.csv_path, newline="") as fh:
         rows_direct = list(csv.DictReader(fh))
+    # At home the homing vector is zero: no direction (an empty cell), in both.
+    assert rows[4]["bearing_world_deg"] == rows_direct[4]["bearing_world_deg"] == ""
     np.testing.assert_allclose(
-        [float(r["bearing_world_deg"]) for r in rows_direct],
-        [float(r["bearing_world_deg"]) for r in rows],
+        [float(r["bearing_world_deg"]) for r in rows_direct if r["bearing_world_deg"]],
+        [float(r["bearing_world_deg"]) for r in rows if r["bearing_world_deg"]],
         atol=1e-3,
     )
     assert direct.home_id == office.meta.home
@@ -186,11 +188,11 @@ def test_no_direction_when_the_alignment_abstains(office, tmp_path):
     r = agent.home_direction(str(other))
     assert r.align == "not_aligned" and not r.aligned and not r.has_direction
     assert np.isnan(r.bearing_robot_rad) and np.isnan(r.bearing_world_rad)
-    assert r.line().startswith("no homing direction: the alignment abstained")
+    assert r.line().startswith("home: no direction (the alignment abstained")
     runner = CliRunner()
     args = ["home", str(office.image_path(h)), str(other), "--align", "features"]
     result = runner.invoke(cli, args)
-    assert result.exit_code == 0 and result.output.startswith("no homing direction"), result.output
+    assert result.exit_code == 0 and result.output.startswith("home: no direction"), result.output
     data = json.loads(runner.invoke(cli, [*args, "--json"]).output)
     assert data["bearing_robot_deg"] is None and data["bearing_world_deg"] is None
     assert data["aligned"] is False

@@ -115,6 +115,13 @@ _F, _M, _S = EVALUATE_FEATURES, MatchSettings(), ScoreSettings()
     help="Mask image (white = use), e.g. to hide the robot.",
 )
 @click.option(
+    "--max-width",
+    type=int,
+    default=_F.max_width,
+    show_default=True,
+    help="Working width: wider panoramas are downscaled to it while decoding (bounds memory).",
+)
+@click.option(
     "--auto-mask/--no-auto-mask",
     default=_F.auto_mask,
     show_default=True,
@@ -195,6 +202,7 @@ def evaluate(
     mask,
     auto_mask,
     guided,
+    max_width,
     match_features,
     ratio,
     rr_step,
@@ -226,6 +234,7 @@ def evaluate(
             lat_band_deg=tuple(lat_band),
             mask=str(mask.resolve()) if mask else "",
             auto_mask=auto_mask,
+            max_width=max_width,
         ),
         matching=MatchSettings(max_features=match_features, ratio=ratio),
         alignment=replace(EVALUATE_ALIGNMENT, guided=guided),
