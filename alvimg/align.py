@@ -16,6 +16,16 @@ ALV homing needs both views in one frame. Modes (``--align``):
 - ``truth``: the true headings (``heading_true`` column, or ``heading`` when the dataset's
   ``heading_source`` is ``ground_truth``).
 
+Where headings are given (a compass), pairs that fail to verify are matched again with a
+looser ratio and verified under the compass rotation (:func:`estimate_guided`: a yaw search
+near the compass, the 2-DoF translation by two-point RANSAC), in every mode.
+
+:func:`align_pairs` is the one dispatcher (``alvimg evaluate`` and the online agent): per
+pair the yaw, a status, the model, the inliers and a confidence. A pair whose evidence is too
+weak (fewer than ``min_inliers`` inliers; a visual compass below ``visual_min_confidence``)
+is *not aligned*: methods that need the rotation give no direction there, instead of a
+fallback of unknown error.
+
 Everything returns a relative yaw ``delta = heading_current - heading_home`` (radians): the
 current view's camera-frame bearings map to the home's camera frame by
 ``world_from_cam_yaw(delta)``.

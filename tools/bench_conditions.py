@@ -4,7 +4,7 @@ cross-condition against office_grid, and a wide-baseline low-texture render.
 Usage::
 
     python tools/bench_conditions.py [--conditions datasets/office_conditions]
-        [--grid datasets/office_grid] [--wide PATH] [--methods default] [--work DIR]
+        [--grid datasets/office_grid] [--methods default] [--work DIR]
         [--workers N] [--out docs/conditions.md]
 
 Cases (rows of the table):
@@ -13,8 +13,9 @@ Cases (rows of the table):
 - ``<condition>``: each folder of ``--conditions`` (e.g. night, moved, two_lens) alone;
 - ``<condition> x grid``: current views from the condition, homes from office_grid
   (``evaluate --homes-from``), the standard day/night protocol of panoramic databases;
-- ``wide``: a random layout at 0.6-3 m spacing in a sparsely furnished (low-texture) office,
-  rendered into ``--work`` unless ``--wide`` names a dataset.
+- ``wide``, ``wide_sparse``, ``wide_empty``: 16 random captures 0.6-3 m apart (room scale)
+  in the furnished office, with few furniture, and unfurnished (low texture), rendered into
+  ``--work`` once (:data:`WIDE`).
 
 For each case and alignment (compass, features) every method's AAE over answered pairs,
 median, coverage (fraction answered), AAE with abstentions as 90 deg, and RR, in one table
@@ -40,21 +41,30 @@ TARGETS = {"compass": 7.0, "features": 8.0}  # alv_matched AAE targets (issue 9)
 MIN_COVERAGE = 0.95
 
 
-def render_wide(path: Path, workers: int | None) -> Path:
-    """A 16-capture random layout (>= 0.6 m apart) in a sparsely furnished office, 1024 px."""
+WIDE = {  # wide-baseline renders: 16 random captures, 0.6-3 m apart (room scale), 1024 px
+    "wide": {},  # the furnished office
+    "wide_sparse": {"furniture_density": 0.15},  # few furniture: large plain walls
+    "wide_empty": {"furniture": "none"},  # the unfurnished office: plain paint only
+}
+
+
+def render_wide(path: Path, variant: str, workers: int | None) -> Path:
+    """One :data:`WIDE` render (the same as ``alvimg render office --layout random
+    --n-random 16 --min-separation 0.6 --max-separation 3 --seed 22 [--furniture none]``)."""
     from alvimg.render.capture import CaptureSettings, RenderSettings, render_dataset
     from alvimg.render.office import OfficeSettings
 
     if (path / "captures.csv").is_file():
         return path
+    capture = CaptureSettings(
+        layout="random", n_random=16, min_separation=0.6, max_separation=3.0, seed=22
+    )
     return render_dataset(
         path,
-        OfficeSettings(seed=22, furniture_density=0.15),
-        CaptureSettings(layout="random", n_random=16, min_separation=0.6, seed=22),
+        OfficeSettings(seed=22, **WIDE[variant]),
+        capture,
         RenderSettings(width=1024),
         workers=workers,
-        name="wide",
-        description="random layout, >= 0.6 m apart, furniture density 0.15 (low texture)",
     )
 
 
@@ -72,7 +82,8 @@ def cases(args) -> list[tuple[str, Path, Path | None]]:
     for c in conditions:
         out.append((c.name, c, None))
         out.append((f"{c.name} x grid", c, args.grid))
-    out.append(("wide", args.wide or render_wide(args.work / "wide", args.workers), None))
+    for variant in WIDE:
+        out.append((variant, render_wide(args.work / variant, variant, args.workers), None))
     return out
 
 
@@ -160,13 +171,14 @@ def figure(rows: list[dict], path: Path) -> Path:
                 )
         ax.axhline(TARGETS[align], ls="--", lw=1, color=f"C{k}")
         ax.text(
-            len(names) - 0.5,
-            TARGETS[align],
-            f"target {align} {TARGETS[align]:g}°",
-            ha="right",
+            -0.45,
+            TARGETS[align] + 0.1,
+            f"target, {align}: {TARGETS[align]:g}°",
+            ha="left",
             va="bottom",
             fontsize=8,
             color=f"C{k}",
+            bbox={"facecolor": "white", "edgecolor": "none", "pad": 1},
         )
     ax.set_xticks(x, names, rotation=20, ha="right")
     ax.set_ylabel("alv_matched AAE over answered pairs (deg)")
@@ -183,7 +195,6 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--conditions", type=Path, default=ROOT / "datasets" / "office_conditions")
     p.add_argument("--grid", type=Path, default=ROOT / "datasets" / "office_grid")
-    p.add_argument("--wide", type=Path, default=None, help="wide-baseline dataset (rendered)")
     p.add_argument("--methods", default="default", help="methods scored (default, all, a,b)")
     p.add_argument("--work", type=Path, default=Path("/tmp/alvimg_bench_conditions"))
     p.add_argument("--workers", type=int, default=None)
