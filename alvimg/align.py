@@ -65,6 +65,11 @@ class AlignSettings:
     guided_ratio: float = 0.9  # Lowe ratio of the guided second matching pass
     guided_threshold_deg: float = 3.0  # epipolar inlier angle under the compass rotation
     compass_tolerance_deg: float = 15.0  # a feature yaw this far from the compass is rejected
+    # Also try the guided pass on verified pairs with fewer inliers than this, keeping the
+    # estimate with more: night views against day homes (office_conditions/night x office_grid)
+    # alv_matched 8.7 -> 6.9 deg with the compass, 8.4 -> 6.7 with features; office_grid
+    # 4.8 -> 4.6 and 4.4 -> 4.3 (92 of 1,190 pairs); 100 instead of 50 gains nothing more.
+    guided_below: int = 50
     score_subset: int = 200  # RANSAC ranks hypotheses on at most this many matches
     seed: int = 0  # RANSAC sampling seed (estimates are reproducible)
     visual_width: int = 512  # the visual compass resamples panoramas to this width
@@ -876,10 +881,11 @@ def match_and_verify(
     m = match_features(fa, fb, match_settings)
     est = estimate_rotation(fa.bearings_cam[m[:, 0]], fb.bearings_cam[m[:, 1]], align_settings, rng)
     tol = np.deg2rad(align_settings.compass_tolerance_deg)
+    weak = est.n_inliers < align_settings.guided_below
     if (
         align_settings.guided
         and np.isfinite(prior_yaw)
-        and (not est.ok or abs(wrap_pi(est.yaw_rad - prior_yaw)) > tol)
+        and (not est.ok or weak or abs(wrap_pi(est.yaw_rad - prior_yaw)) > tol)
     ):
         m2 = match_features(fa, fb, replace(match_settings, ratio=align_settings.guided_ratio))
         guided = estimate_guided(
@@ -889,8 +895,11 @@ def match_and_verify(
             align_settings,
             rng=rng,
         )
-        if guided.ok or est.ok:  # an estimate that contradicts the compass is not kept
-            m, est = m2, guided
+        contradicted = est.ok and abs(wrap_pi(est.yaw_rad - prior_yaw)) > tol
+        if (guided.ok or contradicted) and guided.n_inliers >= (
+            0 if contradicted else est.n_inliers
+        ):
+            m, est = m2, guided  # (an estimate that contradicts the compass is not kept)
     return PairMatches(m, est.inliers, est)
 
 
