@@ -281,6 +281,42 @@ def test_random_layout_at_room_scale(tmp_path):
         CaptureSettings(layout="random", min_separation=1.0, max_separation=0.5)
 
 
+def test_rooms_joined_by_doorways():
+    from alvimg.render.office import DOORWAY_M, WALL_THICKNESS_M
+
+    scene, caster = _cached(OfficeSettings(seed=2, rooms=2), "embree")
+    lx = 7.0
+    assert scene.floor_xy[1] == pytest.approx(lx + WALL_THICKNESS_M + lx / 2)
+    # Exactly one horizontal line along x at doorway height crosses from room 0 into room 1
+    # through a gap DOORWAY_M[0] wide: find it by casting east from a column of points.
+    ys = np.linspace(-2.9, 2.9, 300)
+    start = np.column_stack([np.full_like(ys, lx / 2 - 0.4), ys, np.full_like(ys, 1.0)])
+    hits = caster.cast(start, np.tile([1.0, 0.0, 0.0], (len(ys), 1)))
+    through = hits.distance > 0.4 + WALL_THICKNESS_M + 0.01
+    gap = ys[through]
+    assert gap.max() - gap.min() == pytest.approx(DOORWAY_M[0], abs=0.03)
+    cs = CaptureSettings(layout="random", n_random=10, min_separation=0.6, seed=1)
+    xs = np.array([c.x for c in plan_captures(cs, caster)])
+    assert (xs < lx / 2).any() and (xs > lx / 2 + WALL_THICKNESS_M).any()  # both rooms
+    assert len(scene.lamps_world) == 18 and scene.door is not None
+
+
+def test_exported_mesh_renders_like_the_scene(tmp_path):
+    from alvimg.render import MeshSettings, build_scene, render_panorama
+    from alvimg.render.scene import export_glb
+
+    scene = _marker_scene([(1.0, 1.0, 1.2), (-1.5, 0.3, 1.0)], size=0.3)
+    path = export_glb(scene, tmp_path / "m.glb")
+    loaded = build_scene(MeshSettings(str(path)))
+    assert len(loaded.faces) == len(scene.faces)
+    np.testing.assert_allclose(np.sort(loaded.vertices, 0), np.sort(scene.vertices, 0), atol=1e-6)
+    rs = RenderSettings(width=128, supersample=1, shading=0.0)
+    pos = np.array([0.0, 0.0, 1.2])
+    a = render_panorama(Raycaster(scene), pos, 0.0, rs).rgb
+    b = render_panorama(Raycaster(loaded), pos, 0.0, rs).rgb
+    assert np.abs(a - b).max() < 2 / 255
+
+
 def test_conditions_render_byte_identical_for_the_same_seed(tmp_path):
     cond = ConditionSettings(
         camera="two-lens",
@@ -384,10 +420,14 @@ def test_cli_render_with_conditions_end_to_end(tmp_path):
     res = _cli(args + ["--overwrite"])
     assert res.exit_code == 0, res.output
     assert "conditions" not in load_dataset(out).meta.provenance
-    res = _cli(["office", str(tmp_path / "bare"), "--furniture", "none", "--nx", "1", "--ny",
-                "1", "--width", "256", "--workers", "1"])  # fmt: skip
+    res = _cli(["office", str(tmp_path / "bare"), "--furniture", "none", "--rooms", "2",
+                "--layout", "random", "--n-random", "4", "--min-separation", "0.6",
+                "--max-separation", "3", "--width", "256", "--workers", "1"])  # fmt: skip
     assert res.exit_code == 0, res.output
-    assert load_dataset(tmp_path / "bare").meta.provenance["scene"]["furniture"] == "none"
+    bare = load_dataset(tmp_path / "bare")
+    assert bare.meta.provenance["scene"]["furniture"] == "none"
+    assert bare.meta.provenance["scene"]["rooms"] == 2
+    assert bare.meta.provenance["capture"]["max_separation"] == 3.0
 
 
 @pytest.mark.parametrize(
@@ -410,6 +450,7 @@ def test_cli_render_with_conditions_end_to_end(tmp_path):
         (["--light", "sun"], "sun"),
         (["--moves", "never"], "never"),
         (["--furniture", "some"], "some"),
+        (["--rooms", "0"], "rooms=0 must be in 1..6"),
     ],
 )
 def test_cli_bad_condition_values_are_one_error_with_exit_2(tmp_path, bad, message):
@@ -423,3 +464,58 @@ def test_grid_outside_the_floor_says_where_free_floor_is(tmp_path):
     res = _cli(["office", str(tmp_path / "x"), "--width", "256", "--origin", "3", "2"])
     assert res.exit_code == 2
     assert "free floor lies within" in res.output and "--origin" in res.output
+
+
+def test_row_bands_in_threads_give_the_same_panorama():
+    scene, _ = _office()
+    cond = ConditionSettings(light="lamps", camera="two-lens")
+    caster = Raycaster(scene_for_capture(scene, cond, CaptureConditions()))
+    pos = np.array([0.3, -0.2, 1.2])
+    a = render_capture(caster, pos, 1.0, SMALL, cond, threads=1)
+    b = render_capture(caster, pos, 1.0, SMALL, cond, threads=3)
+    np.testing.assert_array_equal(a.rgb, b.rgb)
+    np.testing.assert_array_equal(a.depth, b.depth)
+
+
+def test_readme_mesh_example_runs_on_the_generated_mesh(tmp_path, monkeypatch):
+    sys.path.insert(0, str(ROOT / "tools"))
+    import make_house_mesh
+
+    glb = tmp_path / "house.glb"
+    monkeypatch.setattr(
+        sys, "argv", ["make_house_mesh.py", str(glb), "--furniture", "none", "--max-texture", "64"]
+    )
+    make_house_mesh.main()
+    # The README's command (smaller images): the default grid lies on the mesh's free floor.
+    res = _cli(["mesh", str(glb), str(tmp_path / "house"), "--nx", "3", "--ny", "3",
+                "--width", "128", "--workers", "1"])  # fmt: skip
+    assert res.exit_code == 0, res.output
+    assert len(load_dataset(tmp_path / "house")) == 9
+
+
+def test_two_lens_feature_labels_land_on_their_blobs(tmp_path):
+    from alvimg.render import WallsSettings
+
+    cond = ConditionSettings(camera="two-lens", lens_baseline_m=0.2)
+    cs = CaptureSettings(nx=1, ny=1, headings="fixed", heading_deg=30.0, image_format="png")
+    walls = WallsSettings(n_features=300, feature_radius=0.06, seed=1)
+    root = render_dataset(tmp_path / "w", walls, cs, RenderSettings(width=512), 1, conditions=cond)
+    ds = load_dataset(root)
+    gray = cv2.imread(str(ds.image_path(0)), cv2.IMREAD_GRAYSCALE)
+    import csv
+
+    with (root / "labels" / f"{ds.ids[0]}.csv").open() as fh:
+        rows = [r for r in csv.DictReader(fh) if r["visible"] == "1"]
+    assert len(rows) > 100
+    at = np.array([gray[int(float(r["v"])), int(float(r["u"]))] for r in rows])
+    assert (at < 120).mean() > 0.97  # each label's pixel lies on its dark blob
+    # From the rig centre the same features would miss their blobs by pixels, near the seams.
+    from alvimg.render.capture import feature_labels
+
+    scene, caster = _cached(walls, "embree")
+    cap = plan_captures(cs, caster)[0]
+    rs = RenderSettings(width=512)
+    plain = feature_labels(caster, scene.features, cap, rs.projection, 512, 256)
+    lens = feature_labels(caster, scene.features, cap, rs.projection, 512, 256, 0.2)
+    both = plain["visible"] & lens["visible"]
+    assert np.abs(plain["u"][both] - lens["u"][both]).max() > 3
