@@ -438,10 +438,12 @@ def replay(
     from alvimg.dataset import load_dataset
     from alvimg.features import extract_dataset_features
     from alvimg.logs import as_dataset
+    from alvimg.utils import remove_stale_temporaries
 
     settings = settings or OnlineSettings()
     out_dir = Path(out_dir)
     cache_dir = Path(cache_dir) if cache_dir is not None else out_dir / ".alvimg_cache"
+    remove_stale_temporaries(out_dir, cache_dir)
     ds = load_dataset(as_dataset(source, cache_dir / "imports", import_settings))
     if home is None:
         h = ds.index(ds.meta.home) if ds.meta.home else 0

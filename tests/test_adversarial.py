@@ -770,11 +770,11 @@ def test_long_ids_stay_clear_of_the_colour_bar(tiny, tmp_path, monkeypatch):
         fig.canvas.draw()
         renderer = fig.canvas.get_renderer()
         bars = [ax for ax in fig.axes if ax.get_label() == "<colorbar>"]
-        for ax in fig.axes:
-            title = ax.title.get_window_extent(renderer)
-            for bar in bars:
-                if ax is not bar and title.overlaps(bar.get_window_extent(renderer)):
-                    overlaps.append((Path(path).name, ax.get_title()))
+        titles = [ax.title.get_window_extent(renderer) for ax in fig.axes if ax.get_title()]
+        for k, title in enumerate(titles):
+            others = titles[k + 1 :] + [bar.get_window_extent(renderer) for bar in bars]
+            if any(title.overlaps(other) for other in others):
+                overlaps.append(Path(path).name)
         return save(fig, path)
 
     monkeypatch.setattr(report, "_save", checking_save)
@@ -790,3 +790,26 @@ def test_long_ids_stay_clear_of_the_colour_bar(tiny, tmp_path, monkeypatch):
     assert (tmp_path / "out" / "vector_field.png").is_file()
     assert (tmp_path / "out" / "alv_vs_hiss.png").is_file()
     assert not overlaps, overlaps
+
+
+def test_temporaries_of_a_killed_import_are_cleaned_up(tmp_path):
+    rng = np.random.default_rng(3)
+    _euroc(tmp_path / "seq", [rng.integers(0, 255, (64, 128), np.uint8)])
+    run("import", tmp_path / "seq", tmp_path / "out")
+    stale = tmp_path / "out" / "images" / ".1.png.alvtmp4194303.xqulc8vs.png"
+    stale.write_bytes(b"half an image")
+    code, text = run("import", tmp_path / "seq", tmp_path / "out")  # the same import: resumes
+    assert code == 0 and not stale.exists(), text
+
+
+def test_a_far_outlier_does_not_make_the_return_ratio_walk_for_ever():
+    """One capture 1e6 m from a 0.5 m grid: 1.2e7 steps at 0.25 m; capped, it fails there."""
+    from alvimg.evaluate import ScoreSettings, return_ratio
+
+    xy = np.array([[0.0, 0.0], [0.5, 0.0], [0.0, 0.5], [0.5, 0.5], [1e6, 0.0]])
+    home = np.array([0])
+    bearings = np.zeros((1, 5))  # everyone walks north, away from home at (0, 0)
+    bearings[0, 0] = np.nan
+    t0 = time.monotonic()
+    rr, used = return_ratio(xy, home, bearings, ScoreSettings())
+    assert time.monotonic() - t0 < 30 and rr[0] == 0.0 and used["step_m"] == 0.25
