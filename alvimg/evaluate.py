@@ -392,7 +392,8 @@ def abstention_metrics(errors_rad, answered, home_index, distance_m) -> dict:
         ``n_answered``, ``n_no_direction``, ``aae90_deg`` (abstentions counted as 90 deg),
         ``frac_under_45`` / ``frac_under_90`` over all pairs (an abstention is neither), and
         ``aae_by_distance_deg`` / ``median_by_distance_deg`` / ``coverage_by_distance``
-        (band label -> value; bands of :data:`DISTANCE_BANDS_M`).
+        (band label -> value; bands of :data:`DISTANCE_BANDS_M`), and ``aae_below_2m_deg`` /
+        ``median_below_2m_deg`` over the answered pairs less than 2 m apart.
     """
     err = np.asarray(errors_rad, dtype=float)
     ok = np.asarray(answered, dtype=bool)
@@ -420,6 +421,9 @@ def abstention_metrics(errors_rad, answered, home_index, distance_m) -> dict:
         s = summarise_errors(err[sel], home_index[sel])
         by_aae[key], by_median[key] = s["aae_deg"], s["median_deg"]
         by_cov[key] = float(ok[band].mean()) if band.any() else float("nan")
+    near = ok & (dist < 2.0)  # the split the min-warping literature reports
+    s = summarise_errors(err[near], home_index[near])
+    out["aae_below_2m_deg"], out["median_below_2m_deg"] = s["aae_deg"], s["median_deg"]
     out["aae_by_distance_deg"] = by_aae
     out["median_by_distance_deg"] = by_median
     out["coverage_by_distance"] = by_cov
@@ -713,6 +717,23 @@ def _match_arrays(home, current, pair_data):
     if not pair_idx:
         return (np.zeros(0, np.intp),) * 3
     return np.concatenate(pair_idx), np.concatenate(kh), np.concatenate(kc)
+
+
+def _compass_metrics(psi_rad, dataset, home, current) -> dict:
+    """Error of a method's own compass (relative yaw) against the true headings, if known."""
+    true_deg = true_headings_deg(dataset)
+    if true_deg is None:
+        return {}
+    h = np.deg2rad(true_deg)
+    ok = np.isfinite(psi_rad) & np.isfinite(h[home]) & np.isfinite(h[current])
+    if not ok.any():
+        return {}
+    err = np.rad2deg(angular_error(psi_rad[ok], h[current][ok] - h[home][ok]))
+    return {
+        "compass_error_median_deg": float(np.median(err)),
+        "compass_error_mean_deg": float(np.mean(err)),
+        "compass_frac_within_2deg": float(np.mean(err <= 2.0)),
+    }
 
 
 def _pair_models(home, current, pair_data) -> tuple[np.ndarray, np.ndarray]:
@@ -1129,6 +1150,8 @@ def run_evaluate(
         metrics["aae_per_home_deg"] = {
             dataset.ids[h]: v for h, v in metrics["aae_per_home_deg"].items()
         }
+        if "psi_rad" in res.extra:  # the method's own compass, against the true headings
+            metrics.update(_compass_metrics(res.extra["psi_rad"], dataset, home, current))
         results[name] = {
             "est": est,
             "err": err,

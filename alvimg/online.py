@@ -45,7 +45,14 @@ from alvimg.conventions import (
 )
 from alvimg.errors import AlvimgError
 from alvimg.features import FeatureSettings, MatchSettings, extract_features
-from alvimg.homing import MATCH_METHODS, METHOD_INFO, METHODS, PairSet
+from alvimg.homing import (
+    IMAGE_METHODS,
+    MATCH_METHODS,
+    METHOD_INFO,
+    METHODS,
+    PairSet,
+    PanoramaStore,
+)
 from alvimg.utils import atomic_path, atomic_write_json, atomic_write_text, logger, progress
 
 ONLINE_ALIGN = ("auto", "compass", "features", "visual", "none")
@@ -211,6 +218,20 @@ class HomingAgent:
         self._home_grey = grey
         self._home_spectra = None
 
+    def _holistic_images(self, grey):
+        """Loader of capture 0 (home) and 1 (current) grey panoramas for holistic methods."""
+
+        def load(i: int) -> np.ndarray:
+            if i == 1:
+                if grey is None:
+                    raise AlvimgError(f"method={self.settings.method} needs the current image")
+                return grey()
+            if self._home_grey is None:
+                self._home_grey, _ = grey_image(self._home_source, self.projection, "home image")
+            return self._home_grey
+
+        return load
+
     def _spectra(self, grey) -> np.ndarray:
         return visual_compass_spectra([grey], self.projection, self.settings.alignment)
 
@@ -304,6 +325,8 @@ class HomingAgent:
             match_current=m[:, 1],
             aligned=np.array([aligned]),
         )
+        if s.method in IMAGE_METHODS:  # holistic: the two panoramas themselves
+            pairs.panoramas = PanoramaStore(self._holistic_images(grey), self.projection)
         res = METHODS[s.method](pairs)
         used = res.n_used
         if res.vectors_current is not None:  # orientation-invariant: found in the robot frame
@@ -314,7 +337,7 @@ class HomingAgent:
             # Home camera frame -> robot frame: the current camera is turned by delta.
             bearing_robot = float(wrap_2pi(bearing_home_frame - delta))
         no_direction = ""
-        if len(home_f) == 0 or len(cur_f) == 0:
+        if s.method not in IMAGE_METHODS and (len(home_f) == 0 or len(cur_f) == 0):
             which = "home" if len(home_f) == 0 else "current"
             no_direction = f"no keypoints in the {which} panorama: blank, dark or fully masked"
         elif not aligned and METHOD_INFO[s.method].alignment:
