@@ -65,11 +65,13 @@ class AlignSettings:
     guided_ratio: float = 0.9  # Lowe ratio of the guided second matching pass
     guided_threshold_deg: float = 3.0  # epipolar inlier angle under the compass rotation
     compass_tolerance_deg: float = 15.0  # a feature yaw this far from the compass is rejected
-    # Also try the guided pass on verified pairs with fewer inliers than this, keeping the
-    # estimate with more: night views against day homes (office_conditions/night x office_grid)
-    # alv_matched 8.7 -> 6.9 deg with the compass, 8.4 -> 6.7 with features; office_grid
-    # 4.8 -> 4.6 and 4.4 -> 4.3 (92 of 1,190 pairs); 100 instead of 50 gains nothing more.
-    guided_below: int = 50
+    # Also try the guided pass on verified pairs with fewer inliers than this (0 = off), where
+    # it replaces the estimate if it agrees on the yaw and has more inliers. Measured at 50:
+    # night views against day homes (office_conditions/night x office_grid) alv_matched
+    # 8.7 -> 6.9 deg with the compass, 8.4 -> 6.7 with features; office_grid 4.8 -> 4.6 and
+    # 4.4 -> 4.3. Off by default: its looser-ratio matches made HiSS worse where one panorama
+    # is an upscaled odd size (tests/test_adversarial.py, mixed sizes: 9.8 -> 12.1 deg).
+    guided_below: int = 0
     score_subset: int = 200  # RANSAC ranks hypotheses on at most this many matches
     seed: int = 0  # RANSAC sampling seed (estimates are reproducible)
     visual_width: int = 512  # the visual compass resamples panoramas to this width
@@ -896,10 +898,15 @@ def match_and_verify(
             rng=rng,
         )
         contradicted = est.ok and abs(wrap_pi(est.yaw_rad - prior_yaw)) > tol
-        if (guided.ok or contradicted) and guided.n_inliers >= (
-            0 if contradicted else est.n_inliers
+        # A weak estimate gives way only to a guided one that agrees with its yaw and has
+        # more inliers; a contradicted one always goes (even for no estimate at all).
+        agrees = est.ok and abs(wrap_pi(guided.yaw_rad - est.yaw_rad)) <= np.deg2rad(
+            align_settings.guided_threshold_deg
+        )
+        if contradicted or (
+            guided.ok and (not est.ok or (agrees and guided.n_inliers > est.n_inliers))
         ):
-            m, est = m2, guided  # (an estimate that contradicts the compass is not kept)
+            m, est = m2, guided
     return PairMatches(m, est.inliers, est)
 
 
