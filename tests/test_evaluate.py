@@ -17,7 +17,6 @@ from alvimg.errors import AlvimgError
 from alvimg.evaluate import (
     EvaluateSettings,
     ScoreSettings,
-    read_poses_csv,
     return_ratio,
     run_evaluate,
     summarise_errors,
@@ -27,23 +26,15 @@ from alvimg.evaluate import (
 from alvimg.features import Features, FeatureSettings, extract_features
 from alvimg.homing import PairSet, homing_alv, homing_directions
 from alvimg.loading import read_image
+from alvimg.truth import poses_for_dataset
 
 render = pytest.importorskip("alvimg.render")
 
 
 @pytest.fixture(scope="module")
-def office(tmp_path_factory):
-    return render.make_test_dataset(
-        tmp_path_factory.mktemp("office") / "office3", "office", nx=3, ny=3, width=256
-    )
-
-
-@pytest.fixture(scope="module")
-def walls(tmp_path_factory):
+def walls(office_dataset):
     # 512 px: the blobs must span a few pixels for SIFT to localise them well.
-    return render.make_test_dataset(
-        tmp_path_factory.mktemp("walls") / "walls3", "walls", nx=3, ny=3, width=512
-    )
+    return office_dataset("walls", width=512)
 
 
 def test_summary_metrics_by_hand():
@@ -248,7 +239,7 @@ def test_poses_file_bad_number_names_line_and_value(office, tmp_path):
     lines[3] = lines[3].replace(f",{ds.y[2]},", ",north,", 1)
     poses.write_text("\n".join(lines) + "\n")
     with pytest.raises(AlvimgError, match=r"poses\.csv: line 4: .*y='north'"):
-        read_poses_csv(poses, ds)
+        poses_for_dataset(poses, ds)
 
 
 def test_inputs_are_not_modified(office, tmp_path):

@@ -183,7 +183,7 @@ _F, _M, _S = EVALUATE_FEATURES, MatchSettings(), ScoreSettings()
     help="Metres: --homes-from pairing tolerance; a home and a current view closer than this "
     "are left out (no true bearing).",
 )
-@click.option("--workers", type=int, default=None, help="Processes [default: every core].")
+@click.option("-j", "--workers", type=int, default=None, help="Processes [default: every core].")
 @click.option("--no-figures", is_flag=True, help="Skip figures and report.md.")
 def evaluate(
     source,
