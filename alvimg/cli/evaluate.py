@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import click
@@ -13,6 +14,7 @@ from alvimg.evaluate import (
     EvaluateSettings,
     ScoreSettings,
     default_out_dir,
+    run_cross_conditions,
     run_evaluate,
     summary_text,
 )
@@ -121,6 +123,20 @@ _F, _M, _S = EVALUATE_FEATURES, MatchSettings(), ScoreSettings()
     help="Working width: wider panoramas are downscaled to it while decoding (bounds memory).",
 )
 @click.option(
+    "--auto-mask/--no-auto-mask",
+    default=_F.auto_mask,
+    show_default=True,
+    help="Mask the black band a 360 camera leaves at the top or bottom (tripod, robot).",
+)
+@click.option(
+    "--guided/--no-guided",
+    default=EVALUATE_ALIGNMENT.guided,
+    show_default=True,
+    help="Where the heading column is filled, pairs that fail to verify are matched again "
+    "with a looser ratio and verified under the compass rotation (also with --align "
+    "features: the yaw is then the features' own, searched near the compass).",
+)
+@click.option(
     "--match-features",
     type=int,
     default=_M.max_features,
@@ -151,6 +167,22 @@ _F, _M, _S = EVALUATE_FEATURES, MatchSettings(), ScoreSettings()
     show_default=True,
     help="Return-ratio path limit, in multiples of the start's distance to home.",
 )
+@click.option(
+    "--homes-from",
+    type=click.Path(path_type=Path),
+    multiple=True,
+    help="Take the homes (snapshots) from this dataset and the current views from SOURCE "
+    "(same frame; paired by id, else by position within --same-spot). Repeat it to cross "
+    "every dataset named with every other: a condition x condition table in <out>.",
+)
+@click.option(
+    "--same-spot",
+    type=float,
+    default=0.05,
+    show_default=True,
+    help="Metres: --homes-from pairing tolerance; a home and a current view closer than this "
+    "are left out (no true bearing).",
+)
 @click.option("-j", "--workers", type=int, default=None, help="Processes [default: every core].")
 @click.option("--no-figures", is_flag=True, help="Skip figures and report.md.")
 def evaluate(
@@ -169,12 +201,16 @@ def evaluate(
     root_sift,
     lat_band,
     mask,
+    auto_mask,
+    guided,
     max_width,
     match_features,
     ratio,
     rr_step,
     rr_radius,
     rr_limit,
+    homes_from,
+    same_spot,
     workers,
     no_figures,
 ):
@@ -198,17 +234,28 @@ def evaluate(
             root_sift=root_sift,
             lat_band_deg=tuple(lat_band),
             mask=str(mask.resolve()) if mask else "",
+            auto_mask=auto_mask,
             max_width=max_width,
         ),
         matching=MatchSettings(max_features=match_features, ratio=ratio),
-        alignment=EVALUATE_ALIGNMENT,
+        alignment=replace(EVALUATE_ALIGNMENT, guided=guided),
         score=ScoreSettings(rr_step_m=rr_step, rr_radius_m=rr_radius, rr_limit=rr_limit),
         figures=not no_figures,
+        same_spot_m=same_spot,
     )
     src = list(source) if len(source) > 1 else source[0]
     if len(source) == 1 and is_log(src):  # a robot log: imported once, into the stage cache
         out = out or default_out_dir(Path(src).stem)
         src = as_dataset(src, (cache or out / ".alvimg_cache") / "imports")
+    if len(homes_from) > 1:
+        table = run_cross_conditions(
+            [src, *homes_from], settings, out_dir=out, cache_dir=cache, workers=workers
+        )
+        click.echo(table.text())
+        click.echo(f"wrote {table.out_dir}/conditions.md, conditions.json")
+        return
+    if homes_from:
+        settings = replace(settings, homes_from=str(homes_from[0]))
     result = run_evaluate(src, settings, out_dir=out, cache_dir=cache, workers=workers)
     click.echo(summary_text(result.metrics))
     click.echo(
