@@ -26,6 +26,7 @@ COMMANDS = {
     "import": ("logs", "import_cmd"),
     "home": ("online", "home"),
     "replay": ("online", "replay"),
+    "sweep": ("sweep", "sweep"),
 }
 
 # One line per command for `alvimg --help` (click would cut each docstring's first sentence).
@@ -37,6 +38,7 @@ SHORT_HELP = {
     "import": "Import a ROS bag, bob_robotics database or TUM/EuRoC folder.",
     "home": "Homing direction from one panorama towards a home snapshot.",
     "replay": "Run online homing along a whole log; CSV and plot.",
+    "sweep": "Run a parameter study (TOML spec) serially or on a Dask cluster.",
 }
 
 

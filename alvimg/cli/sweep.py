@@ -1,0 +1,78 @@
+"""``alvimg sweep``: run a parameter study (a TOML spec) serially or on a Dask cluster."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+
+@click.command("sweep")
+@click.argument("spec", type=click.Path(path_type=Path))
+@click.option(
+    "-o",
+    "--out",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="Output folder [default: ./<spec name>_sweep]; a rerun computes only missing cells.",
+)
+@click.option(
+    "--scheduler",
+    default="local",
+    show_default=True,
+    help="'local' (a LocalCluster, one single-threaded worker process per core), "
+    "'serial' (this process), or a scheduler address such as tcp://HOST:8786.",
+)
+@click.option(
+    "-j",
+    "--workers",
+    type=click.IntRange(min=1),
+    default=None,
+    help="Workers of the local cluster [default: every core].",
+)
+@click.option("--dry-run", is_flag=True, help="List the cells (and which are done); run nothing.")
+@click.option("--no-figures", is_flag=True, help="Skip the figures (table and report only).")
+def sweep(spec, out, scheduler, workers, dry_run, no_figures):
+    """Run the study in SPEC (TOML): every combination of datasets, feature settings,
+    alignments, homing methods and keypoint disturbances is a cell.
+
+    Writes OUT/results.csv (one row per cell), results.parquet (with pyarrow), a figure per
+    disturbance axis and report.md; finished cells are kept in OUT/cells/ (a rerun or a
+    killed worker loses only unfinished cells). See examples/paper_on_images.toml.
+    """
+    from alvimg.sweep import load_spec, run_sweep
+    from alvimg.sweep.runner import list_cells, make_backend
+
+    settings = load_spec(spec)  # the whole spec is checked before any work
+    out = out or Path.cwd() / f"{spec.stem}_sweep"
+    if dry_run:
+        rows = list_cells(settings, out)
+        for axes, done in rows:
+            click.echo(
+                ("done  " if done else "todo  ") + "  ".join(f"{k}={v}" for k, v in axes.items())
+            )
+        n_done = sum(d for _, d in rows)
+        click.echo(f"{len(rows)} cells, {n_done} done, {len(rows) - n_done} to compute -> {out}")
+        return
+    backend = make_backend(scheduler, workers)  # an unreachable scheduler fails here
+
+    def started(b):
+        if b.dashboard_link:
+            click.echo(f"dashboard: {b.dashboard_link}", err=True)
+
+    try:
+        run, paths = run_sweep(
+            settings, out, backend=backend, on_start=started, figures=not no_figures
+        )
+    finally:
+        backend.close()
+    click.echo(
+        f"{len(run.records)} cells ({run.computed} computed, {run.skipped} on disk) on "
+        f"{run.workers} worker(s) in {run.seconds:.1f} s"
+    )
+    names = [Path(paths["csv"]).name]
+    if "parquet" in paths:
+        names.append("results.parquet")
+    click.echo(
+        f"wrote {out}/" + ", ".join(names) + f", {len(paths['figures'])} figure(s), report.md"
+    )

@@ -1,0 +1,407 @@
+"""The work of one cell group, as pure functions that run on any worker.
+
+This is the sweep's one interface to :mod:`alvimg.evaluate`: :func:`score_group` composes
+evaluate's building blocks (``_heading_deltas``, ``_match_arrays``, ``PairSet``, the method
+registry, ``true_bearings``, ``summarise_errors``, ``return_ratio``) exactly as
+``run_evaluate`` does, so a cell with no disturbance gives evaluate's numbers. When evaluate
+changes, this module is the one to adapt.
+
+Views are laid out twice: indices ``0..N-1`` are the home snapshots (from ``homes_from``, or
+the dataset itself) and ``N..2N-1`` the current views (disturbed). A pair (home k, current
+j) is then the capture pair ``(k, N + j)`` of a combined dataset, so evaluate's functions
+(which key pairs by ``(min, max)``) see every ordered pair as its own pair, home first.
+Matching keeps evaluate's orientation and seed (capture ``min(k, j)`` first), then turns the
+result home-first: undisturbed, a pair's matches and rotation are evaluate's.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from alvimg.align import PairMatches, RotationEstimate, estimate_rotation
+from alvimg.conventions import angular_error
+from alvimg.dataset import Dataset
+from alvimg.evaluate import (
+    MIN_KEYPOINTS,
+    EvaluateSettings,
+    Poses,
+    _heading_deltas,
+    _match_arrays,
+    load_poses,
+    return_ratio,
+    summarise_errors,
+    true_bearings,
+)
+from alvimg.features import Features, MatchSettings, match_features
+from alvimg.homing import MATCH_METHODS, METHODS, PairSet, homing_directions
+from alvimg.sweep.perturb import (
+    Perturbation,
+    budget,
+    compass_error_rad,
+    perturb_current,
+    roll_columns,
+    rotation_rad,
+)
+
+# Distances of the abstention contract's error bands (m).
+DISTANCE_BANDS_M = (0.0, 0.75, 1.25, 2.0, np.inf)
+
+
+@dataclass
+class Prepared:
+    """One dataset entry's captures, poses and the combined (homes + currents) dataset."""
+
+    combined: Dataset  # 2N captures: home snapshots, then current views
+    poses: Poses  # (2N) scoring truth of the combined dataset
+    n: int  # captures per half
+    grid_xy: np.ndarray  # (N, 2) current positions: the grid the return-ratio agent walks
+    projection: object  # the panoramas' Projection
+
+
+def _combine(home: Dataset, current: Dataset) -> Dataset:
+    """Homes then currents in one Dataset (image paths absolute, columns concatenated)."""
+    both = (home, current)
+    extra = {
+        k: home.extra.get(k, [""] * len(home)) + current.extra.get(k, [""] * len(current))
+        for k in dict.fromkeys([*home.extra, *current.extra])
+    }
+    return Dataset(
+        root=current.root,
+        ids=[f"home:{i}" for i in home.ids] + list(current.ids),
+        images=[str(d.image_path(i)) for d in both for i in range(len(d))],
+        x=np.concatenate([home.x, current.x]),
+        y=np.concatenate([home.y, current.y]),
+        z=np.concatenate([home.z, current.z]),
+        heading_deg=np.concatenate([home.heading_deg, current.heading_deg]),
+        t=np.concatenate([home.t, current.t]),
+        extra=extra,
+        meta=current.meta,
+    )
+
+
+def prepare(path: str, homes_from: str = "", poses: str = "given", cache_dir=None) -> Prepared:
+    """Load a dataset entry: current views from ``path``, homes from ``homes_from`` (same ids).
+
+    Only captures present in both are used; their order is ``path``'s.
+    """
+    from alvimg.dataset import load_dataset
+    from alvimg.errors import DatasetError
+
+    current = load_dataset(path)
+    home = load_dataset(homes_from) if homes_from else current
+    if homes_from:
+        shared = [i for i, cid in enumerate(current.ids) if cid in set(home.ids)]
+        if len(shared) < 2:
+            raise DatasetError(
+                f"{homes_from}: shares {len(shared)} capture id(s) with {path}; homes_from "
+                f"needs the same capture ids"
+            )
+        current = current.subset(shared)
+        home = home.subset([home.index(cid) for cid in current.ids])
+        if home.projection != current.projection:
+            raise DatasetError(f"{homes_from}: projection differs from {path}'s")
+    p_home = load_poses(home, "given", cache_dir)
+    p_cur = load_poses(current, poses, cache_dir)
+    combined = _combine(home, current)
+    both = Poses(
+        np.concatenate([p_home.xy, p_cur.xy]),
+        np.concatenate([p_home.heading_rad, p_cur.heading_rad]),
+        np.concatenate([p_home.ok, p_cur.ok]),
+        p_cur.source,
+    )
+    return Prepared(combined, both, len(current), p_cur.xy.copy(), current.projection)
+
+
+# --------------------------------------------------------------------------------------------
+# Disturbed views
+# --------------------------------------------------------------------------------------------
+_VIEWS: dict = {}  # per-worker memo: a group's chunks on one worker disturb the views once
+
+
+def views(base_home, base_current, p: Perturbation, seed: int, prep: Prepared, lat_band, key):
+    """Home snapshots (budget only) and disturbed current views, lists of N (None = unusable)."""
+    memo_key = (key, p.keypoint_part)
+    if memo_key in _VIEWS:
+        return _VIEWS[memo_key]
+    homes = [None if f is None else budget(f, p.max_keypoints) for f in base_home]
+    currents = [
+        None if f is None else perturb_current(f, p, seed, j, prep.projection, lat_band)
+        for j, f in enumerate(base_current)
+    ]
+    if len(_VIEWS) >= 2:
+        _VIEWS.pop(next(iter(_VIEWS)))
+    _VIEWS[memo_key] = homes, currents
+    return homes, currents
+
+
+def usable(prep: Prepared, base_home, base_current) -> np.ndarray:
+    """Captures (of N) that take part: features in both roles and known positions (evaluate's
+    rule, on the undisturbed views: a disturbance never removes a capture from the grid)."""
+    n = prep.n
+    ok = np.array(
+        [
+            h is not None and c is not None and len(h) >= MIN_KEYPOINTS and len(c) >= MIN_KEYPOINTS
+            for h, c in zip(base_home, base_current, strict=True)
+        ]
+    )
+    return ok & prep.poses.ok[:n] & prep.poses.ok[n:]
+
+
+def group_pairs(prep: Prepared, cap: np.ndarray) -> list[tuple[int, int]]:
+    """Every ordered (home k, current j) pair of usable captures, k != j, home-major."""
+    return [(int(k), int(j)) for k in cap for j in cap if k != j]
+
+
+# --------------------------------------------------------------------------------------------
+# Matching (one chunk of a group's pairs)
+# --------------------------------------------------------------------------------------------
+def _home_first(pm: PairMatches, swap: bool) -> PairMatches:
+    if not swap:
+        return pm
+    est = pm.estimate
+    r = est.b_from_a.T
+    turned = RotationEstimate(
+        r, -est.yaw_rad, est.model, est.n_matches, est.n_inliers, est.inliers, -r @ est.translation
+    )
+    return PairMatches(pm.matches[:, ::-1].copy(), pm.inliers, turned)
+
+
+def match_chunk(
+    pairs, base_home, base_current, p, seed, prep, lat_band, key, match_settings, align_settings
+):
+    """Match and verify ordered pairs; returns ``([(k, j, PairMatches home-first)], seconds)``.
+
+    Like evaluate, each pair is matched with capture ``a = min(k, j)`` first and RANSAC is
+    seeded by ``(seed, a, b)``, so the result does not depend on the work split.
+    """
+    from alvimg.features import single_threaded_worker
+
+    single_threaded_worker()
+    t0 = time.perf_counter()
+    homes, currents = views(base_home, base_current, p, seed, prep, lat_band, key)
+    out = []
+    for k, j in pairs:
+        a, b = min(k, j), max(k, j)
+        fa, fb = (homes[k], currents[j]) if a == k else (currents[j], homes[k])
+        m = match_features(fa, fb, match_settings)
+        est = estimate_rotation(
+            fa.bearings_cam[m[:, 0]],
+            fb.bearings_cam[m[:, 1]],
+            align_settings,
+            rng=np.random.default_rng((align_settings.seed, a, b)),
+        )
+        out.append((k, j, _home_first(PairMatches(m, est.inliers, est), swap=a != k)))
+    return out, time.perf_counter() - t0
+
+
+# --------------------------------------------------------------------------------------------
+# Scoring (every alignment and method of one group)
+# --------------------------------------------------------------------------------------------
+def _disturbed_dataset(prep: Prepared, p: Perturbation, seed: int, width: int) -> Dataset:
+    """The combined dataset as the disturbed current views see it: compass error on their
+    heading column, and the rotation in their true heading (the camera really is turned)."""
+    d = prep.combined
+    n = prep.n
+    heading = d.heading_deg.copy()
+    err = np.array([compass_error_rad(p, seed, j) for j in range(n)])
+    heading[n:] += np.rad2deg(err)
+    extra = dict(d.extra)
+    turn = np.array([rotation_rad(p, seed, j, width) for j in range(n)])
+    if "heading_true" in extra and turn.any():
+        col = list(extra["heading_true"])
+        for j in np.flatnonzero(turn):
+            if col[n + j].strip():
+                col[n + j] = repr(float(col[n + j]) + float(np.rad2deg(turn[j])))
+        extra["heading_true"] = col
+    return replace(d, heading_deg=heading, extra=extra)
+
+
+def _spectra_fn(prep: Prepared, p: Perturbation, seed: int, alignment):
+    """Visual-compass spectra of the combined views, the current panoramas rolled by the
+    disturbance's rotation (whole columns: exactly what a turned camera records)."""
+    from alvimg.align import visual_compass_spectra
+    from alvimg.loading import read_image
+
+    def spectra(needed):
+        images = []
+        for i in range(2 * prep.n):
+            if i not in needed:
+                images.append(None)
+                continue
+            image = read_image(prep.combined.image_path(i))
+            if i >= prep.n:
+                yaw = rotation_rad(p, seed, i - prep.n, image.shape[1])
+                image = roll_columns(image, yaw)
+            images.append(image)
+        blank = np.zeros_like(next(im for im in images if im is not None))
+        return visual_compass_spectra(
+            [blank if im is None else im for im in images], prep.projection, alignment
+        )
+
+    return spectra
+
+
+def _band_aae(err_deg, dist_m) -> list[float]:
+    out = []
+    for lo, hi in zip(DISTANCE_BANDS_M[:-1], DISTANCE_BANDS_M[1:], strict=True):
+        sel = (dist_m >= lo) & (dist_m < hi)
+        out.append(float(err_deg[sel].mean()) if sel.any() else float("nan"))
+    return out
+
+
+def _cell_metrics(err, answered, home, truth_dist, rr) -> dict:
+    """The cell's figures under the abstention contract (docs: HELPERS contracts).
+
+    ``aae_deg`` and ``median_deg`` over answered pairs; ``aae90_deg`` counts an abstention
+    as 90 deg; ``aae180_deg`` as 180 (evaluate's figure before abstention existed).
+    """
+    answered = np.asarray(answered, bool)
+    m = summarise_errors(err[answered], home[answered])
+    m90 = summarise_errors(np.where(answered, err, np.pi / 2), home)
+    m180 = summarise_errors(np.where(answered, err, np.pi), home)
+    return {
+        "aae_deg": m["aae_deg"],
+        "median_deg": m["median_deg"],
+        "aae90_deg": m90["aae_deg"],
+        "aae180_deg": m180["aae_deg"],
+        "frac_under_45": m180["frac_under_45"],
+        "frac_under_90": m180["frac_under_90"],
+        "coverage": float(answered.mean()) if len(answered) else float("nan"),
+        "rr": rr,
+        "n_pairs": int(len(err)),
+        "n_no_direction": int((~answered).sum()),
+        "aae_by_distance_deg": _band_aae(np.rad2deg(err[answered]), truth_dist[answered]),
+    }
+
+
+def score_group(
+    chunks,
+    base_home,
+    base_current,
+    p,
+    seed,
+    prep: Prepared,
+    lat_band,
+    key,
+    cells,
+    alignment,
+    score_settings,
+    n_group_cells,
+):
+    """The metrics of every (align, method) cell of one group.
+
+    Parameters
+    ----------
+    chunks : list of match_chunk results (empty when no cell needs matches)
+    cells : list of (align, method)
+    n_group_cells : cells sharing ``chunks`` (this task's and the other compass errors'),
+        over which the matching time is shared
+
+    Returns
+    -------
+    dict (align, method) -> metrics dict (with ``seconds``: the cell's share of the work)
+    """
+    t0 = time.perf_counter()
+    n = prep.n
+    homes, currents = views(base_home, base_current, p, seed, prep, lat_band, key)
+    cap = np.flatnonzero(usable(prep, base_home, base_current))
+    pair_data, match_seconds = {}, 0.0
+    for result, seconds in chunks:
+        match_seconds += seconds
+        for k, j, pm in result:
+            pair_data[(k, n + j)] = pm
+    hh, cc = np.meshgrid(cap, cap, indexing="ij")
+    keep = hh != cc
+    home, current = hh[keep], cc[keep] + n
+    width = next(f.width for f in base_current if f is not None)
+    dataset = _disturbed_dataset(prep, p, seed, width)
+    features = list(homes) + list(currents)
+    truth = true_bearings(prep.poses.xy, home, current)
+    dist = np.linalg.norm(prep.poses.xy[home] - prep.poses.xy[current], axis=1)
+    k_of_home = {int(h): k for k, h in enumerate(cap)}
+    rows = [k_of_home[int(h)] for h in home]
+    need_pairs = bool(pair_data)
+    out = {}
+    shared = time.perf_counter() - t0
+    for align in dict.fromkeys(a for a, _ in cells):
+        t = time.perf_counter()
+        methods = tuple(m for a, m in cells if a == align)
+        settings = EvaluateSettings(align=align, method=methods[0], methods=methods)
+        settings = replace(settings, alignment=alignment)
+        delta, home_heading, *_ = _heading_deltas(
+            settings,
+            dataset,
+            prep.poses,
+            home,
+            current,
+            pair_data,
+            _spectra_fn(prep, p, seed, alignment),
+        )
+        if need_pairs:
+            mp, mh, mc = _match_arrays(home, current, pair_data)
+        else:
+            mp = mh = mc = np.zeros(0, np.intp)
+        pairs = PairSet(home, current, delta, features, mp, mh, mc)
+        t_align = time.perf_counter() - t
+        for method in methods:
+            t = time.perf_counter()
+            if method in MATCH_METHODS and not need_pairs:
+                raise AssertionError("a matching method in a group without matches")
+            vec, used = METHODS[method](pairs)
+            est, _ = homing_directions(vec, home_heading)
+            answered = used > 0
+            err = np.where(answered, angular_error(est, truth), np.pi)
+            table = np.full((len(cap), n), np.nan)
+            table[rows, current - n] = np.where(answered, est, np.nan)
+            rr = float("nan")
+            if len(cap) >= 3:
+                rr = float(return_ratio(prep.grid_xy, cap, table, score_settings)[0].mean())
+            metrics = _cell_metrics(err, answered, home, dist, rr)
+            own = time.perf_counter() - t
+            metrics["seconds"] = (
+                match_seconds / n_group_cells + shared / len(cells) + t_align / len(methods) + own
+            )
+            out[(align, method)] = metrics
+    return out
+
+
+def needs_matches(cells) -> bool:
+    """Whether any (align, method) of a group uses descriptor matches."""
+    return any(a == "features" or m in MATCH_METHODS for a, m in cells)
+
+
+def chunked(pairs: list, size: int) -> list[list]:
+    """``pairs`` cut into consecutive chunks of at most ``size``."""
+    return [pairs[i : i + size] for i in range(0, len(pairs), max(1, size))]
+
+
+def extract_view(image_path: str, projection, settings) -> Features | str:
+    """Worker: one panorama's features, or the error message if it cannot be used."""
+    from alvimg.errors import AlvimgError
+    from alvimg.features import extract_features, single_threaded_worker
+    from alvimg.loading import read_image
+
+    single_threaded_worker()
+    try:
+        grey, alpha = read_image(image_path, projection, keep_alpha=True)
+        return extract_features(grey, projection, settings, mask=alpha)
+    except AlvimgError as exc:
+        return str(exc)
+
+
+__all__ = [
+    "MatchSettings",
+    "Prepared",
+    "chunked",
+    "extract_view",
+    "group_pairs",
+    "match_chunk",
+    "needs_matches",
+    "prepare",
+    "score_group",
+    "usable",
+    "views",
+]

@@ -1,0 +1,335 @@
+"""The sweep's outputs: ``results.csv`` (+ parquet), one figure per disturbance axis, ``report.md``.
+
+Figures follow the paper's (a metric against a Table 2 parameter, categorical in the
+values' order): per dataset and disturbance axis, AAE, median error, return ratio and
+coverage, a colour per method and a line style per alignment. Where an axis has a Table 2
+counterpart and the point-world study's ``summary.csv`` (``alvimg simulate --paper``) is
+given, its success rate (mean over worlds 1-4) is drawn on the return-ratio panel at the
+matching values: removed features out of the paper's 1000 per world for ``occlusion``, fake
+counts for ``fake``, features per world for ``max_keypoints``, radians for the rotation, and
+noise in metres at 2.5 m (``perturb.POINT_WORLD_DISTANCE_M``) for ``bearing_noise_deg``.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+from pathlib import Path
+
+import numpy as np
+
+from alvimg.sweep.perturb import PERTURBATION_AXES, POINT_WORLD_DISTANCE_M, Perturbation
+from alvimg.utils import atomic_path, atomic_write_text, logger, to_json
+
+AXIS_COLUMNS = (
+    "dataset",
+    "homes_from",
+    "features",
+    "align",
+    "method",
+    "varied",
+    *PERTURBATION_AXES,
+)
+METRIC_COLUMNS = (
+    "aae_deg",
+    "median_deg",
+    "coverage",
+    "rr",
+    "ca",
+    "aae90_deg",
+    "aae180_deg",
+    "frac_under_45",
+    "frac_under_90",
+    "n_pairs",
+    "n_no_direction",
+)
+PANELS = (
+    ("aae_deg", "AAE over answered pairs (deg)"),
+    ("median_deg", "median error (deg)"),
+    ("rr", "return ratio"),
+    ("coverage", "coverage (answered pairs)"),
+)
+AXIS_LABELS = {
+    "occlusion": "fraction of the current view's keypoints removed",
+    "fake": "fake detections added to the current view",
+    "bearing_noise_deg": "sd of the noise on current bearings (deg)",
+    "compass_error_deg": "sd of the current compass error (deg)",
+    "max_keypoints": "keypoint budget, strongest N in both views (0 = all)",
+    "max_rotation_deg": "maximum random rotation of the current panorama (deg)",
+}
+# Image axis -> (point-world parameter, value in its units)
+POINT_WORLD = {
+    "occlusion": ("removed", lambda v: v * 1000.0),
+    "fake": ("fake", float),
+    "max_keypoints": ("features", lambda v: 1000.0 if v == 0 else float(v)),
+    "max_rotation_deg": ("rotation", math.radians),
+    "bearing_noise_deg": ("noise", lambda v: math.radians(v) * POINT_WORLD_DISTANCE_M),
+}
+METHOD_COLOURS = ("tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown")
+ALIGN_STYLES = ("-", "--", ":", "-.", (0, (5, 1)))
+
+
+def result_rows(records: list[dict]) -> list[dict]:
+    """One flat row per cell: every axis value, the metrics, seconds and the cell key."""
+    rows = []
+    for rec in records:
+        m = rec["metrics"]
+        row = {k: rec["axes"][k] for k in AXIS_COLUMNS}
+        row.update({k: m.get(k, float("nan")) for k in METRIC_COLUMNS})
+        row["seconds"] = rec["seconds"]
+        row["key"] = rec["key"]
+        rows.append(row)
+    return rows
+
+
+def _csv_text(rows: list[dict]) -> str:
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=list(rows[0]), lineterminator="\n")
+    writer.writeheader()
+    for r in rows:
+        writer.writerow(
+            {k: ("" if isinstance(v, float) and not math.isfinite(v) else v) for k, v in r.items()}
+        )
+    return buf.getvalue()
+
+
+def write_parquet(rows: list[dict], path: Path) -> Path | None:
+    """``results.parquet`` if pyarrow is importable; None otherwise."""
+    try:
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+    except ImportError:
+        return None
+    with atomic_path(path) as tmp:
+        pq.write_table(pa.Table.from_pylist(rows), tmp)
+    return path
+
+
+def read_point_world(path: str) -> dict:
+    """``parameter -> {value: mean success rate over worlds}`` from a study's summary.csv."""
+    if not path or not Path(path).is_file():
+        return {}
+    out: dict = {}
+    with open(path, encoding="utf-8") as f:
+        for r in csv.DictReader(f):
+            out.setdefault(r["parameter"], {}).setdefault(float(r["value"]), []).append(
+                float(r["success_rate"])
+            )
+    return {p: {v: float(np.mean(s)) for v, s in vals.items()} for p, vals in out.items()}
+
+
+def _point_world_at(point_world: dict, axis: str, values) -> list[float]:
+    """The point-world success rate at each image-axis value (NaN where none matches)."""
+    if axis not in POINT_WORLD or POINT_WORLD[axis][0] not in point_world:
+        return [float("nan")] * len(values)
+    name, convert = POINT_WORLD[axis]
+    table = point_world[name]
+    out = []
+    for v in values:
+        x = convert(v)
+        near = [k for k in table if math.isclose(k, x, rel_tol=0.02, abs_tol=1e-9)]
+        out.append(table[near[0]] if near else float("nan"))
+    return out
+
+
+def axis_values(rows: list[dict], axis: str) -> list:
+    """The values of ``axis`` in the cells that vary it, with the undisturbed value, sorted."""
+    default = getattr(Perturbation(), axis)
+    vals = {r[axis] for r in rows if r["varied"] in (axis, "default")} | {default}
+    return sorted(vals)
+
+
+def _curve(rows, axis, values, metric, **fixed) -> list[float]:
+    sel = [
+        r
+        for r in rows
+        if all(r[k] == v for k, v in fixed.items()) and r["varied"] in (axis, "default")
+    ]
+    by_value = {r[axis]: r[metric] for r in sel}
+    return [float(by_value.get(v, float("nan"))) for v in values]
+
+
+def plot_axis(rows, axis: str, dataset: str, point_world: dict, path: Path) -> Path:
+    """Four panels (AAE, median, RR, coverage) against one disturbance axis."""
+    from alvimg.utils import pyplot
+
+    plt = pyplot()
+    rows = [r for r in rows if r["dataset"] == dataset]
+    values = axis_values(rows, axis)
+    methods = list(dict.fromkeys(r["method"] for r in rows))
+    aligns = list(dict.fromkeys(r["align"] for r in rows))
+    features = list(dict.fromkeys(r["features"] for r in rows))
+    x = np.arange(len(values), dtype=float)
+    fig, axes = plt.subplots(2, 2, figsize=(11, 7.5), dpi=100, sharex=True)
+    for ax, (metric, label) in zip(axes.ravel(), PANELS, strict=True):
+        for mi, method in enumerate(methods):
+            for ai, align in enumerate(aligns):
+                for feat in features:
+                    y = _curve(
+                        rows, axis, values, metric, method=method, align=align, features=feat
+                    )
+                    name = f"{method}, {align}" + (f", {feat}" if len(features) > 1 else "")
+                    ax.plot(
+                        x,
+                        y,
+                        color=METHOD_COLOURS[mi % len(METHOD_COLOURS)],
+                        linestyle=ALIGN_STYLES[ai % len(ALIGN_STYLES)],
+                        marker="o",
+                        ms=3.5,
+                        label=name,
+                    )
+        if metric == "rr":
+            pw = _point_world_at(point_world, axis, values)
+            if np.isfinite(pw).any():
+                ax.plot(
+                    x,
+                    pw,
+                    color="black",
+                    linestyle="none",
+                    marker="s",
+                    ms=6,
+                    mfc="none",
+                    label="point world: success rate,\nmean of worlds 1-4 (simulate --paper)",
+                )
+        if metric in ("rr", "coverage"):
+            ax.set_ylim(-0.05, 1.05)
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+    axes[0, 0].legend(fontsize=7, loc="best")
+    if np.isfinite(_point_world_at(point_world, axis, values)).any():
+        axes[1, 0].legend(fontsize=7, loc="best")
+    for ax in axes[1]:
+        ax.set_xticks(x)
+        ax.set_xticklabels([f"{v:g}" for v in values], rotation=45 if len(values) > 7 else 0)
+        ax.set_xlabel(AXIS_LABELS[axis])
+    fig.suptitle(f"{dataset}: homing on images against {axis}", fontsize=11)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp)
+    plt.close(fig)
+    return path
+
+
+def estimate_cluster(rows: list[dict], run, workers: int = 32) -> dict:
+    """Wall-time estimate of the whole sweep on ``workers`` workers from measured cell costs.
+
+    Sum of the cells' worker-seconds (each cell's share of its group's matching and its own
+    scoring), divided over the workers with the parallel efficiency measured in this run
+    when it computed enough cells (else 1), and never less than the costliest group.
+    """
+    total = float(sum(r["seconds"] for r in rows))
+    eff = 1.0
+    if run is not None and run.computed >= 2 * run.workers and run.timings.get("cells_s"):
+        eff = min(
+            1.0, total * run.computed / max(len(rows), 1) / (run.timings["cells_s"] * run.workers)
+        )
+    groups: dict = {}
+    for r in rows:
+        key = (
+            r["dataset"],
+            r["features"],
+            *(r[a] for a in PERTURBATION_AXES if a != "compass_error_deg"),
+        )
+        groups[key] = groups.get(key, 0.0) + r["seconds"]
+    longest = max(groups.values(), default=0.0)
+    return {
+        "cells": len(rows),
+        "worker_seconds": total,
+        "efficiency": eff,
+        "workers": workers,
+        "estimate_s": max(total / (workers * eff), longest / max(1, workers // 2)),
+    }
+
+
+def _table(rows: list[dict], axis: str, dataset: str, metric: str, fmt: str) -> str:
+    rows = [r for r in rows if r["dataset"] == dataset]
+    values = axis_values(rows, axis)
+    combos = list(dict.fromkeys((r["method"], r["align"], r["features"]) for r in rows))
+    head = "| method | align | features | " + " | ".join(f"{v:g}" for v in values) + " |"
+    lines = [head, "|" + "---|" * (3 + len(values))]
+    for method, align, feat in combos:
+        y = _curve(rows, axis, values, metric, method=method, align=align, features=feat)
+        cells = ["" if not math.isfinite(v) else format(v, fmt) for v in y]
+        lines.append(f"| {method} | {align} | {feat} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def write_outputs(spec, run, out_dir: Path, figures: bool = True) -> dict:
+    """results.csv, results.parquet (if pyarrow), figures and report.md; returns their paths."""
+    out_dir = Path(out_dir)
+    rows = result_rows(run.records)
+    paths = {"csv": atomic_write_text(out_dir / "results.csv", _csv_text(rows))}
+    parquet = write_parquet(rows, out_dir / "results.parquet")
+    if parquet is not None:
+        paths["parquet"] = parquet
+    point_world = read_point_world(spec.point_world)
+    if spec.point_world and not point_world:
+        logger.warning(
+            "%s: no point-world summary there; figures without the overlay", spec.point_world
+        )
+    datasets = list(dict.fromkeys(r["dataset"] for r in rows))
+    axes = [a for a in PERTURBATION_AXES if a in spec.perturbations]
+    figs = []
+    if figures:
+        for d in datasets:
+            for axis in axes:
+                figs.append(
+                    plot_axis(rows, axis, d, point_world, out_dir / f"sweep_{d}_{axis}.png")
+                )
+    paths["figures"] = figs
+    est = estimate_cluster(rows, run)
+    lines = [
+        f"# Sweep: {Path(spec.source).name}",
+        "",
+        f"{len(rows)} cells ({run.computed} computed in this run, {run.skipped} from disk) on "
+        f"{run.workers} worker(s) in {run.seconds:.1f} s. Datasets: {', '.join(datasets)}; "
+        f"methods: {', '.join(spec.methods)}; alignments: {', '.join(spec.alignments)}; "
+        f"combine: {spec.combine}; seed {spec.seed}.",
+        "",
+        "Every disturbance but the keypoint budget acts on the current view only; AAE and the "
+        "median are over the pairs a method answered, coverage is the fraction answered, RR the "
+        "return ratio of agents walking the capture grid (as `alvimg evaluate`).",
+        "",
+        "## Cost and a 32-worker estimate",
+        "",
+        f"Measured worker time of all cells: {est['worker_seconds']:.0f} s "
+        f"({est['worker_seconds'] / max(len(rows), 1):.2f} s per cell on average; a cell's "
+        "share of its group's matching plus its own scoring). Parallel efficiency of this run: "
+        f"{est['efficiency']:.2f}. Estimated wall time on a 32-worker cluster: "
+        f"**{est['estimate_s']:.0f} s** (worker time / (32 x efficiency), at least the "
+        "costliest group over 16 workers).",
+        "",
+    ]
+    for d in datasets:
+        lines += [f"## {d}", ""]
+        for axis in axes:
+            lines += [
+                f"### {axis}: {AXIS_LABELS[axis]}",
+                "",
+                f"![{axis}](sweep_{d}_{axis}.png)" if figures else "",
+                "",
+                "AAE (deg):",
+                "",
+                _table(rows, axis, d, "aae_deg", ".1f"),
+                "",
+                "Return ratio:",
+                "",
+                _table(rows, axis, d, "rr", ".2f"),
+                "",
+            ]
+            pw = _point_world_at(
+                point_world, axis, axis_values([r for r in rows if r["dataset"] == d], axis)
+            )
+            if np.isfinite(pw).any():
+                lines += [
+                    "Point-world success rate (mean of worlds 1-4) at the same values: "
+                    + ", ".join("-" if not math.isfinite(v) else f"{v:.2f}" for v in pw),
+                    "",
+                ]
+    lines += ["## Spec", "", "```json", to_json({"spec": spec}), "```", ""]
+    paths["report"] = atomic_write_text(out_dir / "report.md", "\n".join(lines))
+    return paths
+
+
+__all__ = ["estimate_cluster", "plot_axis", "read_point_world", "result_rows", "write_outputs"]

@@ -1,0 +1,414 @@
+"""Running a sweep: features once per (dataset, setting), groups of cells as Dask tasks.
+
+The task graph of one group (cells sharing a dataset, a feature setting and the keypoint
+part of a disturbance): ``match_chunk`` tasks over slices of the ordered pairs (so one
+group's pairs spread over workers), then one ``score_group`` task that scores every
+alignment and method of the group. The undisturbed features of each dataset are extracted
+once (one task per image), cached under ``OUT/features/<settings hash>/<image sha>.npz``
+(keyed by the image's content, so a changed image is redone), and scattered to every
+worker once. Each finished cell is written at once to ``OUT/cells/<cell key>.json``; a rerun
+skips the cells on disk, and a task lost with a killed worker is rerun by Dask.
+
+Backends: :class:`SerialBackend` (this process, in order) and :class:`DaskBackend`
+(``LocalCluster`` with one single-threaded worker process per core, or the scheduler at a
+``tcp://`` address; workers then need the datasets at the same paths).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from alvimg.errors import AlvimgError
+from alvimg.features import FEATURES_VERSION, Features
+from alvimg.sweep import cells as cellwork
+from alvimg.sweep.spec import CELL_VERSION, Cell, SweepSpec, cell_axes, expand_cells
+from alvimg.utils import atomic_write_json, logger, progress, settings_hash
+
+CONNECT_TIMEOUT_S = 10.0  # how long to try a scheduler address before giving up
+
+
+# --------------------------------------------------------------------------------------------
+# Backends: the three operations the sweep needs
+# --------------------------------------------------------------------------------------------
+class _Done:
+    """A computed value standing in for a future (the serial backend)."""
+
+    def __init__(self, value):
+        self.value = value
+
+
+class SerialBackend:
+    """Everything in this process, in submission order (the reference for Dask runs)."""
+
+    workers = 1
+    dashboard_link = ""
+
+    def put(self, obj):
+        return obj
+
+    def submit(self, fn, *args):
+        args = [a.value if isinstance(a, _Done) else a for a in args]
+        args = [
+            [x.value if isinstance(x, _Done) else x for x in a] if isinstance(a, list) else a
+            for a in args
+        ]
+        return _Done(fn(*args))
+
+    def as_completed(self, futures):
+        for f in futures:
+            yield f, f.value
+
+    def close(self):
+        pass
+
+
+class DaskBackend:
+    """A ``dask.distributed`` client: a LocalCluster (``"local"``) or a scheduler address.
+
+    Raises :class:`AlvimgError` (one line) when the scheduler cannot be reached.
+    """
+
+    def __init__(self, scheduler: str = "local", workers: int | None = None, timeout_s=None):
+        try:
+            from dask.distributed import Client, LocalCluster
+        except ImportError as exc:  # pragma: no cover - a dependency
+            raise AlvimgError(f"the sweep needs dask[distributed] ({exc})") from None
+        import logging
+
+        self.cluster = None
+        if scheduler == "local":
+            n = workers or os.cpu_count() or 1
+            self.cluster = LocalCluster(
+                n_workers=n,
+                threads_per_worker=1,
+                processes=True,
+                dashboard_address=":0",
+                silence_logs=logging.ERROR,
+                env={"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"},
+            )
+            self.client = Client(self.cluster)
+        else:
+            if not scheduler.startswith(("tcp://", "tls://", "ws://", "wss://", "inproc://")):
+                raise AlvimgError(
+                    f"--scheduler {scheduler!r}: expected 'local' or an address like "
+                    f"tcp://HOST:8786"
+                )
+            timeout_s = CONNECT_TIMEOUT_S if timeout_s is None else timeout_s
+            try:
+                self.client = Client(scheduler, timeout=f"{timeout_s}s")
+            except (OSError, TimeoutError) as exc:
+                raise AlvimgError(
+                    f"--scheduler {scheduler}: cannot reach the Dask scheduler ({exc})"
+                ) from None
+        self.workers = max(1, len(self.client.scheduler_info().get("workers", {})))
+        self.dashboard_link = self.client.dashboard_link or ""
+
+    def put(self, obj):
+        return self.client.scatter(obj, broadcast=True)
+
+    def submit(self, fn, *args):
+        return self.client.submit(fn, *args, pure=False)
+
+    def as_completed(self, futures):
+        from dask.distributed import as_completed
+
+        for f in as_completed(futures):
+            yield f, f.result()
+
+    def close(self):
+        self.client.close()
+        if self.cluster is not None:
+            self.cluster.close()
+
+
+def make_backend(scheduler: str = "local", workers: int | None = None):
+    """``"serial"`` (this process), ``"local"`` (a LocalCluster) or a scheduler address."""
+    if scheduler == "serial":
+        return SerialBackend()
+    return DaskBackend(scheduler, workers)
+
+
+# --------------------------------------------------------------------------------------------
+# Features, once per (dataset, setting), keyed by content
+# --------------------------------------------------------------------------------------------
+def file_sha(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()[:20]
+
+
+def dataset_key(prep: cellwork.Prepared, shas: list[str]) -> str:
+    """The content key of a prepared dataset entry: its captures, truth and images."""
+    d = prep.combined
+    table = {
+        "ids": d.ids,
+        "xy": np.round(prep.poses.xy, 9),
+        "heading": np.round(d.heading_deg, 9),
+        "extra": d.extra,
+        "projection": prep.projection.to_json(),
+        "images": shas,
+    }
+    return settings_hash(table, length=20)
+
+
+def _load_cached(path: Path) -> Features | None:
+    try:
+        f = Features.load(path)
+    except Exception:  # a damaged cache file is redone
+        return None
+    return f if f.meta.get("version") == FEATURES_VERSION else None
+
+
+def extract_features_cached(backend, prep, shas, settings, out_dir: Path):
+    """Features of the 2N combined views (None where unusable), extracted once and cached."""
+    cache = out_dir / "features" / settings_hash((FEATURES_VERSION, asdict(settings)))
+    feats: list = [None] * len(shas)
+    todo: dict[str, list[int]] = {}
+    for i, sha in enumerate(shas):
+        cached = _load_cached(cache / f"{sha}.npz")
+        if cached is not None:
+            feats[i] = cached
+        else:
+            todo.setdefault(sha, []).append(i)
+    futures = {
+        backend.submit(
+            cellwork.extract_view, str(prep.combined.image_path(idx[0])), prep.projection, settings
+        ): sha
+        for sha, idx in todo.items()
+    }
+    for future, result in progress(
+        backend.as_completed(list(futures)), total=len(futures), desc="features"
+    ):
+        sha = futures[future]
+        if isinstance(result, str):
+            logger.warning("skipped %s", result)
+            continue
+        result.save(cache / f"{sha}.npz")
+        for i in todo[sha]:
+            feats[i] = result
+    return feats
+
+
+# --------------------------------------------------------------------------------------------
+# Cells on disk
+# --------------------------------------------------------------------------------------------
+def cell_path(out_dir: Path, cell: Cell) -> Path:
+    return Path(out_dir) / "cells" / f"{cell.key}.json"
+
+
+def read_cell(out_dir: Path, cell: Cell) -> dict | None:
+    """A finished cell's record, or None if absent or unusable (then it is redone)."""
+    try:
+        rec = json.loads(cell_path(out_dir, cell).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    if (
+        not isinstance(rec, dict)
+        or rec.get("key") != cell.key
+        or rec.get("version") != CELL_VERSION
+    ):
+        return None
+    return rec
+
+
+@dataclass
+class SweepRun:
+    """What :func:`run_cells` did."""
+
+    records: list[dict]  # one per cell, in spec order
+    computed: int  # cells computed in this run
+    skipped: int  # cells found on disk
+    seconds: float  # wall time of the run
+    workers: int
+    dashboard_link: str = ""
+    timings: dict = field(default_factory=dict)
+
+
+def _auto_chunk(n_pairs: int, workers: int, n_groups: int) -> int:
+    """Pairs per matching task: one task per group when groups alone keep every worker busy,
+    else enough slices that one group's pairs spread over all workers."""
+    if n_groups >= 4 * workers:
+        return max(n_pairs, 1)
+    return max(32, -(-n_pairs // (2 * workers)))
+
+
+def run_cells(
+    spec: SweepSpec,
+    out_dir: str | Path,
+    backend=None,
+    only_missing: bool = True,
+    on_start=None,
+) -> SweepRun:
+    """Compute every cell of ``spec`` that is not on disk under ``out_dir/cells``.
+
+    Parameters
+    ----------
+    spec : a validated spec (:func:`alvimg.sweep.spec.load_spec`).
+    out_dir : the sweep's output folder.
+    backend : :class:`SerialBackend`, :class:`DaskBackend` (default: a LocalCluster).
+    on_start : called with the backend once it runs (the CLI prints the dashboard link).
+    """
+    out_dir = Path(out_dir)
+    t0 = time.perf_counter()
+    own_backend = backend is None
+    backend = backend or make_backend("local")
+    try:
+        return _run(spec, out_dir, backend, only_missing, on_start, t0)
+    finally:
+        if own_backend:
+            backend.close()
+
+
+def _run(spec, out_dir, backend, only_missing, on_start, t0) -> SweepRun:
+    timings = {}
+    preps, shas = [], []
+    for d in spec.datasets:
+        prep = cellwork.prepare(d.path, d.homes_from, d.poses, out_dir / "cache")
+        preps.append(prep)
+        shas.append([file_sha(prep.combined.image_path(i)) for i in range(2 * prep.n)])
+    keys = [dataset_key(p, s) for p, s in zip(preps, shas, strict=True)]
+    cells = expand_cells(spec, keys)
+    done = {c.key: rec for c in cells if only_missing and (rec := read_cell(out_dir, c))}
+    missing = [c for c in cells if c.key not in done]
+    groups: dict[tuple, list[Cell]] = {}
+    for c in missing:
+        groups.setdefault(c.group, []).append(c)
+    if on_start is not None:
+        on_start(backend)
+    logger.info(
+        "sweep: %d cells, %d on disk, %d to compute in %d groups on %d worker(s)",
+        len(cells),
+        len(done),
+        len(missing),
+        len(groups),
+        backend.workers,
+    )
+    t = time.perf_counter()
+    base = {}  # (dataset, features) -> (homes handle, currents handle, usable, pairs)
+    for di, fi in dict.fromkeys((g[0], g[1]) for g in groups):
+        feats = extract_features_cached(
+            backend, preps[di], shas[di], spec.features[fi].settings, out_dir
+        )
+        n = preps[di].n
+        homes, currents = feats[:n], feats[n:]
+        cap = np.flatnonzero(cellwork.usable(preps[di], homes, currents))
+        if len(cap) < 2:
+            raise AlvimgError(
+                f"{spec.datasets[di].path}: {len(cap)} usable capture(s) with features and a "
+                f"known position; a sweep needs at least two"
+            )
+        h = backend.put(homes)
+        base[(di, fi)] = (
+            h,
+            h if not spec.datasets[di].homes_from else backend.put(currents),
+            cellwork.group_pairs(preps[di], cap),
+        )
+    prep_handles = {di: backend.put(preps[di]) for di in {g[0] for g in groups}}
+    timings["features_s"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    futures = {}
+    for g, group_cells in groups.items():
+        di, fi, p = g
+        h, c, pairs = base[(di, fi)]
+        lat = spec.features[fi].settings.lat_band_deg
+        key = f"{keys[di]}-{fi}"
+        todo = [(c_.align, c_.method) for c_ in group_cells]
+        # The compass error does not change keypoints: its cells share the group's matches
+        # but are scored with their own disturbance.
+        by_pert: dict = {}
+        for c_ in group_cells:
+            by_pert.setdefault(c_.perturbation, []).append(c_)
+        chunks = []
+        if cellwork.needs_matches(todo):
+            size = spec.chunk_pairs or _auto_chunk(len(pairs), backend.workers, len(groups))
+            chunks = [
+                backend.submit(
+                    cellwork.match_chunk,
+                    part,
+                    h,
+                    c,
+                    p,
+                    spec.seed,
+                    prep_handles[di],
+                    lat,
+                    key,
+                    spec.matching,
+                    spec.alignment,
+                )
+                for part in cellwork.chunked(pairs, size)
+            ]
+        for pert, pcells in by_pert.items():
+            f = backend.submit(
+                cellwork.score_group,
+                chunks,
+                h,
+                c,
+                pert,
+                spec.seed,
+                prep_handles[di],
+                lat,
+                key,
+                [(c_.align, c_.method) for c_ in pcells],
+                spec.alignment,
+                spec.score,
+                len(group_cells),
+            )
+            futures[f] = pcells
+    records = dict(done)
+    for future, result in progress(
+        backend.as_completed(list(futures)), total=len(futures), desc="cells"
+    ):
+        for c_ in futures[future]:
+            metrics = result[(c_.align, c_.method)]
+            rec = {
+                "version": CELL_VERSION,
+                "key": c_.key,
+                "axes": cell_axes(spec, c_),
+                "metrics": {k: v for k, v in metrics.items() if k != "seconds"},
+                "seconds": metrics["seconds"],
+                "settings": {
+                    "features": asdict(spec.features[c_.features].settings),
+                    "matching": asdict(spec.matching),
+                    "alignment": asdict(spec.alignment),
+                    "score": asdict(spec.score),
+                    "seed": spec.seed,
+                    "dataset": spec.datasets[c_.dataset].path,
+                    "homes_from": spec.datasets[c_.dataset].homes_from,
+                },
+            }
+            atomic_write_json(cell_path(out_dir, c_), rec)
+            records[c_.key] = rec
+    timings["cells_s"] = time.perf_counter() - t
+    return SweepRun(
+        [records[c.key] for c in cells],
+        computed=len(missing),
+        skipped=len(done),
+        seconds=time.perf_counter() - t0,
+        workers=backend.workers,
+        dashboard_link=backend.dashboard_link,
+        timings=timings,
+    )
+
+
+def list_cells(spec: SweepSpec, out_dir: str | Path) -> list[tuple[dict, bool]]:
+    """Every cell's axis values and whether it is already on disk (``--dry-run``)."""
+    out_dir = Path(out_dir)
+    rows = []
+    for d_i, d in enumerate(spec.datasets):
+        prep = cellwork.prepare(d.path, d.homes_from, d.poses, out_dir / "cache")
+        shas = [file_sha(prep.combined.image_path(i)) for i in range(2 * prep.n)]
+        key = dataset_key(prep, shas)
+        for c in expand_cells(spec, [key] * len(spec.datasets)):
+            if c.dataset == d_i:
+                rows.append((cell_axes(spec, c), read_cell(out_dir, c) is not None))
+    return rows

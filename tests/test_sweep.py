@@ -1,0 +1,300 @@
+"""alvimg sweep: disturbances against known answers, spec validation, Dask equals serial,
+a killed worker is retried, a rerun computes only the missing cells."""
+
+import json
+import math
+import os
+import signal
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from alvimg.cli import cli
+from alvimg.conventions import Projection, angles_from_bearings
+from alvimg.errors import AlvimgError
+from alvimg.evaluate import EvaluateSettings, run_evaluate
+from alvimg.features import Features
+from alvimg.sweep import load_spec, run_sweep
+from alvimg.sweep.perturb import Perturbation, perturb_current, roll_columns, rotation_rad
+from alvimg.sweep.runner import DaskBackend, SerialBackend, run_cells
+
+render = pytest.importorskip("alvimg.render")
+METRICS = ("aae_deg", "median_deg", "rr", "coverage", "aae90_deg", "n_pairs", "n_no_direction")
+
+
+@pytest.fixture(scope="module")
+def office(tmp_path_factory):
+    return render.make_test_dataset(
+        tmp_path_factory.mktemp("office") / "office3", "office", nx=3, ny=3, width=256
+    )
+
+
+def fake_features(n=400, seed=0, width=512):
+    rng = np.random.default_rng(seed)
+    proj = Projection()
+    z = rng.uniform(-0.9, 0.9, n)
+    lon = rng.uniform(-np.pi, np.pi, n)
+    r = np.sqrt(1 - z**2)
+    b = np.stack([r * np.sin(lon), r * np.cos(lon), z], axis=-1)
+    u, v, _ = proj.pixels_from_bearings(b, width, width // 2)
+    d = np.abs(rng.normal(size=(n, 128))).astype(np.float32)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    resp = np.sort(rng.random(n).astype(np.float32))[::-1]
+    f = Features(np.stack([u, v], -1), b, d, np.full(n, 3.0, np.float32), resp, width, width // 2)
+    return f, proj
+
+
+def test_occlusion_removes_the_fraction_nested_across_values():
+    f, proj = fake_features()
+    kept = {}
+    for frac in (0.1, 0.5, 0.9):
+        g = perturb_current(f, Perturbation(occlusion=frac), 7, 3, proj)
+        assert len(g) == len(f) - round(frac * len(f))
+        kept[frac] = {tuple(x) for x in np.round(g.bearings_cam, 12)}
+        assert np.all(np.diff(g.response) <= 0)  # still sorted by response
+    assert kept[0.9] <= kept[0.5] <= kept[0.1]  # common random numbers: nested subsets
+    again = perturb_current(f, Perturbation(occlusion=0.5), 7, 3, proj)
+    assert {tuple(x) for x in np.round(again.bearings_cam, 12)} == kept[0.5]
+    other = perturb_current(f, Perturbation(occlusion=0.5), 7, 4, proj)  # another capture
+    assert {tuple(x) for x in np.round(other.bearings_cam, 12)} != kept[0.5]
+
+
+def test_fakes_are_added_inside_the_band_with_unit_vectors():
+    f, proj = fake_features()
+    g = perturb_current(f, Perturbation(fake=1000), 1, 0, proj, lat_band_deg=(-30.0, 20.0))
+    assert len(g) == len(f) + 1000
+    np.testing.assert_allclose(np.linalg.norm(g.bearings_cam, axis=1), 1.0)
+    np.testing.assert_allclose(np.linalg.norm(g.descriptors, axis=1), 1.0, rtol=1e-5)
+    real = {tuple(x) for x in np.round(f.bearings_cam, 12)}
+    new = np.array([tuple(x) not in real for x in np.round(g.bearings_cam, 12)])
+    assert new.sum() == 1000
+    _, lat = angles_from_bearings(g.bearings_cam[new])
+    assert np.rad2deg(lat).min() >= -30.0 and np.rad2deg(lat).max() <= 20.0
+    # Uniform on the sphere's band: sin(latitude) uniform, so its mean is the band's middle.
+    mid = (math.sin(math.radians(-30)) + math.sin(math.radians(20))) / 2
+    assert abs(np.sin(lat).mean() - mid) < 0.03
+    assert np.all(np.diff(g.response) <= 0)
+
+
+def test_bearing_noise_has_the_requested_sd():
+    f, proj = fake_features(n=4000)
+    g = perturb_current(f, Perturbation(bearing_noise_deg=2.0), 3, 0, proj)
+    ang = np.rad2deg(np.arccos(np.clip(np.sum(f.bearings_cam * g.bearings_cam, 1), -1, 1)))
+    # Two tangent axes of sd s: the angle is Rayleigh with E[angle^2] = 2 s^2.
+    assert math.sqrt(np.mean(ang**2) / 2) == pytest.approx(2.0, rel=0.05)
+    np.testing.assert_array_equal(g.descriptors, f.descriptors)
+
+
+def test_rotation_is_a_whole_column_roll_and_within_max():
+    f, proj = fake_features(width=360)
+    p = Perturbation(max_rotation_deg=90.0)
+    yaws = np.array([rotation_rad(p, 5, c, 360) for c in range(200)])
+    assert np.abs(np.rad2deg(yaws)).max() <= 90.0 + 0.5
+    np.testing.assert_allclose(np.rad2deg(yaws), np.round(np.rad2deg(yaws)), atol=1e-9)
+    g = perturb_current(f, p, 5, 0, proj)
+    lon0, _ = angles_from_bearings(f.bearings_cam)
+    lon1, _ = angles_from_bearings(g.bearings_cam)
+    # The camera turned by +yaw: every landmark appears yaw further to the left.
+    d = np.angle(np.exp(1j * (lon0 - lon1)))
+    np.testing.assert_allclose(d, yaws[0], atol=1e-9)
+    image = np.arange(360)[None, :].repeat(4, 0)
+    rolled = roll_columns(image, yaws[0])
+    shift = round(np.rad2deg(yaws[0]))
+    # The content at column u + shift moved to column u.
+    np.testing.assert_array_equal(rolled[:, 0], image[:, shift % 360])
+
+
+def test_budget_keeps_the_strongest_in_both_views():
+    f, proj = fake_features()
+    g = perturb_current(f, Perturbation(max_keypoints=50), 0, 0, proj)
+    np.testing.assert_array_equal(g.response, f.response[:50])
+
+
+def write_spec(path: Path, dataset: Path, perturbations: str, **top) -> Path:
+    lines = [f"{k} = {json.dumps(v)}" for k, v in top.items()]
+    lines += [
+        "[[datasets]]",
+        f'path = "{dataset}"',
+        "[[features]]",
+        "first_octave = -1",  # 256 px panoramas: the upsampled octave gives enough keypoints
+        "[perturbations]",
+        perturbations,
+    ]
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def records_by_key(run):
+    return {r["key"]: r for r in run.records}
+
+
+def test_undisturbed_cell_equals_evaluate(office, tmp_path):
+    spec = load_spec(
+        write_spec(
+            tmp_path / "s.toml",
+            office,
+            "",
+            methods=["alv", "alv_matched", "hiss"],
+            alignments=["compass", "features"],
+        )
+    )
+    run = run_cells(spec, tmp_path / "out", backend=SerialBackend())
+    assert run.computed == 6 and len(run.records) == 6
+    for align in ("compass", "features"):
+        settings = EvaluateSettings(align=align, features=spec.features[0].settings, figures=False)
+        ev = run_evaluate(office, settings, tmp_path / f"ev_{align}", workers=1).metrics
+        for r in run.records:
+            if r["axes"]["align"] != align:
+                continue
+            want = ev["methods"][r["axes"]["method"]]
+            assert want["n_no_direction"] == 0
+            got = r["metrics"]
+            assert got["n_pairs"] == want["n_pairs"] == 72
+            for k in ("aae_deg", "median_deg", "rr"):
+                assert got[k] == pytest.approx(want[k], abs=1e-9), (align, r["axes"]["method"], k)
+
+
+def test_dask_equals_serial_killed_worker_and_resume(office, tmp_path):
+    spec_path = write_spec(
+        tmp_path / "s.toml",
+        office,
+        "occlusion = [0.5]\nfake = [50]\nmax_rotation_deg = [90]\ncompass_error_deg = [20]",
+        methods=["alv", "alv_matched"],
+        alignments=["compass", "features"],
+        seed=3,
+        chunk_pairs=24,
+    )
+    spec = load_spec(spec_path)
+    serial = run_cells(spec, tmp_path / "serial", backend=SerialBackend())
+    assert len(serial.records) == 5 * 2 * 2
+    # Disturbances do what they should on the matched ALV with the compass (truth known):
+    by = {
+        (r["axes"]["varied"], r["axes"]["align"], r["axes"]["method"]): r["metrics"]
+        for r in serial.records
+    }
+    assert (
+        by[("max_rotation_deg", "compass", "alv_matched")]["aae_deg"]
+        > 3 * by[("default", "compass", "alv_matched")]["aae_deg"]
+    )
+    # ... and the feature alignment sees the turned panorama.
+    assert (
+        by[("max_rotation_deg", "features", "alv_matched")]["aae_deg"]
+        < 0.5 * by[("max_rotation_deg", "compass", "alv_matched")]["aae_deg"]
+    )
+    for m in METRICS:
+        assert (
+            by[("compass_error_deg", "features", "alv")][m] == by[("default", "features", "alv")][m]
+        )
+    assert (
+        by[("compass_error_deg", "compass", "alv_matched")]["aae_deg"]
+        > by[("default", "compass", "alv_matched")]["aae_deg"]
+    )
+
+    killed = {}
+
+    class KillingBackend(DaskBackend):
+        calls = 0
+
+        def as_completed(self, futures):
+            KillingBackend.calls += 1
+            for k, item in enumerate(super().as_completed(futures)):
+                yield item
+                if KillingBackend.calls == 2 and k == 0:  # first finished cell group
+                    pending = [f for f in futures if not f.done()]
+                    pids = self.client.run(os.getpid)
+                    victim = sorted(pids.values())[0]
+                    os.kill(victim, signal.SIGKILL)
+                    killed["pid"], killed["pending"] = victim, len(pending)
+
+    backend = KillingBackend("local", workers=2)
+    try:
+        assert backend.workers == 2
+        dask_run = run_cells(spec, tmp_path / "dask", backend=backend)
+    finally:
+        backend.close()
+    assert killed and killed["pending"] > 0  # tasks were still in flight when it died
+    s, d = records_by_key(serial), records_by_key(dask_run)
+    assert s.keys() == d.keys()
+    for key in s:
+        assert s[key]["axes"] == d[key]["axes"]
+        for m in METRICS:
+            assert d[key]["metrics"][m] == pytest.approx(s[key]["metrics"][m], abs=1e-12), m
+
+    # Resume: remove three finished cells; a rerun computes exactly those.
+    cells = sorted((tmp_path / "dask" / "cells").glob("*.json"))
+    assert len(cells) == 20
+    for c in cells[:3]:
+        c.unlink()
+    again, paths = run_sweep(spec, tmp_path / "dask", backend=SerialBackend(), figures=False)
+    assert (again.computed, again.skipped) == (3, 17)
+    for key, rec in records_by_key(again).items():
+        assert rec["metrics"]["aae_deg"] == pytest.approx(s[key]["metrics"]["aae_deg"], abs=1e-12)
+    text = Path(paths["csv"]).read_text().splitlines()
+    assert len(text) == 21 and text[0].startswith("dataset,homes_from,features,align,method")
+
+
+@pytest.mark.parametrize(
+    "perturbations,top,needle",
+    [
+        ("occlusion = [0.5]\nsmoke = [1]", {}, "unknown perturbation axis ['smoke']"),
+        ("occlusion = []", {}, "perturbations.occlusion must be a non-empty list"),
+        ("occlusion = [1.5]", {}, "occlusion=1.5 must be a fraction"),
+        ("", {"methods": ["alv", "teleport"]}, "unknown methods ['teleport']"),
+        ("", {"methods": []}, "methods must be a non-empty list"),
+        ("", {"alignments": ["magic"]}, "unknown alignments ['magic']"),
+        ("", {"colour": 1}, "unknown key(s) ['colour']"),
+    ],
+)
+def test_bad_specs_are_one_error_line(office, tmp_path, perturbations, top, needle):
+    base = {"methods": ["alv"], "alignments": ["compass"]}
+    spec = write_spec(tmp_path / "bad.toml", office, perturbations, **{**base, **top})
+    with pytest.raises(AlvimgError, match="bad.toml"):
+        load_spec(spec)
+    result = CliRunner().invoke(cli, ["sweep", str(spec), "-o", str(tmp_path / "o")])
+    assert result.exit_code == 2
+    lines = result.output.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error:") and needle in lines[0], lines
+    assert not (tmp_path / "o").exists()
+
+
+def test_missing_dataset_and_unreachable_scheduler(office, tmp_path, monkeypatch):
+    monkeypatch.setattr("alvimg.sweep.runner.CONNECT_TIMEOUT_S", 1.0)
+    spec = write_spec(
+        tmp_path / "s.toml", tmp_path / "nowhere", "", methods=["alv"], alignments=["compass"]
+    )
+    result = CliRunner().invoke(cli, ["sweep", str(spec)])
+    assert result.exit_code == 2 and "nowhere" in result.output
+    assert result.output.count("\n") == 1 and result.output.startswith("error:")
+    spec = write_spec(tmp_path / "s.toml", office, "", methods=["alv"], alignments=["compass"])
+    result = CliRunner().invoke(
+        cli, ["sweep", str(spec), "--scheduler", "tcp://127.0.0.1:9", "-o", str(tmp_path / "o")]
+    )
+    assert result.exit_code == 2, result.output
+    assert result.output.startswith("error: --scheduler tcp://127.0.0.1:9: cannot reach")
+    assert not (tmp_path / "o").exists()
+
+
+def test_cli_dry_run_and_serial_run_write_table_figures_report(office, tmp_path):
+    spec = write_spec(
+        tmp_path / "s.toml",
+        office,
+        "occlusion = [0.3, 0.6]",
+        methods=["alv_matched"],
+        alignments=["compass"],
+    )
+    out = tmp_path / "o"
+    result = CliRunner().invoke(cli, ["sweep", str(spec), "-o", str(out), "--dry-run"])
+    assert result.exit_code == 0, result.output
+    assert result.output.count("todo ") == 3 and "3 cells, 0 done" in result.output
+    result = CliRunner().invoke(
+        cli, ["-q", "sweep", str(spec), "-o", str(out), "--scheduler", "serial"]
+    )
+    assert result.exit_code == 0, result.output
+    assert (out / "results.csv").is_file() and (out / "report.md").is_file()
+    assert (out / "sweep_office3_occlusion.png").is_file()
+    rows = (out / "results.csv").read_text().splitlines()
+    assert len(rows) == 4
+    result = CliRunner().invoke(cli, ["sweep", str(spec), "-o", str(out), "--dry-run"])
+    assert "3 cells, 3 done, 0 to compute" in result.output
