@@ -406,7 +406,7 @@ MIN_KEYPOINTS = 8  # a capture with fewer SIFT keypoints is skipped (blank panor
 
 
 def features_and_pairs(
-    dataset, settings, cache_dir, workers=None, pair_ok=None, home=None, started=None
+    dataset, settings, cache_dir, workers=None, pair_ok=None, home=None, started=None, executor=None
 ):
     """Features of every capture and the verified pairs between them, on one worker pool.
 
@@ -428,6 +428,8 @@ def features_and_pairs(
     started : callable, optional
         Called once the workers are running (no process is forked after it) if they have any
         work, so it may start threads, e.g. to preload the report's imports meanwhile.
+    executor : a ``concurrent.futures``-style executor to run on instead of a process pool
+        (``alvimg.sweep.runner.DaskBackend.executor()``: a Dask cluster; ``workers`` unused).
 
     Returns
     -------
@@ -486,7 +488,7 @@ def features_and_pairs(
     feature_file = {i: str(path) for i, path in plan.files.items()}
     pending: dict = {}
     t_features = 0.0
-    pool = worker_pool(workers)  # imports cv2 here: the forked workers inherit it
+    pool = worker_pool(workers) if executor is None else executor  # worker_pool imports cv2
 
     def submit_pairs(pairs):
         for job in pair_jobs(pairs, feature_file.__getitem__):
@@ -550,6 +552,7 @@ def run_evaluate(
     out_dir: str | Path | None = None,
     cache_dir: str | Path | None = None,
     workers: int | None = None,
+    executor=None,
 ) -> EvaluateResult:
     """Score homing over a dataset and write ``pairs.csv``, ``metrics.json`` and the report.
 
@@ -561,6 +564,7 @@ def run_evaluate(
     out_dir : output folder (default ``./<dataset name>_eval``).
     cache_dir : stage cache (default ``<out_dir>/.alvimg_cache``; inputs are never written).
     workers : processes for features and matching (default: every core).
+    executor : run features and matching on this executor instead (a Dask cluster).
     """
     from alvimg.align import visual_compass_spectra
     from alvimg.homing import PairSet, homing_directions
@@ -600,6 +604,7 @@ def run_evaluate(
         poses.ok if need_pairs else None,
         home_only,
         started=preload.start if preload is not None else None,
+        executor=executor,
     )
     timings["features"], timings["match"] = t_features, t_match
     for i, msg in sorted(problems.items()):

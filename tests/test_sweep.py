@@ -298,3 +298,17 @@ def test_cli_dry_run_and_serial_run_write_table_figures_report(office, tmp_path)
     assert len(rows) == 4
     result = CliRunner().invoke(cli, ["sweep", str(spec), "-o", str(out), "--dry-run"])
     assert "3 cells, 3 done, 0 to compute" in result.output
+
+
+def test_evaluate_on_a_local_dask_cluster_equals_the_process_pool(office, tmp_path):
+    args = ["-q", "evaluate", str(office), "--no-figures", "--align", "features"]
+    r1 = CliRunner().invoke(cli, [*args, "-o", str(tmp_path / "pool"), "--workers", "2"])
+    r2 = CliRunner().invoke(
+        cli, [*args, "-o", str(tmp_path / "dask"), "--workers", "2", "--scheduler", "local"]
+    )
+    assert r1.exit_code == 0 and r2.exit_code == 0, r2.output
+    m1 = json.loads((tmp_path / "pool" / "metrics.json").read_text())["methods"]
+    m2 = json.loads((tmp_path / "dask" / "metrics.json").read_text())["methods"]
+    for name in m1:
+        for k in ("aae_deg", "median_deg", "rr", "n_pairs"):
+            assert m2[name][k] == m1[name][k], (name, k)

@@ -135,6 +135,12 @@ _F, _M, _S = EVALUATE_FEATURES, MatchSettings(), ScoreSettings()
     help="Return-ratio path limit, in multiples of the start's distance to home.",
 )
 @click.option("--workers", type=int, default=None, help="Processes [default: every core].")
+@click.option(
+    "--scheduler",
+    default=None,
+    help="Run features and matching on Dask: 'local' (a LocalCluster of --workers) or "
+    "tcp://HOST:8786 (workers need the dataset and --out at the same paths).",
+)
 @click.option("--no-figures", is_flag=True, help="Skip figures and report.md.")
 def evaluate(
     source,
@@ -157,6 +163,7 @@ def evaluate(
     rr_radius,
     rr_limit,
     workers,
+    scheduler,
     no_figures,
 ):
     """Score homing over SOURCE: a dataset folder (captures.csv), or GPano photos.
@@ -188,7 +195,23 @@ def evaluate(
     if len(source) == 1 and is_log(src):  # a robot log: imported once, into the stage cache
         out = out or default_out_dir(Path(src).stem)
         src = as_dataset(src, (cache or out / ".alvimg_cache") / "imports")
-    result = run_evaluate(src, settings, out_dir=out, cache_dir=cache, workers=workers)
+    backend = None
+    if scheduler is not None:
+        from alvimg.sweep.runner import make_backend
+
+        backend = make_backend(scheduler, workers)
+    try:
+        result = run_evaluate(
+            src,
+            settings,
+            out_dir=out,
+            cache_dir=cache,
+            workers=workers,
+            executor=backend.executor() if backend is not None else None,
+        )
+    finally:
+        if backend is not None:
+            backend.close()
     click.echo(summary_text(result.metrics))
     click.echo(
         f"wrote {result.out_dir}/"

@@ -50,6 +50,9 @@ class SerialBackend:
     workers = 1
     dashboard_link = ""
 
+    def executor(self):
+        return None  # run_evaluate then uses its own process pool
+
     def put(self, obj):
         return obj
 
@@ -110,6 +113,11 @@ class DaskBackend:
         self.workers = max(1, len(self.client.scheduler_info().get("workers", {})))
         self.dashboard_link = self.client.dashboard_link or ""
 
+    def executor(self):
+        """A ``concurrent.futures`` executor on this cluster for ``run_evaluate(executor=)``;
+        shutting it down cancels its work and leaves the client open."""
+        return _BorrowedExecutor(self.client)
+
     def put(self, obj):
         return self.client.scatter(obj, broadcast=True)
 
@@ -126,6 +134,17 @@ class DaskBackend:
         self.client.close()
         if self.cluster is not None:
             self.cluster.close()
+
+
+class _BorrowedExecutor:
+    def __init__(self, client):
+        self._executor = client.get_executor(pure=False)
+
+    def submit(self, fn, *args, **kwargs):
+        return self._executor.submit(fn, *args, **kwargs)
+
+    def shutdown(self, wait: bool = True, cancel_futures: bool = False) -> None:
+        self._executor.shutdown(wait=wait and not cancel_futures)
 
 
 def make_backend(scheduler: str = "local", workers: int | None = None):
