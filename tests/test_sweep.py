@@ -21,7 +21,16 @@ from alvimg.sweep.perturb import Perturbation, perturb_current, roll_columns, ro
 from alvimg.sweep.runner import DaskBackend, SerialBackend, run_cells
 
 render = pytest.importorskip("alvimg.render")
-METRICS = ("aae_deg", "median_deg", "rr", "coverage", "aae90_deg", "n_pairs", "n_no_direction")
+METRICS = (
+    "aae_deg",
+    "median_deg",
+    "rr",
+    "ca",
+    "coverage",
+    "aae90_deg",
+    "n_pairs",
+    "n_no_direction",
+)
 
 
 @pytest.fixture(scope="module")
@@ -136,12 +145,12 @@ def test_undisturbed_cell_equals_evaluate(office, tmp_path):
             tmp_path / "s.toml",
             office,
             "",
-            methods=["alv", "alv_matched", "hiss"],
+            methods=["alv", "alv_matched", "hiss", "epipolar"],
             alignments=["compass", "features"],
         )
     )
     run = run_cells(spec, tmp_path / "out", backend=SerialBackend())
-    assert run.computed == 6 and len(run.records) == 6
+    assert run.computed == 8 and len(run.records) == 8
     for align in ("compass", "features"):
         settings = EvaluateSettings(align=align, features=spec.features[0].settings, figures=False)
         ev = run_evaluate(office, settings, tmp_path / f"ev_{align}", workers=1).metrics
@@ -149,11 +158,19 @@ def test_undisturbed_cell_equals_evaluate(office, tmp_path):
             if r["axes"]["align"] != align:
                 continue
             want = ev["methods"][r["axes"]["method"]]
-            assert want["n_no_direction"] == 0
             got = r["metrics"]
             assert got["n_pairs"] == want["n_pairs"] == 72
-            for k in ("aae_deg", "median_deg", "rr"):
-                assert got[k] == pytest.approx(want[k], abs=1e-9), (align, r["axes"]["method"], k)
+            # epipolar's RANSAC is seeded by the PairSet's capture indices, which the sweep
+            # lays out twice (current j is N + j): the same estimator on other random draws.
+            tol = 0.5 if r["axes"]["method"] == "epipolar" else 1e-9
+            for k in ("aae_deg", "median_deg", "aae90_deg"):
+                assert got[k] == pytest.approx(want[k], abs=tol), (align, r["axes"]["method"], k)
+            for k in ("rr", "ca", "coverage"):
+                assert got[k] == pytest.approx(want[k], abs=tol / 10), (
+                    align,
+                    r["axes"]["method"],
+                    k,
+                )
 
 
 def test_dask_equals_serial_killed_worker_and_resume(office, tmp_path):

@@ -28,15 +28,24 @@ from alvimg.evaluate import (
     MIN_KEYPOINTS,
     EvaluateSettings,
     Poses,
+    _aligned,
     _heading_deltas,
     _match_arrays,
+    _pair_models,
+    abstention_metrics,
     load_poses,
-    return_ratio,
-    summarise_errors,
     true_bearings,
+    walk_agents,
 )
 from alvimg.features import Features, MatchSettings, match_features
-from alvimg.homing import MATCH_METHODS, METHODS, PairSet, homing_directions
+from alvimg.homing import (
+    IMAGE_METHODS,
+    MATCH_METHODS,
+    METHODS,
+    PairSet,
+    PanoramaStore,
+    world_bearings,
+)
 from alvimg.sweep.perturb import (
     Perturbation,
     budget,
@@ -45,9 +54,6 @@ from alvimg.sweep.perturb import (
     roll_columns,
     rotation_rad,
 )
-
-# Distances of the abstention contract's error bands (m).
-DISTANCE_BANDS_M = (0.0, 0.75, 1.25, 2.0, np.inf)
 
 
 @dataclass
@@ -200,81 +206,59 @@ def match_chunk(
 # --------------------------------------------------------------------------------------------
 # Scoring (every alignment and method of one group)
 # --------------------------------------------------------------------------------------------
-def _disturbed_dataset(prep: Prepared, p: Perturbation, seed: int, width: int) -> Dataset:
-    """The combined dataset as the disturbed current views see it: compass error on their
-    heading column, and the rotation in their true heading (the camera really is turned)."""
-    d = prep.combined
-    n = prep.n
+def _disturbed(prep: Prepared, p: Perturbation, seed: int, width: int):
+    """The combined dataset and poses as the disturbed current views see them.
+
+    The compass error goes into the current views' heading column (what ``--align compass``
+    reads); a rotation turns the camera for real, so it goes into their true heading
+    (``heading_true`` and the poses' reference heading) and not into the compass.
+    """
+    d, poses, n = prep.combined, prep.poses, prep.n
     heading = d.heading_deg.copy()
-    err = np.array([compass_error_rad(p, seed, j) for j in range(n)])
-    heading[n:] += np.rad2deg(err)
-    extra = dict(d.extra)
+    heading[n:] += np.rad2deg([compass_error_rad(p, seed, j) for j in range(n)])
     turn = np.array([rotation_rad(p, seed, j, width) for j in range(n)])
-    if "heading_true" in extra and turn.any():
-        col = list(extra["heading_true"])
-        for j in np.flatnonzero(turn):
-            if col[n + j].strip():
-                col[n + j] = repr(float(col[n + j]) + float(np.rad2deg(turn[j])))
-        extra["heading_true"] = col
-    return replace(d, heading_deg=heading, extra=extra)
+    extra = dict(d.extra)
+    ref = poses.heading_rad.copy()
+    if turn.any():
+        ref[n:] += turn
+        if "heading_true" in extra:
+            col = list(extra["heading_true"])
+            for j in np.flatnonzero(turn):
+                if col[n + j].strip():
+                    col[n + j] = repr(float(col[n + j]) + float(np.rad2deg(turn[j])))
+            extra["heading_true"] = col
+    return (
+        replace(d, heading_deg=heading, extra=extra),
+        Poses(poses.xy, ref, poses.ok, poses.source),
+    )
 
 
-def _spectra_fn(prep: Prepared, p: Perturbation, seed: int, alignment):
-    """Visual-compass spectra of the combined views, the current panoramas rolled by the
-    disturbance's rotation (whole columns: exactly what a turned camera records)."""
-    from alvimg.align import visual_compass_spectra
+def _panorama_reader(prep: Prepared, p: Perturbation, seed: int):
+    """Grey panorama of combined view i; current views rolled by the disturbance's rotation
+    (whole columns: exactly what a turned camera records)."""
     from alvimg.loading import read_image
 
+    def read(i: int) -> np.ndarray:
+        image = read_image(prep.combined.image_path(i))
+        if i >= prep.n:
+            image = roll_columns(image, rotation_rad(p, seed, i - prep.n, image.shape[1]))
+        return image
+
+    return read
+
+
+def _spectra_fn(read, n_views: int, projection, alignment):
+    """Visual-compass spectra of the views evaluate asks for (as run_evaluate's ``spectra``)."""
+    from alvimg.align import visual_compass_spectra
+
     def spectra(needed):
-        images = []
-        for i in range(2 * prep.n):
-            if i not in needed:
-                images.append(None)
-                continue
-            image = read_image(prep.combined.image_path(i))
-            if i >= prep.n:
-                yaw = rotation_rad(p, seed, i - prep.n, image.shape[1])
-                image = roll_columns(image, yaw)
-            images.append(image)
+        images = [read(i) if i in needed else None for i in range(n_views)]
         blank = np.zeros_like(next(im for im in images if im is not None))
         return visual_compass_spectra(
-            [blank if im is None else im for im in images], prep.projection, alignment
+            [blank if im is None else im for im in images], projection, alignment
         )
 
     return spectra
-
-
-def _band_aae(err_deg, dist_m) -> list[float]:
-    out = []
-    for lo, hi in zip(DISTANCE_BANDS_M[:-1], DISTANCE_BANDS_M[1:], strict=True):
-        sel = (dist_m >= lo) & (dist_m < hi)
-        out.append(float(err_deg[sel].mean()) if sel.any() else float("nan"))
-    return out
-
-
-def _cell_metrics(err, answered, home, truth_dist, rr) -> dict:
-    """The cell's figures under the abstention contract (docs: HELPERS contracts).
-
-    ``aae_deg`` and ``median_deg`` over answered pairs; ``aae90_deg`` counts an abstention
-    as 90 deg; ``aae180_deg`` as 180 (evaluate's figure before abstention existed).
-    """
-    answered = np.asarray(answered, bool)
-    m = summarise_errors(err[answered], home[answered])
-    m90 = summarise_errors(np.where(answered, err, np.pi / 2), home)
-    m180 = summarise_errors(np.where(answered, err, np.pi), home)
-    return {
-        "aae_deg": m["aae_deg"],
-        "median_deg": m["median_deg"],
-        "aae90_deg": m90["aae_deg"],
-        "aae180_deg": m180["aae_deg"],
-        "frac_under_45": m180["frac_under_45"],
-        "frac_under_90": m180["frac_under_90"],
-        "coverage": float(answered.mean()) if len(answered) else float("nan"),
-        "rr": rr,
-        "n_pairs": int(len(err)),
-        "n_no_direction": int((~answered).sum()),
-        "aae_by_distance_deg": _band_aae(np.rad2deg(err[answered]), truth_dist[answered]),
-    }
 
 
 def score_group(
@@ -291,7 +275,7 @@ def score_group(
     score_settings,
     n_group_cells,
 ):
-    """The metrics of every (align, method) cell of one group.
+    """The metrics of every (align, method) cell of one group, as ``run_evaluate`` scores.
 
     Parameters
     ----------
@@ -302,7 +286,8 @@ def score_group(
 
     Returns
     -------
-    dict (align, method) -> metrics dict (with ``seconds``: the cell's share of the work)
+    dict (align, method) -> metrics dict: evaluate's ``abstention_metrics`` plus ``rr`` and
+    ``ca`` (``walk_agents``), and ``seconds`` (the cell's share of the work)
     """
     t0 = time.perf_counter()
     n = prep.n
@@ -317,49 +302,59 @@ def score_group(
     keep = hh != cc
     home, current = hh[keep], cc[keep] + n
     width = next(f.width for f in base_current if f is not None)
-    dataset = _disturbed_dataset(prep, p, seed, width)
+    dataset, poses = _disturbed(prep, p, seed, width)
     features = list(homes) + list(currents)
-    truth = true_bearings(prep.poses.xy, home, current)
-    dist = np.linalg.norm(prep.poses.xy[home] - prep.poses.xy[current], axis=1)
+    read = _panorama_reader(prep, p, seed)
+    spectra = _spectra_fn(read, 2 * n, prep.projection, alignment)
+    truth = true_bearings(poses.xy, home, current)
+    distance = np.linalg.norm(poses.xy[home] - poses.xy[current], axis=1)
     k_of_home = {int(h): k for k, h in enumerate(cap)}
-    rows = [k_of_home[int(h)] for h in home]
+    rows = np.array([k_of_home[int(h)] for h in home], dtype=np.intp)
+    starts = np.zeros((len(cap), n), bool)
+    starts[rows, current - n] = True
     need_pairs = bool(pair_data)
     out = {}
     shared = time.perf_counter() - t0
     for align in dict.fromkeys(a for a, _ in cells):
         t = time.perf_counter()
         methods = tuple(m for a, m in cells if a == align)
-        settings = EvaluateSettings(align=align, method=methods[0], methods=methods)
-        settings = replace(settings, alignment=alignment)
-        delta, home_heading, *_ = _heading_deltas(
-            settings,
-            dataset,
-            prep.poses,
-            home,
-            current,
-            pair_data,
-            _spectra_fn(prep, p, seed, alignment),
+        settings = replace(
+            EvaluateSettings(align=align, method=methods[0], methods=methods), alignment=alignment
+        )
+        delta, home_heading, status, *_ = _heading_deltas(
+            settings, dataset, poses, home, current, pair_data, spectra
         )
         if need_pairs:
             mp, mh, mc = _match_arrays(home, current, pair_data)
         else:
             mp = mh = mc = np.zeros(0, np.intp)
-        pairs = PairSet(home, current, delta, features, mp, mh, mc)
+        pairs = PairSet(home, current, delta, features, mp, mh, mc, aligned=_aligned(status))
+        if align == "features":
+            pairs.home_from_current, pairs.translation_home = _pair_models(home, current, pair_data)
+        if any(m in IMAGE_METHODS for m in methods):
+            pairs.panoramas = PanoramaStore(read, prep.projection)
+        if align in ("compass", "truth"):
+            cur_heading = home_heading + delta
+        else:
+            ref = poses.heading_rad[current]
+            cur_heading = np.where(np.isfinite(ref), ref, home_heading + delta)
         t_align = time.perf_counter() - t
         for method in methods:
             t = time.perf_counter()
             if method in MATCH_METHODS and not need_pairs:
                 raise AssertionError("a matching method in a group without matches")
-            vec, used = METHODS[method](pairs)
-            est, _ = homing_directions(vec, home_heading)
-            answered = used > 0
-            err = np.where(answered, angular_error(est, truth), np.pi)
-            table = np.full((len(cap), n), np.nan)
-            table[rows, current - n] = np.where(answered, est, np.nan)
-            rr = float("nan")
+            res = METHODS[method](pairs)
+            est, _ = world_bearings(res, home_heading, cur_heading)
+            answered = np.asarray(res.answered, bool)
+            err = np.where(answered, angular_error(est, truth), np.nan)
+            metrics = abstention_metrics(err, answered, home, distance)
+            metrics.pop("aae_per_home_deg", None)
+            metrics["rr"] = metrics["ca"] = float("nan")
             if len(cap) >= 3:
-                rr = float(return_ratio(prep.grid_xy, cap, table, score_settings)[0].mean())
-            metrics = _cell_metrics(err, answered, home, dist, rr)
+                table = np.full((len(cap), n), np.nan)
+                table[rows, current - n] = np.where(answered, est, np.nan)
+                rr, ca, _ = walk_agents(prep.grid_xy, cap, table, starts, score_settings)
+                metrics["rr"], metrics["ca"] = float(rr.mean()), float(ca.mean())
             own = time.perf_counter() - t
             metrics["seconds"] = (
                 match_seconds / n_group_cells + shared / len(cells) + t_align / len(methods) + own

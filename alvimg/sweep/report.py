@@ -38,7 +38,6 @@ METRIC_COLUMNS = (
     "rr",
     "ca",
     "aae90_deg",
-    "aae180_deg",
     "frac_under_45",
     "frac_under_90",
     "n_pairs",
