@@ -229,8 +229,18 @@ def test_dask_equals_serial_killed_worker_and_resume(office, tmp_path):
     try:
         assert backend.workers == 2
         dask_run = run_cells(spec, tmp_path / "dask", backend=backend)
+        # evaluate on the same cluster (its features and matching as Dask tasks) equals
+        # evaluate on its own process pool.
+        settings = EvaluateSettings(
+            align="features", features=spec.features[0].settings, figures=False
+        )
+        on_dask = run_evaluate(office, settings, tmp_path / "ev_dask", executor=backend.executor())
     finally:
         backend.close()
+    on_pool = run_evaluate(office, settings, tmp_path / "ev_pool", workers=2)
+    for name, want in on_pool.metrics["methods"].items():
+        for k in ("aae_deg", "median_deg", "rr", "coverage", "n_pairs"):
+            assert on_dask.metrics["methods"][name][k] == want[k], (name, k)
     assert killed and killed["pending"] > 0  # tasks were still in flight when it died
     s, d = records_by_key(serial), records_by_key(dask_run)
     assert s.keys() == d.keys()
@@ -291,6 +301,11 @@ def test_missing_dataset_and_unreachable_scheduler(office, tmp_path, monkeypatch
     assert result.exit_code == 2, result.output
     assert result.output.startswith("error: --scheduler tcp://127.0.0.1:9: cannot reach")
     assert not (tmp_path / "o").exists()
+    result = CliRunner().invoke(
+        cli,
+        ["evaluate", str(office), "--scheduler", "tcp://127.0.0.1:9", "-o", str(tmp_path / "e")],
+    )
+    assert result.exit_code == 2 and result.output.startswith("error: --scheduler"), result.output
 
 
 def test_cli_dry_run_and_serial_run_write_table_figures_report(office, tmp_path):
@@ -317,15 +332,43 @@ def test_cli_dry_run_and_serial_run_write_table_figures_report(office, tmp_path)
     assert "3 cells, 3 done, 0 to compute" in result.output
 
 
-def test_evaluate_on_a_local_dask_cluster_equals_the_process_pool(office, tmp_path):
-    args = ["-q", "evaluate", str(office), "--no-figures", "--align", "features"]
-    r1 = CliRunner().invoke(cli, [*args, "-o", str(tmp_path / "pool"), "--workers", "2"])
-    r2 = CliRunner().invoke(
-        cli, [*args, "-o", str(tmp_path / "dask"), "--workers", "2", "--scheduler", "local"]
+def test_reverified_matches_equal_fresh_matching(office, tmp_path):
+    """A bearings-only disturbance reuses the undisturbed matches: the same as matching
+    afresh (matching reads only descriptors), and mirrored undisturbed pairs are exact."""
+    from alvimg.sweep import cells as cw
+    from alvimg.sweep.runner import extract_features_cached, file_sha
+
+    spec = load_spec(
+        write_spec(tmp_path / "s.toml", office, "", methods=["alv"], alignments=["truth"])
     )
-    assert r1.exit_code == 0 and r2.exit_code == 0, r2.output
-    m1 = json.loads((tmp_path / "pool" / "metrics.json").read_text())["methods"]
-    m2 = json.loads((tmp_path / "dask" / "metrics.json").read_text())["methods"]
-    for name in m1:
-        for k in ("aae_deg", "median_deg", "rr", "n_pairs"):
-            assert m2[name][k] == m1[name][k], (name, k)
+    prep = cw.prepare(str(office))
+    shas = [file_sha(prep.combined.image_path(i)) for i in range(2 * prep.n)]
+    feats = extract_features_cached(
+        SerialBackend(), prep, shas, spec.features[0].settings, tmp_path
+    )
+    base = feats[: prep.n]
+    pairs = cw.group_pairs(prep, np.arange(prep.n))
+    lat = spec.features[0].settings.lat_band_deg
+    args = (spec.seed, prep, lat)
+    half = [(k, j) for k, j in pairs if k < j]
+    undisturbed = cw.match_chunk(
+        half, base, base, Perturbation(), *args, "k0", spec.matching, spec.alignment
+    )
+    full = dict(
+        ((k, j), pm)
+        for k, j, pm in cw.match_chunk(
+            pairs, base, base, Perturbation(), *args, "k0", spec.matching, spec.alignment
+        )[0]
+    )
+    for k, j, pm in undisturbed[0]:  # mirroring gives the reverse pair exactly
+        rev = cw._home_first(pm, swap=True)
+        np.testing.assert_array_equal(rev.matches, full[(j, k)].matches)
+        assert rev.estimate.yaw_rad == pytest.approx(full[(j, k)].estimate.yaw_rad, abs=1e-12)
+    p = Perturbation(bearing_noise_deg=1.0, max_rotation_deg=60.0)
+    fresh = cw.match_chunk(pairs, base, base, p, *args, "k1", spec.matching, spec.alignment)[0]
+    again = cw.reverify_chunk(pairs, [undisturbed], base, base, p, *args, "k1", spec.alignment)[0]
+    for (k, j, a), (k2, j2, b) in zip(fresh, again, strict=True):
+        assert (k, j) == (k2, j2)
+        np.testing.assert_array_equal(a.matches, b.matches)
+        np.testing.assert_array_equal(a.inliers, b.inliers)
+        assert a.estimate.yaw_rad == b.estimate.yaw_rad and a.estimate.model == b.estimate.model

@@ -44,7 +44,7 @@ def sweep(spec, out, scheduler, workers, dry_run, no_figures):
     from alvimg.sweep.runner import list_cells, make_backend
 
     settings = load_spec(spec)  # the whole spec is checked before any work
-    out = out or Path.cwd() / f"{spec.stem}_sweep"
+    out = out or Path(f"{spec.stem}_sweep")
     if dry_run:
         rows = list_cells(settings, out)
         for axes, done in rows:

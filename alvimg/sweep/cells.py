@@ -28,7 +28,6 @@ from alvimg.evaluate import (
     MIN_KEYPOINTS,
     EvaluateSettings,
     Poses,
-    _aligned,
     _heading_deltas,
     _match_arrays,
     _pair_models,
@@ -203,6 +202,56 @@ def match_chunk(
     return out, time.perf_counter() - t0
 
 
+def reuses_matches(p: Perturbation) -> bool:
+    """Whether the disturbance moves bearings only (noise, rotation): descriptors, and so the
+    descriptor matches, are the undisturbed ones; only the verification is redone."""
+    return p.occlusion == 0.0 and p.fake == 0 and p.max_keypoints == 0
+
+
+_CANONICAL: dict = {}  # per-worker memo: the undisturbed matches of one dataset and setting
+
+
+def _canonical_matches(base_chunks, key) -> dict:
+    """``(a, b) -> matches`` with a = min, columns (kp in a, kp in b), from undisturbed
+    chunks (ordered home-first pairs; either order of a pair gives the same matches)."""
+    if key not in _CANONICAL:
+        table = {}
+        for result, _ in base_chunks:
+            for k, j, pm in result:
+                table[(k, j)] = pm.matches if k < j else pm.matches[:, ::-1]
+        if len(_CANONICAL) >= 2:
+            _CANONICAL.pop(next(iter(_CANONICAL)))
+        _CANONICAL[key] = table
+    return _CANONICAL[key]
+
+
+def reverify_chunk(
+    pairs, base_chunks, base_home, base_current, p, seed, prep, lat_band, key, align_settings
+):
+    """:func:`match_chunk` for a bearings-only disturbance: the undisturbed matches of each
+    pair (``base_chunks``), verified again on the disturbed bearings. Equal to matching
+    afresh, since matching reads only the descriptors, which such a disturbance keeps."""
+    from alvimg.features import single_threaded_worker
+
+    single_threaded_worker()
+    t0 = time.perf_counter()
+    homes, currents = views(base_home, base_current, p, seed, prep, lat_band, key)
+    table = _canonical_matches(base_chunks, ("base", key))
+    out = []
+    for k, j in pairs:
+        a, b = min(k, j), max(k, j)
+        fa, fb = (homes[k], currents[j]) if a == k else (currents[j], homes[k])
+        m = table[(a, b)] if (a, b) in table else table[(k, j)][:, ::-1]
+        est = estimate_rotation(
+            fa.bearings_cam[m[:, 0]],
+            fb.bearings_cam[m[:, 1]],
+            align_settings,
+            rng=np.random.default_rng((align_settings.seed, a, b)),
+        )
+        out.append((k, j, _home_first(PairMatches(m, est.inliers, est), swap=a != k)))
+    return out, time.perf_counter() - t0
+
+
 # --------------------------------------------------------------------------------------------
 # Scoring (every alignment and method of one group)
 # --------------------------------------------------------------------------------------------
@@ -261,6 +310,24 @@ def _spectra_fn(read, n_views: int, projection, alignment):
     return spectra
 
 
+def _align(settings, dataset, poses, home, current, pair_data, spectra):
+    """``(delta_rad, home_heading_rad, aligned)`` per pair from evaluate's alignment step.
+
+    Two shapes of ``_heading_deltas`` are understood: ``(PairAlignment, home_heading)``
+    (alignment abstention: not-aligned pairs get a placeholder yaw and aligned=False, as
+    ``run_evaluate`` does) and the earlier ``(delta, home_heading, status, model, inliers)``.
+    """
+    out = _heading_deltas(settings, dataset, poses, home, current, pair_data, spectra)
+    if len(out) == 2:
+        alignment, ref = out
+        aligned = np.asarray(alignment.aligned, bool)
+        return np.where(aligned, alignment.delta_rad, 0.0), ref, aligned
+    from alvimg.evaluate import _aligned
+
+    delta, ref, status = out[:3]
+    return delta, ref, _aligned(status)
+
+
 def score_group(
     chunks,
     base_home,
@@ -274,6 +341,7 @@ def score_group(
     alignment,
     score_settings,
     n_group_cells,
+    mirror=False,
 ):
     """The metrics of every (align, method) cell of one group, as ``run_evaluate`` scores.
 
@@ -283,6 +351,8 @@ def score_group(
     cells : list of (align, method)
     n_group_cells : cells sharing ``chunks`` (this task's and the other compass errors'),
         over which the matching time is shared
+    mirror : ``chunks`` hold only pairs k < j, whose reverse (j, k) is the same work (home
+        and current views are one undisturbed set): each is turned around for the other
 
     Returns
     -------
@@ -298,6 +368,8 @@ def score_group(
         match_seconds += seconds
         for k, j, pm in result:
             pair_data[(k, n + j)] = pm
+            if mirror:
+                pair_data[(j, n + k)] = _home_first(pm, swap=True)
     hh, cc = np.meshgrid(cap, cap, indexing="ij")
     keep = hh != cc
     home, current = hh[keep], cc[keep] + n
@@ -321,14 +393,14 @@ def score_group(
         settings = replace(
             EvaluateSettings(align=align, method=methods[0], methods=methods), alignment=alignment
         )
-        delta, home_heading, status, *_ = _heading_deltas(
+        delta, home_heading, aligned = _align(
             settings, dataset, poses, home, current, pair_data, spectra
         )
         if need_pairs:
             mp, mh, mc = _match_arrays(home, current, pair_data)
         else:
             mp = mh = mc = np.zeros(0, np.intp)
-        pairs = PairSet(home, current, delta, features, mp, mh, mc, aligned=_aligned(status))
+        pairs = PairSet(home, current, delta, features, mp, mh, mc, aligned=aligned)
         if align == "features":
             pairs.home_from_current, pairs.translation_home = _pair_models(home, current, pair_data)
         if any(m in IMAGE_METHODS for m in methods):

@@ -241,6 +241,130 @@ def estimate_cluster(rows: list[dict], run, workers: int = 32) -> dict:
     }
 
 
+def _value(rows, axis, value, metric, **fixed) -> float:
+    y = _curve(rows, axis, [value], metric, **fixed)
+    return y[0]
+
+
+def _pick(values, target):
+    """The axis value nearest ``target`` (None if the axis was not run)."""
+    return min(values, key=lambda v: abs(v - target)) if values else None
+
+
+def claims(rows: list[dict], dataset: str) -> list[dict]:
+    """The paper's claims that carry over to images, judged per method on this dataset.
+
+    Judged with the ``truth`` alignment where the sweep has it (the paper's panoramas are
+    perfectly aligned), else ``compass``; the rotation claim with the compass (which does not
+    see the turn) and, as an images-only check, with the feature alignment. Each rule is
+    written next to its verdict; RR is the return ratio, AAE over answered pairs.
+    """
+    rows = [r for r in rows if r["dataset"] == dataset]
+    aligns = {r["align"] for r in rows}
+    align = "truth" if "truth" in aligns else "compass" if "compass" in aligns else None
+    out = []
+    if align is None:
+        return out
+    for method in dict.fromkeys(r["method"] for r in rows):
+        fx = {"method": method, "align": align}
+        rr0 = _value(rows, "occlusion", 0.0, "rr", **fx)
+        aae0 = _value(rows, "occlusion", 0.0, "aae_deg", **fx)
+
+        def add(claim, found, ok, rule, method=method):
+            out.append(
+                {
+                    "method": method,
+                    "align": align,
+                    "claim": claim,
+                    "images": found,
+                    "verdict": "-" if ok is None else "holds" if ok else "does not hold",
+                    "rule": rule,
+                }
+            )
+
+        occ = [v for v in axis_values(rows, "occlusion") if v > 0]
+        if occ:
+            v = _pick(occ, 0.5)
+            rr, aae = (
+                _value(rows, "occlusion", v, "rr", **fx),
+                _value(rows, "occlusion", v, "aae_deg", **fx),
+            )
+            add(
+                "removing up to 50% of the features has no significant effect (sec. 4.2)",
+                f"occlusion {v:g}: RR {rr:.2f} (undisturbed {rr0:.2f}), AAE {aae:.1f} ({aae0:.1f}) deg",
+                rr >= rr0 - 0.05 and aae <= aae0 + 5.0,
+                "RR within 0.05 and AAE within 5 deg",
+            )
+            v = _pick(occ, 0.95)
+            rr = _value(rows, "occlusion", v, "rr", **fx)
+            add(
+                "with 95% removed, success falls to 60/35/40/15% in worlds 1-4 (mean 38%)",
+                f"occlusion {v:g}: RR {rr:.2f}",
+                abs(rr - 0.375) <= 0.15,
+                "RR within 0.15 of 0.375",
+            )
+        fake = [v for v in axis_values(rows, "fake") if v > 0]
+        if fake:
+            v = max(fake)
+            rr, aae = _value(rows, "fake", v, "rr", **fx), _value(rows, "fake", v, "aae_deg", **fx)
+            add(
+                "adding fake features (even more than there are real ones) has no significant effect",
+                f"{v:g} fakes: RR {rr:.2f} (undisturbed {rr0:.2f}), AAE {aae:.1f} ({aae0:.1f}) deg",
+                rr >= rr0 - 0.05 and aae <= aae0 + 5.0,
+                "RR within 0.05 and AAE within 5 deg",
+            )
+        noise = [v for v in axis_values(rows, "bearing_noise_deg") if v > 0]
+        if noise:
+            lo, hi = _pick(noise, 0.0229), _pick(noise, 11.46)
+            rr_lo = _value(rows, "bearing_noise_deg", lo, "rr", **fx)
+            rr_hi = _value(rows, "bearing_noise_deg", hi, "rr", **fx)
+            add(
+                "noise of 0.001 m is tolerated; every run fails from 0.5 m (here 0.023 and 11.5 deg)",
+                f"{lo:g} deg: RR {rr_lo:.2f}; {hi:g} deg: RR {rr_hi:.2f}",
+                rr_lo >= rr0 - 0.05 and rr_hi <= 0.1,
+                "RR within 0.05 at the small noise, <= 0.1 at the large",
+            )
+        budgets = [v for v in axis_values(rows, "max_keypoints") if v > 0]
+        if budgets:
+            vals = sorted(budgets) + [0]
+            rr = [_value(rows, "max_keypoints", v, "rr", **fx) for v in vals]
+            aae = [_value(rows, "max_keypoints", v, "aae_deg", **fx) for v in vals]
+            ok = all(b >= a - 0.02 for a, b in zip(rr[:-1], rr[1:], strict=True)) and all(
+                b <= a + 1.0 for a, b in zip(aae[:-1], aae[1:], strict=True)
+            )
+            add(
+                "more features give better homing (sec. 4.3)",
+                "budget "
+                + ", ".join(
+                    f"{v or 'all'}: RR {r:.2f} / {a:.1f} deg"
+                    for v, r, a in zip(vals, rr, aae, strict=True)
+                ),
+                ok,
+                "RR never falls by more than 0.02 and AAE never rises by more than 1 deg as the budget grows",
+            )
+        rot = [v for v in axis_values(rows, "max_rotation_deg") if v > 0]
+        if rot and "compass" in aligns:
+            v = _pick(rot, 36.0)
+            rr = _value(rows, "max_rotation_deg", v, "rr", method=method, align="compass")
+            add(
+                "homing fails when the panorama is rotated at random and not aligned (sec. 4.5)",
+                f"compass alignment, rotation up to {v:g} deg: RR {rr:.2f}",
+                rr <= 0.2,
+                "RR <= 0.2",
+            )
+        if rot and "features" in aligns:
+            v = max(rot)
+            rr = _value(rows, "max_rotation_deg", v, "rr", method=method, align="features")
+            rr_f0 = _value(rows, "max_rotation_deg", 0.0, "rr", method=method, align="features")
+            add(
+                "(images only) aligning the views by their features undoes the rotation",
+                f"features alignment, rotation up to {v:g} deg: RR {rr:.2f} (unrotated {rr_f0:.2f})",
+                rr >= rr_f0 - 0.05,
+                "RR within 0.05 of the unrotated",
+            )
+    return out
+
+
 def _table(rows: list[dict], axis: str, dataset: str, metric: str, fmt: str) -> str:
     rows = [r for r in rows if r["dataset"] == dataset]
     values = axis_values(rows, axis)
@@ -302,6 +426,20 @@ def write_outputs(spec, run, out_dir: Path, figures: bool = True) -> dict:
     ]
     for d in datasets:
         lines += [f"## {d}", ""]
+        found = claims(rows, d)
+        if found:
+            lines += [
+                "The paper's claims on images:",
+                "",
+                "| method | align | claim (point world) | on images | verdict | rule |",
+                "|---|---|---|---|---|---|",
+            ]
+            lines += [
+                f"| {c['method']} | {c['align']} | {c['claim']} | {c['images']} | "
+                f"{c['verdict']} | {c['rule']} |"
+                for c in found
+            ]
+            lines.append("")
         for axis in axes:
             lines += [
                 f"### {axis}: {AXIS_LABELS[axis]}",

@@ -28,6 +28,7 @@ import numpy as np
 from alvimg.errors import AlvimgError
 from alvimg.features import FEATURES_VERSION, Features
 from alvimg.sweep import cells as cellwork
+from alvimg.sweep.perturb import Perturbation
 from alvimg.sweep.spec import CELL_VERSION, Cell, SweepSpec, cell_axes, expand_cells
 from alvimg.utils import atomic_write_json, logger, progress, settings_hash
 
@@ -336,6 +337,39 @@ def _run(spec, out_dir, backend, only_missing, on_start, t0) -> SweepRun:
 
     t = time.perf_counter()
     futures = {}
+    undisturbed: dict = {}  # (dataset, features) -> chunks of the undisturbed matches
+
+    def chunk_size(n_pairs):
+        return spec.chunk_pairs or _auto_chunk(n_pairs, backend.workers, len(groups))
+
+    def base_chunks(di, fi):
+        """Matching of the undisturbed views; pairs k < j only where the reverse pair is the
+        same work (no homes_from)."""
+        if (di, fi) not in undisturbed:
+            h, c, pairs = base[(di, fi)]
+            mirror = not spec.datasets[di].homes_from
+            part_pairs = [(k, j) for k, j in pairs if k < j] if mirror else pairs
+            undisturbed[(di, fi)] = (
+                mirror,
+                [
+                    backend.submit(
+                        cellwork.match_chunk,
+                        part,
+                        h,
+                        c,
+                        Perturbation(),
+                        spec.seed,
+                        prep_handles[di],
+                        spec.features[fi].settings.lat_band_deg,
+                        f"{keys[di]}-{fi}",
+                        spec.matching,
+                        spec.alignment,
+                    )
+                    for part in cellwork.chunked(part_pairs, chunk_size(len(part_pairs)))
+                ],
+            )
+        return undisturbed[(di, fi)]
+
     for g, group_cells in groups.items():
         di, fi, p = g
         h, c, pairs = base[(di, fi)]
@@ -347,9 +381,28 @@ def _run(spec, out_dir, backend, only_missing, on_start, t0) -> SweepRun:
         by_pert: dict = {}
         for c_ in group_cells:
             by_pert.setdefault(c_.perturbation, []).append(c_)
-        chunks = []
-        if cellwork.needs_matches(todo):
-            size = spec.chunk_pairs or _auto_chunk(len(pairs), backend.workers, len(groups))
+        chunks, mirror = [], False
+        if cellwork.needs_matches(todo) and p == Perturbation():
+            mirror, chunks = base_chunks(di, fi)
+        elif cellwork.needs_matches(todo) and cellwork.reuses_matches(p):
+            _, base_list = base_chunks(di, fi)
+            chunks = [
+                backend.submit(
+                    cellwork.reverify_chunk,
+                    part,
+                    base_list,
+                    h,
+                    c,
+                    p,
+                    spec.seed,
+                    prep_handles[di],
+                    lat,
+                    key,
+                    spec.alignment,
+                )
+                for part in cellwork.chunked(pairs, chunk_size(len(pairs)))
+            ]
+        elif cellwork.needs_matches(todo):
             chunks = [
                 backend.submit(
                     cellwork.match_chunk,
@@ -364,7 +417,7 @@ def _run(spec, out_dir, backend, only_missing, on_start, t0) -> SweepRun:
                     spec.matching,
                     spec.alignment,
                 )
-                for part in cellwork.chunked(pairs, size)
+                for part in cellwork.chunked(pairs, chunk_size(len(pairs)))
             ]
         for pert, pcells in by_pert.items():
             f = backend.submit(
@@ -381,6 +434,7 @@ def _run(spec, out_dir, backend, only_missing, on_start, t0) -> SweepRun:
                 spec.alignment,
                 spec.score,
                 len(group_cells),
+                mirror,
             )
             futures[f] = pcells
     records = dict(done)
