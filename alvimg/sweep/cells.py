@@ -16,6 +16,7 @@ result home-first: undisturbed, a pair's matches and rotation are evaluate's.
 
 from __future__ import annotations
 
+import logging
 import time
 from dataclasses import dataclass, replace
 
@@ -317,7 +318,15 @@ def _align(settings, dataset, poses, home, current, pair_data, spectra):
     (alignment abstention: not-aligned pairs get a placeholder yaw and aligned=False, as
     ``run_evaluate`` does) and the earlier ``(delta, home_heading, status, model, inliers)``.
     """
-    out = _heading_deltas(settings, dataset, poses, home, current, pair_data, spectra)
+    # evaluate warns once per run about pairs it could not align; a sweep would repeat that
+    # for every cell (coverage and the per-cell figures say it instead).
+    log = logging.getLogger("alvimg")
+    level = log.level
+    log.setLevel(logging.ERROR)
+    try:
+        out = _heading_deltas(settings, dataset, poses, home, current, pair_data, spectra)
+    finally:
+        log.setLevel(level)
     if len(out) == 2:
         alignment, ref = out
         aligned = np.asarray(alignment.aligned, bool)

@@ -75,7 +75,8 @@ def result_rows(records: list[dict]) -> list[dict]:
     for rec in records:
         m = rec["metrics"]
         row = {k: rec["axes"][k] for k in AXIS_COLUMNS}
-        row.update({k: m.get(k, float("nan")) for k in METRIC_COLUMNS})
+        # Cell files hold NaN as null (JSON has no NaN).
+        row.update({k: float("nan") if m.get(k) is None else m[k] for k in METRIC_COLUMNS})
         row["seconds"] = rec["seconds"]
         row["key"] = rec["key"]
         rows.append(row)
@@ -196,8 +197,10 @@ def plot_axis(rows, axis: str, dataset: str, point_world: dict, path: Path) -> P
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
     axes[0, 0].legend(fontsize=7, loc="best")
-    if np.isfinite(_point_world_at(point_world, axis, values)).any():
-        axes[1, 0].legend(fontsize=7, loc="best")
+    handles, labels = axes[1, 0].get_legend_handles_labels()
+    pw_only = [(h, lab) for h, lab in zip(handles, labels, strict=True) if "point world" in lab]
+    if pw_only:
+        axes[1, 0].legend(*zip(*pw_only, strict=True), fontsize=7, loc="best")
     for ax in axes[1]:
         ax.set_xticks(x)
         ax.set_xticklabels([f"{v:g}" for v in values], rotation=45 if len(values) > 7 else 0)
@@ -381,7 +384,14 @@ def _table(rows: list[dict], axis: str, dataset: str, metric: str, fmt: str) -> 
 def write_outputs(spec, run, out_dir: Path, figures: bool = True) -> dict:
     """results.csv, results.parquet (if pyarrow), figures and report.md; returns their paths."""
     out_dir = Path(out_dir)
-    rows = result_rows(run.records)
+    order = (
+        {m: k for k, m in enumerate(spec.methods)},
+        {a: k for k, a in enumerate(spec.alignments)},
+    )
+    rows = sorted(
+        result_rows(run.records),
+        key=lambda r: (order[0].get(r["method"], 99), order[1].get(r["align"], 99)),
+    )
     paths = {"csv": atomic_write_text(out_dir / "results.csv", _csv_text(rows))}
     parquet = write_parquet(rows, out_dir / "results.parquet")
     if parquet is not None:
