@@ -164,6 +164,12 @@ def group_pairs(prep: Prepared, cap: np.ndarray) -> list[tuple[int, int]]:
 # --------------------------------------------------------------------------------------------
 # Matching (one chunk of a group's pairs)
 # --------------------------------------------------------------------------------------------
+def _clock() -> np.ndarray:
+    """(wall, this process's CPU) seconds: a cell's cost in CPU time does not depend on how
+    busy the machine is, its wall time does."""
+    return np.array([time.perf_counter(), time.process_time()])
+
+
 def _home_first(pm: PairMatches, swap: bool) -> PairMatches:
     if not swap:
         return pm
@@ -178,7 +184,7 @@ def _home_first(pm: PairMatches, swap: bool) -> PairMatches:
 def match_chunk(
     pairs, base_home, base_current, p, seed, prep, lat_band, key, match_settings, align_settings
 ):
-    """Match and verify ordered pairs; returns ``([(k, j, PairMatches home-first)], seconds)``.
+    """Match and verify ordered pairs: ``([(k, j, PairMatches home-first)], (wall, cpu) s)``.
 
     Like evaluate, each pair is matched with capture ``a = min(k, j)`` first and RANSAC is
     seeded by ``(seed, a, b)``, so the result does not depend on the work split.
@@ -186,7 +192,7 @@ def match_chunk(
     from alvimg.features import single_threaded_worker
 
     single_threaded_worker()
-    t0 = time.perf_counter()
+    t0 = _clock()
     homes, currents = views(base_home, base_current, p, seed, prep, lat_band, key)
     out = []
     for k, j in pairs:
@@ -200,7 +206,7 @@ def match_chunk(
             rng=np.random.default_rng((align_settings.seed, a, b)),
         )
         out.append((k, j, _home_first(PairMatches(m, est.inliers, est), swap=a != k)))
-    return out, time.perf_counter() - t0
+    return out, _clock() - t0
 
 
 def reuses_matches(p: Perturbation) -> bool:
@@ -235,7 +241,7 @@ def reverify_chunk(
     from alvimg.features import single_threaded_worker
 
     single_threaded_worker()
-    t0 = time.perf_counter()
+    t0 = _clock()
     homes, currents = views(base_home, base_current, p, seed, prep, lat_band, key)
     table = _canonical_matches(base_chunks, ("base", key))
     out = []
@@ -250,7 +256,7 @@ def reverify_chunk(
             rng=np.random.default_rng((align_settings.seed, a, b)),
         )
         out.append((k, j, _home_first(PairMatches(m, est.inliers, est), swap=a != k)))
-    return out, time.perf_counter() - t0
+    return out, _clock() - t0
 
 
 # --------------------------------------------------------------------------------------------
@@ -366,13 +372,14 @@ def score_group(
     Returns
     -------
     dict (align, method) -> metrics dict: evaluate's ``abstention_metrics`` plus ``rr`` and
-    ``ca`` (``walk_agents``), and ``seconds`` (the cell's share of the work)
+    ``ca`` (``walk_agents``), and ``seconds`` / ``cpu_seconds`` (the cell's share of the
+    work, wall and CPU)
     """
-    t0 = time.perf_counter()
+    t0 = _clock()
     n = prep.n
     homes, currents = views(base_home, base_current, p, seed, prep, lat_band, key)
     cap = np.flatnonzero(usable(prep, base_home, base_current))
-    pair_data, match_seconds = {}, 0.0
+    pair_data, match_seconds = {}, np.zeros(2)
     for result, seconds in chunks:
         match_seconds += seconds
         for k, j, pm in result:
@@ -395,9 +402,9 @@ def score_group(
     starts[rows, current - n] = True
     need_pairs = bool(pair_data)
     out = {}
-    shared = time.perf_counter() - t0
+    shared = _clock() - t0
     for align in dict.fromkeys(a for a, _ in cells):
-        t = time.perf_counter()
+        t = _clock()
         methods = tuple(m for a, m in cells if a == align)
         settings = replace(
             EvaluateSettings(align=align, method=methods[0], methods=methods), alignment=alignment
@@ -419,9 +426,9 @@ def score_group(
         else:
             ref = poses.heading_rad[current]
             cur_heading = np.where(np.isfinite(ref), ref, home_heading + delta)
-        t_align = time.perf_counter() - t
+        t_align = _clock() - t
         for method in methods:
-            t = time.perf_counter()
+            t = _clock()
             if method in MATCH_METHODS and not need_pairs:
                 raise AssertionError("a matching method in a group without matches")
             res = METHODS[method](pairs)
@@ -436,10 +443,11 @@ def score_group(
                 table[rows, current - n] = np.where(answered, est, np.nan)
                 rr, ca, _ = walk_agents(prep.grid_xy, cap, table, starts, score_settings)
                 metrics["rr"], metrics["ca"] = float(rr.mean()), float(ca.mean())
-            own = time.perf_counter() - t
-            metrics["seconds"] = (
+            own = _clock() - t
+            share = (
                 match_seconds / n_group_cells + shared / len(cells) + t_align / len(methods) + own
             )
+            metrics["seconds"], metrics["cpu_seconds"] = float(share[0]), float(share[1])
             out[(align, method)] = metrics
     return out
 

@@ -78,6 +78,7 @@ def result_rows(records: list[dict]) -> list[dict]:
         # Cell files hold NaN as null (JSON has no NaN).
         row.update({k: float("nan") if m.get(k) is None else m[k] for k in METRIC_COLUMNS})
         row["seconds"] = rec["seconds"]
+        row["cpu_seconds"] = rec.get("cpu_seconds", float("nan"))
         row["key"] = rec["key"]
         rows.append(row)
     return rows
@@ -216,31 +217,24 @@ def plot_axis(rows, axis: str, dataset: str, point_world: dict, path: Path) -> P
 def estimate_cluster(rows: list[dict], run, workers: int = 32) -> dict:
     """Wall-time estimate of the whole sweep on ``workers`` workers from measured cell costs.
 
-    Sum of the cells' worker-seconds (each cell's share of its group's matching and its own
-    scoring), divided over the workers with the parallel efficiency measured in this run
-    when it computed enough cells (else 1), and never less than the costliest group.
+    The cells' CPU seconds (each cell's share of its group's matching plus its own scoring;
+    wall seconds for cells recorded without CPU time), spread evenly over the workers, plus
+    10% for Dask's scheduling and transfers (``tools/bench_sweep.py`` measures that share).
+    The CPU time is used because it does not grow when other work shares the cores.
     """
-    total = float(sum(r["seconds"] for r in rows))
-    eff = 1.0
-    if run is not None and run.computed >= 2 * run.workers and run.timings.get("cells_s"):
-        eff = min(
-            1.0, total * run.computed / max(len(rows), 1) / (run.timings["cells_s"] * run.workers)
-        )
-    groups: dict = {}
-    for r in rows:
-        key = (
-            r["dataset"],
-            r["features"],
-            *(r[a] for a in PERTURBATION_AXES if a != "compass_error_deg"),
-        )
-        groups[key] = groups.get(key, 0.0) + r["seconds"]
-    longest = max(groups.values(), default=0.0)
+    cost = [r["cpu_seconds"] if math.isfinite(r["cpu_seconds"]) else r["seconds"] for r in rows]
+    total = float(sum(cost))
+    wall = float(sum(r["seconds"] for r in rows))
+    eff = float("nan")
+    if run is not None and run.computed and run.timings.get("cells_s"):
+        eff = wall * run.computed / max(len(rows), 1) / (run.timings["cells_s"] * run.workers)
     return {
         "cells": len(rows),
-        "worker_seconds": total,
+        "cpu_seconds": total,
+        "wall_seconds": wall,
         "efficiency": eff,
         "workers": workers,
-        "estimate_s": max(total / (workers * eff), longest / max(1, workers // 2)),
+        "estimate_s": 1.1 * total / workers,
     }
 
 
@@ -426,12 +420,13 @@ def write_outputs(spec, run, out_dir: Path, figures: bool = True) -> dict:
         "",
         "## Cost and a 32-worker estimate",
         "",
-        f"Measured worker time of all cells: {est['worker_seconds']:.0f} s "
-        f"({est['worker_seconds'] / max(len(rows), 1):.2f} s per cell on average; a cell's "
-        "share of its group's matching plus its own scoring). Parallel efficiency of this run: "
-        f"{est['efficiency']:.2f}. Estimated wall time on a 32-worker cluster: "
-        f"**{est['estimate_s']:.0f} s** (worker time / (32 x efficiency), at least the "
-        "costliest group over 16 workers).",
+        f"Measured cost of all cells: {est['cpu_seconds']:.0f} CPU seconds "
+        f"({est['cpu_seconds'] / max(len(rows), 1):.2f} s per cell on average: a cell's share "
+        "of its group's matching plus its own scoring), "
+        f"{est['wall_seconds']:.0f} s of task wall time (more when other work shares the "
+        f"cores). Task time over this run's wall time x workers: {est['efficiency']:.2f}. "
+        f"Estimated wall time of this sweep on a 32-worker cluster: "
+        f"**{est['estimate_s']:.0f} s** (CPU seconds / 32, plus 10% for Dask).",
         "",
     ]
     for d in datasets:

@@ -447,8 +447,11 @@ def _run(spec, out_dir, backend, only_missing, on_start, t0) -> SweepRun:
                 "version": CELL_VERSION,
                 "key": c_.key,
                 "axes": cell_axes(spec, c_),
-                "metrics": {k: v for k, v in metrics.items() if k != "seconds"},
+                "metrics": {
+                    k: v for k, v in metrics.items() if k not in ("seconds", "cpu_seconds")
+                },
                 "seconds": metrics["seconds"],
+                "cpu_seconds": metrics["cpu_seconds"],
                 "settings": {
                     "features": asdict(spec.features[c_.features].settings),
                     "matching": asdict(spec.matching),
