@@ -7,6 +7,19 @@ from pathlib import Path
 import click
 
 
+def _cell_line(axes: dict) -> str:
+    """One cell: its dataset, features, alignment, method and the disturbances it applies."""
+    from alvimg.sweep.perturb import PERTURBATION_AXES, Perturbation
+
+    base = Perturbation()
+    disturbed = [f"{a}={axes[a]:g}" for a in PERTURBATION_AXES if axes[a] != getattr(base, a)]
+    homes = f" (homes {axes['homes_from']})" if axes["homes_from"] else ""
+    return (
+        f"{axes['dataset']}{homes}  features={axes['features']}  align={axes['align']}  "
+        f"method={axes['method']}  " + (" ".join(disturbed) or "undisturbed")
+    )
+
+
 @click.command("sweep")
 @click.argument("spec", type=click.Path(path_type=Path))
 @click.option(
@@ -48,9 +61,7 @@ def sweep(spec, out, scheduler, workers, dry_run, no_figures):
     if dry_run:
         rows = list_cells(settings, out)
         for axes, done in rows:
-            click.echo(
-                ("done  " if done else "todo  ") + "  ".join(f"{k}={v}" for k, v in axes.items())
-            )
+            click.echo(("done  " if done else "todo  ") + _cell_line(axes))
         n_done = sum(d for _, d in rows)
         click.echo(f"{len(rows)} cells, {n_done} done, {len(rows) - n_done} to compute -> {out}")
         return
