@@ -129,8 +129,9 @@ def _point_world_at(point_world: dict, axis: str, values) -> list[float]:
     out = []
     for v in values:
         x = convert(v)
-        near = [k for k in table if math.isclose(k, x, rel_tol=0.02, abs_tol=1e-9)]
-        out.append(table[near[0]] if near else float("nan"))
+        near = min(table, key=lambda k: abs(k - x))
+        ok = math.isclose(near, x, rel_tol=0.005, abs_tol=1e-9)
+        out.append(table[near] if ok else float("nan"))
     return out
 
 
@@ -267,11 +268,13 @@ def claims(rows: list[dict], dataset: str) -> list[dict]:
         rr0 = _value(rows, "occlusion", 0.0, "rr", **fx)
         aae0 = _value(rows, "occlusion", 0.0, "aae_deg", **fx)
 
-        def add(claim, found, ok, rule, method=method):
+        def add(claim, found, ok, rule, method=method, rr0=rr0, used=align):
+            if rr0 < 0.5 and "images only" not in claim:
+                ok, rule = None, f"moot: the method fails undisturbed (RR {rr0:.2f}); " + rule
             out.append(
                 {
                     "method": method,
-                    "align": align,
+                    "align": used,
                     "claim": claim,
                     "images": found,
                     "verdict": "-" if ok is None else "holds" if ok else "does not hold",
@@ -348,6 +351,7 @@ def claims(rows: list[dict], dataset: str) -> list[dict]:
                 f"compass alignment, rotation up to {v:g} deg: RR {rr:.2f}",
                 rr <= 0.2,
                 "RR <= 0.2",
+                used="compass",
             )
         if rot and "features" in aligns:
             v = max(rot)
@@ -358,6 +362,7 @@ def claims(rows: list[dict], dataset: str) -> list[dict]:
                 f"features alignment, rotation up to {v:g} deg: RR {rr:.2f} (unrotated {rr_f0:.2f})",
                 rr >= rr_f0 - 0.05,
                 "RR within 0.05 of the unrotated",
+                used="features",
             )
     return out
 
