@@ -367,7 +367,18 @@ def test_reverified_matches_equal_fresh_matching(office, tmp_path):
     p = Perturbation(bearing_noise_deg=1.0, max_rotation_deg=60.0)
     fresh = cw.match_chunk(pairs, base, base, p, *args, "k1", spec.matching, spec.alignment)[0]
     again = cw.reverify_chunk(pairs, [undisturbed], base, base, p, *args, "k1", spec.alignment)[0]
-    for (k, j, a), (k2, j2, b) in zip(fresh, again, strict=True):
+    # Homes from another condition (here: the current views keep only their 150 strongest
+    # keypoints): every ordered pair is its own undisturbed matching.
+    other = [cw.budget(f, 150) for f in base]
+    base_pairs = cw.match_chunk(
+        pairs, base, other, Perturbation(), *args, "k2", spec.matching, spec.alignment
+    )
+    fresh2 = cw.match_chunk(pairs, base, other, p, *args, "k3", spec.matching, spec.alignment)[0]
+    again2 = cw.reverify_chunk(pairs, [base_pairs], base, other, p, *args, "k3", spec.alignment)[0]
+    for (k, j, a), (k2, j2, b) in [
+        *zip(fresh, again, strict=True),
+        *zip(fresh2, again2, strict=True),
+    ]:
         assert (k, j) == (k2, j2)
         np.testing.assert_array_equal(a.matches, b.matches)
         np.testing.assert_array_equal(a.inliers, b.inliers)

@@ -219,8 +219,8 @@ _CANONICAL: dict = {}  # per-worker memo: the undisturbed matches of one dataset
 
 
 def _canonical_matches(base_chunks, key) -> dict:
-    """``(a, b) -> matches`` with a = min, columns (kp in a, kp in b), from undisturbed
-    chunks (ordered home-first pairs; either order of a pair gives the same matches)."""
+    """``(k, j) -> matches`` of each ordered pair in the undisturbed chunks, in matching's
+    canonical orientation: columns (kp in capture min(k, j), kp in capture max(k, j))."""
     if key not in _CANONICAL:
         table = {}
         for result, _ in base_chunks:
@@ -248,7 +248,9 @@ def reverify_chunk(
     for k, j in pairs:
         a, b = min(k, j), max(k, j)
         fa, fb = (homes[k], currents[j]) if a == k else (currents[j], homes[k])
-        m = table[(a, b)] if (a, b) in table else table[(k, j)][:, ::-1]
+        # Undisturbed views on both sides (no homes_from) were matched once per unordered
+        # pair, k < j: the reverse pair has the same canonical matches.
+        m = table[(k, j)] if (k, j) in table else table[(j, k)]
         est = estimate_rotation(
             fa.bearings_cam[m[:, 0]],
             fb.bearings_cam[m[:, 1]],
