@@ -11,7 +11,9 @@ serial run is the cost of one core.
 
 Prints: serial, LocalCluster(1) and LocalCluster(2) seconds for the cells; the speed-up of
 2 workers over serial (target >= 1.7 on two cores); Dask's per-cell overhead, (LocalCluster(1)
-- serial) / serial, as a fraction of a cell (target <= 5%); the measured cost per cell; and
+- serial) / serial, as a fraction of a cell (target <= 5%); the measured cost per cell; the
+CPU seconds of each run (this process, which holds the scheduler, plus the workers), whose
+excess over the serial run is Dask's overhead independent of other load on the cores; and
 whether all three gave the same results cell for cell.
 """
 
@@ -25,6 +27,7 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 import argparse  # noqa: E402
 import shutil  # noqa: E402
 import tempfile  # noqa: E402
+import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 SPEC = """
@@ -40,6 +43,20 @@ bearing_noise_deg = [1.0]
 max_rotation_deg = [90]
 max_keypoints = [100]
 """
+
+
+def worker_cpu(backend) -> float:
+    """CPU seconds used so far by the backend's worker processes (0 for the serial one)."""
+    if not hasattr(backend, "client"):
+        return 0.0
+
+    def cpu():
+        import psutil
+
+        t = psutil.Process().cpu_times()
+        return t.user + t.system
+
+    return float(sum(backend.client.run(cpu).values()))
 
 
 def main() -> None:
@@ -62,23 +79,28 @@ def main() -> None:
         n = len(warm.records)
 
         def timed(label, make):
-            best, records = float("inf"), None
+            """Best wall seconds of the cells, and the CPU seconds that run used (this
+            process, which holds the scheduler, plus every worker process)."""
+            best, cpu, records = float("inf"), float("inf"), None
             for r in range(args.repeat):
                 out = tmp / f"{label}{r}"
                 shutil.copytree(tmp / "warm" / "features", out / "features")
                 backend = make()
                 try:
+                    w0, c0 = worker_cpu(backend), time.process_time()
                     run = run_cells(spec, out, backend=backend)
+                    used = time.process_time() - c0 + worker_cpu(backend) - w0
                 finally:
                     backend.close()
                 assert run.computed == n
                 best = min(best, run.timings["cells_s"])
+                cpu = min(cpu, used)
                 records = run.records
-            return best, records
+            return best, cpu, records
 
-        t_serial, rec_s = timed("serial", SerialBackend)
-        t_one, rec_1 = timed("dask1", lambda: DaskBackend("local", workers=1))
-        t_two, rec_2 = timed("dask2", lambda: DaskBackend("local", workers=2))
+        t_serial, c_serial, rec_s = timed("serial", SerialBackend)
+        t_one, c_one, rec_1 = timed("dask1", lambda: DaskBackend("local", workers=1))
+        t_two, c_two, rec_2 = timed("dask2", lambda: DaskBackend("local", workers=2))
         keys = ("aae_deg", "median_deg", "rr", "coverage")
         same = all(
             a["key"] == b["key"] == c["key"]
@@ -94,6 +116,12 @@ def main() -> None:
         print(
             f"Dask overhead per cell, (LocalCluster(1) - serial) / serial: "
             f"{(t_one - t_serial) / t_serial:+.1%} of a cell (target <= 5%)"
+        )
+        print(
+            f"CPU seconds: serial {c_serial:.1f}, LocalCluster(1) {c_one:.1f}, "
+            f"LocalCluster(2) {c_two:.1f}; Dask's extra CPU per cell: "
+            f"{(c_one - c_serial) / c_serial:+.1%} (1 worker), {(c_two - c_serial) / c_serial:+.1%} "
+            f"(2 workers) of a cell (CPU time does not grow with other load on the cores)"
         )
         print(f"results identical cell for cell: {same}")
     finally:
