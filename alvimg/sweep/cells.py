@@ -37,7 +37,7 @@ from alvimg.evaluate import (
     true_bearings,
     walk_agents,
 )
-from alvimg.features import Features, MatchSettings, match_features
+from alvimg.features import Features, match_features
 from alvimg.homing import (
     IMAGE_METHODS,
     MATCH_METHODS,
@@ -479,7 +479,6 @@ def extract_view(image_path: str, projection, settings) -> Features | str:
 
 
 __all__ = [
-    "MatchSettings",
     "Prepared",
     "chunked",
     "extract_view",
@@ -487,6 +486,8 @@ __all__ = [
     "match_chunk",
     "needs_matches",
     "prepare",
+    "reuses_matches",
+    "reverify_chunk",
     "score_group",
     "usable",
     "views",
