@@ -5,8 +5,9 @@
 The spec: office_grid, methods alv / alv_matched / hiss, alignments compass / features, six
 disturbance settings (undisturbed, 50% occlusion, 50 fakes, 1 deg noise, 90 deg rotation, a
 100-keypoint budget): 6 groups of 6 cells, each group matching all 1190 ordered pairs.
-Features are extracted once beforehand and copied into every run's folder, so the three
-runs time the cells only. Every process runs single-threaded (OpenBLAS, OpenCV), so the
+Features are extracted once beforehand and copied into every run's folder, and each cluster's
+workers import the sweep's modules before the clock starts, so the three runs time the cells
+only (starting a cluster, a few seconds, is not a per-cell cost). Every process runs single-threaded (OpenBLAS, OpenCV), so the
 serial run is the cost of one core.
 
 Prints: serial, LocalCluster(1) and LocalCluster(2) seconds for the cells; the speed-up of
@@ -59,6 +60,13 @@ def worker_cpu(backend) -> float:
     return float(sum(backend.client.run(cpu).values()))
 
 
+def warm_up(backend) -> None:
+    """Import the sweep's modules in every worker before timing: a worker pays that once
+    (a few CPU seconds), not once per cell, and the serial run has them already."""
+    if hasattr(backend, "client"):
+        backend.client.run(lambda: __import__("alvimg.sweep.cells").__name__)
+
+
 def main() -> None:
     import cv2
 
@@ -87,6 +95,7 @@ def main() -> None:
                 shutil.copytree(tmp / "warm" / "features", out / "features")
                 backend = make()
                 try:
+                    warm_up(backend)
                     w0, c0 = worker_cpu(backend), time.process_time()
                     run = run_cells(spec, out, backend=backend)
                     used = time.process_time() - c0 + worker_cpu(backend) - w0
