@@ -190,7 +190,11 @@ def _load_cached(path: Path) -> Features | None:
 
 def extract_features_cached(backend, prep, shas, settings, out_dir: Path):
     """Features of the 2N combined views (None where unusable), extracted once and cached."""
-    cache = out_dir / "features" / settings_hash((FEATURES_VERSION, asdict(settings)))
+    # The folder is keyed by everything but the image: the settings, the projection (it maps
+    # pixels to bearings) and the mask's content; the file by the image's content.
+    mask = file_sha(Path(settings.mask)) if settings.mask else ""
+    key = (FEATURES_VERSION, asdict(settings), prep.projection.to_json(), mask)
+    cache = out_dir / "features" / settings_hash(key)
     feats: list = [None] * len(shas)
     todo: dict[str, list[int]] = {}
     for i, sha in enumerate(shas):

@@ -219,6 +219,10 @@ def load_spec(path: str | Path) -> SweepSpec:
     for k, t in enumerate(feature_tables):
         t = dict(t)
         name = str(t.pop("name", "default" if len(feature_tables) == 1 else f"features{k}"))
+        if t.get("mask"):
+            t["mask"] = resolve(str(t["mask"]))
+            if not Path(t["mask"]).is_file():
+                _fail(source, f"features[{k}]: mask {t['mask']} does not exist")
         settings = _settings(FeatureSettings, t, f"{source}: features[{k}]", EVALUATE_FEATURES)
         features.append(FeatureAxis(name, settings))
 
