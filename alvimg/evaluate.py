@@ -21,14 +21,26 @@ from pathlib import Path
 import numpy as np
 
 from alvimg.align import ALIGN_MODES, FLUSH_S, AlignSettings
-from alvimg.conventions import angular_error, compass_from_xy, xy_from_compass
+from alvimg.conventions import angular_error, xy_from_compass
 from alvimg.dataset import Dataset
 from alvimg.errors import AlvimgError, DatasetError
 from alvimg.features import FeatureSettings, MatchSettings
-from alvimg.homing import DEFAULT_METHODS, IMAGE_METHODS, MATCH_METHODS, resolve_methods
-from alvimg.utils import atomic_write_json, atomic_write_text, default_workers, logger
-
-POSES_COLUMNS = ("id", "x", "y", "z", "heading", "registered", "reproj_error", "observations")
+from alvimg.homing import DEFAULT_METHODS, IMAGE_METHODS, MATCH_METHODS, METHODS, resolve_methods
+from alvimg.truth import (
+    COINCIDENT_M,
+    Poses,
+    median_spacing,
+    poses_for_dataset,
+    true_bearings,
+    true_headings_deg,
+)
+from alvimg.utils import (
+    atomic_write_json,
+    atomic_write_text,
+    default_workers,
+    logger,
+    remove_stale_temporaries,
+)
 
 
 @dataclass(frozen=True)
@@ -38,6 +50,18 @@ class ScoreSettings:
     rr_step_m: float = 0.0  # agent step length; 0 = half the median capture spacing
     rr_radius_m: float = 0.0  # success radius around home; 0 = half the median spacing
     rr_limit: float = 3.0  # give up after walking this multiple of the start-home distance
+
+    def __post_init__(self) -> None:
+        for name, option, low in (
+            ("rr_step_m", "--rr-step", 0.0),
+            ("rr_radius_m", "--rr-radius", 0.0),
+            ("rr_limit", "--rr-limit", None),
+        ):
+            value = float(getattr(self, name))
+            ok = np.isfinite(value) and (value >= low if low is not None else value > 0)
+            if not ok:
+                need = f">= {low:g} (0 = derived from the grid)" if low is not None else "> 0"
+                raise AlvimgError(f"{option} {value:g}: must be a finite number {need}")
 
 
 # evaluate's defaults, measured on office_grid and a second rendered office (seed 11), both
@@ -75,91 +99,6 @@ class EvaluateSettings:
 # --------------------------------------------------------------------------------------------
 # Poses (the truth that scoring uses)
 # --------------------------------------------------------------------------------------------
-@dataclass
-class Poses:
-    """Per-capture floor positions and headings used for scoring, in the dataset's order.
-
-    ``heading_rad`` is the home's reference heading: the frame in which a visual or feature
-    alignment (which only knows the relative rotation) is expressed in world bearings.
-    """
-
-    xy: np.ndarray  # (N, 2) metres
-    heading_rad: np.ndarray  # (N,) compass radians, NaN where unknown
-    ok: np.ndarray  # (N,) bool: registered / known position
-    source: str  # where they came from
-
-
-def _numeric_extra(dataset: Dataset, column: str) -> np.ndarray | None:
-    if column not in dataset.extra:
-        return None
-    out = np.full(len(dataset), np.nan)
-    for i, text in enumerate(dataset.extra[column]):
-        text = text.strip()
-        if text:
-            try:
-                out[i] = float(text)
-            except ValueError:
-                raise DatasetError(
-                    f"{dataset.root / 'captures.csv'}: {column}={text!r} (capture "
-                    f"{dataset.ids[i]!r}) is not a number"
-                ) from None
-    return out
-
-
-def true_headings_deg(dataset: Dataset) -> np.ndarray | None:
-    """True headings: the ``heading_true`` column, or ``heading`` if it is ground truth."""
-    col = _numeric_extra(dataset, "heading_true")
-    if col is not None:
-        return col
-    if dataset.meta.heading_source == "ground_truth":
-        return dataset.heading_deg
-    return None
-
-
-def read_poses_csv(path: str | Path, dataset: Dataset) -> Poses:
-    """Poses from a ``poses.csv`` (id,x,y,z,heading,registered,...), matched to captures by id.
-
-    Captures missing from the file or marked ``registered=0`` are not ok (left out, warned).
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise AlvimgError(f"{path}: poses file does not exist")
-    rows = list(csv.DictReader(io.StringIO(path.read_text(encoding="utf-8-sig"))))
-    if not rows or not {"id", "x", "y", "heading"} <= set(rows[0]):
-        raise AlvimgError(f"{path}: expected a poses.csv with columns {', '.join(POSES_COLUMNS)}")
-    n = len(dataset)
-    xy, heading, ok = np.full((n, 2), np.nan), np.full(n, np.nan), np.zeros(n, bool)
-    index = {cid: i for i, cid in enumerate(dataset.ids)}
-    for line, row in enumerate(rows, start=2):
-        i = index.get(row["id"].strip())
-        if i is None:
-            logger.warning("%s: line %d: id %r is not a capture; ignored", path, line, row["id"])
-            continue
-        registered = row.get("registered", "1").strip() not in ("0", "false", "False", "")
-        try:
-            x, y = float(row["x"]), float(row["y"])
-            h = float(row["heading"]) if row["heading"].strip() else np.nan
-        except ValueError:
-            if registered:
-                raise AlvimgError(
-                    f"{path}: line {line}: x={row['x']!r}, y={row['y']!r}, "
-                    f"heading={row['heading']!r}: expected numbers"
-                ) from None
-            continue
-        xy[i] = x, y
-        heading[i] = np.deg2rad(h)
-        ok[i] = registered and np.isfinite(x) and np.isfinite(y)
-    missing = [dataset.ids[i] for i in np.flatnonzero(~ok)]
-    if missing:
-        logger.warning(
-            "%s: %d capture(s) unregistered or missing, left out of scoring: %s",
-            path,
-            len(missing),
-            ", ".join(missing[:10]) + (" ..." if len(missing) > 10 else ""),
-        )
-    return Poses(xy, heading, ok, str(path))
-
-
 def load_poses(dataset: Dataset, poses: str, cache_dir: Path) -> Poses:
     """The scoring truth: ``given`` (captures.csv), ``colmap`` (estimated) or a poses.csv."""
     if poses == "given":
@@ -169,44 +108,28 @@ def load_poses(dataset: Dataset, poses: str, cache_dir: Path) -> Poses:
             dataset.positions_xy.copy(),
             np.deg2rad(ref),
             dataset.has_positions.copy(),
-            "captures.csv x, y" + (", heading_true" if true_h is not None else ", heading"),
+            "captures.csv x, y, "
+            + (
+                "heading_true"
+                if "heading_true" in dataset.extra
+                else "heading (ground truth)"
+                if true_h is not None
+                else "heading"
+            ),
         )
     if poses == "colmap":
         try:
             from alvimg.poses import ensure_poses
         except ImportError as exc:
             raise AlvimgError(f"--poses colmap needs alvimg.poses ({exc})") from None
-        return read_poses_csv(ensure_poses(dataset.root, cache_dir), dataset)
-    return read_poses_csv(poses, dataset)
+        return poses_for_dataset(ensure_poses(dataset.root, cache_dir), dataset)
+    return poses_for_dataset(poses, dataset)
 
 
 # --------------------------------------------------------------------------------------------
 # Scoring: pure array functions
 # --------------------------------------------------------------------------------------------
-def true_bearings(xy, home, current) -> np.ndarray:
-    """Compass bearing from each current capture to its home.
-
-    Parameters
-    ----------
-    xy : ndarray of shape (N, 2)
-        Capture positions (metres, world frame: x east, y north).
-    home, current : ndarray of int, shape (P,)
-        Capture indices of each pair.
-
-    Returns
-    -------
-    ndarray of shape (P,)
-        Compass bearing (rad, clockwise from north, [0, 2 pi)) from current to home.
-    """
-    d = xy[home] - xy[current]
-    return compass_from_xy(d[:, 0], d[:, 1])
-
-
-def median_spacing(xy) -> float:
-    """Median nearest-neighbour distance of positions ``(N, 2)`` (metres)."""
-    d = np.linalg.norm(xy[:, None] - xy[None], axis=-1)
-    np.fill_diagonal(d, np.inf)
-    return float(np.median(d.min(axis=1)))
+RR_MAX_STEPS = 10_000  # return-ratio agents stop (failed) after this many steps
 
 
 def return_ratio(
@@ -228,17 +151,30 @@ def return_ratio(
     Returns
     -------
     rr : ndarray of shape (K,)
-        Fraction of starts (every other capture with a bearing) that reached home.
+        Fraction of starts (every other capture with a bearing) that reached home; NaN for
+        every home when no step can be derived (all known positions at one place).
     used : dict with the step, radius and limit in metres.
+
+    Captures with an unknown (NaN) position are neither starts nor lookup positions.
     """
     xy = np.asarray(xy, dtype=float)
-    spacing = median_spacing(xy)
+    known = np.isfinite(xy).all(axis=1)
+    xy = np.where(known[:, None], xy, 0.0)  # placeholders, never looked up (below)
+    spacing = median_spacing(np.where(known[:, None], xy, np.nan))
     step = settings.rr_step_m or 0.5 * spacing
     radius = settings.rr_radius_m or 0.5 * spacing
     home_ids = np.asarray(home_ids, dtype=np.intp)
     table = np.asarray(direction_table, dtype=float)
     k_n, n = table.shape
-    starts = np.isfinite(table)  # (K, N): every capture with a bearing is a start
+    used = {
+        "step_m": step,
+        "radius_m": radius,
+        "limit_x_distance": settings.rr_limit,
+        "spacing_m": spacing,
+    }
+    if not step > 0 or not radius > 0:
+        return np.full(k_n, np.nan), used
+    starts = np.isfinite(table) & known[None]  # (K, N): every capture with a bearing
     start_dist = np.linalg.norm(xy[None] - xy[home_ids][:, None], axis=-1)  # (K, N)
     limit = settings.rr_limit * start_dist
     pos = np.broadcast_to(xy[None], (k_n, n, 2)).copy()
@@ -249,6 +185,14 @@ def return_ratio(
     # Lookup positions are only the captures that have a bearing for that home.
     lookup_penalty = np.where(starts, 0.0, np.inf)  # (K, N)
     max_steps = int(np.ceil(np.nanmax(np.where(starts, limit, 0.0), initial=0.0) / step)) + 1
+    if max_steps > RR_MAX_STEPS:  # a far outlier would walk for hours; it fails at the cap
+        logger.warning(
+            "return ratio: walks capped at %d steps of %.3g m (%d needed for the farthest start)",
+            RR_MAX_STEPS,
+            step,
+            max_steps,
+        )
+        max_steps = RR_MAX_STEPS
     for _ in range(max_steps):
         if not active.any():
             break
@@ -262,12 +206,7 @@ def return_ratio(
         arrived |= reached
         active &= ~reached & (walked < limit)
     rr = arrived.sum(axis=1) / np.maximum(starts.sum(axis=1), 1)
-    return rr, {
-        "step_m": step,
-        "radius_m": radius,
-        "limit_x_distance": settings.rr_limit,
-        "spacing_m": spacing,
-    }
+    return rr, used
 
 
 def summarise_errors(errors_rad, home_index) -> dict:
@@ -575,6 +514,34 @@ def _panorama_store(dataset):
 MIN_KEYPOINTS = 8  # a capture with fewer SIFT keypoints is skipped (blank panorama)
 
 
+def normalise_feature_scales(dataset, features) -> list[str]:
+    """Bring keypoint sizes of panoramas of another width to the dataset's common width.
+
+    Bearings do not depend on the image size, but keypoint diameters are in pixels and HiSS
+    compares them across the two views: one 1024-wide image among 512-wide ones would look
+    twice as close to everything. Sizes are rescaled in place to the most common width
+    (pixels per radian of longitude are ``W / 2 pi`` in every projection). Returns the
+    warnings (one line naming the odd images).
+    """
+    widths = np.array([f.width if f is not None else 0 for f in features])
+    present = widths[widths > 0]
+    if len(np.unique(present)) <= 1:
+        return []
+    values, counts = np.unique(present, return_counts=True)
+    ref = int(values[np.argmax(counts)])
+    odd = [i for i, w in enumerate(widths) if w and w != ref]
+    for i in odd:
+        features[i].size = features[i].size * np.float32(ref / widths[i])
+    names = ", ".join(
+        f"{dataset.ids[i]} ({features[i].width}x{features[i].height})" for i in odd[:5]
+    )
+    return [
+        f"{len(odd)} panorama(s) differ in size from the others' width {ref}: {names}"
+        + (" ..." if len(odd) > 5 else "")
+        + f"; their keypoint scales are normalised to width {ref}"
+    ]
+
+
 def features_and_pairs(
     dataset, settings, cache_dir, workers=None, pair_ok=None, home=None, started=None, executor=None
 ):
@@ -629,7 +596,9 @@ def features_and_pairs(
     cache = None
     if pair_ok is not None:
         cache = PairCache(
-            dataset, pairs_dir(cache_dir, settings.features, settings.matching, settings.alignment)
+            dataset,
+            pairs_dir(cache_dir, settings.features, settings.matching, settings.alignment),
+            plan.keys,
         )
     ready: list[int] = []  # captures with features that take part in pairs
 
@@ -643,7 +612,7 @@ def features_and_pairs(
             pair = (min(i, j), max(i, j))
             if home is not None and home not in pair:
                 continue
-            pm = cache.get(*pair)
+            pm = cache.get(*pair, len(features[pair[0]]), len(features[pair[1]]))
             if pm is None:
                 todo.append(pair)
             else:
@@ -737,7 +706,7 @@ def run_evaluate(
     executor : run features and matching on this executor instead (a Dask cluster).
     """
     from alvimg.align import visual_compass_spectra
-    from alvimg.homing import METHODS, PairSet, world_bearings
+    from alvimg.homing import PairSet, world_bearings
     from alvimg.loading import open_source, read_image
 
     timings: dict[str, float] = {}
@@ -745,6 +714,10 @@ def run_evaluate(
     dataset = source if isinstance(source, Dataset) else open_source(source)
     out_dir = Path(out_dir) if out_dir is not None else default_out_dir(dataset.name)
     cache_dir = Path(cache_dir) if cache_dir is not None else out_dir / ".alvimg_cache"
+    for folder, option in ((out_dir, "--out"), (cache_dir, "--cache")):
+        if folder.exists() and not folder.is_dir():
+            raise AlvimgError(f"{option} {folder}: exists and is not a folder")
+    remove_stale_temporaries(out_dir, cache_dir)
     if len(dataset) < 2:
         raise DatasetError(
             f"{dataset.root}: only {len(dataset)} capture; homing needs at least two"
@@ -786,6 +759,7 @@ def run_evaluate(
                 f"keypoints (featureless or blank panorama)"
             )
             features[i] = None
+    warnings += normalise_feature_scales(dataset, features)
     usable = np.array([f is not None for f in features]) & poses.ok
     for i in np.flatnonzero(~poses.ok & np.array([f is not None for f in features])):
         warnings.append(f"left out {dataset.ids[i]}: no position from {poses.source}")
@@ -808,6 +782,21 @@ def run_evaluate(
         home_list = cap
     hh, cc = np.meshgrid(home_list, cap, indexing="ij")
     keep = hh != cc
+    # Two captures at one place have no true bearing between them: such pairs are not scored.
+    same_place = keep & (np.linalg.norm(poses.xy[hh] - poses.xy[cc], axis=-1) <= COINCIDENT_M)
+    if same_place.any():
+        example = f"{dataset.ids[hh[same_place][0]]} and {dataset.ids[cc[same_place][0]]}"
+        warnings.append(
+            f"left out {int(same_place.sum())} of {int(keep.sum())} pair(s) whose two captures "
+            f"share one position (no true bearing), e.g. {example}"
+        )
+        logger.warning(warnings[-1])
+        keep &= ~same_place
+    if not keep.any():
+        raise DatasetError(
+            f"{dataset.root}: no pair of usable captures at two different positions; homing "
+            f"is scored against the bearing between them"
+        )
     home, current = hh[keep], cc[keep]
 
     # -- align ------------------------------------------------------------------------------

@@ -313,10 +313,10 @@ def truth_of(root: Path):
 
 def check_accuracy(poses: dict, root: Path, n_registered=None):
     ids, xy, heading = truth_of(root)
-    assert poses["ids"] == ids
-    reg = poses["registered"]
+    assert poses.ids == ids
+    reg = poses.registered
     assert reg.sum() == (len(ids) if n_registered is None else n_registered)
-    m = compare_to_truth(poses["xyz"][:, :2], np.radians(poses["heading_deg"]), xy, heading)
+    m = compare_to_truth(poses.xyz[:, :2], np.radians(poses.heading_deg), xy, heading)
     assert m["rmse_pct_extent"] < 1.0, m
     assert m["heading_err_deg_max"] < 0.5, m
     assert m["bearing_err_deg_median"] < 1.0, m
@@ -324,12 +324,12 @@ def check_accuracy(poses: dict, root: Path, n_registered=None):
 
 
 # COLMAP is deterministic for a seed only on one thread; tests must not depend on scheduling.
-ONE_THREAD = ["--threads", "1"]
+ONE_THREAD = ["-j", "1"]
 
 
 @pytest.fixture(scope="module")
-def grid(tmp_path_factory):
-    return render_grid(tmp_path_factory.mktemp("grid") / "grid")
+def grid(office_dataset):
+    return office_dataset(width=384)
 
 
 def snapshot(root: Path) -> dict:
@@ -349,10 +349,10 @@ def test_cli_end_to_end_native(grid, tmp_path):
     poses = read_poses(out / "poses.csv")
     ids, xy, heading = truth_of(grid)
     # The 2-D similarity went to the given (exact) positions: no further fit needed.
-    assert np.linalg.norm(poses["xyz"][:, :2] - xy, axis=1).max() < 0.02  # 2% of the extent
-    assert np.degrees(angular_error(np.radians(poses["heading_deg"]), heading)).max() < 0.5
+    assert np.linalg.norm(poses.xyz[:, :2] - xy, axis=1).max() < 0.02  # 2% of the extent
+    assert np.degrees(angular_error(np.radians(poses.heading_deg), heading)).max() < 0.5
     check_accuracy(poses, grid)
-    assert (poses["observations"] > 50).all() and (poses["reproj_error"] < 1.5).all()
+    assert (poses.observations > 50).all() and (poses.reproj_error < 1.5).all()
     with open(out / "poses.csv", newline="") as f:
         assert next(csv.reader(f)) == [
             "id",
@@ -377,6 +377,9 @@ def test_cli_end_to_end_native(grid, tmp_path):
     assert settings["settings"]["route"] == "native"
     assert (out / "poses.png").stat().st_size > 10_000
     assert snapshot(grid) == before  # the dataset is never written to
+    # The spelling before 0.2, --threads, still works, with one deprecation line.
+    res = CliRunner().invoke(cli, ["-q", "poses", str(grid), "--out", str(out), "--threads", "1"])
+    assert res.exit_code == 0 and "warning: --threads is deprecated; use -j/--workers" in res.output
     # A rerun with the same settings reuses the result.
     res = CliRunner().invoke(cli, ["-q", "poses", str(grid), "--out", str(out), *ONE_THREAD])
     assert res.exit_code == 0 and "up to date" in res.output
@@ -414,7 +417,8 @@ def test_incremental_mapper_and_ensure_poses(grid, tmp_path):
 def test_opencv_sift_in_colmap_format_and_colmap_extractor(grid, tmp_path):
     import cv2
 
-    from alvimg.poses import _colmap_sift, run_poses
+    from alvimg.poses import run_poses
+    from alvimg.poses.colmap import _colmap_sift
 
     gray = cv2.imread(str(next((grid / "images").iterdir())), cv2.IMREAD_GRAYSCALE)
     keypoints, desc = cv2.SIFT_create().detectAndCompute(gray, None)
@@ -570,3 +574,163 @@ def test_several_models_use_the_largest(grid, tmp_path):
     assert set(result.report["unregistered"]) == {r["id"] for r in rows[9:]}
     (other_model,) = result.report["other_models"]  # the walls room: its own model, reported
     assert set(other_model["ids"]) == {r["id"] for r in rows[9:]}
+
+
+# --------------------------------------------------------------------------------------------
+# Reliability: damaged outputs and work folders, partial and collapsed reconstructions
+# --------------------------------------------------------------------------------------------
+def test_assess_reconstruction_flags_partial_misfit_and_collapsed_results():
+    from alvimg.poses import assess_reconstruction
+
+    gx, gy = np.meshgrid(np.arange(3) * 1.5, np.arange(3) * 1.5)
+    given = np.column_stack([gx.ravel(), gy.ravel()])
+    ids = [f"c{i}" for i in range(9)]
+    settings = PoseSettings()
+    good = assess_reconstruction(ids, given + 0.01, np.ones(9, bool), given, settings)
+    assert good["ok"] and good["problems"] == [] and good["collapsed"] == []
+    assert good["fit_rmse_over_spacing"] == pytest.approx(0.01 * math.sqrt(2) / 1.5)
+    # Four captures within 3 cm of each other where the given spacing is 1.5 m.
+    collapsed = given.copy()
+    collapsed[[0, 1, 3, 4]] = [[0.0, 0.0], [0.02, 0.0], [0.0, 0.02], [0.02, 0.02]]
+    bad = assess_reconstruction(ids, collapsed, np.ones(9, bool), given, settings)
+    assert not bad["ok"] and set(bad["collapsed"]) == {"c0", "c1", "c3", "c4"}
+    assert any("collapsed reconstruction" in p for p in bad["problems"])
+    assert any("RMSE" in p and "1.5 m capture spacing" in p for p in bad["problems"])
+    # Without given positions the recovered spacing is the reference.
+    unknown = np.full_like(given, np.nan)
+    assert not assess_reconstruction(ids, collapsed, np.ones(9, bool), unknown, settings)["ok"]
+    assert assess_reconstruction(ids, given, np.ones(9, bool), unknown, settings)["ok"]
+    # Four of nine registered: below half.
+    reg = np.arange(9) < 4
+    part = assess_reconstruction(ids, np.where(reg[:, None], given, np.nan), reg, given, settings)
+    assert not part["ok"] and "only 4 of 9 captures registered" in part["problems"][0]
+
+
+@pytest.fixture(scope="module")
+def finished(grid, tmp_path_factory):
+    """A finished ``alvimg poses`` output folder of the grid (copy it before damaging it)."""
+    from alvimg.poses import run_poses
+
+    out = tmp_path_factory.mktemp("finished") / "poses"
+    run_poses(grid, out, PoseSettings(num_threads=1))
+    return out
+
+
+def poses_cli(grid, out, *extra):
+    from alvimg.cli import cli
+
+    return CliRunner().invoke(
+        cli, ["-q", "poses", str(grid), "--out", str(out), *ONE_THREAD, *extra]
+    )
+
+
+def test_truncated_or_edited_outputs_are_never_trusted(grid, finished, tmp_path):
+    from alvimg.poses import ensure_poses
+
+    out = tmp_path / "poses"
+    shutil.copytree(finished, out)
+    with open(out / "poses.csv", "r+b") as f:
+        f.truncate(50)
+    res = poses_cli(grid, out)
+    assert res.exit_code == 0, res.output
+    assert "up to date" not in res.output and "9/9 captures registered" in res.output
+    assert read_poses(out / "poses.csv").registered.all()
+    # The same under evaluate's stage cache (ensure_poses): a short row is recomputed too.
+    cache = tmp_path / "cache"
+    shutil.copytree(finished, cache / "poses")
+    lines = (cache / "poses" / "poses.csv").read_text().splitlines()
+    (cache / "poses" / "poses.csv").write_text("\n".join(lines[:4] + [lines[4][:9]]) + "\n")
+    path = ensure_poses(grid, cache, PoseSettings(num_threads=1))
+    assert len(read_poses(path).ids) == 9
+    # A short row handed over directly is one clear error, never a traceback.
+    short = tmp_path / "short.csv"
+    short.write_text("\n".join(lines[:3] + ["x00_y01,0.5"]) + "\n")
+    with pytest.raises(ValueError, match="line 4: 2 fields but the header has 8"):
+        read_poses(short)
+
+
+def test_damaged_database_is_recomputed(grid, finished, tmp_path):
+    import sqlite3
+
+    out = tmp_path / "poses"
+    shutil.copytree(finished, out)
+    database = next((out / "work").iterdir()) / "database.db"
+    with sqlite3.connect(database) as db:  # one capture's descriptors go missing
+        db.execute("DELETE FROM descriptors WHERE image_id = 3")
+    res = poses_cli(grid, out, "--force")
+    assert res.exit_code == 0, res.output
+    assert "descriptors" in res.output and "recomputing" in res.output
+    assert "9/9 captures registered" in res.output
+    with open(database, "r+b") as f:  # a truncated database file
+        f.truncate(database.stat().st_size // 3)
+    res = poses_cli(grid, out, "--force")
+    assert res.exit_code == 0, res.output
+    assert "not a readable COLMAP database" in res.output and "9/9 captures" in res.output
+    check_accuracy(read_poses(out / "poses.csv"), grid)
+
+
+def test_damaged_models_are_mapped_again(grid, finished, tmp_path):
+    out = tmp_path / "poses"
+    shutil.copytree(finished, out)
+    (models,) = (next((out / "work").iterdir()) / "models").iterdir()
+    record = json.loads((models / "models.json").read_text())
+    record["models"].append(7)  # names a model that is not there
+    (models / "models.json").write_text(json.dumps(record))
+    res = poses_cli(grid, out, "--force")
+    assert res.exit_code == 0, res.output
+    assert "model 7 is listed but has no files" in res.output
+    assert "9/9 captures registered" in res.output
+    points = next(models.glob("*/points3D.bin"))
+    with open(points, "r+b") as f:
+        f.truncate(points.stat().st_size // 2)
+    res = poses_cli(grid, out, "--force")
+    assert res.exit_code == 0, res.output
+    assert "points3D.bin is changed" in res.output and "9/9 captures registered" in res.output
+    check_accuracy(read_poses(out / "poses.csv"), grid)
+
+
+def test_a_reconstruction_that_fails_its_checks_exits_2_unless_allowed(grid, finished, tmp_path):
+    # Given positions that do not fit the recovered ones (two rows' positions swapped across
+    # the grid): COLMAP's model is fine, the fit to captures.csv is not.
+    root = tmp_path / "swapped"
+    shutil.copytree(grid, root)
+    with open(grid / "captures.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    for a, b in ((0, 8), (2, 6)):
+        for k in ("x", "y"):
+            rows[a][k], rows[b][k] = rows[b][k], rows[a][k]
+    write_captures(root, rows)
+    out = tmp_path / "poses"
+    shutil.copytree(finished, out)  # features, matches and model are reused: same images
+    res = poses_cli(root, out)
+    assert res.exit_code == 2, res.output
+    (line,) = res.output.strip().splitlines()
+    assert line.startswith("error: ") and "failed its checks" in line and "RMSE" in line
+    assert "--allow-partial" in line
+    report = json.loads((out / "report.json").read_text())
+    assert report["quality"]["ok"] is False and report["quality"]["fit_rmse_over_spacing"] > 0.25
+    res = poses_cli(root, out)  # the cached result is refused the same way
+    assert res.exit_code == 2 and "failed its checks" in res.output
+    res = poses_cli(root, out, "--allow-partial")
+    assert res.exit_code == 0, res.output
+    assert "up to date" in res.output and "used anyway" in res.output
+    # evaluate --poses colmap (ensure_poses) refuses it too, and says how to use it anyway.
+    from alvimg.poses import ensure_poses
+
+    cache = tmp_path / "cache"
+    shutil.copytree(finished, cache / "poses")
+    with pytest.raises(ValueError, match=r"failed its checks.*give the poses file itself"):
+        ensure_poses(root, cache, PoseSettings(num_threads=1))
+
+
+def test_default_output_folder_is_relative_to_the_working_directory(
+    grid, finished, tmp_path, monkeypatch
+):
+    from alvimg.cli import cli
+
+    shutil.copytree(finished, tmp_path / f"{grid.name}_poses")
+    monkeypatch.chdir(tmp_path)
+    res = CliRunner().invoke(cli, ["-q", "poses", str(grid), *ONE_THREAD])
+    assert res.exit_code == 0, res.output
+    assert f"up to date: {grid.name}_poses/poses.csv" in res.output
+    assert f"wrote {grid.name}_poses/poses.csv, {grid.name}_poses/sparse/0" in res.output

@@ -24,6 +24,7 @@ COMMANDS = {
     "evaluate": ("evaluate", "evaluate"),
     "poses": ("poses", "poses"),
     "import": ("logs", "import_cmd"),
+    "export": ("export", "export_cmd"),
     "home": ("online", "home"),
     "replay": ("online", "replay"),
     "sweep": ("sweep", "sweep"),
@@ -36,6 +37,7 @@ SHORT_HELP = {
     "evaluate": "Score homing over a dataset, photos or a robot log.",
     "poses": "Recover capture poses from the panoramas with COLMAP.",
     "import": "Import a ROS bag, bob_robotics database or TUM/EuRoC folder.",
+    "export": "Write a dataset as a ROS bag (CompressedImage + Odometry).",
     "home": "Homing direction from one panorama towards a home snapshot.",
     "replay": "Run online homing along a whole log; CSV and plot.",
     "sweep": "Run a parameter study (TOML spec) serially or on a Dask cluster.",
@@ -73,14 +75,57 @@ class LazyGroup(click.Group):
         except AlvimgError as exc:
             click.echo(f"error: {exc}", err=True)
             ctx.exit(2)
+        except OSError as exc:  # read-only folder, full disk, file size limit, a path in the way
+            click.echo(f"error: {os_error_text(exc)}", err=True)
+            ctx.exit(2)
         except KeyboardInterrupt:
             click.echo("interrupted: finished work is kept; rerun the command to resume", err=True)
             ctx.exit(130)
 
+    def main(self, args=None, prog_name=None, complete_var=None, standalone_mode=True, **extra):
+        """click's main, with its usage errors as one ``error:`` line (exit 2), not three."""
+        try:
+            rv = super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
+        except click.UsageError as exc:
+            if not standalone_mode:
+                raise
+            where = f"{exc.ctx.command_path}: " if exc.ctx is not None else ""
+            hint = f" (see {exc.ctx.command_path} --help)" if exc.ctx is not None else ""
+            message = " ".join(exc.format_message().split())
+            click.echo(f"error: {where}{message}{hint}", err=True)
+            sys.exit(exc.exit_code)
+        except click.ClickException as exc:
+            if not standalone_mode:
+                raise
+            click.echo(f"error: {' '.join(exc.format_message().split())}", err=True)
+            sys.exit(exc.exit_code)
+        except click.Abort:
+            if not standalone_mode:
+                raise
+            click.echo("aborted", err=True)
+            sys.exit(1)
+        if not standalone_mode:
+            return rv
+        sys.exit(rv if isinstance(rv, int) else 0)
+
+
+def os_error_text(exc: OSError) -> str:
+    """One line for an operating-system error: the path(s), then the reason."""
+    reason = exc.strerror or str(exc)
+    paths = [p for p in (exc.filename, exc.filename2) if p is not None]
+    if not paths:
+        return reason
+    return f"{' -> '.join(str(p) for p in paths)}: {reason}"
+
 
 @click.group(cls=LazyGroup, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, "--version", prog_name="alvimg")
-@click.option("-v", "--verbose", count=True, help="More log output (-vv for debug).")
+@click.option(
+    "-v",
+    "--verbose",
+    count=True,
+    help="More log output: -v progress notes (cache use, work folders), -vv debug.",
+)
 @click.option("-q", "--quiet", is_flag=True, help="Only warnings and errors; no progress bars.")
 def cli(verbose: int, quiet: bool) -> None:
     """Average Landmark Vector visual homing on panoramic images.
