@@ -25,7 +25,7 @@ from alvimg.conventions import angular_error, xy_from_compass
 from alvimg.dataset import Dataset
 from alvimg.errors import AlvimgError, DatasetError
 from alvimg.features import FeatureSettings, MatchSettings
-from alvimg.homing import DEFAULT_METHODS, IMAGE_METHODS, MATCH_METHODS, METHODS, resolve_methods
+from alvimg.homing import DEFAULT_METHODS, IMAGE_METHODS, MATCH_METHODS, resolve_methods
 from alvimg.truth import (
     COINCIDENT_M,
     Poses,
@@ -268,7 +268,8 @@ def abstention_metrics(errors_rad, answered, home_index, distance_m) -> dict:
         ``n_answered``, ``n_no_direction``, ``aae90_deg`` (abstentions counted as 90 deg),
         ``frac_under_45`` / ``frac_under_90`` over all pairs (an abstention is neither), and
         ``aae_by_distance_deg`` / ``median_by_distance_deg`` / ``coverage_by_distance``
-        (band label -> value; bands of :data:`DISTANCE_BANDS_M`).
+        (band label -> value; bands of :data:`DISTANCE_BANDS_M`), and ``aae_below_2m_deg`` /
+        ``median_below_2m_deg`` over the answered pairs less than 2 m apart.
     """
     err = np.asarray(errors_rad, dtype=float)
     ok = np.asarray(answered, dtype=bool)
@@ -296,6 +297,9 @@ def abstention_metrics(errors_rad, answered, home_index, distance_m) -> dict:
         s = summarise_errors(err[sel], home_index[sel])
         by_aae[key], by_median[key] = s["aae_deg"], s["median_deg"]
         by_cov[key] = float(ok[band].mean()) if band.any() else float("nan")
+    near = ok & (dist < 2.0)  # the split the min-warping literature reports
+    s = summarise_errors(err[near], home_index[near])
+    out["aae_below_2m_deg"], out["median_below_2m_deg"] = s["aae_deg"], s["median_deg"]
     out["aae_by_distance_deg"] = by_aae
     out["median_by_distance_deg"] = by_median
     out["coverage_by_distance"] = by_cov
@@ -348,6 +352,7 @@ def walk_agents(
     active = starts.copy()
     lookup_penalty = np.where(starts, 0.0, np.inf)  # only scored captures guide the agent
     max_steps = int(np.ceil(np.max(np.where(starts, limit, 0.0), initial=0.0) / step)) + 1
+    max_steps = min(max_steps, RR_MAX_STEPS)  # as return_ratio: a far outlier fails at the cap
     for _ in range(max_steps):
         if not active.any():
             break
@@ -476,6 +481,23 @@ def _match_arrays(home, current, pair_data):
     if not pair_idx:
         return (np.zeros(0, np.intp),) * 3
     return np.concatenate(pair_idx), np.concatenate(kh), np.concatenate(kc)
+
+
+def _compass_metrics(psi_rad, dataset, home, current) -> dict:
+    """Error of a method's own compass (relative yaw) against the true headings, if known."""
+    true_deg = true_headings_deg(dataset)
+    if true_deg is None:
+        return {}
+    h = np.deg2rad(true_deg)
+    ok = np.isfinite(psi_rad) & np.isfinite(h[home]) & np.isfinite(h[current])
+    if not ok.any():
+        return {}
+    err = np.rad2deg(angular_error(psi_rad[ok], h[current][ok] - h[home][ok]))
+    return {
+        "compass_error_median_deg": float(np.median(err)),
+        "compass_error_mean_deg": float(np.mean(err)),
+        "compass_frac_within_2deg": float(np.mean(err <= 2.0)),
+    }
 
 
 def _aligned(status) -> np.ndarray:
@@ -858,6 +880,8 @@ def run_evaluate(
         metrics["aae_per_home_deg"] = {
             dataset.ids[h]: v for h, v in metrics["aae_per_home_deg"].items()
         }
+        if "psi_rad" in res.extra:  # the method's own compass, against the true headings
+            metrics.update(_compass_metrics(res.extra["psi_rad"], dataset, home, current))
         results[name] = {
             "est": est,
             "err": err,
