@@ -728,7 +728,7 @@ def run_evaluate(
     executor : run features and matching on this executor instead (a Dask cluster).
     """
     from alvimg.align import visual_compass_spectra
-    from alvimg.homing import PairSet, world_bearings
+    from alvimg.homing import METHODS, PairSet, world_bearings
     from alvimg.loading import open_source, read_image
 
     timings: dict[str, float] = {}
