@@ -43,12 +43,12 @@ from pathlib import Path
 from alvimg.align import ALIGN_MODES, AlignSettings
 from alvimg.errors import AlvimgError
 from alvimg.evaluate import EVALUATE_ALIGNMENT, EVALUATE_FEATURES, ScoreSettings
-from alvimg.features import FeatureSettings, MatchSettings
+from alvimg.features import FEATURES_VERSION, FeatureSettings, MatchSettings
 from alvimg.homing import METHODS
 from alvimg.sweep.perturb import PERTURBATION_AXES, Perturbation
 from alvimg.utils import settings_hash
 
-CELL_VERSION = 1  # bump when a cell's results change meaning (the cell files are redone)
+CELL_VERSION = 1  # bump when a cell's results change (e.g. a homing method's code): cells redone
 TOP_KEYS = (
     "seed",
     "combine",
@@ -317,6 +317,7 @@ def expand_cells(spec: SweepSpec, dataset_keys: list[str]) -> list[Cell]:
         key = settings_hash(
             {
                 "version": CELL_VERSION,
+                "features_version": FEATURES_VERSION,
                 "data": dataset_keys[di],
                 "poses": d.poses,
                 "features": asdict(spec.features[fi].settings),
