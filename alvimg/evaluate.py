@@ -695,7 +695,15 @@ def normalise_feature_scales(dataset, features) -> list[str]:
 
 
 def features_and_pairs(
-    dataset, settings, cache_dir, workers=None, pair_ok=None, home=None, started=None, allowed=None
+    dataset,
+    settings,
+    cache_dir,
+    workers=None,
+    pair_ok=None,
+    home=None,
+    started=None,
+    allowed=None,
+    executor=None,
 ):
     """Features of every capture and the verified pairs between them, on one worker pool.
 
@@ -719,6 +727,8 @@ def features_and_pairs(
     started : callable, optional
         Called once the workers are running (no process is forked after it) if they have any
         work, so it may start threads, e.g. to preload the report's imports meanwhile.
+    executor : a ``concurrent.futures``-style executor to run on instead of a process pool
+        (``alvimg.sweep.runner.DaskBackend.executor()``: a Dask cluster; ``workers`` unused).
 
     Returns
     -------
@@ -776,7 +786,7 @@ def features_and_pairs(
     feature_file = {i: str(path) for i, path in plan.files.items()}
     pending: dict = {}
     t_features = 0.0
-    pool = worker_pool(workers)  # imports cv2 here: the forked workers inherit it
+    pool = worker_pool(workers) if executor is None else executor  # worker_pool imports cv2
 
     def submit_pairs(pairs):
         prior = None if prior_rad is None else (lambda i, j: prior_rad[i] - prior_rad[j])
@@ -841,6 +851,7 @@ def run_evaluate(
     out_dir: str | Path | None = None,
     cache_dir: str | Path | None = None,
     workers: int | None = None,
+    executor=None,
 ) -> EvaluateResult:
     """Score homing over a dataset and write ``pairs.csv``, ``metrics.json`` and the report.
 
@@ -852,6 +863,7 @@ def run_evaluate(
     out_dir : output folder (default ``./<dataset name>_eval``).
     cache_dir : stage cache (default ``<out_dir>/.alvimg_cache``; inputs are never written).
     workers : processes for features and matching (default: every core).
+    executor : run features and matching on this executor instead (a Dask cluster).
     """
     from alvimg.align import visual_compass_spectra
     from alvimg.homing import METHODS, PairSet, world_bearings
@@ -906,6 +918,7 @@ def run_evaluate(
         home_only,
         started=preload.start if preload is not None else None,
         allowed=allowed,
+        executor=executor,
     )
     timings["features"], timings["match"] = t_features, t_match
     for i, msg in sorted(problems.items()):

@@ -27,6 +27,7 @@ COMMANDS = {
     "export": ("export", "export_cmd"),
     "home": ("online", "home"),
     "replay": ("online", "replay"),
+    "sweep": ("sweep", "sweep"),
 }
 
 # One line per command for `alvimg --help` (click would cut each docstring's first sentence).
@@ -39,6 +40,7 @@ SHORT_HELP = {
     "export": "Write a dataset as a ROS bag (CompressedImage + Odometry).",
     "home": "Homing direction from one panorama towards a home snapshot.",
     "replay": "Run online homing along a whole log; CSV and plot.",
+    "sweep": "Run a parameter study (TOML spec) serially or on a Dask cluster.",
 }
 
 

@@ -184,6 +184,12 @@ _F, _M, _S = EVALUATE_FEATURES, MatchSettings(), ScoreSettings()
     "are left out (no true bearing).",
 )
 @click.option("-j", "--workers", type=int, default=None, help="Processes [default: every core].")
+@click.option(
+    "--scheduler",
+    default=None,
+    help="Run features and matching on Dask: 'local' (a LocalCluster of --workers) or "
+    "tcp://HOST:8786 (workers need the dataset and --out at the same paths).",
+)
 @click.option("--no-figures", is_flag=True, help="Skip figures and report.md.")
 def evaluate(
     source,
@@ -212,6 +218,7 @@ def evaluate(
     homes_from,
     same_spot,
     workers,
+    scheduler,
     no_figures,
 ):
     """Score homing over SOURCE: a dataset folder (captures.csv), or GPano photos.
@@ -256,7 +263,23 @@ def evaluate(
         return
     if homes_from:
         settings = replace(settings, homes_from=str(homes_from[0]))
-    result = run_evaluate(src, settings, out_dir=out, cache_dir=cache, workers=workers)
+    backend = None
+    if scheduler is not None:
+        from alvimg.sweep.runner import make_backend
+
+        backend = make_backend(scheduler, workers)
+    try:
+        result = run_evaluate(
+            src,
+            settings,
+            out_dir=out,
+            cache_dir=cache,
+            workers=workers,
+            executor=backend.executor() if backend is not None else None,
+        )
+    finally:
+        if backend is not None:
+            backend.close()
     click.echo(summary_text(result.metrics))
     click.echo(
         f"wrote {result.out_dir}/"

@@ -1,0 +1,494 @@
+"""The work of one cell group, as pure functions that run on any worker.
+
+This is the sweep's one interface to :mod:`alvimg.evaluate`: :func:`score_group` composes
+evaluate's building blocks (``_heading_deltas``, ``_match_arrays``, ``PairSet``, the method
+registry, ``true_bearings``, ``summarise_errors``, ``return_ratio``) exactly as
+``run_evaluate`` does, so a cell with no disturbance gives evaluate's numbers. When evaluate
+changes, this module is the one to adapt.
+
+Views are laid out twice: indices ``0..N-1`` are the home snapshots (from ``homes_from``, or
+the dataset itself) and ``N..2N-1`` the current views (disturbed). A pair (home k, current
+j) is then the capture pair ``(k, N + j)`` of a combined dataset, so evaluate's functions
+(which key pairs by ``(min, max)``) see every ordered pair as its own pair, home first.
+Matching keeps evaluate's orientation and seed (capture ``min(k, j)`` first), then turns the
+result home-first: undisturbed, a pair's matches and rotation are evaluate's.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from alvimg.align import PairMatches, RotationEstimate, estimate_rotation
+from alvimg.conventions import angular_error
+from alvimg.dataset import Dataset
+from alvimg.evaluate import (
+    MIN_KEYPOINTS,
+    EvaluateSettings,
+    Poses,
+    _heading_deltas,
+    _match_arrays,
+    _pair_models,
+    abstention_metrics,
+    load_poses,
+    true_bearings,
+    walk_agents,
+)
+from alvimg.features import Features, match_features
+from alvimg.homing import (
+    IMAGE_METHODS,
+    MATCH_METHODS,
+    METHODS,
+    PairSet,
+    PanoramaStore,
+    world_bearings,
+)
+from alvimg.sweep.perturb import (
+    Perturbation,
+    budget,
+    compass_error_rad,
+    perturb_current,
+    roll_columns,
+    rotation_rad,
+)
+
+
+@dataclass
+class Prepared:
+    """One dataset entry's captures, poses and the combined (homes + currents) dataset."""
+
+    combined: Dataset  # 2N captures: home snapshots, then current views
+    poses: Poses  # (2N) scoring truth of the combined dataset
+    n: int  # captures per half
+    grid_xy: np.ndarray  # (N, 2) current positions: the grid the return-ratio agent walks
+    projection: object  # the panoramas' Projection
+
+
+def _combine(home: Dataset, current: Dataset) -> Dataset:
+    """Homes then currents in one Dataset (image paths absolute, columns concatenated)."""
+    both = (home, current)
+    extra = {
+        k: home.extra.get(k, [""] * len(home)) + current.extra.get(k, [""] * len(current))
+        for k in dict.fromkeys([*home.extra, *current.extra])
+    }
+    return Dataset(
+        root=current.root,
+        ids=[f"home:{i}" for i in home.ids] + list(current.ids),
+        images=[str(d.image_path(i)) for d in both for i in range(len(d))],
+        x=np.concatenate([home.x, current.x]),
+        y=np.concatenate([home.y, current.y]),
+        z=np.concatenate([home.z, current.z]),
+        heading_deg=np.concatenate([home.heading_deg, current.heading_deg]),
+        t=np.concatenate([home.t, current.t]),
+        extra=extra,
+        meta=current.meta,
+    )
+
+
+def prepare(path: str, homes_from: str = "", poses: str = "given", cache_dir=None) -> Prepared:
+    """Load a dataset entry: current views from ``path``, homes from ``homes_from`` (same ids).
+
+    Only captures present in both are used; their order is ``path``'s.
+    """
+    from alvimg.dataset import load_dataset
+    from alvimg.errors import DatasetError
+
+    current = load_dataset(path)
+    home = load_dataset(homes_from) if homes_from else current
+    if homes_from:
+        shared = [i for i, cid in enumerate(current.ids) if cid in set(home.ids)]
+        if len(shared) < 2:
+            raise DatasetError(
+                f"{homes_from}: shares {len(shared)} capture id(s) with {path}; homes_from "
+                f"needs the same capture ids"
+            )
+        current = current.subset(shared)
+        home = home.subset([home.index(cid) for cid in current.ids])
+        if home.projection != current.projection:
+            raise DatasetError(f"{homes_from}: projection differs from {path}'s")
+    p_home = load_poses(home, "given", cache_dir)
+    p_cur = load_poses(current, poses, cache_dir)
+    combined = _combine(home, current)
+    both = Poses(
+        np.concatenate([p_home.xy, p_cur.xy]),
+        np.concatenate([p_home.heading_rad, p_cur.heading_rad]),
+        np.concatenate([p_home.ok, p_cur.ok]),
+        p_cur.source,
+    )
+    return Prepared(combined, both, len(current), p_cur.xy.copy(), current.projection)
+
+
+# --------------------------------------------------------------------------------------------
+# Disturbed views
+# --------------------------------------------------------------------------------------------
+_VIEWS: dict = {}  # per-worker memo: a group's chunks on one worker disturb the views once
+
+
+def views(base_home, base_current, p: Perturbation, seed: int, prep: Prepared, lat_band, key):
+    """Home snapshots (budget only) and disturbed current views, lists of N (None = unusable)."""
+    memo_key = (key, p.keypoint_part)
+    if memo_key in _VIEWS:
+        return _VIEWS[memo_key]
+    homes = [None if f is None else budget(f, p.max_keypoints) for f in base_home]
+    currents = [
+        None if f is None else perturb_current(f, p, seed, j, prep.projection, lat_band)
+        for j, f in enumerate(base_current)
+    ]
+    if len(_VIEWS) >= 2:
+        _VIEWS.pop(next(iter(_VIEWS)))
+    _VIEWS[memo_key] = homes, currents
+    return homes, currents
+
+
+def usable(prep: Prepared, base_home, base_current) -> np.ndarray:
+    """Captures (of N) that take part: features in both roles and known positions (evaluate's
+    rule, on the undisturbed views: a disturbance never removes a capture from the grid)."""
+    n = prep.n
+    ok = np.array(
+        [
+            h is not None and c is not None and len(h) >= MIN_KEYPOINTS and len(c) >= MIN_KEYPOINTS
+            for h, c in zip(base_home, base_current, strict=True)
+        ]
+    )
+    return ok & prep.poses.ok[:n] & prep.poses.ok[n:]
+
+
+def group_pairs(prep: Prepared, cap: np.ndarray) -> list[tuple[int, int]]:
+    """Every ordered (home k, current j) pair of usable captures, k != j, home-major."""
+    return [(int(k), int(j)) for k in cap for j in cap if k != j]
+
+
+# --------------------------------------------------------------------------------------------
+# Matching (one chunk of a group's pairs)
+# --------------------------------------------------------------------------------------------
+def _clock() -> np.ndarray:
+    """(wall, this process's CPU) seconds: a cell's cost in CPU time does not depend on how
+    busy the machine is, its wall time does."""
+    return np.array([time.perf_counter(), time.process_time()])
+
+
+def _home_first(pm: PairMatches, swap: bool) -> PairMatches:
+    if not swap:
+        return pm
+    est = pm.estimate
+    r = est.b_from_a.T
+    turned = RotationEstimate(
+        r, -est.yaw_rad, est.model, est.n_matches, est.n_inliers, est.inliers, -r @ est.translation
+    )
+    return PairMatches(pm.matches[:, ::-1].copy(), pm.inliers, turned)
+
+
+def match_chunk(
+    pairs, base_home, base_current, p, seed, prep, lat_band, key, match_settings, align_settings
+):
+    """Match and verify ordered pairs: ``([(k, j, PairMatches home-first)], (wall, cpu) s)``.
+
+    Like evaluate, each pair is matched with capture ``a = min(k, j)`` first and RANSAC is
+    seeded by ``(seed, a, b)``, so the result does not depend on the work split.
+    """
+    from alvimg.features import single_threaded_worker
+
+    single_threaded_worker()
+    t0 = _clock()
+    homes, currents = views(base_home, base_current, p, seed, prep, lat_band, key)
+    out = []
+    for k, j in pairs:
+        a, b = min(k, j), max(k, j)
+        fa, fb = (homes[k], currents[j]) if a == k else (currents[j], homes[k])
+        m = match_features(fa, fb, match_settings)
+        est = estimate_rotation(
+            fa.bearings_cam[m[:, 0]],
+            fb.bearings_cam[m[:, 1]],
+            align_settings,
+            rng=np.random.default_rng((align_settings.seed, a, b)),
+        )
+        out.append((k, j, _home_first(PairMatches(m, est.inliers, est), swap=a != k)))
+    return out, _clock() - t0
+
+
+def reuses_matches(p: Perturbation) -> bool:
+    """Whether the disturbance moves bearings only (noise, rotation): descriptors, and so the
+    descriptor matches, are the undisturbed ones; only the verification is redone."""
+    return p.occlusion == 0.0 and p.fake == 0 and p.max_keypoints == 0
+
+
+_CANONICAL: dict = {}  # per-worker memo: the undisturbed matches of one dataset and setting
+
+
+def _canonical_matches(base_chunks, key) -> dict:
+    """``(k, j) -> matches`` of each ordered pair in the undisturbed chunks, in matching's
+    canonical orientation: columns (kp in capture min(k, j), kp in capture max(k, j))."""
+    if key not in _CANONICAL:
+        table = {}
+        for result, _ in base_chunks:
+            for k, j, pm in result:
+                table[(k, j)] = pm.matches if k < j else pm.matches[:, ::-1]
+        if len(_CANONICAL) >= 2:
+            _CANONICAL.pop(next(iter(_CANONICAL)))
+        _CANONICAL[key] = table
+    return _CANONICAL[key]
+
+
+def reverify_chunk(
+    pairs, base_chunks, base_home, base_current, p, seed, prep, lat_band, key, align_settings
+):
+    """:func:`match_chunk` for a bearings-only disturbance: the undisturbed matches of each
+    pair (``base_chunks``), verified again on the disturbed bearings. Equal to matching
+    afresh, since matching reads only the descriptors, which such a disturbance keeps."""
+    from alvimg.features import single_threaded_worker
+
+    single_threaded_worker()
+    t0 = _clock()
+    homes, currents = views(base_home, base_current, p, seed, prep, lat_band, key)
+    table = _canonical_matches(base_chunks, ("base", key))
+    out = []
+    for k, j in pairs:
+        a, b = min(k, j), max(k, j)
+        fa, fb = (homes[k], currents[j]) if a == k else (currents[j], homes[k])
+        # Undisturbed views on both sides (no homes_from) were matched once per unordered
+        # pair, k < j: the reverse pair has the same canonical matches.
+        m = table[(k, j)] if (k, j) in table else table[(j, k)]
+        est = estimate_rotation(
+            fa.bearings_cam[m[:, 0]],
+            fb.bearings_cam[m[:, 1]],
+            align_settings,
+            rng=np.random.default_rng((align_settings.seed, a, b)),
+        )
+        out.append((k, j, _home_first(PairMatches(m, est.inliers, est), swap=a != k)))
+    return out, _clock() - t0
+
+
+# --------------------------------------------------------------------------------------------
+# Scoring (every alignment and method of one group)
+# --------------------------------------------------------------------------------------------
+def _disturbed(prep: Prepared, p: Perturbation, seed: int, width: int):
+    """The combined dataset and poses as the disturbed current views see them.
+
+    The compass error goes into the current views' heading column (what ``--align compass``
+    reads); a rotation turns the camera for real, so it goes into their true heading
+    (``heading_true`` and the poses' reference heading) and not into the compass.
+    """
+    d, poses, n = prep.combined, prep.poses, prep.n
+    heading = d.heading_deg.copy()
+    heading[n:] += np.rad2deg([compass_error_rad(p, seed, j) for j in range(n)])
+    turn = np.array([rotation_rad(p, seed, j, width) for j in range(n)])
+    extra = dict(d.extra)
+    ref = poses.heading_rad.copy()
+    if turn.any():
+        ref[n:] += turn
+        if "heading_true" in extra:
+            col = list(extra["heading_true"])
+            for j in np.flatnonzero(turn):
+                if col[n + j].strip():
+                    col[n + j] = repr(float(col[n + j]) + float(np.rad2deg(turn[j])))
+            extra["heading_true"] = col
+    return (
+        replace(d, heading_deg=heading, extra=extra),
+        Poses(poses.xy, ref, poses.ok, poses.source),
+    )
+
+
+def _panorama_reader(prep: Prepared, p: Perturbation, seed: int):
+    """Grey panorama of combined view i; current views rolled by the disturbance's rotation
+    (whole columns: exactly what a turned camera records)."""
+    from alvimg.loading import read_image
+
+    def read(i: int) -> np.ndarray:
+        image = read_image(prep.combined.image_path(i))
+        if i >= prep.n:
+            image = roll_columns(image, rotation_rad(p, seed, i - prep.n, image.shape[1]))
+        return image
+
+    return read
+
+
+def _spectra_fn(read, n_views: int, projection, alignment):
+    """Visual-compass spectra of the views evaluate asks for (as run_evaluate's ``spectra``)."""
+    from alvimg.align import visual_compass_spectra
+
+    def spectra(needed):
+        images = [read(i) if i in needed else None for i in range(n_views)]
+        blank = np.zeros_like(next(im for im in images if im is not None))
+        return visual_compass_spectra(
+            [blank if im is None else im for im in images], projection, alignment
+        )
+
+    return spectra
+
+
+def _align(settings, dataset, poses, home, current, pair_data, spectra):
+    """``(delta_rad, home_heading_rad, aligned)`` per pair from evaluate's alignment step.
+
+    Two shapes of ``_heading_deltas`` are understood: ``(PairAlignment, home_heading)``
+    (alignment abstention: not-aligned pairs get a placeholder yaw and aligned=False, as
+    ``run_evaluate`` does) and the earlier ``(delta, home_heading, status, model, inliers)``.
+    """
+    # evaluate warns once per run about pairs it could not align; a sweep would repeat that
+    # for every cell (coverage and the per-cell figures say it instead).
+    log = logging.getLogger("alvimg")
+    level = log.level
+    log.setLevel(logging.ERROR)
+    try:
+        out = _heading_deltas(settings, dataset, poses, home, current, pair_data, spectra)
+    finally:
+        log.setLevel(level)
+    if len(out) == 2:
+        alignment, ref = out
+        aligned = np.asarray(alignment.aligned, bool)
+        return np.where(aligned, alignment.delta_rad, 0.0), ref, aligned
+    from alvimg.evaluate import _aligned
+
+    delta, ref, status = out[:3]
+    return delta, ref, _aligned(status)
+
+
+def score_group(
+    chunks,
+    base_home,
+    base_current,
+    p,
+    seed,
+    prep: Prepared,
+    lat_band,
+    key,
+    cells,
+    alignment,
+    score_settings,
+    n_group_cells,
+    mirror=False,
+):
+    """The metrics of every (align, method) cell of one group, as ``run_evaluate`` scores.
+
+    Parameters
+    ----------
+    chunks : list of match_chunk results (empty when no cell needs matches)
+    cells : list of (align, method)
+    n_group_cells : cells sharing ``chunks`` (this task's and the other compass errors'),
+        over which the matching time is shared
+    mirror : ``chunks`` hold only pairs k < j, whose reverse (j, k) is the same work (home
+        and current views are one undisturbed set): each is turned around for the other
+
+    Returns
+    -------
+    dict (align, method) -> metrics dict: evaluate's ``abstention_metrics`` plus ``rr`` and
+    ``ca`` (``walk_agents``), and ``seconds`` / ``cpu_seconds`` (the cell's share of the
+    work, wall and CPU)
+    """
+    t0 = _clock()
+    n = prep.n
+    homes, currents = views(base_home, base_current, p, seed, prep, lat_band, key)
+    cap = np.flatnonzero(usable(prep, base_home, base_current))
+    pair_data, match_seconds = {}, np.zeros(2)
+    for result, seconds in chunks:
+        match_seconds += seconds
+        for k, j, pm in result:
+            pair_data[(k, n + j)] = pm
+            if mirror:
+                pair_data[(j, n + k)] = _home_first(pm, swap=True)
+    hh, cc = np.meshgrid(cap, cap, indexing="ij")
+    keep = hh != cc
+    home, current = hh[keep], cc[keep] + n
+    width = next(f.width for f in base_current if f is not None)
+    dataset, poses = _disturbed(prep, p, seed, width)
+    features = list(homes) + list(currents)
+    read = _panorama_reader(prep, p, seed)
+    spectra = _spectra_fn(read, 2 * n, prep.projection, alignment)
+    truth = true_bearings(poses.xy, home, current)
+    distance = np.linalg.norm(poses.xy[home] - poses.xy[current], axis=1)
+    k_of_home = {int(h): k for k, h in enumerate(cap)}
+    rows = np.array([k_of_home[int(h)] for h in home], dtype=np.intp)
+    starts = np.zeros((len(cap), n), bool)
+    starts[rows, current - n] = True
+    need_pairs = bool(pair_data)
+    out = {}
+    shared = _clock() - t0
+    for align in dict.fromkeys(a for a, _ in cells):
+        t = _clock()
+        methods = tuple(m for a, m in cells if a == align)
+        settings = replace(
+            EvaluateSettings(align=align, method=methods[0], methods=methods), alignment=alignment
+        )
+        delta, home_heading, aligned = _align(
+            settings, dataset, poses, home, current, pair_data, spectra
+        )
+        if need_pairs:
+            mp, mh, mc = _match_arrays(home, current, pair_data)
+        else:
+            mp = mh = mc = np.zeros(0, np.intp)
+        pairs = PairSet(home, current, delta, features, mp, mh, mc, aligned=aligned)
+        if align == "features":
+            pairs.home_from_current, pairs.translation_home = _pair_models(home, current, pair_data)
+        if any(m in IMAGE_METHODS for m in methods):
+            pairs.panoramas = PanoramaStore(read, prep.projection)
+        if align in ("compass", "truth"):
+            cur_heading = home_heading + delta
+        else:
+            ref = poses.heading_rad[current]
+            cur_heading = np.where(np.isfinite(ref), ref, home_heading + delta)
+        t_align = _clock() - t
+        for method in methods:
+            t = _clock()
+            if method in MATCH_METHODS and not need_pairs:
+                raise AssertionError("a matching method in a group without matches")
+            res = METHODS[method](pairs)
+            est, _ = world_bearings(res, home_heading, cur_heading)
+            answered = np.asarray(res.answered, bool)
+            err = np.where(answered, angular_error(est, truth), np.nan)
+            metrics = abstention_metrics(err, answered, home, distance)
+            metrics.pop("aae_per_home_deg", None)
+            metrics["rr"] = metrics["ca"] = float("nan")
+            if len(cap) >= 3:
+                table = np.full((len(cap), n), np.nan)
+                table[rows, current - n] = np.where(answered, est, np.nan)
+                rr, ca, _ = walk_agents(prep.grid_xy, cap, table, starts, score_settings)
+                metrics["rr"], metrics["ca"] = float(rr.mean()), float(ca.mean())
+            own = _clock() - t
+            share = (
+                match_seconds / n_group_cells + shared / len(cells) + t_align / len(methods) + own
+            )
+            metrics["seconds"], metrics["cpu_seconds"] = float(share[0]), float(share[1])
+            out[(align, method)] = metrics
+    return out
+
+
+def needs_matches(cells) -> bool:
+    """Whether any (align, method) of a group uses descriptor matches."""
+    return any(a == "features" or m in MATCH_METHODS for a, m in cells)
+
+
+def chunked(pairs: list, size: int) -> list[list]:
+    """``pairs`` cut into consecutive chunks of at most ``size``."""
+    return [pairs[i : i + size] for i in range(0, len(pairs), max(1, size))]
+
+
+def extract_view(image_path: str, projection, settings) -> Features | str:
+    """Worker: one panorama's features, or the error message if it cannot be used."""
+    from alvimg.errors import AlvimgError
+    from alvimg.features import extract_features, single_threaded_worker
+    from alvimg.loading import read_image
+
+    single_threaded_worker()
+    try:
+        grey, alpha = read_image(image_path, projection, keep_alpha=True)
+        return extract_features(grey, projection, settings, mask=alpha)
+    except AlvimgError as exc:
+        return str(exc)
+
+
+__all__ = [
+    "Prepared",
+    "chunked",
+    "extract_view",
+    "group_pairs",
+    "match_chunk",
+    "needs_matches",
+    "prepare",
+    "reuses_matches",
+    "reverify_chunk",
+    "score_group",
+    "usable",
+    "views",
+]
