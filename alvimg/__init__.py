@@ -16,6 +16,21 @@ The library under the ``alvimg`` command. Stages, one module each:
 - :mod:`alvimg.sim` (worlds, simulate, study) - the paper's simulation study
 - :mod:`alvimg.logs`, :mod:`alvimg.online` - robot logs and online homing
 
+- :mod:`alvimg.truth` - the poses table and true homing bearings
+- :mod:`alvimg.sweep` - parameter studies on images, serial or on Dask
+
+Entry points, one per command (each takes typed settings and returns its result):
+
+- ``alvimg.evaluate.run_evaluate(source, EvaluateSettings(...))`` - ``alvimg evaluate``
+- ``alvimg.online.HomingAgent(home_image).home_direction(current_image)`` - ``alvimg home``
+- ``alvimg.render.render_dataset`` - ``alvimg render``; ``alvimg.poses.run_poses`` - ``poses``
+- ``alvimg.logs.import_source`` - ``import``; ``alvimg.sim.study.run_study`` - ``simulate``
+- ``alvimg.sweep`` (``load_spec``, ``run_sweep``) - ``alvimg sweep``
+
+Angles are radians inside the library (``*_rad``: compass-style, clockwise from north or from
+the camera's forward direction) and degrees at the edges: files, the CLI and ``*_deg`` fields.
+``alvimg.truth.true_bearing_deg(current_xy, home_xy)`` gives the true homing bearing.
+
 Heavy stages are imported on use: ``import alvimg`` loads only numpy.
 """
 

@@ -504,7 +504,7 @@ class EvaluateResult:
 
 
 def default_out_dir(dataset_name: str) -> Path:
-    return Path.cwd() / f"{dataset_name}_eval"
+    return Path(f"{dataset_name}_eval")  # relative: printed paths read as the user typed them
 
 
 def _heading_deltas(settings, dataset, poses, home, current, pair_data, spectra_fn):

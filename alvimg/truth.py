@@ -191,6 +191,17 @@ def true_bearings(xy, home, current) -> np.ndarray:
     return compass_from_xy(d[:, 0], d[:, 1])
 
 
+def true_bearing_deg(current_xy, home_xy) -> float | np.ndarray:
+    """Compass bearing in degrees (clockwise from north, [0, 360)) from ``current_xy`` to
+    ``home_xy``: the direction a perfect homing method reports, for checking one by hand.
+
+    >>> round(float(true_bearing_deg((0.0, 0.0), (1.0, 0.0))), 6)  # home due east
+    90.0
+    """
+    d = np.asarray(home_xy, float) - np.asarray(current_xy, float)
+    return np.rad2deg(compass_from_xy(d[..., 0], d[..., 1]))
+
+
 def distances_to_others(xy) -> np.ndarray:
     """Pairwise distances ``(N, N)`` of points ``(N, 2)``, inf on the diagonal."""
     xy = np.asarray(xy, dtype=float)

@@ -5,7 +5,9 @@ untracked, not ignored, files; the shared test data beside it where it exists, a
 each ``$ `` line with bash from the copy's root and ``alvimg`` resolving to the copy's code.
 What a command prints (stdout and stderr, as a user sees them) must equal the lines under it,
 numbers and all, with two allowances: durations (``3.0 s``, ``0.41s``) may differ, since the
-machine's speed is not the code's behaviour, and a line ``...`` stands for any lines.
+machine's speed is not the code's behaviour, and a line ``...`` stands for any lines. A
+```python block followed by a ```text block is run with python at its place in that order,
+and must print the text block.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ import re
 import shutil
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -27,22 +30,42 @@ DURATION = re.compile(r"\b\d+(?:\.\d+)?( ?)s\b")
 ELLIPSIS = "..."
 
 
-def console_blocks(markdown: str) -> list[list[tuple[str, list[str]]]]:
-    """The README's console blocks: per block, (command, expected output lines) in order."""
-    blocks, block, inside = [], None, False
+def fenced_blocks(markdown: str) -> list[tuple[str, list[str]]]:
+    """Every fenced block as (language, lines), in order."""
+    blocks, lang, lines = [], None, []
     for line in markdown.splitlines():
-        if not inside and line.strip() == "```console":
-            inside, block = True, []
-        elif inside and line.strip() == "```":
-            inside = False
+        if lang is None and line.startswith("```"):
+            lang, lines = line[3:].strip(), []
+        elif lang is not None and line.strip() == "```":
+            blocks.append((lang, lines))
+            lang = None
+        elif lang is not None:
+            lines.append(line)
+    return blocks
+
+
+def console_blocks(markdown: str) -> list[list[tuple[str, list[str]]]]:
+    """The README's runnable examples: per block, (command, expected output lines) in order.
+
+    A ```console block gives one command per ``$ `` line; a ```python block followed by a
+    ```text block gives one ``python`` command whose output is the text block.
+    """
+    fenced = fenced_blocks(markdown)
+    blocks = []
+    for k, (lang, lines) in enumerate(fenced):
+        if lang == "console":
+            block: list[tuple[str, list[str]]] = []
+            for line in lines:
+                if line.startswith("$ "):
+                    block.append((line[2:], []))
+                elif block:
+                    block[-1][1].append(line)
+                else:
+                    raise ValueError(f"README.md: console output before any command: {line!r}")
             blocks.append(block)
-        elif inside:
-            if line.startswith("$ "):
-                block.append((line[2:], []))
-            elif block:
-                block[-1][1].append(line)
-            else:
-                raise ValueError(f"README.md: console block output before any command: {line!r}")
+        elif lang == "python" and k + 1 < len(fenced) and fenced[k + 1][0] == "text":
+            code = "\n".join(lines)
+            blocks.append([(f"python - <<'README_PY'\n{code}\nREADME_PY", fenced[k + 1][1])])
     return blocks
 
 
@@ -68,6 +91,8 @@ def output_matches(expected: list[str], actual: list[str]) -> bool:
 def test_parser_and_matcher_know_their_rules():
     blocks = console_blocks("```console\n$ a\nx 1.5 s\n...\nz\n$ b\n```\n")
     assert blocks == [[("a", ["x 1.5 s", "...", "z"]), ("b", [])]]
+    py = console_blocks("```python\nprint(1)\n```\n\n```text\n1\n```\n```python\nx=2\n```\n")
+    assert py == [[("python - <<'README_PY'\nprint(1)\nREADME_PY", ["1"])]]
     assert output_matches(["x 1.5 s", "...", "z"], ["x 12.25 s", "y", "y", "z"])
     assert output_matches(["took 0.41s"], ["took 3s"])
     assert not output_matches(["AAE 4.8°"], ["AAE 4.9°"])
@@ -97,7 +122,6 @@ def _copy_of_repository(dest: Path) -> Path:
     return clone
 
 
-@pytest.mark.skip(reason="TEMPORARY: the lead rewrites README.md at the end of the session")
 @pytest.mark.slow
 def test_readme_console_examples_run_as_written(tmp_path):
     if shutil.which("git") is None or not (ROOT / ".git").exists():
@@ -114,6 +138,7 @@ def test_readme_console_examples_run_as_written(tmp_path):
     failures = []
     for block in blocks:
         for command, expected in block:
+            t0 = time.perf_counter()
             proc = subprocess.run(
                 ["bash", "-c", command],
                 cwd=clone,
@@ -125,6 +150,7 @@ def test_readme_console_examples_run_as_written(tmp_path):
                 timeout=600,
                 check=False,
             )
+            print(f"{time.perf_counter() - t0:6.1f} s  $ {command.splitlines()[0][:90]}")
             actual = proc.stdout.splitlines()
             if proc.returncode != 0:
                 failures.append(f"$ {command}\nexit {proc.returncode}\n{proc.stdout}")

@@ -168,7 +168,7 @@ def replay(
     database, TUM or EuRoC folder) and write homing.csv and homing.png."""
     from alvimg.online import replay as run_replay
 
-    out_dir = out_dir or Path.cwd() / f"{source.stem if source.is_file() else source.name}_replay"
+    out_dir = out_dir or Path(f"{source.stem if source.is_file() else source.name}_replay")
     result = run_replay(
         source,
         home_frame,
