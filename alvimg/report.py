@@ -18,7 +18,7 @@ from alvimg.utils import atomic_path, atomic_write_text, pyplot, settings_hash
 
 ERROR_CMAP = "RdYlGn_r"  # green = small error, red = large
 ERROR_MAX_DEG = 90.0  # colour scale of angular errors; larger errors saturate
-REPORT_VERSION = 3
+REPORT_VERSION = 4
 FIGURE_DPI = 150  # bump when the figures or report.md change, so warm reruns redraw them
 
 
@@ -315,7 +315,8 @@ def write_report(
     # 5. every method's vector field, same home
     def vector_fields(path):
         names = list(results)
-        cols = min(3, len(names))
+        # Near-square grid: 4 methods as 2 x 2 (not 3 + 1), 6 as 3 x 2, 7 as 3 x 3.
+        cols = min(3, int(np.ceil(np.sqrt(len(names)))))
         rows = int(np.ceil(len(names) / cols))
         fig, axes = plt.subplots(rows, cols, figsize=(5.0 * cols, 4.3 * rows), squeeze=False)
         q = None
