@@ -140,6 +140,8 @@ def return_ratio(
 ) -> tuple[np.ndarray, dict]:
     """Return ratio per home by walking agents on the capture grid (all agents at once).
 
+    The same walk as :func:`walk_agents`, started from every capture that has a bearing.
+
     Parameters
     ----------
     xy : ndarray of shape (N, 2)
@@ -161,54 +163,9 @@ def return_ratio(
     Captures with an unknown (NaN) position are neither starts nor lookup positions.
     """
     xy = np.asarray(xy, dtype=float)
-    known = np.isfinite(xy).all(axis=1)
-    xy = np.where(known[:, None], xy, 0.0)  # placeholders, never looked up (below)
-    spacing = median_spacing(np.where(known[:, None], xy, np.nan))
-    step = settings.rr_step_m or 0.5 * spacing
-    radius = settings.rr_radius_m or 0.5 * spacing
-    home_ids = np.asarray(home_ids, dtype=np.intp)
     table = np.asarray(direction_table, dtype=float)
-    k_n, n = table.shape
-    used = {
-        "step_m": step,
-        "radius_m": radius,
-        "limit_x_distance": settings.rr_limit,
-        "spacing_m": spacing,
-    }
-    if not step > 0 or not radius > 0:
-        return np.full(k_n, np.nan), used
-    starts = np.isfinite(table) & known[None]  # (K, N): every capture with a bearing
-    start_dist = np.linalg.norm(xy[None] - xy[home_ids][:, None], axis=-1)  # (K, N)
-    limit = settings.rr_limit * start_dist
-    pos = np.broadcast_to(xy[None], (k_n, n, 2)).copy()
-    walked = np.zeros((k_n, n))
-    home_xy = xy[home_ids][:, None, :]
-    arrived = np.zeros((k_n, n), bool)
-    active = starts.copy()
-    # Lookup positions are only the captures that have a bearing for that home.
-    lookup_penalty = np.where(starts, 0.0, np.inf)  # (K, N)
-    max_steps = int(np.ceil(np.nanmax(np.where(starts, limit, 0.0), initial=0.0) / step)) + 1
-    if max_steps > RR_MAX_STEPS:  # a far outlier would walk for hours; it fails at the cap
-        logger.warning(
-            "return ratio: walks capped at %d steps of %.3g m (%d needed for the farthest start)",
-            RR_MAX_STEPS,
-            step,
-            max_steps,
-        )
-        max_steps = RR_MAX_STEPS
-    for _ in range(max_steps):
-        if not active.any():
-            break
-        d = np.linalg.norm(pos[:, :, None, :] - xy[None, None], axis=-1)  # (K, N, N)
-        nearest = np.argmin(d + lookup_penalty[:, None, :], axis=-1)  # (K, N)
-        bearing = np.take_along_axis(table, nearest, axis=1)
-        move = xy_from_compass(bearing) * step
-        pos = np.where(active[..., None], pos + move, pos)
-        walked = np.where(active, walked + step, walked)
-        reached = active & (np.linalg.norm(pos - home_xy, axis=-1) <= radius)
-        arrived |= reached
-        active &= ~reached & (walked < limit)
-    rr = arrived.sum(axis=1) / np.maximum(starts.sum(axis=1), 1)
+    starts = np.isfinite(table) & np.isfinite(xy).all(axis=1)[None]
+    rr, _, used = walk_agents(xy, home_ids, table, starts, settings)
     return rr, used
 
 
@@ -348,13 +305,23 @@ def walk_agents(
     used : dict with the step, radius and limit in metres.
     """
     xy = np.asarray(xy, dtype=float)
+    known = np.isfinite(xy).all(axis=1)
     spacing = median_spacing(xy) if spacing_m is None else float(spacing_m)
+    xy = np.where(known[:, None], xy, 0.0)  # placeholders: never starts nor lookups (below)
     step = settings.rr_step_m or 0.5 * spacing
     radius = settings.rr_radius_m or 0.5 * spacing
     home_ids = np.asarray(home_ids, dtype=np.intp)
     table = np.asarray(direction_table, dtype=float)
-    starts = np.asarray(starts, dtype=bool)
+    starts = np.asarray(starts, dtype=bool) & known[None]
     k_n, n = table.shape
+    used = {
+        "step_m": step,
+        "radius_m": radius,
+        "limit_x_distance": settings.rr_limit,
+        "spacing_m": spacing,
+    }
+    if not step > 0 or not radius > 0:  # all known positions at one place: no step
+        return np.full(k_n, np.nan), np.full(k_n, np.nan), used
     home_xy = xy[home_ids][:, None, :]
     limit = settings.rr_limit * np.linalg.norm(xy[None] - home_xy, axis=-1)  # (K, N)
     pos = np.broadcast_to(xy[None], (k_n, n, 2)).copy()
@@ -363,7 +330,14 @@ def walk_agents(
     active = starts.copy()
     lookup_penalty = np.where(starts, 0.0, np.inf)  # only scored captures guide the agent
     max_steps = int(np.ceil(np.max(np.where(starts, limit, 0.0), initial=0.0) / step)) + 1
-    max_steps = min(max_steps, RR_MAX_STEPS)  # as return_ratio: a far outlier fails at the cap
+    if max_steps > RR_MAX_STEPS:  # a far outlier would walk for hours; it fails at the cap
+        logger.warning(
+            "return ratio: walks capped at %d steps of %.3g m (%d needed for the farthest start)",
+            RR_MAX_STEPS,
+            step,
+            max_steps,
+        )
+        max_steps = RR_MAX_STEPS
     for _ in range(max_steps):
         if not active.any():
             break
@@ -390,8 +364,7 @@ def walk_agents(
         region = grown
     region[np.arange(k_n), home_ids] = False
     ca = region.sum(axis=1) / n_starts
-    used = {"step_m": step, "radius_m": radius, "limit_x_distance": settings.rr_limit}
-    return rr, ca, used | {"spacing_m": spacing}
+    return rr, ca, used
 
 
 # --------------------------------------------------------------------------------------------
