@@ -8,10 +8,13 @@ leaves a half-written file where a finished one is expected, and uses :func:`pro
 from __future__ import annotations
 
 import contextlib
+import csv
 import dataclasses
 import hashlib
+import io
 import json
 import logging
+import math
 import os
 import re
 import sys
@@ -169,6 +172,21 @@ def _nan_to_none(obj: Any):
     if isinstance(obj, np.ndarray):
         return _nan_to_none(obj.tolist())
     return obj
+
+
+def rows_csv_text(rows: list[dict]) -> str:
+    """CSV text of dict rows (columns from the first row); NaN and inf become empty cells."""
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=list(rows[0]), lineterminator="\n")
+    writer.writeheader()
+    for row in rows:
+        writer.writerow(
+            {
+                k: ("" if isinstance(v, float) and not math.isfinite(v) else v)
+                for k, v in row.items()
+            }
+        )
+    return buf.getvalue()
 
 
 def atomic_write_json(path: str | os.PathLike, obj: Any) -> Path:

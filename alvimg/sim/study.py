@@ -22,12 +22,8 @@ line per world), ``simulate_trajectory.png`` (one run, like the paper's Fig. 2a)
 
 from __future__ import annotations
 
-import csv
-import io
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
-
-import numpy as np
 
 from alvimg.sim.parameters import PARAMETERS, StudySettings
 from alvimg.sim.plots import plot_parameter, plot_trajectory
@@ -41,20 +37,9 @@ from alvimg.sim.schedule import (
 )
 from alvimg.sim.simulate import REASONS
 from alvimg.sim.stats import summarize
-from alvimg.utils import atomic_write_json, atomic_write_text, logger
+from alvimg.utils import atomic_write_json, atomic_write_text, logger, rows_csv_text
 
 __all__ = ["PARAMETERS", "StudyOutput", "StudySettings", "run_rows", "run_study"]
-
-
-def _csv_text(rows: list[dict]) -> str:
-    buf = io.StringIO()
-    writer = csv.DictWriter(buf, fieldnames=list(rows[0]), lineterminator="\n")
-    writer.writeheader()
-    for row in rows:
-        writer.writerow(
-            {k: ("" if isinstance(v, float) and not np.isfinite(v) else v) for k, v in row.items()}
-        )
-    return buf.getvalue()
 
 
 def run_rows(study: StudySettings, cells: dict, results: dict) -> list[dict]:
@@ -114,8 +99,8 @@ def run_study(study: StudySettings, out_dir, workers: int | None = None) -> Stud
     cached = sum(cache_path(out_dir / "cells", c, study.dtype).exists() for c in distinct)
     results = simulate_cells(study, cells.values(), out_dir / "cells", workers)
     summary = summarize(study, cells, results)
-    atomic_write_text(out_dir / "runs.csv", _csv_text(run_rows(study, cells, results)))
-    atomic_write_text(out_dir / "summary.csv", _csv_text(summary))
+    atomic_write_text(out_dir / "runs.csv", rows_csv_text(run_rows(study, cells, results)))
+    atomic_write_text(out_dir / "summary.csv", rows_csv_text(summary))
     atomic_write_json(out_dir / "summary.json", {"settings": asdict(study), "summary": summary})
     atomic_write_json(out_dir / "settings.json", asdict(study))
     figures = [

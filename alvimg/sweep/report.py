@@ -13,14 +13,13 @@ noise in metres at 2.5 m (``perturb.POINT_WORLD_DISTANCE_M``) for ``bearing_nois
 from __future__ import annotations
 
 import csv
-import io
 import math
 from pathlib import Path
 
 import numpy as np
 
 from alvimg.sweep.perturb import PERTURBATION_AXES, POINT_WORLD_DISTANCE_M, Perturbation
-from alvimg.utils import atomic_path, atomic_write_text, logger, to_json
+from alvimg.utils import atomic_path, atomic_write_text, logger, rows_csv_text, to_json
 
 AXIS_COLUMNS = (
     "dataset",
@@ -82,17 +81,6 @@ def result_rows(records: list[dict]) -> list[dict]:
         row["key"] = rec["key"]
         rows.append(row)
     return rows
-
-
-def _csv_text(rows: list[dict]) -> str:
-    buf = io.StringIO()
-    writer = csv.DictWriter(buf, fieldnames=list(rows[0]), lineterminator="\n")
-    writer.writeheader()
-    for r in rows:
-        writer.writerow(
-            {k: ("" if isinstance(v, float) and not math.isfinite(v) else v) for k, v in r.items()}
-        )
-    return buf.getvalue()
 
 
 def write_parquet(rows: list[dict], path: Path) -> Path | None:
@@ -391,7 +379,7 @@ def write_outputs(spec, run, out_dir: Path, figures: bool = True) -> dict:
         result_rows(run.records),
         key=lambda r: (order[0].get(r["method"], 99), order[1].get(r["align"], 99)),
     )
-    paths = {"csv": atomic_write_text(out_dir / "results.csv", _csv_text(rows))}
+    paths = {"csv": atomic_write_text(out_dir / "results.csv", rows_csv_text(rows))}
     parquet = write_parquet(rows, out_dir / "results.parquet")
     if parquet is not None:
         paths["parquet"] = parquet
