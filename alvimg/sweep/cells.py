@@ -196,17 +196,27 @@ def match_chunk(
     homes, currents = views(base_home, base_current, p, seed, prep, lat_band, key)
     out = []
     for k, j in pairs:
-        a, b = min(k, j), max(k, j)
-        fa, fb = (homes[k], currents[j]) if a == k else (currents[j], homes[k])
-        m = match_features(fa, fb, match_settings)
-        est = estimate_rotation(
-            fa.bearings_cam[m[:, 0]],
-            fb.bearings_cam[m[:, 1]],
-            align_settings,
-            rng=np.random.default_rng((align_settings.seed, a, b)),
-        )
-        out.append((k, j, _home_first(PairMatches(m, est.inliers, est), swap=a != k)))
+        fa, fb = _canonical_views(homes, currents, k, j)
+        out.append(_verified(k, j, fa, fb, match_features(fa, fb, match_settings), align_settings))
     return out, _clock() - t0
+
+
+def _canonical_views(homes, currents, k, j):
+    """Home k's and current j's views in matching's canonical order (lower index first)."""
+    return (homes[k], currents[j]) if min(k, j) == k else (currents[j], homes[k])
+
+
+def _verified(k, j, fa, fb, m, align_settings) -> tuple:
+    """``(k, j, PairMatches)``: matches ``m`` of the canonical views ``fa, fb`` verified by
+    RANSAC (seeded by the unordered pair), turned home-first."""
+    a, b = min(k, j), max(k, j)
+    est = estimate_rotation(
+        fa.bearings_cam[m[:, 0]],
+        fb.bearings_cam[m[:, 1]],
+        align_settings,
+        rng=np.random.default_rng((align_settings.seed, a, b)),
+    )
+    return k, j, _home_first(PairMatches(m, est.inliers, est), swap=a != k)
 
 
 def reuses_matches(p: Perturbation) -> bool:
@@ -246,18 +256,11 @@ def reverify_chunk(
     table = _canonical_matches(base_chunks, ("base", key))
     out = []
     for k, j in pairs:
-        a, b = min(k, j), max(k, j)
-        fa, fb = (homes[k], currents[j]) if a == k else (currents[j], homes[k])
+        fa, fb = _canonical_views(homes, currents, k, j)
         # Undisturbed views on both sides (no homes_from) were matched once per unordered
         # pair, k < j: the reverse pair has the same canonical matches.
         m = table[(k, j)] if (k, j) in table else table[(j, k)]
-        est = estimate_rotation(
-            fa.bearings_cam[m[:, 0]],
-            fb.bearings_cam[m[:, 1]],
-            align_settings,
-            rng=np.random.default_rng((align_settings.seed, a, b)),
-        )
-        out.append((k, j, _home_first(PairMatches(m, est.inliers, est), swap=a != k)))
+        out.append(_verified(k, j, fa, fb, m, align_settings))
     return out, _clock() - t0
 
 
