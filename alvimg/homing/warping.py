@@ -36,6 +36,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import lru_cache
+from typing import NamedTuple
 
 import numpy as np
 
@@ -51,13 +52,23 @@ class WarpingSettings:
 
     width: int = 288  # strip columns (the authors' resolution: 1.25 deg per column)
     rows: int = 48  # strip rows, linear in tan(elevation) (a cylindrical strip)
-    elevation_deg: float = 45.0  # the strip spans +-this elevation around the horizon
+    # The strip spans +-this elevation around the horizon: the walls and furniture, whose
+    # columns the model treats as vertical landmarks. Wider bands take in floor and ceiling,
+    # planes that warp unlike a column at one distance (+-45 deg: median error below 2 m on
+    # office_grid 0.52 deg; +-20 deg: 0.35 deg, with 9 planes).
+    elevation_deg: float = 20.0
     coarse_width: int = 72  # columns of the coarse full search (width / 4)
-    n_scales: int = 9  # planes in the scale-plane stack
-    max_scale: float = 2.0  # magnifications from 1 / max_scale to max_scale
+    # Planes in the scale-plane stack, magnifications from 1 / max_scale to max_scale (17
+    # planes: a ratio of 1.09 between planes; 9 planes, 1.19, left the median error below
+    # 2 m at 0.35 deg against 0.26 deg, and pairs farther than 2 m at 0.81 against 0.22 deg)
+    n_scales: int = 17
+    max_scale: float = 2.0
     n_nu: int = 20  # distance ratios nu = d / r searched per column, coarse stage
     n_nu_fine: int = 48  # ... fine stage
     candidates: int = 3  # coarse basins refined at full width
+    refine: bool = True  # re-sample the current strip at the sub-column rotation, search again
+    refine_radius: int = 3  # ... over (2 r + 1)^2 cells around the first optimum
+    oversample: int = 3  # columns per strip column of the stored strip (for the re-sampling)
     min_contrast: float = 0.08  # min_warping: (mean - best) / mean cost below this: no direction
     max_cost_1d: float = 1.0  # warping_1d: best mean squared difference above this: none
     horizon_deg: float = 10.0  # warping_1d: the horizon band averaged into one profile
@@ -67,7 +78,13 @@ class WarpingSettings:
 # --------------------------------------------------------------------------------------------
 # Strips
 # --------------------------------------------------------------------------------------------
-def panorama_strip(grey, projection: Projection, settings=WarpingSettings()) -> np.ndarray:
+def panorama_strip(
+    grey,
+    projection: Projection,
+    settings=WarpingSettings(),
+    heading_rad: float | None = None,
+    oversample: int = 1,
+) -> np.ndarray:
     """A low-resolution cylindrical strip of a panorama's band around the horizon.
 
     Parameters
@@ -76,10 +93,19 @@ def panorama_strip(grey, projection: Projection, settings=WarpingSettings()) -> 
         The panorama in ``projection``.
     projection : Projection
     settings : WarpingSettings (width, rows, elevation)
+    heading_rad : float, optional
+        The camera's heading: given, the strip is resampled in the world frame (column k
+        looks along compass bearing ``(k + 0.5) / width * 2 pi - pi``), as if the view had
+        been taken at heading 0; None: the camera frame.
+    oversample : int
+        Columns per strip column (odd): the same low-passed strip sampled ``oversample``
+        times denser, so that column ``k`` of the plain strip is column
+        ``oversample * k + oversample // 2`` here (for sub-column shifts, see
+        :func:`shifted_strip`).
 
     Returns
     -------
-    strip : ndarray of shape (rows, width), float32
+    strip : ndarray of shape (rows, width * oversample), float32
         Intensity (0-255), low-passed before resampling; column k looks along camera-frame
         longitude ``(k + 0.5) / width * 2 pi - pi`` (clockwise from forward), row 0 at the
         top; rows are evenly spaced in tan(elevation). Elevations outside the image's
@@ -90,15 +116,41 @@ def panorama_strip(grey, projection: Projection, settings=WarpingSettings()) -> 
     h, w = grey.shape[:2]
     sigma = 0.5 * w / settings.width  # about half a strip column, in source pixels
     img = cv2.GaussianBlur(grey.astype(np.float32), (0, 0), sigmaX=sigma, sigmaY=sigma)
-    lon = (np.arange(settings.width) + 0.5) / settings.width * TWO_PI - np.pi
+    n_col = settings.width * oversample
+    lon = (np.arange(n_col) + 0.5) / n_col * TWO_PI - np.pi
     tan_max = np.tan(np.deg2rad(settings.elevation_deg))
     tan_e = tan_max - (np.arange(settings.rows) + 0.5) / settings.rows * 2 * tan_max
     lat = np.arctan(tan_e)
-    u = (lon + np.pi) / TWO_PI * w - 0.5
+    if heading_rad is not None:
+        lon = lon - heading_rad  # camera longitude of each world bearing
+    u = np.mod((lon + np.pi) / TWO_PI * w - 0.5, w)
     v = np.clip(projection.row_from_lat(lat, h), 0, h - 1)
-    map_x = np.broadcast_to(u[None, :], (settings.rows, settings.width)).astype(np.float32)
-    map_y = np.broadcast_to(v[:, None], (settings.rows, settings.width)).astype(np.float32)
+    map_x = np.broadcast_to(u[None, :], (settings.rows, n_col)).astype(np.float32)
+    map_y = np.broadcast_to(v[:, None], (settings.rows, n_col)).astype(np.float32)
     return cv2.remap(img, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
+
+
+def shifted_strip(strip_hi, shift: float, oversample: int) -> np.ndarray:
+    """The plain strip of an oversampled one, shifted by a fraction of a column.
+
+    Parameters
+    ----------
+    strip_hi : ndarray of shape (R, W * oversample)
+        From :func:`panorama_strip` with ``oversample``.
+    shift : float
+        In strip columns: column ``k`` of the result looks where column ``k + shift`` of the
+        plain strip would (linear interpolation between the oversampled columns, wrapping).
+    oversample : int
+
+    Returns
+    -------
+    ndarray of shape (R, W), float32
+    """
+    n = strip_hi.shape[1]
+    pos = (np.arange(0, n, oversample) + oversample // 2 + shift * oversample) % n
+    lo = np.floor(pos).astype(np.intp)
+    f = (pos - lo).astype(np.float32)
+    return strip_hi[:, lo] * (1 - f) + strip_hi[:, (lo + 1) % n] * f
 
 
 def _scales(settings) -> np.ndarray:
@@ -157,18 +209,19 @@ def nsad_stack(snap_planes, cur_planes) -> np.ndarray:
         ``D[s, x, c] = sum_y |a - b| / sum_y (|a| + |b|)`` for snapshot column x and current
         column c, in [0, 1].
     """
-    s_n, rows, w = snap_planes.shape
-    out = np.zeros((s_n, w, w), np.float32)
-    tmp = np.empty((w, w), np.float32)
+    from scipy.spatial.distance import cdist
+
+    s_n, _, w = snap_planes.shape
+    out = np.empty((s_n, w, w), np.float32)
+    a_all = np.ascontiguousarray(np.swapaxes(snap_planes, 1, 2), dtype=np.float64)  # (S, W, R)
+    b_all = np.ascontiguousarray(np.swapaxes(cur_planes, 1, 2), dtype=np.float64)
+    norm_a = np.abs(a_all).sum(axis=2, dtype=np.float32)  # (S, W)
+    norm_b = np.abs(b_all).sum(axis=2, dtype=np.float32)
     for s in range(s_n):
-        a, b = snap_planes[s], cur_planes[s]  # (R, W)
-        acc = out[s]
-        for r in range(rows):  # row by row: the (W, W) buffers stay in cache
-            np.subtract.outer(a[r], b[r], out=tmp)
-            np.abs(tmp, out=tmp)
-            acc += tmp
-        norm = np.abs(a).sum(axis=0)[:, None] + np.abs(b).sum(axis=0)[None, :]
-        acc /= np.maximum(norm, 1e-6)
+        out[s] = cdist(a_all[s], b_all[s], "cityblock")  # L1 distance of columns, in C
+    norm = norm_a[:, :, None] + norm_b[:, None, :]
+    np.maximum(norm, 1e-6, out=norm)
+    out /= norm
     return out
 
 
@@ -357,13 +410,81 @@ def _quadratic_peak(cost, k) -> tuple[float, float]:
     return out[0], out[1]
 
 
-def min_warp(home_planes, current_planes, settings=WarpingSettings()):
+def _quadratic_peak_2d(cost, k) -> tuple[float, float]:
+    """Sub-cell offset of a minimum from a full quadratic fit over its 3 x 3 neighbourhood.
+
+    The fit ``c + g . d + d' H d / 2`` follows a valley that runs obliquely to the axes (in
+    (alpha, psi) it runs near the diagonal: turning the view and moving sideways trade off),
+    where separable parabolas are biased. Falls back to :func:`_quadratic_peak` at the
+    border of ``cost``, where ``H`` is not positive definite, or where the vertex lies more
+    than one cell away.
+    """
+    i, j = k
+    if not (0 < i < cost.shape[0] - 1 and 0 < j < cost.shape[1] - 1):
+        return _quadratic_peak(cost, k)
+    z = cost[i - 1 : i + 2, j - 1 : j + 2].astype(float)
+    gi = (z[2, 1] - z[0, 1]) / 2.0
+    gj = (z[1, 2] - z[1, 0]) / 2.0
+    # Least-squares curvatures over the 3 x 3 cells (the cross term from the corners).
+    hii = (z[2].sum() - 2 * z[1].sum() + z[0].sum()) / 3.0
+    hjj = (z[:, 2].sum() - 2 * z[:, 1].sum() + z[:, 0].sum()) / 3.0
+    hij = (z[2, 2] - z[2, 0] - z[0, 2] + z[0, 0]) / 4.0
+    det = hii * hjj - hij * hij
+    if hii <= 0 or det <= 0:
+        return _quadratic_peak(cost, k)
+    di = -(hjj * gi - hij * gj) / det
+    dj = -(hii * gj - hij * gi) / det
+    if abs(di) > 1.0 or abs(dj) > 1.0:
+        return _quadratic_peak(cost, k)
+    return float(di), float(dj)
+
+
+class WarpView(NamedTuple):
+    """One capture's min-warping inputs (from :func:`warp_view`).
+
+    Attributes
+    ----------
+    as_snapshot, as_current : ndarray of shape (S, R - 1, W)
+        Its scale planes in the two roles (:func:`scale_planes`).
+    strip_hi : ndarray of shape (R, W * oversample), optional
+        Its oversampled strip, for re-sampling it at a sub-column rotation (None: no
+        sub-column refinement of the rotation).
+    oversample : int
+    """
+
+    as_snapshot: np.ndarray
+    as_current: np.ndarray
+    strip_hi: np.ndarray | None = None
+    oversample: int = 1
+
+
+def warp_view(strip_hi, settings=WarpingSettings(), oversample: int = 1) -> WarpView:
+    """A :class:`WarpView` from a strip of :func:`panorama_strip` (with ``oversample``)."""
+    strip = shifted_strip(strip_hi, 0.0, oversample) if oversample > 1 else strip_hi
+    snap, cur = scale_planes(strip, settings)
+    return WarpView(snap, cur, strip_hi if oversample > 1 else None, oversample)
+
+
+def _fine_level(snap, cur, settings):
+    stack = nsad_stack(snap, cur)
+    w = snap.shape[-1]
+    padded = np.concatenate([stack, np.ones((1, w, w), np.float32)])  # penalty plane
+    return _extended(padded)
+
+
+def min_warp(home, current, settings=WarpingSettings()):
     """Min-warping of one pair: direction of movement, rotation, cost and contrast.
+
+    The coarse-to-fine search (:func:`_search`) finds ``(alpha, psi)`` to a fraction of a
+    column. With ``settings.refine`` and an oversampled current strip, the current strip is
+    then re-sampled at the fractional part of ``psi`` (so that its columns line up with the
+    snapshot's, which a rotation by a whole number of columns cannot do) and the fine
+    search is repeated around the optimum, ending with a full 2-D quadratic fit.
 
     Parameters
     ----------
-    home_planes : (as_snapshot, as_current) of the home, from :func:`scale_planes`
-    current_planes : the same for the current view
+    home : WarpView or (as_snapshot, as_current) of the home, from :func:`scale_planes`
+    current : the same for the current view
     settings : WarpingSettings
 
     Returns
@@ -377,24 +498,49 @@ def min_warp(home_planes, current_planes, settings=WarpingSettings()):
     contrast : float
         ``(mean cost - best) / mean cost`` over the coarse search (a confidence).
     """
-    snap, cur = home_planes[0], current_planes[1]
+    snap, cur = home[0], current[1]
     w, wc = snap.shape[-1], settings.coarse_width
     factor = w // wc
-    levels = {}
-    for level, width, n_nu, (a, b) in (
-        ("coarse", wc, settings.n_nu, (_pool_columns(snap, factor), _pool_columns(cur, factor))),
-        ("fine", w, settings.n_nu_fine, (snap, cur)),
-    ):
-        stack = nsad_stack(a, b)
-        padded = np.concatenate([stack, np.ones((1, width, width), np.float32)])  # penalty
-        index = _min_warp_index(width, n_nu, settings.n_scales, settings.max_scale)
-        levels[level] = (_extended(padded), index)
+    n_s, top = settings.n_scales, settings.max_scale
+    strip_hi = current[2] if len(current) > 2 else None
+    refine = settings.refine and strip_hi is not None
+    # With the refinement to come, the first fine search only has to find the right cell:
+    # every other plane of the stack does (half the cost), where n_scales allows.
+    thin = 2 if refine and n_s % 2 == 1 and n_s > 3 else 1
+    index = {
+        "coarse": _min_warp_index(wc, settings.n_nu, n_s, top),
+        "fine": _min_warp_index(w, settings.n_nu_fine, (n_s - 1) // thin + 1, top),
+    }
+    flats = {
+        "coarse": _fine_level(_pool_columns(snap, factor), _pool_columns(cur, factor), settings),
+        "fine": _fine_level(snap[::thin], cur[::thin], settings),
+    }
 
     def cost(level, alphas, psi_lo, n_psi):
-        flat, index = levels[level]
-        return _min_warp_cost(flat, index, alphas, psi_lo, n_psi, level == "fine")
+        # The fine search interpolates between columns unless the refinement will.
+        interpolate = level == "shifted" or (level == "fine" and not refine)
+        return _min_warp_cost(flats[level], index[level], alphas, psi_lo, n_psi, interpolate)
 
-    return _search(cost, wc, w, settings.candidates)
+    alpha, psi, c_best, contrast = _search(cost, wc, w, settings.candidates)
+    if not refine:
+        return alpha, psi, c_best, contrast
+    step = TWO_PI / w
+    p_cols = psi / step
+    base = int(np.rint(p_cols))
+    delta = p_cols - base  # the rotation's fraction of a column, in [-0.5, 0.5]
+    # Column k of the re-sampled current looks where column k - delta did.
+    cur_shift = scale_planes(shifted_strip(strip_hi, -delta, current[3]), settings)[1]
+    flats["shifted"] = _fine_level(snap, cur_shift, settings)
+    index["shifted"] = _min_warp_index(w, settings.n_nu_fine, n_s, top)
+    r = settings.refine_radius
+    a0 = int(np.rint((alpha + np.pi) / step - 0.5))
+    alphas = (a0 + np.arange(-r, r + 1)) % w
+    fine = cost("shifted", alphas, base - r, 2 * r + 1)
+    k = np.unravel_index(int(fine.argmin()), fine.shape)
+    da, dp = _quadratic_peak_2d(fine, k)
+    alpha = float(wrap((alphas[k[0]] + 0.5 + da) * step - np.pi))
+    psi = float(wrap((base - r + k[1] + dp + delta) * step))
+    return alpha, psi, float(fine[k]), contrast
 
 
 def horizon_profile(strip, settings=WarpingSettings()) -> np.ndarray:
@@ -473,7 +619,8 @@ def _holistic(pairs: PairSet, settings, one_pair, per_capture, accept) -> Homing
 
 
 def _planes_of(img, projection, settings):
-    return scale_planes(panorama_strip(img, projection, settings), settings)
+    strip = panorama_strip(img, projection, settings, oversample=settings.oversample)
+    return warp_view(strip, settings, settings.oversample)
 
 
 def _profile_of(img, projection, settings):
