@@ -103,7 +103,7 @@ def bearings_deg(truth_pairs, name):
 # bias towards near, densely textured surfaces).
 TRANSLATION_TOLERANCE = {
     "epipolar": 1.5,
-    "min_warping": 3.0,
+    "min_warping": 1.0,
     "warping_1d": 8.0,
     "alv_matched": 10.0,
     "hiss": 20.0,
@@ -140,7 +140,7 @@ def test_pure_rotation(truth_pairs):
     # The holistic methods' own compasses find the 70 degree turn.
     for name in IMAGE_METHODS:
         psi = np.rad2deg(results[name].extra["psi_rad"][k])
-        assert psi == pytest.approx(70.0, abs=1.0), name
+        assert psi == pytest.approx(70.0, abs=0.25 if name == "min_warping" else 1.0), name
     # Same place: both ALVs of the same landmarks agree, the homing vector nearly vanishes.
     assert np.hypot(*results["alv_matched"].vectors[k, :2]) < 0.02
 
@@ -149,7 +149,51 @@ def test_holistic_compass_on_translated_pairs(truth_pairs):
     _, _, results = truth_pairs
     for pair in ("tx", "ty"):
         psi = results["min_warping"].extra["psi_rad"][PAIR[pair]]
-        assert abs(np.rad2deg(psi)) < 1.0, pair  # no rotation between these views
+        assert abs(np.rad2deg(psi)) < 0.5, pair  # no rotation between these views
+
+
+def test_min_warping_compass_resolves_a_fraction_of_a_column(truth_pairs):
+    from alvimg.homing.warping import WarpingSettings, min_warp, panorama_strip, warp_view
+
+    pairs, _, _ = truth_pairs
+    home = pairs.panoramas.derived("raw", 0, lambda im: im)
+    s = WarpingSettings()
+    turn_deg = 12.3  # 9.84 strip columns (the search grid holds whole columns only)
+    w = home.shape[1]
+    # The same place turned right by turn_deg: pixel u shows what home's u + shift showed.
+    map_x = (np.arange(w, dtype=np.float32) + np.float32(turn_deg / 360 * w))[None, :]
+    map_x = np.broadcast_to(map_x, home.shape).astype(np.float32)
+    map_y = np.broadcast_to(np.arange(home.shape[0], dtype=np.float32)[:, None], home.shape)
+    import cv2
+
+    turned = cv2.remap(home, map_x, map_y.astype(np.float32), cv2.INTER_CUBIC, cv2.BORDER_WRAP)
+    views = [
+        warp_view(panorama_strip(im, pairs.panoramas.projection, s, oversample=3), s, 3)
+        for im in (home, turned)
+    ]
+    _, psi, _, _ = min_warp(views[0], views[1], s)
+    assert np.rad2deg(psi) == pytest.approx(turn_deg, abs=0.15)
+
+
+def test_shifted_strip_and_the_quadratic_fit():
+    from alvimg.homing.warping import _quadratic_peak_2d, shifted_strip
+
+    rng = np.random.default_rng(0)
+    hi = rng.normal(size=(4, 30)).astype(np.float32)  # 10 columns, oversampled 3 times
+    plain = hi[:, 1::3]
+    np.testing.assert_array_equal(shifted_strip(hi, 0.0, 3), plain)
+    np.testing.assert_allclose(shifted_strip(hi, 2.0, 3), np.roll(plain, -2, axis=1))
+    np.testing.assert_allclose(shifted_strip(hi, 1 / 3, 3), hi[:, 2::3])
+    np.testing.assert_allclose(
+        shifted_strip(hi, 0.5, 3), 0.5 * (hi[:, 2::3] + np.roll(hi, -3, axis=1)[:, ::3])
+    )
+    # An oblique valley: the full fit finds its vertex; separable parabolas would not.
+    i, j = np.meshgrid(np.arange(5) - 2.0, np.arange(5) - 2.0, indexing="ij")
+    di, dj = i - 0.3, j + 0.2
+    cost = 2.0 * di**2 + 1.6 * di * dj + 1.0 * dj**2
+    k = np.unravel_index(int(cost.argmin()), cost.shape)
+    found = np.array(k) - 2 + np.array(_quadratic_peak_2d(cost, k))
+    np.testing.assert_allclose(found, [0.3, -0.2], atol=1e-9)
 
 
 def test_a_pair_without_overlap_gets_no_direction(truth_pairs):

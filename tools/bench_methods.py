@@ -80,14 +80,17 @@ def time_min_warping_pair(ds_path: Path) -> tuple[float, float]:
     import cv2
 
     from alvimg.dataset import load_dataset
-    from alvimg.homing.warping import WarpingSettings, min_warp, panorama_strip, scale_planes
+    from alvimg.homing.warping import WarpingSettings, min_warp, panorama_strip, warp_view
     from alvimg.loading import read_image
 
     cv2.setNumThreads(1)
     ds = load_dataset(ds_path)
     s = WarpingSettings()
     imgs = [read_image(ds.image_path(i)) for i in (0, 1)]
-    planes = [scale_planes(panorama_strip(im, ds.projection, s), s) for im in imgs]
+    planes = [  # as the method stores them per capture (with the sub-column refinement)
+        warp_view(panorama_strip(im, ds.projection, s, oversample=s.oversample), s, s.oversample)
+        for im in imgs
+    ]
     min_warp(planes[0], planes[1], s)  # warm the model tables
     t_mw = []
     for _ in range(5):
