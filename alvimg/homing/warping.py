@@ -25,9 +25,12 @@ current view as a warped snapshot. The homing direction in the current camera fr
   Fricke 2014 on illumination tolerance).
 
 The search runs coarse to fine: every ``(alpha, psi)`` on strips of ``coarse_width``
-columns, then the best few basins at full ``width`` in a window, then a quadratic fit of the
-cost around the minimum for a sub-column estimate. Strips are computed once per capture (the
-:class:`~alvimg.homing.base.PanoramaStore` memoises them). Angles here run clockwise, like
+columns, then the best few basins at full ``width`` in a window. A rotation by a fraction of
+a column leaves every current column between two snapshot columns, which blurs the cost
+minimum, so min-warping then re-samples the current strip (stored oversampled) at the
+rotation's fractional part, searches the full-width cells around the optimum again, and fits
+a 2-D quadratic to the cost there for the sub-column ``(alpha, psi)``. Strips are computed
+once per capture (the :class:`~alvimg.homing.base.PanoramaStore` memoises them). Angles here run clockwise, like
 the panorama's longitude (the mirror image of the papers' counter-clockwise columns; the
 model is symmetric under reflection).
 """
@@ -55,12 +58,14 @@ class WarpingSettings:
     # The strip spans +-this elevation around the horizon: the walls and furniture, whose
     # columns the model treats as vertical landmarks. Wider bands take in floor and ceiling,
     # planes that warp unlike a column at one distance (+-45 deg: median error below 2 m on
-    # office_grid 0.52 deg; +-20 deg: 0.35 deg, with 9 planes).
+    # office_grid 0.52 deg; +-20 deg: 0.35 deg, with 9 planes; beyond 2 m the wide band's
+    # compass also missed by more than 2 deg on 5 of 21 pairs, the narrow one on none).
     elevation_deg: float = 20.0
     coarse_width: int = 72  # columns of the coarse full search (width / 4)
     # Planes in the scale-plane stack, magnifications from 1 / max_scale to max_scale (17
     # planes: a ratio of 1.09 between planes; 9 planes, 1.19, left the median error below
-    # 2 m at 0.35 deg against 0.26 deg, and pairs farther than 2 m at 0.81 against 0.22 deg)
+    # 2 m at 0.35 deg against 0.26 deg, and the mean beyond 2 m at 0.42 against 0.32 deg;
+    # every 8th / 10th pair of office_grid, tools/measure_warping.py)
     n_scales: int = 17
     max_scale: float = 2.0
     n_nu: int = 20  # distance ratios nu = d / r searched per column, coarse stage
