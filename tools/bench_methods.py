@@ -185,6 +185,18 @@ def main() -> None:
                 )
     text = table(rows)
     print(text)
+    ratios = []
+    for name in datasets:
+        best = [r for r in rows if r["dataset"] == name and r["method"] == "epipolar"]
+        mw = [r for r in rows if r["dataset"] == name and r["method"] == "min_warping"]
+        if best and mw:
+            b = min(best, key=lambda r: r["aae"])
+            ratios.append(
+                f"- {name}: `epipolar` ({b['align']}) AAE {b['aae']:.2f} deg, `min_warping` "
+                f"{mw[0]['aae']:.2f} deg: min-warping / epipolar = {mw[0]['aae'] / b['aae']:.2f}"
+                f" ({'at least' if mw[0]['aae'] >= 2 * b['aae'] else 'less than'} 2x)"
+            )
+    print("\n".join(ratios))
     compass = [
         f"- {r['dataset']}: `{r['method']}` own compass, median error {r['compass']:.2f} deg, "
         f"{100 * r['compass_2deg']:.1f}% of pairs within 2 deg"
@@ -193,6 +205,7 @@ def main() -> None:
     ]
     doc = DOC.format(
         table=text,
+        ratios="\n".join(ratios),
         compass="\n".join(compass),
         t_pair=t_pair,
         t_sift=t_sift,
@@ -225,8 +238,10 @@ Methods (`alvimg evaluate --methods all`; the default scores `{default}`):
 - `epipolar`: the translation direction from the verified matches given the rotation
   (RANSAC over pairs of matches and a least-squares refit of `t . (h x c) = 0`; the essential
   model's rotation and translation with `--align features`); abstains on weak evidence.
-- `min_warping`: min-warping (Moeller, Krzykawski and Gerstmayr 2010) on 288 x 48 strips,
-  scale-plane stack of NSAD column distances, coarse-to-fine (alpha, psi) search, own compass.
+- `min_warping`: min-warping (Moeller, Krzykawski and Gerstmayr 2010) on 288 x 48 strips of
+  the band within 20 deg of the horizon, a 17-plane scale-plane stack (magnifications 0.5-2)
+  of NSAD column distances, coarse-to-fine (alpha, psi) search, the current strip re-sampled
+  at the sub-column rotation and searched again, a 2-D quadratic fit; own compass.
 - `warping_1d`: Franz et al.'s (1998) 1-D warping of the horizon, own compass.
 
 Rows with align `(own)` are orientation-invariant methods, scored in each current view's true
@@ -242,6 +257,10 @@ Own compasses against the true headings:
 
 {compass}
 
+The best alvimg method against min-warping (AAE; the target is at least 2x):
+
+{ratios}
+
 One 288-column min-warping pair on one core: {t_pair:.3f} s (one SIFT extraction of a 1024 x 512
 panorama in the same run: {t_sift:.3f} s, ratio {ratio:.2f}).
 
@@ -249,6 +268,47 @@ The hall (a long thin office, 9 x 3 captures 0.6 m apart), rendered by the scrip
 use: `alvimg render {hall_head} DIR {hall_tail}`.
 
 {conditions}
+
+## Min-warping: where its error came from
+
+Measured with `tools/measure_warping.py` (not by this script; it runs `min_warp` on
+office_grid's pairs and splits the error into the direction of movement `alpha` and the
+rotation `psi`; "rotated": the views as captured, each at its own heading, so the method's
+own compass must find the turn; "true": every strip first re-sampled in the world frame
+from `heading_true`). Median / mean homing error in degrees.
+
+| change (cumulative unless marked) | pairs | median | mean |
+|---|---|---|---|
+| the previous stop: +-45 deg band, 9 scale planes (ratio 1.19 between planes) | every 8th < 2 m, rotated | 0.52 | 0.76 |
+| band +-20 deg (the walls and furniture; floor and ceiling are planes, not columns at one distance) | same | 0.35 | 0.56 |
+| 17 planes (ratio 1.09), magnifications 0.5-2 | same | 0.26 | 0.36 |
+| current strip re-sampled at the sub-column rotation, 2-D quadratic fit (the default) | same | 0.27 | 0.37 |
+| (marked) strip low-pass 1 column instead of 0.5 | same | 0.29 | 0.40 |
+| (marked) alpha in 1/3-column steps in the refinement | every 4th < 0.75 m | 0.54 (0.60 without) | 0.72 (0.62 without) |
+
+The re-sampling does not move the homing direction measurably; it makes the compass finer
+(median 0.09 -> 0.075 deg on the same pairs; 0.11 -> 0.085 deg on a rendered 9.84-column
+turn). Not helping either (+-45 deg band, true frame, every 8th pair): 96 or 144 distance
+ratios per column instead of 48 (median 0.46 / 0.50 against 0.44), 32 or 64 strip rows
+instead of 48 (+-20 deg: 0.35 / 0.32 against 0.27), separable parabolas instead of the 2-D
+fit (within 0.04).
+
+The default on every pair of office_grid (`python tools/measure_warping.py`, then with
+`--min-dist 2 --max-dist 99`, then `--frame true`):
+
+| pairs | n | median | mean | p90 | own compass: median, within 2 deg |
+|---|---|---|---|---|---|
+| < 2 m, rotated views | 784 | 0.253 | 0.332 | 0.70 | 0.085 deg, 100% |
+| >= 2 m, rotated views | 406 | 0.231 | 0.292 | 0.58 | 0.186 deg, 99.0% |
+| < 2 m, true headings (world-frame strips) | 784 | 0.215 | 0.303 | 0.64 | 0.076 deg, 100% |
+
+By distance (< 2 m, rotated): 0-0.75 m median 0.47 (mean 0.55), 0.75-1.25 m 0.25 (0.28),
+1.25-2 m 0.19 (0.23): the short baselines, where landmarks move least, dominate. The
+authors' code gave a median of 0.06 deg on office_grid; 55% of its pairs under 2 m (432 of
+784) lie along a grid axis or diagonal, directions that fall exactly on a 1.25-deg search
+grid that starts at north, so a search without sub-column refinement on world-aligned views
+scores those pairs 0 whenever it picks the right cell. That may explain a median so far
+below the pairs' AAE (0.2-0.4 deg); it is not checked here.
 """.replace("{default}", ", ".join(DEFAULT_METHODS))
 
 
