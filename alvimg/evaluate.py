@@ -339,18 +339,20 @@ def walk_agents(
         )
         max_steps = RR_MAX_STEPS
     for _ in range(max_steps):
-        if not active.any():
+        # Only the agents still walking (most arrive within a few steps) look up a capture.
+        kk, nn = np.nonzero(active)
+        if not len(kk):
             break
-        d = np.linalg.norm(pos[:, :, None, :] - xy[None, None], axis=-1)  # (K, N, N)
-        nearest = np.argmin(d + lookup_penalty[:, None, :], axis=-1)  # (K, N)
-        bearing = np.take_along_axis(table, nearest, axis=1)
-        active &= np.isfinite(bearing)  # no direction here: the agent stops
-        move = xy_from_compass(np.nan_to_num(bearing)) * step
-        pos = np.where(active[..., None], pos + move, pos)
-        walked = np.where(active, walked + step, walked)
-        reached = active & (np.linalg.norm(pos - home_xy, axis=-1) <= radius)
-        arrived |= reached
-        active &= ~reached & (walked < limit)
+        d = np.linalg.norm(pos[kk, nn][:, None, :] - xy[None], axis=-1)  # (A, N)
+        bearing = table[kk, np.argmin(d + lookup_penalty[kk], axis=-1)]
+        stops = ~np.isfinite(bearing)  # no direction here: the agent stops
+        active[kk[stops], nn[stops]] = False
+        kk, nn, bearing = kk[~stops], nn[~stops], bearing[~stops]
+        pos[kk, nn] += xy_from_compass(bearing) * step
+        walked[kk, nn] += step
+        reached = np.linalg.norm(pos[kk, nn] - home_xy[kk, 0], axis=-1) <= radius
+        arrived[kk[reached], nn[reached]] = True
+        active[kk, nn] = ~reached & (walked[kk, nn] < limit[kk, nn])
     n_starts = np.maximum(starts.sum(axis=1), 1)
     rr = arrived.sum(axis=1) / n_starts
     # Catchment: flood from home through neighbouring captures that arrived.
@@ -608,6 +610,114 @@ def _pair_models(home, current, pair_data) -> tuple[np.ndarray, np.ndarray]:
     return rot, trans
 
 
+HOMING_CACHE_VERSION = 1  # bump when the cached method results change meaning
+
+
+def pairs_digest(pairs, content) -> str:
+    """A content key of what homing methods read: every array of the PairSet, and
+    ``content``, per capture its feature file's content key and image width (None where
+    unused)."""
+    import hashlib
+
+    h = hashlib.sha256(repr(content).encode())
+    for arr in (
+        pairs.home,
+        pairs.current,
+        pairs.delta_rad,
+        pairs.is_aligned,
+        pairs.match_pair,
+        pairs.match_home,
+        pairs.match_current,
+        pairs.home_from_current,
+        pairs.translation_home,
+    ):
+        a = np.ascontiguousarray(np.zeros(0) if arr is None else arr)
+        h.update(f"{a.dtype}{a.shape}".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def homing_cache_file(name: str, digest: str, cache_dir) -> Path:
+    """The cache file of method ``name``'s answer for the pairs of :func:`pairs_digest`.
+
+    The key also covers the method: its name, its signature with the default settings, and
+    the source of its module and of the homing base.
+    """
+    import hashlib
+    import inspect
+
+    from alvimg.homing import METHODS
+    from alvimg.homing import base as homing_base
+
+    fn = METHODS[name]
+    h = hashlib.sha256(f"{HOMING_CACHE_VERSION} {name} {digest}".encode())
+    h.update(f"{fn.__qualname__}{inspect.signature(fn)}".encode())
+    for module in dict.fromkeys([inspect.getmodule(fn), homing_base]):
+        h.update(Path(module.__file__).read_bytes())
+    return Path(cache_dir) / "homing" / f"{name}-{h.hexdigest()[:20]}.npz"
+
+
+def _save_homing(path: Path, res) -> None:
+    from alvimg.utils import atomic_path
+
+    arrays = {
+        "vectors": res.vectors,
+        "n_used": res.n_used,
+        "confidence": res.confidence,
+        "answered": res.answered,
+    }
+    if res.vectors_current is not None:
+        arrays["vectors_current"] = res.vectors_current
+    arrays.update({f"extra_{k}": np.asarray(v) for k, v in res.extra.items()})
+    with atomic_path(path, suffix=".npz") as tmp:
+        np.savez(tmp, **arrays)
+
+
+def _load_homing(path: Path, n_pairs: int):
+    """The cached HomingResult, or None (missing, damaged, or not of ``n_pairs`` pairs)."""
+    from alvimg.homing import HomingResult
+
+    if not path.is_file():
+        return None
+    try:
+        with np.load(path) as f:  # reading every member checks its CRC
+            d = {k: f[k] for k in f.files}
+        res = HomingResult(
+            d["vectors"],
+            d["n_used"],
+            d["confidence"],
+            d["answered"].astype(bool),
+            vectors_current=d.get("vectors_current"),
+            extra={k[len("extra_") :]: v for k, v in d.items() if k.startswith("extra_")},
+        )
+    except Exception:  # a damaged cache file is simply redone
+        return None
+    shapes_ok = res.vectors.shape == (n_pairs, 3) and all(
+        a.shape == (n_pairs,) for a in (res.n_used, res.confidence, res.answered)
+    )
+    return res if shapes_ok else None
+
+
+def homing_result(name: str, pairs, cache_dir, digest: str, executor=None):
+    """Method ``name``'s :class:`~alvimg.homing.HomingResult` for ``pairs``, cached on disk
+    under their :func:`pairs_digest` ``digest``.
+
+    A method that takes an ``executor`` (``epipolar``) solves its batches on it.
+    """
+    import inspect
+
+    from alvimg.homing import METHODS
+
+    path = homing_cache_file(name, digest, cache_dir)
+    res = _load_homing(path, len(pairs))
+    if res is None:
+        fn = METHODS[name]
+        takes_pool = executor is not None and "executor" in inspect.signature(fn).parameters
+        res = fn(pairs, executor=executor) if takes_pool else fn(pairs)
+        _save_homing(path, res)
+    return res
+
+
 def _panorama_store(dataset):
     """The dataset's grey panoramas for holistic methods, read once each when first needed."""
     from alvimg.homing import PanoramaStore
@@ -667,6 +777,42 @@ def normalise_feature_scales(dataset, features) -> list[str]:
     ]
 
 
+@dataclass(frozen=True)
+class FeaturesAndPairs:
+    """What :func:`features_and_pairs` found."""
+
+    features: list  # alvimg.features.Features or None, per capture
+    problems: dict  # capture index -> message, for images that failed to load
+    pair_data: dict  # (i, j) -> alignment.PairMatches, i < j, every pair of usable captures
+    feature_keys: dict  # capture index -> content key of its feature file
+    t_features: float  # seconds until the last feature file was ready
+    t_match: float  # seconds from then until the last pair
+
+
+class LazyPool:
+    """A worker pool (:func:`alvimg.features.worker_pool`) forked at its first job.
+
+    A rerun that finds everything in its caches submits nothing and forks nothing. Submit
+    from the main thread only (a fork copies just the thread that forks).
+    """
+
+    def __init__(self, workers: int | None = None):
+        self.workers = workers
+        self._pool = None
+
+    def submit(self, fn, *args, **kwargs):
+        if self._pool is None:
+            from alvimg.features import worker_pool
+
+            self._pool = worker_pool(self.workers)
+        return self._pool.submit(fn, *args, **kwargs)
+
+    def shutdown(self, wait: bool = True, cancel_futures: bool = False) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=wait, cancel_futures=cancel_futures)
+            self._pool = None
+
+
 def features_and_pairs(
     dataset,
     settings,
@@ -701,15 +847,12 @@ def features_and_pairs(
         Called once the workers are running (no process is forked after it) if they have any
         work, so it may start threads, e.g. to preload the report's imports meanwhile.
     executor : a ``concurrent.futures``-style executor to run on instead of a process pool
-        (``alvimg.sweep.runner.DaskBackend.executor()``: a Dask cluster; ``workers`` unused).
+        of ``workers`` (:class:`LazyPool`, or ``alvimg.sweep.runner.DaskBackend.executor()``:
+        a Dask cluster); the caller shuts it down (this function does only on an error).
 
     Returns
     -------
-    features : list of Features or None, per capture
-    problems : dict of capture index -> message, for images that failed to load
-    pair_data : dict (i, j) -> PairMatches, i < j, for every pair of usable captures
-    t_features, t_match : float
-        Seconds until the last feature file was ready, and from then until the last pair.
+    FeaturesAndPairs
     """
     from concurrent.futures import FIRST_COMPLETED, wait
     from functools import partial
@@ -759,7 +902,8 @@ def features_and_pairs(
     feature_file = {i: str(path) for i, path in plan.files.items()}
     pending: dict = {}
     t_features = 0.0
-    pool = worker_pool(workers) if executor is None else executor  # worker_pool imports cv2
+    own_pool = executor is None
+    pool = worker_pool(workers) if own_pool else executor  # worker_pool imports cv2
 
     def submit_pairs(pairs):
         prior = None if prior_rad is None else (lambda i, j: prior_rad[i] - prior_rad[j])
@@ -814,8 +958,16 @@ def features_and_pairs(
     finally:
         if cache is not None:
             cache.flush()
-    pool.shutdown()
-    return features, problems, pair_data, t_features, time.perf_counter() - t0 - t_features
+    if own_pool:
+        pool.shutdown()
+    return FeaturesAndPairs(
+        features,
+        problems,
+        pair_data,
+        dict(plan.keys),
+        t_features,
+        time.perf_counter() - t0 - t_features,
+    )
 
 
 def run_evaluate(
@@ -839,7 +991,7 @@ def run_evaluate(
     executor : run features and matching on this executor instead (a Dask cluster).
     """
     from alvimg.align import visual_compass_spectra
-    from alvimg.homing import METHODS, PairSet, world_bearings
+    from alvimg.homing import PairSet, world_bearings
     from alvimg.loading import open_source, read_image
 
     timings: dict[str, float] = {}
@@ -882,169 +1034,186 @@ def run_evaluate(
 
         # matplotlib's import overlaps the workers instead of adding to the serial tail.
         preload = threading.Thread(target=preload_report, daemon=True)
-    features, problems, pair_data, t_features, t_match = features_and_pairs(
-        dataset,
-        settings,
-        cache_dir,
-        workers,
-        poses.ok if need_pairs else None,
-        home_only,
-        started=preload.start if preload is not None else None,
-        allowed=allowed,
-        executor=executor,
-    )
-    timings["features"], timings["match"] = t_features, t_match
-    for i, msg in sorted(problems.items()):
-        warnings.append(f"skipped {dataset.ids[i]}: {msg}")
-    for i, f in enumerate(features):
-        if f is not None and len(f) < MIN_KEYPOINTS:
+    # One pool for features, matching and the methods that use one (forked when needed).
+    pool = LazyPool(workers) if executor is None else executor
+    try:
+        found = features_and_pairs(
+            dataset,
+            settings,
+            cache_dir,
+            workers,
+            poses.ok if need_pairs else None,
+            home_only,
+            started=preload.start if preload is not None else None,
+            allowed=allowed,
+            executor=pool,
+        )
+        features, problems, pair_data = found.features, found.problems, found.pair_data
+        timings["features"], timings["match"] = found.t_features, found.t_match
+        for i, msg in sorted(problems.items()):
+            warnings.append(f"skipped {dataset.ids[i]}: {msg}")
+        for i, f in enumerate(features):
+            if f is not None and len(f) < MIN_KEYPOINTS:
+                warnings.append(
+                    f"skipped {dataset.ids[i]}: {dataset.image_path(i)}: only {len(f)} SIFT "
+                    f"keypoints (featureless or blank panorama)"
+                )
+                features[i] = None
+        warnings += normalise_feature_scales(dataset, features)
+        usable = np.array([f is not None for f in features]) & poses.ok
+        for i in np.flatnonzero(~poses.ok & np.array([f is not None for f in features])):
+            warnings.append(f"left out {dataset.ids[i]}: no position from {poses.source}")
+        for w in warnings:
+            logger.warning(w)
+        if usable.sum() < 2:
+            raise DatasetError(
+                f"{dataset.root}: {int(usable.sum())} usable capture(s) (with an image that has "
+                f"features and a known position); homing needs at least two"
+                + (f". First problem: {warnings[0]}" if warnings else "")
+            )
+        cap = np.flatnonzero(usable)
+        home_cap = cap
+        if n_homes is not None:
+            home_cap, cap = cap[cap < n_homes], cap[cap >= n_homes]
+            if not len(home_cap) or not len(cap):
+                raise DatasetError(
+                    f"--homes-from {settings.homes_from}: {len(home_cap)} usable home(s) and "
+                    f"{len(cap)} usable current view(s); cross-condition scoring needs both"
+                )
+        if home_only is not None:
+            if not usable[home_only]:
+                raise DatasetError(
+                    f"--home {settings.home}: that capture is not usable (see the warnings above)"
+                )
+            home_list = np.array([home_only])
+        else:
+            home_list = home_cap
+        hh, cc = np.meshgrid(home_list, cap, indexing="ij")
+        keep = hh != cc
+        # Two captures at one place have no true bearing between them: such pairs are not scored
+        # (in a cross-condition run: each home and the current view at its own spot).
+        gap = np.linalg.norm(poses.xy[hh] - poses.xy[cc], axis=-1)
+        same_place = keep & (gap < settings.same_spot_m)
+        n_same_spot = int(same_place.sum())
+        if n_same_spot and n_homes is None:
+            example = f"{dataset.ids[hh[same_place][0]]} and {dataset.ids[cc[same_place][0]]}"
             warnings.append(
-                f"skipped {dataset.ids[i]}: {dataset.image_path(i)}: only {len(f)} SIFT "
-                f"keypoints (featureless or blank panorama)"
+                f"left out {n_same_spot} of {int(keep.sum())} pair(s) whose two captures share one "
+                f"position (closer than {settings.same_spot_m} m: no true bearing), e.g. {example}"
             )
-            features[i] = None
-    warnings += normalise_feature_scales(dataset, features)
-    usable = np.array([f is not None for f in features]) & poses.ok
-    for i in np.flatnonzero(~poses.ok & np.array([f is not None for f in features])):
-        warnings.append(f"left out {dataset.ids[i]}: no position from {poses.source}")
-    for w in warnings:
-        logger.warning(w)
-    if usable.sum() < 2:
-        raise DatasetError(
-            f"{dataset.root}: {int(usable.sum())} usable capture(s) (with an image that has "
-            f"features and a known position); homing needs at least two"
-            + (f". First problem: {warnings[0]}" if warnings else "")
-        )
-    cap = np.flatnonzero(usable)
-    home_cap = cap
-    if n_homes is not None:
-        home_cap, cap = cap[cap < n_homes], cap[cap >= n_homes]
-        if not len(home_cap) or not len(cap):
+            logger.warning(warnings[-1])
+        keep &= ~same_place
+        if not keep.any():
             raise DatasetError(
-                f"--homes-from {settings.homes_from}: {len(home_cap)} usable home(s) and "
-                f"{len(cap)} usable current view(s); cross-condition scoring needs both"
+                f"{dataset.root}: no pair of usable captures at two different positions; homing "
+                f"is scored against the bearing between them"
             )
-    if home_only is not None:
-        if not usable[home_only]:
-            raise DatasetError(
-                f"--home {settings.home}: that capture is not usable (see the warnings above)"
+        home, current = hh[keep], cc[keep]
+
+        # -- align ------------------------------------------------------------------------------
+        t = time.perf_counter()
+
+        def spectra(needed):
+            # Only the panoramas that the visual compass compares are read (a fallback needs few).
+            images = [
+                read_image(dataset.image_path(i)) if i in needed else None
+                for i in range(len(dataset))
+            ]
+            blank = np.zeros_like(next(im for im in images if im is not None))
+            return visual_compass_spectra(
+                [blank if im is None else im for im in images],
+                dataset.projection,
+                settings.alignment,
             )
-        home_list = np.array([home_only])
-    else:
-        home_list = home_cap
-    hh, cc = np.meshgrid(home_list, cap, indexing="ij")
-    keep = hh != cc
-    # Two captures at one place have no true bearing between them: such pairs are not scored
-    # (in a cross-condition run: each home and the current view at its own spot).
-    gap = np.linalg.norm(poses.xy[hh] - poses.xy[cc], axis=-1)
-    same_place = keep & (gap < settings.same_spot_m)
-    n_same_spot = int(same_place.sum())
-    if n_same_spot and n_homes is None:
-        example = f"{dataset.ids[hh[same_place][0]]} and {dataset.ids[cc[same_place][0]]}"
-        warnings.append(
-            f"left out {n_same_spot} of {int(keep.sum())} pair(s) whose two captures share one "
-            f"position (closer than {settings.same_spot_m} m: no true bearing), e.g. {example}"
-        )
-        logger.warning(warnings[-1])
-    keep &= ~same_place
-    if not keep.any():
-        raise DatasetError(
-            f"{dataset.root}: no pair of usable captures at two different positions; homing "
-            f"is scored against the bearing between them"
-        )
-    home, current = hh[keep], cc[keep]
 
-    # -- align ------------------------------------------------------------------------------
-    t = time.perf_counter()
-
-    def spectra(needed):
-        # Only the panoramas that the visual compass compares are read (a fallback needs few).
-        images = [
-            read_image(dataset.image_path(i)) if i in needed else None for i in range(len(dataset))
-        ]
-        blank = np.zeros_like(next(im for im in images if im is not None))
-        return visual_compass_spectra(
-            [blank if im is None else im for im in images], dataset.projection, settings.alignment
+        alignment, home_heading = _heading_deltas(
+            settings, dataset, poses, home, current, pair_data, spectra
         )
+        # Not-aligned pairs keep a finite placeholder yaw; their methods' answers are masked below.
+        delta = np.where(alignment.aligned, alignment.delta_rad, 0.0)
+        status, model, n_inliers = alignment.status, alignment.model, alignment.n_inliers
+        timings["align"] = time.perf_counter() - t
 
-    alignment, home_heading = _heading_deltas(
-        settings, dataset, poses, home, current, pair_data, spectra
-    )
-    # Not-aligned pairs keep a finite placeholder yaw; their methods' answers are masked below.
-    delta = np.where(alignment.aligned, alignment.delta_rad, 0.0)
-    status, model, n_inliers = alignment.status, alignment.model, alignment.n_inliers
-    timings["align"] = time.perf_counter() - t
-
-    # -- home + score -----------------------------------------------------------------------
-    t = time.perf_counter()
-    if need_pairs:
-        mp, mh, mc = _match_arrays(home, current, pair_data)
-    else:
-        mp = mh = mc = np.zeros(0, np.intp)
-    pairs = PairSet(home, current, delta, features, mp, mh, mc, aligned=alignment.aligned)
-    if settings.align == "features":
-        pairs.home_from_current, pairs.translation_home = _pair_models(home, current, pair_data)
-    if any(m in IMAGE_METHODS for m in settings.methods):
-        pairs.panoramas = _panorama_store(dataset)
-    # The current view's reference heading: what orientation-invariant methods answer in.
-    if settings.align in ("compass", "truth"):
-        cur_heading = home_heading + delta
-    else:
-        cur_heading = np.where(
-            np.isfinite(poses.heading_rad[current]),
-            poses.heading_rad[current],
-            home_heading + delta,
+        # -- home + score -----------------------------------------------------------------------
+        t = time.perf_counter()
+        if need_pairs:
+            mp, mh, mc = _match_arrays(home, current, pair_data)
+        else:
+            mp = mh = mc = np.zeros(0, np.intp)
+        pairs = PairSet(home, current, delta, features, mp, mh, mc, aligned=alignment.aligned)
+        if settings.align == "features":
+            pairs.home_from_current, pairs.translation_home = _pair_models(home, current, pair_data)
+        if any(m in IMAGE_METHODS for m in settings.methods):
+            pairs.panoramas = _panorama_store(dataset)
+        # What the methods' answers depend on besides the PairSet's arrays (homing_result).
+        digest = pairs_digest(
+            pairs,
+            [
+                None if f is None else (found.feature_keys.get(i), f.width)
+                for i, f in enumerate(features)
+            ],
         )
-    truth = true_bearings(poses.xy, home, current)
-    distance = np.linalg.norm(poses.xy[home] - poses.xy[current], axis=1)
-    n_matches = pairs.matches_per_pair
-    results, tables = {}, {}
-    k_of_home = {int(h): k for k, h in enumerate(home_list)}
-    rows_k = np.array([k_of_home[int(h)] for h in home], dtype=np.intp)
-    for name in settings.methods:
-        if name in MATCH_METHODS and not need_pairs:
-            continue
-        t_m = time.perf_counter()
-        res = METHODS[name](pairs)
-        timings[f"method_{name}"] = time.perf_counter() - t_m
-        est, length = world_bearings(res, home_heading, cur_heading)
-        valid = res.answered
-        err = np.where(valid, angular_error(est, truth), np.nan)
-        table = np.full((len(home_list), len(dataset)), np.nan)
-        table[rows_k, current] = np.where(valid, est, np.nan)
-        metrics = abstention_metrics(err, valid, home, distance)
-        metrics["aae_per_home_deg"] = {
-            dataset.ids[h]: v for h, v in metrics["aae_per_home_deg"].items()
-        }
-        if "psi_rad" in res.extra:  # the method's own compass, against the true headings
-            metrics.update(_compass_metrics(res.extra["psi_rad"], dataset, home, current))
-        results[name] = {
-            "est": est,
-            "err": err,
-            "length": length,
-            "used": res.n_used,
-            "answered": valid,
-            "confidence": res.confidence,
-            "distance": distance,
-            "metrics": metrics,
-        }
-        tables[name] = table
-    rr_used = {}
-    # The grid's spacing from the current views (cross-condition homes sit on top of them).
-    spacing = median_spacing(poses.xy[cap]) if n_homes is not None and len(cap) >= 2 else None
-    if len(cap) >= 3:
-        starts = np.zeros((len(home_list), len(dataset)), bool)
-        starts[rows_k, current] = True
-        for name, res in results.items():
-            rr, ca, rr_used = walk_agents(
-                poses.xy, home_list, tables[name], starts, settings.score, spacing_m=spacing
+        # The current view's reference heading: what orientation-invariant methods answer in.
+        if settings.align in ("compass", "truth"):
+            cur_heading = home_heading + delta
+        else:
+            cur_heading = np.where(
+                np.isfinite(poses.heading_rad[current]),
+                poses.heading_rad[current],
+                home_heading + delta,
             )
-            ids = [dataset.ids[h] for h in home_list]
-            res["metrics"]["rr"] = float(rr.mean())
-            res["metrics"]["ca"] = float(ca.mean())
-            res["metrics"]["rr_per_home"] = dict(zip(ids, rr.tolist(), strict=True))
-            res["metrics"]["ca_per_home"] = dict(zip(ids, ca.tolist(), strict=True))
-    timings["home_score"] = time.perf_counter() - t
+        truth = true_bearings(poses.xy, home, current)
+        distance = np.linalg.norm(poses.xy[home] - poses.xy[current], axis=1)
+        n_matches = pairs.matches_per_pair
+        results, tables = {}, {}
+        k_of_home = {int(h): k for k, h in enumerate(home_list)}
+        rows_k = np.array([k_of_home[int(h)] for h in home], dtype=np.intp)
+        for name in settings.methods:
+            if name in MATCH_METHODS and not need_pairs:
+                continue
+            t_m = time.perf_counter()
+            res = homing_result(name, pairs, cache_dir, digest, pool)
+            timings[f"method_{name}"] = time.perf_counter() - t_m
+            est, length = world_bearings(res, home_heading, cur_heading)
+            valid = res.answered
+            err = np.where(valid, angular_error(est, truth), np.nan)
+            table = np.full((len(home_list), len(dataset)), np.nan)
+            table[rows_k, current] = np.where(valid, est, np.nan)
+            metrics = abstention_metrics(err, valid, home, distance)
+            metrics["aae_per_home_deg"] = {
+                dataset.ids[h]: v for h, v in metrics["aae_per_home_deg"].items()
+            }
+            if "psi_rad" in res.extra:  # the method's own compass, against the true headings
+                metrics.update(_compass_metrics(res.extra["psi_rad"], dataset, home, current))
+            results[name] = {
+                "est": est,
+                "err": err,
+                "length": length,
+                "used": res.n_used,
+                "answered": valid,
+                "confidence": res.confidence,
+                "distance": distance,
+                "metrics": metrics,
+            }
+            tables[name] = table
+        rr_used = {}
+        # The grid's spacing from the current views (cross-condition homes sit on top of them).
+        spacing = median_spacing(poses.xy[cap]) if n_homes is not None and len(cap) >= 2 else None
+        if len(cap) >= 3:
+            starts = np.zeros((len(home_list), len(dataset)), bool)
+            starts[rows_k, current] = True
+            for name, res in results.items():
+                rr, ca, rr_used = walk_agents(
+                    poses.xy, home_list, tables[name], starts, settings.score, spacing_m=spacing
+                )
+                ids = [dataset.ids[h] for h in home_list]
+                res["metrics"]["rr"] = float(rr.mean())
+                res["metrics"]["ca"] = float(ca.mean())
+                res["metrics"]["rr_per_home"] = dict(zip(ids, rr.tolist(), strict=True))
+                res["metrics"]["ca_per_home"] = dict(zip(ids, ca.tolist(), strict=True))
+        timings["home_score"] = time.perf_counter() - t
+    finally:
+        pool.shutdown()
 
     # -- outputs ----------------------------------------------------------------------------
     t = time.perf_counter()

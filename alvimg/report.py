@@ -106,14 +106,24 @@ def preload() -> None:
     pyplot()
 
 
-def _draw_figures(figures: dict, workers: int) -> None:
-    """Call ``draw(path)`` for every figure; with workers > 1, half in a forked process."""
+def _split_by_cost(jobs, cost) -> tuple[list, list]:
+    """Two lists of about equal total ``cost(job)``: the heaviest first, each to the lighter."""
+    parts: tuple[list, list] = ([], [])
+    totals = [0.0, 0.0]
+    for job in sorted(jobs, key=cost, reverse=True):
+        k = int(totals[1] < totals[0])
+        parts[k].append(job)
+        totals[k] += cost(job)
+    return parts
+
+
+def _draw_figures(figures: dict, workers: int, cost=None) -> None:
+    """Call ``draw(path)`` for every figure; with workers > 1, about half the drawing time
+    (``cost(path)``, relative; default equal) in a forked process."""
     import multiprocessing
 
     jobs = list(figures.items())
-    # Heaviest (two-panel) figures first, alternated between the two processes.
-    jobs.sort(key=lambda job: job[0].name != "vector_fields.png")
-    mine, theirs = jobs[0::2], jobs[1::2]
+    mine, theirs = _split_by_cost(jobs, lambda job: 1.0 if cost is None else cost(job[0]))
     child = None
     if workers > 1 and theirs and "fork" in multiprocessing.get_all_start_methods():
         child = multiprocessing.get_context("fork").Process(target=_draw_jobs, args=(theirs,))
@@ -134,7 +144,8 @@ def _draw_jobs(jobs) -> None:
 
 def _save(fig, path: Path) -> str:
     with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=FIGURE_DPI, bbox_inches="tight")
+        # zlib level 1: PNG encoding about 30% faster (measured), files about 8% larger.
+        fig.savefig(tmp, dpi=FIGURE_DPI, bbox_inches="tight", pil_kwargs={"compress_level": 1})
     return path.name
 
 
@@ -181,6 +192,8 @@ def write_report(
     ):
         return report_path
     plt = pyplot()
+    from matplotlib import ticker
+
     xy = poses.xy
     primary = settings.method if settings.method in results else next(iter(results))
     sel = home == field_home
@@ -273,6 +286,8 @@ def write_report(
             ax.text(x, 0.02, f" {x}°", color="0.35", fontsize=8, ha="left", va="bottom")
         ax.set_xscale("symlog", linthresh=1.0)
         ax.set_xlim(0, 180)
+        # Plain tick labels: the log axes' default 10^k labels go through mathtext (slow).
+        ax.set_xticks([0, 1, 10, 100, 180], ["0", "1", "10", "100", "180"])
         ax.set_ylim(0, 1.01)
         ax.set_xlabel("angular error (deg; linear below 1°, logarithmic above)")
         ax.set_ylabel("fraction of all pairs with error ≤ x")
@@ -301,6 +316,8 @@ def write_report(
             )
         ax.set_xticks(np.arange(len(bands)), [f"{b} m" for b in bands])
         ax.set_yscale("log")
+        ax.yaxis.set_major_formatter(ticker.FuncFormatter(lambda v, _: f"{v:g}"))
+        ax.yaxis.set_minor_formatter(ticker.NullFormatter())
         ax.set_xlabel("distance between current position and home")
         ax.set_ylabel("AAE over answered pairs (deg, log scale)")
         ax.set_title("homing error by distance from home", fontsize=10)
@@ -346,7 +363,13 @@ def write_report(
         figures["vector_fields"] = vector_fields
 
     drawn = {key: f"{key}.png" for key in figures}
-    _draw_figures({out_dir / drawn[key]: draw for key, draw in figures.items()}, workers)
+    # Relative drawing times (measured): a panel per method in vector_fields, one elsewhere.
+    panels = {"vector_fields": 0.5 * len(results)}
+    _draw_figures(
+        {out_dir / drawn[key]: draw for key, draw in figures.items()},
+        workers,
+        cost=lambda path: panels.get(path.stem, 1.0),
+    )
 
     atomic_write_text(report_path, _markdown(dataset, metrics, settings, field_home, drawn))
     atomic_write_text(stamp_path, stamp + "\n")

@@ -188,7 +188,9 @@ def test_rerun_uses_the_cache_and_home_option(office, tmp_path):
     cache = tmp_path / "cache"
     run_cli(office, "-o", tmp_path / "a", "--cache", cache, "--workers", "1", "--no-figures")
     files = sorted(p for p in cache.rglob("*.npz"))
-    assert len(files) == 9 + 8  # one per image, one per row of pairs (the last has none)
+    # One per image, one per row of pairs (the last has none), one per default method.
+    assert len(files) == 9 + 8 + 4
+    assert len(list(cache.glob("homing/*.npz"))) == 4
     stamps = [p.stat().st_mtime_ns for p in files]
     result = run_cli(
         office,
@@ -207,6 +209,62 @@ def test_rerun_uses_the_cache_and_home_option(office, tmp_path):
     assert metrics["homes"] == ["x01_y01"]
     assert metrics["methods"]["alv_matched"]["n_pairs"] == 8
     assert "1 home(s)" in result.output
+    # A damaged cached method result is recomputed, to the same numbers.
+    first = json.loads((tmp_path / "a" / "metrics.json").read_text())["methods"]
+    epipolar = next(p for p in files if p.parent.name == "homing" and "epipolar" in p.name)
+    epipolar.write_bytes(epipolar.read_bytes()[:100])
+    run_cli(office, "-o", tmp_path / "a", "--cache", cache, "--workers", "1", "--no-figures")
+    again = json.loads((tmp_path / "a" / "metrics.json").read_text())["methods"]
+    assert again["epipolar"]["aae_deg"] == first["epipolar"]["aae_deg"]
+    assert again["epipolar"]["coverage"] == first["epipolar"]["coverage"]
+    assert np.load(epipolar)["vectors"].shape == (72, 3)
+
+
+class _Bearings:
+    """The part of Features that epipolar reads: unit bearings (N, 3) in the camera frame."""
+
+    def __init__(self, bearings_cam):
+        self.bearings_cam = bearings_cam
+
+    def __len__(self):
+        return len(self.bearings_cam)
+
+
+def test_epipolar_on_a_pool_gives_the_serial_answer():
+    from alvimg.features import worker_pool
+    from alvimg.homing.epipolar import homing_epipolar
+
+    rng = np.random.default_rng(5)
+    landmarks = rng.uniform([-4, -4, -1], [4, 4, 2], (300, 3))
+    pos = np.c_[rng.uniform(-1, 1, (12, 2)), np.zeros(12)]
+    feats = []
+    for p in pos:
+        v = landmarks - p
+        feats.append(_Bearings(v / np.linalg.norm(v, axis=1, keepdims=True)))
+    hh, cc = np.nonzero(~np.eye(12, dtype=bool))  # 132 ordered pairs: three batches of 64
+    mp, mk = [], []
+    for k in range(len(hh)):
+        m = rng.choice(300, size=rng.integers(15, 80), replace=False)
+        mp.append(np.full(len(m), k))
+        mk.append(m)
+    mp, mk = np.concatenate(mp), np.concatenate(mk)
+    pairs = PairSet(hh, cc, np.zeros(len(hh)), feats, mp, mk, mk)
+    serial = homing_epipolar(pairs)
+    pool = worker_pool(2)
+    try:
+        pooled = homing_epipolar(pairs, executor=pool)
+    finally:
+        pool.shutdown()
+    for name in ("vectors", "n_used", "confidence", "answered"):
+        np.testing.assert_array_equal(getattr(pooled, name), getattr(serial, name))
+    for name, value in serial.extra.items():
+        np.testing.assert_array_equal(pooled.extra[name], value)
+    # Exact bearings: every pair answers, along the true direction towards home.
+    true = pos[hh] - pos[cc]
+    true /= np.linalg.norm(true, axis=1, keepdims=True)
+    assert serial.answered.all()
+    cos = np.sum(serial.vectors * true, axis=1)
+    assert np.rad2deg(np.arccos(np.clip(cos, -1, 1))).max() < 0.5
 
 
 def test_poses_file_leaves_out_unregistered(office, tmp_path):

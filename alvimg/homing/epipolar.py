@@ -89,8 +89,7 @@ def _fit(h, c, valid, thr, settings, prior, rng):
     g = len(h)
     m = valid.sum(axis=1)
     n = np.cross(h, c)
-    k = settings.hypotheses
-    pick = np.floor(rng.random((g, k, 2)) * np.maximum(m, 1)[:, None, None]).astype(np.intp)
+    pick = np.floor(_uniforms(rng, g, settings) * np.maximum(m, 1)[:, None, None]).astype(np.intp)
     rows = np.arange(g)[:, None]
     if settings.planar:
         hyp = np.cross(n[rows, pick[..., 0]], [0.0, 0.0, 1.0])
@@ -110,6 +109,16 @@ def _fit(h, c, valid, thr, settings, prior, rng):
         t, s = _refit(n, inliers, settings.planar)
         inliers = (_residual(t[:, None], h, c, n)[:, 0] < thr) & valid
     return t, inliers, s
+
+
+def _uniforms(rng, g: int, settings) -> np.ndarray:
+    """The uniform draws of one :func:`_fit` of ``g`` pairs: shape (G, hypotheses, 2)."""
+    return rng.random((g, settings.hypotheses, 2))
+
+
+def _refines(refine, settings) -> bool:
+    """Whether :func:`translation_directions` corrects the yaw (one more :func:`_fit`)."""
+    return refine is not None and settings.refine_yaw_deg > 0 and bool(np.any(refine))
 
 
 def _best_yaw(h, c, inliers, settings) -> np.ndarray:
@@ -182,7 +191,7 @@ def translation_directions(
     m = valid.sum(axis=1)
     thr = np.sin(np.deg2rad(settings.threshold_deg))
     yaw = np.zeros(g)
-    if refine is not None and settings.refine_yaw_deg > 0 and np.any(refine):
+    if _refines(refine, settings):
         # A compass rotation a degree or two off makes no match fit: find the yaw correction
         # that best explains the (loosely fitting) matches first, then fit as usual.
         _, loose, _ = _fit(h, c, valid, 3.0 * thr, settings, prior, rng)
@@ -217,27 +226,27 @@ def translation_direction(h, c, settings=EpipolarSettings(), prior=None, rng=Non
     return t[0], int(n_in[0]), float(sigma[0]), bool(ok[0])
 
 
-def homing_epipolar(
-    pairs: PairSet, settings: EpipolarSettings = EpipolarSettings()
-) -> HomingResult:
-    """The translation direction of every pair from its verified matches and rotation.
+@dataclass
+class EpipolarBatch:
+    """One batch of pairs for :func:`translation_directions`, with the random state it starts
+    from, so that batches solved anywhere (a pool worker) give the serial answer exactly."""
 
-    Pairs are processed in batches of similar match counts (padded arrays, every RANSAC
-    hypothesis of a batch scored in one array operation).
+    pairs: np.ndarray  # (G,) indices into the PairSet
+    h: np.ndarray  # (G, M, 3) home bearings, home camera frame (padded)
+    c: np.ndarray  # (G, M, 3) current bearings rotated into the home camera frame
+    valid: np.ndarray  # (G, M) bool: rows that are matches
+    prior: np.ndarray | None  # (G, 3) the alignment model's translation, or None
+    refine: np.ndarray  # (G,) bool: yaw-only rotation, corrected first
+    rng_state: dict  # the PCG64 state at this batch's first draw
 
-    Parameters
-    ----------
-    pairs : PairSet
-        P pairs with verified matches and a rotation (``delta_rad``, or ``home_from_current``
-        where an essential model gave one); unaligned pairs get no direction.
-    settings : EpipolarSettings
 
-    Returns
-    -------
-    HomingResult
-        Unit vectors in the home camera frame; ``n_used`` the inliers; ``confidence``
-        ``1 / (1 + sigma_deg)`` from the estimated angular standard error;
-        ``extra["sigma_deg"]`` that error.
+def epipolar_batches(
+    pairs: PairSet, settings: EpipolarSettings = EpipolarSettings(), batch: int = 64
+) -> list[EpipolarBatch]:
+    """The aligned pairs with enough matches, in batches of similar match counts.
+
+    Every batch carries the state of one random stream (seeded by the number of pairs) at
+    the point where the serial loop would reach it.
     """
     p = len(pairs)
     home_b, cur_cam = pairs.matched_bearings(aligned=False)
@@ -254,25 +263,79 @@ def homing_epipolar(
     todo = todo[np.argsort(counts[todo], kind="stable")]
     order = np.argsort(pairs.match_pair, kind="stable")
     starts = np.concatenate([[0], np.cumsum(counts)])
-    vec = np.full((p, 3), np.nan)
-    used = np.zeros(p)
-    sigma = np.full(p, np.inf)
-    answered = np.zeros(p, bool)
-    yaw = np.zeros(p)
     rng = np.random.default_rng((settings.seed, p))
-    batch = 64
+    out = []
     for b0 in range(0, len(todo), batch):
         ks = todo[b0 : b0 + batch]
         m_max = int(counts[ks].max())
         col = np.arange(m_max)
         valid = col[None, :] < counts[ks][:, None]
         idx = order[np.minimum(starts[ks][:, None] + col[None, :], len(order) - 1)]
-        h = np.where(valid[..., None], home_b[idx], 0.0)
-        c = np.where(valid[..., None], cur_b[idx], 0.0)
-        prior = None if pairs.translation_home is None else pairs.translation_home[ks]
-        t, n_in, sig, ok, dy = translation_directions(
-            h, c, valid, settings, prior, rng, refine=~full_rotation[ks]
+        refine = ~full_rotation[ks]
+        out.append(
+            EpipolarBatch(
+                ks,
+                np.where(valid[..., None], home_b[idx], 0.0),
+                np.where(valid[..., None], cur_b[idx], 0.0),
+                valid,
+                None if pairs.translation_home is None else pairs.translation_home[ks],
+                refine,
+                rng.bit_generator.state,
+            )
         )
+        for _ in range(1 + _refines(refine, settings)):  # the draws this batch will make
+            _uniforms(rng, len(ks), settings)
+    return out
+
+
+def solve_epipolar_batches(batches, settings: EpipolarSettings = EpipolarSettings()) -> list:
+    """:func:`translation_directions` of each batch, from the batch's own random state."""
+    out = []
+    for b in batches:
+        rng = np.random.Generator(np.random.PCG64())
+        rng.bit_generator.state = b.rng_state
+        out.append(translation_directions(b.h, b.c, b.valid, settings, b.prior, rng, b.refine))
+    return out
+
+
+def homing_epipolar(
+    pairs: PairSet, settings: EpipolarSettings = EpipolarSettings(), executor=None
+) -> HomingResult:
+    """The translation direction of every pair from its verified matches and rotation.
+
+    Pairs are processed in batches of similar match counts (padded arrays, every RANSAC
+    hypothesis of a batch scored in one array operation).
+
+    Parameters
+    ----------
+    pairs : PairSet
+        P pairs with verified matches and a rotation (``delta_rad``, or ``home_from_current``
+        where an essential model gave one); unaligned pairs get no direction.
+    settings : EpipolarSettings
+    executor : ``concurrent.futures``-style executor, optional
+        Solves the batches there (one job each); the answer is the same as here.
+
+    Returns
+    -------
+    HomingResult
+        Unit vectors in the home camera frame; ``n_used`` the inliers; ``confidence``
+        ``1 / (1 + sigma_deg)`` from the estimated angular standard error;
+        ``extra["sigma_deg"]`` that error.
+    """
+    p = len(pairs)
+    batches = epipolar_batches(pairs, settings)
+    if executor is None:
+        solved = solve_epipolar_batches(batches, settings)
+    else:
+        jobs = [executor.submit(solve_epipolar_batches, [b], settings) for b in batches]
+        solved = [job.result()[0] for job in jobs]
+    vec = np.full((p, 3), np.nan)
+    used = np.zeros(p)
+    sigma = np.full(p, np.inf)
+    answered = np.zeros(p, bool)
+    yaw = np.zeros(p)
+    for b, (t, n_in, sig, ok, dy) in zip(batches, solved, strict=True):
+        ks = b.pairs
         vec[ks], used[ks], sigma[ks], answered[ks], yaw[ks] = t, n_in, sig, ok, dy
     sigma_deg = np.rad2deg(sigma)
     return HomingResult.from_home_frame(
