@@ -316,6 +316,7 @@ def write_report(
             )
         ax.set_xticks(np.arange(len(bands)), [f"{b} m" for b in bands])
         ax.set_yscale("log")
+        ax.yaxis.set_major_locator(ticker.LogLocator(subs=(1.0, 2.0, 5.0)))
         ax.yaxis.set_major_formatter(ticker.FuncFormatter(lambda v, _: f"{v:g}"))
         ax.yaxis.set_minor_formatter(ticker.NullFormatter())
         ax.set_xlabel("distance between current position and home")
