@@ -10,6 +10,7 @@ numbers behind them change, so a warm rerun stays fast.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -149,36 +150,29 @@ def _save(fig, path: Path) -> str:
     return path.name
 
 
-def write_report(
-    out_dir, dataset, poses, home_list, home, current, results, metrics, settings, workers: int = 1
-):
-    """Draw the figures and write ``report.md``; returns the report's path.
+@dataclass(frozen=True)
+class ReportData:
+    """Everything the report shows, from one ``run_evaluate``."""
 
-    With ``workers`` > 1 a forked process draws half of the figures (drawing and PNG
-    encoding dominate the report's time; the figures are independent). A rerun with the same
-    metrics and field home, whose report and figures exist, redraws nothing.
+    dataset: object  # alvimg.dataset.Dataset
+    poses: object  # alvimg.truth.Poses: positions ``xy`` (N, 2) in metres, ``ok`` (N,)
+    home_list: np.ndarray  # (K,) capture indices of the homes evaluated
+    home: np.ndarray  # (P,) home capture of each scored pair
+    current: np.ndarray  # (P,) current capture of each scored pair
+    methods: dict  # method name -> alvimg.scoring.MethodScores
+    metrics: dict  # the run's metrics.json content
+    settings: object  # alvimg.evaluate.EvaluateSettings: method, align, field_home
 
-    Parameters
-    ----------
-    out_dir : path
-        Folder of ``report.md`` and its PNG figures.
-    dataset : alvimg.dataset.Dataset
-    poses : alvimg.truth.Poses
-        The scoring truth: positions ``xy`` (N, 2) in metres (world frame) and ``ok`` (N,).
-    home_list : ndarray of int, shape (K,)
-        The homes evaluated.
-    home, current : ndarray of int, shape (P,)
-        Capture indices of each scored pair.
-    results : dict
-        Method name -> ``{"est", "err", "length", "used"}`` arrays of shape (P,) (estimated
-        compass bearing and angular error in rad, floor length, landmarks used) and ``metrics``.
-    metrics : dict
-        The run's ``metrics.json`` content.
-    settings : alvimg.evaluate.EvaluateSettings
-        ``method`` picks the primary method, ``field_home`` the home of the vector field.
-    workers : int
-        Processes drawing figures (1 or 2 are used).
+
+def write_report(out_dir, data: ReportData, workers: int = 1) -> Path:
+    """Draw the figures and write ``report.md`` into ``out_dir``; returns the report's path.
+
+    With ``workers`` > 1 a forked process draws about half of the figures (drawing and PNG
+    encoding dominate the report's time; the figures are independent). A rerun with the
+    same metrics and field home, whose report and figures exist, redraws nothing.
     """
+    dataset, poses, settings, metrics = data.dataset, data.poses, data.settings, data.metrics
+    home_list, home, current, results = data.home_list, data.home, data.current, data.methods
     out_dir = Path(out_dir)
     report_path = out_dir / "report.md"
     field_home = choose_field_home(dataset, poses, home_list, settings.field_home)
@@ -209,11 +203,11 @@ def write_report(
             xy[poses.ok],
             xy[field_home],
             xy[current[sel]],
-            res["est"][sel],
-            np.rad2deg(res["err"][sel]),
+            res.est_rad[sel],
+            np.rad2deg(res.err_rad[sel]),
             f"{primary}, align={settings.align}: homing directions to "
-            f"{dataset.ids[field_home]}\nAAE {_nanmean_deg(res['err'][sel]):.1f}°",
-            res.get("answered", np.ones(len(home), bool))[sel],
+            f"{dataset.ids[field_home]}\nAAE {_nanmean_deg(res.err_rad[sel]):.1f}°",
+            res.answered[sel],
         )
         fig.colorbar(q, ax=ax, label=f"angular error (deg, clipped at {ERROR_MAX_DEG:.0f})")
         _save(fig, path)
@@ -223,7 +217,7 @@ def write_report(
 
     # 2. AAE per home over the floor plan
     def aae_map(path):
-        per_home = res["metrics"]["aae_per_home_deg"]
+        per_home = res.metrics["aae_per_home_deg"]
         vals = np.array([per_home.get(dataset.ids[h], np.nan) for h in home_list])
         hxy = xy[home_list]
         fig, ax = plt.subplots(figsize=(6.4, 5.2))
@@ -257,7 +251,7 @@ def write_report(
         ax.set_xlabel("x (m, east)")
         ax.set_ylabel("y (m, north)")
         ax.set_title(
-            f"{primary}: AAE per home position (deg), mean {res['metrics']['aae_deg']:.1f}°",
+            f"{primary}: AAE per home position (deg), mean {res.metrics['aae_deg']:.1f}°",
             fontsize=10,
         )
         fig.colorbar(sc, ax=ax, label="AAE over all current positions (deg)")
@@ -271,9 +265,9 @@ def write_report(
     def error_cumulative(path):
         fig, ax = plt.subplots(figsize=(6.4, 4.0))
         for name, r in results.items():
-            err = np.sort(np.rad2deg(r["err"][np.isfinite(r["err"])]))
-            frac = np.arange(1, len(err) + 1) / max(len(r["err"]), 1)
-            m = r["metrics"]
+            err = np.sort(np.rad2deg(r.err_rad[np.isfinite(r.err_rad)]))
+            frac = np.arange(1, len(err) + 1) / max(len(r.err_rad), 1)
+            m = r.metrics
             ax.step(
                 np.r_[0.0, err, 180.0],
                 np.r_[0.0, frac, frac[-1] if len(frac) else 0.0],
@@ -303,11 +297,11 @@ def write_report(
 
     # 4. AAE by distance band, every method
     def aae_by_distance(path):
-        bands = list(next(iter(results.values()))["metrics"]["aae_by_distance_deg"])
+        bands = list(next(iter(results.values())).metrics["aae_by_distance_deg"])
         fig, ax = plt.subplots(figsize=(6.4, 4.0))
         width = 0.8 / max(len(results), 1)
         for k, (name, r) in enumerate(results.items()):
-            vals = [r["metrics"]["aae_by_distance_deg"][b] for b in bands]
+            vals = [r.metrics["aae_by_distance_deg"][b] for b in bands]
             ax.bar(
                 np.arange(len(bands)) + (k - (len(results) - 1) / 2) * width,
                 vals,
@@ -327,7 +321,7 @@ def write_report(
         _save(fig, path)
         plt.close(fig)
 
-    if "aae_by_distance_deg" in next(iter(results.values()))["metrics"]:
+    if "aae_by_distance_deg" in next(iter(results.values())).metrics:
         figures["aae_by_distance"] = aae_by_distance
 
     # 5. every method's vector field, same home
@@ -345,12 +339,12 @@ def write_report(
                 xy[poses.ok],
                 xy[field_home],
                 xy[current[sel]],
-                r["est"][sel],
-                np.rad2deg(r["err"][sel]),
-                f"{name}: AAE here {_nanmean_deg(r['err'][sel]):.1f}°\noverall "
-                f"{r['metrics']['aae_deg']:.1f}°, RR {r['metrics'].get('rr', float('nan')):.2f}, "
-                f"CA {r['metrics'].get('ca', float('nan')):.2f}",
-                r.get("answered", np.ones(len(home), bool))[sel],
+                r.est_rad[sel],
+                np.rad2deg(r.err_rad[sel]),
+                f"{name}: AAE here {_nanmean_deg(r.err_rad[sel]):.1f}°\noverall "
+                f"{r.metrics['aae_deg']:.1f}°, RR {r.metrics.get('rr', float('nan')):.2f}, "
+                f"CA {r.metrics.get('ca', float('nan')):.2f}",
+                r.answered[sel],
             )
         for ax in axes[:, 1:].ravel():
             ax.set_ylabel("")

@@ -19,6 +19,7 @@ import os
 import re
 import sys
 import tempfile
+import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
@@ -220,6 +221,36 @@ def settings_hash(settings: Any, length: int = 10) -> str:
     """A short stable hash of a settings dataclass (or any JSON-able object), for cache keys."""
     text = json.dumps(_nan_to_none(settings), sort_keys=True, default=_json_default)
     return hashlib.sha256(text.encode()).hexdigest()[:length]
+
+
+# --------------------------------------------------------------------------------------------
+# Stage timings
+# --------------------------------------------------------------------------------------------
+class StageTimer:
+    """Wall seconds of a run's named stages, in the order they are first recorded.
+
+    ``with timer("features"): ...`` adds the block's seconds to ``timer.seconds["features"]``
+    (also when it raises); :meth:`add` records seconds measured elsewhere; :meth:`elapsed` is
+    the time since the timer was made.
+    """
+
+    def __init__(self) -> None:
+        self.seconds: dict[str, float] = {}
+        self._start = time.perf_counter()
+
+    @contextlib.contextmanager
+    def __call__(self, name: str) -> Iterator[None]:
+        t = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.add(name, time.perf_counter() - t)
+
+    def add(self, name: str, seconds: float) -> None:
+        self.seconds[name] = self.seconds.get(name, 0.0) + float(seconds)
+
+    def elapsed(self) -> float:
+        return time.perf_counter() - self._start
 
 
 # --------------------------------------------------------------------------------------------

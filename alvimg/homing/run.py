@@ -1,0 +1,129 @@
+"""Running registered homing methods over a :class:`~alvimg.homing.PairSet`, cached.
+
+A method's answer depends only on what the PairSet holds (the captures' features, the
+verified matches, the alignment's rotations) and on the method's code and settings, so it
+is stored under a key of exactly those (:func:`pairs_digest`, :func:`homing_cache_file`): a
+rerun with nothing changed reads it back instead of recomputing (``epipolar``'s RANSAC
+was most of a warm rerun).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+HOMING_CACHE_VERSION = 1  # bump when the cached method results change meaning
+
+
+def pairs_digest(pairs, content) -> str:
+    """A content key of what homing methods read: every array of the PairSet, and
+    ``content``, per capture its feature file's content key and image width (None where
+    unused)."""
+    import hashlib
+
+    h = hashlib.sha256(repr(content).encode())
+    for arr in (
+        pairs.home,
+        pairs.current,
+        pairs.delta_rad,
+        pairs.is_aligned,
+        pairs.match_pair,
+        pairs.match_home,
+        pairs.match_current,
+        pairs.home_from_current,
+        pairs.translation_home,
+    ):
+        a = np.ascontiguousarray(np.zeros(0) if arr is None else arr)
+        h.update(f"{a.dtype}{a.shape}".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def homing_cache_file(name: str, digest: str, cache_dir) -> Path:
+    """The cache file of method ``name``'s answer for the pairs of :func:`pairs_digest`.
+
+    The key also covers the method: its name, its signature with the default settings, and
+    the source of its module and of the homing base.
+    """
+    import hashlib
+    import inspect
+
+    from alvimg.homing import METHODS
+    from alvimg.homing import base as homing_base
+
+    fn = METHODS[name]
+    h = hashlib.sha256(f"{HOMING_CACHE_VERSION} {name} {digest}".encode())
+    h.update(f"{fn.__qualname__}{inspect.signature(fn)}".encode())
+    for module in dict.fromkeys([inspect.getmodule(fn), homing_base]):
+        h.update(Path(module.__file__).read_bytes())
+    return Path(cache_dir) / "homing" / f"{name}-{h.hexdigest()[:20]}.npz"
+
+
+def _save_homing(path: Path, res) -> None:
+    from alvimg.utils import atomic_path
+
+    arrays = {
+        "vectors": res.vectors,
+        "n_used": res.n_used,
+        "confidence": res.confidence,
+        "answered": res.answered,
+    }
+    if res.vectors_current is not None:
+        arrays["vectors_current"] = res.vectors_current
+    arrays.update({f"extra_{k}": np.asarray(v) for k, v in res.extra.items()})
+    with atomic_path(path, suffix=".npz") as tmp:
+        np.savez(tmp, **arrays)
+
+
+def _load_homing(path: Path, n_pairs: int):
+    """The cached HomingResult, or None (missing, damaged, or not of ``n_pairs`` pairs)."""
+    from alvimg.homing import HomingResult
+
+    if not path.is_file():
+        return None
+    try:
+        with np.load(path) as f:  # reading every member checks its CRC
+            d = {k: f[k] for k in f.files}
+        res = HomingResult(
+            d["vectors"],
+            d["n_used"],
+            d["confidence"],
+            d["answered"].astype(bool),
+            vectors_current=d.get("vectors_current"),
+            extra={k[len("extra_") :]: v for k, v in d.items() if k.startswith("extra_")},
+        )
+    except Exception:  # a damaged cache file is simply redone
+        return None
+    shapes_ok = res.vectors.shape == (n_pairs, 3) and all(
+        a.shape == (n_pairs,) for a in (res.n_used, res.confidence, res.answered)
+    )
+    return res if shapes_ok else None
+
+
+def homing_result(name: str, pairs, cache_dir, digest: str, executor=None):
+    """Method ``name``'s :class:`~alvimg.homing.HomingResult` for ``pairs``, cached on disk
+    under their :func:`pairs_digest` ``digest``.
+
+    A method that takes an ``executor`` (``epipolar``) solves its batches on it.
+    """
+    import inspect
+
+    from alvimg.homing import METHODS
+
+    path = homing_cache_file(name, digest, cache_dir)
+    res = _load_homing(path, len(pairs))
+    if res is None:
+        fn = METHODS[name]
+        takes_pool = executor is not None and "executor" in inspect.signature(fn).parameters
+        res = fn(pairs, executor=executor) if takes_pool else fn(pairs)
+        _save_homing(path, res)
+    return res
+
+
+def panorama_store(dataset):
+    """The dataset's grey panoramas for holistic methods, read once each when first needed."""
+    from alvimg.homing import PanoramaStore
+    from alvimg.loading import read_image
+
+    return PanoramaStore(lambda i: read_image(dataset.image_path(i)), dataset.projection)

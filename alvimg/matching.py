@@ -1,0 +1,299 @@
+"""Stage 2-3, features and verified matches of every pair, pipelined on one worker pool.
+
+:func:`features_and_pairs` extracts SIFT features (:mod:`alvimg.features`) and matches and
+verifies every pair of usable captures (:mod:`alvimg.align`) as soon as both of its images
+have features, with both stages' content-keyed caches; :func:`match_arrays` and
+:func:`pair_models` turn the verified pairs into the arrays a :class:`~alvimg.homing.PairSet`
+holds for ordered (home, current) pairs.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from alvimg.align import FLUSH_S
+
+MIN_KEYPOINTS = 8  # a capture with fewer SIFT keypoints is skipped (blank panorama)
+
+
+def pair_prior(dataset, settings) -> np.ndarray | None:
+    """Compass headings (rad, per capture) that guide pair verification, or None."""
+    if not settings.alignment.guided or not np.isfinite(dataset.heading_deg).any():
+        return None
+    return np.deg2rad(dataset.heading_deg)
+
+
+def pair_cache_dir(dataset, settings, cache_dir) -> Path:
+    """The ``pairs-<hash>`` folder of a dataset under ``settings`` (the guiding headings too)."""
+    from alvimg.align import pairs_dir
+
+    return pairs_dir(
+        cache_dir,
+        settings.features,
+        settings.matching,
+        settings.alignment,
+        pair_prior(dataset, settings),
+    )
+
+
+def normalise_feature_scales(dataset, features) -> list[str]:
+    """Bring keypoint sizes of panoramas of another width to the dataset's common width.
+
+    Bearings do not depend on the image size, but keypoint diameters are in pixels and HiSS
+    compares them across the two views: one 1024-wide image among 512-wide ones would look
+    twice as close to everything. Sizes are rescaled in place to the most common width
+    (pixels per radian of longitude are ``W / 2 pi`` in every projection). Returns the
+    warnings (one line naming the odd images).
+    """
+    widths = np.array([f.width if f is not None else 0 for f in features])
+    present = widths[widths > 0]
+    if len(np.unique(present)) <= 1:
+        return []
+    values, counts = np.unique(present, return_counts=True)
+    ref = int(values[np.argmax(counts)])
+    odd = [i for i, w in enumerate(widths) if w and w != ref]
+    for i in odd:
+        features[i].size = features[i].size * np.float32(ref / widths[i])
+    names = ", ".join(
+        f"{dataset.ids[i]} ({features[i].width}x{features[i].height})" for i in odd[:5]
+    )
+    return [
+        f"{len(odd)} panorama(s) differ in size from the others' width {ref}: {names}"
+        + (" ..." if len(odd) > 5 else "")
+        + f"; their keypoint scales are normalised to width {ref}"
+    ]
+
+
+@dataclass(frozen=True)
+class FeaturesAndPairs:
+    """What :func:`features_and_pairs` found."""
+
+    features: list  # alvimg.features.Features or None, per capture
+    problems: dict  # capture index -> message, for images that failed to load
+    pair_data: dict  # (i, j) -> alignment.PairMatches, i < j, every pair of usable captures
+    feature_keys: dict  # capture index -> content key of its feature file
+    t_features: float  # seconds until the last feature file was ready
+    t_match: float  # seconds from then until the last pair
+
+
+class LazyPool:
+    """A worker pool (:func:`alvimg.features.worker_pool`) forked at its first job.
+
+    A rerun that finds everything in its caches submits nothing and forks nothing. Submit
+    from the main thread only (a fork copies just the thread that forks).
+    """
+
+    def __init__(self, workers: int | None = None):
+        self.workers = workers
+        self._pool = None
+
+    def submit(self, fn, *args, **kwargs):
+        if self._pool is None:
+            from alvimg.features import worker_pool
+
+            self._pool = worker_pool(self.workers)
+        return self._pool.submit(fn, *args, **kwargs)
+
+    def shutdown(self, wait: bool = True, cancel_futures: bool = False) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=wait, cancel_futures=cancel_futures)
+            self._pool = None
+
+
+def features_and_pairs(
+    dataset,
+    settings,
+    cache_dir,
+    workers=None,
+    pair_ok=None,
+    home=None,
+    started=None,
+    allowed=None,
+    executor=None,
+):
+    """Features of every capture and the verified pairs between them, on one worker pool.
+
+    Matching a pair starts as soon as both of its images have features, so the pool never
+    drains between the two stages; extraction jobs are queued first and keep their order.
+    Both stages use their usual caches (a rerun skips finished work; an interrupted run
+    resumes).
+
+    Parameters
+    ----------
+    dataset : alvimg.dataset.Dataset
+    settings : EvaluateSettings (features, matching and alignment settings)
+    cache_dir : the stage cache root
+    workers : processes (default: every core)
+    pair_ok : ndarray of bool (N,), optional
+        Captures that take part in pairs (known position); None = no matching at all.
+    home : int, optional
+        Only pairs with this capture (``--home``); None = every pair.
+    allowed : callable (i, j) -> bool, optional
+        Only pairs i < j it accepts (e.g. cross-condition: a home with a current view).
+    started : callable, optional
+        Called once the workers are running (no process is forked after it) if they have any
+        work, so it may start threads, e.g. to preload the report's imports meanwhile.
+    executor : a ``concurrent.futures``-style executor to run on instead of a process pool
+        of ``workers`` (:class:`LazyPool`, or ``alvimg.sweep.runner.DaskBackend.executor()``:
+        a Dask cluster); the caller shuts it down (this function does only on an error).
+
+    Returns
+    -------
+    FeaturesAndPairs
+    """
+    from concurrent.futures import FIRST_COMPLETED, wait
+    from functools import partial
+
+    from alvimg.align import PairCache, match_pairs_job, pair_jobs
+    from alvimg.features import (
+        Features,
+        extract_to_cache,
+        plan_dataset_features,
+        worker_pool,
+    )
+    from alvimg.utils import progress
+
+    t0 = time.perf_counter()
+    plan = plan_dataset_features(dataset, settings.features, cache_dir)
+    problems = dict(plan.problems)
+    features: list = [None] * len(dataset)
+    pair_data: dict = {}
+    cache = None
+    prior_rad = pair_prior(dataset, settings)
+    if pair_ok is not None:
+        cache = PairCache(dataset, pair_cache_dir(dataset, settings, cache_dir), plan.keys)
+    ready: list[int] = []  # captures with features that take part in pairs
+
+    def new_pairs(i: int) -> list[tuple[int, int]]:
+        """Load capture i's features; the uncached pairs it completes with earlier ones."""
+        f = features[i] = Features.load(plan.files[i])
+        if cache is None or len(f) < MIN_KEYPOINTS or not pair_ok[i]:
+            return []
+        todo = []
+        for j in ready:
+            pair = (min(i, j), max(i, j))
+            if (home is not None and home not in pair) or (allowed and not allowed(*pair)):
+                continue
+            pm = cache.get(*pair, len(features[pair[0]]), len(features[pair[1]]))
+            if pm is None:
+                todo.append(pair)
+            else:
+                pair_data[pair] = pm
+        ready.append(i)
+        return todo
+
+    extract = partial(extract_to_cache, projection=dataset.projection, settings=settings.features)
+    match = partial(
+        match_pairs_job, match_settings=settings.matching, align_settings=settings.alignment
+    )
+    feature_file = {i: str(path) for i, path in plan.files.items()}
+    pending: dict = {}
+    t_features = 0.0
+    own_pool = executor is None
+    pool = worker_pool(workers) if own_pool else executor  # worker_pool imports cv2
+
+    def submit_pairs(pairs):
+        prior = None if prior_rad is None else (lambda i, j: prior_rad[i] - prior_rad[j])
+        for job in pair_jobs(pairs, feature_file.__getitem__, prior=prior):
+            pending[pool.submit(match, job)] = ("pairs", None)
+
+    def completions():
+        nonlocal t_features
+        while pending:
+            done, _ = wait(list(pending), return_when=FIRST_COMPLETED)
+            for future in done:
+                kind, i = pending.pop(future)
+                if kind == "features":
+                    err = future.result()
+                    if err is not None:
+                        problems[i] = err
+                    else:
+                        submit_pairs(new_pairs(i))
+                    if not any(k == "features" for k, _ in pending.values()):
+                        t_features = time.perf_counter() - t0
+                else:
+                    absorb(future)
+                    cache.flush_every(FLUSH_S)
+                yield kind
+
+    def absorb(future):
+        for a, b, pm in future.result():
+            cache.add(a, b, pm)
+            pair_data[(a, b)] = pm
+
+    try:
+        for i in plan.todo:
+            pending[pool.submit(extract, plan.job(dataset, i))] = ("features", i)
+        for i in sorted(plan.files):
+            if i not in plan.todo and i not in problems:
+                submit_pairs(new_pairs(i))
+        if not plan.todo:  # every feature file was cached
+            t_features = time.perf_counter() - t0
+        if started is not None and pending:  # only while the workers have work to overlap
+            started()
+        for _ in progress(completions(), desc="features + match"):
+            pass
+    except BaseException:
+        pool.shutdown(wait=False, cancel_futures=True)
+        # Keep the pairs that finished but were not collected yet (an interrupt loses only
+        # the jobs in flight).
+        for future, (kind, _) in pending.items():
+            if kind == "pairs" and future.done() and not future.cancelled():
+                if future.exception() is None:
+                    absorb(future)
+        raise
+    finally:
+        if cache is not None:
+            cache.flush()
+    if own_pool:
+        pool.shutdown()
+    return FeaturesAndPairs(
+        features,
+        problems,
+        pair_data,
+        dict(plan.keys),
+        t_features,
+        time.perf_counter() - t0 - t_features,
+    )
+
+
+def match_arrays(home, current, pair_data):
+    """Concatenated verified matches of every ordered pair: (pair, kp in home, kp in current)."""
+    pair_idx, kh, kc = [], [], []
+    for k, (h_i, c_i) in enumerate(zip(home, current, strict=True)):
+        pm = pair_data[(min(h_i, c_i), max(h_i, c_i))]
+        # Only verified matches: a pair whose verification failed has none (the methods that
+        # need matches give no direction there rather than trust unverified ones).
+        keep = pm.inliers if pm.estimate.ok else np.zeros(len(pm.matches), bool)
+        m = pm.matches[keep]
+        # Stored columns are (kp in i, kp in j) with i < j.
+        a, b = (m[:, 0], m[:, 1]) if h_i < c_i else (m[:, 1], m[:, 0])
+        pair_idx.append(np.full(len(m), k, dtype=np.intp))
+        kh.append(a)
+        kc.append(b)
+    if not pair_idx:
+        return (np.zeros(0, np.intp),) * 3
+    return np.concatenate(pair_idx), np.concatenate(kh), np.concatenate(kc)
+
+
+def pair_models(home, current, pair_data) -> tuple[np.ndarray, np.ndarray]:
+    """Per ordered pair, the alignment model's ``home_from_current`` (P, 3, 3; NaN where none)
+    and its unit translation towards home in the home frame (P, 3; zeros where none)."""
+    p = len(home)
+    rot = np.full((p, 3, 3), np.nan)
+    trans = np.zeros((p, 3))
+    for k, (h_i, c_i) in enumerate(zip(home, current, strict=True)):
+        est = pair_data[(min(h_i, c_i), max(h_i, c_i))].estimate
+        if not est.ok:
+            continue
+        # Stored: b ~ R a for (a, b) = (min, max); t = a's centre seen from b (b's frame).
+        r, t = np.asarray(est.b_from_a, float), np.asarray(est.translation, float)
+        if h_i < c_i:  # a = home, b = current
+            rot[k], trans[k] = r.T, r.T @ t
+        else:  # a = current, b = home
+            rot[k], trans[k] = r, -t
+    return rot, trans
