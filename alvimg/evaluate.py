@@ -651,6 +651,35 @@ class _Run:
     need_pairs: bool
 
 
+def _metrics(
+    settings, dataset, poses, sp, n_homes, scores, rr_used, alignment, warnings, cache_dir
+):
+    """The content of ``metrics.json`` (timings are added at the end of the run)."""
+    return {
+        "dataset": {
+            "name": dataset.name,
+            "root": str(dataset.root),
+            "n_captures": len(dataset),
+            "n_used": int(len(sp.current_list)),
+            "projection": dataset.projection.to_json(),
+        },
+        "homes_from": None
+        if n_homes is None
+        else {"root": str(Path(settings.homes_from)), "n_homes": int(len(sp.home_list))},
+        "n_same_spot": sp.n_same_spot,
+        "poses": poses.source,
+        "align": settings.align,
+        "method": settings.method,
+        "homes": [dataset.ids[h] for h in sp.home_list],
+        "methods": {name: s.metrics for name, s in scores.items()},
+        "return_ratio": rr_used,
+        "align_summary": _align_summary(settings.align, alignment),
+        "warnings": warnings,
+        "settings": asdict(settings),
+        "cache_dir": str(cache_dir),
+    }
+
+
 def run_evaluate(
     source,
     settings: EvaluateSettings = EvaluateSettings(),
@@ -720,29 +749,9 @@ def run_evaluate(
         pairs_csv = write_pairs_csv(
             out_dir / "pairs.csv", dataset, settings.align, sp, pairs, alignment, scores
         )
-    metrics = {
-        "dataset": {
-            "name": dataset.name,
-            "root": str(dataset.root),
-            "n_captures": len(dataset),
-            "n_used": int(len(sp.current_list)),
-            "projection": dataset.projection.to_json(),
-        },
-        "homes_from": None
-        if n_homes is None
-        else {"root": str(Path(settings.homes_from)), "n_homes": int(len(sp.home_list))},
-        "n_same_spot": sp.n_same_spot,
-        "poses": poses.source,
-        "align": settings.align,
-        "method": settings.method,
-        "homes": [dataset.ids[h] for h in sp.home_list],
-        "methods": {name: s.metrics for name, s in scores.items()},
-        "return_ratio": rr_used,
-        "align_summary": _align_summary(settings.align, alignment),
-        "warnings": warnings,
-        "settings": asdict(settings),
-        "cache_dir": str(cache_dir),
-    }
+    metrics = _metrics(
+        settings, dataset, poses, sp, n_homes, scores, rr_used, alignment, warnings, cache_dir
+    )
     report = None
     if settings.figures:
         from alvimg.report import ReportData, write_report

@@ -9,13 +9,13 @@ holds for ordered (home, current) pairs.
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from alvimg.align import FLUSH_S
+from alvimg.utils import StageTimer
 
 MIN_KEYPOINTS = 8  # a capture with fewer SIFT keypoints is skipped (blank panorama)
 
@@ -157,7 +157,7 @@ def features_and_pairs(
     )
     from alvimg.utils import progress
 
-    t0 = time.perf_counter()
+    clock = StageTimer()
     plan = plan_dataset_features(dataset, settings.features, cache_dir)
     problems = dict(plan.problems)
     features: list = [None] * len(dataset)
@@ -214,7 +214,7 @@ def features_and_pairs(
                     else:
                         submit_pairs(new_pairs(i))
                     if not any(k == "features" for k, _ in pending.values()):
-                        t_features = time.perf_counter() - t0
+                        t_features = clock.elapsed()
                 else:
                     absorb(future)
                     cache.flush_every(FLUSH_S)
@@ -232,7 +232,7 @@ def features_and_pairs(
             if i not in plan.todo and i not in problems:
                 submit_pairs(new_pairs(i))
         if not plan.todo:  # every feature file was cached
-            t_features = time.perf_counter() - t0
+            t_features = clock.elapsed()
         if started is not None and pending:  # only while the workers have work to overlap
             started()
         for _ in progress(completions(), desc="features + match"):
@@ -257,7 +257,7 @@ def features_and_pairs(
         pair_data,
         dict(plan.keys),
         t_features,
-        time.perf_counter() - t0 - t_features,
+        clock.elapsed() - t_features,
     )
 
 

@@ -118,13 +118,18 @@ def _split_by_cost(jobs, cost) -> tuple[list, list]:
     return parts
 
 
-def _draw_figures(figures: dict, workers: int, cost=None) -> None:
+# Drawing time of a figure relative to a one-panel figure (measured: the four-panel vector
+# fields take about twice as long as any other figure).
+DRAW_COST = {"vector_fields": 2.0}
+
+
+def _draw_figures(figures: dict, workers: int) -> None:
     """Call ``draw(path)`` for every figure; with workers > 1, about half the drawing time
-    (``cost(path)``, relative; default equal) in a forked process."""
+    (:data:`DRAW_COST`) in a forked process."""
     import multiprocessing
 
     jobs = list(figures.items())
-    mine, theirs = _split_by_cost(jobs, lambda job: 1.0 if cost is None else cost(job[0]))
+    mine, theirs = _split_by_cost(jobs, lambda job: DRAW_COST.get(job[0].stem, 1.0))
     child = None
     if workers > 1 and theirs and "fork" in multiprocessing.get_all_start_methods():
         child = multiprocessing.get_context("fork").Process(target=_draw_jobs, args=(theirs,))
@@ -358,13 +363,7 @@ def write_report(out_dir, data: ReportData, workers: int = 1) -> Path:
         figures["vector_fields"] = vector_fields
 
     drawn = {key: f"{key}.png" for key in figures}
-    # Relative drawing times (measured): a panel per method in vector_fields, one elsewhere.
-    panels = {"vector_fields": 0.5 * len(results)}
-    _draw_figures(
-        {out_dir / drawn[key]: draw for key, draw in figures.items()},
-        workers,
-        cost=lambda path: panels.get(path.stem, 1.0),
-    )
+    _draw_figures({out_dir / drawn[key]: draw for key, draw in figures.items()}, workers)
 
     atomic_write_text(report_path, _markdown(dataset, metrics, settings, field_home, drawn))
     atomic_write_text(stamp_path, stamp + "\n")

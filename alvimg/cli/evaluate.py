@@ -1,13 +1,19 @@
-"""``alvimg evaluate``: score ALV homing over a dataset of panoramas."""
+"""``alvimg evaluate``: score ALV homing over a dataset of panoramas.
+
+Each option's parameter is named after the settings field it fills (``EvaluateSettings``, its
+``FeatureSettings``, ``MatchSettings``, ``AlignSettings`` and ``ScoreSettings``), with the
+library's defaults and choices, and the command builds the settings with ``Settings(**options)``.
+"""
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import replace
 from pathlib import Path
 
 import click
 
-from alvimg.align import ALIGN_MODES
+from alvimg.align import ALIGN_MODES, AlignSettings
 from alvimg.evaluate import (
     EVALUATE_ALIGNMENT,
     EVALUATE_FEATURES,
@@ -19,10 +25,24 @@ from alvimg.evaluate import (
     summary_text,
 )
 from alvimg.features import FeatureSettings, MatchSettings
-from alvimg.homing import DEFAULT_METHODS, METHOD_INFO, METHODS
+from alvimg.homing import METHOD_INFO, METHODS
 from alvimg.logs import as_dataset, is_log
 
-_F, _M, _S = EVALUATE_FEATURES, MatchSettings(), ScoreSettings()
+_E, _F, _M, _S = EvaluateSettings(), EVALUATE_FEATURES, MatchSettings(), ScoreSettings()
+
+
+def _fields(options: dict, cls) -> dict:
+    """Remove and return the entries of ``options`` that fill fields of dataclass ``cls``."""
+    names = {f.name for f in dataclasses.fields(cls)}
+    return {name: options.pop(name) for name in list(options) if name in names}
+
+
+def _poses(ctx, param, value):
+    return value if value in ("given", "colmap") else str(Path(value))
+
+
+def _mask(ctx, param, value):
+    return str(value.resolve()) if value else ""
 
 
 @click.command("evaluate")
@@ -43,13 +63,13 @@ _F, _M, _S = EVALUATE_FEATURES, MatchSettings(), ScoreSettings()
 @click.option(
     "--align",
     type=click.Choice(ALIGN_MODES),
-    default="compass",
+    default=_E.align,
     show_default=True,
     help="How current and home views are rotated into one frame.",
 )
 @click.option(
     "--method",
-    default="alv_matched",
+    default=_E.method,
     show_default=True,
     help="Headline homing method (scored with --methods), one of: "
     + "; ".join(f"{k} ({v.summary})" for k, v in METHOD_INFO.items())
@@ -57,7 +77,7 @@ _F, _M, _S = EVALUATE_FEATURES, MatchSettings(), ScoreSettings()
 )
 @click.option(
     "--methods",
-    default=",".join(DEFAULT_METHODS),
+    default=",".join(_E.methods),
     show_default=True,
     help="Methods scored side by side: comma-separated names, 'default' or 'all' (adds "
     "the holistic min_warping and warping_1d, which read the images: slower). Known: "
@@ -67,8 +87,9 @@ _F, _M, _S = EVALUATE_FEATURES, MatchSettings(), ScoreSettings()
 @click.option("--home", default=None, help="Score one home capture id [default: every capture].")
 @click.option(
     "--poses",
-    default="given",
+    default=_E.poses,
     show_default=True,
+    callback=_poses,
     help="Truth for scoring: given (captures.csv), colmap, or a poses.csv path.",
 )
 @click.option("--field-home", default=None, help="Home drawn in the vector-field figure.")
@@ -102,6 +123,7 @@ _F, _M, _S = EVALUATE_FEATURES, MatchSettings(), ScoreSettings()
 )
 @click.option(
     "--lat-band",
+    "lat_band_deg",
     type=float,
     nargs=2,
     default=_F.lat_band_deg,
@@ -113,6 +135,7 @@ _F, _M, _S = EVALUATE_FEATURES, MatchSettings(), ScoreSettings()
     "--mask",
     type=click.Path(path_type=Path, dir_okay=False),
     default=None,
+    callback=_mask,
     help="Mask image (white = use), e.g. to hide the robot.",
 )
 @click.option(
@@ -130,7 +153,7 @@ _F, _M, _S = EVALUATE_FEATURES, MatchSettings(), ScoreSettings()
 )
 @click.option(
     "--guided/--no-guided",
-    default=EVALUATE_ALIGNMENT.guided,
+    default=_E.alignment.guided,
     show_default=True,
     help="Where the heading column is filled, pairs that fail to verify are matched again "
     "with a looser ratio and verified under the compass rotation (also with --align "
@@ -138,6 +161,7 @@ _F, _M, _S = EVALUATE_FEATURES, MatchSettings(), ScoreSettings()
 )
 @click.option(
     "--match-features",
+    "match_max_features",  # MatchSettings.max_features (FeatureSettings has one too)
     type=int,
     default=_M.max_features,
     show_default=True,
@@ -148,6 +172,7 @@ _F, _M, _S = EVALUATE_FEATURES, MatchSettings(), ScoreSettings()
 )
 @click.option(
     "--rr-step",
+    "rr_step_m",
     type=float,
     default=_S.rr_step_m,
     show_default=True,
@@ -155,6 +180,7 @@ _F, _M, _S = EVALUATE_FEATURES, MatchSettings(), ScoreSettings()
 )
 @click.option(
     "--rr-radius",
+    "rr_radius_m",
     type=float,
     default=_S.rr_radius_m,
     show_default=True,
@@ -177,8 +203,9 @@ _F, _M, _S = EVALUATE_FEATURES, MatchSettings(), ScoreSettings()
 )
 @click.option(
     "--same-spot",
+    "same_spot_m",
     type=float,
-    default=0.05,
+    default=_E.same_spot_m,
     show_default=True,
     help="Metres: --homes-from pairing tolerance; a home and a current view closer than this "
     "are left out (no true bearing).",
@@ -190,65 +217,26 @@ _F, _M, _S = EVALUATE_FEATURES, MatchSettings(), ScoreSettings()
     help="Run features and matching on Dask: 'local' (a LocalCluster of --workers) or "
     "tcp://HOST:8786 (workers need the dataset and --out at the same paths).",
 )
-@click.option("--no-figures", is_flag=True, help="Skip figures and report.md.")
-def evaluate(
-    source,
-    out,
-    cache,
-    align,
-    method,
-    methods,
-    home,
-    poses,
-    field_home,
-    max_features,
-    contrast_threshold,
-    first_octave,
-    root_sift,
-    lat_band,
-    mask,
-    auto_mask,
-    guided,
-    max_width,
-    match_features,
-    ratio,
-    rr_step,
-    rr_radius,
-    rr_limit,
-    homes_from,
-    same_spot,
-    workers,
-    scheduler,
-    no_figures,
-):
+@click.option(
+    "--figures/--no-figures",
+    default=_E.figures,
+    show_default=True,
+    help="Draw the figures and write report.md.",
+)
+def evaluate(source, out, cache, homes_from, workers, scheduler, match_max_features, **options):
     """Score homing over SOURCE: a dataset folder (captures.csv), or GPano photos.
 
     Every capture is a home in turn (or --home ID); the homing direction at every other
     capture is compared with the true direction. Writes pairs.csv, metrics.json, report.md
     and figures to --out and prints a summary.
     """
+    features = replace(EVALUATE_FEATURES, **_fields(options, FeatureSettings))
+    matching = MatchSettings(max_features=match_max_features, **_fields(options, MatchSettings))
+    alignment = replace(EVALUATE_ALIGNMENT, **_fields(options, AlignSettings))
+    score = ScoreSettings(**_fields(options, ScoreSettings))
+    options["methods"] = (options["methods"],)
     settings = EvaluateSettings(
-        align=align,
-        method=method,
-        methods=(methods,),
-        home=home,
-        poses=poses if poses in ("given", "colmap") else str(Path(poses)),
-        field_home=field_home,
-        features=FeatureSettings(
-            max_features=max_features,
-            contrast_threshold=contrast_threshold,
-            first_octave=first_octave,
-            root_sift=root_sift,
-            lat_band_deg=tuple(lat_band),
-            mask=str(mask.resolve()) if mask else "",
-            auto_mask=auto_mask,
-            max_width=max_width,
-        ),
-        matching=MatchSettings(max_features=match_features, ratio=ratio),
-        alignment=replace(EVALUATE_ALIGNMENT, guided=guided),
-        score=ScoreSettings(rr_step_m=rr_step, rr_radius_m=rr_radius, rr_limit=rr_limit),
-        figures=not no_figures,
-        same_spot_m=same_spot,
+        features=features, matching=matching, alignment=alignment, score=score, **options
     )
     src = list(source) if len(source) > 1 else source[0]
     if len(source) == 1 and is_log(src):  # a robot log: imported once, into the stage cache
