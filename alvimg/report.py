@@ -11,6 +11,7 @@ numbers behind them change, so a warm rerun stays fast.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -169,6 +170,219 @@ class ReportData:
     settings: object  # alvimg.evaluate.EvaluateSettings: method, align, field_home
 
 
+@dataclass(frozen=True)
+class _View:
+    """What the figure functions draw from: one report's data and choices."""
+
+    plt: object  # matplotlib.pyplot
+    ticker: object  # matplotlib.ticker
+    dataset: object
+    poses: object
+    settings: object
+    xy: np.ndarray  # (N, 2) capture positions (m)
+    sel: np.ndarray  # (P,) bool: the pairs of the field home
+    field_home: int  # the home the vector fields show
+    current: np.ndarray  # (P,) current capture of each pair
+    home: np.ndarray  # (P,) home capture of each pair
+    home_list: np.ndarray  # (K,) the homes
+    results: dict  # method -> MethodScores
+    res: object  # the headline method's MethodScores
+    primary: str  # the headline method
+
+
+def _fig_vector_field(path, v: _View) -> None:
+    plt, dataset, poses, settings, xy, sel, field_home, current, res, primary = (
+        v.plt,
+        v.dataset,
+        v.poses,
+        v.settings,
+        v.xy,
+        v.sel,
+        v.field_home,
+        v.current,
+        v.res,
+        v.primary,
+    )
+    fig, ax = plt.subplots(figsize=(6.4, 5.2))
+    q = _vector_field(
+        ax,
+        xy[poses.ok],
+        xy[field_home],
+        xy[current[sel]],
+        res.est_rad[sel],
+        np.rad2deg(res.err_rad[sel]),
+        f"{primary}, align={settings.align}: homing directions to "
+        f"{dataset.ids[field_home]}\nAAE {_nanmean_deg(res.err_rad[sel]):.1f}°",
+        res.answered[sel],
+    )
+    fig.colorbar(q, ax=ax, label=f"angular error (deg, clipped at {ERROR_MAX_DEG:.0f})")
+    _save(fig, path)
+    plt.close(fig)
+
+
+def _fig_aae_map(path, v: _View) -> None:
+    plt, dataset, xy, home_list, res, primary = (
+        v.plt,
+        v.dataset,
+        v.xy,
+        v.home_list,
+        v.res,
+        v.primary,
+    )
+    per_home = res.metrics["aae_per_home_deg"]
+    vals = np.array([per_home.get(dataset.ids[h], np.nan) for h in home_list])
+    hxy = xy[home_list]
+    fig, ax = plt.subplots(figsize=(6.4, 5.2))
+    sc = ax.scatter(
+        hxy[:, 0],
+        hxy[:, 1],
+        c=vals,
+        cmap="magma_r",
+        marker="s",
+        s=(240.0 * 35 / max(len(home_list), 35)),
+        vmin=0,
+        vmax=max(float(np.nanmax(vals)), 1.0),
+        edgecolors="k",
+        linewidths=0.3,
+    )
+    fmt = "{:.1f}" if np.nanmax(vals) < 10 else "{:.0f}"
+    for (x, y), v in zip(hxy, vals, strict=True):
+        ax.text(
+            x,
+            y,
+            fmt.format(v),
+            ha="center",
+            va="center",
+            fontsize=6,
+            color="w" if v > 0.6 * np.nanmax(vals) else "k",
+        )
+    ax.set_aspect("equal")
+    pad = 0.6 * _spacing(xy)
+    ax.set_xlim(np.nanmin(hxy[:, 0]) - pad, np.nanmax(hxy[:, 0]) + pad)
+    ax.set_ylim(np.nanmin(hxy[:, 1]) - pad, np.nanmax(hxy[:, 1]) + pad)
+    ax.set_xlabel("x (m, east)")
+    ax.set_ylabel("y (m, north)")
+    ax.set_title(
+        f"{primary}: AAE per home position (deg), mean {res.metrics['aae_deg']:.1f}°",
+        fontsize=10,
+    )
+    fig.colorbar(sc, ax=ax, label="AAE over all current positions (deg)")
+    _save(fig, path)
+    plt.close(fig)
+
+
+def _fig_error_cumulative(path, v: _View) -> None:
+    plt, settings, home, results = v.plt, v.settings, v.home, v.results
+    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    for name, r in results.items():
+        err = np.sort(np.rad2deg(r.err_rad[np.isfinite(r.err_rad)]))
+        frac = np.arange(1, len(err) + 1) / max(len(r.err_rad), 1)
+        m = r.metrics
+        ax.step(
+            np.r_[0.0, err, 180.0],
+            np.r_[0.0, frac, frac[-1] if len(frac) else 0.0],
+            where="post",
+            lw=1.6,
+            label=f"{name} (AAE {m['aae_deg']:.1f}°, coverage {m.get('coverage', 1):.2f})",
+        )
+    for x in (45, 90):
+        ax.axvline(x, color="0.5", ls=":", lw=1)
+        ax.text(x, 0.02, f" {x}°", color="0.35", fontsize=8, ha="left", va="bottom")
+    ax.set_xscale("symlog", linthresh=1.0)
+    ax.set_xlim(0, 180)
+    # Plain tick labels: the log axes' default 10^k labels go through mathtext (slow).
+    ax.set_xticks([0, 1, 10, 100, 180], ["0", "1", "10", "100", "180"])
+    ax.set_ylim(0, 1.01)
+    ax.set_xlabel("angular error (deg; linear below 1°, logarithmic above)")
+    ax.set_ylabel("fraction of all pairs with error ≤ x")
+    ax.set_title(
+        f"cumulative homing errors, align={settings.align}, {len(home)} pairs", fontsize=10
+    )
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="upper left")
+    _save(fig, path)
+    plt.close(fig)
+
+
+def _fig_aae_by_distance(path, v: _View) -> None:
+    plt, ticker, results = v.plt, v.ticker, v.results
+    bands = list(next(iter(results.values())).metrics["aae_by_distance_deg"])
+    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    width = 0.8 / max(len(results), 1)
+    for k, (name, r) in enumerate(results.items()):
+        vals = [r.metrics["aae_by_distance_deg"][b] for b in bands]
+        ax.bar(
+            np.arange(len(bands)) + (k - (len(results) - 1) / 2) * width,
+            vals,
+            width,
+            label=name,
+        )
+    ax.set_xticks(np.arange(len(bands)), [f"{b} m" for b in bands])
+    ax.set_yscale("log")
+    ax.yaxis.set_major_locator(ticker.LogLocator(subs=(1.0, 2.0, 5.0)))
+    ax.yaxis.set_major_formatter(ticker.FuncFormatter(lambda v, _: f"{v:g}"))
+    ax.yaxis.set_minor_formatter(ticker.NullFormatter())
+    ax.set_xlabel("distance between current position and home")
+    ax.set_ylabel("AAE over answered pairs (deg, log scale)")
+    ax.set_title("homing error by distance from home", fontsize=10)
+    ax.grid(alpha=0.3, axis="y")
+    ax.legend(fontsize=7, ncol=2)
+    _save(fig, path)
+    plt.close(fig)
+
+
+def _fig_vector_fields(path, v: _View) -> None:
+    plt, poses, xy, sel, field_home, current, results = (
+        v.plt,
+        v.poses,
+        v.xy,
+        v.sel,
+        v.field_home,
+        v.current,
+        v.results,
+    )
+    names = list(results)
+    # Near-square grid: 4 methods as 2 x 2 (not 3 + 1), 6 as 3 x 2, 7 as 3 x 3.
+    cols = min(3, int(np.ceil(np.sqrt(len(names)))))
+    rows = int(np.ceil(len(names) / cols))
+    fig, axes = plt.subplots(rows, cols, figsize=(5.0 * cols, 4.3 * rows), squeeze=False)
+    q = None
+    for ax, name in zip(axes.ravel(), names, strict=False):
+        r = results[name]
+        q = _vector_field(
+            ax,
+            xy[poses.ok],
+            xy[field_home],
+            xy[current[sel]],
+            r.est_rad[sel],
+            np.rad2deg(r.err_rad[sel]),
+            f"{name}: AAE here {_nanmean_deg(r.err_rad[sel]):.1f}°\noverall "
+            f"{r.metrics['aae_deg']:.1f}°, RR {r.metrics.get('rr', float('nan')):.2f}, "
+            f"CA {r.metrics.get('ca', float('nan')):.2f}",
+            r.answered[sel],
+        )
+    for ax in axes[:, 1:].ravel():
+        ax.set_ylabel("")
+    for ax in axes.ravel()[len(names) :]:
+        ax.axis("off")
+    fig.colorbar(q, ax=axes, label="angular error (deg)", shrink=0.8)
+    _save(fig, path)
+    plt.close(fig)
+
+
+# Figure key -> (draw(path, view), whether this report has it); report.md keeps this order.
+FIGURES = {
+    "vector_field": (_fig_vector_field, lambda v: True),
+    "aae_map": (_fig_aae_map, lambda v: len(v.home_list) > 1),
+    "error_cumulative": (_fig_error_cumulative, lambda v: True),
+    "aae_by_distance": (
+        _fig_aae_by_distance,
+        lambda v: "aae_by_distance_deg" in next(iter(v.results.values())).metrics,
+    ),
+    "vector_fields": (_fig_vector_fields, lambda v: len(v.results) > 1),
+}
+
+
 def write_report(out_dir, data: ReportData, workers: int = 1) -> Path:
     """Draw the figures and write ``report.md`` into ``out_dir``; returns the report's path.
 
@@ -190,178 +404,29 @@ def write_report(out_dir, data: ReportData, workers: int = 1) -> Path:
         and all((out_dir / name).is_file() for name in _figures_in(report_path.read_text()))
     ):
         return report_path
-    plt = pyplot()
     from matplotlib import ticker
 
-    xy = poses.xy
     primary = settings.method if settings.method in results else next(iter(results))
-    sel = home == field_home
-    figures: dict[str, object] = {}  # figure key -> function drawing it into out_dir/key.png
-
-    # 1. vector field for one home
-    res = results[primary]
-
-    def vector_field(path):
-        fig, ax = plt.subplots(figsize=(6.4, 5.2))
-        q = _vector_field(
-            ax,
-            xy[poses.ok],
-            xy[field_home],
-            xy[current[sel]],
-            res.est_rad[sel],
-            np.rad2deg(res.err_rad[sel]),
-            f"{primary}, align={settings.align}: homing directions to "
-            f"{dataset.ids[field_home]}\nAAE {_nanmean_deg(res.err_rad[sel]):.1f}°",
-            res.answered[sel],
-        )
-        fig.colorbar(q, ax=ax, label=f"angular error (deg, clipped at {ERROR_MAX_DEG:.0f})")
-        _save(fig, path)
-        plt.close(fig)
-
-    figures["vector_field"] = vector_field
-
-    # 2. AAE per home over the floor plan
-    def aae_map(path):
-        per_home = res.metrics["aae_per_home_deg"]
-        vals = np.array([per_home.get(dataset.ids[h], np.nan) for h in home_list])
-        hxy = xy[home_list]
-        fig, ax = plt.subplots(figsize=(6.4, 5.2))
-        sc = ax.scatter(
-            hxy[:, 0],
-            hxy[:, 1],
-            c=vals,
-            cmap="magma_r",
-            marker="s",
-            s=(240.0 * 35 / max(len(home_list), 35)),
-            vmin=0,
-            vmax=max(float(np.nanmax(vals)), 1.0),
-            edgecolors="k",
-            linewidths=0.3,
-        )
-        fmt = "{:.1f}" if np.nanmax(vals) < 10 else "{:.0f}"
-        for (x, y), v in zip(hxy, vals, strict=True):
-            ax.text(
-                x,
-                y,
-                fmt.format(v),
-                ha="center",
-                va="center",
-                fontsize=6,
-                color="w" if v > 0.6 * np.nanmax(vals) else "k",
-            )
-        ax.set_aspect("equal")
-        pad = 0.6 * _spacing(xy)
-        ax.set_xlim(np.nanmin(hxy[:, 0]) - pad, np.nanmax(hxy[:, 0]) + pad)
-        ax.set_ylim(np.nanmin(hxy[:, 1]) - pad, np.nanmax(hxy[:, 1]) + pad)
-        ax.set_xlabel("x (m, east)")
-        ax.set_ylabel("y (m, north)")
-        ax.set_title(
-            f"{primary}: AAE per home position (deg), mean {res.metrics['aae_deg']:.1f}°",
-            fontsize=10,
-        )
-        fig.colorbar(sc, ax=ax, label="AAE over all current positions (deg)")
-        _save(fig, path)
-        plt.close(fig)
-
-    if len(home_list) > 1:
-        figures["aae_map"] = aae_map
-
-    # 3. cumulative error curve, every method (abstentions never reach the curve's top)
-    def error_cumulative(path):
-        fig, ax = plt.subplots(figsize=(6.4, 4.0))
-        for name, r in results.items():
-            err = np.sort(np.rad2deg(r.err_rad[np.isfinite(r.err_rad)]))
-            frac = np.arange(1, len(err) + 1) / max(len(r.err_rad), 1)
-            m = r.metrics
-            ax.step(
-                np.r_[0.0, err, 180.0],
-                np.r_[0.0, frac, frac[-1] if len(frac) else 0.0],
-                where="post",
-                lw=1.6,
-                label=f"{name} (AAE {m['aae_deg']:.1f}°, coverage {m.get('coverage', 1):.2f})",
-            )
-        for x in (45, 90):
-            ax.axvline(x, color="0.5", ls=":", lw=1)
-            ax.text(x, 0.02, f" {x}°", color="0.35", fontsize=8, ha="left", va="bottom")
-        ax.set_xscale("symlog", linthresh=1.0)
-        ax.set_xlim(0, 180)
-        # Plain tick labels: the log axes' default 10^k labels go through mathtext (slow).
-        ax.set_xticks([0, 1, 10, 100, 180], ["0", "1", "10", "100", "180"])
-        ax.set_ylim(0, 1.01)
-        ax.set_xlabel("angular error (deg; linear below 1°, logarithmic above)")
-        ax.set_ylabel("fraction of all pairs with error ≤ x")
-        ax.set_title(
-            f"cumulative homing errors, align={settings.align}, {len(home)} pairs", fontsize=10
-        )
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=7, loc="upper left")
-        _save(fig, path)
-        plt.close(fig)
-
-    figures["error_cumulative"] = error_cumulative
-
-    # 4. AAE by distance band, every method
-    def aae_by_distance(path):
-        bands = list(next(iter(results.values())).metrics["aae_by_distance_deg"])
-        fig, ax = plt.subplots(figsize=(6.4, 4.0))
-        width = 0.8 / max(len(results), 1)
-        for k, (name, r) in enumerate(results.items()):
-            vals = [r.metrics["aae_by_distance_deg"][b] for b in bands]
-            ax.bar(
-                np.arange(len(bands)) + (k - (len(results) - 1) / 2) * width,
-                vals,
-                width,
-                label=name,
-            )
-        ax.set_xticks(np.arange(len(bands)), [f"{b} m" for b in bands])
-        ax.set_yscale("log")
-        ax.yaxis.set_major_locator(ticker.LogLocator(subs=(1.0, 2.0, 5.0)))
-        ax.yaxis.set_major_formatter(ticker.FuncFormatter(lambda v, _: f"{v:g}"))
-        ax.yaxis.set_minor_formatter(ticker.NullFormatter())
-        ax.set_xlabel("distance between current position and home")
-        ax.set_ylabel("AAE over answered pairs (deg, log scale)")
-        ax.set_title("homing error by distance from home", fontsize=10)
-        ax.grid(alpha=0.3, axis="y")
-        ax.legend(fontsize=7, ncol=2)
-        _save(fig, path)
-        plt.close(fig)
-
-    if "aae_by_distance_deg" in next(iter(results.values())).metrics:
-        figures["aae_by_distance"] = aae_by_distance
-
-    # 5. every method's vector field, same home
-    def vector_fields(path):
-        names = list(results)
-        # Near-square grid: 4 methods as 2 x 2 (not 3 + 1), 6 as 3 x 2, 7 as 3 x 3.
-        cols = min(3, int(np.ceil(np.sqrt(len(names)))))
-        rows = int(np.ceil(len(names) / cols))
-        fig, axes = plt.subplots(rows, cols, figsize=(5.0 * cols, 4.3 * rows), squeeze=False)
-        q = None
-        for ax, name in zip(axes.ravel(), names, strict=False):
-            r = results[name]
-            q = _vector_field(
-                ax,
-                xy[poses.ok],
-                xy[field_home],
-                xy[current[sel]],
-                r.est_rad[sel],
-                np.rad2deg(r.err_rad[sel]),
-                f"{name}: AAE here {_nanmean_deg(r.err_rad[sel]):.1f}°\noverall "
-                f"{r.metrics['aae_deg']:.1f}°, RR {r.metrics.get('rr', float('nan')):.2f}, "
-                f"CA {r.metrics.get('ca', float('nan')):.2f}",
-                r.answered[sel],
-            )
-        for ax in axes[:, 1:].ravel():
-            ax.set_ylabel("")
-        for ax in axes.ravel()[len(names) :]:
-            ax.axis("off")
-        fig.colorbar(q, ax=axes, label="angular error (deg)", shrink=0.8)
-        _save(fig, path)
-        plt.close(fig)
-
-    if len(results) > 1:
-        figures["vector_fields"] = vector_fields
-
+    view = _View(
+        pyplot(),
+        ticker,
+        dataset,
+        poses,
+        settings,
+        poses.xy,
+        home == field_home,
+        field_home,
+        current,
+        home,
+        home_list,
+        results,
+        results[primary],
+        primary,
+    )
+    # Figure key -> function drawing it into out_dir/key.png.
+    figures = {
+        key: partial(draw, v=view) for key, (draw, wanted) in FIGURES.items() if wanted(view)
+    }
     drawn = {key: f"{key}.png" for key in figures}
     _draw_figures({out_dir / drawn[key]: draw for key, draw in figures.items()}, workers)
 
