@@ -534,3 +534,20 @@ def test_auto_mask_and_guided_options_reach_the_settings(office, tmp_path):
     assert metrics["settings"]["alignment"]["guided"] is False
     assert metrics["align_summary"]["n_guided_model"] == 0
     assert EvaluateSettings().features.auto_mask and EvaluateSettings().alignment.guided
+
+
+def test_a_warm_rerun_forks_no_worker_pool(office, tmp_path, monkeypatch):
+    import alvimg.features
+
+    settings = EvaluateSettings(figures=False)
+    first = run_evaluate(office, settings, tmp_path / "a", workers=2).metrics
+    assert len(list((tmp_path / "a" / ".alvimg_cache" / "homing").glob("*.npz"))) == 4
+
+    def no_pool(workers=None):
+        raise AssertionError("a rerun with everything cached started a worker pool")
+
+    monkeypatch.setattr(alvimg.features, "worker_pool", no_pool)
+    again = run_evaluate(office, settings, tmp_path / "a", workers=2).metrics
+    for name, m in first["methods"].items():
+        assert again["methods"][name]["aae_deg"] == m["aae_deg"], name
+        assert again["methods"][name]["coverage"] == m["coverage"], name
