@@ -551,3 +551,20 @@ def test_a_warm_rerun_forks_no_worker_pool(office, tmp_path, monkeypatch):
     for name, m in first["methods"].items():
         assert again["methods"][name]["aae_deg"] == m["aae_deg"], name
         assert again["methods"][name]["coverage"] == m["coverage"], name
+
+
+def test_method_cache_key_follows_pairs_code_and_method(monkeypatch, tmp_path):
+    from alvimg.homing import run
+
+    feats = [_Bearings(np.eye(3)), _Bearings(np.eye(3))]
+    idx = np.array([0, 1, 2])
+    pairs = PairSet(np.array([0]), np.array([1]), np.zeros(1), feats, idx * 0, idx, idx)
+    content = [("key0", 512), ("key1", 512)]
+    d = run.pairs_digest(pairs, content)
+    turned = PairSet(np.array([0]), np.array([1]), np.ones(1), feats, idx * 0, idx, idx)
+    assert run.pairs_digest(turned, content) != d  # another alignment
+    assert run.pairs_digest(pairs, [("key0", 512), ("other", 512)]) != d  # other features
+    key = run.homing_cache_file("epipolar", d, tmp_path)
+    assert run.homing_cache_file("alv_matched", d, tmp_path) != key
+    monkeypatch.setattr(run, "_code_digest", lambda: "changed code")
+    assert run.homing_cache_file("epipolar", d, tmp_path) != key

@@ -40,23 +40,35 @@ def pairs_digest(pairs, content) -> str:
     return h.hexdigest()
 
 
+def _code_digest() -> str:
+    """A digest of the source the homing methods run: the homing package, alvimg.alv and
+    alvimg.conventions (what the methods import), so that changed code is never served an
+    old answer."""
+    import hashlib
+
+    root = Path(__file__).resolve().parents[1]
+    files = sorted((root / "homing").glob("*.py")) + [root / "alv.py", root / "conventions.py"]
+    h = hashlib.sha256()
+    for f in files:
+        h.update(f.name.encode())
+        h.update(f.read_bytes())
+    return h.hexdigest()
+
+
 def homing_cache_file(name: str, digest: str, cache_dir) -> Path:
     """The cache file of method ``name``'s answer for the pairs of :func:`pairs_digest`.
 
     The key also covers the method: its name, its signature with the default settings, and
-    the source of its module and of the homing base.
+    the source code of the methods (:func:`_code_digest`).
     """
     import hashlib
     import inspect
 
     from alvimg.homing import METHODS
-    from alvimg.homing import base as homing_base
 
     fn = METHODS[name]
-    h = hashlib.sha256(f"{HOMING_CACHE_VERSION} {name} {digest}".encode())
+    h = hashlib.sha256(f"{HOMING_CACHE_VERSION} {name} {digest} {_code_digest()}".encode())
     h.update(f"{fn.__qualname__}{inspect.signature(fn)}".encode())
-    for module in dict.fromkeys([inspect.getmodule(fn), homing_base]):
-        h.update(Path(module.__file__).read_bytes())
     return Path(cache_dir) / "homing" / f"{name}-{h.hexdigest()[:20]}.npz"
 
 
