@@ -247,6 +247,37 @@ def test_epipolar_translation_on_synthetic_bearings():
     assert not translation_direction(h[:5], c[:5])[3]
 
 
+def test_epipolar_corrects_a_full_rotation_a_fraction_of_a_degree_off():
+    """An essential model's rotation 0.5 deg off (about a tilted axis) biases the direction;
+    the 3-D rotation correction on the inliers removes the bias (noise-free bearings)."""
+    from scipy.spatial.transform import Rotation
+
+    from alvimg.homing.epipolar import translation_directions
+
+    rng = np.random.default_rng(5)
+    pts = rng.uniform(-4, 4, (300, 3))
+    t = np.array([1.5, -1.0, 0.0])  # a long baseline: rotation errors matter most there
+    h = pts - t
+    h /= np.linalg.norm(h, axis=1, keepdims=True)
+    c = pts / np.linalg.norm(pts, axis=1, keepdims=True)
+    off = Rotation.from_rotvec(np.deg2rad(0.5) * np.array([0.6, 0.8, 0.0])).as_matrix()
+    c = c @ off.T  # the current bearings rotated by a slightly wrong rotation
+    valid = np.ones((1, len(h)), bool)
+    truth = t / np.linalg.norm(t)
+
+    def error_deg(settings):
+        est, _, _, ok, _ = translation_directions(
+            h[None], c[None], valid, settings, refine=np.array([False])
+        )
+        assert ok[0]
+        return np.rad2deg(np.arccos(np.clip(est[0] @ truth, -1, 1)))
+
+    plain = error_deg(EpipolarSettings(refine_rotation_deg=0.0))
+    corrected = error_deg(EpipolarSettings())
+    assert plain > 0.2  # the wrong rotation does bias the fit
+    assert corrected < 0.01
+
+
 def test_cli_rejects_unknown_methods_with_one_error_line(tmp_path):
     ds = render.make_test_dataset(tmp_path / "d", "walls", nx=2, ny=1, width=256)
     runner = CliRunner()

@@ -10,7 +10,11 @@ vector of their constraint rows, and the sign puts the landmarks in front of bot
 replaces the yaw-only one and its translation joins the hypotheses. A yaw-only rotation (a
 compass, a degree or two off, which no match would then fit) is first corrected within
 ``refine_yaw_deg``: the yaw minimising the least-squares epipolar residual of the loosely
-fitting matches.
+fitting matches. An essential model's full rotation (a fraction of a degree off, mostly in
+tilt) is corrected on all three axes within ``refine_rotation_deg``: Gauss-Newton on the
+rotation and the translation together over the first fit's inliers. On office_grid with
+``--align features`` this took epipolar's AAE from 0.33 to 0.20 deg (0.15 with the true
+rotation), at 0.2 s more per 1190 pairs.
 
 A pair gets no direction when the evidence is weak: fewer than ``min_inliers`` inliers or
 less than ``min_inlier_fraction`` of its matches (with a wrong rotation few fit), no
@@ -40,6 +44,8 @@ class EpipolarSettings:
     min_sign_margin: float = 0.7  # fraction of inliers in front of both views for the sign
     planar: bool = False  # planar-motion prior t_z = 0 (1-match samples)
     refine_yaw_deg: float = 4.0  # yaw-only rotations (compass): correction searched within +-
+    refine_rotation_deg: float = 2.0  # full rotations (essential model): 3-D correction up to
+    refine_iterations: int = 5  # Gauss-Newton steps of that correction
     seed: int = 0  # sampling seed (results reproducible per pair)
 
 
@@ -154,6 +160,54 @@ def _best_yaw(h, c, inliers, settings) -> np.ndarray:
     return fine[k, cols] + np.clip(frac, -1.0, 1.0) * step
 
 
+def _rotation_matrices(omega) -> np.ndarray:
+    """Rodrigues: rotation vectors (..., 3) in rad -> matrices (..., 3, 3)."""
+    theta = np.linalg.norm(omega, axis=-1)[..., None, None]
+    k = omega / np.maximum(theta[..., 0], 1e-300)
+    kx = np.zeros(omega.shape + (3,))
+    kx[..., 0, 1], kx[..., 0, 2], kx[..., 1, 2] = -k[..., 2], k[..., 1], -k[..., 0]
+    kx = kx - np.swapaxes(kx, -1, -2)
+    eye = np.broadcast_to(np.eye(3), kx.shape)
+    return eye + np.sin(theta) * kx + (1.0 - np.cos(theta)) * (kx @ kx)
+
+
+def _best_rotation(h, c, inliers, t, settings) -> np.ndarray:
+    """Rotation correction (rotation vectors, rad, (G, 3)) of ``c`` minimising the epipolar
+    least-squares residual ``sum (t . (h x R c))^2`` of the inliers over the rotation and
+    ``t`` together (``t`` (G, 3) the first fit's): Gauss-Newton on the five unknowns with
+    the analytic Jacobian (``d r / d omega = (h . v) t - (t . v) h`` for ``v = R c``), the
+    correction capped at ``refine_rotation_deg``.
+    """
+    w = inliers.astype(float)
+    g = len(h)
+    cap = np.deg2rad(settings.refine_rotation_deg)
+    omega = np.zeros((g, 3))
+    t = t / np.maximum(np.linalg.norm(t, axis=1, keepdims=True), 1e-300)
+    for _ in range(settings.refine_iterations):
+        v = np.einsum("gij,gmj->gmi", _rotation_matrices(omega), c)
+        n = np.cross(h, v)
+        r = np.einsum("gi,gmi->gm", t, n)
+        # tangent basis of t: two unit vectors orthogonal to it
+        a = np.where(np.abs(t[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
+        b1 = np.cross(t, a)
+        b1 /= np.linalg.norm(b1, axis=1, keepdims=True)
+        b2 = np.cross(t, b1)
+        hv = np.einsum("gmi,gmi->gm", h, v)
+        tv = np.einsum("gi,gmi->gm", t, v)
+        j_omega = hv[..., None] * t[:, None, :] - tv[..., None] * h
+        j_t = np.stack([np.einsum("gi,gmi->gm", b1, n), np.einsum("gi,gmi->gm", b2, n)], -1)
+        jac = np.concatenate([j_omega, j_t], axis=-1) * w[..., None]  # (G, M, 5)
+        normal = np.swapaxes(jac, 1, 2) @ jac + 1e-12 * np.eye(5)
+        rhs = np.einsum("gmk,gm->gk", jac, r * w)
+        step = -np.linalg.solve(normal, rhs[..., None])[..., 0]
+        omega = omega + step[:, :3]  # left perturbation ~ added rotation vector (small)
+        norm = np.linalg.norm(omega, axis=1, keepdims=True)
+        omega = omega * np.minimum(1.0, cap / np.maximum(norm, 1e-300))
+        t = t + step[:, 3:4] * b1 + step[:, 4:5] * b2
+        t /= np.maximum(np.linalg.norm(t, axis=1, keepdims=True), 1e-300)
+    return omega
+
+
 def translation_directions(
     h, c, valid, settings=EpipolarSettings(), prior=None, rng=None, refine=None
 ):
@@ -197,6 +251,13 @@ def translation_directions(
         _, loose, _ = _fit(h, c, valid, 3.0 * thr, settings, prior, rng)
         yaw = np.where(refine, _best_yaw(h, c, loose, settings), 0.0)
         c = rotate_bearings_yaw(c, yaw[:, None])
+    if refine is not None and settings.refine_rotation_deg > 0 and not np.all(refine):
+        # An essential model's rotation is a fraction of a degree off: correct it on the
+        # inliers of a first fit (all three axes), then fit again.
+        t0, first, _ = _fit(h, c, valid, thr, settings, prior, np.random.default_rng(settings.seed))
+        omega = _best_rotation(h, c, first, t0, settings)
+        omega[refine] = 0.0
+        c = np.einsum("gij,gmj->gmi", _rotation_matrices(omega), c)
     t, inliers, s = _fit(h, c, valid, thr, settings, prior, rng)
     n_in = inliers.sum(axis=1)
     info, resid = s[:, -2], s[:, -1]
