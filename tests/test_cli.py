@@ -3,6 +3,7 @@
 import subprocess
 import sys
 
+import click
 from click.testing import CliRunner
 
 from alvimg import __version__
@@ -70,3 +71,94 @@ def test_process_pools_after_opencv_threads_ran_do_not_hang():
     )
     proc = subprocess.run([sys.executable, "-c", code], timeout=120, capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr
+
+
+def _render_walls(*args):
+    """A tiny walls render through the CLI (one 32 px capture, in this process)."""
+    tiny = ["--nx", "1", "--ny", "1", "--width", "32", "--supersample", "1", "--n-features", "20"]
+    return CliRunner().invoke(cli, ["-q", "render", "walls", *tiny, "-j", "1", *args])
+
+
+def test_render_writes_to_dash_o_and_the_positional_out_is_deprecated(tmp_path):
+    new, old = tmp_path / "new", tmp_path / "old"
+    result = _render_walls("-o", str(new))
+    assert result.exit_code == 0, result.output
+    assert result.output.startswith(f"wrote 1 captures (32x16 equirectangular) to {new} in ")
+    assert "warning" not in result.output
+    result = _render_walls(str(old))
+    assert result.exit_code == 0, result.output
+    assert "warning: a positional OUT is deprecated; use -o/--out OUT" in result.output
+    # The same render either way.
+    assert (old / "images" / "x00_y00.jpg").read_bytes() == (
+        new / "images" / "x00_y00.jpg"
+    ).read_bytes()
+    result = _render_walls(str(old), "-o", str(new))
+    assert result.exit_code == 2 and "error: give the output once" in result.output
+    result = _render_walls()
+    assert result.exit_code == 2 and "error: render needs an output: -o/--out OUT" in result.output
+
+
+def test_render_vertical_fov_and_its_deprecated_vfov_spelling(tmp_path):
+    from alvimg.conventions import Projection
+    from alvimg.dataset import load_dataset
+
+    strip = ["--projection", "cylindrical"]
+    result = _render_walls(*strip, "--vertical-fov", "-30", "30", "-o", str(tmp_path / "new"))
+    assert result.exit_code == 0 and "warning" not in result.output, result.output
+    result = _render_walls(*strip, "--vfov", "-30", "30", "-o", str(tmp_path / "old"))
+    assert result.exit_code == 0, result.output
+    assert "warning: --vfov LO HI is deprecated; use --vertical-fov LO HI" in result.output
+    for name in ("new", "old"):
+        assert load_dataset(tmp_path / name).projection == Projection("cylindrical", (-30, 30))
+    # Without one, a cylinder gets the library's default extent.
+    assert _render_walls(*strip, "-o", str(tmp_path / "default")).exit_code == 0
+    default = load_dataset(tmp_path / "default").projection
+    assert default == Projection("cylindrical", (-45.0, 45.0))
+    result = _render_walls("--vertical-fov", "-30", "30", "--vfov", "-20", "20", "-o", "x")
+    assert result.exit_code == 2 and "give the vertical field of view once" in result.output
+
+
+def test_render_and_export_options_are_settings_fields_with_the_library_defaults():
+    import dataclasses
+
+    from alvimg.cli.export import export_cmd
+    from alvimg.cli.render import render
+    from alvimg.logs.bags import ExportSettings
+    from alvimg.render import (
+        CaptureSettings,
+        ConditionSettings,
+        MeshSettings,
+        OfficeSettings,
+        RenderSettings,
+        WallsSettings,
+    )
+
+    def defaults(*classes):
+        """Field defaults; a name in several classes is the first's (camera_height, seed)."""
+        out = {}
+        for cls in classes:
+            instance = cls(**({"path": "m.glb"} if cls is MeshSettings else {}))
+            for f in dataclasses.fields(cls):
+                out.setdefault(f.name, getattr(instance, f.name))
+        out["projection"] = RenderSettings().projection.kind  # --projection gives its kind
+        return out
+
+    common = (CaptureSettings, ConditionSettings, RenderSettings)
+    checked = 0
+    for command, classes in (
+        (render.commands["walls"], (*common, WallsSettings)),
+        (render.commands["office"], (*common, OfficeSettings)),
+        (render.commands["mesh"], (*common, MeshSettings)),
+        (export_cmd, (ExportSettings,)),
+    ):
+        library = defaults(*classes)
+        for param in command.params:
+            if isinstance(param, click.Option) and param.name in library:
+                default = param.default
+                want = library[param.name]
+                if isinstance(want, tuple) and default is not None:
+                    default = tuple(default)
+                assert default == want, (command.name, param.name)
+                assert param.show_default or want is None, (command.name, param.name)
+                checked += 1
+    assert checked >= 60

@@ -34,6 +34,7 @@ def rendered(tmp_path_factory):
     run(
         "render",
         "office",
+        "-o",
         out,
         "--nx",
         3,

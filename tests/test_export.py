@@ -12,14 +12,16 @@ from alvimg.dataset import load_dataset
 OFFICE_GRID = str(Path(__file__).resolve().parents[1] / "datasets" / "office_grid")
 
 
-@pytest.mark.parametrize("name", ["run.bag", "run.mcap", "run.db3"])
-def test_export_then_import_round_trips(tmp_path, name):
+@pytest.mark.parametrize(
+    ("name", "storage"), [("run.bag", "ros1"), ("run.mcap", "mcap"), ("run.db3", "sqlite3")]
+)
+def test_export_then_import_round_trips(tmp_path, name, storage):
     pytest.importorskip("rosbags")
     runner = CliRunner()
     bag = tmp_path / name
-    result = runner.invoke(cli, ["export", OFFICE_GRID, str(bag)])
+    result = runner.invoke(cli, ["export", OFFICE_GRID, "-o", str(bag)])
     assert result.exit_code == 0, result.output
-    assert f"{bag}: 35 frames" in result.output
+    assert result.output == f"{bag}: 35 frames ({storage}) from office_grid\n"
     # Nothing but the bag is left beside it (no staging folder).
     assert sorted(p.name for p in tmp_path.iterdir()) == [name]
     result = runner.invoke(cli, ["import", str(bag), "-o", str(tmp_path / "back")])
@@ -37,10 +39,27 @@ def test_export_refuses_existing_and_unknown_suffix(tmp_path):
     runner = CliRunner()
     existing = tmp_path / "run.bag"
     existing.write_bytes(b"keep me")
-    result = runner.invoke(cli, ["export", OFFICE_GRID, str(existing)])
+    result = runner.invoke(cli, ["export", OFFICE_GRID, "-o", str(existing)])
     assert result.exit_code == 2
     assert "exists" in result.output
     assert existing.read_bytes() == b"keep me"
-    result = runner.invoke(cli, ["export", OFFICE_GRID, str(tmp_path / "run.xyz")])
+    result = runner.invoke(cli, ["export", OFFICE_GRID, "-o", str(tmp_path / "run.xyz")])
     assert result.exit_code == 2
     assert "--storage" in result.output
+    result = runner.invoke(cli, ["export", OFFICE_GRID])
+    assert result.exit_code == 2 and "error: export needs an output: -o/--out OUT" in result.output
+    bad = tmp_path / "x.bag"
+    result = runner.invoke(cli, ["export", OFFICE_GRID, "--period-s", "0", "-o", str(bad)])
+    assert result.exit_code == 2 and "period_s=0.0 must be" in result.output
+    assert not bad.exists()
+
+
+def test_export_positional_out_still_works_with_a_deprecation_line(tmp_path):
+    pytest.importorskip("rosbags")
+    bag = tmp_path / "old.mcap"
+    result = CliRunner().invoke(cli, ["export", OFFICE_GRID, str(bag)])
+    assert result.exit_code == 0, result.output
+    assert "warning: a second argument OUT is deprecated; use -o/--out OUT" in result.output
+    assert f"{bag}: 35 frames (mcap) from office_grid" in result.output
+    result = CliRunner().invoke(cli, ["export", OFFICE_GRID, str(bag), "-o", str(bag)])
+    assert result.exit_code == 2 and "give the output once" in result.output

@@ -387,6 +387,7 @@ def test_cli_render_walls_end_to_end_and_bad_input(tmp_path):
             "-q",
             "render",
             "walls",
+            "-o",
             str(out),
             "--world",
             "2",
@@ -400,7 +401,7 @@ def test_cli_render_walls_end_to_end_and_bad_input(tmp_path):
             "100",
             "--projection",
             "cylindrical",
-            "--vfov",
+            "--vertical-fov",
             "-30",
             "30",
             "--depth",
@@ -417,7 +418,7 @@ def test_cli_render_walls_end_to_end_and_bad_input(tmp_path):
     assert set(ds.meta.labels) >= {"features", "per_capture", "depth"}
     depth = np.load(out / "depth" / f"{ds.ids[0]}.npy")
     assert depth.shape == (ds.projection.height_for_width(128), 128)
-    res = runner.invoke(cli, ["render", "mesh", str(tmp_path / "missing.glb"), str(out)])
+    res = runner.invoke(cli, ["render", "mesh", str(tmp_path / "missing.glb"), "-o", str(out)])
     assert res.exit_code == 2 and "missing.glb: mesh file not found" in res.output
     assert "Traceback" not in res.output
 

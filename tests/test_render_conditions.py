@@ -397,7 +397,7 @@ def _cli(args):
 
 def test_cli_render_with_conditions_end_to_end(tmp_path):
     out = tmp_path / "night"
-    args = ["office", str(out), "--nx", "2", "--ny", "1", "--width", "256", "--workers", "1"]
+    args = ["office", "-o", str(out), "--nx", "2", "--ny", "1", "--width", "256", "--workers", "1"]
     cond = [
         "--camera", "two-lens", "--lens-baseline", "0.04", "--exposure", "0.3",
         "--exposure-jitter", "0.3", "--gamma-jitter", "0.05", "--wb-jitter", "0.05",
@@ -420,7 +420,7 @@ def test_cli_render_with_conditions_end_to_end(tmp_path):
     res = _cli(args + ["--overwrite"])
     assert res.exit_code == 0, res.output
     assert "conditions" not in load_dataset(out).meta.provenance
-    res = _cli(["office", str(tmp_path / "bare"), "--furniture", "none", "--rooms", "2",
+    res = _cli(["office", "-o", str(tmp_path / "bare"), "--furniture", "none", "--rooms", "2",
                 "--layout", "random", "--n-random", "4", "--min-separation", "0.6",
                 "--max-separation", "3", "--width", "256", "--workers", "1"])  # fmt: skip
     assert res.exit_code == 0, res.output
@@ -454,14 +454,14 @@ def test_cli_render_with_conditions_end_to_end(tmp_path):
     ],
 )
 def test_cli_bad_condition_values_are_one_error_with_exit_2(tmp_path, bad, message):
-    res = _cli(["office", str(tmp_path / "x"), "--width", "256", *bad])
+    res = _cli(["office", "-o", str(tmp_path / "x"), "--width", "256", *bad])
     assert res.exit_code == 2, res.output
     assert message in res.output and "Traceback" not in res.output
     assert not (tmp_path / "x" / "images").exists()
 
 
 def test_grid_outside_the_floor_says_where_free_floor_is(tmp_path):
-    res = _cli(["office", str(tmp_path / "x"), "--width", "256", "--origin", "3", "2"])
+    res = _cli(["office", "-o", str(tmp_path / "x"), "--width", "256", "--origin", "3", "2"])
     assert res.exit_code == 2
     assert "free floor lies within" in res.output and "--origin" in res.output
 
@@ -487,7 +487,7 @@ def test_readme_mesh_example_runs_on_the_generated_mesh(tmp_path, monkeypatch):
     )
     make_house_mesh.main()
     # The README's command (smaller images): the default grid lies on the mesh's free floor.
-    res = _cli(["mesh", str(glb), str(tmp_path / "house"), "--nx", "3", "--ny", "3",
+    res = _cli(["mesh", str(glb), "-o", str(tmp_path / "house"), "--nx", "3", "--ny", "3",
                 "--width", "128", "--workers", "1"])  # fmt: skip
     assert res.exit_code == 0, res.output
     assert len(load_dataset(tmp_path / "house")) == 9

@@ -6,7 +6,9 @@ from the library, and keeps an old spelling for one release with one ``warning:`
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable, Mapping
+from pathlib import Path
 
 import click
 
@@ -70,3 +72,61 @@ def given(ctx: click.Context, name: str) -> bool:
     """Whether the user set parameter ``name`` on the command line (not its default)."""
     source = ctx.get_parameter_source(name)
     return source is not None and source != click.core.ParameterSource.DEFAULT
+
+
+def field_default(cls, name: str):
+    """The settings dataclass ``cls``'s own default of field ``name`` (the CLI never restates it)."""
+    f = {f.name: f for f in dataclasses.fields(cls)}[name]
+    if f.default_factory is not dataclasses.MISSING:
+        return f.default_factory()
+    return f.default
+
+
+def setting(cls, field: str, *flags: str, **kw):
+    """A click option that fills field ``field`` of settings dataclass ``cls``.
+
+    The parameter is named after the field, its default is the dataclass's (shown in
+    ``--help``), and a boolean field becomes a flag; ``kw`` are click's (type, help, ...).
+    """
+    default = field_default(cls, field)
+    if isinstance(default, bool):
+        kw.setdefault("is_flag", True)
+    return click.option(*flags, field, default=default, show_default=True, **kw)
+
+
+def take(options: dict, cls, exclude=()) -> dict:
+    """Remove and return the entries of ``options`` that fill fields of ``cls``.
+
+    Names in ``exclude`` stay (an option of the same name that belongs to other settings).
+    """
+    names = {f.name for f in dataclasses.fields(cls)} - set(exclude)
+    return {name: options.pop(name) for name in list(options) if name in names}
+
+
+def output_path(
+    out: Path | None, old_out: Path | None, command: str, old: str = "a positional OUT"
+) -> Path:
+    """The output of ``command`` from ``-o/--out``, or from the deprecated positional OUT.
+
+    ``old`` names the old spelling in the deprecation line.
+    """
+    if old_out is not None:
+        if out is not None:
+            raise AlvimgError(f"give the output once: -o {out} or OUT {old_out}, not both")
+        deprecated(old, "-o/--out OUT")
+        out = old_out
+    if out is None:
+        raise AlvimgError(f"{command} needs an output: -o/--out OUT")
+    return Path(out)
+
+
+def vertical_fov(new, old, old_flag: str = "--vfov"):
+    """``--vertical-fov LO HI``, or its deprecated spelling ``old_flag`` (one, not both)."""
+    if old is not None:
+        if new is not None:
+            raise AlvimgError(
+                f"give the vertical field of view once: --vertical-fov, not {old_flag}"
+            )
+        deprecated(f"{old_flag} LO HI", "--vertical-fov LO HI")
+        new = old
+    return None if new is None else tuple(float(a) for a in new)

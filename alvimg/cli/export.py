@@ -1,14 +1,16 @@
-"""``alvimg export DATASET OUT``: a dataset folder written as a ROS bag (the inverse of import)."""
+"""``alvimg export DATASET -o OUT``: a dataset folder written as a ROS bag (the inverse of import)."""
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import shutil
 from pathlib import Path
 
 import click
 
-from alvimg.logs.bags import STORAGES
+from alvimg.cli.common import output_path, setting
+from alvimg.logs.bags import STORAGES, ExportSettings
 
 # The bag format a suffix asks for; a name without one of these needs --storage.
 STORAGE_OF_SUFFIX = {".bag": "ros1", ".mcap": "mcap", ".db3": "sqlite3"}
@@ -16,42 +18,56 @@ STORAGE_OF_SUFFIX = {".bag": "ros1", ".mcap": "mcap", ".db3": "sqlite3"}
 
 @click.command("export")
 @click.argument("dataset", type=click.Path(exists=True, file_okay=False, path_type=Path))
-@click.argument("out", type=click.Path(path_type=Path))
+@click.argument("old_out", metavar="[OUT]", type=click.Path(path_type=Path), required=False)
+@click.option(
+    "-o",
+    "--out",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="The bag to write: .bag (ROS 1), .mcap or .db3 (ROS 2); a second argument OUT "
+    "still works, deprecated.",
+)
 @click.option(
     "--storage",
     type=click.Choice(STORAGES),
     default=None,
-    help="Bag format (default from OUT's suffix: .bag ros1, .mcap mcap, .db3 sqlite3).",
+    help="Bag format [default: from OUT's suffix: "
+    + ", ".join(f"{suffix} {name}" for suffix, name in STORAGE_OF_SUFFIX.items())
+    + "].",
 )
-@click.option("--image-topic", default="/camera/image", show_default=True, help="Image topic.")
-@click.option("--pose-topic", default="/odom", show_default=True, help="Odometry topic.")
-@click.option(
+@setting(ExportSettings, "image_topic", "--image-topic", help="Image topic.")
+@setting(ExportSettings, "pose_topic", "--pose-topic", help="Odometry topic.")
+@setting(
+    ExportSettings,
+    "heading_column",
     "--heading-column",
-    default="heading",
-    show_default=True,
     help="captures.csv column of the headings written as poses (e.g. heading_true).",
 )
-@click.option(
+@setting(
+    ExportSettings,
+    "period_s",
     "--period-s",
     type=float,
-    default=0.1,
-    show_default=True,
     help="Seconds between frames where the dataset has no t column.",
 )
-def export_cmd(dataset: Path, out: Path, storage: str | None, **options) -> None:
-    """Write DATASET as a robot log OUT: one CompressedImage per capture (the image file's
-    bytes) and an Odometry pose at the same stamp (REP-103: yaw = 90 - heading).
+def export_cmd(
+    dataset: Path, old_out: Path | None, out: Path | None, storage: str | None, **options
+) -> None:
+    """Write DATASET as a robot log (-o OUT): one CompressedImage per capture (the image
+    file's bytes) and an Odometry pose at the same stamp (REP-103: yaw = 90 - heading).
 
     Makes a bag to try `alvimg import` and `alvimg replay` on, or to feed ROS tools.
 
     \b
-      alvimg export datasets/office_grid run.mcap
+      alvimg export datasets/office_grid -o run.mcap
       alvimg import run.mcap --list
     """
     from alvimg.dataset import load_dataset
     from alvimg.errors import AlvimgError
     from alvimg.logs.bags import write_dataset_bag
 
+    out = output_path(out, old_out, "export", old="a second argument OUT")
+    settings = ExportSettings(**options)
     if storage is None:
         storage = STORAGE_OF_SUFFIX.get(out.suffix.lower())
         if storage is None:
@@ -68,7 +84,7 @@ def export_cmd(dataset: Path, out: Path, storage: str | None, **options) -> None
     shutil.rmtree(staging, ignore_errors=True)
     staging.mkdir(parents=True)
     try:
-        write_dataset_bag(ds, staging / out.name, storage, **options)
+        write_dataset_bag(ds, staging / out.name, storage, **dataclasses.asdict(settings))
         os.replace(staging / out.name, out)
     finally:
         shutil.rmtree(staging, ignore_errors=True)

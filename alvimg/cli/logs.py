@@ -6,9 +6,8 @@ from pathlib import Path
 
 import click
 
-from alvimg.cli.common import deprecated
+from alvimg.cli.common import output_path
 from alvimg.conventions import PROJECTIONS
-from alvimg.errors import AlvimgError
 from alvimg.logs.common import PAIRINGS, ImportSettings
 from alvimg.logs.headings import FORWARD_AXES, MAGNETOMETER_FRAMES
 
@@ -143,13 +142,7 @@ def import_cmd(
                 + (f" ({len(topics)} stream(s), all empty)" if topics else " and no streams")
             )
         return
-    if old_out is not None:
-        if out is not None:
-            raise AlvimgError(f"give the output folder once: -o {out} or OUT {old_out}, not both")
-        deprecated("a second argument OUT", "-o/--out OUT")
-        out = old_out
-    if out is None:
-        raise AlvimgError("import needs an output folder: -o/--out OUT (or --list)")
+    out = output_path(out, old_out, "import (without --list)", old="a second argument OUT")
     if not options["vertical_fov_deg"]:
         options["vertical_fov_deg"] = None
     path = import_source(source, out, ImportSettings(**options))

@@ -12,6 +12,7 @@ images, each decoded and written only when the subsampling keeps it.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -502,14 +503,32 @@ class BagWriter:
         self.write(topic, MAGNETIC, t_s, msg)
 
 
+@dataclass(frozen=True)
+class ExportSettings:
+    """How :func:`write_dataset_bag` (``alvimg export``) writes a dataset as a bag."""
+
+    image_topic: str = "/camera/image"  # sensor_msgs/CompressedImage frames
+    pose_topic: str = "/odom"  # nav_msgs/Odometry poses at the image stamps
+    heading_column: str = "heading"  # captures.csv column of the headings (e.g. heading_true)
+    period_s: float = 0.1  # seconds between frames where the dataset has no t column
+
+    def __post_init__(self) -> None:
+        for name in ("image_topic", "pose_topic"):
+            topic = getattr(self, name)
+            if not topic.startswith("/") or any(c.isspace() for c in topic):
+                raise AlvimgError(f"{name}={topic!r} must be a ROS topic name like /camera/image")
+        if not np.isfinite(self.period_s) or self.period_s <= 0:
+            raise AlvimgError(f"period_s={self.period_s!r} must be a finite number of seconds > 0")
+
+
 def write_dataset_bag(
     dataset,
     path: str | Path,
     storage: str = "sqlite3",
-    image_topic: str = "/camera/image",
-    pose_topic: str = "/odom",
-    heading_column: str = "heading",
-    period_s: float = 0.1,
+    image_topic: str = ExportSettings.image_topic,
+    pose_topic: str = ExportSettings.pose_topic,
+    heading_column: str = ExportSettings.heading_column,
+    period_s: float = ExportSettings.period_s,
 ) -> Path:
     """Write a dataset folder as a bag: CompressedImage frames (file bytes as they are) and
     Odometry poses at the same stamps, for captures with a position and a heading.
@@ -520,6 +539,7 @@ def write_dataset_bag(
     """
     import cv2
 
+    ExportSettings(image_topic, pose_topic, heading_column, period_s)  # validates them
     path = Path(path)
     if heading_column != "heading" and heading_column not in dataset.extra:
         raise AlvimgError(

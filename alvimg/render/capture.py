@@ -53,6 +53,7 @@ from alvimg.utils import (
 
 LAYOUTS = ("grid", "random", "csv")
 HEADINGS = ("random", "fixed", "given")
+IMAGE_FORMATS = ("jpg", "png")
 STATE_FILE = "render.json"
 
 
@@ -112,7 +113,7 @@ class CaptureSettings:
             raise AlvimgError("headings='given' needs layout='csv' with a heading column")
         if self.layout == "csv" and not self.positions_csv:
             raise AlvimgError("layout='csv' needs positions_csv")
-        if self.image_format not in ("jpg", "png"):
+        if self.image_format not in IMAGE_FORMATS:
             raise AlvimgError(f"image_format={self.image_format!r} must be 'jpg' or 'png'")
         if not 1 <= self.jpeg_quality <= 100:
             raise AlvimgError(f"jpeg_quality={self.jpeg_quality} must be in 1..100")

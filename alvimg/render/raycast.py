@@ -22,6 +22,9 @@ from alvimg.render.scene import Scene
 
 # A light from the south-west, up high: every axis-aligned face orientation gets its own shade.
 LIGHT_DIR_WORLD = np.array([0.35, 0.55, 0.76]) / np.linalg.norm([0.35, 0.55, 0.76])
+# A render's vertical extent (bottom, top latitude, degrees) where none is asked for: the whole
+# sphere, or 45 degrees either side of the horizon for a cylinder (it cannot reach the poles).
+DEFAULT_VERTICAL_FOV_DEG = {"equirectangular": (-90.0, 90.0), "cylindrical": (-45.0, 45.0)}
 
 
 @dataclass(frozen=True)
