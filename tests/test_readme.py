@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import os
 import re
+import resource
 import shutil
 import subprocess
 import sys
@@ -122,6 +123,11 @@ def _copy_of_repository(dest: Path) -> Path:
     return clone
 
 
+def _children_cpu_s() -> float:
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
+
+
 @pytest.mark.slow
 def test_readme_console_examples_run_as_written(tmp_path):
     if shutil.which("git") is None or not (ROOT / ".git").exists():
@@ -138,7 +144,7 @@ def test_readme_console_examples_run_as_written(tmp_path):
     failures = []
     for block in blocks:
         for command, expected in block:
-            t0 = time.perf_counter()
+            t0, cpu0 = time.perf_counter(), _children_cpu_s()
             proc = subprocess.run(
                 ["bash", "-c", command],
                 cwd=clone,
@@ -150,7 +156,8 @@ def test_readme_console_examples_run_as_written(tmp_path):
                 timeout=600,
                 check=False,
             )
-            print(f"{time.perf_counter() - t0:6.1f} s  $ {command.splitlines()[0][:90]}")
+            wall, cpu = time.perf_counter() - t0, _children_cpu_s() - cpu0
+            print(f"{wall:6.1f} s ({cpu:5.1f} s CPU)  $ {command.splitlines()[0][:80]}")
             actual = proc.stdout.splitlines()
             if proc.returncode != 0:
                 failures.append(f"$ {command}\nexit {proc.returncode}\n{proc.stdout}")
