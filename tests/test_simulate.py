@@ -114,12 +114,21 @@ def _mixed_runs():
     return settings, seeds
 
 
-def test_batched_engine_equals_the_plain_loop():
+@pytest.fixture(scope="module")
+def mixed():
+    """The mixed runs with their plain-loop and batched results, computed once for the module.
+
+    Returns ``(settings, seeds, plain, batched)``; the tests only read the results.
+    """
     settings, seeds = _mixed_runs()
     plain = RunResults.concatenate(
         [simulate_run(s, seed) for s, seed in zip(settings, seeds, strict=True)]
     )
-    batched = simulate_runs(settings, seeds)
+    return settings, seeds, plain, simulate_runs(settings, seeds)
+
+
+def test_batched_engine_equals_the_plain_loop(mixed):
+    settings, seeds, plain, batched = mixed
     np.testing.assert_array_equal(batched.success, plain.success)
     np.testing.assert_array_equal(batched.reason, plain.reason)
     np.testing.assert_array_equal(batched.iterations, plain.iterations)
@@ -131,11 +140,8 @@ def test_batched_engine_equals_the_plain_loop():
     assert {ARRIVED, BLIND} <= set(plain.reason.tolist())
 
 
-def test_float32_batches_agree_with_the_plain_loop():
-    settings, seeds = _mixed_runs()
-    plain = RunResults.concatenate(
-        [simulate_run(s, seed) for s, seed in zip(settings, seeds, strict=True)]
-    )
+def test_float32_batches_agree_with_the_plain_loop(mixed):
+    settings, seeds, plain, _ = mixed
     fast = simulate_runs(settings, seeds, dtype="float32")
     np.testing.assert_array_equal(fast.success, plain.success)
     np.testing.assert_array_equal(fast.reason, plain.reason)
@@ -146,11 +152,10 @@ def test_float32_batches_agree_with_the_plain_loop():
         simulate_runs(settings[:1], seeds[:1], dtype="float16")
 
 
-def test_batching_does_not_change_results():
-    settings, seeds = _mixed_runs()
+def test_batching_does_not_change_results(mixed):
+    settings, seeds, _, whole = mixed
     one_per_batch = simulate_runs(settings, seeds, chunk_points=1)
     reversed_order = simulate_runs(settings[::-1], seeds[::-1])
-    whole = simulate_runs(settings, seeds)
     for other in (one_per_batch, reversed_order):
         order = slice(None) if other is one_per_batch else slice(None, None, -1)
         np.testing.assert_array_equal(other.iterations[order], whole.iterations)
