@@ -7,35 +7,34 @@ from pathlib import Path
 
 import click
 
-from alvimg.conventions import PROJECTIONS
+from alvimg.cli.common import setting
+from alvimg.conventions import PROJECTIONS, Projection
+from alvimg.features import FeatureSettings
 from alvimg.homing import METHOD_INFO
-
-ALIGN = click.Choice(["auto", "compass", "features", "visual", "none"])
+from alvimg.online import ONLINE_ALIGN, OnlineSettings
 
 
 def _settings(method: str, align: str, max_width: int | None = None):
-    from alvimg.features import FeatureSettings
-    from alvimg.online import OnlineSettings
-
     features = FeatureSettings() if max_width is None else FeatureSettings(max_width=max_width)
     return OnlineSettings(method=method, align=align, features=features)
 
 
 def _common(f):
-    f = click.option(
+    f = setting(
+        OnlineSettings,
+        "align",
         "--align",
-        type=ALIGN,
-        default="auto",
-        show_default=True,
+        type=click.Choice(ONLINE_ALIGN),
         help="How the two views are turned into one frame: compass (both "
         "headings given), features (RANSAC rotation of matched SIFT "
         "bearings), visual (image-difference compass) or none; auto = "
         "compass when both headings are known, else features.",
     )(f)
-    f = click.option(
+    f = setting(
+        OnlineSettings,
+        "method",
         "--method",
-        default="alv_matched",
-        show_default=True,
+        type=click.Choice(tuple(METHOD_INFO)),
         help="Homing method, one of: "
         + "; ".join(f"{k} ({v.summary})" for k, v in METHOD_INFO.items())
         + ".",
@@ -63,7 +62,7 @@ def _common(f):
 @click.option(
     "--projection",
     type=click.Choice(PROJECTIONS),
-    default="equirectangular",
+    default=Projection().kind,
     show_default=True,
     help="Projection of both panoramas.",
 )
@@ -75,14 +74,15 @@ def _common(f):
     default=None,
     metavar="LO HI",
     help="Latitude of the bottom and top image edges, degrees "
-    "(default -90 90; needed for cylindrical).",
+    f"[default: {' '.join(f'{a:g}' for a in Projection().vertical_fov_deg)}; needed for "
+    "cylindrical].",
 )
 @click.option(
     "--max-width",
     type=int,
     default=None,
     help="Working width: wider panoramas are downscaled to it while decoding, which bounds "
-    "memory [default: 3072].",
+    f"memory [default: {FeatureSettings.max_width}].",
 )
 @click.option("--json", "as_json", is_flag=True, help="Print the result as JSON.")
 @_common
@@ -112,7 +112,7 @@ def home(
     def rad(deg, option):
         return None if deg is None else float(np.deg2rad(check_heading_deg(deg, option)))
 
-    fov = tuple(vertical_fov_deg) if vertical_fov_deg else (-90.0, 90.0)
+    fov = tuple(vertical_fov_deg) if vertical_fov_deg else Projection().vertical_fov_deg
     agent = HomingAgent(
         snapshot,
         rad(home_heading_deg, "--home-heading"),

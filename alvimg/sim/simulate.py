@@ -31,13 +31,18 @@ from typing import NamedTuple
 import numpy as np
 
 from alvimg.alv import average_landmark_vector, homing_direction, homing_vector
-from alvimg.conventions import angles_from_bearings, rotate_bearings_yaw, xy_from_compass
+from alvimg.conventions import (
+    PROJECTIONS,
+    angles_from_bearings,
+    rotate_bearings_yaw,
+    xy_from_compass,
+)
 from alvimg.errors import AlvimgError
 from alvimg.sim.worlds import WallWorld
 
-# The dataset's projection names (alvimg.conventions): a cylindrical panorama keeps the floor-plane
-# part of every ray at unit length, an equirectangular (spherical) one the whole ray.
-PROJECTIONS = ("cylindrical", "equirectangular")
+# PROJECTIONS are the dataset's projection names (alvimg.conventions), the one vocabulary of
+# every command: a cylindrical panorama keeps the floor-plane part of every ray at unit length,
+# an equirectangular (spherical) one the whole ray.
 # The spellings before 0.2; accepted with a deprecation warning.
 LEGACY_PROJECTIONS = {"cylinder": "cylindrical", "sphere": "equirectangular"}
 HOME_VIEWS = ("snapshot", "same_features")
