@@ -471,7 +471,10 @@ def test_rig_route(tmp_path):
     # The rig's virtual views are a quarter of the panorama wide: 384 px leaves 96 px views
     # that register 2 of 9, 768 px all 9.
     root = render_grid(tmp_path / "g768", width=768, seed=1)
-    settings = PoseSettings(route="rig", extractor="colmap", num_threads=1)  # COLMAP's example
+    # COLMAP's example (its SIFT). Two threads: the checks below hold tolerances, not exact
+    # numbers, so COLMAP's thread-order differences (micrometres here) do not matter, and the
+    # 108 virtual views extract and match in about half the time.
+    settings = PoseSettings(route="rig", extractor="colmap", num_threads=2)
     result = run_poses(root, tmp_path / "out", settings)
     check_accuracy(read_poses(result.poses_csv), root)
     rec = pycolmap.Reconstruction(result.model_dir / "0")
