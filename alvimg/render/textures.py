@@ -25,7 +25,9 @@ _FONTS = (
 
 
 def _rgb(color) -> tuple[int, int, int]:
-    return tuple(int(np.clip(c, 0, 255)) for c in color)
+    # min/max, not np.clip: the same integers without numpy's per-scalar overhead (this runs
+    # ~20k times per office).
+    return tuple(int(min(max(c, 0), 255)) for c in color)
 
 
 def random_word(rng: np.random.Generator, lo: int = 1, hi: int = 4) -> str:
