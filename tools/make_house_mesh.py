@@ -8,7 +8,7 @@ The office of :mod:`alvimg.render.office` (7 m x 6 m x 2.7 m, centred on the ori
 z = 0) as one mesh per material with PNG textures, so the README's mesh example runs from a
 fresh clone without any third-party file:
 
-    alvimg render mesh house.glb house --nx 3 --ny 3 --width 512
+    alvimg render mesh house.glb -o house --nx 2 --ny 2 --width 256
 """
 
 from __future__ import annotations

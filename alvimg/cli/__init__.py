@@ -134,7 +134,7 @@ def cli(verbose: int, quiet: bool) -> None:
     Typical jobs:
       alvimg evaluate datasets/office_grid     score homing over a capture grid
       alvimg simulate --paper                  re-run the paper's simulation study
-      alvimg render office OUT                 render a synthetic dataset with truth
+      alvimg render office -o OUT              render a synthetic dataset with truth
 
     Run `alvimg COMMAND --help` for each command's options.
     """
