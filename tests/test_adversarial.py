@@ -36,9 +36,13 @@ REPO = Path(__file__).resolve().parents[1]
 # Fixtures and helpers
 # ---------------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
-def tiny(tmp_path_factory):
-    """A 2 x 2 grid (0.5 m) of 256 x 128 office panoramas: the cheapest dataset to score."""
-    return render.make_test_dataset(tmp_path_factory.mktemp("tiny") / "ds", "office", 2, 2)
+def tiny(office_dataset):
+    """A 2 x 2 grid (0.5 m) of 256 x 128 office panoramas: the cheapest dataset to score.
+
+    The session's shared render (conftest; test_bad_input scores the same grid): tests that
+    change it work on a copy.
+    """
+    return office_dataset(nx=2, ny=2)
 
 
 def copy(src, tmp_path, name="ds"):
