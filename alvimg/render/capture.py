@@ -160,7 +160,9 @@ def build_scene(settings: SceneSettings) -> Scene:
     raise AlvimgError(f"unknown scene settings {type(settings).__name__}")
 
 
-@lru_cache(maxsize=2)
+# A few scenes per process (an office is ~25 MB of textures): a process that renders several
+# scenes in turn (the test suite: 20 distinct scenes, 29 builds with 2 kept) builds each once.
+@lru_cache(maxsize=8)
 def _cached(settings: SceneSettings, engine: str) -> tuple[Scene, Raycaster]:
     scene = build_scene(settings)
     return scene, Raycaster(scene, engine)
