@@ -53,6 +53,7 @@ from alvimg.utils import (
 
 LAYOUTS = ("grid", "random", "csv")
 HEADINGS = ("random", "fixed", "given")
+IMAGE_FORMATS = ("jpg", "png")
 STATE_FILE = "render.json"
 
 
@@ -112,7 +113,7 @@ class CaptureSettings:
             raise AlvimgError("headings='given' needs layout='csv' with a heading column")
         if self.layout == "csv" and not self.positions_csv:
             raise AlvimgError("layout='csv' needs positions_csv")
-        if self.image_format not in ("jpg", "png"):
+        if self.image_format not in IMAGE_FORMATS:
             raise AlvimgError(f"image_format={self.image_format!r} must be 'jpg' or 'png'")
         if not 1 <= self.jpeg_quality <= 100:
             raise AlvimgError(f"jpeg_quality={self.jpeg_quality} must be in 1..100")
@@ -159,7 +160,9 @@ def build_scene(settings: SceneSettings) -> Scene:
     raise AlvimgError(f"unknown scene settings {type(settings).__name__}")
 
 
-@lru_cache(maxsize=2)
+# A few scenes per process (an office is ~25 MB of textures): a process that renders several
+# scenes in turn (the test suite: 20 distinct scenes, 29 builds with 2 kept) builds each once.
+@lru_cache(maxsize=8)
 def _cached(settings: SceneSettings, engine: str) -> tuple[Scene, Raycaster]:
     scene = build_scene(settings)
     return scene, Raycaster(scene, engine)
