@@ -17,6 +17,8 @@ result home-first: undisturbed, a pair's matches and rotation are evaluate's.
 from __future__ import annotations
 
 import logging
+import os
+import sys
 import time
 from dataclasses import dataclass, replace
 
@@ -181,6 +183,46 @@ def _home_first(pm: PairMatches, swap: bool) -> PairMatches:
     return PairMatches(pm.matches[:, ::-1].copy(), pm.inliers, turned)
 
 
+_SETUP = {"done": False}
+M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3  # glibc mallopt parameters
+MALLOC_KEEP_BYTES = 64 << 20  # blocks up to this size come from (and return to) the heap
+
+
+def worker_setup() -> None:
+    """Once per worker process: one thread for OpenCV / OpenBLAS, and glibc's heap for big
+    arrays.
+
+    A Dask nanny started with its default config (``dask worker`` on a cluster) sets
+    ``MALLOC_TRIM_THRESHOLD_``, which pins glibc's mmap threshold at 128 KiB: each large
+    array is then a fresh mmap that faults its pages in (profiled: about 750 page faults per
+    matched pair, 25-40% more CPU per cell). Where that variable is set, the thresholds are
+    raised to 64 MiB so big blocks are reused, as in a default process. (A LocalCluster of
+    :class:`alvimg.sweep.runner.DaskBackend` does not set it.)
+    """
+    from alvimg.features import single_threaded_worker
+
+    single_threaded_worker()
+    if _SETUP["done"]:
+        return
+    _SETUP["done"] = True
+    import ctypes
+    import multiprocessing
+
+    if (
+        "MALLOC_TRIM_THRESHOLD_" not in os.environ
+        or not sys.platform.startswith("linux")
+        or multiprocessing.parent_process() is None  # the caller's own process: theirs
+    ):
+        return
+
+    try:
+        libc = ctypes.CDLL(None)
+        libc.mallopt(M_MMAP_THRESHOLD, MALLOC_KEEP_BYTES)
+        libc.mallopt(M_TRIM_THRESHOLD, 2 * MALLOC_KEEP_BYTES)
+    except (OSError, AttributeError):  # not glibc: nothing to tune
+        pass
+
+
 def match_chunk(
     pairs, base_home, base_current, p, seed, prep, lat_band, key, match_settings, align_settings
 ):
@@ -189,9 +231,7 @@ def match_chunk(
     Like evaluate, each pair is matched with capture ``a = min(k, j)`` first and RANSAC is
     seeded by ``(seed, a, b)``, so the result does not depend on the work split.
     """
-    from alvimg.features import single_threaded_worker
-
-    single_threaded_worker()
+    worker_setup()
     t0 = _clock()
     homes, currents = views(base_home, base_current, p, seed, prep, lat_band, key)
     out = []
@@ -248,9 +288,7 @@ def reverify_chunk(
     """:func:`match_chunk` for a bearings-only disturbance: the undisturbed matches of each
     pair (``base_chunks``), verified again on the disturbed bearings. Equal to matching
     afresh, since matching reads only the descriptors, which such a disturbance keeps."""
-    from alvimg.features import single_threaded_worker
-
-    single_threaded_worker()
+    worker_setup()
     t0 = _clock()
     homes, currents = views(base_home, base_current, p, seed, prep, lat_band, key)
     table = _canonical_matches(base_chunks, ("base", key))
@@ -380,6 +418,7 @@ def score_group(
     ``ca`` (``walk_agents``), and ``seconds`` / ``cpu_seconds`` (the cell's share of the
     work, wall and CPU)
     """
+    worker_setup()
     t0 = _clock()
     n = prep.n
     homes, currents = views(base_home, base_current, p, seed, prep, lat_band, key)
@@ -470,10 +509,10 @@ def chunked(pairs: list, size: int) -> list[list]:
 def extract_view(image_path: str, projection, settings) -> Features | str:
     """Worker: one panorama's features, or the error message if it cannot be used."""
     from alvimg.errors import AlvimgError
-    from alvimg.features import extract_features, single_threaded_worker
+    from alvimg.features import extract_features
     from alvimg.loading import read_image
 
-    single_threaded_worker()
+    worker_setup()
     try:
         grey, alpha = read_image(image_path, projection, keep_alpha=True)
         return extract_features(grey, projection, settings, mask=alpha)

@@ -73,6 +73,26 @@ class SerialBackend:
         pass
 
 
+def worker_environ() -> dict:
+    """The environment a LocalCluster's nanny sets before it spawns a worker process.
+
+    Dask's default (``distributed.nanny.pre-spawn-environ``) sets ``MALLOC_TRIM_THRESHOLD_``
+    to 64 KiB, which also fixes glibc's mmap threshold at 128 KiB: every array larger than
+    that (matching's 1500 x 1500 similarity matrix is 9 MB) is then a fresh mmap whose pages
+    fault in one by one. Profiled on office_grid, that was about 750 page faults per matched
+    pair and 25-40% more CPU per cell in a worker than the same code in the main process. The
+    sweep's workers keep glibc's default (a dynamic threshold, so big blocks are reused) and
+    one thread each for OpenMP / OpenBLAS / MKL.
+    """
+    import dask
+    import distributed  # noqa: F401 - registers distributed's config defaults
+
+    env = dict(dask.config.get("distributed.nanny.pre-spawn-environ", default={}) or {})
+    env.pop("MALLOC_TRIM_THRESHOLD_", None)
+    env.update({"OMP_NUM_THREADS": 1, "OPENBLAS_NUM_THREADS": 1, "MKL_NUM_THREADS": 1})
+    return env
+
+
 class DaskBackend:
     """A ``dask.distributed`` client: a LocalCluster (``"local"``) or a scheduler address.
 
@@ -88,15 +108,17 @@ class DaskBackend:
 
         self.cluster = None
         if scheduler == "local":
+            import dask
+
             n = workers or os.cpu_count() or 1
-            self.cluster = LocalCluster(
-                n_workers=n,
-                threads_per_worker=1,
-                processes=True,
-                dashboard_address=":0",
-                silence_logs=logging.ERROR,
-                env={"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"},
-            )
+            with dask.config.set({"distributed.nanny.pre-spawn-environ": worker_environ()}):
+                self.cluster = LocalCluster(
+                    n_workers=n,
+                    threads_per_worker=1,
+                    processes=True,
+                    dashboard_address=":0",
+                    silence_logs=logging.ERROR,
+                )
             self.client = Client(self.cluster)
         else:
             if not scheduler.startswith(("tcp://", "tls://", "ws://", "wss://", "inproc://")):
