@@ -1,29 +1,42 @@
 """Benchmark: one sweep run serially, on LocalCluster(1) and on LocalCluster(2), in one run.
 
-    python tools/bench_sweep.py [--dataset datasets/office_grid] [--repeat 1]
+    python tools/bench_sweep.py [--dataset datasets/office_grid] [--rounds 2]
 
 The spec: office_grid, methods alv / alv_matched / hiss, alignments compass / features, six
 disturbance settings (undisturbed, 50% occlusion, 50 fakes, 1 deg noise, 90 deg rotation, a
 100-keypoint budget): 6 groups of 6 cells, each group matching all 1190 ordered pairs.
-Features are extracted once beforehand and copied into every run's folder, and each cluster's
-workers import the sweep's modules before the clock starts, so the three runs time the cells
-only (starting a cluster, a few seconds, is not a per-cell cost). Every process runs single-threaded (OpenBLAS, OpenCV), so the
-serial run is the cost of one core.
 
-Prints: serial, LocalCluster(1) and LocalCluster(2) seconds for the cells; the speed-up of
-2 workers over serial (target >= 1.7 on two cores); Dask's per-cell overhead, (LocalCluster(1)
-- serial) / serial, as a fraction of a cell (target <= 5%); the measured cost per cell; the
-CPU seconds of each run (this process, which holds the scheduler, plus the workers), whose
-excess over the serial run is Dask's overhead independent of other load on the cores; and
-whether all three gave the same results cell for cell.
+Fair by construction:
+- the same 36 cells in every run, each from a warm feature cache (extracted once beforehand
+  and copied into every run's folder), so all three time ``run_cells`` (loading the dataset and
+  the cached features, the scatter to the workers, the cells) and no feature extraction;
+- every process starts warm: this process did the warm-up run, and each cluster's workers
+  import the sweep's modules and read a panorama before the clock starts (a worker pays that
+  once, not per cell; starting a cluster, a few seconds, is printed apart);
+- the sweep's per-process memos are emptied before the serial run (the warm-up filled them);
+- one thread per process for OpenBLAS / OpenCV, so the serial run is the cost of one core;
+- rounds interleave serial, LocalCluster(1), LocalCluster(2), so that a change in the load of
+  the (shared) machine hits all three alike; each round prints its figures with the load
+  average, and the summary keeps each mode's best round.
+
+Prints per round and best of rounds: the seconds of each; the speed-up of 2 workers over
+serial (target >= 1.7 on two cores); Dask's per-cell overhead, (LocalCluster(1) - serial) /
+cells over the serial cost per cell, i.e. (LocalCluster(1) - serial) / serial (target <= 5%);
+the CPU seconds of each run (this process, which holds the scheduler, plus every process the
+cluster started: nannies and workers), whose excess over serial is Dask's overhead, less
+sensitive to other load on the cores than wall time; the measured CPU cost per cell; and
+whether all runs gave the same results cell for cell.
 """
 
 from __future__ import annotations
 
 import os
+import sys
 
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ[_var] = "1"
+# This checkout's alvimg (not an installed one): workers inherit sys.path.
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import argparse  # noqa: E402
 import shutil  # noqa: E402
@@ -46,37 +59,46 @@ max_keypoints = [100]
 """
 
 
-def worker_cpu(backend) -> float:
-    """CPU seconds used so far by the backend's worker processes (0 for the serial one)."""
-    if not hasattr(backend, "client"):
-        return 0.0
+def process_cpu() -> float:
+    """CPU seconds of this process and of every process it started (nannies, workers)."""
+    import psutil
 
-    def cpu():
-        import psutil
+    me = psutil.Process()
+    total = 0.0
+    for p in [me, *me.children(recursive=True)]:
+        try:
+            t = p.cpu_times()
+        except psutil.Error:  # ended meanwhile
+            continue
+        total += t.user + t.system
+    return total
 
-        t = psutil.Process().cpu_times()
-        return t.user + t.system
 
-    return float(sum(backend.client.run(cpu).values()))
+def warm_worker(image: str) -> str:
+    """Import what the cells use and read one panorama, in a worker, before timing."""
+    import cv2  # noqa: F401
 
+    import alvimg.align  # noqa: F401
+    import alvimg.homing  # noqa: F401
+    from alvimg.loading import read_image
+    from alvimg.sweep import cells
 
-def warm_up(backend) -> None:
-    """Import the sweep's modules in every worker before timing: a worker pays that once
-    (a few CPU seconds), not once per cell, and the serial run has them already."""
-    if hasattr(backend, "client"):
-        backend.client.run(lambda: __import__("alvimg.sweep.cells").__name__)
+    cells.worker_setup()
+    read_image(image)
+    return cells.__file__
 
 
 def main() -> None:
     import cv2
 
+    from alvimg.sweep import cells as cellwork
     from alvimg.sweep import load_spec
     from alvimg.sweep.runner import DaskBackend, SerialBackend, run_cells
 
     cv2.setNumThreads(1)
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--dataset", default="datasets/office_grid")
-    parser.add_argument("--repeat", type=int, default=1, help="runs of each, best kept")
+    parser.add_argument("--rounds", type=int, default=2, help="rounds of the three runs")
     args = parser.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix="bench_sweep_"))
     try:
@@ -85,56 +107,74 @@ def main() -> None:
         spec = load_spec(spec_path)
         warm = run_cells(spec, tmp / "warm", backend=SerialBackend())  # features, once
         n = len(warm.records)
+        image = str(cellwork.prepare(spec.datasets[0].path).combined.image_path(0))
+        keys = ("aae_deg", "median_deg", "rr", "ca", "coverage", "n_pairs")
+
+        def same(a, b):
+            return all(
+                x["key"] == y["key"] and all(x["metrics"][k] == y["metrics"][k] for k in keys)
+                for x, y in zip(a, b, strict=True)
+            ) and len(a) == len(b)
 
         def timed(label, make):
-            """Best wall seconds of the cells, and the CPU seconds that run used (this
-            process, which holds the scheduler, plus every worker process)."""
-            best, cpu, records = float("inf"), float("inf"), None
-            for r in range(args.repeat):
-                out = tmp / f"{label}{r}"
-                shutil.copytree(tmp / "warm" / "features", out / "features")
-                backend = make()
-                try:
-                    warm_up(backend)
-                    w0, c0 = worker_cpu(backend), time.process_time()
-                    run = run_cells(spec, out, backend=backend)
-                    used = time.process_time() - c0 + worker_cpu(backend) - w0
-                finally:
-                    backend.close()
-                assert run.computed == n
-                best = min(best, run.timings["cells_s"])
-                cpu = min(cpu, used)
-                records = run.records
-            return best, cpu, records
+            """(wall s of run_cells, CPU s of every process, cluster start s, records)."""
+            out = tmp / label
+            shutil.copytree(tmp / "warm" / "features", out / "features")
+            t = time.perf_counter()
+            backend = make()
+            start = time.perf_counter() - t
+            try:
+                if hasattr(backend, "client"):
+                    backend.client.run(warm_worker, image)
+                else:
+                    cellwork._VIEWS.clear()
+                    cellwork._CANONICAL.clear()
+                c0, t0 = process_cpu(), time.perf_counter()
+                run = run_cells(spec, out, backend=backend)
+                wall, cpu = time.perf_counter() - t0, process_cpu() - c0
+            finally:
+                backend.close()
+            shutil.rmtree(out, ignore_errors=True)
+            assert run.computed == n
+            return wall, cpu, start, run.records
 
-        t_serial, c_serial, rec_s = timed("serial", SerialBackend)
-        t_one, c_one, rec_1 = timed("dask1", lambda: DaskBackend("local", workers=1))
-        t_two, c_two, rec_2 = timed("dask2", lambda: DaskBackend("local", workers=2))
-        keys = ("aae_deg", "median_deg", "rr", "coverage")
-        same = all(
-            a["key"] == b["key"] == c["key"]
-            and all(a["metrics"][k] == b["metrics"][k] == c["metrics"][k] for k in keys)
-            for a, b, c in zip(rec_s, rec_1, rec_2, strict=True)
-        )
+        modes = {
+            "serial": SerialBackend,
+            "LocalCluster(1)": lambda: DaskBackend("local", workers=1),
+            "LocalCluster(2)": lambda: DaskBackend("local", workers=2),
+        }
         groups = n // (len(spec.methods) * len(spec.alignments))
         print(f"sweep of {n} cells in {groups} groups on {args.dataset} (cores: {os.cpu_count()})")
-        print(f"serial             {t_serial:7.1f} s   ({t_serial / n:.2f} s per cell)")
-        print(f"LocalCluster(1)    {t_one:7.1f} s")
-        print(f"LocalCluster(2)    {t_two:7.1f} s")
-        print(f"speed-up, 2 workers vs serial: {t_serial / t_two:.2f} (target >= 1.7)")
-        print(
-            f"Dask overhead per cell, (LocalCluster(1) - serial) / serial: "
-            f"{(t_one - t_serial) / t_serial:+.1%} of a cell (target <= 5%)"
-        )
-        print(
-            f"CPU seconds: serial {c_serial:.1f}, LocalCluster(1) {c_one:.1f}, "
-            f"LocalCluster(2) {c_two:.1f}; Dask's extra CPU per cell: "
-            f"{(c_one - c_serial) / c_serial:+.1%} (1 worker), {(c_two - c_serial) / c_serial:+.1%} "
-            f"(2 workers) of a cell (CPU time does not grow with other load on the cores)"
-        )
-        print(f"results identical cell for cell: {same}")
+        best = {m: (float("inf"), float("inf")) for m in modes}
+        identical = True
+        for r in range(args.rounds):
+            got = {}
+            for mode, make in modes.items():
+                load = os.getloadavg()[0]
+                wall, cpu, start, records = timed(f"r{r}_{mode[-2] if '(' in mode else 's'}", make)
+                identical &= same(records, warm.records)
+                got[mode] = (wall, cpu)
+                best[mode] = (min(best[mode][0], wall), min(best[mode][1], cpu))
+                extra = f", cluster start {start:.1f} s" if start > 0.1 else ""
+                print(
+                    f"round {r + 1} {mode:16s} {wall:6.1f} s  CPU {cpu:6.1f} s  "
+                    f"(load {load:.2f}{extra})"
+                )
+            report(f"round {r + 1}", got, n)
+        report(f"best of {args.rounds} round(s)", best, n)
+        print(f"results identical cell for cell (all runs vs the warm-up run): {identical}")
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
+
+
+def report(title: str, got: dict, n: int) -> None:
+    (ts, cs), (t1, c1), (t2, c2) = got.values()
+    print(
+        f"{title}: speed-up, 2 workers vs serial: {ts / t2:.2f} (target >= 1.7); "
+        f"Dask overhead per cell (LocalCluster(1) - serial) / serial: {(t1 - ts) / ts:+.1%} "
+        f"(target <= 5%); CPU per cell: serial {cs / n:.2f} s, LocalCluster(1) {c1 / n:.2f} s "
+        f"({(c1 - cs) / cs:+.1%}), LocalCluster(2) {c2 / n:.2f} s ({(c2 - cs) / cs:+.1%})"
+    )
 
 
 if __name__ == "__main__":

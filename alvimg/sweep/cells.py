@@ -130,8 +130,14 @@ _VIEWS: dict = {}  # per-worker memo: a group's chunks on one worker disturb the
 
 
 def views(base_home, base_current, p: Perturbation, seed: int, prep: Prepared, lat_band, key):
-    """Home snapshots (budget only) and disturbed current views, lists of N (None = unusable)."""
-    memo_key = (key, p.keypoint_part)
+    """Home snapshots (budget only) and disturbed current views, lists of N (None = unusable).
+
+    ``key`` names the content of ``base_home`` / ``base_current`` and the settings (the runner
+    hashes the dataset, feature, matching and alignment settings and the seed); the views
+    are memoised per process under it, so every chunk of a group on one worker disturbs them
+    once.
+    """
+    memo_key = (key, p.keypoint_part, seed, None if lat_band is None else tuple(lat_band))
     if memo_key in _VIEWS:
         return _VIEWS[memo_key]
     homes = [None if f is None else budget(f, p.max_keypoints) for f in base_home]

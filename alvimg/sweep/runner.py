@@ -73,6 +73,21 @@ class SerialBackend:
         pass
 
 
+# A LocalCluster's scheduler (in this process) and workers share the cores with the cells.
+# Dask's defaults poll for an interactive session: a 20 ms event-loop tick, a memory monitor
+# every 100 ms, a statistical profiler sampling each worker's stack every 10 ms. Measured on
+# an idle LocalCluster(1) over 20 s: 0.55 CPU-s in this process and 0.52 in the worker with
+# the defaults, 0.14 and 0.08 with these. The profiler only feeds the dashboard's Profile
+# tab; the task stream, progress and worker pages stay.
+LOCAL_CLUSTER_CONFIG = {
+    "distributed.worker.profile.enabled": False,
+    "distributed.admin.tick.interval": "1s",
+    "distributed.admin.system-monitor.interval": "2s",
+    "distributed.worker.memory.monitor-interval": "1s",
+    "distributed.scheduler.work-stealing-interval": "1s",
+}
+
+
 def worker_environ() -> dict:
     """The environment a LocalCluster's nanny sets before it spawns a worker process.
 
@@ -111,7 +126,11 @@ class DaskBackend:
             import dask
 
             n = workers or os.cpu_count() or 1
-            with dask.config.set({"distributed.nanny.pre-spawn-environ": worker_environ()}):
+            quiet = {
+                **LOCAL_CLUSTER_CONFIG,
+                "distributed.nanny.pre-spawn-environ": worker_environ(),
+            }
+            with dask.config.set(quiet):
                 self.cluster = LocalCluster(
                     n_workers=n,
                     threads_per_worker=1,
@@ -365,6 +384,13 @@ def _run(spec, out_dir, backend, only_missing, on_start, t0) -> SweepRun:
     futures = {}
     undisturbed: dict = {}  # (dataset, features) -> chunks of the undisturbed matches
 
+    def memo_key(di, fi):
+        """The content key of a (dataset, features) pair's views and matches in the workers'
+        memos: the dataset's content and every setting they depend on (so another spec in
+        the same worker process never reads this one's)."""
+        settings = (spec.features[fi].settings, spec.matching, spec.alignment)
+        return settings_hash((keys[di], spec.seed, *(asdict(x) for x in settings)), length=20)
+
     def chunk_size(n_pairs):
         return spec.chunk_pairs or _auto_chunk(n_pairs, backend.workers, len(groups))
 
@@ -387,7 +413,7 @@ def _run(spec, out_dir, backend, only_missing, on_start, t0) -> SweepRun:
                         spec.seed,
                         prep_handles[di],
                         spec.features[fi].settings.lat_band_deg,
-                        f"{keys[di]}-{fi}",
+                        memo_key(di, fi),
                         spec.matching,
                         spec.alignment,
                     )
@@ -400,7 +426,7 @@ def _run(spec, out_dir, backend, only_missing, on_start, t0) -> SweepRun:
         di, fi, p = g
         h, c, pairs = base[(di, fi)]
         lat = spec.features[fi].settings.lat_band_deg
-        key = f"{keys[di]}-{fi}"
+        key = memo_key(di, fi)
         todo = [(c_.align, c_.method) for c_ in group_cells]
         # The compass error does not change keypoints: its cells share the group's matches
         # but are scored with their own disturbance.
