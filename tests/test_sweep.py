@@ -360,6 +360,26 @@ def test_reverified_matches_equal_fresh_matching(office, tmp_path):
             pairs, base, base, Perturbation(), *args, "k0", spec.matching, spec.alignment
         )[0]
     )
+    # Chunks travel between workers as a few concatenated arrays: lossless.
+    import pickle
+
+    back = pickle.loads(pickle.dumps(undisturbed[0], protocol=5))
+    assert type(back) is cw.MatchChunk and len(back) == len(undisturbed[0]) == 36
+    for (k, j, a), (k2, j2, b) in zip(undisturbed[0], back, strict=True):
+        assert (k, j) == (k2, j2)
+        for x, y in [(a.matches, b.matches), (a.inliers, b.inliers)]:
+            np.testing.assert_array_equal(x, y)
+            assert x.dtype == y.dtype
+        ea, eb = a.estimate, b.estimate
+        assert (ea.yaw_rad, ea.model, ea.n_matches, ea.n_inliers) == (
+            eb.yaw_rad,
+            eb.model,
+            eb.n_matches,
+            eb.n_inliers,
+        )
+        for x, y in [(ea.b_from_a, eb.b_from_a), (ea.translation, eb.translation)]:
+            np.testing.assert_array_equal(x, y)
+        np.testing.assert_array_equal(ea.inliers, eb.inliers)
     for k, j, pm in undisturbed[0]:  # mirroring gives the reverse pair exactly
         rev = cw._home_first(pm, swap=True)
         np.testing.assert_array_equal(rev.matches, full[(j, k)].matches)

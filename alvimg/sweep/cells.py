@@ -240,11 +240,72 @@ def match_chunk(
     worker_setup()
     t0 = _clock()
     homes, currents = views(base_home, base_current, p, seed, prep, lat_band, key)
-    out = []
+    out = MatchChunk()
     for k, j in pairs:
         fa, fb = _canonical_views(homes, currents, k, j)
         out.append(_verified(k, j, fa, fb, match_features(fa, fb, match_settings), align_settings))
     return out, _clock() - t0
+
+
+class MatchChunk(list):
+    """A chunk's ``[(k, j, PairMatches home-first)]``, pickled as a few concatenated arrays.
+
+    The chunks travel from the worker that matched them to the ones that score or re-verify
+    their group. Pickled as a list, a 149-pair chunk is about 900 small objects and took
+    25 ms to load (profiled on office_grid); as one array per field it loads in about 1 ms.
+    Lossless: every array keeps its dtype and every number its value.
+    """
+
+    def __reduce__(self):
+        return _unpack_chunk, (_pack_chunk(self),)
+
+
+def _pack_chunk(items) -> dict:
+    pms = [pm for _, _, pm in items]
+    ests = [pm.estimate for pm in pms]
+
+    def cat(arrays, empty):
+        return np.concatenate(arrays) if arrays else empty
+
+    return {
+        "k": np.array([k for k, _, _ in items], np.int64),
+        "j": np.array([j for _, j, _ in items], np.int64),
+        "n_match": np.array([len(pm.matches) for pm in pms], np.int64),
+        "matches": cat([pm.matches for pm in pms], np.zeros((0, 2), np.intp)),
+        "n_inl": np.array([len(pm.inliers) for pm in pms], np.int64),
+        "inliers": cat([pm.inliers for pm in pms], np.zeros(0, bool)),
+        "same_inliers": np.array([a.inliers is e.inliers for a, e in zip(pms, ests, strict=True)]),
+        "n_est_inl": np.array([len(e.inliers) for e in ests], np.int64),
+        "est_inliers": cat([e.inliers for e in ests], np.zeros(0, bool)),
+        "b_from_a": np.array([e.b_from_a for e in ests], np.float64).reshape(-1, 3, 3),
+        "translation": np.array([e.translation for e in ests], np.float64).reshape(-1, 3),
+        "yaw": [e.yaw_rad for e in ests],
+        "model": [e.model for e in ests],
+        "counts": [(e.n_matches, e.n_inliers) for e in ests],
+    }
+
+
+def _unpack_chunk(d: dict) -> MatchChunk:
+    def split(flat, counts):
+        return np.split(flat, np.cumsum(counts)[:-1]) if len(counts) else []
+
+    matches = split(d["matches"], d["n_match"])
+    inliers = split(d["inliers"], d["n_inl"])
+    est_inliers = split(d["est_inliers"], d["n_est_inl"])
+    out = MatchChunk()
+    for i in range(len(d["k"])):
+        e_inl = inliers[i] if d["same_inliers"][i] else est_inliers[i]
+        est = RotationEstimate(
+            d["b_from_a"][i],
+            d["yaw"][i],
+            d["model"][i],
+            d["counts"][i][0],
+            d["counts"][i][1],
+            e_inl,
+            d["translation"][i],
+        )
+        out.append((int(d["k"][i]), int(d["j"][i]), PairMatches(matches[i], inliers[i], est)))
+    return out
 
 
 def _canonical_views(homes, currents, k, j):
@@ -298,7 +359,7 @@ def reverify_chunk(
     t0 = _clock()
     homes, currents = views(base_home, base_current, p, seed, prep, lat_band, key)
     table = _canonical_matches(base_chunks, ("base", key))
-    out = []
+    out = MatchChunk()
     for k, j in pairs:
         fa, fb = _canonical_views(homes, currents, k, j)
         # Undisturbed views on both sides (no homes_from) were matched once per unordered
