@@ -24,8 +24,12 @@ serial (target >= 1.7 on two cores); Dask's per-cell overhead, (LocalCluster(1) 
 cells over the serial cost per cell, i.e. (LocalCluster(1) - serial) / serial (target <= 5%);
 the CPU seconds of each run (this process, which holds the scheduler, plus every process the
 cluster started: nannies and workers), whose excess over serial is Dask's overhead, less
-sensitive to other load on the cores than wall time; the measured CPU cost per cell; and
-whether all runs gave the same results cell for cell.
+sensitive to other load on the cores than wall time; the part of it spent outside the cells'
+tasks (total CPU less the cells' own ``cpu_seconds``, measured inside the tasks): the
+scheduler, the event loops and the transfers, as a fraction of the cells' CPU, which compares
+runs within one process tree and so barely moves with the load of the machine (a task's own
+CPU time grows by 20-40% when the cores are oversubscribed); the measured CPU cost per cell;
+and whether all runs gave the same results cell for cell.
 """
 
 from __future__ import annotations
@@ -136,7 +140,7 @@ def main() -> None:
                 backend.close()
             shutil.rmtree(out, ignore_errors=True)
             assert run.computed == n
-            return wall, cpu, start, run.records
+            return wall, cpu, start, run.records, sum(r["cpu_seconds"] for r in run.records)
 
         modes = {
             "serial": SerialBackend,
@@ -151,14 +155,17 @@ def main() -> None:
             got = {}
             for mode, make in modes.items():
                 load = os.getloadavg()[0]
-                wall, cpu, start, records = timed(f"r{r}_{mode[-2] if '(' in mode else 's'}", make)
+                wall, cpu, start, records, in_cells = timed(
+                    f"r{r}_{mode[-2] if '(' in mode else 's'}", make
+                )
                 identical &= same(records, warm.records)
                 got[mode] = (wall, cpu)
                 best[mode] = (min(best[mode][0], wall), min(best[mode][1], cpu))
                 extra = f", cluster start {start:.1f} s" if start > 0.1 else ""
                 print(
-                    f"round {r + 1} {mode:16s} {wall:6.1f} s  CPU {cpu:6.1f} s  "
-                    f"(load {load:.2f}{extra})"
+                    f"round {r + 1} {mode:16s} {wall:6.1f} s  CPU {cpu:6.1f} s, of which "
+                    f"{cpu - in_cells:4.1f} s outside the cells' tasks "
+                    f"({(cpu - in_cells) / in_cells:+.1%} of their CPU)  (load {load:.2f}{extra})"
                 )
             report(f"round {r + 1}", got, n)
         report(f"best of {args.rounds} round(s)", best, n)
