@@ -17,6 +17,8 @@ result home-first: undisturbed, a pair's matches and rotation are evaluate's.
 from __future__ import annotations
 
 import logging
+import os
+import sys
 import time
 from dataclasses import dataclass, replace
 
@@ -128,8 +130,14 @@ _VIEWS: dict = {}  # per-worker memo: a group's chunks on one worker disturb the
 
 
 def views(base_home, base_current, p: Perturbation, seed: int, prep: Prepared, lat_band, key):
-    """Home snapshots (budget only) and disturbed current views, lists of N (None = unusable)."""
-    memo_key = (key, p.keypoint_part)
+    """Home snapshots (budget only) and disturbed current views, lists of N (None = unusable).
+
+    ``key`` names the content of ``base_home`` / ``base_current`` and the settings (the runner
+    hashes the dataset, feature, matching and alignment settings and the seed); the views
+    are memoised per process under it, so every chunk of a group on one worker disturbs them
+    once.
+    """
+    memo_key = (key, p.keypoint_part, seed, None if lat_band is None else tuple(lat_band))
     if memo_key in _VIEWS:
         return _VIEWS[memo_key]
     homes = [None if f is None else budget(f, p.max_keypoints) for f in base_home]
@@ -181,6 +189,46 @@ def _home_first(pm: PairMatches, swap: bool) -> PairMatches:
     return PairMatches(pm.matches[:, ::-1].copy(), pm.inliers, turned)
 
 
+_SETUP = {"done": False}
+M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3  # glibc mallopt parameters
+MALLOC_KEEP_BYTES = 64 << 20  # blocks up to this size come from (and return to) the heap
+
+
+def worker_setup() -> None:
+    """Once per worker process: one thread for OpenCV / OpenBLAS, and glibc's heap for big
+    arrays.
+
+    A Dask nanny started with its default config (``dask worker`` on a cluster) sets
+    ``MALLOC_TRIM_THRESHOLD_``, which pins glibc's mmap threshold at 128 KiB: each large
+    array is then a fresh mmap that faults its pages in (profiled: about 750 page faults per
+    matched pair, 25-40% more CPU per cell). Where that variable is set, the thresholds are
+    raised to 64 MiB so big blocks are reused, as in a default process. (A LocalCluster of
+    :class:`alvimg.sweep.runner.DaskBackend` does not set it.)
+    """
+    from alvimg.features import single_threaded_worker
+
+    single_threaded_worker()
+    if _SETUP["done"]:
+        return
+    _SETUP["done"] = True
+    import ctypes
+    import multiprocessing
+
+    if (
+        "MALLOC_TRIM_THRESHOLD_" not in os.environ
+        or not sys.platform.startswith("linux")
+        or multiprocessing.parent_process() is None  # the caller's own process: theirs
+    ):
+        return
+
+    try:
+        libc = ctypes.CDLL(None)
+        libc.mallopt(M_MMAP_THRESHOLD, MALLOC_KEEP_BYTES)
+        libc.mallopt(M_TRIM_THRESHOLD, 2 * MALLOC_KEEP_BYTES)
+    except (OSError, AttributeError):  # not glibc: nothing to tune
+        pass
+
+
 def match_chunk(
     pairs, base_home, base_current, p, seed, prep, lat_band, key, match_settings, align_settings
 ):
@@ -189,16 +237,75 @@ def match_chunk(
     Like evaluate, each pair is matched with capture ``a = min(k, j)`` first and RANSAC is
     seeded by ``(seed, a, b)``, so the result does not depend on the work split.
     """
-    from alvimg.features import single_threaded_worker
-
-    single_threaded_worker()
+    worker_setup()
     t0 = _clock()
     homes, currents = views(base_home, base_current, p, seed, prep, lat_band, key)
-    out = []
+    out = MatchChunk()
     for k, j in pairs:
         fa, fb = _canonical_views(homes, currents, k, j)
         out.append(_verified(k, j, fa, fb, match_features(fa, fb, match_settings), align_settings))
     return out, _clock() - t0
+
+
+class MatchChunk(list):
+    """A chunk's ``[(k, j, PairMatches home-first)]``, pickled as a few concatenated arrays.
+
+    The chunks travel from the worker that matched them to the ones that score or re-verify
+    their group. Pickled as a list, a 149-pair chunk is about 900 small objects and took
+    25 ms to load (profiled on office_grid); as one array per field it loads in about 1 ms.
+    Lossless: every array keeps its dtype and every number its value.
+    """
+
+    def __reduce__(self):
+        return _unpack_chunk, (_pack_chunk(self),)
+
+
+def _pack_chunk(items) -> dict:
+    pms = [pm for _, _, pm in items]
+    ests = [pm.estimate for pm in pms]
+
+    def cat(arrays, empty):
+        return np.concatenate(arrays) if arrays else empty
+
+    return {
+        "k": np.array([k for k, _, _ in items], np.int64),
+        "j": np.array([j for _, j, _ in items], np.int64),
+        "n_match": np.array([len(pm.matches) for pm in pms], np.int64),
+        "matches": cat([pm.matches for pm in pms], np.zeros((0, 2), np.intp)),
+        "n_inl": np.array([len(pm.inliers) for pm in pms], np.int64),
+        "inliers": cat([pm.inliers for pm in pms], np.zeros(0, bool)),
+        "same_inliers": np.array([a.inliers is e.inliers for a, e in zip(pms, ests, strict=True)]),
+        "n_est_inl": np.array([len(e.inliers) for e in ests], np.int64),
+        "est_inliers": cat([e.inliers for e in ests], np.zeros(0, bool)),
+        "b_from_a": np.array([e.b_from_a for e in ests], np.float64).reshape(-1, 3, 3),
+        "translation": np.array([e.translation for e in ests], np.float64).reshape(-1, 3),
+        "yaw": [e.yaw_rad for e in ests],
+        "model": [e.model for e in ests],
+        "counts": [(e.n_matches, e.n_inliers) for e in ests],
+    }
+
+
+def _unpack_chunk(d: dict) -> MatchChunk:
+    def split(flat, counts):
+        return np.split(flat, np.cumsum(counts)[:-1]) if len(counts) else []
+
+    matches = split(d["matches"], d["n_match"])
+    inliers = split(d["inliers"], d["n_inl"])
+    est_inliers = split(d["est_inliers"], d["n_est_inl"])
+    out = MatchChunk()
+    for i in range(len(d["k"])):
+        e_inl = inliers[i] if d["same_inliers"][i] else est_inliers[i]
+        est = RotationEstimate(
+            d["b_from_a"][i],
+            d["yaw"][i],
+            d["model"][i],
+            d["counts"][i][0],
+            d["counts"][i][1],
+            e_inl,
+            d["translation"][i],
+        )
+        out.append((int(d["k"][i]), int(d["j"][i]), PairMatches(matches[i], inliers[i], est)))
+    return out
 
 
 def _canonical_views(homes, currents, k, j):
@@ -248,13 +355,11 @@ def reverify_chunk(
     """:func:`match_chunk` for a bearings-only disturbance: the undisturbed matches of each
     pair (``base_chunks``), verified again on the disturbed bearings. Equal to matching
     afresh, since matching reads only the descriptors, which such a disturbance keeps."""
-    from alvimg.features import single_threaded_worker
-
-    single_threaded_worker()
+    worker_setup()
     t0 = _clock()
     homes, currents = views(base_home, base_current, p, seed, prep, lat_band, key)
     table = _canonical_matches(base_chunks, ("base", key))
-    out = []
+    out = MatchChunk()
     for k, j in pairs:
         fa, fb = _canonical_views(homes, currents, k, j)
         # Undisturbed views on both sides (no homes_from) were matched once per unordered
@@ -380,6 +485,7 @@ def score_group(
     ``ca`` (``walk_agents``), and ``seconds`` / ``cpu_seconds`` (the cell's share of the
     work, wall and CPU)
     """
+    worker_setup()
     t0 = _clock()
     n = prep.n
     homes, currents = views(base_home, base_current, p, seed, prep, lat_band, key)
@@ -470,10 +576,10 @@ def chunked(pairs: list, size: int) -> list[list]:
 def extract_view(image_path: str, projection, settings) -> Features | str:
     """Worker: one panorama's features, or the error message if it cannot be used."""
     from alvimg.errors import AlvimgError
-    from alvimg.features import extract_features, single_threaded_worker
+    from alvimg.features import extract_features
     from alvimg.loading import read_image
 
-    single_threaded_worker()
+    worker_setup()
     try:
         grey, alpha = read_image(image_path, projection, keep_alpha=True)
         return extract_features(grey, projection, settings, mask=alpha)
