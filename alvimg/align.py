@@ -345,32 +345,97 @@ def estimate_guided(
     prior = float(yaw_from_rotation(b_from_a_prior))
     sub = rng.permutation(m)[: settings.score_subset] if m > settings.score_subset else slice(None)
     tol = np.deg2rad(settings.compass_tolerance_deg)
-
-    def fit_at(yaw, threshold):
-        a_rot = a @ world_from_cam_yaw(yaw).T
-        data = (a_rot, b, a_rot[sub], b[sub])
-        t, inl = _ransac(_translation_2pt, _translation_residual, 2, threshold, data, settings, rng)
-        # The epipolar constraint holds for t and -t: keep the sign that puts the inliers
-        # in front of both views, and only those (a wrong yaw rarely satisfies both).
-        t, front = _front_facing(t, a_rot, b)
-        inl = inl & front
-        return int(inl.sum()), t, inl
-
     coarse = np.deg2rad(settings.guided_threshold_deg)
+    # Every yaw of a stage is scored at once, on the same two-point samples.
     yaws = prior + np.arange(-tol, tol + 1e-9, coarse)
-    counts = [fit_at(y, coarse)[0] for y in yaws]
+    counts = _guided_fits(yaws, a, b, sub, coarse, settings, rng)[0]
     best = yaws[int(np.argmax(counts))]
     fine = np.deg2rad(settings.epipolar_threshold_deg)
     yaws = best + np.arange(-coarse, coarse + 1e-9, fine / 2)
-    fits = [fit_at(y, fine) for y in yaws]
-    k = int(np.argmax([f[0] for f in fits]))
-    n_in, t, inliers = fits[k]
+    counts, ts, inls = _guided_fits(yaws, a, b, sub, fine, settings, rng)
+    k = int(np.argmax(counts))
+    n_in = int(counts[k])
     # A best yaw at the edge of the search is a fit of the search range, not of the views.
     if n_in < settings.min_inliers or abs(wrap_pi(yaws[k] - prior)) > tol - coarse:
         return failed
     yaw = float(wrap_pi(yaws[k]))
-    r = world_from_cam_yaw(yaw)
-    return RotationEstimate(r, yaw, "guided", m, n_in, inliers, t)
+    return RotationEstimate(world_from_cam_yaw(yaw), yaw, "guided", m, n_in, inls[k], ts[k])
+
+
+def _guided_fits(yaws, a, b, sub, threshold, settings, rng):
+    """Two-point translation RANSAC at each of Y yaws at once, on shared samples.
+
+    Parameters
+    ----------
+    yaws : ndarray (Y,), radians (``heading_a - heading_b`` candidates)
+    a, b : ndarray (M, 3), matched bearings in views a and b
+    sub : index of the matches that rank hypotheses
+    threshold : inlier angle (rad) of a bearing to its epipolar plane
+
+    Returns
+    -------
+    counts : ndarray (Y,) of int
+        Each yaw's winner is refit on its inliers (least squares, up to three times) and
+        only the inliers in front of both views count (:func:`_front_facing`).
+    ts : ndarray (Y, 3), unit translations; inliers : ndarray (Y, M) of bool
+    """
+    from alvimg.conventions import world_from_cam_yaw
+
+    a_rot = np.einsum("yij,mj->ymi", world_from_cam_yaw(yaws), a)  # (Y, M, 3)
+    n = np.cross(a_rot, b[None])  # each match's epipolar constraint: t . n = 0
+    n_sub, a_sub = n[:, sub], a_rot[:, sub]
+    sin_thr = np.sin(threshold)
+
+    def inliers_of(t, nn, aa):  # t (Y, K, 3) against matches (Y, S, 3) -> (Y, K, S)
+        alg = np.abs(np.einsum("yki,ysi->yks", t, nn))
+        along = np.einsum("yki,ysi->yks", t, aa)
+        return alg < sin_thr * np.sqrt(np.maximum(1.0 - along**2, 0.0))
+
+    m, s = len(a), n_sub.shape[1]
+    best_t = np.zeros((len(yaws), 3))
+    best_count = np.full(len(yaws), -1)
+    # Shared samples: at least a third of the cap, as each yaw of its own would draw.
+    drawn, needed, cap = 0, settings.ransac_iterations, settings.ransac_iterations
+    floor = cap // 3
+    while drawn < min(max(needed, floor), cap):
+        sample = _samples(rng, m, 50, 2)
+        drawn += 50
+        t = np.cross(n[:, sample[:, 0]], n[:, sample[:, 1]])  # (Y, K, 3)
+        norm = np.linalg.norm(t, axis=-1, keepdims=True)
+        t /= np.maximum(norm, 1e-12)
+        counts = inliers_of(t, n_sub, a_sub).sum(axis=-1)  # (Y, K)
+        # Two matches on one epipolar plane (or one without parallax) fix no direction; a
+        # zero t would count every match as an inlier.
+        counts[norm[..., 0] < 1e-9] = -1
+        k = counts.argmax(axis=1)
+        top = counts[np.arange(len(yaws)), k]
+        better = top > best_count
+        best_t[better] = t[better, k[better]]
+        best_count = np.where(better, top, best_count)
+        w = max(int(best_count.max()) / max(s, 1), 1e-9)
+        needed = np.log(1 - 0.999) / np.log1p(-(w**2)) if w < 1 else 0
+    inl = inliers_of(best_t[:, None], n, a_rot)[:, 0]  # (Y, M)
+    t = best_t
+    for _ in range(3):
+        normal = np.einsum("ym,ymi,ymj->yij", inl.astype(float), n, n)
+        t_new = np.linalg.eigh(normal)[1][..., :, 0]
+        t_new *= np.where(np.sum(t_new * t, axis=-1) < 0, -1.0, 1.0)[:, None]
+        usable = inl.sum(axis=1) >= 2
+        t = np.where(usable[:, None], t_new, t)
+        refit_inl = inliers_of(t[:, None], n, a_rot)[:, 0]
+        if np.array_equal(refit_inl, inl):
+            break
+        inl = refit_inl
+    counts = np.zeros(len(yaws), np.intp)
+    ts = np.zeros((len(yaws), 3))
+    keep = np.zeros_like(inl)
+    for y in range(len(yaws)):
+        # The epipolar constraint holds for t and -t: keep the sign that puts the inliers
+        # in front of both views, and only those (a wrong yaw rarely satisfies both).
+        ts[y], front = _front_facing(t[y], a_rot[y], b)
+        keep[y] = inl[y] & front
+        counts[y] = keep[y].sum()
+    return counts, ts, keep
 
 
 def _front_facing(t, a_rot, b) -> tuple[np.ndarray, np.ndarray]:
