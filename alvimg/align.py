@@ -65,13 +65,28 @@ class AlignSettings:
     guided_ratio: float = 0.9  # Lowe ratio of the guided second matching pass
     guided_threshold_deg: float = 3.0  # epipolar inlier angle under the compass rotation
     compass_tolerance_deg: float = 15.0  # a feature yaw this far from the compass is rejected
-    # Also try the guided pass on verified pairs with fewer inliers than this (0 = off), where
-    # it replaces the estimate if it agrees on the yaw and has more inliers. Measured at 50:
-    # night views against day homes (office_conditions/night x office_grid) alv_matched
-    # 8.7 -> 6.9 deg with the compass, 8.4 -> 6.7 with features; office_grid 4.8 -> 4.6 and
-    # 4.4 -> 4.3. Off by default: its looser-ratio matches made HiSS worse where one panorama
-    # is an upscaled odd size (tests/test_adversarial.py, mixed sizes: 9.8 -> 12.1 deg).
-    guided_below: int = 0
+    # Also try the guided pass on verified pairs with fewer inliers than this (0 = off); it
+    # replaces the estimate if it agrees on the yaw and has guided_gain x its inliers.
+    # Measured (alv_matched AAE, compass / features): night views against day homes
+    # (office_conditions/night x office_grid) 8.8 / 8.5 -> 7.3 / 7.2 deg; office_grid 4.77 /
+    # 4.39 -> 4.60 / 4.28 at no measurable cost (guided verification is batched over yaws).
+    # The gain of 1.25 keeps HiSS where the looser-ratio matches add only a few inliers: on
+    # tests/test_adversarial.py's 2 x 2 grid of 256 px panoramas (22-39 inliers a pair), a
+    # gain of 1 made HiSS 8.2 -> 9.6 deg (mean of 6 RANSAC seeds); at 1.25 nothing there is
+    # replaced, while night x grid keeps its gain (7.34 deg compass against 7.28 at 1).
+    guided_below: int = 50
+    guided_gain: float = 1.25
+    # Last guided pass, on pairs that still fail: every mutual nearest neighbour up to this
+    # ratio (1 = no ratio test; 0 = off), verified under the compass like the guided pass.
+    # Among so many candidates chance matches meet the epipolar test too (it constrains one
+    # angle per match), so the pass must find loose_chance_factor x the chance level of
+    # inliers (candidates x sin(epipolar_threshold)) and at least min_inliers. Measured on
+    # night x grid (epipolar threshold 1 deg): random correspondences among the same
+    # bearings (3 permutations of each of the 93 pairs that failed) never exceeded 2.6 x the
+    # chance level; at 3 x, 60 of the 93 pairs are answered (alv_matched 8.8 deg, compass)
+    # and none of the 279 permuted ones; coverage 0.922 -> 0.966.
+    loose_ratio: float = 1.0
+    loose_chance_factor: float = 3.0
     score_subset: int = 200  # RANSAC ranks hypotheses on at most this many matches
     seed: int = 0  # RANSAC sampling seed (estimates are reproducible)
     visual_width: int = 512  # the visual compass resamples panoramas to this width
@@ -92,6 +107,11 @@ class AlignSettings:
         if not 0.0 <= self.visual_min_confidence <= 1.0:
             raise AlvimgError(
                 f"visual_min_confidence={self.visual_min_confidence} must be in [0, 1]"
+            )
+        if not 0.0 <= self.loose_ratio <= 1.0 or self.loose_chance_factor < 0:
+            raise AlvimgError(
+                f"loose_ratio={self.loose_ratio} must be in [0, 1] (0 = off) and "
+                f"loose_chance_factor={self.loose_chance_factor} >= 0"
             )
         if self.ransac_iterations < 1 or self.min_inliers < 3:
             raise AlvimgError(
@@ -936,31 +956,30 @@ def match_and_verify(
         ``heading_a - heading_b`` (rad) from a compass, or NaN. Where it is given, a pair
         whose unguided estimate fails or contradicts it (by more than
         ``compass_tolerance_deg``) is matched again with ``guided_ratio`` and verified by
-        :func:`estimate_guided`.
+        :func:`estimate_guided` (so is one with fewer than ``guided_below`` inliers); one
+        that still fails gets a last pass with ``loose_ratio``, accepted only well above
+        the chance level of its many candidates (``loose_chance_factor``). The nearest
+        neighbours are computed once for every pass.
     rng : numpy Generator (default: seeded from ``align_settings.seed``).
     """
     from dataclasses import replace
 
     from alvimg.conventions import world_from_cam_yaw
-    from alvimg.features import match_features
+    from alvimg.features import NearestNeighbours
 
     rng = np.random.default_rng(align_settings.seed) if rng is None else rng
-    m = match_features(fa, fb, match_settings)
+    nn = NearestNeighbours(fa, fb, match_settings)
+    m = nn.matches(match_settings.ratio)
     est = estimate_rotation(fa.bearings_cam[m[:, 0]], fb.bearings_cam[m[:, 1]], align_settings, rng)
+    if not align_settings.guided or not np.isfinite(prior_yaw):
+        return PairMatches(m, est.inliers, est)
+    prior = world_from_cam_yaw(prior_yaw)
     tol = np.deg2rad(align_settings.compass_tolerance_deg)
     weak = est.n_inliers < align_settings.guided_below
-    if (
-        align_settings.guided
-        and np.isfinite(prior_yaw)
-        and (not est.ok or weak or abs(wrap_pi(est.yaw_rad - prior_yaw)) > tol)
-    ):
-        m2 = match_features(fa, fb, replace(match_settings, ratio=align_settings.guided_ratio))
+    if not est.ok or weak or abs(wrap_pi(est.yaw_rad - prior_yaw)) > tol:
+        m2 = nn.matches(align_settings.guided_ratio)
         guided = estimate_guided(
-            fa.bearings_cam[m2[:, 0]],
-            fb.bearings_cam[m2[:, 1]],
-            world_from_cam_yaw(prior_yaw),
-            align_settings,
-            rng=rng,
+            fa.bearings_cam[m2[:, 0]], fb.bearings_cam[m2[:, 1]], prior, align_settings, rng
         )
         contradicted = est.ok and abs(wrap_pi(est.yaw_rad - prior_yaw)) > tol
         # A weak estimate gives way only to a guided one that agrees with its yaw and has
@@ -969,9 +988,28 @@ def match_and_verify(
             align_settings.guided_threshold_deg
         )
         if contradicted or (
-            guided.ok and (not est.ok or (agrees and guided.n_inliers > est.n_inliers))
+            guided.ok
+            and (
+                not est.ok
+                or (agrees and guided.n_inliers >= align_settings.guided_gain * est.n_inliers)
+            )
         ):
             m, est = m2, guided
+    if not est.ok and align_settings.loose_ratio > align_settings.guided_ratio:
+        m3 = nn.matches(align_settings.loose_ratio)
+        chance = len(m3) * np.sin(np.deg2rad(align_settings.epipolar_threshold_deg))
+        need = max(
+            align_settings.min_inliers, int(np.ceil(align_settings.loose_chance_factor * chance))
+        )
+        loose = estimate_guided(
+            fa.bearings_cam[m3[:, 0]],
+            fb.bearings_cam[m3[:, 1]],
+            prior,
+            replace(align_settings, min_inliers=need),
+            rng,
+        )
+        if loose.ok:
+            m, est = m3, loose
     return PairMatches(m, est.inliers, est)
 
 
