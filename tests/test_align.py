@@ -224,3 +224,100 @@ def test_align_pairs_abstains_instead_of_falling_back():
     heads = align_pairs("compass", home, current, headings_rad=np.array([0.0, 1.0, -3.0]))
     np.testing.assert_allclose(heads.delta_rad, wrap_pi(np.array([1.0, -3.0, -4.0])))
     assert heads.aligned.all() and (heads.status == "compass").all()
+
+
+def test_guided_estimate_ignores_matches_without_parallax():
+    """Matches at infinity (b = R a exactly) give two-point samples with no translation;
+    such a hypothesis must not count every match as its inlier."""
+    from alvimg.align import estimate_guided
+
+    rng = np.random.default_rng(8)
+    ca, cb = np.array([0.0, 0.0, 0.0]), np.array([1.5, -0.8, 0.0])
+    tha, thb = -0.3, 1.2
+    ba, bb, bad = scene_bearings(rng, 40, ca, cb, tha, thb, outliers=0.3)
+    r = world_from_cam_yaw(thb).T @ world_from_cam_yaw(tha)  # b = R a for far points
+    far = normalize(rng.normal(size=(40, 3)))
+    ba, bb = np.r_[ba, far], np.r_[bb, far @ r.T]
+    est = estimate_guided(ba, bb, world_from_cam_yaw(tha - thb + 0.03), AlignSettings())
+    assert est.model == "guided"
+    assert np.degrees(abs(wrap_pi(est.yaw_rad - (tha - thb)))) < 1.0
+    t_true = normalize((ca - cb) @ world_from_cam_yaw(thb))
+    assert np.degrees(np.arccos(np.clip(est.translation @ t_true, -1, 1))) < 3.0
+
+
+def synthetic_features(bearings, descriptors):
+    from alvimg.features import Features
+
+    n = len(bearings)
+    return Features(
+        np.zeros((n, 2)),
+        bearings,
+        descriptors.astype(np.float32),
+        np.ones(n, np.float32),
+        np.ones(n, np.float32),
+        1024,
+        512,
+    )
+
+
+def ambiguous_pair(rng, n_true=30, n_other=170):
+    """Two views 2.5 m apart whose true matches all fail a 0.9 ratio test: each landmark's
+    descriptor has a near-twin in the other view (a repeated texture), so only the mutual
+    nearest neighbour without a ratio test finds them."""
+    ca, cb = np.array([0.0, 0.0, 0.0]), np.array([2.0, 1.5, 0.0])
+    tha, thb = 0.5, -1.0
+    ba, bb, _ = scene_bearings(rng, n_true, ca, cb, tha, thb, outliers=0.0)
+    dim = 128
+    d = normalize(rng.normal(size=(n_true + n_other, dim)))
+    da = d.copy()
+    # b: the true partner at distance ~0.19, a twin of it at ~0.2 (ratio ~0.95).
+    true_b = normalize(d[:n_true] + 0.017 * rng.normal(size=(n_true, dim)))
+    twin_b = normalize(d[:n_true] + 0.018 * rng.normal(size=(n_true, dim)))
+    other_a = normalize(rng.normal(size=(n_other, 3)))
+    other_b = normalize(rng.normal(size=(2 * n_other, 3)))  # the twins' and the rest's
+    fa = synthetic_features(np.r_[ba, other_a], da)
+    desc_b = np.r_[true_b, twin_b, normalize(rng.normal(size=(2 * n_other - n_true, dim)))]
+    fb = synthetic_features(np.r_[bb, other_b], desc_b)  # twins and the rest: elsewhere
+    return fa, fb, tha - thb
+
+
+def test_loose_guided_pass_answers_only_above_chance():
+    from alvimg.align import match_and_verify
+    from alvimg.features import MatchSettings
+
+    rng = np.random.default_rng(4)
+    fa, fb, prior = ambiguous_pair(rng)
+    strict = AlignSettings(epipolar_threshold_deg=1.0, loose_ratio=0.0)
+    assert match_and_verify(fa, fb, MatchSettings(), strict, prior).estimate.model == "failed"
+    loose = AlignSettings(epipolar_threshold_deg=1.0)
+    pm = match_and_verify(fa, fb, MatchSettings(), loose, prior)
+    assert pm.estimate.model == "guided" and pm.estimate.n_inliers >= 12
+    true_inliers = pm.matches[pm.inliers]
+    assert np.mean(true_inliers[:, 0] == true_inliers[:, 1]) > 0.9  # the landmarks' own
+    assert np.degrees(abs(wrap_pi(pm.estimate.yaw_rad - prior))) < 1.0
+    # The same candidates with the bearings of view b shuffled: chance alone, no answer.
+    shuffled = synthetic_features(fb.bearings_cam[rng.permutation(len(fb))], fb.descriptors)
+    assert match_and_verify(fa, shuffled, MatchSettings(), loose, prior).estimate.model == (
+        "failed"
+    )
+
+
+def test_nearest_neighbours_give_match_features_at_every_ratio():
+    from alvimg.features import MatchSettings, NearestNeighbours
+
+    rng = np.random.default_rng(1)
+    fa, fb, _ = ambiguous_pair(rng)
+    nn = NearestNeighbours(fa, fb)
+    for ratio in (0.6, 0.8, 0.9, 1.0):
+        np.testing.assert_array_equal(
+            nn.matches(ratio), match_features(fa, fb, MatchSettings(ratio=ratio))
+        )
+    assert len(nn.matches(1.0)) > len(nn.matches(0.9)) > len(nn.matches(0.8))
+
+
+@pytest.mark.parametrize("field, value", [("loose_ratio", 1.5), ("loose_chance_factor", -1.0)])
+def test_align_settings_reject_bad_loose_pass(field, value):
+    from alvimg.errors import AlvimgError
+
+    with pytest.raises(AlvimgError, match=field):
+        AlignSettings(**{field: value})
