@@ -14,7 +14,7 @@ from alvimg.align import (
     yaw_from_rotation,
 )
 from alvimg.alv import normalize
-from alvimg.conventions import Projection, world_from_cam_yaw, wrap_pi
+from alvimg.conventions import Projection, compass_from_xy, world_from_cam_yaw, wrap_pi
 from alvimg.features import extract_features, match_features
 from alvimg.loading import read_image
 
@@ -321,3 +321,85 @@ def test_align_settings_reject_bad_loose_pass(field, value):
 
     with pytest.raises(AlvimgError, match=field):
         AlignSettings(**{field: value})
+
+
+# --------------------------------------------------------------------------------------------
+# alv_balanced: matched landmarks balanced in azimuth (alvimg/homing/alv.py)
+# --------------------------------------------------------------------------------------------
+def test_azimuth_balance_weights_even_out_a_crowded_wall():
+    from alvimg.homing.alv import azimuth_balance_weights
+
+    rng = np.random.default_rng(0)
+    even = np.linspace(-np.pi, np.pi, 72, endpoint=False) + np.pi / 72
+    crowd = rng.uniform(0.2, 0.5, 200)  # 200 landmarks within 17 deg
+    az = np.r_[even, crowd]
+    b = np.c_[np.sin(az), np.cos(az), np.zeros(len(az))]
+    w = azimuth_balance_weights(b, np.zeros(len(az), int), 1)
+    # The even ring alone weighs alike; the crowd's total weight is about the share of the
+    # circle that one kernel covers (about 50 deg of 360), not 200 / 272 of the landmarks.
+    ring_only = azimuth_balance_weights(b[:72], np.zeros(72, int), 1)
+    assert ring_only.max() / ring_only.min() < 1.001
+    assert w[72:].sum() / w.sum() < 0.2
+    # Balanced, the weighted mean of the bearings is short; unweighted it is long.
+    assert np.linalg.norm((w[:, None] * b).sum(0) / w.sum()) < 0.2
+    assert np.linalg.norm(b.mean(0)) > 0.6
+    # kappa 0 is the plain ALV; groups are weighed apart.
+    assert (azimuth_balance_weights(b, np.zeros(len(az), int), 1, kappa=0.0) == 1).all()
+    two = azimuth_balance_weights(np.r_[b, b[:72]], np.r_[np.zeros(len(az)), np.ones(72)], 2)
+    np.testing.assert_allclose(two[: len(az)], w)
+    np.testing.assert_allclose(two[len(az) :], ring_only)
+
+
+def test_alv_balanced_tolerates_a_compass_error_that_alv_matched_does_not():
+    """Landmarks crowded on one wall, a 4 deg compass error: the plain matched ALV turns the
+    error into a large direction error, the balanced one into about the compass error."""
+    from alvimg.features import Features
+    from alvimg.homing import METHODS, PairSet, homing_directions
+
+    rng = np.random.default_rng(3)
+    n_wall, n_rest = 240, 40
+    wall = np.c_[np.full(n_wall, 3.0), rng.uniform(-2.5, 2.5, n_wall), rng.uniform(-1, 1, n_wall)]
+    side = rng.integers(0, 3, n_rest)
+    s = rng.uniform(-1, 1, n_rest)
+    x = np.select([side == 0, side == 1], [-3.0, 3.0 * s], 3.0 * s)
+    y = np.select([side == 0, side == 1], [2.5 * s, 2.5], -2.5)
+    landmarks = np.r_[wall, np.c_[x, y, rng.uniform(-1, 1, n_rest)]]
+    xy = np.array([[0.0, 0.0], [0.4, 0.3], [-0.5, 0.2], [0.1, -0.6]])
+    headings = rng.uniform(0, 2 * np.pi, len(xy))
+    feats = []
+    for p, h in zip(xy, headings, strict=True):
+        b = normalize(landmarks - np.r_[p, 0.0]) @ world_from_cam_yaw(h)
+        n = len(b)
+        feats.append(
+            Features(
+                np.zeros((n, 2)),
+                b,
+                np.zeros((n, 128), np.float32),
+                np.ones(n, np.float32),
+                np.ones(n, np.float32),
+                512,
+                256,
+            )
+        )
+    home = np.zeros(3, int)
+    current = np.arange(1, 4)
+    delta = headings[current] - headings[home] + np.deg2rad(4.0)  # a compass 4 deg off
+    ids = np.arange(len(landmarks))
+    pairs = PairSet(
+        home,
+        current,
+        delta,
+        feats,
+        np.repeat(np.arange(3), len(ids)),
+        np.tile(ids, 3),
+        np.tile(ids, 3),
+    )
+    d = xy[home] - xy[current]
+    truth = compass_from_xy(d[:, 0], d[:, 1])
+    err = {}
+    for name in ("alv_matched", "alv_balanced"):
+        vec = METHODS[name](pairs).vectors
+        est, _ = homing_directions(vec, headings[home])
+        err[name] = np.rad2deg(np.abs(wrap_pi(est - truth)))
+    assert err["alv_balanced"].max() < 10.0, err
+    assert err["alv_matched"].mean() > 2 * err["alv_balanced"].mean(), err

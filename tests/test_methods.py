@@ -106,6 +106,7 @@ TRANSLATION_TOLERANCE = {
     "min_warping": 3.0,
     "warping_1d": 8.0,
     "alv_matched": 10.0,
+    "alv_balanced": 10.0,
     "hiss": 20.0,
     "hiss_3d": 20.0,
     "alv": 90.0,

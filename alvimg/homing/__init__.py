@@ -10,7 +10,8 @@ says what each needs):
 
 - ``alv``: the plain Average Landmark Vector over every keypoint (Lambrinos et al. 2000;
   Goldhoorn et al. 2007, eqs. 1-2): ``ALV(current) - ALV(home)``.
-- ``alv_matched``: the same difference over the landmarks matched between the two views only.
+- ``alv_matched``: the same difference over the landmarks matched between the two views only;
+  ``alv_balanced`` weighs those landmarks by their inverse density in azimuth.
 - ``hiss``: Homing in Scale Space as Churchill and Vardy define it (azimuths, counts times
   unit group means, current frame, no alignment); ``hiss_3d`` alvimg's earlier 3-D form.
 - ``epipolar``: the translation direction from the matches given the rotation (RANSAC +
@@ -30,7 +31,7 @@ import numpy as np
 
 from alvimg.alv import homing_direction
 from alvimg.conventions import wrap_2pi
-from alvimg.homing.alv import homing_alv, homing_alv_matched
+from alvimg.homing.alv import homing_alv, homing_alv_balanced, homing_alv_matched
 from alvimg.homing.base import HomingResult, PairSet, PanoramaStore, gather
 from alvimg.homing.epipolar import EpipolarSettings, homing_epipolar
 from alvimg.homing.hiss import homing_hiss, homing_hiss_3d
@@ -48,6 +49,7 @@ __all__ = [
     "PanoramaStore",
     "gather",
     "homing_alv",
+    "homing_alv_balanced",
     "homing_alv_matched",
     "homing_directions",
     "homing_epipolar",
@@ -74,6 +76,9 @@ METHOD_INFO: dict[str, MethodInfo] = {
     "alv": MethodInfo(homing_alv, False, True, False, True, "ALV over every keypoint"),
     "alv_matched": MethodInfo(
         homing_alv_matched, True, True, False, True, "ALV over the matched landmarks"
+    ),
+    "alv_balanced": MethodInfo(
+        homing_alv_balanced, True, True, False, False, "matched ALV, balanced in azimuth"
     ),
     "hiss": MethodInfo(
         homing_hiss, True, False, False, True, "HiSS, Churchill and Vardy's reference form"
