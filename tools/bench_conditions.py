@@ -21,7 +21,8 @@ For each case and alignment (compass, features) every method's AAE over answered
 median, coverage (fraction answered), AAE with abstentions as 90 deg, and RR, in one table
 written to ``--out`` with a figure (``docs/figures/conditions.png``) and printed. The issue's
 targets for ``alv_matched`` (AAE <= 7 deg compass, <= 8 deg features, coverage >= 0.95) are
-marked pass/miss. All runs share one stage cache under ``--work`` (a rerun is quick).
+marked pass/miss, and so are they for ``alv_balanced`` (the matched ALV balanced in azimuth);
+``cov. <= 3 m`` is the coverage over the pairs at most 3 m apart. All runs share one stage cache under ``--work`` (a rerun is quick).
 """
 
 from __future__ import annotations
@@ -39,6 +40,8 @@ sys.path.insert(0, str(ROOT))
 
 TARGETS = {"compass": 7.0, "features": 8.0}  # alv_matched AAE targets (issue 9)
 MIN_COVERAGE = 0.95
+TARGET_METHODS = ("alv_matched", "alv_balanced")  # marked pass / miss (issue 9 names the first)
+NEAR_M = 3.0  # the near-coverage column: pairs at most this far apart (the issue's 0.6-3 m)
 
 
 WIDE = {  # wide-baseline renders: 16 random captures, 0.6-3 m apart (room scale), 1024 px
@@ -87,6 +90,30 @@ def cases(args) -> list[tuple[str, Path, Path | None]]:
     return out
 
 
+def near_coverage(out_dir: Path, current: Path, homes: Path | None) -> dict[str, float]:
+    """Per method, the fraction of pairs at most ``NEAR_M`` apart that it answered.
+
+    Read from the run's pairs.csv; positions from the datasets' captures.csv (home ids of a
+    cross-condition run carry the home dataset's name as a prefix).
+    """
+    import csv
+
+    def positions(root: Path, prefix: str = "") -> dict[str, tuple[float, float]]:
+        with open(root / "captures.csv", newline="") as f:
+            return {prefix + r["id"]: (float(r["x"]), float(r["y"])) for r in csv.DictReader(f)}
+
+    cur = positions(current)
+    home = cur if homes is None else {**positions(homes, homes.name + ":"), **positions(homes)}
+    answered: dict[str, list[bool]] = {}
+    with open(out_dir / "pairs.csv", newline="") as f:
+        for r in csv.DictReader(f):
+            h, c = home.get(r["home"]), cur.get(r["current"])
+            if h is None or c is None or np.hypot(h[0] - c[0], h[1] - c[1]) > NEAR_M:
+                continue
+            answered.setdefault(r["method"], []).append(r["answered"] in ("1", "True", "true"))
+    return {m: float(np.mean(v)) for m, v in answered.items() if v}
+
+
 def run(args) -> list[dict]:
     from alvimg.evaluate import EvaluateSettings, run_evaluate
 
@@ -99,11 +126,12 @@ def run(args) -> list[dict]:
             res = run_evaluate(
                 current,
                 settings,
-                out_dir=args.work / "runs" / f"{name.replace(' ', '_')}_{align}",
+                out_dir=res_dir(args, name, align),
                 cache_dir=args.work / "cache",
                 workers=args.workers,
             )
             seconds = time.perf_counter() - t
+            near = near_coverage(res_dir(args, name, align), current, homes)
             for method, m in res.metrics["methods"].items():
                 rows.append(
                     {
@@ -113,6 +141,7 @@ def run(args) -> list[dict]:
                         "aae": m["aae_deg"],
                         "median": m["median_deg"],
                         "coverage": m.get("coverage", float("nan")),
+                        "near": near.get(method, float("nan")),
                         "aae90": m.get("aae90_deg", float("nan")),
                         "rr": m.get("rr", float("nan")),
                         "pairs": m["n_pairs"],
@@ -124,8 +153,12 @@ def run(args) -> list[dict]:
     return rows
 
 
+def res_dir(args, name: str, align: str) -> Path:
+    return args.work / "runs" / f"{name.replace(' ', '_')}_{align}"
+
+
 def verdict(row: dict) -> str:
-    if row["method"] != "alv_matched":
+    if row["method"] not in TARGET_METHODS:
         return ""
     ok = row["aae"] <= TARGETS[row["align"]] and row["coverage"] >= MIN_COVERAGE
     return "pass" if ok else "miss"
@@ -133,14 +166,16 @@ def verdict(row: dict) -> str:
 
 def table(rows: list[dict]) -> str:
     head = (
-        "| case | align | method | AAE | median | coverage | AAE90 | RR | pairs | target |\n"
-        "|---|---|---|---:|---:|---:|---:|---:|---:|---|"
+        f"| case | align | method | AAE | median | coverage | cov. ≤ {NEAR_M:g} m | AAE90 | RR "
+        "| pairs | target |\n"
+        "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---|"
     )
     lines = [head]
     for r in rows:
         lines.append(
             f"| {r['case']} | {r['align']} | {r['method']} | {r['aae']:.1f}° | "
-            f"{r['median']:.1f}° | {r['coverage']:.3f} | {r['aae90']:.1f}° | {r['rr']:.2f} | "
+            f"{r['median']:.1f}° | {r['coverage']:.3f} | {r['near']:.3f} | {r['aae90']:.1f}° | "
+            f"{r['rr']:.2f} | "
             f"{r['pairs']} | {verdict(r)} |"
         )
     return "\n".join(lines)
@@ -150,26 +185,48 @@ def figure(rows: list[dict], path: Path) -> Path:
     from alvimg.utils import pyplot
 
     plt = pyplot()
-    sel = [r for r in rows if r["method"] == "alv_matched"]
+    sel = [r for r in rows if r["method"] in TARGET_METHODS]
     names = list(dict.fromkeys(r["case"] for r in sel))
+    series = [(m, a) for m in TARGET_METHODS for a in ("compass", "features")]
+    series = [s for s in series if any(r["method"] == s[0] and r["align"] == s[1] for r in sel)]
     x = np.arange(len(names))
-    fig, ax = plt.subplots(figsize=(max(7.0, 1.1 * len(names)), 4.2))
-    for k, align in enumerate(("compass", "features")):
+    width = 0.8 / max(len(series), 1)
+    fig, ax = plt.subplots(figsize=(max(8.0, 1.3 * len(names)), 4.6))
+    colours = {"compass": "C0", "features": "C1"}
+    for k, (method, align) in enumerate(series):
         vals = [
-            next((r for r in sel if r["case"] == n and r["align"] == align), None) for n in names
+            next(
+                (
+                    r
+                    for r in sel
+                    if r["case"] == n and r["align"] == align and r["method"] == method
+                ),
+                None,
+            )
+            for n in names
         ]
         aae = [v["aae"] if v else np.nan for v in vals]
-        bars = ax.bar(x + (k - 0.5) * 0.38, aae, 0.38, label=f"--align {align}")
+        bars = ax.bar(
+            x + (k - (len(series) - 1) / 2) * width,
+            aae,
+            width,
+            label=f"{method}, --align {align}",
+            color=colours[align],
+            alpha=1.0 if method == TARGET_METHODS[0] else 0.45,
+            hatch="" if method == TARGET_METHODS[0] else "//",
+        )
         for b, v in zip(bars, vals, strict=True):
-            if v is not None:
+            if v is not None and np.isfinite(v["aae"]):
                 ax.annotate(
                     f"{v['coverage']:.2f}",
-                    (b.get_x() + b.get_width() / 2, b.get_height()),
+                    (b.get_x() + b.get_width() / 2, min(b.get_height(), 24.0)),
                     ha="center",
                     va="bottom",
-                    fontsize=8,
+                    fontsize=6,
+                    rotation=90,
                 )
-        ax.axhline(TARGETS[align], ls="--", lw=1, color=f"C{k}")
+    for align in ("compass", "features"):
+        ax.axhline(TARGETS[align], ls="--", lw=1, color=colours[align])
         ax.text(
             -0.45,
             TARGETS[align] + 0.1,
@@ -177,13 +234,14 @@ def figure(rows: list[dict], path: Path) -> Path:
             ha="left",
             va="bottom",
             fontsize=8,
-            color=f"C{k}",
+            color=colours[align],
             bbox={"facecolor": "white", "edgecolor": "none", "pad": 1},
         )
+    ax.set_ylim(0, 26)
     ax.set_xticks(x, names, rotation=20, ha="right")
-    ax.set_ylabel("alv_matched AAE over answered pairs (deg)")
-    ax.set_title("alv_matched under rendered conditions (numbers: coverage)")
-    ax.legend(loc="upper left")
+    ax.set_ylabel("AAE over answered pairs (deg)")
+    ax.set_title("ALV methods under rendered conditions (numbers: coverage; bars cut at 26°)")
+    ax.legend(loc="upper center", fontsize=8)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=150)
@@ -195,7 +253,9 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--conditions", type=Path, default=ROOT / "datasets" / "office_conditions")
     p.add_argument("--grid", type=Path, default=ROOT / "datasets" / "office_grid")
-    p.add_argument("--methods", default="default", help="methods scored (default, all, a,b)")
+    p.add_argument(
+        "--methods", default="default,alv_balanced", help="methods scored (default, all, a,b)"
+    )
     p.add_argument("--work", type=Path, default=Path("/tmp/alvimg_bench_conditions"))
     p.add_argument("--workers", type=int, default=None)
     p.add_argument("--out", type=Path, default=ROOT / "docs" / "conditions.md")
@@ -215,7 +275,9 @@ def main() -> None:
         "agent that gets no direction stops (a failure). `x grid`: current views from the "
         "condition, homes from office_grid (`alvimg evaluate COND --homes-from "
         "datasets/office_grid`). Target (issue 9) for `alv_matched`: AAE ≤ 7° with the "
-        "compass, ≤ 8° with `--align features`, coverage ≥ 0.95.\n\n"
+        "compass, ≤ 8° with `--align features`, coverage ≥ 0.95 (marked for `alv_matched` "
+        "and for `alv_balanced`, the matched ALV balanced in azimuth). "
+        f"`cov. ≤ {NEAR_M:g} m`: coverage over the pairs at most {NEAR_M:g} m apart.\n\n"
         f"![alv_matched by case](figures/{fig.name})\n\n" + text + "\n",
     )
     print(text)
