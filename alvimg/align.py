@@ -401,17 +401,19 @@ def _guided_fits(yaws, a, b, sub, threshold, settings, rng):
     """
     from alvimg.conventions import world_from_cam_yaw
 
-    a_rot = np.einsum("yij,mj->ymi", world_from_cam_yaw(yaws), a)  # (Y, M, 3)
+    a_rot = a @ np.swapaxes(world_from_cam_yaw(yaws), -1, -2)  # (Y, M, 3)
     n = np.cross(a_rot, b[None])  # each match's epipolar constraint: t . n = 0
-    n_sub, a_sub = n[:, sub], a_rot[:, sub]
-    sin_thr = np.sin(threshold)
+    # Transposed (Y, 3, M) for batched matrix products with hypotheses (Y, K, 3).
+    n_t, a_t = np.swapaxes(n, -1, -2), np.swapaxes(a_rot, -1, -2)
+    n_sub_t, a_sub_t = n_t[..., sub], a_t[..., sub]
+    sin2 = np.sin(threshold) ** 2
 
-    def inliers_of(t, nn, aa):  # t (Y, K, 3) against matches (Y, S, 3) -> (Y, K, S)
-        alg = np.abs(np.einsum("yki,ysi->yks", t, nn))
-        along = np.einsum("yki,ysi->yks", t, aa)
-        return alg < sin_thr * np.sqrt(np.maximum(1.0 - along**2, 0.0))
+    def inliers_of(t, nn_t, aa_t):  # t (Y, K, 3) against matches (Y, 3, S) -> (Y, K, S)
+        # |t . n| < sin(thr) |t x a| with |t x a|^2 = 1 - (t . a)^2 for unit t and a.
+        alg, along = t @ nn_t, t @ aa_t
+        return alg * alg < sin2 * (1.0 - along * along)
 
-    m, s = len(a), n_sub.shape[1]
+    m, s = len(a), n_sub_t.shape[-1]
     best_t = np.zeros((len(yaws), 3))
     best_count = np.full(len(yaws), -1)
     # Shared samples: at least a third of the cap, as each yaw of its own would draw.
@@ -423,7 +425,7 @@ def _guided_fits(yaws, a, b, sub, threshold, settings, rng):
         t = np.cross(n[:, sample[:, 0]], n[:, sample[:, 1]])  # (Y, K, 3)
         norm = np.linalg.norm(t, axis=-1, keepdims=True)
         t /= np.maximum(norm, 1e-12)
-        counts = inliers_of(t, n_sub, a_sub).sum(axis=-1)  # (Y, K)
+        counts = inliers_of(t, n_sub_t, a_sub_t).sum(axis=-1)  # (Y, K)
         # Two matches on one epipolar plane (or one without parallax) fix no direction; a
         # zero t would count every match as an inlier.
         counts[norm[..., 0] < 1e-9] = -1
@@ -434,7 +436,7 @@ def _guided_fits(yaws, a, b, sub, threshold, settings, rng):
         best_count = np.where(better, top, best_count)
         w = max(int(best_count.max()) / max(s, 1), 1e-9)
         needed = np.log(1 - 0.999) / np.log1p(-(w**2)) if w < 1 else 0
-    inl = inliers_of(best_t[:, None], n, a_rot)[:, 0]  # (Y, M)
+    inl = inliers_of(best_t[:, None], n_t, a_t)[:, 0]  # (Y, M)
     t = best_t
     for _ in range(3):
         normal = np.einsum("ym,ymi,ymj->yij", inl.astype(float), n, n)
@@ -442,7 +444,7 @@ def _guided_fits(yaws, a, b, sub, threshold, settings, rng):
         t_new *= np.where(np.sum(t_new * t, axis=-1) < 0, -1.0, 1.0)[:, None]
         usable = inl.sum(axis=1) >= 2
         t = np.where(usable[:, None], t_new, t)
-        refit_inl = inliers_of(t[:, None], n, a_rot)[:, 0]
+        refit_inl = inliers_of(t[:, None], n_t, a_t)[:, 0]
         if np.array_equal(refit_inl, inl):
             break
         inl = refit_inl
