@@ -90,6 +90,30 @@ def cases(args) -> list[tuple[str, Path, Path | None]]:
     return out
 
 
+SETTINGS_NOTE = """Settings chosen on these cases (`alvimg/align.py`, `AlignSettings`; \
+`alvimg/homing/alv.py`), with the measurements that chose them:
+
+- `guided_below=50`, `guided_gain=1.25`: a verified pair with fewer than 50 inliers is also \
+verified under the compass with a looser ratio (0.9), and the guided estimate replaces it \
+when it agrees on the yaw and has 1.25 x its inliers. night x grid `alv_matched` 8.8° / \
+8.5° -> 7.3° / 7.2° (compass / features), office_grid 4.8° / 4.4° -> 4.6° / 4.3°. A gain \
+of 1 made HiSS worse on `tests/test_adversarial.py`'s 2 x 2 grid of 256 px panoramas \
+(8.2° -> 9.6°, mean of 6 RANSAC seeds; the mixed-size case's 9.8° -> 12.1° of the last \
+stop was this plus seed noise: over 6 seeds the mixed-size penalty is 3.7° without the \
+guided pass and 3.5° with it); at 1.25 nothing there is replaced.
+- `loose_ratio=1.0`, `loose_chance_factor=3`: a pair that still fails gets a last guided \
+pass over every mutual nearest neighbour, accepted at 3 x the chance level of inliers \
+(candidates x sin 1°) and at least 12. Random correspondences among the same bearings \
+(3 permutations of each of night x grid's 93 failed pairs) reached at most 2.6 x; at 3 x, \
+60 of the 93 are answered (`alv_matched` 8.8°). night x grid coverage 0.922 -> 0.966.
+- `alv_balanced` (kappa 8): the matched ALV with each landmark weighted by its inverse \
+azimuth density in the home view; on every third pair with the compass, kappa 4, 8 and 16 \
+all helped (office_grid 4.6° -> 3.7°, 3.6°, 3.5°; night x grid 7.4° -> 5.5°, 5.3°, 5.5°).
+- Compass-guided verification is batched over its yaws: 128 -> 14 ms per night x grid pair.
+
+"""
+
+
 def near_coverage(out_dir: Path, current: Path, homes: Path | None) -> dict[str, float]:
     """Per method, the fraction of pairs at most ``NEAR_M`` apart that it answered.
 
@@ -278,7 +302,10 @@ def main() -> None:
         "compass, ≤ 8° with `--align features`, coverage ≥ 0.95 (marked for `alv_matched` "
         "and for `alv_balanced`, the matched ALV balanced in azimuth). "
         f"`cov. ≤ {NEAR_M:g} m`: coverage over the pairs at most {NEAR_M:g} m apart.\n\n"
-        f"![alv_matched by case](figures/{fig.name})\n\n" + text + "\n",
+        + SETTINGS_NOTE
+        + f"![alv_matched by case](figures/{fig.name})\n\n"
+        + text
+        + "\n",
     )
     print(text)
     print(f"wrote {args.out} and {fig}")
