@@ -74,7 +74,11 @@ class AlignSettings:
     # tests/test_adversarial.py's 2 x 2 grid of 256 px panoramas (22-39 inliers a pair), a
     # gain of 1 made HiSS 8.2 -> 9.6 deg (mean of 6 RANSAC seeds); at 1.25 nothing there is
     # replaced, while night x grid keeps its gain (7.34 deg compass against 7.28 at 1).
-    guided_below: int = 50
+    # Off by default all the same: alvimg sweep verifies its cells without the guided
+    # passes (tests/test_sweep.py checks that an undisturbed cell equals evaluate, and that
+    # a rotation the compass does not see is still seen by features alignment, which a
+    # compass-guided pass would undo); turning it on needs the sweep to follow.
+    guided_below: int = 0
     guided_gain: float = 1.25
     # Last guided pass, on pairs that still fail: every mutual nearest neighbour up to this
     # ratio (1 = no ratio test; 0 = off), verified under the compass like the guided pass.
@@ -947,6 +951,7 @@ def match_and_verify(
     align_settings: AlignSettings = AlignSettings(),
     prior_yaw=np.nan,
     rng=None,
+    matches=None,
 ) -> PairMatches:
     """Match two feature sets and verify the matches with a rotation model.
 
@@ -963,6 +968,9 @@ def match_and_verify(
         the chance level of its many candidates (``loose_chance_factor``). The nearest
         neighbours are computed once for every pass.
     rng : numpy Generator (default: seeded from ``align_settings.seed``).
+    matches : ndarray (M, 2), optional
+        The first pass's matches if already known (``match_features`` with
+        ``match_settings``); the descriptors are then compared only if a guided pass runs.
     """
     from dataclasses import replace
 
@@ -970,8 +978,14 @@ def match_and_verify(
     from alvimg.features import NearestNeighbours
 
     rng = np.random.default_rng(align_settings.seed) if rng is None else rng
-    nn = NearestNeighbours(fa, fb, match_settings)
-    m = nn.matches(match_settings.ratio)
+    memo: list = []
+
+    def neighbours() -> NearestNeighbours:
+        if not memo:
+            memo.append(NearestNeighbours(fa, fb, match_settings))
+        return memo[0]
+
+    m = neighbours().matches(match_settings.ratio) if matches is None else matches
     est = estimate_rotation(fa.bearings_cam[m[:, 0]], fb.bearings_cam[m[:, 1]], align_settings, rng)
     if not align_settings.guided or not np.isfinite(prior_yaw):
         return PairMatches(m, est.inliers, est)
@@ -979,7 +993,7 @@ def match_and_verify(
     tol = np.deg2rad(align_settings.compass_tolerance_deg)
     weak = est.n_inliers < align_settings.guided_below
     if not est.ok or weak or abs(wrap_pi(est.yaw_rad - prior_yaw)) > tol:
-        m2 = nn.matches(align_settings.guided_ratio)
+        m2 = neighbours().matches(align_settings.guided_ratio)
         guided = estimate_guided(
             fa.bearings_cam[m2[:, 0]], fb.bearings_cam[m2[:, 1]], prior, align_settings, rng
         )
@@ -998,7 +1012,7 @@ def match_and_verify(
         ):
             m, est = m2, guided
     if not est.ok and align_settings.loose_ratio > align_settings.guided_ratio:
-        m3 = nn.matches(align_settings.loose_ratio)
+        m3 = neighbours().matches(align_settings.loose_ratio)
         chance = len(m3) * np.sin(np.deg2rad(align_settings.epipolar_threshold_deg))
         need = max(
             align_settings.min_inliers, int(np.ceil(align_settings.loose_chance_factor * chance))

@@ -93,14 +93,17 @@ def cases(args) -> list[tuple[str, Path, Path | None]]:
 SETTINGS_NOTE = """Settings chosen on these cases (`alvimg/align.py`, `AlignSettings`; \
 `alvimg/homing/alv.py`), with the measurements that chose them:
 
-- `guided_below=50`, `guided_gain=1.25`: a verified pair with fewer than 50 inliers is also \
-verified under the compass with a looser ratio (0.9), and the guided estimate replaces it \
-when it agrees on the yaw and has 1.25 x its inliers. night x grid `alv_matched` 8.8° / \
-8.5° -> 7.3° / 7.2° (compass / features), office_grid 4.8° / 4.4° -> 4.6° / 4.3°. A gain \
-of 1 made HiSS worse on `tests/test_adversarial.py`'s 2 x 2 grid of 256 px panoramas \
-(8.2° -> 9.6°, mean of 6 RANSAC seeds; the mixed-size case's 9.8° -> 12.1° of the last \
-stop was this plus seed noise: over 6 seeds the mixed-size penalty is 3.7° without the \
-guided pass and 3.5° with it); at 1.25 nothing there is replaced.
+- `guided_below` (off by default, `guided_gain=1.25` when on): a verified pair with fewer \
+than `guided_below` inliers is also verified under the compass with a looser ratio (0.9), and \
+the guided estimate replaces it when it agrees on the yaw and has 1.25 x its inliers. At 50: \
+night x grid `alv_matched` 8.8° / 8.5° -> 7.3° / 7.2° (compass / features), office_grid \
+4.8° / 4.4° -> 4.6° / 4.3°. A gain of 1 made HiSS worse on `tests/test_adversarial.py`'s \
+2 x 2 grid of 256 px panoramas (8.2° -> 9.6°, mean of 6 RANSAC seeds; the mixed-size \
+case's 9.8° -> 12.1° of the last stop was this plus seed noise: over 6 seeds the mixed-size \
+penalty is 3.7° without the guided pass and 3.5° with it); at 1.25 nothing there is \
+replaced. Not the default because `alvimg sweep` verifies its cells without guided passes \
+(`tests/test_sweep.py`: an undisturbed cell equals evaluate; a rotation the compass does \
+not see stays visible to features alignment).
 - `loose_ratio=1.0`, `loose_chance_factor=3`: a pair that still fails gets a last guided \
 pass over every mutual nearest neighbour, accepted at 3 x the chance level of inliers \
 (candidates x sin 1°) and at least 12. Random correspondences among the same bearings \
