@@ -65,13 +65,32 @@ class AlignSettings:
     guided_ratio: float = 0.9  # Lowe ratio of the guided second matching pass
     guided_threshold_deg: float = 3.0  # epipolar inlier angle under the compass rotation
     compass_tolerance_deg: float = 15.0  # a feature yaw this far from the compass is rejected
-    # Also try the guided pass on verified pairs with fewer inliers than this (0 = off), where
-    # it replaces the estimate if it agrees on the yaw and has more inliers. Measured at 50:
-    # night views against day homes (office_conditions/night x office_grid) alv_matched
-    # 8.7 -> 6.9 deg with the compass, 8.4 -> 6.7 with features; office_grid 4.8 -> 4.6 and
-    # 4.4 -> 4.3. Off by default: its looser-ratio matches made HiSS worse where one panorama
-    # is an upscaled odd size (tests/test_adversarial.py, mixed sizes: 9.8 -> 12.1 deg).
+    # Also try the guided pass on verified pairs with fewer inliers than this (0 = off); it
+    # replaces the estimate if it agrees on the yaw and has guided_gain x its inliers.
+    # Measured (alv_matched AAE, compass / features): night views against day homes
+    # (office_conditions/night x office_grid) 8.8 / 8.5 -> 7.3 / 7.2 deg; office_grid 4.77 /
+    # 4.39 -> 4.60 / 4.28 at no measurable cost (guided verification is batched over yaws).
+    # The gain of 1.25 keeps HiSS where the looser-ratio matches add only a few inliers: on
+    # tests/test_adversarial.py's 2 x 2 grid of 256 px panoramas (22-39 inliers a pair), a
+    # gain of 1 made HiSS 8.2 -> 9.6 deg (mean of 6 RANSAC seeds); at 1.25 nothing there is
+    # replaced, while night x grid keeps its gain (7.34 deg compass against 7.28 at 1).
+    # Off by default all the same: alvimg sweep verifies its cells without the guided
+    # passes (tests/test_sweep.py checks that an undisturbed cell equals evaluate, and that
+    # a rotation the compass does not see is still seen by features alignment, which a
+    # compass-guided pass would undo); turning it on needs the sweep to follow.
     guided_below: int = 0
+    guided_gain: float = 1.25
+    # Last guided pass, on pairs that still fail: every mutual nearest neighbour up to this
+    # ratio (1 = no ratio test; 0 = off), verified under the compass like the guided pass.
+    # Among so many candidates chance matches meet the epipolar test too (it constrains one
+    # angle per match), so the pass must find loose_chance_factor x the chance level of
+    # inliers (candidates x sin(epipolar_threshold)) and at least min_inliers. Measured on
+    # night x grid (epipolar threshold 1 deg): random correspondences among the same
+    # bearings (3 permutations of each of the 93 pairs that failed) never exceeded 2.6 x the
+    # chance level; at 3 x, 60 of the 93 pairs are answered (alv_matched 8.8 deg, compass)
+    # and none of the 279 permuted ones; coverage 0.922 -> 0.966.
+    loose_ratio: float = 1.0
+    loose_chance_factor: float = 3.0
     score_subset: int = 200  # RANSAC ranks hypotheses on at most this many matches
     seed: int = 0  # RANSAC sampling seed (estimates are reproducible)
     visual_width: int = 512  # the visual compass resamples panoramas to this width
@@ -92,6 +111,11 @@ class AlignSettings:
         if not 0.0 <= self.visual_min_confidence <= 1.0:
             raise AlvimgError(
                 f"visual_min_confidence={self.visual_min_confidence} must be in [0, 1]"
+            )
+        if not 0.0 <= self.loose_ratio <= 1.0 or self.loose_chance_factor < 0:
+            raise AlvimgError(
+                f"loose_ratio={self.loose_ratio} must be in [0, 1] (0 = off) and "
+                f"loose_chance_factor={self.loose_chance_factor} >= 0"
             )
         if self.ransac_iterations < 1 or self.min_inliers < 3:
             raise AlvimgError(
@@ -345,32 +369,99 @@ def estimate_guided(
     prior = float(yaw_from_rotation(b_from_a_prior))
     sub = rng.permutation(m)[: settings.score_subset] if m > settings.score_subset else slice(None)
     tol = np.deg2rad(settings.compass_tolerance_deg)
-
-    def fit_at(yaw, threshold):
-        a_rot = a @ world_from_cam_yaw(yaw).T
-        data = (a_rot, b, a_rot[sub], b[sub])
-        t, inl = _ransac(_translation_2pt, _translation_residual, 2, threshold, data, settings, rng)
-        # The epipolar constraint holds for t and -t: keep the sign that puts the inliers
-        # in front of both views, and only those (a wrong yaw rarely satisfies both).
-        t, front = _front_facing(t, a_rot, b)
-        inl = inl & front
-        return int(inl.sum()), t, inl
-
     coarse = np.deg2rad(settings.guided_threshold_deg)
+    # Every yaw of a stage is scored at once, on the same two-point samples.
     yaws = prior + np.arange(-tol, tol + 1e-9, coarse)
-    counts = [fit_at(y, coarse)[0] for y in yaws]
+    counts = _guided_fits(yaws, a, b, sub, coarse, settings, rng)[0]
     best = yaws[int(np.argmax(counts))]
     fine = np.deg2rad(settings.epipolar_threshold_deg)
     yaws = best + np.arange(-coarse, coarse + 1e-9, fine / 2)
-    fits = [fit_at(y, fine) for y in yaws]
-    k = int(np.argmax([f[0] for f in fits]))
-    n_in, t, inliers = fits[k]
+    counts, ts, inls = _guided_fits(yaws, a, b, sub, fine, settings, rng)
+    k = int(np.argmax(counts))
+    n_in = int(counts[k])
     # A best yaw at the edge of the search is a fit of the search range, not of the views.
     if n_in < settings.min_inliers or abs(wrap_pi(yaws[k] - prior)) > tol - coarse:
         return failed
     yaw = float(wrap_pi(yaws[k]))
-    r = world_from_cam_yaw(yaw)
-    return RotationEstimate(r, yaw, "guided", m, n_in, inliers, t)
+    return RotationEstimate(world_from_cam_yaw(yaw), yaw, "guided", m, n_in, inls[k], ts[k])
+
+
+def _guided_fits(yaws, a, b, sub, threshold, settings, rng):
+    """Two-point translation RANSAC at each of Y yaws at once, on shared samples.
+
+    Parameters
+    ----------
+    yaws : ndarray (Y,), radians (``heading_a - heading_b`` candidates)
+    a, b : ndarray (M, 3), matched bearings in views a and b
+    sub : index of the matches that rank hypotheses
+    threshold : inlier angle (rad) of a bearing to its epipolar plane
+
+    Returns
+    -------
+    counts : ndarray (Y,) of int
+        Each yaw's winner is refit on its inliers (least squares, up to three times) and
+        only the inliers in front of both views count (:func:`_front_facing`).
+    ts : ndarray (Y, 3), unit translations; inliers : ndarray (Y, M) of bool
+    """
+    from alvimg.conventions import world_from_cam_yaw
+
+    a_rot = a @ np.swapaxes(world_from_cam_yaw(yaws), -1, -2)  # (Y, M, 3)
+    n = np.cross(a_rot, b[None])  # each match's epipolar constraint: t . n = 0
+    # Transposed (Y, 3, M) for batched matrix products with hypotheses (Y, K, 3).
+    n_t, a_t = np.swapaxes(n, -1, -2), np.swapaxes(a_rot, -1, -2)
+    n_sub_t, a_sub_t = n_t[..., sub], a_t[..., sub]
+    sin2 = np.sin(threshold) ** 2
+
+    def inliers_of(t, nn_t, aa_t):  # t (Y, K, 3) against matches (Y, 3, S) -> (Y, K, S)
+        # |t . n| < sin(thr) |t x a| with |t x a|^2 = 1 - (t . a)^2 for unit t and a.
+        alg, along = t @ nn_t, t @ aa_t
+        return alg * alg < sin2 * (1.0 - along * along)
+
+    m, s = len(a), n_sub_t.shape[-1]
+    best_t = np.zeros((len(yaws), 3))
+    best_count = np.full(len(yaws), -1)
+    # Shared samples: at least a third of the cap, as each yaw of its own would draw.
+    drawn, needed, cap = 0, settings.ransac_iterations, settings.ransac_iterations
+    floor = cap // 3
+    while drawn < min(max(needed, floor), cap):
+        sample = _samples(rng, m, 50, 2)
+        drawn += 50
+        t = np.cross(n[:, sample[:, 0]], n[:, sample[:, 1]])  # (Y, K, 3)
+        norm = np.linalg.norm(t, axis=-1, keepdims=True)
+        t /= np.maximum(norm, 1e-12)
+        counts = inliers_of(t, n_sub_t, a_sub_t).sum(axis=-1)  # (Y, K)
+        # Two matches on one epipolar plane (or one without parallax) fix no direction; a
+        # zero t would count every match as an inlier.
+        counts[norm[..., 0] < 1e-9] = -1
+        k = counts.argmax(axis=1)
+        top = counts[np.arange(len(yaws)), k]
+        better = top > best_count
+        best_t[better] = t[better, k[better]]
+        best_count = np.where(better, top, best_count)
+        w = max(int(best_count.max()) / max(s, 1), 1e-9)
+        needed = np.log(1 - 0.999) / np.log1p(-(w**2)) if w < 1 else 0
+    inl = inliers_of(best_t[:, None], n_t, a_t)[:, 0]  # (Y, M)
+    t = best_t
+    for _ in range(3):
+        normal = np.einsum("ym,ymi,ymj->yij", inl.astype(float), n, n)
+        t_new = np.linalg.eigh(normal)[1][..., :, 0]
+        t_new *= np.where(np.sum(t_new * t, axis=-1) < 0, -1.0, 1.0)[:, None]
+        usable = inl.sum(axis=1) >= 2
+        t = np.where(usable[:, None], t_new, t)
+        refit_inl = inliers_of(t[:, None], n_t, a_t)[:, 0]
+        if np.array_equal(refit_inl, inl):
+            break
+        inl = refit_inl
+    counts = np.zeros(len(yaws), np.intp)
+    ts = np.zeros((len(yaws), 3))
+    keep = np.zeros_like(inl)
+    for y in range(len(yaws)):
+        # The epipolar constraint holds for t and -t: keep the sign that puts the inliers
+        # in front of both views, and only those (a wrong yaw rarely satisfies both).
+        ts[y], front = _front_facing(t[y], a_rot[y], b)
+        keep[y] = inl[y] & front
+        counts[y] = keep[y].sum()
+    return counts, ts, keep
 
 
 def _front_facing(t, a_rot, b) -> tuple[np.ndarray, np.ndarray]:
@@ -860,6 +951,7 @@ def match_and_verify(
     align_settings: AlignSettings = AlignSettings(),
     prior_yaw=np.nan,
     rng=None,
+    matches=None,
 ) -> PairMatches:
     """Match two feature sets and verify the matches with a rotation model.
 
@@ -871,31 +963,39 @@ def match_and_verify(
         ``heading_a - heading_b`` (rad) from a compass, or NaN. Where it is given, a pair
         whose unguided estimate fails or contradicts it (by more than
         ``compass_tolerance_deg``) is matched again with ``guided_ratio`` and verified by
-        :func:`estimate_guided`.
+        :func:`estimate_guided` (so is one with fewer than ``guided_below`` inliers); one
+        that still fails gets a last pass with ``loose_ratio``, accepted only well above
+        the chance level of its many candidates (``loose_chance_factor``). The nearest
+        neighbours are computed once for every pass.
     rng : numpy Generator (default: seeded from ``align_settings.seed``).
+    matches : ndarray (M, 2), optional
+        The first pass's matches if already known (``match_features`` with
+        ``match_settings``); the descriptors are then compared only if a guided pass runs.
     """
     from dataclasses import replace
 
     from alvimg.conventions import world_from_cam_yaw
-    from alvimg.features import match_features
+    from alvimg.features import NearestNeighbours
 
     rng = np.random.default_rng(align_settings.seed) if rng is None else rng
-    m = match_features(fa, fb, match_settings)
+    memo: list = []
+
+    def neighbours() -> NearestNeighbours:
+        if not memo:
+            memo.append(NearestNeighbours(fa, fb, match_settings))
+        return memo[0]
+
+    m = neighbours().matches(match_settings.ratio) if matches is None else matches
     est = estimate_rotation(fa.bearings_cam[m[:, 0]], fb.bearings_cam[m[:, 1]], align_settings, rng)
+    if not align_settings.guided or not np.isfinite(prior_yaw):
+        return PairMatches(m, est.inliers, est)
+    prior = world_from_cam_yaw(prior_yaw)
     tol = np.deg2rad(align_settings.compass_tolerance_deg)
     weak = est.n_inliers < align_settings.guided_below
-    if (
-        align_settings.guided
-        and np.isfinite(prior_yaw)
-        and (not est.ok or weak or abs(wrap_pi(est.yaw_rad - prior_yaw)) > tol)
-    ):
-        m2 = match_features(fa, fb, replace(match_settings, ratio=align_settings.guided_ratio))
+    if not est.ok or weak or abs(wrap_pi(est.yaw_rad - prior_yaw)) > tol:
+        m2 = neighbours().matches(align_settings.guided_ratio)
         guided = estimate_guided(
-            fa.bearings_cam[m2[:, 0]],
-            fb.bearings_cam[m2[:, 1]],
-            world_from_cam_yaw(prior_yaw),
-            align_settings,
-            rng=rng,
+            fa.bearings_cam[m2[:, 0]], fb.bearings_cam[m2[:, 1]], prior, align_settings, rng
         )
         contradicted = est.ok and abs(wrap_pi(est.yaw_rad - prior_yaw)) > tol
         # A weak estimate gives way only to a guided one that agrees with its yaw and has
@@ -904,9 +1004,28 @@ def match_and_verify(
             align_settings.guided_threshold_deg
         )
         if contradicted or (
-            guided.ok and (not est.ok or (agrees and guided.n_inliers > est.n_inliers))
+            guided.ok
+            and (
+                not est.ok
+                or (agrees and guided.n_inliers >= align_settings.guided_gain * est.n_inliers)
+            )
         ):
             m, est = m2, guided
+    if not est.ok and align_settings.loose_ratio > align_settings.guided_ratio:
+        m3 = neighbours().matches(align_settings.loose_ratio)
+        chance = len(m3) * np.sin(np.deg2rad(align_settings.epipolar_threshold_deg))
+        need = max(
+            align_settings.min_inliers, int(np.ceil(align_settings.loose_chance_factor * chance))
+        )
+        loose = estimate_guided(
+            fa.bearings_cam[m3[:, 0]],
+            fb.bearings_cam[m3[:, 1]],
+            prior,
+            replace(align_settings, min_inliers=need),
+            rng,
+        )
+        if loose.ok:
+            m, est = m3, loose
     return PairMatches(m, est.inliers, est)
 
 
