@@ -20,7 +20,7 @@ from alvimg.utils import atomic_path, atomic_write_text, pyplot, settings_hash
 
 ERROR_CMAP = "RdYlGn_r"  # green = small error, red = large
 ERROR_MAX_DEG = 90.0  # colour scale of angular errors; larger errors saturate
-REPORT_VERSION = 4
+REPORT_VERSION = 5
 FIGURE_DPI = 150  # bump when the figures or report.md change, so warm reruns redraw them
 
 
@@ -326,7 +326,12 @@ def _fig_aae_by_distance(path, v: _View) -> None:
     ax.set_ylabel("AAE over answered pairs (deg, log scale)")
     ax.set_title("homing error by distance from home", fontsize=10)
     ax.grid(alpha=0.3, axis="y")
-    ax.legend(fontsize=7, ncol=2)
+    # Headroom above the tallest bar (log axis) so that the legend sits clear of the bars.
+    tallest = [x for r in results.values() for x in r.metrics["aae_by_distance_deg"].values()]
+    tallest = [x for x in tallest if x is not None and np.isfinite(x) and x > 0]
+    if tallest:
+        ax.set_ylim(min(tallest) * 0.5, max(tallest) * 6.0)
+    ax.legend(fontsize=7, ncol=min(len(results), 4), loc="upper center")
     _save(fig, path)
     plt.close(fig)
 
