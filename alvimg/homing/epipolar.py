@@ -27,6 +27,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from alvimg.conventions import rotate_bearings_yaw
 from alvimg.homing.base import HomingResult, PairSet
@@ -161,14 +162,8 @@ def _best_yaw(h, c, inliers, settings) -> np.ndarray:
 
 
 def _rotation_matrices(omega) -> np.ndarray:
-    """Rodrigues: rotation vectors (..., 3) in rad -> matrices (..., 3, 3)."""
-    theta = np.linalg.norm(omega, axis=-1)[..., None, None]
-    k = omega / np.maximum(theta[..., 0], 1e-300)
-    kx = np.zeros(omega.shape + (3,))
-    kx[..., 0, 1], kx[..., 0, 2], kx[..., 1, 2] = -k[..., 2], k[..., 1], -k[..., 0]
-    kx = kx - np.swapaxes(kx, -1, -2)
-    eye = np.broadcast_to(np.eye(3), kx.shape)
-    return eye + np.sin(theta) * kx + (1.0 - np.cos(theta)) * (kx @ kx)
+    """Rotation vectors (G, 3) in rad -> matrices (G, 3, 3)."""
+    return Rotation.from_rotvec(np.asarray(omega, float).reshape(-1, 3)).as_matrix()
 
 
 def _best_rotation(h, c, inliers, t, settings) -> np.ndarray:
