@@ -248,7 +248,8 @@ def translation_directions(
         c = rotate_bearings_yaw(c, yaw[:, None])
     if refine is not None and settings.refine_rotation_deg > 0 and not np.all(refine):
         # An essential model's rotation is a fraction of a degree off: correct it on the
-        # inliers of a first fit (all three axes), then fit again.
+        # inliers of a first fit (all three axes), then fit again. The first fit draws from
+        # its own stream, so the batch's stream makes only the draws epipolar_batches counted.
         t0, first, _ = _fit(h, c, valid, thr, settings, prior, np.random.default_rng(settings.seed))
         omega = _best_rotation(h, c, first, t0, settings)
         omega[refine] = 0.0
