@@ -275,8 +275,88 @@ def test_epipolar_corrects_a_full_rotation_a_fraction_of_a_degree_off():
 
     plain = error_deg(EpipolarSettings(refine_rotation_deg=0.0))
     corrected = error_deg(EpipolarSettings())
-    assert plain > 0.2  # the wrong rotation does bias the fit
+    assert plain > 0.1  # the wrong rotation does bias the fit (0.14 deg; unweighted 0.3)
     assert corrected < 0.01
+
+
+def _noisy_pairs(seed, g=40, m=150, outliers=0.0):
+    """G synthetic pairs of M matches in an office-sized box, each bearing perturbed by
+    tangent noise whose sd grows with a lognormal keypoint 'size' (sd 1e-3 rad at size 1):
+    h, c (G, M, 3), valid, noise (sd_h, sd_c), the true directions (G, 3)."""
+    rng = np.random.default_rng(seed)
+    pts = rng.uniform(-4, 4, (g, m, 3)) * [1, 1, 0.4]
+    t = np.concatenate([rng.normal(size=(g, 2)), np.zeros((g, 1))], axis=1)
+    t *= rng.uniform(0.3, 2.0, (g, 1)) / np.linalg.norm(t, axis=1, keepdims=True)
+    sd = [1e-3 * rng.lognormal(0.0, 0.8, (g, m)) for _ in range(2)]
+
+    def noisy(v, s):
+        v = v / np.linalg.norm(v, axis=-1, keepdims=True)
+        d = rng.normal(size=v.shape) * s[..., None]
+        d -= np.sum(d * v, axis=-1, keepdims=True) * v  # tangent
+        v = v + d
+        return v / np.linalg.norm(v, axis=-1, keepdims=True)
+
+    h, c = noisy(pts - t[:, None], sd[0]), noisy(pts, sd[1])
+    k = int(outliers * m)  # small outliers: 0.3-0.8 deg off, inside the 1-deg threshold
+    c[:, :k] = noisy(c[:, :k], np.full((g, k), np.deg2rad(0.55)))
+    return h, c, np.ones((g, m), bool), (sd[0], sd[1]), t / np.linalg.norm(t, axis=1)[:, None]
+
+
+def _errors_deg(h, c, valid, noise, truth, settings):
+    from alvimg.homing.epipolar import translation_directions
+
+    est, _, _, ok, _ = translation_directions(h, c, valid, settings, noise=noise)
+    assert ok.all()
+    return np.rad2deg(np.arccos(np.clip(np.sum(est * truth, axis=1), -1, 1))), est
+
+
+def test_epipolar_residual_variance_matches_monte_carlo():
+    """The refit's first-order variance of t . (h x c) under tangent bearing noise."""
+    from alvimg.homing.epipolar import _variance
+
+    rng = np.random.default_rng(2)
+    h = np.array([[[0.6, 0.8, 0.0], [0.0, 0.6, 0.8]]])
+    c = np.array([[[0.8, 0.6, 0.0], [0.3, 0.5, 0.81]]])
+    c /= np.linalg.norm(c, axis=-1, keepdims=True)
+    t = np.array([[0.0, 0.0, 1.0]]) + [[0.3, -0.2, 0.0]]
+    t /= np.linalg.norm(t)
+    sd = (np.array([[1e-3, 2e-3]]), np.array([[3e-3, 0.5e-3]]))
+    var = _variance(t, h, c, sd, EpipolarSettings(epipole_floor_deg=0.0))[0]
+    draws = []
+    for _ in range(20000 // 100):
+        d = [rng.normal(size=(100, 2, 3)) * s[0][None, :, None] for s in sd]
+        hh, cc = h[0] + d[0], c[0] + d[1]
+        hh /= np.linalg.norm(hh, axis=-1, keepdims=True)
+        cc /= np.linalg.norm(cc, axis=-1, keepdims=True)
+        draws.append(np.cross(hh, cc) @ t[0])
+    # 3-D noise, renormalised: its two tangent components are the model's tangent noise
+    empirical = np.concatenate(draws).var(axis=0)
+    np.testing.assert_allclose(empirical, var, rtol=0.1)
+
+
+def test_epipolar_weighted_refit_is_more_precise_and_unbiased():
+    """Scale-dependent bearing noise: the Sampson-weighted refit with each bearing's own sd
+    beats the unweighted algebraic fit by a wide margin, and neither is biased."""
+    h, c, valid, noise, truth = _noisy_pairs(7)
+    plain = EpipolarSettings(weighting="none", robust="none")
+    weighted = EpipolarSettings(robust="none")
+    e_plain, est_plain = _errors_deg(h, c, valid, None, truth, plain)
+    e_equal, _ = _errors_deg(h, c, valid, None, truth, weighted)
+    e_w, est_w = _errors_deg(h, c, valid, noise, truth, weighted)
+    assert e_w.mean() < 0.7 * e_plain.mean()
+    assert e_w.mean() < e_equal.mean()  # the per-bearing sd is what helps most
+    for est in (est_plain, est_w):  # no bias: errors scatter both ways about the truth
+        side = np.sum(np.cross(truth, est) * [0, 0, 1], axis=1)
+        assert abs(np.mean(np.sign(side))) < 0.4
+
+
+def test_epipolar_cauchy_refit_resists_small_outliers_inside_the_threshold():
+    """10% of the matches 0.3-0.8 deg off (inliers by the 1-deg test): the Cauchy loss
+    keeps the weighted refit's precision, the hard inlier set loses it."""
+    h, c, valid, noise, truth = _noisy_pairs(8, outliers=0.1)
+    hard, _ = _errors_deg(h, c, valid, noise, truth, EpipolarSettings(robust="none"))
+    soft, _ = _errors_deg(h, c, valid, noise, truth, EpipolarSettings())
+    assert soft.mean() < 0.8 * hard.mean()
 
 
 def test_cli_rejects_unknown_methods_with_one_error_line(tmp_path):

@@ -4,17 +4,22 @@ With the rotation known (the alignment's), a match of home bearing ``h`` and cur
 ``c`` (rotated into the home frame) sees one landmark from two places, so the translation
 ``t`` between them lies in the plane of ``h`` and ``c``: ``t . (h x c) = 0``. Two matches
 give ``t`` up to sign; RANSAC over pairs of matches (or single matches with the planar-motion
-prior ``t_z = 0``) finds the inliers, the least-squares refit on them is the smallest singular
-vector of their constraint rows, and the sign puts the landmarks in front of both views
-(positive depths). When ``--align features`` estimated an essential model, its rotation
+prior ``t_z = 0``) finds the inliers, the refit on them is the smallest singular vector of
+their weighted constraint rows, and the sign puts the landmarks in front of both views
+(positive depths). The refit is iteratively reweighted: each row by 1 / the first-order
+variance of its residual (Sampson's error model, :func:`_variance`) under angular bearing
+noise proportional to the keypoint's SIFT size, times a Cauchy factor of its normalised
+residual (a robust loss instead of the hard inlier set alone). On office_grid with
+``--align features`` that took the AAE from 0.20 to 0.10 deg (the unweighted fit: 0.20;
+Sampson with equal noise 0.15; with the keypoint sizes 0.12; with the Cauchy loss 0.10). When ``--align features`` estimated an essential model, its rotation
 replaces the yaw-only one and its translation joins the hypotheses. A yaw-only rotation (a
 compass, a degree or two off, which no match would then fit) is first corrected within
 ``refine_yaw_deg``: the yaw minimising the least-squares epipolar residual of the loosely
 fitting matches. An essential model's full rotation (a fraction of a degree off, mostly in
 tilt) is corrected on all three axes within ``refine_rotation_deg``: Gauss-Newton on the
-rotation and the translation together over the first fit's inliers. On office_grid with
-``--align features`` this took epipolar's AAE from 0.33 to 0.20 deg (0.15 with the true
-rotation), at 0.2 s more per 1190 pairs.
+rotation and the translation together over the first fit's inliers, with the refit's
+weights. On office_grid with ``--align features`` this took epipolar's (then unweighted)
+AAE from 0.33 to 0.20 deg (0.15 with the true rotation), at 0.2 s more per 1190 pairs.
 
 A pair gets no direction when the evidence is weak: fewer than ``min_inliers`` inliers or
 less than ``min_inlier_fraction`` of its matches (with a wrong rotation few fit), no
@@ -30,7 +35,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from alvimg.conventions import rotate_bearings_yaw
-from alvimg.homing.base import HomingResult, PairSet
+from alvimg.homing.base import HomingResult, PairSet, gather
 
 
 @dataclass(frozen=True)
@@ -47,6 +52,13 @@ class EpipolarSettings:
     refine_yaw_deg: float = 4.0  # yaw-only rotations (compass): correction searched within +-
     refine_rotation_deg: float = 2.0  # full rotations (essential model): 3-D correction up to
     refine_iterations: int = 5  # Gauss-Newton steps of that correction
+    weighting: str = "sampson"  # refit rows weighted by 1 / their residual's variance, or "none"
+    scale_noise: bool = True  # bearing noise from each keypoint's SIFT size (else equal)
+    noise_floor_px: float = 0.0  # keypoint sizes below this count as this (pixels)
+    epipole_floor_deg: float = 2.0  # Sampson variance floor: as a bearing this far from t
+    robust: str = "cauchy"  # refit loss on the normalised residuals: "none" or "cauchy"
+    robust_scale: float = 1.5  # Cauchy scale, in robust standard deviations of those residuals
+    refit_iterations: int = 3  # reweighted refits after RANSAC
     seed: int = 0  # sampling seed (results reproducible per pair)
 
 
@@ -62,17 +74,58 @@ def _residual(t, h, c, n) -> np.ndarray:
     return tn / np.sqrt(np.maximum(1.0 - cos2, 1e-12))
 
 
-def _refit(n, inliers, planar: bool) -> tuple[np.ndarray, np.ndarray]:
-    """Least-squares ``t`` (G, 3) of the inlier rows of ``n`` (G, M, 3) and the rows'
-    singular values (G, 3 or 2), descending: eigen-decomposition of ``sum n n^T``."""
-    w = inliers.astype(float)
+def _refit(n, weights, planar: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Weighted least-squares ``t`` (G, 3) of the rows of ``n`` (G, M, 3) (weights (G, M), 0
+    off the inliers) and the rows' singular values (G, 3 or 2), descending:
+    eigen-decomposition of ``sum w n n^T``."""
     rows = n[..., :2] if planar else n
-    normal = np.einsum("gm,gmi,gmj->gij", w, rows, rows)
+    normal = np.einsum("gm,gmi,gmj->gij", weights, rows, rows)
     val, vec = np.linalg.eigh(normal)  # ascending
     t = vec[..., :, 0]
     if planar:
         t = np.concatenate([t, np.zeros((len(t), 1))], axis=1)
     return t, np.sqrt(np.maximum(val[..., ::-1], 0.0))
+
+
+def _variance(t, h, c, noise, settings) -> np.ndarray:
+    """First-order variance (G, M) of the residual ``t . (h x c)`` for unit ``t`` (G, 3).
+
+    A tangent perturbation ``dh`` of ``h`` changes the residual by ``dh . (c x t)`` and one
+    of ``c`` by ``dc . (t x h)``, so with isotropic angular noise ``sigma_h``, ``sigma_c``
+    (``noise``, (G, M) each, or None for 1) the variance is ``sigma_h^2 |P_h (c x t)|^2 +
+    sigma_c^2 |P_c (t x h)|^2`` (``P_x`` the projection onto the tangent plane at ``x``).
+    It vanishes where both bearings point at the epipole ``+-t``; it is floored at the
+    value of bearings ``epipole_floor_deg`` from it.
+    """
+    tt = t[:, None, :]
+    a = np.cross(c, tt)
+    b = np.cross(tt, h)
+    ah = np.einsum("gmi,gmi->gm", a, h)
+    bc = np.einsum("gmi,gmi->gm", b, c)
+    ph = np.einsum("gmi,gmi->gm", a, a) - ah * ah
+    pc = np.einsum("gmi,gmi->gm", b, b) - bc * bc
+    sh2, sc2 = (1.0, 1.0) if noise is None else (noise[0] ** 2, noise[1] ** 2)
+    floor = np.sin(np.deg2rad(settings.epipole_floor_deg)) ** 2 * (sh2 + sc2)
+    return np.maximum(sh2 * ph + sc2 * pc, np.maximum(floor, 1e-300))
+
+
+def _weights(t, h, c, n, inliers, noise, settings) -> np.ndarray:
+    """Refit weights (G, M) of the inlier rows for the current ``t`` (G, 3): 1 / the
+    residual's variance (``weighting="sampson"``), times a Cauchy factor of the normalised
+    residual (``robust="cauchy"``); scaled to mean 1 over each pair's inliers."""
+    w = inliers.astype(float)
+    if settings.weighting == "sampson" or settings.robust == "cauchy":
+        t = t / np.maximum(np.linalg.norm(t, axis=1, keepdims=True), 1e-300)
+        var = _variance(t, h, c, noise, settings)
+        if settings.weighting == "sampson":
+            w = w / var
+        if settings.robust == "cauchy":
+            e2 = np.einsum("gi,gmi->gm", t, n) ** 2 / var
+            med = np.nan_to_num(np.nanmedian(np.where(inliers, e2, np.nan), axis=1), nan=1.0)
+            scale2 = (settings.robust_scale**2) * np.maximum(med, 1e-300) / 0.455  # chi2(1) median
+            w = w / (1.0 + e2 / scale2[:, None])
+    total = w.sum(axis=1, keepdims=True)
+    return w * (np.maximum(inliers.sum(axis=1, keepdims=True), 1) / np.maximum(total, 1e-300))
 
 
 def _depth_sign(t, h, c, inliers) -> tuple[np.ndarray, np.ndarray]:
@@ -88,10 +141,12 @@ def _depth_sign(t, h, c, inliers) -> tuple[np.ndarray, np.ndarray]:
     return np.where(pos >= neg, 1.0, -1.0), np.maximum(pos, neg) / total
 
 
-def _fit(h, c, valid, thr, settings, prior, rng):
-    """RANSAC over match pairs and least-squares refit: ``t`` (G, 3), inliers, singular values.
+def _fit(h, c, valid, thr, settings, prior, rng, noise=None):
+    """RANSAC over match pairs and reweighted least-squares refit: ``t`` (G, 3), inliers,
+    singular values.
 
-    ``thr`` is the sine of the inlier angle.
+    ``thr`` is the sine of the inlier angle; ``noise`` the bearings' angular noise (see
+    :func:`_variance`).
     """
     g = len(h)
     m = valid.sum(axis=1)
@@ -112,8 +167,8 @@ def _fit(h, c, valid, thr, settings, prior, rng):
     t = hyp[np.arange(g), counts.argmax(axis=1)]
     inliers = (_residual(t[:, None], h, c, n)[:, 0] < thr) & valid
     s = np.zeros((g, 3))
-    for _ in range(3):
-        t, s = _refit(n, inliers, settings.planar)
+    for _ in range(settings.refit_iterations):
+        t, s = _refit(n, _weights(t, h, c, n, inliers, noise, settings), settings.planar)
         inliers = (_residual(t[:, None], h, c, n)[:, 0] < thr) & valid
     return t, inliers, s
 
@@ -128,14 +183,14 @@ def _refines(refine, settings) -> bool:
     return refine is not None and settings.refine_yaw_deg > 0 and bool(np.any(refine))
 
 
-def _best_yaw(h, c, inliers, settings) -> np.ndarray:
+def _best_yaw(h, c, weights, settings) -> np.ndarray:
     """Yaw correction (rad, G) of ``c`` minimising the epipolar least-squares residual.
 
-    The residual is the smallest eigenvalue of ``sum n n^T`` over the inliers,
-    ``n = h x R(yaw) c``: a 0.5 deg grid over +-``refine_yaw_deg``, a 0.1 deg grid around its
-    best, and a parabola through the best three of that.
+    The residual is the smallest eigenvalue of ``sum w n n^T`` over the inliers (``weights``
+    (G, M), 0 elsewhere), ``n = h x R(yaw) c``: a 0.5 deg grid over +-``refine_yaw_deg``, a
+    0.1 deg grid around its best, and a parabola through the best three of that.
     """
-    w = inliers.astype(float)[..., None]
+    w = weights[..., None]
     cols = np.arange(len(h))
 
     def residual(yaws):  # (J, G) -> (J, G)
@@ -166,14 +221,14 @@ def _rotation_matrices(omega) -> np.ndarray:
     return Rotation.from_rotvec(np.asarray(omega, float).reshape(-1, 3)).as_matrix()
 
 
-def _best_rotation(h, c, inliers, t, settings) -> np.ndarray:
+def _best_rotation(h, c, inliers, t, settings, noise=None) -> np.ndarray:
     """Rotation correction (rotation vectors, rad, (G, 3)) of ``c`` minimising the epipolar
-    least-squares residual ``sum (t . (h x R c))^2`` of the inliers over the rotation and
-    ``t`` together (``t`` (G, 3) the first fit's): Gauss-Newton on the five unknowns with
-    the analytic Jacobian (``d r / d omega = (h . v) t - (t . v) h`` for ``v = R c``), the
-    correction capped at ``refine_rotation_deg``.
+    least-squares residual ``sum w (t . (h x R c))^2`` of the inliers over the rotation and
+    ``t`` together (``t`` (G, 3) the first fit's; ``w`` the refit's weights, recomputed each
+    step): Gauss-Newton on the five unknowns with the analytic Jacobian (``d r / d omega =
+    (h . v) t - (t . v) h`` for ``v = R c``), the correction capped at
+    ``refine_rotation_deg``.
     """
-    w = inliers.astype(float)
     g = len(h)
     cap = np.deg2rad(settings.refine_rotation_deg)
     omega = np.zeros((g, 3))
@@ -182,6 +237,7 @@ def _best_rotation(h, c, inliers, t, settings) -> np.ndarray:
         v = np.einsum("gij,gmj->gmi", _rotation_matrices(omega), c)
         n = np.cross(h, v)
         r = np.einsum("gi,gmi->gm", t, n)
+        w = np.sqrt(_weights(t, h, v, n, inliers, noise, settings))
         # tangent basis of t: two unit vectors orthogonal to it
         a = np.where(np.abs(t[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
         b1 = np.cross(t, a)
@@ -204,7 +260,7 @@ def _best_rotation(h, c, inliers, t, settings) -> np.ndarray:
 
 
 def translation_directions(
-    h, c, valid, settings=EpipolarSettings(), prior=None, rng=None, refine=None
+    h, c, valid, settings=EpipolarSettings(), prior=None, rng=None, refine=None, noise=None
 ):
     """Translations towards home of G pairs at once, from matched bearings in the home frame.
 
@@ -223,6 +279,9 @@ def translation_directions(
     refine : ndarray of bool, shape (G,), optional
         Pairs whose rotation is a yaw from a compass: a yaw correction within
         ``settings.refine_yaw_deg`` is estimated from the matches first.
+    noise : pair of ndarrays of shape (G, M), optional
+        Angular noise (rad, any common scale) of each home and current bearing, for the
+        refit's weights (:func:`_variance`); None: equal.
 
     Returns
     -------
@@ -243,18 +302,20 @@ def translation_directions(
     if _refines(refine, settings):
         # A compass rotation a degree or two off makes no match fit: find the yaw correction
         # that best explains the (loosely fitting) matches first, then fit as usual.
-        _, loose, _ = _fit(h, c, valid, 3.0 * thr, settings, prior, rng)
-        yaw = np.where(refine, _best_yaw(h, c, loose, settings), 0.0)
+        t_loose, loose, _ = _fit(h, c, valid, 3.0 * thr, settings, prior, rng, noise)
+        w_loose = _weights(t_loose, h, c, np.cross(h, c), loose, noise, settings)
+        yaw = np.where(refine, _best_yaw(h, c, w_loose, settings), 0.0)
         c = rotate_bearings_yaw(c, yaw[:, None])
     if refine is not None and settings.refine_rotation_deg > 0 and not np.all(refine):
         # An essential model's rotation is a fraction of a degree off: correct it on the
         # inliers of a first fit (all three axes), then fit again. The first fit draws from
         # its own stream, so the batch's stream makes only the draws epipolar_batches counted.
-        t0, first, _ = _fit(h, c, valid, thr, settings, prior, np.random.default_rng(settings.seed))
-        omega = _best_rotation(h, c, first, t0, settings)
+        first_rng = np.random.default_rng(settings.seed)
+        t0, first, _ = _fit(h, c, valid, thr, settings, prior, first_rng, noise)
+        omega = _best_rotation(h, c, first, t0, settings, noise)
         omega[refine] = 0.0
         c = np.einsum("gij,gmj->gmi", _rotation_matrices(omega), c)
-    t, inliers, s = _fit(h, c, valid, thr, settings, prior, rng)
+    t, inliers, s = _fit(h, c, valid, thr, settings, prior, rng, noise)
     n_in = inliers.sum(axis=1)
     info, resid = s[:, -2], s[:, -1]
     degenerate = (info < 1e-9) | (info < settings.min_parallax_ratio * resid)
@@ -295,6 +356,26 @@ class EpipolarBatch:
     prior: np.ndarray | None  # (G, 3) the alignment model's translation, or None
     refine: np.ndarray  # (G,) bool: yaw-only rotation, corrected first
     rng_state: dict  # the PCG64 state at this batch's first draw
+    noise: tuple | None = None  # ((G, M), (G, M)) angular noise of h and c (rad), or None
+
+
+def _bearing_noise(pairs: PairSet, settings) -> tuple:
+    """Angular noise (rad) of every match's home and current bearing, (M,) each: the
+    keypoint's SIFT diameter (at least ``noise_floor_px``) times the image's radians per
+    pixel (``2 pi / width``); (None, None) where ``scale_noise`` is off."""
+    if not settings.scale_noise or len(pairs.match_pair) == 0:
+        return None, None
+    rad_per_px = np.array(
+        [2 * np.pi / f.width if f is not None else np.nan for f in pairs.features]
+    )
+    out = []
+    for capture, keypoint in (
+        (pairs.home[pairs.match_pair], pairs.match_home),
+        (pairs.current[pairs.match_pair], pairs.match_current),
+    ):
+        size = gather(pairs.features, capture, keypoint, "size").astype(float)
+        out.append(np.maximum(size, settings.noise_floor_px) * rad_per_px[capture])
+    return tuple(out)
 
 
 def epipolar_batches(
@@ -315,6 +396,7 @@ def epipolar_batches(
         r = pairs.home_from_current[pairs.match_pair]
         full = full_rotation[pairs.match_pair]
         cur_b[full] = np.einsum("mij,mj->mi", r[full], cur_cam[full])
+    noise_h, noise_c = _bearing_noise(pairs, settings)
     counts = np.bincount(pairs.match_pair, minlength=p)
     todo = np.flatnonzero(pairs.is_aligned & (counts >= settings.min_inliers))
     todo = todo[np.argsort(counts[todo], kind="stable")]
@@ -338,6 +420,9 @@ def epipolar_batches(
                 None if pairs.translation_home is None else pairs.translation_home[ks],
                 refine,
                 rng.bit_generator.state,
+                None
+                if noise_h is None
+                else (np.where(valid, noise_h[idx], 1.0), np.where(valid, noise_c[idx], 1.0)),
             )
         )
         for _ in range(1 + _refines(refine, settings)):  # the draws this batch will make
@@ -351,7 +436,9 @@ def solve_epipolar_batches(batches, settings: EpipolarSettings = EpipolarSetting
     for b in batches:
         rng = np.random.Generator(np.random.PCG64())
         rng.bit_generator.state = b.rng_state
-        out.append(translation_directions(b.h, b.c, b.valid, settings, b.prior, rng, b.refine))
+        out.append(
+            translation_directions(b.h, b.c, b.valid, settings, b.prior, rng, b.refine, b.noise)
+        )
     return out
 
 
