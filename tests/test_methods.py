@@ -240,7 +240,7 @@ def test_epipolar_translation_on_synthetic_bearings():
     c /= np.linalg.norm(c, axis=1, keepdims=True)
     est, n_in, sigma, ok = translation_direction(h, c, EpipolarSettings())
     assert ok and n_in >= 150
-    assert np.rad2deg(np.arccos(est @ (t / np.linalg.norm(t)))) < 0.5
+    assert np.rad2deg(np.arccos(np.clip(est @ (t / np.linalg.norm(t)), -1, 1))) < 0.5
     # Planar prior: t_z = 0 exactly.
     est_p, _, _, ok_p = translation_direction(h, c, EpipolarSettings(planar=True))
     assert ok_p and est_p[2] == 0.0
@@ -321,7 +321,7 @@ def test_epipolar_residual_variance_matches_monte_carlo():
     t = np.array([[0.0, 0.0, 1.0]]) + [[0.3, -0.2, 0.0]]
     t /= np.linalg.norm(t)
     sd = (np.array([[1e-3, 2e-3]]), np.array([[3e-3, 0.5e-3]]))
-    var = _variance(t, h, c, sd, EpipolarSettings(epipole_floor_deg=0.0))[0]
+    var = _variance(t, h, c, np.cross(h, c), sd, EpipolarSettings(epipole_floor_deg=0.0))[0]
     draws = []
     for _ in range(20000 // 100):
         d = [rng.normal(size=(100, 2, 3)) * s[0][None, :, None] for s in sd]

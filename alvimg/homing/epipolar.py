@@ -52,6 +52,7 @@ class EpipolarSettings:
     refine_yaw_deg: float = 4.0  # yaw-only rotations (compass): correction searched within +-
     refine_rotation_deg: float = 2.0  # full rotations (essential model): 3-D correction up to
     refine_iterations: int = 5  # Gauss-Newton steps of that correction
+    refine_yaw_gn: bool = True  # a searched yaw is then refined by the same Gauss-Newton
     weighting: str = "sampson"  # refit rows weighted by 1 / their residual's variance, or "none"
     scale_noise: bool = True  # bearing noise from each keypoint's SIFT size (else equal)
     noise_floor_px: float = 0.0  # keypoint sizes below this count as this (pixels)
@@ -87,42 +88,45 @@ def _refit(n, weights, planar: bool) -> tuple[np.ndarray, np.ndarray]:
     return t, np.sqrt(np.maximum(val[..., ::-1], 0.0))
 
 
-def _variance(t, h, c, noise, settings) -> np.ndarray:
-    """First-order variance (G, M) of the residual ``t . (h x c)`` for unit ``t`` (G, 3).
+def _variance(t, h, c, n, noise, settings) -> np.ndarray:
+    """First-order variance (G, M) of the residual ``r = t . n``, ``n = h x c`` (G, M, 3),
+    for unit ``t`` (G, 3) and unit bearings.
 
     A tangent perturbation ``dh`` of ``h`` changes the residual by ``dh . (c x t)`` and one
     of ``c`` by ``dc . (t x h)``, so with isotropic angular noise ``sigma_h``, ``sigma_c``
     (``noise``, (G, M) each, or None for 1) the variance is ``sigma_h^2 |P_h (c x t)|^2 +
-    sigma_c^2 |P_c (t x h)|^2`` (``P_x`` the projection onto the tangent plane at ``x``).
-    It vanishes where both bearings point at the epipole ``+-t``; it is floored at the
-    value of bearings ``epipole_floor_deg`` from it.
+    sigma_c^2 |P_c (t x h)|^2`` (``P_x`` the projection onto the tangent plane at ``x``),
+    that is ``sigma_h^2 (1 - (c . t)^2 - r^2) + sigma_c^2 (1 - (h . t)^2 - r^2)``. It
+    vanishes where both bearings point at the epipole ``+-t``; it is floored at the value
+    of bearings ``epipole_floor_deg`` from it.
     """
-    tt = t[:, None, :]
-    a = np.cross(c, tt)
-    b = np.cross(tt, h)
-    ah = np.einsum("gmi,gmi->gm", a, h)
-    bc = np.einsum("gmi,gmi->gm", b, c)
-    ph = np.einsum("gmi,gmi->gm", a, a) - ah * ah
-    pc = np.einsum("gmi,gmi->gm", b, b) - bc * bc
+    r2 = np.einsum("gi,gmi->gm", t, n) ** 2
+    ct = np.einsum("gi,gmi->gm", t, c)
+    ht = np.einsum("gi,gmi->gm", t, h)
     sh2, sc2 = (1.0, 1.0) if noise is None else (noise[0] ** 2, noise[1] ** 2)
+    var = sh2 * (1.0 - ct * ct - r2) + sc2 * (1.0 - ht * ht - r2)
     floor = np.sin(np.deg2rad(settings.epipole_floor_deg)) ** 2 * (sh2 + sc2)
-    return np.maximum(sh2 * ph + sc2 * pc, np.maximum(floor, 1e-300))
+    return np.maximum(var, np.maximum(floor, 1e-300))
 
 
 def _weights(t, h, c, n, inliers, noise, settings) -> np.ndarray:
     """Refit weights (G, M) of the inlier rows for the current ``t`` (G, 3): 1 / the
     residual's variance (``weighting="sampson"``), times a Cauchy factor of the normalised
-    residual (``robust="cauchy"``); scaled to mean 1 over each pair's inliers."""
+    residual (``robust="cauchy"``, scale ``robust_scale`` times the residuals' robust sd
+    from their median); scaled to mean 1 over each pair's inliers."""
     w = inliers.astype(float)
     if settings.weighting == "sampson" or settings.robust == "cauchy":
         t = t / np.maximum(np.linalg.norm(t, axis=1, keepdims=True), 1e-300)
-        var = _variance(t, h, c, noise, settings)
+        var = _variance(t, h, c, n, noise, settings)
         if settings.weighting == "sampson":
             w = w / var
         if settings.robust == "cauchy":
             e2 = np.einsum("gi,gmi->gm", t, n) ** 2 / var
-            med = np.nan_to_num(np.nanmedian(np.where(inliers, e2, np.nan), axis=1), nan=1.0)
-            scale2 = (settings.robust_scale**2) * np.maximum(med, 1e-300) / 0.455  # chi2(1) median
+            n_in = inliers.sum(axis=1)
+            ranked = np.sort(np.where(inliers, e2, np.inf), axis=1)
+            med = ranked[np.arange(len(e2)), np.maximum(n_in - 1, 0) // 2]
+            med = np.where(n_in > 0, med, 1.0)
+            scale2 = settings.robust_scale**2 * np.maximum(med, 1e-300) / 0.455  # chi2(1) median
             w = w / (1.0 + e2 / scale2[:, None])
     total = w.sum(axis=1, keepdims=True)
     return w * (np.maximum(inliers.sum(axis=1, keepdims=True), 1) / np.maximum(total, 1e-300))
@@ -221,15 +225,17 @@ def _rotation_matrices(omega) -> np.ndarray:
     return Rotation.from_rotvec(np.asarray(omega, float).reshape(-1, 3)).as_matrix()
 
 
-def _best_rotation(h, c, inliers, t, settings, noise=None) -> np.ndarray:
+def _best_rotation(h, c, inliers, t, settings, noise=None, axes=None) -> np.ndarray:
     """Rotation correction (rotation vectors, rad, (G, 3)) of ``c`` minimising the epipolar
     least-squares residual ``sum w (t . (h x R c))^2`` of the inliers over the rotation and
     ``t`` together (``t`` (G, 3) the first fit's; ``w`` the refit's weights, recomputed each
     step): Gauss-Newton on the five unknowns with the analytic Jacobian (``d r / d omega =
     (h . v) t - (t . v) h`` for ``v = R c``), the correction capped at
-    ``refine_rotation_deg``.
+    ``refine_rotation_deg``. ``axes`` (G, 3) of 0 / 1: which rotation-vector components a
+    pair may change (None: all).
     """
     g = len(h)
+    axes = np.ones((g, 3)) if axes is None else axes
     cap = np.deg2rad(settings.refine_rotation_deg)
     omega = np.zeros((g, 3))
     t = t / np.maximum(np.linalg.norm(t, axis=1, keepdims=True), 1e-300)
@@ -245,7 +251,7 @@ def _best_rotation(h, c, inliers, t, settings, noise=None) -> np.ndarray:
         b2 = np.cross(t, b1)
         hv = np.einsum("gmi,gmi->gm", h, v)
         tv = np.einsum("gi,gmi->gm", t, v)
-        j_omega = hv[..., None] * t[:, None, :] - tv[..., None] * h
+        j_omega = (hv[..., None] * t[:, None, :] - tv[..., None] * h) * axes[:, None, :]
         j_t = np.stack([np.einsum("gi,gmi->gm", b1, n), np.einsum("gi,gmi->gm", b2, n)], -1)
         jac = np.concatenate([j_omega, j_t], axis=-1) * w[..., None]  # (G, M, 5)
         normal = np.swapaxes(jac, 1, 2) @ jac + 1e-12 * np.eye(5)
@@ -306,15 +312,19 @@ def translation_directions(
         w_loose = _weights(t_loose, h, c, np.cross(h, c), loose, noise, settings)
         yaw = np.where(refine, _best_yaw(h, c, w_loose, settings), 0.0)
         c = rotate_bearings_yaw(c, yaw[:, None])
-    if refine is not None and settings.refine_rotation_deg > 0 and not np.all(refine):
+    yaw_gn = settings.refine_yaw_gn and _refines(refine, settings)
+    if refine is not None and settings.refine_rotation_deg > 0 and (yaw_gn or not np.all(refine)):
         # An essential model's rotation is a fraction of a degree off: correct it on the
-        # inliers of a first fit (all three axes), then fit again. The first fit draws from
-        # its own stream, so the batch's stream makes only the draws epipolar_batches counted.
+        # inliers of a first fit (all three axes), then fit again; a searched yaw likewise
+        # (its axis only). The first fit draws from its own stream, so the batch's stream
+        # makes only the draws epipolar_batches counted.
         first_rng = np.random.default_rng(settings.seed)
         t0, first, _ = _fit(h, c, valid, thr, settings, prior, first_rng, noise)
-        omega = _best_rotation(h, c, first, t0, settings, noise)
-        omega[refine] = 0.0
+        axes = np.ones((g, 3))
+        axes[refine] = [0.0, 0.0, 1.0] if yaw_gn else 0.0
+        omega = _best_rotation(h, c, first, t0, settings, noise, axes)
         c = np.einsum("gij,gmj->gmi", _rotation_matrices(omega), c)
+        yaw = yaw + np.where(refine, omega[:, 2], 0.0)
     t, inliers, s = _fit(h, c, valid, thr, settings, prior, rng, noise)
     n_in = inliers.sum(axis=1)
     info, resid = s[:, -2], s[:, -1]
