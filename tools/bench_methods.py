@@ -3,7 +3,7 @@
 Usage::
 
     python tools/bench_methods.py [--work DIR] [--out docs/methods.md] [--skip-hall]
-        [--dataset NAME=PATH ...]
+        [--dataset NAME=PATH ...] [--only PREFIX] [--rerun features,compass]
 
 For each dataset (``office_grid``; a 9 x 3 hall rendered here on first use, see ``HALL``; the
 conditions sets under ``datasets/office_conditions/*`` when they exist) it runs
@@ -11,6 +11,10 @@ conditions sets under ``datasets/office_conditions/*`` when they exist) it runs
 methods with ``--align compass``, and the holistic methods (their own run: slow). Orientation-invariant methods (``hiss``,
 ``min_warping``, ``warping_1d``) use no alignment; they are scored in each current view's
 true heading (the dataset's ``heading_true``), so their rows are the "true headings" rows.
+Each run's ``metrics.json`` under ``--work`` is reused when it scored the same methods;
+``--rerun features,compass`` scores those runs again (e.g. after a change to a feature
+method) and keeps the holistic runs' results (valid while the holistic methods' code and the
+images are unchanged; their run takes about 0.3 s per pair).
 
 It prints one table (method x dataset: AAE, median, AAE below 2 m, median below 2 m, CA, RR,
 coverage, seconds per pair) and the timing of one 288-column min-warping pair on one core
@@ -56,8 +60,11 @@ def render_hall(path: Path) -> Path:
     return path
 
 
-def evaluate(ds_path: Path, work: Path, name: str, align: str, methods, tag: str) -> dict:
-    """metrics.json of one evaluate run (reused when it is already in ``work``)."""
+def evaluate(
+    ds_path: Path, work: Path, name: str, align: str, methods, tag: str, rerun: bool = False
+) -> dict:
+    """metrics.json of one evaluate run (reused when it is already in ``work``, unless
+    ``rerun``)."""
     from alvimg.evaluate import EvaluateSettings, run_evaluate
 
     out = work / name / tag
@@ -65,7 +72,7 @@ def evaluate(ds_path: Path, work: Path, name: str, align: str, methods, tag: str
     settings = EvaluateSettings(
         align=align, method=methods[0], methods=tuple(methods), figures=False
     )
-    if done.is_file():
+    if done.is_file() and not rerun:
         m = json.loads(done.read_text())
         if list(m["methods"]) == list(settings.methods):
             return m
@@ -129,7 +136,16 @@ def main() -> None:
     ap.add_argument("--hall", type=Path, default=None, help="hall folder [default: WORK/hall_grid]")
     ap.add_argument("--dataset", action="append", default=[], help="NAME=PATH, repeatable")
     ap.add_argument("--only", default="", help="score only the datasets whose name starts so")
+    ap.add_argument(
+        "--rerun",
+        default="",
+        help="comma-separated runs to score again even when cached: features, compass, holistic",
+    )
     args = ap.parse_args()
+    rerun = {t for t in args.rerun.split(",") if t}
+    unknown = rerun - {"features", "compass", "holistic"}
+    if unknown:
+        ap.error(f"--rerun: unknown run(s) {', '.join(sorted(unknown))}")
 
     datasets = {"office_grid": ROOT / "datasets" / "office_grid"}
     if not args.skip_hall:
@@ -158,7 +174,7 @@ def main() -> None:
             ("compass", list(DEFAULT_METHODS), "compass"),
             ("features", holistic, "holistic"),  # slow: its own run, cached on its own
         ):
-            m = evaluate(path, args.work, name, align, methods, tag)
+            m = evaluate(path, args.work, name, align, methods, tag, tag in rerun)
             timings = m.get("timings_s", {})
             for method, mm in m["methods"].items():
                 needs_alignment = METHOD_INFO[method].alignment
