@@ -63,6 +63,16 @@ class EpipolarSettings:
     seed: int = 0  # sampling seed (results reproducible per pair)
 
 
+def _dot(t, x) -> np.ndarray:
+    """``t . x`` per row: t (G, 3), x (G, M, 3) -> (G, M) (a batched matmul: einsum is slow)."""
+    return np.matmul(x, t[:, :, None])[..., 0]
+
+
+def _rotate(r, x) -> np.ndarray:
+    """Rotation matrices r (G, 3, 3) applied to bearings x (G, M, 3)."""
+    return np.matmul(x, np.swapaxes(r, 1, 2))
+
+
 def _residual(t, h, c, n) -> np.ndarray:
     """Sine of the larger angle of h and c to their epipolar planes.
 
@@ -80,7 +90,7 @@ def _refit(n, weights, planar: bool) -> tuple[np.ndarray, np.ndarray]:
     off the inliers) and the rows' singular values (G, 3 or 2), descending:
     eigen-decomposition of ``sum w n n^T``."""
     rows = n[..., :2] if planar else n
-    normal = np.einsum("gm,gmi,gmj->gij", weights, rows, rows)
+    normal = np.matmul(np.swapaxes(rows * weights[..., None], 1, 2), rows)
     val, vec = np.linalg.eigh(normal)  # ascending
     t = vec[..., :, 0]
     if planar:
@@ -100,9 +110,8 @@ def _variance(t, h, c, n, noise, settings) -> np.ndarray:
     vanishes where both bearings point at the epipole ``+-t``; it is floored at the value
     of bearings ``epipole_floor_deg`` from it.
     """
-    r2 = np.einsum("gi,gmi->gm", t, n) ** 2
-    ct = np.einsum("gi,gmi->gm", t, c)
-    ht = np.einsum("gi,gmi->gm", t, h)
+    r2 = _dot(t, n) ** 2
+    ct, ht = _dot(t, c), _dot(t, h)
     sh2, sc2 = (1.0, 1.0) if noise is None else (noise[0] ** 2, noise[1] ** 2)
     var = sh2 * (1.0 - ct * ct - r2) + sc2 * (1.0 - ht * ht - r2)
     floor = np.sin(np.deg2rad(settings.epipole_floor_deg)) ** 2 * (sh2 + sc2)
@@ -121,7 +130,7 @@ def _weights(t, h, c, n, inliers, noise, settings) -> np.ndarray:
         if settings.weighting == "sampson":
             w = w / var
         if settings.robust == "cauchy":
-            e2 = np.einsum("gi,gmi->gm", t, n) ** 2 / var
+            e2 = _dot(t, n) ** 2 / var
             n_in = inliers.sum(axis=1)
             ranked = np.sort(np.where(inliers, e2, np.inf), axis=1)
             med = ranked[np.arange(len(e2)), np.maximum(n_in - 1, 0) // 2]
@@ -135,7 +144,7 @@ def _weights(t, h, c, n, inliers, noise, settings) -> np.ndarray:
 def _depth_sign(t, h, c, inliers) -> tuple[np.ndarray, np.ndarray]:
     """+1 or -1 per pair for ``t`` (G, 3) and the fraction of inliers in front of both views."""
     k = np.einsum("gmi,gmi->gm", h, c)
-    ct, ht = np.einsum("gmi,gi->gm", c, t), np.einsum("gmi,gi->gm", h, t)
+    ct, ht = _dot(t, c), _dot(t, h)
     det = np.maximum(1.0 - k * k, 1e-12)
     lam_c = (ct - k * ht) / det  # lam_c c - lam_h h = t, least squares per match
     lam_h = (k * ct - ht) / det
@@ -169,8 +178,14 @@ def _fit(h, c, valid, thr, settings, prior, rng, noise=None):
     counts = ((_residual(hyp, h, c, n) < thr) & valid[:, None, :]).sum(axis=-1)
     counts = np.where(good, counts, -1)
     t = hyp[np.arange(g), counts.argmax(axis=1)]
+    return _refit_from(t, h, c, n, valid, thr, settings, noise)
+
+
+def _refit_from(t, h, c, n, valid, thr, settings, noise):
+    """:func:`_fit`'s reweighted refits from a direction ``t`` (G, 3): ``t``, inliers,
+    singular values."""
     inliers = (_residual(t[:, None], h, c, n)[:, 0] < thr) & valid
-    s = np.zeros((g, 3))
+    s = np.zeros((len(h), 3))
     for _ in range(settings.refit_iterations):
         t, s = _refit(n, _weights(t, h, c, n, inliers, noise, settings), settings.planar)
         inliers = (_residual(t[:, None], h, c, n)[:, 0] < thr) & valid
@@ -192,19 +207,33 @@ def _best_yaw(h, c, weights, settings) -> np.ndarray:
 
     The residual is the smallest eigenvalue of ``sum w n n^T`` over the inliers (``weights``
     (G, M), 0 elsewhere), ``n = h x R(yaw) c``: a 0.5 deg grid over +-``refine_yaw_deg``, a
-    0.1 deg grid around its best, and a parabola through the best three of that.
+    0.1 deg grid around its best, and a parabola through the best three of that (refined
+    after by :func:`_best_rotation` where ``refine_yaw_gn``: a coarser grid left it 0.14 deg
+    off on office_grid instead of 0.12).
     """
-    w = weights[..., None]
     cols = np.arange(len(h))
+    # R(yaw) c = cos(yaw) c_xy + sin(yaw) q_xy + c_z z (q: c turned by 90 deg), so the rows
+    # n = h x R c = cos a + sin b + e are linear in (cos, sin) and their weighted normal
+    # matrix a sum of six precomputed ones: no cross product per yaw.
+    flat = c * [1.0, 1.0, 0.0]
+    q = rotate_bearings_yaw(c, np.full((len(c), 1), np.pi / 2)) * [1.0, 1.0, 0.0]
+    parts = [np.cross(h, flat), np.cross(h, q), np.cross(h, c - flat)]
+    if settings.planar:
+        parts = [p[..., :2] for p in parts]
+    wp = [p * weights[..., None] for p in parts]
+
+    def gram(i, j):
+        m = np.matmul(np.swapaxes(wp[i], 1, 2), parts[j])
+        return m if i == j else m + np.swapaxes(m, 1, 2)
+
+    aa, bb, ee, ab, ae, be = (
+        gram(i, j) for i, j in ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
+    )
 
     def residual(yaws):  # (J, G) -> (J, G)
-        out = np.empty(yaws.shape)
-        for j in range(len(yaws)):
-            rows = np.cross(h, rotate_bearings_yaw(c, yaws[j][:, None]))
-            if settings.planar:
-                rows = rows[..., :2]
-            out[j] = np.linalg.eigvalsh(np.swapaxes(rows * w, 1, 2) @ rows)[:, 0]
-        return out
+        co, si = np.cos(yaws)[..., None, None], np.sin(yaws)[..., None, None]
+        normal = co * co * aa + si * si * bb + ee + co * si * ab + co * ae + si * be
+        return np.linalg.eigvalsh(normal)[..., 0]
 
     lim = np.deg2rad(settings.refine_yaw_deg)
     coarse = np.arange(-lim, lim + 1e-12, np.deg2rad(0.5))
@@ -240,9 +269,9 @@ def _best_rotation(h, c, inliers, t, settings, noise=None, axes=None) -> np.ndar
     omega = np.zeros((g, 3))
     t = t / np.maximum(np.linalg.norm(t, axis=1, keepdims=True), 1e-300)
     for _ in range(settings.refine_iterations):
-        v = np.einsum("gij,gmj->gmi", _rotation_matrices(omega), c)
+        v = _rotate(_rotation_matrices(omega), c)
         n = np.cross(h, v)
-        r = np.einsum("gi,gmi->gm", t, n)
+        r = _dot(t, n)
         w = np.sqrt(_weights(t, h, v, n, inliers, noise, settings))
         # tangent basis of t: two unit vectors orthogonal to it
         a = np.where(np.abs(t[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
@@ -250,12 +279,12 @@ def _best_rotation(h, c, inliers, t, settings, noise=None, axes=None) -> np.ndar
         b1 /= np.linalg.norm(b1, axis=1, keepdims=True)
         b2 = np.cross(t, b1)
         hv = np.einsum("gmi,gmi->gm", h, v)
-        tv = np.einsum("gi,gmi->gm", t, v)
+        tv = _dot(t, v)
         j_omega = (hv[..., None] * t[:, None, :] - tv[..., None] * h) * axes[:, None, :]
-        j_t = np.stack([np.einsum("gi,gmi->gm", b1, n), np.einsum("gi,gmi->gm", b2, n)], -1)
+        j_t = np.stack([_dot(b1, n), _dot(b2, n)], -1)
         jac = np.concatenate([j_omega, j_t], axis=-1) * w[..., None]  # (G, M, 5)
         normal = np.swapaxes(jac, 1, 2) @ jac + 1e-12 * np.eye(5)
-        rhs = np.einsum("gmk,gm->gk", jac, r * w)
+        rhs = np.matmul(np.swapaxes(jac, 1, 2), (r * w)[..., None])[..., 0]
         step = -np.linalg.solve(normal, rhs[..., None])[..., 0]
         omega = omega + step[:, :3]  # left perturbation ~ added rotation vector (small)
         norm = np.linalg.norm(omega, axis=1, keepdims=True)
@@ -316,14 +345,18 @@ def translation_directions(
     if refine is not None and settings.refine_rotation_deg > 0 and (yaw_gn or not np.all(refine)):
         # An essential model's rotation is a fraction of a degree off: correct it on the
         # inliers of a first fit (all three axes), then fit again; a searched yaw likewise
-        # (its axis only). The first fit draws from its own stream, so the batch's stream
-        # makes only the draws epipolar_batches counted.
-        first_rng = np.random.default_rng(settings.seed)
-        t0, first, _ = _fit(h, c, valid, thr, settings, prior, first_rng, noise)
+        # (its axis only), whose first fit starts from the loose fit's direction. Else the
+        # first fit draws from its own stream, so the batch's stream makes only the draws
+        # epipolar_batches counted.
+        if yaw_gn and np.all(refine):
+            t0, first, _ = _refit_from(t_loose, h, c, np.cross(h, c), valid, thr, settings, noise)
+        else:
+            first_rng = np.random.default_rng(settings.seed)
+            t0, first, _ = _fit(h, c, valid, thr, settings, prior, first_rng, noise)
         axes = np.ones((g, 3))
         axes[refine] = [0.0, 0.0, 1.0] if yaw_gn else 0.0
         omega = _best_rotation(h, c, first, t0, settings, noise, axes)
-        c = np.einsum("gij,gmj->gmi", _rotation_matrices(omega), c)
+        c = _rotate(_rotation_matrices(omega), c)
         yaw = yaw + np.where(refine, omega[:, 2], 0.0)
     t, inliers, s = _fit(h, c, valid, thr, settings, prior, rng, noise)
     n_in = inliers.sum(axis=1)
