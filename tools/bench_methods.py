@@ -165,7 +165,7 @@ def main() -> None:
         f"one 288-column min-warping pair, one core: {t_pair:.3f} s; one SIFT extraction of a "
         f"panorama (baseline, same run): {t_sift:.3f} s; ratio {t_pair / t_sift:.2f}"
     )
-    rows = []
+    rows, written = [], []
     for name, path in datasets.items():
         feature_methods = [k for k, v in METHOD_INFO.items() if not v.images]
         holistic = [k for k, v in METHOD_INFO.items() if v.images]
@@ -175,6 +175,8 @@ def main() -> None:
             ("features", holistic, "holistic"),  # slow: its own run, cached on its own
         ):
             m = evaluate(path, args.work, name, align, methods, tag, tag in rerun)
+            stamp = (args.work / name / tag / "metrics.json").stat().st_mtime
+            written.append(f"{name} {tag} {time.strftime('%Y-%m-%d %H:%M', time.gmtime(stamp))}")
             timings = m.get("timings_s", {})
             for method, mm in m["methods"].items():
                 needs_alignment = METHOD_INFO[method].alignment
@@ -233,6 +235,7 @@ def main() -> None:
             "current views from the same condition; cross-condition scoring against "
             "office_grid's homes is not part of this benchmark)."
         ),
+        written="; ".join(written),
         hall_head=HALL_RENDER.split()[0],
         hall_tail=" ".join(HALL_RENDER.split()[1:]),
     )
@@ -243,7 +246,9 @@ def main() -> None:
 
 DOC = """# Homing methods compared
 
-Written by `python tools/bench_methods.py` (every number below comes from that run).
+Written by `python tools/bench_methods.py` (every number below comes from its runs; a run
+not named by `--rerun` is read back from its cached `metrics.json`). The runs' results were
+written (UTC): {written}.
 
 Methods (`alvimg evaluate --methods all`; the default scores `{default}`):
 
@@ -252,8 +257,11 @@ Methods (`alvimg evaluate --methods all`; the default scores `{default}`):
 - `hiss`: Homing in Scale Space in Churchill and Vardy's reference form (azimuths, counts times
   unit group means, current frame; needs no alignment). `hiss_3d`: alvimg's earlier form.
 - `epipolar`: the translation direction from the verified matches given the rotation
-  (RANSAC over pairs of matches and a least-squares refit of `t . (h x c) = 0`; the essential
-  model's rotation and translation with `--align features`); abstains on weak evidence.
+  (RANSAC over pairs of matches, then an iteratively reweighted refit of `t . (h x c) = 0`:
+  each match weighted by 1 / its residual's variance under bearing noise proportional to
+  its keypoints' SIFT sizes, times a Cauchy factor; the rotation corrected by the same
+  weighted Gauss-Newton, on three axes for the essential model's rotation with `--align
+  features`, on the yaw for a compass's); abstains on weak evidence.
 - `min_warping`: min-warping (Moeller, Krzykawski and Gerstmayr 2010) on 288 x 48 strips of
   the band within 20 deg of the horizon, a 17-plane scale-plane stack (magnifications 0.5-2)
   of NSAD column distances, coarse-to-fine (alpha, psi) search, the current strip re-sampled
@@ -284,6 +292,38 @@ The hall (a long thin office, 9 x 3 captures 0.6 m apart), rendered by the scrip
 use: `alvimg render {hall_head} DIR {hall_tail}`.
 
 {conditions}
+
+## Epipolar: where its precision came from
+
+Measured with `tools/measure_epipolar.py DATASET --align features` (not by this script; it
+scores `homing_epipolar` on one evaluate run's pairs under each variant, cumulative). AAE in
+degrees over all ordered pairs, coverage in brackets:
+
+| variant | office_grid | hall | night | moved | two_lens |
+|---|---|---|---|---|---|
+| the previous stop: unweighted algebraic refit | 0.200 (0.998) | 0.204 (0.997) | 0.213 (1.000) | 0.246 (1.000) | 0.336 (1.000) |
+| + Sampson weights (1 / the residual's first-order variance), equal noise | 0.147 (1.000) | 0.145 (0.999) | 0.168 (1.000) | 0.206 (1.000) | 0.267 (1.000) |
+| + bearing noise proportional to each keypoint's SIFT size | 0.123 (1.000) | 0.130 (0.997) | 0.140 (1.000) | 0.183 (1.000) | 0.265 (1.000) |
+| + Cauchy loss (scale 1.5 robust sd) on the normalised residuals (the default) | 0.100 (0.998) | 0.103 (0.997) | 0.109 (1.000) | 0.150 (1.000) | 0.230 (0.998) |
+
+The yaw Gauss-Newton changes nothing with `--align features` (the essential model gives a
+full rotation, corrected on three axes as before, now with the weights). With `--align
+compass` on office_grid (`--align compass`, same tool) the method's own error, scored with
+the home view's true heading, goes 0.317 -> 0.391 (weights) -> 0.436 (Cauchy) -> 0.116 deg
+(the yaw Gauss-Newton after the yaw search): weights that trust bearings near the epipole
+need the rotation right. The plain compass AAE (1.71 -> 1.75 deg) cannot show it: it is
+floored by the home view's own compass error (mean 1.76 deg over office_grid's captures),
+which enters every world bearing. With `--align truth`: 0.147 -> 0.079 deg. Not helping
+(office_grid / two_lens, features, measured while tuning, so +-0.001): a 0.5 deg inlier
+threshold instead of 1 without the Cauchy loss (0.154 / 0.275 against 0.123 / 0.265), 0.75
+deg with it (0.109 / 0.239 against 0.100 / 0.230), a keypoint-size floor of 3-4 px and an
+epipole floor of 0.5-5 deg instead of 2 (within 0.002), Cauchy scales 1.0-2.5 (within
+0.006 of 1.5's),
+Gauss-Newton weights fixed at the first fit's (0.125 / 0.259). Ten Gauss-Newton steps
+instead of five give 0.097 / 0.229 at more cost. two_lens keeps the largest gap to its
+true-rotation figure (0.17 deg): after the correction the essential model's yaw is still
+0.16 deg off (median; office_grid 0.03), which a single-centre model of a camera whose two
+lenses sit 3 cm apart cannot remove.
 
 ## Min-warping: where its error came from
 
