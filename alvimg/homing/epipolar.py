@@ -405,9 +405,15 @@ class EpipolarBatch:
 def _bearing_noise(pairs: PairSet, settings) -> tuple:
     """Angular noise (rad) of every match's home and current bearing, (M,) each: the
     keypoint's SIFT diameter (at least ``noise_floor_px``) times the image's radians per
-    pixel (``2 pi / width``); (None, None) where ``scale_noise`` is off."""
-    if not settings.scale_noise or len(pairs.match_pair) == 0:
-        return None, None
+    pixel (``2 pi / width``); (None, None), equal noise, where ``scale_noise`` is off or the
+    features carry no keypoint sizes."""
+    used = [f for f in pairs.features if f is not None]
+    if (
+        not settings.scale_noise
+        or len(pairs.match_pair) == 0
+        or not all(hasattr(f, "size") and hasattr(f, "width") for f in used)
+    ):
+        return None, None  # (features without keypoint sizes: equal noise)
     rad_per_px = np.array(
         [2 * np.pi / f.width if f is not None else np.nan for f in pairs.features]
     )
