@@ -172,7 +172,48 @@ def kabsch(a, b, weights=None) -> np.ndarray:
     b = np.asarray(b, dtype=float)
     if weights is not None:
         b = b * np.asarray(weights, dtype=float)[..., None]
-    m = np.einsum("...ni,...nj->...ij", b, a)
+    return _kabsch_from_rows(_outer9(b, a))
+
+
+def _outer9(b, a) -> np.ndarray:
+    """Per-match products ``b_i a_j`` at index ``3 i + j``: (..., N, 3) x 2 -> (..., N, 9).
+
+    One row of the 8-point system ``b^T E a = 0``; for a matrix ``X`` (3, 3), ``b^T X a`` is
+    ``X.reshape(9) @ row``, so a whole batch of hypotheses is tested on every match by one
+    matrix product instead of batched 3 x 3 products per match.
+    """
+    return (b[..., :, None] * a[..., None, :]).reshape(*a.shape[:-1], 9)
+
+
+class _Matches:
+    """Matched bearings (M, 3) of views a and b with the products the models need.
+
+    ``ba`` (:func:`_outer9` of b and a) gives ``b . R a`` and ``b^T E a``; ``aa`` and ``bb``
+    give ``|E a|^2 = a^T (E^T E) a`` and ``|E^T b|^2``.
+    """
+
+    def __init__(self, a, b):
+        self.a, self.b = a, b
+        self.ba, self.aa, self.bb = _outer9(b, a), _outer9(a, a), _outer9(b, b)
+
+    def __len__(self) -> int:
+        return len(self.a)
+
+    def __getitem__(self, idx) -> _Matches:
+        out = _Matches.__new__(_Matches)
+        out.a, out.b, out.ba, out.aa, out.bb = (
+            self.a[idx],
+            self.b[idx],
+            self.ba[idx],
+            self.aa[idx],
+            self.bb[idx],
+        )
+        return out
+
+
+def _kabsch_from_rows(rows) -> np.ndarray:
+    """:func:`kabsch` from the :func:`_outer9` rows (..., N, 9) of its matches (b, a)."""
+    m = rows.sum(axis=-2).reshape(*rows.shape[:-2], 3, 3)  # sum_n b_n a_n^T
     u, _, vt = np.linalg.svd(m)
     d = np.sign(np.linalg.det(u @ vt))
     d = np.where(d == 0, 1.0, d)
@@ -181,11 +222,8 @@ def kabsch(a, b, weights=None) -> np.ndarray:
     return u @ vt
 
 
-def _essential_8pt(a, b, weights=None) -> np.ndarray:
-    """Essential matrices ``(..., 3, 3)`` with ``b^T E a = 0`` from bearings ``(..., N, 3)``."""
-    rows = (b[..., :, None] * a[..., None, :]).reshape(*a.shape[:-1], 9)
-    if weights is not None:
-        rows = rows * np.asarray(weights, dtype=float)[..., None]
+def _essential_from_rows(rows) -> np.ndarray:
+    """Essential matrices ``(..., 3, 3)`` from 8-point rows (..., N, 9) (:func:`_outer9`)."""
     if rows.shape[-2] == 8:
         # Minimal samples: the null vector of the 8 x 9 rows is the last column of the
         # complete QR of their transpose (the same vector, a third of the eigh time).
@@ -193,10 +231,18 @@ def _essential_8pt(a, b, weights=None) -> np.ndarray:
     else:
         # The least-squares null vector: rows^T rows' eigenvector of the smallest eigenvalue.
         e = np.linalg.eigh(np.swapaxes(rows, -1, -2) @ rows)[1][..., :, 0]
-    e = e.reshape(*a.shape[:-2], 3, 3)
+    e = e.reshape(*rows.shape[:-2], 3, 3)
     # Project onto the essential manifold: two equal singular values, one zero.
     u, _, vt = np.linalg.svd(e)
     return u @ np.diag([1.0, 1.0, 0.0]) @ vt
+
+
+def _essential_8pt(a, b, weights=None) -> np.ndarray:
+    """Essential matrices ``(..., 3, 3)`` with ``b^T E a = 0`` from bearings ``(..., N, 3)``."""
+    rows = _outer9(np.asarray(b, dtype=float), np.asarray(a, dtype=float))
+    if weights is not None:
+        rows = rows * np.asarray(weights, dtype=float)[..., None]
+    return _essential_from_rows(rows)
 
 
 def _rotation_residual(r, a, b) -> np.ndarray:
@@ -216,6 +262,30 @@ def _epipolar_residual(e, a, b) -> np.ndarray:
     return np.arcsin(np.clip(np.maximum(s_a, s_b), 0.0, 1.0))
 
 
+def _rotation_inliers(r, m: _Matches, threshold: float) -> np.ndarray:
+    """``_rotation_residual(r, m.a, m.b) < threshold`` as one product: (..., M) bool."""
+    cos = r.reshape(*r.shape[:-2], 9) @ m.ba.T
+    return cos > np.cos(threshold)
+
+
+def _epipolar_inliers(e, m: _Matches, threshold: float) -> np.ndarray:
+    """``_epipolar_residual(e, m.a, m.b) < threshold`` by three products: (..., M) bool.
+
+    The larger angle is under the threshold iff ``(b^T E a)^2 < sin^2(threshold) (min(|E a|^2,
+    |E^T b|^2) + eps)``: no square roots or arcsines, and the hypotheses meet the matches in
+    matrix products of (..., 9) with (9, M).
+    """
+    lead = e.shape[:-2]
+    et = np.swapaxes(e, -1, -2)
+    alg = e.reshape(*lead, 9) @ m.ba.T
+    nb2 = (et @ e).reshape(*lead, 9) @ m.aa.T  # |E a|^2
+    na2 = (e @ et).reshape(*lead, 9) @ m.bb.T  # |E^T b|^2
+    return alg * alg < np.sin(threshold) ** 2 * (np.minimum(na2, nb2) + 1e-12)
+
+
+_W = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+
+
 def _decompose_essential(e, a, b) -> tuple[np.ndarray, np.ndarray]:
     """The (R, t) of ``E = [t]x R`` that puts the most points in front of both views."""
     u, _, vt = np.linalg.svd(e)
@@ -223,21 +293,19 @@ def _decompose_essential(e, a, b) -> tuple[np.ndarray, np.ndarray]:
         u = -u
     if np.linalg.det(vt) < 0:
         vt = -vt
-    w = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
-    best, best_count = None, -1
-    for r in (u @ w @ vt, u @ w.T @ vt):
-        for t in (u[:, 2], -u[:, 2]):
-            # Depths of lam_b b = lam_a R a + t, least squares per point.
-            ra = a @ r.T
-            c = np.einsum("mi,mi->m", b, ra)
-            bt, rt = b @ t, ra @ t
-            det = np.maximum(1.0 - c**2, 1e-12)
-            lam_b = (bt - c * rt) / det
-            lam_a = (c * bt - rt) / det
-            count = int(np.count_nonzero((lam_a > 0) & (lam_b > 0)))
-            if count > best_count:
-                best, best_count = (r, t), count
-    return best
+    # The four candidates in the order (W, t), (W, -t), (W^T, t), (W^T, -t); ties go to the
+    # first.
+    r = np.stack([u @ _W @ vt, u @ _W @ vt, u @ _W.T @ vt, u @ _W.T @ vt])  # (4, 3, 3)
+    t = np.stack([u[:, 2], -u[:, 2], u[:, 2], -u[:, 2]])  # (4, 3)
+    # Depths of lam_b b = lam_a R a + t, least squares per point.
+    ra = a @ np.swapaxes(r, -1, -2)  # (4, M, 3)
+    c = np.einsum("mi,kmi->km", b, ra)
+    bt, rt = t @ b.T, np.einsum("kmi,ki->km", ra, t)
+    det = np.maximum(1.0 - c**2, 1e-12)
+    lam_b = (bt - c * rt) / det
+    lam_a = (c * bt - rt) / det
+    k = int(np.argmax(np.count_nonzero((lam_a > 0) & (lam_b > 0), axis=1)))
+    return r[k], t[k]
 
 
 def estimate_rotation(
@@ -271,17 +339,20 @@ def estimate_rotation(
     # Hypotheses are scored on a random subset (enough to rank them) and the winner is
     # refined on every match.
     sub = rng.permutation(m)[: settings.score_subset] if m > settings.score_subset else slice(None)
-    data = (a, b, a[sub], b[sub])
+    matches = _Matches(a, b)
+    data = (matches, matches[sub])
     # Rotation + translation from the 8-point essential matrix, then a pure rotation from
     # 3-point Kabsch (2 would do; 3 is better conditioned). Matches that fit a pure rotation
     # also fit every essential matrix [t]x R, so rotation hypotheses are drawn from the
     # essential inliers; and the rotation model only wins when it explains most of them,
     # when one batch of hypotheses finds it almost surely.
-    e, epi_inliers = _ransac(_essential_8pt, _epipolar_residual, 8, thr_epi, data, settings, rng)
+    e, epi_inliers = _ransac(
+        _essential_from_rows, _epipolar_inliers, 8, thr_epi, data, settings, rng
+    )
     pool = np.flatnonzero(epi_inliers) if epi_inliers.sum() >= 8 else None
     r, rot_inliers = _ransac(
-        kabsch,
-        _rotation_residual,
+        _kabsch_from_rows,
+        _rotation_inliers,
         3,
         thr_rot,
         data,
@@ -485,7 +556,7 @@ def _front_facing(t, a_rot, b) -> tuple[np.ndarray, np.ndarray]:
 
 def _ransac(
     fit,
-    residual,
+    inliers_of,
     size,
     threshold,
     data,
@@ -497,14 +568,16 @@ def _ransac(
 ):
     """Batched adaptive RANSAC: the best model of ``fit`` and its inliers over all matches.
 
-    Hypotheses come in batches of 50, drawn from ``pool`` (match indices; default all);
-    sampling stops once a batch-best inlier ratio ``w`` makes another good sample unlikely to
-    be missed (``(1 - w^size)^k < 1 - confidence``) or after ``max_hypotheses`` (default
-    ``settings.ransac_iterations``). The winner is refit on its inliers up to three times
-    (until they no longer change).
+    ``data`` is (every match, the subset that ranks hypotheses), both :class:`_Matches`;
+    ``fit`` maps :func:`_outer9` rows (..., N, 9) to models (..., 3, 3) and ``inliers_of``
+    (models, matches, threshold) to inlier masks. Hypotheses come in batches of 50, drawn
+    from ``pool`` (match indices; default all); sampling stops once a batch-best inlier ratio
+    ``w`` makes another good sample unlikely to be missed (``(1 - w^size)^k < 1 -
+    confidence``) or after ``max_hypotheses`` (default ``settings.ransac_iterations``). The
+    winner is refit on its inliers up to three times (until they no longer change).
     """
-    a, b, a_sub, b_sub = data
-    m, n_sub = len(a), len(a_sub)
+    full, scored = data
+    m, n_sub = len(full), len(scored)
     cap = max_hypotheses or settings.ransac_iterations
     best, best_count, drawn, needed = None, -1, 0, cap
     while drawn < min(needed, cap):
@@ -512,8 +585,8 @@ def _ransac(
         if pool is not None:
             sample = pool[sample]
         drawn += 50
-        hyp = fit(a[sample], b[sample])
-        counts = (residual(hyp, a_sub, b_sub) < threshold).sum(axis=-1)
+        hyp = fit(full.ba[sample])
+        counts = inliers_of(hyp, scored, threshold).sum(axis=-1)
         k = int(counts.argmax())
         if counts[k] > best_count:
             best, best_count = hyp[k], int(counts[k])
@@ -521,12 +594,12 @@ def _ransac(
             p_good = w**size
             needed = np.log(1 - confidence) / np.log1p(-p_good) if p_good < 1 else 0
     model = best
-    inliers = residual(model, a, b) < threshold
+    inliers = inliers_of(model, full, threshold)
     for _ in range(3):
         if inliers.sum() < size:
             break
-        model = fit(a[inliers], b[inliers])
-        refit = residual(model, a, b) < threshold
+        model = fit(full.ba[inliers])
+        refit = inliers_of(model, full, threshold)
         if np.array_equal(refit, inliers):
             break  # converged: another refit would give this model and these inliers again
         inliers = refit

@@ -110,6 +110,146 @@ def test_essential_model_handles_parallax_and_outliers():
     assert tilt > 3 * np.degrees(np.arccos(np.clip(est.b_from_a[2, 2], -1, 1)))
 
 
+def _ransac_reference(fit, residual, size, threshold, a, b, sub, rng, cap, pool=None):
+    """RANSAC as align._ransac did before its inlier tests became matrix products: the
+    residual angles of every hypothesis and match, compared with the threshold."""
+    from alvimg.align import _samples
+
+    best, best_count, drawn, needed = None, -1, 0, cap
+    while drawn < min(needed, cap):
+        sample = _samples(rng, len(a) if pool is None else len(pool), 50, size)
+        if pool is not None:
+            sample = pool[sample]
+        drawn += 50
+        hyp = fit(a[sample], b[sample])
+        counts = (residual(hyp, a[sub], b[sub]) < threshold).sum(axis=-1)
+        k = int(counts.argmax())
+        if counts[k] > best_count:
+            best, best_count = hyp[k], int(counts[k])
+            p_good = max(best_count / len(a[sub]), 1e-9) ** size
+            needed = np.log(1 - 0.999) / np.log1p(-p_good) if p_good < 1 else 0
+    model, inliers = best, residual(best, a, b) < threshold
+    for _ in range(3):
+        if inliers.sum() < size:
+            break
+        model = fit(a[inliers], b[inliers])
+        refit = residual(model, a, b) < threshold
+        if np.array_equal(refit, inliers):
+            break
+        inliers = refit
+    return model, inliers
+
+
+def test_inlier_products_equal_the_residual_angles():
+    """The matrix-product inlier tests decide as the residual angles do, batched or not."""
+    from alvimg.align import (
+        _epipolar_inliers,
+        _epipolar_residual,
+        _essential_8pt,
+        _Matches,
+        _rotation_inliers,
+        _rotation_residual,
+    )
+
+    rng = np.random.default_rng(5)
+    ca, cb = np.array([0.2, 0.1, 0.0]), np.array([-0.6, 0.5, 0.1])
+    a, b, _ = scene_bearings(rng, 300, ca, cb, 0.4, -0.3, noise=0.004, outliers=0.3)
+    m = _Matches(a, b)
+    # Hypotheses around the estimated model: rotations off by up to 2 deg, translations by
+    # up to 0.05 rad, so that residuals spread across the thresholds.
+    est = estimate_rotation(a, b)
+    assert est.model == "essential"
+    turn = np.array([rotation(*rng.uniform(-0.035, 0.035, 3)) for _ in range(40)])
+    r = turn @ est.b_from_a  # (40, 3, 3)
+    t = normalize(est.translation + rng.normal(0, 0.03, (40, 3)))
+    cross = np.cross(t[:, None, :], np.eye(3)[None]) * -1  # [t]x: [t]x v = t x v
+    e = cross @ r
+    assert np.array_equal(_essential_8pt(a[:8], b[:8]).shape, (3, 3))
+    decided = []
+    for thr in np.deg2rad([0.25, 0.5, 1.0, 3.0]):
+        for model, fast, slow in (
+            (e, _epipolar_inliers, _epipolar_residual),
+            (r, _rotation_inliers, _rotation_residual),
+        ):
+            res = slow(model, a, b)
+            clear = np.abs(res - thr) > 1e-9  # rounding may decide a residual at the threshold
+            assert clear.mean() > 0.99
+            got = fast(model, m, thr)
+            assert got.shape == res.shape == (40, 300)
+            assert np.array_equal(got[clear], (res < thr)[clear])
+            assert np.array_equal(fast(model[0], m, thr)[clear[0]], (res[0] < thr)[clear[0]])
+            decided.append(res < thr)
+    decided = np.concatenate(decided)
+    assert 0.05 < decided.mean() < 0.95  # both answers are common: the check is not trivial
+
+
+def test_batched_ransac_equals_the_residual_reference():
+    """align._ransac (inliers by matrix products) picks the same models and inliers as the
+    residual-angle RANSAC it replaced, on the same random stream."""
+    from alvimg.align import (
+        _epipolar_inliers,
+        _epipolar_residual,
+        _essential_8pt,
+        _essential_from_rows,
+        _kabsch_from_rows,
+        _Matches,
+        _ransac,
+        _rotation_inliers,
+        _rotation_residual,
+    )
+
+    settings = AlignSettings()
+    for seed in range(4):
+        rng = np.random.default_rng(seed)
+        ca, cb = np.array([0.3, -0.2, 0.0]), np.array([-0.9, 0.8, 0.0])
+        a, b, bad = scene_bearings(rng, 260, ca, cb, 0.7, -1.9, outliers=0.15 + 0.05 * seed)
+        sub = rng.permutation(len(a))[:200]
+        data = (_Matches(a, b), _Matches(a[sub], b[sub]))
+        thr_e, thr_r = np.deg2rad(0.5), np.deg2rad(1.0)
+        e_new, in_new = _ransac(
+            _essential_from_rows,
+            _epipolar_inliers,
+            8,
+            thr_e,
+            data,
+            settings,
+            rng_new := np.random.default_rng(seed),
+        )
+        e_ref, in_ref = _ransac_reference(
+            _essential_8pt,
+            _epipolar_residual,
+            8,
+            thr_e,
+            a,
+            b,
+            sub,
+            np.random.default_rng(seed),
+            300,
+        )
+        assert np.array_equal(in_new, in_ref)
+        np.testing.assert_allclose(e_new, e_ref, atol=1e-9)
+        assert np.mean(in_new == ~bad) > 0.95
+        pool = np.flatnonzero(in_new)
+        r_new, rin_new = _ransac(
+            _kabsch_from_rows,
+            _rotation_inliers,
+            3,
+            thr_r,
+            data,
+            settings,
+            rng_new,
+            pool=pool,
+            max_hypotheses=50,
+        )
+        rng_ref = np.random.default_rng(seed)
+        _ransac_reference(_essential_8pt, _epipolar_residual, 8, thr_e, a, b, sub, rng_ref, 300)
+        r_ref, rin_ref = _ransac_reference(
+            kabsch, _rotation_residual, 3, thr_r, a, b, sub, rng_ref, 50, pool=pool
+        )
+        assert np.array_equal(rin_new, rin_ref)
+        np.testing.assert_allclose(r_new, r_ref, atol=1e-9)
+
+
 def test_too_few_matches_fail_visibly():
     rng = np.random.default_rng(0)
     a = normalize(rng.normal(size=(30, 3)))
