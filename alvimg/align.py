@@ -211,30 +211,56 @@ class _Matches:
         return out
 
 
+def _cross(p, q) -> np.ndarray:
+    """``np.cross`` of (..., 3) arrays, without its axis handling (a tenth of its time)."""
+    p0, p1, p2 = p[..., 0], p[..., 1], p[..., 2]
+    q0, q1, q2 = q[..., 0], q[..., 1], q[..., 2]
+    return np.stack([p1 * q2 - p2 * q1, p2 * q0 - p0 * q2, p0 * q1 - p1 * q0], axis=-1)
+
+
 def _kabsch_from_rows(rows) -> np.ndarray:
-    """:func:`kabsch` from the :func:`_outer9` rows (..., N, 9) of its matches (b, a)."""
+    """:func:`kabsch` from the :func:`_outer9` rows (..., N, 9) of its matches (b, a).
+
+    With ``M = sum b a^T = U S V^T``, Kabsch's ``R = U diag(1, 1, d) V^T`` is ``u1 v1^T +
+    u2 v2^T + det(V) (u1 x u2) v3^T`` with ``u_i = M v_i / s_i``: only the eigenvectors of
+    the symmetric ``M^T M`` are needed, which a batched eigh finds in half the time of a
+    batched SVD (the same rotations to rounding). Degenerate samples (``s2 = 0``) give NaN
+    models, which no inlier test accepts.
+    """
     m = rows.sum(axis=-2).reshape(*rows.shape[:-2], 3, 3)  # sum_n b_n a_n^T
-    u, _, vt = np.linalg.svd(m)
-    d = np.sign(np.linalg.det(u @ vt))
-    d = np.where(d == 0, 1.0, d)
-    u = u.copy()
-    u[..., :, 2] *= d[..., None]
-    return u @ vt
+    lam, v = np.linalg.eigh(np.swapaxes(m, -1, -2) @ m)  # ascending: v[..., 2] is v1
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = (m @ v[..., :, 1:]) / np.sqrt(lam[..., None, 1:])  # (..., 3, 2): u2, u1
+    # det(V) (u1 x u2), with V = (v1, v2, v3): eigh's columns come as (v3, v2, v1).
+    u3 = _cross(u[..., :, 1], u[..., :, 0]) * -np.linalg.det(v)[..., None]
+    return u @ np.swapaxes(v[..., :, 1:], -1, -2) + u3[..., :, None] * v[..., None, :, 0]
+
+
+def _qr_null(rows) -> np.ndarray:
+    """Unit null vectors (..., 9) of minimal 8-point rows (..., 8, 9).
+
+    The last column of the complete QR of their transpose: the same vector as an eigh of
+    ``rows^T rows``, in a third of the time (and faster than a batched LU solve with the
+    exactly singular samples it would have to set aside: a match twice in one sample).
+    """
+    return np.linalg.qr(np.swapaxes(rows, -1, -2), mode="complete")[0][..., :, 8]
 
 
 def _essential_from_rows(rows) -> np.ndarray:
     """Essential matrices ``(..., 3, 3)`` from 8-point rows (..., N, 9) (:func:`_outer9`)."""
     if rows.shape[-2] == 8:
-        # Minimal samples: the null vector of the 8 x 9 rows is the last column of the
-        # complete QR of their transpose (the same vector, a third of the eigh time).
-        e = np.linalg.qr(np.swapaxes(rows, -1, -2), mode="complete")[0][..., :, 8]
+        e = _qr_null(rows)  # minimal samples
     else:
         # The least-squares null vector: rows^T rows' eigenvector of the smallest eigenvalue.
         e = np.linalg.eigh(np.swapaxes(rows, -1, -2) @ rows)[1][..., :, 0]
     e = e.reshape(*rows.shape[:-2], 3, 3)
-    # Project onto the essential manifold: two equal singular values, one zero.
-    u, _, vt = np.linalg.svd(e)
-    return u @ np.diag([1.0, 1.0, 0.0]) @ vt
+    # Project onto the essential manifold (two equal singular values, one zero): with
+    # E = U S V^T, U diag(1, 1, 0) V^T = E (v1 v1^T / s1 + v2 v2^T / s2), from the
+    # eigenvectors of E^T E (half the time of a batched SVD, the same to rounding).
+    lam, v = np.linalg.eigh(np.swapaxes(e, -1, -2) @ e)
+    v12 = v[..., :, 1:]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return (e @ (v12 / np.sqrt(lam[..., None, 1:]))) @ np.swapaxes(v12, -1, -2)
 
 
 def _essential_8pt(a, b, weights=None) -> np.ndarray:
@@ -345,7 +371,7 @@ def estimate_rotation(
     # 3-point Kabsch (2 would do; 3 is better conditioned). Matches that fit a pure rotation
     # also fit every essential matrix [t]x R, so rotation hypotheses are drawn from the
     # essential inliers; and the rotation model only wins when it explains most of them,
-    # when one batch of hypotheses finds it almost surely.
+    # when a few hypotheses find it almost surely (:func:`_rotation_hypotheses`).
     e, epi_inliers = _ransac(
         _essential_from_rows, _epipolar_inliers, 8, thr_epi, data, settings, rng
     )
@@ -359,7 +385,7 @@ def estimate_rotation(
         settings,
         rng,
         pool=pool,
-        max_hypotheses=50 if pool is not None else None,
+        max_hypotheses=_rotation_hypotheses(settings) if pool is not None else None,
     )
     n_rot, n_epi = int(rot_inliers.sum()), int(epi_inliers.sum())
 
@@ -554,6 +580,20 @@ def _front_facing(t, a_rot, b) -> tuple[np.ndarray, np.ndarray]:
     return best
 
 
+def _rotation_hypotheses(settings: AlignSettings, confidence: float = 0.999) -> int:
+    """Rotation hypotheses drawn from the essential inliers (the pool), in one batch.
+
+    The rotation model wins only with ``rotation_preference`` x the essential inliers, so
+    then nearly that fraction of the pool fits it; a 3-point sample is all rotation inliers
+    with probability ``w^3``, taken with 0.1 less than that fraction for rotation inliers
+    outside the pool (0.7^3 = 0.34 at the default 0.8), and ``k`` samples all miss with
+    probability ``(1 - w^3)^k < 1 - confidence``: 17 hypotheses at the defaults (there were
+    50, three times the cost, for a miss rate below 1e-9 instead of 1e-3).
+    """
+    w = min(max(settings.rotation_preference - 0.1, 0.05), 0.99)
+    return int(np.ceil(np.log(1 - confidence) / np.log1p(-(w**3))))
+
+
 def _ransac(
     fit,
     inliers_of,
@@ -565,12 +605,14 @@ def _ransac(
     confidence=0.999,
     pool=None,
     max_hypotheses=None,
+    batch=50,
 ):
     """Batched adaptive RANSAC: the best model of ``fit`` and its inliers over all matches.
 
     ``data`` is (every match, the subset that ranks hypotheses), both :class:`_Matches`;
     ``fit`` maps :func:`_outer9` rows (..., N, 9) to models (..., 3, 3) and ``inliers_of``
-    (models, matches, threshold) to inlier masks. Hypotheses come in batches of 50, drawn
+    (models, matches, threshold) to inlier masks. Hypotheses come in batches of ``batch`` (at most
+    ``max_hypotheses``), drawn
     from ``pool`` (match indices; default all); sampling stops once a batch-best inlier ratio
     ``w`` makes another good sample unlikely to be missed (``(1 - w^size)^k < 1 -
     confidence``) or after ``max_hypotheses`` (default ``settings.ransac_iterations``). The
@@ -581,10 +623,11 @@ def _ransac(
     cap = max_hypotheses or settings.ransac_iterations
     best, best_count, drawn, needed = None, -1, 0, cap
     while drawn < min(needed, cap):
-        sample = _samples(rng, m if pool is None else len(pool), 50, size)
+        k = min(batch, cap)
+        sample = _samples(rng, m if pool is None else len(pool), k, size)
         if pool is not None:
             sample = pool[sample]
-        drawn += 50
+        drawn += k
         hyp = fit(full.ba[sample])
         counts = inliers_of(hyp, scored, threshold).sum(axis=-1)
         k = int(counts.argmax())
