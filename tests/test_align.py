@@ -315,6 +315,32 @@ def test_pure_rotation_needs_many_inliers():
     assert estimate_rotation(many, many @ r.T).model == "rotation"
 
 
+def test_rotation_model_found_with_few_hypotheses_at_its_acceptance_limit():
+    """The 17 rotation hypotheses (drawn from the essential inliers) find a pure rotation
+    over 40 seeds with random yaws and tilts, noise, 20 % outliers and 15 % of the matches
+    moved 2 deg sideways (the rotation then explains 0.89-0.95 of the essential inliers).
+    A single hypothesis misses one of the 40."""
+    from alvimg.align import _rotation_hypotheses
+
+    assert _rotation_hypotheses(AlignSettings()) == 17
+    assert _rotation_hypotheses(AlignSettings(rotation_preference=0.95)) < 17
+    found = 0
+    for seed in range(40):
+        rng = np.random.default_rng(100 + seed)
+        r = rotation(rng.uniform(-np.pi, np.pi), *rng.uniform(-0.05, 0.05, 2))
+        a = normalize(rng.normal(size=(150, 3)))
+        b = normalize(a @ r.T + rng.normal(0, 0.002, a.shape))
+        near = rng.random(150) < 0.15  # parallax: moved off the rotation along one axis
+        b[near] = normalize(b[near] + np.deg2rad(2.0) * normalize(np.cross(b[near], [0, 0, 1])))
+        bad = rng.random(150) < 0.2
+        b[bad] = normalize(rng.normal(size=(bad.sum(), 3)))
+        est = estimate_rotation(a, b, rng=np.random.default_rng(seed))
+        assert est.model == "rotation", seed
+        assert abs(np.degrees(wrap_pi(est.yaw_rad - yaw_from_rotation(r)))) < 0.2
+        found += 1
+    assert found == 40
+
+
 def test_visual_compass_confidence_separates_alike_from_unrelated_views():
     from alvimg.align import visual_compass
 

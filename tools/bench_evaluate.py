@@ -15,19 +15,25 @@ Prints, all measured now on this machine:
 
 Timings depend on whatever else the machine runs; compare the ratios, not the seconds. CPU
 seconds (every thread and worker process summed) are printed next to wall times: they move
-less when other jobs share the cores. ``--repeat N`` runs the whole comparison N times.
+less when other jobs share the cores, and each line ends with the 1-minute load average
+before it ran (``os.getloadavg``). ``--repeat N`` runs the whole comparison N times.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import resource
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
+
+# This checkout's alvimg, as the evaluate runs below use (``python -m alvimg`` from here).
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
 
 
 def bare_sift_loop(dataset_root: Path) -> tuple[float, float, int]:
@@ -59,11 +65,20 @@ def run_cli(args: list[str]) -> tuple[float, float, str]:
         [sys.executable, "-m", "alvimg", "--quiet", "evaluate", *args],
         capture_output=True,
         text=True,
+        env={
+            **os.environ,
+            "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]),
+        },
     )
     wall = time.perf_counter() - t
     if proc.returncode != 0:
         sys.exit(f"evaluate failed ({proc.returncode}):\n{proc.stdout}\n{proc.stderr}")
     return wall, _children_cpu() - cpu, proc.stdout
+
+
+def load() -> str:
+    """The 1-minute load average, as printed after each measurement."""
+    return f"load {os.getloadavg()[0]:.1f}"
 
 
 def main() -> None:
@@ -87,10 +102,11 @@ def main() -> None:
 
 
 def compare(root: Path, args) -> str:
+    before = load()
     base_s, base_cpu, n_kp = bare_sift_loop(root)
     print(
         f"baseline  bare cv2 SIFT loop, 1 process: {base_s:6.2f} s, cpu {base_cpu:6.2f} s "
-        f"({n_kp} keypoints)"
+        f"({n_kp} keypoints; {before})"
     )
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "out"
@@ -98,6 +114,7 @@ def compare(root: Path, args) -> str:
         if args.workers:
             cli_args += ["--workers", str(args.workers)]
         cli_args += args.extra
+        before = load()
         cold_s, cold_cpu, _ = run_cli(cli_args)
         metrics = json.loads((out / "metrics.json").read_text())
         stages = metrics["timings_s"]
@@ -105,7 +122,7 @@ def compare(root: Path, args) -> str:
         print(
             f"cold      alvimg evaluate ({n_pairs} pairs, align={args.align}): {cold_s:6.2f} s"
             f"   ratio to baseline {cold_s / base_s:5.2f}   cpu {cold_cpu:6.2f} s, ratio "
-            f"{cold_cpu / base_cpu:5.2f}"
+            f"{cold_cpu / base_cpu:5.2f}   ({before})"
         )
         print("          stages: " + ", ".join(f"{k} {v:.2f}" for k, v in stages.items()))
         warm_s, warm_cpu, summary = run_cli(cli_args)
