@@ -321,7 +321,8 @@ def _decompose_essential(e, a, b) -> tuple[np.ndarray, np.ndarray]:
         vt = -vt
     # The four candidates in the order (W, t), (W, -t), (W^T, t), (W^T, -t); ties go to the
     # first.
-    r = np.stack([u @ _W @ vt, u @ _W @ vt, u @ _W.T @ vt, u @ _W.T @ vt])  # (4, 3, 3)
+    r1, r2 = u @ _W @ vt, u @ _W.T @ vt
+    r = np.stack([r1, r1, r2, r2])  # (4, 3, 3)
     t = np.stack([u[:, 2], -u[:, 2], u[:, 2], -u[:, 2]])  # (4, 3)
     # Depths of lam_b b = lam_a R a + t, least squares per point.
     ra = a @ np.swapaxes(r, -1, -2)  # (4, M, 3)
@@ -611,23 +612,23 @@ def _ransac(
 
     ``data`` is (every match, the subset that ranks hypotheses), both :class:`_Matches`;
     ``fit`` maps :func:`_outer9` rows (..., N, 9) to models (..., 3, 3) and ``inliers_of``
-    (models, matches, threshold) to inlier masks. Hypotheses come in batches of ``batch`` (at most
-    ``max_hypotheses``), drawn
-    from ``pool`` (match indices; default all); sampling stops once a batch-best inlier ratio
-    ``w`` makes another good sample unlikely to be missed (``(1 - w^size)^k < 1 -
-    confidence``) or after ``max_hypotheses`` (default ``settings.ransac_iterations``). The
-    winner is refit on its inliers up to three times (until they no longer change).
+    (models, matches, threshold) to inlier masks. Hypotheses come in batches of ``batch``
+    (or ``max_hypotheses`` if fewer), drawn from ``pool`` (match indices; default all);
+    sampling stops once a batch-best inlier ratio ``w`` makes another good sample unlikely
+    to be missed (``(1 - w^size)^k < 1 - confidence``) or after ``max_hypotheses`` (default
+    ``settings.ransac_iterations``). The winner is refit on its inliers up to three times
+    (until they no longer change).
     """
     full, scored = data
     m, n_sub = len(full), len(scored)
     cap = max_hypotheses or settings.ransac_iterations
     best, best_count, drawn, needed = None, -1, 0, cap
     while drawn < min(needed, cap):
-        k = min(batch, cap)
-        sample = _samples(rng, m if pool is None else len(pool), k, size)
+        n_draw = min(batch, cap)
+        sample = _samples(rng, m if pool is None else len(pool), n_draw, size)
         if pool is not None:
             sample = pool[sample]
-        drawn += k
+        drawn += n_draw
         hyp = fit(full.ba[sample])
         counts = inliers_of(hyp, scored, threshold).sum(axis=-1)
         k = int(counts.argmax())
