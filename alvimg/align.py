@@ -172,31 +172,103 @@ def kabsch(a, b, weights=None) -> np.ndarray:
     b = np.asarray(b, dtype=float)
     if weights is not None:
         b = b * np.asarray(weights, dtype=float)[..., None]
-    m = np.einsum("...ni,...nj->...ij", b, a)
-    u, _, vt = np.linalg.svd(m)
-    d = np.sign(np.linalg.det(u @ vt))
-    d = np.where(d == 0, 1.0, d)
-    u = u.copy()
-    u[..., :, 2] *= d[..., None]
-    return u @ vt
+    return _kabsch_from_rows(_outer9(b, a))
+
+
+def _outer9(b, a) -> np.ndarray:
+    """Per-match products ``b_i a_j`` at index ``3 i + j``: (..., N, 3) x 2 -> (..., N, 9).
+
+    One row of the 8-point system ``b^T E a = 0``; for a matrix ``X`` (3, 3), ``b^T X a`` is
+    ``X.reshape(9) @ row``, so a whole batch of hypotheses is tested on every match by one
+    matrix product instead of batched 3 x 3 products per match.
+    """
+    return (b[..., :, None] * a[..., None, :]).reshape(*a.shape[:-1], 9)
+
+
+class _Matches:
+    """Matched bearings (M, 3) of views a and b with the products the models need.
+
+    ``ba`` (:func:`_outer9` of b and a) gives ``b . R a`` and ``b^T E a``; ``aa`` and ``bb``
+    give ``|E a|^2 = a^T (E^T E) a`` and ``|E^T b|^2``.
+    """
+
+    def __init__(self, a, b):
+        self.a, self.b = a, b
+        self.ba, self.aa, self.bb = _outer9(b, a), _outer9(a, a), _outer9(b, b)
+
+    def __len__(self) -> int:
+        return len(self.a)
+
+    def __getitem__(self, idx) -> _Matches:
+        out = _Matches.__new__(_Matches)
+        out.a, out.b, out.ba, out.aa, out.bb = (
+            self.a[idx],
+            self.b[idx],
+            self.ba[idx],
+            self.aa[idx],
+            self.bb[idx],
+        )
+        return out
+
+
+def _cross(p, q) -> np.ndarray:
+    """``np.cross`` of (..., 3) arrays, without its axis handling (a tenth of its time)."""
+    p0, p1, p2 = p[..., 0], p[..., 1], p[..., 2]
+    q0, q1, q2 = q[..., 0], q[..., 1], q[..., 2]
+    return np.stack([p1 * q2 - p2 * q1, p2 * q0 - p0 * q2, p0 * q1 - p1 * q0], axis=-1)
+
+
+def _kabsch_from_rows(rows) -> np.ndarray:
+    """:func:`kabsch` from the :func:`_outer9` rows (..., N, 9) of its matches (b, a).
+
+    With ``M = sum b a^T = U S V^T``, Kabsch's ``R = U diag(1, 1, d) V^T`` is ``u1 v1^T +
+    u2 v2^T + det(V) (u1 x u2) v3^T`` with ``u_i = M v_i / s_i``: only the eigenvectors of
+    the symmetric ``M^T M`` are needed, which a batched eigh finds in half the time of a
+    batched SVD (the same rotations to rounding). Degenerate samples (``s2 = 0``) give NaN
+    models, which no inlier test accepts.
+    """
+    m = rows.sum(axis=-2).reshape(*rows.shape[:-2], 3, 3)  # sum_n b_n a_n^T
+    lam, v = np.linalg.eigh(np.swapaxes(m, -1, -2) @ m)  # ascending: v[..., 2] is v1
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = (m @ v[..., :, 1:]) / np.sqrt(lam[..., None, 1:])  # (..., 3, 2): u2, u1
+    # det(V) (u1 x u2), with V = (v1, v2, v3): eigh's columns come as (v3, v2, v1).
+    u3 = _cross(u[..., :, 1], u[..., :, 0]) * -np.linalg.det(v)[..., None]
+    return u @ np.swapaxes(v[..., :, 1:], -1, -2) + u3[..., :, None] * v[..., None, :, 0]
+
+
+def _qr_null(rows) -> np.ndarray:
+    """Unit null vectors (..., 9) of minimal 8-point rows (..., 8, 9).
+
+    The last column of the complete QR of their transpose: the same vector as an eigh of
+    ``rows^T rows``, in a third of the time (and faster than a batched LU solve with the
+    exactly singular samples it would have to set aside: a match twice in one sample).
+    """
+    return np.linalg.qr(np.swapaxes(rows, -1, -2), mode="complete")[0][..., :, 8]
+
+
+def _essential_from_rows(rows) -> np.ndarray:
+    """Essential matrices ``(..., 3, 3)`` from 8-point rows (..., N, 9) (:func:`_outer9`)."""
+    if rows.shape[-2] == 8:
+        e = _qr_null(rows)  # minimal samples
+    else:
+        # The least-squares null vector: rows^T rows' eigenvector of the smallest eigenvalue.
+        e = np.linalg.eigh(np.swapaxes(rows, -1, -2) @ rows)[1][..., :, 0]
+    e = e.reshape(*rows.shape[:-2], 3, 3)
+    # Project onto the essential manifold (two equal singular values, one zero): with
+    # E = U S V^T, U diag(1, 1, 0) V^T = E (v1 v1^T / s1 + v2 v2^T / s2), from the
+    # eigenvectors of E^T E (half the time of a batched SVD, the same to rounding).
+    lam, v = np.linalg.eigh(np.swapaxes(e, -1, -2) @ e)
+    v12 = v[..., :, 1:]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return (e @ (v12 / np.sqrt(lam[..., None, 1:]))) @ np.swapaxes(v12, -1, -2)
 
 
 def _essential_8pt(a, b, weights=None) -> np.ndarray:
     """Essential matrices ``(..., 3, 3)`` with ``b^T E a = 0`` from bearings ``(..., N, 3)``."""
-    rows = (b[..., :, None] * a[..., None, :]).reshape(*a.shape[:-1], 9)
+    rows = _outer9(np.asarray(b, dtype=float), np.asarray(a, dtype=float))
     if weights is not None:
         rows = rows * np.asarray(weights, dtype=float)[..., None]
-    if rows.shape[-2] == 8:
-        # Minimal samples: the null vector of the 8 x 9 rows is the last column of the
-        # complete QR of their transpose (the same vector, a third of the eigh time).
-        e = np.linalg.qr(np.swapaxes(rows, -1, -2), mode="complete")[0][..., :, 8]
-    else:
-        # The least-squares null vector: rows^T rows' eigenvector of the smallest eigenvalue.
-        e = np.linalg.eigh(np.swapaxes(rows, -1, -2) @ rows)[1][..., :, 0]
-    e = e.reshape(*a.shape[:-2], 3, 3)
-    # Project onto the essential manifold: two equal singular values, one zero.
-    u, _, vt = np.linalg.svd(e)
-    return u @ np.diag([1.0, 1.0, 0.0]) @ vt
+    return _essential_from_rows(rows)
 
 
 def _rotation_residual(r, a, b) -> np.ndarray:
@@ -216,6 +288,30 @@ def _epipolar_residual(e, a, b) -> np.ndarray:
     return np.arcsin(np.clip(np.maximum(s_a, s_b), 0.0, 1.0))
 
 
+def _rotation_inliers(r, m: _Matches, threshold: float) -> np.ndarray:
+    """``_rotation_residual(r, m.a, m.b) < threshold`` as one product: (..., M) bool."""
+    cos = r.reshape(*r.shape[:-2], 9) @ m.ba.T
+    return cos > np.cos(threshold)
+
+
+def _epipolar_inliers(e, m: _Matches, threshold: float) -> np.ndarray:
+    """``_epipolar_residual(e, m.a, m.b) < threshold`` by three products: (..., M) bool.
+
+    The larger angle is under the threshold iff ``(b^T E a)^2 < sin^2(threshold) (min(|E a|^2,
+    |E^T b|^2) + eps)``: no square roots or arcsines, and the hypotheses meet the matches in
+    matrix products of (..., 9) with (9, M).
+    """
+    lead = e.shape[:-2]
+    et = np.swapaxes(e, -1, -2)
+    alg = e.reshape(*lead, 9) @ m.ba.T
+    nb2 = (et @ e).reshape(*lead, 9) @ m.aa.T  # |E a|^2
+    na2 = (e @ et).reshape(*lead, 9) @ m.bb.T  # |E^T b|^2
+    return alg * alg < np.sin(threshold) ** 2 * (np.minimum(na2, nb2) + 1e-12)
+
+
+_W = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+
+
 def _decompose_essential(e, a, b) -> tuple[np.ndarray, np.ndarray]:
     """The (R, t) of ``E = [t]x R`` that puts the most points in front of both views."""
     u, _, vt = np.linalg.svd(e)
@@ -223,21 +319,20 @@ def _decompose_essential(e, a, b) -> tuple[np.ndarray, np.ndarray]:
         u = -u
     if np.linalg.det(vt) < 0:
         vt = -vt
-    w = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
-    best, best_count = None, -1
-    for r in (u @ w @ vt, u @ w.T @ vt):
-        for t in (u[:, 2], -u[:, 2]):
-            # Depths of lam_b b = lam_a R a + t, least squares per point.
-            ra = a @ r.T
-            c = np.einsum("mi,mi->m", b, ra)
-            bt, rt = b @ t, ra @ t
-            det = np.maximum(1.0 - c**2, 1e-12)
-            lam_b = (bt - c * rt) / det
-            lam_a = (c * bt - rt) / det
-            count = int(np.count_nonzero((lam_a > 0) & (lam_b > 0)))
-            if count > best_count:
-                best, best_count = (r, t), count
-    return best
+    # The four candidates in the order (W, t), (W, -t), (W^T, t), (W^T, -t); ties go to the
+    # first.
+    r1, r2 = u @ _W @ vt, u @ _W.T @ vt
+    r = np.stack([r1, r1, r2, r2])  # (4, 3, 3)
+    t = np.stack([u[:, 2], -u[:, 2], u[:, 2], -u[:, 2]])  # (4, 3)
+    # Depths of lam_b b = lam_a R a + t, least squares per point.
+    ra = a @ np.swapaxes(r, -1, -2)  # (4, M, 3)
+    c = np.einsum("mi,kmi->km", b, ra)
+    bt, rt = t @ b.T, np.einsum("kmi,ki->km", ra, t)
+    det = np.maximum(1.0 - c**2, 1e-12)
+    lam_b = (bt - c * rt) / det
+    lam_a = (c * bt - rt) / det
+    k = int(np.argmax(np.count_nonzero((lam_a > 0) & (lam_b > 0), axis=1)))
+    return r[k], t[k]
 
 
 def estimate_rotation(
@@ -271,24 +366,27 @@ def estimate_rotation(
     # Hypotheses are scored on a random subset (enough to rank them) and the winner is
     # refined on every match.
     sub = rng.permutation(m)[: settings.score_subset] if m > settings.score_subset else slice(None)
-    data = (a, b, a[sub], b[sub])
+    matches = _Matches(a, b)
+    data = (matches, matches[sub])
     # Rotation + translation from the 8-point essential matrix, then a pure rotation from
     # 3-point Kabsch (2 would do; 3 is better conditioned). Matches that fit a pure rotation
     # also fit every essential matrix [t]x R, so rotation hypotheses are drawn from the
     # essential inliers; and the rotation model only wins when it explains most of them,
-    # when one batch of hypotheses finds it almost surely.
-    e, epi_inliers = _ransac(_essential_8pt, _epipolar_residual, 8, thr_epi, data, settings, rng)
+    # when a few hypotheses find it almost surely (:func:`_rotation_hypotheses`).
+    e, epi_inliers = _ransac(
+        _essential_from_rows, _epipolar_inliers, 8, thr_epi, data, settings, rng
+    )
     pool = np.flatnonzero(epi_inliers) if epi_inliers.sum() >= 8 else None
     r, rot_inliers = _ransac(
-        kabsch,
-        _rotation_residual,
+        _kabsch_from_rows,
+        _rotation_inliers,
         3,
         thr_rot,
         data,
         settings,
         rng,
         pool=pool,
-        max_hypotheses=50 if pool is not None else None,
+        max_hypotheses=_rotation_hypotheses(settings) if pool is not None else None,
     )
     n_rot, n_epi = int(rot_inliers.sum()), int(epi_inliers.sum())
 
@@ -483,9 +581,23 @@ def _front_facing(t, a_rot, b) -> tuple[np.ndarray, np.ndarray]:
     return best
 
 
+def _rotation_hypotheses(settings: AlignSettings, confidence: float = 0.999) -> int:
+    """Rotation hypotheses drawn from the essential inliers (the pool), in one batch.
+
+    The rotation model wins only with ``rotation_preference`` x the essential inliers, so
+    then nearly that fraction of the pool fits it; a 3-point sample is all rotation inliers
+    with probability ``w^3``, taken with 0.1 less than that fraction for rotation inliers
+    outside the pool (0.7^3 = 0.34 at the default 0.8), and ``k`` samples all miss with
+    probability ``(1 - w^3)^k < 1 - confidence``: 17 hypotheses at the defaults (there were
+    50, three times the cost, for a miss rate below 1e-9 instead of 1e-3).
+    """
+    w = min(max(settings.rotation_preference - 0.1, 0.05), 0.99)
+    return int(np.ceil(np.log(1 - confidence) / np.log1p(-(w**3))))
+
+
 def _ransac(
     fit,
-    residual,
+    inliers_of,
     size,
     threshold,
     data,
@@ -494,26 +606,31 @@ def _ransac(
     confidence=0.999,
     pool=None,
     max_hypotheses=None,
+    batch=50,
 ):
     """Batched adaptive RANSAC: the best model of ``fit`` and its inliers over all matches.
 
-    Hypotheses come in batches of 50, drawn from ``pool`` (match indices; default all);
-    sampling stops once a batch-best inlier ratio ``w`` makes another good sample unlikely to
-    be missed (``(1 - w^size)^k < 1 - confidence``) or after ``max_hypotheses`` (default
+    ``data`` is (every match, the subset that ranks hypotheses), both :class:`_Matches`;
+    ``fit`` maps :func:`_outer9` rows (..., N, 9) to models (..., 3, 3) and ``inliers_of``
+    (models, matches, threshold) to inlier masks. Hypotheses come in batches of ``batch``
+    (or ``max_hypotheses`` if fewer), drawn from ``pool`` (match indices; default all);
+    sampling stops once a batch-best inlier ratio ``w`` makes another good sample unlikely
+    to be missed (``(1 - w^size)^k < 1 - confidence``) or after ``max_hypotheses`` (default
     ``settings.ransac_iterations``). The winner is refit on its inliers up to three times
     (until they no longer change).
     """
-    a, b, a_sub, b_sub = data
-    m, n_sub = len(a), len(a_sub)
+    full, scored = data
+    m, n_sub = len(full), len(scored)
     cap = max_hypotheses or settings.ransac_iterations
     best, best_count, drawn, needed = None, -1, 0, cap
     while drawn < min(needed, cap):
-        sample = _samples(rng, m if pool is None else len(pool), 50, size)
+        n_draw = min(batch, cap)
+        sample = _samples(rng, m if pool is None else len(pool), n_draw, size)
         if pool is not None:
             sample = pool[sample]
-        drawn += 50
-        hyp = fit(a[sample], b[sample])
-        counts = (residual(hyp, a_sub, b_sub) < threshold).sum(axis=-1)
+        drawn += n_draw
+        hyp = fit(full.ba[sample])
+        counts = inliers_of(hyp, scored, threshold).sum(axis=-1)
         k = int(counts.argmax())
         if counts[k] > best_count:
             best, best_count = hyp[k], int(counts[k])
@@ -521,12 +638,12 @@ def _ransac(
             p_good = w**size
             needed = np.log(1 - confidence) / np.log1p(-p_good) if p_good < 1 else 0
     model = best
-    inliers = residual(model, a, b) < threshold
+    inliers = inliers_of(model, full, threshold)
     for _ in range(3):
         if inliers.sum() < size:
             break
-        model = fit(a[inliers], b[inliers])
-        refit = residual(model, a, b) < threshold
+        model = fit(full.ba[inliers])
+        refit = inliers_of(model, full, threshold)
         if np.array_equal(refit, inliers):
             break  # converged: another refit would give this model and these inliers again
         inliers = refit
