@@ -13,6 +13,22 @@ from pathlib import Path
 import pytest
 
 
+def pytest_configure(config):
+    # pytest-xdist (`-n auto --dist loadfile`, the README's test command) hands out whole test
+    # files; by default it sorts them by their number of tests, which would start the long
+    # files last. Keep the order below instead.
+    if hasattr(config.option, "loadscopereorder"):
+        config.option.loadscopereorder = False
+
+
+def pytest_collection_modifyitems(config, items):
+    """test_readme.py (the longest file, about a third of the suite's CPU time) first, then
+    the other files holding a test marked ``slow``, then the rest, so that spread over workers
+    the long ones start at once rather than last (the order within a file is kept)."""
+    slow_files = {item.path for item in items if item.get_closest_marker("slow")}
+    items.sort(key=lambda item: (item.path.name != "test_readme.py", item.path not in slow_files))
+
+
 def _snapshot(root: Path) -> dict:
     return {
         p.relative_to(root).as_posix(): (p.stat().st_size, p.stat().st_mtime_ns)

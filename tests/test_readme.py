@@ -139,6 +139,8 @@ def test_readme_console_examples_run_as_written(tmp_path):
         **os.environ,
         "PATH": f"{tmp_path / 'bin'}{os.pathsep}{os.environ['PATH']}",
         "COLUMNS": "100",
+        # `python tools/...` imports the copy's alvimg too, installed or not.
+        "PYTHONPATH": os.pathsep.join(filter(None, [str(clone), os.environ.get("PYTHONPATH")])),
     }
     env.pop("ALVIMG_SHARED", None)
     failures = []
