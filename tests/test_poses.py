@@ -468,10 +468,19 @@ def test_without_positions_first_capture_is_origin(grid, tmp_path):
 @pytest.mark.slow
 def test_rig_route(tmp_path):
     from alvimg.poses import run_poses
+    from alvimg.render import CaptureSettings, OfficeSettings, RenderSettings, render_dataset
 
     # The rig's virtual views are a quarter of the panorama wide: 384 px leaves 96 px views
-    # that register 2 of 9, 768 px all 9.
-    root = render_grid(tmp_path / "g768", width=768, seed=1)
+    # that register 2 of 9, 768 px all 9. make_test_dataset's grid, one ray per pixel (its 2 x 2
+    # supersampling took 8 of the test's 30 s of CPU; the checks hold either way).
+    captures = CaptureSettings(nx=3, ny=3, spacing=0.5, headings="random", jpeg_quality=95, seed=1)
+    root = render_dataset(
+        tmp_path / "g768",
+        OfficeSettings(seed=1),
+        captures,
+        RenderSettings(width=768, supersample=1),
+        workers=1,
+    )
     # COLMAP's example (its SIFT). Two threads: the checks below hold tolerances, not exact
     # numbers, so COLMAP's thread-order differences (micrometres here) do not matter, and the
     # 108 virtual views extract and match in about half the time.

@@ -70,7 +70,7 @@ def test_known_point_lands_on_its_pixel(projection, heading_deg):
     _room(b)
     _facing_quad(b, marker, camera, 0.06, b.material(color=(1, 1, 1), emissive=True))
     scene = b.build(floor_xy=(-4, 4, -4, 4))
-    rs = RenderSettings(width=512, projection=projection, supersample=4)
+    rs = RenderSettings(width=256, projection=projection, supersample=4)
     heading = np.deg2rad(heading_deg)
     pano = render_panorama(Raycaster(scene), camera, heading, rs)
     gray = pano.rgb.mean(axis=2) - 0.1 * 0.75
