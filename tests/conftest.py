@@ -21,12 +21,17 @@ def pytest_configure(config):
         config.option.loadscopereorder = False
 
 
+# The longest test files, longest first (CPU seconds of the whole file on this 2-core machine:
+# README examples ~90, poses ~40, sweep ~29, end-to-end ~16). Spread over two workers with
+# `--dist loadfile`, the first worker takes test_readme.py plus the next file queued; starting
+# the long files first keeps either worker from getting one at the very end.
+LONG_FILES_FIRST = ("test_readme.py", "test_poses.py", "test_sweep.py", "test_end_to_end.py")
+
+
 def pytest_collection_modifyitems(config, items):
-    """test_readme.py (the longest file, about a third of the suite's CPU time) first, then
-    the other files holding a test marked ``slow``, then the rest, so that spread over workers
-    the long ones start at once rather than last (the order within a file is kept)."""
-    slow_files = {item.path for item in items if item.get_closest_marker("slow")}
-    items.sort(key=lambda item: (item.path.name != "test_readme.py", item.path not in slow_files))
+    """Run :data:`LONG_FILES_FIRST` before the other files (the order within a file is kept)."""
+    rank = {name: k for k, name in enumerate(LONG_FILES_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
 
 
 def _snapshot(root: Path) -> dict:

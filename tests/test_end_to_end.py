@@ -52,7 +52,6 @@ def rendered(tmp_path_factory):
     return out
 
 
-@pytest.mark.slow
 def test_render_then_evaluate_then_poses_then_evaluate_on_colmap_poses(rendered, tmp_path):
     ds = load_dataset(rendered)
     assert len(ds) == 9 and np.isfinite(ds.heading_deg).all()

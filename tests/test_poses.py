@@ -465,7 +465,6 @@ def test_without_positions_first_capture_is_origin(grid, tmp_path):
     assert np.median(nn) == pytest.approx(0.5, rel=1e-6)
 
 
-@pytest.mark.slow
 def test_rig_route(tmp_path):
     from alvimg.poses import run_poses
     from alvimg.render import CaptureSettings, OfficeSettings, RenderSettings, render_dataset
