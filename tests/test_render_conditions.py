@@ -78,7 +78,7 @@ def test_two_lens_camera_sees_from_each_lens_centre(lon_deg):
     bearing = np.deg2rad(20.0 + lon_deg)
     marker = centre + 0.9 * np.array([np.sin(bearing), np.cos(bearing), 0.0])
     caster = Raycaster(_marker_scene([marker]))
-    rs = RenderSettings(width=512, supersample=4)
+    rs = RenderSettings(width=512, supersample=2)
     cond = ConditionSettings(camera="two-lens", lens_baseline_m=baseline)
     pano = render_capture(caster, centre, heading, rs, cond)
     u, v = _centroid(pano.rgb)
