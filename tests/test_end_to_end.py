@@ -82,6 +82,9 @@ def test_render_then_evaluate_then_poses_then_evaluate_on_colmap_poses(rendered,
         tmp_path / "poses" / "poses.csv",
         "--workers",
         1,
+        # The figures were drawn above (and on COLMAP poses by the README's example); this
+        # step checks the scores.
+        "--no-figures",
     )
     assert headline_aae(tmp_path / "ev2" / "metrics.json") < 15.0
 
