@@ -14,7 +14,7 @@ import pytest
 
 
 def pytest_configure(config):
-    # pytest-xdist (`-n auto --dist loadfile`, the README's test command) hands out whole test
+    # pytest-xdist (`-n auto --dist loadfile`, pyproject.toml's addopts) hands out whole test
     # files; by default it sorts them by their number of tests, which would start the long
     # files last. Keep the order below instead.
     if hasattr(config.option, "loadscopereorder"):
