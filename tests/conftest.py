@@ -13,6 +13,27 @@ from pathlib import Path
 import pytest
 
 
+def pytest_configure(config):
+    # pytest-xdist (`-n auto --dist loadfile`, pyproject.toml's addopts) hands out whole test
+    # files; by default it sorts them by their number of tests, which would start the long
+    # files last. Keep the order below instead.
+    if hasattr(config.option, "loadscopereorder"):
+        config.option.loadscopereorder = False
+
+
+# The longest test files, longest first (CPU seconds of the whole file on this 2-core machine:
+# README examples ~90, poses ~40, sweep ~29, end-to-end ~16). Spread over two workers with
+# `--dist loadfile`, the first worker takes test_readme.py plus the next file queued; starting
+# the long files first keeps either worker from getting one at the very end.
+LONG_FILES_FIRST = ("test_readme.py", "test_poses.py", "test_sweep.py", "test_end_to_end.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    """Run :data:`LONG_FILES_FIRST` before the other files (the order within a file is kept)."""
+    rank = {name: k for k, name in enumerate(LONG_FILES_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
+
+
 def _snapshot(root: Path) -> dict:
     return {
         p.relative_to(root).as_posix(): (p.stat().st_size, p.stat().st_mtime_ns)
