@@ -32,7 +32,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from alvimg.conventions import rotate_bearings_yaw
 from alvimg.homing.base import HomingResult, PairSet, gather
@@ -251,6 +250,8 @@ def _best_yaw(h, c, weights, settings) -> np.ndarray:
 
 def _rotation_matrices(omega) -> np.ndarray:
     """Rotation vectors (G, 3) in rad -> matrices (G, 3, 3)."""
+    from scipy.spatial.transform import Rotation  # 0.36 s to import: only when first used
+
     return Rotation.from_rotvec(np.asarray(omega, float).reshape(-1, 3)).as_matrix()
 
 
