@@ -20,7 +20,7 @@ from alvimg.utils import atomic_path, atomic_write_text, pyplot, settings_hash
 
 ERROR_CMAP = "RdYlGn_r"  # green = small error, red = large
 ERROR_MAX_DEG = 90.0  # colour scale of angular errors; larger errors saturate
-REPORT_VERSION = 5
+REPORT_VERSION = 6
 FIGURE_DPI = 150  # bump when the figures or report.md change, so warm reruns redraw them
 
 
@@ -149,10 +149,57 @@ def _draw_jobs(jobs) -> None:
         draw(path)
 
 
+PAD_INCHES = 0.1  # white margin around the drawn content (savefig's default pad_inches)
+
+
+def tight_image(fig, dpi: float = FIGURE_DPI, pad_inches: float = PAD_INCHES):
+    """The figure rendered once at ``dpi`` and cut to its content plus ``pad_inches``.
+
+    What ``savefig(bbox_inches="tight")`` shows, from one draw instead of its two (a layout
+    pass to find the bounding box, then the drawing): the Agg canvas is drawn, the tight box
+    is measured with the same renderer (text extents come from its cache) and the pixels are
+    cropped, with savefig's size (whole pixels, truncated) and placement (to a sub-pixel
+    shift of the anti-aliasing).
+
+    Returns
+    -------
+    rgba : ndarray of shape (H, W, 4), uint8, or None where the content reaches past the
+        canvas (savefig enlarges the canvas there; a crop would cut the content off).
+    """
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    fig.set_dpi(dpi)
+    canvas = fig.canvas if isinstance(fig.canvas, FigureCanvasAgg) else FigureCanvasAgg(fig)
+    canvas.draw()
+    box = fig.get_tightbbox(canvas.get_renderer())  # inches, origin bottom left
+    full = np.asarray(canvas.buffer_rgba())
+    h, w = full.shape[:2]
+    if box.x0 < 0 or box.y0 < 0 or box.x1 * dpi > w or box.y1 * dpi > h:
+        return None
+    box = box.padded(pad_inches)
+    # savefig's sizes: the canvas truncated to whole pixels, the box's corner at its origin.
+    width, height = int(box.width * dpi), int(box.height * dpi)
+    x0, top = round(box.x0 * dpi), round(h - height - box.y0 * dpi)
+    out = np.empty((height, width, 4), np.uint8)
+    out[:] = np.round(np.array(fig.get_facecolor()) * 255).astype(np.uint8)  # the pad
+    sx0, sx1 = max(x0, 0), min(x0 + width, w)
+    sy0, sy1 = max(top, 0), min(top + height, h)
+    out[sy0 - top : sy1 - top, sx0 - x0 : sx1 - x0] = full[sy0:sy1, sx0:sx1]
+    return out
+
+
 def _save(fig, path: Path) -> str:
+    from PIL import Image
+
+    rgba = tight_image(fig)
     with atomic_path(path) as tmp:
         # zlib level 1: PNG encoding about 30% faster (measured), files about 8% larger.
-        fig.savefig(tmp, dpi=FIGURE_DPI, bbox_inches="tight", pil_kwargs={"compress_level": 1})
+        if rgba is None:
+            fig.savefig(tmp, dpi=FIGURE_DPI, bbox_inches="tight", pil_kwargs={"compress_level": 1})
+        else:
+            Image.fromarray(rgba, "RGBA").save(
+                tmp, format="png", compress_level=1, dpi=(FIGURE_DPI, FIGURE_DPI)
+            )
     return path.name
 
 

@@ -568,3 +568,50 @@ def test_method_cache_key_follows_pairs_code_and_method(monkeypatch, tmp_path):
     assert run.homing_cache_file("alv_matched", d, tmp_path) != key
     monkeypatch.setattr(run, "_code_digest", lambda: "changed code")
     assert run.homing_cache_file("epipolar", d, tmp_path) != key
+
+
+def test_report_figures_drawn_once_match_savefig_tight(tmp_path):
+    """The report's one-draw tight crop has savefig(bbox_inches="tight")'s size and draws
+    the same; content past the canvas (which a crop would cut) makes it decline."""
+    from PIL import Image
+
+    from alvimg.report import FIGURE_DPI, _save, tight_image
+    from alvimg.utils import pyplot
+
+    plt = pyplot()
+
+    def figure(text_x):
+        fig, ax = plt.subplots(figsize=(4.0, 3.0))
+        fig.subplots_adjust(left=0.2)
+        ax.plot([0, 1, 2], [0, 1, 0], lw=2)
+        ax.set_title("a title")
+        ax.set_ylabel("y label")
+        fig.text(text_x, 0.5, "text", fontsize=9)
+        return fig
+
+    for text_x, inside in ((0.9, True), (1.05, False)):
+        fig = figure(text_x)
+        ref = tmp_path / "ref.png"
+        fig.savefig(ref, dpi=FIGURE_DPI, bbox_inches="tight")
+        theirs = np.asarray(Image.open(ref).convert("RGBA")).astype(int)
+        mine = tight_image(fig)
+        _save(fig, tmp_path / "mine.png")  # what the report writes
+        written = np.asarray(Image.open(tmp_path / "mine.png").convert("RGBA")).astype(int)
+        plt.close(fig)
+        assert written.shape == theirs.shape
+        if not inside:  # past the right edge: savefig's own way
+            assert mine is None
+            assert np.array_equal(written, theirs)
+            continue
+        mine = mine.astype(int)
+        assert np.array_equal(written, mine)
+        assert mine.shape == theirs.shape
+        # The same drawing up to the anti-aliasing of a sub-pixel shift: ink in the same
+        # places (within a pixel), about as much of it.
+        ink_mine, ink_theirs = mine[..., :3].min(-1) < 128, theirs[..., :3].min(-1) < 128
+        near = ink_theirs.copy()
+        for axis in (0, 1):
+            near |= np.roll(ink_theirs, 1, axis) | np.roll(ink_theirs, -1, axis)
+        assert ink_mine.sum() > 500
+        assert (ink_mine & ~near).sum() <= 0.01 * ink_mine.sum()
+        assert abs(int(ink_mine.sum()) - int(ink_theirs.sum())) <= 0.1 * ink_theirs.sum()
