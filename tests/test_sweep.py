@@ -333,8 +333,9 @@ def test_cli_dry_run_and_serial_run_write_table_figures_report(office, tmp_path)
 
 
 def test_reverified_matches_equal_fresh_matching(office, tmp_path):
-    """A bearings-only disturbance reuses the undisturbed matches: the same as matching
-    afresh (matching reads only descriptors), and mirrored undisturbed pairs are exact."""
+    """A bearings-only disturbance reuses the undisturbed matches (one fused task matches
+    and verifies): the same as matching afresh (matching reads only descriptors), and
+    mirrored undisturbed pairs are exact."""
     from alvimg.sweep import cells as cw
     from alvimg.sweep.runner import extract_features_cached, file_sha
 
@@ -386,20 +387,30 @@ def test_reverified_matches_equal_fresh_matching(office, tmp_path):
         assert rev.estimate.yaw_rad == pytest.approx(full[(j, k)].estimate.yaw_rad, abs=1e-12)
     p = Perturbation(bearing_noise_deg=1.0, max_rotation_deg=60.0)
     fresh = cw.match_chunk(pairs, base, base, p, *args, "k1", spec.matching, spec.alignment)[0]
-    again = cw.reverify_chunk(pairs, [undisturbed], base, base, p, *args, "k1", spec.alignment)[0]
+    # One fused task matches each unordered pair once and verifies it for both disturbances.
+    fused = cw.match_verify_chunk(
+        half, base, base, (Perturbation(), p), *args, "k1", spec.matching, spec.alignment, True
+    )
+    assert list(fused) == [Perturbation(), p]
+    again = fused[p][0]
     # Homes from another condition (here: the current views keep only their 150 strongest
     # keypoints): every ordered pair is its own undisturbed matching.
     other = [cw.budget(f, 150) for f in base]
-    base_pairs = cw.match_chunk(
-        pairs, base, other, Perturbation(), *args, "k2", spec.matching, spec.alignment
-    )
     fresh2 = cw.match_chunk(pairs, base, other, p, *args, "k3", spec.matching, spec.alignment)[0]
-    again2 = cw.reverify_chunk(pairs, [base_pairs], base, other, p, *args, "k3", spec.alignment)[0]
-    for (k, j, a), (k2, j2, b) in [
-        *zip(fresh, again, strict=True),
-        *zip(fresh2, again2, strict=True),
+    again2 = cw.match_verify_chunk(
+        pairs, base, other, (p,), *args, "k3", spec.matching, spec.alignment, False
+    )[p][0]
+    assert len(again) == len(again2) == len(pairs) == 72
+    for want, got in [
+        (fresh, again),
+        (fresh2, again2),
+        (undisturbed[0], fused[Perturbation()][0]),
     ]:
-        assert (k, j) == (k2, j2)
-        np.testing.assert_array_equal(a.matches, b.matches)
-        np.testing.assert_array_equal(a.inliers, b.inliers)
-        assert a.estimate.yaw_rad == b.estimate.yaw_rad and a.estimate.model == b.estimate.model
+        got = {(k, j): pm for k, j, pm in got}
+        assert len(got) == len(want)
+        for k, j, a in want:
+            b = got[(k, j)]
+            np.testing.assert_array_equal(a.matches, b.matches)
+            np.testing.assert_array_equal(a.inliers, b.inliers)
+            assert a.estimate.yaw_rad == b.estimate.yaw_rad
+            assert a.estimate.model == b.estimate.model

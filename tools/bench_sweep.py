@@ -132,7 +132,6 @@ def main() -> None:
                     backend.client.run(warm_worker, image)
                 else:
                     cellwork._VIEWS.clear()
-                    cellwork._CANONICAL.clear()
                 c0, t0 = process_cpu(), time.perf_counter()
                 run = run_cells(spec, out, backend=backend)
                 wall, cpu = time.perf_counter() - t0, process_cpu() - c0

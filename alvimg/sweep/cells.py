@@ -127,6 +127,7 @@ def prepare(path: str, homes_from: str = "", poses: str = "given", cache_dir=Non
 # Disturbed views
 # --------------------------------------------------------------------------------------------
 _VIEWS: dict = {}  # per-worker memo: a group's chunks on one worker disturb the views once
+VIEWS_MEMO = 6  # disturbed view sets kept per process (least recently used dropped)
 
 
 def views(base_home, base_current, p: Perturbation, seed: int, prep: Prepared, lat_band, key):
@@ -135,17 +136,19 @@ def views(base_home, base_current, p: Perturbation, seed: int, prep: Prepared, l
     ``key`` names the content of ``base_home`` / ``base_current`` and the settings (the runner
     hashes the dataset, feature, matching and alignment settings and the seed); the views
     are memoised per process under it, so every chunk of a group on one worker disturbs them
-    once.
+    once (a fused chunk, :func:`match_verify_chunk`, needs one set per disturbance it
+    verifies, hence a few sets).
     """
     memo_key = (key, p.keypoint_part, seed, None if lat_band is None else tuple(lat_band))
     if memo_key in _VIEWS:
+        _VIEWS[memo_key] = _VIEWS.pop(memo_key)  # most recently used last
         return _VIEWS[memo_key]
     homes = [None if f is None else budget(f, p.max_keypoints) for f in base_home]
     currents = [
         None if f is None else perturb_current(f, p, seed, j, prep.projection, lat_band)
         for j, f in enumerate(base_current)
     ]
-    if len(_VIEWS) >= 2:
+    while len(_VIEWS) >= VIEWS_MEMO:
         _VIEWS.pop(next(iter(_VIEWS)))
     _VIEWS[memo_key] = homes, currents
     return homes, currents
@@ -332,41 +335,52 @@ def reuses_matches(p: Perturbation) -> bool:
     return p.occlusion == 0.0 and p.fake == 0 and p.max_keypoints == 0
 
 
-_CANONICAL: dict = {}  # per-worker memo: the undisturbed matches of one dataset and setting
-
-
-def _canonical_matches(base_chunks, key) -> dict:
-    """``(k, j) -> matches`` of each ordered pair in the undisturbed chunks, in matching's
-    canonical orientation: columns (kp in capture min(k, j), kp in capture max(k, j))."""
-    if key not in _CANONICAL:
-        table = {}
-        for result, _ in base_chunks:
-            for k, j, pm in result:
-                table[(k, j)] = pm.matches if k < j else pm.matches[:, ::-1]
-        if len(_CANONICAL) >= 2:
-            _CANONICAL.pop(next(iter(_CANONICAL)))
-        _CANONICAL[key] = table
-    return _CANONICAL[key]
-
-
-def reverify_chunk(
-    pairs, base_chunks, base_home, base_current, p, seed, prep, lat_band, key, align_settings
+def match_verify_chunk(
+    pairs,
+    base_home,
+    base_current,
+    perts,
+    seed,
+    prep,
+    lat_band,
+    key,
+    match_settings,
+    align_settings,
+    mirror,
 ):
-    """:func:`match_chunk` for a bearings-only disturbance: the undisturbed matches of each
-    pair (``base_chunks``), verified again on the disturbed bearings. Equal to matching
-    afresh, since matching reads only the descriptors, which such a disturbance keeps."""
+    """Match the undisturbed views of each pair once and verify the matches on the views of
+    every disturbance in ``perts``: ``{p: (MatchChunk, (wall, cpu) s)}``.
+
+    ``perts`` holds the undisturbed setting and / or bearings-only disturbances
+    (:func:`reuses_matches`), whose descriptors, and so matches, are the undisturbed ones:
+    each chunk equals :func:`match_chunk` on that disturbance (matching reads only the
+    descriptors). With ``mirror`` (home and current views are one undisturbed set: no
+    homes_from) ``pairs`` are unordered (k < j) and the matches of (k, j) serve the reverse
+    pair too: the undisturbed chunk holds (k, j) only (the scorer turns it around), a
+    disturbed one verifies both orders on its own views. One task per chunk does all of it,
+    so no task waits for another's matches. The time of matching is shared equally.
+    """
     worker_setup()
     t0 = _clock()
-    homes, currents = views(base_home, base_current, p, seed, prep, lat_band, key)
-    table = _canonical_matches(base_chunks, ("base", key))
-    out = MatchChunk()
+    base = Perturbation()
+    homes0, currents0 = views(base_home, base_current, base, seed, prep, lat_band, key)
+    seen = {p: views(base_home, base_current, p, seed, prep, lat_band, key) for p in perts}
+    out = {p: MatchChunk() for p in perts}
+    spent = {p: np.zeros(2) for p in perts}
+    shared = _clock() - t0
     for k, j in pairs:
-        fa, fb = _canonical_views(homes, currents, k, j)
-        # Undisturbed views on both sides (no homes_from) were matched once per unordered
-        # pair, k < j: the reverse pair has the same canonical matches.
-        m = table[(k, j)] if (k, j) in table else table[(j, k)]
-        out.append(_verified(k, j, fa, fb, m, align_settings))
-    return out, _clock() - t0
+        t = _clock()
+        fa, fb = _canonical_views(homes0, currents0, k, j)
+        m = match_features(fa, fb, match_settings)
+        shared += _clock() - t
+        for p in perts:
+            t = _clock()
+            homes, currents = seen[p]
+            for kk, jj in ((k, j), (j, k)) if mirror and p != base else ((k, j),):
+                ga, gb = _canonical_views(homes, currents, kk, jj)
+                out[p].append(_verified(kk, jj, ga, gb, m, align_settings))
+            spent[p] += _clock() - t
+    return {p: (out[p], shared / len(perts) + spent[p]) for p in perts}
 
 
 # --------------------------------------------------------------------------------------------
@@ -467,6 +481,7 @@ def score_group(
     score_settings,
     n_group_cells,
     mirror=False,
+    pick=None,
 ):
     """The metrics of every (align, method) cell of one group, as ``run_evaluate`` scores.
 
@@ -478,6 +493,7 @@ def score_group(
         over which the matching time is shared
     mirror : ``chunks`` hold only pairs k < j, whose reverse (j, k) is the same work (home
         and current views are one undisturbed set): each is turned around for the other
+    pick : ``chunks`` are :func:`match_verify_chunk` results; this group's is ``chunk[pick]``
 
     Returns
     -------
@@ -487,6 +503,8 @@ def score_group(
     """
     worker_setup()
     t0 = _clock()
+    if pick is not None:
+        chunks = [chunk[pick] for chunk in chunks]
     n = prep.n
     homes, currents = views(base_home, base_current, p, seed, prep, lat_band, key)
     cap = np.flatnonzero(usable(prep, base_home, base_current))
@@ -593,10 +611,10 @@ __all__ = [
     "extract_view",
     "group_pairs",
     "match_chunk",
+    "match_verify_chunk",
     "needs_matches",
     "prepare",
     "reuses_matches",
-    "reverify_chunk",
     "score_group",
     "usable",
     "views",

@@ -57,7 +57,7 @@ class SerialBackend:
     def put(self, obj):
         return obj
 
-    def submit(self, fn, *args):
+    def submit(self, fn, *args, priority=0):
         args = [a.value if isinstance(a, _Done) else a for a in args]
         args = [
             [x.value if isinstance(x, _Done) else x for x in a] if isinstance(a, list) else a
@@ -163,8 +163,9 @@ class DaskBackend:
     def put(self, obj):
         return self.client.scatter(obj, broadcast=True)
 
-    def submit(self, fn, *args):
-        return self.client.submit(fn, *args, pure=False)
+    def submit(self, fn, *args, priority=0):
+        """A task; among those ready, the highest ``priority`` runs first."""
+        return self.client.submit(fn, *args, pure=False, priority=priority)
 
     def as_completed(self, futures):
         from dask.distributed import as_completed
@@ -298,12 +299,54 @@ class SweepRun:
     timings: dict = field(default_factory=dict)
 
 
-def _auto_chunk(n_pairs: int, workers: int, n_groups: int) -> int:
-    """Pairs per matching task: one task per group when groups alone keep every worker busy,
-    else enough slices that one group's pairs spread over all workers."""
-    if n_groups >= 4 * workers:
-        return max(n_pairs, 1)
-    return max(32, -(-n_pairs // (2 * workers)))
+@dataclass
+class _Family:
+    """The matching tasks over one list of pairs: a group's own matching (``perts`` one
+    keypoint-changing disturbance) or, ``fused``, the undisturbed matching of a (dataset,
+    features) verified for the undisturbed group and every bearings-only one."""
+
+    di: int
+    fi: int
+    pairs: list
+    perts: tuple
+    fused: bool
+    mirror: bool  # fused over unordered pairs k < j (no homes_from)
+    units: float  # estimated cost per pair: one match or one verification = 1
+    futures: list = field(default_factory=list)
+
+
+TASKS_PER_WORKER = 8  # the largest task is 1 / (8 workers) of the sweep's matching
+GUIDED = 4  # then each task is at most the remaining work / (4 workers): the tail is fine
+MIN_TASK_UNITS = 64  # ... and at least 64 pair-verifications (a few tenths of a second)
+
+
+def plan_chunks(families: list, workers: int, chunk_pairs: int = 0) -> list[tuple]:
+    """``[(family, pairs)]``: the matching tasks, in the order they should run.
+
+    One task per family on one worker (chunks would only add overhead) or with
+    ``chunk_pairs`` fixed. Otherwise guided self-scheduling over the whole sweep: families
+    from the costliest per pair; a task is at most ``1 / (TASKS_PER_WORKER * workers)`` of
+    the total and at most the work left / ``(GUIDED * workers)``, so tasks shrink towards the
+    end and the workers finish together (the last tasks are a few tenths of a second).
+    """
+    order = sorted(families, key=lambda f: -f.units)  # stable: spec order among equals
+    if chunk_pairs or workers <= 1:
+        size = chunk_pairs or None
+        return [
+            (f, part) for f in order for part in cellwork.chunked(f.pairs, size or len(f.pairs))
+        ]
+    total = sum(len(f.pairs) * f.units for f in order)
+    cap = total / (TASKS_PER_WORKER * workers)
+    left, tasks = total, []
+    for f in order:
+        i = 0
+        while i < len(f.pairs):
+            units = min(cap, max(MIN_TASK_UNITS, left / (GUIDED * workers)))
+            part = f.pairs[i : i + max(1, round(units / f.units))]
+            tasks.append((f, part))
+            i += len(part)
+            left -= len(part) * f.units
+    return tasks
 
 
 def run_cells(
@@ -381,8 +424,6 @@ def _run(spec, out_dir, backend, only_missing, on_start, t0) -> SweepRun:
     timings["features_s"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    futures = {}
-    undisturbed: dict = {}  # (dataset, features) -> chunks of the undisturbed matches
 
     def memo_key(di, fi):
         """The content key of a (dataset, features) pair's views and matches in the workers'
@@ -391,104 +432,78 @@ def _run(spec, out_dir, backend, only_missing, on_start, t0) -> SweepRun:
         settings = (spec.features[fi].settings, spec.matching, spec.alignment)
         return settings_hash((keys[di], spec.seed, *(asdict(x) for x in settings)), length=20)
 
-    def chunk_size(n_pairs):
-        return spec.chunk_pairs or _auto_chunk(n_pairs, backend.workers, len(groups))
-
-    def base_chunks(di, fi):
-        """Matching of the undisturbed views; pairs k < j only where the reverse pair is the
-        same work (no homes_from)."""
-        if (di, fi) not in undisturbed:
-            h, c, pairs = base[(di, fi)]
-            mirror = not spec.datasets[di].homes_from
-            part_pairs = [(k, j) for k, j in pairs if k < j] if mirror else pairs
-            undisturbed[(di, fi)] = (
-                mirror,
-                [
-                    backend.submit(
-                        cellwork.match_chunk,
-                        part,
-                        h,
-                        c,
-                        Perturbation(),
-                        spec.seed,
-                        prep_handles[di],
-                        spec.features[fi].settings.lat_band_deg,
-                        memo_key(di, fi),
-                        spec.matching,
-                        spec.alignment,
-                    )
-                    for part in cellwork.chunked(part_pairs, chunk_size(len(part_pairs)))
-                ],
-            )
-        return undisturbed[(di, fi)]
-
+    # Which matching each group scores: its own (keypoints changed), the fused undisturbed
+    # matching of its dataset and features (undisturbed, or bearings moved only) or none.
+    families, fused, source = [], {}, {}
     for g, group_cells in groups.items():
         di, fi, p = g
-        h, c, pairs = base[(di, fi)]
-        lat = spec.features[fi].settings.lat_band_deg
-        key = memo_key(di, fi)
-        todo = [(c_.align, c_.method) for c_ in group_cells]
-        # The compass error does not change keypoints: its cells share the group's matches
-        # but are scored with their own disturbance.
-        by_pert: dict = {}
-        for c_ in group_cells:
+        if not cellwork.needs_matches([(c_.align, c_.method) for c_ in group_cells]):
+            source[g] = None
+        elif p == Perturbation() or cellwork.reuses_matches(p):
+            if (di, fi) not in fused:
+                mirror = not spec.datasets[di].homes_from
+                pairs = base[(di, fi)][2]
+                part = [(k, j) for k, j in pairs if k < j] if mirror else pairs
+                fused[(di, fi)] = _Family(di, fi, part, (), True, mirror, 1.0)
+                families.append(fused[(di, fi)])
+            f = fused[(di, fi)]
+            f.perts += (p,)
+            f.units += 1.0 if p == Perturbation() or not f.mirror else 2.0
+            source[g] = f
+        else:
+            source[g] = _Family(di, fi, base[(di, fi)][2], (p,), False, False, 2.0)
+            families.append(source[g])
+
+    def submit_scores(g, priority):
+        di, fi, p = g
+        h, c, _ = base[(di, fi)]
+        f = source[g]
+        by_pert: dict = {}  # compass errors keep keypoints: they share the group's matches
+        for c_ in groups[g]:
             by_pert.setdefault(c_.perturbation, []).append(c_)
-        chunks, mirror = [], False
-        if cellwork.needs_matches(todo) and p == Perturbation():
-            mirror, chunks = base_chunks(di, fi)
-        elif cellwork.needs_matches(todo) and cellwork.reuses_matches(p):
-            _, base_list = base_chunks(di, fi)
-            chunks = [
-                backend.submit(
-                    cellwork.reverify_chunk,
-                    part,
-                    base_list,
-                    h,
-                    c,
-                    p,
-                    spec.seed,
-                    prep_handles[di],
-                    lat,
-                    key,
-                    spec.alignment,
-                )
-                for part in cellwork.chunked(pairs, chunk_size(len(pairs)))
-            ]
-        elif cellwork.needs_matches(todo):
-            chunks = [
-                backend.submit(
-                    cellwork.match_chunk,
-                    part,
-                    h,
-                    c,
-                    p,
-                    spec.seed,
-                    prep_handles[di],
-                    lat,
-                    key,
-                    spec.matching,
-                    spec.alignment,
-                )
-                for part in cellwork.chunked(pairs, chunk_size(len(pairs)))
-            ]
         for pert, pcells in by_pert.items():
-            f = backend.submit(
+            future = backend.submit(
                 cellwork.score_group,
-                chunks,
+                f.futures if f else [],
                 h,
                 c,
                 pert,
                 spec.seed,
                 prep_handles[di],
-                lat,
-                key,
+                spec.features[fi].settings.lat_band_deg,
+                memo_key(di, fi),
                 [(c_.align, c_.method) for c_ in pcells],
                 spec.alignment,
                 spec.score,
-                len(group_cells),
-                mirror,
+                len(groups[g]),
+                bool(f and f.mirror and p == Perturbation()),
+                p if f and f.fused else None,
+                priority=priority,
             )
-            futures[f] = pcells
+            futures[future] = pcells
+
+    # Priorities: a group is scored as soon as its matching is done (its chunks can then go),
+    # and the matching tasks run in plan order, the largest first.
+    futures = {}
+    for g in groups:
+        if source[g] is None:
+            submit_scores(g, 1)
+    tasks = plan_chunks(families, backend.workers, spec.chunk_pairs)
+    last = {id(f): i for i, (f, _) in enumerate(tasks)}
+    for i, (f, part) in enumerate(tasks):
+        h, c, _ = base[(f.di, f.fi)]
+        common = (spec.seed, prep_handles[f.di], spec.features[f.fi].settings.lat_band_deg)
+        common += (memo_key(f.di, f.fi), spec.matching, spec.alignment)
+        if f.fused:
+            args = (cellwork.match_verify_chunk, part, h, c, f.perts, *common, f.mirror)
+        else:
+            args = (cellwork.match_chunk, part, h, c, f.perts[0], *common)
+        f.futures.append(backend.submit(*args, priority=-i))
+        if last[id(f)] == i:  # the family's last chunk: its groups can be scored
+            for g in groups:
+                if source[g] is f:
+                    submit_scores(g, 1)
+            f.futures = []  # the scores hold them now
     records = dict(done)
     for future, result in progress(
         backend.as_completed(list(futures)), total=len(futures), desc="cells"
