@@ -332,6 +332,30 @@ def test_cli_dry_run_and_serial_run_write_table_figures_report(office, tmp_path)
     assert "3 cells, 3 done, 0 to compute" in result.output
 
 
+def test_task_plan_covers_every_pair_once_largest_first():
+    from alvimg.sweep.runner import MIN_TASK_UNITS, TASKS_PER_WORKER, _Family, plan_chunks
+
+    pairs = [(k, j) for k in range(30) for j in range(30) if k != j]
+    half = [(k, j) for k, j in pairs if k < j]
+    fams = [
+        _Family(0, 0, pairs, ("occlusion",), False, False, 2.0),
+        _Family(0, 0, half, ("none", "noise"), True, True, 4.0),
+        _Family(0, 0, pairs, ("fake",), False, False, 2.0),
+    ]
+    total = sum(len(f.pairs) * f.units for f in fams)
+    for workers in (2, 3, 32):
+        tasks = plan_chunks(fams, workers)
+        assert [f for f, _ in tasks][0] is fams[1]  # the costliest per pair first
+        for f in fams:  # every pair exactly once, in order
+            assert [x for g, part in tasks if g is f for x in part] == f.pairs
+        units = [len(part) * f.units for f, part in tasks]
+        assert max(units) <= max(total / (TASKS_PER_WORKER * workers), MIN_TASK_UNITS) + 4
+        assert units[-1] <= MIN_TASK_UNITS + 2  # the tail is fine ...
+        assert workers == 32 or units[0] > 3 * MIN_TASK_UNITS  # ... the head coarse
+    assert [len(p) for _, p in plan_chunks(fams, 1)] == [len(half), len(pairs), len(pairs)]
+    assert {len(p) for _, p in plan_chunks(fams, 2, chunk_pairs=100)} == {100, 70, 35}
+
+
 def test_reverified_matches_equal_fresh_matching(office, tmp_path):
     """A bearings-only disturbance reuses the undisturbed matches (one fused task matches
     and verifies): the same as matching afresh (matching reads only descriptors), and

@@ -29,7 +29,10 @@ tasks (total CPU less the cells' own ``cpu_seconds``, measured inside the tasks)
 scheduler, the event loops and the transfers, as a fraction of the cells' CPU, which compares
 runs within one process tree and so barely moves with the load of the machine (a task's own
 CPU time grows by 20-40% when the cores are oversubscribed); the measured CPU cost per cell;
-and whether all runs gave the same results cell for cell.
+and whether all runs gave the same results cell for cell. For the clusters, from Dask's task
+stream: the fraction of the wall during which every worker computes (what keeps the speed-up
+short of the worker count; it moves much less with the machine's load than the seconds do),
+the delay before the first task and the longest idle gap of a worker.
 """
 
 from __future__ import annotations
@@ -92,6 +95,38 @@ def warm_worker(image: str) -> str:
     return cells.__file__
 
 
+def utilisation(stream: list, t0: float, t1: float) -> dict:
+    """From a Dask task stream (``get_task_stream``) of a run between wall clocks ``t0`` and
+    ``t1`` (``time.time()``): the fraction of the wall during which every worker computes
+    (the figure that does not move much with the machine's load: a worker that waits for
+    work or data waits whatever the load), the delay before the first task, each worker's
+    longest idle gap."""
+    import numpy as np
+
+    spans: dict = {}
+    for task in stream:
+        for s in task["startstops"]:
+            if s["action"] == "compute":
+                spans.setdefault(task["worker"], []).append((s["start"], s["stop"]))
+    if not spans:
+        return {"all_busy": 0.0, "first_s": float("nan"), "gap_s": float("nan")}
+    grid = np.arange(t0, t1, 0.005)
+    busy = np.zeros((len(spans), len(grid)), bool)
+    gaps = []
+    for w, (_, intervals) in enumerate(sorted(spans.items())):
+        intervals.sort()
+        for a, b in intervals:
+            busy[w, (grid >= a) & (grid < b)] = True
+        ends = [t0] + [b for _, b in intervals]
+        starts = [a for a, _ in intervals] + [t1]
+        gaps.append(max(a - b for a, b in zip(starts, ends, strict=True)))
+    return {
+        "all_busy": float(busy.all(axis=0).mean()),
+        "first_s": min(a for v in spans.values() for a, _ in v) - t0,
+        "gap_s": max(gaps),
+    }
+
+
 def main() -> None:
     import cv2
 
@@ -127,19 +162,28 @@ def main() -> None:
             t = time.perf_counter()
             backend = make()
             start = time.perf_counter() - t
+            use = None
             try:
                 if hasattr(backend, "client"):
+                    from distributed import get_task_stream
+
                     backend.client.run(warm_worker, image)
+                    c0, t0, w0 = process_cpu(), time.perf_counter(), time.time()
+                    with get_task_stream(backend.client) as stream:
+                        run = run_cells(spec, out, backend=backend)
+                    wall, cpu = time.perf_counter() - t0, process_cpu() - c0
+                    use = utilisation(stream.data, w0, w0 + wall)
                 else:
                     cellwork._VIEWS.clear()
-                c0, t0 = process_cpu(), time.perf_counter()
-                run = run_cells(spec, out, backend=backend)
-                wall, cpu = time.perf_counter() - t0, process_cpu() - c0
+                    c0, t0 = process_cpu(), time.perf_counter()
+                    run = run_cells(spec, out, backend=backend)
+                    wall, cpu = time.perf_counter() - t0, process_cpu() - c0
             finally:
                 backend.close()
             shutil.rmtree(out, ignore_errors=True)
             assert run.computed == n
-            return wall, cpu, start, run.records, sum(r["cpu_seconds"] for r in run.records)
+            in_cells = sum(r["cpu_seconds"] for r in run.records)
+            return wall, cpu, start, run.records, in_cells, use
 
         modes = {
             "serial": SerialBackend,
@@ -154,7 +198,7 @@ def main() -> None:
             got = {}
             for mode, make in modes.items():
                 load = os.getloadavg()[0]
-                wall, cpu, start, records, in_cells = timed(
+                wall, cpu, start, records, in_cells, use = timed(
                     f"r{r}_{mode[-2] if '(' in mode else 's'}", make
                 )
                 identical &= same(records, warm.records)
@@ -166,6 +210,12 @@ def main() -> None:
                     f"{cpu - in_cells:4.1f} s outside the cells' tasks "
                     f"({(cpu - in_cells) / in_cells:+.1%} of their CPU)  (load {load:.2f}{extra})"
                 )
+                if use is not None:
+                    print(
+                        f"      task stream: all workers computing {use['all_busy']:.1%} of the "
+                        f"wall; first task after {use['first_s']:.2f} s; longest idle gap of a "
+                        f"worker {use['gap_s']:.2f} s"
+                    )
             report(f"round {r + 1}", got, n)
         report(f"best of {args.rounds} round(s)", best, n)
         print(f"results identical cell for cell (all runs vs the warm-up run): {identical}")

@@ -230,8 +230,9 @@ def _load_cached(path: Path) -> Features | None:
     return f if f.meta.get("version") == FEATURES_VERSION else None
 
 
-def extract_features_cached(backend, prep, shas, settings, out_dir: Path):
-    """Features of the 2N combined views (None where unusable), extracted once and cached."""
+def submit_features(backend, prep, shas, settings, out_dir: Path):
+    """Start the extraction of the 2N combined views' features that are not cached:
+    ``(features, pending)`` for :func:`collect_features` (None where still to come)."""
     # The folder is keyed by everything but the image: the settings, the projection (it maps
     # pixels to bearings) and the mask's content; the file by the image's content.
     mask = file_sha(Path(settings.mask)) if settings.mask else ""
@@ -239,28 +240,46 @@ def extract_features_cached(backend, prep, shas, settings, out_dir: Path):
     cache = out_dir / "features" / settings_hash(key)
     feats: list = [None] * len(shas)
     todo: dict[str, list[int]] = {}
+    loaded: dict = {}  # a home and a current view of one image are loaded once
     for i, sha in enumerate(shas):
-        cached = _load_cached(cache / f"{sha}.npz")
-        if cached is not None:
-            feats[i] = cached
+        if sha not in loaded:
+            loaded[sha] = _load_cached(cache / f"{sha}.npz")
+        if loaded[sha] is not None:
+            feats[i] = loaded[sha]
         else:
             todo.setdefault(sha, []).append(i)
-    futures = {
+    pending = {
         backend.submit(
-            cellwork.extract_view, str(prep.combined.image_path(idx[0])), prep.projection, settings
-        ): sha
+            cellwork.extract_view,
+            str(prep.combined.image_path(idx[0])),
+            prep.projection,
+            settings,
+            priority=2,  # before any matching: every later task needs them
+        ): (feats, cache, sha, idx)
         for sha, idx in todo.items()
     }
+    return feats, pending
+
+
+def collect_features(backend, pending: dict) -> None:
+    """Wait for the extractions of :func:`submit_features` (of any number of datasets and
+    settings at once): each is cached and put in its features list (kept None if unusable)."""
     for future, result in progress(
-        backend.as_completed(list(futures)), total=len(futures), desc="features"
+        backend.as_completed(list(pending)), total=len(pending), desc="features"
     ):
-        sha = futures[future]
+        feats, cache, sha, idx = pending[future]
         if isinstance(result, str):
             logger.warning("skipped %s", result)
             continue
         result.save(cache / f"{sha}.npz")
-        for i in todo[sha]:
+        for i in idx:
             feats[i] = result
+
+
+def extract_features_cached(backend, prep, shas, settings, out_dir: Path):
+    """Features of the 2N combined views (None where unusable), extracted once and cached."""
+    feats, pending = submit_features(backend, prep, shas, settings, out_dir)
+    collect_features(backend, pending)
     return feats
 
 
@@ -327,7 +346,8 @@ def plan_chunks(families: list, workers: int, chunk_pairs: int = 0) -> list[tupl
     ``chunk_pairs`` fixed. Otherwise guided self-scheduling over the whole sweep: families
     from the costliest per pair; a task is at most ``1 / (TASKS_PER_WORKER * workers)`` of
     the total and at most the work left / ``(GUIDED * workers)``, so tasks shrink towards the
-    end and the workers finish together (the last tasks are a few tenths of a second).
+    end and the workers finish together; but at least ``MIN_TASK_UNITS`` (the last tasks are
+    a few tenths of a second).
     """
     order = sorted(families, key=lambda f: -f.units)  # stable: spec order among equals
     if chunk_pairs or workers <= 1:
@@ -341,7 +361,7 @@ def plan_chunks(families: list, workers: int, chunk_pairs: int = 0) -> list[tupl
     for f in order:
         i = 0
         while i < len(f.pairs):
-            units = min(cap, max(MIN_TASK_UNITS, left / (GUIDED * workers)))
+            units = max(MIN_TASK_UNITS, min(cap, left / (GUIDED * workers)))
             part = f.pairs[i : i + max(1, round(units / f.units))]
             tasks.append((f, part))
             i += len(part)
@@ -402,10 +422,14 @@ def _run(spec, out_dir, backend, only_missing, on_start, t0) -> SweepRun:
     )
     t = time.perf_counter()
     base = {}  # (dataset, features) -> (homes handle, currents handle, usable, pairs)
+    # Every dataset's and setting's extraction at once: no worker waits between datasets.
+    started, pending = {}, {}
     for di, fi in dict.fromkeys((g[0], g[1]) for g in groups):
-        feats = extract_features_cached(
-            backend, preps[di], shas[di], spec.features[fi].settings, out_dir
-        )
+        settings = spec.features[fi].settings
+        started[(di, fi)], more = submit_features(backend, preps[di], shas[di], settings, out_dir)
+        pending.update(more)
+    collect_features(backend, pending)
+    for (di, fi), feats in started.items():
         n = preps[di].n
         homes, currents = feats[:n], feats[n:]
         cap = np.flatnonzero(cellwork.usable(preps[di], homes, currents))
