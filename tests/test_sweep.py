@@ -212,18 +212,15 @@ def test_dask_equals_serial_killed_worker_and_resume(office, tmp_path):
     killed = {}
 
     class KillingBackend(DaskBackend):
-        calls = 0
-
-        def as_completed(self, futures):
-            KillingBackend.calls += 1
-            for k, item in enumerate(super().as_completed(futures)):
-                yield item
-                if KillingBackend.calls == 2 and k == 0:  # first finished cell group
-                    pending = [f for f in futures if not f.done()]
-                    pids = self.client.run(os.getpid)
-                    victim = sorted(pids.values())[0]
-                    os.kill(victim, signal.SIGKILL)
-                    killed["pid"], killed["pending"] = victim, len(pending)
+        def result(self, future):
+            value = super().result(future)
+            if not killed and isinstance(value, dict):  # the first finished cell group
+                pending = [k for keys in self.client.processing().values() for k in keys]
+                pids = self.client.run(os.getpid)
+                victim = sorted(pids.values())[0]
+                os.kill(victim, signal.SIGKILL)
+                killed["pid"], killed["pending"] = victim, len(pending)
+            return value
 
     backend = KillingBackend("local", workers=2)
     try:

@@ -32,7 +32,10 @@ CPU time grows by 20-40% when the cores are oversubscribed); the measured CPU co
 and whether all runs gave the same results cell for cell. For the clusters, from Dask's task
 stream: the fraction of the wall during which every worker computes (what keeps the speed-up
 short of the worker count; it moves much less with the machine's load than the seconds do),
-the delay before the first task and the longest idle gap of a worker.
+the delay before the first task and the longest idle gap of a worker. And how the machine's
+cores were spent during each run: by this sweep, by other processes (the other load), stolen by
+the hypervisor, idle: a 2-worker run can use at most the cores the others leave, so a speed-up
+short of 2 with no idle core is the machine's load, not the sweep.
 """
 
 from __future__ import annotations
@@ -79,6 +82,15 @@ def process_cpu() -> float:
             continue
         total += t.user + t.system
     return total
+
+
+def machine_cpu():
+    """The machine's CPU seconds so far, all cores: (busy, stolen by the hypervisor)."""
+    import psutil
+
+    t = psutil.cpu_times()
+    busy = t.user + t.nice + t.system + getattr(t, "irq", 0.0) + getattr(t, "softirq", 0.0)
+    return busy, getattr(t, "steal", 0.0)
 
 
 def warm_worker(image: str) -> str:
@@ -156,7 +168,9 @@ def main() -> None:
             ) and len(a) == len(b)
 
         def timed(label, make):
-            """(wall s of run_cells, CPU s of every process, cluster start s, records)."""
+            """(wall s of run_cells, CPU s of every process, cluster start s, records, CPU s
+            inside the cells' tasks, task-stream figures (clusters) or None, cores used by
+            (this sweep, other processes, the hypervisor, nobody) over the run)."""
             out = tmp / label
             shutil.copytree(tmp / "warm" / "features", out / "features")
             t = time.perf_counter()
@@ -168,22 +182,32 @@ def main() -> None:
                     from distributed import get_task_stream
 
                     backend.client.run(warm_worker, image)
-                    c0, t0, w0 = process_cpu(), time.perf_counter(), time.time()
+                    m0, c0, t0, w0 = machine_cpu(), process_cpu(), time.perf_counter(), time.time()
                     with get_task_stream(backend.client) as stream:
                         run = run_cells(spec, out, backend=backend)
                     wall, cpu = time.perf_counter() - t0, process_cpu() - c0
                     use = utilisation(stream.data, w0, w0 + wall)
                 else:
                     cellwork._VIEWS.clear()
-                    c0, t0 = process_cpu(), time.perf_counter()
+                    m0, c0, t0 = machine_cpu(), process_cpu(), time.perf_counter()
                     run = run_cells(spec, out, backend=backend)
                     wall, cpu = time.perf_counter() - t0, process_cpu() - c0
+                m1 = machine_cpu()
+                cores = os.cpu_count() or 1
+                others = max(0.0, m1[0] - m0[0] - cpu) / wall
+                stolen = (m1[1] - m0[1]) / wall
+                machine = (
+                    cpu / wall,
+                    others,
+                    stolen,
+                    max(0.0, cores - cpu / wall - others - stolen),
+                )
             finally:
                 backend.close()
             shutil.rmtree(out, ignore_errors=True)
             assert run.computed == n
             in_cells = sum(r["cpu_seconds"] for r in run.records)
-            return wall, cpu, start, run.records, in_cells, use
+            return wall, cpu, start, run.records, in_cells, use, machine
 
         modes = {
             "serial": SerialBackend,
@@ -198,7 +222,7 @@ def main() -> None:
             got = {}
             for mode, make in modes.items():
                 load = os.getloadavg()[0]
-                wall, cpu, start, records, in_cells, use = timed(
+                wall, cpu, start, records, in_cells, use, machine = timed(
                     f"r{r}_{mode[-2] if '(' in mode else 's'}", make
                 )
                 identical &= same(records, warm.records)
@@ -209,6 +233,10 @@ def main() -> None:
                     f"round {r + 1} {mode:16s} {wall:6.1f} s  CPU {cpu:6.1f} s, of which "
                     f"{cpu - in_cells:4.1f} s outside the cells' tasks "
                     f"({(cpu - in_cells) / in_cells:+.1%} of their CPU)  (load {load:.2f}{extra})"
+                )
+                print(
+                    "      cores over the run: this sweep {:.2f}, other processes {:.2f}, stolen "
+                    "by the hypervisor {:.2f}, idle {:.2f}".format(*machine)
                 )
                 if use is not None:
                     print(

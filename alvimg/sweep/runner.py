@@ -1,13 +1,19 @@
 """Running a sweep: features once per (dataset, setting), groups of cells as Dask tasks.
 
-The task graph of one group (cells sharing a dataset, a feature setting and the keypoint
-part of a disturbance): ``match_chunk`` tasks over slices of the ordered pairs (so one
-group's pairs spread over workers), then one ``score_group`` task that scores every
-alignment and method of the group. The undisturbed features of each dataset are extracted
-once (one task per image), cached under ``OUT/features/<settings hash>/<image sha>.npz``
-(keyed by the image's content, so a changed image is redone), and scattered to every
-worker once. Each finished cell is written at once to ``OUT/cells/<cell key>.json``; a rerun
-skips the cells on disk, and a task lost with a killed worker is rerun by Dask.
+A group is the cells sharing a dataset, a feature setting and the keypoint part of a
+disturbance. The undisturbed features of each dataset are extracted once (one task per
+image, every dataset's at once), cached under ``OUT/features/<settings hash>/<image
+sha>.npz`` (keyed by the image's content, so a changed image is redone), and scattered to
+every worker once. The matching is planned as families of tasks over slices of the pairs: a
+keypoint-changing group matches its own pairs (``match_chunk``); the undisturbed group and
+every bearings-only one (noise, rotation) share one fused family (``match_verify_chunk``:
+each task matches its pairs once and verifies them for each of those groups, so no task
+waits for another's matches). :func:`plan_chunks` sizes the tasks (largest first, shrinking
+towards the end, so that the workers finish together) and Dask runs them in that order
+(``priority``); a group's ``score_group`` task (every alignment and method of the group)
+outranks them and runs as soon as its family is done. Each finished cell is written at once
+to ``OUT/cells/<cell key>.json``; a rerun skips the cells on disk, and a task lost with a
+killed worker is rerun by Dask.
 
 Backends: :class:`SerialBackend` (this process, in order) and :class:`DaskBackend`
 (``LocalCluster`` with one single-threaded worker process per core, or the scheduler at a
@@ -65,12 +71,31 @@ class SerialBackend:
         ]
         return _Done(fn(*args))
 
+    def completions(self, futures):
+        """The futures in the order they finish (here: as given); more can be ``add``-ed."""
+        return _InOrder(futures)
+
+    def result(self, future):
+        return future.value
+
     def as_completed(self, futures):
         for f in futures:
             yield f, f.value
 
     def close(self):
         pass
+
+
+class _InOrder:
+    def __init__(self, futures):
+        self._queue = list(futures)
+
+    def add(self, future) -> None:
+        self._queue.append(future)
+
+    def __iter__(self):
+        while self._queue:
+            yield self._queue.pop(0)
 
 
 # A LocalCluster's scheduler (in this process) and workers share the cores with the cells.
@@ -161,17 +186,29 @@ class DaskBackend:
         return _BorrowedExecutor(self.client)
 
     def put(self, obj):
-        return self.client.scatter(obj, broadcast=True)
+        """One future for ``obj`` on every worker (a list too: as one object, so a task that
+        takes it has one dependency, not one per item)."""
+        import uuid
+
+        key = f"{type(obj).__name__.lower()}-{uuid.uuid4().hex}"
+        return self.client.scatter({key: obj}, broadcast=True)[key]
 
     def submit(self, fn, *args, priority=0):
         """A task; among those ready, the highest ``priority`` runs first."""
         return self.client.submit(fn, *args, pure=False, priority=priority)
 
-    def as_completed(self, futures):
+    def completions(self, futures):
+        """The futures as they finish (results stay on the workers); ``add`` more."""
         from dask.distributed import as_completed
 
-        for f in as_completed(futures):
-            yield f, f.result()
+        return as_completed(futures)
+
+    def result(self, future):
+        return future.result()
+
+    def as_completed(self, futures):
+        for f in self.completions(futures):
+            yield f, self.result(f)
 
     def close(self):
         self.client.close()
@@ -507,14 +544,26 @@ def _run(spec, out_dir, backend, only_missing, on_start, t0) -> SweepRun:
             futures[future] = pcells
 
     # Priorities: a group is scored as soon as its matching is done (its chunks can then go),
-    # and the matching tasks run in plan order, the largest first.
+    # and the matching tasks run in plan order, the largest first. A cluster gets a few more
+    # matching tasks than it has workers at a time, the next one as one finishes, so every
+    # worker that frees takes the next task of the plan: Dask assigns a task that has
+    # dependencies to a worker when it is submitted, and assigned all at once, the tasks
+    # would be split between the workers by count, not by size.
     futures = {}
     for g in groups:
         if source[g] is None:
             submit_scores(g, 1)
     tasks = plan_chunks(families, backend.workers, spec.chunk_pairs)
     last = {id(f): i for i, (f, _) in enumerate(tasks)}
-    for i, (f, part) in enumerate(tasks):
+    todo = iter(enumerate(tasks))
+    matching = set()
+
+    def submit_next() -> list:
+        """The next matching task of the plan, and the scores it completes; [] at the end."""
+        step = next(todo, None)
+        if step is None:
+            return []
+        i, (f, part) = step
         h, c, _ = base[(f.di, f.fi)]
         common = (spec.seed, prep_handles[f.di], spec.features[f.fi].settings.lat_band_deg)
         common += (memo_key(f.di, f.fi), spec.matching, spec.alignment)
@@ -522,17 +571,34 @@ def _run(spec, out_dir, backend, only_missing, on_start, t0) -> SweepRun:
             args = (cellwork.match_verify_chunk, part, h, c, f.perts, *common, f.mirror)
         else:
             args = (cellwork.match_chunk, part, h, c, f.perts[0], *common)
-        f.futures.append(backend.submit(*args, priority=-i))
+        future = backend.submit(*args, priority=-i)
+        f.futures.append(future)
+        matching.add(future)
+        new = [future]
         if last[id(f)] == i:  # the family's last chunk: its groups can be scored
+            before = set(futures)
             for g in groups:
                 if source[g] is f:
                     submit_scores(g, 1)
             f.futures = []  # the scores hold them now
+            new += [x for x in futures if x not in before]
+        return new
+
+    first = list(futures)
+    for _ in range(2 * backend.workers + 1):
+        first += submit_next()
     records = dict(done)
-    for future, result in progress(
-        backend.as_completed(list(futures)), total=len(futures), desc="cells"
-    ):
-        for c_ in futures[future]:
+    bar = iter(progress(range(len(missing)), total=len(missing), desc="cells"))
+    running = backend.completions(first)
+    for future in running:
+        if future in matching:  # its results stay on the workers for the scores
+            matching.discard(future)
+            for new in submit_next():
+                running.add(new)
+            continue
+        result = backend.result(future)
+        for c_ in futures.pop(future):
+            next(bar, None)
             metrics = result[(c_.align, c_.method)]
             rec = {
                 "version": CELL_VERSION,
