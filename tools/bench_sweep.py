@@ -1,6 +1,6 @@
 """Benchmark: one sweep run serially, on LocalCluster(1) and on LocalCluster(2), in one run.
 
-    python tools/bench_sweep.py [--dataset datasets/office_grid] [--rounds 2]
+    python tools/bench_sweep.py [--dataset datasets/office_grid] [--rounds 2] [--stand-ins]
 
 The spec: office_grid, methods alv / alv_matched / hiss, alignments compass / features, six
 disturbance settings (undisturbed, 50% occlusion, 50 fakes, 1 deg noise, 90 deg rotation, a
@@ -121,7 +121,7 @@ def utilisation(stream: list, t0: float, t1: float) -> dict:
             if s["action"] == "compute":
                 spans.setdefault(task["worker"], []).append((s["start"], s["stop"]))
     if not spans:
-        return {"all_busy": 0.0, "first_s": float("nan"), "gap_s": float("nan")}
+        return {"busy_s": 0.0, "all_busy": 0.0, "first_s": float("nan"), "gap_s": float("nan")}
     grid = np.arange(t0, t1, 0.005)
     busy = np.zeros((len(spans), len(grid)), bool)
     gaps = []
@@ -133,6 +133,7 @@ def utilisation(stream: list, t0: float, t1: float) -> dict:
         starts = [a for a, _ in intervals] + [t1]
         gaps.append(max(a - b for a, b in zip(starts, ends, strict=True)))
     return {
+        "busy_s": sum(b - a for v in spans.values() for a, b in v),
         "all_busy": float(busy.all(axis=0).mean()),
         "first_s": min(a for v in spans.values() for a, _ in v) - t0,
         "gap_s": max(gaps),
@@ -150,12 +151,20 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--dataset", default="datasets/office_grid")
     parser.add_argument("--rounds", type=int, default=2, help="rounds of the three runs")
+    parser.add_argument(
+        "--stand-ins",
+        action="store_true",
+        help="only LocalCluster(2) with sleeping stand-ins of the tasks (tools/sweep_stand_ins"
+        ".py): Dask's scheduling of the graph, whatever the machine's load",
+    )
     args = parser.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix="bench_sweep_"))
     try:
         spec_path = tmp / "bench.toml"
         spec_path.write_text(SPEC.format(dataset=Path(args.dataset).resolve()))
         spec = load_spec(spec_path)
+        if args.stand_ins:
+            return stand_ins(spec, tmp)
         warm = run_cells(spec, tmp / "warm", backend=SerialBackend())  # features, once
         n = len(warm.records)
         image = str(cellwork.prepare(spec.datasets[0].path).combined.image_path(0))
@@ -249,6 +258,49 @@ def main() -> None:
         print(f"results identical cell for cell (all runs vs the warm-up run): {identical}")
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
+
+
+def stand_ins(spec, tmp: Path) -> None:
+    """LocalCluster(2) running the sweep's graph with sleeping stand-ins of its tasks."""
+    import sweep_stand_ins
+
+    from alvimg.sweep import cells as cellwork
+    from alvimg.sweep.runner import (
+        DaskBackend,
+        SerialBackend,
+        extract_features_cached,
+        file_sha,
+        run_cells,
+    )
+
+    prep = cellwork.prepare(spec.datasets[0].path)
+    shas = [file_sha(prep.combined.image_path(i)) for i in range(2 * prep.n)]
+    out = tmp / "stand_ins"
+    extract_features_cached(SerialBackend(), prep, shas, spec.features[0].settings, out)
+    real = {name: getattr(cellwork, name) for name in sweep_stand_ins.TASKS}
+    backend = DaskBackend("local", workers=2)
+    try:
+        backend.client.run(warm_worker, str(prep.combined.image_path(0)))
+        for name in sweep_stand_ins.TASKS:  # the runner submits cellwork's functions
+            setattr(cellwork, name, getattr(sweep_stand_ins, name))
+        t0, w0 = time.perf_counter(), time.time()
+        from distributed import get_task_stream
+
+        with get_task_stream(backend.client) as stream:
+            run_cells(spec, out, backend=backend)
+        wall = time.perf_counter() - t0
+    finally:
+        for name, fn in real.items():
+            setattr(cellwork, name, fn)
+        backend.close()
+    use = utilisation(stream.data, w0, w0 + wall)
+    print(
+        f"stand-ins on LocalCluster(2) (load {os.getloadavg()[0]:.2f}): {wall:.2f} s for "
+        f"{use['busy_s']:.2f} s of task time ({use['busy_s'] / 2:.2f} s per worker: "
+        f"{use['busy_s'] / 2 / wall:.1%} of the wall); both workers computing "
+        f"{use['all_busy']:.1%} of the wall; first task after {use['first_s']:.2f} s; longest "
+        f"idle gap of a worker {use['gap_s']:.2f} s"
+    )
 
 
 def report(title: str, got: dict, n: int) -> None:
