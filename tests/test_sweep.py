@@ -212,18 +212,15 @@ def test_dask_equals_serial_killed_worker_and_resume(office, tmp_path):
     killed = {}
 
     class KillingBackend(DaskBackend):
-        calls = 0
-
-        def as_completed(self, futures):
-            KillingBackend.calls += 1
-            for k, item in enumerate(super().as_completed(futures)):
-                yield item
-                if KillingBackend.calls == 2 and k == 0:  # first finished cell group
-                    pending = [f for f in futures if not f.done()]
-                    pids = self.client.run(os.getpid)
-                    victim = sorted(pids.values())[0]
-                    os.kill(victim, signal.SIGKILL)
-                    killed["pid"], killed["pending"] = victim, len(pending)
+        def result(self, future):
+            value = super().result(future)
+            if not killed and isinstance(value, dict):  # the first finished cell group
+                pending = [k for keys in self.client.processing().values() for k in keys]
+                pids = self.client.run(os.getpid)
+                victim = sorted(pids.values())[0]
+                os.kill(victim, signal.SIGKILL)
+                killed["pid"], killed["pending"] = victim, len(pending)
+            return value
 
     backend = KillingBackend("local", workers=2)
     try:
@@ -332,9 +329,34 @@ def test_cli_dry_run_and_serial_run_write_table_figures_report(office, tmp_path)
     assert "3 cells, 3 done, 0 to compute" in result.output
 
 
+def test_task_plan_covers_every_pair_once_largest_first():
+    from alvimg.sweep.runner import MIN_TASK_UNITS, TASKS_PER_WORKER, _Family, plan_chunks
+
+    pairs = [(k, j) for k in range(30) for j in range(30) if k != j]
+    half = [(k, j) for k, j in pairs if k < j]
+    fams = [
+        _Family(0, 0, pairs, ("occlusion",), False, False, 2.0),
+        _Family(0, 0, half, ("none", "noise"), True, True, 4.0),
+        _Family(0, 0, pairs, ("fake",), False, False, 2.0),
+    ]
+    total = sum(len(f.pairs) * f.units for f in fams)
+    for workers in (2, 3, 32):
+        tasks = plan_chunks(fams, workers)
+        assert [f for f, _ in tasks][0] is fams[1]  # the costliest per pair first
+        for f in fams:  # every pair exactly once, in order
+            assert [x for g, part in tasks if g is f for x in part] == f.pairs
+        units = [len(part) * f.units for f, part in tasks]
+        assert max(units) <= max(total / (TASKS_PER_WORKER * workers), MIN_TASK_UNITS) + 4
+        assert units[-1] <= MIN_TASK_UNITS + 2  # the tail is fine ...
+        assert workers == 32 or units[0] > 3 * MIN_TASK_UNITS  # ... the head coarse
+    assert [len(p) for _, p in plan_chunks(fams, 1)] == [len(half), len(pairs), len(pairs)]
+    assert {len(p) for _, p in plan_chunks(fams, 2, chunk_pairs=100)} == {100, 70, 35}
+
+
 def test_reverified_matches_equal_fresh_matching(office, tmp_path):
-    """A bearings-only disturbance reuses the undisturbed matches: the same as matching
-    afresh (matching reads only descriptors), and mirrored undisturbed pairs are exact."""
+    """A bearings-only disturbance reuses the undisturbed matches (one fused task matches
+    and verifies): the same as matching afresh (matching reads only descriptors), and
+    mirrored undisturbed pairs are exact."""
     from alvimg.sweep import cells as cw
     from alvimg.sweep.runner import extract_features_cached, file_sha
 
@@ -386,20 +408,30 @@ def test_reverified_matches_equal_fresh_matching(office, tmp_path):
         assert rev.estimate.yaw_rad == pytest.approx(full[(j, k)].estimate.yaw_rad, abs=1e-12)
     p = Perturbation(bearing_noise_deg=1.0, max_rotation_deg=60.0)
     fresh = cw.match_chunk(pairs, base, base, p, *args, "k1", spec.matching, spec.alignment)[0]
-    again = cw.reverify_chunk(pairs, [undisturbed], base, base, p, *args, "k1", spec.alignment)[0]
+    # One fused task matches each unordered pair once and verifies it for both disturbances.
+    fused = cw.match_verify_chunk(
+        half, base, base, (Perturbation(), p), *args, "k1", spec.matching, spec.alignment, True
+    )
+    assert list(fused) == [Perturbation(), p]
+    again = fused[p][0]
     # Homes from another condition (here: the current views keep only their 150 strongest
     # keypoints): every ordered pair is its own undisturbed matching.
     other = [cw.budget(f, 150) for f in base]
-    base_pairs = cw.match_chunk(
-        pairs, base, other, Perturbation(), *args, "k2", spec.matching, spec.alignment
-    )
     fresh2 = cw.match_chunk(pairs, base, other, p, *args, "k3", spec.matching, spec.alignment)[0]
-    again2 = cw.reverify_chunk(pairs, [base_pairs], base, other, p, *args, "k3", spec.alignment)[0]
-    for (k, j, a), (k2, j2, b) in [
-        *zip(fresh, again, strict=True),
-        *zip(fresh2, again2, strict=True),
+    again2 = cw.match_verify_chunk(
+        pairs, base, other, (p,), *args, "k3", spec.matching, spec.alignment, False
+    )[p][0]
+    assert len(again) == len(again2) == len(pairs) == 72
+    for want, got in [
+        (fresh, again),
+        (fresh2, again2),
+        (undisturbed[0], fused[Perturbation()][0]),
     ]:
-        assert (k, j) == (k2, j2)
-        np.testing.assert_array_equal(a.matches, b.matches)
-        np.testing.assert_array_equal(a.inliers, b.inliers)
-        assert a.estimate.yaw_rad == b.estimate.yaw_rad and a.estimate.model == b.estimate.model
+        got = {(k, j): pm for k, j, pm in got}
+        assert len(got) == len(want)
+        for k, j, a in want:
+            b = got[(k, j)]
+            np.testing.assert_array_equal(a.matches, b.matches)
+            np.testing.assert_array_equal(a.inliers, b.inliers)
+            assert a.estimate.yaw_rad == b.estimate.yaw_rad
+            assert a.estimate.model == b.estimate.model

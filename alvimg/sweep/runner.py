@@ -1,13 +1,19 @@
 """Running a sweep: features once per (dataset, setting), groups of cells as Dask tasks.
 
-The task graph of one group (cells sharing a dataset, a feature setting and the keypoint
-part of a disturbance): ``match_chunk`` tasks over slices of the ordered pairs (so one
-group's pairs spread over workers), then one ``score_group`` task that scores every
-alignment and method of the group. The undisturbed features of each dataset are extracted
-once (one task per image), cached under ``OUT/features/<settings hash>/<image sha>.npz``
-(keyed by the image's content, so a changed image is redone), and scattered to every
-worker once. Each finished cell is written at once to ``OUT/cells/<cell key>.json``; a rerun
-skips the cells on disk, and a task lost with a killed worker is rerun by Dask.
+A group is the cells sharing a dataset, a feature setting and the keypoint part of a
+disturbance. The undisturbed features of each dataset are extracted once (one task per
+image, every dataset's at once), cached under ``OUT/features/<settings hash>/<image
+sha>.npz`` (keyed by the image's content, so a changed image is redone), and scattered to
+every worker once. The matching is planned as families of tasks over slices of the pairs: a
+keypoint-changing group matches its own pairs (``match_chunk``); the undisturbed group and
+every bearings-only one (noise, rotation) share one fused family (``match_verify_chunk``:
+each task matches its pairs once and verifies them for each of those groups, so no task
+waits for another's matches). :func:`plan_chunks` sizes the tasks (largest first, shrinking
+towards the end, so that the workers finish together) and Dask runs them in that order
+(``priority``); a group's ``score_group`` task (every alignment and method of the group)
+outranks them and runs as soon as its family is done. Each finished cell is written at once
+to ``OUT/cells/<cell key>.json``; a rerun skips the cells on disk, and a task lost with a
+killed worker is rerun by Dask.
 
 Backends: :class:`SerialBackend` (this process, in order) and :class:`DaskBackend`
 (``LocalCluster`` with one single-threaded worker process per core, or the scheduler at a
@@ -57,7 +63,7 @@ class SerialBackend:
     def put(self, obj):
         return obj
 
-    def submit(self, fn, *args):
+    def submit(self, fn, *args, priority=0):
         args = [a.value if isinstance(a, _Done) else a for a in args]
         args = [
             [x.value if isinstance(x, _Done) else x for x in a] if isinstance(a, list) else a
@@ -65,12 +71,31 @@ class SerialBackend:
         ]
         return _Done(fn(*args))
 
+    def completions(self, futures):
+        """The futures in the order they finish (here: as given); more can be ``add``-ed."""
+        return _InOrder(futures)
+
+    def result(self, future):
+        return future.value
+
     def as_completed(self, futures):
         for f in futures:
             yield f, f.value
 
     def close(self):
         pass
+
+
+class _InOrder:
+    def __init__(self, futures):
+        self._queue = list(futures)
+
+    def add(self, future) -> None:
+        self._queue.append(future)
+
+    def __iter__(self):
+        while self._queue:
+            yield self._queue.pop(0)
 
 
 # A LocalCluster's scheduler (in this process) and workers share the cores with the cells.
@@ -161,16 +186,29 @@ class DaskBackend:
         return _BorrowedExecutor(self.client)
 
     def put(self, obj):
-        return self.client.scatter(obj, broadcast=True)
+        """One future for ``obj`` on every worker (a list too: as one object, so a task that
+        takes it has one dependency, not one per item)."""
+        import uuid
 
-    def submit(self, fn, *args):
-        return self.client.submit(fn, *args, pure=False)
+        key = f"{type(obj).__name__.lower()}-{uuid.uuid4().hex}"
+        return self.client.scatter({key: obj}, broadcast=True)[key]
 
-    def as_completed(self, futures):
+    def submit(self, fn, *args, priority=0):
+        """A task; among those ready, the highest ``priority`` runs first."""
+        return self.client.submit(fn, *args, pure=False, priority=priority)
+
+    def completions(self, futures):
+        """The futures as they finish (results stay on the workers); ``add`` more."""
         from dask.distributed import as_completed
 
-        for f in as_completed(futures):
-            yield f, f.result()
+        return as_completed(futures)
+
+    def result(self, future):
+        return future.result()
+
+    def as_completed(self, futures):
+        for f in self.completions(futures):
+            yield f, self.result(f)
 
     def close(self):
         self.client.close()
@@ -229,8 +267,9 @@ def _load_cached(path: Path) -> Features | None:
     return f if f.meta.get("version") == FEATURES_VERSION else None
 
 
-def extract_features_cached(backend, prep, shas, settings, out_dir: Path):
-    """Features of the 2N combined views (None where unusable), extracted once and cached."""
+def submit_features(backend, prep, shas, settings, out_dir: Path):
+    """Start the extraction of the 2N combined views' features that are not cached:
+    ``(features, pending)`` for :func:`collect_features` (None where still to come)."""
     # The folder is keyed by everything but the image: the settings, the projection (it maps
     # pixels to bearings) and the mask's content; the file by the image's content.
     mask = file_sha(Path(settings.mask)) if settings.mask else ""
@@ -238,28 +277,46 @@ def extract_features_cached(backend, prep, shas, settings, out_dir: Path):
     cache = out_dir / "features" / settings_hash(key)
     feats: list = [None] * len(shas)
     todo: dict[str, list[int]] = {}
+    loaded: dict = {}  # a home and a current view of one image are loaded once
     for i, sha in enumerate(shas):
-        cached = _load_cached(cache / f"{sha}.npz")
-        if cached is not None:
-            feats[i] = cached
+        if sha not in loaded:
+            loaded[sha] = _load_cached(cache / f"{sha}.npz")
+        if loaded[sha] is not None:
+            feats[i] = loaded[sha]
         else:
             todo.setdefault(sha, []).append(i)
-    futures = {
+    pending = {
         backend.submit(
-            cellwork.extract_view, str(prep.combined.image_path(idx[0])), prep.projection, settings
-        ): sha
+            cellwork.extract_view,
+            str(prep.combined.image_path(idx[0])),
+            prep.projection,
+            settings,
+            priority=2,  # before any matching: every later task needs them
+        ): (feats, cache, sha, idx)
         for sha, idx in todo.items()
     }
+    return feats, pending
+
+
+def collect_features(backend, pending: dict) -> None:
+    """Wait for the extractions of :func:`submit_features` (of any number of datasets and
+    settings at once): each is cached and put in its features list (kept None if unusable)."""
     for future, result in progress(
-        backend.as_completed(list(futures)), total=len(futures), desc="features"
+        backend.as_completed(list(pending)), total=len(pending), desc="features"
     ):
-        sha = futures[future]
+        feats, cache, sha, idx = pending[future]
         if isinstance(result, str):
             logger.warning("skipped %s", result)
             continue
         result.save(cache / f"{sha}.npz")
-        for i in todo[sha]:
+        for i in idx:
             feats[i] = result
+
+
+def extract_features_cached(backend, prep, shas, settings, out_dir: Path):
+    """Features of the 2N combined views (None where unusable), extracted once and cached."""
+    feats, pending = submit_features(backend, prep, shas, settings, out_dir)
+    collect_features(backend, pending)
     return feats
 
 
@@ -298,12 +355,55 @@ class SweepRun:
     timings: dict = field(default_factory=dict)
 
 
-def _auto_chunk(n_pairs: int, workers: int, n_groups: int) -> int:
-    """Pairs per matching task: one task per group when groups alone keep every worker busy,
-    else enough slices that one group's pairs spread over all workers."""
-    if n_groups >= 4 * workers:
-        return max(n_pairs, 1)
-    return max(32, -(-n_pairs // (2 * workers)))
+@dataclass
+class _Family:
+    """The matching tasks over one list of pairs: a group's own matching (``perts`` one
+    keypoint-changing disturbance) or, ``fused``, the undisturbed matching of a (dataset,
+    features) verified for the undisturbed group and every bearings-only one."""
+
+    di: int
+    fi: int
+    pairs: list
+    perts: tuple
+    fused: bool
+    mirror: bool  # fused over unordered pairs k < j (no homes_from)
+    units: float  # estimated cost per pair: one match or one verification = 1
+    futures: list = field(default_factory=list)
+
+
+TASKS_PER_WORKER = 8  # the largest task is 1 / (8 workers) of the sweep's matching
+GUIDED = 4  # then each task is at most the remaining work / (4 workers): the tail is fine
+MIN_TASK_UNITS = 64  # ... and at least 64 pair-verifications (a few tenths of a second)
+
+
+def plan_chunks(families: list, workers: int, chunk_pairs: int = 0) -> list[tuple]:
+    """``[(family, pairs)]``: the matching tasks, in the order they should run.
+
+    One task per family on one worker (chunks would only add overhead) or with
+    ``chunk_pairs`` fixed. Otherwise guided self-scheduling over the whole sweep: families
+    from the costliest per pair; a task is at most ``1 / (TASKS_PER_WORKER * workers)`` of
+    the total and at most the work left / ``(GUIDED * workers)``, so tasks shrink towards the
+    end and the workers finish together; but at least ``MIN_TASK_UNITS`` (the last tasks are
+    a few tenths of a second).
+    """
+    order = sorted(families, key=lambda f: -f.units)  # stable: spec order among equals
+    if chunk_pairs or workers <= 1:
+        size = chunk_pairs or None
+        return [
+            (f, part) for f in order for part in cellwork.chunked(f.pairs, size or len(f.pairs))
+        ]
+    total = sum(len(f.pairs) * f.units for f in order)
+    cap = total / (TASKS_PER_WORKER * workers)
+    left, tasks = total, []
+    for f in order:
+        i = 0
+        while i < len(f.pairs):
+            units = max(MIN_TASK_UNITS, min(cap, left / (GUIDED * workers)))
+            part = f.pairs[i : i + max(1, round(units / f.units))]
+            tasks.append((f, part))
+            i += len(part)
+            left -= len(part) * f.units
+    return tasks
 
 
 def run_cells(
@@ -359,10 +459,14 @@ def _run(spec, out_dir, backend, only_missing, on_start, t0) -> SweepRun:
     )
     t = time.perf_counter()
     base = {}  # (dataset, features) -> (homes handle, currents handle, usable, pairs)
+    # Every dataset's and setting's extraction at once: no worker waits between datasets.
+    started, pending = {}, {}
     for di, fi in dict.fromkeys((g[0], g[1]) for g in groups):
-        feats = extract_features_cached(
-            backend, preps[di], shas[di], spec.features[fi].settings, out_dir
-        )
+        settings = spec.features[fi].settings
+        started[(di, fi)], more = submit_features(backend, preps[di], shas[di], settings, out_dir)
+        pending.update(more)
+    collect_features(backend, pending)
+    for (di, fi), feats in started.items():
         n = preps[di].n
         homes, currents = feats[:n], feats[n:]
         cap = np.flatnonzero(cellwork.usable(preps[di], homes, currents))
@@ -381,8 +485,6 @@ def _run(spec, out_dir, backend, only_missing, on_start, t0) -> SweepRun:
     timings["features_s"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    futures = {}
-    undisturbed: dict = {}  # (dataset, features) -> chunks of the undisturbed matches
 
     def memo_key(di, fi):
         """The content key of a (dataset, features) pair's views and matches in the workers'
@@ -391,109 +493,112 @@ def _run(spec, out_dir, backend, only_missing, on_start, t0) -> SweepRun:
         settings = (spec.features[fi].settings, spec.matching, spec.alignment)
         return settings_hash((keys[di], spec.seed, *(asdict(x) for x in settings)), length=20)
 
-    def chunk_size(n_pairs):
-        return spec.chunk_pairs or _auto_chunk(n_pairs, backend.workers, len(groups))
-
-    def base_chunks(di, fi):
-        """Matching of the undisturbed views; pairs k < j only where the reverse pair is the
-        same work (no homes_from)."""
-        if (di, fi) not in undisturbed:
-            h, c, pairs = base[(di, fi)]
-            mirror = not spec.datasets[di].homes_from
-            part_pairs = [(k, j) for k, j in pairs if k < j] if mirror else pairs
-            undisturbed[(di, fi)] = (
-                mirror,
-                [
-                    backend.submit(
-                        cellwork.match_chunk,
-                        part,
-                        h,
-                        c,
-                        Perturbation(),
-                        spec.seed,
-                        prep_handles[di],
-                        spec.features[fi].settings.lat_band_deg,
-                        memo_key(di, fi),
-                        spec.matching,
-                        spec.alignment,
-                    )
-                    for part in cellwork.chunked(part_pairs, chunk_size(len(part_pairs)))
-                ],
-            )
-        return undisturbed[(di, fi)]
-
+    # Which matching each group scores: its own (keypoints changed), the fused undisturbed
+    # matching of its dataset and features (undisturbed, or bearings moved only) or none.
+    families, fused, source = [], {}, {}
     for g, group_cells in groups.items():
         di, fi, p = g
-        h, c, pairs = base[(di, fi)]
-        lat = spec.features[fi].settings.lat_band_deg
-        key = memo_key(di, fi)
-        todo = [(c_.align, c_.method) for c_ in group_cells]
-        # The compass error does not change keypoints: its cells share the group's matches
-        # but are scored with their own disturbance.
-        by_pert: dict = {}
-        for c_ in group_cells:
+        if not cellwork.needs_matches([(c_.align, c_.method) for c_ in group_cells]):
+            source[g] = None
+        elif p == Perturbation() or cellwork.reuses_matches(p):
+            if (di, fi) not in fused:
+                mirror = not spec.datasets[di].homes_from
+                pairs = base[(di, fi)][2]
+                part = [(k, j) for k, j in pairs if k < j] if mirror else pairs
+                fused[(di, fi)] = _Family(di, fi, part, (), True, mirror, 1.0)
+                families.append(fused[(di, fi)])
+            f = fused[(di, fi)]
+            f.perts += (p,)
+            f.units += 1.0 if p == Perturbation() or not f.mirror else 2.0
+            source[g] = f
+        else:
+            source[g] = _Family(di, fi, base[(di, fi)][2], (p,), False, False, 2.0)
+            families.append(source[g])
+
+    def submit_scores(g, priority):
+        di, fi, p = g
+        h, c, _ = base[(di, fi)]
+        f = source[g]
+        by_pert: dict = {}  # compass errors keep keypoints: they share the group's matches
+        for c_ in groups[g]:
             by_pert.setdefault(c_.perturbation, []).append(c_)
-        chunks, mirror = [], False
-        if cellwork.needs_matches(todo) and p == Perturbation():
-            mirror, chunks = base_chunks(di, fi)
-        elif cellwork.needs_matches(todo) and cellwork.reuses_matches(p):
-            _, base_list = base_chunks(di, fi)
-            chunks = [
-                backend.submit(
-                    cellwork.reverify_chunk,
-                    part,
-                    base_list,
-                    h,
-                    c,
-                    p,
-                    spec.seed,
-                    prep_handles[di],
-                    lat,
-                    key,
-                    spec.alignment,
-                )
-                for part in cellwork.chunked(pairs, chunk_size(len(pairs)))
-            ]
-        elif cellwork.needs_matches(todo):
-            chunks = [
-                backend.submit(
-                    cellwork.match_chunk,
-                    part,
-                    h,
-                    c,
-                    p,
-                    spec.seed,
-                    prep_handles[di],
-                    lat,
-                    key,
-                    spec.matching,
-                    spec.alignment,
-                )
-                for part in cellwork.chunked(pairs, chunk_size(len(pairs)))
-            ]
         for pert, pcells in by_pert.items():
-            f = backend.submit(
+            future = backend.submit(
                 cellwork.score_group,
-                chunks,
+                f.futures if f else [],
                 h,
                 c,
                 pert,
                 spec.seed,
                 prep_handles[di],
-                lat,
-                key,
+                spec.features[fi].settings.lat_band_deg,
+                memo_key(di, fi),
                 [(c_.align, c_.method) for c_ in pcells],
                 spec.alignment,
                 spec.score,
-                len(group_cells),
-                mirror,
+                len(groups[g]),
+                bool(f and f.mirror and p == Perturbation()),
+                p if f and f.fused else None,
+                priority=priority,
             )
-            futures[f] = pcells
+            futures[future] = pcells
+
+    # Priorities: a group is scored as soon as its matching is done (its chunks can then go),
+    # and the matching tasks run in plan order, the largest first. A cluster gets a few more
+    # matching tasks than it has workers at a time, the next one as one finishes, so every
+    # worker that frees takes the next task of the plan: Dask assigns a task that has
+    # dependencies to a worker when it is submitted, and assigned all at once, the tasks
+    # would be split between the workers by count, not by size.
+    futures = {}
+    for g in groups:
+        if source[g] is None:
+            submit_scores(g, 1)
+    tasks = plan_chunks(families, backend.workers, spec.chunk_pairs)
+    last = {id(f): i for i, (f, _) in enumerate(tasks)}
+    todo = iter(enumerate(tasks))
+    matching = set()
+
+    def submit_next() -> list:
+        """The next matching task of the plan, and the scores it completes; [] at the end."""
+        step = next(todo, None)
+        if step is None:
+            return []
+        i, (f, part) = step
+        h, c, _ = base[(f.di, f.fi)]
+        common = (spec.seed, prep_handles[f.di], spec.features[f.fi].settings.lat_band_deg)
+        common += (memo_key(f.di, f.fi), spec.matching, spec.alignment)
+        if f.fused:
+            args = (cellwork.match_verify_chunk, part, h, c, f.perts, *common, f.mirror)
+        else:
+            args = (cellwork.match_chunk, part, h, c, f.perts[0], *common)
+        future = backend.submit(*args, priority=-i)
+        f.futures.append(future)
+        matching.add(future)
+        new = [future]
+        if last[id(f)] == i:  # the family's last chunk: its groups can be scored
+            before = set(futures)
+            for g in groups:
+                if source[g] is f:
+                    submit_scores(g, 1)
+            f.futures = []  # the scores hold them now
+            new += [x for x in futures if x not in before]
+        return new
+
+    first = list(futures)
+    for _ in range(2 * backend.workers + 1):
+        first += submit_next()
     records = dict(done)
-    for future, result in progress(
-        backend.as_completed(list(futures)), total=len(futures), desc="cells"
-    ):
-        for c_ in futures[future]:
+    bar = iter(progress(range(len(missing)), total=len(missing), desc="cells"))
+    running = backend.completions(first)
+    for future in running:
+        if future in matching:  # its results stay on the workers for the scores
+            matching.discard(future)
+            for new in submit_next():
+                running.add(new)
+            continue
+        result = backend.result(future)
+        for c_ in futures.pop(future):
+            next(bar, None)
             metrics = result[(c_.align, c_.method)]
             rec = {
                 "version": CELL_VERSION,
