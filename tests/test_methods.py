@@ -390,3 +390,21 @@ def test_home_command_agent_uses_each_method(truth_pairs, tmp_path, name):
     # Home is due west of "tx": world bearing 270, robot bearing 270 - 30.
     assert np.rad2deg(angular_error(r.bearing_world_rad, np.deg2rad(270.0))) < 12.0
     assert np.rad2deg(angular_error(r.bearing_robot_rad, np.deg2rad(240.0))) < 12.0
+
+
+def test_epipolar_inlier_test_without_square_roots_decides_as_the_residual_angle():
+    from alvimg.homing.epipolar import _residual, _stacked, _within
+
+    rng = np.random.default_rng(7)
+    g, k, m = 5, 9, 40
+    h = rng.normal(size=(g, m, 3))
+    h /= np.linalg.norm(h, axis=-1, keepdims=True)
+    c = h + 0.05 * rng.normal(size=(g, m, 3))
+    c /= np.linalg.norm(c, axis=-1, keepdims=True)
+    t = rng.normal(size=(g, k, 3))
+    t /= np.linalg.norm(t, axis=-1, keepdims=True)
+    n = np.cross(h, c)
+    for thr in (np.sin(np.radians(0.5)), np.sin(np.radians(1.0)), np.sin(np.radians(5.0))):
+        ref = _residual(t, h, c, n) < thr
+        assert 0 < ref.sum() < ref.size  # both decisions occur
+        np.testing.assert_array_equal(_within(t, _stacked(h, c, n), thr), ref)

@@ -84,6 +84,21 @@ def _residual(t, h, c, n) -> np.ndarray:
     return tn / np.sqrt(np.maximum(1.0 - cos2, 1e-12))
 
 
+def _stacked(h, c, n) -> np.ndarray:
+    """``n``, ``h`` and ``c`` (G, M, 3) as one (G, 3, 3M) operand of :func:`_within`."""
+    return np.swapaxes(np.concatenate([n, h, c], axis=1), 1, 2)
+
+
+def _within(t, nhc, thr) -> np.ndarray:
+    """``_residual(t, h, c, n) < thr`` from one batched matmul and no square root:
+    t (G, K, 3), nhc from :func:`_stacked` -> bool (G, K, M)."""
+    d = t @ nhc
+    m = d.shape[-1] // 3
+    tn, th, tc = d[..., :m], d[..., m : 2 * m], d[..., 2 * m :]
+    sin2 = np.maximum(1.0 - np.maximum(th * th, tc * tc), 1e-12)
+    return tn * tn < (thr * thr) * sin2
+
+
 def _refit(n, weights, planar: bool) -> tuple[np.ndarray, np.ndarray]:
     """Weighted least-squares ``t`` (G, 3) of the rows of ``n`` (G, M, 3) (weights (G, M), 0
     off the inliers) and the rows' singular values (G, 3 or 2), descending:
@@ -174,20 +189,22 @@ def _fit(h, c, valid, thr, settings, prior, rng, noise=None):
     norm = np.linalg.norm(hyp, axis=-1, keepdims=True)
     good = norm[..., 0] > 1e-12
     hyp = hyp / np.maximum(norm, 1e-12)
-    counts = ((_residual(hyp, h, c, n) < thr) & valid[:, None, :]).sum(axis=-1)
+    nhc = _stacked(h, c, n)
+    counts = (_within(hyp, nhc, thr) & valid[:, None, :]).sum(axis=-1)
     counts = np.where(good, counts, -1)
     t = hyp[np.arange(g), counts.argmax(axis=1)]
-    return _refit_from(t, h, c, n, valid, thr, settings, noise)
+    return _refit_from(t, h, c, n, valid, thr, settings, noise, nhc)
 
 
-def _refit_from(t, h, c, n, valid, thr, settings, noise):
+def _refit_from(t, h, c, n, valid, thr, settings, noise, nhc=None):
     """:func:`_fit`'s reweighted refits from a direction ``t`` (G, 3): ``t``, inliers,
     singular values."""
-    inliers = (_residual(t[:, None], h, c, n)[:, 0] < thr) & valid
+    nhc = _stacked(h, c, n) if nhc is None else nhc
+    inliers = _within(t[:, None], nhc, thr)[:, 0] & valid
     s = np.zeros((len(h), 3))
     for _ in range(settings.refit_iterations):
         t, s = _refit(n, _weights(t, h, c, n, inliers, noise, settings), settings.planar)
-        inliers = (_residual(t[:, None], h, c, n)[:, 0] < thr) & valid
+        inliers = _within(t[:, None], nhc, thr)[:, 0] & valid
     return t, inliers, s
 
 
