@@ -248,6 +248,20 @@ def test_epipolar_translation_on_synthetic_bearings():
     assert not translation_direction(h[:5], c[:5])[3]
 
 
+def test_epipolar_rotation_matrices_are_scipys_bit_for_bit():
+    """The method's own rotation-vector -> matrix conversion (no scipy import in the worker
+    processes) gives scipy's matrices exactly, on both sides of its small-angle branch."""
+    from scipy.spatial.transform import Rotation
+
+    from alvimg.homing.epipolar import _rotation_matrices
+
+    rng = np.random.default_rng(3)
+    for scale in (0.0, 1e-6, 1e-3, 0.03, 1.0, 3.0):
+        omega = rng.normal(size=(500, 3)) * scale
+        omega[::4, :2] = 0.0  # yaw only, as a compass correction
+        assert np.array_equal(_rotation_matrices(omega), Rotation.from_rotvec(omega).as_matrix())
+
+
 def test_epipolar_corrects_a_full_rotation_a_fraction_of_a_degree_off():
     """An essential model's rotation 0.5 deg off (about a tilted axis) biases the direction;
     the 3-D rotation correction on the inliers removes the bias (noise-free bearings)."""

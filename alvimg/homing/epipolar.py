@@ -266,10 +266,36 @@ def _best_yaw(h, c, weights, settings) -> np.ndarray:
 
 
 def _rotation_matrices(omega) -> np.ndarray:
-    """Rotation vectors (G, 3) in rad -> matrices (G, 3, 3)."""
-    from scipy.spatial.transform import Rotation  # 0.36 s to import: only when first used
+    """Rotation vectors (G, 3) in rad -> matrices (G, 3, 3).
 
-    return Rotation.from_rotvec(np.asarray(omega, float).reshape(-1, 3)).as_matrix()
+    Through the unit quaternion, with the operations of scipy's
+    ``Rotation.from_rotvec(omega).as_matrix()`` in its order (the same bits, checked on 2e5
+    random vectors from 1e-7 to 3 rad): importing scipy's Rotation cost each worker process
+    0.4 s of CPU, half of the method's own time on office_grid.
+    """
+    omega = np.asarray(omega, float).reshape(-1, 3)
+    angle = np.sqrt(omega[:, :1] ** 2 + omega[:, 1:2] ** 2 + omega[:, 2:] ** 2)
+    small = angle <= 1e-3  # the sine's Taylor series there
+    a2 = angle**2
+    scale = np.where(
+        small, 0.5 - a2 / 48 + a2**2 / 3840, np.sin(angle / 2) / np.where(small, 1.0, angle)
+    )
+    x, y, z = (omega * scale).T
+    w = np.cos(angle[:, 0] / 2)
+    x2, y2, z2, w2 = x * x, y * y, z * z, w * w
+    xy, zw, xz, yw, yz, xw = x * y, z * w, x * z, y * w, y * z, x * w
+    m = [
+        x2 - y2 - z2 + w2,
+        2 * (xy - zw),
+        2 * (xz + yw),
+        2 * (xy + zw),
+        -x2 + y2 - z2 + w2,
+        2 * (yz - xw),
+        2 * (xz - yw),
+        2 * (yz + xw),
+        -x2 - y2 + z2 + w2,
+    ]
+    return np.stack(m, axis=-1).reshape(-1, 3, 3)
 
 
 def _best_rotation(h, c, inliers, t, settings, noise=None, axes=None) -> np.ndarray:
