@@ -296,7 +296,8 @@ _WORKER_THREADS_SET = {"done": False}
 
 
 def single_threaded_worker() -> None:
-    """In a pool worker process, make OpenCV and OpenBLAS use one thread each.
+    """In a pool worker process, make OpenCV and OpenBLAS use one thread each (and keep
+    freed memory, :func:`_keep_freed_memory`).
 
     The pool already puts a process on every core; library threads on top of that contend
     (measured on office_grid: matching took 2-3x longer with OpenBLAS's default threads). A
@@ -311,6 +312,8 @@ def single_threaded_worker() -> None:
     import glob
 
     import cv2
+
+    _keep_freed_memory()
 
     cv2.setNumThreads(1)
     libs = glob.glob(
@@ -329,6 +332,31 @@ def single_threaded_worker() -> None:
             if hasattr(handle, symbol):
                 getattr(handle, symbol)(1)
                 return
+
+
+WORKER_MMAP_THRESHOLD = 32 << 20  # bytes: smaller blocks come from the heap (glibc's max)
+WORKER_TRIM_THRESHOLD = 64 << 20  # bytes of freed heap a worker keeps instead of returning
+
+
+def _keep_freed_memory() -> None:
+    """In a worker process on glibc: keep freed memory for the next job instead of returning
+    it to the system.
+
+    OpenCV's SIFT allocates and frees its whole scale space (about 25 MB for a 1024 x 512
+    panorama) on every call; with glibc's default thresholds those pages go back to the
+    system each time and are faulted in again by the next image: 280,000 page faults and
+    0.5 s of system time over office_grid's 35 images (a fifth of the extraction's CPU),
+    none with these settings. The features are the same; only where memory comes from
+    changes. A no-op where the C library has no ``mallopt``.
+    """
+    import ctypes
+
+    try:
+        mallopt = ctypes.CDLL(None).mallopt
+    except (OSError, AttributeError):
+        return
+    mallopt(-3, WORKER_MMAP_THRESHOLD)  # M_MMAP_THRESHOLD
+    mallopt(-1, WORKER_TRIM_THRESHOLD)  # M_TRIM_THRESHOLD
 
 
 class _InlineExecutor:
