@@ -520,7 +520,7 @@ def _pair_set(settings, dataset, sp: ScoredPairs, alignment, found, need_pairs):
 def _score_methods(settings, dataset, poses, sp, pairs, digest, home_heading, n_homes, ctx):
     """Every method's answers and scores: name -> MethodScores, and the RR walk's settings."""
     from alvimg.homing import world_bearings
-    from alvimg.homing.run import homing_result
+    from alvimg.homing.run import start_homing_result
 
     home, current, delta = sp.home, sp.current, pairs.delta_rad
     # The current view's reference heading: what orientation-invariant methods answer in.
@@ -547,11 +547,16 @@ def _score_methods(settings, dataset, poses, sp, pairs, digest, home_heading, n_
     )
     home_ids = [dataset.ids[h] for h in sp.home_list]
     scores, rr_used = {}, {}
-    for name in settings.methods:
-        if name in MATCH_METHODS and not ctx.need_pairs:
-            continue
+    names = [n for n in settings.methods if ctx.need_pairs or n not in MATCH_METHODS]
+    # Methods that run on the workers (epipolar) start first; the others are computed and
+    # scored here meanwhile. A method's time is what it kept this loop waiting.
+    finish = {}
+    for name in names:
         with ctx.timer(f"method_{name}"):
-            res = homing_result(name, pairs, ctx.cache_dir, digest, ctx.pool)
+            finish[name] = start_homing_result(name, pairs, ctx.cache_dir, digest, ctx.pool)
+    for name in names:
+        with ctx.timer(f"method_{name}"):
+            res = finish[name]()
         est, length = world_bearings(res, home_heading, cur_heading)
         valid = res.answered
         err = np.where(valid, angular_error(est, truth), np.nan)

@@ -91,11 +91,15 @@ class LazyPool:
         self.workers = workers
         self._pool = None
 
-    def submit(self, fn, *args, **kwargs):
+    def start(self) -> None:
+        """Fork the workers now if they are not running yet."""
         if self._pool is None:
             from alvimg.features import worker_pool
 
             self._pool = worker_pool(self.workers)
+
+    def submit(self, fn, *args, **kwargs):
+        self.start()
         return self._pool.submit(fn, *args, **kwargs)
 
     def shutdown(self, wait: bool = True, cancel_futures: bool = False) -> None:

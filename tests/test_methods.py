@@ -248,6 +248,41 @@ def test_epipolar_translation_on_synthetic_bearings():
     assert not translation_direction(h[:5], c[:5])[3]
 
 
+def test_epipolar_started_on_an_executor_gives_the_serial_answer_and_caches_it(
+    truth_pairs, tmp_path
+):
+    """start_homing_result runs a pooled method in the background (its batches submitted
+    largest first) with the same answer as a serial run, and serves the cache after."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from alvimg.homing.run import homing_cache_file, start_homing_result
+
+    pairs, _, results = truth_pairs
+
+    class Counting(ThreadPoolExecutor):
+        started = submitted = 0
+
+        def start(self):
+            self.started += 1
+
+        def submit(self, fn, *args, **kwargs):
+            self.submitted += 1
+            return super().submit(fn, *args, **kwargs)
+
+    with Counting(2) as pool:
+        finish = start_homing_result("epipolar", pairs, tmp_path, "digest", pool)
+        res = finish()
+        assert pool.started == 1 and pool.submitted >= 1
+        assert homing_cache_file("epipolar", "digest", tmp_path).is_file()
+        serial = results["epipolar"]
+        assert np.array_equal(res.vectors, serial.vectors)
+        assert np.array_equal(res.answered, serial.answered)
+        n = pool.submitted
+        again = start_homing_result("epipolar", pairs, tmp_path, "digest", pool)()
+        assert pool.submitted == n and pool.started == 1  # read back, nothing submitted
+        assert np.array_equal(again.vectors, serial.vectors)
+
+
 def test_epipolar_rotation_matrices_are_scipys_bit_for_bit():
     """The method's own rotation-vector -> matrix conversion (no scipy import in the worker
     processes) gives scipy's matrices exactly, on both sides of its small-angle branch."""

@@ -564,8 +564,13 @@ def homing_epipolar(
     if executor is None:
         solved = solve_epipolar_batches(batches, settings)
     else:
-        jobs = [executor.submit(solve_epipolar_batches, [b], settings) for b in batches]
-        solved = [job.result()[0] for job in jobs]
+        # The largest batches (the last: they come sorted by match count) are submitted first,
+        # so that no worker is left with a long one at the end while the others idle.
+        jobs = {
+            k: executor.submit(solve_epipolar_batches, [batches[k]], settings)
+            for k in reversed(range(len(batches)))
+        }
+        solved = [jobs[k].result()[0] for k in range(len(batches))]
     vec = np.full((p, 3), np.nan)
     used = np.zeros(p)
     sigma = np.full(p, np.inf)

@@ -133,6 +133,33 @@ def homing_result(name: str, pairs, cache_dir, digest: str, executor=None):
     return res
 
 
+def start_homing_result(name: str, pairs, cache_dir, digest: str, executor=None):
+    """:func:`homing_result` begun now; the function returned gives the result.
+
+    A method that solves its batches on ``executor`` (``epipolar``) and is not cached yet runs
+    in a thread from here on, which mostly waits on the executor's workers: the caller
+    computes other methods meanwhile instead of leaving the workers idle and then waiting on
+    them. Any other method is computed (or read from the cache) when the function is called.
+    """
+    import inspect
+    from concurrent.futures import ThreadPoolExecutor
+    from functools import partial
+
+    from alvimg.homing import METHODS
+
+    run = partial(homing_result, name, pairs, cache_dir, digest, executor)
+    takes_pool = executor is not None and "executor" in inspect.signature(METHODS[name]).parameters
+    if not takes_pool or homing_cache_file(name, digest, cache_dir).is_file():
+        return run
+    start = getattr(executor, "start", None)  # a LazyPool forks its workers here, not in the
+    if start is not None:  # thread (a fork copies only the thread that forks)
+        start()
+    thread = ThreadPoolExecutor(1, thread_name_prefix=f"alvimg-{name}")
+    future = thread.submit(run)
+    thread.shutdown(wait=False)  # the thread ends with its one job
+    return future.result
+
+
 def panorama_store(dataset):
     """The dataset's grey panoramas for holistic methods, read once each when first needed."""
     from alvimg.homing import PanoramaStore
