@@ -441,7 +441,8 @@ def test_home_command_agent_uses_each_method(truth_pairs, tmp_path, name):
     assert np.rad2deg(angular_error(r.bearing_robot_rad, np.deg2rad(240.0))) < 12.0
 
 
-def test_epipolar_inlier_test_without_square_roots_decides_as_the_residual_angle():
+def test_epipolar_inlier_test_without_square_roots_decides_as_the_residual_angle(monkeypatch):
+    import alvimg.homing.epipolar as epipolar
     from alvimg.homing.epipolar import _residual, _stacked, _within
 
     rng = np.random.default_rng(7)
@@ -457,3 +458,6 @@ def test_epipolar_inlier_test_without_square_roots_decides_as_the_residual_angle
         ref = _residual(t, h, c, n) < thr
         assert 0 < ref.sum() < ref.size  # both decisions occur
         np.testing.assert_array_equal(_within(t, _stacked(h, c, n), thr), ref)
+    # In blocks of two pairs (large batches are cut so that each block stays in the cache).
+    monkeypatch.setattr(epipolar, "_WITHIN_CHUNK_BYTES", 2 * k * 3 * m * 8)
+    np.testing.assert_array_equal(_within(t, _stacked(h, c, n), thr), ref)

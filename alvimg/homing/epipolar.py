@@ -89,14 +89,39 @@ def _stacked(h, c, n) -> np.ndarray:
     return np.swapaxes(np.concatenate([n, h, c], axis=1), 1, 2)
 
 
+_WITHIN_CHUNK_BYTES = 1 << 19  # pairs per block of _within: its products fit in the cache
+
+
 def _within(t, nhc, thr) -> np.ndarray:
     """``_residual(t, h, c, n) < thr`` from one batched matmul and no square root:
-    t (G, K, 3), nhc from :func:`_stacked` -> bool (G, K, M)."""
+    t (G, K, 3), nhc from :func:`_stacked` -> bool (G, K, M).
+
+    Computed in blocks of pairs whose products stay in the cache, in place: the
+    elementwise passes over (G, K, 3M) arrays in memory took ten times the matmul.
+    """
+    g, k, m3 = t.shape[0], t.shape[1], nhc.shape[-1]
+    step = max(1, _WITHIN_CHUNK_BYTES // max(k * m3 * 8, 1))
+    if step >= g:
+        return _within_block(t, nhc, thr)
+    out = np.empty((g, k, m3 // 3), bool)
+    for s in range(0, g, step):
+        out[s : s + step] = _within_block(t[s : s + step], nhc[s : s + step], thr)
+    return out
+
+
+def _within_block(t, nhc, thr) -> np.ndarray:
+    """:func:`_within` of one block: ``tn^2 < thr^2 max(1 - max(th^2, tc^2), 1e-12)``."""
     d = t @ nhc
     m = d.shape[-1] // 3
     tn, th, tc = d[..., :m], d[..., m : 2 * m], d[..., 2 * m :]
-    sin2 = np.maximum(1.0 - np.maximum(th * th, tc * tc), 1e-12)
-    return tn * tn < (thr * thr) * sin2
+    np.multiply(th, th, out=th)
+    np.multiply(tc, tc, out=tc)
+    sin2 = np.maximum(th, tc, out=th)
+    np.subtract(1.0, sin2, out=sin2)
+    np.maximum(sin2, 1e-12, out=sin2)
+    sin2 *= thr * thr
+    np.multiply(tn, tn, out=tn)
+    return tn < sin2
 
 
 def _refit(n, weights, planar: bool) -> tuple[np.ndarray, np.ndarray]:
@@ -190,7 +215,9 @@ def _fit(h, c, valid, thr, settings, prior, rng, noise=None):
     good = norm[..., 0] > 1e-12
     hyp = hyp / np.maximum(norm, 1e-12)
     nhc = _stacked(h, c, n)
-    counts = (_within(hyp, nhc, thr) & valid[:, None, :]).sum(axis=-1)
+    fits = _within(hyp, nhc, thr)
+    fits &= valid[:, None, :]
+    counts = np.count_nonzero(fits, axis=-1)
     counts = np.where(good, counts, -1)
     t = hyp[np.arange(g), counts.argmax(axis=1)]
     return _refit_from(t, h, c, n, valid, thr, settings, noise, nhc)
