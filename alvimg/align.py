@@ -658,7 +658,7 @@ def _samples(rng, m: int, k: int, size: int) -> np.ndarray:
     """
     idx = rng.integers(0, m, size=(k, size))
     srt = np.sort(idx, axis=1)
-    distinct = (np.diff(srt, axis=1) > 0).all(axis=1)
+    distinct = (srt[:, 1:] != srt[:, :-1]).all(axis=1)  # np.diff's checks cost a fifth
     return idx[distinct] if distinct.any() else np.argsort(rng.random((1, m)))[:, :size]
 
 

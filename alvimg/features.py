@@ -393,7 +393,22 @@ def worker_pool(workers: int | None = None):
     workers = default_workers() if workers is None else workers
     if workers <= 1:
         return _InlineExecutor()
+    _import_worker_modules()
     return process_pool(workers)
+
+
+def _import_worker_modules() -> None:
+    """Import what the workers' first jobs need, once, here: forked workers inherit it.
+
+    Each worker imported OpenCV, PIL's image plugins (image headers) and numpy's random
+    generators (RANSAC) itself, about 0.1 s of CPU per worker on the critical path of a
+    cold evaluate, and the report's matplotlib import finds PIL loaded.
+    """
+    import cv2  # noqa: F401
+    import numpy.random  # noqa: F401
+    from PIL import Image
+
+    Image.preinit()  # the common formats' plugins, as the first Image.open would load
 
 
 def features_dir(

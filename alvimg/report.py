@@ -104,8 +104,11 @@ def _nanmean_deg(err_rad) -> float:
 
 
 def preload() -> None:
-    """Import matplotlib now (about a third of a second), e.g. in a thread while waiting."""
+    """Import matplotlib now (about a third of a second), e.g. in a thread while waiting,
+    with the Agg renderer that :func:`tight_image` draws on (else loaded at the first draw,
+    in the report's drawing process and in the main one)."""
     pyplot()
+    import matplotlib.backends.backend_agg  # noqa: F401
 
 
 def _split_by_cost(jobs, cost) -> tuple[list, list]:
