@@ -609,40 +609,54 @@ PAIRS_COLUMNS = (
 
 
 def write_pairs_csv(path, dataset, align, sp: ScoredPairs, pairs, alignment, scores) -> Path:
-    """``pairs.csv``: one row per method and scored pair (columns :data:`PAIRS_COLUMNS`)."""
+    """``pairs.csv``: one row per method and scored pair (columns :data:`PAIRS_COLUMNS`).
+
+    Formatted column by column from Python floats (a numpy scalar per cell cost most of the
+    time), with the per-pair columns shared by every method.
+    """
     home, current, delta = sp.home, sp.current, pairs.delta_rad
     n_feat = np.array([0 if f is None else len(f) for f in pairs.features])
-    n_matches = pairs.matches_per_pair
+    ids = np.asarray(dataset.ids, dtype=object)
+
+    def fmt(values, spec, keep=None):
+        text = [format(v, spec) for v in np.asarray(values, float).tolist()]
+        return text if keep is None else [t if k else "" for t, k in zip(text, keep, strict=True)]
+
+    def ints(values):
+        return [int(v) for v in np.asarray(values).tolist()]
+
+    aligned = np.asarray(alignment.aligned, bool).tolist()
+    shared = {
+        "home": ids[home].tolist(),
+        "current": ids[current].tolist(),
+        "align": [align] * len(home),
+        "delta_deg": fmt(np.rad2deg(delta), ".3f", aligned),
+        "align_model": list(alignment.model),
+        "align_inliers": ints(alignment.n_inliers),
+        "align_status": list(alignment.status),
+        "aligned": ints(alignment.aligned),
+        "align_confidence": fmt(alignment.confidence, ".3f"),
+        "n_features_home": ints(n_feat[home]),
+        "n_features_current": ints(n_feat[current]),
+        "n_matches": ints(pairs.matches_per_pair),
+    }
     rows = io.StringIO()
     writer = csv.writer(rows, lineterminator="\n")
     writer.writerow(PAIRS_COLUMNS)
     for name, s in scores.items():
-        for k in range(len(home)):
-            h, c = home[k], current[k]
-            writer.writerow(
-                [
-                    name,
-                    dataset.ids[h],
-                    dataset.ids[c],
-                    f"{np.rad2deg(s.truth_rad[k]):.3f}",
-                    f"{np.rad2deg(s.est_rad[k]):.3f}" if s.answered[k] else "",
-                    f"{np.rad2deg(s.err_rad[k]):.3f}" if s.answered[k] else "",
-                    f"{s.length[k]:.6f}",
-                    align,
-                    f"{np.rad2deg(delta[k]):.3f}" if alignment.aligned[k] else "",
-                    alignment.model[k],
-                    int(alignment.n_inliers[k]),
-                    alignment.status[k],
-                    int(alignment.aligned[k]),
-                    f"{alignment.confidence[k]:.3f}",
-                    int(n_feat[h]),
-                    int(n_feat[c]),
-                    int(n_matches[k]),
-                    int(s.n_used[k]),
-                    f"{s.confidence[k]:.4f}",
-                    int(s.answered[k]),
-                ]
-            )
+        answered = np.asarray(s.answered, bool).tolist()
+        columns = {
+            **shared,
+            "method": [name] * len(home),
+            "true_bearing_deg": fmt(np.rad2deg(s.truth_rad), ".3f"),
+            "est_bearing_deg": fmt(np.rad2deg(s.est_rad), ".3f", answered),
+            "error_deg": fmt(np.rad2deg(s.err_rad), ".3f", answered),
+            "homing_length": fmt(s.length, ".6f"),
+            "n_used": [int(v) for v in np.asarray(s.n_used).tolist()],
+            "confidence": fmt(s.confidence, ".4f"),
+            "answered": [int(a) for a in answered],
+        }
+        writer.writerows(zip(*(columns[c] for c in PAIRS_COLUMNS), strict=True))
     return atomic_write_text(path, rows.getvalue())
 
 
