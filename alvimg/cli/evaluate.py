@@ -14,6 +14,7 @@ from pathlib import Path
 import click
 
 from alvimg.align import ALIGN_MODES, AlignSettings
+from alvimg.dataset import CAPTURES_CSV
 from alvimg.evaluate import (
     EVALUATE_ALIGNMENT,
     EVALUATE_FEATURES,
@@ -26,7 +27,6 @@ from alvimg.evaluate import (
 )
 from alvimg.features import FeatureSettings, MatchSettings
 from alvimg.homing import METHOD_INFO, METHODS
-from alvimg.logs import as_dataset, is_log
 
 _E, _F, _M, _S = EvaluateSettings(), EVALUATE_FEATURES, MatchSettings(), ScoreSettings()
 
@@ -239,7 +239,9 @@ def evaluate(source, out, cache, homes_from, workers, scheduler, match_max_featu
         features=features, matching=matching, alignment=alignment, score=score, **options
     )
     src = list(source) if len(source) > 1 else source[0]
-    if len(source) == 1 and is_log(src):  # a robot log: imported once, into the stage cache
+    if len(source) == 1 and _is_log(src):  # a robot log: imported once, into the stage cache
+        from alvimg.logs import as_dataset
+
         out = out or default_out_dir(Path(src).stem)
         src = as_dataset(src, (cache or out / ".alvimg_cache") / "imports")
     if len(homes_from) > 1:
@@ -274,3 +276,13 @@ def evaluate(source, out, cache, homes_from, workers, scheduler, match_max_featu
         + ("report.md, " if result.report else "")
         + "pairs.csv, metrics.json"
     )
+
+
+def _is_log(source) -> bool:
+    """:func:`alvimg.logs.is_log`, without importing the log readers (a fifth of evaluate's
+    start-up) for a dataset folder."""
+    if (Path(source) / CAPTURES_CSV).is_file():
+        return False
+    from alvimg.logs import is_log
+
+    return is_log(source)
