@@ -113,6 +113,8 @@ def image_size(path: str | Path, data: bytes | None = None) -> tuple[int, int]:
         raise DatasetError(
             f"{path}: image has more than {MAX_PIXELS:,} pixels; too large to read"
         ) from None
+    except Image.UnidentifiedImageError:  # its message names the in-memory buffer
+        raise DatasetError(f"{path}: not a readable image (unknown format)") from None
     except Exception as exc:  # PIL raises many types for bad files
         raise DatasetError(f"{path}: not a readable image ({exc})") from None
 
