@@ -15,6 +15,7 @@ Fair by construction:
   once, not per cell; starting a cluster, a few seconds, is printed apart);
 - the sweep's per-process memos are emptied before the serial run (the warm-up filled them);
 - one thread per process for OpenBLAS / OpenCV, so the serial run is the cost of one core;
+- a closed cluster's processes have all exited before the next run starts;
 - rounds interleave serial, LocalCluster(1), LocalCluster(2), so that a change in the load of
   the (shared) machine hits all three alike; each round prints its figures with the load
   average, and the summary keeps each mode's best round.
@@ -91,6 +92,20 @@ def machine_cpu():
     t = psutil.cpu_times()
     busy = t.user + t.nice + t.system + getattr(t, "irq", 0.0) + getattr(t, "softirq", 0.0)
     return busy, getattr(t, "steal", 0.0)
+
+
+def settle(timeout_s: float = 15.0) -> None:
+    """Wait until every process a closed cluster started has exited (a nanny or worker still
+    shutting down would otherwise share the cores with the next run's clock)."""
+    import psutil
+
+    deadline = time.perf_counter() + timeout_s
+    me = psutil.Process()
+    while time.perf_counter() < deadline:
+        alive = [p for p in me.children(recursive=True) if p.is_running()]
+        if not alive:
+            return
+        psutil.wait_procs(alive, timeout=0.5)
 
 
 def warm_worker(image: str) -> str:
@@ -213,6 +228,7 @@ def main() -> None:
                 )
             finally:
                 backend.close()
+                settle()
             shutil.rmtree(out, ignore_errors=True)
             assert run.computed == n
             in_cells = sum(r["cpu_seconds"] for r in run.records)
