@@ -22,6 +22,7 @@ worker process it lands in. All model choices the paper leaves open are fields o
 
 from __future__ import annotations
 
+import functools
 import math
 import warnings
 from collections.abc import Sequence
@@ -529,6 +530,23 @@ def _bearing_sums(px, py, pz, cam_xy, s: SimSettings, present=None):
     return tuple(np.concatenate(p) for p in zip(*parts, strict=True))
 
 
+@functools.lru_cache(maxsize=64)
+def _fov_limits(vertical_fov_deg: tuple[float, float], dtype: np.dtype) -> tuple:
+    """The visible band's tangent limits ``(lo, hi)`` as ``dtype`` scalars.
+
+    ``x <= hi`` against these gives the same answer for every ``x`` of ``dtype`` as against
+    the float64 tangents (``hi`` is the largest ``dtype`` value not above the float64 one,
+    ``lo`` the smallest not below), without casting the whole array up to float64.
+    """
+    lo64, hi64 = np.tan(np.deg2rad(vertical_fov_deg))
+    lo, hi = dtype.type(lo64), dtype.type(hi64)
+    if hi > hi64:
+        hi = np.nextafter(hi, dtype.type(-np.inf))
+    if lo < lo64:
+        lo = np.nextafter(lo, dtype.type(np.inf))
+    return lo, hi
+
+
 def _bearing_sums_block(px, py, pz, cam_xy, s: SimSettings, present=None):
     """:func:`_bearing_sums` of one cache-sized block of rows."""
     cam_xy = cam_xy.astype(px.dtype, copy=False)  # float32 batches stay float32
@@ -536,24 +554,25 @@ def _bearing_sums_block(px, py, pz, cam_xy, s: SimSettings, present=None):
     dy = py - cam_xy[:, 1:]
     dz = pz - s.camera_height_m
     inv = dx * dx
-    inv += dy * dy
+    tmp = np.multiply(dy, dy)
+    inv += tmp
     if s.projection == "equirectangular":
-        tan_elev = dz / np.sqrt(inv)
+        tan_elev = np.divide(dz, np.sqrt(inv, out=tmp), out=tmp)
         inv += dz * dz
     np.sqrt(inv, out=inv)
     np.divide(1.0, inv, out=inv)  # 1 / distance to the cylinder (or sphere) surface
     if s.projection == "cylindrical":
-        tan_elev = dz * inv
-    lo, hi = np.tan(np.deg2rad(s.vertical_fov_deg))
+        tan_elev = np.multiply(dz, inv, out=dz)
+    lo, hi = _fov_limits(s.vertical_fov_deg, px.dtype)
     visible = tan_elev <= hi
-    visible &= tan_elev >= lo
+    visible &= np.greater_equal(tan_elev, lo, out=np.empty_like(visible))
     if present is not None:
         visible &= present
     inv *= visible
     return (
         np.einsum("ij,ij->i", dx, inv).astype(np.float64, copy=False),
         np.einsum("ij,ij->i", dy, inv).astype(np.float64, copy=False),
-        visible.sum(axis=1),
+        np.count_nonzero(visible, axis=1),
     )
 
 
@@ -598,9 +617,18 @@ class _Batch:
         self.reason = np.zeros(0, np.int8)  # -1 while running, else why the run ended
         self.settings: list[SimSettings] = []
         self.rngs: list[np.random.Generator] = []
+        self._buffers: dict[str, np.ndarray] = {}  # see _scratch
 
     def __len__(self) -> int:
         return len(self.rows)
+
+    def _scratch(self, name: str, shape: tuple, dtype=np.float64) -> np.ndarray:
+        """A reusable buffer of ``shape`` (rows first); its contents are undefined."""
+        buf = self._buffers.get(name)
+        if buf is None or buf.shape[0] < shape[0] or buf.shape[1:] != shape[1:]:
+            rows = max(shape[0], self.max_rows)
+            buf = self._buffers[name] = np.empty((rows, *shape[1:]), dtype)
+        return buf[: shape[0]]
 
     def alvs(self, cam_xy, draw, rotate: bool = True):
         """Disturbed ALV floor parts ``(B, 2)`` and visible counts ``(B,)`` of every row.
@@ -611,10 +639,14 @@ class _Batch:
         fx, fy, fz = self.fx, self.fy, self.fz
         if noise is not None:
             sd = self.noise_sd[:, None]
-            fx, fy, fz = (
-                f + (sd * noise[:, k]).astype(self.dtype, copy=False)
-                for k, f in enumerate((fx, fy, fz))
-            )
+            noisy = []
+            for k, f in enumerate((fx, fy, fz)):
+                # f + (sd * noise).astype(dtype), in a reused buffer: the product is rounded to
+                # the feature dtype exactly as astype rounds it.
+                buf = self._scratch(f"noisy{k}", f.shape, self.dtype)
+                np.multiply(sd, noise[:, k], out=buf, casting="same_kind")
+                noisy.append(np.add(f, buf, out=buf))
+            fx, fy, fz = noisy
         present = None
         k = self.s0.n_removed
         if k > self.s0.n_features // 2:  # few survive: gather them rather than mask
@@ -624,7 +656,10 @@ class _Batch:
             present = _present(keys, k)
         sx, sy, count = _bearing_sums(fx, fy, fz, cam_xy, self.s0, present)
         if fakes is not None:
-            f = fakes.astype(self.dtype, copy=False)
+            f = fakes
+            if fakes.dtype != self.dtype:
+                f = self._scratch("fakes_cast", fakes.shape, self.dtype)
+                f[...] = fakes  # the same rounding as astype
             fsx, fsy, fcount = _bearing_sums(f[:, 0], f[:, 1], f[:, 2], cam_xy, self.s0)
             sx, sy, count = sx + fsx, sy + fsy, count + fcount
         total = np.maximum(count, 1) / self.s0.projection_radius_m
@@ -646,9 +681,13 @@ class _Batch:
         if not (s0.n_removed or s0.n_fake or any_noise or any_rot):
             return None
         n = len(self)
-        noise = np.zeros((n, 3, s0.n_features)) if any_noise else None
-        keys = np.empty((n, s0.n_features)) if s0.n_removed else None
-        fakes = np.empty((n, 3, s0.n_fake)) if s0.n_fake else None
+        # The buffers are reused from step to step (fresh large arrays cost page faults); no
+        # draw outlives the step that made it.
+        noise = self._scratch("noise", (n, 3, s0.n_features)) if any_noise else None
+        keys = self._scratch("keys", (n, s0.n_features)) if s0.n_removed else None
+        fakes = self._scratch("fakes", (n, 3, s0.n_fake)) if s0.n_fake else None
+        if noise is not None and not bool(self.noise_sd.all()):
+            noise[self.noise_sd == 0] = 0.0  # rows without noise are not drawn
         rotation = np.array(
             [
                 _draw_into(
