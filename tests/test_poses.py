@@ -471,8 +471,11 @@ def test_rig_route(tmp_path):
 
     # The rig's virtual views are a quarter of the panorama wide: 384 px leaves 96 px views
     # that register 2 of 9, 768 px all 9. make_test_dataset's grid, one ray per pixel (its 2 x 2
-    # supersampling took 8 of the test's 30 s of CPU; the checks hold either way).
-    captures = CaptureSettings(nx=3, ny=3, spacing=0.5, headings="random", jpeg_quality=95, seed=1)
+    # supersampling took 8 of the test's 30 s of CPU; the checks hold either way). A 3 x 2 grid
+    # (72 virtual views; 3 x 3 had 108, with 2.2 times the pairs to match) keeps a 2-D layout
+    # for the similarity fit and halves the test's CPU: RMSE 0.20% of the extent, heading error
+    # at most 0.08 degrees (3 x 3: 0.12%, 0.05 degrees), against the same limits.
+    captures = CaptureSettings(nx=3, ny=2, spacing=0.5, headings="random", jpeg_quality=95, seed=1)
     root = render_dataset(
         tmp_path / "g768",
         OfficeSettings(seed=1),
@@ -480,10 +483,9 @@ def test_rig_route(tmp_path):
         RenderSettings(width=768, supersample=1),
         workers=1,
     )
-    # COLMAP's example (its SIFT). Two threads: the checks below hold tolerances, not exact
-    # numbers, so COLMAP's thread-order differences (micrometres here) do not matter, and the
-    # 108 virtual views extract and match in about half the time.
-    settings = PoseSettings(route="rig", extractor="colmap", num_threads=2)
+    # COLMAP's example (its SIFT), on one thread: the suite keeps both cores busy with its two
+    # workers, and a second COLMAP thread cost 20% more CPU for no shorter run there.
+    settings = PoseSettings(route="rig", extractor="colmap", num_threads=1)
     result = run_poses(root, tmp_path / "out", settings)
     check_accuracy(read_poses(result.poses_csv), root)
     rec = pycolmap.Reconstruction(result.model_dir / "0")

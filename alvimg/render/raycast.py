@@ -16,7 +16,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from alvimg.conventions import Projection, rotate_bearings_yaw
+from alvimg.conventions import Projection
 from alvimg.errors import AlvimgError
 from alvimg.render.scene import Scene
 
@@ -148,15 +148,25 @@ class Raycaster:
         emissive flags ``(n,)`` and unit normals ``(n, 3)`` turned towards the viewer."""
         scene = self.scene
         hit = np.flatnonzero(hits.face >= 0)
-        face = hits.face[hit]
-        bu, bv = hits.bary_u[hit, None], hits.bary_v[hit, None]
+        if len(hit) == len(hits.face):  # indoors every ray hits: no gathers needed
+            face, bu, bv, d = hits.face, hits.bary_u[:, None], hits.bary_v[:, None], directions
+        else:
+            face = hits.face[hit]
+            bu, bv = hits.bary_u[hit, None], hits.bary_v[hit, None]
+            d = directions[hit]
         corner_uv = scene.face_uv[face]
         uv = (1 - bu - bv) * corner_uv[:, 0] + bu * corner_uv[:, 1] + bv * corner_uv[:, 2]
         mat = scene.face_material[face]
         albedo = np.empty((len(hit), 3), np.float32)
         emissive = np.zeros(len(hit), bool)
+        # Group the rays by material. A stable sort of 16-bit keys is a radix sort, and the
+        # groups start where the sorted keys change (np.unique would sort them again).
+        if len(scene.materials) <= np.iinfo(np.int16).max:
+            mat = mat.astype(np.int16)
         order = np.argsort(mat, kind="stable")
-        ids, starts = np.unique(mat[order], return_index=True)
+        sorted_mat = mat[order]
+        starts = np.flatnonzero(np.concatenate(([True], sorted_mat[1:] != sorted_mat[:-1])))
+        ids = sorted_mat[starts]
         ends = np.append(starts[1:], len(order))
         for m, a, b in zip(ids, starts, ends, strict=True):
             idx = order[a:b]
@@ -167,7 +177,6 @@ class Raycaster:
                 albedo[idx] = material.color
             emissive[idx] = material.emissive
         normal = self._normals[face]
-        d = directions[hit]
         # Two-sided: turn every normal towards the viewer before lighting.
         facing = np.where(np.sum(normal * d, axis=1) > 0, -1.0, 1.0)[:, None]
         return hit, albedo, emissive, normal * facing
@@ -180,7 +189,12 @@ class Raycaster:
         if not (hits.face >= 0).any():
             return rgb
         hit, albedo, emissive, normal = self.surface(hits, directions)
-        rgb[hit] = albedo * flat_light(normal, emissive, shading)[:, None]
+        shaded = (albedo * flat_light(normal, emissive, shading)[:, None]).astype(
+            np.float32, copy=False
+        )
+        if len(hit) == n:
+            return shaded
+        rgb[hit] = shaded
         return rgb
 
 
@@ -200,16 +214,19 @@ def sample_bilinear(texture: np.ndarray, uv: np.ndarray) -> np.ndarray:
     import cv2
 
     h, w = texture.shape[:2]
-    uv = np.where((uv < 0) | (uv > 1), np.mod(uv, 1.0), uv)
-    x = (uv[:, 0] * w - 0.5).astype(np.float32)
-    y = ((1.0 - uv[:, 1]) * h - 0.5).astype(np.float32)
-    # cv2.remap wants 2-D maps smaller than 32767 on a side: fold the samples into rows.
-    n = len(x)
+    outside = (uv < 0) | (uv > 1)
+    if outside.any():
+        uv = np.where(outside, np.mod(uv, 1.0), uv)
+    # cv2.remap wants 2-D maps smaller than 32767 on a side: fold the samples into rows, the
+    # tail padded with zeros.
+    n = len(uv)
     cols = 4096
     rows = max(1, -(-n // cols))
-    pad = rows * cols - n
-    mx = np.pad(x, (0, pad)).reshape(rows, cols)
-    my = np.pad(y, (0, pad)).reshape(rows, cols)
+    mx = np.zeros(rows * cols, np.float32)
+    my = np.zeros(rows * cols, np.float32)
+    mx[:n] = uv[:, 0] * w - 0.5
+    my[:n] = (1.0 - uv[:, 1]) * h - 0.5
+    mx, my = mx.reshape(rows, cols), my.reshape(rows, cols)
     out = cv2.remap(texture, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
     return out.reshape(-1, texture.shape[2])[:n, :3].astype(np.float32) / 255.0
 
@@ -219,6 +236,37 @@ def _ray_grid(projection: Projection, width: int, height: int) -> np.ndarray:
     bearings = projection.pixel_grid_bearings(width, height).reshape(-1, 3)
     bearings.setflags(write=False)
     return bearings
+
+
+def _yaw_rotated_float32(rays_cam: np.ndarray, heading_rad: float) -> np.ndarray:
+    """``rotate_bearings_yaw(rays_cam, heading_rad).astype(np.float32)`` for rays ``(N, 3)``,
+    the same float64 arithmetic written straight into the float32 result."""
+    c, s = np.cos(np.float64(heading_rad)), np.sin(np.float64(heading_rad))
+    x, y = rays_cam[:, 0], rays_cam[:, 1]
+    out = np.empty(rays_cam.shape, np.float32)
+    out[:, 0] = c * x + s * y
+    out[:, 1] = -s * x + c * y
+    out[:, 2] = rays_cam[:, 2]
+    return out
+
+
+def _pixel_mean(fine: np.ndarray) -> np.ndarray:
+    """``fine.mean(axis=(1, 3))`` of supersampled rays ``(H, s, W, s, C)``, float32.
+
+    For s <= 4 the sums run in numpy's own order for this reduction (row-major over the
+    s x s rays, in float32, then one division by s * s), so the result is bit for bit that of
+    ``mean``, without its strided reduction.
+    """
+    s = fine.shape[1]
+    if s > 4 or fine.dtype != np.float32:
+        return fine.mean(axis=(1, 3))
+    out = fine[:, 0, :, 0].copy()
+    for i in range(s):
+        for j in range(s):
+            if i or j:
+                out += fine[:, i, :, j]
+    np.true_divide(out, np.intp(s * s), out=out, casting="unsafe")
+    return out
 
 
 @dataclass
@@ -243,12 +291,18 @@ def render_panorama(
     s = settings.supersample
     width, height = settings.width, settings.height
     rays_cam = _ray_grid(settings.projection, s * width, s * height)
-    rays_world = rotate_bearings_yaw(rays_cam, heading_rad).astype(np.float32)
+    rays_world = _yaw_rotated_float32(rays_cam, heading_rad)
     origin = np.asarray(position_world, np.float32)
     hits = raycaster.cast(origin[None, :], rays_world)
     rgb = raycaster.shade(hits, rays_world, settings.shading)
-    rgb = rgb.reshape(height, s, width, s, 3).mean(axis=(1, 3))
-    depth = hits.distance.reshape(height, s, width, s).min(axis=(1, 3))
+    rgb = _pixel_mean(rgb.reshape(height, s, width, s, 3))
+    # The nearest hit of each pixel's s x s rays (a minimum: the same in any order).
+    fine = hits.distance.reshape(height, s, width, s)
+    depth = fine[:, 0, :, 0].copy()
+    for i in range(s):
+        for j in range(s):
+            if i or j:
+                np.minimum(depth, fine[:, i, :, j], out=depth)
     return Panorama(rgb=rgb.astype(np.float32), depth=depth)
 
 
