@@ -30,6 +30,8 @@ def headline_aae(metrics_path):
 
 @pytest.fixture(scope="module")
 def rendered(tmp_path_factory):
+    # 384 px wide (512 before, as the README's example): 44% fewer rays, and the checks keep
+    # their margins (AAE 5.2 and 4.3 degrees against 15; COLMAP 9/9 within 3.1 mm against 10).
     out = tmp_path_factory.mktemp("e2e") / "grid"
     run(
         "render",
@@ -43,7 +45,7 @@ def rendered(tmp_path_factory):
         "--spacing",
         0.5,
         "--width",
-        512,
+        384,
         "--workers",
         1,
         "--seed",
