@@ -17,8 +17,6 @@ result home-first: undisturbed, a pair's matches and rotation are evaluate's.
 from __future__ import annotations
 
 import logging
-import os
-import sys
 import time
 from dataclasses import dataclass, replace
 
@@ -192,44 +190,18 @@ def _home_first(pm: PairMatches, swap: bool) -> PairMatches:
     return PairMatches(pm.matches[:, ::-1].copy(), pm.inliers, turned)
 
 
-_SETUP = {"done": False}
-M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3  # glibc mallopt parameters
-MALLOC_KEEP_BYTES = 64 << 20  # blocks up to this size come from (and return to) the heap
-
-
 def worker_setup() -> None:
-    """Once per worker process: one thread for OpenCV / OpenBLAS, and glibc's heap for big
-    arrays.
+    """Once per worker process: one thread for OpenCV / OpenBLAS, and freed memory kept for
+    the next job (:func:`alvimg.features.single_threaded_worker`, as evaluate's pool).
 
-    A Dask nanny started with its default config (``dask worker`` on a cluster) sets
-    ``MALLOC_TRIM_THRESHOLD_``, which pins glibc's mmap threshold at 128 KiB: each large
-    array is then a fresh mmap that faults its pages in (profiled: about 750 page faults per
-    matched pair, 25-40% more CPU per cell). Where that variable is set, the thresholds are
-    raised to 64 MiB so big blocks are reused, as in a default process. (A LocalCluster of
-    :class:`alvimg.sweep.runner.DaskBackend` does not set it.)
+    That also undoes a Dask nanny's default ``MALLOC_TRIM_THRESHOLD_`` (``dask worker`` on a
+    cluster), which pins glibc's mmap threshold at 128 KiB: each large array is then a fresh
+    mmap that faults its pages in (profiled: about 750 page faults per matched pair, 25-40%
+    more CPU per cell). A no-op in the caller's own process (the serial backend).
     """
     from alvimg.features import single_threaded_worker
 
     single_threaded_worker()
-    if _SETUP["done"]:
-        return
-    _SETUP["done"] = True
-    import ctypes
-    import multiprocessing
-
-    if (
-        "MALLOC_TRIM_THRESHOLD_" not in os.environ
-        or not sys.platform.startswith("linux")
-        or multiprocessing.parent_process() is None  # the caller's own process: theirs
-    ):
-        return
-
-    try:
-        libc = ctypes.CDLL(None)
-        libc.mallopt(M_MMAP_THRESHOLD, MALLOC_KEEP_BYTES)
-        libc.mallopt(M_TRIM_THRESHOLD, 2 * MALLOC_KEEP_BYTES)
-    except (OSError, AttributeError):  # not glibc: nothing to tune
-        pass
 
 
 def match_chunk(
