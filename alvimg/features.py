@@ -233,8 +233,8 @@ def extract_features(
     pad += pad % scale
     padded = np.concatenate([image[:, width - pad :], image, image[:, :pad]], axis=1)
     padded_keep = np.concatenate([keep[:, width - pad :], keep, keep[:, :pad]], axis=1)
-    # Detect on the whole padded image and filter after: masking before detection would cut
-    # DoG extrema at the band edge in a way that depends on the band.
+    # Detect on the whole padded image and filter after (OpenCV's SIFT applies a mask to the
+    # keypoints it detected on the whole image, before computing their descriptors).
     sift = cv2.SIFT_create(
         nfeatures=0,
         contrastThreshold=settings.contrast_threshold,
@@ -245,7 +245,10 @@ def extract_features(
     else:
         even = padded[: height - height % 2, : padded.shape[1] - padded.shape[1] % 2]
         small = cv2.resize(even, None, fx=0.5, fy=0.5, interpolation=cv2.INTER_AREA)
-        keypoints, desc = sift.detectAndCompute(small, None)
+        inside_keep = padded_keep.copy()  # the original width: a keypoint kept below
+        inside_keep[:, : pad - 1] = False
+        inside_keep[:, pad + width + 1 :] = False
+        keypoints, desc = sift.detectAndCompute(small, _half_size_mask(inside_keep, small.shape))
     if not keypoints:
         return _empty(width, height)
     # OpenCV's SIFT builds its pyramid on a 2x-upsampled base whose pixel j lies at original
@@ -275,6 +278,29 @@ def extract_features(
         width=width,
         height=height,
     )
+
+
+def _half_size_mask(keep: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """A keypoint mask (uint8, ``shape``) for SIFT on the half-size image, from ``keep``
+    (bool, the full-size image's): on where a kept pixel lies within two full-size pixels.
+
+    OpenCV's SIFT detects on the whole image, then drops the keypoints whose pixel
+    (``(int)(x + 0.5)``) is off in the mask, then computes the descriptors of the rest: the
+    keypoints in the seam padding and outside the latitude band (a tenth or more) cost no
+    descriptor. A keypoint in half-size pixel (r, c) is at full-size pixel ``2r +- 1``,
+    ``2c +- 1`` after the doubling and rounding of :func:`extract_features`'s exact filter,
+    which every kept keypoint still passes: the mask only spares work, the features are the
+    same (tested).
+    """
+    h, w = shape
+    k = np.pad(np.asarray(keep, bool), 2)
+    rows = np.zeros((h, k.shape[1]), bool)
+    for d in range(5):  # any over full-size rows 2r - 2 .. 2r + 2 ...
+        rows |= k[d : d + 2 * h : 2]
+    out = np.zeros((h, w), bool)
+    for d in range(5):  # ... and columns 2c - 2 .. 2c + 2
+        out |= rows[:, d : d + 2 * w : 2]
+    return out.astype(np.uint8) * 255
 
 
 def _empty(width: int, height: int) -> Features:

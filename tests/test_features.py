@@ -142,6 +142,40 @@ def test_latitude_band_and_mask_exclude_keypoints():
     assert len(g) > 20 and g.uv[:, 0].min() >= w // 2 - 0.5
 
 
+def test_half_size_keypoint_mask_spares_descriptors_only(monkeypatch):
+    """first_octave 0 hands SIFT a mask of the pixels that may hold a kept keypoint (seam
+    padding, latitude band and mask off): the features are those of an unmasked detection
+    filtered after, bit for bit, and fewer descriptors are computed."""
+    import alvimg.features as features
+
+    img = real_panorama(width=768)
+    h, w = img.shape
+    mask = np.ones((h, w), bool)
+    mask[:, w // 3 : w // 2] = False
+    mask[h // 2 : h // 2 + 7, :] = False
+    settings = FeatureSettings(first_octave=0, lat_band_deg=(-50, 60), max_features=0)
+    counted = []
+
+    class Counting:  # the SIFT detector, counting the descriptors it computes
+        def __init__(self, sift):
+            self.sift = sift
+
+        def detectAndCompute(self, image, m):
+            kp, desc = self.sift.detectAndCompute(image, m)
+            counted.append(len(kp))
+            return kp, desc
+
+    create = cv2.SIFT_create
+    monkeypatch.setattr(cv2, "SIFT_create", lambda **kw: Counting(create(**kw)))
+    masked = extract_features(img, EQ, settings, mask=mask)
+    monkeypatch.setattr(features, "_half_size_mask", lambda keep, shape: None)
+    plain = extract_features(img, EQ, settings, mask=mask)
+    assert len(masked) > 50
+    for name in ("uv", "bearings_cam", "descriptors", "size", "response"):
+        assert np.array_equal(getattr(masked, name), getattr(plain, name)), name
+    assert counted[0] < 0.9 * counted[1]  # the masked detection described fewer keypoints
+
+
 def test_max_features_keeps_the_strongest_and_rootsift_is_unit():
     img = real_panorama()
     f = extract_features(img, EQ, FeatureSettings(max_features=100))
