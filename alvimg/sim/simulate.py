@@ -15,8 +15,12 @@ Two engines compute exactly the same runs from the same seeds:
   bound memory. This is the engine of the study.
 
 Every random number of a run comes from that run's own generator, drawn in the same order by
-both engines (:func:`_draw_projection`), so a run's result does not depend on which batch or
-worker process it lands in. All model choices the paper leaves open are fields of
+both engines (:func:`_draw_projection`), so a run's result does not depend on which worker
+process it lands in. In float64 it does not depend on its batch either; in float32 (the study's
+choice for speed) the sums over a batch's rows can round differently with the batch's shape
+(``chunk_points``), and a run near a failure rule's threshold can then end differently: in the
+10000-feature cell of ``--paper``, 45 of 80 runs ended elsewhere with ``chunk_points`` 262144
+instead of the default 65536. The figures are reproducible for the same settings. All model choices the paper leaves open are fields of
 :class:`SimSettings`, each with the reason for its default.
 """
 
