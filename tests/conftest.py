@@ -22,10 +22,19 @@ def pytest_configure(config):
 
 
 # The longest test files, longest first (CPU seconds of the whole file on this 2-core machine:
-# README examples ~90, poses ~40, sweep ~29, end-to-end ~16). Spread over two workers with
-# `--dist loadfile`, the first worker takes test_readme.py plus the next file queued; starting
-# the long files first keeps either worker from getting one at the very end.
-LONG_FILES_FIRST = ("test_readme.py", "test_poses.py", "test_sweep.py", "test_end_to_end.py")
+# README examples ~90, poses ~40, sweep ~29, end-to-end ~16), starting the long files first
+# keeps either worker from getting one at the very end. xdist's `--dist loadfile` gives each
+# worker a file and then queues one more behind it while it has <= 2 tests pending: the worker
+# that starts test_readme.py (2 tests) also gets the third file in this order before anything
+# else, and runs it only after the README's ~80 s. That third file is a short one
+# (test_conventions.py, ~1 s), so the long ones go to the other worker meanwhile.
+LONG_FILES_FIRST = (
+    "test_readme.py",
+    "test_poses.py",
+    "test_conventions.py",
+    "test_sweep.py",
+    "test_end_to_end.py",
+)
 
 
 def pytest_collection_modifyitems(config, items):
