@@ -263,6 +263,12 @@ def main() -> None:
                     "      cores over the run: this sweep {:.2f}, other processes {:.2f}, stolen "
                     "by the hypervisor {:.2f}, idle {:.2f}".format(*machine)
                 )
+                if mode == "LocalCluster(2)" and machine[2] > 0.1:
+                    print(
+                        f"      the hypervisor took {machine[2]:.2f} of the {os.cpu_count()} "
+                        f"cores during this run: at most {os.cpu_count() - machine[2]:.2f} were "
+                        "left for the sweep, which bounds its speed-up"
+                    )
                 if use is not None:
                     print(
                         f"      task stream: all workers computing {use['all_busy']:.1%} of the "
