@@ -16,7 +16,10 @@ Prints, all measured now on this machine:
 Timings depend on whatever else the machine runs; compare the ratios, not the seconds. CPU
 seconds (every thread and worker process summed) are printed next to wall times: they move
 less when other jobs share the cores, and each line ends with the 1-minute load average
-before it ran (``os.getloadavg``). ``--repeat N`` runs the whole comparison N times.
+before it ran (``os.getloadavg``) and the cores the hypervisor took during it on average
+(``steal``, from the kernel's counters: a virtual machine's cores can be given to someone else,
+which slows the two-process cold run more than the baseline). ``--repeat N`` runs the whole
+comparison N times.
 """
 
 from __future__ import annotations
@@ -81,6 +84,21 @@ def load() -> str:
     return f"load {os.getloadavg()[0]:.1f}"
 
 
+def steal_s() -> float:
+    """CPU seconds the hypervisor has taken from this machine so far, all cores (0 where the
+    kernel does not count them)."""
+    try:
+        import psutil
+    except ImportError:  # pragma: no cover - dask's distributed brings it
+        return 0.0
+    return getattr(psutil.cpu_times(), "steal", 0.0)
+
+
+def stolen(since: float, wall_s: float) -> str:
+    """The cores the hypervisor took on average over the last ``wall_s`` seconds."""
+    return f"steal {(steal_s() - since) / wall_s:.2f} cores"
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("dataset", nargs="?", default="datasets/office_grid")
@@ -102,11 +120,11 @@ def main() -> None:
 
 
 def compare(root: Path, args) -> str:
-    before = load()
+    before, st = load(), steal_s()
     base_s, base_cpu, n_kp = bare_sift_loop(root)
     print(
         f"baseline  bare cv2 SIFT loop, 1 process: {base_s:6.2f} s, cpu {base_cpu:6.2f} s "
-        f"({n_kp} keypoints; {before})"
+        f"({n_kp} keypoints; {before}, {stolen(st, base_s)})"
     )
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "out"
@@ -114,8 +132,9 @@ def compare(root: Path, args) -> str:
         if args.workers:
             cli_args += ["--workers", str(args.workers)]
         cli_args += args.extra
-        before = load()
+        before, st = load(), steal_s()
         cold_s, cold_cpu, _ = run_cli(cli_args)
+        before += f", {stolen(st, cold_s)}"
         metrics = json.loads((out / "metrics.json").read_text())
         stages = metrics["timings_s"]
         n_pairs = metrics["methods"][metrics["method"]]["n_pairs"]
