@@ -652,7 +652,7 @@ def write_pairs_csv(path, dataset, align, sp: ScoredPairs, pairs, alignment, sco
             "est_bearing_deg": fmt(np.rad2deg(s.est_rad), ".3f", answered),
             "error_deg": fmt(np.rad2deg(s.err_rad), ".3f", answered),
             "homing_length": fmt(s.length, ".6f"),
-            "n_used": [int(v) for v in np.asarray(s.n_used).tolist()],
+            "n_used": ints(s.n_used),
             "confidence": fmt(s.confidence, ".4f"),
             "answered": [int(a) for a in answered],
         }

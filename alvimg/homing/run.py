@@ -119,18 +119,25 @@ def homing_result(name: str, pairs, cache_dir, digest: str, executor=None):
 
     A method that takes an ``executor`` (``epipolar``) solves its batches on it.
     """
-    import inspect
-
     from alvimg.homing import METHODS
 
     path = homing_cache_file(name, digest, cache_dir)
     res = _load_homing(path, len(pairs))
     if res is None:
         fn = METHODS[name]
-        takes_pool = executor is not None and "executor" in inspect.signature(fn).parameters
-        res = fn(pairs, executor=executor) if takes_pool else fn(pairs)
+        res = fn(pairs, executor=executor) if _uses_pool(name, executor) else fn(pairs)
         _save_homing(path, res)
     return res
+
+
+def _uses_pool(name: str, executor) -> bool:
+    """Whether method ``name`` solves its batches on ``executor`` (it takes one, and one is
+    given)."""
+    import inspect
+
+    from alvimg.homing import METHODS
+
+    return executor is not None and "executor" in inspect.signature(METHODS[name]).parameters
 
 
 def start_homing_result(name: str, pairs, cache_dir, digest: str, executor=None):
@@ -141,15 +148,11 @@ def start_homing_result(name: str, pairs, cache_dir, digest: str, executor=None)
     computes other methods meanwhile instead of leaving the workers idle and then waiting on
     them. Any other method is computed (or read from the cache) when the function is called.
     """
-    import inspect
     from concurrent.futures import ThreadPoolExecutor
     from functools import partial
 
-    from alvimg.homing import METHODS
-
     run = partial(homing_result, name, pairs, cache_dir, digest, executor)
-    takes_pool = executor is not None and "executor" in inspect.signature(METHODS[name]).parameters
-    if not takes_pool or homing_cache_file(name, digest, cache_dir).is_file():
+    if not _uses_pool(name, executor) or homing_cache_file(name, digest, cache_dir).is_file():
         return run
     start = getattr(executor, "start", None)  # a LazyPool forks its workers here, not in the
     if start is not None:  # thread (a fork copies only the thread that forks)

@@ -20,8 +20,9 @@ process it lands in. In float64 it does not depend on its batch either; in float
 choice for speed) the sums over a batch's rows can round differently with the batch's shape
 (``chunk_points``), and a run near a failure rule's threshold can then end differently: in the
 10000-feature cell of ``--paper``, 45 of 80 runs ended elsewhere with ``chunk_points`` 262144
-instead of the default 65536. The figures are reproducible for the same settings. All model choices the paper leaves open are fields of
-:class:`SimSettings`, each with the reason for its default.
+instead of the default 65536. The figures are reproducible for the same settings. All model
+choices the paper leaves open are fields of :class:`SimSettings`, each with the reason for its
+default.
 """
 
 from __future__ import annotations
