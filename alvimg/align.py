@@ -67,17 +67,22 @@ class AlignSettings:
     compass_tolerance_deg: float = 15.0  # a feature yaw this far from the compass is rejected
     # Also try the guided pass on verified pairs with fewer inliers than this (0 = off); it
     # replaces the estimate if it agrees on the yaw and has guided_gain x its inliers.
-    # Measured (alv_matched AAE, compass / features): night views against day homes
-    # (office_conditions/night x office_grid) 8.8 / 8.5 -> 7.3 / 7.2 deg; office_grid 4.77 /
-    # 4.39 -> 4.60 / 4.28 at no measurable cost (guided verification is batched over yaws).
+    # evaluate turns it on (EVALUATE_ALIGNMENT: below 100, guided_ratio 0.95; measured there).
+    # Here, at 50 with ratio 0.9 (alv_matched AAE, compass / features): night views against
+    # day homes (office_conditions/night x office_grid) 8.8 / 8.5 -> 7.3 / 7.2 deg; at 100
+    # with 0.95: 6.7 / 6.7 (at 50 with 0.95: 6.7 / 6.7; the wide-baseline office 6.6 / 7.4
+    # against 5.9 / 6.7 at 100). Not from descriptor chance: random correspondences among
+    # the same 0.95-ratio candidates (every tenth night x grid pair) meet the guided test
+    # 5 times a pair (median; real matches 33), and adding 4 chance inliers a pair to the
+    # unguided matches makes alv_matched worse (8.8 -> 10.9 deg), not better.
     # The gain of 1.25 keeps HiSS where the looser-ratio matches add only a few inliers: on
     # tests/test_adversarial.py's 2 x 2 grid of 256 px panoramas (22-39 inliers a pair), a
     # gain of 1 made HiSS 8.2 -> 9.6 deg (mean of 6 RANSAC seeds); at 1.25 nothing there is
     # replaced, while night x grid keeps its gain (7.34 deg compass against 7.28 at 1).
-    # Off by default all the same: alvimg sweep verifies its cells without the guided
-    # passes (tests/test_sweep.py checks that an undisturbed cell equals evaluate, and that
-    # a rotation the compass does not see is still seen by features alignment, which a
-    # compass-guided pass would undo); turning it on needs the sweep to follow.
+    # Off in this default, and in alvimg sweep's cells, which verify without the guided
+    # passes (the compass is one of the quantities a sweep disturbs: tests/test_sweep.py
+    # checks that a rotation the compass does not see is still seen by features alignment,
+    # which a compass-guided pass would undo).
     guided_below: int = 0
     guided_gain: float = 1.25
     # Last guided pass, on pairs that still fail: every mutual nearest neighbour up to this

@@ -113,8 +113,14 @@ __all__ = [
 # coarser keypoints instead of 1,900; a third of the extraction time and of the matching)
 # homes as well or better with alv_matched, with compass and with feature alignment, once the
 # essential-matrix threshold allows for the coarser keypoints' localisation (0.5 -> 1 deg).
+# Where headings are given, every pair with fewer than 100 inliers is also matched at a
+# looser ratio (0.95) and verified under the compass (AlignSettings.guided_below): more of the
+# landmarks two views share are matched, and the matched ALV is the better for it. Measured
+# with tools/bench_conditions.py (alv_matched AAE, compass / features; off -> on): office_grid
+# 4.77 / 4.39 -> 4.28 / 3.92 deg; night views against office_grid homes 8.77 / 8.49 ->
+# 6.66 / 6.67; the wide-baseline furnished office 7.48 / 8.05 -> 5.91 / 6.72; no case worse.
 EVALUATE_FEATURES = FeatureSettings(first_octave=0, contrast_threshold=0.016)
-EVALUATE_ALIGNMENT = AlignSettings(epipolar_threshold_deg=1.0)
+EVALUATE_ALIGNMENT = AlignSettings(epipolar_threshold_deg=1.0, guided_below=100, guided_ratio=0.95)
 
 
 @dataclass(frozen=True)

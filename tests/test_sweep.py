@@ -152,7 +152,14 @@ def test_undisturbed_cell_equals_evaluate(office, tmp_path):
     run = run_cells(spec, tmp_path / "out", backend=SerialBackend())
     assert run.computed == 8 and len(run.records) == 8
     for align in ("compass", "features"):
-        settings = EvaluateSettings(align=align, features=spec.features[0].settings, figures=False)
+        # evaluate with the sweep's alignment settings (no compass-guided passes, which
+        # evaluate's own defaults add for weak pairs)
+        settings = EvaluateSettings(
+            align=align,
+            features=spec.features[0].settings,
+            alignment=spec.alignment,
+            figures=False,
+        )
         ev = run_evaluate(office, settings, tmp_path / f"ev_{align}", workers=1).metrics
         for r in run.records:
             if r["axes"]["align"] != align:
@@ -269,6 +276,7 @@ def test_dask_equals_serial_killed_worker_and_resume(office, tmp_path):
         ("", {"methods": []}, "methods must be a non-empty list"),
         ("", {"alignments": ["magic"]}, "unknown alignments ['magic']"),
         ("", {"colour": 1}, "unknown key(s) ['colour']"),
+        ("[alignment]\nguided_below = 50", {}, "verify without compass-guided passes"),
     ],
 )
 def test_bad_specs_are_one_error_line(office, tmp_path, perturbations, top, needle):

@@ -93,22 +93,12 @@ def cases(args) -> list[tuple[str, Path, Path | None]]:
 SETTINGS_NOTE = """Settings chosen on these cases (`alvimg/align.py`, `AlignSettings`; \
 `alvimg/homing/alv.py`), with the measurements that chose them:
 
-- `guided_below` (off by default, `guided_gain=1.25` when on): a verified pair with fewer \
-than `guided_below` inliers is also verified under the compass with a looser ratio (0.9), and \
-the guided estimate replaces it when it agrees on the yaw and has 1.25 x its inliers. At 50: \
-night x grid `alv_matched` 8.8° / 8.5° -> 7.3° / 7.2° (compass / features), office_grid \
-4.8° / 4.4° -> 4.6° / 4.3°. A gain of 1 made HiSS worse on `tests/test_adversarial.py`'s \
-2 x 2 grid of 256 px panoramas (8.2° -> 9.6°, mean of 6 RANSAC seeds; the mixed-size \
-case's 9.8° -> 12.1° of the last stop was this plus seed noise: over 6 seeds the mixed-size \
-penalty is 3.7° without the guided pass and 3.5° with it); at 1.25 nothing there is \
-replaced. Not the default because `alvimg sweep` verifies its cells without guided passes \
-(`tests/test_sweep.py`: an undisturbed cell equals evaluate; a rotation the compass does \
-not see stays visible to features alignment).
+- `guided_below=100`, `guided_ratio=0.95` (evaluate's defaults since the sixth stop; `guided_gain=1.25`): a verified pair with fewer than 100 inliers is also matched at the looser ratio and verified under the compass, and the guided estimate replaces it when it agrees on the yaw and has 1.25 x its inliers. `alv_matched`, compass / features, off -> on: office_grid 4.77° / 4.39° -> 4.28° / 3.92°; night x grid 8.77° / 8.49° -> 6.66° / 6.67°; wide 7.48° / 8.05° -> 5.91° / 6.72°. Tried on night x grid and wide: at 50 with ratio 0.9 (the setting the last stop measured) 7.33° / 7.21° and 7.09° / 7.79°; at 100 with 0.9 7.27° / 7.17° and 6.65° / 7.37°; at 50 with 0.95 6.74° / 6.73° and 6.63° / 7.43°; at 1000 the same as at 100 (a pair with 100 inliers gains nothing). Not descriptor chance: random correspondences among the same 0.95-ratio candidates meet the guided test 5 times a pair (median, every tenth night x grid pair; real matches 33), and 4 chance inliers added to each pair's unguided matches make `alv_matched` worse (8.8° -> 10.9°). Also measured and not taken: SIFT's upsampled octave (`first_octave=-1`) helps night x grid (6.9° / 5.9°, coverage 0.998) but costs office_grid (4.8° -> 6.3°) and 2.2 x the CPU; a contrast threshold of 0.008 adds 13% keypoints and helps night x grid but not wide. A gain of 1 made HiSS worse on `tests/test_adversarial.py`'s 2 x 2 grid of 256 px panoramas (8.2° -> 9.6°, mean of 6 RANSAC seeds). `alvimg sweep` verifies its cells without the guided passes (the compass is one of the things it disturbs).
 - `loose_ratio=1.0`, `loose_chance_factor=3`: a pair that still fails gets a last guided \
 pass over every mutual nearest neighbour, accepted at 3 x the chance level of inliers \
 (candidates x sin 1°) and at least 12. Random correspondences among the same bearings \
 (3 permutations of each of night x grid's 93 failed pairs) reached at most 2.6 x; at 3 x, \
-60 of the 93 are answered (`alv_matched` 8.8°). night x grid coverage 0.922 -> 0.966.
+60 of the 93 are answered (`alv_matched` 8.8°). night x grid coverage 0.922 -> 0.966 (measured before the guided passes above were on).
 - `alv_balanced` (kappa 8): the matched ALV with each landmark weighted by its inverse \
 azimuth density in the home view; on every third pair with the compass, kappa 4, 8 and 16 \
 all helped (office_grid 4.6° -> 3.7°, 3.6°, 3.5°; night x grid 7.4° -> 5.5°, 5.3°, 5.5°).

@@ -23,7 +23,7 @@ A spec names the axes of a study; a cell is one combination of them::
     fake = [0, 50, 500]
 
     [matching]   # optional MatchSettings fields (one value each, not axes)
-    [alignment]  # optional AlignSettings fields
+    [alignment]  # optional AlignSettings fields (not guided, guided_below: see below)
     [score]      # optional ScoreSettings fields
     [compare]
     point_world = "../results/simulate/summary.csv"   # overlay of `simulate --paper`
@@ -31,6 +31,12 @@ A spec names the axes of a study; a cell is one combination of them::
 ``one_at_a_time`` varies each perturbation axis alone with the others undisturbed (the
 paper's protocol; the undisturbed cell is shared), ``grid`` takes every combination.
 Datasets, feature settings, alignments and methods always combine in full.
+
+Cells verify their matches without evaluate's compass-guided passes (``SWEEP_ALIGNMENT``:
+``guided`` off, ``guided_below`` 0): the compass is one of the quantities a sweep disturbs
+(``compass_error_deg``), and a rotation it does not see (``max_rotation_deg``) must stay
+visible to features alignment. A spec that turns them on is an error; an undisturbed cell
+equals ``alvimg evaluate`` with the same alignment settings.
 """
 
 from __future__ import annotations
@@ -47,6 +53,9 @@ from alvimg.features import FEATURES_VERSION, FeatureSettings, MatchSettings
 from alvimg.homing import METHODS
 from alvimg.sweep.perturb import PERTURBATION_AXES, Perturbation
 from alvimg.utils import settings_hash
+
+# evaluate's alignment without its compass-guided passes (see the module's docstring).
+SWEEP_ALIGNMENT = replace(EVALUATE_ALIGNMENT, guided=False, guided_below=0)
 
 CELL_VERSION = 1  # bump when a cell's results change (e.g. a homing method's code): cells redone
 TOP_KEYS = (
@@ -97,7 +106,7 @@ class SweepSpec:
     seed: int = 0
     chunk_pairs: int = 0  # pairs per matching task; 0 = sized from the workers
     matching: MatchSettings = field(default_factory=MatchSettings)
-    alignment: AlignSettings = field(default_factory=lambda: EVALUATE_ALIGNMENT)
+    alignment: AlignSettings = field(default_factory=lambda: SWEEP_ALIGNMENT)
     score: ScoreSettings = field(default_factory=ScoreSettings)
     point_world: str = ""  # summary.csv of `alvimg simulate --paper` ("" = none)
 
@@ -268,12 +277,22 @@ def load_spec(path: str | Path) -> SweepSpec:
         seed=seed,
         chunk_pairs=chunk_pairs,
         matching=_settings(MatchSettings, raw.get("matching", {}), f"{source}: [matching]"),
-        alignment=_settings(
-            AlignSettings, raw.get("alignment", {}), f"{source}: [alignment]", EVALUATE_ALIGNMENT
-        ),
+        alignment=_alignment(raw.get("alignment", {}), f"{source}: [alignment]"),
         score=_settings(ScoreSettings, raw.get("score", {}), f"{source}: [score]"),
         point_world=resolve(compare.get("point_world", "")),
     )
+
+
+def _alignment(table, where: str) -> AlignSettings:
+    """The spec's AlignSettings (over :data:`SWEEP_ALIGNMENT`); guided passes are refused."""
+    settings = _settings(AlignSettings, table, where, SWEEP_ALIGNMENT)
+    if settings.guided or settings.guided_below:
+        raise AlvimgError(
+            f"{where}: guided = {str(settings.guided).lower()}, guided_below = "
+            f"{settings.guided_below}: sweep cells verify without compass-guided passes (the "
+            "compass is what compass_error_deg disturbs); leave both out"
+        )
+    return settings
 
 
 def perturbation_settings(spec: SweepSpec) -> list[tuple[str, Perturbation]]:
