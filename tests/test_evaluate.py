@@ -615,3 +615,26 @@ def test_report_figures_drawn_once_match_savefig_tight(tmp_path):
         assert ink_mine.sum() > 500
         assert (ink_mine & ~near).sum() <= 0.01 * ink_mine.sum()
         assert abs(int(ink_mine.sum()) - int(ink_theirs.sum())) <= 0.1 * ink_theirs.sum()
+
+
+def test_weak_pairs_are_reverified_under_the_compass(office, tmp_path):
+    """evaluate's default re-verifies pairs on fewer than ``guided_below`` inliers at the
+    looser ``guided_ratio`` under the compass: more of the shared landmarks matched and a
+    smaller alv_matched AAE (truth: the grid's positions); ``--guided-below 0`` is off."""
+    runs = {}
+    for below in (0, EvaluateSettings().alignment.guided_below):
+        out = tmp_path / f"g{below}"
+        args = ["--guided-below", below, "--align", "features", "--no-figures", "--workers", "1"]
+        run_cli(office, "-o", out, *args)
+        metrics = json.loads((out / "metrics.json").read_text())
+        assert metrics["settings"]["alignment"]["guided_below"] == below
+        with open(out / "pairs.csv", newline="") as f:
+            rows = [r for r in csv.DictReader(f) if r["method"] == "alv_matched"]
+        runs[below] = (metrics, rows)
+    (off, off_rows), (on, on_rows) = runs[0], runs[100]
+    assert off["align_summary"]["n_guided_model"] < on["align_summary"]["n_guided_model"]
+    n_off = sum(int(r["n_matches"]) for r in off_rows)
+    n_on = sum(int(r["n_matches"]) for r in on_rows)
+    assert n_on > 1.05 * n_off  # measured 1790 -> 1982
+    aae = {k: m["methods"]["alv_matched"]["aae_deg"] for k, (m, _) in runs.items()}
+    assert aae[100] < aae[0], aae  # measured 5.32 -> 4.80 deg

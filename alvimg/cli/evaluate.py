@@ -160,6 +160,22 @@ def _mask(ctx, param, value):
     "features: the yaw is then the features' own, searched near the compass).",
 )
 @click.option(
+    "--guided-below",
+    type=click.IntRange(min=0),
+    default=_E.alignment.guided_below,
+    show_default=True,
+    help="Where the heading column is filled, pairs verified on fewer inliers than this are "
+    "also matched at --guided-ratio and verified under the compass; the guided estimate "
+    "replaces theirs when it agrees on the yaw and has 1.25x the inliers (0 = off).",
+)
+@click.option(
+    "--guided-ratio",
+    type=click.FloatRange(0.0, 1.0, min_open=True),
+    default=_E.alignment.guided_ratio,
+    show_default=True,
+    help="Lowe ratio of the compass-guided matching pass.",
+)
+@click.option(
     "--match-features",
     "match_max_features",  # MatchSettings.max_features (FeatureSettings has one too)
     type=int,
