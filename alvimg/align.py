@@ -433,7 +433,12 @@ def _translation_residual(t, a, b) -> np.ndarray:
 
 
 def estimate_guided(
-    bearings_a, bearings_b, b_from_a_prior, settings: AlignSettings = AlignSettings(), rng=None
+    bearings_a,
+    bearings_b,
+    b_from_a_prior,
+    settings: AlignSettings = AlignSettings(),
+    rng=None,
+    near_yaw_rad: float | None = None,
 ) -> RotationEstimate:
     """The rotation between two level views, given an approximate yaw (a compass).
 
@@ -453,6 +458,11 @@ def estimate_guided(
     b_from_a_prior : ndarray of shape (3, 3)
         The prior rotation (``b ~ R a``), e.g. ``world_from_cam_yaw(heading_a - heading_b)``;
         only its yaw is used (the views are taken as level, as a robot's or a tripod's are).
+    near_yaw_rad : float, optional
+        A yaw already estimated (within the compass tolerance of the prior): the coarse
+        stage is skipped and the fine one searches within ``guided_threshold_deg`` of it.
+        A re-verification of a weak estimate uses it, as only a guided yaw that agrees with
+        the estimate's can replace it.
 
     Returns
     -------
@@ -474,9 +484,12 @@ def estimate_guided(
     tol = np.deg2rad(settings.compass_tolerance_deg)
     coarse = np.deg2rad(settings.guided_threshold_deg)
     # Every yaw of a stage is scored at once, on the same two-point samples.
-    yaws = prior + np.arange(-tol, tol + 1e-9, coarse)
-    counts = _guided_fits(yaws, a, b, sub, coarse, settings, rng)[0]
-    best = yaws[int(np.argmax(counts))]
+    if near_yaw_rad is None:
+        yaws = prior + np.arange(-tol, tol + 1e-9, coarse)
+        counts = _guided_fits(yaws, a, b, sub, coarse, settings, rng)[0]
+        best = yaws[int(np.argmax(counts))]
+    else:
+        best = prior + float(wrap_pi(near_yaw_rad - prior))
     fine = np.deg2rad(settings.epipolar_threshold_deg)
     yaws = best + np.arange(-coarse, coarse + 1e-9, fine / 2)
     counts, ts, inls = _guided_fits(yaws, a, b, sub, fine, settings, rng)
@@ -873,7 +886,9 @@ def align_pairs(
 # --------------------------------------------------------------------------------------------
 # Matching and verifying every pair of a dataset, cached
 # --------------------------------------------------------------------------------------------
-PAIRS_VERSION = 5  # bump when the cached pair files change meaning (4: content keys; 5: guided)
+# Bump when the cached pair files change meaning (4: content keys; 5: guided; 6: weak pairs
+# re-verified near their own yaw).
+PAIRS_VERSION = 6
 FLUSH_S = 5.0  # new pairs reach their row files at least this often (an interrupt loses less)
 MODEL_CODES = {"failed": 0, "rotation": 1, "essential": 2, "guided": 3}
 
@@ -1116,10 +1131,16 @@ def match_and_verify(
     weak = est.n_inliers < align_settings.guided_below
     if not est.ok or weak or abs(wrap_pi(est.yaw_rad - prior_yaw)) > tol:
         m2 = neighbours().matches(align_settings.guided_ratio)
-        guided = estimate_guided(
-            fa.bearings_cam[m2[:, 0]], fb.bearings_cam[m2[:, 1]], prior, align_settings, rng
-        )
         contradicted = est.ok and abs(wrap_pi(est.yaw_rad - prior_yaw)) > tol
+        guided = estimate_guided(
+            fa.bearings_cam[m2[:, 0]],
+            fb.bearings_cam[m2[:, 1]],
+            prior,
+            align_settings,
+            rng,
+            # A weak estimate gives way only to a guided yaw that agrees with its own.
+            near_yaw_rad=est.yaw_rad if est.ok and not contradicted else None,
+        )
         # A weak estimate gives way only to a guided one that agrees with its yaw and has
         # more inliers; a contradicted one always goes (even for no estimate at all).
         agrees = est.ok and abs(wrap_pi(guided.yaw_rad - est.yaw_rad)) <= np.deg2rad(
