@@ -71,10 +71,12 @@ class AlignSettings:
     # Here, at 50 with ratio 0.9 (alv_matched AAE, compass / features): night views against
     # day homes (office_conditions/night x office_grid) 8.8 / 8.5 -> 7.3 / 7.2 deg; at 100
     # with 0.95: 6.7 / 6.7 (at 50 with 0.95: 6.7 / 6.7; the wide-baseline office 6.6 / 7.4
-    # against 5.9 / 6.7 at 100). Not from descriptor chance: random correspondences among
-    # the same 0.95-ratio candidates (every tenth night x grid pair) meet the guided test
-    # 5 times a pair (median; real matches 33), and adding 4 chance inliers a pair to the
-    # unguided matches makes alv_matched worse (8.8 -> 10.9 deg), not better.
+    # against 5.9 / 6.7 at 100), and 6.5 / 6.5 (wide 6.1 / 6.8) with a weak pair's yaw
+    # searched near its own (``near_yaw_rad``, 40% less CPU). Not from descriptor chance:
+    # random correspondences among the same 0.95-ratio candidates (every tenth night x grid
+    # pair) meet the guided test 5 times a pair (median; real matches 33), and adding 4
+    # chance inliers a pair to the unguided matches makes alv_matched worse (8.8 -> 10.9
+    # deg), not better.
     # The gain of 1.25 keeps HiSS where the looser-ratio matches add only a few inliers: on
     # tests/test_adversarial.py's 2 x 2 grid of 256 px panoramas (22-39 inliers a pair), a
     # gain of 1 made HiSS 8.2 -> 9.6 deg (mean of 6 RANSAC seeds); at 1.25 nothing there is

@@ -117,8 +117,9 @@ __all__ = [
 # looser ratio (0.95) and verified under the compass (AlignSettings.guided_below): more of the
 # landmarks two views share are matched, and the matched ALV is the better for it. Measured
 # with tools/bench_conditions.py (alv_matched AAE, compass / features; off -> on): office_grid
-# 4.77 / 4.39 -> 4.28 / 3.92 deg; night views against office_grid homes 8.77 / 8.49 ->
-# 6.66 / 6.67; the wide-baseline furnished office 7.48 / 8.05 -> 5.91 / 6.72; no case worse.
+# 4.77 / 4.39 -> 4.27 / 3.91 deg; night views against office_grid homes 8.77 / 8.49 ->
+# 6.52 / 6.51; the wide-baseline furnished office 7.48 / 8.05 -> 6.07 / 6.77; no case worse.
+# It costs about 1 s of CPU on office_grid's 595 pairs (12.2 against 11.1 s single-threaded).
 EVALUATE_FEATURES = FeatureSettings(first_octave=0, contrast_threshold=0.016)
 EVALUATE_ALIGNMENT = AlignSettings(epipolar_threshold_deg=1.0, guided_below=100, guided_ratio=0.95)
 

@@ -638,3 +638,13 @@ def test_weak_pairs_are_reverified_under_the_compass(office, tmp_path):
     assert n_on > 1.05 * n_off  # measured 1790 -> 1982
     aae = {k: m["methods"]["alv_matched"]["aae_deg"] for k, (m, _) in runs.items()}
     assert aae[100] < aae[0], aae  # measured 5.32 -> 4.80 deg
+
+
+@pytest.mark.parametrize(
+    "option,value", [("--guided-below", "-1"), ("--guided-ratio", "0"), ("--guided-ratio", "1.5")]
+)
+def test_bad_guided_values_are_one_error_line(office, tmp_path, option, value):
+    result = CliRunner().invoke(cli, ["evaluate", str(office), option, value])
+    assert result.exit_code == 2, result.output
+    lines = result.output.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error:") and option in lines[0], lines
