@@ -71,8 +71,8 @@ class AlignSettings:
     # Here, at 50 with ratio 0.9 (alv_matched AAE, compass / features): night views against
     # day homes (office_conditions/night x office_grid) 8.8 / 8.5 -> 7.3 / 7.2 deg; at 100
     # with 0.95: 6.7 / 6.7 (at 50 with 0.95: 6.7 / 6.7; the wide-baseline office 6.6 / 7.4
-    # against 5.9 / 6.7 at 100), and 6.5 / 6.5 (wide 6.1 / 6.8) with a weak pair's yaw
-    # searched near its own (``near_yaw_rad``, 40% less CPU). Not from descriptor chance:
+    # against 5.9 / 6.7 at 100), and 6.4 / 6.4 (wide 6.1 / 6.8) with a weak pair's yaw
+    # searched near its own (``near_yaw_rad``, a fifth of the CPU). Not from descriptor chance:
     # random correspondences among the same 0.95-ratio candidates (every tenth night x grid
     # pair) meet the guided test 5 times a pair (median; real matches 33), and adding 4
     # chance inliers a pair to the unguided matches makes alv_matched worse (8.8 -> 10.9
@@ -462,9 +462,11 @@ def estimate_guided(
         only its yaw is used (the views are taken as level, as a robot's or a tripod's are).
     near_yaw_rad : float, optional
         A yaw already estimated (within the compass tolerance of the prior): the coarse
-        stage is skipped and the fine one searches within ``guided_threshold_deg`` of it.
-        A re-verification of a weak estimate uses it, as only a guided yaw that agrees with
-        the estimate's can replace it.
+        stage is skipped and the fine one searches within half of ``guided_threshold_deg``
+        of it. A re-verification of a weak estimate uses it, as only a guided yaw that
+        agrees with the estimate's can replace it (measured on night x grid and the
+        wide-baseline office: alv_matched as good as with the whole search or better, at a
+        fifth of its CPU).
 
     Returns
     -------
@@ -493,7 +495,8 @@ def estimate_guided(
     else:
         best = prior + float(wrap_pi(near_yaw_rad - prior))
     fine = np.deg2rad(settings.epipolar_threshold_deg)
-    yaws = best + np.arange(-coarse, coarse + 1e-9, fine / 2)
+    span = coarse if near_yaw_rad is None else coarse / 2
+    yaws = best + np.arange(-span, span + 1e-9, fine / 2)
     counts, ts, inls = _guided_fits(yaws, a, b, sub, fine, settings, rng)
     k = int(np.argmax(counts))
     n_in = int(counts[k])
@@ -888,9 +891,9 @@ def align_pairs(
 # --------------------------------------------------------------------------------------------
 # Matching and verifying every pair of a dataset, cached
 # --------------------------------------------------------------------------------------------
-# Bump when the cached pair files change meaning (4: content keys; 5: guided; 6: weak pairs
-# re-verified near their own yaw).
-PAIRS_VERSION = 6
+# Bump when the cached pair files change meaning (4: content keys; 5: guided; 6, 7: weak
+# pairs re-verified near their own yaw).
+PAIRS_VERSION = 7
 FLUSH_S = 5.0  # new pairs reach their row files at least this often (an interrupt loses less)
 MODEL_CODES = {"failed": 0, "rotation": 1, "essential": 2, "guided": 3}
 
