@@ -72,7 +72,7 @@ class AlignSettings:
     # day homes (office_conditions/night x office_grid) 8.8 / 8.5 -> 7.3 / 7.2 deg; at 100
     # with 0.95: 6.7 / 6.7 (at 50 with 0.95: 6.7 / 6.7; the wide-baseline office 6.6 / 7.4
     # against 5.9 / 6.7 at 100), and 6.4 / 6.4 (wide 6.1 / 6.8) with a weak pair's yaw
-    # searched near its own (``near_yaw_rad``, a fifth of the CPU). Not from descriptor chance:
+    # searched near its own (``near_yaw_rad``, a third of the CPU). Not from descriptor chance:
     # random correspondences among the same 0.95-ratio candidates (every tenth night x grid
     # pair) meet the guided test 5 times a pair (median; real matches 33), and adding 4
     # chance inliers a pair to the unguided matches makes alv_matched worse (8.8 -> 10.9
@@ -466,7 +466,7 @@ def estimate_guided(
         of it. A re-verification of a weak estimate uses it, as only a guided yaw that
         agrees with the estimate's can replace it (measured on night x grid and the
         wide-baseline office: alv_matched as good as with the whole search or better, at a
-        fifth of its CPU).
+        third of its CPU).
 
     Returns
     -------

@@ -95,18 +95,22 @@ SETTINGS_NOTE = """Settings chosen on these cases (`alvimg/align.py`, `AlignSett
 
 - `guided_below=100`, `guided_ratio=0.95` (evaluate's defaults since the sixth stop; \
 `guided_gain=1.25`): a verified pair with fewer than 100 inliers is also matched at the \
-looser ratio and verified under the compass, and the guided estimate replaces it when it \
-agrees on the yaw and has 1.25 x its inliers (its yaw is searched within 3° of the pair's \
-own). `alv_matched`, compass / features, off -> on: office_grid 4.77° / 4.39° -> 4.27° / \
-3.91°; night x grid 8.77° / 8.49° -> 6.52° / 6.51°; wide 7.48° / 8.05° -> 6.07° / 6.77°; \
-about 1 s more CPU on office_grid's 595 pairs. Tried on night x grid and wide, with the yaw \
-searched ±15° about the compass: at 50 with ratio 0.9 (the setting the last stop measured) \
-7.33° / 7.21° and 7.09° / 7.79°; at 100 with 0.9 7.27° / 7.17° and 6.65° / 7.37°; at 50 with \
-0.95 6.74° / 6.73° and 6.63° / 7.43°; at 1000 the same as at 100 (a pair with 100 inliers \
-gains nothing). Not descriptor chance: random correspondences among the same 0.95-ratio \
-candidates meet the guided test 5 times a pair (median, every tenth night x grid pair; real \
-matches 33), and 4 chance inliers added to each pair's unguided matches make `alv_matched` \
-worse (8.8° -> 10.9°). Also measured and not taken: SIFT's upsampled octave \
+looser ratio and verified under the compass, its yaw searched within 1.5° of the pair's own, \
+and the guided estimate replaces it when it agrees on the yaw and has 1.25 x its inliers \
+(a pair that fails verification gets the guided pass at the same ratio, the yaw searched \
+±15° about the compass). `alv_matched`, compass / features, off -> on: office_grid 4.77° / \
+4.39° -> 4.27° / 3.91°; night x grid 8.77° / 8.49° -> 6.45° / 6.41° (coverage 0.966 -> \
+0.973); wide 7.48° / 8.05° -> 6.06° / 6.78°; about 0.4 s more CPU on office_grid's 595 \
+pairs. Tried on night x grid and wide, with every yaw searched ±15° about the compass: at 50 \
+with ratio 0.9 (the setting the last stop measured) 7.33° / 7.21° and 7.09° / 7.79°; at 100 \
+with 0.9 7.27° / 7.17° and 6.65° / 7.37°; at 50 with 0.95 6.74° / 6.73° and 6.63° / 7.43°; \
+at 100 with 0.95 6.66° / 6.67° and 5.91° / 6.72° (at 1000 the same as at 100: a pair with \
+100 inliers gains nothing); with the weak pair's yaw searched ±3° about its own, 6.52° / \
+6.51° and 6.07° / 6.77°. Failed pairs tried at 0.9 first, then 0.95: night x grid coverage \
+0.982 but 6.90° / 6.78°, not taken. Not descriptor chance: random correspondences among the \
+same 0.95-ratio candidates meet the guided test 5 times a pair (median, every tenth night x \
+grid pair; real matches 33), and 4 chance inliers added to each pair's unguided matches make \
+`alv_matched` worse (8.8° -> 10.9°). Also measured and not taken: SIFT's upsampled octave \
 (`first_octave=-1`) helps night x grid (6.9° / 5.9°, coverage 0.998) but costs office_grid \
 (4.8° -> 6.3°) and 2.2 x the CPU; a contrast threshold of 0.008 adds 13% keypoints and helps \
 night x grid but not wide. A gain of 1 made HiSS worse on `tests/test_adversarial.py`'s 2 x \
