@@ -277,8 +277,22 @@ def test_random_layout_at_room_scale(tmp_path):
     d = np.hypot(*(xy[:, None] - xy[None]).transpose(2, 0, 1))
     np.fill_diagonal(d, np.inf)
     assert d.min() >= 0.6 and d.min(axis=1).max() <= 3.0
+    assert d[np.isfinite(d)].max() > 3.0  # a chain: pairs may lie further apart
     with pytest.raises(AlvimgError, match="max_separation"):
         CaptureSettings(layout="random", min_separation=1.0, max_separation=0.5)
+    # A cluster: every pair 0.6-3 m apart.
+    cluster = plan_captures(
+        CaptureSettings(
+            layout="random", n_random=12, min_separation=0.6, max_pair_distance=3.0, seed=2
+        ),
+        caster,
+    )
+    xy = np.array([[c.x, c.y] for c in cluster])
+    d = np.hypot(*(xy[:, None] - xy[None]).transpose(2, 0, 1))
+    off = ~np.eye(len(xy), dtype=bool)
+    assert len(xy) == 12 and d[off].min() >= 0.6 and d[off].max() <= 3.0
+    with pytest.raises(AlvimgError, match="max_pair_distance=0.5"):
+        CaptureSettings(layout="random", min_separation=1.0, max_pair_distance=0.5)
 
 
 def test_rooms_joined_by_doorways():
@@ -445,6 +459,7 @@ def test_cli_render_with_conditions_end_to_end(tmp_path):
         (["--gamma-jitter", "nan"], "gamma_jitter=nan must be"),
         (["--wb-jitter", "-1"], "white_balance_jitter=-1.0 must be"),
         (["--min-separation", "2", "--max-separation", "1"], "max_separation=1.0"),
+        (["--min-separation", "2", "--max-pair-distance", "1"], "max_pair_distance=1.0"),
         (["--condition", "dusk"], "dusk"),
         (["--camera", "fisheye"], "fisheye"),
         (["--light", "sun"], "sun"),

@@ -13,9 +13,11 @@ Cases (rows of the table):
 - ``<condition>``: each folder of ``--conditions`` (e.g. night, moved, two_lens) alone;
 - ``<condition> x grid``: current views from the condition, homes from office_grid
   (``evaluate --homes-from``), the standard day/night protocol of panoramic databases;
-- ``wide``, ``wide_sparse``, ``wide_empty``: 16 random captures 0.6-3 m apart (room scale)
-  in the furnished office, with few furniture, and unfurnished (low texture), rendered into
-  ``--work`` once (:data:`WIDE`).
+- ``wide``, ``wide_sparse``, ``wide_empty``: 16 random captures, each 0.6-3 m from its
+  nearest earlier one (a chain across the room: pairs up to 7.3 m apart), in the furnished
+  office, with few furniture, and unfurnished (low texture); ``wide_room``: 16 captures in
+  the furnished office with every pair 0.6-3 m apart (room scale, the issue's range);
+  rendered into ``--work`` once (:data:`WIDE`).
 
 For each case and alignment (compass, features) every method's AAE over answered pairs,
 median, coverage (fraction answered), AAE with abstentions as 90 deg, and RR, in one table
@@ -48,19 +50,28 @@ WIDE = {  # wide-baseline renders: 16 random captures, 0.6-3 m apart (room scale
     "wide": {},  # the furnished office
     "wide_sparse": {"furniture_density": 0.15},  # few furniture: large plain walls
     "wide_empty": {"furniture": "none"},  # the unfurnished office: plain paint only
+    "wide_room": {},  # the furnished office, every pair 0.6-3 m apart (WIDE_CAPTURE)
 }
+# Capture layouts: each capture within 3 m of an earlier one (a chain: pairs up to 7.3 m
+# apart), except wide_room, a cluster whose every pair is 0.6-3 m apart.
+WIDE_CAPTURE = {"wide_room": {"max_separation": None, "max_pair_distance": 3.0}}
 
 
 def render_wide(path: Path, variant: str, workers: int | None) -> Path:
     """One :data:`WIDE` render (the same as ``alvimg render office --layout random
-    --n-random 16 --min-separation 0.6 --max-separation 3 --seed 22 [--furniture none]``)."""
+    --n-random 16 --min-separation 0.6 --max-separation 3 --seed 22 [--furniture none]``;
+    wide_room: ``--max-pair-distance 3`` instead of ``--max-separation 3``)."""
     from alvimg.render.capture import CaptureSettings, RenderSettings, render_dataset
     from alvimg.render.office import OfficeSettings
 
     if (path / "captures.csv").is_file():
         return path
     capture = CaptureSettings(
-        layout="random", n_random=16, min_separation=0.6, max_separation=3.0, seed=22
+        layout="random",
+        n_random=16,
+        min_separation=0.6,
+        seed=22,
+        **{"max_separation": 3.0, **WIDE_CAPTURE.get(variant, {})},
     )
     return render_dataset(
         path,

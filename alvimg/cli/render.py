@@ -199,6 +199,14 @@ def _common(fn):
             ),
             setting(
                 c,
+                "max_pair_distance",
+                "--max-pair-distance",
+                type=float,
+                help="Random layout: every pair of captures at most this many metres apart "
+                "(a room-scale cluster: --min-separation 0.6 --max-pair-distance 3).",
+            ),
+            setting(
+                c,
                 "positions_csv",
                 "--positions",
                 type=click.Path(dir_okay=False),

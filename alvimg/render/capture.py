@@ -89,6 +89,9 @@ class CaptureSettings:
     min_separation: float = 0.3  # metres between random captures
     # metres: each random capture lies within this of an earlier one (None = anywhere)
     max_separation: float | None = field(default=None, metadata={"omit_default": True})
+    # metres: every pair of random captures at most this far apart (None = no bound): a
+    # room-scale cluster in which each pair is min_separation to max_pair_distance apart
+    max_pair_distance: float | None = field(default=None, metadata={"omit_default": True})
     positions_csv: str | None = None  # CSV with x, y (and optional id, heading, z) columns
     headings: str = "random"  # "random", "fixed" (heading_deg) or "given" (CSV heading column)
     heading_deg: float = 0.0  # the fixed heading, degrees clockwise from north
@@ -123,6 +126,11 @@ class CaptureSettings:
             raise AlvimgError(
                 f"min_separation={self.min_separation} must be >= 0 and below "
                 f"max_separation={self.max_separation}"
+            )
+        if self.max_pair_distance is not None and not self.max_pair_distance > self.min_separation:
+            raise AlvimgError(
+                f"max_pair_distance={self.max_pair_distance} must be above "
+                f"min_separation={self.min_separation}"
             )
         if self.nx < 1 or self.ny < 1 or self.spacing <= 0:
             raise AlvimgError(
@@ -194,7 +202,8 @@ def _random(
         for p in cand[clearance_ok(raycaster, cand, camera_z, cs.clearance)]:
             gaps = [np.hypot(*(p - q)) for q in chosen]
             near = cs.max_separation is None or not gaps or min(gaps) <= cs.max_separation
-            if near and all(g >= cs.min_separation for g in gaps):
+            inside = cs.max_pair_distance is None or all(g <= cs.max_pair_distance for g in gaps)
+            if near and inside and all(g >= cs.min_separation for g in gaps):
                 chosen.append(p)
             if len(chosen) == cs.n_random:
                 return (
@@ -205,6 +214,9 @@ def _random(
     apart = f"{cs.min_separation}" + (
         f"-{cs.max_separation}" if cs.max_separation is not None else ""
     )
+    if cs.max_pair_distance is not None:
+        apart += f" (every pair within {cs.max_pair_distance})"
+
     raise AlvimgError(
         f"found only {len(chosen)} of n_random={cs.n_random} free positions with clearance "
         f"{cs.clearance} m and separation {apart} m in floor {raycaster.scene.floor_xy}; "
