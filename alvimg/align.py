@@ -87,6 +87,11 @@ class AlignSettings:
     # which a compass-guided pass would undo).
     guided_below: int = 0
     guided_gain: float = 1.25
+    # A pair that still fails after the guided pass is tried once more at this stricter
+    # ratio (0 = off): fewer candidates, among which RANSAC finds a small set of inliers that
+    # the looser ratio buries. evaluate: 0.9 after 0.95, measured there (night x grid
+    # coverage 0.973 -> 0.982, AAE unchanged; the wide-baseline chain 0.917 -> 0.925).
+    guided_retry_ratio: float = 0.0
     # Last guided pass, on pairs that still fail: every mutual nearest neighbour up to this
     # ratio (1 = no ratio test; 0 = off), verified under the compass like the guided pass.
     # Among so many candidates chance matches meet the epipolar test too (it constrains one
@@ -118,6 +123,10 @@ class AlignSettings:
         if not 0.0 <= self.visual_min_confidence <= 1.0:
             raise AlvimgError(
                 f"visual_min_confidence={self.visual_min_confidence} must be in [0, 1]"
+            )
+        if not 0.0 <= self.guided_retry_ratio <= 1.0:
+            raise AlvimgError(
+                f"guided_retry_ratio={self.guided_retry_ratio} must be in [0, 1] (0 = off)"
             )
         if not 0.0 <= self.loose_ratio <= 1.0 or self.loose_chance_factor < 0:
             raise AlvimgError(
@@ -892,8 +901,8 @@ def align_pairs(
 # Matching and verifying every pair of a dataset, cached
 # --------------------------------------------------------------------------------------------
 # Bump when the cached pair files change meaning (4: content keys; 5: guided; 6, 7: weak
-# pairs re-verified near their own yaw).
-PAIRS_VERSION = 7
+# pairs re-verified near their own yaw; 8: a failed pair's stricter retry).
+PAIRS_VERSION = 8
 FLUSH_S = 5.0  # new pairs reach their row files at least this often (an interrupt loses less)
 MODEL_CODES = {"failed": 0, "rotation": 1, "essential": 2, "guided": 3}
 
@@ -1105,8 +1114,9 @@ def match_and_verify(
         ``heading_a - heading_b`` (rad) from a compass, or NaN. Where it is given, a pair
         whose unguided estimate fails or contradicts it (by more than
         ``compass_tolerance_deg``) is matched again with ``guided_ratio`` and verified by
-        :func:`estimate_guided` (so is one with fewer than ``guided_below`` inliers); one
-        that still fails gets a last pass with ``loose_ratio``, accepted only well above
+        :func:`estimate_guided` (so is one with fewer than ``guided_below`` inliers, its yaw
+        searched near its own); one that still fails is tried at ``guided_retry_ratio``
+        and then gets a last pass with ``loose_ratio``, accepted only well above
         the chance level of its many candidates (``loose_chance_factor``). The nearest
         neighbours are computed once for every pass.
     rng : numpy Generator (default: seeded from ``align_settings.seed``).
@@ -1159,6 +1169,14 @@ def match_and_verify(
             )
         ):
             m, est = m2, guided
+        retry = align_settings.guided_retry_ratio
+        if not est.ok and 0 < retry < align_settings.guided_ratio:
+            m2 = neighbours().matches(retry)
+            guided = estimate_guided(
+                fa.bearings_cam[m2[:, 0]], fb.bearings_cam[m2[:, 1]], prior, align_settings, rng
+            )
+            if guided.ok:
+                m, est = m2, guided
     if not est.ok and align_settings.loose_ratio > align_settings.guided_ratio:
         m3 = neighbours().matches(align_settings.loose_ratio)
         chance = len(m3) * np.sin(np.deg2rad(align_settings.epipolar_threshold_deg))

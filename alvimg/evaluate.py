@@ -119,11 +119,15 @@ __all__ = [
 # with tools/bench_conditions.py (alv_matched AAE, compass / features; off -> on): office_grid
 # 4.77 / 4.39 -> 4.27 / 3.91 deg; night views against office_grid homes 8.77 / 8.49 ->
 # 6.45 / 6.41; the wide-baseline furnished office 7.48 / 8.05 -> 6.06 / 6.78; no case worse.
+# A pair that fails the guided pass at 0.95 is tried again at 0.9 (guided_retry_ratio):
+# night x grid coverage 0.973 -> 0.982 at the same AAE, the wide chain 0.917 -> 0.925.
 # It costs about 0.6 s of CPU on office_grid's 595 pairs (matching and verification 3.7 ->
 # 4.3 s single-threaded), about 1 s in tools/bench_evaluate.py's cold run (11.5-11.7 ->
 # 12.5-12.6 s CPU over the processes, measured in turn in one window).
 EVALUATE_FEATURES = FeatureSettings(first_octave=0, contrast_threshold=0.016)
-EVALUATE_ALIGNMENT = AlignSettings(epipolar_threshold_deg=1.0, guided_below=100, guided_ratio=0.95)
+EVALUATE_ALIGNMENT = AlignSettings(
+    epipolar_threshold_deg=1.0, guided_below=100, guided_ratio=0.95, guided_retry_ratio=0.9
+)
 
 
 @dataclass(frozen=True)

@@ -1,5 +1,7 @@
 """Alignment: rotations of real panoramas, the essential model, the visual compass."""
 
+from dataclasses import replace
+
 import cv2
 import numpy as np
 import pytest
@@ -15,6 +17,7 @@ from alvimg.align import (
 )
 from alvimg.alv import normalize
 from alvimg.conventions import Projection, compass_from_xy, world_from_cam_yaw, wrap_pi
+from alvimg.errors import AlvimgError
 from alvimg.features import extract_features, match_features
 from alvimg.loading import read_image
 
@@ -466,6 +469,33 @@ def test_loose_guided_pass_answers_only_above_chance():
     assert match_and_verify(fa, shuffled, MatchSettings(), loose, prior).estimate.model == (
         "failed"
     )
+
+
+def test_a_failed_guided_pass_is_retried_at_the_stricter_ratio(monkeypatch):
+    import alvimg.align as align
+    from alvimg.features import MatchSettings, NearestNeighbours
+
+    rng = np.random.default_rng(4)
+    fa, fb, prior = ambiguous_pair(rng)  # no ratio test up to 0.9 keeps the true matches
+    nn = NearestNeighbours(fa, fb, MatchSettings())
+    calls = []
+    real = align.estimate_guided
+
+    def spy(a, b, *args, **kw):
+        calls.append(len(a))
+        return real(a, b, *args, **kw)
+
+    monkeypatch.setattr(align, "estimate_guided", spy)
+    base = AlignSettings(epipolar_threshold_deg=1.0, loose_ratio=0.0, guided_ratio=0.9)
+    for retry, want in ((0.0, [0.9]), (0.85, [0.9, 0.85]), (0.95, [0.9])):
+        calls.clear()
+        settings = replace(base, guided_retry_ratio=retry)
+        pm = align.match_and_verify(fa, fb, MatchSettings(), settings, prior)
+        assert pm.estimate.model == "failed"
+        assert calls == [len(nn.matches(r)) for r in want]
+    assert len(nn.matches(0.85)) < len(nn.matches(0.9))  # the retry sees other candidates
+    with pytest.raises(AlvimgError, match="guided_retry_ratio"):
+        AlignSettings(guided_retry_ratio=1.5)
 
 
 def test_nearest_neighbours_give_match_features_at_every_ratio():

@@ -109,7 +109,8 @@ SETTINGS_NOTE = """Settings chosen on these cases (`alvimg/align.py`, `AlignSett
 looser ratio and verified under the compass, its yaw searched within 1.5° of the pair's own, \
 and the guided estimate replaces it when it agrees on the yaw and has 1.25 x its inliers \
 (a pair that fails verification gets the guided pass at the same ratio, the yaw searched \
-±15° about the compass). `alv_matched`, compass / features, off -> on: office_grid 4.77° / \
+±15° about the compass, and if that fails one more at 0.9, `guided_retry_ratio`: night x \
+grid coverage 0.973 -> 0.982 at the same AAE, the wide chain 0.917 -> 0.925). `alv_matched`, compass / features, off -> on: office_grid 4.77° / \
 4.39° -> 4.27° / 3.91°; night x grid 8.77° / 8.49° -> 6.45° / 6.41° (coverage 0.966 -> \
 0.973); wide 7.48° / 8.05° -> 6.06° / 6.78°; about 0.6 s more CPU on office_grid's 595 \
 pairs. Tried on night x grid and wide, with every yaw searched ±15° about the compass: at 50 \
