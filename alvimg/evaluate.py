@@ -118,7 +118,7 @@ __all__ = [
 # landmarks two views share are matched, and the matched ALV is the better for it. Measured
 # with tools/bench_conditions.py (alv_matched AAE, compass / features; off -> on): office_grid
 # 4.77 / 4.39 -> 4.27 / 3.91 deg; night views against office_grid homes 8.77 / 8.49 ->
-# 6.45 / 6.41; the wide-baseline furnished office 7.48 / 8.05 -> 6.06 / 6.78; no case worse.
+# 6.45 / 6.42; the wide-baseline furnished office 7.48 / 8.05 -> 6.11 / 6.89; no case worse.
 # A pair that fails the guided pass at 0.95 is tried again at 0.9 (guided_retry_ratio):
 # night x grid coverage 0.973 -> 0.982 at the same AAE, the wide chain 0.917 -> 0.925.
 # It costs about 0.6 s of CPU on office_grid's 595 pairs (matching and verification 3.7 ->

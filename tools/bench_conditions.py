@@ -111,9 +111,9 @@ and the guided estimate replaces it when it agrees on the yaw and has 1.25 x its
 (a pair that fails verification gets the guided pass at the same ratio, the yaw searched \
 ±15° about the compass, and if that fails one more at 0.9, `guided_retry_ratio`: night x \
 grid coverage 0.973 -> 0.982 at the same AAE, the wide chain 0.917 -> 0.925). `alv_matched`, compass / features, off -> on: office_grid 4.77° / \
-4.39° -> 4.27° / 3.91°; night x grid 8.77° / 8.49° -> 6.45° / 6.41° (coverage 0.966 -> \
-0.973); wide 7.48° / 8.05° -> 6.06° / 6.78°; about 0.6 s more CPU on office_grid's 595 \
-pairs. Tried on night x grid and wide, with every yaw searched ±15° about the compass: at 50 \
+4.39° -> 4.27° / 3.91°; night x grid 8.77° / 8.49° -> 6.45° / 6.42° (coverage 0.966 -> \
+0.982); wide 7.48° / 8.05° -> 6.11° / 6.89° (coverage 0.917 without the retry, 0.925 with \
+it, as before); about 0.6 s more CPU on office_grid's 595 pairs. Tried on night x grid and wide, with every yaw searched ±15° about the compass: at 50 \
 with ratio 0.9 (the setting the last stop measured) 7.33° / 7.21° and 7.09° / 7.79°; at 100 \
 with 0.9 7.27° / 7.17° and 6.65° / 7.37°; at 50 with 0.95 6.74° / 6.73° and 6.63° / 7.43°; \
 at 100 with 0.95 6.66° / 6.67° and 5.91° / 6.72° (at 1000 the same as at 100: a pair with \
