@@ -1005,7 +1005,9 @@ def pairs_dir(cache_dir, feature_settings, match_settings, align_settings, prior
     """The cache folder ``pairs-<hash>`` of one setting, beside the feature folder.
 
     ``prior`` (e.g. the compass headings that guide verification) joins the key, so changed
-    headings are never served pairs verified against the old ones.
+    headings are never served pairs verified against the old ones; so does the source of
+    matching and verification (:func:`_verification_code_digest`), so changed code is never
+    served pairs verified by the old.
     """
     from dataclasses import asdict
     from pathlib import Path
@@ -1014,6 +1016,7 @@ def pairs_dir(cache_dir, feature_settings, match_settings, align_settings, prior
 
     parts = (
         PAIRS_VERSION,
+        _verification_code_digest(),
         asdict(feature_settings),
         asdict(match_settings),
         asdict(align_settings),
@@ -1022,6 +1025,17 @@ def pairs_dir(cache_dir, feature_settings, match_settings, align_settings, prior
         parts = (*parts, [None if not np.isfinite(v) else round(float(v), 9) for v in prior])
     key = settings_hash(parts)
     return Path(cache_dir) / f"pairs-{key}"
+
+
+def _verification_code_digest() -> str:
+    """A digest of the source that matches and verifies pairs: this module, the descriptor
+    matching (alvimg.features) and the frame conventions."""
+    from pathlib import Path
+
+    from alvimg.utils import source_digest
+
+    root = Path(__file__).resolve().parent
+    return source_digest(root / "align.py", root / "features.py", root / "conventions.py")
 
 
 class PairCache:

@@ -217,6 +217,16 @@ def file_digest(path: str | os.PathLike, length: int = 16) -> str:
         return hashlib.file_digest(f, lambda: hashlib.blake2b(digest_size=16)).hexdigest()[:length]
 
 
+def source_digest(*paths: str | os.PathLike) -> str:
+    """A digest of source files' names and bytes, for caches whose answers follow the code
+    (a changed file is never served an old result)."""
+    h = hashlib.sha256()
+    for path in paths:
+        h.update(Path(path).name.encode())
+        h.update(Path(path).read_bytes())
+    return h.hexdigest()
+
+
 def settings_hash(settings: Any, length: int = 10) -> str:
     """A short stable hash of a settings dataclass (or any JSON-able object), for cache keys."""
     text = json.dumps(_nan_to_none(settings), sort_keys=True, default=_json_default)

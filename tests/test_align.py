@@ -599,3 +599,17 @@ def test_alv_balanced_tolerates_a_compass_error_that_alv_matched_does_not():
         err[name] = np.rad2deg(np.abs(wrap_pi(est - truth)))
     assert err["alv_balanced"].max() < 10.0, err
     assert err["alv_matched"].mean() > 2 * err["alv_balanced"].mean(), err
+
+
+def test_pair_cache_folder_follows_the_verification_code(monkeypatch, tmp_path):
+    import alvimg.align as align
+    from alvimg.features import FeatureSettings, MatchSettings
+
+    args = (tmp_path, FeatureSettings(), MatchSettings(), AlignSettings())
+    folder = align.pairs_dir(*args)
+    assert align.pairs_dir(*args) == folder  # stable for the same code and settings
+    assert align.pairs_dir(tmp_path, FeatureSettings(), MatchSettings(), AlignSettings(seed=1)) != (
+        folder
+    )
+    monkeypatch.setattr(align, "_verification_code_digest", lambda: "changed code")
+    assert align.pairs_dir(*args) != folder  # changed code is never served old pairs

@@ -44,15 +44,11 @@ def _code_digest() -> str:
     """A digest of the source the homing methods run: the homing package, alvimg.alv and
     alvimg.conventions (what the methods import), so that changed code is never served an
     old answer."""
-    import hashlib
+    from alvimg.utils import source_digest
 
     root = Path(__file__).resolve().parents[1]
     files = sorted((root / "homing").glob("*.py")) + [root / "alv.py", root / "conventions.py"]
-    h = hashlib.sha256()
-    for f in files:
-        h.update(f.name.encode())
-        h.update(f.read_bytes())
-    return h.hexdigest()
+    return source_digest(*files)
 
 
 def homing_cache_file(name: str, digest: str, cache_dir) -> Path:
