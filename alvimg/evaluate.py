@@ -762,6 +762,10 @@ def run_evaluate(
             started=preload.start if preload is not None else None,
             allowed=None if n_homes is None else (lambda i, j: i < n_homes <= j),
             executor=pool,
+            # One cross-condition home: the other homes' images are not read.
+            indices=None
+            if n_homes is None or home_only is None
+            else [home_only, *range(n_homes, len(dataset))],
         )
         timer.add("features", found.t_features)
         timer.add("match", found.t_match)

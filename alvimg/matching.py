@@ -118,6 +118,7 @@ def features_and_pairs(
     started=None,
     allowed=None,
     executor=None,
+    indices=None,
 ):
     """Features of every capture and the verified pairs between them, on one worker pool.
 
@@ -141,6 +142,9 @@ def features_and_pairs(
     started : callable, optional
         Called once the workers are running (no process is forked after it) if they have any
         work, so it may start threads, e.g. to preload the report's imports meanwhile.
+    indices : iterable of int, optional
+        Only these captures are read and take part (e.g. one cross-condition ``--home`` and
+        the current views); the others get no features. None = every capture.
     executor : a ``concurrent.futures``-style executor to run on instead of a process pool
         of ``workers`` (:class:`LazyPool`, or ``alvimg.sweep.runner.DaskBackend.executor()``:
         a Dask cluster); the caller shuts it down (this function does only on an error).
@@ -162,7 +166,7 @@ def features_and_pairs(
     from alvimg.utils import progress
 
     clock = StageTimer()
-    plan = plan_dataset_features(dataset, settings.features, cache_dir)
+    plan = plan_dataset_features(dataset, settings.features, cache_dir, indices)
     problems = dict(plan.problems)
     features: list = [None] * len(dataset)
     pair_data: dict = {}

@@ -470,6 +470,23 @@ def test_homes_from_pairs_by_position_and_leaves_the_same_spot_out(office, tmp_p
     assert m["return_ratio"]["spacing_m"] == pytest.approx(0.5)
 
 
+def test_one_cross_condition_home_reads_only_its_own_image(office, tmp_path):
+    copy = _copy_dataset(office, tmp_path / "copy", ids=lambda k, i: f"cur{k}")
+    home_id = load_dataset(office).ids[4]
+    runs = {}
+    for home in (None, home_id):
+        cache = tmp_path / f"cache_{home}"
+        settings = EvaluateSettings(figures=False, homes_from=str(office), home=home)
+        runs[home] = run_evaluate(copy, settings, tmp_path / f"x_{home}", cache, workers=1)
+        files = [f.name for f in cache.glob("features-*/*.npz")]
+        n_homes = sum(f"{office.name}_images" in f and "copy" not in f for f in files)
+        assert (n_homes, sum("copy" in f for f in files)) == ((9, 9) if home is None else (1, 9))
+    one = runs[home_id].metrics["methods"]["alv_matched"]
+    every = runs[None].metrics["methods"]["alv_matched"]["aae_per_home_deg"]
+    assert one["n_pairs"] == 8  # the current view at the home's own spot is left out
+    assert one["aae_deg"] == pytest.approx(next(v for k, v in every.items() if k.endswith(home_id)))
+
+
 def test_same_spot_pairs_in_one_dataset_are_left_out(office, tmp_path):
     twin = tmp_path / "twin"
     shutil.copytree(office, twin)
