@@ -60,7 +60,13 @@ ONLINE_ALIGN = ("auto", "compass", "features", "visual", "none")
 
 @dataclass(frozen=True)
 class OnlineSettings:
-    """How the agent extracts, aligns and homes. Defaults follow ``alvimg evaluate``."""
+    """How the agent extracts, aligns and homes.
+
+    The defaults are the library's (``FeatureSettings()``, ``AlignSettings()``), not
+    ``alvimg evaluate``'s, whose batch scoring uses coarser SIFT (``EVALUATE_FEATURES``) and
+    re-verifies weak pairs under the compass (``EVALUATE_ALIGNMENT``); pass those for the
+    same answers as evaluate.
+    """
 
     method: str = "alv_matched"  # homing method, a key of alvimg.homing.METHODS
     align: str = "auto"  # auto | compass | features | visual | none
