@@ -64,8 +64,8 @@ class OnlineSettings:
 
     The defaults are the library's (``FeatureSettings()``, ``AlignSettings()``), not
     ``alvimg evaluate``'s, whose batch scoring uses coarser SIFT (``EVALUATE_FEATURES``) and
-    re-verifies weak pairs under the compass (``EVALUATE_ALIGNMENT``); pass those for the
-    same answers as evaluate.
+    re-verifies weak pairs under the compass (``EVALUATE_ALIGNMENT``); pass those to home
+    with evaluate's settings.
     """
 
     method: str = "alv_matched"  # homing method, a key of alvimg.homing.METHODS
