@@ -460,6 +460,7 @@ def test_cli_render_with_conditions_end_to_end(tmp_path):
         (["--wb-jitter", "-1"], "white_balance_jitter=-1.0 must be"),
         (["--min-separation", "2", "--max-separation", "1"], "max_separation=1.0"),
         (["--min-separation", "2", "--max-pair-distance", "1"], "max_pair_distance=1.0"),
+        (["--max-pair-distance", "3"], "applies to layout='random'"),
         (["--condition", "dusk"], "dusk"),
         (["--camera", "fisheye"], "fisheye"),
         (["--light", "sun"], "sun"),

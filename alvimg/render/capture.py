@@ -132,6 +132,15 @@ class CaptureSettings:
                 f"max_pair_distance={self.max_pair_distance} must be above "
                 f"min_separation={self.min_separation}"
             )
+        spacing = {
+            "max_separation": self.max_separation,
+            "max_pair_distance": self.max_pair_distance,
+        }
+        given = [f"{k}={v}" for k, v in spacing.items() if v is not None]
+        if given and self.layout != "random":
+            raise AlvimgError(
+                f"{', '.join(given)} applies to layout='random' (not {self.layout!r})"
+            )
         if self.nx < 1 or self.ny < 1 or self.spacing <= 0:
             raise AlvimgError(
                 f"grid nx={self.nx}, ny={self.ny}, spacing={self.spacing} must be positive"
