@@ -33,6 +33,7 @@ current view's camera-frame bearings map to the home's camera frame by
 
 from __future__ import annotations
 
+import functools
 import time
 from dataclasses import dataclass
 
@@ -1027,9 +1028,11 @@ def pairs_dir(cache_dir, feature_settings, match_settings, align_settings, prior
     return Path(cache_dir) / f"pairs-{key}"
 
 
+@functools.cache
 def _verification_code_digest() -> str:
     """A digest of the source that matches and verifies pairs: this module, the descriptor
-    matching (alvimg.features) and the frame conventions."""
+    matching (alvimg.features) and the frame conventions; read once per process, as the code
+    it describes is."""
     from pathlib import Path
 
     from alvimg.utils import source_digest
@@ -1157,18 +1160,19 @@ def match_and_verify(
         return PairMatches(m, est.inliers, est)
     prior = world_from_cam_yaw(prior_yaw)
     tol = np.deg2rad(align_settings.compass_tolerance_deg)
+    contradicted = est.ok and abs(wrap_pi(est.yaw_rad - prior_yaw)) > tol
     weak = est.n_inliers < align_settings.guided_below
-    if not est.ok or weak or abs(wrap_pi(est.yaw_rad - prior_yaw)) > tol:
+
+    def under_compass(mg, settings=align_settings, near_yaw_rad=None) -> RotationEstimate:
+        """Matches ``mg`` verified by :func:`estimate_guided` under the compass."""
+        a, b = fa.bearings_cam[mg[:, 0]], fb.bearings_cam[mg[:, 1]]
+        return estimate_guided(a, b, prior, settings, rng, near_yaw_rad=near_yaw_rad)
+
+    if not est.ok or weak or contradicted:
         m2 = neighbours().matches(align_settings.guided_ratio)
-        contradicted = est.ok and abs(wrap_pi(est.yaw_rad - prior_yaw)) > tol
-        guided = estimate_guided(
-            fa.bearings_cam[m2[:, 0]],
-            fb.bearings_cam[m2[:, 1]],
-            prior,
-            align_settings,
-            rng,
-            # A weak estimate gives way only to a guided yaw that agrees with its own.
-            near_yaw_rad=est.yaw_rad if est.ok and not contradicted else None,
+        # A weak estimate gives way only to a guided yaw that agrees with its own.
+        guided = under_compass(
+            m2, near_yaw_rad=est.yaw_rad if est.ok and not contradicted else None
         )
         # A weak estimate gives way only to a guided one that agrees with its yaw and has
         # more inliers; a contradicted one always goes (even for no estimate at all).
@@ -1186,9 +1190,7 @@ def match_and_verify(
         retry = align_settings.guided_retry_ratio
         if not est.ok and 0 < retry < align_settings.guided_ratio:
             m2 = neighbours().matches(retry)
-            guided = estimate_guided(
-                fa.bearings_cam[m2[:, 0]], fb.bearings_cam[m2[:, 1]], prior, align_settings, rng
-            )
+            guided = under_compass(m2)
             if guided.ok:
                 m, est = m2, guided
     if not est.ok and align_settings.loose_ratio > align_settings.guided_ratio:
@@ -1197,13 +1199,7 @@ def match_and_verify(
         need = max(
             align_settings.min_inliers, int(np.ceil(align_settings.loose_chance_factor * chance))
         )
-        loose = estimate_guided(
-            fa.bearings_cam[m3[:, 0]],
-            fb.bearings_cam[m3[:, 1]],
-            prior,
-            replace(align_settings, min_inliers=need),
-            rng,
-        )
+        loose = under_compass(m3, replace(align_settings, min_inliers=need))
         if loose.ok:
             m, est = m3, loose
     return PairMatches(m, est.inliers, est)

@@ -667,7 +667,7 @@ def write_pairs_csv(path, dataset, align, sp: ScoredPairs, pairs, alignment, sco
             "homing_length": fmt(s.length, ".6f"),
             "n_used": ints(s.n_used),
             "confidence": fmt(s.confidence, ".4f"),
-            "answered": [int(a) for a in answered],
+            "answered": ints(answered),
         }
         writer.writerows(zip(*(columns[c] for c in PAIRS_COLUMNS), strict=True))
     return atomic_write_text(path, rows.getvalue())

@@ -9,6 +9,7 @@ was most of a warm rerun).
 
 from __future__ import annotations
 
+import functools
 from pathlib import Path
 
 import numpy as np
@@ -40,10 +41,12 @@ def pairs_digest(pairs, content) -> str:
     return h.hexdigest()
 
 
+@functools.cache
 def _code_digest() -> str:
     """A digest of the source the homing methods run: the homing package, alvimg.alv and
     alvimg.conventions (what the methods import), so that changed code is never served an
-    old answer."""
+    old answer; read once per process, as the code it describes is (each method's cache
+    file asked for it twice per evaluate)."""
     from alvimg.utils import source_digest
 
     root = Path(__file__).resolve().parents[1]

@@ -250,6 +250,19 @@ def _yaw_rotated_float32(rays_cam: np.ndarray, heading_rad: float) -> np.ndarray
     return out
 
 
+def _over_subrays(fine: np.ndarray, ufunc) -> np.ndarray:
+    """``ufunc`` accumulated over each pixel's s x s rays of ``fine`` ``(H, s, W, s, ...)``,
+    row-major (the first ray, then ``ufunc(acc, ray)`` for the others), without a strided
+    reduction."""
+    s = fine.shape[1]
+    out = fine[:, 0, :, 0].copy()
+    for i in range(s):
+        for j in range(s):
+            if i or j:
+                ufunc(out, fine[:, i, :, j], out=out)
+    return out
+
+
 def _pixel_mean(fine: np.ndarray) -> np.ndarray:
     """``fine.mean(axis=(1, 3))`` of supersampled rays ``(H, s, W, s, C)``, float32.
 
@@ -260,11 +273,7 @@ def _pixel_mean(fine: np.ndarray) -> np.ndarray:
     s = fine.shape[1]
     if s > 4 or fine.dtype != np.float32:
         return fine.mean(axis=(1, 3))
-    out = fine[:, 0, :, 0].copy()
-    for i in range(s):
-        for j in range(s):
-            if i or j:
-                out += fine[:, i, :, j]
+    out = _over_subrays(fine, np.add)
     np.true_divide(out, np.intp(s * s), out=out, casting="unsafe")
     return out
 
@@ -297,12 +306,7 @@ def render_panorama(
     rgb = raycaster.shade(hits, rays_world, settings.shading)
     rgb = _pixel_mean(rgb.reshape(height, s, width, s, 3))
     # The nearest hit of each pixel's s x s rays (a minimum: the same in any order).
-    fine = hits.distance.reshape(height, s, width, s)
-    depth = fine[:, 0, :, 0].copy()
-    for i in range(s):
-        for j in range(s):
-            if i or j:
-                np.minimum(depth, fine[:, i, :, j], out=depth)
+    depth = _over_subrays(hits.distance.reshape(height, s, width, s), np.minimum)
     return Panorama(rgb=rgb.astype(np.float32), depth=depth)
 
 
