@@ -213,8 +213,12 @@ def file_digest(path: str | os.PathLike, length: int = 16) -> str:
 
     Reading is about 1 GB/s, far below the cost of the work a key guards (decoding and SIFT).
     """
+    h = hashlib.blake2b(digest_size=16)
     with open(path, "rb") as f:
-        return hashlib.file_digest(f, lambda: hashlib.blake2b(digest_size=16)).hexdigest()[:length]
+        # Chunked by hand: hashlib.file_digest is Python 3.11+, and 3.10 is supported.
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()[:length]
 
 
 def source_digest(*paths: str | os.PathLike) -> str:
