@@ -1,0 +1,454 @@
+"""Stage 1b, camera-riding content: the pixels that stay put while the scene moves.
+
+A 360 camera carried on a pole sees the operator's head, shoulders and the pole; a robot's
+camera sees the robot. That content moves *with the camera*: it is at the same pixels in every
+frame, so its keypoints match as "no turn, no translation", whatever the camera did. This
+stage finds it from the images alone and returns a keep-mask for :mod:`alvimg.features`.
+
+The rule, per pixel of a downscaled panorama (``BodyMaskSettings.width``):
+
+- A pixel of a frame is *informative* where a shift of ``static_deg`` changes its
+  neighbourhood, in every direction, by more than ``texture_level`` grey levels (rms): there,
+  "it did not move" can be told from "it is flat" (the sky, a white wall) and from the
+  aperture problem (a horizontal edge, which a sideways shift leaves alike).
+- In a pair of frames it *stayed put* where the two frames differ there by less than the frame
+  differs from itself shifted by ``static_deg`` in its least-textured direction.
+- A pair *moved* where fewer than ``1 - min_moved_fraction`` of its informative pixels stayed
+  put (a camera standing still says nothing about what rides with it).
+- Camera-riding content is where a pixel stayed put in at least ``min_static_fraction`` of the
+  moved pairs in which it was informative (and at least ``min_pairs`` of them). The scene
+  stays put at a pixel only by coincidence (a distant point when the camera did not turn, the
+  point it moves towards), which a varied sequence does not repeat at the same pixel; content
+  on the camera does it in every pair.
+
+The mask found is widened by ``margin`` (SIFT's support reaches past a keypoint's pixel), then
+resized to the panoramas (:meth:`BodyMask.keep_at`).
+
+Limits: content on the camera is told from the scene only by the scene's motion at the same
+pixels. A camera that never turns, among distant scenery, leaves that scenery at the same
+pixels too (under pure translation a point at infinity does not move), so it would be masked
+with the body; a body that sways by more than ``static_deg`` (an operator's head) is not
+found. :func:`dataset_body_mask` runs it over a dataset (cached on the images' content),
+:class:`StaticVotes` frame by frame (the online agent), and :func:`apply_body_mask` writes the
+mask into an output folder and returns the feature settings that use it.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from alvimg.errors import AlvimgError
+from alvimg.utils import atomic_path, file_digest, logger, settings_hash
+
+BODYMASK_VERSION = 1
+BODY_MASK_PNG = "body_mask.png"  # the keep-mask (white = keep) written into an output folder
+
+
+@dataclass(frozen=True)
+class BodyMaskSettings:
+    """How camera-riding content is found; their hash names the cache file."""
+
+    width: int = 512  # working width of the per-pixel statistic (frames are downscaled to it)
+    static_deg: float = 1.4  # moving less than this (2 px at 512, 4 px at 1024) is staying put
+    texture_level: float = 6.0  # grey levels (rms) a static_deg shift must change to inform
+    smooth_px: float = 2.0  # Gaussian window (working pixels) of the local differences
+    min_moved_fraction: float = 0.5  # a pair counts if this share of its pixels moved
+    min_static_fraction: float = 0.5  # stayed put in this share of the moved pairs: on camera
+    min_pairs: int = 3  # ... and informative in at least this many moved pairs
+    min_area: float = 2e-4  # fraction of the frame: smaller specks are chance, not a body
+    margin: float = 0.015  # the mask is widened by this fraction of the width
+    max_frames: int = 48  # a dataset is sampled evenly down to this many frames
+
+    def __post_init__(self) -> None:
+        if not 32 <= self.width <= 4096:
+            raise AlvimgError(f"width={self.width} must be in [32, 4096] pixels")
+        if not 0.0 < self.static_deg < 30.0:
+            raise AlvimgError(f"static_deg={self.static_deg} must be in (0, 30)")
+        for name in ("min_moved_fraction", "min_static_fraction"):
+            if not 0.0 < getattr(self, name) <= 1.0:
+                raise AlvimgError(f"{name}={getattr(self, name)} must be in (0, 1]")
+        if self.min_pairs < 1 or self.max_frames < 2:
+            raise AlvimgError(
+                f"min_pairs={self.min_pairs} must be >= 1 and max_frames={self.max_frames} >= 2"
+            )
+
+    @property
+    def shift_px(self) -> int:
+        """``static_deg`` in working pixels (at least 1)."""
+        return max(1, int(round(self.static_deg * self.width / 360.0)))
+
+
+@dataclass
+class BodyMask:
+    """Camera-riding content found over a sequence of panoramas.
+
+    Attributes
+    ----------
+    keep : ndarray of bool, shape (h, w)
+        True = scene (keep), at the working resolution; :meth:`keep_at` resizes it.
+    static_fraction : ndarray of float32, shape (h, w)
+        Share of the moved pairs in which each pixel stayed put; NaN where it was informative
+        in fewer than ``min_pairs`` of them.
+    n_frames, n_pairs : int
+        Frames compared; pairs among them in which the scene moved.
+    """
+
+    keep: np.ndarray
+    static_fraction: np.ndarray
+    n_frames: int
+    n_pairs: int
+
+    @property
+    def fraction(self) -> float:
+        """Share of the frame's pixels the mask removes (0 = nothing found)."""
+        return float(1.0 - self.keep.mean()) if self.keep.size else 0.0
+
+    @property
+    def found(self) -> bool:
+        return bool(self.fraction > 0.0)
+
+    def keep_at(self, width: int, height: int) -> np.ndarray:
+        """The keep-mask ``(height, width)`` at a panorama's resolution (nearest pixel)."""
+        import cv2
+
+        k = self.keep.astype(np.uint8)
+        return cv2.resize(k, (int(width), int(height)), interpolation=cv2.INTER_NEAREST) > 0
+
+    def summary(self) -> dict:
+        """What metrics.json records of it."""
+        return {
+            "found": self.found,
+            "fraction": round(self.fraction, 5),
+            "n_frames": self.n_frames,
+            "n_pairs": self.n_pairs,
+        }
+
+
+def _wrap_pad(x: np.ndarray, pad: int) -> np.ndarray:
+    """``x`` (..., h, w) padded by ``pad`` columns of its opposite edge (the seam wraps)."""
+    return np.concatenate([x[..., -pad:], x, x[..., :pad]], axis=-1)
+
+
+def _smooth(x: np.ndarray, sigma: float) -> np.ndarray:
+    """Gaussian blur of one (h, w) float32 image, wrapping at the seam."""
+    import cv2
+
+    pad = int(np.ceil(3 * sigma)) + 1
+    out = cv2.GaussianBlur(_wrap_pad(x, pad), (0, 0), sigma, borderType=cv2.BORDER_REPLICATE)
+    return out[:, pad:-pad]
+
+
+def _shifted(x: np.ndarray, du: int, dv: int) -> np.ndarray:
+    """``x`` (h, w) moved by ``du`` columns (wrapping) and ``dv`` rows (edge rows repeated)."""
+    y = np.roll(x, du, axis=1)
+    if dv > 0:
+        y = np.concatenate([np.repeat(y[:1], dv, axis=0), y[:-dv]], axis=0)
+    elif dv < 0:
+        y = np.concatenate([y[-dv:], np.repeat(y[-1:], -dv, axis=0)], axis=0)
+    return y
+
+
+class StaticVotes:
+    """Per-pixel counts of "stayed put" over pairs of frames, built one frame at a time.
+
+    Each new frame is compared with every frame kept so far (at most ``max_frames``, the
+    oldest dropped first), so a dataset and a live sequence share one rule.
+
+    Parameters
+    ----------
+    settings : BodyMaskSettings
+    aspect : float, optional
+        Height / width of the panoramas (default: the first frame's).
+    """
+
+    def __init__(
+        self, settings: BodyMaskSettings = BodyMaskSettings(), aspect: float | None = None
+    ):
+        self.settings = settings
+        self.aspect = aspect
+        self.frames: list[tuple[np.ndarray, np.ndarray]] = []  # (image, self-difference)
+        self.informative_n: np.ndarray | None = None
+        self.static_n: np.ndarray | None = None
+        self.n_pairs = 0
+        self.n_seen = 0
+
+    def _prepare(self, grey: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The working-size frame (float32) and its self-difference at the static shift."""
+        import cv2
+
+        s = self.settings
+        if grey.ndim != 2:
+            raise AlvimgError(f"{grey.shape=} but expected a (H, W) grey panorama")
+        if self.aspect is None:
+            self.aspect = grey.shape[0] / grey.shape[1]
+        height = max(8, int(round(s.width * self.aspect)))
+        small = cv2.resize(grey, (s.width, height), interpolation=cv2.INTER_AREA)
+        img = small.astype(np.float32)
+        k = s.shift_px
+        # Mean squared change of the neighbourhood under a shift of k in four directions; its
+        # minimum is what the least-textured direction allows.
+        selfd = np.min(
+            [
+                _smooth((img - _shifted(img, du, dv)) ** 2, s.smooth_px)
+                for du, dv in ((k, 0), (0, k), (k, k), (k, -k))
+            ],
+            axis=0,
+        )
+        return img, selfd
+
+    def add(self, grey: np.ndarray) -> None:
+        """Compare one grey panorama (H, W, uint8) with the frames kept so far."""
+        s = self.settings
+        img, selfd = self._prepare(grey)
+        if self.static_n is None:
+            self.informative_n = np.zeros(img.shape, np.int32)
+            self.static_n = np.zeros(img.shape, np.int32)
+        floor = s.texture_level**2
+        for other, other_selfd in self.frames:
+            informative = (selfd > floor) & (other_selfd > floor)
+            d0 = _smooth((img - other) ** 2, s.smooth_px)
+            stayed = informative & (d0 < np.minimum(selfd, other_selfd))
+            n_inf = int(informative.sum())
+            if not n_inf or 1.0 - stayed.sum() / n_inf < s.min_moved_fraction:
+                continue  # the camera stood still (or the pair is blank): no evidence
+            self.informative_n += informative
+            self.static_n += stayed
+            self.n_pairs += 1
+        self.frames.append((img, selfd))
+        if len(self.frames) > s.max_frames:
+            self.frames.pop(0)
+        self.n_seen += 1
+
+    def mask(self) -> BodyMask:
+        """The camera-riding content found so far (nothing before two frames moved)."""
+        s = self.settings
+        if self.static_n is None:
+            return BodyMask(np.ones((0, 0), bool), np.zeros((0, 0), np.float32), 0, 0)
+        enough = self.informative_n >= s.min_pairs
+        fraction = np.where(
+            enough, self.static_n / np.maximum(self.informative_n, 1), np.nan
+        ).astype(np.float32)
+        body = enough & (fraction >= s.min_static_fraction)
+        return BodyMask(~_clean(body, s), fraction, self.n_seen, self.n_pairs)
+
+
+def _clean(body: np.ndarray, settings: BodyMaskSettings) -> np.ndarray:
+    """Body pixels without specks below ``min_area``, widened by ``margin`` (seam wraps)."""
+    import cv2
+
+    if not body.any():
+        return body
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(body.astype(np.uint8), connectivity=8)
+    big = stats[:, cv2.CC_STAT_AREA] >= max(1.0, settings.min_area * body.size)
+    big[0] = False  # the background label
+    body = big[labels]
+    radius = int(round(settings.margin * body.shape[1]))
+    if radius and body.any():
+        kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
+        padded = _wrap_pad(body.astype(np.uint8), radius)
+        body = cv2.dilate(padded, kernel)[:, radius:-radius] > 0
+    return body
+
+
+def detect_body_mask(greys, settings: BodyMaskSettings = BodyMaskSettings()) -> BodyMask:
+    """Camera-riding content over a sequence of grey panoramas (pure array function).
+
+    Parameters
+    ----------
+    greys : iterable of ndarray (H, W), uint8
+        Panoramas of one camera, in one projection (sizes may differ; the first one's aspect
+        is used). Every pair among them is compared.
+    settings : BodyMaskSettings
+
+    Returns
+    -------
+    BodyMask
+    """
+    votes = StaticVotes(settings)
+    for grey in greys:
+        votes.add(grey)
+    return votes.mask()
+
+
+def _sample(n: int, max_frames: int) -> np.ndarray:
+    """At most ``max_frames`` indices of ``range(n)``, evenly spread."""
+    if n <= max_frames:
+        return np.arange(n)
+    return np.unique(np.round(np.linspace(0, n - 1, max_frames)).astype(int))
+
+
+def dataset_body_mask(
+    dataset,
+    settings: BodyMaskSettings = BodyMaskSettings(),
+    cache_dir: str | os.PathLike | None = None,
+    indices=None,
+) -> BodyMask:
+    """:func:`detect_body_mask` over a dataset's images, cached on their content.
+
+    Parameters
+    ----------
+    dataset : alvimg.dataset.Dataset
+    settings : BodyMaskSettings
+    cache_dir : the stage cache root; the result is kept in ``bodymask-<hash>.npz`` there,
+        keyed by the settings and every sampled image's bytes. None = no cache.
+    indices : captures to use (default: all); sampled down to ``max_frames``.
+
+    Unreadable images are skipped (the features stage reports them).
+    """
+    from alvimg.loading import read_image
+
+    idx = np.arange(len(dataset)) if indices is None else np.asarray(list(indices), int)
+    idx = idx[_sample(len(idx), settings.max_frames)]
+    paths, digests = [], []
+    for i in idx:
+        path = dataset.image_path(int(i))
+        try:
+            digests.append(file_digest(path))
+        except OSError:
+            continue
+        paths.append(path)
+    key = settings_hash((BODYMASK_VERSION, asdict(settings), digests), length=16)
+    cache_file = None if cache_dir is None else Path(cache_dir) / f"bodymask-{key}.npz"
+    if cache_file is not None and cache_file.is_file():
+        try:
+            with np.load(cache_file) as f:
+                return BodyMask(
+                    f["keep"], f["static_fraction"], int(f["n_frames"]), int(f["n_pairs"])
+                )
+        except Exception:  # a damaged cache file is simply redone
+            pass
+    votes = StaticVotes(settings)
+    for path in paths:
+        try:
+            # Decoded near the working width (JPEGs at a reduced scale), then resized.
+            grey = read_image(path, dataset.projection, max_width=2 * settings.width)
+        except AlvimgError:
+            continue
+        votes.add(grey)
+    found = votes.mask()
+    if cache_file is not None:
+        with atomic_path(cache_file, suffix=".npz") as tmp:
+            np.savez(
+                tmp,
+                keep=found.keep,
+                static_fraction=found.static_fraction,
+                n_frames=found.n_frames,
+                n_pairs=found.n_pairs,
+            )
+    logger.info(
+        "body mask: %.1f%% of the frame over %d frames (%d moved pairs)",
+        100 * found.fraction,
+        found.n_frames,
+        found.n_pairs,
+    )
+    return found
+
+
+def write_mask_png(path: str | os.PathLike, keep: np.ndarray) -> Path:
+    """Write a keep-mask (bool (H, W)) as an 8-bit PNG, white = keep, atomically."""
+    import cv2
+
+    with atomic_path(path, suffix=".png") as tmp:
+        if not cv2.imwrite(str(tmp), keep.astype(np.uint8) * 255):
+            raise AlvimgError(f"{path}: cannot write the mask image")
+    return Path(path)
+
+
+def panorama_size(dataset, max_width: int) -> tuple[int, int]:
+    """(width, height) of the dataset's first readable panorama after ``max_width``."""
+    from alvimg.loading import image_size
+
+    for i in range(len(dataset)):
+        try:
+            width, height = image_size(dataset.image_path(i))
+        except (OSError, AlvimgError):
+            continue
+        if max_width and width > max_width:
+            height, width = int(round(height * max_width / width)), max_width
+        return width, height
+    raise AlvimgError(f"{dataset.root}: no readable panorama to size the body mask")
+
+
+def apply_body_mask(
+    dataset,
+    features,
+    out_dir: str | os.PathLike,
+    cache_dir: str | os.PathLike | None = None,
+    settings: BodyMaskSettings = BodyMaskSettings(),
+    indices=None,
+):
+    """Find camera-riding content and return the feature settings that mask it.
+
+    With ``features.auto_mask`` off, nothing is done. Otherwise the mask is found over the
+    dataset (:func:`dataset_body_mask`); when it removes anything, ``<out_dir>/body_mask.png``
+    (white = keep, at the panoramas' resolution) is written, combined with ``features.mask``
+    if one is given, and the returned settings point at it (its content keys the feature
+    cache). A dataset without such content gets its settings back unchanged.
+
+    Parameters
+    ----------
+    dataset : alvimg.dataset.Dataset
+    features : alvimg.features.FeatureSettings
+    out_dir : where ``body_mask.png`` goes.
+    cache_dir : the stage cache root (None = no cache).
+    indices : captures that take part (default: all).
+
+    Returns
+    -------
+    features : FeatureSettings (with ``mask`` set where a body was found)
+    body : BodyMask or None (None when ``auto_mask`` is off)
+    """
+    from alvimg.features import load_mask
+
+    if not features.auto_mask:
+        return features, None
+    body = dataset_body_mask(dataset, settings, cache_dir, indices)
+    if not body.found:
+        return features, body
+    width, height = panorama_size(dataset, features.max_width)
+    keep = body.keep_at(width, height)
+    if features.mask:
+        keep &= load_mask(features.mask, width, height)
+    path = write_mask_png(Path(out_dir) / BODY_MASK_PNG, keep)
+    return replace(features, mask=str(path.resolve())), body
+
+
+def mask_features(features, keep: np.ndarray):
+    """The keypoints of ``features`` whose pixel ``keep`` (bool (h, w), any size) keeps.
+
+    For features extracted before a mask was known (the online agent's home snapshot).
+    """
+    from alvimg.features import Features
+
+    h, w = keep.shape
+    cols = np.clip(((features.uv[:, 0] + 0.5) * w / features.width).astype(np.intp), 0, w - 1)
+    rows = np.clip(((features.uv[:, 1] + 0.5) * h / features.height).astype(np.intp), 0, h - 1)
+    ok = keep[rows, cols]
+    return Features(
+        features.uv[ok],
+        features.bearings_cam[ok],
+        features.descriptors[ok],
+        features.size[ok],
+        features.response[ok],
+        features.width,
+        features.height,
+        dict(features.meta),
+    )
+
+
+__all__ = [
+    "BODY_MASK_PNG",
+    "BodyMask",
+    "BodyMaskSettings",
+    "StaticVotes",
+    "apply_body_mask",
+    "dataset_body_mask",
+    "detect_body_mask",
+    "mask_features",
+    "panorama_size",
+    "write_mask_png",
+]
