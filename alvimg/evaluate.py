@@ -13,12 +13,13 @@ from __future__ import annotations
 
 import csv
 import io
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
 from alvimg.align import ALIGN_MODES, AlignSettings
+from alvimg.bodymask import apply_body_mask
 from alvimg.conventions import angular_error
 from alvimg.dataset import Dataset
 from alvimg.errors import AlvimgError, DatasetError
@@ -735,6 +736,9 @@ def run_evaluate(
     timer = StageTimer()
     with timer("load"):
         dataset, n_homes, out_dir, cache_dir = _open(source, settings, out_dir, cache_dir)
+        # Camera-riding content (an operator, a robot's body) is masked like a black band.
+        features, body = apply_body_mask(dataset, settings.features, out_dir, cache_dir)
+        settings = replace(settings, features=features)
     with timer("poses"):
         poses = load_poses(dataset, settings.poses, cache_dir)
     warnings: list[str] = []
@@ -788,6 +792,7 @@ def run_evaluate(
     metrics = _metrics(
         settings, dataset, poses, sp, n_homes, scores, rr_used, alignment, warnings, cache_dir
     )
+    metrics["body_mask"] = None if body is None else body.summary()
     report = None
     if settings.figures:
         from alvimg.report import ReportData, write_report
@@ -860,6 +865,11 @@ def summary_text(metrics: dict) -> str:
         )
     elif a.get("n_not_aligned"):
         lines.append(f"{a['mode']} alignment: {a['n_not_aligned']} of {a['n_pairs']} not aligned")
+    if (metrics.get("body_mask") or {}).get("found"):
+        lines.append(
+            f"camera-riding content masked: {100 * metrics['body_mask']['fraction']:.1f}% of "
+            "the frame (body_mask.png)"
+        )
     if metrics.get("n_same_spot"):
         lines.append(
             f"{metrics['n_same_spot']} pair(s) at the same spot (no true bearing) left out"

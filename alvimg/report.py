@@ -425,6 +425,60 @@ def _fig_vector_fields(path, v: _View) -> None:
     plt.close(fig)
 
 
+def _body_mask_file(v: _View) -> Path | None:
+    """The camera-body mask this run applied (``body_mask.png``), or None."""
+    from alvimg.bodymask import BODY_MASK_PNG
+
+    mask = Path(v.settings.features.mask) if v.settings.features.mask else None
+    return mask if mask is not None and mask.name == BODY_MASK_PNG and mask.is_file() else None
+
+
+def body_mask_figure(path, panorama: np.ndarray, keep: np.ndarray, title: str) -> None:
+    """One panorama with the camera-riding content found in it shaded, and the mask's outline.
+
+    Parameters
+    ----------
+    path : the PNG to write.
+    panorama : ndarray (H, W), uint8, a grey panorama of the dataset.
+    keep : ndarray of bool (H, W), the keep-mask (False = masked).
+    title : the figure's title.
+    """
+    plt = pyplot()
+    height, width = panorama.shape
+    shaded = np.dstack([panorama] * 3).astype(np.float32) / 255.0
+    shaded[~keep] = 0.35 * shaded[~keep] + 0.65 * np.array([1.0, 0.3, 0.1])
+    fig, ax = plt.subplots(figsize=(7.2, 3.9))
+    ax.imshow(shaded, extent=(-180, 180, -90, 90), interpolation="nearest")
+    ax.contour(
+        np.linspace(-180, 180, width),
+        np.linspace(90, -90, height),
+        (~keep).astype(float),
+        levels=[0.5],
+        colors="orangered",
+        linewidths=0.8,
+    )
+    ax.set_xlabel("longitude (deg, 0 = camera front)")
+    ax.set_ylabel("row (deg)")
+    ax.set_title(_short_ids(title, width=70), fontsize=10)
+    _save(fig, Path(path))
+    plt.close(fig)
+
+
+def _fig_body_mask(path, v: _View) -> None:
+    from alvimg.features import load_mask
+    from alvimg.loading import read_image
+
+    grey = read_image(v.dataset.image_path(v.field_home), v.dataset.projection, max_width=1024)
+    keep = load_mask(_body_mask_file(v), grey.shape[1], grey.shape[0])
+    body_mask_figure(
+        path,
+        grey,
+        keep,
+        f"camera-riding content masked ({100 * (1 - keep.mean()):.1f}% of the frame), "
+        f"on {v.dataset.ids[v.field_home]}",
+    )
+
+
 # Figure key -> (draw(path, view), whether this report has it); report.md keeps this order.
 FIGURES = {
     "vector_field": (_fig_vector_field, lambda v: True),
@@ -435,6 +489,7 @@ FIGURES = {
         lambda v: "aae_by_distance_deg" in next(iter(v.results.values())).metrics,
     ),
     "vector_fields": (_fig_vector_fields, lambda v: len(v.results) > 1),
+    "body_mask": (_fig_body_mask, lambda v: _body_mask_file(v) is not None),
 }
 
 
@@ -578,6 +633,7 @@ def _markdown(dataset, metrics, settings, field_home, drawn) -> str:
         "error_cumulative": "Cumulative error of every method",
         "aae_by_distance": "Error by distance from home",
         "vector_fields": "Every method side by side",
+        "body_mask": "Camera-riding content masked",
     }
     captions = {
         "vector_field": f"Homing vector field for home {dataset.ids[field_home]} (star): arrows "
@@ -590,6 +646,9 @@ def _markdown(dataset, metrics, settings, field_home, drawn) -> str:
         "position and home.",
         "vector_fields": f"Every method's homing directions to home {dataset.ids[field_home]} "
         f"(crosses: no direction).",
+        "body_mask": "Pixels that stayed put while the scene moved (the camera's own body, an "
+        "operator, a pole), found over the dataset and masked before feature extraction "
+        "(shaded; `body_mask.png`, white = kept). `--no-auto-mask` turns it off.",
     }
     for key, name in drawn.items():
         lines += ["", f"## {titles[key]}", "", f"![{key}]({name})", "", captions[key]]
