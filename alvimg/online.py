@@ -35,6 +35,7 @@ from alvimg.align import (
     visual_compass_spectra,
 )
 from alvimg.alv import homing_direction
+from alvimg.bodymask import BodyMaskSettings, StaticVotes, mask_features
 from alvimg.conventions import (
     Projection,
     angular_error,
@@ -73,6 +74,9 @@ class OnlineSettings:
     features: FeatureSettings = field(default_factory=FeatureSettings)  # SIFT extraction
     matching: MatchSettings = field(default_factory=MatchSettings)  # descriptor matching
     alignment: AlignSettings = field(default_factory=AlignSettings)  # RANSAC, visual compass
+    # Camera-riding content, found over the frames the agent has seen (home and currents)
+    # while features.auto_mask is on; a short history keeps each frame's cost bounded.
+    body_mask: BodyMaskSettings = field(default_factory=lambda: BodyMaskSettings(max_frames=12))
 
     def __post_init__(self) -> None:
         if self.align not in ONLINE_ALIGN:
@@ -205,6 +209,12 @@ class HomingAgent:
     ) -> None:
         self.projection = projection or Projection()
         self.settings = settings or OnlineSettings()
+        # Camera-riding content: every frame seen (homes and currents) is compared with the
+        # last few; once some stays put while the scene moves, it is masked in the home's and
+        # the current's keypoints (alvimg.bodymask).
+        self.body_votes = (
+            StaticVotes(self.settings.body_mask) if self.settings.features.auto_mask else None
+        )
         self.set_home(home, home_heading_rad, home_features)
 
     def set_home(self, home, heading_rad: float | None = None, features=None) -> None:
@@ -223,6 +233,8 @@ class HomingAgent:
         self._home_source = home
         self._home_grey = grey
         self._home_spectra = None
+        if self.body_votes is not None and grey is not None:
+            self.body_votes.add(grey)
 
     def _holistic_images(self, grey):
         """Loader of capture 0 (home) and 1 (current) grey panoramas for holistic methods."""
@@ -247,8 +259,19 @@ class HomingAgent:
         grey, mask = grey_image(
             image, self.projection, "current image", self.settings.features.max_width
         )
+        if self.body_votes is not None:
+            self.body_votes.add(grey)
+            body = self.body_votes.mask()
+            if body.found:
+                keep = body.keep_at(grey.shape[1], grey.shape[0])
+                mask = keep if mask is None else mask & keep
         feats = extract_features(grey, self.projection, self.settings.features, mask=mask)
         return self.home_direction_from_features(feats, heading_rad, lambda: grey, t0)
+
+    def body_mask(self):
+        """The camera-riding content found so far (:class:`alvimg.bodymask.BodyMask`), or None
+        with ``features.auto_mask`` off."""
+        return None if self.body_votes is None else self.body_votes.mask()
 
     def home_direction_from_features(
         self, features, heading_rad: float | None = None, grey=None, t0: float | None = None
@@ -262,6 +285,9 @@ class HomingAgent:
         s = self.settings
         heading_rad = _finite(heading_rad)
         home_f, cur_f = self.home_features, features
+        body = self.body_mask()
+        if body is not None and body.found:
+            home_f = mask_features(home_f, body.keep)
         mode = s.align
         if mode == "auto":
             both = np.isfinite(heading_rad) and np.isfinite(self.home_heading_rad)

@@ -149,7 +149,10 @@ def _mask(ctx, param, value):
     "--auto-mask/--no-auto-mask",
     default=_F.auto_mask,
     show_default=True,
-    help="Mask the black band a 360 camera leaves at the top or bottom (tripod, robot).",
+    help="Automatic masks: the black band a 360 camera leaves at the top or bottom "
+    "(tripod, robot), and content that rides with the camera (its operator, a pole, the "
+    "robot's body: pixels that stay put while the scene moves), found over the dataset and "
+    "written to <out>/body_mask.png.",
 )
 @click.option(
     "--guided/--no-guided",

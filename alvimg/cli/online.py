@@ -14,9 +14,10 @@ from alvimg.homing import METHOD_INFO
 from alvimg.online import ONLINE_ALIGN, OnlineSettings
 
 
-def _settings(method: str, align: str, max_width: int | None = None):
-    features = FeatureSettings() if max_width is None else FeatureSettings(max_width=max_width)
-    return OnlineSettings(method=method, align=align, features=features)
+def _settings(method: str, align: str, max_width: int | None = None, **features):
+    if max_width is not None:
+        features["max_width"] = max_width
+    return OnlineSettings(method=method, align=align, features=FeatureSettings(**features))
 
 
 def _common(f):
@@ -84,6 +85,19 @@ def _common(f):
     help="Working width: wider panoramas are downscaled to it while decoding, which bounds "
     f"memory [default: {FeatureSettings.max_width}].",
 )
+@click.option(
+    "--mask",
+    type=click.Path(exists=True, dir_okay=False, path_type=Path),
+    default=None,
+    help="Mask image (white = use), e.g. the body_mask.png evaluate wrote for this camera.",
+)
+@click.option(
+    "--auto-mask/--no-auto-mask",
+    default=FeatureSettings.auto_mask,
+    show_default=True,
+    help="Automatic masks: black bands; content riding with the camera needs a sequence "
+    "(the online agent, evaluate), not two frames: pass its body_mask.png with --mask.",
+)
 @click.option("--json", "as_json", is_flag=True, help="Print the result as JSON.")
 @_common
 def home(
@@ -94,6 +108,8 @@ def home(
     projection,
     vertical_fov_deg,
     max_width,
+    mask,
+    auto_mask: bool,
     as_json: bool,
     method: str,
     align: str,
@@ -117,7 +133,9 @@ def home(
         snapshot,
         rad(home_heading_deg, "--home-heading"),
         Projection(projection, fov),
-        _settings(method, align, max_width),
+        _settings(
+            method, align, max_width, mask=str(mask.resolve()) if mask else "", auto_mask=auto_mask
+        ),
     )
     result = agent.home_direction(current, rad(heading_deg, "--heading"))
     # to_json writes NaN as null: "NaN" is not JSON.

@@ -1,0 +1,233 @@
+"""Camera-riding content (alvimg.bodymask): found where it stays put, nowhere else.
+
+Truth: a textured body painted at the same pixels of every rendered frame
+(alvimg.render.rider), the rendering camera's exact headings, and the garden walk's operator
+and pole in the bottom band of real frames.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+from shared_data import SHARED
+
+from alvimg.bodymask import (
+    BODY_MASK_PNG,
+    BodyMaskSettings,
+    StaticVotes,
+    dataset_body_mask,
+    detect_body_mask,
+    mask_features,
+)
+from alvimg.conventions import angular_error
+from alvimg.dataset import load_dataset
+
+ROOT = Path(__file__).resolve().parents[1]
+GARDEN_WALK = SHARED / "real_multiview" / "garden_walk"
+
+
+def _textured(rng, height: int, width: int) -> np.ndarray:
+    import cv2
+
+    noise = rng.normal(size=(height, width)).astype(np.float32)
+    tex = cv2.GaussianBlur(noise, (0, 0), 1.5)
+    return np.clip(128 + 300 * tex, 0, 255).astype(np.uint8)
+
+
+def test_a_blob_that_stays_put_under_turns_is_found_and_nothing_else():
+    rng = np.random.default_rng(3)
+    scene = _textured(rng, 128, 256)
+    blob = _textured(rng, 128, 256)
+    inside = np.zeros((128, 256), bool)
+    inside[100:, 40:120] = True
+    plain, ridden = [], []
+    for shift in rng.integers(10, 246, size=6):  # pure turns: every scene pixel moves
+        frame = np.roll(scene, int(shift), axis=1)
+        plain.append(frame)
+        ridden.append(np.where(inside, blob, frame))
+    settings = BodyMaskSettings(width=256)
+    assert not detect_body_mask(plain, settings).found
+    found = detect_body_mask(ridden, settings)
+    masked = ~found.keep
+    assert found.n_pairs == 15
+    assert masked[inside].mean() > 0.95  # the blob
+    # Outside it, only the margin around it (1.5% of the width, 4 px, and the smoothing).
+    far = np.ones_like(inside)
+    far[90:, 30:130] = False
+    assert not masked[far].any()
+
+
+def test_a_camera_standing_still_is_no_evidence():
+    rng = np.random.default_rng(4)
+    frame = _textured(rng, 128, 256)
+    votes = StaticVotes(BodyMaskSettings(width=256))
+    for _ in range(4):
+        votes.add(frame)
+    assert votes.n_pairs == 0 and not votes.mask().found
+
+
+@pytest.fixture(scope="module")
+def rider_grids(office_dataset, tmp_path_factory):
+    """A 3 x 3 office grid 1 m apart, 512 px, without a compass; and a copy with a rider.
+
+    Without the compass the rotation comes from the images alone, as on the garden walk; a
+    metre apart the scene shares fewer matches, so the rider's can outvote them.
+    """
+    from alvimg.render.rider import add_rider
+
+    src = office_dataset(width=512, spacing=1.0, seed=1)
+    base = tmp_path_factory.mktemp("rider")
+    plain = base / "plain"
+    shutil.copytree(src, plain)
+    rows = list(csv.DictReader(open(plain / "captures.csv", newline="")))
+    with open(plain / "captures.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, [k for k in rows[0] if k != "heading"])
+        writer.writeheader()
+        writer.writerows([{k: v for k, v in r.items() if k != "heading"} for r in rows])
+    return plain, add_rider(plain, base / "rider")
+
+
+def _rotation_errors_deg(out: Path, dataset: Path) -> np.ndarray:
+    """Features-aligned rotation error of every aligned pair against the true headings."""
+    truth = {
+        r["id"]: float(r["heading_true"]) for r in csv.DictReader(open(dataset / "captures.csv"))
+    }
+    rows = [r for r in csv.DictReader(open(out / "pairs.csv")) if r["method"] == "alv_matched"]
+    ok = [r for r in rows if r["aligned"] in ("1", "True", "true")]
+    est = np.deg2rad([float(r["delta_deg"]) for r in ok])
+    true = np.deg2rad([truth[r["current"]] - truth[r["home"]] for r in ok])
+    return np.rad2deg(angular_error(est, true))
+
+
+def test_rider_masked_rotation_error_near_zero_against_unmasked(rider_grids, tmp_path):
+    from alvimg.cli import cli
+
+    plain, rider = rider_grids
+    results = {}
+    for name, flag in (("masked", "--auto-mask"), ("unmasked", "--no-auto-mask")):
+        out = tmp_path / name
+        args = ["evaluate", str(rider), "-o", str(out), "--align", "features", "-j", "1"]
+        args += ["--methods", "alv_matched", flag]
+        run = CliRunner().invoke(cli, args + (["--no-figures"] if name == "unmasked" else []))
+        assert run.exit_code == 0, run.output
+        results[name] = (
+            _rotation_errors_deg(out, rider),
+            json.loads((out / "metrics.json").read_text()),
+        )
+    masked, m_metrics = results["masked"]
+    unmasked, u_metrics = results["unmasked"]
+    # Measured: mean 0.33 deg masked (60 of 72 pairs aligned), 22.8 deg unmasked (66 of 72).
+    assert masked.mean() < 1.0 and len(masked) >= 48
+    assert unmasked.mean() > 10.0
+    body = m_metrics["body_mask"]
+    # The rider covers 15% of the rows, up to 23% behind the camera; plus the margin.
+    assert body["found"] and 0.15 < body["fraction"] < 0.3
+    out = tmp_path / "masked"
+    assert (out / BODY_MASK_PNG).is_file()
+    assert "![body_mask](body_mask.png)" in (out / "report.md").read_text()
+    assert (out / "body_mask.png").is_file() and (out / "body_mask.png").stat().st_size > 0
+    assert (
+        "camera-riding content masked"
+        in CliRunner()
+        .invoke(
+            cli,
+            [
+                "evaluate",
+                str(rider),
+                "-o",
+                str(out),
+                "--align",
+                "features",
+                "-j",
+                "1",
+                "--methods",
+                "alv_matched",
+                "--no-figures",
+            ],
+        )
+        .output
+    )
+    # --no-auto-mask: no search, no mask file.
+    assert u_metrics["body_mask"] is None
+    assert not (tmp_path / "unmasked" / BODY_MASK_PNG).exists()
+
+
+@pytest.mark.parametrize("which", ["render", "office_grid"])
+def test_nothing_is_masked_without_a_rider(rider_grids, which):
+    root = rider_grids[0] if which == "render" else ROOT / "datasets" / "office_grid"
+    found = dataset_body_mask(load_dataset(root))
+    assert found.n_pairs > 0 and not found.found
+
+
+def test_the_online_agent_finds_the_rider_over_the_frames_it_sees(rider_grids):
+    from alvimg.online import HomingAgent, OnlineSettings
+
+    rider = load_dataset(rider_grids[1])
+    agent = HomingAgent(rider.image_path(0), settings=OnlineSettings(align="features"))
+    for i in range(1, len(rider)):
+        result = agent.home_direction(rider.image_path(i))
+    body = agent.body_mask()
+    assert body.found and 0.15 < body.fraction < 0.3
+    assert result.n_home_features < len(agent.home_features)  # the home's rider keypoints go
+    keep = body.keep_at(agent.home_features.width, agent.home_features.height)
+    kept = mask_features(agent.home_features, keep)
+    rows = np.rint(kept.uv[:, 1]).astype(int).clip(0, keep.shape[0] - 1)
+    cols = np.rint(kept.uv[:, 0]).astype(int) % keep.shape[1]
+    assert keep[rows, cols].all()
+
+
+@pytest.fixture(scope="module")
+def garden(tmp_path_factory):
+    images = GARDEN_WALK / "images"
+    if not images.is_dir():
+        pytest.skip(f"shared data absent: {images}")
+    root = tmp_path_factory.mktemp("garden") / "garden_walk"
+    shutil.copytree(images, root / "images")
+    names = sorted(p.name for p in (root / "images").glob("*.jpg"))
+    (root / "captures.csv").write_text("image\n" + "".join(f"images/{n}\n" for n in names))
+    return load_dataset(root)
+
+
+def test_garden_walk_mask_covers_the_bottom_band_only(garden):
+    found = dataset_body_mask(garden)
+    masked = ~found.keep
+    height = masked.shape[0]
+    assert found.found and found.n_pairs == 44  # frames 01 and 02 from one spot say nothing
+    assert not masked[: int(0.85 * height)].any()
+    # Measured 12.2% of the bottom 15% (the pole and the hands; the heads sway too much).
+    assert masked[int(0.85 * height) :].mean() > 0.06
+    assert found.fraction < 0.05
+
+
+def test_garden_walk_same_pixel_matches_drop_with_the_mask(garden):
+    """Ratio-test matches within 3 px of the same pixel, pairs 2-4 frames apart, 1024 px,
+    every latitude: measured 87 -> 27 over the 21 pairs."""
+    from alvimg.features import FeatureSettings, MatchSettings, extract_features, match_features
+    from alvimg.loading import read_image
+
+    keep = None
+    settings = FeatureSettings(max_width=1024, lat_band_deg=(-90.0, 90.0))
+    greys = [
+        read_image(garden.image_path(i), garden.projection, max_width=1024)
+        for i in range(len(garden))
+    ]
+    keep = dataset_body_mask(garden).keep_at(greys[0].shape[1], greys[0].shape[0])
+    totals = []
+    for mask in (None, keep):
+        feats = [extract_features(g, garden.projection, settings, mask=mask) for g in greys]
+        same = 0
+        for i in range(len(feats)):
+            for j in range(i + 2, min(len(feats), i + 5)):
+                m = match_features(feats[i], feats[j], MatchSettings())
+                d = feats[i].uv[m[:, 0]] - feats[j].uv[m[:, 1]]
+                d[:, 0] = (d[:, 0] + feats[i].width / 2) % feats[i].width - feats[i].width / 2
+                same += int((np.hypot(*d.T) < 3).sum())
+        totals.append(same)
+    before, after = totals
+    assert before >= 40 and after <= before / 2
