@@ -188,8 +188,9 @@ def test_rerun_uses_the_cache_and_home_option(office, tmp_path):
     cache = tmp_path / "cache"
     run_cli(office, "-o", tmp_path / "a", "--cache", cache, "--workers", "1", "--no-figures")
     files = sorted(p for p in cache.rglob("*.npz"))
-    # One per image, one per row of pairs (the last has none), one per default method.
-    assert len(files) == 9 + 8 + 4
+    # One per image, one per row of pairs (the last has none), one per default method, and
+    # the camera-body search's result (alvimg.bodymask).
+    assert len(files) == 9 + 8 + 4 + 1
     assert len(list(cache.glob("homing/*.npz"))) == 4
     stamps = [p.stat().st_mtime_ns for p in files]
     result = run_cli(
