@@ -22,7 +22,7 @@ from __future__ import annotations
 import csv
 import io
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -35,7 +35,7 @@ from alvimg.align import (
     visual_compass_spectra,
 )
 from alvimg.alv import homing_direction
-from alvimg.bodymask import BodyMaskSettings, StaticVotes, mask_features
+from alvimg.bodymask import BodyMaskSettings, StaticVotes, apply_body_mask, mask_features
 from alvimg.conventions import (
     Projection,
     angular_error,
@@ -511,6 +511,9 @@ def replay(
         h %= len(ds)
     else:
         h = ds.index(str(home))
+    # Camera-riding content, found over the whole log (out_dir/body_mask.png where found).
+    features, _ = apply_body_mask(ds, settings.features, out_dir, cache_dir)
+    settings = replace(settings, features=features)
     feats, problems = extract_dataset_features(ds, settings.features, cache_dir, workers=workers)
     if h in problems:
         raise AlvimgError(f"home frame {ds.ids[h]}: {problems[h]}")

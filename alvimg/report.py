@@ -433,7 +433,9 @@ def _body_mask_file(v: _View) -> Path | None:
     return mask if mask is not None and mask.name == BODY_MASK_PNG and mask.is_file() else None
 
 
-def body_mask_figure(path, panorama: np.ndarray, keep: np.ndarray, title: str) -> None:
+def body_mask_figure(
+    path, panorama: np.ndarray, keep: np.ndarray, title: str, vertical_fov_deg=(-90.0, 90.0)
+) -> None:
     """One panorama with the camera-riding content found in it shaded, and the mask's outline.
 
     Parameters
@@ -442,23 +444,25 @@ def body_mask_figure(path, panorama: np.ndarray, keep: np.ndarray, title: str) -
     panorama : ndarray (H, W), uint8, a grey panorama of the dataset.
     keep : ndarray of bool (H, W), the keep-mask (False = masked).
     title : the figure's title.
+    vertical_fov_deg : latitudes (deg) of the bottom and top edges (the rows' axis labels).
     """
     plt = pyplot()
+    lo, hi = vertical_fov_deg
     height, width = panorama.shape
     shaded = np.dstack([panorama] * 3).astype(np.float32) / 255.0
     shaded[~keep] = 0.35 * shaded[~keep] + 0.65 * np.array([1.0, 0.3, 0.1])
     fig, ax = plt.subplots(figsize=(7.2, 3.9))
-    ax.imshow(shaded, extent=(-180, 180, -90, 90), interpolation="nearest")
+    ax.imshow(shaded, extent=(-180, 180, lo, hi), aspect="auto", interpolation="nearest")
     ax.contour(
         np.linspace(-180, 180, width),
-        np.linspace(90, -90, height),
+        np.linspace(hi, lo, height),
         (~keep).astype(float),
         levels=[0.5],
         colors="orangered",
         linewidths=0.8,
     )
     ax.set_xlabel("longitude (deg, 0 = camera front)")
-    ax.set_ylabel("row (deg)")
+    ax.set_ylabel("latitude (deg)")
     ax.set_title(_short_ids(title, width=70), fontsize=10)
     _save(fig, Path(path))
     plt.close(fig)
@@ -476,6 +480,7 @@ def _fig_body_mask(path, v: _View) -> None:
         keep,
         f"camera-riding content masked ({100 * (1 - keep.mean()):.1f}% of the frame), "
         f"on {v.dataset.ids[v.field_home]}",
+        v.dataset.projection.vertical_fov_deg,
     )
 
 

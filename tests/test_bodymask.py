@@ -231,3 +231,15 @@ def test_garden_walk_same_pixel_matches_drop_with_the_mask(garden):
         totals.append(same)
     before, after = totals
     assert before >= 40 and after <= before / 2
+
+
+def test_replay_masks_the_rider_found_over_the_log(rider_grids, tmp_path):
+    from alvimg.features import FeatureSettings
+    from alvimg.online import OnlineSettings, replay
+
+    for auto in (True, False):
+        settings = OnlineSettings(align="features", features=FeatureSettings(auto_mask=auto))
+        replay(rider_grids[1], None, tmp_path / str(auto), settings, workers=1, plot=False)
+        written = json.loads((tmp_path / str(auto) / "replay.json").read_text())["settings"]
+        assert (tmp_path / str(auto) / BODY_MASK_PNG).is_file() == auto
+        assert written["features"]["mask"].endswith(BODY_MASK_PNG) == auto
