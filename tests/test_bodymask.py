@@ -243,3 +243,21 @@ def test_replay_masks_the_rider_found_over_the_log(rider_grids, tmp_path):
         written = json.loads((tmp_path / str(auto) / "replay.json").read_text())["settings"]
         assert (tmp_path / str(auto) / BODY_MASK_PNG).is_file() == auto
         assert written["features"]["mask"].endswith(BODY_MASK_PNG) == auto
+
+
+def test_home_takes_the_mask_evaluate_wrote(rider_grids, tmp_path):
+    from alvimg.bodymask import write_mask_png
+    from alvimg.cli import cli
+    from alvimg.render.rider import rider_layer
+
+    rider = load_dataset(rider_grids[1])
+    inside, _ = rider_layer(512, 256)
+    mask = write_mask_png(tmp_path / BODY_MASK_PNG, ~inside)
+    pair = [str(rider.image_path(0)), str(rider.image_path(4))]
+    counts = {}
+    for extra in ([], ["--mask", str(mask)], ["--no-auto-mask"]):
+        run = CliRunner().invoke(cli, ["home", *pair, "--align", "features", "--json", *extra])
+        assert run.exit_code == 0, run.output
+        counts[" ".join(extra[:1])] = json.loads(run.output)["n_home_features"]
+    # Two frames are no sequence: nothing is found by itself; the given mask removes the rider.
+    assert counts["--mask"] < counts[""] == counts["--no-auto-mask"]
