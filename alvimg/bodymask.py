@@ -13,8 +13,8 @@ The rule, per pixel of a downscaled panorama (``BodyMaskSettings.width``):
   aperture problem (a horizontal edge, which a sideways shift leaves alike).
 - In a pair of frames it *stayed put* where the two frames differ there by less than the frame
   differs from itself shifted by ``static_deg`` in its least-textured direction.
-- A pair *moved* where fewer than ``1 - min_moved_fraction`` of its informative pixels stayed
-  put (a camera standing still says nothing about what rides with it).
+- A pair *moved* where at least ``min_moved_fraction`` of its informative pixels did not
+  stay put (a camera standing still says nothing about what rides with it).
 - Camera-riding content is where a pixel stayed put in at least ``min_static_fraction`` of the
   moved pairs in which it was informative (and at least ``min_pairs`` of them). The scene
   stays put at a pixel only by coincidence (a distant point when the camera did not turn, the
@@ -27,8 +27,10 @@ resized to the panoramas (:meth:`BodyMask.keep_at`).
 Limits: content on the camera is told from the scene only by the scene's motion at the same
 pixels. A camera that never turns, among distant scenery, leaves that scenery at the same
 pixels too (under pure translation a point at infinity does not move), so it would be masked
-with the body; a body that sways by more than ``static_deg`` (an operator's head) is not
-found. :func:`dataset_body_mask` runs it over a dataset (cached on the images' content),
+with the body, and so would a periodic texture that the translations shift by whole periods
+(a rendered office ceiling on a 1 m grid at fixed headings: 11% of the frame; at random
+headings nothing). A body that sways by more than ``static_deg`` (an operator's head) is not
+found, nor one under exposure changes larger than its texture. :func:`dataset_body_mask` runs it over a dataset (cached on the images' content),
 :class:`StaticVotes` frame by frame (the online agent), and :func:`apply_body_mask` writes the
 mask into an output folder and returns the feature settings that use it.
 """
@@ -56,7 +58,11 @@ class BodyMaskSettings:
     static_deg: float = 1.4  # moving less than this (2 px at 512, 4 px at 1024) is staying put
     texture_level: float = 6.0  # grey levels (rms) a static_deg shift must change to inform
     smooth_px: float = 2.0  # Gaussian window (working pixels) of the local differences
-    min_moved_fraction: float = 0.5  # a pair counts if this share of its pixels moved
+    # A pair counts if this share of its informative pixels moved: a camera standing still
+    # moves a few percent (the garden walk's frames 01-02: 4.7%, wind and noise), a moving one
+    # most of the scene, but where the body carries most of the texture (a rider on a
+    # rendered room of blank walls) only 41-48% of the pixels move.
+    min_moved_fraction: float = 0.25
     min_static_fraction: float = 0.5  # stayed put in this share of the moved pairs: on camera
     min_pairs: int = 3  # ... and informative in at least this many moved pairs
     min_area: float = 2e-4  # fraction of the frame: smaller specks are chance, not a body

@@ -261,3 +261,14 @@ def test_home_takes_the_mask_evaluate_wrote(rider_grids, tmp_path):
         counts[" ".join(extra[:1])] = json.loads(run.output)["n_home_features"]
     # Two frames are no sequence: nothing is found by itself; the given mask removes the rider.
     assert counts["--mask"] < counts[""] == counts["--no-auto-mask"]
+
+
+def test_a_rider_carrying_most_of_the_texture_is_still_found(office_dataset, tmp_path):
+    """The paper's blank walls with sparse blobs: the rider holds most of the informative
+    pixels, so only 41-48% of them move between frames (a still camera: a few percent)."""
+    from alvimg.render.rider import add_rider
+
+    walls = office_dataset("walls", width=512, spacing=1.0, seed=2)
+    assert not dataset_body_mask(load_dataset(walls)).found
+    found = dataset_body_mask(load_dataset(add_rider(walls, tmp_path / "rider")))
+    assert found.n_pairs == 36 and 0.15 < found.fraction < 0.3
