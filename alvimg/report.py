@@ -494,7 +494,8 @@ FIGURES = {
         lambda v: "aae_by_distance_deg" in next(iter(v.results.values())).metrics,
     ),
     "vector_fields": (_fig_vector_fields, lambda v: len(v.results) > 1),
-    "body_mask": (_fig_body_mask, lambda v: _body_mask_file(v) is not None),
+    # Not "body_mask": that name is the mask image itself (alvimg.bodymask.BODY_MASK_PNG).
+    "camera_body": (_fig_body_mask, lambda v: _body_mask_file(v) is not None),
 }
 
 
@@ -638,7 +639,7 @@ def _markdown(dataset, metrics, settings, field_home, drawn) -> str:
         "error_cumulative": "Cumulative error of every method",
         "aae_by_distance": "Error by distance from home",
         "vector_fields": "Every method side by side",
-        "body_mask": "Camera-riding content masked",
+        "camera_body": "Camera-riding content masked",
     }
     captions = {
         "vector_field": f"Homing vector field for home {dataset.ids[field_home]} (star): arrows "
@@ -651,7 +652,7 @@ def _markdown(dataset, metrics, settings, field_home, drawn) -> str:
         "position and home.",
         "vector_fields": f"Every method's homing directions to home {dataset.ids[field_home]} "
         f"(crosses: no direction).",
-        "body_mask": "Pixels that stayed put while the scene moved (the camera's own body, an "
+        "camera_body": "Pixels that stayed put while the scene moved (the camera's own body, an "
         "operator, a pole), found over the dataset and masked before feature extraction "
         "(shaded; `body_mask.png`, white = kept). `--no-auto-mask` turns it off.",
     }

@@ -105,57 +105,45 @@ def _rotation_errors_deg(out: Path, dataset: Path) -> np.ndarray:
     return np.rad2deg(angular_error(est, true))
 
 
-def test_rider_masked_rotation_error_near_zero_against_unmasked(rider_grids, tmp_path):
+def _evaluate(dataset: Path, out: Path, *extra: str):
     from alvimg.cli import cli
 
-    plain, rider = rider_grids
-    results = {}
-    for name, flag in (("masked", "--auto-mask"), ("unmasked", "--no-auto-mask")):
-        out = tmp_path / name
-        args = ["evaluate", str(rider), "-o", str(out), "--align", "features", "-j", "1"]
-        args += ["--methods", "alv_matched", flag]
-        run = CliRunner().invoke(cli, args + (["--no-figures"] if name == "unmasked" else []))
-        assert run.exit_code == 0, run.output
-        results[name] = (
-            _rotation_errors_deg(out, rider),
-            json.loads((out / "metrics.json").read_text()),
-        )
-    masked, m_metrics = results["masked"]
-    unmasked, u_metrics = results["unmasked"]
+    args = ["evaluate", str(dataset), "-o", str(out), "--align", "features", "-j", "1"]
+    run = CliRunner().invoke(cli, [*args, "--methods", "alv_matched", *extra])
+    assert run.exit_code == 0, run.output
+    return run.output, json.loads((out / "metrics.json").read_text())
+
+
+def test_rider_masked_rotation_error_near_zero_against_unmasked(rider_grids, tmp_path):
+    from alvimg.features import load_mask
+    from alvimg.loading import read_image
+
+    _, rider = rider_grids
+    masked_out, unmasked_out = tmp_path / "masked", tmp_path / "unmasked"
+    printed, metrics = _evaluate(rider, masked_out, "--auto-mask")
+    _, unmasked_metrics = _evaluate(rider, unmasked_out, "--no-auto-mask", "--no-figures")
+    masked = _rotation_errors_deg(masked_out, rider)
+    unmasked = _rotation_errors_deg(unmasked_out, rider)
     # Measured: mean 0.33 deg masked (60 of 72 pairs aligned), 22.8 deg unmasked (66 of 72).
     assert masked.mean() < 1.0 and len(masked) >= 48
     assert unmasked.mean() > 10.0
-    body = m_metrics["body_mask"]
+    body = metrics["body_mask"]
     # The rider covers 15% of the rows, up to 23% behind the camera; plus the margin.
     assert body["found"] and 0.15 < body["fraction"] < 0.3
-    out = tmp_path / "masked"
-    assert (out / BODY_MASK_PNG).is_file()
-    assert "![body_mask](body_mask.png)" in (out / "report.md").read_text()
-    assert (out / "body_mask.png").is_file() and (out / "body_mask.png").stat().st_size > 0
-    assert (
-        "camera-riding content masked"
-        in CliRunner()
-        .invoke(
-            cli,
-            [
-                "evaluate",
-                str(rider),
-                "-o",
-                str(out),
-                "--align",
-                "features",
-                "-j",
-                "1",
-                "--methods",
-                "alv_matched",
-                "--no-figures",
-            ],
-        )
-        .output
-    )
+    assert f"camera-riding content masked: {100 * body['fraction']:.1f}%" in printed
+    # The mask at the panoramas' size, white = keep, and the report's figure beside it.
+    written = read_image(masked_out / BODY_MASK_PNG)
+    assert written.shape == (256, 512) and set(np.unique(written)) == {0, 255}
+    assert (written == 0).mean() == pytest.approx(body["fraction"], abs=0.01)
+    assert load_mask(masked_out / BODY_MASK_PNG, 512, 256).mean() < 0.85
+    assert "![camera_body](camera_body.png)" in (masked_out / "report.md").read_text()
+    assert (masked_out / "camera_body.png").is_file()
+    # A warm rerun finds the same mask (cached) and the same numbers.
+    _, again = _evaluate(rider, masked_out, "--auto-mask")
+    assert again["methods"] == metrics["methods"] and again["body_mask"] == body
     # --no-auto-mask: no search, no mask file.
-    assert u_metrics["body_mask"] is None
-    assert not (tmp_path / "unmasked" / BODY_MASK_PNG).exists()
+    assert unmasked_metrics["body_mask"] is None
+    assert not (unmasked_out / BODY_MASK_PNG).exists()
 
 
 @pytest.mark.parametrize("which", ["render", "office_grid"])
