@@ -7,6 +7,8 @@ The library under the ``alvimg`` command. Stages, one module each:
 - :mod:`alvimg.dataset` - the dataset folder (captures.csv, dataset.json)
 - :mod:`alvimg.loading` - images and GPano photos
 - :mod:`alvimg.features` - seam-aware SIFT keypoints as unit bearings, matching
+- :mod:`alvimg.bodymask` - content that rides with the camera (operator, pole, robot body),
+  found where it stays put while the scene moves, and masked
 - :mod:`alvimg.align` - compass, visual compass and feature-based derotation
 - :mod:`alvimg.homing` - homing methods behind one registry (ALV, matched ALV, HiSS, epipolar,
   min-warping, 1-D warping)

@@ -260,3 +260,13 @@ def test_a_rider_carrying_most_of_the_texture_is_still_found(office_dataset, tmp
     assert not dataset_body_mask(load_dataset(walls)).found
     found = dataset_body_mask(load_dataset(add_rider(walls, tmp_path / "rider")))
     assert found.n_pairs == 36 and 0.15 < found.fraction < 0.3
+
+
+@pytest.mark.parametrize(
+    "bad", [{"width": 8}, {"static_deg": 0.0}, {"min_moved_fraction": 0.0}, {"min_pairs": 0}]
+)
+def test_bad_settings_are_one_line_errors(bad):
+    from alvimg.errors import AlvimgError
+
+    with pytest.raises(AlvimgError, match=next(iter(bad))):
+        BodyMaskSettings(**bad)

@@ -10,6 +10,7 @@ Stages, one module each:
 - :mod:`alvimg.render.conditions` - camera, light and scene conditions (two-lens camera,
   auto-exposure, lamps with shadows, night, moved objects, passers-by)
 - :mod:`alvimg.render.capture` - capture layouts and dataset writing with labels
+- :mod:`alvimg.render.rider` - a textured body riding with the camera, painted into a dataset
 
 Typical use::
 
