@@ -1,0 +1,86 @@
+"""GoPro MAX EAC frames: the documented layout, and a synthetic scene to EAC and back."""
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from alvimg.conventions import EQUIRECTANGULAR
+from alvimg.errors import AlvimgError
+from alvimg.loading_eac import (
+    EAC_LAYOUTS,
+    eac_track_bearings,
+    equirectangular_from_eac,
+    read_gopro_eac,
+)
+
+LAYOUT_3K = EAC_LAYOUTS[1]  # 2272 x 736: the test runs in a second
+
+
+def scene(bearings):
+    """A smooth analytic brightness over the sphere (no seam, no pole singularity)."""
+    x, y, z = np.moveaxis(bearings, -1, 0)
+    return 128 + 50 * np.sin(4 * x + 1) + 40 * np.cos(5 * y) + 30 * np.sin(3 * z + 2 * x * y)
+
+
+def test_layout_matches_the_gopro_description():
+    b = eac_track_bearings(LAYOUT_3K)
+    h, w = LAYOUT_3K.height, LAYOUT_3K.width
+    side, centre = LAYOUT_3K.side_px, LAYOUT_3K.centre_px
+    mid = h // 2
+
+    def near(v, target, tol_deg=1.0):
+        return np.degrees(np.arccos(np.clip(v @ np.asarray(target, float), -1, 1))) < tol_deg
+
+    # An outer tile's middle column starts its right half: it sees the face centre shifted by
+    # the lens overlap (blend_px of the tile's 768: about 2 deg).
+
+    # Track 0: left | front | right, upright (top rows look up).
+    assert near(b[0][mid, w // 2], [0, 1, 0])
+    assert near(b[0][mid, side // 2], [-1, 0, 0], 3.0)
+    assert near(b[0][mid, side + centre + side // 2], [1, 0, 0], 3.0)
+    assert b[0][0, w // 2, 2] > 0.6 and b[0][-1, w // 2, 2] < -0.6
+    # Track 5: down | back | top, turned 90 deg: each tile's top row faces the camera's right.
+    assert near(b[5][mid, side // 2], [0, 0, -1], 3.0)
+    assert near(b[5][mid, w // 2], [0, -1, 0])
+    assert near(b[5][mid, side + centre + side // 2], [0, 0, 1], 3.0)
+    assert b[5][0, w // 2, 0] > 0.6
+    # Neighbouring columns see neighbouring directions across every tile border (no flip);
+    # the outer tiles repeat directions across their lens overlap (a jump back of 2 blend_px).
+    for track in (0, 5):
+        step = np.degrees(np.arccos(np.clip((b[track][:, 1:] * b[track][:, :-1]).sum(-1), -1, 1)))
+        for border in (side, side + centre):
+            assert step[:, border - 1].max() < 0.3
+    # The two tracks cover the sphere: every direction lies within 1 deg of a pixel of every
+    # 8th row and column (8 px of a 736 px face are about 1 deg).
+    both = np.concatenate([b[t][::8, ::8].reshape(-1, 3) for t in (0, 5)])
+    probe = EQUIRECTANGULAR.pixel_grid_bearings(64, 32).reshape(-1, 3)
+    assert np.degrees(np.arccos(np.clip(probe @ both.T, -1, 1).max(axis=1))).max() < 1.0
+
+
+def test_synthetic_scene_round_trip(tmp_path):
+    b = eac_track_bearings(LAYOUT_3K)
+    tracks = {t: np.clip(np.rint(scene(b[t])), 0, 255).astype(np.uint8) for t in (0, 5)}
+    width = 2048
+    pano = equirectangular_from_eac(tracks[0], tracks[5], width)
+    assert pano.shape == (width // 2, width)
+    truth = scene(EQUIRECTANGULAR.pixel_grid_bearings(width, width // 2))
+    err = np.abs(pano.astype(float) - truth)
+    # Bilinear sampling of a smooth scene quantised to 8 bits: about half a grey level.
+    assert err.mean() < 0.8, err.mean()
+    assert err.max() < 6, err.max()
+    # A colour frame read from two files gives the same panorama in every channel.
+    for t in (0, 5):
+        Image.fromarray(np.repeat(tracks[t][..., None], 3, axis=2)).save(tmp_path / f"t{t}.png")
+    rgb = read_gopro_eac(tmp_path / "t0.png", tmp_path / "t5.png", width)
+    assert rgb.shape == (width // 2, width, 3)
+    assert np.abs(rgb[..., 1].astype(int) - pano).max() <= 1
+
+
+def test_bad_tracks_name_the_file(tmp_path):
+    Image.fromarray(np.zeros((100, 300, 3), np.uint8)).save(tmp_path / "a.png")
+    Image.fromarray(np.zeros((736, 2272, 3), np.uint8)).save(tmp_path / "b.png")
+    (tmp_path / "c.jpg").write_bytes(b"not a jpeg")
+    with pytest.raises(AlvimgError, match=r"a\.png: 300x100 is not a GoPro MAX track size"):
+        read_gopro_eac(tmp_path / "a.png", tmp_path / "b.png", 512)
+    with pytest.raises(AlvimgError, match=r"c\.jpg: cannot read"):
+        read_gopro_eac(tmp_path / "b.png", tmp_path / "c.jpg", 512)
