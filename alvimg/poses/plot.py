@@ -3,16 +3,13 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 
 from alvimg.dataset import Dataset
+from alvimg.poses.result import PosesResult
 from alvimg.truth import median_spacing
 from alvimg.utils import atomic_path
-
-if TYPE_CHECKING:
-    from alvimg.poses.stage import PosesResult
 
 
 def plot_poses(result: PosesResult, dataset: Dataset, path: Path) -> Path:

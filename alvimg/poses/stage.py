@@ -6,13 +6,13 @@ import math
 import os
 import shutil
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 
 from alvimg.conventions import angular_error
-from alvimg.dataset import CAPTURES_CSV, Dataset, captures_csv_text, load_dataset
+from alvimg.dataset import CAPTURES_CSV, Dataset, load_dataset
 from alvimg.errors import AlvimgError
 from alvimg.poses.colmap import (
     ColmapRun,
@@ -29,67 +29,16 @@ from alvimg.poses.colmap import (
 from alvimg.poses.frames import headings_from_rotations, poses_from_colmap
 from alvimg.poses.pairs import choose_matching, neighbour_pairs, sequential_pairs
 from alvimg.poses.plot import plot_poses
+from alvimg.poses.result import PosesResult, write_poses_csv
 from alvimg.poses.settings import FORMAT_VERSION, PoseSettings
 from alvimg.poses.similarity import Alignment, align_to_dataset, assess_reconstruction
-from alvimg.truth import POSES_COLUMNS, POSES_CSV, true_headings_deg
+from alvimg.truth import POSES_CSV, true_headings_deg
 from alvimg.utils import (
     atomic_write_json,
-    atomic_write_text,
     logger,
     read_json_state,
     settings_hash,
 )
-
-
-@dataclass
-class PosesResult:
-    """Recovered poses of every capture, in the dataset frame, and where they were written.
-
-    Attributes
-    ----------
-    ids : list of str
-        Capture ids, in ``captures.csv`` order.
-    xyz : ndarray of shape (N, 3)
-        Camera centres, dataset frame (metres, or units of the capture spacing when the scale is
-        unknown); NaN where not registered.
-    heading_rad : ndarray of shape (N,)
-        Compass heading of each camera's forward direction, clockwise from +y; NaN where not
-        registered.
-    registered : ndarray of bool, shape (N,)
-    reproj_error_px : ndarray of shape (N,)
-        Mean reprojection error of each registered capture's observations, panorama pixels.
-    observations : ndarray of int, shape (N,)
-        Number of the capture's keypoints with a 3-D point.
-    world_from_cam : ndarray of shape (N, 3, 3)
-        Camera-to-world rotations (alvimg camera frame x right, y forward, z up); NaN where not
-        registered.
-    out : Path
-        The output folder; ``poses_csv``, ``model_dir``, ``plot`` and ``report`` lie in it.
-    report : dict
-        The contents of ``report.json``.
-    """
-
-    ids: list[str]
-    xyz: np.ndarray
-    heading_rad: np.ndarray
-    registered: np.ndarray
-    reproj_error_px: np.ndarray
-    observations: np.ndarray
-    world_from_cam: np.ndarray
-    out: Path
-    report: dict = field(default_factory=dict)
-
-    @property
-    def poses_csv(self) -> Path:
-        return self.out / POSES_CSV
-
-    @property
-    def model_dir(self) -> Path:
-        return self.out / "sparse"
-
-    @property
-    def plot(self) -> Path:
-        return self.out / "poses.png"
 
 
 @dataclass
@@ -99,6 +48,7 @@ class _Plan:
     matching: str  # exhaustive, neighbours or sequential ("auto" resolved)
     pairs: list[tuple[int, int]] | None  # capture index pairs; None: exhaustive
     ws: Workspace
+    out: Path  # the output folder
 
 
 @dataclass
@@ -228,6 +178,27 @@ def run_poses(
         message says what to try. Finished work stays in ``out/work``.
     """
     settings = settings or PoseSettings()
+    dataset, out = _open(dataset, out)
+    pycolmap = import_pycolmap()
+    pycolmap.set_random_seed(settings.seed)
+    t_start = time.perf_counter()
+    size, digests = check_images(dataset)
+    plan = _plan(dataset, out, settings, size, digests)
+    run = _reconstruct(pycolmap, dataset, plan, settings, size)
+    choice = _largest_model(run.models, run.index_of_name, dataset)
+    result, alignment = _in_dataset_frame(dataset, settings, plan, choice.rec, run.index_of_name)
+    _write_model_in_dataset_frame(pycolmap, choice.rec, alignment, dataset, run, settings, out)
+    report = _report(
+        dataset, settings, plan, run, choice, result, alignment, time.perf_counter() - t_start
+    )
+    _write_outputs(result, report, dataset, settings, out)
+    if check:
+        check_quality(report, settings, out)
+    return result
+
+
+def _open(dataset: Dataset | str | Path, out: str | Path | None) -> tuple[Dataset, Path]:
+    """The dataset and the output folder, checked: never inside the dataset, 3+ captures."""
     if not isinstance(dataset, Dataset):
         dataset = load_dataset(dataset)
     out = Path(out) if out is not None else default_out_dir(dataset)
@@ -235,16 +206,17 @@ def run_poses(
         raise AlvimgError(
             f"{out}: the output folder must not lie inside the dataset {dataset.root}"
         )
-    n = len(dataset)
-    if n < 3:
+    if len(dataset) < 3:
         raise AlvimgError(
-            f"{dataset.root / CAPTURES_CSV}: {n} capture(s); COLMAP and the alignment need at "
-            f"least 3"
+            f"{dataset.root / CAPTURES_CSV}: {len(dataset)} capture(s); COLMAP and the "
+            f"alignment need at least 3"
         )
-    pycolmap = import_pycolmap()
-    pycolmap.set_random_seed(settings.seed)
-    t_start = time.perf_counter()
-    size, digests = check_images(dataset)
+    return dataset, out
+
+
+def _plan(dataset: Dataset, out: Path, settings: PoseSettings, size, digests) -> _Plan:
+    """The route's preconditions, the matching chosen and its pairs, the work folder."""
+    n = len(dataset)
     if settings.route == "rig" and needs_resampling(dataset.projection, *size):
         raise AlvimgError(
             f"{dataset.root}: route 'rig' (COLMAP's panorama example) needs full-sphere 2:1 "
@@ -265,7 +237,6 @@ def run_poses(
     }[matching]
     pairs = pairs() if pairs is not None else None
     ws = Workspace(out, settings, matching, list(zip(dataset.images, digests, strict=True)))
-    plan = _Plan(matching, pairs, ws)
     logger.info(
         "poses: %d captures, route %s, %s matching%s, %s mapping; work in %s",
         n,
@@ -275,21 +246,30 @@ def run_poses(
         settings.mapper,
         ws.dir,
     )
+    return _Plan(matching, pairs, ws, out)
+
+
+def _reconstruct(pycolmap, dataset: Dataset, plan: _Plan, settings: PoseSettings, size):
+    """Features, matches and models (resumed from the work folder); at least one model."""
     runner = run_native if settings.route == "native" else run_rig
-    run = runner(pycolmap, dataset, ws, settings, size, pairs)
+    run = runner(pycolmap, dataset, plan.ws, settings, size, plan.pairs)
     if not run.models:
         raise AlvimgError(
-            f"{dataset.root}: COLMAP built no model from {n} panoramas (median "
+            f"{dataset.root}: COLMAP built no model from {len(dataset)} panoramas (median "
             f"{int(np.median(run.keypoints))} keypoints each); features and matches are kept "
-            f"in {ws.database}. {_hints(settings, matching)}"
+            f"in {plan.ws.database}. {_hints(settings, plan.matching)}"
         )
-    choice = _largest_model(run.models, run.index_of_name, dataset)
-    rec, index_of_name = choice.rec, run.index_of_name
+    return run
+
+
+def _in_dataset_frame(dataset: Dataset, settings: PoseSettings, plan: _Plan, rec, index_of_name):
+    """The model's registered poses moved into the dataset frame: ``(result, alignment)``."""
+    n = len(dataset)
     reg_idx, r_cw, t_cw, reproj, obs = _registered_poses(rec, index_of_name)
     if len(reg_idx) < 3:
         raise AlvimgError(
             f"{dataset.root}: COLMAP registered only {len(reg_idx)} of {n} panoramas; features "
-            f"and matches are kept in {ws.database}. {_hints(settings, matching)}"
+            f"and matches are kept in {plan.ws.database}. {_hints(settings, plan.matching)}"
         )
     w_from_c, centres = poses_from_colmap(r_cw, t_cw)
     # Without positions: the first registered capture at the origin, the home's heading as
@@ -316,7 +296,6 @@ def run_poses(
         min_known_positions=settings.min_known_positions,
     )
     w_from_c, centres = alignment.apply(w_from_c, centres)
-
     result = PosesResult(
         ids=list(dataset.ids),
         xyz=np.full((n, 3), np.nan),
@@ -325,7 +304,7 @@ def run_poses(
         reproj_error_px=np.full(n, np.nan),
         observations=np.zeros(n, int),
         world_from_cam=np.full((n, 3, 3), np.nan),
-        out=out,
+        out=plan.out,
     )
     result.xyz[reg_idx] = centres
     result.heading_rad[reg_idx] = headings_from_rotations(w_from_c)
@@ -333,8 +312,11 @@ def run_poses(
     result.reproj_error_px[reg_idx] = reproj
     result.observations[reg_idx] = obs
     result.world_from_cam[reg_idx] = w_from_c
+    return result, alignment
 
-    # The COLMAP model in the dataset frame, under the dataset's image names.
+
+def _write_model_in_dataset_frame(pycolmap, rec, alignment, dataset, run, settings, out: Path):
+    """``out/sparse/0``: the COLMAP model in the dataset frame, under the dataset's names."""
     rec.transform(
         pycolmap.Sim3d(
             alignment.scale,
@@ -344,20 +326,18 @@ def run_poses(
     )
     if settings.route == "rig":  # flat symlink names back to the dataset's relative paths
         for im in rec.images.values():
-            im.name = dataset.images[index_of_name[im.name]]
+            im.name = dataset.images[run.index_of_name[im.name]]
     _write_model(rec, out / "sparse")
 
-    wall_s = time.perf_counter() - t_start
-    report = _report(dataset, settings, plan, run, choice, result, alignment, wall_s)
+
+def _write_outputs(result, report, dataset, settings, out: Path) -> None:
+    """poses.csv, report.json, poses.png, then settings.json (which vouches for them)."""
     result.report = report
-    _write_poses_csv(result)
+    write_poses_csv(result)
     atomic_write_json(out / "report.json", report)
     plot_poses(result, dataset, out / "poses.png")
     # Written last: its key and digests say that the outputs above are finished and whole.
     atomic_write_json(out / "settings.json", _settings_record(dataset, settings, out))
-    if check:
-        check_quality(report, settings, out)
-    return result
 
 
 def _hints(settings: PoseSettings, matching: str) -> str:
@@ -467,25 +447,6 @@ def _report(
             "source": source,
         }
     return report
-
-
-def _write_poses_csv(result: PosesResult) -> Path:
-    rows = []
-    for i, cid in enumerate(result.ids):
-        ok = bool(result.registered[i])
-        rows.append(
-            {
-                "id": cid,
-                "x": result.xyz[i, 0],
-                "y": result.xyz[i, 1],
-                "z": result.xyz[i, 2],
-                "heading": math.degrees(result.heading_rad[i]) if ok else None,
-                "registered": int(ok),
-                "reproj_error": result.reproj_error_px[i] if ok else None,
-                "observations": int(result.observations[i]) if ok else None,
-            }
-        )
-    return atomic_write_text(result.poses_csv, captures_csv_text(rows, list(POSES_COLUMNS)))
 
 
 def cached_poses(dataset: Dataset, out: str | Path, settings: PoseSettings) -> Path | None:
