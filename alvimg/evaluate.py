@@ -23,7 +23,13 @@ from alvimg.conventions import angular_error
 from alvimg.dataset import Dataset
 from alvimg.errors import AlvimgError, DatasetError
 from alvimg.features import FeatureSettings, MatchSettings
-from alvimg.homing import DEFAULT_METHODS, IMAGE_METHODS, MATCH_METHODS, resolve_methods
+from alvimg.homing import (
+    DEFAULT_METHODS,
+    GEOMETRIC_METHODS,
+    IMAGE_METHODS,
+    MATCH_METHODS,
+    resolve_methods,
+)
 from alvimg.matching import (
     MIN_KEYPOINTS,
     FeaturesAndPairs,
@@ -48,9 +54,12 @@ from alvimg.scoring import (
     walk_agents,
 )
 from alvimg.truth import (
+    BEARING_SD_CSV,
     Poses,
     median_spacing,
     poses_for_dataset,
+    position_sd_m,
+    read_bearing_sd_csv,
     true_bearings,
     true_headings_deg,
 )
@@ -177,6 +186,7 @@ def load_poses(dataset: Dataset, poses: str, cache_dir: Path) -> Poses:
                 if true_h is not None
                 else "heading"
             ),
+            position_sd_m=position_sd_m(dataset),
         )
     if poses == "colmap":
         try:
@@ -237,8 +247,13 @@ def match_captures(homes: Dataset, current: Dataset, tolerance_m: float) -> np.n
     return counterpart
 
 
-def cross_dataset(current: Dataset, homes: Dataset, tolerance_m: float) -> tuple[Dataset, int]:
+def cross_dataset(
+    current: Dataset, homes: Dataset, tolerance_m: float, all_homes: bool = False
+) -> tuple[Dataset, int]:
     """One dataset: the matched captures of ``homes`` first, then every capture of ``current``.
+
+    With ``all_homes`` every capture of ``homes`` is a home (poses from a joint reconstruction
+    put both datasets in one frame: the captures need no counterpart).
 
     Image paths become absolute (the captures come from two folders); home ids get the
     home dataset's name as a prefix (``office_grid:x03_y02``) so ids stay unique. A
@@ -250,8 +265,13 @@ def cross_dataset(current: Dataset, homes: Dataset, tolerance_m: float) -> tuple
     n_homes : int
         Captures ``0 .. n_homes - 1`` are the homes, the rest the current views.
     """
-    counterpart = match_captures(homes, current, tolerance_m)
-    h = homes.subset(np.flatnonzero(counterpart >= 0))
+    if all_homes:
+        if homes.projection.to_json() != current.projection.to_json():
+            match_captures(homes, current, tolerance_m)  # raises the projection error
+        h = homes
+    else:
+        counterpart = match_captures(homes, current, tolerance_m)
+        h = homes.subset(np.flatnonzero(counterpart >= 0))
     parts = (h, current)
     prefix = homes.name if homes.name != current.name else "homes"
 
@@ -391,19 +411,50 @@ def _open(source, settings, out_dir, cache_dir):
     dataset = source if isinstance(source, Dataset) else open_source(source)
     out_dir = Path(out_dir) if out_dir is not None else default_out_dir(dataset.name)
     n_homes = None  # cross-condition: captures 0 .. n_homes - 1 are the homes
-    if settings.homes_from is not None:
-        homes_source = open_source(settings.homes_from)
-        dataset, n_homes = cross_dataset(dataset, homes_source, settings.same_spot_m)
     cache_dir = Path(cache_dir) if cache_dir is not None else out_dir / ".alvimg_cache"
     for folder, option in ((out_dir, "--out"), (cache_dir, "--cache")):
         if folder.exists() and not folder.is_dir():
             raise AlvimgError(f"{option} {folder}: exists and is not a folder")
     remove_stale_temporaries(out_dir, cache_dir)
+    joint = None  # --homes-from with --poses colmap: both datasets' poses in one frame
+    if settings.homes_from is not None:
+        homes_source = open_source(settings.homes_from)
+        if settings.poses == "colmap":
+            joint = _joint_poses(homes_source, dataset, cache_dir)
+        dataset, n_homes = cross_dataset(
+            dataset, homes_source, settings.same_spot_m, all_homes=joint is not None
+        )
     if len(dataset) < 2:
         raise DatasetError(
             f"{dataset.root}: only {len(dataset)} capture; homing needs at least two"
         )
-    return dataset, n_homes, out_dir, cache_dir
+    return dataset, n_homes, out_dir, cache_dir, joint
+
+
+def _joint_poses(homes: Dataset, current: Dataset, cache_dir: Path) -> Poses:
+    """The poses of ``homes`` then ``current`` from their joint reconstruction (one frame)."""
+    try:
+        from alvimg.poses.joint import ensure_joint_poses
+    except ImportError as exc:
+        raise AlvimgError(f"--poses colmap needs alvimg.poses ({exc})") from None
+    paths = ensure_joint_poses([homes.root, current.root], cache_dir)
+    parts = [poses_for_dataset(p, d) for p, d in zip(paths, (homes, current), strict=True)]
+    # Joint ids (<folder>:<id>) to the merged dataset's (cross_dataset: homes prefixed).
+    prefix = homes.name if homes.name != current.name else "homes"
+    folder_h, folder_c = (p.parent.name for p in paths)
+    merged_id = {f"{folder_h}:{c}": f"{prefix}:{c}" for c in homes.ids}
+    merged_id.update({f"{folder_c}:{c}": c for c in current.ids})
+    joint_sd = read_bearing_sd_csv(paths[0].parent.parent / BEARING_SD_CSV)
+    sd = {(merged_id[a], merged_id[b]): v for (a, b), v in joint_sd.items() if a in merged_id}
+    return Poses(
+        np.concatenate([p.xy for p in parts]),
+        np.concatenate([p.heading_rad for p in parts]),
+        np.concatenate([p.ok for p in parts]),
+        " + ".join(str(p) for p in paths),
+        np.concatenate([p.spot for p in parts]),
+        pair_sd_deg=sd or None,
+        recovered_from_images=True,
+    )
 
 
 def _only_home(settings, dataset, n_homes) -> int | None:
@@ -470,12 +521,15 @@ def _scored_pairs(settings, dataset, poses, usable, n_homes, home_only, warnings
     # (in a cross-condition run: each home and the current view at its own spot).
     gap = np.linalg.norm(poses.xy[hh] - poses.xy[cc], axis=-1)
     same_place = keep & (gap < settings.same_spot_m)
+    if poses.spot is not None:  # a camera that stood still (poses.csv's same_spot)
+        same_place |= keep & (poses.spot[hh] == poses.spot[cc]) & (poses.spot[hh] != "")
     n_same_spot = int(same_place.sum())
     if n_same_spot and n_homes is None:
         example = f"{dataset.ids[hh[same_place][0]]} and {dataset.ids[cc[same_place][0]]}"
         warnings.append(
             f"left out {n_same_spot} of {int(keep.sum())} pair(s) whose two captures share one "
-            f"position (closer than {settings.same_spot_m} m: no true bearing), e.g. {example}"
+            f"position (closer than {settings.same_spot_m} m, or one spot in the poses file: no "
+            f"true bearing), e.g. {example}"
         )
         logger.warning(warnings[-1])
     keep &= ~same_place
@@ -602,6 +656,7 @@ PAIRS_COLUMNS = (
     "home",
     "current",
     "true_bearing_deg",
+    "true_bearing_sd_deg",
     "est_bearing_deg",
     "error_deg",
     "homing_length",
@@ -621,8 +676,13 @@ PAIRS_COLUMNS = (
 )
 
 
-def write_pairs_csv(path, dataset, align, sp: ScoredPairs, pairs, alignment, scores) -> Path:
+def write_pairs_csv(
+    path, dataset, align, sp: ScoredPairs, pairs, alignment, scores, truth_sd_deg=None
+) -> Path:
     """``pairs.csv``: one row per method and scored pair (columns :data:`PAIRS_COLUMNS`).
+
+    ``truth_sd_deg`` (P,): the sd of each pair's true bearing (:meth:`Poses.bearing_sd_deg`;
+    the column is empty where it is unknown).
 
     Formatted column by column from Python floats (a numpy scalar per cell cost most of the
     time), with the per-pair columns shared by every method.
@@ -652,6 +712,9 @@ def write_pairs_csv(path, dataset, align, sp: ScoredPairs, pairs, alignment, sco
         "n_features_home": ints(n_feat[home]),
         "n_features_current": ints(n_feat[current]),
         "n_matches": ints(pairs.matches_per_pair),
+        "true_bearing_sd_deg": [""] * len(home)
+        if truth_sd_deg is None
+        else fmt(truth_sd_deg, ".3f", np.isfinite(truth_sd_deg).tolist()),
     }
     rows = io.StringIO()
     writer = csv.writer(rows, lineterminator="\n")
@@ -712,6 +775,27 @@ def _metrics(
     }
 
 
+def _truth_summary(poses: Poses, truth_sd_deg: np.ndarray, methods: list[str]) -> dict:
+    """metrics.json's ``truth``: where it came from, how sure it is, what it cannot check."""
+    known = truth_sd_deg[np.isfinite(truth_sd_deg)]
+    geometric = [m for m in methods if m in GEOMETRIC_METHODS]
+    return {
+        "source": poses.source,
+        "recovered_from_images": poses.recovered_from_images,
+        # Against poses recovered from these images' own matches a geometric method agrees
+        # with the structure from motion that made them: self-consistency, not accuracy.
+        "self_consistency_only": geometric if poses.recovered_from_images else [],
+        "bearing_sd": "reconstruction covariance"
+        if poses.pair_sd_deg
+        else "position_sd"
+        if poses.position_sd_m is not None
+        else None,
+        "n_pairs_with_sd": int(len(known)),
+        "bearing_sd_deg_median": float(np.median(known)) if len(known) else None,
+        "bearing_sd_deg_p90": float(np.percentile(known, 90)) if len(known) else None,
+    }
+
+
 def run_evaluate(
     source,
     settings: EvaluateSettings = EvaluateSettings(),
@@ -734,9 +818,9 @@ def run_evaluate(
     """
     timer = StageTimer()
     with timer("load"):
-        dataset, n_homes, out_dir, cache_dir = _open(source, settings, out_dir, cache_dir)
+        dataset, n_homes, out_dir, cache_dir, joint = _open(source, settings, out_dir, cache_dir)
     with timer("poses"):
-        poses = load_poses(dataset, settings.poses, cache_dir)
+        poses = joint if joint is not None else load_poses(dataset, settings.poses, cache_dir)
     warnings: list[str] = []
     need_pairs = settings.align == "features" or any(m in MATCH_METHODS for m in settings.methods)
     home_only = _only_home(settings, dataset, n_homes)
@@ -782,12 +866,14 @@ def run_evaluate(
         pool.shutdown()
     with timer("write"):
         out_dir.mkdir(parents=True, exist_ok=True)
+        truth_sd = poses.bearing_sd_deg(dataset.ids, sp.home, sp.current)
         pairs_csv = write_pairs_csv(
-            out_dir / "pairs.csv", dataset, settings.align, sp, pairs, alignment, scores
+            out_dir / "pairs.csv", dataset, settings.align, sp, pairs, alignment, scores, truth_sd
         )
     metrics = _metrics(
         settings, dataset, poses, sp, n_homes, scores, rr_used, alignment, warnings, cache_dir
     )
+    metrics["truth"] = _truth_summary(poses, truth_sd, list(scores))
     report = None
     if settings.figures:
         from alvimg.report import ReportData, write_report
@@ -860,6 +946,19 @@ def summary_text(metrics: dict) -> str:
         )
     elif a.get("n_not_aligned"):
         lines.append(f"{a['mode']} alignment: {a['n_not_aligned']} of {a['n_pairs']} not aligned")
+    truth = metrics.get("truth") or {}
+    if truth.get("bearing_sd_deg_median") is not None:
+        lines.append(
+            f"truth: bearing sd median {truth['bearing_sd_deg_median']:.2f}°, 90% "
+            f"{truth['bearing_sd_deg_p90']:.2f}° ({truth['bearing_sd']}, "
+            f"{truth['n_pairs_with_sd']} pairs)"
+        )
+    if truth.get("recovered_from_images"):
+        flagged = ", ".join(truth["self_consistency_only"]) or "none scored"
+        lines.append(
+            "truth recovered from these same images (alvimg poses): geometric methods score "
+            f"self-consistency only, not accuracy: {flagged}"
+        )
     if metrics.get("n_same_spot"):
         lines.append(
             f"{metrics['n_same_spot']} pair(s) at the same spot (no true bearing) left out"

@@ -23,6 +23,7 @@ from alvimg.errors import AlvimgError, DatasetError
 from alvimg.utils import logger
 
 POSES_CSV = "poses.csv"
+BEARING_SD_CSV = "bearing_sd.csv"  # beside poses.csv: each pair's true-bearing sd (degrees)
 POSES_COLUMNS = ("id", "x", "y", "z", "heading", "registered", "reproj_error", "observations")
 _REQUIRED = ("id", "x", "y", "heading")
 _NUMBERS = ("x", "y", "z", "heading", "reproj_error", "observations")
@@ -41,6 +42,7 @@ class PosesTable:
     registered: np.ndarray  # (N,) bool: registered and with finite x, y
     reproj_error: np.ndarray  # (N,) mean reprojection error, pixels
     observations: np.ndarray  # (N,) keypoints with a 3-D point
+    same_spot: list[str]  # the first capture of the spot each shares with others, else ""
 
 
 def read_poses_table(path: str | Path) -> PosesTable:
@@ -99,6 +101,7 @@ def read_poses_table(path: str | Path) -> PosesTable:
         registered=registered,
         reproj_error=cols["reproj_error"],
         observations=cols["observations"],
+        same_spot=[(r.get("same_spot") or "").strip() for r in rows],
     )
 
 
@@ -114,6 +117,28 @@ class Poses:
     heading_rad: np.ndarray  # (N,) compass radians, NaN where unknown
     ok: np.ndarray  # (N,) bool: registered / known position
     source: str  # where they came from
+    # (N,) str: a label shared by captures at one spot (``poses.csv``'s same_spot), else ""
+    spot: np.ndarray | None = None
+    # {(id_a, id_b): sd} (both orders): sd (degrees) of each pair's true bearing, or None
+    pair_sd_deg: dict | None = None
+    # (N,) metres: sd of each given position (``position_sd``), or None
+    position_sd_m: np.ndarray | None = None
+    recovered_from_images: bool = False  # the poses came from these images (alvimg poses)
+
+    def bearing_sd_deg(self, ids, home, current) -> np.ndarray:
+        """The sd (degrees) of each pair's true bearing; NaN where unknown."""
+        out = np.full(len(home), np.nan)
+        if self.pair_sd_deg:
+            out[:] = [
+                self.pair_sd_deg.get((ids[h], ids[c]), np.nan)
+                for h, c in zip(home, current, strict=True)
+            ]
+        elif self.position_sd_m is not None:
+            dist = np.linalg.norm(self.xy[home] - self.xy[current], axis=1)
+            spread = np.hypot(self.position_sd_m[home], self.position_sd_m[current])
+            with np.errstate(divide="ignore", invalid="ignore"):
+                out[:] = np.degrees(np.arctan2(spread, dist))
+        return out
 
 
 def poses_for_dataset(path: str | Path, dataset: Dataset) -> Poses:
@@ -125,6 +150,7 @@ def poses_for_dataset(path: str | Path, dataset: Dataset) -> Poses:
     table = read_poses_table(path)
     n = len(dataset)
     xy, heading, ok = np.full((n, 2), np.nan), np.full(n, np.nan), np.zeros(n, bool)
+    spot = np.full(n, "", dtype=object)
     index = {cid: i for i, cid in enumerate(dataset.ids)}
     for k, cid in enumerate(table.ids):
         i = index.get(cid)
@@ -134,6 +160,7 @@ def poses_for_dataset(path: str | Path, dataset: Dataset) -> Poses:
         xy[i] = table.xyz[k, :2]
         heading[i] = np.deg2rad(table.heading_deg[k])
         ok[i] = table.registered[k]
+        spot[i] = table.same_spot[k]
     missing = [dataset.ids[i] for i in np.flatnonzero(~ok)]
     if missing:
         logger.warning(
@@ -142,7 +169,26 @@ def poses_for_dataset(path: str | Path, dataset: Dataset) -> Poses:
             len(missing),
             ", ".join(missing[:10]) + (" ..." if len(missing) > 10 else ""),
         )
-    return Poses(xy, heading, ok, str(path))
+    sd = read_bearing_sd_csv(Path(path).with_name(BEARING_SD_CSV))
+    # alvimg poses writes report.json beside its poses.csv: a truth recovered from the images.
+    from_images = Path(path).with_name("report.json").is_file() or bool(sd)
+    return Poses(xy, heading, ok, str(path), spot, sd or None, None, from_images)
+
+
+def read_bearing_sd_csv(path: str | Path) -> dict:
+    """``{(id_a, id_b): sd_deg}`` (both orders) of a ``bearing_sd.csv``; empty if absent."""
+    path = Path(path)
+    if not path.is_file():
+        return {}
+    out = {}
+    for k, line in enumerate(path.read_text(encoding="utf-8").splitlines()[1:], start=2):
+        parts = line.split(",")
+        try:
+            a, b, sd = parts[0], parts[1], float(parts[2])
+        except (IndexError, ValueError):
+            raise AlvimgError(f"{path}: line {k}: expected id_a,id_b,bearing_sd_deg") from None
+        out[(a, b)] = out[(b, a)] = sd
+    return out
 
 
 def _numeric_extra(dataset: Dataset, column: str) -> np.ndarray | None:
@@ -160,6 +206,27 @@ def _numeric_extra(dataset: Dataset, column: str) -> np.ndarray | None:
                     f"{dataset.ids[i]!r}) is not a number"
                 ) from None
     return out
+
+
+POSITION_SD = "position_sd"  # captures.csv: sd (metres) of a given position, per axis
+
+
+def position_sd_m(dataset: Dataset) -> np.ndarray | None:
+    """The ``position_sd`` column (metres; NaN where empty), or None without the column.
+
+    Raises
+    ------
+    DatasetError
+        A cell that is not a number, or a negative one.
+    """
+    col = _numeric_extra(dataset, POSITION_SD)
+    if col is not None and (col < 0).any():
+        k = int(np.flatnonzero(col < 0)[0])
+        raise DatasetError(
+            f"{dataset.root / 'captures.csv'}: {POSITION_SD}={col[k]!r} (capture "
+            f"{dataset.ids[k]!r}) must be >= 0 metres"
+        )
+    return col
 
 
 def true_headings_deg(dataset: Dataset) -> np.ndarray | None:

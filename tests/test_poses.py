@@ -363,6 +363,7 @@ def test_cli_end_to_end_native(grid, tmp_path):
             "registered",
             "reproj_error",
             "observations",
+            "same_spot",
         ]
     # The binary model, in the dataset frame, under the dataset's image names.
     rec = pycolmap.Reconstruction(out / "sparse" / "0")
@@ -620,6 +621,117 @@ def test_assess_reconstruction_flags_partial_misfit_and_collapsed_results():
     assert not part["ok"] and "only 4 of 9 captures registered" in part["problems"][0]
 
 
+def test_coinciding_captures_without_parallax_are_one_spot_not_a_collapse():
+    from alvimg.poses import assess_reconstruction
+
+    gx, gy = np.meshgrid(np.arange(3) * 1.0, np.arange(3) * 1.0)
+    xy = np.column_stack([gx.ravel(), gy.ravel()])
+    xy[1] = xy[0] + [0.004, 0.0]  # c1 coincides with c0 in the model
+    ids = [f"c{i}" for i in range(9)]
+    unknown = np.full_like(xy, np.nan)
+    settings = PoseSettings()
+    reg = np.ones(9, bool)
+    still = assess_reconstruction(ids, xy, reg, unknown, settings, {(0, 1): (0.05, 900)})
+    assert still["ok"] and still["same_spot"] == [["c0", "c1"]] and still["collapsed"] == []
+    assert still["parallax_deg"] == {"c0 c1": 0.05}
+    # Their images show parallax, or nothing is known of it: a collapsed reconstruction.
+    moved = assess_reconstruction(ids, xy, reg, unknown, settings, {(0, 1): (1.5, 900)})
+    assert not moved["ok"] and moved["collapsed"] == ["c0", "c1"]
+    assert "median parallax of 1.5 deg" in moved["problems"][0]
+    assert not assess_reconstruction(ids, xy, reg, unknown, settings)["ok"]
+    # A large share of the captures crowding onto shared spots is a collapse even without
+    # parallax: five of nine at two spots.
+    crowd = xy.copy()
+    crowd[[1, 2]] = crowd[0] + [[0.004, 0], [0, 0.004]]
+    crowd[[4, 5]] = crowd[3] + [[0.004, 0], [0, 0.004]]
+    flat = {p: (0.01, 500) for p in [(0, 1), (0, 2), (1, 2), (3, 4), (3, 5), (4, 5)]}
+    crowded = assess_reconstruction(ids, crowd, reg, unknown, settings, flat)
+    assert not crowded["ok"] and "6 of 9 registered captures share a spot" in crowded["problems"][0]
+
+
+def test_a_camera_standing_still_is_one_spot(grid, tmp_path):
+    """A capture repeated at one spot, turned (its panorama rolled by a quarter turn: an exact
+    yaw with zero parallax), is accepted, marked in poses.csv and left out of scoring."""
+    import cv2
+
+    from alvimg.evaluate import EvaluateSettings, run_evaluate, summary_text
+    from alvimg.poses import run_poses
+    from alvimg.poses.parallax import pair_parallax_deg
+
+    data = tmp_path / "still"
+    shutil.copytree(grid, data)
+    with open(data / "captures.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    first = dict(rows[4])
+    image = cv2.imread(str(data / first["image"]))
+    cv2.imwrite(str(data / "images" / "still.jpg"), np.roll(image, image.shape[1] // 4, axis=1))
+    first.update(id="still", image="images/still.jpg", heading="", heading_true="")
+    first.update(x="", y="")  # a capture with no given position
+    rows.append(first)
+    with open(data / "captures.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    result = run_poses(data, tmp_path / "poses", PoseSettings(num_threads=1))
+    quality = result.report["quality"]
+    centre = rows[4]["id"]
+    assert quality["ok"] and quality["same_spot"] == [[centre, "still"]], quality
+    assert quality["parallax_deg"][f"{centre} still"] < 0.2
+    table = read_poses(result.poses_csv)
+    assert table.same_spot[4] == table.same_spot[-1] == centre
+    assert table.same_spot[0] == ""
+    # A neighbour 0.5 m away shows parallax (the measure can tell the two apart).
+    names = [r["image"] for r in rows]
+    (p,) = pair_parallax_deg(
+        pycolmap,
+        next((tmp_path / "poses" / "work").glob("*/database.db")),
+        names,
+        [(3, 4)],
+        result.world_from_cam,
+    ).values()
+    assert p[0] > 1.0 and p[1] > 50, p
+    r = run_evaluate(
+        data,
+        EvaluateSettings(poses=str(result.poses_csv), align="features", figures=False),
+        tmp_path / "eval",
+        workers=1,
+    )
+    assert r.metrics["n_same_spot"] == 2  # (centre, still) and (still, centre)
+    # The truth came from these images: said so, geometric methods flagged, sd in pairs.csv.
+    truth = r.metrics["truth"]
+    assert truth["recovered_from_images"] and truth["self_consistency_only"] == ["epipolar"]
+    assert truth["bearing_sd"] == "reconstruction covariance" and truth["n_pairs_with_sd"] > 0
+    with open(r.pairs_csv, newline="") as f:
+        sd = [row["true_bearing_sd_deg"] for row in csv.DictReader(f)]
+    assert all(float(v) > 0 for v in sd)
+    assert "self-consistency only" in summary_text(r.metrics)
+
+
+def test_given_positions_with_an_accuracy_give_each_pair_its_sd(grid, tmp_path):
+    from alvimg.evaluate import EvaluateSettings, run_evaluate
+
+    data = tmp_path / "gps"
+    shutil.copytree(grid, data)
+    with open(data / "captures.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    for r in rows:
+        r["position_sd"] = "0.05"
+    with open(data / "captures.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    r = run_evaluate(data, EvaluateSettings(figures=False), tmp_path / "eval", workers=1)
+    assert not r.metrics["truth"]["recovered_from_images"]
+    assert r.metrics["truth"]["self_consistency_only"] == []
+    with open(r.pairs_csv, newline="") as f:
+        got = list(csv.DictReader(f))
+    xy = {row["id"]: (float(row["x"]), float(row["y"])) for row in rows}
+    for row in got[:20]:
+        dist = math.dist(xy[row["home"]], xy[row["current"]])
+        expected = math.degrees(math.atan2(math.hypot(0.05, 0.05), dist))
+        assert float(row["true_bearing_sd_deg"]) == pytest.approx(expected, abs=1e-3)
+
+
 @pytest.fixture(scope="module")
 def finished(grid, tmp_path_factory):
     """A finished ``alvimg poses`` output folder of the grid (copy it before damaging it)."""
@@ -659,7 +771,7 @@ def test_truncated_or_edited_outputs_are_never_trusted(grid, finished, tmp_path)
     # A short row handed over directly is one clear error, never a traceback.
     short = tmp_path / "short.csv"
     short.write_text("\n".join(lines[:3] + ["x00_y01,0.5"]) + "\n")
-    with pytest.raises(ValueError, match="line 4: 2 fields but the header has 8"):
+    with pytest.raises(ValueError, match="line 4: 2 fields but the header has 9"):
         read_poses(short)
 
 
@@ -748,3 +860,137 @@ def test_default_output_folder_is_relative_to_the_working_directory(
     assert res.exit_code == 0, res.output
     assert f"up to date: {grid.name}_poses/poses.csv" in res.output
     assert f"wrote {grid.name}_poses/poses.csv, {grid.name}_poses/sparse/0" in res.output
+
+
+def _without_positions(src: Path, dst: Path) -> Path:
+    """A copy of a rendered dataset with no positions and no headings (as real photos)."""
+    shutil.copytree(src, dst)
+    with open(dst / "captures.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    for r in rows:
+        r.update(x="", y="", z="", heading="")
+    with open(dst / "captures.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    return dst
+
+
+def test_two_datasets_in_one_frame(office_dataset, tmp_path):
+    """Two grids of one office, the second offset by (0.25, 0.25) m with the same ids and no
+    positions given: one joint reconstruction puts both in one frame, and evaluate scores the
+    second against the first's homes through it."""
+    from alvimg.cli import cli
+    from alvimg.evaluate import EvaluateSettings, run_evaluate
+    from alvimg.poses.joint import ensure_joint_poses
+
+    first = office_dataset(width=384)
+    second = office_dataset(width=384, origin_xy=(0.25, 0.25))
+    a = _without_positions(first, tmp_path / "pass_a")
+    b = _without_positions(second, tmp_path / "pass_b")
+    out = tmp_path / "joint"
+    res = CliRunner().invoke(cli, ["-q", "poses", str(a), str(b), "--out", str(out), *ONE_THREAD])
+    assert res.exit_code == 0, res.output
+    assert "18/18 captures registered" in res.output
+    pa, pb = read_poses(out / "pass_a" / "poses.csv"), read_poses(out / "pass_b" / "poses.csv")
+    ids_a, xy_a, h_a = truth_of(first)
+    ids_b, xy_b, h_b = truth_of(second)
+    assert pa.ids == ids_a and pb.ids == ids_b and set(ids_a) == set(ids_b)  # ids coincide
+    est = np.concatenate([pa.xyz[:, :2], pb.xyz[:, :2]])
+    heading = np.radians(np.concatenate([pa.heading_deg, pb.heading_deg]))
+    m = compare_to_truth(est, heading, np.concatenate([xy_a, xy_b]), np.concatenate([h_a, h_b]))
+    # One similarity fits both: the second pass sits where it was rendered, relative to the first.
+    assert m["rmse_pct_extent"] < 1.0 and m["bearing_err_deg_max"] < 2.0, m
+    assert m["heading_err_deg_max"] < 0.5, m
+    # evaluate B --homes-from A --poses colmap: every home of A with every view of B, scored
+    # against bearings of the joint frame (the default joint folder is reused when it is there).
+    cache = tmp_path / "cache"
+    paths = ensure_joint_poses([a, b], cache, PoseSettings(num_threads=1))
+    assert [p.parent.name for p in paths] == ["pass_a", "pass_b"]
+    r = run_evaluate(
+        b,
+        EvaluateSettings(homes_from=str(a), poses="colmap", align="features", figures=False),
+        tmp_path / "eval",
+        cache_dir=cache,
+        workers=1,
+    )
+    assert r.metrics["methods"]["alv_matched"]["n_pairs"] == 81
+    with open(r.pairs_csv, newline="") as f:
+        rows = list(csv.DictReader(f))
+    pairs = {k: [row[k] for row in rows] for k in ("home", "current", "true_bearing_deg")}
+    index_a, index_b = {c: k for k, c in enumerate(ids_a)}, {c: k for k, c in enumerate(ids_b)}
+    d = np.array(
+        [
+            xy_a[index_a[h.split(":", 1)[1]]] - xy_b[index_b[c]]
+            for h, c in zip(pairs["home"], pairs["current"], strict=True)
+        ]
+    )
+    truth = np.degrees(np.arctan2(d[:, 0], d[:, 1])) % 360
+    diff = (np.array(pairs["true_bearing_deg"], float) - truth + 180) % 360 - 180
+    # The joint frame is the first pass's home at the origin, turned: one rotation for all.
+    assert np.abs(diff - np.median(diff)).max() < 2.0
+
+
+def test_fit_check_compares_the_rmse_with_the_positions_accuracy():
+    from alvimg.poses import assess_reconstruction
+
+    gx, gy = np.meshgrid(np.arange(4) * 1.5, np.arange(4) * 1.5)
+    given = np.column_stack([gx.ravel(), gy.ravel()])
+    ids = [f"c{i}" for i in range(16)]
+    rng = np.random.default_rng(0)
+    noisy = given + rng.normal(0, 0.4, given.shape)  # GPS-like: 0.4 m sd per axis
+    reg, settings = np.ones(16, bool), PoseSettings()
+    # Against the 1.5 m spacing a 0.55 m RMSE looks like a misfit ...
+    plain = assess_reconstruction(ids, noisy, reg, given, settings)
+    assert not plain["ok"] and "capture spacing" in plain["problems"][0]
+    # ... but it is what 0.4 m positions explain; 0.013 m positions do not explain it.
+    sd = np.full(16, 0.4)
+    gps = assess_reconstruction(ids, noisy, reg, given, settings, given_sd_m=sd)
+    assert gps["ok"], gps["problems"]
+    assert 0.5 < gps["fit_rmse_over_position_sd"] < 1.5
+    exact = assess_reconstruction(ids, noisy, reg, given, settings, given_sd_m=sd / 30)
+    assert not exact["ok"] and "stated accuracy (position_sd)" in exact["problems"][0]
+
+
+def test_each_pair_bearing_carries_its_uncertainty(finished, grid):
+    """bearing_sd.csv, from pycolmap's covariance of the model, is the size of the recovered
+    bearings' real errors against the rendered truth (not a bound that cannot fail)."""
+    from alvimg.truth import read_bearing_sd_csv
+
+    report = json.loads((finished / "report.json").read_text())
+    assert report["truth_uncertainty"]["n_pairs"] == 36
+    assert report["truth_uncertainty"]["method"].startswith("pycolmap estimate_ba_covariance")
+    sd = read_bearing_sd_csv(finished / "bearing_sd.csv")
+    poses = read_poses(finished / "poses.csv")
+    ids, xy, _ = truth_of(grid)
+    err, sds = [], []
+    for a in range(9):
+        for b in range(a + 1, 9):
+            d_t, d_e = xy[a] - xy[b], poses.xyz[a, :2] - poses.xyz[b, :2]
+            e = math.atan2(d_e[0], d_e[1]) - math.atan2(d_t[0], d_t[1])
+            err.append(abs(math.degrees(math.remainder(e, 2 * math.pi))))
+            sds.append(sd[(ids[a], ids[b])])
+    err, sds = np.array(err), np.array(sds)
+    assert (sds > 0).all() and (err < 3 * sds).mean() >= 0.9
+    # A Gaussian's median |error| is 0.67 sd: the estimate is of the right size.
+    assert 0.2 < np.median(err) / np.median(sds) < 2.0, (np.median(err), np.median(sds))
+
+
+def test_mask_and_latitude_band_keep_keypoints_out(grid, tmp_path):
+    from PIL import Image
+
+    from alvimg.poses import run_poses
+
+    mask = np.full((64, 128), 255, np.uint8)
+    mask[:, :32] = 0  # the left quarter (longitudes -180 to -90 deg) is the camera's body
+    Image.fromarray(mask).save(tmp_path / "mask.png")
+    settings = PoseSettings(num_threads=1, mask=str(tmp_path / "mask.png"), lat_band_deg=(-40, 40))
+    result = run_poses(grid, tmp_path / "poses", settings)
+    assert result.registered.all()
+    (db,) = (tmp_path / "poses" / "work").glob("*/database.db")
+    with pycolmap.Database.open(db) as d:
+        xy = np.concatenate([d.read_keypoints(im.image_id)[:, :2] for im in d.read_all_images()])
+    width, height = 384, 192
+    lat = 90 - (xy[:, 1] / height) * 180
+    assert len(xy) > 1000 and np.abs(lat).max() <= 40.5
+    assert xy[:, 0].min() >= width / 4 - 1

@@ -11,7 +11,7 @@ from alvimg.poses import EXTRACTORS, MAPPERS, MATCHINGS, ROUTES, PoseSettings
 
 
 @click.command("poses")
-@click.argument("dataset", type=click.Path(path_type=Path))
+@click.argument("datasets", nargs=-1, required=True, type=click.Path(path_type=Path))
 @click.option(
     "-o",
     "--out",
@@ -98,6 +98,33 @@ from alvimg.poses import EXTRACTORS, MAPPERS, MATCHINGS, ROUTES, PoseSettings
     "nearest-neighbour distance); without it positions are in those units.",
 )
 @click.option(
+    "--position-sd",
+    "position_sd_m",
+    type=click.FloatRange(min=0.0, min_open=True),
+    default=None,
+    help="Accuracy of the given positions (sd per axis, metres; e.g. 3 for GPS) where "
+    "captures.csv has no position_sd column: the fit to them is then refused only when its "
+    "RMSE exceeds what that accuracy explains, not a quarter of the capture spacing.",
+)
+@click.option(
+    "--mask",
+    type=click.Path(path_type=Path, dir_okay=False),
+    default=None,
+    callback=lambda ctx, param, value: str(value.resolve()) if value else "",
+    help="Mask image (white = use), resized to each panorama, e.g. the camera's own body "
+    "(the same as evaluate's --mask).",
+)
+@click.option(
+    "--lat-band",
+    "lat_band_deg",
+    type=float,
+    nargs=2,
+    default=PoseSettings.lat_band_deg,
+    show_default=True,
+    metavar="LO HI",
+    help="Keep keypoints between these latitudes (degrees), as evaluate's --lat-band.",
+)
+@click.option(
     "-j",
     "--workers",
     "num_threads",
@@ -123,7 +150,9 @@ from alvimg.poses import EXTRACTORS, MAPPERS, MATCHINGS, ROUTES, PoseSettings
     help="Recompute the alignment and outputs even if a finished result exists "
     "(features, matches and models in the cache are still reused).",
 )
-def poses(dataset: Path, out: Path | None, force: bool, old_threads: int | None, **options) -> None:
+def poses(
+    datasets: tuple[Path, ...], out: Path | None, force: bool, old_threads: int | None, **options
+) -> None:
     """Recover every capture's pose from the panoramas with COLMAP (pycolmap, CPU).
 
     The result is put into the dataset's frame (gravity from the upright panoramas and the
@@ -131,17 +160,32 @@ def poses(dataset: Path, out: Path | None, force: bool, old_threads: int | None,
     first capture is the origin and the home's heading the reference). Writes poses.csv,
     sparse/0 (COLMAP binary model), poses.png, report.json and settings.json to --out. Rerunning
     resumes from the features, matches and models kept in --out/work.
+
+    Several datasets (alvimg poses A B ...) are reconstructed jointly, in one frame (the first
+    one's): --out [default ./A+B_poses] then also holds <name>/poses.csv for each, with its own
+    ids; ids that coincide between datasets are different captures. evaluate B --homes-from A
+    --poses colmap uses them.
     """
     import json
 
     from alvimg.dataset import load_dataset
     from alvimg.poses import cached_poses, check_quality, default_out_dir, run_poses
+    from alvimg.poses.joint import joint_out_dir, run_joint_poses
 
     if old_threads is not None:
         deprecated("--threads", "-j/--workers")
         options["num_threads"] = old_threads
     settings = PoseSettings(**options)
-    ds = load_dataset(dataset)
+    loaded = [load_dataset(d) for d in datasets]
+    if len(loaded) > 1:
+        out = out if out is not None else joint_out_dir(loaded)
+        result, paths = run_joint_poses(loaded, out, settings, force=force)
+        if result is None:
+            click.echo(f"up to date: {out / 'poses.csv'} (use --force to redo the alignment)")
+        _summary(json.loads((out / "report.json").read_text(encoding="utf-8")), out)
+        click.echo("in one frame: " + ", ".join(str(p) for p in paths))
+        return
+    ds = loaded[0]
     out = out if out is not None else default_out_dir(ds)
     if not force and cached_poses(ds, out, settings) is not None:
         click.echo(f"up to date: {out / 'poses.csv'} (use --force to redo the alignment)")
@@ -175,6 +219,19 @@ def _summary(report: dict, out: Path) -> None:
         click.echo(
             f"headings vs captures.csv {h.get('source', '')}: median "
             f"{h['median_diff_deg']:.2f} deg, max {h['max_diff_deg']:.2f} deg"
+        )
+    quality = report.get("quality") or {}
+    for group in quality.get("same_spot", []):
+        deg = [
+            v
+            for k, v in quality.get("parallax_deg", {}).items()
+            if set(k.split(" ")) <= set(group) and v is not None
+        ]
+        click.echo(
+            f"same spot (standing still, left out of scoring): {' = '.join(group)} (median "
+            f"parallax {max(deg):.2f} deg)"
+            if deg
+            else f"same spot (standing still, left out of scoring): {' = '.join(group)}"
         )
     if report["other_models"]:
         click.echo(

@@ -40,6 +40,7 @@ __all__ = [
     "DEFAULT_METHODS",
     "EpipolarSettings",
     "HomingResult",
+    "GEOMETRIC_METHODS",
     "IMAGE_METHODS",
     "MATCH_METHODS",
     "METHODS",
@@ -70,6 +71,9 @@ class MethodInfo:
     images: bool  # needs the panoramas (holistic; PairSet.panoramas)
     default: bool  # scored by a default evaluate (cheap given the features)
     summary: str  # one line for --help and the report
+    # estimates the translation from the matches' geometry, as structure from motion does:
+    # scored against poses recovered from the same images it is only self-consistent
+    geometric: bool = False
 
 
 METHOD_INFO: dict[str, MethodInfo] = {
@@ -87,7 +91,13 @@ METHOD_INFO: dict[str, MethodInfo] = {
         homing_hiss_3d, True, True, False, False, "HiSS over aligned 3-D bearings (older)"
     ),
     "epipolar": MethodInfo(
-        homing_epipolar, True, True, False, True, "translation from matches, given the rotation"
+        homing_epipolar,
+        True,
+        True,
+        False,
+        True,
+        "translation from matches, given the rotation",
+        geometric=True,
     ),
 }
 
@@ -108,6 +118,7 @@ _register_warping()
 METHODS: dict[str, Callable[[PairSet], HomingResult]] = {k: v.fn for k, v in METHOD_INFO.items()}
 MATCH_METHODS = tuple(k for k, v in METHOD_INFO.items() if v.matches)
 IMAGE_METHODS = tuple(k for k, v in METHOD_INFO.items() if v.images)
+GEOMETRIC_METHODS = tuple(k for k, v in METHOD_INFO.items() if v.geometric)
 DEFAULT_METHODS = tuple(k for k, v in METHOD_INFO.items() if v.default)
 
 

@@ -23,14 +23,18 @@ matching, global mapper) took under a third of the wall and CPU time of the rig 
 global mapping was more accurate than incremental, and OpenCV's SIFT about 3-5x faster than
 pycolmap's CPU SIFT at similar accuracy.
 
-Outputs in ``out``: ``poses.csv`` (``id,x,y,z,heading,registered,reproj_error,observations``),
+Outputs in ``out``: ``poses.csv`` (``id,x,y,z,heading,registered,reproj_error,observations,
+same_spot``),
 ``sparse/`` (the COLMAP binary model, moved into the dataset frame), ``poses.png``,
 ``settings.json`` and ``report.json``.
 
 Modules: :mod:`~alvimg.poses.settings` (:class:`PoseSettings`), :mod:`~alvimg.poses.frames`
 (COLMAP <-> alvimg frames), :mod:`~alvimg.poses.similarity` (gravity, 2-D similarity, checks),
 :mod:`~alvimg.poses.pairs`, :mod:`~alvimg.poses.colmap` (the pycolmap runner and work folder),
-:mod:`~alvimg.poses.stage` (:func:`run_poses`, :func:`ensure_poses`, :func:`read_poses`, i.e. :func:`alvimg.truth.read_poses_table`) and
+:mod:`~alvimg.poses.stage` (:func:`run_poses`, :func:`ensure_poses`, :func:`read_poses`, i.e. :func:`alvimg.truth.read_poses_table`),
+:mod:`~alvimg.poses.result` (:class:`PosesResult`, ``poses.csv``), :mod:`~alvimg.poses.parallax`
+(do coinciding captures' images show parallax: a camera standing still is one spot),
+:mod:`~alvimg.poses.joint` (several datasets in one frame: :func:`run_joint_poses`) and
 :mod:`~alvimg.poses.plot`. Everything public is importable from ``alvimg.poses``.
 """
 
@@ -41,6 +45,7 @@ from alvimg.poses.frames import (
     headings_from_rotations,
     poses_from_colmap,
 )
+from alvimg.poses.joint import ensure_joint_poses, joint_out_dir, run_joint_poses
 from alvimg.poses.pairs import choose_matching, neighbour_pairs, sequential_pairs
 from alvimg.poses.plot import plot_poses
 from alvimg.poses.settings import (
@@ -92,9 +97,11 @@ __all__ = [
     "colmap_pixels_from_alvimg",
     "compare_to_truth",
     "default_out_dir",
+    "ensure_joint_poses",
     "ensure_poses",
     "gravity_up",
     "headings_from_rotations",
+    "joint_out_dir",
     "neighbour_pairs",
     "plot_poses",
     "poses_from_colmap",
@@ -102,6 +109,7 @@ __all__ = [
     "read_poses_table",
     "resample_to_equirectangular",
     "rotation_between",
+    "run_joint_poses",
     "run_poses",
     "sequential_pairs",
     "umeyama_2d",

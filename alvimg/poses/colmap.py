@@ -156,12 +156,56 @@ def resample_to_equirectangular(image, projection: Projection, width_out: int):
     return full, np.where(visible, 255, 0).astype(np.uint8)
 
 
+def _mask_digest(path: str) -> str:
+    if not path:
+        return ""
+    try:
+        return file_digest(Path(path))
+    except OSError as exc:
+        raise AlvimgError(f"--mask {path}: cannot read ({exc.strerror})") from None
+
+
+def _apply_keep_masks(settings: PoseSettings, ws: Workspace, image_dir, names, mask_dir):
+    """The mask folder COLMAP reads: ``mask_dir`` (what a resampled panorama saw, or None),
+    with ``settings.mask`` and ``settings.lat_band_deg`` applied (in ``ws.keep``)."""
+    import cv2
+
+    from alvimg.features import load_mask
+
+    if not settings.mask and settings.lat_band_deg == (-90.0, 90.0):
+        return mask_dir
+    for name in names:
+        target = ws.keep / f"{name}.png"
+        if target.exists():
+            continue
+        if mask_dir is not None:
+            keep = cv2.imread(str(Path(mask_dir) / f"{name}.png"), cv2.IMREAD_GRAYSCALE) > 0
+        else:
+            from PIL import Image
+
+            with Image.open(Path(image_dir) / name) as im:
+                width, height = im.size
+            keep = np.ones((height, width), bool)
+        height, width = keep.shape
+        if settings.mask:
+            keep &= load_mask(settings.mask, width, height)
+        lo, hi = np.deg2rad(settings.lat_band_deg)
+        lat = EQUIRECTANGULAR.lat_from_row(np.arange(height), height)
+        keep &= ((lat >= lo) & (lat <= hi))[:, None]
+        target.parent.mkdir(parents=True, exist_ok=True)
+        with atomic_path(target) as tmp:
+            if not cv2.imwrite(str(tmp), np.where(keep, 255, 0).astype(np.uint8)):
+                raise AlvimgError(f"{target}: OpenCV could not write the mask")
+    return ws.keep
+
+
 class Workspace:
     """The cache of one route and feature/matching setting: database, pairs, models."""
 
     def __init__(self, out: Path, settings: PoseSettings, matching: str, images: list):
         key = {
             **settings.features_key(),
+            "mask_digest": _mask_digest(settings.mask),
             "matching": matching,
             "images": images,
             "v": FORMAT_VERSION,
@@ -171,6 +215,7 @@ class Workspace:
         self.database = self.dir / "database.db"
         self.panos = self.dir / "panos"  # panoramas as COLMAP sees them (when not the dataset's)
         self.masks = self.dir / "masks"
+        self.keep = self.dir / "keep"  # masks with --mask and the latitude band applied
 
     def models_dir(self, settings: PoseSettings) -> Path:
         key = {"mapper": settings.mapper, "seed": settings.seed, "v": FORMAT_VERSION}
@@ -511,6 +556,7 @@ class ColmapRun:
 
 def run_native(pycolmap, dataset, ws, settings, size, pairs) -> ColmapRun:
     image_dir, names, mask_dir = _prepare_panoramas(dataset, ws, size, flat=False)
+    mask_dir = _apply_keep_masks(settings, ws, image_dir, names, mask_dir)
     reader = pycolmap.ImageReaderOptions(camera_model="EQUIRECTANGULAR")
     if mask_dir is not None:
         reader.mask_path = mask_dir

@@ -41,6 +41,11 @@ def colmap_pixels_from_alvimg(u, v):
     return np.asarray(u, dtype=float) + 0.5, np.asarray(v, dtype=float) + 0.5
 
 
+def alvimg_pixels_from_colmap(x, y):
+    """alvimg pixel indices of COLMAP image coordinates (the inverse of the above)."""
+    return np.asarray(x, dtype=float) - 0.5, np.asarray(y, dtype=float) - 0.5
+
+
 def headings_from_rotations(world_from_cam) -> np.ndarray:
     """Compass headings (radians, [0, 2 pi)) of the forward axis of rotations ``(N, 3, 3)``.
 

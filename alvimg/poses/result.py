@@ -12,6 +12,9 @@ from alvimg.dataset import captures_csv_text
 from alvimg.truth import POSES_COLUMNS, POSES_CSV
 from alvimg.utils import atomic_write_text
 
+# What alvimg poses writes: the columns every poses.csv reader knows, then same_spot.
+WRITTEN_COLUMNS = (*POSES_COLUMNS, "same_spot")
+
 
 @dataclass
 class PosesResult:
@@ -35,6 +38,9 @@ class PosesResult:
     world_from_cam : ndarray of shape (N, 3, 3)
         Camera-to-world rotations (alvimg camera frame x right, y forward, z up); NaN where not
         registered.
+    same_spot : list of str
+        For a capture at one spot with others (no parallax between their images), the id of
+        the first of them; "" otherwise.
     out : Path
         The output folder; ``poses_csv``, ``model_dir``, ``plot`` and ``report`` lie in it.
     report : dict
@@ -49,6 +55,7 @@ class PosesResult:
     observations: np.ndarray
     world_from_cam: np.ndarray
     out: Path
+    same_spot: list[str] = field(default_factory=list)
     report: dict = field(default_factory=dict)
 
     @property
@@ -78,6 +85,7 @@ def write_poses_csv(result: PosesResult) -> Path:
                 "registered": int(ok),
                 "reproj_error": result.reproj_error_px[i] if ok else None,
                 "observations": int(result.observations[i]) if ok else None,
+                "same_spot": result.same_spot[i] if result.same_spot else "",
             }
         )
-    return atomic_write_text(result.poses_csv, captures_csv_text(rows, list(POSES_COLUMNS)))
+    return atomic_write_text(result.poses_csv, captures_csv_text(rows, list(WRITTEN_COLUMNS)))

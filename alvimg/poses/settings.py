@@ -10,7 +10,7 @@ ROUTES = ("native", "rig")
 EXTRACTORS = ("opencv", "colmap")
 MATCHINGS = ("auto", "exhaustive", "neighbours", "sequential")
 MAPPERS = ("global", "incremental")
-FORMAT_VERSION = 1  # bump when the meaning of the outputs changes (invalidates cached results)
+FORMAT_VERSION = 2  # bump when the meaning of the outputs changes (invalidates cached results)
 
 
 @dataclass(frozen=True)
@@ -27,6 +27,11 @@ class PoseSettings:
     max_num_features: int = 8192  # SIFT keypoints per panorama (per virtual view on "rig")
     peak_threshold: float = 0.004  # SIFT peak threshold (COLMAP's is 0.0067); 0.0015: weak texture
     min_keypoints: int = 100  # captures with fewer SIFT keypoints are reported as textureless
+    # Where keypoints may lie (native route), as evaluate's FeatureSettings has them: a mask
+    # image (non-zero = keep; resized to each panorama; e.g. the camera's own body) and a
+    # latitude band (degrees).
+    mask: str = ""
+    lat_band_deg: tuple[float, float] = (-90.0, 90.0)
     min_known_positions: int = 3  # fewer given positions than this: anchor on the first capture
     spacing_m: float | None = None  # without positions: metres per median neighbour distance
     seed: int = 0  # COLMAP's random seed
@@ -34,7 +39,15 @@ class PoseSettings:
     # A reconstruction is refused (outputs kept, exit 2) when one of these checks fails:
     min_registered_fraction: float = 0.5  # fewer captures registered than this fraction
     max_fit_rmse_fraction: float = 0.25  # fit RMSE to given positions above this x spacing
+    # Given positions' accuracy (sd per axis, metres) where captures.csv has no position_sd
+    # column (or an empty cell); with one, the fit RMSE is compared with it instead:
+    position_sd_m: float | None = None
+    max_fit_rmse_sd: float = 3.0  # fit RMSE above this x sqrt(2) x position sd: refused
     collapse_fraction: float = 0.1  # a capture this much closer to a neighbour than given
+    # ... unless its images show less parallax than this (median over the verified matches,
+    # rotation taken out): the camera stood still, one spot (reported, not refused)
+    same_spot_parallax_deg: float = 0.2
+    max_same_spot_fraction: float = 0.5  # more of the captures on shared spots: collapsed
     allow_partial: bool = False  # use a reconstruction that fails the checks (a warning only)
 
     def __post_init__(self) -> None:
@@ -49,6 +62,12 @@ class PoseSettings:
         for name in ("exhaustive_max", "neighbours", "sequential_overlap", "max_num_features"):
             if int(getattr(self, name)) < 1:
                 raise AlvimgError(f"{name}={getattr(self, name)!r} must be at least 1")
+        lo, hi = (float(a) for a in self.lat_band_deg)
+        object.__setattr__(self, "lat_band_deg", (lo, hi))
+        if not -90.0 <= lo < hi <= 90.0:
+            raise AlvimgError(f"lat_band_deg={[lo, hi]} must satisfy -90 <= lo < hi <= 90")
+        if self.route == "rig" and (self.mask or (lo, hi) != (-90.0, 90.0)):
+            raise AlvimgError("mask and lat_band_deg work on the native route; use --route native")
         if not self.peak_threshold > 0:
             raise AlvimgError(f"peak_threshold={self.peak_threshold!r} must be positive")
         if self.min_known_positions < 2:
@@ -57,7 +76,20 @@ class PoseSettings:
             )
         if self.spacing_m is not None and not self.spacing_m > 0:
             raise AlvimgError(f"spacing_m={self.spacing_m!r} must be positive (metres)")
-        for name in ("min_registered_fraction", "max_fit_rmse_fraction", "collapse_fraction"):
+        if self.position_sd_m is not None and not self.position_sd_m > 0:
+            raise AlvimgError(f"position_sd_m={self.position_sd_m!r} must be positive (metres)")
+        if not self.max_fit_rmse_sd > 0:
+            raise AlvimgError(f"max_fit_rmse_sd={self.max_fit_rmse_sd!r} must be positive")
+        if not self.same_spot_parallax_deg >= 0:
+            raise AlvimgError(
+                f"same_spot_parallax_deg={self.same_spot_parallax_deg!r} must be >= 0 (degrees)"
+            )
+        for name in (
+            "min_registered_fraction",
+            "max_fit_rmse_fraction",
+            "collapse_fraction",
+            "max_same_spot_fraction",
+        ):
             if not 0 <= getattr(self, name) <= 1:
                 raise AlvimgError(f"{name}={getattr(self, name)!r} must lie in [0, 1]")
 
@@ -68,6 +100,8 @@ class PoseSettings:
             "extractor",
             "max_num_features",
             "peak_threshold",
+            "mask",
+            "lat_band_deg",
             "matching",
             "exhaustive_max",
             "neighbours",

@@ -278,7 +278,72 @@ def compare_to_truth(xy_est, heading_est_rad, xy_true, heading_true_rad=None) ->
     return out
 
 
-def assess_reconstruction(ids: list[str], xy, registered, given_xy, settings: PoseSettings) -> dict:
+def _closeness_reference(xy, registered, given_xy, settings: PoseSettings):
+    """The registered captures, the distance each is compared with when checking for
+    coinciding captures, and the spacing and unit that the messages name.
+
+    With given positions: each capture's given nearest-neighbour distance (metres; their
+    median for a capture without one); without, the recovered spacing (metres with
+    ``spacing_m``, else units of the capture spacing).
+    """
+    registered = np.asarray(registered, bool)
+    rows = np.flatnonzero(registered)
+    known = np.isfinite(given_xy[rows]).all(axis=1)
+    if known.sum() >= max(settings.min_known_positions, 2):  # the frame is the given positions
+        nearest = distances_to_others(given_xy[rows[known]]).min(axis=1)
+        spacing = float(np.median(nearest))
+        reference = np.full(len(rows), spacing)
+        reference[known] = nearest
+        return rows, reference, spacing, "m"
+    if len(rows) < 3:
+        return np.zeros(0, int), np.zeros(0), 0.0, "m"
+    d = distances_to_others(xy[rows])
+    # The median nearest distance, unless most captures crowd onto a few spots: then at least
+    # half the span over the number of gaps (the spacing of a line; less for a grid).
+    span = float(np.max(np.where(np.isfinite(d), d, 0.0)))
+    spacing = max(float(np.median(d.min(axis=1))), 0.5 * span / (len(rows) - 1))
+    return rows, np.full(len(rows), spacing), spacing, "m" if settings.spacing_m else "units"
+
+
+def coinciding_pairs(xy, registered, given_xy, settings: PoseSettings) -> list[tuple[int, int]]:
+    """Capture index pairs ``(i, j)``, ``i < j``, that coincide in the recovered positions: one
+    lies closer to the other than ``collapse_fraction`` of its reference distance (see
+    :func:`assess_reconstruction`)."""
+    xy, given_xy = np.asarray(xy, float), np.asarray(given_xy, float)
+    rows, reference, _, _ = _closeness_reference(xy, registered, given_xy, settings)
+    if len(rows) < 3:
+        return []
+    close = distances_to_others(xy[rows]) < settings.collapse_fraction * reference[:, None]
+    a, b = np.nonzero(close | close.T)
+    return sorted({(int(rows[p]), int(rows[q])) for p, q in zip(a, b, strict=True) if p < q})
+
+
+def _spots(pairs: list[tuple[int, int]]) -> list[list[int]]:
+    """Groups of captures joined by ``pairs`` (each group sorted, groups by first member)."""
+    parent: dict[int, int] = {}
+
+    def root(k: int) -> int:
+        while parent.setdefault(k, k) != k:
+            k = parent[k]
+        return k
+
+    for i, j in pairs:
+        parent[root(j)] = root(i)
+    groups: dict[int, list[int]] = {}
+    for k in sorted(parent):
+        groups.setdefault(root(k), []).append(k)
+    return sorted(groups.values())
+
+
+def assess_reconstruction(
+    ids: list[str],
+    xy,
+    registered,
+    given_xy,
+    settings: PoseSettings,
+    parallax_deg=None,
+    given_sd_m=None,
+) -> dict:
     """Checks that tell a good reconstruction from a partial or collapsed one.
 
     Parameters
@@ -292,18 +357,34 @@ def assess_reconstruction(ids: list[str], xy, registered, given_xy, settings: Po
         Positions from captures.csv, metres (NaN where unknown).
     settings : PoseSettings
         The thresholds ``min_registered_fraction``, ``max_fit_rmse_fraction`` (fit RMSE over
-        the median given nearest-neighbour spacing) and ``collapse_fraction`` (a capture whose
+        the median given nearest-neighbour spacing), ``collapse_fraction`` (a capture whose
         recovered nearest neighbour is closer than this fraction of its given one, or of the
-        median recovered spacing without given positions, has collapsed onto it).
+        median recovered spacing without given positions, coincides with it),
+        ``same_spot_parallax_deg`` and ``max_same_spot_fraction``.
+    parallax_deg : dict, optional
+        ``{(i, j): (median_deg, n_matches)}`` of coinciding pairs
+        (:func:`alvimg.poses.parallax.pair_parallax_deg`). A coinciding pair whose images show
+        less parallax than ``same_spot_parallax_deg`` is one spot (a camera standing still):
+        accepted. Coinciding pairs whose images show parallax, or whose parallax is unknown,
+        are a collapsed reconstruction, and so is a share of the registered captures above
+        ``max_same_spot_fraction`` crowding onto shared spots.
+    given_sd_m : ndarray of shape (N,), optional
+        The accuracy of the given positions (sd per axis, metres; NaN where unknown), e.g.
+        GPS. Where known, the fit RMSE is compared with it (at most ``max_fit_rmse_sd`` times
+        the RMS of ``sqrt(2) * sd``, the RMSE that noise alone leaves) instead of with the
+        capture spacing.
 
     Returns
     -------
     dict
         ``ok``, ``problems`` (one sentence each), ``registered_fraction``,
-        ``fit_rmse_over_spacing`` (None without given positions) and ``collapsed`` (ids).
+        ``fit_rmse_over_spacing`` (None without given positions), ``collapsed`` (ids),
+        ``same_spot`` (groups of ids at one spot) and ``parallax_deg`` (``"id_a id_b"`` ->
+        median parallax of each coinciding pair, null where unknown).
     """
     xy, given_xy = np.asarray(xy, float), np.asarray(given_xy, float)
     registered = np.asarray(registered, bool)
+    parallax_deg = parallax_deg or {}
     n, n_reg = len(registered), int(registered.sum())
     problems = []
     fraction = n_reg / n if n else 0.0
@@ -312,14 +393,22 @@ def assess_reconstruction(ids: list[str], xy, registered, given_xy, settings: Po
             f"only {n_reg} of {n} captures registered ({fraction:.0%}, below "
             f"{settings.min_registered_fraction:.0%})"
         )
+    _, _, spacing, unit = _closeness_reference(xy, registered, given_xy, settings)
     known = registered & np.isfinite(given_xy).all(axis=1)
-    fit, close, unit = None, np.zeros(0, int), "m"
+    fit = fit_sd = None
+    sd = None if given_sd_m is None else np.asarray(given_sd_m, float)[known]
     if known.sum() >= max(settings.min_known_positions, 2):  # the frame is the given positions
-        rows = np.flatnonzero(known)
-        reference = distances_to_others(given_xy[known]).min(axis=1)
-        spacing = float(np.median(reference))
         rmse = float(np.sqrt(np.mean(np.sum((xy[known] - given_xy[known]) ** 2, axis=1))))
-        if spacing > 0:
+        if sd is not None and np.isfinite(sd).any():
+            expected = math.sqrt(2.0 * float(np.nanmean(sd**2)))  # 2-D RMSE of the noise alone
+            fit_sd = rmse / expected if expected > 0 else math.inf
+            if fit_sd > settings.max_fit_rmse_sd:
+                problems.append(
+                    f"the fit to the given positions has RMSE {rmse:.3g} m, {fit_sd:.1f} times "
+                    f"the {expected:.3g} m that their stated accuracy (position_sd) explains "
+                    f"(limit {settings.max_fit_rmse_sd:g})"
+                )
+        elif spacing > 0:
             fit = rmse / spacing
             if fit > settings.max_fit_rmse_fraction:
                 problems.append(
@@ -327,31 +416,41 @@ def assess_reconstruction(ids: list[str], xy, registered, given_xy, settings: Po
                     f"{spacing:.3g} m capture spacing (limit "
                     f"{settings.max_fit_rmse_fraction:.0%})"
                 )
-    elif n_reg >= 3:
-        rows = np.flatnonzero(registered)
-        reference = None
-        unit = "m" if settings.spacing_m else "units"
-    else:
-        rows = np.zeros(0, int)
-    if len(rows) >= 3:
-        nearest = distances_to_others(xy[rows]).min(axis=1)
-        if reference is None:
-            reference = np.full(len(rows), np.median(nearest))
-            spacing = float(reference[0])
-        close = rows[nearest < settings.collapse_fraction * reference]
-        if len(close) >= 2:
-            within = float(nearest[np.isin(rows, close)].max())
-            names = ", ".join(ids[i] for i in close[:8]) + (" ..." if len(close) > 8 else "")
-            problems.append(
-                f"{len(close)} captures lie within {within:.3g} {unit} of another where the "
-                f"capture spacing is {spacing:.3g} {unit} (a collapsed reconstruction): {names}"
-            )
-        else:
-            close = np.zeros(0, int)
+    pairs = coinciding_pairs(xy, registered, given_xy, settings)
+    measured = {p: parallax_deg.get(p, (math.nan, 0))[0] for p in pairs}
+    still = [p for p in pairs if measured[p] < settings.same_spot_parallax_deg]
+    moved = [p for p in pairs if p not in still]
+    close = sorted({k for p in moved for k in p})
+    if moved:
+        within = max(float(np.linalg.norm(xy[i] - xy[j])) for i, j in moved)
+        names = ", ".join(ids[i] for i in close[:8]) + (" ..." if len(close) > 8 else "")
+        shown = [measured[p] for p in moved if np.isfinite(measured[p])]
+        seen = (
+            f"; their images show a median parallax of {min(shown):.2g} deg or more"
+            if shown
+            else ""
+        )
+        problems.append(
+            f"{len(close)} captures lie within {within:.3g} {unit} of another where the "
+            f"capture spacing is {spacing:.3g} {unit} (a collapsed reconstruction{seen}): {names}"
+        )
+    spots = _spots(still)
+    n_spot = sum(len(g) for g in spots)
+    if n_reg and n_spot > settings.max_same_spot_fraction * n_reg:
+        problems.append(
+            f"{n_spot} of {n_reg} registered captures share a spot with another (limit "
+            f"{settings.max_same_spot_fraction:.0%}: a collapsed reconstruction?)"
+        )
     return {
         "ok": not problems,
         "problems": problems,
         "registered_fraction": fraction,
         "fit_rmse_over_spacing": fit,
+        "fit_rmse_over_position_sd": fit_sd,
         "collapsed": [ids[i] for i in close],
+        "same_spot": [[ids[k] for k in g] for g in spots],
+        "parallax_deg": {
+            f"{ids[i]} {ids[j]}": (None if not np.isfinite(v) else v)
+            for (i, j), v in measured.items()
+        },
     }

@@ -28,11 +28,18 @@ from alvimg.poses.colmap import (
 )
 from alvimg.poses.frames import headings_from_rotations, poses_from_colmap
 from alvimg.poses.pairs import choose_matching, neighbour_pairs, sequential_pairs
+from alvimg.poses.parallax import pair_parallax_deg
 from alvimg.poses.plot import plot_poses
 from alvimg.poses.result import PosesResult, write_poses_csv
 from alvimg.poses.settings import FORMAT_VERSION, PoseSettings
-from alvimg.poses.similarity import Alignment, align_to_dataset, assess_reconstruction
-from alvimg.truth import POSES_CSV, true_headings_deg
+from alvimg.poses.similarity import (
+    Alignment,
+    align_to_dataset,
+    assess_reconstruction,
+    coinciding_pairs,
+)
+from alvimg.poses.uncertainty import METHOD, pair_bearing_sd_deg, write_bearing_sd_csv
+from alvimg.truth import BEARING_SD_CSV, POSES_CSV, position_sd_m, true_headings_deg
 from alvimg.utils import (
     atomic_write_json,
     logger,
@@ -187,10 +194,16 @@ def run_poses(
     run = _reconstruct(pycolmap, dataset, plan, settings, size)
     choice = _largest_model(run.models, run.index_of_name, dataset)
     result, alignment = _in_dataset_frame(dataset, settings, plan, choice.rec, run.index_of_name)
+    quality = _assess(pycolmap, dataset, settings, plan, run, result)
+    # The covariance of the model as the mapper left it (before it is moved and renamed).
+    sd_deg = pair_bearing_sd_deg(pycolmap, choice.rec, run.index_of_name, alignment.rotation)
     _write_model_in_dataset_frame(pycolmap, choice.rec, alignment, dataset, run, settings, out)
     report = _report(
         dataset, settings, plan, run, choice, result, alignment, time.perf_counter() - t_start
     )
+    report["quality"] = quality
+    report["truth_uncertainty"] = _uncertainty_summary(sd_deg)
+    write_bearing_sd_csv(out / BEARING_SD_CSV, dataset.ids, sd_deg)
     _write_outputs(result, report, dataset, settings, out)
     if check:
         check_quality(report, settings, out)
@@ -305,6 +318,7 @@ def _in_dataset_frame(dataset: Dataset, settings: PoseSettings, plan: _Plan, rec
         observations=np.zeros(n, int),
         world_from_cam=np.full((n, 3, 3), np.nan),
         out=plan.out,
+        same_spot=[""] * n,
     )
     result.xyz[reg_idx] = centres
     result.heading_rad[reg_idx] = headings_from_rotations(w_from_c)
@@ -313,6 +327,47 @@ def _in_dataset_frame(dataset: Dataset, settings: PoseSettings, plan: _Plan, rec
     result.observations[reg_idx] = obs
     result.world_from_cam[reg_idx] = w_from_c
     return result, alignment
+
+
+def _assess(pycolmap, dataset, settings, plan, run, result: PosesResult) -> dict:
+    """The reconstruction's checks (:func:`assess_reconstruction`), with the parallax that the
+    images of coinciding captures show (native route: its database holds the panoramas'
+    matches); captures at one spot are marked in ``result.same_spot``."""
+    xy, reg, given = result.xyz[:, :2], result.registered, dataset.positions_xy
+    pairs = coinciding_pairs(xy, reg, given, settings)
+    parallax = {}
+    if pairs and settings.route == "native":
+        names = sorted(run.index_of_name, key=run.index_of_name.get)
+        parallax = pair_parallax_deg(
+            pycolmap, plan.ws.database, names, pairs, result.world_from_cam
+        )
+    sd = position_sd_m(dataset)
+    if settings.position_sd_m is not None:
+        sd = np.full(len(dataset), np.nan) if sd is None else sd
+        sd = np.where(np.isfinite(sd), sd, settings.position_sd_m)
+    quality = assess_reconstruction(dataset.ids, xy, reg, given, settings, parallax, sd)
+    for group in quality["same_spot"]:
+        for cid in group:
+            result.same_spot[dataset.index(cid)] = group[0]
+    if quality["same_spot"]:
+        logger.info(
+            "poses: captures at one spot (no parallax in their images): %s",
+            "; ".join(" = ".join(g) for g in quality["same_spot"]),
+        )
+    return quality
+
+
+def _uncertainty_summary(sd_deg: dict) -> dict:
+    """report.json's ``truth_uncertainty``: how each pair's bearing sd was found, and its size."""
+    values = np.array(list(sd_deg.values()), float)
+    return {
+        "method": METHOD if len(values) else "unavailable (pycolmap gave no covariance)",
+        "file": BEARING_SD_CSV,
+        "n_pairs": len(values),
+        "bearing_sd_deg_median": float(np.median(values)) if len(values) else None,
+        "bearing_sd_deg_p90": float(np.percentile(values, 90)) if len(values) else None,
+        "bearing_sd_deg_max": float(values.max()) if len(values) else None,
+    }
 
 
 def _write_model_in_dataset_frame(pycolmap, rec, alignment, dataset, run, settings, out: Path):
@@ -361,7 +416,7 @@ def _write_model(rec, target: Path) -> None:
 
 
 # The outputs a finished run vouches for in settings.json, by content digest.
-_VERIFIED_OUTPUTS = (POSES_CSV, "report.json")
+_VERIFIED_OUTPUTS = (POSES_CSV, "report.json", BEARING_SD_CSV)
 
 
 def _settings_record(dataset: Dataset, settings: PoseSettings, out: Path) -> dict:
@@ -401,9 +456,6 @@ def _report(
     # The rig route's model names the dataset's images (renamed before writing).
     image_path = dataset.root if settings.route == "rig" else run.image_dir
     report = {
-        "quality": assess_reconstruction(
-            dataset.ids, result.xyz[:, :2], reg, dataset.positions_xy, settings
-        ),
         "dataset": str(dataset.root),
         "route": settings.route,
         "matching": plan.matching,

@@ -685,13 +685,15 @@ def make_test_dataset(
     projection: Projection | None = None,
     compass_noise_deg: float = 2.0,
     overwrite: bool = False,
+    origin_xy: tuple[float, float] | None = None,
 ) -> Path:
     """Render a small grid dataset in seconds, for tests of the other stages.
 
     ``scene`` is ``"office"`` (the furnished office, seeded by ``seed``) or ``"walls"`` (the
     paper's world 1 with 400 blobs of radius 0.06 m, large enough to be seen at small widths).
     The grid is centred on the scene's home, headings ``"random"`` or ``"fixed"`` (north),
-    equirectangular by default, JPEG quality 95, rendered in this process.
+    equirectangular by default, JPEG quality 95, rendered in this process. ``origin_xy`` moves
+    the grid's centre (metres) off the home.
     """
     if scene == "office":
         scene_settings: SceneSettings = OfficeSettings(seed=seed)
@@ -708,6 +710,7 @@ def make_test_dataset(
         compass_noise_deg=compass_noise_deg,
         jpeg_quality=95,
         seed=seed,
+        origin_xy=origin_xy,
     )
     rs = RenderSettings(width=width, projection=projection or Projection())
     return render_dataset(out_dir, scene_settings, cs, rs, workers=1, overwrite=overwrite)
