@@ -994,3 +994,9 @@ def test_mask_and_latitude_band_keep_keypoints_out(grid, tmp_path):
     lat = 90 - (xy[:, 1] / height) * 180
     assert len(xy) > 1000 and np.abs(lat).max() <= 40.5
     assert xy[:, 0].min() >= width / 4 - 1
+    # A mask that cannot be read is one clear error naming it.
+    from alvimg.errors import AlvimgError
+
+    missing = PoseSettings(num_threads=1, mask=str(tmp_path / "nope.png"))
+    with pytest.raises(AlvimgError, match=r"--mask .*nope\.png: cannot read"):
+        run_poses(grid, tmp_path / "poses2", missing)

@@ -24,7 +24,7 @@ global mapping was more accurate than incremental, and OpenCV's SIFT about 3-5x 
 pycolmap's CPU SIFT at similar accuracy.
 
 Outputs in ``out``: ``poses.csv`` (``id,x,y,z,heading,registered,reproj_error,observations,
-same_spot``),
+same_spot``), ``bearing_sd.csv`` (each pair's bearing sd from the model's covariance),
 ``sparse/`` (the COLMAP binary model, moved into the dataset frame), ``poses.png``,
 ``settings.json`` and ``report.json``.
 

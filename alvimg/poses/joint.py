@@ -105,7 +105,7 @@ def joint_dataset(datasets: list[Dataset], out: Path) -> Dataset:
     )
 
 
-def split_poses(joint: Dataset, datasets: list[Dataset], out: Path) -> list[Path]:
+def split_poses(datasets: list[Dataset], out: Path) -> list[Path]:
     """``out/<name>/poses.csv`` of each dataset (its own ids) from the joint ``out/poses.csv``."""
     table = read_poses_table(Path(out) / POSES_CSV)
     joint_sd = read_bearing_sd_csv(Path(out) / BEARING_SD_CSV)
@@ -174,7 +174,7 @@ def run_joint_poses(
         result = run_poses(joint, out, settings, check=False)
     else:
         logger.info("joint poses up to date in %s", out)
-    paths = split_poses(joint, datasets, out)
+    paths = split_poses(datasets, out)
     if check:
         check_quality(read_json_state(out / "report.json"), settings, out)
     return result, paths
