@@ -84,3 +84,57 @@ def test_bad_tracks_name_the_file(tmp_path):
         read_gopro_eac(tmp_path / "a.png", tmp_path / "b.png", 512)
     with pytest.raises(AlvimgError, match=r"c\.jpg: cannot read"):
         read_gopro_eac(tmp_path / "b.png", tmp_path / "c.jpg", 512)
+
+
+def _tool():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "tools" / "make_garden_walk.py"
+    spec = importlib.util.spec_from_file_location("make_garden_walk", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_shipped_garden_walk_is_what_its_tool_writes(tmp_path):
+    from pathlib import Path
+
+    from alvimg.dataset import load_dataset
+
+    shipped = Path(__file__).resolve().parents[1] / "datasets" / "garden_walk"
+    ds = load_dataset(shipped)
+    assert len(ds) == 10 and not ds.has_positions.any() and not ds.has_heading.any()
+    with Image.open(ds.image_path(0)) as im:
+        assert im.size == (2048, 1024)
+    assert "Copyright (c) 2021 Trek View Limited" in (shipped / "LICENSE-MIT.txt").read_text()
+    tool = _tool()
+    tool.write_metadata(tmp_path)
+    for name in ("captures.csv", "dataset.json", "README.md"):
+        assert (tmp_path / name).read_text() == (shipped / name).read_text(), name
+    # It cannot download: without the raw frames it names what is missing.
+    with pytest.raises(AlvimgError, match=r"missing raw frames .*track0/GS018421_1\.jpg"):
+        tool.make(tmp_path / "raw", tmp_path / "out", None)
+
+
+def test_tool_rebuilds_a_frame_from_raw_tracks(tmp_path):
+    """tools/make_garden_walk.py on one synthetic 5.6K frame (two tracks of a known scene)."""
+    tool = _tool()
+    tool.FRAMES = range(1, 2)
+    bearings = eac_track_bearings(EAC_LAYOUTS[0])
+    for t in (0, 5):
+        (tmp_path / "raw" / f"track{t}").mkdir(parents=True)
+        track = np.clip(np.rint(scene(bearings[t])), 0, 255).astype(np.uint8)
+        rgb = np.repeat(track[..., None], 3, axis=2)
+        Image.fromarray(rgb).save(tmp_path / "raw" / f"track{t}" / "GS018421_1.jpg", quality=95)
+    licences = tmp_path / "lic"
+    licences.mkdir()
+    for name in tool.LICENSES:
+        (licences / name).write_text("licence text\n")
+    tool.make(tmp_path / "raw", tmp_path / "out", licences)
+    with Image.open(tmp_path / "out" / "images" / "frame_01.jpg") as im:
+        pano = np.asarray(im.convert("L"), float)
+    assert pano.shape == (1024, 2048)
+    truth = scene(EQUIRECTANGULAR.pixel_grid_bearings(2048, 1024))
+    assert np.abs(pano - truth).mean() < 2.0  # two JPEG passes and a Lanczos downscale
+    assert (tmp_path / "out" / "captures.csv").read_text().startswith("id,image\nframe_01,")
