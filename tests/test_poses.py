@@ -915,6 +915,9 @@ def test_two_datasets_in_one_frame(office_dataset, tmp_path):
         workers=1,
     )
     assert r.metrics["methods"]["alv_matched"]["n_pairs"] == 81
+    # Pairs across the two passes carry the joint model's uncertainty.
+    assert r.metrics["truth"]["recovered_from_images"]
+    assert r.metrics["truth"]["n_pairs_with_sd"] == 81
     with open(r.pairs_csv, newline="") as f:
         rows = list(csv.DictReader(f))
     pairs = {k: [row[k] for row in rows] for k in ("home", "current", "true_bearing_deg")}
