@@ -98,19 +98,27 @@ def time_min_warping_pair(ds_path: Path) -> tuple[float, float]:
         warp_view(panorama_strip(im, ds.projection, s, oversample=s.oversample), s, s.oversample)
         for im in imgs
     ]
-    min_warp(planes[0], planes[1], s)  # warm the model tables
+    min_warp(planes[0], planes[1], s)  # warm the model tables and the compiled kernel
     t_mw = []
     for _ in range(5):
         t = time.perf_counter()
         min_warp(planes[0], planes[1], s)
         t_mw.append(time.perf_counter() - t)
+    return float(np.median(t_mw)), time_sift(imgs[0])
+
+
+def time_sift(image, repeat: int = 3) -> float:
+    """Median seconds of one SIFT extraction of ``image`` on one core (the baseline)."""
+    import cv2
+
+    cv2.setNumThreads(1)
     sift = cv2.SIFT_create()
-    t_sift = []
-    for _ in range(3):
+    times = []
+    for _ in range(repeat):
         t = time.perf_counter()
-        sift.detectAndCompute(imgs[0], None)
-        t_sift.append(time.perf_counter() - t)
-    return float(np.median(t_mw)), float(np.median(t_sift))
+        sift.detectAndCompute(image, None)
+        times.append(time.perf_counter() - t)
+    return float(np.median(times))
 
 
 def table(rows) -> str:

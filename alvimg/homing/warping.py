@@ -19,10 +19,11 @@ current view as a warped snapshot. The homing direction in the current camera fr
   assumption. For every snapshot column and each ``(alpha, psi)`` it takes the minimum over
   ``nu`` of the distance between the snapshot column and the current column the model puts
   it in, with the current column magnified vertically by the model's scale
-  ``sigma = r / r' = sin phi' / sin phi``. Column distances for a few magnifications are
-  computed once per pair: the scale-plane stack. The distance is the normalised sum of
-  absolute differences (NSAD) of vertically edge-filtered columns (Moeller, Horst and
-  Fricke 2014 on illumination tolerance).
+  ``sigma = r / r' = sin phi' / sin phi``. The column distances for a few magnifications
+  form the scale-plane stack; each is computed once per pair, when the search first reads
+  it (a compiled kernel, :mod:`alvimg.homing.warp_kernel`). The distance is the
+  normalised sum of absolute differences (NSAD) of vertically edge-filtered columns
+  (Moeller, Horst and Fricke 2014 on illumination tolerance).
 
 The search runs coarse to fine: every ``(alpha, psi)`` on strips of ``coarse_width``
 columns, then the best few basins at full ``width`` in a window. A rotation by a fraction of
@@ -200,34 +201,35 @@ def scale_planes(strip, settings=WarpingSettings()) -> tuple[np.ndarray, np.ndar
     return out[0], out[1]
 
 
-def nsad_stack(snap_planes, cur_planes) -> np.ndarray:
-    """Scale-plane stack of column distances (NSAD), every snapshot vs every current column.
+class _Distances(NamedTuple):
+    """One level's NSAD inputs for :func:`alvimg.homing.warp_kernel.min_warp_costs`.
 
-    Parameters
-    ----------
-    snap_planes, cur_planes : ndarray of shape (S, R, W)
-        From :func:`scale_planes` (snapshot role of the home, current role of the current).
-
-    Returns
-    -------
-    ndarray of shape (S, W, W), float32
-        ``D[s, x, c] = sum_y |a - b| / sum_y (|a| + |b|)`` for snapshot column x and current
-        column c, in [0, 1].
+    The column distances ``D[s, x, c] = sum_y |a - b| / sum_y (|a| + |b|)`` of snapshot
+    column x and current column c in scale plane s (in [0, 1]) are computed by the kernel
+    on first use into ``table`` (``done`` marks them); plane S is the penalty plane.
     """
-    from scipy.spatial.distance import cdist
 
-    s_n, _, w = snap_planes.shape
-    out = np.empty((s_n, w, w), np.float32)
-    a_all = np.ascontiguousarray(np.swapaxes(snap_planes, 1, 2), dtype=np.float64)  # (S, W, R)
-    b_all = np.ascontiguousarray(np.swapaxes(cur_planes, 1, 2), dtype=np.float64)
-    norm_a = np.abs(a_all).sum(axis=2, dtype=np.float32)  # (S, W)
-    norm_b = np.abs(b_all).sum(axis=2, dtype=np.float32)
-    for s in range(s_n):
-        out[s] = cdist(a_all[s], b_all[s], "cityblock")  # L1 distance of columns, in C
-    norm = norm_a[:, :, None] + norm_b[:, None, :]
-    np.maximum(norm, 1e-6, out=norm)
-    out /= norm
-    return out
+    snap_cols: np.ndarray  # (S, W, R) float32: snapshot planes, one column per row
+    cur_cols: np.ndarray  # (S, W, R) float32: current planes
+    snap_norm: np.ndarray  # (S, W) float32: sum_y |a| of each snapshot column
+    cur_norm: np.ndarray  # (S, W) float32: sum_y |b|
+    table: np.ndarray  # (S + 1, W, 2 W + 1) float32 (each distance stored twice)
+    done: np.ndarray  # (S + 1, W, W) bool
+
+
+def _distances(snap_planes, cur_planes) -> _Distances:
+    """:class:`_Distances` of snapshot and current planes (S, R, W), nothing computed yet."""
+    a = np.ascontiguousarray(np.swapaxes(snap_planes, 1, 2), dtype=np.float32)
+    b = np.ascontiguousarray(np.swapaxes(cur_planes, 1, 2), dtype=np.float32)
+    s, w, _ = a.shape
+    return _Distances(
+        a,
+        b,
+        np.abs(a, dtype=np.float64).sum(axis=2, dtype=np.float32),
+        np.abs(b, dtype=np.float64).sum(axis=2, dtype=np.float32),
+        np.empty((s + 1, w, 2 * w + 1), np.float32),
+        np.zeros((s + 1, w, w), bool),
+    )
 
 
 def _pool_columns(planes, factor: int) -> np.ndarray:
@@ -293,22 +295,12 @@ def _extended(stack) -> np.ndarray:
 
 
 @lru_cache(maxsize=8)
-def _min_warp_index(width: int, n_nu: int, n_scales: int, max_scale: float):
-    """Flat indices ``B[a, x, j]`` into :func:`_extended` of the penalty-padded stack.
-
-    ``B - psi`` is where snapshot column x lands in the current view for alpha at column a,
-    distance ratio step j and rotation psi (columns); plane ``n_scales`` is the penalty plane
-    of scales outside the stack. Also returns ``F[a, x, j]``, the fractional column beyond
-    ``B``.
-    """
+def _min_warp_model(width: int, n_nu: int, n_scales: int, max_scale: float):
+    """:func:`_min_warp_tables` as the kernel reads them: the penalty plane ``n_scales``
+    where the scale lies outside the stack, C-contiguous (W, n_nu) arrays."""
     offset, plane, frac = _min_warp_tables(width, n_nu, n_scales, max_scale)
     plane = np.where(plane < 0, n_scales, plane)
-    a = np.arange(width)[:, None]
-    x = np.arange(width)[None, :]
-    q = (x - a) % width  # (W, W)
-    landed = (x[..., None] + offset[q]) % width  # (a, x, j)
-    index = (plane[q] * width + x[..., None]) * 4 * width + landed + 2 * width
-    return index, frac[q]
+    return tuple(np.ascontiguousarray(t) for t in (plane, offset, frac))
 
 
 @lru_cache(maxsize=8)
@@ -335,21 +327,6 @@ def _gather_psi(flat, index, psi_lo: int, n_psi: int) -> np.ndarray:
 
     rows = sliding_window_view(flat, n_psi)
     return rows[index - psi_lo - n_psi + 1][..., ::-1]
-
-
-def _min_warp_cost(flat, index, alphas, psi_lo: int, n_psi: int, interpolate: bool):
-    """Min-warping cost ``mean_x min_nu D`` for columns ``alphas`` and a run of psi.
-
-    ``index`` is ``(B, F)`` of :func:`_min_warp_index`; with ``interpolate`` the distance at
-    the model's fractional column is interpolated linearly between its two neighbours.
-    Returns (len(alphas), n_psi): the mean NSAD of the best-matching columns.
-    """
-    b, f = index[0][alphas], index[1][alphas]
-    d = _gather_psi(flat, b, psi_lo, n_psi)  # (A, X, J, n_psi)
-    if interpolate:
-        f = f[..., None]
-        d = d * (1.0 - f) + _gather_psi(flat, b + 1, psi_lo, n_psi) * f
-    return d.min(axis=2).mean(axis=1)
 
 
 def _franz_cost(flat, index, alphas, psi_lo: int, n_psi: int) -> np.ndarray:
@@ -470,13 +447,6 @@ def warp_view(strip_hi, settings=WarpingSettings(), oversample: int = 1) -> Warp
     return WarpView(snap, cur, strip_hi if oversample > 1 else None, oversample)
 
 
-def _fine_level(snap, cur, settings):
-    stack = nsad_stack(snap, cur)
-    w = snap.shape[-1]
-    padded = np.concatenate([stack, np.ones((1, w, w), np.float32)])  # penalty plane
-    return _extended(padded)
-
-
 def min_warp(home, current, settings=WarpingSettings()):
     """Min-warping of one pair: direction of movement, rotation, cost and contrast.
 
@@ -512,19 +482,27 @@ def min_warp(home, current, settings=WarpingSettings()):
     # With the refinement to come, the first fine search only has to find the right cell:
     # every other plane of the stack does (half the cost), where n_scales allows.
     thin = 2 if refine and n_s % 2 == 1 and n_s > 3 else 1
-    index = {
-        "coarse": _min_warp_index(wc, settings.n_nu, n_s, top),
-        "fine": _min_warp_index(w, settings.n_nu_fine, (n_s - 1) // thin + 1, top),
+    try:
+        from alvimg.homing.warp_kernel import min_warp_costs
+    except ImportError as exc:  # numba: a dependency of alvimg (pyproject.toml)
+        raise ImportError(f"min_warping needs numba: pip install 'numba>=0.61' ({exc})") from None
+
+    model = {
+        "coarse": _min_warp_model(wc, settings.n_nu, n_s, top),
+        "fine": _min_warp_model(w, settings.n_nu_fine, (n_s - 1) // thin + 1, top),
     }
-    flats = {
-        "coarse": _fine_level(_pool_columns(snap, factor), _pool_columns(cur, factor), settings),
-        "fine": _fine_level(snap[::thin], cur[::thin], settings),
+    distances = {
+        "coarse": _distances(_pool_columns(snap, factor), _pool_columns(cur, factor)),
+        "fine": _distances(snap[::thin], cur[::thin]),
     }
 
     def cost(level, alphas, psi_lo, n_psi):
         # The fine search interpolates between columns unless the refinement will.
         interpolate = level == "shifted" or (level == "fine" and not refine)
-        return _min_warp_cost(flats[level], index[level], alphas, psi_lo, n_psi, interpolate)
+        alphas = np.ascontiguousarray(alphas, dtype=np.intp)
+        return min_warp_costs(
+            *distances[level], *model[level], alphas, int(psi_lo), int(n_psi), interpolate
+        )
 
     alpha, psi, c_best, contrast = _search(cost, wc, w, settings.candidates)
     if not refine:
@@ -535,8 +513,8 @@ def min_warp(home, current, settings=WarpingSettings()):
     delta = p_cols - base  # the rotation's fraction of a column, in [-0.5, 0.5]
     # Column k of the re-sampled current looks where column k - delta did.
     cur_shift = scale_planes(shifted_strip(strip_hi, -delta, current[3]), settings)[1]
-    flats["shifted"] = _fine_level(snap, cur_shift, settings)
-    index["shifted"] = _min_warp_index(w, settings.n_nu_fine, n_s, top)
+    distances["shifted"] = _distances(snap, cur_shift)
+    model["shifted"] = _min_warp_model(w, settings.n_nu_fine, n_s, top)
     r = settings.refine_radius
     a0 = int(np.rint((alpha + np.pi) / step - 0.5))
     alphas = (a0 + np.arange(-r, r + 1)) % w
