@@ -39,13 +39,13 @@ import numpy as np  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from alvimg.conventions import wrap_pi  # noqa: E402
 from alvimg.dataset import load_dataset  # noqa: E402
 from alvimg.homing.warping import (  # noqa: E402
     WarpingSettings,
     min_warp,
     panorama_strip,
     warp_view,
-    wrap,
 )
 from alvimg.loading import read_image  # noqa: E402
 
@@ -104,12 +104,12 @@ def main() -> None:
         move_world = np.arctan2(d[0], d[1])
         h_ref = 0.0 if args.frame == "true" else heading[h]
         c_ref = 0.0 if args.frame == "true" else heading[c]
-        true_alpha = wrap(move_world - h_ref)
-        true_psi = wrap(c_ref - h_ref)
+        true_alpha = wrap_pi(move_world - h_ref)
+        true_psi = wrap_pi(c_ref - h_ref)
         homing_world = alpha + np.pi - psi + c_ref
-        err.append(abs(wrap(homing_world - (move_world + np.pi))))
-        e_alpha.append(wrap(alpha - true_alpha))
-        e_psi.append(wrap(psi - true_psi))
+        err.append(abs(wrap_pi(homing_world - (move_world + np.pi))))
+        e_alpha.append(wrap_pi(alpha - true_alpha))
+        e_psi.append(wrap_pi(psi - true_psi))
         dist.append(np.hypot(*d))
     t_pairs = time.perf_counter() - t
     err, e_alpha, e_psi = (np.rad2deg(np.asarray(v)) for v in (err, e_alpha, e_psi))

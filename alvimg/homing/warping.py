@@ -44,10 +44,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from alvimg.conventions import Projection
+from alvimg.conventions import TWO_PI, Projection, wrap_pi
 from alvimg.homing.base import HomingResult, PairSet
-
-TWO_PI = 2.0 * np.pi
 
 
 @dataclass(frozen=True)
@@ -252,21 +250,16 @@ def _min_warp_tables(width: int, n_nu: int, n_scales: int, max_scale: float):
     outside the stack), and ``frac`` (W, n_nu) float in [0, 1): the offset's part beyond the
     integer column (the fine stage interpolates between the two columns).
     """
-    phi = wrap(np.arange(width) * TWO_PI / width)[:, None]
+    phi = wrap_pi(np.arange(width) * TWO_PI / width)[:, None]
     nu = np.tan(np.arange(n_nu) * (np.pi / 2) / n_nu)[None, :]
     phi_new = np.arctan2(np.sin(phi), np.cos(phi) - nu)
     sigma = 1.0 / np.sqrt(np.maximum(1.0 - 2.0 * nu * np.cos(phi) + nu * nu, 1e-12))
-    exact = wrap(phi_new - phi) * width / TWO_PI
+    exact = wrap_pi(phi_new - phi) * width / TWO_PI
     offset = np.floor(exact).astype(np.intp)
     step = np.log(max_scale) / max((n_scales - 1) / 2, 1)
     plane = np.rint(np.log(sigma) / step + (n_scales - 1) / 2).astype(np.intp)
     plane[(plane < 0) | (plane >= n_scales)] = -1
     return offset, plane, (exact - offset).astype(np.float32)
-
-
-def wrap(angle):
-    """Angles wrapped to [-pi, pi)."""
-    return np.mod(np.asarray(angle) + np.pi, TWO_PI) - np.pi
 
 
 def _franz_tables(width: int, n_nu: int, nu_max: float):
@@ -278,11 +271,11 @@ def _franz_tables(width: int, n_nu: int, nu_max: float):
     ``phi = atan2(rho sin phi', nu + rho cos phi')``. Returns ``offset`` (W, n_nu) int:
     snapshot column minus current (home-frame) column.
     """
-    phi_new = wrap(np.arange(width) * TWO_PI / width)[:, None]
+    phi_new = wrap_pi(np.arange(width) * TWO_PI / width)[:, None]
     nu = np.linspace(0.0, nu_max, n_nu)[None, :]
     rho = -nu * np.cos(phi_new) + np.sqrt(np.maximum(1.0 - (nu * np.sin(phi_new)) ** 2, 0.0))
     phi = np.arctan2(rho * np.sin(phi_new), nu + rho * np.cos(phi_new))
-    return np.rint(wrap(phi - phi_new) * width / TWO_PI).astype(np.intp)
+    return np.rint(wrap_pi(phi - phi_new) * width / TWO_PI).astype(np.intp)
 
 
 def _extended(stack) -> np.ndarray:
@@ -369,7 +362,7 @@ def _search(cost, w_coarse: int, w: int, candidates: int):
     da, dp = _quadratic_peak(fine, k)
     step = TWO_PI / w
     alpha = (a_best + 0.5 + da) * step - np.pi  # column a looks along its centre's azimuth
-    psi = float(wrap((p_best + dp) * step))
+    psi = float(wrap_pi((p_best + dp) * step))
     return alpha, psi, c_best, (mean - c_best) / max(mean, 1e-12)
 
 
@@ -521,8 +514,8 @@ def min_warp(home, current, settings=WarpingSettings()):
     fine = cost("shifted", alphas, base - r, 2 * r + 1)
     k = np.unravel_index(int(fine.argmin()), fine.shape)
     da, dp = _quadratic_peak_2d(fine, k)
-    alpha = float(wrap((alphas[k[0]] + 0.5 + da) * step - np.pi))
-    psi = float(wrap((base - r + k[1] + dp + delta) * step))
+    alpha = float(wrap_pi((alphas[k[0]] + 0.5 + da) * step - np.pi))
+    psi = float(wrap_pi((base - r + k[1] + dp + delta) * step))
     return alpha, psi, float(fine[k]), contrast
 
 
