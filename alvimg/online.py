@@ -353,7 +353,9 @@ class HomingAgent:
                 else "the alignment abstained: the visual compass is not confident"
             )
         elif not (res.answered[0] and used[0] > 0 and np.isfinite(length) and length > 0):
-            no_direction = f"{s.method} found no landmark to home on"
+            # A method may say why itself (the holistic ones: no contrast, already at home).
+            said = res.extra.get("no_direction", [""])[0]
+            no_direction = str(said) or f"{s.method} found no landmark to home on"
         if no_direction:
             bearing_robot = length = np.nan
         if np.isfinite(self.home_heading_rad):

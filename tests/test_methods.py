@@ -138,10 +138,14 @@ def test_pure_rotation(truth_pairs):
     k = PAIR["rot"]
     # No baseline, no parallax: the translation is not observable, so no direction.
     assert not results["epipolar"].answered[k]
-    # The holistic methods' own compasses find the 70 degree turn.
+    # The holistic methods' own compasses find the 70 degree turn, and they say that the
+    # turn alone explains the view: already at home, no direction.
     for name in IMAGE_METHODS:
         psi = np.rad2deg(results[name].extra["psi_rad"][k])
         assert psi == pytest.approx(70.0, abs=0.25 if name == "min_warping" else 1.0), name
+        assert not results[name].answered[k], name
+        assert results[name].extra["no_direction"][k].startswith("already at home"), name
+        assert all(results[name].answered[PAIR[p]] for p in ("tx", "ty")), name
     # Same place: both ALVs of the same landmarks agree, the homing vector nearly vanishes.
     assert np.hypot(*results["alv_matched"].vectors[k, :2]) < 0.02
 

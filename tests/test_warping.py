@@ -105,3 +105,82 @@ def test_min_warp_equals_the_reference_on_random_strips(refine, monkeypatch):
     want = min_warp(views[0], views[1], s)
     np.testing.assert_allclose(got, want, rtol=0, atol=1e-9)
     assert np.rad2deg(got[1]) == pytest.approx(16 / 3 * 5.0, abs=1.0)  # 5.33 columns of 5 deg
+
+
+def textured_panorama(seed=0, shape=(256, 512)) -> np.ndarray:
+    """A smooth random grey texture, as an equirectangular panorama (uint8)."""
+    from scipy.ndimage import gaussian_filter
+
+    rng = np.random.default_rng(seed)
+    img = gaussian_filter(rng.uniform(0, 255, shape), (3.0, 3.0), mode="wrap")
+    return np.clip((img - img.mean()) * 6 + 128, 0, 255).astype(np.uint8)
+
+
+def holistic_pairs(images, home, current):
+    from alvimg.conventions import Projection
+    from alvimg.homing.base import PairSet, PanoramaStore
+
+    empty = np.zeros(0, np.intp)
+    pairs = PairSet(
+        np.asarray(home),
+        np.asarray(current),
+        np.zeros(len(home)),
+        [None] * len(images),
+        empty,
+        empty,
+        empty,
+    )
+    pairs.panoramas = PanoramaStore(lambda i: images[i], Projection("equirectangular"))
+    return pairs
+
+
+@pytest.mark.parametrize("name", ["min_warping", "warping_1d"])
+def test_a_view_without_contrast_gets_no_direction(name):
+    from alvimg.homing import METHODS
+
+    images = [
+        textured_panorama(),
+        np.zeros((256, 512), np.uint8),
+        np.full((256, 512), 90, np.uint8),
+    ]
+    res = METHODS[name](holistic_pairs(images, [0, 1, 1, 2], [1, 0, 1, 0]))
+    assert not res.answered.any() and (res.confidence == 0).all()
+    assert (res.vectors_current == 0).all()
+    why = res.extra["no_direction"]
+    assert why[0].startswith("no contrast in the current panorama")
+    assert why[1].startswith("no contrast in the home panorama")
+    assert why[2].startswith("no contrast in the home panorama")  # both black
+    assert why[3].startswith("no contrast in the home panorama")  # uniform grey
+
+
+@pytest.mark.parametrize("name", ["min_warping", "warping_1d"])
+def test_identical_views_are_at_home_and_a_moved_one_is_not(name):
+    """The same panorama twice, and turned by 90 deg (128 of 512 pixels): already at home,
+    with the turn kept in psi; an unrelated view is not."""
+    from alvimg.homing import METHODS
+
+    home = textured_panorama()
+    images = [home, np.roll(home, -128, axis=1), textured_panorama(seed=5)]
+    res = METHODS[name](holistic_pairs(images, [0, 0, 0], [0, 1, 2]))
+    assert not res.answered[:2].any()
+    for k, turn_deg in ((0, 0.0), (1, 90.0)):
+        assert res.extra["no_direction"][k].startswith("already at home"), k
+        assert np.rad2deg(res.extra["psi_rad"][k]) == pytest.approx(turn_deg, abs=0.5)
+    assert not res.extra["no_direction"][2].startswith("already at home")
+
+
+def test_cli_home_says_why_there_is_no_direction(tmp_path):
+    import cv2
+    from click.testing import CliRunner
+
+    from alvimg.cli import cli
+
+    textured, black = str(tmp_path / "textured.png"), str(tmp_path / "black.png")
+    cv2.imwrite(textured, textured_panorama())
+    cv2.imwrite(black, np.zeros((256, 512), np.uint8))
+    runner = CliRunner()
+    for method in ("warping_1d", "min_warping"):
+        out = runner.invoke(cli, ["home", textured, black, "--method", method]).output
+        assert "home: no direction (no contrast in the current panorama" in out, out
+        out = runner.invoke(cli, ["home", textured, textured, "--method", method]).output
+        assert "home: no direction (already at home: the current view is the home view" in out

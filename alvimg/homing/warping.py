@@ -74,6 +74,16 @@ class WarpingSettings:
     refine_radius: int = 3  # ... over (2 r + 1)^2 cells around the first optimum
     oversample: int = 3  # columns per strip column of the stored strip (for the re-sampling)
     min_contrast: float = 0.08  # min_warping: (mean - best) / mean cost below this: no direction
+    # Both methods: a strip whose grey levels (0-255) spread less than this (standard
+    # deviation) has no contrast to match: no direction (an all-black view).
+    min_std: float = 1.0
+    # Both methods: where the turn alone explains the current view to this cost (the warp
+    # without movement: min_warping's mean NSAD, warping_1d's mean squared difference), the
+    # robot is already at home: no direction. Measured: identical views 0 / 0; a view
+    # rendered again at the same place, turned 70 deg, 0.065 / 0.004; a panorama rolled by
+    # 35-106 deg 0.002-0.033 / 0.0001-0.017; pairs 0.5-0.6 m apart (office_grid, the
+    # rendered office of tests/test_methods.py) 0.71 / 0.53 and more.
+    at_home_cost: float = 0.2
     max_cost_1d: float = 1.0  # warping_1d: best mean squared difference above this: none
     horizon_deg: float = 10.0  # warping_1d: the horizon band averaged into one profile
     nu_max_1d: float = 0.95  # warping_1d: largest d / R (the model needs d < R)
@@ -556,21 +566,35 @@ def warp_1d(home_profile, current_profile, settings=WarpingSettings()):
 # --------------------------------------------------------------------------------------------
 # The registered methods
 # --------------------------------------------------------------------------------------------
-def _holistic(pairs: PairSet, settings, one_pair, per_capture, accept) -> HomingResult:
+def _holistic(pairs: PairSet, settings, one_pair, per_capture, turn_only, refuse) -> HomingResult:
     """Run a holistic matcher over every pair; directions in the current camera frame.
 
-    ``accept(cost, contrast)`` says whether a pair's evidence is enough for a direction.
+    ``per_capture(img, projection, settings)`` gives a capture's ``(product, grey_std)``:
+    what ``one_pair`` compares, and its strip's intensity spread. ``turn_only(home,
+    current, psi_rad, settings)`` is the method's cost of the warp without movement (every
+    landmark where it was, the view turned by psi); ``refuse(cost, contrast)``
+    gives the reason a pair's evidence is not enough for a direction ("" where it is).
+    Besides those, a pair gets no direction where either strip has no contrast (spread below
+    ``settings.min_std``), and where the turn alone explains the current view (its cost at
+    most ``settings.at_home_cost``): the robot is already at home (``psi_rad`` still holds
+    the turn). ``extra["no_direction"]`` says why.
     """
     p = len(pairs)
     vec = np.zeros((p, 3))
     psi = np.full(p, np.nan)
     contrast = np.zeros(p)
     cost = np.full(p, np.nan)
-    answered = np.zeros(p, bool)
+    why = np.full(p, "", dtype=object)
     store = pairs.panoramas
     if store is None:  # no images: a holistic method cannot answer
+        why[:] = "no panoramas to compare"
         return HomingResult.from_current_frame(
-            vec, pairs.delta_rad, np.zeros(p), contrast, answered
+            vec,
+            pairs.delta_rad,
+            np.zeros(p),
+            contrast,
+            np.zeros(p, bool),
+            extra={"no_direction": why.astype(str)},
         )
     key = (one_pair.__name__, settings)
 
@@ -578,29 +602,74 @@ def _holistic(pairs: PairSet, settings, one_pair, per_capture, accept) -> Homing
         return store.derived(key, i, lambda img: per_capture(img, store.projection, settings))
 
     for k in range(p):
-        alpha, psi[k], cost[k], contrast[k] = one_pair(
-            derived(pairs.home[k]), derived(pairs.current[k]), settings
-        )
+        (home, home_std), (current, current_std) = derived(pairs.home[k]), derived(pairs.current[k])
+        if min(home_std, current_std) < settings.min_std:
+            which = "home" if home_std < settings.min_std else "current"
+            why[k] = f"no contrast in the {which} panorama's horizon band: blank, dark or uniform"
+            continue
+        alpha, psi[k], cost[k], contrast[k] = one_pair(home, current, settings)
         homing = alpha + np.pi - psi[k]  # current camera frame, clockwise from forward
         vec[k] = np.sin(homing), np.cos(homing), 0.0
-        answered[k] = accept(cost[k], contrast[k])
+        still = turn_only(home, current, psi[k], settings)
+        if still <= settings.at_home_cost:
+            why[k] = (
+                f"already at home: the current view is the home view turned by "
+                f"{np.rad2deg(psi[k]):.1f} deg (cost without movement {still:.2g})"
+            )
+        else:
+            why[k] = refuse(cost[k], contrast[k])
+    answered = why == ""
     return HomingResult.from_current_frame(
         vec,
         pairs.delta_rad,
         np.full(p, float(settings.width)),
         np.clip(contrast, 0.0, 1.0),
         answered,
-        extra={"psi_rad": psi, "cost": cost},
+        extra={"psi_rad": psi, "cost": cost, "no_direction": why.astype(str)},
     )
+
+
+def _still_planes(home: WarpView, current: WarpView, psi_rad: float, settings) -> float:
+    """Min-warping's cost without movement: mean NSAD of snapshot column x and current
+    column x - psi in the middle scale plane (magnification 1: the stack is symmetric).
+
+    The lower of two readings of psi: the nearest whole column, and (with an oversampled
+    current strip) psi itself, the current strip re-sampled at its fraction of a column as
+    :func:`min_warp` does. The first is exact for views turned by whole columns (identical
+    views: 0), where a fraction misread by the fit would cost 0.01; the second for turns
+    between columns.
+    """
+    p_cols = psi_rad / TWO_PI * home.as_snapshot.shape[-1]
+    base = int(np.rint(p_cols))
+    s = (home.as_snapshot.shape[0] - 1) // 2
+    a = home.as_snapshot[s].astype(np.float64)
+    currents = [current.as_current[s]]
+    if current.strip_hi is not None:
+        shifted = shifted_strip(current.strip_hi, base - p_cols, current.oversample)
+        currents.append(scale_planes(shifted, settings)[1][s])
+    costs = []
+    for cur in currents:
+        b = np.roll(cur, base, axis=1).astype(np.float64)
+        norm = np.maximum(np.abs(a).sum(axis=0) + np.abs(b).sum(axis=0), 1e-6)
+        costs.append(float(np.mean(np.abs(a - b).sum(axis=0) / norm)))
+    return min(costs)
+
+
+def _still_profile(home, current, psi_rad: float, settings) -> float:
+    """1-D warping's cost without movement: mean squared difference of home column j and
+    current column j - psi (whole columns)."""
+    psi_cols = int(np.rint(psi_rad / TWO_PI * len(home)))
+    return float(np.mean((home - np.roll(current, psi_cols)) ** 2))
 
 
 def _planes_of(img, projection, settings):
     strip = panorama_strip(img, projection, settings, oversample=settings.oversample)
-    return warp_view(strip, settings, settings.oversample)
+    return warp_view(strip, settings, settings.oversample), float(strip.std())
 
 
 def _profile_of(img, projection, settings):
-    return horizon_profile(panorama_strip(img, projection, settings), settings)
+    strip = panorama_strip(img, projection, settings)
+    return horizon_profile(strip, settings), float(strip.std())
 
 
 def homing_min_warping(pairs: PairSet, settings: WarpingSettings = WarpingSettings()):
@@ -618,9 +687,17 @@ def homing_min_warping(pairs: PairSet, settings: WarpingSettings = WarpingSettin
         Unit floor vectors in the current camera frame (``vectors_current``);
         ``extra["psi_rad"]`` its compass estimate of ``heading_current - heading_home``;
         ``confidence`` the search's cost contrast; no direction where that contrast is below
-        ``settings.min_contrast``.
+        ``settings.min_contrast``, where a view has no contrast and where the views are one
+        view turned (already at home); ``extra["no_direction"]`` the reason ("" where
+        answered).
     """
-    return _holistic(pairs, settings, min_warp, _planes_of, lambda c, k: k >= settings.min_contrast)
+
+    def refuse(cost, contrast):
+        if contrast >= settings.min_contrast:
+            return ""
+        return f"no warp stands out: cost contrast {contrast:.3f} below {settings.min_contrast}"
+
+    return _holistic(pairs, settings, min_warp, _planes_of, _still_planes, refuse)
 
 
 def homing_warping_1d(pairs: PairSet, settings: WarpingSettings = WarpingSettings()):
@@ -629,7 +706,14 @@ def homing_warping_1d(pairs: PairSet, settings: WarpingSettings = WarpingSetting
     As :func:`homing_min_warping`, over one horizon profile per capture and one distance
     ratio per image (the equal-distance assumption). A pair gets no direction when even the
     best warp leaves a mean squared difference above ``settings.max_cost_1d`` (unit-variance
-    profiles: 2 is no correlation). Two unrelated rooms' horizons often warp onto each other
+    profiles: 2 is no correlation), and, as min-warping, where a view has no contrast or the
+    views are one view turned. Two unrelated rooms' horizons often warp onto each other
     below that, so unlike min-warping this method rarely notices a pair without overlap.
     """
-    return _holistic(pairs, settings, warp_1d, _profile_of, lambda c, k: c <= settings.max_cost_1d)
+
+    def refuse(cost, contrast):
+        if cost <= settings.max_cost_1d:
+            return ""
+        return f"no warp fits: best mean squared difference {cost:.2f} above {settings.max_cost_1d}"
+
+    return _holistic(pairs, settings, warp_1d, _profile_of, _still_profile, refuse)
