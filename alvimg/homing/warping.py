@@ -19,10 +19,11 @@ current view as a warped snapshot. The homing direction in the current camera fr
   assumption. For every snapshot column and each ``(alpha, psi)`` it takes the minimum over
   ``nu`` of the distance between the snapshot column and the current column the model puts
   it in, with the current column magnified vertically by the model's scale
-  ``sigma = r / r' = sin phi' / sin phi``. Column distances for a few magnifications are
-  computed once per pair: the scale-plane stack. The distance is the normalised sum of
-  absolute differences (NSAD) of vertically edge-filtered columns (Moeller, Horst and
-  Fricke 2014 on illumination tolerance).
+  ``sigma = r / r' = sin phi' / sin phi``. The column distances for a few magnifications
+  form the scale-plane stack; each is computed once per pair, when the search first reads
+  it (a compiled kernel, :mod:`alvimg.homing.warp_kernel`). The distance is the
+  normalised sum of absolute differences (NSAD) of vertically edge-filtered columns
+  (Moeller, Horst and Fricke 2014 on illumination tolerance).
 
 The search runs coarse to fine: every ``(alpha, psi)`` on strips of ``coarse_width``
 columns, then the best few basins at full ``width`` in a window. A rotation by a fraction of
@@ -43,10 +44,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from alvimg.conventions import Projection
+from alvimg.conventions import TWO_PI, Projection, wrap_pi
 from alvimg.homing.base import HomingResult, PairSet
-
-TWO_PI = 2.0 * np.pi
 
 
 @dataclass(frozen=True)
@@ -75,6 +74,16 @@ class WarpingSettings:
     refine_radius: int = 3  # ... over (2 r + 1)^2 cells around the first optimum
     oversample: int = 3  # columns per strip column of the stored strip (for the re-sampling)
     min_contrast: float = 0.08  # min_warping: (mean - best) / mean cost below this: no direction
+    # Both methods: a strip whose grey levels (0-255) spread less than this (standard
+    # deviation) has no contrast to match: no direction (an all-black view).
+    min_std: float = 1.0
+    # Both methods: where the turn alone explains the current view to this cost (the warp
+    # without movement: min_warping's mean NSAD, warping_1d's mean squared difference), the
+    # robot is already at home: no direction. Measured: identical views 0 / 0; a view
+    # rendered again at the same place, turned 70 deg, 0.065 / 0.004; a panorama rolled by
+    # 35-106 deg 0.002-0.033 / 0.0001-0.017; pairs 0.5-0.6 m apart (office_grid, the
+    # rendered office of tests/test_methods.py) 0.71 / 0.53 and more.
+    at_home_cost: float = 0.2
     max_cost_1d: float = 1.0  # warping_1d: best mean squared difference above this: none
     horizon_deg: float = 10.0  # warping_1d: the horizon band averaged into one profile
     nu_max_1d: float = 0.95  # warping_1d: largest d / R (the model needs d < R)
@@ -200,34 +209,35 @@ def scale_planes(strip, settings=WarpingSettings()) -> tuple[np.ndarray, np.ndar
     return out[0], out[1]
 
 
-def nsad_stack(snap_planes, cur_planes) -> np.ndarray:
-    """Scale-plane stack of column distances (NSAD), every snapshot vs every current column.
+class _Distances(NamedTuple):
+    """One level's NSAD inputs for :func:`alvimg.homing.warp_kernel.min_warp_costs`.
 
-    Parameters
-    ----------
-    snap_planes, cur_planes : ndarray of shape (S, R, W)
-        From :func:`scale_planes` (snapshot role of the home, current role of the current).
-
-    Returns
-    -------
-    ndarray of shape (S, W, W), float32
-        ``D[s, x, c] = sum_y |a - b| / sum_y (|a| + |b|)`` for snapshot column x and current
-        column c, in [0, 1].
+    The column distances ``D[s, x, c] = sum_y |a - b| / sum_y (|a| + |b|)`` of snapshot
+    column x and current column c in scale plane s (in [0, 1]) are computed by the kernel
+    on first use into ``table`` (``done`` marks them); plane S is the penalty plane.
     """
-    from scipy.spatial.distance import cdist
 
-    s_n, _, w = snap_planes.shape
-    out = np.empty((s_n, w, w), np.float32)
-    a_all = np.ascontiguousarray(np.swapaxes(snap_planes, 1, 2), dtype=np.float64)  # (S, W, R)
-    b_all = np.ascontiguousarray(np.swapaxes(cur_planes, 1, 2), dtype=np.float64)
-    norm_a = np.abs(a_all).sum(axis=2, dtype=np.float32)  # (S, W)
-    norm_b = np.abs(b_all).sum(axis=2, dtype=np.float32)
-    for s in range(s_n):
-        out[s] = cdist(a_all[s], b_all[s], "cityblock")  # L1 distance of columns, in C
-    norm = norm_a[:, :, None] + norm_b[:, None, :]
-    np.maximum(norm, 1e-6, out=norm)
-    out /= norm
-    return out
+    snap_cols: np.ndarray  # (S, W, R) float32: snapshot planes, one column per row
+    cur_cols: np.ndarray  # (S, W, R) float32: current planes
+    snap_norm: np.ndarray  # (S, W) float32: sum_y |a| of each snapshot column
+    cur_norm: np.ndarray  # (S, W) float32: sum_y |b|
+    table: np.ndarray  # (S + 1, W, 2 W + 1) float32 (each distance stored twice)
+    done: np.ndarray  # (S + 1, W, W) bool
+
+
+def _distances(snap_planes, cur_planes) -> _Distances:
+    """:class:`_Distances` of snapshot and current planes (S, R, W), nothing computed yet."""
+    a = np.ascontiguousarray(np.swapaxes(snap_planes, 1, 2), dtype=np.float32)
+    b = np.ascontiguousarray(np.swapaxes(cur_planes, 1, 2), dtype=np.float32)
+    s, w, _ = a.shape
+    return _Distances(
+        a,
+        b,
+        np.abs(a, dtype=np.float64).sum(axis=2, dtype=np.float32),
+        np.abs(b, dtype=np.float64).sum(axis=2, dtype=np.float32),
+        np.empty((s + 1, w, 2 * w + 1), np.float32),
+        np.zeros((s + 1, w, w), bool),
+    )
 
 
 def _pool_columns(planes, factor: int) -> np.ndarray:
@@ -250,21 +260,16 @@ def _min_warp_tables(width: int, n_nu: int, n_scales: int, max_scale: float):
     outside the stack), and ``frac`` (W, n_nu) float in [0, 1): the offset's part beyond the
     integer column (the fine stage interpolates between the two columns).
     """
-    phi = wrap(np.arange(width) * TWO_PI / width)[:, None]
+    phi = wrap_pi(np.arange(width) * TWO_PI / width)[:, None]
     nu = np.tan(np.arange(n_nu) * (np.pi / 2) / n_nu)[None, :]
     phi_new = np.arctan2(np.sin(phi), np.cos(phi) - nu)
     sigma = 1.0 / np.sqrt(np.maximum(1.0 - 2.0 * nu * np.cos(phi) + nu * nu, 1e-12))
-    exact = wrap(phi_new - phi) * width / TWO_PI
+    exact = wrap_pi(phi_new - phi) * width / TWO_PI
     offset = np.floor(exact).astype(np.intp)
     step = np.log(max_scale) / max((n_scales - 1) / 2, 1)
     plane = np.rint(np.log(sigma) / step + (n_scales - 1) / 2).astype(np.intp)
     plane[(plane < 0) | (plane >= n_scales)] = -1
     return offset, plane, (exact - offset).astype(np.float32)
-
-
-def wrap(angle):
-    """Angles wrapped to [-pi, pi)."""
-    return np.mod(np.asarray(angle) + np.pi, TWO_PI) - np.pi
 
 
 def _franz_tables(width: int, n_nu: int, nu_max: float):
@@ -276,11 +281,11 @@ def _franz_tables(width: int, n_nu: int, nu_max: float):
     ``phi = atan2(rho sin phi', nu + rho cos phi')``. Returns ``offset`` (W, n_nu) int:
     snapshot column minus current (home-frame) column.
     """
-    phi_new = wrap(np.arange(width) * TWO_PI / width)[:, None]
+    phi_new = wrap_pi(np.arange(width) * TWO_PI / width)[:, None]
     nu = np.linspace(0.0, nu_max, n_nu)[None, :]
     rho = -nu * np.cos(phi_new) + np.sqrt(np.maximum(1.0 - (nu * np.sin(phi_new)) ** 2, 0.0))
     phi = np.arctan2(rho * np.sin(phi_new), nu + rho * np.cos(phi_new))
-    return np.rint(wrap(phi - phi_new) * width / TWO_PI).astype(np.intp)
+    return np.rint(wrap_pi(phi - phi_new) * width / TWO_PI).astype(np.intp)
 
 
 def _extended(stack) -> np.ndarray:
@@ -293,22 +298,12 @@ def _extended(stack) -> np.ndarray:
 
 
 @lru_cache(maxsize=8)
-def _min_warp_index(width: int, n_nu: int, n_scales: int, max_scale: float):
-    """Flat indices ``B[a, x, j]`` into :func:`_extended` of the penalty-padded stack.
-
-    ``B - psi`` is where snapshot column x lands in the current view for alpha at column a,
-    distance ratio step j and rotation psi (columns); plane ``n_scales`` is the penalty plane
-    of scales outside the stack. Also returns ``F[a, x, j]``, the fractional column beyond
-    ``B``.
-    """
+def _min_warp_model(width: int, n_nu: int, n_scales: int, max_scale: float):
+    """:func:`_min_warp_tables` as the kernel reads them: the penalty plane ``n_scales``
+    where the scale lies outside the stack, C-contiguous (W, n_nu) arrays."""
     offset, plane, frac = _min_warp_tables(width, n_nu, n_scales, max_scale)
     plane = np.where(plane < 0, n_scales, plane)
-    a = np.arange(width)[:, None]
-    x = np.arange(width)[None, :]
-    q = (x - a) % width  # (W, W)
-    landed = (x[..., None] + offset[q]) % width  # (a, x, j)
-    index = (plane[q] * width + x[..., None]) * 4 * width + landed + 2 * width
-    return index, frac[q]
+    return tuple(np.ascontiguousarray(t) for t in (plane, offset, frac))
 
 
 @lru_cache(maxsize=8)
@@ -335,21 +330,6 @@ def _gather_psi(flat, index, psi_lo: int, n_psi: int) -> np.ndarray:
 
     rows = sliding_window_view(flat, n_psi)
     return rows[index - psi_lo - n_psi + 1][..., ::-1]
-
-
-def _min_warp_cost(flat, index, alphas, psi_lo: int, n_psi: int, interpolate: bool):
-    """Min-warping cost ``mean_x min_nu D`` for columns ``alphas`` and a run of psi.
-
-    ``index`` is ``(B, F)`` of :func:`_min_warp_index`; with ``interpolate`` the distance at
-    the model's fractional column is interpolated linearly between its two neighbours.
-    Returns (len(alphas), n_psi): the mean NSAD of the best-matching columns.
-    """
-    b, f = index[0][alphas], index[1][alphas]
-    d = _gather_psi(flat, b, psi_lo, n_psi)  # (A, X, J, n_psi)
-    if interpolate:
-        f = f[..., None]
-        d = d * (1.0 - f) + _gather_psi(flat, b + 1, psi_lo, n_psi) * f
-    return d.min(axis=2).mean(axis=1)
 
 
 def _franz_cost(flat, index, alphas, psi_lo: int, n_psi: int) -> np.ndarray:
@@ -392,7 +372,7 @@ def _search(cost, w_coarse: int, w: int, candidates: int):
     da, dp = _quadratic_peak(fine, k)
     step = TWO_PI / w
     alpha = (a_best + 0.5 + da) * step - np.pi  # column a looks along its centre's azimuth
-    psi = float(wrap((p_best + dp) * step))
+    psi = float(wrap_pi((p_best + dp) * step))
     return alpha, psi, c_best, (mean - c_best) / max(mean, 1e-12)
 
 
@@ -470,13 +450,6 @@ def warp_view(strip_hi, settings=WarpingSettings(), oversample: int = 1) -> Warp
     return WarpView(snap, cur, strip_hi if oversample > 1 else None, oversample)
 
 
-def _fine_level(snap, cur, settings):
-    stack = nsad_stack(snap, cur)
-    w = snap.shape[-1]
-    padded = np.concatenate([stack, np.ones((1, w, w), np.float32)])  # penalty plane
-    return _extended(padded)
-
-
 def min_warp(home, current, settings=WarpingSettings()):
     """Min-warping of one pair: direction of movement, rotation, cost and contrast.
 
@@ -512,19 +485,27 @@ def min_warp(home, current, settings=WarpingSettings()):
     # With the refinement to come, the first fine search only has to find the right cell:
     # every other plane of the stack does (half the cost), where n_scales allows.
     thin = 2 if refine and n_s % 2 == 1 and n_s > 3 else 1
-    index = {
-        "coarse": _min_warp_index(wc, settings.n_nu, n_s, top),
-        "fine": _min_warp_index(w, settings.n_nu_fine, (n_s - 1) // thin + 1, top),
+    try:
+        from alvimg.homing.warp_kernel import min_warp_costs
+    except ImportError as exc:  # numba: a dependency of alvimg (pyproject.toml)
+        raise ImportError(f"min_warping needs numba: pip install 'numba>=0.61' ({exc})") from None
+
+    model = {
+        "coarse": _min_warp_model(wc, settings.n_nu, n_s, top),
+        "fine": _min_warp_model(w, settings.n_nu_fine, (n_s - 1) // thin + 1, top),
     }
-    flats = {
-        "coarse": _fine_level(_pool_columns(snap, factor), _pool_columns(cur, factor), settings),
-        "fine": _fine_level(snap[::thin], cur[::thin], settings),
+    distances = {
+        "coarse": _distances(_pool_columns(snap, factor), _pool_columns(cur, factor)),
+        "fine": _distances(snap[::thin], cur[::thin]),
     }
 
     def cost(level, alphas, psi_lo, n_psi):
         # The fine search interpolates between columns unless the refinement will.
         interpolate = level == "shifted" or (level == "fine" and not refine)
-        return _min_warp_cost(flats[level], index[level], alphas, psi_lo, n_psi, interpolate)
+        alphas = np.ascontiguousarray(alphas, dtype=np.intp)
+        return min_warp_costs(
+            *distances[level], *model[level], alphas, int(psi_lo), int(n_psi), interpolate
+        )
 
     alpha, psi, c_best, contrast = _search(cost, wc, w, settings.candidates)
     if not refine:
@@ -535,16 +516,16 @@ def min_warp(home, current, settings=WarpingSettings()):
     delta = p_cols - base  # the rotation's fraction of a column, in [-0.5, 0.5]
     # Column k of the re-sampled current looks where column k - delta did.
     cur_shift = scale_planes(shifted_strip(strip_hi, -delta, current[3]), settings)[1]
-    flats["shifted"] = _fine_level(snap, cur_shift, settings)
-    index["shifted"] = _min_warp_index(w, settings.n_nu_fine, n_s, top)
+    distances["shifted"] = _distances(snap, cur_shift)
+    model["shifted"] = _min_warp_model(w, settings.n_nu_fine, n_s, top)
     r = settings.refine_radius
     a0 = int(np.rint((alpha + np.pi) / step - 0.5))
     alphas = (a0 + np.arange(-r, r + 1)) % w
     fine = cost("shifted", alphas, base - r, 2 * r + 1)
     k = np.unravel_index(int(fine.argmin()), fine.shape)
     da, dp = _quadratic_peak_2d(fine, k)
-    alpha = float(wrap((alphas[k[0]] + 0.5 + da) * step - np.pi))
-    psi = float(wrap((base - r + k[1] + dp + delta) * step))
+    alpha = float(wrap_pi((alphas[k[0]] + 0.5 + da) * step - np.pi))
+    psi = float(wrap_pi((base - r + k[1] + dp + delta) * step))
     return alpha, psi, float(fine[k]), contrast
 
 
@@ -585,21 +566,35 @@ def warp_1d(home_profile, current_profile, settings=WarpingSettings()):
 # --------------------------------------------------------------------------------------------
 # The registered methods
 # --------------------------------------------------------------------------------------------
-def _holistic(pairs: PairSet, settings, one_pair, per_capture, accept) -> HomingResult:
+def _holistic(pairs: PairSet, settings, one_pair, per_capture, turn_only, refuse) -> HomingResult:
     """Run a holistic matcher over every pair; directions in the current camera frame.
 
-    ``accept(cost, contrast)`` says whether a pair's evidence is enough for a direction.
+    ``per_capture(img, projection, settings)`` gives a capture's ``(product, grey_std)``:
+    what ``one_pair`` compares, and its strip's intensity spread. ``turn_only(home,
+    current, psi_rad, settings)`` is the method's cost of the warp without movement (every
+    landmark where it was, the view turned by psi); ``refuse(cost, contrast)``
+    gives the reason a pair's evidence is not enough for a direction ("" where it is).
+    Besides those, a pair gets no direction where either strip has no contrast (spread below
+    ``settings.min_std``), and where the turn alone explains the current view (its cost at
+    most ``settings.at_home_cost``): the robot is already at home (``psi_rad`` still holds
+    the turn). ``extra["no_direction"]`` says why.
     """
     p = len(pairs)
     vec = np.zeros((p, 3))
     psi = np.full(p, np.nan)
     contrast = np.zeros(p)
     cost = np.full(p, np.nan)
-    answered = np.zeros(p, bool)
+    why = np.full(p, "", dtype=object)
     store = pairs.panoramas
     if store is None:  # no images: a holistic method cannot answer
+        why[:] = "no panoramas to compare"
         return HomingResult.from_current_frame(
-            vec, pairs.delta_rad, np.zeros(p), contrast, answered
+            vec,
+            pairs.delta_rad,
+            np.zeros(p),
+            contrast,
+            np.zeros(p, bool),
+            extra={"no_direction": why.astype(str)},
         )
     key = (one_pair.__name__, settings)
 
@@ -607,29 +602,74 @@ def _holistic(pairs: PairSet, settings, one_pair, per_capture, accept) -> Homing
         return store.derived(key, i, lambda img: per_capture(img, store.projection, settings))
 
     for k in range(p):
-        alpha, psi[k], cost[k], contrast[k] = one_pair(
-            derived(pairs.home[k]), derived(pairs.current[k]), settings
-        )
+        (home, home_std), (current, current_std) = derived(pairs.home[k]), derived(pairs.current[k])
+        if min(home_std, current_std) < settings.min_std:
+            which = "home" if home_std < settings.min_std else "current"
+            why[k] = f"no contrast in the {which} panorama's horizon band: blank, dark or uniform"
+            continue
+        alpha, psi[k], cost[k], contrast[k] = one_pair(home, current, settings)
         homing = alpha + np.pi - psi[k]  # current camera frame, clockwise from forward
         vec[k] = np.sin(homing), np.cos(homing), 0.0
-        answered[k] = accept(cost[k], contrast[k])
+        still = turn_only(home, current, psi[k], settings)
+        if still <= settings.at_home_cost:
+            why[k] = (
+                f"already at home: the current view is the home view turned by "
+                f"{np.rad2deg(psi[k]):.1f} deg (cost without movement {still:.2g})"
+            )
+        else:
+            why[k] = refuse(cost[k], contrast[k])
+    answered = why == ""
     return HomingResult.from_current_frame(
         vec,
         pairs.delta_rad,
         np.full(p, float(settings.width)),
         np.clip(contrast, 0.0, 1.0),
         answered,
-        extra={"psi_rad": psi, "cost": cost},
+        extra={"psi_rad": psi, "cost": cost, "no_direction": why.astype(str)},
     )
+
+
+def _still_planes(home: WarpView, current: WarpView, psi_rad: float, settings) -> float:
+    """Min-warping's cost without movement: mean NSAD of snapshot column x and current
+    column x - psi in the middle scale plane (magnification 1: the stack is symmetric).
+
+    The lower of two readings of psi: the nearest whole column, and (with an oversampled
+    current strip) psi itself, the current strip re-sampled at its fraction of a column as
+    :func:`min_warp` does. The first is exact for views turned by whole columns (identical
+    views: 0), where a fraction misread by the fit would cost 0.01; the second for turns
+    between columns.
+    """
+    p_cols = psi_rad / TWO_PI * home.as_snapshot.shape[-1]
+    base = int(np.rint(p_cols))
+    s = (home.as_snapshot.shape[0] - 1) // 2
+    a = home.as_snapshot[s].astype(np.float64)
+    currents = [current.as_current[s]]
+    if current.strip_hi is not None:
+        shifted = shifted_strip(current.strip_hi, base - p_cols, current.oversample)
+        currents.append(scale_planes(shifted, settings)[1][s])
+    costs = []
+    for cur in currents:
+        b = np.roll(cur, base, axis=1).astype(np.float64)
+        norm = np.maximum(np.abs(a).sum(axis=0) + np.abs(b).sum(axis=0), 1e-6)
+        costs.append(float(np.mean(np.abs(a - b).sum(axis=0) / norm)))
+    return min(costs)
+
+
+def _still_profile(home, current, psi_rad: float, settings) -> float:
+    """1-D warping's cost without movement: mean squared difference of home column j and
+    current column j - psi (whole columns)."""
+    psi_cols = int(np.rint(psi_rad / TWO_PI * len(home)))
+    return float(np.mean((home - np.roll(current, psi_cols)) ** 2))
 
 
 def _planes_of(img, projection, settings):
     strip = panorama_strip(img, projection, settings, oversample=settings.oversample)
-    return warp_view(strip, settings, settings.oversample)
+    return warp_view(strip, settings, settings.oversample), float(strip.std())
 
 
 def _profile_of(img, projection, settings):
-    return horizon_profile(panorama_strip(img, projection, settings), settings)
+    strip = panorama_strip(img, projection, settings)
+    return horizon_profile(strip, settings), float(strip.std())
 
 
 def homing_min_warping(pairs: PairSet, settings: WarpingSettings = WarpingSettings()):
@@ -647,9 +687,17 @@ def homing_min_warping(pairs: PairSet, settings: WarpingSettings = WarpingSettin
         Unit floor vectors in the current camera frame (``vectors_current``);
         ``extra["psi_rad"]`` its compass estimate of ``heading_current - heading_home``;
         ``confidence`` the search's cost contrast; no direction where that contrast is below
-        ``settings.min_contrast``.
+        ``settings.min_contrast``, where a view has no contrast and where the views are one
+        view turned (already at home); ``extra["no_direction"]`` the reason ("" where
+        answered).
     """
-    return _holistic(pairs, settings, min_warp, _planes_of, lambda c, k: k >= settings.min_contrast)
+
+    def refuse(cost, contrast):
+        if contrast >= settings.min_contrast:
+            return ""
+        return f"no warp stands out: cost contrast {contrast:.3f} below {settings.min_contrast}"
+
+    return _holistic(pairs, settings, min_warp, _planes_of, _still_planes, refuse)
 
 
 def homing_warping_1d(pairs: PairSet, settings: WarpingSettings = WarpingSettings()):
@@ -658,7 +706,14 @@ def homing_warping_1d(pairs: PairSet, settings: WarpingSettings = WarpingSetting
     As :func:`homing_min_warping`, over one horizon profile per capture and one distance
     ratio per image (the equal-distance assumption). A pair gets no direction when even the
     best warp leaves a mean squared difference above ``settings.max_cost_1d`` (unit-variance
-    profiles: 2 is no correlation). Two unrelated rooms' horizons often warp onto each other
+    profiles: 2 is no correlation), and, as min-warping, where a view has no contrast or the
+    views are one view turned. Two unrelated rooms' horizons often warp onto each other
     below that, so unlike min-warping this method rarely notices a pair without overlap.
     """
-    return _holistic(pairs, settings, warp_1d, _profile_of, lambda c, k: c <= settings.max_cost_1d)
+
+    def refuse(cost, contrast):
+        if cost <= settings.max_cost_1d:
+            return ""
+        return f"no warp fits: best mean squared difference {cost:.2f} above {settings.max_cost_1d}"
+
+    return _holistic(pairs, settings, warp_1d, _profile_of, _still_profile, refuse)
