@@ -60,6 +60,7 @@ from alvimg.utils import (
     atomic_write_text,
     default_workers,
     logger,
+    progress,
     remove_stale_temporaries,
 )
 
@@ -494,9 +495,9 @@ def _align(settings, dataset, poses, sp: ScoredPairs, pair_data):
 
     def spectra(needed):
         # Only the panoramas that the visual compass compares are read (a fallback needs few).
-        images = [
-            read_image(dataset.image_path(i)) if i in needed else None for i in range(len(dataset))
-        ]
+        images = [None] * len(dataset)
+        for i in progress(sorted(needed), total=len(needed), desc="visual compass"):
+            images[i] = read_image(dataset.image_path(i))
         blank = np.zeros_like(next(im for im in images if im is not None))
         return visual_compass_spectra(
             [blank if im is None else im for im in images], dataset.projection, settings.alignment
@@ -832,6 +833,24 @@ def _align_summary(mode, alignment) -> dict:
     return out
 
 
+# The stages the summary's time line names (every stage's seconds are in metrics.json), and
+# those it names only when they took a while (COLMAP's poses, a visual compass's images).
+TIME_LINE_STAGES = ("poses", "features", "match", "align", "methods", "report", "total")
+TIME_LINE_IF_SLOW = {"poses": 0.5, "align": 0.5}
+
+
+def time_line(timings_s: dict) -> str:
+    """``time: features 1.2 s, match 2.0 s, ...``: the main stages in one line under 100
+    columns (tenths of a second below 10 s), the methods' times summed (each is in
+    metrics.json's ``timings_s``)."""
+    t = {k: v for k, v in timings_s.items() if not k.startswith("method_")}
+    methods = [v for k, v in timings_s.items() if k.startswith("method_")]
+    if methods:
+        t["methods"] = sum(methods)
+    shown = [k for k in TIME_LINE_STAGES if k in t and t[k] >= TIME_LINE_IF_SLOW.get(k, 0.0)]
+    return "time: " + ", ".join(f"{k} {t[k]:.{1 if t[k] < 10 else 0}f} s" for k in shown)
+
+
 def summary_text(metrics: dict) -> str:
     """The one-screen summary the CLI prints."""
     lines = [
@@ -864,8 +883,7 @@ def summary_text(metrics: dict) -> str:
         lines.append(
             f"{metrics['n_same_spot']} pair(s) at the same spot (no true bearing) left out"
         )
-    t = metrics.get("timings_s", {})
-    lines.append("time: " + ", ".join(f"{k} {v:.2f}s" for k, v in t.items()))
+    lines.append(time_line(metrics.get("timings_s", {})))
     if metrics["warnings"]:
         lines.append(f"{len(metrics['warnings'])} warning(s); see metrics.json")
     return "\n".join(lines)

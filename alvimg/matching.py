@@ -9,6 +9,7 @@ holds for ordered (home, current) pairs.
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -163,7 +164,7 @@ def features_and_pairs(
         plan_dataset_features,
         worker_pool,
     )
-    from alvimg.utils import progress
+    from alvimg.utils import progress_bar
 
     clock = StageTimer()
     plan = plan_dataset_features(dataset, settings.features, cache_dir, indices)
@@ -175,22 +176,48 @@ def features_and_pairs(
     if pair_ok is not None:
         cache = PairCache(dataset, pair_cache_dir(dataset, settings, cache_dir), plan.keys)
     ready: list[int] = []  # captures with features that take part in pairs
+    bars: dict = {}  # "features", "match": the progress bars (opened below)
+
+    def wanted(i: int, j: int) -> bool:
+        pair = (min(i, j), max(i, j))
+        return (home is None or home in pair) and (not allowed or allowed(*pair))
+
+    # The match bar's total is every pair the captures could make, lowered as pairs turn out
+    # cached or a capture drops out (no features, too few keypoints).
+    candidates = [
+        i for i in sorted(plan.files) if pair_ok is not None and pair_ok[i] and i not in problems
+    ]
+    n_candidate_pairs = sum(
+        wanted(i, j) for k, i in enumerate(candidates) for j in candidates[k + 1 :]
+    )
+    dropped: set[int] = set()
+
+    def drop(i: int) -> None:
+        """Capture i takes part in no pair: its pairs leave the match bar's total."""
+        if i in dropped or i not in candidates:
+            return
+        dropped.add(i)
+        bars["match"].total -= sum(wanted(i, j) for j in candidates if j not in dropped)
+        bars["match"].refresh()
 
     def new_pairs(i: int) -> list[tuple[int, int]]:
         """Load capture i's features; the uncached pairs it completes with earlier ones."""
         f = features[i] = Features.load(plan.files[i])
         if cache is None or len(f) < MIN_KEYPOINTS or not pair_ok[i]:
+            drop(i)
             return []
         todo = []
         for j in ready:
             pair = (min(i, j), max(i, j))
-            if (home is not None and home not in pair) or (allowed and not allowed(*pair)):
+            if not wanted(*pair):
                 continue
             pm = cache.get(*pair, len(features[pair[0]]), len(features[pair[1]]))
             if pm is None:
                 todo.append(pair)
             else:
                 pair_data[pair] = pm
+        bars["match"].total -= len([j for j in ready if wanted(i, j)]) - len(todo)
+        bars["match"].refresh()
         ready.append(i)
         return todo
 
@@ -217,8 +244,10 @@ def features_and_pairs(
                 kind, i = pending.pop(future)
                 if kind == "features":
                     err = future.result()
+                    bars["features"].update()
                     if err is not None:
                         problems[i] = err
+                        drop(i)
                     else:
                         submit_pairs(new_pairs(i))
                     if not any(k == "features" for k, _ in pending.values()):
@@ -229,10 +258,19 @@ def features_and_pairs(
                 yield kind
 
     def absorb(future):
-        for a, b, pm in future.result():
+        done = future.result()
+        for a, b, pm in done:
             cache.add(a, b, pm)
             pair_data[(a, b)] = pm
+        bars["match"].update(len(done))
 
+    stack = contextlib.ExitStack()
+    bars["features"] = stack.enter_context(
+        progress_bar(len(plan.todo), "features", unit="image", position=0)
+    )
+    bars["match"] = stack.enter_context(
+        progress_bar(n_candidate_pairs, "match", unit="pair", position=1)
+    )
     try:
         for i in plan.todo:
             pending[pool.submit(extract, plan.job(dataset, i))] = ("features", i)
@@ -243,7 +281,7 @@ def features_and_pairs(
             t_features = clock.elapsed()
         if started is not None and pending:  # only while the workers have work to overlap
             started()
-        for _ in progress(completions(), desc="features + match"):
+        for _ in completions():
             pass
     except BaseException:
         pool.shutdown(wait=False, cancel_futures=True)
@@ -255,6 +293,7 @@ def features_and_pairs(
                     absorb(future)
         raise
     finally:
+        stack.close()
         if cache is not None:
             cache.flush()
     if own_pool:

@@ -271,13 +271,80 @@ def set_progress(enabled: bool) -> None:
     _PROGRESS["enabled"] = bool(enabled)
 
 
+def progress_enabled() -> bool:
+    """Whether progress bars are drawn: enabled (not ``--quiet``) and stderr is a terminal."""
+    return _PROGRESS["enabled"] and sys.stderr.isatty()
+
+
 def progress(iterable: Iterable[T], total: int | None = None, desc: str = "", **kw) -> Iterable[T]:
     """A tqdm bar on stderr when enabled and stderr is a terminal; the bare iterable otherwise."""
-    if not _PROGRESS["enabled"] or not sys.stderr.isatty():
+    if not progress_enabled():
         return iterable
     from tqdm.auto import tqdm
 
     return tqdm(iterable, total=total, desc=desc, leave=False, dynamic_ncols=True, **kw)
+
+
+class _NoBar:
+    """What :func:`progress_bar` gives when bars are off: every call does nothing."""
+
+    total = n = 0
+
+    def update(self, n: int = 1) -> None:
+        pass
+
+    def refresh(self) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+@contextlib.contextmanager
+def progress_bar(total: int, desc: str, unit: str = "it", position: int | None = None):
+    """A tqdm bar updated by hand (``bar.update(n)``; ``bar.total`` may be lowered as work
+    turns out cached), for work that is not one iterable; a do-nothing bar when bars are off.
+    """
+    if not progress_enabled() or total <= 0:
+        yield _NoBar()
+        return
+    from tqdm.auto import tqdm
+
+    bar = tqdm(
+        total=total, desc=desc, unit=unit, leave=False, dynamic_ncols=True, position=position
+    )
+    try:
+        yield bar
+    finally:
+        bar.close()
+
+
+@contextlib.contextmanager
+def progress_clock(desc: str):
+    """A line that ticks the elapsed seconds while a call that reports no progress of its own
+    runs (COLMAP's global mapper and exhaustive matcher: neither has a callback or a count)."""
+    if not progress_enabled():
+        yield
+        return
+    import threading
+
+    from tqdm.auto import tqdm
+
+    bar = tqdm(desc=desc, leave=False, bar_format="{desc}: {elapsed} (no count available)")
+    stop = threading.Event()
+
+    def tick() -> None:
+        while not stop.wait(1.0):
+            bar.refresh()
+
+    thread = threading.Thread(target=tick, daemon=True)
+    thread.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        thread.join()
+        bar.close()
 
 
 def setup_logging(verbosity: int) -> None:

@@ -35,6 +35,7 @@ import numpy as np
 
 from alvimg.conventions import rotate_bearings_yaw
 from alvimg.homing.base import HomingResult, PairSet, gather
+from alvimg.utils import progress_bar
 
 
 @dataclass(frozen=True)
@@ -588,16 +589,24 @@ def homing_epipolar(
     """
     p = len(pairs)
     batches = epipolar_batches(pairs, settings)
-    if executor is None:
-        solved = solve_epipolar_batches(batches, settings)
-    else:
-        # The largest batches (the last: they come sorted by match count) are submitted first,
-        # so that no worker is left with a long one at the end while the others idle.
-        jobs = {
-            k: executor.submit(solve_epipolar_batches, [batches[k]], settings)
-            for k in reversed(range(len(batches)))
-        }
-        solved = [jobs[k].result()[0] for k in range(len(batches))]
+    with progress_bar(p, "epipolar", unit="pair") as bar:
+        if executor is None:
+            solved = []
+            for b in batches:
+                solved += solve_epipolar_batches([b], settings)
+                bar.update(len(b.pairs))
+        else:
+            # The largest batches (the last: sorted by match count) are submitted first, so
+            # that no worker is left with a long one at the end while the others idle.
+            jobs = {
+                k: executor.submit(solve_epipolar_batches, [batches[k]], settings)
+                for k in reversed(range(len(batches)))
+            }
+            done = {}
+            for k, job in jobs.items():  # in the order submitted (any executor's futures)
+                done[k] = job.result()[0]
+                bar.update(len(batches[k].pairs))
+            solved = [done[k] for k in range(len(batches))]
     vec = np.full((p, 3), np.nan)
     used = np.zeros(p)
     sigma = np.full(p, np.inf)

@@ -45,6 +45,7 @@ import numpy as np
 
 from alvimg.conventions import Projection
 from alvimg.homing.base import HomingResult, PairSet
+from alvimg.utils import progress
 
 TWO_PI = 2.0 * np.pi
 
@@ -585,9 +586,10 @@ def warp_1d(home_profile, current_profile, settings=WarpingSettings()):
 # --------------------------------------------------------------------------------------------
 # The registered methods
 # --------------------------------------------------------------------------------------------
-def _holistic(pairs: PairSet, settings, one_pair, per_capture, accept) -> HomingResult:
+def _holistic(pairs: PairSet, settings, one_pair, per_capture, accept, name) -> HomingResult:
     """Run a holistic matcher over every pair; directions in the current camera frame.
 
+    ``name``: the method's, on its progress bar.
     ``accept(cost, contrast)`` says whether a pair's evidence is enough for a direction.
     """
     p = len(pairs)
@@ -606,7 +608,7 @@ def _holistic(pairs: PairSet, settings, one_pair, per_capture, accept) -> Homing
     def derived(i):
         return store.derived(key, i, lambda img: per_capture(img, store.projection, settings))
 
-    for k in range(p):
+    for k in progress(range(p), total=p, desc=name):
         alpha, psi[k], cost[k], contrast[k] = one_pair(
             derived(pairs.home[k]), derived(pairs.current[k]), settings
         )
@@ -649,7 +651,14 @@ def homing_min_warping(pairs: PairSet, settings: WarpingSettings = WarpingSettin
         ``confidence`` the search's cost contrast; no direction where that contrast is below
         ``settings.min_contrast``.
     """
-    return _holistic(pairs, settings, min_warp, _planes_of, lambda c, k: k >= settings.min_contrast)
+    return _holistic(
+        pairs,
+        settings,
+        min_warp,
+        _planes_of,
+        lambda c, k: k >= settings.min_contrast,
+        "min_warping",
+    )
 
 
 def homing_warping_1d(pairs: PairSet, settings: WarpingSettings = WarpingSettings()):
@@ -661,4 +670,6 @@ def homing_warping_1d(pairs: PairSet, settings: WarpingSettings = WarpingSetting
     profiles: 2 is no correlation). Two unrelated rooms' horizons often warp onto each other
     below that, so unlike min-warping this method rarely notices a pair without overlap.
     """
-    return _holistic(pairs, settings, warp_1d, _profile_of, lambda c, k: c <= settings.max_cost_1d)
+    return _holistic(
+        pairs, settings, warp_1d, _profile_of, lambda c, k: c <= settings.max_cost_1d, "warping_1d"
+    )

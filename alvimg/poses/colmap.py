@@ -28,6 +28,8 @@ from alvimg.utils import (
     atomic_write_text,
     logger,
     progress,
+    progress_bar,
+    progress_clock,
     read_json_state,
     settings_hash,
 )
@@ -359,6 +361,10 @@ def _sift_options(pycolmap, settings: PoseSettings):
     return opts
 
 
+# Listed image pairs per pycolmap matching call: a bar step (each call costs ~0.1 s to start).
+MATCH_CHUNK = 200
+
+
 def _write_pairs(path: Path, pairs_of_names: list[tuple[str, str]]) -> Path:
     spaced = sorted({n for pair in pairs_of_names for n in pair if any(c.isspace() for c in n)})
     if spaced:
@@ -377,21 +383,35 @@ def _match(pycolmap, ws: Workspace, settings: PoseSettings, matching_options, pa
     verification = pycolmap.TwoViewGeometryOptions()
     verification.ransac.random_seed = settings.seed  # COLMAP's default (-1) differs per run
     if pairs_of_names is None:
-        pycolmap.match_exhaustive(
-            ws.database, matching_options=matching_options, verification_options=verification
-        )
-    else:
-        pairs_file = _write_pairs(ws.dir / "pairs.txt", pairs_of_names)
-        pycolmap.match_image_pairs(
-            ws.database,
-            matching_options=matching_options,
-            pairing_options=pycolmap.ImportedPairingOptions(match_list_path=pairs_file),
-            verification_options=verification,
-        )
+        with progress_clock("COLMAP exhaustive matching"):
+            pycolmap.match_exhaustive(
+                ws.database, matching_options=matching_options, verification_options=verification
+            )
+        return
+    # Listed pairs are matched a chunk at a time, for a bar with a total: each pair is matched
+    # and verified on its own (a seeded RANSAC per pair), so the database is the same. A rig's
+    # verification looks at every view pair of two frames together: one call for all.
+    step = len(pairs_of_names) if matching_options.rig_verification else MATCH_CHUNK
+    desc = "COLMAP matching" + (" (rig: no count)" if step == len(pairs_of_names) else "")
+    with progress_bar(len(pairs_of_names), desc, unit="pair") as bar:
+        for k in range(0, len(pairs_of_names), step):
+            chunk = pairs_of_names[k : k + step]
+            pairs_file = _write_pairs(ws.dir / "pairs.txt", chunk)
+            pycolmap.match_image_pairs(
+                ws.database,
+                matching_options=matching_options,
+                pairing_options=pycolmap.ImportedPairingOptions(match_list_path=pairs_file),
+                verification_options=verification,
+            )
+            bar.update(len(chunk))
 
 
-def _map(pycolmap, ws: Workspace, settings: PoseSettings, image_dir: Path, rig: bool):
-    """Run (or load the finished run of) the mapper; returns ``{index: Reconstruction}``."""
+def _map(
+    pycolmap, ws: Workspace, settings: PoseSettings, image_dir: Path, rig: bool, n_images: int
+):
+    """Run (or load the finished run of) the mapper; returns ``{index: Reconstruction}``.
+
+    ``n_images``: the panoramas (frames), the total of the incremental mapper's bar."""
     models_dir = ws.models_dir(settings)
     finished = read_json_state(models_dir / "models.json")
     if "models" in finished:
@@ -412,7 +432,10 @@ def _map(pycolmap, ws: Workspace, settings: PoseSettings, image_dir: Path, rig: 
             opts.ba_refine_focal_length = False
             opts.ba_refine_principal_point = False
             opts.ba_refine_extra_params = False
-        recs = pycolmap.incremental_mapping(ws.database, image_dir, tmp, opts)
+        with progress_bar(n_images, "COLMAP incremental mapping", unit="image") as bar:
+            recs = pycolmap.incremental_mapping(
+                ws.database, image_dir, tmp, opts, next_image_callback=bar.update
+            )
     else:
         opts = pycolmap.GlobalPipelineOptions(
             num_threads=settings.num_threads, random_seed=settings.seed
@@ -425,7 +448,8 @@ def _map(pycolmap, ws: Workspace, settings: PoseSettings, image_dir: Path, rig: 
             opts.mapper.bundle_adjustment.refine_focal_length = False
             opts.mapper.bundle_adjustment.refine_principal_point = False
             opts.mapper.bundle_adjustment.refine_extra_params = False
-        recs = pycolmap.global_mapping(ws.database, image_dir, tmp, opts)
+        with progress_clock("COLMAP global mapping"):
+            recs = pycolmap.global_mapping(ws.database, image_dir, tmp, opts)
     recs = {int(k): r for k, r in recs.items() if r.num_reg_images() > 0}
     for k, rec in recs.items():
         (tmp / str(k)).mkdir(exist_ok=True)
@@ -528,7 +552,7 @@ def run_native(pycolmap, dataset, ws, settings, size, pairs) -> ColmapRun:
         _match(pycolmap, ws, settings, pycolmap.FeatureMatchingOptions(), named)
         atomic_write_json(ws.marker("matches"), {"pairs": None if pairs is None else len(pairs)})
     t2 = time.perf_counter()
-    recs = _map(pycolmap, ws, settings, image_dir, rig=False)
+    recs = _map(pycolmap, ws, settings, image_dir, rig=False, n_images=len(names))
     t3 = time.perf_counter()
     timing = {"features_s": t1 - t0, "matching_s": t2 - t1, "mapping_s": t3 - t2}
     return ColmapRun(
@@ -596,7 +620,7 @@ def run_rig(pycolmap, dataset, ws, settings, size, pairs) -> ColmapRun:
         _match(pycolmap, ws, settings, opts, named)
         atomic_write_json(ws.marker("matches"), {"pairs": None if pairs is None else len(pairs)})
     t2 = time.perf_counter()
-    recs = _map(pycolmap, ws, settings, views, rig=True)
+    recs = _map(pycolmap, ws, settings, views, rig=True, n_images=len(names))
     # One EQUIRECTANGULAR image per panorama (pose of the rig), as on the native route.
     recs = {k: processor.convert_to_equirectangular(r) for k, r in recs.items()}
     t3 = time.perf_counter()
