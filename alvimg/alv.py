@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from alvimg.conventions import compass_from_xy
+from alvimg.conventions import compass_from_xy, rotate_bearings_yaw
 
 
 def normalize(vectors, axis: int = -1, eps: float = 1e-300):
@@ -95,3 +95,46 @@ def homing_direction(homing_vectors) -> tuple[np.ndarray, np.ndarray]:
     """
     h = np.asarray(homing_vectors, dtype=float)
     return compass_from_xy(h[..., 0], h[..., 1]), np.hypot(h[..., 0], h[..., 1])
+
+
+# A pair of views shows parallax when the mean floor-plane displacement of its matched
+# bearings (after the yaw that best turns one view onto the other) differs from zero beyond
+# chance: Hotelling's T^2 of that mean against the matches' own scatter, above the chi-square
+# (2 degrees of freedom) quantile of p = 0.001, -2 ln(0.001). Measured with office_grid's
+# panoramas and SIFT: a panorama and its copy turned by 45 degrees, 0.17; pairs 0.5 m apart,
+# 290-820.
+PARALLAX_T2 = 13.8
+MIN_PARALLAX_MATCHES = 8  # fewer matched bearings: no test (the scatter is not known)
+PARALLAX_FLOOR_PX = 0.1  # keypoint localisation floor: identical views scatter by no less
+
+
+def parallax_t2(bearings_home, bearings_current, width_px: int) -> float:
+    """Hotelling's T^2 of the matched bearings' mean floor-plane displacement.
+
+    Parameters
+    ----------
+    bearings_home, bearings_current : ndarray of shape (N, 3)
+        Unit bearings of N matched landmarks in each camera frame (x right, y forward, z up).
+    width_px : int
+        Panorama width in pixels: the scatter gets a floor of ``PARALLAX_FLOOR_PX`` pixels'
+        angle per axis (a copy of one panorama turned by whole pixels has none).
+
+    Returns
+    -------
+    float
+        Under a pure rotation (no parallax) about chi-square with 2 degrees of freedom; above
+        :data:`PARALLAX_T2` the views were taken at two places. NaN with fewer than
+        :data:`MIN_PARALLAX_MATCHES` matches.
+    """
+    b_h = np.asarray(bearings_home, float)
+    b_c = np.asarray(bearings_current, float)
+    n = len(b_h)
+    if n < MIN_PARALLAX_MATCHES:
+        return float("nan")
+    az_h, az_c = np.arctan2(b_h[:, 0], b_h[:, 1]), np.arctan2(b_c[:, 0], b_c[:, 1])
+    yaw = np.angle(np.mean(np.exp(1j * (az_h - az_c))))  # current frame -> home frame
+    d = (b_h - rotate_bearings_yaw(b_c, yaw))[:, :2]
+    mean = d.mean(axis=0)
+    floor = (PARALLAX_FLOOR_PX * 2 * np.pi / width_px) ** 2
+    scatter = np.cov(d.T) + floor * np.eye(2)
+    return float(n * mean @ np.linalg.solve(scatter, mean))

@@ -34,7 +34,7 @@ from alvimg.align import (
     visual_compass,
     visual_compass_spectra,
 )
-from alvimg.alv import homing_direction
+from alvimg.alv import PARALLAX_T2, homing_direction, parallax_t2
 from alvimg.conventions import (
     Projection,
     angular_error,
@@ -107,6 +107,7 @@ class HomingResult:
     n_landmarks: float  # landmarks the homing method used
     seconds: float  # wall time of the call
     no_direction: str = ""  # why there is no direction (bearings NaN then); "" = answered
+    parallax_t2: float = float("nan")  # alvimg.alv.parallax_t2 of the verified matches; NaN: none
 
     def to_json(self) -> dict:
         """A flat dict with degrees at the edge (``*_deg``) for files and the CLI."""
@@ -124,27 +125,28 @@ class HomingResult:
         return not self.no_direction
 
     def line(self) -> str:
-        """One human-readable line."""
+        """One human-readable line: the direction (or why there is none), the rotation between
+        the views (``turned``: heading_current - heading_home), and the fields the method
+        and the alignment have (``|ALV|`` for the ALV methods, matches where there were)."""
+        conf = f" conf {self.confidence:.2f}" if np.isfinite(self.confidence) else ""
+        turned = f"turned {np.rad2deg(self.delta_rad):+.2f}°  " if self.aligned else ""
+        parts = [f"{turned}align {self.align}{conf}", f"features {self.n_features}"]
+        if self.n_matches:
+            # Inliers exist only where a rotation was estimated (features alignment).
+            inliers = f" ({self.n_inliers} inliers)" if self.n_inliers else ""
+            parts.append(f"matches {self.n_matches}{inliers}")
         if self.no_direction:
-            conf = f" conf {self.confidence:.2f}" if np.isfinite(self.confidence) else ""
-            return (
-                f"home: no direction ({self.no_direction})  align {self.align}{conf}  "
-                f"features {self.n_features} (home {self.n_home_features})  "
-                f"matches {self.n_matches} ({self.n_inliers} inliers)"
-            )
+            parts[1] += f" (home {self.n_home_features})"
+            return f"home: no direction ({self.no_direction})  " + "  ".join(parts)
         world = (
-            f"{np.rad2deg(self.bearing_world_rad):6.1f} deg (world)"
+            f"{np.rad2deg(self.bearing_world_rad):6.1f}° (world)"
             if np.isfinite(self.bearing_world_rad)
             else "   n/a (world)"
         )
-        conf = f" conf {self.confidence:.2f}" if np.isfinite(self.confidence) else ""
-        # Inliers exist only where a rotation was estimated (features alignment).
-        inliers = f" ({self.n_inliers} inliers)" if self.align == "features" else ""
-        return (
-            f"home {world}  {np.rad2deg(self.bearing_robot_rad):6.1f} deg (robot)  "
-            f"|ALV| {self.alv_length:.4f}  align {self.align}{conf}  "
-            f"features {self.n_features}  matches {self.n_matches}{inliers}"
-        )
+        head = f"home {world}  {np.rad2deg(self.bearing_robot_rad):6.1f}° (robot)"
+        if self.method.startswith("alv"):  # the ALV methods' homing vector has a length
+            head += f"  |ALV| {self.alv_length:.4f}"
+        return f"{head}  " + "  ".join(parts)
 
 
 def grey_image(
@@ -278,6 +280,7 @@ class HomingAgent:
         matches = np.zeros((0, 2), np.intp)
         verified = matches
         yaw = model = n_in = None
+        t2 = np.nan
         if mode == "features" or s.method in MATCH_METHODS:
             # a = home, b = current: b ~ R a, and R's yaw is heading_home - heading_current
             # (the compass prior, where both headings are known).
@@ -286,6 +289,12 @@ class HomingAgent:
             )
             matches = pm.matches
             verified = matches[pm.inliers] if pm.estimate.ok else matches
+            if pm.estimate.ok:
+                t2 = parallax_t2(
+                    home_f.bearings_cam[verified[:, 0]],
+                    cur_f.bearings_cam[verified[:, 1]],
+                    cur_f.width,
+                )
             yaw = np.array([-pm.estimate.yaw_rad])
             model, n_in = np.array([pm.estimate.model]), np.array([pm.estimate.n_inliers])
 
@@ -346,6 +355,8 @@ class HomingAgent:
         if s.method not in IMAGE_METHODS and (len(home_f) == 0 or len(cur_f) == 0):
             which = "home" if len(home_f) == 0 else "current"
             no_direction = f"no keypoints in the {which} panorama: blank, dark or fully masked"
+        elif t2 <= PARALLAX_T2:  # NaN (not tested) is not
+            no_direction = "no parallax: a pure rotation"
         elif not aligned and METHOD_INFO[s.method].alignment:
             no_direction = (
                 f"the alignment abstained: {n_inliers} feature inliers, too few to trust a rotation"
@@ -353,7 +364,12 @@ class HomingAgent:
                 else "the alignment abstained: the visual compass is not confident"
             )
         elif not (res.answered[0] and used[0] > 0 and np.isfinite(length) and length > 0):
-            no_direction = f"{s.method} found no landmark to home on"
+            no_direction = (
+                f"{s.method} found no landmark to home on"
+                if used[0] == 0
+                else f"{s.method} abstained: its evidence from {used[0]:.0f} landmarks failed "
+                "its own test"
+            )
         if no_direction:
             bearing_robot = length = np.nan
         if np.isfinite(self.home_heading_rad):
@@ -382,6 +398,7 @@ class HomingAgent:
             n_landmarks=float(used[0]),
             seconds=time.perf_counter() - t0,
             no_direction=no_direction,
+            parallax_t2=float(t2),
         )
 
 

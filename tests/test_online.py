@@ -64,24 +64,54 @@ def test_agent_points_home_on_a_rendered_grid(office, align):
     assert errors.mean() < 10.0 and errors.max() < 25.0, errors
 
 
-def test_rotation_only_is_recovered_and_gives_no_homing_vector(office):
-    """The same place seen after turning: a column roll of k pixels is a turn of -k * 360/W."""
+def test_rotation_only_is_recovered_and_gives_no_direction(office):
+    """The same place seen after turning: a column roll of k pixels is a turn of -k * 360/W,
+    and with no parallax there is no direction to home in, whatever the method."""
     home = cv2.imread(str(office.image_path(0)), cv2.IMREAD_GRAYSCALE)
     width = home.shape[1]
     k = 37
     current = np.roll(home, k, axis=1)
-    agent = HomingAgent(home, np.deg2rad(10.0), settings=OnlineSettings(align="features"))
-    r = agent.home_direction(current)
     expected = -k * 2 * np.pi / width
-    assert np.rad2deg(angular_error(r.delta_rad, expected)) < 0.3
-    assert np.rad2deg(r.heading_rad) == pytest.approx((10.0 - k * 360 / width) % 360, abs=0.3)
-    assert r.confidence > 0.9
-    # Home is here: the homing vector is tiny next to one between grid captures.
-    far = agent.home_direction(cv2.imread(str(office.image_path(8)), cv2.IMREAD_GRAYSCALE))
-    assert r.alv_length < 0.2 * far.alv_length
+    for method in ("alv_matched", "alv", "hiss", "epipolar", "min_warping"):
+        settings = OnlineSettings(align="features", method=method)
+        r = HomingAgent(home, np.deg2rad(10.0), settings=settings).home_direction(current)
+        assert np.rad2deg(angular_error(r.delta_rad, expected)) < 0.3
+        assert np.rad2deg(r.heading_rad) == pytest.approx((10.0 - k * 360 / width) % 360, abs=0.3)
+        assert r.confidence > 0.9
+        assert r.no_direction == "no parallax: a pure rotation", (method, r.no_direction)
+        assert r.parallax_t2 < online.PARALLAX_T2 and np.isnan(r.bearing_robot_rad)
+        line = r.line()
+        assert line.startswith("home: no direction (no parallax: a pure rotation)"), line
+        turned = float(line.split("turned ")[1].split("°")[0])
+        assert turned == pytest.approx(np.rad2deg(expected), abs=0.3), line
     visual = HomingAgent(home, settings=OnlineSettings(align="visual")).home_direction(current)
     assert visual.align == "visual"
     assert np.rad2deg(angular_error(visual.delta_rad, expected)) < 0.5
+
+
+@pytest.mark.parametrize("align", ["compass", "features"])
+def test_views_at_two_places_show_parallax_and_method_fields(office, align):
+    """Every pair of grid captures (0.5 to 1.4 m apart) passes the parallax test, and the
+    line carries |ALV| for the ALV methods only."""
+    h = office.index(office.meta.home)
+    heading = np.deg2rad(office.heading_deg)
+    lines = {}
+    for method in ("alv_matched", "epipolar"):
+        agent = HomingAgent(
+            office.image_path(h),
+            heading[h],
+            office.projection,
+            OnlineSettings(align=align, method=method),
+        )
+        for i in range(len(office)):
+            if i == h:
+                continue
+            r = agent.home_direction(office.image_path(i), heading[i])
+            assert r.has_direction and r.parallax_t2 > 3 * online.PARALLAX_T2, (i, r)
+            lines[method] = r.line()
+    assert "|ALV|" in lines["alv_matched"] and "|ALV|" not in lines["epipolar"]
+    for line in lines.values():
+        assert "(world)" in line and "turned " in line and "matches " in line, line
 
 
 def test_one_feature_extraction_per_call(office, monkeypatch):

@@ -101,7 +101,9 @@ def home(
     """The homing direction from CURRENT towards the place SNAPSHOT was taken.
 
     Prints one line: the bearing in the world frame (needs a heading) and in the robot frame
-    (clockwise from straight ahead), the ALV length, the alignment and its confidence.
+    (clockwise from straight ahead), |ALV| for the ALV methods, how far CURRENT is turned
+    from SNAPSHOT, the alignment and its confidence; or "no direction" and why (e.g. no
+    parallax: the two views were taken at one place).
     """
     import numpy as np
 
