@@ -59,6 +59,7 @@ from alvimg.utils import (
     atomic_write_json,
     atomic_write_text,
     default_workers,
+    degrees_text,
     logger,
     progress,
     remove_stale_temporaries,
@@ -865,7 +866,7 @@ def summary_text(metrics: dict) -> str:
         star = "*" if name == metrics["method"] else " "
         rr, ca = m.get("rr", float("nan")), m.get("ca", float("nan"))
         lines.append(
-            f"{star}{name:<12}{m['aae_deg']:>7.1f}°{m['median_deg']:>8.1f}°"
+            f"{star}{name:<12}{degrees_text(m['aae_deg']):>8}{degrees_text(m['median_deg']):>9}"
             f"{m['frac_under_45']:>7.2f}{m['frac_under_90']:>7.2f}{rr:>7.2f}{ca:>7.2f}"
             f"{m.get('coverage', 1.0):>7.2f}{m['n_pairs']:>7d}"
         )

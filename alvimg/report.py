@@ -16,11 +16,31 @@ from pathlib import Path
 
 import numpy as np
 
-from alvimg.utils import atomic_path, atomic_write_text, pyplot, settings_hash
+from alvimg.utils import atomic_path, atomic_write_text, degrees_text, pyplot, settings_hash
 
-ERROR_CMAP = "RdYlGn_r"  # green = small error, red = large
-ERROR_MAX_DEG = 90.0  # colour scale of angular errors; larger errors saturate
-REPORT_VERSION = 6
+# Angular errors: viridis without its palest yellow (which vanishes on white), dark = small;
+# colour-blind safe and light-ordered. The scale spends its colours on the answers worth
+# telling apart (a square-root scale over 0-30 degrees: 0-5 deg get 40% of it); errors beyond
+# it take one over-range colour, Okabe and Ito's vermillion.
+ERROR_CMAP_RANGE = (0.0, 0.85)  # the part of viridis used
+ERROR_MAX_DEG = 30.0  # top of the colour scale; larger errors are over-range
+ERROR_OVER = "#d55e00"  # over-range colour (Okabe-Ito vermillion)
+ERROR_GAMMA = 0.5  # power of the colour scale
+ERROR_TICKS_DEG = (0, 2, 5, 10, 20, 30)
+# One colour per method (Okabe and Ito's colour-blind-safe set, its yellow left out), with a
+# line style each for print in grey.
+METHOD_COLOURS = (
+    "#0072b2",
+    "#e69f00",
+    "#009e73",
+    "#cc79a7",
+    "#56b4e9",
+    "#d55e00",
+    "#000000",
+    "#999999",
+)
+METHOD_STYLES = ("-", "--", "-.", ":")
+REPORT_VERSION = 7
 FIGURE_DPI = 150  # bump when the figures or report.md change, so warm reruns redraw them
 
 
@@ -46,6 +66,28 @@ def _figures_in(markdown: str) -> list[str]:
     return re.findall(r"!\[[^\]]*\]\(([^)]+\.png)\)", markdown)
 
 
+def error_colours():
+    """``(cmap, norm)`` of angular errors in degrees (see :data:`ERROR_MAX_DEG`)."""
+    from matplotlib import colormaps
+    from matplotlib.colors import ListedColormap, PowerNorm
+
+    colours = colormaps["viridis"](np.linspace(*ERROR_CMAP_RANGE, 256))
+    cmap = ListedColormap(colours).with_extremes(over=ERROR_OVER)
+    return cmap, PowerNorm(ERROR_GAMMA, vmin=0.0, vmax=ERROR_MAX_DEG, clip=False)
+
+
+def _error_colorbar(fig, mappable, **kw):
+    bar = fig.colorbar(mappable, extend="max", ticks=ERROR_TICKS_DEG, **kw)
+    bar.set_label(f"angular error (°; beyond {ERROR_MAX_DEG:.0f}°: vermillion)")
+    return bar
+
+
+def _mark_home(ax, home_xy) -> None:
+    """A bullseye, which no arrow resembles."""
+    ax.plot(*home_xy, marker="o", ms=15, mfc="w", mec="k", mew=1.8, zorder=3, label="home")
+    ax.plot(*home_xy, marker="o", ms=5, color="k", zorder=4)
+
+
 def _vector_field(ax, xy, home_xy, cur_xy, est_rad, err_deg, title, answered=None):
     ax.scatter(xy[:, 0], xy[:, 1], s=6, c="0.7", zorder=1)
     ok = np.isfinite(err_deg) if answered is None else np.asarray(answered, bool)
@@ -53,21 +95,22 @@ def _vector_field(ax, xy, home_xy, cur_xy, est_rad, err_deg, title, answered=Non
         ax.scatter(cur_xy[~ok, 0], cur_xy[~ok, 1], marker="x", s=22, c="k", lw=1, zorder=2)
     cur_xy, est_rad, err_deg = cur_xy[ok], est_rad[ok], err_deg[ok]
     u, v = np.sin(est_rad), np.cos(est_rad)
+    cmap, norm = error_colours()
     q = ax.quiver(
         cur_xy[:, 0],
         cur_xy[:, 1],
         u,
         v,
-        np.clip(err_deg, 0, ERROR_MAX_DEG),
-        cmap=ERROR_CMAP,
-        clim=(0, ERROR_MAX_DEG),
+        err_deg,
+        cmap=cmap,
+        norm=norm,
         angles="xy",
         scale_units="xy",
         scale=1.0 / (0.4 * _spacing(xy)),
         width=0.006,
         zorder=2,
     )
-    ax.plot(*home_xy, marker="*", ms=16, color="crimson", mec="k", zorder=3, label="home")
+    _mark_home(ax, home_xy)
     ax.set_aspect("equal")
     ax.set_xlabel("x (m, east)")
     ax.set_ylabel("y (m, north)")
@@ -96,11 +139,11 @@ def _spacing(xy) -> float:
     return median_spacing(xy[ok]) if ok.sum() >= 2 else 1.0
 
 
-def _nanmean_deg(err_rad) -> float:
-    """Mean of the finite errors (answered pairs), degrees; NaN if none."""
+def _nanmean_deg(err_rad) -> str:
+    """Mean of the finite errors (answered pairs) as text in degrees; ``—`` if none."""
     e = np.asarray(err_rad, float)
     e = e[np.isfinite(e)]
-    return float(np.rad2deg(e.mean())) if len(e) else float("nan")
+    return degrees_text(np.rad2deg(e.mean()) if len(e) else float("nan"))
 
 
 def preload() -> None:
@@ -225,7 +268,6 @@ class _View:
     """What the figure functions draw from: one report's data and choices."""
 
     plt: object  # matplotlib.pyplot
-    ticker: object  # matplotlib.ticker
     dataset: object
     poses: object
     settings: object
@@ -262,10 +304,10 @@ def _fig_vector_field(path, v: _View) -> None:
         res.est_rad[sel],
         np.rad2deg(res.err_rad[sel]),
         f"{primary}, align={settings.align}: homing directions to "
-        f"{dataset.ids[field_home]}\nAAE {_nanmean_deg(res.err_rad[sel]):.1f}°",
+        f"{dataset.ids[field_home]} (bullseye)\nAAE {_nanmean_deg(res.err_rad[sel])}",
         res.answered[sel],
     )
-    fig.colorbar(q, ax=ax, label=f"angular error (deg, clipped at {ERROR_MAX_DEG:.0f})")
+    _error_colorbar(fig, q, ax=ax)
     _save(fig, path)
     plt.close(fig)
 
@@ -280,9 +322,11 @@ def _fig_aae_map(path, v: _View) -> None:
         v.primary,
     )
     per_home = res.metrics["aae_per_home_deg"]
-    vals = np.array([per_home.get(dataset.ids[h], np.nan) for h in home_list])
+    vals = np.array([per_home.get(dataset.ids[h], np.nan) for h in home_list], float)
     hxy = xy[home_list]
     fig, ax = plt.subplots(figsize=(6.4, 5.2))
+    top = float(np.nanmax(vals)) if np.isfinite(vals).any() else 1.0
+    top = max(top, 1.0)
     sc = ax.scatter(
         hxy[:, 0],
         hxy[:, 1],
@@ -291,20 +335,21 @@ def _fig_aae_map(path, v: _View) -> None:
         marker="s",
         s=(240.0 * 35 / max(len(home_list), 35)),
         vmin=0,
-        vmax=max(float(np.nanmax(vals)), 1.0),
+        vmax=top,
         edgecolors="k",
         linewidths=0.3,
+        plotnonfinite=True,
     )
-    fmt = "{:.1f}" if np.nanmax(vals) < 10 else "{:.0f}"
-    for (x, y), v in zip(hxy, vals, strict=True):
+    spec = ".1f" if top < 10 else ".0f"
+    for (x, y), value, rgba in zip(hxy, vals, sc.to_rgba(vals), strict=True):
         ax.text(
             x,
             y,
-            fmt.format(v),
+            degrees_text(value, spec).rstrip("°"),
             ha="center",
             va="center",
             fontsize=6,
-            color="w" if v > 0.6 * np.nanmax(vals) else "k",
+            color=readable_on(rgba),
         )
     ax.set_aspect("equal")
     pad = 0.6 * _spacing(xy)
@@ -313,18 +358,44 @@ def _fig_aae_map(path, v: _View) -> None:
     ax.set_xlabel("x (m, east)")
     ax.set_ylabel("y (m, north)")
     ax.set_title(
-        f"{primary}: AAE per home position (deg), mean {res.metrics['aae_deg']:.1f}°",
+        f"{primary}: AAE per home position (°), mean {degrees_text(res.metrics['aae_deg'])}",
         fontsize=10,
     )
-    fig.colorbar(sc, ax=ax, label="AAE over all current positions (deg)")
+    bar = fig.colorbar(sc, ax=ax, label="AAE over all current positions (°)")
+    ticks = [t for t in bar.get_ticks() if 0 <= t < 0.93 * top]  # the maximum, not crowded
+    bar.set_ticks([*ticks, top], labels=[f"{t:g}" for t in ticks] + [f"{top:{spec}} (max)"])
     _save(fig, path)
     plt.close(fig)
 
 
+def readable_on(rgba) -> str:
+    """Black or white: the text colour that reads on a cell of colour ``rgba`` (by its
+    relative luminance, WCAG's formula; no colour at all, a NaN cell, is light grey)."""
+    rgb = np.asarray(rgba, float)[:3]
+    linear = np.where(rgb <= 0.04045, rgb / 12.92, ((rgb + 0.055) / 1.055) ** 2.4)
+    luminance = float(linear @ [0.2126, 0.7152, 0.0722])
+    # The luminance at which black and white text have equal contrast: (L + 0.05) ratios.
+    return "k" if luminance > 0.179 else "w"
+
+
+def _method_style(k: int) -> dict:
+    return {
+        "color": METHOD_COLOURS[k % len(METHOD_COLOURS)],
+        "ls": METHOD_STYLES[(k // len(METHOD_COLOURS) + k) % len(METHOD_STYLES)],
+    }
+
+
+def _legend_below(fig, n: int) -> None:
+    """The legend under the axes and their labels, off the data (a constrained layout)."""
+    fig.legend(fontsize=7, loc="outside lower center", ncol=min(n, 2), frameon=False)
+
+
 def _fig_error_cumulative(path, v: _View) -> None:
     plt, settings, home, results = v.plt, v.settings, v.home, v.results
-    fig, ax = plt.subplots(figsize=(6.4, 4.0))
-    for name, r in results.items():
+    fig, ax = plt.subplots(
+        figsize=(6.4, 4.0 + 0.18 * ((len(results) + 1) // 2)), layout="constrained"
+    )
+    for k, (name, r) in enumerate(results.items()):
         err = np.sort(np.rad2deg(r.err_rad[np.isfinite(r.err_rad)]))
         frac = np.arange(1, len(err) + 1) / max(len(r.err_rad), 1)
         m = r.metrics
@@ -333,7 +404,8 @@ def _fig_error_cumulative(path, v: _View) -> None:
             np.r_[0.0, frac, frac[-1] if len(frac) else 0.0],
             where="post",
             lw=1.6,
-            label=f"{name} (AAE {m['aae_deg']:.1f}°, coverage {m.get('coverage', 1):.2f})",
+            label=f"{name} (AAE {degrees_text(m['aae_deg'])}, coverage {m.get('coverage', 1):.2f})",
+            **_method_style(k),
         )
     for x in (45, 90):
         ax.axvline(x, color="0.5", ls=":", lw=1)
@@ -343,52 +415,95 @@ def _fig_error_cumulative(path, v: _View) -> None:
     # Plain tick labels: the log axes' default 10^k labels go through mathtext (slow).
     ax.set_xticks([0, 1, 10, 100, 180], ["0", "1", "10", "100", "180"])
     ax.set_ylim(0, 1.01)
-    ax.set_xlabel("angular error (deg; linear below 1°, logarithmic above)")
+    ax.set_xlabel("angular error (°; linear below 1°, logarithmic above)")
     ax.set_ylabel("fraction of all pairs with error ≤ x")
     ax.set_title(
         f"cumulative homing errors, align={settings.align}, {len(home)} pairs", fontsize=10
     )
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7, loc="upper left")
+    _legend_below(fig, len(results))
     _save(fig, path)
     plt.close(fig)
 
 
+# AAE by distance: the y axis reaches past the largest AAE under this (degrees); a method
+# above it is drawn at the top edge with its value, so that a failing method does not squash
+# the others into the bottom of a linear axis.
+BY_DISTANCE_SHOWN_DEG = 45.0
+
+
 def _fig_aae_by_distance(path, v: _View) -> None:
-    plt, ticker, results = v.plt, v.ticker, v.results
-    bands = list(next(iter(results.values())).metrics["aae_by_distance_deg"])
-    fig, ax = plt.subplots(figsize=(6.4, 4.0))
-    width = 0.8 / max(len(results), 1)
-    for k, (name, r) in enumerate(results.items()):
-        vals = [r.metrics["aae_by_distance_deg"][b] for b in bands]
-        ax.bar(
-            np.arange(len(bands)) + (k - (len(results) - 1) / 2) * width,
-            vals,
-            width,
-            label=name,
+    from alvimg.scoring import DISTANCE_BANDS_M, band_label
+
+    plt, results = v.plt, v.results
+    first = next(iter(results.values()))
+    distance = first.distance_m
+    bands = [(lo, hi) for lo, hi in DISTANCE_BANDS_M]
+    in_band = [(distance >= lo) & (distance < hi) for lo, hi in bands]
+    keep = [k for k, b in enumerate(in_band) if b.any()]
+    x = np.array([distance[in_band[k]].mean() for k in keep])
+    values = {
+        name: np.array(
+            [
+                np.nan
+                if (a := r.metrics["aae_by_distance_deg"][band_label(*bands[k])]) is None
+                else a
+                for k in keep
+            ],
+            float,
         )
-    ax.set_xticks(np.arange(len(bands)), [f"{b} m" for b in bands])
-    ax.set_yscale("log")
-    ax.yaxis.set_major_locator(ticker.LogLocator(subs=(1.0, 2.0, 5.0)))
-    ax.yaxis.set_major_formatter(ticker.FuncFormatter(lambda v, _: f"{v:g}"))
-    ax.yaxis.set_minor_formatter(ticker.NullFormatter())
-    ax.set_xlabel("distance between current position and home")
-    ax.set_ylabel("AAE over answered pairs (deg, log scale)")
-    ax.set_title("homing error by distance from home", fontsize=10)
-    ax.grid(alpha=0.3, axis="y")
-    # Headroom above the tallest bar (log axis) so that the legend sits clear of the bars.
-    tallest = [x for r in results.values() for x in r.metrics["aae_by_distance_deg"].values()]
-    tallest = [x for x in tallest if x is not None and np.isfinite(x) and x > 0]
-    if tallest:
-        ax.set_ylim(min(tallest) * 0.5, max(tallest) * 6.0)
-    ax.legend(fontsize=7, ncol=min(len(results), 4), loc="upper center")
+        for name, r in results.items()
+    }
+    finite = np.concatenate([a[np.isfinite(a)] for a in values.values()] + [np.zeros(1)])
+    under = finite[finite <= BY_DISTANCE_SHOWN_DEG]
+    top = 1.15 * (under.max() if under.max() > 0 else finite.max() or 1.0)
+    fig, ax = plt.subplots(
+        figsize=(6.4, 4.0 + 0.18 * ((len(results) + 1) // 2)), layout="constrained"
+    )
+    step = 0.012 * (x.max() - x.min() if len(x) > 1 else 1.0)  # methods side by side
+    for k, (name, vals) in enumerate(values.items()):
+        style = _method_style(k)
+        xs = x + (k - (len(values) - 1) / 2) * step
+        shown = np.minimum(vals, top)
+        ax.plot(xs, shown, marker="o", ms=5, lw=1.0, label=name, **style)
+        for xv, val in zip(xs[vals > top], vals[vals > top], strict=True):
+            ax.plot(xv, top, marker="^", ms=7, color=style["color"], clip_on=False)
+            ax.annotate(
+                f"{val:.0f}°",
+                (xv, top),
+                xytext=(0, -12),
+                textcoords="offset points",
+                ha="center",
+                fontsize=7,
+                color=style["color"],
+            )
+    ax.set_ylim(0, top)
+    # The pair counts under the distances (a band's mean distance is its tick), off the data.
+    labels = [
+        f"{xv:.2f} m\n{band_label(*bands[k])} m\n{int(in_band[k].sum())} pairs"
+        for xv, k in zip(x, keep, strict=True)
+    ]
+    ax.set_xticks(x, labels, fontsize=8)
+    pad = 0.08 * (x.max() - x.min() if len(x) > 1 else 1.0)
+    ax.set_xlim(min(0.0, x.min() - pad), x.max() + pad)
+    ax.set_xlabel("distance between current position and home (band's mean; band; pairs)")
+    ax.set_ylabel("AAE over answered pairs (°)")
+    ax.set_title(
+        "homing error by distance from home"
+        + (f" (▲: above {top:.0f}°, value written)" if finite.max() > top else ""),
+        fontsize=10,
+        pad=10,
+    )
+    ax.grid(alpha=0.3)
+    _legend_below(fig, len(results))
     _save(fig, path)
     plt.close(fig)
 
 
 def _fig_vector_fields(path, v: _View) -> None:
-    plt, poses, xy, sel, field_home, current, results = (
+    plt, dataset, poses, xy, sel, field_home, current, results = (
         v.plt,
+        v.dataset,
         v.poses,
         v.xy,
         v.sel,
@@ -400,7 +515,9 @@ def _fig_vector_fields(path, v: _View) -> None:
     # Near-square grid: 4 methods as 2 x 2 (not 3 + 1), 6 as 3 x 2, 7 as 3 x 3.
     cols = min(3, int(np.ceil(np.sqrt(len(names)))))
     rows = int(np.ceil(len(names) / cols))
-    fig, axes = plt.subplots(rows, cols, figsize=(5.0 * cols, 4.3 * rows), squeeze=False)
+    fig, axes = plt.subplots(
+        rows, cols, figsize=(5.0 * cols, 3.6 * rows + 0.4), squeeze=False, layout="constrained"
+    )
     q = None
     for ax, name in zip(axes.ravel(), names, strict=False):
         r = results[name]
@@ -411,8 +528,8 @@ def _fig_vector_fields(path, v: _View) -> None:
             xy[current[sel]],
             r.est_rad[sel],
             np.rad2deg(r.err_rad[sel]),
-            f"{name}: AAE here {_nanmean_deg(r.err_rad[sel]):.1f}°\noverall "
-            f"{r.metrics['aae_deg']:.1f}°, RR {r.metrics.get('rr', float('nan')):.2f}, "
+            f"{name}: AAE here {_nanmean_deg(r.err_rad[sel])}\noverall "
+            f"{degrees_text(r.metrics['aae_deg'])}, RR {r.metrics.get('rr', float('nan')):.2f}, "
             f"CA {r.metrics.get('ca', float('nan')):.2f}",
             r.answered[sel],
         )
@@ -420,7 +537,15 @@ def _fig_vector_fields(path, v: _View) -> None:
         ax.set_ylabel("")
     for ax in axes.ravel()[len(names) :]:
         ax.axis("off")
-    fig.colorbar(q, ax=axes, label="angular error (deg)", shrink=0.8)
+    fig.suptitle(
+        _short_ids(
+            f"every method's homing directions to home {dataset.ids[field_home]} (bullseye; "
+            f"x: no direction)",
+            width=90,
+        ),
+        fontsize=11,
+    )
+    _error_colorbar(fig, q, ax=axes, shrink=0.8)
     _save(fig, path)
     plt.close(fig)
 
@@ -459,12 +584,9 @@ def write_report(out_dir, data: ReportData, workers: int = 1) -> Path:
         and all((out_dir / name).is_file() for name in _figures_in(report_path.read_text()))
     ):
         return report_path
-    from matplotlib import ticker
-
     primary = settings.method if settings.method in results else next(iter(results))
     view = _View(
         pyplot(),
-        ticker,
         dataset,
         poses,
         settings,
@@ -490,6 +612,12 @@ def write_report(out_dir, data: ReportData, workers: int = 1) -> Path:
     return report_path
 
 
+def _cell(value, spec: str = ".2f") -> str:
+    """A table cell: the number, or ``—`` where there is none (a method that answered no
+    pair has no AAE)."""
+    return degrees_text(value, spec).rstrip("°")
+
+
 def _markdown(dataset, metrics, settings, field_home, drawn) -> str:
     m_all = metrics["methods"]
     lines = [
@@ -512,8 +640,8 @@ def _markdown(dataset, metrics, settings, field_home, drawn) -> str:
     ]
     for name, m in m_all.items():
         lines.append(
-            f"| {name} | {m['aae_deg']:.2f} | {m.get('aae90_deg', m['aae_deg']):.2f} "
-            f"| {m['median_deg']:.2f} | {m.get('coverage', 1.0):.3f} "
+            f"| {name} | {_cell(m['aae_deg'])} | {_cell(m.get('aae90_deg', m['aae_deg']))} "
+            f"| {_cell(m['median_deg'])} | {m.get('coverage', 1.0):.3f} "
             f"| {m['frac_under_45']:.3f} | {m['frac_under_90']:.3f} "
             f"| {m.get('rr', float('nan')):.3f} | {m.get('ca', float('nan')):.3f} "
             f"| {m['n_pairs']} |"
@@ -529,7 +657,7 @@ def _markdown(dataset, metrics, settings, field_home, drawn) -> str:
         ]
         for name, m in m_all.items():
             vals = [m["aae_by_distance_deg"][b] for b in bands]
-            lines.append(f"| {name} | " + " | ".join(f"{v:.2f}" for v in vals) + " |")
+            lines.append(f"| {name} | " + " | ".join(map(_cell, vals)) + " |")
     compass = {n: m for n, m in m_all.items() if "compass_error_median_deg" in m}
     for name, m in compass.items():
         lines += [

@@ -347,6 +347,12 @@ def progress_clock(desc: str):
         bar.close()
 
 
+def degrees_text(value: float, spec: str = ".1f") -> str:
+    """An angle in degrees for people: ``4.3°``, or ``—`` where there is none (NaN: e.g. the
+    AAE of a method that answered no pair)."""
+    return "—" if value is None or not np.isfinite(value) else f"{format(value, spec)}°"
+
+
 def setup_logging(verbosity: int) -> None:
     """0 or less: warnings only (a plain run prints what the command reports, and problems);
     1: info (cache hits, work folders); 2+: debug. Library code only logs; the CLI prints."""
