@@ -22,8 +22,10 @@ def test_export_then_import_round_trips(tmp_path, name, storage):
     result = runner.invoke(cli, ["export", OFFICE_GRID, "-o", str(bag)])
     assert result.exit_code == 0, result.output
     assert result.output == f"{bag}: 35 frames ({storage}) from office_grid\n"
-    # Nothing but the bag is left beside it (no staging folder).
+    # Nothing but the bag is left beside it (no staging folder), and it is the file named:
+    # run.mcap is an MCAP file, not a folder holding run.mcap.mcap.
     assert sorted(p.name for p in tmp_path.iterdir()) == [name]
+    assert bag.is_file()
     result = runner.invoke(cli, ["import", str(bag), "-o", str(tmp_path / "back")])
     assert result.exit_code == 0, result.output
     original, back = load_dataset(OFFICE_GRID), load_dataset(tmp_path / "back")
@@ -63,3 +65,14 @@ def test_export_positional_out_still_works_with_a_deprecation_line(tmp_path):
     assert f"{bag}: 35 frames (mcap) from office_grid" in result.output
     result = CliRunner().invoke(cli, ["export", OFFICE_GRID, str(bag), "-o", str(bag)])
     assert result.exit_code == 2 and "give the output once" in result.output
+
+
+def test_export_with_storage_and_no_suffix_is_a_ros2_bag_folder(tmp_path):
+    pytest.importorskip("rosbags")
+    bag = tmp_path / "run"
+    result = CliRunner().invoke(cli, ["export", OFFICE_GRID, "-o", str(bag), "--storage", "mcap"])
+    assert result.exit_code == 0, result.output
+    assert sorted(p.name for p in bag.iterdir()) == ["metadata.yaml", "run.mcap"]
+    result = CliRunner().invoke(cli, ["import", str(bag), "-o", str(tmp_path / "back")])
+    assert result.exit_code == 0, result.output
+    assert len(load_dataset(tmp_path / "back")) == 35

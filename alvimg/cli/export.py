@@ -24,8 +24,8 @@ STORAGE_OF_SUFFIX = {".bag": "ros1", ".mcap": "mcap", ".db3": "sqlite3"}
     "--out",
     type=click.Path(path_type=Path),
     default=None,
-    help="The bag to write: .bag (ROS 1), .mcap or .db3 (ROS 2); a second argument OUT "
-    "still works, deprecated.",
+    help="The bag to write: .bag (ROS 1), .mcap or .db3 (ROS 2; that one file); another "
+    "name with --storage: a ROS 2 bag folder. A second argument OUT still works, deprecated.",
 )
 @click.option(
     "--storage",
@@ -84,8 +84,12 @@ def export_cmd(
     shutil.rmtree(staging, ignore_errors=True)
     staging.mkdir(parents=True)
     try:
-        write_dataset_bag(ds, staging / out.name, storage, **dataclasses.asdict(settings))
-        os.replace(staging / out.name, out)
+        bag = write_dataset_bag(ds, staging / out.name, storage, **dataclasses.asdict(settings))
+        if bag.is_dir() and STORAGE_OF_SUFFIX.get(out.suffix.lower()) == storage:
+            # A ROS 2 bag is a folder: metadata.yaml and its storage file. OUT named as that
+            # file (run.mcap, run.db3) asks for the file itself, which readers open alone.
+            (bag,) = bag.glob(f"*{out.suffix}")
+        os.replace(bag, out)
     finally:
         shutil.rmtree(staging, ignore_errors=True)
     click.echo(f"{out}: {len(ds)} frames ({storage}) from {ds.name}")
