@@ -88,6 +88,7 @@ __all__ = [
     "compass_metrics",
     "coverage_of",
     "cross_dataset",
+    "default_cache_dir",
     "default_out_dir",
     "features_and_pairs",
     "load_poses",
@@ -302,6 +303,11 @@ def default_out_dir(dataset_name: str) -> Path:
     return Path(f"{dataset_name}_eval")  # relative: printed paths read as the user typed them
 
 
+def default_cache_dir(out_dir: Path) -> Path:
+    """The stage cache of a run writing to ``out_dir`` when no ``cache_dir`` is given."""
+    return Path(out_dir) / ".alvimg_cache"
+
+
 def _heading_deltas(settings, dataset, poses, home, current, pair_data, spectra_fn):
     """Relative yaws through :func:`alvimg.align.align_pairs`, and the homes' reference heading.
 
@@ -396,7 +402,7 @@ def _open(source, settings, out_dir, cache_dir):
     if settings.homes_from is not None:
         homes_source = open_source(settings.homes_from)
         dataset, n_homes = cross_dataset(dataset, homes_source, settings.same_spot_m)
-    cache_dir = Path(cache_dir) if cache_dir is not None else out_dir / ".alvimg_cache"
+    cache_dir = Path(cache_dir) if cache_dir is not None else default_cache_dir(out_dir)
     for folder, option in ((out_dir, "--out"), (cache_dir, "--cache")):
         if folder.exists() and not folder.is_dir():
             raise AlvimgError(f"{option} {folder}: exists and is not a folder")
@@ -406,6 +412,50 @@ def _open(source, settings, out_dir, cache_dir):
             f"{dataset.root}: only {len(dataset)} capture; homing needs at least two"
         )
     return dataset, n_homes, out_dir, cache_dir
+
+
+def check_earlier_run(out_dir: Path, dataset: Dataset, settings: EvaluateSettings) -> None:
+    """Refuse to replace a finished run in ``out_dir`` of another dataset or other settings.
+
+    The same dataset and settings again are a rerun, which resumes (reads the stage cache);
+    so are other figure settings (``figures``, ``field_home``: the same numbers).
+
+    Raises
+    ------
+    AlvimgError
+        ``out_dir/metrics.json`` holds a run that differs; names the first differences.
+    """
+    import json
+
+    path = out_dir / "metrics.json"
+    try:
+        earlier = json.loads(path.read_text())
+        before = {"dataset": earlier["dataset"]["root"], **earlier["settings"]}
+    except (OSError, ValueError, KeyError, TypeError):  # none, or not one of ours: no run
+        return
+    now = {"dataset": str(dataset.root), **json.loads(json.dumps(asdict(settings)))}
+    for drawing_only in ("figures", "field_home"):  # the numbers are the same
+        before.pop(drawing_only, None)
+        now.pop(drawing_only, None)
+    changed = _differences(before, now)
+    if changed:
+        shown = "; ".join(changed[:3]) + ("; ..." if len(changed) > 3 else "")
+        raise AlvimgError(
+            f"{out_dir}: holds an earlier evaluate run with other inputs or settings ({shown}); "
+            f"pass --overwrite to replace it, or choose another -o/--out"
+        )
+
+
+def _differences(before: dict, now: dict, prefix: str = "") -> list[str]:
+    """``key: old -> new`` for every (dotted) key whose value differs."""
+    out = []
+    for key in dict.fromkeys([*before, *now]):
+        a, b = before.get(key), now.get(key)
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += _differences(a, b, f"{prefix}{key}.")
+        elif a != b:
+            out.append(f"{prefix}{key}: {a} -> {b}")
+    return out
 
 
 def _only_home(settings, dataset, n_homes) -> int | None:
@@ -685,6 +735,23 @@ class _Run:
     need_pairs: bool
 
 
+def scoring_headings(settings: EvaluateSettings, dataset: Dataset, poses: Poses) -> str:
+    """Where the homes' headings come from, which turn each answer into a world bearing to
+    score: compass error there enters every score, so the summary says which they are."""
+    if settings.align == "compass":
+        return "the heading column (the compass, as --align compass aligns with it)"
+    if settings.align == "truth":
+        return "the true headings (--align truth)"
+    if settings.poses != "given":
+        made_by = " (COLMAP)" if settings.poses == "colmap" else ""
+        return f"{poses.source}{made_by}"
+    if "heading_true" in dataset.extra:
+        return "the heading_true column (ground truth)"
+    if true_headings_deg(dataset) is not None:
+        return "the heading column (ground truth: heading_source in dataset.json)"
+    return "the heading column (a compass: no heading_true column, so its error enters every score)"
+
+
 def _metrics(
     settings, dataset, poses, sp, n_homes, scores, rr_used, alignment, warnings, cache_dir
 ):
@@ -702,6 +769,7 @@ def _metrics(
         else {"root": str(Path(settings.homes_from)), "n_homes": int(len(sp.home_list))},
         "n_same_spot": sp.n_same_spot,
         "poses": poses.source,
+        "scoring_headings": scoring_headings(settings, dataset, poses),
         "align": settings.align,
         "method": settings.method,
         "homes": [dataset.ids[h] for h in sp.home_list],
@@ -721,6 +789,7 @@ def run_evaluate(
     cache_dir: str | Path | None = None,
     workers: int | None = None,
     executor=None,
+    overwrite: bool = False,
 ) -> EvaluateResult:
     """Score homing over a dataset and write ``pairs.csv``, ``metrics.json`` and the report.
 
@@ -733,10 +802,14 @@ def run_evaluate(
     cache_dir : stage cache (default ``<out_dir>/.alvimg_cache``; inputs are never written).
     workers : processes for features, matching and epipolar (default: every core).
     executor : run those on this executor instead (a Dask cluster).
+    overwrite : replace an earlier run in ``out_dir`` made of other inputs or settings (without
+        it that is an error; a rerun of the same run resumes).
     """
     timer = StageTimer()
     with timer("load"):
         dataset, n_homes, out_dir, cache_dir = _open(source, settings, out_dir, cache_dir)
+        if not overwrite:
+            check_earlier_run(out_dir, dataset, settings)
     with timer("poses"):
         poses = load_poses(dataset, settings.poses, cache_dir)
     warnings: list[str] = []
@@ -859,6 +932,7 @@ def summary_text(metrics: dict) -> str:
         f"{len(metrics['homes'])} home(s)"
         + (f" from {metrics['homes_from']['root']}" if metrics.get("homes_from") else "")
         + f", align={metrics['align']}, poses={metrics['poses']}",
+        f"scored with the homes' headings from {metrics['scoring_headings']}",
         f"{'method':<13}{'AAE':>8}{'median':>9}{'<45':>7}{'<90':>7}{'RR':>7}{'CA':>7}"
         f"{'cover':>7}{'pairs':>7}",
     ]
@@ -924,6 +998,7 @@ def run_cross_conditions(
     out_dir: str | Path | None = None,
     cache_dir: str | Path | None = None,
     workers: int | None = None,
+    overwrite: bool = False,
 ) -> CrossTable:
     """Every dataset's homes against every dataset's current views (the diagonal: one dataset).
 
@@ -943,7 +1018,7 @@ def run_cross_conditions(
             name += "+"
         names.append(name)
     out_dir = Path(out_dir) if out_dir is not None else default_out_dir("conditions")
-    cache_dir = Path(cache_dir) if cache_dir is not None else out_dir / ".alvimg_cache"
+    cache_dir = Path(cache_dir) if cache_dir is not None else default_cache_dir(out_dir)
     k = len(datasets)
     aae, cov = np.full((k, k), np.nan), np.full((k, k), np.nan)
     runs = {}
@@ -956,6 +1031,7 @@ def run_cross_conditions(
                 out_dir=out_dir / f"{names[r]}__{names[c]}",
                 cache_dir=cache_dir,
                 workers=workers,
+                overwrite=overwrite,
             )
             m = res.metrics["methods"][settings.method]
             aae[r, c], cov[r, c] = m["aae_deg"], coverage_of(m)

@@ -78,9 +78,10 @@ class LazyGroup(click.Group):
         except OSError as exc:  # read-only folder, full disk, file size limit, a path in the way
             click.echo(f"error: {os_error_text(exc)}", err=True)
             ctx.exit(2)
-        except KeyboardInterrupt:
-            click.echo("interrupted: finished work is kept; rerun the command to resume", err=True)
-            ctx.exit(130)
+        except KeyboardInterrupt as exc:
+            _STOP["said"] = True  # the SIGTERM watcher's own line would repeat this one
+            click.echo(f"{_stopped(exc)}: {KEPT}", err=True)
+            ctx.exit(143 if isinstance(exc, Terminated) else 130)
 
     def main(self, args=None, prog_name=None, complete_var=None, standalone_mode=True, **extra):
         """click's main, with its usage errors as one ``error:`` line (exit 2), not three."""
@@ -142,7 +143,80 @@ def cli(verbose: int, quiet: bool) -> None:
     set_progress(not quiet)
 
 
+KEPT = "finished work is kept; rerun the command to resume"
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM (what ``timeout`` and job schedulers send), ended as Ctrl-C is."""
+
+
+def _stopped(exc: KeyboardInterrupt) -> str:
+    return "terminated (SIGTERM)" if isinstance(exc, Terminated) else "interrupted"
+
+
+# Seconds a SIGTERM waits for Python to get control back (the interpreter runs a signal
+# handler only between bytecodes, so not during a long native call such as COLMAP's mapper);
+# then the process ends at once with the same line. Finished outputs are complete either way
+# (written atomically); a rerun cleans up the temporaries.
+SIGTERM_GRACE_S = 5.0
+_STOP = {"said": False}  # the interrupted line was printed
+
+
+def _quiet_colmap() -> None:
+    """No more COLMAP log lines: a stopped COLMAP call logs an error line per thread."""
+    colmap = sys.modules.get("pycolmap")
+    if colmap is not None:
+        colmap.logging.minloglevel = 3
+
+
+def _on_sigterm(signum, frame) -> None:
+    _quiet_colmap()  # pycolmap runs this handler from inside its call, then stops the call
+    raise Terminated
+
+
+def handle_sigterm() -> None:
+    """SIGTERM raises :class:`Terminated` (a KeyboardInterrupt: one line, exit 143), and ends
+    the process after :data:`SIGTERM_GRACE_S` if the interpreter is stuck in native code.
+
+    The C-level handler writes each signal's number to a wake-up pipe at once, even while the
+    main thread is in native code; a watcher thread reads it and starts the grace period.
+    """
+    import os
+    import signal
+    import threading
+
+    signal.signal(signal.SIGTERM, _on_sigterm)
+    read_fd, write_fd = os.pipe()
+    os.set_blocking(write_fd, False)
+    signal.set_wakeup_fd(write_fd, warn_on_full_buffer=False)
+
+    def in_child() -> None:
+        # A forked worker ends on SIGTERM as by default, and never writes into this pipe
+        # (the parent would take the worker's SIGTERM for its own).
+        signal.set_wakeup_fd(-1)
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+        os.close(read_fd)
+        os.close(write_fd)
+
+    os.register_at_fork(after_in_child=in_child)
+
+    def watch() -> None:
+        while True:
+            got = os.read(read_fd, 64)
+            if not got:
+                return
+            if signal.SIGTERM in got:
+                threading.Event().wait(SIGTERM_GRACE_S)
+                _quiet_colmap()
+                if not _STOP["said"]:
+                    os.write(2, f"{_stopped(Terminated())}: {KEPT}\n".encode())
+                os._exit(143)
+
+    threading.Thread(target=watch, daemon=True, name="alvimg-sigterm").start()
+
+
 def main() -> None:
+    handle_sigterm()
     cli(prog_name="alvimg")
 
 

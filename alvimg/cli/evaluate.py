@@ -20,6 +20,7 @@ from alvimg.evaluate import (
     EVALUATE_FEATURES,
     EvaluateSettings,
     ScoreSettings,
+    default_cache_dir,
     default_out_dir,
     run_cross_conditions,
     run_evaluate,
@@ -239,7 +240,15 @@ def _mask(ctx, param, value):
     show_default=True,
     help="Draw the figures and write report.md.",
 )
-def evaluate(source, out, cache, homes_from, workers, scheduler, match_max_features, **options):
+@click.option(
+    "--overwrite",
+    is_flag=True,
+    help="Replace an earlier run in --out made of other inputs or settings (without it, "
+    "that is an error; the same run again resumes).",
+)
+def evaluate(
+    source, out, cache, homes_from, workers, scheduler, match_max_features, overwrite, **options
+):
     """Score homing over SOURCE: a dataset folder (captures.csv), or GPano photos.
 
     Every capture is a home in turn (or --home ID); the homing direction at every other
@@ -259,16 +268,23 @@ def evaluate(source, out, cache, homes_from, workers, scheduler, match_max_featu
         from alvimg.logs import as_dataset
 
         out = out or default_out_dir(Path(src).stem)
-        src = as_dataset(src, (cache or out / ".alvimg_cache") / "imports")
+        src = as_dataset(src, (cache or default_cache_dir(out)) / "imports")
     if len(homes_from) > 1:
         table = run_cross_conditions(
-            [src, *homes_from], settings, out_dir=out, cache_dir=cache, workers=workers
+            [src, *homes_from],
+            settings,
+            out_dir=out,
+            cache_dir=cache,
+            workers=workers,
+            overwrite=overwrite,
         )
         click.echo(table.text())
         click.echo(f"wrote {table.out_dir}/conditions.md, conditions.json")
         return
     if homes_from:
         settings = replace(settings, homes_from=str(homes_from[0]))
+    if settings.poses == "colmap":
+        _say_if_colmap_runs(src, out, cache)
     backend = None
     if scheduler is not None:
         from alvimg.sweep.runner import make_backend
@@ -282,6 +298,7 @@ def evaluate(source, out, cache, homes_from, workers, scheduler, match_max_featu
             cache_dir=cache,
             workers=workers,
             executor=backend.executor() if backend is not None else None,
+            overwrite=overwrite,
         )
     finally:
         if backend is not None:
@@ -302,3 +319,24 @@ def _is_log(source) -> bool:
     from alvimg.logs import is_log
 
     return is_log(source)
+
+
+def _say_if_colmap_runs(source, out, cache) -> None:
+    """One line before ``--poses colmap`` starts COLMAP (minutes), where no earlier ``alvimg
+    poses`` run or cached result has the poses."""
+    from alvimg.errors import AlvimgError
+    from alvimg.loading import open_source
+    from alvimg.poses import find_poses
+
+    try:
+        dataset = open_source(source)
+        cache = cache or default_cache_dir(out or default_out_dir(dataset.name))
+        found = find_poses(dataset.root, cache)
+    except AlvimgError:  # not a dataset folder COLMAP can run on: evaluate itself says so
+        return
+    if found is None:
+        click.echo(
+            f"--poses colmap: no poses of {dataset.name} yet; running COLMAP first (minutes; "
+            f"`alvimg poses {dataset.root}` does this step on its own)",
+            err=True,
+        )

@@ -65,6 +65,7 @@ from alvimg.poses.stage import (
     check_quality,
     default_out_dir,
     ensure_poses,
+    find_poses,
     run_poses,
 )
 from alvimg.truth import POSES_COLUMNS, POSES_CSV, read_poses_table
@@ -93,6 +94,7 @@ __all__ = [
     "compare_to_truth",
     "default_out_dir",
     "ensure_poses",
+    "find_poses",
     "gravity_up",
     "headings_from_rotations",
     "neighbour_pairs",

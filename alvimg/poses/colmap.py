@@ -11,6 +11,8 @@ import logging
 import math
 import os
 import shutil
+import signal
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -42,12 +44,18 @@ def import_pycolmap():
 
     import cv2  # noqa: F401
 
+    in_main = threading.current_thread() is threading.main_thread()
+    sigterm = signal.getsignal(signal.SIGTERM) if in_main else None
     try:
         import pycolmap
     except ImportError as exc:  # pragma: no cover - a dependency of the package
         raise AlvimgError(
             f"alvimg poses needs pycolmap>=4.2 ({exc}); pip install pycolmap"
         ) from None
+    if sigterm is not None:
+        # pycolmap's import installs glog's failure handler for SIGTERM too (a native stack
+        # trace, then an abort): the handler there before stays (the CLI's one-line exit).
+        signal.signal(signal.SIGTERM, sigterm)
     import importlib.util
 
     if not hasattr(pycolmap.CameraModelId, "EQUIRECTANGULAR") or not importlib.util.find_spec(

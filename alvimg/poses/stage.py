@@ -507,6 +507,24 @@ def cached_poses(dataset: Dataset, out: str | Path, settings: PoseSettings) -> P
     return out / POSES_CSV
 
 
+def _poses_dir(dataset: Dataset, cache_dir) -> Path:
+    return Path(cache_dir) / "poses" if cache_dir is not None else default_out_dir(dataset)
+
+
+def find_poses(
+    dataset: Dataset | str | Path, cache_dir=None, settings: PoseSettings | None = None
+) -> Path | None:
+    """The finished ``poses.csv`` that :func:`ensure_poses` would reuse, or None (it would
+    run COLMAP): in ``cache_dir/poses/``, else in :func:`default_out_dir`."""
+    settings = settings or PoseSettings()
+    dataset = dataset if isinstance(dataset, Dataset) else load_dataset(dataset)
+    for candidate in dict.fromkeys([_poses_dir(dataset, cache_dir), default_out_dir(dataset)]):
+        found = cached_poses(dataset, candidate, settings)
+        if found is not None:
+            return found
+    return None
+
+
 def ensure_poses(dataset_root, cache_dir=None, settings: PoseSettings | None = None) -> Path:
     """The path of a ``poses.csv`` for a dataset, computed only if not already there.
 
@@ -525,13 +543,9 @@ def ensure_poses(dataset_root, cache_dir=None, settings: PoseSettings | None = N
     """
     settings = settings or PoseSettings()
     dataset = load_dataset(dataset_root)
-    out = Path(cache_dir) / "poses" if cache_dir is not None else default_out_dir(dataset)
-    for candidate in (out, default_out_dir(dataset)):
-        found = cached_poses(dataset, candidate, settings)
-        if found is not None:
-            break
-    else:
-        found = run_poses(dataset, out, settings, check=False).poses_csv
+    found = find_poses(dataset, cache_dir, settings)
+    if found is None:
+        found = run_poses(dataset, _poses_dir(dataset, cache_dir), settings, check=False).poses_csv
     # The caller (evaluate --poses colmap) has no --allow-partial: it can name the file.
     anyway = f"give the poses file itself ({found}) to use them anyway"
     check_quality(read_json_state(found.parent / "report.json"), settings, found.parent, anyway)
