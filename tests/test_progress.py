@@ -85,7 +85,9 @@ def test_features_match_and_methods_have_bars_that_reach_their_totals(office, tm
     assert bars.of("epipolar") == [{"desc": "epipolar", "total": 72, "n": 72}]
     bars.bars.clear()
     # A warm rerun: nothing to extract or match (totals lowered to what is left: none).
-    _evaluate(office, "-o", out, "--cache", cache, "-j", "1", "--no-figures", "--methods", "all")
+    _evaluate(
+        office, "-o", out / "all", "--cache", cache, "-j", "1", "--no-figures", "--methods", "all"
+    )
     assert bars.of("features") == [{"desc": "features", "total": 0, "n": 0}]
     assert bars.of("match") == [{"desc": "match", "total": 0, "n": 0}]
     assert {"desc": "min_warping", "total": 72, "n": 72} in iterables.bars
