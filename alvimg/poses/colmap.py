@@ -369,7 +369,8 @@ def _sift_options(pycolmap, settings: PoseSettings):
     return opts
 
 
-# Listed image pairs per pycolmap matching call: a bar step (each call costs ~0.1 s to start).
+# Listed image pairs per pycolmap matching call: a bar step. Calls of 7 pairs cost nothing
+# measurable (office_grid, 208 neighbour pairs: 61 s in 30 calls, 64 s in one).
 MATCH_CHUNK = 200
 
 
