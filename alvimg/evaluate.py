@@ -69,7 +69,9 @@ from alvimg.utils import (
     atomic_write_json,
     atomic_write_text,
     default_workers,
+    degrees_text,
     logger,
+    progress,
     remove_stale_temporaries,
 )
 
@@ -96,6 +98,7 @@ __all__ = [
     "compass_metrics",
     "coverage_of",
     "cross_dataset",
+    "default_cache_dir",
     "default_out_dir",
     "features_and_pairs",
     "load_poses",
@@ -321,6 +324,11 @@ def default_out_dir(dataset_name: str) -> Path:
     return Path(f"{dataset_name}_eval")  # relative: printed paths read as the user typed them
 
 
+def default_cache_dir(out_dir: Path) -> Path:
+    """The stage cache of a run writing to ``out_dir`` when no ``cache_dir`` is given."""
+    return Path(out_dir) / ".alvimg_cache"
+
+
 def _heading_deltas(settings, dataset, poses, home, current, pair_data, spectra_fn):
     """Relative yaws through :func:`alvimg.align.align_pairs`, and the homes' reference heading.
 
@@ -412,7 +420,7 @@ def _open(source, settings, out_dir, cache_dir):
     dataset = source if isinstance(source, Dataset) else open_source(source)
     out_dir = Path(out_dir) if out_dir is not None else default_out_dir(dataset.name)
     n_homes = None  # cross-condition: captures 0 .. n_homes - 1 are the homes
-    cache_dir = Path(cache_dir) if cache_dir is not None else out_dir / ".alvimg_cache"
+    cache_dir = Path(cache_dir) if cache_dir is not None else default_cache_dir(out_dir)
     for folder, option in ((out_dir, "--out"), (cache_dir, "--cache")):
         if folder.exists() and not folder.is_dir():
             raise AlvimgError(f"{option} {folder}: exists and is not a folder")
@@ -456,6 +464,50 @@ def _joint_poses(homes: Dataset, current: Dataset, cache_dir: Path) -> Poses:
         pair_sd_deg=sd or None,
         recovered_from_images=True,
     )
+
+
+def check_earlier_run(out_dir: Path, dataset: Dataset, settings: EvaluateSettings) -> None:
+    """Refuse to replace a finished run in ``out_dir`` of another dataset or other settings.
+
+    The same dataset and settings again are a rerun, which resumes (reads the stage cache);
+    so are other figure settings (``figures``, ``field_home``: the same numbers).
+
+    Raises
+    ------
+    AlvimgError
+        ``out_dir/metrics.json`` holds a run that differs; names the first differences.
+    """
+    import json
+
+    path = out_dir / "metrics.json"
+    try:
+        earlier = json.loads(path.read_text())
+        before = {"dataset": earlier["dataset"]["root"], **earlier["settings"]}
+    except (OSError, ValueError, KeyError, TypeError):  # none, or not one of ours: no run
+        return
+    now = {"dataset": str(dataset.root), **json.loads(json.dumps(asdict(settings)))}
+    for drawing_only in ("figures", "field_home"):  # the numbers are the same
+        before.pop(drawing_only, None)
+        now.pop(drawing_only, None)
+    changed = _differences(before, now)
+    if changed:
+        shown = "; ".join(changed[:3]) + ("; ..." if len(changed) > 3 else "")
+        raise AlvimgError(
+            f"{out_dir}: holds an earlier evaluate run with other inputs or settings ({shown}); "
+            f"pass --overwrite to replace it, or choose another -o/--out"
+        )
+
+
+def _differences(before: dict, now: dict, prefix: str = "") -> list[str]:
+    """``key: old -> new`` for every (dotted) key whose value differs."""
+    out = []
+    for key in dict.fromkeys([*before, *now]):
+        a, b = before.get(key), now.get(key)
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += _differences(a, b, f"{prefix}{key}.")
+        elif a != b:
+            out.append(f"{prefix}{key}: {a} -> {b}")
+    return out
 
 
 def _only_home(settings, dataset, n_homes) -> int | None:
@@ -549,9 +601,9 @@ def _align(settings, dataset, poses, sp: ScoredPairs, pair_data):
 
     def spectra(needed):
         # Only the panoramas that the visual compass compares are read (a fallback needs few).
-        images = [
-            read_image(dataset.image_path(i)) if i in needed else None for i in range(len(dataset))
-        ]
+        images = [None] * len(dataset)
+        for i in progress(sorted(needed), total=len(needed), desc="visual compass"):
+            images[i] = read_image(dataset.image_path(i))
         blank = np.zeros_like(next(im for im in images if im is not None))
         return visual_compass_spectra(
             [blank if im is None else im for im in images], dataset.projection, settings.alignment
@@ -747,6 +799,23 @@ class _Run:
     need_pairs: bool
 
 
+def scoring_headings(settings: EvaluateSettings, dataset: Dataset, poses: Poses) -> str:
+    """Where the homes' headings come from, which turn each answer into a world bearing to
+    score: compass error there enters every score, so the summary says which they are."""
+    if settings.align == "compass":
+        return "the heading column (the compass, as --align compass aligns with it)"
+    if settings.align == "truth":
+        return "the true headings (--align truth)"
+    if settings.poses != "given":
+        made_by = " (COLMAP)" if settings.poses == "colmap" else ""
+        return f"{poses.source}{made_by}"
+    if "heading_true" in dataset.extra:
+        return "the heading_true column (ground truth)"
+    if true_headings_deg(dataset) is not None:
+        return "the heading column (ground truth: heading_source in dataset.json)"
+    return "the heading column (a compass: no heading_true column, so its error enters every score)"
+
+
 def _metrics(
     settings, dataset, poses, sp, n_homes, scores, rr_used, alignment, warnings, cache_dir
 ):
@@ -764,6 +833,7 @@ def _metrics(
         else {"root": str(Path(settings.homes_from)), "n_homes": int(len(sp.home_list))},
         "n_same_spot": sp.n_same_spot,
         "poses": poses.source,
+        "scoring_headings": scoring_headings(settings, dataset, poses),
         "align": settings.align,
         "method": settings.method,
         "homes": [dataset.ids[h] for h in sp.home_list],
@@ -804,6 +874,7 @@ def run_evaluate(
     cache_dir: str | Path | None = None,
     workers: int | None = None,
     executor=None,
+    overwrite: bool = False,
 ) -> EvaluateResult:
     """Score homing over a dataset and write ``pairs.csv``, ``metrics.json`` and the report.
 
@@ -816,10 +887,14 @@ def run_evaluate(
     cache_dir : stage cache (default ``<out_dir>/.alvimg_cache``; inputs are never written).
     workers : processes for features, matching and epipolar (default: every core).
     executor : run those on this executor instead (a Dask cluster).
+    overwrite : replace an earlier run in ``out_dir`` made of other inputs or settings (without
+        it that is an error; a rerun of the same run resumes).
     """
     timer = StageTimer()
     with timer("load"):
         dataset, n_homes, out_dir, cache_dir, joint = _open(source, settings, out_dir, cache_dir)
+        if not overwrite:
+            check_earlier_run(out_dir, dataset, settings)
         # Camera-riding content (an operator, a robot's body) is masked like a black band.
         features, body = apply_body_mask(dataset, settings.features, out_dir, cache_dir)
         settings = replace(settings, features=features)
@@ -923,6 +998,24 @@ def _align_summary(mode, alignment) -> dict:
     return out
 
 
+# The stages the summary's time line names (every stage's seconds are in metrics.json), and
+# those it names only when they took a while (COLMAP's poses, a visual compass's images).
+TIME_LINE_STAGES = ("poses", "features", "match", "align", "methods", "report", "total")
+TIME_LINE_IF_SLOW = {"poses": 0.5, "align": 0.5}
+
+
+def time_line(timings_s: dict) -> str:
+    """``time: features 1.2 s, match 2.0 s, ...``: the main stages in one line under 100
+    columns (tenths of a second below 10 s), the methods' times summed (each is in
+    metrics.json's ``timings_s``)."""
+    t = {k: v for k, v in timings_s.items() if not k.startswith("method_")}
+    methods = [v for k, v in timings_s.items() if k.startswith("method_")]
+    if methods:
+        t["methods"] = sum(methods)
+    shown = [k for k in TIME_LINE_STAGES if k in t and t[k] >= TIME_LINE_IF_SLOW.get(k, 0.0)]
+    return "time: " + ", ".join(f"{k} {t[k]:.{1 if t[k] < 10 else 0}f} s" for k in shown)
+
+
 def summary_text(metrics: dict) -> str:
     """The one-screen summary the CLI prints."""
     lines = [
@@ -930,6 +1023,7 @@ def summary_text(metrics: dict) -> str:
         f"{len(metrics['homes'])} home(s)"
         + (f" from {metrics['homes_from']['root']}" if metrics.get("homes_from") else "")
         + f", align={metrics['align']}, poses={metrics['poses']}",
+        f"scored with the homes' headings from {metrics['scoring_headings']}",
         f"{'method':<13}{'AAE':>8}{'median':>9}{'<45':>7}{'<90':>7}{'RR':>7}{'CA':>7}"
         f"{'cover':>7}{'pairs':>7}",
     ]
@@ -937,7 +1031,7 @@ def summary_text(metrics: dict) -> str:
         star = "*" if name == metrics["method"] else " "
         rr, ca = m.get("rr", float("nan")), m.get("ca", float("nan"))
         lines.append(
-            f"{star}{name:<12}{m['aae_deg']:>7.1f}°{m['median_deg']:>8.1f}°"
+            f"{star}{name:<12}{degrees_text(m['aae_deg']):>8}{degrees_text(m['median_deg']):>9}"
             f"{m['frac_under_45']:>7.2f}{m['frac_under_90']:>7.2f}{rr:>7.2f}{ca:>7.2f}"
             f"{m.get('coverage', 1.0):>7.2f}{m['n_pairs']:>7d}"
         )
@@ -973,8 +1067,7 @@ def summary_text(metrics: dict) -> str:
         lines.append(
             f"{metrics['n_same_spot']} pair(s) at the same spot (no true bearing) left out"
         )
-    t = metrics.get("timings_s", {})
-    lines.append("time: " + ", ".join(f"{k} {v:.2f}s" for k, v in t.items()))
+    lines.append(time_line(metrics.get("timings_s", {})))
     if metrics["warnings"]:
         lines.append(f"{len(metrics['warnings'])} warning(s); see metrics.json")
     return "\n".join(lines)
@@ -1014,6 +1107,7 @@ def run_cross_conditions(
     out_dir: str | Path | None = None,
     cache_dir: str | Path | None = None,
     workers: int | None = None,
+    overwrite: bool = False,
 ) -> CrossTable:
     """Every dataset's homes against every dataset's current views (the diagonal: one dataset).
 
@@ -1033,7 +1127,7 @@ def run_cross_conditions(
             name += "+"
         names.append(name)
     out_dir = Path(out_dir) if out_dir is not None else default_out_dir("conditions")
-    cache_dir = Path(cache_dir) if cache_dir is not None else out_dir / ".alvimg_cache"
+    cache_dir = Path(cache_dir) if cache_dir is not None else default_cache_dir(out_dir)
     k = len(datasets)
     aae, cov = np.full((k, k), np.nan), np.full((k, k), np.nan)
     runs = {}
@@ -1046,6 +1140,7 @@ def run_cross_conditions(
                 out_dir=out_dir / f"{names[r]}__{names[c]}",
                 cache_dir=cache_dir,
                 workers=workers,
+                overwrite=overwrite,
             )
             m = res.metrics["methods"][settings.method]
             aae[r, c], cov[r, c] = m["aae_deg"], coverage_of(m)

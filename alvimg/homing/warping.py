@@ -46,6 +46,7 @@ import numpy as np
 
 from alvimg.conventions import TWO_PI, Projection, wrap_pi
 from alvimg.homing.base import HomingResult, PairSet
+from alvimg.utils import progress
 
 
 @dataclass(frozen=True)
@@ -566,7 +567,9 @@ def warp_1d(home_profile, current_profile, settings=WarpingSettings()):
 # --------------------------------------------------------------------------------------------
 # The registered methods
 # --------------------------------------------------------------------------------------------
-def _holistic(pairs: PairSet, settings, one_pair, per_capture, turn_only, refuse) -> HomingResult:
+def _holistic(
+    pairs: PairSet, settings, one_pair, per_capture, turn_only, refuse, name
+) -> HomingResult:
     """Run a holistic matcher over every pair; directions in the current camera frame.
 
     ``per_capture(img, projection, settings)`` gives a capture's ``(product, grey_std)``:
@@ -577,7 +580,7 @@ def _holistic(pairs: PairSet, settings, one_pair, per_capture, turn_only, refuse
     Besides those, a pair gets no direction where either strip has no contrast (spread below
     ``settings.min_std``), and where the turn alone explains the current view (its cost at
     most ``settings.at_home_cost``): the robot is already at home (``psi_rad`` still holds
-    the turn). ``extra["no_direction"]`` says why.
+    the turn). ``extra["no_direction"]`` says why. ``name``: the method's, on its progress bar.
     """
     p = len(pairs)
     vec = np.zeros((p, 3))
@@ -601,7 +604,7 @@ def _holistic(pairs: PairSet, settings, one_pair, per_capture, turn_only, refuse
     def derived(i):
         return store.derived(key, i, lambda img: per_capture(img, store.projection, settings))
 
-    for k in range(p):
+    for k in progress(range(p), total=p, desc=name):
         (home, home_std), (current, current_std) = derived(pairs.home[k]), derived(pairs.current[k])
         if min(home_std, current_std) < settings.min_std:
             which = "home" if home_std < settings.min_std else "current"
@@ -697,7 +700,7 @@ def homing_min_warping(pairs: PairSet, settings: WarpingSettings = WarpingSettin
             return ""
         return f"no warp stands out: cost contrast {contrast:.3f} below {settings.min_contrast}"
 
-    return _holistic(pairs, settings, min_warp, _planes_of, _still_planes, refuse)
+    return _holistic(pairs, settings, min_warp, _planes_of, _still_planes, refuse, "min_warping")
 
 
 def homing_warping_1d(pairs: PairSet, settings: WarpingSettings = WarpingSettings()):
@@ -716,4 +719,4 @@ def homing_warping_1d(pairs: PairSet, settings: WarpingSettings = WarpingSetting
             return ""
         return f"no warp fits: best mean squared difference {cost:.2f} above {settings.max_cost_1d}"
 
-    return _holistic(pairs, settings, warp_1d, _profile_of, _still_profile, refuse)
+    return _holistic(pairs, settings, warp_1d, _profile_of, _still_profile, refuse, "warping_1d")

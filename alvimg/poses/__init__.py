@@ -70,6 +70,7 @@ from alvimg.poses.stage import (
     check_quality,
     default_out_dir,
     ensure_poses,
+    find_poses,
     run_poses,
 )
 from alvimg.truth import POSES_COLUMNS, POSES_CSV, read_poses_table
@@ -99,6 +100,7 @@ __all__ = [
     "default_out_dir",
     "ensure_joint_poses",
     "ensure_poses",
+    "find_poses",
     "gravity_up",
     "headings_from_rotations",
     "joint_out_dir",
