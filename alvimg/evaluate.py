@@ -483,6 +483,8 @@ def check_earlier_run(out_dir: Path, dataset: Dataset, settings: EvaluateSetting
     try:
         earlier = json.loads(path.read_text())
         before = {"dataset": earlier["dataset"]["root"], **earlier["settings"]}
+        if (earlier.get("body_mask") or {}).get("found"):  # the mask it found, not one asked for
+            before["features"] = {**before["features"], "mask": earlier["body_mask"]["mask"]}
     except (OSError, ValueError, KeyError, TypeError):  # none, or not one of ours: no run
         return
     now = {"dataset": str(dataset.root), **json.loads(json.dumps(asdict(settings)))}
@@ -896,6 +898,7 @@ def run_evaluate(
         if not overwrite:
             check_earlier_run(out_dir, dataset, settings)
         # Camera-riding content (an operator, a robot's body) is masked like a black band.
+        requested_mask = settings.features.mask
         features, body = apply_body_mask(dataset, settings.features, out_dir, cache_dir)
         settings = replace(settings, features=features)
     with timer("poses"):
@@ -952,7 +955,9 @@ def run_evaluate(
     metrics = _metrics(
         settings, dataset, poses, sp, n_homes, scores, rr_used, alignment, warnings, cache_dir
     )
-    metrics["body_mask"] = None if body is None else body.summary()
+    # The settings above hold the mask in effect (body_mask.png where one was found); the
+    # user's own --mask is kept here, so a rerun is recognised as the same run.
+    metrics["body_mask"] = None if body is None else {**body.summary(), "mask": requested_mask}
     metrics["truth"] = _truth_summary(poses, truth_sd, list(scores))
     report = None
     if settings.figures:

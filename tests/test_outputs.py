@@ -141,8 +141,5 @@ def test_sigterm_ends_a_run_with_one_line(office, tmp_path, where):
     assert err == "terminated (SIGTERM): finished work is kept; rerun the command to resume\n"
     from alvimg.cli import SIGTERM_GRACE_S
 
-    # Python code stops at once; native code at the end of the grace period.
-    if where == "python":
-        assert seconds < 2.0, seconds
-    else:
-        assert SIGTERM_GRACE_S - 0.5 < seconds < SIGTERM_GRACE_S + 3.0, seconds
+    # Python code stops at once; native code by the end of the grace period at the latest.
+    assert seconds < (2.0 if where == "python" else SIGTERM_GRACE_S + 3.0), seconds

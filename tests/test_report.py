@@ -82,7 +82,8 @@ def test_a_method_that_answers_nothing_prints_and_draws_a_dash(office, tmp_path,
     row = next(line for line in result.output.splitlines() if line[1:].startswith("hiss "))
     assert row.split()[1:3] == ["—", "—"] and "nan" not in row, row
     assert json.loads((out / "metrics.json").read_text())["methods"]["hiss"]["coverage"] == 0
-    assert set(texts) == {f"{k}.png" for k in report.FIGURES}
+    # Every figure but the camera-body one (drawn only where camera-riding content was found).
+    assert set(texts) == {f"{k}.png" for k in report.FIGURES if k != "camera_body"}
     for name, strings in texts.items():
         assert not any("nan" in s for s in strings), (name, strings)
     assert any("hiss: AAE here —" in s for s in texts["vector_fields.png"])

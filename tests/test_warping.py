@@ -183,4 +183,9 @@ def test_cli_home_says_why_there_is_no_direction(tmp_path):
         out = runner.invoke(cli, ["home", textured, black, "--method", method]).output
         assert "home: no direction (no contrast in the current panorama" in out, out
         out = runner.invoke(cli, ["home", textured, textured, "--method", method]).output
-        assert "home: no direction (already at home: the current view is the home view" in out
+        # The CLI aligns by features, so the matches' parallax test speaks first; both say
+        # the robot is at home (the library's own reason is tested above).
+        assert "home: no direction (" in out and (
+            "already at home: the current view is the home view" in out
+            or "no parallax: a pure rotation" in out
+        ), out
