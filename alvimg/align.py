@@ -41,10 +41,41 @@ import numpy as np
 
 from alvimg.conventions import Projection, wrap_pi
 from alvimg.errors import AlvimgError
+from alvimg.validate import (
+    COUNT,
+    FRACTION,
+    LATITUDE,
+    NON_NEGATIVE,
+    POSITIVE_COUNT,
+    Number,
+    check_numbers,
+    number_rules,
+)
 
 ALIGN_MODES = ("compass", "visual", "features", "none", "truth")
 
 
+@number_rules(
+    ransac_iterations=POSITIVE_COUNT,
+    rotation_threshold_deg=Number(lo=0, lo_open=True, hi=180, unit="degrees"),
+    epipolar_threshold_deg=Number(lo=0, lo_open=True, hi=90, unit="degrees"),
+    min_inliers=Number(lo=3, whole=True),
+    rotation_preference=NON_NEGATIVE,
+    rotation_min_inliers=COUNT,
+    guided_ratio=Number(lo=0, lo_open=True, hi=1),
+    guided_threshold_deg=Number(lo=0, lo_open=True, hi=90, unit="degrees"),
+    compass_tolerance_deg=Number(lo=0, hi=180, unit="degrees"),
+    guided_below=COUNT,
+    guided_gain=NON_NEGATIVE,
+    guided_retry_ratio=FRACTION,
+    loose_ratio=FRACTION,
+    loose_chance_factor=NON_NEGATIVE,
+    score_subset=POSITIVE_COUNT,
+    seed=Number(whole=True),
+    visual_width=Number(lo=16, hi=65536, whole=True, unit="pixels"),
+    visual_lat_band_deg=LATITUDE,
+    visual_min_confidence=FRACTION,
+)
 @dataclass(frozen=True)
 class AlignSettings:
     """Rotation estimation settings (features mode) and the visual compass's image size."""
@@ -118,27 +149,7 @@ class AlignSettings:
     visual_fallback: bool = False
 
     def __post_init__(self) -> None:
-        object.__setattr__(
-            self, "visual_lat_band_deg", tuple(float(a) for a in self.visual_lat_band_deg)
-        )
-        if not 0.0 <= self.visual_min_confidence <= 1.0:
-            raise AlvimgError(
-                f"visual_min_confidence={self.visual_min_confidence} must be in [0, 1]"
-            )
-        if not 0.0 <= self.guided_retry_ratio <= 1.0:
-            raise AlvimgError(
-                f"guided_retry_ratio={self.guided_retry_ratio} must be in [0, 1] (0 = off)"
-            )
-        if not 0.0 <= self.loose_ratio <= 1.0 or self.loose_chance_factor < 0:
-            raise AlvimgError(
-                f"loose_ratio={self.loose_ratio} must be in [0, 1] (0 = off) and "
-                f"loose_chance_factor={self.loose_chance_factor} >= 0"
-            )
-        if self.ransac_iterations < 1 or self.min_inliers < 3:
-            raise AlvimgError(
-                f"ransac_iterations={self.ransac_iterations} must be >= 1 and "
-                f"min_inliers={self.min_inliers} >= 3"
-            )
+        check_numbers(self, self.number_rules)
 
 
 @dataclass

@@ -7,17 +7,20 @@ writes one atomically. Every error names the file and the value that is wrong.
 from __future__ import annotations
 
 import csv
+import errno
 import io
 import json
 import math
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from alvimg.conventions import MAX_ABS_HEADING_DEG, PROJECTIONS, Projection
+from alvimg.conventions import PROJECTIONS, Projection
 from alvimg.errors import DatasetError
-from alvimg.utils import atomic_write_json, atomic_write_text
+from alvimg.utils import atomic_write_json, atomic_write_text, logger
+from alvimg.validate import DEGREES, FINITE, Number
 
 CAPTURES_CSV = "captures.csv"
 DATASET_JSON = "dataset.json"
@@ -27,7 +30,11 @@ NUMERIC_COLUMNS = ("x", "y", "z", "heading", "t")
 KNOWN_COLUMNS = ("image", "id", *NUMERIC_COLUMNS)
 # Beyond these magnitudes a value is a unit or export error, and float rounding alone would
 # move a heading by degrees (1e300 mod 360 is noise): refused with the line that has it.
-MAX_ABS_VALUE = {"x": 1e7, "y": 1e7, "z": 1e7, "heading": MAX_ABS_HEADING_DEG, "t": math.inf}
+_POSITION = Number(lo=-1e7, hi=1e7, unit="metres")
+COLUMN_RULES = {"x": _POSITION, "y": _POSITION, "z": _POSITION, "heading": DEGREES, "t": FINITE}
+# A cell may be this long (csv's own limit is 131,072 characters: a long free-text note in a
+# metadata column would stop the whole table).
+MAX_CELL_CHARS = 2**31 - 1
 
 # dataset.json keys of the conventions, plus alvimg's extensions (never required).
 DATASET_KEYS = {
@@ -150,6 +157,26 @@ class Dataset:
             return self.extra[name]
         raise KeyError(name)
 
+    def number_column(self, name: str, rule: Number = FINITE) -> np.ndarray:
+        """Column ``name`` as float64 (empty cells NaN), each cell checked by ``rule``; a text
+        cell is a :class:`DatasetError` naming the file, the column and the capture."""
+        if name in NUMERIC_COLUMNS:
+            return self.column(name)
+        if name not in self.extra:
+            raise DatasetError(
+                f"{self.root / CAPTURES_CSV}: no column {name!r} (extra columns: "
+                f"{', '.join(self.extra) or 'none'})"
+            )
+        return np.array(
+            [
+                parse_number(
+                    text, self.root / CAPTURES_CSV, i + 2, f"{name} (capture {cid!r})", rule
+                )
+                for i, (cid, text) in enumerate(zip(self.ids, self.extra[name], strict=True))
+            ],
+            dtype=float,
+        )
+
     def subset(self, indices) -> Dataset:
         """A dataset of the given capture indices, in that order (same root and meta)."""
         idx = [int(i) for i in indices]
@@ -244,12 +271,13 @@ def load_meta(root: Path) -> DatasetMeta:
 
 
 def parse_number(
-    text: str, path: Path, line: int, column: str, require_finite: bool = True
+    text: str, path: Path, line: int, column: str, rule: Number | None = FINITE
 ) -> float:
     """One table cell as a float: empty is NaN (unknown); anything else must be a number.
 
-    Raises :class:`DatasetError` naming ``path``, ``line``, ``column`` and the text. With
-    ``require_finite`` (the ``captures.csv`` rule) "nan" and "inf" are refused too.
+    Raises :class:`DatasetError` naming ``path``, ``line``, ``column`` and the text. ``rule``
+    (:mod:`alvimg.validate`; the ``captures.csv`` rule refuses "nan" and "inf") checks the
+    number; None takes any float, "nan" included (a log's own "unknown").
     """
     text = text.strip()
     if text == "":
@@ -257,13 +285,52 @@ def parse_number(
     try:
         value = float(text)
     except ValueError:
-        raise DatasetError(f"{path}: line {line}: {column}={text!r} is not a number") from None
-    if require_finite and not math.isfinite(value):
-        raise DatasetError(
-            f"{path}: line {line}: {column}={text!r} is not finite (leave the cell empty "
-            f"for an unknown value)"
+        shown = text if len(text) <= 40 else text[:40] + "..."
+        raise DatasetError(f"{path}: line {line}: {column}={shown!r} is not a number") from None
+    why = None if rule is None else rule.problem(value)
+    if why is not None:
+        what = (
+            "is not finite (leave the cell empty for an unknown value)"
+            if not math.isfinite(value)
+            else f"is out of range: it {why}"
         )
+        raise DatasetError(f"{path}: line {line}: {column}={text!r} {what}")
     return value
+
+
+def not_a_file(path: Path) -> str:
+    """Why ``path`` is not a readable file, in words: a symlink loop, a folder, or missing."""
+    try:
+        path.resolve(strict=True)
+    except RuntimeError:  # a symlink loop before Python 3.13
+        return "is a symlink loop"
+    except OSError as exc:
+        return "is a symlink loop" if exc.errno == errno.ELOOP else "does not exist"
+    return "is a folder, not a file" if path.is_dir() else "is not a regular file"
+
+
+def read_table_text(path: Path) -> str:
+    """A text table a user or a tool wrote (CSV, TUM lists): UTF-8 (a BOM is dropped), else
+    Latin-1 with a warning naming the file (Windows tools save cp1252/Latin-1, in which every
+    byte is a character, so the table is still read; only accents may be wrong)."""
+    data = path.read_bytes()
+    try:
+        return data.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        logger.warning(
+            "%s: not UTF-8 (byte 0x%02x at offset %d); read as Latin-1",
+            path,
+            data[exc.start],
+            exc.start,
+        )
+        return data.decode("latin-1")
+
+
+def csv_rows(text: str, **kw) -> list[list[str]]:
+    """The rows of CSV ``text`` (``kw`` are :func:`csv.reader`'s), long cells allowed."""
+    if csv.field_size_limit() < MAX_CELL_CHARS:
+        csv.field_size_limit(MAX_CELL_CHARS)
+    return list(csv.reader(io.StringIO(text), **kw))
 
 
 def load_dataset(path: str | Path, check_images: bool = True) -> Dataset:
@@ -284,11 +351,7 @@ def load_dataset(path: str | Path, check_images: bool = True) -> Dataset:
     if not csv_path.is_file():
         raise DatasetError(f"{csv_path}: missing; a dataset folder needs a {CAPTURES_CSV}")
     meta = load_meta(root)
-    try:
-        text = csv_path.read_text(encoding="utf-8-sig")
-    except UnicodeDecodeError as exc:
-        raise DatasetError(f"{csv_path}: not UTF-8 text ({exc})") from None
-    reader = csv.reader(io.StringIO(text))
+    reader = iter(csv_rows(read_table_text(csv_path)))
     try:
         header = next(reader)
     except StopIteration:
@@ -304,7 +367,6 @@ def load_dataset(path: str | Path, check_images: bool = True) -> Dataset:
     numbers = {c: [] for c in NUMERIC_COLUMNS}
     extra_cols = [h for h in header if h not in KNOWN_COLUMNS]
     extra = {h: [] for h in extra_cols}
-    root_resolved = root.resolve()
     for line, row in enumerate(reader, start=2):
         if not row or all(not cell.strip() for cell in row):
             continue
@@ -321,24 +383,22 @@ def load_dataset(path: str | Path, check_images: bool = True) -> Dataset:
                 f"{csv_path}: line {line}: image {image!r} is absolute; paths must be relative "
                 f"to the dataset folder"
             )
-        full = (root / rel).resolve()
-        if not full.is_relative_to(root_resolved):
+        # The path itself must stay in the folder ("../x" is refused); a symlink in it may
+        # point anywhere (a shared image store is a normal layout).
+        if os.path.normpath(rel).split(os.sep)[0] == os.pardir:
             raise DatasetError(
-                f"{csv_path}: line {line}: image {image!r} points outside the dataset folder"
+                f"{csv_path}: line {line}: image {image!r} leaves the dataset folder ('..'); "
+                "paths must stay inside it (a symlink inside it may point elsewhere)"
             )
+        full = root / rel
         if check_images and not full.is_file():
-            raise DatasetError(f"{csv_path}: line {line}: image {image!r} does not exist")
+            raise DatasetError(f"{csv_path}: line {line}: image {image!r} {not_a_file(full)}")
         images.append(image)
         cid = row[col["id"]].strip() if "id" in col else ""
         ids.append(cid or rel.stem)
         for c in NUMERIC_COLUMNS:
-            value = parse_number(row[col[c]], csv_path, line, c) if c in col else math.nan
-            if abs(value) > MAX_ABS_VALUE[c]:  # NaN (unknown) passes
-                raise DatasetError(
-                    f"{csv_path}: line {line}: {c}={row[col[c]].strip()!r} is out of range "
-                    f"(|{c}| <= {MAX_ABS_VALUE[c]:g}{' degrees' if c == 'heading' else ''})"
-                )
-            numbers[c].append(value)
+            cell = row[col[c]] if c in col else ""
+            numbers[c].append(parse_number(cell, csv_path, line, c, COLUMN_RULES[c]))
         for h in extra_cols:
             extra[h].append(row[col[h]])
     if not ids:

@@ -62,6 +62,7 @@ from alvimg.utils import (
     logger,
     remove_stale_temporaries,
 )
+from alvimg.validate import POSITIVE_METRES, check_numbers, number_rules
 
 # The old private names of the pair arrays (alvimg.sweep uses them).
 _match_arrays, _pair_models = match_arrays, pair_models
@@ -130,6 +131,7 @@ EVALUATE_ALIGNMENT = AlignSettings(
 )
 
 
+@number_rules(same_spot_m=POSITIVE_METRES)
 @dataclass(frozen=True)
 class EvaluateSettings:
     """Everything that determines the results of ``alvimg evaluate``; written to metrics.json."""
@@ -153,8 +155,7 @@ class EvaluateSettings:
             raise AlvimgError(f"--align {self.align!r} is not one of {', '.join(ALIGN_MODES)}")
         methods = resolve_methods((self.method, *resolve_methods(self.methods)))
         object.__setattr__(self, "methods", methods)
-        if not self.same_spot_m > 0:
-            raise AlvimgError(f"same_spot_m={self.same_spot_m} must be > 0 (metres)")
+        check_numbers(self, self.number_rules)
 
 
 # --------------------------------------------------------------------------------------------

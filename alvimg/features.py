@@ -24,11 +24,21 @@ from alvimg.conventions import Projection
 from alvimg.errors import AlvimgError
 from alvimg.loading import MAX_WIDTH
 from alvimg.utils import atomic_path, file_digest, logger, progress, settings_hash
+from alvimg.validate import COUNT, LATITUDE, POSITIVE, Number, check_numbers, number_rules
 
 FEATURES_VERSION = 3  # bump when the cached arrays change meaning (3: keyed on content)
 SIFT_UPSCALE_OFFSET_PX = 0.25  # OpenCV SIFT's position bias from its upsampled first octave
 
 
+@number_rules(
+    max_features=COUNT,
+    contrast_threshold=Number(lo=0, lo_open=True, hi=1),
+    edge_threshold=POSITIVE,
+    lat_band_deg=LATITUDE,
+    seam_pad=Number(lo=0, hi=0.5),
+    first_octave=Number(lo=-1, hi=0, whole=True),
+    max_width=Number(lo=16, hi=65536, whole=True, unit="pixels"),
+)
 @dataclass(frozen=True)
 class FeatureSettings:
     """SIFT extraction settings; their hash names the cache folder."""
@@ -49,18 +59,10 @@ class FeatureSettings:
     auto_mask: bool = True
 
     def __post_init__(self) -> None:
-        lo, hi = (float(a) for a in self.lat_band_deg)
-        object.__setattr__(self, "lat_band_deg", (lo, hi))
-        if not -90.0 <= lo < hi <= 90.0:
+        check_numbers(self, self.number_rules)
+        lo, hi = self.lat_band_deg
+        if not lo < hi:
             raise AlvimgError(f"lat_band_deg={[lo, hi]} must satisfy -90 <= lo < hi <= 90")
-        if self.max_features < 0:
-            raise AlvimgError(f"max_features={self.max_features} must be >= 0")
-        if not 0.0 <= self.seam_pad <= 0.5:
-            raise AlvimgError(f"seam_pad={self.seam_pad} must be in [0, 0.5]")
-        if self.first_octave not in (-1, 0):
-            raise AlvimgError(f"first_octave={self.first_octave} must be -1 or 0")
-        if not 16 <= self.max_width <= 65536:
-            raise AlvimgError(f"max_width={self.max_width} must be in [16, 65536] pixels")
 
 
 @dataclass
@@ -541,6 +543,7 @@ def plan_dataset_features(
     indices=None,
 ) -> FeaturePlan:
     """The cache files of every capture (or ``indices``) and those still to extract."""
+    from alvimg.dataset import not_a_file
     from alvimg.loading import safe_name
 
     out_dir = features_dir(Path(cache_dir), settings, dataset.projection)
@@ -554,8 +557,8 @@ def plan_dataset_features(
             keys[i] = feature_key(out_dir, image_path)
         except OSError as exc:
             problems[i] = f"{image_path}: " + (
-                "image does not exist"
-                if not image_path.exists()
+                f"image {not_a_file(image_path)}"
+                if not image_path.is_file()
                 else f"cannot read ({exc.strerror})"
             )
             continue
@@ -654,6 +657,7 @@ __all__ = [
 # --------------------------------------------------------------------------------------------
 # Matching
 # --------------------------------------------------------------------------------------------
+@number_rules(max_features=COUNT, ratio=Number(lo=0, lo_open=True, hi=1))
 @dataclass(frozen=True)
 class MatchSettings:
     """Descriptor matching settings (nearest neighbour, ratio test, mutual check)."""
@@ -663,8 +667,7 @@ class MatchSettings:
     mutual: bool = True  # keep a match only if each side is the other's nearest neighbour
 
     def __post_init__(self) -> None:
-        if not 0.0 < self.ratio <= 1.0:
-            raise AlvimgError(f"ratio={self.ratio} must be in (0, 1]")
+        check_numbers(self, self.number_rules)
 
 
 def match_features(

@@ -16,11 +16,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from alvimg.conventions import angular_error, xy_from_compass
-from alvimg.errors import AlvimgError
 from alvimg.truth import median_spacing
 from alvimg.utils import logger
+from alvimg.validate import NON_NEGATIVE_METRES, POSITIVE, check_numbers, number_rules
 
 
+@number_rules(rr_step_m=NON_NEGATIVE_METRES, rr_radius_m=NON_NEGATIVE_METRES, rr_limit=POSITIVE)
 @dataclass(frozen=True)
 class ScoreSettings:
     """Return-ratio agent settings (Vardy and Moller 2005); 0 means derived from the grid."""
@@ -30,16 +31,7 @@ class ScoreSettings:
     rr_limit: float = 3.0  # give up after walking this multiple of the start-home distance
 
     def __post_init__(self) -> None:
-        for name, option, low in (
-            ("rr_step_m", "--rr-step", 0.0),
-            ("rr_radius_m", "--rr-radius", 0.0),
-            ("rr_limit", "--rr-limit", None),
-        ):
-            value = float(getattr(self, name))
-            ok = np.isfinite(value) and (value >= low if low is not None else value > 0)
-            if not ok:
-                need = f">= {low:g} (0 = derived from the grid)" if low is not None else "> 0"
-                raise AlvimgError(f"{option} {value:g}: must be a finite number {need}")
+        check_numbers(self, self.number_rules)
 
 
 @dataclass(frozen=True)

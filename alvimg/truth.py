@@ -19,8 +19,9 @@ import numpy as np
 
 from alvimg.conventions import compass_from_xy
 from alvimg.dataset import Dataset
-from alvimg.errors import AlvimgError, DatasetError
+from alvimg.errors import AlvimgError
 from alvimg.utils import logger
+from alvimg.validate import DEGREES
 
 POSES_CSV = "poses.csv"
 POSES_COLUMNS = ("id", "x", "y", "z", "heading", "registered", "reproj_error", "observations")
@@ -145,28 +146,10 @@ def poses_for_dataset(path: str | Path, dataset: Dataset) -> Poses:
     return Poses(xy, heading, ok, str(path))
 
 
-def _numeric_extra(dataset: Dataset, column: str) -> np.ndarray | None:
-    if column not in dataset.extra:
-        return None
-    out = np.full(len(dataset), np.nan)
-    for i, text in enumerate(dataset.extra[column]):
-        text = text.strip()
-        if text:
-            try:
-                out[i] = float(text)
-            except ValueError:
-                raise DatasetError(
-                    f"{dataset.root / 'captures.csv'}: {column}={text!r} (capture "
-                    f"{dataset.ids[i]!r}) is not a number"
-                ) from None
-    return out
-
-
 def true_headings_deg(dataset: Dataset) -> np.ndarray | None:
     """True headings: the ``heading_true`` column, or ``heading`` if it is ground truth."""
-    col = _numeric_extra(dataset, "heading_true")
-    if col is not None:
-        return col
+    if "heading_true" in dataset.extra:
+        return dataset.number_column("heading_true", DEGREES)
     if dataset.meta.heading_source == "ground_truth":
         return dataset.heading_deg
     return None

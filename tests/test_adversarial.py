@@ -261,7 +261,7 @@ def test_home_refuses_absurd_headings(tiny, option, value):
     a, b = image(tiny, "x01_y01"), image(tiny, "x00_y00")
     heading = ["--heading", "10", "--home-heading", "0"]
     heading[heading.index(option) + 1] = value
-    one_error(*run("home", a, b, *heading), option, "finite number of degrees")
+    one_error(*run("home", a, b, *heading), option, "finite number in [-100000, 100000] (degrees)")
 
 
 def test_home_compass_alignment_prints_no_inlier_count(tiny):

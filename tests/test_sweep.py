@@ -271,7 +271,7 @@ def test_dask_equals_serial_killed_worker_and_resume(office, tmp_path):
     [
         ("occlusion = [0.5]\nsmoke = [1]", {}, "unknown perturbation axis ['smoke']"),
         ("occlusion = []", {}, "perturbations.occlusion must be a non-empty list"),
-        ("occlusion = [1.5]", {}, "occlusion=1.5 must be a fraction"),
+        ("occlusion = [1.5]", {}, "occlusion=1.5 must be a finite number in [0, 1]"),
         ("", {"methods": ["alv", "teleport"]}, "unknown methods ['teleport']"),
         ("", {"methods": []}, "methods must be a non-empty list"),
         ("", {"alignments": ["magic"]}, "unknown alignments ['magic']"),

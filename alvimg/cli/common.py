@@ -13,6 +13,7 @@ from pathlib import Path
 import click
 
 from alvimg.errors import AlvimgError
+from alvimg.validate import WORKERS, Number
 
 
 def deprecated(old: str, new: str) -> None:
@@ -82,16 +83,86 @@ def field_default(cls, name: str):
     return f.default
 
 
+class NumberType(click.ParamType):
+    """A click type checked by an :class:`alvimg.validate.Number` rule (finite, in range).
+
+    ``nan``, ``inf``, a fraction where a whole number is needed and values out of range are
+    refused while the command line is parsed, in one line naming the option.
+    """
+
+    def __init__(self, rule: Number):
+        self.rule = rule
+        self.name = "integer" if rule.whole else "float"
+
+    def convert(self, value, param, ctx):
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            number = value
+        else:
+            try:
+                number = float(str(value).strip())
+            except ValueError:
+                self.fail(f"{value!r} is not a number: must be {self.rule.describe()}", param, ctx)
+        why = self.rule.problem(number)
+        if why is not None:
+            self.fail(f"{value!r} {why}", param, ctx)
+        return int(number) if self.rule.whole else float(number)
+
+
+def number(cls, field: str) -> NumberType:
+    """The click type of the option that fills ``cls.field``: the settings' own rule."""
+    return NumberType(cls.number_rules[field])
+
+
 def setting(cls, field: str, *flags: str, **kw):
     """A click option that fills field ``field`` of settings dataclass ``cls``.
 
     The parameter is named after the field, its default is the dataclass's (shown in
     ``--help``), and a boolean field becomes a flag; ``kw`` are click's (type, help, ...).
+    A numeric field is typed by the settings' rule (:func:`number`), so the option refuses
+    what the settings would.
     """
     default = field_default(cls, field)
     if isinstance(default, bool):
         kw.setdefault("is_flag", True)
+    rule = getattr(cls, "number_rules", {}).get(field)
+    if rule is not None:
+        given_type = kw.get("type")
+        if isinstance(given_type, tuple):
+            kw["nargs"] = len(given_type)
+        kw["type"] = NumberType(rule)
     return click.option(*flags, field, default=default, show_default=True, **kw)
+
+
+WORKERS_HELP = "Worker processes: N, or 0 or -1 for every core"
+
+
+def workers_option(help_text: str = WORKERS_HELP, dest: str = "workers", default=None):
+    """``-j/--workers N``: one meaning in every command (0 or -1 = every core)."""
+    suffix = "" if default is not None else " [default: every core]"
+    return click.option(
+        "-j",
+        "--workers",
+        dest,
+        type=NumberType(WORKERS),
+        default=default,
+        show_default=default is not None,
+        help=f"{help_text}{suffix}.",
+    )
+
+
+def resolve_workers(workers: int | None, every_core: int | None = None) -> int:
+    """The workers that ``-j/--workers`` asks for; the one place where the CLI reads it.
+
+    None (not given), 0 and -1 mean every core: ``every_core`` where the library has its own
+    spelling for that (COLMAP's -1), else :func:`alvimg.utils.default_workers`.
+    """
+    if workers is None or workers in (0, -1):
+        if every_core is not None:
+            return every_core
+        from alvimg.utils import default_workers
+
+        return default_workers()
+    return WORKERS.check(workers, "workers")
 
 
 def take(options: dict, cls, exclude=()) -> dict:

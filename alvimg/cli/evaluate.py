@@ -8,12 +8,14 @@ library's defaults and choices, and the command builds the settings with ``Setti
 from __future__ import annotations
 
 import dataclasses
+import os
 from dataclasses import replace
 from pathlib import Path
 
 import click
 
 from alvimg.align import ALIGN_MODES, AlignSettings
+from alvimg.cli.common import number, resolve_workers, workers_option
 from alvimg.dataset import CAPTURES_CSV
 from alvimg.evaluate import (
     EVALUATE_ALIGNMENT,
@@ -42,7 +44,7 @@ def _poses(ctx, param, value):
 
 
 def _mask(ctx, param, value):
-    return str(value.resolve()) if value else ""
+    return os.path.abspath(value) if value else ""
 
 
 @click.command("evaluate")
@@ -95,21 +97,21 @@ def _mask(ctx, param, value):
 @click.option("--field-home", default=None, help="Home drawn in the vector-field figure.")
 @click.option(
     "--max-features",
-    type=int,
+    type=number(FeatureSettings, "max_features"),
     default=_F.max_features,
     show_default=True,
     help="Strongest SIFT keypoints kept per panorama (0 = all).",
 )
 @click.option(
     "--contrast-threshold",
-    type=float,
+    type=number(FeatureSettings, "contrast_threshold"),
     default=_F.contrast_threshold,
     show_default=True,
     help="SIFT contrast threshold.",
 )
 @click.option(
     "--first-octave",
-    type=click.IntRange(-1, 0),
+    type=number(FeatureSettings, "first_octave"),
     default=_F.first_octave,
     show_default=True,
     help="SIFT's first octave: -1 = 2x-upsampled (finest keypoints), 0 = the image's "
@@ -124,7 +126,7 @@ def _mask(ctx, param, value):
 @click.option(
     "--lat-band",
     "lat_band_deg",
-    type=float,
+    type=number(FeatureSettings, "lat_band_deg"),
     nargs=2,
     default=_F.lat_band_deg,
     show_default=True,
@@ -140,7 +142,7 @@ def _mask(ctx, param, value):
 )
 @click.option(
     "--max-width",
-    type=int,
+    type=number(FeatureSettings, "max_width"),
     default=_F.max_width,
     show_default=True,
     help="Working width: wider panoramas are downscaled to it while decoding (bounds memory).",
@@ -161,7 +163,7 @@ def _mask(ctx, param, value):
 )
 @click.option(
     "--guided-below",
-    type=click.IntRange(min=0),
+    type=number(AlignSettings, "guided_below"),
     default=_E.alignment.guided_below,
     show_default=True,
     help="Where the heading column is filled, pairs verified on fewer inliers than this are "
@@ -170,7 +172,7 @@ def _mask(ctx, param, value):
 )
 @click.option(
     "--guided-ratio",
-    type=click.FloatRange(0.0, 1.0, min_open=True),
+    type=number(AlignSettings, "guided_ratio"),
     default=_E.alignment.guided_ratio,
     show_default=True,
     help="Lowe ratio of the compass-guided matching pass.",
@@ -178,18 +180,22 @@ def _mask(ctx, param, value):
 @click.option(
     "--match-features",
     "match_max_features",  # MatchSettings.max_features (FeatureSettings has one too)
-    type=int,
+    type=number(MatchSettings, "max_features"),
     default=_M.max_features,
     show_default=True,
     help="Strongest keypoints per image used for matching (0 = all).",
 )
 @click.option(
-    "--ratio", type=float, default=_M.ratio, show_default=True, help="Lowe ratio test threshold."
+    "--ratio",
+    type=number(MatchSettings, "ratio"),
+    default=_M.ratio,
+    show_default=True,
+    help="Lowe ratio test threshold.",
 )
 @click.option(
     "--rr-step",
     "rr_step_m",
-    type=float,
+    type=number(ScoreSettings, "rr_step_m"),
     default=_S.rr_step_m,
     show_default=True,
     help="Return-ratio agent step (m); 0 = half the capture spacing.",
@@ -197,14 +203,14 @@ def _mask(ctx, param, value):
 @click.option(
     "--rr-radius",
     "rr_radius_m",
-    type=float,
+    type=number(ScoreSettings, "rr_radius_m"),
     default=_S.rr_radius_m,
     show_default=True,
     help="Return-ratio success radius (m); 0 = half the capture spacing.",
 )
 @click.option(
     "--rr-limit",
-    type=float,
+    type=number(ScoreSettings, "rr_limit"),
     default=_S.rr_limit,
     show_default=True,
     help="Return-ratio path limit, in multiples of the start's distance to home.",
@@ -220,13 +226,13 @@ def _mask(ctx, param, value):
 @click.option(
     "--same-spot",
     "same_spot_m",
-    type=float,
+    type=number(EvaluateSettings, "same_spot_m"),
     default=_E.same_spot_m,
     show_default=True,
     help="Metres: --homes-from pairing tolerance; a home and a current view closer than this "
     "are left out (no true bearing).",
 )
-@click.option("-j", "--workers", type=int, default=None, help="Processes [default: every core].")
+@workers_option()
 @click.option(
     "--scheduler",
     default=None,
@@ -254,6 +260,7 @@ def evaluate(source, out, cache, homes_from, workers, scheduler, match_max_featu
     settings = EvaluateSettings(
         features=features, matching=matching, alignment=alignment, score=score, **options
     )
+    workers = resolve_workers(workers)
     src = list(source) if len(source) > 1 else source[0]
     if len(source) == 1 and _is_log(src):  # a robot log: imported once, into the stage cache
         from alvimg.logs import as_dataset

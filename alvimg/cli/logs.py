@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from alvimg.cli.common import output_path
+from alvimg.cli.common import number, output_path
 from alvimg.conventions import PROJECTIONS
 from alvimg.logs.common import PAIRINGS, ImportSettings
 from alvimg.logs.headings import FORWARD_AXES, MAGNETOMETER_FRAMES
@@ -38,21 +38,21 @@ _S = ImportSettings()
 @click.option(
     "--tolerance",
     "tolerance_s",
-    type=float,
+    type=number(ImportSettings, "tolerance_s"),
     default=_S.tolerance_s,
     show_default=True,
     help="Seconds between an image and its nearest pose sample, at most.",
 )
 @click.option(
     "--every-s",
-    type=float,
+    type=number(ImportSettings, "every_s"),
     default=_S.every_s,
     show_default=True,
     help="Keep a frame at most every this many seconds.",
 )
 @click.option(
     "--every-m",
-    type=float,
+    type=number(ImportSettings, "every_m"),
     default=_S.every_m,
     show_default=True,
     help="Keep a frame after this many metres travelled.",
@@ -60,7 +60,7 @@ _S = ImportSettings()
 @click.option(
     "--heading-offset",
     "heading_offset_deg",
-    type=float,
+    type=number(ImportSettings, "heading_offset_deg"),
     default=_S.heading_offset_deg,
     show_default=True,
     help="Camera forward relative to body forward, degrees clockwise.",
@@ -82,7 +82,7 @@ _S = ImportSettings()
 @click.option(
     "--declination",
     "declination_deg",
-    type=float,
+    type=number(ImportSettings, "declination_deg"),
     default=_S.declination_deg,
     show_default=True,
     help="Magnetic declination in degrees (east positive).",
@@ -90,7 +90,7 @@ _S = ImportSettings()
 @click.option(
     "--bob-heading-zero",
     "bob_heading_zero_deg",
-    type=float,
+    type=number(ImportSettings, "bob_heading_zero_deg"),
     default=_S.bob_heading_zero_deg,
     show_default=True,
     help="Compass bearing a bob_robotics heading of 0 faces (bob_robotics' routes: 0, north).",
@@ -111,7 +111,7 @@ _S = ImportSettings()
 @click.option(
     "--vertical-fov",
     "vertical_fov_deg",
-    type=float,
+    type=number(ImportSettings, "vertical_fov_deg"),
     nargs=2,
     default=None,
     metavar="LO HI",

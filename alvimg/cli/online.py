@@ -7,11 +7,12 @@ from pathlib import Path
 
 import click
 
-from alvimg.cli.common import setting
+from alvimg.cli.common import NumberType, number, resolve_workers, setting, workers_option
 from alvimg.conventions import PROJECTIONS, Projection
 from alvimg.features import FeatureSettings
 from alvimg.homing import METHOD_INFO
 from alvimg.online import ONLINE_ALIGN, OnlineSettings
+from alvimg.validate import DEGREES, LATITUDE
 
 
 def _settings(method: str, align: str, max_width: int | None = None):
@@ -48,14 +49,14 @@ def _common(f):
 @click.option(
     "--heading",
     "heading_deg",
-    type=float,
+    type=NumberType(DEGREES),
     default=None,
     help="Compass heading of CURRENT's centre column, degrees.",
 )
 @click.option(
     "--home-heading",
     "home_heading_deg",
-    type=float,
+    type=NumberType(DEGREES),
     default=None,
     help="Compass heading of SNAPSHOT's centre column, degrees.",
 )
@@ -69,7 +70,7 @@ def _common(f):
 @click.option(
     "--vertical-fov",
     "vertical_fov_deg",
-    type=float,
+    type=NumberType(LATITUDE),
     nargs=2,
     default=None,
     metavar="LO HI",
@@ -79,7 +80,7 @@ def _common(f):
 )
 @click.option(
     "--max-width",
-    type=int,
+    type=number(FeatureSettings, "max_width"),
     default=None,
     help="Working width: wider panoramas are downscaled to it while decoding, which bounds "
     f"memory [default: {FeatureSettings.max_width}].",
@@ -151,7 +152,7 @@ def home(
     "--no-headings", is_flag=True, help="Ignore the log's headings (align by features instead)."
 )
 @click.option("--no-plot", is_flag=True, help="Skip homing.png.")
-@click.option("-j", "--workers", type=int, default=None, help="Processes for feature extraction.")
+@workers_option("Processes for feature extraction: N, or 0 or -1 for every core")
 @_common
 def replay(
     source: Path,
@@ -176,7 +177,7 @@ def replay(
         _settings(method, align),
         cache_dir,
         use_headings=not no_headings,
-        workers=workers,
+        workers=resolve_workers(workers),
         plot=not no_plot,
     )
     summary = f"{result.csv_path}: {result.n_frames} frames homed to {result.home_id}"

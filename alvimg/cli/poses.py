@@ -6,8 +6,9 @@ from pathlib import Path
 
 import click
 
-from alvimg.cli.common import deprecated
+from alvimg.cli.common import NumberType, deprecated, number, resolve_workers, workers_option
 from alvimg.poses import EXTRACTORS, MAPPERS, MATCHINGS, ROUTES, PoseSettings
+from alvimg.validate import WORKERS
 
 
 @click.command("poses")
@@ -38,14 +39,14 @@ from alvimg.poses import EXTRACTORS, MAPPERS, MATCHINGS, ROUTES, PoseSettings
 )
 @click.option(
     "--exhaustive-max",
-    type=int,
+    type=number(PoseSettings, "exhaustive_max"),
     default=PoseSettings.exhaustive_max,
     show_default=True,
     help="Largest dataset that auto matches exhaustively.",
 )
 @click.option(
     "--neighbours",
-    type=int,
+    type=number(PoseSettings, "neighbours"),
     default=PoseSettings.neighbours,
     show_default=True,
     help="Nearest captures each capture is matched with (neighbours matching).",
@@ -53,7 +54,7 @@ from alvimg.poses import EXTRACTORS, MAPPERS, MATCHINGS, ROUTES, PoseSettings
 @click.option(
     "--overlap",
     "sequential_overlap",
-    type=int,
+    type=number(PoseSettings, "sequential_overlap"),
     default=PoseSettings.sequential_overlap,
     show_default=True,
     help="Following captures each capture is matched with (sequential matching).",
@@ -76,14 +77,14 @@ from alvimg.poses import EXTRACTORS, MAPPERS, MATCHINGS, ROUTES, PoseSettings
 @click.option(
     "--max-features",
     "max_num_features",
-    type=int,
+    type=number(PoseSettings, "max_num_features"),
     default=PoseSettings.max_num_features,
     show_default=True,
     help="SIFT keypoints per panorama (per virtual view on the rig route).",
 )
 @click.option(
     "--peak-threshold",
-    type=float,
+    type=number(PoseSettings, "peak_threshold"),
     default=PoseSettings.peak_threshold,
     show_default=True,
     help="SIFT peak threshold (COLMAP's scale; its default is 0.0067); ~0.0015 "
@@ -92,23 +93,21 @@ from alvimg.poses import EXTRACTORS, MAPPERS, MATCHINGS, ROUTES, PoseSettings
 @click.option(
     "--spacing",
     "spacing_m",
-    type=float,
+    type=number(PoseSettings, "spacing_m"),
     default=None,
     help="Without given positions: metres between neighbouring captures (the median "
     "nearest-neighbour distance); without it positions are in those units.",
 )
+@workers_option("COLMAP threads: N, or 0 or -1 for every core", dest="num_threads")
 @click.option(
-    "-j",
-    "--workers",
-    "num_threads",
-    type=int,
-    default=PoseSettings.num_threads,
-    show_default=True,
-    help="COLMAP threads (-1: all cores).",
+    "--threads", "old_threads", type=NumberType(WORKERS), default=None, hidden=True, help="Use -j."
 )
-@click.option("--threads", "old_threads", type=int, default=None, hidden=True, help="Use -j.")
 @click.option(
-    "--seed", type=int, default=PoseSettings.seed, show_default=True, help="COLMAP's random seed."
+    "--seed",
+    type=number(PoseSettings, "seed"),
+    default=PoseSettings.seed,
+    show_default=True,
+    help="COLMAP's random seed.",
 )
 @click.option(
     "--allow-partial",
@@ -140,6 +139,7 @@ def poses(dataset: Path, out: Path | None, force: bool, old_threads: int | None,
     if old_threads is not None:
         deprecated("--threads", "-j/--workers")
         options["num_threads"] = old_threads
+    options["num_threads"] = resolve_workers(options["num_threads"], every_core=-1)
     settings = PoseSettings(**options)
     ds = load_dataset(dataset)
     out = out if out is not None else default_out_dir(ds)

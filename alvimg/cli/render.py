@@ -11,13 +11,23 @@ import time
 
 import click
 
-from alvimg.cli.common import output_path, setting, take, vertical_fov
+from alvimg.cli.common import (
+    NumberType,
+    number,
+    output_path,
+    resolve_workers,
+    setting,
+    take,
+    vertical_fov,
+    workers_option,
+)
 from alvimg.conventions import PROJECTIONS, Projection
 from alvimg.render.capture import HEADINGS, IMAGE_FORMATS, LAYOUTS, CaptureSettings, MeshSettings
 from alvimg.render.conditions import CAMERAS, DAYLIGHT, LIGHTS, MOVES, ConditionSettings
 from alvimg.render.office import FURNITURE, OfficeSettings
 from alvimg.render.raycast import DEFAULT_VERTICAL_FOV_DEG, RenderSettings
 from alvimg.render.walls import WallsSettings
+from alvimg.validate import LATITUDE
 
 _FOV_DEFAULTS = ", ".join(
     f"{' '.join(f'{a:g}' for a in fov)} {kind}" for kind, fov in DEFAULT_VERTICAL_FOV_DEG.items()
@@ -265,14 +275,20 @@ def _common(fn):
             click.option(
                 "--vertical-fov",
                 "vertical_fov_deg",
-                type=(float, float),
+                type=NumberType(LATITUDE),
+                nargs=2,
                 default=None,
                 metavar="LO HI",
                 help="Latitude of the bottom and top image edges, degrees; a narrower "
                 f"equirectangular gives a partial strip [default: {_FOV_DEFAULTS}].",
             ),
             click.option(
-                "--vfov", "old_vfov", type=(float, float), hidden=True, help="Use --vertical-fov."
+                "--vfov",
+                "old_vfov",
+                type=NumberType(LATITUDE),
+                nargs=2,
+                hidden=True,
+                help="Use --vertical-fov.",
             ),
             setting(
                 r,
@@ -301,13 +317,7 @@ def _common(fn):
                 type=int,
                 help="Seeds the scene, the layout, the headings and all noise.",
             ),
-            click.option(
-                "-j",
-                "--workers",
-                type=int,
-                default=None,
-                help="Worker processes [default: one per core].",
-            ),
+            workers_option(),
             click.option(
                 "--overwrite",
                 is_flag=True,
@@ -327,7 +337,7 @@ def _run(scene_settings, opts: dict) -> None:
     kind = opts.pop("projection")
     fov = vertical_fov(opts.pop("vertical_fov_deg"), opts.pop("old_vfov"))
     projection = Projection(kind, fov or DEFAULT_VERTICAL_FOV_DEG[kind])
-    workers, overwrite = opts.pop("workers"), opts.pop("overwrite")
+    workers, overwrite = resolve_workers(opts.pop("workers")), opts.pop("overwrite")
     render = RenderSettings(projection=projection, **take(opts, RenderSettings))
     # One seed for the scene, the layout, the conditions and the noise.
     conditions = ConditionSettings(
@@ -390,7 +400,7 @@ def render() -> None:
 @click.option(
     "--room-depth",
     "room_depth",
-    type=float,
+    type=number(WallsSettings, "depth"),
     default=WallsSettings.depth,
     show_default=True,
     help="Length of walls b and d (y), metres.",

@@ -8,11 +8,19 @@ from pathlib import Path
 
 import click
 
-from alvimg.cli.common import DeprecatedChoice, deprecated, given, listed
+from alvimg.cli.common import (
+    DeprecatedChoice,
+    deprecated,
+    given,
+    listed,
+    number,
+    resolve_workers,
+    workers_option,
+)
 from alvimg.errors import AlvimgError
 from alvimg.sim.parameters import PARAMETER_BY_NAME, WORLDS, StudySettings
 from alvimg.sim.simulate import HOME_VIEWS, LEGACY_PROJECTIONS, PROJECTIONS, SimSettings
-from alvimg.utils import atomic_path, default_workers
+from alvimg.utils import atomic_path
 
 _SIM = SimSettings()
 _STUDY = StudySettings()
@@ -84,6 +92,10 @@ def _model_options(command):
         default = getattr(_SIM, field)
         if isinstance(default, bool):
             kw = {"is_flag": True, **kw}
+        elif field in SimSettings.number_rules:
+            kw = {**kw, "type": number(SimSettings, field)}
+            if isinstance(default, tuple):
+                kw["nargs"] = len(default)
         command = click.option(
             flag, field, default=default, show_default=True, help=help_text, **kw
         )(command)
@@ -144,7 +156,7 @@ def _pair(text: str, option: str, new: str) -> tuple[float, float]:
 )
 @click.option(
     "--runs",
-    type=int,
+    type=number(StudySettings, "runs"),
     default=_STUDY.runs,
     show_default=True,
     help="Runs per parameter value and world.",
@@ -152,16 +164,20 @@ def _pair(text: str, option: str, new: str) -> tuple[float, float]:
 @click.option(
     "--extra-fake",
     multiple=True,
-    callback=listed(lambda v: int(float(v))),
+    callback=listed(float),  # StudySettings checks each is a whole number
     default=[str(n) for n in _STUDY.extra_fake],
     show_default=True,
     metavar="N",
     help="A fake-feature count run beyond Table 2 (repeatable; '' for none).",
 )
-@click.option("--seed", type=int, default=_STUDY.seed, show_default=True, help="Base seed.")
 @click.option(
-    "-j", "--workers", type=int, default=None, help="Worker processes [default: all cores]."
+    "--seed",
+    type=number(StudySettings, "seed"),
+    default=_STUDY.seed,
+    show_default=True,
+    help="Base seed.",
 )
+@workers_option()
 @_model_options
 @click.option(
     "--report",
@@ -223,7 +239,7 @@ def simulate(
         values=values,
         **({"parameters": parameters} if parameters else {}),
     )
-    workers = default_workers() if workers is None else workers
+    workers = resolve_workers(workers)
     t0 = time.perf_counter()
     result = run_study(study, out_dir, workers=workers)
     seconds = time.perf_counter() - t0

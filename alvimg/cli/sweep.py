@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import click
+
+from alvimg.cli.common import resolve_workers, workers_option
 
 
 def _cell_line(axes: dict) -> str:
@@ -36,12 +39,8 @@ def _cell_line(axes: dict) -> str:
     help="'local' (a LocalCluster, one single-threaded worker process per core), "
     "'serial' (this process), or a scheduler address such as tcp://HOST:8786.",
 )
-@click.option(
-    "-j",
-    "--workers",
-    type=click.IntRange(min=1),
-    default=None,
-    help="Workers of the local cluster [default: every core].",
+@workers_option(
+    "Workers of the local cluster (one single-threaded process each): N, or 0 or -1 for every core"
 )
 @click.option("--dry-run", is_flag=True, help="List the cells (and which are done); run nothing.")
 @click.option("--no-figures", is_flag=True, help="Skip the figures (table and report only).")
@@ -65,7 +64,9 @@ def sweep(spec, out, scheduler, workers, dry_run, no_figures):
         n_done = sum(d for _, d in rows)
         click.echo(f"{len(rows)} cells, {n_done} done, {len(rows) - n_done} to compute -> {out}")
         return
-    backend = make_backend(scheduler, workers)  # an unreachable scheduler fails here
+    backend = make_backend(
+        scheduler, resolve_workers(workers, every_core=os.cpu_count() or 1)
+    )  # an unreachable scheduler fails here
 
     def started(b):
         if b.dashboard_link:

@@ -34,6 +34,7 @@ from alvimg.logs.headings import (
     quaternion_from_compass,
 )
 from alvimg.utils import logger
+from alvimg.validate import DEGREES, Number, check_numbers, number_rules
 
 BAG_SUFFIXES = (".bag", ".db3", ".mcap")
 
@@ -503,6 +504,7 @@ class BagWriter:
         self.write(topic, MAGNETIC, t_s, msg)
 
 
+@number_rules(period_s=Number(lo=0, lo_open=True, unit="seconds"))
 @dataclass(frozen=True)
 class ExportSettings:
     """How :func:`write_dataset_bag` (``alvimg export``) writes a dataset as a bag."""
@@ -517,8 +519,7 @@ class ExportSettings:
             topic = getattr(self, name)
             if not topic.startswith("/") or any(c.isspace() for c in topic):
                 raise AlvimgError(f"{name}={topic!r} must be a ROS topic name like /camera/image")
-        if not np.isfinite(self.period_s) or self.period_s <= 0:
-            raise AlvimgError(f"period_s={self.period_s!r} must be a finite number of seconds > 0")
+        check_numbers(self, self.number_rules)
 
 
 def write_dataset_bag(
@@ -541,16 +542,7 @@ def write_dataset_bag(
 
     ExportSettings(image_topic, pose_topic, heading_column, period_s)  # validates them
     path = Path(path)
-    if heading_column != "heading" and heading_column not in dataset.extra:
-        raise AlvimgError(
-            f"{dataset.root / 'captures.csv'}: no column {heading_column!r} for the headings "
-            f"(extra columns: {', '.join(dataset.extra) or 'none'})"
-        )
-    heading_deg = (
-        dataset.heading_deg
-        if heading_column == "heading"
-        else np.array([float(v) if v.strip() else np.nan for v in dataset.extra[heading_column]])
-    )
+    heading_deg = dataset.number_column(heading_column, DEGREES)
     z = np.nan_to_num(dataset.z)
     with BagWriter(path, storage) as bag:
         for i in range(len(dataset)):

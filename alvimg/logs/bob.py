@@ -13,13 +13,12 @@ or ``bob_heading_zero_deg - h`` (counter-clockwise).
 
 from __future__ import annotations
 
-import csv
 import math
 from pathlib import Path
 
 import numpy as np
 
-from alvimg.dataset import DatasetMeta, parse_number
+from alvimg.dataset import DatasetMeta, csv_rows, parse_number, read_table_text
 from alvimg.errors import AlvimgError
 from alvimg.logs.common import (
     Frame,
@@ -78,8 +77,11 @@ def _from_node(node):
 def read_entries(path: Path) -> tuple[list[str], list[list[str]]]:
     """Header (trimmed names) and rows of ``database_entries.csv``."""
     file = path / ENTRIES
-    with open(file, newline="", encoding="utf-8") as fh:
-        rows = [r for r in csv.reader(fh, skipinitialspace=True) if any(c.strip() for c in r)]
+    rows = [
+        r
+        for r in csv_rows(read_table_text(file), skipinitialspace=True)
+        if any(c.strip() for c in r)
+    ]
     if not rows:
         raise AlvimgError(f"{file}: empty file (expected a header row)")
     header = [h.strip() for h in rows[0]]
@@ -93,7 +95,7 @@ def read_entries(path: Path) -> tuple[list[str], list[list[str]]]:
 
 def _number(text: str, file: Path, line: int, column: str) -> float:
     # Unlike captures.csv, a database cell may hold "nan" for an unknown value.
-    return parse_number(text, file, line, column, require_finite=False)
+    return parse_number(text, file, line, column, rule=None)
 
 
 def _needs_unwrapping(metadata: dict) -> bool:

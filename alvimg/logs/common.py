@@ -30,11 +30,29 @@ from alvimg.utils import (
     read_json_state,
     settings_hash,
 )
+from alvimg.validate import (
+    DEGREES,
+    LATITUDE,
+    NON_NEGATIVE_METRES,
+    SECONDS,
+    Number,
+    check_numbers,
+    number_rules,
+)
 
 PAIRINGS = ("interpolate", "nearest")
 RESUME_FILE = ".alvimg-import.json"
 
 
+@number_rules(
+    tolerance_s=SECONDS,
+    every_s=SECONDS,
+    every_m=NON_NEGATIVE_METRES,
+    heading_offset_deg=DEGREES,
+    declination_deg=Number(lo=-180, hi=180, unit="degrees"),
+    bob_heading_zero_deg=DEGREES,
+    vertical_fov_deg=LATITUDE,
+)
 @dataclass(frozen=True)
 class ImportSettings:
     """How a robot log becomes a dataset folder. The defaults suit most logs."""
@@ -62,19 +80,12 @@ class ImportSettings:
     def __post_init__(self) -> None:
         if self.pairing not in PAIRINGS:
             raise AlvimgError(f"pairing={self.pairing!r} is not one of {PAIRINGS}")
-        for name in ("tolerance_s", "every_s", "every_m"):
-            value = getattr(self, name)
-            if not np.isfinite(value) or value < 0:
-                raise AlvimgError(f"{name}={value!r} must be a finite number >= 0")
+        check_numbers(self, self.number_rules)
         if self.forward_axis not in FORWARD_AXES:
             raise AlvimgError(f"forward_axis={self.forward_axis!r} must be 'x' or 'z'")
         if self.magnetometer_frame not in MAGNETOMETER_FRAMES:
             raise AlvimgError(
                 f"magnetometer_frame={self.magnetometer_frame!r} must be 'flu' or 'frd'"
-            )
-        if self.vertical_fov_deg is not None:
-            object.__setattr__(
-                self, "vertical_fov_deg", tuple(float(a) for a in self.vertical_fov_deg)
             )
         self.projection_obj()  # validates kind and field of view
 

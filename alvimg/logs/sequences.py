@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from alvimg.dataset import DatasetMeta
+from alvimg.dataset import DatasetMeta, read_table_text
 from alvimg.errors import AlvimgError
 from alvimg.logs.common import Frame, ImportSettings, TopicInfo, Track, copy_file, write_frames
 from alvimg.logs.headings import compass_from_quaternion
@@ -50,7 +50,7 @@ def _table(file: Path, delimiter: str | None, min_fields: int) -> list[tuple[int
     """``(line number, fields)`` of a text table, comments (``#``) and blank lines skipped;
     checks the field count."""
     rows = []
-    for line, text in enumerate(file.read_text(encoding="utf-8").splitlines(), start=1):
+    for line, text in enumerate(read_table_text(file).splitlines(), start=1):
         text = text.strip()
         if not text or text.startswith("#"):
             continue

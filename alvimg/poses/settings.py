@@ -5,6 +5,17 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from alvimg.errors import AlvimgError
+from alvimg.validate import (
+    COUNT,
+    FRACTION,
+    POSITIVE,
+    POSITIVE_COUNT,
+    POSITIVE_METRES,
+    WORKERS,
+    Number,
+    check_numbers,
+    number_rules,
+)
 
 ROUTES = ("native", "rig")
 EXTRACTORS = ("opencv", "colmap")
@@ -13,6 +24,21 @@ MAPPERS = ("global", "incremental")
 FORMAT_VERSION = 1  # bump when the meaning of the outputs changes (invalidates cached results)
 
 
+@number_rules(
+    exhaustive_max=POSITIVE_COUNT,
+    neighbours=POSITIVE_COUNT,
+    sequential_overlap=POSITIVE_COUNT,
+    max_num_features=POSITIVE_COUNT,
+    peak_threshold=POSITIVE,
+    min_keypoints=COUNT,
+    min_known_positions=Number(lo=2, whole=True),
+    spacing_m=POSITIVE_METRES,
+    seed=Number(whole=True),
+    num_threads=WORKERS,
+    min_registered_fraction=FRACTION,
+    max_fit_rmse_fraction=FRACTION,
+    collapse_fraction=FRACTION,
+)
 @dataclass(frozen=True)
 class PoseSettings:
     """How ``alvimg poses`` runs COLMAP and puts the result into the dataset frame."""
@@ -46,20 +72,7 @@ class PoseSettings:
         ):
             if getattr(self, name) not in allowed:
                 raise AlvimgError(f"{name}={getattr(self, name)!r} is not one of {allowed}")
-        for name in ("exhaustive_max", "neighbours", "sequential_overlap", "max_num_features"):
-            if int(getattr(self, name)) < 1:
-                raise AlvimgError(f"{name}={getattr(self, name)!r} must be at least 1")
-        if not self.peak_threshold > 0:
-            raise AlvimgError(f"peak_threshold={self.peak_threshold!r} must be positive")
-        if self.min_known_positions < 2:
-            raise AlvimgError(
-                f"min_known_positions={self.min_known_positions!r}: a 2-D similarity needs 2"
-            )
-        if self.spacing_m is not None and not self.spacing_m > 0:
-            raise AlvimgError(f"spacing_m={self.spacing_m!r} must be positive (metres)")
-        for name in ("min_registered_fraction", "max_fit_rmse_fraction", "collapse_fraction"):
-            if not 0 <= getattr(self, name) <= 1:
-                raise AlvimgError(f"{name}={getattr(self, name)!r} must lie in [0, 1]")
+        check_numbers(self, self.number_rules)
 
     def features_key(self) -> dict:
         """The settings that decide the COLMAP database (features and matches)."""

@@ -50,6 +50,17 @@ from alvimg.utils import (
     read_json_state,
     settings_hash,
 )
+from alvimg.validate import (
+    DEGREES,
+    METRES,
+    NON_NEGATIVE_DEGREES,
+    NON_NEGATIVE_METRES,
+    POSITIVE_COUNT,
+    POSITIVE_METRES,
+    Number,
+    check_numbers,
+    number_rules,
+)
 
 LAYOUTS = ("grid", "random", "csv")
 HEADINGS = ("random", "fixed", "given")
@@ -57,6 +68,11 @@ IMAGE_FORMATS = ("jpg", "png")
 STATE_FILE = "render.json"
 
 
+@number_rules(
+    max_texture_px=Number(lo=8, hi=65536, whole=True, unit="pixels"),
+    floor_xy=METRES,
+    camera_height=METRES,
+)
 @dataclass(frozen=True)
 class MeshSettings:
     """A mesh file that trimesh loads, as a scene."""
@@ -69,13 +85,28 @@ class MeshSettings:
     def __post_init__(self) -> None:
         # Settings are cache keys (one scene per process): keep them hashable.
         object.__setattr__(self, "path", str(self.path))
-        if self.floor_xy is not None:
-            object.__setattr__(self, "floor_xy", tuple(float(a) for a in self.floor_xy))
+        check_numbers(self, self.number_rules)
 
 
 SceneSettings = OfficeSettings | WallsSettings | MeshSettings
 
 
+@number_rules(
+    nx=POSITIVE_COUNT,
+    ny=POSITIVE_COUNT,
+    spacing=POSITIVE_METRES,
+    origin_xy=METRES,
+    n_random=POSITIVE_COUNT,
+    min_separation=NON_NEGATIVE_METRES,
+    max_separation=POSITIVE_METRES,
+    max_pair_distance=POSITIVE_METRES,
+    heading_deg=DEGREES,
+    camera_height=METRES,
+    clearance=NON_NEGATIVE_METRES,
+    compass_noise_deg=NON_NEGATIVE_DEGREES,
+    jpeg_quality=Number(lo=1, hi=100, whole=True),
+    seed=Number(whole=True),
+)
 @dataclass(frozen=True)
 class CaptureSettings:
     """Where the captures stand, which way they face, and how the files are written."""
@@ -104,8 +135,7 @@ class CaptureSettings:
     seed: int = 0  # positions, headings, compass noise and camera noise
 
     def __post_init__(self) -> None:
-        if self.origin_xy is not None:
-            object.__setattr__(self, "origin_xy", tuple(float(a) for a in self.origin_xy))
+        check_numbers(self, self.number_rules)
         if self.positions_csv is not None:
             object.__setattr__(self, "positions_csv", str(self.positions_csv))
         if self.layout not in LAYOUTS:
@@ -118,11 +148,7 @@ class CaptureSettings:
             raise AlvimgError("layout='csv' needs positions_csv")
         if self.image_format not in IMAGE_FORMATS:
             raise AlvimgError(f"image_format={self.image_format!r} must be 'jpg' or 'png'")
-        if not 1 <= self.jpeg_quality <= 100:
-            raise AlvimgError(f"jpeg_quality={self.jpeg_quality} must be in 1..100")
-        if self.min_separation < 0 or (
-            self.max_separation is not None and self.max_separation <= self.min_separation
-        ):
+        if self.max_separation is not None and self.max_separation <= self.min_separation:
             raise AlvimgError(
                 f"min_separation={self.min_separation} must be >= 0 and below "
                 f"max_separation={self.max_separation}"
@@ -140,10 +166,6 @@ class CaptureSettings:
         if given and self.layout != "random":
             raise AlvimgError(
                 f"{', '.join(given)} applies to layout='random' (not {self.layout!r})"
-            )
-        if self.nx < 1 or self.ny < 1 or self.spacing <= 0:
-            raise AlvimgError(
-                f"grid nx={self.nx}, ny={self.ny}, spacing={self.spacing} must be positive"
             )
 
 

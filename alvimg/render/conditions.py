@@ -46,6 +46,14 @@ from alvimg.render.raycast import (
     flat_light,
 )
 from alvimg.render.scene import Scene, SceneBuilder
+from alvimg.validate import (
+    FRACTION,
+    NON_NEGATIVE,
+    NON_NEGATIVE_METRES,
+    Number,
+    check_numbers,
+    number_rules,
+)
 
 CAMERAS = ("single", "two-lens")
 LIGHTS = ("flat", "lamps")
@@ -62,6 +70,19 @@ PASSER_RADIUS_M = 0.2  # a passer-by's body cylinder
 PASSER_MIN_DISTANCE_M = 1.0  # from the camera
 
 
+@number_rules(
+    lens_baseline_m=NON_NEGATIVE_METRES,
+    exposure_ev=Number(lo=-10, hi=10, unit="stops"),
+    exposure_jitter_ev=Number(lo=0, unit="stops"),
+    gamma_jitter=NON_NEGATIVE,
+    white_balance_jitter=NON_NEGATIVE,
+    vignetting=FRACTION,
+    motion_blur_px=Number(lo=0, unit="pixels"),
+    mask_deg=Number(lo=0, hi=90, hi_open=True, unit="degrees"),
+    move_objects_m=NON_NEGATIVE_METRES,
+    passers_by=Number(lo=0, hi=20, whole=True),
+    seed=Number(whole=True),
+)
 @dataclass(frozen=True)
 class ConditionSettings:
     """Camera, light and scene conditions of a rendered dataset; all draws are seeded."""
@@ -91,25 +112,7 @@ class ConditionSettings:
         ):
             if getattr(self, name) not in allowed:
                 raise AlvimgError(f"{name}={getattr(self, name)!r} must be one of {allowed}")
-        for name in (
-            "lens_baseline_m",
-            "exposure_jitter_ev",
-            "gamma_jitter",
-            "white_balance_jitter",
-            "motion_blur_px",
-            "move_objects_m",
-        ):
-            value = getattr(self, name)
-            if not np.isfinite(value) or value < 0:
-                raise AlvimgError(f"{name}={value} must be a finite number >= 0")
-        if not np.isfinite(self.exposure_ev) or abs(self.exposure_ev) > 10:
-            raise AlvimgError(f"exposure_ev={self.exposure_ev} must be within +-10 stops")
-        if not 0 <= self.vignetting <= 1:
-            raise AlvimgError(f"vignetting={self.vignetting} must be in [0, 1]")
-        if not 0 <= self.mask_deg < 90:
-            raise AlvimgError(f"mask_deg={self.mask_deg} must be in [0, 90) degrees")
-        if self.passers_by < 0 or self.passers_by > 20:
-            raise AlvimgError(f"passers_by={self.passers_by} must be in 0..20")
+        check_numbers(self, self.number_rules)
         if self.condition == "night" and self.light != "lamps":
             raise AlvimgError(
                 "condition='night' needs light='lamps' (at night the lamps are the only light)"

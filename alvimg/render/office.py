@@ -18,12 +18,21 @@ from alvimg.errors import AlvimgError
 from alvimg.render import textures as tx
 from alvimg.render.scene import Scene, SceneBuilder
 from alvimg.sim.worlds import WallWorld
+from alvimg.validate import FRACTION, POSITIVE, POSITIVE_METRES, Number, check_numbers, number_rules
 
 FURNITURE = ("full", "none")
 WALL_THICKNESS_M = 0.12  # between two rooms
 DOORWAY_M = (1.0, 2.1)  # width and height of the doorway joining two rooms
 
 
+@number_rules(
+    room_size=POSITIVE_METRES,
+    furniture_density=FRACTION,
+    band=POSITIVE_METRES,
+    texels_per_m=POSITIVE,
+    seed=Number(whole=True),
+    rooms=Number(lo=1, hi=6, whole=True),
+)
 @dataclass(frozen=True)
 class OfficeSettings:
     """The furnished office's geometry and randomness."""
@@ -40,20 +49,15 @@ class OfficeSettings:
     rooms: int = field(default=1, metadata={"omit_default": True})
 
     def __post_init__(self) -> None:
-        if not 1 <= self.rooms <= 6:
-            raise AlvimgError(f"rooms={self.rooms} must be in 1..6")
+        check_numbers(self, self.number_rules)
         if self.furniture not in FURNITURE:
             raise AlvimgError(f"furniture={self.furniture!r} must be one of {FURNITURE}")
-        # Settings are cache keys (one scene per process): keep them hashable.
-        object.__setattr__(self, "room_size", tuple(float(a) for a in self.room_size))
         lx, ly, h = self.room_size
         if min(lx, ly) < 2 * self.band + 0.5 or h < 2.2:
             raise AlvimgError(
                 f"office room_size={list(self.room_size)} is too small: each side must exceed "
                 f"2 x band ({2 * self.band} m) + 0.5 m and the height 2.2 m"
             )
-        if not 0.0 <= self.furniture_density <= 1.0:
-            raise AlvimgError(f"furniture_density={self.furniture_density} must be in [0, 1]")
 
 
 @dataclass

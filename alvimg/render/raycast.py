@@ -19,6 +19,7 @@ import numpy as np
 from alvimg.conventions import Projection
 from alvimg.errors import AlvimgError
 from alvimg.render.scene import Scene
+from alvimg.validate import FRACTION, Number, check_numbers, number_rules
 
 # A light from the south-west, up high: every axis-aligned face orientation gets its own shade.
 LIGHT_DIR_WORLD = np.array([0.35, 0.55, 0.76]) / np.linalg.norm([0.35, 0.55, 0.76])
@@ -27,6 +28,13 @@ LIGHT_DIR_WORLD = np.array([0.35, 0.55, 0.76]) / np.linalg.norm([0.35, 0.55, 0.7
 DEFAULT_VERTICAL_FOV_DEG = {"equirectangular": (-90.0, 90.0), "cylindrical": (-45.0, 45.0)}
 
 
+@number_rules(
+    width=Number(lo=8, hi=65536, whole=True, unit="pixels"),
+    supersample=Number(lo=1, hi=16, whole=True),
+    shading=FRACTION,
+    noise_sd=Number(lo=0, hi=255, unit="grey levels"),
+    blur_sigma_px=Number(lo=0, hi=1000, unit="pixels"),
+)
 @dataclass(frozen=True)
 class RenderSettings:
     """How one panorama is rendered (the camera pose is given per call)."""
@@ -40,10 +48,7 @@ class RenderSettings:
     engine: str = "embree"  # "embree" (fast) or "trimesh" (pure numpy, slow; for checks)
 
     def __post_init__(self) -> None:
-        if self.width < 8:
-            raise AlvimgError(f"render width={self.width} must be at least 8 pixels")
-        if self.supersample < 1:
-            raise AlvimgError(f"supersample={self.supersample} must be >= 1")
+        check_numbers(self, self.number_rules)
         if self.engine not in ("embree", "trimesh"):
             raise AlvimgError(f"engine={self.engine!r} must be 'embree' or 'trimesh'")
 

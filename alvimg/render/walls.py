@@ -12,14 +12,33 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from alvimg.errors import AlvimgError
 from alvimg.render.scene import Scene, SceneBuilder
 from alvimg.sim.worlds import WallWorld
+from alvimg.validate import (
+    COUNT,
+    NON_NEGATIVE_METRES,
+    POSITIVE,
+    POSITIVE_METRES,
+    Number,
+    check_numbers,
+    number_rules,
+)
 
 WALL_GRAY = 225  # 8-bit wall colour
 BLOB_GRAY = 25  # 8-bit colour of a feature blob
 
 
+@number_rules(
+    world=Number(lo=1, hi=4, whole=True),
+    wall_length=POSITIVE_METRES,
+    depth=POSITIVE_METRES,
+    wall_height=POSITIVE_METRES,
+    roughness=NON_NEGATIVE_METRES,
+    n_features=COUNT,
+    feature_radius=POSITIVE_METRES,
+    texels_per_m=POSITIVE,
+    seed=Number(whole=True),
+)
 @dataclass(frozen=True)
 class WallsSettings:
     """One of the paper's worlds (Table 1) rendered as textured walls."""
@@ -35,10 +54,7 @@ class WallsSettings:
     seed: int = 0  # seeds numpy.random.default_rng for sample_features
 
     def __post_init__(self) -> None:
-        if self.n_features < 0:
-            raise AlvimgError(f"n_features={self.n_features} must be >= 0")
-        if self.feature_radius <= 0:
-            raise AlvimgError(f"feature_radius={self.feature_radius} must be > 0 metres")
+        check_numbers(self, self.number_rules)
 
     @property
     def wall_world(self) -> WallWorld:

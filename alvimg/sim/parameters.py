@@ -8,10 +8,11 @@ seed a study runs. Nothing here simulates: :mod:`alvimg.sim.schedule` turns a st
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 from alvimg.errors import AlvimgError
 from alvimg.sim.simulate import SimSettings
+from alvimg.validate import COUNT, POSITIVE_COUNT, Number, check_numbers, number_rules
 
 WORLDS = (1, 2, 3, 4)
 
@@ -67,6 +68,13 @@ PARAMETERS = (
 PARAMETER_BY_NAME = {p.name: p for p in PARAMETERS}
 
 
+@number_rules(
+    runs=POSITIVE_COUNT,
+    extra_fake=COUNT,
+    seed=Number(whole=True),
+    alpha=Number(lo=0, hi=1, lo_open=True, hi_open=True),
+    chunk_points=POSITIVE_COUNT,
+)
 @dataclass(frozen=True)
 class StudySettings:
     """What the study runs; the defaults are the paper's study."""
@@ -96,8 +104,13 @@ class StudySettings:
         bad = [w for w in self.worlds if w not in WORLDS]
         if bad or not self.worlds:
             raise AlvimgError(f"worlds={list(self.worlds)} must be a non-empty subset of {WORLDS}")
-        if self.runs < 1:
-            raise AlvimgError(f"runs={self.runs} must be at least 1")
+        check_numbers(self, self.number_rules)
+        for name, values in self.values.items():  # each value as the model would take it
+            for value in values:
+                try:
+                    replace(self.base, **{PARAMETER_BY_NAME[name].field: value})
+                except AlvimgError as exc:
+                    raise AlvimgError(f"values of {name}: {value!r}: {exc}") from None
         if self.dtype not in ("float32", "float64"):
             raise AlvimgError(f"dtype={self.dtype!r} must be 'float32' or 'float64'")
 

@@ -45,6 +45,18 @@ from alvimg.conventions import (
 )
 from alvimg.errors import AlvimgError
 from alvimg.sim.worlds import WallWorld
+from alvimg.validate import (
+    COUNT,
+    LATITUDE,
+    METRES,
+    NON_NEGATIVE_METRES,
+    POSITIVE,
+    POSITIVE_COUNT,
+    POSITIVE_METRES,
+    Number,
+    check_numbers,
+    number_rules,
+)
 
 # PROJECTIONS are the dataset's projection names (alvimg.conventions), the one vocabulary of
 # every command: a cylindrical panorama keeps the floor-plane part of every ray at unit length,
@@ -58,6 +70,31 @@ REASONS = ("arrived", "iterations", "distance", "blind")
 ARRIVED, ITERATIONS, DISTANCE, BLIND = range(4)
 
 
+@number_rules(
+    world=Number(lo=1, hi=4, whole=True),
+    wall_length_m=POSITIVE_METRES,
+    n_features=POSITIVE_COUNT,
+    noise_sd_m=NON_NEGATIVE_METRES,
+    n_fake=COUNT,
+    n_removed=COUNT,
+    max_rotation_rad=Number(lo=0, hi=math.pi, unit="radians"),
+    depth_m=POSITIVE_METRES,
+    wall_height_m=POSITIVE_METRES,
+    roughness_m=NON_NEGATIVE_METRES,
+    camera_height_m=METRES,
+    max_iterations=POSITIVE_COUNT,
+    max_distance_factor=POSITIVE,
+    max_blind_steps=COUNT,
+    vertical_fov_deg=LATITUDE,
+    start_xy_m=METRES,
+    goal_xy_m=METRES,
+    gain=POSITIVE,
+    max_step_m=NON_NEGATIVE_METRES,
+    arrival_radius_m=POSITIVE_METRES,
+    random_vector_m=POSITIVE_METRES,
+    projection_radius_m=POSITIVE_METRES,
+    stop_hv_m=NON_NEGATIVE_METRES,
+)
 @dataclass(frozen=True)
 class SimSettings:
     """One simulated run's world, disturbances and model choices.
@@ -160,32 +197,15 @@ class SimSettings:
             raise AlvimgError(f"projection={self.projection!r} is not one of {PROJECTIONS}")
         if self.home_view not in HOME_VIEWS:
             raise AlvimgError(f"home_view={self.home_view!r} is not one of {HOME_VIEWS}")
-        lo, hi = (float(a) for a in self.vertical_fov_deg)
-        object.__setattr__(self, "vertical_fov_deg", (lo, hi))
-        object.__setattr__(self, "start_xy_m", tuple(float(a) for a in self.start_xy_m))
-        object.__setattr__(self, "goal_xy_m", tuple(float(a) for a in self.goal_xy_m))
-        if not -90.0 <= lo < hi <= 90.0 or (
-            self.projection == "cylindrical" and (lo <= -90 or hi >= 90)
-        ):
+        check_numbers(self, self.number_rules)
+        lo, hi = self.vertical_fov_deg
+        if not lo < hi or (self.projection == "cylindrical" and (lo <= -90 or hi >= 90)):
             raise AlvimgError(
                 f"vertical_fov_deg={[lo, hi]} must satisfy -90 <= lo < hi <= 90 "
                 "(strictly inside for a cylinder)"
             )
         checks = {
-            "n_features": self.n_features >= 1,
-            "noise_sd_m": self.noise_sd_m >= 0,
-            "n_fake": self.n_fake >= 0,
-            "n_removed": 0 <= self.n_removed <= self.n_features,
-            "max_rotation_rad": 0 <= self.max_rotation_rad <= math.pi,
-            "gain": self.gain > 0,
-            "max_step_m": self.max_step_m >= 0,
-            "arrival_radius_m": self.arrival_radius_m > 0,
-            "random_vector_m": self.random_vector_m > 0,
-            "max_iterations": self.max_iterations >= 1,
-            "max_distance_factor": self.max_distance_factor > 0,
-            "max_blind_steps": self.max_blind_steps >= 0,
-            "projection_radius_m": self.projection_radius_m > 0,
-            "stop_hv_m": self.stop_hv_m >= 0,
+            "n_removed": self.n_removed <= self.n_features,
             "start_xy_m": self.start_xy_m != self.goal_xy_m,
         }
         for name, ok in checks.items():

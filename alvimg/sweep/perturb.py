@@ -34,8 +34,15 @@ from dataclasses import dataclass, fields, replace
 import numpy as np
 
 from alvimg.conventions import Projection, rotate_bearings_yaw
-from alvimg.errors import AlvimgError
 from alvimg.features import Features
+from alvimg.validate import (
+    COUNT,
+    FRACTION,
+    NON_NEGATIVE_DEGREES,
+    Number,
+    check_numbers,
+    number_rules,
+)
 
 # The paper's features lie on walls about this far from the robot (5 m room, robot near the
 # centre): noise of s metres on a feature moves its bearing by about s / 2.5 rad.
@@ -44,6 +51,14 @@ POINT_WORLD_DISTANCE_M = 2.5
 _STREAMS = {"occlusion": 1, "fake": 2, "noise": 3, "compass": 4, "rotation": 5}
 
 
+@number_rules(
+    occlusion=FRACTION,
+    fake=COUNT,
+    bearing_noise_deg=NON_NEGATIVE_DEGREES,
+    compass_error_deg=NON_NEGATIVE_DEGREES,
+    max_keypoints=COUNT,
+    max_rotation_deg=Number(lo=0, hi=180, unit="degrees"),
+)
 @dataclass(frozen=True)
 class Perturbation:
     """One setting of every disturbance; the defaults disturb nothing."""
@@ -56,21 +71,7 @@ class Perturbation:
     max_rotation_deg: float = 0.0  # the current panorama turned by U(-max, max) (deg)
 
     def __post_init__(self) -> None:
-        if not 0.0 <= self.occlusion <= 1.0:
-            raise AlvimgError(f"occlusion={self.occlusion} must be a fraction in [0, 1]")
-        for name in ("fake", "max_keypoints"):
-            value = getattr(self, name)
-            if int(value) != value or value < 0:
-                raise AlvimgError(f"{name}={value} must be a whole number >= 0")
-            object.__setattr__(self, name, int(value))
-        for name in ("bearing_noise_deg", "compass_error_deg"):
-            if getattr(self, name) < 0:
-                raise AlvimgError(f"{name}={getattr(self, name)} must be >= 0")
-        if not 0.0 <= self.max_rotation_deg <= 180.0:
-            raise AlvimgError(f"max_rotation_deg={self.max_rotation_deg} must be in [0, 180]")
-        for f in fields(self):
-            if f.type == "float":
-                object.__setattr__(self, f.name, float(getattr(self, f.name)))
+        check_numbers(self, self.number_rules)
 
     @property
     def keypoint_part(self) -> Perturbation:
