@@ -19,7 +19,7 @@ import numpy as np
 
 from alvimg.conventions import PROJECTIONS, Projection
 from alvimg.errors import DatasetError
-from alvimg.utils import atomic_write_json, atomic_write_text, logger
+from alvimg.utils import atomic_write_json, atomic_write_text, csv_cell, logger
 from alvimg.validate import DEGREES, FINITE, Number
 
 CAPTURES_CSV = "captures.csv"
@@ -298,6 +298,29 @@ def parse_number(
     return value
 
 
+_WARNED_RADIANS: set[str] = set()
+
+
+def warn_if_radians(heading_deg: np.ndarray, where: str) -> bool:
+    """Warn when headings look like radians: at least 3 known, all within [0, 2 pi] and
+    spread over more than a radian (degrees that tight would all face one way). Returns
+    whether it warned."""
+    known = heading_deg[np.isfinite(heading_deg)]
+    if len(known) < 3 or known.min() < 0 or known.max() > 2 * math.pi:
+        return False
+    if known.max() - known.min() <= 1.0 or where in _WARNED_RADIANS:
+        return False
+    _WARNED_RADIANS.add(where)  # once per column and process (read by several stages)
+    logger.warning(
+        "%s: every heading lies within [0, 2 pi] (%.3g to %.3g): are they radians? "
+        "Headings are degrees clockwise from north (docs/CONVENTIONS.md)",
+        where,
+        known.min(),
+        known.max(),
+    )
+    return True
+
+
 def not_a_file(path: Path) -> str:
     """Why ``path`` is not a readable file, in words: a symlink loop, a folder, or missing."""
     try:
@@ -387,7 +410,7 @@ def load_dataset(path: str | Path, check_images: bool = True) -> Dataset:
         # point anywhere (a shared image store is a normal layout).
         if os.path.normpath(rel).split(os.sep)[0] == os.pardir:
             raise DatasetError(
-                f"{csv_path}: line {line}: image {image!r} leaves the dataset folder ('..'); "
+                f"{csv_path}: line {line}: image {image!r} points outside the dataset folder ('..'); "
                 "paths must stay inside it (a symlink inside it may point elsewhere)"
             )
         full = root / rel
@@ -413,6 +436,7 @@ def load_dataset(path: str | Path, check_images: bool = True) -> Dataset:
         seen[cid] = i
     if meta.home is not None and meta.home not in seen:
         raise DatasetError(f"{root / DATASET_JSON}: home={meta.home!r} is not a capture id")
+    warn_if_radians(np.array(numbers["heading"]), f"{csv_path} column 'heading'")
     return Dataset(
         root=root,
         ids=ids,
@@ -431,13 +455,9 @@ def load_dataset(path: str | Path, check_images: bool = True) -> Dataset:
 # Writing
 # --------------------------------------------------------------------------------------------
 def _format_cell(value) -> str:
-    if value is None:
-        return ""
-    if isinstance(value, (float, np.floating)):
-        if not math.isfinite(value):
-            return ""
+    if isinstance(value, (float, np.floating)) and math.isfinite(value):
         return repr(float(round(float(value), 9)))
-    return str(value)
+    return csv_cell(value)
 
 
 def captures_csv_text(rows: list[dict], columns: list[str] | None = None) -> str:

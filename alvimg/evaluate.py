@@ -58,8 +58,10 @@ from alvimg.utils import (
     StageTimer,
     atomic_write_json,
     atomic_write_text,
+    csv_cell,
     default_workers,
     logger,
+    number_text,
     remove_stale_temporaries,
 )
 from alvimg.validate import POSITIVE_METRES, check_numbers, number_rules
@@ -633,7 +635,7 @@ def write_pairs_csv(path, dataset, align, sp: ScoredPairs, pairs, alignment, sco
     ids = np.asarray(dataset.ids, dtype=object)
 
     def fmt(values, spec, keep=None):
-        text = [format(v, spec) for v in np.asarray(values, float).tolist()]
+        text = [csv_cell(v, spec) for v in np.asarray(values, float).tolist()]
         return text if keep is None else [t if k else "" for t, k in zip(text, keep, strict=True)]
 
     def ints(values):
@@ -845,12 +847,15 @@ def summary_text(metrics: dict) -> str:
     ]
     for name, m in metrics["methods"].items():
         star = "*" if name == metrics["method"] else " "
-        rr, ca = m.get("rr", float("nan")), m.get("ca", float("nan"))
-        lines.append(
-            f"{star}{name:<12}{m['aae_deg']:>7.1f}°{m['median_deg']:>8.1f}°"
-            f"{m['frac_under_45']:>7.2f}{m['frac_under_90']:>7.2f}{rr:>7.2f}{ca:>7.2f}"
-            f"{m.get('coverage', 1.0):>7.2f}{m['n_pairs']:>7d}"
+        cells = (
+            f"{number_text(m['aae_deg'], '.1f', '°'):>8}"
+            f"{number_text(m['median_deg'], '.1f', '°'):>9}"
+            + "".join(
+                f"{number_text(m.get(k), '.2f'):>7}"
+                for k in ("frac_under_45", "frac_under_90", "rr", "ca")
+            )
         )
+        lines.append(f"{star}{name:<12}{cells}{m.get('coverage', 1.0):>7.2f}{m['n_pairs']:>7d}")
     a = metrics["align_summary"]
     if a["mode"] == "features":
         lines.append(

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from alvimg.conventions import Projection
-from alvimg.dataset import CAPTURES_CSV, Dataset, DatasetMeta, load_dataset
+from alvimg.dataset import CAPTURES_CSV, Dataset, DatasetMeta, load_dataset, not_a_file
 from alvimg.errors import AlvimgError, DatasetError
 from alvimg.utils import logger
 
@@ -31,14 +31,63 @@ GPANO_NS = "http://ns.google.com/photos/1.0/panorama/"
 # --------------------------------------------------------------------------------------------
 # Images
 # --------------------------------------------------------------------------------------------
+# Entropy-coded JPEG data ends at the first 0xFF followed by neither a stuffed 0x00 nor a
+# restart marker (0xD0-0xD7): the next marker.
+_JPEG_MARKER = re.compile(rb"\xff[^\x00\xd0-\xd7\xff]")
+
+
+def _jpeg_end(data: bytes) -> int | None:
+    """The offset just past a JPEG's end-of-image marker, or None when the stream stops first.
+
+    The marker segments are walked (and each scan's entropy-coded data skipped), so data
+    appended after a complete image (a motion photo's video, a camera's trailer) is left
+    alone, and an end marker inside a thumbnail or the appended data is not mistaken for it.
+    """
+    pos, n = 2, len(data)
+    while pos + 2 <= n:
+        if data[pos] != 0xFF:
+            return None
+        marker = data[pos + 1]
+        if marker == 0xFF:  # fill byte
+            pos += 1
+            continue
+        if marker == 0xD9:
+            return pos + 2
+        if 0xD0 <= marker <= 0xD7 or marker == 0x01:  # no length field
+            pos += 2
+            continue
+        if pos + 4 > n:
+            return None
+        pos += 2 + int.from_bytes(data[pos + 2 : pos + 4], "big")
+        if marker == 0xDA:  # start of scan: skip its entropy-coded data
+            found = _JPEG_MARKER.search(data, pos)
+            if found is None:
+                return None
+            pos = found.start()
+    return None
+
+
+def _png_complete(data: bytes) -> bool:
+    """Whether a PNG's chunks run to an IEND chunk (anything after it is ignored)."""
+    pos, n = 8, len(data)
+    while pos + 8 <= n:
+        length = int.from_bytes(data[pos : pos + 4], "big")
+        if data[pos + 4 : pos + 8] == b"IEND":
+            return True
+        pos += 12 + length
+    return False
+
+
 def _check_complete(path: Path, data: bytes) -> None:
-    """Raise if a JPEG or PNG file is cut short (OpenCV decodes those silently, part grey)."""
+    """Raise if a JPEG or PNG file is cut short (OpenCV decodes those silently, part grey).
+
+    A complete image followed by other data (motion photos append a video) is accepted.
+    """
     if data[:2] == b"\xff\xd8":
-        # EOI marker; some cameras pad after it, so look near the end rather than at it.
-        if b"\xff\xd9" not in data[-4096:]:
+        if _jpeg_end(data) is None:
             raise DatasetError(f"{path}: truncated JPEG (no end-of-image marker)")
     elif data[:8] == b"\x89PNG\r\n\x1a\n":
-        if b"IEND" not in data[-64:]:
+        if not _png_complete(data):
             raise DatasetError(f"{path}: truncated PNG (no IEND chunk)")
 
 
@@ -95,28 +144,66 @@ MAX_PIXELS = 2 * 89_478_485
 _STDERR_LOCK = threading.Lock()
 
 
+# The smallest image read as a panorama: a stray thumbnail or placeholder pixel is refused
+# (and skipped with a warning by evaluate) rather than resized to nothing.
+MIN_WIDTH, MIN_HEIGHT = 16, 4
+# EXIF orientations (tag 0x0112) in words; only 1 (upright) is read.
+EXIF_ORIENTATION = 0x0112
+ORIENTATIONS = {
+    2: "mirrored",
+    3: "rotated 180 degrees",
+    4: "upside down, mirrored",
+    5: "rotated 90 degrees, mirrored",
+    6: "rotated 90 degrees",
+    7: "rotated 270 degrees, mirrored",
+    8: "rotated 270 degrees",
+}
+
+
 def image_size(path: str | Path, data: bytes | None = None) -> tuple[int, int]:
     """(width, height) of an image file from its header, without decoding the pixels."""
+    return _header(Path(path), data)[:2]
+
+
+def _header(path: Path, data: bytes | None = None) -> tuple[int, int, int]:
+    """(width, height, EXIF orientation) from an image's header; 1 when it has no tag.
+
+    A TIFF that PIL cannot open (32-bit float colour) is measured by decoding it with OpenCV.
+    """
     import io
     import warnings
 
     from PIL import Image
 
-    path = Path(path)
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", Image.DecompressionBombWarning)
             source = io.BytesIO(data) if data is not None else path
             with Image.open(source) as im:
-                return im.size
+                orientation = int(im.getexif().get(EXIF_ORIENTATION, 1) or 1)
+                return (*im.size, orientation)
     except Image.DecompressionBombError:
         raise DatasetError(
             f"{path}: image has more than {MAX_PIXELS:,} pixels; too large to read"
         ) from None
     except Image.UnidentifiedImageError:  # its message names the in-memory buffer
+        if data is None:
+            data = path.read_bytes()
+        if data[:4] in (b"II*\x00", b"MM\x00*"):
+            image = _decode(path, data, -1)
+            if image is not None:
+                return image.shape[1], image.shape[0], 1
         raise DatasetError(f"{path}: not a readable image (unknown format)") from None
     except Exception as exc:  # PIL raises many types for bad files
         raise DatasetError(f"{path}: not a readable image ({exc})") from None
+
+
+def _decode(path: Path, data: bytes, flags: int) -> np.ndarray | None:
+    import cv2
+
+    if data[:2] == b"\xff\xd8":
+        return _decode_jpeg_checked(path, data, flags)
+    return cv2.imdecode(np.frombuffer(data, np.uint8), flags)
 
 
 def _decode_jpeg_checked(path: Path, data: bytes, flags: int) -> np.ndarray | None:
@@ -179,25 +266,19 @@ def read_image(
     Raises
     ------
     DatasetError
-        Missing, empty, truncated, damaged, too large or undecodable file, or a size that does
-        not fit.
+        Missing (or a symlink loop), empty, truncated, damaged, too large, too small (under
+        ``MIN_WIDTH`` x ``MIN_HEIGHT``), not upright (an EXIF orientation other than 1) or
+        undecodable file, a float image outside [0, 1], or a size that does not fit. Data after
+        a complete JPEG or PNG (a motion photo's video) is ignored.
     """
     import cv2
 
     path = Path(path)
-    if not path.is_file():
-        raise DatasetError(f"{path}: image does not exist")
-    data = path.read_bytes()
-    if not data:
-        raise DatasetError(f"{path}: empty file (0 bytes)")
-    _check_complete(path, data)
-    width, height = image_size(path, data)
-    if width * height > MAX_PIXELS:
-        raise DatasetError(
-            f"{path}: image is {width}x{height}, more than {MAX_PIXELS:,} pixels; too large to read"
-        )
+    data, width, height = _checked_bytes(path)
     factor = width / max_width if max_width and width > max_width else 1.0
     is_jpeg = data[:2] == b"\xff\xd8"
+    # Orientation tags are refused (_checked_bytes), and OpenCV would apply one only to
+    # reduced decoding: it is ignored in every mode so that no width reads differently.
     flags = cv2.IMREAD_UNCHANGED
     if is_jpeg and factor >= 2:  # libjpeg scales while decoding: the full size never exists
         reduce = 8 if factor >= 8 else 4 if factor >= 4 else 2
@@ -205,16 +286,13 @@ def read_image(
             2: cv2.IMREAD_REDUCED_GRAYSCALE_2,
             4: cv2.IMREAD_REDUCED_GRAYSCALE_4,
             8: cv2.IMREAD_REDUCED_GRAYSCALE_8,
-        }[reduce]
-    if is_jpeg:
-        image = _decode_jpeg_checked(path, data, flags)
-    else:
-        image = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
+        }[reduce] | cv2.IMREAD_IGNORE_ORIENTATION
+    image = _decode(path, data, flags)
     del data
     if image is None or image.size == 0:
         raise DatasetError(f"{path}: not a readable image (corrupt or unknown format)")
     if image.dtype in (np.float32, np.float64):
-        image = np.clip(image * 255.0 + 0.5, 0, 255).astype(np.uint8)
+        image = _float_to_8bit(path, image)
     try:
         image, alpha = grey_from_array(image, where=str(path))
     except AlvimgError as exc:
@@ -231,6 +309,64 @@ def read_image(
         except AlvimgError as exc:
             raise DatasetError(str(exc)) from None
     return (image, alpha) if keep_alpha else image
+
+
+def _checked_bytes(path: Path) -> tuple[bytes, int, int]:
+    """The bytes, width and height of an image file that exists, is complete and upright and
+    is neither absurdly large nor too small."""
+    if not path.is_file():
+        raise DatasetError(f"{path}: image {not_a_file(path)}")
+    data = path.read_bytes()
+    if not data:
+        raise DatasetError(f"{path}: empty file (0 bytes)")
+    _check_complete(path, data)
+    width, height, orientation = _header(path, data)
+    if width * height > MAX_PIXELS:
+        raise DatasetError(
+            f"{path}: image is {width}x{height}, more than {MAX_PIXELS:,} pixels; too large to read"
+        )
+    if width < MIN_WIDTH or height < MIN_HEIGHT:
+        raise DatasetError(
+            f"{path}: image is {width}x{height}, too small for a panorama (at least "
+            f"{MIN_WIDTH}x{MIN_HEIGHT} pixels)"
+        )
+    if orientation != 1:
+        what = ORIENTATIONS.get(orientation, f"value {orientation}")
+        raise DatasetError(
+            f"{path}: EXIF orientation {orientation} ({what}); panoramas must be stored "
+            "upright (docs/CONVENTIONS.md): rotate the pixels and reset the tag, e.g. "
+            "exiftran -ai FILE, or exiftool -Orientation=1 -n FILE if already upright"
+        )
+    return data, width, height
+
+
+def _float_to_8bit(path: Path, image: np.ndarray) -> np.ndarray:
+    """A floating-point image (a float TIFF) as 8 bits: values are intensities in [0, 1]."""
+    finite = np.isfinite(image)
+    lo, hi = (float(image[finite].min()), float(image[finite].max())) if finite.any() else (0, 0)
+    if not finite.all() or lo < -1e-3 or hi > 1 + 1e-3:
+        raise DatasetError(
+            f"{path}: floating-point image with values in [{lo:g}, {hi:g}]"
+            f"{'' if finite.all() else ' and NaN/inf'}; alvimg reads float images as "
+            "intensities in [0, 1] (save HDR or 0-255 floats as 8- or 16-bit)"
+        )
+    return np.clip(image * 255.0 + 0.5, 0, 255).astype(np.uint8)
+
+
+def check_image(path: str | Path, projection: Projection | None = None) -> tuple[int, int]:
+    """Check an image as :func:`read_image` would read it (complete, undamaged, upright,
+    fitting ``projection``); returns its full ``(width, height)``. Every command that reads
+    panoramas (``poses`` before COLMAP reads them itself) refuses the same files."""
+    path = Path(path)
+    width, height = image_size(path)
+    image = read_image(path, max_width=max(MIN_WIDTH, width // 8))  # decodes every byte
+    if projection is not None:
+        try:
+            projection.check_size(width, height, where=str(path))
+        except AlvimgError as exc:
+            raise DatasetError(str(exc)) from None
+    del image
+    return width, height
 
 
 # --------------------------------------------------------------------------------------------

@@ -19,8 +19,6 @@ Alignment (``OnlineSettings.align``) gives ``delta = heading_current - heading_h
 
 from __future__ import annotations
 
-import csv
-import io
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -53,7 +51,15 @@ from alvimg.homing import (
     PairSet,
     PanoramaStore,
 )
-from alvimg.utils import atomic_path, atomic_write_json, atomic_write_text, logger, progress
+from alvimg.utils import (
+    atomic_path,
+    atomic_write_json,
+    atomic_write_text,
+    csv_cell,
+    csv_text,
+    logger,
+    progress,
+)
 
 ONLINE_ALIGN = ("auto", "compass", "features", "visual", "none")
 
@@ -538,11 +544,11 @@ def replay(
 
 
 def _deg(value) -> str:
-    return f"{np.rad2deg(value):.3f}" if np.isfinite(value) else ""
+    return csv_cell(np.rad2deg(value), ".3f")
 
 
 def _num(value) -> str:
-    return f"{value:.9g}" if np.isfinite(value) else ""
+    return csv_cell(value, ".9g")
 
 
 def _replay_row(ds, i: int, r: HomingResult, truth: float, err: float) -> list:
@@ -554,7 +560,7 @@ def _replay_row(ds, i: int, r: HomingResult, truth: float, err: float) -> list:
         _num(ds.heading_deg[i]),
         _deg(r.bearing_world_rad),
         _deg(r.bearing_robot_rad),
-        f"{r.alv_length:.6f}",
+        csv_cell(r.alv_length, ".6f"),
         r.align,
         _num(r.confidence),
         _deg(r.delta_rad),
@@ -567,22 +573,9 @@ def _replay_row(ds, i: int, r: HomingResult, truth: float, err: float) -> list:
 
 
 def _write_csv(path: Path, rows: list) -> None:
-    buf = io.StringIO()
-    writer = csv.writer(buf, lineterminator="\n")
-    writer.writerow(
-        [
-            c
-            + (
-                "_deg"
-                if c
-                in ("heading", "bearing_world", "bearing_robot", "delta", "true_bearing", "error")
-                else ""
-            )
-            for c in REPLAY_COLUMNS
-        ]
-    )
-    writer.writerows(rows)
-    atomic_write_text(path, buf.getvalue())
+    degrees = ("heading", "bearing_world", "bearing_robot", "delta", "true_bearing", "error")
+    header = [c + ("_deg" if c in degrees else "") for c in REPLAY_COLUMNS]
+    atomic_write_text(path, csv_text(header, rows))  # an unknown value is an empty cell
 
 
 def _plot_replay(path: Path, ds, h: int, results) -> Path:

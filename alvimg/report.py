@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from alvimg.utils import atomic_path, atomic_write_text, pyplot, settings_hash
+from alvimg.utils import atomic_path, atomic_write_text, number_text, pyplot, settings_hash
 
 ERROR_CMAP = "RdYlGn_r"  # green = small error, red = large
 ERROR_MAX_DEG = 90.0  # colour scale of angular errors; larger errors saturate
@@ -412,8 +412,8 @@ def _fig_vector_fields(path, v: _View) -> None:
             r.est_rad[sel],
             np.rad2deg(r.err_rad[sel]),
             f"{name}: AAE here {_nanmean_deg(r.err_rad[sel]):.1f}°\noverall "
-            f"{r.metrics['aae_deg']:.1f}°, RR {r.metrics.get('rr', float('nan')):.2f}, "
-            f"CA {r.metrics.get('ca', float('nan')):.2f}",
+            f"{r.metrics['aae_deg']:.1f}°, RR {number_text(r.metrics.get('rr'), '.2f')}, "
+            f"CA {number_text(r.metrics.get('ca'), '.2f')}",
             r.answered[sel],
         )
     for ax in axes[:, 1:].ravel():
@@ -515,7 +515,7 @@ def _markdown(dataset, metrics, settings, field_home, drawn) -> str:
             f"| {name} | {m['aae_deg']:.2f} | {m.get('aae90_deg', m['aae_deg']):.2f} "
             f"| {m['median_deg']:.2f} | {m.get('coverage', 1.0):.3f} "
             f"| {m['frac_under_45']:.3f} | {m['frac_under_90']:.3f} "
-            f"| {m.get('rr', float('nan')):.3f} | {m.get('ca', float('nan')):.3f} "
+            f"| {number_text(m.get('rr'), '.3f')} | {number_text(m.get('ca'), '.3f')} "
             f"| {m['n_pairs']} |"
         )
     bands = list(next(iter(m_all.values())).get("aae_by_distance_deg", {}))

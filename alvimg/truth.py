@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from alvimg.conventions import compass_from_xy
-from alvimg.dataset import Dataset
+from alvimg.dataset import Dataset, warn_if_radians
 from alvimg.errors import AlvimgError
 from alvimg.utils import logger
 from alvimg.validate import DEGREES
@@ -149,7 +149,9 @@ def poses_for_dataset(path: str | Path, dataset: Dataset) -> Poses:
 def true_headings_deg(dataset: Dataset) -> np.ndarray | None:
     """True headings: the ``heading_true`` column, or ``heading`` if it is ground truth."""
     if "heading_true" in dataset.extra:
-        return dataset.number_column("heading_true", DEGREES)
+        heading = dataset.number_column("heading_true", DEGREES)
+        warn_if_radians(heading, f"{dataset.root / 'captures.csv'} column 'heading_true'")
+        return heading
     if dataset.meta.heading_source == "ground_truth":
         return dataset.heading_deg
     return None

@@ -175,19 +175,42 @@ def _nan_to_none(obj: Any):
     return obj
 
 
+def csv_cell(value, spec: str = "") -> str:
+    """One CSV cell by the project's one rule for unknowns: None, NaN and inf are empty.
+
+    ``spec`` formats a known number (``".3f"``); other values are written with ``str``.
+    """
+    if value is None:
+        return ""
+    if isinstance(value, (float, np.floating)):
+        return format(float(value), spec) if math.isfinite(value) else ""
+    return format(value, spec) if spec else str(value)
+
+
+UNKNOWN_TEXT = "—"  # an unknown number in printed text (tables, summaries, reports)
+
+
+def number_text(value, spec: str = "", unit: str = "") -> str:
+    """A number for people to read: ``spec`` formatted with ``unit``; unknown (None, NaN,
+    inf) as an em dash, never ``nan``."""
+    if value is None or not math.isfinite(float(value)):
+        return UNKNOWN_TEXT
+    return format(float(value), spec) + unit
+
+
+def csv_text(header: Sequence[str], rows: Iterable[Sequence]) -> str:
+    """CSV text of a header and rows of values, each cell by :func:`csv_cell`."""
+    buf = io.StringIO()
+    writer = csv.writer(buf, lineterminator="\n")
+    writer.writerow(header)
+    writer.writerows([csv_cell(v) for v in row] for row in rows)
+    return buf.getvalue()
+
+
 def rows_csv_text(rows: list[dict]) -> str:
     """CSV text of dict rows (columns from the first row); NaN and inf become empty cells."""
-    buf = io.StringIO()
-    writer = csv.DictWriter(buf, fieldnames=list(rows[0]), lineterminator="\n")
-    writer.writeheader()
-    for row in rows:
-        writer.writerow(
-            {
-                k: ("" if isinstance(v, float) and not math.isfinite(v) else v)
-                for k, v in row.items()
-            }
-        )
-    return buf.getvalue()
+    columns = list(rows[0])
+    return csv_text(columns, ([row.get(c) for c in columns] for row in rows))
 
 
 def atomic_write_json(path: str | os.PathLike, obj: Any) -> Path:

@@ -474,6 +474,27 @@ def test_full_disk_is_one_error_naming_the_file(tiny, tiny_disk):
     assert not leftovers  # no half-written file stays behind
 
 
+FULL_DISK_COMMANDS = {
+    "poses": lambda ds, out: ("poses", ds, "-o", out),
+    "render": lambda ds, out: ("render", "walls", "-o", out, "--width", "64", "--nx", "2"),
+    "replay": lambda ds, out: ("replay", ds, "-o", out, "-j", "1"),
+    "export": lambda ds, out: ("export", ds, "-o", out / "run.mcap"),
+    "simulate": lambda ds, out: ("simulate", "-o", out, "--runs", "1", "--worlds", "1"),
+}
+
+
+@pytest.mark.parametrize("command", list(FULL_DISK_COMMANDS))
+def test_full_disk_is_one_no_space_line_in_every_command(tiny, tiny_disk, command):
+    if command == "poses":
+        pytest.importorskip("pycolmap")
+    if command == "export":
+        pytest.importorskip("rosbags")
+    out = tiny_disk / "out"
+    if command == "export":
+        out.mkdir()
+    one_error(*run(*FULL_DISK_COMMANDS[command](tiny, out)), "No space left on device")
+
+
 def test_read_only_out_is_one_error(tiny, read_only_disk):
     one_error(*evaluate(tiny, read_only_disk / "out"), str(read_only_disk), "Read-only")
 

@@ -339,3 +339,28 @@ def test_latin1_tum_and_bob_tables_import(tmp_path, caplog):
         assert _latin1_warning(caplog, table), caplog.text
         assert len(load_dataset(tmp_path / f"{source.name}_out")) == 3
     assert load_dataset(tmp_path / "bob_out").extra["Remarque"][0] == "près de l'entrée"
+
+
+@pytest.mark.parametrize("column", ["heading", "heading_true"])
+def test_headings_that_look_like_radians_are_warned_about(office, tmp_path, caplog, column):
+    root = tmp_path / "ds"
+    shutil.copytree(office, root)
+    ds = load_dataset(root)
+    radians = np.deg2rad(ds.heading_deg % 360)
+    lines = (root / "captures.csv").read_text().splitlines()
+    col = lines[0].split(",").index(column)
+    for i, value in enumerate(radians, start=1):
+        cells = lines[i].split(",")
+        cells[col] = f"{value:.4f}"
+        lines[i] = ",".join(cells)
+    (root / "captures.csv").write_text("\n".join(lines) + "\n")
+    with caplog.at_level("WARNING", logger="alvimg"):
+        from alvimg.truth import true_headings_deg
+
+        true_headings_deg(load_dataset(root))
+    hits = [r for r in caplog.records if "are they radians?" in r.getMessage()]
+    assert len(hits) == 1 and f"'{column}'" in hits[0].getMessage()
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="alvimg"):
+        load_dataset(office)  # degrees: no warning
+    assert not [r for r in caplog.records if "radians" in r.getMessage()]

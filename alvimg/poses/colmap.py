@@ -6,6 +6,7 @@ damaged database is recomputed, a damaged model mapped again.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import logging
 import math
@@ -87,17 +88,13 @@ def check_images(dataset: Dataset) -> tuple[tuple[int, int], list[str]]:
     Returns the common ``(width, height)`` and the SHA-1 of each file (the cache key of the
     features: a changed or added image gets a fresh COLMAP database).
     """
-    from PIL import Image
+    from alvimg.loading import check_image
 
     sizes = {}
     digests: dict[str, int] = {}
     for i in progress(range(len(dataset)), total=len(dataset), desc="checking images"):
         path = dataset.image_path(i)
-        try:
-            with Image.open(path) as im:
-                sizes[i] = im.size
-        except Exception as exc:  # noqa: BLE001 - any decoder error is a bad image
-            raise AlvimgError(f"{path}: cannot read the image ({exc})") from None
+        sizes[i] = check_image(path)  # the check evaluate makes: damaged files are refused
         digest = file_digest(path)
         if digest in digests:
             raise AlvimgError(
@@ -509,6 +506,34 @@ class ColmapRun:
     image_dir: Path  # where COLMAP read the panoramas
 
 
+def _disk_errors(run):
+    """pycolmap reports a database or model it cannot write as a bare RuntimeError ("No
+    registered database factory succeeded"). The folder's real reason (a full disk, a
+    read-only folder) is found by writing a probe there and raised as that OSError, which
+    the CLI prints in one line like every other command; any other COLMAP failure is one
+    :class:`AlvimgError` naming the work folder."""
+
+    @functools.wraps(run)
+    def wrapped(pycolmap, dataset, ws, *args):
+        try:
+            return run(pycolmap, dataset, ws, *args)
+        except RuntimeError as exc:
+            probe = ws.dir / f".alvimg-probe-{os.getpid()}"
+            try:
+                with open(probe, "wb") as f:  # SQLite needs pages, not bytes: 1 MiB
+                    f.write(bytes(1 << 20))
+                    f.flush()
+                    os.fsync(f.fileno())
+            except OSError as disk:
+                raise OSError(disk.errno, disk.strerror, str(ws.dir)) from None
+            finally:
+                probe.unlink(missing_ok=True)
+            raise AlvimgError(f"{ws.dir}: COLMAP failed ({exc})") from None
+
+    return wrapped
+
+
+@_disk_errors
 def run_native(pycolmap, dataset, ws, settings, size, pairs) -> ColmapRun:
     image_dir, names, mask_dir = _prepare_panoramas(dataset, ws, size, flat=False)
     reader = pycolmap.ImageReaderOptions(camera_model="EQUIRECTANGULAR")
@@ -536,6 +561,7 @@ def run_native(pycolmap, dataset, ws, settings, size, pairs) -> ColmapRun:
     )
 
 
+@_disk_errors
 def run_rig(pycolmap, dataset, ws, settings, size, pairs) -> ColmapRun:
     from pycolmap import panorama
 

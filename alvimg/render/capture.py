@@ -45,6 +45,7 @@ from alvimg.utils import (
     atomic_write_bytes,
     atomic_write_json,
     atomic_write_text,
+    csv_cell,
     logger,
     parallel_map,
     read_json_state,
@@ -432,7 +433,7 @@ def _labels_csv(labels: dict[str, np.ndarray]) -> str:
         cells = [str(k)]
         for c in cols:
             val = labels[c][k]
-            cells.append(str(int(val)) if labels[c].dtype == bool else f"{float(val):.6f}")
+            cells.append(str(int(val)) if labels[c].dtype == bool else csv_cell(float(val), ".6f"))
         lines.append(",".join(cells))
     return "\n".join(lines) + "\n"
 
