@@ -50,7 +50,9 @@ def test_export_refuses_existing_and_unknown_suffix(tmp_path):
     assert result.exit_code == 2 and "error: export needs an output: -o/--out OUT" in result.output
     bad = tmp_path / "x.bag"
     result = runner.invoke(cli, ["export", OFFICE_GRID, "--period-s", "0", "-o", str(bad)])
-    assert result.exit_code == 2 and "'--period-s': '0' must be a finite number > 0" in result.output
+    assert (
+        result.exit_code == 2 and "'--period-s': '0' must be a finite number > 0" in result.output
+    )
     assert not bad.exists()
 
 
