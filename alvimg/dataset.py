@@ -351,9 +351,20 @@ def read_table_text(path: Path) -> str:
 
 def csv_rows(text: str, **kw) -> list[list[str]]:
     """The rows of CSV ``text`` (``kw`` are :func:`csv.reader`'s), long cells allowed."""
+    _allow_long_cells()
+    return list(csv.reader(io.StringIO(text), **kw))
+
+
+def csv_records(path: Path) -> list[dict]:
+    """The rows of CSV file ``path`` as dicts (:class:`csv.DictReader`'s, missing cells None),
+    read by :func:`read_table_text`, long cells allowed."""
+    _allow_long_cells()
+    return list(csv.DictReader(io.StringIO(read_table_text(path))))
+
+
+def _allow_long_cells() -> None:
     if csv.field_size_limit() < MAX_CELL_CHARS:
         csv.field_size_limit(MAX_CELL_CHARS)
-    return list(csv.reader(io.StringIO(text), **kw))
 
 
 def load_dataset(path: str | Path, check_images: bool = True) -> Dataset:

@@ -10,7 +10,6 @@ depends on the dataset only: every stage may import it, it imports no stage.
 from __future__ import annotations
 
 import csv
-import io
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from alvimg.conventions import compass_from_xy
-from alvimg.dataset import Dataset, warn_if_radians
+from alvimg.dataset import Dataset, csv_records, warn_if_radians
 from alvimg.errors import AlvimgError
 from alvimg.utils import logger
 from alvimg.validate import DEGREES
@@ -58,8 +57,8 @@ def read_poses_table(path: str | Path) -> PosesTable:
     if not path.is_file():
         raise AlvimgError(f"{path}: poses file does not exist")
     try:
-        rows = list(csv.DictReader(io.StringIO(path.read_text(encoding="utf-8-sig"))))
-    except (OSError, UnicodeDecodeError, csv.Error) as exc:
+        rows = csv_records(path)
+    except (OSError, csv.Error) as exc:
         raise AlvimgError(f"{path}: cannot read poses ({exc})") from None
     if not rows or any(c not in rows[0] for c in _REQUIRED):
         raise AlvimgError(f"{path}: expected a poses.csv with columns {', '.join(POSES_COLUMNS)}")

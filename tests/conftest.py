@@ -1,6 +1,6 @@
 """Fixtures shared by the test files: rendered grids with exact truth, each rendered once.
 
-``office_dataset(**settings)`` renders :func:`alvimg.render.capture.make_test_dataset` once per
+``office_dataset(**settings)`` renders :func:`alvimg.render.folder.make_test_dataset` once per
 session for each distinct set of settings, so test files asking for the same grid share one
 render. The folders are shared: a test that changes one must copy it first (the session checks
 at its end that none was changed).
@@ -59,7 +59,7 @@ def office_dataset(tmp_path_factory):
     projection, compass_noise_deg); its defaults are a 3 x 3 grid, 0.5 m apart, 256 x 128
     equirectangular office panoramas, random headings, a 2-degree-noise compass.
     """
-    capture = pytest.importorskip("alvimg.render.capture")
+    capture = pytest.importorskip("alvimg.render.folder")
     rendered: dict[tuple, tuple[Path, dict]] = {}
 
     def make(scene: str = "office", **settings) -> Path:

@@ -327,7 +327,7 @@ def test_csv_layout_with_given_headings_and_errors(tmp_path):
     assert ds.ids == ["home", "far"]
     np.testing.assert_allclose(np.array(ds.extra["heading_true"], float), [10.0, 250.0])
     bad = _csv(tmp_path, "x,y\n0,zero\n")
-    with pytest.raises(AlvimgError, match="positions.csv: row 2"):
+    with pytest.raises(AlvimgError, match="positions.csv: line 2"):
         render_dataset(
             tmp_path / "bad",
             WallsSettings(n_features=5),

@@ -25,7 +25,7 @@ from alvimg.render import (
     SceneBuilder,
     render_dataset,
 )
-from alvimg.render.capture import _cached, _settings_json, plan_captures
+from alvimg.render.capture import _cached, plan_captures
 from alvimg.render.conditions import (
     AMBIENT,
     LAMP_POWER,
@@ -38,6 +38,7 @@ from alvimg.render.conditions import (
     render_capture,
     scene_for_capture,
 )
+from alvimg.render.folder import _settings_json
 from alvimg.render.raycast import flat_light
 from alvimg.utils import settings_hash
 
@@ -405,6 +406,32 @@ def test_rendering_into_a_foreign_or_other_settings_folder_needs_overwrite(tmp_p
         render_dataset(out / "notes.txt", scene, cs, SMALL, workers=1)
 
 
+def test_overwrite_removes_only_files_an_earlier_render_recorded(tmp_path):
+    """A user's photos (listed in their own captures.csv) are never deleted; an earlier
+    render's files are, so no stale image stays; a user's file among them stays too."""
+    out = tmp_path / "mine"
+    (out / "images").mkdir(parents=True)
+    photos = [out / "images" / f"photo{k}.jpg" for k in range(2)]
+    for k, photo in enumerate(photos):
+        photo.write_bytes(b"user photo %d" % k)
+    (out / "captures.csv").write_text("image\nimages/photo0.jpg\nimages/photo1.jpg\n")
+    scene = OfficeSettings(seed=1)
+    render_dataset(out, scene, CaptureSettings(nx=2, ny=1), SMALL, workers=1, overwrite=True)
+    assert [p.read_bytes() for p in photos] == [b"user photo 0", b"user photo 1"]
+    recorded = json.loads((out / "render.json").read_text())["files"]
+    assert "images/x00_y00.jpg" in recorded and "images/photo0.jpg" not in recorded
+    (out / "images" / "added.jpg").write_bytes(b"added later by the user")
+    render_dataset(
+        out, scene, CaptureSettings(nx=1, ny=1, spacing=0.7), SMALL, workers=1, overwrite=True
+    )
+    assert sorted(p.name for p in (out / "images").iterdir()) == [
+        "added.jpg",
+        "photo0.jpg",
+        "photo1.jpg",
+        "x00_y00.jpg",
+    ]
+
+
 def _cli(args):
     return CliRunner().invoke(cli, ["-q", "render", *args])
 
@@ -415,7 +442,7 @@ def test_cli_render_with_conditions_end_to_end(tmp_path):
     cond = [
         "--camera", "two-lens", "--lens-baseline", "0.04", "--exposure", "0.3",
         "--exposure-jitter", "0.3", "--gamma-jitter", "0.05", "--wb-jitter", "0.05",
-        "--vignetting", "0.2", "--motion-blur", "1.5", "--mask", "20", "--light", "lamps",
+        "--vignetting", "0.2", "--motion-blur", "1.5", "--mask-deg", "20", "--light", "lamps",
         "--condition", "night", "--move-objects", "0.3", "--moves", "per-capture",
         "--passers-by", "1",
     ]  # fmt: skip
@@ -451,7 +478,8 @@ def test_cli_render_with_conditions_end_to_end(tmp_path):
         (["--exposure", "-11"], "'--exposure': '-11' must be"),
         (["--condition", "night"], "needs light='lamps'"),
         (["--vignetting", "1.5"], "'--vignetting': '1.5' must be"),
-        (["--mask", "95"], "'--mask': '95' must be"),
+        (["--mask-deg", "95"], "'--mask-deg': '95' must be"),
+        (["--mask", "95"], "'--mask': '95' must be"),  # the old spelling, still checked
         (["--passers-by", "-1"], "'--passers-by': '-1' must be"),
         (["--move-objects", "-1"], "'--move-objects': '-1' must be"),
         (["--motion-blur", "-2"], "'--motion-blur': '-2' must be"),

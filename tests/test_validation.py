@@ -120,6 +120,7 @@ def test_every_numeric_option_is_checked_by_a_rule():
         for path, cmd in COMMANDS
         for p in cmd.params
         if isinstance(p.type, (click.types.IntParamType, click.types.FloatParamType, click.Tuple))
+        and not getattr(p, "count", False)  # -v/-vv: a count of uses, not a number typed
     ]
     assert not loose, loose
     assert len(NUMERIC_OPTIONS) > 80  # the generator sees the commands' options
@@ -364,3 +365,18 @@ def test_headings_that_look_like_radians_are_warned_about(office, tmp_path, capl
     with caplog.at_level("WARNING", logger="alvimg"):
         load_dataset(office)  # degrees: no warning
     assert not [r for r in caplog.records if "radians" in r.getMessage()]
+
+
+@pytest.mark.parametrize(
+    "table, needle",
+    [
+        ("x,y\n0,nan\n", "y='nan' is not finite"),
+        ("x,y,heading\n0,0,inf\n", "heading='inf' is not finite"),
+        ("x,y\n1e30,0\n", "x='1e30' is out of range"),
+    ],
+)
+def test_render_positions_csv_follows_the_captures_csv_rules(tmp_path, table, needle):
+    positions = tmp_path / "positions.csv"
+    positions.write_text(table)
+    args = ["render", "walls", "-o", tmp_path / "w", "--width", "64", "--layout", "csv"]
+    one_error([*args, "--positions", positions, "--headings", "given"], "positions.csv", needle)

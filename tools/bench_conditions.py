@@ -61,7 +61,7 @@ def render_wide(path: Path, variant: str, workers: int | None) -> Path:
     """One :data:`WIDE` render (the same as ``alvimg render office --layout random
     --n-random 16 --min-separation 0.6 --max-separation 3 --seed 22 [--furniture none]``;
     wide_room: ``--max-pair-distance 3`` instead of ``--max-separation 3``)."""
-    from alvimg.render.capture import CaptureSettings, RenderSettings, render_dataset
+    from alvimg.render import CaptureSettings, RenderSettings, render_dataset
     from alvimg.render.office import OfficeSettings
 
     if (path / "captures.csv").is_file():

@@ -32,7 +32,7 @@ import numpy as np  # noqa: E402
 
 def render_frames(work: Path, width: int, n: int):
     from alvimg.dataset import load_dataset
-    from alvimg.render.capture import make_test_dataset
+    from alvimg.render.folder import make_test_dataset
 
     nx = int(np.ceil(np.sqrt(n)))
     ds = load_dataset(

@@ -13,6 +13,7 @@ import click
 
 from alvimg.cli.common import (
     NumberType,
+    deprecated,
     number,
     output_path,
     resolve_workers,
@@ -106,9 +107,18 @@ def _conditions(fn):
             setting(
                 c,
                 "mask_deg",
-                "--mask",
+                "--mask-deg",
                 type=float,
-                help="Tripod/robot mask: a black band this many degrees above the nadir.",
+                help="Tripod/robot mask: a black band this many degrees above the nadir "
+                "(evaluate's --mask is a mask image).",
+            ),
+            click.option(
+                "--mask",
+                "old_mask_deg",
+                type=number(ConditionSettings, "mask_deg"),
+                default=None,
+                hidden=True,
+                help="Use --mask-deg.",
             ),
             setting(
                 c,
@@ -321,8 +331,9 @@ def _common(fn):
             click.option(
                 "--overwrite",
                 is_flag=True,
-                help="Replace OUT when it holds anything but a render with these settings "
-                "(its earlier images are removed).",
+                help="Replace OUT's captures.csv and dataset.json when it holds anything but a "
+                "render with these settings; only the files an earlier render recorded "
+                "writing are removed (never a user's photos).",
             ),
         ],
     )
@@ -338,6 +349,10 @@ def _run(scene_settings, opts: dict) -> None:
     fov = vertical_fov(opts.pop("vertical_fov_deg"), opts.pop("old_vfov"))
     projection = Projection(kind, fov or DEFAULT_VERTICAL_FOV_DEG[kind])
     workers, overwrite = resolve_workers(opts.pop("workers")), opts.pop("overwrite")
+    old_mask = opts.pop("old_mask_deg")
+    if old_mask is not None:  # render's --mask was degrees, evaluate's an image: renamed
+        deprecated("--mask DEG", "--mask-deg DEG")
+        opts["mask_deg"] = old_mask
     render = RenderSettings(projection=projection, **take(opts, RenderSettings))
     # One seed for the scene, the layout, the conditions and the noise.
     conditions = ConditionSettings(
@@ -369,7 +384,7 @@ def render() -> None:
     Examples:
       alvimg render office -o out/office --nx 7 --ny 5 --spacing 0.5
       alvimg render office -o out/night --light lamps --condition night
-      alvimg render office -o out/real --camera two-lens --exposure-jitter 0.5 --mask 20 \\
+      alvimg render office -o out/real --camera two-lens --exposure-jitter 0.5 --mask-deg 20 \\
           --passers-by 1 --move-objects 0.5 --layout random --min-separation 0.6 \\
           --max-separation 3
       alvimg render office -o out/empty --furniture none

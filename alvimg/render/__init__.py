@@ -9,7 +9,8 @@ Stages, one module each:
 - :mod:`alvimg.render.raycast` - embree ray casting, texturing, shading, projections
 - :mod:`alvimg.render.conditions` - camera, light and scene conditions (two-lens camera,
   auto-exposure, lamps with shadows, night, moved objects, passers-by)
-- :mod:`alvimg.render.capture` - capture layouts and dataset writing with labels
+- :mod:`alvimg.render.capture` - capture layouts, rendering one capture, its labels
+- :mod:`alvimg.render.folder` - the dataset folder: resume, --overwrite, tables
 
 Typical use::
 
@@ -24,11 +25,10 @@ from alvimg.render.capture import (
     build_scene,
     clearance_ok,
     feature_labels,
-    make_test_dataset,
     plan_captures,
-    render_dataset,
 )
 from alvimg.render.conditions import CaptureConditions, ConditionSettings
+from alvimg.render.folder import make_test_dataset, render_dataset
 from alvimg.render.office import OfficeSettings, office_scene
 from alvimg.render.raycast import Panorama, Raycaster, RenderSettings, render_panorama
 from alvimg.render.scene import Material, Scene, SceneBuilder, load_mesh_scene

@@ -1,18 +1,16 @@
-"""Capture layouts and dataset writing: scene + poses -> a dataset folder with truth.
+"""Capture layouts and one capture's rendering: scene + poses -> panoramas with truth.
 
-:func:`render_dataset` places captures (a grid, random free positions, or a CSV list), checks
-that each keeps a clearance from everything in the scene, renders each panorama (in worker
-processes, each building the scene once from its settings), and writes a dataset folder per
-``docs/CONVENTIONS.md``: ``images/``, ``captures.csv`` with ``heading`` = simulated compass
-(truth plus Gaussian noise) and ``heading_true``, ``dataset.json`` with provenance, and labels
-(the walls' features per image; optional depth maps). Images already on disk from a run with the
-same settings are kept, so an interrupted run resumes. The same seed gives byte-identical files.
+:func:`plan_render` places captures (a grid, random free positions, or a CSV list), checks
+that each keeps a clearance from everything in the scene, and draws their conditions;
+:func:`render_job` renders one panorama (in a worker process, which builds the scene once
+from its settings) with its labels (the walls' features per image; optional depth maps).
+:mod:`alvimg.render.folder` turns them into a dataset folder per ``docs/CONVENTIONS.md``.
+The same seed gives byte-identical files.
 """
 
 from __future__ import annotations
 
-import csv
-import dataclasses
+import math
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
@@ -20,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from alvimg.conventions import Projection, angles_from_bearings, rotate_bearings_yaw, wrap_2pi
-from alvimg.dataset import DatasetMeta, write_dataset
+from alvimg.dataset import COLUMN_RULES, csv_records, parse_number
 from alvimg.errors import AlvimgError
 from alvimg.render.conditions import (
     CaptureConditions,
@@ -43,13 +41,8 @@ from alvimg.render.walls import WallsSettings, walls_scene
 from alvimg.utils import (
     atomic_path,
     atomic_write_bytes,
-    atomic_write_json,
     atomic_write_text,
     csv_cell,
-    logger,
-    parallel_map,
-    read_json_state,
-    settings_hash,
 )
 from alvimg.validate import (
     DEGREES,
@@ -66,7 +59,6 @@ from alvimg.validate import (
 LAYOUTS = ("grid", "random", "csv")
 HEADINGS = ("random", "fixed", "given")
 IMAGE_FORMATS = ("jpg", "png")
-STATE_FILE = "render.json"
 
 
 @number_rules(
@@ -260,25 +252,24 @@ def _from_csv(cs: CaptureSettings) -> tuple[list[str], np.ndarray, list[dict]]:
     path = Path(cs.positions_csv)
     if not path.exists():
         raise AlvimgError(f"{path}: positions CSV not found")
-    with path.open(newline="", encoding="utf-8") as fh:
-        rows = list(csv.DictReader(fh))
+    rows = csv_records(path)
     if not rows or not {"x", "y"} <= set(rows[0]):
         raise AlvimgError(f"{path}: needs a header with at least 'x' and 'y' columns")
+    needed = ("x", "y", "heading") if cs.headings == "given" else ("x", "y")
     ids, xy, extra = [], [], []
     for k, row in enumerate(rows):
-        try:
-            xy.append((float(row["x"]), float(row["y"])))
-            e = {}
-            if cs.headings == "given":
-                e["heading_deg"] = float(row["heading"])
-            if row.get("z"):
-                e["z"] = float(row["z"])
-        except (KeyError, TypeError, ValueError):
-            raise AlvimgError(
-                f"{path}: row {k + 2} has no valid number in x, y"
-                + (" or heading" if cs.headings == "given" else "")
-                + f": {row}"
-            ) from None
+        # captures.csv's rules: finite metres and degrees, nothing missing where needed
+        number = {
+            c: parse_number(row.get(c) or "", path, k + 2, c, COLUMN_RULES[c])
+            for c in ("x", "y", "z", "heading")
+        }
+        missing = [c for c in needed if math.isnan(number[c])]
+        if missing:
+            raise AlvimgError(f"{path}: line {k + 2}: no {' or '.join(missing)} ({row})")
+        xy.append((number["x"], number["y"]))
+        e = {"heading_deg": number["heading"]} if cs.headings == "given" else {}
+        if not math.isnan(number["z"]):
+            e["z"] = number["z"]
         ids.append(row.get("id") or f"p{k:03d}")
         extra.append(e)
     dupes = sorted({i for i in ids if ids.count(i) > 1})
@@ -439,7 +430,9 @@ def _labels_csv(labels: dict[str, np.ndarray]) -> str:
 
 
 @dataclass(frozen=True)
-class _Job:
+class CaptureJob:
+    """One capture to render, with everything a worker process needs."""
+
     scene: SceneSettings
     render: RenderSettings
     capture: CaptureSettings
@@ -451,7 +444,7 @@ class _Job:
 _CONDITION_CASTERS: dict[tuple, Raycaster] = {}
 
 
-def _condition_caster(job: _Job, base: Scene, cc: CaptureConditions) -> Raycaster:
+def _condition_caster(job: CaptureJob, base: Scene, cc: CaptureConditions) -> Raycaster:
     """The raycaster of this capture's changed scene; kept while captures share it."""
     key = (job.scene, job.conditions, cc.key())
     if key not in _CONDITION_CASTERS:
@@ -462,7 +455,7 @@ def _condition_caster(job: _Job, base: Scene, cc: CaptureConditions) -> Raycaste
     return _CONDITION_CASTERS[key]
 
 
-def _render_one(job: _Job, cap: Capture) -> str:
+def _render_one(job: CaptureJob, cap: Capture) -> str:
     scene, caster = _cached(job.scene, job.render.engine)
     root = Path(job.root)
     rs, cs = job.render, job.capture
@@ -495,51 +488,13 @@ def _render_one(job: _Job, cap: Capture) -> str:
     return cap.id
 
 
-def _render_index(args: tuple[_Job, Capture]) -> str:
+def render_job(args: tuple[CaptureJob, Capture]) -> str:
+    """Render one capture into its dataset folder (a picklable worker function)."""
     return _render_one(*args)
 
 
-# --------------------------------------------------------------------------------------------
-# Datasets
-# --------------------------------------------------------------------------------------------
-def render_dataset(
-    out_dir: str | Path,
-    scene: SceneSettings,
-    capture: CaptureSettings | None = None,
-    render: RenderSettings | None = None,
-    workers: int | None = None,
-    name: str = "",
-    description: str = "",
-    conditions: ConditionSettings | None = None,
-    overwrite: bool = False,
-) -> Path:
-    """Render a dataset folder of ``scene`` and return its path.
-
-    Parameters
-    ----------
-    out_dir : path
-        The dataset folder to write (created if missing). Images of an earlier run with the same
-        settings are kept and not rendered again. A non-empty folder that is not such a run is
-        refused unless ``overwrite``; then the files of an earlier render (its images, labels
-        and depth maps) are removed first, so none is left behind.
-    scene : OfficeSettings, WallsSettings or MeshSettings
-    capture : CaptureSettings
-        Layout, headings, compass noise, image format, depth maps, seed.
-    render : RenderSettings
-        Width, projection, supersampling, shading, camera noise and blur.
-    workers : int, optional
-        Worker processes (default: one per core, at most 8); 1 renders in this process.
-    conditions : ConditionSettings, optional
-        Camera, light and scene conditions (:mod:`alvimg.render.conditions`); None or the
-        defaults render plainly.
-    overwrite : bool
-        Replace a folder that holds something else than a render with these settings.
-    """
-    capture = capture or CaptureSettings()
-    render = render or RenderSettings()
-    if conditions is not None and conditions.is_default:
-        conditions = None
-    root = Path(out_dir)
+def plan_render(scene, capture, render, conditions) -> tuple[Scene, list[Capture]]:
+    """The scene and its captures, with each capture's drawn conditions."""
     scene_obj, caster = _cached(scene, render.engine)
     captures = plan_captures(capture, caster)
     if conditions is not None:
@@ -548,202 +503,18 @@ def render_dataset(
         for c, cc in zip(captures, drawn, strict=True):
             c.conditions = cc
             c.extra.update(cc.csv_columns(conditions))
-
-    state = {
-        "scene": _settings_json(scene),
-        "render": _settings_json(render),
-        "capture": _settings_json(capture),
-    }
-    if conditions is not None:
-        state["conditions"] = _settings_json(conditions)
-    key = settings_hash(state)
-    state_path = root / STATE_FILE
-    resume = _prepare_folder(root, key, overwrite)
-    atomic_write_json(state_path, {"hash": key, **state})
-
-    todo = [
-        (k, c)
-        for k, c in enumerate(captures)
-        if not (resume and (root / image_name(capture, c.id)).exists())
-    ]
-    logger.info("rendering %d of %d captures into %s", len(todo), len(captures), root)
-    jobs = [(_Job(scene, render, capture, str(root), k, conditions), c) for k, c in todo]
-    parallel_map(_render_index, jobs, workers=workers, desc="render")
-
-    rows = []
-    for c in captures:
-        row = {
-            "id": c.id,
-            "image": image_name(capture, c.id),
-            "x": c.x,
-            "y": c.y,
-            "z": c.z,
-            "heading": float(np.rad2deg(c.heading_compass_rad)),
-            "heading_true": float(np.rad2deg(c.heading_true_rad)),
-        }
-        row.update(c.extra)
-        rows.append(row)
-    labels = {}
-    if scene_obj.features is not None:
-        feats = "\n".join(
-            f"{k},{p[0]:.6f},{p[1]:.6f},{p[2]:.6f}" for k, p in enumerate(scene_obj.features)
-        )
-        atomic_write_text(root / "labels" / "features.csv", "feature,x,y,z\n" + feats + "\n")
-        labels = {
-            "features": "labels/features.csv",
-            "per_capture": "labels/{id}.csv",
-            "per_capture_columns": "feature, u, v (pixels, centres at +0.5), lon_deg, lat_deg "
-            "(camera frame), bearing_deg (world compass), distance_m, "
-            "in_fov, visible (in view and not occluded)",
-        }
-    if conditions is not None:
-        truth = {
-            "settings": _settings_json(conditions),
-            "captures": {c.id: dataclasses.asdict(c.conditions) for c in captures},
-        }
-        atomic_write_json(root / "labels" / "conditions.json", truth)
-        labels["conditions"] = "labels/conditions.json"
-        labels["conditions_fields"] = (
-            "per capture: exposure_ev (stops, global + jitter), gamma, white_balance "
-            "(R, G, B gains), moves (object -> dx, dy metres, yaw degrees counter-clockwise "
-            "about its pivot), door_deg (opening), passers_by ([x, y, yaw_deg, look] each)"
-        )
-    if capture.depth:
-        labels["depth"] = "depth/{id}.npy"
-        labels["depth_units"] = (
-            "float32 (H, W) metres along each pixel's ray: the nearest hit "
-            "among its supersamples; inf where nothing is hit"
-        )
-    centre = captures[len(captures) // 2].id if capture.layout == "grid" else captures[0].id
-    from alvimg import __version__
-
-    meta = DatasetMeta(
-        projection=render.projection,
-        name=name or root.name,
-        description=description
-        or f"synthetic {scene_obj.info.get('scene', '')} panoramas "
-        "rendered by alvimg with exact poses",
-        heading_source="compass",
-        home=centre,
-        provenance={
-            "generator": f"alvimg {__version__} alvimg.render.render_dataset",
-            "settings_hash": key,
-            **state,
-            "heading": f"simulated compass: heading_true + N(0, {capture.compass_noise_deg} deg)",
-            "heading_true": "exact heading of the rendering camera",
-        },
-        labels=labels,
-    )
-    columns = ["id", "image", "x", "y", "z", "heading", "heading_true"]
-    columns += sorted({k for r in rows for k in r} - set(columns))
-    write_dataset(root, rows, meta, columns)
-    return root
-
-
-def _prepare_folder(root: Path, key: str, overwrite: bool) -> bool:
-    """Check ``root`` before rendering into it; True when it is a run with the same settings.
-
-    A missing or empty folder is fine. A folder from a render with other settings, or holding
-    anything else, is refused unless ``overwrite``; then an earlier render's images, labels
-    and depth maps are removed (nothing else), so a new layout leaves no old image behind.
-    """
-    if root.exists() and not root.is_dir():
-        raise AlvimgError(f"{root}: exists and is not a folder; choose another output folder")
-    if not root.exists() or not any(root.iterdir()):
-        return False
-    previous = read_json_state(root / STATE_FILE)
-    if previous.get("hash") == key:
-        return True
-    what = "a render with other settings" if previous else "not a render by alvimg (no render.json)"
-    if not overwrite:
-        raise AlvimgError(
-            f"{root}: the folder is not empty and is {what}; choose a new folder, or pass "
-            "--overwrite (in Python overwrite=True) to replace its captures.csv, dataset.json "
-            "and images"
-        )
-    logger.info("%s: %s; replacing it (--overwrite)", root, what)
-    stale = []
-    captures_csv = root / "captures.csv"
-    if captures_csv.is_file():
-        try:
-            with captures_csv.open(newline="", encoding="utf-8") as fh:
-                stale += [root / row["image"] for row in csv.DictReader(fh) if row.get("image")]
-        except (OSError, UnicodeDecodeError, KeyError, csv.Error):
-            pass
-    if previous:  # our own files from that render
-        for sub in ("images", "labels", "depth"):
-            if (root / sub).is_dir():
-                stale += [p for p in (root / sub).iterdir() if p.is_file()]
-    resolved = root.resolve()
-    for path in stale:
-        if path.is_file() and resolved in path.resolve().parents:
-            path.unlink()
-    return False
-
-
-def _settings_json(settings) -> dict:
-    """The settings as JSON, without fields added later that still hold their defaults (so
-    the hash, and the provenance, of datasets made before those fields existed stay valid)."""
-    out = {"type": type(settings).__name__}
-    for f in dataclasses.fields(settings):
-        val = getattr(settings, f.name)
-        if f.metadata.get("omit_default") and val == f.default:
-            continue
-        out[f.name] = val.to_json() if isinstance(val, Projection) else val
-    return out
-
-
-# --------------------------------------------------------------------------------------------
-# A small dataset for tests
-# --------------------------------------------------------------------------------------------
-def make_test_dataset(
-    out_dir: str | Path,
-    scene: str = "office",
-    nx: int = 3,
-    ny: int = 3,
-    spacing: float = 0.5,
-    width: int = 256,
-    seed: int = 0,
-    headings: str = "random",
-    projection: Projection | None = None,
-    compass_noise_deg: float = 2.0,
-    overwrite: bool = False,
-) -> Path:
-    """Render a small grid dataset in seconds, for tests of the other stages.
-
-    ``scene`` is ``"office"`` (the furnished office, seeded by ``seed``) or ``"walls"`` (the
-    paper's world 1 with 400 blobs of radius 0.06 m, large enough to be seen at small widths).
-    The grid is centred on the scene's home, headings ``"random"`` or ``"fixed"`` (north),
-    equirectangular by default, JPEG quality 95, rendered in this process.
-    """
-    if scene == "office":
-        scene_settings: SceneSettings = OfficeSettings(seed=seed)
-    elif scene == "walls":
-        scene_settings = WallsSettings(n_features=400, feature_radius=0.06, seed=seed)
-    else:
-        raise AlvimgError(f"scene={scene!r} must be 'office' or 'walls'")
-    cs = CaptureSettings(
-        layout="grid",
-        nx=nx,
-        ny=ny,
-        spacing=spacing,
-        headings=headings,
-        compass_noise_deg=compass_noise_deg,
-        jpeg_quality=95,
-        seed=seed,
-    )
-    rs = RenderSettings(width=width, projection=projection or Projection())
-    return render_dataset(out_dir, scene_settings, cs, rs, workers=1, overwrite=overwrite)
+    return scene_obj, captures
 
 
 __all__ = [
     "Capture",
     "CaptureSettings",
+    "CaptureJob",
     "MeshSettings",
     "build_scene",
     "clearance_ok",
     "feature_labels",
-    "make_test_dataset",
     "plan_captures",
-    "render_dataset",
+    "plan_render",
+    "render_job",
 ]
