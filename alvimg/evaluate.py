@@ -23,7 +23,13 @@ from alvimg.conventions import angular_error
 from alvimg.dataset import Dataset
 from alvimg.errors import AlvimgError, DatasetError
 from alvimg.features import FeatureSettings, MatchSettings
-from alvimg.homing import DEFAULT_METHODS, IMAGE_METHODS, MATCH_METHODS, resolve_methods
+from alvimg.homing import (
+    DEFAULT_METHODS,
+    IMAGE_METHODS,
+    MATCH_METHODS,
+    METHODS,
+    resolve_methods,
+)
 from alvimg.matching import (
     MIN_KEYPOINTS,
     FeaturesAndPairs,
@@ -155,6 +161,10 @@ class EvaluateSettings:
     def __post_init__(self) -> None:
         if self.align not in ALIGN_MODES:
             raise AlvimgError(f"--align {self.align!r} is not one of {', '.join(ALIGN_MODES)}")
+        if self.method not in METHODS:  # one method: 'all' and 'default' belong to --methods
+            raise AlvimgError(
+                f"--method {self.method!r} is not a homing method; one of: {', '.join(METHODS)}"
+            )
         methods = resolve_methods((self.method, *resolve_methods(self.methods)))
         object.__setattr__(self, "methods", methods)
         check_numbers(self, self.number_rules)

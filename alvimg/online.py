@@ -139,15 +139,15 @@ class HomingResult:
                 f"matches {self.n_matches} ({self.n_inliers} inliers)"
             )
         world = (
-            f"{np.rad2deg(self.bearing_world_rad):6.1f} deg (world)"
+            f"{np.rad2deg(self.bearing_world_rad):6.1f}° (world)"
             if np.isfinite(self.bearing_world_rad)
-            else "   n/a (world)"
+            else "   n/a  (world)"
         )
         conf = f" conf {self.confidence:.2f}" if np.isfinite(self.confidence) else ""
         # Inliers exist only where a rotation was estimated (features alignment).
         inliers = f" ({self.n_inliers} inliers)" if self.align == "features" else ""
         return (
-            f"home {world}  {np.rad2deg(self.bearing_robot_rad):6.1f} deg (robot)  "
+            f"home {world}  {np.rad2deg(self.bearing_robot_rad):6.1f}° (robot)  "
             f"|ALV| {self.alv_length:.4f}  align {self.align}{conf}  "
             f"features {self.n_features}  matches {self.n_matches}{inliers}"
         )
@@ -278,7 +278,7 @@ class HomingAgent:
             raise AlvimgError(
                 "align=compass needs the home heading and the current heading "
                 f"(home {np.rad2deg(self.home_heading_rad):.1f}, current "
-                f"{np.rad2deg(heading_rad):.1f} deg); try align=features or visual"
+                f"{np.rad2deg(heading_rad):.1f}°); try align=features or visual"
             )
 
         matches = np.zeros((0, 2), np.intp)

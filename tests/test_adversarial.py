@@ -545,7 +545,7 @@ def test_huge_panorama_is_read_at_the_working_size_with_bounded_memory(tiny, tmp
     )
     rc, out, *_, peak_kb = done.stdout.strip().splitlines()
     assert rc == "0", done.stdout
-    assert out.startswith("home ") and "deg (robot)" in out, done.stdout
+    assert out.startswith("home ") and "° (robot)" in out, done.stdout
     assert int(peak_kb) < 2_000_000, f"peak RSS {int(peak_kb) / 1e6:.2f} GB"
 
 

@@ -8,6 +8,7 @@ from click.testing import CliRunner
 
 from alvimg.cli import cli
 from alvimg.dataset import load_dataset
+from alvimg.logs import import_source
 
 OFFICE_GRID = str(Path(__file__).resolve().parents[1] / "datasets" / "office_grid")
 
@@ -41,8 +42,14 @@ def test_export_refuses_existing_and_unknown_suffix(tmp_path):
     existing.write_bytes(b"keep me")
     result = runner.invoke(cli, ["export", OFFICE_GRID, "-o", str(existing)])
     assert result.exit_code == 2
-    assert "exists" in result.output
+    assert "exists; pass --overwrite" in result.output
     assert existing.read_bytes() == b"keep me"
+    folder = tmp_path / "notes.db3"
+    folder.mkdir()
+    (folder / "mine.txt").write_text("keep")
+    result = runner.invoke(cli, ["export", OFFICE_GRID, "-o", str(folder), "--overwrite"])
+    assert result.exit_code == 2 and "not a ROS 2 bag" in result.output
+    assert (folder / "mine.txt").read_text() == "keep"
     result = runner.invoke(cli, ["export", OFFICE_GRID, "-o", str(tmp_path / "run.xyz")])
     assert result.exit_code == 2
     assert "--storage" in result.output
@@ -65,3 +72,13 @@ def test_export_positional_out_still_works_with_a_deprecation_line(tmp_path):
     assert f"{bag}: 35 frames (mcap) from office_grid" in result.output
     result = CliRunner().invoke(cli, ["export", OFFICE_GRID, str(bag), "-o", str(bag)])
     assert result.exit_code == 2 and "give the output once" in result.output
+
+
+def test_export_overwrite_replaces_an_existing_bag(tmp_path):
+    pytest.importorskip("rosbags")
+    old = tmp_path / "run.bag"
+    old.write_bytes(b"an earlier export")
+    result = CliRunner().invoke(cli, ["export", OFFICE_GRID, "-o", str(old), "--overwrite"])
+    assert result.exit_code == 0, result.output
+    assert old.read_bytes() != b"an earlier export"
+    assert len(load_dataset(import_source(old, tmp_path / "back"))) == 35

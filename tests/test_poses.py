@@ -383,7 +383,7 @@ def test_cli_end_to_end_native(grid, tmp_path):
     # A rerun with the same settings reuses the result.
     res = CliRunner().invoke(cli, ["-q", "poses", str(grid), "--out", str(out), *ONE_THREAD])
     assert res.exit_code == 0 and "up to date" in res.output
-    # --force redoes the alignment and outputs from the kept features, matches and model.
+    # --overwrite redoes the alignment and outputs from the kept features, matches and model.
     work = next((out / "work").iterdir())
 
     def stages():  # stage markers and the mapper's models (the database is opened to be read)
@@ -396,7 +396,7 @@ def test_cli_end_to_end_native(grid, tmp_path):
     kept = stages()
     assert any(p.name == "models.json" for p in kept)
     res = CliRunner().invoke(
-        cli, ["-q", "poses", str(grid), "--out", str(out), "--force", *ONE_THREAD]
+        cli, ["-q", "poses", str(grid), "--out", str(out), "--overwrite", *ONE_THREAD]
     )
     assert res.exit_code == 0 and "9/9 captures registered" in res.output
     assert stages() == kept
@@ -671,14 +671,15 @@ def test_damaged_database_is_recomputed(grid, finished, tmp_path):
     database = next((out / "work").iterdir()) / "database.db"
     with sqlite3.connect(database) as db:  # one capture's descriptors go missing
         db.execute("DELETE FROM descriptors WHERE image_id = 3")
-    res = poses_cli(grid, out, "--force")
+    res = poses_cli(grid, out, "--overwrite")
     assert res.exit_code == 0, res.output
     assert "descriptors" in res.output and "recomputing" in res.output
     assert "9/9 captures registered" in res.output
     with open(database, "r+b") as f:  # a truncated database file
         f.truncate(database.stat().st_size // 3)
-    res = poses_cli(grid, out, "--force")
+    res = poses_cli(grid, out, "--force")  # the old spelling of --overwrite
     assert res.exit_code == 0, res.output
+    assert "warning: --force is deprecated; use --overwrite" in res.output
     assert "not a readable COLMAP database" in res.output and "9/9 captures" in res.output
     check_accuracy(read_poses(out / "poses.csv"), grid)
 
@@ -690,14 +691,14 @@ def test_damaged_models_are_mapped_again(grid, finished, tmp_path):
     record = json.loads((models / "models.json").read_text())
     record["models"].append(7)  # names a model that is not there
     (models / "models.json").write_text(json.dumps(record))
-    res = poses_cli(grid, out, "--force")
+    res = poses_cli(grid, out, "--overwrite")
     assert res.exit_code == 0, res.output
     assert "model 7 is listed but has no files" in res.output
     assert "9/9 captures registered" in res.output
     points = next(models.glob("*/points3D.bin"))
     with open(points, "r+b") as f:
         f.truncate(points.stat().st_size // 2)
-    res = poses_cli(grid, out, "--force")
+    res = poses_cli(grid, out, "--overwrite")
     assert res.exit_code == 0, res.output
     assert "points3D.bin is changed" in res.output and "9/9 captures registered" in res.output
     check_accuracy(read_poses(out / "poses.csv"), grid)

@@ -43,7 +43,7 @@ def test_known_values_keep_their_format():
 
 
 def test_replay_csv_leaves_unknowns_empty(office, tmp_path):
-    run("replay", office, "-o", tmp_path / "r", "--no-plot", "-j", "1")
+    run("replay", office, "-o", tmp_path / "r", "--no-figures", "-j", "1")
     values = cells(tmp_path / "r" / "homing.csv")
     assert no_nan(values), [c for c in values if "nan" in c.lower()][:5]
     assert "" in values  # compass alignment has no confidence: the cells are there, empty

@@ -67,6 +67,8 @@ class LazyGroup(click.Group):
         command = getattr(mod, attr, None)
         if command is not None and name in SHORT_HELP:
             command.short_help = SHORT_HELP[name]
+        if command is not None:
+            _add_global_options(command)
         return command
 
     def invoke(self, ctx):
@@ -107,6 +109,42 @@ class LazyGroup(click.Group):
         if not standalone_mode:
             return rv
         sys.exit(rv if isinstance(rv, int) else 0)
+
+
+def _quiet(ctx, param, value) -> None:
+    if value:
+        setup_logging(-1)
+        set_progress(False)
+
+
+def _verbose(ctx, param, value) -> None:
+    if value:
+        setup_logging(value)
+
+
+# The group's options, also accepted after the command (``alvimg evaluate DS -q``).
+GLOBAL_OPTIONS = (
+    ("-q", "--quiet", {"is_flag": True, "callback": _quiet}),
+    ("-v", "--verbose", {"count": True, "callback": _verbose}),
+)
+
+
+def _add_global_options(command: click.Command) -> None:
+    """Give ``command`` (every command of a group) the group's -q/-v, once."""
+    for sub in command.commands.values() if isinstance(command, click.Group) else [command]:
+        if any("--quiet" in p.opts for p in sub.params):
+            continue
+        for short, long, kw in GLOBAL_OPTIONS:
+            sub.params.append(
+                click.Option(
+                    [short, long],
+                    expose_value=False,
+                    is_eager=True,
+                    help="As before the command: "
+                    + ("only warnings and errors." if long == "--quiet" else "more log output."),
+                    **kw,
+                )
+            )
 
 
 def os_error_text(exc: OSError) -> str:

@@ -13,7 +13,7 @@ from pathlib import Path
 import click
 
 from alvimg.errors import AlvimgError
-from alvimg.validate import WORKERS, Number
+from alvimg.validate import LATITUDE, WORKERS, Number
 
 
 def deprecated(old: str, new: str) -> None:
@@ -201,3 +201,56 @@ def vertical_fov(new, old, old_flag: str = "--vfov"):
         deprecated(f"{old_flag} LO HI", "--vertical-fov LO HI")
         new = old
     return None if new is None else tuple(float(a) for a in new)
+
+
+def projection_options(f):
+    """``--projection`` and ``--vertical-fov LO HI`` of a command whose SOURCE can be a robot
+    log: how the log's panoramas are imported (a dataset folder's dataset.json says it)."""
+    from alvimg.conventions import PROJECTIONS
+
+    f = click.option(
+        "--vertical-fov",
+        "vertical_fov_deg",
+        type=NumberType(LATITUDE),
+        nargs=2,
+        default=None,
+        metavar="LO HI",
+        help="A log's panoramas: latitude of the bottom and top image edges, degrees "
+        "(needed for cylindrical).",
+    )(f)
+    return click.option(
+        "--projection",
+        type=click.Choice(PROJECTIONS),
+        default=None,
+        help="A log's panoramas: their projection [default: equirectangular, full sphere].",
+    )(f)
+
+
+def is_log_source(source) -> bool:
+    """:func:`alvimg.logs.is_log`, without importing the log readers (a fifth of a command's
+    start-up) for a dataset folder."""
+    from alvimg.dataset import CAPTURES_CSV
+
+    if (Path(source) / CAPTURES_CSV).is_file():
+        return False
+    from alvimg.logs import is_log
+
+    return is_log(source)
+
+
+def log_import_settings(source, projection: str | None, vertical_fov_deg):
+    """The :class:`~alvimg.logs.ImportSettings` of ``--projection``/``--vertical-fov`` for a
+    log SOURCE (None when neither is given); an error for a source that is not a log."""
+    if projection is None and not vertical_fov_deg:
+        return None
+    if not is_log_source(source):
+        raise AlvimgError(
+            f"{source}: --projection/--vertical-fov describe a robot log's panoramas; a "
+            "dataset folder's projection is in its dataset.json"
+        )
+    from alvimg.logs import ImportSettings
+
+    return ImportSettings(
+        projection=projection or "equirectangular",
+        vertical_fov_deg=tuple(vertical_fov_deg) if vertical_fov_deg else None,
+    )

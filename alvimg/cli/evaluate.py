@@ -15,8 +15,14 @@ from pathlib import Path
 import click
 
 from alvimg.align import ALIGN_MODES, AlignSettings
-from alvimg.cli.common import number, resolve_workers, workers_option
-from alvimg.dataset import CAPTURES_CSV
+from alvimg.cli.common import (
+    is_log_source,
+    log_import_settings,
+    number,
+    projection_options,
+    resolve_workers,
+    workers_option,
+)
 from alvimg.evaluate import (
     EVALUATE_ALIGNMENT,
     EVALUATE_FEATURES,
@@ -71,6 +77,7 @@ def _mask(ctx, param, value):
 )
 @click.option(
     "--method",
+    type=click.Choice(tuple(METHODS)),
     default=_E.method,
     show_default=True,
     help="Headline homing method (scored with --methods), one of: "
@@ -239,13 +246,25 @@ def _mask(ctx, param, value):
     help="Run features and matching on Dask: 'local' (a LocalCluster of --workers) or "
     "tcp://HOST:8786 (workers need the dataset and --out at the same paths).",
 )
+@projection_options
 @click.option(
     "--figures/--no-figures",
     default=_E.figures,
     show_default=True,
     help="Draw the figures and write report.md.",
 )
-def evaluate(source, out, cache, homes_from, workers, scheduler, match_max_features, **options):
+def evaluate(
+    source,
+    out,
+    cache,
+    homes_from,
+    workers,
+    scheduler,
+    match_max_features,
+    projection,
+    vertical_fov_deg,
+    **options,
+):
     """Score homing over SOURCE: a dataset folder (captures.csv), or GPano photos.
 
     Every capture is a home in turn (or --home ID); the homing direction at every other
@@ -262,11 +281,12 @@ def evaluate(source, out, cache, homes_from, workers, scheduler, match_max_featu
     )
     workers = resolve_workers(workers)
     src = list(source) if len(source) > 1 else source[0]
-    if len(source) == 1 and _is_log(src):  # a robot log: imported once, into the stage cache
+    imported = log_import_settings(source[0], projection, vertical_fov_deg)
+    if len(source) == 1 and (imported or is_log_source(src)):  # a log: imported once, cached
         from alvimg.logs import as_dataset
 
         out = out or default_out_dir(Path(src).stem)
-        src = as_dataset(src, (cache or out / ".alvimg_cache") / "imports")
+        src = as_dataset(src, (cache or out / ".alvimg_cache") / "imports", imported)
     if len(homes_from) > 1:
         table = run_cross_conditions(
             [src, *homes_from], settings, out_dir=out, cache_dir=cache, workers=workers
@@ -299,13 +319,3 @@ def evaluate(source, out, cache, homes_from, workers, scheduler, match_max_featu
         + ("report.md, " if result.report else "")
         + "pairs.csv, metrics.json"
     )
-
-
-def _is_log(source) -> bool:
-    """:func:`alvimg.logs.is_log`, without importing the log readers (a fifth of evaluate's
-    start-up) for a dataset folder."""
-    if (Path(source) / CAPTURES_CSV).is_file():
-        return False
-    from alvimg.logs import is_log
-
-    return is_log(source)

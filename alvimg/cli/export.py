@@ -50,8 +50,19 @@ STORAGE_OF_SUFFIX = {".bag": "ros1", ".mcap": "mcap", ".db3": "sqlite3"}
     type=float,
     help="Seconds between frames where the dataset has no t column.",
 )
+@click.option(
+    "--overwrite",
+    is_flag=True,
+    help="Replace an existing bag OUT (a bag folder only if it holds a ROS 2 bag's "
+    "metadata.yaml), once the new one is complete.",
+)
 def export_cmd(
-    dataset: Path, old_out: Path | None, out: Path | None, storage: str | None, **options
+    dataset: Path,
+    old_out: Path | None,
+    out: Path | None,
+    storage: str | None,
+    overwrite: bool,
+    **options,
 ) -> None:
     """Write DATASET as a robot log (-o OUT): one CompressedImage per capture (the image
     file's bytes) and an Odometry pose at the same stamp (REP-103: yaw = 90 - heading).
@@ -75,8 +86,10 @@ def export_cmd(
                 f"{out}: cannot tell the bag format from the name; end it in .bag, .mcap or "
                 f".db3, or pass --storage {'|'.join(STORAGES)}"
             )
-    if out.exists():
-        raise AlvimgError(f"{out} exists; a bag is never overwritten (remove it or pick a name)")
+    if out.exists() and not overwrite:
+        raise AlvimgError(f"{out} exists; pass --overwrite to replace it, or pick another name")
+    if out.is_dir() and not (out / "metadata.yaml").is_file():
+        raise AlvimgError(f"{out}: a folder that is not a ROS 2 bag; it is never replaced")
     ds = load_dataset(dataset)
     # Written inside a temporary folder beside OUT (so that a ROS 2 bag's files carry OUT's
     # name) and moved into place when complete: a failed export leaves no half bag behind.
@@ -85,6 +98,10 @@ def export_cmd(
     staging.mkdir(parents=True)
     try:
         write_dataset_bag(ds, staging / out.name, storage, **dataclasses.asdict(settings))
+        if out.is_dir() and not out.is_symlink():  # a ROS 2 bag folder (checked above)
+            shutil.rmtree(out)
+        elif out.exists():  # a file (os.replace cannot put a bag folder in its place)
+            out.unlink()
         os.replace(staging / out.name, out)
     finally:
         shutil.rmtree(staging, ignore_errors=True)

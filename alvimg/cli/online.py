@@ -7,7 +7,16 @@ from pathlib import Path
 
 import click
 
-from alvimg.cli.common import NumberType, number, resolve_workers, setting, workers_option
+from alvimg.cli.common import (
+    NumberType,
+    deprecated,
+    log_import_settings,
+    number,
+    projection_options,
+    resolve_workers,
+    setting,
+    workers_option,
+)
 from alvimg.conventions import PROJECTIONS, Projection
 from alvimg.features import FeatureSettings
 from alvimg.homing import METHOD_INFO
@@ -151,7 +160,9 @@ def home(
 @click.option(
     "--no-headings", is_flag=True, help="Ignore the log's headings (align by features instead)."
 )
-@click.option("--no-plot", is_flag=True, help="Skip homing.png.")
+@click.option("--no-figures", is_flag=True, help="Skip the figure (homing.png).")
+@click.option("--no-plot", "old_no_plot", is_flag=True, hidden=True, help="Use --no-figures.")
+@projection_options
 @workers_option("Processes for feature extraction: N, or 0 or -1 for every core")
 @_common
 def replay(
@@ -160,7 +171,10 @@ def replay(
     out_dir,
     cache_dir,
     no_headings: bool,
-    no_plot: bool,
+    no_figures: bool,
+    old_no_plot: bool,
+    projection,
+    vertical_fov_deg,
     workers,
     method: str,
     align: str,
@@ -169,6 +183,9 @@ def replay(
     database, TUM or EuRoC folder) and write homing.csv and homing.png."""
     from alvimg.online import replay as run_replay
 
+    if old_no_plot:
+        deprecated("--no-plot", "--no-figures")
+        no_figures = True
     out_dir = out_dir or Path(f"{source.stem if source.is_file() else source.name}_replay")
     result = run_replay(
         source,
@@ -178,13 +195,14 @@ def replay(
         cache_dir,
         use_headings=not no_headings,
         workers=resolve_workers(workers),
-        plot=not no_plot,
+        plot=not no_figures,
+        import_settings=log_import_settings(source, projection, vertical_fov_deg),
     )
     summary = f"{result.csv_path}: {result.n_frames} frames homed to {result.home_id}"
     if not math.isnan(result.mean_error_deg):  # the log has positions
         summary += (
-            f"; angular error mean {result.mean_error_deg:.1f} deg, "
-            f"median {result.median_error_deg:.1f} deg"
+            f"; angular error mean {result.mean_error_deg:.1f}°, "
+            f"median {result.median_error_deg:.1f}°"
         )
     if result.n_no_direction:
         summary += f"; no direction at {result.n_no_direction} frame(s) (alignment abstained)"

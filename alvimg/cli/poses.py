@@ -6,7 +6,16 @@ from pathlib import Path
 
 import click
 
-from alvimg.cli.common import NumberType, deprecated, number, resolve_workers, workers_option
+from alvimg.cli.common import (
+    NumberType,
+    deprecated,
+    is_log_source,
+    log_import_settings,
+    number,
+    projection_options,
+    resolve_workers,
+    workers_option,
+)
 from alvimg.poses import EXTRACTORS, MAPPERS, MATCHINGS, ROUTES, PoseSettings
 from alvimg.validate import WORKERS
 
@@ -117,12 +126,23 @@ from alvimg.validate import WORKERS
     "each other) with a warning, instead of exit status 2.",
 )
 @click.option(
-    "--force",
+    "--overwrite",
     is_flag=True,
     help="Recompute the alignment and outputs even if a finished result exists "
     "(features, matches and models in the cache are still reused).",
 )
-def poses(dataset: Path, out: Path | None, force: bool, old_threads: int | None, **options) -> None:
+@click.option("--force", "old_force", is_flag=True, hidden=True, help="Use --overwrite.")
+@projection_options
+def poses(
+    dataset: Path,
+    out: Path | None,
+    overwrite: bool,
+    old_force: bool,
+    old_threads: int | None,
+    projection,
+    vertical_fov_deg,
+    **options,
+) -> None:
     """Recover every capture's pose from the panoramas with COLMAP (pycolmap, CPU).
 
     The result is put into the dataset's frame (gravity from the upright panoramas and the
@@ -140,11 +160,20 @@ def poses(dataset: Path, out: Path | None, force: bool, old_threads: int | None,
         deprecated("--threads", "-j/--workers")
         options["num_threads"] = old_threads
     options["num_threads"] = resolve_workers(options["num_threads"], every_core=-1)
+    if old_force:
+        deprecated("--force", "--overwrite")
+        overwrite = True
     settings = PoseSettings(**options)
+    imported = log_import_settings(dataset, projection, vertical_fov_deg)
+    if imported or is_log_source(dataset):  # a robot log: imported once, into --out
+        from alvimg.logs import as_dataset
+
+        out = out if out is not None else Path(f"{dataset.stem}_poses")
+        dataset = as_dataset(dataset, out / "imports", imported)
     ds = load_dataset(dataset)
     out = out if out is not None else default_out_dir(ds)
-    if not force and cached_poses(ds, out, settings) is not None:
-        click.echo(f"up to date: {out / 'poses.csv'} (use --force to redo the alignment)")
+    if not overwrite and cached_poses(ds, out, settings) is not None:
+        click.echo(f"up to date: {out / 'poses.csv'} (use --overwrite to redo the alignment)")
         report = json.loads((out / "report.json").read_text(encoding="utf-8"))
         check_quality(report, settings, out)
     else:
@@ -174,7 +203,7 @@ def _summary(report: dict, out: Path) -> None:
         h = report["given_headings"]
         click.echo(
             f"headings vs captures.csv {h.get('source', '')}: median "
-            f"{h['median_diff_deg']:.2f} deg, max {h['max_diff_deg']:.2f} deg"
+            f"{h['median_diff_deg']:.2f}°, max {h['max_diff_deg']:.2f}°"
         )
     if report["other_models"]:
         click.echo(
