@@ -29,18 +29,7 @@ _WARNED_SIZES: set = set()  # (projection, width, height) of strips already warn
 # --------------------------------------------------------------------------------------------
 # Angles and headings
 # --------------------------------------------------------------------------------------------
-MAX_ABS_HEADING_DEG = 1e5  # larger headings are input errors (float rounding alone moves them)
-
-
-def check_heading_deg(value: float, where: str = "heading") -> float:
-    """A heading in degrees, checked to be finite and within +-MAX_ABS_HEADING_DEG."""
-    value = float(value)
-    if not np.isfinite(value) or abs(value) > MAX_ABS_HEADING_DEG:
-        raise AlvimgError(
-            f"{where} {value:g}: a heading must be a finite number of degrees within "
-            f"+-{MAX_ABS_HEADING_DEG:g}"
-        )
-    return value
+MAX_ABS_HEADING_DEG = 1e5  # larger headings are input errors (alvimg.validate.DEGREES)
 
 
 def wrap_2pi(angle_rad):

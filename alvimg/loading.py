@@ -10,6 +10,7 @@ carries Google's GPano tags (projection, heading of the image centre, cropped ar
 from __future__ import annotations
 
 import hashlib
+import math
 import re
 import sys
 import threading
@@ -440,9 +441,12 @@ def read_gpano(path: str | Path) -> GPano | None:
         if name not in tags:
             return default
         try:
-            return float(tags[name])
+            value = float(tags[name])
         except ValueError:
             raise DatasetError(f"{path}: GPano {name}={tags[name]!r} is not a number") from None
+        if not math.isfinite(value):
+            raise DatasetError(f"{path}: GPano {name}={tags[name]!r} is not a finite number")
+        return value
 
     full_w = int(number("FullPanoWidthPixels", 0))
     full_h = int(number("FullPanoHeightPixels", 0))

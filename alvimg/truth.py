@@ -17,10 +17,10 @@ from pathlib import Path
 import numpy as np
 
 from alvimg.conventions import compass_from_xy
-from alvimg.dataset import Dataset, csv_records, warn_if_radians
+from alvimg.dataset import COLUMN_RULES, Dataset, csv_records, parse_number, warn_if_radians
 from alvimg.errors import AlvimgError
 from alvimg.utils import logger
-from alvimg.validate import DEGREES
+from alvimg.validate import DEGREES, FINITE
 
 POSES_CSV = "poses.csv"
 POSES_COLUMNS = ("id", "x", "y", "z", "heading", "registered", "reproj_error", "observations")
@@ -83,14 +83,14 @@ def read_poses_table(path: str | Path) -> PosesTable:
                 f"{path}: line {line}: registered={cell!r} must be one of 1/0, true/false, yes/no"
             )
         for c in _NUMBERS:
-            text = (row.get(c) or "").strip()
-            try:
-                cols[c][k] = float(text) if text else math.nan
-            except ValueError:
-                if registered[k]:
-                    raise AlvimgError(
-                        f"{path}: line {line}: {c}={text!r} is not a number"
-                    ) from None
+            text = row.get(c) or ""
+            if registered[k]:  # captures.csv's rules: finite, in range
+                cols[c][k] = parse_number(text, path, line, c, COLUMN_RULES.get(c, FINITE))
+            else:  # an unregistered row may hold anything; it is not used
+                try:
+                    cols[c][k] = float(text) if text.strip() else math.nan
+                except ValueError:
+                    cols[c][k] = math.nan
     registered &= np.isfinite(cols["x"]) & np.isfinite(cols["y"])
     return PosesTable(
         ids=[r["id"].strip() for r in rows],

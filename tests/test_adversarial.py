@@ -493,6 +493,15 @@ def test_full_disk_is_one_no_space_line_in_every_command(tiny, tiny_disk, comman
     if command == "export":
         out.mkdir()
     one_error(*run(*FULL_DISK_COMMANDS[command](tiny, out)), "No space left on device")
+    fds = Path("/proc/self/fd")
+    if fds.is_dir():  # nothing left open on the full disk (it could not be unmounted)
+        targets = []
+        for fd in fds.iterdir():
+            try:
+                targets.append(os.readlink(fd))
+            except OSError:
+                continue
+        assert not [t for t in targets if t.startswith(str(tiny_disk))], targets
 
 
 def test_read_only_out_is_one_error(tiny, read_only_disk):

@@ -182,3 +182,11 @@ def test_photo_without_gpano_or_partial_width_is_an_error(tmp_path):
 def test_safe_name_is_flat_and_unique():
     a, b = safe_name("a/b.png"), safe_name("a_b.png")
     assert "/" not in a and a != b
+
+
+@pytest.mark.parametrize("heading", ["nan", "inf"])
+def test_gpano_numbers_must_be_finite(tmp_path, heading):
+    path = tmp_path / "p.jpg"
+    jpeg_with_xmp(path, grey_pattern(), gpano_xmp(heading=heading))
+    with pytest.raises(DatasetError, match=f"PoseHeadingDegrees='{heading}' is not a finite"):
+        read_gpano(path)

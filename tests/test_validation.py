@@ -9,6 +9,7 @@ the rule (a plain ``type=float``) fails here.
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import shutil
 from pathlib import Path
@@ -380,3 +381,37 @@ def test_render_positions_csv_follows_the_captures_csv_rules(tmp_path, table, ne
     positions.write_text(table)
     args = ["render", "walls", "-o", tmp_path / "w", "--width", "64", "--layout", "csv"]
     one_error([*args, "--positions", positions, "--headings", "given"], "positions.csv", needle)
+
+
+@pytest.mark.parametrize("cell, needle", [("inf", "is not finite"), ("1e300", "is out of range")])
+def test_poses_csv_numbers_follow_the_captures_csv_rules(tmp_path, cell, needle):
+    from alvimg.truth import read_poses_table
+
+    path = tmp_path / "poses.csv"
+    header = "id,x,y,z,heading,registered,reproj_error,observations\n"
+    path.write_text(header + f"a,0,0,0,{cell},1,0.5,10\nb,1,1,0,{cell},0,,\n")
+    with pytest.raises(AlvimgError, match=f"line 2: heading='{cell}' {needle}"):
+        read_poses_table(path)
+    path.write_text(header + f"a,0,0,0,10,1,0.5,10\nb,1,1,0,{cell},0,,\n")  # unregistered
+    assert read_poses_table(path).registered.tolist() == [True, False]
+
+
+def test_sweep_homes_from_is_checked_when_the_spec_is_read(tmp_path, office):
+    import csv as csv_module
+
+    other = tmp_path / "other"
+    shutil.copytree(office, other)
+    with open(other / "captures.csv", newline="") as f:
+        rows = list(csv_module.DictReader(f))
+    for row in rows:
+        row["id"] = "other_" + row["id"]
+    with open(other / "captures.csv", "w", newline="") as f:
+        writer = csv_module.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    meta = json.loads((other / "dataset.json").read_text())
+    meta["home"] = "other_" + meta["home"]
+    (other / "dataset.json").write_text(json.dumps(meta))
+    spec = tmp_path / "s.toml"
+    spec.write_text(SPEC_HEAD.format(office) + f'homes_from = "{other}"\n')
+    one_error(["sweep", spec, "--dry-run"], f"{spec}: datasets[0]", "shares 0 capture id(s)")

@@ -115,21 +115,21 @@ def home(
     """
     import numpy as np
 
-    from alvimg.conventions import Projection, check_heading_deg
+    from alvimg.conventions import Projection
     from alvimg.online import HomingAgent
     from alvimg.utils import to_json
 
-    def rad(deg, option):
-        return None if deg is None else float(np.deg2rad(check_heading_deg(deg, option)))
+    def rad(deg):  # checked by the option's rule (finite, within +-1e5 degrees)
+        return None if deg is None else float(np.deg2rad(deg))
 
     fov = tuple(vertical_fov_deg) if vertical_fov_deg else Projection().vertical_fov_deg
     agent = HomingAgent(
         snapshot,
-        rad(home_heading_deg, "--home-heading"),
+        rad(home_heading_deg),
         Projection(projection, fov),
         _settings(method, align, max_width),
     )
-    result = agent.home_direction(current, rad(heading_deg, "--heading"))
+    result = agent.home_direction(current, rad(heading_deg))
     # to_json writes NaN as null: "NaN" is not JSON.
     click.echo(to_json(result.to_json(), indent=None) if as_json else result.line())
 

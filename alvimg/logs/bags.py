@@ -376,8 +376,23 @@ class BagWriter:
         self._writer.open()
         return self
 
-    def __exit__(self, *exc) -> None:
-        self._writer.close()
+    def __exit__(self, exc_type, *exc) -> None:
+        if exc_type is None:
+            try:
+                self._writer.close()  # writes what rosbags buffered, then the index
+                return
+            except BaseException:
+                self._abort()
+                raise
+        self._abort()
+
+    def _abort(self) -> None:
+        """After a failed write (a full disk): close the files without an index, so none stays
+        open; the first error is the one reported."""
+        try:
+            self._writer.abort()
+        except Exception:  # noqa: BLE001 - a second error from a broken writer
+            pass
 
     def _T(self, name: str):
         return self._ts.types[name]
@@ -538,12 +553,23 @@ def write_dataset_bag(
     images are copied byte for byte; others are re-encoded as PNG. ``heading_column`` may name
     an extra column (e.g. ``heading_true`` of rendered datasets).
     """
-    import cv2
 
     ExportSettings(image_topic, pose_topic, heading_column, period_s)  # validates them
     path = Path(path)
     heading_deg = dataset.number_column(heading_column, DEGREES)
     z = np.nan_to_num(dataset.z)
+    try:
+        _write_frames(dataset, path, storage, image_topic, pose_topic, heading_deg, z, period_s)
+    except OSError as exc:
+        if exc.filename is not None:
+            raise
+        raise OSError(exc.errno, exc.strerror, str(path)) from exc  # rosbags' writes name none
+    return path
+
+
+def _write_frames(dataset, path, storage, image_topic, pose_topic, heading_deg, z, period_s):
+    import cv2
+
     with BagWriter(path, storage) as bag:
         for i in range(len(dataset)):
             t = dataset.t[i] if np.isfinite(dataset.t[i]) else i * period_s
@@ -560,4 +586,3 @@ def write_dataset_bag(
                 bag.odometry(
                     pose_topic, t, (dataset.x[i], dataset.y[i], z[i]), np.deg2rad(heading_deg[i])
                 )
-    return path

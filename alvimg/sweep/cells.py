@@ -54,6 +54,7 @@ from alvimg.sweep.perturb import (
     roll_columns,
     rotation_rad,
 )
+from alvimg.sweep.spec import paired_by_id
 
 
 @dataclass
@@ -94,21 +95,11 @@ def prepare(path: str, homes_from: str = "", poses: str = "given", cache_dir=Non
     Only captures present in both are used; their order is ``path``'s.
     """
     from alvimg.dataset import load_dataset
-    from alvimg.errors import DatasetError
 
     current = load_dataset(path)
     home = load_dataset(homes_from) if homes_from else current
     if homes_from:
-        shared = [i for i, cid in enumerate(current.ids) if cid in set(home.ids)]
-        if len(shared) < 2:
-            raise DatasetError(
-                f"{homes_from}: shares {len(shared)} capture id(s) with {path}; homes_from "
-                f"needs the same capture ids"
-            )
-        current = current.subset(shared)
-        home = home.subset([home.index(cid) for cid in current.ids])
-        if home.projection != current.projection:
-            raise DatasetError(f"{homes_from}: projection differs from {path}'s")
+        current, home = paired_by_id(current, home)
     p_home = load_poses(home, "given", cache_dir)
     p_cur = load_poses(current, poses, cache_dir)
     combined = _combine(home, current)

@@ -209,11 +209,12 @@ def load_spec(path: str | Path) -> SweepSpec:
             if t.get("poses", "given") == "given"
             else resolve(t["poses"]),
         )
-        for folder in filter(None, (d.path, d.homes_from)):
-            try:
-                load_dataset(folder, check_images=True)
-            except AlvimgError as exc:
-                raise AlvimgError(f"{where}: {exc}") from None
+        try:  # every check a cell makes on its datasets, before any cell runs
+            loaded = [load_dataset(f, check_images=True) for f in (d.path, d.homes_from) if f]
+            if d.homes_from:
+                paired_by_id(*loaded)
+        except AlvimgError as exc:
+            raise AlvimgError(f"{where}: {exc}") from None
         if d.poses != "given" and not Path(d.poses).is_file():
             raise AlvimgError(f"{where}: poses file {d.poses} does not exist")
         datasets.append(d)
@@ -281,6 +282,24 @@ def load_spec(path: str | Path) -> SweepSpec:
         score=_settings(ScoreSettings, raw.get("score", {}), f"{source}: [score]"),
         point_world=resolve(compare.get("point_world", "")),
     )
+
+
+def paired_by_id(current, home):
+    """``current`` and ``home`` datasets reduced to the capture ids both have, in
+    ``current``'s order; an error unless at least 2 are shared and the projections agree."""
+    from alvimg.errors import DatasetError
+
+    shared = [i for i, cid in enumerate(current.ids) if cid in set(home.ids)]
+    if len(shared) < 2:
+        raise DatasetError(
+            f"{home.root}: shares {len(shared)} capture id(s) with {current.root}; homes_from "
+            "needs the same capture ids"
+        )
+    current = current.subset(shared)
+    home = home.subset([home.index(cid) for cid in current.ids])
+    if home.projection != current.projection:
+        raise DatasetError(f"{home.root}: projection differs from {current.root}'s")
+    return current, home
 
 
 def _alignment(table, where: str) -> AlignSettings:
