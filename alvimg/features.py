@@ -24,14 +24,17 @@ from alvimg.conventions import Projection
 from alvimg.errors import AlvimgError
 from alvimg.loading import MAX_WIDTH
 from alvimg.utils import atomic_path, file_digest, logger, progress, settings_hash
-from alvimg.validate import COUNT, LATITUDE, POSITIVE, Number, check_numbers, number_rules
+from alvimg.validate import LATITUDE, POSITIVE, Number, check_numbers, number_rules
 
+MIN_KEYPOINTS = 8  # a capture with fewer SIFT keypoints is skipped (blank panorama)
+# A keypoint budget below MIN_KEYPOINTS would skip every capture: refused up front.
+KEYPOINT_BUDGET = Number(lo=MIN_KEYPOINTS, whole=True, allowed=(0,))
 FEATURES_VERSION = 3  # bump when the cached arrays change meaning (3: keyed on content)
 SIFT_UPSCALE_OFFSET_PX = 0.25  # OpenCV SIFT's position bias from its upsampled first octave
 
 
 @number_rules(
-    max_features=COUNT,
+    max_features=KEYPOINT_BUDGET,
     contrast_threshold=Number(lo=0, lo_open=True, hi=1),
     edge_threshold=POSITIVE,
     lat_band_deg=LATITUDE,
@@ -657,7 +660,7 @@ __all__ = [
 # --------------------------------------------------------------------------------------------
 # Matching
 # --------------------------------------------------------------------------------------------
-@number_rules(max_features=COUNT, ratio=Number(lo=0, lo_open=True, hi=1))
+@number_rules(max_features=KEYPOINT_BUDGET, ratio=Number(lo=0, lo_open=True, hi=1))
 @dataclass(frozen=True)
 class MatchSettings:
     """Descriptor matching settings (nearest neighbour, ratio test, mutual check)."""

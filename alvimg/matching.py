@@ -15,9 +15,8 @@ from pathlib import Path
 import numpy as np
 
 from alvimg.align import FLUSH_S
+from alvimg.features import MIN_KEYPOINTS
 from alvimg.utils import StageTimer
-
-MIN_KEYPOINTS = 8  # a capture with fewer SIFT keypoints is skipped (blank panorama)
 
 
 def pair_prior(dataset, settings) -> np.ndarray | None:

@@ -511,13 +511,14 @@ def _markdown(dataset, metrics, settings, field_home, drawn) -> str:
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name, m in m_all.items():
-        lines.append(
-            f"| {name} | {m['aae_deg']:.2f} | {m.get('aae90_deg', m['aae_deg']):.2f} "
-            f"| {m['median_deg']:.2f} | {m.get('coverage', 1.0):.3f} "
-            f"| {m['frac_under_45']:.3f} | {m['frac_under_90']:.3f} "
-            f"| {number_text(m.get('rr'), '.3f')} | {number_text(m.get('ca'), '.3f')} "
-            f"| {m['n_pairs']} |"
-        )
+        cells = [
+            number_text(m["aae_deg"], ".2f"),
+            number_text(m.get("aae90_deg", m["aae_deg"]), ".2f"),
+            number_text(m["median_deg"], ".2f"),
+            f"{m.get('coverage', 1.0):.3f}",
+            *(number_text(m.get(k), ".3f") for k in ("frac_under_45", "frac_under_90", "rr", "ca")),
+        ]
+        lines.append(f"| {name} | {' | '.join(cells)} | {m['n_pairs']} |")
     bands = list(next(iter(m_all.values())).get("aae_by_distance_deg", {}))
     if bands:
         lines += [
@@ -529,7 +530,7 @@ def _markdown(dataset, metrics, settings, field_home, drawn) -> str:
         ]
         for name, m in m_all.items():
             vals = [m["aae_by_distance_deg"][b] for b in bands]
-            lines.append(f"| {name} | " + " | ".join(f"{v:.2f}" for v in vals) + " |")
+            lines.append(f"| {name} | " + " | ".join(number_text(v, ".2f") for v in vals) + " |")
     compass = {n: m for n, m in m_all.items() if "compass_error_median_deg" in m}
     for name, m in compass.items():
         lines += [

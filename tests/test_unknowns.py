@@ -51,8 +51,10 @@ def test_replay_csv_leaves_unknowns_empty(office, tmp_path):
 
 def test_evaluate_outputs_and_summary_with_two_captures(office_dataset, tmp_path):
     two = office_dataset(nx=2, ny=1)
-    text = run("evaluate", two, "-o", tmp_path / "e", "-j", "1", "--no-figures")
+    text = run("evaluate", two, "-o", tmp_path / "e", "-j", "1")
     assert "nan" not in text.lower(), text
     table = [line for line in text.splitlines() if line.startswith("*")]
     assert table and "—" in table[0], text  # return ratio needs more than two captures
     assert no_nan(cells(tmp_path / "e" / "pairs.csv"))
+    report = (tmp_path / "e" / "report.md").read_text()
+    assert "nan" not in report.lower() and "| —" in report

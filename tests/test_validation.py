@@ -415,3 +415,19 @@ def test_sweep_homes_from_is_checked_when_the_spec_is_read(tmp_path, office):
     spec = tmp_path / "s.toml"
     spec.write_text(SPEC_HEAD.format(office) + f'homes_from = "{other}"\n')
     one_error(["sweep", spec, "--dry-run"], f"{spec}: datasets[0]", "shares 0 capture id(s)")
+
+
+def test_sweep_features_that_find_nothing_name_the_spec_and_the_table(tmp_path, office):
+    spec = tmp_path / "s.toml"
+    spec.write_text(
+        SPEC_HEAD.format(office) + '\n[[features]]\nname = "blind"\ncontrast_threshold = 1.0\n'
+    )
+    args = ["sweep", spec, "-o", tmp_path / "out", "--scheduler", "serial", "--no-figures"]
+    error = one_error(args, str(spec), "features 'blind'", "0 usable capture(s)")
+    assert "captures.csv" not in error
+
+
+def test_a_keypoint_budget_below_the_minimum_is_refused_up_front():
+    with pytest.raises(AlvimgError, match=r"max_features=3 must be a whole number >= 8, or 0"):
+        FeatureSettings(max_features=3)
+    assert FeatureSettings(max_features=0).max_features == 0

@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from alvimg.errors import AlvimgError
-from alvimg.features import FEATURES_VERSION, Features
+from alvimg.features import FEATURES_VERSION, MIN_KEYPOINTS, Features
 from alvimg.sweep import cells as cellwork
 from alvimg.sweep.perturb import Perturbation
 from alvimg.sweep.spec import CELL_VERSION, Cell, SweepSpec, cell_axes, expand_cells
@@ -472,8 +472,10 @@ def _run(spec, out_dir, backend, only_missing, on_start, t0) -> SweepRun:
         cap = np.flatnonzero(cellwork.usable(preps[di], homes, currents))
         if len(cap) < 2:
             raise AlvimgError(
-                f"{spec.datasets[di].path}: {len(cap)} usable capture(s) with features and a "
-                f"known position; a sweep needs at least two"
+                f"{spec.source}: dataset {spec.datasets[di].name!r} with features "
+                f"{spec.features[fi].name!r}: {len(cap)} usable capture(s) (at least "
+                f"{MIN_KEYPOINTS} SIFT keypoints and a known position); a sweep needs at least "
+                "two (a lower contrast_threshold or a larger max_features finds more)"
             )
         h = backend.put(homes)
         base[(di, fi)] = (
