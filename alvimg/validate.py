@@ -2,10 +2,10 @@
 
 The same :class:`Number` rule checks a settings field (in the settings' ``__post_init__``,
 through :func:`check_numbers`), the click option that fills it (``alvimg.cli.common`` builds
-its parameter type from the rule), a sweep spec's value (the spec builds the settings) and a
-CSV column so a bad number is refused in one line naming the option,
-key or file and the value, before any work starts. CSV cells are parsed by
-:func:`alvimg.dataset.parse_number` under the same rules.
+its parameter type from the settings' ``number_rules``), a sweep spec's value (the spec
+builds the settings) and a CSV cell (:func:`alvimg.dataset.parse_number` takes a rule), so a
+bad number is refused in one line naming the option, key or file and the value, before any
+work starts.
 """
 
 from __future__ import annotations
