@@ -148,7 +148,9 @@ def test_every_numeric_option_refuses_bad_numbers_in_one_line(path, param):
 
 
 def test_issue_cases_name_what_is_wrong():
-    one_error(["evaluate", "x", "--match-features", "-5"], "--match-features", "whole number >= 0")
+    one_error(
+        ["evaluate", "x", "--match-features", "-5"], "--match-features", "whole number >= 8, or 0"
+    )
     one_error(["evaluate", "x", "--contrast-threshold", "-1"], "--contrast-threshold", "(0, 1]")
     one_error(["evaluate", "x", "--contrast-threshold", "nan"], "--contrast-threshold")
     one_error(["simulate", "--start-xy", "nan", "0"], "--start-xy", "metres")
