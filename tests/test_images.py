@@ -203,3 +203,26 @@ def test_float_tiff_outside_the_unit_range_is_refused(tmp_path):
     assert cv2.imwrite(str(path), pattern().astype(np.float32))  # 0-255 floats
     with pytest.raises(DatasetError, match=r"floating-point image with values in \[0, 2"):
         read_image(path, EQ)
+
+
+@pytest.mark.parametrize("command", ["home", "replay", "poses"])
+def test_a_tiny_image_is_refused_or_skipped_by_every_command(office, tmp_path, command):
+    root = copy(office, tmp_path)
+    path = first_image(root)
+    _tiny(path, (2, 1))
+    other = root / load_dataset(root).images[1]
+    args = {
+        "home": ["home", other, path],
+        "replay": ["replay", root, "-o", tmp_path / "r", "--no-figures", "-j", "1", "--home", "1"],
+        "poses": ["poses", root, "-o", tmp_path / "p", "-j", "1"],
+    }[command]
+    if command == "poses":
+        pytest.importorskip("pycolmap")
+    result = CliRunner().invoke(cli, [str(a) for a in args])
+    assert "Traceback" not in result.output, result.output
+    lines = [line for line in result.output.splitlines() if "too small for a panorama" in line]
+    assert lines and str(path) in lines[0], result.output
+    if command == "replay":  # a log's bad frame is skipped, the others homed
+        assert result.exit_code == 0, result.output
+    else:
+        assert result.exit_code == 2 and lines[0].startswith("error:"), result.output
