@@ -640,7 +640,7 @@ def _plot_replay(path: Path, ds, h: int, results) -> Path:
         ax_err.set_xlabel("time since start (s)" if np.isfinite(t).all() else "frame")
         ax_err.set_ylabel("angular error (deg)")
         ax_err.axhline(90, color="0.6", ls="--", lw=0.8)
-        ax_err.set_title(f"mean {np.nanmean(err):.1f} deg, median {np.nanmedian(err):.1f} deg")
+        ax_err.set_title(f"mean {np.nanmean(err):.1f}°, median {np.nanmedian(err):.1f}°")
     elif ax_err is not None:
         ax_err.text(
             0.5,
