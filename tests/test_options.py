@@ -147,3 +147,13 @@ def test_bad_method_lists_only_methods(command, office):
     assert result.exit_code == 2
     assert "alv_matched" in result.output
     assert "default" not in result.output and "'all'" not in result.output
+
+
+def test_simulate_no_figures_skips_the_plots(tmp_path):
+    out = tmp_path / "sim"
+    args = ("simulate", "-o", out, "--runs", "1", "--worlds", "1", "--parameters", "noise")
+    result = invoke(*args, "--extra-fake", "", "--no-figures", "-j", "1")
+    assert result.exit_code == 0, result.output
+    assert (out / "summary.csv").is_file() and not list(out.glob("*.png"))
+    result = invoke("simulate", "--paper", "--no-figures")
+    assert result.exit_code == 2 and "drop --no-figures" in result.output

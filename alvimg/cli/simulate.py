@@ -185,6 +185,7 @@ def _pair(text: str, option: str, new: str) -> tuple[float, float]:
     default=None,
     help="Also write the reproduction report here [default with --paper: docs/reproduction.md].",
 )
+@click.option("--no-figures", is_flag=True, help="Skip the plots (not with --paper or --report).")
 @click.pass_context
 def simulate(
     ctx,
@@ -198,6 +199,7 @@ def simulate(
     seed,
     workers,
     report,
+    no_figures,
     **options,
 ) -> None:
     """Re-run the simulation study of Goldhoorn et al. (2007) with the ALV.
@@ -239,9 +241,11 @@ def simulate(
         values=values,
         **({"parameters": parameters} if parameters else {}),
     )
+    if no_figures and report:
+        raise AlvimgError("the report shows the figures: drop --no-figures, or --report/--paper")
     workers = resolve_workers(workers)
     t0 = time.perf_counter()
-    result = run_study(study, out_dir, workers=workers)
+    result = run_study(study, out_dir, workers=workers, figures=not no_figures)
     seconds = time.perf_counter() - t0
     cache_note = (
         f" ({result.n_cached} of {result.n_cells} cells from the cache)" if result.n_cached else ""

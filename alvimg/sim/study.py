@@ -81,11 +81,27 @@ class StudyOutput:
     n_cached: int  # of which loaded from the cache
 
 
-def run_study(study: StudySettings, out_dir, workers: int | None = None) -> StudyOutput:
+def _plot(study: StudySettings, summary, out_dir: Path) -> list[Path]:
+    """One figure per parameter, and a trajectory of the default cell in the first world."""
+    paths = [
+        plot_parameter(summary, name, out_dir / f"simulate_{name}.png") for name in study.parameters
+    ]
+    cell = cell_for(study, "n_features", study.base.n_features)
+    w = study.worlds[0]
+    trajectory = out_dir / "simulate_trajectory.png"
+    paths.append(
+        plot_trajectory(replace(cell.settings, world=w), run_seed(study, cell, w, 0), trajectory)
+    )
+    return paths
+
+
+def run_study(
+    study: StudySettings, out_dir, workers: int | None = None, figures: bool = True
+) -> StudyOutput:
     """Run (or resume) the study and write every output into ``out_dir``.
 
     Finished cells are cached under ``out_dir/cells`` keyed by their settings, so rerunning
-    skips them and an interrupted study resumes.
+    skips them and an interrupted study resumes. ``figures=False`` skips the plots.
     """
     out_dir = Path(out_dir)
     cells = study_cells(study)
@@ -103,23 +119,11 @@ def run_study(study: StudySettings, out_dir, workers: int | None = None) -> Stud
     atomic_write_text(out_dir / "summary.csv", rows_csv_text(summary))
     atomic_write_json(out_dir / "summary.json", {"settings": asdict(study), "summary": summary})
     atomic_write_json(out_dir / "settings.json", asdict(study))
-    figures = [
-        plot_parameter(summary, name, out_dir / f"simulate_{name}.png") for name in study.parameters
-    ]
-    cell = cell_for(study, "n_features", study.base.n_features)
-    w = study.worlds[0]
-    figures.append(
-        plot_trajectory(
-            replace(cell.settings, world=w),
-            run_seed(study, cell, w, 0),
-            out_dir / "simulate_trajectory.png",
-        )
-    )
     n_runs = sum(len(r) for r in results.values())
     return StudyOutput(
         folder=out_dir,
         summary=summary,
-        figures=figures,
+        figures=_plot(study, summary, out_dir) if figures else [],
         n_runs=n_runs,
         n_cells=len(distinct),
         n_cached=cached,
