@@ -29,6 +29,7 @@ from alvimg.homing import (
     GEOMETRIC_METHODS,
     IMAGE_METHODS,
     MATCH_METHODS,
+    METHODS,
     resolve_methods,
 )
 from alvimg.matching import (
@@ -68,12 +69,14 @@ from alvimg.utils import (
     StageTimer,
     atomic_write_json,
     atomic_write_text,
+    csv_cell,
     default_workers,
-    degrees_text,
     logger,
+    number_text,
     progress,
     remove_stale_temporaries,
 )
+from alvimg.validate import POSITIVE_METRES, check_numbers, number_rules
 
 # The old private names of the pair arrays (alvimg.sweep uses them).
 _match_arrays, _pair_models = match_arrays, pair_models
@@ -143,6 +146,7 @@ EVALUATE_ALIGNMENT = AlignSettings(
 )
 
 
+@number_rules(same_spot_m=POSITIVE_METRES)
 @dataclass(frozen=True)
 class EvaluateSettings:
     """Everything that determines the results of ``alvimg evaluate``; written to metrics.json."""
@@ -164,10 +168,13 @@ class EvaluateSettings:
     def __post_init__(self) -> None:
         if self.align not in ALIGN_MODES:
             raise AlvimgError(f"--align {self.align!r} is not one of {', '.join(ALIGN_MODES)}")
+        if self.method not in METHODS:  # one method: 'all' and 'default' belong to --methods
+            raise AlvimgError(
+                f"--method {self.method!r} is not a homing method; one of: {', '.join(METHODS)}"
+            )
         methods = resolve_methods((self.method, *resolve_methods(self.methods)))
         object.__setattr__(self, "methods", methods)
-        if not self.same_spot_m > 0:
-            raise AlvimgError(f"same_spot_m={self.same_spot_m} must be > 0 (metres)")
+        check_numbers(self, self.number_rules)
 
 
 # --------------------------------------------------------------------------------------------
@@ -747,7 +754,7 @@ def write_pairs_csv(
     ids = np.asarray(dataset.ids, dtype=object)
 
     def fmt(values, spec, keep=None):
-        text = [format(v, spec) for v in np.asarray(values, float).tolist()]
+        text = [csv_cell(v, spec) for v in np.asarray(values, float).tolist()]
         return text if keep is None else [t if k else "" for t, k in zip(text, keep, strict=True)]
 
     def ints(values):
@@ -1034,12 +1041,15 @@ def summary_text(metrics: dict) -> str:
     ]
     for name, m in metrics["methods"].items():
         star = "*" if name == metrics["method"] else " "
-        rr, ca = m.get("rr", float("nan")), m.get("ca", float("nan"))
-        lines.append(
-            f"{star}{name:<12}{degrees_text(m['aae_deg']):>8}{degrees_text(m['median_deg']):>9}"
-            f"{m['frac_under_45']:>7.2f}{m['frac_under_90']:>7.2f}{rr:>7.2f}{ca:>7.2f}"
-            f"{m.get('coverage', 1.0):>7.2f}{m['n_pairs']:>7d}"
+        cells = (
+            f"{number_text(m['aae_deg'], '.1f', '°'):>8}"
+            f"{number_text(m['median_deg'], '.1f', '°'):>9}"
+            + "".join(
+                f"{number_text(m.get(k), '.2f'):>7}"
+                for k in ("frac_under_45", "frac_under_90", "rr", "ca")
+            )
         )
+        lines.append(f"{star}{name:<12}{cells}{m.get('coverage', 1.0):>7.2f}{m['n_pairs']:>7d}")
     a = metrics["align_summary"]
     if a["mode"] == "features":
         lines.append(

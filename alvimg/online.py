@@ -19,8 +19,6 @@ Alignment (``OnlineSettings.align``) gives ``delta = heading_current - heading_h
 
 from __future__ import annotations
 
-import csv
-import io
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -54,7 +52,15 @@ from alvimg.homing import (
     PairSet,
     PanoramaStore,
 )
-from alvimg.utils import atomic_path, atomic_write_json, atomic_write_text, logger, progress
+from alvimg.utils import (
+    atomic_path,
+    atomic_write_json,
+    atomic_write_text,
+    csv_cell,
+    csv_text,
+    logger,
+    progress,
+)
 
 ONLINE_ALIGN = ("auto", "compass", "features", "visual", "none")
 
@@ -145,7 +151,7 @@ class HomingResult:
         world = (
             f"{np.rad2deg(self.bearing_world_rad):6.1f}° (world)"
             if np.isfinite(self.bearing_world_rad)
-            else "   n/a (world)"
+            else "   n/a  (world)"
         )
         head = f"home {world}  {np.rad2deg(self.bearing_robot_rad):6.1f}° (robot)"
         if self.method.startswith("alv"):  # the ALV methods' homing vector has a length
@@ -300,7 +306,7 @@ class HomingAgent:
             raise AlvimgError(
                 "align=compass needs the home heading and the current heading "
                 f"(home {np.rad2deg(self.home_heading_rad):.1f}, current "
-                f"{np.rad2deg(heading_rad):.1f} deg); try align=features or visual"
+                f"{np.rad2deg(heading_rad):.1f}°); try align=features or visual"
             )
 
         matches = np.zeros((0, 2), np.intp)
@@ -586,11 +592,11 @@ def replay(
 
 
 def _deg(value) -> str:
-    return f"{np.rad2deg(value):.3f}" if np.isfinite(value) else ""
+    return csv_cell(np.rad2deg(value), ".3f")
 
 
 def _num(value) -> str:
-    return f"{value:.9g}" if np.isfinite(value) else ""
+    return csv_cell(value, ".9g")
 
 
 def _replay_row(ds, i: int, r: HomingResult, truth: float, err: float) -> list:
@@ -602,7 +608,7 @@ def _replay_row(ds, i: int, r: HomingResult, truth: float, err: float) -> list:
         _num(ds.heading_deg[i]),
         _deg(r.bearing_world_rad),
         _deg(r.bearing_robot_rad),
-        f"{r.alv_length:.6f}",
+        csv_cell(r.alv_length, ".6f"),
         r.align,
         _num(r.confidence),
         _deg(r.delta_rad),
@@ -615,22 +621,9 @@ def _replay_row(ds, i: int, r: HomingResult, truth: float, err: float) -> list:
 
 
 def _write_csv(path: Path, rows: list) -> None:
-    buf = io.StringIO()
-    writer = csv.writer(buf, lineterminator="\n")
-    writer.writerow(
-        [
-            c
-            + (
-                "_deg"
-                if c
-                in ("heading", "bearing_world", "bearing_robot", "delta", "true_bearing", "error")
-                else ""
-            )
-            for c in REPLAY_COLUMNS
-        ]
-    )
-    writer.writerows(rows)
-    atomic_write_text(path, buf.getvalue())
+    degrees = ("heading", "bearing_world", "bearing_robot", "delta", "true_bearing", "error")
+    header = [c + ("_deg" if c in degrees else "") for c in REPLAY_COLUMNS]
+    atomic_write_text(path, csv_text(header, rows))  # an unknown value is an empty cell
 
 
 def _plot_replay(path: Path, ds, h: int, results) -> Path:
@@ -695,7 +688,7 @@ def _plot_replay(path: Path, ds, h: int, results) -> Path:
         ax_err.set_xlabel("time since start (s)" if np.isfinite(t).all() else "frame")
         ax_err.set_ylabel("angular error (deg)")
         ax_err.axhline(90, color="0.6", ls="--", lw=0.8)
-        ax_err.set_title(f"mean {np.nanmean(err):.1f} deg, median {np.nanmedian(err):.1f} deg")
+        ax_err.set_title(f"mean {np.nanmean(err):.1f}°, median {np.nanmedian(err):.1f}°")
     elif ax_err is not None:
         ax_err.text(
             0.5,

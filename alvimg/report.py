@@ -16,7 +16,14 @@ from pathlib import Path
 
 import numpy as np
 
-from alvimg.utils import atomic_path, atomic_write_text, degrees_text, pyplot, settings_hash
+from alvimg.utils import (
+    atomic_path,
+    atomic_write_text,
+    degrees_text,
+    number_text,
+    pyplot,
+    settings_hash,
+)
 
 # Angular errors: viridis without its palest yellow (which vanishes on white), dark = small;
 # colour-blind safe and light-ordered. The scale spends its colours on the answers worth
@@ -529,8 +536,8 @@ def _fig_vector_fields(path, v: _View) -> None:
             r.est_rad[sel],
             np.rad2deg(r.err_rad[sel]),
             f"{name}: AAE here {_nanmean_deg(r.err_rad[sel])}\noverall "
-            f"{degrees_text(r.metrics['aae_deg'])}, RR {r.metrics.get('rr', float('nan')):.2f}, "
-            f"CA {r.metrics.get('ca', float('nan')):.2f}",
+            f"{degrees_text(r.metrics['aae_deg'])}, RR {number_text(r.metrics.get('rr'), '.2f')}, "
+            f"CA {number_text(r.metrics.get('ca'), '.2f')}",
             r.answered[sel],
         )
     for ax in axes[:, 1:].ravel():
@@ -673,12 +680,6 @@ def write_report(out_dir, data: ReportData, workers: int = 1) -> Path:
     return report_path
 
 
-def _cell(value, spec: str = ".2f") -> str:
-    """A table cell: the number, or ``—`` where there is none (a method that answered no
-    pair has no AAE)."""
-    return degrees_text(value, spec).rstrip("°")
-
-
 def _markdown(dataset, metrics, settings, field_home, drawn) -> str:
     m_all = metrics["methods"]
     lines = [
@@ -700,13 +701,14 @@ def _markdown(dataset, metrics, settings, field_home, drawn) -> str:
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name, m in m_all.items():
-        lines.append(
-            f"| {name} | {_cell(m['aae_deg'])} | {_cell(m.get('aae90_deg', m['aae_deg']))} "
-            f"| {_cell(m['median_deg'])} | {m.get('coverage', 1.0):.3f} "
-            f"| {m['frac_under_45']:.3f} | {m['frac_under_90']:.3f} "
-            f"| {m.get('rr', float('nan')):.3f} | {m.get('ca', float('nan')):.3f} "
-            f"| {m['n_pairs']} |"
-        )
+        cells = [
+            number_text(m["aae_deg"], ".2f"),
+            number_text(m.get("aae90_deg", m["aae_deg"]), ".2f"),
+            number_text(m["median_deg"], ".2f"),
+            f"{m.get('coverage', 1.0):.3f}",
+            *(number_text(m.get(k), ".3f") for k in ("frac_under_45", "frac_under_90", "rr", "ca")),
+        ]
+        lines.append(f"| {name} | {' | '.join(cells)} | {m['n_pairs']} |")
     bands = list(next(iter(m_all.values())).get("aae_by_distance_deg", {}))
     if bands:
         lines += [
@@ -718,7 +720,7 @@ def _markdown(dataset, metrics, settings, field_home, drawn) -> str:
         ]
         for name, m in m_all.items():
             vals = [m["aae_by_distance_deg"][b] for b in bands]
-            lines.append(f"| {name} | " + " | ".join(map(_cell, vals)) + " |")
+            lines.append(f"| {name} | " + " | ".join(number_text(v, ".2f") for v in vals) + " |")
     compass = {n: m for n, m in m_all.items() if "compass_error_median_deg" in m}
     for name, m in compass.items():
         lines += [

@@ -10,7 +10,6 @@ depends on the dataset only: every stage may import it, it imports no stage.
 from __future__ import annotations
 
 import csv
-import io
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,9 +17,10 @@ from pathlib import Path
 import numpy as np
 
 from alvimg.conventions import compass_from_xy
-from alvimg.dataset import Dataset
-from alvimg.errors import AlvimgError, DatasetError
+from alvimg.dataset import COLUMN_RULES, Dataset, csv_records, parse_number, warn_if_radians
+from alvimg.errors import AlvimgError
 from alvimg.utils import logger
+from alvimg.validate import DEGREES, FINITE, NON_NEGATIVE_METRES
 
 POSES_CSV = "poses.csv"
 BEARING_SD_CSV = "bearing_sd.csv"  # beside poses.csv: each pair's true-bearing sd (degrees)
@@ -59,8 +59,8 @@ def read_poses_table(path: str | Path) -> PosesTable:
     if not path.is_file():
         raise AlvimgError(f"{path}: poses file does not exist")
     try:
-        rows = list(csv.DictReader(io.StringIO(path.read_text(encoding="utf-8-sig"))))
-    except (OSError, UnicodeDecodeError, csv.Error) as exc:
+        rows = csv_records(path)
+    except (OSError, csv.Error) as exc:
         raise AlvimgError(f"{path}: cannot read poses ({exc})") from None
     if not rows or any(c not in rows[0] for c in _REQUIRED):
         raise AlvimgError(f"{path}: expected a poses.csv with columns {', '.join(POSES_COLUMNS)}")
@@ -85,14 +85,14 @@ def read_poses_table(path: str | Path) -> PosesTable:
                 f"{path}: line {line}: registered={cell!r} must be one of 1/0, true/false, yes/no"
             )
         for c in _NUMBERS:
-            text = (row.get(c) or "").strip()
-            try:
-                cols[c][k] = float(text) if text else math.nan
-            except ValueError:
-                if registered[k]:
-                    raise AlvimgError(
-                        f"{path}: line {line}: {c}={text!r} is not a number"
-                    ) from None
+            text = row.get(c) or ""
+            if registered[k]:  # captures.csv's rules: finite, in range
+                cols[c][k] = parse_number(text, path, line, c, COLUMN_RULES.get(c, FINITE))
+            else:  # an unregistered row may hold anything; it is not used
+                try:
+                    cols[c][k] = float(text) if text.strip() else math.nan
+                except ValueError:
+                    cols[c][k] = math.nan
     registered &= np.isfinite(cols["x"]) & np.isfinite(cols["y"])
     return PosesTable(
         ids=[r["id"].strip() for r in rows],
@@ -191,23 +191,6 @@ def read_bearing_sd_csv(path: str | Path) -> dict:
     return out
 
 
-def _numeric_extra(dataset: Dataset, column: str) -> np.ndarray | None:
-    if column not in dataset.extra:
-        return None
-    out = np.full(len(dataset), np.nan)
-    for i, text in enumerate(dataset.extra[column]):
-        text = text.strip()
-        if text:
-            try:
-                out[i] = float(text)
-            except ValueError:
-                raise DatasetError(
-                    f"{dataset.root / 'captures.csv'}: {column}={text!r} (capture "
-                    f"{dataset.ids[i]!r}) is not a number"
-                ) from None
-    return out
-
-
 POSITION_SD = "position_sd"  # captures.csv: sd (metres) of a given position, per axis
 
 
@@ -219,21 +202,25 @@ def position_sd_m(dataset: Dataset) -> np.ndarray | None:
     DatasetError
         A cell that is not a number, or a negative one.
     """
-    col = _numeric_extra(dataset, POSITION_SD)
-    if col is not None and (col < 0).any():
-        k = int(np.flatnonzero(col < 0)[0])
-        raise DatasetError(
-            f"{dataset.root / 'captures.csv'}: {POSITION_SD}={col[k]!r} (capture "
-            f"{dataset.ids[k]!r}) must be >= 0 metres"
-        )
+    if POSITION_SD not in dataset.extra:
+        return None
+    path = dataset.root / "captures.csv"
+    # Line k + 2: the header is line 1.
+    col = np.array(
+        [
+            parse_number(text, path, k + 2, POSITION_SD, NON_NEGATIVE_METRES)
+            for k, text in enumerate(dataset.extra[POSITION_SD])
+        ]
+    )
     return col
 
 
 def true_headings_deg(dataset: Dataset) -> np.ndarray | None:
     """True headings: the ``heading_true`` column, or ``heading`` if it is ground truth."""
-    col = _numeric_extra(dataset, "heading_true")
-    if col is not None:
-        return col
+    if "heading_true" in dataset.extra:
+        heading = dataset.number_column("heading_true", DEGREES)
+        warn_if_radians(heading, f"{dataset.root / 'captures.csv'} column 'heading_true'")
+        return heading
     if dataset.meta.heading_source == "ground_truth":
         return dataset.heading_deg
     return None

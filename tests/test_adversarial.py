@@ -261,7 +261,7 @@ def test_home_refuses_absurd_headings(tiny, option, value):
     a, b = image(tiny, "x01_y01"), image(tiny, "x00_y00")
     heading = ["--heading", "10", "--home-heading", "0"]
     heading[heading.index(option) + 1] = value
-    one_error(*run("home", a, b, *heading), option, "finite number of degrees")
+    one_error(*run("home", a, b, *heading), option, "finite number in [-100000, 100000] (degrees)")
 
 
 def test_home_compass_alignment_prints_no_inlier_count(tiny):
@@ -472,6 +472,36 @@ def test_full_disk_is_one_error_naming_the_file(tiny, tiny_disk):
     one_error(code, text, str(tiny_disk / "out"), "No space left on device")
     leftovers = [p for p in tiny_disk.rglob("*") if ".alvtmp" in p.name]
     assert not leftovers  # no half-written file stays behind
+
+
+FULL_DISK_COMMANDS = {
+    "poses": lambda ds, out: ("poses", ds, "-o", out),
+    "render": lambda ds, out: ("render", "walls", "-o", out, "--width", "64", "--nx", "2"),
+    "replay": lambda ds, out: ("replay", ds, "-o", out, "-j", "1"),
+    "export": lambda ds, out: ("export", ds, "-o", out / "run.mcap"),
+    "simulate": lambda ds, out: ("simulate", "-o", out, "--runs", "1", "--worlds", "1"),
+}
+
+
+@pytest.mark.parametrize("command", list(FULL_DISK_COMMANDS))
+def test_full_disk_is_one_no_space_line_in_every_command(tiny, tiny_disk, command):
+    if command == "poses":
+        pytest.importorskip("pycolmap")
+    if command == "export":
+        pytest.importorskip("rosbags")
+    out = tiny_disk / "out"
+    if command == "export":
+        out.mkdir()
+    one_error(*run(*FULL_DISK_COMMANDS[command](tiny, out)), "No space left on device")
+    fds = Path("/proc/self/fd")
+    if fds.is_dir():  # nothing left open on the full disk (it could not be unmounted)
+        targets = []
+        for fd in fds.iterdir():
+            try:
+                targets.append(os.readlink(fd))
+            except OSError:
+                continue
+        assert not [t for t in targets if t.startswith(str(tiny_disk))], targets
 
 
 def test_read_only_out_is_one_error(tiny, read_only_disk):

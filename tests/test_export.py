@@ -8,6 +8,7 @@ from click.testing import CliRunner
 
 from alvimg.cli import cli
 from alvimg.dataset import load_dataset
+from alvimg.logs import import_source
 
 OFFICE_GRID = str(Path(__file__).resolve().parents[1] / "datasets" / "office_grid")
 
@@ -43,8 +44,14 @@ def test_export_refuses_existing_and_unknown_suffix(tmp_path):
     existing.write_bytes(b"keep me")
     result = runner.invoke(cli, ["export", OFFICE_GRID, "-o", str(existing)])
     assert result.exit_code == 2
-    assert "exists" in result.output
+    assert "exists; pass --overwrite" in result.output
     assert existing.read_bytes() == b"keep me"
+    folder = tmp_path / "notes.db3"
+    folder.mkdir()
+    (folder / "mine.txt").write_text("keep")
+    result = runner.invoke(cli, ["export", OFFICE_GRID, "-o", str(folder), "--overwrite"])
+    assert result.exit_code == 2 and "not a ROS 2 bag" in result.output
+    assert (folder / "mine.txt").read_text() == "keep"
     result = runner.invoke(cli, ["export", OFFICE_GRID, "-o", str(tmp_path / "run.xyz")])
     assert result.exit_code == 2
     assert "--storage" in result.output
@@ -52,7 +59,9 @@ def test_export_refuses_existing_and_unknown_suffix(tmp_path):
     assert result.exit_code == 2 and "error: export needs an output: -o/--out OUT" in result.output
     bad = tmp_path / "x.bag"
     result = runner.invoke(cli, ["export", OFFICE_GRID, "--period-s", "0", "-o", str(bad)])
-    assert result.exit_code == 2 and "period_s=0.0 must be" in result.output
+    assert (
+        result.exit_code == 2 and "'--period-s': '0' must be a finite number > 0" in result.output
+    )
     assert not bad.exists()
 
 
@@ -76,3 +85,13 @@ def test_export_with_storage_and_no_suffix_is_a_ros2_bag_folder(tmp_path):
     result = CliRunner().invoke(cli, ["import", str(bag), "-o", str(tmp_path / "back")])
     assert result.exit_code == 0, result.output
     assert len(load_dataset(tmp_path / "back")) == 35
+
+
+def test_export_overwrite_replaces_an_existing_bag(tmp_path):
+    pytest.importorskip("rosbags")
+    old = tmp_path / "run.bag"
+    old.write_bytes(b"an earlier export")
+    result = CliRunner().invoke(cli, ["export", OFFICE_GRID, "-o", str(old), "--overwrite"])
+    assert result.exit_code == 0, result.output
+    assert old.read_bytes() != b"an earlier export"
+    assert len(load_dataset(import_source(old, tmp_path / "back"))) == 35

@@ -8,13 +8,21 @@ library's defaults and choices, and the command builds the settings with ``Setti
 from __future__ import annotations
 
 import dataclasses
+import os
 from dataclasses import replace
 from pathlib import Path
 
 import click
 
 from alvimg.align import ALIGN_MODES, AlignSettings
-from alvimg.dataset import CAPTURES_CSV
+from alvimg.cli.common import (
+    is_log_source,
+    log_import_settings,
+    number,
+    projection_options,
+    resolve_workers,
+    workers_option,
+)
 from alvimg.evaluate import (
     EVALUATE_ALIGNMENT,
     EVALUATE_FEATURES,
@@ -43,7 +51,7 @@ def _poses(ctx, param, value):
 
 
 def _mask(ctx, param, value):
-    return str(value.resolve()) if value else ""
+    return os.path.abspath(value) if value else ""
 
 
 @click.command("evaluate")
@@ -70,6 +78,7 @@ def _mask(ctx, param, value):
 )
 @click.option(
     "--method",
+    type=click.Choice(tuple(METHODS)),
     default=_E.method,
     show_default=True,
     help="Headline homing method (scored with --methods), one of: "
@@ -96,21 +105,21 @@ def _mask(ctx, param, value):
 @click.option("--field-home", default=None, help="Home drawn in the vector-field figure.")
 @click.option(
     "--max-features",
-    type=int,
+    type=number(FeatureSettings, "max_features"),
     default=_F.max_features,
     show_default=True,
     help="Strongest SIFT keypoints kept per panorama (0 = all).",
 )
 @click.option(
     "--contrast-threshold",
-    type=float,
+    type=number(FeatureSettings, "contrast_threshold"),
     default=_F.contrast_threshold,
     show_default=True,
     help="SIFT contrast threshold.",
 )
 @click.option(
     "--first-octave",
-    type=click.IntRange(-1, 0),
+    type=number(FeatureSettings, "first_octave"),
     default=_F.first_octave,
     show_default=True,
     help="SIFT's first octave: -1 = 2x-upsampled (finest keypoints), 0 = the image's "
@@ -125,7 +134,7 @@ def _mask(ctx, param, value):
 @click.option(
     "--lat-band",
     "lat_band_deg",
-    type=float,
+    type=number(FeatureSettings, "lat_band_deg"),
     nargs=2,
     default=_F.lat_band_deg,
     show_default=True,
@@ -141,7 +150,7 @@ def _mask(ctx, param, value):
 )
 @click.option(
     "--max-width",
-    type=int,
+    type=number(FeatureSettings, "max_width"),
     default=_F.max_width,
     show_default=True,
     help="Working width: wider panoramas are downscaled to it while decoding (bounds memory).",
@@ -165,7 +174,7 @@ def _mask(ctx, param, value):
 )
 @click.option(
     "--guided-below",
-    type=click.IntRange(min=0),
+    type=number(AlignSettings, "guided_below"),
     default=_E.alignment.guided_below,
     show_default=True,
     help="Where the heading column is filled, pairs verified on fewer inliers than this are "
@@ -174,7 +183,7 @@ def _mask(ctx, param, value):
 )
 @click.option(
     "--guided-ratio",
-    type=click.FloatRange(0.0, 1.0, min_open=True),
+    type=number(AlignSettings, "guided_ratio"),
     default=_E.alignment.guided_ratio,
     show_default=True,
     help="Lowe ratio of the compass-guided matching pass.",
@@ -182,18 +191,22 @@ def _mask(ctx, param, value):
 @click.option(
     "--match-features",
     "match_max_features",  # MatchSettings.max_features (FeatureSettings has one too)
-    type=int,
+    type=number(MatchSettings, "max_features"),
     default=_M.max_features,
     show_default=True,
     help="Strongest keypoints per image used for matching (0 = all).",
 )
 @click.option(
-    "--ratio", type=float, default=_M.ratio, show_default=True, help="Lowe ratio test threshold."
+    "--ratio",
+    type=number(MatchSettings, "ratio"),
+    default=_M.ratio,
+    show_default=True,
+    help="Lowe ratio test threshold.",
 )
 @click.option(
     "--rr-step",
     "rr_step_m",
-    type=float,
+    type=number(ScoreSettings, "rr_step_m"),
     default=_S.rr_step_m,
     show_default=True,
     help="Return-ratio agent step (m); 0 = half the capture spacing.",
@@ -201,14 +214,14 @@ def _mask(ctx, param, value):
 @click.option(
     "--rr-radius",
     "rr_radius_m",
-    type=float,
+    type=number(ScoreSettings, "rr_radius_m"),
     default=_S.rr_radius_m,
     show_default=True,
     help="Return-ratio success radius (m); 0 = half the capture spacing.",
 )
 @click.option(
     "--rr-limit",
-    type=float,
+    type=number(ScoreSettings, "rr_limit"),
     default=_S.rr_limit,
     show_default=True,
     help="Return-ratio path limit, in multiples of the start's distance to home.",
@@ -224,19 +237,20 @@ def _mask(ctx, param, value):
 @click.option(
     "--same-spot",
     "same_spot_m",
-    type=float,
+    type=number(EvaluateSettings, "same_spot_m"),
     default=_E.same_spot_m,
     show_default=True,
     help="Metres: --homes-from pairing tolerance; a home and a current view closer than this "
     "are left out (no true bearing).",
 )
-@click.option("-j", "--workers", type=int, default=None, help="Processes [default: every core].")
+@workers_option()
 @click.option(
     "--scheduler",
     default=None,
     help="Run features and matching on Dask: 'local' (a LocalCluster of --workers) or "
     "tcp://HOST:8786 (workers need the dataset and --out at the same paths).",
 )
+@projection_options
 @click.option(
     "--figures/--no-figures",
     default=_E.figures,
@@ -250,7 +264,17 @@ def _mask(ctx, param, value):
     "that is an error; the same run again resumes).",
 )
 def evaluate(
-    source, out, cache, homes_from, workers, scheduler, match_max_features, overwrite, **options
+    source,
+    out,
+    cache,
+    homes_from,
+    workers,
+    scheduler,
+    match_max_features,
+    projection,
+    vertical_fov_deg,
+    overwrite,
+    **options,
 ):
     """Score homing over SOURCE: a dataset folder (captures.csv), or GPano photos.
 
@@ -266,12 +290,14 @@ def evaluate(
     settings = EvaluateSettings(
         features=features, matching=matching, alignment=alignment, score=score, **options
     )
+    workers = resolve_workers(workers)
     src = list(source) if len(source) > 1 else source[0]
-    if len(source) == 1 and _is_log(src):  # a robot log: imported once, into the stage cache
+    imported = log_import_settings(source[0], projection, vertical_fov_deg)
+    if len(source) == 1 and (imported or is_log_source(src)):  # a log: imported once, cached
         from alvimg.logs import as_dataset
 
         out = out or default_out_dir(Path(src).stem)
-        src = as_dataset(src, (cache or default_cache_dir(out)) / "imports")
+        src = as_dataset(src, (cache or default_cache_dir(out)) / "imports", imported)
     if len(homes_from) > 1:
         table = run_cross_conditions(
             [src, *homes_from],
@@ -312,16 +338,6 @@ def evaluate(
         + ("report.md, " if result.report else "")
         + "pairs.csv, metrics.json"
     )
-
-
-def _is_log(source) -> bool:
-    """:func:`alvimg.logs.is_log`, without importing the log readers (a fifth of evaluate's
-    start-up) for a dataset folder."""
-    if (Path(source) / CAPTURES_CSV).is_file():
-        return False
-    from alvimg.logs import is_log
-
-    return is_log(source)
 
 
 def _say_if_colmap_runs(source, out, cache) -> None:

@@ -7,11 +7,21 @@ from pathlib import Path
 
 import click
 
-from alvimg.cli.common import setting
+from alvimg.cli.common import (
+    NumberType,
+    deprecated,
+    log_import_settings,
+    number,
+    projection_options,
+    resolve_workers,
+    setting,
+    workers_option,
+)
 from alvimg.conventions import PROJECTIONS, Projection
 from alvimg.features import FeatureSettings
 from alvimg.homing import METHOD_INFO
 from alvimg.online import ONLINE_ALIGN, OnlineSettings
+from alvimg.validate import DEGREES, LATITUDE
 
 
 def _settings(method: str, align: str, max_width: int | None = None, **features):
@@ -49,14 +59,14 @@ def _common(f):
 @click.option(
     "--heading",
     "heading_deg",
-    type=float,
+    type=NumberType(DEGREES),
     default=None,
     help="Compass heading of CURRENT's centre column, degrees.",
 )
 @click.option(
     "--home-heading",
     "home_heading_deg",
-    type=float,
+    type=NumberType(DEGREES),
     default=None,
     help="Compass heading of SNAPSHOT's centre column, degrees.",
 )
@@ -70,7 +80,7 @@ def _common(f):
 @click.option(
     "--vertical-fov",
     "vertical_fov_deg",
-    type=float,
+    type=NumberType(LATITUDE),
     nargs=2,
     default=None,
     metavar="LO HI",
@@ -80,7 +90,7 @@ def _common(f):
 )
 @click.option(
     "--max-width",
-    type=int,
+    type=number(FeatureSettings, "max_width"),
     default=None,
     help="Working width: wider panoramas are downscaled to it while decoding, which bounds "
     f"memory [default: {FeatureSettings.max_width}].",
@@ -123,23 +133,23 @@ def home(
     """
     import numpy as np
 
-    from alvimg.conventions import Projection, check_heading_deg
+    from alvimg.conventions import Projection
     from alvimg.online import HomingAgent
     from alvimg.utils import to_json
 
-    def rad(deg, option):
-        return None if deg is None else float(np.deg2rad(check_heading_deg(deg, option)))
+    def rad(deg):  # checked by the option's rule (finite, within +-1e5 degrees)
+        return None if deg is None else float(np.deg2rad(deg))
 
     fov = tuple(vertical_fov_deg) if vertical_fov_deg else Projection().vertical_fov_deg
     agent = HomingAgent(
         snapshot,
-        rad(home_heading_deg, "--home-heading"),
+        rad(home_heading_deg),
         Projection(projection, fov),
         _settings(
             method, align, max_width, mask=str(mask.resolve()) if mask else "", auto_mask=auto_mask
         ),
     )
-    result = agent.home_direction(current, rad(heading_deg, "--heading"))
+    result = agent.home_direction(current, rad(heading_deg))
     # to_json writes NaN as null: "NaN" is not JSON.
     click.echo(to_json(result.to_json(), indent=None) if as_json else result.line())
 
@@ -170,8 +180,10 @@ def home(
 @click.option(
     "--no-headings", is_flag=True, help="Ignore the log's headings (align by features instead)."
 )
-@click.option("--no-plot", is_flag=True, help="Skip homing.png.")
-@click.option("-j", "--workers", type=int, default=None, help="Processes for feature extraction.")
+@click.option("--no-figures", is_flag=True, help="Skip the figure (homing.png).")
+@click.option("--no-plot", "old_no_plot", is_flag=True, hidden=True, help="Use --no-figures.")
+@projection_options
+@workers_option("Processes for feature extraction: N, or 0 or -1 for every core")
 @_common
 def replay(
     source: Path,
@@ -179,7 +191,10 @@ def replay(
     out_dir,
     cache_dir,
     no_headings: bool,
-    no_plot: bool,
+    no_figures: bool,
+    old_no_plot: bool,
+    projection,
+    vertical_fov_deg,
     workers,
     method: str,
     align: str,
@@ -188,6 +203,9 @@ def replay(
     database, TUM or EuRoC folder) and write homing.csv and homing.png."""
     from alvimg.online import replay as run_replay
 
+    if old_no_plot:
+        deprecated("--no-plot", "--no-figures")
+        no_figures = True
     out_dir = out_dir or Path(f"{source.stem if source.is_file() else source.name}_replay")
     result = run_replay(
         source,
@@ -196,14 +214,15 @@ def replay(
         _settings(method, align),
         cache_dir,
         use_headings=not no_headings,
-        workers=workers,
-        plot=not no_plot,
+        workers=resolve_workers(workers),
+        plot=not no_figures,
+        import_settings=log_import_settings(source, projection, vertical_fov_deg),
     )
     summary = f"{result.csv_path}: {result.n_frames} frames homed to {result.home_id}"
     if not math.isnan(result.mean_error_deg):  # the log has positions
         summary += (
-            f"; angular error mean {result.mean_error_deg:.1f} deg, "
-            f"median {result.median_error_deg:.1f} deg"
+            f"; angular error mean {result.mean_error_deg:.1f}°, "
+            f"median {result.median_error_deg:.1f}°"
         )
     if result.n_no_direction:
         summary += f"; no direction at {result.n_no_direction} frame(s) (alignment abstained)"

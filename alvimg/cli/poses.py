@@ -6,8 +6,18 @@ from pathlib import Path
 
 import click
 
-from alvimg.cli.common import deprecated
+from alvimg.cli.common import (
+    NumberType,
+    deprecated,
+    is_log_source,
+    log_import_settings,
+    number,
+    projection_options,
+    resolve_workers,
+    workers_option,
+)
 from alvimg.poses import EXTRACTORS, MAPPERS, MATCHINGS, ROUTES, PoseSettings
+from alvimg.validate import LATITUDE, WORKERS
 
 
 @click.command("poses")
@@ -38,14 +48,14 @@ from alvimg.poses import EXTRACTORS, MAPPERS, MATCHINGS, ROUTES, PoseSettings
 )
 @click.option(
     "--exhaustive-max",
-    type=int,
+    type=number(PoseSettings, "exhaustive_max"),
     default=PoseSettings.exhaustive_max,
     show_default=True,
     help="Largest dataset that auto matches exhaustively.",
 )
 @click.option(
     "--neighbours",
-    type=int,
+    type=number(PoseSettings, "neighbours"),
     default=PoseSettings.neighbours,
     show_default=True,
     help="Nearest captures each capture is matched with (neighbours matching).",
@@ -53,7 +63,7 @@ from alvimg.poses import EXTRACTORS, MAPPERS, MATCHINGS, ROUTES, PoseSettings
 @click.option(
     "--overlap",
     "sequential_overlap",
-    type=int,
+    type=number(PoseSettings, "sequential_overlap"),
     default=PoseSettings.sequential_overlap,
     show_default=True,
     help="Following captures each capture is matched with (sequential matching).",
@@ -76,14 +86,14 @@ from alvimg.poses import EXTRACTORS, MAPPERS, MATCHINGS, ROUTES, PoseSettings
 @click.option(
     "--max-features",
     "max_num_features",
-    type=int,
+    type=number(PoseSettings, "max_num_features"),
     default=PoseSettings.max_num_features,
     show_default=True,
     help="SIFT keypoints per panorama (per virtual view on the rig route).",
 )
 @click.option(
     "--peak-threshold",
-    type=float,
+    type=number(PoseSettings, "peak_threshold"),
     default=PoseSettings.peak_threshold,
     show_default=True,
     help="SIFT peak threshold (COLMAP's scale; its default is 0.0067); ~0.0015 "
@@ -92,15 +102,16 @@ from alvimg.poses import EXTRACTORS, MAPPERS, MATCHINGS, ROUTES, PoseSettings
 @click.option(
     "--spacing",
     "spacing_m",
-    type=float,
+    type=number(PoseSettings, "spacing_m"),
     default=None,
     help="Without given positions: metres between neighbouring captures (the median "
     "nearest-neighbour distance); without it positions are in those units.",
 )
+@workers_option("COLMAP threads: N, or 0 or -1 for every core", dest="num_threads")
 @click.option(
     "--position-sd",
     "position_sd_m",
-    type=click.FloatRange(min=0.0, min_open=True),
+    type=number(PoseSettings, "position_sd_m"),
     default=None,
     help="Accuracy of the given positions (sd per axis, metres; e.g. 3 for GPS) where "
     "captures.csv has no position_sd column: the fit to them is then refused only when its "
@@ -117,7 +128,7 @@ from alvimg.poses import EXTRACTORS, MAPPERS, MATCHINGS, ROUTES, PoseSettings
 @click.option(
     "--lat-band",
     "lat_band_deg",
-    type=float,
+    type=NumberType(LATITUDE),
     nargs=2,
     default=PoseSettings.lat_band_deg,
     show_default=True,
@@ -125,17 +136,14 @@ from alvimg.poses import EXTRACTORS, MAPPERS, MATCHINGS, ROUTES, PoseSettings
     help="Keep keypoints between these latitudes (degrees), as evaluate's --lat-band.",
 )
 @click.option(
-    "-j",
-    "--workers",
-    "num_threads",
-    type=int,
-    default=PoseSettings.num_threads,
-    show_default=True,
-    help="COLMAP threads (-1: all cores).",
+    "--threads", "old_threads", type=NumberType(WORKERS), default=None, hidden=True, help="Use -j."
 )
-@click.option("--threads", "old_threads", type=int, default=None, hidden=True, help="Use -j.")
 @click.option(
-    "--seed", type=int, default=PoseSettings.seed, show_default=True, help="COLMAP's random seed."
+    "--seed",
+    type=number(PoseSettings, "seed"),
+    default=PoseSettings.seed,
+    show_default=True,
+    help="COLMAP's random seed.",
 )
 @click.option(
     "--allow-partial",
@@ -145,13 +153,22 @@ from alvimg.poses import EXTRACTORS, MAPPERS, MATCHINGS, ROUTES, PoseSettings
     "each other) with a warning, instead of exit status 2.",
 )
 @click.option(
-    "--force",
+    "--overwrite",
     is_flag=True,
     help="Recompute the alignment and outputs even if a finished result exists "
     "(features, matches and models in the cache are still reused).",
 )
+@click.option("--force", "old_force", is_flag=True, hidden=True, help="Use --overwrite.")
+@projection_options
 def poses(
-    datasets: tuple[Path, ...], out: Path | None, force: bool, old_threads: int | None, **options
+    datasets: tuple[Path, ...],
+    out: Path | None,
+    overwrite: bool,
+    old_force: bool,
+    old_threads: int | None,
+    projection,
+    vertical_fov_deg,
+    **options,
 ) -> None:
     """Recover every capture's pose from the panoramas with COLMAP (pycolmap, CPU).
 
@@ -175,20 +192,32 @@ def poses(
     if old_threads is not None:
         deprecated("--threads", "-j/--workers")
         options["num_threads"] = old_threads
+    options["num_threads"] = resolve_workers(options["num_threads"], every_core=-1)
+    if old_force:
+        deprecated("--force", "--overwrite")
+        overwrite = True
     settings = PoseSettings(**options)
+    if len(datasets) == 1:
+        (dataset,) = datasets
+        imported = log_import_settings(dataset, projection, vertical_fov_deg)
+        if imported or is_log_source(dataset):  # a robot log: imported once, into --out
+            from alvimg.logs import as_dataset
+
+            out = out if out is not None else Path(f"{dataset.stem}_poses")
+            datasets = (as_dataset(dataset, out / "imports", imported),)
     loaded = [load_dataset(d) for d in datasets]
     if len(loaded) > 1:
         out = out if out is not None else joint_out_dir(loaded)
-        result, paths = run_joint_poses(loaded, out, settings, force=force)
+        result, paths = run_joint_poses(loaded, out, settings, force=overwrite)
         if result is None:
-            click.echo(f"up to date: {out / 'poses.csv'} (use --force to redo the alignment)")
+            click.echo(f"up to date: {out / 'poses.csv'} (use --overwrite to redo the alignment)")
         _summary(json.loads((out / "report.json").read_text(encoding="utf-8")), out)
         click.echo("in one frame: " + ", ".join(str(p) for p in paths))
         return
     ds = loaded[0]
     out = out if out is not None else default_out_dir(ds)
-    if not force and cached_poses(ds, out, settings) is not None:
-        click.echo(f"up to date: {out / 'poses.csv'} (use --force to redo the alignment)")
+    if not overwrite and cached_poses(ds, out, settings) is not None:
+        click.echo(f"up to date: {out / 'poses.csv'} (use --overwrite to redo the alignment)")
         report = json.loads((out / "report.json").read_text(encoding="utf-8"))
         check_quality(report, settings, out)
     else:
@@ -218,7 +247,7 @@ def _summary(report: dict, out: Path) -> None:
         h = report["given_headings"]
         click.echo(
             f"headings vs captures.csv {h.get('source', '')}: median "
-            f"{h['median_diff_deg']:.2f} deg, max {h['max_diff_deg']:.2f} deg"
+            f"{h['median_diff_deg']:.2f}°, max {h['max_diff_deg']:.2f}°"
         )
     quality = report.get("quality") or {}
     for group in quality.get("same_spot", []):

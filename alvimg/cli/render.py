@@ -11,13 +11,24 @@ import time
 
 import click
 
-from alvimg.cli.common import output_path, setting, take, vertical_fov
+from alvimg.cli.common import (
+    NumberType,
+    deprecated,
+    number,
+    output_path,
+    resolve_workers,
+    setting,
+    take,
+    vertical_fov,
+    workers_option,
+)
 from alvimg.conventions import PROJECTIONS, Projection
 from alvimg.render.capture import HEADINGS, IMAGE_FORMATS, LAYOUTS, CaptureSettings, MeshSettings
 from alvimg.render.conditions import CAMERAS, DAYLIGHT, LIGHTS, MOVES, ConditionSettings
 from alvimg.render.office import FURNITURE, OfficeSettings
 from alvimg.render.raycast import DEFAULT_VERTICAL_FOV_DEG, RenderSettings
 from alvimg.render.walls import WallsSettings
+from alvimg.validate import LATITUDE
 
 _FOV_DEFAULTS = ", ".join(
     f"{' '.join(f'{a:g}' for a in fov)} {kind}" for kind, fov in DEFAULT_VERTICAL_FOV_DEG.items()
@@ -96,9 +107,18 @@ def _conditions(fn):
             setting(
                 c,
                 "mask_deg",
-                "--mask",
+                "--mask-deg",
                 type=float,
-                help="Tripod/robot mask: a black band this many degrees above the nadir.",
+                help="Tripod/robot mask: a black band this many degrees above the nadir "
+                "(evaluate's --mask is a mask image).",
+            ),
+            click.option(
+                "--mask",
+                "old_mask_deg",
+                type=number(ConditionSettings, "mask_deg"),
+                default=None,
+                hidden=True,
+                help="Use --mask-deg.",
             ),
             setting(
                 c,
@@ -265,14 +285,20 @@ def _common(fn):
             click.option(
                 "--vertical-fov",
                 "vertical_fov_deg",
-                type=(float, float),
+                type=NumberType(LATITUDE),
+                nargs=2,
                 default=None,
                 metavar="LO HI",
                 help="Latitude of the bottom and top image edges, degrees; a narrower "
                 f"equirectangular gives a partial strip [default: {_FOV_DEFAULTS}].",
             ),
             click.option(
-                "--vfov", "old_vfov", type=(float, float), hidden=True, help="Use --vertical-fov."
+                "--vfov",
+                "old_vfov",
+                type=NumberType(LATITUDE),
+                nargs=2,
+                hidden=True,
+                help="Use --vertical-fov.",
             ),
             setting(
                 r,
@@ -301,18 +327,13 @@ def _common(fn):
                 type=int,
                 help="Seeds the scene, the layout, the headings and all noise.",
             ),
-            click.option(
-                "-j",
-                "--workers",
-                type=int,
-                default=None,
-                help="Worker processes [default: one per core].",
-            ),
+            workers_option(),
             click.option(
                 "--overwrite",
                 is_flag=True,
-                help="Replace OUT when it holds anything but a render with these settings "
-                "(its earlier images are removed).",
+                help="Replace OUT's captures.csv and dataset.json when it holds anything but a "
+                "render with these settings; only the files an earlier render recorded "
+                "writing are removed (never a user's photos).",
             ),
         ],
     )
@@ -327,7 +348,11 @@ def _run(scene_settings, opts: dict) -> None:
     kind = opts.pop("projection")
     fov = vertical_fov(opts.pop("vertical_fov_deg"), opts.pop("old_vfov"))
     projection = Projection(kind, fov or DEFAULT_VERTICAL_FOV_DEG[kind])
-    workers, overwrite = opts.pop("workers"), opts.pop("overwrite")
+    workers, overwrite = resolve_workers(opts.pop("workers")), opts.pop("overwrite")
+    old_mask = opts.pop("old_mask_deg")
+    if old_mask is not None:  # render's --mask was degrees, evaluate's an image: renamed
+        deprecated("--mask DEG", "--mask-deg DEG")
+        opts["mask_deg"] = old_mask
     render = RenderSettings(projection=projection, **take(opts, RenderSettings))
     # One seed for the scene, the layout, the conditions and the noise.
     conditions = ConditionSettings(
@@ -359,7 +384,7 @@ def render() -> None:
     Examples:
       alvimg render office -o out/office --nx 7 --ny 5 --spacing 0.5
       alvimg render office -o out/night --light lamps --condition night
-      alvimg render office -o out/real --camera two-lens --exposure-jitter 0.5 --mask 20 \\
+      alvimg render office -o out/real --camera two-lens --exposure-jitter 0.5 --mask-deg 20 \\
           --passers-by 1 --move-objects 0.5 --layout random --min-separation 0.6 \\
           --max-separation 3
       alvimg render office -o out/empty --furniture none
@@ -390,7 +415,7 @@ def render() -> None:
 @click.option(
     "--room-depth",
     "room_depth",
-    type=float,
+    type=number(WallsSettings, "depth"),
     default=WallsSettings.depth,
     show_default=True,
     help="Length of walls b and d (y), metres.",

@@ -34,6 +34,7 @@ from alvimg.logs.headings import (
     quaternion_from_compass,
 )
 from alvimg.utils import logger
+from alvimg.validate import DEGREES, Number, check_numbers, number_rules
 
 BAG_SUFFIXES = (".bag", ".db3", ".mcap")
 
@@ -375,8 +376,23 @@ class BagWriter:
         self._writer.open()
         return self
 
-    def __exit__(self, *exc) -> None:
-        self._writer.close()
+    def __exit__(self, exc_type, *exc) -> None:
+        if exc_type is None:
+            try:
+                self._writer.close()  # writes what rosbags buffered, then the index
+                return
+            except BaseException:
+                self._abort()
+                raise
+        self._abort()
+
+    def _abort(self) -> None:
+        """After a failed write (a full disk): close the files without an index, so none stays
+        open; the first error is the one reported."""
+        try:
+            self._writer.abort()
+        except Exception:  # noqa: BLE001 - a second error from a broken writer
+            pass
 
     def _T(self, name: str):
         return self._ts.types[name]
@@ -503,6 +519,7 @@ class BagWriter:
         self.write(topic, MAGNETIC, t_s, msg)
 
 
+@number_rules(period_s=Number(lo=0, lo_open=True, unit="seconds"))
 @dataclass(frozen=True)
 class ExportSettings:
     """How :func:`write_dataset_bag` (``alvimg export``) writes a dataset as a bag."""
@@ -517,8 +534,7 @@ class ExportSettings:
             topic = getattr(self, name)
             if not topic.startswith("/") or any(c.isspace() for c in topic):
                 raise AlvimgError(f"{name}={topic!r} must be a ROS topic name like /camera/image")
-        if not np.isfinite(self.period_s) or self.period_s <= 0:
-            raise AlvimgError(f"period_s={self.period_s!r} must be a finite number of seconds > 0")
+        check_numbers(self, self.number_rules)
 
 
 def write_dataset_bag(
@@ -537,21 +553,23 @@ def write_dataset_bag(
     images are copied byte for byte; others are re-encoded as PNG. ``heading_column`` may name
     an extra column (e.g. ``heading_true`` of rendered datasets).
     """
-    import cv2
 
     ExportSettings(image_topic, pose_topic, heading_column, period_s)  # validates them
     path = Path(path)
-    if heading_column != "heading" and heading_column not in dataset.extra:
-        raise AlvimgError(
-            f"{dataset.root / 'captures.csv'}: no column {heading_column!r} for the headings "
-            f"(extra columns: {', '.join(dataset.extra) or 'none'})"
-        )
-    heading_deg = (
-        dataset.heading_deg
-        if heading_column == "heading"
-        else np.array([float(v) if v.strip() else np.nan for v in dataset.extra[heading_column]])
-    )
+    heading_deg = dataset.number_column(heading_column, DEGREES)
     z = np.nan_to_num(dataset.z)
+    try:
+        _write_frames(dataset, path, storage, image_topic, pose_topic, heading_deg, z, period_s)
+    except OSError as exc:
+        if exc.filename is not None:
+            raise
+        raise OSError(exc.errno, exc.strerror, str(path)) from exc  # rosbags' writes name none
+    return path
+
+
+def _write_frames(dataset, path, storage, image_topic, pose_topic, heading_deg, z, period_s):
+    import cv2
+
     with BagWriter(path, storage) as bag:
         for i in range(len(dataset)):
             t = dataset.t[i] if np.isfinite(dataset.t[i]) else i * period_s
@@ -568,4 +586,3 @@ def write_dataset_bag(
                 bag.odometry(
                     pose_topic, t, (dataset.x[i], dataset.y[i], z[i]), np.deg2rad(heading_deg[i])
                 )
-    return path
