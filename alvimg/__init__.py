@@ -6,8 +6,11 @@ The library under the ``alvimg`` command. Stages, one module each:
 - :mod:`alvimg.alv` - the Average Landmark Vector and homing vectors
 - :mod:`alvimg.dataset` - the dataset folder (captures.csv, dataset.json)
 - :mod:`alvimg.loading` - images and GPano photos
-- :mod:`alvimg.features` - seam-aware SIFT keypoints as unit bearings, matching
-- :mod:`alvimg.align` - compass, visual compass and feature-based derotation
+- :mod:`alvimg.features` - seam-aware SIFT keypoints as unit bearings
+- :mod:`alvimg.align` - the alignment dispatcher (compass, visual compass, features)
+- :mod:`alvimg.geometry` - two-view models of bearings (RANSAC, rotation, essential)
+- :mod:`alvimg.pairs` - descriptor matching and verification of pairs, cached
+- :mod:`alvimg.parallel` - worker pools and worker setup for every command
 - :mod:`alvimg.homing` - homing methods behind one registry (ALV, matched ALV, HiSS, epipolar,
   min-warping, 1-D warping)
 - :mod:`alvimg.evaluate`, :mod:`alvimg.report` - angular-error scoring and its report

@@ -1,6 +1,6 @@
 """``run_evaluate``: the recipe that scores homing over a dataset, composed of the stages.
 
-load -> poses (the truth) -> features + match + verify (:mod:`alvimg.matching`) -> align
+load -> poses (the truth) -> features + match + verify (:mod:`alvimg.pairs`) -> align
 (:mod:`alvimg.align`) -> home, every method (:mod:`alvimg.homing`, cached by
 :mod:`alvimg.homing.run`) -> score (:mod:`alvimg.scoring`) -> ``pairs.csv``,
 ``metrics.json``, ``report.md`` + figures (:mod:`alvimg.report`). Also the cross-condition
@@ -18,22 +18,24 @@ from pathlib import Path
 
 import numpy as np
 
-from alvimg.align import ALIGN_MODES, AlignSettings
+from alvimg.align import ALIGN_MODES
 from alvimg.conventions import angular_error
 from alvimg.dataset import Dataset
 from alvimg.errors import AlvimgError, DatasetError
-from alvimg.features import FeatureSettings, MatchSettings
+from alvimg.features import FeatureSettings
+from alvimg.geometry.settings import AlignSettings
 from alvimg.homing import DEFAULT_METHODS, IMAGE_METHODS, MATCH_METHODS, resolve_methods
-from alvimg.matching import (
+from alvimg.pairs.matching import MatchSettings
+from alvimg.pairs.pipeline import (
     MIN_KEYPOINTS,
     FeaturesAndPairs,
-    LazyPool,
     features_and_pairs,
     match_arrays,
     normalise_feature_scales,
     pair_cache_dir,
     pair_models,
 )
+from alvimg.parallel import LazyPool, default_workers
 from alvimg.scoring import (
     DISTANCE_BANDS_M,
     RR_MAX_STEPS,
@@ -58,7 +60,6 @@ from alvimg.utils import (
     StageTimer,
     atomic_write_json,
     atomic_write_text,
-    default_workers,
     logger,
     remove_stale_temporaries,
 )
@@ -76,7 +77,6 @@ __all__ = [
     "EvaluateResult",
     "EvaluateSettings",
     "FeaturesAndPairs",
-    "LazyPool",
     "MethodScores",
     "PAIRS_COLUMNS",
     "Poses",
@@ -347,10 +347,9 @@ def _heading_deltas(settings, dataset, poses, home, current, pair_data, spectra_
         p = len(home)
         yaw, model, inliers = np.zeros(p), np.full(p, "", dtype=object), np.zeros(p, np.intp)
         for k, (h_i, c_i) in enumerate(zip(home, current, strict=True)):
-            est = pair_data[(min(h_i, c_i), max(h_i, c_i))].estimate
-            model[k], inliers[k] = est.model, est.n_inliers
-            # Stored yaw is heading_i - heading_j for i < j; we want heading_cur - heading_home.
-            yaw[k] = est.yaw_rad if c_i < h_i else -est.yaw_rad
+            pair = pair_data.oriented(h_i, c_i)
+            model[k], inliers[k] = pair.estimate.model, pair.estimate.n_inliers
+            yaw[k] = pair.delta_rad
     alignment = align_pairs(
         mode, home, current, settings.alignment, headings, yaw, model, inliers, visual
     )

@@ -23,6 +23,7 @@ import numpy as np
 from alvimg.conventions import Projection
 from alvimg.errors import AlvimgError
 from alvimg.loading import MAX_WIDTH
+from alvimg.parallel import single_threaded_worker, worker_pool
 from alvimg.utils import atomic_path, file_digest, logger, progress, settings_hash
 
 FEATURES_VERSION = 3  # bump when the cached arrays change meaning (3: keyed on content)
@@ -315,128 +316,6 @@ def _empty(width: int, height: int) -> Features:
     )
 
 
-# --------------------------------------------------------------------------------------------
-# A dataset, cached
-# --------------------------------------------------------------------------------------------
-_WORKER_THREADS_SET = {"done": False}
-
-
-def single_threaded_worker() -> None:
-    """In a pool worker process, make OpenCV and OpenBLAS use one thread each (and keep
-    freed memory, :func:`_keep_freed_memory`).
-
-    The pool already puts a process on every core; library threads on top of that contend
-    (measured on office_grid: matching took 2-3x longer with OpenBLAS's default threads). A
-    no-op in the main process, whose settings belong to the caller.
-    """
-    import multiprocessing
-
-    if _WORKER_THREADS_SET["done"] or multiprocessing.parent_process() is None:
-        return
-    _WORKER_THREADS_SET["done"] = True
-    import ctypes
-    import glob
-
-    import cv2
-
-    _keep_freed_memory()
-
-    cv2.setNumThreads(1)
-    libs = glob.glob(
-        os.path.join(os.path.dirname(np.__file__), os.pardir, "numpy.libs", "*openblas*")
-    )
-    for lib in libs:
-        try:
-            handle = ctypes.CDLL(lib)
-        except OSError:
-            continue
-        for symbol in (
-            "scipy_openblas_set_num_threads64_",
-            "openblas_set_num_threads64_",
-            "openblas_set_num_threads",
-        ):
-            if hasattr(handle, symbol):
-                getattr(handle, symbol)(1)
-                return
-
-
-WORKER_MMAP_THRESHOLD = 32 << 20  # bytes: smaller blocks come from the heap (glibc's max)
-WORKER_TRIM_THRESHOLD = 64 << 20  # bytes of freed heap a worker keeps instead of returning
-
-
-def _keep_freed_memory() -> None:
-    """In a worker process on glibc: keep freed memory for the next job instead of returning
-    it to the system.
-
-    OpenCV's SIFT allocates and frees its whole scale space (about 25 MB for a 1024 x 512
-    panorama) on every call; with glibc's default thresholds those pages go back to the
-    system each time and are faulted in again by the next image: 280,000 page faults and
-    0.5 s of system time over office_grid's 35 images (a fifth of the extraction's CPU),
-    none with these settings. The features are the same; only where memory comes from
-    changes. A no-op where the C library has no ``mallopt``.
-    """
-    import ctypes
-
-    try:
-        mallopt = ctypes.CDLL(None).mallopt
-    except (OSError, AttributeError):
-        return
-    mallopt(-3, WORKER_MMAP_THRESHOLD)  # M_MMAP_THRESHOLD
-    mallopt(-1, WORKER_TRIM_THRESHOLD)  # M_TRIM_THRESHOLD
-
-
-class _InlineExecutor:
-    """The part of ``concurrent.futures.Executor`` the stages use, running calls at once here.
-
-    With ``workers <= 1`` everything stays in this process (simple tracebacks, profiling).
-    """
-
-    def submit(self, fn, *args, **kwargs):
-        from concurrent.futures import Future
-
-        future = Future()
-        try:
-            future.set_result(fn(*args, **kwargs))
-        except Exception as exc:  # delivered by future.result(), as a pool would
-            future.set_exception(exc)
-        return future
-
-    def map(self, fn, *iterables):
-        return map(fn, *iterables)
-
-    def shutdown(self, wait: bool = True, cancel_futures: bool = False) -> None:
-        pass
-
-
-def worker_pool(workers: int | None = None):
-    """A process pool of ``workers`` (default: every core), or an inline one for <= 1.
-
-    The pool comes from :func:`alvimg.utils.process_pool`, which starts every worker before it
-    returns and keeps OpenCV's thread pool out of the fork.
-    """
-    from alvimg.utils import default_workers, process_pool
-
-    workers = default_workers() if workers is None else workers
-    if workers <= 1:
-        return _InlineExecutor()
-    _import_worker_modules()
-    return process_pool(workers)
-
-
-def _import_worker_modules() -> None:
-    """Import what the workers' first jobs need, once, here: forked workers inherit it.
-
-    Each worker imported OpenCV, PIL's image plugins (image headers) and numpy's random
-    generators (RANSAC) itself, about 0.1 s of CPU per worker on the critical path of a
-    cold evaluate, and the report's matplotlib import finds PIL loaded.
-    """
-    import cv2  # noqa: F401
-    import numpy.random  # noqa: F401
-    from PIL import Image
-
-    Image.preinit()  # the common formats' plugins, as the first Image.open would load
-
-
 def features_dir(
     cache_dir: Path, settings: FeatureSettings, projection: Projection | None = None
 ) -> Path:
@@ -489,6 +368,17 @@ def read_verified(cache_file: Path, key: str) -> Features | None:
     return feats if shapes_ok else None
 
 
+def image_features(
+    image_path: str | os.PathLike, projection: Projection, settings: FeatureSettings
+) -> Features:
+    """The features of one image file: read (at most ``settings.max_width`` wide, its alpha
+    channel as a mask) and extracted. Raises :class:`AlvimgError` for an unusable image."""
+    from alvimg.loading import read_image
+
+    grey, alpha = read_image(image_path, projection, keep_alpha=True, max_width=settings.max_width)
+    return extract_features(grey, projection, settings, mask=alpha)
+
+
 def extract_to_cache(
     job: tuple[str, str, str], projection: Projection, settings: FeatureSettings
 ) -> str | None:
@@ -496,15 +386,10 @@ def extract_to_cache(
 
     ``job`` is (image path, cache file, feature key from :func:`feature_key`).
     """
-    from alvimg.loading import read_image
-
     single_threaded_worker()
     image_path, cache_file, key = Path(job[0]), Path(job[1]), job[2]
     try:
-        grey, alpha = read_image(
-            image_path, projection, keep_alpha=True, max_width=settings.max_width
-        )
-        feats = extract_features(grey, projection, settings, mask=alpha)
+        feats = image_features(image_path, projection, settings)
     except AlvimgError as exc:
         return str(exc)
     feats.meta["key"] = key
@@ -641,82 +526,11 @@ __all__ = [
     "extract_dataset_features",
     "extract_features",
     "extract_to_cache",
+    "image_features",
     "feature_key",
     "features_dir",
     "load_features_memo",
     "load_mask",
     "plan_dataset_features",
     "read_verified",
-    "worker_pool",
 ]
-
-
-# --------------------------------------------------------------------------------------------
-# Matching
-# --------------------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class MatchSettings:
-    """Descriptor matching settings (nearest neighbour, ratio test, mutual check)."""
-
-    max_features: int = 1500  # match only the strongest N keypoints of each image (0 = all)
-    ratio: float = 0.8  # Lowe's ratio test on descriptor distances
-    mutual: bool = True  # keep a match only if each side is the other's nearest neighbour
-
-    def __post_init__(self) -> None:
-        if not 0.0 < self.ratio <= 1.0:
-            raise AlvimgError(f"ratio={self.ratio} must be in (0, 1]")
-
-
-def match_features(
-    a: Features, b: Features, settings: MatchSettings = MatchSettings()
-) -> np.ndarray:
-    """Nearest-neighbour descriptor matches from ``a`` to ``b``.
-
-    Descriptors are unit-L2, so squared distances are ``2 - 2 a @ b.T``; one matrix product
-    gives both directions (ratio test a -> b, mutual check b -> a).
-
-    Returns
-    -------
-    matches : ndarray of shape (M, 2), int
-        Keypoint indices ``(index in a, index in b)``.
-    """
-    return NearestNeighbours(a, b, settings).matches(settings.ratio)
-
-
-class NearestNeighbours:
-    """Each keypoint of ``a``'s nearest and second-nearest neighbour in ``b``, computed once.
-
-    :meth:`matches` applies a ratio test to them, so passes with several ratios (a strict
-    one, then looser ones verified by a stronger model) share one descriptor product.
-    """
-
-    def __init__(self, a: Features, b: Features, settings: MatchSettings = MatchSettings()):
-        k = settings.max_features or None
-        da, db = a.descriptors[:k], b.descriptors[:k]
-        self.mutual = settings.mutual
-        if len(da) < 2 or len(db) < 2:
-            self.rows = np.zeros(0, np.intp)
-            self.best = self.ratio = np.zeros(0)
-            self.is_mutual = np.zeros(0, bool)
-            return
-        sim = da @ db.T
-        rows = np.arange(len(da))
-        best = sim.argmax(axis=1)
-        s1 = sim[rows, best]
-        # Column maxima before masking the row bests: the mutual check needs them, and a
-        # max along axis 0 is much faster than an argmax along it.
-        col_max = sim.max(axis=0) if settings.mutual else None
-        sim[rows, best] = -np.inf
-        s2 = sim.max(axis=1)
-        d1 = np.sqrt(np.maximum(2.0 - 2.0 * s1, 0.0))
-        d2 = np.sqrt(np.maximum(2.0 - 2.0 * s2, 0.0))
-        self.rows, self.best, self._d1, self._d2 = rows, best, d1, d2
-        # Row i is column best[i]'s nearest neighbour iff it attains that column's maximum.
-        self.is_mutual = s1 >= col_max[best] if settings.mutual else np.ones(len(rows), bool)
-
-    def matches(self, ratio: float) -> np.ndarray:
-        """Matches ``(M, 2)`` passing Lowe's ratio test at ``ratio`` (and the mutual check)."""
-        if not len(self.rows):
-            return np.zeros((0, 2), dtype=np.intp)
-        ok = (self._d1 < ratio * self._d2) & self.is_mutual
-        return np.stack([self.rows[ok], self.best[ok]], axis=-1)

@@ -2,8 +2,8 @@
 
 :class:`HomingAgent` extracts the home panorama's features once; each call on a current
 panorama costs one feature extraction plus matching and a small RANSAC. It composes the
-stages of :mod:`alvimg.features`, :mod:`alvimg.align` and :mod:`alvimg.homing`: the same
-code ``alvimg evaluate`` scores, run on one pair.
+stages of :mod:`alvimg.features`, :mod:`alvimg.pairs`, :mod:`alvimg.align` and
+:mod:`alvimg.homing`: the same code ``alvimg evaluate`` scores, run on one pair.
 
 Alignment (``OnlineSettings.align``) gives ``delta = heading_current - heading_home``:
 
@@ -27,13 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from alvimg.align import (
-    AlignSettings,
-    align_pairs,
-    match_and_verify,
-    visual_compass,
-    visual_compass_spectra,
-)
+from alvimg.align import align_pairs, visual_compass, visual_compass_spectra
 from alvimg.alv import homing_direction
 from alvimg.conventions import (
     Projection,
@@ -44,7 +38,8 @@ from alvimg.conventions import (
     xy_from_compass,
 )
 from alvimg.errors import AlvimgError
-from alvimg.features import FeatureSettings, MatchSettings, extract_features
+from alvimg.features import FeatureSettings, extract_features
+from alvimg.geometry.settings import AlignSettings
 from alvimg.homing import (
     IMAGE_METHODS,
     MATCH_METHODS,
@@ -53,6 +48,8 @@ from alvimg.homing import (
     PairSet,
     PanoramaStore,
 )
+from alvimg.pairs.matching import MatchSettings
+from alvimg.pairs.verify import match_and_verify
 from alvimg.utils import atomic_path, atomic_write_json, atomic_write_text, logger, progress
 
 ONLINE_ALIGN = ("auto", "compass", "features", "visual", "none")

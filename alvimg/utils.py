@@ -1,8 +1,8 @@
-"""Small shared plumbing: atomic writes, settings hashing, progress bars, worker pools, logging.
+"""Small shared plumbing: atomic writes, settings hashing, progress bars, logging.
 
 Every stage writes its outputs through :func:`atomic_path` so that an interrupted run never
 leaves a half-written file where a finished one is expected, and uses :func:`progress` and
-:func:`parallel_map` so that ``--quiet`` and ``--workers`` mean the same everywhere.
+:func:`alvimg.parallel.parallel_map` so that ``--quiet`` and ``--workers`` mean the same everywhere.
 """
 
 from __future__ import annotations
@@ -20,8 +20,7 @@ import re
 import sys
 import tempfile
 import time
-from collections.abc import Callable, Iterable, Iterator, Sequence
-from concurrent.futures import ProcessPoolExecutor
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -304,98 +303,3 @@ def pyplot():
     import matplotlib.pyplot as plt
 
     return plt
-
-
-# --------------------------------------------------------------------------------------------
-# Workers
-# --------------------------------------------------------------------------------------------
-def default_workers() -> int:
-    """Worker processes when none are asked for: one per core, at most 8."""
-    return max(1, min(os.cpu_count() or 1, 8))
-
-
-def process_pool(workers: int, initializer: Callable[[], None] | None = None):
-    """A process pool of ``workers`` processes, all started before this returns.
-
-    Workers are forked (cheap, and they inherit what this process has loaded). Forking while
-    OpenCV's thread pool runs leaves the child a pool without threads, which hangs at its first
-    use or ``cv2.setNumThreads`` (seen here), so OpenCV is set to one thread while the workers
-    are forked, then set back. Where fork does not exist, workers are spawned.
-    """
-    import multiprocessing
-
-    if "fork" not in multiprocessing.get_all_start_methods():
-        context = multiprocessing.get_context("spawn")
-        return ProcessPoolExecutor(workers, mp_context=context, initializer=initializer)
-    cv2 = sys.modules.get("cv2")
-    threads = cv2.getNumThreads() if cv2 is not None else None
-    if cv2 is not None:
-        cv2.setNumThreads(1)
-    try:
-        pool = ProcessPoolExecutor(
-            workers,
-            mp_context=multiprocessing.get_context("fork"),
-            initializer=_worker_init,
-            initargs=(os.getpid(), initializer),
-        )
-        pool.submit(int).result()  # with fork, the first job starts every worker
-    finally:
-        if cv2 is not None:
-            cv2.setNumThreads(threads)
-    return pool
-
-
-def _worker_init(parent_pid: int, initializer: Callable[[], None] | None) -> None:
-    """In a forked worker: exit when the parent dies, then run the caller's initializer.
-
-    A pool's workers outlive a parent killed with SIGKILL (nothing runs in the parent to stop
-    them). On Linux the kernel sends them SIGTERM instead (prctl PR_SET_PDEATHSIG); elsewhere
-    a daemon thread polls the parent's pid.
-    """
-    import signal
-    import threading
-
-    armed = False
-    if sys.platform.startswith("linux"):
-        import ctypes
-
-        try:
-            libc = ctypes.CDLL(None, use_errno=True)
-            armed = libc.prctl(1, signal.SIGTERM, 0, 0, 0) == 0  # PR_SET_PDEATHSIG = 1
-        except (OSError, AttributeError):
-            armed = False
-    if os.getppid() != parent_pid:  # the parent died before the signal was armed
-        os._exit(1)
-    if not armed:
-
-        def watch() -> None:
-            import time
-
-            while os.getppid() == parent_pid:
-                time.sleep(1.0)
-            os._exit(1)
-
-        threading.Thread(target=watch, daemon=True).start()
-    if initializer is not None:
-        initializer()
-
-
-def parallel_map(
-    fn: Callable[[T], R],
-    items: Sequence[T],
-    workers: int | None = None,
-    desc: str = "",
-    chunksize: int = 1,
-    initializer: Callable[[], None] | None = None,
-) -> list[R]:
-    """``[fn(x) for x in items]`` over a process pool, in order, with a progress bar.
-
-    ``workers`` <= 1 (or a single item) runs in this process, which keeps tracebacks and
-    profiling simple. ``fn`` (and ``initializer``, run once in each worker) must be picklable:
-    a module-level function or a partial of one.
-    """
-    workers = default_workers() if workers is None else workers
-    if workers <= 1 or len(items) <= 1:
-        return list(progress(map(fn, items), total=len(items), desc=desc))
-    with process_pool(workers, initializer) as pool:
-        return list(progress(pool.map(fn, items, chunksize=chunksize), total=len(items), desc=desc))

@@ -194,10 +194,11 @@ def test_damaged_cache_files_are_recomputed(tiny, tmp_path, case):
 
 def test_pair_cache_checks_match_indices(tiny, tmp_path):
     """A cached pair whose keypoint indices do not fit the current features is not served."""
-    from alvimg.align import PairCache, PairMatches, estimate_rotation, pairs_dir
     from alvimg.dataset import load_dataset
     from alvimg.evaluate import EvaluateSettings
     from alvimg.features import plan_dataset_features
+    from alvimg.geometry.estimate import estimate_rotation
+    from alvimg.pairs.cache import PairCache, PairMatches, pairs_dir
 
     ds = load_dataset(tiny)
     s = EvaluateSettings()
@@ -668,7 +669,7 @@ def _alive(pid):
 
 POOL_SCRIPT = """
 import sys, time
-from alvimg.utils import process_pool
+from alvimg.parallel import process_pool
 pool = process_pool(2)  # the pool every stage uses (features, matching, evaluate)
 jobs = [pool.submit(time.sleep, 120) for _ in range(2)]  # busy workers
 print(" ".join(str(p) for p in pool._processes), flush=True)

@@ -7,19 +7,16 @@ import numpy as np
 import pytest
 from shared_data import REAL_PANORAMAS
 
-from alvimg.align import (
-    AlignSettings,
-    estimate_rotation,
-    kabsch,
-    visual_compass_spectra,
-    visual_compass_yaws,
-    yaw_from_rotation,
-)
+from alvimg.align import visual_compass_spectra, visual_compass_yaws
 from alvimg.alv import normalize
 from alvimg.conventions import Projection, compass_from_xy, world_from_cam_yaw, wrap_pi
 from alvimg.errors import AlvimgError
-from alvimg.features import extract_features, match_features
+from alvimg.features import extract_features
+from alvimg.geometry.estimate import estimate_rotation
+from alvimg.geometry.rotation import kabsch, yaw_from_rotation
+from alvimg.geometry.settings import AlignSettings
 from alvimg.loading import read_image
+from alvimg.pairs.matching import match_features
 
 EQ = Projection()
 REAL = REAL_PANORAMAS
@@ -114,13 +111,13 @@ def test_essential_model_handles_parallax_and_outliers():
 
 
 def _ransac_reference(fit, residual, size, threshold, a, b, sub, rng, cap, pool=None):
-    """RANSAC as align._ransac did before its inlier tests became matrix products: the
+    """RANSAC as geometry.ransac.ransac did before its inlier tests became matrix products: the
     residual angles of every hypothesis and match, compared with the threshold."""
-    from alvimg.align import _samples
+    from alvimg.geometry.ransac import samples
 
     best, best_count, drawn, needed = None, -1, 0, cap
     while drawn < min(needed, cap):
-        sample = _samples(rng, len(a) if pool is None else len(pool), 50, size)
+        sample = samples(rng, len(a) if pool is None else len(pool), 50, size)
         if pool is not None:
             sample = pool[sample]
         drawn += 50
@@ -145,19 +142,14 @@ def _ransac_reference(fit, residual, size, threshold, a, b, sub, rng, cap, pool=
 
 def test_inlier_products_equal_the_residual_angles():
     """The matrix-product inlier tests decide as the residual angles do, batched or not."""
-    from alvimg.align import (
-        _epipolar_inliers,
-        _epipolar_residual,
-        _essential_8pt,
-        _Matches,
-        _rotation_inliers,
-        _rotation_residual,
-    )
+    from alvimg.geometry.essential import epipolar_inliers, epipolar_residual, essential_8pt
+    from alvimg.geometry.ransac import Matches
+    from alvimg.geometry.rotation import rotation_inliers, rotation_residual
 
     rng = np.random.default_rng(5)
     ca, cb = np.array([0.2, 0.1, 0.0]), np.array([-0.6, 0.5, 0.1])
     a, b, _ = scene_bearings(rng, 300, ca, cb, 0.4, -0.3, noise=0.004, outliers=0.3)
-    m = _Matches(a, b)
+    m = Matches(a, b)
     # Hypotheses around the estimated model: rotations off by up to 2 deg, translations by
     # up to 0.05 rad, so that residuals spread across the thresholds.
     est = estimate_rotation(a, b)
@@ -167,12 +159,12 @@ def test_inlier_products_equal_the_residual_angles():
     t = normalize(est.translation + rng.normal(0, 0.03, (40, 3)))
     cross = np.cross(t[:, None, :], np.eye(3)[None]) * -1  # [t]x: [t]x v = t x v
     e = cross @ r
-    assert np.array_equal(_essential_8pt(a[:8], b[:8]).shape, (3, 3))
+    assert np.array_equal(essential_8pt(a[:8], b[:8]).shape, (3, 3))
     decided = []
     for thr in np.deg2rad([0.25, 0.5, 1.0, 3.0]):
         for model, fast, slow in (
-            (e, _epipolar_inliers, _epipolar_residual),
-            (r, _rotation_inliers, _rotation_residual),
+            (e, epipolar_inliers, epipolar_residual),
+            (r, rotation_inliers, rotation_residual),
         ):
             res = slow(model, a, b)
             clear = np.abs(res - thr) > 1e-9  # rounding may decide a residual at the threshold
@@ -187,19 +179,16 @@ def test_inlier_products_equal_the_residual_angles():
 
 
 def test_batched_ransac_equals_the_residual_reference():
-    """align._ransac (inliers by matrix products) picks the same models and inliers as the
-    residual-angle RANSAC it replaced, on the same random stream."""
-    from alvimg.align import (
-        _epipolar_inliers,
-        _epipolar_residual,
-        _essential_8pt,
-        _essential_from_rows,
-        _kabsch_from_rows,
-        _Matches,
-        _ransac,
-        _rotation_inliers,
-        _rotation_residual,
+    """geometry.ransac.ransac (inliers by matrix products) picks the same models and inliers
+    as the residual-angle RANSAC it replaced, on the same random stream."""
+    from alvimg.geometry.essential import (
+        epipolar_inliers,
+        epipolar_residual,
+        essential_8pt,
+        essential_from_rows,
     )
+    from alvimg.geometry.ransac import Matches, ransac
+    from alvimg.geometry.rotation import kabsch_from_rows, rotation_inliers, rotation_residual
 
     settings = AlignSettings()
     for seed in range(4):
@@ -207,20 +196,20 @@ def test_batched_ransac_equals_the_residual_reference():
         ca, cb = np.array([0.3, -0.2, 0.0]), np.array([-0.9, 0.8, 0.0])
         a, b, bad = scene_bearings(rng, 260, ca, cb, 0.7, -1.9, outliers=0.15 + 0.05 * seed)
         sub = rng.permutation(len(a))[:200]
-        data = (_Matches(a, b), _Matches(a[sub], b[sub]))
+        data = (Matches(a, b), Matches(a[sub], b[sub]))
         thr_e, thr_r = np.deg2rad(0.5), np.deg2rad(1.0)
-        e_new, in_new = _ransac(
-            _essential_from_rows,
-            _epipolar_inliers,
+        e_new, in_new = ransac(
+            essential_from_rows,
+            epipolar_inliers,
             8,
             thr_e,
             data,
-            settings,
+            settings.ransac_iterations,
             rng_new := np.random.default_rng(seed),
         )
         e_ref, in_ref = _ransac_reference(
-            _essential_8pt,
-            _epipolar_residual,
+            essential_8pt,
+            epipolar_residual,
             8,
             thr_e,
             a,
@@ -233,21 +222,21 @@ def test_batched_ransac_equals_the_residual_reference():
         np.testing.assert_allclose(e_new, e_ref, atol=1e-9)
         assert np.mean(in_new == ~bad) > 0.95
         pool = np.flatnonzero(in_new)
-        r_new, rin_new = _ransac(
-            _kabsch_from_rows,
-            _rotation_inliers,
+        r_new, rin_new = ransac(
+            kabsch_from_rows,
+            rotation_inliers,
             3,
             thr_r,
             data,
-            settings,
+            settings.ransac_iterations,
             rng_new,
             pool=pool,
             max_hypotheses=50,
         )
         rng_ref = np.random.default_rng(seed)
-        _ransac_reference(_essential_8pt, _epipolar_residual, 8, thr_e, a, b, sub, rng_ref, 300)
+        _ransac_reference(essential_8pt, epipolar_residual, 8, thr_e, a, b, sub, rng_ref, 300)
         r_ref, rin_ref = _ransac_reference(
-            kabsch, _rotation_residual, 3, thr_r, a, b, sub, rng_ref, 50, pool=pool
+            kabsch, rotation_residual, 3, thr_r, a, b, sub, rng_ref, 50, pool=pool
         )
         assert np.array_equal(rin_new, rin_ref)
         np.testing.assert_allclose(r_new, r_ref, atol=1e-9)
@@ -286,7 +275,7 @@ def test_guided_estimate_recovers_a_wide_baseline_from_few_matches():
     """16 true matches 3 m apart among 60% outliers: the 8-point RANSAC fails, two-point
     translation sampling under a compass 4 deg off finds them, and the refit yaw is the
     features' own (closer to the truth than the compass)."""
-    from alvimg.align import estimate_guided
+    from alvimg.geometry.translation import estimate_guided
 
     rng = np.random.default_rng(5)
     ca, cb = np.array([0.0, 0.0, 0.0]), np.array([2.2, 2.0, 0.0])
@@ -323,10 +312,10 @@ def test_rotation_model_found_with_few_hypotheses_at_its_acceptance_limit():
     over 40 seeds with random yaws and tilts, noise, 20 % outliers and 15 % of the matches
     moved 2 deg sideways (the rotation then explains 0.89-0.95 of the essential inliers).
     A single hypothesis misses one of the 40."""
-    from alvimg.align import _rotation_hypotheses
+    from alvimg.geometry.estimate import rotation_hypotheses
 
-    assert _rotation_hypotheses(AlignSettings()) == 17
-    assert _rotation_hypotheses(AlignSettings(rotation_preference=0.95)) < 17
+    assert rotation_hypotheses(AlignSettings()) == 17
+    assert rotation_hypotheses(AlignSettings(rotation_preference=0.95)) < 17
     found = 0
     for seed in range(40):
         rng = np.random.default_rng(100 + seed)
@@ -398,7 +387,7 @@ def test_align_pairs_abstains_instead_of_falling_back():
 def test_guided_estimate_ignores_matches_without_parallax():
     """Matches at infinity (b = R a exactly) give two-point samples with no translation;
     such a hypothesis must not count every match as its inlier."""
-    from alvimg.align import estimate_guided
+    from alvimg.geometry.translation import estimate_guided
 
     rng = np.random.default_rng(8)
     ca, cb = np.array([0.0, 0.0, 0.0]), np.array([1.5, -0.8, 0.0])
@@ -451,8 +440,8 @@ def ambiguous_pair(rng, n_true=30, n_other=170):
 
 
 def test_loose_guided_pass_answers_only_above_chance():
-    from alvimg.align import match_and_verify
-    from alvimg.features import MatchSettings
+    from alvimg.pairs.matching import MatchSettings
+    from alvimg.pairs.verify import match_and_verify
 
     rng = np.random.default_rng(4)
     fa, fb, prior = ambiguous_pair(rng)
@@ -472,25 +461,25 @@ def test_loose_guided_pass_answers_only_above_chance():
 
 
 def test_a_failed_guided_pass_is_retried_at_the_stricter_ratio(monkeypatch):
-    import alvimg.align as align
-    from alvimg.features import MatchSettings, NearestNeighbours
+    import alvimg.pairs.verify as verify
+    from alvimg.pairs.matching import MatchSettings, NearestNeighbours
 
     rng = np.random.default_rng(4)
     fa, fb, prior = ambiguous_pair(rng)  # no ratio test up to 0.9 keeps the true matches
     nn = NearestNeighbours(fa, fb, MatchSettings())
     calls = []
-    real = align.estimate_guided
+    real = verify.estimate_guided
 
     def spy(a, b, *args, **kw):
         calls.append(len(a))
         return real(a, b, *args, **kw)
 
-    monkeypatch.setattr(align, "estimate_guided", spy)
+    monkeypatch.setattr(verify, "estimate_guided", spy)
     base = AlignSettings(epipolar_threshold_deg=1.0, loose_ratio=0.0, guided_ratio=0.9)
     for retry, want in ((0.0, [0.9]), (0.85, [0.9, 0.85]), (0.95, [0.9])):
         calls.clear()
         settings = replace(base, guided_retry_ratio=retry)
-        pm = align.match_and_verify(fa, fb, MatchSettings(), settings, prior)
+        pm = verify.match_and_verify(fa, fb, MatchSettings(), settings, prior)
         assert pm.estimate.model == "failed"
         assert calls == [len(nn.matches(r)) for r in want]
     assert len(nn.matches(0.85)) < len(nn.matches(0.9))  # the retry sees other candidates
@@ -499,7 +488,7 @@ def test_a_failed_guided_pass_is_retried_at_the_stricter_ratio(monkeypatch):
 
 
 def test_nearest_neighbours_give_match_features_at_every_ratio():
-    from alvimg.features import MatchSettings, NearestNeighbours
+    from alvimg.pairs.matching import MatchSettings, NearestNeighbours
 
     rng = np.random.default_rng(1)
     fa, fb, _ = ambiguous_pair(rng)
@@ -602,14 +591,15 @@ def test_alv_balanced_tolerates_a_compass_error_that_alv_matched_does_not():
 
 
 def test_pair_cache_folder_follows_the_verification_code(monkeypatch, tmp_path):
-    import alvimg.align as align
-    from alvimg.features import FeatureSettings, MatchSettings
+    import alvimg.pairs.cache as cache
+    from alvimg.features import FeatureSettings
+    from alvimg.pairs.matching import MatchSettings
 
     args = (tmp_path, FeatureSettings(), MatchSettings(), AlignSettings())
-    folder = align.pairs_dir(*args)
-    assert align.pairs_dir(*args) == folder  # stable for the same code and settings
-    assert align.pairs_dir(tmp_path, FeatureSettings(), MatchSettings(), AlignSettings(seed=1)) != (
+    folder = cache.pairs_dir(*args)
+    assert cache.pairs_dir(*args) == folder  # stable for the same code and settings
+    assert cache.pairs_dir(tmp_path, FeatureSettings(), MatchSettings(), AlignSettings(seed=1)) != (
         folder
     )
-    monkeypatch.setattr(align, "_verification_code_digest", lambda: "changed code")
-    assert align.pairs_dir(*args) != folder  # changed code is never served old pairs
+    monkeypatch.setattr(cache, "verification_code_digest", lambda: "changed code")
+    assert cache.pairs_dir(*args) != folder  # changed code is never served old pairs

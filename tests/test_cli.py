@@ -55,11 +55,10 @@ def test_read_json_state_treats_leftovers_as_no_earlier_run(tmp_path):
 
 def test_process_pools_after_opencv_threads_ran_do_not_hang():
     # Forked workers once hung when this process had run OpenCV's thread pool first
-    # (parallel_map and the features/matching pool both come from utils.process_pool).
+    # (parallel_map and the features/matching pool both come from parallel.process_pool).
     code = (
         "import cv2, numpy as np\n"
-        "from alvimg.features import worker_pool\n"
-        "from alvimg.utils import parallel_map\n"
+        "from alvimg.parallel import parallel_map, worker_pool\n"
         "cv2.setNumThreads(2)\n"
         "cv2.GaussianBlur(np.zeros((1500, 1500), np.uint8), (0, 0), 3)\n"
         "assert parallel_map(cv2.setNumThreads, [1, 1, 1, 1], workers=2) == [None] * 4\n"

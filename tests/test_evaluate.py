@@ -231,8 +231,8 @@ class _Bearings:
 
 
 def test_epipolar_on_a_pool_gives_the_serial_answer():
-    from alvimg.features import worker_pool
     from alvimg.homing.epipolar import homing_epipolar
+    from alvimg.parallel import worker_pool
 
     rng = np.random.default_rng(5)
     landmarks = rng.uniform([-4, -4, -1], [4, 4, 2], (300, 3))
@@ -370,9 +370,9 @@ def test_cylindrical_strip_end_to_end(tmp_path):
 
 
 def test_interrupted_matching_resumes_without_redoing_pairs(office, tmp_path, monkeypatch):
-    import alvimg.align as align
+    import alvimg.pairs.verify as verify
 
-    real = align.estimate_rotation
+    real = verify.estimate_rotation
     calls = {"n": 0}
 
     def failing_after_20(*args, **kwargs):
@@ -382,14 +382,14 @@ def test_interrupted_matching_resumes_without_redoing_pairs(office, tmp_path, mo
         return real(*args, **kwargs)
 
     settings = EvaluateSettings(figures=False)
-    monkeypatch.setattr(align, "estimate_rotation", failing_after_20)
+    monkeypatch.setattr(verify, "estimate_rotation", failing_after_20)
     with pytest.raises(KeyboardInterrupt):
         run_evaluate(office, settings, out_dir=tmp_path / "a", cache_dir=tmp_path / "c", workers=1)
     # The pairs finished before the interrupt reached their row files ...
-    monkeypatch.setattr(align, "estimate_rotation", real)
-    from alvimg.align import PairCache
-    from alvimg.evaluate import pair_cache_dir
+    monkeypatch.setattr(verify, "estimate_rotation", real)
     from alvimg.features import plan_dataset_features
+    from alvimg.pairs.cache import PairCache
+    from alvimg.pairs.pipeline import pair_cache_dir
 
     ds = load_dataset(office)
     cache = PairCache(
@@ -407,7 +407,7 @@ def test_interrupted_matching_resumes_without_redoing_pairs(office, tmp_path, mo
         calls["n"] += 1
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(align, "estimate_rotation", counting)
+    monkeypatch.setattr(verify, "estimate_rotation", counting)
     resumed = run_evaluate(
         office, settings, out_dir=tmp_path / "a", cache_dir=tmp_path / "c", workers=1
     )
@@ -554,7 +554,7 @@ def test_auto_mask_and_guided_options_reach_the_settings(office, tmp_path):
 
 
 def test_a_warm_rerun_forks_no_worker_pool(office, tmp_path, monkeypatch):
-    import alvimg.features
+    import alvimg.parallel
 
     settings = EvaluateSettings(figures=False)
     first = run_evaluate(office, settings, tmp_path / "a", workers=2).metrics
@@ -563,7 +563,7 @@ def test_a_warm_rerun_forks_no_worker_pool(office, tmp_path, monkeypatch):
     def no_pool(workers=None):
         raise AssertionError("a rerun with everything cached started a worker pool")
 
-    monkeypatch.setattr(alvimg.features, "worker_pool", no_pool)
+    monkeypatch.setattr(alvimg.parallel, "worker_pool", no_pool)
     again = run_evaluate(office, settings, tmp_path / "a", workers=2).metrics
     for name, m in first["methods"].items():
         assert again["methods"][name]["aae_deg"] == m["aae_deg"], name

@@ -9,13 +9,12 @@ from alvimg.conventions import Projection, angles_from_bearings
 from alvimg.dataset import write_dataset
 from alvimg.features import (
     FeatureSettings,
-    MatchSettings,
     extract_dataset_features,
     extract_features,
     features_dir,
-    match_features,
 )
 from alvimg.loading import read_image
+from alvimg.pairs.matching import MatchSettings, match_features
 
 EQ = Projection()
 REAL = REAL_PANORAMAS

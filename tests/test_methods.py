@@ -4,12 +4,12 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from alvimg.align import estimate_rotation
 from alvimg.cli import cli
 from alvimg.conventions import angular_error
 from alvimg.dataset import load_dataset
 from alvimg.evaluate import EVALUATE_ALIGNMENT, EVALUATE_FEATURES
-from alvimg.features import MatchSettings, extract_features, match_features
+from alvimg.features import extract_features
+from alvimg.geometry.estimate import estimate_rotation
 from alvimg.homing import (
     DEFAULT_METHODS,
     IMAGE_METHODS,
@@ -21,6 +21,7 @@ from alvimg.homing import (
 )
 from alvimg.homing.epipolar import EpipolarSettings, translation_direction
 from alvimg.loading import read_image
+from alvimg.pairs.matching import MatchSettings, match_features
 
 render = pytest.importorskip("alvimg.render")
 

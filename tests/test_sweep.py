@@ -16,6 +16,7 @@ from alvimg.conventions import Projection, angles_from_bearings
 from alvimg.errors import AlvimgError
 from alvimg.evaluate import EvaluateSettings, run_evaluate
 from alvimg.features import Features
+from alvimg.pairs.cache import PairStore
 from alvimg.sweep import load_spec, run_sweep
 from alvimg.sweep.perturb import Perturbation, perturb_current, roll_columns, rotation_rad
 from alvimg.sweep.runner import DaskBackend, SerialBackend, run_cells
@@ -384,12 +385,9 @@ def test_reverified_matches_equal_fresh_matching(office, tmp_path):
     undisturbed = cw.match_chunk(
         half, base, base, Perturbation(), *args, "k0", spec.matching, spec.alignment
     )
-    full = dict(
-        ((k, j), pm)
-        for k, j, pm in cw.match_chunk(
-            pairs, base, base, Perturbation(), *args, "k0", spec.matching, spec.alignment
-        )[0]
-    )
+    full = cw.match_chunk(
+        pairs, base, base, Perturbation(), *args, "k0", spec.matching, spec.alignment
+    )[0]
     # Chunks travel between workers as a few concatenated arrays: lossless.
     import pickle
 
@@ -410,10 +408,15 @@ def test_reverified_matches_equal_fresh_matching(office, tmp_path):
         for x, y in [(ea.b_from_a, eb.b_from_a), (ea.translation, eb.translation)]:
             np.testing.assert_array_equal(x, y)
         np.testing.assert_array_equal(ea.inliers, eb.inliers)
-    for k, j, pm in undisturbed[0]:  # mirroring gives the reverse pair exactly
-        rev = cw._home_first(pm, swap=True)
-        np.testing.assert_array_equal(rev.matches, full[(j, k)].matches)
-        assert rev.estimate.yaw_rad == pytest.approx(full[(j, k)].estimate.yaw_rad, abs=1e-12)
+    mirrored, direct, n = PairStore(), PairStore(), prep.n
+    cw.add_chunk(mirrored, n, undisturbed[0], mirror=True)
+    cw.add_chunk(direct, n, full)
+    for k, j, _ in undisturbed[0]:  # mirroring gives the reverse pair exactly
+        rev, want = mirrored.oriented(j, n + k), direct.oriented(j, n + k)
+        assert rev.swapped and want.swapped  # matched with view k (the current one) first
+        np.testing.assert_array_equal(rev.verified_matches(), want.verified_matches())
+        assert rev.delta_rad == want.delta_rad
+        np.testing.assert_array_equal(rev.home_from_current()[0], want.home_from_current()[0])
     p = Perturbation(bearing_noise_deg=1.0, max_rotation_deg=60.0)
     fresh = cw.match_chunk(pairs, base, base, p, *args, "k1", spec.matching, spec.alignment)[0]
     # One fused task matches each unordered pair once and verifies it for both disturbances.

@@ -19,10 +19,10 @@ import time
 
 import numpy as np
 
+from alvimg.parallel import default_workers
 from alvimg.sim.parameters import StudySettings
 from alvimg.sim.schedule import cell_runs, simulate_cells, study_cells
 from alvimg.sim.simulate import BLIND, RunResults, simulate_run, simulate_runs
-from alvimg.utils import default_workers
 
 
 def projections(settings, results: RunResults) -> int:

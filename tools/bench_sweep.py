@@ -112,8 +112,8 @@ def warm_worker(image: str) -> str:
     """Import what the cells use and read one panorama, in a worker, before timing."""
     import cv2  # noqa: F401
 
-    import alvimg.align  # noqa: F401
     import alvimg.homing  # noqa: F401
+    import alvimg.pairs.verify  # noqa: F401
     from alvimg.loading import read_image
     from alvimg.sweep import cells
 

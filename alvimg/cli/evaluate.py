@@ -13,7 +13,7 @@ from pathlib import Path
 
 import click
 
-from alvimg.align import ALIGN_MODES, AlignSettings
+from alvimg.align import ALIGN_MODES
 from alvimg.dataset import CAPTURES_CSV
 from alvimg.evaluate import (
     EVALUATE_ALIGNMENT,
@@ -25,8 +25,10 @@ from alvimg.evaluate import (
     run_evaluate,
     summary_text,
 )
-from alvimg.features import FeatureSettings, MatchSettings
+from alvimg.features import FeatureSettings
+from alvimg.geometry.settings import AlignSettings
 from alvimg.homing import METHOD_INFO, METHODS
+from alvimg.pairs.matching import MatchSettings
 
 _E, _F, _M, _S = EvaluateSettings(), EVALUATE_FEATURES, MatchSettings(), ScoreSettings()
 

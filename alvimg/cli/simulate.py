@@ -10,9 +10,10 @@ import click
 
 from alvimg.cli.common import DeprecatedChoice, deprecated, given, listed
 from alvimg.errors import AlvimgError
+from alvimg.parallel import default_workers
 from alvimg.sim.parameters import PARAMETER_BY_NAME, WORLDS, StudySettings
 from alvimg.sim.simulate import HOME_VIEWS, LEGACY_PROJECTIONS, PROJECTIONS, SimSettings
-from alvimg.utils import atomic_path, default_workers
+from alvimg.utils import atomic_path
 
 _SIM = SimSettings()
 _STUDY = StudySettings()

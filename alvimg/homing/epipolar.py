@@ -34,6 +34,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from alvimg.conventions import rotate_bearings_yaw
+from alvimg.geometry.cheirality import depths
+from alvimg.geometry.two_point import two_point_translations, unit_rows
 from alvimg.homing.base import HomingResult, PairSet, gather
 
 
@@ -182,11 +184,7 @@ def _weights(t, h, c, n, inliers, noise, settings) -> np.ndarray:
 
 def _depth_sign(t, h, c, inliers) -> tuple[np.ndarray, np.ndarray]:
     """+1 or -1 per pair for ``t`` (G, 3) and the fraction of inliers in front of both views."""
-    k = np.einsum("gmi,gmi->gm", h, c)
-    ct, ht = _dot(t, c), _dot(t, h)
-    det = np.maximum(1.0 - k * k, 1e-12)
-    lam_c = (ct - k * ht) / det  # lam_c c - lam_h h = t, least squares per match
-    lam_h = (k * ct - ht) / det
+    lam_h, lam_c = depths(h, c, t)  # lam_c c - lam_h h = t, least squares per match
     pos = np.count_nonzero(inliers & (lam_c > 0) & (lam_h > 0), axis=1)
     neg = np.count_nonzero(inliers & (lam_c < 0) & (lam_h < 0), axis=1)
     total = np.maximum(pos + neg, 1)
@@ -206,14 +204,13 @@ def _fit(h, c, valid, thr, settings, prior, rng, noise=None):
     pick = np.floor(_uniforms(rng, g, settings) * np.maximum(m, 1)[:, None, None]).astype(np.intp)
     rows = np.arange(g)[:, None]
     if settings.planar:
-        hyp = np.cross(n[rows, pick[..., 0]], [0.0, 0.0, 1.0])
+        hyp, norm = unit_rows(np.cross(n[rows, pick[..., 0]], [0.0, 0.0, 1.0]))
     else:
-        hyp = np.cross(n[rows, pick[..., 0]], n[rows, pick[..., 1]])
+        hyp, norm = two_point_translations(n[rows, pick[..., 0]], n[rows, pick[..., 1]])
     if prior is not None:
-        hyp = np.concatenate([hyp, np.asarray(prior, float)[:, None, :]], axis=1)
-    norm = np.linalg.norm(hyp, axis=-1, keepdims=True)
-    good = norm[..., 0] > 1e-12
-    hyp = hyp / np.maximum(norm, 1e-12)
+        p_hyp, p_norm = unit_rows(np.asarray(prior, float)[:, None, :])
+        hyp, norm = np.concatenate([hyp, p_hyp], axis=1), np.concatenate([norm, p_norm], axis=1)
+    good = norm > 1e-12
     nhc = _stacked(h, c, n)
     fits = _within(hyp, nhc, thr)
     fits &= valid[:, None, :]

@@ -21,10 +21,10 @@ from alvimg.conventions import Projection, wrap_2pi
 from alvimg.dataset import CAPTURES_CSV, DatasetMeta, write_dataset
 from alvimg.errors import AlvimgError
 from alvimg.logs.headings import FORWARD_AXES, MAGNETOMETER_FRAMES
+from alvimg.parallel import default_workers
 from alvimg.utils import (
     atomic_path,
     atomic_write_json,
-    default_workers,
     logger,
     progress,
     read_json_state,

@@ -22,6 +22,7 @@ import numpy as np
 from alvimg.conventions import Projection, angles_from_bearings, rotate_bearings_yaw, wrap_2pi
 from alvimg.dataset import DatasetMeta, write_dataset
 from alvimg.errors import AlvimgError
+from alvimg.parallel import parallel_map
 from alvimg.render.conditions import (
     CaptureConditions,
     ConditionSettings,
@@ -46,7 +47,6 @@ from alvimg.utils import (
     atomic_write_json,
     atomic_write_text,
     logger,
-    parallel_map,
     read_json_state,
     settings_hash,
 )

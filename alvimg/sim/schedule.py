@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from alvimg.errors import AlvimgError
+from alvimg.parallel import default_workers, parallel_map
 from alvimg.sim.parameters import PARAMETER_BY_NAME, StudySettings, parameter_values
 from alvimg.sim.simulate import (
     LEGACY_PROJECTIONS,
@@ -21,7 +22,7 @@ from alvimg.sim.simulate import (
     _shared_key,
     simulate_runs,
 )
-from alvimg.utils import atomic_path, default_workers, parallel_map, settings_hash
+from alvimg.utils import atomic_path, settings_hash
 
 
 @dataclass(frozen=True)

@@ -10,8 +10,10 @@ Views are laid out twice: indices ``0..N-1`` are the home snapshots (from ``home
 the dataset itself) and ``N..2N-1`` the current views (disturbed). A pair (home k, current
 j) is then the capture pair ``(k, N + j)`` of a combined dataset, so evaluate's functions
 (which key pairs by ``(min, max)``) see every ordered pair as its own pair, home first.
-Matching keeps evaluate's orientation and seed (capture ``min(k, j)`` first), then turns the
-result home-first: undisturbed, a pair's matches and rotation are evaluate's.
+Matching keeps evaluate's orientation and seed (capture ``min(k, j)`` first), and the pair
+store records which view came first (:class:`~alvimg.pairs.cache.PairStore`), so the
+methods read each pair home-first through the one accessor evaluate uses: undisturbed, a
+pair's matches and rotation are evaluate's.
 """
 
 from __future__ import annotations
@@ -22,7 +24,6 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from alvimg.align import PairMatches, RotationEstimate, estimate_rotation
 from alvimg.conventions import angular_error
 from alvimg.dataset import Dataset
 from alvimg.evaluate import (
@@ -30,14 +31,13 @@ from alvimg.evaluate import (
     EvaluateSettings,
     Poses,
     _heading_deltas,
-    _match_arrays,
-    _pair_models,
     abstention_metrics,
     load_poses,
     true_bearings,
     walk_agents,
 )
-from alvimg.features import Features, match_features
+from alvimg.features import Features
+from alvimg.geometry.estimate import RotationEstimate, estimate_rotation
 from alvimg.homing import (
     IMAGE_METHODS,
     MATCH_METHODS,
@@ -46,6 +46,9 @@ from alvimg.homing import (
     PanoramaStore,
     world_bearings,
 )
+from alvimg.pairs.cache import PairMatches, PairStore
+from alvimg.pairs.matching import match_features
+from alvimg.pairs.pipeline import match_arrays, pair_models
 from alvimg.sweep.perturb import (
     Perturbation,
     budget,
@@ -179,27 +182,16 @@ def _clock() -> np.ndarray:
     return np.array([time.perf_counter(), time.process_time()])
 
 
-def _home_first(pm: PairMatches, swap: bool) -> PairMatches:
-    if not swap:
-        return pm
-    est = pm.estimate
-    r = est.b_from_a.T
-    turned = RotationEstimate(
-        r, -est.yaw_rad, est.model, est.n_matches, est.n_inliers, est.inliers, -r @ est.translation
-    )
-    return PairMatches(pm.matches[:, ::-1].copy(), pm.inliers, turned)
-
-
 def worker_setup() -> None:
     """Once per worker process: one thread for OpenCV / OpenBLAS, and freed memory kept for
-    the next job (:func:`alvimg.features.single_threaded_worker`, as evaluate's pool).
+    the next job (:func:`alvimg.parallel.single_threaded_worker`, as evaluate's pool).
 
     That also undoes a Dask nanny's default ``MALLOC_TRIM_THRESHOLD_`` (``dask worker`` on a
     cluster), which pins glibc's mmap threshold at 128 KiB: each large array is then a fresh
     mmap that faults its pages in (profiled: about 750 page faults per matched pair, 25-40%
     more CPU per cell). A no-op in the caller's own process (the serial backend).
     """
-    from alvimg.features import single_threaded_worker
+    from alvimg.parallel import single_threaded_worker
 
     single_threaded_worker()
 
@@ -207,10 +199,11 @@ def worker_setup() -> None:
 def match_chunk(
     pairs, base_home, base_current, p, seed, prep, lat_band, key, match_settings, align_settings
 ):
-    """Match and verify ordered pairs: ``([(k, j, PairMatches home-first)], (wall, cpu) s)``.
+    """Match and verify ordered pairs: ``([(k, j, PairMatches)], (wall, cpu) s)``.
 
-    Like evaluate, each pair is matched with capture ``a = min(k, j)`` first and RANSAC is
-    seeded by ``(seed, a, b)``, so the result does not depend on the work split.
+    Like evaluate, each pair is matched with capture ``a = min(k, j)`` first (the
+    PairMatches keep that order: :func:`add_chunk` records it) and RANSAC is seeded by
+    ``(seed, a, b)``, so the result does not depend on the work split.
     """
     worker_setup()
     t0 = _clock()
@@ -223,7 +216,7 @@ def match_chunk(
 
 
 class MatchChunk(list):
-    """A chunk's ``[(k, j, PairMatches home-first)]``, pickled as a few concatenated arrays.
+    """A chunk's ``[(k, j, PairMatches)]`` (see :func:`match_chunk`), pickled as a few concatenated arrays.
 
     The chunks travel from the worker that matched them to the ones that score or re-verify
     their group. Pickled as a list, a 149-pair chunk is about 900 small objects and took
@@ -290,7 +283,7 @@ def _canonical_views(homes, currents, k, j):
 
 def _verified(k, j, fa, fb, m, align_settings) -> tuple:
     """``(k, j, PairMatches)``: matches ``m`` of the canonical views ``fa, fb`` verified by
-    RANSAC (seeded by the unordered pair), turned home-first."""
+    RANSAC (seeded by the unordered pair), in the canonical order."""
     a, b = min(k, j), max(k, j)
     est = estimate_rotation(
         fa.bearings_cam[m[:, 0]],
@@ -298,7 +291,17 @@ def _verified(k, j, fa, fb, m, align_settings) -> tuple:
         align_settings,
         rng=np.random.default_rng((align_settings.seed, a, b)),
     )
-    return k, j, _home_first(PairMatches(m, est.inliers, est), swap=a != k)
+    return k, j, PairMatches(m, est.inliers, est)
+
+
+def add_chunk(store: PairStore, n: int, chunk, mirror: bool = False) -> None:
+    """Put a chunk's pairs into the combined dataset's store (home k is capture k, current j
+    is capture ``n + j``), each under the view it was matched with first (the lower of k
+    and j). ``mirror``: each pair k < j of one undisturbed view set also serves (j, k)."""
+    for k, j, pm in chunk:
+        store.add(*((k, n + j) if k < j else (n + j, k)), pm)
+        if mirror:  # home j, current k: matched as (view k, view j), view k the current one
+            store.add(n + k, j, pm)
 
 
 def reuses_matches(p: Perturbation) -> bool:
@@ -480,13 +483,10 @@ def score_group(
     n = prep.n
     homes, currents = views(base_home, base_current, p, seed, prep, lat_band, key)
     cap = np.flatnonzero(usable(prep, base_home, base_current))
-    pair_data, match_seconds = {}, np.zeros(2)
+    pair_data, match_seconds = PairStore(), np.zeros(2)
     for result, seconds in chunks:
         match_seconds += seconds
-        for k, j, pm in result:
-            pair_data[(k, n + j)] = pm
-            if mirror:
-                pair_data[(j, n + k)] = _home_first(pm, swap=True)
+        add_chunk(pair_data, n, result, mirror)
     hh, cc = np.meshgrid(cap, cap, indexing="ij")
     keep = hh != cc
     home, current = hh[keep], cc[keep] + n
@@ -501,7 +501,7 @@ def score_group(
     rows = np.array([k_of_home[int(h)] for h in home], dtype=np.intp)
     starts = np.zeros((len(cap), n), bool)
     starts[rows, current - n] = True
-    need_pairs = bool(pair_data)
+    need_pairs = len(pair_data) > 0
     out = {}
     shared = _clock() - t0
     for align in dict.fromkeys(a for a, _ in cells):
@@ -514,12 +514,12 @@ def score_group(
             settings, dataset, poses, home, current, pair_data, spectra
         )
         if need_pairs:
-            mp, mh, mc = _match_arrays(home, current, pair_data)
+            mp, mh, mc = match_arrays(home, current, pair_data)
         else:
             mp = mh = mc = np.zeros(0, np.intp)
         pairs = PairSet(home, current, delta, features, mp, mh, mc, aligned=aligned)
         if align == "features":
-            pairs.home_from_current, pairs.translation_home = _pair_models(home, current, pair_data)
+            pairs.home_from_current, pairs.translation_home = pair_models(home, current, pair_data)
         if any(m in IMAGE_METHODS for m in methods):
             pairs.panoramas = PanoramaStore(read, prep.projection)
         if align in ("compass", "truth"):
@@ -566,13 +566,11 @@ def chunked(pairs: list, size: int) -> list[list]:
 def extract_view(image_path: str, projection, settings) -> Features | str:
     """Worker: one panorama's features, or the error message if it cannot be used."""
     from alvimg.errors import AlvimgError
-    from alvimg.features import extract_features
-    from alvimg.loading import read_image
+    from alvimg.features import image_features
 
     worker_setup()
     try:
-        grey, alpha = read_image(image_path, projection, keep_alpha=True)
-        return extract_features(grey, projection, settings, mask=alpha)
+        return image_features(image_path, projection, settings)
     except AlvimgError as exc:
         return str(exc)
 

@@ -46,11 +46,13 @@ import sys
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
-from alvimg.align import ALIGN_MODES, AlignSettings
+from alvimg.align import ALIGN_MODES
 from alvimg.errors import AlvimgError
 from alvimg.evaluate import EVALUATE_ALIGNMENT, EVALUATE_FEATURES, ScoreSettings
-from alvimg.features import FEATURES_VERSION, FeatureSettings, MatchSettings
+from alvimg.features import FEATURES_VERSION, FeatureSettings
+from alvimg.geometry.settings import AlignSettings
 from alvimg.homing import METHODS
+from alvimg.pairs.matching import MatchSettings
 from alvimg.sweep.perturb import PERTURBATION_AXES, Perturbation
 from alvimg.utils import settings_hash
 

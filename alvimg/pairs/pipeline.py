@@ -1,10 +1,11 @@
 """Stage 2-3, features and verified matches of every pair, pipelined on one worker pool.
 
 :func:`features_and_pairs` extracts SIFT features (:mod:`alvimg.features`) and matches and
-verifies every pair of usable captures (:mod:`alvimg.align`) as soon as both of its images
-have features, with both stages' content-keyed caches; :func:`match_arrays` and
-:func:`pair_models` turn the verified pairs into the arrays a :class:`~alvimg.homing.PairSet`
-holds for ordered (home, current) pairs.
+verifies every pair of usable captures (:mod:`alvimg.pairs.verify`) as soon as both of its
+images have features, with both stages' content-keyed caches (:mod:`alvimg.pairs.cache`);
+:func:`match_arrays` and :func:`pair_models` turn the verified pairs, read home-first
+(:meth:`~alvimg.pairs.cache.PairStore.oriented`), into the arrays a
+:class:`~alvimg.homing.PairSet` holds for ordered (home, current) pairs.
 """
 
 from __future__ import annotations
@@ -14,7 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from alvimg.align import FLUSH_S
+from alvimg.pairs.cache import FLUSH_S, PairCache, PairStore, pairs_dir
+from alvimg.pairs.verify import match_and_verify
 from alvimg.utils import StageTimer
 
 MIN_KEYPOINTS = 8  # a capture with fewer SIFT keypoints is skipped (blank panorama)
@@ -29,8 +31,6 @@ def pair_prior(dataset, settings) -> np.ndarray | None:
 
 def pair_cache_dir(dataset, settings, cache_dir) -> Path:
     """The ``pairs-<hash>`` folder of a dataset under ``settings`` (the guiding headings too)."""
-    from alvimg.align import pairs_dir
-
     return pairs_dir(
         cache_dir,
         settings.features,
@@ -74,38 +74,10 @@ class FeaturesAndPairs:
 
     features: list  # alvimg.features.Features or None, per capture
     problems: dict  # capture index -> message, for images that failed to load
-    pair_data: dict  # (i, j) -> alignment.PairMatches, i < j, every pair of usable captures
+    pair_data: PairStore  # every verified pair of usable captures
     feature_keys: dict  # capture index -> content key of its feature file
     t_features: float  # seconds until the last feature file was ready
     t_match: float  # seconds from then until the last pair
-
-
-class LazyPool:
-    """A worker pool (:func:`alvimg.features.worker_pool`) forked at its first job.
-
-    A rerun that finds everything in its caches submits nothing and forks nothing. Submit
-    from the main thread only (a fork copies just the thread that forks).
-    """
-
-    def __init__(self, workers: int | None = None):
-        self.workers = workers
-        self._pool = None
-
-    def start(self) -> None:
-        """Fork the workers now if they are not running yet."""
-        if self._pool is None:
-            from alvimg.features import worker_pool
-
-            self._pool = worker_pool(self.workers)
-
-    def submit(self, fn, *args, **kwargs):
-        self.start()
-        return self._pool.submit(fn, *args, **kwargs)
-
-    def shutdown(self, wait: bool = True, cancel_futures: bool = False) -> None:
-        if self._pool is not None:
-            self._pool.shutdown(wait=wait, cancel_futures=cancel_futures)
-            self._pool = None
 
 
 def features_and_pairs(
@@ -146,7 +118,7 @@ def features_and_pairs(
         Only these captures are read and take part (e.g. one cross-condition ``--home`` and
         the current views); the others get no features. None = every capture.
     executor : a ``concurrent.futures``-style executor to run on instead of a process pool
-        of ``workers`` (:class:`LazyPool`, or ``alvimg.sweep.runner.DaskBackend.executor()``:
+        of ``workers`` (:class:`alvimg.parallel.LazyPool`, or ``alvimg.sweep.runner.DaskBackend.executor()``:
         a Dask cluster); the caller shuts it down (this function does only on an error).
 
     Returns
@@ -156,20 +128,15 @@ def features_and_pairs(
     from concurrent.futures import FIRST_COMPLETED, wait
     from functools import partial
 
-    from alvimg.align import PairCache, match_pairs_job, pair_jobs
-    from alvimg.features import (
-        Features,
-        extract_to_cache,
-        plan_dataset_features,
-        worker_pool,
-    )
+    from alvimg.features import Features, extract_to_cache, plan_dataset_features
+    from alvimg.parallel import worker_pool
     from alvimg.utils import progress
 
     clock = StageTimer()
     plan = plan_dataset_features(dataset, settings.features, cache_dir, indices)
     problems = dict(plan.problems)
     features: list = [None] * len(dataset)
-    pair_data: dict = {}
+    pair_data = PairStore()
     cache = None
     prior_rad = pair_prior(dataset, settings)
     if pair_ok is not None:
@@ -190,7 +157,7 @@ def features_and_pairs(
             if pm is None:
                 todo.append(pair)
             else:
-                pair_data[pair] = pm
+                pair_data.add(*pair, pm)
         ready.append(i)
         return todo
 
@@ -231,7 +198,7 @@ def features_and_pairs(
     def absorb(future):
         for a, b, pm in future.result():
             cache.add(a, b, pm)
-            pair_data[(a, b)] = pm
+            pair_data.add(a, b, pm)
 
     try:
         for i in plan.todo:
@@ -269,39 +236,60 @@ def features_and_pairs(
     )
 
 
-def match_arrays(home, current, pair_data):
+def match_arrays(home, current, pair_data: PairStore):
     """Concatenated verified matches of every ordered pair: (pair, kp in home, kp in current)."""
     pair_idx, kh, kc = [], [], []
     for k, (h_i, c_i) in enumerate(zip(home, current, strict=True)):
-        pm = pair_data[(min(h_i, c_i), max(h_i, c_i))]
-        # Only verified matches: a pair whose verification failed has none (the methods that
-        # need matches give no direction there rather than trust unverified ones).
-        keep = pm.inliers if pm.estimate.ok else np.zeros(len(pm.matches), bool)
-        m = pm.matches[keep]
-        # Stored columns are (kp in i, kp in j) with i < j.
-        a, b = (m[:, 0], m[:, 1]) if h_i < c_i else (m[:, 1], m[:, 0])
+        m = pair_data.oriented(h_i, c_i).verified_matches()
         pair_idx.append(np.full(len(m), k, dtype=np.intp))
-        kh.append(a)
-        kc.append(b)
+        kh.append(m[:, 0])
+        kc.append(m[:, 1])
     if not pair_idx:
         return (np.zeros(0, np.intp),) * 3
     return np.concatenate(pair_idx), np.concatenate(kh), np.concatenate(kc)
 
 
-def pair_models(home, current, pair_data) -> tuple[np.ndarray, np.ndarray]:
+def pair_models(home, current, pair_data: PairStore) -> tuple[np.ndarray, np.ndarray]:
     """Per ordered pair, the alignment model's ``home_from_current`` (P, 3, 3; NaN where none)
     and its unit translation towards home in the home frame (P, 3; zeros where none)."""
     p = len(home)
     rot = np.full((p, 3, 3), np.nan)
     trans = np.zeros((p, 3))
     for k, (h_i, c_i) in enumerate(zip(home, current, strict=True)):
-        est = pair_data[(min(h_i, c_i), max(h_i, c_i))].estimate
-        if not est.ok:
-            continue
-        # Stored: b ~ R a for (a, b) = (min, max); t = a's centre seen from b (b's frame).
-        r, t = np.asarray(est.b_from_a, float), np.asarray(est.translation, float)
-        if h_i < c_i:  # a = home, b = current
-            rot[k], trans[k] = r.T, r.T @ t
-        else:  # a = current, b = home
-            rot[k], trans[k] = r, -t
+        rot[k], trans[k] = pair_data.oriented(h_i, c_i).home_from_current()
     return rot, trans
+
+
+def match_pairs_job(job, match_settings, align_settings) -> list[tuple[int, int, object]]:
+    """Worker: match and verify pairs ``(i, j)``, i < j, from their feature files.
+
+    ``job`` is a list of ``(i, file_i, j, file_j)`` or ``(i, file_i, j, file_j, prior_yaw)``
+    with ``prior_yaw = heading_i - heading_j`` (rad; NaN = none), see
+    :func:`~alvimg.pairs.verify.match_and_verify`. Feature files go through a per-process
+    memo, so a worker reads each image once however many pairs it appears in.
+    """
+    from alvimg.features import load_features_memo
+    from alvimg.parallel import single_threaded_worker
+
+    single_threaded_worker()
+    out = []
+    for i, file_i, j, file_j, *rest in job:
+        fi, fj = load_features_memo(file_i), load_features_memo(file_j)
+        # The seed depends on the pair only, so results do not depend on the work split.
+        rng = np.random.default_rng((align_settings.seed, i, j))
+        prior = rest[0] if rest else np.nan
+        out.append((i, j, match_and_verify(fi, fj, match_settings, align_settings, prior, rng)))
+    return out
+
+
+def pair_jobs(pairs, feature_file, size: int = 8, prior=None) -> list[list[tuple]]:
+    """Pairs ``(i, j)`` cut into jobs of at most ``size``, grouped by image for the memo.
+
+    ``prior(i, j)``, if given, is the prior yaw ``heading_i - heading_j`` (rad) of a pair.
+    """
+    pairs = sorted(pairs)
+    extra = (lambda i, j: ()) if prior is None else (lambda i, j: (prior(i, j),))
+    return [
+        [(i, feature_file(i), j, feature_file(j), *extra(i, j)) for i, j in pairs[k : k + size]]
+        for k in range(0, len(pairs), size)
+    ]

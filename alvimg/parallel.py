@@ -1,0 +1,276 @@
+"""Parallel work, one place for every command: worker counts, process pools, worker setup.
+
+- :func:`resolve_workers` maps a user's ``-j`` to a count (0 or -1: every core);
+- :func:`process_pool` forks a pool safely next to OpenCV's threads; :func:`worker_pool`
+  adds the inline executor for one worker and the imports the workers share;
+  :class:`LazyPool` forks at the first job (a warm rerun forks nothing);
+- :func:`single_threaded_worker` is the setup every worker runs (one OpenCV / OpenBLAS
+  thread, freed memory kept);
+- :func:`parallel_map` is an ordered map over a pool with a progress bar.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from typing import TypeVar
+
+import numpy as np
+
+from alvimg.errors import AlvimgError
+from alvimg.utils import progress
+
+T = TypeVar("T")
+R = TypeVar("R")
+
+
+def default_workers() -> int:
+    """Worker processes when none are asked for: one per core."""
+    return max(1, os.cpu_count() or 1)
+
+
+def resolve_workers(n: int | None) -> int:
+    """The worker count of a user's ``-j``: None, 0 or -1 mean every core; else ``n`` >= 1.
+
+    Raises
+    ------
+    AlvimgError
+        ``n`` below -1.
+    """
+    if n is None or n in (0, -1):
+        return default_workers()
+    if n < -1:
+        raise AlvimgError(f"-j/--workers {n}: must be >= 1, or 0 or -1 for every core")
+    return int(n)
+
+
+def process_pool(workers: int, initializer: Callable[[], None] | None = None):
+    """A process pool of ``workers`` processes, all started before this returns.
+
+    Workers are forked (cheap, and they inherit what this process has loaded). Forking while
+    OpenCV's thread pool runs leaves the child a pool without threads, which hangs at its first
+    use or ``cv2.setNumThreads`` (seen here), so OpenCV is set to one thread while the workers
+    are forked, then set back. Where fork does not exist, workers are spawned.
+    """
+    import multiprocessing
+
+    if "fork" not in multiprocessing.get_all_start_methods():
+        context = multiprocessing.get_context("spawn")
+        return ProcessPoolExecutor(workers, mp_context=context, initializer=initializer)
+    cv2 = sys.modules.get("cv2")
+    threads = cv2.getNumThreads() if cv2 is not None else None
+    if cv2 is not None:
+        cv2.setNumThreads(1)
+    try:
+        pool = ProcessPoolExecutor(
+            workers,
+            mp_context=multiprocessing.get_context("fork"),
+            initializer=_worker_init,
+            initargs=(os.getpid(), initializer),
+        )
+        pool.submit(int).result()  # with fork, the first job starts every worker
+    finally:
+        if cv2 is not None:
+            cv2.setNumThreads(threads)
+    return pool
+
+
+def _worker_init(parent_pid: int, initializer: Callable[[], None] | None) -> None:
+    """In a forked worker: exit when the parent dies, then run the caller's initializer.
+
+    A pool's workers outlive a parent killed with SIGKILL (nothing runs in the parent to stop
+    them). On Linux the kernel sends them SIGTERM instead (prctl PR_SET_PDEATHSIG); elsewhere
+    a daemon thread polls the parent's pid.
+    """
+    import signal
+    import threading
+
+    armed = False
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        try:
+            libc = ctypes.CDLL(None, use_errno=True)
+            armed = libc.prctl(1, signal.SIGTERM, 0, 0, 0) == 0  # PR_SET_PDEATHSIG = 1
+        except (OSError, AttributeError):
+            armed = False
+    if os.getppid() != parent_pid:  # the parent died before the signal was armed
+        os._exit(1)
+    if not armed:
+
+        def watch() -> None:
+            import time
+
+            while os.getppid() == parent_pid:
+                time.sleep(1.0)
+            os._exit(1)
+
+        threading.Thread(target=watch, daemon=True).start()
+    if initializer is not None:
+        initializer()
+
+
+def parallel_map(
+    fn: Callable[[T], R],
+    items: Sequence[T],
+    workers: int | None = None,
+    desc: str = "",
+    chunksize: int = 1,
+    initializer: Callable[[], None] | None = None,
+) -> list[R]:
+    """``[fn(x) for x in items]`` over a process pool, in order, with a progress bar.
+
+    ``workers`` <= 1 (or a single item) runs in this process, which keeps tracebacks and
+    profiling simple. ``fn`` (and ``initializer``, run once in each worker) must be picklable:
+    a module-level function or a partial of one.
+    """
+    workers = default_workers() if workers is None else workers
+    if workers <= 1 or len(items) <= 1:
+        return list(progress(map(fn, items), total=len(items), desc=desc))
+    with process_pool(workers, initializer) as pool:
+        return list(progress(pool.map(fn, items, chunksize=chunksize), total=len(items), desc=desc))
+
+
+_WORKER_THREADS_SET = {"done": False}
+
+
+def single_threaded_worker() -> None:
+    """In a pool worker process, make OpenCV and OpenBLAS use one thread each (and keep
+    freed memory, :func:`keep_freed_memory`).
+
+    The pool already puts a process on every core; library threads on top of that contend
+    (measured on office_grid: matching took 2-3x longer with OpenBLAS's default threads). A
+    no-op in the main process, whose settings belong to the caller.
+    """
+    import multiprocessing
+
+    if _WORKER_THREADS_SET["done"] or multiprocessing.parent_process() is None:
+        return
+    _WORKER_THREADS_SET["done"] = True
+    import ctypes
+    import glob
+
+    import cv2
+
+    keep_freed_memory()
+
+    cv2.setNumThreads(1)
+    libs = glob.glob(
+        os.path.join(os.path.dirname(np.__file__), os.pardir, "numpy.libs", "*openblas*")
+    )
+    for lib in libs:
+        try:
+            handle = ctypes.CDLL(lib)
+        except OSError:
+            continue
+        for symbol in (
+            "scipy_openblas_set_num_threads64_",
+            "openblas_set_num_threads64_",
+            "openblas_set_num_threads",
+        ):
+            if hasattr(handle, symbol):
+                getattr(handle, symbol)(1)
+                return
+
+
+WORKER_MMAP_THRESHOLD = 32 << 20  # bytes: smaller blocks come from the heap (glibc's max)
+WORKER_TRIM_THRESHOLD = 64 << 20  # bytes of freed heap a worker keeps instead of returning
+
+
+def keep_freed_memory() -> None:
+    """In a worker process on glibc: keep freed memory for the next job instead of returning
+    it to the system.
+
+    OpenCV's SIFT allocates and frees its whole scale space (about 25 MB for a 1024 x 512
+    panorama) on every call; with glibc's default thresholds those pages go back to the
+    system each time and are faulted in again by the next image: 280,000 page faults and
+    0.5 s of system time over office_grid's 35 images (a fifth of the extraction's CPU),
+    none with these settings. The features are the same; only where memory comes from
+    changes. A no-op where the C library has no ``mallopt``.
+    """
+    import ctypes
+
+    try:
+        mallopt = ctypes.CDLL(None).mallopt
+    except (OSError, AttributeError):
+        return
+    mallopt(-3, WORKER_MMAP_THRESHOLD)  # M_MMAP_THRESHOLD
+    mallopt(-1, WORKER_TRIM_THRESHOLD)  # M_TRIM_THRESHOLD
+
+
+class InlineExecutor:
+    """The part of ``concurrent.futures.Executor`` the stages use, running calls at once here.
+
+    With ``workers <= 1`` everything stays in this process (simple tracebacks, profiling).
+    """
+
+    def submit(self, fn, *args, **kwargs):
+        from concurrent.futures import Future
+
+        future = Future()
+        try:
+            future.set_result(fn(*args, **kwargs))
+        except Exception as exc:  # delivered by future.result(), as a pool would
+            future.set_exception(exc)
+        return future
+
+    def map(self, fn, *iterables):
+        return map(fn, *iterables)
+
+    def shutdown(self, wait: bool = True, cancel_futures: bool = False) -> None:
+        pass
+
+
+def worker_pool(workers: int | None = None):
+    """A process pool of ``workers`` (default: every core), or an inline one for <= 1.
+
+    The pool comes from :func:`process_pool`, which starts every worker before it
+    returns and keeps OpenCV's thread pool out of the fork.
+    """
+    workers = default_workers() if workers is None else workers
+    if workers <= 1:
+        return InlineExecutor()
+    _import_worker_modules()
+    return process_pool(workers)
+
+
+def _import_worker_modules() -> None:
+    """Import what the workers' first jobs need, once, here: forked workers inherit it.
+
+    Each worker imported OpenCV, PIL's image plugins (image headers) and numpy's random
+    generators (RANSAC) itself, about 0.1 s of CPU per worker on the critical path of a
+    cold evaluate, and the report's matplotlib import finds PIL loaded.
+    """
+    import cv2  # noqa: F401
+    import numpy.random  # noqa: F401
+    from PIL import Image
+
+    Image.preinit()  # the common formats' plugins, as the first Image.open would load
+
+
+class LazyPool:
+    """A worker pool (:func:`worker_pool`) forked at its first job.
+
+    A rerun that finds everything in its caches submits nothing and forks nothing. Submit
+    from the main thread only (a fork copies just the thread that forks).
+    """
+
+    def __init__(self, workers: int | None = None):
+        self.workers = workers
+        self._pool = None
+
+    def start(self) -> None:
+        """Fork the workers now if they are not running yet."""
+        if self._pool is None:
+            self._pool = worker_pool(self.workers)
+
+    def submit(self, fn, *args, **kwargs):
+        self.start()
+        return self._pool.submit(fn, *args, **kwargs)
+
+    def shutdown(self, wait: bool = True, cancel_futures: bool = False) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=wait, cancel_futures=cancel_futures)
+            self._pool = None
