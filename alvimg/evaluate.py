@@ -5,8 +5,6 @@ load -> poses (the truth) -> features + match + verify (:mod:`alvimg.pairs`) -> 
 :mod:`alvimg.homing.run`) -> score (:mod:`alvimg.scoring`) -> ``pairs.csv``,
 ``metrics.json``, ``report.md`` + figures (:mod:`alvimg.report`). Also the cross-condition
 recipe (homes from one dataset, current views from another) and its condition table.
-
-The scoring and matching names that lived here are still importable from this module.
 """
 
 from __future__ import annotations
@@ -19,7 +17,6 @@ from pathlib import Path
 import numpy as np
 
 from alvimg.align import ALIGN_MODES
-from alvimg.conventions import angular_error
 from alvimg.dataset import Dataset
 from alvimg.errors import AlvimgError, DatasetError
 from alvimg.features import FeatureSettings
@@ -30,32 +27,21 @@ from alvimg.pairs.pipeline import (
     MIN_KEYPOINTS,
     FeaturesAndPairs,
     features_and_pairs,
-    match_arrays,
     normalise_feature_scales,
-    pair_cache_dir,
-    pair_models,
 )
 from alvimg.parallel import LazyPool, default_workers
-from alvimg.scoring import (
-    DISTANCE_BANDS_M,
-    RR_MAX_STEPS,
-    MethodScores,
-    ScoreSettings,
-    abstention_metrics,
-    band_label,
-    compass_metrics,
-    coverage_of,
-    return_ratio,
-    summarise_errors,
-    walk_agents,
+from alvimg.recipe import (
+    ScoringTruth,
+    WalkGrid,
+    align_scored_pairs,
+    build_pairset,
+    current_headings,
+    not_aligned_warning,
+    runnable,
+    score_methods,
 )
-from alvimg.truth import (
-    Poses,
-    median_spacing,
-    poses_for_dataset,
-    true_bearings,
-    true_headings_deg,
-)
+from alvimg.scoring import ScoreSettings, coverage_of
+from alvimg.truth import Poses, median_spacing, poses_for_dataset, true_headings_deg
 from alvimg.utils import (
     StageTimer,
     atomic_write_json,
@@ -63,50 +49,6 @@ from alvimg.utils import (
     logger,
     remove_stale_temporaries,
 )
-
-# The old private names of the pair arrays (alvimg.sweep uses them).
-_match_arrays, _pair_models = match_arrays, pair_models
-
-__all__ = [
-    "DISTANCE_BANDS_M",
-    "EVALUATE_ALIGNMENT",
-    "EVALUATE_FEATURES",
-    "MIN_KEYPOINTS",
-    "RR_MAX_STEPS",
-    "CrossTable",
-    "EvaluateResult",
-    "EvaluateSettings",
-    "FeaturesAndPairs",
-    "MethodScores",
-    "PAIRS_COLUMNS",
-    "Poses",
-    "ScoreSettings",
-    "abstention_metrics",
-    "band_label",
-    "compass_metrics",
-    "coverage_of",
-    "cross_dataset",
-    "default_out_dir",
-    "features_and_pairs",
-    "load_poses",
-    "match_arrays",
-    "match_captures",
-    "median_spacing",
-    "normalise_feature_scales",
-    "pair_cache_dir",
-    "pair_models",
-    "return_ratio",
-    "run_cross_conditions",
-    "ScoredPairs",
-    "run_evaluate",
-    "summarise_errors",
-    "summary_text",
-    "true_bearings",
-    "true_headings_deg",
-    "walk_agents",
-    "write_pairs_csv",
-]
-
 
 # evaluate's defaults, measured on office_grid and a second rendered office (seed 11), both
 # 1024 x 512: SIFT without its upsampled octave at a lower contrast threshold (about 900
@@ -300,78 +242,6 @@ def default_out_dir(dataset_name: str) -> Path:
     return Path(f"{dataset_name}_eval")  # relative: printed paths read as the user typed them
 
 
-def _heading_deltas(settings, dataset, poses, home, current, pair_data, spectra_fn):
-    """Relative yaws through :func:`alvimg.align.align_pairs`, and the homes' reference heading.
-
-    Returns ``(alignment, home_heading_rad)``; ``alignment.aligned`` is False where the
-    evidence was too weak (those pairs get no direction from methods that need the rotation).
-    """
-    from alvimg.align import align_pairs, visual_compass
-
-    mode = settings.align
-    headings = None
-    if mode in ("compass", "truth"):
-        heading_deg = dataset.heading_deg if mode == "compass" else true_headings_deg(dataset)
-        if heading_deg is None:
-            raise DatasetError(
-                f"{dataset.root / 'captures.csv'}: --align truth needs a heading_true column "
-                f"(or heading_source=ground_truth in dataset.json)"
-            )
-        headings = np.deg2rad(heading_deg)
-        used = np.unique(np.concatenate([home, current]))
-        missing = [dataset.ids[i] for i in used if not np.isfinite(headings[i])]
-        if missing:
-            raise DatasetError(
-                f"{dataset.root / 'captures.csv'}: --align {mode} needs a heading for every "
-                f"capture; missing for {', '.join(missing[:5])}"
-                + (" ..." if len(missing) > 5 else "")
-                + " (try --align features or visual)"
-            )
-        ref = headings[home]
-    else:
-        ref = poses.heading_rad[home]
-        if not np.all(np.isfinite(ref)):
-            bad = sorted({dataset.ids[i] for i in home[~np.isfinite(ref)]})
-            raise DatasetError(
-                f"--align {mode}: the homes' reference heading is unknown for "
-                f"{', '.join(bad[:5])}; --poses {settings.poses} gives no heading for them "
-                f"(scoring needs one)"
-            )
-
-    def visual(h, c):
-        needed = set(h.tolist()) | set(c.tolist())
-        return visual_compass(spectra_fn(needed), h, c)
-
-    yaw = model = inliers = None
-    if pair_data:  # the pairs' verification, reported in every mode (matched methods use it)
-        p = len(home)
-        yaw, model, inliers = np.zeros(p), np.full(p, "", dtype=object), np.zeros(p, np.intp)
-        for k, (h_i, c_i) in enumerate(zip(home, current, strict=True)):
-            pair = pair_data.oriented(h_i, c_i)
-            model[k], inliers[k] = pair.estimate.model, pair.estimate.n_inliers
-            yaw[k] = pair.delta_rad
-    alignment = align_pairs(
-        mode, home, current, settings.alignment, headings, yaw, model, inliers, visual
-    )
-    if mode != "features" and model is not None:
-        alignment.model, alignment.n_inliers = model, inliers
-    n_not = int((~alignment.aligned).sum())
-    if n_not:
-        a = settings.alignment
-        why = [f"fewer than {a.min_inliers} feature inliers"] if mode == "features" else []
-        if mode == "visual" or a.visual_fallback:
-            why.append(f"a visual compass confidence under {a.visual_min_confidence:.2f}")
-        logger.warning(
-            "align %s: %d of %d pairs not aligned (%s); methods that need the rotation give no "
-            "direction there (aligned=0 in pairs.csv)",
-            mode,
-            n_not,
-            len(home),
-            " and ".join(why),
-        )
-    return alignment, ref
-
-
 @dataclass(frozen=True)
 class ScoredPairs:
     """The ordered (home, current) pairs a run scores, and what was left out."""
@@ -487,7 +357,8 @@ def _scored_pairs(settings, dataset, poses, usable, n_homes, home_only, warnings
 
 
 def _align(settings, dataset, poses, sp: ScoredPairs, pair_data):
-    """The pairs' alignment (:func:`_heading_deltas`), reading panoramas only if needed."""
+    """The pairs' alignment (:func:`alvimg.recipe.align_scored_pairs`), reading panoramas
+    only if needed; the not-aligned pairs' warning is logged."""
     from alvimg.align import visual_compass_spectra
     from alvimg.loading import read_image
 
@@ -501,26 +372,39 @@ def _align(settings, dataset, poses, sp: ScoredPairs, pair_data):
             [blank if im is None else im for im in images], dataset.projection, settings.alignment
         )
 
-    return _heading_deltas(settings, dataset, poses, sp.home, sp.current, pair_data, spectra)
+    alignment, ref = align_scored_pairs(
+        settings.align,
+        settings.alignment,
+        dataset,
+        poses,
+        sp.home,
+        sp.current,
+        pair_data,
+        spectra,
+        settings.poses,
+    )
+    warning = not_aligned_warning(settings.align, alignment, settings.alignment)
+    if warning:
+        logger.warning(warning)
+    return alignment, ref
 
 
 def _pair_set(settings, dataset, sp: ScoredPairs, alignment, found, need_pairs):
     """The :class:`~alvimg.homing.PairSet` every method answers, and its content digest."""
-    from alvimg.homing import PairSet
     from alvimg.homing.run import pairs_digest, panorama_store
 
-    home, current, pair_data = sp.home, sp.current, found.pair_data
-    # Not-aligned pairs keep a finite placeholder yaw; their methods' answers are masked.
-    delta = np.where(alignment.aligned, alignment.delta_rad, 0.0)
-    if need_pairs:
-        mp, mh, mc = match_arrays(home, current, pair_data)
-    else:
-        mp = mh = mc = np.zeros(0, np.intp)
-    pairs = PairSet(home, current, delta, found.features, mp, mh, mc, aligned=alignment.aligned)
-    if settings.align == "features":
-        pairs.home_from_current, pairs.translation_home = pair_models(home, current, pair_data)
-    if any(m in IMAGE_METHODS for m in settings.methods):
-        pairs.panoramas = panorama_store(dataset)
+    panoramas = (
+        panorama_store(dataset) if any(m in IMAGE_METHODS for m in settings.methods) else None
+    )
+    pairs = build_pairset(
+        settings.align,
+        sp.home,
+        sp.current,
+        alignment,
+        found.features,
+        found.pair_data if need_pairs else None,
+        panoramas,
+    )
     # What the methods' answers depend on besides the PairSet's arrays.
     content = [
         None if f is None else (found.feature_keys.get(i), f.width)
@@ -531,69 +415,30 @@ def _pair_set(settings, dataset, sp: ScoredPairs, alignment, found, need_pairs):
 
 def _score_methods(settings, dataset, poses, sp, pairs, digest, home_heading, n_homes, ctx):
     """Every method's answers and scores: name -> MethodScores, and the RR walk's settings."""
-    from alvimg.homing import world_bearings
     from alvimg.homing.run import start_homing_result
 
-    home, current, delta = sp.home, sp.current, pairs.delta_rad
-    # The current view's reference heading: what orientation-invariant methods answer in.
-    if settings.align in ("compass", "truth"):
-        cur_heading = home_heading + delta
-    else:
-        cur_heading = np.where(
-            np.isfinite(poses.heading_rad[current]),
-            poses.heading_rad[current],
-            home_heading + delta,
-        )
-    truth = true_bearings(poses.xy, home, current)
-    distance = np.linalg.norm(poses.xy[home] - poses.xy[current], axis=1)
-    k_of_home = {int(h): k for k, h in enumerate(sp.home_list)}
-    rows_k = np.array([k_of_home[int(h)] for h in home], dtype=np.intp)
-    walk = len(sp.current_list) >= 3
-    starts = np.zeros((len(sp.home_list), len(dataset)), bool)
-    starts[rows_k, current] = True
-    # The grid's spacing from the current views (cross-condition homes sit on top of them).
-    spacing = (
-        median_spacing(poses.xy[sp.current_list])
-        if n_homes is not None and len(sp.current_list) >= 2
-        else None
+    cur_heading = current_headings(
+        settings.align, home_heading, pairs.delta_rad, poses.heading_rad[sp.current]
     )
-    home_ids = [dataset.ids[h] for h in sp.home_list]
-    scores, rr_used = {}, {}
-    names = [n for n in settings.methods if ctx.need_pairs or n not in MATCH_METHODS]
+    truth = ScoringTruth.of(poses, sp.home_list, sp.home, sp.current, true_headings_deg(dataset))
+    walk = None
+    if len(sp.current_list) >= 3:
+        # The grid's spacing from the current views (cross-condition homes sit on top of them).
+        spacing = median_spacing(poses.xy[sp.current_list]) if n_homes is not None else None
+        walk = WalkGrid(poses.xy, sp.home_list, sp.current, spacing)
     # Methods that run on the workers (epipolar) start first; the others are computed and
     # scored here meanwhile. A method's time is what it kept this loop waiting.
-    finish = {}
-    for name in names:
-        with ctx.timer(f"method_{name}"):
-            finish[name] = start_homing_result(name, pairs, ctx.cache_dir, digest, ctx.pool)
-    for name in names:
-        with ctx.timer(f"method_{name}"):
-            res = finish[name]()
-        est, length = world_bearings(res, home_heading, cur_heading)
-        valid = res.answered
-        err = np.where(valid, angular_error(est, truth), np.nan)
-        metrics = abstention_metrics(err, valid, home, distance)
-        metrics["aae_per_home_deg"] = {
-            dataset.ids[h]: v for h, v in metrics["aae_per_home_deg"].items()
-        }
-        if "psi_rad" in res.extra:  # the method's own compass, against the true headings
-            metrics.update(
-                compass_metrics(res.extra["psi_rad"], true_headings_deg(dataset), home, current)
-            )
-        if walk:
-            table = np.full((len(sp.home_list), len(dataset)), np.nan)
-            table[rows_k, current] = np.where(valid, est, np.nan)
-            rr, ca, rr_used = walk_agents(
-                poses.xy, sp.home_list, table, starts, settings.score, spacing_m=spacing
-            )
-            metrics["rr"] = float(rr.mean())
-            metrics["ca"] = float(ca.mean())
-            metrics["rr_per_home"] = dict(zip(home_ids, rr.tolist(), strict=True))
-            metrics["ca_per_home"] = dict(zip(home_ids, ca.tolist(), strict=True))
-        scores[name] = MethodScores(
-            est, err, length, res.n_used, valid, res.confidence, truth, distance, metrics
-        )
-    return scores, rr_used
+    return score_methods(
+        runnable(settings.methods, ctx.need_pairs),
+        lambda name: start_homing_result(name, pairs, ctx.cache_dir, digest, ctx.pool),
+        home_heading,
+        cur_heading,
+        truth,
+        walk,
+        settings.score,
+        ids=dataset.ids,
+        clock=lambda name: ctx.timer(f"method_{name}"),
+    )
 
 
 PAIRS_COLUMNS = (

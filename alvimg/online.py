@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from alvimg.align import align_pairs, visual_compass, visual_compass_spectra
+from alvimg.align import NOT_ALIGNED, align_pairs, visual_compass, visual_compass_spectra
 from alvimg.alv import homing_direction
 from alvimg.conventions import (
     Projection,
@@ -45,11 +45,12 @@ from alvimg.homing import (
     MATCH_METHODS,
     METHOD_INFO,
     METHODS,
-    PairSet,
     PanoramaStore,
 )
+from alvimg.pairs.cache import PairStore
 from alvimg.pairs.matching import MatchSettings
 from alvimg.pairs.verify import match_and_verify
+from alvimg.recipe import build_pairset
 from alvimg.utils import atomic_path, atomic_write_json, atomic_write_text, logger, progress
 
 ONLINE_ALIGN = ("auto", "compass", "features", "visual", "none")
@@ -122,12 +123,14 @@ class HomingResult:
 
     def line(self) -> str:
         """One human-readable line."""
+        # Inliers exist only where a rotation was estimated (features alignment).
+        inliers = f" ({self.n_inliers} inliers)" if self.align in ("features", NOT_ALIGNED) else ""
         if self.no_direction:
             conf = f" conf {self.confidence:.2f}" if np.isfinite(self.confidence) else ""
             return (
                 f"home: no direction ({self.no_direction})  align {self.align}{conf}  "
                 f"features {self.n_features} (home {self.n_home_features})  "
-                f"matches {self.n_matches} ({self.n_inliers} inliers)"
+                f"matches {self.n_matches}{inliers}"
             )
         world = (
             f"{np.rad2deg(self.bearing_world_rad):6.1f} deg (world)"
@@ -135,8 +138,6 @@ class HomingResult:
             else "   n/a (world)"
         )
         conf = f" conf {self.confidence:.2f}" if np.isfinite(self.confidence) else ""
-        # Inliers exist only where a rotation was estimated (features alignment).
-        inliers = f" ({self.n_inliers} inliers)" if self.align == "features" else ""
         return (
             f"home {world}  {np.rad2deg(self.bearing_robot_rad):6.1f} deg (robot)  "
             f"|ALV| {self.alv_length:.4f}  align {self.align}{conf}  "
@@ -272,18 +273,18 @@ class HomingAgent:
                 f"{np.rad2deg(heading_rad):.1f} deg); try align=features or visual"
             )
 
-        matches = np.zeros((0, 2), np.intp)
-        verified = matches
-        yaw = model = n_in = None
+        n_matches = 0
+        pair_data = yaw = model = n_in = None
         if mode == "features" or s.method in MATCH_METHODS:
             # a = home, b = current: b ~ R a, and R's yaw is heading_home - heading_current
             # (the compass prior, where both headings are known).
             pm = match_and_verify(
                 home_f, cur_f, s.matching, s.alignment, self.home_heading_rad - heading_rad
             )
-            matches = pm.matches
-            verified = matches[pm.inliers] if pm.estimate.ok else matches
-            yaw = np.array([-pm.estimate.yaw_rad])
+            pair_data = PairStore()
+            pair_data.add(0, 1, pm)
+            n_matches = len(pm.matches)
+            yaw = np.array([pair_data.oriented(0, 1).delta_rad])
             model, n_in = np.array([pm.estimate.model]), np.array([pm.estimate.n_inliers])
 
         def visual(_h, _c):
@@ -314,22 +315,20 @@ class HomingAgent:
         confidence = float(alignment.confidence[0]) if mode in ("features", "visual") else np.nan
         n_inliers = int(n_in[0]) if n_in is not None and model[0] != "failed" else 0
 
-        if s.method in MATCH_METHODS:
-            m = verified
-        else:
-            m = np.zeros((0, 2), np.intp)
-        pairs = PairSet(
-            home=np.array([0]),
-            current=np.array([1]),
-            delta_rad=np.array([delta]),
-            features=[home_f, cur_f],
-            match_pair=np.zeros(len(m), np.intp),
-            match_home=m[:, 0],
-            match_current=m[:, 1],
-            aligned=np.array([aligned]),
-        )
+        panoramas = None
         if s.method in IMAGE_METHODS:  # holistic: the two panoramas themselves
-            pairs.panoramas = PanoramaStore(self._holistic_images(grey), self.projection)
+            panoramas = PanoramaStore(self._holistic_images(grey), self.projection)
+        # evaluate's PairSet of this one pair (home 0, current 1): the same verified matches
+        # and, with features alignment, the same models.
+        pairs = build_pairset(
+            mode,
+            np.array([0]),
+            np.array([1]),
+            alignment,
+            [home_f, cur_f],
+            pair_data if s.method in MATCH_METHODS or mode == "features" else None,
+            panoramas,
+        )
         res = METHODS[s.method](pairs)
         used = res.n_used
         if res.vectors_current is not None:  # orientation-invariant: found in the robot frame
@@ -374,7 +373,7 @@ class HomingAgent:
             method=s.method,
             n_features=len(cur_f),
             n_home_features=len(home_f),
-            n_matches=len(matches),
+            n_matches=n_matches,
             n_inliers=int(n_inliers),
             n_landmarks=float(used[0]),
             seconds=time.perf_counter() - t0,

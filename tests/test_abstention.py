@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from alvimg.evaluate import abstention_metrics, walk_agents
+from alvimg.scoring import abstention_metrics, walk_agents
 
 
 def test_abstention_metrics_by_hand():

@@ -804,7 +804,7 @@ def test_temporaries_of_a_killed_import_are_cleaned_up(tmp_path):
 
 def test_a_far_outlier_does_not_make_the_return_ratio_walk_for_ever():
     """One capture 1e6 m from a 0.5 m grid: 1.2e7 steps at 0.25 m; capped, it fails there."""
-    from alvimg.evaluate import ScoreSettings, return_ratio
+    from alvimg.scoring import ScoreSettings, return_ratio
 
     xy = np.array([[0.0, 0.0], [0.5, 0.0], [0.0, 0.5], [0.5, 0.5], [1e6, 0.0]])
     home = np.array([0])

@@ -14,19 +14,12 @@ from alvimg.cli import cli
 from alvimg.conventions import angular_error, bearings_from_angles, rotate_bearings_yaw
 from alvimg.dataset import load_dataset
 from alvimg.errors import AlvimgError
-from alvimg.evaluate import (
-    EvaluateSettings,
-    ScoreSettings,
-    return_ratio,
-    run_evaluate,
-    summarise_errors,
-    true_bearings,
-    true_headings_deg,
-)
+from alvimg.evaluate import EvaluateSettings, run_evaluate
 from alvimg.features import Features, FeatureSettings, extract_features
 from alvimg.homing import PairSet, homing_alv, homing_directions
 from alvimg.loading import read_image
-from alvimg.truth import poses_for_dataset
+from alvimg.scoring import ScoreSettings, return_ratio, summarise_errors
+from alvimg.truth import poses_for_dataset, true_bearings, true_headings_deg
 
 render = pytest.importorskip("alvimg.render")
 

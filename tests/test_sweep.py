@@ -168,17 +168,9 @@ def test_undisturbed_cell_equals_evaluate(office, tmp_path):
             want = ev["methods"][r["axes"]["method"]]
             got = r["metrics"]
             assert got["n_pairs"] == want["n_pairs"] == 72
-            # epipolar's RANSAC is seeded by the PairSet's capture indices, which the sweep
-            # lays out twice (current j is N + j): the same estimator on other random draws.
-            tol = 0.5 if r["axes"]["method"] == "epipolar" else 1e-9
-            for k in ("aae_deg", "median_deg", "aae90_deg"):
-                assert got[k] == pytest.approx(want[k], abs=tol), (align, r["axes"]["method"], k)
-            for k in ("rr", "ca", "coverage"):
-                assert got[k] == pytest.approx(want[k], abs=tol / 10), (
-                    align,
-                    r["axes"]["method"],
-                    k,
-                )
+            # Exactly: both call one recipe (alvimg.recipe) on the same verified pairs.
+            for k in ("aae_deg", "median_deg", "aae90_deg", "rr", "ca", "coverage"):
+                assert got[k] == want[k], (align, r["axes"]["method"], k)
 
 
 def test_dask_equals_serial_killed_worker_and_resume(office, tmp_path):

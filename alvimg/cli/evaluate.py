@@ -19,7 +19,6 @@ from alvimg.evaluate import (
     EVALUATE_ALIGNMENT,
     EVALUATE_FEATURES,
     EvaluateSettings,
-    ScoreSettings,
     default_out_dir,
     run_cross_conditions,
     run_evaluate,
@@ -29,6 +28,7 @@ from alvimg.features import FeatureSettings
 from alvimg.geometry.settings import AlignSettings
 from alvimg.homing import METHOD_INFO, METHODS
 from alvimg.pairs.matching import MatchSettings
+from alvimg.scoring import ScoreSettings
 
 _E, _F, _M, _S = EvaluateSettings(), EVALUATE_FEATURES, MatchSettings(), ScoreSettings()
 

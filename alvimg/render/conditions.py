@@ -40,10 +40,10 @@ from alvimg.render.raycast import (
     Panorama,
     Raycaster,
     RenderSettings,
-    _ray_grid,
     camera_effects,
     clearance_ok,
     flat_light,
+    ray_grid,
 )
 from alvimg.render.scene import Scene, SceneBuilder
 
@@ -362,7 +362,7 @@ def render_capture(
     """
     s = render.supersample
     width, height = render.width, render.height
-    rays_cam = _ray_grid(render.projection, s * width, s * height)
+    rays_cam = ray_grid(render.projection, s * width, s * height)
     rays_world = rotate_bearings_yaw(rays_cam, heading_rad).astype(np.float32)
     centre = np.asarray(position_world, np.float32)
     if settings.camera == "two-lens":

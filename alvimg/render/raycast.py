@@ -232,7 +232,7 @@ def sample_bilinear(texture: np.ndarray, uv: np.ndarray) -> np.ndarray:
 
 
 @lru_cache(maxsize=8)
-def _ray_grid(projection: Projection, width: int, height: int) -> np.ndarray:
+def ray_grid(projection: Projection, width: int, height: int) -> np.ndarray:
     bearings = projection.pixel_grid_bearings(width, height).reshape(-1, 3)
     bearings.setflags(write=False)
     return bearings
@@ -299,7 +299,7 @@ def render_panorama(
     """
     s = settings.supersample
     width, height = settings.width, settings.height
-    rays_cam = _ray_grid(settings.projection, s * width, s * height)
+    rays_cam = ray_grid(settings.projection, s * width, s * height)
     rays_world = _yaw_rotated_float32(rays_cam, heading_rad)
     origin = np.asarray(position_world, np.float32)
     hits = raycaster.cast(origin[None, :], rays_world)

@@ -19,7 +19,7 @@ from alvimg.sim.simulate import (
     LEGACY_PROJECTIONS,
     RunResults,
     SimSettings,
-    _shared_key,
+    shared_key,
     simulate_runs,
 )
 from alvimg.utils import atomic_path, settings_hash
@@ -153,7 +153,7 @@ def simulate_cells(study: StudySettings, cells, cache_dir=None, workers=None) ->
         if path is not None and path.exists():
             results[cell.key] = _load_cell(path)
         else:
-            todo.setdefault(_shared_key(cell.settings), []).append(cell)
+            todo.setdefault(shared_key(cell.settings), []).append(cell)
     jobs = []
     for group in todo.values():
         group.sort(key=_cost, reverse=True)

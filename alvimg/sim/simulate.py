@@ -491,7 +491,7 @@ _SHARED = (
 )
 
 
-def _shared_key(s: SimSettings) -> tuple:
+def shared_key(s: SimSettings) -> tuple:
     # Noisy runs batch apart: noise costs a pass over every row of the batch.
     return (*(getattr(s, name) for name in _SHARED), s.noise_sd_m > 0)
 
@@ -816,7 +816,7 @@ def _batch_rows(s: SimSettings, chunk_points: int) -> int:
 
 
 def _simulate_group(settings, seeds, rows, out: RunResults, chunk_points: int, dtype) -> None:
-    """Run ``rows`` (all with one :func:`_shared_key`) in lockstep, writing into ``out``."""
+    """Run ``rows`` (all with one :func:`shared_key`) in lockstep, writing into ``out``."""
     s0 = settings[rows[0]]
     batch = _Batch(s0, _batch_rows(s0, chunk_points), dtype)
     queue = list(rows)
@@ -869,7 +869,7 @@ def simulate_runs(
     out.ideal_m[:] = [s.ideal_distance_m for s in settings]
     groups: dict[tuple, list[int]] = {}
     for i, s in enumerate(settings):
-        groups.setdefault(_shared_key(s), []).append(i)
+        groups.setdefault(shared_key(s), []).append(i)
     for rows in groups.values():
         _simulate_group(settings, seeds, rows, out, chunk_points, dtype)
     return out

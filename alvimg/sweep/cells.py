@@ -1,10 +1,8 @@
 """The work of one cell group, as pure functions that run on any worker.
 
-This is the sweep's one interface to :mod:`alvimg.evaluate`: :func:`score_group` composes
-evaluate's building blocks (``_heading_deltas``, ``_match_arrays``, ``PairSet``, the method
-registry, ``true_bearings``, ``summarise_errors``, ``return_ratio``) exactly as
-``run_evaluate`` does, so a cell with no disturbance gives evaluate's numbers. When evaluate
-changes, this module is the one to adapt.
+:func:`score_group` scores a group by evaluate's own recipe (:mod:`alvimg.recipe`: the
+alignment, the PairSet and the scoring that ``run_evaluate`` calls), so a cell with no
+disturbance gives evaluate's numbers by construction.
 
 Views are laid out twice: indices ``0..N-1`` are the home snapshots (from ``homes_from``, or
 the dataset itself) and ``N..2N-1`` the current views (disturbed). A pair (home k, current
@@ -18,37 +16,29 @@ pair's matches and rotation are evaluate's.
 
 from __future__ import annotations
 
-import logging
+import contextlib
+import functools
 import time
 from dataclasses import dataclass, replace
 
 import numpy as np
 
-from alvimg.conventions import angular_error
 from alvimg.dataset import Dataset
-from alvimg.evaluate import (
-    MIN_KEYPOINTS,
-    EvaluateSettings,
-    Poses,
-    _heading_deltas,
-    abstention_metrics,
-    load_poses,
-    true_bearings,
-    walk_agents,
-)
+from alvimg.evaluate import EvaluateSettings, load_poses, match_captures
 from alvimg.features import Features
 from alvimg.geometry.estimate import RotationEstimate, estimate_rotation
-from alvimg.homing import (
-    IMAGE_METHODS,
-    MATCH_METHODS,
-    METHODS,
-    PairSet,
-    PanoramaStore,
-    world_bearings,
-)
+from alvimg.homing import IMAGE_METHODS, MATCH_METHODS, METHODS, PanoramaStore
 from alvimg.pairs.cache import PairMatches, PairStore
 from alvimg.pairs.matching import match_features
-from alvimg.pairs.pipeline import match_arrays, pair_models
+from alvimg.pairs.pipeline import MIN_KEYPOINTS
+from alvimg.recipe import (
+    ScoringTruth,
+    WalkGrid,
+    align_scored_pairs,
+    build_pairset,
+    current_headings,
+    score_methods,
+)
 from alvimg.sweep.perturb import (
     Perturbation,
     budget,
@@ -57,6 +47,7 @@ from alvimg.sweep.perturb import (
     roll_columns,
     rotation_rad,
 )
+from alvimg.truth import Poses
 
 
 @dataclass
@@ -92,9 +83,11 @@ def _combine(home: Dataset, current: Dataset) -> Dataset:
 
 
 def prepare(path: str, homes_from: str = "", poses: str = "given", cache_dir=None) -> Prepared:
-    """Load a dataset entry: current views from ``path``, homes from ``homes_from`` (same ids).
+    """Load a dataset entry: current views from ``path``, homes from ``homes_from``.
 
-    Only captures present in both are used; their order is ``path``'s.
+    Homes pair with current views as in ``evaluate --homes-from``
+    (:func:`alvimg.evaluate.match_captures`: by id, else by position); only captures with a
+    counterpart are used, in ``path``'s order.
     """
     from alvimg.dataset import load_dataset
     from alvimg.errors import DatasetError
@@ -102,16 +95,15 @@ def prepare(path: str, homes_from: str = "", poses: str = "given", cache_dir=Non
     current = load_dataset(path)
     home = load_dataset(homes_from) if homes_from else current
     if homes_from:
-        shared = [i for i, cid in enumerate(current.ids) if cid in set(home.ids)]
-        if len(shared) < 2:
+        counterpart = match_captures(home, current, EvaluateSettings().same_spot_m)
+        pairs = sorted((int(c), h) for h, c in enumerate(counterpart) if c >= 0)
+        if len(pairs) < 2:
             raise DatasetError(
-                f"{homes_from}: shares {len(shared)} capture id(s) with {path}; homes_from "
-                f"needs the same capture ids"
+                f"{homes_from}: {len(pairs)} capture(s) pair with {path}'s by id or position; "
+                f"homes_from needs at least two"
             )
-        current = current.subset(shared)
-        home = home.subset([home.index(cid) for cid in current.ids])
-        if home.projection != current.projection:
-            raise DatasetError(f"{homes_from}: projection differs from {path}'s")
+        current = current.subset([c for c, _ in pairs])
+        home = home.subset([h for _, h in pairs])
     p_home = load_poses(home, "given", cache_dir)
     p_cur = load_poses(current, poses, cache_dir)
     combined = _combine(home, current)
@@ -416,32 +408,6 @@ def _spectra_fn(read, n_views: int, projection, alignment):
     return spectra
 
 
-def _align(settings, dataset, poses, home, current, pair_data, spectra):
-    """``(delta_rad, home_heading_rad, aligned)`` per pair from evaluate's alignment step.
-
-    Two shapes of ``_heading_deltas`` are understood: ``(PairAlignment, home_heading)``
-    (alignment abstention: not-aligned pairs get a placeholder yaw and aligned=False, as
-    ``run_evaluate`` does) and the earlier ``(delta, home_heading, status, model, inliers)``.
-    """
-    # evaluate warns once per run about pairs it could not align; a sweep would repeat that
-    # for every cell (coverage and the per-cell figures say it instead).
-    log = logging.getLogger("alvimg")
-    level = log.level
-    log.setLevel(logging.ERROR)
-    try:
-        out = _heading_deltas(settings, dataset, poses, home, current, pair_data, spectra)
-    finally:
-        log.setLevel(level)
-    if len(out) == 2:
-        alignment, ref = out
-        aligned = np.asarray(alignment.aligned, bool)
-        return np.where(aligned, alignment.delta_rad, 0.0), ref, aligned
-    from alvimg.evaluate import _aligned
-
-    delta, ref, status = out[:3]
-    return delta, ref, _aligned(status)
-
-
 def score_group(
     chunks,
     base_home,
@@ -458,7 +424,8 @@ def score_group(
     mirror=False,
     pick=None,
 ):
-    """The metrics of every (align, method) cell of one group, as ``run_evaluate`` scores.
+    """The metrics of every (align, method) cell of one group, by evaluate's recipe
+    (:mod:`alvimg.recipe`: the same alignment, PairSet and scoring as ``run_evaluate``).
 
     Parameters
     ----------
@@ -467,19 +434,55 @@ def score_group(
     n_group_cells : cells sharing ``chunks`` (this task's and the other compass errors'),
         over which the matching time is shared
     mirror : ``chunks`` hold only pairs k < j, whose reverse (j, k) is the same work (home
-        and current views are one undisturbed set): each is turned around for the other
+        and current views are one undisturbed set): each serves the other too
     pick : ``chunks`` are :func:`match_verify_chunk` results; this group's is ``chunk[pick]``
 
     Returns
     -------
     dict (align, method) -> metrics dict: evaluate's ``abstention_metrics`` plus ``rr`` and
-    ``ca`` (``walk_agents``), and ``seconds`` / ``cpu_seconds`` (the cell's share of the
-    work, wall and CPU)
+    ``ca`` (the return-ratio walk), and ``seconds`` / ``cpu_seconds`` (the cell's share of
+    the work, wall and CPU)
     """
     worker_setup()
     t0 = _clock()
     if pick is not None:
         chunks = [chunk[pick] for chunk in chunks]
+    group = _group_inputs(chunks, base_home, base_current, p, seed, prep, lat_band, key, mirror)
+    shared = _clock() - t0
+    out = {}
+    for align in dict.fromkeys(a for a, _ in cells):
+        methods = tuple(m for a, m in cells if a == align)
+        for method, metrics in _score_alignment(group, align, methods, alignment, score_settings):
+            share = (
+                group.match_seconds / n_group_cells
+                + shared / len(cells)
+                + metrics.pop("_align_seconds") / len(methods)
+                + metrics.pop("_own_seconds")
+            )
+            metrics["seconds"], metrics["cpu_seconds"] = float(share[0]), float(share[1])
+            out[(align, method)] = metrics
+    return out
+
+
+@dataclass
+class _Group:
+    """What every alignment of one group scores: the combined dataset's pairs and truth."""
+
+    dataset: Dataset
+    poses: Poses
+    home: np.ndarray  # (P,) combined index of each pair's home
+    current: np.ndarray  # (P,) combined index of each pair's current view
+    features: list
+    pair_data: PairStore | None
+    truth: ScoringTruth
+    walk: WalkGrid | None
+    read: object  # panorama reader of the combined views
+    projection: object
+    match_seconds: np.ndarray
+
+
+def _group_inputs(chunks, base_home, base_current, p, seed, prep, lat_band, key, mirror):
+    """The group's views, verified pairs, truth and walk, as evaluate would see them."""
     n = prep.n
     homes, currents = views(base_home, base_current, p, seed, prep, lat_band, key)
     cap = np.flatnonzero(usable(prep, base_home, base_current))
@@ -492,65 +495,76 @@ def score_group(
     home, current = hh[keep], cc[keep] + n
     width = next(f.width for f in base_current if f is not None)
     dataset, poses = _disturbed(prep, p, seed, width)
-    features = list(homes) + list(currents)
     read = _panorama_reader(prep, p, seed)
-    spectra = _spectra_fn(read, 2 * n, prep.projection, alignment)
-    truth = true_bearings(poses.xy, home, current)
-    distance = np.linalg.norm(poses.xy[home] - poses.xy[current], axis=1)
-    k_of_home = {int(h): k for k, h in enumerate(cap)}
-    rows = np.array([k_of_home[int(h)] for h in home], dtype=np.intp)
-    starts = np.zeros((len(cap), n), bool)
-    starts[rows, current - n] = True
-    need_pairs = len(pair_data) > 0
-    out = {}
-    shared = _clock() - t0
-    for align in dict.fromkeys(a for a, _ in cells):
+    return _Group(
+        dataset,
+        poses,
+        home,
+        current,
+        list(homes) + list(currents),
+        pair_data if len(pair_data) else None,
+        ScoringTruth.of(poses, cap, home, current),
+        # The agents walk the current views' grid, as evaluate's on a dataset of its own.
+        WalkGrid(prep.grid_xy, cap, current - n) if len(cap) >= 3 else None,
+        read,
+        prep.projection,
+        match_seconds,
+    )
+
+
+def _score_alignment(group: _Group, align, methods, alignment, score_settings):
+    """``(method, metrics)`` of every method under one alignment mode; each metrics dict
+    carries its ``_align_seconds`` (shared by the methods) and ``_own_seconds``."""
+    t = _clock()
+    if group.pair_data is None and any(m in MATCH_METHODS for m in methods):
+        raise AssertionError("a matching method in a group without matches")
+    spectra = _spectra_fn(group.read, len(group.features), group.projection, alignment)
+    aligned, home_heading = align_scored_pairs(
+        align,
+        alignment,
+        group.dataset,
+        group.poses,
+        group.home,
+        group.current,
+        group.pair_data,
+        spectra,
+    )
+    panoramas = (
+        PanoramaStore(group.read, group.projection)
+        if any(m in IMAGE_METHODS for m in methods)
+        else None
+    )
+    pairs = build_pairset(
+        align, group.home, group.current, aligned, group.features, group.pair_data, panoramas
+    )
+    cur_heading = current_headings(
+        align, home_heading, pairs.delta_rad, group.poses.heading_rad[group.current]
+    )
+    t_align = _clock() - t
+    own = {}
+
+    @contextlib.contextmanager
+    def clock(name):
         t = _clock()
-        methods = tuple(m for a, m in cells if a == align)
-        settings = replace(
-            EvaluateSettings(align=align, method=methods[0], methods=methods), alignment=alignment
-        )
-        delta, home_heading, aligned = _align(
-            settings, dataset, poses, home, current, pair_data, spectra
-        )
-        if need_pairs:
-            mp, mh, mc = match_arrays(home, current, pair_data)
-        else:
-            mp = mh = mc = np.zeros(0, np.intp)
-        pairs = PairSet(home, current, delta, features, mp, mh, mc, aligned=aligned)
-        if align == "features":
-            pairs.home_from_current, pairs.translation_home = pair_models(home, current, pair_data)
-        if any(m in IMAGE_METHODS for m in methods):
-            pairs.panoramas = PanoramaStore(read, prep.projection)
-        if align in ("compass", "truth"):
-            cur_heading = home_heading + delta
-        else:
-            ref = poses.heading_rad[current]
-            cur_heading = np.where(np.isfinite(ref), ref, home_heading + delta)
-        t_align = _clock() - t
-        for method in methods:
-            t = _clock()
-            if method in MATCH_METHODS and not need_pairs:
-                raise AssertionError("a matching method in a group without matches")
-            res = METHODS[method](pairs)
-            est, _ = world_bearings(res, home_heading, cur_heading)
-            answered = np.asarray(res.answered, bool)
-            err = np.where(answered, angular_error(est, truth), np.nan)
-            metrics = abstention_metrics(err, answered, home, distance)
-            metrics.pop("aae_per_home_deg", None)
-            metrics["rr"] = metrics["ca"] = float("nan")
-            if len(cap) >= 3:
-                table = np.full((len(cap), n), np.nan)
-                table[rows, current - n] = np.where(answered, est, np.nan)
-                rr, ca, _ = walk_agents(prep.grid_xy, cap, table, starts, score_settings)
-                metrics["rr"], metrics["ca"] = float(rr.mean()), float(ca.mean())
-            own = _clock() - t
-            share = (
-                match_seconds / n_group_cells + shared / len(cells) + t_align / len(methods) + own
-            )
-            metrics["seconds"], metrics["cpu_seconds"] = float(share[0]), float(share[1])
-            out[(align, method)] = metrics
-    return out
+        yield
+        own[name] = own.get(name, 0.0) + (_clock() - t)
+
+    scores, _ = score_methods(
+        methods,
+        lambda m: functools.partial(METHODS[m], pairs),
+        home_heading,
+        cur_heading,
+        group.truth,
+        group.walk,
+        score_settings,
+        clock=clock,
+    )
+    for method in methods:
+        metrics = scores[method].metrics
+        metrics.setdefault("rr", float("nan"))
+        metrics.setdefault("ca", float("nan"))
+        metrics["_align_seconds"], metrics["_own_seconds"] = t_align, own[method]
+        yield method, metrics
 
 
 def needs_matches(cells) -> bool:

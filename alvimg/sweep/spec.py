@@ -48,11 +48,12 @@ from pathlib import Path
 
 from alvimg.align import ALIGN_MODES
 from alvimg.errors import AlvimgError
-from alvimg.evaluate import EVALUATE_ALIGNMENT, EVALUATE_FEATURES, ScoreSettings
+from alvimg.evaluate import EVALUATE_ALIGNMENT, EVALUATE_FEATURES
 from alvimg.features import FEATURES_VERSION, FeatureSettings
 from alvimg.geometry.settings import AlignSettings
 from alvimg.homing import METHODS
 from alvimg.pairs.matching import MatchSettings
+from alvimg.scoring import ScoreSettings
 from alvimg.sweep.perturb import PERTURBATION_AXES, Perturbation
 from alvimg.utils import settings_hash
 
