@@ -41,6 +41,7 @@ from alvimg.recipe import (
     score_methods,
 )
 from alvimg.scoring import ScoreSettings, coverage_of
+from alvimg.store import cache_root
 from alvimg.truth import Poses, median_spacing, poses_for_dataset, true_headings_deg
 from alvimg.utils import (
     StageTimer,
@@ -263,7 +264,7 @@ def _open(source, settings, out_dir, cache_dir):
     if settings.homes_from is not None:
         homes_source = open_source(settings.homes_from)
         dataset, n_homes = cross_dataset(dataset, homes_source, settings.same_spot_m)
-    cache_dir = Path(cache_dir) if cache_dir is not None else out_dir / ".alvimg_cache"
+    cache_dir = cache_root(cache_dir)
     for folder, option in ((out_dir, "--out"), (cache_dir, "--cache")):
         if folder.exists() and not folder.is_dir():
             raise AlvimgError(f"{option} {folder}: exists and is not a folder")
@@ -572,7 +573,8 @@ def run_evaluate(
         list of photo paths (see :func:`alvimg.loading.open_source`).
     settings : :class:`EvaluateSettings`.
     out_dir : output folder (default ``./<dataset name>_eval``).
-    cache_dir : stage cache (default ``<out_dir>/.alvimg_cache``; inputs are never written).
+    cache_dir : stage cache (default :func:`alvimg.store.cache_root`: the user's cache folder,
+        shared by every output folder; inputs are never written).
     workers : processes for features, matching and epipolar (default: every core).
     executor : run those on this executor instead (a Dask cluster).
     """
@@ -768,7 +770,7 @@ def run_cross_conditions(
             name += "+"
         names.append(name)
     out_dir = Path(out_dir) if out_dir is not None else default_out_dir("conditions")
-    cache_dir = Path(cache_dir) if cache_dir is not None else out_dir / ".alvimg_cache"
+    cache_dir = cache_root(cache_dir)
     k = len(datasets)
     aae, cov = np.full((k, k), np.nan), np.full((k, k), np.nan)
     runs = {}

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from alvimg import store
 from alvimg.conventions import Projection
 from alvimg.errors import AlvimgError
 from alvimg.loading import MAX_WIDTH
@@ -331,8 +332,9 @@ def features_dir(
             mask_digest = file_digest(settings.mask)
         except OSError as exc:
             raise AlvimgError(f"--mask {settings.mask}: cannot read ({exc.strerror})") from None
-    key = (FEATURES_VERSION, asdict(settings), (projection or Projection()).to_json(), mask_digest)
-    return Path(cache_dir) / f"features-{settings_hash(key)}"
+    inputs = [(projection or Projection()).to_json(), mask_digest]
+    key = store.key("features", FEATURES_VERSION, asdict(settings), inputs, length=10)
+    return Path(cache_dir) / f"features-{key}"
 
 
 def feature_key(folder: Path, image_path: Path) -> str:

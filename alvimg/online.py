@@ -51,6 +51,7 @@ from alvimg.pairs.cache import PairStore
 from alvimg.pairs.matching import MatchSettings
 from alvimg.pairs.verify import match_and_verify
 from alvimg.recipe import build_pairset
+from alvimg.store import cache_root
 from alvimg.utils import atomic_path, atomic_write_json, atomic_write_text, logger, progress
 
 ONLINE_ALIGN = ("auto", "compass", "features", "visual", "none")
@@ -444,7 +445,7 @@ def replay(
     settings : OnlineSettings, optional
         The agent's settings.
     cache_dir : path, optional
-        Import and feature cache (default ``out_dir/.alvimg_cache``).
+        Import and feature cache (default :func:`alvimg.store.cache_root`).
     use_headings : bool
         Pass the log's headings to the agent (so ``auto`` aligns by compass).
     workers : int, optional
@@ -467,7 +468,7 @@ def replay(
 
     settings = settings or OnlineSettings()
     out_dir = Path(out_dir)
-    cache_dir = Path(cache_dir) if cache_dir is not None else out_dir / ".alvimg_cache"
+    cache_dir = cache_root(cache_dir)
     remove_stale_temporaries(out_dir, cache_dir)
     ds = load_dataset(as_dataset(source, cache_dir / "imports", import_settings))
     if home is None:

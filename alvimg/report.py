@@ -16,7 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from alvimg.utils import atomic_path, atomic_write_text, pyplot, settings_hash
+from alvimg import store
+from alvimg.utils import atomic_path, atomic_write_text, pyplot
 
 ERROR_CMAP = "RdYlGn_r"  # green = small error, red = large
 ERROR_MAX_DEG = 90.0  # colour scale of angular errors; larger errors saturate
@@ -451,7 +452,7 @@ def write_report(out_dir, data: ReportData, workers: int = 1) -> Path:
     report_path = out_dir / "report.md"
     field_home = choose_field_home(dataset, poses, home_list, settings.field_home)
     stamp_path = out_dir / ".report_stamp"
-    stamp = settings_hash({"metrics": metrics, "field_home": field_home, "version": REPORT_VERSION})
+    stamp = store.key("report", REPORT_VERSION, {"field_home": field_home}, [metrics])
     if (
         report_path.is_file()
         and stamp_path.is_file()

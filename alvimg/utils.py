@@ -212,8 +212,11 @@ def file_digest(path: str | os.PathLike, length: int = 16) -> str:
 
     Reading is about 1 GB/s, far below the cost of the work a key guards (decoding and SIFT).
     """
-    with open(path, "rb") as f:
-        return hashlib.file_digest(f, lambda: hashlib.blake2b(digest_size=16)).hexdigest()[:length]
+    h = hashlib.blake2b(digest_size=16)
+    with open(path, "rb") as f:  # hashlib.file_digest is Python 3.11+; this runs on 3.10
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()[:length]
 
 
 def source_digest(*paths: str | os.PathLike) -> str:

@@ -43,6 +43,15 @@ def pytest_collection_modifyitems(config, items):
     items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
 
 
+@pytest.fixture(autouse=True)
+def stage_cache(tmp_path_factory, monkeypatch) -> Path:
+    """Every test's own stage cache (alvimg.store.cache_root without --cache): tests never
+    write to the user's cache folder, nor share one another's cached answers."""
+    folder = tmp_path_factory.mktemp("stage_cache")
+    monkeypatch.setenv("ALVIMG_CACHE_DIR", str(folder))
+    return folder
+
+
 def _snapshot(root: Path) -> dict:
     return {
         p.relative_to(root).as_posix(): (p.stat().st_size, p.stat().st_mtime_ns)

@@ -63,7 +63,11 @@ def run(*args, ok=(0, 2)):
 
 
 def evaluate(root, out, *extra):
-    return run("evaluate", root, "-o", out, "--workers", "1", "--no-figures", *extra)
+    # Each output folder with a cache of its own, so that a new folder is a fresh run.
+    cache = Path(out) / ".alvimg_cache"
+    return run(
+        "evaluate", root, "-o", out, "--cache", cache, "--workers", "1", "--no-figures", *extra
+    )
 
 
 def one_error(code, text, *needles):
@@ -198,7 +202,8 @@ def test_pair_cache_checks_match_indices(tiny, tmp_path):
     from alvimg.evaluate import EvaluateSettings
     from alvimg.features import plan_dataset_features
     from alvimg.geometry.estimate import estimate_rotation
-    from alvimg.pairs.cache import PairCache, PairMatches, pairs_dir
+    from alvimg.pairs.cache import PairCache, pairs_dir
+    from alvimg.pairs.verify import PairMatches
 
     ds = load_dataset(tiny)
     s = EvaluateSettings()

@@ -293,13 +293,14 @@ def test_poses_file_bad_number_names_line_and_value(office, tmp_path):
         poses_for_dataset(poses, ds)
 
 
-def test_inputs_are_not_modified(office, tmp_path):
+def test_inputs_are_not_modified(office, tmp_path, stage_cache):
     copy = tmp_path / "ro"
     shutil.copytree(office, copy)
     before = {p: p.stat().st_mtime_ns for p in copy.rglob("*")}
     run_cli(copy, "-o", tmp_path / "out", "--workers", "1", "--no-figures")
     assert {p: p.stat().st_mtime_ns for p in copy.rglob("*")} == before
-    assert (tmp_path / "out" / ".alvimg_cache").is_dir()
+    assert not (tmp_path / "out" / ".alvimg_cache").exists()  # the shared cache instead
+    assert any(stage_cache.glob("features-*"))
 
 
 def test_colmap_poses_score_without_a_compass(office, tmp_path):
@@ -546,12 +547,12 @@ def test_auto_mask_and_guided_options_reach_the_settings(office, tmp_path):
     assert EvaluateSettings().features.auto_mask and EvaluateSettings().alignment.guided
 
 
-def test_a_warm_rerun_forks_no_worker_pool(office, tmp_path, monkeypatch):
+def test_a_warm_rerun_forks_no_worker_pool(office, tmp_path, monkeypatch, stage_cache):
     import alvimg.parallel
 
     settings = EvaluateSettings(figures=False)
     first = run_evaluate(office, settings, tmp_path / "a", workers=2).metrics
-    assert len(list((tmp_path / "a" / ".alvimg_cache" / "homing").glob("*.npz"))) == 4
+    assert len(list((stage_cache / "homing").glob("*.npz"))) == 4
 
     def no_pool(workers=None):
         raise AssertionError("a rerun with everything cached started a worker pool")
@@ -576,7 +577,7 @@ def test_method_cache_key_follows_pairs_code_and_method(monkeypatch, tmp_path):
     assert run.pairs_digest(pairs, [("key0", 512), ("other", 512)]) != d  # other features
     key = run.homing_cache_file("epipolar", d, tmp_path)
     assert run.homing_cache_file("alv_matched", d, tmp_path) != key
-    monkeypatch.setattr(run, "_code_digest", lambda: "changed code")
+    monkeypatch.setattr(run, "method_code_digest", lambda name: "changed code")
     assert run.homing_cache_file("epipolar", d, tmp_path) != key
 
 

@@ -657,7 +657,7 @@ def test_dataset_bag_needs_an_existing_heading_column(rendered, tmp_path):
     assert not (tmp_path / "b.bag").exists()
 
 
-def test_evaluate_accepts_a_bag(rendered, tmp_path, monkeypatch):
+def test_evaluate_accepts_a_bag(rendered, tmp_path, monkeypatch, stage_cache):
     from alvimg.logs.bags import write_dataset_bag
 
     bag = write_dataset_bag(rendered, tmp_path / "grid.bag", "ros1")
@@ -666,7 +666,7 @@ def test_evaluate_accepts_a_bag(rendered, tmp_path, monkeypatch):
     result = CliRunner().invoke(cli, args)
     assert result.exit_code == 0, result.output
     assert "grid: 4 captures" in result.output
-    # Imported once into the stage cache, which defaults to <out>/.alvimg_cache.
-    imported = list((tmp_path / "ev" / ".alvimg_cache" / "imports").iterdir())
+    # Imported once into the stage cache (the user's cache folder: here the test's own).
+    imported = list((stage_cache / "imports").iterdir())
     assert len(imported) == 1 and (imported[0] / "captures.csv").is_file()
     assert not (tmp_path / ".alvimg_cache").exists()

@@ -29,6 +29,7 @@ from alvimg.geometry.settings import AlignSettings
 from alvimg.homing import METHOD_INFO, METHODS
 from alvimg.pairs.matching import MatchSettings
 from alvimg.scoring import ScoreSettings
+from alvimg.store import cache_root
 
 _E, _F, _M, _S = EvaluateSettings(), EVALUATE_FEATURES, MatchSettings(), ScoreSettings()
 
@@ -60,7 +61,8 @@ def _mask(ctx, param, value):
     "--cache",
     type=click.Path(path_type=Path),
     default=None,
-    help="Stage cache [default: <out>/.alvimg_cache]; reruns skip finished work.",
+    help="Stage cache [default: the user cache folder, ~/.cache/alvimg, shared by every "
+    "output folder: keyed on content]; reruns skip finished work.",
 )
 @click.option(
     "--align",
@@ -261,7 +263,7 @@ def evaluate(source, out, cache, homes_from, workers, scheduler, match_max_featu
         from alvimg.logs import as_dataset
 
         out = out or default_out_dir(Path(src).stem)
-        src = as_dataset(src, (cache or out / ".alvimg_cache") / "imports")
+        src = as_dataset(src, cache_root(cache) / "imports")
     if len(homes_from) > 1:
         table = run_cross_conditions(
             [src, *homes_from], settings, out_dir=out, cache_dir=cache, workers=workers

@@ -145,7 +145,7 @@ def home(
     "cache_dir",
     type=click.Path(path_type=Path),
     default=None,
-    help="Import and feature cache (default OUT/.alvimg_cache).",
+    help="Import and feature cache [default: the user cache folder, ~/.cache/alvimg].",
 )
 @click.option(
     "--no-headings", is_flag=True, help="Ignore the log's headings (align by features instead)."

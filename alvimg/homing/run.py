@@ -9,12 +9,11 @@ was most of a warm rerun).
 
 from __future__ import annotations
 
-import functools
 from pathlib import Path
 
 import numpy as np
 
-HOMING_CACHE_VERSION = 1  # bump when the cached method results change meaning
+HOMING_CACHE_VERSION = 2  # bump when the cached method results change meaning
 
 
 def pairs_digest(pairs, content) -> str:
@@ -41,38 +40,39 @@ def pairs_digest(pairs, content) -> str:
     return h.hexdigest()
 
 
-@functools.cache
-def _code_digest() -> str:
-    """A digest of the source the homing methods run: the homing package, alvimg.alv and
-    alvimg.conventions (what the methods import), so that changed code is never served an
-    old answer; read once per process, as the code it describes is (each method's cache
-    file asked for it twice per evaluate)."""
-    from alvimg.utils import source_digest
+def method_code_digest(name: str) -> str:
+    """The digest of method ``name``'s own code: its module and what that imports (the
+    homing base, the ALV, the conventions; not the other methods, not the pair stage)."""
+    from alvimg import store
+    from alvimg.homing import METHODS
 
-    root = Path(__file__).resolve().parents[1]
-    files = sorted((root / "homing").glob("*.py")) + [root / "alv.py", root / "conventions.py"]
-    return source_digest(*files)
+    return store.code_digest(METHODS[name].__module__)
 
 
 def homing_cache_file(name: str, digest: str, cache_dir) -> Path:
     """The cache file of method ``name``'s answer for the pairs of :func:`pairs_digest`.
 
     The key also covers the method: its name, its signature with the default settings, and
-    the source code of the methods (:func:`_code_digest`).
+    its own source code (:func:`method_code_digest`).
     """
-    import hashlib
     import inspect
 
+    from alvimg import store
     from alvimg.homing import METHODS
 
     fn = METHODS[name]
-    h = hashlib.sha256(f"{HOMING_CACHE_VERSION} {name} {digest} {_code_digest()}".encode())
-    h.update(f"{fn.__qualname__}{inspect.signature(fn)}".encode())
-    return Path(cache_dir) / "homing" / f"{name}-{h.hexdigest()[:20]}.npz"
+    key = store.key(
+        f"homing:{name}",
+        HOMING_CACHE_VERSION,
+        f"{fn.__qualname__}{inspect.signature(fn)}",
+        [digest],
+        method_code_digest(name),
+    )
+    return Path(cache_dir) / "homing" / f"{name}-{key}.npz"
 
 
 def _save_homing(path: Path, res) -> None:
-    from alvimg.utils import atomic_path
+    from alvimg import store
 
     arrays = {
         "vectors": res.vectors,
@@ -83,33 +83,30 @@ def _save_homing(path: Path, res) -> None:
     if res.vectors_current is not None:
         arrays["vectors_current"] = res.vectors_current
     arrays.update({f"extra_{k}": np.asarray(v) for k, v in res.extra.items()})
-    with atomic_path(path, suffix=".npz") as tmp:
-        np.savez(tmp, **arrays)
+    store.save_npz(path, path.stem, HOMING_CACHE_VERSION, **arrays)
 
 
 def _load_homing(path: Path, n_pairs: int):
     """The cached HomingResult, or None (missing, damaged, or not of ``n_pairs`` pairs)."""
+    from alvimg import store
     from alvimg.homing import HomingResult
 
-    if not path.is_file():
-        return None
-    try:
-        with np.load(path) as f:  # reading every member checks its CRC
-            d = {k: f[k] for k in f.files}
-        res = HomingResult(
-            d["vectors"],
-            d["n_used"],
-            d["confidence"],
-            d["answered"].astype(bool),
-            vectors_current=d.get("vectors_current"),
-            extra={k[len("extra_") :]: v for k, v in d.items() if k.startswith("extra_")},
+    def shapes_ok(d) -> bool:
+        return d["vectors"].shape == (n_pairs, 3) and all(
+            d[k].shape == (n_pairs,) for k in ("n_used", "confidence", "answered")
         )
-    except Exception:  # a damaged cache file is simply redone
+
+    d = store.load_npz(path, path.stem, HOMING_CACHE_VERSION, check=shapes_ok)
+    if d is None:
         return None
-    shapes_ok = res.vectors.shape == (n_pairs, 3) and all(
-        a.shape == (n_pairs,) for a in (res.n_used, res.confidence, res.answered)
+    return HomingResult(
+        d["vectors"],
+        d["n_used"],
+        d["confidence"],
+        d["answered"].astype(bool),
+        vectors_current=d.get("vectors_current"),
+        extra={k[len("extra_") :]: v for k, v in d.items() if k.startswith("extra_")},
     )
-    return res if shapes_ok else None
 
 
 def homing_result(name: str, pairs, cache_dir, digest: str, executor=None):

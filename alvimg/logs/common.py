@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from alvimg import store
 from alvimg.conventions import Projection, wrap_2pi
 from alvimg.dataset import CAPTURES_CSV, DatasetMeta, write_dataset
 from alvimg.errors import AlvimgError
@@ -28,7 +29,6 @@ from alvimg.utils import (
     logger,
     progress,
     read_json_state,
-    settings_hash,
 )
 
 PAIRINGS = ("interpolate", "nearest")
@@ -284,14 +284,8 @@ def import_key(source: Path, kind: str, settings: ImportSettings) -> str:
         )
         for p in files
     ]
-    return settings_hash(
-        {
-            "source": str(source.resolve()),
-            "files": stats,
-            "kind": kind,
-            "settings": asdict(settings),
-        }
-    )
+    # Sizes and times, not bytes: a log is gigabytes, and its files are not edited in place.
+    return store.key(f"import:{kind}", 1, asdict(settings), [str(source.resolve()), stats], "", 10)
 
 
 def prepare_output(out: Path, key: str) -> bool:

@@ -8,35 +8,22 @@ A pair is verified once, unordered, in the order it was matched (view ``a`` then
 
 from __future__ import annotations
 
-import functools
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from alvimg import store
 from alvimg.geometry.estimate import RotationEstimate
 from alvimg.geometry.rotation import yaw_from_rotation
+from alvimg.pairs.verify import PairMatches
 
 # Bump when the cached pair files change meaning (4: content keys; 5: guided; 6, 7: weak
 # pairs re-verified near their own yaw; 8: a failed pair's stricter retry).
 PAIRS_VERSION = 8
 FLUSH_S = 5.0  # new pairs reach their row files at least this often (an interrupt loses less)
 MODEL_CODES = {"failed": 0, "rotation": 1, "essential": 2, "guided": 3}
-
-
-@dataclass
-class PairMatches:
-    """Verified matches between views a and b, and the rotation ``b_from_a``.
-
-    ``matches`` (M, 2) holds keypoint indices (in a, in b); ``inliers`` (M,) marks those that
-    fit the estimated model; ``estimate`` is the rotation ``R`` with ``b ~ R a``. In a
-    dataset's pair cache, a is the lower capture index.
-    """
-
-    matches: np.ndarray
-    inliers: np.ndarray
-    estimate: RotationEstimate
 
 
 @dataclass(frozen=True)
@@ -122,59 +109,50 @@ def _write_row(path, row_key: str, row: dict[str, tuple[str, PairMatches]]) -> N
     ``row_key`` is the feature key of the row's image; ``row`` maps a partner's cache name to
     (its feature key, the pair).
     """
-    from alvimg.utils import atomic_path
-
     names = sorted(row)
     pms = [row[n][1] for n in names]
-    counts = np.array([len(p.matches) for p in pms], dtype=np.int64)
-    with atomic_path(path, suffix=".npz") as tmp:
-        np.savez(
-            tmp,
-            version=np.array(PAIRS_VERSION),
-            key=np.array(row_key),
-            partner_keys=np.array([row[n][0] for n in names], dtype=str),
-            partners=np.array(names, dtype=str),
-            counts=counts,
-            matches=np.concatenate([p.matches for p in pms] or [np.zeros((0, 2))]).astype(np.int32),
-            inliers=np.concatenate([p.inliers for p in pms] or [np.zeros(0, bool)]),
-            rotation=np.array([p.estimate.b_from_a for p in pms]).reshape(-1, 3, 3),
-            translation=np.array([p.estimate.translation for p in pms]).reshape(-1, 3),
-            model=np.array([MODEL_CODES[p.estimate.model] for p in pms], dtype=np.int8),
-        )
+    store.save_npz(
+        path,
+        row_key,
+        PAIRS_VERSION,
+        partner_keys=np.array([row[n][0] for n in names], dtype=str),
+        partners=np.array(names, dtype=str),
+        counts=np.array([len(p.matches) for p in pms], dtype=np.int64),
+        matches=np.concatenate([p.matches for p in pms] or [np.zeros((0, 2))]).astype(np.int32),
+        inliers=np.concatenate([p.inliers for p in pms] or [np.zeros(0, bool)]),
+        rotation=np.array([p.estimate.b_from_a for p in pms]).reshape(-1, 3, 3),
+        translation=np.array([p.estimate.translation for p in pms]).reshape(-1, 3),
+        model=np.array([MODEL_CODES[p.estimate.model] for p in pms], dtype=np.int8),
+    )
+
+
+def _row_consistent(f: dict) -> bool:
+    n = len(f["partners"])
+    counts, matches = f["counts"], f["matches"]
+    return (
+        len(f["partner_keys"]) == n
+        and counts.shape == (n,)
+        and bool(np.all(counts >= 0))
+        and int(counts.sum()) == len(matches) == len(f["inliers"])
+        and matches.ndim == 2
+        and matches.shape[1] == 2
+        and f["rotation"].shape == (n, 3, 3)
+        and f["translation"].shape == (n, 3)
+        and f["model"].shape == (n,)
+    )
 
 
 def _read_row(path, row_key: str) -> dict[str, tuple[str, PairMatches]]:
     """The cached pairs of one row file: partner cache name -> (partner feature key, pair).
 
-    {} when the file is missing, damaged (every member is read, which checks its CRC), of
-    another version, inconsistent, or made from other features of the row's image.
+    {} when the file is missing, damaged, of another version, inconsistent, or made from
+    other features of the row's image (:func:`alvimg.store.load_npz`).
     """
-    if not Path(path).is_file():
+    f = store.load_npz(path, row_key, PAIRS_VERSION, check=_row_consistent)
+    if f is None:
         return {}
-    try:
-        with np.load(path) as f:
-            if int(f["version"]) != PAIRS_VERSION or str(f["key"]) != row_key:
-                return {}
-            names, counts = f["partners"].tolist(), f["counts"]
-            partner_keys = f["partner_keys"].tolist()
-            matches, inliers = f["matches"].astype(np.intp), f["inliers"]
-            rotation, translation, model = f["rotation"], f["translation"], f["model"]
-        n = len(names)
-        consistent = (
-            len(partner_keys) == n
-            and counts.shape == (n,)
-            and np.all(counts >= 0)
-            and int(counts.sum()) == len(matches) == len(inliers)
-            and matches.ndim == 2
-            and matches.shape[1] == 2
-            and rotation.shape == (n, 3, 3)
-            and translation.shape == (n, 3)
-            and model.shape == (n,)
-        )
-    except Exception:  # a damaged cache file is simply redone
-        return {}
-    if not consistent:
-        return {}
+    names, counts, partner_keys = f["partners"].tolist(), f["counts"], f["partner_keys"].tolist()
+    matches, inliers, rotation = f["matches"].astype(np.intp), f["inliers"], f["rotation"]
     codes = {v: k for k, v in MODEL_CODES.items()}
     yaw = yaw_from_rotation(rotation)
     out, start = {}, 0
@@ -184,11 +162,11 @@ def _read_row(path, row_key: str) -> dict[str, tuple[str, PairMatches]]:
         est = RotationEstimate(
             rotation[k],
             float(yaw[k]),
-            codes[int(model[k])],
+            codes[int(f["model"][k])],
             stop - start,
             int(inl.sum()),
             inl,
-            translation[k],
+            f["translation"][k],
         )
         out[name] = (partner_keys[k], PairMatches(matches[start:stop], inl, est))
         start = stop
@@ -196,7 +174,7 @@ def _read_row(path, row_key: str) -> dict[str, tuple[str, PairMatches]]:
 
 
 def pairs_dir(cache_dir, feature_settings, match_settings, align_settings, prior=None):
-    """The cache folder ``pairs-<hash>`` of one setting, beside the feature folder.
+    """The cache folder ``pairs-<key>`` of one setting, beside the feature folder.
 
     ``prior`` (e.g. the compass headings that guide verification) joins the key, so changed
     headings are never served pairs verified against the old ones; so does the source of
@@ -205,33 +183,21 @@ def pairs_dir(cache_dir, feature_settings, match_settings, align_settings, prior
     """
     from dataclasses import asdict
 
-    from alvimg.utils import settings_hash
-
-    parts = (
-        PAIRS_VERSION,
-        verification_code_digest(),
-        asdict(feature_settings),
-        asdict(match_settings),
-        asdict(align_settings),
+    settings = [asdict(feature_settings), asdict(match_settings), asdict(align_settings)]
+    inputs = (
+        []
+        if prior is None
+        else [[None if not np.isfinite(v) else round(float(v), 9) for v in prior]]
     )
-    if prior is not None:
-        parts = (*parts, [None if not np.isfinite(v) else round(float(v), 9) for v in prior])
-    key = settings_hash(parts)
+    key = store.key("pairs", PAIRS_VERSION, settings, inputs, verification_code_digest(), 10)
     return Path(cache_dir) / f"pairs-{key}"
 
 
-@functools.cache
 def verification_code_digest() -> str:
-    """A digest of the source that matches and verifies pairs: :mod:`alvimg.pairs.verify`
+    """The digest of the code that matches and verifies pairs: :mod:`alvimg.pairs.verify`
     and what it imports (descriptor matching, the geometry, the conventions), not the
-    visual compass or the feature extraction; read once per process, as the code it
-    describes is."""
-    from alvimg.utils import source_digest
-
-    root = Path(__file__).resolve().parents[1]
-    files = [root / "pairs" / "verify.py", root / "pairs" / "matching.py"]
-    files += sorted((root / "geometry").glob("*.py")) + [root / "conventions.py"]
-    return source_digest(*files)
+    visual compass or the feature extraction (:func:`alvimg.store.code_digest`)."""
+    return store.code_digest("alvimg.pairs.verify")
 
 
 class PairCache:

@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from alvimg.errors import AlvimgError
-from alvimg.features import Features
+
+if TYPE_CHECKING:
+    from alvimg.features import Features
 
 
 @dataclass(frozen=True)

@@ -19,7 +19,7 @@ The nearest neighbours are computed once for every pass.
 
 from __future__ import annotations
 
-from dataclasses import replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -27,8 +27,21 @@ from alvimg.conventions import world_from_cam_yaw, wrap_pi
 from alvimg.geometry.estimate import RotationEstimate, estimate_rotation
 from alvimg.geometry.settings import AlignSettings
 from alvimg.geometry.translation import estimate_guided
-from alvimg.pairs.cache import PairMatches
 from alvimg.pairs.matching import NearestNeighbours
+
+
+@dataclass
+class PairMatches:
+    """Verified matches between views a and b, and the rotation ``b_from_a``.
+
+    ``matches`` (M, 2) holds keypoint indices (in a, in b); ``inliers`` (M,) marks those that
+    fit the estimated model; ``estimate`` is the rotation ``R`` with ``b ~ R a``. In a
+    dataset's pair cache, a is the lower capture index.
+    """
+
+    matches: np.ndarray
+    inliers: np.ndarray
+    estimate: RotationEstimate
 
 
 def contradicts(est: RotationEstimate, prior_yaw: float, settings: AlignSettings) -> bool:

@@ -28,9 +28,10 @@ from alvimg.evaluate import EvaluateSettings, load_poses, match_captures
 from alvimg.features import Features
 from alvimg.geometry.estimate import RotationEstimate, estimate_rotation
 from alvimg.homing import IMAGE_METHODS, MATCH_METHODS, METHODS, PanoramaStore
-from alvimg.pairs.cache import PairMatches, PairStore
+from alvimg.pairs.cache import PairStore
 from alvimg.pairs.matching import match_features
 from alvimg.pairs.pipeline import MIN_KEYPOINTS
+from alvimg.pairs.verify import PairMatches
 from alvimg.recipe import (
     ScoringTruth,
     WalkGrid,

@@ -22,7 +22,6 @@ Backends: :class:`SerialBackend` (this process, in order) and :class:`DaskBacken
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import time
@@ -31,12 +30,13 @@ from pathlib import Path
 
 import numpy as np
 
+from alvimg import store
 from alvimg.errors import AlvimgError
 from alvimg.features import FEATURES_VERSION, Features
 from alvimg.sweep import cells as cellwork
 from alvimg.sweep.perturb import Perturbation
 from alvimg.sweep.spec import CELL_VERSION, Cell, SweepSpec, cell_axes, expand_cells
-from alvimg.utils import atomic_write_json, logger, progress, settings_hash
+from alvimg.utils import atomic_write_json, file_digest, logger, progress, settings_hash
 
 CONNECT_TIMEOUT_S = 10.0  # how long to try a scheduler address before giving up
 
@@ -238,11 +238,8 @@ def make_backend(scheduler: str = "local", workers: int | None = None):
 # Features, once per (dataset, setting), keyed by content
 # --------------------------------------------------------------------------------------------
 def file_sha(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()[:20]
+    """The content key of an image (:func:`alvimg.utils.file_digest`, the one file hasher)."""
+    return file_digest(path, length=20)
 
 
 def dataset_key(prep: cellwork.Prepared, shas: list[str]) -> str:
@@ -273,8 +270,12 @@ def submit_features(backend, prep, shas, settings, out_dir: Path):
     # The folder is keyed by everything but the image: the settings, the projection (it maps
     # pixels to bearings) and the mask's content; the file by the image's content.
     mask = file_sha(Path(settings.mask)) if settings.mask else ""
-    key = (FEATURES_VERSION, asdict(settings), prep.projection.to_json(), mask)
-    cache = out_dir / "features" / settings_hash(key)
+    inputs = [prep.projection.to_json(), mask]
+    cache = (
+        out_dir
+        / "features"
+        / store.key("sweep-features", FEATURES_VERSION, asdict(settings), inputs)
+    )
     feats: list = [None] * len(shas)
     todo: dict[str, list[int]] = {}
     loaded: dict = {}  # a home and a current view of one image are loaded once
