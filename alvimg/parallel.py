@@ -6,7 +6,10 @@
   :class:`LazyPool` forks at the first job (a warm rerun forks nothing);
 - :func:`single_threaded_worker` is the setup every worker runs (one OpenCV / OpenBLAS
   thread, freed memory kept);
-- :func:`parallel_map` is an ordered map over a pool with a progress bar.
+- :func:`parallel_map` is an ordered map over a pool with a progress bar;
+- :func:`in_background` runs one call in a thread (a method that mostly waits on a pool);
+- :class:`SerialBackend` and :class:`DaskBackend` (:func:`make_backend`) run the sweep's
+  tasks in this process or on ``dask.distributed``, and lend ``evaluate`` an executor.
 """
 
 from __future__ import annotations
@@ -274,3 +277,210 @@ class LazyPool:
         if self._pool is not None:
             self._pool.shutdown(wait=wait, cancel_futures=cancel_futures)
             self._pool = None
+
+
+def in_background(fn: Callable[[], R], name: str) -> Callable[[], R]:
+    """Start ``fn()`` in a thread now; the function returned waits for its result.
+
+    For work that mostly waits on a pool's workers (the epipolar method's batches), so the
+    caller computes something else meanwhile.
+    """
+    from concurrent.futures import ThreadPoolExecutor
+
+    thread = ThreadPoolExecutor(1, thread_name_prefix=f"alvimg-{name}")
+    future = thread.submit(fn)
+    thread.shutdown(wait=False)  # the thread ends with its one job
+    return future.result
+
+
+CONNECT_TIMEOUT_S = 10.0  # how long to try a scheduler address before giving up
+
+
+class _Done:
+    """A computed value standing in for a future (the serial backend)."""
+
+    def __init__(self, value):
+        self.value = value
+
+
+class SerialBackend:
+    """Everything in this process, in submission order (the reference for Dask runs)."""
+
+    workers = 1
+    dashboard_link = ""
+
+    def executor(self):
+        return None  # run_evaluate then uses its own process pool
+
+    def put(self, obj):
+        return obj
+
+    def submit(self, fn, *args, priority=0):
+        args = [a.value if isinstance(a, _Done) else a for a in args]
+        args = [
+            [x.value if isinstance(x, _Done) else x for x in a] if isinstance(a, list) else a
+            for a in args
+        ]
+        return _Done(fn(*args))
+
+    def completions(self, futures):
+        """The futures in the order they finish (here: as given); more can be ``add``-ed."""
+        return _InOrder(futures)
+
+    def result(self, future):
+        return future.value
+
+    def as_completed(self, futures):
+        for f in futures:
+            yield f, f.value
+
+    def close(self):
+        pass
+
+
+class _InOrder:
+    def __init__(self, futures):
+        self._queue = list(futures)
+
+    def add(self, future) -> None:
+        self._queue.append(future)
+
+    def __iter__(self):
+        while self._queue:
+            yield self._queue.pop(0)
+
+
+# A LocalCluster's scheduler (in this process) and workers share the cores with the cells.
+# Dask's defaults poll for an interactive session: a 20 ms event-loop tick, a memory monitor
+# every 100 ms, a statistical profiler sampling each worker's stack every 10 ms. Measured on
+# an idle LocalCluster(1) over 20 s: 0.55 CPU-s in this process and 0.52 in the worker with
+# the defaults, 0.14 and 0.08 with these. The profiler only feeds the dashboard's Profile
+# tab; the task stream, progress and worker pages stay.
+LOCAL_CLUSTER_CONFIG = {
+    "distributed.worker.profile.enabled": False,
+    "distributed.admin.tick.interval": "1s",
+    "distributed.admin.system-monitor.interval": "2s",
+    "distributed.worker.memory.monitor-interval": "1s",
+    "distributed.scheduler.work-stealing-interval": "1s",
+}
+
+
+def worker_environ() -> dict:
+    """The environment a LocalCluster's nanny sets before it spawns a worker process.
+
+    Dask's default (``distributed.nanny.pre-spawn-environ``) sets ``MALLOC_TRIM_THRESHOLD_``
+    to 64 KiB, which also fixes glibc's mmap threshold at 128 KiB: every array larger than
+    that (matching's 1500 x 1500 similarity matrix is 9 MB) is then a fresh mmap whose pages
+    fault in one by one. Profiled on office_grid, that was about 750 page faults per matched
+    pair and 25-40% more CPU per cell in a worker than the same code in the main process. The
+    sweep's workers keep glibc's default (a dynamic threshold, so big blocks are reused) and
+    one thread each for OpenMP / OpenBLAS / MKL.
+    """
+    import dask
+    import distributed  # noqa: F401 - registers distributed's config defaults
+
+    env = dict(dask.config.get("distributed.nanny.pre-spawn-environ", default={}) or {})
+    env.pop("MALLOC_TRIM_THRESHOLD_", None)
+    env.update({"OMP_NUM_THREADS": 1, "OPENBLAS_NUM_THREADS": 1, "MKL_NUM_THREADS": 1})
+    return env
+
+
+class DaskBackend:
+    """A ``dask.distributed`` client: a LocalCluster (``"local"``) or a scheduler address.
+
+    Raises :class:`AlvimgError` (one line) when the scheduler cannot be reached.
+    """
+
+    def __init__(self, scheduler: str = "local", workers: int | None = None, timeout_s=None):
+        try:
+            from dask.distributed import Client, LocalCluster
+        except ImportError as exc:  # pragma: no cover - a dependency
+            raise AlvimgError(f"Dask runs need dask[distributed] ({exc})") from None
+        import logging
+
+        self.cluster = None
+        if scheduler == "local":
+            import dask
+
+            n = resolve_workers(workers)
+            quiet = {
+                **LOCAL_CLUSTER_CONFIG,
+                "distributed.nanny.pre-spawn-environ": worker_environ(),
+            }
+            with dask.config.set(quiet):
+                self.cluster = LocalCluster(
+                    n_workers=n,
+                    threads_per_worker=1,
+                    processes=True,
+                    dashboard_address=":0",
+                    silence_logs=logging.ERROR,
+                )
+            self.client = Client(self.cluster)
+        else:
+            if not scheduler.startswith(("tcp://", "tls://", "ws://", "wss://", "inproc://")):
+                raise AlvimgError(
+                    f"--scheduler {scheduler!r}: expected 'local' or an address like "
+                    f"tcp://HOST:8786"
+                )
+            timeout_s = CONNECT_TIMEOUT_S if timeout_s is None else timeout_s
+            try:
+                self.client = Client(scheduler, timeout=f"{timeout_s}s")
+            except (OSError, TimeoutError) as exc:
+                raise AlvimgError(
+                    f"--scheduler {scheduler}: cannot reach the Dask scheduler ({exc})"
+                ) from None
+        self.workers = max(1, len(self.client.scheduler_info().get("workers", {})))
+        self.dashboard_link = self.client.dashboard_link or ""
+
+    def executor(self):
+        """A ``concurrent.futures`` executor on this cluster for ``run_evaluate(executor=)``;
+        shutting it down cancels its work and leaves the client open."""
+        return _BorrowedExecutor(self.client)
+
+    def put(self, obj):
+        """One future for ``obj`` on every worker (a list too: as one object, so a task that
+        takes it has one dependency, not one per item)."""
+        import uuid
+
+        key = f"{type(obj).__name__.lower()}-{uuid.uuid4().hex}"
+        return self.client.scatter({key: obj}, broadcast=True)[key]
+
+    def submit(self, fn, *args, priority=0):
+        """A task; among those ready, the highest ``priority`` runs first."""
+        return self.client.submit(fn, *args, pure=False, priority=priority)
+
+    def completions(self, futures):
+        """The futures as they finish (results stay on the workers); ``add`` more."""
+        from dask.distributed import as_completed
+
+        return as_completed(futures)
+
+    def result(self, future):
+        return future.result()
+
+    def as_completed(self, futures):
+        for f in self.completions(futures):
+            yield f, self.result(f)
+
+    def close(self):
+        self.client.close()
+        if self.cluster is not None:
+            self.cluster.close()
+
+
+class _BorrowedExecutor:
+    def __init__(self, client):
+        self._executor = client.get_executor(pure=False)
+
+    def submit(self, fn, *args, **kwargs):
+        return self._executor.submit(fn, *args, **kwargs)
+
+    def shutdown(self, wait: bool = True, cancel_futures: bool = False) -> None:
+        self._executor.shutdown(wait=wait and not cancel_futures)
+
+
+def make_backend(scheduler: str = "local", workers: int | None = None):
+    """``"serial"`` (this process), ``"local"`` (a LocalCluster) or a scheduler address."""
+    if scheduler == "serial":
+        return SerialBackend()
+    return DaskBackend(scheduler, workers)

@@ -17,9 +17,10 @@ from alvimg.errors import AlvimgError
 from alvimg.evaluate import EvaluateSettings, run_evaluate
 from alvimg.features import Features
 from alvimg.pairs.cache import PairStore
+from alvimg.parallel import DaskBackend, SerialBackend
 from alvimg.sweep import load_spec, run_sweep
 from alvimg.sweep.perturb import Perturbation, perturb_current, roll_columns, rotation_rad
-from alvimg.sweep.runner import DaskBackend, SerialBackend, run_cells
+from alvimg.sweep.runner import run_cells
 
 render = pytest.importorskip("alvimg.render")
 METRICS = (
@@ -285,7 +286,7 @@ def test_bad_specs_are_one_error_line(office, tmp_path, perturbations, top, need
 
 
 def test_missing_dataset_and_unreachable_scheduler(office, tmp_path, monkeypatch):
-    monkeypatch.setattr("alvimg.sweep.runner.CONNECT_TIMEOUT_S", 1.0)
+    monkeypatch.setattr("alvimg.parallel.CONNECT_TIMEOUT_S", 1.0)
     spec = write_spec(
         tmp_path / "s.toml", tmp_path / "nowhere", "", methods=["alv"], alignments=["compass"]
     )

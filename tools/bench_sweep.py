@@ -158,9 +158,10 @@ def utilisation(stream: list, t0: float, t1: float) -> dict:
 def main() -> None:
     import cv2
 
+    from alvimg.parallel import DaskBackend, SerialBackend
     from alvimg.sweep import cells as cellwork
     from alvimg.sweep import load_spec
-    from alvimg.sweep.runner import DaskBackend, SerialBackend, run_cells
+    from alvimg.sweep.runner import run_cells
 
     cv2.setNumThreads(1)
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -286,14 +287,9 @@ def stand_ins(spec, tmp: Path) -> None:
     """LocalCluster(2) running the sweep's graph with sleeping stand-ins of its tasks."""
     import sweep_stand_ins
 
+    from alvimg.parallel import DaskBackend, SerialBackend
     from alvimg.sweep import cells as cellwork
-    from alvimg.sweep.runner import (
-        DaskBackend,
-        SerialBackend,
-        extract_features_cached,
-        file_sha,
-        run_cells,
-    )
+    from alvimg.sweep.runner import extract_features_cached, file_sha, run_cells
 
     prep = cellwork.prepare(spec.datasets[0].path)
     shas = [file_sha(prep.combined.image_path(i)) for i in range(2 * prep.n)]

@@ -275,7 +275,7 @@ def evaluate(source, out, cache, homes_from, workers, scheduler, match_max_featu
         settings = replace(settings, homes_from=str(homes_from[0]))
     backend = None
     if scheduler is not None:
-        from alvimg.sweep.runner import make_backend
+        from alvimg.parallel import make_backend
 
         backend = make_backend(scheduler, workers)
     try:

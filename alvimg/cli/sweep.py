@@ -53,8 +53,9 @@ def sweep(spec, out, scheduler, workers, dry_run, no_figures):
     disturbance axis and report.md; finished cells are kept in OUT/cells/ (a rerun or a
     killed worker loses only unfinished cells). See examples/paper_on_images.toml.
     """
+    from alvimg.parallel import make_backend
     from alvimg.sweep import load_spec, run_sweep
-    from alvimg.sweep.runner import list_cells, make_backend
+    from alvimg.sweep.runner import list_cells
 
     settings = load_spec(spec)  # the whole spec is checked before any work
     out = out or Path(f"{spec.stem}_sweep")

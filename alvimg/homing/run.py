@@ -144,8 +144,9 @@ def start_homing_result(name: str, pairs, cache_dir, digest: str, executor=None)
     computes other methods meanwhile instead of leaving the workers idle and then waiting on
     them. Any other method is computed (or read from the cache) when the function is called.
     """
-    from concurrent.futures import ThreadPoolExecutor
     from functools import partial
+
+    from alvimg.parallel import in_background
 
     run = partial(homing_result, name, pairs, cache_dir, digest, executor)
     if not _uses_pool(name, executor) or homing_cache_file(name, digest, cache_dir).is_file():
@@ -153,10 +154,7 @@ def start_homing_result(name: str, pairs, cache_dir, digest: str, executor=None)
     start = getattr(executor, "start", None)  # a LazyPool forks its workers here, not in the
     if start is not None:  # thread (a fork copies only the thread that forks)
         start()
-    thread = ThreadPoolExecutor(1, thread_name_prefix=f"alvimg-{name}")
-    future = thread.submit(run)
-    thread.shutdown(wait=False)  # the thread ends with its one job
-    return future.result
+    return in_background(run, name)
 
 
 def panorama_store(dataset):

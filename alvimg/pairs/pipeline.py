@@ -118,7 +118,7 @@ def features_and_pairs(
         Only these captures are read and take part (e.g. one cross-condition ``--home`` and
         the current views); the others get no features. None = every capture.
     executor : a ``concurrent.futures``-style executor to run on instead of a process pool
-        of ``workers`` (:class:`alvimg.parallel.LazyPool`, or ``alvimg.sweep.runner.DaskBackend.executor()``:
+        of ``workers`` (:class:`alvimg.parallel.LazyPool`, or ``alvimg.parallel.DaskBackend.executor()``:
         a Dask cluster); the caller shuts it down (this function does only on an error).
 
     Returns
