@@ -41,6 +41,7 @@ import numpy as np
 
 from alvimg.conventions import Projection, wrap_pi
 from alvimg.errors import AlvimgError
+from alvimg.geometry.ransac import count_confidence
 from alvimg.geometry.settings import AlignSettings
 
 ALIGN_MODES = ("compass", "visual", "features", "none", "truth")
@@ -163,8 +164,7 @@ class PairAlignment:
 
 def feature_confidence(n_inliers, ok, settings: AlignSettings = AlignSettings()) -> np.ndarray:
     """Confidence ``n / (n + min_inliers)`` of feature rotations with n inliers; 0 if not ok."""
-    n = np.asarray(n_inliers, dtype=float)
-    return np.where(ok, n / (n + settings.min_inliers), 0.0)
+    return np.where(ok, count_confidence(n_inliers, settings.min_inliers), 0.0)
 
 
 def align_pairs(

@@ -81,7 +81,7 @@ class OnlineSettings:
 
 
 @dataclass
-class HomingResult:
+class HomeDirection:
     """The homing direction for one current panorama.
 
     Bearings are compass-style: clockwise, radians in [0, 2 pi). ``bearing_robot_rad`` is
@@ -240,7 +240,7 @@ class HomingAgent:
     def _spectra(self, grey) -> np.ndarray:
         return visual_compass_spectra([grey], self.projection, self.settings.alignment)
 
-    def home_direction(self, image, heading_rad: float | None = None) -> HomingResult:
+    def home_direction(self, image, heading_rad: float | None = None) -> HomeDirection:
         """The homing direction seen from a current panorama (path or array)."""
         t0 = time.perf_counter()
         grey, mask = grey_image(
@@ -251,7 +251,7 @@ class HomingAgent:
 
     def home_direction_from_features(
         self, features, heading_rad: float | None = None, grey=None, t0: float | None = None
-    ) -> HomingResult:
+    ) -> HomeDirection:
         """As :meth:`home_direction`, for features already extracted (e.g. from a cache).
 
         ``grey`` is a callable returning the grey current panorama; it is called only when
@@ -362,7 +362,7 @@ class HomingAgent:
             if np.isfinite(current_heading) and np.isfinite(bearing_robot)
             else np.nan
         )
-        return HomingResult(
+        return HomeDirection(
             bearing_world_rad=bearing_world,
             bearing_robot_rad=bearing_robot,
             alv_length=float(length),
@@ -542,7 +542,7 @@ def _num(value) -> str:
     return f"{value:.9g}" if np.isfinite(value) else ""
 
 
-def _replay_row(ds, i: int, r: HomingResult, truth: float, err: float) -> list:
+def _replay_row(ds, i: int, r: HomeDirection, truth: float, err: float) -> list:
     return [
         ds.ids[i],
         _num(ds.t[i]),

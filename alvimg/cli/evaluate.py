@@ -7,13 +7,13 @@ library's defaults and choices, and the command builds the settings with ``Setti
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import replace
 from pathlib import Path
 
 import click
 
 from alvimg.align import ALIGN_MODES
+from alvimg.cli.common import take
 from alvimg.dataset import CAPTURES_CSV
 from alvimg.evaluate import (
     EVALUATE_ALIGNMENT,
@@ -32,12 +32,6 @@ from alvimg.scoring import ScoreSettings
 from alvimg.store import cache_root
 
 _E, _F, _M, _S = EvaluateSettings(), EVALUATE_FEATURES, MatchSettings(), ScoreSettings()
-
-
-def _fields(options: dict, cls) -> dict:
-    """Remove and return the entries of ``options`` that fill fields of dataclass ``cls``."""
-    names = {f.name for f in dataclasses.fields(cls)}
-    return {name: options.pop(name) for name in list(options) if name in names}
 
 
 def _poses(ctx, param, value):
@@ -250,10 +244,10 @@ def evaluate(source, out, cache, homes_from, workers, scheduler, match_max_featu
     capture is compared with the true direction. Writes pairs.csv, metrics.json, report.md
     and figures to --out and prints a summary.
     """
-    features = replace(EVALUATE_FEATURES, **_fields(options, FeatureSettings))
-    matching = MatchSettings(max_features=match_max_features, **_fields(options, MatchSettings))
-    alignment = replace(EVALUATE_ALIGNMENT, **_fields(options, AlignSettings))
-    score = ScoreSettings(**_fields(options, ScoreSettings))
+    features = replace(EVALUATE_FEATURES, **take(options, FeatureSettings))
+    matching = MatchSettings(max_features=match_max_features, **take(options, MatchSettings))
+    alignment = replace(EVALUATE_ALIGNMENT, **take(options, AlignSettings))
+    score = ScoreSettings(**take(options, ScoreSettings))
     options["methods"] = (options["methods"],)
     settings = EvaluateSettings(
         features=features, matching=matching, alignment=alignment, score=score, **options

@@ -49,6 +49,13 @@ def hypotheses_needed(w: float, size: int, confidence: float = 0.999) -> float:
     return np.log(1 - confidence) / np.log1p(-p_good) if p_good < 1 else 0
 
 
+def count_confidence(n, half: float) -> np.ndarray:
+    """``n / (n + half)``: a confidence in [0, 1) from a count of supporting matches or
+    landmarks (0.5 at ``half``); the one formula of the alignment's and the methods'."""
+    n = np.asarray(n, dtype=float)
+    return n / (n + half)
+
+
 def samples(rng, m: int, k: int, size: int) -> np.ndarray:
     """Up to ``k`` random sets of ``size`` distinct indices out of ``m``: shape (<=k, size).
 

@@ -8,6 +8,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from alvimg.conventions import rotate_bearings_yaw
+from alvimg.geometry.ransac import count_confidence
+
+EVIDENCE_HALF = 20.0  # supporting landmarks at which a method's default confidence is 0.5
 
 
 @dataclass
@@ -149,7 +152,7 @@ class HomingResult:
             answered = n_used > 0
         answered = np.asarray(answered, bool) & np.isfinite(vectors).all(axis=1)
         if confidence is None:
-            confidence = evidence_confidence(n_used)
+            confidence = count_confidence(n_used, EVIDENCE_HALF)
         vectors = np.where(answered[:, None], vectors, 0.0)
         confidence = np.where(answered, confidence, 0.0)
         return cls(vectors, n_used, confidence, answered, **kw)
@@ -166,12 +169,6 @@ class HomingResult:
         home = rotate_bearings_yaw(cur, np.asarray(delta_rad, dtype=float))
         conf = np.where(answered, confidence, 0.0)
         return cls(home, np.asarray(n_used, float), conf, answered, vectors_current=cur, **kw)
-
-
-def evidence_confidence(n: np.ndarray, half: float = 20.0) -> np.ndarray:
-    """``n / (n + half)``: a confidence in [0, 1) from a count of supporting landmarks."""
-    n = np.asarray(n, dtype=float)
-    return n / (n + half)
 
 
 def gather(features, capture, keypoint, attr: str) -> np.ndarray:
