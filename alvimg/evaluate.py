@@ -26,6 +26,7 @@ from alvimg.pairs.matching import MatchSettings
 from alvimg.pairs.pipeline import (
     MIN_KEYPOINTS,
     FeaturesAndPairs,
+    PairSelection,
     features_and_pairs,
     normalise_feature_scales,
 )
@@ -598,20 +599,23 @@ def run_evaluate(
     pool = LazyPool(workers) if executor is None else executor
     ctx = _Run(timer, cache_dir, pool, need_pairs)
     try:
+        selection = PairSelection(
+            poses.ok if need_pairs else None,
+            home_only,
+            None if n_homes is None else (lambda i, j: i < n_homes <= j),
+            # One cross-condition home: the other homes' images are not read.
+            None
+            if n_homes is None or home_only is None
+            else [home_only, *range(n_homes, len(dataset))],
+        )
         found = features_and_pairs(
             dataset,
             settings,
             cache_dir,
+            selection,
             workers,
-            poses.ok if need_pairs else None,
-            home_only,
-            started=preload.start if preload is not None else None,
-            allowed=None if n_homes is None else (lambda i, j: i < n_homes <= j),
             executor=pool,
-            # One cross-condition home: the other homes' images are not read.
-            indices=None
-            if n_homes is None or home_only is None
-            else [home_only, *range(n_homes, len(dataset))],
+            started=preload.start if preload is not None else None,
         )
         timer.add("features", found.t_features)
         timer.add("match", found.t_match)

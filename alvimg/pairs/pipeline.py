@@ -10,6 +10,7 @@ images have features, with both stages' content-keyed caches (:mod:`alvimg.pairs
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -80,160 +81,188 @@ class FeaturesAndPairs:
     t_match: float  # seconds from then until the last pair
 
 
+@dataclass(frozen=True)
+class PairSelection:
+    """Which captures :func:`features_and_pairs` reads and which of their pairs it matches."""
+
+    pair_ok: np.ndarray | None = None  # (N,) bool: captures in pairs; None = no matching
+    home: int | None = None  # only pairs with this capture (``--home``); None = every pair
+    allowed: Callable[[int, int], bool] | None = None  # only pairs i < j it accepts
+    indices: list[int] | None = None  # only these captures are read; None = every capture
+
+    def wants(self, i: int, j: int) -> bool:
+        """Whether the pair (i, j), i < j, is matched."""
+        return (self.home is None or self.home in (i, j)) and (
+            self.allowed is None or self.allowed(i, j)
+        )
+
+
 def features_and_pairs(
     dataset,
     settings,
     cache_dir,
+    selection: PairSelection = PairSelection(),
     workers=None,
-    pair_ok=None,
-    home=None,
-    started=None,
-    allowed=None,
     executor=None,
-    indices=None,
-):
+    started=None,
+) -> FeaturesAndPairs:
     """Features of every capture and the verified pairs between them, on one worker pool.
 
     Matching a pair starts as soon as both of its images have features, so the pool never
     drains between the two stages; extraction jobs are queued first and keep their order.
     Both stages use their usual caches (a rerun skips finished work; an interrupted run
-    resumes).
+    resumes; the pairs finished before an interrupt are kept).
 
     Parameters
     ----------
     dataset : alvimg.dataset.Dataset
     settings : EvaluateSettings (features, matching and alignment settings)
     cache_dir : the stage cache root
+    selection : the captures read and the pairs matched (:class:`PairSelection`)
     workers : processes (default: every core)
-    pair_ok : ndarray of bool (N,), optional
-        Captures that take part in pairs (known position); None = no matching at all.
-    home : int, optional
-        Only pairs with this capture (``--home``); None = every pair.
-    allowed : callable (i, j) -> bool, optional
-        Only pairs i < j it accepts (e.g. cross-condition: a home with a current view).
+    executor : a ``concurrent.futures``-style executor to run on instead of a process pool
+        of ``workers`` (:class:`alvimg.parallel.LazyPool`, or
+        ``alvimg.parallel.DaskBackend.executor()``: a Dask cluster); the caller shuts it
+        down (this function does only on an error).
     started : callable, optional
         Called once the workers are running (no process is forked after it) if they have any
         work, so it may start threads, e.g. to preload the report's imports meanwhile.
-    indices : iterable of int, optional
-        Only these captures are read and take part (e.g. one cross-condition ``--home`` and
-        the current views); the others get no features. None = every capture.
-    executor : a ``concurrent.futures``-style executor to run on instead of a process pool
-        of ``workers`` (:class:`alvimg.parallel.LazyPool`, or ``alvimg.parallel.DaskBackend.executor()``:
-        a Dask cluster); the caller shuts it down (this function does only on an error).
-
-    Returns
-    -------
-    FeaturesAndPairs
     """
-    from concurrent.futures import FIRST_COMPLETED, wait
-    from functools import partial
-
-    from alvimg.features import Features, extract_to_cache, plan_dataset_features
     from alvimg.parallel import worker_pool
-    from alvimg.utils import progress
 
-    clock = StageTimer()
-    plan = plan_dataset_features(dataset, settings.features, cache_dir, indices)
-    problems = dict(plan.problems)
-    features: list = [None] * len(dataset)
-    pair_data = PairStore()
-    cache = None
-    prior_rad = pair_prior(dataset, settings)
-    if pair_ok is not None:
-        cache = PairCache(dataset, pair_cache_dir(dataset, settings, cache_dir), plan.keys)
-    ready: list[int] = []  # captures with features that take part in pairs
+    run = _FeaturesAndPairsRun(dataset, settings, cache_dir, selection)
+    own_pool = executor is None
+    pool = worker_pool(workers) if own_pool else executor  # worker_pool imports cv2
+    try:
+        run.run(pool, started)
+    except BaseException:
+        pool.shutdown(wait=False, cancel_futures=True)
+        run.keep_finished()  # an interrupt loses only the jobs in flight
+        raise
+    finally:
+        run.flush()
+    if own_pool:
+        pool.shutdown()
+    return run.result()
 
-    def new_pairs(i: int) -> list[tuple[int, int]]:
+
+class _FeaturesAndPairsRun:
+    """The state of one :func:`features_and_pairs`: the plan, the pair cache, the jobs."""
+
+    def __init__(self, dataset, settings, cache_dir, selection: PairSelection):
+        from alvimg.features import plan_dataset_features
+
+        self.clock = StageTimer()
+        self.dataset, self.settings, self.selection = dataset, settings, selection
+        self.plan = plan_dataset_features(dataset, settings.features, cache_dir, selection.indices)
+        self.problems = dict(self.plan.problems)
+        self.features: list = [None] * len(dataset)
+        self.pair_data = PairStore()
+        self.cache = None
+        if selection.pair_ok is not None:
+            folder = pair_cache_dir(dataset, settings, cache_dir)
+            self.cache = PairCache(dataset, folder, self.plan.keys)
+        self.prior_rad = pair_prior(dataset, settings)
+        self.feature_file = {i: str(path) for i, path in self.plan.files.items()}
+        self.ready: list[int] = []  # captures with features that take part in pairs
+        self.pending: dict = {}  # future -> ("features", capture) or ("pairs", None)
+        self.t_features = 0.0
+
+    def run(self, pool, started) -> None:
+        """Submit every extraction, then the pairs as their features come; wait for all."""
+        from functools import partial
+
+        from alvimg.features import extract_to_cache
+        from alvimg.utils import progress
+
+        s = self.settings
+        extract = partial(extract_to_cache, projection=self.dataset.projection, settings=s.features)
+        self.match = partial(match_pairs_job, match_settings=s.matching, align_settings=s.alignment)
+        self.pool = pool
+        for i in self.plan.todo:
+            self.pending[pool.submit(extract, self.plan.job(self.dataset, i))] = ("features", i)
+        for i in sorted(self.plan.files):
+            if i not in self.plan.todo and i not in self.problems:
+                self.submit_pairs(self.new_pairs(i))
+        if not self.plan.todo:  # every feature file was cached
+            self.t_features = self.clock.elapsed()
+        if started is not None and self.pending:  # only while the workers have work to overlap
+            started()
+        for _ in progress(self.completions(), desc="features + match"):
+            pass
+
+    def new_pairs(self, i: int) -> list[tuple[int, int]]:
         """Load capture i's features; the uncached pairs it completes with earlier ones."""
-        f = features[i] = Features.load(plan.files[i])
-        if cache is None or len(f) < MIN_KEYPOINTS or not pair_ok[i]:
+        from alvimg.features import Features
+
+        f = self.features[i] = Features.load(self.plan.files[i])
+        if self.cache is None or len(f) < MIN_KEYPOINTS or not self.selection.pair_ok[i]:
             return []
         todo = []
-        for j in ready:
+        for j in self.ready:
             pair = (min(i, j), max(i, j))
-            if (home is not None and home not in pair) or (allowed and not allowed(*pair)):
+            if not self.selection.wants(*pair):
                 continue
-            pm = cache.get(*pair, len(features[pair[0]]), len(features[pair[1]]))
+            pm = self.cache.get(*pair, len(self.features[pair[0]]), len(self.features[pair[1]]))
             if pm is None:
                 todo.append(pair)
             else:
-                pair_data.add(*pair, pm)
-        ready.append(i)
+                self.pair_data.add(*pair, pm)
+        self.ready.append(i)
         return todo
 
-    extract = partial(extract_to_cache, projection=dataset.projection, settings=settings.features)
-    match = partial(
-        match_pairs_job, match_settings=settings.matching, align_settings=settings.alignment
-    )
-    feature_file = {i: str(path) for i, path in plan.files.items()}
-    pending: dict = {}
-    t_features = 0.0
-    own_pool = executor is None
-    pool = worker_pool(workers) if own_pool else executor  # worker_pool imports cv2
-
-    def submit_pairs(pairs):
+    def submit_pairs(self, pairs) -> None:
+        prior_rad = self.prior_rad
         prior = None if prior_rad is None else (lambda i, j: prior_rad[i] - prior_rad[j])
-        for job in pair_jobs(pairs, feature_file.__getitem__, prior=prior):
-            pending[pool.submit(match, job)] = ("pairs", None)
+        for job in pair_jobs(pairs, self.feature_file.__getitem__, prior=prior):
+            self.pending[self.pool.submit(self.match, job)] = ("pairs", None)
 
-    def completions():
-        nonlocal t_features
-        while pending:
-            done, _ = wait(list(pending), return_when=FIRST_COMPLETED)
+    def completions(self):
+        """Each finished job as it finishes (its kind), submitting the pairs it makes ready."""
+        from concurrent.futures import FIRST_COMPLETED, wait
+
+        while self.pending:
+            done, _ = wait(list(self.pending), return_when=FIRST_COMPLETED)
             for future in done:
-                kind, i = pending.pop(future)
+                kind, i = self.pending.pop(future)
                 if kind == "features":
                     err = future.result()
                     if err is not None:
-                        problems[i] = err
+                        self.problems[i] = err
                     else:
-                        submit_pairs(new_pairs(i))
-                    if not any(k == "features" for k, _ in pending.values()):
-                        t_features = clock.elapsed()
+                        self.submit_pairs(self.new_pairs(i))
+                    if not any(k == "features" for k, _ in self.pending.values()):
+                        self.t_features = self.clock.elapsed()
                 else:
-                    absorb(future)
-                    cache.flush_every(FLUSH_S)
+                    self.absorb(future)
+                    self.cache.flush_every(FLUSH_S)
                 yield kind
 
-    def absorb(future):
+    def absorb(self, future) -> None:
         for a, b, pm in future.result():
-            cache.add(a, b, pm)
-            pair_data.add(a, b, pm)
+            self.cache.add(a, b, pm)
+            self.pair_data.add(a, b, pm)
 
-    try:
-        for i in plan.todo:
-            pending[pool.submit(extract, plan.job(dataset, i))] = ("features", i)
-        for i in sorted(plan.files):
-            if i not in plan.todo and i not in problems:
-                submit_pairs(new_pairs(i))
-        if not plan.todo:  # every feature file was cached
-            t_features = clock.elapsed()
-        if started is not None and pending:  # only while the workers have work to overlap
-            started()
-        for _ in progress(completions(), desc="features + match"):
-            pass
-    except BaseException:
-        pool.shutdown(wait=False, cancel_futures=True)
-        # Keep the pairs that finished but were not collected yet (an interrupt loses only
-        # the jobs in flight).
-        for future, (kind, _) in pending.items():
+    def keep_finished(self) -> None:
+        """Keep the pairs that finished but were not collected yet."""
+        for future, (kind, _) in self.pending.items():
             if kind == "pairs" and future.done() and not future.cancelled():
                 if future.exception() is None:
-                    absorb(future)
-        raise
-    finally:
-        if cache is not None:
-            cache.flush()
-    if own_pool:
-        pool.shutdown()
-    return FeaturesAndPairs(
-        features,
-        problems,
-        pair_data,
-        dict(plan.keys),
-        t_features,
-        clock.elapsed() - t_features,
-    )
+                    self.absorb(future)
+
+    def flush(self) -> None:
+        if self.cache is not None:
+            self.cache.flush()
+
+    def result(self) -> FeaturesAndPairs:
+        return FeaturesAndPairs(
+            self.features,
+            self.problems,
+            self.pair_data,
+            dict(self.plan.keys),
+            self.t_features,
+            self.clock.elapsed() - self.t_features,
+        )
 
 
 def match_arrays(home, current, pair_data: PairStore):

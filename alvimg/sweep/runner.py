@@ -240,8 +240,9 @@ def run_cells(
             backend.close()
 
 
-def _run(spec, out_dir, backend, only_missing, on_start, t0) -> SweepRun:
-    timings = {}
+def _plan(spec, out_dir: Path, only_missing: bool):
+    """The spec's datasets, their images' content keys, its cells, those on disk and the
+    groups of the missing ones."""
     preps, shas = [], []
     for d in spec.datasets:
         prep = cellwork.prepare(d.path, d.homes_from, d.poses, out_dir / "cache")
@@ -254,19 +255,13 @@ def _run(spec, out_dir, backend, only_missing, on_start, t0) -> SweepRun:
     groups: dict[tuple, list[Cell]] = {}
     for c in missing:
         groups.setdefault(c.group, []).append(c)
-    if on_start is not None:
-        on_start(backend)
-    logger.info(
-        "sweep: %d cells, %d on disk, %d to compute in %d groups on %d worker(s)",
-        len(cells),
-        len(done),
-        len(missing),
-        len(groups),
-        backend.workers,
-    )
-    t = time.perf_counter()
-    base = {}  # (dataset, features) -> (homes handle, currents handle, usable, pairs)
-    # Every dataset's and setting's extraction at once: no worker waits between datasets.
+    return preps, shas, keys, cells, done, missing, groups
+
+
+def _base_features(spec, backend, preps, shas, groups, out_dir: Path) -> dict:
+    """``(dataset, features) -> (homes handle, currents handle, ordered pairs)`` of every
+    group's undisturbed views, extracted at once (no worker waits between datasets)."""
+    base = {}
     started, pending = {}, {}
     for di, fi in dict.fromkeys((g[0], g[1]) for g in groups):
         settings = spec.features[fi].settings
@@ -288,20 +283,13 @@ def _run(spec, out_dir, backend, only_missing, on_start, t0) -> SweepRun:
             h if not spec.datasets[di].homes_from else backend.put(currents),
             cellwork.group_pairs(preps[di], cap),
         )
-    prep_handles = {di: backend.put(preps[di]) for di in {g[0] for g in groups}}
-    timings["features_s"] = time.perf_counter() - t
+    return base
 
-    t = time.perf_counter()
 
-    def memo_key(di, fi):
-        """The content key of a (dataset, features) pair's views and matches in the workers'
-        memos: the dataset's content and every setting they depend on (so another spec in
-        the same worker process never reads this one's)."""
-        settings = (spec.features[fi].settings, spec.matching, spec.alignment)
-        return settings_hash((keys[di], spec.seed, *(asdict(x) for x in settings)), length=20)
-
-    # Which matching each group scores: its own (keypoints changed), the fused undisturbed
-    # matching of its dataset and features (undisturbed, or bearings moved only) or none.
+def _matching_families(spec, groups, base) -> tuple[list, dict]:
+    """Which matching each group scores: its own (keypoints changed), the fused undisturbed
+    matching of its dataset and features (undisturbed, or bearings moved only) or none.
+    Returns the families and ``group -> family or None``."""
     families, fused, source = [], {}, {}
     for g, group_cells in groups.items():
         di, fi, p = g
@@ -321,6 +309,58 @@ def _run(spec, out_dir, backend, only_missing, on_start, t0) -> SweepRun:
         else:
             source[g] = _Family(di, fi, base[(di, fi)][2], (p,), False, False, 2.0)
             families.append(source[g])
+    return families, source
+
+
+def _cell_record(spec, cell: Cell, metrics: dict) -> dict:
+    """What ``OUT/cells/<key>.json`` holds for a finished cell."""
+    return {
+        "version": CELL_VERSION,
+        "key": cell.key,
+        "axes": cell_axes(spec, cell),
+        "metrics": {k: v for k, v in metrics.items() if k not in ("seconds", "cpu_seconds")},
+        "seconds": metrics["seconds"],
+        "cpu_seconds": metrics["cpu_seconds"],
+        "settings": {
+            "features": asdict(spec.features[cell.features].settings),
+            "matching": asdict(spec.matching),
+            "alignment": asdict(spec.alignment),
+            "score": asdict(spec.score),
+            "seed": spec.seed,
+            "dataset": spec.datasets[cell.dataset].path,
+            "homes_from": spec.datasets[cell.dataset].homes_from,
+        },
+    }
+
+
+def _run(spec, out_dir, backend, only_missing, on_start, t0) -> SweepRun:
+    timings = {}
+    preps, shas, keys, cells, done, missing, groups = _plan(spec, out_dir, only_missing)
+    if on_start is not None:
+        on_start(backend)
+    logger.info(
+        "sweep: %d cells, %d on disk, %d to compute in %d groups on %d worker(s)",
+        len(cells),
+        len(done),
+        len(missing),
+        len(groups),
+        backend.workers,
+    )
+    t = time.perf_counter()
+    base = _base_features(spec, backend, preps, shas, groups, out_dir)
+    prep_handles = {di: backend.put(preps[di]) for di in {g[0] for g in groups}}
+    timings["features_s"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+
+    def memo_key(di, fi):
+        """The content key of a (dataset, features) pair's views and matches in the workers'
+        memos: the dataset's content and every setting they depend on (so another spec in
+        the same worker process never reads this one's)."""
+        settings = (spec.features[fi].settings, spec.matching, spec.alignment)
+        return settings_hash((keys[di], spec.seed, *(asdict(x) for x in settings)), length=20)
+
+    families, source = _matching_families(spec, groups, base)
 
     def submit_scores(g, priority):
         di, fi, p = g
@@ -406,26 +446,7 @@ def _run(spec, out_dir, backend, only_missing, on_start, t0) -> SweepRun:
         result = backend.result(future)
         for c_ in futures.pop(future):
             next(bar, None)
-            metrics = result[(c_.align, c_.method)]
-            rec = {
-                "version": CELL_VERSION,
-                "key": c_.key,
-                "axes": cell_axes(spec, c_),
-                "metrics": {
-                    k: v for k, v in metrics.items() if k not in ("seconds", "cpu_seconds")
-                },
-                "seconds": metrics["seconds"],
-                "cpu_seconds": metrics["cpu_seconds"],
-                "settings": {
-                    "features": asdict(spec.features[c_.features].settings),
-                    "matching": asdict(spec.matching),
-                    "alignment": asdict(spec.alignment),
-                    "score": asdict(spec.score),
-                    "seed": spec.seed,
-                    "dataset": spec.datasets[c_.dataset].path,
-                    "homes_from": spec.datasets[c_.dataset].homes_from,
-                },
-            }
+            rec = _cell_record(spec, c_, result[(c_.align, c_.method)])
             atomic_write_json(cell_path(out_dir, c_), rec)
             records[c_.key] = rec
     timings["cells_s"] = time.perf_counter() - t
