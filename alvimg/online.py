@@ -261,21 +261,8 @@ class HomingAgent:
         s = self.settings
         heading_rad = _finite(heading_rad)
         home_f, cur_f = self.home_features, features
-        mode = s.align
-        if mode == "auto":
-            both = np.isfinite(heading_rad) and np.isfinite(self.home_heading_rad)
-            mode = "compass" if both else "features"
-        if mode == "compass" and not (
-            np.isfinite(heading_rad) and np.isfinite(self.home_heading_rad)
-        ):
-            raise AlvimgError(
-                "align=compass needs the home heading and the current heading "
-                f"(home {np.rad2deg(self.home_heading_rad):.1f}, current "
-                f"{np.rad2deg(heading_rad):.1f} deg); try align=features or visual"
-            )
-
-        n_matches = 0
-        pair_data = yaw = model = n_in = None
+        mode = self._mode(heading_rad)
+        pair_data = None
         if mode == "features" or s.method in MATCH_METHODS:
             # a = home, b = current: b ~ R a, and R's yaw is heading_home - heading_current
             # (the compass prior, where both headings are known).
@@ -284,9 +271,80 @@ class HomingAgent:
             )
             pair_data = PairStore()
             pair_data.add(0, 1, pm)
-            n_matches = len(pm.matches)
-            yaw = np.array([pair_data.oriented(0, 1).delta_rad])
-            model, n_in = np.array([pm.estimate.model]), np.array([pm.estimate.n_inliers])
+        alignment = self._align(mode, heading_rad, pair_data, grey)
+        aligned = bool(alignment.aligned[0])
+        delta = float(wrap_pi(alignment.delta_rad[0])) if aligned else 0.0
+        n_inliers = int(alignment.n_inliers[0]) if alignment.model[0] not in ("", "failed") else 0
+
+        panoramas = None
+        if s.method in IMAGE_METHODS:  # holistic: the two panoramas themselves
+            panoramas = PanoramaStore(self._holistic_images(grey), self.projection)
+        # evaluate's PairSet of this one pair (home 0, current 1): the same verified matches
+        # and, with features alignment, the same models.
+        pairs = build_pairset(
+            mode,
+            np.array([0]),
+            np.array([1]),
+            alignment,
+            [home_f, cur_f],
+            pair_data,
+            panoramas,
+        )
+        res = METHODS[s.method](pairs)
+        bearing_robot, length = _robot_bearing(res, delta)
+        no_direction = self._why_no_direction(res, length, aligned, mode, n_inliers, cur_f)
+        if no_direction:
+            bearing_robot = length = np.nan
+        if np.isfinite(self.home_heading_rad):
+            current_heading = float(wrap_2pi(self.home_heading_rad + delta))
+        else:
+            current_heading = heading_rad
+        bearing_world = (
+            float(wrap_2pi(bearing_robot + current_heading))
+            if np.isfinite(current_heading) and np.isfinite(bearing_robot)
+            else np.nan
+        )
+        return HomeDirection(
+            bearing_world_rad=bearing_world,
+            bearing_robot_rad=bearing_robot,
+            alv_length=float(length),
+            delta_rad=delta,
+            heading_rad=_finite(current_heading),
+            align=str(alignment.status[0]),
+            aligned=aligned,
+            confidence=float(alignment.confidence[0]) if mode in ("features", "visual") else np.nan,
+            method=s.method,
+            n_features=len(cur_f),
+            n_home_features=len(home_f),
+            n_matches=0 if pair_data is None else len(pair_data.get(0, 1).matches),
+            n_inliers=n_inliers,
+            n_landmarks=float(res.n_used[0]),
+            seconds=time.perf_counter() - t0,
+            no_direction=no_direction,
+        )
+
+    def _mode(self, heading_rad: float) -> str:
+        """The alignment mode for a current heading (``auto`` resolved); compass needs both
+        headings."""
+        both = bool(np.isfinite(heading_rad) and np.isfinite(self.home_heading_rad))
+        mode = self.settings.align
+        if mode == "auto":
+            mode = "compass" if both else "features"
+        if mode == "compass" and not both:
+            raise AlvimgError(
+                "align=compass needs the home heading and the current heading "
+                f"(home {np.rad2deg(self.home_heading_rad):.1f}, current "
+                f"{np.rad2deg(heading_rad):.1f} deg); try align=features or visual"
+            )
+        return mode
+
+    def _align(self, mode: str, heading_rad: float, pair_data, grey):
+        """The pair's :class:`~alvimg.align.PairAlignment` (home 0, current 1)."""
+        yaw = model = n_in = None
+        if pair_data is not None:
+            pair = pair_data.oriented(0, 1)
+            yaw = np.array([pair.delta_rad])
+            model, n_in = np.array([pair.estimate.model]), np.array([pair.estimate.n_inliers])
 
         def visual(_h, _c):
             if grey is None:
@@ -308,78 +366,37 @@ class HomingAgent:
 
         headings = np.array([self.home_heading_rad, heading_rad])
         alignment = align_pairs(
-            mode, [0], [1], s.alignment, headings, yaw, model, n_in, visual=visual
+            mode, [0], [1], self.settings.alignment, headings, yaw, model, n_in, visual=visual
         )
-        aligned = bool(alignment.aligned[0])
-        delta = float(wrap_pi(alignment.delta_rad[0])) if aligned else 0.0
-        status = str(alignment.status[0])
-        confidence = float(alignment.confidence[0]) if mode in ("features", "visual") else np.nan
-        n_inliers = int(n_in[0]) if n_in is not None and model[0] != "failed" else 0
+        if mode != "features" and model is not None:  # as evaluate reports it
+            alignment.model, alignment.n_inliers = model, n_in
+        return alignment
 
-        panoramas = None
-        if s.method in IMAGE_METHODS:  # holistic: the two panoramas themselves
-            panoramas = PanoramaStore(self._holistic_images(grey), self.projection)
-        # evaluate's PairSet of this one pair (home 0, current 1): the same verified matches
-        # and, with features alignment, the same models.
-        pairs = build_pairset(
-            mode,
-            np.array([0]),
-            np.array([1]),
-            alignment,
-            [home_f, cur_f],
-            pair_data if s.method in MATCH_METHODS or mode == "features" else None,
-            panoramas,
-        )
-        res = METHODS[s.method](pairs)
-        used = res.n_used
-        if res.vectors_current is not None:  # orientation-invariant: found in the robot frame
-            bearing_robot_frame, length = homing_direction(res.vectors_current[0])
-            bearing_robot = float(wrap_2pi(bearing_robot_frame))
-        else:
-            bearing_home_frame, length = homing_direction(res.vectors[0])
-            # Home camera frame -> robot frame: the current camera is turned by delta.
-            bearing_robot = float(wrap_2pi(bearing_home_frame - delta))
-        no_direction = ""
+    def _why_no_direction(self, res, length, aligned, mode, n_inliers, cur_f) -> str:
+        """Why the method's answer is no direction, or "" (answered)."""
+        s, home_f = self.settings, self.home_features
         if s.method not in IMAGE_METHODS and (len(home_f) == 0 or len(cur_f) == 0):
             which = "home" if len(home_f) == 0 else "current"
-            no_direction = f"no keypoints in the {which} panorama: blank, dark or fully masked"
-        elif not aligned and METHOD_INFO[s.method].alignment:
-            no_direction = (
+            return f"no keypoints in the {which} panorama: blank, dark or fully masked"
+        if not aligned and METHOD_INFO[s.method].alignment:
+            return (
                 f"the alignment abstained: {n_inliers} feature inliers, too few to trust a rotation"
                 if mode == "features"
                 else "the alignment abstained: the visual compass is not confident"
             )
-        elif not (res.answered[0] and used[0] > 0 and np.isfinite(length) and length > 0):
-            no_direction = f"{s.method} found no landmark to home on"
-        if no_direction:
-            bearing_robot = length = np.nan
-        if np.isfinite(self.home_heading_rad):
-            current_heading = float(wrap_2pi(self.home_heading_rad + delta))
-        else:
-            current_heading = heading_rad
-        bearing_world = (
-            float(wrap_2pi(bearing_robot + current_heading))
-            if np.isfinite(current_heading) and np.isfinite(bearing_robot)
-            else np.nan
-        )
-        return HomeDirection(
-            bearing_world_rad=bearing_world,
-            bearing_robot_rad=bearing_robot,
-            alv_length=float(length),
-            delta_rad=delta,
-            heading_rad=_finite(current_heading),
-            align=status,
-            aligned=aligned,
-            confidence=float(confidence),
-            method=s.method,
-            n_features=len(cur_f),
-            n_home_features=len(home_f),
-            n_matches=n_matches,
-            n_inliers=int(n_inliers),
-            n_landmarks=float(used[0]),
-            seconds=time.perf_counter() - t0,
-            no_direction=no_direction,
-        )
+        if not (res.answered[0] and res.n_used[0] > 0 and np.isfinite(length) and length > 0):
+            return f"{s.method} found no landmark to home on"
+        return ""
+
+
+def _robot_bearing(res, delta: float) -> tuple[float, float]:
+    """The homing bearing in the robot (current camera) frame and the vector's length."""
+    if res.vectors_current is not None:  # orientation-invariant: found in the robot frame
+        bearing, length = homing_direction(res.vectors_current[0])
+        return float(wrap_2pi(bearing)), length
+    bearing_home_frame, length = homing_direction(res.vectors[0])
+    # Home camera frame -> robot frame: the current camera is turned by delta.
+    return float(wrap_2pi(bearing_home_frame - delta)), length
 
 
 # --------------------------------------------------------------------------------------------
@@ -471,17 +488,7 @@ def replay(
     cache_dir = cache_root(cache_dir)
     remove_stale_temporaries(out_dir, cache_dir)
     ds = load_dataset(as_dataset(source, cache_dir / "imports", import_settings))
-    if home is None:
-        h = ds.index(ds.meta.home) if ds.meta.home else 0
-    elif isinstance(home, int) or (
-        isinstance(home, str) and home.lstrip("-").isdigit() and home not in ds.ids
-    ):
-        h = int(home)
-        if not -len(ds) <= h < len(ds):
-            raise AlvimgError(f"--home {home}: the log has {len(ds)} frames")
-        h %= len(ds)
-    else:
-        h = ds.index(str(home))
+    h = _home_index(ds, home)
     feats, problems = extract_dataset_features(ds, settings.features, cache_dir, workers=workers)
     if h in problems:
         raise AlvimgError(f"home frame {ds.ids[h]}: {problems[h]}")
@@ -490,8 +497,44 @@ def replay(
     headings = np.deg2rad(ds.heading_deg) if use_headings else np.full(len(ds), np.nan)
     agent = HomingAgent(ds.image_path(h), headings[h], ds.projection, settings, feats[h])
 
+    results = _walk(agent, ds, feats, headings, h)
+    _write_csv(out_dir / "homing.csv", [_replay_row(ds, *r) for r in results])
+    plot_path = _plot_replay(out_dir / "homing.png", ds, h, results) if plot else None
+    result = _summary(out_dir / "homing.csv", plot_path, ds.ids[h], h, results)
+    atomic_write_json(
+        out_dir / "replay.json",
+        {
+            "source": str(source),
+            "dataset": str(ds.root),
+            "home": ds.ids[h],
+            "use_headings": use_headings,
+            "settings": asdict(settings),
+            "result": asdict(result),
+        },
+    )
+    return result
+
+
+def _home_index(ds, home: str | int | None) -> int:
+    """The home frame's index: by id, by index (negative from the end), or the dataset's
+    ``home`` key (else the first frame) for None."""
+    if home is None:
+        return ds.index(ds.meta.home) if ds.meta.home else 0
+    if isinstance(home, int) or (
+        isinstance(home, str) and home.lstrip("-").isdigit() and home not in ds.ids
+    ):
+        h = int(home)
+        if not -len(ds) <= h < len(ds):
+            raise AlvimgError(f"--home {home}: the log has {len(ds)} frames")
+        return h % len(ds)
+    return ds.index(str(home))
+
+
+def _walk(agent, ds, feats, headings, h: int) -> list[tuple]:
+    """``(frame, HomeDirection, true bearing, error)`` of every frame with features; the
+    truth from the positions where both are known (NaN elsewhere)."""
     xy = ds.positions_xy
-    rows, results = [], []
+    results = []
     for i in progress(range(len(ds)), total=len(ds), desc="replay"):
         if feats[i] is None:
             continue
@@ -505,33 +548,22 @@ def replay(
             truth = float(compass_from_xy(d[0], d[1]))
         err = float(angular_error(r.bearing_world_rad, truth)) if np.isfinite(truth) else np.nan
         results.append((i, r, truth, err))
-        rows.append(_replay_row(ds, i, r, truth, err))
-    _write_csv(out_dir / "homing.csv", rows)
+    return results
+
+
+def _summary(csv_path, plot_path, home_id: str, h: int, results) -> ReplayResult:
     errors = np.array([e for *_, e in results], dtype=float)
     finite = errors[np.isfinite(errors)]
-    plot_path = _plot_replay(out_dir / "homing.png", ds, h, results) if plot else None
-    result = ReplayResult(
-        csv_path=out_dir / "homing.csv",
+    return ReplayResult(
+        csv_path=csv_path,
         plot_path=plot_path,
-        n_frames=len(rows),
-        home_id=ds.ids[h],
+        n_frames=len(results),
+        home_id=home_id,
         mean_error_deg=float(np.rad2deg(finite.mean())) if len(finite) else np.nan,
         median_error_deg=float(np.rad2deg(np.median(finite))) if len(finite) else np.nan,
         mean_seconds=float(np.mean([r.seconds for _, r, _, _ in results])),
         n_no_direction=sum(not r.has_direction for i, r, _, _ in results if i != h),
     )
-    atomic_write_json(
-        out_dir / "replay.json",
-        {
-            "source": str(source),
-            "dataset": str(ds.root),
-            "home": ds.ids[h],
-            "use_headings": use_headings,
-            "settings": asdict(settings),
-            "result": asdict(result),
-        },
-    )
-    return result
 
 
 def _deg(value) -> str:
