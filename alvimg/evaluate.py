@@ -3,8 +3,9 @@
 load -> poses (the truth) -> features + match + verify (:mod:`alvimg.pairs`) -> align
 (:mod:`alvimg.align`) -> home, every method (:mod:`alvimg.homing`, cached by
 :mod:`alvimg.homing.run`) -> score (:mod:`alvimg.scoring`) -> ``pairs.csv``,
-``metrics.json``, ``report.md`` + figures (:mod:`alvimg.report`). Also the cross-condition
-recipe (homes from one dataset, current views from another) and its condition table.
+``metrics.json``, ``report.md`` + figures (:mod:`alvimg.report`). With ``homes_from``, the
+homes come from another dataset (:mod:`alvimg.homes_from`); the table of every condition
+against every other is :mod:`alvimg.cross_conditions`.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from alvimg.dataset import Dataset
 from alvimg.errors import AlvimgError, DatasetError
 from alvimg.features import FeatureSettings
 from alvimg.geometry.settings import AlignSettings
+from alvimg.homes_from import cross_dataset
 from alvimg.homing import DEFAULT_METHODS, IMAGE_METHODS, MATCH_METHODS, resolve_methods
 from alvimg.pairs.matching import MatchSettings
 from alvimg.pairs.pipeline import (
@@ -41,7 +43,7 @@ from alvimg.recipe import (
     runnable,
     score_methods,
 )
-from alvimg.scoring import ScoreSettings, coverage_of
+from alvimg.scoring import ScoreSettings
 from alvimg.store import cache_root
 from alvimg.truth import Poses, median_spacing, poses_for_dataset, true_headings_deg
 from alvimg.utils import (
@@ -101,9 +103,6 @@ class EvaluateSettings:
             raise AlvimgError(f"same_spot_m={self.same_spot_m} must be > 0 (metres)")
 
 
-# --------------------------------------------------------------------------------------------
-# Poses (the truth that scoring uses)
-# --------------------------------------------------------------------------------------------
 def load_poses(dataset: Dataset, poses: str, cache_dir: Path) -> Poses:
     """The scoring truth: ``given`` (captures.csv), ``colmap`` (estimated) or a poses.csv."""
     if poses == "given":
@@ -131,105 +130,6 @@ def load_poses(dataset: Dataset, poses: str, cache_dir: Path) -> Poses:
     return poses_for_dataset(poses, dataset)
 
 
-# --------------------------------------------------------------------------------------------
-# Cross-condition: homes from one dataset, current views from another
-# --------------------------------------------------------------------------------------------
-def match_captures(homes: Dataset, current: Dataset, tolerance_m: float) -> np.ndarray:
-    """For each capture of ``homes``, its counterpart in ``current`` (index), or -1.
-
-    Pairs by id when the two datasets share ids (their positions must then agree within
-    ``tolerance_m``: the same frame), else by position (the nearest capture within
-    ``tolerance_m``).
-
-    Raises
-    ------
-    DatasetError
-        No capture matches, the projections differ, or id-paired positions disagree.
-    """
-    if homes.projection.to_json() != current.projection.to_json():
-        raise DatasetError(
-            f"--homes-from {homes.root}: projection {homes.projection.to_json()} differs from "
-            f"{current.root}'s {current.projection.to_json()}; both must be the same"
-        )
-    index = {cid: i for i, cid in enumerate(current.ids)}
-    h_xy, c_xy = homes.positions_xy, current.positions_xy
-    counterpart = np.full(len(homes), -1, dtype=np.intp)
-    if set(homes.ids) & set(index):
-        for i, cid in enumerate(homes.ids):
-            counterpart[i] = index.get(cid, -1)
-        both = counterpart >= 0
-        off = np.linalg.norm(h_xy[both] - c_xy[counterpart[both]], axis=1)
-        bad = np.flatnonzero(off > tolerance_m)  # NaN (unknown position) is not compared
-        if len(bad):
-            k = bad[0]
-            raise DatasetError(
-                f"--homes-from {homes.root}: capture {np.array(homes.ids)[both][k]!r} is "
-                f"{off[k]:.3f} m from the capture of the same id in {current.root} (tolerance "
-                f"{tolerance_m} m): the two datasets are not in the same frame"
-            )
-    elif len(current) and h_xy.size:
-        d = np.linalg.norm(h_xy[:, None] - c_xy[None], axis=-1)
-        d = np.where(np.isfinite(d), d, np.inf)
-        nearest = d.argmin(axis=1)
-        close = d[np.arange(len(homes)), nearest] <= tolerance_m
-        counterpart[close] = nearest[close]
-    if not (counterpart >= 0).any():
-        raise DatasetError(
-            f"--homes-from {homes.root}: none of its {len(homes)} captures matches a capture of "
-            f"{current.root} by id or by position within {tolerance_m} m (same_spot_m)"
-        )
-    return counterpart
-
-
-def cross_dataset(current: Dataset, homes: Dataset, tolerance_m: float) -> tuple[Dataset, int]:
-    """One dataset: the matched captures of ``homes`` first, then every capture of ``current``.
-
-    Image paths become absolute (the captures come from two folders); home ids get the
-    home dataset's name as a prefix (``office_grid:x03_y02``) so ids stay unique. A
-    ``heading_true`` column is filled from either side's truth (see :func:`true_headings_deg`).
-
-    Returns
-    -------
-    merged : Dataset
-    n_homes : int
-        Captures ``0 .. n_homes - 1`` are the homes, the rest the current views.
-    """
-    counterpart = match_captures(homes, current, tolerance_m)
-    h = homes.subset(np.flatnonzero(counterpart >= 0))
-    parts = (h, current)
-    prefix = homes.name if homes.name != current.name else "homes"
-
-    def truth_text(d):
-        th = true_headings_deg(d)
-        if th is None:
-            return [""] * len(d)
-        return ["" if not np.isfinite(v) else repr(float(v)) for v in th]
-
-    extra = {
-        col: [v for d in parts for v in d.extra.get(col, [""] * len(d))]
-        for col in dict.fromkeys([*h.extra, *current.extra])
-        if col != "heading_true"
-    }
-    extra["heading_true"] = [v for d in parts for v in truth_text(d)]
-    cat = np.concatenate
-    merged = Dataset(
-        root=current.root,
-        ids=[f"{prefix}:{i}" for i in h.ids] + list(current.ids),
-        images=[str(d.image_path(i).resolve()) for d in parts for i in range(len(d))],
-        x=cat([h.x, current.x]),
-        y=cat([h.y, current.y]),
-        z=cat([h.z, current.z]),
-        heading_deg=cat([h.heading_deg, current.heading_deg]),
-        t=cat([h.t, current.t]),
-        extra=extra,
-        meta=current.meta,
-    )
-    return merged, len(h)
-
-
-# --------------------------------------------------------------------------------------------
-# The recipe
-# --------------------------------------------------------------------------------------------
 @dataclass
 class EvaluateResult:
     """What :func:`run_evaluate` produced; ``metrics`` is the content of metrics.json."""
@@ -719,91 +619,3 @@ def summary_text(metrics: dict) -> str:
     if metrics["warnings"]:
         lines.append(f"{len(metrics['warnings'])} warning(s); see metrics.json")
     return "\n".join(lines)
-
-
-# --------------------------------------------------------------------------------------------
-# Condition x condition
-# --------------------------------------------------------------------------------------------
-@dataclass
-class CrossTable:
-    """:func:`run_cross_conditions`' table: rows are the homes' dataset, columns the currents'."""
-
-    out_dir: Path
-    names: list[str]  # the datasets, in the order given
-    method: str  # the method the cells score
-    aae_deg: np.ndarray  # (K, K) AAE of ``method``, homes from row k, current views from column j
-    coverage: np.ndarray  # (K, K) fraction of pairs answered
-    runs: dict[str, str]  # "homes/currents" -> that run's output folder
-
-    def text(self) -> str:
-        """The table as markdown (AAE, coverage in brackets)."""
-        head = "| homes \\ current | " + " | ".join(self.names) + " |"
-        lines = [f"{self.method} AAE (coverage), homes from the row's dataset:", "", head]
-        lines.append("|---" * (len(self.names) + 1) + "|")
-        for k, name in enumerate(self.names):
-            cells = [
-                f"{self.aae_deg[k, j]:.1f}° ({self.coverage[k, j]:.2f})"
-                for j in range(len(self.names))
-            ]
-            lines.append(f"| {name} | " + " | ".join(cells) + " |")
-        return "\n".join(lines)
-
-
-def run_cross_conditions(
-    sources,
-    settings: EvaluateSettings = EvaluateSettings(),
-    out_dir: str | Path | None = None,
-    cache_dir: str | Path | None = None,
-    workers: int | None = None,
-) -> CrossTable:
-    """Every dataset's homes against every dataset's current views (the diagonal: one dataset).
-
-    Each run goes to ``<out>/<homes>__<current>/`` with the usual files; ``conditions.md``
-    and ``conditions.json`` hold the table. All runs share one stage cache, so each image's
-    features are extracted once.
-    """
-    from dataclasses import replace
-
-    from alvimg.loading import open_source
-
-    datasets = [s if isinstance(s, Dataset) else open_source(s) for s in sources]
-    names: list[str] = []
-    for d in datasets:
-        name = d.name
-        while name in names:
-            name += "+"
-        names.append(name)
-    out_dir = Path(out_dir) if out_dir is not None else default_out_dir("conditions")
-    cache_dir = cache_root(cache_dir)
-    k = len(datasets)
-    aae, cov = np.full((k, k), np.nan), np.full((k, k), np.nan)
-    runs = {}
-    for r in range(k):
-        for c in range(k):
-            homes = None if r == c else str(datasets[r].root)
-            res = run_evaluate(
-                datasets[c],
-                replace(settings, homes_from=homes),
-                out_dir=out_dir / f"{names[r]}__{names[c]}",
-                cache_dir=cache_dir,
-                workers=workers,
-            )
-            m = res.metrics["methods"][settings.method]
-            aae[r, c], cov[r, c] = m["aae_deg"], coverage_of(m)
-            runs[f"{names[r]}/{names[c]}"] = str(res.out_dir)
-    table = CrossTable(out_dir, names, settings.method, aae, cov, runs)
-    atomic_write_text(
-        out_dir / "conditions.md", "# Cross-condition homing\n\n" + table.text() + "\n"
-    )
-    atomic_write_json(
-        out_dir / "conditions.json",
-        {
-            "method": settings.method,
-            "align": settings.align,
-            "names": names,
-            "aae_deg": aae.tolist(),
-            "coverage": cov.tolist(),
-            "runs": runs,
-        },
-    )
-    return table

@@ -14,13 +14,13 @@ import click
 
 from alvimg.align import ALIGN_MODES
 from alvimg.cli.common import take
+from alvimg.cross_conditions import run_cross_conditions
 from alvimg.dataset import CAPTURES_CSV
 from alvimg.evaluate import (
     EVALUATE_ALIGNMENT,
     EVALUATE_FEATURES,
     EvaluateSettings,
     default_out_dir,
-    run_cross_conditions,
     run_evaluate,
     summary_text,
 )

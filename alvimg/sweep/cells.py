@@ -24,9 +24,10 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from alvimg.dataset import Dataset
-from alvimg.evaluate import EvaluateSettings, load_poses, match_captures
+from alvimg.evaluate import EvaluateSettings, load_poses
 from alvimg.features import Features
 from alvimg.geometry.estimate import RotationEstimate, estimate_rotation
+from alvimg.homes_from import match_captures
 from alvimg.homing import IMAGE_METHODS, MATCH_METHODS, METHODS, PanoramaStore
 from alvimg.pairs.cache import PairStore
 from alvimg.pairs.matching import match_features
@@ -87,7 +88,7 @@ def prepare(path: str, homes_from: str = "", poses: str = "given", cache_dir=Non
     """Load a dataset entry: current views from ``path``, homes from ``homes_from``.
 
     Homes pair with current views as in ``evaluate --homes-from``
-    (:func:`alvimg.evaluate.match_captures`: by id, else by position); only captures with a
+    (:func:`alvimg.homes_from.match_captures`: by id, else by position); only captures with a
     counterpart are used, in ``path``'s order.
     """
     from alvimg.dataset import load_dataset
