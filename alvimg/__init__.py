@@ -17,7 +17,7 @@ The library under the ``alvimg`` command. Stages, one module each:
 - :mod:`alvimg.poses` - poses recovered with COLMAP, in the dataset's frame
 - :mod:`alvimg.render` - synthetic panoramas with exact truth
 - :mod:`alvimg.sim` (worlds, simulate, study) - the paper's simulation study
-- :mod:`alvimg.logs`, :mod:`alvimg.online` - robot logs and online homing
+- :mod:`alvimg.logs`, :mod:`alvimg.online`, :mod:`alvimg.replay` - robot logs, online homing, replay
 
 - :mod:`alvimg.truth` - the poses table and true homing bearings
 - :mod:`alvimg.sweep` - parameter studies on images, serial or on Dask

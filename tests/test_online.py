@@ -15,7 +15,8 @@ from alvimg.cli import cli
 from alvimg.conventions import angular_error, compass_from_xy
 from alvimg.dataset import load_dataset
 from alvimg.errors import AlvimgError
-from alvimg.online import HomingAgent, OnlineSettings, replay
+from alvimg.online import HomingAgent, OnlineSettings
+from alvimg.replay import replay
 
 
 @pytest.fixture(scope="module")

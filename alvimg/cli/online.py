@@ -166,7 +166,7 @@ def replay(
 ) -> None:
     """Run the online homing agent along a whole log SOURCE (dataset folder, bag, bob
     database, TUM or EuRoC folder) and write homing.csv and homing.png."""
-    from alvimg.online import replay as run_replay
+    from alvimg.replay import replay as run_replay
 
     out_dir = out_dir or Path(f"{source.stem if source.is_file() else source.name}_replay")
     result = run_replay(
