@@ -128,7 +128,9 @@ def compare(root: Path, args) -> str:
     )
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "out"
-        cli_args = [str(root), "--align", args.align, "-o", str(out)]
+        # A cache of its own: the default (the user cache folder) would make the cold run warm.
+        cache = Path(tmp) / "cache"
+        cli_args = [str(root), "--align", args.align, "-o", str(out), "--cache", str(cache)]
         if args.workers:
             cli_args += ["--workers", str(args.workers)]
         cli_args += args.extra
