@@ -47,6 +47,21 @@ class RotationEstimate:
         return cls(np.eye(3), 0.0, "failed", n_matches, 0, np.zeros(n_matches, bool), np.zeros(3))
 
 
+def prepared_matches(bearings_a, bearings_b, settings: AlignSettings, rng, sample_size: int):
+    """``(a, b, rng, sub)`` for a RANSAC over matched bearings, or None with fewer than
+    ``min_inliers`` (or ``sample_size``) matches: the bearings as float arrays, the
+    generator (default: seeded from ``settings.seed``) and the random subset of at most
+    ``score_subset`` matches that ranks hypotheses (the winner is refined on every match)."""
+    a = np.asarray(bearings_a, dtype=float)
+    b = np.asarray(bearings_b, dtype=float)
+    m = len(a)
+    if m < max(settings.min_inliers, sample_size):
+        return None
+    rng = np.random.default_rng(settings.seed) if rng is None else rng
+    sub = rng.permutation(m)[: settings.score_subset] if m > settings.score_subset else slice(None)
+    return a, b, rng, sub
+
+
 def rotation_hypotheses(settings: AlignSettings, confidence: float = 0.999) -> int:
     """Rotation hypotheses drawn from the essential inliers (the pool), in one batch.
 
@@ -79,18 +94,13 @@ def estimate_rotation(
         ``model == "failed"`` (identity rotation) when fewer than ``settings.min_inliers``
         matches fit either model.
     """
-    a = np.asarray(bearings_a, dtype=float)
-    b = np.asarray(bearings_b, dtype=float)
+    prepared = prepared_matches(bearings_a, bearings_b, settings, rng, 8)
+    if prepared is None:
+        return RotationEstimate.failed(len(bearings_a))
+    a, b, rng, sub = prepared
     m = len(a)
-    if m < max(settings.min_inliers, 8):
-        return RotationEstimate.failed(m)
-    rng = np.random.default_rng(settings.seed) if rng is None else rng
     thr_rot = np.deg2rad(settings.rotation_threshold_deg)
     thr_epi = np.deg2rad(settings.epipolar_threshold_deg)
-
-    # Hypotheses are scored on a random subset (enough to rank them) and the winner is
-    # refined on every match.
-    sub = rng.permutation(m)[: settings.score_subset] if m > settings.score_subset else slice(None)
     matches = Matches(a, b)
     data = (matches, matches[sub])
     # Rotation + translation from the 8-point essential matrix, then a pure rotation from

@@ -7,7 +7,7 @@ import numpy as np
 
 from alvimg.conventions import world_from_cam_yaw, wrap_pi
 from alvimg.geometry.cheirality import front_facing_sign
-from alvimg.geometry.estimate import RotationEstimate
+from alvimg.geometry.estimate import RotationEstimate, prepared_matches
 from alvimg.geometry.ransac import hypotheses_needed, samples
 from alvimg.geometry.rotation import yaw_from_rotation
 from alvimg.geometry.settings import AlignSettings
@@ -54,14 +54,12 @@ def estimate_guided(
         ``model == "guided"`` (a yaw-only rotation, the translation and the inliers), or
         ``"failed"`` with fewer than ``min_inliers`` inliers.
     """
-    a = np.asarray(bearings_a, dtype=float)
-    b = np.asarray(bearings_b, dtype=float)
+    prepared = prepared_matches(bearings_a, bearings_b, settings, rng, 2)
+    if prepared is None:
+        return RotationEstimate.failed(len(bearings_a))
+    a, b, rng, sub = prepared
     m = len(a)
-    if m < max(settings.min_inliers, 2):
-        return RotationEstimate.failed(m)
-    rng = np.random.default_rng(settings.seed) if rng is None else rng
     prior = float(yaw_from_rotation(b_from_a_prior))
-    sub = rng.permutation(m)[: settings.score_subset] if m > settings.score_subset else slice(None)
     tol = np.deg2rad(settings.compass_tolerance_deg)
     coarse = np.deg2rad(settings.guided_threshold_deg)
     # Every yaw of a stage is scored at once, on the same two-point samples.
