@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from alvimg import store
 from alvimg.align import ALIGN_MODES
 from alvimg.dataset import Dataset
 from alvimg.errors import AlvimgError, DatasetError
@@ -126,7 +127,12 @@ def load_poses(dataset: Dataset, poses: str, cache_dir: Path) -> Poses:
             from alvimg.poses import ensure_poses
         except ImportError as exc:
             raise AlvimgError(f"--poses colmap needs alvimg.poses ({exc})") from None
-        return poses_for_dataset(ensure_poses(dataset.root, cache_dir), dataset)
+        # The cache folder is shared by every dataset: each dataset's COLMAP run gets a folder
+        # of its own in it (the poses stage checks its content), so that two datasets never
+        # take turns overwriting one reconstruction or resume from each other's matches.
+        folder = store.key("poses-folder", 1, None, [str(Path(dataset.root).resolve())], "", 10)
+        own = Path(cache_dir) / f"poses-{folder}"
+        return poses_for_dataset(ensure_poses(dataset.root, own), dataset)
     return poses_for_dataset(poses, dataset)
 
 
