@@ -6,17 +6,20 @@ The library under the ``alvimg`` command. Stages, one module each:
 - :mod:`alvimg.alv` - the Average Landmark Vector and homing vectors
 - :mod:`alvimg.dataset` - the dataset folder (captures.csv, dataset.json)
 - :mod:`alvimg.loading` - images and GPano photos
-- :mod:`alvimg.features` - seam-aware SIFT keypoints as unit bearings, matching
+- :mod:`alvimg.features` - seam-aware SIFT keypoints as unit bearings
 - :mod:`alvimg.bodymask` - content that rides with the camera (operator, pole, robot body),
   found where it stays put while the scene moves, and masked
-- :mod:`alvimg.align` - compass, visual compass and feature-based derotation
+- :mod:`alvimg.align` - the alignment dispatcher (compass, visual compass, features)
+- :mod:`alvimg.geometry` - two-view models of bearings (RANSAC, rotation, essential)
+- :mod:`alvimg.pairs` - descriptor matching and verification of pairs, cached
+- :mod:`alvimg.parallel` - worker pools and worker setup for every command
 - :mod:`alvimg.homing` - homing methods behind one registry (ALV, matched ALV, HiSS, epipolar,
   min-warping, 1-D warping)
 - :mod:`alvimg.evaluate`, :mod:`alvimg.report` - angular-error scoring and its report
 - :mod:`alvimg.poses` - poses recovered with COLMAP, in the dataset's frame
 - :mod:`alvimg.render` - synthetic panoramas with exact truth
 - :mod:`alvimg.sim` (worlds, simulate, study) - the paper's simulation study
-- :mod:`alvimg.logs`, :mod:`alvimg.online` - robot logs and online homing
+- :mod:`alvimg.logs`, :mod:`alvimg.online`, :mod:`alvimg.replay` - robot logs, online homing, replay
 
 - :mod:`alvimg.truth` - the poses table and true homing bearings
 - :mod:`alvimg.sweep` - parameter studies on images, serial or on Dask

@@ -1,12 +1,11 @@
 """``run_evaluate``: the recipe that scores homing over a dataset, composed of the stages.
 
-load -> poses (the truth) -> features + match + verify (:mod:`alvimg.matching`) -> align
+load -> poses (the truth) -> features + match + verify (:mod:`alvimg.pairs`) -> align
 (:mod:`alvimg.align`) -> home, every method (:mod:`alvimg.homing`, cached by
 :mod:`alvimg.homing.run`) -> score (:mod:`alvimg.scoring`) -> ``pairs.csv``,
-``metrics.json``, ``report.md`` + figures (:mod:`alvimg.report`). Also the cross-condition
-recipe (homes from one dataset, current views from another) and its condition table.
-
-The scoring and matching names that lived here are still importable from this module.
+``metrics.json``, ``report.md`` + figures (:mod:`alvimg.report`). With ``homes_from``, the
+homes come from another dataset (:mod:`alvimg.homes_from`); the table of every condition
+against every other is :mod:`alvimg.cross_conditions`.
 """
 
 from __future__ import annotations
@@ -18,12 +17,15 @@ from pathlib import Path
 
 import numpy as np
 
-from alvimg.align import ALIGN_MODES, AlignSettings
+from alvimg import store
+from alvimg.align import ALIGN_MODES
 from alvimg.bodymask import apply_body_mask
-from alvimg.conventions import angular_error
 from alvimg.dataset import Dataset
+from alvimg.earlier_run import check_earlier_run
 from alvimg.errors import AlvimgError, DatasetError
-from alvimg.features import FeatureSettings, MatchSettings
+from alvimg.features import FeatureSettings
+from alvimg.geometry.settings import AlignSettings
+from alvimg.homes_from import cross_dataset
 from alvimg.homing import (
     DEFAULT_METHODS,
     GEOMETRIC_METHODS,
@@ -32,37 +34,33 @@ from alvimg.homing import (
     METHODS,
     resolve_methods,
 )
-from alvimg.matching import (
+from alvimg.pairs.matching import MatchSettings
+from alvimg.pairs.pipeline import (
     MIN_KEYPOINTS,
     FeaturesAndPairs,
-    LazyPool,
+    PairSelection,
     features_and_pairs,
-    match_arrays,
     normalise_feature_scales,
-    pair_cache_dir,
-    pair_models,
 )
-from alvimg.scoring import (
-    DISTANCE_BANDS_M,
-    RR_MAX_STEPS,
-    MethodScores,
-    ScoreSettings,
-    abstention_metrics,
-    band_label,
-    compass_metrics,
-    coverage_of,
-    return_ratio,
-    summarise_errors,
-    walk_agents,
+from alvimg.parallel import LazyPool, default_workers
+from alvimg.recipe import (
+    ScoringTruth,
+    WalkGrid,
+    align_scored_pairs,
+    build_pairset,
+    current_headings,
+    not_aligned_warning,
+    runnable,
+    score_methods,
 )
+from alvimg.scoring import ScoreSettings
+from alvimg.store import cache_root
+from alvimg.summary import align_summary
 from alvimg.truth import (
-    BEARING_SD_CSV,
     Poses,
     median_spacing,
     poses_for_dataset,
     position_sd_m,
-    read_bearing_sd_csv,
-    true_bearings,
     true_headings_deg,
 )
 from alvimg.utils import (
@@ -70,59 +68,11 @@ from alvimg.utils import (
     atomic_write_json,
     atomic_write_text,
     csv_cell,
-    default_workers,
     logger,
-    number_text,
     progress,
     remove_stale_temporaries,
 )
 from alvimg.validate import POSITIVE_METRES, check_numbers, number_rules
-
-# The old private names of the pair arrays (alvimg.sweep uses them).
-_match_arrays, _pair_models = match_arrays, pair_models
-
-__all__ = [
-    "DISTANCE_BANDS_M",
-    "EVALUATE_ALIGNMENT",
-    "EVALUATE_FEATURES",
-    "MIN_KEYPOINTS",
-    "RR_MAX_STEPS",
-    "CrossTable",
-    "EvaluateResult",
-    "EvaluateSettings",
-    "FeaturesAndPairs",
-    "LazyPool",
-    "MethodScores",
-    "PAIRS_COLUMNS",
-    "Poses",
-    "ScoreSettings",
-    "abstention_metrics",
-    "band_label",
-    "compass_metrics",
-    "coverage_of",
-    "cross_dataset",
-    "default_cache_dir",
-    "default_out_dir",
-    "features_and_pairs",
-    "load_poses",
-    "match_arrays",
-    "match_captures",
-    "median_spacing",
-    "normalise_feature_scales",
-    "pair_cache_dir",
-    "pair_models",
-    "return_ratio",
-    "run_cross_conditions",
-    "ScoredPairs",
-    "run_evaluate",
-    "summarise_errors",
-    "summary_text",
-    "true_bearings",
-    "true_headings_deg",
-    "walk_agents",
-    "write_pairs_csv",
-]
-
 
 # evaluate's defaults, measured on office_grid and a second rendered office (seed 11), both
 # 1024 x 512: SIFT without its upsampled octave at a lower contrast threshold (about 900
@@ -177,9 +127,6 @@ class EvaluateSettings:
         check_numbers(self, self.number_rules)
 
 
-# --------------------------------------------------------------------------------------------
-# Poses (the truth that scoring uses)
-# --------------------------------------------------------------------------------------------
 def load_poses(dataset: Dataset, poses: str, cache_dir: Path) -> Poses:
     """The scoring truth: ``given`` (captures.csv), ``colmap`` (estimated) or a poses.csv."""
     if poses == "given":
@@ -204,119 +151,23 @@ def load_poses(dataset: Dataset, poses: str, cache_dir: Path) -> Poses:
             from alvimg.poses import ensure_poses
         except ImportError as exc:
             raise AlvimgError(f"--poses colmap needs alvimg.poses ({exc})") from None
-        return poses_for_dataset(ensure_poses(dataset.root, cache_dir), dataset)
+        own = poses_cache_folder(cache_dir, [dataset.root])
+        return poses_for_dataset(ensure_poses(dataset.root, own), dataset)
     return poses_for_dataset(poses, dataset)
 
 
-# --------------------------------------------------------------------------------------------
-# Cross-condition: homes from one dataset, current views from another
-# --------------------------------------------------------------------------------------------
-def match_captures(homes: Dataset, current: Dataset, tolerance_m: float) -> np.ndarray:
-    """For each capture of ``homes``, its counterpart in ``current`` (index), or -1.
+def poses_cache_folder(cache_dir, roots) -> Path:
+    """The folder of the COLMAP run over the datasets ``roots`` (one, or several reconstructed
+    jointly) in the stage cache.
 
-    Pairs by id when the two datasets share ids (their positions must then agree within
-    ``tolerance_m``: the same frame), else by position (the nearest capture within
-    ``tolerance_m``).
-
-    Raises
-    ------
-    DatasetError
-        No capture matches, the projections differ, or id-paired positions disagree.
+    The cache folder is shared by every dataset: each dataset's (or joint set's) COLMAP run
+    gets a folder of its own in it (the poses stage checks its content), so that two datasets
+    never take turns overwriting one reconstruction or resume from each other's matches.
     """
-    if homes.projection.to_json() != current.projection.to_json():
-        raise DatasetError(
-            f"--homes-from {homes.root}: projection {homes.projection.to_json()} differs from "
-            f"{current.root}'s {current.projection.to_json()}; both must be the same"
-        )
-    index = {cid: i for i, cid in enumerate(current.ids)}
-    h_xy, c_xy = homes.positions_xy, current.positions_xy
-    counterpart = np.full(len(homes), -1, dtype=np.intp)
-    if set(homes.ids) & set(index):
-        for i, cid in enumerate(homes.ids):
-            counterpart[i] = index.get(cid, -1)
-        both = counterpart >= 0
-        off = np.linalg.norm(h_xy[both] - c_xy[counterpart[both]], axis=1)
-        bad = np.flatnonzero(off > tolerance_m)  # NaN (unknown position) is not compared
-        if len(bad):
-            k = bad[0]
-            raise DatasetError(
-                f"--homes-from {homes.root}: capture {np.array(homes.ids)[both][k]!r} is "
-                f"{off[k]:.3f} m from the capture of the same id in {current.root} (tolerance "
-                f"{tolerance_m} m): the two datasets are not in the same frame"
-            )
-    elif len(current) and h_xy.size:
-        d = np.linalg.norm(h_xy[:, None] - c_xy[None], axis=-1)
-        d = np.where(np.isfinite(d), d, np.inf)
-        nearest = d.argmin(axis=1)
-        close = d[np.arange(len(homes)), nearest] <= tolerance_m
-        counterpart[close] = nearest[close]
-    if not (counterpart >= 0).any():
-        raise DatasetError(
-            f"--homes-from {homes.root}: none of its {len(homes)} captures matches a capture of "
-            f"{current.root} by id or by position within {tolerance_m} m (same_spot_m)"
-        )
-    return counterpart
+    folder = store.key("poses-folder", 1, None, [str(Path(r).resolve()) for r in roots], "", 10)
+    return Path(cache_dir) / f"poses-{folder}"
 
 
-def cross_dataset(
-    current: Dataset, homes: Dataset, tolerance_m: float, all_homes: bool = False
-) -> tuple[Dataset, int]:
-    """One dataset: the matched captures of ``homes`` first, then every capture of ``current``.
-
-    With ``all_homes`` every capture of ``homes`` is a home (poses from a joint reconstruction
-    put both datasets in one frame: the captures need no counterpart).
-
-    Image paths become absolute (the captures come from two folders); home ids get the
-    home dataset's name as a prefix (``office_grid:x03_y02``) so ids stay unique. A
-    ``heading_true`` column is filled from either side's truth (see :func:`true_headings_deg`).
-
-    Returns
-    -------
-    merged : Dataset
-    n_homes : int
-        Captures ``0 .. n_homes - 1`` are the homes, the rest the current views.
-    """
-    if all_homes:
-        if homes.projection.to_json() != current.projection.to_json():
-            match_captures(homes, current, tolerance_m)  # raises the projection error
-        h = homes
-    else:
-        counterpart = match_captures(homes, current, tolerance_m)
-        h = homes.subset(np.flatnonzero(counterpart >= 0))
-    parts = (h, current)
-    prefix = homes.name if homes.name != current.name else "homes"
-
-    def truth_text(d):
-        th = true_headings_deg(d)
-        if th is None:
-            return [""] * len(d)
-        return ["" if not np.isfinite(v) else repr(float(v)) for v in th]
-
-    extra = {
-        col: [v for d in parts for v in d.extra.get(col, [""] * len(d))]
-        for col in dict.fromkeys([*h.extra, *current.extra])
-        if col != "heading_true"
-    }
-    extra["heading_true"] = [v for d in parts for v in truth_text(d)]
-    cat = np.concatenate
-    merged = Dataset(
-        root=current.root,
-        ids=[f"{prefix}:{i}" for i in h.ids] + list(current.ids),
-        images=[str(d.image_path(i).resolve()) for d in parts for i in range(len(d))],
-        x=cat([h.x, current.x]),
-        y=cat([h.y, current.y]),
-        z=cat([h.z, current.z]),
-        heading_deg=cat([h.heading_deg, current.heading_deg]),
-        t=cat([h.t, current.t]),
-        extra=extra,
-        meta=current.meta,
-    )
-    return merged, len(h)
-
-
-# --------------------------------------------------------------------------------------------
-# The recipe
-# --------------------------------------------------------------------------------------------
 @dataclass
 class EvaluateResult:
     """What :func:`run_evaluate` produced; ``metrics`` is the content of metrics.json."""
@@ -329,84 +180,6 @@ class EvaluateResult:
 
 def default_out_dir(dataset_name: str) -> Path:
     return Path(f"{dataset_name}_eval")  # relative: printed paths read as the user typed them
-
-
-def default_cache_dir(out_dir: Path) -> Path:
-    """The stage cache of a run writing to ``out_dir`` when no ``cache_dir`` is given."""
-    return Path(out_dir) / ".alvimg_cache"
-
-
-def _heading_deltas(settings, dataset, poses, home, current, pair_data, spectra_fn):
-    """Relative yaws through :func:`alvimg.align.align_pairs`, and the homes' reference heading.
-
-    Returns ``(alignment, home_heading_rad)``; ``alignment.aligned`` is False where the
-    evidence was too weak (those pairs get no direction from methods that need the rotation).
-    """
-    from alvimg.align import align_pairs, visual_compass
-
-    mode = settings.align
-    headings = None
-    if mode in ("compass", "truth"):
-        heading_deg = dataset.heading_deg if mode == "compass" else true_headings_deg(dataset)
-        if heading_deg is None:
-            raise DatasetError(
-                f"{dataset.root / 'captures.csv'}: --align truth needs a heading_true column "
-                f"(or heading_source=ground_truth in dataset.json)"
-            )
-        headings = np.deg2rad(heading_deg)
-        used = np.unique(np.concatenate([home, current]))
-        missing = [dataset.ids[i] for i in used if not np.isfinite(headings[i])]
-        if missing:
-            raise DatasetError(
-                f"{dataset.root / 'captures.csv'}: --align {mode} needs a heading for every "
-                f"capture; missing for {', '.join(missing[:5])}"
-                + (" ..." if len(missing) > 5 else "")
-                + " (try --align features or visual)"
-            )
-        ref = headings[home]
-    else:
-        ref = poses.heading_rad[home]
-        if not np.all(np.isfinite(ref)):
-            bad = sorted({dataset.ids[i] for i in home[~np.isfinite(ref)]})
-            raise DatasetError(
-                f"--align {mode}: the homes' reference heading is unknown for "
-                f"{', '.join(bad[:5])}; --poses {settings.poses} gives no heading for them "
-                f"(scoring needs one)"
-            )
-
-    def visual(h, c):
-        needed = set(h.tolist()) | set(c.tolist())
-        return visual_compass(spectra_fn(needed), h, c)
-
-    yaw = model = inliers = None
-    if pair_data:  # the pairs' verification, reported in every mode (matched methods use it)
-        p = len(home)
-        yaw, model, inliers = np.zeros(p), np.full(p, "", dtype=object), np.zeros(p, np.intp)
-        for k, (h_i, c_i) in enumerate(zip(home, current, strict=True)):
-            est = pair_data[(min(h_i, c_i), max(h_i, c_i))].estimate
-            model[k], inliers[k] = est.model, est.n_inliers
-            # Stored yaw is heading_i - heading_j for i < j; we want heading_cur - heading_home.
-            yaw[k] = est.yaw_rad if c_i < h_i else -est.yaw_rad
-    alignment = align_pairs(
-        mode, home, current, settings.alignment, headings, yaw, model, inliers, visual
-    )
-    if mode != "features" and model is not None:
-        alignment.model, alignment.n_inliers = model, inliers
-    n_not = int((~alignment.aligned).sum())
-    if n_not:
-        a = settings.alignment
-        why = [f"fewer than {a.min_inliers} feature inliers"] if mode == "features" else []
-        if mode == "visual" or a.visual_fallback:
-            why.append(f"a visual compass confidence under {a.visual_min_confidence:.2f}")
-        logger.warning(
-            "align %s: %d of %d pairs not aligned (%s); methods that need the rotation give no "
-            "direction there (aligned=0 in pairs.csv)",
-            mode,
-            n_not,
-            len(home),
-            " and ".join(why),
-        )
-    return alignment, ref
 
 
 @dataclass(frozen=True)
@@ -427,7 +200,7 @@ def _open(source, settings, out_dir, cache_dir):
     dataset = source if isinstance(source, Dataset) else open_source(source)
     out_dir = Path(out_dir) if out_dir is not None else default_out_dir(dataset.name)
     n_homes = None  # cross-condition: captures 0 .. n_homes - 1 are the homes
-    cache_dir = Path(cache_dir) if cache_dir is not None else default_cache_dir(out_dir)
+    cache_dir = cache_root(cache_dir)
     for folder, option in ((out_dir, "--out"), (cache_dir, "--cache")):
         if folder.exists() and not folder.is_dir():
             raise AlvimgError(f"{option} {folder}: exists and is not a folder")
@@ -436,7 +209,12 @@ def _open(source, settings, out_dir, cache_dir):
     if settings.homes_from is not None:
         homes_source = open_source(settings.homes_from)
         if settings.poses == "colmap":
-            joint = _joint_poses(homes_source, dataset, cache_dir)
+            try:
+                from alvimg.poses.joint import joint_poses
+            except ImportError as exc:
+                raise AlvimgError(f"--poses colmap needs alvimg.poses ({exc})") from None
+            folder = poses_cache_folder(cache_dir, [homes_source.root, dataset.root])
+            joint = joint_poses(homes_source, dataset, folder)
         dataset, n_homes = cross_dataset(
             dataset, homes_source, settings.same_spot_m, all_homes=joint is not None
         )
@@ -445,78 +223,6 @@ def _open(source, settings, out_dir, cache_dir):
             f"{dataset.root}: only {len(dataset)} capture; homing needs at least two"
         )
     return dataset, n_homes, out_dir, cache_dir, joint
-
-
-def _joint_poses(homes: Dataset, current: Dataset, cache_dir: Path) -> Poses:
-    """The poses of ``homes`` then ``current`` from their joint reconstruction (one frame)."""
-    try:
-        from alvimg.poses.joint import ensure_joint_poses
-    except ImportError as exc:
-        raise AlvimgError(f"--poses colmap needs alvimg.poses ({exc})") from None
-    paths = ensure_joint_poses([homes.root, current.root], cache_dir)
-    parts = [poses_for_dataset(p, d) for p, d in zip(paths, (homes, current), strict=True)]
-    # Joint ids (<folder>:<id>) to the merged dataset's (cross_dataset: homes prefixed).
-    prefix = homes.name if homes.name != current.name else "homes"
-    folder_h, folder_c = (p.parent.name for p in paths)
-    merged_id = {f"{folder_h}:{c}": f"{prefix}:{c}" for c in homes.ids}
-    merged_id.update({f"{folder_c}:{c}": c for c in current.ids})
-    joint_sd = read_bearing_sd_csv(paths[0].parent.parent / BEARING_SD_CSV)
-    sd = {(merged_id[a], merged_id[b]): v for (a, b), v in joint_sd.items() if a in merged_id}
-    return Poses(
-        np.concatenate([p.xy for p in parts]),
-        np.concatenate([p.heading_rad for p in parts]),
-        np.concatenate([p.ok for p in parts]),
-        " + ".join(str(p) for p in paths),
-        np.concatenate([p.spot for p in parts]),
-        pair_sd_deg=sd or None,
-        recovered_from_images=True,
-    )
-
-
-def check_earlier_run(out_dir: Path, dataset: Dataset, settings: EvaluateSettings) -> None:
-    """Refuse to replace a finished run in ``out_dir`` of another dataset or other settings.
-
-    The same dataset and settings again are a rerun, which resumes (reads the stage cache);
-    so are other figure settings (``figures``, ``field_home``: the same numbers).
-
-    Raises
-    ------
-    AlvimgError
-        ``out_dir/metrics.json`` holds a run that differs; names the first differences.
-    """
-    import json
-
-    path = out_dir / "metrics.json"
-    try:
-        earlier = json.loads(path.read_text())
-        before = {"dataset": earlier["dataset"]["root"], **earlier["settings"]}
-        if (earlier.get("body_mask") or {}).get("found"):  # the mask it found, not one asked for
-            before["features"] = {**before["features"], "mask": earlier["body_mask"]["mask"]}
-    except (OSError, ValueError, KeyError, TypeError):  # none, or not one of ours: no run
-        return
-    now = {"dataset": str(dataset.root), **json.loads(json.dumps(asdict(settings)))}
-    for drawing_only in ("figures", "field_home"):  # the numbers are the same
-        before.pop(drawing_only, None)
-        now.pop(drawing_only, None)
-    changed = _differences(before, now)
-    if changed:
-        shown = "; ".join(changed[:3]) + ("; ..." if len(changed) > 3 else "")
-        raise AlvimgError(
-            f"{out_dir}: holds an earlier evaluate run with other inputs or settings ({shown}); "
-            f"pass --overwrite to replace it, or choose another -o/--out"
-        )
-
-
-def _differences(before: dict, now: dict, prefix: str = "") -> list[str]:
-    """``key: old -> new`` for every (dotted) key whose value differs."""
-    out = []
-    for key in dict.fromkeys([*before, *now]):
-        a, b = before.get(key), now.get(key)
-        if isinstance(a, dict) and isinstance(b, dict):
-            out += _differences(a, b, f"{prefix}{key}.")
-        elif a != b:
-            out.append(f"{prefix}{key}: {a} -> {b}")
-    return out
 
 
 def _only_home(settings, dataset, n_homes) -> int | None:
@@ -604,7 +310,8 @@ def _scored_pairs(settings, dataset, poses, usable, n_homes, home_only, warnings
 
 
 def _align(settings, dataset, poses, sp: ScoredPairs, pair_data):
-    """The pairs' alignment (:func:`_heading_deltas`), reading panoramas only if needed."""
+    """The pairs' alignment (:func:`alvimg.recipe.align_scored_pairs`), reading panoramas
+    only if needed; the not-aligned pairs' warning is logged."""
     from alvimg.align import visual_compass_spectra
     from alvimg.loading import read_image
 
@@ -618,26 +325,39 @@ def _align(settings, dataset, poses, sp: ScoredPairs, pair_data):
             [blank if im is None else im for im in images], dataset.projection, settings.alignment
         )
 
-    return _heading_deltas(settings, dataset, poses, sp.home, sp.current, pair_data, spectra)
+    alignment, ref = align_scored_pairs(
+        settings.align,
+        settings.alignment,
+        dataset,
+        poses,
+        sp.home,
+        sp.current,
+        pair_data,
+        spectra,
+        settings.poses,
+    )
+    warning = not_aligned_warning(settings.align, alignment, settings.alignment)
+    if warning:
+        logger.warning(warning)
+    return alignment, ref
 
 
 def _pair_set(settings, dataset, sp: ScoredPairs, alignment, found, need_pairs):
     """The :class:`~alvimg.homing.PairSet` every method answers, and its content digest."""
-    from alvimg.homing import PairSet
     from alvimg.homing.run import pairs_digest, panorama_store
 
-    home, current, pair_data = sp.home, sp.current, found.pair_data
-    # Not-aligned pairs keep a finite placeholder yaw; their methods' answers are masked.
-    delta = np.where(alignment.aligned, alignment.delta_rad, 0.0)
-    if need_pairs:
-        mp, mh, mc = match_arrays(home, current, pair_data)
-    else:
-        mp = mh = mc = np.zeros(0, np.intp)
-    pairs = PairSet(home, current, delta, found.features, mp, mh, mc, aligned=alignment.aligned)
-    if settings.align == "features":
-        pairs.home_from_current, pairs.translation_home = pair_models(home, current, pair_data)
-    if any(m in IMAGE_METHODS for m in settings.methods):
-        pairs.panoramas = panorama_store(dataset)
+    panoramas = (
+        panorama_store(dataset) if any(m in IMAGE_METHODS for m in settings.methods) else None
+    )
+    pairs = build_pairset(
+        settings.align,
+        sp.home,
+        sp.current,
+        alignment,
+        found.features,
+        found.pair_data if need_pairs else None,
+        panoramas,
+    )
     # What the methods' answers depend on besides the PairSet's arrays.
     content = [
         None if f is None else (found.feature_keys.get(i), f.width)
@@ -648,69 +368,30 @@ def _pair_set(settings, dataset, sp: ScoredPairs, alignment, found, need_pairs):
 
 def _score_methods(settings, dataset, poses, sp, pairs, digest, home_heading, n_homes, ctx):
     """Every method's answers and scores: name -> MethodScores, and the RR walk's settings."""
-    from alvimg.homing import world_bearings
     from alvimg.homing.run import start_homing_result
 
-    home, current, delta = sp.home, sp.current, pairs.delta_rad
-    # The current view's reference heading: what orientation-invariant methods answer in.
-    if settings.align in ("compass", "truth"):
-        cur_heading = home_heading + delta
-    else:
-        cur_heading = np.where(
-            np.isfinite(poses.heading_rad[current]),
-            poses.heading_rad[current],
-            home_heading + delta,
-        )
-    truth = true_bearings(poses.xy, home, current)
-    distance = np.linalg.norm(poses.xy[home] - poses.xy[current], axis=1)
-    k_of_home = {int(h): k for k, h in enumerate(sp.home_list)}
-    rows_k = np.array([k_of_home[int(h)] for h in home], dtype=np.intp)
-    walk = len(sp.current_list) >= 3
-    starts = np.zeros((len(sp.home_list), len(dataset)), bool)
-    starts[rows_k, current] = True
-    # The grid's spacing from the current views (cross-condition homes sit on top of them).
-    spacing = (
-        median_spacing(poses.xy[sp.current_list])
-        if n_homes is not None and len(sp.current_list) >= 2
-        else None
+    cur_heading = current_headings(
+        settings.align, home_heading, pairs.delta_rad, poses.heading_rad[sp.current]
     )
-    home_ids = [dataset.ids[h] for h in sp.home_list]
-    scores, rr_used = {}, {}
-    names = [n for n in settings.methods if ctx.need_pairs or n not in MATCH_METHODS]
+    truth = ScoringTruth.of(poses, sp.home_list, sp.home, sp.current, true_headings_deg(dataset))
+    walk = None
+    if len(sp.current_list) >= 3:
+        # The grid's spacing from the current views (cross-condition homes sit on top of them).
+        spacing = median_spacing(poses.xy[sp.current_list]) if n_homes is not None else None
+        walk = WalkGrid(poses.xy, sp.home_list, sp.current, spacing)
     # Methods that run on the workers (epipolar) start first; the others are computed and
     # scored here meanwhile. A method's time is what it kept this loop waiting.
-    finish = {}
-    for name in names:
-        with ctx.timer(f"method_{name}"):
-            finish[name] = start_homing_result(name, pairs, ctx.cache_dir, digest, ctx.pool)
-    for name in names:
-        with ctx.timer(f"method_{name}"):
-            res = finish[name]()
-        est, length = world_bearings(res, home_heading, cur_heading)
-        valid = res.answered
-        err = np.where(valid, angular_error(est, truth), np.nan)
-        metrics = abstention_metrics(err, valid, home, distance)
-        metrics["aae_per_home_deg"] = {
-            dataset.ids[h]: v for h, v in metrics["aae_per_home_deg"].items()
-        }
-        if "psi_rad" in res.extra:  # the method's own compass, against the true headings
-            metrics.update(
-                compass_metrics(res.extra["psi_rad"], true_headings_deg(dataset), home, current)
-            )
-        if walk:
-            table = np.full((len(sp.home_list), len(dataset)), np.nan)
-            table[rows_k, current] = np.where(valid, est, np.nan)
-            rr, ca, rr_used = walk_agents(
-                poses.xy, sp.home_list, table, starts, settings.score, spacing_m=spacing
-            )
-            metrics["rr"] = float(rr.mean())
-            metrics["ca"] = float(ca.mean())
-            metrics["rr_per_home"] = dict(zip(home_ids, rr.tolist(), strict=True))
-            metrics["ca_per_home"] = dict(zip(home_ids, ca.tolist(), strict=True))
-        scores[name] = MethodScores(
-            est, err, length, res.n_used, valid, res.confidence, truth, distance, metrics
-        )
-    return scores, rr_used
+    return score_methods(
+        runnable(settings.methods, ctx.need_pairs),
+        lambda name: start_homing_result(name, pairs, ctx.cache_dir, digest, ctx.pool),
+        home_heading,
+        cur_heading,
+        truth,
+        walk,
+        settings.score,
+        ids=dataset.ids,
+        clock=lambda name: ctx.timer(f"method_{name}"),
+    )
 
 
 PAIRS_COLUMNS = (
@@ -825,6 +506,27 @@ def scoring_headings(settings: EvaluateSettings, dataset: Dataset, poses: Poses)
     return "the heading column (a compass: no heading_true column, so its error enters every score)"
 
 
+def _truth_summary(poses: Poses, truth_sd_deg: np.ndarray, methods: list[str]) -> dict:
+    """metrics.json's ``truth``: where it came from, how sure it is, what it cannot check."""
+    known = truth_sd_deg[np.isfinite(truth_sd_deg)]
+    geometric = [m for m in methods if m in GEOMETRIC_METHODS]
+    return {
+        "source": poses.source,
+        "recovered_from_images": poses.recovered_from_images,
+        # Against poses recovered from these images' own matches a geometric method agrees
+        # with the structure from motion that made them: self-consistency, not accuracy.
+        "self_consistency_only": geometric if poses.recovered_from_images else [],
+        "bearing_sd": "reconstruction covariance"
+        if poses.pair_sd_deg
+        else "position_sd"
+        if poses.position_sd_m is not None
+        else None,
+        "n_pairs_with_sd": int(len(known)),
+        "bearing_sd_deg_median": float(np.median(known)) if len(known) else None,
+        "bearing_sd_deg_p90": float(np.percentile(known, 90)) if len(known) else None,
+    }
+
+
 def _metrics(
     settings, dataset, poses, sp, n_homes, scores, rr_used, alignment, warnings, cache_dir
 ):
@@ -848,31 +550,10 @@ def _metrics(
         "homes": [dataset.ids[h] for h in sp.home_list],
         "methods": {name: s.metrics for name, s in scores.items()},
         "return_ratio": rr_used,
-        "align_summary": _align_summary(settings.align, alignment),
+        "align_summary": align_summary(settings.align, alignment),
         "warnings": warnings,
         "settings": asdict(settings),
         "cache_dir": str(cache_dir),
-    }
-
-
-def _truth_summary(poses: Poses, truth_sd_deg: np.ndarray, methods: list[str]) -> dict:
-    """metrics.json's ``truth``: where it came from, how sure it is, what it cannot check."""
-    known = truth_sd_deg[np.isfinite(truth_sd_deg)]
-    geometric = [m for m in methods if m in GEOMETRIC_METHODS]
-    return {
-        "source": poses.source,
-        "recovered_from_images": poses.recovered_from_images,
-        # Against poses recovered from these images' own matches a geometric method agrees
-        # with the structure from motion that made them: self-consistency, not accuracy.
-        "self_consistency_only": geometric if poses.recovered_from_images else [],
-        "bearing_sd": "reconstruction covariance"
-        if poses.pair_sd_deg
-        else "position_sd"
-        if poses.position_sd_m is not None
-        else None,
-        "n_pairs_with_sd": int(len(known)),
-        "bearing_sd_deg_median": float(np.median(known)) if len(known) else None,
-        "bearing_sd_deg_p90": float(np.percentile(known, 90)) if len(known) else None,
     }
 
 
@@ -893,7 +574,8 @@ def run_evaluate(
         list of photo paths (see :func:`alvimg.loading.open_source`).
     settings : :class:`EvaluateSettings`.
     out_dir : output folder (default ``./<dataset name>_eval``).
-    cache_dir : stage cache (default ``<out_dir>/.alvimg_cache``; inputs are never written).
+    cache_dir : stage cache (default :func:`alvimg.store.cache_root`: the user's cache folder,
+        shared by every output folder; inputs are never written).
     workers : processes for features, matching and epipolar (default: every core).
     executor : run those on this executor instead (a Dask cluster).
     overwrite : replace an earlier run in ``out_dir`` made of other inputs or settings (without
@@ -925,20 +607,23 @@ def run_evaluate(
     pool = LazyPool(workers) if executor is None else executor
     ctx = _Run(timer, cache_dir, pool, need_pairs)
     try:
+        selection = PairSelection(
+            poses.ok if need_pairs else None,
+            home_only,
+            None if n_homes is None else (lambda i, j: i < n_homes <= j),
+            # One cross-condition home: the other homes' images are not read.
+            None
+            if n_homes is None or home_only is None
+            else [home_only, *range(n_homes, len(dataset))],
+        )
         found = features_and_pairs(
             dataset,
             settings,
             cache_dir,
+            selection,
             workers,
-            poses.ok if need_pairs else None,
-            home_only,
-            started=preload.start if preload is not None else None,
-            allowed=None if n_homes is None else (lambda i, j: i < n_homes <= j),
             executor=pool,
-            # One cross-condition home: the other homes' images are not read.
-            indices=None
-            if n_homes is None or home_only is None
-            else [home_only, *range(n_homes, len(dataset))],
+            started=preload.start if preload is not None else None,
         )
         timer.add("features", found.t_features)
         timer.add("match", found.t_match)
@@ -983,196 +668,3 @@ def run_evaluate(
     metrics["timings_s"] = timer.seconds
     atomic_write_json(out_dir / "metrics.json", metrics)
     return EvaluateResult(out_dir, metrics, pairs_csv, report)
-
-
-def _align_summary(mode, alignment) -> dict:
-    status, model, n_inliers = alignment.status, alignment.model, alignment.n_inliers
-    out = {
-        "mode": mode,
-        "n_pairs": int(len(status)),
-        "n_aligned": int(alignment.aligned.sum()),
-        "n_not_aligned": int((~alignment.aligned).sum()),
-    }
-    if mode == "features":
-        out.update(
-            {
-                "n_rotation_model": int(np.sum(model == "rotation")),
-                "n_essential_model": int(np.sum(model == "essential")),
-                "n_guided_model": int(np.sum(model == "guided")),
-                "n_fallback_visual": int(np.sum(status == "fallback:visual")),
-                "median_inliers": float(np.median(n_inliers)) if len(n_inliers) else 0.0,
-            }
-        )
-    elif mode == "visual":
-        out["median_confidence"] = (
-            float(np.median(alignment.confidence)) if len(status) else float("nan")
-        )
-    return out
-
-
-# The stages the summary's time line names (every stage's seconds are in metrics.json), and
-# those it names only when they took a while (COLMAP's poses, a visual compass's images).
-TIME_LINE_STAGES = ("poses", "features", "match", "align", "methods", "report", "total")
-TIME_LINE_IF_SLOW = {"poses": 0.5, "align": 0.5}
-
-
-def time_line(timings_s: dict) -> str:
-    """``time: features 1.2 s, match 2.0 s, ...``: the main stages in one line under 100
-    columns (tenths of a second below 10 s), the methods' times summed (each is in
-    metrics.json's ``timings_s``)."""
-    t = {k: v for k, v in timings_s.items() if not k.startswith("method_")}
-    methods = [v for k, v in timings_s.items() if k.startswith("method_")]
-    if methods:
-        t["methods"] = sum(methods)
-    shown = [k for k in TIME_LINE_STAGES if k in t and t[k] >= TIME_LINE_IF_SLOW.get(k, 0.0)]
-    return "time: " + ", ".join(f"{k} {t[k]:.{1 if t[k] < 10 else 0}f} s" for k in shown)
-
-
-def summary_text(metrics: dict) -> str:
-    """The one-screen summary the CLI prints."""
-    lines = [
-        f"{metrics['dataset']['name']}: {metrics['dataset']['n_used']} captures, "
-        f"{len(metrics['homes'])} home(s)"
-        + (f" from {metrics['homes_from']['root']}" if metrics.get("homes_from") else "")
-        + f", align={metrics['align']}, poses={metrics['poses']}",
-        f"scored with the homes' headings from {metrics['scoring_headings']}",
-        f"{'method':<13}{'AAE':>8}{'median':>9}{'<45':>7}{'<90':>7}{'RR':>7}{'CA':>7}"
-        f"{'cover':>7}{'pairs':>7}",
-    ]
-    for name, m in metrics["methods"].items():
-        star = "*" if name == metrics["method"] else " "
-        cells = (
-            f"{number_text(m['aae_deg'], '.1f', '°'):>8}"
-            f"{number_text(m['median_deg'], '.1f', '°'):>9}"
-            + "".join(
-                f"{number_text(m.get(k), '.2f'):>7}"
-                for k in ("frac_under_45", "frac_under_90", "rr", "ca")
-            )
-        )
-        lines.append(f"{star}{name:<12}{cells}{m.get('coverage', 1.0):>7.2f}{m['n_pairs']:>7d}")
-    a = metrics["align_summary"]
-    if a["mode"] == "features":
-        lines.append(
-            f"features alignment: {a['n_rotation_model']} rotation, {a['n_essential_model']} "
-            f"essential, {a['n_guided_model']} compass-guided, {a['n_fallback_visual']} fell "
-            f"back to a confident visual compass, {a['n_not_aligned']} not aligned; median "
-            f"inliers {a['median_inliers']:.0f}"
-        )
-    elif a.get("n_not_aligned"):
-        lines.append(f"{a['mode']} alignment: {a['n_not_aligned']} of {a['n_pairs']} not aligned")
-    if (metrics.get("body_mask") or {}).get("found"):
-        lines.append(
-            f"camera-riding content masked: {100 * metrics['body_mask']['fraction']:.1f}% of "
-            "the frame (body_mask.png)"
-        )
-    truth = metrics.get("truth") or {}
-    if truth.get("bearing_sd_deg_median") is not None:
-        lines.append(
-            f"truth: bearing sd median {truth['bearing_sd_deg_median']:.2f}°, 90% "
-            f"{truth['bearing_sd_deg_p90']:.2f}° ({truth['bearing_sd']}, "
-            f"{truth['n_pairs_with_sd']} pairs)"
-        )
-    if truth.get("recovered_from_images"):
-        flagged = ", ".join(truth["self_consistency_only"]) or "none scored"
-        lines.append(
-            "truth recovered from these same images (alvimg poses): geometric methods score "
-            f"self-consistency only, not accuracy: {flagged}"
-        )
-    if metrics.get("n_same_spot"):
-        lines.append(
-            f"{metrics['n_same_spot']} pair(s) at the same spot (no true bearing) left out"
-        )
-    lines.append(time_line(metrics.get("timings_s", {})))
-    if metrics["warnings"]:
-        lines.append(f"{len(metrics['warnings'])} warning(s); see metrics.json")
-    return "\n".join(lines)
-
-
-# --------------------------------------------------------------------------------------------
-# Condition x condition
-# --------------------------------------------------------------------------------------------
-@dataclass
-class CrossTable:
-    """:func:`run_cross_conditions`' table: rows are the homes' dataset, columns the currents'."""
-
-    out_dir: Path
-    names: list[str]  # the datasets, in the order given
-    method: str  # the method the cells score
-    aae_deg: np.ndarray  # (K, K) AAE of ``method``, homes from row k, current views from column j
-    coverage: np.ndarray  # (K, K) fraction of pairs answered
-    runs: dict[str, str]  # "homes/currents" -> that run's output folder
-
-    def text(self) -> str:
-        """The table as markdown (AAE, coverage in brackets)."""
-        head = "| homes \\ current | " + " | ".join(self.names) + " |"
-        lines = [f"{self.method} AAE (coverage), homes from the row's dataset:", "", head]
-        lines.append("|---" * (len(self.names) + 1) + "|")
-        for k, name in enumerate(self.names):
-            cells = [
-                f"{self.aae_deg[k, j]:.1f}° ({self.coverage[k, j]:.2f})"
-                for j in range(len(self.names))
-            ]
-            lines.append(f"| {name} | " + " | ".join(cells) + " |")
-        return "\n".join(lines)
-
-
-def run_cross_conditions(
-    sources,
-    settings: EvaluateSettings = EvaluateSettings(),
-    out_dir: str | Path | None = None,
-    cache_dir: str | Path | None = None,
-    workers: int | None = None,
-    overwrite: bool = False,
-) -> CrossTable:
-    """Every dataset's homes against every dataset's current views (the diagonal: one dataset).
-
-    Each run goes to ``<out>/<homes>__<current>/`` with the usual files; ``conditions.md``
-    and ``conditions.json`` hold the table. All runs share one stage cache, so each image's
-    features are extracted once.
-    """
-    from dataclasses import replace
-
-    from alvimg.loading import open_source
-
-    datasets = [s if isinstance(s, Dataset) else open_source(s) for s in sources]
-    names: list[str] = []
-    for d in datasets:
-        name = d.name
-        while name in names:
-            name += "+"
-        names.append(name)
-    out_dir = Path(out_dir) if out_dir is not None else default_out_dir("conditions")
-    cache_dir = Path(cache_dir) if cache_dir is not None else default_cache_dir(out_dir)
-    k = len(datasets)
-    aae, cov = np.full((k, k), np.nan), np.full((k, k), np.nan)
-    runs = {}
-    for r in range(k):
-        for c in range(k):
-            homes = None if r == c else str(datasets[r].root)
-            res = run_evaluate(
-                datasets[c],
-                replace(settings, homes_from=homes),
-                out_dir=out_dir / f"{names[r]}__{names[c]}",
-                cache_dir=cache_dir,
-                workers=workers,
-                overwrite=overwrite,
-            )
-            m = res.metrics["methods"][settings.method]
-            aae[r, c], cov[r, c] = m["aae_deg"], coverage_of(m)
-            runs[f"{names[r]}/{names[c]}"] = str(res.out_dir)
-    table = CrossTable(out_dir, names, settings.method, aae, cov, runs)
-    atomic_write_text(
-        out_dir / "conditions.md", "# Cross-condition homing\n\n" + table.text() + "\n"
-    )
-    atomic_write_json(
-        out_dir / "conditions.json",
-        {
-            "method": settings.method,
-            "align": settings.align,
-            "names": names,
-            "aae_deg": aae.tolist(),
-            "coverage": cov.tolist(),
-            "runs": runs,
-        },
-    )
-    return table

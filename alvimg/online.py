@@ -2,8 +2,8 @@
 
 :class:`HomingAgent` extracts the home panorama's features once; each call on a current
 panorama costs one feature extraction plus matching and a small RANSAC. It composes the
-stages of :mod:`alvimg.features`, :mod:`alvimg.align` and :mod:`alvimg.homing`: the same
-code ``alvimg evaluate`` scores, run on one pair.
+stages of :mod:`alvimg.features`, :mod:`alvimg.pairs`, :mod:`alvimg.align` and
+:mod:`alvimg.homing`: the same code ``alvimg evaluate`` scores, run on one pair.
 
 Alignment (``OnlineSettings.align``) gives ``delta = heading_current - heading_home``:
 
@@ -14,53 +14,39 @@ Alignment (``OnlineSettings.align``) gives ``delta = heading_current - heading_h
 - ``none``: delta = 0;
 - ``auto`` (default): ``compass`` when both headings are known, else ``features``.
 
-:func:`replay` runs an agent along a whole log or dataset and writes ``homing.csv`` and a plot.
+:func:`alvimg.replay.replay` runs an agent along a whole log or dataset.
 """
 
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from alvimg.align import (
-    AlignSettings,
-    align_pairs,
-    match_and_verify,
-    visual_compass,
-    visual_compass_spectra,
-)
+from alvimg.align import align_pairs, visual_compass, visual_compass_spectra
 from alvimg.alv import PARALLAX_T2, homing_direction, parallax_t2
-from alvimg.bodymask import BodyMaskSettings, StaticVotes, apply_body_mask, mask_features
+from alvimg.bodymask import BodyMaskSettings, StaticVotes, mask_features
 from alvimg.conventions import (
     Projection,
-    angular_error,
-    compass_from_xy,
     wrap_2pi,
     wrap_pi,
-    xy_from_compass,
 )
 from alvimg.errors import AlvimgError
-from alvimg.features import FeatureSettings, MatchSettings, extract_features
+from alvimg.features import FeatureSettings, extract_features
+from alvimg.geometry.settings import AlignSettings
 from alvimg.homing import (
     IMAGE_METHODS,
     MATCH_METHODS,
     METHOD_INFO,
     METHODS,
-    PairSet,
     PanoramaStore,
 )
-from alvimg.utils import (
-    atomic_path,
-    atomic_write_json,
-    atomic_write_text,
-    csv_cell,
-    csv_text,
-    logger,
-    progress,
-)
+from alvimg.pairs.cache import PairStore
+from alvimg.pairs.matching import MatchSettings
+from alvimg.pairs.verify import match_and_verify
+from alvimg.recipe import build_pairset
 
 ONLINE_ALIGN = ("auto", "compass", "features", "visual", "none")
 
@@ -92,7 +78,7 @@ class OnlineSettings:
 
 
 @dataclass
-class HomingResult:
+class HomeDirection:
     """The homing direction for one current panorama.
 
     Bearings are compass-style: clockwise, radians in [0, 2 pi). ``bearing_robot_rad`` is
@@ -261,7 +247,7 @@ class HomingAgent:
     def _spectra(self, grey) -> np.ndarray:
         return visual_compass_spectra([grey], self.projection, self.settings.alignment)
 
-    def home_direction(self, image, heading_rad: float | None = None) -> HomingResult:
+    def home_direction(self, image, heading_rad: float | None = None) -> HomeDirection:
         """The homing direction seen from a current panorama (path or array)."""
         t0 = time.perf_counter()
         grey, mask = grey_image(
@@ -283,7 +269,7 @@ class HomingAgent:
 
     def home_direction_from_features(
         self, features, heading_rad: float | None = None, grey=None, t0: float | None = None
-    ) -> HomingResult:
+    ) -> HomeDirection:
         """As :meth:`home_direction`, for features already extracted (e.g. from a cache).
 
         ``grey`` is a callable returning the grey current panorama; it is called only when
@@ -296,22 +282,8 @@ class HomingAgent:
         body = self.body_mask()
         if body is not None and body.found:
             home_f = mask_features(home_f, body.keep)
-        mode = s.align
-        if mode == "auto":
-            both = np.isfinite(heading_rad) and np.isfinite(self.home_heading_rad)
-            mode = "compass" if both else "features"
-        if mode == "compass" and not (
-            np.isfinite(heading_rad) and np.isfinite(self.home_heading_rad)
-        ):
-            raise AlvimgError(
-                "align=compass needs the home heading and the current heading "
-                f"(home {np.rad2deg(self.home_heading_rad):.1f}, current "
-                f"{np.rad2deg(heading_rad):.1f}°); try align=features or visual"
-            )
-
-        matches = np.zeros((0, 2), np.intp)
-        verified = matches
-        yaw = model = n_in = None
+        mode = self._mode(heading_rad)
+        pair_data = None
         t2 = np.nan
         if mode == "features" or s.method in MATCH_METHODS:
             # a = home, b = current: b ~ R a, and R's yaw is heading_home - heading_current
@@ -319,16 +291,92 @@ class HomingAgent:
             pm = match_and_verify(
                 home_f, cur_f, s.matching, s.alignment, self.home_heading_rad - heading_rad
             )
-            matches = pm.matches
-            verified = matches[pm.inliers] if pm.estimate.ok else matches
+            pair_data = PairStore()
+            pair_data.add(0, 1, pm)
             if pm.estimate.ok:
+                verified = pm.matches[pm.inliers]
                 t2 = parallax_t2(
                     home_f.bearings_cam[verified[:, 0]],
                     cur_f.bearings_cam[verified[:, 1]],
                     cur_f.width,
                 )
-            yaw = np.array([-pm.estimate.yaw_rad])
-            model, n_in = np.array([pm.estimate.model]), np.array([pm.estimate.n_inliers])
+        alignment = self._align(mode, heading_rad, pair_data, grey)
+        aligned = bool(alignment.aligned[0])
+        delta = float(wrap_pi(alignment.delta_rad[0])) if aligned else 0.0
+        n_inliers = int(alignment.n_inliers[0]) if alignment.model[0] not in ("", "failed") else 0
+
+        panoramas = None
+        if s.method in IMAGE_METHODS:  # holistic: the two panoramas themselves
+            panoramas = PanoramaStore(self._holistic_images(grey), self.projection)
+        # evaluate's PairSet of this one pair (home 0, current 1): the same verified matches
+        # and, with features alignment, the same models.
+        pairs = build_pairset(
+            mode,
+            np.array([0]),
+            np.array([1]),
+            alignment,
+            [home_f, cur_f],
+            pair_data,
+            panoramas,
+        )
+        res = METHODS[s.method](pairs)
+        bearing_robot, length = _robot_bearing(res, delta)
+        no_direction = self._why_no_direction(
+            res, length, aligned, mode, n_inliers, home_f, cur_f, t2
+        )
+        if no_direction:
+            bearing_robot = length = np.nan
+        if np.isfinite(self.home_heading_rad):
+            current_heading = float(wrap_2pi(self.home_heading_rad + delta))
+        else:
+            current_heading = heading_rad
+        bearing_world = (
+            float(wrap_2pi(bearing_robot + current_heading))
+            if np.isfinite(current_heading) and np.isfinite(bearing_robot)
+            else np.nan
+        )
+        return HomeDirection(
+            bearing_world_rad=bearing_world,
+            bearing_robot_rad=bearing_robot,
+            alv_length=float(length),
+            delta_rad=delta,
+            heading_rad=_finite(current_heading),
+            align=str(alignment.status[0]),
+            aligned=aligned,
+            confidence=float(alignment.confidence[0]) if mode in ("features", "visual") else np.nan,
+            method=s.method,
+            n_features=len(cur_f),
+            n_home_features=len(home_f),
+            n_matches=0 if pair_data is None else len(pair_data.get(0, 1).matches),
+            n_inliers=n_inliers,
+            n_landmarks=float(res.n_used[0]),
+            seconds=time.perf_counter() - t0,
+            no_direction=no_direction,
+            parallax_t2=float(t2),
+        )
+
+    def _mode(self, heading_rad: float) -> str:
+        """The alignment mode for a current heading (``auto`` resolved); compass needs both
+        headings."""
+        both = bool(np.isfinite(heading_rad) and np.isfinite(self.home_heading_rad))
+        mode = self.settings.align
+        if mode == "auto":
+            mode = "compass" if both else "features"
+        if mode == "compass" and not both:
+            raise AlvimgError(
+                "align=compass needs the home heading and the current heading "
+                f"(home {np.rad2deg(self.home_heading_rad):.1f}, current "
+                f"{np.rad2deg(heading_rad):.1f}°); try align=features or visual"
+            )
+        return mode
+
+    def _align(self, mode: str, heading_rad: float, pair_data, grey):
+        """The pair's :class:`~alvimg.align.PairAlignment` (home 0, current 1)."""
+        yaw = model = n_in = None
+        if pair_data is not None:
+            pair = pair_data.oriented(0, 1)
+            yaw = np.array([pair.delta_rad])
+            model, n_in = np.array([pair.estimate.model]), np.array([pair.estimate.n_inliers])
 
         def visual(_h, _c):
             if grey is None:
@@ -350,358 +398,44 @@ class HomingAgent:
 
         headings = np.array([self.home_heading_rad, heading_rad])
         alignment = align_pairs(
-            mode, [0], [1], s.alignment, headings, yaw, model, n_in, visual=visual
+            mode, [0], [1], self.settings.alignment, headings, yaw, model, n_in, visual=visual
         )
-        aligned = bool(alignment.aligned[0])
-        delta = float(wrap_pi(alignment.delta_rad[0])) if aligned else 0.0
-        status = str(alignment.status[0])
-        confidence = float(alignment.confidence[0]) if mode in ("features", "visual") else np.nan
-        n_inliers = int(n_in[0]) if n_in is not None and model[0] != "failed" else 0
+        if mode != "features" and model is not None:  # as evaluate reports it
+            alignment.model, alignment.n_inliers = model, n_in
+        return alignment
 
-        if s.method in MATCH_METHODS:
-            m = verified
-        else:
-            m = np.zeros((0, 2), np.intp)
-        pairs = PairSet(
-            home=np.array([0]),
-            current=np.array([1]),
-            delta_rad=np.array([delta]),
-            features=[home_f, cur_f],
-            match_pair=np.zeros(len(m), np.intp),
-            match_home=m[:, 0],
-            match_current=m[:, 1],
-            aligned=np.array([aligned]),
-        )
-        if s.method in IMAGE_METHODS:  # holistic: the two panoramas themselves
-            pairs.panoramas = PanoramaStore(self._holistic_images(grey), self.projection)
-        res = METHODS[s.method](pairs)
-        used = res.n_used
-        if res.vectors_current is not None:  # orientation-invariant: found in the robot frame
-            bearing_robot_frame, length = homing_direction(res.vectors_current[0])
-            bearing_robot = float(wrap_2pi(bearing_robot_frame))
-        else:
-            bearing_home_frame, length = homing_direction(res.vectors[0])
-            # Home camera frame -> robot frame: the current camera is turned by delta.
-            bearing_robot = float(wrap_2pi(bearing_home_frame - delta))
-        no_direction = ""
+    def _why_no_direction(self, res, length, aligned, mode, n_inliers, home_f, cur_f, t2) -> str:
+        """Why the method's answer is no direction, or "" (answered)."""
+        s = self.settings
         if s.method not in IMAGE_METHODS and (len(home_f) == 0 or len(cur_f) == 0):
             which = "home" if len(home_f) == 0 else "current"
-            no_direction = f"no keypoints in the {which} panorama: blank, dark or fully masked"
-        elif t2 <= PARALLAX_T2:  # NaN (not tested) is not
-            no_direction = "no parallax: a pure rotation"
-        elif not aligned and METHOD_INFO[s.method].alignment:
-            no_direction = (
+            return f"no keypoints in the {which} panorama: blank, dark or fully masked"
+        if t2 <= PARALLAX_T2:  # NaN (not tested) is not
+            return "no parallax: a pure rotation"
+        if not aligned and METHOD_INFO[s.method].alignment:
+            return (
                 f"the alignment abstained: {n_inliers} feature inliers, too few to trust a rotation"
                 if mode == "features"
                 else "the alignment abstained: the visual compass is not confident"
             )
-        elif not (res.answered[0] and used[0] > 0 and np.isfinite(length) and length > 0):
+        used = res.n_used[0]
+        if not (res.answered[0] and used > 0 and np.isfinite(length) and length > 0):
             # A method may say why itself (the holistic ones: no contrast, already at home).
             said = str(res.extra.get("no_direction", [""])[0])
-            no_direction = said or (
+            return said or (
                 f"{s.method} found no landmark to home on"
-                if used[0] == 0
-                else f"{s.method} abstained: its evidence from {used[0]:.0f} landmarks failed "
+                if used == 0
+                else f"{s.method} abstained: its evidence from {used:.0f} landmarks failed "
                 "its own test"
             )
-        if no_direction:
-            bearing_robot = length = np.nan
-        if np.isfinite(self.home_heading_rad):
-            current_heading = float(wrap_2pi(self.home_heading_rad + delta))
-        else:
-            current_heading = heading_rad
-        bearing_world = (
-            float(wrap_2pi(bearing_robot + current_heading))
-            if np.isfinite(current_heading) and np.isfinite(bearing_robot)
-            else np.nan
-        )
-        return HomingResult(
-            bearing_world_rad=bearing_world,
-            bearing_robot_rad=bearing_robot,
-            alv_length=float(length),
-            delta_rad=delta,
-            heading_rad=_finite(current_heading),
-            align=status,
-            aligned=aligned,
-            confidence=float(confidence),
-            method=s.method,
-            n_features=len(cur_f),
-            n_home_features=len(home_f),
-            n_matches=len(matches),
-            n_inliers=int(n_inliers),
-            n_landmarks=float(used[0]),
-            seconds=time.perf_counter() - t0,
-            no_direction=no_direction,
-            parallax_t2=float(t2),
-        )
+        return ""
 
 
-# --------------------------------------------------------------------------------------------
-# Replay along a log
-# --------------------------------------------------------------------------------------------
-REPLAY_COLUMNS = (
-    "id",
-    "t",
-    "x",
-    "y",
-    "heading",
-    "bearing_world",
-    "bearing_robot",
-    "alv_length",
-    "align",
-    "confidence",
-    "delta",
-    "n_features",
-    "n_matches",
-    "n_inliers",
-    "true_bearing",
-    "error",
-)
-
-
-@dataclass
-class ReplayResult:
-    """What :func:`replay` wrote and its headline numbers."""
-
-    csv_path: Path  # homing.csv: one row per frame
-    plot_path: Path | None  # homing.png; None with plot=False
-    n_frames: int  # frames homed (frames whose features failed are skipped)
-    home_id: str  # capture id of the home frame
-    mean_error_deg: float  # angular error against the true bearing to home; NaN without positions
-    median_error_deg: float  # the same, median
-    mean_seconds: float  # per frame, features included (cached features make this small)
-    n_no_direction: int = 0  # frames where the agent gave no direction (alignment abstained)
-
-
-def replay(
-    source,
-    home: str | int | None,
-    out_dir,
-    settings: OnlineSettings | None = None,
-    cache_dir=None,
-    use_headings: bool = True,
-    workers: int | None = None,
-    plot: bool = True,
-    import_settings=None,
-) -> ReplayResult:
-    """Run a :class:`HomingAgent` along a log (or dataset) with a fixed home frame.
-
-    Parameters
-    ----------
-    source : path
-        A dataset folder or any log :func:`alvimg.logs.import_source` reads (imported into
-        ``cache_dir`` once).
-    home : str, int or None
-        The home frame's capture id, or its index; None = the dataset's ``home`` key, or the
-        first frame.
-    out_dir : path
-        Where ``homing.csv``, ``homing.png`` and ``replay.json`` go.
-    settings : OnlineSettings, optional
-        The agent's settings.
-    cache_dir : path, optional
-        Import and feature cache (default ``out_dir/.alvimg_cache``).
-    use_headings : bool
-        Pass the log's headings to the agent (so ``auto`` aligns by compass).
-    workers : int, optional
-        Processes for the feature extraction.
-    plot : bool
-        Also draw ``homing.png``.
-    import_settings : alvimg.logs.ImportSettings, optional
-        How a log is imported (default settings otherwise).
-
-    Returns
-    -------
-    ReplayResult
-        The angular error is against the true bearing to home from the positions, where the
-        log has them (NaN elsewhere).
-    """
-    from alvimg.dataset import load_dataset
-    from alvimg.features import extract_dataset_features
-    from alvimg.logs import as_dataset
-    from alvimg.utils import remove_stale_temporaries
-
-    settings = settings or OnlineSettings()
-    out_dir = Path(out_dir)
-    cache_dir = Path(cache_dir) if cache_dir is not None else out_dir / ".alvimg_cache"
-    remove_stale_temporaries(out_dir, cache_dir)
-    ds = load_dataset(as_dataset(source, cache_dir / "imports", import_settings))
-    if home is None:
-        h = ds.index(ds.meta.home) if ds.meta.home else 0
-    elif isinstance(home, int) or (
-        isinstance(home, str) and home.lstrip("-").isdigit() and home not in ds.ids
-    ):
-        h = int(home)
-        if not -len(ds) <= h < len(ds):
-            raise AlvimgError(f"--home {home}: the log has {len(ds)} frames")
-        h %= len(ds)
-    else:
-        h = ds.index(str(home))
-    # Camera-riding content, found over the whole log (out_dir/body_mask.png where found).
-    features, _ = apply_body_mask(ds, settings.features, out_dir, cache_dir)
-    settings = replace(settings, features=features)
-    feats, problems = extract_dataset_features(ds, settings.features, cache_dir, workers=workers)
-    if h in problems:
-        raise AlvimgError(f"home frame {ds.ids[h]}: {problems[h]}")
-    for i, msg in sorted(problems.items()):
-        logger.warning("skipped %s: %s", ds.ids[i], msg)
-    headings = np.deg2rad(ds.heading_deg) if use_headings else np.full(len(ds), np.nan)
-    agent = HomingAgent(ds.image_path(h), headings[h], ds.projection, settings, feats[h])
-
-    xy = ds.positions_xy
-    rows, results = [], []
-    for i in progress(range(len(ds)), total=len(ds), desc="replay"):
-        if feats[i] is None:
-            continue
-        path = ds.image_path(i)
-        r = agent.home_direction_from_features(
-            feats[i], headings[i], grey=lambda p=path: grey_image(p, ds.projection)[0]
-        )
-        truth = np.nan
-        if i != h and np.isfinite(xy[[i, h]]).all():
-            d = xy[h] - xy[i]
-            truth = float(compass_from_xy(d[0], d[1]))
-        err = float(angular_error(r.bearing_world_rad, truth)) if np.isfinite(truth) else np.nan
-        results.append((i, r, truth, err))
-        rows.append(_replay_row(ds, i, r, truth, err))
-    _write_csv(out_dir / "homing.csv", rows)
-    errors = np.array([e for *_, e in results], dtype=float)
-    finite = errors[np.isfinite(errors)]
-    plot_path = _plot_replay(out_dir / "homing.png", ds, h, results) if plot else None
-    result = ReplayResult(
-        csv_path=out_dir / "homing.csv",
-        plot_path=plot_path,
-        n_frames=len(rows),
-        home_id=ds.ids[h],
-        mean_error_deg=float(np.rad2deg(finite.mean())) if len(finite) else np.nan,
-        median_error_deg=float(np.rad2deg(np.median(finite))) if len(finite) else np.nan,
-        mean_seconds=float(np.mean([r.seconds for _, r, _, _ in results])),
-        n_no_direction=sum(not r.has_direction for i, r, _, _ in results if i != h),
-    )
-    atomic_write_json(
-        out_dir / "replay.json",
-        {
-            "source": str(source),
-            "dataset": str(ds.root),
-            "home": ds.ids[h],
-            "use_headings": use_headings,
-            "settings": asdict(settings),
-            "result": asdict(result),
-        },
-    )
-    return result
-
-
-def _deg(value) -> str:
-    return csv_cell(np.rad2deg(value), ".3f")
-
-
-def _num(value) -> str:
-    return csv_cell(value, ".9g")
-
-
-def _replay_row(ds, i: int, r: HomingResult, truth: float, err: float) -> list:
-    return [
-        ds.ids[i],
-        _num(ds.t[i]),
-        _num(ds.x[i]),
-        _num(ds.y[i]),
-        _num(ds.heading_deg[i]),
-        _deg(r.bearing_world_rad),
-        _deg(r.bearing_robot_rad),
-        csv_cell(r.alv_length, ".6f"),
-        r.align,
-        _num(r.confidence),
-        _deg(r.delta_rad),
-        r.n_features,
-        r.n_matches,
-        r.n_inliers,
-        _deg(truth),
-        _deg(err),
-    ]
-
-
-def _write_csv(path: Path, rows: list) -> None:
-    degrees = ("heading", "bearing_world", "bearing_robot", "delta", "true_bearing", "error")
-    header = [c + ("_deg" if c in degrees else "") for c in REPLAY_COLUMNS]
-    atomic_write_text(path, csv_text(header, rows))  # an unknown value is an empty cell
-
-
-def _plot_replay(path: Path, ds, h: int, results) -> Path:
-    """Trajectory with homing arrows (world frame) and, with positions, the angular error."""
-    from alvimg.utils import pyplot
-
-    plt = pyplot()
-
-    idx = np.array([i for i, *_ in results])
-    bearing = np.array([r.bearing_world_rad for _, r, _, _ in results])
-    err = np.rad2deg(np.array([e for *_, e in results], dtype=float))
-    xy = ds.positions_xy
-    # The home frame's own "direction" is noise around a zero vector: no arrow there.
-    has_xy = np.isfinite(xy[idx]).all(axis=1) & np.isfinite(bearing) & (idx != h)
-    if has_xy.any() or np.isfinite(err).any():
-        fig, (ax, ax_err) = plt.subplots(
-            1, 2, figsize=(12, 5.2), gridspec_kw={"width_ratios": [1.2, 1]}
-        )
-    else:
-        fig, ax = plt.subplots(figsize=(7, 4.5))
-        ax_err = None
-    if has_xy.any():
-        p = xy[idx]
-        ax.plot(p[:, 0], p[:, 1], "-", color="0.7", lw=1, zorder=1, label="trajectory")
-        span = np.ptp(p[has_xy], axis=0).max() if has_xy.sum() > 1 else 1.0
-        arrow = xy_from_compass(bearing[has_xy]) * 0.1 * max(span, 1e-6)
-        q = ax.quiver(
-            p[has_xy, 0],
-            p[has_xy, 1],
-            arrow[:, 0],
-            arrow[:, 1],
-            np.where(np.isfinite(err[has_xy]), err[has_xy], 0.0),
-            cmap="RdYlGn_r",
-            clim=(0, 90),
-            angles="xy",
-            scale_units="xy",
-            scale=1,
-            width=0.004,
-            zorder=2,
-        )
-        fig.colorbar(q, ax=ax, label="angular error (deg)", shrink=0.8)
-        if np.isfinite(xy[h]).all():
-            ax.plot(*xy[h], marker="*", ms=16, color="crimson", zorder=3, label=f"home {ds.ids[h]}")
-        ax.set_aspect("equal", adjustable="datalim")
-        ax.set_xlabel("x east (m)")
-        ax.set_ylabel("y north (m)")
-        ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=2, fontsize=8)
-        ax.set_title("homing direction along the log (world frame)")
-    else:
-        # Markers only: bearings wrap at 360, a line between them would mislead.
-        ax.plot(idx, np.rad2deg([r.bearing_robot_rad for _, r, _, _ in results]), "o")
-        ax.set_ylim(0, 360)
-        ax.set_yticks(range(0, 361, 90))
-        ax.set_xlabel("frame")
-        ax.set_ylabel("homing bearing, robot frame (deg)")
-        ax.set_title("no positions in the log: robot-frame bearing per frame")
-    if ax_err is not None and np.isfinite(err).any():
-        t = ds.t[idx]
-        x = t - np.nanmin(t) if np.isfinite(t).all() else idx
-        ax_err.plot(x, err, ".-", lw=1)
-        ax_err.set_ylim(0, 180)
-        ax_err.set_xlabel("time since start (s)" if np.isfinite(t).all() else "frame")
-        ax_err.set_ylabel("angular error (deg)")
-        ax_err.axhline(90, color="0.6", ls="--", lw=0.8)
-        ax_err.set_title(f"mean {np.nanmean(err):.1f}°, median {np.nanmedian(err):.1f}°")
-    elif ax_err is not None:
-        ax_err.text(
-            0.5,
-            0.5,
-            "no positions: no angular error",
-            ha="center",
-            va="center",
-            transform=ax_err.transAxes,
-        )
-        ax_err.set_axis_off()
-    fig.suptitle(f"{ds.name}: replay to home {ds.ids[h]}")
-    fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    return path
+def _robot_bearing(res, delta: float) -> tuple[float, float]:
+    """The homing bearing in the robot (current camera) frame and the vector's length."""
+    if res.vectors_current is not None:  # orientation-invariant: found in the robot frame
+        bearing, length = homing_direction(res.vectors_current[0])
+        return float(wrap_2pi(bearing)), length
+    bearing_home_frame, length = homing_direction(res.vectors[0])
+    # Home camera frame -> robot frame: the current camera is turned by delta.
+    return float(wrap_2pi(bearing_home_frame - delta)), length

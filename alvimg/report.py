@@ -16,14 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from alvimg.utils import (
-    atomic_path,
-    atomic_write_text,
-    degrees_text,
-    number_text,
-    pyplot,
-    settings_hash,
-)
+from alvimg import store
+from alvimg.utils import atomic_path, atomic_write_text, degrees_text, number_text, pyplot
 
 # Angular errors: viridis without its palest yellow (which vanishes on white), dark = small;
 # colour-blind safe and light-ordered. The scale spends its colours on the answers worth
@@ -644,7 +638,7 @@ def write_report(out_dir, data: ReportData, workers: int = 1) -> Path:
     report_path = out_dir / "report.md"
     field_home = choose_field_home(dataset, poses, home_list, settings.field_home)
     stamp_path = out_dir / ".report_stamp"
-    stamp = settings_hash({"metrics": metrics, "field_home": field_home, "version": REPORT_VERSION})
+    stamp = store.key("report", REPORT_VERSION, {"field_home": field_home}, [metrics])
     if (
         report_path.is_file()
         and stamp_path.is_file()

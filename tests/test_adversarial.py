@@ -63,7 +63,11 @@ def run(*args, ok=(0, 2)):
 
 
 def evaluate(root, out, *extra):
-    return run("evaluate", root, "-o", out, "--workers", "1", "--no-figures", *extra)
+    # Each output folder with a cache of its own, so that a new folder is a fresh run.
+    cache = Path(out) / ".alvimg_cache"
+    return run(
+        "evaluate", root, "-o", out, "--cache", cache, "--workers", "1", "--no-figures", *extra
+    )
 
 
 def one_error(code, text, *needles):
@@ -194,10 +198,12 @@ def test_damaged_cache_files_are_recomputed(tiny, tmp_path, case):
 
 def test_pair_cache_checks_match_indices(tiny, tmp_path):
     """A cached pair whose keypoint indices do not fit the current features is not served."""
-    from alvimg.align import PairCache, PairMatches, estimate_rotation, pairs_dir
     from alvimg.dataset import load_dataset
     from alvimg.evaluate import EvaluateSettings
     from alvimg.features import plan_dataset_features
+    from alvimg.geometry.estimate import estimate_rotation
+    from alvimg.pairs.cache import PairCache, pairs_dir
+    from alvimg.pairs.verify import PairMatches
 
     ds = load_dataset(tiny)
     s = EvaluateSettings()
@@ -698,7 +704,7 @@ def _alive(pid):
 
 POOL_SCRIPT = """
 import sys, time
-from alvimg.utils import process_pool
+from alvimg.parallel import process_pool
 pool = process_pool(2)  # the pool every stage uses (features, matching, evaluate)
 jobs = [pool.submit(time.sleep, 120) for _ in range(2)]  # busy workers
 print(" ".join(str(p) for p in pool._processes), flush=True)
@@ -833,7 +839,7 @@ def test_temporaries_of_a_killed_import_are_cleaned_up(tmp_path):
 
 def test_a_far_outlier_does_not_make_the_return_ratio_walk_for_ever():
     """One capture 1e6 m from a 0.5 m grid: 1.2e7 steps at 0.25 m; capped, it fails there."""
-    from alvimg.evaluate import ScoreSettings, return_ratio
+    from alvimg.scoring import ScoreSettings, return_ratio
 
     xy = np.array([[0.0, 0.0], [0.5, 0.0], [0.0, 0.5], [0.5, 0.5], [1e6, 0.0]])
     home = np.array([0])

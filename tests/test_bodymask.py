@@ -196,8 +196,9 @@ def test_garden_walk_mask_covers_the_bottom_band_only(garden):
 def test_garden_walk_same_pixel_matches_drop_with_the_mask(garden):
     """Ratio-test matches within 3 px of the same pixel, pairs 2-4 frames apart, 1024 px,
     every latitude: measured 87 -> 27 over the 21 pairs."""
-    from alvimg.features import FeatureSettings, MatchSettings, extract_features, match_features
+    from alvimg.features import FeatureSettings, extract_features
     from alvimg.loading import read_image
+    from alvimg.pairs.matching import MatchSettings, match_features
 
     keep = None
     settings = FeatureSettings(max_width=1024, lat_band_deg=(-90.0, 90.0))
@@ -223,7 +224,8 @@ def test_garden_walk_same_pixel_matches_drop_with_the_mask(garden):
 
 def test_replay_masks_the_rider_found_over_the_log(rider_grids, tmp_path):
     from alvimg.features import FeatureSettings
-    from alvimg.online import OnlineSettings, replay
+    from alvimg.online import OnlineSettings
+    from alvimg.replay import replay
 
     for auto in (True, False):
         settings = OnlineSettings(align="features", features=FeatureSettings(auto_mask=auto))

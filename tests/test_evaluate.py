@@ -14,19 +14,12 @@ from alvimg.cli import cli
 from alvimg.conventions import angular_error, bearings_from_angles, rotate_bearings_yaw
 from alvimg.dataset import load_dataset
 from alvimg.errors import AlvimgError
-from alvimg.evaluate import (
-    EvaluateSettings,
-    ScoreSettings,
-    return_ratio,
-    run_evaluate,
-    summarise_errors,
-    true_bearings,
-    true_headings_deg,
-)
+from alvimg.evaluate import EvaluateSettings, run_evaluate
 from alvimg.features import Features, FeatureSettings, extract_features
 from alvimg.homing import PairSet, homing_alv, homing_directions
 from alvimg.loading import read_image
-from alvimg.truth import poses_for_dataset
+from alvimg.scoring import ScoreSettings, return_ratio, summarise_errors
+from alvimg.truth import poses_for_dataset, true_bearings, true_headings_deg
 
 render = pytest.importorskip("alvimg.render")
 
@@ -232,8 +225,8 @@ class _Bearings:
 
 
 def test_epipolar_on_a_pool_gives_the_serial_answer():
-    from alvimg.features import worker_pool
     from alvimg.homing.epipolar import homing_epipolar
+    from alvimg.parallel import worker_pool
 
     rng = np.random.default_rng(5)
     landmarks = rng.uniform([-4, -4, -1], [4, 4, 2], (300, 3))
@@ -301,13 +294,14 @@ def test_poses_file_bad_number_names_line_and_value(office, tmp_path):
         poses_for_dataset(poses, ds)
 
 
-def test_inputs_are_not_modified(office, tmp_path):
+def test_inputs_are_not_modified(office, tmp_path, stage_cache):
     copy = tmp_path / "ro"
     shutil.copytree(office, copy)
     before = {p: p.stat().st_mtime_ns for p in copy.rglob("*")}
     run_cli(copy, "-o", tmp_path / "out", "--workers", "1", "--no-figures")
     assert {p: p.stat().st_mtime_ns for p in copy.rglob("*")} == before
-    assert (tmp_path / "out" / ".alvimg_cache").is_dir()
+    assert not (tmp_path / "out" / ".alvimg_cache").exists()  # the shared cache instead
+    assert any(stage_cache.glob("features-*"))
 
 
 def test_colmap_poses_score_without_a_compass(office, tmp_path):
@@ -371,9 +365,9 @@ def test_cylindrical_strip_end_to_end(tmp_path):
 
 
 def test_interrupted_matching_resumes_without_redoing_pairs(office, tmp_path, monkeypatch):
-    import alvimg.align as align
+    import alvimg.pairs.verify as verify
 
-    real = align.estimate_rotation
+    real = verify.estimate_rotation
     calls = {"n": 0}
 
     def failing_after_20(*args, **kwargs):
@@ -383,14 +377,14 @@ def test_interrupted_matching_resumes_without_redoing_pairs(office, tmp_path, mo
         return real(*args, **kwargs)
 
     settings = EvaluateSettings(figures=False)
-    monkeypatch.setattr(align, "estimate_rotation", failing_after_20)
+    monkeypatch.setattr(verify, "estimate_rotation", failing_after_20)
     with pytest.raises(KeyboardInterrupt):
         run_evaluate(office, settings, out_dir=tmp_path / "a", cache_dir=tmp_path / "c", workers=1)
     # The pairs finished before the interrupt reached their row files ...
-    monkeypatch.setattr(align, "estimate_rotation", real)
-    from alvimg.align import PairCache
-    from alvimg.evaluate import pair_cache_dir
+    monkeypatch.setattr(verify, "estimate_rotation", real)
     from alvimg.features import plan_dataset_features
+    from alvimg.pairs.cache import PairCache
+    from alvimg.pairs.pipeline import pair_cache_dir
 
     ds = load_dataset(office)
     cache = PairCache(
@@ -408,7 +402,7 @@ def test_interrupted_matching_resumes_without_redoing_pairs(office, tmp_path, mo
         calls["n"] += 1
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(align, "estimate_rotation", counting)
+    monkeypatch.setattr(verify, "estimate_rotation", counting)
     resumed = run_evaluate(
         office, settings, out_dir=tmp_path / "a", cache_dir=tmp_path / "c", workers=1
     )
@@ -554,17 +548,17 @@ def test_auto_mask_and_guided_options_reach_the_settings(office, tmp_path):
     assert EvaluateSettings().features.auto_mask and EvaluateSettings().alignment.guided
 
 
-def test_a_warm_rerun_forks_no_worker_pool(office, tmp_path, monkeypatch):
-    import alvimg.features
+def test_a_warm_rerun_forks_no_worker_pool(office, tmp_path, monkeypatch, stage_cache):
+    import alvimg.parallel
 
     settings = EvaluateSettings(figures=False)
     first = run_evaluate(office, settings, tmp_path / "a", workers=2).metrics
-    assert len(list((tmp_path / "a" / ".alvimg_cache" / "homing").glob("*.npz"))) == 4
+    assert len(list((stage_cache / "homing").glob("*.npz"))) == 4
 
     def no_pool(workers=None):
         raise AssertionError("a rerun with everything cached started a worker pool")
 
-    monkeypatch.setattr(alvimg.features, "worker_pool", no_pool)
+    monkeypatch.setattr(alvimg.parallel, "worker_pool", no_pool)
     again = run_evaluate(office, settings, tmp_path / "a", workers=2).metrics
     for name, m in first["methods"].items():
         assert again["methods"][name]["aae_deg"] == m["aae_deg"], name
@@ -584,7 +578,7 @@ def test_method_cache_key_follows_pairs_code_and_method(monkeypatch, tmp_path):
     assert run.pairs_digest(pairs, [("key0", 512), ("other", 512)]) != d  # other features
     key = run.homing_cache_file("epipolar", d, tmp_path)
     assert run.homing_cache_file("alv_matched", d, tmp_path) != key
-    monkeypatch.setattr(run, "_code_digest", lambda: "changed code")
+    monkeypatch.setattr(run, "method_code_digest", lambda name: "changed code")
     assert run.homing_cache_file("epipolar", d, tmp_path) != key
 
 

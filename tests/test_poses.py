@@ -654,9 +654,10 @@ def test_a_camera_standing_still_is_one_spot(grid, tmp_path):
     yaw with zero parallax), is accepted, marked in poses.csv and left out of scoring."""
     import cv2
 
-    from alvimg.evaluate import EvaluateSettings, run_evaluate, summary_text
+    from alvimg.evaluate import EvaluateSettings, run_evaluate
     from alvimg.poses import run_poses
     from alvimg.poses.parallax import pair_parallax_deg
+    from alvimg.summary import summary_text
 
     data = tmp_path / "still"
     shutil.copytree(grid, data)

@@ -10,7 +10,7 @@ import pytest
 from click.testing import CliRunner
 
 from alvimg.cli import cli
-from alvimg.evaluate import time_line
+from alvimg.summary import time_line
 
 
 class _Recorder:

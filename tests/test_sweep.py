@@ -16,9 +16,11 @@ from alvimg.conventions import Projection, angles_from_bearings
 from alvimg.errors import AlvimgError
 from alvimg.evaluate import EvaluateSettings, run_evaluate
 from alvimg.features import Features
+from alvimg.pairs.cache import PairStore
+from alvimg.parallel import DaskBackend, SerialBackend
 from alvimg.sweep import load_spec, run_sweep
 from alvimg.sweep.perturb import Perturbation, perturb_current, roll_columns, rotation_rad
-from alvimg.sweep.runner import DaskBackend, SerialBackend, run_cells
+from alvimg.sweep.runner import run_cells
 
 render = pytest.importorskip("alvimg.render")
 METRICS = (
@@ -167,17 +169,9 @@ def test_undisturbed_cell_equals_evaluate(office, tmp_path):
             want = ev["methods"][r["axes"]["method"]]
             got = r["metrics"]
             assert got["n_pairs"] == want["n_pairs"] == 72
-            # epipolar's RANSAC is seeded by the PairSet's capture indices, which the sweep
-            # lays out twice (current j is N + j): the same estimator on other random draws.
-            tol = 0.5 if r["axes"]["method"] == "epipolar" else 1e-9
-            for k in ("aae_deg", "median_deg", "aae90_deg"):
-                assert got[k] == pytest.approx(want[k], abs=tol), (align, r["axes"]["method"], k)
-            for k in ("rr", "ca", "coverage"):
-                assert got[k] == pytest.approx(want[k], abs=tol / 10), (
-                    align,
-                    r["axes"]["method"],
-                    k,
-                )
+            # Exactly: both call one recipe (alvimg.recipe) on the same verified pairs.
+            for k in ("aae_deg", "median_deg", "aae90_deg", "rr", "ca", "coverage"):
+                assert got[k] == want[k], (align, r["axes"]["method"], k)
 
 
 def test_dask_equals_serial_killed_worker_and_resume(office, tmp_path):
@@ -292,7 +286,7 @@ def test_bad_specs_are_one_error_line(office, tmp_path, perturbations, top, need
 
 
 def test_missing_dataset_and_unreachable_scheduler(office, tmp_path, monkeypatch):
-    monkeypatch.setattr("alvimg.sweep.runner.CONNECT_TIMEOUT_S", 1.0)
+    monkeypatch.setattr("alvimg.parallel.CONNECT_TIMEOUT_S", 1.0)
     spec = write_spec(
         tmp_path / "s.toml", tmp_path / "nowhere", "", methods=["alv"], alignments=["compass"]
     )
@@ -384,12 +378,9 @@ def test_reverified_matches_equal_fresh_matching(office, tmp_path):
     undisturbed = cw.match_chunk(
         half, base, base, Perturbation(), *args, "k0", spec.matching, spec.alignment
     )
-    full = dict(
-        ((k, j), pm)
-        for k, j, pm in cw.match_chunk(
-            pairs, base, base, Perturbation(), *args, "k0", spec.matching, spec.alignment
-        )[0]
-    )
+    full = cw.match_chunk(
+        pairs, base, base, Perturbation(), *args, "k0", spec.matching, spec.alignment
+    )[0]
     # Chunks travel between workers as a few concatenated arrays: lossless.
     import pickle
 
@@ -410,10 +401,15 @@ def test_reverified_matches_equal_fresh_matching(office, tmp_path):
         for x, y in [(ea.b_from_a, eb.b_from_a), (ea.translation, eb.translation)]:
             np.testing.assert_array_equal(x, y)
         np.testing.assert_array_equal(ea.inliers, eb.inliers)
-    for k, j, pm in undisturbed[0]:  # mirroring gives the reverse pair exactly
-        rev = cw._home_first(pm, swap=True)
-        np.testing.assert_array_equal(rev.matches, full[(j, k)].matches)
-        assert rev.estimate.yaw_rad == pytest.approx(full[(j, k)].estimate.yaw_rad, abs=1e-12)
+    mirrored, direct, n = PairStore(), PairStore(), prep.n
+    cw.add_chunk(mirrored, n, undisturbed[0], mirror=True)
+    cw.add_chunk(direct, n, full)
+    for k, j, _ in undisturbed[0]:  # mirroring gives the reverse pair exactly
+        rev, want = mirrored.oriented(j, n + k), direct.oriented(j, n + k)
+        assert rev.swapped and want.swapped  # matched with view k (the current one) first
+        np.testing.assert_array_equal(rev.verified_matches(), want.verified_matches())
+        assert rev.delta_rad == want.delta_rad
+        np.testing.assert_array_equal(rev.home_from_current()[0], want.home_from_current()[0])
     p = Perturbation(bearing_noise_deg=1.0, max_rotation_deg=60.0)
     fresh = cw.match_chunk(pairs, base, base, p, *args, "k1", spec.matching, spec.alignment)[0]
     # One fused task matches each unordered pair once and verifies it for both disturbances.

@@ -26,9 +26,11 @@ from alvimg.cli.common import NumberType, resolve_workers
 from alvimg.dataset import load_dataset
 from alvimg.errors import AlvimgError
 from alvimg.evaluate import EvaluateSettings
-from alvimg.features import FeatureSettings, MatchSettings
+from alvimg.features import FeatureSettings
 from alvimg.logs.bags import ExportSettings
 from alvimg.logs.common import ImportSettings
+from alvimg.pairs.matching import MatchSettings
+from alvimg.parallel import default_workers
 from alvimg.poses.settings import PoseSettings
 from alvimg.render.capture import CaptureSettings, MeshSettings
 from alvimg.render.conditions import ConditionSettings
@@ -39,7 +41,6 @@ from alvimg.scoring import ScoreSettings
 from alvimg.sim.parameters import StudySettings
 from alvimg.sim.simulate import SimSettings
 from alvimg.sweep.perturb import Perturbation
-from alvimg.utils import default_workers
 from alvimg.validate import COUNT, DEGREES, WORKERS, Number
 
 REPO = Path(__file__).resolve().parents[1]

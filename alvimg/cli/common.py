@@ -154,15 +154,13 @@ def resolve_workers(workers: int | None, every_core: int | None = None) -> int:
     """The workers that ``-j/--workers`` asks for; the one place where the CLI reads it.
 
     None (not given), 0 and -1 mean every core: ``every_core`` where the library has its own
-    spelling for that (COLMAP's -1), else :func:`alvimg.utils.default_workers`.
+    spelling for that (COLMAP's -1), else :func:`alvimg.parallel.resolve_workers`'s count.
     """
-    if workers is None or workers in (0, -1):
-        if every_core is not None:
-            return every_core
-        from alvimg.utils import default_workers
+    if every_core is not None and (workers is None or workers in (0, -1)):
+        return every_core
+    from alvimg.parallel import resolve_workers as workers_of
 
-        return default_workers()
-    return WORKERS.check(workers, "workers")
+    return workers_of(workers)
 
 
 def take(options: dict, cls, exclude=()) -> dict:

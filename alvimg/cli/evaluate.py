@@ -7,43 +7,40 @@ library's defaults and choices, and the command builds the settings with ``Setti
 
 from __future__ import annotations
 
-import dataclasses
 import os
 from dataclasses import replace
 from pathlib import Path
 
 import click
 
-from alvimg.align import ALIGN_MODES, AlignSettings
+from alvimg.align import ALIGN_MODES
 from alvimg.cli.common import (
     is_log_source,
     log_import_settings,
     number,
     projection_options,
     resolve_workers,
+    take,
     workers_option,
 )
+from alvimg.cross_conditions import run_cross_conditions
 from alvimg.evaluate import (
     EVALUATE_ALIGNMENT,
     EVALUATE_FEATURES,
     EvaluateSettings,
-    ScoreSettings,
-    default_cache_dir,
     default_out_dir,
-    run_cross_conditions,
+    poses_cache_folder,
     run_evaluate,
-    summary_text,
 )
-from alvimg.features import FeatureSettings, MatchSettings
+from alvimg.features import FeatureSettings
+from alvimg.geometry.settings import AlignSettings
 from alvimg.homing import METHOD_INFO, METHODS
+from alvimg.pairs.matching import MatchSettings
+from alvimg.scoring import ScoreSettings
+from alvimg.store import cache_root
+from alvimg.summary import summary_text
 
 _E, _F, _M, _S = EvaluateSettings(), EVALUATE_FEATURES, MatchSettings(), ScoreSettings()
-
-
-def _fields(options: dict, cls) -> dict:
-    """Remove and return the entries of ``options`` that fill fields of dataclass ``cls``."""
-    names = {f.name for f in dataclasses.fields(cls)}
-    return {name: options.pop(name) for name in list(options) if name in names}
 
 
 def _poses(ctx, param, value):
@@ -67,7 +64,8 @@ def _mask(ctx, param, value):
     "--cache",
     type=click.Path(path_type=Path),
     default=None,
-    help="Stage cache [default: <out>/.alvimg_cache]; reruns skip finished work.",
+    help="Stage cache [default: the user cache folder, ~/.cache/alvimg, shared by every "
+    "output folder: keyed on content]; reruns skip finished work.",
 )
 @click.option(
     "--align",
@@ -282,10 +280,10 @@ def evaluate(
     capture is compared with the true direction. Writes pairs.csv, metrics.json, report.md
     and figures to --out and prints a summary.
     """
-    features = replace(EVALUATE_FEATURES, **_fields(options, FeatureSettings))
-    matching = MatchSettings(max_features=match_max_features, **_fields(options, MatchSettings))
-    alignment = replace(EVALUATE_ALIGNMENT, **_fields(options, AlignSettings))
-    score = ScoreSettings(**_fields(options, ScoreSettings))
+    features = replace(EVALUATE_FEATURES, **take(options, FeatureSettings))
+    matching = MatchSettings(max_features=match_max_features, **take(options, MatchSettings))
+    alignment = replace(EVALUATE_ALIGNMENT, **take(options, AlignSettings))
+    score = ScoreSettings(**take(options, ScoreSettings))
     options["methods"] = (options["methods"],)
     settings = EvaluateSettings(
         features=features, matching=matching, alignment=alignment, score=score, **options
@@ -297,7 +295,7 @@ def evaluate(
         from alvimg.logs import as_dataset
 
         out = out or default_out_dir(Path(src).stem)
-        src = as_dataset(src, (cache or default_cache_dir(out)) / "imports", imported)
+        src = as_dataset(src, cache_root(cache) / "imports", imported)
     if len(homes_from) > 1:
         table = run_cross_conditions(
             [src, *homes_from],
@@ -316,7 +314,7 @@ def evaluate(
         _say_if_colmap_runs(src, out, cache)
     backend = None
     if scheduler is not None:
-        from alvimg.sweep.runner import make_backend
+        from alvimg.parallel import make_backend
 
         backend = make_backend(scheduler, workers)
     try:
@@ -349,8 +347,7 @@ def _say_if_colmap_runs(source, out, cache) -> None:
 
     try:
         dataset = open_source(source)
-        cache = cache or default_cache_dir(out or default_out_dir(dataset.name))
-        found = find_poses(dataset.root, cache)
+        found = find_poses(dataset.root, poses_cache_folder(cache_root(cache), [dataset.root]))
     except AlvimgError:  # not a dataset folder COLMAP can run on: evaluate itself says so
         return
     if found is None:

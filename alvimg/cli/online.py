@@ -175,7 +175,7 @@ def home(
     "cache_dir",
     type=click.Path(path_type=Path),
     default=None,
-    help="Import and feature cache (default OUT/.alvimg_cache).",
+    help="Import and feature cache [default: the user cache folder, ~/.cache/alvimg].",
 )
 @click.option(
     "--no-headings", is_flag=True, help="Ignore the log's headings (align by features instead)."
@@ -201,7 +201,7 @@ def replay(
 ) -> None:
     """Run the online homing agent along a whole log SOURCE (dataset folder, bag, bob
     database, TUM or EuRoC folder) and write homing.csv and homing.png."""
-    from alvimg.online import replay as run_replay
+    from alvimg.replay import replay as run_replay
 
     if old_no_plot:
         deprecated("--no-plot", "--no-figures")

@@ -17,18 +17,18 @@ from pathlib import Path
 
 import numpy as np
 
+from alvimg import store
 from alvimg.conventions import Projection, wrap_2pi
 from alvimg.dataset import CAPTURES_CSV, DatasetMeta, write_dataset
 from alvimg.errors import AlvimgError
 from alvimg.logs.headings import FORWARD_AXES, MAGNETOMETER_FRAMES
+from alvimg.parallel import default_workers
 from alvimg.utils import (
     atomic_path,
     atomic_write_json,
-    default_workers,
     logger,
     progress,
     read_json_state,
-    settings_hash,
 )
 from alvimg.validate import (
     DEGREES,
@@ -295,14 +295,8 @@ def import_key(source: Path, kind: str, settings: ImportSettings) -> str:
         )
         for p in files
     ]
-    return settings_hash(
-        {
-            "source": str(source.resolve()),
-            "files": stats,
-            "kind": kind,
-            "settings": asdict(settings),
-        }
-    )
+    # Sizes and times, not bytes: a log is gigabytes, and its files are not edited in place.
+    return store.key(f"import:{kind}", 1, asdict(settings), [str(source.resolve()), stats], "", 10)
 
 
 def prepare_output(out: Path, key: str) -> bool:

@@ -20,7 +20,14 @@ from alvimg.poses.result import PosesResult, write_poses_csv
 from alvimg.poses.settings import PoseSettings
 from alvimg.poses.stage import cached_poses, check_quality, run_poses
 from alvimg.poses.uncertainty import write_bearing_sd_csv
-from alvimg.truth import BEARING_SD_CSV, POSES_CSV, read_bearing_sd_csv, read_poses_table
+from alvimg.truth import (
+    BEARING_SD_CSV,
+    POSES_CSV,
+    Poses,
+    poses_for_dataset,
+    read_bearing_sd_csv,
+    read_poses_table,
+)
 from alvimg.utils import logger, read_json_state
 
 JOINT_FOLDER = "joint"
@@ -200,3 +207,26 @@ def ensure_joint_poses(roots, cache_dir=None, settings: PoseSettings | None = No
     anyway = f"give the poses files themselves ({', '.join(map(str, paths))}) to use them anyway"
     check_quality(read_json_state(out / "report.json"), settings, out, anyway)
     return paths
+
+
+def joint_poses(homes: Dataset, current: Dataset, cache_dir) -> Poses:
+    """The poses of ``homes`` then ``current`` from their joint reconstruction (one frame), with
+    the ids of :func:`alvimg.homes_from.cross_dataset`'s merged dataset (homes prefixed)."""
+    paths = ensure_joint_poses([homes.root, current.root], cache_dir)
+    parts = [poses_for_dataset(p, d) for p, d in zip(paths, (homes, current), strict=True)]
+    # Joint ids (<folder>:<id>) to the merged dataset's.
+    prefix = homes.name if homes.name != current.name else "homes"
+    folder_h, folder_c = (p.parent.name for p in paths)
+    merged_id = {f"{folder_h}:{c}": f"{prefix}:{c}" for c in homes.ids}
+    merged_id.update({f"{folder_c}:{c}": c for c in current.ids})
+    joint_sd = read_bearing_sd_csv(paths[0].parent.parent / BEARING_SD_CSV)
+    sd = {(merged_id[a], merged_id[b]): v for (a, b), v in joint_sd.items() if a in merged_id}
+    return Poses(
+        np.concatenate([p.xy for p in parts]),
+        np.concatenate([p.heading_rad for p in parts]),
+        np.concatenate([p.ok for p in parts]),
+        " + ".join(str(p) for p in paths),
+        np.concatenate([p.spot for p in parts]),
+        pair_sd_deg=sd or None,
+        recovered_from_images=True,
+    )

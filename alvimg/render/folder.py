@@ -16,6 +16,7 @@ import numpy as np
 from alvimg.conventions import Projection
 from alvimg.dataset import DatasetMeta, load_dataset, write_dataset
 from alvimg.errors import AlvimgError
+from alvimg.parallel import parallel_map
 from alvimg.render.capture import (
     CaptureJob,
     CaptureSettings,
@@ -32,7 +33,6 @@ from alvimg.utils import (
     atomic_write_json,
     atomic_write_text,
     logger,
-    parallel_map,
     read_json_state,
     settings_hash,
 )

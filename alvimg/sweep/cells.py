@@ -1,50 +1,44 @@
 """The work of one cell group, as pure functions that run on any worker.
 
-This is the sweep's one interface to :mod:`alvimg.evaluate`: :func:`score_group` composes
-evaluate's building blocks (``_heading_deltas``, ``_match_arrays``, ``PairSet``, the method
-registry, ``true_bearings``, ``summarise_errors``, ``return_ratio``) exactly as
-``run_evaluate`` does, so a cell with no disturbance gives evaluate's numbers. When evaluate
-changes, this module is the one to adapt.
+:func:`score_group` scores a group by evaluate's own recipe (:mod:`alvimg.recipe`: the
+alignment, the PairSet and the scoring that ``run_evaluate`` calls), so a cell with no
+disturbance gives evaluate's numbers by construction.
 
 Views are laid out twice: indices ``0..N-1`` are the home snapshots (from ``homes_from``, or
 the dataset itself) and ``N..2N-1`` the current views (disturbed). A pair (home k, current
 j) is then the capture pair ``(k, N + j)`` of a combined dataset, so evaluate's functions
 (which key pairs by ``(min, max)``) see every ordered pair as its own pair, home first.
-Matching keeps evaluate's orientation and seed (capture ``min(k, j)`` first), then turns the
-result home-first: undisturbed, a pair's matches and rotation are evaluate's.
+Matching keeps evaluate's orientation and seed (capture ``min(k, j)`` first), and the pair
+store records which view came first (:class:`~alvimg.pairs.cache.PairStore`), so the
+methods read each pair home-first through the one accessor evaluate uses: undisturbed, a
+pair's matches and rotation are evaluate's.
 """
 
 from __future__ import annotations
 
-import logging
+import contextlib
+import functools
 import time
 from dataclasses import dataclass, replace
 
 import numpy as np
 
-from alvimg.align import PairMatches, RotationEstimate, estimate_rotation
-from alvimg.conventions import angular_error
 from alvimg.dataset import Dataset
-from alvimg.evaluate import (
-    MIN_KEYPOINTS,
-    EvaluateSettings,
-    Poses,
-    _heading_deltas,
-    _match_arrays,
-    _pair_models,
-    abstention_metrics,
-    load_poses,
-    true_bearings,
-    walk_agents,
-)
-from alvimg.features import Features, match_features
-from alvimg.homing import (
-    IMAGE_METHODS,
-    MATCH_METHODS,
-    METHODS,
-    PairSet,
-    PanoramaStore,
-    world_bearings,
+from alvimg.evaluate import EvaluateSettings, load_poses
+from alvimg.features import MIN_KEYPOINTS, Features
+from alvimg.geometry.estimate import RotationEstimate, estimate_rotation
+from alvimg.homes_from import paired_datasets
+from alvimg.homing import IMAGE_METHODS, MATCH_METHODS, METHODS, PanoramaStore
+from alvimg.pairs.cache import PairStore
+from alvimg.pairs.matching import match_features
+from alvimg.pairs.verify import PairMatches
+from alvimg.recipe import (
+    ScoringTruth,
+    WalkGrid,
+    align_scored_pairs,
+    build_pairset,
+    current_headings,
+    score_methods,
 )
 from alvimg.sweep.perturb import (
     Perturbation,
@@ -54,7 +48,7 @@ from alvimg.sweep.perturb import (
     roll_columns,
     rotation_rad,
 )
-from alvimg.sweep.spec import paired_by_id
+from alvimg.truth import Poses
 
 
 @dataclass
@@ -90,16 +84,18 @@ def _combine(home: Dataset, current: Dataset) -> Dataset:
 
 
 def prepare(path: str, homes_from: str = "", poses: str = "given", cache_dir=None) -> Prepared:
-    """Load a dataset entry: current views from ``path``, homes from ``homes_from`` (same ids).
+    """Load a dataset entry: current views from ``path``, homes from ``homes_from``.
 
-    Only captures present in both are used; their order is ``path``'s.
+    Homes pair with current views as in ``evaluate --homes-from``
+    (:func:`alvimg.homes_from.match_captures`: by id, else by position); only captures with a
+    counterpart are used, in ``path``'s order.
     """
     from alvimg.dataset import load_dataset
 
     current = load_dataset(path)
     home = load_dataset(homes_from) if homes_from else current
     if homes_from:
-        current, home = paired_by_id(current, home)
+        current, home = paired_datasets(current, home, EvaluateSettings().same_spot_m)
     p_home = load_poses(home, "given", cache_dir)
     p_cur = load_poses(current, poses, cache_dir)
     combined = _combine(home, current)
@@ -170,27 +166,16 @@ def _clock() -> np.ndarray:
     return np.array([time.perf_counter(), time.process_time()])
 
 
-def _home_first(pm: PairMatches, swap: bool) -> PairMatches:
-    if not swap:
-        return pm
-    est = pm.estimate
-    r = est.b_from_a.T
-    turned = RotationEstimate(
-        r, -est.yaw_rad, est.model, est.n_matches, est.n_inliers, est.inliers, -r @ est.translation
-    )
-    return PairMatches(pm.matches[:, ::-1].copy(), pm.inliers, turned)
-
-
 def worker_setup() -> None:
     """Once per worker process: one thread for OpenCV / OpenBLAS, and freed memory kept for
-    the next job (:func:`alvimg.features.single_threaded_worker`, as evaluate's pool).
+    the next job (:func:`alvimg.parallel.single_threaded_worker`, as evaluate's pool).
 
     That also undoes a Dask nanny's default ``MALLOC_TRIM_THRESHOLD_`` (``dask worker`` on a
     cluster), which pins glibc's mmap threshold at 128 KiB: each large array is then a fresh
     mmap that faults its pages in (profiled: about 750 page faults per matched pair, 25-40%
     more CPU per cell). A no-op in the caller's own process (the serial backend).
     """
-    from alvimg.features import single_threaded_worker
+    from alvimg.parallel import single_threaded_worker
 
     single_threaded_worker()
 
@@ -198,10 +183,11 @@ def worker_setup() -> None:
 def match_chunk(
     pairs, base_home, base_current, p, seed, prep, lat_band, key, match_settings, align_settings
 ):
-    """Match and verify ordered pairs: ``([(k, j, PairMatches home-first)], (wall, cpu) s)``.
+    """Match and verify ordered pairs: ``([(k, j, PairMatches)], (wall, cpu) s)``.
 
-    Like evaluate, each pair is matched with capture ``a = min(k, j)`` first and RANSAC is
-    seeded by ``(seed, a, b)``, so the result does not depend on the work split.
+    Like evaluate, each pair is matched with capture ``a = min(k, j)`` first (the
+    PairMatches keep that order: :func:`add_chunk` records it) and RANSAC is seeded by
+    ``(seed, a, b)``, so the result does not depend on the work split.
     """
     worker_setup()
     t0 = _clock()
@@ -214,7 +200,7 @@ def match_chunk(
 
 
 class MatchChunk(list):
-    """A chunk's ``[(k, j, PairMatches home-first)]``, pickled as a few concatenated arrays.
+    """A chunk's ``[(k, j, PairMatches)]`` (see :func:`match_chunk`), pickled as a few concatenated arrays.
 
     The chunks travel from the worker that matched them to the ones that score or re-verify
     their group. Pickled as a list, a 149-pair chunk is about 900 small objects and took
@@ -281,7 +267,7 @@ def _canonical_views(homes, currents, k, j):
 
 def _verified(k, j, fa, fb, m, align_settings) -> tuple:
     """``(k, j, PairMatches)``: matches ``m`` of the canonical views ``fa, fb`` verified by
-    RANSAC (seeded by the unordered pair), turned home-first."""
+    RANSAC (seeded by the unordered pair), in the canonical order."""
     a, b = min(k, j), max(k, j)
     est = estimate_rotation(
         fa.bearings_cam[m[:, 0]],
@@ -289,7 +275,17 @@ def _verified(k, j, fa, fb, m, align_settings) -> tuple:
         align_settings,
         rng=np.random.default_rng((align_settings.seed, a, b)),
     )
-    return k, j, _home_first(PairMatches(m, est.inliers, est), swap=a != k)
+    return k, j, PairMatches(m, est.inliers, est)
+
+
+def add_chunk(store: PairStore, n: int, chunk, mirror: bool = False) -> None:
+    """Put a chunk's pairs into the combined dataset's store (home k is capture k, current j
+    is capture ``n + j``), each under the view it was matched with first (the lower of k
+    and j). ``mirror``: each pair k < j of one undisturbed view set also serves (j, k)."""
+    for k, j, pm in chunk:
+        store.add(*((k, n + j) if k < j else (n + j, k)), pm)
+        if mirror:  # home j, current k: matched as (view k, view j), view k the current one
+            store.add(n + k, j, pm)
 
 
 def reuses_matches(p: Perturbation) -> bool:
@@ -404,32 +400,6 @@ def _spectra_fn(read, n_views: int, projection, alignment):
     return spectra
 
 
-def _align(settings, dataset, poses, home, current, pair_data, spectra):
-    """``(delta_rad, home_heading_rad, aligned)`` per pair from evaluate's alignment step.
-
-    Two shapes of ``_heading_deltas`` are understood: ``(PairAlignment, home_heading)``
-    (alignment abstention: not-aligned pairs get a placeholder yaw and aligned=False, as
-    ``run_evaluate`` does) and the earlier ``(delta, home_heading, status, model, inliers)``.
-    """
-    # evaluate warns once per run about pairs it could not align; a sweep would repeat that
-    # for every cell (coverage and the per-cell figures say it instead).
-    log = logging.getLogger("alvimg")
-    level = log.level
-    log.setLevel(logging.ERROR)
-    try:
-        out = _heading_deltas(settings, dataset, poses, home, current, pair_data, spectra)
-    finally:
-        log.setLevel(level)
-    if len(out) == 2:
-        alignment, ref = out
-        aligned = np.asarray(alignment.aligned, bool)
-        return np.where(aligned, alignment.delta_rad, 0.0), ref, aligned
-    from alvimg.evaluate import _aligned
-
-    delta, ref, status = out[:3]
-    return delta, ref, _aligned(status)
-
-
 def score_group(
     chunks,
     base_home,
@@ -446,7 +416,8 @@ def score_group(
     mirror=False,
     pick=None,
 ):
-    """The metrics of every (align, method) cell of one group, as ``run_evaluate`` scores.
+    """The metrics of every (align, method) cell of one group, by evaluate's recipe
+    (:mod:`alvimg.recipe`: the same alignment, PairSet and scoring as ``run_evaluate``).
 
     Parameters
     ----------
@@ -455,93 +426,137 @@ def score_group(
     n_group_cells : cells sharing ``chunks`` (this task's and the other compass errors'),
         over which the matching time is shared
     mirror : ``chunks`` hold only pairs k < j, whose reverse (j, k) is the same work (home
-        and current views are one undisturbed set): each is turned around for the other
+        and current views are one undisturbed set): each serves the other too
     pick : ``chunks`` are :func:`match_verify_chunk` results; this group's is ``chunk[pick]``
 
     Returns
     -------
     dict (align, method) -> metrics dict: evaluate's ``abstention_metrics`` plus ``rr`` and
-    ``ca`` (``walk_agents``), and ``seconds`` / ``cpu_seconds`` (the cell's share of the
-    work, wall and CPU)
+    ``ca`` (the return-ratio walk), and ``seconds`` / ``cpu_seconds`` (the cell's share of
+    the work, wall and CPU)
     """
     worker_setup()
     t0 = _clock()
     if pick is not None:
         chunks = [chunk[pick] for chunk in chunks]
+    group = _group_inputs(chunks, base_home, base_current, p, seed, prep, lat_band, key, mirror)
+    shared = _clock() - t0
+    out = {}
+    for align in dict.fromkeys(a for a, _ in cells):
+        methods = tuple(m for a, m in cells if a == align)
+        for method, metrics in _score_alignment(group, align, methods, alignment, score_settings):
+            share = (
+                group.match_seconds / n_group_cells
+                + shared / len(cells)
+                + metrics.pop("_align_seconds") / len(methods)
+                + metrics.pop("_own_seconds")
+            )
+            metrics["seconds"], metrics["cpu_seconds"] = float(share[0]), float(share[1])
+            out[(align, method)] = metrics
+    return out
+
+
+@dataclass
+class _Group:
+    """What every alignment of one group scores: the combined dataset's pairs and truth."""
+
+    dataset: Dataset
+    poses: Poses
+    home: np.ndarray  # (P,) combined index of each pair's home
+    current: np.ndarray  # (P,) combined index of each pair's current view
+    features: list
+    pair_data: PairStore | None
+    truth: ScoringTruth
+    walk: WalkGrid | None
+    read: object  # panorama reader of the combined views
+    projection: object
+    match_seconds: np.ndarray
+
+
+def _group_inputs(chunks, base_home, base_current, p, seed, prep, lat_band, key, mirror):
+    """The group's views, verified pairs, truth and walk, as evaluate would see them."""
     n = prep.n
     homes, currents = views(base_home, base_current, p, seed, prep, lat_band, key)
     cap = np.flatnonzero(usable(prep, base_home, base_current))
-    pair_data, match_seconds = {}, np.zeros(2)
+    pair_data, match_seconds = PairStore(), np.zeros(2)
     for result, seconds in chunks:
         match_seconds += seconds
-        for k, j, pm in result:
-            pair_data[(k, n + j)] = pm
-            if mirror:
-                pair_data[(j, n + k)] = _home_first(pm, swap=True)
+        add_chunk(pair_data, n, result, mirror)
     hh, cc = np.meshgrid(cap, cap, indexing="ij")
     keep = hh != cc
     home, current = hh[keep], cc[keep] + n
     width = next(f.width for f in base_current if f is not None)
     dataset, poses = _disturbed(prep, p, seed, width)
-    features = list(homes) + list(currents)
     read = _panorama_reader(prep, p, seed)
-    spectra = _spectra_fn(read, 2 * n, prep.projection, alignment)
-    truth = true_bearings(poses.xy, home, current)
-    distance = np.linalg.norm(poses.xy[home] - poses.xy[current], axis=1)
-    k_of_home = {int(h): k for k, h in enumerate(cap)}
-    rows = np.array([k_of_home[int(h)] for h in home], dtype=np.intp)
-    starts = np.zeros((len(cap), n), bool)
-    starts[rows, current - n] = True
-    need_pairs = bool(pair_data)
-    out = {}
-    shared = _clock() - t0
-    for align in dict.fromkeys(a for a, _ in cells):
+    return _Group(
+        dataset,
+        poses,
+        home,
+        current,
+        list(homes) + list(currents),
+        pair_data if len(pair_data) else None,
+        ScoringTruth.of(poses, cap, home, current),
+        # The agents walk the current views' grid, as evaluate's on a dataset of its own.
+        WalkGrid(prep.grid_xy, cap, current - n) if len(cap) >= 3 else None,
+        read,
+        prep.projection,
+        match_seconds,
+    )
+
+
+def _score_alignment(group: _Group, align, methods, alignment, score_settings):
+    """``(method, metrics)`` of every method under one alignment mode; each metrics dict
+    carries its ``_align_seconds`` (shared by the methods) and ``_own_seconds``."""
+    t = _clock()
+    if group.pair_data is None and any(m in MATCH_METHODS for m in methods):
+        raise AssertionError("a matching method in a group without matches")
+    spectra = _spectra_fn(group.read, len(group.features), group.projection, alignment)
+    aligned, home_heading = align_scored_pairs(
+        align,
+        alignment,
+        group.dataset,
+        group.poses,
+        group.home,
+        group.current,
+        group.pair_data,
+        spectra,
+    )
+    panoramas = (
+        PanoramaStore(group.read, group.projection)
+        if any(m in IMAGE_METHODS for m in methods)
+        else None
+    )
+    pairs = build_pairset(
+        align, group.home, group.current, aligned, group.features, group.pair_data, panoramas
+    )
+    cur_heading = current_headings(
+        align, home_heading, pairs.delta_rad, group.poses.heading_rad[group.current]
+    )
+    t_align = _clock() - t
+    own = {}
+
+    @contextlib.contextmanager
+    def clock(name):
         t = _clock()
-        methods = tuple(m for a, m in cells if a == align)
-        settings = replace(
-            EvaluateSettings(align=align, method=methods[0], methods=methods), alignment=alignment
-        )
-        delta, home_heading, aligned = _align(
-            settings, dataset, poses, home, current, pair_data, spectra
-        )
-        if need_pairs:
-            mp, mh, mc = _match_arrays(home, current, pair_data)
-        else:
-            mp = mh = mc = np.zeros(0, np.intp)
-        pairs = PairSet(home, current, delta, features, mp, mh, mc, aligned=aligned)
-        if align == "features":
-            pairs.home_from_current, pairs.translation_home = _pair_models(home, current, pair_data)
-        if any(m in IMAGE_METHODS for m in methods):
-            pairs.panoramas = PanoramaStore(read, prep.projection)
-        if align in ("compass", "truth"):
-            cur_heading = home_heading + delta
-        else:
-            ref = poses.heading_rad[current]
-            cur_heading = np.where(np.isfinite(ref), ref, home_heading + delta)
-        t_align = _clock() - t
-        for method in methods:
-            t = _clock()
-            if method in MATCH_METHODS and not need_pairs:
-                raise AssertionError("a matching method in a group without matches")
-            res = METHODS[method](pairs)
-            est, _ = world_bearings(res, home_heading, cur_heading)
-            answered = np.asarray(res.answered, bool)
-            err = np.where(answered, angular_error(est, truth), np.nan)
-            metrics = abstention_metrics(err, answered, home, distance)
-            metrics.pop("aae_per_home_deg", None)
-            metrics["rr"] = metrics["ca"] = float("nan")
-            if len(cap) >= 3:
-                table = np.full((len(cap), n), np.nan)
-                table[rows, current - n] = np.where(answered, est, np.nan)
-                rr, ca, _ = walk_agents(prep.grid_xy, cap, table, starts, score_settings)
-                metrics["rr"], metrics["ca"] = float(rr.mean()), float(ca.mean())
-            own = _clock() - t
-            share = (
-                match_seconds / n_group_cells + shared / len(cells) + t_align / len(methods) + own
-            )
-            metrics["seconds"], metrics["cpu_seconds"] = float(share[0]), float(share[1])
-            out[(align, method)] = metrics
-    return out
+        yield
+        own[name] = own.get(name, 0.0) + (_clock() - t)
+
+    scores, _ = score_methods(
+        methods,
+        lambda m: functools.partial(METHODS[m], pairs),
+        home_heading,
+        cur_heading,
+        group.truth,
+        group.walk,
+        score_settings,
+        clock=clock,
+    )
+    for method in methods:
+        metrics = scores[method].metrics
+        metrics.setdefault("rr", float("nan"))
+        metrics.setdefault("ca", float("nan"))
+        metrics["_align_seconds"], metrics["_own_seconds"] = t_align, own[method]
+        yield method, metrics
 
 
 def needs_matches(cells) -> bool:
@@ -557,13 +572,11 @@ def chunked(pairs: list, size: int) -> list[list]:
 def extract_view(image_path: str, projection, settings) -> Features | str:
     """Worker: one panorama's features, or the error message if it cannot be used."""
     from alvimg.errors import AlvimgError
-    from alvimg.features import extract_features
-    from alvimg.loading import read_image
+    from alvimg.features import image_features
 
     worker_setup()
     try:
-        grey, alpha = read_image(image_path, projection, keep_alpha=True)
-        return extract_features(grey, projection, settings, mask=alpha)
+        return image_features(image_path, projection, settings)
     except AlvimgError as exc:
         return str(exc)
 

@@ -15,234 +15,37 @@ outranks them and runs as soon as its family is done. Each finished cell is writ
 to ``OUT/cells/<cell key>.json``; a rerun skips the cells on disk, and a task lost with a
 killed worker is rerun by Dask.
 
-Backends: :class:`SerialBackend` (this process, in order) and :class:`DaskBackend`
-(``LocalCluster`` with one single-threaded worker process per core, or the scheduler at a
-``tcp://`` address; workers then need the datasets at the same paths).
+Backends (:mod:`alvimg.parallel`): :class:`~alvimg.parallel.SerialBackend` (this process,
+in order) and :class:`~alvimg.parallel.DaskBackend` (``LocalCluster`` with one
+single-threaded worker process per core, or the scheduler at a ``tcp://`` address; workers
+then need the datasets at the same paths).
 """
 
 from __future__ import annotations
 
-import hashlib
 import json
-import os
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from alvimg import store
 from alvimg.errors import AlvimgError
 from alvimg.features import FEATURES_VERSION, MIN_KEYPOINTS, Features
+from alvimg.parallel import make_backend
 from alvimg.sweep import cells as cellwork
 from alvimg.sweep.perturb import Perturbation
 from alvimg.sweep.spec import CELL_VERSION, Cell, SweepSpec, cell_axes, expand_cells
-from alvimg.utils import atomic_write_json, logger, progress, settings_hash
-
-CONNECT_TIMEOUT_S = 10.0  # how long to try a scheduler address before giving up
-
-
-# --------------------------------------------------------------------------------------------
-# Backends: the three operations the sweep needs
-# --------------------------------------------------------------------------------------------
-class _Done:
-    """A computed value standing in for a future (the serial backend)."""
-
-    def __init__(self, value):
-        self.value = value
-
-
-class SerialBackend:
-    """Everything in this process, in submission order (the reference for Dask runs)."""
-
-    workers = 1
-    dashboard_link = ""
-
-    def executor(self):
-        return None  # run_evaluate then uses its own process pool
-
-    def put(self, obj):
-        return obj
-
-    def submit(self, fn, *args, priority=0):
-        args = [a.value if isinstance(a, _Done) else a for a in args]
-        args = [
-            [x.value if isinstance(x, _Done) else x for x in a] if isinstance(a, list) else a
-            for a in args
-        ]
-        return _Done(fn(*args))
-
-    def completions(self, futures):
-        """The futures in the order they finish (here: as given); more can be ``add``-ed."""
-        return _InOrder(futures)
-
-    def result(self, future):
-        return future.value
-
-    def as_completed(self, futures):
-        for f in futures:
-            yield f, f.value
-
-    def close(self):
-        pass
-
-
-class _InOrder:
-    def __init__(self, futures):
-        self._queue = list(futures)
-
-    def add(self, future) -> None:
-        self._queue.append(future)
-
-    def __iter__(self):
-        while self._queue:
-            yield self._queue.pop(0)
-
-
-# A LocalCluster's scheduler (in this process) and workers share the cores with the cells.
-# Dask's defaults poll for an interactive session: a 20 ms event-loop tick, a memory monitor
-# every 100 ms, a statistical profiler sampling each worker's stack every 10 ms. Measured on
-# an idle LocalCluster(1) over 20 s: 0.55 CPU-s in this process and 0.52 in the worker with
-# the defaults, 0.14 and 0.08 with these. The profiler only feeds the dashboard's Profile
-# tab; the task stream, progress and worker pages stay.
-LOCAL_CLUSTER_CONFIG = {
-    "distributed.worker.profile.enabled": False,
-    "distributed.admin.tick.interval": "1s",
-    "distributed.admin.system-monitor.interval": "2s",
-    "distributed.worker.memory.monitor-interval": "1s",
-    "distributed.scheduler.work-stealing-interval": "1s",
-}
-
-
-def worker_environ() -> dict:
-    """The environment a LocalCluster's nanny sets before it spawns a worker process.
-
-    Dask's default (``distributed.nanny.pre-spawn-environ``) sets ``MALLOC_TRIM_THRESHOLD_``
-    to 64 KiB, which also fixes glibc's mmap threshold at 128 KiB: every array larger than
-    that (matching's 1500 x 1500 similarity matrix is 9 MB) is then a fresh mmap whose pages
-    fault in one by one. Profiled on office_grid, that was about 750 page faults per matched
-    pair and 25-40% more CPU per cell in a worker than the same code in the main process. The
-    sweep's workers keep glibc's default (a dynamic threshold, so big blocks are reused) and
-    one thread each for OpenMP / OpenBLAS / MKL.
-    """
-    import dask
-    import distributed  # noqa: F401 - registers distributed's config defaults
-
-    env = dict(dask.config.get("distributed.nanny.pre-spawn-environ", default={}) or {})
-    env.pop("MALLOC_TRIM_THRESHOLD_", None)
-    env.update({"OMP_NUM_THREADS": 1, "OPENBLAS_NUM_THREADS": 1, "MKL_NUM_THREADS": 1})
-    return env
-
-
-class DaskBackend:
-    """A ``dask.distributed`` client: a LocalCluster (``"local"``) or a scheduler address.
-
-    Raises :class:`AlvimgError` (one line) when the scheduler cannot be reached.
-    """
-
-    def __init__(self, scheduler: str = "local", workers: int | None = None, timeout_s=None):
-        try:
-            from dask.distributed import Client, LocalCluster
-        except ImportError as exc:  # pragma: no cover - a dependency
-            raise AlvimgError(f"the sweep needs dask[distributed] ({exc})") from None
-        import logging
-
-        self.cluster = None
-        if scheduler == "local":
-            import dask
-
-            n = workers or os.cpu_count() or 1
-            quiet = {
-                **LOCAL_CLUSTER_CONFIG,
-                "distributed.nanny.pre-spawn-environ": worker_environ(),
-            }
-            with dask.config.set(quiet):
-                self.cluster = LocalCluster(
-                    n_workers=n,
-                    threads_per_worker=1,
-                    processes=True,
-                    dashboard_address=":0",
-                    silence_logs=logging.ERROR,
-                )
-            self.client = Client(self.cluster)
-        else:
-            if not scheduler.startswith(("tcp://", "tls://", "ws://", "wss://", "inproc://")):
-                raise AlvimgError(
-                    f"--scheduler {scheduler!r}: expected 'local' or an address like "
-                    f"tcp://HOST:8786"
-                )
-            timeout_s = CONNECT_TIMEOUT_S if timeout_s is None else timeout_s
-            try:
-                self.client = Client(scheduler, timeout=f"{timeout_s}s")
-            except (OSError, TimeoutError) as exc:
-                raise AlvimgError(
-                    f"--scheduler {scheduler}: cannot reach the Dask scheduler ({exc})"
-                ) from None
-        self.workers = max(1, len(self.client.scheduler_info().get("workers", {})))
-        self.dashboard_link = self.client.dashboard_link or ""
-
-    def executor(self):
-        """A ``concurrent.futures`` executor on this cluster for ``run_evaluate(executor=)``;
-        shutting it down cancels its work and leaves the client open."""
-        return _BorrowedExecutor(self.client)
-
-    def put(self, obj):
-        """One future for ``obj`` on every worker (a list too: as one object, so a task that
-        takes it has one dependency, not one per item)."""
-        import uuid
-
-        key = f"{type(obj).__name__.lower()}-{uuid.uuid4().hex}"
-        return self.client.scatter({key: obj}, broadcast=True)[key]
-
-    def submit(self, fn, *args, priority=0):
-        """A task; among those ready, the highest ``priority`` runs first."""
-        return self.client.submit(fn, *args, pure=False, priority=priority)
-
-    def completions(self, futures):
-        """The futures as they finish (results stay on the workers); ``add`` more."""
-        from dask.distributed import as_completed
-
-        return as_completed(futures)
-
-    def result(self, future):
-        return future.result()
-
-    def as_completed(self, futures):
-        for f in self.completions(futures):
-            yield f, self.result(f)
-
-    def close(self):
-        self.client.close()
-        if self.cluster is not None:
-            self.cluster.close()
-
-
-class _BorrowedExecutor:
-    def __init__(self, client):
-        self._executor = client.get_executor(pure=False)
-
-    def submit(self, fn, *args, **kwargs):
-        return self._executor.submit(fn, *args, **kwargs)
-
-    def shutdown(self, wait: bool = True, cancel_futures: bool = False) -> None:
-        self._executor.shutdown(wait=wait and not cancel_futures)
-
-
-def make_backend(scheduler: str = "local", workers: int | None = None):
-    """``"serial"`` (this process), ``"local"`` (a LocalCluster) or a scheduler address."""
-    if scheduler == "serial":
-        return SerialBackend()
-    return DaskBackend(scheduler, workers)
+from alvimg.utils import atomic_write_json, file_digest, logger, progress, settings_hash
 
 
 # --------------------------------------------------------------------------------------------
 # Features, once per (dataset, setting), keyed by content
 # --------------------------------------------------------------------------------------------
 def file_sha(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()[:20]
+    """The content key of an image (:func:`alvimg.utils.file_digest`, the one file hasher)."""
+    return file_digest(path, length=20)
 
 
 def dataset_key(prep: cellwork.Prepared, shas: list[str]) -> str:
@@ -273,8 +76,12 @@ def submit_features(backend, prep, shas, settings, out_dir: Path):
     # The folder is keyed by everything but the image: the settings, the projection (it maps
     # pixels to bearings) and the mask's content; the file by the image's content.
     mask = file_sha(Path(settings.mask)) if settings.mask else ""
-    key = (FEATURES_VERSION, asdict(settings), prep.projection.to_json(), mask)
-    cache = out_dir / "features" / settings_hash(key)
+    inputs = [prep.projection.to_json(), mask]
+    cache = (
+        out_dir
+        / "features"
+        / store.key("sweep-features", FEATURES_VERSION, asdict(settings), inputs)
+    )
     feats: list = [None] * len(shas)
     todo: dict[str, list[int]] = {}
     loaded: dict = {}  # a home and a current view of one image are loaded once
@@ -433,8 +240,9 @@ def run_cells(
             backend.close()
 
 
-def _run(spec, out_dir, backend, only_missing, on_start, t0) -> SweepRun:
-    timings = {}
+def _plan(spec, out_dir: Path, only_missing: bool):
+    """The spec's datasets, their images' content keys, its cells, those on disk and the
+    groups of the missing ones."""
     preps, shas = [], []
     for d in spec.datasets:
         prep = cellwork.prepare(d.path, d.homes_from, d.poses, out_dir / "cache")
@@ -447,19 +255,13 @@ def _run(spec, out_dir, backend, only_missing, on_start, t0) -> SweepRun:
     groups: dict[tuple, list[Cell]] = {}
     for c in missing:
         groups.setdefault(c.group, []).append(c)
-    if on_start is not None:
-        on_start(backend)
-    logger.info(
-        "sweep: %d cells, %d on disk, %d to compute in %d groups on %d worker(s)",
-        len(cells),
-        len(done),
-        len(missing),
-        len(groups),
-        backend.workers,
-    )
-    t = time.perf_counter()
-    base = {}  # (dataset, features) -> (homes handle, currents handle, usable, pairs)
-    # Every dataset's and setting's extraction at once: no worker waits between datasets.
+    return preps, shas, keys, cells, done, missing, groups
+
+
+def _base_features(spec, backend, preps, shas, groups, out_dir: Path) -> dict:
+    """``(dataset, features) -> (homes handle, currents handle, ordered pairs)`` of every
+    group's undisturbed views, extracted at once (no worker waits between datasets)."""
+    base = {}
     started, pending = {}, {}
     for di, fi in dict.fromkeys((g[0], g[1]) for g in groups):
         settings = spec.features[fi].settings
@@ -483,20 +285,13 @@ def _run(spec, out_dir, backend, only_missing, on_start, t0) -> SweepRun:
             h if not spec.datasets[di].homes_from else backend.put(currents),
             cellwork.group_pairs(preps[di], cap),
         )
-    prep_handles = {di: backend.put(preps[di]) for di in {g[0] for g in groups}}
-    timings["features_s"] = time.perf_counter() - t
+    return base
 
-    t = time.perf_counter()
 
-    def memo_key(di, fi):
-        """The content key of a (dataset, features) pair's views and matches in the workers'
-        memos: the dataset's content and every setting they depend on (so another spec in
-        the same worker process never reads this one's)."""
-        settings = (spec.features[fi].settings, spec.matching, spec.alignment)
-        return settings_hash((keys[di], spec.seed, *(asdict(x) for x in settings)), length=20)
-
-    # Which matching each group scores: its own (keypoints changed), the fused undisturbed
-    # matching of its dataset and features (undisturbed, or bearings moved only) or none.
+def _matching_families(spec, groups, base) -> tuple[list, dict]:
+    """Which matching each group scores: its own (keypoints changed), the fused undisturbed
+    matching of its dataset and features (undisturbed, or bearings moved only) or none.
+    Returns the families and ``group -> family or None``."""
     families, fused, source = [], {}, {}
     for g, group_cells in groups.items():
         di, fi, p = g
@@ -516,6 +311,58 @@ def _run(spec, out_dir, backend, only_missing, on_start, t0) -> SweepRun:
         else:
             source[g] = _Family(di, fi, base[(di, fi)][2], (p,), False, False, 2.0)
             families.append(source[g])
+    return families, source
+
+
+def _cell_record(spec, cell: Cell, metrics: dict) -> dict:
+    """What ``OUT/cells/<key>.json`` holds for a finished cell."""
+    return {
+        "version": CELL_VERSION,
+        "key": cell.key,
+        "axes": cell_axes(spec, cell),
+        "metrics": {k: v for k, v in metrics.items() if k not in ("seconds", "cpu_seconds")},
+        "seconds": metrics["seconds"],
+        "cpu_seconds": metrics["cpu_seconds"],
+        "settings": {
+            "features": asdict(spec.features[cell.features].settings),
+            "matching": asdict(spec.matching),
+            "alignment": asdict(spec.alignment),
+            "score": asdict(spec.score),
+            "seed": spec.seed,
+            "dataset": spec.datasets[cell.dataset].path,
+            "homes_from": spec.datasets[cell.dataset].homes_from,
+        },
+    }
+
+
+def _run(spec, out_dir, backend, only_missing, on_start, t0) -> SweepRun:
+    timings = {}
+    preps, shas, keys, cells, done, missing, groups = _plan(spec, out_dir, only_missing)
+    if on_start is not None:
+        on_start(backend)
+    logger.info(
+        "sweep: %d cells, %d on disk, %d to compute in %d groups on %d worker(s)",
+        len(cells),
+        len(done),
+        len(missing),
+        len(groups),
+        backend.workers,
+    )
+    t = time.perf_counter()
+    base = _base_features(spec, backend, preps, shas, groups, out_dir)
+    prep_handles = {di: backend.put(preps[di]) for di in {g[0] for g in groups}}
+    timings["features_s"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+
+    def memo_key(di, fi):
+        """The content key of a (dataset, features) pair's views and matches in the workers'
+        memos: the dataset's content and every setting they depend on (so another spec in
+        the same worker process never reads this one's)."""
+        settings = (spec.features[fi].settings, spec.matching, spec.alignment)
+        return settings_hash((keys[di], spec.seed, *(asdict(x) for x in settings)), length=20)
+
+    families, source = _matching_families(spec, groups, base)
 
     def submit_scores(g, priority):
         di, fi, p = g
@@ -601,26 +448,7 @@ def _run(spec, out_dir, backend, only_missing, on_start, t0) -> SweepRun:
         result = backend.result(future)
         for c_ in futures.pop(future):
             next(bar, None)
-            metrics = result[(c_.align, c_.method)]
-            rec = {
-                "version": CELL_VERSION,
-                "key": c_.key,
-                "axes": cell_axes(spec, c_),
-                "metrics": {
-                    k: v for k, v in metrics.items() if k not in ("seconds", "cpu_seconds")
-                },
-                "seconds": metrics["seconds"],
-                "cpu_seconds": metrics["cpu_seconds"],
-                "settings": {
-                    "features": asdict(spec.features[c_.features].settings),
-                    "matching": asdict(spec.matching),
-                    "alignment": asdict(spec.alignment),
-                    "score": asdict(spec.score),
-                    "seed": spec.seed,
-                    "dataset": spec.datasets[c_.dataset].path,
-                    "homes_from": spec.datasets[c_.dataset].homes_from,
-                },
-            }
+            rec = _cell_record(spec, c_, result[(c_.align, c_.method)])
             atomic_write_json(cell_path(out_dir, c_), rec)
             records[c_.key] = rec
     timings["cells_s"] = time.perf_counter() - t

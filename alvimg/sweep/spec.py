@@ -46,11 +46,14 @@ import sys
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
-from alvimg.align import ALIGN_MODES, AlignSettings
+from alvimg.align import ALIGN_MODES
 from alvimg.errors import AlvimgError
-from alvimg.evaluate import EVALUATE_ALIGNMENT, EVALUATE_FEATURES, ScoreSettings
-from alvimg.features import FEATURES_VERSION, FeatureSettings, MatchSettings
+from alvimg.evaluate import EVALUATE_ALIGNMENT, EVALUATE_FEATURES
+from alvimg.features import FEATURES_VERSION, FeatureSettings
+from alvimg.geometry.settings import AlignSettings
 from alvimg.homing import METHODS
+from alvimg.pairs.matching import MatchSettings
+from alvimg.scoring import ScoreSettings
 from alvimg.sweep.perturb import PERTURBATION_AXES, Perturbation
 from alvimg.utils import settings_hash
 
@@ -212,7 +215,10 @@ def load_spec(path: str | Path) -> SweepSpec:
         try:  # every check a cell makes on its datasets, before any cell runs
             loaded = [load_dataset(f, check_images=True) for f in (d.path, d.homes_from) if f]
             if d.homes_from:
-                paired_by_id(*loaded)
+                from alvimg.evaluate import EvaluateSettings
+                from alvimg.homes_from import paired_datasets
+
+                paired_datasets(*loaded, EvaluateSettings().same_spot_m)
         except AlvimgError as exc:
             raise AlvimgError(f"{where}: {exc}") from None
         if d.poses != "given" and not Path(d.poses).is_file():
@@ -282,24 +288,6 @@ def load_spec(path: str | Path) -> SweepSpec:
         score=_settings(ScoreSettings, raw.get("score", {}), f"{source}: [score]"),
         point_world=resolve(compare.get("point_world", "")),
     )
-
-
-def paired_by_id(current, home):
-    """``current`` and ``home`` datasets reduced to the capture ids both have, in
-    ``current``'s order; an error unless at least 2 are shared and the projections agree."""
-    from alvimg.errors import DatasetError
-
-    shared = [i for i, cid in enumerate(current.ids) if cid in set(home.ids)]
-    if len(shared) < 2:
-        raise DatasetError(
-            f"{home.root}: shares {len(shared)} capture id(s) with {current.root}; homes_from "
-            "needs the same capture ids"
-        )
-    current = current.subset(shared)
-    home = home.subset([home.index(cid) for cid in current.ids])
-    if home.projection != current.projection:
-        raise DatasetError(f"{home.root}: projection differs from {current.root}'s")
-    return current, home
 
 
 def _alignment(table, where: str) -> AlignSettings:
