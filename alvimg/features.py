@@ -26,11 +26,15 @@ from alvimg.errors import AlvimgError
 from alvimg.loading import MAX_WIDTH
 from alvimg.parallel import single_threaded_worker, worker_pool
 from alvimg.utils import atomic_path, file_digest, logger, progress, settings_hash
-from alvimg.validate import LATITUDE, POSITIVE, Number, check_numbers, number_rules
+from alvimg.validate import (
+    KEYPOINT_BUDGET,
+    LATITUDE,
+    POSITIVE,
+    Number,
+    check_numbers,
+    number_rules,
+)
 
-MIN_KEYPOINTS = 8  # a capture with fewer SIFT keypoints is skipped (blank panorama)
-# A keypoint budget below MIN_KEYPOINTS would skip every capture: refused up front.
-KEYPOINT_BUDGET = Number(lo=MIN_KEYPOINTS, whole=True, allowed=(0,))
 FEATURES_VERSION = 3  # bump when the cached arrays change meaning (3: keyed on content)
 SIFT_UPSCALE_OFFSET_PX = 0.25  # OpenCV SIFT's position bias from its upsampled first octave
 

@@ -91,6 +91,9 @@ NON_NEGATIVE_DEGREES = Number(lo=0, hi=360, unit="degrees")  # an error sd or a 
 LATITUDE = Number(lo=-90, hi=90, unit="degrees")
 SECONDS = Number(lo=0, unit="seconds")
 WORKERS = Number(lo=1, whole=True, allowed=(0, -1))  # 0 or -1: every core
+MIN_KEYPOINTS = 8  # a capture with fewer SIFT keypoints is skipped (blank panorama)
+# A keypoint budget below MIN_KEYPOINTS would skip every capture: refused up front (0 = all).
+KEYPOINT_BUDGET = Number(lo=MIN_KEYPOINTS, whole=True, allowed=(0,))
 
 
 def check_numbers(settings, rules: Mapping[str, Number]) -> None:

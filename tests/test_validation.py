@@ -406,8 +406,9 @@ def test_sweep_homes_from_is_checked_when_the_spec_is_read(tmp_path, office):
     shutil.copytree(office, other)
     with open(other / "captures.csv", newline="") as f:
         rows = list(csv_module.DictReader(f))
-    for row in rows:
+    for row in rows:  # neither the ids nor the positions pair with the office's
         row["id"] = "other_" + row["id"]
+        row["x"] = str(float(row["x"]) + 100.0)
     with open(other / "captures.csv", "w", newline="") as f:
         writer = csv_module.DictWriter(f, fieldnames=list(rows[0]))
         writer.writeheader()
@@ -417,7 +418,7 @@ def test_sweep_homes_from_is_checked_when_the_spec_is_read(tmp_path, office):
     (other / "dataset.json").write_text(json.dumps(meta))
     spec = tmp_path / "s.toml"
     spec.write_text(SPEC_HEAD.format(office) + f'homes_from = "{other}"\n')
-    one_error(["sweep", spec, "--dry-run"], f"{spec}: datasets[0]", "shares 0 capture id(s)")
+    one_error(["sweep", spec, "--dry-run"], f"{spec}: datasets[0]", "by id or by position")
 
 
 def test_sweep_features_that_find_nothing_name_the_spec_and_the_table(tmp_path, office):

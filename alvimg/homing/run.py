@@ -43,10 +43,16 @@ def pairs_digest(pairs, content) -> str:
 def method_code_digest(name: str) -> str:
     """The digest of method ``name``'s own code: its module and what that imports (the
     homing base, the ALV, the conventions; not the other methods, not the pair stage)."""
+    import inspect
+
     from alvimg import store
     from alvimg.homing import METHODS
+    from alvimg.utils import file_digest
 
-    return store.code_digest(METHODS[name].__module__)
+    method = METHODS[name]
+    if not method.__module__.startswith("alvimg."):  # registered from outside the package
+        return file_digest(inspect.getsourcefile(method))
+    return store.code_digest(method.__module__)
 
 
 def homing_cache_file(name: str, digest: str, cache_dir) -> Path:

@@ -7,8 +7,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from alvimg.features import KEYPOINT_BUDGET
-from alvimg.validate import Number, check_numbers, number_rules
+from alvimg.validate import KEYPOINT_BUDGET, Number, check_numbers, number_rules
 
 if TYPE_CHECKING:
     from alvimg.features import Features

@@ -17,10 +17,10 @@ from pathlib import Path
 
 import numpy as np
 
-from alvimg.features import MIN_KEYPOINTS
 from alvimg.pairs.cache import FLUSH_S, PairCache, PairStore, pairs_dir
 from alvimg.pairs.verify import match_and_verify
 from alvimg.utils import StageTimer
+from alvimg.validate import MIN_KEYPOINTS
 
 
 def pair_prior(dataset, settings) -> np.ndarray | None:

@@ -25,7 +25,7 @@ import numpy as np
 
 from alvimg.dataset import Dataset
 from alvimg.evaluate import EvaluateSettings, load_poses
-from alvimg.features import MIN_KEYPOINTS, Features
+from alvimg.features import Features
 from alvimg.geometry.estimate import RotationEstimate, estimate_rotation
 from alvimg.homes_from import paired_datasets
 from alvimg.homing import IMAGE_METHODS, MATCH_METHODS, METHODS, PanoramaStore
@@ -49,6 +49,7 @@ from alvimg.sweep.perturb import (
     rotation_rad,
 )
 from alvimg.truth import Poses
+from alvimg.validate import MIN_KEYPOINTS
 
 
 @dataclass

@@ -32,12 +32,13 @@ import numpy as np
 
 from alvimg import store
 from alvimg.errors import AlvimgError
-from alvimg.features import FEATURES_VERSION, MIN_KEYPOINTS, Features
+from alvimg.features import FEATURES_VERSION, Features
 from alvimg.parallel import make_backend
 from alvimg.sweep import cells as cellwork
 from alvimg.sweep.perturb import Perturbation
 from alvimg.sweep.spec import CELL_VERSION, Cell, SweepSpec, cell_axes, expand_cells
 from alvimg.utils import atomic_write_json, file_digest, logger, progress, settings_hash
+from alvimg.validate import MIN_KEYPOINTS
 
 
 # --------------------------------------------------------------------------------------------
