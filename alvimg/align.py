@@ -2,6 +2,10 @@
 
 ALV homing needs both views in one frame. Modes (``--align``):
 
+- ``both`` (evaluate's default): the compass as a prior and the images where they tell the
+  rotation (:func:`alvimg.pairs.decide.align_both`: each pair's own verified rotation, else
+  the headings of a rotation average over the pair graph anchored to the compass); without
+  a heading column it is ``features``.
 - ``compass``: the ``heading`` column of both captures.
 - ``visual``: a rotational image-difference compass (:func:`visual_compass_yaws`): the column
   shift that minimises the sum of squared differences between two panoramas, found for every
@@ -43,7 +47,7 @@ from alvimg.conventions import Projection, wrap_pi
 from alvimg.errors import AlvimgError
 from alvimg.geometry.settings import AlignSettings
 
-ALIGN_MODES = ("compass", "visual", "features", "none", "truth")
+ALIGN_MODES = ("both", "compass", "visual", "features", "none", "truth")
 
 
 def visual_compass_spectra(
@@ -151,6 +155,8 @@ class PairAlignment:
         1 for given headings (compass, truth, none: trusted as given); for the visual compass
         its normalised correlation; for features ``n / (n + min_inliers)`` of the n inliers
         (0.5 at the acceptance limit), 0 where the estimate failed.
+    compass_disagreement_rad, images_decide, graph : optional
+        What :mod:`alvimg.pairs.decide` adds (evaluate, every mode with a heading column).
     """
 
     delta_rad: np.ndarray
@@ -159,6 +165,13 @@ class PairAlignment:
     model: np.ndarray
     n_inliers: np.ndarray
     confidence: np.ndarray
+    # Per pair, the images' yaw minus the compass's (rad); NaN where either is unknown.
+    compass_disagreement_rad: np.ndarray | None = None
+    # Per pair, whether the images alone determined the rotation (alvimg.pairs.decide).
+    images_decide: np.ndarray | None = None
+    # The rotation average over the pair graph (alvimg.pairs.rotation_average.YawAverage)
+    # where a heading column exists, else None.
+    graph: object = None
 
 
 def feature_confidence(n_inliers, ok, settings: AlignSettings = AlignSettings()) -> np.ndarray:
@@ -226,6 +239,8 @@ def align_pairs(
         todo = ~ok if settings.visual_fallback else np.zeros(p, bool)
         out.aligned = ok
         out.status[~ok] = NOT_ALIGNED
+    elif mode == "both":
+        raise AlvimgError("align both needs the pair graph: alvimg.pairs.decide.align_both")
     elif mode != "visual":
         raise AlvimgError(f"align mode {mode!r} is not one of {', '.join(ALIGN_MODES)}")
     if todo.any():

@@ -19,12 +19,14 @@ from pathlib import Path
 import numpy as np
 
 from alvimg.align import ALIGN_MODES
+from alvimg.compass_health import compass_health
 from alvimg.conventions import angular_error
 from alvimg.dataset import Dataset
 from alvimg.errors import AlvimgError, DatasetError
 from alvimg.features import FeatureSettings
 from alvimg.geometry.settings import AlignSettings
 from alvimg.homing import DEFAULT_METHODS, IMAGE_METHODS, MATCH_METHODS, resolve_methods
+from alvimg.pairs.decide import compass_anchored, pair_models_used
 from alvimg.pairs.matching import MatchSettings
 from alvimg.pairs.pipeline import (
     MIN_KEYPOINTS,
@@ -35,6 +37,7 @@ from alvimg.pairs.pipeline import (
     pair_cache_dir,
     pair_models,
 )
+from alvimg.pairs.regraph import reverify_under_graph
 from alvimg.parallel import LazyPool, default_workers
 from alvimg.scoring import (
     DISTANCE_BANDS_M,
@@ -126,7 +129,11 @@ __all__ = [
 # 12.5-12.6 s CPU over the processes, measured in turn in one window).
 EVALUATE_FEATURES = FeatureSettings(first_octave=0, contrast_threshold=0.016)
 EVALUATE_ALIGNMENT = AlignSettings(
-    epipolar_threshold_deg=1.0, guided_below=100, guided_ratio=0.95, guided_retry_ratio=0.9
+    epipolar_threshold_deg=1.0,
+    guided_below=100,
+    guided_ratio=0.95,
+    guided_retry_ratio=0.9,
+    decisive_inliers=50,  # alvimg.pairs.decide.images_decide (not with --align compass)
 )
 
 
@@ -134,7 +141,7 @@ EVALUATE_ALIGNMENT = AlignSettings(
 class EvaluateSettings:
     """Everything that determines the results of ``alvimg evaluate``; written to metrics.json."""
 
-    align: str = "compass"  # compass | visual | features | none | truth
+    align: str = "both"  # both | compass | visual | features | none | truth
     method: str = "alv_matched"  # the headline homing method (measured best on office_grid)
     methods: tuple[str, ...] = DEFAULT_METHODS  # methods scored side by side ("all" = every one)
     home: str | None = None  # one home capture id; None = every capture is a home in turn
@@ -307,8 +314,19 @@ def _heading_deltas(settings, dataset, poses, home, current, pair_data, spectra_
     evidence was too weak (those pairs get no direction from methods that need the rotation).
     """
     from alvimg.align import align_pairs, visual_compass
+    from alvimg.pairs.decide import (
+        align_both,
+        compass_disagreement_rad,
+        images_decide,
+        pair_estimates,
+        pair_graph,
+    )
 
     mode = settings.align
+    column = np.deg2rad(dataset.heading_deg)  # the compass, NaN where none
+    both = mode == "both" and compass_anchored(mode, dataset.heading_deg)
+    if mode == "both" and not both:
+        mode = "features"  # no heading column: the images alone
     headings = None
     if mode in ("compass", "truth"):
         heading_deg = dataset.heading_deg if mode == "compass" else true_headings_deg(dataset)
@@ -330,7 +348,7 @@ def _heading_deltas(settings, dataset, poses, home, current, pair_data, spectra_
         ref = headings[home]
     else:
         ref = poses.heading_rad[home]
-        if not np.all(np.isfinite(ref)):
+        if not both and not np.all(np.isfinite(ref)):
             bad = sorted({dataset.ids[i] for i in home[~np.isfinite(ref)]})
             raise DatasetError(
                 f"--align {mode}: the homes' reference heading is unknown for "
@@ -344,17 +362,28 @@ def _heading_deltas(settings, dataset, poses, home, current, pair_data, spectra_
 
     yaw = model = inliers = None
     if pair_data:  # the pairs' verification, reported in every mode (matched methods use it)
-        p = len(home)
-        yaw, model, inliers = np.zeros(p), np.full(p, "", dtype=object), np.zeros(p, np.intp)
-        for k, (h_i, c_i) in enumerate(zip(home, current, strict=True)):
-            pair = pair_data.oriented(h_i, c_i)
-            model[k], inliers[k] = pair.estimate.model, pair.estimate.n_inliers
-            yaw[k] = pair.delta_rad
-    alignment = align_pairs(
-        mode, home, current, settings.alignment, headings, yaw, model, inliers, visual
-    )
-    if mode != "features" and model is not None:
+        yaw, model, inliers = pair_estimates(pair_data, home, current)
+    graph = None
+    if pair_data and np.isfinite(column).any():  # the rotation average, for compass health
+        graph = pair_graph(len(dataset), home, current, yaw, model, column)
+    if both:
+        alignment = align_both(
+            home, current, settings.alignment, column, yaw, model, inliers, graph
+        )
+        # The homes' world heading: the graph's (anchored to the compass), else the poses'.
+        ref = np.where(np.isfinite(graph.heading_rad[home]), graph.heading_rad[home], ref)
+    else:
+        alignment = align_pairs(
+            mode, home, current, settings.alignment, headings, yaw, model, inliers, visual
+        )
+    if mode not in ("features", "both") and model is not None:
         alignment.model, alignment.n_inliers = model, inliers
+    if model is not None and not both:
+        alignment.compass_disagreement_rad = compass_disagreement_rad(
+            home, current, yaw, model, column
+        )
+        alignment.images_decide = images_decide(model, inliers, settings.alignment)
+        alignment.graph = graph
     n_not = int((~alignment.aligned).sum())
     if n_not:
         a = settings.alignment
@@ -517,8 +546,12 @@ def _pair_set(settings, dataset, sp: ScoredPairs, alignment, found, need_pairs):
     else:
         mp = mh = mc = np.zeros(0, np.intp)
     pairs = PairSet(home, current, delta, found.features, mp, mh, mc, aligned=alignment.aligned)
-    if settings.align == "features":
+    if settings.align in ("features", "both"):
         pairs.home_from_current, pairs.translation_home = pair_models(home, current, pair_data)
+    if settings.align == "both":  # the pair's own rotation only where the alignment took it
+        pairs.home_from_current, pairs.translation_home = pair_models_used(
+            alignment, pairs.home_from_current, pairs.translation_home
+        )
     if any(m in IMAGE_METHODS for m in settings.methods):
         pairs.panoramas = panorama_store(dataset)
     # What the methods' answers depend on besides the PairSet's arrays.
@@ -536,7 +569,7 @@ def _score_methods(settings, dataset, poses, sp, pairs, digest, home_heading, n_
 
     home, current, delta = sp.home, sp.current, pairs.delta_rad
     # The current view's reference heading: what orientation-invariant methods answer in.
-    if settings.align in ("compass", "truth"):
+    if compass_anchored(settings.align, dataset.heading_deg):
         cur_heading = home_heading + delta
     else:
         cur_heading = np.where(
@@ -611,6 +644,8 @@ PAIRS_COLUMNS = (
     "align_status",
     "aligned",
     "align_confidence",
+    "compass_disagreement_deg",
+    "images_decide",
     "n_features_home",
     "n_features_current",
     "n_matches",
@@ -638,6 +673,13 @@ def write_pairs_csv(path, dataset, align, sp: ScoredPairs, pairs, alignment, sco
         return [int(v) for v in np.asarray(values).tolist()]
 
     aligned = np.asarray(alignment.aligned, bool).tolist()
+    p = len(home)
+    disagreement = (
+        np.full(p, np.nan)
+        if alignment.compass_disagreement_rad is None
+        else alignment.compass_disagreement_rad
+    )
+    decide = np.zeros(p, bool) if alignment.images_decide is None else alignment.images_decide
     shared = {
         "home": ids[home].tolist(),
         "current": ids[current].tolist(),
@@ -648,6 +690,8 @@ def write_pairs_csv(path, dataset, align, sp: ScoredPairs, pairs, alignment, sco
         "align_status": list(alignment.status),
         "aligned": ints(alignment.aligned),
         "align_confidence": fmt(alignment.confidence, ".3f"),
+        "compass_disagreement_deg": fmt(np.rad2deg(disagreement), ".3f", np.isfinite(disagreement)),
+        "images_decide": ints(decide),
         "n_features_home": ints(n_feat[home]),
         "n_features_current": ints(n_feat[current]),
         "n_matches": ints(pairs.matches_per_pair),
@@ -704,7 +748,12 @@ def _metrics(
         "homes": [dataset.ids[h] for h in sp.home_list],
         "methods": {name: s.metrics for name, s in scores.items()},
         "return_ratio": rr_used,
-        "align_summary": _align_summary(settings.align, alignment),
+        "align_summary": _align_summary(
+            settings.align, alignment, settings.alignment.compass_tolerance_deg
+        ),
+        "compass_health": None
+        if alignment.graph is None
+        else compass_health(dataset.ids, np.deg2rad(dataset.heading_deg), alignment.graph),
         "warnings": warnings,
         "settings": asdict(settings),
         "cache_dir": str(cache_dir),
@@ -737,7 +786,9 @@ def run_evaluate(
     with timer("poses"):
         poses = load_poses(dataset, settings.poses, cache_dir)
     warnings: list[str] = []
-    need_pairs = settings.align == "features" or any(m in MATCH_METHODS for m in settings.methods)
+    need_pairs = settings.align in ("features", "both") or any(
+        m in MATCH_METHODS for m in settings.methods
+    )
     home_only = _only_home(settings, dataset, n_homes)
     preload = None
     if settings.figures:
@@ -770,6 +821,11 @@ def run_evaluate(
         timer.add("match", found.t_match)
         usable = _usable(found, dataset, poses, warnings)
         sp = _scored_pairs(settings, dataset, poses, usable, n_homes, home_only, warnings)
+        if settings.align == "both":
+            with timer("match"):  # weak pairs again, under the pair graph's headings
+                reverify_under_graph(
+                    dataset, settings, cache_dir, found.pair_data, sp.home, sp.current, pool
+                )
         with timer("align"):
             alignment, home_heading = _align(settings, dataset, poses, sp, found.pair_data)
         with timer("home_score"):
@@ -806,7 +862,7 @@ def run_evaluate(
     return EvaluateResult(out_dir, metrics, pairs_csv, report)
 
 
-def _align_summary(mode, alignment) -> dict:
+def _align_summary(mode, alignment, tolerance_deg: float = 15.0) -> dict:
     status, model, n_inliers = alignment.status, alignment.model, alignment.n_inliers
     out = {
         "mode": mode,
@@ -824,6 +880,17 @@ def _align_summary(mode, alignment) -> dict:
                 "median_inliers": float(np.median(n_inliers)) if len(n_inliers) else 0.0,
             }
         )
+    elif mode == "both":
+        out.update(
+            {
+                f"n_{name}": int(np.sum(status == name))
+                for name in ("features", "guided", "graph", "not_aligned")
+            }
+        )
+        # Pairs whose own rotation was kept where it disagrees with the compass.
+        dis = np.abs(np.nan_to_num(alignment.compass_disagreement_rad))
+        kept = (status == "features") & (dis > np.deg2rad(tolerance_deg))
+        out["n_over_compass"] = int(kept.sum())
     elif mode == "visual":
         out["median_confidence"] = (
             float(np.median(alignment.confidence)) if len(status) else float("nan")
@@ -857,8 +924,16 @@ def summary_text(metrics: dict) -> str:
             f"back to a confident visual compass, {a['n_not_aligned']} not aligned; median "
             f"inliers {a['median_inliers']:.0f}"
         )
+    elif a["mode"] == "both":
+        lines.append(
+            f"both alignment: {a['n_features']} pairs by their images ({a['n_over_compass']} "
+            f"of them against the compass), {a['n_guided']} compass-guided, {a['n_graph']} "
+            f"from the pair graph's headings, {a['n_not_aligned']} not aligned"
+        )
     elif a.get("n_not_aligned"):
         lines.append(f"{a['mode']} alignment: {a['n_not_aligned']} of {a['n_pairs']} not aligned")
+    if metrics.get("compass_health"):
+        lines.append(metrics["compass_health"]["summary"])
     if metrics.get("n_same_spot"):
         lines.append(
             f"{metrics['n_same_spot']} pair(s) at the same spot (no true bearing) left out"

@@ -30,6 +30,10 @@ class AlignSettings:
     guided_ratio: float = 0.9  # Lowe ratio of the guided second matching pass
     guided_threshold_deg: float = 3.0  # epipolar inlier angle under the compass rotation
     compass_tolerance_deg: float = 15.0  # a feature yaw this far from the compass is rejected
+    # ... unless the images alone verified it on at least this many inliers (0 = off: the
+    # compass always wins; alvimg.pairs.decide.images_decide). evaluate: 50, except
+    # with --align compass (strict).
+    decisive_inliers: int = 0
     # Also try the guided pass on verified pairs with fewer inliers than this (0 = off); it
     # replaces the estimate if it agrees on the yaw and has guided_gain x its inliers.
     # evaluate turns it on (EVALUATE_ALIGNMENT: below 100, guided_ratio 0.95; measured there).

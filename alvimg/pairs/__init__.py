@@ -2,6 +2,8 @@
 
 - :mod:`~alvimg.pairs.matching`: nearest neighbours and the ratio test (:class:`MatchSettings`);
 - :mod:`~alvimg.pairs.verify`: :func:`match_and_verify`, its passes and their rules;
+- :mod:`~alvimg.pairs.decide`: compass or images, the named rules (``--align both``);
+- :mod:`~alvimg.pairs.rotation_average`: every capture's heading from the pair rotations;
 - :mod:`~alvimg.pairs.cache`: :class:`PairMatches`, :class:`PairStore` (one run's pairs,
   read home-first through ``oriented(home, current)``) and the on-disk :class:`PairCache`;
 - :mod:`~alvimg.pairs.pipeline`: features and pairs of a dataset on one worker pool, and the

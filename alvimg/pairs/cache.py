@@ -223,13 +223,14 @@ def pairs_dir(cache_dir, feature_settings, match_settings, align_settings, prior
 @functools.cache
 def verification_code_digest() -> str:
     """A digest of the source that matches and verifies pairs: :mod:`alvimg.pairs.verify`
-    and what it imports (descriptor matching, the geometry, the conventions), not the
+    and what it imports (descriptor matching, the compass-or-images rule of
+    :mod:`alvimg.pairs.decide`, the geometry, the conventions), not the
     visual compass or the feature extraction; read once per process, as the code it
     describes is."""
     from alvimg.utils import source_digest
 
     root = Path(__file__).resolve().parents[1]
-    files = [root / "pairs" / "verify.py", root / "pairs" / "matching.py"]
+    files = [root / "pairs" / name for name in ("verify.py", "matching.py", "decide.py")]
     files += sorted((root / "geometry").glob("*.py")) + [root / "conventions.py"]
     return source_digest(*files)
 

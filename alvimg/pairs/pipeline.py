@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from alvimg.pairs.cache import FLUSH_S, PairCache, PairStore, pairs_dir
+from alvimg.pairs.decide import verification_settings
 from alvimg.pairs.verify import match_and_verify
 from alvimg.utils import StageTimer
 
@@ -29,13 +30,19 @@ def pair_prior(dataset, settings) -> np.ndarray | None:
     return np.deg2rad(dataset.heading_deg)
 
 
+def pair_verification(settings):
+    """The alignment settings pairs are verified with (strict under ``--align compass``:
+    :func:`~alvimg.pairs.decide.verification_settings`)."""
+    return verification_settings(settings.align, settings.alignment)
+
+
 def pair_cache_dir(dataset, settings, cache_dir) -> Path:
     """The ``pairs-<hash>`` folder of a dataset under ``settings`` (the guiding headings too)."""
     return pairs_dir(
         cache_dir,
         settings.features,
         settings.matching,
-        settings.alignment,
+        pair_verification(settings),
         pair_prior(dataset, settings),
     )
 
@@ -163,7 +170,9 @@ def features_and_pairs(
 
     extract = partial(extract_to_cache, projection=dataset.projection, settings=settings.features)
     match = partial(
-        match_pairs_job, match_settings=settings.matching, align_settings=settings.alignment
+        match_pairs_job,
+        match_settings=settings.matching,
+        align_settings=pair_verification(settings),
     )
     feature_file = {i: str(path) for i, path in plan.files.items()}
     pending: dict = {}

@@ -6,7 +6,7 @@ rule, named here:
 1. **unguided**: matches at ``MatchSettings.ratio``, verified by
    :func:`~alvimg.geometry.estimate.estimate_rotation` (no prior);
 2. **guided** (a compass prior, and the unguided estimate failed, is weak or contradicts
-   it): matches at ``guided_ratio`` verified under the compass
+   it, :func:`contradicts`: a disagreement the images alone do not settle): matches at ``guided_ratio`` verified under the compass
    (:func:`~alvimg.geometry.translation.estimate_guided`); accepted by
    :func:`guided_replaces`;
 3. **retry** (still failed): the same at the stricter ``guided_retry_ratio``; accepted when
@@ -28,13 +28,17 @@ from alvimg.geometry.estimate import RotationEstimate, estimate_rotation
 from alvimg.geometry.settings import AlignSettings
 from alvimg.geometry.translation import estimate_guided
 from alvimg.pairs.cache import PairMatches
+from alvimg.pairs.decide import images_decide
 from alvimg.pairs.matching import NearestNeighbours
 
 
 def contradicts(est: RotationEstimate, prior_yaw: float, settings: AlignSettings) -> bool:
-    """An estimate whose yaw is more than ``compass_tolerance_deg`` from the compass's."""
+    """An estimate whose yaw is more than ``compass_tolerance_deg`` from the compass's, and
+    that the images alone do not determine (:func:`~alvimg.pairs.decide.images_decide`:
+    there the compass is what is wrong)."""
     tol = np.deg2rad(settings.compass_tolerance_deg)
-    return bool(est.ok and abs(wrap_pi(est.yaw_rad - prior_yaw)) > tol)
+    disagrees = est.ok and abs(wrap_pi(est.yaw_rad - prior_yaw)) > tol
+    return bool(disagrees and not images_decide(est.model, est.n_inliers, settings))
 
 
 def needs_guided_pass(est: RotationEstimate, contradicted: bool, settings: AlignSettings) -> bool:

@@ -1,0 +1,105 @@
+"""Compass health: which captures' compass is off, by how much, and how sure that is.
+
+From the rotation average over the pair graph (:mod:`alvimg.pairs.rotation_average`), each
+capture's compass offset is its compass heading minus the heading that the pair rotations
+give it (anchored to the compass's robust circular mean). How sure: every edge of the
+capture that fits the graph (residual within :data:`EDGE_INLIER_DEG`) implies an offset on
+its own (the compass minus the partner's heading and the pair's rotation); their spread
+(1.4826 x the median absolute deviation) and number are reported. A capture is *off* when
+its offset is more than :data:`OFF_DEG` and at least one pair says so.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from alvimg.conventions import wrap_pi
+
+OFF_DEG = 10.0  # a compass this far from the pair graph's heading is reported as off
+EDGE_INLIER_DEG = 5.0  # edges further from the graph's solution do not vouch for an offset
+LISTED = 8  # captures named in the summary line
+
+
+def compass_health(ids, heading_rad, graph) -> dict:
+    """The health summary (metrics.json ``compass_health``).
+
+    Parameters
+    ----------
+    ids : capture ids (N,)
+    heading_rad : ndarray (N,), the compass (NaN where none)
+    graph : :class:`~alvimg.pairs.rotation_average.YawAverage` (its edges:
+        ``heading_j - heading_i``, rad)
+
+    Returns
+    -------
+    dict
+        ``captures``: id -> ``offset_deg`` (compass minus graph heading), ``spread_deg``,
+        ``n_pairs``, ``off`` (bool), for every capture with a compass and an anchored
+        heading; ``n_off``, ``off`` (the ids, worst first), ``off_threshold_deg``,
+        ``n_edges``, ``n_edges_outlier`` (residual over ``EDGE_INLIER_DEG``),
+        ``anchor_se_deg`` and ``anchor_n`` (median over captures), ``summary`` (one line).
+    """
+    heading = np.asarray(heading_rad, dtype=float)
+    theta = graph.heading_rad
+    i, j, delta = graph.i, graph.j, graph.delta_rad
+    good = np.abs(graph.residual_rad) <= np.deg2rad(EDGE_INLIER_DEG)
+    # Edge (i, j) implies heading_i = theta_j - delta and heading_j = theta_i + delta.
+    node = np.concatenate([i[good], j[good]])
+    implied = np.concatenate([theta[j[good]] - delta[good], theta[i[good]] + delta[good]])
+    implied_offset = wrap_pi(heading[node] - implied)
+    captures = {}
+    for k in np.flatnonzero(np.isfinite(heading) & np.isfinite(theta)):
+        offset = float(wrap_pi(heading[k] - theta[k]))
+        mine = implied_offset[node == k]
+        n = len(mine)
+        spread = 1.4826 * float(np.median(np.abs(wrap_pi(mine - offset)))) if n else np.nan
+        captures[ids[k]] = {
+            "offset_deg": round(float(np.rad2deg(offset)), 3),
+            "spread_deg": round(float(np.rad2deg(spread)), 3) if n else None,
+            "n_pairs": n,
+            "off": bool(n >= 1 and abs(np.rad2deg(offset)) > OFF_DEG),
+        }
+    off = sorted(
+        (c for c, v in captures.items() if v["off"]), key=lambda c: -abs(captures[c]["offset_deg"])
+    )
+    anchored = np.isfinite(graph.anchor_se_rad)
+    out = {
+        "off_threshold_deg": OFF_DEG,
+        "n_captures": len(captures),
+        "n_off": len(off),
+        "off": off,
+        "n_edges": int(len(i)),
+        "n_edges_outlier": int((~good).sum()),
+        "anchor_se_deg": float(np.rad2deg(np.median(graph.anchor_se_rad[anchored])))
+        if anchored.any()
+        else None,
+        "anchor_n": int(np.median(graph.anchor_n[anchored])) if anchored.any() else 0,
+        "captures": captures,
+    }
+    out["summary"] = health_line(out)
+    return out
+
+
+def health_line(health: dict) -> str:
+    """The summary's one line: the captures whose compass is off, and the world anchor."""
+    caps = health["captures"]
+    named = ", ".join(
+        f"{c} {caps[c]['offset_deg']:+.1f}° (±{caps[c]['spread_deg']:.1f}°, "
+        f"{caps[c]['n_pairs']} pairs)"
+        for c in health["off"][:LISTED]
+    ) + (" ..." if health["n_off"] > LISTED else "")
+    se = health["anchor_se_deg"]
+    anchor = (
+        f"world heading from {health['n_edges']} pair rotations, anchored to "
+        f"{health['anchor_n']} compasses"
+        + (f" (±{se:.1f}°)" if se is not None and np.isfinite(se) else "")
+    )
+    if not health["n_off"]:
+        return (
+            f"compass health: no compass off by more than {health['off_threshold_deg']:g}° "
+            f"of {health['n_captures']}; {anchor}"
+        )
+    return (
+        f"compass health: {health['n_off']} of {health['n_captures']} off by more than "
+        f"{health['off_threshold_deg']:g}°: {named}; {anchor}"
+    )
