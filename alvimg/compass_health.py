@@ -35,7 +35,9 @@ def compass_health(ids, heading_rad, graph) -> dict:
     dict
         ``captures``: id -> ``offset_deg`` (compass minus graph heading), ``spread_deg``,
         ``n_pairs``, ``off`` (bool), for every capture with a compass and an anchored
-        heading; ``n_off``, ``off`` (the ids, worst first), ``off_threshold_deg``,
+        heading; ``n_unchecked`` (of them, those without a pair that vouches for their
+        offset: a compass that no pair checks), ``n_off``, ``off`` (the ids, worst first),
+        ``off_threshold_deg``,
         ``n_edges``, ``n_edges_outlier`` (residual over ``EDGE_INLIER_DEG``),
         ``anchor_se_deg`` and ``anchor_n`` (median over captures), ``summary`` (one line).
     """
@@ -66,6 +68,7 @@ def compass_health(ids, heading_rad, graph) -> dict:
     out = {
         "off_threshold_deg": OFF_DEG,
         "n_captures": len(captures),
+        "n_unchecked": sum(1 for v in captures.values() if not v["n_pairs"]),
         "n_off": len(off),
         "off": off,
         "n_edges": int(len(i)),
@@ -89,6 +92,12 @@ def health_line(health: dict) -> str:
         for c in health["off"][:LISTED]
     ) + (" ..." if health["n_off"] > LISTED else "")
     se = health["anchor_se_deg"]
+    checked = health["n_captures"] - health["n_unchecked"]
+    of = f"{checked} checked" + (
+        f" ({health['n_unchecked']} with no pair that the images verified)"
+        if health["n_unchecked"]
+        else ""
+    )
     anchor = (
         f"world heading from {health['n_edges']} pair rotations, anchored to "
         f"{health['anchor_n']} compasses"
@@ -97,9 +106,9 @@ def health_line(health: dict) -> str:
     if not health["n_off"]:
         return (
             f"compass health: no compass off by more than {health['off_threshold_deg']:g}° "
-            f"of {health['n_captures']}; {anchor}"
+            f"of {of}; {anchor}"
         )
     return (
-        f"compass health: {health['n_off']} of {health['n_captures']} off by more than "
+        f"compass health: {health['n_off']} of {of} off by more than "
         f"{health['off_threshold_deg']:g}°: {named}; {anchor}"
     )

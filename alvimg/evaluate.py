@@ -364,7 +364,9 @@ def _heading_deltas(settings, dataset, poses, home, current, pair_data, spectra_
     if pair_data:  # the pairs' verification, reported in every mode (matched methods use it)
         yaw, model, inliers = pair_estimates(pair_data, home, current)
     graph = None
-    if pair_data and np.isfinite(column).any():  # the rotation average, for compass health
+    # The rotation average, for compass health (not under the strict compass: its pairs that
+    # disagree with the compass were verified again under it, so none can say it is off).
+    if pair_data and np.isfinite(column).any() and mode != "compass":
         graph = pair_graph(len(dataset), home, current, yaw, model, column)
     if both:
         alignment = align_both(

@@ -188,9 +188,12 @@ def test_rerun_uses_the_cache_and_home_option(office, tmp_path):
     cache = tmp_path / "cache"
     run_cli(office, "-o", tmp_path / "a", "--cache", cache, "--workers", "1", "--no-figures")
     files = sorted(p for p in cache.rglob("*.npz"))
-    # One per image, one per row of pairs (the last has none), one per default method.
-    assert len(files) == 9 + 8 + 4
+    # One per image, one per row of pairs (the last has none), one per default method; and
+    # the rows of the pairs that --align both verified again under the pair graph's headings.
+    assert len(list(cache.glob("features-*/*.npz"))) == 9
     assert len(list(cache.glob("homing/*.npz"))) == 4
+    rows = sorted(len(list(d.glob("*.npz"))) for d in cache.glob("pairs-*"))
+    assert rows[-1] == 8 and len(rows) <= 2
     stamps = [p.stat().st_mtime_ns for p in files]
     result = run_cli(
         office,

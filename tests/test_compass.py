@@ -1,0 +1,174 @@
+"""The images outvote a wrong compass (issue 20): the rule, the rotation average over the pair
+graph, the compass health summary, and ``--align both`` against ``--align compass`` on a
+render whose heading column a disturbed compass wrote (the truth in ``heading_true``)."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import numpy as np
+from click.testing import CliRunner
+
+from alvimg.alv import normalize
+from alvimg.cli import cli
+from alvimg.compass_health import OFF_DEG, compass_health
+from alvimg.conventions import world_from_cam_yaw, wrap_pi
+from alvimg.evaluate import EVALUATE_ALIGNMENT
+from alvimg.features import Features
+from alvimg.pairs.decide import images_decide, verification_settings
+from alvimg.pairs.matching import MatchSettings
+from alvimg.pairs.rotation_average import average_yaws
+from alvimg.pairs.verify import match_and_verify
+
+
+def disturbed_graph(rng, n=24, n_off=7, edge_keep=0.5, gross=0.05):
+    """True headings, a compass (3 deg noise, n_off captures 25-40 deg off) and pair edges
+    (0.1 deg noise, a fraction ``gross`` of them wrong by anything)."""
+    truth = rng.uniform(-np.pi, np.pi, n)
+    compass = truth + np.deg2rad(rng.normal(0, 3, n))
+    off = np.sort(rng.choice(n, n_off, replace=False))
+    compass[off] += np.deg2rad(rng.uniform(25, 40, n_off) * rng.choice([-1, 1], n_off))
+    i, j = np.triu_indices(n, 1)
+    keep = rng.random(len(i)) < edge_keep
+    i, j = i[keep], j[keep]
+    delta = truth[j] - truth[i] + np.deg2rad(rng.normal(0, 0.1, len(i)))
+    bad = rng.random(len(i)) < gross
+    delta[bad] += rng.uniform(-np.pi, np.pi, bad.sum())
+    return truth, compass, off, i, j, delta
+
+
+def test_rotation_average_fits_the_edges_and_the_health_names_the_off_compasses():
+    rng = np.random.default_rng(2)
+    truth, compass, off, i, j, delta = disturbed_graph(rng)
+    graph = average_yaws(len(truth), i, j, delta, compass)
+    err = np.rad2deg(wrap_pi(graph.heading_rad - truth))
+    # One turn for all (the anchor: the compass mean of the good captures) ...
+    good = np.setdiff1d(np.arange(len(truth)), off)
+    noise_mean = np.rad2deg(np.mean(wrap_pi(compass[good] - truth[good])))
+    assert abs(err.mean() - noise_mean) < 0.1, (err.mean(), noise_mean)
+    se = np.rad2deg(graph.anchor_se_rad[0])
+    assert abs(err.mean()) < 3 * se and graph.anchor_n[0] == len(good)
+    # ... and the headings relative to each other as good as the edges.
+    assert np.abs(err - err.mean()).max() < 0.2
+    ids = [f"c{k}" for k in range(len(truth))]
+    health = compass_health(ids, compass, graph)
+    assert sorted(health["off"]) == sorted(ids[k] for k in off)
+    for k in off:
+        entry = health["captures"][ids[k]]
+        true_offset = np.rad2deg(wrap_pi(compass[k] - truth[k]))
+        assert abs(entry["offset_deg"] - true_offset) < 3 * se + 0.5
+        assert entry["n_pairs"] >= 5 and entry["spread_deg"] < 1.0
+    assert (
+        f"{len(off)} of {len(truth)} checked off by more than {OFF_DEG:g}°" in (health["summary"])
+    )
+
+
+def test_a_component_without_compass_has_no_world_heading():
+    """Two captures linked to each other only, neither with a compass: no heading (NaN),
+    while the compassed component is anchored."""
+    n = 4
+    compass = np.array([0.1, 0.5, np.nan, np.nan])
+    graph = average_yaws(n, np.array([0, 2]), np.array([1, 3]), np.array([0.4, 1.0]), compass)
+    assert np.isnan(graph.heading_rad[2:]).all() and np.isfinite(graph.heading_rad[:2]).all()
+    assert abs(wrap_pi(graph.heading_rad[1] - graph.heading_rad[0]) - 0.4) < 1e-6
+
+
+def test_the_images_decide_rule_and_the_strict_compass():
+    s = EVALUATE_ALIGNMENT
+    assert s.decisive_inliers == 50
+    decide = images_decide(
+        np.array(["essential", "rotation", "essential", "guided", "failed"]),
+        np.array([50, 200, 49, 300, 0]),
+        s,
+    )
+    assert decide.tolist() == [True, True, False, False, False]
+    assert verification_settings("compass", s).decisive_inliers == 0  # strict
+    assert verification_settings("both", s) == s == verification_settings("features", s)
+    assert not images_decide(
+        np.array(["essential"]), np.array([500]), verification_settings("compass", s)
+    ).any()
+
+
+def _features(bearings, descriptors):
+    n = len(bearings)
+    ones = np.ones(n, np.float32)
+    return Features(np.zeros((n, 2)), bearings, descriptors, ones, ones, 1024, 512)
+
+
+def test_a_pair_that_the_images_determine_keeps_its_rotation_against_the_compass():
+    """The issue's class: 198 inliers, a compass 22 deg off. The images' rotation stays (and
+    its matches); under the strict compass it is verified again under the compass."""
+    rng = np.random.default_rng(7)
+    n = 198
+    ca, cb, tha, thb = np.zeros(3), np.array([0.8, 0.5, 0.0]), 0.4, 1.3
+    points = np.c_[rng.uniform(-4, 4, (n, 2)), rng.uniform(-1, 1.5, n)]
+    ba = normalize((points - ca) @ world_from_cam_yaw(tha))
+    bb = normalize((points - cb) @ world_from_cam_yaw(thb))
+    desc = normalize(rng.normal(size=(n, 64))).astype(np.float32)
+    fa, fb = _features(ba, desc), _features(bb, desc)
+    true_yaw = tha - thb
+    wrong_compass = true_yaw + np.deg2rad(22.0)
+    pm = match_and_verify(fa, fb, MatchSettings(), EVALUATE_ALIGNMENT, wrong_compass)
+    assert pm.estimate.model == "essential" and pm.estimate.n_inliers >= 190
+    assert np.rad2deg(abs(wrap_pi(pm.estimate.yaw_rad - true_yaw))) < 0.2
+    strict = verification_settings("compass", EVALUATE_ALIGNMENT)
+    pm = match_and_verify(fa, fb, MatchSettings(), strict, wrong_compass)
+    assert pm.estimate.model in ("guided", "failed")
+    assert not pm.estimate.ok or np.rad2deg(abs(wrap_pi(pm.estimate.yaw_rad - true_yaw))) > 5
+
+
+def _evaluate(root, out, *args):
+    result = CliRunner().invoke(
+        cli, ["evaluate", str(root), "-o", str(out), "--no-figures", "--workers", "1", *args]
+    )
+    assert result.exit_code == 0, result.output
+    with open(out / "pairs.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    return result.output, json.loads((out / "metrics.json").read_text()), rows
+
+
+def test_both_outvotes_a_disturbed_compass_and_compass_stays_strict(office_dataset, tmp_path):
+    """A 4 x 3 render at 512 px whose compass has 3 deg noise and 4 captures 25-40 deg off.
+
+    Default (``both``): the health summary names exactly the 4, every pair is answered,
+    epipolar AAE <= 1 deg and alv_matched <= 8 deg with abstentions as 90 deg (measured
+    0.6 / 5.9). ``--align compass``: the compass is the rotation of every pair, pairs that
+    contradict it lose their own rotation, and epipolar is far worse (measured 10.5 deg,
+    coverage 0.48).
+    """
+    from alvimg.render.compass import CompassDisturbance, disturb_compass
+
+    src = office_dataset(nx=4, ny=3, width=512, seed=0)
+    root = tmp_path / "disturbed"
+    offsets = disturb_compass(src, root, CompassDisturbance(seed=0))
+    assert len(offsets) == 4 and all(25 <= abs(v) <= 40 for v in offsets.values())
+    out, metrics, rows = _evaluate(root, tmp_path / "both", "--cache", tmp_path / "c")
+    assert metrics["align"] == "both"
+    health = metrics["compass_health"]
+    assert sorted(health["off"]) == sorted(offsets)
+    assert health["summary"] in out and "4 of 12 checked off by more than 10°" in out
+    m = metrics["methods"]
+    assert m["epipolar"]["aae90_deg"] <= 1.0, m["epipolar"]
+    assert m["alv_matched"]["aae90_deg"] <= 8.0, m["alv_matched"]
+    epi = [r for r in rows if r["method"] == "epipolar"]
+    assert {r["align_status"] for r in epi} <= {"features", "guided", "graph"}
+    against = [
+        r
+        for r in epi
+        if r["compass_disagreement_deg"] and abs(float(r["compass_disagreement_deg"])) > 15
+    ]
+    assert len(against) > 20 and all(r["align_status"] != "not_aligned" for r in against)
+    assert all(r["answered"] == "1" for r in against)
+    # Strict compass: delta is the heading column's difference; no pair keeps a rotation
+    # that contradicts it.
+    _, strict, srows = _evaluate(
+        root, tmp_path / "compass", "--align", "compass", "--cache", tmp_path / "c"
+    )
+    heading = {r["id"]: float(r["heading"]) for r in csv.DictReader(open(root / "captures.csv"))}
+    for r in (r for r in srows if r["method"] == "epipolar"):
+        want = (heading[r["current"]] - heading[r["home"]] + 180) % 360 - 180
+        assert abs((float(r["delta_deg"]) - want + 180) % 360 - 180) < 1e-3
+        assert not r["compass_disagreement_deg"] or abs(float(r["compass_disagreement_deg"])) <= 15
+    assert strict["compass_health"] is None
+    assert strict["methods"]["epipolar"]["aae90_deg"] > 5 * m["epipolar"]["aae90_deg"]
