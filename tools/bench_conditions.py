@@ -17,9 +17,14 @@ Cases (rows of the table):
   nearest earlier one (a chain across the room: pairs up to 7.3 m apart), in the furnished
   office, with few furniture, and unfurnished (low texture); ``wide_room``: 16 captures in
   the furnished office with every pair 0.6-3 m apart (room scale, the issue's range);
-  rendered into ``--work`` once (:data:`WIDE`).
+  rendered into ``--work`` once (:data:`WIDE`);
+- ``office_grid, disturbed compass`` and ``render 5x4, disturbed compass``: office_grid and
+  a 5 x 4 render at 512 px (``alvimg render office --nx 5 --ny 4 --width 512 --seed 7``)
+  whose ``heading`` column has 3 deg noise plus 25-40 deg more on 30% of the captures
+  (:func:`alvimg.render.compass.disturb_compass`; the truth in ``heading_true``), under the
+  default alignment (both) and the strict compass only (:data:`DISTURBED`).
 
-For each case and alignment (compass, features) every method's AAE over answered pairs,
+For each case and alignment (both, compass, features) every method's AAE over answered pairs,
 median, coverage (fraction answered), AAE with abstentions as 90 deg, and RR, in one table
 written to ``--out`` with a figure (``docs/figures/conditions.png``) and printed. The issue's
 targets for ``alv_matched`` (AAE <= 7 deg compass, <= 8 deg features, coverage >= 0.95) are
@@ -40,7 +45,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-TARGETS = {"compass": 7.0, "features": 8.0}  # alv_matched AAE targets (issue 9)
+TARGETS = {"both": 7.0, "compass": 7.0, "features": 8.0}  # alv_matched AAE targets (issue 9)
+ALIGNS = ("both", "compass", "features")  # every case but the disturbed compasses
 MIN_COVERAGE = 0.95
 TARGET_METHODS = ("alv_matched", "alv_balanced")  # marked pass / miss (issue 9 names the first)
 NEAR_M = 3.0  # the near-coverage column: pairs at most this far apart (the issue's 0.6-3 m)
@@ -82,8 +88,39 @@ def render_wide(path: Path, variant: str, workers: int | None) -> Path:
     )
 
 
-def cases(args) -> list[tuple[str, Path, Path | None]]:
-    """(name, current dataset, homes dataset or None) for every case."""
+# The disturbed-compass cases (issue 20): name -> (dataset to disturb, disturbance seed).
+DISTURBED = {
+    "office_grid, disturbed compass": ("grid", 1),
+    "render 5x4, disturbed compass": ("render", 7),
+}
+
+
+def disturbed(args, which: str, seed: int) -> Path:
+    """office_grid or the 5 x 4 render (rendered into ``--work`` once), disturbed."""
+    from alvimg.render.compass import CompassDisturbance, disturb_compass
+
+    source = args.grid
+    if which == "render":
+        from alvimg.render.capture import CaptureSettings, RenderSettings, render_dataset
+        from alvimg.render.office import OfficeSettings
+
+        source = args.work / "render_5x4"
+        if not (source / "captures.csv").is_file():
+            render_dataset(
+                source,
+                OfficeSettings(seed=7),
+                CaptureSettings(layout="grid", nx=5, ny=4, seed=7),
+                RenderSettings(width=512),
+                workers=args.workers,
+            )
+    out = args.work / f"{which}_disturbed_{seed}"
+    if not (out / "captures.csv").is_file():
+        disturb_compass(source, out, CompassDisturbance(seed=seed))
+    return out
+
+
+def cases(args) -> list[tuple[str, Path, Path | None, tuple[str, ...]]]:
+    """(name, current dataset, homes dataset or None, alignments) for every case."""
     out = [("office_grid", args.grid, None)]
     cond_root = args.conditions
     conditions = (
@@ -98,6 +135,9 @@ def cases(args) -> list[tuple[str, Path, Path | None]]:
         out.append((f"{c.name} x grid", c, args.grid))
     for variant in WIDE:
         out.append((variant, render_wide(args.work / variant, variant, args.workers), None))
+    out = [(*case, ALIGNS) for case in out]
+    for name, (which, seed) in DISTURBED.items():
+        out.append((name, disturbed(args, which, seed), None, ("both", "compass")))
     return out
 
 
@@ -170,8 +210,8 @@ def run(args) -> list[dict]:
 
     rows = []
     base = EvaluateSettings(methods=(args.methods,), figures=False)
-    for name, current, homes in cases(args):
-        for align in ("compass", "features"):
+    for name, current, homes, aligns in cases(args):
+        for align in aligns:
             settings = replace(base, align=align, homes_from=None if homes is None else str(homes))
             t = time.perf_counter()
             res = run_evaluate(
@@ -238,12 +278,12 @@ def figure(rows: list[dict], path: Path) -> Path:
     plt = pyplot()
     sel = [r for r in rows if r["method"] in TARGET_METHODS]
     names = list(dict.fromkeys(r["case"] for r in sel))
-    series = [(m, a) for m in TARGET_METHODS for a in ("compass", "features")]
+    series = [(m, a) for m in TARGET_METHODS for a in ALIGNS]
     series = [s for s in series if any(r["method"] == s[0] and r["align"] == s[1] for r in sel)]
     x = np.arange(len(names))
     width = 0.8 / max(len(series), 1)
     fig, ax = plt.subplots(figsize=(max(8.0, 1.3 * len(names)), 4.6))
-    colours = {"compass": "C0", "features": "C1"}
+    colours = {"both": "C2", "compass": "C0", "features": "C1"}
     for k, (method, align) in enumerate(series):
         vals = [
             next(
@@ -276,7 +316,7 @@ def figure(rows: list[dict], path: Path) -> Path:
                     fontsize=6,
                     rotation=90,
                 )
-    for align in ("compass", "features"):
+    for align in ("compass", "features"):  # both: the compass's target
         ax.axhline(TARGETS[align], ls="--", lw=1, color=colours[align])
         ax.text(
             -0.45,
