@@ -33,7 +33,8 @@ def compass_health(ids, heading_rad, graph) -> dict:
     Returns
     -------
     dict
-        ``captures``: id -> ``offset_deg`` (compass minus graph heading), ``spread_deg``,
+        ``captures``: id -> ``heading_deg`` (the graph's world heading, [0, 360)),
+        ``offset_deg`` (compass minus graph heading), ``spread_deg``,
         ``n_pairs``, ``off`` (bool), for every capture with a compass and an anchored
         heading; ``n_unchecked`` (of them, those without a pair that vouches for their
         offset: a compass that no pair checks), ``n_off``, ``off`` (the ids, worst first),
@@ -56,6 +57,7 @@ def compass_health(ids, heading_rad, graph) -> dict:
         n = len(mine)
         spread = 1.4826 * float(np.median(np.abs(wrap_pi(mine - offset)))) if n else np.nan
         captures[ids[k]] = {
+            "heading_deg": round(float(np.rad2deg(theta[k]) % 360.0), 3),
             "offset_deg": round(float(np.rad2deg(offset)), 3),
             "spread_deg": round(float(np.rad2deg(spread)), 3) if n else None,
             "n_pairs": n,

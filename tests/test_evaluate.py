@@ -479,7 +479,11 @@ def test_one_cross_condition_home_reads_only_its_own_image(office, tmp_path):
     runs = {}
     for home in (None, home_id):
         cache = tmp_path / f"cache_{home}"
-        settings = EvaluateSettings(figures=False, homes_from=str(office), home=home)
+        # The strict compass: under --align both a home's world heading comes from the
+        # rotation average over every scored pair, so it moves with the set of homes.
+        settings = EvaluateSettings(
+            figures=False, homes_from=str(office), home=home, align="compass"
+        )
         runs[home] = run_evaluate(copy, settings, tmp_path / f"x_{home}", cache, workers=1)
         files = [f.name for f in cache.glob("features-*/*.npz")]
         n_homes = sum(f"{office.name}_images" in f and "copy" not in f for f in files)

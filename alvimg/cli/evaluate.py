@@ -67,7 +67,9 @@ def _mask(ctx, param, value):
     type=click.Choice(ALIGN_MODES),
     default=_E.align,
     show_default=True,
-    help="How current and home views are rotated into one frame.",
+    help="How current and home views are rotated into one frame: both = the heading "
+    "column as a prior, each pair's own rotation where its images determine it (features "
+    "without a heading column); compass = the heading column, strictly.",
 )
 @click.option(
     "--method",

@@ -7,8 +7,9 @@ compasses is off by more. The rotation average over the pairs that the images de
 (:func:`alvimg.pairs.decide.pair_graph`) corrects those compasses, so
 :func:`reverify_under_graph` verifies such pairs again under the graph's headings: each pair
 that the images did not verify alone, between two captures with a graph heading, whose
-graph prior differs from the compass's by more than ``guided_threshold_deg`` (elsewhere the
-second round would repeat the first). Its result replaces the first round's. The pairs are
+graph prior differs from the compass's by more than half of ``compass_tolerance_deg``, the
+half-width of the guided yaw search (a smaller shift leaves the yaw well inside the first
+round's search, which the second would repeat). Its result replaces the first round's. The pairs are
 cached like the first round's, in a folder keyed on the graph's headings.
 """
 
@@ -25,7 +26,7 @@ def graph_pairs(pair_data, home, current, graph, compass_rad, settings) -> list[
     """The unordered pairs ``(i, j)``, i < j, that the second round verifies again."""
     heading = graph.heading_rad
     compass = np.asarray(compass_rad, dtype=float)
-    limit = np.deg2rad(settings.guided_threshold_deg)
+    limit = np.deg2rad(settings.compass_tolerance_deg / 2)
     out = set()
     for h, c in zip(np.asarray(home).tolist(), np.asarray(current).tolist(), strict=True):
         i, j = min(h, c), max(h, c)
