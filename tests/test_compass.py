@@ -172,3 +172,40 @@ def test_both_outvotes_a_disturbed_compass_and_compass_stays_strict(office_datas
         assert not r["compass_disagreement_deg"] or abs(float(r["compass_disagreement_deg"])) <= 15
     assert strict["compass_health"] is None
     assert strict["methods"]["epipolar"]["aae90_deg"] > 5 * m["epipolar"]["aae90_deg"]
+
+
+def test_both_takes_each_pairs_own_rotation_unless_the_graph_outvotes_it():
+    """Six captures, every pair verified: the compass of capture 0 is 30 deg off (the pairs
+    keep their own yaw), one pair's visual yaw is 40 deg wrong (the graph outvotes it), one
+    pair failed (the graph's headings), one is guided and agrees."""
+    from alvimg.pairs.decide import align_both, pair_graph
+
+    rng = np.random.default_rng(0)
+    n = 6
+    truth = rng.uniform(-np.pi, np.pi, n)
+    compass = truth + np.deg2rad(rng.normal(0, 1, n))
+    compass[0] += np.deg2rad(30)
+    home, current = (a.ravel() for a in np.meshgrid(np.arange(n), np.arange(n), indexing="ij"))
+    keep = home != current
+    home, current = home[keep], current[keep]
+    yaw = wrap_pi(truth[current] - truth[home])
+    model = np.full(len(home), "essential", dtype=object)
+    inliers = np.full(len(home), 120)
+    wrong = np.flatnonzero((home == 2) & (current == 3))[0]
+    yaw[wrong] += np.deg2rad(40)
+    failed = np.flatnonzero((home == 4) & (current == 5))[0]
+    model[failed], inliers[failed] = "failed", 0
+    guided = np.flatnonzero((home == 1) & (current == 4))[0]
+    model[guided], inliers[guided] = "guided", 30
+    graph = pair_graph(n, home, current, yaw, model, compass)
+    out = align_both(home, current, EVALUATE_ALIGNMENT, compass, yaw, model, inliers, graph)
+    assert out.status[wrong] == "graph" and out.status[failed] == "graph"
+    assert out.status[guided] == "guided"
+    others = np.setdiff1d(np.arange(len(home)), [wrong, failed, guided])
+    assert (out.status[others] == "features").all() and out.aligned.all()
+    err = np.rad2deg(np.abs(wrap_pi(out.delta_rad - (truth[current] - truth[home]))))
+    assert err.max() < 0.1, err.max()  # the outvoted edge pulls a little (Cauchy)
+    # The pairs with capture 0 disagree with its compass by about 30 deg, and keep their yaw.
+    with0 = (home == 0) & (model != "failed")
+    assert np.all(np.abs(np.rad2deg(out.compass_disagreement_rad[with0])) > 25)
+    assert out.images_decide[others].all() and not out.images_decide[guided]

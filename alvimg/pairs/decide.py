@@ -14,12 +14,14 @@ rules:
   rotation; an estimate that contradicts it is verified again under it), so the rule is
   off there; every other mode verifies with it.
 - :func:`align_both` (``--align both``, evaluate's default): each pair's rotation from its
-  own images where they tell it (status ``features``: the images decided; ``guided``: a
-  compass-guided verification whose yaw agrees with the headings of the graph), else from
-  the headings that the rotation average over the pair graph
+  own images where they tell it and agree with the rest of the graph (status ``features``:
+  verified by the images alone; ``guided``: a compass-guided verification), else from the
+  headings that the rotation average over the pair graph
   (:mod:`alvimg.pairs.rotation_average`) gives both captures (status ``graph``): the pair
   rotations anchored to the compass's robust circular mean, so one capture's wrong compass
-  enters no pair. Without a heading column it is ``features`` alignment.
+  enters no pair. The images outvote the compass; the other pairs' images outvote one pair
+  (a yaw more than :data:`GRAPH_AGREEMENT_DEG` from the graph's, e.g. a repeated structure
+  matched). Without a heading column it is ``features`` alignment.
 """
 
 from __future__ import annotations
@@ -34,8 +36,9 @@ from alvimg.geometry.settings import AlignSettings
 from alvimg.pairs.rotation_average import YawAverage, average_yaws
 
 VISUAL_MODELS = ("rotation", "essential")  # models verified by the images alone
-# A guided yaw this far from the graph's (deg) was searched around a wrong compass.
-GUIDED_AGREEMENT_DEG = 5.0
+# A pair's own yaw this far from the graph's (deg) is outvoted by the other pairs: a guided
+# yaw searched around a wrong compass, or a visual model on a repeated structure.
+GRAPH_AGREEMENT_DEG = 5.0
 
 
 def images_decide(model, n_inliers, settings: AlignSettings):
@@ -122,9 +125,10 @@ def align_both(
     Returns
     -------
     PairAlignment
-        status ``features`` (a visual model), ``guided`` (compass-guided matches whose yaw
-        is within :data:`GUIDED_AGREEMENT_DEG` of the graph's, or the graph has none),
-        ``graph`` (the rotation average's headings), ``not_aligned`` (none of these).
+        status ``features`` (a visual model) or ``guided`` (compass-guided matches), each
+        where its yaw is within :data:`GRAPH_AGREEMENT_DEG` of the graph's or the graph has
+        none for the pair; else ``graph`` (the rotation average's headings), or
+        ``not_aligned`` (no heading either).
     """
     home = np.asarray(home, dtype=np.intp)
     current = np.asarray(current, dtype=np.intp)
@@ -136,9 +140,9 @@ def align_both(
     visual = np.isin(model, VISUAL_MODELS)
     guided = model == "guided"
     agrees = ~np.isfinite(graph_yaw) | (
-        np.abs(wrap_pi(yaw - graph_yaw)) <= np.deg2rad(GUIDED_AGREEMENT_DEG)
+        np.abs(wrap_pi(yaw - graph_yaw)) <= np.deg2rad(GRAPH_AGREEMENT_DEG)
     )
-    from_images = visual | (guided & agrees)
+    from_images = (visual | guided) & agrees
     status = np.where(
         from_images,
         np.where(visual, "features", "guided"),
@@ -149,13 +153,17 @@ def align_both(
     confidence = np.where(
         from_images, feature_confidence(inliers, from_images, settings), aligned * 1.0
     )
-    out = PairAlignment(
-        np.where(aligned, delta, np.nan), aligned, status, model, inliers, confidence
+    return PairAlignment(
+        np.where(aligned, delta, np.nan),
+        aligned,
+        status,
+        model,
+        inliers,
+        confidence,
+        compass_disagreement_rad(home, current, yaw, model, headings_rad),
+        images_decide(model, inliers, settings),
+        graph,
     )
-    out.compass_disagreement_rad = compass_disagreement_rad(home, current, yaw, model, headings_rad)
-    out.images_decide = images_decide(model, inliers, settings)
-    out.graph = graph
-    return out
 
 
 def pair_models_used(alignment: PairAlignment, rotation, translation):
