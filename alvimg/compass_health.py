@@ -34,7 +34,7 @@ def compass_health(ids, heading_rad, graph) -> dict:
     -------
     dict
         ``captures``: id -> ``heading_deg`` (the graph's world heading, [0, 360)),
-        ``offset_deg`` (compass minus graph heading), ``spread_deg``,
+        ``offset_deg`` (compass minus graph heading), ``spread_deg`` (None under 2 pairs),
         ``n_pairs``, ``off`` (bool), for every capture with a compass and an anchored
         heading; ``n_unchecked`` (of them, those without a pair that vouches for their
         offset: a compass that no pair checks), ``n_off``, ``off`` (the ids, worst first),
@@ -55,11 +55,11 @@ def compass_health(ids, heading_rad, graph) -> dict:
         offset = float(wrap_pi(heading[k] - theta[k]))
         mine = implied_offset[node == k]
         n = len(mine)
-        spread = 1.4826 * float(np.median(np.abs(wrap_pi(mine - offset)))) if n else np.nan
+        spread = 1.4826 * float(np.median(np.abs(wrap_pi(mine - offset)))) if n > 1 else np.nan
         captures[ids[k]] = {
             "heading_deg": round(float(np.rad2deg(theta[k]) % 360.0), 3),
             "offset_deg": round(float(np.rad2deg(offset)), 3),
-            "spread_deg": round(float(np.rad2deg(spread)), 3) if n else None,
+            "spread_deg": round(float(np.rad2deg(spread)), 3) if n > 1 else None,
             "n_pairs": n,
             "off": bool(n >= 1 and abs(np.rad2deg(offset)) > OFF_DEG),
         }
@@ -88,11 +88,16 @@ def compass_health(ids, heading_rad, graph) -> dict:
 def health_line(health: dict) -> str:
     """The summary's one line: the captures whose compass is off, and the world anchor."""
     caps = health["captures"]
-    named = ", ".join(
-        f"{c} {caps[c]['offset_deg']:+.1f}° (±{caps[c]['spread_deg']:.1f}°, "
-        f"{caps[c]['n_pairs']} pairs)"
-        for c in health["off"][:LISTED]
-    ) + (" ..." if health["n_off"] > LISTED else "")
+
+    def one(c: str) -> str:
+        v = caps[c]
+        spread = "" if v["spread_deg"] is None else f"±{v['spread_deg']:.1f}°, "
+        return (
+            f"{c} {v['offset_deg']:+.1f}° ({spread}{v['n_pairs']} pair{'s' * (v['n_pairs'] > 1)})"
+        )
+
+    named = ", ".join(one(c) for c in health["off"][:LISTED])
+    named += " ..." if health["n_off"] > LISTED else ""
     se = health["anchor_se_deg"]
     checked = health["n_captures"] - health["n_unchecked"]
     of = f"{checked} checked" + (

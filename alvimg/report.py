@@ -572,6 +572,8 @@ def _markdown(dataset, metrics, settings, field_home, drawn) -> str:
             f"{a['n_fallback_visual']} failed and used the visual compass; median "
             f"{a['median_inliers']:.0f} inliers.",
         ]
+    if metrics.get("compass_health"):  # which captures' compass the pair graph says is off
+        lines += ["", metrics["compass_health"]["summary"] + "."]
     titles = {
         "vector_field": "Homing directions to one home",
         "aae_map": "Error per home position",
