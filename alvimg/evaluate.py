@@ -127,6 +127,12 @@ __all__ = [
 # It costs about 0.6 s of CPU on office_grid's 595 pairs (matching and verification 3.7 ->
 # 4.3 s single-threaded), about 1 s in tools/bench_evaluate.py's cold run (11.5-11.7 ->
 # 12.5-12.6 s CPU over the processes, measured in turn in one window).
+# A pair verified by the images alone on 50 inliers or more keeps its rotation where the
+# compass disagrees (alvimg.pairs.decide.images_decide; not under --align compass). On the
+# 5 x 4 render at 512 px (alvimg render office --nx 5 --ny 4 --width 512 --seed 7) with a
+# compass of 3 deg noise and 6 of 20 captures 25-40 deg off, under --align both: 110 pairs
+# kept their rotation against the compass (29 inliers and up: the weaker ones after the
+# second round under the pair graph's headings), at most 0.72 deg from the true yaw.
 EVALUATE_FEATURES = FeatureSettings(first_octave=0, contrast_threshold=0.016)
 EVALUATE_ALIGNMENT = AlignSettings(
     epipolar_threshold_deg=1.0,
