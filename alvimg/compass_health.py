@@ -20,7 +20,7 @@ EDGE_INLIER_DEG = 5.0  # edges further from the graph's solution do not vouch fo
 LISTED = 8  # captures named in the summary line
 
 
-def compass_health(ids, heading_rad, graph) -> dict:
+def compass_health(ids, heading_rad, graph, used=None) -> dict:
     """The health summary (metrics.json ``compass_health``).
 
     Parameters
@@ -29,6 +29,7 @@ def compass_health(ids, heading_rad, graph) -> dict:
     heading_rad : ndarray (N,), the compass (NaN where none)
     graph : :class:`~alvimg.pairs.rotation_average.YawAverage` (its edges:
         ``heading_j - heading_i``, rad)
+    used : capture indices to report (default: every capture)
 
     Returns
     -------
@@ -51,7 +52,10 @@ def compass_health(ids, heading_rad, graph) -> dict:
     implied = np.concatenate([theta[j[good]] - delta[good], theta[i[good]] + delta[good]])
     implied_offset = wrap_pi(heading[node] - implied)
     captures = {}
-    for k in np.flatnonzero(np.isfinite(heading) & np.isfinite(theta)):
+    known = np.isfinite(heading) & np.isfinite(theta)
+    if used is not None:
+        known &= np.isin(np.arange(len(heading)), used)
+    for k in np.flatnonzero(known):
         offset = float(wrap_pi(heading[k] - theta[k]))
         mine = implied_offset[node == k]
         n = len(mine)
@@ -66,7 +70,7 @@ def compass_health(ids, heading_rad, graph) -> dict:
     off = sorted(
         (c for c, v in captures.items() if v["off"]), key=lambda c: -abs(captures[c]["offset_deg"])
     )
-    anchored = np.isfinite(graph.anchor_se_rad)
+    anchored = known & np.isfinite(graph.anchor_se_rad)
     out = {
         "off_threshold_deg": OFF_DEG,
         "n_captures": len(captures),
@@ -98,6 +102,11 @@ def health_line(health: dict) -> str:
 
     named = ", ".join(one(c) for c in health["off"][:LISTED])
     named += " ..." if health["n_off"] > LISTED else ""
+    if not health["n_edges"]:
+        return (
+            "compass health: not checked (no pair that the images decide); world headings "
+            "from the compass"
+        )
     se = health["anchor_se_deg"]
     checked = health["n_captures"] - health["n_unchecked"]
     of = f"{checked} checked" + (

@@ -373,7 +373,9 @@ def _heading_deltas(settings, dataset, poses, home, current, pair_data, spectra_
     # The rotation average, for compass health (not under the strict compass: its pairs that
     # disagree with the compass were verified again under it, so none can say it is off).
     if pair_data and np.isfinite(column).any() and mode != "compass":
-        graph = pair_graph(len(dataset), home, current, yaw, model, column)
+        graph = pair_graph(
+            len(dataset), home, current, yaw, model, inliers, column, settings.alignment
+        )
     if both:
         alignment = align_both(
             home, current, settings.alignment, column, yaw, model, inliers, graph
@@ -761,7 +763,12 @@ def _metrics(
         ),
         "compass_health": None
         if alignment.graph is None
-        else compass_health(dataset.ids, np.deg2rad(dataset.heading_deg), alignment.graph),
+        else compass_health(
+            dataset.ids,
+            np.deg2rad(dataset.heading_deg),
+            alignment.graph,
+            np.concatenate([sp.home, sp.current]),
+        ),
         "warnings": warnings,
         "settings": asdict(settings),
         "cache_dir": str(cache_dir),

@@ -197,7 +197,7 @@ def test_both_takes_each_pairs_own_rotation_unless_the_graph_outvotes_it():
     model[failed], inliers[failed] = "failed", 0
     guided = np.flatnonzero((home == 1) & (current == 4))[0]
     model[guided], inliers[guided] = "guided", 30
-    graph = pair_graph(n, home, current, yaw, model, compass)
+    graph = pair_graph(n, home, current, yaw, model, inliers, compass, EVALUATE_ALIGNMENT)
     out = align_both(home, current, EVALUATE_ALIGNMENT, compass, yaw, model, inliers, graph)
     assert out.status[wrong] == "graph" and out.status[failed] == "graph"
     assert out.status[guided] == "guided"

@@ -87,12 +87,20 @@ def pair_estimates(pair_data, home, current):
     return yaw, model, inliers
 
 
-def pair_graph(n, home, current, yaw_rad, model, headings_rad) -> YawAverage:
-    """The rotation average over the pairs the images alone verified (each unordered pair
-    once), anchored to ``headings_rad`` (NaN: no compass)."""
+def pair_graph(
+    n, home, current, yaw_rad, model, n_inliers, headings_rad, settings: AlignSettings
+) -> YawAverage:
+    """The rotation average over the pairs whose images decide (:func:`images_decide`; each
+    unordered pair once), anchored to ``headings_rad`` (NaN: no compass).
+
+    Weaker pairs are left out: a graph that rests on one weak pair would move the headings
+    of every pair with those captures (measured: night views against one office_grid home,
+    whose 34 pairs have one visual estimate of 12-49 inliers, alv_matched 5.0 -> 7.3 deg
+    with it in the graph).
+    """
     home = np.asarray(home, dtype=np.intp)
     current = np.asarray(current, dtype=np.intp)
-    visual = np.flatnonzero(np.isin(np.asarray(model, dtype=object), VISUAL_MODELS))
+    visual = np.flatnonzero(images_decide(model, n_inliers, settings))
     # Each unordered pair once, whichever way round it was scored (a --home run: one way).
     key = np.minimum(home, current)[visual] * n + np.maximum(home, current)[visual]
     edges = visual[np.unique(key, return_index=True)[1]]

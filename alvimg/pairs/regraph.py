@@ -63,8 +63,10 @@ def reverify_under_graph(dataset, settings, cache_dir, pair_data, home, current,
     compass = np.deg2rad(dataset.heading_deg)
     if not np.isfinite(compass).any() or not len(pair_data):
         return 0
-    yaw, model, _ = pair_estimates(pair_data, home, current)
-    graph = pair_graph(len(dataset), home, current, yaw, model, compass)
+    yaw, model, inliers = pair_estimates(pair_data, home, current)
+    graph = pair_graph(
+        len(dataset), home, current, yaw, model, inliers, compass, settings.alignment
+    )
     align = pair_verification(settings)
     todo = graph_pairs(pair_data, home, current, graph, compass, settings.alignment)
     if not todo:
