@@ -26,8 +26,10 @@ Where headings are given (a compass), pairs that fail to verify are matched agai
 looser ratio and verified under the compass rotation (:func:`alvimg.geometry.translation.estimate_guided`: a yaw search
 near the compass, the 2-DoF translation by two-point RANSAC), in every mode.
 
-:func:`align_pairs` is the one dispatcher (``alvimg evaluate`` and the online agent): per
-pair the yaw, a status, the model, the inliers and a confidence. A pair whose evidence is too
+:func:`align_pairs` is the dispatcher of the modes that decide pair by pair (``alvimg
+evaluate`` and the online agent): per pair the yaw, a status, the model, the inliers and a
+confidence; ``both``, which needs every pair's rotation at once (the pair graph), is
+:func:`alvimg.pairs.decide.align_both`, called by evaluate beside it. A pair whose evidence is too
 weak (fewer than ``min_inliers`` inliers; a visual compass below ``visual_min_confidence``)
 is *not aligned*: methods that need the rotation give no direction there, instead of a
 fallback of unknown error.
