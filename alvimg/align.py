@@ -2,6 +2,10 @@
 
 ALV homing needs both views in one frame. Modes (``--align``):
 
+- ``both`` (evaluate's default): the compass as a prior and the images where they tell the
+  rotation (:func:`alvimg.pairs.both.align_both`: each pair's own verified rotation, else
+  the headings of a rotation average over the pair graph anchored to the compass); without
+  a heading column it is ``features``.
 - ``compass``: the ``heading`` column of both captures.
 - ``visual``: a rotational image-difference compass (:func:`visual_compass_yaws`): the column
   shift that minimises the sum of squared differences between two panoramas, found for every
@@ -22,8 +26,10 @@ Where headings are given (a compass), pairs that fail to verify are matched agai
 looser ratio and verified under the compass rotation (:func:`alvimg.geometry.translation.estimate_guided`: a yaw search
 near the compass, the 2-DoF translation by two-point RANSAC), in every mode.
 
-:func:`align_pairs` is the one dispatcher (``alvimg evaluate`` and the online agent): per
-pair the yaw, a status, the model, the inliers and a confidence. A pair whose evidence is too
+:func:`align_pairs` is the dispatcher of the modes that decide pair by pair (``alvimg
+evaluate`` and the online agent): per pair the yaw, a status, the model, the inliers and a
+confidence; ``both``, which needs every pair's rotation at once (the pair graph), is
+:func:`alvimg.pairs.both.align_both`, called by evaluate beside it. A pair whose evidence is too
 weak (fewer than ``min_inliers`` inliers; a visual compass below ``visual_min_confidence``)
 is *not aligned*: methods that need the rotation give no direction there, instead of a
 fallback of unknown error.
@@ -44,7 +50,7 @@ from alvimg.errors import AlvimgError
 from alvimg.geometry.ransac import count_confidence
 from alvimg.geometry.settings import AlignSettings
 
-ALIGN_MODES = ("compass", "visual", "features", "none", "truth")
+ALIGN_MODES = ("both", "compass", "visual", "features", "none", "truth")
 
 
 def visual_compass_spectra(
@@ -152,6 +158,8 @@ class PairAlignment:
         1 for given headings (compass, truth, none: trusted as given); for the visual compass
         its normalised correlation; for features ``n / (n + min_inliers)`` of the n inliers
         (0.5 at the acceptance limit), 0 where the estimate failed.
+    compass_disagreement_rad, images_decide, graph : optional
+        What :mod:`alvimg.pairs.decide` and :mod:`alvimg.pairs.both` add (evaluate, every mode with a heading column).
     """
 
     delta_rad: np.ndarray
@@ -160,6 +168,13 @@ class PairAlignment:
     model: np.ndarray
     n_inliers: np.ndarray
     confidence: np.ndarray
+    # Per pair, the images' yaw minus the compass's (rad); NaN where either is unknown.
+    compass_disagreement_rad: np.ndarray | None = None
+    # Per pair, whether the images alone determined the rotation (alvimg.pairs.decide).
+    images_decide: np.ndarray | None = None
+    # The rotation average over the pair graph (alvimg.pairs.rotation_average.YawAverage)
+    # where a heading column exists, else None.
+    graph: object = None
 
 
 def feature_confidence(n_inliers, ok, settings: AlignSettings = AlignSettings()) -> np.ndarray:
@@ -226,6 +241,8 @@ def align_pairs(
         todo = ~ok if settings.visual_fallback else np.zeros(p, bool)
         out.aligned = ok
         out.status[~ok] = NOT_ALIGNED
+    elif mode == "both":
+        raise AlvimgError("align both needs the pair graph: alvimg.pairs.both.align_both")
     elif mode != "visual":
         raise AlvimgError(f"align mode {mode!r} is not one of {', '.join(ALIGN_MODES)}")
     if todo.any():

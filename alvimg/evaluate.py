@@ -19,6 +19,7 @@ import numpy as np
 
 from alvimg import store
 from alvimg.align import ALIGN_MODES
+from alvimg.compass_health import compass_health
 from alvimg.dataset import Dataset
 from alvimg.errors import AlvimgError, DatasetError
 from alvimg.features import FeatureSettings
@@ -33,6 +34,7 @@ from alvimg.pairs.pipeline import (
     features_and_pairs,
     normalise_feature_scales,
 )
+from alvimg.pairs.regraph import reverify_under_graph
 from alvimg.parallel import LazyPool, default_workers
 from alvimg.recipe import (
     ScoringTruth,
@@ -71,9 +73,19 @@ from alvimg.utils import (
 # It costs about 0.6 s of CPU on office_grid's 595 pairs (matching and verification 3.7 ->
 # 4.3 s single-threaded), about 1 s in tools/bench_evaluate.py's cold run (11.5-11.7 ->
 # 12.5-12.6 s CPU over the processes, measured in turn in one window).
+# A pair verified by the images alone on 50 inliers or more keeps its rotation where the
+# compass disagrees (alvimg.pairs.decide.images_decide; not under --align compass). On the
+# 5 x 4 render at 512 px (alvimg render office --nx 5 --ny 4 --width 512 --seed 7) with a
+# compass of 3 deg noise and 6 of 20 captures 25-40 deg off, under --align both: 110 pairs
+# kept their rotation against the compass (29 inliers and up: the weaker ones after the
+# second round under the pair graph's headings), at most 0.72 deg from the true yaw.
 EVALUATE_FEATURES = FeatureSettings(first_octave=0, contrast_threshold=0.016)
 EVALUATE_ALIGNMENT = AlignSettings(
-    epipolar_threshold_deg=1.0, guided_below=100, guided_ratio=0.95, guided_retry_ratio=0.9
+    epipolar_threshold_deg=1.0,
+    guided_below=100,
+    guided_ratio=0.95,
+    guided_retry_ratio=0.9,
+    decisive_inliers=50,  # alvimg.pairs.decide.images_decide (not with --align compass)
 )
 
 
@@ -81,7 +93,7 @@ EVALUATE_ALIGNMENT = AlignSettings(
 class EvaluateSettings:
     """Everything that determines the results of ``alvimg evaluate``; written to metrics.json."""
 
-    align: str = "compass"  # compass | visual | features | none | truth
+    align: str = "both"  # both | compass | visual | features | none | truth
     method: str = "alv_matched"  # the headline homing method (measured best on office_grid)
     methods: tuple[str, ...] = DEFAULT_METHODS  # methods scored side by side ("all" = every one)
     home: str | None = None  # one home capture id; None = every capture is a home in turn
@@ -326,7 +338,11 @@ def _score_methods(settings, dataset, poses, sp, pairs, digest, home_heading, n_
     from alvimg.homing.run import start_homing_result
 
     cur_heading = current_headings(
-        settings.align, home_heading, pairs.delta_rad, poses.heading_rad[sp.current]
+        settings.align,
+        home_heading,
+        pairs.delta_rad,
+        poses.heading_rad[sp.current],
+        dataset.heading_deg,
     )
     truth = ScoringTruth.of(poses, sp.home_list, sp.home, sp.current, true_headings_deg(dataset))
     walk = None
@@ -364,6 +380,8 @@ PAIRS_COLUMNS = (
     "align_status",
     "aligned",
     "align_confidence",
+    "compass_disagreement_deg",
+    "images_decide",
     "n_features_home",
     "n_features_current",
     "n_matches",
@@ -391,6 +409,13 @@ def write_pairs_csv(path, dataset, align, sp: ScoredPairs, pairs, alignment, sco
         return [int(v) for v in np.asarray(values).tolist()]
 
     aligned = np.asarray(alignment.aligned, bool).tolist()
+    p = len(home)
+    disagreement = (
+        np.full(p, np.nan)
+        if alignment.compass_disagreement_rad is None
+        else alignment.compass_disagreement_rad
+    )
+    decide = np.zeros(p, bool) if alignment.images_decide is None else alignment.images_decide
     shared = {
         "home": ids[home].tolist(),
         "current": ids[current].tolist(),
@@ -401,6 +426,8 @@ def write_pairs_csv(path, dataset, align, sp: ScoredPairs, pairs, alignment, sco
         "align_status": list(alignment.status),
         "aligned": ints(alignment.aligned),
         "align_confidence": fmt(alignment.confidence, ".3f"),
+        "compass_disagreement_deg": fmt(np.rad2deg(disagreement), ".3f", np.isfinite(disagreement)),
+        "images_decide": ints(decide),
         "n_features_home": ints(n_feat[home]),
         "n_features_current": ints(n_feat[current]),
         "n_matches": ints(pairs.matches_per_pair),
@@ -457,7 +484,17 @@ def _metrics(
         "homes": [dataset.ids[h] for h in sp.home_list],
         "methods": {name: s.metrics for name, s in scores.items()},
         "return_ratio": rr_used,
-        "align_summary": _align_summary(settings.align, alignment),
+        "align_summary": _align_summary(
+            settings.align, alignment, settings.alignment.compass_tolerance_deg
+        ),
+        "compass_health": None
+        if alignment.graph is None
+        else compass_health(
+            dataset.ids,
+            np.deg2rad(dataset.heading_deg),
+            alignment.graph,
+            np.concatenate([sp.home, sp.current]),
+        ),
         "warnings": warnings,
         "settings": asdict(settings),
         "cache_dir": str(cache_dir),
@@ -491,7 +528,9 @@ def run_evaluate(
     with timer("poses"):
         poses = load_poses(dataset, settings.poses, cache_dir)
     warnings: list[str] = []
-    need_pairs = settings.align == "features" or any(m in MATCH_METHODS for m in settings.methods)
+    need_pairs = settings.align in ("features", "both") or any(
+        m in MATCH_METHODS for m in settings.methods
+    )
     home_only = _only_home(settings, dataset, n_homes)
     preload = None
     if settings.figures:
@@ -527,6 +566,11 @@ def run_evaluate(
         timer.add("match", found.t_match)
         usable = _usable(found, dataset, poses, warnings)
         sp = _scored_pairs(settings, dataset, poses, usable, n_homes, home_only, warnings)
+        if settings.align == "both":
+            with timer("match"):  # weak pairs again, under the pair graph's headings
+                reverify_under_graph(
+                    dataset, settings, cache_dir, found.pair_data, sp.home, sp.current, pool
+                )
         with timer("align"):
             alignment, home_heading = _align(settings, dataset, poses, sp, found.pair_data)
         with timer("home_score"):
@@ -563,7 +607,7 @@ def run_evaluate(
     return EvaluateResult(out_dir, metrics, pairs_csv, report)
 
 
-def _align_summary(mode, alignment) -> dict:
+def _align_summary(mode, alignment, tolerance_deg: float = 15.0) -> dict:
     status, model, n_inliers = alignment.status, alignment.model, alignment.n_inliers
     out = {
         "mode": mode,
@@ -581,6 +625,17 @@ def _align_summary(mode, alignment) -> dict:
                 "median_inliers": float(np.median(n_inliers)) if len(n_inliers) else 0.0,
             }
         )
+    elif mode == "both":
+        out.update(
+            {
+                f"n_{name}": int(np.sum(status == name))
+                for name in ("features", "guided", "graph", "not_aligned")
+            }
+        )
+        # Pairs whose own rotation was kept where it disagrees with the compass.
+        dis = np.abs(np.nan_to_num(alignment.compass_disagreement_rad))
+        kept = (status == "features") & (dis > np.deg2rad(tolerance_deg))
+        out["n_over_compass"] = int(kept.sum())
     elif mode == "visual":
         out["median_confidence"] = (
             float(np.median(alignment.confidence)) if len(status) else float("nan")
@@ -614,8 +669,16 @@ def summary_text(metrics: dict) -> str:
             f"back to a confident visual compass, {a['n_not_aligned']} not aligned; median "
             f"inliers {a['median_inliers']:.0f}"
         )
+    elif a["mode"] == "both":
+        lines.append(
+            f"both alignment: {a['n_features']} pairs by their images ({a['n_over_compass']} "
+            f"of them against the compass), {a['n_guided']} compass-guided, {a['n_graph']} "
+            f"from the pair graph's headings, {a['n_not_aligned']} not aligned"
+        )
     elif a.get("n_not_aligned"):
         lines.append(f"{a['mode']} alignment: {a['n_not_aligned']} of {a['n_pairs']} not aligned")
+    if metrics.get("compass_health"):
+        lines.append(metrics["compass_health"]["summary"])
     if metrics.get("n_same_spot"):
         lines.append(
             f"{metrics['n_same_spot']} pair(s) at the same spot (no true bearing) left out"
