@@ -35,6 +35,7 @@ from alvimg.pairs.pipeline import (
     pair_cache_dir,
     pair_models,
 )
+from alvimg.pairs.select import PairSelection, select_run_pairs
 from alvimg.parallel import LazyPool, default_workers
 from alvimg.scoring import (
     DISTANCE_BANDS_M,
@@ -48,6 +49,7 @@ from alvimg.scoring import (
     return_ratio,
     summarise_errors,
     walk_agents,
+    walk_pairs,
 )
 from alvimg.truth import (
     Poses,
@@ -147,6 +149,7 @@ class EvaluateSettings:
     figures: bool = True  # write the report's figures
     homes_from: str | None = None  # take the homes from this dataset (cross-condition)
     same_spot_m: float = 0.05  # homes_from pairing tolerance; closer pairs are left out
+    selection: PairSelection = field(default_factory=PairSelection)  # the pairs scored
 
     def __post_init__(self) -> None:
         if self.align not in ALIGN_MODES:
@@ -443,9 +446,12 @@ def _usable(found: FeaturesAndPairs, dataset, poses, warnings: list[str]) -> np.
     return usable
 
 
-def _scored_pairs(settings, dataset, poses, usable, n_homes, home_only, warnings) -> ScoredPairs:
+def _scored_pairs(
+    settings, dataset, poses, usable, n_homes, home_only, warnings, chosen=None
+) -> ScoredPairs:
     """Every home with every other usable capture (cross-condition: with every current view),
-    leaving out pairs at one spot."""
+    or the ``chosen`` pairs (``settings.selection``) of usable captures, leaving out pairs at
+    one spot."""
     cap = np.flatnonzero(usable)
     home_cap = cap
     if n_homes is not None:
@@ -463,7 +469,13 @@ def _scored_pairs(settings, dataset, poses, usable, n_homes, home_only, warnings
         home_list = np.array([home_only])
     else:
         home_list = home_cap
-    hh, cc = np.meshgrid(home_list, cap, indexing="ij")
+    if chosen is None:
+        hh, cc = np.meshgrid(home_list, cap, indexing="ij")
+    else:  # the homes and current views that have selected pairs of usable captures
+        hh, cc = (a[usable[chosen[0]] & usable[chosen[1]]] for a in chosen)
+        if home_only is not None and not len(hh):
+            raise DatasetError(f"--home {settings.home}: no selected pair with that home")
+        home_list, cap = np.unique(hh), np.unique(cc)
     keep = hh != cc
     # Two captures at one place have no true bearing between them: such pairs are not scored
     # (in a cross-condition run: each home and the current view at its own spot).
@@ -549,8 +561,6 @@ def _score_methods(settings, dataset, poses, sp, pairs, digest, home_heading, n_
     k_of_home = {int(h): k for k, h in enumerate(sp.home_list)}
     rows_k = np.array([k_of_home[int(h)] for h in home], dtype=np.intp)
     walk = len(sp.current_list) >= 3
-    starts = np.zeros((len(sp.home_list), len(dataset)), bool)
-    starts[rows_k, current] = True
     # The grid's spacing from the current views (cross-condition homes sit on top of them).
     spacing = (
         median_spacing(poses.xy[sp.current_list])
@@ -581,10 +591,9 @@ def _score_methods(settings, dataset, poses, sp, pairs, digest, home_heading, n_
                 compass_metrics(res.extra["psi_rad"], true_headings_deg(dataset), home, current)
             )
         if walk:
-            table = np.full((len(sp.home_list), len(dataset)), np.nan)
-            table[rows_k, current] = np.where(valid, est, np.nan)
-            rr, ca, rr_used = walk_agents(
-                poses.xy, sp.home_list, table, starts, settings.score, spacing_m=spacing
+            bearing = np.where(valid, est, np.nan)
+            rr, ca, rr_used = walk_pairs(
+                poses.xy, sp.home_list, rows_k, current, bearing, settings.score, spacing
             )
             metrics["rr"] = float(rr.mean())
             metrics["ca"] = float(ca.mean())
@@ -698,6 +707,12 @@ def _metrics(
         if n_homes is None
         else {"root": str(Path(settings.homes_from)), "n_homes": int(len(sp.home_list))},
         "n_same_spot": sp.n_same_spot,
+        "pair_selection": {
+            **asdict(settings.selection),
+            "description": settings.selection.describe(),
+            "n_pairs": int(len(sp.home)),
+            "n_homes": int(len(sp.home_list)),
+        },
         "poses": poses.source,
         "align": settings.align,
         "method": settings.method,
@@ -739,6 +754,11 @@ def run_evaluate(
     warnings: list[str] = []
     need_pairs = settings.align == "features" or any(m in MATCH_METHODS for m in settings.methods)
     home_only = _only_home(settings, dataset, n_homes)
+    chosen = None  # the selected pairs, matched and scored instead of every pair
+    if settings.selection.active:
+        chosen = select_run_pairs(
+            settings.selection, dataset, poses.xy, poses.ok, n_homes, home_only
+        )
     preload = None
     if settings.figures:
         import threading
@@ -762,14 +782,17 @@ def run_evaluate(
             allowed=None if n_homes is None else (lambda i, j: i < n_homes <= j),
             executor=pool,
             # One cross-condition home: the other homes' images are not read.
-            indices=None
+            indices=np.unique(np.concatenate(chosen)).tolist()
+            if chosen is not None
+            else None
             if n_homes is None or home_only is None
             else [home_only, *range(n_homes, len(dataset))],
+            pairs=chosen,
         )
         timer.add("features", found.t_features)
         timer.add("match", found.t_match)
         usable = _usable(found, dataset, poses, warnings)
-        sp = _scored_pairs(settings, dataset, poses, usable, n_homes, home_only, warnings)
+        sp = _scored_pairs(settings, dataset, poses, usable, n_homes, home_only, warnings, chosen)
         with timer("align"):
             alignment, home_heading = _align(settings, dataset, poses, sp, found.pair_data)
         with timer("home_score"):
@@ -848,6 +871,12 @@ def summary_text(metrics: dict) -> str:
             f"{star}{name:<12}{m['aae_deg']:>7.1f}°{m['median_deg']:>8.1f}°"
             f"{m['frac_under_45']:>7.2f}{m['frac_under_90']:>7.2f}{rr:>7.2f}{ca:>7.2f}"
             f"{m.get('coverage', 1.0):>7.2f}{m['n_pairs']:>7d}"
+        )
+    selection = metrics.get("pair_selection")
+    if selection and selection["description"] != "every pair":
+        lines.append(
+            f"AAE over the {selection['n_pairs']} selected pairs ({selection['description']}), "
+            f"not every pair"
         )
     a = metrics["align_summary"]
     if a["mode"] == "features":

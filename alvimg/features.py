@@ -112,13 +112,15 @@ class Features:
             )
 
     @classmethod
-    def load(cls, path: Path) -> Features:
+    def load(cls, path: Path, descriptors: bool = True) -> Features:
+        """The features in ``path``; ``descriptors=False`` leaves an ``(N, 0)`` placeholder
+        unread (what a run holds per capture: only matching, from the file, reads them)."""
         with np.load(path) as f:
             w, h = (int(a) for a in f["shape"])
             return cls(
                 f["uv"],
                 f["bearings_cam"],
-                f["descriptors"],
+                f["descriptors"] if descriptors else np.zeros((len(f["uv"]), 0), np.float32),
                 f["size"],
                 f["response"],
                 w,

@@ -203,7 +203,8 @@ def walk_agents(
 
     An agent starts at every start capture and moves in fixed steps along the homing
     direction of its nearest start capture; where that capture has no direction (NaN) the
-    agent stops there, a failure (the abstention contract).
+    agent stops there, a failure (the abstention contract). :func:`walk_pairs` on the
+    table's starts.
 
     Parameters
     ----------
@@ -229,6 +230,44 @@ def walk_agents(
         captures within 1.5 x the spacing), as in the field's use of the term.
     used : dict with the step, radius and limit in metres.
     """
+    table = np.asarray(direction_table, dtype=float)
+    kk, nn = np.nonzero(np.asarray(starts, dtype=bool))
+    return walk_pairs(xy, home_ids, kk, nn, table[kk, nn], settings, spacing_m)
+
+
+_FLOOD_CELLS = 4_000_000  # adjacency entries the catchment flood holds at once
+
+
+def walk_pairs(
+    xy,
+    home_ids,
+    pair_home,
+    pair_current,
+    bearing_rad,
+    settings: ScoreSettings = ScoreSettings(),
+    spacing_m: float | None = None,
+) -> tuple[np.ndarray, np.ndarray, dict]:
+    """:func:`walk_agents` over scored pairs: memory and time in the pairs, not homes x N.
+
+    Parameters
+    ----------
+    xy : ndarray of shape (N, 2)
+        Capture positions (metres).
+    home_ids : ndarray of int, shape (K,)
+    pair_home : ndarray of int, shape (P,)
+        Each start's home, as an index into ``home_ids``.
+    pair_current : ndarray of int, shape (P,)
+        Each start's capture (at most once per home).
+    bearing_rad : ndarray of shape (P,)
+        The homing compass bearing there (rad); NaN where the method gave none.
+    settings, spacing_m : as :func:`walk_agents`.
+
+    Returns
+    -------
+    rr, ca, used : as :func:`walk_agents`. An agent looks up the nearest start of its own home
+    (ties to the lowest capture index) and the catchment grows through those starts only, so
+    a home's figures depend on its own pairs alone.
+    """
     xy = np.asarray(xy, dtype=float)
     known = np.isfinite(xy).all(axis=1)
     spacing = median_spacing(xy) if spacing_m is None else float(spacing_m)
@@ -236,9 +275,7 @@ def walk_agents(
     step = settings.rr_step_m or 0.5 * spacing
     radius = settings.rr_radius_m or 0.5 * spacing
     home_ids = np.asarray(home_ids, dtype=np.intp)
-    table = np.asarray(direction_table, dtype=float)
-    starts = np.asarray(starts, dtype=bool) & known[None]
-    k_n, n = table.shape
+    k_n = len(home_ids)
     used = {
         "step_m": step,
         "radius_m": radius,
@@ -247,11 +284,25 @@ def walk_agents(
     }
     if not step > 0 or not radius > 0:  # all known positions at one place: no step
         return np.full(k_n, np.nan), np.full(k_n, np.nan), used
+    pair_home = np.asarray(pair_home, dtype=np.intp)
+    pair_current = np.asarray(pair_current, dtype=np.intp)
+    bearing_rad = np.asarray(bearing_rad, dtype=float)
+    keep = known[pair_current]
+    order = np.lexsort((pair_current[keep], pair_home[keep]))
+    ph, pc, pb = pair_home[keep][order], pair_current[keep][order], bearing_rad[keep][order]
+    # Each home's starts in one padded row, in capture order (so argmin ties as over N).
+    counts = np.bincount(ph, minlength=k_n)
+    width = int(counts.max(initial=0))
+    slot = np.arange(len(ph)) - np.repeat(np.cumsum(counts) - counts, counts)
+    cap = np.zeros((k_n, width), np.intp)
+    starts = np.zeros((k_n, width), bool)
+    table = np.full((k_n, width), np.nan)
+    cap[ph, slot], starts[ph, slot], table[ph, slot] = pc, True, pb
     home_xy = xy[home_ids][:, None, :]
-    limit = settings.rr_limit * np.linalg.norm(xy[None] - home_xy, axis=-1)  # (K, N)
-    pos = np.broadcast_to(xy[None], (k_n, n, 2)).copy()
-    walked = np.zeros((k_n, n))
-    arrived = np.zeros((k_n, n), bool)
+    limit = settings.rr_limit * np.linalg.norm(xy[cap] - home_xy, axis=-1)  # (K, S)
+    pos = xy[cap]
+    walked = np.zeros((k_n, width))
+    arrived = np.zeros((k_n, width), bool)
     active = starts.copy()
     lookup_penalty = np.where(starts, 0.0, np.inf)  # only scored captures guide the agent
     max_steps = int(np.ceil(np.max(np.where(starts, limit, 0.0), initial=0.0) / step)) + 1
@@ -265,33 +316,49 @@ def walk_agents(
         max_steps = RR_MAX_STEPS
     for _ in range(max_steps):
         # Only the agents still walking (most arrive within a few steps) look up a capture.
-        kk, nn = np.nonzero(active)
+        kk, ss = np.nonzero(active)
         if not len(kk):
             break
-        d = np.linalg.norm(pos[kk, nn][:, None, :] - xy[None], axis=-1)  # (A, N)
+        d = np.linalg.norm(pos[kk, ss][:, None, :] - xy[cap[kk]], axis=-1)  # (A, S)
         bearing = table[kk, np.argmin(d + lookup_penalty[kk], axis=-1)]
         stops = ~np.isfinite(bearing)  # no direction here: the agent stops
-        active[kk[stops], nn[stops]] = False
-        kk, nn, bearing = kk[~stops], nn[~stops], bearing[~stops]
-        pos[kk, nn] += xy_from_compass(bearing) * step
-        walked[kk, nn] += step
-        reached = np.linalg.norm(pos[kk, nn] - home_xy[kk, 0], axis=-1) <= radius
-        arrived[kk[reached], nn[reached]] = True
-        active[kk, nn] = ~reached & (walked[kk, nn] < limit[kk, nn])
-    n_starts = np.maximum(starts.sum(axis=1), 1)
+        active[kk[stops], ss[stops]] = False
+        kk, ss, bearing = kk[~stops], ss[~stops], bearing[~stops]
+        pos[kk, ss] += xy_from_compass(bearing) * step
+        walked[kk, ss] += step
+        reached = np.linalg.norm(pos[kk, ss] - home_xy[kk, 0], axis=-1) <= radius
+        arrived[kk[reached], ss[reached]] = True
+        active[kk, ss] = ~reached & (walked[kk, ss] < limit[kk, ss])
+    n_starts = np.maximum(counts, 1)
     rr = arrived.sum(axis=1) / n_starts
-    # Catchment: flood from home through neighbouring captures that arrived.
-    adjacent = np.linalg.norm(xy[:, None] - xy[None], axis=-1) <= 1.5 * spacing
-    region = np.zeros((k_n, n), bool)
-    region[np.arange(k_n), home_ids] = True
-    for _ in range(n):
-        grown = region | (arrived & ((region.astype(np.int32) @ adjacent) > 0))
-        if np.array_equal(grown, region):
-            break
-        region = grown
-    region[np.arange(k_n), home_ids] = False
+    region = _catchment(xy, home_ids, cap, starts, arrived, 1.5 * spacing)
     ca = region.sum(axis=1) / n_starts
     return rr, ca, used
+
+
+def _catchment(xy, home_ids, cap, starts, arrived, reach_m) -> np.ndarray:
+    """(K, S) bool: the arrived starts connected to home through starts that arrived, a step
+    between captures at most ``reach_m`` apart (a flood from home, homes in chunks)."""
+    k_n, width = cap.shape
+    region = np.zeros((k_n, width), bool)
+    chunk = max(1, _FLOOD_CELLS // (width + 1) ** 2)
+    for lo in range(0, k_n, chunk):
+        hi = min(k_n, lo + chunk)
+        nodes = np.concatenate([home_ids[lo:hi, None], cap[lo:hi]], axis=1)  # home first
+        present = np.concatenate([np.ones((hi - lo, 1), bool), starts[lo:hi]], axis=1)
+        p = xy[nodes]
+        adjacent = np.linalg.norm(p[:, :, None] - p[:, None, :], axis=-1) <= reach_m
+        adjacent &= present[:, :, None] & present[:, None, :]
+        can = np.concatenate([np.zeros((hi - lo, 1), bool), arrived[lo:hi]], axis=1)
+        grown = np.zeros_like(can)
+        grown[:, 0] = True
+        while True:
+            nxt = grown | (can & (grown[:, :, None] & adjacent).any(axis=1))
+            if np.array_equal(nxt, grown):
+                break
+            grown = nxt
+        region[lo:hi] = grown[:, 1:] & (cap[lo:hi] != home_ids[lo:hi, None])
+    return region
 
 
 def compass_metrics(psi_rad, true_heading_deg, home, current) -> dict:

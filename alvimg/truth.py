@@ -219,10 +219,21 @@ def median_spacing(xy) -> float:
     Unknown (NaN) positions are ignored, and so are repeated captures at one place (their
     zero distance is no spacing); 0.0 when fewer than two distinct places are known.
     """
+    from scipy.spatial import cKDTree
+
     xy = np.asarray(xy, dtype=float)
     xy = xy[np.isfinite(xy).all(axis=1)]
-    d = np.linalg.norm(xy[:, None] - xy[None], axis=-1)
-    d[d <= COINCIDENT_M] = np.inf
-    nearest = d.min(axis=1, initial=np.inf)
+    if len(xy) < 2:
+        return 0.0
+    tree = cKDTree(xy)
+    k = min(len(xy), 8)
+    while True:  # the k nearest through the tree, measured exactly; more while all coincide
+        _, near = tree.query(xy, k=k)
+        d = np.linalg.norm(xy[:, None] - xy[near], axis=-1)
+        d[d <= COINCIDENT_M] = np.inf
+        nearest = d.min(axis=1)
+        if k == len(xy) or np.isfinite(nearest).all():
+            break
+        k = min(len(xy), 4 * k)
     nearest = nearest[np.isfinite(nearest)]
     return float(np.median(nearest)) if len(nearest) else 0.0

@@ -29,6 +29,7 @@ from alvimg.features import FeatureSettings
 from alvimg.geometry.settings import AlignSettings
 from alvimg.homing import METHOD_INFO, METHODS
 from alvimg.pairs.matching import MatchSettings
+from alvimg.pairs.select import PairSelection, read_home_ids
 
 _E, _F, _M, _S = EvaluateSettings(), EVALUATE_FEATURES, MatchSettings(), ScoreSettings()
 
@@ -41,6 +42,10 @@ def _fields(options: dict, cls) -> dict:
 
 def _poses(ctx, param, value):
     return value if value in ("given", "colmap") else str(Path(value))
+
+
+def _homes(ctx, param, value):
+    return read_home_ids(value) if value else ()
 
 
 def _mask(ctx, param, value):
@@ -87,6 +92,39 @@ def _mask(ctx, param, value):
     + ".",
 )
 @click.option("--home", default=None, help="Score one home capture id [default: every capture].")
+@click.option(
+    "--max-pair-distance",
+    "max_distance_m",
+    type=click.FloatRange(0.0, min_open=True),
+    default=None,
+    help="Score only pairs at most this far apart (metres, on the --poses positions; a "
+    "KD-tree): the work grows with the pairs, not the square of the captures.",
+)
+@click.option(
+    "--home-every",
+    type=click.IntRange(min=1),
+    default=None,
+    help="Homes are every K-th capture (0, K, 2K, ... in captures.csv order).",
+)
+@click.option(
+    "--homes",
+    default=None,
+    callback=_homes,
+    help="Homes by id: ID,ID,... or a file of ids, one a line (with --home-every: both).",
+)
+@click.option(
+    "--window-s",
+    type=click.FloatRange(0.0, min_open=True),
+    default=None,
+    help="Score only current views whose t is within this many seconds of the home's.",
+)
+@click.option(
+    "--window-m",
+    type=click.FloatRange(0.0, min_open=True),
+    default=None,
+    help="Score only current views within this path length (metres, along the captures in "
+    "order) of the home.",
+)
 @click.option(
     "--poses",
     default=_E.poses,
@@ -252,9 +290,15 @@ def evaluate(source, out, cache, homes_from, workers, scheduler, match_max_featu
     matching = MatchSettings(max_features=match_max_features, **_fields(options, MatchSettings))
     alignment = replace(EVALUATE_ALIGNMENT, **_fields(options, AlignSettings))
     score = ScoreSettings(**_fields(options, ScoreSettings))
+    selection = PairSelection(**_fields(options, PairSelection))
     options["methods"] = (options["methods"],)
     settings = EvaluateSettings(
-        features=features, matching=matching, alignment=alignment, score=score, **options
+        features=features,
+        matching=matching,
+        alignment=alignment,
+        score=score,
+        selection=selection,
+        **options,
     )
     src = list(source) if len(source) > 1 else source[0]
     if len(source) == 1 and _is_log(src):  # a robot log: imported once, into the stage cache

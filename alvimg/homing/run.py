@@ -116,17 +116,32 @@ def homing_result(name: str, pairs, cache_dir, digest: str, executor=None):
     """Method ``name``'s :class:`~alvimg.homing.HomingResult` for ``pairs``, cached on disk
     under their :func:`pairs_digest` ``digest``.
 
-    A method that takes an ``executor`` (``epipolar``) solves its batches on it.
+    A method that takes an ``executor`` (``epipolar``) solves its batches on it; any other
+    solves a large set (:data:`~alvimg.homing.chunks.CHUNK_PAIRS` pairs or more) there in
+    chunks (:func:`~alvimg.homing.chunks.homing_in_chunks`: the same answers).
     """
     from alvimg.homing import METHODS
+    from alvimg.homing.chunks import homing_in_chunks
 
     path = homing_cache_file(name, digest, cache_dir)
     res = _load_homing(path, len(pairs))
     if res is None:
         fn = METHODS[name]
-        res = fn(pairs, executor=executor) if _uses_pool(name, executor) else fn(pairs)
+        if _uses_pool(name, executor):
+            res = fn(pairs, executor=executor)
+        elif _in_chunks(pairs, executor):
+            res = homing_in_chunks(name, pairs, executor)
+        else:
+            res = fn(pairs)
         _save_homing(path, res)
     return res
+
+
+def _in_chunks(pairs, executor) -> bool:
+    """Whether a method without an executor of its own solves ``pairs`` in chunks there."""
+    from alvimg.homing.chunks import CHUNK_PAIRS
+
+    return executor is not None and len(pairs) >= CHUNK_PAIRS
 
 
 def _uses_pool(name: str, executor) -> bool:
@@ -151,7 +166,8 @@ def start_homing_result(name: str, pairs, cache_dir, digest: str, executor=None)
     from functools import partial
 
     run = partial(homing_result, name, pairs, cache_dir, digest, executor)
-    if not _uses_pool(name, executor) or homing_cache_file(name, digest, cache_dir).is_file():
+    on_executor = _uses_pool(name, executor) or _in_chunks(pairs, executor)
+    if not on_executor or homing_cache_file(name, digest, cache_dir).is_file():
         return run
     start = getattr(executor, "start", None)  # a LazyPool forks its workers here, not in the
     if start is not None:  # thread (a fork copies only the thread that forks)
@@ -165,6 +181,13 @@ def start_homing_result(name: str, pairs, cache_dir, digest: str, executor=None)
 def panorama_store(dataset):
     """The dataset's grey panoramas for holistic methods, read once each when first needed."""
     from alvimg.homing import PanoramaStore
+
+    paths = tuple(str(dataset.image_path(i)) for i in range(len(dataset)))
+    # A partial, not a lambda: chunks of pairs travel to workers with their store.
+    return PanoramaStore(functools.partial(_read_panorama, paths), dataset.projection)
+
+
+def _read_panorama(paths: tuple[str, ...], i: int):
     from alvimg.loading import read_image
 
-    return PanoramaStore(lambda i: read_image(dataset.image_path(i)), dataset.projection)
+    return read_image(paths[i])

@@ -91,6 +91,7 @@ def features_and_pairs(
     allowed=None,
     executor=None,
     indices=None,
+    pairs=None,
 ):
     """Features of every capture and the verified pairs between them, on one worker pool.
 
@@ -117,6 +118,14 @@ def features_and_pairs(
     indices : iterable of int, optional
         Only these captures are read and take part (e.g. one cross-condition ``--home`` and
         the current views); the others get no features. None = every capture.
+    pairs : tuple of two int arrays (home, current), optional
+        Only these pairs (either way round) are matched, e.g. a
+        :func:`~alvimg.pairs.select.select_pairs` selection; the work is then in the pairs,
+        not the square of the captures. None = every pair (narrowed by ``home`` and
+        ``allowed``).
+
+    The features returned hold no descriptors (an ``(N, 0)`` placeholder, see
+    :meth:`~alvimg.features.Features.load`): the workers read them from the feature files.
     executor : a ``concurrent.futures``-style executor to run on instead of a process pool
         of ``workers`` (:class:`alvimg.parallel.LazyPool`, or ``alvimg.sweep.runner.DaskBackend.executor()``:
         a Dask cluster); the caller shuts it down (this function does only on an error).
@@ -141,15 +150,17 @@ def features_and_pairs(
     prior_rad = pair_prior(dataset, settings)
     if pair_ok is not None:
         cache = PairCache(dataset, pair_cache_dir(dataset, settings, cache_dir), plan.keys)
-    ready: list[int] = []  # captures with features that take part in pairs
+    ready: dict[int, None] = {}  # captures with features that take part in pairs, in order
+    partners = None if pairs is None else _partners(*pairs)
 
     def new_pairs(i: int) -> list[tuple[int, int]]:
         """Load capture i's features; the uncached pairs it completes with earlier ones."""
-        f = features[i] = Features.load(plan.files[i])
+        f = features[i] = Features.load(plan.files[i], descriptors=False)
         if cache is None or len(f) < MIN_KEYPOINTS or not pair_ok[i]:
             return []
         todo = []
-        for j in ready:
+        others = ready if partners is None else [j for j in partners.get(i, ()) if j in ready]
+        for j in others:
             pair = (min(i, j), max(i, j))
             if (home is not None and home not in pair) or (allowed and not allowed(*pair)):
                 continue
@@ -158,7 +169,7 @@ def features_and_pairs(
                 todo.append(pair)
             else:
                 pair_data.add(*pair, pm)
-        ready.append(i)
+        ready[i] = None
         return todo
 
     extract = partial(extract_to_cache, projection=dataset.projection, settings=settings.features)
@@ -234,6 +245,16 @@ def features_and_pairs(
         t_features,
         clock.elapsed() - t_features,
     )
+
+
+def _partners(home, current) -> dict[int, list[int]]:
+    """Capture -> the captures it is paired with (either way round), in capture order."""
+    a = np.concatenate([home, current]).tolist()
+    b = np.concatenate([current, home]).tolist()
+    out: dict[int, set[int]] = {}
+    for i, j in zip(a, b, strict=True):
+        out.setdefault(i, set()).add(j)
+    return {i: sorted(js) for i, js in out.items()}
 
 
 def match_arrays(home, current, pair_data: PairStore):
