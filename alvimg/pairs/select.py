@@ -64,7 +64,7 @@ class PairSelection:
         """One line for the summary: what the selection keeps."""
         parts = []
         if self.home_every is not None:
-            parts.append(f"homes every {self.home_every}th capture")
+            parts.append(f"a home every {self.home_every} captures")
         if self.homes:
             parts.append(f"{len(self.homes)} listed home(s)")
         if self.max_distance_m is not None:
