@@ -227,6 +227,7 @@ def test_bad_selection_is_one_error_line(grid_runs, tmp_path):
     for args, match in (
         (["--homes", "x01_y00,nope"], "no capture 'nope'"),
         (["--window-s", "2"], "needs a t"),
+        (["--max-pair-distance", "0.1"], "keeps no pair"),
     ):
         result = CliRunner().invoke(
             cli, ["evaluate", str(root), "--no-figures", "-o", str(tmp_path), *args]

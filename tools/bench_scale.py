@@ -14,7 +14,8 @@ an empty cache; no figures) as a separate process and prints, per size:
 - wall and CPU seconds (the CLI and its worker processes);
 - peak RSS: the largest sum over the process tree (sampled every 0.1 s with psutil), and the
   largest single process (``getrusage`` of a wrapper process, exact);
-- the pairs scored;
+- the pairs scored, the headline method's AAE, and the 1-minute load average before the run
+  (other jobs stretch the wall time; the CPU time moves less);
 
 then the fitted exponent (least squares on log-log) of wall time, CPU time and peak RSS
 against the captures. Where M <= ``--all-pairs-up-to`` the all-pairs run (every ordered
@@ -150,7 +151,7 @@ def main() -> None:
     common = ["-j", str(a.workers), *a.extra]
     head = (
         f"{'captures':>8} {'run':>10} {'pairs':>8} {'wall s':>8} {'cpu s':>8} "
-        f"{'tree RSS MB':>11} {'proc RSS MB':>11} {'AAE':>6}"
+        f"{'tree RSS MB':>11} {'proc RSS MB':>11} {'AAE':>6} {'load':>5}"
     )
     print(head, flush=True)
     rows = {}
@@ -159,12 +160,13 @@ def main() -> None:
         if m <= a.all_pairs_up_to:
             runs.append(("all pairs", []))
         for name, opts in runs:
+            load = os.getloadavg()[0]  # other jobs on the machine stretch the wall time
             r = evaluate(folders[m], [*common, *opts])
             rows[(m, name)] = r
             print(
                 f"{m:>8} {name:>10} {r['pairs']:>8} {r['wall_s']:>8.1f} {r['cpu_s']:>8.1f} "
                 f"{r['tree_rss_mb']:>11.0f} {r['max_process_rss_mb']:>11.0f} "
-                f"{r['aae_deg']:>5.1f}°",
+                f"{r['aae_deg']:>5.1f}° {load:>5.1f}",
                 flush=True,
             )
     fit = [m for m in sizes if (m, "radius") in rows]

@@ -215,6 +215,12 @@ def select_run_pairs(selection: PairSelection, dataset, xy, ok, n_homes=None, ho
         homes, currents = cap[cap < n_homes], cap[cap >= n_homes]
     if home_only is not None:
         homes = np.array([home_only], np.intp) if ok[home_only] else np.zeros(0, np.intp)
-    return select_pairs(
+    home, current = select_pairs(
         selection, dataset.ids, xy, dataset.t, homes, currents, source=str(dataset.root)
     )
+    if not len(home):
+        raise DatasetError(
+            f"{dataset.root}: the pair selection ({selection.describe()}) keeps no pair of "
+            f"captures with a position"
+        )
+    return home, current
