@@ -85,9 +85,15 @@ def layout(m: int) -> tuple[int, float, float]:
 
 
 def render(m: int, renders: Path, workers: int, seed: int) -> Path:
-    """The random layout of ``m`` captures (rendered now unless already in ``renders``)."""
+    """The random layout of ``m`` captures (rendered now unless a finished render of them is
+    in ``renders``: its folder holds render.json and a captures.csv of ``m`` rows)."""
     rooms, lx, ly = layout(m)
-    folder = renders / f"office_random_{m}"
+    folder = renders / f"office_random_{m}_seed{seed}"
+    captures = folder / "captures.csv"
+    if (folder / "render.json").is_file() and captures.is_file():
+        if len(captures.read_text().splitlines()) == m + 1:  # a finished render: reused
+            print(f"# {m} captures: {rooms} room(s) of {lx} x {ly} m in {folder} (reused)")
+            return folder
     args = ["--rooms", str(rooms), "--room", str(lx), str(ly), "2.7", "--layout", "random"]
     args += ["--n-random", str(m), "--min-separation", "0.5", "--width", "512"]
     args += ["--seed", str(seed), "-j", str(workers), "-o", str(folder)]
