@@ -35,6 +35,7 @@ from alvimg.pairs.pipeline import (
     normalise_feature_scales,
 )
 from alvimg.pairs.regraph import reverify_under_graph
+from alvimg.pairs.select import SelectionSettings, select_run_pairs
 from alvimg.parallel import LazyPool, default_workers
 from alvimg.recipe import (
     ScoringTruth,
@@ -106,6 +107,7 @@ class EvaluateSettings:
     figures: bool = True  # write the report's figures
     homes_from: str | None = None  # take the homes from this dataset (cross-condition)
     same_spot_m: float = 0.05  # homes_from pairing tolerance; closer pairs are left out
+    selection: SelectionSettings = field(default_factory=SelectionSettings)  # the pairs scored
 
     def __post_init__(self) -> None:
         if self.align not in ALIGN_MODES:
@@ -233,9 +235,12 @@ def _usable(found: FeaturesAndPairs, dataset, poses, warnings: list[str]) -> np.
     return usable
 
 
-def _scored_pairs(settings, dataset, poses, usable, n_homes, home_only, warnings) -> ScoredPairs:
+def _scored_pairs(
+    settings, dataset, poses, usable, n_homes, home_only, warnings, chosen=None
+) -> ScoredPairs:
     """Every home with every other usable capture (cross-condition: with every current view),
-    leaving out pairs at one spot."""
+    or the ``chosen`` pairs (``settings.selection``) of usable captures, leaving out pairs at
+    one spot."""
     cap = np.flatnonzero(usable)
     home_cap = cap
     if n_homes is not None:
@@ -253,7 +258,13 @@ def _scored_pairs(settings, dataset, poses, usable, n_homes, home_only, warnings
         home_list = np.array([home_only])
     else:
         home_list = home_cap
-    hh, cc = np.meshgrid(home_list, cap, indexing="ij")
+    if chosen is None:
+        hh, cc = np.meshgrid(home_list, cap, indexing="ij")
+    else:  # the homes and current views that have selected pairs of usable captures
+        hh, cc = (a[usable[chosen[0]] & usable[chosen[1]]] for a in chosen)
+        if home_only is not None and not len(hh):
+            raise DatasetError(f"--home {settings.home}: no selected pair with that home")
+        home_list, cap = np.unique(hh), np.unique(cc)
     keep = hh != cc
     # Two captures at one place have no true bearing between them: such pairs are not scored
     # (in a cross-condition run: each home and the current view at its own spot).
@@ -478,6 +489,12 @@ def _metrics(
         if n_homes is None
         else {"root": str(Path(settings.homes_from)), "n_homes": int(len(sp.home_list))},
         "n_same_spot": sp.n_same_spot,
+        "pair_selection": {
+            **asdict(settings.selection),
+            "description": settings.selection.describe(),
+            "n_pairs": int(len(sp.home)),
+            "n_homes": int(len(sp.home_list)),
+        },
         "poses": poses.source,
         "align": settings.align,
         "method": settings.method,
@@ -532,6 +549,11 @@ def run_evaluate(
         m in MATCH_METHODS for m in settings.methods
     )
     home_only = _only_home(settings, dataset, n_homes)
+    chosen = None  # the selected pairs, matched and scored instead of every pair
+    if settings.selection.active:
+        chosen = select_run_pairs(
+            settings.selection, dataset, poses.xy, poses.ok, n_homes, home_only
+        )
     preload = None
     if settings.figures:
         import threading
@@ -544,20 +566,25 @@ def run_evaluate(
     pool = LazyPool(workers) if executor is None else executor
     ctx = _Run(timer, cache_dir, pool, need_pairs)
     try:
-        selection = PairSelection(
+        if chosen is not None:  # only the selected pairs' captures are read
+            indices = np.unique(np.concatenate(chosen)).tolist()
+        elif n_homes is not None and home_only is not None:
+            # One cross-condition home: the other homes' images are not read.
+            indices = [home_only, *range(n_homes, len(dataset))]
+        else:
+            indices = None
+        reading = PairSelection(
             poses.ok if need_pairs else None,
             home_only,
             None if n_homes is None else (lambda i, j: i < n_homes <= j),
-            # One cross-condition home: the other homes' images are not read.
-            None
-            if n_homes is None or home_only is None
-            else [home_only, *range(n_homes, len(dataset))],
+            indices,
+            chosen,
         )
         found = features_and_pairs(
             dataset,
             settings,
             cache_dir,
-            selection,
+            reading,
             workers,
             executor=pool,
             started=preload.start if preload is not None else None,
@@ -565,7 +592,7 @@ def run_evaluate(
         timer.add("features", found.t_features)
         timer.add("match", found.t_match)
         usable = _usable(found, dataset, poses, warnings)
-        sp = _scored_pairs(settings, dataset, poses, usable, n_homes, home_only, warnings)
+        sp = _scored_pairs(settings, dataset, poses, usable, n_homes, home_only, warnings, chosen)
         if settings.align == "both":
             with timer("match"):  # weak pairs again, under the pair graph's headings
                 reverify_under_graph(
@@ -660,6 +687,12 @@ def summary_text(metrics: dict) -> str:
             f"{star}{name:<12}{m['aae_deg']:>7.1f}°{m['median_deg']:>8.1f}°"
             f"{m['frac_under_45']:>7.2f}{m['frac_under_90']:>7.2f}{rr:>7.2f}{ca:>7.2f}"
             f"{m.get('coverage', 1.0):>7.2f}{m['n_pairs']:>7d}"
+        )
+    selection = metrics.get("pair_selection")
+    if selection and selection["description"] != "every pair":
+        lines.append(
+            f"AAE over the {selection['n_pairs']} selected pairs ({selection['description']}), "
+            f"not every pair"
         )
     a = metrics["align_summary"]
     if a["mode"] == "features":

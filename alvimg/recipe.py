@@ -32,7 +32,7 @@ from alvimg.scoring import (
     ScoreSettings,
     abstention_metrics,
     compass_metrics,
-    walk_agents,
+    walk_pairs,
 )
 from alvimg.truth import true_bearings, true_headings_deg
 
@@ -206,7 +206,8 @@ def current_headings(mode: str, home_heading, delta, reference_current, heading_
 
 @dataclass(frozen=True)
 class WalkGrid:
-    """Where the return-ratio agents walk (:func:`alvimg.scoring.walk_agents`)."""
+    """Where the return-ratio agents walk (:func:`alvimg.scoring.walk_pairs`: memory and
+    time in the scored pairs, not homes x captures)."""
 
     xy: np.ndarray  # (G, 2) positions of the grid's captures (metres)
     homes: np.ndarray  # (K,) grid index of each home
@@ -275,9 +276,6 @@ def score_methods(
     home, current = truth.home, truth.current
     k_of_home = {int(h): k for k, h in enumerate(truth.home_list)}
     rows_k = np.array([k_of_home[int(h)] for h in home], dtype=np.intp)
-    if walk is not None:
-        starts = np.zeros((len(truth.home_list), len(walk.xy)), bool)
-        starts[rows_k, walk.current] = True
     finish = {}
     for name in names:
         with clock(name):
@@ -300,10 +298,14 @@ def score_methods(
                     compass_metrics(res.extra["psi_rad"], truth.true_heading_deg, home, current)
                 )
             if walk is not None:
-                table = np.full((len(truth.home_list), len(walk.xy)), np.nan)
-                table[rows_k, walk.current] = np.where(valid, est, np.nan)
-                rr, ca, rr_used = walk_agents(
-                    walk.xy, walk.homes, table, starts, score_settings, spacing_m=walk.spacing_m
+                rr, ca, rr_used = walk_pairs(
+                    walk.xy,
+                    walk.homes,
+                    rows_k,
+                    walk.current,
+                    np.where(valid, est, np.nan),
+                    score_settings,
+                    walk.spacing_m,
                 )
                 metrics["rr"] = float(rr.mean())
                 metrics["ca"] = float(ca.mean())

@@ -96,6 +96,22 @@ class PairSelection:
     home: int | None = None  # only pairs with this capture (``--home``); None = every pair
     allowed: Callable[[int, int], bool] | None = None  # only pairs i < j it accepts
     indices: list[int] | None = None  # only these captures are read; None = every capture
+    # Only these pairs (home, current), either way round, e.g. an alvimg.pairs.select
+    # selection: the work is then in the pairs, not the square of the captures.
+    pairs: tuple[np.ndarray, np.ndarray] | None = None
+
+    def partners(self) -> dict[int, list[int]] | None:
+        """Capture -> the captures :attr:`pairs` pairs it with, in capture order (None: any)."""
+        if self.pairs is None:
+            return None
+        out: dict[int, set[int]] = {}
+        for i, j in zip(
+            np.concatenate(self.pairs).tolist(),
+            np.concatenate(self.pairs[::-1]).tolist(),
+            strict=True,
+        ):
+            out.setdefault(i, set()).add(j)
+        return {i: sorted(js) for i, js in out.items()}
 
     def wants(self, i: int, j: int) -> bool:
         """Whether the pair (i, j), i < j, is matched."""
@@ -134,6 +150,9 @@ def features_and_pairs(
     started : callable, optional
         Called once the workers are running (no process is forked after it) if they have any
         work, so it may start threads, e.g. to preload the report's imports meanwhile.
+
+    The features returned hold no descriptors (an ``(N, 0)`` placeholder, see
+    :meth:`~alvimg.features.Features.load`): the workers read them from the feature files.
     """
     from alvimg.parallel import worker_pool
 
@@ -171,7 +190,8 @@ class _FeaturesAndPairsRun:
             self.cache = PairCache(dataset, folder, self.plan.keys)
         self.prior_rad = pair_prior(dataset, settings)
         self.feature_file = {i: str(path) for i, path in self.plan.files.items()}
-        self.ready: list[int] = []  # captures with features that take part in pairs
+        self.ready: dict[int, None] = {}  # captures with features that take part in pairs
+        self.partners = selection.partners()
         self.pending: dict = {}  # future -> ("features", capture) or ("pairs", None)
         self.t_features = 0.0
 
@@ -204,11 +224,14 @@ class _FeaturesAndPairsRun:
         """Load capture i's features; the uncached pairs it completes with earlier ones."""
         from alvimg.features import Features
 
-        f = self.features[i] = Features.load(self.plan.files[i])
+        f = self.features[i] = Features.load(self.plan.files[i], descriptors=False)
         if self.cache is None or len(f) < MIN_KEYPOINTS or not self.selection.pair_ok[i]:
             return []
         todo = []
-        for j in self.ready:
+        others = self.ready
+        if self.partners is not None:
+            others = [j for j in self.partners.get(i, ()) if j in self.ready]
+        for j in others:
             pair = (min(i, j), max(i, j))
             if not self.selection.wants(*pair):
                 continue
@@ -217,7 +240,7 @@ class _FeaturesAndPairsRun:
                 todo.append(pair)
             else:
                 self.pair_data.add(*pair, pm)
-        self.ready.append(i)
+        self.ready[i] = None
         return todo
 
     def submit_pairs(self, pairs) -> None:
@@ -272,6 +295,16 @@ class _FeaturesAndPairsRun:
             self.t_features,
             self.clock.elapsed() - self.t_features,
         )
+
+
+def _partners(home, current) -> dict[int, list[int]]:
+    """Capture -> the captures it is paired with (either way round), in capture order."""
+    a = np.concatenate([home, current]).tolist()
+    b = np.concatenate([current, home]).tolist()
+    out: dict[int, set[int]] = {}
+    for i, j in zip(a, b, strict=True):
+        out.setdefault(i, set()).add(j)
+    return {i: sorted(js) for i, js in out.items()}
 
 
 def match_arrays(home, current, pair_data: PairStore):
