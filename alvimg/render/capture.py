@@ -40,6 +40,7 @@ from alvimg.render.raycast import (
     render_panorama,
 )
 from alvimg.render.scene import Scene, load_mesh_scene
+from alvimg.render.street import StreetSettings, street_scene
 from alvimg.render.walls import WallsSettings, walls_scene
 from alvimg.utils import (
     atomic_path,
@@ -51,8 +52,8 @@ from alvimg.utils import (
     settings_hash,
 )
 
-LAYOUTS = ("grid", "random", "csv")
-HEADINGS = ("random", "fixed", "given")
+LAYOUTS = ("grid", "random", "csv", "line")
+HEADINGS = ("random", "fixed", "given", "travel")
 IMAGE_FORMATS = ("jpg", "png")
 STATE_FILE = "render.json"
 
@@ -73,14 +74,16 @@ class MeshSettings:
             object.__setattr__(self, "floor_xy", tuple(float(a) for a in self.floor_xy))
 
 
-SceneSettings = OfficeSettings | WallsSettings | MeshSettings
+SceneSettings = OfficeSettings | WallsSettings | MeshSettings | StreetSettings
 
 
 @dataclass(frozen=True)
 class CaptureSettings:
     """Where the captures stand, which way they face, and how the files are written."""
 
-    layout: str = "grid"  # "grid", "random" (free floor) or "csv" (positions_csv)
+    # "grid", "random" (free floor), "csv" (positions_csv) or "line": nx captures from
+    # origin_xy along heading_deg, steps of spacing x U(1 - step_jitter, 1 + step_jitter)
+    layout: str = "grid"
     nx: int = 7  # grid columns (along x)
     ny: int = 5  # grid rows (along y)
     spacing: float = 0.5  # grid spacing, metres
@@ -92,9 +95,15 @@ class CaptureSettings:
     # metres: every pair of random captures at most this far apart (None = no bound): a
     # room-scale cluster in which each pair is min_separation to max_pair_distance apart
     max_pair_distance: float | None = field(default=None, metadata={"omit_default": True})
+    step_jitter: float = field(default=0.5, metadata={"omit_default": True})  # line steps
+    # metres, sd of a line capture's sideways offset from the line (a walker's sway)
+    sway: float = field(default=0.0, metadata={"omit_default": True})
     positions_csv: str | None = None  # CSV with x, y (and optional id, heading, z) columns
-    headings: str = "random"  # "random", "fixed" (heading_deg) or "given" (CSV heading column)
+    # "random", "fixed" (heading_deg), "given" (CSV heading column) or "travel": a line's
+    # direction (heading_deg) plus Gaussian turns of sd turn_deg (the walker looks ahead)
+    headings: str = "random"
     heading_deg: float = 0.0  # the fixed heading, degrees clockwise from north
+    turn_deg: float = field(default=3.0, metadata={"omit_default": True})
     camera_height: float | None = None  # metres above the floor; None = the scene's default
     clearance: float = 0.35  # metres: no geometry this close around the camera's column
     compass_noise_deg: float = 2.0  # sd of the simulated compass's error, degrees
@@ -114,6 +123,13 @@ class CaptureSettings:
             raise AlvimgError(f"headings={self.headings!r} must be one of {HEADINGS}")
         if self.headings == "given" and self.layout != "csv":
             raise AlvimgError("headings='given' needs layout='csv' with a heading column")
+        if self.headings == "travel" and self.layout != "line":
+            raise AlvimgError("headings='travel' needs layout='line'")
+        if not 0 <= self.step_jitter < 1 or self.sway < 0 or self.turn_deg < 0:
+            raise AlvimgError(
+                f"step_jitter={self.step_jitter} must be in [0, 1), sway={self.sway} and "
+                f"turn_deg={self.turn_deg} >= 0"
+            )
         if self.layout == "csv" and not self.positions_csv:
             raise AlvimgError("layout='csv' needs positions_csv")
         if self.image_format not in IMAGE_FORMATS:
@@ -170,6 +186,8 @@ def build_scene(settings: SceneSettings) -> Scene:
         return office_scene(settings)
     if isinstance(settings, WallsSettings):
         return walls_scene(settings)
+    if isinstance(settings, StreetSettings):
+        return street_scene(settings)
     if isinstance(settings, MeshSettings):
         scene = load_mesh_scene(settings.path, settings.max_texture_px, settings.floor_xy)
         scene.camera_height = settings.camera_height
@@ -233,6 +251,19 @@ def _random(
     )
 
 
+def _line(
+    cs: CaptureSettings, scene: Scene, rng: np.random.Generator
+) -> tuple[list[str], np.ndarray, list[dict]]:
+    ox, oy = cs.origin_xy if cs.origin_xy is not None else scene.home_xy
+    steps = cs.spacing * rng.uniform(1 - cs.step_jitter, 1 + cs.step_jitter, cs.nx - 1)
+    along = np.concatenate([[0.0], np.cumsum(steps)])
+    side = rng.normal(0.0, cs.sway, cs.nx) if cs.sway > 0 else np.zeros(cs.nx)
+    th = np.deg2rad(cs.heading_deg)
+    fwd, right = np.array([np.sin(th), np.cos(th)]), np.array([np.cos(th), -np.sin(th)])
+    xy = np.array([ox, oy]) + along[:, None] * fwd + side[:, None] * right
+    return [f"l{k:02d}" for k in range(cs.nx)], xy, [{"along_m": round(float(a), 4)} for a in along]
+
+
 def _from_csv(cs: CaptureSettings) -> tuple[list[str], np.ndarray, list[dict]]:
     path = Path(cs.positions_csv)
     if not path.exists():
@@ -294,6 +325,8 @@ def plan_captures(cs: CaptureSettings, raycaster: Raycaster) -> list[Capture]:
         ids, xy, extra = _grid(cs, scene)
     elif cs.layout == "random":
         ids, xy, extra = _random(cs, raycaster, camera_z, rng)
+    elif cs.layout == "line":
+        ids, xy, extra = _line(cs, scene, rng)
     else:
         ids, xy, extra = _from_csv(cs)
     zs = np.array([e.pop("z", camera_z) for e in extra], float)
@@ -314,6 +347,8 @@ def plan_captures(cs: CaptureSettings, raycaster: Raycaster) -> list[Capture]:
         true = rng.uniform(0, 2 * np.pi, n)
     elif cs.headings == "fixed":
         true = np.full(n, np.deg2rad(cs.heading_deg))
+    elif cs.headings == "travel":
+        true = np.deg2rad(cs.heading_deg + rng.normal(0.0, cs.turn_deg, n))
     else:
         true = np.deg2rad([e.pop("heading_deg") for e in extra])
     true = wrap_2pi(true)

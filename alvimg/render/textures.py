@@ -402,6 +402,82 @@ def plain(rng: np.random.Generator, h: int, w: int, color, noise: float = 0.05) 
     return _tint(1.0 + noise * fractal_noise(rng, h, w, cell=max(h, w) / 4), color)
 
 
+def facade(rng: np.random.Generator, h: int, w: int, texels_per_m: float) -> np.ndarray:
+    """A building front: rendered wall, rows of framed windows, a shop sign, a door."""
+    img = plain(rng, h, w, random_color(rng, 110, 220), noise=0.12)
+    img = np.clip(
+        img.astype(np.float32) * (1 + 0.1 * fractal_noise(rng, h, w, 12.0)[..., None]), 0, 255
+    ).astype(np.uint8)
+    storey = int(3.0 * texels_per_m)
+    bay = int(rng.uniform(2.0, 3.5) * texels_per_m)
+    win_w, win_h = int(0.45 * bay), int(0.5 * storey)
+    frame = random_color(rng, 20, 240)
+    for top in range(h - storey - win_h - storey // 4, 0, -storey):
+        for left in range(bay // 4, w - win_w, bay):
+            glass = random_color(rng, 30, 120) * np.array([0.8, 0.9, 1.1])
+            cv2.rectangle(img, (left, top), (left + win_w, top + win_h), _rgb(frame), -1)
+            pad = max(2, win_w // 12)
+            cv2.rectangle(
+                img,
+                (left + pad, top + pad),
+                (left + win_w - pad, top + win_h - pad),
+                _rgb(glass),
+                -1,
+            )
+            if rng.random() < 0.5:  # curtains, plants: something different in every window
+                _scatter_shapes(
+                    rng,
+                    img[top + pad : top + win_h - pad, left + pad : left + win_w - pad],
+                    3,
+                    2,
+                    win_w / 5,
+                    [random_color(rng) for _ in range(3)],
+                )
+    # Ground floor: a shop front with a sign, a door.
+    sign_h = int(0.6 * texels_per_m)
+    sign_top = h - storey + storey // 8
+    sign_l = int(rng.uniform(0.05, 0.3) * w)
+    sign_r = min(w - 2, sign_l + int(rng.uniform(0.3, 0.6) * w))
+    cv2.rectangle(img, (sign_l, sign_top), (sign_r, sign_top + sign_h), _rgb(frame), -1)
+    _text(
+        img,
+        rng,
+        random_word(rng, 2, 4).upper(),
+        (sign_l + sign_h // 4, sign_top + int(0.8 * sign_h)),
+        int(0.6 * sign_h),
+        random_color(rng, 200, 255) if frame.mean() < 128 else random_color(rng, 0, 60),
+    )
+    door_l = int(rng.uniform(0.1, 0.8) * w)
+    door_w = int(1.2 * texels_per_m)
+    cv2.rectangle(
+        img, (door_l, h - int(2.2 * texels_per_m)), (door_l + door_w, h), (60, 45, 35), -1
+    )
+    return _add_grain(rng, img, 5)
+
+
+def ground(rng: np.random.Generator, h: int, w: int, texels_per_m: float, width_m: float):
+    """Asphalt with patches, cracks and lane paint; pavement slabs along both sides."""
+    gray = 1.0 + 0.18 * fractal_noise(rng, h, w, 0.6 * texels_per_m, octaves=5)
+    img = _tint(gray, (92, 92, 96))
+    _scatter_shapes(rng, img, int(h * w / 2500), 2, 0.15 * texels_per_m, [np.full(3, 60.0)])
+    _scatter_shapes(rng, img, int(h * w / 20000), 4, 0.4 * texels_per_m, [np.full(3, 140.0)])
+    pave = int((width_m / 2 - 4.0) * texels_per_m)  # 4 m of road either side of the centre
+    for x0, x1 in ((0, pave), (w - pave, w)):
+        slabs = _tint(1.0 + 0.1 * fractal_noise(rng, h, x1 - x0, 8.0), (170, 160, 150))
+        step = max(4, int(0.6 * texels_per_m))
+        slabs[::step] = slabs[::step] * 0.6
+        slabs[:, ::step] = slabs[:, ::step] * 0.6
+        img[:, x0:x1] = slabs
+    # Dashed centre-line offsets to one side: the walk along the centre would see it edge-on.
+    lane = w // 2 + int(2.0 * texels_per_m)
+    dash, gap = int(3 * texels_per_m), int(2 * texels_per_m)
+    for y in range(int(rng.integers(0, dash + gap)), h, dash + gap):
+        cv2.rectangle(
+            img, (lane, y), (lane + int(0.12 * texels_per_m), y + dash), (225, 225, 215), -1
+        )
+    return _add_grain(rng, img, 6)
+
+
 def _add_grain(rng, img: np.ndarray, sd: float) -> np.ndarray:
     grain = sd * rng.standard_normal(img.shape[:2], dtype=np.float32)[..., None]
     return np.clip(img.astype(np.float32) + grain, 0, 255).astype(np.uint8)
