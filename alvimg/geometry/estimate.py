@@ -7,6 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from alvimg.geometry.essential import decompose_essential, epipolar_inliers, essential_from_rows
+from alvimg.geometry.model_select import choose_model, essential_from_rotation
 from alvimg.geometry.ransac import Matches, hypotheses_needed, ransac
 from alvimg.geometry.rotation import kabsch_from_rows, rotation_inliers, yaw_from_rotation
 from alvimg.geometry.settings import AlignSettings
@@ -27,6 +28,10 @@ class RotationEstimate:
     inliers : ndarray of bool, shape (M,)
     translation : ndarray of shape (3,)
         Unit direction of view a's centre seen from view b (b's frame); zeros for rotation.
+    gric_margin : float
+        Where both models were fitted, ``(GRIC_rotation - GRIC_essential) / n`` over the
+        matches compared (:mod:`alvimg.geometry.model_select`): > 0 chose the essential
+        model; NaN where only one model was in question.
     """
 
     b_from_a: np.ndarray
@@ -36,6 +41,7 @@ class RotationEstimate:
     n_inliers: int
     inliers: np.ndarray
     translation: np.ndarray
+    gric_margin: float = float("nan")
 
     @property
     def ok(self) -> bool:
@@ -50,8 +56,8 @@ class RotationEstimate:
 def rotation_hypotheses(settings: AlignSettings, confidence: float = 0.999) -> int:
     """Rotation hypotheses drawn from the essential inliers (the pool), in one batch.
 
-    The rotation model wins only with ``rotation_preference`` x the essential inliers, so
-    then nearly that fraction of the pool fits it; a 3-point sample is all rotation inliers
+    The rotation model wins (lower GRIC) only where about ``rotation_preference`` of the
+    essential inliers fit it, so then nearly that fraction of the pool fits it; a 3-point sample is all rotation inliers
     with probability ``w^3``, taken with 0.1 less than that fraction for rotation inliers
     outside the pool (0.7^3 = 0.34 at the default 0.8), and ``k`` samples all miss with
     probability ``(1 - w^3)^k < 1 - confidence``: 17 hypotheses at the defaults (there were
@@ -97,7 +103,10 @@ def estimate_rotation(
     # 3-point Kabsch (2 would do; 3 is better conditioned). Matches that fit a pure rotation
     # also fit every essential matrix [t]x R, so rotation hypotheses are drawn from the
     # essential inliers; and the rotation model only wins when it explains most of them,
-    # when a few hypotheses find it almost surely (:func:`rotation_hypotheses`).
+    # when a few hypotheses find it almost surely (:func:`rotation_hypotheses`). Which model
+    # the matches support is Torr's GRIC's choice (:mod:`alvimg.geometry.model_select`), not
+    # the inlier counts': distant landmarks fit a rotation within its threshold on a forward
+    # walk, and only the residuals at the noise level show the parallax.
     iterations = settings.ransac_iterations
     e, epi_inliers = ransac(
         essential_from_rows, epipolar_inliers, 8, thr_epi, data, iterations, rng
@@ -114,18 +123,33 @@ def estimate_rotation(
         pool=pool,
         max_hypotheses=rotation_hypotheses(settings) if pool is not None else None,
     )
+    if rot_inliers.sum() >= 8:
+        e_r, epi_r = essential_from_rotation(r, matches, rot_inliers, thr_epi)
+        if epi_r.sum() > epi_inliers.sum():
+            e, epi_inliers = e_r, epi_r
     n_rot, n_epi = int(rot_inliers.sum()), int(epi_inliers.sum())
-
-    if (
-        n_rot >= max(settings.min_inliers, settings.rotation_min_inliers)
-        and n_rot >= settings.rotation_preference * n_epi
-    ):
-        return RotationEstimate(
-            r, float(yaw_from_rotation(r)), "rotation", m, n_rot, rot_inliers, np.zeros(3)
+    rotation_ok = n_rot >= max(settings.min_inliers, settings.rotation_min_inliers)
+    essential_ok = n_epi >= settings.min_inliers
+    margin = float("nan")
+    if rotation_ok and essential_ok:
+        choice = choose_model(
+            a,
+            b,
+            r,
+            e,
+            rot_inliers | epi_inliers,
+            epi_inliers,
+            np.deg2rad(settings.gric_min_sigma_deg),
         )
-    if n_epi >= settings.min_inliers:
+        margin = choice.margin
+        rotation_ok = choice.model == "rotation"
+    if rotation_ok:
+        return RotationEstimate(
+            r, float(yaw_from_rotation(r)), "rotation", m, n_rot, rot_inliers, np.zeros(3), margin
+        )
+    if essential_ok:
         r_e, t = decompose_essential(e, a[epi_inliers], b[epi_inliers])
         return RotationEstimate(
-            r_e, float(yaw_from_rotation(r_e)), "essential", m, n_epi, epi_inliers, t
+            r_e, float(yaw_from_rotation(r_e)), "essential", m, n_epi, epi_inliers, t, margin
         )
     return RotationEstimate.failed(m)

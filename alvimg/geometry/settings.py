@@ -17,7 +17,13 @@ class AlignSettings:
     rotation_threshold_deg: float = 1.0  # pure-rotation inlier: angle between R a and b
     epipolar_threshold_deg: float = 0.5  # essential inlier: angle of a bearing to its plane
     min_inliers: int = 12  # fewer inliers than this: the estimate fails (visible fallback)
-    rotation_preference: float = 0.8  # pure rotation wins if it has >= this x essential inliers
+    # A pure rotation wins where its GRIC is lower than the essential model's
+    # (alvimg.geometry.model_select), which needs about this fraction of the essential
+    # inliers to fit it (the rotation hypotheses are sized for it: rotation_hypotheses).
+    rotation_preference: float = 0.8
+    # GRIC's noise level is estimated per pair from the essential inliers, but not below
+    # this (a render's matches are nearly exact): about a tenth of a pixel at 2048 px wide.
+    gric_min_sigma_deg: float = 0.02
     # A pure rotation also needs this many inliers: on a wide baseline a handful of matches on
     # distant or repeated structure fit a rotation by chance (a real pair 2.4 m apart was
     # taken for a pure rotation on 16 inliers, 145 deg wrong); every office render pair that
