@@ -24,8 +24,13 @@ parallax, however many of the rest are distant.
 The matches compared are the essential model's inliers and the rotation's (the essential
 model holds for a pure rotation too, so these are every match that either explains); matches
 that fit neither would add nearly the same cost to both and only blur the comparison. sigma is
-estimated from the essential inliers' Sampson distances (their median is 0.455 sigma^2 for a
-chi-square of one degree of freedom), floored at ``min_sigma_rad``.
+estimated from the essential inliers' Sampson distances, as their root mean square (the
+maximum-likelihood sigma), floored at ``min_sigma_rad``. Not their median: real SIFT errors
+are heavy-tailed (panoramas turned by a known rotation: median 0.07 deg, 90th percentile 0.2
+deg), and at a median-based sigma their tail costs a pure rotation its cap where it costs the
+essential model less, which chose the essential model for 4 of 9 pure rotations of real
+panoramas (tests/test_align.py); at the RMS none, with margins of -0.36 to -0.88 per match
+against +1.4 to +1.8 for forward steps past landmarks 20-100 m away.
 
 An 8-point sample of matches whose parallax is a few noise levels fixes the essential matrix
 poorly, so where the landmarks are distant the essential RANSAC can find far fewer inliers than
@@ -48,7 +53,6 @@ from alvimg.geometry.rotation import cross3
 
 R_DIM = 4  # a match: two bearing directions, 2 + 2 degrees of freedom
 MODELS = {"rotation": (2, 3), "essential": (3, 5)}  # manifold dimension d, parameters k
-CHI2_1_MEDIAN = 0.4549  # median of a chi-square variable with one degree of freedom
 
 
 @dataclass(frozen=True)
@@ -111,9 +115,7 @@ def choose_model(
     a_c, b_c = a[compared], b[compared]
     e_sq = sampson_distance_sq(essential, a, b)
     sigma = max(
-        float(np.sqrt(np.median(e_sq[essential_inliers]) / CHI2_1_MEDIAN))
-        if essential_inliers.any()
-        else 0.0,
+        float(np.sqrt(np.mean(e_sq[essential_inliers]))) if essential_inliers.any() else 0.0,
         min_sigma_rad,
     )
     g_rot = gric(rotation_distance_sq(rotation, a_c, b_c), sigma, *MODELS["rotation"])
