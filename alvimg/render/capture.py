@@ -556,7 +556,8 @@ def render_dataset(
     captures = plan_captures(capture, caster)
     if conditions is not None:
         xyz = np.array([[c.x, c.y, c.z] for c in captures])
-        drawn = plan_conditions(conditions, caster, xyz, capture.clearance)
+        headings = np.array([c.heading_true_rad for c in captures])
+        drawn = plan_conditions(conditions, caster, xyz, capture.clearance, headings)
         for c, cc in zip(captures, drawn, strict=True):
             c.conditions = cc
             c.extra.update(cc.csv_columns(conditions))

@@ -60,6 +60,15 @@ SHADOW_MIN = 0.04  # below this contribution a source's shadow is not traced (in
 NIGHT_WINDOW = 0.12  # window views at night keep this fraction of their brightness
 PASSER_RADIUS_M = 0.2  # a passer-by's body cylinder
 PASSER_MIN_DISTANCE_M = 1.0  # from the camera
+# The operator who carries the camera on a short pole above the head (as the shared garden
+# walk shows in the bottom ~15% of every frame): each part a vertical cylinder (radius, top
+# below the camera, height, offset behind the camera's column; metres), the shoulders' top a
+# textured quad. It turns with the camera, so it appears at the same pixels in every capture.
+RIDER_PARTS = {
+    "pole": (0.015, 0.05, 0.25, 0.0),
+    "head": (0.11, 0.3, 0.25, 0.05),
+    "body": (0.3, 0.55, 1.2, 0.08),
+}
 
 
 @dataclass(frozen=True)
@@ -80,6 +89,7 @@ class ConditionSettings:
     move_objects_m: float = 0.0  # chairs moved up to this far (and turned), door opened
     moves: str = "once"  # "once" (one rearrangement for all captures) or "per-capture"
     passers_by: int = 0  # passers-by standing in the room in each capture
+    rider: bool = False  # the operator below the camera (RIDER_PARTS), in every capture
     seed: int = 0  # seeds every draw above
 
     def __post_init__(self) -> None:
@@ -124,10 +134,17 @@ class ConditionSettings:
 
     @property
     def per_capture_scene(self) -> bool:
-        return self.passers_by > 0 or (self.move_objects_m > 0 and self.moves == "per-capture")
+        return (
+            self.passers_by > 0
+            or self.rider
+            or (self.move_objects_m > 0 and self.moves == "per-capture")
+        )
 
     def to_json(self) -> dict:
-        return {"type": type(self).__name__} | dataclasses.asdict(self)
+        out = {"type": type(self).__name__} | dataclasses.asdict(self)
+        if not self.rider:  # renders made before the rider existed keep their settings hash
+            del out["rider"]
+        return out
 
 
 @dataclass
@@ -140,6 +157,7 @@ class CaptureConditions:
     moves: dict = field(default_factory=dict)  # group -> [dx, dy (metres), yaw (degrees)]
     door_deg: float = 0.0  # how far the door stands open, degrees
     passers_by: list = field(default_factory=list)  # [x, y, yaw_deg, look] per passer-by
+    rider: tuple = ()  # (x, y, z, heading_deg) of the camera the rider carries, if any
 
     def csv_columns(self, settings: ConditionSettings) -> dict:
         """The captures.csv cells of this capture (only for conditions that are on)."""
@@ -161,7 +179,7 @@ class CaptureConditions:
 
     def key(self) -> str:
         """A string that identifies the scene changes (moved objects and passers-by)."""
-        return repr((sorted(self.moves.items()), self.door_deg, self.passers_by))
+        return repr((sorted(self.moves.items()), self.door_deg, self.passers_by, self.rider))
 
 
 # --------------------------------------------------------------------------------------------
@@ -172,8 +190,11 @@ def plan_conditions(
     raycaster: Raycaster,
     positions_xyz: np.ndarray,
     clearance: float,
+    headings_rad: np.ndarray | None = None,
 ) -> list[CaptureConditions]:
     """Draw the conditions of every capture at ``positions_xyz`` ``(N, 3)``.
+
+    ``headings_rad`` (N,), the cameras' true headings, places the rider (``settings.rider``).
 
     Moved chairs and the opened door keep ``clearance`` metres from every capture; passers-by
     stand on free floor, at least :data:`PASSER_MIN_DISTANCE_M` from their capture's camera and
@@ -202,6 +223,11 @@ def plan_conditions(
             moves, door = once
         cc = CaptureConditions(float(ev), gamma, tuple(float(g) for g in wb), moves, door)
         cc.passers_by = _draw_passers(settings, raycaster, positions_xyz[k], cc, r)
+        if settings.rider:
+            if headings_rad is None:
+                raise AlvimgError("rider=True needs the captures' headings")
+            x, y, z = (round(float(c), 6) for c in positions_xyz[k])
+            cc.rider = (x, y, z, round(float(np.rad2deg(headings_rad[k])), 6))
         out.append(cc)
     return out
 
@@ -295,7 +321,7 @@ def _looks(seed: int, n: int) -> tuple[np.ndarray, ...]:
 def scene_for_capture(base: Scene, settings: ConditionSettings, cc: CaptureConditions) -> Scene:
     """``base`` with this capture's objects moved and passers-by added."""
     night = settings.condition == "night"
-    if not cc.moves and not cc.door_deg and not cc.passers_by and not night:
+    if not cc.moves and not cc.door_deg and not cc.passers_by and not cc.rider and not night:
         return base
     vertices = base.vertices.copy()
     for name, move in cc.moves.items():
@@ -327,6 +353,8 @@ def scene_for_capture(base: Scene, settings: ConditionSettings, cc: CaptureCondi
         extra.cylinder((x, y, 0.0), PASSER_RADIUS_M, 1.45, body, phase_rad=np.deg2rad(yaw_deg))
         skin = extra.material(color=(0.78, 0.6, 0.48), name="skin")
         extra.cylinder((x, y, 1.47), 0.1, 0.24, skin, sides=8)
+    if cc.rider:
+        _add_rider(extra, settings.seed, *cc.rider)
     if not extra._tris:
         return dataclasses.replace(base, vertices=vertices, materials=materials)
     add = extra.build(floor_xy=base.floor_xy)
@@ -338,6 +366,29 @@ def scene_for_capture(base: Scene, settings: ConditionSettings, cc: CaptureCondi
         face_uv=np.concatenate([base.face_uv, add.face_uv]),
         face_material=np.concatenate([base.face_material, add.face_material + len(materials)]),
         materials=materials + add.materials,
+    )
+
+
+def _add_rider(builder: SceneBuilder, seed: int, x, y, z, heading_deg) -> None:
+    """The operator below a camera at (x, y, z) facing ``heading_deg``: the same pixels of it
+    in every capture (its offsets, facets and clothing turn with the heading)."""
+    heading = np.deg2rad(heading_deg)
+    forward = np.array([np.sin(heading), np.cos(heading), 0.0])
+    right = np.array([np.cos(heading), -np.sin(heading), 0.0])
+    camera = np.array([x, y, z], float)
+    clothes = builder.material(texture=_looks(seed + 1, 1)[0], name="rider")
+    looks = {
+        "pole": builder.material(color=(0.15, 0.15, 0.17), name="rider"),
+        "head": builder.material(color=(0.25, 0.18, 0.12), name="rider"),
+        "body": clothes,
+    }
+    for part, (radius, below, height, behind) in RIDER_PARTS.items():
+        foot = camera - behind * forward - (0, 0, below + height)
+        builder.cylinder(foot, radius, height, looks[part], sides=12, phase_rad=heading)
+    radius, below, _, behind = RIDER_PARTS["body"]
+    top = camera - behind * forward - (0, 0, below - 0.002)
+    builder.quad(
+        top - radius * (right + forward), 2 * radius * right, 2 * radius * forward, clothes
     )
 
 
