@@ -1,4 +1,4 @@
-"""``alvimg render walls|office|mesh -o OUT``: render a synthetic dataset folder with truth.
+"""``alvimg render walls|office|street|mesh -o OUT``: render a synthetic dataset folder with truth.
 
 Every option fills the settings field it is named after (:class:`CaptureSettings`,
 :class:`RenderSettings`, :class:`ConditionSettings` and the scene's settings), with the
@@ -17,6 +17,7 @@ from alvimg.render.capture import HEADINGS, IMAGE_FORMATS, LAYOUTS, CaptureSetti
 from alvimg.render.conditions import CAMERAS, DAYLIGHT, LIGHTS, MOVES, ConditionSettings
 from alvimg.render.office import FURNITURE, OfficeSettings
 from alvimg.render.raycast import DEFAULT_VERTICAL_FOV_DEG, RenderSettings
+from alvimg.render.street import StreetSettings
 from alvimg.render.walls import WallsSettings
 
 _FOV_DEFAULTS = ", ".join(
@@ -136,6 +137,13 @@ def _conditions(fn):
                 type=int,
                 help="People standing in the room, at other spots in each capture.",
             ),
+            setting(
+                c,
+                "rider",
+                "--rider",
+                help="The operator carrying the camera (pole, head, shoulders) below it in "
+                "every capture, turning with it.",
+            ),
         ],
     )
 
@@ -162,11 +170,26 @@ def _common(fn):
                 "layout",
                 "--layout",
                 type=click.Choice(LAYOUTS),
-                help="Where the captures stand.",
+                help="Where the captures stand; line: --nx captures from --origin along "
+                "--heading-deg, steps of --spacing x (1 +- --step-jitter).",
             ),
             setting(c, "nx", "--nx", type=int, help="Grid columns (x)."),
             setting(c, "ny", "--ny", type=int, help="Grid rows (y)."),
-            setting(c, "spacing", "--spacing", type=float, help="Grid spacing, metres."),
+            setting(c, "spacing", "--spacing", type=float, help="Grid or line spacing, metres."),
+            setting(
+                c,
+                "step_jitter",
+                "--step-jitter",
+                type=float,
+                help="Line layout: each step is --spacing x U(1 - this, 1 + this).",
+            ),
+            setting(
+                c,
+                "sway",
+                "--sway",
+                type=float,
+                help="Line layout: sd of each capture's sideways offset, metres.",
+            ),
             setting(
                 c,
                 "origin_xy",
@@ -217,7 +240,15 @@ def _common(fn):
                 "headings",
                 "--headings",
                 type=click.Choice(HEADINGS),
-                help="Random, fixed (--heading-deg) or given by the positions CSV.",
+                help="Random, fixed (--heading-deg), given by the positions CSV, or travel: "
+                "along the line (--heading-deg) with turns of sd --turn-deg.",
+            ),
+            setting(
+                c,
+                "turn_deg",
+                "--turn-deg",
+                type=float,
+                help="Travel headings: sd of each capture's turn from the line, degrees.",
             ),
             setting(
                 c,
@@ -365,6 +396,7 @@ def render() -> None:
       alvimg render office -o out/empty --furniture none
       alvimg render office -o out/flat --rooms 3 --layout random --n-random 30
       alvimg render walls -o out/walls --world 2 --n-features 1000 --layout random
+      alvimg render street -o out/street --layout line --headings travel --nx 8 --rider
       alvimg render office -o out/strip --projection cylindrical --vertical-fov -30 30
       python tools/make_house_mesh.py house.glb
       alvimg render mesh house.glb -o out/house --nx 3 --ny 3
@@ -459,6 +491,34 @@ def office(**opts):
     """A furnished office with procedural textures."""
     scene = take(opts, OfficeSettings, exclude=("seed",))
     _run(OfficeSettings(seed=opts["seed"], **scene), opts)
+
+
+@render.command("street")
+@setting(StreetSettings, "length", "--length", type=float, help="Street length (y), metres.")
+@setting(
+    StreetSettings,
+    "street_width",
+    "--street-width",
+    type=float,
+    help="Metres between the two rows of facades.",
+)
+@setting(
+    StreetSettings,
+    "kerb_objects",
+    "--kerb-objects",
+    type=int,
+    help="Parked boxes and posts along the kerbs (the near landmarks).",
+)
+@_common
+def street(**opts):
+    """A street between building facades 10-30 m away, textured ground, open sky.
+
+    \b
+    A forward walk down its centre line:
+      alvimg render street -o out/street --layout line --headings travel --nx 8 --spacing 2
+    """
+    scene = take(opts, StreetSettings, exclude=("seed", "camera_height"))
+    _run(StreetSettings(seed=opts["seed"], **scene), opts)
 
 
 @render.command("mesh")
