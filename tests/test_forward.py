@@ -151,3 +151,27 @@ def test_street_walk_is_homed_forward(street, tmp_path, align):
         if answered >= 0.9 and far and (best is None or np.median(far) < best):
             best = float(np.median(far))
     assert best is not None and best <= 25.0
+
+
+def test_rider_is_at_the_same_pixels_in_every_capture(tmp_path):
+    render = pytest.importorskip("alvimg.render")
+    from alvimg.render.street import StreetSettings
+
+    root = render.render_dataset(
+        tmp_path / "ds",
+        StreetSettings(seed=3, kerb_objects=0),
+        render.CaptureSettings(
+            layout="line", headings="travel", nx=3, spacing=2.0, turn_deg=20.0, depth=True
+        ),
+        render.RenderSettings(width=128, supersample=1),
+        workers=1,
+        conditions=render.ConditionSettings(rider=True, seed=3),
+    )
+    depth = [np.load(root / "depth" / f"l0{k}.npy") for k in range(3)]
+    rider = [d < 2.0 for d in depth]  # nothing else is within 2 m of the camera
+    assert 0.1 < rider[0].mean() < 0.25  # the bottom of the frame, as on the garden walk
+    for other in rider[1:]:
+        assert np.mean(other != rider[0]) < 0.002
+    for other in depth[1:]:
+        both = rider[0] & (other < 2.0)
+        np.testing.assert_allclose(other[both], depth[0][both], atol=0.01)

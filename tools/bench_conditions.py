@@ -17,7 +17,10 @@ Cases (rows of the table):
   nearest earlier one (a chain across the room: pairs up to 7.3 m apart), in the furnished
   office, with few furniture, and unfurnished (low texture); ``wide_room``: 16 captures in
   the furnished office with every pair 0.6-3 m apart (room scale, the issue's range);
-  rendered into ``--work`` once (:data:`WIDE`).
+  rendered into ``--work`` once (:data:`WIDE`);
+- ``street_walk``: a forward walk down a rendered street (8 captures 1-3 m apart along 14 m,
+  heading along the line +- 3 deg, facades 10-30 m away, the operator below the camera):
+  forward motion past distant structure (issue 20), rendered into ``--work`` once.
 
 For each case and alignment (compass, features) every method's AAE over answered pairs,
 median, coverage (fraction answered), AAE with abstentions as 90 deg, and RR, in one table
@@ -82,6 +85,25 @@ def render_wide(path: Path, variant: str, workers: int | None) -> Path:
     )
 
 
+def render_forward(path: Path, workers: int | None) -> Path:
+    """The street walk (the same as ``alvimg render street --layout line --headings travel
+    --nx 8 --spacing 2 --rider --width 1024 --seed 20``)."""
+    from alvimg.render.capture import CaptureSettings, RenderSettings, render_dataset
+    from alvimg.render.conditions import ConditionSettings
+    from alvimg.render.street import StreetSettings
+
+    if (path / "captures.csv").is_file():
+        return path
+    return render_dataset(
+        path,
+        StreetSettings(seed=20),
+        CaptureSettings(layout="line", headings="travel", nx=8, spacing=2.0, seed=20),
+        RenderSettings(width=1024),
+        workers=workers,
+        conditions=ConditionSettings(rider=True, seed=20),
+    )
+
+
 def cases(args) -> list[tuple[str, Path, Path | None]]:
     """(name, current dataset, homes dataset or None) for every case."""
     out = [("office_grid", args.grid, None)]
@@ -98,6 +120,7 @@ def cases(args) -> list[tuple[str, Path, Path | None]]:
         out.append((f"{c.name} x grid", c, args.grid))
     for variant in WIDE:
         out.append((variant, render_wide(args.work / variant, variant, args.workers), None))
+    out.append(("street_walk", render_forward(args.work / "street_walk", args.workers), None))
     return out
 
 
