@@ -67,6 +67,13 @@ from alvimg.utils import (
 # 4.3 s single-threaded), about 1 s in tools/bench_evaluate.py's cold run (11.5-11.7 ->
 # 12.5-12.6 s CPU over the processes, measured in turn in one window).
 EVALUATE_FEATURES = FeatureSettings(first_octave=0, contrast_threshold=0.016)
+# Every extracted keypoint is matched (the extractor keeps the strongest 3000): capping the
+# matching at MatchSettings' 1500 threw away half of a real 2048 px panorama's keypoints. On
+# the garden walk (real, forward, scored against alvimg poses; --align features) coverage
+# 0.89 -> 0.93, alv_matched AAE 14.9 -> 12.5 deg, median inliers 116 -> 182; 8000 keypoints
+# extracted and matched: 0.95, not taken (2.7 x the matching CPU). office_grid's renders have
+# under 1000 keypoints a panorama: their figures are unchanged.
+EVALUATE_MATCHING = MatchSettings(max_features=0)
 EVALUATE_ALIGNMENT = AlignSettings(
     epipolar_threshold_deg=1.0, guided_below=100, guided_ratio=0.95, guided_retry_ratio=0.9
 )
@@ -83,7 +90,7 @@ class EvaluateSettings:
     poses: str = "given"  # given (captures.csv) | colmap | path of a poses.csv
     field_home: str | None = None  # home drawn in the vector-field figure (default: central)
     features: FeatureSettings = field(default_factory=lambda: EVALUATE_FEATURES)  # SIFT
-    matching: MatchSettings = field(default_factory=MatchSettings)  # descriptor matching
+    matching: MatchSettings = field(default_factory=lambda: EVALUATE_MATCHING)  # descriptors
     alignment: AlignSettings = field(default_factory=lambda: EVALUATE_ALIGNMENT)  # rotations
     score: ScoreSettings = field(default_factory=ScoreSettings)  # return-ratio agent
     figures: bool = True  # write the report's figures

@@ -18,6 +18,7 @@ from alvimg.dataset import CAPTURES_CSV
 from alvimg.evaluate import (
     EVALUATE_ALIGNMENT,
     EVALUATE_FEATURES,
+    EVALUATE_MATCHING,
     EvaluateSettings,
     default_out_dir,
     run_cross_conditions,
@@ -30,7 +31,7 @@ from alvimg.homing import METHOD_INFO, METHODS
 from alvimg.pairs.matching import MatchSettings
 from alvimg.scoring import ScoreSettings
 
-_E, _F, _M, _S = EvaluateSettings(), EVALUATE_FEATURES, MatchSettings(), ScoreSettings()
+_E, _F, _M, _S = EvaluateSettings(), EVALUATE_FEATURES, EVALUATE_MATCHING, ScoreSettings()
 
 
 def _fields(options: dict, cls) -> dict:
