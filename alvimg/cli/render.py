@@ -504,6 +504,13 @@ def office(**opts):
 )
 @setting(
     StreetSettings,
+    "ground_detail",
+    "--ground-detail",
+    type=float,
+    help="Patches and paving joints on the ground (0 = bare asphalt, weakly textured).",
+)
+@setting(
+    StreetSettings,
     "kerb_objects",
     "--kerb-objects",
     type=int,

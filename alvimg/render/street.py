@@ -34,6 +34,7 @@ class StreetSettings:
     kerb_objects: int = 16  # boxes and posts along the kerbs (near landmarks)
     texels_per_m: float = 40.0  # facade texture resolution
     ground_texels_per_m: float = 60.0
+    ground_detail: float = 1.0  # patches and paving joints on the ground (0 = bare asphalt)
     camera_height: float = 1.7  # metres: a camera held above a walker's head
     seed: int = 0
 
@@ -86,6 +87,7 @@ def street_scene(settings: StreetSettings | None = None) -> Scene:
         s.ground_texels_per_m,
         texels_per_m=s.ground_texels_per_m,
         width_m=s.street_width,
+        detail=s.ground_detail,
     )
     b.quad((-half, y0, 0.0), (s.street_width, 0, 0), (0, y1 - y0, 0), floor)
     for k in range(s.kerb_objects):  # alternate sides, spread along the whole street

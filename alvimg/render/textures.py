@@ -455,18 +455,28 @@ def facade(rng: np.random.Generator, h: int, w: int, texels_per_m: float) -> np.
     return _add_grain(rng, img, 5)
 
 
-def ground(rng: np.random.Generator, h: int, w: int, texels_per_m: float, width_m: float):
-    """Asphalt with patches, cracks and lane paint; pavement slabs along both sides."""
+def ground(
+    rng: np.random.Generator, h: int, w: int, texels_per_m: float, width_m: float, detail=1.0
+):
+    """Asphalt with patches, cracks and lane paint; pavement slabs along both sides.
+
+    ``detail`` scales the patches and the slab joints (0: bare asphalt and plain paving, as
+    weakly textured as a real road seen from a walking camera)."""
     gray = 1.0 + 0.18 * fractal_noise(rng, h, w, 0.6 * texels_per_m, octaves=5)
     img = _tint(gray, (92, 92, 96))
-    _scatter_shapes(rng, img, int(h * w / 2500), 2, 0.15 * texels_per_m, [np.full(3, 60.0)])
-    _scatter_shapes(rng, img, int(h * w / 20000), 4, 0.4 * texels_per_m, [np.full(3, 140.0)])
+    _scatter_shapes(
+        rng, img, int(detail * h * w / 2500), 2, 0.15 * texels_per_m, [np.full(3, 60.0)]
+    )
+    _scatter_shapes(
+        rng, img, int(detail * h * w / 20000), 4, 0.4 * texels_per_m, [np.full(3, 140.0)]
+    )
     pave = int((width_m / 2 - 4.0) * texels_per_m)  # 4 m of road either side of the centre
     for x0, x1 in ((0, pave), (w - pave, w)):
         slabs = _tint(1.0 + 0.1 * fractal_noise(rng, h, x1 - x0, 8.0), (170, 160, 150))
         step = max(4, int(0.6 * texels_per_m))
-        slabs[::step] = slabs[::step] * 0.6
-        slabs[:, ::step] = slabs[:, ::step] * 0.6
+        joint = 1.0 - 0.4 * detail
+        slabs[::step] = slabs[::step] * joint
+        slabs[:, ::step] = slabs[:, ::step] * joint
         img[:, x0:x1] = slabs
     # Dashed centre-line offsets to one side: the walk along the centre would see it edge-on.
     lane = w // 2 + int(2.0 * texels_per_m)
