@@ -57,11 +57,12 @@ def rotation_hypotheses(settings: AlignSettings, confidence: float = 0.999) -> i
     """Rotation hypotheses drawn from the essential inliers (the pool), in one batch.
 
     The rotation model wins (lower GRIC) only where about ``rotation_preference`` of the
-    essential inliers fit it, so then nearly that fraction of the pool fits it; a 3-point sample is all rotation inliers
-    with probability ``w^3``, taken with 0.1 less than that fraction for rotation inliers
-    outside the pool (0.7^3 = 0.34 at the default 0.8), and ``k`` samples all miss with
-    probability ``(1 - w^3)^k < 1 - confidence``: 17 hypotheses at the defaults (there were
-    50, three times the cost, for a miss rate below 1e-9 instead of 1e-3).
+    essential inliers fit it, so then nearly that fraction of the pool fits it; a 3-point
+    sample is all rotation inliers with probability ``w^3``, taken with 0.1 less than that
+    fraction for rotation inliers outside the pool (0.7^3 = 0.34 at the default 0.8), and
+    ``k`` samples all miss with probability ``(1 - w^3)^k < 1 - confidence``: 17 hypotheses
+    at the defaults (there were 50, three times the cost, for a miss rate below 1e-9
+    instead of 1e-3).
     """
     w = min(max(settings.rotation_preference - 0.1, 0.05), 0.99)
     return int(np.ceil(hypotheses_needed(w, 3, confidence)))
