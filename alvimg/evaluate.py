@@ -81,6 +81,13 @@ from alvimg.utils import (
 # kept their rotation against the compass (29 inliers and up: the weaker ones after the
 # second round under the pair graph's headings), at most 0.72 deg from the true yaw.
 EVALUATE_FEATURES = FeatureSettings(first_octave=0, contrast_threshold=0.016)
+# Every extracted keypoint is matched (the extractor keeps the strongest 3000): capping the
+# matching at MatchSettings' 1500 threw away half of a real 2048 px panorama's keypoints. On
+# the garden walk (real, forward, scored against alvimg poses; --align features) coverage
+# 0.89 -> 0.93, alv_matched AAE 14.9 -> 12.5 deg, median inliers 116 -> 182; 8000 keypoints
+# extracted and matched: 0.95, not taken (2.7 x the matching CPU). office_grid's renders have
+# under 1000 keypoints a panorama: their figures are unchanged.
+EVALUATE_MATCHING = MatchSettings(max_features=0)
 EVALUATE_ALIGNMENT = AlignSettings(
     epipolar_threshold_deg=1.0,
     guided_below=100,
@@ -101,7 +108,7 @@ class EvaluateSettings:
     poses: str = "given"  # given (captures.csv) | colmap | path of a poses.csv
     field_home: str | None = None  # home drawn in the vector-field figure (default: central)
     features: FeatureSettings = field(default_factory=lambda: EVALUATE_FEATURES)  # SIFT
-    matching: MatchSettings = field(default_factory=MatchSettings)  # descriptor matching
+    matching: MatchSettings = field(default_factory=lambda: EVALUATE_MATCHING)  # descriptors
     alignment: AlignSettings = field(default_factory=lambda: EVALUATE_ALIGNMENT)  # rotations
     score: ScoreSettings = field(default_factory=ScoreSettings)  # return-ratio agent
     figures: bool = True  # write the report's figures

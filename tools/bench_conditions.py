@@ -18,6 +18,9 @@ Cases (rows of the table):
   office, with few furniture, and unfurnished (low texture); ``wide_room``: 16 captures in
   the furnished office with every pair 0.6-3 m apart (room scale, the issue's range);
   rendered into ``--work`` once (:data:`WIDE`);
+- ``street_walk``: a forward walk down a rendered street (8 captures 1-3 m apart along 14 m,
+  heading along the line +- 3 deg, facades 10-30 m away, the operator below the camera):
+  forward motion past distant structure (issue 20), rendered into ``--work`` once;
 - ``office_grid, disturbed compass`` and ``render 5x4, disturbed compass``: office_grid and
   a 5 x 4 render at 512 px (``alvimg render office --nx 5 --ny 4 --width 512 --seed 7``)
   whose ``heading`` column has 3 deg noise plus 25-40 deg more on 30% of the captures
@@ -88,6 +91,25 @@ def render_wide(path: Path, variant: str, workers: int | None) -> Path:
     )
 
 
+def render_forward(path: Path, workers: int | None) -> Path:
+    """The street walk (the same as ``alvimg render street --layout line --headings travel
+    --nx 8 --spacing 2 --rider --width 1024 --seed 20``)."""
+    from alvimg.render.capture import CaptureSettings, RenderSettings, render_dataset
+    from alvimg.render.conditions import ConditionSettings
+    from alvimg.render.street import StreetSettings
+
+    if (path / "captures.csv").is_file():
+        return path
+    return render_dataset(
+        path,
+        StreetSettings(seed=20),
+        CaptureSettings(layout="line", headings="travel", nx=8, spacing=2.0, seed=20),
+        RenderSettings(width=1024),
+        workers=workers,
+        conditions=ConditionSettings(rider=True, seed=20),
+    )
+
+
 # The disturbed-compass cases (issue 20): name -> (dataset to disturb, disturbance seed).
 DISTURBED = {
     "office_grid, disturbed compass": ("grid", 1),
@@ -135,6 +157,7 @@ def cases(args) -> list[tuple[str, Path, Path | None, tuple[str, ...]]]:
         out.append((f"{c.name} x grid", c, args.grid))
     for variant in WIDE:
         out.append((variant, render_wide(args.work / variant, variant, args.workers), None))
+    out.append(("street_walk", render_forward(args.work / "street_walk", args.workers), None))
     out = [(*case, ALIGNS) for case in out]
     for name, (which, seed) in DISTURBED.items():
         out.append((name, disturbed(args, which, seed), None, ("both", "compass")))

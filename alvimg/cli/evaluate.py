@@ -19,6 +19,7 @@ from alvimg.dataset import CAPTURES_CSV
 from alvimg.evaluate import (
     EVALUATE_ALIGNMENT,
     EVALUATE_FEATURES,
+    EVALUATE_MATCHING,
     EvaluateSettings,
     default_out_dir,
     run_evaluate,
@@ -32,7 +33,7 @@ from alvimg.pairs.select import SelectionSettings, read_home_ids
 from alvimg.scoring import ScoreSettings
 from alvimg.store import cache_root
 
-_E, _F, _M, _S = EvaluateSettings(), EVALUATE_FEATURES, MatchSettings(), ScoreSettings()
+_E, _F, _M, _S = EvaluateSettings(), EVALUATE_FEATURES, EVALUATE_MATCHING, ScoreSettings()
 
 
 def _poses(ctx, param, value):
@@ -285,7 +286,9 @@ def evaluate(source, out, cache, homes_from, workers, scheduler, match_max_featu
     and figures to --out and prints a summary.
     """
     features = replace(EVALUATE_FEATURES, **take(options, FeatureSettings))
-    matching = MatchSettings(max_features=match_max_features, **take(options, MatchSettings))
+    matching = replace(
+        EVALUATE_MATCHING, max_features=match_max_features, **take(options, MatchSettings)
+    )
     alignment = replace(EVALUATE_ALIGNMENT, **take(options, AlignSettings))
     score = ScoreSettings(**take(options, ScoreSettings))
     selection = SelectionSettings(**take(options, SelectionSettings))
