@@ -23,7 +23,6 @@ from alvimg.evaluate import (
     EvaluateSettings,
     default_out_dir,
     run_evaluate,
-    summary_text,
 )
 from alvimg.features import FeatureSettings
 from alvimg.geometry.settings import AlignSettings
@@ -32,6 +31,7 @@ from alvimg.pairs.matching import MatchSettings
 from alvimg.pairs.select import SelectionSettings, read_home_ids
 from alvimg.scoring import ScoreSettings
 from alvimg.store import cache_root
+from alvimg.summary import summary_text
 
 _E, _F, _M, _S = EvaluateSettings(), EVALUATE_FEATURES, EVALUATE_MATCHING, ScoreSettings()
 
