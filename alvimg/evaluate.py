@@ -5,7 +5,8 @@ load -> poses (the truth) -> features + match + verify (:mod:`alvimg.pairs`) -> 
 :mod:`alvimg.homing.run`) -> score (:mod:`alvimg.scoring`) -> ``pairs.csv``,
 ``metrics.json``, ``report.md`` + figures (:mod:`alvimg.report`). With ``homes_from``, the
 homes come from another dataset (:mod:`alvimg.homes_from`); the table of every condition
-against every other is :mod:`alvimg.cross_conditions`.
+against every other is :mod:`alvimg.cross_conditions`; the run in words (the alignment
+summary, the printed summary) is :mod:`alvimg.summary`.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ import numpy as np
 from alvimg import store
 from alvimg.align import ALIGN_MODES
 from alvimg.bodymask import apply_body_mask
+from alvimg.compass_health import compass_health
 from alvimg.dataset import Dataset
 from alvimg.earlier_run import check_earlier_run
 from alvimg.errors import AlvimgError, DatasetError
@@ -42,6 +44,8 @@ from alvimg.pairs.pipeline import (
     features_and_pairs,
     normalise_feature_scales,
 )
+from alvimg.pairs.regraph import reverify_under_graph
+from alvimg.pairs.select import SelectionSettings, select_run_pairs
 from alvimg.parallel import LazyPool, default_workers
 from alvimg.recipe import (
     ScoringTruth,
@@ -90,9 +94,26 @@ from alvimg.validate import POSITIVE_METRES, check_numbers, number_rules
 # It costs about 0.6 s of CPU on office_grid's 595 pairs (matching and verification 3.7 ->
 # 4.3 s single-threaded), about 1 s in tools/bench_evaluate.py's cold run (11.5-11.7 ->
 # 12.5-12.6 s CPU over the processes, measured in turn in one window).
+# A pair verified by the images alone on 50 inliers or more keeps its rotation where the
+# compass disagrees (alvimg.pairs.decide.images_decide; not under --align compass). On the
+# 5 x 4 render at 512 px (alvimg render office --nx 5 --ny 4 --width 512 --seed 7) with a
+# compass of 3 deg noise and 6 of 20 captures 25-40 deg off, under --align both: 110 pairs
+# kept their rotation against the compass (29 inliers and up: the weaker ones after the
+# second round under the pair graph's headings), at most 0.72 deg from the true yaw.
 EVALUATE_FEATURES = FeatureSettings(first_octave=0, contrast_threshold=0.016)
+# Every extracted keypoint is matched (the extractor keeps the strongest 3000): capping the
+# matching at MatchSettings' 1500 threw away half of a real 2048 px panorama's keypoints. On
+# the garden walk (real, forward, scored against alvimg poses; --align features) coverage
+# 0.89 -> 0.93, alv_matched AAE 14.9 -> 12.5 deg, median inliers 116 -> 182; 8000 keypoints
+# extracted and matched: 0.95, not taken (2.7 x the matching CPU). office_grid's renders have
+# under 1000 keypoints a panorama: their figures are unchanged.
+EVALUATE_MATCHING = MatchSettings(max_features=0)
 EVALUATE_ALIGNMENT = AlignSettings(
-    epipolar_threshold_deg=1.0, guided_below=100, guided_ratio=0.95, guided_retry_ratio=0.9
+    epipolar_threshold_deg=1.0,
+    guided_below=100,
+    guided_ratio=0.95,
+    guided_retry_ratio=0.9,
+    decisive_inliers=50,  # alvimg.pairs.decide.images_decide (not with --align compass)
 )
 
 
@@ -101,19 +122,20 @@ EVALUATE_ALIGNMENT = AlignSettings(
 class EvaluateSettings:
     """Everything that determines the results of ``alvimg evaluate``; written to metrics.json."""
 
-    align: str = "compass"  # compass | visual | features | none | truth
+    align: str = "both"  # both | compass | visual | features | none | truth
     method: str = "alv_matched"  # the headline homing method (measured best on office_grid)
     methods: tuple[str, ...] = DEFAULT_METHODS  # methods scored side by side ("all" = every one)
     home: str | None = None  # one home capture id; None = every capture is a home in turn
     poses: str = "given"  # given (captures.csv) | colmap | path of a poses.csv
     field_home: str | None = None  # home drawn in the vector-field figure (default: central)
     features: FeatureSettings = field(default_factory=lambda: EVALUATE_FEATURES)  # SIFT
-    matching: MatchSettings = field(default_factory=MatchSettings)  # descriptor matching
+    matching: MatchSettings = field(default_factory=lambda: EVALUATE_MATCHING)  # descriptors
     alignment: AlignSettings = field(default_factory=lambda: EVALUATE_ALIGNMENT)  # rotations
     score: ScoreSettings = field(default_factory=ScoreSettings)  # return-ratio agent
     figures: bool = True  # write the report's figures
     homes_from: str | None = None  # take the homes from this dataset (cross-condition)
     same_spot_m: float = 0.05  # homes_from pairing tolerance; closer pairs are left out
+    selection: SelectionSettings = field(default_factory=SelectionSettings)  # the pairs scored
 
     def __post_init__(self) -> None:
         if self.align not in ALIGN_MODES:
@@ -263,9 +285,12 @@ def _usable(found: FeaturesAndPairs, dataset, poses, warnings: list[str]) -> np.
     return usable
 
 
-def _scored_pairs(settings, dataset, poses, usable, n_homes, home_only, warnings) -> ScoredPairs:
+def _scored_pairs(
+    settings, dataset, poses, usable, n_homes, home_only, warnings, chosen=None
+) -> ScoredPairs:
     """Every home with every other usable capture (cross-condition: with every current view),
-    leaving out pairs at one spot."""
+    or the ``chosen`` pairs (``settings.selection``) of usable captures, leaving out pairs at
+    one spot."""
     cap = np.flatnonzero(usable)
     home_cap = cap
     if n_homes is not None:
@@ -283,7 +308,13 @@ def _scored_pairs(settings, dataset, poses, usable, n_homes, home_only, warnings
         home_list = np.array([home_only])
     else:
         home_list = home_cap
-    hh, cc = np.meshgrid(home_list, cap, indexing="ij")
+    if chosen is None:
+        hh, cc = np.meshgrid(home_list, cap, indexing="ij")
+    else:  # the homes and current views that have selected pairs of usable captures
+        hh, cc = (a[usable[chosen[0]] & usable[chosen[1]]] for a in chosen)
+        if home_only is not None and not len(hh):
+            raise DatasetError(f"--home {settings.home}: no selected pair with that home")
+        home_list, cap = np.unique(hh), np.unique(cc)
     keep = hh != cc
     # Two captures at one place have no true bearing between them: such pairs are not scored
     # (in a cross-condition run: each home and the current view at its own spot).
@@ -371,7 +402,11 @@ def _score_methods(settings, dataset, poses, sp, pairs, digest, home_heading, n_
     from alvimg.homing.run import start_homing_result
 
     cur_heading = current_headings(
-        settings.align, home_heading, pairs.delta_rad, poses.heading_rad[sp.current]
+        settings.align,
+        home_heading,
+        pairs.delta_rad,
+        poses.heading_rad[sp.current],
+        dataset.heading_deg,
     )
     truth = ScoringTruth.of(poses, sp.home_list, sp.home, sp.current, true_headings_deg(dataset))
     walk = None
@@ -410,6 +445,8 @@ PAIRS_COLUMNS = (
     "align_status",
     "aligned",
     "align_confidence",
+    "compass_disagreement_deg",
+    "images_decide",
     "n_features_home",
     "n_features_current",
     "n_matches",
@@ -442,6 +479,13 @@ def write_pairs_csv(
         return [int(v) for v in np.asarray(values).tolist()]
 
     aligned = np.asarray(alignment.aligned, bool).tolist()
+    p = len(home)
+    disagreement = (
+        np.full(p, np.nan)
+        if alignment.compass_disagreement_rad is None
+        else alignment.compass_disagreement_rad
+    )
+    decide = np.zeros(p, bool) if alignment.images_decide is None else alignment.images_decide
     shared = {
         "home": ids[home].tolist(),
         "current": ids[current].tolist(),
@@ -452,6 +496,8 @@ def write_pairs_csv(
         "align_status": list(alignment.status),
         "aligned": ints(alignment.aligned),
         "align_confidence": fmt(alignment.confidence, ".3f"),
+        "compass_disagreement_deg": fmt(np.rad2deg(disagreement), ".3f", np.isfinite(disagreement)),
+        "images_decide": ints(decide),
         "n_features_home": ints(n_feat[home]),
         "n_features_current": ints(n_feat[current]),
         "n_matches": ints(pairs.matches_per_pair),
@@ -496,6 +542,8 @@ def scoring_headings(settings: EvaluateSettings, dataset: Dataset, poses: Poses)
         return "the heading column (the compass, as --align compass aligns with it)"
     if settings.align == "truth":
         return "the true headings (--align truth)"
+    if settings.align == "both" and np.isfinite(dataset.heading_deg).any():
+        return "the pair graph (anchored to the heading column's mean)"
     if settings.poses != "given":
         made_by = " (COLMAP)" if settings.poses == "colmap" else ""
         return f"{poses.source}{made_by}"
@@ -543,6 +591,12 @@ def _metrics(
         if n_homes is None
         else {"root": str(Path(settings.homes_from)), "n_homes": int(len(sp.home_list))},
         "n_same_spot": sp.n_same_spot,
+        "pair_selection": {
+            **asdict(settings.selection),
+            "description": settings.selection.describe(),
+            "n_pairs": int(len(sp.home)),
+            "n_homes": int(len(sp.home_list)),
+        },
         "poses": poses.source,
         "scoring_headings": scoring_headings(settings, dataset, poses),
         "align": settings.align,
@@ -550,7 +604,17 @@ def _metrics(
         "homes": [dataset.ids[h] for h in sp.home_list],
         "methods": {name: s.metrics for name, s in scores.items()},
         "return_ratio": rr_used,
-        "align_summary": align_summary(settings.align, alignment),
+        "align_summary": align_summary(
+            settings.align, alignment, settings.alignment.compass_tolerance_deg
+        ),
+        "compass_health": None
+        if alignment.graph is None
+        else compass_health(
+            dataset.ids,
+            np.deg2rad(dataset.heading_deg),
+            alignment.graph,
+            np.concatenate([sp.home, sp.current]),
+        ),
         "warnings": warnings,
         "settings": asdict(settings),
         "cache_dir": str(cache_dir),
@@ -593,8 +657,15 @@ def run_evaluate(
     with timer("poses"):
         poses = joint if joint is not None else load_poses(dataset, settings.poses, cache_dir)
     warnings: list[str] = []
-    need_pairs = settings.align == "features" or any(m in MATCH_METHODS for m in settings.methods)
+    need_pairs = settings.align in ("features", "both") or any(
+        m in MATCH_METHODS for m in settings.methods
+    )
     home_only = _only_home(settings, dataset, n_homes)
+    chosen = None  # the selected pairs, matched and scored instead of every pair
+    if settings.selection.active:
+        chosen = select_run_pairs(
+            settings.selection, dataset, poses.xy, poses.ok, n_homes, home_only
+        )
     preload = None
     if settings.figures:
         import threading
@@ -607,20 +678,25 @@ def run_evaluate(
     pool = LazyPool(workers) if executor is None else executor
     ctx = _Run(timer, cache_dir, pool, need_pairs)
     try:
-        selection = PairSelection(
+        if chosen is not None:  # only the selected pairs' captures are read
+            indices = np.unique(np.concatenate(chosen)).tolist()
+        elif n_homes is not None and home_only is not None:
+            # One cross-condition home: the other homes' images are not read.
+            indices = [home_only, *range(n_homes, len(dataset))]
+        else:
+            indices = None
+        reading = PairSelection(
             poses.ok if need_pairs else None,
             home_only,
             None if n_homes is None else (lambda i, j: i < n_homes <= j),
-            # One cross-condition home: the other homes' images are not read.
-            None
-            if n_homes is None or home_only is None
-            else [home_only, *range(n_homes, len(dataset))],
+            indices,
+            chosen,
         )
         found = features_and_pairs(
             dataset,
             settings,
             cache_dir,
-            selection,
+            reading,
             workers,
             executor=pool,
             started=preload.start if preload is not None else None,
@@ -628,7 +704,12 @@ def run_evaluate(
         timer.add("features", found.t_features)
         timer.add("match", found.t_match)
         usable = _usable(found, dataset, poses, warnings)
-        sp = _scored_pairs(settings, dataset, poses, usable, n_homes, home_only, warnings)
+        sp = _scored_pairs(settings, dataset, poses, usable, n_homes, home_only, warnings, chosen)
+        if settings.align == "both":
+            with timer("match"):  # weak pairs again, under the pair graph's headings
+                reverify_under_graph(
+                    dataset, settings, cache_dir, found.pair_data, sp.home, sp.current, pool
+                )
         with timer("align"):
             alignment, home_heading = _align(settings, dataset, poses, sp, found.pair_data)
         with timer("home_score"):

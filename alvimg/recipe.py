@@ -3,7 +3,8 @@
 (:mod:`alvimg.online`).
 
 - :func:`align_scored_pairs`: the relative yaw of every (home, current) pair and the homes'
-  reference heading, through :func:`alvimg.align.align_pairs`;
+  reference heading, through :func:`alvimg.align.align_pairs` (``both``:
+  :func:`alvimg.pairs.both.align_both` over the pair graph);
 - :func:`build_pairset`: the :class:`~alvimg.homing.PairSet` every method answers, from the
   features, the verified pairs (read home-first) and the alignment;
 - :func:`score_methods`: each method's answers as world bearings, scored against the truth
@@ -23,13 +24,15 @@ from alvimg.align import PairAlignment, align_pairs, visual_compass
 from alvimg.conventions import angular_error
 from alvimg.errors import DatasetError
 from alvimg.homing import MATCH_METHODS, PairSet, world_bearings
+from alvimg.pairs.both import align_both, pair_estimates, pair_graph, pair_models_used
+from alvimg.pairs.decide import compass_anchored, compass_disagreement_rad, images_decide
 from alvimg.pairs.pipeline import match_arrays, pair_models
 from alvimg.scoring import (
     MethodScores,
     ScoreSettings,
     abstention_metrics,
     compass_metrics,
-    walk_agents,
+    walk_pairs,
 )
 from alvimg.truth import true_bearings, true_headings_deg
 
@@ -64,9 +67,18 @@ def align_scored_pairs(
     -------
     alignment : PairAlignment
         ``aligned`` is False where the evidence was too weak (those pairs get no direction
-        from methods that need the rotation; see :func:`not_aligned_warning`).
+        from methods that need the rotation; see :func:`not_aligned_warning`). Where pairs
+        were verified, it carries each pair's disagreement with the compass, whether its
+        images decide, and the rotation average over the pair graph (not under the strict
+        compass: its pairs that disagree with the compass were verified again under it, so
+        none can say it is off).
     home_heading_rad : ndarray of shape (P,)
+        Under ``both``, the graph's world heading (anchored to the compass) where it has one.
     """
+    column = np.deg2rad(dataset.heading_deg)  # the compass, NaN where none
+    both = mode == "both" and compass_anchored(mode, dataset.heading_deg)
+    if mode == "both" and not both:
+        mode = "features"  # no heading column: the images alone
     headings = None
     if mode in ("compass", "truth"):
         heading_deg = dataset.heading_deg if mode == "compass" else true_headings_deg(dataset)
@@ -88,7 +100,7 @@ def align_scored_pairs(
         ref = headings[home]
     else:
         ref = poses.heading_rad[home]
-        if not np.all(np.isfinite(ref)):
+        if not both and not np.all(np.isfinite(ref)):
             bad = sorted({dataset.ids[i] for i in home[~np.isfinite(ref)]})
             raise DatasetError(
                 f"--align {mode}: the homes' reference heading is unknown for "
@@ -102,17 +114,29 @@ def align_scored_pairs(
 
     yaw = model = inliers = None
     if pair_data:  # the pairs' verification, reported in every mode (matched methods use it)
-        p = len(home)
-        yaw, model, inliers = np.zeros(p), np.full(p, "", dtype=object), np.zeros(p, np.intp)
-        for k, (h_i, c_i) in enumerate(zip(home, current, strict=True)):
-            pair = pair_data.oriented(h_i, c_i)
-            model[k], inliers[k] = pair.estimate.model, pair.estimate.n_inliers
-            yaw[k] = pair.delta_rad
+        yaw, model, inliers = pair_estimates(pair_data, home, current)
+    graph = None
+    if pair_data and np.isfinite(column).any() and mode != "compass":
+        graph = pair_graph(
+            len(dataset), home, current, yaw, model, inliers, column, alignment_settings
+        )
+    if both:
+        alignment = align_both(
+            home, current, alignment_settings, column, yaw, model, inliers, graph
+        )
+        ref = np.where(np.isfinite(graph.heading_rad[home]), graph.heading_rad[home], ref)
+        return alignment, ref
     alignment = align_pairs(
         mode, home, current, alignment_settings, headings, yaw, model, inliers, visual
     )
-    if mode != "features" and model is not None:
-        alignment.model, alignment.n_inliers = model, inliers
+    if model is not None:
+        if mode != "features":
+            alignment.model, alignment.n_inliers = model, inliers
+        alignment.compass_disagreement_rad = compass_disagreement_rad(
+            home, current, yaw, model, column
+        )
+        alignment.images_decide = images_decide(model, inliers, alignment_settings)
+        alignment.graph = graph
     return alignment, ref
 
 
@@ -123,6 +147,8 @@ def not_aligned_warning(mode: str, alignment: PairAlignment, alignment_settings)
         return None
     a = alignment_settings
     why = [f"fewer than {a.min_inliers} feature inliers"] if mode == "features" else []
+    if mode == "both":
+        why = ["no verified rotation of their own and no heading from the pair graph"]
     if mode == "visual" or a.visual_fallback:
         why.append(f"a visual compass confidence under {a.visual_min_confidence:.2f}")
     return (
@@ -140,7 +166,8 @@ def build_pairset(
     Parameters
     ----------
     mode : the alignment mode (``features``: the models' full rotations and translations join
-        the PairSet, as the epipolar method uses them)
+        the PairSet, as the epipolar method uses them; ``both``: the rotations only where
+        the alignment took the pair's own, :func:`~alvimg.pairs.both.pair_models_used`)
     home, current : ndarray of int, shape (P,)
     alignment : PairAlignment of those pairs; not-aligned pairs keep a finite placeholder
         yaw, and their methods' answers are masked.
@@ -155,17 +182,23 @@ def build_pairset(
     else:
         mp = mh = mc = np.zeros(0, np.intp)
     pairs = PairSet(home, current, delta, features, mp, mh, mc, aligned=alignment.aligned)
-    if mode == "features" and pair_data is not None:
+    if mode in ("features", "both") and pair_data is not None:
         pairs.home_from_current, pairs.translation_home = pair_models(home, current, pair_data)
+        if mode == "both":
+            pairs.home_from_current, pairs.translation_home = pair_models_used(
+                alignment, pairs.home_from_current, pairs.translation_home
+            )
     pairs.panoramas = panoramas
     return pairs
 
 
-def current_headings(mode: str, home_heading, delta, reference_current) -> np.ndarray:
+def current_headings(mode: str, home_heading, delta, reference_current, heading_deg) -> np.ndarray:
     """The current views' reference heading (rad, (P,)): what orientation-invariant methods
-    answer in. Given headings (compass, truth) are the home's plus the alignment's yaw;
-    otherwise the truth's own heading where known."""
-    if mode in ("compass", "truth"):
+    answer in. Where world bearings hang on the heading column ``heading_deg``
+    (:func:`~alvimg.pairs.decide.compass_anchored`: compass, truth, ``both`` with a
+    heading column) the home's plus the alignment's yaw; otherwise the truth's own heading
+    where known."""
+    if compass_anchored(mode, heading_deg):
         return home_heading + delta
     ref = np.asarray(reference_current, dtype=float)
     return np.where(np.isfinite(ref), ref, home_heading + delta)
@@ -173,7 +206,8 @@ def current_headings(mode: str, home_heading, delta, reference_current) -> np.nd
 
 @dataclass(frozen=True)
 class WalkGrid:
-    """Where the return-ratio agents walk (:func:`alvimg.scoring.walk_agents`)."""
+    """Where the return-ratio agents walk (:func:`alvimg.scoring.walk_pairs`: memory and
+    time in the scored pairs, not homes x captures)."""
 
     xy: np.ndarray  # (G, 2) positions of the grid's captures (metres)
     homes: np.ndarray  # (K,) grid index of each home
@@ -242,9 +276,6 @@ def score_methods(
     home, current = truth.home, truth.current
     k_of_home = {int(h): k for k, h in enumerate(truth.home_list)}
     rows_k = np.array([k_of_home[int(h)] for h in home], dtype=np.intp)
-    if walk is not None:
-        starts = np.zeros((len(truth.home_list), len(walk.xy)), bool)
-        starts[rows_k, walk.current] = True
     finish = {}
     for name in names:
         with clock(name):
@@ -267,10 +298,14 @@ def score_methods(
                     compass_metrics(res.extra["psi_rad"], truth.true_heading_deg, home, current)
                 )
             if walk is not None:
-                table = np.full((len(truth.home_list), len(walk.xy)), np.nan)
-                table[rows_k, walk.current] = np.where(valid, est, np.nan)
-                rr, ca, rr_used = walk_agents(
-                    walk.xy, walk.homes, table, starts, score_settings, spacing_m=walk.spacing_m
+                rr, ca, rr_used = walk_pairs(
+                    walk.xy,
+                    walk.homes,
+                    rows_k,
+                    walk.current,
+                    np.where(valid, est, np.nan),
+                    score_settings,
+                    walk.spacing_m,
                 )
                 metrics["rr"] = float(rr.mean())
                 metrics["ca"] = float(ca.mean())

@@ -8,7 +8,10 @@ import numpy as np
 from alvimg.utils import number_text
 
 
-def align_summary(mode, alignment) -> dict:
+def align_summary(mode, alignment, tolerance_deg: float = 15.0) -> dict:
+    """metrics.json's ``align_summary``: how the pairs of :class:`~alvimg.align.PairAlignment`
+    ``alignment`` were aligned under ``mode`` (``both``: ``n_over_compass`` counts the pairs
+    whose own rotation was kept more than ``tolerance_deg`` from the compass)."""
     status, model, n_inliers = alignment.status, alignment.model, alignment.n_inliers
     out = {
         "mode": mode,
@@ -26,6 +29,17 @@ def align_summary(mode, alignment) -> dict:
                 "median_inliers": float(np.median(n_inliers)) if len(n_inliers) else 0.0,
             }
         )
+    elif mode == "both":
+        out.update(
+            {
+                f"n_{name}": int(np.sum(status == name))
+                for name in ("features", "guided", "graph", "not_aligned")
+            }
+        )
+        # Pairs whose own rotation was kept where it disagrees with the compass.
+        dis = np.abs(np.nan_to_num(alignment.compass_disagreement_rad))
+        kept = (status == "features") & (dis > np.deg2rad(tolerance_deg))
+        out["n_over_compass"] = int(kept.sum())
     elif mode == "visual":
         out["median_confidence"] = (
             float(np.median(alignment.confidence)) if len(status) else float("nan")
@@ -73,6 +87,12 @@ def summary_text(metrics: dict) -> str:
             )
         )
         lines.append(f"{star}{name:<12}{cells}{m.get('coverage', 1.0):>7.2f}{m['n_pairs']:>7d}")
+    selection = metrics.get("pair_selection")
+    if selection and selection["description"] != "every pair":
+        lines.append(
+            f"AAE over the {selection['n_pairs']} selected pairs ({selection['description']}), "
+            f"not every pair"
+        )
     a = metrics["align_summary"]
     if a["mode"] == "features":
         lines.append(
@@ -81,8 +101,16 @@ def summary_text(metrics: dict) -> str:
             f"back to a confident visual compass, {a['n_not_aligned']} not aligned; median "
             f"inliers {a['median_inliers']:.0f}"
         )
+    elif a["mode"] == "both":
+        lines.append(
+            f"both alignment: {a['n_features']} pairs by their images ({a['n_over_compass']} "
+            f"of them against the compass), {a['n_guided']} compass-guided, {a['n_graph']} "
+            f"from the pair graph's headings, {a['n_not_aligned']} not aligned"
+        )
     elif a.get("n_not_aligned"):
         lines.append(f"{a['mode']} alignment: {a['n_not_aligned']} of {a['n_pairs']} not aligned")
+    if metrics.get("compass_health"):
+        lines.append(metrics["compass_health"]["summary"])
     if (metrics.get("body_mask") or {}).get("found"):
         lines.append(
             f"camera-riding content masked: {100 * metrics['body_mask']['fraction']:.1f}% of "

@@ -181,10 +181,12 @@ def test_rerun_uses_the_cache_and_home_option(office, tmp_path):
     cache = tmp_path / "cache"
     run_cli(office, "-o", tmp_path / "a", "--cache", cache, "--workers", "1", "--no-figures")
     files = sorted(p for p in cache.rglob("*.npz"))
-    # One per image, one per row of pairs (the last has none), one per default method, and
-    # the camera-body search's result (alvimg.bodymask).
-    assert len(files) == 9 + 8 + 4 + 1
+    # One per image, one per row of pairs (the last has none), one per default method; and
+    # the rows of the pairs that --align both verified again under the pair graph's headings.
+    assert len(list(cache.glob("features-*/*.npz"))) == 9
     assert len(list(cache.glob("homing/*.npz"))) == 4
+    rows = sorted(len(list(d.glob("*.npz"))) for d in cache.glob("pairs-*"))
+    assert rows[-1] == 8 and len(rows) <= 2
     stamps = [p.stat().st_mtime_ns for p in files]
     result = run_cli(
         office,
@@ -471,7 +473,11 @@ def test_one_cross_condition_home_reads_only_its_own_image(office, tmp_path):
     runs = {}
     for home in (None, home_id):
         cache = tmp_path / f"cache_{home}"
-        settings = EvaluateSettings(figures=False, homes_from=str(office), home=home)
+        # The strict compass: under --align both a home's world heading comes from the
+        # rotation average over every scored pair, so it moves with the set of homes.
+        settings = EvaluateSettings(
+            figures=False, homes_from=str(office), home=home, align="compass"
+        )
         runs[home] = run_evaluate(copy, settings, tmp_path / f"x_{home}", cache, workers=1)
         files = [f.name for f in cache.glob("features-*/*.npz")]
         n_homes = sum(f"{office.name}_images" in f and "copy" not in f for f in files)

@@ -16,6 +16,7 @@ def test_pair_digest_follows_matching_and_geometry_not_the_compass_or_features()
     files = names(store.code_files("alvimg.pairs.verify"))
     assert {"pairs/verify.py", "pairs/matching.py", "geometry/estimate.py"} <= files
     assert {"geometry/translation.py", "geometry/ransac.py", "conventions.py"} <= files
+    assert "pairs/decide.py" in files  # the images-decide rule changes which pairs verify
     # The visual compass, the feature extraction, the homing methods and the plumbing are
     # not what a verified pair depends on.
     for other in ("align.py", "features.py", "utils.py", "parallel.py", "homing/alv.py"):

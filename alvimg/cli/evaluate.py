@@ -27,6 +27,7 @@ from alvimg.cross_conditions import run_cross_conditions
 from alvimg.evaluate import (
     EVALUATE_ALIGNMENT,
     EVALUATE_FEATURES,
+    EVALUATE_MATCHING,
     EvaluateSettings,
     default_out_dir,
     poses_cache_folder,
@@ -36,15 +37,20 @@ from alvimg.features import FeatureSettings
 from alvimg.geometry.settings import AlignSettings
 from alvimg.homing import METHOD_INFO, METHODS
 from alvimg.pairs.matching import MatchSettings
+from alvimg.pairs.select import SelectionSettings, read_home_ids
 from alvimg.scoring import ScoreSettings
 from alvimg.store import cache_root
 from alvimg.summary import summary_text
 
-_E, _F, _M, _S = EvaluateSettings(), EVALUATE_FEATURES, MatchSettings(), ScoreSettings()
+_E, _F, _M, _S = EvaluateSettings(), EVALUATE_FEATURES, EVALUATE_MATCHING, ScoreSettings()
 
 
 def _poses(ctx, param, value):
     return value if value in ("given", "colmap") else str(Path(value))
+
+
+def _homes(ctx, param, value):
+    return read_home_ids(value) if value else ()
 
 
 def _mask(ctx, param, value):
@@ -72,7 +78,9 @@ def _mask(ctx, param, value):
     type=click.Choice(ALIGN_MODES),
     default=_E.align,
     show_default=True,
-    help="How current and home views are rotated into one frame.",
+    help="How current and home views are rotated into one frame: both = the heading "
+    "column as a prior, each pair's own rotation where its images determine it (features "
+    "without a heading column); compass = the heading column, strictly.",
 )
 @click.option(
     "--method",
@@ -93,6 +101,39 @@ def _mask(ctx, param, value):
     + ".",
 )
 @click.option("--home", default=None, help="Score one home capture id [default: every capture].")
+@click.option(
+    "--max-pair-distance",
+    "max_distance_m",
+    type=click.FloatRange(0.0, min_open=True),
+    default=None,
+    help="Score only pairs at most this far apart (metres, on the --poses positions; a "
+    "KD-tree): the work grows with the pairs, not the square of the captures.",
+)
+@click.option(
+    "--home-every",
+    type=click.IntRange(min=1),
+    default=None,
+    help="Homes are every K-th capture (0, K, 2K, ... in captures.csv order).",
+)
+@click.option(
+    "--homes",
+    default=None,
+    callback=_homes,
+    help="Homes by id: ID,ID,... or a file of ids, one a line (with --home-every: both).",
+)
+@click.option(
+    "--window-s",
+    type=click.FloatRange(0.0, min_open=True),
+    default=None,
+    help="Score only current views whose t is within this many seconds of the home's.",
+)
+@click.option(
+    "--window-m",
+    type=click.FloatRange(0.0, min_open=True),
+    default=None,
+    help="Score only current views within this path length (metres, along the captures in "
+    "order) of the home.",
+)
 @click.option(
     "--poses",
     default=_E.poses,
@@ -281,12 +322,20 @@ def evaluate(
     and figures to --out and prints a summary.
     """
     features = replace(EVALUATE_FEATURES, **take(options, FeatureSettings))
-    matching = MatchSettings(max_features=match_max_features, **take(options, MatchSettings))
+    matching = replace(
+        EVALUATE_MATCHING, max_features=match_max_features, **take(options, MatchSettings)
+    )
     alignment = replace(EVALUATE_ALIGNMENT, **take(options, AlignSettings))
     score = ScoreSettings(**take(options, ScoreSettings))
+    selection = SelectionSettings(**take(options, SelectionSettings))
     options["methods"] = (options["methods"],)
     settings = EvaluateSettings(
-        features=features, matching=matching, alignment=alignment, score=score, **options
+        features=features,
+        matching=matching,
+        alignment=alignment,
+        score=score,
+        selection=selection,
+        **options,
     )
     workers = resolve_workers(workers)
     src = list(source) if len(source) > 1 else source[0]

@@ -47,7 +47,13 @@ class AlignSettings:
     rotation_threshold_deg: float = 1.0  # pure-rotation inlier: angle between R a and b
     epipolar_threshold_deg: float = 0.5  # essential inlier: angle of a bearing to its plane
     min_inliers: int = 12  # fewer inliers than this: the estimate fails (visible fallback)
-    rotation_preference: float = 0.8  # pure rotation wins if it has >= this x essential inliers
+    # A pure rotation wins where its GRIC is lower than the essential model's
+    # (alvimg.geometry.model_select), which needs about this fraction of the essential
+    # inliers to fit it (the rotation hypotheses are sized for it: rotation_hypotheses).
+    rotation_preference: float = 0.8
+    # GRIC's noise level is estimated per pair from the essential inliers, but not below
+    # this (a render's matches are nearly exact): about a tenth of a pixel at 2048 px wide.
+    gric_min_sigma_deg: float = 0.02
     # A pure rotation also needs this many inliers: on a wide baseline a handful of matches on
     # distant or repeated structure fit a rotation by chance (a real pair 2.4 m apart was
     # taken for a pure rotation on 16 inliers, 145 deg wrong); every office render pair that
@@ -60,6 +66,10 @@ class AlignSettings:
     guided_ratio: float = 0.9  # Lowe ratio of the guided second matching pass
     guided_threshold_deg: float = 3.0  # epipolar inlier angle under the compass rotation
     compass_tolerance_deg: float = 15.0  # a feature yaw this far from the compass is rejected
+    # ... unless the images alone verified it on at least this many inliers (0 = off: the
+    # compass always wins; alvimg.pairs.decide.images_decide). evaluate: 50, except
+    # with --align compass (strict).
+    decisive_inliers: int = 0
     # Also try the guided pass on verified pairs with fewer inliers than this (0 = off); it
     # replaces the estimate if it agrees on the yaw and has guided_gain x its inliers.
     # evaluate turns it on (EVALUATE_ALIGNMENT: below 100, guided_ratio 0.95; measured there).

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from alvimg.pairs.cache import FLUSH_S, PairCache, PairStore, pairs_dir
+from alvimg.pairs.decide import verification_settings
 from alvimg.pairs.verify import match_and_verify
 from alvimg.utils import StageTimer
 from alvimg.validate import MIN_KEYPOINTS
@@ -30,13 +31,19 @@ def pair_prior(dataset, settings) -> np.ndarray | None:
     return np.deg2rad(dataset.heading_deg)
 
 
+def pair_verification(settings):
+    """The alignment settings pairs are verified with (strict under ``--align compass``:
+    :func:`~alvimg.pairs.decide.verification_settings`)."""
+    return verification_settings(settings.align, settings.alignment)
+
+
 def pair_cache_dir(dataset, settings, cache_dir) -> Path:
     """The ``pairs-<hash>`` folder of a dataset under ``settings`` (the guiding headings too)."""
     return pairs_dir(
         cache_dir,
         settings.features,
         settings.matching,
-        settings.alignment,
+        pair_verification(settings),
         pair_prior(dataset, settings),
     )
 
@@ -89,6 +96,22 @@ class PairSelection:
     home: int | None = None  # only pairs with this capture (``--home``); None = every pair
     allowed: Callable[[int, int], bool] | None = None  # only pairs i < j it accepts
     indices: list[int] | None = None  # only these captures are read; None = every capture
+    # Only these pairs (home, current), either way round, e.g. an alvimg.pairs.select
+    # selection: the work is then in the pairs, not the square of the captures.
+    pairs: tuple[np.ndarray, np.ndarray] | None = None
+
+    def partners(self) -> dict[int, list[int]] | None:
+        """Capture -> the captures :attr:`pairs` pairs it with, in capture order (None: any)."""
+        if self.pairs is None:
+            return None
+        out: dict[int, set[int]] = {}
+        for i, j in zip(
+            np.concatenate(self.pairs).tolist(),
+            np.concatenate(self.pairs[::-1]).tolist(),
+            strict=True,
+        ):
+            out.setdefault(i, set()).add(j)
+        return {i: sorted(js) for i, js in out.items()}
 
     def wants(self, i: int, j: int) -> bool:
         """Whether the pair (i, j), i < j, is matched."""
@@ -127,6 +150,9 @@ def features_and_pairs(
     started : callable, optional
         Called once the workers are running (no process is forked after it) if they have any
         work, so it may start threads, e.g. to preload the report's imports meanwhile.
+
+    The features returned hold no descriptors (an ``(N, 0)`` placeholder, see
+    :meth:`~alvimg.features.Features.load`): the workers read them from the feature files.
     """
     from alvimg.parallel import worker_pool
 
@@ -164,7 +190,8 @@ class _FeaturesAndPairsRun:
             self.cache = PairCache(dataset, folder, self.plan.keys)
         self.prior_rad = pair_prior(dataset, settings)
         self.feature_file = {i: str(path) for i, path in self.plan.files.items()}
-        self.ready: list[int] = []  # captures with features that take part in pairs
+        self.ready: dict[int, None] = {}  # captures with features that take part in pairs
+        self.partners = selection.partners()
         self.pending: dict = {}  # future -> ("features", capture) or ("pairs", None)
         self.t_features = 0.0
         # The match bar's total is every pair the captures could make, lowered as pairs turn
@@ -198,7 +225,9 @@ class _FeaturesAndPairsRun:
         self.extract = partial(
             extract_to_cache, projection=self.dataset.projection, settings=s.features
         )
-        self.match = partial(match_pairs_job, match_settings=s.matching, align_settings=s.alignment)
+        self.match = partial(
+            match_pairs_job, match_settings=s.matching, align_settings=pair_verification(s)
+        )
         from alvimg.utils import progress_bar
 
         self.pool = pool
@@ -233,12 +262,15 @@ class _FeaturesAndPairsRun:
         """Load capture i's features; the uncached pairs it completes with earlier ones."""
         from alvimg.features import Features
 
-        f = self.features[i] = Features.load(self.plan.files[i])
+        f = self.features[i] = Features.load(self.plan.files[i], descriptors=False)
         if self.cache is None or len(f) < MIN_KEYPOINTS or not self.selection.pair_ok[i]:
             self.drop(i)
             return []
         todo = []
-        for j in self.ready:
+        others = self.ready
+        if self.partners is not None:
+            others = [j for j in self.partners.get(i, ()) if j in self.ready]
+        for j in others:
             pair = (min(i, j), max(i, j))
             if not self.selection.wants(*pair):
                 continue
@@ -249,7 +281,7 @@ class _FeaturesAndPairsRun:
                 self.pair_data.add(*pair, pm)
         self.bars["match"].total -= self._n_wanted(i, self.ready) - len(todo)
         self.bars["match"].refresh()
-        self.ready.append(i)
+        self.ready[i] = None
         return todo
 
     def submit_pairs(self, pairs) -> None:
@@ -309,6 +341,16 @@ class _FeaturesAndPairsRun:
             self.t_features,
             self.clock.elapsed() - self.t_features,
         )
+
+
+def _partners(home, current) -> dict[int, list[int]]:
+    """Capture -> the captures it is paired with (either way round), in capture order."""
+    a = np.concatenate([home, current]).tolist()
+    b = np.concatenate([current, home]).tolist()
+    out: dict[int, set[int]] = {}
+    for i, j in zip(a, b, strict=True):
+        out.setdefault(i, set()).add(j)
+    return {i: sorted(js) for i, js in out.items()}
 
 
 def match_arrays(home, current, pair_data: PairStore):

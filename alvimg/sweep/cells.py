@@ -531,7 +531,11 @@ def _score_alignment(group: _Group, align, methods, alignment, score_settings):
         align, group.home, group.current, aligned, group.features, group.pair_data, panoramas
     )
     cur_heading = current_headings(
-        align, home_heading, pairs.delta_rad, group.poses.heading_rad[group.current]
+        align,
+        home_heading,
+        pairs.delta_rad,
+        group.poses.heading_rad[group.current],
+        group.dataset.heading_deg,
     )
     t_align = _clock() - t
     own = {}
