@@ -35,7 +35,7 @@ def test_a_different_earlier_run_is_kept_unless_overwrite(office, tmp_path):
     assert other.exit_code == 2
     line = other.output.strip()
     assert line.startswith(f"error: {out}: holds an earlier evaluate run") and "\n" not in line
-    assert "align: compass -> features" in line and "--overwrite" in line
+    assert "align: both -> features" in line and "--overwrite" in line
     assert json.loads((out / "metrics.json").read_text()) == json.loads(before)
     replaced = _evaluate(*common, "--align", "features", "--overwrite")
     assert replaced.exit_code == 0, replaced.output

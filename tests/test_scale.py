@@ -72,7 +72,7 @@ def test_selection_errors_and_home_lists(tmp_path):
         select_pairs(SelectionSettings(homes=("a", "nope")), ["a", "b", "c"], xy)
     with pytest.raises(AlvimgError, match="needs a t"):
         select_pairs(SelectionSettings(window_s=1.0), ["a", "b", "c"], xy, np.full(3, np.nan))
-    with pytest.raises(AlvimgError, match="must be > 0"):
+    with pytest.raises(AlvimgError, match="must be a finite number > 0"):
         SelectionSettings(max_distance_m=0.0)
     listed = tmp_path / "homes.txt"
     listed.write_text("# homes\nx01_y00\n\nx02_y01  # the far one\n")

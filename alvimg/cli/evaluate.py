@@ -104,14 +104,14 @@ def _mask(ctx, param, value):
 @click.option(
     "--max-pair-distance",
     "max_distance_m",
-    type=click.FloatRange(0.0, min_open=True),
+    type=number(SelectionSettings, "max_distance_m"),
     default=None,
     help="Score only pairs at most this far apart (metres, on the --poses positions; a "
     "KD-tree): the work grows with the pairs, not the square of the captures.",
 )
 @click.option(
     "--home-every",
-    type=click.IntRange(min=1),
+    type=number(SelectionSettings, "home_every"),
     default=None,
     help="Homes are every K-th capture (0, K, 2K, ... in captures.csv order).",
 )
@@ -123,13 +123,13 @@ def _mask(ctx, param, value):
 )
 @click.option(
     "--window-s",
-    type=click.FloatRange(0.0, min_open=True),
+    type=number(SelectionSettings, "window_s"),
     default=None,
     help="Score only current views whose t is within this many seconds of the home's.",
 )
 @click.option(
     "--window-m",
-    type=click.FloatRange(0.0, min_open=True),
+    type=number(SelectionSettings, "window_m"),
     default=None,
     help="Score only current views within this path length (metres, along the captures in "
     "order) of the home.",

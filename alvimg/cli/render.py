@@ -200,14 +200,12 @@ def _common(fn):
                 c,
                 "step_jitter",
                 "--step-jitter",
-                type=float,
                 help="Line layout: each step is --spacing x U(1 - this, 1 + this).",
             ),
             setting(
                 c,
                 "sway",
                 "--sway",
-                type=float,
                 help="Line layout: sd of each capture's sideways offset, metres.",
             ),
             setting(
@@ -267,7 +265,6 @@ def _common(fn):
                 c,
                 "turn_deg",
                 "--turn-deg",
-                type=float,
                 help="Travel headings: sd of each capture's turn from the line, degrees.",
             ),
             setting(

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from alvimg.errors import AlvimgError, DatasetError
+from alvimg.validate import POSITIVE_COUNT, POSITIVE_METRES, Number, check_numbers, number_rules
 
 __all__ = [
     "SelectionSettings",
@@ -28,6 +29,12 @@ __all__ = [
 ]
 
 
+@number_rules(
+    max_distance_m=POSITIVE_METRES,
+    home_every=POSITIVE_COUNT,
+    window_s=Number(lo=0, lo_open=True, unit="seconds"),
+    window_m=POSITIVE_METRES,
+)
 @dataclass(frozen=True)
 class SelectionSettings:
     """The pairs ``evaluate`` scores; the defaults select every ordered pair.
@@ -54,12 +61,7 @@ class SelectionSettings:
     window_m: float | None = None
 
     def __post_init__(self) -> None:
-        for name in ("max_distance_m", "window_s", "window_m"):
-            value = getattr(self, name)
-            if value is not None and not value > 0:
-                raise AlvimgError(f"pair selection: {name}={value} must be > 0")
-        if self.home_every is not None and self.home_every < 1:
-            raise AlvimgError(f"pair selection: home_every={self.home_every} must be >= 1")
+        check_numbers(self, self.number_rules)
         object.__setattr__(self, "homes", tuple(self.homes))
 
     @property

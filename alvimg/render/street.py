@@ -19,10 +19,30 @@ import numpy as np
 from alvimg.errors import AlvimgError
 from alvimg.render import textures as tx
 from alvimg.render.scene import Scene, SceneBuilder
+from alvimg.validate import (
+    COUNT,
+    METRES,
+    NON_NEGATIVE,
+    POSITIVE,
+    POSITIVE_METRES,
+    Number,
+    check_numbers,
+    number_rules,
+)
 
 SKY_RGB = (0.78, 0.82, 0.88)  # overcast
 
 
+@number_rules(
+    length=POSITIVE_METRES,
+    street_width=Number(lo=4, lo_open=True, unit="metres"),
+    kerb_objects=COUNT,
+    texels_per_m=POSITIVE,
+    ground_texels_per_m=POSITIVE,
+    ground_detail=NON_NEGATIVE,
+    camera_height=METRES,
+    seed=Number(whole=True),
+)
 @dataclass(frozen=True)
 class StreetSettings:
     """A straight street between two rows of buildings."""
@@ -44,10 +64,7 @@ class StreetSettings:
             if len(value) != 2 or not 0 < value[0] <= value[1]:
                 raise AlvimgError(f"{name}={value} must be (lo, hi) metres with 0 < lo <= hi")
             object.__setattr__(self, name, value)
-        if self.length <= 0 or self.street_width <= 4:
-            raise AlvimgError(
-                f"length={self.length} must be > 0 and street_width={self.street_width} > 4 m"
-            )
+        check_numbers(self, self.number_rules)
 
 
 def street_scene(settings: StreetSettings | None = None) -> Scene:
