@@ -272,3 +272,20 @@ def test_bad_settings_are_one_line_errors(bad):
 
     with pytest.raises(AlvimgError, match=next(iter(bad))):
         BodyMaskSettings(**bad)
+
+
+def test_poses_masks_the_rider_for_colmap_and_leaves_a_riderless_set_alone(rider_grids, tmp_path):
+    from alvimg.dataset import load_dataset
+    from alvimg.features import load_mask
+    from alvimg.poses import PoseSettings
+    from alvimg.poses.stage import with_body_mask
+
+    plain, rider = rider_grids
+    same, none_found = with_body_mask(load_dataset(plain), PoseSettings(), tmp_path / "p")
+    assert same == PoseSettings() and not none_found.found
+    masked, body = with_body_mask(load_dataset(rider), PoseSettings(), tmp_path / "r")
+    assert body.found and masked.mask == str((tmp_path / "r" / BODY_MASK_PNG).resolve())
+    keep = load_mask(masked.mask, 512, 256)
+    # The rider covers the bottom rows behind the camera: masked there, the sky kept.
+    assert not keep[-5:].all() and keep[:20].all()
+    assert (~keep).mean() == pytest.approx(body.fraction, abs=0.01)

@@ -126,6 +126,14 @@ from alvimg.validate import LATITUDE, WORKERS
     "(the same as evaluate's --mask).",
 )
 @click.option(
+    "--auto-mask/--no-auto-mask",
+    default=True,
+    show_default=True,
+    help="Mask content that rides with the camera (the operator, a pole, a robot's body: "
+    "pixels that stay put while the scene moves; alvimg.bodymask), as evaluate does; written "
+    "to --out/body_mask.png where found. Native route only.",
+)
+@click.option(
     "--lat-band",
     "lat_band_deg",
     type=NumberType(LATITUDE),
@@ -164,6 +172,7 @@ def poses(
     datasets: tuple[Path, ...],
     out: Path | None,
     overwrite: bool,
+    auto_mask: bool,
     old_force: bool,
     old_threads: int | None,
     projection,
@@ -188,6 +197,7 @@ def poses(
     from alvimg.dataset import load_dataset
     from alvimg.poses import cached_poses, check_quality, default_out_dir, run_poses
     from alvimg.poses.joint import joint_out_dir, run_joint_poses
+    from alvimg.poses.stage import with_body_mask
 
     if old_threads is not None:
         deprecated("--threads", "-j/--workers")
@@ -216,6 +226,13 @@ def poses(
         return
     ds = loaded[0]
     out = out if out is not None else default_out_dir(ds)
+    if auto_mask and settings.route == "native":
+        settings, body = with_body_mask(ds, settings, out)
+        if body is not None and body.found:
+            click.echo(
+                f"camera-riding content masked: {100 * body.fraction:.1f}% of the frame "
+                f"({out / 'body_mask.png'})"
+            )
     if not overwrite and cached_poses(ds, out, settings) is not None:
         click.echo(f"up to date: {out / 'poses.csv'} (use --overwrite to redo the alignment)")
         report = json.loads((out / "report.json").read_text(encoding="utf-8"))

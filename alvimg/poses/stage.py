@@ -563,3 +563,23 @@ def ensure_poses(dataset_root, cache_dir=None, settings: PoseSettings | None = N
     anyway = f"give the poses file itself ({found}) to use them anyway"
     check_quality(read_json_state(found.parent / "report.json"), settings, found.parent, anyway)
     return found
+
+
+def with_body_mask(dataset: Dataset, settings: PoseSettings, out: Path):
+    """``settings`` with the camera-riding content (:mod:`alvimg.bodymask`: an operator or
+    a robot body that stays put in the frame while the scene moves) masked for COLMAP's
+    features, combined with ``settings.mask``; and what was found (``out/body_mask.png``).
+
+    A dataset without such content gets its settings back unchanged.
+    """
+    from dataclasses import replace
+
+    from alvimg.bodymask import apply_body_mask
+    from alvimg.features import FeatureSettings
+
+    features, body = apply_body_mask(
+        dataset, FeatureSettings(mask=settings.mask), out, Path(out) / "work"
+    )
+    if body is None or not body.found:
+        return settings, body
+    return replace(settings, mask=features.mask), body
