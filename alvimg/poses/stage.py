@@ -576,9 +576,12 @@ def with_body_mask(dataset: Dataset, settings: PoseSettings, out: Path):
 
     from alvimg.bodymask import apply_body_mask
     from alvimg.features import FeatureSettings
+    from alvimg.store import cache_root
 
+    # The search is cached on the images' content in the shared stage cache (out/work holds
+    # only COLMAP's runs).
     features, body = apply_body_mask(
-        dataset, FeatureSettings(mask=settings.mask), out, Path(out) / "work"
+        dataset, FeatureSettings(mask=settings.mask), out, cache_root()
     )
     if body is None or not body.found:
         return settings, body
