@@ -118,7 +118,8 @@ def evaluate(folder: Path, options: list[str]) -> dict:
     """One cold evaluate run, measured by the wrapper; its pairs scored from metrics.json."""
     with tempfile.TemporaryDirectory(prefix="bench_scale_") as tmp:
         cmd = [sys.executable, "-m", "alvimg", "--quiet", "evaluate", str(folder)]
-        cmd += ["-o", f"{tmp}/out", "--no-figures", *options]
+        # Its own empty cache: the default one is the user's, shared by every run (warm).
+        cmd += ["-o", f"{tmp}/out", "--cache", f"{tmp}/cache", "--no-figures", *options]
         proc = subprocess.run(
             [sys.executable, "-c", _MEASURE, *cmd], env=ENV, capture_output=True, text=True
         )
