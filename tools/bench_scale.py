@@ -29,6 +29,7 @@ The lead's full run (about 40 min of rendering the first time, on 2 cores)::
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import math
 import os
@@ -129,6 +130,10 @@ def evaluate(folder: Path, options: list[str]) -> dict:
         if res["rc"] != 0:
             sys.exit(f"evaluate {folder} failed ({res['rc']}):\n{res['output']}")
         metrics = json.loads(Path(tmp, "out", "metrics.json").read_text())
+        # pairs.csv's bytes, to compare runs' answers (the Dask run against the local pool's).
+        res["pairs_csv_sha256"] = hashlib.sha256(
+            Path(tmp, "out", "pairs.csv").read_bytes()
+        ).hexdigest()
     first = next(iter(metrics["methods"].values()))
     res["pairs"] = first["n_pairs"]
     res["aae_deg"] = metrics["methods"][metrics["method"]]["aae_deg"]
@@ -150,6 +155,13 @@ def main() -> None:
     ap.add_argument("--all-pairs-up-to", type=int, default=300, help="baseline sizes")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument(
+        "--dask-at",
+        type=int,
+        default=1000,
+        help="also run this size (if in --sizes) on a Dask LocalCluster (--scheduler local) and "
+        "compare its pairs.csv with the local pool's, byte for byte (0: skip)",
+    )
     ap.add_argument("extra", nargs="*", help="more evaluate options (after --)")
     a = ap.parse_args()
     sizes = [int(s) for s in a.sizes.split(",") if s.strip()]
@@ -166,6 +178,8 @@ def main() -> None:
         runs = [("radius", ["--max-pair-distance", str(a.radius)])]
         if m <= a.all_pairs_up_to:
             runs.append(("all pairs", []))
+        if m == a.dask_at:
+            runs.append(("dask", ["--max-pair-distance", str(a.radius), "--scheduler", "local"]))
         for name, opts in runs:
             load = os.getloadavg()[0]  # other jobs on the machine stretch the wall time
             r = evaluate(folders[m], [*common, *opts])
@@ -176,6 +190,15 @@ def main() -> None:
                 f"{r['aae_deg']:>5.1f}° {load:>5.1f}",
                 flush=True,
             )
+    if (a.dask_at, "dask") in rows:
+        same = (
+            rows[(a.dask_at, "dask")]["pairs_csv_sha256"]
+            == rows[(a.dask_at, "radius")]["pairs_csv_sha256"]
+        )
+        print(
+            f"Dask LocalCluster at {a.dask_at} captures: pairs.csv "
+            + ("identical to the local pool's" if same else "DIFFERS from the local pool's")
+        )
     fit = [m for m in sizes if (m, "radius") in rows]
     for label, key in (
         ("wall time", "wall_s"),
