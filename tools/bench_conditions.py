@@ -94,7 +94,7 @@ def render_wide(path: Path, variant: str, workers: int | None) -> Path:
 def render_forward(path: Path, workers: int | None) -> Path:
     """The street walk (the same as ``alvimg render street --layout line --headings travel
     --nx 8 --spacing 2 --rider --width 1024 --seed 20``)."""
-    from alvimg.render.capture import CaptureSettings, RenderSettings, render_dataset
+    from alvimg.render import CaptureSettings, RenderSettings, render_dataset
     from alvimg.render.conditions import ConditionSettings
     from alvimg.render.street import StreetSettings
 
@@ -123,7 +123,7 @@ def disturbed(args, which: str, seed: int) -> Path:
 
     source = args.grid
     if which == "render":
-        from alvimg.render.capture import CaptureSettings, RenderSettings, render_dataset
+        from alvimg.render import CaptureSettings, RenderSettings, render_dataset
         from alvimg.render.office import OfficeSettings
 
         source = args.work / "render_5x4"
