@@ -38,15 +38,16 @@ mask into an output folder and returns the feature settings that use it.
 from __future__ import annotations
 
 import os
-from dataclasses import asdict, dataclass, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
+from alvimg import store
 from alvimg.errors import AlvimgError
-from alvimg.utils import atomic_path, file_digest, logger, settings_hash
+from alvimg.utils import atomic_path, file_digest, logger
 
-BODYMASK_VERSION = 1
+BODYMASK_VERSION = 2
 BODY_MASK_PNG = "body_mask.png"  # the keep-mask (white = keep) written into an output folder
 
 
@@ -317,16 +318,17 @@ def dataset_body_mask(
         except OSError:
             continue
         paths.append(path)
-    key = settings_hash((BODYMASK_VERSION, asdict(settings), digests), length=16)
-    cache_file = None if cache_dir is None else Path(cache_dir) / f"bodymask-{key}.npz"
-    if cache_file is not None and cache_file.is_file():
-        try:
-            with np.load(cache_file) as f:
-                return BodyMask(
-                    f["keep"], f["static_fraction"], int(f["n_frames"]), int(f["n_pairs"])
-                )
-        except Exception:  # a damaged cache file is simply redone
-            pass
+    cache_key = store.key("bodymask", BODYMASK_VERSION, settings, digests, length=16)
+    cache_file = None if cache_dir is None else Path(cache_dir) / f"bodymask-{cache_key}.npz"
+    if cache_file is not None:
+        cached = store.load_npz(cache_file, cache_key, BODYMASK_VERSION)
+        if cached is not None:
+            return BodyMask(
+                cached["keep"],
+                cached["static_fraction"],
+                int(cached["n_frames"]),
+                int(cached["n_pairs"]),
+            )
     votes = StaticVotes(settings)
     for path in paths:
         try:
@@ -337,14 +339,15 @@ def dataset_body_mask(
         votes.add(grey)
     found = votes.mask()
     if cache_file is not None:
-        with atomic_path(cache_file, suffix=".npz") as tmp:
-            np.savez(
-                tmp,
-                keep=found.keep,
-                static_fraction=found.static_fraction,
-                n_frames=found.n_frames,
-                n_pairs=found.n_pairs,
-            )
+        store.save_npz(
+            cache_file,
+            cache_key,
+            BODYMASK_VERSION,
+            keep=found.keep,
+            static_fraction=found.static_fraction,
+            n_frames=found.n_frames,
+            n_pairs=found.n_pairs,
+        )
     logger.info(
         "body mask: %.1f%% of the frame over %d frames (%d moved pairs)",
         100 * found.fraction,
