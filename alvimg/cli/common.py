@@ -201,20 +201,28 @@ def vertical_fov(new, old, old_flag: str = "--vfov"):
     return None if new is None else tuple(float(a) for a in new)
 
 
-def projection_options(f):
-    """``--projection`` and ``--vertical-fov LO HI`` of a command whose SOURCE can be a robot
-    log: how the log's panoramas are imported (a dataset folder's dataset.json says it)."""
-    from alvimg.conventions import PROJECTIONS
-
-    f = click.option(
+def vertical_fov_option(help_text: str):
+    """``--vertical-fov LO HI`` (degrees, each a latitude; default None: the projection's own),
+    spelled and checked alike in every command that reads or writes panoramas."""
+    return click.option(
         "--vertical-fov",
         "vertical_fov_deg",
         type=NumberType(LATITUDE),
         nargs=2,
         default=None,
         metavar="LO HI",
-        help="A log's panoramas: latitude of the bottom and top image edges, degrees "
-        "(needed for cylindrical).",
+        help=help_text,
+    )
+
+
+def projection_options(f):
+    """``--projection`` and ``--vertical-fov LO HI`` of a command whose SOURCE can be a robot
+    log: how the log's panoramas are imported (a dataset folder's dataset.json says it)."""
+    from alvimg.conventions import PROJECTIONS
+
+    f = vertical_fov_option(
+        "A log's panoramas: latitude of the bottom and top image edges, degrees "
+        "(needed for cylindrical)."
     )(f)
     return click.option(
         "--projection",

@@ -15,13 +15,14 @@ from alvimg.cli.common import (
     projection_options,
     resolve_workers,
     setting,
+    vertical_fov_option,
     workers_option,
 )
 from alvimg.conventions import PROJECTIONS, Projection
 from alvimg.features import FeatureSettings
 from alvimg.homing import METHOD_INFO
 from alvimg.online import ONLINE_ALIGN, OnlineSettings
-from alvimg.validate import DEGREES, LATITUDE
+from alvimg.validate import DEGREES
 
 
 def _settings(method: str, align: str, max_width: int | None = None, **features):
@@ -77,16 +78,10 @@ def _common(f):
     show_default=True,
     help="Projection of both panoramas.",
 )
-@click.option(
-    "--vertical-fov",
-    "vertical_fov_deg",
-    type=NumberType(LATITUDE),
-    nargs=2,
-    default=None,
-    metavar="LO HI",
-    help="Latitude of the bottom and top image edges, degrees "
+@vertical_fov_option(
+    "Latitude of the bottom and top image edges, degrees "
     f"[default: {' '.join(f'{a:g}' for a in Projection().vertical_fov_deg)}; needed for "
-    "cylindrical].",
+    "cylindrical]."
 )
 @click.option(
     "--max-width",

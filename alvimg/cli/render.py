@@ -20,6 +20,7 @@ from alvimg.cli.common import (
     setting,
     take,
     vertical_fov,
+    vertical_fov_option,
     workers_option,
 )
 from alvimg.conventions import PROJECTIONS, Projection
@@ -310,15 +311,9 @@ def _common(fn):
                 show_default=True,
                 help="Panorama projection (cylindrical: rows linear in tan(elevation)).",
             ),
-            click.option(
-                "--vertical-fov",
-                "vertical_fov_deg",
-                type=NumberType(LATITUDE),
-                nargs=2,
-                default=None,
-                metavar="LO HI",
-                help="Latitude of the bottom and top image edges, degrees; a narrower "
-                f"equirectangular gives a partial strip [default: {_FOV_DEFAULTS}].",
+            vertical_fov_option(
+                "Latitude of the bottom and top image edges, degrees; a narrower "
+                f"equirectangular gives a partial strip [default: {_FOV_DEFAULTS}]."
             ),
             click.option(
                 "--vfov",
