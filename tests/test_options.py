@@ -12,22 +12,14 @@ import click
 import cv2
 import numpy as np
 import pytest
+from cli_commands import leaf_commands
 from click.testing import CliRunner
 
 from alvimg.cli import cli
 from alvimg.cli.common import NumberType
 from alvimg.dataset import load_dataset
 
-
-def _commands(cmd=cli, path=()):
-    if isinstance(cmd, click.Group):
-        for name in cmd.list_commands(None):
-            yield from _commands(cmd.get_command(None, name), (*path, name))
-    else:
-        yield path, cmd
-
-
-COMMANDS = dict(_commands())
+COMMANDS = dict(leaf_commands())
 IDS = [" ".join(p) for p in COMMANDS]
 
 

@@ -18,6 +18,7 @@ import click
 import cv2
 import numpy as np
 import pytest
+from cli_commands import leaf_commands
 from click.testing import CliRunner
 
 from alvimg.align import AlignSettings
@@ -46,15 +47,7 @@ from alvimg.validate import COUNT, DEGREES, WORKERS, Number
 REPO = Path(__file__).resolve().parents[1]
 
 
-def _commands(cmd=cli, path=()):
-    if isinstance(cmd, click.Group):
-        for name in cmd.list_commands(None):
-            yield from _commands(cmd.get_command(None, name), (*path, name))
-    else:
-        yield path, cmd
-
-
-COMMANDS = list(_commands())
+COMMANDS = list(leaf_commands())
 NUMERIC_OPTIONS = [
     (path, p)
     for path, cmd in COMMANDS
