@@ -182,6 +182,7 @@ class StaticVotes:
         self.static_n: np.ndarray | None = None
         self.n_pairs = 0
         self.n_seen = 0
+        self._mask: BodyMask | None = None  # mask() of the votes so far, until the next add
 
     def _prepare(self, grey: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The working-size frame (float32) and its self-difference at the static shift."""
@@ -229,9 +230,13 @@ class StaticVotes:
         if len(self.frames) > s.max_frames:
             self.frames.pop(0)
         self.n_seen += 1
+        self._mask = None  # the votes changed
 
     def mask(self) -> BodyMask:
-        """The camera-riding content found so far (nothing before two frames moved)."""
+        """The camera-riding content found so far (nothing before two frames moved); computed
+        once per new frame (the online agent asks for it more than once per frame)."""
+        if self._mask is not None:
+            return self._mask
         s = self.settings
         if self.static_n is None:
             return BodyMask(np.ones((0, 0), bool), np.zeros((0, 0), np.float32), 0, 0)
@@ -240,7 +245,8 @@ class StaticVotes:
             enough, self.static_n / np.maximum(self.informative_n, 1), np.nan
         ).astype(np.float32)
         body = enough & (fraction >= s.min_static_fraction)
-        return BodyMask(~_clean(body, s), fraction, self.n_seen, self.n_pairs)
+        self._mask = BodyMask(~_clean(body, s), fraction, self.n_seen, self.n_pairs)
+        return self._mask
 
 
 def _clean(body: np.ndarray, settings: BodyMaskSettings) -> np.ndarray:
