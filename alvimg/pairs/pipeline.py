@@ -204,8 +204,16 @@ class _FeaturesAndPairsRun:
         self.dropped: set[int] = set()
         self.bars: dict = {}  # "features", "match": the progress bars (opened in run)
 
-    def _n_wanted(self, i: int, others) -> int:
-        return sum(self.selection.wants(min(i, j), max(i, j)) for j in others if j != i)
+    def _others(self, i: int, among) -> list[int]:
+        """The captures of ``among`` (a set or dict) that capture i may pair with: its
+        selected partners where the selection lists pairs, else all of them."""
+        if self.partners is None:
+            return [j for j in among if j != i]
+        return [j for j in self.partners.get(i, ()) if j in among]
+
+    def _n_wanted(self, i: int, among) -> int:
+        """How many of capture i's pairs with ``among`` are matched (the match bar's count)."""
+        return sum(self.selection.wants(min(i, j), max(i, j)) for j in self._others(i, among))
 
     def drop(self, i: int) -> None:
         """Capture i takes part in no pair: its pairs leave the match bar's total."""
@@ -232,8 +240,8 @@ class _FeaturesAndPairsRun:
 
         self.pool = pool
         with contextlib.ExitStack() as stack:
-            order = sorted(self.candidates)
-            n_pairs = sum(self._n_wanted(i, order[k + 1 :]) for k, i in enumerate(order))
+            # Every pair once: each is counted from both of its captures.
+            n_pairs = sum(self._n_wanted(i, self.candidates) for i in self.candidates) // 2
             self.bars["features"] = stack.enter_context(
                 progress_bar(len(self.plan.todo), "features", unit="image", position=0)
             )
@@ -267,10 +275,7 @@ class _FeaturesAndPairsRun:
             self.drop(i)
             return []
         todo = []
-        others = self.ready
-        if self.partners is not None:
-            others = [j for j in self.partners.get(i, ()) if j in self.ready]
-        for j in others:
+        for j in self._others(i, self.ready):
             pair = (min(i, j), max(i, j))
             if not self.selection.wants(*pair):
                 continue
