@@ -462,6 +462,7 @@ def _truth_summary(poses: Poses, truth_sd_deg: np.ndarray, methods: list[str]) -
     return {
         "source": poses.source,
         "recovered_from_images": poses.recovered_from_images,
+        "length_unit": poses.length_unit,  # "m", or "spacing": the capture spacing (no scale)
         # Against poses recovered from these images' own matches a geometric method agrees
         # with the structure from motion that made them: self-consistency, not accuracy.
         "self_consistency_only": geometric if poses.recovered_from_images else [],

@@ -228,9 +228,11 @@ def _write_csv(path: Path, rows: list) -> None:
 
 def _plot_replay(path: Path, ds, h: int, results) -> Path:
     """Trajectory with homing arrows (world frame) and, with positions, the angular error."""
+    from alvimg.report import error_colorbar, error_colours, mark_home
     from alvimg.utils import pyplot
 
     plt = pyplot()
+    cmap, norm = error_colours()  # the evaluate report's colours: one scale for errors
 
     idx = np.array([i for i, *_ in results])
     bearing = np.array([r.bearing_world_rad for _, r, _, _ in results])
@@ -255,18 +257,18 @@ def _plot_replay(path: Path, ds, h: int, results) -> Path:
             p[has_xy, 1],
             arrow[:, 0],
             arrow[:, 1],
-            np.where(np.isfinite(err[has_xy]), err[has_xy], 0.0),
-            cmap="RdYlGn_r",
-            clim=(0, 90),
+            np.ma.masked_invalid(err[has_xy]),  # no error known: grey, not "no error"
+            cmap=cmap.with_extremes(bad="0.6"),
+            norm=norm,
             angles="xy",
             scale_units="xy",
             scale=1,
             width=0.004,
             zorder=2,
         )
-        fig.colorbar(q, ax=ax, label="angular error (deg)", shrink=0.8)
+        error_colorbar(fig, q, ax=ax, shrink=0.8)
         if np.isfinite(xy[h]).all():
-            ax.plot(*xy[h], marker="*", ms=16, color="crimson", zorder=3, label=f"home {ds.ids[h]}")
+            mark_home(ax, xy[h], label=f"home {ds.ids[h]}")
         ax.set_aspect("equal", adjustable="datalim")
         ax.set_xlabel("x east (m)")
         ax.set_ylabel("y north (m)")

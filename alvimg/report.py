@@ -77,19 +77,30 @@ def error_colours():
     return cmap, PowerNorm(ERROR_GAMMA, vmin=0.0, vmax=ERROR_MAX_DEG, clip=False)
 
 
-def _error_colorbar(fig, mappable, **kw):
+def error_colorbar(fig, mappable, **kw):
     bar = fig.colorbar(mappable, extend="max", ticks=ERROR_TICKS_DEG, **kw)
     bar.set_label(f"angular error (°; beyond {ERROR_MAX_DEG:.0f}°: vermillion)")
     return bar
 
 
-def _mark_home(ax, home_xy) -> None:
+def mark_home(ax, home_xy, label: str = "home") -> None:
     """A bullseye, which no arrow resembles."""
-    ax.plot(*home_xy, marker="o", ms=15, mfc="w", mec="k", mew=1.8, zorder=3, label="home")
+    ax.plot(*home_xy, marker="o", ms=15, mfc="w", mec="k", mew=1.8, zorder=3, label=label)
     ax.plot(*home_xy, marker="o", ms=5, color="k", zorder=4)
 
 
-def _vector_field(ax, xy, home_xy, cur_xy, est_rad, err_deg, title, answered=None):
+def length_unit_text(poses) -> str:
+    """How the report names the unit of the positions: ``m`` or ``capture spacings`` (poses
+    recovered without a scale, :attr:`alvimg.truth.Poses.length_unit`)."""
+    return "m" if getattr(poses, "length_unit", "m") == "m" else "capture spacings"
+
+
+def _position_axes(ax, unit: str) -> None:
+    ax.set_xlabel(f"x ({unit}, east)")
+    ax.set_ylabel(f"y ({unit}, north)")
+
+
+def _vector_field(ax, xy, home_xy, cur_xy, est_rad, err_deg, title, answered=None, unit="m"):
     ax.scatter(xy[:, 0], xy[:, 1], s=6, c="0.7", zorder=1)
     ok = np.isfinite(err_deg) if answered is None else np.asarray(answered, bool)
     if (~ok).any():  # no direction here
@@ -111,10 +122,9 @@ def _vector_field(ax, xy, home_xy, cur_xy, est_rad, err_deg, title, answered=Non
         width=0.006,
         zorder=2,
     )
-    _mark_home(ax, home_xy)
+    mark_home(ax, home_xy)
     ax.set_aspect("equal")
-    ax.set_xlabel("x (m, east)")
-    ax.set_ylabel("y (m, north)")
+    _position_axes(ax, unit)
     ax.set_title(_short_ids(title), fontsize=10)
     pad = 0.6 * _spacing(xy)
     ax.set_xlim(np.nanmin(xy[:, 0]) - pad, np.nanmax(xy[:, 0]) + pad)
@@ -307,8 +317,9 @@ def _fig_vector_field(path, v: _View) -> None:
         f"{primary}, align={settings.align}: homing directions to "
         f"{dataset.ids[field_home]} (bullseye)\nAAE {_nanmean_deg(res.err_rad[sel])}",
         res.answered[sel],
+        unit=length_unit_text(poses),
     )
-    _error_colorbar(fig, q, ax=ax)
+    error_colorbar(fig, q, ax=ax)
     _save(fig, path)
     plt.close(fig)
 
@@ -356,8 +367,7 @@ def _fig_aae_map(path, v: _View) -> None:
     pad = 0.6 * _spacing(xy)
     ax.set_xlim(np.nanmin(hxy[:, 0]) - pad, np.nanmax(hxy[:, 0]) + pad)
     ax.set_ylim(np.nanmin(hxy[:, 1]) - pad, np.nanmax(hxy[:, 1]) + pad)
-    ax.set_xlabel("x (m, east)")
-    ax.set_ylabel("y (m, north)")
+    _position_axes(ax, length_unit_text(v.poses))
     ax.set_title(
         f"{primary}: AAE per home position (°), mean {degrees_text(res.metrics['aae_deg'])}",
         fontsize=10,
@@ -439,6 +449,7 @@ def _fig_aae_by_distance(path, v: _View) -> None:
     plt, results = v.plt, v.results
     first = next(iter(results.values()))
     distance = first.distance_m
+    unit = " m" if length_unit_text(v.poses) == "m" else ""  # the axis label names spacings
     bands = [(lo, hi) for lo, hi in DISTANCE_BANDS_M]
     in_band = [(distance >= lo) & (distance < hi) for lo, hi in bands]
     keep = [k for k, b in enumerate(in_band) if b.any()]
@@ -481,13 +492,17 @@ def _fig_aae_by_distance(path, v: _View) -> None:
     ax.set_ylim(0, top)
     # The pair counts under the distances (a band's mean distance is its tick), off the data.
     labels = [
-        f"{xv:.2f} m\n{band_label(*bands[k])} m\n{int(in_band[k].sum())} pairs"
+        f"{xv:.2f}{unit}\n{band_label(*bands[k])}{unit}\n{int(in_band[k].sum())} pairs"
         for xv, k in zip(x, keep, strict=True)
     ]
     ax.set_xticks(x, labels, fontsize=8)
     pad = 0.08 * (x.max() - x.min() if len(x) > 1 else 1.0)
     ax.set_xlim(min(0.0, x.min() - pad), x.max() + pad)
-    ax.set_xlabel("distance between current position and home (band's mean; band; pairs)")
+    ax.set_xlabel(
+        "distance between current position and home"
+        + ("" if unit else ", in capture spacings")
+        + " (band's mean; band; pairs)"
+    )
     ax.set_ylabel("AAE over answered pairs (°)")
     ax.set_title(
         "homing error by distance from home"
@@ -533,6 +548,7 @@ def _fig_vector_fields(path, v: _View) -> None:
             f"{degrees_text(r.metrics['aae_deg'])}, RR {number_text(r.metrics.get('rr'), '.2f')}, "
             f"CA {number_text(r.metrics.get('ca'), '.2f')}",
             r.answered[sel],
+            unit=length_unit_text(poses),
         )
     for ax in axes[:, 1:].ravel():
         ax.set_ylabel("")
@@ -546,7 +562,7 @@ def _fig_vector_fields(path, v: _View) -> None:
         ),
         fontsize=11,
     )
-    _error_colorbar(fig, q, ax=axes, shrink=0.8)
+    error_colorbar(fig, q, ax=axes, shrink=0.8)
     _save(fig, path)
     plt.close(fig)
 
@@ -704,12 +720,13 @@ def _markdown(dataset, metrics, settings, field_home, drawn) -> str:
         ]
         lines.append(f"| {name} | {' | '.join(cells)} | {m['n_pairs']} |")
     bands = list(next(iter(m_all.values())).get("aae_by_distance_deg", {}))
+    unit = "m" if metrics.get("truth", {}).get("length_unit", "m") == "m" else "spacings"
     if bands:
         lines += [
             "",
             "AAE over answered pairs by distance from home (deg):",
             "",
-            "| method | " + " | ".join(f"{b} m" for b in bands) + " |",
+            "| method | " + " | ".join(f"{b} {unit}" for b in bands) + " |",
             "|---|" + "---|" * len(bands),
         ]
         for name, m in m_all.items():

@@ -10,6 +10,7 @@ depends on the dataset only: every stage may import it, it imports no stage.
 from __future__ import annotations
 
 import csv
+import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -124,6 +125,9 @@ class Poses:
     # (N,) metres: sd of each given position (``position_sd``), or None
     position_sd_m: np.ndarray | None = None
     recovered_from_images: bool = False  # the poses came from these images (alvimg poses)
+    # What ``xy`` is measured in: metres, or the capture spacing where ``alvimg poses`` had no
+    # scale (its report.json: ``alignment.scale_known`` false).
+    length_unit: str = "m"
 
     def bearing_sd_deg(self, ids, home, current) -> np.ndarray:
         """The sd (degrees) of each pair's true bearing; NaN where unknown."""
@@ -171,8 +175,26 @@ def poses_for_dataset(path: str | Path, dataset: Dataset) -> Poses:
         )
     sd = read_bearing_sd_csv(Path(path).with_name(BEARING_SD_CSV))
     # alvimg poses writes report.json beside its poses.csv: a truth recovered from the images.
-    from_images = Path(path).with_name("report.json").is_file() or bool(sd)
-    return Poses(xy, heading, ok, str(path), spot, sd or None, None, from_images)
+    report = Path(path).with_name("report.json")
+    from_images = report.is_file() or bool(sd)
+    return Poses(
+        xy, heading, ok, str(path), spot, sd or None, None, from_images, poses_length_unit(report)
+    )
+
+
+SPACING_UNIT = "spacing"  # Poses.length_unit of positions in units of the capture spacing
+
+
+def poses_length_unit(report_json: Path) -> str:
+    """``"m"``, or :data:`SPACING_UNIT` where the ``report.json`` that ``alvimg poses`` wrote
+    beside its poses.csv says the scale is unknown (no given positions or ``spacing_m``)."""
+    try:
+        report = json.loads(report_json.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return "m"
+    alignment = report.get("alignment") if isinstance(report, dict) else None
+    known = alignment.get("scale_known", True) if isinstance(alignment, dict) else True
+    return "m" if known is not False else SPACING_UNIT
 
 
 def read_bearing_sd_csv(path: str | Path) -> dict:

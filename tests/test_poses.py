@@ -701,11 +701,32 @@ def test_a_camera_standing_still_is_one_spot(grid, tmp_path):
     # The truth came from these images: said so, geometric methods flagged, sd in pairs.csv.
     truth = r.metrics["truth"]
     assert truth["recovered_from_images"] and truth["self_consistency_only"] == ["epipolar"]
+    assert truth["length_unit"] == "m"  # given positions set the scale
     assert truth["bearing_sd"] == "reconstruction covariance" and truth["n_pairs_with_sd"] > 0
     with open(r.pairs_csv, newline="") as f:
         sd = [row["true_bearing_sd_deg"] for row in csv.DictReader(f)]
     assert all(float(v) > 0 for v in sd)
     assert "self-consistency only" in summary_text(r.metrics)
+
+
+def test_poses_without_a_scale_are_in_capture_spacings_and_the_report_says_so(tmp_path):
+    import json
+
+    from alvimg.report import length_unit_text
+    from alvimg.truth import SPACING_UNIT, poses_length_unit
+
+    report = tmp_path / "report.json"
+    assert poses_length_unit(report) == "m"  # no report: a poses.csv of the user's, metres
+    for known, unit in ((True, "m"), (False, SPACING_UNIT)):
+        report.write_text(json.dumps({"alignment": {"scale_known": known}}))
+        assert poses_length_unit(report) == unit
+    report.write_text("{not json")
+    assert poses_length_unit(report) == "m"
+
+    class Unscaled:
+        length_unit = SPACING_UNIT
+
+    assert length_unit_text(Unscaled()) == "capture spacings"
 
 
 def test_given_positions_with_an_accuracy_give_each_pair_its_sd(grid, tmp_path):

@@ -229,4 +229,5 @@ def joint_poses(homes: Dataset, current: Dataset, cache_dir) -> Poses:
         np.concatenate([p.spot for p in parts]),
         pair_sd_deg=sd or None,
         recovered_from_images=True,
+        length_unit=parts[0].length_unit,
     )
