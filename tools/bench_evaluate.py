@@ -2,15 +2,16 @@
 
 Usage::
 
-    python tools/bench_evaluate.py [DATASET] [--align compass] [--workers N] [--repeat N]
+    python tools/bench_evaluate.py [DATASET] [--align MODE] [--workers N] [--repeat N]
         [-- EXTRA EVALUATE OPTIONS]
 
 Prints, all measured now on this machine:
 
 - the baseline: a plain single-process loop of ``cv2.SIFT_create().detectAndCompute`` over
   the dataset's images (reading included; OpenCV's default threading);
-- a cold ``alvimg evaluate`` (empty cache, every capture a home, figures included) as a
-  separate process, its per-stage times and its ratio to the baseline;
+- a cold ``alvimg evaluate`` (empty cache, every capture a home, figures included, evaluate's
+  default alignment unless ``--align`` names another) as a separate process, its per-stage
+  times and its ratio to the baseline;
 - a warm rerun with the cache (what a user waits for after changing nothing).
 
 Timings depend on whatever else the machine runs; compare the ratios, not the seconds. CPU
@@ -102,7 +103,9 @@ def stolen(since: float, wall_s: float) -> str:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("dataset", nargs="?", default="datasets/office_grid")
-    ap.add_argument("--align", default="compass")
+    from alvimg.evaluate import EvaluateSettings
+
+    ap.add_argument("--align", default=EvaluateSettings().align, help="default: evaluate's")
     ap.add_argument("--workers", type=int, default=None)
     ap.add_argument("--repeat", type=int, default=1, help="run the comparison this many times")
     argv = sys.argv[1:]
