@@ -606,8 +606,8 @@ def run_evaluate(
         timer.add("match", found.t_match)
         usable = _usable(found, dataset, poses, warnings)
         sp = _scored_pairs(settings, dataset, poses, usable, n_homes, home_only, warnings, chosen)
-        if settings.align == "both":
-            with timer("match"):  # weak pairs again, under the pair graph's headings
+        if settings.align in ("features", "both"):
+            with timer("match"):  # undecided pairs again, under the pair graph's rotation
                 reverify_under_graph(
                     dataset, settings, cache_dir, found.pair_data, sp.home, sp.current, pool
                 )

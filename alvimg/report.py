@@ -754,7 +754,8 @@ def _markdown(dataset, metrics, settings, field_home, drawn) -> str:
             "",
             f"Feature alignment: {a['n_rotation_model']} pairs fit a pure rotation, "
             f"{a['n_essential_model']} a rotation + translation (essential matrix), "
-            f"{a['n_fallback_visual']} failed and used the visual compass; median "
+            f"{a['n_graph_guided_model']} were verified under the rotation the pair graph "
+            f"chains to them, {a['n_fallback_visual']} failed and used the visual compass; median "
             f"{a['median_inliers']:.0f} inliers.",
         ]
     if metrics.get("compass_health"):  # which captures' compass the pair graph says is off

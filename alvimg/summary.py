@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from alvimg.pairs.both import GRAPH_GUIDED
 from alvimg.utils import number_text
 
 
@@ -25,6 +26,7 @@ def align_summary(mode, alignment, tolerance_deg: float = 15.0) -> dict:
                 "n_rotation_model": int(np.sum(model == "rotation")),
                 "n_essential_model": int(np.sum(model == "essential")),
                 "n_guided_model": int(np.sum(model == "guided")),
+                "n_graph_guided_model": int(np.sum(model == GRAPH_GUIDED)),
                 "n_fallback_visual": int(np.sum(status == "fallback:visual")),
                 "median_inliers": float(np.median(n_inliers)) if len(n_inliers) else 0.0,
             }
@@ -36,6 +38,7 @@ def align_summary(mode, alignment, tolerance_deg: float = 15.0) -> dict:
                 for name in ("features", "guided", "graph", "not_aligned")
             }
         )
+        out["n_graph_guided_model"] = int(np.sum(model == GRAPH_GUIDED))
         # Pairs whose own rotation was kept where it disagrees with the compass.
         dis = np.abs(np.nan_to_num(alignment.compass_disagreement_rad))
         kept = (status == "features") & (dis > np.deg2rad(tolerance_deg))
@@ -97,15 +100,18 @@ def summary_text(metrics: dict) -> str:
     if a["mode"] == "features":
         lines.append(
             f"features alignment: {a['n_rotation_model']} rotation, {a['n_essential_model']} "
-            f"essential, {a['n_guided_model']} compass-guided, {a['n_fallback_visual']} fell "
+            f"essential, {a['n_guided_model']} compass-guided, "
+            f"{a['n_graph_guided_model']} graph-guided, {a['n_fallback_visual']} fell "
             f"back to a confident visual compass, {a['n_not_aligned']} not aligned; median "
             f"inliers {a['median_inliers']:.0f}"
         )
     elif a["mode"] == "both":
+        n_chained = a["n_graph_guided_model"]
         lines.append(
             f"both alignment: {a['n_features']} pairs by their images ({a['n_over_compass']} "
-            f"of them against the compass), {a['n_guided']} compass-guided, {a['n_graph']} "
-            f"from the pair graph's headings, {a['n_not_aligned']} not aligned"
+            f"of them against the compass), {a['n_guided']} compass-guided"
+            + (f" ({n_chained} of them under the pair graph's rotation)" if n_chained else "")
+            + f", {a['n_graph']} from the pair graph's headings, {a['n_not_aligned']} not aligned"
         )
     elif a.get("n_not_aligned"):
         lines.append(f"{a['mode']} alignment: {a['n_not_aligned']} of {a['n_pairs']} not aligned")

@@ -38,8 +38,11 @@ def estimate_guided(
     bearings_a, bearings_b : ndarray of shape (M, 3)
         Unit bearings of the matches in view a's and view b's camera frames.
     b_from_a_prior : ndarray of shape (3, 3)
-        The prior rotation (``b ~ R a``), e.g. ``world_from_cam_yaw(heading_a - heading_b)``;
-        only its yaw is used (the views are taken as level, as a robot's or a tripod's are).
+        The prior rotation (``b ~ R a``), e.g. ``world_from_cam_yaw(heading_a - heading_b)``
+        from a compass (level views, as a robot's or a tripod's are). The yaw is searched;
+        the rest of the prior, its tilt ``T`` in ``R = world_from_cam_yaw(yaw) T``, is kept:
+        a rotation chained through the pair graph carries the tilt of a hand-held camera
+        (5-7 deg between garden walk frames), which no yaw alone fits.
     near_yaw_rad : float, optional
         A yaw already estimated (within the compass tolerance of the prior): the coarse
         stage is skipped and the fine one searches within half of ``guided_threshold_deg``
@@ -51,7 +54,8 @@ def estimate_guided(
     Returns
     -------
     RotationEstimate
-        ``model == "guided"`` (a yaw-only rotation, the translation and the inliers), or
+        ``model == "guided"`` (the yaw found with the prior's tilt, the translation and the
+        inliers), or
         ``"failed"`` with fewer than ``min_inliers`` inliers.
     """
     prepared = prepared_matches(bearings_a, bearings_b, settings, rng, 2)
@@ -60,6 +64,10 @@ def estimate_guided(
     a, b, rng, sub = prepared
     m = len(a)
     prior = float(yaw_from_rotation(b_from_a_prior))
+    tilt = world_from_cam_yaw(prior).T @ np.asarray(b_from_a_prior, dtype=float)
+    level = np.allclose(tilt, np.eye(3), rtol=0, atol=1e-12)  # a compass: bit for bit as yaw
+    if not level:
+        a = a @ tilt.T
     tol = np.deg2rad(settings.compass_tolerance_deg)
     coarse = np.deg2rad(settings.guided_threshold_deg)
     # Every yaw of a stage is scored at once, on the same two-point samples.
@@ -79,7 +87,12 @@ def estimate_guided(
     if n_in < settings.min_inliers or abs(wrap_pi(yaws[k] - prior)) > tol - coarse:
         return RotationEstimate.failed(m)
     yaw = float(wrap_pi(yaws[k]))
-    return RotationEstimate(world_from_cam_yaw(yaw), yaw, "guided", m, n_in, inls[k], ts[k])
+    if level:
+        return RotationEstimate(world_from_cam_yaw(yaw), yaw, "guided", m, n_in, inls[k], ts[k])
+    b_from_a = world_from_cam_yaw(yaw) @ tilt
+    return RotationEstimate(
+        b_from_a, float(yaw_from_rotation(b_from_a)), "guided", m, n_in, inls[k], ts[k]
+    )
 
 
 def guided_fits(yaws, a, b, sub, threshold, iterations, rng):

@@ -26,6 +26,11 @@ from alvimg.geometry.settings import AlignSettings
 from alvimg.pairs.decide import VISUAL_MODELS, compass_disagreement_rad, images_decide
 from alvimg.pairs.rotation_average import YawAverage, average_yaws
 
+# The model of an estimate that a guided pass found under the pair graph's chained rotation
+# (alvimg.pairs.regraph), not under the compass: status ``guided`` here, like a compass-guided one.
+GRAPH_GUIDED = "graph_guided"
+GUIDED_MODELS = ("guided", GRAPH_GUIDED)
+
 # A pair's own yaw this far from the graph's (deg) is outvoted by the other pairs: a guided
 # yaw searched around a wrong compass, or a visual model on a repeated structure.
 GRAPH_AGREEMENT_DEG = 5.0
@@ -89,7 +94,8 @@ def align_both(
     Returns
     -------
     PairAlignment
-        status ``features`` (a visual model) or ``guided`` (compass-guided matches), each
+        status ``features`` (a visual model) or ``guided`` (matches guided by the compass or
+        the graph, :data:`GUIDED_MODELS`), each
         where its yaw is within :data:`GRAPH_AGREEMENT_DEG` of the graph's or the graph has
         none for the pair; else ``graph`` (the rotation average's headings), or
         ``not_aligned`` (no heading either).
@@ -102,7 +108,7 @@ def align_both(
     heading = graph.heading_rad
     graph_yaw = wrap_pi(heading[current] - heading[home])
     visual = np.isin(model, VISUAL_MODELS)
-    guided = model == "guided"
+    guided = np.isin(model, GUIDED_MODELS)
     agrees = ~np.isfinite(graph_yaw) | (
         np.abs(wrap_pi(yaw - graph_yaw)) <= np.deg2rad(GRAPH_AGREEMENT_DEG)
     )

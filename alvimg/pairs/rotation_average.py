@@ -75,7 +75,8 @@ def robust_circular_mean(angles_rad, inlier_rad: float) -> tuple[float, np.ndarr
     return float(wrap_pi(mean)), inl
 
 
-def _components(n: int, i: np.ndarray, j: np.ndarray) -> np.ndarray:
+def components(n: int, i: np.ndarray, j: np.ndarray) -> np.ndarray:
+    """The connected component (N,) of each of ``n`` captures in the graph of edges (i, j)."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
 
@@ -149,7 +150,7 @@ def average_yaws(
     delta = np.asarray(delta_rad, dtype=float)
     prior = np.asarray(prior_rad, dtype=float)
     w0 = np.ones(len(i)) if weights is None else np.asarray(weights, dtype=float)
-    comp = _components(n, i, j)
+    comp = components(n, i, j)
     theta = _start(n, i, j, delta, prior)
     e = len(i)
     scales = np.deg2rad(np.geomspace(start_scale_deg, scale_deg, max(iterations, 1)))

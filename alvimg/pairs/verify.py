@@ -25,6 +25,7 @@ import numpy as np
 
 from alvimg.conventions import world_from_cam_yaw, wrap_pi
 from alvimg.geometry.estimate import RotationEstimate, estimate_rotation
+from alvimg.geometry.rotation import yaw_from_rotation
 from alvimg.geometry.settings import AlignSettings
 from alvimg.geometry.translation import estimate_guided
 from alvimg.pairs.decide import images_decide
@@ -92,7 +93,7 @@ def match_and_verify(
     fb,
     match_settings,
     align_settings: AlignSettings = AlignSettings(),
-    prior_yaw=np.nan,
+    prior=np.nan,
     rng=None,
     matches=None,
 ) -> PairMatches:
@@ -103,8 +104,10 @@ def match_and_verify(
     fa, fb : alvimg.features.Features
         The two views (a, b); the estimate is ``b ~ R a``.
     match_settings : alvimg.pairs.matching.MatchSettings
-    prior_yaw : float
-        ``heading_a - heading_b`` (rad) from a compass, or NaN: with it (and
+    prior : float or ndarray of shape (3, 3)
+        ``heading_a - heading_b`` (rad) from a compass, or NaN; or a whole rotation
+        ``b ~ R a`` (tilt included, e.g. chained through the pair graph by
+        :mod:`alvimg.pairs.regraph`), whose yaw then plays the compass's part: with it (and
         ``align_settings.guided``) the guided, retry and loose passes may run (see the
         module docstring).
     rng : numpy Generator (default: seeded from ``align_settings.seed``).
@@ -123,9 +126,12 @@ def match_and_verify(
 
     m = at_ratio(match_settings.ratio) if matches is None else matches
     est = estimate_rotation(fa.bearings_cam[m[:, 0]], fb.bearings_cam[m[:, 1]], s, rng)
-    if not s.guided or not np.isfinite(prior_yaw):
+    if not s.guided or not np.all(np.isfinite(prior)):
         return PairMatches(m, est.inliers, est)
-    prior = world_from_cam_yaw(prior_yaw)
+    if np.ndim(prior) == 2:
+        prior_yaw = float(yaw_from_rotation(prior))
+    else:
+        prior_yaw, prior = float(prior), world_from_cam_yaw(prior)
 
     def under_compass(mg, settings=s, near_yaw_rad=None) -> RotationEstimate:
         """Matches ``mg`` verified by :func:`estimate_guided` under the compass."""
