@@ -293,6 +293,34 @@ def test_guided_estimate_recovers_a_wide_baseline_from_few_matches():
     assert estimate_guided(ba, bb, wrong, settings).model == "failed"
 
 
+def test_guided_estimate_keeps_the_tilt_of_a_whole_prior_rotation():
+    """The same 16 true matches, view b tilted 6 deg (a hand-held camera): under a level
+    prior with the right yaw the yaw search finds no fit (the tilt breaks the epipolar
+    test); under the whole rotation (tilt included, its yaw 3 deg off, as a rotation chained
+    through the pair graph gives it) the estimate is the true rotation."""
+    from alvimg.geometry.translation import estimate_guided
+
+    rng = np.random.default_rng(5)
+    ca, cb = np.array([0.0, 0.0, 0.0]), np.array([2.2, 2.0, 0.0])
+    tha, thb = 0.4, 2.1
+    ba, bb, bad = scene_bearings(rng, 40, ca, cb, tha, thb, outliers=0.6)
+    c, s = np.cos(np.deg2rad(6.0)), np.sin(np.deg2rad(6.0))
+    tilt = np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+    bb = bb @ tilt.T
+    truth = tilt @ world_from_cam_yaw(tha - thb)
+    settings = AlignSettings(epipolar_threshold_deg=1.0)
+    level = estimate_guided(ba, bb, world_from_cam_yaw(tha - thb), settings)
+    assert level.model == "failed"
+    prior = world_from_cam_yaw(np.deg2rad(3.0)) @ truth
+    est = estimate_guided(ba, bb, prior, settings)
+    assert est.model == "guided" and est.n_inliers >= 12
+    assert np.mean(est.inliers[bad]) < 0.1
+    # Within a step of the fine yaw search (half the 1 deg epipolar threshold) or two.
+    off = np.arccos(np.clip((np.trace(est.b_from_a @ truth.T) - 1) / 2, -1, 1))
+    assert np.degrees(off) < 1.0, np.degrees(off)
+    assert np.degrees(abs(wrap_pi(est.yaw_rad - yaw_from_rotation(truth)))) < 1.0
+
+
 def test_pure_rotation_needs_many_inliers():
     """A handful of matches that fit a rotation (distant or repeated structure) cannot make
     the rotation model win: below rotation_min_inliers it is the essential model or nothing."""

@@ -209,3 +209,37 @@ def test_both_takes_each_pairs_own_rotation_unless_the_graph_outvotes_it():
     with0 = (home == 0) & (model != "failed")
     assert np.all(np.abs(np.rad2deg(out.compass_disagreement_rad[with0])) > 25)
     assert out.images_decide[others].all() and not out.images_decide[guided]
+
+
+def test_a_rotation_chained_through_the_walk_rescues_its_far_pairs(office_dataset, tmp_path):
+    """Seven captures in a line 0.5 m apart (512 px), no compass: verified by their images
+    alone (``--no-guided``), the pairs 2-3 m apart fail (8 of 42). The rotation chained
+    through the pairs that the images decided is the prior of a guided verification that
+    answers every one of them, each within 1 deg of the true rotation (measured: 0.55 at
+    most), labelled ``graph_guided`` in pairs.csv and counted in the summary."""
+    import shutil
+
+    src = office_dataset(nx=7, ny=1, spacing=0.5, width=512, seed=0)
+    root = tmp_path / "no_compass"
+    shutil.copytree(src, root)
+    with open(src / "captures.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    with open(root / "captures.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, [k for k in rows[0] if k != "heading"], extrasaction="ignore")
+        w.writeheader()
+        w.writerows(rows)
+    true_heading = {r["id"]: float(r["heading_true"]) for r in rows}
+    args = ("--align", "features", "--methods", "alv_matched", "--cache", tmp_path / "c")
+    _, alone, rows_alone = _evaluate(root, tmp_path / "alone", *args, "--no-guided")
+    out, chained, rows_chained = _evaluate(root, tmp_path / "chained", *args)
+    failed = {(r["home"], r["current"]) for r in rows_alone if r["align_model"] == "failed"}
+    assert len(failed) >= 6, failed
+    assert alone["methods"]["alv_matched"]["coverage"] <= 1 - len(failed) / 42 + 1e-9
+    rescued = [r for r in rows_chained if r["align_model"] == "graph_guided"]
+    assert failed <= {(r["home"], r["current"]) for r in rescued}
+    for r in rescued:
+        true = true_heading[r["current"]] - true_heading[r["home"]]
+        err = abs((float(r["delta_deg"]) - true + 180) % 360 - 180)
+        assert r["aligned"] == "1" and err < 1.0, (r["home"], r["current"], err)
+    assert chained["methods"]["alv_matched"]["coverage"] == 1.0
+    assert f"{len(rescued)} graph-guided" in out
