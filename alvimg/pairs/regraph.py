@@ -71,8 +71,10 @@ def graph_pairs(pair_data, home, current, chained, prior_rad, settings) -> list[
 
 
 def chained_rotations(pair_data, n: int, graph):
-    """The rotation ``j ~ R i`` that the graph's edges chain between captures i and j, as a
-    function ``(i, j) -> ndarray (3, 3)`` (None where they are not connected)."""
+    """The orientations that the graph's edges chain (N, 3, 3; ``cam_from_reference``,
+    :func:`~alvimg.pairs.rotation_chain.chain_rotations`), and the rotation ``j ~ R i`` they
+    give captures i and j as a function ``(i, j) -> ndarray (3, 3)`` (None where they are
+    not connected)."""
     # home_from_current of edge (home, current) maps the current's bearings to the home's.
     j_from_i = [
         pair_data.oriented(h, c).home_from_current()[0].T
@@ -125,10 +127,11 @@ def reverify_under_graph(dataset, settings, cache_dir, pair_data, home, current,
     if not todo:
         return 0
     # The chained rotation is as good as the decisive pairs it rests on (measured on the
-    # garden walk: its yaw within 0.1 deg of COLMAP's across 9 frames), not a compass: the guided
-    # passes search and accept within GRAPH_AGREEMENT_DEG of it, the band in which
-    # alvimg.pairs.both takes a pair's own yaw as agreeing with the graph. (Searched over the
-    # compass's 15 deg, the garden's 16-inlier pairs settled 5-7 deg off the chain.)
+    # garden walk: its yaw within 0.1 deg of COLMAP's across 9 frames), not a compass: the
+    # guided passes search and accept within GRAPH_AGREEMENT_DEG of it, the band in which
+    # alvimg.pairs.both takes a pair's own yaw as agreeing with the graph; fewer yaws tried
+    # are fewer chances for a chance fit. (Measured: the compass's 15 deg gives the same
+    # pairs and yaws on the garden walk and office_grid.)
     align = replace(pair_verification(settings), compass_tolerance_deg=GRAPH_AGREEMENT_DEG)
     used = sorted({k for pair in todo for k in pair})
     plan = plan_dataset_features(dataset, settings.features, cache_dir, used)
