@@ -243,3 +243,31 @@ def test_a_rotation_chained_through_the_walk_rescues_its_far_pairs(office_datase
         assert r["aligned"] == "1" and err < 1.0, (r["home"], r["current"], err)
     assert chained["methods"]["alv_matched"]["coverage"] == 1.0
     assert f"{len(rescued)} graph-guided" in out
+
+
+def test_chain_rotations_keeps_the_tilt_and_outvotes_a_wrong_edge():
+    """Eight tilted cameras (up to 8 deg off level), a chain of edges plus every second-next
+    one, 0.1 deg noise on each, one edge 30 deg wrong: the rotation chained between the two
+    ends is the true one within 0.3 deg, tilt included; a capture without edges is in a
+    component of its own and gets no chained rotation."""
+    from scipy.spatial.transform import Rotation
+
+    from alvimg.pairs.rotation_chain import chain_rotations, chained_b_from_a
+
+    rng = np.random.default_rng(1)
+    n = 9  # capture 8 has no edges
+    tilt = Rotation.from_rotvec(np.c_[rng.uniform(-0.14, 0.14, (n, 2)), np.zeros(n)])
+    cam_from_world = (
+        tilt * Rotation.from_euler("z", rng.uniform(-np.pi, np.pi, (n, 1)))
+    ).as_matrix()
+    i = np.array([*range(7), *range(6)])
+    j = np.array([*range(1, 8), *range(2, 8)])
+    noise = Rotation.from_rotvec(rng.normal(0, np.deg2rad(0.1) / np.sqrt(3), (len(i), 3)))
+    edges = noise.as_matrix() @ cam_from_world[j] @ np.swapaxes(cam_from_world[i], 1, 2)
+    edges[3] = Rotation.from_euler("z", 30, degrees=True).as_matrix() @ edges[3]
+    rot, comp = chain_rotations(n, i, j, edges)
+    got = chained_b_from_a(rot, comp, 0, 7)
+    true = cam_from_world[7] @ cam_from_world[0].T
+    err = np.degrees(Rotation.from_matrix(got @ true.T).magnitude())
+    assert err < 0.3, err
+    assert chained_b_from_a(rot, comp, 0, 8) is None

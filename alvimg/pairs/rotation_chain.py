@@ -75,14 +75,14 @@ def chain_rotations(
                     rot[b], known[b] = e @ rot[a], True
                     queue.append(b)
     scale = np.deg2rad(scale_deg)
+    has = np.zeros(n, bool)  # captures with an edge (the others keep the identity)
+    has[i] = has[j] = True
     for _ in range(iterations if len(i) else 0):
         residual = _angle(edge @ rot[i] @ np.swapaxes(rot[j], -1, -2))
         w = 1.0 / (1.0 + (residual / scale) ** 2)
         total = np.zeros((n, 3, 3))
         np.add.at(total, j, w[:, None, None] * (edge @ rot[i]))
         np.add.at(total, i, w[:, None, None] * (np.swapaxes(edge, -1, -2) @ rot[j]))
-        has = np.zeros(n, bool)
-        has[i] = has[j] = True
         rot[has] = _project_so3(total[has])
     return rot, comp
 
