@@ -39,10 +39,14 @@ class EacLayout:
     side_px: int  # width of the outer tiles (a face plus the lens overlap)
     centre_px: int  # width of the middle tile (one face)
     blend_px: int  # overlap on each side of an outer tile's centre line
+    name: str  # the camera's name for the video mode ("5.6K", "3K")
 
 
 # GoPro MAX 5.6K and 3K track sizes.
-EAC_LAYOUTS = (EacLayout(4096, 1344, 1376, 1344, 32), EacLayout(2272, 736, 768, 736, 16))
+EAC_LAYOUTS = (
+    EacLayout(4096, 1344, 1376, 1344, 32, "5.6K"),
+    EacLayout(2272, 736, 768, 736, 16, "3K"),
+)
 
 # Per tile (track, tile index 0..2): the direction of tile coordinates (a right, b down), both
 # in [-1, 1] on the cube plane, as (x, y, z) = rows of this 3 x 3 matrix @ (a, b, 1).

@@ -88,11 +88,13 @@ def test_bad_tracks_name_the_file(tmp_path):
 
 def _tool():
     import importlib.util
+    import sys
     from pathlib import Path
 
     path = Path(__file__).resolve().parents[1] / "tools" / "make_garden_walk.py"
     spec = importlib.util.spec_from_file_location("make_garden_walk", path)
     module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # its dataclass looks its module up
     spec.loader.exec_module(module)
     return module
 
@@ -113,14 +115,13 @@ def test_shipped_garden_walk_is_what_its_tool_writes(tmp_path):
     for name in ("captures.csv", "dataset.json", "README.md"):
         assert (tmp_path / name).read_text() == (shipped / name).read_text(), name
     # It cannot download: without the raw frames it names what is missing.
-    with pytest.raises(AlvimgError, match=r"missing raw frames .*track0/GS018421_1\.jpg"):
+    with pytest.raises(AlvimgError, match=r"raw: missing raw frames \(no track0/<VIDEO>_<N>\.jpg"):
         tool.make(tmp_path / "raw", tmp_path / "out", None)
 
 
 def test_tool_rebuilds_a_frame_from_raw_tracks(tmp_path):
     """tools/make_garden_walk.py on one synthetic 5.6K frame (two tracks of a known scene)."""
     tool = _tool()
-    tool.FRAMES = range(1, 2)
     bearings = eac_track_bearings(EAC_LAYOUTS[0])
     for t in (0, 5):
         (tmp_path / "raw" / f"track{t}").mkdir(parents=True)
@@ -138,3 +139,82 @@ def test_tool_rebuilds_a_frame_from_raw_tracks(tmp_path):
     truth = scene(EQUIRECTANGULAR.pixel_grid_bearings(2048, 1024))
     assert np.abs(pano - truth).mean() < 2.0  # two JPEG passes and a Lanczos downscale
     assert (tmp_path / "out" / "captures.csv").read_text().startswith("id,image\nframe_01,")
+
+
+def _eac_tracks_of(pano: np.ndarray, layout) -> dict[int, np.ndarray]:
+    """The two GoPro MAX tracks that see an equirectangular panorama (the inverse mapping)."""
+    import cv2
+
+    h, w = pano.shape[:2]
+    tracks = {}
+    for t, bearings in eac_track_bearings(layout).items():
+        u, v, _ = EQUIRECTANGULAR.pixels_from_bearings(bearings, w, h)
+        tracks[t] = cv2.remap(
+            pano,
+            (np.asarray(u) - 0.5).astype(np.float32),
+            (np.asarray(v) - 0.5).astype(np.float32),
+            cv2.INTER_LINEAR,
+            borderMode=cv2.BORDER_WRAP,
+        )
+    return tracks
+
+
+def test_tool_converts_a_3k_video(tmp_path):
+    """A 3K pass (testframes/3k of the source: GS018423_N, 2272 x 736 tracks, any frame
+    numbers): the garden's own frames turned into 3K tracks come back as the same panoramas."""
+    from pathlib import Path
+
+    from alvimg.dataset import load_dataset
+
+    tool = _tool()
+    garden = Path(__file__).resolve().parents[1] / "datasets" / "garden_walk" / "images"
+    raw, out = tmp_path / "3k", tmp_path / "garden_3k"
+    for t in (0, 5):
+        (raw / f"track{t}").mkdir(parents=True)
+    truth = {}
+    for n, source in ((4, "frame_03.jpg"), (12, "frame_07.jpg")):
+        with Image.open(garden / source) as im:
+            truth[n] = np.asarray(im.convert("RGB"))
+        for t, track in _eac_tracks_of(truth[n], EAC_LAYOUTS[1]).items():
+            Image.fromarray(track).save(raw / f"track{t}" / f"GS018423_{n}.jpg", quality=95)
+    licences = tmp_path / "lic"
+    licences.mkdir()
+    for name in tool.LICENSES:
+        (licences / name).write_text("licence text\n")
+    video = tool.make(raw, out, licences)
+    assert (video.video, video.frames, video.layout.name) == ("GS018423", (4, 12), "3K")
+    ds = load_dataset(out)
+    assert list(ds.ids) == ["frame_04", "frame_12"] and ds.name == "garden_3k"
+    for n in (4, 12):
+        with Image.open(out / "images" / f"frame_{n:02d}.jpg") as im:
+            pano = np.asarray(im.convert("RGB"), float)
+        assert pano.shape == truth[n].shape
+        # Two JPEG passes and two resamplings of a real photo: a few grey levels; a
+        # misplaced tile would be off by tens.
+        err = np.abs(pano - truth[n]).mean(axis=-1)
+        assert err.mean() < 4.0, err.mean()
+        assert np.median(err) < 3.0
+    readme = (out / "README.md").read_text()
+    assert "GoPro MAX 3K" in readme and "testframes/3k/track0/GS018423_{4,12}.jpg" in readme
+    assert "2272 x 736" in readme and "frame_01` and `frame_02`" not in readme
+    meta = (out / "dataset.json").read_text()
+    assert '"home": "frame_04"' in meta and "testframes/3k" in meta
+
+
+def test_tool_refuses_mixed_raw_folders(tmp_path):
+    tool = _tool()
+    raw = tmp_path / "raw"
+    for t in (0, 5):
+        (raw / f"track{t}").mkdir(parents=True)
+    blank = {k: np.zeros((lay.height, lay.width, 3), np.uint8) for k, lay in enumerate(EAC_LAYOUTS)}
+    Image.fromarray(blank[1]).save(raw / "track0" / "GS018423_1.jpg")
+    with pytest.raises(AlvimgError, match=r"missing raw frames \(.*track5/GS018423_1\.jpg\)"):
+        tool.find_raw_video(raw)
+    Image.fromarray(blank[1]).save(raw / "track5" / "GS018423_1.jpg")
+    Image.fromarray(blank[0]).save(raw / "track0" / "GS018423_2.jpg")
+    Image.fromarray(blank[0]).save(raw / "track5" / "GS018423_2.jpg")
+    with pytest.raises(AlvimgError, match=r"GS018423_2\.jpg: a 5\.6K track \(4096x1344\) among 3K"):
+        tool.find_raw_video(raw)
+    Image.fromarray(blank[1]).save(raw / "track0" / "GS018421_1.jpg")
+    with pytest.raises(AlvimgError, match=r"frames of 2 videos \(GS018421, GS018423\)"):
+        tool.find_raw_video(raw)

@@ -5,36 +5,61 @@ Usage::
     python tools/make_garden_walk.py RAW_DIR [--out datasets/garden_walk] [--licenses DIR]
 
 ``RAW_DIR`` is a folder holding the source's two equi-angular cubemap (EAC) tracks of every
-frame, as the repository ``trek-view/max2sphere`` at commit
-``1a764b60018f57b1943489fa698002681af0fadc`` has them under ``testframes/5-6k/``:
-``track0/GS018421_{1..10}.jpg`` and ``track5/GS018421_{1..10}.jpg`` (4096 x 1344 each). This
-tool cannot download them: fetch that commit yourself and give its ``testframes/5-6k``
-folder. ``--licenses`` names a folder with ``LICENSE-MIT.txt`` (the licence at that commit)
-and ``LICENSE-Apache-2.0.txt`` (the repository's later licence) to copy beside the images
+frame of one video, ``track0/<VIDEO>_<N>.jpg`` and ``track5/<VIDEO>_<N>.jpg``, as the
+repository ``trek-view/max2sphere`` at commit ``1a764b60018f57b1943489fa698002681af0fadc``
+has them under ``testframes/5-6k/`` (``GS018421_{1..10}``, 5.6K tracks of 4096 x 1344: the
+shipped set) and ``testframes/3k/`` (``GS018423_N``, 3K tracks of 2272 x 736). Every frame
+found becomes capture ``frame_NN`` (``NN`` = its number ``N``), in the order of ``N``. This
+tool cannot download them: fetch that commit yourself and give one of those folders.
+``--licenses`` names a folder with ``LICENSE-MIT.txt`` (the licence at that commit) and
+``LICENSE-Apache-2.0.txt`` (the repository's later licence) to copy beside the images
 (default: the ones already in ``--out``).
 
 Each frame is converted with :func:`alvimg.loading_eac.read_gopro_eac` at 4096 x 2048, then
 downscaled (Lanczos) to 2048 x 1024 and written as JPEG quality 92; ``captures.csv`` (ids and
 images only: no positions, no headings), ``dataset.json`` and ``README.md`` are written too.
+The README describes what the images show only for the shipped set; for any other video it
+says what was converted and leaves the content (standing still, turns) to ``alvimg poses``.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import re
 import shutil
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from alvimg.errors import AlvimgError
+from alvimg.loading_eac import EAC_LAYOUTS, EacLayout, eac_layout
 from alvimg.utils import atomic_path, atomic_write_text
 
 SOURCE_REPO = "trek-view/max2sphere"
 SOURCE_COMMIT = "1a764b60018f57b1943489fa698002681af0fadc"
-FRAMES = range(1, 11)
 RENDER_WIDTH, WIDTH, QUALITY = 4096, 2048, 92
 LICENSES = ("LICENSE-MIT.txt", "LICENSE-Apache-2.0.txt")
+_FRAME_NAME = re.compile(r"^(?P<video>.+)_(?P<n>\d+)\.jpe?g$", re.IGNORECASE)
 
-README = """# garden_walk: 10 real 360 photos along a garden (GoPro MAX)
+
+@dataclass(frozen=True)
+class RawVideo:
+    """The raw frames of one GoPro MAX video: ``track0/<video>_<n>.jpg`` (and ``track5/``)."""
+
+    folder: str  # where the source keeps them, e.g. "testframes/5-6k"
+    video: str  # the file-name stem before "_<n>", e.g. "GS018421"
+    frames: tuple[int, ...]  # the frame numbers n, ascending
+    layout: EacLayout
+    # The file name of each frame (the same in track0/ and track5/); not part of its identity.
+    file_names: tuple[str, ...] = field(default=(), compare=False)
+
+
+# The shipped datasets/garden_walk.
+SHIPPED = RawVideo("testframes/5-6k", "GS018421", tuple(range(1, 11)), EAC_LAYOUTS[0])
+# Where the source keeps each video mode's test frames.
+SOURCE_FOLDERS = {"5.6K": "testframes/5-6k", "3K": "testframes/3k"}
+
+README = """# {name}: {n} real 360 photos along a garden (GoPro MAX)
 
 **Real photographs**, not renders: {n} equirectangular panoramas, {w} x {h} JPEG (quality {q}),
 in `images/`, made from {n} consecutive frames of a GoPro MAX 5.6K `.360` video shot while
@@ -54,10 +79,29 @@ walking from a house patio down a lawn (England, overcast).
   from the images (`alvimg poses datasets/garden_walk`), so any score against them is
   measured against a truth recovered from the same images (see `docs/real_images.md`).
 
-## Source and licence
+{source}"""
+
+README_OTHER = """# {name}: {n} real 360 photos (GoPro MAX {mode})
+
+**Real photographs**, not renders: {n} equirectangular panoramas, {w} x {h} JPEG (quality {q}),
+in `images/`, made from {n} frames of a GoPro MAX {mode} `.360` video.
+
+## What is in the images
+- Upright, horizon on the middle row, 2:1. Image centre = the camera's front; the heading at
+  which each was shot is unknown.
+- This README was written by the converting tool, which does not look at the content:
+  `alvimg poses` finds and reports standing still (same-spot captures) and masks content
+  that rides with the camera (the operator, a pole).
+- No positions, no compass, no GPS: `captures.csv` holds only `id` and `image`. Poses come
+  from the images (`alvimg poses`), so any score against them is measured against a truth
+  recovered from the same images (see alvimg's `docs/real_images.md`).
+
+{source}"""
+
+SOURCE = """## Source and licence
 - Repository `{repo}`, commit `{commit}` ("initial commit"), files
-  `testframes/5-6k/track0/GS018421_{{1..10}}.jpg` and `testframes/5-6k/track5/GS018421_{{1..10}}.jpg`:
-  the two raw EAC video tracks of each frame, 4096 x 1344. `frame_NN` is frame `NN`.
+  `{folder}/track0/{video}_{{{frames}}}.jpg` and `{folder}/track5/{video}_{{{frames}}}.jpg`:
+  the two raw EAC video tracks of each frame, {tw} x {th}. `frame_NN` is frame `NN`.
 - Licence: the repository's. At that commit it is MIT, "Copyright (c) 2021 Trek View
   Limited" (`LICENSE-MIT.txt`, kept here as the licence requires); the repository's later
   licence is Apache-2.0 (`LICENSE-Apache-2.0.txt`, for reference). The frames were committed
@@ -69,23 +113,79 @@ walking from a house patio down a lawn (England, overcast).
 """
 
 
-def _captures_csv() -> str:
-    rows = [f"frame_{k:02d},images/frame_{k:02d}.jpg" for k in FRAMES]
+def _frames_text(frames: tuple[int, ...]) -> str:
+    """``1..10`` for a run of consecutive numbers, else ``1,3,4``."""
+    if frames == tuple(range(frames[0], frames[-1] + 1)) and len(frames) > 1:
+        return f"{frames[0]}..{frames[-1]}"
+    return ",".join(str(k) for k in frames)
+
+
+def find_raw_video(raw: Path) -> RawVideo:
+    """The one video whose frames ``RAW_DIR/track0/<video>_<n>.jpg`` (and ``track5/``) hold.
+
+    Every track must be a GoPro MAX track of one layout; an error names what is wrong.
+    """
+    from PIL import Image
+
+    where = f"give the testframes/5-6k or testframes/3k folder of {SOURCE_REPO} at {SOURCE_COMMIT}"
+    found = {}
+    for path in sorted((raw / "track0").glob("*")):
+        m = _FRAME_NAME.match(path.name)
+        if m:
+            found.setdefault(m["video"], {})[int(m["n"])] = path.name
+    if not found:
+        raise AlvimgError(f"{raw}: missing raw frames (no track0/<VIDEO>_<N>.jpg); {where}")
+    if len(found) > 1:
+        raise AlvimgError(
+            f"{raw / 'track0'}: frames of {len(found)} videos ({', '.join(sorted(found))}); "
+            "give a folder with one video's frames"
+        )
+    ((video, names),) = found.items()
+    frames = tuple(sorted(names))
+    layout = None
+    for k in frames:
+        for track in ("track0", "track5"):
+            path = raw / track / names[k]
+            if not path.is_file():
+                raise AlvimgError(f"{raw}: missing raw frames ({path}); {where}")
+            with Image.open(path) as im:
+                size = im.size
+            this = eac_layout(*size, where=str(path))
+            if layout is not None and this != layout:
+                raise AlvimgError(
+                    f"{path}: a {this.name} track ({size[0]}x{size[1]}) among {layout.name} "
+                    f"tracks ({layout.width}x{layout.height}); give one video's frames"
+                )
+            layout = this
+    file_names = tuple(names[k] for k in frames)
+    return RawVideo(SOURCE_FOLDERS[layout.name], video, frames, layout, file_names)
+
+
+def _captures_csv(video: RawVideo) -> str:
+    rows = [f"frame_{k:02d},images/frame_{k:02d}.jpg" for k in video.frames]
     return "id,image\n" + "\n".join(rows) + "\n"
 
 
-def _dataset_json() -> dict:
+def _dataset_json(video: RawVideo, name: str) -> dict:
+    if video == SHIPPED:
+        description = (
+            "10 real GoPro MAX 360 photos walking down a garden (operator in view, frames 01 "
+            "and 02 from one spot); no positions or headings: poses from the images."
+        )
+    else:
+        description = (
+            f"{len(video.frames)} real GoPro MAX {video.layout.name} 360 photos ({video.video}, "
+            f"frames {_frames_text(video.frames)}); no positions or headings: poses from the "
+            "images."
+        )
     return {
         "projection": "equirectangular",
         "vertical_fov_deg": [-90.0, 90.0],
-        "name": "garden_walk",
-        "description": (
-            "10 real GoPro MAX 360 photos walking down a garden (operator in view, frames 01 "
-            "and 02 from one spot); no positions or headings: poses from the images."
-        ),
-        "home": "frame_01",
+        "name": name,
+        "description": description,
+        "home": f"frame_{video.frames[0]:02d}",
         "provenance": {
-            "source": f"github.com/{SOURCE_REPO}@{SOURCE_COMMIT} testframes/5-6k",
+            "source": f"github.com/{SOURCE_REPO}@{SOURCE_COMMIT} {video.folder}",
             "generator": "tools/make_garden_walk.py (alvimg.loading_eac.read_gopro_eac)",
             "render_width": RENDER_WIDTH,
             "width": WIDTH,
@@ -95,72 +195,77 @@ def _dataset_json() -> dict:
     }
 
 
-def write_metadata(out: Path) -> None:
+def write_metadata(out: Path, video: RawVideo = SHIPPED, name: str = "garden_walk") -> None:
     """``captures.csv``, ``dataset.json`` and ``README.md`` of the dataset in ``out``."""
-    atomic_write_text(out / "captures.csv", _captures_csv())
-    atomic_write_text(out / "dataset.json", json.dumps(_dataset_json(), indent=2) + "\n")
-    atomic_write_text(
-        out / "README.md",
-        README.format(
-            n=len(FRAMES),
-            w=WIDTH,
-            h=WIDTH // 2,
-            q=QUALITY,
-            rw=RENDER_WIDTH,
-            rh=RENDER_WIDTH // 2,
-            repo=SOURCE_REPO,
-            commit=SOURCE_COMMIT,
-        ),
+    atomic_write_text(out / "captures.csv", _captures_csv(video))
+    atomic_write_text(out / "dataset.json", json.dumps(_dataset_json(video, name), indent=2) + "\n")
+    sizes = dict(w=WIDTH, h=WIDTH // 2, q=QUALITY, rw=RENDER_WIDTH, rh=RENDER_WIDTH // 2)
+    source = SOURCE.format(
+        repo=SOURCE_REPO,
+        commit=SOURCE_COMMIT,
+        folder=video.folder,
+        video=video.video,
+        frames=_frames_text(video.frames),
+        tw=video.layout.width,
+        th=video.layout.height,
+        **sizes,
     )
+    template = README if video == SHIPPED else README_OTHER
+    text = template.format(
+        name=name, n=len(video.frames), mode=video.layout.name, source=source, **sizes
+    )
+    atomic_write_text(out / "README.md", text)
 
 
-def make(raw: Path, out: Path, licenses: Path | None) -> None:
+def make(raw: Path, out: Path, licenses: Path | None, name: str | None = None) -> RawVideo:
+    """Convert every frame of the video in ``raw`` into the dataset ``out`` (named ``name``,
+    default the folder's name); returns what was found."""
     import cv2
     from PIL import Image
 
     from alvimg.loading_eac import read_gopro_eac
 
-    tracks = [
-        (raw / "track0" / f"GS018421_{k}.jpg", raw / "track5" / f"GS018421_{k}.jpg") for k in FRAMES
-    ]
-    missing = [str(p) for pair in tracks for p in pair if not p.is_file()]
-    if missing:
-        raise AlvimgError(
-            f"{raw}: missing raw frames ({', '.join(missing[:3])}{' ...' if len(missing) > 3 else ''}); "
-            f"give the testframes/5-6k folder of {SOURCE_REPO} at {SOURCE_COMMIT}"
-        )
+    video = find_raw_video(raw)
+    print(
+        f"{raw}: {len(video.frames)} frames of {video.video} "
+        f"(GoPro MAX {video.layout.name}, {video.layout.width}x{video.layout.height} tracks)"
+    )
     (out / "images").mkdir(parents=True, exist_ok=True)
-    for k, (t0, t5) in zip(FRAMES, tracks, strict=True):
-        pano = read_gopro_eac(t0, t5, RENDER_WIDTH)
+    for k, file_name in zip(video.frames, video.file_names, strict=True):
+        pano = read_gopro_eac(raw / "track0" / file_name, raw / "track5" / file_name, RENDER_WIDTH)
         small = cv2.resize(pano, (WIDTH, WIDTH // 2), interpolation=cv2.INTER_LANCZOS4)
         target = out / "images" / f"frame_{k:02d}.jpg"
         with atomic_path(target) as tmp:
             Image.fromarray(small).save(tmp, format="JPEG", quality=QUALITY)
         print(f"wrote {target}")
     if licenses is not None:
-        for name in LICENSES:
-            src = licenses / name
+        for licence in LICENSES:
+            src = licenses / licence
             if not src.is_file():
                 raise AlvimgError(f"{src}: licence file not found (--licenses)")
-            shutil.copyfile(src, out / name)
-    for name in LICENSES:
-        if not (out / name).is_file():
-            raise AlvimgError(f"{out / name}: the licence must travel with the images (--licenses)")
-    write_metadata(out)
+            shutil.copyfile(src, out / licence)
+    for licence in LICENSES:
+        if not (out / licence).is_file():
+            raise AlvimgError(
+                f"{out / licence}: the licence must travel with the images (--licenses)"
+            )
+    write_metadata(out, video, name or out.resolve().name)
+    return video
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(
         description=__doc__.split("\n\n")[0],
         epilog="It cannot download: RAW_DIR must already hold the source's track0/ and track5/ "
-        f"frames ({SOURCE_REPO} at {SOURCE_COMMIT[:12]}, testframes/5-6k).",
+        f"frames ({SOURCE_REPO} at {SOURCE_COMMIT[:12]}, testframes/5-6k or testframes/3k).",
     )
-    ap.add_argument("raw", type=Path, help="folder with track0/ and track5/ GS018421_N.jpg")
+    ap.add_argument("raw", type=Path, help="folder with track0/ and track5/ <VIDEO>_<N>.jpg")
     ap.add_argument("--out", type=Path, default=Path("datasets/garden_walk"))
+    ap.add_argument("--name", default=None, help="dataset name (default: --out's folder name)")
     ap.add_argument("--licenses", type=Path, default=None, help="folder with the licence files")
     args = ap.parse_args()
     try:
-        make(args.raw, args.out, args.licenses)
+        make(args.raw, args.out, args.licenses, args.name)
     except AlvimgError as exc:
         raise SystemExit(f"error: {exc}") from None
 

@@ -92,11 +92,15 @@ def dataset_digest(dataset: Dataset) -> str:
     return h.hexdigest()[:16]
 
 
-def check_images(dataset: Dataset) -> tuple[tuple[int, int], list[str]]:
-    """Check every panorama: readable, one size, fits the projection, no two files identical.
+def check_images(dataset: Dataset) -> tuple[tuple[int, int], list[str], bool]:
+    """Check every panorama: readable, fits the projection, no two files identical.
 
-    Returns the common ``(width, height)`` and the SHA-1 of each file (the cache key of the
-    features: a changed or added image gets a fresh COLMAP database).
+    Panoramas may differ in size (two passes of a joint reconstruction shot at two
+    resolutions): COLMAP then reads every one resampled to the largest size, one camera.
+
+    Returns the largest ``(width, height)``, the SHA-1 of each file (the cache key of the
+    features: a changed or added image gets a fresh COLMAP database), and whether every
+    panorama has that size.
     """
     from alvimg.loading import check_image
 
@@ -113,14 +117,19 @@ def check_images(dataset: Dataset) -> tuple[tuple[int, int], list[str]]:
                 f"{dataset.images[i]}); remove duplicates before running COLMAP"
             )
         digests[digest] = i
-    distinct = sorted(set(sizes.values()))
-    if len(distinct) > 1:
-        first = {s: dataset.images[i] for i, s in reversed(sizes.items())}
-        listing = ", ".join(f"{w}x{h} ({first[(w, h)]})" for w, h in distinct[:4])
-        raise AlvimgError(f"{dataset.root}: panoramas of several sizes: {listing}")
-    width, height = distinct[0]
-    dataset.projection.check_size(width, height, where=str(dataset.image_path(0)))
-    return (width, height), list(digests)
+    first = {s: i for i, s in reversed(sizes.items())}
+    for (width, height), i in first.items():
+        dataset.projection.check_size(width, height, where=str(dataset.image_path(i)))
+    largest = max(first, key=lambda wh: (wh[0] * wh[1], wh))
+    if len(first) > 1:
+        listing = ", ".join(f"{w}x{h} ({dataset.images[first[(w, h)]]})" for w, h in sorted(first))
+        logger.info(
+            "%s: panoramas of several sizes (%s): COLMAP reads them resampled to %dx%d",
+            dataset.root,
+            listing,
+            *largest,
+        )
+    return largest, list(digests), len(first) == 1
 
 
 def needs_resampling(projection: Projection, width: int, height: int) -> bool:
@@ -281,16 +290,19 @@ def _flat_name(rel: str) -> str:
     return rel.replace("\\", "/").replace("/", "__")
 
 
-def _prepare_panoramas(dataset: Dataset, ws: Workspace, size: tuple[int, int], flat: bool):
+def _prepare_panoramas(
+    dataset: Dataset, ws: Workspace, size: tuple[int, int], flat: bool, uniform: bool = True
+):
     """Where COLMAP reads the panoramas: ``(image_dir, names, mask_dir or None)``.
 
-    Exact 2:1 full spheres are read where they are (or through symlinks when ``flat`` names are
-    needed); anything else is resampled once into the workspace with a mask.
+    Exact 2:1 full spheres of one size (``uniform``) are read where they are (or through
+    symlinks when ``flat`` names are needed); anything else is resampled once into the
+    workspace, at ``size``, with a mask.
     """
     import cv2
 
     width, height = size
-    if not needs_resampling(dataset.projection, width, height):
+    if uniform and not needs_resampling(dataset.projection, width, height):
         if not flat:
             return dataset.root, list(dataset.images), None
         ws.panos.mkdir(parents=True, exist_ok=True)
@@ -321,9 +333,11 @@ def _prepare_panoramas(dataset: Dataset, ws: Workspace, size: tuple[int, int], f
                 if not cv2.imwrite(str(tmp), data):
                     raise AlvimgError(f"{path}: OpenCV could not write the resampled image")
     logger.info(
-        "resampled %d %s panoramas to full 2:1 spheres in %s",
+        "resampled %d %s panoramas to full 2:1 spheres of %dx%d in %s",
         len(dataset),
         dataset.projection.kind,
+        width_out,
+        width_out // 2,
         ws.panos,
     )
     return ws.panos, names, ws.masks
@@ -612,8 +626,8 @@ def _disk_errors(run):
 
 
 @_disk_errors
-def run_native(pycolmap, dataset, ws, settings, size, pairs) -> ColmapRun:
-    image_dir, names, mask_dir = _prepare_panoramas(dataset, ws, size, flat=False)
+def run_native(pycolmap, dataset, ws, settings, size, pairs, uniform=True) -> ColmapRun:
+    image_dir, names, mask_dir = _prepare_panoramas(dataset, ws, size, False, uniform)
     mask_dir = _apply_keep_masks(settings, ws, image_dir, names, mask_dir)
     reader = pycolmap.ImageReaderOptions(camera_model="EQUIRECTANGULAR")
     if mask_dir is not None:
@@ -641,10 +655,10 @@ def run_native(pycolmap, dataset, ws, settings, size, pairs) -> ColmapRun:
 
 
 @_disk_errors
-def run_rig(pycolmap, dataset, ws, settings, size, pairs) -> ColmapRun:
+def run_rig(pycolmap, dataset, ws, settings, size, pairs, uniform=True) -> ColmapRun:
     from pycolmap import panorama
 
-    pano_dir, names, _ = _prepare_panoramas(dataset, ws, size, flat=True)
+    pano_dir, names, _ = _prepare_panoramas(dataset, ws, size, True, uniform)
     views, masks = ws.dir / "views", ws.dir / "masks"
     render = panorama.PANO_RENDER_OPTIONS[panorama.PanoRenderType.PERSPECTIVE_OVERLAPPING]
     processor = panorama.PanoProcessor(pano_dir, views, masks, render)

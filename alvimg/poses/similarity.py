@@ -278,22 +278,33 @@ def compare_to_truth(xy_est, heading_est_rad, xy_true, heading_true_rad=None) ->
     return out
 
 
-def _closeness_reference(xy, registered, given_xy, settings: PoseSettings):
+def _closeness_reference(xy, registered, given_xy, settings: PoseSettings, passes=None):
     """The registered captures, the distance each is compared with when checking for
     coinciding captures, and the spacing and unit that the messages name.
 
     With given positions: each capture's given nearest-neighbour distance (metres; their
     median for a capture without one); without, the recovered spacing (metres with
-    ``spacing_m``, else units of the capture spacing).
+    ``spacing_m``, else units of the capture spacing). With ``passes`` (a label per capture:
+    the datasets of a joint reconstruction) a nearest neighbour is sought within a capture's
+    own pass: a second pass down one route may revisit the first one's spots.
     """
     registered = np.asarray(registered, bool)
     rows = np.flatnonzero(registered)
     known = np.isfinite(given_xy[rows]).all(axis=1)
+    other_pass = None
+    if passes is not None:
+        label = np.asarray(passes)[rows]
+        other_pass = label[:, None] != label[None, :]
+
+    def own_pass(d, keep):
+        return d if other_pass is None else np.where(other_pass[np.ix_(keep, keep)], np.inf, d)
+
     if known.sum() >= max(settings.min_known_positions, 2):  # the frame is the given positions
-        nearest = distances_to_others(given_xy[rows[known]]).min(axis=1)
-        spacing = float(np.median(nearest))
+        nearest = own_pass(distances_to_others(given_xy[rows[known]]), known).min(axis=1)
+        nearest = np.where(np.isfinite(nearest), nearest, np.nan)
+        spacing = float(np.nanmedian(nearest))
         reference = np.full(len(rows), spacing)
-        reference[known] = nearest
+        reference[known] = np.where(np.isfinite(nearest), nearest, spacing)
         return rows, reference, spacing, "m"
     if len(rows) < 3:
         return np.zeros(0, int), np.zeros(0), 0.0, "m"
@@ -301,16 +312,22 @@ def _closeness_reference(xy, registered, given_xy, settings: PoseSettings):
     # The median nearest distance, unless most captures crowd onto a few spots: then at least
     # half the span over the number of gaps (the spacing of a line; less for a grid).
     span = float(np.max(np.where(np.isfinite(d), d, 0.0)))
-    spacing = max(float(np.median(d.min(axis=1))), 0.5 * span / (len(rows) - 1))
+    nearest = own_pass(d, np.arange(len(rows))).min(axis=1)
+    nearest = nearest[np.isfinite(nearest)]
+    median = float(np.median(nearest)) if len(nearest) else 0.0
+    gaps = len(rows) - 1 if passes is None else max(len(rows) - len(set(label)), 1)
+    spacing = max(median, 0.5 * span / gaps)
     return rows, np.full(len(rows), spacing), spacing, "m" if settings.spacing_m else "units"
 
 
-def coinciding_pairs(xy, registered, given_xy, settings: PoseSettings) -> list[tuple[int, int]]:
+def coinciding_pairs(
+    xy, registered, given_xy, settings: PoseSettings, passes=None
+) -> list[tuple[int, int]]:
     """Capture index pairs ``(i, j)``, ``i < j``, that coincide in the recovered positions: one
     lies closer to the other than ``collapse_fraction`` of its reference distance (see
     :func:`assess_reconstruction`)."""
     xy, given_xy = np.asarray(xy, float), np.asarray(given_xy, float)
-    rows, reference, _, _ = _closeness_reference(xy, registered, given_xy, settings)
+    rows, reference, _, _ = _closeness_reference(xy, registered, given_xy, settings, passes)
     if len(rows) < 3:
         return []
     close = distances_to_others(xy[rows]) < settings.collapse_fraction * reference[:, None]
@@ -343,6 +360,7 @@ def assess_reconstruction(
     settings: PoseSettings,
     parallax_deg=None,
     given_sd_m=None,
+    passes=None,
 ) -> dict:
     """Checks that tell a good reconstruction from a partial or collapsed one.
 
@@ -373,6 +391,12 @@ def assess_reconstruction(
         GPS. Where known, the fit RMSE is compared with it (at most ``max_fit_rmse_sd`` times
         the RMS of ``sqrt(2) * sd``, the RMSE that noise alone leaves) instead of with the
         capture spacing.
+    passes : array of shape (N,), optional
+        Which pass (dataset of a joint reconstruction) each capture belongs to. The spacing
+        is then measured within each pass, and captures of two passes that coincide are a
+        revisit, not a collapse: at one spot when their images show no parallax (reported),
+        else near each other. The share limit counts, per pass, the captures on a spot shared
+        within that pass.
 
     Returns
     -------
@@ -393,7 +417,7 @@ def assess_reconstruction(
             f"only {n_reg} of {n} captures registered ({fraction:.0%}, below "
             f"{settings.min_registered_fraction:.0%})"
         )
-    _, _, spacing, unit = _closeness_reference(xy, registered, given_xy, settings)
+    _, _, spacing, unit = _closeness_reference(xy, registered, given_xy, settings, passes)
     known = registered & np.isfinite(given_xy).all(axis=1)
     fit = fit_sd = None
     sd = None if given_sd_m is None else np.asarray(given_sd_m, float)[known]
@@ -416,10 +440,11 @@ def assess_reconstruction(
                     f"{spacing:.3g} m capture spacing (limit "
                     f"{settings.max_fit_rmse_fraction:.0%})"
                 )
-    pairs = coinciding_pairs(xy, registered, given_xy, settings)
+    pairs = coinciding_pairs(xy, registered, given_xy, settings, passes)
     measured = {p: parallax_deg.get(p, (math.nan, 0))[0] for p in pairs}
     still = [p for p in pairs if measured[p] < settings.same_spot_parallax_deg]
-    moved = [p for p in pairs if p not in still]
+    label = np.zeros(n, int) if passes is None else np.asarray(passes)
+    moved = [p for p in pairs if p not in still and label[p[0]] == label[p[1]]]
     close = sorted({k for p in moved for k in p})
     if moved:
         within = max(float(np.linalg.norm(xy[i] - xy[j])) for i, j in moved)
@@ -435,12 +460,16 @@ def assess_reconstruction(
             f"capture spacing is {spacing:.3g} {unit} (a collapsed reconstruction{seen}): {names}"
         )
     spots = _spots(still)
-    n_spot = sum(len(g) for g in spots)
-    if n_reg and n_spot > settings.max_same_spot_fraction * n_reg:
-        problems.append(
-            f"{n_spot} of {n_reg} registered captures share a spot with another (limit "
-            f"{settings.max_same_spot_fraction:.0%}: a collapsed reconstruction?)"
-        )
+    for name in dict.fromkeys(label[registered]):
+        here = registered & (label == name)
+        within = _spots([p for p in still if label[p[0]] == label[p[1]] == name])
+        n_spot, n_here = sum(len(g) for g in within), int(here.sum())
+        if n_spot > settings.max_same_spot_fraction * n_here:
+            of = "" if passes is None else f" of {name}"
+            problems.append(
+                f"{n_spot} of {n_here} registered captures{of} share a spot with another "
+                f"(limit {settings.max_same_spot_fraction:.0%}: a collapsed reconstruction?)"
+            )
     return {
         "ok": not problems,
         "problems": problems,

@@ -189,9 +189,9 @@ def run_poses(
     pycolmap = import_pycolmap()
     pycolmap.set_random_seed(settings.seed)
     t_start = time.perf_counter()
-    size, digests = check_images(dataset)
+    size, digests, uniform = check_images(dataset)
     plan = _plan(dataset, out, settings, size, digests)
-    run = _reconstruct(pycolmap, dataset, plan, settings, size)
+    run = _reconstruct(pycolmap, dataset, plan, settings, size, uniform)
     choice = _largest_model(run.models, run.index_of_name, dataset)
     result, alignment = _in_dataset_frame(dataset, settings, plan, choice.rec, run.index_of_name)
     quality = _assess(pycolmap, dataset, settings, plan, run, result)
@@ -262,10 +262,12 @@ def _plan(dataset: Dataset, out: Path, settings: PoseSettings, size, digests) ->
     return _Plan(matching, pairs, ws, out)
 
 
-def _reconstruct(pycolmap, dataset: Dataset, plan: _Plan, settings: PoseSettings, size):
+def _reconstruct(
+    pycolmap, dataset: Dataset, plan: _Plan, settings: PoseSettings, size, uniform: bool
+):
     """Features, matches and models (resumed from the work folder); at least one model."""
     runner = run_native if settings.route == "native" else run_rig
-    run = runner(pycolmap, dataset, plan.ws, settings, size, plan.pairs)
+    run = runner(pycolmap, dataset, plan.ws, settings, size, plan.pairs, uniform)
     if not run.models:
         raise AlvimgError(
             f"{dataset.root}: COLMAP built no model from {len(dataset)} panoramas (median "
@@ -334,7 +336,8 @@ def _assess(pycolmap, dataset, settings, plan, run, result: PosesResult) -> dict
     images of coinciding captures show (native route: its database holds the panoramas'
     matches); captures at one spot are marked in ``result.same_spot``."""
     xy, reg, given = result.xyz[:, :2], result.registered, dataset.positions_xy
-    pairs = coinciding_pairs(xy, reg, given, settings)
+    passes = dataset.extra.get("dataset")  # a joint reconstruction's datasets
+    pairs = coinciding_pairs(xy, reg, given, settings, passes)
     parallax = {}
     if pairs and settings.route == "native":
         names = sorted(run.index_of_name, key=run.index_of_name.get)
@@ -345,7 +348,7 @@ def _assess(pycolmap, dataset, settings, plan, run, result: PosesResult) -> dict
     if settings.position_sd_m is not None:
         sd = np.full(len(dataset), np.nan) if sd is None else sd
         sd = np.where(np.isfinite(sd), sd, settings.position_sd_m)
-    quality = assess_reconstruction(dataset.ids, xy, reg, given, settings, parallax, sd)
+    quality = assess_reconstruction(dataset.ids, xy, reg, given, settings, parallax, sd, passes)
     for group in quality["same_spot"]:
         for cid in group:
             result.same_spot[dataset.index(cid)] = group[0]
