@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -90,6 +91,17 @@ def test_colmap_is_announced_before_it_runs(office, tmp_path, monkeypatch):
     monkeypatch.setattr(alvimg.poses, "find_poses", lambda *a, **k: tmp_path / "poses.csv")
     result = _evaluate(office, "--poses", "colmap", "-o", tmp_path / "o")
     assert result.output.splitlines() == ["error: stopped before the run"]
+    # --homes-from: the joint poses of both (an earlier `alvimg poses A B`), not B's own.
+    homes = shutil.copytree(office, tmp_path / "homes")
+    args = ("--poses", "colmap", "--homes-from", homes, "-o", tmp_path / "o")
+    lines = _evaluate(office, *args).output.splitlines()
+    assert lines[0].startswith(
+        f"--poses colmap: no joint poses of homes and {Path(office).name} yet; running COLMAP "
+        "first (minutes; `alvimg poses "
+    ), lines
+    assert lines[0].endswith(f"homes {Path(office)}` does this step on its own)"), lines
+    monkeypatch.setattr(alvimg.poses, "find_joint_poses", lambda *a, **k: tmp_path / "AB")
+    assert _evaluate(office, *args).output.splitlines() == ["error: stopped before the run"]
 
 
 # A CLI run whose work is replaced by a wait: in Python (the handler runs at once), or in

@@ -1005,3 +1005,64 @@ def test_mask_and_latitude_band_keep_keypoints_out(grid, tmp_path):
     missing = PoseSettings(num_threads=1, mask=str(tmp_path / "nope.png"))
     with pytest.raises(AlvimgError, match=r"--mask .*nope\.png: cannot read"):
         run_poses(grid, tmp_path / "poses2", missing)
+
+
+def test_a_second_pass_revisiting_the_first_ones_spots_is_not_a_collapse():
+    """Joint reconstruction of two passes down one line (``passes``): pass b stands on every
+    other spot of pass a (no parallax), or near it (parallax): a revisit, not a collapse."""
+    from alvimg.poses import assess_reconstruction
+    from alvimg.poses.similarity import coinciding_pairs
+
+    a = np.column_stack([np.arange(10.0), np.zeros(10)])
+    b = a[::2] + [0.004, 0.0]
+    xy = np.concatenate([a, b])
+    ids = [f"a:{i}" for i in range(10)] + [f"b:{i}" for i in range(5)]
+    passes = np.array(["a"] * 10 + ["b"] * 5)
+    reg, unknown, settings = np.ones(15, bool), np.full_like(xy, np.nan), PoseSettings()
+    # Within a pass the spacing is 1 (a's) and 2 (b's): every b capture coincides with one a.
+    pairs = coinciding_pairs(xy, reg, unknown, settings, passes)
+    assert pairs == [(2 * k, 10 + k) for k in range(5)]
+    still = {p: (0.04, 800) for p in pairs}
+    one_frame = assess_reconstruction(ids, xy, reg, unknown, settings, still, passes=passes)
+    assert one_frame["ok"], one_frame["problems"]
+    assert one_frame["same_spot"] == [[f"a:{2 * k}", f"b:{k}"] for k in range(5)]
+    # Taken as one pass, 10 of 15 captures on shared spots is a collapse.
+    alone = assess_reconstruction(ids, xy, reg, unknown, settings, still)
+    assert not alone["ok"] and "10 of 15 registered captures share a spot" in alone["problems"][0]
+    # Near (not on) the first pass's spots, with parallax: still no collapse across passes ...
+    moved = {p: (1.5, 800) for p in pairs}
+    near = assess_reconstruction(ids, xy, reg, unknown, settings, moved, passes=passes)
+    assert near["ok"] and near["same_spot"] == [] and near["collapsed"] == []
+    # ... but two captures of one pass that coincide with parallax are one.
+    xy[3] = xy[2] + [0.004, 0.0]
+    bad = assess_reconstruction(
+        ids, xy, reg, unknown, settings, {**moved, (2, 3): (1.5, 800)}, passes=passes
+    )
+    assert not bad["ok"] and bad["collapsed"] == ["a:2", "a:3"]
+    # A pass crowding onto its own spots is still refused, by name.
+    crowd = np.concatenate([a, np.repeat(b[:1], 5, axis=0) + np.arange(5)[:, None] * 1e-4])
+    flat = {(10 + i, 10 + j): (0.01, 500) for i in range(5) for j in range(i + 1, 5)}
+    flat.update({(0, 10 + k): (0.01, 500) for k in range(5)})
+    crowded = assess_reconstruction(ids, crowd, reg, unknown, settings, flat, passes=passes)
+    assert not crowded["ok"]
+    assert "5 of 5 registered captures of b share a spot" in " ".join(crowded["problems"])
+
+
+def test_panoramas_of_two_sizes_are_read_at_the_largest(tmp_path):
+    """Two passes at two resolutions (a joint reconstruction): one size for COLMAP."""
+    from PIL import Image
+
+    from alvimg.dataset import load_dataset
+    from alvimg.poses import check_images
+
+    rng = np.random.default_rng(3)
+    root = tmp_path / "ds"
+    (root / "images").mkdir(parents=True)
+    for name, width in (("a", 128), ("b", 256), ("c", 128)):
+        pixels = rng.integers(0, 255, (width // 2, width, 3), dtype=np.uint8)
+        Image.fromarray(pixels).save(root / "images" / f"{name}.png")
+    (root / "captures.csv").write_text("image\nimages/a.png\nimages/b.png\nimages/c.png\n")
+    size, digests, uniform = check_images(load_dataset(root))
+    assert size == (256, 128) and not uniform and len(digests) == 3
+    (root / "captures.csv").write_text("image\nimages/a.png\nimages/c.png\n")
+    assert check_images(load_dataset(root))[::2] == ((128, 64), True)

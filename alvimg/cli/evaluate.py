@@ -360,7 +360,7 @@ def evaluate(
     if homes_from:
         settings = replace(settings, homes_from=str(homes_from[0]))
     if settings.poses == "colmap":
-        _say_if_colmap_runs(src, out, cache)
+        _say_if_colmap_runs(src, settings.homes_from, cache)
     backend = None
     if scheduler is not None:
         from alvimg.parallel import make_backend
@@ -387,21 +387,32 @@ def evaluate(
     )
 
 
-def _say_if_colmap_runs(source, out, cache) -> None:
+def _say_if_colmap_runs(source, homes_from, cache) -> None:
     """One line before ``--poses colmap`` starts COLMAP (minutes), where no earlier ``alvimg
-    poses`` run or cached result has the poses."""
+    poses`` run or cached result has the poses (with ``homes_from``: the joint poses of the
+    homes' dataset and this one)."""
     from alvimg.errors import AlvimgError
     from alvimg.loading import open_source
-    from alvimg.poses import find_poses
+    from alvimg.poses import find_joint_poses, find_poses
 
     try:
         dataset = open_source(source)
-        found = find_poses(dataset.root, poses_cache_folder(cache_root(cache), [dataset.root]))
+        if homes_from is None:
+            roots = [dataset.root]
+            found = find_poses(dataset.root, poses_cache_folder(cache_root(cache), roots))
+        else:
+            roots = [open_source(homes_from).root, dataset.root]
+            found = find_joint_poses(roots, poses_cache_folder(cache_root(cache), roots))
     except AlvimgError:  # not a dataset folder COLMAP can run on: evaluate itself says so
         return
     if found is None:
+        what = (
+            "joint poses of " + " and ".join(r.name for r in roots)
+            if homes_from
+            else (f"poses of {dataset.name}")
+        )
         click.echo(
-            f"--poses colmap: no poses of {dataset.name} yet; running COLMAP first (minutes; "
-            f"`alvimg poses {dataset.root}` does this step on its own)",
+            f"--poses colmap: no {what} yet; running COLMAP first (minutes; "
+            f"`alvimg poses {' '.join(str(r) for r in roots)}` does this step on its own)",
             err=True,
         )

@@ -45,7 +45,12 @@ from alvimg.poses.frames import (
     headings_from_rotations,
     poses_from_colmap,
 )
-from alvimg.poses.joint import ensure_joint_poses, joint_out_dir, run_joint_poses
+from alvimg.poses.joint import (
+    ensure_joint_poses,
+    find_joint_poses,
+    joint_out_dir,
+    run_joint_poses,
+)
 from alvimg.poses.pairs import choose_matching, neighbour_pairs, sequential_pairs
 from alvimg.poses.plot import plot_poses
 from alvimg.poses.settings import (
@@ -99,6 +104,7 @@ __all__ = [
     "compare_to_truth",
     "default_out_dir",
     "ensure_joint_poses",
+    "find_joint_poses",
     "ensure_poses",
     "find_poses",
     "gravity_up",

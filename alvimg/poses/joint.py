@@ -187,6 +187,28 @@ def run_joint_poses(
     return result, paths
 
 
+def _joint_candidates(roots, cache_dir):
+    """The datasets, and the folders where their joint result is sought (the first one is
+    where it is computed when none is finished)."""
+    datasets = [load_dataset(r) for r in roots]
+    default = joint_out_dir(datasets)
+    out = Path(cache_dir) / "poses-joint" if cache_dir is not None else default
+    return datasets, list(dict.fromkeys([out, default]))
+
+
+def find_joint_poses(roots, cache_dir=None, settings: PoseSettings | None = None) -> Path | None:
+    """The folder of a finished joint reconstruction of ``roots`` that
+    :func:`ensure_joint_poses` would reuse, or None (it would run COLMAP)."""
+    settings = settings or PoseSettings()
+    datasets, candidates = _joint_candidates(roots, cache_dir)
+    for candidate in candidates:
+        if (candidate / "settings.json").exists():
+            joint = joint_dataset(datasets, candidate)
+            if cached_poses(joint, candidate, settings) is not None:
+                return candidate
+    return None
+
+
 def ensure_joint_poses(roots, cache_dir=None, settings: PoseSettings | None = None) -> list[Path]:
     """Each dataset's poses file of a joint reconstruction, computed only if not there yet.
 
@@ -194,15 +216,8 @@ def ensure_joint_poses(roots, cache_dir=None, settings: PoseSettings | None = No
     default) is reused; otherwise it runs in ``cache_dir/poses-joint`` (or the default folder).
     """
     settings = settings or PoseSettings()
-    datasets = [load_dataset(r) for r in roots]
-    default = joint_out_dir(datasets)
-    out = Path(cache_dir) / "poses-joint" if cache_dir is not None else default
-    for candidate in (out, default):
-        if (candidate / "settings.json").exists():
-            joint = joint_dataset(datasets, candidate)
-            if cached_poses(joint, candidate, settings) is not None:
-                out = candidate
-                break
+    datasets, candidates = _joint_candidates(roots, cache_dir)
+    out = find_joint_poses(roots, cache_dir, settings) or candidates[0]
     _, paths = run_joint_poses(datasets, out, settings, check=False)
     anyway = f"give the poses files themselves ({', '.join(map(str, paths))}) to use them anyway"
     check_quality(read_json_state(out / "report.json"), settings, out, anyway)
