@@ -151,8 +151,8 @@ def _eac_tracks_of(pano: np.ndarray, layout) -> dict[int, np.ndarray]:
         u, v, _ = EQUIRECTANGULAR.pixels_from_bearings(bearings, w, h)
         tracks[t] = cv2.remap(
             pano,
-            (np.asarray(u) - 0.5).astype(np.float32),
-            (np.asarray(v) - 0.5).astype(np.float32),
+            np.asarray(u, np.float32),  # pixel-index coordinates, as cv2.remap takes them
+            np.asarray(v, np.float32),
             cv2.INTER_LINEAR,
             borderMode=cv2.BORDER_WRAP,
         )
@@ -192,8 +192,9 @@ def test_tool_converts_a_3k_video(tmp_path):
         # Two JPEG passes and two resamplings of a real photo: a few grey levels; a
         # misplaced tile would be off by tens.
         err = np.abs(pano - truth[n]).mean(axis=-1)
-        assert err.mean() < 4.0, err.mean()
-        assert np.median(err) < 3.0
+        # Measured 2.6 and 2.3 (median 1.0); half a track pixel off gives 5.1.
+        assert err.mean() < 3.5, err.mean()
+        assert np.median(err) < 2.0
     readme = (out / "README.md").read_text()
     assert "GoPro MAX 3K" in readme and "testframes/3k/track0/GS018423_{4,12}.jpg" in readme
     assert "2272 x 736" in readme and "frame_01` and `frame_02`" not in readme
