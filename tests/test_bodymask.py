@@ -289,3 +289,33 @@ def test_poses_masks_the_rider_for_colmap_and_leaves_a_riderless_set_alone(rider
     # The rider covers the bottom rows behind the camera: masked there, the sky kept.
     assert not keep[-5:].all() and keep[:20].all()
     assert (~keep).mean() == pytest.approx(body.fraction, abs=0.01)
+
+
+def test_a_joint_reconstruction_masks_the_rider_over_both_passes(rider_grids, tmp_path):
+    """`alvimg poses A B` (and evaluate's joint poses) mask what rides with the camera in
+    both passes, as `alvimg poses A` does for one."""
+    from alvimg.dataset import load_dataset
+    from alvimg.features import load_mask
+    from alvimg.poses import PoseSettings
+    from alvimg.poses.joint import masked_joint
+    from alvimg.poses.stage import with_body_mask
+
+    plain, rider = rider_grids
+    second = shutil.copytree(rider, tmp_path / "second")
+    passes = [load_dataset(rider), load_dataset(second)]
+    joint, masked, body = masked_joint(passes, tmp_path / "AB", PoseSettings())
+    assert len(joint) == 18 and body.found
+    assert masked.mask == str((tmp_path / "AB" / BODY_MASK_PNG).resolve())
+    _, alone = with_body_mask(passes[0], PoseSettings(), tmp_path / "A")
+    keep = load_mask(masked.mask, 512, 256)
+    assert not keep[-5:].all() and keep[:20].all()
+    assert body.fraction == pytest.approx(alone.fraction, abs=0.01)
+    # --no-auto-mask, and two passes without a rider: the settings come back unchanged.
+    assert masked_joint(passes, tmp_path / "AB", PoseSettings(), auto_mask=False)[1:] == (
+        PoseSettings(),
+        None,
+    )
+    other = shutil.copytree(plain, tmp_path / "plain2")
+    riderless = [load_dataset(plain), load_dataset(other)]
+    _, same, nothing = masked_joint(riderless, tmp_path / "CD", PoseSettings())
+    assert same == PoseSettings() and not nothing.found

@@ -196,7 +196,7 @@ def poses(
 
     from alvimg.dataset import load_dataset
     from alvimg.poses import cached_poses, check_quality, default_out_dir, run_poses
-    from alvimg.poses.joint import joint_out_dir, run_joint_poses
+    from alvimg.poses.joint import joint_out_dir, masked_joint, run_joint_poses
     from alvimg.poses.stage import with_body_mask
 
     if old_threads is not None:
@@ -218,7 +218,8 @@ def poses(
     loaded = [load_dataset(d) for d in datasets]
     if len(loaded) > 1:
         out = out if out is not None else joint_out_dir(loaded)
-        result, paths = run_joint_poses(loaded, out, settings, force=overwrite)
+        _say_masked(masked_joint(loaded, out, settings, auto_mask)[2], out)
+        result, paths = run_joint_poses(loaded, out, settings, force=overwrite, auto_mask=auto_mask)
         if result is None:
             click.echo(f"up to date: {out / 'poses.csv'} (use --overwrite to redo the alignment)")
         _summary(json.loads((out / "report.json").read_text(encoding="utf-8")), out)
@@ -228,11 +229,7 @@ def poses(
     out = out if out is not None else default_out_dir(ds)
     if auto_mask and settings.route == "native":
         settings, body = with_body_mask(ds, settings, out)
-        if body is not None and body.found:
-            click.echo(
-                f"camera-riding content masked: {100 * body.fraction:.1f}% of the frame "
-                f"({out / 'body_mask.png'})"
-            )
+        _say_masked(body, out)
     if not overwrite and cached_poses(ds, out, settings) is not None:
         click.echo(f"up to date: {out / 'poses.csv'} (use --overwrite to redo the alignment)")
         report = json.loads((out / "report.json").read_text(encoding="utf-8"))
@@ -240,6 +237,14 @@ def poses(
     else:
         report = run_poses(ds, out, settings).report
     _summary(report, out)
+
+
+def _say_masked(body, out: Path) -> None:
+    if body is not None and body.found:
+        click.echo(
+            f"camera-riding content masked: {100 * body.fraction:.1f}% of the frame "
+            f"({out / 'body_mask.png'})"
+        )
 
 
 def _summary(report: dict, out: Path) -> None:

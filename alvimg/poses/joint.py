@@ -18,7 +18,7 @@ from alvimg.dataset import DATASET_JSON, Dataset, DatasetMeta, load_dataset, wri
 from alvimg.errors import AlvimgError
 from alvimg.poses.result import PosesResult, write_poses_csv
 from alvimg.poses.settings import PoseSettings
-from alvimg.poses.stage import cached_poses, check_quality, run_poses
+from alvimg.poses.stage import cached_poses, check_quality, run_poses, with_body_mask
 from alvimg.poses.uncertainty import write_bearing_sd_csv
 from alvimg.truth import (
     BEARING_SD_CSV,
@@ -144,12 +144,25 @@ def split_poses(datasets: list[Dataset], out: Path) -> list[Path]:
     return paths
 
 
+def masked_joint(datasets: list[Dataset], out: Path, settings: PoseSettings, auto_mask=True):
+    """The joint dataset in ``out`` (:func:`joint_dataset`), the settings its reconstruction
+    runs with, and the camera-riding content found over all its captures (None when
+    ``auto_mask`` is off or the route is not native; see
+    :func:`alvimg.poses.stage.with_body_mask`): two passes shot with one rig show one body."""
+    joint = joint_dataset(datasets, out)
+    if not auto_mask or settings.route != "native":
+        return joint, settings, None
+    settings, body = with_body_mask(joint, settings, out)
+    return joint, settings, body
+
+
 def run_joint_poses(
     datasets: list[Dataset | str | Path],
     out: str | Path | None = None,
     settings: PoseSettings | None = None,
     check: bool = True,
     force: bool = False,
+    auto_mask: bool = True,
 ) -> tuple[PosesResult | None, list[Path]]:
     """Reconstruct several datasets in one frame; one ``poses.csv`` per dataset.
 
@@ -166,6 +179,8 @@ def run_joint_poses(
         Refuse a reconstruction that fails its checks (:func:`check_quality`).
     force : bool
         Redo the alignment and outputs even when a finished result exists.
+    auto_mask : bool
+        Mask the camera-riding content found over all the datasets (:func:`masked_joint`).
 
     Returns
     -------
@@ -175,7 +190,7 @@ def run_joint_poses(
     settings = settings or PoseSettings()
     datasets = [d if isinstance(d, Dataset) else load_dataset(d) for d in datasets]
     out = Path(out) if out is not None else joint_out_dir(datasets)
-    joint = joint_dataset(datasets, out)
+    joint, settings, _ = masked_joint(datasets, out, settings, auto_mask)
     result = None
     if force or cached_poses(joint, out, settings) is None:
         result = run_poses(joint, out, settings, check=False)
@@ -203,8 +218,8 @@ def find_joint_poses(roots, cache_dir=None, settings: PoseSettings | None = None
     datasets, candidates = _joint_candidates(roots, cache_dir)
     for candidate in candidates:
         if (candidate / "settings.json").exists():
-            joint = joint_dataset(datasets, candidate)
-            if cached_poses(joint, candidate, settings) is not None:
+            joint, masked, _ = masked_joint(datasets, candidate, settings)
+            if cached_poses(joint, candidate, masked) is not None:
                 return candidate
     return None
 
