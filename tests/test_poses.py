@@ -1066,3 +1066,43 @@ def test_panoramas_of_two_sizes_are_read_at_the_largest(tmp_path):
     assert size == (256, 128) and not uniform and len(digests) == 3
     (root / "captures.csv").write_text("image\nimages/a.png\nimages/c.png\n")
     assert check_images(load_dataset(root))[::2] == ((128, 64), True)
+
+
+def test_a_second_garden_pass_on_the_first_ones_spots_in_one_frame(tmp_path):
+    """Real photos: pass A = garden frames 03-06 at 1024 px, pass B = frames 03 and 05 again
+    at 768 px under colliding ids (B's frame_01 is A's frame_03). The joint reconstruction
+    takes both sizes, puts each of B's captures on its twin's spot (known: the same photo),
+    and is not refused as collapsed."""
+    import cv2
+
+    from alvimg.cli import cli
+
+    garden = Path(__file__).resolve().parents[1] / "datasets" / "garden_walk"
+
+    def make(name, frames, width):
+        root = tmp_path / name
+        (root / "images").mkdir(parents=True)
+        for i, k in enumerate(frames, 1):
+            image = cv2.imread(str(garden / "images" / f"frame_{k:02d}.jpg"))
+            small = cv2.resize(image, (width, width // 2), interpolation=cv2.INTER_AREA)
+            cv2.imwrite(str(root / "images" / f"frame_{i:02d}.jpg"), small)
+        rows = "".join(
+            f"frame_{i:02d},images/frame_{i:02d}.jpg\n" for i in range(1, len(frames) + 1)
+        )
+        (root / "captures.csv").write_text("id,image\n" + rows)
+        return root
+
+    a, b = make("pass_a", [3, 4, 5, 6], 1024), make("pass_b", [3, 5], 768)
+    out = tmp_path / "ab"
+    res = CliRunner().invoke(cli, ["-q", "poses", str(a), str(b), "--out", str(out), *ONE_THREAD])
+    assert res.exit_code == 0, res.output
+    assert "6/6 captures registered" in res.output
+    report = json.loads((out / "report.json").read_text())
+    assert report["quality"]["same_spot"] == [
+        ["pass_a:frame_01", "pass_b:frame_01"],
+        ["pass_a:frame_03", "pass_b:frame_02"],
+    ]
+    pa, pb = read_poses(out / "pass_a" / "poses.csv"), read_poses(out / "pass_b" / "poses.csv")
+    spacing = np.median(np.linalg.norm(np.diff(pa.xyz[:, :2], axis=0), axis=1))
+    twin = np.linalg.norm(pb.xyz[:, :2] - pa.xyz[[0, 2], :2], axis=1)
+    assert twin.max() < 0.05 * spacing, (twin, spacing)
