@@ -111,6 +111,7 @@ def test_shipped_garden_walk_is_what_its_tool_writes(tmp_path):
         assert im.size == (2048, 1024)
     assert "Copyright (c) 2021 Trek View Limited" in (shipped / "LICENSE-MIT.txt").read_text()
     tool = _tool()
+    assert tool.default_out(tool.SHIPPED) == Path("datasets/garden_walk")
     tool.write_metadata(tmp_path)
     for name in ("captures.csv", "dataset.json", "README.md"):
         assert (tmp_path / name).read_text() == (shipped / name).read_text(), name
@@ -177,12 +178,15 @@ def test_tool_converts_a_3k_video(tmp_path):
             truth[n] = np.asarray(im.convert("RGB"))
         for t, track in _eac_tracks_of(truth[n], EAC_LAYOUTS[1]).items():
             Image.fromarray(track).save(raw / f"track{t}" / f"GS018423_{n}.jpg", quality=95)
-    licences = tmp_path / "lic"
-    licences.mkdir()
-    for name in tool.LICENSES:
-        (licences / name).write_text("licence text\n")
-    video = tool.make(raw, out, licences)
+    # Licence files missing from --licenses: refused before any frame is converted.
+    with pytest.raises(AlvimgError, match=r"nolic/LICENSE-MIT\.txt: licence file not found"):
+        tool.make(raw, out, tmp_path / "nolic")
+    assert not out.exists()
+    video = tool.make(raw, out, None)  # the licence: the shipped set's (one repository)
     assert (video.video, video.frames, video.layout.name) == ("GS018423", (4, 12), "3K")
+    assert tool.default_out(video) == Path("datasets/gs018423_3k")  # not the shipped set
+    shipped = garden.parent / "LICENSE-MIT.txt"
+    assert (out / "LICENSE-MIT.txt").read_text() == shipped.read_text()
     ds = load_dataset(out)
     assert list(ds.ids) == ["frame_04", "frame_12"] and ds.name == "garden_3k"
     for n in (4, 12):

@@ -2,7 +2,7 @@
 
 Usage::
 
-    python tools/make_garden_walk.py RAW_DIR [--out datasets/garden_walk] [--licenses DIR]
+    python tools/make_garden_walk.py RAW_DIR [--out DIR] [--name NAME] [--licenses DIR]
 
 ``RAW_DIR`` is a folder holding the source's two equi-angular cubemap (EAC) tracks of every
 frame of one video, ``track0/<VIDEO>_<N>.jpg`` and ``track5/<VIDEO>_<N>.jpg``, as the
@@ -11,9 +11,12 @@ has them under ``testframes/5-6k/`` (``GS018421_{1..10}``, 5.6K tracks of 4096 x
 shipped set) and ``testframes/3k/`` (``GS018423_N``, 3K tracks of 2272 x 736). Every frame
 found becomes capture ``frame_NN`` (``NN`` = its number ``N``), in the order of ``N``. This
 tool cannot download them: fetch that commit yourself and give one of those folders.
-``--licenses`` names a folder with ``LICENSE-MIT.txt`` (the licence at that commit) and
-``LICENSE-Apache-2.0.txt`` (the repository's later licence) to copy beside the images
-(default: the ones already in ``--out``).
+``--out`` defaults to ``datasets/garden_walk`` for the shipped video and to
+``datasets/<video>_<mode>`` (``datasets/gs018423_3k``) for any other, so that converting the
+3K frames never overwrites the shipped set. ``--licenses`` names a folder with
+``LICENSE-MIT.txt`` (the licence at that commit) and ``LICENSE-Apache-2.0.txt`` (the
+repository's later licence) to copy beside the images (default: the ones already in
+``--out``, else the shipped ``datasets/garden_walk``'s: one repository, one licence).
 
 Each frame is converted with :func:`alvimg.loading_eac.read_gopro_eac` at 4096 x 2048, then
 downscaled (Lanczos) to 2048 x 1024 and written as JPEG quality 92; ``captures.csv`` (ids and
@@ -217,18 +220,44 @@ def write_metadata(out: Path, video: RawVideo = SHIPPED, name: str = "garden_wal
     atomic_write_text(out / "README.md", text)
 
 
-def make(raw: Path, out: Path, licenses: Path | None, name: str | None = None) -> RawVideo:
-    """Convert every frame of the video in ``raw`` into the dataset ``out`` (named ``name``,
-    default the folder's name); returns what was found."""
+def default_out(video: RawVideo) -> Path:
+    """``datasets/garden_walk`` for the shipped video, else ``datasets/<video>_<mode>`` (e.g.
+    ``datasets/gs018423_3k``): another video never overwrites the shipped set."""
+    if video == SHIPPED:
+        return Path("datasets/garden_walk")
+    return Path("datasets") / f"{video.video}_{video.layout.name}".lower().replace(".", "_")
+
+
+def _licence_folder(licenses: Path | None, out: Path) -> Path:
+    """Where the licence files are copied from: ``--licenses``, else ``out`` when it holds
+    them, else the shipped ``datasets/garden_walk`` (the same repository and commit, so the
+    same licence). Checked before any frame is converted."""
+    shipped = Path(__file__).resolve().parents[1] / "datasets" / "garden_walk"
+    for folder in [licenses] if licenses is not None else [out, shipped]:
+        missing = [folder / n for n in LICENSES if not (folder / n).is_file()]
+        if not missing:
+            return folder
+    raise AlvimgError(
+        f"{missing[0]}: licence file not found; the licence must travel with the images "
+        "(--licenses DIR with " + " and ".join(LICENSES) + ")"
+    )
+
+
+def make(raw: Path, out: Path | None, licenses: Path | None, name: str | None = None) -> RawVideo:
+    """Convert every frame of the video in ``raw`` into the dataset ``out`` (default
+    :func:`default_out`; named ``name``, default the folder's name); returns what was found."""
     import cv2
     from PIL import Image
 
     from alvimg.loading_eac import read_gopro_eac
 
     video = find_raw_video(raw)
+    out = out if out is not None else default_out(video)
+    licence_folder = _licence_folder(licenses, out)
     print(
         f"{raw}: {len(video.frames)} frames of {video.video} "
-        f"(GoPro MAX {video.layout.name}, {video.layout.width}x{video.layout.height} tracks)"
+        f"(GoPro MAX {video.layout.name}, {video.layout.width}x{video.layout.height} tracks) "
+        f"to {out}"
     )
     (out / "images").mkdir(parents=True, exist_ok=True)
     for k, file_name in zip(video.frames, video.file_names, strict=True):
@@ -238,17 +267,9 @@ def make(raw: Path, out: Path, licenses: Path | None, name: str | None = None) -
         with atomic_path(target) as tmp:
             Image.fromarray(small).save(tmp, format="JPEG", quality=QUALITY)
         print(f"wrote {target}")
-    if licenses is not None:
-        for licence in LICENSES:
-            src = licenses / licence
-            if not src.is_file():
-                raise AlvimgError(f"{src}: licence file not found (--licenses)")
-            shutil.copyfile(src, out / licence)
     for licence in LICENSES:
-        if not (out / licence).is_file():
-            raise AlvimgError(
-                f"{out / licence}: the licence must travel with the images (--licenses)"
-            )
+        if licence_folder.resolve() != out.resolve():
+            shutil.copyfile(licence_folder / licence, out / licence)
     write_metadata(out, video, name or out.resolve().name)
     return video
 
@@ -260,9 +281,20 @@ def main() -> None:
         f"frames ({SOURCE_REPO} at {SOURCE_COMMIT[:12]}, testframes/5-6k or testframes/3k).",
     )
     ap.add_argument("raw", type=Path, help="folder with track0/ and track5/ <VIDEO>_<N>.jpg")
-    ap.add_argument("--out", type=Path, default=Path("datasets/garden_walk"))
+    ap.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help="dataset folder (default: datasets/garden_walk for the shipped 5.6K video, "
+        "else datasets/<video>_<mode>, e.g. datasets/gs018423_3k)",
+    )
     ap.add_argument("--name", default=None, help="dataset name (default: --out's folder name)")
-    ap.add_argument("--licenses", type=Path, default=None, help="folder with the licence files")
+    ap.add_argument(
+        "--licenses",
+        type=Path,
+        default=None,
+        help="folder with the licence files (default: --out's, else datasets/garden_walk's)",
+    )
     args = ap.parse_args()
     try:
         make(args.raw, args.out, args.licenses, args.name)
