@@ -1026,3 +1026,104 @@ def test_mask_and_latitude_band_keep_keypoints_out(grid, tmp_path):
     missing = PoseSettings(num_threads=1, mask=str(tmp_path / "nope.png"))
     with pytest.raises(AlvimgError, match=r"--mask .*nope\.png: cannot read"):
         run_poses(grid, tmp_path / "poses2", missing)
+
+
+def test_a_second_pass_revisiting_the_first_ones_spots_is_not_a_collapse():
+    """Joint reconstruction of two passes down one line (``passes``): pass b stands on every
+    other spot of pass a (no parallax), or near it (parallax): a revisit, not a collapse."""
+    from alvimg.poses import assess_reconstruction
+    from alvimg.poses.similarity import coinciding_pairs
+
+    a = np.column_stack([np.arange(10.0), np.zeros(10)])
+    b = a[::2] + [0.004, 0.0]
+    xy = np.concatenate([a, b])
+    ids = [f"a:{i}" for i in range(10)] + [f"b:{i}" for i in range(5)]
+    passes = np.array(["a"] * 10 + ["b"] * 5)
+    reg, unknown, settings = np.ones(15, bool), np.full_like(xy, np.nan), PoseSettings()
+    # Within a pass the spacing is 1 (a's) and 2 (b's): every b capture coincides with one a.
+    pairs = coinciding_pairs(xy, reg, unknown, settings, passes)
+    assert pairs == [(2 * k, 10 + k) for k in range(5)]
+    still = {p: (0.04, 800) for p in pairs}
+    one_frame = assess_reconstruction(ids, xy, reg, unknown, settings, still, passes=passes)
+    assert one_frame["ok"], one_frame["problems"]
+    assert one_frame["same_spot"] == [[f"a:{2 * k}", f"b:{k}"] for k in range(5)]
+    # Taken as one pass, 10 of 15 captures on shared spots is a collapse.
+    alone = assess_reconstruction(ids, xy, reg, unknown, settings, still)
+    assert not alone["ok"] and "10 of 15 registered captures share a spot" in alone["problems"][0]
+    # Near (not on) the first pass's spots, with parallax: still no collapse across passes ...
+    moved = {p: (1.5, 800) for p in pairs}
+    near = assess_reconstruction(ids, xy, reg, unknown, settings, moved, passes=passes)
+    assert near["ok"] and near["same_spot"] == [] and near["collapsed"] == []
+    # ... but two captures of one pass that coincide with parallax are one.
+    xy[3] = xy[2] + [0.004, 0.0]
+    bad = assess_reconstruction(
+        ids, xy, reg, unknown, settings, {**moved, (2, 3): (1.5, 800)}, passes=passes
+    )
+    assert not bad["ok"] and bad["collapsed"] == ["a:2", "a:3"]
+    # A pass crowding onto its own spots is still refused, by name.
+    crowd = np.concatenate([a, np.repeat(b[:1], 5, axis=0) + np.arange(5)[:, None] * 1e-4])
+    flat = {(10 + i, 10 + j): (0.01, 500) for i in range(5) for j in range(i + 1, 5)}
+    flat.update({(0, 10 + k): (0.01, 500) for k in range(5)})
+    crowded = assess_reconstruction(ids, crowd, reg, unknown, settings, flat, passes=passes)
+    assert not crowded["ok"]
+    assert "5 of 5 registered captures of b share a spot" in " ".join(crowded["problems"])
+
+
+def test_panoramas_of_two_sizes_are_read_at_the_largest(tmp_path):
+    """Two passes at two resolutions (a joint reconstruction): one size for COLMAP."""
+    from PIL import Image
+
+    from alvimg.dataset import load_dataset
+    from alvimg.poses import check_images
+
+    rng = np.random.default_rng(3)
+    root = tmp_path / "ds"
+    (root / "images").mkdir(parents=True)
+    for name, width in (("a", 128), ("b", 256), ("c", 128)):
+        pixels = rng.integers(0, 255, (width // 2, width, 3), dtype=np.uint8)
+        Image.fromarray(pixels).save(root / "images" / f"{name}.png")
+    (root / "captures.csv").write_text("image\nimages/a.png\nimages/b.png\nimages/c.png\n")
+    size, digests, uniform = check_images(load_dataset(root))
+    assert size == (256, 128) and not uniform and len(digests) == 3
+    (root / "captures.csv").write_text("image\nimages/a.png\nimages/c.png\n")
+    assert check_images(load_dataset(root))[::2] == ((128, 64), True)
+
+
+def test_a_second_garden_pass_on_the_first_ones_spots_in_one_frame(tmp_path):
+    """Real photos: pass A = garden frames 03-06 at 1024 px, pass B = frames 03 and 05 again
+    at 768 px under colliding ids (B's frame_01 is A's frame_03). The joint reconstruction
+    takes both sizes, puts each of B's captures on its twin's spot (known: the same photo),
+    and is not refused as collapsed."""
+    import cv2
+
+    from alvimg.cli import cli
+
+    garden = Path(__file__).resolve().parents[1] / "datasets" / "garden_walk"
+
+    def make(name, frames, width):
+        root = tmp_path / name
+        (root / "images").mkdir(parents=True)
+        for i, k in enumerate(frames, 1):
+            image = cv2.imread(str(garden / "images" / f"frame_{k:02d}.jpg"))
+            small = cv2.resize(image, (width, width // 2), interpolation=cv2.INTER_AREA)
+            cv2.imwrite(str(root / "images" / f"frame_{i:02d}.jpg"), small)
+        rows = "".join(
+            f"frame_{i:02d},images/frame_{i:02d}.jpg\n" for i in range(1, len(frames) + 1)
+        )
+        (root / "captures.csv").write_text("id,image\n" + rows)
+        return root
+
+    a, b = make("pass_a", [3, 4, 5, 6], 1024), make("pass_b", [3, 5], 768)
+    out = tmp_path / "ab"
+    res = CliRunner().invoke(cli, ["-q", "poses", str(a), str(b), "--out", str(out), *ONE_THREAD])
+    assert res.exit_code == 0, res.output
+    assert "6/6 captures registered" in res.output
+    report = json.loads((out / "report.json").read_text())
+    assert report["quality"]["same_spot"] == [
+        ["pass_a:frame_01", "pass_b:frame_01"],
+        ["pass_a:frame_03", "pass_b:frame_02"],
+    ]
+    pa, pb = read_poses(out / "pass_a" / "poses.csv"), read_poses(out / "pass_b" / "poses.csv")
+    spacing = np.median(np.linalg.norm(np.diff(pa.xyz[:, :2], axis=0), axis=1))
+    twin = np.linalg.norm(pb.xyz[:, :2] - pa.xyz[[0, 2], :2], axis=1)
+    assert twin.max() < 0.05 * spacing, (twin, spacing)
