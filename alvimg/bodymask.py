@@ -5,7 +5,9 @@ camera sees the robot. That content moves *with the camera*: it is at the same p
 frame, so its keypoints match as "no turn, no translation", whatever the camera did. This
 stage finds it from the images alone and returns a keep-mask for :mod:`alvimg.features`.
 
-The rule, per pixel of a downscaled panorama (``BodyMaskSettings.width``):
+Two rules vote, each per pixel of a downscaled panorama, and a pixel is on the camera where
+either finds it. The *fine* rule (``width``, ``static_deg``) finds rigid content (a pole,
+hands on it) to the pixel:
 
 - A pixel of a frame is *informative* where a shift of ``static_deg`` changes its
   neighbourhood, in every direction, by more than ``texture_level`` grey levels (rms): there,
@@ -21,18 +23,30 @@ The rule, per pixel of a downscaled panorama (``BodyMaskSettings.width``):
   point it moves towards), which a varied sequence does not repeat at the same pixel; content
   on the camera does it in every pair.
 
-The mask found is widened by ``margin`` (SIFT's support reaches past a keypoint's pixel), then
-resized to the panoramas (:meth:`BodyMask.keep_at`).
+The *sway* rule (``sway_width``, ``sway_deg``) finds content that rides with the camera but
+moves a few degrees against it (an operator's head and shoulders, a robot's body on a mount
+that vibrates): the same test on coarser frames, where a pixel *stayed put* if the other
+frame, at its best shift within ``sway_deg``, differs by less than half of what a shift of
+twice ``sway_deg`` changes. A pair counts for it only where ``sway_min_moved_fraction`` of its
+informative pixels moved by more than ``sway_deg``: a short forward step leaves distant
+scenery within a few degrees, and such pairs say nothing about sway. Shifts are degrees on the
+sphere (columns widen by ``1 / cos(latitude)``), since the body below a carried camera sits
+near the nadir, where a small sway moves it across many columns.
+
+The mask found is kept below ``max_lat_deg`` (a camera is carried on top of what carries it),
+cleaned of specks below ``min_area``, widened by ``margin`` (SIFT's support reaches past a
+keypoint's pixel), then resized to the panoramas (:meth:`BodyMask.keep_at`).
 
 Limits: content on the camera is told from the scene only by the scene's motion at the same
 pixels. A camera that never turns, among distant scenery, leaves that scenery at the same
 pixels too (under pure translation a point at infinity does not move), so it would be masked
 with the body, and so would a periodic texture that the translations shift by whole periods
 (a rendered office ceiling on a 1 m grid at fixed headings: 11% of the frame; at random
-headings nothing). A body that sways by more than ``static_deg`` (an operator's head) is not
-found, nor one under exposure changes larger than its texture. :func:`dataset_body_mask` runs it over a dataset (cached on the images' content),
-:class:`StaticVotes` frame by frame (the online agent), and :func:`apply_body_mask` writes the
-mask into an output folder and returns the feature settings that use it.
+headings nothing). A body that sways by more than ``sway_deg`` is not found, nor one under
+exposure changes larger than its texture. :func:`dataset_body_mask` runs it over a dataset
+(cached on the images' content), :class:`StaticVotes` frame by frame (the online agent), and
+:func:`apply_body_mask` writes the mask into an output folder and returns the feature settings
+that use it.
 """
 
 from __future__ import annotations
@@ -44,20 +58,34 @@ from pathlib import Path
 import numpy as np
 
 from alvimg import store
+from alvimg.conventions import Projection
 from alvimg.errors import AlvimgError
 from alvimg.utils import atomic_path, file_digest, logger
 
-BODYMASK_VERSION = 2
+BODYMASK_VERSION = 3
 BODY_MASK_PNG = "body_mask.png"  # the keep-mask (white = keep) written into an output folder
+_MAX_LAT_DEG = 80.0  # shifts that stand for degrees on the sphere stop widening here
+
+
+@dataclass(frozen=True)
+class _Level:
+    """One "stayed put" rule (see the module docstring)."""
+
+    width: int  # working width of the frames
+    search_deg: float  # how far a pixel may move and still stay put (0: not at all)
+    probe_deg: float  # the self-difference is measured at this shift
+    ratio: float  # stayed put where the best difference is below this share of it
+    min_moved_fraction: float  # a pair counts where this share of its pixels moved
+    min_static_fraction: float  # content on the camera stayed put in this share of them
 
 
 @dataclass(frozen=True)
 class BodyMaskSettings:
     """How camera-riding content is found; their hash names the cache file."""
 
-    width: int = 512  # working width of the per-pixel statistic (frames are downscaled to it)
+    width: int = 512  # working width of the fine rule (frames are downscaled to it)
     static_deg: float = 1.4  # moving less than this (2 px at 512, 4 px at 1024) is staying put
-    texture_level: float = 6.0  # grey levels (rms) a static_deg shift must change to inform
+    texture_level: float = 6.0  # grey levels (rms) a probe shift must change to inform
     smooth_px: float = 2.0  # Gaussian window (working pixels) of the local differences
     # A pair counts if this share of its informative pixels moved: a camera standing still
     # moves a few percent (the garden walk's frames 01-02: 4.7%, wind and noise), a moving one
@@ -69,13 +97,36 @@ class BodyMaskSettings:
     min_area: float = 2e-4  # fraction of the frame: smaller specks are chance, not a body
     margin: float = 0.015  # the mask is widened by this fraction of the width
     max_frames: int = 48  # a dataset is sampled evenly down to this many frames
+    # A camera is carried on top of what carries it (a pole, a robot), so its body is below
+    # the horizon; above it, what stays put under a walk that hardly turns is the sky and
+    # distant scenery (the clouds ahead of the garden walk). 90 = anywhere.
+    max_lat_deg: float = 0.0
+    # The sway rule, for content that rides with the camera but moves a few degrees against
+    # it; an operator's head sways 2-4 degrees between the garden walk's frames.
+    sway_deg: float = 6.0  # how far it may move on the sphere (0 = the rule is off)
+    sway_width: int = 128  # its working width (2.8 degrees a pixel)
+    # A pair counts for it where this share of its informative pixels moved by more than
+    # sway_deg (pairs in which the scene itself hardly moved say nothing about sway).
+    sway_min_moved_fraction: float = 0.5
+    sway_min_static_fraction: float = 0.5  # within sway_deg in this share of those pairs
 
     def __post_init__(self) -> None:
         if not 32 <= self.width <= 4096:
             raise AlvimgError(f"width={self.width} must be in [32, 4096] pixels")
         if not 0.0 < self.static_deg < 30.0:
             raise AlvimgError(f"static_deg={self.static_deg} must be in (0, 30)")
-        for name in ("min_moved_fraction", "min_static_fraction"):
+        if self.sway_deg and not self.static_deg < self.sway_deg < 30.0:
+            raise AlvimgError(f"sway_deg={self.sway_deg} must be 0 (off) or in (static_deg, 30)")
+        if not 32 <= self.sway_width <= self.width:
+            raise AlvimgError(f"sway_width={self.sway_width} must be in [32, width]")
+        if not -90.0 < self.max_lat_deg <= 90.0:
+            raise AlvimgError(f"max_lat_deg={self.max_lat_deg} must be in (-90, 90]")
+        for name in (
+            "min_moved_fraction",
+            "min_static_fraction",
+            "sway_min_moved_fraction",
+            "sway_min_static_fraction",
+        ):
             if not 0.0 < getattr(self, name) <= 1.0:
                 raise AlvimgError(f"{name}={getattr(self, name)} must be in (0, 1]")
         if self.min_pairs < 1 or self.max_frames < 2:
@@ -83,10 +134,30 @@ class BodyMaskSettings:
                 f"min_pairs={self.min_pairs} must be >= 1 and max_frames={self.max_frames} >= 2"
             )
 
-    @property
-    def shift_px(self) -> int:
-        """``static_deg`` in working pixels (at least 1)."""
-        return max(1, int(round(self.static_deg * self.width / 360.0)))
+    def levels(self) -> list[_Level]:
+        """The rules applied: the fine one, then the sway one where ``sway_deg`` is set."""
+        fine = _Level(
+            self.width,
+            0.0,
+            self.static_deg,
+            1.0,
+            self.min_moved_fraction,
+            self.min_static_fraction,
+        )
+        if not self.sway_deg:
+            return [fine]
+        # The best difference within sway_deg is held against half the change of a shift
+        # twice as far: against the change at sway_deg itself, a texture finer than the shift
+        # (which any shift decorrelates) would stay put by the toss of a coin.
+        sway = _Level(
+            self.sway_width,
+            self.sway_deg,
+            2.0 * self.sway_deg,
+            0.5,
+            self.sway_min_moved_fraction,
+            self.sway_min_static_fraction,
+        )
+        return [fine, sway]
 
 
 @dataclass
@@ -96,18 +167,22 @@ class BodyMask:
     Attributes
     ----------
     keep : ndarray of bool, shape (h, w)
-        True = scene (keep), at the working resolution; :meth:`keep_at` resizes it.
+        True = scene (keep), at the fine rule's resolution; :meth:`keep_at` resizes it.
     static_fraction : ndarray of float32, shape (h, w)
-        Share of the moved pairs in which each pixel stayed put; NaN where it was informative
-        in fewer than ``min_pairs`` of them.
+        Share of the counted pairs in which each pixel stayed put, the larger of the two
+        rules' (the sway rule's resized); NaN where it was informative in fewer than
+        ``min_pairs`` of them under both.
     n_frames, n_pairs : int
         Frames compared; pairs among them in which the scene moved.
+    n_sway_pairs : int
+        Pairs in which it moved by more than ``sway_deg`` (0: the sway rule is off).
     """
 
     keep: np.ndarray
     static_fraction: np.ndarray
     n_frames: int
     n_pairs: int
+    n_sway_pairs: int = 0
 
     @property
     def fraction(self) -> float:
@@ -132,6 +207,7 @@ class BodyMask:
             "fraction": round(self.fraction, 5),
             "n_frames": self.n_frames,
             "n_pairs": self.n_pairs,
+            "n_sway_pairs": self.n_sway_pairs,
         }
 
 
@@ -149,9 +225,10 @@ def _smooth(x: np.ndarray, sigma: float) -> np.ndarray:
     return out[:, pad:-pad]
 
 
-def _shifted(x: np.ndarray, du: int, dv: int) -> np.ndarray:
-    """``x`` (h, w) moved by ``du`` columns (wrapping) and ``dv`` rows (edge rows repeated)."""
-    y = np.roll(x, du, axis=1)
+def _shifted(x: np.ndarray, du: np.ndarray, dv: int) -> np.ndarray:
+    """``x`` (h, w) moved by ``du[row]`` columns (wrapping) and ``dv`` rows (edge rows repeated)."""
+    cols = (np.arange(x.shape[1])[None, :] - du[:, None]) % x.shape[1]
+    y = np.take_along_axis(x, cols, axis=1)
     if dv > 0:
         y = np.concatenate([np.repeat(y[:1], dv, axis=0), y[:-dv]], axis=0)
     elif dv < 0:
@@ -159,98 +236,246 @@ def _shifted(x: np.ndarray, du: int, dv: int) -> np.ndarray:
     return y
 
 
-class StaticVotes:
-    """Per-pixel counts of "stayed put" over pairs of frames, built one frame at a time.
+def _columns_per_deg(width: int, height: int, projection: Projection) -> np.ndarray:
+    """Columns that one degree on the sphere spans across each row, ``(height,)``.
 
-    Each new frame is compared with every frame kept so far (at most ``max_frames``, the
-    oldest dropped first), so a dataset and a live sequence share one rule.
-
-    Parameters
-    ----------
-    settings : BodyMaskSettings
-    aspect : float, optional
-        Height / width of the panoramas (default: the first frame's).
+    A degree of turn moves a pixel at latitude phi across ``1 / cos(phi)`` times the columns
+    it does at the horizon (capped at ``_MAX_LAT_DEG``, where a column spans too little of the
+    sphere to matter): the head and shoulders below a carried camera sit at -60 to -80
+    degrees, where a 3-degree sway moves them by 6 to 17 degrees of longitude.
     """
+    lat = projection.lat_from_row(np.arange(height), height)
+    return width / 360.0 / np.maximum(np.cos(lat), np.cos(np.deg2rad(_MAX_LAT_DEG)))
 
-    def __init__(
-        self, settings: BodyMaskSettings = BodyMaskSettings(), aspect: float | None = None
-    ):
+
+def _rows_per_deg(height: int, projection: Projection) -> float:
+    lo, hi = projection.vertical_fov_deg
+    return height / (hi - lo)
+
+
+def _probe_shifts(deg: float, width: int, height: int, projection: Projection) -> list:
+    """Shifts of ``deg`` in eight directions (22.5 degrees apart, so that no edge is more
+    than 11 degrees off one of them), as (columns per row, rows), at least a pixel."""
+    du = np.rint(deg * _columns_per_deg(width, height, projection))
+    du = np.clip(du, 1, width // 4).astype(np.intp)
+    dv = max(1, int(round(deg * _rows_per_deg(height, projection))))
+    half_u, half_v, zero = np.maximum(du // 2, 1), max(dv // 2, 1), np.zeros_like(du)
+    return [
+        (du, 0),
+        (zero, dv),
+        (du, dv),
+        (du, -dv),
+        (du, half_v),
+        (du, -half_v),
+        (half_u, dv),
+        (half_u, -dv),
+    ]
+
+
+def _search_shifts(deg: float, width: int, height: int, projection: Projection) -> list:
+    """Every whole-pixel shift within ``deg`` as (columns per row, rows, rows it applies to);
+    only ``(0, 0)`` for ``deg = 0``.
+
+    A turn about the vertical moves every row by the same columns; a turn about a horizontal
+    axis moves a row near the pole across more (``_columns_per_deg``). Each row is searched
+    over the columns that the larger of the two allows.
+    """
+    per_deg = _columns_per_deg(width, height, projection)
+    reach = np.maximum(np.floor(deg * per_deg), np.floor(deg * width / 360.0))
+    n_u = min(int(reach.max()), width // 4)
+    n_v = int(np.floor(deg * _rows_per_deg(height, projection)))
+    return [
+        (np.full(height, i, np.intp), j, abs(i) <= reach)
+        for i in range(-n_u, n_u + 1)
+        for j in range(-n_v, n_v + 1)
+    ]
+
+
+def _rows_searched(level: _Level, height: int, projection: Projection) -> np.ndarray:
+    """The rows (bool (height,)) where a rule holds: all for the fine one; for one that
+    searches, those within ``_MAX_LAT_DEG`` of the horizon (nearer the poles its shifts stop
+    standing for degrees, and the bottom rows of a sphere, all one spot of floor, would read
+    as staying put)."""
+    if not level.search_deg:
+        return np.ones(height, bool)
+    lat = projection.lat_from_row(np.arange(height), height)
+    return np.abs(lat) <= np.deg2rad(_MAX_LAT_DEG)
+
+
+class _RuleVotes:
+    """Per-pixel counts of "stayed put" under one rule (:class:`_Level`)."""
+
+    def __init__(self, level: _Level, settings: BodyMaskSettings, projection: Projection):
+        self.level = level
         self.settings = settings
-        self.aspect = aspect
+        self.projection = projection
         self.frames: list[tuple[np.ndarray, np.ndarray]] = []  # (image, self-difference)
         self.informative_n: np.ndarray | None = None
         self.static_n: np.ndarray | None = None
         self.n_pairs = 0
-        self.n_seen = 0
-        self._mask: BodyMask | None = None  # mask() of the votes so far, until the next add
+        self._probes: list = []  # the shifts, set by the first frame's size
+        self.rows_searched = np.ones(0, bool)  # the rows that take part, (h,)
+        self._searches: list = []
 
-    def _prepare(self, grey: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The working-size frame (float32) and its self-difference at the static shift."""
+    def _prepare(self, grey: np.ndarray, aspect: float) -> tuple[np.ndarray, np.ndarray]:
+        """The working-size frame (float32) and its self-difference at the probe shift."""
         import cv2
 
-        s = self.settings
-        if grey.ndim != 2:
-            raise AlvimgError(f"{grey.shape=} but expected a (H, W) grey panorama")
-        if self.aspect is None:
-            self.aspect = grey.shape[0] / grey.shape[1]
-        height = max(8, int(round(s.width * self.aspect)))
-        small = cv2.resize(grey, (s.width, height), interpolation=cv2.INTER_AREA)
+        lv, s = self.level, self.settings
+        height = max(8, int(round(lv.width * aspect)))
+        small = cv2.resize(grey, (lv.width, height), interpolation=cv2.INTER_AREA)
         img = small.astype(np.float32)
-        k = s.shift_px
-        # Mean squared change of the neighbourhood under a shift of k in four directions; its
-        # minimum is what the least-textured direction allows.
+        if not self._probes:
+            self._probes = _probe_shifts(lv.probe_deg, lv.width, height, self.projection)
+            self._searches = _search_shifts(lv.search_deg, lv.width, height, self.projection)
+            self.rows_searched = _rows_searched(lv, height, self.projection)
+        # Mean squared change of the neighbourhood under the probe shift in eight directions;
+        # its minimum is what the least-textured direction allows.
         selfd = np.min(
-            [
-                _smooth((img - _shifted(img, du, dv)) ** 2, s.smooth_px)
-                for du, dv in ((k, 0), (0, k), (k, k), (k, -k))
-            ],
+            [_smooth((img - _shifted(img, du, dv)) ** 2, s.smooth_px) for du, dv in self._probes],
             axis=0,
         )
         return img, selfd
 
-    def add(self, grey: np.ndarray) -> None:
-        """Compare one grey panorama (H, W, uint8) with the frames kept so far."""
+    def add(self, grey: np.ndarray, aspect: float) -> None:
+        """Compare one grey panorama with the frames kept so far."""
         s = self.settings
-        img, selfd = self._prepare(grey)
+        img, selfd = self._prepare(grey, aspect)
         if self.static_n is None:
             self.informative_n = np.zeros(img.shape, np.int32)
             self.static_n = np.zeros(img.shape, np.int32)
         floor = s.texture_level**2
         for other, other_selfd in self.frames:
-            informative = (selfd > floor) & (other_selfd > floor)
-            d0 = _smooth((img - other) ** 2, s.smooth_px)
-            stayed = informative & (d0 < np.minimum(selfd, other_selfd))
+            informative = (selfd > floor) & (other_selfd > floor) & self.rows_searched[:, None]
+            best = np.full(img.shape, np.inf, np.float32)
+            for du, dv, rows in self._searches:
+                d = _smooth((img - _shifted(other, du, dv)) ** 2, s.smooth_px)
+                best[rows] = np.minimum(best[rows], d[rows])
+            stayed = informative & (best < self.level.ratio * np.minimum(selfd, other_selfd))
             n_inf = int(informative.sum())
-            if not n_inf or 1.0 - stayed.sum() / n_inf < s.min_moved_fraction:
-                continue  # the camera stood still (or the pair is blank): no evidence
+            if not n_inf or 1.0 - stayed.sum() / n_inf < self.level.min_moved_fraction:
+                continue  # the scene hardly moved (or the pair is blank): no evidence
             self.informative_n += informative
             self.static_n += stayed
             self.n_pairs += 1
         self.frames.append((img, selfd))
         if len(self.frames) > s.max_frames:
             self.frames.pop(0)
+
+    def static_fraction(self) -> np.ndarray:
+        """Share of the counted pairs in which each pixel stayed put (NaN: too few)."""
+        enough = self.informative_n >= self.settings.min_pairs
+        share = self.static_n / np.maximum(self.informative_n, 1)
+        return np.where(enough, share, np.nan).astype(np.float32)
+
+
+class StaticVotes:
+    """Per-pixel counts of "stayed put" over pairs of frames, built one frame at a time.
+
+    Each new frame is compared with every frame kept so far (at most ``max_frames``, the
+    oldest dropped first), so a dataset and a live sequence share one rule. Each rule of
+    :meth:`BodyMaskSettings.levels` keeps its own counts; a pixel is on the camera where
+    either finds it.
+
+    Parameters
+    ----------
+    settings : BodyMaskSettings
+    aspect : float, optional
+        Height / width of the panoramas (default: the first frame's).
+    projection : Projection, optional
+        The panoramas' projection, which gives the rows' latitudes (default: full sphere).
+    """
+
+    def __init__(
+        self,
+        settings: BodyMaskSettings = BodyMaskSettings(),
+        aspect: float | None = None,
+        projection: Projection | None = None,
+    ):
+        self.settings = settings
+        self.aspect = aspect
+        self.projection = projection or Projection()
+        self.rules = [_RuleVotes(lv, settings, self.projection) for lv in settings.levels()]
+        self.n_seen = 0
+        self._mask: BodyMask | None = None  # mask() of the votes so far, until the next add
+
+    @property
+    def n_pairs(self) -> int:
+        """Pairs in which the scene moved (the fine rule's count)."""
+        return self.rules[0].n_pairs
+
+    def add(self, grey: np.ndarray) -> None:
+        """Compare one grey panorama (H, W, uint8) with the frames kept so far."""
+        if grey.ndim != 2:
+            raise AlvimgError(f"{grey.shape=} but expected a (H, W) grey panorama")
+        if self.aspect is None:
+            self.aspect = grey.shape[0] / grey.shape[1]
+        for rule in self.rules:
+            rule.add(grey, self.aspect)
         self.n_seen += 1
         self._mask = None  # the votes changed
 
     def mask(self) -> BodyMask:
         """The camera-riding content found so far (nothing before two frames moved); computed
         once per new frame (the online agent asks for it more than once per frame)."""
+        import cv2
+
         if self._mask is not None:
             return self._mask
         s = self.settings
-        if self.static_n is None:
+        if self.rules[0].static_n is None:
             return BodyMask(np.ones((0, 0), bool), np.zeros((0, 0), np.float32), 0, 0)
-        enough = self.informative_n >= s.min_pairs
-        fraction = np.where(
-            enough, self.static_n / np.maximum(self.informative_n, 1), np.nan
-        ).astype(np.float32)
-        body = enough & (fraction >= s.min_static_fraction)
-        self._mask = BodyMask(~_clean(body, s), fraction, self.n_seen, self.n_pairs)
+        h, w = self.rules[0].static_n.shape
+        found, fraction = [], np.full((h, w), np.nan, np.float32)
+        for rule in self.rules:
+            share = cv2.resize(rule.static_fraction(), (w, h), interpolation=cv2.INTER_NEAREST)
+            with np.errstate(invalid="ignore"):
+                found.append(share >= rule.level.min_static_fraction)
+            fraction = np.fmax(fraction, share)
+        above = self.projection.lat_from_row(np.arange(h), h) > np.deg2rad(s.max_lat_deg)
+        for rule_found in found:
+            rule_found[above] = False
+        body = _without_specks(found[0], s)
+        if len(found) > 1:
+            rows = cv2.resize(self.rules[1].rows_searched.astype(np.uint8)[:, None], (1, h))
+            bottom = int(np.nonzero(rows[:, 0])[0].max())
+            body = body | _without_specks(_reaching_down(found[1], body, bottom), s)
+        sway_pairs = self.rules[1].n_pairs if len(self.rules) > 1 else 0
+        self._mask = BodyMask(~_widened(body, s), fraction, self.n_seen, self.n_pairs, sway_pairs)
         return self._mask
 
 
-def _clean(body: np.ndarray, settings: BodyMaskSettings) -> np.ndarray:
-    """Body pixels without specks below ``min_area``, widened by ``margin`` (seam wraps)."""
+def _reaching_down(candidates: np.ndarray, seeds: np.ndarray, bottom: int) -> np.ndarray:
+    """The regions of ``candidates`` (bool (h, w)) that reach row ``bottom`` or a seed,
+    continued down to the last row below where they reach ``bottom``.
+
+    What carries a camera reaches down from it (a pole to the hands, a robot's mast to its
+    base), so its image reaches the bottom edge, or what the fine rule found on it; scenery
+    that stays within a few degrees (ahead of a straight walk) lies nearer the horizon, apart
+    from it. Regions wrap across the seam.
+    """
+    import cv2
+
+    n, labels = cv2.connectedComponents(candidates.astype(np.uint8), connectivity=8)
+    keep = np.zeros(n, bool)
+    keep[labels[bottom]] = True
+    keep[labels[seeds]] = True
+    across = np.unique(labels[:, [0, -1]][candidates[:, 0] & candidates[:, -1]], axis=0)
+    for _ in range(len(across)):  # a region that crosses the seam is one region
+        grown = keep.copy()
+        grown[across[keep[across[:, 0]], 1]] = True
+        grown[across[keep[across[:, 1]], 0]] = True
+        if (grown == keep).all():
+            break
+        keep = grown
+    keep[0] = False  # the background label
+    found = keep[labels]
+    found[bottom + 1 :] |= found[bottom]
+    return found
+
+
+def _without_specks(body: np.ndarray, settings: BodyMaskSettings) -> np.ndarray:
+    """Body pixels (bool (h, w)) without the regions smaller than ``min_area``."""
     import cv2
 
     if not body.any():
@@ -258,16 +483,24 @@ def _clean(body: np.ndarray, settings: BodyMaskSettings) -> np.ndarray:
     n, labels, stats, _ = cv2.connectedComponentsWithStats(body.astype(np.uint8), connectivity=8)
     big = stats[:, cv2.CC_STAT_AREA] >= max(1.0, settings.min_area * body.size)
     big[0] = False  # the background label
-    body = big[labels]
+    return big[labels]
+
+
+def _widened(body: np.ndarray, settings: BodyMaskSettings) -> np.ndarray:
+    """Body pixels widened by ``margin`` (the seam wraps)."""
+    import cv2
+
     radius = int(round(settings.margin * body.shape[1]))
-    if radius and body.any():
-        kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
-        padded = _wrap_pad(body.astype(np.uint8), radius)
-        body = cv2.dilate(padded, kernel)[:, radius:-radius] > 0
-    return body
+    if not radius or not body.any():
+        return body
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
+    padded = _wrap_pad(body.astype(np.uint8), radius)
+    return cv2.dilate(padded, kernel)[:, radius:-radius] > 0
 
 
-def detect_body_mask(greys, settings: BodyMaskSettings = BodyMaskSettings()) -> BodyMask:
+def detect_body_mask(
+    greys, settings: BodyMaskSettings = BodyMaskSettings(), projection: Projection | None = None
+) -> BodyMask:
     """Camera-riding content over a sequence of grey panoramas (pure array function).
 
     Parameters
@@ -276,12 +509,14 @@ def detect_body_mask(greys, settings: BodyMaskSettings = BodyMaskSettings()) -> 
         Panoramas of one camera, in one projection (sizes may differ; the first one's aspect
         is used). Every pair among them is compared.
     settings : BodyMaskSettings
+    projection : Projection, optional
+        Their projection (default: the full sphere).
 
     Returns
     -------
     BodyMask
     """
-    votes = StaticVotes(settings)
+    votes = StaticVotes(settings, projection=projection)
     for grey in greys:
         votes.add(grey)
     return votes.mask()
@@ -324,7 +559,9 @@ def dataset_body_mask(
         except OSError:
             continue
         paths.append(path)
-    cache_key = store.key("bodymask", BODYMASK_VERSION, settings, digests, length=16)
+    # The projection gives the rows' latitudes, and so the shifts.
+    inputs = [dataset.projection.to_json(), *digests]
+    cache_key = store.key("bodymask", BODYMASK_VERSION, settings, inputs, length=16)
     cache_file = None if cache_dir is None else Path(cache_dir) / f"bodymask-{cache_key}.npz"
     if cache_file is not None:
         cached = store.load_npz(cache_file, cache_key, BODYMASK_VERSION)
@@ -334,8 +571,9 @@ def dataset_body_mask(
                 cached["static_fraction"],
                 int(cached["n_frames"]),
                 int(cached["n_pairs"]),
+                int(cached["n_sway_pairs"]),
             )
-    votes = StaticVotes(settings)
+    votes = StaticVotes(settings, projection=dataset.projection)
     for path in paths:
         try:
             # Decoded near the working width (JPEGs at a reduced scale), then resized.
@@ -353,12 +591,14 @@ def dataset_body_mask(
             static_fraction=found.static_fraction,
             n_frames=found.n_frames,
             n_pairs=found.n_pairs,
+            n_sway_pairs=found.n_sway_pairs,
         )
     logger.info(
-        "body mask: %.1f%% of the frame over %d frames (%d moved pairs)",
+        "body mask: %.1f%% of the frame over %d frames (%d moved pairs, %d beyond the sway)",
         100 * found.fraction,
         found.n_frames,
         found.n_pairs,
+        found.n_sway_pairs,
     )
     return found
 

@@ -207,7 +207,9 @@ class HomingAgent:
         # last few; once some stays put while the scene moves, it is masked in the home's and
         # the current's keypoints (alvimg.bodymask).
         self.body_votes = (
-            StaticVotes(self.settings.body_mask) if self.settings.features.auto_mask else None
+            StaticVotes(self.settings.body_mask, projection=self.projection)
+            if self.settings.features.auto_mask
+            else None
         )
         self.set_home(home, home_heading_rad, home_features)
 

@@ -4,8 +4,9 @@ A camera on a pole sees its operator; a robot's camera sees the robot. Both stay
 pixels whatever the camera does. :func:`rider_layer` draws such a body in camera pixels (a
 band over the bottom of the panorama with a head-like bump, textured with seeded noise that
 SIFT finds keypoints on), and :func:`add_rider` writes a copy of a dataset with it painted into
-every image, for tests of :mod:`alvimg.bodymask`. The truth (positions, headings) is unchanged:
-the body is not part of the scene.
+every image, for tests of :mod:`alvimg.bodymask`; with ``sway_deg`` it turns and nods against
+the camera by a few degrees from frame to frame, as an operator's head does. The truth
+(positions, headings) is unchanged: the body is not part of the scene.
 """
 
 from __future__ import annotations
@@ -50,20 +51,51 @@ def rider_layer(width: int, height: int, seed: int = 0) -> tuple[np.ndarray, np.
     return inside, colour
 
 
-def paint_rider(rgb: np.ndarray, seed: int = 0) -> np.ndarray:
-    """A copy of panorama ``rgb`` (H, W, 3 or H, W; uint8) with the rider painted in."""
+def sway_px(width: int, height: int, sway_deg: float, seed: int, frame: int) -> tuple[int, int]:
+    """The rider's turn and nod in frame ``frame``: (columns, rows), each a seeded uniform
+    draw within +-``sway_deg`` (a turn about the vertical moves every row by the same columns;
+    a nod of a few degrees is taken as a shift of rows)."""
+    if sway_deg <= 0:
+        return 0, 0
+    rng = np.random.default_rng([seed, frame, 23])
+    yaw, pitch = rng.uniform(-sway_deg, sway_deg, size=2)
+    return int(round(yaw * width / 360.0)), int(round(pitch * height / 180.0))
+
+
+def paint_rider(
+    rgb: np.ndarray, seed: int = 0, sway_deg: float = 0.0, frame: int = 0
+) -> np.ndarray:
+    """A copy of panorama ``rgb`` (H, W, 3 or H, W; uint8) with the rider painted in.
+
+    With ``sway_deg`` the rider is turned and nodded against the camera by up to that many
+    degrees, drawn anew for each ``frame`` (:func:`sway_px`), as an operator's head sways.
+    """
     inside, colour = rider_layer(rgb.shape[1], rgb.shape[0], seed)
+    du, dv = sway_px(rgb.shape[1], rgb.shape[0], sway_deg, seed, frame)
+    inside, colour = np.roll(inside, (dv, du), axis=(0, 1)), np.roll(colour, (dv, du), axis=(0, 1))
+    if dv < 0:  # nodding up: the bottom rows stay covered
+        inside[dv:] = True
+        colour[dv:] = colour[dv - 1 : dv]
+    elif dv > 0:  # nodding down: nothing wraps round to the top
+        inside[:dv] = False
     out = rgb.copy()
     out[inside] = colour[inside] if rgb.ndim == 3 else colour[inside].mean(axis=-1)
     return out
 
 
-def add_rider(src: str | Path, out_dir: str | Path, seed: int = 0, jpeg_quality: int = 95) -> Path:
+def add_rider(
+    src: str | Path,
+    out_dir: str | Path,
+    seed: int = 0,
+    jpeg_quality: int = 95,
+    sway_deg: float = 0.0,
+) -> Path:
     """Write a copy of dataset ``src`` into ``out_dir`` with the rider in every image.
 
     ``captures.csv`` and ``dataset.json`` are copied as they are (the truth does not change);
-    each image is read, painted (:func:`paint_rider`) and written under its own name (JPEG
-    at ``jpeg_quality``, else the format its suffix names). ``src`` is not modified.
+    each image is read, painted (:func:`paint_rider`, the k-th capture as ``frame=k``, swaying
+    by up to ``sway_deg``) and written under its own name (JPEG at ``jpeg_quality``, else the
+    format its suffix names). ``src`` is not modified.
     """
     import cv2
 
@@ -76,15 +108,15 @@ def add_rider(src: str | Path, out_dir: str | Path, seed: int = 0, jpeg_quality:
             shutil.copyfile(src / name, out / name)
     with open(src / "captures.csv", newline="") as f:
         images = [row["image"] for row in csv.DictReader(f)]
-    for rel in images:
+    for frame, rel in enumerate(images):
         bgr = cv2.imread(str(src / rel), cv2.IMREAD_COLOR)
         if bgr is None:
             raise AlvimgError(f"{src / rel}: cannot read the image")
         (out / rel).parent.mkdir(parents=True, exist_ok=True)
         params = [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)]
-        if not cv2.imwrite(str(out / rel), paint_rider(bgr, seed), params):
+        if not cv2.imwrite(str(out / rel), paint_rider(bgr, seed, sway_deg, frame), params):
             raise AlvimgError(f"{out / rel}: cannot write the image")
     return out
 
 
-__all__ = ["RIDER_BUMP", "RIDER_HEIGHT", "add_rider", "paint_rider", "rider_layer"]
+__all__ = ["RIDER_BUMP", "RIDER_HEIGHT", "add_rider", "paint_rider", "rider_layer", "sway_px"]
