@@ -225,10 +225,14 @@ def _smooth(x: np.ndarray, sigma: float) -> np.ndarray:
     return out[:, pad:-pad]
 
 
-def _shifted(x: np.ndarray, du: np.ndarray, dv: int) -> np.ndarray:
-    """``x`` (h, w) moved by ``du[row]`` columns (wrapping) and ``dv`` rows (edge rows repeated)."""
-    cols = (np.arange(x.shape[1])[None, :] - du[:, None]) % x.shape[1]
-    y = np.take_along_axis(x, cols, axis=1)
+def _shifted(x: np.ndarray, du, dv: int) -> np.ndarray:
+    """``x`` (h, w) moved by ``du`` columns (an int, or one per row; wrapping) and ``dv`` rows
+    (edge rows repeated)."""
+    if np.ndim(du) == 0:
+        y = np.roll(x, int(du), axis=1)
+    else:
+        cols = (np.arange(x.shape[1])[None, :] - du[:, None]) % x.shape[1]
+        y = np.take_along_axis(x, cols, axis=1)
     if dv > 0:
         y = np.concatenate([np.repeat(y[:1], dv, axis=0), y[:-dv]], axis=0)
     elif dv < 0:
@@ -273,8 +277,8 @@ def _probe_shifts(deg: float, width: int, height: int, projection: Projection) -
 
 
 def _search_shifts(deg: float, width: int, height: int, projection: Projection) -> list:
-    """Every whole-pixel shift within ``deg`` as (columns per row, rows, rows it applies to);
-    only ``(0, 0)`` for ``deg = 0``.
+    """Every whole-pixel shift within ``deg`` as (columns, rows, the runs of rows it applies
+    to); only ``(0, 0)`` for ``deg = 0``.
 
     A turn about the vertical moves every row by the same columns; a turn about a horizontal
     axis moves a row near the pole across more (``_columns_per_deg``). Each row is searched
@@ -285,10 +289,15 @@ def _search_shifts(deg: float, width: int, height: int, projection: Projection) 
     n_u = min(int(reach.max()), width // 4)
     n_v = int(np.floor(deg * _rows_per_deg(height, projection)))
     return [
-        (np.full(height, i, np.intp), j, abs(i) <= reach)
-        for i in range(-n_u, n_u + 1)
-        for j in range(-n_v, n_v + 1)
+        (i, j, _runs(abs(i) <= reach)) for i in range(-n_u, n_u + 1) for j in range(-n_v, n_v + 1)
     ]
+
+
+def _runs(rows: np.ndarray) -> list[tuple[int, int]]:
+    """The (start, stop) of each run of True in ``rows`` (bool (h,))."""
+    edges = np.diff(np.concatenate([[0], rows.astype(np.int8), [0]]))
+    starts, stops = np.nonzero(edges == 1)[0].tolist(), np.nonzero(edges == -1)[0].tolist()
+    return list(zip(starts, stops, strict=True))
 
 
 def _rows_searched(level: _Level, height: int, projection: Projection) -> np.ndarray:
@@ -348,9 +357,13 @@ class _RuleVotes:
         for other, other_selfd in self.frames:
             informative = (selfd > floor) & (other_selfd > floor) & self.rows_searched[:, None]
             best = np.full(img.shape, np.inf, np.float32)
-            for du, dv, rows in self._searches:
-                d = _smooth((img - _shifted(other, du, dv)) ** 2, s.smooth_px)
-                best[rows] = np.minimum(best[rows], d[rows])
+            pad = int(np.ceil(3 * s.smooth_px)) + 1  # rows the smoothing reaches
+            for du, dv, runs in self._searches:
+                d = (img - _shifted(other, du, dv)) ** 2
+                for start, stop in runs:  # smoothed only where this shift is searched
+                    lo, hi = max(0, start - pad), min(len(d), stop + pad)
+                    band = _smooth(np.ascontiguousarray(d[lo:hi]), s.smooth_px)
+                    best[start:stop] = np.minimum(best[start:stop], band[start - lo : stop - lo])
             stayed = informative & (best < self.level.ratio * np.minimum(selfd, other_selfd))
             n_inf = int(informative.sum())
             if not n_inf or 1.0 - stayed.sum() / n_inf < self.level.min_moved_fraction:
