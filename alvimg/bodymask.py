@@ -30,8 +30,11 @@ frame, at its best shift within ``sway_deg``, differs by less than half of what 
 twice ``sway_deg`` changes. A pair counts for it only where ``sway_min_moved_fraction`` of its
 informative pixels moved by more than ``sway_deg``: a short forward step leaves distant
 scenery within a few degrees, and such pairs say nothing about sway. Shifts are degrees on the
-sphere (columns widen by ``1 / cos(latitude)``), since the body below a carried camera sits
-near the nadir, where a small sway moves it across many columns.
+sphere (columns widen by ``1 / cos(latitude)``, for the fine rule too), since the body below a
+carried camera sits near the nadir, where a small sway moves it across many columns. What
+carries a camera reaches down from it, so of the sway rule's regions only those that reach the
+bottom of the frame (or what the fine rule found) are kept: the facades ahead of a straight
+walk down a street stay within a few degrees over short steps too, but lie apart from it.
 
 The mask found is kept below ``max_lat_deg`` (a camera is carried on top of what carries it),
 cleaned of specks below ``min_area``, widened by ``margin`` (SIFT's support reaches past a
@@ -43,7 +46,8 @@ pixels too (under pure translation a point at infinity does not move), so it wou
 with the body, and so would a periodic texture that the translations shift by whole periods
 (a rendered office ceiling on a 1 m grid at fixed headings: 11% of the frame; at random
 headings nothing). A body that sways by more than ``sway_deg`` is not found, nor one under
-exposure changes larger than its texture. :func:`dataset_body_mask` runs it over a dataset
+exposure changes larger than its texture, nor an untextured part of it (a white shirt), nor
+a swaying part apart from the rest that does not reach down. :func:`dataset_body_mask` runs it over a dataset
 (cached on the images' content), :class:`StaticVotes` frame by frame (the online agent), and
 :func:`apply_body_mask` writes the mask into an output folder and returns the feature settings
 that use it.
