@@ -98,3 +98,95 @@ def test_homing_direction_reports_compass_bearing_and_floor_length():
     bearing, length = homing_direction(np.array([[3.0, 4.0, 7.0], [0.0, -1.0, 0.0]]))
     np.testing.assert_allclose(np.rad2deg(bearing), [np.rad2deg(np.arctan2(3, 4)), 180.0])
     np.testing.assert_allclose(length, [5.0, 1.0])
+
+
+def _pairs_of_landmarks(landmarks, xy, headings):
+    """A PairSet: capture 0 is home, every other capture a current view; every landmark is
+    matched in every view (camera-frame bearings of each capture's heading)."""
+    from alvimg.conventions import world_from_cam_yaw
+    from alvimg.features import Features
+    from alvimg.homing import PairSet
+
+    n = len(landmarks)
+    feats = []
+    for p, h in zip(xy, headings, strict=True):
+        b = normalize(landmarks - np.r_[p, 0.0]) @ world_from_cam_yaw(h)
+        feats.append(
+            Features(
+                np.zeros((n, 2)),
+                b,
+                np.zeros((n, 128), np.float32),
+                np.ones(n, np.float32),
+                np.ones(n, np.float32),
+                512,
+                256,
+            )
+        )
+    k = len(xy) - 1
+    home, current = np.zeros(k, int), np.arange(1, k + 1)
+    ids = np.arange(n)
+    return PairSet(
+        home,
+        current,
+        headings[current] - headings[home],
+        feats,
+        np.repeat(np.arange(k), n),
+        np.tile(ids, k),
+        np.tile(ids, k),
+    )
+
+
+def test_alv_layout_undoes_the_turn_of_landmarks_crowded_ahead_and_behind():
+    """A walk along a path: the landmarks lie ahead and behind (+-15 deg), 8-12 m away. The
+    matched ALV turns the home direction towards the side by up to ~50 deg (motion along the
+    path barely moves those bearings); balancing in azimuth cannot help (no landmark on the
+    sides); alv_layout, M^-1 times the same difference, is within a fraction of a degree."""
+    from alvimg.conventions import wrap_pi
+    from alvimg.homing import METHODS, homing_directions
+
+    rng = np.random.default_rng(5)
+    n = 300
+    az = np.where(rng.random(n) < 0.5, 0.0, np.pi) + rng.normal(0, np.deg2rad(15), n)
+    el = rng.uniform(-0.4, 0.4, n)
+    r = rng.uniform(8, 12, n)
+    landmarks = r[:, None] * np.c_[np.cos(el) * np.sin(az), np.cos(el) * np.cos(az), np.sin(el)]
+    ang = np.deg2rad([30, 60, 90, 120, 150, 200, 250, 300])
+    xy = np.r_[[[0.0, 0.0]], 0.5 * np.c_[np.sin(ang), np.cos(ang)]]
+    headings = rng.uniform(0, 2 * np.pi, len(xy))
+    pairs = _pairs_of_landmarks(landmarks, xy, headings)
+    d = xy[pairs.home] - xy[pairs.current]
+    truth = compass_from_xy(d[:, 0], d[:, 1])
+    err = {}
+    for name in ("alv_matched", "alv_balanced", "alv_layout"):
+        res = METHODS[name](pairs)
+        assert res.answered.all(), name
+        est, _ = homing_directions(res.vectors, headings[pairs.home])
+        err[name] = np.rad2deg(np.abs(wrap_pi(est - truth)))
+    assert err["alv_matched"].max() > 30.0, err  # the bias this method exists for
+    assert err["alv_balanced"].max() > 30.0, err
+    assert err["alv_layout"].max() < 1.0, err
+
+
+def test_layout_tensors_eigenvalues_and_abstention_on_one_line():
+    from alvimg.homing.alv import LAYOUT_MIN_EIGENVALUE, homing_alv_layout, layout_tensors
+
+    el = np.deg2rad(30.0)
+    lone = np.array([[0.0, np.cos(el), np.sin(el)]])  # straight ahead, 30 deg up
+    np.testing.assert_allclose(
+        np.linalg.eigvalsh(layout_tensors(lone, [0], 1))[0], [np.sin(el) ** 2, 1.0]
+    )
+    a = np.linspace(0, 2 * np.pi, 36, endpoint=False)
+    horizon = np.c_[np.sin(a), np.cos(a), np.zeros(36)]
+    both = layout_tensors(np.r_[horizon, lone], np.r_[np.zeros(36), 1], 3)
+    np.testing.assert_allclose(both[0], 0.5 * np.eye(2), atol=1e-12)
+    np.testing.assert_allclose(both[2], np.eye(2))  # no bearing
+    # Landmarks on the horizon straight ahead and behind only: motion along that line moves
+    # none of them, so no direction; one a little off the line (eigenvalue 0.03) answers.
+    line = np.array([[0.0, 20.0, 0.0], [0.0, -20.0, 0.0]] * 5)
+    xy = np.array([[0.0, 0.0], [0.3, 0.4]])
+    pairs = _pairs_of_landmarks(line, xy, np.zeros(2))
+    assert not homing_alv_layout(pairs).answered[0]
+    off = line + np.array([[np.sin(np.deg2rad(10)) * 20, 0, 0]] * 10)
+    pairs = _pairs_of_landmarks(off, xy, np.zeros(2))
+    assert np.sin(np.deg2rad(10)) ** 2 > LAYOUT_MIN_EIGENVALUE
+    assert homing_alv_layout(pairs).answered[0]

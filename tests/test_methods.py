@@ -108,6 +108,7 @@ TRANSLATION_TOLERANCE = {
     "warping_1d": 8.0,
     "alv_matched": 10.0,
     "alv_balanced": 10.0,
+    "alv_layout": 10.0,
     "hiss": 20.0,
     "hiss_3d": 20.0,
     "alv": 90.0,

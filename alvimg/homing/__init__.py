@@ -11,7 +11,9 @@ says what each needs):
 - ``alv``: the plain Average Landmark Vector over every keypoint (Lambrinos et al. 2000;
   Goldhoorn et al. 2007, eqs. 1-2): ``ALV(current) - ALV(home)``.
 - ``alv_matched``: the same difference over the landmarks matched between the two views only;
-  ``alv_balanced`` weighs those landmarks by their inverse density in azimuth.
+  ``alv_balanced`` weighs those landmarks by their inverse density in azimuth;
+  ``alv_layout`` undoes the turn their layout gives the difference (landmarks crowded ahead
+  and behind along a walk), under the ALV's equal-distance assumption.
 - ``hiss``: Homing in Scale Space as Churchill and Vardy define it (azimuths, counts times
   unit group means, current frame, no alignment); ``hiss_3d`` alvimg's earlier 3-D form.
 - ``epipolar``: the translation direction from the matches given the rotation (RANSAC +
@@ -31,7 +33,12 @@ import numpy as np
 
 from alvimg.alv import homing_direction
 from alvimg.conventions import wrap_2pi
-from alvimg.homing.alv import homing_alv, homing_alv_balanced, homing_alv_matched
+from alvimg.homing.alv import (
+    homing_alv,
+    homing_alv_balanced,
+    homing_alv_layout,
+    homing_alv_matched,
+)
 from alvimg.homing.base import HomingResult, PairSet, PanoramaStore, gather
 from alvimg.homing.epipolar import EpipolarSettings, homing_epipolar
 from alvimg.homing.hiss import homing_hiss, homing_hiss_3d
@@ -51,6 +58,7 @@ __all__ = [
     "gather",
     "homing_alv",
     "homing_alv_balanced",
+    "homing_alv_layout",
     "homing_alv_matched",
     "homing_directions",
     "homing_epipolar",
@@ -83,6 +91,9 @@ METHOD_INFO: dict[str, MethodInfo] = {
     ),
     "alv_balanced": MethodInfo(
         homing_alv_balanced, True, True, False, False, "matched ALV, balanced in azimuth"
+    ),
+    "alv_layout": MethodInfo(
+        homing_alv_layout, True, True, False, False, "matched ALV, its layout's bias undone"
     ),
     "hiss": MethodInfo(
         homing_hiss, True, False, False, True, "HiSS, Churchill and Vardy's reference form"

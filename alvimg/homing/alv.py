@@ -1,5 +1,6 @@
 """The Average Landmark Vector methods: ``alv`` (every keypoint), ``alv_matched`` (the
-matched landmarks) and ``alv_balanced`` (the matched landmarks balanced in azimuth)."""
+matched landmarks), ``alv_balanced`` (the matched landmarks balanced in azimuth) and
+``alv_layout`` (the matched ALV with its landmark layout's bias undone)."""
 
 from __future__ import annotations
 
@@ -22,6 +23,18 @@ MIN_MATCHES = 8  # fewer verified matches: no direction (a chance match or two i
 # all helped; with exact headings night x grid 6.86 -> 4.58).
 BALANCE_KAPPA = 8.0
 BALANCE_BINS = 72  # the density is evaluated on 5 deg azimuth bins (vectorised over pairs)
+# alv_layout: to first order in the displacement c of the current view from home, a landmark
+# at distance r and bearing u moves by -(I - u u^T) c / r, so the matched ALV difference is
+# M (-c) with M = mean((I - u u^T) / r): the home direction turned away from the axis along
+# which the landmarks lie (a landmark straight ahead or behind does not move). Under the ALV's
+# own equal-distance assumption M is the landmarks' mean projector, known from the bearings,
+# and M^-1 (ALV(current) - ALV(home)) undoes the turn. On the garden walk (real, forward along
+# a path, alvimg poses, --align features), eigenvalues of M's floor block 0.24-0.35 and
+# 0.78-0.88 on the far pairs; alv_matched AAE 12.3 -> 2.7 deg, far pairs (frame_09/10 x
+# 04-06) 30.8 -> 5.8 (the true yaw in place of the alignment's: 12.2, so not the rotation).
+# Floor blocks with a smaller eigenvalue than this (landmarks on one line through the camera)
+# cannot tell motion along that line: no direction.
+LAYOUT_MIN_EIGENVALUE = 0.02
 
 
 def homing_alv(pairs: PairSet) -> HomingResult:
@@ -82,6 +95,55 @@ def homing_alv_balanced(pairs: PairSet) -> HomingResult:
     and frames as ``alv_matched``.
     """
     return _alv_of_matches(pairs, kappa=BALANCE_KAPPA)
+
+
+def homing_alv_layout(pairs: PairSet) -> HomingResult:
+    """:func:`homing_alv_matched` with the bias of its landmark layout undone.
+
+    The matched ALV difference is, to first order, ``M (home - current)`` with ``M`` the
+    mean of ``(I - u u^T) / r`` over the landmarks (bearing ``u``, distance ``r``): landmarks
+    crowded ahead and behind (a walk along a path) shorten its component along the walk and
+    turn it sideways. Under the ALV's equal-distance assumption ``M``'s floor block is the
+    mean of ``I - u_xy u_xy^T`` over both views' matched bearings
+    (:func:`layout_tensors`), and the floor part of the homing vector is ``M^-1`` times the
+    ALV difference's. Same ``n_used`` and frames as ``alv_matched``; no direction where
+    ``M``'s smaller eigenvalue is under ``LAYOUT_MIN_EIGENVALUE`` either.
+    """
+    home_b, cur_b = pairs.matched_bearings()
+    n = len(pairs)
+    alv_home, count = alv_ragged(home_b, pairs.match_pair, n)
+    alv_cur, _ = alv_ragged(cur_b, pairs.match_pair, n)
+    diff = homing_vector(alv_cur, alv_home)
+    m = 0.5 * (
+        layout_tensors(home_b, pairs.match_pair, n) + layout_tensors(cur_b, pairs.match_pair, n)
+    )
+    smallest = np.linalg.eigvalsh(m)[:, 0]
+    solvable = smallest >= LAYOUT_MIN_EIGENVALUE
+    m = np.where(solvable[:, None, None], m, np.eye(2))
+    floor = np.linalg.solve(m, diff[:, :2, None])[..., 0]
+    vectors = np.concatenate([floor, diff[:, 2:]], axis=1)
+    return HomingResult.from_home_frame(
+        vectors, count, answered=(count >= MIN_MATCHES) & pairs.is_aligned & solvable
+    )
+
+
+def layout_tensors(bearings, group, n_groups: int) -> np.ndarray:
+    """Per group the mean floor projector ``I - b_xy b_xy^T`` of its bearings, ``(n_groups, 2, 2)``.
+
+    Its eigenvalues lie in [0, 1]: 1 - cos^2(elevation) along a lone landmark's azimuth, 1
+    across it; identity where a group has no bearing.
+
+    Parameters
+    ----------
+    bearings : ndarray of shape (M, 3), unit bearings (x right, y forward, z up)
+    group : ndarray of int, shape (M,), the group (pair) of each bearing
+    """
+    b = np.asarray(bearings, dtype=float)
+    group = np.asarray(group, dtype=np.intp)
+    outer = np.stack([b[:, 0] * b[:, 0], b[:, 0] * b[:, 1], b[:, 1] * b[:, 1]], axis=-1)
+    mean, count = alv_ragged(outer, group, n_groups)
+    xx, xy, yy = (np.where(count > 0, c, 0.0) for c in mean.T)
+    return np.stack([np.stack([1 - xx, -xy], -1), np.stack([-xy, 1 - yy], -1)], -2)
 
 
 def _alv_of_matches(pairs: PairSet, kappa: float) -> HomingResult:
