@@ -120,7 +120,10 @@ class EvaluateSettings:
     """Everything that determines the results of ``alvimg evaluate``; written to metrics.json."""
 
     align: str = "both"  # both | compass | visual | features | none | truth
-    method: str = "alv_matched"  # the headline homing method (measured best on office_grid)
+    # The headline homing method. alv_layout (the matched ALV, its landmark layout's bias
+    # undone) since it beat alv_matched in every case measured: garden walk AAE 12.5 -> 2.7
+    # deg, office_grid 3.9 -> 1.3, every row of tools/bench_conditions.py (docs/conditions.md).
+    method: str = "alv_layout"
     methods: tuple[str, ...] = DEFAULT_METHODS  # methods scored side by side ("all" = every one)
     home: str | None = None  # one home capture id; None = every capture is a home in turn
     poses: str = "given"  # given (captures.csv) | colmap | path of a poses.csv

@@ -427,7 +427,7 @@ def test_cli_rejects_unknown_methods_with_one_error_line(tmp_path):
 
 
 def test_default_methods_are_the_cheap_ones():
-    assert set(DEFAULT_METHODS) == {"alv", "alv_matched", "hiss", "epipolar"}
+    assert set(DEFAULT_METHODS) == {"alv", "alv_matched", "alv_layout", "hiss", "epipolar"}
     assert not set(IMAGE_METHODS) & set(DEFAULT_METHODS)
 
 

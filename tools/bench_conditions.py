@@ -31,7 +31,8 @@ For each case and alignment (both, compass, features) every method's AAE over an
 median, coverage (fraction answered), AAE with abstentions as 90 deg, and RR, in one table
 written to ``--out`` with a figure (``docs/figures/conditions.png``) and printed. The issue's
 targets for ``alv_matched`` (AAE <= 7 deg compass, <= 8 deg features, coverage >= 0.95) are
-marked pass/miss, and so are they for ``alv_balanced`` (the matched ALV balanced in azimuth);
+marked pass/miss, and so are they for ``alv_layout`` (the headline: the matched ALV with its
+landmark layout's bias undone) and ``alv_balanced`` (the matched ALV balanced in azimuth);
 ``cov. <= 3 m`` is the coverage over the pairs at most 3 m apart. All runs share one stage cache under ``--work`` (a rerun is quick).
 """
 
@@ -51,7 +52,8 @@ sys.path.insert(0, str(ROOT))
 TARGETS = {"both": 7.0, "compass": 7.0, "features": 8.0}  # alv_matched AAE targets (issue 9)
 ALIGNS = ("both", "compass", "features")  # every case but the disturbed compasses
 MIN_COVERAGE = 0.95
-TARGET_METHODS = ("alv_matched", "alv_balanced")  # marked pass / miss (issue 9 names the first)
+# marked pass / miss (issue 9 names alv_matched; alv_layout is evaluate's headline)
+TARGET_METHODS = ("alv_layout", "alv_matched", "alv_balanced")
 NEAR_M = 3.0  # the near-coverage column: pairs at most this far apart (the issue's 0.6-3 m)
 
 
@@ -199,6 +201,12 @@ pass over every mutual nearest neighbour, accepted at 3 x the chance level of in
 - `alv_balanced` (kappa 8): the matched ALV with each landmark weighted by its inverse \
 azimuth density in the home view; on every third pair with the compass, kappa 4, 8 and 16 \
 all helped (office_grid 4.6° -> 3.7°, 3.6°, 3.5°; night x grid 7.4° -> 5.5°, 5.3°, 5.5°).
+- `alv_layout` (evaluate's headline): `M^-1 (ALV(current) - ALV(home))` over the matched \
+landmarks, `M` the mean of `I - u u^T` over both views' matched bearings (floor block): the \
+first-order turn that a layout along one axis gives the matched ALV, undone under the ALV's \
+equal-distance assumption. Lower AAE than `alv_matched` and `alv_balanced` in every row \
+but the street walk under the strict compass (2.7° against `alv_balanced`'s 2.3°), at the \
+same coverage; on the real garden walk 12.5° -> 2.7° (`alv_matched` -> `alv_layout`).
 - Compass-guided verification is batched over its yaws: 128 -> 14 ms per night x grid pair.
 
 """
@@ -327,7 +335,7 @@ def figure(rows: list[dict], path: Path) -> Path:
             label=f"{method}, --align {align}",
             color=colours[align],
             alpha=1.0 if method == TARGET_METHODS[0] else 0.45,
-            hatch="" if method == TARGET_METHODS[0] else "//",
+            hatch=("", "//", "..")[TARGET_METHODS.index(method) % 3],
         )
         for b, v in zip(bars, vals, strict=True):
             if v is not None and np.isfinite(v["aae"]):
@@ -390,10 +398,11 @@ def main() -> None:
         "condition, homes from office_grid (`alvimg evaluate COND --homes-from "
         "datasets/office_grid`). Target (issue 9) for `alv_matched`: AAE ≤ 7° with the "
         "compass, ≤ 8° with `--align features`, coverage ≥ 0.95 (marked for `alv_matched` "
-        "and for `alv_balanced`, the matched ALV balanced in azimuth). "
+        "and for `alv_layout`, the headline, and `alv_balanced`, the matched ALV balanced "
+        "in azimuth). "
         f"`cov. ≤ {NEAR_M:g} m`: coverage over the pairs at most {NEAR_M:g} m apart.\n\n"
         + SETTINGS_NOTE
-        + f"![alv_matched by case](figures/{fig.name})\n\n"
+        + f"![alv_layout, alv_matched and alv_balanced by case](figures/{fig.name})\n\n"
         + text
         + "\n",
     )

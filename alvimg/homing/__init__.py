@@ -93,7 +93,7 @@ METHOD_INFO: dict[str, MethodInfo] = {
         homing_alv_balanced, True, True, False, False, "matched ALV, balanced in azimuth"
     ),
     "alv_layout": MethodInfo(
-        homing_alv_layout, True, True, False, False, "matched ALV, its layout's bias undone"
+        homing_alv_layout, True, True, False, True, "matched ALV, its layout's bias undone"
     ),
     "hiss": MethodInfo(
         homing_hiss, True, False, False, True, "HiSS, Churchill and Vardy's reference form"
