@@ -16,7 +16,7 @@ from alvimg.dataset import load_dataset
 from alvimg.errors import AlvimgError
 from alvimg.evaluate import EvaluateSettings, run_evaluate
 from alvimg.features import Features, FeatureSettings, extract_features
-from alvimg.homing import PairSet, homing_alv, homing_directions
+from alvimg.homing import DEFAULT_METHODS, PairSet, homing_alv, homing_directions
 from alvimg.loading import read_image
 from alvimg.scoring import ScoreSettings, return_ratio, summarise_errors
 from alvimg.truth import poses_for_dataset, true_bearings, true_headings_deg
@@ -184,7 +184,7 @@ def test_rerun_uses_the_cache_and_home_option(office, tmp_path):
     # One per image, one per row of pairs (the last has none), one per default method; and
     # the rows of the pairs that --align both verified again under the pair graph's headings.
     assert len(list(cache.glob("features-*/*.npz"))) == 9
-    assert len(list(cache.glob("homing/*.npz"))) == 4
+    assert len(list(cache.glob("homing/*.npz"))) == len(DEFAULT_METHODS)
     rows = sorted(len(list(d.glob("*.npz"))) for d in cache.glob("pairs-*"))
     assert rows[-1] == 8 and len(rows) <= 2
     stamps = [p.stat().st_mtime_ns for p in files]
@@ -559,7 +559,7 @@ def test_a_warm_rerun_forks_no_worker_pool(office, tmp_path, monkeypatch, stage_
 
     settings = EvaluateSettings(figures=False)
     first = run_evaluate(office, settings, tmp_path / "a", workers=2).metrics
-    assert len(list((stage_cache / "homing").glob("*.npz"))) == 4
+    assert len(list((stage_cache / "homing").glob("*.npz"))) == len(DEFAULT_METHODS)
 
     def no_pool(workers=None):
         raise AssertionError("a rerun with everything cached started a worker pool")
