@@ -108,6 +108,7 @@ TRANSLATION_TOLERANCE = {
     "warping_1d": 8.0,
     "alv_matched": 10.0,
     "alv_balanced": 10.0,
+    "alv_layout": 10.0,
     "hiss": 20.0,
     "hiss_3d": 20.0,
     "alv": 90.0,
@@ -426,7 +427,7 @@ def test_cli_rejects_unknown_methods_with_one_error_line(tmp_path):
 
 
 def test_default_methods_are_the_cheap_ones():
-    assert set(DEFAULT_METHODS) == {"alv", "alv_matched", "hiss", "epipolar"}
+    assert set(DEFAULT_METHODS) == {"alv", "alv_matched", "alv_layout", "hiss", "epipolar"}
     assert not set(IMAGE_METHODS) & set(DEFAULT_METHODS)
 
 
