@@ -7,6 +7,11 @@ capture that fits the graph (residual within :data:`EDGE_INLIER_DEG`) implies an
 its own (the compass minus the partner's heading and the pair's rotation); their spread
 (1.4826 x the median absolute deviation) and number are reported. A capture is *off* when
 its offset is more than :data:`OFF_DEG` and at least one pair says so.
+
+Where the rotation average read the column as a bearing of travel (a GPS image direction
+computed from the track: :mod:`alvimg.pairs.rotation_average`), the offsets are those of
+that reading (the column minus the images' direction of travel), and the summary says so,
+with the camera's median angle to its travel and both readings' spreads.
 """
 
 from __future__ import annotations
@@ -41,9 +46,15 @@ def compass_health(ids, heading_rad, graph, used=None) -> dict:
         offset: a compass that no pair checks), ``n_off``, ``off`` (the ids, worst first),
         ``off_threshold_deg``,
         ``n_edges``, ``n_edges_outlier`` (residual over ``EDGE_INLIER_DEG``),
-        ``anchor_se_deg`` and ``anchor_n`` (median over captures), ``summary`` (one line).
+        ``anchor_se_deg`` and ``anchor_n`` (median over captures), ``reading``
+        (``compass``, or ``travel`` where any capture's column was read as a bearing of
+        travel, its offsets then those of that reading), ``travel_deg`` (the median direction
+        of travel in the camera frame, degrees, where read so), ``spread_compass_deg`` and
+        ``spread_travel_deg`` (the two readings' robust spreads, median over captures; None
+        where not tested), ``summary`` (one line).
     """
-    heading = np.asarray(heading_rad, dtype=float)
+    # What the column says of each camera's heading (the column itself, read as a compass).
+    heading = np.asarray(heading_rad, dtype=float) - graph.column_offset_rad
     theta = graph.heading_rad
     i, j, delta = graph.i, graph.j, graph.delta_rad
     good = np.abs(graph.residual_rad) <= np.deg2rad(EDGE_INLIER_DEG)
@@ -85,6 +96,17 @@ def compass_health(ids, heading_rad, graph, used=None) -> dict:
         "anchor_n": int(np.median(graph.anchor_n[anchored])) if anchored.any() else 0,
         "captures": captures,
     }
+    travel = graph.read_as_travel & known
+    out["reading"] = "travel" if travel.any() else "compass"
+    offset = graph.column_offset_rad[travel]
+    out["travel_deg"] = (
+        round(float(np.rad2deg(np.median(offset[np.isfinite(offset)]))), 3)
+        if np.isfinite(offset).any()
+        else None
+    )
+    for key, row in (("spread_compass_deg", 0), ("spread_travel_deg", 1)):
+        v = graph.spread_rad[row][known & np.isfinite(graph.spread_rad[row])]
+        out[key] = round(float(np.rad2deg(np.median(v))), 3) if len(v) else None
     out["summary"] = health_line(out)
     return out
 
@@ -119,6 +141,15 @@ def health_line(health: dict) -> str:
         f"{health['anchor_n']} compasses"
         + (f" (±{se:.1f}°)" if se is not None and np.isfinite(se) else "")
     )
+    if health.get("reading") == "travel":
+        travel = health["travel_deg"]
+        anchor += (
+            " read as bearings of travel (a heading computed from the track: spread "
+            f"{health['spread_travel_deg']:.1f}° so, {health['spread_compass_deg']:.1f}° as a "
+            "compass"
+            + ("" if travel is None else f"; the images put travel at {travel:+.1f}° of the front")
+            + ")"
+        )
     if not health["n_off"]:
         return (
             f"compass health: no compass off by more than {health['off_threshold_deg']:g}° "

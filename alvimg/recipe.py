@@ -24,7 +24,13 @@ from alvimg.align import PairAlignment, align_pairs, visual_compass
 from alvimg.conventions import angular_error
 from alvimg.errors import DatasetError
 from alvimg.homing import MATCH_METHODS, PairSet, world_bearings
-from alvimg.pairs.both import align_both, pair_estimates, pair_graph, pair_models_used
+from alvimg.pairs.both import (
+    align_both,
+    pair_estimates,
+    pair_graph,
+    pair_models_used,
+    travel_directions,
+)
 from alvimg.pairs.decide import compass_anchored, compass_disagreement_rad, images_decide
 from alvimg.pairs.pipeline import match_arrays, pair_models
 from alvimg.scoring import (
@@ -117,8 +123,12 @@ def align_scored_pairs(
         yaw, model, inliers = pair_estimates(pair_data, home, current)
     graph = None
     if pair_data and np.isfinite(column).any() and mode != "compass":
+        order = np.argsort(dataset.t, kind="stable") if np.isfinite(dataset.t).all() else None
+        travel = travel_directions(
+            pair_data, np.arange(len(dataset)) if order is None else order, alignment_settings
+        )
         graph = pair_graph(
-            len(dataset), home, current, yaw, model, inliers, column, alignment_settings
+            len(dataset), home, current, yaw, model, inliers, column, alignment_settings, travel
         )
     if both:
         alignment = align_both(

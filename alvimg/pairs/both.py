@@ -11,7 +11,8 @@ pair (a yaw more than :data:`GRAPH_AGREEMENT_DEG` from the graph's, e.g. a repea
 structure matched). Without a heading column it is ``features`` alignment.
 
 :func:`pair_graph` is the rotation average it rests on, :func:`pair_estimates` the pairs'
-verified estimates read home-first, :func:`pair_models_used` the pair models the methods
+verified estimates read home-first, :func:`travel_directions` each capture's direction of
+travel in its own frame (which tests the heading column as a bearing of travel), :func:`pair_models_used` the pair models the methods
 may use under it. (Apart from :mod:`alvimg.pairs.decide` so that the pair cache's code digest,
 which follows the rule, does not follow the alignment modes of :mod:`alvimg.align`.)
 """
@@ -43,8 +44,42 @@ def pair_estimates(pair_data, home, current):
     return yaw, model, inliers
 
 
+def travel_directions(pair_data, order, settings: AlignSettings) -> np.ndarray:
+    """Each capture's direction of travel in its own frame (rad, clockwise from its front):
+    towards the next capture in ``order`` (the last: from the one before), where that pair's
+    images decide an essential model; NaN elsewhere.
+
+    Parameters
+    ----------
+    pair_data : :class:`~alvimg.pairs.cache.PairStore`
+    order : ndarray of int (N,), the captures in capture order (time, else file order)
+    """
+    order = np.asarray(order, dtype=np.intp)
+    travel = np.full(len(order), np.nan)
+    for k, i in enumerate(order.tolist()):
+        other = order[k + 1] if k + 1 < len(order) else order[k - 1] if k else None
+        if other is None or (i, int(other)) not in pair_data:
+            continue
+        pair = pair_data.oriented(i, int(other))
+        est = pair.estimate
+        if est.model != "essential" or not images_decide([est.model], [est.n_inliers], settings)[0]:
+            continue
+        towards_i = pair.home_from_current()[1]  # from the other capture to i, in i's frame
+        step = -towards_i if k + 1 < len(order) else towards_i  # i -> next, or previous -> i
+        travel[i] = np.arctan2(step[0], step[1])
+    return travel
+
+
 def pair_graph(
-    n, home, current, yaw_rad, model, n_inliers, headings_rad, settings: AlignSettings
+    n,
+    home,
+    current,
+    yaw_rad,
+    model,
+    n_inliers,
+    headings_rad,
+    settings: AlignSettings,
+    travel_rad=None,
 ) -> YawAverage:
     """The rotation average over the pairs whose images decide (:func:`images_decide`; each
     unordered pair once), anchored to ``headings_rad`` (NaN: no compass).
@@ -52,7 +87,8 @@ def pair_graph(
     Weaker pairs are left out: a graph that rests on one weak pair would move the headings
     of every pair with those captures (measured: night views against one office_grid home,
     whose 34 pairs have one visual estimate of 12-49 inliers, alv_matched 5.0 -> 7.3 deg
-    with it in the graph).
+    with it in the graph). ``travel_rad`` (:func:`travel_directions`) tests the column as a
+    bearing of travel (:func:`~alvimg.pairs.rotation_average.average_yaws`).
     """
     home = np.asarray(home, dtype=np.intp)
     current = np.asarray(current, dtype=np.intp)
@@ -61,7 +97,12 @@ def pair_graph(
     key = np.minimum(home, current)[visual] * n + np.maximum(home, current)[visual]
     edges = visual[np.unique(key, return_index=True)[1]]
     return average_yaws(
-        n, home[edges], current[edges], np.asarray(yaw_rad, float)[edges], headings_rad
+        n,
+        home[edges],
+        current[edges],
+        np.asarray(yaw_rad, float)[edges],
+        headings_rad,
+        travel_rad=travel_rad,
     )
 
 

@@ -8,9 +8,20 @@ squares (a Cauchy weight on each edge's wrapped residual, its scale lowered from
 ``start_scale_deg`` to ``scale_deg`` so that a wrong start cannot lock in, started from the
 compass where there is one), then turns each connected component of the graph as a whole so
 that the compass's offset from it has a robust circular mean of zero: the mean of the
-captures within ``anchor_inlier_deg`` of the circular median. A capture whose compass is off
-by tens of degrees moves neither the relative headings (its edges say where it is) nor the
-anchor (it is outside the inlier band).
+captures within ``anchor_inlier_deg`` of the circular median (or within
+:data:`BAND_SPREADS` robust spreads of it, where the offsets scatter more widely: a noisy
+column, whose few offsets near the median would make a noisy anchor). A capture whose
+compass is off by tens of degrees moves neither the relative headings (its edges say where
+it is) nor the anchor (it is outside the inlier band).
+
+A heading column may be a bearing of travel rather than the camera's front: a GPS image
+direction is often computed from the track (the bearing to the next fix), and a camera
+carried askew then reads tens of degrees off, every capture alike. Where the images give
+each capture's direction of travel in its own frame (``travel_rad``: the essential model's
+translation to the next capture), the column is also read as ``heading + travel``; that
+reading anchors the component where it fits the images markedly better
+(:data:`TRAVEL_SPREAD_RATIO`), a test that needs no positions. A camera that keeps one angle
+to its travel leaves the two readings alike, and the column is then read as a compass.
 """
 
 from __future__ import annotations
@@ -20,6 +31,17 @@ from dataclasses import dataclass
 import numpy as np
 
 from alvimg.conventions import wrap_pi
+
+# The anchor's inlier band widens to this many robust spreads (1.4826 x the median absolute
+# deviation from the circular median) where that is wider than ``anchor_inlier_deg``.
+BAND_SPREADS = 3.0
+# The column reads as a bearing of travel where its robust spread as one is under this
+# fraction of its spread as a compass, over at least TRAVEL_MIN captures whose travel the
+# images give, and its spread as a compass is at least TRAVEL_MIN_SPREAD_DEG (below that the
+# compass reading fits as well as the images can tell).
+TRAVEL_SPREAD_RATIO = 0.5
+TRAVEL_MIN = 4
+TRAVEL_MIN_SPREAD_DEG = 2.0
 
 
 @dataclass(frozen=True)
@@ -43,6 +65,15 @@ class YawAverage:
         The captures that the component's anchor rests on.
     i, j, delta_rad : ndarray (E,)
         The edges averaged (``heading_j - heading_i``, rad).
+    column_offset_rad : ndarray (N,)
+        What the heading column reads beyond the camera's heading: 0 where it was read as a
+        compass, the images' direction of travel where it was read as a bearing of travel,
+        NaN where the component was read as travel but the capture's travel is unknown.
+    spread_rad : ndarray (2, N)
+        The robust spread of the component's offsets read as a compass (row 0) and as a
+        bearing of travel (row 1; NaN where not tested).
+    read_as_travel : ndarray of bool (N,)
+        The capture's component read the column as a bearing of travel.
     """
 
     heading_rad: np.ndarray
@@ -53,6 +84,9 @@ class YawAverage:
     i: np.ndarray
     j: np.ndarray
     delta_rad: np.ndarray
+    column_offset_rad: np.ndarray
+    spread_rad: np.ndarray
+    read_as_travel: np.ndarray
 
 
 def circular_median(angles_rad) -> float:
@@ -65,12 +99,22 @@ def circular_median(angles_rad) -> float:
     return float(a[int(np.argmin(cost))])
 
 
+def robust_spread(angles_rad) -> float:
+    """1.4826 x the median absolute wrapped deviation from the circular median (rad; the sd
+    of Gaussian angles; NaN for none)."""
+    a = np.asarray(angles_rad, dtype=float)
+    if not len(a):
+        return float("nan")
+    return 1.4826 * float(np.median(np.abs(wrap_pi(a - circular_median(a)))))
+
+
 def robust_circular_mean(angles_rad, inlier_rad: float) -> tuple[float, np.ndarray]:
-    """The circular mean of the angles within ``inlier_rad`` of their circular median, and
-    which they are."""
+    """The circular mean of the angles within ``inlier_rad`` (or :data:`BAND_SPREADS` robust
+    spreads, if wider) of their circular median, and which they are."""
     a = np.asarray(angles_rad, dtype=float)
     med = circular_median(a)
-    inl = np.abs(wrap_pi(a - med)) <= inlier_rad
+    band = max(inlier_rad, BAND_SPREADS * robust_spread(a)) if len(a) else inlier_rad
+    inl = np.abs(wrap_pi(a - med)) <= band
     mean = med + float(np.mean(wrap_pi(a[inl] - med))) if inl.any() else med
     return float(wrap_pi(mean)), inl
 
@@ -117,6 +161,7 @@ def average_yaws(
     start_scale_deg: float = 20.0,
     iterations: int = 30,
     anchor_inlier_deg: float = 10.0,
+    travel_rad=None,
 ) -> YawAverage:
     """Headings of ``n`` captures from relative yaws on edges, anchored to a compass.
 
@@ -136,6 +181,10 @@ def average_yaws(
     iterations : reweighted least-squares steps
     anchor_inlier_deg : compass offsets this far from their circular median are left out of
         a component's anchor
+    travel_rad : ndarray (N,), optional
+        Each capture's direction of travel in its own frame (rad, clockwise from its front;
+        NaN where the images do not give it): the column is also tested as a bearing of
+        travel (see the module docstring).
 
     Returns
     -------
@@ -169,16 +218,35 @@ def average_yaws(
     heading = np.full(n, np.nan)
     se = np.full(n, np.nan)
     count = np.zeros(n, np.intp)
+    column_offset = np.zeros(n)
+    as_travel_read = np.zeros(n, bool)
+    spread = np.full((2, n), np.nan)
+    travel = np.full(n, np.nan) if travel_rad is None else np.asarray(travel_rad, float)
     for c in np.unique(comp):
         members = np.flatnonzero(comp == c)
         known = members[np.isfinite(prior[members])]
         if not len(known):
             continue
         offsets = wrap_pi(prior[known] - theta[known])
+        spread[0, members] = robust_spread(offsets)
+        moving = known[np.isfinite(travel[known])]
+        if len(moving) >= TRAVEL_MIN:
+            as_travel = wrap_pi(prior[moving] - travel[moving] - theta[moving])
+            spread[1, members] = robust_spread(as_travel)
+            as_compass = robust_spread(wrap_pi(prior[moving] - theta[moving]))
+            if (
+                as_compass >= np.deg2rad(TRAVEL_MIN_SPREAD_DEG)
+                and robust_spread(as_travel) < TRAVEL_SPREAD_RATIO * as_compass
+            ):
+                known, offsets = moving, as_travel
+                column_offset[members] = travel[members]
+                as_travel_read[members] = True
         mean, inl = robust_circular_mean(offsets, np.deg2rad(anchor_inlier_deg))
         heading[members] = wrap_pi(theta[members] + mean)
         k = int(inl.sum())
-        spread = float(np.std(wrap_pi(offsets[inl] - mean), ddof=1)) if k > 1 else np.nan
-        se[members] = spread / np.sqrt(k) if k > 1 else np.nan
+        sd = float(np.std(wrap_pi(offsets[inl] - mean), ddof=1)) if k > 1 else np.nan
+        se[members] = sd / np.sqrt(k) if k > 1 else np.nan
         count[members] = k
-    return YawAverage(heading, comp, residual, se, count, i, j, delta)
+    return YawAverage(
+        heading, comp, residual, se, count, i, j, delta, column_offset, spread, as_travel_read
+    )
