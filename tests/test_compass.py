@@ -209,3 +209,101 @@ def test_both_takes_each_pairs_own_rotation_unless_the_graph_outvotes_it():
     with0 = (home == 0) & (model != "failed")
     assert np.all(np.abs(np.rad2deg(out.compass_disagreement_rad[with0])) > 25)
     assert out.images_decide[others].all() and not out.images_decide[guided]
+
+
+def walk_graph(rng, n=10, column_sd_deg=0.5, travel=True):
+    """A forward walk: camera headings near -20 deg, each camera's direction of travel in its
+    own frame -25 +- 8 deg (carried askew), every pair's yaw (0.1 deg noise), and a heading
+    column that is the bearing of travel (``travel``) or a compass, with ``column_sd_deg``
+    noise."""
+    truth = np.deg2rad(-20 + rng.normal(0, 5, n))
+    lam = np.deg2rad(-25 + rng.normal(0, 8, n))
+    column = truth + (lam if travel else 0) + np.deg2rad(rng.normal(0, column_sd_deg, n))
+    i, j = np.triu_indices(n, 1)
+    delta = truth[j] - truth[i] + np.deg2rad(rng.normal(0, 0.1, len(i)))
+    return truth, lam, column, i, j, delta
+
+
+def test_a_heading_column_that_is_a_bearing_of_travel_is_read_as_one():
+    """A GPS image direction computed from the track reads the camera's heading plus its
+    direction of travel (here 25 deg askew). Read as a compass the world anchor is off by
+    that much; given the images' travel directions the column fits markedly better as a
+    bearing of travel, the anchor is right, and the health summary says how it was read."""
+    rng = np.random.default_rng(4)
+    truth, lam, column, i, j, delta = walk_graph(rng)
+    as_compass = average_yaws(len(truth), i, j, delta, column)
+    assert abs(np.rad2deg(np.mean(wrap_pi(as_compass.heading_rad - truth))) + 25) < 5
+    graph = average_yaws(len(truth), i, j, delta, column, travel_rad=lam)
+    assert graph.read_as_travel.all()
+    err = np.rad2deg(wrap_pi(graph.heading_rad - truth))
+    assert np.abs(err).max() < 0.5, err
+    ids = [f"c{k}" for k in range(len(truth))]
+    health = compass_health(ids, column, graph)
+    assert health["reading"] == "travel" and health["n_off"] == 0
+    assert abs(health["travel_deg"] - np.rad2deg(np.median(lam))) < 1e-3
+    assert "read as bearings of travel" in health["summary"]
+    # Travel known for too few captures: the column stays a compass.
+    few = np.where(np.arange(len(truth)) < 3, lam, np.nan)
+    assert not average_yaws(len(truth), i, j, delta, column, travel_rad=few).read_as_travel.any()
+
+
+def test_a_compass_stays_a_compass_beside_the_images_travel():
+    """A compass (3 deg noise) with the same travel directions: the travel reading fits
+    worse, the anchor and the headings are those without it."""
+    rng = np.random.default_rng(5)
+    truth, lam, column, i, j, delta = walk_graph(rng, column_sd_deg=3.0, travel=False)
+    plain = average_yaws(len(truth), i, j, delta, column)
+    graph = average_yaws(len(truth), i, j, delta, column, travel_rad=lam)
+    assert not graph.read_as_travel.any() and (graph.column_offset_rad == 0).all()
+    np.testing.assert_allclose(graph.heading_rad, plain.heading_rad)
+    assert compass_health([f"c{k}" for k in range(len(truth))], column, graph)["reading"] == (
+        "compass"
+    )
+
+
+def test_the_anchor_of_a_noisy_column_uses_its_spread():
+    """Offsets of 30 deg sd (a heading from a noisy track): the inlier band widens to three
+    robust spreads, so the anchor is near the mean of all (RMS over 300 draws of 10 within
+    15% of 30 / sqrt(10) deg; the fixed 10 deg band alone: 12.9 deg). Offsets of 3 deg sd
+    with 30% of them 25-40 deg off keep the fixed band: exactly the mean of the good ones."""
+    from alvimg.pairs.rotation_average import robust_circular_mean
+
+    rng = np.random.default_rng(0)
+    band = np.deg2rad(10.0)
+    noisy = [robust_circular_mean(np.deg2rad(rng.normal(0, 30, 10)), band)[0] for _ in range(300)]
+    rms = np.rad2deg(np.sqrt(np.mean(np.square(noisy))))
+    assert rms < 1.15 * 30 / np.sqrt(10), rms
+    for _ in range(50):
+        good = rng.normal(0, 3, 14)
+        bad = rng.uniform(25, 40, 6) * rng.choice([-1, 1], 6)
+        mean, inl = robust_circular_mean(np.deg2rad(np.r_[good, bad]), band)
+        assert inl.tolist() == [True] * 14 + [False] * 6
+        assert abs(np.rad2deg(mean) - good.mean()) < 1e-9
+
+
+def test_travel_directions_from_the_essential_model():
+    """Two views of a scene, camera a at the origin facing 0.4 rad, b 0.94 m away at bearing
+    58.0 deg facing 1.3 rad: the travel a -> b is 35.1 deg right of a's front, and seen from
+    b (the last capture: travel from the one before) 16.5 deg left of b's front."""
+    from alvimg.pairs.both import travel_directions
+    from alvimg.pairs.cache import PairStore
+
+    rng = np.random.default_rng(7)
+    n = 198
+    ca, cb, tha, thb = np.zeros(3), np.array([0.8, 0.5, 0.0]), 0.4, 1.3
+    points = np.c_[rng.uniform(-4, 4, (n, 2)), rng.uniform(-1, 1.5, n)]
+    ba = normalize((points - ca) @ world_from_cam_yaw(tha))
+    bb = normalize((points - cb) @ world_from_cam_yaw(thb))
+    desc = normalize(rng.normal(size=(n, 64))).astype(np.float32)
+    pm = match_and_verify(
+        _features(ba, desc), _features(bb, desc), MatchSettings(), EVALUATE_ALIGNMENT
+    )
+    assert pm.estimate.model == "essential"
+    bearing = np.arctan2(0.8, 0.5)
+    for order in ([0, 1], [1, 0]):
+        store = PairStore()
+        store.add(0, 1, pm)
+        travel = travel_directions(store, np.array(order), EVALUATE_ALIGNMENT)
+        walked = bearing if order == [0, 1] else bearing + np.pi  # b -> a: the other way
+        want = wrap_pi(walked - np.array([tha, thb]))
+        assert np.rad2deg(np.abs(wrap_pi(travel - want))).max() < 1.0, np.rad2deg(travel)
