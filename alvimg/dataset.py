@@ -37,12 +37,17 @@ COLUMN_RULES = {"x": _POSITION, "y": _POSITION, "z": _POSITION, "heading": DEGRE
 MAX_CELL_CHARS = 2**31 - 1
 
 # dataset.json keys of the conventions, plus alvimg's extensions (never required).
+# heading_source for a heading column that is a bearing of travel, not the camera's front (a
+# GPS image direction computed from the track): the rotation average reads it with the
+# images' direction of travel (alvimg.pairs.rotation_average).
+TRAVEL_SOURCE = "travel"
 DATASET_KEYS = {
     "projection": "equirectangular or cylindrical",
     "vertical_fov_deg": "[bottom, top] latitude of the image edges, degrees",
     "name": "a short name",
     "description": "free text",
-    "heading_source": "where the heading column comes from, e.g. compass or ground_truth",
+    "heading_source": "where the heading column comes from, e.g. compass, ground_truth or "
+    "travel (a bearing of travel, e.g. a GPS image direction computed from the track)",
     "home": "a capture id used as the default goal",
     # alvimg extensions
     "provenance": "how the dataset was made (free-form object)",

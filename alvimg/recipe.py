@@ -22,6 +22,7 @@ import numpy as np
 
 from alvimg.align import PairAlignment, align_pairs, visual_compass
 from alvimg.conventions import angular_error
+from alvimg.dataset import TRAVEL_SOURCE
 from alvimg.errors import DatasetError
 from alvimg.homing import MATCH_METHODS, PairSet, world_bearings
 from alvimg.pairs.both import (
@@ -128,7 +129,16 @@ def align_scored_pairs(
             pair_data, np.arange(len(dataset)) if order is None else order, alignment_settings
         )
         graph = pair_graph(
-            len(dataset), home, current, yaw, model, inliers, column, alignment_settings, travel
+            len(dataset),
+            home,
+            current,
+            yaw,
+            model,
+            inliers,
+            column,
+            alignment_settings,
+            travel,
+            "travel" if dataset.meta.heading_source == TRAVEL_SOURCE else "auto",
         )
     if both:
         alignment = align_both(

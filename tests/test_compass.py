@@ -8,6 +8,7 @@ import csv
 import json
 
 import numpy as np
+import pytest
 from click.testing import CliRunner
 
 from alvimg.alv import normalize
@@ -307,3 +308,25 @@ def test_travel_directions_from_the_essential_model():
         walked = bearing if order == [0, 1] else bearing + np.pi  # b -> a: the other way
         want = wrap_pi(walked - np.array([tha, thb]))
         assert np.rad2deg(np.abs(wrap_pi(travel - want))).max() < 1.0, np.rad2deg(travel)
+
+
+def test_a_noisy_bearing_of_travel_is_read_so_where_the_dataset_says_it_is_one():
+    """A bearing of travel with 20 deg noise (a noisy track over short steps) hides how the
+    camera's angle to its travel varies: the test reads it as a compass, off by the camera's
+    25 deg. Declared (``column="travel"``: heading_source travel) it anchors within three
+    standard errors of its noise's mean."""
+    rng = np.random.default_rng(6)
+    truth, lam, column, i, j, delta = walk_graph(rng, n=12, column_sd_deg=20.0)
+    auto = average_yaws(len(truth), i, j, delta, column, travel_rad=lam)
+    assert not auto.read_as_travel.any()
+    assert abs(np.rad2deg(np.mean(wrap_pi(auto.heading_rad - truth)))) > 15
+    told = average_yaws(len(truth), i, j, delta, column, travel_rad=lam, column="travel")
+    assert told.read_as_travel.all()
+    err = np.rad2deg(np.mean(wrap_pi(told.heading_rad - truth)))
+    assert abs(err) < 3 * 20 / np.sqrt(len(truth)), err
+    never = average_yaws(len(truth), i, j, delta, column, travel_rad=lam, column="compass")
+    np.testing.assert_allclose(
+        never.heading_rad, average_yaws(len(truth), i, j, delta, column).heading_rad
+    )
+    with pytest.raises(ValueError, match="column='gps'"):
+        average_yaws(len(truth), i, j, delta, column, column="gps")

@@ -80,6 +80,7 @@ def pair_graph(
     headings_rad,
     settings: AlignSettings,
     travel_rad=None,
+    column: str = "auto",
 ) -> YawAverage:
     """The rotation average over the pairs whose images decide (:func:`images_decide`; each
     unordered pair once), anchored to ``headings_rad`` (NaN: no compass).
@@ -87,8 +88,9 @@ def pair_graph(
     Weaker pairs are left out: a graph that rests on one weak pair would move the headings
     of every pair with those captures (measured: night views against one office_grid home,
     whose 34 pairs have one visual estimate of 12-49 inliers, alv_matched 5.0 -> 7.3 deg
-    with it in the graph). ``travel_rad`` (:func:`travel_directions`) tests the column as a
-    bearing of travel (:func:`~alvimg.pairs.rotation_average.average_yaws`).
+    with it in the graph). ``travel_rad`` (:func:`travel_directions`) and ``column`` say
+    how the column is read: as a compass or as a bearing of travel
+    (:func:`~alvimg.pairs.rotation_average.average_yaws`).
     """
     home = np.asarray(home, dtype=np.intp)
     current = np.asarray(current, dtype=np.intp)
@@ -103,6 +105,7 @@ def pair_graph(
         np.asarray(yaw_rad, float)[edges],
         headings_rad,
         travel_rad=travel_rad,
+        column=column,
     )
 
 

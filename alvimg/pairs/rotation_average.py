@@ -21,7 +21,10 @@ each capture's direction of travel in its own frame (``travel_rad``: the essenti
 translation to the next capture), the column is also read as ``heading + travel``; that
 reading anchors the component where it fits the images markedly better
 (:data:`TRAVEL_SPREAD_RATIO`), a test that needs no positions. A camera that keeps one angle
-to its travel leaves the two readings alike, and the column is then read as a compass.
+to its travel, or a column whose noise hides how that angle varies (a bearing over 1 m steps
+of a track with 0.3 m jitter scatters by about 20 deg), leaves the two readings alike, and
+the column is then read as a compass, unless the dataset says it is a bearing of travel
+(``column="travel"``: ``heading_source`` ``travel`` in dataset.json).
 """
 
 from __future__ import annotations
@@ -42,6 +45,7 @@ BAND_SPREADS = 3.0
 TRAVEL_SPREAD_RATIO = 0.5
 TRAVEL_MIN = 4
 TRAVEL_MIN_SPREAD_DEG = 2.0
+COLUMN_READINGS = ("auto", "compass", "travel")  # average_yaws(column=...)
 
 
 @dataclass(frozen=True)
@@ -162,6 +166,7 @@ def average_yaws(
     iterations: int = 30,
     anchor_inlier_deg: float = 10.0,
     travel_rad=None,
+    column: str = "auto",
 ) -> YawAverage:
     """Headings of ``n`` captures from relative yaws on edges, anchored to a compass.
 
@@ -185,6 +190,14 @@ def average_yaws(
         Each capture's direction of travel in its own frame (rad, clockwise from its front;
         NaN where the images do not give it): the column is also tested as a bearing of
         travel (see the module docstring).
+    column : how the heading column is read (:data:`COLUMN_READINGS`): ``auto`` tests it as
+        a bearing of travel, ``compass`` never reads it so, ``travel`` always does (where the
+        images give any of the component's captures' travel)
+
+    Raises
+    ------
+    ValueError
+        An unknown ``column``.
 
     Returns
     -------
@@ -193,6 +206,8 @@ def average_yaws(
     from scipy.sparse import coo_matrix
     from scipy.sparse.linalg import lsqr
 
+    if column not in COLUMN_READINGS:
+        raise ValueError(f"column={column!r} is not one of {', '.join(COLUMN_READINGS)}")
     i = np.asarray(i, dtype=np.intp)
     j = np.asarray(j, dtype=np.intp)
     delta = np.asarray(delta_rad, dtype=float)
@@ -230,11 +245,11 @@ def average_yaws(
         offsets = wrap_pi(prior[known] - theta[known])
         spread[0, members] = robust_spread(offsets)
         moving = known[np.isfinite(travel[known])]
-        if len(moving) >= TRAVEL_MIN:
+        if len(moving) >= (1 if column == "travel" else TRAVEL_MIN) and column != "compass":
             as_travel = wrap_pi(prior[moving] - travel[moving] - theta[moving])
             spread[1, members] = robust_spread(as_travel)
             as_compass = robust_spread(wrap_pi(prior[moving] - theta[moving]))
-            if (
+            if column == "travel" or (
                 as_compass >= np.deg2rad(TRAVEL_MIN_SPREAD_DEG)
                 and robust_spread(as_travel) < TRAVEL_SPREAD_RATIO * as_compass
             ):
