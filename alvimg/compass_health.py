@@ -11,7 +11,12 @@ its offset is more than :data:`OFF_DEG` and at least one pair says so.
 Where the rotation average read the column as a bearing of travel (a GPS image direction
 computed from the track: :mod:`alvimg.pairs.rotation_average`), the offsets are those of
 that reading (the column minus the images' direction of travel), and the summary says so,
-with the camera's median angle to its travel and both readings' spreads.
+with the camera's median angle to its travel and both readings' spreads. Where it read the
+column as a compass but the images put the camera's travel consistently askew (at least
+:data:`ASKEW_DEG` off its front, robust spread under :data:`ASKEW_SPREAD_DEG`, over
+:data:`~alvimg.pairs.rotation_average.TRAVEL_MIN` captures or more), the summary says how
+far: a column that is really a bearing of travel then turns every world bearing by that
+much, and ``heading_source`` ``travel`` in dataset.json would read it so.
 """
 
 from __future__ import annotations
@@ -19,10 +24,13 @@ from __future__ import annotations
 import numpy as np
 
 from alvimg.conventions import wrap_pi
+from alvimg.pairs.rotation_average import TRAVEL_MIN, circular_median, robust_spread
 
 OFF_DEG = 10.0  # a compass this far from the pair graph's heading is reported as off
 EDGE_INLIER_DEG = 5.0  # edges further from the graph's solution do not vouch for an offset
 LISTED = 8  # captures named in the summary line
+ASKEW_DEG = 10.0  # a camera whose travel is this far off its front, every capture alike, ...
+ASKEW_SPREAD_DEG = 10.0  # ... (robust spread under this) is named in the summary
 
 
 def compass_health(ids, heading_rad, graph, used=None) -> dict:
@@ -48,8 +56,10 @@ def compass_health(ids, heading_rad, graph, used=None) -> dict:
         ``n_edges``, ``n_edges_outlier`` (residual over ``EDGE_INLIER_DEG``),
         ``anchor_se_deg`` and ``anchor_n`` (median over captures), ``reading``
         (``compass``, or ``travel`` where any capture's column was read as a bearing of
-        travel, its offsets then those of that reading), ``travel_deg`` (the median direction
-        of travel in the camera frame, degrees, where read so), ``spread_compass_deg`` and
+        travel, its offsets then those of that reading), ``travel_deg`` (the circular median
+        direction of travel in the camera frame over the captures whose travel the images
+        give, degrees; None under TRAVEL_MIN of them), ``travel_spread_deg`` (its robust
+        spread), ``spread_compass_deg`` and
         ``spread_travel_deg`` (the two readings' robust spreads, median over captures; None
         where not tested), ``summary`` (one line).
     """
@@ -98,11 +108,11 @@ def compass_health(ids, heading_rad, graph, used=None) -> dict:
     }
     travel = graph.read_as_travel & known
     out["reading"] = "travel" if travel.any() else "compass"
-    offset = graph.column_offset_rad[travel]
-    out["travel_deg"] = (
-        round(float(np.rad2deg(np.median(offset[np.isfinite(offset)]))), 3)
-        if np.isfinite(offset).any()
-        else None
+    moving = graph.travel_rad[known & np.isfinite(graph.travel_rad)]
+    enough = len(moving) >= TRAVEL_MIN
+    out["travel_deg"] = round(float(np.rad2deg(circular_median(moving))), 3) if enough else None
+    out["travel_spread_deg"] = (
+        round(float(np.rad2deg(robust_spread(moving))), 3) if enough else None
     )
     for key, row in (("spread_compass_deg", 0), ("spread_travel_deg", 1)):
         v = graph.spread_rad[row][known & np.isfinite(graph.spread_rad[row])]
@@ -141,14 +151,24 @@ def health_line(health: dict) -> str:
         f"{health['anchor_n']} compasses"
         + (f" (±{se:.1f}°)" if se is not None and np.isfinite(se) else "")
     )
+    travel = health.get("travel_deg")
     if health.get("reading") == "travel":
-        travel = health["travel_deg"]
         anchor += (
             " read as bearings of travel (a heading computed from the track: spread "
             f"{health['spread_travel_deg']:.1f}° so, {health['spread_compass_deg']:.1f}° as a "
             "compass"
             + ("" if travel is None else f"; the images put travel at {travel:+.1f}° of the front")
             + ")"
+        )
+    elif (
+        travel is not None
+        and abs(travel) >= ASKEW_DEG
+        and health["travel_spread_deg"] < ASKEW_SPREAD_DEG
+    ):
+        anchor += (
+            f"; the images put the camera's travel at {travel:+.1f}° of its front: if the "
+            "column is a bearing of travel (a GPS image direction from the track), every "
+            "world bearing is that far off (heading_source travel in dataset.json reads it so)"
         )
     if not health["n_off"]:
         return (

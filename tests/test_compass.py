@@ -19,7 +19,7 @@ from alvimg.evaluate import EVALUATE_ALIGNMENT
 from alvimg.features import Features
 from alvimg.pairs.decide import images_decide, verification_settings
 from alvimg.pairs.matching import MatchSettings
-from alvimg.pairs.rotation_average import average_yaws
+from alvimg.pairs.rotation_average import average_yaws, circular_median
 from alvimg.pairs.verify import match_and_verify
 
 
@@ -212,13 +212,13 @@ def test_both_takes_each_pairs_own_rotation_unless_the_graph_outvotes_it():
     assert out.images_decide[others].all() and not out.images_decide[guided]
 
 
-def walk_graph(rng, n=10, column_sd_deg=0.5, travel=True):
+def walk_graph(rng, n=10, column_sd_deg=0.5, travel=True, travel_sd_deg=8.0):
     """A forward walk: camera headings near -20 deg, each camera's direction of travel in its
-    own frame -25 +- 8 deg (carried askew), every pair's yaw (0.1 deg noise), and a heading
-    column that is the bearing of travel (``travel``) or a compass, with ``column_sd_deg``
-    noise."""
+    own frame -25 deg +- ``travel_sd_deg`` (carried askew), every pair's yaw (0.1 deg
+    noise), and a heading column that is the bearing of travel (``travel``) or a compass,
+    with ``column_sd_deg`` noise."""
     truth = np.deg2rad(-20 + rng.normal(0, 5, n))
-    lam = np.deg2rad(-25 + rng.normal(0, 8, n))
+    lam = np.deg2rad(-25 + rng.normal(0, travel_sd_deg, n))
     column = truth + (lam if travel else 0) + np.deg2rad(rng.normal(0, column_sd_deg, n))
     i, j = np.triu_indices(n, 1)
     delta = truth[j] - truth[i] + np.deg2rad(rng.normal(0, 0.1, len(i)))
@@ -241,7 +241,7 @@ def test_a_heading_column_that_is_a_bearing_of_travel_is_read_as_one():
     ids = [f"c{k}" for k in range(len(truth))]
     health = compass_health(ids, column, graph)
     assert health["reading"] == "travel" and health["n_off"] == 0
-    assert abs(health["travel_deg"] - np.rad2deg(np.median(lam))) < 1e-3
+    assert abs(health["travel_deg"] - np.rad2deg(circular_median(lam))) < 1e-3
     assert "read as bearings of travel" in health["summary"]
     # Travel known for too few captures: the column stays a compass.
     few = np.where(np.arange(len(truth)) < 3, lam, np.nan)
@@ -316,10 +316,15 @@ def test_a_noisy_bearing_of_travel_is_read_so_where_the_dataset_says_it_is_one()
     25 deg. Declared (``column="travel"``: heading_source travel) it anchors within three
     standard errors of its noise's mean."""
     rng = np.random.default_rng(6)
-    truth, lam, column, i, j, delta = walk_graph(rng, n=12, column_sd_deg=20.0)
+    truth, lam, column, i, j, delta = walk_graph(rng, n=12, column_sd_deg=20.0, travel_sd_deg=4.0)
     auto = average_yaws(len(truth), i, j, delta, column, travel_rad=lam)
     assert not auto.read_as_travel.any()
     assert abs(np.rad2deg(np.mean(wrap_pi(auto.heading_rad - truth)))) > 15
+    # The summary names the camera's consistent angle to its travel, and the way to read it.
+    ids = [f"c{k}" for k in range(len(truth))]
+    summary = compass_health(ids, column, auto)["summary"]
+    assert f"travel at {np.rad2deg(circular_median(lam)):+.1f}° of its front" in summary
+    assert "heading_source travel" in summary
     told = average_yaws(len(truth), i, j, delta, column, travel_rad=lam, column="travel")
     assert told.read_as_travel.all()
     err = np.rad2deg(np.mean(wrap_pi(told.heading_rad - truth)))

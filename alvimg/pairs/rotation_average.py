@@ -78,6 +78,8 @@ class YawAverage:
         bearing of travel (row 1; NaN where not tested).
     read_as_travel : ndarray of bool (N,)
         The capture's component read the column as a bearing of travel.
+    travel_rad : ndarray (N,)
+        The images' direction of travel in each capture's frame, as given (NaN: unknown).
     """
 
     heading_rad: np.ndarray
@@ -91,6 +93,7 @@ class YawAverage:
     column_offset_rad: np.ndarray
     spread_rad: np.ndarray
     read_as_travel: np.ndarray
+    travel_rad: np.ndarray
 
 
 def circular_median(angles_rad) -> float:
@@ -263,5 +266,16 @@ def average_yaws(
         se[members] = sd / np.sqrt(k) if k > 1 else np.nan
         count[members] = k
     return YawAverage(
-        heading, comp, residual, se, count, i, j, delta, column_offset, spread, as_travel_read
+        heading,
+        comp,
+        residual,
+        se,
+        count,
+        i,
+        j,
+        delta,
+        column_offset,
+        spread,
+        as_travel_read,
+        travel,
     )
