@@ -156,8 +156,11 @@ def test_a_swaying_rider_is_missed_by_the_fine_rule_and_found_by_the_sway_rule(s
 
 def test_swaying_rider_masked_rotation_error_near_zero_against_unmasked(swaying_rider, tmp_path):
     masked_out, unmasked_out = tmp_path / "masked", tmp_path / "unmasked"
-    _, metrics = _evaluate(swaying_rider, masked_out, "--auto-mask", "--no-figures")
-    _evaluate(swaying_rider, unmasked_out, "--no-auto-mask", "--no-figures")
+    # Each pair's rotation from its own images (--no-guided): the second round under the
+    # rotation chained through the pair graph would also outvote many a rider-fitted pair.
+    args = ("--no-figures", "--no-guided")
+    _, metrics = _evaluate(swaying_rider, masked_out, "--auto-mask", *args)
+    _evaluate(swaying_rider, unmasked_out, "--no-auto-mask", *args)
     masked = _rotation_errors_deg(masked_out, swaying_rider)
     unmasked = _rotation_errors_deg(unmasked_out, swaying_rider)
     # Measured: mean 0.34 deg masked (60 of 72 pairs aligned), 17.7 deg unmasked (64 of 72),
@@ -222,8 +225,11 @@ def test_rider_masked_rotation_error_near_zero_against_unmasked(rider_grids, tmp
 
     _, rider = rider_grids
     masked_out, unmasked_out = tmp_path / "masked", tmp_path / "unmasked"
-    printed, metrics = _evaluate(rider, masked_out, "--auto-mask")
-    _, unmasked_metrics = _evaluate(rider, unmasked_out, "--no-auto-mask", "--no-figures")
+    # Each pair's rotation from its own images (--no-guided), as in the swaying case below.
+    printed, metrics = _evaluate(rider, masked_out, "--auto-mask", "--no-guided")
+    _, unmasked_metrics = _evaluate(
+        rider, unmasked_out, "--no-auto-mask", "--no-figures", "--no-guided"
+    )
     masked = _rotation_errors_deg(masked_out, rider)
     unmasked = _rotation_errors_deg(unmasked_out, rider)
     # Measured: mean 0.33 deg masked (60 of 72 pairs aligned), 22.8 deg unmasked (66 of 72).
@@ -241,7 +247,7 @@ def test_rider_masked_rotation_error_near_zero_against_unmasked(rider_grids, tmp
     assert "![camera_body](camera_body.png)" in (masked_out / "report.md").read_text()
     assert (masked_out / "camera_body.png").is_file()
     # A warm rerun finds the same mask (cached) and the same numbers.
-    _, again = _evaluate(rider, masked_out, "--auto-mask")
+    _, again = _evaluate(rider, masked_out, "--auto-mask", "--no-guided")
     assert again["methods"] == metrics["methods"] and again["body_mask"] == body
     # --no-auto-mask: no search, no mask file.
     assert unmasked_metrics["body_mask"] is None

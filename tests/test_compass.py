@@ -236,7 +236,11 @@ def test_a_rotation_chained_through_the_walk_rescues_its_far_pairs(office_datase
     failed = {(r["home"], r["current"]) for r in rows_alone if r["align_model"] == "failed"}
     assert len(failed) >= 6, failed
     assert alone["methods"]["alv_matched"]["coverage"] <= 1 - len(failed) / 42 + 1e-9
-    rescued = [r for r in rows_chained if r["align_model"] == "graph_guided"]
+    rescued = [  # one method's rows: a pair per row
+        r
+        for r in rows_chained
+        if r["align_model"] == "graph_guided" and r["method"] == "alv_matched"
+    ]
     assert failed <= {(r["home"], r["current"]) for r in rescued}
     for r in rescued:
         true = true_heading[r["current"]] - true_heading[r["home"]]
