@@ -107,7 +107,9 @@ def test_time_line_fits_100_columns_with_the_detail_in_metrics(office, tmp_path)
     assert len(line) <= 100, line
     timings = json.loads((out / "metrics.json").read_text())["timings_s"]
     methods = [k for k in timings if k.startswith("method_")]
-    assert len(methods) == 8  # every method's own time is in metrics.json
+    from alvimg.homing import METHODS
+
+    assert len(methods) == len(METHODS)  # every method's own time is in metrics.json
     shown = dict(part.rsplit(" ", 2)[:2] for part in line[len("time: ") :].split(", "))
     assert float(shown["methods"]) == pytest.approx(sum(timings[k] for k in methods), abs=0.5)
     assert float(shown["total"]) == pytest.approx(timings["total"], abs=0.5)
