@@ -59,9 +59,15 @@ class OnlineSettings:
     ``alvimg evaluate``'s, whose batch scoring uses coarser SIFT (``EVALUATE_FEATURES``) and
     re-verifies weak pairs under the compass (``EVALUATE_ALIGNMENT``); pass those to home
     with evaluate's settings.
+
+    The method is evaluate's headline, ``alv_layout`` (the matched ALV with its landmark
+    layout's bias undone). Replayed along every home of the rendered 3 x 3 grids, the walk
+    and the street walk and of the garden walk against its recovered poses, it errs less than
+    ``alv_matched`` under both compass and features alignment (mean 1.2-2.3 deg against
+    2.9-9.8 on the renders, 15-16 against 20 on the garden with these defaults).
     """
 
-    method: str = "alv_matched"  # homing method, a key of alvimg.homing.METHODS
+    method: str = "alv_layout"  # homing method, a key of alvimg.homing.METHODS
     align: str = "auto"  # auto | compass | features | visual | none
     features: FeatureSettings = field(default_factory=FeatureSettings)  # SIFT extraction
     matching: MatchSettings = field(default_factory=MatchSettings)  # descriptor matching

@@ -706,7 +706,7 @@ def _markdown(dataset, metrics, settings, field_home, drawn) -> str:
         "",
         "## Every method on this dataset",
         "",
-        "| method | AAE (deg) | AAE, no direction = 90 (deg) | median (deg) | coverage "
+        "| method | AAE (deg) | AAE90: no direction = 90 (deg) | median (deg) | coverage "
         "| < 45 deg | < 90 deg | RR | CA | pairs |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]

@@ -76,13 +76,14 @@ def summary_text(metrics: dict) -> str:
         + (f" from {metrics['homes_from']['root']}" if metrics.get("homes_from") else "")
         + f", align={metrics['align']}, poses={metrics['poses']}",
         f"scored with the homes' headings from {metrics['scoring_headings']}",
-        f"{'method':<13}{'AAE':>8}{'median':>9}{'<45':>7}{'<90':>7}{'RR':>7}{'CA':>7}"
-        f"{'cover':>7}{'pairs':>7}",
+        f"{'method':<13}{'AAE':>8}{'AAE90':>8}{'median':>9}{'<45':>7}{'<90':>7}{'RR':>7}"
+        f"{'CA':>7}{'cover':>7}{'pairs':>7}",
     ]
     for name, m in metrics["methods"].items():
         star = "*" if name == metrics["method"] else " "
         cells = (
             f"{number_text(m['aae_deg'], '.1f', '°'):>8}"
+            f"{number_text(m.get('aae90_deg', m['aae_deg']), '.1f', '°'):>8}"
             f"{number_text(m['median_deg'], '.1f', '°'):>9}"
             + "".join(
                 f"{number_text(m.get(k), '.2f'):>7}"

@@ -73,7 +73,7 @@ def test_rotation_only_is_recovered_and_gives_no_direction(office):
     k = 37
     current = np.roll(home, k, axis=1)
     expected = -k * 2 * np.pi / width
-    for method in ("alv_matched", "alv", "hiss", "epipolar", "min_warping"):
+    for method in ("alv_layout", "alv_matched", "alv", "hiss", "epipolar", "min_warping"):
         settings = OnlineSettings(align="features", method=method)
         r = HomingAgent(home, np.deg2rad(10.0), settings=settings).home_direction(current)
         assert np.rad2deg(angular_error(r.delta_rad, expected)) < 0.3
