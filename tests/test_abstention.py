@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from alvimg.scoring import abstention_metrics, walk_agents
+from alvimg.summary import summary_text
 
 
 def test_abstention_metrics_by_hand():
@@ -26,6 +27,33 @@ def test_abstention_metrics_by_hand():
     assert bands[">=2"] == pytest.approx(100.0)
     assert m["coverage_by_distance"]["1.25-2"] == 0.0
     assert m["median_below_2m_deg"] == pytest.approx(20.0)
+
+
+def test_the_printed_table_carries_aae90_beside_aae():
+    """The CLI's table shows AAE over the answered pairs and AAE90 (abstentions as 90 deg),
+    the figure the two differ by where a method abstains, in 100 columns."""
+    err = np.deg2rad([10.0, 30.0, 50.0, 100.0, 20.0, 0.0])
+    answered = np.array([True, True, False, True, True, False])
+    m = abstention_metrics(err, answered, np.array([0, 0, 0, 1, 1, 1]), np.ones(6))
+    metrics = {
+        "dataset": {"name": "grid", "n_used": 6},
+        "homes": [0, 1],
+        "align": "features",
+        "poses": "captures.csv",
+        "scoring_headings": "captures.csv",
+        "method": "alv_layout",
+        "methods": {"alv_layout": {**m, "rr": 0.5, "ca": 0.5}},
+        "align_summary": {"mode": "truth"},
+        "warnings": [],
+    }
+    lines = summary_text(metrics).splitlines()
+    header = next(k for k, line in enumerate(lines) if line.startswith("method"))
+    assert lines[header].split()[:3] == ["method", "AAE", "AAE90"]
+    row = lines[header + 1].split()
+    assert row[0] == "*alv_layout"
+    assert row[1] == f"{m['aae_deg']:.1f}°" and row[2] == f"{m['aae90_deg']:.1f}°"
+    assert row[1] != row[2] and row[-2] == f"{4 / 6:.2f}"
+    assert max(len(line) for line in lines) <= 100
 
 
 def grid(n=5, spacing=0.5):

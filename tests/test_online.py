@@ -61,8 +61,9 @@ def test_agent_points_home_on_a_rendered_grid(office, align):
             assert np.rad2deg(angular_error(r.delta_rad, true_delta)) < 2.0
             assert 0.3 < r.confidence <= 1.0 and r.n_inliers >= 12
     errors = np.array(errors)
-    # Measured on this grid: mean 5.5 deg (compass), 4.6 deg (features); max 12 deg.
-    assert errors.mean() < 10.0 and errors.max() < 25.0, errors
+    # Measured on this grid with the default alv_layout: mean 2.5 deg (compass), 2.3 deg
+    # (features), max 4.3 deg (alv_matched: 5.5 and 4.6, max 12).
+    assert errors.mean() < 6.0 and errors.max() < 15.0, errors
 
 
 def test_rotation_only_is_recovered_and_gives_no_direction(office):

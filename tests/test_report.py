@@ -80,7 +80,8 @@ def test_a_method_that_answers_nothing_prints_and_draws_a_dash(office, tmp_path,
     result = CliRunner().invoke(cli, ["evaluate", str(office), "-o", str(out), "-j", "1"])
     assert result.exit_code == 0, result.output
     row = next(line for line in result.output.splitlines() if line[1:].startswith("hiss "))
-    assert row.split()[1:3] == ["—", "—"] and "nan" not in row, row
+    # AAE and median over no answered pair; AAE90 counts every abstention as 90 deg.
+    assert row.split()[1:4] == ["—", "90.0°", "—"] and "nan" not in row, row
     assert json.loads((out / "metrics.json").read_text())["methods"]["hiss"]["coverage"] == 0
     # Every figure but the camera-body one (drawn only where camera-riding content was found).
     assert set(texts) == {f"{k}.png" for k in report.FIGURES if k != "camera_body"}
