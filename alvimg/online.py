@@ -66,7 +66,8 @@ class OnlineSettings:
     against 2.9-9.8 on rendered 3 x 3 grids (256 and 512 px), a 50-capture walk and a street
     walk; on the real garden walk (against ``alvimg poses``) 2.7 against 12.4 at coverage
     0.97 with evaluate's features, matching and alignment (features alignment), and 15-16
-    against 20 at 0.82 with these defaults, whose finer SIFT (``first_octave=-1``) errs on the real frames.
+    against 20 at 0.82 with these defaults, whose finer SIFT (``first_octave=-1``) errs on
+    the real frames.
     """
 
     method: str = "alv_layout"  # homing method, a key of alvimg.homing.METHODS
