@@ -61,8 +61,9 @@ def test_agent_points_home_on_a_rendered_grid(office, align):
             assert np.rad2deg(angular_error(r.delta_rad, true_delta)) < 2.0
             assert 0.3 < r.confidence <= 1.0 and r.n_inliers >= 12
     errors = np.array(errors)
-    # Measured on this grid: mean 5.5 deg (compass), 4.6 deg (features); max 12 deg.
-    assert errors.mean() < 10.0 and errors.max() < 25.0, errors
+    # Measured on this grid with the default alv_layout: mean 2.5 deg (compass), 2.3 deg
+    # (features), max 4.3 deg (alv_matched: 5.5 and 4.6, max 12).
+    assert errors.mean() < 6.0 and errors.max() < 15.0, errors
 
 
 def test_rotation_only_is_recovered_and_gives_no_direction(office):
@@ -73,7 +74,7 @@ def test_rotation_only_is_recovered_and_gives_no_direction(office):
     k = 37
     current = np.roll(home, k, axis=1)
     expected = -k * 2 * np.pi / width
-    for method in ("alv_matched", "alv", "hiss", "epipolar", "min_warping"):
+    for method in ("alv_layout", "alv_matched", "alv", "hiss", "epipolar", "min_warping"):
         settings = OnlineSettings(align="features", method=method)
         r = HomingAgent(home, np.deg2rad(10.0), settings=settings).home_direction(current)
         assert np.rad2deg(angular_error(r.delta_rad, expected)) < 0.3
