@@ -328,23 +328,34 @@ def _empty(width: int, height: int) -> Features:
     )
 
 
+def settings_identity(settings: FeatureSettings) -> dict:
+    """The feature settings as a cache key sees them: ``asdict`` with the mask image named by
+    its content (:func:`~alvimg.utils.file_digest`), not its path, so that one mask written
+    into each output folder (``body_mask.png``) is one mask to every cache.
+
+    Raises :class:`AlvimgError` when the mask file cannot be read.
+    """
+    out = asdict(settings)
+    if settings.mask:
+        try:
+            out["mask"] = file_digest(settings.mask)
+        except OSError as exc:
+            raise AlvimgError(f"--mask {settings.mask}: cannot read ({exc.strerror})") from None
+    return out
+
+
 def features_dir(
     cache_dir: Path, settings: FeatureSettings, projection: Projection | None = None
 ) -> Path:
     """The cache folder of one feature setting: ``features-<hash>``.
 
-    The hash covers everything a feature file depends on besides its image: the settings, the
-    dataset's projection (bearings follow from it) and the mask image's content (not only its
-    path). Raises :class:`AlvimgError` when the mask file cannot be read.
+    The hash covers everything a feature file depends on besides its image: the settings (the
+    mask by its content, :func:`settings_identity`) and the dataset's projection (bearings
+    follow from it). Raises :class:`AlvimgError` when the mask file cannot be read.
     """
-    mask_digest = ""
-    if settings.mask:
-        try:
-            mask_digest = file_digest(settings.mask)
-        except OSError as exc:
-            raise AlvimgError(f"--mask {settings.mask}: cannot read ({exc.strerror})") from None
-    inputs = [(projection or Projection()).to_json(), mask_digest]
-    key = store.key("features", FEATURES_VERSION, asdict(settings), inputs, length=10)
+    inputs = [(projection or Projection()).to_json()]
+    identity = settings_identity(settings)
+    key = store.key("features", FEATURES_VERSION, identity, inputs, length=10)
     return Path(cache_dir) / f"features-{key}"
 
 
@@ -547,4 +558,5 @@ __all__ = [
     "load_mask",
     "plan_dataset_features",
     "read_verified",
+    "settings_identity",
 ]

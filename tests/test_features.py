@@ -1,5 +1,7 @@
 """SIFT bearings: pixel -> bearing, the seam, latitude band and mask, matching, the cache."""
 
+from dataclasses import replace
+
 import cv2
 import numpy as np
 import pytest
@@ -228,6 +230,30 @@ def test_dataset_features_are_cached_and_resume(tmp_path):
         np.testing.assert_array_equal(f.uv, g.uv)
     # Other settings: another folder.
     assert features_dir(tmp_path / "cache", FeatureSettings(max_features=10)) != folder
+    # A mask is known by its content: one mask in two output folders is one folder (and one
+    # pair folder), another mask another.
+    from alvimg.geometry.settings import AlignSettings
+    from alvimg.pairs.cache import pairs_dir
+
+    keep = np.full((64, 128), 255, np.uint8)
+    keep[50:] = 0
+    masks = [tmp_path / name / "body_mask.png" for name in ("out_a", "out_b", "out_c")]
+    for path, rows in zip(masks, (50, 50, 40), strict=True):
+        path.parent.mkdir()
+        keep[:rows], keep[rows:] = 255, 0
+        cv2.imwrite(str(path), keep)
+    folders = [
+        features_dir(tmp_path / "cache", replace(settings, mask=str(m)), ds.projection)
+        for m in masks
+    ]
+    assert folders[0] == folders[1] != folders[2] and folder not in folders
+    pair_folders = [
+        pairs_dir(
+            tmp_path / "cache", replace(settings, mask=str(m)), MatchSettings(), AlignSettings()
+        )
+        for m in masks
+    ]
+    assert pair_folders[0] == pair_folders[1] != pair_folders[2]
     # A broken image is reported, not raised, and the rest goes on.
     (tmp_path / "ds" / "images" / "2.png").write_bytes(b"")
     feats, problems = extract_dataset_features(ds, settings, tmp_path / "cache", workers=1)

@@ -183,7 +183,9 @@ def pairs_dir(cache_dir, feature_settings, match_settings, align_settings, prior
     """
     from dataclasses import asdict
 
-    settings = [asdict(feature_settings), asdict(match_settings), asdict(align_settings)]
+    from alvimg.features import settings_identity
+
+    settings = [settings_identity(feature_settings), asdict(match_settings), asdict(align_settings)]
     inputs = (
         []
         if prior is None
