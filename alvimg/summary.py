@@ -38,7 +38,11 @@ def align_summary(mode, alignment, tolerance_deg: float = 15.0) -> dict:
                 for name in ("features", "guided", "graph", "not_aligned")
             }
         )
-        out["n_graph_guided_model"] = int(np.sum(model == GRAPH_GUIDED))
+        chained = model == GRAPH_GUIDED
+        out["n_graph_guided_model"] = int(chained.sum())
+        # Without a heading column ``both`` aligns by the images alone, where the graph-guided
+        # pairs are among those ``features`` counts, not among the compass-guided ones.
+        out["n_features_graph_guided"] = int(np.sum(chained & (status == "features")))
         # Pairs whose own rotation was kept where it disagrees with the compass.
         dis = np.abs(np.nan_to_num(alignment.compass_disagreement_rad))
         kept = (status == "features") & (dis > np.deg2rad(tolerance_deg))
@@ -66,6 +70,33 @@ def time_line(timings_s: dict) -> str:
         t["methods"] = sum(methods)
     shown = [k for k in TIME_LINE_STAGES if k in t and t[k] >= TIME_LINE_IF_SLOW.get(k, 0.0)]
     return "time: " + ", ".join(f"{k} {t[k]:.{1 if t[k] < 10 else 0}f} s" for k in shown)
+
+
+def align_line(a: dict) -> str | None:
+    """The summary's line on how the pairs were aligned, from metrics.json's
+    ``align_summary`` ``a`` (None where there is nothing to say)."""
+    if a["mode"] == "features":
+        return (
+            f"features alignment: {a['n_rotation_model']} rotation, {a['n_essential_model']} "
+            f"essential, {a['n_guided_model']} compass-guided, "
+            f"{a['n_graph_guided_model']} graph-guided, {a['n_fallback_visual']} fell "
+            f"back to a confident visual compass, {a['n_not_aligned']} not aligned; median "
+            f"inliers {a['median_inliers']:.0f}"
+        )
+    if a["mode"] == "both":
+        by_images = a.get("n_features_graph_guided", 0)
+        n_chained = a["n_graph_guided_model"] - by_images
+        return (
+            f"both alignment: {a['n_features']} pairs by their images ({a['n_over_compass']} "
+            f"of them against the compass"
+            + (f", {by_images} under the pair graph's rotation" if by_images else "")
+            + f"), {a['n_guided']} compass-guided"
+            + (f" ({n_chained} of them under the pair graph's rotation)" if n_chained else "")
+            + f", {a['n_graph']} from the pair graph's headings, {a['n_not_aligned']} not aligned"
+        )
+    if a.get("n_not_aligned"):
+        return f"{a['mode']} alignment: {a['n_not_aligned']} of {a['n_pairs']} not aligned"
+    return None
 
 
 def summary_text(metrics: dict) -> str:
@@ -96,25 +127,9 @@ def summary_text(metrics: dict) -> str:
             f"AAE over the {selection['n_pairs']} selected pairs ({selection['description']}), "
             f"not every pair"
         )
-    a = metrics["align_summary"]
-    if a["mode"] == "features":
-        lines.append(
-            f"features alignment: {a['n_rotation_model']} rotation, {a['n_essential_model']} "
-            f"essential, {a['n_guided_model']} compass-guided, "
-            f"{a['n_graph_guided_model']} graph-guided, {a['n_fallback_visual']} fell "
-            f"back to a confident visual compass, {a['n_not_aligned']} not aligned; median "
-            f"inliers {a['median_inliers']:.0f}"
-        )
-    elif a["mode"] == "both":
-        n_chained = a["n_graph_guided_model"]
-        lines.append(
-            f"both alignment: {a['n_features']} pairs by their images ({a['n_over_compass']} "
-            f"of them against the compass), {a['n_guided']} compass-guided"
-            + (f" ({n_chained} of them under the pair graph's rotation)" if n_chained else "")
-            + f", {a['n_graph']} from the pair graph's headings, {a['n_not_aligned']} not aligned"
-        )
-    elif a.get("n_not_aligned"):
-        lines.append(f"{a['mode']} alignment: {a['n_not_aligned']} of {a['n_pairs']} not aligned")
+    line = align_line(metrics["align_summary"])
+    if line:
+        lines.append(line)
     if metrics.get("compass_health"):
         lines.append(metrics["compass_health"]["summary"])
     if (metrics.get("body_mask") or {}).get("found"):

@@ -40,6 +40,39 @@ def test_summary_metrics_by_hand():
     assert m["frac_under_90"] == pytest.approx(4 / 5)
 
 
+def test_the_both_line_counts_graph_guided_pairs_where_they_are():
+    """Under --align both the pairs verified under the pair graph's rotation are counted with
+    the compass-guided ones where a compass guided the rest, and with the pairs aligned by
+    their images where there is no compass (both then aligns by the images alone)."""
+    from types import SimpleNamespace
+
+    from alvimg.pairs.both import GRAPH_GUIDED
+    from alvimg.summary import align_line, align_summary
+
+    def line(status, model):
+        n = len(status)
+        alignment = SimpleNamespace(
+            status=np.array(status, dtype=object),
+            model=np.array(model, dtype=object),
+            n_inliers=np.full(n, 60),
+            aligned=np.ones(n, bool),
+            compass_disagreement_rad=np.zeros(n),
+        )
+        return align_line(align_summary("both", alignment))
+
+    model = ["essential", "essential", GRAPH_GUIDED, GRAPH_GUIDED]
+    no_compass = line(["features"] * 4, model)
+    assert no_compass.startswith(
+        "both alignment: 4 pairs by their images (0 of them against the compass, 2 under the "
+        "pair graph's rotation), 0 compass-guided, 0 from"
+    ), no_compass
+    compass = line(["features", "features", "guided", "guided"], model)
+    assert compass.startswith(
+        "both alignment: 2 pairs by their images (0 of them against the compass), 2 "
+        "compass-guided (2 of them under the pair graph's rotation), 0 from"
+    ), compass
+
+
 def grid_xy(n=5, spacing=0.5):
     g = np.arange(n) * spacing
     return np.array([(x, y) for y in g for x in g])
