@@ -1002,6 +1002,30 @@ def test_each_pair_bearing_carries_its_uncertainty(finished, grid):
     assert 0.2 < np.median(err) / np.median(sds) < 2.0, (np.median(err), np.median(sds))
 
 
+def test_bearing_sd_does_not_depend_on_the_captures_held(finished):
+    """The covariance's gauge is minimal (one capture held, the scale free): every pair's
+    bearing sd is the same whichever captures are held, in a copy of the model as in the
+    model (COLMAP's three-point gauge over-fixes it: for one real model of five frames it
+    gave 0.25 deg read back from disk and 84 or 247 deg in memory)."""
+    from alvimg.poses.uncertainty import ANCHORS, pair_bearing_sd_deg
+
+    def by_name(rec, order):
+        """Each pair's sd keyed by its two image names, the captures numbered in ``order``
+        (the first ANCHORS of it are held)."""
+        sd = pair_bearing_sd_deg(pycolmap, rec, {n: k for k, n in enumerate(order)}, np.eye(3))
+        return {frozenset((order[i], order[j])): v for (i, j), v in sd.items()}
+
+    rec = pycolmap.Reconstruction(finished / "sparse" / "0")  # the dataset frame: z up
+    names = sorted(im.name for im in rec.images.values())
+    first = by_name(rec, names)
+    assert len(first) == 36 and 0 < min(first.values()) and max(first.values()) < 5
+    held = names[::-1]  # other captures held
+    assert not set(held[:ANCHORS]) & set(names[:ANCHORS])
+    for other in (by_name(rec, held), by_name(pycolmap.Reconstruction(rec), held)):
+        assert other.keys() == first.keys()
+        np.testing.assert_allclose([other[k] for k in first], list(first.values()), rtol=0.03)
+
+
 def test_mask_and_latitude_band_keep_keypoints_out(grid, tmp_path):
     from PIL import Image
 
