@@ -100,7 +100,9 @@ class BodyMaskSettings:
     min_pairs: int = 3  # ... and informative in at least this many moved pairs
     min_area: float = 2e-4  # fraction of the frame: smaller specks are chance, not a body
     margin: float = 0.015  # the mask is widened by this fraction of the width
-    max_frames: int = 48  # a dataset is sampled evenly down to this many frames
+    # A dataset is sampled evenly down to this many frames (every pair of them is compared,
+    # ~10 ms a pair): 48 took 6.8 of office_grid's 15 s cold evaluate (35 frames, 595 pairs).
+    max_frames: int = 24
     # A camera is carried on top of what carries it (a pole, a robot), so its body is below
     # the horizon; above it, what stays put under a walk that hardly turns is the sky and
     # distant scenery (the clouds ahead of the garden walk). 90 = anywhere.
