@@ -20,7 +20,7 @@ Alignment (``OnlineSettings.align``) gives ``delta = heading_current - heading_h
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -34,6 +34,7 @@ from alvimg.conventions import (
     wrap_pi,
 )
 from alvimg.errors import AlvimgError
+from alvimg.evaluate import EVALUATE_ALIGNMENT, EVALUATE_FEATURES, EVALUATE_MATCHING
 from alvimg.features import FeatureSettings, extract_features
 from alvimg.geometry.settings import AlignSettings
 from alvimg.homing import (
@@ -55,26 +56,52 @@ ONLINE_ALIGN = ("auto", "compass", "features", "visual", "none")
 class OnlineSettings:
     """How the agent extracts, aligns and homes.
 
-    The defaults are the library's (``FeatureSettings()``, ``AlignSettings()``), not
-    ``alvimg evaluate``'s, whose batch scoring uses coarser SIFT (``EVALUATE_FEATURES``) and
-    re-verifies weak pairs under the compass (``EVALUATE_ALIGNMENT``); pass those to home
-    with evaluate's settings.
+    Features, matching and alignment are ``alvimg evaluate``'s (``EVALUATE_FEATURES``,
+    ``EVALUATE_MATCHING``, ``EVALUATE_ALIGNMENT``: SIFT without the upsampled octave at
+    contrast 0.016, every keypoint matched, the compass-guided passes where headings are
+    given), except that panoramas narrower than ``upsample_below_px`` get SIFT's 2x-upsampled
+    first octave back (:meth:`for_width`). The rule is one of SIFT's scale: the upsampled
+    octave at W px samples as finely as octave 0 at 2W, so below 2048 px it restores the
+    finest scale that octave 0 has at 2048, where on the real frames octave 0 does better.
+
+    Measured with ``alvimg.replay.replay`` from every home, ``alv_layout``, features
+    alignment; mean error deg / coverage (AAE90: abstentions as 90), (a) the library's
+    defaults (``FeatureSettings()`` etc.), (b) evaluate's, (c) these:
+
+    ==================================  =================  =================  =================
+    set (working width)                 (a)                (b)                (c)
+    ==================================  =================  =================  =================
+    rendered 3 x 3 grid (256 px)        2.02 / 1.00        2.18 / 0.99        1.90 / 1.00
+    rendered 3 x 3 office (512 px)      2.00 / 1.00        2.06 / 1.00        1.95 / 1.00
+    rendered 50-capture walk (512 px)   2.31 / 0.986       2.10 / 0.973       2.10 / 0.9996
+    rendered street walk (1024 px)      1.44 / 1.00        1.50 / 1.00        1.38 / 1.00
+    real garden walk, read at 512 px    5.7 / 0.90 (14.3)  3.6 / 0.75 (25.2)  2.8 / 0.93 (8.8)
+    real garden walk, read at 1024 px   4.2 / 0.91 (12.0)  2.8 / 0.92 (9.7)   3.2 / 0.98 (5.2)
+    real garden walk (2048 px)          16.3 / 0.82 (29.7) 2.7 / 0.97 (5.7)   2.7 / 0.97 (5.7)
+    ==================================  =================  =================  =================
+
+    (the garden against ``alvimg poses``; at 2048 px evaluate's settings with the upsampled
+    octave err 6.3 / 0.94, AAE90 11.1). Per frame (extraction + matching and homing, ms, one
+    loaded 2-core machine, noisy): 256 px 48 + 16 -> 36 + 15; 512 px 91 + 32 -> 75 + 19;
+    1024 px street 193 + 19 -> 318 + 40 (1,800 keypoints against 1,130); 2048 px
+    940 + 34 -> 289 + 81.
 
     The method is evaluate's headline, ``alv_layout`` (the matched ALV with its landmark
     layout's bias undone). Replayed from every home, under compass and under features
     alignment, it errs less than ``alv_matched`` on every set measured: mean 1.2-2.3 deg
-    against 2.9-9.8 on rendered 3 x 3 grids (256 and 512 px), a 50-capture walk and a street
-    walk; on the real garden walk (against ``alvimg poses``) 2.7 against 12.4 at coverage
-    0.97 with evaluate's features, matching and alignment (features alignment), and 15-16
-    against 20 at 0.82 with these defaults, whose finer SIFT (``first_octave=-1``) errs on
-    the real frames.
+    against 2.9-9.8 on the rendered sets above (library defaults); on the garden 2.7 against
+    12.4 with evaluate's settings.
     """
 
     method: str = "alv_layout"  # homing method, a key of alvimg.homing.METHODS
     align: str = "auto"  # auto | compass | features | visual | none
-    features: FeatureSettings = field(default_factory=FeatureSettings)  # SIFT extraction
-    matching: MatchSettings = field(default_factory=MatchSettings)  # descriptor matching
-    alignment: AlignSettings = field(default_factory=AlignSettings)  # RANSAC, visual compass
+    features: FeatureSettings = field(default_factory=lambda: EVALUATE_FEATURES)  # SIFT
+    matching: MatchSettings = field(default_factory=lambda: EVALUATE_MATCHING)  # descriptors
+    alignment: AlignSettings = field(default_factory=lambda: EVALUATE_ALIGNMENT)  # RANSAC
+    # Panoramas narrower than this (at the working width, after features.max_width) are
+    # detected with SIFT's 2x-upsampled first octave (first_octave=-1), so that the finest
+    # SIFT scale is never coarser than octave 0's at this width (0 = never upsample).
+    upsample_below_px: int = 2048
     # Camera-riding content, found over the frames the agent has seen (home and currents)
     # while features.auto_mask is on; a short history keeps each frame's cost bounded.
     body_mask: BodyMaskSettings = field(default_factory=lambda: BodyMaskSettings(max_frames=12))
@@ -84,6 +111,15 @@ class OnlineSettings:
             raise AlvimgError(f"align={self.align!r} is not one of {', '.join(ONLINE_ALIGN)}")
         if self.method not in METHODS:
             raise AlvimgError(f"method={self.method!r} is not one of {', '.join(METHODS)}")
+        if self.upsample_below_px < 0:
+            raise AlvimgError(f"upsample_below_px={self.upsample_below_px} must be >= 0")
+
+    def for_width(self, width_px: int) -> OnlineSettings:
+        """These settings for panoramas ``width_px`` wide (the working width): SIFT's
+        upsampled first octave where they are narrower than ``upsample_below_px``."""
+        if width_px < self.upsample_below_px and self.features.first_octave == 0:
+            return replace(self, features=replace(self.features, first_octave=-1))
+        return self
 
 
 @dataclass
@@ -192,8 +228,11 @@ class HomingAgent:
     projection : Projection
         The panoramas' projection (default full equirectangular, W = 2H).
     settings : OnlineSettings
+        As asked; ``self.settings`` holds them for the home's width
+        (:meth:`OnlineSettings.for_width`), with which every frame is extracted.
     home_features : alvimg.features.Features, optional
-        The home's features when already extracted (e.g. from a dataset's feature cache).
+        The home's features when already extracted (e.g. from a dataset's feature cache),
+        with ``settings.for_width(home_features.width).features``.
 
     Examples
     --------
@@ -211,7 +250,8 @@ class HomingAgent:
         home_features=None,
     ) -> None:
         self.projection = projection or Projection()
-        self.settings = settings or OnlineSettings()
+        self.requested_settings = settings or OnlineSettings()
+        self.settings = self.requested_settings
         # Camera-riding content: every frame seen (homes and currents) is compared with the
         # last few; once some stays put while the scene moves, it is masked in the home's and
         # the current's keypoints (alvimg.bodymask).
@@ -229,6 +269,8 @@ class HomingAgent:
             if features is not None
             else grey_image(home, self.projection, "home image", self.settings.features.max_width)
         )
+        width = features.width if features is not None else grey.shape[1]
+        self.settings = self.requested_settings.for_width(width)
         self.home_features = (
             features
             if features is not None

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from alvimg.bodymask import apply_body_mask
+from alvimg.bodymask import apply_body_mask, panorama_size
 from alvimg.conventions import angular_error, compass_from_xy, xy_from_compass
 from alvimg.errors import AlvimgError
 from alvimg.online import HomeDirection, HomingAgent, OnlineSettings, grey_image
@@ -112,6 +112,7 @@ def replay(
     ds = load_dataset(as_dataset(source, cache_dir / "imports", import_settings))
     h = _home_index(ds, home)
     # Camera-riding content, found over the whole log (out_dir/body_mask.png where found).
+    settings = settings.for_width(panorama_size(ds, settings.features.max_width)[0])
     features, _ = apply_body_mask(ds, settings.features, out_dir, cache_dir)
     settings = replace(settings, features=features)
     feats, problems = extract_dataset_features(ds, settings.features, cache_dir, workers=workers)

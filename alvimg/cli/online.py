@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import click
@@ -28,7 +29,8 @@ from alvimg.validate import DEGREES
 def _settings(method: str, align: str, max_width: int | None = None, **features):
     if max_width is not None:
         features["max_width"] = max_width
-    return OnlineSettings(method=method, align=align, features=FeatureSettings(**features))
+    base = OnlineSettings(method=method, align=align)
+    return replace(base, features=replace(base.features, **features))
 
 
 def _common(f):
