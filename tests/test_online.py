@@ -227,3 +227,44 @@ def test_no_direction_when_the_alignment_abstains(office, tmp_path):
     data = json.loads(runner.invoke(cli, [*args, "--json"]).output)
     assert data["bearing_robot_deg"] is None and data["bearing_world_deg"] is None
     assert data["aligned"] is False
+
+
+def test_settings_follow_the_panorama_width(office, tmp_path):
+    """evaluate's features, matching and alignment, with SIFT's upsampled octave on
+    panoramas narrower than upsample_below_px (the working width: after max_width)."""
+    from dataclasses import replace
+
+    from alvimg.evaluate import EVALUATE_ALIGNMENT, EVALUATE_FEATURES, EVALUATE_MATCHING
+    from alvimg.features import extract_features
+
+    s = OnlineSettings()
+    assert (s.features, s.matching, s.alignment) == (
+        EVALUATE_FEATURES,
+        EVALUATE_MATCHING,
+        EVALUATE_ALIGNMENT,
+    )
+    upsampled = replace(EVALUATE_FEATURES, first_octave=-1)
+    assert s.for_width(2047).features == upsampled and s.for_width(2048) == s
+    assert OnlineSettings(upsample_below_px=0).for_width(256) == OnlineSettings(upsample_below_px=0)
+    with pytest.raises(AlvimgError, match="upsample_below_px=-1"):
+        OnlineSettings(upsample_below_px=-1)
+
+    # The 256 px grid: the home is extracted with the upsampled octave, which finds more
+    # keypoints there than octave 0 (measured: 243 against 89 a panorama on such a grid).
+    h = office.index(office.meta.home)
+    agent = HomingAgent(office.image_path(h), None, office.projection)
+    grey = cv2.imread(str(office.image_path(h)), cv2.IMREAD_GRAYSCALE)
+    assert agent.settings.features == upsampled and agent.requested_settings == s
+    coarse = extract_features(grey, office.projection, EVALUATE_FEATURES)
+    assert len(agent.home_features) == len(extract_features(grey, office.projection, upsampled))
+    assert len(agent.home_features) > len(coarse)
+    # The same view at 2048 px keeps octave 0; read at a working width of 1024 it upsamples.
+    wide = tmp_path / "wide.png"
+    cv2.imwrite(str(wide), cv2.resize(grey, (2048, 1024), interpolation=cv2.INTER_CUBIC))
+    assert HomingAgent(wide).settings.features == EVALUATE_FEATURES
+    narrow = OnlineSettings(features=replace(EVALUATE_FEATURES, max_width=1024))
+    assert HomingAgent(wide, settings=narrow).settings.features.first_octave == -1
+    # replay resolves the settings from the dataset's panoramas and records them.
+    replay(office.root, h, tmp_path / "rp", plot=False, workers=1)
+    recorded = json.loads((tmp_path / "rp" / "replay.json").read_text())["settings"]
+    assert recorded["features"]["first_octave"] == -1 and recorded["upsample_below_px"] == 2048
