@@ -65,7 +65,8 @@ class OnlineSettings:
     finest scale that octave 0 has at 2048, where on the real frames octave 0 does better.
 
     Measured with ``alvimg.replay.replay`` from every home, ``alv_layout``, features
-    alignment; mean error deg / coverage (AAE90: abstentions as 90), (a) the library's
+    alignment (the dataset's headings passed, so the guided passes run: the garden's from
+    ``alvimg poses``); mean error deg / coverage (AAE90: abstentions as 90), (a) the library's
     defaults (``FeatureSettings()`` etc.), (b) evaluate's, (c) these:
 
     ==================================  =================  =================  =================
@@ -75,16 +76,19 @@ class OnlineSettings:
     rendered 3 x 3 office (512 px)      2.00 / 1.00        2.06 / 1.00        1.95 / 1.00
     rendered 50-capture walk (512 px)   2.31 / 0.986       2.10 / 0.973       2.10 / 0.9996
     rendered street walk (1024 px)      1.44 / 1.00        1.50 / 1.00        1.38 / 1.00
+    datasets/office_grid (1024 px)      2.07 / 0.997       2.11 / 0.999       2.05 / 1.00
     real garden walk, read at 512 px    5.7 / 0.90 (14.3)  3.6 / 0.75 (25.2)  2.8 / 0.93 (8.8)
     real garden walk, read at 1024 px   4.2 / 0.91 (12.0)  2.8 / 0.92 (9.7)   3.2 / 0.98 (5.2)
     real garden walk (2048 px)          16.3 / 0.82 (29.7) 2.7 / 0.97 (5.7)   2.7 / 0.97 (5.7)
     ==================================  =================  =================  =================
 
     (the garden against ``alvimg poses``; at 2048 px evaluate's settings with the upsampled
-    octave err 6.3 / 0.94, AAE90 11.1). Per frame (extraction + matching and homing, ms, one
-    loaded 2-core machine, noisy): 256 px 48 + 16 -> 36 + 15; 512 px 91 + 32 -> 75 + 19;
-    1024 px street 193 + 19 -> 318 + 40 (1,800 keypoints against 1,130); 2048 px
-    940 + 34 -> 289 + 81.
+    octave err 6.3 / 0.94, AAE90 11.1). Under compass alignment (c) against (a): grid 1.95
+    against 2.01, office 1.98 / 2.12, walk 1.91 / 2.53 (coverage 0.9996 / 0.986), street 1.05 /
+    1.16. Per frame, extraction + matching and homing (ms, min of 5, a loaded 2-core machine),
+    (a) -> (c): 256 px 12 + 6 -> 14 + 3; 512 px 51 + 8 -> 59 + 10; 1024 px 169 + 12 -> 267 +
+    45 (street: 2,041 keypoints against 1,134; every one matched); 2048 px 1171 + 19 -> 349
+    + 65 (the garden: octave 0, a third of the extraction).
 
     The method is evaluate's headline, ``alv_layout`` (the matched ALV with its landmark
     layout's bias undone). Replayed from every home, under compass and under features
