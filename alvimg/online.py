@@ -45,6 +45,7 @@ from alvimg.homing import (
     PanoramaStore,
 )
 from alvimg.pairs.cache import PairStore
+from alvimg.pairs.decide import verification_settings
 from alvimg.pairs.matching import MatchSettings
 from alvimg.pairs.verify import match_and_verify
 from alvimg.recipe import build_pairset
@@ -345,8 +346,14 @@ class HomingAgent:
         if mode == "features" or s.method in MATCH_METHODS:
             # a = home, b = current: b ~ R a, and R's yaw is heading_home - heading_current
             # (the compass prior, where both headings are known).
+            # Under compass alignment, as under evaluate's --align compass, an estimate that
+            # contradicts the compass is rejected however many inliers it has.
             pm = match_and_verify(
-                home_f, cur_f, s.matching, s.alignment, self.home_heading_rad - heading_rad
+                home_f,
+                cur_f,
+                s.matching,
+                verification_settings(mode, s.alignment),
+                self.home_heading_rad - heading_rad,
             )
             pair_data = PairStore()
             pair_data.add(0, 1, pm)
