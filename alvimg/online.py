@@ -86,7 +86,8 @@ class OnlineSettings:
     (the garden against ``alvimg poses``; at 2048 px evaluate's settings with the upsampled
     octave err 6.3 / 0.94, AAE90 11.1). Under compass alignment (c) against (a): grid 1.95
     against 2.01, office 1.98 / 2.12, walk 1.91 / 2.53 (coverage 0.9996 / 0.986), street 1.05 /
-    1.16. Per frame, extraction + matching and homing (ms, min of 5, a loaded 2-core machine),
+    1.16, office_grid 1.80 / 1.88 (coverage 1.00 / 0.997), the garden (headings from ``alvimg
+    poses``) 2.66 / 15.4 (0.97 / 0.82). Per frame, extraction + matching and homing (ms, min of 5, a loaded 2-core machine),
     (a) -> (c): 256 px 12 + 6 -> 14 + 3; 512 px 51 + 8 -> 59 + 10; 1024 px 169 + 12 -> 267 +
     45 (street: 2,041 keypoints against 1,134; every one matched); 2048 px 1171 + 19 -> 349
     + 65 (the garden: octave 0, a third of the extraction).
