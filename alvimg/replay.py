@@ -111,8 +111,9 @@ def replay(
     remove_stale_temporaries(out_dir, cache_dir)
     ds = load_dataset(as_dataset(source, cache_dir / "imports", import_settings))
     h = _home_index(ds, home)
-    # Camera-riding content, found over the whole log (out_dir/body_mask.png where found).
+    # The settings for the log's panorama width (SIFT's octaves: OnlineSettings.for_width).
     settings = settings.for_width(panorama_size(ds, settings.features.max_width)[0])
+    # Camera-riding content, found over the whole log (out_dir/body_mask.png where found).
     features, _ = apply_body_mask(ds, settings.features, out_dir, cache_dir)
     settings = replace(settings, features=features)
     feats, problems = extract_dataset_features(ds, settings.features, cache_dir, workers=workers)
