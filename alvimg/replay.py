@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from alvimg.bodymask import apply_body_mask
+from alvimg.bodymask import apply_body_mask, panorama_size
 from alvimg.conventions import angular_error, compass_from_xy, xy_from_compass
 from alvimg.errors import AlvimgError
 from alvimg.online import HomeDirection, HomingAgent, OnlineSettings, grey_image
@@ -111,6 +111,8 @@ def replay(
     remove_stale_temporaries(out_dir, cache_dir)
     ds = load_dataset(as_dataset(source, cache_dir / "imports", import_settings))
     h = _home_index(ds, home)
+    # The settings for the log's panorama width (SIFT's octaves: OnlineSettings.for_width).
+    settings = settings.for_width(panorama_size(ds, settings.features.max_width)[0])
     # Camera-riding content, found over the whole log (out_dir/body_mask.png where found).
     features, _ = apply_body_mask(ds, settings.features, out_dir, cache_dir)
     settings = replace(settings, features=features)
