@@ -251,6 +251,7 @@ def run(args) -> list[dict]:
                 out_dir=res_dir(args, name, align),
                 cache_dir=args.work / "cache",
                 workers=args.workers,
+                overwrite=True,  # its own run folder: another checkout's runs are replaced
             )
             seconds = time.perf_counter() - t
             near = near_coverage(res_dir(args, name, align), current, homes)
