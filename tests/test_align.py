@@ -5,6 +5,7 @@ from dataclasses import replace
 import cv2
 import numpy as np
 import pytest
+from landmark_pairs import pairs_of_landmarks
 from shared_data import REAL_PANORAMAS
 
 from alvimg.align import visual_compass_spectra, visual_compass_yaws
@@ -566,8 +567,7 @@ def test_azimuth_balance_weights_even_out_a_crowded_wall():
 def test_alv_balanced_tolerates_a_compass_error_that_alv_matched_does_not():
     """Landmarks crowded on one wall, a 4 deg compass error: the plain matched ALV turns the
     error into a large direction error, the balanced one into about the compass error."""
-    from alvimg.features import Features
-    from alvimg.homing import METHODS, PairSet, homing_directions
+    from alvimg.homing import METHODS, homing_directions
 
     rng = np.random.default_rng(3)
     n_wall, n_rest = 240, 40
@@ -579,34 +579,8 @@ def test_alv_balanced_tolerates_a_compass_error_that_alv_matched_does_not():
     landmarks = np.r_[wall, np.c_[x, y, rng.uniform(-1, 1, n_rest)]]
     xy = np.array([[0.0, 0.0], [0.4, 0.3], [-0.5, 0.2], [0.1, -0.6]])
     headings = rng.uniform(0, 2 * np.pi, len(xy))
-    feats = []
-    for p, h in zip(xy, headings, strict=True):
-        b = normalize(landmarks - np.r_[p, 0.0]) @ world_from_cam_yaw(h)
-        n = len(b)
-        feats.append(
-            Features(
-                np.zeros((n, 2)),
-                b,
-                np.zeros((n, 128), np.float32),
-                np.ones(n, np.float32),
-                np.ones(n, np.float32),
-                512,
-                256,
-            )
-        )
-    home = np.zeros(3, int)
-    current = np.arange(1, 4)
-    delta = headings[current] - headings[home] + np.deg2rad(4.0)  # a compass 4 deg off
-    ids = np.arange(len(landmarks))
-    pairs = PairSet(
-        home,
-        current,
-        delta,
-        feats,
-        np.repeat(np.arange(3), len(ids)),
-        np.tile(ids, 3),
-        np.tile(ids, 3),
-    )
+    pairs = pairs_of_landmarks(landmarks, xy, headings, np.deg2rad(4.0))  # a compass 4 deg off
+    home, current = pairs.home, pairs.current
     d = xy[home] - xy[current]
     truth = compass_from_xy(d[:, 0], d[:, 1])
     err = {}

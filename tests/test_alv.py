@@ -3,6 +3,7 @@
 import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from landmark_pairs import pairs_of_landmarks
 from scipy.spatial.transform import Rotation
 
 from alvimg.alv import (
@@ -100,42 +101,6 @@ def test_homing_direction_reports_compass_bearing_and_floor_length():
     np.testing.assert_allclose(length, [5.0, 1.0])
 
 
-def _pairs_of_landmarks(landmarks, xy, headings):
-    """A PairSet: capture 0 is home, every other capture a current view; every landmark is
-    matched in every view (camera-frame bearings of each capture's heading)."""
-    from alvimg.conventions import world_from_cam_yaw
-    from alvimg.features import Features
-    from alvimg.homing import PairSet
-
-    n = len(landmarks)
-    feats = []
-    for p, h in zip(xy, headings, strict=True):
-        b = normalize(landmarks - np.r_[p, 0.0]) @ world_from_cam_yaw(h)
-        feats.append(
-            Features(
-                np.zeros((n, 2)),
-                b,
-                np.zeros((n, 128), np.float32),
-                np.ones(n, np.float32),
-                np.ones(n, np.float32),
-                512,
-                256,
-            )
-        )
-    k = len(xy) - 1
-    home, current = np.zeros(k, int), np.arange(1, k + 1)
-    ids = np.arange(n)
-    return PairSet(
-        home,
-        current,
-        headings[current] - headings[home],
-        feats,
-        np.repeat(np.arange(k), n),
-        np.tile(ids, k),
-        np.tile(ids, k),
-    )
-
-
 def test_alv_layout_undoes_the_turn_of_landmarks_crowded_ahead_and_behind():
     """A walk along a path: the landmarks lie ahead and behind (+-15 deg), 8-12 m away. The
     matched ALV turns the home direction towards the side by up to ~50 deg (motion along the
@@ -153,7 +118,7 @@ def test_alv_layout_undoes_the_turn_of_landmarks_crowded_ahead_and_behind():
     ang = np.deg2rad([30, 60, 90, 120, 150, 200, 250, 300])
     xy = np.r_[[[0.0, 0.0]], 0.5 * np.c_[np.sin(ang), np.cos(ang)]]
     headings = rng.uniform(0, 2 * np.pi, len(xy))
-    pairs = _pairs_of_landmarks(landmarks, xy, headings)
+    pairs = pairs_of_landmarks(landmarks, xy, headings)
     d = xy[pairs.home] - xy[pairs.current]
     truth = compass_from_xy(d[:, 0], d[:, 1])
     err = {}
@@ -184,9 +149,9 @@ def test_layout_tensors_eigenvalues_and_abstention_on_one_line():
     # none of them, so no direction; one a little off the line (eigenvalue 0.03) answers.
     line = np.array([[0.0, 20.0, 0.0], [0.0, -20.0, 0.0]] * 5)
     xy = np.array([[0.0, 0.0], [0.3, 0.4]])
-    pairs = _pairs_of_landmarks(line, xy, np.zeros(2))
+    pairs = pairs_of_landmarks(line, xy, np.zeros(2))
     assert not homing_alv_layout(pairs).answered[0]
     off = line + np.array([[np.sin(np.deg2rad(10)) * 20, 0, 0]] * 10)
-    pairs = _pairs_of_landmarks(off, xy, np.zeros(2))
+    pairs = pairs_of_landmarks(off, xy, np.zeros(2))
     assert np.sin(np.deg2rad(10)) ** 2 > LAYOUT_MIN_EIGENVALUE
     assert homing_alv_layout(pairs).answered[0]

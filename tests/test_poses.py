@@ -669,10 +669,7 @@ def test_a_camera_standing_still_is_one_spot(grid, tmp_path):
     first.update(id="still", image="images/still.jpg", heading="", heading_true="")
     first.update(x="", y="")  # a capture with no given position
     rows.append(first)
-    with open(data / "captures.csv", "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
+    write_captures(data, rows)
     result = run_poses(data, tmp_path / "poses", PoseSettings(num_threads=1))
     quality = result.report["quality"]
     centre = rows[4]["id"]
@@ -738,10 +735,7 @@ def test_given_positions_with_an_accuracy_give_each_pair_its_sd(grid, tmp_path):
         rows = list(csv.DictReader(f))
     for r in rows:
         r["position_sd"] = "0.05"
-    with open(data / "captures.csv", "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
+    write_captures(data, rows)
     r = run_evaluate(data, EvaluateSettings(figures=False), tmp_path / "eval", workers=1)
     assert not r.metrics["truth"]["recovered_from_images"]
     assert r.metrics["truth"]["self_consistency_only"] == []
@@ -892,10 +886,7 @@ def _without_positions(src: Path, dst: Path) -> Path:
         rows = list(csv.DictReader(f))
     for r in rows:
         r.update(x="", y="", z="", heading="")
-    with open(dst / "captures.csv", "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
+    write_captures(dst, rows)
     return dst
 
 
