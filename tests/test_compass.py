@@ -97,18 +97,28 @@ def _features(bearings, descriptors):
     return Features(np.zeros((n, 2)), bearings, descriptors, ones, ones, 1024, 512)
 
 
+# The two views of the tests below: camera a at the origin facing 0.4 rad, camera b at
+# (0.8, 0.5) facing 1.3 rad, 198 points of a room around them, every one matched.
+THA, THB = 0.4, 1.3
+
+
+def _two_views():
+    """``(fa, fb)``: the two views' features."""
+    rng = np.random.default_rng(7)
+    n = 198
+    ca, cb = np.zeros(3), np.array([0.8, 0.5, 0.0])
+    points = np.c_[rng.uniform(-4, 4, (n, 2)), rng.uniform(-1, 1.5, n)]
+    ba = normalize((points - ca) @ world_from_cam_yaw(THA))
+    bb = normalize((points - cb) @ world_from_cam_yaw(THB))
+    desc = normalize(rng.normal(size=(n, 64))).astype(np.float32)
+    return _features(ba, desc), _features(bb, desc)
+
+
 def test_a_pair_that_the_images_determine_keeps_its_rotation_against_the_compass():
     """The issue's class: 198 inliers, a compass 22 deg off. The images' rotation stays (and
     its matches); under the strict compass it is verified again under the compass."""
-    rng = np.random.default_rng(7)
-    n = 198
-    ca, cb, tha, thb = np.zeros(3), np.array([0.8, 0.5, 0.0]), 0.4, 1.3
-    points = np.c_[rng.uniform(-4, 4, (n, 2)), rng.uniform(-1, 1.5, n)]
-    ba = normalize((points - ca) @ world_from_cam_yaw(tha))
-    bb = normalize((points - cb) @ world_from_cam_yaw(thb))
-    desc = normalize(rng.normal(size=(n, 64))).astype(np.float32)
-    fa, fb = _features(ba, desc), _features(bb, desc)
-    true_yaw = tha - thb
+    fa, fb = _two_views()
+    true_yaw = THA - THB
     wrong_compass = true_yaw + np.deg2rad(22.0)
     pm = match_and_verify(fa, fb, MatchSettings(), EVALUATE_ALIGNMENT, wrong_compass)
     assert pm.estimate.model == "essential" and pm.estimate.n_inliers >= 190
@@ -355,16 +365,7 @@ def test_travel_directions_from_the_essential_model():
     from alvimg.pairs.both import travel_directions
     from alvimg.pairs.cache import PairStore
 
-    rng = np.random.default_rng(7)
-    n = 198
-    ca, cb, tha, thb = np.zeros(3), np.array([0.8, 0.5, 0.0]), 0.4, 1.3
-    points = np.c_[rng.uniform(-4, 4, (n, 2)), rng.uniform(-1, 1.5, n)]
-    ba = normalize((points - ca) @ world_from_cam_yaw(tha))
-    bb = normalize((points - cb) @ world_from_cam_yaw(thb))
-    desc = normalize(rng.normal(size=(n, 64))).astype(np.float32)
-    pm = match_and_verify(
-        _features(ba, desc), _features(bb, desc), MatchSettings(), EVALUATE_ALIGNMENT
-    )
+    pm = match_and_verify(*_two_views(), MatchSettings(), EVALUATE_ALIGNMENT)
     assert pm.estimate.model == "essential"
     bearing = np.arctan2(0.8, 0.5)
     for order in ([0, 1], [1, 0]):
@@ -372,7 +373,7 @@ def test_travel_directions_from_the_essential_model():
         store.add(0, 1, pm)
         travel = travel_directions(store, np.array(order), EVALUATE_ALIGNMENT)
         walked = bearing if order == [0, 1] else bearing + np.pi  # b -> a: the other way
-        want = wrap_pi(walked - np.array([tha, thb]))
+        want = wrap_pi(walked - np.array([THA, THB]))
         assert np.rad2deg(np.abs(wrap_pi(travel - want))).max() < 1.0, np.rad2deg(travel)
 
 
