@@ -7,6 +7,7 @@ from the library, and keeps an old spelling for one release with one ``warning:`
 from __future__ import annotations
 
 import dataclasses
+import os
 from collections.abc import Callable, Mapping
 from pathlib import Path
 
@@ -211,6 +212,18 @@ def vertical_fov_option(help_text: str):
         nargs=2,
         default=None,
         metavar="LO HI",
+        help=help_text,
+    )
+
+
+def mask_option(help_text: str):
+    """``--mask IMAGE`` (white = use): read as an absolute path string ("" for none), as the
+    feature settings keep it, in evaluate and poses alike."""
+    return click.option(
+        "--mask",
+        type=click.Path(path_type=Path, dir_okay=False),
+        default=None,
+        callback=lambda ctx, param, value: os.path.abspath(value) if value else "",
         help=help_text,
     )
 

@@ -7,7 +7,6 @@ library's defaults and choices, and the command builds the settings with ``Setti
 
 from __future__ import annotations
 
-import os
 from dataclasses import replace
 from pathlib import Path
 
@@ -17,6 +16,7 @@ from alvimg.align import ALIGN_MODES
 from alvimg.cli.common import (
     is_log_source,
     log_import_settings,
+    mask_option,
     number,
     projection_options,
     resolve_workers,
@@ -51,10 +51,6 @@ def _poses(ctx, param, value):
 
 def _homes(ctx, param, value):
     return read_home_ids(value) if value else ()
-
-
-def _mask(ctx, param, value):
-    return os.path.abspath(value) if value else ""
 
 
 @click.command("evaluate")
@@ -180,13 +176,7 @@ def _mask(ctx, param, value):
     metavar="LO HI",
     help="Keep keypoints between these latitudes (degrees).",
 )
-@click.option(
-    "--mask",
-    type=click.Path(path_type=Path, dir_okay=False),
-    default=None,
-    callback=_mask,
-    help="Mask image (white = use), e.g. to hide the robot.",
-)
+@mask_option("Mask image (white = use), e.g. to hide the robot.")
 @click.option(
     "--max-width",
     type=number(FeatureSettings, "max_width"),

@@ -11,6 +11,7 @@ from alvimg.cli.common import (
     deprecated,
     is_log_source,
     log_import_settings,
+    mask_option,
     number,
     projection_options,
     resolve_workers,
@@ -117,13 +118,9 @@ from alvimg.validate import LATITUDE, WORKERS
     "captures.csv has no position_sd column: the fit to them is then refused only when its "
     "RMSE exceeds what that accuracy explains, not a quarter of the capture spacing.",
 )
-@click.option(
-    "--mask",
-    type=click.Path(path_type=Path, dir_okay=False),
-    default=None,
-    callback=lambda ctx, param, value: str(value.resolve()) if value else "",
-    help="Mask image (white = use), resized to each panorama, e.g. the camera's own body "
-    "(the same as evaluate's --mask).",
+@mask_option(
+    "Mask image (white = use), resized to each panorama, e.g. the camera's own body "
+    "(the same as evaluate's --mask)."
 )
 @click.option(
     "--auto-mask/--no-auto-mask",
